@@ -1,0 +1,172 @@
+"""Golden trajectories: positions of the test scenes after a few steps, recorded on the CPU.
+
+Used by ``test_golden.py`` to prove that a restructuring leaves results bitwise unchanged.
+Record anew (only when a change is *meant* to change results, and say so in the commit):
+
+    python tests/golden.py            # writes tests/data/golden.npz
+
+Warp compiles CPU kernels with ``-march=native``, so the bits depend on the processor's
+instruction set (FMA contraction, vector width): the file stores a fingerprint of the CPU it
+was recorded on, and the bitwise comparison is made on a machine with the same fingerprint.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import platform
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+import newton
+import newton.viewer
+
+GOLDEN_PATH = Path(__file__).parent / "data" / "golden.npz"
+
+
+def cpu_fingerprint() -> str:
+    """Processor model and ISA flags (what ``-march=native`` compiles for), hashed."""
+    text = platform.machine()
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+        lines = [ln for ln in info.splitlines() if ln.startswith(("model name", "flags"))][:2]
+        text += "\n".join(lines)
+    except OSError:
+        text += platform.processor()
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _usd_scene(name: str, frames: int, substeps: int, **overrides) -> dict[str, np.ndarray]:
+    import newton_vbd
+    from newton_vbd import run
+
+    scene = run.load_scene(run.shipped_scenes()[name], newton_vbd.SolverVBD, device="cpu")
+    solver = newton_vbd.SolverVBD(scene.model, **overrides)
+    sim = run.Simulation(scene, solver, substeps, "cpu")
+    for _ in range(frames):
+        sim.frame()
+    out = {}
+    if scene.model.particle_count:
+        out["particle_q"] = sim.state_0.particle_q.numpy()
+        out["particle_qd"] = sim.state_0.particle_qd.numpy()
+    if scene.model.body_count:
+        out["body_q"] = sim.state_0.body_q.numpy()
+        out["body_qd"] = sim.state_0.body_qd.numpy()
+    return out
+
+
+def _code_scene(scene, steps: int, **overrides) -> dict[str, np.ndarray]:
+    import newton_vbd
+
+    model = scene.finalize(device="cpu")
+    solver = newton_vbd.SolverVBD(model, iterations=scene.iterations, **overrides)
+    s0, s1 = scene.initial_state(model), model.state()
+    for _ in range(steps):
+        s0.clear_forces()
+        solver.step(s0, s1, model.control(), None, scene.dt)
+        s0, s1 = s1, s0
+    out = {"particle_q": s0.particle_q.numpy(), "particle_qd": s0.particle_qd.numpy()}
+    if solver.config.track_convergence:
+        out["convergence"] = solver.convergence()
+    return out
+
+
+def _example(name: str, frames: int, extra: list[str]) -> dict[str, np.ndarray]:
+    import newton.examples
+
+    from newton_vbd import examples
+
+    example_class = examples.load(name)
+    args = example_class.create_parser().parse_args(["--viewer", "null", "--num-frames", str(frames), *extra])
+    example = example_class(newton.viewer.ViewerNull(num_frames=frames), args)
+    for _ in range(frames):
+        example.step()
+    state = example.state_0
+    out = {}
+    if example.model.particle_count:
+        out["particle_q"] = state.particle_q.numpy()
+    if example.model.body_count:
+        out["body_q"] = state.body_q.numpy()
+    return out
+
+
+def _soft_cube_on_dynamic_box(steps: int) -> dict[str, np.ndarray]:
+    """Two-way particle–body contact: a soft cube dropped on a dynamic box on the ground."""
+    import newton_vbd
+
+    shape = newton.ModelBuilder.ShapeConfig(ke=1.0e5, kd=100.0, mu=0.5)
+    b = newton.ModelBuilder()
+    b.add_ground_plane(cfg=shape)
+    box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.1), wp.quat_identity()))
+    b.add_shape_box(box, hx=0.1, hy=0.1, hz=0.1, cfg=shape)
+    b.add_soft_grid(pos=wp.vec3(-0.05, -0.05, 0.21), rot=wp.quat_identity(), vel=wp.vec3(0.0), dim_x=3, dim_y=3,
+                    dim_z=3, cell_x=0.033, cell_y=0.033, cell_z=0.033, density=500.0, k_mu=2e4, k_lambda=5e4,
+                    k_damp=0.0, particle_radius=0.005)
+    model = b.finalize("cpu")
+    model.soft_contact_ke, model.soft_contact_kd = 1.0e4, 10.0
+    solver = newton_vbd.SolverVBD(model, iterations=10)
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    s0, s1 = model.state(), model.state()
+    for _ in range(steps):
+        pipeline.collide(s0, contacts)
+        solver.step(s0, s1, None, contacts, 1.0 / 120.0)
+        s0, s1 = s1, s0
+    return {"particle_q": s0.particle_q.numpy(), "body_q": s0.body_q.numpy(), "body_qd": s0.body_qd.numpy()}
+
+
+def trajectories() -> dict[str, np.ndarray]:
+    """Every golden case, flattened to ``case/array`` keys."""
+    from newton_vbd import scenes
+
+    with wp.ScopedDevice("cpu"):
+        cases = {
+            # tets, default adaptive initialization
+            "beam": lambda: _usd_scene("beam", 3, 2),
+            # tets + Chebyshev
+            "stretch_release_chebyshev": lambda: _code_scene(scenes.stretch_release(), 2, chebyshev_rho=0.9),
+            # springs + line search
+            "heavy_chain_line_search": lambda: _code_scene(scenes.heavy_chain(), 5, line_search=True),
+            # triangles + bending + springs, every initialization, the convergence record
+            "cloth_springs_inertia": lambda: _code_scene(
+                scenes.hanging_cloth(spring_stiffness=1.0e3), 3, initialization="inertia", track_convergence=True
+            ),
+            "cloth_previous": lambda: _code_scene(scenes.hanging_cloth(), 3, initialization="previous"),
+            "cloth_inertia_acceleration": lambda: _code_scene(
+                scenes.hanging_cloth(), 3, initialization="inertia_acceleration"
+            ),
+            # particle–shape contacts and friction
+            "soft_cube": lambda: _usd_scene("soft_cube", 20, 5),
+            "mass_ratio": lambda: _usd_scene("mass_ratio", 3, 5),
+            # self-contact on a cloth falling on a sphere
+            "cloth_drape": lambda: _usd_scene("cloth_drape", 8, 5),
+            # rigid bodies with contacts
+            "rigid_pile": lambda: _usd_scene("rigid_pile", 10, 5),
+            # ball joints, a heavy end
+            "rigid_chain": lambda: _example("rigid_chain", 5, ["--substeps", "5", "--links", "6"]),
+            # tearing during the run
+            "tearing_cloth": lambda: _example("tearing_cloth", 12, ["--resolution", "8"]),
+            "soft_on_dynamic_box": lambda: _soft_cube_on_dynamic_box(30),
+            # rigid bodies in a bowl of static staves
+            "bowl": lambda: _example("bowl", 5, []),
+        }
+        out = {}
+        for case, make in cases.items():
+            for key, value in make().items():
+                out[f"{case}/{key}"] = np.ascontiguousarray(value)
+    return out
+
+
+def record(path: Path = GOLDEN_PATH) -> None:
+    data = trajectories()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, _cpu=np.array(cpu_fingerprint()), **data)
+    tmp.replace(path)
+    print(f"wrote {path}: {len(data)} arrays, CPU {cpu_fingerprint()}")
+
+
+if __name__ == "__main__":
+    wp.config.quiet = True
+    record()
