@@ -14,7 +14,7 @@ Two parts, in this order, each flushed to disk after every measurement:
    warm-up step (compiles), capture steps in a CUDA graph, replay until a batch lasts
    ``--min-time``, synchronize around the clock, best of three batches.
 2. **Accuracy at equal time** (``accuracy``): the speed–accuracy study of
-   :mod:`newton_vbd.tradeoff` on stretch-and-release (soft and 10× stiffer) and the three
+   :mod:`newton_vbd.apps.tradeoff` on stretch-and-release (soft and 10× stiffer) and the three
    beams, at sizes the float64 reference solves in seconds; for each solver configuration the
    time per step it needs to reach position error 1e-2 and 1e-3, and, for fixed time budgets
    (what ours takes at 8, 32 and 128 iterations), the iterations each one affords and the error
@@ -46,8 +46,8 @@ import warp as wp
 
 import newton
 import newton_vbd
-from newton_vbd import scenes, tradeoff
-from newton_vbd.tradeoff import Runner, Study, Variant
+from newton_vbd.apps import scenes, tradeoff
+from newton_vbd.apps.tradeoff import Runner, Study, Variant
 
 SOLVERS = tradeoff.SOLVERS
 
@@ -349,7 +349,7 @@ def _summarize_accuracy(entry: dict, stem: str, title: str, study_files: bool) -
         tradeoff.write_atomic(stem + ".csv", tradeoff.csv_text(rows))
         tradeoff.write_atomic(stem + ".md", tradeoff.summary_markdown(rows, TOLERANCES, title))
     try:
-        from newton_vbd.plots import plot_tradeoff  # noqa: PLC0415 (matplotlib is optional here)
+        from newton_vbd.apps.plots import plot_tradeoff  # noqa: PLC0415 (matplotlib is optional here)
 
         plot_tradeoff(rows, stem + ".png", title)
     except Exception as error:  # noqa: BLE001 (no matplotlib on the host: tables still stand)

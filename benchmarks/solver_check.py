@@ -21,7 +21,7 @@ import warp as wp
 
 import newton
 import newton_vbd
-from newton_vbd import scenes
+from newton_vbd.apps import scenes
 
 
 def run_scene(scene, device, solver_name="newton_vbd", steps=30, iterations=None, **config):
@@ -127,7 +127,8 @@ def heavy_chain_study(device):
 
 def rigid_pile_timing(device, frames=60):
     """The shipped rigid_pile scene (12 boxes falling on the ground), ms per step, both solvers."""
-    from newton_vbd import run, usd
+    from newton_vbd.apps import run
+    from newton_vbd import usd
 
     result = {}
     for name in ("newton_vbd", "newton.vbd"):

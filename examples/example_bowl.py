@@ -6,7 +6,7 @@ and with each other, and settle at its bottom.
 
     python -m newton_vbd.examples bowl --viewer null --num-frames 120 [--solver newton.vbd]
 
-Each body is a 6-DoF block of newton_vbd.SolverVBD (newton_vbd.rigid_solve); ``--solver
+Each body is a 6-DoF block of newton_vbd.SolverVBD (newton_vbd.rigid.system); ``--solver
 newton.vbd`` swaps in Newton's AVBD solver for comparison.
 """
 

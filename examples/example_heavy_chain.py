@@ -13,7 +13,7 @@ import warp as wp
 import newton
 import newton.examples
 import newton_vbd
-from newton_vbd import scenes
+from newton_vbd.apps import scenes
 
 
 class Example:

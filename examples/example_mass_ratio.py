@@ -15,7 +15,7 @@ import warp as wp
 import newton
 import newton.examples
 import newton_vbd
-from newton_vbd import scenes
+from newton_vbd.apps import scenes
 
 SIZE = 0.2  # [m] cube edge
 GAP = 0.005  # [m] between the cubes and above the ground at the start

@@ -15,7 +15,7 @@ import warp as wp
 import newton
 import newton.examples
 import newton_vbd
-from newton_vbd import scenes
+from newton_vbd.apps import scenes
 from newton_vbd.config import INITIALIZATIONS
 
 SPACING = 0.3  # [m] between the chains along y

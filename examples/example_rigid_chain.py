@@ -6,7 +6,7 @@ and swings; the joints must hold (anchors stay together) despite the heavy end.
 
     python -m newton_vbd.examples rigid_chain --viewer null --num-frames 120 [--solver newton.vbd]
 
-Each body is a 6-DoF block of newton_vbd.SolverVBD (newton_vbd.rigid_solve); ``--solver
+Each body is a 6-DoF block of newton_vbd.SolverVBD (newton_vbd.rigid.system); ``--solver
 newton.vbd`` swaps in Newton's AVBD solver for comparison.
 """
 

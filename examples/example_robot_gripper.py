@@ -24,7 +24,7 @@ import newton
 import newton.examples
 import newton_vbd
 from newton.solvers import SolverMuJoCo
-from newton_vbd import scenes
+from newton_vbd.apps import scenes
 
 ASSET = Path(__file__).resolve().parent / "assets" / "gripper.xml"
 CUBE = 0.1  # [m] edge of the soft cube

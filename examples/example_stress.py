@@ -17,7 +17,7 @@ import warp as wp
 import newton
 import newton.examples
 import newton_vbd
-from newton_vbd import scenes
+from newton_vbd.apps import scenes
 
 PULL_TIME = 0.5  # [s] of the straight pull
 CIRCLE_RADIUS = 1.0  # [m]

@@ -17,7 +17,7 @@ MAX_COLOR_BITS = 32
 
 @dataclass(frozen=True)
 class RigidConfig:
-    """Stiffnesses and coloring limits of the rigid-body block descent (:mod:`newton_vbd.rigid_solve`);
+    """Stiffnesses and coloring limits of the rigid-body block descent (:mod:`newton_vbd.rigid.system`);
     SI units. Friction uses :attr:`VBDConfig.friction_epsilon`, as for particles.
 
     Every field is validated on construction; a bad value raises ``ValueError`` naming it.
@@ -36,7 +36,7 @@ class RigidConfig:
     joint_stiffness_cap: float = 10.0
     """κ > 0: each step a joint acts with k in series with κ m_eff/h² in every direction,
     K = (I/k + h²/κ · W)⁻¹, W the Delassus operator (inverse effective mass) of its anchors
-    (:mod:`newton_vbd.joints`). Gauss–Seidel over bodies resolves a joint in a few sweeps only
+    (:mod:`newton_vbd.rigid.joints`). Gauss–Seidel over bodies resolves a joint in a few sweeps only
     while k h²/m_eff is O(10); a stiffer joint converges so slowly that a chain of light links
     swings visibly too slowly. A capped joint stretches under a load F by ≈ h²/κ · W F."""
 
@@ -160,7 +160,7 @@ class VBDConfig:
     """Re-run (continuous, swept) self-contact detection every this many iterations (Algorithm 1,
     line 5); 0 detects only at the step start (line 2)."""
 
-    # ---- rigid bodies (paper Sec. 6.2; see newton_vbd.rigid_solve)
+    # ---- rigid bodies (paper Sec. 6.2; see newton_vbd.rigid.system)
 
     rigid: RigidConfig = field(default_factory=RigidConfig)
     """Joint and contact stiffnesses and coloring limits of the 6-DoF body blocks."""

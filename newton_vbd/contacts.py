@@ -22,58 +22,19 @@ and those Newton itself dropped (``soft_contact_count > soft_contact_max``), are
 from __future__ import annotations
 
 import warnings
-from typing import NamedTuple
 
 import numpy as np
 import warp as wp
 from newton import ShapeFlags
 
 from ._newton_private import has_full_surface_soft_contacts
-from .self_contact import OVERFLOW_NAMES, SelfContactData, SelfContactDetector
+from .self_contact import OVERFLOW_NAMES, SelfContactDetector
+from .types import MODULE_OPTIONS, ContactData, ContactFlags, ShapeContactData
 
-MODULE_OPTIONS = {"enable_backward": False}
 wp.set_module_options(MODULE_OPTIONS)
 
 OVERFLOW_SHAPE_SLOTS, OVERFLOW_NEWTON_BUFFER = range(2)
 SHAPE_OVERFLOW_NAMES = ("particle_shape", "newton_soft_contact_max")
-
-
-class ContactFlags(NamedTuple):
-    """Which contact kinds a solver handles; with :class:`~newton_vbd.particle_solve.ElementFlags`,
-    the key of every specialized block-solve kernel (a scene without contacts compiles none)."""
-
-    shapes: bool
-    self_contact: bool
-
-    def describe(self) -> str:
-        kinds = [name for name, present in self._asdict().items() if present]
-        return "+".join(kinds) if kinds else "none"
-
-
-NO_CONTACTS = ContactFlags(shapes=False, self_contact=False)
-
-
-@wp.struct
-class ShapeContactData:
-    """Particle–shape contacts of the step, ``capacity`` slots per particle (slot = p · capacity + k)."""
-
-    capacity: int
-    count: wp.array[wp.int32]  # (n,) contacts of a particle this step (may exceed capacity)
-    point: wp.array[wp.vec3]  # shape surface point at the step start [m], world frame
-    velocity: wp.array[wp.vec3]  # shape surface velocity at the point [m/s], world frame
-    body: wp.array[wp.int32]  # the shape's body (-1: static)
-    local: wp.array[wp.vec3]  # the point in the body frame [m] (where a dynamic body carries it)
-    normal: wp.array[wp.vec3]  # unit normal out of the shape, fixed for the step
-    material: wp.array[wp.vec4]  # k_c [N/m], k_d [N·s/m], μ, contact distance r [m]
-
-
-@wp.struct
-class ContactData:
-    """Everything the block solve reads about contacts; absent kinds hold empty arrays."""
-
-    shapes: ShapeContactData
-    surface: SelfContactData
-    friction_epsilon: float  # ε_v [m/s]: slip speeds below it are smoothed (static friction)
 
 
 @wp.kernel
@@ -143,32 +104,6 @@ def gather_shape_contacts(
         wp.sqrt(soft_mu * shape_mu[s]),
         particle_radius[p] + margin,
     )
-
-
-@wp.kernel
-def follow_dynamic_bodies(
-    # Model:
-    body_solved: wp.array[wp.int32],
-    # State in:
-    body_q: wp.array[wp.transform],  # the current body iterate
-    dt: float,
-    # Out:
-    data: ShapeContactData,
-):
-    """Contacts on dynamic bodies see the body where the rigid iterate has it (two-way coupling).
-
-    The shape side's motion over the step, ``h · velocity``, becomes the carried point's move
-    from its step-start position: penetration and friction then use the body's current pose.
-    (A dynamic shape's own surface velocity, ``soft_contact_body_vel``, is not added.)
-    """
-    slot = wp.tid()
-    p = slot // data.capacity
-    if slot - p * data.capacity >= data.count[p]:
-        return
-    b = data.body[slot]
-    if b < 0 or body_solved[b] == 0:
-        return
-    data.velocity[slot] = (wp.transform_point(body_q[b], data.local[slot]) - data.point[slot]) / dt
 
 
 @wp.kernel

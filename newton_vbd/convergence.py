@@ -13,8 +13,8 @@ from .energies.bending import bending_energy
 from .energies.membrane import membrane_energy
 from .energies.spring import spring_energy
 from .energies.tet import tet_energy
-from .particle_solve import MODULE_OPTIONS, ElementFlags, is_free, make_vertex_force_hessian
-from .types import BendingData, Elements, SpringData, TetData, TriangleData
+from .particle_solve import make_vertex_force_hessian
+from .types import MODULE_OPTIONS, BendingData, ElementFlags, Elements, SpringData, TetData, TriangleData, is_free
 
 ENERGY, RESIDUAL_SQ = 0, 1  # columns of a record row
 

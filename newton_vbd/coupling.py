@@ -1,20 +1,88 @@
-"""Soft–rigid coupling: particle–shape contacts on dynamic bodies act on both sides.
+"""Soft–rigid coupling, all of it: particle–shape contacts on dynamic bodies act on both sides.
 
-Within a step the particle side sees a dynamic body where the rigid iterate has it
-(:func:`newton_vbd.contacts.follow_dynamic_bodies`), and before each body sweep every such
-contact adds its reaction, minus the force on the particle at the carried contact point with
-the particle's 3×3 contact Hessian, to the body's coupling accumulator
-(:func:`newton_vbd.rigid_solve.body_add_point_force`). Kinematic bodies are never solved, so
-their contacts act on the particles only (one-way).
+Two-way for dynamic bodies, one-way for kinematic ones. Within a step the
+particle side must see a body where the rigid iterate has it: the shape point of a particle–shape
+contact is ``transform_point(state_out.body_q[b], soft_contact_body_pos)`` (for a kinematic body
+this is its prescribed end-of-step pose, written by ``initialize``; for a dynamic one it follows
+the iterations), and the relative displacement since step start is the particle's minus that
+point's. Between ``RigidSystem.clear_coupling`` and ``RigidSystem.iterate``, one launch
+over those contacts calls the ``wp.func`` :func:`body_add_point_force` with the force **on the
+body** (minus the force on the particle) at the shape point and the particle's 3×3 contact
+Hessian (the potential depends on the relative position only, so the body's point block is the
+same matrix). The body solve uses the accumulated wrench linearized about the poses recorded by
+``clear_coupling``, ``f − H δ`` for a body move δ. A kinematic body is never solved, so the
+contact acts on the particles only: adding it is harmless.
+
+:class:`SoftRigidCoupling` is what ``SolverVBD.step`` calls: :meth:`~SoftRigidCoupling.follow_bodies`
+before each particle sweep and :meth:`~SoftRigidCoupling.push_to_bodies` before each body sweep.
 """
 
 import warp as wp
+from newton import Model, State
 
-from .contacts import ContactData
 from .energies.contact import shape_contact_force_hessian
-from .rigid_solve import BodyCoupling, body_add_point_force
+from .rigid.math import body_com_world, point_block
+from .types import MODULE_OPTIONS, BodyCoupling, ContactData, ShapeContactData
 
-wp.set_module_options({"enable_backward": False})
+wp.set_module_options(MODULE_OPTIONS)
+
+
+@wp.func
+def body_add_point_force(
+    coupling: BodyCoupling,
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    body: int,
+    point: wp.vec3,
+    force: wp.vec3,
+    stiffness: wp.mat33,
+):
+    """Add a contact force ``force`` [N] on ``body`` at world ``point`` [m] with the 3×3 Hessian
+    ``stiffness`` [N/m] of its potential in the point's position. Thread-safe (atomics)."""
+    if body < 0:
+        return
+    X = body_q[body]
+    f, tau, A, B, C = point_block(point - body_com_world(X, body_com[body]), force, stiffness)
+    wp.atomic_add(coupling.wrench, body, wp.spatial_vector(f, tau))
+    wp.atomic_add(coupling.h_xx, body, A)
+    wp.atomic_add(coupling.h_xt, body, B)
+    wp.atomic_add(coupling.h_tt, body, C)
+
+
+@wp.kernel
+def clear_body_coupling(body_q: wp.array[wp.transform], coupling: BodyCoupling):
+    b = wp.tid()
+    coupling.wrench[b] = wp.spatial_vector()
+    coupling.h_xx[b] = wp.mat33(0.0)
+    coupling.h_xt[b] = wp.mat33(0.0)
+    coupling.h_tt[b] = wp.mat33(0.0)
+    coupling.pose[b] = body_q[b]
+
+
+@wp.kernel
+def follow_dynamic_bodies(
+    # Model:
+    body_solved: wp.array[wp.int32],
+    # State in:
+    body_q: wp.array[wp.transform],  # the current body iterate
+    dt: float,
+    # Out:
+    data: ShapeContactData,
+):
+    """Contacts on dynamic bodies see the body where the rigid iterate has it (two-way coupling).
+
+    The shape side's motion over the step, ``h · velocity``, becomes the carried point's move
+    from its step-start position: penetration and friction then use the body's current pose.
+    (A dynamic shape's own surface velocity, ``soft_contact_body_vel``, is not added.)
+    """
+    slot = wp.tid()
+    p = slot // data.capacity
+    if slot - p * data.capacity >= data.count[p]:
+        return
+    b = data.body[slot]
+    if b < 0 or body_solved[b] == 0:
+        return
+    data.velocity[slot] = (wp.transform_point(body_q[b], data.local[slot]) - data.point[slot]) / dt
 
 
 @wp.kernel
@@ -42,3 +110,53 @@ def couple_shape_contacts(
     f, h = shape_contact_force_hessian(slot, 0, x, x_prev, contacts, dt)
     point = shapes.point[slot] + dt * shapes.velocity[slot]
     body_add_point_force(coupling, body_q, body_com, b, point, -f, h)
+
+
+def body_coupling(count: int, device) -> BodyCoupling:
+    """Zeroed coupling accumulators for ``count`` bodies (no particle contacts yet)."""
+    coupling = BodyCoupling()
+    coupling.wrench = wp.zeros(count, dtype=wp.spatial_vector, device=device)
+    coupling.h_xx = wp.zeros(count, dtype=wp.mat33, device=device)
+    coupling.h_xt = wp.zeros(count, dtype=wp.mat33, device=device)
+    coupling.h_tt = wp.zeros(count, dtype=wp.mat33, device=device)
+    coupling.pose = wp.zeros(count, dtype=wp.transform, device=device)
+    return coupling
+
+
+class SoftRigidCoupling:
+    """Two-way particle–body contact of one solver: the particle contacts (``contacts.data``
+    of a :class:`newton_vbd.contacts.ContactStage`) and the bodies (a
+    :class:`newton_vbd.rigid.system.RigidSystem`). Only launches kernels."""
+
+    def __init__(self, model: Model, contacts, rigid):
+        self.model, self.contacts, self.rigid, self.device = model, contacts, rigid, model.device
+
+    def follow_bodies(self, state_out: State, dt: float) -> None:
+        """Move each contact's shape point to where its dynamic body's iterate carries it."""
+        shapes = self.contacts.data.shapes
+        wp.launch(
+            follow_dynamic_bodies,
+            dim=shapes.point.shape[0],
+            inputs=[self.rigid.bodies.solved, state_out.body_q, dt],
+            outputs=[shapes],
+            device=self.device,
+        )
+
+    def push_to_bodies(self, state_in: State, state_out: State, dt: float) -> None:
+        """Particle contact reactions into the bodies' accumulators, linearized at the current poses."""
+        self.rigid.clear_coupling(state_out)
+        wp.launch(
+            couple_shape_contacts,
+            dim=self.contacts.data.shapes.point.shape[0],
+            inputs=[
+                self.rigid.bodies.solved,
+                self.model.body_com,
+                self.contacts.data,
+                state_out.particle_q,
+                state_in.particle_q,
+                state_out.body_q,
+                dt,
+            ],
+            outputs=[self.rigid.coupling],
+            device=self.device,
+        )

@@ -18,12 +18,9 @@ block (:mod:`newton_vbd.energies.contact`).
 
 
 import functools
-from typing import NamedTuple
 
 import warp as wp
-from newton import ParticleFlags
 
-from .contacts import NO_CONTACTS, ContactData, ContactFlags
 from .energies.bending import bending_energy, bending_force_hessian
 from .energies.contact import (
     ee_contact_energy,
@@ -36,29 +33,7 @@ from .energies.contact import (
 from .energies.membrane import membrane_energy, membrane_force_hessian
 from .energies.spring import spring_energy, spring_force_hessian
 from .energies.tet import tet_energy, tet_force_hessian
-from .types import Elements
-
-MODULE_OPTIONS = {"enable_backward": False}
-
-
-class ElementFlags(NamedTuple):
-    """Which element kinds a model has; the key of every specialized kernel."""
-
-    springs: bool
-    triangles: bool
-    bending: bool
-    tets: bool
-
-    def describe(self) -> str:
-        kinds = [name for name, present in self._asdict().items() if present]
-        return "+".join(kinds) if kinds else "particles"
-
-
-@wp.func
-def is_free(i: int, mass: wp.array[float], flags: wp.array[wp.int32]) -> bool:
-    """A particle is simulated when it has mass and its ACTIVE flag is set; others are fixed."""
-    return mass[i] > 0.0 and (flags[i] & ParticleFlags.ACTIVE) != 0
-
+from .types import MODULE_OPTIONS, NO_CONTACTS, ContactData, ContactFlags, ElementFlags, Elements, is_free
 
 @functools.cache
 def make_vertex_force_hessian(flags: ElementFlags):

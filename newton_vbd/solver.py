@@ -16,7 +16,7 @@ from newton import Contacts, Control, Model, State, StateFlags
 from newton.solvers import SolverBase
 
 from . import coloring, usd
-from .acceleration import (
+from .integrate import (
     INIT_MODE,
     chebyshev_update,
     chebyshev_weights,
@@ -25,14 +25,14 @@ from .acceleration import (
     reset_particles,
 )
 from .config import VBDConfig
-from .contacts import ContactStage, follow_dynamic_bodies
-from .coupling import couple_shape_contacts
+from .contacts import ContactStage
+from .coupling import SoftRigidCoupling
 from .convergence import ELEMENT_ENERGY_KERNELS, RESIDUAL_SQ, make_residual_kernel
-from .particle_solve import ElementFlags, make_block_solve_kernel
-from .rigid_solve import RigidSystem
+from .particle_solve import make_block_solve_kernel
+from .rigid.system import RigidSystem
 from .tearing import Tearing
 from .topology import ElementTopology, active_elements, build_adjacency, tet_rest_volumes, validate_model
-from .types import Adjacency, BendingData, Elements, SpringData, TetData, TriangleData
+from .types import Adjacency, BendingData, ElementFlags, Elements, SpringData, TetData, TriangleData
 
 _SOFT_COUPLINGS = ("springs", "bending")  # what ModelBuilder.color() leaves out by default
 
@@ -59,7 +59,7 @@ class SolverVBD(SolverBase):
     edge–edge contacts between the surfaces of all deformables (:mod:`newton_vbd.self_contact`).
     Contacts dropped for lack of buffer space are counted, see :meth:`contact_overflow`.
 
-    Rigid bodies (paper Sec. 6.2, :mod:`newton_vbd.rigid_solve`): every dynamic body is a 6-DoF
+    Rigid bodies (paper Sec. 6.2, :mod:`newton_vbd.rigid.system`): every dynamic body is a 6-DoF
     block solved after the particles in each iteration, with body–body and body–shape contacts
     (``Contacts.rigid_contact_*``), FIXED / BALL / REVOLUTE joints as stiff potentials, and
     two-way particle–body contact. Kinematic bodies (``is_kinematic=True``) are colliders the
@@ -92,7 +92,8 @@ class SolverVBD(SolverBase):
             else None
         )
         # Particle–shape contacts on dynamic bodies push back on them (two-way coupling).
-        self._coupled = self.rigid is not None and self.rigid.solved_count > 0 and self.contact_flags.shapes
+        coupled = self.rigid is not None and self.rigid.solved_count > 0 and self.contact_flags.shapes
+        self._coupling = SoftRigidCoupling(model, self._contacts, self.rigid) if coupled else None
         self._block_solve = make_block_solve_kernel(self.flags, self.config.line_search, self.contact_flags)
         self._init_mode = INIT_MODE[self.config.initialization]
         self._omegas = (
@@ -238,15 +239,15 @@ class SolverVBD(SolverBase):
         for n in range(self.config.iterations):
             if particles:
                 self._contacts.redetect(n, state_in, state_out.particle_q)
-                if self._coupled:
-                    self._follow_bodies(state_out, dt)
+                if self._coupling is not None:
+                    self._coupling.follow_bodies(state_out, dt)
                 for color_vertices in self._color_groups:
                     self._solve_color(color_vertices, state_in, state_out, dt)
                 if self._omegas is not None:
                     self._accelerate(n, state_out)
             if rigid is not None:
-                if self._coupled:
-                    self._couple_to_bodies(state_in, state_out, dt)
+                if self._coupling is not None:
+                    self._coupling.push_to_bodies(state_in, state_out, dt)
                 rigid.iterate(state_in, state_out, contacts, dt)
             if particles:
                 self._record_convergence(n + 1, state_in, state_out, dt)
@@ -320,35 +321,6 @@ class SolverVBD(SolverBase):
             dim=self.model.particle_count,
             inputs=[state_in.particle_q, dt],
             outputs=[state_out.particle_q, state_out.particle_qd, self._history_valid],
-            device=self.device,
-        )
-
-    def _follow_bodies(self, state_out: State, dt: float) -> None:
-        shapes = self._contacts.data.shapes
-        wp.launch(
-            follow_dynamic_bodies,
-            dim=shapes.point.shape[0],
-            inputs=[self.rigid.bodies.solved, state_out.body_q, dt],
-            outputs=[shapes],
-            device=self.device,
-        )
-
-    def _couple_to_bodies(self, state_in: State, state_out: State, dt: float) -> None:
-        """Particle contact reactions into the bodies' accumulators, linearized at the current poses."""
-        self.rigid.clear_coupling(state_out)
-        wp.launch(
-            couple_shape_contacts,
-            dim=self._contacts.data.shapes.point.shape[0],
-            inputs=[
-                self.rigid.bodies.solved,
-                self.model.body_com,
-                self._contacts.data,
-                state_out.particle_q,
-                state_in.particle_q,
-                state_out.body_q,
-                dt,
-            ],
-            outputs=[self.rigid.coupling],
             device=self.device,
         )
 

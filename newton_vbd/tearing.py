@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .particle_solve import MODULE_OPTIONS
+from .types import MODULE_OPTIONS
 from .topology import ElementTopology
 
 wp.set_module_options(MODULE_OPTIONS)

@@ -1,10 +1,39 @@
-"""Structs the kernels share: per-kind element data and per-vertex adjacency. No logic.
+"""Structs, flags and options the kernels share. No logic beyond one-line predicates.
 
-Each ``*Data`` struct views the Newton model arrays of one element kind (no copies, except
-the derived ``rest_volume``), so a model edit of a material is seen by the next step.
+Each element ``*Data`` struct views the Newton model arrays of one element kind (no copies,
+except the derived ``rest_volume``), so a model edit of a material is seen by the next step.
+The contact structs hold the fixed-capacity contact buffers of :mod:`newton_vbd.contacts` and
+:mod:`newton_vbd.self_contact`. :class:`ElementFlags` and :class:`ContactFlags` are the keys of
+every specialized kernel ("model only what a scene requires").
 """
 
+from typing import NamedTuple
+
 import warp as wp
+from newton import ParticleFlags
+
+MODULE_OPTIONS = {"enable_backward": False}
+
+
+class ElementFlags(NamedTuple):
+    """Which element kinds a model has; the key of every specialized kernel."""
+
+    springs: bool
+    triangles: bool
+    bending: bool
+    tets: bool
+
+    def describe(self) -> str:
+        kinds = [name for name, present in self._asdict().items() if present]
+        return "+".join(kinds) if kinds else "particles"
+
+
+@wp.func
+def is_free(i: int, mass: wp.array[float], flags: wp.array[wp.int32]) -> bool:
+    """A particle is simulated when it has mass and its ACTIVE flag is set; others are fixed."""
+    return mass[i] > 0.0 and (flags[i] & ParticleFlags.ACTIVE) != 0
+
+
 
 
 @wp.struct
@@ -59,3 +88,85 @@ class Elements:
     bending_adj: Adjacency
     tets: TetData
     tet_adj: Adjacency
+
+
+# ---------------------------------------------------------------- contacts
+
+
+class ContactFlags(NamedTuple):
+    """Which contact kinds a solver handles; with :class:`~newton_vbd.particle_solve.ElementFlags`,
+    the key of every specialized block-solve kernel (a scene without contacts compiles none)."""
+
+    shapes: bool
+    self_contact: bool
+
+    def describe(self) -> str:
+        kinds = [name for name, present in self._asdict().items() if present]
+        return "+".join(kinds) if kinds else "none"
+
+
+NO_CONTACTS = ContactFlags(shapes=False, self_contact=False)
+
+
+@wp.struct
+class ShapeContactData:
+    """Particle–shape contacts of the step, ``capacity`` slots per particle (slot = p · capacity + k)."""
+
+    capacity: int
+    count: wp.array[wp.int32]  # (n,) contacts of a particle this step (may exceed capacity)
+    point: wp.array[wp.vec3]  # shape surface point at the step start [m], world frame
+    velocity: wp.array[wp.vec3]  # shape surface velocity at the point [m/s], world frame
+    body: wp.array[wp.int32]  # the shape's body (-1: static)
+    local: wp.array[wp.vec3]  # the point in the body frame [m] (where a dynamic body carries it)
+    normal: wp.array[wp.vec3]  # unit normal out of the shape, fixed for the step
+    material: wp.array[wp.vec4]  # k_c [N/m], k_d [N·s/m], μ, contact distance r [m]
+
+
+@wp.struct
+class SelfContactData:
+    """Collision surface and the detected VT / EE pairs, per-vertex and per-edge fixed capacity."""
+
+    triangles: wp.array2d[wp.int32]  # (T, 3) collision triangles
+    edges: wp.array2d[wp.int32]  # (E, 2) collision edges
+    vt_capacity: int
+    vt_count: wp.array[wp.int32]  # (n,) pairs found for a vertex (may exceed vt_capacity)
+    vt_triangle: wp.array[wp.int32]  # (n · vt_capacity,) triangle of slot v · vt_capacity + k
+    vt_side: wp.array[float]  # (n · vt_capacity,) ±1: the side of the triangle the vertex was on at xᵗ
+    corner_capacity: int
+    corner_count: wp.array[wp.int32]  # (n,) VT pairs in which the vertex is a triangle corner
+    corner_entries: wp.array[wp.int32]  # (n · corner_capacity,) vt_slot · 4 + corner (1..3)
+    ee_capacity: int
+    ee_count: wp.array[wp.int32]  # (E,) pairs found for an edge (only with higher-numbered edges)
+    ee_edge: wp.array[wp.int32]  # (E · ee_capacity,) the other edge of slot e · ee_capacity + k
+    ee_side: wp.array[float]  # (E · ee_capacity,) ±1: sign of (p₀ − q₀)·(e₁ × e₂) at xᵗ
+    endpoint_capacity: int
+    endpoint_count: wp.array[wp.int32]  # (n,) EE pairs in which the vertex is an endpoint
+    endpoint_entries: wp.array[wp.int32]  # (n · endpoint_capacity,) ee_slot · 4 + corner (0..3)
+    color: wp.array[wp.int32]  # (n,) color of each vertex in the solver's sweep order
+    radius: float  # contact thickness r [m]: surfaces are kept r apart
+    ke: float  # k_c [N/m] (model.soft_contact_ke)
+    kd: float  # [N·s/m] (model.soft_contact_kd)
+    mu: float  # friction coefficient (model.soft_contact_mu)
+
+
+@wp.struct
+class ContactData:
+    """Everything the block solve reads about contacts; absent kinds hold empty arrays."""
+
+    shapes: ShapeContactData
+    surface: SelfContactData
+    friction_epsilon: float  # ε_v [m/s]: slip speeds below it are smoothed (static friction)
+
+
+# ---------------------------------------------------------------- soft–rigid coupling
+
+
+@wp.struct
+class BodyCoupling:
+    """External point contacts (e.g. from particles) accumulated per body; see the module docstring."""
+
+    wrench: wp.array[wp.spatial_vector]  # (force [N], torque about the COM [N·m]), world
+    h_xx: wp.array[wp.mat33]  # Hessian blocks A, B, C (rigid_math conventions)
+    h_xt: wp.array[wp.mat33]
+    h_tt: wp.array[wp.mat33]
+    pose: wp.array[wp.transform]  # body_q when cleared: the linearization point

@@ -39,7 +39,7 @@ def cpu_fingerprint() -> str:
 
 def _usd_scene(name: str, frames: int, substeps: int, **overrides) -> dict[str, np.ndarray]:
     import newton_vbd
-    from newton_vbd import run
+    from newton_vbd.apps import run
 
     scene = run.load_scene(run.shipped_scenes()[name], newton_vbd.SolverVBD, device="cpu")
     solver = newton_vbd.SolverVBD(scene.model, **overrides)
@@ -118,7 +118,7 @@ def _soft_cube_on_dynamic_box(steps: int) -> dict[str, np.ndarray]:
 
 def trajectories() -> dict[str, np.ndarray]:
     """Every golden case, flattened to ``case/array`` keys."""
-    from newton_vbd import scenes
+    from newton_vbd.apps import scenes
 
     with wp.ScopedDevice("cpu"):
         cases = {

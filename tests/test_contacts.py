@@ -10,8 +10,8 @@ import warp as wp
 
 import newton
 import newton_vbd
-from newton_vbd.acceleration import chebyshev_update
-from newton_vbd.contacts import ContactData, ShapeContactData
+from newton_vbd.integrate import chebyshev_update
+from newton_vbd.types import ContactData, SelfContactData, ShapeContactData
 from newton_vbd.energies.contact import (
     ee_contact_energy,
     ee_contact_force_hessian,
@@ -21,7 +21,6 @@ from newton_vbd.energies.contact import (
     vt_contact_force_hessian,
 )
 from newton_vbd.energies.friction import friction_energy, friction_force_hessian
-from newton_vbd.self_contact import SelfContactData
 
 G = 9.81
 RADIUS = 0.005  # [m] particle radius = particle–shape contact distance, the documented thickness
@@ -688,7 +687,7 @@ def test_bad_contact_parameters(overrides, message):
 
 
 def test_kinematic_and_dynamic_bodies_accepted():
-    """Kinematic bodies are colliders, dynamic ones 6-DoF blocks (newton_vbd.rigid_solve)."""
+    """Kinematic bodies are colliders, dynamic ones 6-DoF blocks (newton_vbd.rigid.system)."""
     b = newton.ModelBuilder()
     b.add_body(mass=1.0, inertia=wp.mat33(np.eye(3, dtype=np.float32) * 0.01), is_kinematic=True)
     b.add_particle(pos=wp.vec3(0.0, 0.0, 1.0), vel=wp.vec3(0.0), mass=1.0)

@@ -1,4 +1,4 @@
-"""The 6-DoF rigid-body variant (newton_vbd.rigid_solve): closed-form physics, contact scenes, joints,
+"""The 6-DoF rigid-body variant (newton_vbd.rigid.system): closed-form physics, contact scenes, joints,
 coloring, soft–rigid coupling hook, initial guesses, validation and graph capture.
 
 Scenes run at 60 Hz frames with a few substeps, collision detection once per frame with
@@ -12,9 +12,11 @@ import pytest
 import warp as wp
 
 import newton
-from newton_vbd.body_coloring import UNSOLVED
+from newton_vbd.rigid.coloring import UNSOLVED
 from newton_vbd.config import RigidConfig, VBDConfig
-from newton_vbd.rigid_solve import BodyCoupling, RigidSystem, body_add_point_force
+from newton_vbd.coupling import body_add_point_force
+from newton_vbd.rigid.system import RigidSystem
+from newton_vbd.types import BodyCoupling
 
 FPS = 60
 G = 9.81

@@ -7,7 +7,7 @@ import pytest
 from pxr import Usd, UsdGeom
 
 import newton_vbd
-from newton_vbd import cli, run
+from newton_vbd.apps import cli, run
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -6,7 +6,8 @@ import warp as wp
 
 import newton
 import newton_vbd
-from newton_vbd import reference, scenes
+from newton_vbd import reference
+from newton_vbd.apps import scenes
 
 F32_POSITION = 1.2e-7  # float32 spacing relative to a coordinate (2⁻²³): the floor of every comparison
 

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 import newton_vbd
-from newton_vbd import cli, reference, scenes, tradeoff
-from newton_vbd.tradeoff import Study, Variant
+from newton_vbd.apps import cli, scenes, tradeoff
+from newton_vbd import reference
+from newton_vbd.apps.tradeoff import Study, Variant
 
 LOSS_FLOOR = 1.0e-6  # float32 iterates: the converged relative loss on these beams is 1e-10–1e-7
 DESCENT_SLACK = 1.0e-9  # relative rounding of G(x) − G(x*) in float64 at these magnitudes

@@ -9,7 +9,8 @@ from pxr import Sdf, Usd
 
 import newton
 import newton_vbd
-from newton_vbd import run, usd
+from newton_vbd.apps import run
+from newton_vbd import usd
 
 SCENES = run.shipped_scenes()
 FRAMES = 3  # a few frames: the point is import + finite stepping, not the motion

@@ -36,8 +36,8 @@ indexes the contact buffers of :class:`newton_vbd.contacts.ContactData`.
 
 import warp as wp
 
-from ..contacts import ContactData
-from ..self_contact import ee_signed_distance, vt_signed_distance
+from ..geometry import ee_signed_distance, vt_signed_distance
+from ..types import ContactData
 from .friction import friction_energy, friction_force_hessian
 
 

@@ -1,4 +1,4 @@
-"""Plots of a trade-off study (:mod:`newton_vbd.tradeoff`): metric against iterations and against
+"""Plots of a trade-off study (:mod:`newton_vbd.apps.tradeoff`): metric against iterations and against
 wall time, log–log, one line per configuration (the form of the paper's Fig. 17)."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import matplotlib
 matplotlib.use("Agg")  # headless: files only
 import matplotlib.pyplot as plt  # noqa: E402
 
-from .tradeoff import series, write_atomic  # noqa: E402
+from .files import series, write_atomic  # noqa: E402
 
 METRICS = (
     ("relative_loss", "relative loss (G − G*)/(G₀ − G*)"),

@@ -40,19 +40,21 @@ import io
 import math
 import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
-from . import make_solver, scenes
-from .coloring import color
-from .config import INITIALIZATIONS
+from .. import make_solver
+
+from . import scenes
+from .files import series, write_atomic
+from ..coloring import color
+from ..config import INITIALIZATIONS
 
 try:
-    from . import reference
+    from .. import reference
 except ModuleNotFoundError as _missing:  # SciPy: only the float64 reference (Study) needs it
     reference, _REFERENCE_MISSING = None, _missing
 
@@ -361,14 +363,6 @@ class Study:
 # ---------------------------------------------------------------------------------------
 
 
-def series(rows: list[dict]) -> dict[tuple[str, str], list[dict]]:
-    """Rows grouped by (solver, settings), each group sorted by iterations."""
-    groups: dict[tuple[str, str], list[dict]] = {}
-    for row in rows:
-        groups.setdefault((row["solver"], row["settings"]), []).append(row)
-    return {key: sorted(group, key=lambda r: int(r["iterations"])) for key, group in groups.items()}
-
-
 def reaches(group: list[dict], metric: str, tolerance: float) -> dict | None:
     """The fewest-iteration row from which ``metric`` stays ≤ ``tolerance`` for every larger
     iteration count measured (None if the last one is above it, or the basis did not converge)."""
@@ -413,22 +407,6 @@ def summary_markdown(rows: list[dict], tolerances=DEFAULT_TOLERANCES, title: str
 # ---------------------------------------------------------------------------------------
 # Files
 # ---------------------------------------------------------------------------------------
-
-
-def write_atomic(path: str, data: bytes | str) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same directory and a rename."""
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.encode() if isinstance(data, str) else data)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; results are for reading
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def csv_text(rows: list[dict]) -> str:

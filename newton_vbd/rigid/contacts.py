@@ -17,7 +17,7 @@ contributes, while d > 0, the particle contacts' model (:mod:`newton_vbd.energie
 
 i.e. IPC's f₁ smoothing with ε_u = ε_v h, the Hessian without differentiating ‖u‖. The 3×3
 point Hessian ``(k_e + [d > dᵗ] k_d/h) nnᵀ + H_friction`` is mapped to each body's 6×6 block
-by :func:`newton_vbd.rigid_math.point_block` at its anchor.
+by :func:`newton_vbd.rigid.math.point_block` at its anchor.
 
 Materials per contact: k_e, k_d the mean of the two shapes' ``shape_material_ke`` / ``kd``
 (a shape with k_e ≤ 0 uses ``RigidConfig.contact_stiffness``), μ the geometric mean of
@@ -31,8 +31,8 @@ each body's CSR list of ``contact * 2 + side``. Every array is sized by the cont
 
 import warp as wp
 
-from .energies.friction import friction_force_hessian
-from .rigid_math import body_com_world, point_block
+from ..energies.friction import friction_force_hessian
+from .math import body_com_world, point_block
 
 wp.set_module_options({"enable_backward": False})
 

@@ -9,7 +9,7 @@ pass; ``a_ext`` is the world's gravity (read from ``model.gravity`` every step) 
 import warp as wp
 
 from .config import INITIALIZATIONS
-from .particle_solve import MODULE_OPTIONS, is_free
+from .types import MODULE_OPTIONS, is_free
 
 INIT_PREVIOUS, INIT_INERTIA, INIT_INERTIA_ACCELERATION, INIT_ADAPTIVE = range(4)
 INIT_MODE = {name: index for index, name in enumerate(INITIALIZATIONS)}

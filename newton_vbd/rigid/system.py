@@ -1,7 +1,7 @@
 """The 6-DoF rigid-body variant of VBD (paper Sec. 6.2): one 6×6 Newton step per body.
 
 Every dynamic body is a block with the unknowns (c, q): center of mass and orientation
-(conventions in :mod:`newton_vbd.rigid_math`). Its local objective, with all other bodies
+(conventions in :mod:`newton_vbd.rigid.math`). Its local objective, with all other bodies
 fixed, is the variational implicit-Euler rigid-body energy plus the potentials it takes part in:
 
     G_b(c, q) = m/(2h²) ‖c − c̃‖² + 1/(2h²) φᵀ Ĩ φ + Σ contacts + Σ joints + particle coupling,
@@ -17,8 +17,8 @@ adds a Gauss–Newton PSD block) and updates ``c += Δc``, ``q ← normalize(exp
 stays a unit quaternion. Velocities are v = (c − cᵗ)/h and ω = log(q qᵗ⁻¹)/h: with no torque
 the next step's I ω equals Lᵗ, so a free body keeps its angular momentum.
 
-Contacts: :mod:`newton_vbd.rigid_contact`. Joints: :mod:`newton_vbd.joints`. Coloring:
-:mod:`newton_vbd.body_coloring`. Settings: :class:`newton_vbd.config.RigidConfig`.
+Contacts: :mod:`newton_vbd.rigid.contacts`. Joints: :mod:`newton_vbd.rigid.joints`. Coloring:
+:mod:`newton_vbd.rigid.coloring`. Settings: :class:`newton_vbd.config.RigidConfig`.
 
 How ``SolverVBD.step`` calls it (``self.rigid = RigidSystem(model, config.rigid,
 config.initialization)`` when ``model.body_count > 0``; ``topology.validate_model`` must then stop
@@ -39,18 +39,8 @@ rejecting dynamic bodies and joints, which ``RigidSystem`` validates itself)::
 Every phase only launches kernels into buffers sized at construction (contacts: by
 ``rigid_contact_max``, see :class:`RigidSystem`), so a step can be captured in a graph.
 
-Soft–rigid coupling (two-way for dynamic bodies, one-way for kinematic ones). Within a step the
-particle side must see a body where the rigid iterate has it: the shape point of a particle–shape
-contact is ``transform_point(state_out.body_q[b], soft_contact_body_pos)`` (for a kinematic body
-this is its prescribed end-of-step pose, written by ``initialize``; for a dynamic one it follows
-the iterations), and the relative displacement since step start is the particle's minus that
-point's. Between :meth:`RigidSystem.clear_coupling` and :meth:`RigidSystem.iterate`, one launch
-over those contacts calls the ``wp.func`` :func:`body_add_point_force` with the force **on the
-body** (minus the force on the particle) at the shape point and the particle's 3×3 contact
-Hessian (the potential depends on the relative position only, so the body's point block is the
-same matrix). The body solve uses the accumulated wrench linearized about the poses recorded by
-``clear_coupling``, ``f − H δ`` for a body move δ. A kinematic body is never solved, so the
-contact acts on the particles only: adding it is harmless.
+Soft–rigid coupling (the accumulator :attr:`RigidSystem.coupling` that the body solve reads, and
+what fills it): :mod:`newton_vbd.coupling`.
 """
 
 from __future__ import annotations
@@ -61,11 +51,13 @@ import numpy as np
 import warp as wp
 from newton import BodyFlags, Contacts, Model, State
 
-from .body_coloring import BodyColoring
-from .config import INITIALIZATIONS, RigidConfig, VBDConfig
+from .coloring import BodyColoring
+from ..config import INITIALIZATIONS, RigidConfig, VBDConfig
+from ..coupling import body_coupling, clear_body_coupling
+from ..types import BodyCoupling
 from .joints import JointData, JointSet, joint_block, joint_stiffness
-from .rigid_contact import RigidContactData, contact_block, fill_body_contacts, prepare_contacts
-from .rigid_math import body_com_world, point_block, quat_exp, quat_log, solve_block6, world_inertia
+from .contacts import RigidContactData, contact_block, fill_body_contacts, prepare_contacts
+from .math import body_com_world, quat_exp, quat_log, solve_block6, world_inertia
 
 wp.set_module_options({"enable_backward": False})
 
@@ -83,39 +75,6 @@ class BodyModel:
     com: wp.array[wp.vec3]  # COM in the body frame [m]
     world: wp.array[wp.int32]
     solved: wp.array[wp.int32]  # 1: dynamic block; 0: kinematic, moves with its velocity
-
-
-@wp.struct
-class BodyCoupling:
-    """External point contacts (e.g. from particles) accumulated per body; see the module docstring."""
-
-    wrench: wp.array[wp.spatial_vector]  # (force [N], torque about the COM [N·m]), world
-    h_xx: wp.array[wp.mat33]  # Hessian blocks A, B, C (rigid_math conventions)
-    h_xt: wp.array[wp.mat33]
-    h_tt: wp.array[wp.mat33]
-    pose: wp.array[wp.transform]  # body_q when cleared: the linearization point
-
-
-@wp.func
-def body_add_point_force(
-    coupling: BodyCoupling,
-    body_q: wp.array[wp.transform],
-    body_com: wp.array[wp.vec3],
-    body: int,
-    point: wp.vec3,
-    force: wp.vec3,
-    stiffness: wp.mat33,
-):
-    """Add a contact force ``force`` [N] on ``body`` at world ``point`` [m] with the 3×3 Hessian
-    ``stiffness`` [N/m] of its potential in the point's position. Thread-safe (atomics)."""
-    if body < 0:
-        return
-    X = body_q[body]
-    f, tau, A, B, C = point_block(point - body_com_world(X, body_com[body]), force, stiffness)
-    wp.atomic_add(coupling.wrench, body, wp.spatial_vector(f, tau))
-    wp.atomic_add(coupling.h_xx, body, A)
-    wp.atomic_add(coupling.h_xt, body, B)
-    wp.atomic_add(coupling.h_tt, body, C)
 
 
 # ---------------------------------------------------------------- kernels
@@ -338,16 +297,6 @@ def finalize_bodies(
 
 
 @wp.kernel
-def clear_coupling_kernel(body_q: wp.array[wp.transform], coupling: BodyCoupling):
-    b = wp.tid()
-    coupling.wrench[b] = wp.spatial_vector()
-    coupling.h_xx[b] = wp.mat33(0.0)
-    coupling.h_xt[b] = wp.mat33(0.0)
-    coupling.h_tt[b] = wp.mat33(0.0)
-    coupling.pose[b] = body_q[b]
-
-
-@wp.kernel
 def reset_history_kernel(
     # Model:
     body_world: wp.array[wp.int32],
@@ -427,7 +376,7 @@ class RigidSystem:
 
     Raises:
         ValueError: a dynamic body without mass or a valid inertia, an unsupported joint type
-            (see :mod:`newton_vbd.joints`), or an unknown initialization.
+            (see :mod:`newton_vbd.rigid.joints`), or an unknown initialization.
     """
 
     def __init__(
@@ -465,12 +414,7 @@ class RigidSystem:
         self.target_rot = wp.zeros(n, dtype=wp.quat, device=device)
         self._v_history = wp.zeros(n, dtype=wp.vec3, device=device)
         self._history_valid = wp.zeros(n, dtype=wp.int32, device=device)
-        self.coupling = BodyCoupling()
-        self.coupling.wrench = wp.zeros(n, dtype=wp.spatial_vector, device=device)
-        self.coupling.h_xx = wp.zeros(n, dtype=wp.mat33, device=device)
-        self.coupling.h_xt = wp.zeros(n, dtype=wp.mat33, device=device)
-        self.coupling.h_tt = wp.zeros(n, dtype=wp.mat33, device=device)
-        self.coupling.pose = wp.zeros(n, dtype=wp.transform, device=device)
+        self.coupling = body_coupling(n, device)
         # Colors tried per sweep: a proper greedy coloring never needs more than the solved bodies.
         self._color_launches = min(self.config.max_colors, self.solved_count)
 
@@ -525,7 +469,7 @@ class RigidSystem:
                 device=self.device,
             )
         self.coloring.color_bodies()
-        wp.launch(clear_coupling_kernel, dim=self.body_count, inputs=[state_out.body_q],
+        wp.launch(clear_body_coupling, dim=self.body_count, inputs=[state_out.body_q],
                   outputs=[self.coupling], device=self.device)
 
     def _prepare_contacts(self, state_in: State, contacts: Contacts | None) -> None:
@@ -561,7 +505,7 @@ class RigidSystem:
     def clear_coupling(self, state_out: State) -> None:
         """Zero the particle-coupling accumulators and record the current poses as their linearization point."""
         if self.body_count:
-            wp.launch(clear_coupling_kernel, dim=self.body_count, inputs=[state_out.body_q],
+            wp.launch(clear_body_coupling, dim=self.body_count, inputs=[state_out.body_q],
                       outputs=[self.coupling], device=self.device)
 
     def iterate(self, state_in: State, state_out: State, contacts: Contacts | None, dt: float) -> None:

@@ -265,7 +265,7 @@ class Run:
 
     frames_done: int = 0
     frame_times: list[float] = field(default_factory=list)
-    snapshots: list = field(default_factory=list)  # newton_vbd.render.Frame
+    snapshots: list = field(default_factory=list)  # newton_vbd.apps.render.Frame
     lo: np.ndarray | None = None
     hi: np.ndarray | None = None
     finite: bool = True
@@ -343,7 +343,7 @@ def make_run_solver(name: str, model, iterations: int | None):
 
 def simulate(sim: Simulation, frames: int, viewer, progress) -> Run:
     """Step ``frames`` frames, logging each to ``viewer``; stops early on a non-finite state or Ctrl-C."""
-    from newton_vbd import render
+    from newton_vbd.apps import render
 
     record = Run(snapshots=[render.Frame.capture(sim.model, sim.state_0, 0.0)])
     snapshot_at = set(np.linspace(0, frames, SNAPSHOTS).round().astype(int).tolist())
@@ -407,7 +407,7 @@ class Outputs:
                 self._partial_usd.unlink()
 
     def write_pictures_and_summary(self, model, record: Run, summary: dict) -> None:
-        from newton_vbd import render
+        from newton_vbd.apps import render
 
         last = record.snapshots[-1]
         render.save_frame(model, last, self.files["last_png"], f"{self.stem}: frame {record.frames_done}, t = {last.time:.2f} s")
@@ -541,7 +541,7 @@ def _summary(scene, solver_name, sim, iterations, device, frames, record: Run, f
 
 def write_json(path: Path, data: dict) -> None:
     """Write ``data`` as JSON to ``path`` atomically (non-finite floats become null)."""
-    from .render import write_atomically
+    from .files import write_atomically
 
     def clean(v):
         if isinstance(v, float) and not math.isfinite(v):

@@ -16,7 +16,7 @@ import warp as wp
 
 import newton
 
-from .coloring import color
+from ..coloring import color
 
 BEAM_STIFFNESS = {"soft": 1.0e5, "medium": 1.0e6, "stiff": 1.0e7}
 """Young's moduli [Pa] of the three beams of paper Fig. 13."""

@@ -35,7 +35,7 @@ import numpy as np
 import warp as wp
 from newton import JointType, Model
 
-from .rigid_math import body_com_world, point_block, world_inertia
+from .math import body_com_world, point_block, world_inertia
 
 wp.set_module_options({"enable_backward": False})
 

@@ -15,14 +15,14 @@ PNG files are written atomically (a temporary file renamed into place).
 from __future__ import annotations
 
 import itertools
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 import newton
+
+from .files import write_atomically
 
 _LIGHT = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
 _DEFORMABLE_COLOR = np.array([0.30, 0.55, 0.85])
@@ -252,29 +252,6 @@ def _draw(ax, model, frame: Frame, lo: np.ndarray, hi: np.ndarray, title: str | 
 def _figure_bounds(model, frames: list[Frame]) -> tuple[np.ndarray, np.ndarray]:
     lows, highs = zip(*(_bounds(_scene(model, f)) for f in frames))
     return np.min(lows, axis=0), np.max(highs, axis=0)
-
-
-def write_atomically(path, write, binary: bool = True) -> Path:
-    """Call ``write(file)`` on a temporary file next to ``path``, then rename it into place.
-
-    A reader sees the old file or the complete new one, never a partial one; on an error the
-    temporary file is removed and ``path`` is untouched.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb" if binary else "w") as f:
-            write(f)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes the file private; give it the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
 
 
 def _save(fig, path) -> Path:

@@ -1,8 +1,8 @@
 """The ``newton-vbd`` command line: one subcommand per module that owns the job.
 
-    newton-vbd run [SCENE.usda] ...    simulate a USD scene headless (newton_vbd.run)
+    newton-vbd run [SCENE.usda] ...    simulate a USD scene headless (newton_vbd.apps.run)
     newton-vbd scenes                  list the shipped USD scenes
-    newton-vbd tradeoff ...            speed–accuracy trade-off study (newton_vbd.tradeoff)
+    newton-vbd tradeoff ...            speed–accuracy trade-off study (newton_vbd.apps.tradeoff)
 
 Errors the user can fix (a missing file, a bad option) print one line and exit non-zero.
 """
@@ -14,9 +14,9 @@ import importlib
 import sys
 
 SUBCOMMANDS = {
-    "run": ("newton_vbd.run", "simulate a USD scene headless and write its outputs"),
-    "scenes": ("newton_vbd.run", "list the shipped USD scenes"),
-    "tradeoff": ("newton_vbd.tradeoff", "measure accuracy against time for several solvers"),
+    "run": ("newton_vbd.apps.run", "simulate a USD scene headless and write its outputs"),
+    "scenes": ("newton_vbd.apps.run", "list the shipped USD scenes"),
+    "tradeoff": ("newton_vbd.apps.tradeoff", "measure accuracy against time for several solvers"),
 }
 """Subcommand → (module, help). Each module provides ``add_arguments(parser, command)`` and
 ``main(args, command)`` returning an exit code."""
@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     # Run the package module, not this __main__ copy, so UserError is the class the
-    # subcommands raise (python -m newton_vbd.cli would otherwise print tracebacks).
-    from newton_vbd.cli import main as package_main
+    # subcommands raise (python -m newton_vbd.apps.cli would otherwise print tracebacks).
+    from newton_vbd.apps.cli import main as package_main
 
     sys.exit(package_main())

@@ -2,7 +2,7 @@
 
 Two solved bodies that share a contact or a joint must not be solved in one parallel launch.
 Contacts change every step, so the graph ``edges`` (joint edges fixed at construction, contact
-edges rewritten by :func:`newton_vbd.rigid_contact.prepare_contacts`) is colored every step
+edges rewritten by :func:`newton_vbd.rigid.contacts.prepare_contacts`) is colored every step
 with a fixed number of launches, so a step stays graph-capturable:
 
 * priority of a body: (degree, hash of its index, index), compared lexicographically;
