@@ -9,12 +9,9 @@ import functools
 
 import warp as wp
 
-from .energies.bending import bending_energy
-from .energies.membrane import membrane_energy
-from .energies.spring import spring_energy
-from .energies.tet import tet_energy
+from .energies import KINDS
 from .particle_solve import make_vertex_force_hessian
-from .types import MODULE_OPTIONS, BendingData, ElementFlags, Elements, SpringData, TetData, TriangleData, is_free
+from .types import MODULE_OPTIONS, ElementFlags, Elements, is_free
 
 ENERGY, RESIDUAL_SQ = 0, 1  # columns of a record row
 
@@ -34,11 +31,10 @@ def _element_energy_kernel(energy_func, data_type, name: str):
     return wp.kernel(element_energy, name=name, module="unique", module_options=MODULE_OPTIONS)
 
 ELEMENT_ENERGY_KERNELS = {
-    "springs": _element_energy_kernel(spring_energy, SpringData, "vbd_energy_springs"),
-    "triangles": _element_energy_kernel(membrane_energy, TriangleData, "vbd_energy_triangles"),
-    "bending": _element_energy_kernel(bending_energy, BendingData, "vbd_energy_bending"),
-    "tets": _element_energy_kernel(tet_energy, TetData, "vbd_energy_tets"),
+    kind.name: _element_energy_kernel(kind.energy, kind.data_type, f"vbd_energy_{kind.name}") for kind in KINDS
 }
+"""Per element kind: a kernel adding Σ_e E_e(x) into a record row."""
+
 
 @functools.cache
 def make_residual_kernel(flags: ElementFlags):

@@ -21,7 +21,6 @@ import functools
 
 import warp as wp
 
-from .energies.bending import bending_energy, bending_force_hessian
 from .energies.contact import (
     ee_contact_energy,
     ee_contact_force_hessian,
@@ -30,14 +29,63 @@ from .energies.contact import (
     vt_contact_energy,
     vt_contact_force_hessian,
 )
-from .energies.membrane import membrane_energy, membrane_force_hessian
-from .energies.spring import spring_energy, spring_force_hessian
-from .energies.tet import tet_energy, tet_force_hessian
-from .types import MODULE_OPTIONS, NO_CONTACTS, ContactData, ContactFlags, ElementFlags, Elements, is_free
+from .energies import KINDS, ElementKind
+from .types import MODULE_OPTIONS, NO_CONTACTS, ContactData, ContactFlags, ElementFlags, Elements, element_corner, is_free
+
+def scene_kinds(flags: ElementFlags) -> tuple[ElementKind, ...]:
+    """The entries of :data:`~newton_vbd.energies.KINDS` a scene has, in table order."""
+    return tuple(kind for kind in KINDS if getattr(flags, kind.name))
+
+
+@functools.cache
+def _kind_force_hessian(kind: ElementKind):
+    """wp.func (i, x, x_prev, elements, dt, f, h) -> (f, h) plus kind's elements at vertex i."""
+    view, force_hessian = kind.view, kind.force_hessian
+
+    @wp.func
+    def add_force_hessian(
+        i: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float, f: wp.vec3, h: wp.mat33
+    ):
+        data, adj = view(elements)
+        f_sum = wp.vec3(f)
+        h_sum = wp.mat33(h)
+        for k in range(adj.offsets[i], adj.offsets[i + 1]):
+            element, corner = element_corner(adj.entries[k])
+            fe, he = force_hessian(element, corner, x, x_prev, data, dt)
+            f_sum += fe
+            h_sum += he
+        return f_sum, h_sum
+
+    return add_force_hessian
+
+
+@functools.cache
+def _kind_energy(kind: ElementKind):
+    """wp.func (i, p, x, x_prev, elements, dt, energy) -> energy plus kind's elements at vertex i (x_i = p)."""
+    view, element_energy = kind.view, kind.energy
+
+    @wp.func
+    def add_energy(
+        i: int, p: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float, energy: float
+    ) -> float:
+        data, adj = view(elements)
+        total = float(energy)
+        for k in range(adj.offsets[i], adj.offsets[i + 1]):
+            element, corner = element_corner(adj.entries[k])
+            total += element_energy(element, corner, p, x, x_prev, data, dt)
+        return total
+
+    return add_energy
+
 
 @functools.cache
 def make_vertex_force_hessian(flags: ElementFlags):
-    """wp.func (i, x, x_prev, elements, dt) -> (f, H): elastic force and Hessian block at vertex i."""
+    """wp.func (i, x, x_prev, elements, dt) -> (f, H): elastic force and Hessian block at vertex i.
+
+    The kinds of the scene are summed in table order into one accumulator (each kind's
+    function continues the running sum, so the order of additions is one fixed sequence).
+    """
+    terms = tuple(_kind_force_hessian(kind) for kind in scene_kinds(flags))
 
     @wp.func
     def vertex_force_hessian(
@@ -45,34 +93,8 @@ def make_vertex_force_hessian(flags: ElementFlags):
     ):
         f = wp.vec3(0.0)
         h = wp.mat33(0.0)
-        if wp.static(flags.springs):
-            adj = elements.spring_adj
-            for k in range(adj.offsets[i], adj.offsets[i + 1]):
-                packed = adj.entries[k]
-                fe, he = spring_force_hessian(packed >> 2, packed & 3, x, x_prev, elements.springs, dt)
-                f += fe
-                h += he
-        if wp.static(flags.triangles):
-            adj = elements.triangle_adj
-            for k in range(adj.offsets[i], adj.offsets[i + 1]):
-                packed = adj.entries[k]
-                fe, he = membrane_force_hessian(packed >> 2, packed & 3, x, x_prev, elements.triangles, dt)
-                f += fe
-                h += he
-        if wp.static(flags.bending):
-            adj = elements.bending_adj
-            for k in range(adj.offsets[i], adj.offsets[i + 1]):
-                packed = adj.entries[k]
-                fe, he = bending_force_hessian(packed >> 2, packed & 3, x, x_prev, elements.bending, dt)
-                f += fe
-                h += he
-        if wp.static(flags.tets):
-            adj = elements.tet_adj
-            for k in range(adj.offsets[i], adj.offsets[i + 1]):
-                packed = adj.entries[k]
-                fe, he = tet_force_hessian(packed >> 2, packed & 3, x, x_prev, elements.tets, dt)
-                f += fe
-                h += he
+        for n in range(wp.static(len(terms))):  # unrolled at codegen: one call per kind the scene has
+            f, h = wp.static(terms[n])(i, x, x_prev, elements, dt, f, h)
         return f, h
 
     return vertex_force_hessian
@@ -81,32 +103,15 @@ def make_vertex_force_hessian(flags: ElementFlags):
 @functools.cache
 def make_vertex_energy(flags: ElementFlags):
     """wp.func (i, p, x, x_prev, elements, dt) -> Σ E_e over the elements of vertex i, with x_i = p."""
+    terms = tuple(_kind_energy(kind) for kind in scene_kinds(flags))
 
     @wp.func
     def vertex_energy(
         i: int, p: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float
     ) -> float:
         energy = float(0.0)
-        if wp.static(flags.springs):
-            adj = elements.spring_adj
-            for k in range(adj.offsets[i], adj.offsets[i + 1]):
-                packed = adj.entries[k]
-                energy += spring_energy(packed >> 2, packed & 3, p, x, x_prev, elements.springs, dt)
-        if wp.static(flags.triangles):
-            adj = elements.triangle_adj
-            for k in range(adj.offsets[i], adj.offsets[i + 1]):
-                packed = adj.entries[k]
-                energy += membrane_energy(packed >> 2, packed & 3, p, x, x_prev, elements.triangles, dt)
-        if wp.static(flags.bending):
-            adj = elements.bending_adj
-            for k in range(adj.offsets[i], adj.offsets[i + 1]):
-                packed = adj.entries[k]
-                energy += bending_energy(packed >> 2, packed & 3, p, x, x_prev, elements.bending, dt)
-        if wp.static(flags.tets):
-            adj = elements.tet_adj
-            for k in range(adj.offsets[i], adj.offsets[i + 1]):
-                packed = adj.entries[k]
-                energy += tet_energy(packed >> 2, packed & 3, p, x, x_prev, elements.tets, dt)
+        for n in range(wp.static(len(terms))):
+            energy = wp.static(terms[n])(i, p, x, x_prev, elements, dt, energy)
         return energy
 
     return vertex_energy
@@ -135,13 +140,13 @@ def make_vertex_contact_force_hessian(contacts: ContactFlags):
                 f += fe
                 h += he
             for k in range(wp.min(s.corner_count[i], s.corner_capacity)):
-                packed = s.corner_entries[i * s.corner_capacity + k]
-                fe, he = vt_contact_force_hessian(packed >> 2, packed & 3, x, x_prev, data, dt)
+                slot, corner = element_corner(s.corner_entries[i * s.corner_capacity + k])
+                fe, he = vt_contact_force_hessian(slot, corner, x, x_prev, data, dt)
                 f += fe
                 h += he
             for k in range(wp.min(s.endpoint_count[i], s.endpoint_capacity)):
-                packed = s.endpoint_entries[i * s.endpoint_capacity + k]
-                fe, he = ee_contact_force_hessian(packed >> 2, packed & 3, x, x_prev, data, dt)
+                slot, corner = element_corner(s.endpoint_entries[i * s.endpoint_capacity + k])
+                fe, he = ee_contact_force_hessian(slot, corner, x, x_prev, data, dt)
                 f += fe
                 h += he
         return f, h
@@ -167,11 +172,11 @@ def make_vertex_contact_energy(contacts: ContactFlags):
             for k in range(wp.min(s.vt_count[i], s.vt_capacity)):
                 energy += vt_contact_energy(i * s.vt_capacity + k, 0, p, x, x_prev, data, dt)
             for k in range(wp.min(s.corner_count[i], s.corner_capacity)):
-                packed = s.corner_entries[i * s.corner_capacity + k]
-                energy += vt_contact_energy(packed >> 2, packed & 3, p, x, x_prev, data, dt)
+                slot, corner = element_corner(s.corner_entries[i * s.corner_capacity + k])
+                energy += vt_contact_energy(slot, corner, p, x, x_prev, data, dt)
             for k in range(wp.min(s.endpoint_count[i], s.endpoint_capacity)):
-                packed = s.endpoint_entries[i * s.endpoint_capacity + k]
-                energy += ee_contact_energy(packed >> 2, packed & 3, p, x, x_prev, data, dt)
+                slot, corner = element_corner(s.endpoint_entries[i * s.endpoint_capacity + k])
+                energy += ee_contact_energy(slot, corner, p, x, x_prev, data, dt)
         return energy
 
     return vertex_contact_energy

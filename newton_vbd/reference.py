@@ -25,7 +25,7 @@ import dataclasses
 import math
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -33,6 +33,9 @@ import scipy.sparse.linalg as spla
 
 import newton
 
+from .energies import KIND, KINDS
+from .energies.bending import dihedral_angle, wrap_angle  # noqa: F401 (part of this module's API)
+from .energies.float64 import ElementBlock, Terms, dot, norm, np64
 from .topology import ELEMENT_KINDS, ElementTopology
 
 EPS = float(np.finfo(np.float64).eps)
@@ -67,478 +70,14 @@ class ReferenceConvergenceError(RuntimeError):
 
 
 # ---------------------------------------------------------------------------------------
-# Element energies.  ``_<kind>_terms(X, X_prev, data, dt, prev=None, scales=True)`` takes the
-# corner positions X, X_prev (n, corners, 3) and the element parameters ``data`` (float64
-# arrays over the n elements) and returns a :class:`_Terms`.  ``prev`` holds the
-# quantities of X_prev that the damping needs (``_<kind>_prev``), precomputed once per step.
-# The scales are sums of |summands| before cancellation: eps·scale bounds the rounding
-# error of the energy and of each corner's gradient (None unless ``scales``).
-# ---------------------------------------------------------------------------------------
-
-
-@dataclass
-class _Terms:
-    energy: np.ndarray
-    """(n,) [J]"""
-    gradient: np.ndarray
-    """(n, corners, 3) ∂E/∂x [N]"""
-    energy_scale: np.ndarray | None = None
-    """(n,) [J]"""
-    gradient_scale: np.ndarray | None = None
-    """(n,) [N], per corner"""
-
-
-def _norm(a: np.ndarray, axes=-1) -> np.ndarray:
-    return np.sqrt(np.sum(a * a, axis=axes))
-
-
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.sum(a * b, axis=-1)
-
-
-def _corner_gradient(H: np.ndarray) -> np.ndarray:
-    """Corner gradients (n, k+1, 3) from H = ∂E/∂Ds (n, 3, k): x₀ gets −Σ columns."""
-    cols = np.swapaxes(H, 1, 2)
-    return np.concatenate([-np.sum(cols, axis=1, keepdims=True), cols], axis=1)
-
-
-def _deformation(X: np.ndarray, inv_dm: np.ndarray) -> np.ndarray:
-    """F = Ds Dm⁻¹ with Ds columns x_c − x₀ (c ≥ 1)."""
-    ds = np.swapaxes(X[:, 1:] - X[:, :1], 1, 2)
-    return ds @ inv_dm
-
-
-def _green_strain(F: np.ndarray) -> np.ndarray:
-    """G = ½(FᵀF − I)."""
-    return 0.5 * (np.swapaxes(F, 1, 2) @ F - np.eye(F.shape[-1]))
-
-
-def _spring_prev(X_prev, data) -> dict:
-    return {"length": _norm(X_prev[:, 0] - X_prev[:, 1])}
-
-
-def _spring_terms(X, X_prev, data, dt, prev=None, scales=True) -> _Terms:
-    """E = ½ k (l − l₀)² + k_d / (2h) (l − lᵗ)², l = ‖x_a − x_b‖."""
-    prev = _spring_prev(X_prev, data) if prev is None else prev
-    k, kd, l0, lt = data["stiffness"], data["damping"], data["rest_length"], prev["length"]
-    d = X[:, 0] - X[:, 1]
-    l = _norm(d)
-    stretch, rate = l - l0, l - lt
-    energy = 0.5 * k * stretch**2 + 0.5 * kd / dt * rate**2
-    dE_dl = k * stretch + kd / dt * rate
-    g_a = (dE_dl / np.where(l > 0.0, l, 1.0))[:, None] * d
-    terms = _Terms(energy, np.stack([g_a, -g_a], axis=1))
-    if scales:
-        terms.energy_scale = 0.5 * k * (l + l0) ** 2 + 0.5 * kd / dt * (l + lt) ** 2
-        terms.gradient_scale = k * (l + l0) + kd / dt * (l + lt)
-    return terms
-
-
-def _strain_prev(X_prev, data) -> dict:
-    F_prev = _deformation(X_prev, data["inv_dm"])
-    return {"strain": _green_strain(F_prev), "norm_F": _norm(F_prev, (1, 2))}
-
-
-def _triangle_terms(X, X_prev, data, dt, prev=None, scales=True) -> _Terms:
-    """StVK membrane: E = A (μ ‖G‖²_F + ½ λ tr(G)²) + (2 k_d A / h) ‖G − Gᵗ‖²_F."""
-    prev = _strain_prev(X_prev, data) if prev is None else prev
-    inv_dm, area = data["inv_dm"], data["area"]
-    mu, lam, kd = data["mu"], data["lam"], data["damping"]
-    F = _deformation(X, inv_dm)
-    G = _green_strain(F)
-    dG = G - prev["strain"]
-    trG = G[:, 0, 0] + G[:, 1, 1]
-    c_damp = 2.0 * kd * area / dt
-    energy = area * (mu * _norm(G, (1, 2)) ** 2 + 0.5 * lam * trG**2) + c_damp * _norm(dG, (1, 2)) ** 2
-    # S = ∂E/∂G (symmetric), ∂E/∂F = F S, ∂E/∂Ds = F S Dm⁻ᵀ.
-    S = (2.0 * area * mu)[:, None, None] * G + (area * lam * trG)[:, None, None] * np.eye(2)
-    S += (2.0 * c_damp)[:, None, None] * dG
-    terms = _Terms(energy, _corner_gradient(F @ S @ np.swapaxes(inv_dm, 1, 2)))
-    if scales:
-        norm_F = _norm(F, (1, 2))
-        g_abs = 0.5 * (norm_F**2 + math.sqrt(2.0))
-        gt_abs = 0.5 * (prev["norm_F"] ** 2 + math.sqrt(2.0))
-        terms.energy_scale = area * (mu + lam) * g_abs**2 + c_damp * (g_abs + gt_abs) ** 2
-        s_abs = 2.0 * area * (mu + lam) * g_abs + 2.0 * c_damp * (g_abs + gt_abs)
-        terms.gradient_scale = norm_F * _norm(inv_dm, (1, 2)) * s_abs
-    return terms
-
-
-def _tet_terms(X, X_prev, data, dt, prev=None, scales=True) -> _Terms:
-    """Stable Neo-Hookean, λ' = λ + μ, α = 1 + μ/λ':
-    E = V (½ μ (tr FᵀF − 3) + ½ λ' (J − α)² − μ²/(2λ')) + (2 k_d V / h) ‖G − Gᵗ‖²_F."""
-    prev = _strain_prev(X_prev, data) if prev is None else prev
-    inv_dm, vol = data["inv_dm"], data["volume"]
-    mu, lam, kd = data["mu"], data["lam"], data["damping"]
-    lam_p = lam + mu
-    alpha = 1.0 + mu / lam_p
-    F = _deformation(X, inv_dm)
-    dG = _green_strain(F) - prev["strain"]
-    J = np.linalg.det(F)
-    f0, f1, f2 = F[:, :, 0], F[:, :, 1], F[:, :, 2]
-    cof = np.stack([np.cross(f1, f2), np.cross(f2, f0), np.cross(f0, f1)], axis=2)  # ∂J/∂F
-    norm_F = _norm(F, (1, 2))
-    c_damp = 2.0 * kd * vol / dt
-    energy = vol * (0.5 * mu * (norm_F**2 - 3.0) + 0.5 * lam_p * (J - alpha) ** 2 - mu**2 / (2.0 * lam_p))
-    energy += c_damp * _norm(dG, (1, 2)) ** 2
-    P = (vol * mu)[:, None, None] * F + (vol * lam_p * (J - alpha))[:, None, None] * cof
-    P += (2.0 * c_damp)[:, None, None] * (F @ dG)
-    terms = _Terms(energy, _corner_gradient(P @ np.swapaxes(inv_dm, 1, 2)))
-    if scales:
-        g_abs = 0.5 * (norm_F**2 + prev["norm_F"] ** 2) + math.sqrt(3.0)
-        terms.energy_scale = vol * (
-            0.5 * mu * (norm_F**2 + 3.0) + 0.5 * lam_p * (np.abs(J) + alpha) ** 2 + mu**2 / (2.0 * lam_p)
-        ) + c_damp * g_abs**2
-        p_abs = vol * (mu * norm_F + lam_p * (np.abs(J) + alpha) * _norm(cof, (1, 2))) + 2.0 * c_damp * norm_F * g_abs
-        terms.gradient_scale = _norm(inv_dm, (1, 2)) * p_abs
-    return terms
-
-
-# Bending.  Sign convention of the dihedral angle θ of a row (o₀, o₁, v₀, v₁), the same as
-# Newton's edge_rest_angle (ModelBuilder.add_edge(s) → geometry/rest_shape._dihedral_angles):
-#
-#     n₁ = (x_v0 − x_o0) × (x_v1 − x_o0)        normal of triangle (o₀, v₀, v₁)
-#     n₂ = (x_v1 − x_o1) × (x_v0 − x_o1)        normal of triangle (o₁, v₁, v₀)
-#     e  = x_v1 − x_v0
-#     θ  = atan2((n̂₁ × n̂₂) · ê, n̂₁ · n̂₂)  ∈ (−π, π]
-#
-# θ = 0 for a flat pair; moving o₀ along +n₁ (folding triangle 1 towards its normal side)
-# makes θ negative.  Gradient (Bridson et al. 2003, with this sign):
-#     ∂θ/∂x_o0 = −‖e‖ n₁/‖n₁‖²,   ∂θ/∂x_o1 = −‖e‖ n₂/‖n₂‖²,
-#     ∂θ/∂x_v0 = −[(x_o0 − x_v1)·ê n₁/‖n₁‖² + (x_o1 − x_v1)·ê n₂/‖n₂‖²],
-#     ∂θ/∂x_v1 = +[(x_o0 − x_v0)·ê n₁/‖n₁‖² + (x_o1 − x_v0)·ê n₂/‖n₂‖²].
-
-
-def dihedral_angle(X: np.ndarray) -> np.ndarray:
-    """Signed dihedral angle θ [rad] of bending rows X (n, 4, 3) ordered (o₀, o₁, v₀, v₁)."""
-    o0, o1, v0, v1 = X[:, 0], X[:, 1], X[:, 2], X[:, 3]
-    n1 = np.cross(v0 - o0, v1 - o0)
-    n2 = np.cross(v1 - o1, v0 - o1)
-    e = v1 - v0
-    n1 = n1 / _norm(n1)[:, None]
-    n2 = n2 / _norm(n2)[:, None]
-    e = e / _norm(e)[:, None]
-    return np.arctan2(_dot(np.cross(n1, n2), e), np.clip(_dot(n1, n2), -1.0, 1.0))
-
-
-def _dihedral_angle_gradient(X: np.ndarray) -> np.ndarray:
-    """∂θ/∂X (n, 4, 3) of :func:`dihedral_angle`."""
-    o0, o1, v0, v1 = X[:, 0], X[:, 1], X[:, 2], X[:, 3]
-    n1 = np.cross(v0 - o0, v1 - o0)
-    n2 = np.cross(v1 - o1, v0 - o1)
-    e = v1 - v0
-    len_e = _norm(e)
-    e_hat = e / len_e[:, None]
-    a1 = n1 / _dot(n1, n1)[:, None]
-    a2 = n2 / _dot(n2, n2)[:, None]
-    d_o0 = -len_e[:, None] * a1
-    d_o1 = -len_e[:, None] * a2
-    d_v0 = -(_dot(o0 - v1, e_hat)[:, None] * a1 + _dot(o1 - v1, e_hat)[:, None] * a2)
-    d_v1 = _dot(o0 - v0, e_hat)[:, None] * a1 + _dot(o1 - v0, e_hat)[:, None] * a2
-    return np.stack([d_o0, d_o1, d_v0, d_v1], axis=1)
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """``a`` [rad] wrapped to (−π, π]."""
-    return a - 2.0 * np.pi * np.ceil((a - np.pi) / (2.0 * np.pi))
-
-
-def _bending_prev(X_prev, data) -> dict:
-    return {"angle": dihedral_angle(X_prev)}
-
-
-def _bending_terms(X, X_prev, data, dt, prev=None, scales=True) -> _Terms:
-    """E = ½ k L₀ (θ − θ₀)² + k_d L₀ / (2h) (θ − θᵗ)², θ − θᵗ wrapped to (−π, π].
-
-    θ − θ₀ is not wrapped (as in the definition); both lie in (−π, π].
-    """
-    prev = _bending_prev(X_prev, data) if prev is None else prev
-    k, kd = data["stiffness"], data["damping"]
-    theta0, L0, theta_t = data["rest_angle"], data["rest_length"], prev["angle"]
-    theta = dihedral_angle(X)
-    bend = theta - theta0
-    rate = wrap_angle(theta - theta_t)
-    energy = 0.5 * k * L0 * bend**2 + 0.5 * kd * L0 / dt * rate**2
-    dE_dtheta = k * L0 * bend + kd * L0 / dt * rate
-    dtheta = _dihedral_angle_gradient(X)
-    terms = _Terms(energy, dE_dtheta[:, None, None] * dtheta)
-    if scales:
-        # atan2 carries an absolute rounding error of order eps, hence the "+ 1".
-        bend_abs = np.abs(theta) + np.abs(theta0) + 1.0
-        rate_abs = np.abs(theta) + np.abs(theta_t) + 1.0
-        terms.energy_scale = 0.5 * k * L0 * bend_abs**2 + 0.5 * kd * L0 / dt * rate_abs**2
-        terms.gradient_scale = (k * L0 * bend_abs + kd * L0 / dt * rate_abs) * np.max(_norm(dtheta), axis=1)
-    return terms
-
-
-_PREV = {
-    "springs": _spring_prev,
-    "triangles": _strain_prev,
-    "bending": _bending_prev,
-    "tets": _strain_prev,
-}
-"""Step-start quantities of each element kind that its damping term needs."""
-
-_TERMS = {
-    "springs": _spring_terms,
-    "triangles": _triangle_terms,
-    "bending": _bending_terms,
-    "tets": _tet_terms,
-}
-"""Energy of each element kind, in :data:`newton_vbd.topology.ELEMENT_KINDS` order."""
-
-
-# ---------------------------------------------------------------------------------------
-# Element Hessians (n, 3c, 3c), DoF = 3·corner + axis, all analytic.  For the F = Ds Dm⁻¹
-# energies ∂²E/∂x² = Bᵀ (∂P/∂F) B with P = ∂E/∂F and ∂F_aj/∂x_cb = δ_ab b_cj,
-# b = [−1ᵀDm⁻¹; Dm⁻¹]; ∂P/∂F is built column by column from the directional derivative dP[E].
-# ---------------------------------------------------------------------------------------
-
-
-def _spring_hessian(X, data, prev, dt) -> np.ndarray:
-    k, kd, l0, lt = data["stiffness"], data["damping"], data["rest_length"], prev["length"]
-    d = X[:, 0] - X[:, 1]
-    l = _norm(d)
-    safe_l = np.where(l > 0.0, l, 1.0)
-    n_hat = d / safe_l[:, None]
-    dE_dl = k * (l - l0) + kd / dt * (l - lt)
-    nn = n_hat[:, :, None] * n_hat[:, None, :]
-    H_aa = (k + kd / dt)[:, None, None] * nn + (dE_dl / safe_l)[:, None, None] * (np.eye(3) - nn)
-    return np.block([[H_aa, -H_aa], [-H_aa, H_aa]])
-
-
-def _chain_stress_hessian(F, inv_dm, stress_derivative) -> np.ndarray:
-    """Bᵀ (∂P/∂F) B from ``stress_derivative(E) = dP[E]`` (n, 3, k) for constant E (3, k)."""
-    n, _, k = F.shape
-    dP_dF = np.empty((n, 3, k, 3, k))
-    for a in range(3):
-        for j in range(k):
-            E = np.zeros((3, k))
-            E[a, j] = 1.0
-            dP_dF[:, :, :, a, j] = stress_derivative(E)
-    b = np.concatenate([-np.sum(inv_dm, axis=1, keepdims=True), inv_dm], axis=1)  # (n, k+1, k)
-    H = np.einsum("ncj,najel,ndl->ncade", b, dP_dF, b, optimize=True)
-    return H.reshape(n, 3 * (k + 1), 3 * (k + 1))
-
-
-def _triangle_hessian(X, data, prev, dt) -> np.ndarray:
-    inv_dm, area = data["inv_dm"], data["area"]
-    mu, lam, kd = data["mu"], data["lam"], data["damping"]
-    F = _deformation(X, inv_dm)
-    G = _green_strain(F)
-    c_damp = 2.0 * kd * area / dt
-    coef_G = (2.0 * area * mu + 2.0 * c_damp)[:, None, None]
-    coef_tr = (area * lam)[:, None, None]
-    S = coef_G * G - (2.0 * c_damp)[:, None, None] * prev["strain"]
-    S += coef_tr * (G[:, 0, 0] + G[:, 1, 1])[:, None, None] * np.eye(2)
-    Ft = np.swapaxes(F, 1, 2)
-
-    def stress_derivative(E):
-        dG = 0.5 * (E.T @ F + Ft @ E)
-        dS = coef_G * dG + coef_tr * (dG[:, 0, 0] + dG[:, 1, 1])[:, None, None] * np.eye(2)
-        return E @ S + F @ dS
-
-    return _chain_stress_hessian(F, inv_dm, stress_derivative)
-
-
-def _tet_hessian(X, data, prev, dt) -> np.ndarray:
-    inv_dm, vol = data["inv_dm"], data["volume"]
-    mu, lam, kd = data["mu"], data["lam"], data["damping"]
-    lam_p = lam + mu
-    alpha = 1.0 + mu / lam_p
-    F = _deformation(X, inv_dm)
-    Ft = np.swapaxes(F, 1, 2)
-    dG_t = _green_strain(F) - prev["strain"]
-    f0, f1, f2 = F[:, :, 0], F[:, :, 1], F[:, :, 2]
-    cof = np.stack([np.cross(f1, f2), np.cross(f2, f0), np.cross(f0, f1)], axis=2)
-    J = np.sum(f0 * cof[:, :, 0], axis=1)
-    c_mu = (vol * mu)[:, None, None]
-    c_lam = (vol * lam_p)[:, None, None]
-    c_J = (vol * lam_p * (J - alpha))[:, None, None]
-    c_damp = (2.0 * (2.0 * kd * vol / dt))[:, None, None]
-
-    def stress_derivative(E):
-        e0, e1, e2 = E[:, 0], E[:, 1], E[:, 2]
-        dcof = [np.cross(e1, f2) + np.cross(f1, e2), np.cross(e2, f0) + np.cross(f2, e0)]
-        dcof = np.stack(dcof + [np.cross(e0, f1) + np.cross(f0, e1)], axis=2)
-        dJ = np.sum(cof * E, axis=(1, 2))[:, None, None]
-        dG = 0.5 * (E.T @ F + Ft @ E)
-        return c_mu * E + c_lam * dJ * cof + c_J * dcof + c_damp * (E @ dG_t + F @ dG)
-
-    return _chain_stress_hessian(F, inv_dm, stress_derivative)
-
-
-def _skew(a: np.ndarray) -> np.ndarray:
-    """[a]× (n, 3, 3), [a]× b = a × b."""
-    z = np.zeros(a.shape[0])
-    return np.stack(
-        [np.stack([z, -a[:, 2], a[:, 1]], 1), np.stack([a[:, 2], z, -a[:, 0]], 1), np.stack([-a[:, 1], a[:, 0], z], 1)],
-        axis=1,
-    )
-
-
-def _dihedral_angle_hessian(X: np.ndarray) -> np.ndarray:
-    """∂²θ/∂X² (n, 12, 12): the Jacobian of :func:`_dihedral_angle_gradient`, term by term."""
-    n = X.shape[0]
-    o0, o1, v0, v1 = X[:, 0], X[:, 1], X[:, 2], X[:, 3]
-    eye = np.broadcast_to(np.eye(3), (n, 3, 3))
-    zero = np.zeros((n, 3, 3))
-
-    def jac(*blocks):  # (n, 3, 12) from the ∂/∂(o0, o1, v0, v1) blocks
-        return np.concatenate(blocks, axis=2)
-
-    D_o0, D_o1 = jac(eye, zero, zero, zero), jac(zero, eye, zero, zero)
-    D_v0, D_v1 = jac(zero, zero, eye, zero), jac(zero, zero, zero, eye)
-    p1, q1 = v0 - o0, v1 - o0  # n₁ = p₁ × q₁
-    p2, q2 = v1 - o1, v0 - o1  # n₂ = p₂ × q₂
-    n1, n2 = np.cross(p1, q1), np.cross(p2, q2)
-    # d(p × q) = −[q]× dp + [p]× dq
-    Dn1 = -_skew(q1) @ (D_v0 - D_o0) + _skew(p1) @ (D_v1 - D_o0)
-    Dn2 = -_skew(q2) @ (D_v1 - D_o1) + _skew(p2) @ (D_v0 - D_o1)
-
-    def scaled_normal(nv, Dn):  # a = n/‖n‖² and ∂a/∂X
-        nn = _dot(nv, nv)[:, None, None]
-        a = nv / nn[:, :, 0]
-        return a, (Dn - 2.0 * nv[:, :, None] * (nv[:, None, :] @ Dn) / nn) / nn
-
-    a1, Da1 = scaled_normal(n1, Dn1)
-    a2, Da2 = scaled_normal(n2, Dn2)
-    e = v1 - v0
-    len_e = _norm(e)
-    e_hat = e / len_e[:, None]
-    De = D_v1 - D_v0
-    Dlen = e_hat[:, None, :] @ De  # (n, 1, 12)
-    De_hat = ((eye - e_hat[:, :, None] * e_hat[:, None, :]) @ De) / len_e[:, None, None]
-
-    def projection(u, Du):  # s = u·ê and ∂s/∂X (n, 1, 12)
-        return _dot(u, e_hat), e_hat[:, None, :] @ Du + u[:, None, :] @ De_hat
-
-    def scaled(sv, Ds, a, Da):  # ∂(s a)/∂X
-        return a[:, :, None] * Ds + sv[:, None, None] * Da
-
-    s1, Ds1 = projection(o0 - v1, D_o0 - D_v1)
-    s2, Ds2 = projection(o1 - v1, D_o1 - D_v1)
-    t1, Dt1 = projection(o0 - v0, D_o0 - D_v0)
-    t2, Dt2 = projection(o1 - v0, D_o1 - D_v0)
-    rows = [
-        -scaled(len_e, Dlen, a1, Da1),
-        -scaled(len_e, Dlen, a2, Da2),
-        -(scaled(s1, Ds1, a1, Da1) + scaled(s2, Ds2, a2, Da2)),
-        scaled(t1, Dt1, a1, Da1) + scaled(t2, Dt2, a2, Da2),
-    ]
-    return np.concatenate(rows, axis=1)
-
-
-def _bending_hessian(X, data, prev, dt) -> np.ndarray:
-    k, kd = data["stiffness"], data["damping"]
-    theta0, L0, theta_t = data["rest_angle"], data["rest_length"], prev["angle"]
-    theta = dihedral_angle(X)
-    dE_dtheta = k * L0 * (theta - theta0) + kd * L0 / dt * wrap_angle(theta - theta_t)
-    d2E_dtheta2 = (k + kd / dt) * L0
-    g = _dihedral_angle_gradient(X).reshape(-1, 12)
-    gauss_newton = d2E_dtheta2[:, None, None] * g[:, :, None] * g[:, None, :]
-    return gauss_newton + dE_dtheta[:, None, None] * _dihedral_angle_hessian(X)
-
-
-_HESSIANS = {
-    "springs": _spring_hessian,
-    "triangles": _triangle_hessian,
-    "bending": _bending_hessian,
-    "tets": _tet_hessian,
-}
-"""Analytic element Hessian of each kind."""
-
-
-# ---------------------------------------------------------------------------------------
 # The step problem.
 # ---------------------------------------------------------------------------------------
-
-
-@dataclass
-class ElementBlock:
-    """The elements of one kind that carry energy: vertex indices and float64 parameters.
-
-    ``data`` keys (arrays over the n elements, SI units):
-    springs ``rest_length, stiffness, damping``; triangles ``inv_dm`` (n, 2, 2), ``area, mu,
-    lam, damping``; bending ``rest_angle, rest_length, stiffness, damping``; tets ``inv_dm``
-    (n, 3, 3), ``volume`` (= 1 / (6 det Dm⁻¹)), ``mu, lam, damping``.
-    """
-
-    indices: np.ndarray
-    """(n, corners) vertex indices (bending: o₀, o₁, v₀, v₁)."""
-    data: dict[str, np.ndarray] = field(default_factory=dict)
-
-    @property
-    def count(self) -> int:
-        return int(self.indices.shape[0])
-
-    def subset(self, mask: np.ndarray) -> ElementBlock:
-        return ElementBlock(self.indices[mask], {k: v[mask] for k, v in self.data.items()})
-
-
-def _np64(array, shape=None) -> np.ndarray:
-    out = np.asarray(array.numpy() if hasattr(array, "numpy") else array, dtype=np.float64)
-    return out.reshape(shape) if shape is not None else out
 
 
 def _read_elements(model) -> dict[str, ElementBlock]:
     """Element blocks of ``model``, dropping rows that carry no energy (see module docstring)."""
     topo = ElementTopology.from_model(model)
-    blocks = {}
-
-    n = topo.springs.shape[0]
-    blocks["springs"] = ElementBlock(
-        topo.springs,
-        {
-            "rest_length": _np64(model.spring_rest_length, (n,)) if n else np.zeros(0),
-            "stiffness": _np64(model.spring_stiffness, (n,)) if n else np.zeros(0),
-            "damping": _np64(model.spring_damping, (n,)) if n else np.zeros(0),
-        },
-    )
-
-    n = topo.triangles.shape[0]
-    mat = _np64(model.tri_materials, (n, -1)) if n else np.zeros((0, 5))
-    tri = ElementBlock(
-        topo.triangles,
-        {
-            "inv_dm": _np64(model.tri_poses, (n, 2, 2)) if n else np.zeros((0, 2, 2)),
-            "area": _np64(model.tri_areas, (n,)) if n else np.zeros(0),
-            "mu": mat[:, 0].copy(),
-            "lam": mat[:, 1].copy(),
-            "damping": mat[:, 2].copy(),
-        },
-    )
-    blocks["triangles"] = tri.subset((tri.data["mu"] != 0.0) | (tri.data["lam"] != 0.0))
-
-    n = topo.bending.shape[0]
-    props = _np64(model.edge_bending_properties, (n, 2)) if n else np.zeros((0, 2))
-    bend = ElementBlock(
-        topo.bending,
-        {
-            "rest_angle": _np64(model.edge_rest_angle, (n,)) if n else np.zeros(0),
-            "rest_length": _np64(model.edge_rest_length, (n,)) if n else np.zeros(0),
-            "stiffness": props[:, 0].copy(),
-            "damping": props[:, 1].copy(),
-        },
-    )
-    has_energy = (bend.data["stiffness"] != 0.0) | (bend.data["damping"] != 0.0)
-    blocks["bending"] = bend.subset(topo.active_bending() & has_energy)
-
-    n = topo.tets.shape[0]
-    mat = _np64(model.tet_materials, (n, 3)) if n else np.zeros((0, 3))
-    inv_dm = _np64(model.tet_poses, (n, 3, 3)) if n else np.zeros((0, 3, 3))
-    tet = ElementBlock(
-        topo.tets,
-        {
-            "inv_dm": inv_dm,
-            "volume": 1.0 / (6.0 * np.linalg.det(inv_dm)) if n else np.zeros(0),
-            "mu": mat[:, 0].copy(),
-            "lam": mat[:, 1].copy(),
-            "damping": mat[:, 2].copy(),
-        },
-    )
-    blocks["tets"] = tet.subset((tet.data["mu"] != 0.0) | (tet.data["lam"] != 0.0))
-    return blocks
+    return {kind.name: kind.reference.reference_block(model, topo.elements(kind.name)) for kind in KINDS}
 
 
 def _scatter(num: int, indices: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -593,7 +132,7 @@ class StepProblem:
 
     def __post_init__(self):
         # Step-start damping quantities and the Hessian's block pattern, computed once.
-        prev = {kind: _PREV[kind](self.x_prev[b.indices], b.data) for kind, b in self.elements.items()}
+        prev = {kind: KIND[kind].reference.reference_prev(self.x_prev[b.indices], b.data) for kind, b in self.elements.items()}
         object.__setattr__(self, "_prev", prev)
         object.__setattr__(self, "_pattern", None)
 
@@ -607,13 +146,13 @@ class StepProblem:
         """
         del control
         n = int(model.particle_count)
-        x_prev = _np64(state.particle_q, (n, 3))
-        v = _np64(state.particle_qd, (n, 3))
-        mass = _np64(model.particle_mass, (n,))
+        x_prev = np64(state.particle_q, (n, 3))
+        v = np64(state.particle_qd, (n, 3))
+        mass = np64(model.particle_mass, (n,))
         flags = np.asarray(model.particle_flags.numpy(), dtype=np.int64).reshape(n)
         free = (mass > 0.0) & ((flags & int(newton.ParticleFlags.ACTIVE)) != 0)
 
-        gravity = _np64(model.gravity, (-1, 3))
+        gravity = np64(model.gravity, (-1, 3))
         if model.particle_world is not None:
             world = np.asarray(model.particle_world.numpy(), dtype=np.int64).reshape(n)
         else:
@@ -621,7 +160,7 @@ class StepProblem:
         # Newton's convention (Model.gravity): world -1 (global) uses the last entry, which
         # for a single-world model (gravity of shape [1]) is world 0's.
         g = gravity[world]
-        f_ext = _np64(state.particle_f, (n, 3)) if state.particle_f is not None else np.zeros((n, 3))
+        f_ext = np64(state.particle_f, (n, 3)) if state.particle_f is not None else np.zeros((n, 3))
         accel = np.zeros((n, 3))
         accel[free] = g[free] + f_ext[free] / mass[free, None]
         return cls(float(dt), x_prev, v, mass, free, accel, _read_elements(model))
@@ -666,9 +205,9 @@ class StepProblem:
 
     # -- objective ---------------------------------------------------------------------
 
-    def _terms(self, x: np.ndarray, kind: str, scales: bool = False) -> _Terms:
+    def _terms(self, x: np.ndarray, kind: str, scales: bool = False) -> Terms:
         block = self.elements[kind]
-        return _TERMS[kind](x[block.indices], None, block.data, self.dt, prev=self._prev[kind], scales=scales)
+        return KIND[kind].reference.reference_terms(x[block.indices], None, block.data, self.dt, prev=self._prev[kind], scales=scales)
 
     def _kinds(self):
         return [kind for kind in ELEMENT_KINDS if self.elements[kind].count]
@@ -677,7 +216,7 @@ class StepProblem:
         """G split into ``inertia``, ``springs``, ``triangles``, ``bending``, ``tets`` [J]."""
         x = np.asarray(x, dtype=np.float64)
         d = (x - self.y)[self.free]
-        terms = {"inertia": float(np.sum(0.5 * self.mass[self.free] / self.dt**2 * _dot(d, d)))}
+        terms = {"inertia": float(np.sum(0.5 * self.mass[self.free] / self.dt**2 * dot(d, d)))}
         for kind in ELEMENT_KINDS:
             terms[kind] = float(np.sum(self._terms(x, kind).energy)) if self.elements[kind].count else 0.0
         return terms
@@ -691,9 +230,9 @@ class StepProblem:
         x = np.asarray(x, dtype=np.float64)
         y, f = self.y, self.free
         g = (self.mass / self.dt**2)[:, None] * (x - y)
-        inertia = 0.5 * self.mass[f] / self.dt**2 * _norm((x - y)[f]) * (_norm(x[f]) + _norm(y[f]))
+        inertia = 0.5 * self.mass[f] / self.dt**2 * norm((x - y)[f]) * (norm(x[f]) + norm(y[f]))
         energy_scale = float(np.sum(inertia))
-        gradient_scale = self.mass / self.dt**2 * (_norm(x) + _norm(y))
+        gradient_scale = self.mass / self.dt**2 * (norm(x) + norm(y))
         element_energy = {}
         for kind in self._kinds():
             indices = self.elements[kind].indices
@@ -708,14 +247,14 @@ class StepProblem:
             x=x,
             gradient=g,
             element_energy=element_energy,
-            gradient_floor=GRADIENT_ROUNDOFF * EPS * math.sqrt(3.0) * float(_norm(gradient_scale[f])),
+            gradient_floor=GRADIENT_ROUNDOFF * EPS * math.sqrt(3.0) * float(norm(gradient_scale[f])),
             energy_roundoff=ENERGY_ROUNDOFF * EPS * energy_scale,
         )
 
     def difference(self, a: Evaluation, b: Evaluation) -> float:
         """G(a.x) − G(b.x) [J], summed term by term so that a large common G does not cancel."""
         f = self.free
-        inertia = 0.5 * self.mass[f] / self.dt**2 * _dot((a.x - b.x)[f], (a.x + b.x - 2.0 * self.y)[f])
+        inertia = 0.5 * self.mass[f] / self.dt**2 * dot((a.x - b.x)[f], (a.x + b.x - 2.0 * self.y)[f])
         total = float(np.sum(inertia))
         for kind in a.element_energy:
             total += float(np.sum(a.element_energy[kind] - b.element_energy[kind]))
@@ -846,7 +385,7 @@ def _element_hessians(kind, X, data, prev, dt, fixed_dofs, project) -> np.ndarra
 
 
 def _element_hessian_chunk(kind, X, data, prev, dt, fixed_dofs, project) -> np.ndarray:
-    H = _HESSIANS[kind](X, data, prev, dt)
+    H = KIND[kind].reference.reference_hessian(X, data, prev, dt)
     H = 0.5 * (H + np.swapaxes(H, 1, 2))  # exact in theory; removes rounding asymmetry
     if fixed_dofs is not None:
         H[fixed_dofs[:, :, None] | fixed_dofs[:, None, :]] = 0.0
@@ -905,7 +444,7 @@ def _solve_spd(K: sp.csr_matrix, b: np.ndarray, method: str, forcing: float) -> 
                 K.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
             )
             d = lu.solve(b)
-            if np.all(np.isfinite(d)) and _norm(K @ d - b) <= 1.0e-8 * _norm(b):
+            if np.all(np.isfinite(d)) and norm(K @ d - b) <= 1.0e-8 * norm(b):
                 return d
         except (RuntimeError, MemoryError):
             pass
@@ -944,12 +483,12 @@ def solve(
     x = problem.constrain(problem.y if x_init is None else x_init)
     free = problem.free
     point = problem.evaluate(x)
-    g0_norm = float(_norm(point.gradient.reshape(-1)))
+    g0_norm = float(norm(point.gradient.reshape(-1)))
     target = rtol * g0_norm
     iterations = 0
     failure = None
     while True:
-        g_norm = float(_norm(point.gradient.reshape(-1)))
+        g_norm = float(norm(point.gradient.reshape(-1)))
         if g_norm <= max(target, point.gradient_floor):
             break
         if iterations >= max_iterations:
@@ -973,7 +512,7 @@ def solve(
             if np.isfinite(change) and change <= ARMIJO_C * alpha * slope:
                 break
             if np.isfinite(change) and change <= point.energy_roundoff:
-                if _norm(trial.gradient.reshape(-1)) < g_norm:
+                if norm(trial.gradient.reshape(-1)) < g_norm:
                     break
             alpha *= 0.5
             if alpha < MIN_STEP:
@@ -983,7 +522,7 @@ def solve(
             break
         point = trial
 
-    g_norm = float(_norm(point.gradient.reshape(-1)))
+    g_norm = float(norm(point.gradient.reshape(-1)))
     result = ReferenceResult(
         x=point.x,
         iterations=iterations,
@@ -1034,7 +573,7 @@ def relative_loss(problem: StepProblem, x: np.ndarray, x0: np.ndarray, x_star: n
 
 def relative_residual(problem: StepProblem, x: np.ndarray, x0: np.ndarray) -> float:
     """‖∇G(x)‖ / ‖∇G(x₀)‖ over the free DoFs."""
-    return float(_norm(problem.gradient(x).reshape(-1)) / _norm(problem.gradient(x0).reshape(-1)))
+    return float(norm(problem.gradient(x).reshape(-1)) / norm(problem.gradient(x0).reshape(-1)))
 
 
 def position_error(problem: StepProblem, x: np.ndarray, x0: np.ndarray, x_star: np.ndarray) -> float:
@@ -1042,6 +581,6 @@ def position_error(problem: StepProblem, x: np.ndarray, x0: np.ndarray, x_star: 
 
     def mass_norm(u):
         u = np.asarray(u, dtype=np.float64)[problem.free]
-        return math.sqrt(float(np.sum(problem.mass[problem.free] * _dot(u, u))))
+        return math.sqrt(float(np.sum(problem.mass[problem.free] * dot(u, u))))
 
     return mass_norm(np.asarray(x) - x_star) / mass_norm(np.asarray(x0) - x_star)

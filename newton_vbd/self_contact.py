@@ -45,7 +45,7 @@ import warp as wp
 
 from .geometry import edge_side, plane_distance, vt_signed_distance, ee_signed_distance
 from .topology import ElementTopology
-from .types import MODULE_OPTIONS, SelfContactData
+from .types import MODULE_OPTIONS, SelfContactData, pack_element_corner
 
 wp.set_module_options(MODULE_OPTIONS)
 
@@ -168,7 +168,7 @@ def detect_vertex_triangle(
                     corner = data.triangles[t, j]
                     k = wp.atomic_add(data.corner_count, corner, 1)
                     if k < data.corner_capacity:
-                        data.corner_entries[corner * data.corner_capacity + k] = slot * 4 + j + 1
+                        data.corner_entries[corner * data.corner_capacity + k] = pack_element_corner(slot, j + 1)
                     else:
                         wp.atomic_add(overflow_out, OVERFLOW_CORNER, 1)
             count += 1
@@ -245,7 +245,7 @@ def detect_edge_edge(
                         vertex = q0
                     k = wp.atomic_add(data.endpoint_count, vertex, 1)
                     if k < data.endpoint_capacity:
-                        data.endpoint_entries[vertex * data.endpoint_capacity + k] = slot * 4 + j
+                        data.endpoint_entries[vertex * data.endpoint_capacity + k] = pack_element_corner(slot, j)
                     else:
                         wp.atomic_add(overflow_out, OVERFLOW_ENDPOINT, 1)
             count += 1

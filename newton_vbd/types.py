@@ -36,6 +36,18 @@ def is_free(i: int, mass: wp.array[float], flags: wp.array[wp.int32]) -> bool:
 
 
 
+@wp.func
+def pack_element_corner(element: int, corner: int) -> int:
+    """One int32 per incidence: ``element * 4 + corner`` (corner < 4 for every kind)."""
+    return element * 4 + corner
+
+
+@wp.func
+def element_corner(packed: wp.int32):
+    """(element, corner) of an entry made by :func:`pack_element_corner`."""
+    return packed >> 2, packed & 3
+
+
 @wp.struct
 class Adjacency:
     """CSR list of ``element * 4 + corner`` per vertex (see :func:`newton_vbd.topology.build_adjacency`)."""
@@ -78,16 +90,19 @@ class TetData:
 
 @wp.struct
 class Elements:
-    """All force elements of a model with their per-vertex adjacency; absent kinds hold empty arrays."""
+    """All force elements of a model with their per-vertex adjacency; absent kinds hold empty arrays.
+
+    One ``<kind>`` and one ``<kind>_adj`` field per entry of :data:`newton_vbd.energies.KINDS`.
+    """
 
     springs: SpringData
-    spring_adj: Adjacency
+    springs_adj: Adjacency
     triangles: TriangleData
-    triangle_adj: Adjacency
+    triangles_adj: Adjacency
     bending: BendingData
     bending_adj: Adjacency
     tets: TetData
-    tet_adj: Adjacency
+    tets_adj: Adjacency
 
 
 # ---------------------------------------------------------------- contacts

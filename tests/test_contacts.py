@@ -587,7 +587,7 @@ def test_adaptive_initialization_keeps_resting_cube_out_of_ground():
     bottom = sim.q[:, 2] < 0.5 * 0.05
     x_t = sim.q
     solver = sim.solver
-    solver._predict_and_initialize(sim.s0, sim.s1, DROP_DT)
+    solver.particles.predict_and_initialize(sim.s0, sim.s1, DROP_DT)
     guess_drop = float((x_t[bottom, 2] - sim.s1.particle_q.numpy()[bottom, 2]).max())
     assert guess_drop < 0.05 * G * DROP_DT**2  # vs h²g for the inertia-and-acceleration guess
     assert np.isfinite(sim.q).all() and sim.q[:, 2].min() > 0.0
@@ -610,14 +610,14 @@ def test_contact_code_compiles_only_when_the_scene_has_contacts():
     _soft_cube(b, (0.0, 0.0, 0.1), cell=0.05)
     bare = newton_vbd.SolverVBD(_finalize(b))
     assert bare.contact_flags == (False, False)
-    assert "contact_force_hessian" not in _generated_source(bare._block_solve)
+    assert "contact_force_hessian" not in _generated_source(bare.particles.block_solve)
     _ground(b)
     model = _finalize(b)
     shapes = newton_vbd.SolverVBD(model)
-    src = _generated_source(shapes._block_solve)
+    src = _generated_source(shapes.particles.block_solve)
     assert "shape_contact_force_hessian" in src and "vt_contact_force_hessian" not in src
     both = newton_vbd.SolverVBD(model, self_contact=True)
-    src = _generated_source(both._block_solve)
+    src = _generated_source(both.particles.block_solve)
     assert "vt_contact_force_hessian" in src and "ee_contact_force_hessian" in src
 
 
@@ -643,7 +643,7 @@ def test_contact_overflow_is_counted_and_warned():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert not any(default.solver.contact_overflow().values())  # default capacities: nothing dropped
-    assert not any(v for v in sim.solver._contacts.shape_overflow.numpy())  # reset
+    assert not any(v for v in sim.solver.particles.contacts.shape_overflow.numpy())  # reset
 
 
 def test_graph_capture_with_contacts_matches_direct_launch():
@@ -666,8 +666,8 @@ def test_graph_capture_with_contacts_matches_direct_launch():
     out_graph.particle_q.fill_(np.nan)
     wp.capture_launch(capture.graph)
     np.testing.assert_array_equal(out_graph.particle_q.numpy(), out_direct.particle_q.numpy())
-    assert direct._contacts.vertex_contacts.numpy().sum() > 0  # the step had contacts of both kinds
-    assert direct._contacts.surface.data.vt_count.numpy().sum() > 0
+    assert direct.particles.contacts.vertex_contacts.numpy().sum() > 0  # the step had contacts of both kinds
+    assert direct.particles.contacts.surface.data.vt_count.numpy().sum() > 0
 
 
 @pytest.mark.parametrize(

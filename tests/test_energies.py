@@ -11,6 +11,7 @@ import pytest
 import warp as wp
 
 from newton_vbd import reference
+from newton_vbd.energies import bending, membrane, spring, tet
 from newton_vbd.energies.bending import bending_energy, bending_force_hessian
 from newton_vbd.energies.membrane import membrane_energy, membrane_force_hessian
 from newton_vbd.energies.spring import spring_energy, spring_force_hessian
@@ -52,10 +53,10 @@ def _make_eval_kernel(energy_fn, force_hessian_fn, data_type):
 
 EVAL_KERNELS = {kind: _make_eval_kernel(e, fh, d) for kind, (e, fh, d, _) in KINDS.items()}
 TERMS = {
-    "springs": reference._spring_terms,
-    "triangles": reference._triangle_terms,
-    "bending": reference._bending_terms,
-    "tets": reference._tet_terms,
+    "springs": spring.reference_terms,
+    "triangles": membrane.reference_terms,
+    "bending": bending.reference_terms,
+    "tets": tet.reference_terms,
 }
 
 

@@ -312,11 +312,11 @@ def _generated_source(kernel) -> str:
 def test_kernels_compile_only_the_scene_terms():
     cloth = newton_vbd.SolverVBD(_cloth())
     assert cloth.flags == (False, True, True, False)
-    src = _generated_source(cloth._block_solve)
+    src = _generated_source(cloth.particles.block_solve)
     assert "membrane_force_hessian" in src and "bending_force_hessian" in src
     assert "tet_force_hessian" not in src and "spring_force_hessian" not in src
     chain = newton_vbd.SolverVBD(_chain())
-    src = _generated_source(chain._block_solve)
+    src = _generated_source(chain.particles.block_solve)
     assert "spring_force_hessian" in src and "membrane_force_hessian" not in src and "tet_force_hessian" not in src
 
 

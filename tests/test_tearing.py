@@ -45,7 +45,7 @@ def test_explicit_tear_uses_solver_copies_and_keeps_the_coloring():
     model = cloth()
     materials, bending = model.tri_materials.numpy().copy(), model.edge_bending_properties.numpy().copy()
     solver = newton_vbd.SolverVBD(model, iterations=2)
-    groups = [g.numpy().copy() for g in solver._color_groups]
+    groups = [g.numpy().copy() for g in solver.particles.color_groups]
     solver.tear()  # only sets up the solver-owned copies
     boundary = solver.tearing.boundary_edge_count()
     solver.tear(triangles=[2, 3])  # the second cell of the bottom row: a bite out of the edge
@@ -62,7 +62,7 @@ def test_explicit_tear_uses_solver_copies_and_keeps_the_coloring():
     assert np.all(props[across] == 0.0)
     np.testing.assert_array_equal(props[~across], bending[~across])
     # No recoloring, and the solver keeps stepping.
-    assert [g.numpy().tolist() for g in solver._color_groups] == [g.tolist() for g in groups]
+    assert [g.numpy().tolist() for g in solver.particles.color_groups] == [g.tolist() for g in groups]
     state_0, state_1 = model.state(), model.state()
     for _ in range(3):
         solver.step(state_0, state_1, None, None, DT)

@@ -32,6 +32,12 @@ Contacts (:mod:`.contact`, with :mod:`.friction`) follow the same pattern on con
 instead of elements: a penalty ½ k_c d² on the penetration d, approach-rate damping and
 IPC-smoothed friction, defined in :mod:`newton_vbd.energies.contact`.
 
+The element kinds are the table :data:`KINDS` at the end of this file: one :class:`ElementKind`
+per energy file, and everything that loops over kinds (the block-solve and convergence kernels,
+the solver's upload, topology, coloring, validation and the float64 reference) loops over it.
+A new element energy is its file, one entry here, and its ``wp.struct`` plus two ``Elements``
+fields in :mod:`newton_vbd.types` (and one :class:`~newton_vbd.types.ElementFlags` field).
+
 Each module provides, with one argument order (STYLE habit 2):
 
     <name>_energy(element, corner, p, x, x_prev, data, dt) -> float
@@ -42,3 +48,62 @@ Each module provides, with one argument order (STYLE habit 2):
         exact where the exact block is PSD, otherwise the exact block with its
         indefinite part clamped (each file says which term).
 """
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import ModuleType
+
+from . import bending, membrane, spring, tet
+
+
+@dataclass(frozen=True)
+class ElementKind:
+    """One element kind: its Newton arrays, its Warp energy and its float64 reference."""
+
+    name: str
+    """Field of :class:`~newton_vbd.types.ElementFlags` and :class:`~newton_vbd.types.Elements`
+    (with ``<name>_adj``), key of the topology and of the reference."""
+    corners: int
+    newton: str
+    """Prefix of Newton's arrays: ``model.<newton>_indices``, ``model.<newton>_count`` (and builder lists)."""
+    data_type: type
+    """The kind's ``wp.struct`` (:mod:`newton_vbd.types`)."""
+    energy: Callable
+    """``wp.func (element, corner, p, x, x_prev, data, dt) -> float``"""
+    force_hessian: Callable
+    """``wp.func (element, corner, x, x_prev, data, dt) -> (vec3, mat33)``"""
+    view: Callable
+    """``wp.func (elements) -> (data, adjacency)``: the kind's fields of ``Elements``."""
+    upload: Callable
+    """``(model, device) -> data``: the struct viewing the model's arrays."""
+    active: Callable
+    """``(model, rows) -> bool mask``: rows that carry energy (the kernels skip the others)."""
+    validate: Callable
+    """``(model, rows) -> None``: raises ``ValueError`` naming the field and the fix."""
+    reference: ModuleType
+    """Module with the float64 terms ``reference_block / _prev / _terms / _hessian`` (energies/float64.py)."""
+    negative_vertex_ok: bool = False
+    """Rows may hold −1 for a missing vertex (bending's opposite vertices); such corners have no adjacency."""
+
+
+def _kind(module: ModuleType, name: str, corners: int, newton: str, data_type: type, prefix: str, **kw) -> ElementKind:
+    def get(suffix):
+        return getattr(module, f"{prefix}_{suffix}")
+
+    return ElementKind(
+        name, corners, newton, data_type, get("energy"), get("force_hessian"), get("view"), get("upload"),
+        get("active"), get("validate"), module, **kw,
+    )
+
+
+KINDS: tuple[ElementKind, ...] = (
+    _kind(spring, "springs", 2, "spring", spring.SpringData, "spring"),
+    _kind(membrane, "triangles", 3, "tri", membrane.TriangleData, "membrane"),
+    _kind(bending, "bending", 4, "edge", bending.BendingData, "bending", negative_vertex_ok=True),
+    _kind(tet, "tets", 4, "tet", tet.TetData, "tet"),
+)
+"""The element kinds, in the fixed order of adjacency, coloring, kernels and the reference."""
+
+KIND = {kind.name: kind for kind in KINDS}

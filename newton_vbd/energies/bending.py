@@ -16,9 +16,12 @@ The Hessian block is Gauss–Newton, (k + k_d/h) L₀ ∂θ ∂θᵀ: the term (
 dropped. It is exact where θ = θ₀ and θ = θᵗ, and PSD everywhere.
 """
 
+import numpy as np
 import warp as wp
 
-from ..types import BendingData
+from .float64 import ElementBlock, Terms, dot, norm, np64, skew
+from ..checks import check_finite_nonnegative, first_bad, host
+from ..types import BendingData, Elements
 
 _MIN_AREA2 = 1.0e-20  # [m⁴] ‖n‖² below this: degenerate triangle, no bending force
 
@@ -127,3 +130,202 @@ def bending_force_hessian(
         k * (theta - data.rest_angle[element]) + kd_h * _wrap_angle(theta - _dihedral(p0, p1, p2, p3))
     )
     return -dE_dtheta * grad_theta, (rest_length * (k + kd_h)) * wp.outer(grad_theta, grad_theta)
+
+
+# ---------------------------------------------------------------- model side (the element-kind table)
+
+
+@wp.func
+def bending_view(elements: Elements):
+    """The bending rows and their per-vertex adjacency inside :class:`Elements`."""
+    return elements.bending, elements.bending_adj
+
+
+def bending_upload(model, device) -> BendingData:
+    """Views of ``model.edge_*`` (no copies)."""
+    data = BendingData()
+    data.indices = model.edge_indices
+    data.rest_angle = model.edge_rest_angle
+    data.rest_length = model.edge_rest_length
+    data.properties = model.edge_bending_properties
+    return data
+
+
+def bending_active(model, rows: np.ndarray) -> np.ndarray:
+    """Rows with both opposite vertices present and a nonzero stiffness or damping."""
+    active = (rows[:, 0] >= 0) & (rows[:, 1] >= 0)
+    if rows.shape[0]:
+        props = model.edge_bending_properties.numpy()
+        active &= (props[:, 0] != 0.0) | (props[:, 1] != 0.0)
+    return active
+
+
+def bending_validate(model, rows: np.ndarray) -> None:
+    check_finite_nonnegative(
+        host(model.edge_bending_properties),
+        "model.edge_bending_properties (stiffness, damping)",
+        "use 0 to disable bending",
+    )
+    check_finite_nonnegative(host(model.edge_rest_length), "model.edge_rest_length", "rest lengths are distances")
+    bad = first_bad(~np.isfinite(host(model.edge_rest_angle)))
+    if bad is not None:
+        raise ValueError(f"model.edge_rest_angle[{bad}] is not finite; use the rest dihedral angle in radians")
+
+
+
+# ---------------------------------------------------------------- float64 reference
+# The same energy in NumPy float64 for newton_vbd.reference (conventions in energies/float64.py).
+
+
+# Bending.  Sign convention of the dihedral angle θ of a row (o₀, o₁, v₀, v₁), the same as
+# Newton's edge_rest_angle (ModelBuilder.add_edge(s) → geometry/rest_shape._dihedral_angles):
+#
+#     n₁ = (x_v0 − x_o0) × (x_v1 − x_o0)        normal of triangle (o₀, v₀, v₁)
+#     n₂ = (x_v1 − x_o1) × (x_v0 − x_o1)        normal of triangle (o₁, v₁, v₀)
+#     e  = x_v1 − x_v0
+#     θ  = atan2((n̂₁ × n̂₂) · ê, n̂₁ · n̂₂)  ∈ (−π, π]
+#
+# θ = 0 for a flat pair; moving o₀ along +n₁ (folding triangle 1 towards its normal side)
+# makes θ negative.  Gradient (Bridson et al. 2003, with this sign):
+#     ∂θ/∂x_o0 = −‖e‖ n₁/‖n₁‖²,   ∂θ/∂x_o1 = −‖e‖ n₂/‖n₂‖²,
+#     ∂θ/∂x_v0 = −[(x_o0 − x_v1)·ê n₁/‖n₁‖² + (x_o1 − x_v1)·ê n₂/‖n₂‖²],
+#     ∂θ/∂x_v1 = +[(x_o0 − x_v0)·ê n₁/‖n₁‖² + (x_o1 − x_v0)·ê n₂/‖n₂‖²].
+
+
+def reference_block(model, rows: np.ndarray) -> ElementBlock:
+    """The bending rows of ``model`` with both opposite vertices and k or k_d ≠ 0, float64."""
+    n = rows.shape[0]
+    props = np64(model.edge_bending_properties, (n, 2)) if n else np.zeros((0, 2))
+    data = {
+        "rest_angle": np64(model.edge_rest_angle, (n,)) if n else np.zeros(0),
+        "rest_length": np64(model.edge_rest_length, (n,)) if n else np.zeros(0),
+        "stiffness": props[:, 0].copy(),
+        "damping": props[:, 1].copy(),
+    }
+    has_energy = (data["stiffness"] != 0.0) | (data["damping"] != 0.0)
+    return ElementBlock(rows, data).subset((rows[:, 0] >= 0) & (rows[:, 1] >= 0) & has_energy)
+
+
+def dihedral_angle(X: np.ndarray) -> np.ndarray:
+    """Signed dihedral angle θ [rad] of bending rows X (n, 4, 3) ordered (o₀, o₁, v₀, v₁)."""
+    o0, o1, v0, v1 = X[:, 0], X[:, 1], X[:, 2], X[:, 3]
+    n1 = np.cross(v0 - o0, v1 - o0)
+    n2 = np.cross(v1 - o1, v0 - o1)
+    e = v1 - v0
+    n1 = n1 / norm(n1)[:, None]
+    n2 = n2 / norm(n2)[:, None]
+    e = e / norm(e)[:, None]
+    return np.arctan2(dot(np.cross(n1, n2), e), np.clip(dot(n1, n2), -1.0, 1.0))
+
+
+def dihedral_angle_gradient(X: np.ndarray) -> np.ndarray:
+    """∂θ/∂X (n, 4, 3) of :func:`dihedral_angle`."""
+    o0, o1, v0, v1 = X[:, 0], X[:, 1], X[:, 2], X[:, 3]
+    n1 = np.cross(v0 - o0, v1 - o0)
+    n2 = np.cross(v1 - o1, v0 - o1)
+    e = v1 - v0
+    len_e = norm(e)
+    e_hat = e / len_e[:, None]
+    a1 = n1 / dot(n1, n1)[:, None]
+    a2 = n2 / dot(n2, n2)[:, None]
+    d_o0 = -len_e[:, None] * a1
+    d_o1 = -len_e[:, None] * a2
+    d_v0 = -(dot(o0 - v1, e_hat)[:, None] * a1 + dot(o1 - v1, e_hat)[:, None] * a2)
+    d_v1 = dot(o0 - v0, e_hat)[:, None] * a1 + dot(o1 - v0, e_hat)[:, None] * a2
+    return np.stack([d_o0, d_o1, d_v0, d_v1], axis=1)
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """``a`` [rad] wrapped to (−π, π]."""
+    return a - 2.0 * np.pi * np.ceil((a - np.pi) / (2.0 * np.pi))
+
+
+def reference_prev(X_prev, data) -> dict:
+    return {"angle": dihedral_angle(X_prev)}
+
+
+def reference_terms(X, X_prev, data, dt, prev=None, scales=True) -> Terms:
+    """E = ½ k L₀ (θ − θ₀)² + k_d L₀ / (2h) (θ − θᵗ)², θ − θᵗ wrapped to (−π, π].
+
+    θ − θ₀ is not wrapped (as in the definition); both lie in (−π, π].
+    """
+    prev = reference_prev(X_prev, data) if prev is None else prev
+    k, kd = data["stiffness"], data["damping"]
+    theta0, L0, theta_t = data["rest_angle"], data["rest_length"], prev["angle"]
+    theta = dihedral_angle(X)
+    bend = theta - theta0
+    rate = wrap_angle(theta - theta_t)
+    energy = 0.5 * k * L0 * bend**2 + 0.5 * kd * L0 / dt * rate**2
+    dE_dtheta = k * L0 * bend + kd * L0 / dt * rate
+    dtheta = dihedral_angle_gradient(X)
+    terms = Terms(energy, dE_dtheta[:, None, None] * dtheta)
+    if scales:
+        # atan2 carries an absolute rounding error of order eps, hence the "+ 1".
+        bend_abs = np.abs(theta) + np.abs(theta0) + 1.0
+        rate_abs = np.abs(theta) + np.abs(theta_t) + 1.0
+        terms.energy_scale = 0.5 * k * L0 * bend_abs**2 + 0.5 * kd * L0 / dt * rate_abs**2
+        terms.gradient_scale = (k * L0 * bend_abs + kd * L0 / dt * rate_abs) * np.max(norm(dtheta), axis=1)
+    return terms
+
+
+def dihedral_angle_hessian(X: np.ndarray) -> np.ndarray:
+    """∂²θ/∂X² (n, 12, 12): the Jacobian of :func:`dihedral_angle_gradient`, term by term."""
+    n = X.shape[0]
+    o0, o1, v0, v1 = X[:, 0], X[:, 1], X[:, 2], X[:, 3]
+    eye = np.broadcast_to(np.eye(3), (n, 3, 3))
+    zero = np.zeros((n, 3, 3))
+
+    def jac(*blocks):  # (n, 3, 12) from the ∂/∂(o0, o1, v0, v1) blocks
+        return np.concatenate(blocks, axis=2)
+
+    D_o0, D_o1 = jac(eye, zero, zero, zero), jac(zero, eye, zero, zero)
+    D_v0, D_v1 = jac(zero, zero, eye, zero), jac(zero, zero, zero, eye)
+    p1, q1 = v0 - o0, v1 - o0  # n₁ = p₁ × q₁
+    p2, q2 = v1 - o1, v0 - o1  # n₂ = p₂ × q₂
+    n1, n2 = np.cross(p1, q1), np.cross(p2, q2)
+    # d(p × q) = −[q]× dp + [p]× dq
+    Dn1 = -skew(q1) @ (D_v0 - D_o0) + skew(p1) @ (D_v1 - D_o0)
+    Dn2 = -skew(q2) @ (D_v1 - D_o1) + skew(p2) @ (D_v0 - D_o1)
+
+    def scaled_normal(nv, Dn):  # a = n/‖n‖² and ∂a/∂X
+        nn = dot(nv, nv)[:, None, None]
+        a = nv / nn[:, :, 0]
+        return a, (Dn - 2.0 * nv[:, :, None] * (nv[:, None, :] @ Dn) / nn) / nn
+
+    a1, Da1 = scaled_normal(n1, Dn1)
+    a2, Da2 = scaled_normal(n2, Dn2)
+    e = v1 - v0
+    len_e = norm(e)
+    e_hat = e / len_e[:, None]
+    De = D_v1 - D_v0
+    Dlen = e_hat[:, None, :] @ De  # (n, 1, 12)
+    De_hat = ((eye - e_hat[:, :, None] * e_hat[:, None, :]) @ De) / len_e[:, None, None]
+
+    def projection(u, Du):  # s = u·ê and ∂s/∂X (n, 1, 12)
+        return dot(u, e_hat), e_hat[:, None, :] @ Du + u[:, None, :] @ De_hat
+
+    def scaled(sv, Ds, a, Da):  # ∂(s a)/∂X
+        return a[:, :, None] * Ds + sv[:, None, None] * Da
+
+    s1, Ds1 = projection(o0 - v1, D_o0 - D_v1)
+    s2, Ds2 = projection(o1 - v1, D_o1 - D_v1)
+    t1, Dt1 = projection(o0 - v0, D_o0 - D_v0)
+    t2, Dt2 = projection(o1 - v0, D_o1 - D_v0)
+    rows = [
+        -scaled(len_e, Dlen, a1, Da1),
+        -scaled(len_e, Dlen, a2, Da2),
+        -(scaled(s1, Ds1, a1, Da1) + scaled(s2, Ds2, a2, Da2)),
+        scaled(t1, Dt1, a1, Da1) + scaled(t2, Dt2, a2, Da2),
+    ]
+    return np.concatenate(rows, axis=1)
+
+
+def reference_hessian(X, data, prev, dt) -> np.ndarray:
+    k, kd = data["stiffness"], data["damping"]
+    theta0, L0, theta_t = data["rest_angle"], data["rest_length"], prev["angle"]
+    theta = dihedral_angle(X)
+    dE_dtheta = k * L0 * (theta - theta0) + kd * L0 / dt * wrap_angle(theta - theta_t)
+    d2E_dtheta2 = (k + kd / dt) * L0
+    g = dihedral_angle_gradient(X).reshape(-1, 12)
+    gauss_newton = d2E_dtheta2[:, None, None] * g[:, :, None] * g[:, None, :]
+    return gauss_newton + dE_dtheta[:, None, None] * dihedral_angle_hessian(X)

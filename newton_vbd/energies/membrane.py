@@ -15,9 +15,14 @@ invariant under rotation and translation). A triangle with μ = λ = 0 carries n
 damping included (Newton's convention for a disabled element; tearing relies on it).
 """
 
+import math
+
+import numpy as np
 import warp as wp
 
-from ..types import TriangleData
+from .float64 import ElementBlock, Terms, chain_stress_hessian, corner_gradient, deformation, green_strain, norm, np64, strain_prev
+from ..checks import MIN_REST_MEASURE, check_finite_nonnegative, first_bad, host
+from ..types import Elements, TriangleData
 
 
 @wp.func
@@ -122,3 +127,113 @@ def membrane_force_hessian(
     hessian = mu * (wp.dot(d, d) * FFt + wp.outer(Fd, Fd)) + lam * wp.outer(Fd, Fd)
     hessian += wp.max(wp.dot(d, Sd), 0.0) * wp.identity(n=3, dtype=float)
     return -(f0 * Sd[0] + f1 * Sd[1]), hessian
+
+
+# ---------------------------------------------------------------- model side (the element-kind table)
+
+
+@wp.func
+def membrane_view(elements: Elements):
+    """The triangles and their per-vertex adjacency inside :class:`Elements`."""
+    return elements.triangles, elements.triangles_adj
+
+
+def membrane_upload(model, device) -> TriangleData:
+    """Views of ``model.tri_*`` (no copies)."""
+    data = TriangleData()
+    data.indices = model.tri_indices
+    data.Dm_inv = model.tri_poses
+    data.area = model.tri_areas
+    data.materials = model.tri_materials
+    return data
+
+
+def membrane_active(model, rows: np.ndarray) -> np.ndarray:
+    """Triangles with μ or λ ≠ 0 (Newton's convention for a disabled element)."""
+    if not rows.shape[0]:
+        return np.zeros(0, dtype=bool)
+    m = model.tri_materials.numpy()
+    return (m[:, 0] != 0.0) | (m[:, 1] != 0.0)
+
+
+def membrane_validate(model, rows: np.ndarray) -> None:
+    area = host(model.tri_areas).astype(np.float64)
+    poses = host(model.tri_poses).reshape(-1, 4)
+    bad = first_bad(~(area > MIN_REST_MEASURE) | ~np.isfinite(poses).all(axis=1))
+    if bad is not None:
+        raise ValueError(
+            f"triangle {bad} (vertices {rows[bad].tolist()}) is degenerate at rest "
+            f"(area {area[bad]:.3g} m²); remove it or separate its vertices"
+        )
+    check_finite_nonnegative(
+        host(model.tri_materials)[:, :3],
+        "model.tri_materials[:, :3] (mu, lambda, damping)",
+        "Lamé parameters and damping must be >= 0",
+    )
+
+
+
+# ---------------------------------------------------------------- float64 reference
+# The same energy in NumPy float64 for newton_vbd.reference (conventions in energies/float64.py).
+
+
+def reference_block(model, rows: np.ndarray) -> ElementBlock:
+    """The triangles of ``model`` with μ or λ ≠ 0, float64."""
+    n = rows.shape[0]
+    mat = np64(model.tri_materials, (n, -1)) if n else np.zeros((0, 5))
+    data = {
+        "inv_dm": np64(model.tri_poses, (n, 2, 2)) if n else np.zeros((0, 2, 2)),
+        "area": np64(model.tri_areas, (n,)) if n else np.zeros(0),
+        "mu": mat[:, 0].copy(),
+        "lam": mat[:, 1].copy(),
+        "damping": mat[:, 2].copy(),
+    }
+    return ElementBlock(rows, data).subset((data["mu"] != 0.0) | (data["lam"] != 0.0))
+
+
+def reference_terms(X, X_prev, data, dt, prev=None, scales=True) -> Terms:
+    """StVK membrane: E = A (μ ‖G‖²_F + ½ λ tr(G)²) + (2 k_d A / h) ‖G − Gᵗ‖²_F."""
+    prev = strain_prev(X_prev, data) if prev is None else prev
+    inv_dm, area = data["inv_dm"], data["area"]
+    mu, lam, kd = data["mu"], data["lam"], data["damping"]
+    F = deformation(X, inv_dm)
+    G = green_strain(F)
+    dG = G - prev["strain"]
+    trG = G[:, 0, 0] + G[:, 1, 1]
+    c_damp = 2.0 * kd * area / dt
+    energy = area * (mu * norm(G, (1, 2)) ** 2 + 0.5 * lam * trG**2) + c_damp * norm(dG, (1, 2)) ** 2
+    # S = ∂E/∂G (symmetric), ∂E/∂F = F S, ∂E/∂Ds = F S Dm⁻ᵀ.
+    S = (2.0 * area * mu)[:, None, None] * G + (area * lam * trG)[:, None, None] * np.eye(2)
+    S += (2.0 * c_damp)[:, None, None] * dG
+    terms = Terms(energy, corner_gradient(F @ S @ np.swapaxes(inv_dm, 1, 2)))
+    if scales:
+        norm_F = norm(F, (1, 2))
+        g_abs = 0.5 * (norm_F**2 + math.sqrt(2.0))
+        gt_abs = 0.5 * (prev["norm_F"] ** 2 + math.sqrt(2.0))
+        terms.energy_scale = area * (mu + lam) * g_abs**2 + c_damp * (g_abs + gt_abs) ** 2
+        s_abs = 2.0 * area * (mu + lam) * g_abs + 2.0 * c_damp * (g_abs + gt_abs)
+        terms.gradient_scale = norm_F * norm(inv_dm, (1, 2)) * s_abs
+    return terms
+
+
+def reference_hessian(X, data, prev, dt) -> np.ndarray:
+    inv_dm, area = data["inv_dm"], data["area"]
+    mu, lam, kd = data["mu"], data["lam"], data["damping"]
+    F = deformation(X, inv_dm)
+    G = green_strain(F)
+    c_damp = 2.0 * kd * area / dt
+    coef_G = (2.0 * area * mu + 2.0 * c_damp)[:, None, None]
+    coef_tr = (area * lam)[:, None, None]
+    S = coef_G * G - (2.0 * c_damp)[:, None, None] * prev["strain"]
+    S += coef_tr * (G[:, 0, 0] + G[:, 1, 1])[:, None, None] * np.eye(2)
+    Ft = np.swapaxes(F, 1, 2)
+
+    def stress_derivative(E):
+        dG = 0.5 * (E.T @ F + Ft @ E)
+        dS = coef_G * dG + coef_tr * (dG[:, 0, 0] + dG[:, 1, 1])[:, None, None] * np.eye(2)
+        return E @ S + F @ dS
+
+    return chain_stress_hessian(F, inv_dm, stress_derivative)
+
+
+reference_prev = strain_prev

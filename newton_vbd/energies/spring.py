@@ -6,9 +6,12 @@ The Hessian block is exact except that the transverse coefficient s / l, negativ
 compressed spring, is clamped at 0 (the block stays PSD).
 """
 
+import numpy as np
 import warp as wp
 
-from ..types import SpringData
+from .float64 import ElementBlock, Terms, norm, np64
+from ..checks import check_finite_nonnegative, host
+from ..types import Elements, SpringData
 
 _MIN_LENGTH = 1.0e-12  # [m] coincident endpoints: no direction, no force
 
@@ -64,3 +67,79 @@ def spring_force_hessian(
     nn = wp.outer(n, n)
     hessian = (k + kd_h) * nn + (wp.max(s, 0.0) / length) * (wp.identity(n=3, dtype=float) - nn)
     return -s * n, hessian
+
+
+# ---------------------------------------------------------------- model side (the element-kind table)
+
+
+@wp.func
+def spring_view(elements: Elements):
+    """The springs and their per-vertex adjacency inside :class:`Elements`."""
+    return elements.springs, elements.springs_adj
+
+
+def spring_upload(model, device) -> SpringData:
+    """Views of ``model.spring_*`` (no copies)."""
+    data = SpringData()
+    data.indices = model.spring_indices.reshape((model.spring_count, 2))
+    data.rest_length = model.spring_rest_length
+    data.stiffness = model.spring_stiffness
+    data.damping = model.spring_damping
+    return data
+
+
+def spring_active(model, rows: np.ndarray) -> np.ndarray:
+    """Every spring carries energy."""
+    return np.ones(rows.shape[0], dtype=bool)
+
+
+def spring_validate(model, rows: np.ndarray) -> None:
+    check_finite_nonnegative(host(model.spring_rest_length), "model.spring_rest_length", "rest lengths are distances")
+    check_finite_nonnegative(host(model.spring_stiffness), "model.spring_stiffness", "use 0 to disable a spring")
+    check_finite_nonnegative(host(model.spring_damping), "model.spring_damping", "use 0 for no damping")
+
+
+
+# ---------------------------------------------------------------- float64 reference
+# The same energy in NumPy float64 for newton_vbd.reference (conventions in energies/float64.py).
+
+
+def reference_block(model, rows: np.ndarray) -> ElementBlock:
+    """Every spring of ``model`` (all carry energy), float64."""
+    n = rows.shape[0]
+    data = {name: np64(getattr(model, f"spring_{name}"), (n,)) if n else np.zeros(0)
+            for name in ("rest_length", "stiffness", "damping")}
+    return ElementBlock(rows, data)
+
+
+def reference_prev(X_prev, data) -> dict:
+    return {"length": norm(X_prev[:, 0] - X_prev[:, 1])}
+
+
+def reference_terms(X, X_prev, data, dt, prev=None, scales=True) -> Terms:
+    """E = ½ k (l − l₀)² + k_d / (2h) (l − lᵗ)², l = ‖x_a − x_b‖."""
+    prev = reference_prev(X_prev, data) if prev is None else prev
+    k, kd, l0, lt = data["stiffness"], data["damping"], data["rest_length"], prev["length"]
+    d = X[:, 0] - X[:, 1]
+    l = norm(d)
+    stretch, rate = l - l0, l - lt
+    energy = 0.5 * k * stretch**2 + 0.5 * kd / dt * rate**2
+    dE_dl = k * stretch + kd / dt * rate
+    g_a = (dE_dl / np.where(l > 0.0, l, 1.0))[:, None] * d
+    terms = Terms(energy, np.stack([g_a, -g_a], axis=1))
+    if scales:
+        terms.energy_scale = 0.5 * k * (l + l0) ** 2 + 0.5 * kd / dt * (l + lt) ** 2
+        terms.gradient_scale = k * (l + l0) + kd / dt * (l + lt)
+    return terms
+
+
+def reference_hessian(X, data, prev, dt) -> np.ndarray:
+    k, kd, l0, lt = data["stiffness"], data["damping"], data["rest_length"], prev["length"]
+    d = X[:, 0] - X[:, 1]
+    l = norm(d)
+    safe_l = np.where(l > 0.0, l, 1.0)
+    n_hat = d / safe_l[:, None]
+    dE_dl = k * (l - l0) + kd / dt * (l - lt)
+    nn = n_hat[:, :, None] * n_hat[:, None, :]
+    H_aa = (k + kd / dt)[:, None, None] * nn + (dE_dl / safe_l)[:, None, None] * (np.eye(3) - nn)
+    return np.block([[H_aa, -H_aa], [-H_aa, H_aa]])

@@ -15,9 +15,14 @@ The damping part is the membrane's on 3×3 F; its (mᵀ S_d m) I term is clamped
 A tet with μ = λ = 0 carries no energy, its damping included (Newton's disabled element).
 """
 
+import math
+
+import numpy as np
 import warp as wp
 
-from ..types import TetData
+from .float64 import ElementBlock, Terms, chain_stress_hessian, corner_gradient, deformation, green_strain, norm, np64, strain_prev
+from ..checks import MIN_REST_MEASURE, check_finite_nonnegative, first_bad, host
+from ..types import Elements, TetData
 
 
 @wp.func
@@ -143,3 +148,138 @@ def tet_force_hessian(
         hessian += mu_d * (wp.dot(m, m) * (F * wp.transpose(F)) + wp.outer(Fm, Fm))
         hessian += wp.max(wp.dot(m, Sm), 0.0) * wp.identity(n=3, dtype=float)
     return -grad, hessian
+
+
+# ---------------------------------------------------------------- model side (the element-kind table)
+
+
+@wp.func
+def tet_view(elements: Elements):
+    """The tets and their per-vertex adjacency inside :class:`Elements`."""
+    return elements.tets, elements.tets_adj
+
+
+def rest_volumes(tet_poses: np.ndarray) -> np.ndarray:
+    """Rest volume V = 1 / (6 det Dm⁻¹) of each tet [m³] (negative: inverted)."""
+    poses = np.asarray(tet_poses, dtype=np.float64).reshape(-1, 3, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        det = np.linalg.det(poses)
+        return 1.0 / (6.0 * det)
+
+
+def tet_upload(model, device) -> TetData:
+    """Views of ``model.tet_*`` plus the derived rest volumes."""
+    data = TetData()
+    data.indices = model.tet_indices
+    data.Dm_inv = model.tet_poses
+    volume = rest_volumes(model.tet_poses.numpy()).astype(np.float32)
+    data.rest_volume = wp.array(volume, dtype=float, device=device)
+    data.materials = model.tet_materials
+    return data
+
+
+def tet_active(model, rows: np.ndarray) -> np.ndarray:
+    """Tets with μ or λ ≠ 0 (Newton's convention for a disabled element)."""
+    if not rows.shape[0]:
+        return np.zeros(0, dtype=bool)
+    m = model.tet_materials.numpy()
+    return (m[:, 0] != 0.0) | (m[:, 1] != 0.0)
+
+
+def tet_validate(model, rows: np.ndarray) -> None:
+    volume = rest_volumes(host(model.tet_poses))
+    bad = first_bad(~np.isfinite(volume) | (np.abs(volume) < MIN_REST_MEASURE))
+    if bad is not None:
+        raise ValueError(
+            f"tet {bad} (vertices {rows[bad].tolist()}) is degenerate at rest (volume {volume[bad]:.3g} m³); "
+            "remove it or move its vertices off a common plane"
+        )
+    bad = first_bad(volume < 0.0)
+    if bad is not None:
+        raise ValueError(
+            f"tet {bad} (vertices {rows[bad].tolist()}) is inverted at rest (signed volume {volume[bad]:.3g} m³, "
+            f"{np.count_nonzero(volume < 0.0)} inverted tets); swap two of its vertices so the rest volume is positive"
+        )
+    check_finite_nonnegative(
+        host(model.tet_materials), "model.tet_materials (mu, lambda, damping)", "Lamé parameters and damping must be >= 0"
+    )
+
+
+
+# ---------------------------------------------------------------- float64 reference
+# The same energy in NumPy float64 for newton_vbd.reference (conventions in energies/float64.py).
+
+
+def reference_block(model, rows: np.ndarray) -> ElementBlock:
+    """The tets of ``model`` with μ or λ ≠ 0, float64; V = 1 / (6 det Dm⁻¹)."""
+    n = rows.shape[0]
+    mat = np64(model.tet_materials, (n, 3)) if n else np.zeros((0, 3))
+    inv_dm = np64(model.tet_poses, (n, 3, 3)) if n else np.zeros((0, 3, 3))
+    data = {
+        "inv_dm": inv_dm,
+        "volume": 1.0 / (6.0 * np.linalg.det(inv_dm)) if n else np.zeros(0),
+        "mu": mat[:, 0].copy(),
+        "lam": mat[:, 1].copy(),
+        "damping": mat[:, 2].copy(),
+    }
+    return ElementBlock(rows, data).subset((data["mu"] != 0.0) | (data["lam"] != 0.0))
+
+
+def reference_terms(X, X_prev, data, dt, prev=None, scales=True) -> Terms:
+    """Stable Neo-Hookean, λ' = λ + μ, α = 1 + μ/λ':
+    E = V (½ μ (tr FᵀF − 3) + ½ λ' (J − α)² − μ²/(2λ')) + (2 k_d V / h) ‖G − Gᵗ‖²_F."""
+    prev = strain_prev(X_prev, data) if prev is None else prev
+    inv_dm, vol = data["inv_dm"], data["volume"]
+    mu, lam, kd = data["mu"], data["lam"], data["damping"]
+    lam_p = lam + mu
+    alpha = 1.0 + mu / lam_p
+    F = deformation(X, inv_dm)
+    dG = green_strain(F) - prev["strain"]
+    J = np.linalg.det(F)
+    f0, f1, f2 = F[:, :, 0], F[:, :, 1], F[:, :, 2]
+    cof = np.stack([np.cross(f1, f2), np.cross(f2, f0), np.cross(f0, f1)], axis=2)  # ∂J/∂F
+    norm_F = norm(F, (1, 2))
+    c_damp = 2.0 * kd * vol / dt
+    energy = vol * (0.5 * mu * (norm_F**2 - 3.0) + 0.5 * lam_p * (J - alpha) ** 2 - mu**2 / (2.0 * lam_p))
+    energy += c_damp * norm(dG, (1, 2)) ** 2
+    P = (vol * mu)[:, None, None] * F + (vol * lam_p * (J - alpha))[:, None, None] * cof
+    P += (2.0 * c_damp)[:, None, None] * (F @ dG)
+    terms = Terms(energy, corner_gradient(P @ np.swapaxes(inv_dm, 1, 2)))
+    if scales:
+        g_abs = 0.5 * (norm_F**2 + prev["norm_F"] ** 2) + math.sqrt(3.0)
+        terms.energy_scale = vol * (
+            0.5 * mu * (norm_F**2 + 3.0) + 0.5 * lam_p * (np.abs(J) + alpha) ** 2 + mu**2 / (2.0 * lam_p)
+        ) + c_damp * g_abs**2
+        p_abs = vol * (mu * norm_F + lam_p * (np.abs(J) + alpha) * norm(cof, (1, 2))) + 2.0 * c_damp * norm_F * g_abs
+        terms.gradient_scale = norm(inv_dm, (1, 2)) * p_abs
+    return terms
+
+
+def reference_hessian(X, data, prev, dt) -> np.ndarray:
+    inv_dm, vol = data["inv_dm"], data["volume"]
+    mu, lam, kd = data["mu"], data["lam"], data["damping"]
+    lam_p = lam + mu
+    alpha = 1.0 + mu / lam_p
+    F = deformation(X, inv_dm)
+    Ft = np.swapaxes(F, 1, 2)
+    dG_t = green_strain(F) - prev["strain"]
+    f0, f1, f2 = F[:, :, 0], F[:, :, 1], F[:, :, 2]
+    cof = np.stack([np.cross(f1, f2), np.cross(f2, f0), np.cross(f0, f1)], axis=2)
+    J = np.sum(f0 * cof[:, :, 0], axis=1)
+    c_mu = (vol * mu)[:, None, None]
+    c_lam = (vol * lam_p)[:, None, None]
+    c_J = (vol * lam_p * (J - alpha))[:, None, None]
+    c_damp = (2.0 * (2.0 * kd * vol / dt))[:, None, None]
+
+    def stress_derivative(E):
+        e0, e1, e2 = E[:, 0], E[:, 1], E[:, 2]
+        dcof = [np.cross(e1, f2) + np.cross(f1, e2), np.cross(e2, f0) + np.cross(f2, e0)]
+        dcof = np.stack(dcof + [np.cross(e0, f1) + np.cross(f0, e1)], axis=2)
+        dJ = np.sum(cof * E, axis=(1, 2))[:, None, None]
+        dG = 0.5 * (E.T @ F + Ft @ E)
+        return c_mu * E + c_lam * dJ * cof + c_J * dcof + c_damp * (E @ dG_t + F @ dG)
+
+    return chain_stress_hessian(F, inv_dm, stress_derivative)
+
+
+reference_prev = strain_prev

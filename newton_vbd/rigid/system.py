@@ -21,19 +21,17 @@ Contacts: :mod:`newton_vbd.rigid.contacts`. Joints: :mod:`newton_vbd.rigid.joint
 :mod:`newton_vbd.rigid.coloring`. Settings: :class:`newton_vbd.config.RigidConfig`.
 
 How ``SolverVBD.step`` calls it (``self.rigid = RigidSystem(model, config.rigid,
-config.initialization)`` when ``model.body_count > 0``; ``topology.validate_model`` must then stop
-rejecting dynamic bodies and joints, which ``RigidSystem`` validates itself)::
+config.initialization)`` when ``model.body_count > 0``; bodies and joints are validated here)::
 
-    rigid.initialize(state_in, state_out, contacts, dt)  # targets, guesses (kinematic bodies: their
-                                                         # end pose), contacts, joint stiffness, colors
-    <particle prediction and contact gathering>
+    rigid.initialize(state_in, state_out, contacts, dt)   # targets, guesses (kinematic bodies: their
+                                                          # end pose), contacts, joint stiffness, colors
+    particles.initialize(...)                             # newton_vbd.particles
     for n in range(iterations):
-        <particle colors>                                  # bodies held at state_out.body_q
-        rigid.clear_coupling(state_out)                    # only with particle–body contacts:
-        <one launch over the particle–body contacts>       #   body_add_point_force(...) each
-        rigid.iterate(state_in, state_out, contacts, dt)   # one sweep over the body colors
-        <particle Chebyshev, if on; bodies are not accelerated>
-    <particle velocities>
+        coupling.follow_bodies(...)                       # newton_vbd.coupling (with particle–body contacts)
+        particles.iterate(n, ...)                         # particle colors, bodies held at state_out.body_q
+        coupling.push_to_bodies(...)                      # rigid.clear_coupling + body_add_point_force each
+        rigid.iterate(state_in, state_out, contacts, dt)  # one sweep over the body colors (no Chebyshev)
+    particles.finalize(...)
     rigid.finalize(state_in, state_out, dt)               # body velocities
 
 Every phase only launches kernels into buffers sized at construction (contacts: by
@@ -516,7 +514,6 @@ class RigidSystem:
         """
         if self.solved_count == 0:
             return
-        cfg = self.config
         args = [self.bodies, self.contacts, self.joints.data, self.coupling,
                 self.target_com, self.target_rot, dt, self.friction_epsilon]
         color = self.coloring.color

@@ -1,0 +1,275 @@
+"""The particle half of a VBD step: deformables, their contacts, and the per-color block solve.
+
+:class:`ParticleSystem` has the phases of :class:`newton_vbd.rigid.system.RigidSystem`, so
+``SolverVBD.step`` is the two systems and their coupling (paper Algorithm 1):
+
+    initialize   inertial target y and initial guess (Sec. 3.7), step-start collisions (line 2)
+    iterate      (collide every collision_interval, line 5) → each color: block solve (lines 7–11)
+                 → Chebyshev (Sec. 3.8) → convergence record
+    finalize     velocities v = (x − xᵗ)/h
+
+Construction does the host work once: validation, coloring, element upload (one entry of
+:data:`newton_vbd.energies.KINDS` at a time), contact buffers and the kernels specialized for
+the element and contact kinds the model has. The phases only launch kernels (graph-capturable).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import warp as wp
+from newton import Model, State, StateFlags
+
+from . import coloring
+from .config import VBDConfig
+from .contacts import ContactStage
+from .convergence import ELEMENT_ENERGY_KERNELS, RESIDUAL_SQ, make_residual_kernel
+from .energies import KINDS
+from .integrate import (
+    INIT_MODE,
+    chebyshev_update,
+    chebyshev_weights,
+    finalize_velocity,
+    predict_and_initialize,
+    reset_particles,
+)
+from .particle_solve import make_block_solve_kernel
+from .topology import ElementTopology, active_elements, build_adjacency, validate_model
+from .types import Adjacency, ElementFlags, Elements
+
+_SOFT_COUPLINGS = ("springs", "bending")  # what ModelBuilder.color() leaves out by default
+
+
+class ParticleSystem:
+    """Particles of ``model`` with their force elements and contacts, as one VBD system.
+
+    Raises:
+        ValueError: bad model content (see :func:`newton_vbd.topology.validate_model`) or an
+            invalid coloring.
+    """
+
+    def __init__(self, model: Model, config: VBDConfig):
+        self.model, self.config, self.device = model, config, model.device
+        self.topology = ElementTopology.from_model(model)
+        validate_model(model, self.topology)
+        # Kinds and elements are fixed here: "model only what a scene requires".
+        self.active = active_elements(model, self.topology)
+        self.flags = ElementFlags(**{kind: bool(mask.any()) for kind, mask in self.active.items()})
+        self.color_groups, self.coloring = self._resolve_coloring()
+        self.elements = self._upload_elements()
+        self.contacts = ContactStage(model, self.topology, config, self.device, self.color_groups)
+        self.contact_flags = self.contacts.flags
+        self.block_solve = make_block_solve_kernel(self.flags, config.line_search, self.contact_flags)
+        self._init_mode = INIT_MODE[config.initialization]
+        self._omegas = chebyshev_weights(config.chebyshev_rho, config.iterations) if config.chebyshev_rho is not None else None
+
+        n, device = model.particle_count, self.device
+        self._inertia_target = wp.zeros(n, dtype=wp.vec3, device=device)
+        self._v_history = wp.zeros(n, dtype=wp.vec3, device=device)
+        self._history_valid = wp.zeros(n, dtype=wp.int32, device=device)
+        self._x_cheb1 = wp.zeros(n, dtype=wp.vec3, device=device) if self._omegas else None
+        self._x_cheb2 = wp.zeros(n, dtype=wp.vec3, device=device) if self._omegas else None
+        self.record = None
+        if config.track_convergence:
+            self.record = wp.zeros((config.iterations + 1, 2), dtype=wp.float64, device=device)
+            self._residual_kernel = make_residual_kernel(self.flags)
+
+    # ---------------------------------------------------------------- setup
+
+    def _resolve_coloring(self) -> tuple[list[wp.array], coloring.ColoringReport]:
+        """The color groups to sweep: the model's if valid, else ours (see ``VBDConfig.coloring``)."""
+        # Only elements that carry energy couple vertices (e.g. add_soft_grid's zero-stiffness
+        # surface bending rows, which ModelBuilder.color() rightly ignores, do not).
+        model, topo, mode = self.model, self.topology.restricted(self.active), self.config.coloring
+        groups = [g.numpy() for g in model.particle_color_groups]
+        if mode != "recolor" and groups:
+            colors = coloring.groups_to_colors(groups, topo.num_vertices)
+            conflicts = coloring.find_conflicts(colors, topo)
+            if not conflicts:
+                return self._device_groups(coloring.colors_to_groups(colors)), coloring.ColoringReport.from_colors(colors)
+            hard = [c for c in conflicts if c[0] not in _SOFT_COUPLINGS]
+            kind, index = (hard or conflicts)[0]
+            if mode == "model" or hard:
+                raise ValueError(
+                    f"model.particle_color_groups is invalid: {len(conflicts)} elements have two vertices of one "
+                    f"color, e.g. {kind} {index} (vertices {topo.elements(kind)[index].tolist()}); call "
+                    "newton_vbd.color(builder) before finalize(), or pass coloring='recolor'"
+                )
+            warnings.warn(
+                f"model.particle_color_groups ignores {len(conflicts)} {kind}-type couplings (e.g. from "
+                "ModelBuilder.color() without springs/bending); newton_vbd recolored the particles",
+                stacklevel=3,
+            )
+        elif mode == "model" and topo.num_vertices:
+            raise ValueError(
+                "VBDConfig.coloring='model' but model.particle_color_groups is empty; "
+                "call newton_vbd.color(builder) before finalize()"
+            )
+        colors = coloring.color_graph(topo.num_vertices, coloring.graph_edges(topo))
+        return self._device_groups(coloring.colors_to_groups(colors)), coloring.ColoringReport.from_colors(colors)
+
+    def _device_groups(self, groups: list[np.ndarray]) -> list[wp.array]:
+        return [wp.array(g.astype(np.int32), dtype=wp.int32, device=self.device) for g in groups if len(g)]
+
+    def _upload_elements(self) -> Elements:
+        """Views of the model's element arrays plus our CSR adjacency, as one kernel struct."""
+        elements = Elements()
+        for kind in KINDS:
+            if not getattr(self.flags, kind.name):
+                continue
+            csr = build_adjacency(self.topology.num_vertices, self.topology.elements(kind.name), self.active[kind.name])
+            adj = Adjacency()
+            adj.offsets = wp.array(csr.offsets, dtype=wp.int32, device=self.device)
+            adj.entries = wp.array(csr.entries, dtype=wp.int32, device=self.device)
+            setattr(elements, kind.name, kind.upload(self.model, self.device))
+            setattr(elements, f"{kind.name}_adj", adj)
+        return elements
+
+    # ---------------------------------------------------------------- phases
+
+    def initialize(self, state_in: State, state_out: State, contacts, dt: float) -> None:
+        """Inertial target and initial guess into ``state_out.particle_q``; step-start contacts."""
+        self.predict_and_initialize(state_in, state_out, dt)
+        self.contacts.begin_step(contacts, state_in, state_out.particle_q, dt)
+        self.record_convergence(0, state_in, state_out, dt)
+
+    def iterate(self, n: int, state_in: State, state_out: State, dt: float) -> None:
+        """Iteration ``n``: (re-detect self-contact), one sweep over the colors, (Chebyshev), (record)."""
+        self.contacts.redetect(n, state_in, state_out.particle_q)
+        for color_vertices in self.color_groups:
+            self._solve_color(color_vertices, state_in, state_out, dt)
+        if self._omegas is not None:
+            self._accelerate(n, state_out)
+        self.record_convergence(n + 1, state_in, state_out, dt)
+
+    def finalize(self, state_in: State, state_out: State, dt: float) -> None:
+        """Velocities v = (x − xᵗ)/h into ``state_out.particle_qd``."""
+        wp.launch(
+            finalize_velocity,
+            dim=self.model.particle_count,
+            inputs=[state_in.particle_q, dt],
+            outputs=[state_out.particle_q, state_out.particle_qd, self._history_valid],
+            device=self.device,
+        )
+
+    # ---------------------------------------------------------------- kernels of a phase
+
+    def predict_and_initialize(self, state_in: State, state_out: State, dt: float) -> None:
+        model = self.model
+        wp.launch(
+            predict_and_initialize,
+            dim=model.particle_count,
+            inputs=[
+                model.particle_mass,
+                model.particle_flags,
+                model.particle_world,
+                model.gravity,
+                state_in.particle_q,
+                state_in.particle_qd,
+                state_in.particle_f,
+                self._history_valid,
+                dt,
+                self._init_mode,
+            ],
+            outputs=[self._inertia_target, state_out.particle_q, self._v_history],
+            device=self.device,
+        )
+        if self._omegas is not None:
+            wp.copy(self._x_cheb1, state_out.particle_q)
+            wp.copy(self._x_cheb2, state_out.particle_q)
+
+    def _solve_color(self, color_vertices: wp.array, state_in: State, state_out: State, dt: float) -> None:
+        model = self.model
+        wp.launch(
+            self.block_solve,
+            dim=color_vertices.shape[0],
+            inputs=[
+                color_vertices,
+                model.particle_mass,
+                model.particle_flags,
+                self.elements,
+                self.contacts.data,
+                self._inertia_target,
+                state_in.particle_q,
+                dt,
+                self.config.det_epsilon,
+                self.config.line_search_steps,
+            ],
+            outputs=[state_out.particle_q],
+            device=self.device,
+        )
+
+    def _accelerate(self, n: int, state_out: State) -> None:
+        wp.launch(
+            chebyshev_update,
+            dim=self.model.particle_count,
+            inputs=[
+                self.model.particle_mass,
+                self.model.particle_flags,
+                self._omegas[n],
+                self.contacts.vertex_contacts,
+            ],
+            outputs=[state_out.particle_q, self._x_cheb1, self._x_cheb2],
+            device=self.device,
+        )
+
+    # ---------------------------------------------------------------- convergence
+
+    def record_convergence(self, row: int, state_in: State, state_out: State, dt: float) -> None:
+        if self.record is None:
+            return
+        if row == 0:
+            self.record.zero_()
+        model, x, x_prev = self.model, state_out.particle_q, state_in.particle_q
+        for kind, present in self.flags._asdict().items():
+            if present:
+                data = getattr(self.elements, kind)
+                wp.launch(
+                    ELEMENT_ENERGY_KERNELS[kind],
+                    dim=data.indices.shape[0],
+                    inputs=[data, x, x_prev, dt, row],
+                    outputs=[self.record],
+                    device=self.device,
+                )
+        wp.launch(
+            self._residual_kernel,
+            dim=model.particle_count,
+            inputs=[model.particle_mass, model.particle_flags, self.elements, self._inertia_target, x, x_prev, dt, row],
+            outputs=[self.record],
+            device=self.device,
+        )
+
+    def convergence(self) -> np.ndarray:
+        """The last step's record, shape (iterations + 1, 2): columns G(x) [J] and ‖∇G(x)‖ [N].
+
+        Row 0 is the initial guess, row n the iterate after n iterations (after acceleration).
+        Requires ``VBDConfig(track_convergence=True)``; reading it synchronizes with the device.
+        """
+        if self.record is None:
+            raise RuntimeError("convergence() needs SolverVBD(..., track_convergence=True)")
+        record = self.record.numpy().copy()
+        record[:, RESIDUAL_SQ] = np.sqrt(record[:, RESIDUAL_SQ])
+        return record
+
+    # ---------------------------------------------------------------- reset
+
+    def reset(self, state: State, world_mask: wp.array | None, flags: int) -> None:
+        """Forget the adaptive guess's history and copy the model's particle state, per world."""
+        copy_q = bool(flags & StateFlags.PARTICLE_Q) and state.particle_q is not None
+        copy_qd = bool(flags & StateFlags.PARTICLE_QD) and state.particle_qd is not None
+        wp.launch(
+            reset_particles,
+            dim=self.model.particle_count,
+            inputs=[
+                self.model.particle_world,
+                self.model.particle_q,
+                self.model.particle_qd,
+                world_mask,
+                int(self.model.world_count),
+                int(copy_q),
+                int(copy_qd),
+            ],
+            outputs=[state.particle_q, state.particle_qd, self._history_valid],
+            device=self.device,
+        )
