@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .topology import CORNERS, ELEMENT_KINDS, ElementTopology
+from .topology import CORNERS, ELEMENT_KINDS, ElementTopology, active_elements
 
 _WORD = 64
 """Colors per bitmask word: forbidden colors are tested 64 at a time, window by window."""
@@ -350,6 +350,42 @@ def color_graph(num_vertices: int, edges: np.ndarray, balance: bool = True, seed
     return colors.astype(np.int32)
 
 
+def mcs_colors(num_vertices: int, edges: np.ndarray) -> np.ndarray:
+    """Colors from Warp's maximum-cardinality-search coloring (``wp.utils.graph_coloring_assign``).
+
+    MCS colors chordal graphs optimally and structured grids close to it (Newton's
+    ``ModelBuilder.color`` uses it): 4 colors on ``add_soft_grid``'s tet grids where the greedy
+    order of :func:`color_graph` takes 8. Unbalanced; ``(n,)`` int32.
+    """
+    colors = wp.empty(num_vertices, dtype=wp.int32, device="cpu")
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    edges = edges[edges[:, 0] != edges[:, 1]]
+    if not len(edges):
+        return np.zeros(num_vertices, dtype=np.int32)
+    wp.utils.graph_coloring_assign(
+        wp.array(edges.astype(np.int32), dtype=int, device="cpu"), colors, wp.utils.GraphColoringAlgorithm.MCS
+    )
+    return colors.numpy().astype(np.int32)
+
+
+def fewest_colors(num_vertices: int, edges: np.ndarray, balance: bool = True, seed: int = 0) -> np.ndarray:
+    """The coloring with fewer colors of :func:`color_graph` (greedy) and :func:`mcs_colors`.
+
+    Fewer colors are fewer launches per iteration and larger colors to fill a GPU with; on a
+    tie the greedy one is kept. Balanced like :func:`color_graph` with ``balance``.
+    """
+    greedy = color_graph(num_vertices, edges, balance=balance, seed=seed)  # balancing keeps the count
+    n = int(num_vertices)
+    if n == 0:
+        return greedy
+    mcs = mcs_colors(n, edges)
+    if mcs.max() >= greedy.max():
+        return greedy
+    if balance:
+        mcs = _balance(_build_csr(n, edges), mcs.astype(np.int64), np.random.default_rng(seed))
+    return mcs.astype(np.int32)
+
+
 # ---------------------------------------------------------------------------------------------
 # Reports, checks, conversions
 
@@ -462,9 +498,12 @@ def colors_to_groups(colors: np.ndarray) -> list[np.ndarray]:
 def color(builder_or_model, balance: bool = True) -> ColoringReport:
     """Color the particles of a ``newton.ModelBuilder`` or a finalized ``newton.Model`` for VBD.
 
-    Every element kind constrains the coloring: springs, triangles, bending rows (including
-    the opposite-vertex pair) and tets, whatever their stiffness. ``ModelBuilder.color()``
-    leaves out springs and, by default, bending, which lets a parallel sweep race on them.
+    Every element that carries energy constrains the coloring: springs, triangles, bending rows
+    (including the opposite-vertex pair) and tets; rows the solver skips (μ = λ = 0 triangles and
+    tets, bending rows without energy, see :func:`newton_vbd.topology.active_elements`) do not,
+    as in the solver's own coloring. ``ModelBuilder.color()`` leaves out springs and, by default,
+    bending, which lets a parallel sweep race on them. Of the greedy and the MCS coloring, the
+    one with fewer colors is kept (:func:`fewest_colors`).
 
     A builder (anything with ``finalize``) gets the groups through ``builder.set_coloring``,
     which ``finalize()`` copies into the model. A model gets ``particle_color_groups`` (one
@@ -476,7 +515,8 @@ def color(builder_or_model, balance: bool = True) -> ColoringReport:
     target = builder_or_model
     is_builder = hasattr(target, "finalize")
     topology = ElementTopology.from_builder(target) if is_builder else ElementTopology.from_model(target)
-    colors = color_graph(topology.num_vertices, graph_edges(topology), balance=balance)
+    topology = topology.restricted(active_elements(target, topology))
+    colors = fewest_colors(topology.num_vertices, graph_edges(topology), balance=balance)
     groups = colors_to_groups(colors)
     if is_builder:
         target.set_coloring(groups)

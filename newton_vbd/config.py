@@ -160,6 +160,17 @@ class VBDConfig:
     """Re-run (continuous, swept) self-contact detection every this many iterations (Algorithm 1,
     line 5); 0 detects only at the step start (line 2)."""
 
+    # ---- GPU execution (results agree to rounding; see newton_vbd.particle_solve)
+
+    block_lanes: int = 16
+    """Threads per vertex of the lane-parallel block solve on CUDA (a power of two ≤ 64); 0 or 1:
+    one thread per vertex always. A vertex's ~20 elements are spread over its lanes, which pays
+    where a color is too small to fill the GPU. Ignored on the CPU and with ``line_search``."""
+
+    lane_color_max: int = 32768
+    """Colors with at most this many vertices use the lane-parallel solve (``block_lanes``);
+    larger colors fill the GPU with one thread per vertex."""
+
     # ---- rigid bodies (paper Sec. 6.2; see newton_vbd.rigid.system)
 
     rigid: RigidConfig = field(default_factory=RigidConfig)
@@ -183,6 +194,11 @@ class VBDConfig:
             raise ValueError(f"VBDConfig.det_epsilon must be finite and >= 0, got {self.det_epsilon!r}")
         if self.coloring not in COLORINGS:
             raise ValueError(f"VBDConfig.coloring must be one of {COLORINGS}, got {self.coloring!r}")
+        lanes = self.block_lanes
+        if isinstance(lanes, bool) or not isinstance(lanes, int) or lanes not in (0, 1, 2, 4, 8, 16, 32, 64):
+            raise ValueError(f"VBDConfig.block_lanes must be 0 or a power of two <= 64, got {lanes!r}")
+        if isinstance(self.lane_color_max, bool) or not isinstance(self.lane_color_max, int) or self.lane_color_max < 0:
+            raise ValueError(f"VBDConfig.lane_color_max must be an int >= 0, got {self.lane_color_max!r}")
         self._validate_contacts()
 
     def _validate_contacts(self) -> None:

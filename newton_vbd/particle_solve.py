@@ -39,17 +39,26 @@ def scene_kinds(flags: ElementFlags) -> tuple[ElementKind, ...]:
 
 @functools.cache
 def _kind_force_hessian(kind: ElementKind):
-    """wp.func (i, x, x_prev, elements, dt, f, h) -> (f, h) plus kind's elements at vertex i."""
+    """wp.func (i, lane, lanes, x, x_prev, elements, dt, f, h) -> (f, h) plus the kind's elements of
+    vertex i that fall to ``lane`` of ``lanes`` (every lanes-th, from the lane-th; 0 of 1: all)."""
     view, force_hessian = kind.view, kind.force_hessian
 
     @wp.func
     def add_force_hessian(
-        i: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float, f: wp.vec3, h: wp.mat33
+        i: int,
+        lane: int,
+        lanes: int,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        elements: Elements,
+        dt: float,
+        f: wp.vec3,
+        h: wp.mat33,
     ):
         data, adj = view(elements)
         f_sum = wp.vec3(f)
         h_sum = wp.mat33(h)
-        for k in range(adj.offsets[i], adj.offsets[i + 1]):
+        for k in range(adj.offsets[i] + lane, adj.offsets[i + 1], lanes):
             element, corner = element_corner(adj.entries[k])
             fe, he = force_hessian(element, corner, x, x_prev, data, dt)
             f_sum += fe
@@ -79,8 +88,9 @@ def _kind_energy(kind: ElementKind):
 
 
 @functools.cache
-def make_vertex_force_hessian(flags: ElementFlags):
-    """wp.func (i, x, x_prev, elements, dt) -> (f, H): elastic force and Hessian block at vertex i.
+def make_lane_force_hessian(flags: ElementFlags):
+    """wp.func (i, lane, lanes, x, x_prev, elements, dt) -> (f, H): the share of ``lane`` of the elastic
+    force and Hessian block at vertex i (the lanes' shares sum to the whole).
 
     The kinds of the scene are summed in table order into one accumulator (each kind's
     function continues the running sum, so the order of additions is one fixed sequence).
@@ -88,14 +98,28 @@ def make_vertex_force_hessian(flags: ElementFlags):
     terms = tuple(_kind_force_hessian(kind) for kind in scene_kinds(flags))
 
     @wp.func
-    def vertex_force_hessian(
-        i: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float
+    def lane_force_hessian(
+        i: int, lane: int, lanes: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float
     ):
         f = wp.vec3(0.0)
         h = wp.mat33(0.0)
         for n in range(wp.static(len(terms))):  # unrolled at codegen: one call per kind the scene has
-            f, h = wp.static(terms[n])(i, x, x_prev, elements, dt, f, h)
+            f, h = wp.static(terms[n])(i, lane, lanes, x, x_prev, elements, dt, f, h)
         return f, h
+
+    return lane_force_hessian
+
+
+@functools.cache
+def make_vertex_force_hessian(flags: ElementFlags):
+    """wp.func (i, x, x_prev, elements, dt) -> (f, H): elastic force and Hessian block at vertex i."""
+    lane_force_hessian = make_lane_force_hessian(flags)
+
+    @wp.func
+    def vertex_force_hessian(
+        i: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float
+    ):
+        return lane_force_hessian(i, 0, 1, x, x_prev, elements, dt)
 
     return vertex_force_hessian
 
@@ -118,38 +142,53 @@ def make_vertex_energy(flags: ElementFlags):
 
 
 @functools.cache
-def make_vertex_contact_force_hessian(contacts: ContactFlags):
-    """wp.func (i, x, x_prev, contacts, dt) -> (f, H): contact force and Hessian block at vertex i."""
+def make_lane_contact_force_hessian(contacts: ContactFlags):
+    """wp.func (i, lane, lanes, x, x_prev, contacts, dt) -> (f, H): the share of ``lane`` of the
+    contact force and Hessian block at vertex i (each contact list split over the lanes)."""
 
     @wp.func
-    def vertex_contact_force_hessian(
-        i: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: ContactData, dt: float
+    def lane_contact_force_hessian(
+        i: int, lane: int, lanes: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: ContactData, dt: float
     ):
         f = wp.vec3(0.0)
         h = wp.mat33(0.0)
         if wp.static(contacts.shapes):
             cap = data.shapes.capacity
-            for k in range(wp.min(data.shapes.count[i], cap)):
+            for k in range(lane, wp.min(data.shapes.count[i], cap), lanes):
                 fe, he = shape_contact_force_hessian(i * cap + k, 0, x, x_prev, data, dt)
                 f += fe
                 h += he
         if wp.static(contacts.self_contact):
             s = data.surface
-            for k in range(wp.min(s.vt_count[i], s.vt_capacity)):
+            for k in range(lane, wp.min(s.vt_count[i], s.vt_capacity), lanes):
                 fe, he = vt_contact_force_hessian(i * s.vt_capacity + k, 0, x, x_prev, data, dt)
                 f += fe
                 h += he
-            for k in range(wp.min(s.corner_count[i], s.corner_capacity)):
+            for k in range(lane, wp.min(s.corner_count[i], s.corner_capacity), lanes):
                 slot, corner = element_corner(s.corner_entries[i * s.corner_capacity + k])
                 fe, he = vt_contact_force_hessian(slot, corner, x, x_prev, data, dt)
                 f += fe
                 h += he
-            for k in range(wp.min(s.endpoint_count[i], s.endpoint_capacity)):
+            for k in range(lane, wp.min(s.endpoint_count[i], s.endpoint_capacity), lanes):
                 slot, corner = element_corner(s.endpoint_entries[i * s.endpoint_capacity + k])
                 fe, he = ee_contact_force_hessian(slot, corner, x, x_prev, data, dt)
                 f += fe
                 h += he
         return f, h
+
+    return lane_contact_force_hessian
+
+
+@functools.cache
+def make_vertex_contact_force_hessian(contacts: ContactFlags):
+    """wp.func (i, x, x_prev, contacts, dt) -> (f, H): contact force and Hessian block at vertex i."""
+    lane_contact_force_hessian = make_lane_contact_force_hessian(contacts)
+
+    @wp.func
+    def vertex_contact_force_hessian(
+        i: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: ContactData, dt: float
+    ):
+        return lane_contact_force_hessian(i, 0, 1, x, x_prev, data, dt)
 
     return vertex_contact_force_hessian
 
@@ -180,6 +219,19 @@ def make_vertex_contact_energy(contacts: ContactFlags):
         return energy
 
     return vertex_contact_energy
+
+
+@wp.func
+def local_newton_step(xi: wp.vec3, y: wp.vec3, stiffness: float, f_el: wp.vec3, h_el: wp.mat33, det_epsilon: float):
+    """(solvable, Δx): the 3×3 Newton step Δx = H⁻¹ f on G_i (paper Eq. 12) from the element and
+    contact force f_el and Hessian h_el plus the inertia term m/h² ‖x − y‖²/2; a (near-)singular
+    H (|det H| ≤ ε (tr H / 3)³) is skipped, as in the paper."""
+    f = f_el - stiffness * (xi - y)
+    h = h_el + stiffness * wp.identity(n=3, dtype=float)
+    scale = wp.trace(h) / 3.0
+    if wp.abs(wp.determinant(h)) <= det_epsilon * scale * scale * scale:
+        return False, wp.vec3(0.0)
+    return True, wp.inverse(h) * f
 
 
 @functools.cache
@@ -217,12 +269,9 @@ def make_block_solve_kernel(flags: ElementFlags, line_search: bool, contacts: Co
             f_c, h_c = vertex_contact_force_hessian(i, x_out, x_prev, contacts, dt)
             f_el += f_c
             h_el += h_c
-        f = f_el - stiffness * (xi - inertia_target[i])
-        h = h_el + stiffness * wp.identity(n=3, dtype=float)
-        scale = wp.trace(h) / 3.0
-        if wp.abs(wp.determinant(h)) <= det_epsilon * scale * scale * scale:
+        solvable, dx = local_newton_step(xi, inertia_target[i], stiffness, f_el, h_el, det_epsilon)
+        if not solvable:
             return
-        dx = wp.inverse(h) * f
         if wp.static(line_search):
             # Backtrack on G_i (paper Sec. 3.4): keep the first halving that does not increase it.
             y = inertia_target[i]
@@ -248,3 +297,60 @@ def make_block_solve_kernel(flags: ElementFlags, line_search: bool, contacts: Co
     if has_contacts:
         key += f"_contacts_{contacts.describe().replace('+', '_')}"
     return wp.kernel(block_solve, name=key, module="unique", module_options=MODULE_OPTIONS)
+
+
+@functools.cache
+def make_lane_block_solve_kernel(flags: ElementFlags, contacts: ContactFlags = NO_CONTACTS):
+    """The per-color solve with the elements and contacts of a vertex spread over the lanes of a block.
+
+    Launched with ``wp.launch_tiled(dim=[color size], block_dim=lanes)``: lane l of the block of
+    vertex i gathers every lanes-th incident element (and contact) from the l-th, a tile sum
+    reduces the shares, and lane 0 takes the Newton step. Small colors have too few vertices to
+    fill a GPU with one thread each; this spreads a vertex's ~20 elements over its lanes. No
+    line search (that uses :func:`make_block_solve_kernel`). On the CPU ``block_dim`` is 1, so
+    the one lane walks every element in the serial kernel's order.
+    """
+    lane_force_hessian = make_lane_force_hessian(flags)
+    has_contacts = contacts.shapes or contacts.self_contact
+    lane_contact_force_hessian = make_lane_contact_force_hessian(contacts)
+
+    def block_solve_lanes(
+        # Model:
+        color_vertices: wp.array[wp.int32],
+        mass: wp.array[float],
+        particle_flags: wp.array[wp.int32],
+        elements: Elements,
+        contacts: ContactData,
+        # State in:
+        inertia_target: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        dt: float,
+        det_epsilon: float,
+        line_search_steps: int,
+        # Out (read and written in place):
+        x_out: wp.array[wp.vec3],
+    ):
+        v, lane = wp.tid()
+        i = color_vertices[v]
+        free = is_free(i, mass, particle_flags)
+        f = wp.vec3(0.0)
+        h = wp.mat33(0.0)
+        if free:  # every lane reaches the tile sums below, free or not
+            f, h = lane_force_hessian(i, lane, wp.block_dim(), x_out, x_prev, elements, dt)
+            if wp.static(has_contacts):
+                f_c, h_c = lane_contact_force_hessian(i, lane, wp.block_dim(), x_out, x_prev, contacts, dt)
+                f += f_c
+                h += h_c
+        f_sum = wp.tile_sum(wp.tile(f, preserve_type=True))
+        h_sum = wp.tile_sum(wp.tile(h, preserve_type=True))
+        if lane != 0 or not free:
+            return
+        xi = x_out[i]
+        solvable, dx = local_newton_step(xi, inertia_target[i], mass[i] / (dt * dt), f_sum[0], h_sum[0], det_epsilon)
+        if solvable:
+            x_out[i] = xi + dx
+
+    key = f"vbd_block_solve_lanes_{flags.describe().replace('+', '_')}"
+    if has_contacts:
+        key += f"_contacts_{contacts.describe().replace('+', '_')}"
+    return wp.kernel(block_solve_lanes, name=key, module="unique", module_options=MODULE_OPTIONS)

@@ -34,7 +34,7 @@ from .integrate import (
     predict_and_initialize,
     reset_particles,
 )
-from .particle_solve import make_block_solve_kernel
+from .particle_solve import make_block_solve_kernel, make_lane_block_solve_kernel
 from .topology import ElementTopology, active_elements, build_adjacency, validate_model
 from .types import Adjacency, ElementFlags, Elements
 
@@ -61,6 +61,8 @@ class ParticleSystem:
         self.contacts = ContactStage(model, self.topology, config, self.device, self.color_groups)
         self.contact_flags = self.contacts.flags
         self.block_solve = make_block_solve_kernel(self.flags, config.line_search, self.contact_flags)
+        self.lane_block_solve = make_lane_block_solve_kernel(self.flags, self.contact_flags)
+        self.color_lanes = [self._lanes(int(g.shape[0])) for g in self.color_groups]
         self._init_mode = INIT_MODE[config.initialization]
         self._omegas = chebyshev_weights(config.chebyshev_rho, config.iterations) if config.chebyshev_rho is not None else None
 
@@ -106,7 +108,7 @@ class ParticleSystem:
                 "VBDConfig.coloring='model' but model.particle_color_groups is empty; "
                 "call newton_vbd.color(builder) before finalize()"
             )
-        colors = coloring.color_graph(topo.num_vertices, coloring.graph_edges(topo))
+        colors = coloring.fewest_colors(topo.num_vertices, coloring.graph_edges(topo))
         return self._device_groups(coloring.colors_to_groups(colors)), coloring.ColoringReport.from_colors(colors)
 
     def _device_groups(self, groups: list[np.ndarray]) -> list[wp.array]:
@@ -137,8 +139,8 @@ class ParticleSystem:
     def iterate(self, n: int, state_in: State, state_out: State, dt: float) -> None:
         """Iteration ``n``: (re-detect self-contact), one sweep over the colors, (Chebyshev), (record)."""
         self.contacts.redetect(n, state_in, state_out.particle_q)
-        for color_vertices in self.color_groups:
-            self._solve_color(color_vertices, state_in, state_out, dt)
+        for color in range(len(self.color_groups)):
+            self._solve_color(color, state_in, state_out, dt)
         if self._omegas is not None:
             self._accelerate(n, state_out)
         self.record_convergence(n + 1, state_in, state_out, dt)
@@ -179,15 +181,20 @@ class ParticleSystem:
             wp.copy(self._x_cheb1, state_out.particle_q)
             wp.copy(self._x_cheb2, state_out.particle_q)
 
-    def _solve_color(self, color_vertices: wp.array, state_in: State, state_out: State, dt: float) -> None:
-        model = self.model
-        wp.launch(
-            self.block_solve,
-            dim=color_vertices.shape[0],
+    def _lanes(self, color_size: int) -> int:
+        """Lanes per vertex for a color of ``color_size`` vertices: 1 = the one-thread-per-vertex kernel."""
+        cfg = self.config
+        if not self.device.is_cuda or cfg.line_search or cfg.block_lanes < 2 or color_size > cfg.lane_color_max:
+            return 1
+        return cfg.block_lanes
+
+    def _solve_color(self, color: int, state_in: State, state_out: State, dt: float) -> None:
+        color_vertices, lanes = self.color_groups[color], self.color_lanes[color]
+        args = dict(
             inputs=[
                 color_vertices,
-                model.particle_mass,
-                model.particle_flags,
+                self.model.particle_mass,
+                self.model.particle_flags,
                 self.elements,
                 self.contacts.data,
                 self._inertia_target,
@@ -199,6 +206,10 @@ class ParticleSystem:
             outputs=[state_out.particle_q],
             device=self.device,
         )
+        if lanes > 1:
+            wp.launch_tiled(self.lane_block_solve, dim=[color_vertices.shape[0]], block_dim=lanes, **args)
+        else:
+            wp.launch(self.block_solve, dim=color_vertices.shape[0], **args)
 
     def _accelerate(self, n: int, state_out: State) -> None:
         wp.launch(

@@ -155,7 +155,7 @@ def bending_active(model, rows: np.ndarray) -> np.ndarray:
     """Rows with both opposite vertices present and a nonzero stiffness or damping."""
     active = (rows[:, 0] >= 0) & (rows[:, 1] >= 0)
     if rows.shape[0]:
-        props = model.edge_bending_properties.numpy()
+        props = host(model.edge_bending_properties).reshape(rows.shape[0], 2)
         active &= (props[:, 0] != 0.0) | (props[:, 1] != 0.0)
     return active
 

@@ -152,7 +152,7 @@ def membrane_active(model, rows: np.ndarray) -> np.ndarray:
     """Triangles with μ or λ ≠ 0 (Newton's convention for a disabled element)."""
     if not rows.shape[0]:
         return np.zeros(0, dtype=bool)
-    m = model.tri_materials.numpy()
+    m = host(model.tri_materials).reshape(rows.shape[0], -1)
     return (m[:, 0] != 0.0) | (m[:, 1] != 0.0)
 
 

@@ -182,7 +182,7 @@ def tet_active(model, rows: np.ndarray) -> np.ndarray:
     """Tets with μ or λ ≠ 0 (Newton's convention for a disabled element)."""
     if not rows.shape[0]:
         return np.zeros(0, dtype=bool)
-    m = model.tet_materials.numpy()
+    m = host(model.tet_materials).reshape(rows.shape[0], -1)
     return (m[:, 0] != 0.0) | (m[:, 1] != 0.0)
 
 

@@ -1,0 +1,258 @@
+"""GPU speed at every scene size (issue 13): ours against Newton's SolverVBD, one process, one card.
+
+    python benchmarks/gpu_speed.py                      # cuda:0, results into $OUT (or benchmarks/out)
+    python benchmarks/gpu_speed.py --device cpu --small # CPU smoke test of the whole script
+
+Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is taken:
+
+* **sizes**: a soft tet cube resting on a ground plane (contacts on) and a hanging cloth with
+  springs, from ~500 to ~1M vertices (the large ones as copies of a ~10k body, one world each);
+  ours with the lane-parallel block solve for small colors (the default), ours with one thread per
+  vertex (``block_lanes=0``), and Newton's SolverVBD, 10 iterations per step;
+* **batched worlds**: 4,096 worlds of a 343-vertex soft cube on the ground: vertex-steps per second;
+* **contact cost**: a ≥100k-vertex pile of cubes on the ground, with and without contacts;
+* **device memory** per vertex of each solver (the pool's growth over construction and a step).
+
+Timing: one warm-up step (compiles), contacts from one collision pass, ``--steps`` solver steps
+captured in a CUDA graph, replayed until a batch lasts ``--min-time``; best of three batches,
+synchronized around the clock. Collision detection is outside the clock for both solvers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import platform
+import subprocess
+import time
+
+import numpy as np
+import warp as wp
+
+import newton
+import newton_vbd
+from newton_vbd.apps import scenes
+from newton_vbd.apps.files import write_atomic
+
+ITERATIONS = 10
+CUBE_DT = 1.0 / 240.0  # [s] a soft cube at rest on the ground, 4 substeps of a 60 Hz frame
+SOLVERS = {
+    "ours": dict(cls="newton_vbd"),
+    "ours_serial": dict(cls="newton_vbd", block_lanes=0),
+    "newton": dict(cls="newton.vbd"),
+}
+
+
+def cube_scene(cells: int, name: str = "cube") -> scenes.Scene:
+    """A soft Neo-Hookean cube of cells³ cells (5 cm, (cells+1)³ vertices) just above a ground plane."""
+    b = newton.ModelBuilder()
+    cfg = b.default_shape_cfg.copy()
+    cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
+    b.add_ground_plane(cfg=cfg)
+    cell = 0.5 / cells
+    b.add_soft_grid(pos=wp.vec3(0.0, 0.0, 0.005), rot=wp.quat_identity(), vel=wp.vec3(0.0), dim_x=cells,
+                    dim_y=cells, dim_z=cells, cell_x=cell, cell_y=cell, cell_z=cell, density=500.0, k_mu=2.0e4,
+                    k_lambda=5.0e4, k_damp=1.0e-3, particle_radius=0.005)
+    return scenes.Scene(f"{name}_{cells}", b, CUBE_DT, 1, ITERATIONS)
+
+
+def cloth_scene(size: int) -> scenes.Scene:
+    return scenes.hanging_cloth(size, spring_stiffness=1.0e3)
+
+
+SIZES = [  # (kind, scene factory, copies)
+    ("tets+ground", lambda: cube_scene(7), 1),  # 512 vertices
+    ("tets+ground", lambda: cube_scene(16), 1),  # 4,913
+    ("tets+ground", lambda: cube_scene(21), 1),  # 10,648
+    ("tets+ground", lambda: cube_scene(21), 10),  # 106,480
+    ("tets+ground", lambda: cube_scene(21), 100),  # 1,064,800
+    ("cloth", lambda: cloth_scene(2), 1),  # 561
+    ("cloth", lambda: cloth_scene(6), 1),  # 4,753
+    ("cloth", lambda: cloth_scene(9), 1),  # 10,585
+    ("cloth", lambda: cloth_scene(9), 10),  # 105,850
+    ("cloth", lambda: cloth_scene(9), 100),  # 1,058,500
+]
+SMALL_SIZES = [("tets+ground", lambda: cube_scene(3), 1), ("cloth", lambda: cloth_scene(1), 2)]
+
+
+class Results:
+    def __init__(self, out_dir: str, meta: dict):
+        self.out_dir, self.data = out_dir, {**meta, "rows": [], "notes": []}
+        os.makedirs(out_dir, exist_ok=True)
+
+    def add(self, row: dict) -> None:
+        self.data["rows"].append(row)
+        print(" ", "  ".join(f"{k}={v}" for k, v in row.items() if k not in ("kind",)), flush=True)
+        self.flush()
+
+    def flush(self) -> None:
+        write_atomic(os.path.join(self.out_dir, "gpu_speed.json"), json.dumps(self.data, indent=1) + "\n")
+        write_atomic(os.path.join(self.out_dir, "gpu_speed.md"), markdown(self.data))
+
+
+def markdown(data: dict) -> str:
+    lines = [f"# gpu_speed on {data.get('device_name')} ({data.get('commit')})", "",
+             "| part | scene | vertices | solver | ms/step | ns/(vertex·it) | vs newton | MiB | B/vertex |",
+             "| --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
+    newton_ms = {(r["part"], r["scene"], r["vertices"]): r["ms_per_step"] for r in data["rows"]
+                 if r.get("solver") == "newton" and r.get("ms_per_step")}
+    for r in data["rows"]:
+        ms = r.get("ms_per_step")
+        base = newton_ms.get((r["part"], r["scene"], r["vertices"]))
+        ratio = f"{base / ms:.2f}×" if ms and base and r.get("solver") != "newton" else ""
+        lines.append(f"| {r['part']} | {r['scene']} | {r['vertices']:,} | {r['solver']} | "
+                     f"{ms if ms is None else f'{ms:.3f}'} | {r.get('ns_per_vertex_iteration', '')} | {ratio} | "
+                     f"{r.get('memory_mib', '')} | {r.get('bytes_per_vertex', '')} |")
+    lines += [""] + [f"- {n}" for n in data["notes"]]
+    return "\n".join(lines) + "\n"
+
+
+def _pool_bytes(device) -> int | None:
+    try:
+        return int(wp.get_mempool_used_mem_current(device))
+    except Exception:  # noqa: BLE001 (no mempool on this device: memory is not reported)
+        return None
+
+
+def _make_solver(name: str, model):
+    spec = dict(SOLVERS[name])
+    cls = spec.pop("cls")
+    return newton_vbd.make_solver(cls, model, iterations=ITERATIONS, **spec)
+
+
+def time_solver(name: str, model, dt: float, collide: bool, steps: int, min_time: float) -> dict:
+    """ms per solver step from a captured graph (contacts from one collision pass before the clock)."""
+    device = model.device
+    wp.synchronize_device(device)
+    before = _pool_bytes(device)
+    solver = _make_solver(name, model)
+    pipeline = newton.CollisionPipeline(model) if collide else None
+    contacts = pipeline.contacts() if collide else None
+    s0, s1 = model.state(), model.state()
+    control = model.control()
+    if collide:
+        pipeline.collide(s0, contacts)
+
+    def run(n):
+        nonlocal s0, s1
+        for _ in range(n):
+            solver.step(s0, s1, control, contacts, dt)
+            s0, s1 = s1, s0
+
+    run(2)  # compile, allocate what the first step allocates
+    wp.synchronize_device(device)
+    after = _pool_bytes(device)
+    graph = device.is_cuda
+    if graph:
+        with wp.ScopedCapture(device=device) as capture:
+            run(steps)
+        go = lambda: wp.capture_launch(capture.graph)  # noqa: E731
+    else:
+        go = lambda: run(steps)  # noqa: E731
+
+    def batch(count):
+        start = time.perf_counter()
+        for _ in range(count):
+            go()
+        wp.synchronize_device(device)
+        return time.perf_counter() - start
+
+    count, elapsed = 1, batch(1)
+    while elapsed < min_time / 3.0 and count < 1 << 14:
+        count *= 2
+        elapsed = batch(count)
+    best = min([elapsed] + [batch(count) for _ in range(2)])
+    ms = 1.0e3 * best / (count * steps)
+    q = s0.particle_q.numpy()
+    row = {"solver": name, "ms_per_step": round(ms, 4),
+           "ns_per_vertex_iteration": round(ms * 1.0e6 / (model.particle_count * ITERATIONS), 3),
+           "finite": bool(np.isfinite(q).all()), "graph": graph}
+    if before is not None and after is not None:
+        row["memory_mib"] = round((after - before) / 2**20, 1)
+        row["bytes_per_vertex"] = round((after - before) / model.particle_count)
+    if name.startswith("ours"):
+        row["colors"] = len(solver.particles.color_groups)
+        row["lane_colors"] = sum(1 for lanes in solver.particles.color_lanes if lanes > 1)
+    del solver, pipeline, contacts, s0, s1
+    gc.collect()
+    return row
+
+
+def build(factory, copies, device):
+    scene = factory()
+    scene = scenes.replicate(scene, copies) if copies > 1 else scene
+    if copies == 1:
+        newton_vbd.color(scene.builder)
+    t0 = time.perf_counter()
+    model = scene.finalize(device)
+    return scene, model, time.perf_counter() - t0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--out", default=os.environ.get("OUT") or os.path.join(os.path.dirname(__file__), "out"))
+    parser.add_argument("--budget-s", type=float, default=480.0, help="no new measurement starts after this")
+    parser.add_argument("--steps", type=int, default=4, help="solver steps per captured graph")
+    parser.add_argument("--min-time", type=float, default=0.3, help="seconds per timing batch")
+    parser.add_argument("--small", action="store_true", help="tiny scenes (CPU smoke test)")
+    parser.add_argument("--parts", default="sizes,batched,contacts")
+    args = parser.parse_args()
+    wp.config.quiet = True
+    wp.init()
+    device = wp.get_device(args.device)
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        commit = ""
+    results = Results(args.out, {"device_name": device.name, "device": str(device), "commit": commit,
+                                 "warp": wp.config.version, "newton": newton.__version__, "host": platform.node(),
+                                 "iterations": ITERATIONS})
+    t_end = time.perf_counter() + args.budget_s
+    parts = args.parts.split(",")
+
+    def measure(part, label, factory, copies, dt, collide, solvers=tuple(SOLVERS)):
+        if time.perf_counter() > t_end:
+            results.data["notes"].append(f"{part} {label} ×{copies}: not measured (budget)")
+            results.flush()
+            return
+        try:
+            scene, model, build_s = build(factory, copies, device)
+        except Exception as error:  # noqa: BLE001 (record and go on)
+            results.data["notes"].append(f"{part} {label} ×{copies}: build failed: {error}")
+            results.flush()
+            return
+        print(f"{part} {label} ×{copies}: {model.particle_count:,} vertices (built in {build_s:.1f} s)", flush=True)
+        for name in solvers:
+            base = {"part": part, "scene": f"{label}" + (f"×{copies}" if copies > 1 else ""),
+                    "vertices": int(model.particle_count), "collide": collide}
+            try:
+                results.add({**base, **time_solver(name, model, dt, collide, args.steps, args.min_time)})
+            except Exception as error:  # noqa: BLE001 (one solver failing must not stop the others)
+                results.add({**base, "solver": name, "ms_per_step": None, "status": f"failed: {error}"[:300]})
+        del model
+        gc.collect()
+
+    if "sizes" in parts:
+        for kind, factory, copies in SMALL_SIZES if args.small else SIZES:
+            probe = factory()
+            dt = probe.dt
+            measure("size", f"{kind}:{probe.name}", factory, copies, dt, collide=kind != "cloth")
+    if "batched" in parts:
+        worlds = 8 if args.small else 4096
+        measure("batched", "cube_6 (343 vertices) per world", lambda: cube_scene(6), worlds, CUBE_DT, collide=True,
+                solvers=("ours", "newton"))
+    if "contacts" in parts:
+        copies = 2 if args.small else 10
+        for collide in (True, False):
+            measure("contacts", f"cube_21 pile, contacts {'on' if collide else 'off'}", lambda: cube_scene(21),
+                    copies, CUBE_DT, collide=collide, solvers=("ours", "newton"))
+    results.data["complete"] = True
+    results.flush()
+    print("done", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,118 @@
+"""The lane-parallel block solve (GPU path for small colors) computes what the serial kernel computes.
+
+On the CPU a tiled launch has one lane per block, so the lane kernel's own logic (the tile sums,
+the free check, the Newton step) is compared bitwise with the serial kernel on whole
+trajectories; the split of a vertex's elements and contacts over lanes is checked separately by
+summing the shares of every lane, launched here as ordinary threads.
+"""
+
+import numpy as np
+import pytest
+import warp as wp
+
+import newton
+import newton_vbd
+from newton_vbd.apps import scenes
+from newton_vbd.particle_solve import make_lane_contact_force_hessian, make_lane_force_hessian
+from newton_vbd.types import ContactData, Elements
+
+LANES = 8  # shares of a vertex's element list; more lanes than most vertices have elements per kind
+SHARE_RTOL = 1.0e-5  # float32 sums of ~20 terms in another order: a few ulps of the largest term
+
+
+def _cube_on_ground(self_contact: bool):
+    b = newton.ModelBuilder()
+    cfg = b.default_shape_cfg.copy()
+    cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
+    b.add_ground_plane(cfg=cfg)
+    b.add_soft_grid(pos=wp.vec3(0.0, 0.0, 0.004), rot=wp.quat_identity(), vel=wp.vec3(0.0, 0.0, -0.5), dim_x=3,
+                    dim_y=3, dim_z=3, cell_x=0.05, cell_y=0.05, cell_z=0.05, density=1000.0, k_mu=1.0e5,
+                    k_lambda=1.0e5, k_damp=1.0e-2, particle_radius=0.005)
+    model = b.finalize("cpu")
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e4, 10.0, 0.5
+    return model, dict(self_contact=self_contact)
+
+
+def _run(model, steps, dt, lanes, **config):
+    """``steps`` steps with every color on the lane kernel (``lanes``) or on the serial one (None)."""
+    solver = newton_vbd.SolverVBD(model, iterations=6, **config)
+    if lanes is not None:
+        solver.particles.color_lanes = [lanes] * len(solver.particles.color_groups)
+    pipeline = newton.CollisionPipeline(model) if model.shape_count else None
+    contacts = pipeline.contacts() if pipeline else None
+    s0, s1 = model.state(), model.state()
+    for _ in range(steps):
+        if pipeline:
+            pipeline.collide(s0, contacts)
+        solver.step(s0, s1, None, contacts, dt)
+        s0, s1 = s1, s0
+    return solver, s0
+
+
+CASES = {
+    "tets": lambda: (scenes.beam(1).finalize("cpu"), {}),
+    "cloth_springs": lambda: (scenes.hanging_cloth(spring_stiffness=1.0e3).finalize("cpu"), {}),
+    "cube_on_ground": lambda: _cube_on_ground(False),
+    "cube_self_contact": lambda: _cube_on_ground(True),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_lane_kernel_matches_serial_kernel_bitwise_on_cpu(case):
+    model, config = CASES[case]()
+    _, serial = _run(model, 4, 1.0 / 240.0, None, **config)
+    _, lanes = _run(model, 4, 1.0 / 240.0, 16, **config)
+    assert np.isfinite(serial.particle_q.numpy()).all()
+    assert serial.particle_q.numpy().tobytes() == lanes.particle_q.numpy().tobytes()
+    assert serial.particle_qd.numpy().tobytes() == lanes.particle_qd.numpy().tobytes()
+
+
+def _share_kernel(flags, contact_flags):
+    lane_force_hessian = make_lane_force_hessian(flags)
+    lane_contact_force_hessian = make_lane_contact_force_hessian(contact_flags)
+
+    def shares(
+        elements: Elements,
+        contacts: ContactData,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        dt: float,
+        lanes: int,
+        f_out: wp.array2d[wp.vec3],
+        h_out: wp.array2d[wp.mat33],
+    ):
+        i, lane = wp.tid()
+        f, h = lane_force_hessian(i, lane, lanes, x, x_prev, elements, dt)
+        f_c, h_c = lane_contact_force_hessian(i, lane, lanes, x, x_prev, contacts, dt)
+        f_out[i, lane] = f + f_c
+        h_out[i, lane] = h + h_c
+
+    return wp.kernel(shares, module="unique")
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_lane_shares_sum_to_the_whole(case):
+    """Every incident element and contact lands in exactly one lane's share."""
+    model, config = CASES[case]()
+    solver, state = _run(model, 3, 1.0 / 240.0, None, **config)
+    p = solver.particles
+    n = model.particle_count
+    kernel = _share_kernel(p.flags, p.contact_flags)
+    x = wp.array(state.particle_q.numpy() + 1.0e-3 * np.random.default_rng(0).standard_normal((n, 3)), dtype=wp.vec3)
+    outputs = {}
+    for lanes in (1, LANES):
+        f = wp.full((n, lanes), wp.vec3(np.nan), dtype=wp.vec3)  # an unwritten share fails
+        h = wp.full((n, lanes), wp.mat33(np.nan), dtype=wp.mat33)
+        wp.launch(kernel, dim=(n, lanes), inputs=[p.elements, p.contacts.data, x, state.particle_q, 1.0 / 240.0,
+                                                   lanes], outputs=[f, h])
+        outputs[lanes] = (f.numpy().astype(np.float64), h.numpy().astype(np.float64))
+    f1, h1 = outputs[1][0][:, 0], outputs[1][1][:, 0]
+    f8, h8 = outputs[LANES][0].sum(axis=1), outputs[LANES][1].sum(axis=1)
+    # Rounding is relative to the largest term that enters a sum, bounded by the sum of |shares|.
+    f_scale = np.abs(outputs[LANES][0]).sum(axis=1).max() + 1e-30
+    h_scale = np.abs(outputs[LANES][1]).sum(axis=1).max() + 1e-30
+    assert np.abs(f8 - f1).max() <= SHARE_RTOL * f_scale
+    assert np.abs(h8 - h1).max() <= SHARE_RTOL * h_scale
+    assert np.abs(f1).max() > 0.0 and np.abs(h1).max() > 0.0
+    if p.contact_flags.shapes or p.contact_flags.self_contact:
+        assert p.contacts.vertex_contacts.numpy().sum() > 0, "the case must exercise contacts"
