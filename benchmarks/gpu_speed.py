@@ -175,8 +175,6 @@ def time_solver(name: str, model, dt: float, collide: bool, steps: int, min_time
     if name.startswith("ours"):
         row["colors"] = len(solver.particles.color_groups)
         row["lane_colors"] = sum(1 for lanes in solver.particles.color_lanes if lanes > 1)
-    del solver, pipeline, contacts, s0, s1
-    gc.collect()
     return row
 
 

@@ -3,6 +3,11 @@
 The inertial target ``y = xᵗ + h vᵗ + h² a_ext`` and the initial guess are written in one
 pass; ``a_ext`` is the world's gravity (read from ``model.gravity`` every step) plus
 ``state.particle_f / m``. Fixed particles stay where ``state_in`` has them, as in Newton.
+
+The iteration accumulates each vertex's displacement d = x − xᵗ in its own float32 array and
+sets x = xᵗ + d after every update: small late updates add up in d with d's (small) magnitude's
+precision instead of vanishing below the rounding of the absolute position, so the error can
+fall further than the float32 spacing of |x| (measured in ``tests/test_displacements.py``).
 """
 
 
@@ -33,9 +38,12 @@ def predict_and_initialize(
     mode: int,
     # Out:
     inertia_target_out: wp.array[wp.vec3],
+    target_displacement_out: wp.array[wp.vec3],
     x_out: wp.array[wp.vec3],
+    displacement_out: wp.array[wp.vec3],
     v_history: wp.array[wp.vec3],  # in: vᵗ⁻¹, out: vᵗ
 ):
+    """y and the initial guess x⁰, each also as a displacement from xᵗ (what the block solve iterates)."""
     i = wp.tid()
     xt = x[i]
     vt = v[i]
@@ -43,20 +51,23 @@ def predict_and_initialize(
     v_history[i] = vt
     if not is_free(i, mass, particle_flags):
         inertia_target_out[i] = xt
+        target_displacement_out[i] = wp.vec3(0.0)
         x_out[i] = xt
+        displacement_out[i] = wp.vec3(0.0)
         return
     world = particle_world[i]
     if world < 0:
         world = gravity.shape[0] - 1  # the global world's entry is the last (Model.gravity)
     a_ext = gravity[world] + f_ext[i] / mass[i]
-    inertia = xt + dt * vt
+    inertia = dt * vt
     y = inertia + (dt * dt) * a_ext
-    inertia_target_out[i] = y
-    x0 = y
+    inertia_target_out[i] = xt + y
+    target_displacement_out[i] = y
+    d0 = y
     if mode == INIT_PREVIOUS:
-        x0 = xt
+        d0 = wp.vec3(0.0)
     elif mode == INIT_INERTIA:
-        x0 = inertia
+        d0 = inertia
     elif mode == INIT_ADAPTIVE:
         # ã = clamp(aᵗ · â_ext / ‖a_ext‖, 0, 1): how much of a_ext the vertex felt last step
         # (≈1 in free flight, ≈0 resting on a support or held by a stiff neighbour).
@@ -64,8 +75,9 @@ def predict_and_initialize(
         ratio = float(1.0)
         if history_valid[i] != 0 and a_sq > 0.0:
             ratio = wp.clamp(wp.dot((vt - v_before) / dt, a_ext) / a_sq, 0.0, 1.0)
-        x0 = inertia + (dt * dt * ratio) * a_ext
-    x_out[i] = x0
+        d0 = inertia + (dt * dt * ratio) * a_ext
+    x_out[i] = xt + d0
+    displacement_out[i] = d0
 
 
 @wp.kernel
@@ -76,26 +88,30 @@ def chebyshev_update(
     omega: float,
     # State in:
     vertex_contacts: wp.array[wp.int32],  # (n,) contact slots in use per vertex, or empty
-    # Out (x⁽ⁿ⁾ in place, and the two previous iterates shifted by one):
+    x_start: wp.array[wp.vec3],
+    # Out (the iterate in place, as x and as d = x − xᵗ, and the two previous d shifted by one):
     x: wp.array[wp.vec3],
-    x_prev1: wp.array[wp.vec3],
-    x_prev2: wp.array[wp.vec3],
+    d: wp.array[wp.vec3],
+    d_prev1: wp.array[wp.vec3],
+    d_prev2: wp.array[wp.vec3],
 ):
-    """x⁽ⁿ⁾ = ωₙ (x̄⁽ⁿ⁾ − x⁽ⁿ⁻²⁾) + x⁽ⁿ⁻²⁾ (paper Eq. 17); fixed vertices are left alone.
+    """x⁽ⁿ⁾ = ωₙ (x̄⁽ⁿ⁾ − x⁽ⁿ⁻²⁾) + x⁽ⁿ⁻²⁾ (paper Eq. 17), on displacements from xᵗ (the same
+    affine map); fixed vertices are left alone.
 
     Vertices in contact are not extrapolated either (paper Sec. 3.8): the overshoot would push
     them into the contact, where the penalty energy is stiff and the iteration not smooth.
     """
     i = wp.tid()
-    xn = x[i]
+    dn = d[i]
     in_contact = False
     if vertex_contacts.shape[0] > 0:
         in_contact = vertex_contacts[i] > 0
     if is_free(i, mass, particle_flags) and not in_contact:
-        xn = omega * (xn - x_prev2[i]) + x_prev2[i]
-        x[i] = xn
-    x_prev2[i] = x_prev1[i]
-    x_prev1[i] = xn
+        dn = omega * (dn - d_prev2[i]) + d_prev2[i]
+        d[i] = dn
+        x[i] = x_start[i] + dn
+    d_prev2[i] = d_prev1[i]
+    d_prev1[i] = dn
 
 
 def chebyshev_weights(rho: float, iterations: int) -> list[float]:
@@ -115,16 +131,15 @@ def chebyshev_weights(rho: float, iterations: int) -> list[float]:
 @wp.kernel
 def finalize_velocity(
     # State in:
-    x_prev: wp.array[wp.vec3],
+    d: wp.array[wp.vec3],
     dt: float,
     # Out:
-    x: wp.array[wp.vec3],
     v_out: wp.array[wp.vec3],
     history_valid: wp.array[wp.int32],
 ):
-    """v = (x − xᵗ)/h (implicit Euler); marks the velocity history valid for the adaptive guess."""
+    """v = (x − xᵗ)/h = d/h (implicit Euler); marks the velocity history valid for the adaptive guess."""
     i = wp.tid()
-    v_out[i] = (x[i] - x_prev[i]) / dt
+    v_out[i] = d[i] / dt
     history_valid[i] = 1
 
 

@@ -222,11 +222,12 @@ def make_vertex_contact_energy(contacts: ContactFlags):
 
 
 @wp.func
-def local_newton_step(xi: wp.vec3, y: wp.vec3, stiffness: float, f_el: wp.vec3, h_el: wp.mat33, det_epsilon: float):
+def local_newton_step(di: wp.vec3, yd: wp.vec3, stiffness: float, f_el: wp.vec3, h_el: wp.mat33, det_epsilon: float):
     """(solvable, Δx): the 3×3 Newton step Δx = H⁻¹ f on G_i (paper Eq. 12) from the element and
-    contact force f_el and Hessian h_el plus the inertia term m/h² ‖x − y‖²/2; a (near-)singular
+    contact force f_el and Hessian h_el plus the inertia term m/h² ‖x − y‖²/2, with x − y taken as
+    d − (y − xᵗ) (displacements from xᵗ, no cancellation of absolute positions); a (near-)singular
     H (|det H| ≤ ε (tr H / 3)³) is skipped, as in the paper."""
-    f = f_el - stiffness * (xi - y)
+    f = f_el - stiffness * (di - yd)
     h = h_el + stiffness * wp.identity(n=3, dtype=float)
     scale = wp.trace(h) / 3.0
     if wp.abs(wp.determinant(h)) <= det_epsilon * scale * scale * scale:
@@ -251,13 +252,14 @@ def make_block_solve_kernel(flags: ElementFlags, line_search: bool, contacts: Co
         elements: Elements,
         contacts: ContactData,
         # State in:
-        inertia_target: wp.array[wp.vec3],
+        target_displacement: wp.array[wp.vec3],  # y − xᵗ
         x_prev: wp.array[wp.vec3],
         dt: float,
         det_epsilon: float,
         line_search_steps: int,
-        # Out (read and written in place):
+        # Out (read and written in place): the iterate x and its displacement d = x − xᵗ
         x_out: wp.array[wp.vec3],
+        d_out: wp.array[wp.vec3],
     ):
         i = color_vertices[wp.tid()]
         if not is_free(i, mass, particle_flags):
@@ -269,20 +271,22 @@ def make_block_solve_kernel(flags: ElementFlags, line_search: bool, contacts: Co
             f_c, h_c = vertex_contact_force_hessian(i, x_out, x_prev, contacts, dt)
             f_el += f_c
             h_el += h_c
-        solvable, dx = local_newton_step(xi, inertia_target[i], stiffness, f_el, h_el, det_epsilon)
+        di = d_out[i]
+        yd = target_displacement[i]
+        solvable, dx = local_newton_step(di, yd, stiffness, f_el, h_el, det_epsilon)
         if not solvable:
             return
         if wp.static(line_search):
             # Backtrack on G_i (paper Sec. 3.4): keep the first halving that does not increase it.
-            y = inertia_target[i]
-            g0 = 0.5 * stiffness * wp.length_sq(xi - y) + vertex_energy(i, xi, x_out, x_prev, elements, dt)
+            g0 = 0.5 * stiffness * wp.length_sq(di - yd) + vertex_energy(i, xi, x_out, x_prev, elements, dt)
             if wp.static(has_contacts):
                 g0 += vertex_contact_energy(i, xi, x_out, x_prev, contacts, dt)
             accepted = int(0)
             for _ in range(line_search_steps):
                 if accepted == 0:
-                    p = xi + dx
-                    g = 0.5 * stiffness * wp.length_sq(p - y) + vertex_energy(i, p, x_out, x_prev, elements, dt)
+                    p = x_prev[i] + (di + dx)
+                    g = 0.5 * stiffness * wp.length_sq(di + dx - yd)
+                    g += vertex_energy(i, p, x_out, x_prev, elements, dt)
                     if wp.static(has_contacts):
                         g += vertex_contact_energy(i, p, x_out, x_prev, contacts, dt)
                     if g <= g0:
@@ -291,7 +295,9 @@ def make_block_solve_kernel(flags: ElementFlags, line_search: bool, contacts: Co
                         dx = 0.5 * dx
             if accepted == 0:
                 return
-        x_out[i] = xi + dx
+        d_new = di + dx
+        d_out[i] = d_new
+        x_out[i] = x_prev[i] + d_new
 
     key = f"vbd_block_solve_{flags.describe().replace('+', '_')}{'_ls' if line_search else ''}"
     if has_contacts:
@@ -322,13 +328,14 @@ def make_lane_block_solve_kernel(flags: ElementFlags, contacts: ContactFlags = N
         elements: Elements,
         contacts: ContactData,
         # State in:
-        inertia_target: wp.array[wp.vec3],
+        target_displacement: wp.array[wp.vec3],  # y − xᵗ
         x_prev: wp.array[wp.vec3],
         dt: float,
         det_epsilon: float,
         line_search_steps: int,
-        # Out (read and written in place):
+        # Out (read and written in place): the iterate x and its displacement d = x − xᵗ
         x_out: wp.array[wp.vec3],
+        d_out: wp.array[wp.vec3],
     ):
         v, lane = wp.tid()
         i = color_vertices[v]
@@ -345,10 +352,13 @@ def make_lane_block_solve_kernel(flags: ElementFlags, contacts: ContactFlags = N
         h_sum = wp.tile_sum(wp.tile(h, preserve_type=True))
         if lane != 0 or not free:
             return
-        xi = x_out[i]
-        solvable, dx = local_newton_step(xi, inertia_target[i], mass[i] / (dt * dt), f_sum[0], h_sum[0], det_epsilon)
+        di = d_out[i]
+        stiffness = mass[i] / (dt * dt)
+        solvable, dx = local_newton_step(di, target_displacement[i], stiffness, f_sum[0], h_sum[0], det_epsilon)
         if solvable:
-            x_out[i] = xi + dx
+            d_new = di + dx
+            d_out[i] = d_new
+            x_out[i] = x_prev[i] + d_new
 
     key = f"vbd_block_solve_lanes_{flags.describe().replace('+', '_')}"
     if has_contacts:

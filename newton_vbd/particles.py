@@ -68,10 +68,12 @@ class ParticleSystem:
 
         n, device = model.particle_count, self.device
         self._inertia_target = wp.zeros(n, dtype=wp.vec3, device=device)
+        self._target_d = wp.zeros(n, dtype=wp.vec3, device=device)  # y − xᵗ
+        self._d = wp.zeros(n, dtype=wp.vec3, device=device)  # the iterate's displacement x − xᵗ
         self._v_history = wp.zeros(n, dtype=wp.vec3, device=device)
         self._history_valid = wp.zeros(n, dtype=wp.int32, device=device)
-        self._x_cheb1 = wp.zeros(n, dtype=wp.vec3, device=device) if self._omegas else None
-        self._x_cheb2 = wp.zeros(n, dtype=wp.vec3, device=device) if self._omegas else None
+        self._d_cheb1 = wp.zeros(n, dtype=wp.vec3, device=device) if self._omegas else None
+        self._d_cheb2 = wp.zeros(n, dtype=wp.vec3, device=device) if self._omegas else None
         self.record = None
         if config.track_convergence:
             self.record = wp.zeros((config.iterations + 1, 2), dtype=wp.float64, device=device)
@@ -142,16 +144,16 @@ class ParticleSystem:
         for color in range(len(self.color_groups)):
             self._solve_color(color, state_in, state_out, dt)
         if self._omegas is not None:
-            self._accelerate(n, state_out)
+            self._accelerate(n, state_in, state_out)
         self.record_convergence(n + 1, state_in, state_out, dt)
 
     def finalize(self, state_in: State, state_out: State, dt: float) -> None:
-        """Velocities v = (x − xᵗ)/h into ``state_out.particle_qd``."""
+        """Velocities v = (x − xᵗ)/h = d/h into ``state_out.particle_qd``."""
         wp.launch(
             finalize_velocity,
             dim=self.model.particle_count,
-            inputs=[state_in.particle_q, dt],
-            outputs=[state_out.particle_q, state_out.particle_qd, self._history_valid],
+            inputs=[self._d, dt],
+            outputs=[state_out.particle_qd, self._history_valid],
             device=self.device,
         )
 
@@ -174,12 +176,12 @@ class ParticleSystem:
                 dt,
                 self._init_mode,
             ],
-            outputs=[self._inertia_target, state_out.particle_q, self._v_history],
+            outputs=[self._inertia_target, self._target_d, state_out.particle_q, self._d, self._v_history],
             device=self.device,
         )
         if self._omegas is not None:
-            wp.copy(self._x_cheb1, state_out.particle_q)
-            wp.copy(self._x_cheb2, state_out.particle_q)
+            wp.copy(self._d_cheb1, self._d)
+            wp.copy(self._d_cheb2, self._d)
 
     def _lanes(self, color_size: int) -> int:
         """Lanes per vertex for a color of ``color_size`` vertices: 1 = the one-thread-per-vertex kernel."""
@@ -197,13 +199,13 @@ class ParticleSystem:
                 self.model.particle_flags,
                 self.elements,
                 self.contacts.data,
-                self._inertia_target,
+                self._target_d,
                 state_in.particle_q,
                 dt,
                 self.config.det_epsilon,
                 self.config.line_search_steps,
             ],
-            outputs=[state_out.particle_q],
+            outputs=[state_out.particle_q, self._d],
             device=self.device,
         )
         if lanes > 1:
@@ -211,7 +213,7 @@ class ParticleSystem:
         else:
             wp.launch(self.block_solve, dim=color_vertices.shape[0], **args)
 
-    def _accelerate(self, n: int, state_out: State) -> None:
+    def _accelerate(self, n: int, state_in: State, state_out: State) -> None:
         wp.launch(
             chebyshev_update,
             dim=self.model.particle_count,
@@ -220,8 +222,9 @@ class ParticleSystem:
                 self.model.particle_flags,
                 self._omegas[n],
                 self.contacts.vertex_contacts,
+                state_in.particle_q,
             ],
-            outputs=[state_out.particle_q, self._x_cheb1, self._x_cheb2],
+            outputs=[state_out.particle_q, self._d, self._d_cheb1, self._d_cheb2],
             device=self.device,
         )
 

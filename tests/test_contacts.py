@@ -571,7 +571,9 @@ def test_chebyshev_skips_vertices_in_contact():
     mass = wp.array([1.0, 1.0], dtype=float)
     flags = wp.array([int(newton.ParticleFlags.ACTIVE)] * 2, dtype=wp.int32)
     in_contact = wp.array([0, 3], dtype=wp.int32)
-    wp.launch(chebyshev_update, dim=2, inputs=[mass, flags, 1.5, in_contact], outputs=[x, prev1, prev2])
+    x_start = wp.zeros(2, dtype=wp.vec3)  # displacements from the origin: d = x
+    d = wp.clone(x)
+    wp.launch(chebyshev_update, dim=2, inputs=[mass, flags, 1.5, in_contact, x_start], outputs=[x, d, prev1, prev2])
     np.testing.assert_allclose(x.numpy()[:, 0], [1.5, 2.0])  # vertex 0 extrapolated, vertex 1 (in contact) not
 
 
