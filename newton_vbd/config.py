@@ -40,6 +40,15 @@ class RigidConfig:
     while k h²/m_eff is O(10); a stiffer joint converges so slowly that a chain of light links
     swings visibly too slowly. A capped joint stretches under a load F by ≈ h²/κ · W F."""
 
+    joint_augmented_lagrangian: bool = False
+    """Give every joint multipliers λ (AVBD-style dual ascent: λ ← λ + K C after each sweep, with
+    K the capped stiffness; :mod:`newton_vbd.rigid.joints`). The multiplier carries the load, so a
+    capped joint converges to C = 0 instead of stretching by h²/κ · W F. Off: pure penalty."""
+
+    joint_multiplier_warm_start: float = 1.0
+    """Share of last step's λ a joint starts the step with (0 … 1); with
+    ``joint_augmented_lagrangian`` only. 1 keeps the load a joint carried, as a hanging chain needs."""
+
     contact_stiffness: float = 1.0e5
     """Contact stiffness k_e [N/m] used for a shape whose ``model.shape_material_ke`` is ≤ 0;
     otherwise a contact's k_e is the mean of its two shapes' ``shape_material_ke``."""
@@ -70,6 +79,11 @@ class RigidConfig:
             or not 1 <= self.max_colors <= MAX_COLOR_BITS
         ):
             raise ValueError(f"RigidConfig.max_colors must be an int in [1, {MAX_COLOR_BITS}], got {self.max_colors!r}")
+        if not isinstance(self.joint_augmented_lagrangian, bool):
+            raise ValueError(f"RigidConfig.joint_augmented_lagrangian must be a bool, got {self.joint_augmented_lagrangian!r}")
+        keep = self.joint_multiplier_warm_start
+        if isinstance(keep, bool) or not isinstance(keep, (int, float)) or not 0.0 <= keep <= 1.0:
+            raise ValueError(f"RigidConfig.joint_multiplier_warm_start must be in [0, 1], got {keep!r}")
         rounds = self.coloring_rounds
         if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
             raise ValueError(f"RigidConfig.coloring_rounds must be an int >= 1, got {self.coloring_rounds!r}")

@@ -426,19 +426,25 @@ def test_ball_and_fixed_joints_hold(record_property):
     assert np.abs(q[:, 0, 0]).max() > 0.05  # it did swing
 
 
-@pytest.mark.parametrize("kind", ["prismatic", "d6"])
-def test_unsupported_joint_raises(kind):
+@pytest.mark.parametrize("kind", ["rod", "ball_limit"])
+def test_unmodeled_joint_raises(kind):
+    """A ROD joint, or a limit on a DOF newton_vbd cannot limit, raises and says what to do."""
     b = newton.ModelBuilder()
     body = b.add_link(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), label="slider")
     b.add_shape_box(body, hx=0.1, hy=0.1, hz=0.1)
-    if kind == "prismatic":
-        joint = b.add_joint_prismatic(-1, body, axis=(1.0, 0.0, 0.0), label="rail")
+    dof = newton.ModelBuilder.JointDofConfig
+    if kind == "rod":
+        joint = b.add_joint(newton.JointType.ROD, -1, body, label="rail",
+                            linear_axes=[dof(axis=a) for a in newton.Axis],
+                            angular_axes=[dof(axis=a) for a in newton.Axis])
+        message = r"ROD joint 0 'rail'.*not modeled.*SolverVBD"
     else:
-        joint = b.add_joint_d6(-1, body, linear_axes=[newton.ModelBuilder.JointDofConfig(axis=(1.0, 0.0, 0.0))],
-                               label="rail")
+        joint = b.add_joint(newton.JointType.BALL, -1, body, label="rail",
+                            angular_axes=[dof(axis=a, limit_lower=-0.5, limit_upper=0.5) for a in newton.Axis])
+        message = r"BALL joint 0 'rail' has a limit or drive on DOF 0.*PRISMATIC, REVOLUTE and D6"
     b.add_articulation([joint])
     model = b.finalize("cpu")
-    with pytest.raises(ValueError, match=r"joint 0 'rail' is a (PRISMATIC|D6) joint.*FIXED, BALL or REVOLUTE"):
+    with pytest.raises(ValueError, match=message):
         RigidSystem(model)
 
 

@@ -1,15 +1,21 @@
-"""Joints as stiff elastic potentials between bodies (paper Sec. 6.2, Fig. 23).
+"""Joints as stiff elastic potentials between bodies (paper Sec. 6.2, Fig. 23): the device side.
 
 A joint j with parent body P (or the world) and child body C has world anchor frames
 F_p = X_P · joint_X_p and F_c = X_C · joint_X_c, which coincide when the joint is satisfied.
-Its potential, with the stiffnesses of :class:`newton_vbd.config.RigidConfig`:
+Its potential, with the stiffnesses of :class:`newton_vbd.config.RigidConfig` (d = o_c − o_p,
+o: frame origins, R: rotations of F_c, F_p):
 
-    E_lin = ½ k_lin ‖o_c − o_p‖²                          (o: frame origins; every kind)
-    E_ang = ½ k_ang ‖R_c a − R_p a‖²                      REVOLUTE, a = joint_axis (joint frame)
-    E_ang = ¼ k_ang Σ_i ‖R_c e_i − R_p e_i‖²              FIXED, e_i the frame axes
+    E_lin = ½ k_lin ‖d‖²                        BALL, REVOLUTE, FIXED, D6 with no free linear axis
+    E_lin = ½ k_lin ‖P d‖²,  P = I − Σ u uᵀ     PRISMATIC, D6: u = R_p u_joint its free linear axes
+    E_ang = ½ k_ang ‖R_c a − R_p a‖²            REVOLUTE, D6 with one free angular axis a
+    E_ang = ¼ k_ang Σ_i ‖R_c e_i − R_p e_i‖²    FIXED, PRISMATIC, D6 with no free angular axis
+    E_ang = ½ k_ang ((R_p a₀)·(R_c a₁))²        D6 with two free angular axes a₀ ⊥ a₁ (Newton's
+                                                 order: rot = R_a₀(q₀) R_a₁(q₁) keeps R_c a₁ ⊥ R_p a₀)
+    E_dist = ½ k_lin (‖d‖ − clamp(‖d‖, lo, hi))²  DISTANCE (bounds < 0: none)
 
-(R: rotations of F_c, F_p), so E_ang ≈ ½ k_ang ‖φ_⊥‖² for REVOLUTE and ½ k_ang ‖φ‖² for FIXED
-at a small relative rotation φ; BALL has E_lin only.
+so E_ang ≈ ½ k_ang ‖φ_locked‖² at a small relative rotation φ; BALL and D6 with three free angular
+axes have no E_ang. The free axes' limits and drives are scalar potentials of the joint coordinate
+(:mod:`newton_vbd.rigid.joint_axes`). Host side (validation, upload): :mod:`newton_vbd.rigid.joint_model`.
 
 Stiffness cap: block Gauss–Seidel over bodies resolves a joint only as fast as k h²/m_eff lets it
 (m_eff: the effective mass of the anchors), so a joint much stiffer than its bodies' inertia over
@@ -25,139 +31,62 @@ direction: k where the bodies are heavy enough, κ times their inertia over a st
 not. A capped joint stretches under a load F by ≈ h²/κ · W F (its constraint acceleration times
 h²/κ). With K, the forces and torques above read −K_lin (o_c − o_p) and K_ang applied to
 ½ Σ_i R_c e_i × R_p e_i (FIXED) or, projected off the hinge axis, to R_c a × R_p a (REVOLUTE).
+The scalar terms (universal, distance) use the mean stiffness tr(K)/3.
+
+Augmented Lagrangian (``RigidConfig.joint_augmented_lagrangian``): each joint also carries
+multipliers λ_lin, λ_ang (world), the potential gains λᵀC (C: d or P d, and the relative rotation
+vector of the locked angular directions), and after every sweep λ ← λ + K C (AVBD's dual ascent,
+Giles et al. 2025). At the fixed point the multiplier carries the load and C → 0 however far the
+cap lowered K, so a capped joint no longer stretches by h²/κ · W F.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-import numpy as np
 import warp as wp
-from newton import JointType, Model
 
+from .joint_axes import axis_block
 from .math import body_com_world, point_block, world_inertia
 
 wp.set_module_options({"enable_backward": False})
 
-JOINT_BALL, JOINT_REVOLUTE, JOINT_FIXED = 0, 1, 2
-_KINDS = {int(JointType.BALL): JOINT_BALL, int(JointType.REVOLUTE): JOINT_REVOLUTE, int(JointType.FIXED): JOINT_FIXED}
-SUPPORTED_JOINTS = ("FIXED", "BALL", "REVOLUTE", "FREE")
+JOINT_BALL, JOINT_REVOLUTE, JOINT_FIXED, JOINT_GENERIC, JOINT_DISTANCE = range(5)
+"""Device kinds: GENERIC is PRISMATIC and D6 (free axes in ``lin_axes`` / ``ang_axes``)."""
 
 
 @wp.struct
 class JointData:
-    """The modeled joints (FIXED, BALL, REVOLUTE with a dynamic end) and each body's CSR list of them."""
+    """The modeled joints with a dynamic end, each body's CSR list of them, and their limit/drive axes."""
 
     parent: wp.array[wp.int32]  # −1: the world
     child: wp.array[wp.int32]
-    kind: wp.array[wp.int32]  # JOINT_BALL / JOINT_REVOLUTE / JOINT_FIXED
+    kind: wp.array[wp.int32]  # JOINT_*
     X_p: wp.array[wp.transform]  # anchor frame in the parent's body frame (world if parent = −1)
     X_c: wp.array[wp.transform]  # anchor frame in the child's body frame
     axis: wp.array[wp.vec3]  # unit hinge axis in the joint frame (REVOLUTE)
+    lin_free: wp.array[wp.int32]  # GENERIC: free linear axes, rows 0 … lin_free − 1 of lin_axes
+    lin_axes: wp.array[wp.mat33]  # orthonormal rows, joint frame
+    ang_free: wp.array[wp.int32]  # GENERIC: free angular axes, rows of ang_axes
+    ang_axes: wp.array[wp.mat33]
+    distance: wp.array[wp.vec2]  # DISTANCE: [lo, hi] of ‖d‖ [m], < 0: no bound
     stiffness_linear: wp.array[wp.mat33]  # K_lin of this step, world [N/m]
     stiffness_angular: wp.array[wp.mat33]  # K_ang of this step, world [N·m/rad]
+    dual: int  # 1: augmented Lagrangian on (lambda_lin, lambda_ang)
+    lambda_lin: wp.array[wp.vec3]  # [N], world
+    lambda_ang: wp.array[wp.vec3]  # [N·m], world
     body_offsets: wp.array[wp.int32]  # CSR, body_count + 1
     body_entries: wp.array[wp.int32]  # joint * 2 + side (0: parent, 1: child)
-
-
-@dataclass(frozen=True)
-class JointSet:
-    """Host side of the joints: validated, uploaded, with the coloring edges they impose."""
-
-    data: JointData
-    count: int
-    edges: np.ndarray  # (k, 2) int32: joints whose both ends are solved bodies
-
-    @classmethod
-    def from_model(cls, model: Model, body_solved: np.ndarray) -> JointSet:
-        """Validate ``model``'s joints and upload the ones that act on a solved (dynamic) body.
-
-        Raises:
-            ValueError: a joint type other than FIXED, BALL, REVOLUTE or FREE, or a malformed
-                REVOLUTE joint (not exactly one angular axis, or a zero axis).
-        """
-        n = model.joint_count
-        types = model.joint_type.numpy() if n else np.zeros(0, np.int32)
-        labels = list(getattr(model, "joint_label", [])) or [""] * n
-        for j, t in enumerate(types):
-            if int(t) not in _KINDS and int(t) != int(JointType.FREE):
-                name = JointType(int(t)).name if int(t) in set(JointType) else str(int(t))
-                raise ValueError(
-                    f"joint {j} {labels[j]!r} is a {name} joint; newton_vbd models {', '.join(SUPPORTED_JOINTS)} "
-                    f"joints only: rebuild it as FIXED, BALL or REVOLUTE (or a FREE body), "
-                    f"or simulate the model with newton.solvers.SolverVBD"
-                )
-        parent = model.joint_parent.numpy() if n else np.zeros(0, np.int32)
-        child = model.joint_child.numpy() if n else np.zeros(0, np.int32)
-        enabled = model.joint_enabled.numpy() if n else np.zeros(0, bool)
-        keep = []
-        for j in range(n):
-            if int(types[j]) not in _KINDS or not enabled[j]:
-                continue
-            if parent[j] == child[j]:
-                raise ValueError(f"joint {j} {labels[j]!r} connects body {child[j]} to itself; remove it")
-            solved = [b >= 0 and bool(body_solved[b]) for b in (parent[j], child[j])]
-            if any(solved):
-                keep.append(j)
-        keep = np.array(keep, dtype=np.int64)
-        axes = cls._hinge_axes(model, keep, types, labels)
-
-        def gather(array, dtype):
-            values = array.numpy()[keep] if len(keep) else np.zeros((0,) + array.shape[1:], array.numpy().dtype)
-            return wp.array(values, dtype=dtype, device=model.device)
-
-        data = JointData()
-        data.parent = wp.array(parent[keep].astype(np.int32), dtype=wp.int32, device=model.device)
-        data.child = wp.array(child[keep].astype(np.int32), dtype=wp.int32, device=model.device)
-        kinds = np.array([_KINDS[int(types[j])] for j in keep], np.int32)
-        data.kind = wp.array(kinds, dtype=wp.int32, device=model.device)
-        if n:
-            data.X_p = gather(model.joint_X_p, wp.transform)
-            data.X_c = gather(model.joint_X_c, wp.transform)
-        else:
-            data.X_p = wp.zeros(0, dtype=wp.transform, device=model.device)
-            data.X_c = wp.zeros(0, dtype=wp.transform, device=model.device)
-        data.axis = wp.array(axes, dtype=wp.vec3, device=model.device)
-        data.stiffness_linear = wp.zeros(len(keep), dtype=wp.mat33, device=model.device)
-        data.stiffness_angular = wp.zeros(len(keep), dtype=wp.mat33, device=model.device)
-
-        # Per-body CSR of (joint, side) for the solved ends.
-        ends = [(b, 2 * k + side) for k, j in enumerate(keep) for side, b in enumerate((parent[j], child[j]))
-                if b >= 0 and body_solved[b]]
-        counts = np.zeros(model.body_count + 1, np.int32)
-        for b, _ in ends:
-            counts[b + 1] += 1
-        offsets = np.cumsum(counts).astype(np.int32)
-        entries = np.array([e for _, e in sorted(ends, key=lambda item: item[0])], np.int32)
-        data.body_offsets = wp.array(offsets, dtype=wp.int32, device=model.device)
-        data.body_entries = wp.array(entries, dtype=wp.int32, device=model.device)
-
-        edges = [(parent[j], child[j]) for j in keep
-                 if parent[j] >= 0 and body_solved[parent[j]] and body_solved[child[j]]]
-        return cls(data=data, count=len(keep), edges=np.array(edges, np.int32).reshape(-1, 2))
-
-    @staticmethod
-    def _hinge_axes(model: Model, keep: np.ndarray, types: np.ndarray, labels: list[str]) -> np.ndarray:
-        axes = np.zeros((len(keep), 3), np.float32)
-        if not len(keep):
-            return axes
-        qd_start = model.joint_qd_start.numpy()
-        dof_dim = model.joint_dof_dim.numpy()
-        joint_axis = model.joint_axis.numpy()
-        for k, j in enumerate(keep):
-            if int(types[j]) != int(JointType.REVOLUTE):
-                continue
-            if tuple(dof_dim[j]) != (0, 1):
-                raise ValueError(
-                    f"REVOLUTE joint {j} {labels[j]!r} has dof_dim {tuple(dof_dim[j])}, expected (0, 1); "
-                    "add it with ModelBuilder.add_joint_revolute"
-                )
-            axis = joint_axis[qd_start[j]].astype(np.float64)
-            norm = np.linalg.norm(axis)
-            if not np.isfinite(norm) or norm < 1e-9:
-                raise ValueError(f"REVOLUTE joint {j} {labels[j]!r} has a zero or non-finite axis {axis.tolist()}")
-            axes[k] = axis / norm
-        return axes
+    # Limit / drive axes (joint_axes.py), CSR by joint:
+    axis_offsets: wp.array[wp.int32]  # joint_count + 1
+    axis_dir: wp.array[wp.vec3]  # the free axis, joint frame
+    axis_perp: wp.array[wp.vec3]  # angular: a unit vector ⊥ axis_dir (measures the angle)
+    axis_angular: wp.array[wp.int32]
+    axis_limit: wp.array[wp.vec4]  # lower, upper [m or rad], ke, kd
+    axis_mode: wp.array[wp.int32]  # newton.JointTargetMode
+    axis_gain: wp.array[wp.vec2]  # target ke, kd
+    axis_q_index: wp.array[wp.int32]  # into joint_target_q
+    axis_qd_index: wp.array[wp.int32]  # into joint_target_qd
+    axis_start: wp.array[float]  # the coordinate at the step start
+    axis_target: wp.array[wp.vec2]  # this step's (position, velocity) target
 
 
 @wp.func
@@ -179,11 +108,13 @@ def joint_stiffness(
     linear_stiffness: float,
     angular_stiffness: float,
     stiffness_cap: float,
+    dual_keep: float,
     # State in:
     body_q: wp.array[wp.transform],
     dt: float,
 ):
-    """K_lin and K_ang of every joint for this step (module docstring), into ``joints``."""
+    """K_lin and K_ang of every joint for this step (module docstring), into ``joints``; the
+    multipliers keep ``dual_keep`` of their last value (warm start)."""
     j = wp.tid()
     W_lin = wp.mat33(0.0)
     W_ang = wp.mat33(0.0)
@@ -204,6 +135,50 @@ def joint_stiffness(
     inv_cap = dt * dt / stiffness_cap
     joints.stiffness_linear[j] = _series_stiffness(linear_stiffness, W_lin, inv_cap)
     joints.stiffness_angular[j] = _series_stiffness(angular_stiffness, W_ang, inv_cap)
+    if joints.dual != 0:
+        joints.lambda_lin[j] = joints.lambda_lin[j] * dual_keep
+        joints.lambda_ang[j] = joints.lambda_ang[j] * dual_keep
+
+
+# ---------------------------------------------------------------- geometry and wrench helpers
+
+
+@wp.func
+def joint_frames(j: int, joints: JointData, body_q: wp.array[wp.transform], body_com: wp.array[wp.vec3]):
+    """(F_p, F_c, c_p, c_c): world anchor frames and the two COMs (c_p = o_p for the world)."""
+    parent = joints.parent[j]
+    child = joints.child[j]
+    X_parent = wp.transform_identity()
+    c_p = wp.vec3(0.0)
+    if parent >= 0:
+        X_parent = body_q[parent]
+        c_p = body_com_world(X_parent, body_com[parent])
+    F_p = X_parent * joints.X_p[j]
+    if parent < 0:
+        c_p = wp.transform_get_translation(F_p)
+    X_child = body_q[child]
+    return F_p, X_child * joints.X_c[j], c_p, body_com_world(X_child, body_com[child])
+
+
+@wp.func
+def vector_block(J_lin: wp.mat33, J_ang: wp.mat33, gradient: wp.vec3, K: wp.mat33):
+    """(f, τ, A, B, C) of a potential of y with ∂y/∂(c, θ) = [J_lin, J_ang], ∂E/∂y = ``gradient``,
+    Gauss–Newton Hessian Jᵀ K J (PSD; drops the curvature of y, which vanishes with the residual)."""
+    Jl = wp.transpose(J_lin)
+    Ja = wp.transpose(J_ang)
+    return -(Jl * gradient), -(Ja * gradient), Jl * K * J_lin, Jl * K * J_ang, Ja * K * J_ang
+
+
+@wp.func
+def scalar_block(j_lin: wp.vec3, j_ang: wp.vec3, gradient: float, k: float):
+    """(f, τ, A, B, C) of a potential e(s) with ∂s/∂(c, θ) = (j_lin, j_ang), e' = gradient, e'' ≈ k."""
+    return (-gradient * j_lin, -gradient * j_ang, k * wp.outer(j_lin, j_lin), k * wp.outer(j_lin, j_ang),
+            k * wp.outer(j_ang, j_ang))
+
+
+@wp.func
+def _mean(K: wp.mat33) -> float:
+    return (K[0, 0] + K[1, 1] + K[2, 2]) / 3.0
 
 
 @wp.func
@@ -215,38 +190,137 @@ def _hinge(r_self: wp.vec3, r_other: wp.vec3, K: wp.mat33):
 
 
 @wp.func
-def joint_block(
-    entry: int,
-    joints: JointData,
-    body_q: wp.array[wp.transform],
-    body_com: wp.array[wp.vec3],
-):
-    """(f, τ, A, B, C) of joint ``entry >> 1`` on its parent (side 0) or child (side 1)."""
-    j = entry >> 1
-    side = entry & 1
-    parent = joints.parent[j]
-    child = joints.child[j]
-    X_parent = wp.transform_identity()
-    if parent >= 0:
-        X_parent = body_q[parent]
-    X_child = body_q[child]
-    F_p = X_parent * joints.X_p[j]
-    F_c = X_child * joints.X_c[j]
+def locked_projector(q_p: wp.quat, axes: wp.mat33, free: int) -> wp.mat33:
+    """P = I − Σ u uᵀ over the first ``free`` rows of ``axes`` rotated by q_p (world)."""
+    P = wp.identity(n=3, dtype=float)
+    for i in range(free):
+        u = wp.quat_rotate(q_p, axes[i])
+        P -= wp.outer(u, u)
+    return P
+
+
+@wp.func
+def fixed_mismatch(q_p: wp.quat, q_c: wp.quat) -> wp.vec3:
+    """½ Σ_i R_p e_i × R_c e_i: the rotation vector of R_c R_pᵀ to first order."""
+    mismatch = wp.vec3(0.0)
+    for i in range(3):
+        e = wp.vec3(0.0)
+        e[i] = 1.0
+        mismatch += 0.5 * wp.cross(wp.quat_rotate(q_p, e), wp.quat_rotate(q_c, e))
+    return mismatch
+
+
+# ---------------------------------------------------------------- structural terms
+
+
+@wp.func
+def _projected_linear(side: int, F_p: wp.transform, F_c: wp.transform, c_p: wp.vec3, c_c: wp.vec3,
+                      P: wp.mat33, K: wp.mat33, lam: wp.vec3):
+    """E = ½ yᵀ K y + λᵀ y, y = P d with P turning with the parent: ∂y/∂θ_p = P[o_c − c_p]× − [y]×."""
+    o_c = wp.transform_get_translation(F_c)
+    y = P * (o_c - wp.transform_get_translation(F_p))
+    gradient = K * y + P * lam
+    if side == 0:
+        return vector_block(-P, P * wp.skew(o_c - c_p) - wp.skew(y), gradient, K)
+    return vector_block(P, -(P * wp.skew(o_c - c_c)), gradient, K)
+
+
+@wp.func
+def _universal(side: int, q_p: wp.quat, q_c: wp.quat, axes: wp.mat33, K: wp.mat33, lam: float):
+    """E = ½ k C² + λ C, C = (R_p a₀)·(R_c a₁): ∂C/∂θ_p = R_p a₀ × R_c a₁ = −∂C/∂θ_c."""
+    a0 = wp.quat_rotate(q_p, axes[0])
+    a1 = wp.quat_rotate(q_c, axes[1])
+    k = _mean(K)
+    j = wp.cross(a0, a1)
+    if side == 1:
+        j = -j
+    return scalar_block(wp.vec3(0.0), j, k * wp.dot(a0, a1) + lam, k)
+
+
+@wp.func
+def _distance(side: int, F_p: wp.transform, F_c: wp.transform, c_p: wp.vec3, c_c: wp.vec3,
+              bounds: wp.vec2, K: wp.mat33):
+    """E = ½ k (ℓ − clamp(ℓ, lo, hi))², ℓ = ‖d‖: ∂ℓ/∂(c, θ) = ±(n, r × n), n = d/ℓ."""
+    o_p = wp.transform_get_translation(F_p)
+    o_c = wp.transform_get_translation(F_c)
+    d = o_c - o_p
+    length = wp.length(d)
+    zero = wp.mat33(0.0)
+    excess = float(0.0)
+    if bounds[1] >= 0.0 and length > bounds[1]:
+        excess = length - bounds[1]
+    if bounds[0] >= 0.0 and length < bounds[0]:
+        excess = length - bounds[0]
+    if excess == 0.0 or length < 1.0e-9:
+        return wp.vec3(0.0), wp.vec3(0.0), zero, zero, zero
+    n = d / length
+    k = _mean(K)
+    if side == 0:
+        return scalar_block(-n, -wp.cross(o_p - c_p, n), k * excess, k)
+    return scalar_block(n, wp.cross(o_c - c_c, n), k * excess, k)
+
+
+@wp.func
+def _angular_generic(side: int, j: int, joints: JointData, q_p: wp.quat, q_c: wp.quat, K: wp.mat33):
+    """The E_ang of a GENERIC joint by its free angular axes: 0 weld, 1 hinge, 2 universal, 3 none."""
+    free = joints.ang_free[j]
+    tau = wp.vec3(0.0)
+    zero = wp.mat33(0.0)
+    C = zero
+    lam = joints.lambda_ang[j]
+    sign = 1.0 - 2.0 * float(side)  # λ acts with +1 on the parent, −1 on the child
+    if free == 0:
+        tau = sign * (K * fixed_mismatch(q_p, q_c) + lam)
+        C = K
+    elif free == 1:
+        a = joints.ang_axes[j][0]
+        a_p = wp.quat_rotate(q_p, a)
+        a_c = wp.quat_rotate(q_c, a)
+        if side == 0:
+            tau, C = _hinge(a_p, a_c, K)
+            tau += lam - wp.dot(lam, a_p) * a_p
+        else:
+            tau, C = _hinge(a_c, a_p, K)
+            tau -= lam - wp.dot(lam, a_c) * a_c
+    elif free == 2:
+        f, tau, A, B, C = _universal(side, q_p, q_c, joints.ang_axes[j], K, lam[0])
+    return tau, C
+
+
+@wp.func
+def _structural_block(side: int, j: int, joints: JointData, F_p: wp.transform, F_c: wp.transform,
+                      c_p: wp.vec3, c_c: wp.vec3):
+    """(f, τ, A, B, C) of the joint's own potential (module docstring) on one side."""
     o_p = wp.transform_get_translation(F_p)
     o_c = wp.transform_get_translation(F_c)
     q_p = wp.transform_get_rotation(F_p)
     q_c = wp.transform_get_rotation(F_c)
     K_lin = joints.stiffness_linear[j]
     K_ang = joints.stiffness_angular[j]
-
-    # Linear part at this side's anchor: the force pulls it toward the other anchor.
-    pull = K_lin * (o_c - o_p)
-    if side == 0:
-        f, tau, A, B, C = point_block(o_p - body_com_world(X_parent, body_com[parent]), pull, K_lin)
-    else:
-        f, tau, A, B, C = point_block(o_c - body_com_world(X_child, body_com[child]), -pull, K_lin)
-
     kind = joints.kind[j]
+    if kind == JOINT_DISTANCE:
+        return _distance(side, F_p, F_c, c_p, c_c, joints.distance[j], K_lin)
+    if kind == JOINT_GENERIC:
+        if joints.lin_free[j] > 0:
+            P = locked_projector(q_p, joints.lin_axes[j], joints.lin_free[j])
+            f, tau, A, B, C = _projected_linear(side, F_p, F_c, c_p, c_c, P, K_lin, joints.lambda_lin[j])
+        else:
+            pull = K_lin * (o_c - o_p) + joints.lambda_lin[j]
+            if side == 0:
+                f, tau, A, B, C = point_block(o_p - c_p, pull, K_lin)
+            else:
+                f, tau, A, B, C = point_block(o_c - c_c, -pull, K_lin)
+        t, h = _angular_generic(side, j, joints, q_p, q_c, K_ang)
+        return f, tau + t, A, B, C + h
+
+    # BALL, REVOLUTE, FIXED: the original arithmetic, kept bit for bit (tests/test_golden.py).
+    pull = K_lin * (o_c - o_p)
+    if joints.dual != 0:
+        pull += joints.lambda_lin[j]
+    if side == 0:
+        f, tau, A, B, C = point_block(o_p - c_p, pull, K_lin)
+    else:
+        f, tau, A, B, C = point_block(o_c - c_c, -pull, K_lin)
     if kind == JOINT_REVOLUTE:
         a = joints.axis[j]
         a_p = wp.quat_rotate(q_p, a)
@@ -257,6 +331,12 @@ def joint_block(
             t, h = _hinge(a_c, a_p, K_ang)
         tau += t
         C += h
+        if joints.dual != 0:
+            lam = joints.lambda_ang[j]
+            if side == 0:
+                tau += lam - wp.dot(lam, a_p) * a_p
+            else:
+                tau -= lam - wp.dot(lam, a_c) * a_c
     elif kind == JOINT_FIXED:
         # ½ Σ_i R_self e_i × R_other e_i = −φ_self to first order: the torque K_ang applies to it.
         mismatch = wp.vec3(0.0)
@@ -269,4 +349,75 @@ def joint_block(
                 mismatch += 0.5 * wp.cross(wp.quat_rotate(q_c, e), wp.quat_rotate(q_p, e))
         tau += K_ang * mismatch
         C += K_ang
+        if joints.dual != 0:
+            if side == 0:
+                tau += joints.lambda_ang[j]
+            else:
+                tau -= joints.lambda_ang[j]
     return f, tau, A, B, C
+
+
+@wp.func
+def joint_block(
+    entry: int,
+    joints: JointData,
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    dt: float,
+):
+    """(f, τ, A, B, C) of joint ``entry >> 1`` on its parent (side 0) or child (side 1):
+    its own potential plus its limit and drive axes."""
+    j = entry >> 1
+    side = entry & 1
+    F_p, F_c, c_p, c_c = joint_frames(j, joints, body_q, body_com)
+    f, tau, A, B, C = _structural_block(side, j, joints, F_p, F_c, c_p, c_c)
+    for k in range(joints.axis_offsets[j], joints.axis_offsets[j + 1]):
+        fa, ta, Aa, Ba, Ca = axis_block(k, side, F_p, F_c, c_p, c_c, joints.axis_dir, joints.axis_perp,
+                                        joints.axis_angular, joints.axis_limit, joints.axis_mode, joints.axis_gain,
+                                        joints.axis_start, joints.axis_target, dt)
+        f += fa
+        tau += ta
+        A += Aa
+        B += Ba
+        C += Ca
+    return f, tau, A, B, C
+
+
+# ---------------------------------------------------------------- augmented Lagrangian
+
+
+@wp.kernel
+def update_joint_duals(
+    # Model:
+    joints: JointData,
+    body_com: wp.array[wp.vec3],
+    # State in:
+    body_q: wp.array[wp.transform],
+):
+    """λ ← λ + K C after a sweep, C the locked residual of each joint (module docstring)."""
+    j = wp.tid()
+    F_p, F_c, c_p, c_c = joint_frames(j, joints, body_q, body_com)
+    q_p = wp.transform_get_rotation(F_p)
+    q_c = wp.transform_get_rotation(F_c)
+    kind = joints.kind[j]
+    if kind == JOINT_DISTANCE:
+        return
+    d = wp.transform_get_translation(F_c) - wp.transform_get_translation(F_p)
+    P = wp.identity(n=3, dtype=float)
+    if kind == JOINT_GENERIC:
+        P = locked_projector(q_p, joints.lin_axes[j], joints.lin_free[j])
+    joints.lambda_lin[j] = P * (joints.lambda_lin[j] + joints.stiffness_linear[j] * (P * d))
+    K_ang = joints.stiffness_angular[j]
+    free = joints.ang_free[j]
+    if kind == JOINT_FIXED or (kind == JOINT_GENERIC and free == 0):
+        joints.lambda_ang[j] = joints.lambda_ang[j] + K_ang * fixed_mismatch(q_p, q_c)
+    elif kind == JOINT_REVOLUTE or (kind == JOINT_GENERIC and free == 1):
+        a = joints.axis[j]
+        if kind == JOINT_GENERIC:
+            a = joints.ang_axes[j][0]
+        a_p = wp.quat_rotate(q_p, a)
+        Q = wp.identity(n=3, dtype=float) - wp.outer(a_p, a_p)
+        joints.lambda_ang[j] = Q * (joints.lambda_ang[j] + K_ang * wp.cross(a_p, wp.quat_rotate(q_c, a)))
+    elif kind == JOINT_GENERIC and free == 2:
+        C = wp.dot(wp.quat_rotate(q_p, joints.ang_axes[j][0]), wp.quat_rotate(q_c, joints.ang_axes[j][1]))
+        joints.lambda_ang[j] = wp.vec3(joints.lambda_ang[j][0] + _mean(K_ang) * C, 0.0, 0.0)

@@ -49,13 +49,15 @@ import math
 
 import numpy as np
 import warp as wp
-from newton import BodyFlags, Contacts, Model, State
+from newton import BodyFlags, Contacts, Control, Model, State
 
 from .coloring import BodyColoring
 from ..config import INITIALIZATIONS, RigidConfig, VBDConfig
 from ..coupling import body_coupling, clear_body_coupling
 from ..types import BodyCoupling
-from .joints import JointData, JointSet, joint_block, joint_stiffness
+from .joint_axes import axis_step_start
+from .joint_model import JointSet
+from .joints import JointData, joint_block, joint_stiffness, update_joint_duals
 from .contacts import RigidContactData, contact_block, fill_body_contacts, prepare_contacts
 from .math import body_com_world, quat_exp, quat_log, solve_block6, world_inertia
 
@@ -206,8 +208,7 @@ def solve_body(
         B += Be
         C += Ce
     for k in range(joints.body_offsets[b], joints.body_offsets[b + 1]):
-        fe, te, Ae, Be, Ce = joint_block(
-joints.body_entries[k], joints, body_q, bodies.com)
+        fe, te, Ae, Be, Ce = joint_block(joints.body_entries[k], joints, body_q, bodies.com, dt)
         f += fe
         tau += te
         A += Ae
@@ -399,7 +400,7 @@ class RigidSystem:
         solved = validate_bodies(model)
         self.body_count = n = model.body_count
         self.solved_count = int(solved.sum())
-        self.joints = JointSet.from_model(model, solved)
+        self.joints = JointSet.from_model(model, solved, dual=self.config.joint_augmented_lagrangian)
 
         device = self.device
         self.bodies = BodyModel()
@@ -442,8 +443,10 @@ class RigidSystem:
 
     # ---------------------------------------------------------------- phases
 
-    def initialize(self, state_in: State, state_out: State, contacts: Contacts | None, dt: float) -> None:
-        """Inertial targets and initial guesses into ``state_out.body_q``, this step's contacts, coloring."""
+    def initialize(self, state_in: State, state_out: State, contacts: Contacts | None, dt: float,
+                   control: Control | None = None) -> None:
+        """Inertial targets and initial guesses into ``state_out.body_q``, this step's contacts, joint
+        stiffnesses and drive targets (``control.joint_target_q/qd``; ``None``: the model's), coloring."""
         if self.body_count == 0:
             return
         if contacts is not None and contacts.rigid_contact_max > self.contact_capacity:
@@ -458,19 +461,37 @@ class RigidSystem:
             device=self.device,
         )
         self._prepare_contacts(state_in, contacts)
-        if self.joints.count:
-            cfg = self.config
-            wp.launch(
-                joint_stiffness,
-                dim=self.joints.count,
-                inputs=[self.joints.data, model.body_mass, model.body_inv_inertia, model.body_com, self.bodies.solved,
-                        cfg.joint_linear_stiffness, cfg.joint_angular_stiffness, cfg.joint_stiffness_cap,
-                        state_in.body_q, dt],
-                device=self.device,
-            )
+        self._prepare_joints(state_in, control, dt)
         self.coloring.color_bodies()
         wp.launch(clear_body_coupling, dim=self.body_count, inputs=[state_out.body_q],
                   outputs=[self.coupling], device=self.device)
+
+    def _prepare_joints(self, state_in: State, control: Control | None, dt: float) -> None:
+        """This step's joint stiffnesses (and warm-started multipliers), the axes' start coordinates and targets."""
+        joints, model, cfg = self.joints, self.model, self.config
+        if joints.count:
+            wp.launch(
+                joint_stiffness,
+                dim=joints.count,
+                inputs=[joints.data, model.body_mass, model.body_inv_inertia, model.body_com, self.bodies.solved,
+                        cfg.joint_linear_stiffness, cfg.joint_angular_stiffness, cfg.joint_stiffness_cap,
+                        cfg.joint_multiplier_warm_start, state_in.body_q, dt],
+                device=self.device,
+            )
+        if joints.axis_count:
+            target_q = getattr(control, "joint_target_q", None)
+            target_qd = getattr(control, "joint_target_qd", None)
+            data = joints.data
+            wp.launch(
+                axis_step_start,
+                dim=joints.axis_count,
+                inputs=[joints.axis_joint, data.parent, data.child, data.X_p, data.X_c, data.axis_dir, data.axis_perp,
+                        data.axis_angular, data.axis_q_index, data.axis_qd_index, state_in.body_q,
+                        target_q if target_q is not None else model.joint_target_q,
+                        target_qd if target_qd is not None else model.joint_target_qd],
+                outputs=[data.axis_start, data.axis_target],
+                device=self.device,
+            )
 
     def _prepare_contacts(self, state_in: State, contacts: Contacts | None) -> None:
         data, model, device = self.contacts, self.model, self.device
@@ -525,6 +546,9 @@ class RigidSystem:
                       device=self.device)
         wp.launch(solve_serial, dim=1, inputs=[self.coloring.serial, color, self.coloring.report, *args],
                   outputs=[state_out.body_q], device=self.device)
+        if self.joints.data.dual and self.joints.count:
+            wp.launch(update_joint_duals, dim=self.joints.count, inputs=[self.joints.data, self.model.body_com,
+                                                                        state_out.body_q], device=self.device)
 
     def finalize(self, state_in: State, state_out: State, dt: float) -> None:
         """Body velocities from the step's poses (implicit Euler) into ``state_out.body_qd``."""
@@ -538,11 +562,12 @@ class RigidSystem:
             device=self.device,
         )
 
-    def step(self, state_in: State, state_out: State, contacts: Contacts | None, dt: float, iterations: int) -> None:
+    def step(self, state_in: State, state_out: State, contacts: Contacts | None, dt: float, iterations: int,
+             control: Control | None = None) -> None:
         """A rigid-only step: :meth:`initialize`, ``iterations`` × :meth:`iterate`, :meth:`finalize`."""
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt!r}")
-        self.initialize(state_in, state_out, contacts, dt)
+        self.initialize(state_in, state_out, contacts, dt, control)
         for _ in range(iterations):
             self.iterate(state_in, state_out, contacts, dt)
         self.finalize(state_in, state_out, dt)

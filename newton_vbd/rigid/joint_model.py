@@ -1,0 +1,282 @@
+"""Host side of the joints: validate a Newton model's joints and upload the modeled ones.
+
+Every :class:`newton.JointType` is either modeled (:mod:`newton_vbd.rigid.joints`) or rejected
+with a ``ValueError`` that says what to do:
+
+* FIXED, BALL, REVOLUTE, PRISMATIC, DISTANCE: modeled; D6: any mix of free linear axes (orthogonal)
+  and free angular axes (orthogonal, 0 … 3 of them).
+* FREE: nothing to model (a free body).
+* ROD: rejected (not modeled yet).
+* Limits and drives (:mod:`newton_vbd.rigid.joint_axes`) on PRISMATIC, REVOLUTE and D6 linear axes,
+  and on the angular axis of a D6 with one free angular axis; set on any other DOF (BALL, FREE,
+  a D6 with 2–3 free angular axes) they are rejected rather than silently ignored.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+from newton import MAXVAL, JointTargetMode, JointType, Model
+
+from .joints import JOINT_BALL, JOINT_DISTANCE, JOINT_FIXED, JOINT_GENERIC, JOINT_REVOLUTE, JointData
+
+_KINDS = {
+    int(JointType.BALL): JOINT_BALL,
+    int(JointType.REVOLUTE): JOINT_REVOLUTE,
+    int(JointType.FIXED): JOINT_FIXED,
+    int(JointType.PRISMATIC): JOINT_GENERIC,
+    int(JointType.D6): JOINT_GENERIC,
+    int(JointType.DISTANCE): JOINT_DISTANCE,
+}
+_DRIVEN = (int(JointTargetMode.POSITION), int(JointTargetMode.VELOCITY), int(JointTargetMode.POSITION_VELOCITY))
+_ORTHOGONAL = 1.0e-4  # |cos| between D6 axes below which they count as orthogonal (float32 authoring)
+
+
+def _name(t: int) -> str:
+    return JointType(t).name if t in set(int(v) for v in JointType) else str(t)
+
+
+class _ModelJoints:
+    """NumPy views of the model's joint arrays, read once."""
+
+    def __init__(self, model: Model):
+        n = model.joint_count
+        self.count = n
+        self.labels = list(getattr(model, "joint_label", [])) or [""] * n
+        read = (lambda a: a.numpy()) if n else (lambda a: np.zeros(0))
+        self.type = read(model.joint_type).astype(np.int64)
+        self.parent, self.child = read(model.joint_parent), read(model.joint_child)
+        self.enabled = read(model.joint_enabled)
+        self.dof_dim = model.joint_dof_dim.numpy() if n else np.zeros((0, 2), np.int32)
+        self.q_start, self.qd_start = read(model.joint_q_start), read(model.joint_qd_start)
+        dofs = model.joint_dof_count
+        dof = (lambda a: a.numpy()) if dofs else (lambda a: np.zeros(0))
+        self.axis = model.joint_axis.numpy().astype(np.float64) if dofs else np.zeros((0, 3))
+        self.lower, self.upper = dof(model.joint_limit_lower), dof(model.joint_limit_upper)
+        self.limit_ke, self.limit_kd = dof(model.joint_limit_ke), dof(model.joint_limit_kd)
+        self.mode = dof(model.joint_target_mode).astype(np.int64)
+        self.target_ke, self.target_kd = dof(model.joint_target_ke), dof(model.joint_target_kd)
+
+    def where(self, j: int) -> str:
+        return f"{_name(int(self.type[j]))} joint {j} {self.labels[j]!r}"
+
+    def has_limit(self, dof: int) -> bool:
+        return self.limit_ke[dof] > 0.0 and (self.lower[dof] > -MAXVAL or self.upper[dof] < MAXVAL)
+
+    def has_drive(self, dof: int) -> bool:
+        return int(self.mode[dof]) in _DRIVEN and (self.target_ke[dof] > 0.0 or self.target_kd[dof] > 0.0)
+
+
+def _unit_axes(mj: _ModelJoints, j: int, first: int, count: int) -> np.ndarray:
+    """The ``count`` joint axes from DOF ``first``, normalized; raises unless finite, nonzero, orthogonal."""
+    axes = mj.axis[first:first + count].copy()
+    for i, a in enumerate(axes):
+        norm = np.linalg.norm(a)
+        if not np.isfinite(norm) or norm < 1e-9:
+            raise ValueError(f"{mj.where(j)} has a zero or non-finite axis {a.tolist()}")
+        axes[i] = a / norm
+    gram = np.abs(axes @ axes.T - np.eye(count))
+    if count > 1 and gram.max() > _ORTHOGONAL:
+        raise ValueError(f"{mj.where(j)} has non-orthogonal axes {axes.tolist()}; newton_vbd models "
+                         "orthogonal D6 axes only: author them orthogonal")
+    return axes
+
+
+def _perpendicular(a: np.ndarray) -> np.ndarray:
+    b = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
+    return b / np.linalg.norm(b)
+
+
+@dataclass
+class _Joint:
+    """One modeled joint's device fields."""
+
+    kind: int
+    axis: np.ndarray  # REVOLUTE hinge
+    lin_free: int
+    lin_axes: np.ndarray  # (3, 3) rows
+    ang_free: int
+    ang_axes: np.ndarray
+    distance: tuple[float, float]
+    modeled_dofs: list[tuple[int, np.ndarray, bool]]  # (local dof, joint-frame axis, angular)
+
+
+def _describe(mj: _ModelJoints, j: int) -> _Joint:
+    """The device fields of joint ``j`` (modeled type), validated."""
+    t, (n_lin, n_ang), start = int(mj.type[j]), (int(x) for x in mj.dof_dim[j]), int(mj.qd_start[j])
+    zero = np.zeros((3, 3))
+    joint = _Joint(_KINDS[t], np.zeros(3), 0, zero.copy(), 0, zero.copy(), (-1.0, -1.0), [])
+    expected = {int(JointType.REVOLUTE): (0, 1), int(JointType.PRISMATIC): (1, 0)}.get(t)
+    if expected is not None and (n_lin, n_ang) != expected:
+        raise ValueError(f"{mj.where(j)} has dof_dim {(n_lin, n_ang)}, expected {expected}; "
+                         f"add it with ModelBuilder.add_joint_{_name(t).lower()}")
+    if t == int(JointType.REVOLUTE):
+        joint.axis = _unit_axes(mj, j, start, 1)[0]
+        joint.modeled_dofs = [(0, joint.axis, True)]
+    elif t in (int(JointType.PRISMATIC), int(JointType.D6)):
+        lin = _unit_axes(mj, j, start, n_lin) if n_lin else np.zeros((0, 3))
+        ang = _unit_axes(mj, j, start + n_lin, n_ang) if n_ang else np.zeros((0, 3))
+        joint.lin_free, joint.ang_free = n_lin, n_ang
+        joint.lin_axes[:n_lin], joint.ang_axes[:n_ang] = lin, ang
+        joint.modeled_dofs = [(i, lin[i], False) for i in range(n_lin)]
+        if n_ang == 1:
+            joint.modeled_dofs.append((n_lin, ang[0], True))
+    elif t == int(JointType.DISTANCE):
+        joint.distance = (float(mj.lower[start]), float(mj.upper[start]))
+        joint.modeled_dofs = [(0, None, False)]  # the distance bounds: its "limit", used above
+    return joint
+
+
+def _check_unmodeled_dofs(mj: _ModelJoints, j: int, modeled: set[int]) -> None:
+    """Raise if a DOF that newton_vbd cannot limit or drive has a limit or a drive set."""
+    start, end = int(mj.qd_start[j]), int(mj.qd_start[j + 1])
+    for dof in range(start, end):
+        if dof - start in modeled:
+            continue
+        if mj.has_limit(dof) or mj.has_drive(dof):
+            raise ValueError(
+                f"{mj.where(j)} has a limit or drive on DOF {dof - start}; newton_vbd models limits and drives "
+                "on PRISMATIC, REVOLUTE and D6 linear axes and on a D6 with one free angular axis only: "
+                "remove them (joint_limit_ke = 0, JointTargetMode.NONE), use one of those joints, "
+                "or simulate the model with newton.solvers.SolverVBD"
+            )
+
+
+def _validate_types(mj: _ModelJoints) -> None:
+    for j in range(mj.count):
+        t = int(mj.type[j])
+        if t == int(JointType.ROD):
+            raise ValueError(
+                f"{mj.where(j)}: ROD (cable) joints are not modeled by newton_vbd yet: simulate the cable with "
+                "newton.solvers.SolverVBD, or build it from BALL joints (bend and twist become free)"
+            )
+        if t not in _KINDS and t != int(JointType.FREE):
+            raise ValueError(f"{mj.where(j)} has an unknown joint type {t}; newton_vbd models "
+                             f"{', '.join(_name(k) for k in _KINDS)} and FREE joints")
+
+
+@dataclass(frozen=True)
+class JointSet:
+    """Host side of the joints: validated, uploaded, with the coloring edges they impose."""
+
+    data: JointData
+    count: int
+    edges: np.ndarray  # (k, 2) int32: joints whose both ends are solved bodies
+    axis_count: int
+    axis_joint: wp.array  # [axis_count] int32: the (kept) joint of each limit/drive axis
+
+    @classmethod
+    def from_model(cls, model: Model, body_solved: np.ndarray, dual: bool = False) -> JointSet:
+        """Validate ``model``'s joints and upload the ones that act on a solved (dynamic) body.
+
+        Raises:
+            ValueError: a ROD or unknown joint type, a joint on one body, a malformed joint (wrong
+                dof_dim, zero or non-orthogonal axes), or a limit/drive newton_vbd cannot model.
+        """
+        mj = _ModelJoints(model)
+        _validate_types(mj)
+        keep, described = [], []
+        for j in range(mj.count):
+            t = int(mj.type[j])
+            if t not in _KINDS or not mj.enabled[j]:
+                continue
+            if mj.parent[j] == mj.child[j]:
+                raise ValueError(f"joint {j} {mj.labels[j]!r} connects body {mj.child[j]} to itself; remove it")
+            joint = _describe(mj, j)
+            _check_unmodeled_dofs(mj, j, {dof for dof, _, _ in joint.modeled_dofs})
+            if t == int(JointType.DISTANCE) and max(joint.distance) < 0.0:
+                continue  # no bound: no constraint
+            if any(b >= 0 and bool(body_solved[b]) for b in (mj.parent[j], mj.child[j])):
+                keep.append(j)
+                described.append(joint)
+        for j in range(mj.count):  # FREE joints and disabled ones: nothing to drive either
+            if int(mj.type[j]) == int(JointType.FREE) and mj.enabled[j]:
+                _check_unmodeled_dofs(mj, j, set())
+        return cls._upload(model, mj, keep, described, body_solved, dual)
+
+    @classmethod
+    def _upload(cls, model, mj, keep, described, body_solved, dual) -> JointSet:
+        device = model.device
+        keep = np.array(keep, dtype=np.int64)
+
+        def upload(values, dtype, shape=()):
+            values = np.asarray(values, dtype=np.float32 if dtype not in (wp.int32,) else np.int32)
+            return wp.array(values.reshape((len(values),) + shape) if len(values) else np.zeros((0,) + shape),
+                            dtype=dtype, device=device)
+
+        data = JointData()
+        data.parent = upload(mj.parent[keep], wp.int32)
+        data.child = upload(mj.child[keep], wp.int32)
+        data.kind = upload([d.kind for d in described], wp.int32)
+        transforms = (lambda a: a.numpy()[keep]) if mj.count else (lambda a: np.zeros((0, 7)))
+        data.X_p = upload(transforms(model.joint_X_p), wp.transform, (7,))
+        data.X_c = upload(transforms(model.joint_X_c), wp.transform, (7,))
+        data.axis = upload([d.axis for d in described], wp.vec3, (3,))
+        data.lin_free = upload([d.lin_free for d in described], wp.int32)
+        data.lin_axes = upload([d.lin_axes for d in described], wp.mat33, (3, 3))
+        data.ang_free = upload([d.ang_free for d in described], wp.int32)
+        data.ang_axes = upload([d.ang_axes for d in described], wp.mat33, (3, 3))
+        data.distance = upload([d.distance for d in described], wp.vec2, (2,))
+        data.stiffness_linear = wp.zeros(len(keep), dtype=wp.mat33, device=device)
+        data.stiffness_angular = wp.zeros(len(keep), dtype=wp.mat33, device=device)
+        data.dual = int(dual)
+        data.lambda_lin = wp.zeros(len(keep), dtype=wp.vec3, device=device)
+        data.lambda_ang = wp.zeros(len(keep), dtype=wp.vec3, device=device)
+        cls._upload_body_lists(data, model, mj, keep, body_solved)
+        axis_joint = cls._upload_axes(data, mj, keep, described, device)
+        edges = [(mj.parent[j], mj.child[j]) for j in keep
+                 if mj.parent[j] >= 0 and body_solved[mj.parent[j]] and body_solved[mj.child[j]]]
+        return cls(data=data, count=len(keep), edges=np.array(edges, np.int32).reshape(-1, 2),
+                   axis_count=len(axis_joint), axis_joint=wp.array(np.array(axis_joint, np.int32), dtype=wp.int32,
+                                                                   device=device))
+
+    @staticmethod
+    def _upload_body_lists(data, model, mj, keep, body_solved) -> None:
+        """Per-body CSR of (joint, side) for the solved ends."""
+        ends = [(b, 2 * k + side) for k, j in enumerate(keep) for side, b in enumerate((mj.parent[j], mj.child[j]))
+                if b >= 0 and body_solved[b]]
+        counts = np.zeros(model.body_count + 1, np.int32)
+        for b, _ in ends:
+            counts[b + 1] += 1
+        entries = np.array([e for _, e in sorted(ends, key=lambda item: item[0])], np.int32)
+        data.body_offsets = wp.array(np.cumsum(counts).astype(np.int32), dtype=wp.int32, device=model.device)
+        data.body_entries = wp.array(entries, dtype=wp.int32, device=model.device)
+
+    @staticmethod
+    def _upload_axes(data, mj, keep, described, device) -> list[int]:
+        """The limit/drive axes of the kept joints (CSR by joint); returns each axis's joint."""
+        rows, offsets = [], [0]
+        for k, (j, joint) in enumerate(zip(keep, described)):
+            if joint.kind != JOINT_DISTANCE:
+                for local, axis, angular in joint.modeled_dofs:
+                    dof = int(mj.qd_start[j]) + local
+                    if mj.has_limit(dof) or mj.has_drive(dof):
+                        rows.append((k, dof, int(mj.q_start[j]) + local, axis, angular))
+            offsets.append(len(rows))
+        n = len(rows)
+        dofs = np.array([r[1] for r in rows], np.int64)
+
+        def per_dof(values):
+            return values[dofs] if n else np.zeros(0)
+
+        drive = np.isin(per_dof(mj.mode), _DRIVEN) if n else np.zeros(0, bool)
+        limit = np.array([mj.has_limit(d) for d in dofs], bool)
+        data.axis_offsets = wp.array(np.array(offsets, np.int32), dtype=wp.int32, device=device)
+        data.axis_dir = wp.array(np.array([r[3] for r in rows]).reshape(n, 3), dtype=wp.vec3, device=device)
+        data.axis_perp = wp.array(np.array([_perpendicular(r[3]) for r in rows]).reshape(n, 3), dtype=wp.vec3,
+                                  device=device)
+        data.axis_angular = wp.array(np.array([int(r[4]) for r in rows], np.int32), dtype=wp.int32, device=device)
+        lim = np.stack([per_dof(mj.lower), per_dof(mj.upper), per_dof(mj.limit_ke) * limit,
+                        per_dof(mj.limit_kd) * limit], axis=-1).reshape(n, 4)
+        data.axis_limit = wp.array(lim, dtype=wp.vec4, device=device)
+        data.axis_mode = wp.array(np.where(drive, per_dof(mj.mode), 0).astype(np.int32), dtype=wp.int32,
+                                  device=device)
+        gains = np.stack([per_dof(mj.target_ke), per_dof(mj.target_kd)], axis=-1).reshape(n, 2)
+        data.axis_gain = wp.array(gains, dtype=wp.vec2, device=device)
+        data.axis_q_index = wp.array(np.array([r[2] for r in rows], np.int32), dtype=wp.int32, device=device)
+        data.axis_qd_index = wp.array(dofs.astype(np.int32), dtype=wp.int32, device=device)
+        data.axis_start = wp.zeros(n, dtype=float, device=device)
+        data.axis_target = wp.zeros(n, dtype=wp.vec2, device=device)
+        return [r[0] for r in rows]

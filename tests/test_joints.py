@@ -1,0 +1,317 @@
+"""Joint potentials (newton_vbd.rigid.joints, joint_axes) against float64 finite differences.
+
+For each joint kind a float64 NumPy oracle evaluates the potential of the module docstrings from
+the two body poses; the kernel's wrench (f, τ) of each side must be −∂E/∂(Δc, δθ) of that body
+(δθ a world rotation applied on the left, as the body solve steps) and its 6×6 block
+[[A, B], [Bᵀ, C]] the FD Hessian where the joint holds (there Gauss–Newton is exact: the dropped
+curvature terms multiply the residual). The stiffness cap is switched off (κ = 10³⁰) so that the
+float32 K is k I, the oracle's stiffness.
+"""
+
+import numpy as np
+import pytest
+import warp as wp
+
+import newton
+from newton import JointTargetMode
+from newton_vbd.config import RigidConfig
+from newton_vbd.rigid.joints import JointData, joint_block
+from newton_vbd.rigid.system import RigidSystem
+
+K_LIN, K_ANG = 1.0e3, 2.0e2  # [N/m], [N·m/rad]: moderate, so float32 forces keep ~6 digits
+DT = 1.0 / 60.0
+FD_STEP = 1.0e-6  # [m, rad] gradient: truncation ~1e-12, rounding ~1e-10 relative
+FD_STEP_HESSIAN = 1.0e-4  # second differences: truncation ~1e-8, rounding ~1e-8 relative
+FORCE_RTOL = 2.0e-4  # float32 kernel vs float64 oracle, relative to the largest wrench entry
+HESSIAN_RTOL = 1.0e-3
+DISTANCE_EXCESS = 5.0e-5  # [m] past the bound in the Hessian test: GN drops k·excess/ℓ ≈ 2e-4 k  # relative to the largest block entry (float32, second differences)
+NO_CAP = RigidConfig(joint_linear_stiffness=K_LIN, joint_angular_stiffness=K_ANG, joint_stiffness_cap=1.0e30)
+DOF = newton.ModelBuilder.JointDofConfig
+
+# ------------------------------------------------------------------ float64 rotation helpers
+
+
+def _qmul(a, b):
+    (ax, ay, az, aw), (bx, by, bz, bw) = a, b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
+
+
+def _qexp(theta):
+    angle = np.linalg.norm(theta)
+    if angle < 1e-300:
+        return np.array([0.0, 0.0, 0.0, 1.0])
+    return np.concatenate([np.sin(0.5 * angle) * theta / angle, [np.cos(0.5 * angle)]])
+
+
+def _rot(q):
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _compose(a, b):
+    """Transform product a · b of (p, q) pairs."""
+    return a[0] + _rot(a[1]) @ b[0], _qmul(a[1], b[1])
+
+
+def _inverse(a):
+    q_inv = np.array([-a[1][0], -a[1][1], -a[1][2], a[1][3]])
+    return -(_rot(q_inv) @ a[0]), q_inv
+
+
+def _random_rotation(rng, scale=np.pi):
+    return _qexp(rng.uniform(-1, 1, 3) * scale / np.sqrt(3))
+
+
+def _wrap(a):
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
+# ------------------------------------------------------------------ scenes
+
+
+class Case:
+    """A two-body scene with one joint, its free-axis motion and the oracle's description."""
+
+    def __init__(self, name, add_joint, lin=(), ang=(), distance=None, rows=()):
+        self.name, self.add_joint, self.lin, self.ang, self.distance, self.rows = name, add_joint, lin, ang, distance, rows
+
+
+def _axis(v):
+    v = np.asarray(v, np.float64)
+    return v / np.linalg.norm(v)
+
+
+AX_U = _axis([1.0, 2.0, 0.5])
+AX_V = _axis(np.cross(AX_U, [0.0, 0.0, 1.0]))
+AX_W = np.cross(AX_U, AX_V)
+
+CASES = [
+    Case("prismatic", lambda b, p, c, xp, xc: b.add_joint_prismatic(p, c, parent_xform=xp, child_xform=xc,
+                                                                      axis=tuple(AX_U)), lin=[AX_U]),
+    Case("d6_planar", lambda b, p, c, xp, xc: b.add_joint_d6(p, c, parent_xform=xp, child_xform=xc,
+                                                               linear_axes=[DOF(axis=tuple(AX_U)), DOF(axis=tuple(AX_V))]),
+         lin=[AX_U, AX_V]),
+    Case("d6_hinge", lambda b, p, c, xp, xc: b.add_joint_d6(p, c, parent_xform=xp, child_xform=xc,
+                                                              angular_axes=[DOF(axis=tuple(AX_V))]), ang=[AX_V]),
+    Case("d6_universal_slider", lambda b, p, c, xp, xc: b.add_joint_d6(
+        p, c, parent_xform=xp, child_xform=xc, linear_axes=[DOF(axis=tuple(AX_W))],
+        angular_axes=[DOF(axis=tuple(AX_U)), DOF(axis=tuple(AX_V))]), lin=[AX_W], ang=[AX_U, AX_V]),
+    Case("d6_weld", lambda b, p, c, xp, xc: b.add_joint_d6(p, c, parent_xform=xp, child_xform=xc)),
+    Case("distance", lambda b, p, c, xp, xc: b.add_joint_distance(p, c, parent_xform=xp, child_xform=xc,
+                                                                    min_distance=0.2, max_distance=0.3),
+         distance=(0.2, 0.3)),
+    # limits and drives: (axis index in lin + ang, lower, upper, limit ke, limit kd, mode, target ke, kd)
+    Case("prismatic_limit_drive", lambda b, p, c, xp, xc: b.add_joint_prismatic(
+        p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_U), limit_lower=-0.1, limit_upper=0.2,
+        limit_ke=3.0e3, limit_kd=20.0, target_ke=500.0, target_kd=8.0),
+         lin=[AX_U], rows=[(0, -0.1, 0.2, 3.0e3, 20.0, JointTargetMode.POSITION, 500.0, 8.0)]),
+    Case("revolute_limit_drive", lambda b, p, c, xp, xc: b.add_joint_revolute(
+        p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_V), limit_lower=-0.5, limit_upper=0.4,
+        limit_ke=300.0, limit_kd=2.0, target_ke=50.0, target_kd=3.0),
+         ang=[AX_V], rows=[(0, -0.5, 0.4, 300.0, 2.0, JointTargetMode.POSITION, 50.0, 3.0)]),
+    Case("d6_velocity_drive", lambda b, p, c, xp, xc: b.add_joint_d6(
+        p, c, parent_xform=xp, child_xform=xc, linear_axes=[DOF(axis=tuple(AX_W))],
+        angular_axes=[DOF(axis=tuple(AX_U), target_kd=4.0, actuator_mode=JointTargetMode.VELOCITY)]),
+         lin=[AX_W], ang=[AX_U], rows=[(1, -1e10, 1e10, 0.0, 0.0, JointTargetMode.VELOCITY, 0.0, 4.0)]),
+]
+
+
+def _build(case, rng):
+    """The model (two dynamic bodies, COMs off their origins) and the joint frames (float64)."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    bodies = []
+    for i in range(2):
+        inertia = np.diag(rng.uniform(0.02, 0.05, 3))
+        xform = wp.transform(wp.vec3(*rng.uniform(-1, 1, 3)), wp.quat(*_random_rotation(rng)))
+        bodies.append(b.add_link(xform=xform, com=wp.vec3(*rng.uniform(-0.1, 0.1, 3)), mass=float(rng.uniform(1, 2)),
+                                 inertia=wp.mat33(*inertia.flatten())))
+    frames = [(rng.uniform(-0.2, 0.2, 3), _random_rotation(rng)) for _ in range(2)]
+    xp, xc = (wp.transform(wp.vec3(*p), wp.quat(*q)) for p, q in frames)
+    b.add_articulation([case.add_joint(b, bodies[0], bodies[1], xp, xc)])
+    return b.finalize("cpu"), frames
+
+
+def _joint_motion(case, amounts):
+    """The child anchor frame relative to the parent's for free-axis coordinates ``amounts``."""
+    n_lin = len(case.lin)
+    p = sum((a * s for a, s in zip(case.lin, amounts[:n_lin])), np.zeros(3))
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    for a, s in zip(case.ang, amounts[n_lin:]):
+        q = _qmul(q, _qexp(a * s))  # Newton's D6 order: rot = R_a₀(q₀) R_a₁(q₁)
+    if case.distance is not None:
+        p = np.array([0.3 + amounts[0], 0.0, 0.0])
+    return p, q
+
+
+def _satisfied_poses(model, case, frames, amounts):
+    """Body origins (n, 7) with the parent as built and the child placed by the free-axis motion."""
+    q = model.body_q.numpy().astype(np.float64)
+    parent = (q[0, :3], q[0, 3:])
+    F_c = _compose(_compose(parent, frames[0]), _joint_motion(case, amounts))
+    child = _compose(F_c, _inverse(frames[1]))
+    q[1, :3], q[1, 3:] = child
+    return q
+
+
+# ------------------------------------------------------------------ the oracle
+
+
+def _oracle_energy(case, frames, com, poses, start, targets):
+    """E of the joint at body origins ``poses`` (float64), the module docstrings' formulas."""
+    bodies = [(poses[i, :3], poses[i, 3:]) for i in range(2)]
+    F_p, F_c = _compose(bodies[0], frames[0]), _compose(bodies[1], frames[1])
+    R_p, R_c = _rot(F_p[1]), _rot(F_c[1])
+    d = F_c[0] - F_p[0]
+    if case.distance is not None:
+        length = np.linalg.norm(d)
+        return 0.5 * K_LIN * (length - np.clip(length, *case.distance)) ** 2
+    P = np.eye(3) - sum((np.outer(R_p @ u, R_p @ u) for u in case.lin), np.zeros((3, 3)))
+    energy = 0.5 * K_LIN * np.sum((P @ d) ** 2)
+    if not case.ang:
+        energy += 0.25 * K_ANG * np.sum((R_c - R_p) ** 2)
+    elif len(case.ang) == 1:
+        energy += 0.5 * K_ANG * np.sum((R_c @ case.ang[0] - R_p @ case.ang[0]) ** 2)
+    elif len(case.ang) == 2:
+        energy += 0.5 * K_ANG * np.dot(R_p @ case.ang[0], R_c @ case.ang[1]) ** 2
+    axes = list(case.lin) + list(case.ang)
+    for r, (index, lower, upper, lke, lkd, mode, ke, kd) in enumerate(case.rows):
+        angular = index >= len(case.lin)
+        if angular:
+            a = axes[index]
+            b_ = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
+            b_ /= np.linalg.norm(b_)
+            b_p, b_c = R_p @ b_, R_c @ b_
+            s = np.arctan2(np.dot(b_c, np.cross(R_p @ a, b_p)), np.dot(b_c, b_p))
+        else:
+            s = np.dot(R_p @ axes[index], d)
+        moved = _wrap(s - start[r]) if angular else s - start[r]
+        if s < lower or s > upper:
+            outside = s - np.clip(s, lower, upper)
+            energy += 0.5 * lke * outside ** 2 + 0.5 * lkd / DT * moved ** 2
+        if mode != JointTargetMode.VELOCITY:
+            error = _wrap(s - targets[r, 0]) if angular else s - targets[r, 0]
+            energy += 0.5 * ke * error ** 2
+        energy += 0.5 * kd / DT * (moved - DT * targets[r, 1]) ** 2
+    return energy
+
+
+def _perturbed(poses, com, body, step):
+    """``poses`` with ``body``'s COM moved by step[:3] and turned by exp(step[3:]) about it."""
+    out = poses.copy()
+    R = _rot(poses[body, 3:])
+    c = poses[body, :3] + R @ com[body]
+    q = _qmul(_qexp(step[3:]), poses[body, 3:])
+    out[body, :3] = c + step[:3] - _rot(q) @ com[body]
+    out[body, 3:] = q
+    return out
+
+
+def _fd_gradient(energy, poses, com, body):
+    g = np.zeros(6)
+    for i in range(6):
+        e = np.zeros(6)
+        e[i] = FD_STEP
+        g[i] = (energy(_perturbed(poses, com, body, e)) - energy(_perturbed(poses, com, body, -e))) / (2 * FD_STEP)
+    return g
+
+
+def _fd_hessian(energy, poses, com, body, h):
+    H = np.zeros((6, 6))
+    for i in range(6):
+        for j in range(6):
+            ei, ej = np.eye(6)[i] * h, np.eye(6)[j] * h
+            H[i, j] = (energy(_perturbed(poses, com, body, ei + ej)) - energy(_perturbed(poses, com, body, ei - ej))
+                       - energy(_perturbed(poses, com, body, ej - ei)) + energy(_perturbed(poses, com, body, -ei - ej))
+                       ) / (4 * h * h)
+    return 0.5 * (H + H.T)
+
+
+# ------------------------------------------------------------------ the kernel side
+
+
+@wp.kernel
+def _blocks(joints: JointData, body_q: wp.array[wp.transform], body_com: wp.array[wp.vec3], dt: float,
+            wrench_out: wp.array2d[float], hessian_out: wp.array3d[float]):
+    side = wp.tid()
+    f, tau, A, B, C = joint_block(side, joints, body_q, body_com, dt)
+    for i in range(3):
+        wrench_out[side, i] = f[i]
+        wrench_out[side, 3 + i] = tau[i]
+        for k in range(3):
+            hessian_out[side, i, k] = A[i, k]
+            hessian_out[side, i, 3 + k] = B[i, k]
+            hessian_out[side, 3 + i, k] = B[k, i]
+            hessian_out[side, 3 + i, 3 + k] = C[i, k]
+
+
+def _kernel_blocks(system, poses):
+    body_q = wp.array(poses.astype(np.float32), dtype=wp.transform)
+    wrench = wp.full((2, 6), np.nan, dtype=float)
+    hessian = wp.full((2, 6, 6), np.nan, dtype=float)
+    wp.launch(_blocks, dim=2, inputs=[system.joints.data, body_q, system.model.body_com, DT],
+              outputs=[wrench, hessian])
+    return wrench.numpy().astype(np.float64), hessian.numpy().astype(np.float64)
+
+
+def _setup(case, seed):
+    """(system, oracle energy, com, satisfied start poses, free-axis amounts) with the axes' step start
+    at the satisfied poses and drive targets there (so the satisfied poses are the minimum)."""
+    rng = np.random.default_rng(seed)
+    model, frames = _build(case, rng)
+    # distance: just beyond its upper bound, where the one-sided term is active (GN gap ~ excess/ℓ)
+    amounts = rng.uniform(-0.6, 0.6, len(case.lin) + len(case.ang)) if case.distance is None else [DISTANCE_EXCESS]
+    if case.rows:
+        amounts[0] = 0.05  # inside the limits of the limit cases
+    start_poses = _satisfied_poses(model, case, frames, amounts)
+    control = model.control()
+    targets = np.zeros((len(case.rows), 2))
+    q_target, q_start = control.joint_target_q.numpy(), int(model.joint_q_start.numpy()[0])
+    for r, row in enumerate(case.rows):
+        targets[r, 0] = amounts[row[0]]
+        q_target[q_start + row[0]] = amounts[row[0]]
+    control.joint_target_q.assign(q_target)
+    system = RigidSystem(model, NO_CAP)
+    state = model.state()
+    state.body_q.assign(start_poses.astype(np.float32))
+    system._prepare_joints(state, control, DT)
+    start = system.joints.data.axis_start.numpy().astype(np.float64)
+    np.testing.assert_allclose(start, [amounts[row[0]] for row in case.rows], atol=1e-5)
+    com = model.body_com.numpy().astype(np.float64)
+
+    def energy(poses):
+        return _oracle_energy(case, frames, com, poses, start, targets)
+
+    return system, energy, com, start_poses, rng
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_force_is_minus_gradient(case):
+    """Off the joint's manifold (violated, off the drive targets, outside limits): f, τ = −∂E."""
+    system, energy, com, start_poses, rng = _setup(case, seed=1)
+    noise = 0.08 if case.distance is None else 0.3  # distance: far enough to leave [lo, hi]
+    active = 0
+    for trial in range(3):
+        poses = _perturbed(start_poses, com, 1, rng.normal(0.0, noise, 6))
+        wrench, _ = _kernel_blocks(system, poses)
+        active += np.abs(wrench).max() > 1.0
+        for body in range(2):
+            expected = -_fd_gradient(energy, poses, com, body)
+            scale = max(np.abs(expected).max(), 1e-3)
+            np.testing.assert_allclose(wrench[body], expected, atol=FORCE_RTOL * scale, err_msg=f"{case.name} body {body}")
+    assert active >= 2  # the term acted in most trials
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_hessian_where_the_joint_holds(case):
+    """On the manifold (moved along the free axes only) the Gauss–Newton block is the FD Hessian."""
+    system, energy, com, poses, _ = _setup(case, seed=2)
+    wrench, hessian = _kernel_blocks(system, poses)
+    step = FD_STEP_HESSIAN if case.distance is None else 0.1 * DISTANCE_EXCESS  # the stencil stays past the kink
+    for body in range(2):
+        expected = _fd_hessian(energy, poses, com, body, step)
+        scale = np.abs(expected).max()
+        np.testing.assert_allclose(hessian[body], expected, atol=HESSIAN_RTOL * scale, err_msg=f"{case.name} body {body}")
+        assert np.linalg.eigvalsh(0.5 * (hessian[body] + hessian[body].T)).min() > -HESSIAN_RTOL * scale
