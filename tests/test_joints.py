@@ -315,3 +315,88 @@ def test_hessian_where_the_joint_holds(case):
         scale = np.abs(expected).max()
         np.testing.assert_allclose(hessian[body], expected, atol=HESSIAN_RTOL * scale, err_msg=f"{case.name} body {body}")
         assert np.linalg.eigvalsh(0.5 * (hessian[body] + hessian[body].T)).min() > -HESSIAN_RTOL * scale
+
+
+# ------------------------------------------------------------------ scenes: limits and drives
+
+G = 9.81
+CLOSED_FORM_RTOL = 0.01  # the issue's bound on the slide against implicit Euler's closed form
+LIMIT_TOLERANCE = 2.0e-3  # [m] rest at the limit: penetration m a / limit_ke ≈ 5e-5 m, plus the joint sag
+DRIVE_RTOL = 0.01  # of the target, after ~10 time constants of a critically damped drive
+
+
+def _slider(theta, upper, limit_ke=1.0e5):
+    """A 1 kg box on a PRISMATIC rail from the world, the rail tilted θ below the horizontal (x–z plane)."""
+    b = newton.ModelBuilder()
+    inertia = wp.mat33(*np.diag([0.01, 0.01, 0.01]).flatten())
+    body = b.add_link(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), mass=1.0, inertia=inertia)
+    axis = (np.cos(theta), 0.0, -np.sin(theta))  # down the incline
+    joint = b.add_joint_prismatic(-1, body, axis=axis, parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()),
+                                  limit_lower=-1.0, limit_upper=upper, limit_ke=limit_ke, limit_kd=10.0)
+    b.add_articulation([joint])
+    return b.finalize("cpu"), np.array(axis)
+
+
+def test_slider_follows_implicit_euler_and_stops_at_limit(record_property):
+    """Frictionless slide down a 30° rail: x_N = a h² N(N+1)/2 (a = g sin θ) until the limit at 1 m holds it."""
+    theta, h, limit = np.radians(30.0), 1.0 / 60.0, 1.0
+    model, axis = _slider(theta, limit)
+    system = RigidSystem(model)
+    s0, s1 = model.state(), model.state()
+    start = s0.body_q.numpy()[0, :3].astype(np.float64)
+    slide = []
+    for _ in range(120):
+        system.step(s0, s1, None, h, 10)
+        s0, s1 = s1, s0
+        slide.append(float(np.dot(s0.body_q.numpy()[0, :3] - start, axis)))
+    slide = np.array(slide)
+    steps = np.arange(1, len(slide) + 1)
+    closed_form = G * np.sin(theta) * h * h * steps * (steps + 1) / 2
+    free = closed_form < 0.9 * limit  # before the limit
+    error = np.abs(slide[free] / closed_form[free] - 1).max()
+    rest = slide[-20:]
+    record_property("closed_form_relative_error", error)
+    record_property("limit_rest_m", float(rest.mean()))
+    print(f"slider: max relative error {error:.2e} over {free.sum()} steps; rest {rest.mean():.5f} m (limit {limit} m)")
+    assert error < CLOSED_FORM_RTOL
+    assert np.abs(rest - limit).max() < LIMIT_TOLERANCE
+    assert np.abs(np.diff(rest)).max() < 1e-4  # at rest, not bouncing
+
+
+@pytest.mark.parametrize("kind", ["prismatic", "revolute"])
+def test_position_drive_reaches_control_targets(kind, record_property):
+    """A critically damped position drive reaches joint_target_q, read from Control in a captured step."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    inertia = wp.mat33(*np.diag([0.1, 0.1, 0.1]).flatten())
+    body = b.add_link(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), mass=1.0, inertia=inertia)
+    inertia_axis = 1.0 if kind == "prismatic" else 0.1  # [kg] or [kg·m²] along the driven axis
+    ke = 100.0
+    gains = dict(target_ke=ke, target_kd=2.0 * np.sqrt(ke * inertia_axis))  # critical damping
+    parent_xform = wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity())
+    if kind == "prismatic":
+        joint = b.add_joint_prismatic(-1, body, axis=(1.0, 0.0, 0.0), parent_xform=parent_xform, **gains)
+    else:
+        joint = b.add_joint_revolute(-1, body, axis=(0.0, 0.0, 1.0), parent_xform=parent_xform, **gains)
+    b.add_articulation([joint])
+    model = b.finalize("cpu")
+    system = RigidSystem(model)
+    control = model.control()
+    s0, s1 = model.state(), model.state()
+    h = 1.0 / 60.0
+    with wp.ScopedCapture(device="cpu") as capture:  # two steps, so s0 is the state again after each launch
+        system.step(s0, s1, None, h, 10, control)
+        system.step(s1, s0, None, h, 10, control)
+
+    def coordinate():
+        q = s0.body_q.numpy()[0]
+        return float(q[0]) if kind == "prismatic" else float(2.0 * np.arctan2(q[5], q[6]))
+
+    reached = []
+    for target in (0.3, -0.2):
+        control.joint_target_q.assign(np.array([target], np.float32))
+        for _ in range(90):  # 3 s ≈ 30 time constants of 1/ω = 0.1 s
+            wp.capture_launch(capture.graph)
+        reached.append(coordinate())
+        assert coordinate() == pytest.approx(target, rel=DRIVE_RTOL)
+    record_property("reached", reached)
+    print(f"{kind} drive reached {reached} for targets (0.3, -0.2)")
