@@ -41,13 +41,22 @@ class RigidConfig:
     swings visibly too slowly. A capped joint stretches under a load F by ≈ h²/κ · W F."""
 
     joint_augmented_lagrangian: bool = False
-    """Give every joint multipliers λ (AVBD-style dual ascent: λ ← λ + K C after each sweep, with
-    K the capped stiffness; :mod:`newton_vbd.rigid.joints`). The multiplier carries the load, so a
-    capped joint converges to C = 0 instead of stretching by h²/κ · W F. Off: pure penalty."""
+    """Give every joint multipliers λ (AVBD-style dual ascent: λ ← λ + K (C − αC₀) after each
+    sweep, K the capped stiffness; :mod:`newton_vbd.rigid.joints`). The multiplier carries the
+    load, so a capped joint holds instead of stretching by h²/κ · W F (five 0.1 kg links under
+    10 kg, 60 Hz, 10 iterations: 0.36 mm instead of 33 mm). Off: pure penalty, the default so far
+    (tests/test_golden.py records it)."""
 
     joint_multiplier_warm_start: float = 1.0
     """Share of last step's λ a joint starts the step with (0 … 1); with
-    ``joint_augmented_lagrangian`` only. 1 keeps the load a joint carried, as a hanging chain needs."""
+    ``joint_augmented_lagrangian`` only. 1 keeps the load a joint carries from step to step (a
+    hanging chain: 0.36 mm anchor separation after 2 s at 1, 5.4 mm at 0.95)."""
+
+    joint_stabilization: float = 0.95
+    """α ∈ [0, 1]: with ``joint_augmented_lagrangian``, a step drives C − α C₀ to zero (C₀ the
+    violation at the step start), so an error left by one step decays by α per step instead of
+    being corrected at once, and the multiplier cannot wind up on an old error as an integral
+    controller would: the hanging chain above diverges at α ≤ 0.8 and holds at 0.9 … 0.99."""
 
     contact_stiffness: float = 1.0e5
     """Contact stiffness k_e [N/m] used for a shape whose ``model.shape_material_ke`` is ≤ 0;
@@ -81,9 +90,10 @@ class RigidConfig:
             raise ValueError(f"RigidConfig.max_colors must be an int in [1, {MAX_COLOR_BITS}], got {self.max_colors!r}")
         if not isinstance(self.joint_augmented_lagrangian, bool):
             raise ValueError(f"RigidConfig.joint_augmented_lagrangian must be a bool, got {self.joint_augmented_lagrangian!r}")
-        keep = self.joint_multiplier_warm_start
-        if isinstance(keep, bool) or not isinstance(keep, (int, float)) or not 0.0 <= keep <= 1.0:
-            raise ValueError(f"RigidConfig.joint_multiplier_warm_start must be in [0, 1], got {keep!r}")
+        for name in ("joint_multiplier_warm_start", "joint_stabilization"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+                raise ValueError(f"RigidConfig.{name} must be in [0, 1], got {value!r}")
         rounds = self.coloring_rounds
         if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
             raise ValueError(f"RigidConfig.coloring_rounds must be an int >= 1, got {self.coloring_rounds!r}")

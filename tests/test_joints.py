@@ -400,3 +400,78 @@ def test_position_drive_reaches_control_targets(kind, record_property):
         assert coordinate() == pytest.approx(target, rel=DRIVE_RTOL)
     record_property("reached", reached)
     print(f"{kind} drive reached {reached} for targets (0.3, -0.2)")
+
+
+# ------------------------------------------------------------------ stiff joints under load
+
+CHAIN_LINK = 0.1  # [m]
+AL_FINAL_GAP = 1.5e-3  # [m] the issue's target (Newton's SolverVBD: ~1.5 mm on this scene)
+AL_MAX_GAP = 0.01  # [m] while the multipliers pick up the load in the first steps (measured 7.8 mm)
+
+
+def hanging_chain(links=5, link_mass=0.1, end_mass=10.0, tilt=0.0):
+    """``links`` light links on REVOLUTE joints (axis y) from the world, a heavy end body on the last,
+    all in a straight line tilted ``tilt`` [rad] from the vertical (a consistent, joint-satisfying pose)."""
+    b = newton.ModelBuilder()
+    top = np.array([0.0, 0.0, 2.0])
+    down = np.array([np.sin(tilt), 0.0, -np.cos(tilt)])
+    rotation = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), float(-tilt))
+    joints, parent = [], -1
+    for i in range(links + 1):
+        end = i == links
+        mass, half = (end_mass, 0.05) if end else (link_mass, 0.5 * CHAIN_LINK)
+        inertia = (0.4 * mass * half ** 2 * np.eye(3) if end
+                   else mass / 12 * np.diag([CHAIN_LINK ** 2 + 4e-4, CHAIN_LINK ** 2 + 4e-4, 8e-4]))
+        center = top + (CHAIN_LINK * i + half) * down
+        body = b.add_link(xform=wp.transform(wp.vec3(*center), rotation), mass=mass,
+                          inertia=wp.mat33(*inertia.flatten()))
+        anchor = wp.vec3(*top) if parent < 0 else wp.vec3(0.0, 0.0, -0.5 * CHAIN_LINK)
+        joints.append(b.add_joint_revolute(parent, body, axis=(0.0, 1.0, 0.0),
+                                           parent_xform=wp.transform(anchor, rotation if parent < 0 else wp.quat_identity()),
+                                           child_xform=wp.transform(wp.vec3(0.0, 0.0, half), wp.quat_identity())))
+        parent = body
+    b.add_articulation(joints)
+    b.color()  # for newton.solvers.SolverVBD (tests/compare_joint_chain.py)
+    return b.finalize("cpu")
+
+
+def anchor_separation(model, body_q):
+    """The largest ‖o_c − o_p‖ [m] over the joints at body poses ``body_q`` (n, 7)."""
+    X_p, X_c = model.joint_X_p.numpy().astype(np.float64), model.joint_X_c.numpy().astype(np.float64)
+    parent, child = model.joint_parent.numpy(), model.joint_child.numpy()
+    poses = body_q.astype(np.float64)
+
+    def world(body, local):
+        return local if body < 0 else poses[body, :3] + _rot(poses[body, 3:]) @ local
+
+    return max(np.linalg.norm(world(child[j], X_c[j, :3]) - world(parent[j], X_p[j, :3])) for j in range(len(parent)))
+
+
+def simulate_chain(model, solver, seconds=2.0, iterations=10):
+    """(largest, final) anchor separation [m] over ``seconds`` at 60 Hz; ``solver`` is a RigidSystem
+    or a Newton solver."""
+    s0, s1, control = model.state(), model.state(), model.control()
+    h, worst = 1.0 / 60.0, 0.0
+    for _ in range(int(round(seconds * 60))):
+        if isinstance(solver, RigidSystem):
+            solver.step(s0, s1, None, h, iterations, control)
+        else:
+            solver.step(s0, s1, control, None, h)
+        s0, s1 = s1, s0
+        worst = max(worst, anchor_separation(model, s0.body_q.numpy()))
+    return worst, anchor_separation(model, s0.body_q.numpy())
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 30.0])
+def test_augmented_lagrangian_holds_a_heavy_chain(tilt_deg, record_property):
+    """Five 0.1 kg links under 10 kg (60 Hz, 10 iterations, 2 s): the multipliers hold the anchors
+    within the issue's 1.5 mm where the capped penalty stretches by ~33 mm."""
+    model = hanging_chain(tilt=np.radians(tilt_deg))
+    penalty = simulate_chain(model, RigidSystem(model))
+    dual = simulate_chain(model, RigidSystem(model, RigidConfig(joint_augmented_lagrangian=True)))
+    record_property("penalty_final_gap_m", penalty[1])
+    record_property("al_final_gap_m", dual[1])
+    print(f"tilt {tilt_deg}°: penalty max {penalty[0] * 1e3:.2f} / final {penalty[1] * 1e3:.2f} mm, "
+          f"augmented Lagrangian max {dual[0] * 1e3:.2f} / final {dual[1] * 1e3:.2f} mm")
+    assert dual[1] < AL_FINAL_GAP and dual[0] < AL_MAX_GAP
+    assert penalty[1] > 10 * dual[1]  # the scene does load the joints

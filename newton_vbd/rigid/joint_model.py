@@ -168,7 +168,8 @@ class JointSet:
     axis_joint: wp.array  # [axis_count] int32: the (kept) joint of each limit/drive axis
 
     @classmethod
-    def from_model(cls, model: Model, body_solved: np.ndarray, dual: bool = False) -> JointSet:
+    def from_model(cls, model: Model, body_solved: np.ndarray, dual: bool = False,
+                   stabilization: float = 0.0) -> JointSet:
         """Validate ``model``'s joints and upload the ones that act on a solved (dynamic) body.
 
         Raises:
@@ -194,10 +195,10 @@ class JointSet:
         for j in range(mj.count):  # FREE joints and disabled ones: nothing to drive either
             if int(mj.type[j]) == int(JointType.FREE) and mj.enabled[j]:
                 _check_unmodeled_dofs(mj, j, set())
-        return cls._upload(model, mj, keep, described, body_solved, dual)
+        return cls._upload(model, mj, keep, described, body_solved, dual, stabilization)
 
     @classmethod
-    def _upload(cls, model, mj, keep, described, body_solved, dual) -> JointSet:
+    def _upload(cls, model, mj, keep, described, body_solved, dual, stabilization) -> JointSet:
         device = model.device
         keep = np.array(keep, dtype=np.int64)
 
@@ -222,8 +223,9 @@ class JointSet:
         data.stiffness_linear = wp.zeros(len(keep), dtype=wp.mat33, device=device)
         data.stiffness_angular = wp.zeros(len(keep), dtype=wp.mat33, device=device)
         data.dual = int(dual)
-        data.lambda_lin = wp.zeros(len(keep), dtype=wp.vec3, device=device)
-        data.lambda_ang = wp.zeros(len(keep), dtype=wp.vec3, device=device)
+        data.stabilization = float(stabilization)
+        for name in ("lambda_lin", "lambda_ang", "residual0_lin", "residual0_ang", "bias_lin", "bias_ang"):
+            setattr(data, name, wp.zeros(len(keep), dtype=wp.vec3, device=device))
         cls._upload_body_lists(data, model, mj, keep, body_solved)
         axis_joint = cls._upload_axes(data, mj, keep, described, device)
         edges = [(mj.parent[j], mj.child[j]) for j in keep

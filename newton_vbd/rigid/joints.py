@@ -33,11 +33,17 @@ h²/κ). With K, the forces and torques above read −K_lin (o_c − o_p) and K_
 ½ Σ_i R_c e_i × R_p e_i (FIXED) or, projected off the hinge axis, to R_c a × R_p a (REVOLUTE).
 The scalar terms (universal, distance) use the mean stiffness tr(K)/3.
 
-Augmented Lagrangian (``RigidConfig.joint_augmented_lagrangian``): each joint also carries
-multipliers λ_lin, λ_ang (world), the potential gains λᵀC (C: d or P d, and the relative rotation
-vector of the locked angular directions), and after every sweep λ ← λ + K C (AVBD's dual ascent,
-Giles et al. 2025). At the fixed point the multiplier carries the load and C → 0 however far the
-cap lowered K, so a capped joint no longer stretches by h²/κ · W F.
+Augmented Lagrangian (``RigidConfig.joint_augmented_lagrangian``, AVBD's dual ascent, Giles et
+al. 2025): each joint also carries multipliers λ_lin, λ_ang (world) on its locked residual C (P d,
+and the weld's rotation vector, the hinge's a_p × a_c, the universal's scalar), and its potential
+becomes ½ (C − αC₀)ᵀ K (C − αC₀) + λᵀ(C − αC₀), C₀ the residual at the step start. After every sweep
+λ ← λ + K (C − αC₀); λ is kept across steps (``joint_multiplier_warm_start``). The multiplier
+carries the load, so a capped joint no longer stretches by h²/κ · W F: an error left at a step's
+end decays by α per step. Two details keep it stable: α > 0 (stabilization, as AVBD's α): at
+α = 0 a warm-started λ integrates the step-end error like an integral controller and a hanging
+chain winds up and diverges; and the anchor of a loaded joint adds the tension stiffness
+(F·r)(I − r̂r̂ᵀ) to its body's rotation block (:func:`tension_stiffness`), without which a light
+link carrying a multiplier's load overshoots its rotation step and the chain explodes once it swings.
 """
 
 from __future__ import annotations
@@ -70,9 +76,14 @@ class JointData:
     distance: wp.array[wp.vec2]  # DISTANCE: [lo, hi] of ‖d‖ [m], < 0: no bound
     stiffness_linear: wp.array[wp.mat33]  # K_lin of this step, world [N/m]
     stiffness_angular: wp.array[wp.mat33]  # K_ang of this step, world [N·m/rad]
-    dual: int  # 1: augmented Lagrangian on (lambda_lin, lambda_ang)
-    lambda_lin: wp.array[wp.vec3]  # [N], world
-    lambda_ang: wp.array[wp.vec3]  # [N·m], world
+    dual: int  # 1: augmented Lagrangian (module docstring)
+    stabilization: float  # α: the share of the step-start residual C₀ a step leaves in place
+    lambda_lin: wp.array[wp.vec3]  # λ [N], world
+    lambda_ang: wp.array[wp.vec3]  # λ [N·m], world
+    residual0_lin: wp.array[wp.vec3]  # α C₀, world
+    residual0_ang: wp.array[wp.vec3]
+    bias_lin: wp.array[wp.vec3]  # λ − K α C₀: what the potential adds to K C (zero without the dual)
+    bias_ang: wp.array[wp.vec3]
     body_offsets: wp.array[wp.int32]  # CSR, body_count + 1
     body_entries: wp.array[wp.int32]  # joint * 2 + side (0: parent, 1: child)
     # Limit / drive axes (joint_axes.py), CSR by joint:
@@ -138,6 +149,10 @@ def joint_stiffness(
     if joints.dual != 0:
         joints.lambda_lin[j] = joints.lambda_lin[j] * dual_keep
         joints.lambda_ang[j] = joints.lambda_ang[j] * dual_keep
+        C_lin, C_ang = locked_residual(j, joints, body_q, body_com)
+        joints.residual0_lin[j] = joints.stabilization * C_lin
+        joints.residual0_ang[j] = joints.stabilization * C_ang
+        _update_bias(j, joints)
 
 
 # ---------------------------------------------------------------- geometry and wrench helpers
@@ -174,6 +189,18 @@ def scalar_block(j_lin: wp.vec3, j_ang: wp.vec3, gradient: float, k: float):
     """(f, τ, A, B, C) of a potential e(s) with ∂s/∂(c, θ) = (j_lin, j_ang), e' = gradient, e'' ≈ k."""
     return (-gradient * j_lin, -gradient * j_ang, k * wp.outer(j_lin, j_lin), k * wp.outer(j_lin, j_ang),
             k * wp.outer(j_ang, j_ang))
+
+
+@wp.func
+def tension_stiffness(r: wp.vec3, force: wp.vec3) -> wp.mat33:
+    """The PSD part of the curvature of −force·(R r) in θ: (F·r)(I − r̂ r̂ᵀ) while F pulls the anchor
+    away from the COM (exact for F ∥ r). Gauss–Newton drops it; an anchor carrying a multiplier's
+    load on a light body needs it, or the body's rotation step overshoots."""
+    tension = wp.dot(force, r)
+    length_sq = wp.length_sq(r)
+    if tension <= 0.0 or length_sq < 1.0e-12:
+        return wp.mat33(0.0)
+    return tension * (wp.identity(n=3, dtype=float) - wp.outer(r, r) / length_sq)
 
 
 @wp.func
@@ -267,7 +294,7 @@ def _angular_generic(side: int, j: int, joints: JointData, q_p: wp.quat, q_c: wp
     tau = wp.vec3(0.0)
     zero = wp.mat33(0.0)
     C = zero
-    lam = joints.lambda_ang[j]
+    lam = joints.bias_ang[j]
     sign = 1.0 - 2.0 * float(side)  # λ acts with +1 on the parent, −1 on the child
     if free == 0:
         tau = sign * (K * fixed_mismatch(q_p, q_c) + lam)
@@ -303,9 +330,9 @@ def _structural_block(side: int, j: int, joints: JointData, F_p: wp.transform, F
     if kind == JOINT_GENERIC:
         if joints.lin_free[j] > 0:
             P = locked_projector(q_p, joints.lin_axes[j], joints.lin_free[j])
-            f, tau, A, B, C = _projected_linear(side, F_p, F_c, c_p, c_c, P, K_lin, joints.lambda_lin[j])
+            f, tau, A, B, C = _projected_linear(side, F_p, F_c, c_p, c_c, P, K_lin, joints.bias_lin[j])
         else:
-            pull = K_lin * (o_c - o_p) + joints.lambda_lin[j]
+            pull = K_lin * (o_c - o_p) + joints.bias_lin[j]
             if side == 0:
                 f, tau, A, B, C = point_block(o_p - c_p, pull, K_lin)
             else:
@@ -316,11 +343,16 @@ def _structural_block(side: int, j: int, joints: JointData, F_p: wp.transform, F
     # BALL, REVOLUTE, FIXED: the original arithmetic, kept bit for bit (tests/test_golden.py).
     pull = K_lin * (o_c - o_p)
     if joints.dual != 0:
-        pull += joints.lambda_lin[j]
+        pull += joints.bias_lin[j]
     if side == 0:
         f, tau, A, B, C = point_block(o_p - c_p, pull, K_lin)
     else:
         f, tau, A, B, C = point_block(o_c - c_c, -pull, K_lin)
+    if joints.dual != 0:
+        r = o_p - c_p
+        if side == 1:
+            r = o_c - c_c
+        C += tension_stiffness(r, f)
     if kind == JOINT_REVOLUTE:
         a = joints.axis[j]
         a_p = wp.quat_rotate(q_p, a)
@@ -332,7 +364,7 @@ def _structural_block(side: int, j: int, joints: JointData, F_p: wp.transform, F
         tau += t
         C += h
         if joints.dual != 0:
-            lam = joints.lambda_ang[j]
+            lam = joints.bias_ang[j]
             if side == 0:
                 tau += lam - wp.dot(lam, a_p) * a_p
             else:
@@ -351,9 +383,9 @@ def _structural_block(side: int, j: int, joints: JointData, F_p: wp.transform, F
         C += K_ang
         if joints.dual != 0:
             if side == 0:
-                tau += joints.lambda_ang[j]
+                tau += joints.bias_ang[j]
             else:
-                tau -= joints.lambda_ang[j]
+                tau -= joints.bias_ang[j]
     return f, tau, A, B, C
 
 
@@ -386,6 +418,45 @@ def joint_block(
 # ---------------------------------------------------------------- augmented Lagrangian
 
 
+@wp.func
+def locked_residual(j: int, joints: JointData, body_q: wp.array[wp.transform], body_com: wp.array[wp.vec3]):
+    """(C_lin, C_ang), world: the violation of the joint's locked directions (the y of its potentials:
+    P d; the weld's rotation vector, the hinge's a_p × a_c, the universal's (C, 0, 0)); DISTANCE: none."""
+    F_p, F_c, c_p, c_c = joint_frames(j, joints, body_q, body_com)
+    q_p = wp.transform_get_rotation(F_p)
+    q_c = wp.transform_get_rotation(F_c)
+    kind = joints.kind[j]
+    zero = wp.vec3(0.0)
+    if kind == JOINT_DISTANCE:
+        return zero, zero
+    d = wp.transform_get_translation(F_c) - wp.transform_get_translation(F_p)
+    free = joints.ang_free[j]
+    if kind == JOINT_GENERIC:
+        d = locked_projector(q_p, joints.lin_axes[j], joints.lin_free[j]) * d
+    else:
+        free = 3 - 3 * int(kind == JOINT_FIXED) - 2 * int(kind == JOINT_REVOLUTE)  # BALL 3, REVOLUTE 1, FIXED 0
+    if free == 0:
+        return d, fixed_mismatch(q_p, q_c)
+    if free == 1:
+        a = joints.axis[j]
+        if kind == JOINT_GENERIC:
+            a = joints.ang_axes[j][0]
+        return d, wp.cross(wp.quat_rotate(q_p, a), wp.quat_rotate(q_c, a))
+    if free == 2:
+        C = wp.dot(wp.quat_rotate(q_p, joints.ang_axes[j][0]), wp.quat_rotate(q_c, joints.ang_axes[j][1]))
+        return d, wp.vec3(C, 0.0, 0.0)
+    return d, zero
+
+
+@wp.func
+def _update_bias(j: int, joints: JointData):
+    joints.bias_lin[j] = joints.lambda_lin[j] - joints.stiffness_linear[j] * joints.residual0_lin[j]
+    if joints.kind[j] == JOINT_GENERIC and joints.ang_free[j] == 2:  # scalar row: its stiffness is tr(K)/3
+        joints.bias_ang[j] = joints.lambda_ang[j] - _mean(joints.stiffness_angular[j]) * joints.residual0_ang[j]
+    else:
+        joints.bias_ang[j] = joints.lambda_ang[j] - joints.stiffness_angular[j] * joints.residual0_ang[j]
+
+
 @wp.kernel
 def update_joint_duals(
     # Model:
@@ -394,30 +465,12 @@ def update_joint_duals(
     # State in:
     body_q: wp.array[wp.transform],
 ):
-    """λ ← λ + K C after a sweep, C the locked residual of each joint (module docstring)."""
+    """λ ← λ + K (C − α C₀) after a sweep (module docstring), and the bias the potentials read."""
     j = wp.tid()
-    F_p, F_c, c_p, c_c = joint_frames(j, joints, body_q, body_com)
-    q_p = wp.transform_get_rotation(F_p)
-    q_c = wp.transform_get_rotation(F_c)
-    kind = joints.kind[j]
-    if kind == JOINT_DISTANCE:
-        return
-    d = wp.transform_get_translation(F_c) - wp.transform_get_translation(F_p)
-    P = wp.identity(n=3, dtype=float)
-    if kind == JOINT_GENERIC:
-        P = locked_projector(q_p, joints.lin_axes[j], joints.lin_free[j])
-    joints.lambda_lin[j] = P * (joints.lambda_lin[j] + joints.stiffness_linear[j] * (P * d))
+    C_lin, C_ang = locked_residual(j, joints, body_q, body_com)
+    joints.lambda_lin[j] = joints.lambda_lin[j] + joints.stiffness_linear[j] * (C_lin - joints.residual0_lin[j])
     K_ang = joints.stiffness_angular[j]
-    free = joints.ang_free[j]
-    if kind == JOINT_FIXED or (kind == JOINT_GENERIC and free == 0):
-        joints.lambda_ang[j] = joints.lambda_ang[j] + K_ang * fixed_mismatch(q_p, q_c)
-    elif kind == JOINT_REVOLUTE or (kind == JOINT_GENERIC and free == 1):
-        a = joints.axis[j]
-        if kind == JOINT_GENERIC:
-            a = joints.ang_axes[j][0]
-        a_p = wp.quat_rotate(q_p, a)
-        Q = wp.identity(n=3, dtype=float) - wp.outer(a_p, a_p)
-        joints.lambda_ang[j] = Q * (joints.lambda_ang[j] + K_ang * wp.cross(a_p, wp.quat_rotate(q_c, a)))
-    elif kind == JOINT_GENERIC and free == 2:
-        C = wp.dot(wp.quat_rotate(q_p, joints.ang_axes[j][0]), wp.quat_rotate(q_c, joints.ang_axes[j][1]))
-        joints.lambda_ang[j] = wp.vec3(joints.lambda_ang[j][0] + _mean(K_ang) * C, 0.0, 0.0)
+    if joints.kind[j] == JOINT_GENERIC and joints.ang_free[j] == 2:
+        K_ang = wp.identity(n=3, dtype=float) * _mean(K_ang)
+    joints.lambda_ang[j] = joints.lambda_ang[j] + K_ang * (C_ang - joints.residual0_ang[j])
+    _update_bias(j, joints)

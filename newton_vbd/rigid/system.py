@@ -400,7 +400,8 @@ class RigidSystem:
         solved = validate_bodies(model)
         self.body_count = n = model.body_count
         self.solved_count = int(solved.sum())
-        self.joints = JointSet.from_model(model, solved, dual=self.config.joint_augmented_lagrangian)
+        self.joints = JointSet.from_model(model, solved, dual=self.config.joint_augmented_lagrangian,
+                                          stabilization=self.config.joint_stabilization)
 
         device = self.device
         self.bodies = BodyModel()

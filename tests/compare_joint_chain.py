@@ -1,0 +1,32 @@
+"""The hanging chain of issue 12, ours (penalty, augmented Lagrangian) against Newton's SolverVBD.
+
+Five 0.1 kg links (0.1 m) on REVOLUTE joints under a 10 kg end body, 60 Hz, 10 iterations, 2 s,
+hanging at rest (tilt 0) or released at a tilt. Prints the largest and the final anchor separation
+of any joint. Run: ``python tests/compare_joint_chain.py [tilt_deg ...]``.
+"""
+
+import sys
+
+import numpy as np
+
+import newton
+from newton_vbd.config import RigidConfig
+from newton_vbd.rigid.system import RigidSystem
+from test_joints import anchor_separation, hanging_chain, simulate_chain
+
+
+def main(tilts):
+    for tilt in tilts:
+        model = hanging_chain(tilt=np.radians(tilt))
+        solvers = {
+            "newton_vbd penalty (default)": RigidSystem(model),
+            "newton_vbd augmented Lagrangian": RigidSystem(model, RigidConfig(joint_augmented_lagrangian=True)),
+            "newton.solvers.SolverVBD": newton.solvers.SolverVBD(model, iterations=10),
+        }
+        for name, solver in solvers.items():
+            worst, final = simulate_chain(model, solver)
+            print(f"tilt {tilt:4.0f}°  {name:32s} max {worst * 1e3:8.3f} mm  final {final * 1e3:8.3f} mm", flush=True)
+
+
+if __name__ == "__main__":
+    main([float(a) for a in sys.argv[1:]] or [0.0, 30.0])
