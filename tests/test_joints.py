@@ -69,14 +69,25 @@ def _wrap(a):
     return np.arctan2(np.sin(a), np.cos(a))
 
 
+def _qlog(q):
+    v, w = (q[:3], q[3]) if q[3] >= 0 else (-q[:3], -q[3])
+    s = np.linalg.norm(v)
+    return 2.0 * v if s < 1e-300 else v * (2.0 * np.arctan2(s, w) / s)
+
+
+def _qinv(q):
+    return np.array([-q[0], -q[1], -q[2], q[3]])
+
+
 # ------------------------------------------------------------------ scenes
 
 
 class Case:
     """A two-body scene with one joint, its free-axis motion and the oracle's description."""
 
-    def __init__(self, name, add_joint, lin=(), ang=(), distance=None, rows=()):
+    def __init__(self, name, add_joint, lin=(), ang=(), distance=None, rows=(), rod=None):
         self.name, self.add_joint, self.lin, self.ang, self.distance, self.rows = name, add_joint, lin, ang, distance, rows
+        self.rod = rod  # (ke (6,), kd (6,), rest quaternion)
 
 
 def _axis(v):
@@ -87,6 +98,9 @@ def _axis(v):
 AX_U = _axis([1.0, 2.0, 0.5])
 AX_V = _axis(np.cross(AX_U, [0.0, 0.0, 1.0]))
 AX_W = np.cross(AX_U, AX_V)
+ROD_KE = np.array([800.0, 900.0, 1200.0, 30.0, 40.0, 20.0])  # shear, shear, stretch [N/m]; bend, bend, twist [N·m/rad]
+ROD_KD = np.array([5.0, 6.0, 7.0, 0.5, 0.6, 0.4])
+ROD_REST = _qexp(np.array([0.3, -0.2, 0.5]))
 
 CASES = [
     Case("prismatic", lambda b, p, c, xp, xc: b.add_joint_prismatic(p, c, parent_xform=xp, child_xform=xc,
@@ -103,6 +117,11 @@ CASES = [
     Case("distance", lambda b, p, c, xp, xc: b.add_joint_distance(p, c, parent_xform=xp, child_xform=xc,
                                                                     min_distance=0.2, max_distance=0.3),
          distance=(0.2, 0.3)),
+    Case("rod", lambda b, p, c, xp, xc: b.add_joint_rod(
+        p, c, parent_xform=xp, child_xform=xc, rest_rotation=wp.quat(*ROD_REST), stretch_stiffness=ROD_KE[2],
+        stretch_damping=ROD_KD[2], shear_stiffness=ROD_KE[0], shear_damping=ROD_KD[0], bend_stiffness=ROD_KE[3],
+        bend_damping=ROD_KD[3], twist_stiffness=ROD_KE[5], twist_damping=ROD_KD[5]),
+         rod=(ROD_KE[[0, 0, 2, 3, 3, 5]], ROD_KD[[0, 0, 2, 3, 3, 5]], ROD_REST)),
     # limits and drives: (axis index in lin + ang, lower, upper, limit ke, limit kd, mode, target ke, kd)
     Case("prismatic_limit_drive", lambda b, p, c, xp, xc: b.add_joint_prismatic(
         p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_U), limit_lower=-0.1, limit_upper=0.2,
@@ -143,6 +162,8 @@ def _joint_motion(case, amounts):
         q = _qmul(q, _qexp(a * s))  # Newton's D6 order: rot = R_a₀(q₀) R_a₁(q₁)
     if case.distance is not None:
         p = np.array([0.3 + amounts[0], 0.0, 0.0])
+    if case.rod is not None:
+        q = case.rod[2]
     return p, q
 
 
@@ -165,6 +186,10 @@ def _oracle_energy(case, frames, com, poses, start, targets):
     F_p, F_c = _compose(bodies[0], frames[0]), _compose(bodies[1], frames[1])
     R_p, R_c = _rot(F_p[1]), _rot(F_c[1])
     d = F_c[0] - F_p[0]
+    if case.rod is not None:
+        ke, kd, rest = case.rod
+        strain = np.concatenate([R_p.T @ d, _qlog(_qmul(_qinv(rest), _qmul(_qinv(F_p[1]), F_c[1])))])
+        return 0.5 * np.sum(ke * strain ** 2) + 0.5 * np.sum(kd / DT * (strain - start) ** 2)
     if case.distance is not None:
         length = np.linalg.norm(d)
         return 0.5 * K_LIN * (length - np.clip(length, *case.distance)) ** 2
@@ -263,6 +288,7 @@ def _setup(case, seed):
     model, frames = _build(case, rng)
     # distance: just beyond its upper bound, where the one-sided term is active (GN gap ~ excess/ℓ)
     amounts = rng.uniform(-0.6, 0.6, len(case.lin) + len(case.ang)) if case.distance is None else [DISTANCE_EXCESS]
+    amounts = np.asarray(amounts, np.float64)
     if case.rows:
         amounts[0] = 0.05  # inside the limits of the limit cases
     start_poses = _satisfied_poses(model, case, frames, amounts)
@@ -279,6 +305,9 @@ def _setup(case, seed):
     system._prepare_joints(state, control, DT)
     start = system.joints.data.axis_start.numpy().astype(np.float64)
     np.testing.assert_allclose(start, [amounts[row[0]] for row in case.rows], atol=1e-5)
+    if case.rod is not None:
+        start = system.joints.data.rod_start.numpy()[0].astype(np.float64)  # (y, φ) at rest: 0
+        np.testing.assert_allclose(start, 0.0, atol=1e-5)
     com = model.body_com.numpy().astype(np.float64)
 
     def energy(poses):
@@ -475,3 +504,37 @@ def test_augmented_lagrangian_holds_a_heavy_chain(tilt_deg, record_property):
           f"augmented Lagrangian max {dual[0] * 1e3:.2f} / final {dual[1] * 1e3:.2f} mm")
     assert dual[1] < AL_FINAL_GAP and dual[0] < AL_MAX_GAP
     assert penalty[1] > 10 * dual[1]  # the scene does load the joints
+
+
+# ------------------------------------------------------------------ scenes: a rod joint
+
+ROD_ANGLE_RTOL = 0.01  # static deflection against its torque balance
+
+
+def test_rod_cantilever_bends_to_its_torque_balance(record_property):
+    """A 1 kg, 0.5 m segment on a ROD joint to the world, horizontal at rest, sags to k φ = m g (L/2) cos φ."""
+    mass, length, k_bend = 1.0, 0.5, 10.0
+    b = newton.ModelBuilder()
+    tangent_x = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), 0.5 * np.pi)  # anchor +Z (the tangent) → world x
+    inertia = mass / 12.0 * np.diag([1e-4, length ** 2, length ** 2])
+    body = b.add_link(xform=wp.transform(wp.vec3(0.5 * length, 0.0, 1.0), wp.quat_identity()), mass=mass,
+                      inertia=wp.mat33(*inertia.flatten()))
+    joint = b.add_joint_rod(-1, body, parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), tangent_x),
+                            child_xform=wp.transform(wp.vec3(-0.5 * length, 0.0, 0.0), tangent_x),
+                            stretch_stiffness=1.0e6, bend_stiffness=k_bend, bend_damping=1.0)
+    b.add_articulation([joint])
+    model = b.finalize("cpu")
+    system = RigidSystem(model)
+    s0, s1 = model.state(), model.state()
+    for _ in range(180):
+        system.step(s0, s1, None, 1.0 / 60.0, 10)
+        s0, s1 = s1, s0
+    q = s0.body_q.numpy()[0].astype(np.float64)
+    sag = float(2.0 * np.arctan2(q[4], q[6]))  # rotation about +y: positive tips the free end down
+    phi = 0.2
+    for _ in range(50):  # k φ = m g (L/2) cos φ by fixed point
+        phi = mass * G * 0.5 * length * np.cos(phi) / k_bend
+    record_property("rod_sag_relative_error", sag / phi - 1)
+    print(f"rod cantilever: sag {sag:.5f} rad, torque balance {phi:.5f} rad")
+    assert sag == pytest.approx(phi, rel=ROD_ANGLE_RTOL)
+    assert np.abs(s0.body_qd.numpy()).max() < 1e-3  # settled

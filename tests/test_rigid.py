@@ -426,18 +426,16 @@ def test_ball_and_fixed_joints_hold(record_property):
     assert np.abs(q[:, 0, 0]).max() > 0.05  # it did swing
 
 
-@pytest.mark.parametrize("kind", ["rod", "ball_limit"])
+@pytest.mark.parametrize("kind", ["d6_skew", "ball_limit"])
 def test_unmodeled_joint_raises(kind):
-    """A ROD joint, or a limit on a DOF newton_vbd cannot limit, raises and says what to do."""
+    """A D6 with skew axes, or a limit on a DOF newton_vbd cannot limit, raises and says what to do."""
     b = newton.ModelBuilder()
     body = b.add_link(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), label="slider")
     b.add_shape_box(body, hx=0.1, hy=0.1, hz=0.1)
     dof = newton.ModelBuilder.JointDofConfig
-    if kind == "rod":
-        joint = b.add_joint(newton.JointType.ROD, -1, body, label="rail",
-                            linear_axes=[dof(axis=a) for a in newton.Axis],
-                            angular_axes=[dof(axis=a) for a in newton.Axis])
-        message = r"ROD joint 0 'rail'.*not modeled.*SolverVBD"
+    if kind == "d6_skew":
+        joint = b.add_joint_d6(-1, body, label="rail", linear_axes=[dof(axis=(1.0, 0.0, 0.0)), dof(axis=(1.0, 1.0, 0.0))])
+        message = r"D6 joint 0 'rail' has non-orthogonal axes.*author them orthogonal"
     else:
         joint = b.add_joint(newton.JointType.BALL, -1, body, label="rail",
                             angular_axes=[dof(axis=a, limit_lower=-0.5, limit_upper=0.5) for a in newton.Axis])

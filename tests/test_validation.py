@@ -60,15 +60,17 @@ def test_bad_springs_and_bending():
 
 
 def test_bad_rigid_bodies_and_joints():
-    """The rigid side validates at construction too: a massless dynamic body, an unsupported joint."""
+    """The rigid side validates at construction too: a massless dynamic body, a limit it cannot model."""
     b = newton.ModelBuilder()
     b.add_body(label="ghost")  # no shapes, no mass
     with pytest.raises(ValueError, match=r"body 0 'ghost' is dynamic but has mass 0.*is_kinematic"):
         newton_vbd.SolverVBD(b.finalize("cpu"))
     b = newton.ModelBuilder()
     body = b.add_link(mass=1.0, inertia=wp.mat33(np.eye(3, dtype=np.float32) * 0.01))
-    b.add_joint_prismatic(-1, body, axis=(1.0, 0.0, 0.0), label="rail")
-    with pytest.raises(ValueError, match=r"joint 0 'rail' is a PRISMATIC joint.*FIXED, BALL or REVOLUTE"):
+    dof = newton.ModelBuilder.JointDofConfig
+    b.add_joint(newton.JointType.BALL, -1, body, label="rail",
+                angular_axes=[dof(axis=a, limit_lower=-0.5, limit_upper=0.5) for a in newton.Axis])
+    with pytest.raises(ValueError, match=r"BALL joint 0 'rail' has a limit or drive on DOF 0.*PRISMATIC, REVOLUTE"):
         newton_vbd.SolverVBD(b.finalize("cpu"))
 
 

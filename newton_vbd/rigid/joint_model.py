@@ -3,10 +3,9 @@
 Every :class:`newton.JointType` is either modeled (:mod:`newton_vbd.rigid.joints`) or rejected
 with a ``ValueError`` that says what to do:
 
-* FIXED, BALL, REVOLUTE, PRISMATIC, DISTANCE: modeled; D6: any mix of free linear axes (orthogonal)
-  and free angular axes (orthogonal, 0 … 3 of them).
+* FIXED, BALL, REVOLUTE, PRISMATIC, DISTANCE, ROD: modeled; D6: any mix of free linear axes
+  (orthogonal) and free angular axes (orthogonal, 0 … 3 of them).
 * FREE: nothing to model (a free body).
-* ROD: rejected (not modeled yet).
 * Limits and drives (:mod:`newton_vbd.rigid.joint_axes`) on PRISMATIC, REVOLUTE and D6 linear axes,
   and on the angular axis of a D6 with one free angular axis; set on any other DOF (BALL, FREE,
   a D6 with 2–3 free angular axes) they are rejected rather than silently ignored.
@@ -20,7 +19,7 @@ import numpy as np
 import warp as wp
 from newton import MAXVAL, JointTargetMode, JointType, Model
 
-from .joints import JOINT_BALL, JOINT_DISTANCE, JOINT_FIXED, JOINT_GENERIC, JOINT_REVOLUTE, JointData
+from .joints import JOINT_BALL, JOINT_DISTANCE, JOINT_FIXED, JOINT_GENERIC, JOINT_REVOLUTE, JOINT_ROD, JointData
 
 _KINDS = {
     int(JointType.BALL): JOINT_BALL,
@@ -29,6 +28,7 @@ _KINDS = {
     int(JointType.PRISMATIC): JOINT_GENERIC,
     int(JointType.D6): JOINT_GENERIC,
     int(JointType.DISTANCE): JOINT_DISTANCE,
+    int(JointType.ROD): JOINT_ROD,
 }
 _DRIVEN = (int(JointTargetMode.POSITION), int(JointTargetMode.VELOCITY), int(JointTargetMode.POSITION_VELOCITY))
 _ORTHOGONAL = 1.0e-4  # |cos| between D6 axes below which they count as orthogonal (float32 authoring)
@@ -57,6 +57,7 @@ class _ModelJoints:
         self.lower, self.upper = dof(model.joint_limit_lower), dof(model.joint_limit_upper)
         self.limit_ke, self.limit_kd = dof(model.joint_limit_ke), dof(model.joint_limit_kd)
         self.mode = dof(model.joint_target_mode).astype(np.int64)
+        self.rest_q = model.joint_rest_q.numpy() if model.joint_coord_count else np.zeros(0)
         self.target_ke, self.target_kd = dof(model.joint_target_ke), dof(model.joint_target_kd)
 
     def where(self, j: int) -> str:
@@ -100,6 +101,8 @@ class _Joint:
     ang_free: int
     ang_axes: np.ndarray
     distance: tuple[float, float]
+    rod: np.ndarray  # (2, 6): ke, kd of (shear x, shear y, stretch z, bend x, bend y, twist z)
+    rod_rest: np.ndarray
     modeled_dofs: list[tuple[int, np.ndarray, bool]]  # (local dof, joint-frame axis, angular)
 
 
@@ -107,8 +110,9 @@ def _describe(mj: _ModelJoints, j: int) -> _Joint:
     """The device fields of joint ``j`` (modeled type), validated."""
     t, (n_lin, n_ang), start = int(mj.type[j]), (int(x) for x in mj.dof_dim[j]), int(mj.qd_start[j])
     zero = np.zeros((3, 3))
-    joint = _Joint(_KINDS[t], np.zeros(3), 0, zero.copy(), 0, zero.copy(), (-1.0, -1.0), [])
-    expected = {int(JointType.REVOLUTE): (0, 1), int(JointType.PRISMATIC): (1, 0)}.get(t)
+    joint = _Joint(_KINDS[t], np.zeros(3), 0, zero.copy(), 0, zero.copy(), (-1.0, -1.0), np.zeros((2, 6)),
+                   np.array([0.0, 0.0, 0.0, 1.0]), [])
+    expected = {int(JointType.REVOLUTE): (0, 1), int(JointType.PRISMATIC): (1, 0), int(JointType.ROD): (3, 3)}.get(t)
     if expected is not None and (n_lin, n_ang) != expected:
         raise ValueError(f"{mj.where(j)} has dof_dim {(n_lin, n_ang)}, expected {expected}; "
                          f"add it with ModelBuilder.add_joint_{_name(t).lower()}")
@@ -123,6 +127,11 @@ def _describe(mj: _ModelJoints, j: int) -> _Joint:
         joint.modeled_dofs = [(i, lin[i], False) for i in range(n_lin)]
         if n_ang == 1:
             joint.modeled_dofs.append((n_lin, ang[0], True))
+    elif t == int(JointType.ROD):
+        joint.rod = np.stack([mj.target_ke[start:start + 6], mj.target_kd[start:start + 6]])
+        rest = mj.rest_q[int(mj.q_start[j]) + 3:int(mj.q_start[j]) + 7].astype(np.float64)
+        joint.rod_rest = rest / np.linalg.norm(rest)
+        joint.modeled_dofs = [(i, None, False) for i in range(6)]  # the material, used above
     elif t == int(JointType.DISTANCE):
         joint.distance = (float(mj.lower[start]), float(mj.upper[start]))
         joint.modeled_dofs = [(0, None, False)]  # the distance bounds: its "limit", used above
@@ -147,11 +156,6 @@ def _check_unmodeled_dofs(mj: _ModelJoints, j: int, modeled: set[int]) -> None:
 def _validate_types(mj: _ModelJoints) -> None:
     for j in range(mj.count):
         t = int(mj.type[j])
-        if t == int(JointType.ROD):
-            raise ValueError(
-                f"{mj.where(j)}: ROD (cable) joints are not modeled by newton_vbd yet: simulate the cable with "
-                "newton.solvers.SolverVBD, or build it from BALL joints (bend and twist become free)"
-            )
         if t not in _KINDS and t != int(JointType.FREE):
             raise ValueError(f"{mj.where(j)} has an unknown joint type {t}; newton_vbd models "
                              f"{', '.join(_name(k) for k in _KINDS)} and FREE joints")
@@ -173,7 +177,7 @@ class JointSet:
         """Validate ``model``'s joints and upload the ones that act on a solved (dynamic) body.
 
         Raises:
-            ValueError: a ROD or unknown joint type, a joint on one body, a malformed joint (wrong
+            ValueError: an unknown joint type, a joint on one body, a malformed joint (wrong
                 dof_dim, zero or non-orthogonal axes), or a limit/drive newton_vbd cannot model.
         """
         mj = _ModelJoints(model)
@@ -220,6 +224,10 @@ class JointSet:
         data.ang_free = upload([d.ang_free for d in described], wp.int32)
         data.ang_axes = upload([d.ang_axes for d in described], wp.mat33, (3, 3))
         data.distance = upload([d.distance for d in described], wp.vec2, (2,))
+        data.rod_ke = upload([d.rod[0] for d in described], wp.spatial_vector, (6,))
+        data.rod_kd = upload([d.rod[1] for d in described], wp.spatial_vector, (6,))
+        data.rod_rest = upload([d.rod_rest for d in described], wp.quat, (4,))
+        data.rod_start = wp.zeros(len(keep), dtype=wp.spatial_vector, device=device)
         data.stiffness_linear = wp.zeros(len(keep), dtype=wp.mat33, device=device)
         data.stiffness_angular = wp.zeros(len(keep), dtype=wp.mat33, device=device)
         data.dual = int(dual)
@@ -251,7 +259,7 @@ class JointSet:
         """The limit/drive axes of the kept joints (CSR by joint); returns each axis's joint."""
         rows, offsets = [], [0]
         for k, (j, joint) in enumerate(zip(keep, described)):
-            if joint.kind != JOINT_DISTANCE:
+            if joint.kind not in (JOINT_DISTANCE, JOINT_ROD):
                 for local, axis, angular in joint.modeled_dofs:
                     dof = int(mj.qd_start[j]) + local
                     if mj.has_limit(dof) or mj.has_drive(dof):

@@ -12,6 +12,9 @@ o: frame origins, R: rotations of F_c, F_p):
     E_ang = ½ k_ang ((R_p a₀)·(R_c a₁))²        D6 with two free angular axes a₀ ⊥ a₁ (Newton's
                                                  order: rot = R_a₀(q₀) R_a₁(q₁) keeps R_c a₁ ⊥ R_p a₀)
     E_dist = ½ k_lin (‖d‖ − clamp(‖d‖, lo, hi))²  DISTANCE (bounds < 0: none)
+    E_rod = ½ Σ ke_i y_i² + ½ Σ ke_i φ_i²         ROD: y = R_pᵀ d (shear, shear, stretch), φ = log(q_rest⁻¹
+                                                 q_p⁻¹ q_c) (bend, bend, twist), Newton's material
+                                                 joint_target_ke/kd (uncapped: they are the material)
 
 so E_ang ≈ ½ k_ang ‖φ_locked‖² at a small relative rotation φ; BALL and D6 with three free angular
 axes have no E_ang. The free axes' limits and drives are scalar potentials of the joint coordinate
@@ -51,11 +54,11 @@ from __future__ import annotations
 import warp as wp
 
 from .joint_axes import axis_block
-from .math import body_com_world, point_block, world_inertia
+from .math import body_com_world, point_block, quat_log, world_inertia
 
 wp.set_module_options({"enable_backward": False})
 
-JOINT_BALL, JOINT_REVOLUTE, JOINT_FIXED, JOINT_GENERIC, JOINT_DISTANCE = range(5)
+JOINT_BALL, JOINT_REVOLUTE, JOINT_FIXED, JOINT_GENERIC, JOINT_DISTANCE, JOINT_ROD = range(6)
 """Device kinds: GENERIC is PRISMATIC and D6 (free axes in ``lin_axes`` / ``ang_axes``)."""
 
 
@@ -74,6 +77,10 @@ class JointData:
     ang_free: wp.array[wp.int32]  # GENERIC: free angular axes, rows of ang_axes
     ang_axes: wp.array[wp.mat33]
     distance: wp.array[wp.vec2]  # DISTANCE: [lo, hi] of ‖d‖ [m], < 0: no bound
+    rod_ke: wp.array[wp.spatial_vector]  # ROD: shear x, y, stretch z [N/m]; bend x, y, twist z [N·m/rad]
+    rod_kd: wp.array[wp.spatial_vector]  # ROD: their dampings [N·s/m], [N·m·s/rad]
+    rod_rest: wp.array[wp.quat]  # ROD: the child anchor's rotation relative to the parent's at rest
+    rod_start: wp.array[wp.spatial_vector]  # ROD: (y, φ) at the step start
     stiffness_linear: wp.array[wp.mat33]  # K_lin of this step, world [N/m]
     stiffness_angular: wp.array[wp.mat33]  # K_ang of this step, world [N·m/rad]
     dual: int  # 1: augmented Lagrangian (module docstring)
@@ -146,6 +153,10 @@ def joint_stiffness(
     inv_cap = dt * dt / stiffness_cap
     joints.stiffness_linear[j] = _series_stiffness(linear_stiffness, W_lin, inv_cap)
     joints.stiffness_angular[j] = _series_stiffness(angular_stiffness, W_ang, inv_cap)
+    if joints.kind[j] == JOINT_ROD:
+        F_p, F_c, c_p, c_c = joint_frames(j, joints, body_q, body_com)
+        y, phi = rod_strains(F_p, F_c, joints.rod_rest[j])
+        joints.rod_start[j] = wp.spatial_vector(y, phi)
     if joints.dual != 0:
         joints.lambda_lin[j] = joints.lambda_lin[j] * dual_keep
         joints.lambda_ang[j] = joints.lambda_ang[j] * dual_keep
@@ -237,6 +248,56 @@ def fixed_mismatch(q_p: wp.quat, q_c: wp.quat) -> wp.vec3:
     return mismatch
 
 
+# ---------------------------------------------------------------- rods
+
+
+@wp.func
+def right_jacobian_inverse(phi: wp.vec3) -> wp.mat33:
+    """J_r⁻¹(φ) of SO(3): log(exp(φ) exp(w)) = φ + J_r⁻¹(φ) w + O(w²)."""
+    angle = wp.length(phi)
+    X = wp.skew(phi)
+    coefficient = 1.0 / 12.0 + angle * angle / 720.0  # the series below ~1e-2 rad (float32 cancellation)
+    if angle > 1.0e-2:
+        coefficient = 1.0 / (angle * angle) - (1.0 + wp.cos(angle)) / (2.0 * angle * wp.sin(angle))
+    return wp.identity(n=3, dtype=float) + 0.5 * X + coefficient * (X * X)
+
+
+@wp.func
+def rod_strains(F_p: wp.transform, F_c: wp.transform, rest: wp.quat):
+    """(y, φ): y = R_pᵀ d (shear x, y, stretch z in the parent anchor frame), φ = log(q_rest⁻¹ q_p⁻¹ q_c)
+    (bend x, y, twist z in the child anchor frame; 0 at structural rest)."""
+    q_p = wp.transform_get_rotation(F_p)
+    y = wp.quat_rotate_inv(q_p, wp.transform_get_translation(F_c) - wp.transform_get_translation(F_p))
+    e = wp.quat_inverse(rest) * wp.quat_inverse(q_p) * wp.transform_get_rotation(F_c)
+    return y, quat_log(e)
+
+
+@wp.func
+def _rod(side: int, j: int, joints: JointData, F_p: wp.transform, F_c: wp.transform, c_p: wp.vec3, c_c: wp.vec3,
+         dt: float):
+    """E = ½ Σ ke_i y_i² + ½ Σ ke_i φ_i² plus the dampers kd_i/(2h) (· − ·_t)², diagonal in (y, φ):
+    ∂y/∂(c_p, θ_p) = (−R_pᵀ, R_pᵀ[o_c − c_p]×), ∂y/∂(c_c, θ_c) = (R_pᵀ, −R_pᵀ[r_c]×) and
+    ∂φ/∂θ_c = J_r⁻¹(φ) R_cᵀ = −∂φ/∂θ_p (right and left perturbations of q_rest⁻¹ q_p⁻¹ q_c)."""
+    y, phi = rod_strains(F_p, F_c, joints.rod_rest[j])
+    ke = joints.rod_ke[j]
+    kd = joints.rod_kd[j] / dt
+    start = joints.rod_start[j]
+    k_lin = wp.spatial_top(ke) + wp.spatial_top(kd)
+    g_lin = wp.cw_mul(wp.spatial_top(ke), y) + wp.cw_mul(wp.spatial_top(kd), y - wp.spatial_top(start))
+    k_ang = wp.spatial_bottom(ke) + wp.spatial_bottom(kd)
+    g_ang = wp.cw_mul(wp.spatial_bottom(ke), phi) + wp.cw_mul(wp.spatial_bottom(kd), phi - wp.spatial_bottom(start))
+    Rt = wp.transpose(wp.quat_to_matrix(wp.transform_get_rotation(F_p)))
+    o_c = wp.transform_get_translation(F_c)
+    J_ang = right_jacobian_inverse(phi) * wp.transpose(wp.quat_to_matrix(wp.transform_get_rotation(F_c)))
+    if side == 0:
+        f, tau, A, B, C = vector_block(-Rt, Rt * wp.skew(o_c - c_p), g_lin, wp.diag(k_lin))
+        J_ang = -J_ang
+    else:
+        f, tau, A, B, C = vector_block(Rt, -(Rt * wp.skew(o_c - c_c)), g_lin, wp.diag(k_lin))
+    fa, ta, Aa, Ba, Ca = vector_block(wp.mat33(0.0), J_ang, g_ang, wp.diag(k_ang))
+    return f, tau + ta, A, B, C + Ca
+
+
 # ---------------------------------------------------------------- structural terms
 
 
@@ -316,7 +377,7 @@ def _angular_generic(side: int, j: int, joints: JointData, q_p: wp.quat, q_c: wp
 
 @wp.func
 def _structural_block(side: int, j: int, joints: JointData, F_p: wp.transform, F_c: wp.transform,
-                      c_p: wp.vec3, c_c: wp.vec3):
+                      c_p: wp.vec3, c_c: wp.vec3, dt: float):
     """(f, τ, A, B, C) of the joint's own potential (module docstring) on one side."""
     o_p = wp.transform_get_translation(F_p)
     o_c = wp.transform_get_translation(F_c)
@@ -327,6 +388,8 @@ def _structural_block(side: int, j: int, joints: JointData, F_p: wp.transform, F
     kind = joints.kind[j]
     if kind == JOINT_DISTANCE:
         return _distance(side, F_p, F_c, c_p, c_c, joints.distance[j], K_lin)
+    if kind == JOINT_ROD:
+        return _rod(side, j, joints, F_p, F_c, c_p, c_c, dt)
     if kind == JOINT_GENERIC:
         if joints.lin_free[j] > 0:
             P = locked_projector(q_p, joints.lin_axes[j], joints.lin_free[j])
@@ -402,7 +465,7 @@ def joint_block(
     j = entry >> 1
     side = entry & 1
     F_p, F_c, c_p, c_c = joint_frames(j, joints, body_q, body_com)
-    f, tau, A, B, C = _structural_block(side, j, joints, F_p, F_c, c_p, c_c)
+    f, tau, A, B, C = _structural_block(side, j, joints, F_p, F_c, c_p, c_c, dt)
     for k in range(joints.axis_offsets[j], joints.axis_offsets[j + 1]):
         fa, ta, Aa, Ba, Ca = axis_block(k, side, F_p, F_c, c_p, c_c, joints.axis_dir, joints.axis_perp,
                                         joints.axis_angular, joints.axis_limit, joints.axis_mode, joints.axis_gain,
@@ -427,7 +490,7 @@ def locked_residual(j: int, joints: JointData, body_q: wp.array[wp.transform], b
     q_c = wp.transform_get_rotation(F_c)
     kind = joints.kind[j]
     zero = wp.vec3(0.0)
-    if kind == JOINT_DISTANCE:
+    if kind == JOINT_DISTANCE or kind == JOINT_ROD:
         return zero, zero
     d = wp.transform_get_translation(F_c) - wp.transform_get_translation(F_p)
     free = joints.ang_free[j]
