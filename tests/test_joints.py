@@ -122,19 +122,23 @@ CASES = [
         stretch_damping=ROD_KD[2], shear_stiffness=ROD_KE[0], shear_damping=ROD_KD[0], bend_stiffness=ROD_KE[3],
         bend_damping=ROD_KD[3], twist_stiffness=ROD_KE[5], twist_damping=ROD_KD[5]),
          rod=(ROD_KE[[0, 0, 2, 3, 3, 5]], ROD_KD[[0, 0, 2, 3, 3, 5]], ROD_REST)),
-    # limits and drives: (axis index in lin + ang, lower, upper, limit ke, limit kd, mode, target ke, kd)
+    # limits, drives, passive springs: (axis index in lin + ang, lower, upper, limit ke, limit kd, mode,
+    # target ke, kd, joint_stiffness, joint_damping, joint_rest_q)
     Case("prismatic_limit_drive", lambda b, p, c, xp, xc: b.add_joint_prismatic(
         p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_U), limit_lower=-0.1, limit_upper=0.2,
         limit_ke=3.0e3, limit_kd=20.0, target_ke=500.0, target_kd=8.0),
-         lin=[AX_U], rows=[(0, -0.1, 0.2, 3.0e3, 20.0, JointTargetMode.POSITION, 500.0, 8.0)]),
+         lin=[AX_U], rows=[(0, -0.1, 0.2, 3.0e3, 20.0, JointTargetMode.POSITION, 500.0, 8.0, 0.0, 0.0, 0.0)]),
     Case("revolute_limit_drive", lambda b, p, c, xp, xc: b.add_joint_revolute(
         p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_V), limit_lower=-0.5, limit_upper=0.4,
         limit_ke=300.0, limit_kd=2.0, target_ke=50.0, target_kd=3.0),
-         ang=[AX_V], rows=[(0, -0.5, 0.4, 300.0, 2.0, JointTargetMode.POSITION, 50.0, 3.0)]),
+         ang=[AX_V], rows=[(0, -0.5, 0.4, 300.0, 2.0, JointTargetMode.POSITION, 50.0, 3.0, 0.0, 0.0, 0.0)]),
     Case("d6_velocity_drive", lambda b, p, c, xp, xc: b.add_joint_d6(
         p, c, parent_xform=xp, child_xform=xc, linear_axes=[DOF(axis=tuple(AX_W))],
         angular_axes=[DOF(axis=tuple(AX_U), target_kd=4.0, actuator_mode=JointTargetMode.VELOCITY)]),
-         lin=[AX_W], ang=[AX_U], rows=[(1, -1e10, 1e10, 0.0, 0.0, JointTargetMode.VELOCITY, 0.0, 4.0)]),
+         lin=[AX_W], ang=[AX_U], rows=[(1, -1e10, 1e10, 0.0, 0.0, JointTargetMode.VELOCITY, 0.0, 4.0, 0.0, 0.0, 0.0)]),
+    Case("revolute_passive_spring", lambda b, p, c, xp, xc: b.add_joint_revolute(
+        p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_W), stiffness=40.0, damping=2.0, rest_q=0.3),
+         ang=[AX_W], rows=[(0, -1e10, 1e10, 0.0, 0.0, JointTargetMode.NONE, 0.0, 0.0, 40.0, 2.0, 0.3)]),
 ]
 
 
@@ -202,7 +206,7 @@ def _oracle_energy(case, frames, com, poses, start, targets):
     elif len(case.ang) == 2:
         energy += 0.5 * K_ANG * np.dot(R_p @ case.ang[0], R_c @ case.ang[1]) ** 2
     axes = list(case.lin) + list(case.ang)
-    for r, (index, lower, upper, lke, lkd, mode, ke, kd) in enumerate(case.rows):
+    for r, (index, lower, upper, lke, lkd, mode, ke, kd, pk, pd, rest) in enumerate(case.rows):
         angular = index >= len(case.lin)
         if angular:
             a = axes[index]
@@ -216,10 +220,13 @@ def _oracle_energy(case, frames, com, poses, start, targets):
         if s < lower or s > upper:
             outside = s - np.clip(s, lower, upper)
             energy += 0.5 * lke * outside ** 2 + 0.5 * lkd / DT * moved ** 2
-        if mode != JointTargetMode.VELOCITY:
+        if mode in (JointTargetMode.POSITION, JointTargetMode.POSITION_VELOCITY):
             error = _wrap(s - targets[r, 0]) if angular else s - targets[r, 0]
             energy += 0.5 * ke * error ** 2
-        energy += 0.5 * kd / DT * (moved - DT * targets[r, 1]) ** 2
+        if mode != JointTargetMode.NONE:
+            energy += 0.5 * kd / DT * (moved - DT * targets[r, 1]) ** 2
+        stretch = _wrap(s - rest) if angular else s - rest
+        energy += 0.5 * pk * stretch ** 2 + 0.5 * pd / DT * moved ** 2
     return energy
 
 
@@ -291,6 +298,9 @@ def _setup(case, seed):
     amounts = np.asarray(amounts, np.float64)
     if case.rows:
         amounts[0] = 0.05  # inside the limits of the limit cases
+    for row in case.rows:
+        if row[8] > 0.0:
+            amounts[row[0]] = row[10]  # a passive spring at rest: the satisfied pose is a minimum
     start_poses = _satisfied_poses(model, case, frames, amounts)
     control = model.control()
     targets = np.zeros((len(case.rows), 2))

@@ -439,7 +439,7 @@ def test_unmodeled_joint_raises(kind):
     else:
         joint = b.add_joint(newton.JointType.BALL, -1, body, label="rail",
                             angular_axes=[dof(axis=a, limit_lower=-0.5, limit_upper=0.5) for a in newton.Axis])
-        message = r"BALL joint 0 'rail' has a limit or drive on DOF 0.*PRISMATIC, REVOLUTE and D6"
+        message = r"BALL joint 0 'rail' has a limit, drive or passive spring on DOF 0.*PRISMATIC, REVOLUTE and D6"
     b.add_articulation([joint])
     model = b.finalize("cpu")
     with pytest.raises(ValueError, match=message):

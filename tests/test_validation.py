@@ -70,7 +70,7 @@ def test_bad_rigid_bodies_and_joints():
     dof = newton.ModelBuilder.JointDofConfig
     b.add_joint(newton.JointType.BALL, -1, body, label="rail",
                 angular_axes=[dof(axis=a, limit_lower=-0.5, limit_upper=0.5) for a in newton.Axis])
-    with pytest.raises(ValueError, match=r"BALL joint 0 'rail' has a limit or drive on DOF 0.*PRISMATIC, REVOLUTE"):
+    with pytest.raises(ValueError, match=r"BALL joint 0 'rail' has a limit, drive or passive spring on DOF 0.*PRISMATIC, REVOLUTE"):
         newton_vbd.SolverVBD(b.finalize("cpu"))
 
 

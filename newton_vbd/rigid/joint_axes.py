@@ -1,11 +1,13 @@
-"""Limits and drives on a joint's free axes: scalar potentials of the joint coordinate s.
+"""Limits, drives and passive springs on a joint's free axes: scalar potentials of its coordinate s.
 
 An axis of a PRISMATIC, REVOLUTE or D6 joint with a finite limit (``joint_limit_lower/upper``,
-``joint_limit_ke`` > 0) or a drive (``joint_target_mode`` POSITION, VELOCITY or POSITION_VELOCITY)
-adds, with s_t its coordinate at the step start, s* and v* the targets of ``Control`` this step:
+``joint_limit_ke`` > 0), a drive (``joint_target_mode`` POSITION, VELOCITY or POSITION_VELOCITY)
+or a passive spring (``joint_stiffness``, ``joint_damping`` about ``joint_rest_q``) adds, with s_t
+its coordinate at the step start, s* and v* the targets of ``Control`` this step:
 
-    e_limit = ½ ke (s − clamp(s, lower, upper))² + kd/(2h) (s − s_t)²   (the second only while outside)
-    e_drive = ½ ke (s − s*)² + kd/(2h) (s − s_t − h v*)²                 (no ke term in VELOCITY mode)
+    e_limit   = ½ ke (s − clamp(s, lower, upper))² + kd/(2h) (s − s_t)²   (the second only while outside)
+    e_drive   = ½ ke (s − s*)² + kd/(2h) (s − s_t − h v*)²                 (no ke term in VELOCITY mode)
+    e_passive = ½ k (s − s_rest)² + d/(2h) (s − s_t)²
 
 kd/(2h)(s − s_t − h v*)² is implicit Euler's damper: its force −kd (ṡ − v*) with ṡ = (s − s_t)/h.
 The coordinate (Newton's ``joint_q`` convention, frames F_p, F_c of :mod:`newton_vbd.rigid.joints`):
@@ -61,13 +63,15 @@ def axis_coordinate(side: int, F_p: wp.transform, F_c: wp.transform, c_p: wp.vec
 
 @wp.func
 def axis_energy(s: float, start: float, angular: int, limit: wp.vec4, mode: int, gain: wp.vec2,
-                target: wp.vec2, dt: float):
-    """(e'(s), e''(s)) of the axis's limit and drive (module docstring)."""
-    g = float(0.0)
-    k = float(0.0)
+                target: wp.vec2, passive: wp.vec3, dt: float):
+    """(e'(s), e''(s)) of the axis's limit, drive and passive spring (module docstring)."""
     moved = s - start
+    rest = s - passive[2]
     if angular != 0:
         moved = _wrap(moved)
+        rest = _wrap(rest)
+    g = passive[0] * rest + passive[1] / dt * moved
+    k = passive[0] + passive[1] / dt
     outside = float(0.0)
     if s < limit[0]:
         outside = s - limit[0]
@@ -104,12 +108,14 @@ def axis_block(
     axis_gain: wp.array[wp.vec2],
     axis_start: wp.array[float],
     axis_target: wp.array[wp.vec2],
+    axis_passive: wp.array[wp.vec3],
     dt: float,
 ):
     """(f, τ, A, B, C) of axis ``k`` on ``side``: −e' ∂s and e'' ∂s ∂sᵀ in blocks."""
     angular = axis_angular[k]
     s, j_lin, j_ang = axis_coordinate(side, F_p, F_c, c_p, c_c, axis_dir[k], axis_perp[k], angular)
-    g, kk = axis_energy(s, axis_start[k], angular, axis_limit[k], axis_mode[k], axis_gain[k], axis_target[k], dt)
+    g, kk = axis_energy(s, axis_start[k], angular, axis_limit[k], axis_mode[k], axis_gain[k], axis_target[k],
+                        axis_passive[k], dt)
     return -g * j_lin, -g * j_ang, kk * wp.outer(j_lin, j_lin), kk * wp.outer(j_lin, j_ang), kk * wp.outer(j_ang, j_ang)
 
 

@@ -6,9 +6,12 @@ with a ``ValueError`` that says what to do:
 * FIXED, BALL, REVOLUTE, PRISMATIC, DISTANCE, ROD: modeled; D6: any mix of free linear axes
   (orthogonal) and free angular axes (orthogonal, 0 … 3 of them).
 * FREE: nothing to model (a free body).
-* Limits and drives (:mod:`newton_vbd.rigid.joint_axes`) on PRISMATIC, REVOLUTE and D6 linear axes,
-  and on the angular axis of a D6 with one free angular axis; set on any other DOF (BALL, FREE,
-  a D6 with 2–3 free angular axes) they are rejected rather than silently ignored.
+* Limits, drives and passive springs (:mod:`newton_vbd.rigid.joint_axes`) on PRISMATIC, REVOLUTE
+  and D6 linear axes, and on the angular axis of a D6 with one free angular axis; set on any other
+  DOF (BALL, FREE, a D6 with 2–3 free angular axes) they are rejected rather than silently ignored.
+  ROD joints read ``joint_target_ke/kd`` as their material instead.
+* Not modeled, and not rejected: ``joint_friction``, ``joint_armature``, effort and velocity limits,
+  ``Control.joint_f``.
 """
 
 from __future__ import annotations
@@ -59,6 +62,7 @@ class _ModelJoints:
         self.mode = dof(model.joint_target_mode).astype(np.int64)
         self.rest_q = model.joint_rest_q.numpy() if model.joint_coord_count else np.zeros(0)
         self.target_ke, self.target_kd = dof(model.joint_target_ke), dof(model.joint_target_kd)
+        self.stiffness, self.damping = dof(model.joint_stiffness), dof(model.joint_damping)
 
     def where(self, j: int) -> str:
         return f"{_name(int(self.type[j]))} joint {j} {self.labels[j]!r}"
@@ -68,6 +72,13 @@ class _ModelJoints:
 
     def has_drive(self, dof: int) -> bool:
         return int(self.mode[dof]) in _DRIVEN and (self.target_ke[dof] > 0.0 or self.target_kd[dof] > 0.0)
+
+    def has_passive(self, dof: int) -> bool:
+        return self.stiffness[dof] > 0.0 or self.damping[dof] > 0.0
+
+    def acts(self, dof: int) -> bool:
+        """A limit, drive or passive spring is set on ``dof``."""
+        return self.has_limit(dof) or self.has_drive(dof) or self.has_passive(dof)
 
 
 def _unit_axes(mj: _ModelJoints, j: int, first: int, count: int) -> np.ndarray:
@@ -144,12 +155,12 @@ def _check_unmodeled_dofs(mj: _ModelJoints, j: int, modeled: set[int]) -> None:
     for dof in range(start, end):
         if dof - start in modeled:
             continue
-        if mj.has_limit(dof) or mj.has_drive(dof):
+        if mj.acts(dof):
             raise ValueError(
-                f"{mj.where(j)} has a limit or drive on DOF {dof - start}; newton_vbd models limits and drives "
+                f"{mj.where(j)} has a limit, drive or passive spring on DOF {dof - start}; newton_vbd models them "
                 "on PRISMATIC, REVOLUTE and D6 linear axes and on a D6 with one free angular axis only: "
-                "remove them (joint_limit_ke = 0, JointTargetMode.NONE), use one of those joints, "
-                "or simulate the model with newton.solvers.SolverVBD"
+                "remove them (joint_limit_ke = 0, JointTargetMode.NONE, joint_stiffness = joint_damping = 0), "
+                "use one of those joints, or simulate the model with newton.solvers.SolverVBD"
             )
 
 
@@ -262,7 +273,7 @@ class JointSet:
             if joint.kind not in (JOINT_DISTANCE, JOINT_ROD):
                 for local, axis, angular in joint.modeled_dofs:
                     dof = int(mj.qd_start[j]) + local
-                    if mj.has_limit(dof) or mj.has_drive(dof):
+                    if mj.acts(dof):
                         rows.append((k, dof, int(mj.q_start[j]) + local, axis, angular))
             offsets.append(len(rows))
         n = len(rows)
@@ -287,6 +298,9 @@ class JointSet:
         data.axis_gain = wp.array(gains, dtype=wp.vec2, device=device)
         data.axis_q_index = wp.array(np.array([r[2] for r in rows], np.int32), dtype=wp.int32, device=device)
         data.axis_qd_index = wp.array(dofs.astype(np.int32), dtype=wp.int32, device=device)
+        rest = mj.rest_q[np.array([r[2] for r in rows], np.int64)] if n else np.zeros(0)
+        passive = np.stack([per_dof(mj.stiffness), per_dof(mj.damping), rest], axis=-1).reshape(n, 3)
+        data.axis_passive = wp.array(passive, dtype=wp.vec3, device=device)
         data.axis_start = wp.zeros(n, dtype=float, device=device)
         data.axis_target = wp.zeros(n, dtype=wp.vec2, device=device)
         return [r[0] for r in rows]

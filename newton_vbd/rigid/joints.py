@@ -17,7 +17,7 @@ o: frame origins, R: rotations of F_c, F_p):
                                                  joint_target_ke/kd (uncapped: they are the material)
 
 so E_ang ≈ ½ k_ang ‖φ_locked‖² at a small relative rotation φ; BALL and D6 with three free angular
-axes have no E_ang. The free axes' limits and drives are scalar potentials of the joint coordinate
+axes have no E_ang. The free axes' limits, drives and passive springs are scalar potentials of the joint coordinate
 (:mod:`newton_vbd.rigid.joint_axes`). Host side (validation, upload): :mod:`newton_vbd.rigid.joint_model`.
 
 Stiffness cap: block Gauss–Seidel over bodies resolves a joint only as fast as k h²/m_eff lets it
@@ -105,6 +105,7 @@ class JointData:
     axis_qd_index: wp.array[wp.int32]  # into joint_target_qd
     axis_start: wp.array[float]  # the coordinate at the step start
     axis_target: wp.array[wp.vec2]  # this step's (position, velocity) target
+    axis_passive: wp.array[wp.vec3]  # joint_stiffness, joint_damping, joint_rest_q
 
 
 @wp.func
@@ -469,7 +470,7 @@ def joint_block(
     for k in range(joints.axis_offsets[j], joints.axis_offsets[j + 1]):
         fa, ta, Aa, Ba, Ca = axis_block(k, side, F_p, F_c, c_p, c_c, joints.axis_dir, joints.axis_perp,
                                         joints.axis_angular, joints.axis_limit, joints.axis_mode, joints.axis_gain,
-                                        joints.axis_start, joints.axis_target, dt)
+                                        joints.axis_start, joints.axis_target, joints.axis_passive, dt)
         f += fa
         tau += ta
         A += Aa
