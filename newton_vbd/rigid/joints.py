@@ -17,8 +17,9 @@ o: frame origins, R: rotations of F_c, F_p):
                                                  joint_target_ke/kd (uncapped: they are the material)
 
 so E_ang ≈ ½ k_ang ‖φ_locked‖² at a small relative rotation φ; BALL and D6 with three free angular
-axes have no E_ang. The free axes' limits, drives and passive springs are scalar potentials of the joint coordinate
-(:mod:`newton_vbd.rigid.joint_axes`). Host side (validation, upload): :mod:`newton_vbd.rigid.joint_model`.
+axes have no E_ang. The free axes' limits, drives and passive springs are scalar potentials of the
+joint coordinate (:mod:`newton_vbd.rigid.joint_axes`). Host side (validation, upload):
+:mod:`newton_vbd.rigid.joint_model`.
 
 Stiffness cap: block Gauss–Seidel over bodies resolves a joint only as fast as k h²/m_eff lets it
 (m_eff: the effective mass of the anchors), so a joint much stiffer than its bodies' inertia over
@@ -397,10 +398,13 @@ def _structural_block(side: int, j: int, joints: JointData, F_p: wp.transform, F
             f, tau, A, B, C = _projected_linear(side, F_p, F_c, c_p, c_c, P, K_lin, joints.bias_lin[j])
         else:
             pull = K_lin * (o_c - o_p) + joints.bias_lin[j]
+            r = o_c - c_c
             if side == 0:
-                f, tau, A, B, C = point_block(o_p - c_p, pull, K_lin)
-            else:
-                f, tau, A, B, C = point_block(o_c - c_c, -pull, K_lin)
+                r = o_p - c_p
+                pull = -pull
+            f, tau, A, B, C = point_block(r, -pull, K_lin)
+            if joints.dual != 0:
+                C += tension_stiffness(r, f)
         t, h = _angular_generic(side, j, joints, q_p, q_c, K_ang)
         return f, tau + t, A, B, C + h
 

@@ -24,8 +24,9 @@ How ``SolverVBD.step`` calls it (``self.rigid = RigidSystem(model, config.rigid,
 config.initialization)`` when ``model.body_count > 0``; ``topology.validate_model`` must then stop
 rejecting dynamic bodies and joints, which ``RigidSystem`` validates itself)::
 
-    rigid.initialize(state_in, state_out, contacts, dt)  # targets, guesses (kinematic bodies: their
-                                                         # end pose), contacts, joint stiffness, colors
+    rigid.initialize(state_in, state_out, contacts, dt, control)  # targets, guesses (kinematic bodies:
+                                            # their end pose), contacts, joint stiffness, drive targets
+                                            # (control.joint_target_q/qd; None: the model's), colors
     <particle prediction and contact gathering>
     for n in range(iterations):
         <particle colors>                                  # bodies held at state_out.body_q
@@ -547,7 +548,7 @@ class RigidSystem:
                       device=self.device)
         wp.launch(solve_serial, dim=1, inputs=[self.coloring.serial, color, self.coloring.report, *args],
                   outputs=[state_out.body_q], device=self.device)
-        if self.joints.data.dual and self.joints.count:
+        if self.joints.data.dual and self.joints.count:  # multiplier ascent after the sweep
             wp.launch(update_joint_duals, dim=self.joints.count, inputs=[self.joints.data, self.model.body_com,
                                                                         state_out.body_q], device=self.device)
 
