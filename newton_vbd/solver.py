@@ -137,7 +137,7 @@ class SolverVBD(SolverBase):
             raise ValueError("newton_vbd.SolverVBD supports no solver observables yet; pass observables=None")
         particles, rigid, coupling = self.particles, self.rigid, self.coupling
         if rigid:
-            rigid.initialize(state_in, state_out, contacts, dt)
+            rigid.initialize(state_in, state_out, contacts, dt, control)
         if particles:
             particles.initialize(state_in, state_out, contacts, dt)
         for n in range(self.config.iterations):

@@ -1,0 +1,554 @@
+"""Joint potentials (newton_vbd.rigid.joints, joint_axes) against float64 finite differences.
+
+For each joint kind a float64 NumPy oracle evaluates the potential of the module docstrings from
+the two body poses; the kernel's wrench (f, τ) of each side must be −∂E/∂(Δc, δθ) of that body
+(δθ a world rotation applied on the left, as the body solve steps) and its 6×6 block
+[[A, B], [Bᵀ, C]] the FD Hessian where the joint holds (there Gauss–Newton is exact: the dropped
+curvature terms multiply the residual). The stiffness cap is switched off (κ = 10³⁰) so that the
+float32 K is k I, the oracle's stiffness.
+"""
+
+import numpy as np
+import pytest
+import warp as wp
+
+import newton
+from newton import JointTargetMode
+from newton_vbd.config import RigidConfig
+from newton_vbd.rigid.joints import JointData, joint_block
+from newton_vbd.rigid.system import RigidSystem
+
+K_LIN, K_ANG = 1.0e3, 2.0e2  # [N/m], [N·m/rad]: moderate, so float32 forces keep ~6 digits
+DT = 1.0 / 60.0
+FD_STEP = 1.0e-6  # [m, rad] gradient: truncation ~1e-12, rounding ~1e-10 relative
+FD_STEP_HESSIAN = 1.0e-4  # second differences: truncation ~1e-8, rounding ~1e-8 relative
+FORCE_RTOL = 2.0e-4  # float32 kernel vs float64 oracle, relative to the largest wrench entry
+HESSIAN_RTOL = 1.0e-3
+DISTANCE_EXCESS = 5.0e-5  # [m] past the bound in the Hessian test: GN drops k·excess/ℓ ≈ 2e-4 k  # relative to the largest block entry (float32, second differences)
+NO_CAP = RigidConfig(joint_linear_stiffness=K_LIN, joint_angular_stiffness=K_ANG, joint_stiffness_cap=1.0e30)
+DOF = newton.ModelBuilder.JointDofConfig
+
+# ------------------------------------------------------------------ float64 rotation helpers
+
+
+def _qmul(a, b):
+    (ax, ay, az, aw), (bx, by, bz, bw) = a, b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
+
+
+def _qexp(theta):
+    angle = np.linalg.norm(theta)
+    if angle < 1e-300:
+        return np.array([0.0, 0.0, 0.0, 1.0])
+    return np.concatenate([np.sin(0.5 * angle) * theta / angle, [np.cos(0.5 * angle)]])
+
+
+def _rot(q):
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _compose(a, b):
+    """Transform product a · b of (p, q) pairs."""
+    return a[0] + _rot(a[1]) @ b[0], _qmul(a[1], b[1])
+
+
+def _inverse(a):
+    q_inv = np.array([-a[1][0], -a[1][1], -a[1][2], a[1][3]])
+    return -(_rot(q_inv) @ a[0]), q_inv
+
+
+def _random_rotation(rng, scale=np.pi):
+    return _qexp(rng.uniform(-1, 1, 3) * scale / np.sqrt(3))
+
+
+def _wrap(a):
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
+def _qlog(q):
+    v, w = (q[:3], q[3]) if q[3] >= 0 else (-q[:3], -q[3])
+    s = np.linalg.norm(v)
+    return 2.0 * v if s < 1e-300 else v * (2.0 * np.arctan2(s, w) / s)
+
+
+def _qinv(q):
+    return np.array([-q[0], -q[1], -q[2], q[3]])
+
+
+# ------------------------------------------------------------------ scenes
+
+
+class Case:
+    """A two-body scene with one joint, its free-axis motion and the oracle's description."""
+
+    def __init__(self, name, add_joint, lin=(), ang=(), distance=None, rows=(), rod=None):
+        self.name, self.add_joint, self.lin, self.ang, self.distance, self.rows = name, add_joint, lin, ang, distance, rows
+        self.rod = rod  # (ke (6,), kd (6,), rest quaternion)
+
+
+def _axis(v):
+    v = np.asarray(v, np.float64)
+    return v / np.linalg.norm(v)
+
+
+AX_U = _axis([1.0, 2.0, 0.5])
+AX_V = _axis(np.cross(AX_U, [0.0, 0.0, 1.0]))
+AX_W = np.cross(AX_U, AX_V)
+ROD_KE = np.array([800.0, 900.0, 1200.0, 30.0, 40.0, 20.0])  # shear, shear, stretch [N/m]; bend, bend, twist [N·m/rad]
+ROD_KD = np.array([5.0, 6.0, 7.0, 0.5, 0.6, 0.4])
+ROD_REST = _qexp(np.array([0.3, -0.2, 0.5]))
+
+CASES = [
+    Case("prismatic", lambda b, p, c, xp, xc: b.add_joint_prismatic(p, c, parent_xform=xp, child_xform=xc,
+                                                                      axis=tuple(AX_U)), lin=[AX_U]),
+    Case("d6_planar", lambda b, p, c, xp, xc: b.add_joint_d6(p, c, parent_xform=xp, child_xform=xc,
+                                                               linear_axes=[DOF(axis=tuple(AX_U)), DOF(axis=tuple(AX_V))]),
+         lin=[AX_U, AX_V]),
+    Case("d6_hinge", lambda b, p, c, xp, xc: b.add_joint_d6(p, c, parent_xform=xp, child_xform=xc,
+                                                              angular_axes=[DOF(axis=tuple(AX_V))]), ang=[AX_V]),
+    Case("d6_universal_slider", lambda b, p, c, xp, xc: b.add_joint_d6(
+        p, c, parent_xform=xp, child_xform=xc, linear_axes=[DOF(axis=tuple(AX_W))],
+        angular_axes=[DOF(axis=tuple(AX_U)), DOF(axis=tuple(AX_V))]), lin=[AX_W], ang=[AX_U, AX_V]),
+    Case("d6_weld", lambda b, p, c, xp, xc: b.add_joint_d6(p, c, parent_xform=xp, child_xform=xc)),
+    Case("distance", lambda b, p, c, xp, xc: b.add_joint_distance(p, c, parent_xform=xp, child_xform=xc,
+                                                                    min_distance=0.2, max_distance=0.3),
+         distance=(0.2, 0.3)),
+    Case("rod", lambda b, p, c, xp, xc: b.add_joint_rod(
+        p, c, parent_xform=xp, child_xform=xc, rest_rotation=wp.quat(*ROD_REST), stretch_stiffness=ROD_KE[2],
+        stretch_damping=ROD_KD[2], shear_stiffness=ROD_KE[0], shear_damping=ROD_KD[0], bend_stiffness=ROD_KE[3],
+        bend_damping=ROD_KD[3], twist_stiffness=ROD_KE[5], twist_damping=ROD_KD[5]),
+         rod=(ROD_KE[[0, 0, 2, 3, 3, 5]], ROD_KD[[0, 0, 2, 3, 3, 5]], ROD_REST)),
+    # limits, drives, passive springs: (axis index in lin + ang, lower, upper, limit ke, limit kd, mode,
+    # target ke, kd, joint_stiffness, joint_damping, joint_rest_q)
+    Case("prismatic_limit_drive", lambda b, p, c, xp, xc: b.add_joint_prismatic(
+        p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_U), limit_lower=-0.1, limit_upper=0.2,
+        limit_ke=3.0e3, limit_kd=20.0, target_ke=500.0, target_kd=8.0),
+         lin=[AX_U], rows=[(0, -0.1, 0.2, 3.0e3, 20.0, JointTargetMode.POSITION, 500.0, 8.0, 0.0, 0.0, 0.0)]),
+    Case("revolute_limit_drive", lambda b, p, c, xp, xc: b.add_joint_revolute(
+        p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_V), limit_lower=-0.5, limit_upper=0.4,
+        limit_ke=300.0, limit_kd=2.0, target_ke=50.0, target_kd=3.0),
+         ang=[AX_V], rows=[(0, -0.5, 0.4, 300.0, 2.0, JointTargetMode.POSITION, 50.0, 3.0, 0.0, 0.0, 0.0)]),
+    Case("d6_velocity_drive", lambda b, p, c, xp, xc: b.add_joint_d6(
+        p, c, parent_xform=xp, child_xform=xc, linear_axes=[DOF(axis=tuple(AX_W))],
+        angular_axes=[DOF(axis=tuple(AX_U), target_kd=4.0, actuator_mode=JointTargetMode.VELOCITY)]),
+         lin=[AX_W], ang=[AX_U], rows=[(1, -1e10, 1e10, 0.0, 0.0, JointTargetMode.VELOCITY, 0.0, 4.0, 0.0, 0.0, 0.0)]),
+    Case("revolute_passive_spring", lambda b, p, c, xp, xc: b.add_joint_revolute(
+        p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_W), stiffness=40.0, damping=2.0, rest_q=0.3),
+         ang=[AX_W], rows=[(0, -1e10, 1e10, 0.0, 0.0, JointTargetMode.NONE, 0.0, 0.0, 40.0, 2.0, 0.3)]),
+]
+
+
+def _build(case, rng):
+    """The model (two dynamic bodies, COMs off their origins) and the joint frames (float64)."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    bodies = []
+    for i in range(2):
+        inertia = np.diag(rng.uniform(0.02, 0.05, 3))
+        xform = wp.transform(wp.vec3(*rng.uniform(-1, 1, 3)), wp.quat(*_random_rotation(rng)))
+        bodies.append(b.add_link(xform=xform, com=wp.vec3(*rng.uniform(-0.1, 0.1, 3)), mass=float(rng.uniform(1, 2)),
+                                 inertia=wp.mat33(*inertia.flatten())))
+    frames = [(rng.uniform(-0.2, 0.2, 3), _random_rotation(rng)) for _ in range(2)]
+    xp, xc = (wp.transform(wp.vec3(*p), wp.quat(*q)) for p, q in frames)
+    b.add_articulation([case.add_joint(b, bodies[0], bodies[1], xp, xc)])
+    return b.finalize("cpu"), frames
+
+
+def _joint_motion(case, amounts):
+    """The child anchor frame relative to the parent's for free-axis coordinates ``amounts``."""
+    n_lin = len(case.lin)
+    p = sum((a * s for a, s in zip(case.lin, amounts[:n_lin])), np.zeros(3))
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    for a, s in zip(case.ang, amounts[n_lin:]):
+        q = _qmul(q, _qexp(a * s))  # Newton's D6 order: rot = R_a₀(q₀) R_a₁(q₁)
+    if case.distance is not None:
+        p = np.array([0.3 + amounts[0], 0.0, 0.0])
+    if case.rod is not None:
+        q = case.rod[2]
+    return p, q
+
+
+def _satisfied_poses(model, case, frames, amounts):
+    """Body origins (n, 7) with the parent as built and the child placed by the free-axis motion."""
+    q = model.body_q.numpy().astype(np.float64)
+    parent = (q[0, :3], q[0, 3:])
+    F_c = _compose(_compose(parent, frames[0]), _joint_motion(case, amounts))
+    child = _compose(F_c, _inverse(frames[1]))
+    q[1, :3], q[1, 3:] = child
+    return q
+
+
+# ------------------------------------------------------------------ the oracle
+
+
+def _oracle_energy(case, frames, com, poses, start, targets):
+    """E of the joint at body origins ``poses`` (float64), the module docstrings' formulas."""
+    bodies = [(poses[i, :3], poses[i, 3:]) for i in range(2)]
+    F_p, F_c = _compose(bodies[0], frames[0]), _compose(bodies[1], frames[1])
+    R_p, R_c = _rot(F_p[1]), _rot(F_c[1])
+    d = F_c[0] - F_p[0]
+    if case.rod is not None:
+        ke, kd, rest = case.rod
+        strain = np.concatenate([R_p.T @ d, _qlog(_qmul(_qinv(rest), _qmul(_qinv(F_p[1]), F_c[1])))])
+        return 0.5 * np.sum(ke * strain ** 2) + 0.5 * np.sum(kd / DT * (strain - start) ** 2)
+    if case.distance is not None:
+        length = np.linalg.norm(d)
+        return 0.5 * K_LIN * (length - np.clip(length, *case.distance)) ** 2
+    P = np.eye(3) - sum((np.outer(R_p @ u, R_p @ u) for u in case.lin), np.zeros((3, 3)))
+    energy = 0.5 * K_LIN * np.sum((P @ d) ** 2)
+    if not case.ang:
+        energy += 0.25 * K_ANG * np.sum((R_c - R_p) ** 2)
+    elif len(case.ang) == 1:
+        energy += 0.5 * K_ANG * np.sum((R_c @ case.ang[0] - R_p @ case.ang[0]) ** 2)
+    elif len(case.ang) == 2:
+        energy += 0.5 * K_ANG * np.dot(R_p @ case.ang[0], R_c @ case.ang[1]) ** 2
+    axes = list(case.lin) + list(case.ang)
+    for r, (index, lower, upper, lke, lkd, mode, ke, kd, pk, pd, rest) in enumerate(case.rows):
+        angular = index >= len(case.lin)
+        if angular:
+            a = axes[index]
+            b_ = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
+            b_ /= np.linalg.norm(b_)
+            b_p, b_c = R_p @ b_, R_c @ b_
+            s = np.arctan2(np.dot(b_c, np.cross(R_p @ a, b_p)), np.dot(b_c, b_p))
+        else:
+            s = np.dot(R_p @ axes[index], d)
+        moved = _wrap(s - start[r]) if angular else s - start[r]
+        if s < lower or s > upper:
+            outside = s - np.clip(s, lower, upper)
+            energy += 0.5 * lke * outside ** 2 + 0.5 * lkd / DT * moved ** 2
+        if mode in (JointTargetMode.POSITION, JointTargetMode.POSITION_VELOCITY):
+            error = _wrap(s - targets[r, 0]) if angular else s - targets[r, 0]
+            energy += 0.5 * ke * error ** 2
+        if mode != JointTargetMode.NONE:
+            energy += 0.5 * kd / DT * (moved - DT * targets[r, 1]) ** 2
+        stretch = _wrap(s - rest) if angular else s - rest
+        energy += 0.5 * pk * stretch ** 2 + 0.5 * pd / DT * moved ** 2
+    return energy
+
+
+def _perturbed(poses, com, body, step):
+    """``poses`` with ``body``'s COM moved by step[:3] and turned by exp(step[3:]) about it."""
+    out = poses.copy()
+    R = _rot(poses[body, 3:])
+    c = poses[body, :3] + R @ com[body]
+    q = _qmul(_qexp(step[3:]), poses[body, 3:])
+    out[body, :3] = c + step[:3] - _rot(q) @ com[body]
+    out[body, 3:] = q
+    return out
+
+
+def _fd_gradient(energy, poses, com, body):
+    g = np.zeros(6)
+    for i in range(6):
+        e = np.zeros(6)
+        e[i] = FD_STEP
+        g[i] = (energy(_perturbed(poses, com, body, e)) - energy(_perturbed(poses, com, body, -e))) / (2 * FD_STEP)
+    return g
+
+
+def _fd_hessian(energy, poses, com, body, h):
+    H = np.zeros((6, 6))
+    for i in range(6):
+        for j in range(6):
+            ei, ej = np.eye(6)[i] * h, np.eye(6)[j] * h
+            H[i, j] = (energy(_perturbed(poses, com, body, ei + ej)) - energy(_perturbed(poses, com, body, ei - ej))
+                       - energy(_perturbed(poses, com, body, ej - ei)) + energy(_perturbed(poses, com, body, -ei - ej))
+                       ) / (4 * h * h)
+    return 0.5 * (H + H.T)
+
+
+# ------------------------------------------------------------------ the kernel side
+
+
+@wp.kernel
+def _blocks(joints: JointData, body_q: wp.array[wp.transform], body_com: wp.array[wp.vec3], dt: float,
+            wrench_out: wp.array2d[float], hessian_out: wp.array3d[float]):
+    side = wp.tid()
+    f, tau, A, B, C = joint_block(side, joints, body_q, body_com, dt)
+    for i in range(3):
+        wrench_out[side, i] = f[i]
+        wrench_out[side, 3 + i] = tau[i]
+        for k in range(3):
+            hessian_out[side, i, k] = A[i, k]
+            hessian_out[side, i, 3 + k] = B[i, k]
+            hessian_out[side, 3 + i, k] = B[k, i]
+            hessian_out[side, 3 + i, 3 + k] = C[i, k]
+
+
+def _kernel_blocks(system, poses):
+    body_q = wp.array(poses.astype(np.float32), dtype=wp.transform)
+    wrench = wp.full((2, 6), np.nan, dtype=float)
+    hessian = wp.full((2, 6, 6), np.nan, dtype=float)
+    wp.launch(_blocks, dim=2, inputs=[system.joints.data, body_q, system.model.body_com, DT],
+              outputs=[wrench, hessian])
+    return wrench.numpy().astype(np.float64), hessian.numpy().astype(np.float64)
+
+
+def _setup(case, seed):
+    """(system, oracle energy, com, satisfied start poses, free-axis amounts) with the axes' step start
+    at the satisfied poses and drive targets there (so the satisfied poses are the minimum)."""
+    rng = np.random.default_rng(seed)
+    model, frames = _build(case, rng)
+    # distance: just beyond its upper bound, where the one-sided term is active (GN gap ~ excess/ℓ)
+    amounts = rng.uniform(-0.6, 0.6, len(case.lin) + len(case.ang)) if case.distance is None else [DISTANCE_EXCESS]
+    amounts = np.asarray(amounts, np.float64)
+    if case.rows:
+        amounts[0] = 0.05  # inside the limits of the limit cases
+    for row in case.rows:
+        if row[8] > 0.0:
+            amounts[row[0]] = row[10]  # a passive spring at rest: the satisfied pose is a minimum
+    start_poses = _satisfied_poses(model, case, frames, amounts)
+    control = model.control()
+    targets = np.zeros((len(case.rows), 2))
+    q_target, q_start = control.joint_target_q.numpy(), int(model.joint_q_start.numpy()[0])
+    for r, row in enumerate(case.rows):
+        targets[r, 0] = amounts[row[0]]
+        q_target[q_start + row[0]] = amounts[row[0]]
+    control.joint_target_q.assign(q_target)
+    system = RigidSystem(model, NO_CAP)
+    state = model.state()
+    state.body_q.assign(start_poses.astype(np.float32))
+    system._prepare_joints(state, control, DT)
+    start = system.joints.data.axis_start.numpy().astype(np.float64)
+    np.testing.assert_allclose(start, [amounts[row[0]] for row in case.rows], atol=1e-5)
+    if case.rod is not None:
+        start = system.joints.data.rod_start.numpy()[0].astype(np.float64)  # (y, φ) at rest: 0
+        np.testing.assert_allclose(start, 0.0, atol=1e-5)
+    com = model.body_com.numpy().astype(np.float64)
+
+    def energy(poses):
+        return _oracle_energy(case, frames, com, poses, start, targets)
+
+    return system, energy, com, start_poses, rng
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_force_is_minus_gradient(case):
+    """Off the joint's manifold (violated, off the drive targets, outside limits): f, τ = −∂E."""
+    system, energy, com, start_poses, rng = _setup(case, seed=1)
+    noise = 0.08 if case.distance is None else 0.3  # distance: far enough to leave [lo, hi]
+    active = 0
+    for trial in range(3):
+        poses = _perturbed(start_poses, com, 1, rng.normal(0.0, noise, 6))
+        wrench, _ = _kernel_blocks(system, poses)
+        active += np.abs(wrench).max() > 1.0
+        for body in range(2):
+            expected = -_fd_gradient(energy, poses, com, body)
+            scale = max(np.abs(expected).max(), 1e-3)
+            np.testing.assert_allclose(wrench[body], expected, atol=FORCE_RTOL * scale, err_msg=f"{case.name} body {body}")
+    assert active >= 2  # the term acted in most trials
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_hessian_where_the_joint_holds(case):
+    """On the manifold (moved along the free axes only) the Gauss–Newton block is the FD Hessian."""
+    system, energy, com, poses, _ = _setup(case, seed=2)
+    wrench, hessian = _kernel_blocks(system, poses)
+    step = FD_STEP_HESSIAN if case.distance is None else 0.1 * DISTANCE_EXCESS  # the stencil stays past the kink
+    for body in range(2):
+        expected = _fd_hessian(energy, poses, com, body, step)
+        scale = np.abs(expected).max()
+        np.testing.assert_allclose(hessian[body], expected, atol=HESSIAN_RTOL * scale, err_msg=f"{case.name} body {body}")
+        assert np.linalg.eigvalsh(0.5 * (hessian[body] + hessian[body].T)).min() > -HESSIAN_RTOL * scale
+
+
+# ------------------------------------------------------------------ scenes: limits and drives
+
+G = 9.81
+CLOSED_FORM_RTOL = 0.01  # the issue's bound on the slide against implicit Euler's closed form
+LIMIT_TOLERANCE = 2.0e-3  # [m] rest at the limit: penetration m a / limit_ke ≈ 5e-5 m, plus the joint sag
+DRIVE_RTOL = 0.01  # of the target, after ~10 time constants of a critically damped drive
+
+
+def _slider(theta, upper, limit_ke=1.0e5):
+    """A 1 kg box on a PRISMATIC rail from the world, the rail tilted θ below the horizontal (x–z plane)."""
+    b = newton.ModelBuilder()
+    inertia = wp.mat33(*np.diag([0.01, 0.01, 0.01]).flatten())
+    body = b.add_link(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), mass=1.0, inertia=inertia)
+    axis = (np.cos(theta), 0.0, -np.sin(theta))  # down the incline
+    joint = b.add_joint_prismatic(-1, body, axis=axis, parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()),
+                                  limit_lower=-1.0, limit_upper=upper, limit_ke=limit_ke, limit_kd=10.0)
+    b.add_articulation([joint])
+    return b.finalize("cpu"), np.array(axis)
+
+
+def test_slider_follows_implicit_euler_and_stops_at_limit(record_property):
+    """Frictionless slide down a 30° rail: x_N = a h² N(N+1)/2 (a = g sin θ) until the limit at 1 m holds it."""
+    theta, h, limit = np.radians(30.0), 1.0 / 60.0, 1.0
+    model, axis = _slider(theta, limit)
+    system = RigidSystem(model)
+    s0, s1 = model.state(), model.state()
+    start = s0.body_q.numpy()[0, :3].astype(np.float64)
+    slide = []
+    for _ in range(120):
+        system.step(s0, s1, None, h, 10)
+        s0, s1 = s1, s0
+        slide.append(float(np.dot(s0.body_q.numpy()[0, :3] - start, axis)))
+    slide = np.array(slide)
+    steps = np.arange(1, len(slide) + 1)
+    closed_form = G * np.sin(theta) * h * h * steps * (steps + 1) / 2
+    free = closed_form < 0.9 * limit  # before the limit
+    error = np.abs(slide[free] / closed_form[free] - 1).max()
+    rest = slide[-20:]
+    record_property("closed_form_relative_error", error)
+    record_property("limit_rest_m", float(rest.mean()))
+    print(f"slider: max relative error {error:.2e} over {free.sum()} steps; rest {rest.mean():.5f} m (limit {limit} m)")
+    assert error < CLOSED_FORM_RTOL
+    assert np.abs(rest - limit).max() < LIMIT_TOLERANCE
+    assert np.abs(np.diff(rest)).max() < 1e-4  # at rest, not bouncing
+
+
+@pytest.mark.parametrize("kind", ["prismatic", "revolute"])
+def test_position_drive_reaches_control_targets(kind, record_property):
+    """A critically damped position drive reaches joint_target_q, read from Control in a captured step."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    inertia = wp.mat33(*np.diag([0.1, 0.1, 0.1]).flatten())
+    body = b.add_link(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), mass=1.0, inertia=inertia)
+    inertia_axis = 1.0 if kind == "prismatic" else 0.1  # [kg] or [kg·m²] along the driven axis
+    ke = 100.0
+    gains = dict(target_ke=ke, target_kd=2.0 * np.sqrt(ke * inertia_axis))  # critical damping
+    parent_xform = wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity())
+    if kind == "prismatic":
+        joint = b.add_joint_prismatic(-1, body, axis=(1.0, 0.0, 0.0), parent_xform=parent_xform, **gains)
+    else:
+        joint = b.add_joint_revolute(-1, body, axis=(0.0, 0.0, 1.0), parent_xform=parent_xform, **gains)
+    b.add_articulation([joint])
+    model = b.finalize("cpu")
+    system = RigidSystem(model)
+    control = model.control()
+    s0, s1 = model.state(), model.state()
+    h = 1.0 / 60.0
+    with wp.ScopedCapture(device="cpu") as capture:  # two steps, so s0 is the state again after each launch
+        system.step(s0, s1, None, h, 10, control)
+        system.step(s1, s0, None, h, 10, control)
+
+    def coordinate():
+        q = s0.body_q.numpy()[0]
+        return float(q[0]) if kind == "prismatic" else float(2.0 * np.arctan2(q[5], q[6]))
+
+    reached = []
+    for target in (0.3, -0.2):
+        control.joint_target_q.assign(np.array([target], np.float32))
+        for _ in range(90):  # 3 s ≈ 30 time constants of 1/ω = 0.1 s
+            wp.capture_launch(capture.graph)
+        reached.append(coordinate())
+        assert coordinate() == pytest.approx(target, rel=DRIVE_RTOL)
+    record_property("reached", reached)
+    print(f"{kind} drive reached {reached} for targets (0.3, -0.2)")
+
+
+# ------------------------------------------------------------------ stiff joints under load
+
+CHAIN_LINK = 0.1  # [m]
+AL_FINAL_GAP = 1.5e-3  # [m] the issue's target (Newton's SolverVBD: ~1.5 mm on this scene)
+AL_MAX_GAP = 0.01  # [m] while the multipliers pick up the load in the first steps (measured 7.8 mm)
+
+
+def hanging_chain(links=5, link_mass=0.1, end_mass=10.0, tilt=0.0):
+    """``links`` light links on REVOLUTE joints (axis y) from the world, a heavy end body on the last,
+    all in a straight line tilted ``tilt`` [rad] from the vertical (a consistent, joint-satisfying pose)."""
+    b = newton.ModelBuilder()
+    top = np.array([0.0, 0.0, 2.0])
+    down = np.array([np.sin(tilt), 0.0, -np.cos(tilt)])
+    rotation = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), float(-tilt))
+    joints, parent = [], -1
+    for i in range(links + 1):
+        end = i == links
+        mass, half = (end_mass, 0.05) if end else (link_mass, 0.5 * CHAIN_LINK)
+        inertia = (0.4 * mass * half ** 2 * np.eye(3) if end
+                   else mass / 12 * np.diag([CHAIN_LINK ** 2 + 4e-4, CHAIN_LINK ** 2 + 4e-4, 8e-4]))
+        center = top + (CHAIN_LINK * i + half) * down
+        body = b.add_link(xform=wp.transform(wp.vec3(*center), rotation), mass=mass,
+                          inertia=wp.mat33(*inertia.flatten()))
+        anchor = wp.vec3(*top) if parent < 0 else wp.vec3(0.0, 0.0, -0.5 * CHAIN_LINK)
+        joints.append(b.add_joint_revolute(parent, body, axis=(0.0, 1.0, 0.0),
+                                           parent_xform=wp.transform(anchor, rotation if parent < 0 else wp.quat_identity()),
+                                           child_xform=wp.transform(wp.vec3(0.0, 0.0, half), wp.quat_identity())))
+        parent = body
+    b.add_articulation(joints)
+    b.color()  # for newton.solvers.SolverVBD (tests/compare_joint_chain.py)
+    return b.finalize("cpu")
+
+
+def anchor_separation(model, body_q):
+    """The largest ‖o_c − o_p‖ [m] over the joints at body poses ``body_q`` (n, 7)."""
+    X_p, X_c = model.joint_X_p.numpy().astype(np.float64), model.joint_X_c.numpy().astype(np.float64)
+    parent, child = model.joint_parent.numpy(), model.joint_child.numpy()
+    poses = body_q.astype(np.float64)
+
+    def world(body, local):
+        return local if body < 0 else poses[body, :3] + _rot(poses[body, 3:]) @ local
+
+    return max(np.linalg.norm(world(child[j], X_c[j, :3]) - world(parent[j], X_p[j, :3])) for j in range(len(parent)))
+
+
+def simulate_chain(model, solver, seconds=2.0, iterations=10):
+    """(largest, final) anchor separation [m] over ``seconds`` at 60 Hz; ``solver`` is a RigidSystem
+    or a Newton solver."""
+    s0, s1, control = model.state(), model.state(), model.control()
+    h, worst = 1.0 / 60.0, 0.0
+    for _ in range(int(round(seconds * 60))):
+        if isinstance(solver, RigidSystem):
+            solver.step(s0, s1, None, h, iterations, control)
+        else:
+            solver.step(s0, s1, control, None, h)
+        s0, s1 = s1, s0
+        worst = max(worst, anchor_separation(model, s0.body_q.numpy()))
+    return worst, anchor_separation(model, s0.body_q.numpy())
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 30.0])
+def test_augmented_lagrangian_holds_a_heavy_chain(tilt_deg, record_property):
+    """Five 0.1 kg links under 10 kg (60 Hz, 10 iterations, 2 s): the multipliers hold the anchors
+    within the issue's 1.5 mm where the capped penalty stretches by ~33 mm."""
+    model = hanging_chain(tilt=np.radians(tilt_deg))
+    penalty = simulate_chain(model, RigidSystem(model, RigidConfig(joint_augmented_lagrangian=False)))
+    dual = simulate_chain(model, RigidSystem(model))  # the default
+    theirs = simulate_chain(model, newton.solvers.SolverVBD(model, iterations=10))
+    record_property("penalty_final_gap_m", penalty[1])
+    record_property("al_final_gap_m", dual[1])
+    record_property("newton_final_gap_m", theirs[1])
+    print(f"tilt {tilt_deg}°: penalty max {penalty[0] * 1e3:.2f} / final {penalty[1] * 1e3:.2f} mm, "
+          f"augmented Lagrangian max {dual[0] * 1e3:.2f} / final {dual[1] * 1e3:.2f} mm, "
+          f"Newton's SolverVBD max {theirs[0] * 1e3:.2f} / final {theirs[1] * 1e3:.2f} mm")
+    assert dual[1] < AL_FINAL_GAP and dual[0] < AL_MAX_GAP
+    assert dual[1] <= theirs[1]  # the issue: not worse than Newton's SolverVBD on the same scene
+    assert penalty[1] > 10 * dual[1]  # the scene does load the joints
+
+
+# ------------------------------------------------------------------ scenes: a rod joint
+
+ROD_ANGLE_RTOL = 0.01  # static deflection against its torque balance
+
+
+def test_rod_cantilever_bends_to_its_torque_balance(record_property):
+    """A 1 kg, 0.5 m segment on a ROD joint to the world, horizontal at rest, sags to k φ = m g (L/2) cos φ."""
+    mass, length, k_bend = 1.0, 0.5, 10.0
+    b = newton.ModelBuilder()
+    tangent_x = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), 0.5 * np.pi)  # anchor +Z (the tangent) → world x
+    inertia = mass / 12.0 * np.diag([1e-4, length ** 2, length ** 2])
+    body = b.add_link(xform=wp.transform(wp.vec3(0.5 * length, 0.0, 1.0), wp.quat_identity()), mass=mass,
+                      inertia=wp.mat33(*inertia.flatten()))
+    joint = b.add_joint_rod(-1, body, parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), tangent_x),
+                            child_xform=wp.transform(wp.vec3(-0.5 * length, 0.0, 0.0), tangent_x),
+                            stretch_stiffness=1.0e6, bend_stiffness=k_bend, bend_damping=1.0)
+    b.add_articulation([joint])
+    model = b.finalize("cpu")
+    system = RigidSystem(model)
+    s0, s1 = model.state(), model.state()
+    for _ in range(180):
+        system.step(s0, s1, None, 1.0 / 60.0, 10)
+        s0, s1 = s1, s0
+    q = s0.body_q.numpy()[0].astype(np.float64)
+    sag = float(2.0 * np.arctan2(q[4], q[6]))  # rotation about +y: positive tips the free end down
+    phi = 0.2
+    for _ in range(50):  # k φ = m g (L/2) cos φ by fixed point
+        phi = mass * G * 0.5 * length * np.cos(phi) / k_bend
+    record_property("rod_sag_relative_error", sag / phi - 1)
+    print(f"rod cantilever: sag {sag:.5f} rad, torque balance {phi:.5f} rad")
+    assert sag == pytest.approx(phi, rel=ROD_ANGLE_RTOL)
+    assert np.abs(s0.body_qd.numpy()).max() < 1e-3  # settled
