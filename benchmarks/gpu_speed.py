@@ -196,7 +196,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=4, help="solver steps per captured graph")
     parser.add_argument("--min-time", type=float, default=0.3, help="seconds per timing batch")
     parser.add_argument("--small", action="store_true", help="tiny scenes (CPU smoke test)")
-    parser.add_argument("--parts", default="sizes,batched,contacts")
+    parser.add_argument("--parts", default="sizes,batched,contacts,lanes")
     args = parser.parse_args()
     wp.config.quiet = True
     wp.init()
@@ -247,6 +247,16 @@ def main() -> None:
         for collide in (True, False):
             measure("contacts", f"cube_21 pile, contacts {'on' if collide else 'off'}", lambda: cube_scene(21),
                     copies, CUBE_DT, collide=collide, solvers=("ours", "newton"))
+    if "lanes" in parts:  # lanes per vertex and the color size where one thread per vertex wins
+        for lanes in (4, 8, 32):
+            SOLVERS[f"ours_lanes{lanes}"] = dict(cls="newton_vbd", block_lanes=lanes, lane_color_max=1 << 30)
+        SOLVERS["ours_lanes16"] = dict(cls="newton_vbd", block_lanes=16, lane_color_max=1 << 30)
+        sweep = ("ours_serial", "ours_lanes4", "ours_lanes8", "ours_lanes16", "ours_lanes32")
+        cases = [("tets+ground", lambda: cube_scene(21), 10), ("tets+ground", lambda: cube_scene(21), 100),
+                 ("cloth", lambda: cloth_scene(9), 10)]
+        for kind, factory, copies in cases[:1] if args.small else cases:
+            probe = factory()
+            measure("lanes", f"{kind}:{probe.name}", factory, copies, probe.dt, collide=kind != "cloth", solvers=sweep)
     results.data["complete"] = True
     results.flush()
     print("done", flush=True)

@@ -17,6 +17,7 @@ import numpy as np
 import warp as wp
 from newton import Contacts, Control, Model, State, StateFlags
 from newton.solvers import SolverBase
+from newton.solvers.experimental.coupled import CouplingInterface
 
 from . import usd
 from .config import VBDConfig
@@ -26,7 +27,7 @@ from .rigid.system import RigidSystem
 from .tearing import Tearing
 
 
-class SolverVBD(SolverBase):
+class SolverVBD(SolverBase, CouplingInterface):
     """Vertex Block Descent: cloth, soft bodies, mass–spring systems and rigid bodies.
 
     A drop-in for ``newton.solvers.SolverVBD``::
