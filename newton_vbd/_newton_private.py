@@ -3,8 +3,32 @@
 Each helper names what it relies on, so a Newton upgrade that moves it breaks here, loudly.
 """
 
+from newton.solvers import SolverBase
+
 
 def has_full_surface_soft_contacts(contacts) -> bool:
     """True when ``contacts`` may hold edge/face soft records (``Contacts`` private capability flag,
     set by a ``CollisionPipeline`` built with ``enable_rigid_soft_full_surface_contact``)."""
     return bool(getattr(contacts, "_enable_rigid_soft_full_surface_contact", False))
+
+
+def owned_pipeline_contacts(solver, state_in, contacts, dt: float):
+    """The contacts of a step; with a solver-owned ``CollisionPipeline``, first detect into them.
+
+    Relies on SolverBase's owned-pipeline protocol (``_resolve_step_contacts``,
+    ``_resolved_collision_frequency_type``, ``_run_rigid_collision``): ``step(contacts=None)``,
+    detection on ``state_in`` before the step (``PRE_INIT``; ``AUTO`` resolves to it), ``NONE``
+    leaves :attr:`SolverBase.contacts` to the user.
+    """
+    if solver.collision_pipeline is None:
+        return contacts
+    contacts = solver._resolve_step_contacts(contacts)
+    mode = solver._resolved_collision_frequency_type(SolverBase.CollisionSlot.RIGID)
+    if mode == SolverBase.CollisionFrequencyType.PRE_INIT:
+        solver._run_rigid_collision(state_in, dt)
+    elif mode != SolverBase.CollisionFrequencyType.NONE:
+        raise ValueError(
+            f"collision_frequency_type[RIGID] = {mode.name}: newton_vbd runs its collision pipeline once per step, "
+            "before the prediction; use PRE_INIT or NONE"
+        )
+    return contacts

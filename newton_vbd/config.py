@@ -91,7 +91,8 @@ class VBDConfig:
     """
 
     iterations: int = 10
-    """Gauss–Seidel sweeps over all colors per step."""
+    """Gauss–Seidel sweeps over all colors per step; 0 makes a step the prediction and the
+    velocity update only (the initial guess becomes xᵗ⁺¹, contacts are gathered but not solved)."""
 
     initialization: str = "adaptive"
     """Initial guess x⁽⁰⁾ (paper Sec. 3.7): ``"previous"`` xᵗ, ``"inertia"`` xᵗ + h vᵗ,
@@ -168,8 +169,8 @@ class VBDConfig:
     def __post_init__(self):
         if not isinstance(self.rigid, RigidConfig):
             raise ValueError(f"VBDConfig.rigid must be a RigidConfig, got {self.rigid!r}")
-        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or self.iterations < 1:
-            raise ValueError(f"VBDConfig.iterations must be an int >= 1, got {self.iterations!r}")
+        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or self.iterations < 0:
+            raise ValueError(f"VBDConfig.iterations must be an int >= 0, got {self.iterations!r}")
         if self.initialization not in INITIALIZATIONS:
             raise ValueError(
                 f"VBDConfig.initialization must be one of {INITIALIZATIONS}, got {self.initialization!r}"
@@ -213,13 +214,18 @@ class VBDConfig:
             )
 
     def replace(self, **overrides) -> VBDConfig:
-        """A copy with ``overrides`` applied; an unknown name raises ``ValueError`` listing the fields."""
+        """A copy with ``overrides`` applied; an unknown name raises ``ValueError`` listing the fields.
+
+        ``rigid`` may be a :class:`RigidConfig` or a dict of overrides of the current one.
+        """
         names = {f.name for f in dataclasses.fields(self)}
         unknown = sorted(set(overrides) - names)
         if unknown:
             raise ValueError(
                 f"unknown VBDConfig field(s) {unknown}; valid fields are {sorted(names)}"
             )
+        if isinstance(overrides.get("rigid"), dict):
+            overrides = {**overrides, "rigid": self.rigid.replace(**overrides["rigid"])}
         return dataclasses.replace(self, **overrides)
 
 

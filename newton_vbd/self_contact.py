@@ -350,6 +350,12 @@ class SelfContactDetector:
         wp.launch(edge_bounds, dim=self.num_edges, inputs=[self.data.edges, x_start, x_now],
                   outputs=[self._edge_lower, self._edge_upper], device=self.device)
 
+    def rebuild_bvh(self, x: wp.array) -> None:
+        """Rebuild both BVHs around the features at ``x`` (detection only refits them)."""
+        self._bounds(x, x)
+        self._tri_bvh.rebuild()
+        self._edge_bvh.rebuild()
+
     def detect(self, x_start: wp.array, x_now: wp.array) -> None:
         """Replace the pair lists with the pairs of the motion x_start → x_now (launches only)."""
         self._bounds(x_start, x_now)

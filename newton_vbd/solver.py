@@ -15,7 +15,7 @@ import warp as wp
 from newton import Contacts, Control, Model, State, StateFlags
 from newton.solvers import SolverBase
 
-from . import coloring, usd
+from . import coloring, newton_compat, usd
 from .integrate import (
     INIT_MODE,
     chebyshev_update,
@@ -24,6 +24,7 @@ from .integrate import (
     predict_and_initialize,
     reset_particles,
 )
+from ._newton_private import owned_pipeline_contacts
 from .config import VBDConfig
 from .contacts import ContactStage
 from .coupling import SoftRigidCoupling
@@ -50,7 +51,8 @@ class SolverVBD(SolverBase):
             triangles (StVK membrane), bending edges and tetrahedra (stable Neo-Hookean).
         config: a :class:`VBDConfig`; ``None`` uses the settings authored on the model
             (``model.newton_vbd.*``, see :meth:`register_custom_attributes`), else the defaults.
-        **overrides: :class:`VBDConfig` fields replacing those of ``config``.
+        **overrides: :class:`VBDConfig` fields replacing those of ``config``, and any keyword of
+            ``newton.solvers.SolverVBD`` (translated by :mod:`newton_vbd.newton_compat`).
 
     Contacts: ``step(..., contacts, dt)`` takes the :class:`newton.Contacts` of a
     :class:`newton.CollisionPipeline` (particle–shape contacts with ground planes, boxes,
@@ -72,7 +74,9 @@ class SolverVBD(SolverBase):
     """
 
     def __init__(self, model: Model, config: VBDConfig | None = None, **overrides):
-        super().__init__(model)
+        # Newton SolverVBD keywords → VBDConfig overrides and SolverBase arguments (newton_compat).
+        overrides, solver_base = newton_compat.split(model, overrides)
+        super().__init__(model, **solver_base)
         # Settings authored on the scene (model.newton_vbd.*, see newton_vbd.usd) stand in for
         # the defaults; an explicit config and keyword overrides win over them.
         config = config if config is not None else usd.config_from_model(model)
@@ -227,6 +231,7 @@ class SolverVBD(SolverBase):
         """
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt!r}")
+        contacts = owned_pipeline_contacts(self, state_in, contacts, dt)
         if observables is not None:
             raise ValueError("newton_vbd.SolverVBD supports no solver observables yet; pass observables=None")
         rigid, particles = self.rigid, self.model.particle_count > 0
@@ -276,7 +281,7 @@ class SolverVBD(SolverBase):
             outputs=[self._inertia_target, state_out.particle_q, self._v_history],
             device=self.device,
         )
-        if self._omegas is not None:
+        if self._omegas:  # empty with iterations=0: nothing to accelerate
             wp.copy(self._x_cheb1, state_out.particle_q)
             wp.copy(self._x_cheb2, state_out.particle_q)
 
@@ -445,3 +450,17 @@ class SolverVBD(SolverBase):
             if state is None or max_stretch is None:
                 raise ValueError("tearing by stretch needs both state= and max_stretch=")
             self.tearing.remove_stretched(state, max_stretch)
+
+    # ---------------------------------------------------------------- Newton SolverVBD API
+
+    supports_collision_pipeline = True
+    """``SolverVBD(model, collision_pipeline=...)`` detects into :attr:`contacts` before each step."""
+
+    def rebuild_bvh(self, state: State) -> None:
+        """Rebuild the self-contact BVHs from ``state.particle_q`` (Newton's ``SolverVBD.rebuild_bvh``).
+
+        Detection refits them every time; a rebuild restores their quality after large deformation.
+        Does nothing without self-contact.
+        """
+        if self._contacts.surface is not None:
+            self._contacts.surface.rebuild_bvh(state.particle_q)

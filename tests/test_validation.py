@@ -111,7 +111,7 @@ def test_coloring_modes():
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
-        ({"iterations": 0}, "iterations must be an int >= 1"),
+        ({"iterations": -1}, "iterations must be an int >= 0"),
         ({"initialization": "warm"}, "initialization must be one of"),
         ({"chebyshev_rho": 1.5}, r"chebyshev_rho must be None or in \(0, 1\)"),
         ({"coloring": "none"}, "coloring must be one of"),

@@ -1,0 +1,440 @@
+"""Newton 1.8 ``SolverVBD`` keywords → :class:`~newton_vbd.VBDConfig` fields: the drop-in promise.
+
+:data:`TABLE` holds every keyword of ``newton.solvers.SolverVBD.__init__`` exactly once, as one of
+
+* :class:`Converts`: the keyword sets VBDConfig / RigidConfig fields through a converter that
+  implements Newton's meaning of it (some keywords are read together, e.g. the self-contact
+  distances; a converter shared by several keywords runs once);
+* :class:`NoEffect`: it only tunes Newton's implementation (kernels, DAT truncation, the AVBD
+  multiplier schedule, buffer layouts newton_vbd does not have); accepted and ignored;
+* :class:`Unsupported`: it asks for physics newton_vbd does not model; a value other than
+  Newton's default raises ``ValueError`` naming the keyword, what it does in Newton and the
+  alternative.
+
+:func:`translate` applies the table; ``SolverVBD.__init__`` calls :func:`split` to separate
+Newton's keywords from VBDConfig fields. Keywords that are omitted keep newton_vbd's own
+settings (``config=``, the scene's ``newton_vbd:*`` attributes, or VBDConfig's defaults); in
+particular ``friction_epsilon`` defaults to 1e-3 here and 1e-2 in Newton. A keyword passed as
+``None`` reads Newton's scene attribute (``model.vbd.*``, declared by Newton's
+``SolverVBD.register_custom_attributes``) where Newton's does, else keeps ours.
+
+``collision_pipeline``, ``collision_frequency`` and ``collision_frequency_type`` also go to
+:class:`newton.solvers.SolverBase`: with an owned pipeline the solver detects into its own
+:attr:`contacts` once per step before the prediction (``PRE_INIT``, Newton's default for the
+rigid slot).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from typing import Any, NamedTuple
+
+from newton.solvers import SolverBase
+
+NEWTON_SELF_CONTACT_DISTANCE = 0.2
+"""Newton's default self-contact interaction distance and legacy detection query radius [m]."""
+
+NEWTON_VERTEX_BUFFER, NEWTON_EDGE_BUFFER = 32, 64
+"""Newton's default vertex–triangle pairs per vertex and edge–edge pairs per edge."""
+
+CORNERS_PER_PAIR_SLOT = 6
+"""``self_contact_corner_capacity`` per ``self_contact_capacity`` slot (96 / 16, VBDConfig's
+defaults): a triangle-mesh vertex is a corner of about six triangles."""
+
+_Slot, _Frequency = SolverBase.CollisionSlot, SolverBase.CollisionFrequencyType
+_RIGID_SCHEDULES = (_Frequency.NONE, _Frequency.PRE_INIT, _Frequency.AUTO)
+
+
+# ---------------------------------------------------------------- kinds of entries
+
+
+@dataclasses.dataclass(frozen=True)
+class Converts:
+    """The keyword sets VBDConfig fields through ``convert(given, model) -> overrides``, which reads
+    all the Newton keywords given (a group shares one converter, run once)."""
+
+    fields: str
+    """The field it sets, for the README table ("" none: only checked)."""
+    convert: Callable[[Mapping[str, Any], Any], dict[str, Any]] | None
+    meaning: str
+    """Newton's meaning, in our terms."""
+    solver_base: bool = False
+    """Also passed on to :class:`newton.solvers.SolverBase` (the collision schedule)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class NoEffect:
+    """Accepted and ignored: the keyword only tunes Newton's implementation."""
+
+    reason: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Unsupported:
+    """Newton's default (``accepts(value)``) is accepted; anything else raises ``ValueError``."""
+
+    does: str
+    alternative: str
+    accepts: Callable[[Any], bool]
+
+
+# ---------------------------------------------------------------- converters
+
+
+def _scene_value(model, name: str):
+    """Newton's scene attribute ``model.vbd.<name>`` (first world), or None when not declared."""
+    attribute = getattr(getattr(model, "vbd", None), name, None)
+    return None if attribute is None else attribute.numpy()[0].item()
+
+
+def _iterations(given, model) -> dict:
+    value = given["iterations"]
+    if value is None:
+        value = _scene_value(model, "max_solver_iterations")
+        if value is None or value == -1:
+            return {}
+        if value <= 0:
+            raise ValueError(
+                f"Scene-authored newton:maxSolverIterations must be positive or -1 (use the default), got {value}; "
+                "fix the scene value or pass iterations= explicitly"
+            )
+    return {"iterations": int(value)}
+
+
+def _friction_epsilon(given, model) -> dict:
+    # Same meaning in both: a slip speed [m/s]; the displacement threshold is ε·h.
+    return {"friction_epsilon": given["friction_epsilon"]}
+
+
+def _self_contact(given, model) -> dict:
+    """Newton's self-contact switch, distances, buffers and detection schedule, read together."""
+    enable = given.get("particle_enable_self_contact")
+    radius = given.get("particle_self_contact_radius")
+    margin = given.get("particle_self_contact_margin")
+    gap = given.get("particle_self_contact_gap")
+    out = {}
+    if enable is not None:
+        out["self_contact"] = bool(enable)
+    enabled = bool(out.get("self_contact", False)) and model.particle_count > 0
+    if {"particle_enable_self_contact", "particle_self_contact_radius", "particle_self_contact_margin",
+            "particle_self_contact_gap"} & given.keys():
+        out["self_contact_radius"], out["self_contact_margin"] = _self_contact_distances(radius, margin, gap, enabled)
+    vertex = given.get("particle_vertex_contact_buffer_size")
+    edge = given.get("particle_edge_contact_buffer_size")
+    if vertex is not None or edge is not None:
+        # One capacity holds both lists here: the larger of Newton's two.
+        capacity = max(NEWTON_VERTEX_BUFFER if vertex is None else vertex, NEWTON_EDGE_BUFFER if edge is None else edge)
+        out["self_contact_capacity"] = int(capacity)
+        out["self_contact_corner_capacity"] = int(CORNERS_PER_PAIR_SLOT * capacity)
+    interval = _self_contact_interval(given, enabled)
+    if interval is not None:
+        out["collision_interval"] = interval
+    return out
+
+
+def _self_contact_distances(radius, margin, gap, enabled: bool) -> tuple[float, float]:
+    """(interaction distance, detection query radius) [m] as Newton 1.8 resolves them.
+
+    margin + gap (the current convention): margin is the interaction distance, margin + gap the
+    query radius. The deprecated radius, or a margin without gap, selects the legacy meaning:
+    radius (default 0.2) the interaction distance and margin the query radius.
+    """
+    default = NEWTON_SELF_CONTACT_DISTANCE
+    if radius is not None:
+        if gap is not None:
+            raise ValueError(
+                "particle_self_contact_gap cannot be combined with the deprecated particle_self_contact_radius; "
+                "migrate to margin + gap"
+            )
+        query = default if margin is None else margin
+        if query < radius:
+            raise ValueError(
+                f"particle_self_contact_margin ({query}) is smaller than particle_self_contact_radius ({radius}); "
+                "this would miss contacts (make the margin 1.5-2 times the radius)"
+            )
+        return float(radius), float(query)
+    if margin is not None and gap is None:
+        if margin < default and enabled:
+            raise ValueError(
+                f"particle_self_contact_margin ({margin}) without particle_self_contact_gap keeps its legacy meaning, "
+                f"the query radius, and is smaller than the legacy interaction distance {default}; pass "
+                "particle_self_contact_gap to use the margin as the interaction distance"
+            )
+        return default, max(float(margin), default)
+    interaction = default if margin is None else float(margin)
+    gap = 0.0 if gap is None else float(gap)
+    if gap < 0.0:
+        raise ValueError(f"particle_self_contact_gap must be >= 0, got {gap}")
+    return interaction, interaction + gap
+
+
+def _self_contact_interval(given, enabled: bool) -> int | None:
+    """VBDConfig.collision_interval for Newton's self-contact schedule, or None to keep ours.
+
+    Our step-start detection is swept over xᵗ → x⁽⁰⁾, so it covers Newton's PRE_INIT and
+    PRE_POST_INIT at once (interval 0). ITERATIONS with frequency k: Newton re-detects after
+    k − 1, 2k − 1, … iterations (before iteration i when (i + 1) % k == 0), newton_vbd after
+    k, 2k, …; identical for k = 1, one iteration later for k > 1 (our step-start detection
+    already sees x⁽⁰⁾).
+    """
+    slot = _Slot.SOFT_SELF_CONTACT
+    types = given.get("collision_frequency_type") or {}
+    kind = _Frequency(types.get(slot, _Frequency.AUTO))
+    legacy = given.get("particle_collision_detection_interval")
+    if legacy is not None and kind != _Frequency.AUTO:
+        raise ValueError(
+            "set either the deprecated particle_collision_detection_interval or the self-contact slot of "
+            "collision_frequency_type, not both"
+        )
+    if kind == _Frequency.NONE:
+        if enabled:
+            raise ValueError(
+                "collision_frequency_type[SOFT_SELF_CONTACT] = NONE with particle_enable_self_contact=True: Newton's "
+                "SolverVBD raises at step(); newton_vbd detects self-contact itself, pick PRE_INIT, PRE_POST_INIT "
+                "or ITERATIONS"
+            )
+        return None
+    if kind == _Frequency.ITERATIONS:
+        return int((given.get("collision_frequency") or {}).get(slot, 1))
+    if kind in (_Frequency.PRE_INIT, _Frequency.PRE_POST_INIT):
+        return 0
+    if legacy is not None:
+        return int(legacy) if legacy >= 1 else 0
+    if "particle_enable_self_contact" in given:
+        return 0  # AUTO is PRE_POST_INIT in Newton: detection at the step start only
+    return None
+
+
+def _joint_stiffness(newton_name: str, ours: str):
+    def convert(given, model) -> dict:
+        value = given[newton_name]
+        if value is None:
+            value = _scene_value(model, newton_name)
+            if value is None:
+                return {}
+        return {"rigid": {ours: float(value)}}
+
+    return convert
+
+
+def _no_joint_damping(newton_name: str):
+    def convert(given, model) -> dict:
+        value = given[newton_name]
+        scene = value is None
+        value = _scene_value(model, newton_name) if scene else value
+        if value is not None and value > 0.0:
+            where = f"the scene (model.vbd.{newton_name})" if scene else newton_name
+            raise ValueError(
+                f"{where} = {value}: Newton's SolverVBD damps its structural joint rows with this absolute damping; "
+                "newton_vbd's joints are undamped stiff potentials (implicit Euler dissipates their high "
+                "frequencies). Remove the damping, or use newton.solvers.SolverVBD"
+            )
+        return {}
+
+    return convert
+
+
+def _is(*values):
+    return lambda value: any(value is v or value == v for v in values)
+
+
+def _empty(value) -> bool:
+    return not value
+
+
+# ---------------------------------------------------------------- the table
+
+_DAT = "Divide-and-Truncate bound; newton_vbd's self-contact is swept detection with per-pair sides, no truncation"
+_AVBD = "the AVBD multiplier / penalty schedule; newton_vbd's joints and contacts are fixed-stiffness potentials"
+_FILTER = ("candidate filtering; newton_vbd skips topological neighbours (1-ring) closer than the detection "
+           "distance in the rest shape, see newton_vbd.self_contact")
+_RIGID_BUFFERS = ("per-body contact list capacity; newton_vbd sizes body contacts from model.rigid_contact_max "
+                  "and keeps no per-body lists")
+
+TABLE: dict[str, Converts | NoEffect | Unsupported] = {
+    # ---- common
+    "iterations": Converts("iterations", _iterations,
+                           "sweeps per step; None: the scene's newton:maxSolverIterations, else ours"),
+    "friction_epsilon": Converts("friction_epsilon", _friction_epsilon, "same meaning (slip speed [m/s])"),
+    "dat_conservative_bound_relaxation": NoEffect(_DAT),
+    "integrate_with_external_rigid_solver": Unsupported(
+        "leaves the rigid bodies to another solver and integrates only the particles (one-way coupling)",
+        "make those bodies kinematic (ModelBuilder.add_body(..., is_kinematic=True)) and set their body_q/body_qd "
+        "each step, or let newton_vbd integrate them",
+        _is(False),
+    ),
+    # ---- particles: self-contact (one converter reads the whole group)
+    "particle_enable_self_contact": Converts("self_contact", _self_contact,
+                                             "switch; also Newton's default distances (0.2 m) and schedule"),
+    "particle_self_contact_radius": Converts("self_contact_radius", _self_contact,
+                                             "legacy: interaction distance (margin is then the query radius)"),
+    "particle_self_contact_margin": Converts("self_contact_radius", _self_contact,
+                                             "interaction distance; without gap, legacy query radius"),
+    "particle_self_contact_gap": Converts("self_contact_margin", _self_contact,
+                                          "self_contact_margin = margin + gap (detection reach)"),
+    "particle_conservative_bound_relaxation": NoEffect(_DAT),
+    "particle_vertex_contact_buffer_size": Converts("self_contact_capacity", _self_contact,
+                                                    "max(vertex, edge) buffer; corner capacity 6x"),
+    "particle_edge_contact_buffer_size": Converts("self_contact_capacity", _self_contact,
+                                                  "max(vertex, edge) buffer; corner capacity 6x"),
+    "particle_collision_detection_interval": Converts("collision_interval", _self_contact,
+                                                      "< 1: 0 (step start only); k >= 1: k"),
+    "particle_edge_parallel_epsilon": NoEffect("near-parallel edge test of Newton's edge-edge kernel"),
+    "particle_enable_tile_solve": NoEffect("Warp tile kernels of Newton's elasticity solve"),
+    "particle_topological_contact_filter_threshold": NoEffect(_FILTER),
+    "particle_rest_shape_contact_exclusion_radius": NoEffect(_FILTER),
+    "particle_external_vertex_contact_filtering_map": Unsupported(
+        "excludes the listed vertex-triangle pairs from self-contact",
+        "drop the map (newton_vbd already skips rest-shape neighbours) or use newton.solvers.SolverVBD",
+        _empty,
+    ),
+    "particle_external_edge_contact_filtering_map": Unsupported(
+        "excludes the listed edge-edge pairs from self-contact",
+        "drop the map (newton_vbd already skips rest-shape neighbours) or use newton.solvers.SolverVBD",
+        _empty,
+    ),
+    # ---- rigid bodies: formulation
+    "rigid_compliant_alm": Unsupported(
+        "selects, when False, the deprecated legacy AVBD path with hard (augmented-Lagrangian) joints and contacts",
+        "keep the default True: newton_vbd's joints and contacts are finite-stiffness potentials, as Newton's "
+        "compliant path",
+        _is(True),
+    ),
+    "rigid_avbd_alpha": NoEffect(_AVBD),
+    "rigid_avbd_joint_alpha": NoEffect(_AVBD),
+    "rigid_avbd_contact_alpha": NoEffect(_AVBD),
+    "rigid_avbd_beta": NoEffect(_AVBD),
+    "rigid_avbd_linear_beta": NoEffect(_AVBD),
+    "rigid_avbd_angular_beta": NoEffect(_AVBD),
+    "rigid_avbd_gamma": NoEffect(_AVBD),
+    # ---- rigid bodies: contacts
+    "rigid_contact_hard": NoEffect(_AVBD),
+    "rigid_contact_history": NoEffect("warm start of Newton's contact multipliers across steps"),
+    "rigid_contact_k_start": NoEffect(_AVBD),
+    "rigid_body_contact_buffer_size": NoEffect(_RIGID_BUFFERS),
+    "rigid_body_particle_contact_buffer_size": NoEffect(_RIGID_BUFFERS),
+    "rigid_soft_contact_use_log_barrier": Unsupported(
+        "makes, when True, body-particle normal contact a C2 log barrier instead of a quadratic penalty",
+        "keep False (newton_vbd's particle-shape contact is a quadratic penalty with stiffness soft_contact_ke)",
+        _is(False),
+    ),
+    # ---- rigid bodies: joints
+    "rigid_joint_linear_ke": Converts("rigid.joint_linear_stiffness", _joint_stiffness(
+        "rigid_joint_linear_ke", "joint_linear_stiffness"), "same meaning [N/m]; None: scene, else ours"),
+    "rigid_joint_angular_ke": Converts("rigid.joint_angular_stiffness", _joint_stiffness(
+        "rigid_joint_angular_ke", "joint_angular_stiffness"), "same meaning [N·m/rad]; None: scene, else ours"),
+    "rigid_joint_linear_k_start": NoEffect(_AVBD),
+    "rigid_joint_angular_k_start": NoEffect(_AVBD),
+    "rigid_joint_linear_kd": Converts("", _no_joint_damping("rigid_joint_linear_kd"),
+                                      "0 or None (also from the scene) accepted; > 0 raises (no joint damping)"),
+    "rigid_joint_angular_kd": Converts("", _no_joint_damping("rigid_joint_angular_kd"),
+                                       "0 or None (also from the scene) accepted; > 0 raises (no joint damping)"),
+    # ---- tendons (validate_model rejects models with tendons)
+    "tendon_max_sweeps": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
+    "tendon_settle_tol": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
+    "tendon_activation_tol": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
+    # ---- rigid-soft DAT
+    "rigid_soft_enable_dat": Unsupported(
+        "truncates, when True, rigid and particle motion against per-contact division planes (penetration-free "
+        "rigid-soft contact)",
+        "keep False; newton_vbd resolves rigid-soft contact with penalty forces (raise soft_contact_ke, substep more)",
+        _is(False),
+    ),
+    "rigid_soft_dat_use_interval_arithmetic": NoEffect(_DAT),
+    # ---- kernels
+    "deterministic": NoEffect("Warp module options of Newton's atomic-emitting kernels"),
+    "enable_fast_math": NoEffect("Warp fast_math of Newton's kernels"),
+    # ---- collision schedule (also SolverBase's)
+    "collision_pipeline": Converts("SolverBase", None, "solver-owned pipeline, run before each step",
+                                   solver_base=True),
+    "collision_frequency": Converts("collision_interval", _self_contact,
+                                    "SOFT_SELF_CONTACT: interval of ITERATIONS", solver_base=True),
+    "collision_frequency_type": Converts("collision_interval", _self_contact,
+                                         "SOFT: PRE_INIT/PRE_POST_INIT 0, ITERATIONS k; RIGID: AUTO/PRE_INIT/NONE",
+                                         solver_base=True),
+}
+"""Every keyword of Newton 1.8's ``SolverVBD.__init__`` (bar ``model``), once."""
+
+
+# ---------------------------------------------------------------- applying it
+
+
+class Translation(NamedTuple):
+    overrides: dict[str, Any]
+    """VBDConfig overrides; ``rigid`` as a dict of RigidConfig overrides."""
+    solver_base: dict[str, Any]
+    """Keyword arguments of :class:`newton.solvers.SolverBase` (``collision_pipeline`` …)."""
+
+
+def translate(model, kwargs: Mapping[str, Any]) -> Translation:
+    """VBDConfig overrides and SolverBase arguments for Newton ``SolverVBD`` keywords ``kwargs``.
+
+    Raises ``ValueError`` for a keyword not in :data:`TABLE`, an :class:`Unsupported` value, or
+    a value Newton's SolverVBD would reject.
+    """
+    unknown = sorted(set(kwargs) - set(TABLE))
+    if unknown:
+        raise ValueError(f"{unknown} are not keywords of Newton's SolverVBD")
+    overrides: dict[str, Any] = {}
+    converters = []
+    for name, value in kwargs.items():
+        entry = TABLE[name]
+        if isinstance(entry, Unsupported) and not entry.accepts(value):
+            raise ValueError(
+                f"newton_vbd.SolverVBD does not model {name}={value!r}: in Newton's SolverVBD it {entry.does}. "
+                f"Instead: {entry.alternative}"
+            )
+        if isinstance(entry, Converts) and entry.convert is not None and entry.convert not in converters:
+            converters.append(entry.convert)
+    for convert in converters:
+        for field, value in convert(kwargs, model).items():
+            if field == "rigid":
+                overrides.setdefault("rigid", {}).update(value)
+            else:
+                overrides[field] = value
+    solver_base = {name: kwargs[name] for name in kwargs if getattr(TABLE[name], "solver_base", False)}
+    _check_rigid_schedule(solver_base)
+    return Translation(overrides, solver_base)
+
+
+def _check_rigid_schedule(solver_base: Mapping[str, Any]) -> None:
+    kind = _Frequency((solver_base.get("collision_frequency_type") or {}).get(_Slot.RIGID, _Frequency.AUTO))
+    if kind not in _RIGID_SCHEDULES:
+        raise ValueError(
+            f"collision_frequency_type[RIGID] = {kind.name}: newton_vbd runs an owned collision pipeline once per step, "
+            "before the prediction; use PRE_INIT (or AUTO), or NONE to fill solver.contacts yourself"
+        )
+
+
+def split(model, kwargs: Mapping[str, Any]) -> Translation:
+    """Separate Newton ``SolverVBD`` keywords from VBDConfig fields in ``kwargs`` and merge them.
+
+    Returns the VBDConfig overrides (ours as given, Newton's translated) and the SolverBase
+    arguments. A field set both by one of ours and by a Newton keyword raises ``ValueError``.
+    """
+    newton_kwargs = {k: v for k, v in kwargs.items() if k in TABLE}
+    ours = {k: v for k, v in kwargs.items() if k not in TABLE}
+    translated = translate(model, newton_kwargs)
+    both = sorted(set(ours) & set(translated.overrides))
+    if both:
+        raise ValueError(
+            f"VBDConfig field(s) {both} are set both directly and through Newton SolverVBD keywords "
+            f"{sorted(newton_kwargs)}; pass one or the other"
+        )
+    return Translation({**translated.overrides, **ours}, translated.solver_base)
+
+
+def markdown_table() -> str:
+    """The README table: Newton keyword → ours."""
+    rows = ["| Newton `SolverVBD` keyword | newton_vbd | |", "|---|---|---|"]
+    for name, entry in TABLE.items():
+        if isinstance(entry, Converts):
+            ours = "`SolverBase`" if entry.fields == "SolverBase" else (
+                "Newton's default only" if not entry.fields else f"`{entry.fields}`")
+            rows.append(f"| `{name}` | {ours} | {entry.meaning} |")
+        elif isinstance(entry, NoEffect):
+            rows.append(f"| `{name}` | no effect | {entry.reason} |")
+        else:
+            rows.append(f"| `{name}` | Newton's default only | otherwise ValueError: {entry.does} |")
+    return "\n".join(rows)

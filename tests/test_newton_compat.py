@@ -1,0 +1,314 @@
+"""Newton SolverVBD keywords (newton_vbd.newton_compat), and Newton's own examples with ours swapped in."""
+
+import inspect
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+import newton
+import newton_vbd
+from newton_vbd import newton_compat
+from newton_vbd.apps import cli, newton_example, scenes
+from newton_vbd.newton_compat import TABLE, Converts, NoEffect, Unsupported
+
+Slot, Frequency = newton.solvers.SolverBase.CollisionSlot, newton.solvers.SolverBase.CollisionFrequencyType
+
+
+class _Model:
+    """The little of a Model that translate() reads: particle_count, and Newton's scene attributes."""
+
+    def __init__(self, particle_count=10, **scene):
+        self.particle_count = particle_count
+        if scene:
+            self.vbd = type("vbd", (), {k: wp.array([v], dtype=float) for k, v in scene.items()})()
+
+
+def overrides(**kwargs):
+    return newton_compat.translate(_Model(), kwargs).overrides
+
+
+@pytest.fixture(scope="module")
+def cloth():
+    return scenes.hanging_cloth().finalize("cpu")
+
+
+# ------------------------------------------------------------------ the table
+
+
+def test_table_covers_exactly_newtons_signature():
+    """A Newton upgrade that adds, renames or drops a SolverVBD keyword fails here."""
+    parameters = inspect.signature(newton.solvers.SolverVBD.__init__).parameters
+    newton_keywords = set(parameters) - {"self", "model"}
+    assert set(TABLE) == newton_keywords
+    assert all(isinstance(entry, (Converts, NoEffect, Unsupported)) for entry in TABLE.values())
+    # Every Unsupported entry accepts Newton's own default.
+    for name, entry in TABLE.items():
+        if isinstance(entry, Unsupported):
+            assert entry.accepts(parameters[name].default), name
+
+
+def test_markdown_table_has_a_row_per_keyword():
+    rows = newton_compat.markdown_table().splitlines()[2:]
+    assert [row.split("`")[1] for row in rows] == list(TABLE)
+
+
+def test_unknown_keyword_still_names_the_fields(cloth):
+    with pytest.raises(ValueError, match=r"unknown VBDConfig field\(s\) \['bogus'\]"):
+        newton_vbd.SolverVBD(cloth, bogus=1)
+
+
+# ------------------------------------------------------------------ converters
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "expected"),
+    [
+        ({"particle_self_contact_margin": 0.02, "particle_self_contact_gap": 0.01}, (0.02, 0.03)),
+        ({"particle_self_contact_gap": 0.05}, (0.2, 0.25)),
+        ({"particle_enable_self_contact": True}, (0.2, 0.2)),
+        ({"particle_self_contact_margin": 0.3}, (0.2, 0.3)),  # legacy: margin is the query radius
+        ({"particle_self_contact_margin": 0.1}, (0.2, 0.2)),  # legacy, below 0.2, self-contact off: gap 0
+        ({"particle_self_contact_radius": 0.01}, (0.01, 0.2)),
+        ({"particle_self_contact_radius": 0.01, "particle_self_contact_margin": 0.03}, (0.01, 0.03)),
+    ],
+)
+def test_self_contact_distances(kwargs, expected):
+    """Newton's margin is the interaction distance (our radius), margin + gap the detection reach."""
+    out = overrides(**kwargs)
+    assert (out["self_contact_radius"], out["self_contact_margin"]) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"particle_self_contact_radius": 0.01, "particle_self_contact_gap": 0.01}, "cannot be combined"),
+        ({"particle_self_contact_radius": 0.05, "particle_self_contact_margin": 0.03}, "smaller than"),
+        ({"particle_enable_self_contact": True, "particle_self_contact_margin": 0.1}, "legacy meaning"),
+        ({"particle_self_contact_gap": -0.1}, "gap must be >= 0"),
+    ],
+)
+def test_self_contact_distances_newton_rejects(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        overrides(**kwargs)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "interval"),
+    [
+        ({"particle_enable_self_contact": True}, 0),  # Newton's AUTO: PRE_POST_INIT
+        ({"particle_collision_detection_interval": -1}, 0),
+        ({"particle_collision_detection_interval": 0}, 0),
+        ({"particle_collision_detection_interval": 3}, 3),
+        ({"collision_frequency_type": {Slot.SOFT_SELF_CONTACT: Frequency.PRE_INIT}}, 0),
+        ({"collision_frequency_type": {Slot.SOFT_SELF_CONTACT: Frequency.PRE_POST_INIT}}, 0),
+        ({"collision_frequency_type": {Slot.SOFT_SELF_CONTACT: Frequency.ITERATIONS}}, 1),
+        (
+            {
+                "collision_frequency": {Slot.SOFT_SELF_CONTACT: 4},
+                "collision_frequency_type": {Slot.SOFT_SELF_CONTACT: Frequency.ITERATIONS},
+            },
+            4,
+        ),
+        ({"particle_self_contact_margin": 0.2, "particle_self_contact_gap": 0.1}, None),  # ours stays
+        ({"iterations": 4}, None),
+    ],
+)
+def test_self_contact_schedule(kwargs, interval):
+    assert overrides(**kwargs).get("collision_interval") == interval
+
+
+def test_self_contact_schedule_newton_rejects():
+    with pytest.raises(ValueError, match="not both"):
+        overrides(particle_collision_detection_interval=2,
+                  collision_frequency_type={Slot.SOFT_SELF_CONTACT: Frequency.PRE_INIT})
+    with pytest.raises(ValueError, match="NONE with particle_enable_self_contact=True"):
+        overrides(particle_enable_self_contact=True,
+                  collision_frequency_type={Slot.SOFT_SELF_CONTACT: Frequency.NONE})
+    with pytest.raises(ValueError, match=r"collision_frequency_type\[RIGID\] = ITERATIONS"):
+        overrides(collision_frequency_type={Slot.RIGID: Frequency.ITERATIONS})
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "capacity"),
+    [
+        ({"particle_vertex_contact_buffer_size": 16, "particle_edge_contact_buffer_size": 20}, 20),
+        ({"particle_vertex_contact_buffer_size": 100}, 100),
+        ({"particle_edge_contact_buffer_size": 8}, 32),  # Newton's vertex default 32 still needs room
+    ],
+)
+def test_buffer_sizes_become_one_capacity(kwargs, capacity):
+    out = overrides(**kwargs)
+    assert out["self_contact_capacity"] == capacity
+    assert out["self_contact_corner_capacity"] == newton_compat.CORNERS_PER_PAIR_SLOT * capacity
+
+
+def test_iterations_none_reads_newtons_scene_setting():
+    assert newton_compat.translate(_Model(), {"iterations": None}).overrides == {}
+    assert newton_compat.translate(_Model(max_solver_iterations=-1), {"iterations": None}).overrides == {}
+    assert newton_compat.translate(_Model(max_solver_iterations=7), {"iterations": None}).overrides == {"iterations": 7}
+    assert newton_compat.translate(_Model(max_solver_iterations=7), {"iterations": 3}).overrides == {"iterations": 3}
+    with pytest.raises(ValueError, match="maxSolverIterations must be positive or -1"):
+        newton_compat.translate(_Model(max_solver_iterations=0), {"iterations": None})
+
+
+def test_joint_stiffness_and_damping():
+    assert overrides(rigid_joint_linear_ke=2e5, rigid_joint_angular_ke=3e4) == {
+        "rigid": {"joint_linear_stiffness": 2e5, "joint_angular_stiffness": 3e4}
+    }
+    assert newton_compat.translate(_Model(rigid_joint_linear_ke=5e4), {"rigid_joint_linear_ke": None}).overrides == {
+        "rigid": {"joint_linear_stiffness": 5e4}
+    }
+    assert overrides(rigid_joint_linear_kd=0.0, rigid_joint_angular_kd=-1.0) == {}  # Newton clamps < 0 to 0
+    with pytest.raises(ValueError, match="model.vbd.rigid_joint_angular_kd"):
+        newton_compat.translate(_Model(rigid_joint_angular_kd=2.0), {"rigid_joint_angular_kd": None})
+
+
+def test_translated_keywords_reach_the_config(cloth):
+    solver = newton_vbd.SolverVBD(
+        cloth,
+        iterations=3,
+        friction_epsilon=1e-2,
+        particle_enable_self_contact=True,
+        particle_self_contact_margin=0.01,
+        particle_self_contact_gap=0.005,
+        particle_vertex_contact_buffer_size=16,
+        particle_edge_contact_buffer_size=24,
+        rigid_joint_linear_ke=1e5,
+        line_search=True,  # one of ours beside Newton's
+    )
+    c = solver.config
+    assert (c.iterations, c.friction_epsilon, c.self_contact, c.line_search) == (3, 1e-2, True, True)
+    assert (c.self_contact_radius, c.self_contact_margin) == pytest.approx((0.01, 0.015))
+    assert (c.self_contact_capacity, c.self_contact_corner_capacity, c.collision_interval) == (24, 144, 0)
+    assert c.rigid.joint_linear_stiffness == 1e5 and c.rigid.joint_angular_stiffness == 1e7
+
+
+def test_no_effect_keywords_leave_the_config_alone(cloth):
+    values = {name: inspect.signature(newton.solvers.SolverVBD.__init__).parameters[name].default
+              for name, entry in TABLE.items() if isinstance(entry, NoEffect)}
+    values.update(particle_enable_tile_solve=False, rigid_avbd_beta=1e5, rigid_contact_history=True,
+                  particle_topological_contact_filter_threshold=3, deterministic=wp.DeterministicMode.GPU_TO_GPU)
+    assert newton_compat.translate(cloth, values).overrides == {}
+    assert newton_vbd.SolverVBD(cloth, **values).config == newton_vbd.SolverVBD(cloth).config
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "says"),
+    [
+        ("integrate_with_external_rigid_solver", True, "is_kinematic=True"),
+        ("particle_external_vertex_contact_filtering_map", {0: [1]}, "vertex-triangle pairs"),
+        ("particle_external_edge_contact_filtering_map", {0: {3}}, "edge-edge pairs"),
+        ("rigid_compliant_alm", False, "legacy AVBD"),
+        ("rigid_soft_contact_use_log_barrier", True, "log barrier"),
+        ("rigid_soft_enable_dat", True, "division planes"),
+    ],
+)
+def test_unsupported_physics_raises_with_the_alternative(cloth, name, value, says):
+    assert isinstance(TABLE[name], Unsupported)
+    with pytest.raises(ValueError, match=rf"does not model {name}=.*: in Newton's SolverVBD it .+\. Instead: .+") as error:
+        newton_vbd.SolverVBD(cloth, **{name: value})
+    assert says in str(error.value)
+
+
+def test_field_set_twice_raises(cloth):
+    with pytest.raises(ValueError, match=r"\['self_contact'\] are set both directly and through Newton"):
+        newton_vbd.SolverVBD(cloth, self_contact=True, particle_enable_self_contact=False)
+
+
+# ------------------------------------------------------------------ SolverBase level: an owned pipeline
+
+
+def _cloth_on_ground():
+    b = newton.ModelBuilder()
+    b.add_ground_plane()
+    b.add_cloth_grid(pos=wp.vec3(0.0, 0.0, 0.06), rot=wp.quat_identity(), vel=wp.vec3(0.0, 0.0, -1.0), dim_x=4,
+                     dim_y=4, cell_x=0.1, cell_y=0.1, mass=0.1, tri_ke=1e3, tri_ka=1e3, tri_kd=0.0,
+                     particle_radius=0.05)
+    newton_vbd.color(b)
+    return b.finalize("cpu")
+
+
+def test_owned_collision_pipeline_matches_external_detection():
+    """SolverVBD(collision_pipeline=...) and step(contacts=None): the same steps as collide() before step()."""
+    model, dt = _cloth_on_ground(), 1.0 / 120.0
+    results = []
+    for owned in (False, True):
+        pipeline = newton.CollisionPipeline(model)
+        solver = newton_vbd.SolverVBD(model, iterations=4, **({"collision_pipeline": pipeline} if owned else {}))
+        contacts = None if owned else pipeline.contacts()
+        s0, s1 = model.state(), model.state()
+        for _ in range(5):
+            if not owned:
+                pipeline.collide(s0, contacts)
+            solver.step(s0, s1, None, contacts, dt)
+            s0, s1 = s1, s0
+        results.append(s0.particle_q.numpy())
+    np.testing.assert_array_equal(results[0], results[1])
+    assert results[1][:, 2].min() > 0.0  # the ground held it: detection ran
+
+
+def test_rebuild_bvh(cloth):
+    state = cloth.state()
+    newton_vbd.SolverVBD(cloth).rebuild_bvh(state)  # no self-contact: nothing to rebuild
+    solver = newton_vbd.SolverVBD(cloth, self_contact=True, self_contact_radius=0.01, self_contact_margin=0.02)
+    s0, s1 = state, cloth.state()
+    solver.step(s0, s1, None, None, 1e-3)
+    solver.rebuild_bvh(s1)
+    solver.step(s1, s0, None, None, 1e-3)
+    assert np.isfinite(s0.particle_q.numpy()).all()
+
+
+# ------------------------------------------------------------------ iterations=0
+
+
+@pytest.mark.parametrize("extra", [{}, {"chebyshev_rho": 0.9, "track_convergence": True}])
+def test_zero_iterations_is_prediction_and_velocity_update(cloth, extra):
+    """x⁺ = x + h v + h² g for free particles (the initial guess), v⁺ = (x⁺ − x)/h; fixed ones stay."""
+    solver = newton_vbd.SolverVBD(cloth, iterations=0, initialization="inertia_acceleration", **extra)
+    s0, s1, h = cloth.state(), cloth.state(), 1.0 / 60.0
+    v0 = np.tile(np.array([[0.3, -0.2, 0.1]], dtype=np.float32), (cloth.particle_count, 1))
+    s0.particle_qd.assign(v0)
+    solver.step(s0, s1, None, None, h)
+    x0, x1, v1 = s0.particle_q.numpy(), s1.particle_q.numpy(), s1.particle_qd.numpy()
+    free = cloth.particle_inv_mass.numpy() > 0.0
+    g = cloth.gravity.numpy()[0]
+    np.testing.assert_allclose(x1[free], x0[free] + h * v0[free] + h * h * g, atol=1e-6)
+    np.testing.assert_allclose(v1, (x1 - x0) / h, atol=1e-4)
+    np.testing.assert_array_equal(x1[~free], x0[~free])
+    if extra:
+        assert solver.convergence().shape == (1, 2)
+
+
+# ------------------------------------------------------------------ Newton's examples, ours swapped in
+
+# Example → frames, with Newton's own --test checks (its test_final and the NaN checks). A few
+# frames each on the CPU; cloth_bending (14 particles) long enough to settle on the ground,
+# as its test_final demands (ours settles by frame ~450, Newton's by ~350).
+NEWTON_EXAMPLES = {
+    "cloth_bending": 500,  # a solver-owned CollisionPipeline
+    "cloth_hanging": 20,  # self-contact, margin + gap
+    "cloth_stiff_material_hanging": 10,
+    "cloth_twist": 4,  # rebuild_bvh, buffer sizes
+    "softbody_hanging": 20,  # tets, particle_enable_tile_solve
+}
+
+
+@pytest.mark.parametrize("name", sorted(NEWTON_EXAMPLES))
+def test_newton_example_runs_with_ours(name):
+    frames = NEWTON_EXAMPLES[name]
+    run = newton_example.run_example(name, ["--viewer", "null", "--test", "--num-frames", str(frames)])
+    assert type(run.example.solver) is newton_vbd.SolverVBD
+    assert len(run.frame_seconds) == frames and math.isfinite(run.ms_per_frame())
+    assert newton.solvers.SolverVBD is not newton_vbd.SolverVBD  # restored afterwards
+
+
+def test_newton_example_command(capsys):
+    assert cli.main(["newton-example", "--list"]) == 0
+    listed = capsys.readouterr().out.split()
+    assert {"cloth_hanging", "softbody_hanging", "cloth_twist"} <= set(listed)
+    assert "basic_pendulum" not in listed  # uses another solver
+    assert cli.main(["newton-example", "cloth_bending", "--viewer", "null", "--test", "--num-frames", "2"]) == 0
+    assert "cloth_bending [newton_vbd]: 2 frames" in capsys.readouterr().out
+    assert cli.main(["newton-example", "no_such_example"]) == 2
