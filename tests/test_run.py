@@ -155,7 +155,7 @@ def test_bad_input_is_one_line_and_nonzero(case, tmp_path, capsys):
 def test_solver_error_is_one_line(tmp_path, capsys):
     """A ValueError from the solver (here: an invalid setting authored on the scene) is one line, exit 2."""
     path = tmp_path / "beam.usda"
-    path.write_text(run.shipped_scenes()["beam"].read_text().replace("newton_vbd:iterations = 20", "newton_vbd:iterations = 0"))
+    path.write_text(run.shipped_scenes()["beam"].read_text().replace("newton_vbd:iterations = 20", "newton_vbd:iterations = -1"))
     code, _, err = _run(["run", str(path), "--frames", "1", "--out", str(tmp_path / "out"), "--no-progress"], capsys)
     assert code == 2
     lines = err.strip().splitlines()
