@@ -464,3 +464,12 @@ class SolverVBD(SolverBase):
         """
         if self._contacts.surface is not None:
             self._contacts.surface.rebuild_bvh(state.particle_q)
+
+    def set_rigid_history_update(self, update: bool) -> None:
+        """Accepted for Newton's ``SolverVBD.set_rigid_history_update``; nothing to do here.
+
+        Newton caches per-body contact lists and multipliers between collision passes and this
+        says whether the next step rebuilds them. newton_vbd keeps no such state: every step reads
+        the ``Contacts`` it is given, which is what reusing them amounts to when they were not
+        collided again.
+        """

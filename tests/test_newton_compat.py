@@ -249,13 +249,15 @@ def test_owned_collision_pipeline_matches_external_detection():
     assert results[1][:, 2].min() > 0.0  # the ground held it: detection ran
 
 
-def test_rebuild_bvh(cloth):
+def test_newton_solver_methods(cloth):
+    """rebuild_bvh (Newton's cloth_twist calls it every frame) and set_rigid_history_update."""
     state = cloth.state()
     newton_vbd.SolverVBD(cloth).rebuild_bvh(state)  # no self-contact: nothing to rebuild
     solver = newton_vbd.SolverVBD(cloth, self_contact=True, self_contact_radius=0.01, self_contact_margin=0.02)
     s0, s1 = state, cloth.state()
     solver.step(s0, s1, None, None, 1e-3)
     solver.rebuild_bvh(s1)
+    solver.set_rigid_history_update(False)
     solver.step(s1, s0, None, None, 1e-3)
     assert np.isfinite(s0.particle_q.numpy()).all()
 
@@ -299,7 +301,7 @@ NEWTON_EXAMPLES = {
 def test_newton_example_runs_with_ours(name):
     frames = NEWTON_EXAMPLES[name]
     run = newton_example.run_example(name, ["--viewer", "null", "--test", "--num-frames", str(frames)])
-    assert type(run.example.solver) is newton_vbd.SolverVBD
+    assert type(run.example.solver) is newton_vbd.SolverVBD and run.solvers() == ["newton_vbd.SolverVBD"]
     assert len(run.frame_seconds) == frames and math.isfinite(run.ms_per_frame())
     assert newton.solvers.SolverVBD is not newton_vbd.SolverVBD  # restored afterwards
 

@@ -47,6 +47,8 @@ def main(args: argparse.Namespace, command: str) -> int:
     for solver in solvers:
         result = run_example(args.name, args.example_args, solver)
         print(f"{args.name} [{solver}]: {result.summary()}")
+        if not any(name.endswith(".SolverVBD") for name in result.solvers()):
+            print(f"  note: {args.name} held no SolverVBD; it may need an option that selects it (see its --help)")
     return 0
 
 
@@ -98,8 +100,16 @@ class ExampleRun:
         timed = self.frame_seconds[1:]
         return 1e3 * sum(timed) / len(timed) if timed else float("nan")
 
+    def solvers(self) -> list[str]:
+        """``module.Class`` of each solver the example holds as an attribute (``self.solver`` …)."""
+        from newton.solvers import SolverBase
+
+        held = vars(self.example).values() if self.example is not None else ()
+        return sorted({f"{type(v).__module__.split('.')[0]}.{type(v).__name__}" for v in held if isinstance(v, SolverBase)})
+
     def summary(self) -> str:
-        return f"{len(self.frame_seconds)} frames, {self.ms_per_frame():.1f} ms/frame (after the first)"
+        solvers = ", ".join(self.solvers()) or "no solver attribute"
+        return f"{len(self.frame_seconds)} frames, {self.ms_per_frame():.1f} ms/frame (after the first); {solvers}"
 
 
 @contextlib.contextmanager
