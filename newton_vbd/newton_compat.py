@@ -427,7 +427,7 @@ def split(model, kwargs: Mapping[str, Any]) -> Translation:
 
 def markdown_table() -> str:
     """The README table: Newton keyword → ours."""
-    rows = ["| Newton `SolverVBD` keyword | newton_vbd | |", "|---|---|---|"]
+    rows = ["| Newton `SolverVBD` keyword | newton_vbd | meaning |", "|---|---|---|"]
     for name, entry in TABLE.items():
         if isinstance(entry, Converts):
             ours = "`SolverBase`" if entry.fields == "SolverBase" else (
