@@ -179,7 +179,7 @@ class ParticleSystem:
             outputs=[self._inertia_target, self._target_d, state_out.particle_q, self._d, self._v_history],
             device=self.device,
         )
-        if self._omegas is not None:
+        if self._omegas:  # empty with iterations=0: nothing to accelerate
             wp.copy(self._d_cheb1, self._d)
             wp.copy(self._d_cheb2, self._d)
 

@@ -19,7 +19,8 @@ from newton import Contacts, Control, Model, State, StateFlags
 from newton.solvers import SolverBase
 from newton.solvers.experimental.coupled import CouplingInterface
 
-from . import usd
+from . import newton_compat, usd
+from ._newton_private import owned_pipeline_contacts
 from .config import VBDConfig
 from .coupling import SoftRigidCoupling
 from .particles import ParticleSystem
@@ -40,7 +41,8 @@ class SolverVBD(SolverBase, CouplingInterface):
             triangles (StVK membrane), bending edges and tetrahedra (stable Neo-Hookean).
         config: a :class:`VBDConfig`; ``None`` uses the settings authored on the model
             (``model.newton_vbd.*``, see :meth:`register_custom_attributes`), else the defaults.
-        **overrides: :class:`VBDConfig` fields replacing those of ``config``.
+        **overrides: :class:`VBDConfig` fields replacing those of ``config``, and any keyword of
+            ``newton.solvers.SolverVBD`` (translated by :mod:`newton_vbd.newton_compat`).
 
     Contacts: ``step(..., contacts, dt)`` takes the :class:`newton.Contacts` of a
     :class:`newton.CollisionPipeline` (particle–shape contacts with ground planes, boxes,
@@ -62,7 +64,9 @@ class SolverVBD(SolverBase, CouplingInterface):
     """
 
     def __init__(self, model: Model, config: VBDConfig | None = None, **overrides):
-        super().__init__(model)
+        # Newton SolverVBD keywords → VBDConfig overrides and SolverBase arguments (newton_compat).
+        overrides, solver_base = newton_compat.split(model, overrides)
+        super().__init__(model, **solver_base)
         # Settings authored on the scene (model.newton_vbd.*, see newton_vbd.usd) stand in for
         # the defaults; an explicit config and keyword overrides win over them.
         config = config if config is not None else usd.config_from_model(model)
@@ -134,6 +138,7 @@ class SolverVBD(SolverBase, CouplingInterface):
         """
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt!r}")
+        contacts = owned_pipeline_contacts(self, state_in, contacts, dt)
         if observables is not None:
             raise ValueError("newton_vbd.SolverVBD supports no solver observables yet; pass observables=None")
         particles, rigid, coupling = self.particles, self.rigid, self.coupling
@@ -233,3 +238,26 @@ class SolverVBD(SolverBase, CouplingInterface):
             if state is None or max_stretch is None:
                 raise ValueError("tearing by stretch needs both state= and max_stretch=")
             self.tearing.remove_stretched(state, max_stretch)
+
+    # ---------------------------------------------------------------- Newton SolverVBD API
+
+    supports_collision_pipeline = True
+    """``SolverVBD(model, collision_pipeline=...)`` detects into :attr:`contacts` before each step."""
+
+    def rebuild_bvh(self, state: State) -> None:
+        """Rebuild the self-contact BVHs from ``state.particle_q`` (Newton's ``SolverVBD.rebuild_bvh``).
+
+        Detection refits them every time; a rebuild restores their quality after large deformation.
+        Does nothing without self-contact.
+        """
+        if self.particles and self.particles.contacts.surface is not None:
+            self.particles.contacts.surface.rebuild_bvh(state.particle_q)
+
+    def set_rigid_history_update(self, update: bool) -> None:
+        """Accepted for Newton's ``SolverVBD.set_rigid_history_update``; nothing to do here.
+
+        Newton caches per-body contact lists and multipliers between collision passes and this
+        says whether the next step rebuilds them. newton_vbd keeps no such state: every step reads
+        the ``Contacts`` it is given, which is what reusing them amounts to when they were not
+        collided again.
+        """
