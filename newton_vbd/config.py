@@ -33,7 +33,7 @@ class RigidConfig:
     rotations φ (FIXED: all of φ; REVOLUTE: the part of φ off the hinge axis; BALL: none),
     before the cap of ``joint_stiffness_cap``."""
 
-    joint_stiffness_cap: float = 10.0
+    joint_stiffness_cap: float = 20.0
     """κ > 0: each step a joint acts with k in series with κ m_eff/h² in every direction,
     K = (I/k + h²/κ · W)⁻¹, W the Delassus operator (inverse effective mass) of its anchors
     (:mod:`newton_vbd.rigid.joints`). Gauss–Seidel over bodies resolves a joint in a few sweeps only
@@ -53,11 +53,14 @@ class RigidConfig:
     ``joint_augmented_lagrangian`` only. 1 keeps the load a joint carries from step to step (a
     hanging chain: 0.36 mm anchor separation after 2 s at 1, 5.4 mm at 0.95)."""
 
-    joint_stabilization: float = 0.95
+    joint_stabilization: float = 0.98
     """α ∈ [0, 1]: with ``joint_augmented_lagrangian``, a step drives C − α C₀ to zero (C₀ the
     violation at the step start), so an error left by one step decays by α per step instead of
     being corrected at once, and the multiplier cannot wind up on an old error as an integral
-    controller would: the hanging chain above diverges at α ≤ 0.8 and holds at 0.9 … 0.99."""
+    controller would: the hanging chain above diverges at α ≤ 0.8 and holds at 0.9 … 0.99. With
+    α = 0.95 and κ = 10 a 20-link chain of 0.05 kg links under 10 kg bounced with a growing
+    amplitude at 10 iterations; α = 0.98 with κ = 20 holds it at 9.8 mm (3.8 mm after 8 s).
+    κ = 30 holds it tighter (6.7 mm) but doubles the float32 jitter of a driven arm's angles."""
 
     contact_stiffness: float = 1.0e5
     """Contact stiffness k_e [N/m] used for a shape whose ``model.shape_material_ke`` is ≤ 0;
