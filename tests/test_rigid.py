@@ -448,9 +448,11 @@ def test_unmodeled_joint_raises(kind):
 
 def test_bad_bodies_and_config_raise():
     b = newton.ModelBuilder()
-    b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), label="ghost")  # no shapes, no mass
-    with pytest.raises(ValueError, match=r"body 0 'ghost' is dynamic but has mass 0"):
-        RigidSystem(b.finalize("cpu"))
+    b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), label="ghost")
+    ghost = b.finalize("cpu")
+    ghost.body_mass.assign(np.array([-1.0], dtype=np.float32))
+    with pytest.raises(ValueError, match=r"body 0 'ghost' is dynamic but has mass -1"):
+        RigidSystem(ghost)
     with pytest.raises(ValueError, match="max_colors"):
         RigidConfig(max_colors=33)
     with pytest.raises(ValueError, match="friction_epsilon"):
@@ -655,3 +657,21 @@ def test_soft_cube_rests_on_dynamic_box():
     assert abs(s0.body_q.numpy()[box, 2] - BOX) < 1e-3  # the box rests on the ground under the cube's weight
     assert np.abs(s0.particle_qd.numpy()).max() < REST_SPEED
     assert np.abs(s0.body_qd.numpy()).max() < REST_SPEED
+
+
+def test_massless_dynamic_body_holds_its_pose_like_newtons():
+    """A dynamic body of mass 0 (no shape density) is not solved, as in Newton's SolverVBD (inverse mass
+    0): it stays where it is, and a box dropped on it comes to rest on top of it."""
+    b = newton.ModelBuilder()
+    shelf = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.5), wp.quat_identity()), label="shelf")
+    b.add_shape_box(shelf, hx=0.3, hy=0.3, hz=0.05, cfg=newton.ModelBuilder.ShapeConfig(density=0.0, ke=CONTACT_KE,
+                                                                                        kd=100.0, mu=0.5))
+    box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.5 + 0.05 + BOX + 0.02), wp.quat_identity()))
+    b.add_shape_box(box, hx=BOX, hy=BOX, hz=BOX, cfg=SHAPE)
+    model = b.finalize("cpu")
+    assert model.body_mass.numpy()[shelf] == 0.0
+    system = RigidSystem(model)
+    assert system.bodies.solved.numpy().tolist() == [0, 1]
+    q, _, _ = _simulate(model, system, 1.0)
+    assert np.abs(q[:, shelf] - model.body_q.numpy()[shelf]).max() == 0.0  # the shelf never moves
+    assert abs(q[-1, box, 2] - (0.5 + 0.05 + BOX)) < 2e-3  # the box rests on it (within contact compliance)

@@ -60,11 +60,13 @@ def test_bad_springs_and_bending():
 
 
 def test_bad_rigid_bodies_and_joints():
-    """The rigid side validates at construction too: a massless dynamic body, a limit it cannot model."""
+    """The rigid side validates at construction too: a dynamic body of non-finite mass, a limit it cannot model."""
     b = newton.ModelBuilder()
-    b.add_body(label="ghost")  # no shapes, no mass
-    with pytest.raises(ValueError, match=r"body 0 'ghost' is dynamic but has mass 0.*is_kinematic"):
-        newton_vbd.SolverVBD(b.finalize("cpu"))
+    b.add_body(label="ghost")
+    ghost = b.finalize("cpu")
+    ghost.body_mass.assign(np.array([np.nan], dtype=np.float32))
+    with pytest.raises(ValueError, match=r"body 0 'ghost' is dynamic but has mass nan.*is_kinematic"):
+        newton_vbd.SolverVBD(ghost)
     b = newton.ModelBuilder()
     body = b.add_link(mass=1.0, inertia=wp.mat33(np.eye(3, dtype=np.float32) * 0.01))
     dof = newton.ModelBuilder.JointDofConfig

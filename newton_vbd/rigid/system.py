@@ -330,7 +330,7 @@ def reset_history_kernel(
 
 
 def validate_bodies(model: Model) -> np.ndarray:
-    """The solved-body mask of ``model`` (dynamic, not kinematic); raises ``ValueError`` on bad bodies."""
+    """The solved-body mask of ``model`` (dynamic with mass > 0, not kinematic); raises ``ValueError`` on bad bodies."""
     n = model.body_count
     if n == 0:
         return np.zeros(0, np.int32)
@@ -340,17 +340,23 @@ def validate_bodies(model: Model) -> np.ndarray:
     inertia = model.body_inertia.numpy().astype(np.float64)
     q = model.body_q.numpy()
     kinematic = (flags & int(BodyFlags.KINEMATIC)) != 0
-    solved = ((flags & int(BodyFlags.DYNAMIC)) != 0) & ~kinematic
+    dynamic = ((flags & int(BodyFlags.DYNAMIC)) != 0) & ~kinematic
+    # A dynamic body of mass 0 is not solved, as in Newton's SolverVBD (inverse mass 0): it holds its
+    # pose (moving with its body_qd, like a kinematic body) and the others collide against it.
+    solved = dynamic & (mass != 0.0)
     for b in range(n):
         if not np.isfinite(q[b]).all() or abs(np.linalg.norm(q[b, 3:]) - 1.0) > 1e-3:
             raise ValueError(f"body {b} {labels[b]!r} has a non-finite pose or a non-unit quaternion: {q[b].tolist()}")
-        if not solved[b]:
+        if not dynamic[b]:
             continue
-        if not (np.isfinite(mass[b]) and mass[b] > 0.0):
+        if not (np.isfinite(mass[b]) and mass[b] >= 0.0):
             raise ValueError(
                 f"body {b} {labels[b]!r} is dynamic but has mass {mass[b]}: add shapes with density > 0 or pass "
-                "mass= and inertia= to add_body/add_link, or make it kinematic (is_kinematic=True)"
+                "mass= and inertia= to add_body/add_link (mass 0 holds the body in place, as in Newton), "
+                "or make it kinematic (is_kinematic=True)"
             )
+        if not solved[b]:
+            continue
         I = inertia[b]
         if not np.isfinite(I).all() or np.abs(I - I.T).max() > 1e-6 * max(np.abs(I).max(), 1e-30) \
                 or np.linalg.eigvalsh(0.5 * (I + I.T)).min() <= 0.0:
