@@ -202,6 +202,12 @@ class VBDConfig:
 
     # ---- rigid bodies (paper Sec. 6.2; see newton_vbd.rigid.system)
 
+    external_rigid_bodies: bool = False
+    """Bodies are integrated by another solver (Newton's ``integrate_with_external_rigid_solver``):
+    ``step`` leaves ``body_q`` / ``body_qd`` alone and the particles meet each body's shapes as
+    colliders moving from ``state_in.body_q`` (the previous pose) to ``state_out.body_q`` (the
+    pose the other solver wrote) over the step; one-way, the bodies feel no reaction."""
+
     rigid: RigidConfig = field(default_factory=RigidConfig)
     """Joint and contact stiffnesses and coloring limits of the 6-DoF body blocks."""
 

@@ -61,6 +61,8 @@ def gather_shape_contacts(
     # State in:
     body_q: wp.array[wp.transform],
     body_qd: wp.array[wp.spatial_vector],
+    body_q_end: wp.array[wp.transform],  # bodies integrated elsewhere: their pose at the step end, else empty
+    dt: float,
     # Out:
     data: ShapeContactData,
     overflow_out: wp.array[wp.int32],
@@ -82,9 +84,13 @@ def gather_shape_contacts(
     point = wp.transform_point(X, contact_body_pos[tid])
     velocity = wp.transform_vector(X, contact_body_vel[tid])
     if body >= 0:
-        twist = body_qd[body]
-        r = point - wp.transform_point(X, body_com[body])
-        velocity += wp.spatial_top(twist) + wp.cross(wp.spatial_bottom(twist), r)
+        if body_q_end.shape[0] > 0:
+            # Moved by another solver from body_q to body_q_end over the step (state_in → state_out).
+            velocity = (wp.transform_point(body_q_end[body], contact_body_pos[tid]) - point) / dt
+        else:
+            twist = body_qd[body]
+            r = point - wp.transform_point(X, body_com[body])
+            velocity += wp.spatial_top(twist) + wp.cross(wp.spatial_bottom(twist), r)
     k = wp.atomic_add(data.count, p, 1)
     if k >= data.capacity:
         wp.atomic_add(overflow_out, OVERFLOW_SHAPE_SLOTS, 1)
@@ -189,8 +195,12 @@ class ContactStage:
 
     # ------------------------------------------------------------ per step
 
-    def begin_step(self, contacts, state_in, x_guess: wp.array, dt: float) -> None:
-        """Gather particle–shape contacts and detect self-contact over xᵗ → x⁽⁰⁾ (Algorithm 1, line 2)."""
+    def begin_step(self, contacts, state_in, x_guess: wp.array, dt: float, body_q_end: wp.array | None = None) -> None:
+        """Gather particle–shape contacts and detect self-contact over xᵗ → x⁽⁰⁾ (Algorithm 1, line 2).
+
+        ``body_q_end``: body poses at the step end when another solver integrates the bodies
+        (``VBDConfig.external_rigid_bodies``); their shapes then move from ``state_in.body_q`` to it.
+        """
         if not self.active:
             return
         model = self.model
@@ -227,6 +237,8 @@ class ContactStage:
                         int(contacts.soft_contact_max),
                         body_q,
                         body_qd,
+                        body_q_end if body_q_end is not None else self._no_bodies_q,
+                        dt,
                     ],
                     outputs=[self.data.shapes, self.shape_overflow],
                     device=self.device,

@@ -258,11 +258,10 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
                            "sweeps per step; None: the scene's newton:maxSolverIterations, else ours"),
     "friction_epsilon": Converts("friction_epsilon", _friction_epsilon, "same meaning (slip speed [m/s])"),
     "dat_conservative_bound_relaxation": NoEffect(_DAT),
-    "integrate_with_external_rigid_solver": Unsupported(
-        "leaves the rigid bodies to another solver and integrates only the particles (one-way coupling)",
-        "make those bodies kinematic (ModelBuilder.add_body(..., is_kinematic=True)) and set their body_q/body_qd "
-        "each step, or let newton_vbd integrate them",
-        _is(False),
+    "integrate_with_external_rigid_solver": Converts(
+        "external_rigid_bodies",
+        lambda given, model: {"external_rigid_bodies": bool(given["integrate_with_external_rigid_solver"])},
+        "bodies integrated by another solver; particles meet them as colliders moving state_in → state_out",
     ),
     # ---- particles: self-contact (one converter reads the whole group)
     "particle_enable_self_contact": Converts("self_contact", _self_contact,

@@ -135,7 +135,8 @@ class ParticleSystem:
     def initialize(self, state_in: State, state_out: State, contacts, dt: float) -> None:
         """Inertial target and initial guess into ``state_out.particle_q``; step-start contacts."""
         self.predict_and_initialize(state_in, state_out, dt)
-        self.contacts.begin_step(contacts, state_in, state_out.particle_q, dt)
+        external = self.config.external_rigid_bodies and self.model.body_count
+        self.contacts.begin_step(contacts, state_in, state_out.particle_q, dt, state_out.body_q if external else None)
         self.record_convergence(0, state_in, state_out, dt)
 
     def iterate(self, n: int, state_in: State, state_out: State, dt: float) -> None:

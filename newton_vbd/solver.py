@@ -75,7 +75,7 @@ class SolverVBD(SolverBase, CouplingInterface):
         self.particles = ParticleSystem(model, cfg) if model.particle_count else None
         self.rigid = (
             RigidSystem(model, cfg.rigid, cfg.initialization, friction_epsilon=cfg.friction_epsilon)
-            if model.body_count
+            if model.body_count and not cfg.external_rigid_bodies
             else None
         )
         # Particle–shape contacts on dynamic bodies push back on them (two-way coupling).

@@ -197,7 +197,6 @@ def test_no_effect_keywords_leave_the_config_alone(cloth):
 @pytest.mark.parametrize(
     ("name", "value", "says"),
     [
-        ("integrate_with_external_rigid_solver", True, "is_kinematic=True"),
         ("particle_external_vertex_contact_filtering_map", {0: [1]}, "vertex-triangle pairs"),
         ("particle_external_edge_contact_filtering_map", {0: {3}}, "edge-edge pairs"),
         ("rigid_compliant_alm", False, "legacy AVBD"),
@@ -314,3 +313,37 @@ def test_newton_example_command(capsys):
     assert cli.main(["newton-example", "cloth_bending", "--viewer", "null", "--test", "--num-frames", "2"]) == 0
     assert "cloth_bending [newton_vbd]: 2 frames" in capsys.readouterr().out
     assert cli.main(["newton-example", "no_such_example"]) == 2
+
+
+def test_integrate_with_external_rigid_solver_moves_colliders_from_state_in_to_state_out():
+    """Newton's one-way mode: another solver writes state_out.body_q; ours leaves the bodies alone and
+    its particles meet the body's shapes as colliders moving state_in → state_out over each step."""
+    b = newton.ModelBuilder()
+    shape = newton.ModelBuilder.ShapeConfig(ke=1.0e4, kd=10.0, mu=0.5)
+    plate = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.0), wp.quat_identity()))
+    b.add_shape_box(plate, hx=0.3, hy=0.3, hz=0.05, cfg=shape)
+    b.add_soft_grid(pos=wp.vec3(-0.05, -0.05, 0.06), rot=wp.quat_identity(), vel=wp.vec3(0.0), dim_x=2, dim_y=2,
+                    dim_z=2, cell_x=0.05, cell_y=0.05, cell_z=0.05, density=500.0, k_mu=2e4, k_lambda=5e4,
+                    k_damp=0.0, particle_radius=0.005)
+    model = b.finalize("cpu")
+    model.soft_contact_ke, model.soft_contact_kd = 1.0e4, 10.0
+    solver = newton_vbd.SolverVBD(model, iterations=10, integrate_with_external_rigid_solver=True)
+    assert solver.config.external_rigid_bodies and solver.rigid is None
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    s0, s1 = model.state(), model.state()
+    dt, lift = 1.0 / 120.0, 0.25  # [s], [m/s]: the external solver raises the plate at 0.25 m/s
+    for step in range(60):
+        pipeline.collide(s0, contacts)
+        q = s0.body_q.numpy()
+        q[plate, 2] += lift * dt  # "the other solver" integrates the body
+        s1.body_q.assign(q)
+        s1.body_qd.assign(np.array([[0.0, 0.0, lift, 0.0, 0.0, 0.0]], dtype=np.float32))
+        solver.step(s0, s1, None, contacts, dt)
+        assert np.array_equal(s1.body_q.numpy(), q)  # ours never writes the bodies
+        s0, s1 = s1, s0
+    plate_top = float(s0.body_q.numpy()[plate, 2]) + 0.05
+    x = s0.particle_q.numpy()
+    assert plate_top > 0.1  # it rose 0.125 m
+    assert x[:, 2].min() > plate_top - 0.005  # the cube rides on it (within the contact radius)
+    assert abs(float(s0.particle_qd.numpy()[:, 2].mean()) - lift) < 0.05 * lift

@@ -107,7 +107,7 @@ def test_chebyshev_zero_means_off(tmp_path):
 def test_invalid_authored_setting_names_the_attribute(tmp_path):
     path = tmp_path / "beam.usda"
     shutil.copy(SCENES["beam"], path)
-    _author(path, iterations=0)
+    _author(path, iterations=-1)  # 0 is valid (prediction + velocity update)
     model = run.load_scene(path, newton_vbd.SolverVBD, device="cpu").model
     with pytest.raises(ValueError, match="newton_vbd:iterations"):
         newton_vbd.SolverVBD(model)
