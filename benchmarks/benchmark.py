@@ -41,10 +41,10 @@ import threading
 import time
 import traceback
 
+import newton
 import numpy as np
 import warp as wp
 
-import newton
 import newton_vbd
 from newton_vbd.apps import scenes, tradeoff
 from newton_vbd.apps.tradeoff import Runner, Study, Variant
@@ -125,8 +125,9 @@ class Results:
         with self.lock:
             self.data["elapsed_s"] = round(time.perf_counter() - self.data["_t0"], 1)
             self.data["complete"] = final
-            snapshot = json.dumps({k: v for k, v in self.data.items() if not k.startswith("_")}, indent=1,
-                                  default=_json_default)
+            snapshot = json.dumps(
+                {k: v for k, v in self.data.items() if not k.startswith("_")}, indent=1, default=_json_default
+            )
             markdown = render_markdown(json.loads(snapshot))
         tradeoff.write_atomic(os.path.join(self.out_dir, "benchmark.json"), snapshot + "\n")
         tradeoff.write_atomic(os.path.join(self.out_dir, "benchmark.md"), markdown)
@@ -158,8 +159,9 @@ class Deadline:
         # thread is not inside a flush itself.
         if self.results.lock.acquire(timeout=10.0):
             try:
-                self.results.data["notes"].append("stopped by the watchdog at the budget + grace: "
-                                                  "a call did not return")
+                self.results.data["notes"].append(
+                    "stopped by the watchdog at the budget + grace: a call did not return"
+                )
                 self.results.flush()
             finally:
                 self.results.lock.release()
@@ -217,9 +219,11 @@ def speed(args, device, results: Results, deadline: Deadline) -> None:
                 model = scene.finalize(device)
                 tradeoff.elasticity_only(model)
                 build_s = time.perf_counter() - t0
-                print(f"{what}: {model.particle_count:,} vertices, {model.tet_count:,} tets, "
-                      f"{model.tri_count:,} triangles, {model.spring_count:,} springs (built in {build_s:.1f} s)",
-                      flush=True)
+                print(
+                    f"{what}: {model.particle_count:,} vertices, {model.tet_count:,} tets, "
+                    f"{model.tri_count:,} triangles, {model.spring_count:,} springs (built in {build_s:.1f} s)",
+                    flush=True,
+                )
                 for name in SOLVERS:
                     results.add_timing(_time_solver(name, kind, preset, size, copies, scene, model, build_s, args))
                     _release_memory(device)
@@ -234,9 +238,20 @@ def speed(args, device, results: Results, deadline: Deadline) -> None:
 
 
 def _time_solver(name, kind, preset, size, copies, scene, model, build_s, args) -> dict:
-    row = {"kind": kind, "scene": preset, "base_size": size, "copies": copies, "vertices": int(model.particle_count),
-           "tets": int(model.tet_count), "triangles": int(model.tri_count), "springs": int(model.spring_count),
-           "solver": name, "iterations": args.iterations, "dt": scene.dt, "build_s": round(build_s, 2)}
+    row = {
+        "kind": kind,
+        "scene": preset,
+        "base_size": size,
+        "copies": copies,
+        "vertices": int(model.particle_count),
+        "tets": int(model.tet_count),
+        "triangles": int(model.tri_count),
+        "springs": int(model.spring_count),
+        "solver": name,
+        "iterations": args.iterations,
+        "dt": scene.dt,
+        "build_s": round(build_s, 2),
+    }
     try:
         t0 = time.perf_counter()
         solver = newton_vbd.make_solver(name, model, iterations=args.iterations)
@@ -250,10 +265,18 @@ def _time_solver(name, kind, preset, size, copies, scene, model, build_s, args) 
         row["first_step_s"] = round(time.perf_counter() - t0, 2)
         ms, graph = runner.time_step(args.min_time, graph=True)
         q = runner.state.particle_q.numpy()
-        row.update(ms_per_step=ms, graph=graph, finite=bool(np.isfinite(q).all()),
-                   ns_per_vertex_iteration=ms * 1.0e6 / (model.particle_count * args.iterations), status="ok")
-        print(f"  {name:12s} {ms:9.3f} ms/step  {row['ns_per_vertex_iteration']:8.3f} ns/(vertex·iteration)"
-              f"  graph={graph} finite={row['finite']}", flush=True)
+        row.update(
+            ms_per_step=ms,
+            graph=graph,
+            finite=bool(np.isfinite(q).all()),
+            ns_per_vertex_iteration=ms * 1.0e6 / (model.particle_count * args.iterations),
+            status="ok",
+        )
+        print(
+            f"  {name:12s} {ms:9.3f} ms/step  {row['ns_per_vertex_iteration']:8.3f} ns/(vertex·iteration)"
+            f"  graph={graph} finite={row['finite']}",
+            flush=True,
+        )
     except Exception as error:  # noqa: BLE001 (one solver failing must not stop the others; not BudgetExceeded)
         row["status"] = "skipped: " + _error_text(error)
         print(f"  {name:12s} {row['status']}", flush=True)
@@ -282,8 +305,14 @@ def accuracy(args, device, results: Results, deadline: Deadline) -> None:
         t_scene = time.perf_counter()
         try:
             t0 = time.perf_counter()
-            study = Study(scenes.preset(preset, size), device, start_step=start_step,
-                          converged_iterations=converged, min_time_s=args.min_time / 2, graph=True)
+            study = Study(
+                scenes.preset(preset, size),
+                device,
+                start_step=start_step,
+                converged_iterations=converged,
+                min_time_s=args.min_time / 2,
+                graph=True,
+            )
             for substeps in sorted({v.substeps for v in ACCURACY_VARIANTS}):
                 study.reference(substeps)
             entry.update(particles=study.particles, dt=study.dt, reference_s=round(time.perf_counter() - t0, 1))
@@ -308,8 +337,10 @@ def accuracy(args, device, results: Results, deadline: Deadline) -> None:
         finally:
             deadline.disarm()
         entry["elapsed_s"] = round(time.perf_counter() - t_scene, 1)
-        title = (f"{preset} (size {size}, {entry.get('particles', '?')} vertices, start step {start_step}, "
-                 f"{device.name}{'' if entry['status'] == 'ok' else ', ' + entry['status']})")
+        title = (
+            f"{preset} (size {size}, {entry.get('particles', '?')} vertices, start step {start_step}, "
+            f"{device.name}{'' if entry['status'] == 'ok' else ', ' + entry['status']})"
+        )
         _summarize_accuracy(entry, stem, title, args.study_files)
         results.flush()
         _release_memory(device)
@@ -328,7 +359,8 @@ def _summarize_accuracy(entry: dict, stem: str, title: str, study_files: bool) -
             for tol in TOLERANCES:
                 hit = tradeoff.reaches(group, metric, tol)
                 reach[label][f"{metric}<={tol:g}"] = (
-                    None if hit is None else {"ms_per_step": hit["ms_per_step"], "iterations": hit["iterations"]})
+                    None if hit is None else {"ms_per_step": hit["ms_per_step"], "iterations": hit["iterations"]}
+                )
     entry["reach"] = reach
     ours = groups.get(("newton_vbd", Variant("newton_vbd", 1, "adaptive", None).settings()), [])
     # The measured count nearest each budget's (the --small grid has other counts).
@@ -339,11 +371,18 @@ def _summarize_accuracy(entry: dict, stem: str, title: str, study_files: bool) -
         for (solver, settings), group in groups.items():
             hit = tradeoff.within_budget(group, budget) or {}
             basis = group[-1].get("error_basis", "")
-            equal.append({"budget_ms": budget, "solver": solver, "settings": settings,
-                          "iterations": hit.get("iterations"),
-                          # An error against an own result that did not converge means nothing.
-                          "error": None if "not converged" in basis else hit.get("error"),
-                          "position_error": hit.get("position_error"), "error_basis": basis})
+            equal.append(
+                {
+                    "budget_ms": budget,
+                    "solver": solver,
+                    "settings": settings,
+                    "iterations": hit.get("iterations"),
+                    # An error against an own result that did not converge means nothing.
+                    "error": None if "not converged" in basis else hit.get("error"),
+                    "position_error": hit.get("position_error"),
+                    "error_basis": basis,
+                }
+            )
     entry["equal_time"] = equal
     if study_files:
         tradeoff.write_atomic(stem + ".csv", tradeoff.csv_text(rows))
@@ -370,40 +409,57 @@ def _sci(value) -> str:
 
 
 def render_markdown(data: dict) -> str:
-    lines = [f"# newton_vbd benchmark on {data.get('device_name', '?')}", "",
-             f"warp {data.get('warp')}, newton {data.get('newton')}, newton_vbd {data.get('newton_vbd')} "
-             f"(commit {data.get('commit', '?')}), {data.get('iterations')} iterations per step for speed; "
-             f"command `{data.get('command')}`; elapsed {data.get('elapsed_s')} s"
-             + ("" if data.get("complete") else " (**incomplete: partial results**)"), ""]
+    lines = [
+        f"# newton_vbd benchmark on {data.get('device_name', '?')}",
+        "",
+        f"warp {data.get('warp')}, newton {data.get('newton')}, newton_vbd {data.get('newton_vbd')} "
+        f"(commit {data.get('commit', '?')}), {data.get('iterations')} iterations per step for speed; "
+        f"command `{data.get('command')}`; elapsed {data.get('elapsed_s')} s"
+        + ("" if data.get("complete") else " (**incomplete: partial results**)"),
+        "",
+    ]
     timing = [r for r in data.get("timing", [])]
     if timing:
-        lines += ["## Speed (CUDA graph replay, one step = one dt)" if "cuda" in str(data.get("device")) else
-                  "## Speed (graph replay, one step = one dt)", "",
-                  "| scene | vertices | solver | ms/step | ns/(vertex·iteration) | vs newton_vbd |",
-                  "| --- | ---: | --- | ---: | ---: | ---: |"]
+        lines += [
+            "## Speed (CUDA graph replay, one step = one dt)"
+            if "cuda" in str(data.get("device"))
+            else "## Speed (graph replay, one step = one dt)",
+            "",
+            "| scene | vertices | solver | ms/step | ns/(vertex·iteration) | vs newton_vbd |",
+            "| --- | ---: | --- | ---: | ---: | ---: |",
+        ]
         ours = {(r["kind"], r["copies"]): r.get("ms_per_step") for r in timing if r["solver"] == "newton_vbd"}
         for r in timing:
             ms = r.get("ms_per_step")
             base = ours.get((r["kind"], r["copies"]))
             ratio = f"{ms / base:.2f}×" if ms and base else "–"
             if r.get("status", "ok") != "ok":
-                lines.append(f"| {r['kind']} ({r['scene']} ×{r['copies']}) | {r['vertices']:,} | {r['solver']} | "
-                             f"{r['status']} | | |")
+                lines.append(
+                    f"| {r['kind']} ({r['scene']} ×{r['copies']}) | {r['vertices']:,} | {r['solver']} | "
+                    f"{r['status']} | | |"
+                )
                 continue
             flag = "" if r.get("finite", True) else " (non-finite!)"
-            lines.append(f"| {r['kind']} ({r['scene']} ×{r['copies']}) | {r['vertices']:,} | {r['solver']} | "
-                         f"{ms:.3f}{flag} | {r['ns_per_vertex_iteration']:.3f} | {ratio} |")
+            lines.append(
+                f"| {r['kind']} ({r['scene']} ×{r['copies']}) | {r['vertices']:,} | {r['solver']} | "
+                f"{ms:.3f}{flag} | {r['ns_per_vertex_iteration']:.3f} | {ratio} |"
+            )
         lines.append("")
     for preset, entry in data.get("accuracy", {}).items():
         if not entry.get("rows"):
             continue
-        lines += [f"## Accuracy: {preset} (size {entry['size']}, {entry.get('particles', '?'):,} vertices, "
-                  f"dt {entry.get('dt', 0):.4g} s, start step {entry['start_step']}; {entry['status']})", "",
-                  "Time per step to reach the error (position error vs the float64 reference where the solver "
-                  "minimizes our energy, else vs its own converged result) and our relative loss:", "",
-                  "| solver | settings | error basis | " + " | ".join(
-                      [f"error ≤ {t:g}" for t in TOLERANCES] + [f"rel. loss ≤ {t:g}" for t in TOLERANCES]) + " |",
-                  "| --- | --- | --- |" + " --- |" * (2 * len(TOLERANCES))]
+        lines += [
+            f"## Accuracy: {preset} (size {entry['size']}, {entry.get('particles', '?'):,} vertices, "
+            f"dt {entry.get('dt', 0):.4g} s, start step {entry['start_step']}; {entry['status']})",
+            "",
+            "Time per step to reach the error (position error vs the float64 reference where the solver "
+            "minimizes our energy, else vs its own converged result) and our relative loss:",
+            "",
+            "| solver | settings | error basis | "
+            + " | ".join([f"error ≤ {t:g}" for t in TOLERANCES] + [f"rel. loss ≤ {t:g}" for t in TOLERANCES])
+            + " |",
+            "| --- | --- | --- |" + " --- |" * (2 * len(TOLERANCES)),
+        ]
         for label, reach in entry.get("reach", {}).items():
             solver, _, settings = label.partition(" ")
             cells = []
@@ -413,20 +469,27 @@ def render_markdown(data: dict) -> str:
                     if metric == "relative_loss" and reach.get("energy") != "reference":
                         cells.append("n/a")
                     else:
-                        cells.append("not reached" if hit is None else
-                                     f"{_ms(hit['ms_per_step'])} ms ({hit['iterations']} it)")
+                        cells.append(
+                            "not reached" if hit is None else f"{_ms(hit['ms_per_step'])} ms ({hit['iterations']} it)"
+                        )
             lines.append(f"| {solver} | {settings} | {reach['error_basis']} | " + " | ".join(cells) + " |")
         if entry.get("equal_time"):
-            lines += ["", "At equal time per step (budgets: ours, adaptive, no Chebyshev, at about "
-                      f"{', '.join(str(n) for n in BUDGET_ITERATIONS)} iterations):", "",
-                      "| budget ms/step | solver | settings | iterations afforded | error reached "
-                      "| position error vs float64 |",
-                      "| ---: | --- | --- | ---: | ---: | ---: |"]
+            lines += [
+                "",
+                "At equal time per step (budgets: ours, adaptive, no Chebyshev, at about "
+                f"{', '.join(str(n) for n in BUDGET_ITERATIONS)} iterations):",
+                "",
+                "| budget ms/step | solver | settings | iterations afforded | error reached "
+                "| position error vs float64 |",
+                "| ---: | --- | --- | ---: | ---: | ---: |",
+            ]
             for e in entry["equal_time"]:
                 its = "none fits" if e["iterations"] is None else e["iterations"]
                 err = "no converged result" if "not converged" in e["error_basis"] else _sci(e["error"])
-                lines.append(f"| {e['budget_ms']:.3g} | {e['solver']} | {e['settings']} | {its} | {err} "
-                             f"| {_sci(e.get('position_error'))} |")
+                lines.append(
+                    f"| {e['budget_ms']:.3g} | {e['solver']} | {e['settings']} | {its} | {err} "
+                    f"| {_sci(e.get('position_error'))} |"
+                )
         lines.append("")
     if data.get("skipped"):
         lines += ["## Skipped", ""] + [f"- {s['what']}: {s['why']}" for s in data["skipped"]] + [""]
@@ -438,8 +501,9 @@ def render_markdown(data: dict) -> str:
 def _commit() -> str:
     try:
         here = os.path.dirname(os.path.abspath(__file__))
-        out = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                             timeout=5)
+        out = subprocess.run(
+            ["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5
+        )
         return out.stdout.strip() or "unknown"
     except Exception:  # noqa: BLE001 (no git on the host)
         return "unknown"
@@ -448,32 +512,56 @@ def _commit() -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default=None, help="Warp device (default: Warp's default, cuda:0 on a GPU host)")
-    parser.add_argument("--out", default=os.environ.get("OUT") or os.path.join(os.path.dirname(__file__), "out"),
-                        help="output directory (default: $OUT, else benchmarks/out)")
+    parser.add_argument(
+        "--out",
+        default=os.environ.get("OUT") or os.path.join(os.path.dirname(__file__), "out"),
+        help="output directory (default: $OUT, else benchmarks/out)",
+    )
     parser.add_argument("--budget-s", type=float, default=470.0, help="total time limit [s], compiles included")
     parser.add_argument("--config-cap-s", type=float, default=150.0, help="time limit of one configuration [s]")
     parser.add_argument("--iterations", type=int, default=10, help="iterations per step for the speed part")
-    parser.add_argument("--converged-iterations", type=int, default=1000,
-                        help="iterations of a solver's own converged result (accuracy part)")
+    parser.add_argument(
+        "--converged-iterations",
+        type=int,
+        default=1000,
+        help="iterations of a solver's own converged result (accuracy part)",
+    )
     parser.add_argument("--min-time", type=float, default=0.2, help="seconds per timing batch")
     parser.add_argument("--only", choices=("timing", "accuracy"), default=None, help="run one part only")
     parser.add_argument("--small", action="store_true", help="tiny scenes: a CPU smoke test of the whole pipeline")
-    parser.add_argument("--study-files", action="store_true",
-                        help="also write each accuracy study's CSV and Markdown (all rows are in benchmark.json)")
+    parser.add_argument(
+        "--study-files",
+        action="store_true",
+        help="also write each accuracy study's CSV and Markdown (all rows are in benchmark.json)",
+    )
     parser.add_argument("--commit", default=None, help="commit to record (default: git rev-parse, if there is git)")
     args = parser.parse_args(argv)
 
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
     device = wp.get_device(args.device)
-    results = Results(args.out, {
-        "_t0": time.perf_counter(), "device": str(device), "device_name": device.name,
-        "warp": wp.__version__, "newton": newton.__version__, "newton_vbd": newton_vbd.__version__,
-        "commit": args.commit or _commit(), "python": platform.python_version(), "iterations": args.iterations,
-        "budget_s": args.budget_s, "small": args.small, "command": " ".join(["python"] + sys.argv),
-    })
-    print(f"device: {device.name} ({device}); warp {wp.__version__}, newton {newton.__version__}; "
-          f"budget {args.budget_s:.0f} s; results in {os.path.abspath(args.out)}", flush=True)
+    results = Results(
+        args.out,
+        {
+            "_t0": time.perf_counter(),
+            "device": str(device),
+            "device_name": device.name,
+            "warp": wp.__version__,
+            "newton": newton.__version__,
+            "newton_vbd": newton_vbd.__version__,
+            "commit": args.commit or _commit(),
+            "python": platform.python_version(),
+            "iterations": args.iterations,
+            "budget_s": args.budget_s,
+            "small": args.small,
+            "command": " ".join(["python"] + sys.argv),
+        },
+    )
+    print(
+        f"device: {device.name} ({device}); warp {wp.__version__}, newton {newton.__version__}; "
+        f"budget {args.budget_s:.0f} s; results in {os.path.abspath(args.out)}",
+        flush=True,
+    )
     deadline = Deadline(args.budget_s, results)
     for part, run in (("timing", speed), ("accuracy", accuracy)):
         if args.only in (None, part):
@@ -482,8 +570,13 @@ def main(argv=None) -> int:
             with results.lock:
                 results.data[f"{part}_elapsed_s"] = round(time.perf_counter() - t0, 1)
     results.flush(final=True)
-    print(render_markdown(json.loads(json.dumps({k: v for k, v in results.data.items() if not k.startswith("_")},
-                                                default=_json_default))))
+    print(
+        render_markdown(
+            json.loads(
+                json.dumps({k: v for k, v in results.data.items() if not k.startswith("_")}, default=_json_default)
+            )
+        )
+    )
     return 0
 
 

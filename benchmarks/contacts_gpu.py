@@ -1,6 +1,6 @@
 """Contacts on the GPU: a captured step equals a direct one, scenes stay sane, cost per step.
 
-    python benchmarks/contacts_gpu.py [device]      # default cuda:0; writes contacts_gpu.json into $OUT, else benchmarks/out
+    python benchmarks/contacts_gpu.py [device]   # default cuda:0; contacts_gpu.json into $OUT, else benchmarks/out
 
 Scenes (the CPU test scenes of tests/test_contacts.py): a soft cube dropped on the ground
 (particle–shape contacts from Newton's CollisionPipeline) and a 10×10 cloth folding onto itself
@@ -15,10 +15,10 @@ import os
 import sys
 import time
 
+import newton
 import numpy as np
 import warp as wp
 
-import newton
 import newton_vbd
 
 wp.config.quiet = True
@@ -30,9 +30,22 @@ def cube_on_ground(device, contacts=True):
         cfg = b.default_shape_cfg.copy()
         cfg.ke, cfg.kd, cfg.mu = 1.0e5, 10.0, 0.5
         b.add_ground_plane(cfg=cfg)
-    b.add_soft_grid(pos=wp.vec3(0.0, 0.0, 0.1), rot=wp.quat_identity(), vel=wp.vec3(0.0), dim_x=3, dim_y=3, dim_z=3,
-                    cell_x=0.05, cell_y=0.05, cell_z=0.05, density=1000.0, k_mu=1e5, k_lambda=1e5, k_damp=1e-2,
-                    particle_radius=0.005)
+    b.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 0.1),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=3,
+        dim_y=3,
+        dim_z=3,
+        cell_x=0.05,
+        cell_y=0.05,
+        cell_z=0.05,
+        density=1000.0,
+        k_mu=1e5,
+        k_lambda=1e5,
+        k_damp=1e-2,
+        particle_radius=0.005,
+    )
     model = b.finalize(device)
     model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e5, 10.0, 0.5
     return model, {"iterations": 10}, 1.0 / 240.0, None
@@ -44,9 +57,22 @@ def cloth_fold(device, contacts=True):
     cfg = b.default_shape_cfg.copy()
     cfg.ke, cfg.kd, cfg.mu = 1.0e4, 1.0, 0.5
     b.add_ground_plane(cfg=cfg)
-    b.add_cloth_grid(pos=wp.vec3(-0.25, -0.25, r), rot=wp.quat_identity(), vel=wp.vec3(0.0), dim_x=10, dim_y=10,
-                     cell_x=0.05, cell_y=0.05, mass=0.01, tri_ke=1e3, tri_ka=1e3, tri_kd=1e-2, edge_ke=1e-3,
-                     edge_kd=0.0, particle_radius=r)
+    b.add_cloth_grid(
+        pos=wp.vec3(-0.25, -0.25, r),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=10,
+        dim_y=10,
+        cell_x=0.05,
+        cell_y=0.05,
+        mass=0.01,
+        tri_ke=1e3,
+        tri_ka=1e3,
+        tri_kd=1e-2,
+        edge_ke=1e-3,
+        edge_kd=0.0,
+        particle_radius=r,
+    )
     model = b.finalize(device)
     model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e4, 1.0, 0.5
     rest = model.particle_q.numpy()
@@ -96,8 +122,9 @@ def run(scene, device, contacts_on=True):
         lowest = min(lowest, float(s0.particle_q.numpy()[:, 2].min()))
     q = s0.particle_q.numpy()
     radius = float(model.particle_radius.numpy().min())
-    out.update(finite=bool(np.isfinite(q).all()), ground_penetration_m=radius - lowest,
-               overflow=solver.contact_overflow())
+    out.update(
+        finite=bool(np.isfinite(q).all()), ground_penetration_m=radius - lowest, overflow=solver.contact_overflow()
+    )
     wp.synchronize_device(device)
     start = time.perf_counter()
     for _ in range(200):
@@ -111,9 +138,12 @@ def main():
     device = sys.argv[1] if len(sys.argv) > 1 else "cuda:0"
     wp.init()
     results = {"device": wp.get_device(device).name}
-    for name, scene, on in (("cube_on_ground", cube_on_ground, True), ("cube_in_the_air", cube_on_ground, False),
-                            ("cloth_fold", cloth_fold, True),
-                            ("cloth_fold_no_self_contact", cloth_fold, False)):
+    for name, scene, on in (
+        ("cube_on_ground", cube_on_ground, True),
+        ("cube_in_the_air", cube_on_ground, False),
+        ("cloth_fold", cloth_fold, True),
+        ("cloth_fold_no_self_contact", cloth_fold, False),
+    ):
         results[name] = run(scene, device, on)
         print(name, results[name], flush=True)
     folder = os.environ.get("OUT") or os.path.join(os.path.dirname(os.path.abspath(__file__)), "out")

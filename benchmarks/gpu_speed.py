@@ -28,10 +28,10 @@ import platform
 import subprocess
 import time
 
+import newton
 import numpy as np
 import warp as wp
 
-import newton
 import newton_vbd
 from newton_vbd.apps import scenes
 from newton_vbd.apps.files import write_atomic
@@ -52,9 +52,22 @@ def cube_scene(cells: int, name: str = "cube") -> scenes.Scene:
     cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
     b.add_ground_plane(cfg=cfg)
     cell = 0.5 / cells
-    b.add_soft_grid(pos=wp.vec3(0.0, 0.0, 0.005), rot=wp.quat_identity(), vel=wp.vec3(0.0), dim_x=cells,
-                    dim_y=cells, dim_z=cells, cell_x=cell, cell_y=cell, cell_z=cell, density=500.0, k_mu=2.0e4,
-                    k_lambda=5.0e4, k_damp=1.0e-3, particle_radius=0.005)
+    b.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 0.005),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=cells,
+        dim_y=cells,
+        dim_z=cells,
+        cell_x=cell,
+        cell_y=cell,
+        cell_z=cell,
+        density=500.0,
+        k_mu=2.0e4,
+        k_lambda=5.0e4,
+        k_damp=1.0e-3,
+        particle_radius=0.005,
+    )
     return scenes.Scene(f"{name}_{cells}", b, CUBE_DT, 1, ITERATIONS)
 
 
@@ -93,18 +106,26 @@ class Results:
 
 
 def markdown(data: dict) -> str:
-    lines = [f"# gpu_speed on {data.get('device_name')} ({data.get('commit')})", "",
-             "| part | scene | vertices | solver | ms/step | ns/(vertex·it) | vs newton | MiB | B/vertex |",
-             "| --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
-    newton_ms = {(r["part"], r["scene"], r["vertices"]): r["ms_per_step"] for r in data["rows"]
-                 if r.get("solver") == "newton" and r.get("ms_per_step")}
+    lines = [
+        f"# gpu_speed on {data.get('device_name')} ({data.get('commit')})",
+        "",
+        "| part | scene | vertices | solver | ms/step | ns/(vertex·it) | vs newton | MiB | B/vertex |",
+        "| --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    newton_ms = {
+        (r["part"], r["scene"], r["vertices"]): r["ms_per_step"]
+        for r in data["rows"]
+        if r.get("solver") == "newton" and r.get("ms_per_step")
+    }
     for r in data["rows"]:
         ms = r.get("ms_per_step")
         base = newton_ms.get((r["part"], r["scene"], r["vertices"]))
         ratio = f"{base / ms:.2f}×" if ms and base and r.get("solver") != "newton" else ""
-        lines.append(f"| {r['part']} | {r['scene']} | {r['vertices']:,} | {r['solver']} | "
-                     f"{ms if ms is None else f'{ms:.3f}'} | {r.get('ns_per_vertex_iteration', '')} | {ratio} | "
-                     f"{r.get('memory_mib', '')} | {r.get('bytes_per_vertex', '')} |")
+        lines.append(
+            f"| {r['part']} | {r['scene']} | {r['vertices']:,} | {r['solver']} | "
+            f"{ms if ms is None else f'{ms:.3f}'} | {r.get('ns_per_vertex_iteration', '')} | {ratio} | "
+            f"{r.get('memory_mib', '')} | {r.get('bytes_per_vertex', '')} |"
+        )
     lines += [""] + [f"- {n}" for n in data["notes"]]
     return "\n".join(lines) + "\n"
 
@@ -166,9 +187,13 @@ def time_solver(name: str, model, dt: float, collide: bool, steps: int, min_time
     best = min([elapsed] + [batch(count) for _ in range(2)])
     ms = 1.0e3 * best / (count * steps)
     q = s0.particle_q.numpy()
-    row = {"solver": name, "ms_per_step": round(ms, 4),
-           "ns_per_vertex_iteration": round(ms * 1.0e6 / (model.particle_count * ITERATIONS), 3),
-           "finite": bool(np.isfinite(q).all()), "graph": graph}
+    row = {
+        "solver": name,
+        "ms_per_step": round(ms, 4),
+        "ns_per_vertex_iteration": round(ms * 1.0e6 / (model.particle_count * ITERATIONS), 3),
+        "finite": bool(np.isfinite(q).all()),
+        "graph": graph,
+    }
     if before is not None and after is not None:
         row["memory_mib"] = round((after - before) / 2**20, 1)
         row["bytes_per_vertex"] = round((after - before) / model.particle_count)
@@ -205,9 +230,18 @@ def main() -> None:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     except OSError:
         commit = ""
-    results = Results(args.out, {"device_name": device.name, "device": str(device), "commit": commit,
-                                 "warp": wp.config.version, "newton": newton.__version__, "host": platform.node(),
-                                 "iterations": ITERATIONS})
+    results = Results(
+        args.out,
+        {
+            "device_name": device.name,
+            "device": str(device),
+            "commit": commit,
+            "warp": wp.config.version,
+            "newton": newton.__version__,
+            "host": platform.node(),
+            "iterations": ITERATIONS,
+        },
+    )
     t_end = time.perf_counter() + args.budget_s
     parts = args.parts.split(",")
 
@@ -224,8 +258,12 @@ def main() -> None:
             return
         print(f"{part} {label} ×{copies}: {model.particle_count:,} vertices (built in {build_s:.1f} s)", flush=True)
         for name in solvers:
-            base = {"part": part, "scene": f"{label}" + (f"×{copies}" if copies > 1 else ""),
-                    "vertices": int(model.particle_count), "collide": collide}
+            base = {
+                "part": part,
+                "scene": f"{label}" + (f"×{copies}" if copies > 1 else ""),
+                "vertices": int(model.particle_count),
+                "collide": collide,
+            }
             try:
                 results.add({**base, **time_solver(name, model, dt, collide, args.steps, args.min_time)})
             except Exception as error:  # noqa: BLE001 (one solver failing must not stop the others)
@@ -240,20 +278,37 @@ def main() -> None:
             measure("size", f"{kind}:{probe.name}", factory, copies, dt, collide=kind != "cloth")
     if "batched" in parts:
         worlds = 8 if args.small else 4096
-        measure("batched", "cube_6 (343 vertices) per world", lambda: cube_scene(6), worlds, CUBE_DT, collide=True,
-                solvers=("ours", "newton"))
+        measure(
+            "batched",
+            "cube_6 (343 vertices) per world",
+            lambda: cube_scene(6),
+            worlds,
+            CUBE_DT,
+            collide=True,
+            solvers=("ours", "newton"),
+        )
     if "contacts" in parts:
         copies = 2 if args.small else 10
         for collide in (True, False):
-            measure("contacts", f"cube_21 pile, contacts {'on' if collide else 'off'}", lambda: cube_scene(21),
-                    copies, CUBE_DT, collide=collide, solvers=("ours", "newton"))
+            measure(
+                "contacts",
+                f"cube_21 pile, contacts {'on' if collide else 'off'}",
+                lambda: cube_scene(21),
+                copies,
+                CUBE_DT,
+                collide=collide,
+                solvers=("ours", "newton"),
+            )
     if "lanes" in parts:  # lanes per vertex and the color size where one thread per vertex wins
         for lanes in (4, 8, 32):
             SOLVERS[f"ours_lanes{lanes}"] = dict(cls="newton_vbd", block_lanes=lanes, lane_color_max=1 << 30)
         SOLVERS["ours_lanes16"] = dict(cls="newton_vbd", block_lanes=16, lane_color_max=1 << 30)
         sweep = ("ours_serial", "ours_lanes4", "ours_lanes8", "ours_lanes16", "ours_lanes32")
-        cases = [("tets+ground", lambda: cube_scene(21), 10), ("tets+ground", lambda: cube_scene(21), 100),
-                 ("cloth", lambda: cloth_scene(9), 10)]
+        cases = [
+            ("tets+ground", lambda: cube_scene(21), 10),
+            ("tets+ground", lambda: cube_scene(21), 100),
+            ("cloth", lambda: cloth_scene(9), 10),
+        ]
         for kind, factory, copies in cases[:1] if args.small else cases:
             probe = factory()
             measure("lanes", f"{kind}:{probe.name}", factory, copies, probe.dt, collide=kind != "cloth", solvers=sweep)

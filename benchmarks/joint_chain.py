@@ -7,14 +7,15 @@ of any joint. Run: ``python benchmarks/joint_chain.py [tilt_deg ...]``.
 
 import sys
 
+import newton
 import numpy as np
 
-import newton
 from newton_vbd.config import RigidConfig
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1] / "tests"))
+from test_joints import hanging_chain, simulate_chain
+
 from newton_vbd.rigid.system import RigidSystem
-from test_joints import anchor_separation, hanging_chain, simulate_chain
 
 
 def main(tilts):

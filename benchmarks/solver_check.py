@@ -16,10 +16,10 @@ import json
 import os
 import time
 
+import newton
 import numpy as np
 import warp as wp
 
-import newton
 import newton_vbd
 from newton_vbd.apps import scenes
 
@@ -59,7 +59,10 @@ def capture_equivalence(device):
         wp.capture_launch(capture.graph)
         wp.synchronize_device(device)
         same = bool(np.array_equal(out_g.particle_q.numpy(), out_d.particle_q.numpy()))
-        results[scene.name] = {"bitwise_equal": same, "max_abs_diff": float(np.abs(out_g.particle_q.numpy() - out_d.particle_q.numpy()).max())}
+        results[scene.name] = {
+            "bitwise_equal": same,
+            "max_abs_diff": float(np.abs(out_g.particle_q.numpy() - out_d.particle_q.numpy()).max()),
+        }
     return results
 
 
@@ -89,8 +92,13 @@ def time_per_step(scene_fn, device, solver_name, iterations, steps=50, **scene_k
     wp.synchronize_device(device)
     ms = (time.perf_counter() - t0) * 1e3 / (steps // 10 * 10)
     q = s0.particle_q.numpy()
-    return {"ms_per_step": ms, "particles": model.particle_count, "iterations": iterations,
-            "ns_per_vertex_iteration": ms * 1e6 / (model.particle_count * iterations), "finite": bool(np.isfinite(q).all())}
+    return {
+        "ms_per_step": ms,
+        "particles": model.particle_count,
+        "iterations": iterations,
+        "ns_per_vertex_iteration": ms * 1e6 / (model.particle_count * iterations),
+        "finite": bool(np.isfinite(q).all()),
+    }
 
 
 def chebyshev_study(device):
@@ -127,8 +135,8 @@ def heavy_chain_study(device):
 
 def rigid_pile_timing(device, frames=60):
     """The shipped rigid_pile scene (12 boxes falling on the ground), ms per step, both solvers."""
-    from newton_vbd.apps import run
     from newton_vbd import usd
+    from newton_vbd.apps import run
 
     result = {}
     for name in ("newton_vbd", "newton.vbd"):
@@ -175,13 +183,18 @@ def main():
     print("capture:", report["capture"])
 
     timing = {}
-    for label, fn, kwargs in (("beam size 8 (tets)", scenes.beam, {"size": 8}), ("cloth size 8", scenes.hanging_cloth, {"size": 8})):
+    for label, fn, kwargs in (
+        ("beam size 8 (tets)", scenes.beam, {"size": 8}),
+        ("cloth size 8", scenes.hanging_cloth, {"size": 8}),
+    ):
         timing[label] = {}
         for name in ("newton_vbd", "newton.vbd"):
             timing[label][name] = time_per_step(fn, args.device, name, iterations=10, **kwargs)
             t = timing[label][name]
-            print(f"{label:20s} {name:12s} {t['particles']:7d} particles  {t['ms_per_step']:.3f} ms/step  "
-                  f"{t['ns_per_vertex_iteration']:.3f} ns/(vertex·iter)")
+            print(
+                f"{label:20s} {name:12s} {t['particles']:7d} particles  {t['ms_per_step']:.3f} ms/step  "
+                f"{t['ns_per_vertex_iteration']:.3f} ns/(vertex·iter)"
+            )
         ratio = timing[label]["newton.vbd"]["ms_per_step"] / timing[label]["newton_vbd"]["ms_per_step"]
         timing[label]["speedup_vs_newton_vbd"] = ratio
         print(f"{label}: newton_vbd is {ratio:.2f}x Newton's SolverVBD speed")

@@ -1,13 +1,13 @@
 """Beam sag (paper Fig. 13): a Neo-Hookean cantilever fixed at one end sags under gravity.
 
-    python -m newton_vbd.examples beam --viewer null --num-frames 120 [--stiffness stiff] [--solver newton.vbd]
+python -m newton_vbd.examples beam --viewer null --num-frames 120 [--stiffness stiff] [--solver newton.vbd]
 """
-
-import numpy as np
-import warp as wp
 
 import newton
 import newton.examples
+import numpy as np
+import warp as wp
+
 import newton_vbd
 from newton_vbd.apps import scenes
 

@@ -10,11 +10,11 @@ Each body is a 6-DoF block of newton_vbd.SolverVBD (newton_vbd.rigid.system); ``
 newton.vbd`` swaps in Newton's AVBD solver for comparison.
 """
 
+import newton
+import newton.examples
 import numpy as np
 import warp as wp
 
-import newton
-import newton.examples
 import newton_vbd
 
 BOTTOM_RADIUS = 0.2  # [m] of the bowl's floor (the ground inside the staves)
@@ -31,7 +31,9 @@ def add_bowl(builder: newton.ModelBuilder) -> None:
     width = 2.0 * np.pi * middle / STAVES
     for k in range(STAVES):
         azimuth = 2.0 * np.pi * k / STAVES
-        rot = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), azimuth) * wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), tilt)
+        rot = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), azimuth) * wp.quat_from_axis_angle(
+            wp.vec3(0.0, 1.0, 0.0), tilt
+        )
         pos = wp.vec3(middle * np.cos(azimuth), middle * np.sin(azimuth), 0.5 * DEPTH)
         builder.add_shape_box(-1, xform=wp.transform(pos, rot), hx=0.01, hy=0.55 * width, hz=0.5 * length)
 
@@ -46,7 +48,9 @@ class Example:
         rng = np.random.default_rng(3)
         for k in range(args.bodies):
             pos = wp.vec3(rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), 0.35 + 0.13 * k)
-            rot = wp.quat_from_axis_angle(wp.normalize(wp.vec3(*rng.normal(size=3).tolist())), float(rng.uniform(0, np.pi)))
+            rot = wp.quat_from_axis_angle(
+                wp.normalize(wp.vec3(*rng.normal(size=3).tolist())), float(rng.uniform(0, np.pi))
+            )
             body = builder.add_body(xform=wp.transform(pos, rot), label=f"body_{k}")
             if k % 2:
                 builder.add_shape_sphere(body, radius=0.05)
@@ -88,7 +92,10 @@ class Example:
         body_q = self.state_0.body_q.numpy()
         assert np.isfinite(body_q).all(), "body state is not finite"
         inside = (np.linalg.norm(body_q[:, :2], axis=1) < RIM_RADIUS) & (body_q[:, 2] < DEPTH + 0.2)
-        print(f"bowl [{self.args.solver}]: {int(inside.sum())} of {len(body_q)} bodies inside the bowl, lowest z {body_q[:, 2].min():.3f} m")
+        print(
+            f"bowl [{self.args.solver}]: {int(inside.sum())} of {len(body_q)} bodies inside the bowl, "
+            f"lowest z {body_q[:, 2].min():.3f} m"
+        )
         assert body_q[:, 2].min() > 0.0, "a body fell through the floor"
         if self.sim_time > 1.5:
             assert inside.all(), "not every body landed in the bowl"

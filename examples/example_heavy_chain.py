@@ -7,11 +7,11 @@ over-stretch the light links; VBD's per-vertex Newton steps keep the chain near 
     python -m newton_vbd.examples heavy_chain --viewer null --num-frames 120 [--solver newton.vbd]
 """
 
+import newton
+import newton.examples
 import numpy as np
 import warp as wp
 
-import newton
-import newton.examples
 import newton_vbd
 from newton_vbd.apps import scenes
 

@@ -9,11 +9,11 @@ light cube collapsing or the pair bouncing apart.
     python -m newton_vbd.examples mass_ratio --viewer null --num-frames 60 [--solver newton.vbd]
 """
 
+import newton
+import newton.examples
 import numpy as np
 import warp as wp
 
-import newton
-import newton.examples
 import newton_vbd
 from newton_vbd.apps import scenes
 
@@ -33,9 +33,20 @@ class Example:
         for k, density in enumerate((100.0, 100.0 * args.ratio)):
             start = builder.particle_count
             builder.add_soft_grid(
-                pos=wp.vec3(-0.5 * SIZE, -0.5 * SIZE, GAP + k * (SIZE + GAP)), rot=wp.quat_identity(), vel=wp.vec3(0.0),
-                dim_x=n, dim_y=n, dim_z=n, cell_x=SIZE / n, cell_y=SIZE / n, cell_z=SIZE / n,
-                density=density, k_mu=mu, k_lambda=lam, k_damp=0.0, particle_radius=0.005,
+                pos=wp.vec3(-0.5 * SIZE, -0.5 * SIZE, GAP + k * (SIZE + GAP)),
+                rot=wp.quat_identity(),
+                vel=wp.vec3(0.0),
+                dim_x=n,
+                dim_y=n,
+                dim_z=n,
+                cell_x=SIZE / n,
+                cell_y=SIZE / n,
+                cell_z=SIZE / n,
+                density=density,
+                k_mu=mu,
+                k_lambda=lam,
+                k_damp=0.0,
+                particle_radius=0.005,
             )
             self.bodies.append(slice(start, builder.particle_count))
         newton_vbd.color(builder)
@@ -53,7 +64,11 @@ class Example:
         self.sim_time = 0.0
         if args.solver == "newton_vbd":
             self.solver = newton_vbd.SolverVBD(
-                self.model, iterations=args.iterations, self_contact=True, self_contact_radius=0.002, self_contact_margin=0.006
+                self.model,
+                iterations=args.iterations,
+                self_contact=True,
+                self_contact_radius=0.002,
+                self_contact_margin=0.006,
             )
         else:
             self.solver = newton_vbd.make_solver(args.solver, self.model, iterations=args.iterations)

@@ -9,11 +9,11 @@ and stretches the springs, ``adaptive`` swings like a pendulum with little stret
     python -m newton_vbd.examples pendulum --solver newton.vbd    # one chain with another solver
 """
 
+import newton
+import newton.examples
 import numpy as np
 import warp as wp
 
-import newton
-import newton.examples
 import newton_vbd
 from newton_vbd.apps import scenes
 from newton_vbd.config import INITIALIZATIONS
@@ -91,7 +91,10 @@ class Example:
         for mode, _, _, state, _ in self.runs:
             assert np.isfinite(state.particle_q.numpy()).all(), f"{mode}: state is not finite"
             x, _, z = self.tip(mode)
-            print(f"pendulum [{mode:>20}]: tip at x = {x:+.3f} m, z = {z:.3f} m, largest stretch {self.max_stretch[mode]:.1%}")
+            print(
+                f"pendulum [{mode:>20}]: tip at x = {x:+.3f} m, z = {z:.3f} m, "
+                f"largest stretch {self.max_stretch[mode]:.1%}"
+            )
         if len(self.modes) < 4 or self.sim_time < 0.9:
             return
         # After ~1 s a 1 m pendulum released horizontal has swung past the bottom (x < 0).

@@ -10,11 +10,11 @@ Each body is a 6-DoF block of newton_vbd.SolverVBD (newton_vbd.rigid.system); ``
 newton.vbd`` swaps in Newton's AVBD solver for comparison.
 """
 
+import newton
+import newton.examples
 import numpy as np
 import warp as wp
 
-import newton
-import newton.examples
 import newton_vbd
 
 LINK = 0.12  # [m] joint-to-joint length of a link
@@ -40,13 +40,17 @@ class Example:
         for i in range(args.links):
             center = ANCHOR + wp.vec3((i + 0.5) * LINK, 0.0, 0.0)
             body = builder.add_link(xform=wp.transform(center, wp.quat_identity()), label=f"link_{i}")
-            builder.add_shape_capsule(body, xform=wp.transform(wp.vec3(0.0), along_x), radius=RADIUS, half_height=half - RADIUS)
+            builder.add_shape_capsule(
+                body, xform=wp.transform(wp.vec3(0.0), along_x), radius=RADIUS, half_height=half - RADIUS
+            )
             parent_xform = wp.transform(ANCHOR if parent < 0 else wp.vec3(half, 0.0, 0.0), wp.quat_identity())
             child_xform = wp.transform(wp.vec3(-half, 0.0, 0.0), wp.quat_identity())
             joints.append(builder.add_joint_ball(parent, body, parent_xform=parent_xform, child_xform=child_xform))
             parent = body
         steel = newton.ModelBuilder.ShapeConfig(density=8000.0)
-        builder.add_shape_sphere(parent, xform=wp.transform(wp.vec3(half + 0.06, 0.0, 0.0), wp.quat_identity()), radius=0.06, cfg=steel)
+        builder.add_shape_sphere(
+            parent, xform=wp.transform(wp.vec3(half + 0.06, 0.0, 0.0), wp.quat_identity()), radius=0.06, cfg=steel
+        )
         builder.add_articulation(joints, label="chain")
         builder.add_ground_plane()
         builder.color()
@@ -102,7 +106,10 @@ class Example:
         body_q = self.state_0.body_q.numpy()
         assert np.isfinite(body_q).all(), "body state is not finite"
         end_drop = float(ANCHOR[2] - body_q[-1, 2])
-        print(f"rigid_chain [{self.args.solver}]: end {end_drop:.2f} m below the anchor, largest joint gap {self.max_gap * 1e3:.1f} mm")
+        print(
+            f"rigid_chain [{self.args.solver}]: end {end_drop:.2f} m below the anchor, "
+            f"largest joint gap {self.max_gap * 1e3:.1f} mm"
+        )
         assert self.max_gap < 0.02, f"a joint opened by {self.max_gap * 1e3:.1f} mm"
         if self.sim_time > 0.3:
             assert end_drop > 0.3, "the chain did not swing down"

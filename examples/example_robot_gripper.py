@@ -17,13 +17,13 @@ The gripper descends, closes on the cube, lifts it and holds it.
 
 from pathlib import Path
 
-import numpy as np
-import warp as wp
-
 import newton
 import newton.examples
-import newton_vbd
+import numpy as np
+import warp as wp
 from newton.solvers import SolverMuJoCo
+
+import newton_vbd
 from newton_vbd.apps import scenes
 
 ASSET = Path(__file__).resolve().parent / "assets" / "gripper.xml"
@@ -33,13 +33,15 @@ PAD_REACH = 0.135  # [m] from the carriage down to the bottom of the finger pads
 FINGER_GAP = 0.08  # [m] from the center to a pad's inner face when the fingers are open
 
 # Key frames (time [s], lift [m], finger closing [m]): descend, close, lift, hold.
-KEYS = np.array([
-    [0.0, 0.0, 0.0],
-    [0.6, 0.015 + PAD_REACH - CARRIAGE_HEIGHT, 0.0],
-    [1.0, 0.015 + PAD_REACH - CARRIAGE_HEIGHT, FINGER_GAP - 0.5 * CUBE + 0.012],
-    [1.8, 0.12 + 0.015 + PAD_REACH - CARRIAGE_HEIGHT, FINGER_GAP - 0.5 * CUBE + 0.012],
-    [10.0, 0.12 + 0.015 + PAD_REACH - CARRIAGE_HEIGHT, FINGER_GAP - 0.5 * CUBE + 0.012],
-])
+KEYS = np.array(
+    [
+        [0.0, 0.0, 0.0],
+        [0.6, 0.015 + PAD_REACH - CARRIAGE_HEIGHT, 0.0],
+        [1.0, 0.015 + PAD_REACH - CARRIAGE_HEIGHT, FINGER_GAP - 0.5 * CUBE + 0.012],
+        [1.8, 0.12 + 0.015 + PAD_REACH - CARRIAGE_HEIGHT, FINGER_GAP - 0.5 * CUBE + 0.012],
+        [10.0, 0.12 + 0.015 + PAD_REACH - CARRIAGE_HEIGHT, FINGER_GAP - 0.5 * CUBE + 0.012],
+    ]
+)
 
 
 def targets(t: float) -> np.ndarray:
@@ -103,9 +105,20 @@ class Example:
         builder = newton.ModelBuilder()
         builder.add_ground_plane()
         builder.add_soft_grid(
-            pos=wp.vec3(-0.5 * CUBE, -0.5 * CUBE, 0.001), rot=wp.quat_identity(), vel=wp.vec3(0.0),
-            dim_x=n, dim_y=n, dim_z=n, cell_x=CUBE / n, cell_y=CUBE / n, cell_z=CUBE / n,
-            density=500.0, k_mu=mu, k_lambda=lam, k_damp=1.0e-2, particle_radius=0.003,
+            pos=wp.vec3(-0.5 * CUBE, -0.5 * CUBE, 0.001),
+            rot=wp.quat_identity(),
+            vel=wp.vec3(0.0),
+            dim_x=n,
+            dim_y=n,
+            dim_z=n,
+            cell_x=CUBE / n,
+            cell_y=CUBE / n,
+            cell_z=CUBE / n,
+            density=500.0,
+            k_mu=mu,
+            k_lambda=lam,
+            k_damp=1.0e-2,
+            particle_radius=0.003,
         )
         add_robot_proxies(builder, self.robot)
         builder.color()  # body colors, which Newton's SolverVBD asks for
@@ -156,7 +169,10 @@ class Example:
         assert np.isfinite(q).all(), "soft body state is not finite"
         assert np.isfinite(self.robot_state_0.body_q.numpy()).all(), "robot state is not finite"
         moved = self.cube_center() - self.rest_center
-        print(f"robot_gripper [{self.args.solver}]: soft cube center moved {np.round(moved, 3).tolist()} m at t = {self.sim_time:.2f} s")
+        print(
+            f"robot_gripper [{self.args.solver}]: soft cube center moved {np.round(moved, 3).tolist()} m "
+            f"at t = {self.sim_time:.2f} s"
+        )
         if self.args.speed * self.sim_time >= KEYS[2, 0]:
             assert float(np.abs(moved).max()) > 0.003, "the gripper did not move the soft body"
         if self.args.speed * self.sim_time >= KEYS[3, 0]:

@@ -11,11 +11,11 @@ follows it (Newton's SolverVBD and SolverXPBD, swapped in with --solver, are rep
 
 import math
 
+import newton
+import newton.examples
 import numpy as np
 import warp as wp
 
-import newton
-import newton.examples
 import newton_vbd
 from newton_vbd.apps import scenes
 
@@ -38,16 +38,28 @@ class Example:
         n, size = args.cells, 0.4
         builder = newton.ModelBuilder()
         builder.add_soft_grid(
-            pos=wp.vec3(-0.5 * size, -0.5 * size, 1.0), rot=wp.quat_identity(), vel=wp.vec3(0.0),
-            dim_x=n, dim_y=n, dim_z=n, cell_x=size / n, cell_y=size / n, cell_z=size / n,
-            density=100.0, k_mu=mu, k_lambda=lam, k_damp=0.0,
+            pos=wp.vec3(-0.5 * size, -0.5 * size, 1.0),
+            rot=wp.quat_identity(),
+            vel=wp.vec3(0.0),
+            dim_x=n,
+            dim_y=n,
+            dim_z=n,
+            cell_x=size / n,
+            cell_y=size / n,
+            cell_z=size / n,
+            density=100.0,
+            k_mu=mu,
+            k_lambda=lam,
+            k_damp=0.0,
         )
         rest = np.asarray(builder.particle_q)
         # The grabbed vertex: the top corner with the largest x + y.
         top = np.flatnonzero(np.isclose(rest[:, 2], rest[:, 2].max()))
         self.grabbed = int(top[np.argmax(rest[top, 0] + rest[top, 1])])
         builder.particle_mass[self.grabbed] = 0.0
-        builder.particle_flags[self.grabbed] = int(builder.particle_flags[self.grabbed]) & ~int(newton.ParticleFlags.ACTIVE)
+        builder.particle_flags[self.grabbed] = int(builder.particle_flags[self.grabbed]) & ~int(
+            newton.ParticleFlags.ACTIVE
+        )
         newton_vbd.color(builder)
         self.model = builder.finalize()
         self.start = rest[self.grabbed].astype(np.float64)
@@ -70,7 +82,12 @@ class Example:
 
     def step(self):
         target = wp.vec3(*self.target(self.sim_time + self.frame_dt).tolist())
-        wp.launch(move_particle, dim=1, inputs=[self.grabbed, target], outputs=[self.state_0.particle_q, self.state_0.particle_qd])
+        wp.launch(
+            move_particle,
+            dim=1,
+            inputs=[self.grabbed, target],
+            outputs=[self.state_0.particle_q, self.state_0.particle_qd],
+        )
         self.solver.step(self.state_0, self.state_1, self.control, None, self.frame_dt)
         self.state_0, self.state_1 = self.state_1, self.state_0
         self.sim_time += self.frame_dt
@@ -87,7 +104,9 @@ class Example:
         center = np.delete(q, self.grabbed, axis=0).mean(axis=0)
         extent = float(np.max(q.max(axis=0) - q.min(axis=0)))
         followed = float(np.linalg.norm(center - grabbed))
-        print(f"stress [{self.args.solver}]: body center {followed:.2f} m from the grabbed vertex, extent {extent:.2f} m")
+        print(
+            f"stress [{self.args.solver}]: body center {followed:.2f} m from the grabbed vertex, extent {extent:.2f} m"
+        )
         if self.args.solver != "newton_vbd":
             return  # the comparison solvers are reported, not held to VBD's claim
         # One iteration leaves the body far from converged (visibly stretched behind the grabbed

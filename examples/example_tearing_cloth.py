@@ -12,11 +12,11 @@ With ``--solver newton.vbd`` the same tearing is applied to the model's arrays i
 (``newton_vbd.tearing.Tearing(model, copy=False)``), which Newton's SolverVBD reads every step.
 """
 
+import newton
+import newton.examples
 import numpy as np
 import warp as wp
 
-import newton
-import newton.examples
 import newton_vbd
 from newton_vbd.tearing import Tearing
 
@@ -24,7 +24,9 @@ PULL_SPEED = 0.4  # [m/s] of the right column, along +x
 
 
 @wp.kernel
-def pull_particles(indices: wp.array[wp.int32], rest: wp.array[wp.vec3], offset: wp.vec3, particle_q: wp.array[wp.vec3]):
+def pull_particles(
+    indices: wp.array[wp.int32], rest: wp.array[wp.vec3], offset: wp.vec3, particle_q: wp.array[wp.vec3]
+):
     i = indices[wp.tid()]
     particle_q[i] = rest[i] + offset
 
@@ -56,7 +58,9 @@ class Example:
         newton_vbd.color(builder)
         self.model = builder.finalize()
         rest = self.model.particle_q.numpy()
-        self.pulled = wp.array(np.flatnonzero(np.isclose(rest[:, 0], rest[:, 0].max())).astype(np.int32), dtype=wp.int32)
+        self.pulled = wp.array(
+            np.flatnonzero(np.isclose(rest[:, 0], rest[:, 0].max())).astype(np.int32), dtype=wp.int32
+        )
         self.rest = wp.clone(self.model.particle_q)
 
         self.frame_dt = 1.0 / 60.0
@@ -96,7 +100,12 @@ class Example:
         for _ in range(self.substeps):
             self.sim_time += self.sim_dt
             offset = wp.vec3(PULL_SPEED * self.sim_time, 0.0, 0.0)
-            wp.launch(pull_particles, dim=self.pulled.shape[0], inputs=[self.pulled, self.rest, offset], outputs=[self.state_0.particle_q])
+            wp.launch(
+                pull_particles,
+                dim=self.pulled.shape[0],
+                inputs=[self.pulled, self.rest, offset],
+                outputs=[self.state_0.particle_q],
+            )
             self.solver.step(self.state_0, self.state_1, self.control, None, self.sim_dt)
             self.state_0, self.state_1 = self.state_1, self.state_0
             self.tearing.remove_stretched(self.state_0, self.args.max_stretch)
@@ -119,7 +128,10 @@ class Example:
         assert np.isfinite(q).all(), "cloth state is not finite"
         torn = int(np.count_nonzero(~self.tearing.active_triangles()))
         boundary = self.tearing.boundary_edge_count()
-        print(f"tearing_cloth [{self.args.solver}]: {torn} triangles torn, boundary edges {self.initial_boundary} → {boundary}")
+        print(
+            f"tearing_cloth [{self.args.solver}]: {torn} triangles torn, "
+            f"boundary edges {self.initial_boundary} → {boundary}"
+        )
         assert boundary > self.initial_boundary, "the cloth did not tear beyond the notch (no new boundary edges)"
 
     @staticmethod
@@ -127,7 +139,9 @@ class Example:
         parser = newton.examples.create_parser()
         parser.add_argument("--solver", choices=["newton_vbd", "newton.vbd"], default="newton_vbd")
         parser.add_argument("--resolution", type=int, default=16, help="cells along the short side")
-        parser.add_argument("--max-stretch", type=float, default=1.3, help="tear a triangle stretched beyond this ratio")
+        parser.add_argument(
+            "--max-stretch", type=float, default=1.3, help="tear a triangle stretched beyond this ratio"
+        )
         parser.add_argument("--notch", type=int, default=2, help="depth of the initial cut, in cells (0: none)")
         parser.add_argument("--substeps", type=int, default=5)
         parser.add_argument("--iterations", type=int, default=10)

@@ -10,7 +10,6 @@ precision instead of vanishing below the rounding of the absolute position, so t
 fall further than the float32 spacing of |x| (measured in ``tests/test_displacements.py``).
 """
 
-
 import warp as wp
 
 from .config import INITIALIZATIONS

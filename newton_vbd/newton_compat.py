@@ -117,8 +117,12 @@ def _self_contact(given, model) -> dict:
     if enable is not None:
         out["self_contact"] = bool(enable)
     enabled = bool(out.get("self_contact", False)) and model.particle_count > 0
-    if {"particle_enable_self_contact", "particle_self_contact_radius", "particle_self_contact_margin",
-            "particle_self_contact_gap"} & given.keys():
+    if {
+        "particle_enable_self_contact",
+        "particle_self_contact_radius",
+        "particle_self_contact_margin",
+        "particle_self_contact_gap",
+    } & given.keys():
         out["self_contact_radius"], out["self_contact_margin"] = _self_contact_distances(radius, margin, gap, enabled)
     vertex = given.get("particle_vertex_contact_buffer_size")
     edge = given.get("particle_edge_contact_buffer_size")
@@ -247,15 +251,20 @@ def _empty(value) -> bool:
 
 _DAT = "Divide-and-Truncate bound; newton_vbd's self-contact is swept detection with per-pair sides, no truncation"
 _AVBD = "the AVBD multiplier / penalty schedule; newton_vbd's joints and contacts are fixed-stiffness potentials"
-_FILTER = ("candidate filtering; newton_vbd skips topological neighbours (1-ring) closer than the detection "
-           "distance in the rest shape, see newton_vbd.self_contact")
-_RIGID_BUFFERS = ("per-body contact list capacity; newton_vbd sizes body contacts from model.rigid_contact_max "
-                  "and keeps no per-body lists")
+_FILTER = (
+    "candidate filtering; newton_vbd skips topological neighbours (1-ring) closer than the detection "
+    "distance in the rest shape, see newton_vbd.self_contact"
+)
+_RIGID_BUFFERS = (
+    "per-body contact list capacity; newton_vbd sizes body contacts from model.rigid_contact_max "
+    "and keeps no per-body lists"
+)
 
 TABLE: dict[str, Converts | NoEffect | Unsupported] = {
     # ---- common
-    "iterations": Converts("iterations", _iterations,
-                           "sweeps per step; None: the scene's newton:maxSolverIterations, else ours"),
+    "iterations": Converts(
+        "iterations", _iterations, "sweeps per step; None: the scene's newton:maxSolverIterations, else ours"
+    ),
     "friction_epsilon": Converts("friction_epsilon", _friction_epsilon, "same meaning (slip speed [m/s])"),
     "dat_conservative_bound_relaxation": NoEffect(_DAT),
     "integrate_with_external_rigid_solver": Converts(
@@ -264,21 +273,28 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
         "bodies integrated by another solver; particles meet them as colliders moving state_in → state_out",
     ),
     # ---- particles: self-contact (one converter reads the whole group)
-    "particle_enable_self_contact": Converts("self_contact", _self_contact,
-                                             "switch; also Newton's default distances (0.2 m) and schedule"),
-    "particle_self_contact_radius": Converts("self_contact_radius", _self_contact,
-                                             "legacy: interaction distance (margin is then the query radius)"),
-    "particle_self_contact_margin": Converts("self_contact_radius", _self_contact,
-                                             "interaction distance; without gap, legacy query radius"),
-    "particle_self_contact_gap": Converts("self_contact_margin", _self_contact,
-                                          "self_contact_margin = margin + gap (detection reach)"),
+    "particle_enable_self_contact": Converts(
+        "self_contact", _self_contact, "switch; also Newton's default distances (0.2 m) and schedule"
+    ),
+    "particle_self_contact_radius": Converts(
+        "self_contact_radius", _self_contact, "legacy: interaction distance (margin is then the query radius)"
+    ),
+    "particle_self_contact_margin": Converts(
+        "self_contact_radius", _self_contact, "interaction distance; without gap, legacy query radius"
+    ),
+    "particle_self_contact_gap": Converts(
+        "self_contact_margin", _self_contact, "self_contact_margin = margin + gap (detection reach)"
+    ),
     "particle_conservative_bound_relaxation": NoEffect(_DAT),
-    "particle_vertex_contact_buffer_size": Converts("self_contact_capacity", _self_contact,
-                                                    "max(vertex, edge) buffer; corner capacity 6x"),
-    "particle_edge_contact_buffer_size": Converts("self_contact_capacity", _self_contact,
-                                                  "max(vertex, edge) buffer; corner capacity 6x"),
-    "particle_collision_detection_interval": Converts("collision_interval", _self_contact,
-                                                      "< 1: 0 (step start only); k >= 1: k"),
+    "particle_vertex_contact_buffer_size": Converts(
+        "self_contact_capacity", _self_contact, "max(vertex, edge) buffer; corner capacity 6x"
+    ),
+    "particle_edge_contact_buffer_size": Converts(
+        "self_contact_capacity", _self_contact, "max(vertex, edge) buffer; corner capacity 6x"
+    ),
+    "particle_collision_detection_interval": Converts(
+        "collision_interval", _self_contact, "< 1: 0 (step start only); k >= 1: k"
+    ),
     "particle_edge_parallel_epsilon": NoEffect("near-parallel edge test of Newton's edge-edge kernel"),
     "particle_enable_tile_solve": NoEffect("Warp tile kernels of Newton's elasticity solve"),
     "particle_topological_contact_filter_threshold": NoEffect(_FILTER),
@@ -319,16 +335,28 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
         _is(False),
     ),
     # ---- rigid bodies: joints
-    "rigid_joint_linear_ke": Converts("rigid.joint_linear_stiffness", _joint_stiffness(
-        "rigid_joint_linear_ke", "joint_linear_stiffness"), "same meaning [N/m]; None: scene, else ours"),
-    "rigid_joint_angular_ke": Converts("rigid.joint_angular_stiffness", _joint_stiffness(
-        "rigid_joint_angular_ke", "joint_angular_stiffness"), "same meaning [N·m/rad]; None: scene, else ours"),
+    "rigid_joint_linear_ke": Converts(
+        "rigid.joint_linear_stiffness",
+        _joint_stiffness("rigid_joint_linear_ke", "joint_linear_stiffness"),
+        "same meaning [N/m]; None: scene, else ours",
+    ),
+    "rigid_joint_angular_ke": Converts(
+        "rigid.joint_angular_stiffness",
+        _joint_stiffness("rigid_joint_angular_ke", "joint_angular_stiffness"),
+        "same meaning [N·m/rad]; None: scene, else ours",
+    ),
     "rigid_joint_linear_k_start": NoEffect(_AVBD),
     "rigid_joint_angular_k_start": NoEffect(_AVBD),
-    "rigid_joint_linear_kd": Converts("", _no_joint_damping("rigid_joint_linear_kd"),
-                                      "0 or None (also from the scene) accepted; > 0 raises (no joint damping)"),
-    "rigid_joint_angular_kd": Converts("", _no_joint_damping("rigid_joint_angular_kd"),
-                                       "0 or None (also from the scene) accepted; > 0 raises (no joint damping)"),
+    "rigid_joint_linear_kd": Converts(
+        "",
+        _no_joint_damping("rigid_joint_linear_kd"),
+        "0 or None (also from the scene) accepted; > 0 raises (no joint damping)",
+    ),
+    "rigid_joint_angular_kd": Converts(
+        "",
+        _no_joint_damping("rigid_joint_angular_kd"),
+        "0 or None (also from the scene) accepted; > 0 raises (no joint damping)",
+    ),
     # ---- tendons (validate_model rejects models with tendons)
     "tendon_max_sweeps": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
     "tendon_settle_tol": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
@@ -345,13 +373,16 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
     "deterministic": NoEffect("Warp module options of Newton's atomic-emitting kernels"),
     "enable_fast_math": NoEffect("Warp fast_math of Newton's kernels"),
     # ---- collision schedule (also SolverBase's)
-    "collision_pipeline": Converts("SolverBase", None, "solver-owned pipeline, run before each step",
-                                   solver_base=True),
-    "collision_frequency": Converts("collision_interval", _self_contact,
-                                    "SOFT_SELF_CONTACT: interval of ITERATIONS", solver_base=True),
-    "collision_frequency_type": Converts("collision_interval", _self_contact,
-                                         "SOFT: PRE_INIT/PRE_POST_INIT 0, ITERATIONS k; RIGID: AUTO/PRE_INIT/NONE",
-                                         solver_base=True),
+    "collision_pipeline": Converts("SolverBase", None, "solver-owned pipeline, run before each step", solver_base=True),
+    "collision_frequency": Converts(
+        "collision_interval", _self_contact, "SOFT_SELF_CONTACT: interval of ITERATIONS", solver_base=True
+    ),
+    "collision_frequency_type": Converts(
+        "collision_interval",
+        _self_contact,
+        "SOFT: PRE_INIT/PRE_POST_INIT 0, ITERATIONS k; RIGID: AUTO/PRE_INIT/NONE",
+        solver_base=True,
+    ),
 }
 """Every keyword of Newton 1.8's ``SolverVBD.__init__`` (bar ``model``), once."""
 
@@ -401,7 +432,8 @@ def _check_rigid_schedule(solver_base: Mapping[str, Any]) -> None:
     kind = _Frequency((solver_base.get("collision_frequency_type") or {}).get(_Slot.RIGID, _Frequency.AUTO))
     if kind not in _RIGID_SCHEDULES:
         raise ValueError(
-            f"collision_frequency_type[RIGID] = {kind.name}: newton_vbd runs an owned collision pipeline once per step, "
+            f"collision_frequency_type[RIGID] = {kind.name}: newton_vbd runs an owned collision pipeline "
+            "once per step, "
             "before the prediction; use PRE_INIT (or AUTO), or NONE to fill solver.contacts yourself"
         )
 
@@ -429,8 +461,11 @@ def markdown_table() -> str:
     rows = ["| Newton `SolverVBD` keyword | newton_vbd | meaning |", "|---|---|---|"]
     for name, entry in TABLE.items():
         if isinstance(entry, Converts):
-            ours = "`SolverBase`" if entry.fields == "SolverBase" else (
-                "Newton's default only" if not entry.fields else f"`{entry.fields}`")
+            ours = (
+                "`SolverBase`"
+                if entry.fields == "SolverBase"
+                else ("Newton's default only" if not entry.fields else f"`{entry.fields}`")
+            )
             rows.append(f"| `{name}` | {ours} | {entry.meaning} |")
         elif isinstance(entry, NoEffect):
             rows.append(f"| `{name}` | no effect | {entry.reason} |")

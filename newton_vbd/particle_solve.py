@@ -16,11 +16,11 @@ corner, edge–edge pairs as an endpoint) and adds each contact energy's force a
 block (:mod:`newton_vbd.energies.contact`).
 """
 
-
 import functools
 
 import warp as wp
 
+from .energies import KINDS, ElementKind
 from .energies.contact import (
     ee_contact_energy,
     ee_contact_force_hessian,
@@ -29,8 +29,17 @@ from .energies.contact import (
     vt_contact_energy,
     vt_contact_force_hessian,
 )
-from .energies import KINDS, ElementKind
-from .types import MODULE_OPTIONS, NO_CONTACTS, ContactData, ContactFlags, ElementFlags, Elements, element_corner, is_free
+from .types import (
+    MODULE_OPTIONS,
+    NO_CONTACTS,
+    ContactData,
+    ContactFlags,
+    ElementFlags,
+    Elements,
+    element_corner,
+    is_free,
+)
+
 
 def scene_kinds(flags: ElementFlags) -> tuple[ElementKind, ...]:
     """The entries of :data:`~newton_vbd.energies.KINDS` a scene has, in table order."""
@@ -75,7 +84,13 @@ def _kind_energy(kind: ElementKind):
 
     @wp.func
     def add_energy(
-        i: int, p: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float, energy: float
+        i: int,
+        p: wp.vec3,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        elements: Elements,
+        dt: float,
+        energy: float,
     ) -> float:
         data, adj = view(elements)
         total = float(energy)
@@ -116,9 +131,7 @@ def make_vertex_force_hessian(flags: ElementFlags):
     lane_force_hessian = make_lane_force_hessian(flags)
 
     @wp.func
-    def vertex_force_hessian(
-        i: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float
-    ):
+    def vertex_force_hessian(i: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float):
         return lane_force_hessian(i, 0, 1, x, x_prev, elements, dt)
 
     return vertex_force_hessian

@@ -43,7 +43,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .geometry import edge_side, plane_distance, vt_signed_distance, ee_signed_distance
+from .geometry import edge_side, ee_signed_distance, plane_distance, vt_signed_distance
 from .topology import ElementTopology
 from .types import MODULE_OPTIONS, SelfContactData, pack_element_corner
 
@@ -345,10 +345,20 @@ class SelfContactDetector:
         self.data.ke, self.data.kd, self.data.mu = float(ke), float(kd), float(mu)
 
     def _bounds(self, x_start: wp.array, x_now: wp.array) -> None:
-        wp.launch(triangle_bounds, dim=self.num_triangles, inputs=[self.data.triangles, x_start, x_now],
-                  outputs=[self._tri_lower, self._tri_upper], device=self.device)
-        wp.launch(edge_bounds, dim=self.num_edges, inputs=[self.data.edges, x_start, x_now],
-                  outputs=[self._edge_lower, self._edge_upper], device=self.device)
+        wp.launch(
+            triangle_bounds,
+            dim=self.num_triangles,
+            inputs=[self.data.triangles, x_start, x_now],
+            outputs=[self._tri_lower, self._tri_upper],
+            device=self.device,
+        )
+        wp.launch(
+            edge_bounds,
+            dim=self.num_edges,
+            inputs=[self.data.edges, x_start, x_now],
+            outputs=[self._edge_lower, self._edge_upper],
+            device=self.device,
+        )
 
     def rebuild_bvh(self, x: wp.array) -> None:
         """Rebuild both BVHs around the features at ``x`` (detection only refits them)."""
@@ -366,16 +376,33 @@ class SelfContactDetector:
         wp.launch(
             detect_vertex_triangle,
             dim=self.surface_vertices.shape[0],
-            inputs=[self._tri_bvh.id, self.surface_vertices, self.ring_offsets, self.ring, self.particle_world,
-                    self.x_rest, x_start, x_now, self.margin],
+            inputs=[
+                self._tri_bvh.id,
+                self.surface_vertices,
+                self.ring_offsets,
+                self.ring,
+                self.particle_world,
+                self.x_rest,
+                x_start,
+                x_now,
+                self.margin,
+            ],
             outputs=[self.data, self.overflow],
             device=self.device,
         )
         wp.launch(
             detect_edge_edge,
             dim=self.num_edges,
-            inputs=[self._edge_bvh.id, self.ring_offsets, self.ring, self.particle_world, self.x_rest, x_start, x_now,
-                    self.margin],
+            inputs=[
+                self._edge_bvh.id,
+                self.ring_offsets,
+                self.ring,
+                self.particle_world,
+                self.x_rest,
+                x_start,
+                x_now,
+                self.margin,
+            ],
             outputs=[self.data, self.overflow],
             device=self.device,
         )

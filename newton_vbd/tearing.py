@@ -22,8 +22,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .types import MODULE_OPTIONS
 from .topology import ElementTopology
+from .types import MODULE_OPTIONS
 
 wp.set_module_options(MODULE_OPTIONS)
 
@@ -173,9 +173,13 @@ class Tearing:
             if rows.shape[0] == 0:
                 continue
             if kind == "triangles":
-                wp.launch(_zero_rows, dim=rows.shape[0], inputs=[rows, 3], outputs=[self.tri_materials], device=self.device)
+                wp.launch(
+                    _zero_rows, dim=rows.shape[0], inputs=[rows, 3], outputs=[self.tri_materials], device=self.device
+                )
             elif kind == "tets":
-                wp.launch(_zero_rows, dim=rows.shape[0], inputs=[rows, 3], outputs=[self.tet_materials], device=self.device)
+                wp.launch(
+                    _zero_rows, dim=rows.shape[0], inputs=[rows, 3], outputs=[self.tet_materials], device=self.device
+                )
             else:
                 wp.launch(
                     _zero_entries,

@@ -46,7 +46,11 @@ class ElementTopology:
         self.num_vertices = int(num_vertices)
         for kind in KINDS:
             rows = elements.get(kind.name)
-            setattr(self, kind.name, _rows(rows, kind.corners) if rows is not None else np.zeros((0, kind.corners), np.int64))
+            setattr(
+                self,
+                kind.name,
+                _rows(rows, kind.corners) if rows is not None else np.zeros((0, kind.corners), np.int64),
+            )
 
     @classmethod
     def from_model(cls, model) -> ElementTopology:
@@ -62,7 +66,9 @@ class ElementTopology:
     @classmethod
     def from_builder(cls, builder) -> ElementTopology:
         """Read the element lists of a :class:`newton.ModelBuilder` before ``finalize()``."""
-        return cls(int(builder.particle_count), **{kind.name: getattr(builder, f"{kind.newton}_indices") for kind in KINDS})
+        return cls(
+            int(builder.particle_count), **{kind.name: getattr(builder, f"{kind.newton}_indices") for kind in KINDS}
+        )
 
     def elements(self, kind: str) -> np.ndarray:
         """The (n, corners) index array of one element kind."""
@@ -124,6 +130,7 @@ def build_adjacency(num_vertices: int, elements: np.ndarray, valid: np.ndarray |
 # ---------------------------------------------------------------------------------------
 # Validation: bad input gets a ValueError naming the element or field and the fix.
 
+
 def _check_indices(topology: ElementTopology, kind: ElementKind) -> None:
     rows, field_name = topology.elements(kind.name), f"{kind.newton}_indices"
     if rows.size == 0:
@@ -155,18 +162,24 @@ def validate_model(model, topology: ElementTopology) -> None:
     # Rigid bodies and joints are validated by newton_vbd.rigid.system.RigidSystem.
     for name in ("tendon_count", "muscle_count", "attachment_particle_body_count"):
         if getattr(model, name, 0):
-            raise ValueError(f"model.{name} = {getattr(model, name)}: newton_vbd.SolverVBD does not model these; remove them")
+            raise ValueError(
+                f"model.{name} = {getattr(model, name)}: newton_vbd.SolverVBD does not model these; remove them"
+            )
     n = topology.num_vertices
     if n == 0:
         return
     q = host(model.particle_q)
     bad = first_bad(~np.isfinite(q).all(axis=1))
     if bad is not None:
-        raise ValueError(f"model.particle_q[{bad}] = {q[bad].tolist()} is not finite; give every particle a finite position")
+        raise ValueError(
+            f"model.particle_q[{bad}] = {q[bad].tolist()} is not finite; give every particle a finite position"
+        )
     qd = host(model.particle_qd)
     bad = first_bad(~np.isfinite(qd).all(axis=1))
     if bad is not None:
-        raise ValueError(f"model.particle_qd[{bad}] = {qd[bad].tolist()} is not finite; give every particle a finite velocity")
+        raise ValueError(
+            f"model.particle_qd[{bad}] = {qd[bad].tolist()} is not finite; give every particle a finite velocity"
+        )
     check_finite_nonnegative(
         host(model.particle_mass), "model.particle_mass", "use mass 0 (or clear ParticleFlags.ACTIVE) to fix a particle"
     )

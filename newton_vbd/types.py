@@ -34,8 +34,6 @@ def is_free(i: int, mass: wp.array[float], flags: wp.array[wp.int32]) -> bool:
     return mass[i] > 0.0 and (flags[i] & ParticleFlags.ACTIVE) != 0
 
 
-
-
 @wp.func
 def pack_element_corner(element: int, corner: int) -> int:
     """One int32 per incidence: ``element * 4 + corner`` (corner < 4 for every kind)."""

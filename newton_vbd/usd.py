@@ -34,10 +34,9 @@ import typing
 from pathlib import Path
 from typing import Any
 
+import newton
 import numpy as np
 import warp as wp
-
-import newton
 
 from .config import SceneSettings, VBDConfig
 
@@ -183,12 +182,18 @@ def add_usd(builder: newton.ModelBuilder, source, **kwargs) -> dict[str, Any]:
     kwargs.setdefault("return_deformable_results", True)
     result = builder.add_usd(str(source) if isinstance(source, Path) else source, **kwargs)
     stage = _open_stage(source)
-    ranges = {path: entry["particle"] for key in ("path_soft_map", "path_cloth_map") for path, entry in result.get(key, {}).items()}
+    ranges = {
+        path: entry["particle"]
+        for key in ("path_soft_map", "path_cloth_map")
+        for path, entry in result.get(key, {}).items()
+    }
     for path, (start, end) in ranges.items():
         fixed = fixed_points(stage.GetPrimAtPath(path), end - start)
         for i in fixed:
             builder.particle_mass[start + i] = 0.0
-            builder.particle_flags[start + i] = int(builder.particle_flags[start + i]) & ~int(newton.ParticleFlags.ACTIVE)
+            builder.particle_flags[start + i] = int(builder.particle_flags[start + i]) & ~int(
+                newton.ParticleFlags.ACTIVE
+            )
     return result
 
 
@@ -205,8 +210,7 @@ def fixed_points(prim, point_count: int) -> np.ndarray:
     bad = indices[(indices < 0) | (indices >= point_count)]
     if bad.size:
         raise ValueError(
-            f"{prim.GetPath()}: {FIXED_POINTS_ATTRIBUTE} index {int(bad[0])} is outside the prim's "
-            f"{point_count} points"
+            f"{prim.GetPath()}: {FIXED_POINTS_ATTRIBUTE} index {int(bad[0])} is outside the prim's {point_count} points"
         )
     return np.unique(indices)
 

@@ -16,11 +16,10 @@ import hashlib
 import platform
 from pathlib import Path
 
-import numpy as np
-import warp as wp
-
 import newton
 import newton.viewer
+import numpy as np
+import warp as wp
 
 GOLDEN_PATH = Path(__file__).parent / "data" / "golden.npz"
 
@@ -100,9 +99,22 @@ def _soft_cube_on_dynamic_box(steps: int) -> dict[str, np.ndarray]:
     b.add_ground_plane(cfg=shape)
     box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.1), wp.quat_identity()))
     b.add_shape_box(box, hx=0.1, hy=0.1, hz=0.1, cfg=shape)
-    b.add_soft_grid(pos=wp.vec3(-0.05, -0.05, 0.21), rot=wp.quat_identity(), vel=wp.vec3(0.0), dim_x=3, dim_y=3,
-                    dim_z=3, cell_x=0.033, cell_y=0.033, cell_z=0.033, density=500.0, k_mu=2e4, k_lambda=5e4,
-                    k_damp=0.0, particle_radius=0.005)
+    b.add_soft_grid(
+        pos=wp.vec3(-0.05, -0.05, 0.21),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=3,
+        dim_y=3,
+        dim_z=3,
+        cell_x=0.033,
+        cell_y=0.033,
+        cell_z=0.033,
+        density=500.0,
+        k_mu=2e4,
+        k_lambda=5e4,
+        k_damp=0.0,
+        particle_radius=0.005,
+    )
     model = b.finalize("cpu")
     model.soft_contact_ke, model.soft_contact_kd = 1.0e4, 10.0
     solver = newton_vbd.SolverVBD(model, iterations=10)

@@ -4,14 +4,12 @@ between deformables, smoothed friction. Measured numbers are printed (``pytest -
 import time
 import warnings
 
+import newton
 import numpy as np
 import pytest
 import warp as wp
 
-import newton
 import newton_vbd
-from newton_vbd.integrate import chebyshev_update
-from newton_vbd.types import ContactData, SelfContactData, ShapeContactData
 from newton_vbd.energies.contact import (
     ee_contact_energy,
     ee_contact_force_hessian,
@@ -21,6 +19,8 @@ from newton_vbd.energies.contact import (
     vt_contact_force_hessian,
 )
 from newton_vbd.energies.friction import friction_energy, friction_force_hessian
+from newton_vbd.integrate import chebyshev_update
+from newton_vbd.types import ContactData, SelfContactData, ShapeContactData
 
 G = 9.81
 RADIUS = 0.005  # [m] particle radius = particle–shape contact distance, the documented thickness
@@ -32,13 +32,27 @@ FD_RTOL = 2.0e-3  # float32 energies of magnitude ~1e-2 J differenced over 2e-4 
 # ------------------------------------------------------------------ helpers
 
 
-def _soft_cube(builder, corner, cell, dims=3, density=1000.0, k_mu=1.0e5, k_lambda=1.0e5, k_damp=1.0e-2,
-               vel=(0.0, 0.0, 0.0)):
+def _soft_cube(
+    builder, corner, cell, dims=3, density=1000.0, k_mu=1.0e5, k_lambda=1.0e5, k_damp=1.0e-2, vel=(0.0, 0.0, 0.0)
+):
     """A dims³-cell tet cube with its lower corner at ``corner``; returns its particle range."""
     start = builder.particle_count
-    builder.add_soft_grid(pos=wp.vec3(*corner), rot=wp.quat_identity(), vel=wp.vec3(*vel), dim_x=dims, dim_y=dims,
-                          dim_z=dims, cell_x=cell, cell_y=cell, cell_z=cell, density=density, k_mu=k_mu,
-                          k_lambda=k_lambda, k_damp=k_damp, particle_radius=RADIUS)
+    builder.add_soft_grid(
+        pos=wp.vec3(*corner),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(*vel),
+        dim_x=dims,
+        dim_y=dims,
+        dim_z=dims,
+        cell_x=cell,
+        cell_y=cell,
+        cell_z=cell,
+        density=density,
+        k_mu=k_mu,
+        k_lambda=k_lambda,
+        k_damp=k_damp,
+        particle_radius=RADIUS,
+    )
     return slice(start, builder.particle_count)
 
 
@@ -207,14 +221,20 @@ def test_contact_force_is_energy_gradient(case):
             probes[1 + 2 * axis, axis] += FD_STEP
             probes[2 + 2 * axis, axis] -= FD_STEP
         force, hessian, energy = (wp.zeros(1, dtype=wp.vec3), wp.zeros(1, dtype=wp.mat33), wp.zeros(7, dtype=float))
-        wp.launch(_eval_contact, dim=7, inputs=[kind, corner, xs, xs, data, dt, wp.array(probes, dtype=wp.vec3)],
-                  outputs=[force, hessian, energy], device="cpu")
+        wp.launch(
+            _eval_contact,
+            dim=7,
+            inputs=[kind, corner, xs, xs, data, dt, wp.array(probes, dtype=wp.vec3)],
+            outputs=[force, hessian, energy],
+            device="cpu",
+        )
         e = energy.numpy().astype(np.float64)
         fd = -np.array([(e[1 + 2 * a] - e[2 + 2 * a]) / (2 * FD_STEP) for a in range(3)])
         f = force.numpy()[0].astype(np.float64)
         assert e[0] > 0.0, (case, corner)  # the configurations are in contact
-        np.testing.assert_allclose(f, fd, rtol=FD_RTOL, atol=FD_RTOL * np.abs(fd).max(),
-                                   err_msg=f"{case} corner {corner}")
+        np.testing.assert_allclose(
+            f, fd, rtol=FD_RTOL, atol=FD_RTOL * np.abs(fd).max(), err_msg=f"{case} corner {corner}"
+        )
         eig = np.linalg.eigvalsh(hessian.numpy()[0].astype(np.float64))
         assert eig.min() >= -1e-6 * eig.max()  # PSD up to float32 rounding
         total += f
@@ -245,8 +265,13 @@ def test_friction_force_is_gradient_of_smoothed_potential():
             deltas[1 + 2 * a, a] += step
             deltas[2 + 2 * a, a] -= step
         f, e = wp.zeros(7, dtype=wp.vec3), wp.zeros(7, dtype=float)
-        wp.launch(_eval_friction, dim=7, inputs=[wp.array(deltas, dtype=wp.vec3), wp.vec3(*n), eps_u],
-                  outputs=[f, e], device="cpu")
+        wp.launch(
+            _eval_friction,
+            dim=7,
+            inputs=[wp.array(deltas, dtype=wp.vec3), wp.vec3(*n), eps_u],
+            outputs=[f, e],
+            device="cpu",
+        )
         e = e.numpy().astype(np.float64)
         fd = -np.array([(e[1 + 2 * a] - e[2 + 2 * a]) / (2 * step) for a in range(3)])
         np.testing.assert_allclose(f.numpy()[0], fd, rtol=1e-2, atol=1e-3 * np.abs(fd).max())
@@ -280,8 +305,9 @@ def test_soft_cube_drop_comes_to_rest(record_property):
     drift = float(np.linalg.norm(q.mean(axis=0) - com_start))
     record_property("penetration_mm", 1e3 * depth)
     record_property("drift_mm", 1e3 * drift)
-    print(f"drop: max penetration {1e3 * depth:.3f} mm of {1e3 * RADIUS} mm; "
-          f"drift at rest over 2 s {1e6 * drift:.2f} µm")
+    print(
+        f"drop: max penetration {1e3 * depth:.3f} mm of {1e3 * RADIUS} mm; drift at rest over 2 s {1e6 * drift:.2f} µm"
+    )
     assert np.isfinite(q).all()
     assert 0.0 < depth < RADIUS
     assert drift < DRIFT_BOUND
@@ -322,9 +348,11 @@ def _print_contact_cost(sim, steps=60):
     with_contacts = per_step(lambda: sim.solver.step(s0, s1, None, sim.contacts, sim.dt))
     without = per_step(lambda: free_sim.solver.step(free_sim.s0, free_sim.s1, None, None, sim.dt))
     collide = per_step(lambda: sim.pipeline.collide(s0, sim.contacts))
-    print(f"contact cost per step (CPU, 64-vertex cube on the ground, 10 iterations): solver "
-          f"{1e3 * with_contacts:.2f} ms with contacts vs {1e3 * without:.2f} ms without "
-          f"(+{1e3 * (with_contacts - without):.2f} ms), Newton collide() {1e3 * collide:.2f} ms")
+    print(
+        f"contact cost per step (CPU, 64-vertex cube on the ground, 10 iterations): solver "
+        f"{1e3 * with_contacts:.2f} ms with contacts vs {1e3 * without:.2f} ms without "
+        f"(+{1e3 * (with_contacts - without):.2f} ms), Newton collide() {1e3 * collide:.2f} ms"
+    )
 
 
 MU = 0.5
@@ -357,9 +385,11 @@ def test_incline_static_friction_holds(record_property):
     creep = float(x[-1] - x[-1 - per_second])  # [m] in the last second
     bound = FRICTION_EPSILON * (1.0 - np.sqrt(1.0 - tan_theta / MU))  # uniform-load creep speed (friction.py)
     record_property("creep_mm_per_s", 1e3 * creep)
-    print(f"incline tan θ = {tan_theta} < μ = {MU}: displacement after 2 s {1e3 * x[-1]:.3f} mm, creep "
-          f"{1e3 * creep:.3f} mm/s (uniform-load estimate {1e3 * bound:.3f} mm/s, "
-          f"bound ε_v = {1e3 * FRICTION_EPSILON} mm/s)")
+    print(
+        f"incline tan θ = {tan_theta} < μ = {MU}: displacement after 2 s {1e3 * x[-1]:.3f} mm, creep "
+        f"{1e3 * creep:.3f} mm/s (uniform-load estimate {1e3 * bound:.3f} mm/s, "
+        f"bound ε_v = {1e3 * FRICTION_EPSILON} mm/s)"
+    )
     assert np.isfinite(x).all()
     assert 0.0 <= creep < FRICTION_EPSILON * 1.0
     assert x[-1] < 2.0 * FRICTION_EPSILON * 2.0  # 2 s at the bound, with 2× for the elastic shear of the cube
@@ -373,8 +403,10 @@ def test_incline_slides_above_friction_angle(record_property):
     accel = 2.0 * np.polyfit(t[window], x[window], 2)[0]
     expected = G * (np.sin(theta) - MU * np.cos(theta))
     record_property("slide_accel_error", accel / expected - 1.0)
-    print(f"incline tan θ = {1.4 * MU}: sliding acceleration {accel:.4f} m/s², expected {expected:.4f} "
-          f"({accel / expected - 1:+.2%})")
+    print(
+        f"incline tan θ = {1.4 * MU}: sliding acceleration {accel:.4f} m/s², expected {expected:.4f} "
+        f"({accel / expected - 1:+.2%})"
+    )
     assert abs(accel / expected - 1.0) < SLIDE_RTOL
 
 
@@ -411,9 +443,22 @@ CLOTH_DT = 1.0 / 600.0  # 60 Hz, 10 substeps
 
 
 def _cloth(b, corner, radius):
-    b.add_cloth_grid(pos=wp.vec3(*corner), rot=wp.quat_identity(), vel=wp.vec3(0.0), dim_x=10, dim_y=10, cell_x=0.05,
-                     cell_y=0.05, mass=0.01, tri_ke=1.0e3, tri_ka=1.0e3, tri_kd=1.0e-2, edge_ke=1.0e-3, edge_kd=0.0,
-                     particle_radius=radius)
+    b.add_cloth_grid(
+        pos=wp.vec3(*corner),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=10,
+        dim_y=10,
+        cell_x=0.05,
+        cell_y=0.05,
+        mass=0.01,
+        tri_ke=1.0e3,
+        tri_ka=1.0e3,
+        tri_kd=1.0e-2,
+        edge_ke=1.0e-3,
+        edge_kd=0.0,
+        particle_radius=radius,
+    )
 
 
 def test_cloth_drapes_over_sphere(record_property):
@@ -431,8 +476,10 @@ def test_cloth_drapes_over_sphere(record_property):
         clearance = min(clearance, float(np.linalg.norm(sim.q, axis=1).min() - SPHERE_RADIUS))
     q = sim.q
     record_property("sphere_penetration_mm", 1e3 * (radius - clearance))
-    print(f"cloth on sphere: min clearance {1e3 * clearance:.2f} mm (contact distance {1e3 * radius} mm, "
-          f"penetration {1e3 * (radius - clearance):.2f} mm); lowest point z = {q[:, 2].min():.3f} m")
+    print(
+        f"cloth on sphere: min clearance {1e3 * clearance:.2f} mm (contact distance {1e3 * radius} mm, "
+        f"penetration {1e3 * (radius - clearance):.2f} mm); lowest point z = {q[:, 2].min():.3f} m"
+    )
     assert np.isfinite(q).all()
     assert clearance > 0.0  # no vertex inside the sphere
     assert q[:, 2].min() < 0.0  # the cloth hangs down past the sphere's equator: it draped
@@ -485,9 +532,11 @@ def test_head_on_soft_bodies_conserve_momentum(record_property):
     error = float(np.linalg.norm(p1 - p0) / np.linalg.norm(p0))
     v = sim.qd
     record_property("momentum_error", error)
-    print(f"head-on: momentum error {error:.3%}, min gap between the faces {1e3 * gap:.2f} mm (thickness "
-          f"{1e3 * THICKNESS} mm: penetration {1e3 * (THICKNESS - gap):.2f} mm); velocities after "
-          f"{v[left, 0].mean():.3f}, {v[right, 0].mean():.3f} m/s")
+    print(
+        f"head-on: momentum error {error:.3%}, min gap between the faces {1e3 * gap:.2f} mm (thickness "
+        f"{1e3 * THICKNESS} mm: penetration {1e3 * (THICKNESS - gap):.2f} mm); velocities after "
+        f"{v[left, 0].mean():.3f}, {v[right, 0].mean():.3f} m/s"
+    )
     assert error < MOMENTUM_RTOL
     assert gap > 0.0 and inside == 0  # the faces never crossed, no vertex inside the other body
     assert v[right, 0].mean() > v[left, 0].mean()  # they separated
@@ -505,8 +554,13 @@ def test_mass_ratio_heavy_cube_on_small_cube(record_property):
     small_cell, heavy_cell = 0.02, 0.015
     small = _soft_cube(b, (-1.5 * small_cell, -1.5 * small_cell, RADIUS), cell=small_cell, density=100.0, **material)
     heavy_density = 100.0 * MASS_RATIO * (small_cell / heavy_cell) ** 3
-    heavy = _soft_cube(b, (-1.5 * heavy_cell, -1.5 * heavy_cell, RADIUS + 3 * small_cell + 0.01), cell=heavy_cell,
-                       density=heavy_density, **material)
+    heavy = _soft_cube(
+        b,
+        (-1.5 * heavy_cell, -1.5 * heavy_cell, RADIUS + 3 * small_cell + 0.01),
+        cell=heavy_cell,
+        density=heavy_density,
+        **material,
+    )
     model = _finalize(b, ke=1.0e6, kd=10.0)
     mass = model.particle_mass.numpy()
     assert mass[heavy].sum() / mass[small].sum() == pytest.approx(MASS_RATIO, rel=1e-4)
@@ -522,8 +576,10 @@ def test_mass_ratio_heavy_cube_on_small_cube(record_property):
         inside += int(_inside_tets(q[heavy], q, small_tets).sum() + _inside_tets(q[small], q, heavy_tets).sum())
     q = sim.q
     record_property("small_cube_min_volume", kept)
-    print(f"mass ratio {MASS_RATIO:g}: small cube keeps ≥ {kept:.2%} of its volume; heavy cube bottom at "
-          f"{q[heavy, 2].min():.4f} m (rest 0.0670 m); vertices inside the other cube: {inside}")
+    print(
+        f"mass ratio {MASS_RATIO:g}: small cube keeps ≥ {kept:.2%} of its volume; heavy cube bottom at "
+        f"{q[heavy, 2].min():.4f} m (rest 0.0670 m); vertices inside the other cube: {inside}"
+    )
     assert np.isfinite(q).all()
     assert kept >= VOLUME_KEPT
     assert inside == 0
@@ -553,8 +609,10 @@ def test_cloth_folding_on_itself_does_not_self_intersect(record_property):
     far_top, far_bottom = rest[:, 1] > 0.1, rest[:, 1] < -0.1  # away from the fold
     separation = float(q[far_top, 2].min() - q[far_bottom, 2].max())
     record_property("layer_separation_mm", 1e3 * separation)
-    print(f"cloth fold: layer separation {1e3 * separation:.2f} mm (thickness {1e3 * THICKNESS} mm), "
-          f"edge–triangle crossings {crossings}")
+    print(
+        f"cloth fold: layer separation {1e3 * separation:.2f} mm (thickness {1e3 * THICKNESS} mm), "
+        f"edge–triangle crossings {crossings}"
+    )
     assert np.isfinite(q).all()
     assert crossings == 0
     assert q[far_top, 2].max() < 0.05  # the upper half has landed
@@ -632,8 +690,15 @@ def test_contact_overflow_is_counted_and_warned():
     _soft_cube(b, (0.0, 0.0, RADIUS), cell=0.05)
     _soft_cube(b, (0.0, 0.0, RADIUS + 0.15 + THICKNESS), cell=0.05)
     model = _finalize(b)
-    sim = _Sim(model, DROP_DT, iterations=2, shape_contact_capacity=1, self_contact=True, self_contact_capacity=1,
-               self_contact_corner_capacity=2)
+    sim = _Sim(
+        model,
+        DROP_DT,
+        iterations=2,
+        shape_contact_capacity=1,
+        self_contact=True,
+        self_contact_capacity=1,
+        self_contact_corner_capacity=2,
+    )
     sim.step(2)
     with pytest.warns(UserWarning, match="dropped contacts"):
         dropped = sim.solver.contact_overflow(reset=True)

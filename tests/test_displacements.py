@@ -6,9 +6,9 @@ the CPU: ours 8.4e-7 (5.5e-6 before the displacements had their own array), Newt
 7.8e-7 at the same 1024 iterations.
 """
 
+import newton
 import numpy as np
 
-import newton
 from newton_vbd import SolverVBD, color, reference
 from newton_vbd.apps import scenes
 

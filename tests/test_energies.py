@@ -85,7 +85,9 @@ def _device_data(kind: str, corners: int, params: dict):
         d.indices = idx
         d.Dm_inv = wp.array(params["inv_dm"].astype(np.float32), dtype=wp.mat33)
         d.rest_volume = f32(params["volume"])
-        d.materials = wp.array(np.array([[params["mu"][0], params["lam"][0], params["damping"][0]]], np.float32), dtype=float)
+        d.materials = wp.array(
+            np.array([[params["mu"][0], params["lam"][0], params["damping"][0]]], np.float32), dtype=float
+        )
     return d
 
 
@@ -245,7 +247,9 @@ def _assert_clamped_above_exact(results, kind, isotropic: bool):
         scale = max(np.abs(h_fd).max(), np.abs(h).max())
         _assert_psd(diff + FORCE_RTOL * scale * np.eye(3))
         if isotropic:  # the clamped term is a multiple of the identity
-            np.testing.assert_allclose(diff, np.trace(diff) / 3 * np.eye(3), atol=FORCE_RTOL * scale, err_msg=f"{kind} {c}")
+            np.testing.assert_allclose(
+                diff, np.trace(diff) / 3 * np.eye(3), atol=FORCE_RTOL * scale, err_msg=f"{kind} {c}"
+            )
 
 
 @pytest.mark.parametrize("seed", range(3))

@@ -2,10 +2,10 @@
 
 from pathlib import Path
 
-import pytest
-
 import newton.examples
 import newton.viewer
+import pytest
+
 from newton_vbd import examples
 
 # Example → (frames, extra arguments): a few frames each, enough for its test_final to check

@@ -6,10 +6,9 @@ so the comparison is bitwise on a processor with the recording's fingerprint (th
 runs on); elsewhere it cannot be bitwise by construction and is skipped with that reason.
 """
 
+import golden
 import numpy as np
 import pytest
-
-import golden
 
 
 @pytest.fixture(scope="module")

@@ -11,13 +11,13 @@ on the same scene, in the same test, both at 60 Hz with 10 iterations.
 The measured numbers in the docstrings are from this CPU (Warp 1.19, Newton 1.8, float32).
 """
 
+import newton
 import numpy as np
 import pytest
 import warp as wp
-
-import newton
-import newton_vbd
 from test_joints import _rot, hanging_chain, simulate_chain
+
+import newton_vbd
 
 G = 9.81
 FPS = 60
@@ -46,22 +46,34 @@ def two_link_arm(ke=ARM_KE, kd=ARM_KD):
     b = newton.ModelBuilder()
     axis = (0.0, -1.0, 0.0)
     absolute = np.cumsum(ARM_TARGETS)
-    I_link = ARM_LINK_MASS / 12 * np.diag([5e-3, ARM_LINK ** 2 + 2.5e-3, ARM_LINK ** 2 + 2.5e-3])
+    I_link = ARM_LINK_MASS / 12 * np.diag([5e-3, ARM_LINK**2 + 2.5e-3, ARM_LINK**2 + 2.5e-3])
     joints, parent, pivot = [], -1, np.array([0.0, 0.0, 1.0])
     for i, target in enumerate(ARM_TARGETS):
         rotation = wp.quat_from_axis_angle(wp.vec3(*axis), float(absolute[i]))
         along = np.array([np.cos(absolute[i]), 0.0, np.sin(absolute[i])])
-        body = b.add_link(xform=wp.transform(wp.vec3(*(pivot + 0.5 * ARM_LINK * along)), rotation), mass=ARM_LINK_MASS,
-                          inertia=wp.mat33(*I_link.flatten()))
+        body = b.add_link(
+            xform=wp.transform(wp.vec3(*(pivot + 0.5 * ARM_LINK * along)), rotation),
+            mass=ARM_LINK_MASS,
+            inertia=wp.mat33(*I_link.flatten()),
+        )
         X_p = wp.transform(wp.vec3(*pivot) if parent < 0 else wp.vec3(0.5 * ARM_LINK, 0.0, 0.0), wp.quat_identity())
         X_c = wp.transform(wp.vec3(-0.5 * ARM_LINK, 0.0, 0.0), wp.quat_identity())
-        joints.append(b.add_joint_revolute(parent, body, axis=axis, parent_xform=X_p, child_xform=X_c,
-                                           target_q=target, target_ke=ke, target_kd=kd))
+        joints.append(
+            b.add_joint_revolute(
+                parent, body, axis=axis, parent_xform=X_p, child_xform=X_c, target_q=target, target_ke=ke, target_kd=kd
+            )
+        )
         parent, pivot = body, pivot + ARM_LINK * along
-    load = b.add_link(xform=wp.transform(wp.vec3(*pivot), rotation), mass=ARM_LOAD,
-                      inertia=wp.mat33(*(0.4 * ARM_LOAD * 0.05 ** 2 * np.eye(3)).flatten()))
-    joints.append(b.add_joint_fixed(parent, load, parent_xform=wp.transform(wp.vec3(0.5 * ARM_LINK, 0.0, 0.0),
-                                                                              wp.quat_identity())))
+    load = b.add_link(
+        xform=wp.transform(wp.vec3(*pivot), rotation),
+        mass=ARM_LOAD,
+        inertia=wp.mat33(*(0.4 * ARM_LOAD * 0.05**2 * np.eye(3)).flatten()),
+    )
+    joints.append(
+        b.add_joint_fixed(
+            parent, load, parent_xform=wp.transform(wp.vec3(0.5 * ARM_LINK, 0.0, 0.0), wp.quat_identity())
+        )
+    )
     b.joint_q[0], b.joint_q[1] = ARM_TARGETS
     b.add_articulation(joints)
     b.color()  # for newton.solvers.SolverVBD
@@ -110,15 +122,22 @@ def test_two_link_arm_holds_its_load(record_property):
     target, equilibrium = np.array(ARM_TARGETS), arm_equilibrium()
     settled = slice(int(ARM_SETTLED * FPS), None)
     figures = {}
-    for name, solver in (("ours", newton_vbd.SolverVBD(model, iterations=ITERATIONS)),
-                         ("newton", newton.solvers.SolverVBD(model, iterations=ITERATIONS))):
+    for name, solver in (
+        ("ours", newton_vbd.SolverVBD(model, iterations=ITERATIONS)),
+        ("newton", newton.solvers.SolverVBD(model, iterations=ITERATIONS)),
+    ):
         q = simulate_arm(model, solver)[settled]
-        figures[name] = dict(error=np.abs(q - target).max(axis=0), off_equilibrium=np.abs(q - equilibrium).max(axis=0),
-                             drift=np.ptp(q, axis=0))
+        figures[name] = dict(
+            error=np.abs(q - target).max(axis=0),
+            off_equilibrium=np.abs(q - equilibrium).max(axis=0),
+            drift=np.ptp(q, axis=0),
+        )
         for key, value in figures[name].items():
             record_property(f"{name}_{key}_rad", value.tolist())
-        print(f"arm {name}: |q − q*| {figures[name]['error'] * 1e3} mrad, "
-              f"|q − q_eq| {figures[name]['off_equilibrium']} rad, drift {figures[name]['drift']} rad")
+        print(
+            f"arm {name}: |q − q*| {figures[name]['error'] * 1e3} mrad, "
+            f"|q − q_eq| {figures[name]['off_equilibrium']} rad, drift {figures[name]['drift']} rad"
+        )
     ours, theirs = figures["ours"], figures["newton"]
     assert np.all(ours["off_equilibrium"] < ARM_EQUILIBRIUM_TOL)
     assert np.all(ours["drift"] < ARM_DRIFT_TOL)
@@ -146,14 +165,17 @@ def test_heavy_chain_of_light_links(tilt_deg, record_property):
     joint_stiffness_cap 10) ours did not settle: the 10 kg end bounced along the chain with a growing
     amplitude (50 mm in 2 s, 0.43 m at 4 s). Ours ~1.3 s, Newton's ~1.6 s of CPU per tilt.
     """
-    model = hanging_chain(links=CHAIN_LINKS, link_mass=CHAIN_LINK_MASS, end_mass=CHAIN_END_MASS,
-                          tilt=np.radians(tilt_deg))
+    model = hanging_chain(
+        links=CHAIN_LINKS, link_mass=CHAIN_LINK_MASS, end_mass=CHAIN_END_MASS, tilt=np.radians(tilt_deg)
+    )
     ours = simulate_chain(model, newton_vbd.SolverVBD(model, iterations=ITERATIONS), seconds=CHAIN_SECONDS)
     theirs = simulate_chain(model, newton.solvers.SolverVBD(model, iterations=ITERATIONS), seconds=CHAIN_SECONDS)
     record_property("ours_max_separation_m", ours[0])
     record_property("newton_max_separation_m", theirs[0])
-    print(f"chain at {tilt_deg}°: ours max {ours[0] * 1e3:.2f} / final {ours[1] * 1e3:.2f} mm, "
-          f"Newton's max {theirs[0] * 1e3:.2f} / final {theirs[1] * 1e3:.2f} mm")
+    print(
+        f"chain at {tilt_deg}°: ours max {ours[0] * 1e3:.2f} / final {ours[1] * 1e3:.2f} mm, "
+        f"Newton's max {theirs[0] * 1e3:.2f} / final {theirs[1] * 1e3:.2f} mm"
+    )
     assert theirs[0] < NEWTON_CHAIN_MAX
     assert ours[0] < OURS_CHAIN_MAX
     assert ours[0] < OURS_OVER_NEWTON * theirs[0]
@@ -179,17 +201,33 @@ def finger_pair():
     along ∓x driven (POSITION, ~critical damping) to q* = q_touch + 0.01 m; frictionless."""
     b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
     shape = newton.ModelBuilder.ShapeConfig(ke=CONTACT_KE, kd=0.0, mu=0.0, density=0.0)
-    box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), mass=0.5,
-                     inertia=wp.mat33(*(0.5 / 6 * (2 * BOX_HALF) ** 2 * np.eye(3)).flatten()))
+    box = b.add_body(
+        xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()),
+        mass=0.5,
+        inertia=wp.mat33(*(0.5 / 6 * (2 * BOX_HALF) ** 2 * np.eye(3)).flatten()),
+    )
     b.add_shape_box(box, hx=BOX_HALF, hy=BOX_HALF, hz=BOX_HALF, cfg=shape)
     for side in (-1.0, 1.0):
         start = wp.transform(wp.vec3(side * (BOX_HALF + FINGER_GAP + FINGER_HALF), 0.0, 1.0), wp.quat_identity())
-        finger = b.add_link(xform=start, mass=FINGER_MASS,
-                            inertia=wp.mat33(*(FINGER_MASS / 6 * (2 * FINGER_HALF) ** 2 * np.eye(3)).flatten()))
+        finger = b.add_link(
+            xform=start,
+            mass=FINGER_MASS,
+            inertia=wp.mat33(*(FINGER_MASS / 6 * (2 * FINGER_HALF) ** 2 * np.eye(3)).flatten()),
+        )
         b.add_shape_box(finger, hx=FINGER_HALF, hy=0.04, hz=0.04, cfg=shape)
-        b.add_articulation([b.add_joint_prismatic(-1, finger, axis=(-side, 0.0, 0.0), parent_xform=start,
-                                                  target_q=FINGER_GAP + FINGER_PAST, target_ke=FINGER_KE,
-                                                  target_kd=2.0 * np.sqrt(FINGER_KE * FINGER_MASS))])
+        b.add_articulation(
+            [
+                b.add_joint_prismatic(
+                    -1,
+                    finger,
+                    axis=(-side, 0.0, 0.0),
+                    parent_xform=start,
+                    target_q=FINGER_GAP + FINGER_PAST,
+                    target_ke=FINGER_KE,
+                    target_kd=2.0 * np.sqrt(FINGER_KE * FINGER_MASS),
+                )
+            ]
+        )
     b.color()
     return b.finalize("cpu")
 
@@ -199,8 +237,10 @@ def contact_force_on(model, contacts, body_q, body):
     touch: the penalty force of newton_vbd.rigid.contacts (here every normal is ±x)."""
     n = int(contacts.rigid_contact_count.numpy()[0])
     shape_body = model.shape_body.numpy()
-    bodies = (shape_body[contacts.rigid_contact_shape0.numpy()[:n]],
-              shape_body[contacts.rigid_contact_shape1.numpy()[:n]])
+    bodies = (
+        shape_body[contacts.rigid_contact_shape0.numpy()[:n]],
+        shape_body[contacts.rigid_contact_shape1.numpy()[:n]],
+    )
     points = contacts.rigid_contact_point0.numpy()[:n], contacts.rigid_contact_point1.numpy()[:n]
     margin = contacts.rigid_contact_margin0.numpy()[:n] + contacts.rigid_contact_margin1.numpy()[:n]
     normal = contacts.rigid_contact_normal.numpy()[:n].astype(np.float64)
@@ -232,8 +272,10 @@ def test_prismatic_fingers_squeeze_with_the_drive_force(record_property):
     model = finger_pair()
     commanded = FINGER_KE * FINGER_PAST
     ratios = {}
-    for name, solver in (("ours", newton_vbd.SolverVBD(model, iterations=ITERATIONS)),
-                         ("newton", newton.solvers.SolverVBD(model, iterations=ITERATIONS))):
+    for name, solver in (
+        ("ours", newton_vbd.SolverVBD(model, iterations=ITERATIONS)),
+        ("newton", newton.solvers.SolverVBD(model, iterations=ITERATIONS)),
+    ):
         pipeline = newton.CollisionPipeline(model)
         contacts = pipeline.contacts()
         s0, s1, control = model.state(), model.state(), model.control()
@@ -247,8 +289,10 @@ def test_prismatic_fingers_squeeze_with_the_drive_force(record_property):
         squeeze = FINGER_KE * (FINGER_GAP + FINGER_PAST - q)
         ratios[name] = squeeze / commanded
         record_property(f"{name}_squeeze_ratio", ratios[name].tolist())
-        print(f"fingers {name}: squeeze {squeeze} N of {commanded} N commanded, ratio {ratios[name]}, "
-              f"box x {body_q[0, 0]:.2e} m")
+        print(
+            f"fingers {name}: squeeze {squeeze} N of {commanded} N commanded, ratio {ratios[name]}, "
+            f"box x {body_q[0, 0]:.2e} m"
+        )
         if name == "ours":
             for finger in (0, 1):
                 contact, touching = contact_force_on(model, contacts, body_q, finger + 1)

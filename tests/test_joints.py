@@ -8,12 +8,12 @@ curvature terms multiply the residual). The stiffness cap is switched off (κ = 
 float32 K is k I, the oracle's stiffness.
 """
 
+import newton
 import numpy as np
 import pytest
 import warp as wp
-
-import newton
 from newton import JointTargetMode
+
 from newton_vbd.config import RigidConfig
 from newton_vbd.rigid.joints import JointData, joint_block
 from newton_vbd.rigid.system import RigidSystem
@@ -24,7 +24,9 @@ FD_STEP = 1.0e-6  # [m, rad] gradient: truncation ~1e-12, rounding ~1e-10 relati
 FD_STEP_HESSIAN = 1.0e-4  # second differences: truncation ~1e-8, rounding ~1e-8 relative
 FORCE_RTOL = 2.0e-4  # float32 kernel vs float64 oracle, relative to the largest wrench entry
 HESSIAN_RTOL = 1.0e-3
-DISTANCE_EXCESS = 5.0e-5  # [m] past the bound in the Hessian test: GN drops k·excess/ℓ ≈ 2e-4 k  # relative to the largest block entry (float32, second differences)
+# [m] past the bound in the Hessian test: Gauss–Newton drops k·excess/ℓ ≈ 2e-4 k, relative to the
+# largest block entry (float32, second differences)
+DISTANCE_EXCESS = 5.0e-5
 NO_CAP = RigidConfig(joint_linear_stiffness=K_LIN, joint_angular_stiffness=K_ANG, joint_stiffness_cap=1.0e30)
 DOF = newton.ModelBuilder.JointDofConfig
 
@@ -33,8 +35,14 @@ DOF = newton.ModelBuilder.JointDofConfig
 
 def _qmul(a, b):
     (ax, ay, az, aw), (bx, by, bz, bw) = a, b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
+    return np.array(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )
 
 
 def _qexp(theta):
@@ -46,9 +54,13 @@ def _qexp(theta):
 
 def _rot(q):
     x, y, z, w = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def _compose(a, b):
@@ -86,7 +98,14 @@ class Case:
     """A two-body scene with one joint, its free-axis motion and the oracle's description."""
 
     def __init__(self, name, add_joint, lin=(), ang=(), distance=None, rows=(), rod=None):
-        self.name, self.add_joint, self.lin, self.ang, self.distance, self.rows = name, add_joint, lin, ang, distance, rows
+        self.name, self.add_joint, self.lin, self.ang, self.distance, self.rows = (
+            name,
+            add_joint,
+            lin,
+            ang,
+            distance,
+            rows,
+        )
         self.rod = rod  # (ke (6,), kd (6,), rest quaternion)
 
 
@@ -103,42 +122,125 @@ ROD_KD = np.array([5.0, 6.0, 7.0, 0.5, 0.6, 0.4])
 ROD_REST = _qexp(np.array([0.3, -0.2, 0.5]))
 
 CASES = [
-    Case("prismatic", lambda b, p, c, xp, xc: b.add_joint_prismatic(p, c, parent_xform=xp, child_xform=xc,
-                                                                      axis=tuple(AX_U)), lin=[AX_U]),
-    Case("d6_planar", lambda b, p, c, xp, xc: b.add_joint_d6(p, c, parent_xform=xp, child_xform=xc,
-                                                               linear_axes=[DOF(axis=tuple(AX_U)), DOF(axis=tuple(AX_V))]),
-         lin=[AX_U, AX_V]),
-    Case("d6_hinge", lambda b, p, c, xp, xc: b.add_joint_d6(p, c, parent_xform=xp, child_xform=xc,
-                                                              angular_axes=[DOF(axis=tuple(AX_V))]), ang=[AX_V]),
-    Case("d6_universal_slider", lambda b, p, c, xp, xc: b.add_joint_d6(
-        p, c, parent_xform=xp, child_xform=xc, linear_axes=[DOF(axis=tuple(AX_W))],
-        angular_axes=[DOF(axis=tuple(AX_U)), DOF(axis=tuple(AX_V))]), lin=[AX_W], ang=[AX_U, AX_V]),
+    Case(
+        "prismatic",
+        lambda b, p, c, xp, xc: b.add_joint_prismatic(p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_U)),
+        lin=[AX_U],
+    ),
+    Case(
+        "d6_planar",
+        lambda b, p, c, xp, xc: b.add_joint_d6(
+            p, c, parent_xform=xp, child_xform=xc, linear_axes=[DOF(axis=tuple(AX_U)), DOF(axis=tuple(AX_V))]
+        ),
+        lin=[AX_U, AX_V],
+    ),
+    Case(
+        "d6_hinge",
+        lambda b, p, c, xp, xc: b.add_joint_d6(
+            p, c, parent_xform=xp, child_xform=xc, angular_axes=[DOF(axis=tuple(AX_V))]
+        ),
+        ang=[AX_V],
+    ),
+    Case(
+        "d6_universal_slider",
+        lambda b, p, c, xp, xc: b.add_joint_d6(
+            p,
+            c,
+            parent_xform=xp,
+            child_xform=xc,
+            linear_axes=[DOF(axis=tuple(AX_W))],
+            angular_axes=[DOF(axis=tuple(AX_U)), DOF(axis=tuple(AX_V))],
+        ),
+        lin=[AX_W],
+        ang=[AX_U, AX_V],
+    ),
     Case("d6_weld", lambda b, p, c, xp, xc: b.add_joint_d6(p, c, parent_xform=xp, child_xform=xc)),
-    Case("distance", lambda b, p, c, xp, xc: b.add_joint_distance(p, c, parent_xform=xp, child_xform=xc,
-                                                                    min_distance=0.2, max_distance=0.3),
-         distance=(0.2, 0.3)),
-    Case("rod", lambda b, p, c, xp, xc: b.add_joint_rod(
-        p, c, parent_xform=xp, child_xform=xc, rest_rotation=wp.quat(*ROD_REST), stretch_stiffness=ROD_KE[2],
-        stretch_damping=ROD_KD[2], shear_stiffness=ROD_KE[0], shear_damping=ROD_KD[0], bend_stiffness=ROD_KE[3],
-        bend_damping=ROD_KD[3], twist_stiffness=ROD_KE[5], twist_damping=ROD_KD[5]),
-         rod=(ROD_KE[[0, 0, 2, 3, 3, 5]], ROD_KD[[0, 0, 2, 3, 3, 5]], ROD_REST)),
+    Case(
+        "distance",
+        lambda b, p, c, xp, xc: b.add_joint_distance(
+            p, c, parent_xform=xp, child_xform=xc, min_distance=0.2, max_distance=0.3
+        ),
+        distance=(0.2, 0.3),
+    ),
+    Case(
+        "rod",
+        lambda b, p, c, xp, xc: b.add_joint_rod(
+            p,
+            c,
+            parent_xform=xp,
+            child_xform=xc,
+            rest_rotation=wp.quat(*ROD_REST),
+            stretch_stiffness=ROD_KE[2],
+            stretch_damping=ROD_KD[2],
+            shear_stiffness=ROD_KE[0],
+            shear_damping=ROD_KD[0],
+            bend_stiffness=ROD_KE[3],
+            bend_damping=ROD_KD[3],
+            twist_stiffness=ROD_KE[5],
+            twist_damping=ROD_KD[5],
+        ),
+        rod=(ROD_KE[[0, 0, 2, 3, 3, 5]], ROD_KD[[0, 0, 2, 3, 3, 5]], ROD_REST),
+    ),
     # limits, drives, passive springs: (axis index in lin + ang, lower, upper, limit ke, limit kd, mode,
     # target ke, kd, joint_stiffness, joint_damping, joint_rest_q)
-    Case("prismatic_limit_drive", lambda b, p, c, xp, xc: b.add_joint_prismatic(
-        p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_U), limit_lower=-0.1, limit_upper=0.2,
-        limit_ke=3.0e3, limit_kd=20.0, target_ke=500.0, target_kd=8.0),
-         lin=[AX_U], rows=[(0, -0.1, 0.2, 3.0e3, 20.0, JointTargetMode.POSITION, 500.0, 8.0, 0.0, 0.0, 0.0)]),
-    Case("revolute_limit_drive", lambda b, p, c, xp, xc: b.add_joint_revolute(
-        p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_V), limit_lower=-0.5, limit_upper=0.4,
-        limit_ke=300.0, limit_kd=2.0, target_ke=50.0, target_kd=3.0),
-         ang=[AX_V], rows=[(0, -0.5, 0.4, 300.0, 2.0, JointTargetMode.POSITION, 50.0, 3.0, 0.0, 0.0, 0.0)]),
-    Case("d6_velocity_drive", lambda b, p, c, xp, xc: b.add_joint_d6(
-        p, c, parent_xform=xp, child_xform=xc, linear_axes=[DOF(axis=tuple(AX_W))],
-        angular_axes=[DOF(axis=tuple(AX_U), target_kd=4.0, actuator_mode=JointTargetMode.VELOCITY)]),
-         lin=[AX_W], ang=[AX_U], rows=[(1, -1e10, 1e10, 0.0, 0.0, JointTargetMode.VELOCITY, 0.0, 4.0, 0.0, 0.0, 0.0)]),
-    Case("revolute_passive_spring", lambda b, p, c, xp, xc: b.add_joint_revolute(
-        p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_W), stiffness=40.0, damping=2.0, rest_q=0.3),
-         ang=[AX_W], rows=[(0, -1e10, 1e10, 0.0, 0.0, JointTargetMode.NONE, 0.0, 0.0, 40.0, 2.0, 0.3)]),
+    Case(
+        "prismatic_limit_drive",
+        lambda b, p, c, xp, xc: b.add_joint_prismatic(
+            p,
+            c,
+            parent_xform=xp,
+            child_xform=xc,
+            axis=tuple(AX_U),
+            limit_lower=-0.1,
+            limit_upper=0.2,
+            limit_ke=3.0e3,
+            limit_kd=20.0,
+            target_ke=500.0,
+            target_kd=8.0,
+        ),
+        lin=[AX_U],
+        rows=[(0, -0.1, 0.2, 3.0e3, 20.0, JointTargetMode.POSITION, 500.0, 8.0, 0.0, 0.0, 0.0)],
+    ),
+    Case(
+        "revolute_limit_drive",
+        lambda b, p, c, xp, xc: b.add_joint_revolute(
+            p,
+            c,
+            parent_xform=xp,
+            child_xform=xc,
+            axis=tuple(AX_V),
+            limit_lower=-0.5,
+            limit_upper=0.4,
+            limit_ke=300.0,
+            limit_kd=2.0,
+            target_ke=50.0,
+            target_kd=3.0,
+        ),
+        ang=[AX_V],
+        rows=[(0, -0.5, 0.4, 300.0, 2.0, JointTargetMode.POSITION, 50.0, 3.0, 0.0, 0.0, 0.0)],
+    ),
+    Case(
+        "d6_velocity_drive",
+        lambda b, p, c, xp, xc: b.add_joint_d6(
+            p,
+            c,
+            parent_xform=xp,
+            child_xform=xc,
+            linear_axes=[DOF(axis=tuple(AX_W))],
+            angular_axes=[DOF(axis=tuple(AX_U), target_kd=4.0, actuator_mode=JointTargetMode.VELOCITY)],
+        ),
+        lin=[AX_W],
+        ang=[AX_U],
+        rows=[(1, -1e10, 1e10, 0.0, 0.0, JointTargetMode.VELOCITY, 0.0, 4.0, 0.0, 0.0, 0.0)],
+    ),
+    Case(
+        "revolute_passive_spring",
+        lambda b, p, c, xp, xc: b.add_joint_revolute(
+            p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_W), stiffness=40.0, damping=2.0, rest_q=0.3
+        ),
+        ang=[AX_W],
+        rows=[(0, -1e10, 1e10, 0.0, 0.0, JointTargetMode.NONE, 0.0, 0.0, 40.0, 2.0, 0.3)],
+    ),
 ]
 
 
@@ -149,8 +251,14 @@ def _build(case, rng):
     for i in range(2):
         inertia = np.diag(rng.uniform(0.02, 0.05, 3))
         xform = wp.transform(wp.vec3(*rng.uniform(-1, 1, 3)), wp.quat(*_random_rotation(rng)))
-        bodies.append(b.add_link(xform=xform, com=wp.vec3(*rng.uniform(-0.1, 0.1, 3)), mass=float(rng.uniform(1, 2)),
-                                 inertia=wp.mat33(*inertia.flatten())))
+        bodies.append(
+            b.add_link(
+                xform=xform,
+                com=wp.vec3(*rng.uniform(-0.1, 0.1, 3)),
+                mass=float(rng.uniform(1, 2)),
+                inertia=wp.mat33(*inertia.flatten()),
+            )
+        )
     frames = [(rng.uniform(-0.2, 0.2, 3), _random_rotation(rng)) for _ in range(2)]
     xp, xc = (wp.transform(wp.vec3(*p), wp.quat(*q)) for p, q in frames)
     b.add_articulation([case.add_joint(b, bodies[0], bodies[1], xp, xc)])
@@ -193,7 +301,7 @@ def _oracle_energy(case, frames, com, poses, start, targets):
     if case.rod is not None:
         ke, kd, rest = case.rod
         strain = np.concatenate([R_p.T @ d, _qlog(_qmul(_qinv(rest), _qmul(_qinv(F_p[1]), F_c[1])))])
-        return 0.5 * np.sum(ke * strain ** 2) + 0.5 * np.sum(kd / DT * (strain - start) ** 2)
+        return 0.5 * np.sum(ke * strain**2) + 0.5 * np.sum(kd / DT * (strain - start) ** 2)
     if case.distance is not None:
         length = np.linalg.norm(d)
         return 0.5 * K_LIN * (length - np.clip(length, *case.distance)) ** 2
@@ -219,14 +327,14 @@ def _oracle_energy(case, frames, com, poses, start, targets):
         moved = _wrap(s - start[r]) if angular else s - start[r]
         if s < lower or s > upper:
             outside = s - np.clip(s, lower, upper)
-            energy += 0.5 * lke * outside ** 2 + 0.5 * lkd / DT * moved ** 2
+            energy += 0.5 * lke * outside**2 + 0.5 * lkd / DT * moved**2
         if mode in (JointTargetMode.POSITION, JointTargetMode.POSITION_VELOCITY):
             error = _wrap(s - targets[r, 0]) if angular else s - targets[r, 0]
-            energy += 0.5 * ke * error ** 2
+            energy += 0.5 * ke * error**2
         if mode != JointTargetMode.NONE:
             energy += 0.5 * kd / DT * (moved - DT * targets[r, 1]) ** 2
         stretch = _wrap(s - rest) if angular else s - rest
-        energy += 0.5 * pk * stretch ** 2 + 0.5 * pd / DT * moved ** 2
+        energy += 0.5 * pk * stretch**2 + 0.5 * pd / DT * moved**2
     return energy
 
 
@@ -255,9 +363,12 @@ def _fd_hessian(energy, poses, com, body, h):
     for i in range(6):
         for j in range(6):
             ei, ej = np.eye(6)[i] * h, np.eye(6)[j] * h
-            H[i, j] = (energy(_perturbed(poses, com, body, ei + ej)) - energy(_perturbed(poses, com, body, ei - ej))
-                       - energy(_perturbed(poses, com, body, ej - ei)) + energy(_perturbed(poses, com, body, -ei - ej))
-                       ) / (4 * h * h)
+            H[i, j] = (
+                energy(_perturbed(poses, com, body, ei + ej))
+                - energy(_perturbed(poses, com, body, ei - ej))
+                - energy(_perturbed(poses, com, body, ej - ei))
+                + energy(_perturbed(poses, com, body, -ei - ej))
+            ) / (4 * h * h)
     return 0.5 * (H + H.T)
 
 
@@ -265,8 +376,14 @@ def _fd_hessian(energy, poses, com, body, h):
 
 
 @wp.kernel
-def _blocks(joints: JointData, body_q: wp.array[wp.transform], body_com: wp.array[wp.vec3], dt: float,
-            wrench_out: wp.array2d[float], hessian_out: wp.array3d[float]):
+def _blocks(
+    joints: JointData,
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    dt: float,
+    wrench_out: wp.array2d[float],
+    hessian_out: wp.array3d[float],
+):
     side = wp.tid()
     f, tau, A, B, C = joint_block(side, joints, body_q, body_com, dt)
     for i in range(3):
@@ -283,8 +400,7 @@ def _kernel_blocks(system, poses):
     body_q = wp.array(poses.astype(np.float32), dtype=wp.transform)
     wrench = wp.full((2, 6), np.nan, dtype=float)
     hessian = wp.full((2, 6, 6), np.nan, dtype=float)
-    wp.launch(_blocks, dim=2, inputs=[system.joints.data, body_q, system.model.body_com, DT],
-              outputs=[wrench, hessian])
+    wp.launch(_blocks, dim=2, inputs=[system.joints.data, body_q, system.model.body_com, DT], outputs=[wrench, hessian])
     return wrench.numpy().astype(np.float64), hessian.numpy().astype(np.float64)
 
 
@@ -339,7 +455,9 @@ def test_force_is_minus_gradient(case):
         for body in range(2):
             expected = -_fd_gradient(energy, poses, com, body)
             scale = max(np.abs(expected).max(), 1e-3)
-            np.testing.assert_allclose(wrench[body], expected, atol=FORCE_RTOL * scale, err_msg=f"{case.name} body {body}")
+            np.testing.assert_allclose(
+                wrench[body], expected, atol=FORCE_RTOL * scale, err_msg=f"{case.name} body {body}"
+            )
     assert active >= 2  # the term acted in most trials
 
 
@@ -352,7 +470,9 @@ def test_hessian_where_the_joint_holds(case):
     for body in range(2):
         expected = _fd_hessian(energy, poses, com, body, step)
         scale = np.abs(expected).max()
-        np.testing.assert_allclose(hessian[body], expected, atol=HESSIAN_RTOL * scale, err_msg=f"{case.name} body {body}")
+        np.testing.assert_allclose(
+            hessian[body], expected, atol=HESSIAN_RTOL * scale, err_msg=f"{case.name} body {body}"
+        )
         assert np.linalg.eigvalsh(0.5 * (hessian[body] + hessian[body].T)).min() > -HESSIAN_RTOL * scale
 
 
@@ -370,8 +490,16 @@ def _slider(theta, upper, limit_ke=1.0e5):
     inertia = wp.mat33(*np.diag([0.01, 0.01, 0.01]).flatten())
     body = b.add_link(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), mass=1.0, inertia=inertia)
     axis = (np.cos(theta), 0.0, -np.sin(theta))  # down the incline
-    joint = b.add_joint_prismatic(-1, body, axis=axis, parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()),
-                                  limit_lower=-1.0, limit_upper=upper, limit_ke=limit_ke, limit_kd=10.0)
+    joint = b.add_joint_prismatic(
+        -1,
+        body,
+        axis=axis,
+        parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()),
+        limit_lower=-1.0,
+        limit_upper=upper,
+        limit_ke=limit_ke,
+        limit_kd=10.0,
+    )
     b.add_articulation([joint])
     return b.finalize("cpu"), np.array(axis)
 
@@ -459,15 +587,25 @@ def hanging_chain(links=5, link_mass=0.1, end_mass=10.0, tilt=0.0):
     for i in range(links + 1):
         end = i == links
         mass, half = (end_mass, 0.05) if end else (link_mass, 0.5 * CHAIN_LINK)
-        inertia = (0.4 * mass * half ** 2 * np.eye(3) if end
-                   else mass / 12 * np.diag([CHAIN_LINK ** 2 + 4e-4, CHAIN_LINK ** 2 + 4e-4, 8e-4]))
+        inertia = (
+            0.4 * mass * half**2 * np.eye(3)
+            if end
+            else mass / 12 * np.diag([CHAIN_LINK**2 + 4e-4, CHAIN_LINK**2 + 4e-4, 8e-4])
+        )
         center = top + (CHAIN_LINK * i + half) * down
-        body = b.add_link(xform=wp.transform(wp.vec3(*center), rotation), mass=mass,
-                          inertia=wp.mat33(*inertia.flatten()))
+        body = b.add_link(
+            xform=wp.transform(wp.vec3(*center), rotation), mass=mass, inertia=wp.mat33(*inertia.flatten())
+        )
         anchor = wp.vec3(*top) if parent < 0 else wp.vec3(0.0, 0.0, -0.5 * CHAIN_LINK)
-        joints.append(b.add_joint_revolute(parent, body, axis=(0.0, 1.0, 0.0),
-                                           parent_xform=wp.transform(anchor, rotation if parent < 0 else wp.quat_identity()),
-                                           child_xform=wp.transform(wp.vec3(0.0, 0.0, half), wp.quat_identity())))
+        joints.append(
+            b.add_joint_revolute(
+                parent,
+                body,
+                axis=(0.0, 1.0, 0.0),
+                parent_xform=wp.transform(anchor, rotation if parent < 0 else wp.quat_identity()),
+                child_xform=wp.transform(wp.vec3(0.0, 0.0, half), wp.quat_identity()),
+            )
+        )
         parent = body
     b.add_articulation(joints)
     b.color()  # for newton.solvers.SolverVBD (tests/compare_joint_chain.py)
@@ -512,9 +650,11 @@ def test_augmented_lagrangian_holds_a_heavy_chain(tilt_deg, record_property):
     record_property("penalty_final_gap_m", penalty[1])
     record_property("al_final_gap_m", dual[1])
     record_property("newton_final_gap_m", theirs[1])
-    print(f"tilt {tilt_deg}°: penalty max {penalty[0] * 1e3:.2f} / final {penalty[1] * 1e3:.2f} mm, "
-          f"augmented Lagrangian max {dual[0] * 1e3:.2f} / final {dual[1] * 1e3:.2f} mm, "
-          f"Newton's SolverVBD max {theirs[0] * 1e3:.2f} / final {theirs[1] * 1e3:.2f} mm")
+    print(
+        f"tilt {tilt_deg}°: penalty max {penalty[0] * 1e3:.2f} / final {penalty[1] * 1e3:.2f} mm, "
+        f"augmented Lagrangian max {dual[0] * 1e3:.2f} / final {dual[1] * 1e3:.2f} mm, "
+        f"Newton's SolverVBD max {theirs[0] * 1e3:.2f} / final {theirs[1] * 1e3:.2f} mm"
+    )
     assert dual[1] < AL_FINAL_GAP and dual[0] < AL_MAX_GAP
     assert dual[1] <= theirs[1]  # the issue: not worse than Newton's SolverVBD on the same scene
     assert penalty[1] > 10 * dual[1]  # the scene does load the joints
@@ -530,12 +670,21 @@ def test_rod_cantilever_bends_to_its_torque_balance(record_property):
     mass, length, k_bend = 1.0, 0.5, 10.0
     b = newton.ModelBuilder()
     tangent_x = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), 0.5 * np.pi)  # anchor +Z (the tangent) → world x
-    inertia = mass / 12.0 * np.diag([1e-4, length ** 2, length ** 2])
-    body = b.add_link(xform=wp.transform(wp.vec3(0.5 * length, 0.0, 1.0), wp.quat_identity()), mass=mass,
-                      inertia=wp.mat33(*inertia.flatten()))
-    joint = b.add_joint_rod(-1, body, parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), tangent_x),
-                            child_xform=wp.transform(wp.vec3(-0.5 * length, 0.0, 0.0), tangent_x),
-                            stretch_stiffness=1.0e6, bend_stiffness=k_bend, bend_damping=1.0)
+    inertia = mass / 12.0 * np.diag([1e-4, length**2, length**2])
+    body = b.add_link(
+        xform=wp.transform(wp.vec3(0.5 * length, 0.0, 1.0), wp.quat_identity()),
+        mass=mass,
+        inertia=wp.mat33(*inertia.flatten()),
+    )
+    joint = b.add_joint_rod(
+        -1,
+        body,
+        parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), tangent_x),
+        child_xform=wp.transform(wp.vec3(-0.5 * length, 0.0, 0.0), tangent_x),
+        stretch_stiffness=1.0e6,
+        bend_stiffness=k_bend,
+        bend_damping=1.0,
+    )
     b.add_articulation([joint])
     model = b.finalize("cpu")
     system = RigidSystem(model)

@@ -6,11 +6,11 @@ trajectories; the split of a vertex's elements and contacts over lanes is checke
 summing the shares of every lane, launched here as ordinary threads.
 """
 
+import newton
 import numpy as np
 import pytest
 import warp as wp
 
-import newton
 import newton_vbd
 from newton_vbd.apps import scenes
 from newton_vbd.particle_solve import make_lane_contact_force_hessian, make_lane_force_hessian
@@ -25,9 +25,22 @@ def _cube_on_ground(self_contact: bool):
     cfg = b.default_shape_cfg.copy()
     cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
     b.add_ground_plane(cfg=cfg)
-    b.add_soft_grid(pos=wp.vec3(0.0, 0.0, 0.004), rot=wp.quat_identity(), vel=wp.vec3(0.0, 0.0, -0.5), dim_x=3,
-                    dim_y=3, dim_z=3, cell_x=0.05, cell_y=0.05, cell_z=0.05, density=1000.0, k_mu=1.0e5,
-                    k_lambda=1.0e5, k_damp=1.0e-2, particle_radius=0.005)
+    b.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 0.004),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, -0.5),
+        dim_x=3,
+        dim_y=3,
+        dim_z=3,
+        cell_x=0.05,
+        cell_y=0.05,
+        cell_z=0.05,
+        density=1000.0,
+        k_mu=1.0e5,
+        k_lambda=1.0e5,
+        k_damp=1.0e-2,
+        particle_radius=0.005,
+    )
     model = b.finalize("cpu")
     model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e4, 10.0, 0.5
     return model, dict(self_contact=self_contact)
@@ -103,8 +116,12 @@ def test_lane_shares_sum_to_the_whole(case):
     for lanes in (1, LANES):
         f = wp.full((n, lanes), wp.vec3(np.nan), dtype=wp.vec3)  # an unwritten share fails
         h = wp.full((n, lanes), wp.mat33(np.nan), dtype=wp.mat33)
-        wp.launch(kernel, dim=(n, lanes), inputs=[p.elements, p.contacts.data, x, state.particle_q, 1.0 / 240.0,
-                                                   lanes], outputs=[f, h])
+        wp.launch(
+            kernel,
+            dim=(n, lanes),
+            inputs=[p.elements, p.contacts.data, x, state.particle_q, 1.0 / 240.0, lanes],
+            outputs=[f, h],
+        )
         outputs[lanes] = (f.numpy().astype(np.float64), h.numpy().astype(np.float64))
     f1, h1 = outputs[1][0][:, 0], outputs[1][1][:, 0]
     f8, h8 = outputs[LANES][0].sum(axis=1), outputs[LANES][1].sum(axis=1)

@@ -2,12 +2,13 @@
 
 import inspect
 import math
+from pathlib import Path
 
+import newton
 import numpy as np
 import pytest
 import warp as wp
 
-import newton
 import newton_vbd
 from newton_vbd import newton_compat
 from newton_vbd.apps import cli, newton_example, scenes
@@ -121,11 +122,12 @@ def test_self_contact_schedule(kwargs, interval):
 
 def test_self_contact_schedule_newton_rejects():
     with pytest.raises(ValueError, match="not both"):
-        overrides(particle_collision_detection_interval=2,
-                  collision_frequency_type={Slot.SOFT_SELF_CONTACT: Frequency.PRE_INIT})
+        overrides(
+            particle_collision_detection_interval=2,
+            collision_frequency_type={Slot.SOFT_SELF_CONTACT: Frequency.PRE_INIT},
+        )
     with pytest.raises(ValueError, match="NONE with particle_enable_self_contact=True"):
-        overrides(particle_enable_self_contact=True,
-                  collision_frequency_type={Slot.SOFT_SELF_CONTACT: Frequency.NONE})
+        overrides(particle_enable_self_contact=True, collision_frequency_type={Slot.SOFT_SELF_CONTACT: Frequency.NONE})
     with pytest.raises(ValueError, match=r"collision_frequency_type\[RIGID\] = ITERATIONS"):
         overrides(collision_frequency_type={Slot.RIGID: Frequency.ITERATIONS})
 
@@ -186,10 +188,18 @@ def test_translated_keywords_reach_the_config(cloth):
 
 
 def test_no_effect_keywords_leave_the_config_alone(cloth):
-    values = {name: inspect.signature(newton.solvers.SolverVBD.__init__).parameters[name].default
-              for name, entry in TABLE.items() if isinstance(entry, NoEffect)}
-    values.update(particle_enable_tile_solve=False, rigid_avbd_beta=1e5, rigid_contact_history=True,
-                  particle_topological_contact_filter_threshold=3, deterministic=wp.DeterministicMode.GPU_TO_GPU)
+    values = {
+        name: inspect.signature(newton.solvers.SolverVBD.__init__).parameters[name].default
+        for name, entry in TABLE.items()
+        if isinstance(entry, NoEffect)
+    }
+    values.update(
+        particle_enable_tile_solve=False,
+        rigid_avbd_beta=1e5,
+        rigid_contact_history=True,
+        particle_topological_contact_filter_threshold=3,
+        deterministic=wp.DeterministicMode.GPU_TO_GPU,
+    )
     assert newton_compat.translate(cloth, values).overrides == {}
     assert newton_vbd.SolverVBD(cloth, **values).config == newton_vbd.SolverVBD(cloth).config
 
@@ -206,7 +216,9 @@ def test_no_effect_keywords_leave_the_config_alone(cloth):
 )
 def test_unsupported_physics_raises_with_the_alternative(cloth, name, value, says):
     assert isinstance(TABLE[name], Unsupported)
-    with pytest.raises(ValueError, match=rf"does not model {name}=.*: in Newton's SolverVBD it .+\. Instead: .+") as error:
+    with pytest.raises(
+        ValueError, match=rf"does not model {name}=.*: in Newton's SolverVBD it .+\. Instead: .+"
+    ) as error:
         newton_vbd.SolverVBD(cloth, **{name: value})
     assert says in str(error.value)
 
@@ -222,9 +234,20 @@ def test_field_set_twice_raises(cloth):
 def _cloth_on_ground():
     b = newton.ModelBuilder()
     b.add_ground_plane()
-    b.add_cloth_grid(pos=wp.vec3(0.0, 0.0, 0.06), rot=wp.quat_identity(), vel=wp.vec3(0.0, 0.0, -1.0), dim_x=4,
-                     dim_y=4, cell_x=0.1, cell_y=0.1, mass=0.1, tri_ke=1e3, tri_ka=1e3, tri_kd=0.0,
-                     particle_radius=0.05)
+    b.add_cloth_grid(
+        pos=wp.vec3(0.0, 0.0, 0.06),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, -1.0),
+        dim_x=4,
+        dim_y=4,
+        cell_x=0.1,
+        cell_y=0.1,
+        mass=0.1,
+        tri_ke=1e3,
+        tri_ka=1e3,
+        tri_kd=0.0,
+        particle_radius=0.05,
+    )
     newton_vbd.color(b)
     return b.finalize("cpu")
 
@@ -322,9 +345,22 @@ def test_integrate_with_external_rigid_solver_moves_colliders_from_state_in_to_s
     shape = newton.ModelBuilder.ShapeConfig(ke=1.0e4, kd=10.0, mu=0.5)
     plate = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.0), wp.quat_identity()))
     b.add_shape_box(plate, hx=0.3, hy=0.3, hz=0.05, cfg=shape)
-    b.add_soft_grid(pos=wp.vec3(-0.05, -0.05, 0.06), rot=wp.quat_identity(), vel=wp.vec3(0.0), dim_x=2, dim_y=2,
-                    dim_z=2, cell_x=0.05, cell_y=0.05, cell_z=0.05, density=500.0, k_mu=2e4, k_lambda=5e4,
-                    k_damp=0.0, particle_radius=0.005)
+    b.add_soft_grid(
+        pos=wp.vec3(-0.05, -0.05, 0.06),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=2,
+        dim_y=2,
+        dim_z=2,
+        cell_x=0.05,
+        cell_y=0.05,
+        cell_z=0.05,
+        density=500.0,
+        k_mu=2e4,
+        k_lambda=5e4,
+        k_damp=0.0,
+        particle_radius=0.005,
+    )
     model = b.finalize("cpu")
     model.soft_contact_ke, model.soft_contact_kd = 1.0e4, 10.0
     solver = newton_vbd.SolverVBD(model, iterations=10, integrate_with_external_rigid_solver=True)
@@ -347,3 +383,9 @@ def test_integrate_with_external_rigid_solver_moves_colliders_from_state_in_to_s
     assert plate_top > 0.1  # it rose 0.125 m
     assert x[:, 2].min() > plate_top - 0.005  # the cube rides on it (within the contact radius)
     assert abs(float(s0.particle_qd.numpy()[:, 2].mean()) - lift) < 0.05 * lift
+
+
+def test_readme_table_is_the_translation_table():
+    """The README's keyword table is generated from the code (docs match the code)."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert newton_compat.markdown_table().rstrip() in readme

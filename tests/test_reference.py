@@ -8,11 +8,11 @@ Configurations are random and non-flat, with damping on and x ≠ xᵗ.
 
 import dataclasses
 
+import newton
 import numpy as np
 import pytest
 import warp as wp
 
-import newton
 from newton_vbd import reference
 from newton_vbd.reference import ReferenceConvergenceError, StepProblem
 

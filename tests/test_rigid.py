@@ -7,14 +7,14 @@ Newton's CollisionPipeline, and the rigid phases driven by ``RigidSystem.step``.
 
 import time
 
+import newton
 import numpy as np
 import pytest
 import warp as wp
 
-import newton
-from newton_vbd.rigid.coloring import UNSOLVED
 from newton_vbd.config import RigidConfig, VBDConfig
 from newton_vbd.coupling import body_add_point_force
+from newton_vbd.rigid.coloring import UNSOLVED
 from newton_vbd.rigid.system import RigidSystem
 from newton_vbd.types import BodyCoupling
 
@@ -132,7 +132,7 @@ def test_box_rests_without_drift_or_jitter(record_property):
     model = b.finalize("cpu")
     system = RigidSystem(model)
     q, _, wall = _simulate(model, system, 2.0)
-    settled = q[FPS // 2:, 0]
+    settled = q[FPS // 2 :, 0]
     jitter = settled[:, 2].max() - settled[:, 2].min()
     drift = np.abs(q[-1, 0, :2] - q[0, 0, :2]).max()
     rotation = _angle(q[0, 0, 3:], q[-1, 0, 3:])
@@ -140,8 +140,10 @@ def test_box_rests_without_drift_or_jitter(record_property):
     expected = model.body_mass.numpy()[0] * G / (4 * CONTACT_KE)
     for name, value in (("jitter_m", jitter), ("drift_m", drift), ("rotation_rad", rotation)):
         record_property(name, value)
-    print(f"resting box: jitter {jitter:.1e} m, drift {drift:.1e} m, rotation {rotation:.1e} rad, "
-          f"penetration {penetration:.3e} m (mg/4k = {expected:.3e}), {wall:.1f} s")
+    print(
+        f"resting box: jitter {jitter:.1e} m, drift {drift:.1e} m, rotation {rotation:.1e} rad, "
+        f"penetration {penetration:.3e} m (mg/4k = {expected:.3e}), {wall:.1f} s"
+    )
     assert jitter < REST_JITTER and drift < REST_DRIFT and rotation < REST_ROTATION
     assert penetration == pytest.approx(expected, rel=0.01)
 
@@ -205,8 +207,10 @@ def test_stack_of_five_boxes_stands(record_property):
     initial_offsets = np.linalg.norm(np.diff(q[0][:, :2], axis=0), axis=1)
     report = system.color_report()
     record_property("colors", report["max_colors"])
-    print(f"stack: heights {final[:, 2].round(4)}, max offset change {np.abs(offsets - initial_offsets).max():.1e} m, "
-          f"colors {report}, {wall:.1f} s")
+    print(
+        f"stack: heights {final[:, 2].round(4)}, max offset change {np.abs(offsets - initial_offsets).max():.1e} m, "
+        f"colors {report}, {wall:.1f} s"
+    )
     assert np.isfinite(q).all()
     assert (np.abs(final[:, 2] - (BOX + 2 * BOX * np.arange(5))) < 0.01).all()
     assert (np.abs(offsets - initial_offsets) < STACK_SHIFT).all()
@@ -222,17 +226,23 @@ def _container_scene(count=20, seed=0):
     b = newton.ModelBuilder()
     b.add_ground_plane(cfg=SHAPE)
     half, wall, height = 0.35, 0.02, 0.3
-    for x, y, hx, hy in ((half + wall, 0, wall, half + 2 * wall), (-half - wall, 0, wall, half + 2 * wall),
-                         (0, half + wall, half, wall), (0, -half - wall, half, wall)):
-        b.add_shape_box(-1, xform=wp.transform(wp.vec3(x, y, height), wp.quat_identity()), hx=hx, hy=hy, hz=height,
-                        cfg=SHAPE)
+    for x, y, hx, hy in (
+        (half + wall, 0, wall, half + 2 * wall),
+        (-half - wall, 0, wall, half + 2 * wall),
+        (0, half + wall, half, wall),
+        (0, -half - wall, half, wall),
+    ):
+        b.add_shape_box(
+            -1, xform=wp.transform(wp.vec3(x, y, height), wp.quat_identity()), hx=hx, hy=hy, hz=height, cfg=SHAPE
+        )
     size = 0.06
     for k in range(count):
         layer, i, j = k // 9, (k % 9) // 3, k % 3
         axis = rng.normal(size=3)
         rot = wp.quat_from_axis_angle(wp.vec3(*(axis / np.linalg.norm(axis))), float(rng.uniform(0, np.pi)))
-        pos = wp.vec3(-0.2 + 0.2 * i + rng.uniform(-0.03, 0.03), -0.2 + 0.2 * j + rng.uniform(-0.03, 0.03),
-                      0.15 + 0.18 * layer)
+        pos = wp.vec3(
+            -0.2 + 0.2 * i + rng.uniform(-0.03, 0.03), -0.2 + 0.2 * j + rng.uniform(-0.03, 0.03), 0.15 + 0.18 * layer
+        )
         body = b.add_body(xform=wp.transform(pos, rot))
         b.add_shape_box(body, hx=size, hy=size, hz=size, cfg=SHAPE)
     return b.finalize("cpu"), half
@@ -247,15 +257,18 @@ def test_twenty_boxes_in_container_come_to_rest(max_colors, record_property):
     model, half = _container_scene()
     system = RigidSystem(model, RigidConfig(max_colors=max_colors))
     edge_counts = []
-    q, final, wall = _simulate(model, system, 3.0,
-                               on_frame=lambda frame, state: edge_counts.append(_assert_proper_coloring(system)))
+    q, final, wall = _simulate(
+        model, system, 3.0, on_frame=lambda frame, state: edge_counts.append(_assert_proper_coloring(system))
+    )
     qd = final.body_qd.numpy()
     report = system.color_report()
     record_property("max_colors_used", report["max_colors"])
     record_property("max_serial_bodies", report["max_serial"])
-    print(f"container (max_colors={max_colors}): max speed {np.abs(qd[:, :3]).max():.1e} m/s, "
-          f"max spin {np.abs(qd[:, 3:]).max():.1e} rad/s, colors {report}, "
-          f"graph edges up to {max(edge_counts)}, {wall:.1f} s")
+    print(
+        f"container (max_colors={max_colors}): max speed {np.abs(qd[:, :3]).max():.1e} m/s, "
+        f"max spin {np.abs(qd[:, 3:]).max():.1e} rad/s, colors {report}, "
+        f"graph edges up to {max(edge_counts)}, {wall:.1f} s"
+    )
     assert np.isfinite(q).all()
     assert np.linalg.norm(qd[:, :3], axis=1).max() < REST_SPEED
     assert np.linalg.norm(qd[:, 3:], axis=1).max() < REST_SPIN
@@ -279,15 +292,17 @@ def _add_ring(b, body, center, plane):
     for i in range(RING_SEGMENTS):
         phi = 2 * np.pi * i / RING_SEGMENTS
         u, w, du, dw = mid * np.cos(phi), mid * np.sin(phi), -np.sin(phi), np.cos(phi)
-        offset, tangent = (np.array([u, 0, w]), np.array([du, 0, dw])) if plane == 0 else \
-            (np.array([0, u, w]), np.array([0, du, dw]))
+        offset, tangent = (
+            (np.array([u, 0, w]), np.array([du, 0, dw])) if plane == 0 else (np.array([0, u, w]), np.array([0, du, dw]))
+        )
         axis = np.cross([0.0, 0.0, 1.0], tangent)
         angle = np.arctan2(np.linalg.norm(axis), tangent[2])
         axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 1e-9 else np.array([1.0, 0.0, 0.0])
         p = offset if body >= 0 else center + offset
         rot = wp.quat_from_axis_angle(wp.vec3(*axis), float(angle))
-        b.add_shape_capsule(body, xform=wp.transform(wp.vec3(*p), rot), radius=RING_TUBE, half_height=0.5 * length,
-                            cfg=cfg)
+        b.add_shape_capsule(
+            body, xform=wp.transform(wp.vec3(*p), rot), radius=RING_TUBE, half_height=0.5 * length, cfg=cfg
+        )
     return mid
 
 
@@ -313,8 +328,10 @@ def test_ring_chain_hangs_through_contact_only(record_property):
     links = np.linalg.norm(np.diff(chain, axis=1), axis=2)
     report = system.color_report()
     record_property("colors", report["max_colors"])
-    print(f"ring chain: link distance {links.min():.4f}…{links.max():.4f} m (hanging {2 * mid - 2 * RING_TUBE:.4f}, "
-          f"apart > {2 * mid:.4f}), lowest ring z {q[-1, -1, 2]:.3f}, colors {report}, {wall:.1f} s")
+    print(
+        f"ring chain: link distance {links.min():.4f}…{links.max():.4f} m (hanging {2 * mid - 2 * RING_TUBE:.4f}, "
+        f"apart > {2 * mid:.4f}), lowest ring z {q[-1, -1, 2]:.3f}, colors {report}, {wall:.1f} s"
+    )
     assert np.isfinite(q).all()
     assert links.max() < 2 * mid  # still linked: a ring that slipped out would be > 2·mid from its neighbour
     assert links.min() > 2 * mid - 4 * RING_TUBE  # tubes do not pass through each other
@@ -338,9 +355,15 @@ def _pendulum(links):
         b.add_shape_box(body, hx=LINK_HALF_WIDTH, hy=LINK_HALF_WIDTH, hz=0.5 * LINK_LENGTH, cfg=cfg)
         anchor = wp.vec3(0, 0, -0.5 * LINK_LENGTH) if bodies else wp.vec3(*pivot)
         child_anchor = wp.vec3(0, 0, 0.5 * LINK_LENGTH)
-        joints.append(b.add_joint_revolute(bodies[-1] if bodies else -1, body, axis=(0.0, 1.0, 0.0),
-                                           parent_xform=wp.transform(anchor, wp.quat_identity()),
-                                           child_xform=wp.transform(child_anchor, wp.quat_identity())))
+        joints.append(
+            b.add_joint_revolute(
+                bodies[-1] if bodies else -1,
+                body,
+                axis=(0.0, 1.0, 0.0),
+                parent_xform=wp.transform(anchor, wp.quat_identity()),
+                child_xform=wp.transform(child_anchor, wp.quat_identity()),
+            )
+        )
         bodies.append(body)
     b.add_articulation(joints)
     return b.finalize("cpu"), pivot
@@ -379,13 +402,18 @@ def test_revolute_pendulum_period(links, record_property):
     q, _, wall = _simulate(model, RigidSystem(model), 4.0, state=state, collide=False)
     angle = 2 * np.arctan2(q[:, 0, 4], q[:, 0, 6])  # rotation of the first link about y
     t = np.arange(1, len(q) + 1) / FPS
-    up = [t[i] - angle[i] * (t[i + 1] - t[i]) / (angle[i + 1] - angle[i])
-          for i in range(len(angle) - 1) if angle[i] < 0.0 <= angle[i + 1]]
+    up = [
+        t[i] - angle[i] * (t[i + 1] - t[i]) / (angle[i + 1] - angle[i])
+        for i in range(len(angle) - 1)
+        if angle[i] < 0.0 <= angle[i + 1]
+    ]
     measured = float(np.diff(up).mean())
     gap = np.linalg.norm(_world_points(q[:, 0], (0, 0, 0.5 * LINK_LENGTH)) - pivot, axis=1).max()
     record_property("period_relative_error", measured / period - 1)
-    print(f"pendulum of {links}: period {measured:.4f} s, expected {period:.4f} s, "
-          f"world-joint gap {gap:.1e} m, {wall:.1f} s")
+    print(
+        f"pendulum of {links}: period {measured:.4f} s, expected {period:.4f} s, "
+        f"world-joint gap {gap:.1e} m, {wall:.1f} s"
+    )
     assert len(up) >= 2
     assert measured == pytest.approx(period, rel=PERIOD_TOLERANCE)
     assert gap < 0.005  # [m] capped joint: stretch ≈ load·h²/(κ m_eff), here ~1 mm
@@ -403,10 +431,18 @@ def test_ball_and_fixed_joints_hold(record_property):
     b.add_shape_box(a, hx=0.05, hy=0.05, hz=0.15, cfg=cfg)
     c = b.add_link(xform=wp.transform(wp.vec3(0.1, 0.0, 0.85), wp.quat_identity()))
     b.add_shape_box(c, hx=0.1, hy=0.03, hz=0.03, cfg=cfg)
-    j0 = b.add_joint_ball(-1, a, parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.15), wp.quat_identity()),
-                          child_xform=wp.transform(wp.vec3(0.0, 0.0, 0.15), wp.quat_identity()))
-    j1 = b.add_joint_fixed(a, c, parent_xform=wp.transform(wp.vec3(0.0, 0.0, -0.15), wp.quat_identity()),
-                           child_xform=wp.transform(wp.vec3(-0.1, 0.0, 0.0), wp.quat_identity()))
+    j0 = b.add_joint_ball(
+        -1,
+        a,
+        parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.15), wp.quat_identity()),
+        child_xform=wp.transform(wp.vec3(0.0, 0.0, 0.15), wp.quat_identity()),
+    )
+    j1 = b.add_joint_fixed(
+        a,
+        c,
+        parent_xform=wp.transform(wp.vec3(0.0, 0.0, -0.15), wp.quat_identity()),
+        child_xform=wp.transform(wp.vec3(-0.1, 0.0, 0.0), wp.quat_identity()),
+    )
     b.add_articulation([j0, j1])
     model = b.finalize("cpu")
     state = model.state()
@@ -419,8 +455,10 @@ def test_ball_and_fixed_joints_hold(record_property):
     gaps = np.linalg.norm(ball, axis=1).max(), np.linalg.norm(weld_a - weld_c, axis=1).max()
     record_property("ball_gap_m", gaps[0])
     record_property("fixed_gap_m", gaps[1])
-    print(f"ball gap {gaps[0]:.1e} m, fixed gap {gaps[1]:.1e} m, fixed twist {twist:.1e} rad, "
-          f"swing {np.abs(q[:, 0, 0]).max():.3f} m")
+    print(
+        f"ball gap {gaps[0]:.1e} m, fixed gap {gaps[1]:.1e} m, fixed twist {twist:.1e} rad, "
+        f"swing {np.abs(q[:, 0, 0]).max():.3f} m"
+    )
     assert np.isfinite(q).all()
     assert max(gaps) < JOINT_GAP and twist < JOINT_TWIST
     assert np.abs(q[:, 0, 0]).max() > 0.05  # it did swing
@@ -434,11 +472,18 @@ def test_unmodeled_joint_raises(kind):
     b.add_shape_box(body, hx=0.1, hy=0.1, hz=0.1)
     dof = newton.ModelBuilder.JointDofConfig
     if kind == "d6_skew":
-        joint = b.add_joint_d6(-1, body, label="rail", linear_axes=[dof(axis=(1.0, 0.0, 0.0)), dof(axis=(1.0, 1.0, 0.0))])
+        joint = b.add_joint_d6(
+            -1, body, label="rail", linear_axes=[dof(axis=(1.0, 0.0, 0.0)), dof(axis=(1.0, 1.0, 0.0))]
+        )
         message = r"D6 joint 0 'rail' has non-orthogonal axes.*author them orthogonal"
     else:
-        joint = b.add_joint(newton.JointType.BALL, -1, body, label="rail",
-                            angular_axes=[dof(axis=a, limit_lower=-0.5, limit_upper=0.5) for a in newton.Axis])
+        joint = b.add_joint(
+            newton.JointType.BALL,
+            -1,
+            body,
+            label="rail",
+            angular_axes=[dof(axis=a, limit_lower=-0.5, limit_upper=0.5) for a in newton.Axis],
+        )
         message = r"BALL joint 0 'rail' has a limit, drive or passive spring on DOF 0.*PRISMATIC, REVOLUTE and D6"
     b.add_articulation([joint])
     model = b.finalize("cpu")
@@ -521,9 +566,21 @@ def _step_with_synthetic_contact(model, system, state, steps, dt, iterations, pa
         system.initialize(s0, s1, None, dt)
         for _ in range(iterations):
             system.clear_coupling(s1)
-            wp.launch(_synthetic_particle_contact, dim=1,
-                      inputs=[system.coupling, s1.body_q, model.body_com, 0, wp.vec3(*particle), wp.vec3(*point),
-                              stiffness, wp.vec3(*force)], device=model.device)
+            wp.launch(
+                _synthetic_particle_contact,
+                dim=1,
+                inputs=[
+                    system.coupling,
+                    s1.body_q,
+                    model.body_com,
+                    0,
+                    wp.vec3(*particle),
+                    wp.vec3(*point),
+                    stiffness,
+                    wp.vec3(*force),
+                ],
+                device=model.device,
+            )
             system.iterate(s0, s1, None, dt)
         system.finalize(s0, s1, dt)
         s0, s1 = s1, s0
@@ -636,9 +693,22 @@ def test_soft_cube_rests_on_dynamic_box():
     box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, BOX), wp.quat_identity()))
     b.add_shape_box(box, hx=BOX, hy=BOX, hz=BOX, cfg=SHAPE)
     radius = 0.005
-    b.add_soft_grid(pos=wp.vec3(-0.05, -0.05, 2 * BOX + 0.01), rot=wp.quat_identity(), vel=wp.vec3(0.0), dim_x=3,
-                    dim_y=3, dim_z=3, cell_x=0.033, cell_y=0.033, cell_z=0.033, density=500.0, k_mu=2e4,
-                    k_lambda=5e4, k_damp=0.0, particle_radius=radius)
+    b.add_soft_grid(
+        pos=wp.vec3(-0.05, -0.05, 2 * BOX + 0.01),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=3,
+        dim_y=3,
+        dim_z=3,
+        cell_x=0.033,
+        cell_y=0.033,
+        cell_z=0.033,
+        density=500.0,
+        k_mu=2e4,
+        k_lambda=5e4,
+        k_damp=0.0,
+        particle_radius=radius,
+    )
     model = b.finalize("cpu")
     model.soft_contact_ke, model.soft_contact_kd = 1.0e4, 10.0  # ~0.5 mm particle penetration under 1.15 kg
     solver = newton_vbd.SolverVBD(model, iterations=10)
@@ -664,8 +734,13 @@ def test_massless_dynamic_body_holds_its_pose_like_newtons():
     0): it stays where it is, and a box dropped on it comes to rest on top of it."""
     b = newton.ModelBuilder()
     shelf = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.5), wp.quat_identity()), label="shelf")
-    b.add_shape_box(shelf, hx=0.3, hy=0.3, hz=0.05, cfg=newton.ModelBuilder.ShapeConfig(density=0.0, ke=CONTACT_KE,
-                                                                                        kd=100.0, mu=0.5))
+    b.add_shape_box(
+        shelf,
+        hx=0.3,
+        hy=0.3,
+        hz=0.05,
+        cfg=newton.ModelBuilder.ShapeConfig(density=0.0, ke=CONTACT_KE, kd=100.0, mu=0.5),
+    )
     box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.5 + 0.05 + BOX + 0.02), wp.quat_identity()))
     b.add_shape_box(box, hx=BOX, hy=BOX, hz=BOX, cfg=SHAPE)
     model = b.finalize("cpu")

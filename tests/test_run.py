@@ -56,7 +56,19 @@ def test_run_default_scene_writes_all_outputs(tmp_path, capsys):
 
 def test_run_options_override_the_scene(tmp_path, capsys):
     code, _, err = _run(
-        ["run", "heavy_chain", "--frames", "2", "--substeps", "2", "--iterations", "3", "--out", str(tmp_path), "--no-progress"],
+        [
+            "run",
+            "heavy_chain",
+            "--frames",
+            "2",
+            "--substeps",
+            "2",
+            "--iterations",
+            "3",
+            "--out",
+            str(tmp_path),
+            "--no-progress",
+        ],
         capsys,
     )
     assert code == 0, err
@@ -105,7 +117,11 @@ def test_bad_input_is_one_line_and_nonzero(case, tmp_path, capsys):
         scene = str(_write(tmp_path, "bad.usda", "this is not usd\n"))
         expected = "as USD"
     elif case == "empty":
-        scene = str(_write(tmp_path, "empty.usda", """
+        scene = str(
+            _write(
+                tmp_path,
+                "empty.usda",
+                """
             #usda 1.0
             (
                 upAxis = "Z"
@@ -116,10 +132,16 @@ def test_bad_input_is_one_line_and_nonzero(case, tmp_path, capsys):
             def Xform "World"
             {
             }
-        """))
+        """,
+            )
+        )
         expected = "nothing to simulate"
     elif case == "cable":
-        scene = str(_write(tmp_path, "cable.usda", """
+        scene = str(
+            _write(
+                tmp_path,
+                "cable.usda",
+                """
             #usda 1.0
             def Xform "Cable" (prepend apiSchemas = ["PhysicsDeformableBodyAPI"])
             {
@@ -129,10 +151,16 @@ def test_bad_input_is_one_line_and_nonzero(case, tmp_path, capsys):
                     point3f[] points = [(0, 0, 1), (1, 0, 1)]
                 }
             }
-        """))
+        """,
+            )
+        )
         expected = "PhysicsCurvesDeformableSimAPI"
     elif case == "volume_on_mesh":
-        scene = str(_write(tmp_path, "wrong.usda", """
+        scene = str(
+            _write(
+                tmp_path,
+                "wrong.usda",
+                """
             #usda 1.0
             def Mesh "Body" (prepend apiSchemas = ["PhysicsVolumeDeformableSimAPI"])
             {
@@ -140,7 +168,9 @@ def test_bad_input_is_one_line_and_nonzero(case, tmp_path, capsys):
                 int[] faceVertexCounts = [3]
                 int[] faceVertexIndices = [0, 1, 2]
             }
-        """))
+        """,
+            )
+        )
         expected = "needs a TetMesh"
     else:
         scene = str(tmp_path)
@@ -155,7 +185,9 @@ def test_bad_input_is_one_line_and_nonzero(case, tmp_path, capsys):
 def test_solver_error_is_one_line(tmp_path, capsys):
     """A ValueError from the solver (here: an invalid setting authored on the scene) is one line, exit 2."""
     path = tmp_path / "beam.usda"
-    path.write_text(run.shipped_scenes()["beam"].read_text().replace("newton_vbd:iterations = 20", "newton_vbd:iterations = -1"))
+    path.write_text(
+        run.shipped_scenes()["beam"].read_text().replace("newton_vbd:iterations = 20", "newton_vbd:iterations = -1")
+    )
     code, _, err = _run(["run", str(path), "--frames", "1", "--out", str(tmp_path / "out"), "--no-progress"], capsys)
     assert code == 2
     lines = err.strip().splitlines()

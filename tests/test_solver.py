@@ -1,10 +1,10 @@
 """The VBD step: descent, convergence to the float64 minimizer, closed-form physics, and the paper's studies."""
 
+import newton
 import numpy as np
 import pytest
 import warp as wp
 
-import newton
 import newton_vbd
 from newton_vbd import reference
 from newton_vbd.apps import scenes
@@ -36,9 +36,22 @@ def _perturbed(model, scale, seed=0):
 
 def _tet_block(fix_left=True, damping=0.0):
     b = newton.ModelBuilder()
-    b.add_soft_grid(pos=wp.vec3(0.0, 0.0, 1.0), rot=wp.quat_identity(), vel=wp.vec3(0.0, 0.0, 0.0), dim_x=4, dim_y=2,
-                    dim_z=2, cell_x=0.1, cell_y=0.1, cell_z=0.1, density=1000.0, k_mu=2e4, k_lambda=5e4,
-                    k_damp=damping, fix_left=fix_left)
+    b.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, 0.0),
+        dim_x=4,
+        dim_y=2,
+        dim_z=2,
+        cell_x=0.1,
+        cell_y=0.1,
+        cell_z=0.1,
+        density=1000.0,
+        k_mu=2e4,
+        k_lambda=5e4,
+        k_damp=damping,
+        fix_left=fix_left,
+    )
     return b
 
 
@@ -107,8 +120,21 @@ def test_damped_free_fall_matches_undamped_implicit_euler():
     x_n = x_0 + n h v_0 + h² g n(n+1)/2, i.e. ½ g t² plus the O(h) implicit-Euler lag.
     """
     b = _tet_block(fix_left=False, damping=5.0)
-    b.add_cloth_grid(pos=wp.vec3(2.0, 0.0, 1.0), rot=wp.quat_identity(), vel=wp.vec3(0.0, 0.0, 0.0), dim_x=3, dim_y=3,
-                     cell_x=0.1, cell_y=0.1, mass=0.05, tri_ke=1e3, tri_ka=1e3, tri_kd=5.0, edge_ke=1.0, edge_kd=1.0)
+    b.add_cloth_grid(
+        pos=wp.vec3(2.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, 0.0),
+        dim_x=3,
+        dim_y=3,
+        cell_x=0.1,
+        cell_y=0.1,
+        mass=0.05,
+        tri_ke=1e3,
+        tri_ka=1e3,
+        tri_kd=5.0,
+        edge_ke=1.0,
+        edge_kd=1.0,
+    )
     b.add_spring(0, 1, 1e3, 10.0, 0)
     model = b.finalize("cpu")
     state = model.state()

@@ -1,10 +1,10 @@
 """Tearing (paper Sec. 3.9): removed elements carry no energy, the coloring stays valid, the model is untouched."""
 
+import newton
 import numpy as np
 import pytest
 import warp as wp
 
-import newton
 import newton_vbd
 from newton_vbd import tearing
 
@@ -15,9 +15,20 @@ DT = 1.0 / 60.0
 def cloth(nx=4, ny=2, fix_left=False, gravity=GRAVITY):
     builder = newton.ModelBuilder(gravity=wp.vec3(0.0, 0.0, gravity))
     builder.add_cloth_grid(
-        pos=wp.vec3(0.0, 0.0, 1.0), rot=wp.quat_identity(), vel=wp.vec3(0.0),
-        dim_x=nx, dim_y=ny, cell_x=0.1, cell_y=0.1, mass=0.01, fix_left=fix_left,
-        tri_ke=1.0e3, tri_ka=1.0e3, tri_kd=1.0e-3, edge_ke=1.0e-2, edge_kd=1.0e-3,
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=nx,
+        dim_y=ny,
+        cell_x=0.1,
+        cell_y=0.1,
+        mass=0.01,
+        fix_left=fix_left,
+        tri_ke=1.0e3,
+        tri_ka=1.0e3,
+        tri_kd=1.0e-3,
+        edge_ke=1.0e-2,
+        edge_kd=1.0e-3,
     )
     newton_vbd.color(builder)
     return builder.finalize(device="cpu")

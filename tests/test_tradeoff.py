@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import newton_vbd
-from newton_vbd.apps import cli, scenes, tradeoff
 from newton_vbd import reference
+from newton_vbd.apps import cli, scenes, tradeoff
 from newton_vbd.apps.tradeoff import Study, Variant
 
 LOSS_FLOOR = 1.0e-6  # float32 iterates: the converged relative loss on these beams is 1e-10–1e-7
@@ -20,8 +20,24 @@ DESCENT_SLACK = 1.0e-9  # relative rounding of G(x) − G(x*) in float64 at thes
 
 def test_cli_writes_csv_with_all_solvers_and_png(tmp_path):
     out = tmp_path / "study"
-    argv = ["tradeoff", "--scene", "stretch_release", "--iterations", "1,4", "--init", "adaptive",
-            "--chebyshev", "off", "--converged-iterations", "64", "--min-time", "0.005", "--out", str(out), "--quiet"]
+    argv = [
+        "tradeoff",
+        "--scene",
+        "stretch_release",
+        "--iterations",
+        "1,4",
+        "--init",
+        "adaptive",
+        "--chebyshev",
+        "off",
+        "--converged-iterations",
+        "64",
+        "--min-time",
+        "0.005",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     assert cli.main(argv) == 0
     rows = tradeoff.read_csv(str(out / "tradeoff_stretch_release.csv"))
     assert {r["solver"] for r in rows} == set(tradeoff.SOLVERS)
@@ -62,8 +78,10 @@ def test_trajectory_error_falls_with_iterations():
 
 
 def test_time_to_tolerance_needs_every_larger_count_to_stay_below():
-    rows = [{"solver": "s", "settings": "", "iterations": n, "ms_per_step": float(n), "error": e}
-            for n, e in ((1, 0.5), (2, 0.005), (4, 0.02), (8, 0.004), (16, 0.0005))]
+    rows = [
+        {"solver": "s", "settings": "", "iterations": n, "ms_per_step": float(n), "error": e}
+        for n, e in ((1, 0.5), (2, 0.005), (4, 0.02), (8, 0.004), (16, 0.0005))
+    ]
     group = tradeoff.series(rows)[("s", "")]
     assert tradeoff.reaches(group, "error", 1e-2)["iterations"] == 8  # 2 hits it, 4 leaves it again
     assert tradeoff.reaches(group, "error", 1e-3)["iterations"] == 16

@@ -2,15 +2,15 @@
 
 import shutil
 
+import newton
 import numpy as np
 import pytest
 import warp as wp
 from pxr import Sdf, Usd
 
-import newton
 import newton_vbd
-from newton_vbd.apps import run
 from newton_vbd import usd
+from newton_vbd.apps import run
 
 SCENES = run.shipped_scenes()
 FRAMES = 3  # a few frames: the point is import + finite stepping, not the motion

@@ -1,18 +1,31 @@
 """Bad input gets a ValueError naming the field or element and the fix, at construction."""
 
+import newton
 import numpy as np
 import pytest
 import warp as wp
 
-import newton
 import newton_vbd
 from newton_vbd import VBDConfig
 
 
 def _tets():
     b = newton.ModelBuilder()
-    b.add_soft_grid(pos=wp.vec3(0.0, 0.0, 1.0), rot=wp.quat_identity(), vel=wp.vec3(0.0, 0.0, 0.0), dim_x=2, dim_y=1,
-                    dim_z=1, cell_x=0.1, cell_y=0.1, cell_z=0.1, density=1000.0, k_mu=1e4, k_lambda=1e4, k_damp=0.0)
+    b.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, 0.0),
+        dim_x=2,
+        dim_y=1,
+        dim_z=1,
+        cell_x=0.1,
+        cell_y=0.1,
+        cell_z=0.1,
+        density=1000.0,
+        k_mu=1e4,
+        k_lambda=1e4,
+        k_damp=0.0,
+    )
     return b.finalize("cpu")
 
 
@@ -51,8 +64,20 @@ def test_bad_springs_and_bending():
     with pytest.raises(ValueError, match=r"spring_stiffness\[0\].*>= 0"):
         newton_vbd.SolverVBD(b.finalize("cpu"))
     b = newton.ModelBuilder()
-    b.add_cloth_grid(pos=wp.vec3(0.0, 0.0, 1.0), rot=wp.quat_identity(), vel=wp.vec3(0.0, 0.0, 0.0), dim_x=2, dim_y=2,
-                     cell_x=0.1, cell_y=0.1, mass=0.1, tri_ke=1e3, tri_ka=1e3, tri_kd=0.0, edge_ke=1.0)
+    b.add_cloth_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, 0.0),
+        dim_x=2,
+        dim_y=2,
+        cell_x=0.1,
+        cell_y=0.1,
+        mass=0.1,
+        tri_ke=1e3,
+        tri_ka=1e3,
+        tri_kd=0.0,
+        edge_ke=1.0,
+    )
     model = b.finalize("cpu")
     _edit(model.edge_bending_properties, lambda p: p.__setitem__((2, 0), np.nan))
     with pytest.raises(ValueError, match=r"edge_bending_properties.*\[2\]"):
@@ -70,9 +95,16 @@ def test_bad_rigid_bodies_and_joints():
     b = newton.ModelBuilder()
     body = b.add_link(mass=1.0, inertia=wp.mat33(np.eye(3, dtype=np.float32) * 0.01))
     dof = newton.ModelBuilder.JointDofConfig
-    b.add_joint(newton.JointType.BALL, -1, body, label="rail",
-                angular_axes=[dof(axis=a, limit_lower=-0.5, limit_upper=0.5) for a in newton.Axis])
-    with pytest.raises(ValueError, match=r"BALL joint 0 'rail' has a limit, drive or passive spring on DOF 0.*PRISMATIC, REVOLUTE"):
+    b.add_joint(
+        newton.JointType.BALL,
+        -1,
+        body,
+        label="rail",
+        angular_axes=[dof(axis=a, limit_lower=-0.5, limit_upper=0.5) for a in newton.Axis],
+    )
+    with pytest.raises(
+        ValueError, match=r"BALL joint 0 'rail' has a limit, drive or passive spring on DOF 0.*PRISMATIC, REVOLUTE"
+    ):
         newton_vbd.SolverVBD(b.finalize("cpu"))
 
 
@@ -83,7 +115,9 @@ def test_invalid_coloring():
     groups = [np.array([v for v in g if v != tet[0]]) for g in groups]
     groups[1] = np.append(groups[1], tet[0])  # tet[0] and tet[1] now share color 1
     model.particle_color_groups = [wp.array(g, dtype=wp.int32) for g in groups]
-    with pytest.raises(ValueError, match=r"particle_color_groups is invalid.*e\.g\. (triangles|tets) \d+ \(vertices .*newton_vbd.color"):
+    with pytest.raises(
+        ValueError, match=r"particle_color_groups is invalid.*e\.g\. (triangles|tets) \d+ \(vertices .*newton_vbd.color"
+    ):
         newton_vbd.SolverVBD(model)
     solver = newton_vbd.SolverVBD(model, coloring="recolor")  # the fix the message names works
     assert solver.coloring.num_colors > 2
@@ -95,8 +129,20 @@ def test_invalid_coloring():
 def test_coloring_modes():
     """auto: Newton's default coloring (no bending pairs) is replaced with a warning; model: it raises."""
     b = newton.ModelBuilder()
-    b.add_cloth_grid(pos=wp.vec3(0.0, 0.0, 1.0), rot=wp.quat_identity(), vel=wp.vec3(0.0, 0.0, 0.0), dim_x=4, dim_y=4,
-                     cell_x=0.1, cell_y=0.1, mass=0.1, tri_ke=1e3, tri_ka=1e3, tri_kd=0.0, edge_ke=1.0)
+    b.add_cloth_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, 0.0),
+        dim_x=4,
+        dim_y=4,
+        cell_x=0.1,
+        cell_y=0.1,
+        mass=0.1,
+        tri_ke=1e3,
+        tri_ka=1e3,
+        tri_kd=0.0,
+        edge_ke=1.0,
+    )
     b.color()  # Newton's coloring: bending opposite vertices may share a color
     model = b.finalize("cpu")
     with pytest.warns(UserWarning, match="recolored"):

@@ -15,10 +15,9 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import newton
 import numpy as np
 import warp as wp
-
-import newton
 
 HERE = Path(__file__).resolve().parent
 
@@ -32,10 +31,19 @@ def tet_grid(origin, cells, size) -> tuple[np.ndarray, np.ndarray]:
     b = newton.ModelBuilder()
     nx, ny, nz = cells
     b.add_soft_grid(
-        pos=wp.vec3(*origin), rot=wp.quat_identity(), vel=wp.vec3(0.0, 0.0, 0.0),
-        dim_x=nx, dim_y=ny, dim_z=nz,
-        cell_x=size[0] / nx, cell_y=size[1] / ny, cell_z=size[2] / nz,
-        density=1.0, k_mu=1.0, k_lambda=1.0, k_damp=0.0,
+        pos=wp.vec3(*origin),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, 0.0),
+        dim_x=nx,
+        dim_y=ny,
+        dim_z=nz,
+        cell_x=size[0] / nx,
+        cell_y=size[1] / ny,
+        cell_z=size[2] / nz,
+        density=1.0,
+        k_mu=1.0,
+        k_lambda=1.0,
+        k_damp=0.0,
     )
     return np.asarray(b.particle_q, dtype=np.float64), np.asarray(b.tet_indices, dtype=np.int64).reshape(-1, 4)
 
@@ -147,7 +155,9 @@ class SceneWriter:
             prim.CreateAttribute("physics:masses", self.Sdf.ValueTypeNames.FloatArray).Set(
                 Vt.FloatArray.FromNumpy(np.asarray(masses, dtype=np.float32))
             )
-            prim.CreateAttribute("physics:masses:elementType", self.Sdf.ValueTypeNames.Token, variability=self.Sdf.VariabilityUniform).Set("point")
+            prim.CreateAttribute(
+                "physics:masses:elementType", self.Sdf.ValueTypeNames.Token, variability=self.Sdf.VariabilityUniform
+            ).Set("point")
         self._fixed(prim, fixed)
         self._bind(prim, material)
         return prim
@@ -165,7 +175,9 @@ class SceneWriter:
         mesh.GetFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(np.asarray(indices, dtype=np.int32)))
         mesh.CreateDoubleSidedAttr(True)
         prim.CreateAttribute("physics:thicknesses", self.Sdf.ValueTypeNames.FloatArray).Set([thickness])
-        prim.CreateAttribute("physics:thicknesses:elementType", self.Sdf.ValueTypeNames.Token, variability=self.Sdf.VariabilityUniform).Set("constant")
+        prim.CreateAttribute(
+            "physics:thicknesses:elementType", self.Sdf.ValueTypeNames.Token, variability=self.Sdf.VariabilityUniform
+        ).Set("constant")
         self._fixed(prim, fixed)
         self._bind(prim, material)
         return prim
@@ -286,7 +298,14 @@ def soft_cube() -> Path:
         frames=90,
         requires="contacts",
     )
-    w.settings(iterations=10, substeps=4, particle_radius=0.005, soft_contact_ke=1.0e4, soft_contact_kd=0.0, soft_contact_mu=0.5)
+    w.settings(
+        iterations=10,
+        substeps=4,
+        particle_radius=0.005,
+        soft_contact_ke=1.0e4,
+        soft_contact_kd=0.0,
+        soft_contact_mu=0.5,
+    )
     points, tets = tet_grid((-0.1, -0.1, 0.3), (4, 4, 4), (0.2, 0.2, 0.2))
     w.tetmesh("Cube", points, tets, w.volume_material("Rubber", 1.0e5, 0.4, 1000.0))
     w.ground(w.contact_material("Floor", stiffness=1.0e4, friction=0.5))
@@ -302,8 +321,14 @@ def cloth_drape() -> Path:
         requires="contacts",
     )
     w.settings(
-        iterations=10, substeps=10, soft_contact_ke=1.0e3, soft_contact_kd=0.0, soft_contact_mu=0.3,
-        self_contact=True, self_contact_radius=0.005, self_contact_margin=0.01,
+        iterations=10,
+        substeps=10,
+        soft_contact_ke=1.0e3,
+        soft_contact_kd=0.0,
+        soft_contact_mu=0.3,
+        self_contact=True,
+        self_contact_radius=0.005,
+        self_contact_margin=0.01,
     )
     points, counts, indices = quad_grid((-0.5, -0.5, 0.8), (20, 20), (1.0, 1.0))
     material = w.surface_material("Cotton", stretch=1.0e3, bend=1.0e-4, density=200.0)
@@ -323,8 +348,15 @@ def mass_ratio() -> Path:
         requires="contacts",
     )
     w.settings(
-        iterations=20, substeps=4, particle_radius=0.005, soft_contact_ke=1.0e6, soft_contact_kd=0.0, soft_contact_mu=0.5,
-        self_contact=True, self_contact_radius=0.002, self_contact_margin=0.006,
+        iterations=20,
+        substeps=4,
+        particle_radius=0.005,
+        soft_contact_ke=1.0e6,
+        soft_contact_kd=0.0,
+        soft_contact_mu=0.5,
+        self_contact=True,
+        self_contact_radius=0.002,
+        self_contact_margin=0.006,
     )
     points, tets = tet_grid((-0.1, -0.1, 0.005), (3, 3, 3), (0.2, 0.2, 0.2))
     w.tetmesh("Light", points, tets, w.volume_material("Light", 1.0e7, 0.3, 100.0))

@@ -105,7 +105,9 @@ class ExampleRun:
         from newton.solvers import SolverBase
 
         held = vars(self.example).values() if self.example is not None else ()
-        return sorted({f"{type(v).__module__.split('.')[0]}.{type(v).__name__}" for v in held if isinstance(v, SolverBase)})
+        return sorted(
+            {f"{type(v).__module__.split('.')[0]}.{type(v).__name__}" for v in held if isinstance(v, SolverBase)}
+        )
 
     def summary(self) -> str:
         solvers = ", ".join(self.solvers()) or "no solver attribute"
@@ -156,6 +158,7 @@ def run_example(name: str, argv: list[str], solver: str = "newton_vbd") -> Examp
     import newton.solvers
 
     import newton_vbd
+
     from .cli import UserError
 
     table = examples()

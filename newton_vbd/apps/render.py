@@ -18,9 +18,8 @@ import itertools
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 import newton
+import numpy as np
 
 from .files import write_atomically
 
@@ -66,12 +65,14 @@ def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     p = _transform(a, b[None, :3])[0]
     x1, y1, z1, w1 = a[3:7]
     x2, y2, z2, w2 = b[3:7]
-    q = np.array([
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-    ])
+    q = np.array(
+        [
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        ]
+    )
     return np.concatenate([p, q])
 
 
@@ -118,7 +119,9 @@ def _shape_mesh(model, s: int, geo: int, scale: np.ndarray) -> tuple[np.ndarray,
         src = model.shape_source[s]
         if src is None:
             return None
-        return np.asarray(src.vertices, dtype=np.float64) * scale, np.asarray(src.indices, dtype=np.int64).reshape(-1, 3)
+        return np.asarray(src.vertices, dtype=np.float64) * scale, np.asarray(src.indices, dtype=np.int64).reshape(
+            -1, 3
+        )
     return None
 
 
@@ -233,7 +236,12 @@ def _draw(ax, model, frame: Frame, lo: np.ndarray, hi: np.ndarray, title: str | 
             edges.append(np.tile([0.0, 0.0, 0.0, 0.15], (len(tris), 1)))
     if polys:
         ax.add_collection3d(
-            Poly3DCollection(np.concatenate(polys), facecolors=np.concatenate(colors), edgecolors=np.concatenate(edges), linewidths=0.2)
+            Poly3DCollection(
+                np.concatenate(polys),
+                facecolors=np.concatenate(colors),
+                edgecolors=np.concatenate(edges),
+                linewidths=0.2,
+            )
         )
     if len(scene.lines):
         ax.add_collection3d(Line3DCollection(scene.lines, colors=[_DEFORMABLE_COLOR], linewidths=1.5))

@@ -83,13 +83,21 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
         return
     import newton_vbd
 
-    parser.add_argument("scene", nargs="?", default=None, help=f"a .usda file or a shipped scene name (default: {DEFAULT_SCENE})")
+    parser.add_argument(
+        "scene", nargs="?", default=None, help=f"a .usda file or a shipped scene name (default: {DEFAULT_SCENE})"
+    )
     parser.add_argument("--frames", type=_positive_int, default=None, help="frames to simulate (default: the scene's)")
-    parser.add_argument("--substeps", type=_positive_int, default=None, help="solver steps per frame (default: the scene's)")
-    parser.add_argument("--iterations", type=_positive_int, default=None, help="iterations per step (default: the scene's)")
+    parser.add_argument(
+        "--substeps", type=_positive_int, default=None, help="solver steps per frame (default: the scene's)"
+    )
+    parser.add_argument(
+        "--iterations", type=_positive_int, default=None, help="iterations per step (default: the scene's)"
+    )
     parser.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's)")
     parser.add_argument("--out", default="out", help="output directory (default: out)")
-    parser.add_argument("--solver", default="newton_vbd", choices=sorted(newton_vbd.solvers()), help="solver (default: newton_vbd)")
+    parser.add_argument(
+        "--solver", default="newton_vbd", choices=sorted(newton_vbd.solvers()), help="solver (default: newton_vbd)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -152,7 +160,11 @@ def list_scenes() -> int:
     for name, path in scenes.items():
         info = scene_info(path)
         first = info.doc.split(": ")[0].rstrip(".")
-        tags = [tag for tag in ("default" if name == DEFAULT_SCENE else "", f"needs {info.requires}" if info.requires else "") if tag]
+        tags = [
+            tag
+            for tag in ("default" if name == DEFAULT_SCENE else "", f"needs {info.requires}" if info.requires else "")
+            if tag
+        ]
         print(f"{name:<{width}}  {first}{'  [' + ', '.join(tags) + ']' if tags else ''}")
     print(f"\nrun one: newton-vbd run NAME (files in {scenes_dir()})")
     return 0
@@ -410,7 +422,9 @@ class Outputs:
         from newton_vbd.apps import render
 
         last = record.snapshots[-1]
-        render.save_frame(model, last, self.files["last_png"], f"{self.stem}: frame {record.frames_done}, t = {last.time:.2f} s")
+        render.save_frame(
+            model, last, self.files["last_png"], f"{self.stem}: frame {record.frames_done}, t = {last.time:.2f} s"
+        )
         render.save_frames(model, _pick(record.snapshots, SNAPSHOTS), self.files["frames_png"])
         write_json(self.files["summary"], summary)
 
@@ -432,7 +446,10 @@ def run(args: argparse.Namespace) -> int:
     sim = Simulation(scene, solver, substeps, device)
 
     outputs = Outputs(Path(args.out), path.stem)
-    with outputs.recording(scene.model, scene.fps) as viewer, _progress(frames, path.stem, args.no_progress) as progress:
+    with (
+        outputs.recording(scene.model, scene.fps) as viewer,
+        _progress(frames, path.stem, args.no_progress) as progress,
+    ):
         record = simulate(sim, frames, viewer, progress)
     summary = _summary(scene, args.solver, sim, iterations, device, frames, record, outputs.files)
     outputs.write_pictures_and_summary(scene.model, record, summary)

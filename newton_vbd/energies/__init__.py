@@ -93,8 +93,18 @@ def _kind(module: ModuleType, name: str, corners: int, newton: str, data_type: t
         return getattr(module, f"{prefix}_{suffix}")
 
     return ElementKind(
-        name, corners, newton, data_type, get("energy"), get("force_hessian"), get("view"), get("upload"),
-        get("active"), get("validate"), module, **kw,
+        name,
+        corners,
+        newton,
+        data_type,
+        get("energy"),
+        get("force_hessian"),
+        get("view"),
+        get("upload"),
+        get("active"),
+        get("validate"),
+        module,
+        **kw,
     )
 
 

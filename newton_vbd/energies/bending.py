@@ -19,9 +19,9 @@ dropped. It is exact where θ = θ₀ and θ = θᵗ, and PSD everywhere.
 import numpy as np
 import warp as wp
 
-from .float64 import ElementBlock, Terms, dot, norm, np64, skew
 from ..checks import check_finite_nonnegative, first_bad, host
 from ..types import BendingData, Elements
+from .float64 import ElementBlock, Terms, dot, norm, np64, skew
 
 _MIN_AREA2 = 1.0e-20  # [m⁴] ‖n‖² below this: degenerate triangle, no bending force
 
@@ -86,7 +86,9 @@ def bending_energy(
     rest_length = data.rest_length[element]
     bend = theta - data.rest_angle[element]
     rate = _wrap_angle(theta - _dihedral(p0, p1, p2, p3))
-    return 0.5 * rest_length * (data.properties[element, 0] * bend * bend + data.properties[element, 1] / dt * rate * rate)
+    return (
+        0.5 * rest_length * (data.properties[element, 0] * bend * bend + data.properties[element, 1] / dt * rate * rate)
+    )
 
 
 @wp.func
@@ -170,7 +172,6 @@ def bending_validate(model, rows: np.ndarray) -> None:
     bad = first_bad(~np.isfinite(host(model.edge_rest_angle)))
     if bad is not None:
         raise ValueError(f"model.edge_rest_angle[{bad}] is not finite; use the rest dihedral angle in radians")
-
 
 
 # ---------------------------------------------------------------- float64 reference

@@ -20,9 +20,19 @@ import math
 import numpy as np
 import warp as wp
 
-from .float64 import ElementBlock, Terms, chain_stress_hessian, corner_gradient, deformation, green_strain, norm, np64, strain_prev
 from ..checks import MIN_REST_MEASURE, check_finite_nonnegative, first_bad, host
 from ..types import Elements, TriangleData
+from .float64 import (
+    ElementBlock,
+    Terms,
+    chain_stress_hessian,
+    corner_gradient,
+    deformation,
+    green_strain,
+    norm,
+    np64,
+    strain_prev,
+)
 
 
 @wp.func
@@ -170,7 +180,6 @@ def membrane_validate(model, rows: np.ndarray) -> None:
         "model.tri_materials[:, :3] (mu, lambda, damping)",
         "Lamé parameters and damping must be >= 0",
     )
-
 
 
 # ---------------------------------------------------------------- float64 reference

@@ -9,9 +9,9 @@ compressed spring, is clamped at 0 (the block stays PSD).
 import numpy as np
 import warp as wp
 
-from .float64 import ElementBlock, Terms, norm, np64
 from ..checks import check_finite_nonnegative, host
 from ..types import Elements, SpringData
+from .float64 import ElementBlock, Terms, norm, np64
 
 _MIN_LENGTH = 1.0e-12  # [m] coincident endpoints: no direction, no force
 
@@ -99,7 +99,6 @@ def spring_validate(model, rows: np.ndarray) -> None:
     check_finite_nonnegative(host(model.spring_damping), "model.spring_damping", "use 0 for no damping")
 
 
-
 # ---------------------------------------------------------------- float64 reference
 # The same energy in NumPy float64 for newton_vbd.reference (conventions in energies/float64.py).
 
@@ -107,8 +106,10 @@ def spring_validate(model, rows: np.ndarray) -> None:
 def reference_block(model, rows: np.ndarray) -> ElementBlock:
     """Every spring of ``model`` (all carry energy), float64."""
     n = rows.shape[0]
-    data = {name: np64(getattr(model, f"spring_{name}"), (n,)) if n else np.zeros(0)
-            for name in ("rest_length", "stiffness", "damping")}
+    data = {
+        name: np64(getattr(model, f"spring_{name}"), (n,)) if n else np.zeros(0)
+        for name in ("rest_length", "stiffness", "damping")
+    }
     return ElementBlock(rows, data)
 
 
@@ -121,25 +122,25 @@ def reference_terms(X, X_prev, data, dt, prev=None, scales=True) -> Terms:
     prev = reference_prev(X_prev, data) if prev is None else prev
     k, kd, l0, lt = data["stiffness"], data["damping"], data["rest_length"], prev["length"]
     d = X[:, 0] - X[:, 1]
-    l = norm(d)
-    stretch, rate = l - l0, l - lt
+    length = norm(d)
+    stretch, rate = length - l0, length - lt
     energy = 0.5 * k * stretch**2 + 0.5 * kd / dt * rate**2
     dE_dl = k * stretch + kd / dt * rate
-    g_a = (dE_dl / np.where(l > 0.0, l, 1.0))[:, None] * d
+    g_a = (dE_dl / np.where(length > 0.0, length, 1.0))[:, None] * d
     terms = Terms(energy, np.stack([g_a, -g_a], axis=1))
     if scales:
-        terms.energy_scale = 0.5 * k * (l + l0) ** 2 + 0.5 * kd / dt * (l + lt) ** 2
-        terms.gradient_scale = k * (l + l0) + kd / dt * (l + lt)
+        terms.energy_scale = 0.5 * k * (length + l0) ** 2 + 0.5 * kd / dt * (length + lt) ** 2
+        terms.gradient_scale = k * (length + l0) + kd / dt * (length + lt)
     return terms
 
 
 def reference_hessian(X, data, prev, dt) -> np.ndarray:
     k, kd, l0, lt = data["stiffness"], data["damping"], data["rest_length"], prev["length"]
     d = X[:, 0] - X[:, 1]
-    l = norm(d)
-    safe_l = np.where(l > 0.0, l, 1.0)
+    length = norm(d)
+    safe_l = np.where(length > 0.0, length, 1.0)
     n_hat = d / safe_l[:, None]
-    dE_dl = k * (l - l0) + kd / dt * (l - lt)
+    dE_dl = k * (length - l0) + kd / dt * (length - lt)
     nn = n_hat[:, :, None] * n_hat[:, None, :]
     H_aa = (k + kd / dt)[:, None, None] * nn + (dE_dl / safe_l)[:, None, None] * (np.eye(3) - nn)
     return np.block([[H_aa, -H_aa], [-H_aa, H_aa]])

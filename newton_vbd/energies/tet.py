@@ -20,9 +20,19 @@ import math
 import numpy as np
 import warp as wp
 
-from .float64 import ElementBlock, Terms, chain_stress_hessian, corner_gradient, deformation, green_strain, norm, np64, strain_prev
 from ..checks import MIN_REST_MEASURE, check_finite_nonnegative, first_bad, host
 from ..types import Elements, TetData
+from .float64 import (
+    ElementBlock,
+    Terms,
+    chain_stress_hessian,
+    corner_gradient,
+    deformation,
+    green_strain,
+    norm,
+    np64,
+    strain_prev,
+)
 
 
 @wp.func
@@ -201,9 +211,10 @@ def tet_validate(model, rows: np.ndarray) -> None:
             f"{np.count_nonzero(volume < 0.0)} inverted tets); swap two of its vertices so the rest volume is positive"
         )
     check_finite_nonnegative(
-        host(model.tet_materials), "model.tet_materials (mu, lambda, damping)", "Lamé parameters and damping must be >= 0"
+        host(model.tet_materials),
+        "model.tet_materials (mu, lambda, damping)",
+        "Lamé parameters and damping must be >= 0",
     )
-
 
 
 # ---------------------------------------------------------------- float64 reference
@@ -247,9 +258,10 @@ def reference_terms(X, X_prev, data, dt, prev=None, scales=True) -> Terms:
     terms = Terms(energy, corner_gradient(P @ np.swapaxes(inv_dm, 1, 2)))
     if scales:
         g_abs = 0.5 * (norm_F**2 + prev["norm_F"] ** 2) + math.sqrt(3.0)
-        terms.energy_scale = vol * (
-            0.5 * mu * (norm_F**2 + 3.0) + 0.5 * lam_p * (np.abs(J) + alpha) ** 2 + mu**2 / (2.0 * lam_p)
-        ) + c_damp * g_abs**2
+        terms.energy_scale = (
+            vol * (0.5 * mu * (norm_F**2 + 3.0) + 0.5 * lam_p * (np.abs(J) + alpha) ** 2 + mu**2 / (2.0 * lam_p))
+            + c_damp * g_abs**2
+        )
         p_abs = vol * (mu * norm_F + lam_p * (np.abs(J) + alpha) * norm(cof, (1, 2))) + 2.0 * c_damp * norm_F * g_abs
         terms.gradient_scale = norm(inv_dm, (1, 2)) * p_abs
     return terms

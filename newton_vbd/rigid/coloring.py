@@ -163,17 +163,32 @@ class BodyColoring:
         n, device = self.color.shape[0], self.color.device
         if n == 0:
             return
-        wp.launch(_reset, dim=n, inputs=[self._body_solved],
-                  outputs=[self.color, self._forbidden, self._candidate, self._degree], device=device)
+        wp.launch(
+            _reset,
+            dim=n,
+            inputs=[self._body_solved],
+            outputs=[self.color, self._forbidden, self._candidate, self._degree],
+            device=device,
+        )
         m = self.edges.shape[0]
         if m:
             wp.launch(_count_degree, dim=m, inputs=[self.edges], outputs=[self._degree], device=device)
         for r in range(self.rounds):
             if m:
-                wp.launch(_scan_edges, dim=m, inputs=[self.max_colors, self.edges, self._degree],
-                          outputs=[self.color, self._forbidden, self._candidate], device=device)
-            wp.launch(_assign, dim=n, inputs=[self.max_colors, int(r == self.rounds - 1)],
-                      outputs=[self.color, self._forbidden, self._candidate], device=device)
+                wp.launch(
+                    _scan_edges,
+                    dim=m,
+                    inputs=[self.max_colors, self.edges, self._degree],
+                    outputs=[self.color, self._forbidden, self._candidate],
+                    device=device,
+                )
+            wp.launch(
+                _assign,
+                dim=n,
+                inputs=[self.max_colors, int(r == self.rounds - 1)],
+                outputs=[self.color, self._forbidden, self._candidate],
+                device=device,
+            )
         self.report[0:2].zero_()
         wp.launch(_report, dim=n, inputs=[self.max_colors, self.color], outputs=[self.report], device=device)
         wp.launch(_report_serial_max, dim=1, inputs=[], outputs=[self.report], device=device)

@@ -39,8 +39,16 @@ def _wrap(angle: float) -> float:
 
 
 @wp.func
-def axis_coordinate(side: int, F_p: wp.transform, F_c: wp.transform, c_p: wp.vec3, c_c: wp.vec3,
-                    u_joint: wp.vec3, perp_joint: wp.vec3, angular: int):
+def axis_coordinate(
+    side: int,
+    F_p: wp.transform,
+    F_c: wp.transform,
+    c_p: wp.vec3,
+    c_c: wp.vec3,
+    u_joint: wp.vec3,
+    perp_joint: wp.vec3,
+    angular: int,
+):
     """(s, ∂s/∂c, ∂s/∂θ) of one axis on ``side`` (module docstring)."""
     q_p = wp.transform_get_rotation(F_p)
     o_c = wp.transform_get_translation(F_c)
@@ -62,8 +70,17 @@ def axis_coordinate(side: int, F_p: wp.transform, F_c: wp.transform, c_p: wp.vec
 
 
 @wp.func
-def axis_energy(s: float, start: float, angular: int, limit: wp.vec4, mode: int, gain: wp.vec2,
-                target: wp.vec2, passive: wp.vec3, dt: float):
+def axis_energy(
+    s: float,
+    start: float,
+    angular: int,
+    limit: wp.vec4,
+    mode: int,
+    gain: wp.vec2,
+    target: wp.vec2,
+    passive: wp.vec3,
+    dt: float,
+):
     """(e'(s), e''(s)) of the axis's limit, drive and passive spring (module docstring)."""
     moved = s - start
     rest = s - passive[2]
@@ -114,8 +131,9 @@ def axis_block(
     """(f, τ, A, B, C) of axis ``k`` on ``side``: −e' ∂s and e'' ∂s ∂sᵀ in blocks."""
     angular = axis_angular[k]
     s, j_lin, j_ang = axis_coordinate(side, F_p, F_c, c_p, c_c, axis_dir[k], axis_perp[k], angular)
-    g, kk = axis_energy(s, axis_start[k], angular, axis_limit[k], axis_mode[k], axis_gain[k], axis_target[k],
-                        axis_passive[k], dt)
+    g, kk = axis_energy(
+        s, axis_start[k], angular, axis_limit[k], axis_mode[k], axis_gain[k], axis_target[k], axis_passive[k], dt
+    )
     return -g * j_lin, -g * j_ang, kk * wp.outer(j_lin, j_lin), kk * wp.outer(j_lin, j_ang), kk * wp.outer(j_ang, j_ang)
 
 

@@ -83,7 +83,7 @@ class _ModelJoints:
 
 def _unit_axes(mj: _ModelJoints, j: int, first: int, count: int) -> np.ndarray:
     """The ``count`` joint axes from DOF ``first``, normalized; raises unless finite, nonzero, orthogonal."""
-    axes = mj.axis[first:first + count].copy()
+    axes = mj.axis[first : first + count].copy()
     for i, a in enumerate(axes):
         norm = np.linalg.norm(a)
         if not np.isfinite(norm) or norm < 1e-9:
@@ -91,8 +91,10 @@ def _unit_axes(mj: _ModelJoints, j: int, first: int, count: int) -> np.ndarray:
         axes[i] = a / norm
     gram = np.abs(axes @ axes.T - np.eye(count))
     if count > 1 and gram.max() > _ORTHOGONAL:
-        raise ValueError(f"{mj.where(j)} has non-orthogonal axes {axes.tolist()}; newton_vbd models "
-                         "orthogonal D6 axes only: author them orthogonal")
+        raise ValueError(
+            f"{mj.where(j)} has non-orthogonal axes {axes.tolist()}; newton_vbd models "
+            "orthogonal D6 axes only: author them orthogonal"
+        )
     return axes
 
 
@@ -121,12 +123,24 @@ def _describe(mj: _ModelJoints, j: int) -> _Joint:
     """The device fields of joint ``j`` (modeled type), validated."""
     t, (n_lin, n_ang), start = int(mj.type[j]), (int(x) for x in mj.dof_dim[j]), int(mj.qd_start[j])
     zero = np.zeros((3, 3))
-    joint = _Joint(_KINDS[t], np.zeros(3), 0, zero.copy(), 0, zero.copy(), (-1.0, -1.0), np.zeros((2, 6)),
-                   np.array([0.0, 0.0, 0.0, 1.0]), [])
+    joint = _Joint(
+        _KINDS[t],
+        np.zeros(3),
+        0,
+        zero.copy(),
+        0,
+        zero.copy(),
+        (-1.0, -1.0),
+        np.zeros((2, 6)),
+        np.array([0.0, 0.0, 0.0, 1.0]),
+        [],
+    )
     expected = {int(JointType.REVOLUTE): (0, 1), int(JointType.PRISMATIC): (1, 0), int(JointType.ROD): (3, 3)}.get(t)
     if expected is not None and (n_lin, n_ang) != expected:
-        raise ValueError(f"{mj.where(j)} has dof_dim {(n_lin, n_ang)}, expected {expected}; "
-                         f"add it with ModelBuilder.add_joint_{_name(t).lower()}")
+        raise ValueError(
+            f"{mj.where(j)} has dof_dim {(n_lin, n_ang)}, expected {expected}; "
+            f"add it with ModelBuilder.add_joint_{_name(t).lower()}"
+        )
     if t == int(JointType.REVOLUTE):
         joint.axis = _unit_axes(mj, j, start, 1)[0]
         joint.modeled_dofs = [(0, joint.axis, True)]
@@ -139,8 +153,8 @@ def _describe(mj: _ModelJoints, j: int) -> _Joint:
         if n_ang == 1:
             joint.modeled_dofs.append((n_lin, ang[0], True))
     elif t == int(JointType.ROD):
-        joint.rod = np.stack([mj.target_ke[start:start + 6], mj.target_kd[start:start + 6]])
-        rest = mj.rest_q[int(mj.q_start[j]) + 3:int(mj.q_start[j]) + 7].astype(np.float64)
+        joint.rod = np.stack([mj.target_ke[start : start + 6], mj.target_kd[start : start + 6]])
+        rest = mj.rest_q[int(mj.q_start[j]) + 3 : int(mj.q_start[j]) + 7].astype(np.float64)
         joint.rod_rest = rest / np.linalg.norm(rest)
         joint.modeled_dofs = [(i, None, False) for i in range(6)]  # the material, used above
     elif t == int(JointType.DISTANCE):
@@ -168,8 +182,10 @@ def _validate_types(mj: _ModelJoints) -> None:
     for j in range(mj.count):
         t = int(mj.type[j])
         if t not in _KINDS and t != int(JointType.FREE):
-            raise ValueError(f"{mj.where(j)} has an unknown joint type {t}; newton_vbd models "
-                             f"{', '.join(_name(k) for k in _KINDS)} and FREE joints")
+            raise ValueError(
+                f"{mj.where(j)} has an unknown joint type {t}; newton_vbd models "
+                f"{', '.join(_name(k) for k in _KINDS)} and FREE joints"
+            )
 
 
 @dataclass(frozen=True)
@@ -183,8 +199,9 @@ class JointSet:
     axis_joint: wp.array  # [axis_count] int32: the (kept) joint of each limit/drive axis
 
     @classmethod
-    def from_model(cls, model: Model, body_solved: np.ndarray, dual: bool = False,
-                   stabilization: float = 0.0) -> JointSet:
+    def from_model(
+        cls, model: Model, body_solved: np.ndarray, dual: bool = False, stabilization: float = 0.0
+    ) -> JointSet:
         """Validate ``model``'s joints and upload the ones that act on a solved (dynamic) body.
 
         Raises:
@@ -219,8 +236,11 @@ class JointSet:
 
         def upload(values, dtype, shape=()):
             values = np.asarray(values, dtype=np.float32 if dtype not in (wp.int32,) else np.int32)
-            return wp.array(values.reshape((len(values),) + shape) if len(values) else np.zeros((0,) + shape),
-                            dtype=dtype, device=device)
+            return wp.array(
+                values.reshape((len(values),) + shape) if len(values) else np.zeros((0,) + shape),
+                dtype=dtype,
+                device=device,
+            )
 
         data = JointData()
         data.parent = upload(mj.parent[keep], wp.int32)
@@ -247,17 +267,28 @@ class JointSet:
             setattr(data, name, wp.zeros(len(keep), dtype=wp.vec3, device=device))
         cls._upload_body_lists(data, model, mj, keep, body_solved)
         axis_joint = cls._upload_axes(data, mj, keep, described, device)
-        edges = [(mj.parent[j], mj.child[j]) for j in keep
-                 if mj.parent[j] >= 0 and body_solved[mj.parent[j]] and body_solved[mj.child[j]]]
-        return cls(data=data, count=len(keep), edges=np.array(edges, np.int32).reshape(-1, 2),
-                   axis_count=len(axis_joint), axis_joint=wp.array(np.array(axis_joint, np.int32), dtype=wp.int32,
-                                                                   device=device))
+        edges = [
+            (mj.parent[j], mj.child[j])
+            for j in keep
+            if mj.parent[j] >= 0 and body_solved[mj.parent[j]] and body_solved[mj.child[j]]
+        ]
+        return cls(
+            data=data,
+            count=len(keep),
+            edges=np.array(edges, np.int32).reshape(-1, 2),
+            axis_count=len(axis_joint),
+            axis_joint=wp.array(np.array(axis_joint, np.int32), dtype=wp.int32, device=device),
+        )
 
     @staticmethod
     def _upload_body_lists(data, model, mj, keep, body_solved) -> None:
         """Per-body CSR of (joint, side) for the solved ends."""
-        ends = [(b, 2 * k + side) for k, j in enumerate(keep) for side, b in enumerate((mj.parent[j], mj.child[j]))
-                if b >= 0 and body_solved[b]]
+        ends = [
+            (b, 2 * k + side)
+            for k, j in enumerate(keep)
+            for side, b in enumerate((mj.parent[j], mj.child[j]))
+            if b >= 0 and body_solved[b]
+        ]
         counts = np.zeros(model.body_count + 1, np.int32)
         for b, _ in ends:
             counts[b + 1] += 1
@@ -286,14 +317,15 @@ class JointSet:
         limit = np.array([mj.has_limit(d) for d in dofs], bool)
         data.axis_offsets = wp.array(np.array(offsets, np.int32), dtype=wp.int32, device=device)
         data.axis_dir = wp.array(np.array([r[3] for r in rows]).reshape(n, 3), dtype=wp.vec3, device=device)
-        data.axis_perp = wp.array(np.array([_perpendicular(r[3]) for r in rows]).reshape(n, 3), dtype=wp.vec3,
-                                  device=device)
+        data.axis_perp = wp.array(
+            np.array([_perpendicular(r[3]) for r in rows]).reshape(n, 3), dtype=wp.vec3, device=device
+        )
         data.axis_angular = wp.array(np.array([int(r[4]) for r in rows], np.int32), dtype=wp.int32, device=device)
-        lim = np.stack([per_dof(mj.lower), per_dof(mj.upper), per_dof(mj.limit_ke) * limit,
-                        per_dof(mj.limit_kd) * limit], axis=-1).reshape(n, 4)
+        lim = np.stack(
+            [per_dof(mj.lower), per_dof(mj.upper), per_dof(mj.limit_ke) * limit, per_dof(mj.limit_kd) * limit], axis=-1
+        ).reshape(n, 4)
         data.axis_limit = wp.array(lim, dtype=wp.vec4, device=device)
-        data.axis_mode = wp.array(np.where(drive, per_dof(mj.mode), 0).astype(np.int32), dtype=wp.int32,
-                                  device=device)
+        data.axis_mode = wp.array(np.where(drive, per_dof(mj.mode), 0).astype(np.int32), dtype=wp.int32, device=device)
         gains = np.stack([per_dof(mj.target_ke), per_dof(mj.target_kd)], axis=-1).reshape(n, 2)
         data.axis_gain = wp.array(gains, dtype=wp.vec2, device=device)
         data.axis_q_index = wp.array(np.array([r[2] for r in rows], np.int32), dtype=wp.int32, device=device)

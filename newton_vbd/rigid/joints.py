@@ -200,8 +200,13 @@ def vector_block(J_lin: wp.mat33, J_ang: wp.mat33, gradient: wp.vec3, K: wp.mat3
 @wp.func
 def scalar_block(j_lin: wp.vec3, j_ang: wp.vec3, gradient: float, k: float):
     """(f, τ, A, B, C) of a potential e(s) with ∂s/∂(c, θ) = (j_lin, j_ang), e' = gradient, e'' ≈ k."""
-    return (-gradient * j_lin, -gradient * j_ang, k * wp.outer(j_lin, j_lin), k * wp.outer(j_lin, j_ang),
-            k * wp.outer(j_ang, j_ang))
+    return (
+        -gradient * j_lin,
+        -gradient * j_ang,
+        k * wp.outer(j_lin, j_lin),
+        k * wp.outer(j_lin, j_ang),
+        k * wp.outer(j_ang, j_ang),
+    )
 
 
 @wp.func
@@ -275,8 +280,9 @@ def rod_strains(F_p: wp.transform, F_c: wp.transform, rest: wp.quat):
 
 
 @wp.func
-def _rod(side: int, j: int, joints: JointData, F_p: wp.transform, F_c: wp.transform, c_p: wp.vec3, c_c: wp.vec3,
-         dt: float):
+def _rod(
+    side: int, j: int, joints: JointData, F_p: wp.transform, F_c: wp.transform, c_p: wp.vec3, c_c: wp.vec3, dt: float
+):
     """E = ½ Σ ke_i y_i² + ½ Σ ke_i φ_i² plus the dampers kd_i/(2h) (· − ·_t)², diagonal in (y, φ):
     ∂y/∂(c_p, θ_p) = (−R_pᵀ, R_pᵀ[o_c − c_p]×), ∂y/∂(c_c, θ_c) = (R_pᵀ, −R_pᵀ[r_c]×) and
     ∂φ/∂θ_c = J_r⁻¹(φ) R_cᵀ = −∂φ/∂θ_p (right and left perturbations of q_rest⁻¹ q_p⁻¹ q_c)."""
@@ -304,8 +310,9 @@ def _rod(side: int, j: int, joints: JointData, F_p: wp.transform, F_c: wp.transf
 
 
 @wp.func
-def _projected_linear(side: int, F_p: wp.transform, F_c: wp.transform, c_p: wp.vec3, c_c: wp.vec3,
-                      P: wp.mat33, K: wp.mat33, lam: wp.vec3):
+def _projected_linear(
+    side: int, F_p: wp.transform, F_c: wp.transform, c_p: wp.vec3, c_c: wp.vec3, P: wp.mat33, K: wp.mat33, lam: wp.vec3
+):
     """E = ½ yᵀ K y + λᵀ y, y = P d with P turning with the parent: ∂y/∂θ_p = P[o_c − c_p]× − [y]×."""
     o_c = wp.transform_get_translation(F_c)
     y = P * (o_c - wp.transform_get_translation(F_p))
@@ -328,8 +335,9 @@ def _universal(side: int, q_p: wp.quat, q_c: wp.quat, axes: wp.mat33, K: wp.mat3
 
 
 @wp.func
-def _distance(side: int, F_p: wp.transform, F_c: wp.transform, c_p: wp.vec3, c_c: wp.vec3,
-              bounds: wp.vec2, K: wp.mat33):
+def _distance(
+    side: int, F_p: wp.transform, F_c: wp.transform, c_p: wp.vec3, c_c: wp.vec3, bounds: wp.vec2, K: wp.mat33
+):
     """E = ½ k (ℓ − clamp(ℓ, lo, hi))², ℓ = ‖d‖: ∂ℓ/∂(c, θ) = ±(n, r × n), n = d/ℓ."""
     o_p = wp.transform_get_translation(F_p)
     o_c = wp.transform_get_translation(F_c)
@@ -378,8 +386,9 @@ def _angular_generic(side: int, j: int, joints: JointData, q_p: wp.quat, q_c: wp
 
 
 @wp.func
-def _structural_block(side: int, j: int, joints: JointData, F_p: wp.transform, F_c: wp.transform,
-                      c_p: wp.vec3, c_c: wp.vec3, dt: float):
+def _structural_block(
+    side: int, j: int, joints: JointData, F_p: wp.transform, F_c: wp.transform, c_p: wp.vec3, c_c: wp.vec3, dt: float
+):
     """(f, τ, A, B, C) of the joint's own potential (module docstring) on one side."""
     o_p = wp.transform_get_translation(F_p)
     o_c = wp.transform_get_translation(F_c)
@@ -472,9 +481,24 @@ def joint_block(
     F_p, F_c, c_p, c_c = joint_frames(j, joints, body_q, body_com)
     f, tau, A, B, C = _structural_block(side, j, joints, F_p, F_c, c_p, c_c, dt)
     for k in range(joints.axis_offsets[j], joints.axis_offsets[j + 1]):
-        fa, ta, Aa, Ba, Ca = axis_block(k, side, F_p, F_c, c_p, c_c, joints.axis_dir, joints.axis_perp,
-                                        joints.axis_angular, joints.axis_limit, joints.axis_mode, joints.axis_gain,
-                                        joints.axis_start, joints.axis_target, joints.axis_passive, dt)
+        fa, ta, Aa, Ba, Ca = axis_block(
+            k,
+            side,
+            F_p,
+            F_c,
+            c_p,
+            c_c,
+            joints.axis_dir,
+            joints.axis_perp,
+            joints.axis_angular,
+            joints.axis_limit,
+            joints.axis_mode,
+            joints.axis_gain,
+            joints.axis_start,
+            joints.axis_target,
+            joints.axis_passive,
+            dt,
+        )
         f += fa
         tau += ta
         A += Aa

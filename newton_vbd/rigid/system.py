@@ -50,14 +50,14 @@ import numpy as np
 import warp as wp
 from newton import BodyFlags, Contacts, Control, Model, State
 
-from .coloring import BodyColoring
 from ..config import INITIALIZATIONS, RigidConfig, VBDConfig
 from ..coupling import body_coupling, clear_body_coupling
 from ..types import BodyCoupling
+from .coloring import BodyColoring
+from .contacts import RigidContactData, contact_block, fill_body_contacts, prepare_contacts
 from .joint_axes import axis_step_start
 from .joint_model import JointSet
 from .joints import JointData, joint_block, joint_stiffness, update_joint_duals
-from .contacts import RigidContactData, contact_block, fill_body_contacts, prepare_contacts
 from .math import body_com_world, quat_exp, quat_log, solve_block6, world_inertia
 
 wp.set_module_options({"enable_backward": False})
@@ -357,12 +357,15 @@ def validate_bodies(model: Model) -> np.ndarray:
             )
         if not solved[b]:
             continue
-        I = inertia[b]
-        if not np.isfinite(I).all() or np.abs(I - I.T).max() > 1e-6 * max(np.abs(I).max(), 1e-30) \
-                or np.linalg.eigvalsh(0.5 * (I + I.T)).min() <= 0.0:
+        inertia_b = inertia[b]
+        if (
+            not np.isfinite(inertia_b).all()
+            or np.abs(inertia_b - inertia_b.T).max() > 1e-6 * max(np.abs(inertia_b).max(), 1e-30)
+            or np.linalg.eigvalsh(0.5 * (inertia_b + inertia_b.T)).min() <= 0.0
+        ):
             raise ValueError(
                 f"body {b} {labels[b]!r} has an inertia that is not symmetric positive definite "
-                f"({I.tolist()}): give it shapes with volume or pass a valid inertia="
+                f"({inertia_b.tolist()}): give it shapes with volume or pass a valid inertia="
             )
     return solved.astype(np.int32)
 
@@ -405,8 +408,9 @@ class RigidSystem:
         solved = validate_bodies(model)
         self.body_count = n = model.body_count
         self.solved_count = int(solved.sum())
-        self.joints = JointSet.from_model(model, solved, dual=self.config.joint_augmented_lagrangian,
-                                          stabilization=self.config.joint_stabilization)
+        self.joints = JointSet.from_model(
+            model, solved, dual=self.config.joint_augmented_lagrangian, stabilization=self.config.joint_stabilization
+        )
 
         device = self.device
         self.bodies = BodyModel()
@@ -449,8 +453,9 @@ class RigidSystem:
 
     # ---------------------------------------------------------------- phases
 
-    def initialize(self, state_in: State, state_out: State, contacts: Contacts | None, dt: float,
-                   control: Control | None = None) -> None:
+    def initialize(
+        self, state_in: State, state_out: State, contacts: Contacts | None, dt: float, control: Control | None = None
+    ) -> None:
         """Inertial targets and initial guesses into ``state_out.body_q``, this step's contacts, joint
         stiffnesses and drive targets (``control.joint_target_q/qd``; ``None``: the model's), coloring."""
         if self.body_count == 0:
@@ -461,16 +466,29 @@ class RigidSystem:
         wp.launch(
             predict_bodies,
             dim=self.body_count,
-            inputs=[self.bodies, model.gravity, state_in.body_q, state_in.body_qd, state_in.body_f,
-                    self._history_valid, dt, self._init_mode],
+            inputs=[
+                self.bodies,
+                model.gravity,
+                state_in.body_q,
+                state_in.body_qd,
+                state_in.body_f,
+                self._history_valid,
+                dt,
+                self._init_mode,
+            ],
             outputs=[self.target_com, self.target_rot, state_out.body_q, self._v_history],
             device=self.device,
         )
         self._prepare_contacts(state_in, contacts)
         self._prepare_joints(state_in, control, dt)
         self.coloring.color_bodies()
-        wp.launch(clear_body_coupling, dim=self.body_count, inputs=[state_out.body_q],
-                  outputs=[self.coupling], device=self.device)
+        wp.launch(
+            clear_body_coupling,
+            dim=self.body_count,
+            inputs=[state_out.body_q],
+            outputs=[self.coupling],
+            device=self.device,
+        )
 
     def _prepare_joints(self, state_in: State, control: Control | None, dt: float) -> None:
         """This step's joint stiffnesses (and warm-started multipliers), the axes' start coordinates and targets."""
@@ -479,9 +497,19 @@ class RigidSystem:
             wp.launch(
                 joint_stiffness,
                 dim=joints.count,
-                inputs=[joints.data, model.body_mass, model.body_inv_inertia, model.body_com, self.bodies.solved,
-                        cfg.joint_linear_stiffness, cfg.joint_angular_stiffness, cfg.joint_stiffness_cap,
-                        cfg.joint_multiplier_warm_start, state_in.body_q, dt],
+                inputs=[
+                    joints.data,
+                    model.body_mass,
+                    model.body_inv_inertia,
+                    model.body_com,
+                    self.bodies.solved,
+                    cfg.joint_linear_stiffness,
+                    cfg.joint_angular_stiffness,
+                    cfg.joint_stiffness_cap,
+                    cfg.joint_multiplier_warm_start,
+                    state_in.body_q,
+                    dt,
+                ],
                 device=self.device,
             )
         if joints.axis_count:
@@ -491,10 +519,21 @@ class RigidSystem:
             wp.launch(
                 axis_step_start,
                 dim=joints.axis_count,
-                inputs=[joints.axis_joint, data.parent, data.child, data.X_p, data.X_c, data.axis_dir, data.axis_perp,
-                        data.axis_angular, data.axis_q_index, data.axis_qd_index, state_in.body_q,
-                        target_q if target_q is not None else model.joint_target_q,
-                        target_qd if target_qd is not None else model.joint_target_qd],
+                inputs=[
+                    joints.axis_joint,
+                    data.parent,
+                    data.child,
+                    data.X_p,
+                    data.X_c,
+                    data.axis_dir,
+                    data.axis_perp,
+                    data.axis_angular,
+                    data.axis_q_index,
+                    data.axis_qd_index,
+                    state_in.body_q,
+                    target_q if target_q is not None else model.joint_target_q,
+                    target_qd if target_qd is not None else model.joint_target_qd,
+                ],
                 outputs=[data.axis_start, data.axis_target],
                 device=self.device,
             )
@@ -507,33 +546,55 @@ class RigidSystem:
             return
         if contacts is None:
             data.body.fill_(wp.vec2i(-1, -1))
-            self.coloring.edges[self.coloring.static_edge_count:].fill_(wp.vec2i(-1, -1))
+            self.coloring.edges[self.coloring.static_edge_count :].fill_(wp.vec2i(-1, -1))
             data.body_offsets.zero_()
             return
         wp.launch(
             prepare_contacts,
             dim=self.contact_capacity,
             inputs=[
-                contacts.rigid_contact_count, contacts.rigid_contact_max,
-                contacts.rigid_contact_shape0, contacts.rigid_contact_shape1,
-                contacts.rigid_contact_point0, contacts.rigid_contact_point1,
-                contacts.rigid_contact_offset0, contacts.rigid_contact_offset1,
-                contacts.rigid_contact_normal, contacts.rigid_contact_margin0, contacts.rigid_contact_margin1,
-                model.shape_body, model.shape_material_ke, model.shape_material_kd, model.shape_material_mu,
-                self.config.contact_stiffness, self.bodies.solved, state_in.body_q, self.coloring.static_edge_count,
+                contacts.rigid_contact_count,
+                contacts.rigid_contact_max,
+                contacts.rigid_contact_shape0,
+                contacts.rigid_contact_shape1,
+                contacts.rigid_contact_point0,
+                contacts.rigid_contact_point1,
+                contacts.rigid_contact_offset0,
+                contacts.rigid_contact_offset1,
+                contacts.rigid_contact_normal,
+                contacts.rigid_contact_margin0,
+                contacts.rigid_contact_margin1,
+                model.shape_body,
+                model.shape_material_ke,
+                model.shape_material_kd,
+                model.shape_material_mu,
+                self.config.contact_stiffness,
+                self.bodies.solved,
+                state_in.body_q,
+                self.coloring.static_edge_count,
             ],
             outputs=[data, self.coloring.edges],
             device=device,
         )
         wp.utils.array_scan(data.body_counts, data.body_offsets, inclusive=False)
-        wp.launch(fill_body_contacts, dim=self.contact_capacity, inputs=[self.bodies.solved, data],
-                  outputs=[self._cursor], device=device)
+        wp.launch(
+            fill_body_contacts,
+            dim=self.contact_capacity,
+            inputs=[self.bodies.solved, data],
+            outputs=[self._cursor],
+            device=device,
+        )
 
     def clear_coupling(self, state_out: State) -> None:
         """Zero the particle-coupling accumulators and record the current poses as their linearization point."""
         if self.body_count:
-            wp.launch(clear_body_coupling, dim=self.body_count, inputs=[state_out.body_q],
-                      outputs=[self.coupling], device=self.device)
+            wp.launch(
+                clear_body_coupling,
+                dim=self.body_count,
+                inputs=[state_out.body_q],
+                outputs=[self.coupling],
+                device=self.device,
+            )
 
     def iterate(self, state_in: State, state_out: State, contacts: Contacts | None, dt: float) -> None:
         """One Gauss–Seidel sweep over the body colors of this step: a 6×6 Newton step per body.
@@ -543,17 +604,39 @@ class RigidSystem:
         """
         if self.solved_count == 0:
             return
-        args = [self.bodies, self.contacts, self.joints.data, self.coupling,
-                self.target_com, self.target_rot, dt, self.friction_epsilon]
+        args = [
+            self.bodies,
+            self.contacts,
+            self.joints.data,
+            self.coupling,
+            self.target_com,
+            self.target_rot,
+            dt,
+            self.friction_epsilon,
+        ]
         color = self.coloring.color
         for c in range(self._color_launches):
-            wp.launch(solve_color, dim=self.body_count, inputs=[c, color, *args], outputs=[state_out.body_q],
-                      device=self.device)
-        wp.launch(solve_serial, dim=1, inputs=[self.coloring.serial, color, self.coloring.report, *args],
-                  outputs=[state_out.body_q], device=self.device)
+            wp.launch(
+                solve_color,
+                dim=self.body_count,
+                inputs=[c, color, *args],
+                outputs=[state_out.body_q],
+                device=self.device,
+            )
+        wp.launch(
+            solve_serial,
+            dim=1,
+            inputs=[self.coloring.serial, color, self.coloring.report, *args],
+            outputs=[state_out.body_q],
+            device=self.device,
+        )
         if self.joints.data.dual and self.joints.count:  # multiplier ascent after the sweep
-            wp.launch(update_joint_duals, dim=self.joints.count, inputs=[self.joints.data, self.model.body_com,
-                                                                        state_out.body_q], device=self.device)
+            wp.launch(
+                update_joint_duals,
+                dim=self.joints.count,
+                inputs=[self.joints.data, self.model.body_com, state_out.body_q],
+                device=self.device,
+            )
 
     def finalize(self, state_in: State, state_out: State, dt: float) -> None:
         """Body velocities from the step's poses (implicit Euler) into ``state_out.body_qd``."""
@@ -567,8 +650,15 @@ class RigidSystem:
             device=self.device,
         )
 
-    def step(self, state_in: State, state_out: State, contacts: Contacts | None, dt: float, iterations: int,
-             control: Control | None = None) -> None:
+    def step(
+        self,
+        state_in: State,
+        state_out: State,
+        contacts: Contacts | None,
+        dt: float,
+        iterations: int,
+        control: Control | None = None,
+    ) -> None:
         """A rigid-only step: :meth:`initialize`, ``iterations`` × :meth:`iterate`, :meth:`finalize`."""
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt!r}")
@@ -577,18 +667,34 @@ class RigidSystem:
             self.iterate(state_in, state_out, contacts, dt)
         self.finalize(state_in, state_out, dt)
 
-    def reset_history(self, world_mask: wp.array | None = None, state: State | None = None,
-                      copy_q: bool = False, copy_qd: bool = False) -> None:
+    def reset_history(
+        self,
+        world_mask: wp.array | None = None,
+        state: State | None = None,
+        copy_q: bool = False,
+        copy_qd: bool = False,
+    ) -> None:
         """Forget the adaptive guess's velocity history (per world; ``None``: all) and, into
         ``state``, copy ``model.body_q`` / ``body_qd`` where asked. Graph-capturable."""
         if self.body_count:
             model = self.model
             q_out = state.body_q if copy_q and state is not None and state.body_q is not None else None
             qd_out = state.body_qd if copy_qd and state is not None and state.body_qd is not None else None
-            wp.launch(reset_history_kernel, dim=self.body_count,
-                      inputs=[model.body_world, model.body_q, model.body_qd, world_mask, int(model.world_count),
-                              int(q_out is not None), int(qd_out is not None)],
-                      outputs=[self._history_valid, q_out, qd_out], device=self.device)
+            wp.launch(
+                reset_history_kernel,
+                dim=self.body_count,
+                inputs=[
+                    model.body_world,
+                    model.body_q,
+                    model.body_qd,
+                    world_mask,
+                    int(model.world_count),
+                    int(q_out is not None),
+                    int(qd_out is not None),
+                ],
+                outputs=[self._history_valid, q_out, qd_out],
+                device=self.device,
+            )
 
     # ---------------------------------------------------------------- reports
 
