@@ -33,7 +33,9 @@ def harness_options() -> dict[str, dict]:
     tree = ast.parse(source.read_text())
     options = {}
     for node in ast.walk(tree):
-        if not (isinstance(node, ast.Call) and getattr(node.func, "id", "") in ("add_example_test", "add_example_batch")):
+        if not (
+            isinstance(node, ast.Call) and getattr(node.func, "id", "") in ("add_example_test", "add_example_batch")
+        ):
             continue
         kw = {k.arg: k.value for k in node.keywords}
         if not isinstance(kw.get("name"), ast.Constant):
@@ -81,12 +83,15 @@ def main() -> None:
     args = parser.parse_args()
     options = harness_options()
     names = args.names or examples_using_solver()
-    rows = ["| example | frames | Newton's SolverVBD | ours | ms/frame Newton | ms/frame ours |", "|---|---:|---|---|---:|---:|"]
+    rows = [
+        "| example | frames | Newton's SolverVBD | ours | ms/frame Newton | ms/frame ours |",
+        "|---|---:|---|---|---:|---:|",
+    ]
     for name in names:
         opts = dict(options.get(name, {}))
         extra = ["--viewer", "null", "--test"]
         for key, value in opts.items():
-            extra += [f"--{key}"] + ([] if value is True else [str(value)])
+            extra += [f"--{key.replace('_', '-')}"] + ([] if value is True else [str(value)])
         t0 = time.perf_counter()
         theirs, ms_theirs = run(name, "newton", extra, args.timeout)
         ours, ms_ours = run(name, "newton_vbd", extra, args.timeout)

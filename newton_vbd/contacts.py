@@ -104,6 +104,7 @@ def gather_shape_contacts(
     data.body[slot] = body
     data.local[slot] = contact_body_pos[tid]
     data.normal[slot] = wp.normalize(contact_normal[tid])
+    data.record[slot] = tid
     data.material[slot] = wp.vec4(
         0.5 * (soft_ke + shape_ke[s]),
         0.5 * (soft_kd + shape_kd[s]),
@@ -183,6 +184,7 @@ class ContactStage:
             shapes.local = wp.zeros(n * cap, dtype=wp.vec3, device=device)
             shapes.normal = wp.zeros(n * cap, dtype=wp.vec3, device=device)
             shapes.material = wp.zeros(n * cap, dtype=wp.vec4, device=device)
+            shapes.record = wp.zeros(n * cap, dtype=wp.int32, device=device)
             self.data.shapes = shapes
         self.shape_overflow = wp.zeros(len(SHAPE_OVERFLOW_NAMES), dtype=wp.int32, device=device)
         self.vertex_contacts = wp.zeros(n if self.active else 0, dtype=wp.int32, device=device)

@@ -112,6 +112,36 @@ def couple_shape_contacts(
     body_add_point_force(coupling, body_q, body_com, b, point, -f, h)
 
 
+@wp.kernel
+def shape_contact_wrenches(
+    # Model:
+    body_com: wp.array[wp.vec3],
+    contacts: ContactData,
+    # State:
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    body_q: wp.array[wp.transform],
+    dt: float,
+    # Out (Newton's contact_f rows of the soft contacts, indexed by their soft_contact record):
+    wrench_out: wp.array[wp.spatial_vector],
+):
+    """Per particle–shape contact slot: the force on the shape's body (minus the force on the particle,
+    by the solve's force law at ``x``) and its torque about the body's COM (the world origin for a
+    static shape), world frame, into the row of the Newton soft-contact record it came from."""
+    slot = wp.tid()
+    shapes = contacts.shapes
+    p = slot // shapes.capacity
+    if slot - p * shapes.capacity >= shapes.count[p]:
+        return
+    f, _h = shape_contact_force_hessian(slot, 0, x, x_prev, contacts, dt)
+    point = shapes.point[slot] + dt * shapes.velocity[slot]  # the shape point at the step end
+    b = shapes.body[slot]
+    lever = point
+    if b >= 0:
+        lever = point - wp.transform_point(body_q[b], body_com[b])
+    wrench_out[shapes.record[slot]] = wp.spatial_vector(-f, wp.cross(lever, -f))
+
+
 def body_coupling(count: int, device) -> BodyCoupling:
     """Zeroed coupling accumulators for ``count`` bodies (no particle contacts yet)."""
     coupling = BodyCoupling()

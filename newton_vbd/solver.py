@@ -22,7 +22,7 @@ from newton.solvers.experimental.coupled import CouplingInterface
 from . import newton_compat, usd
 from ._newton_private import owned_pipeline_contacts
 from .config import VBDConfig
-from .coupling import SoftRigidCoupling
+from .coupling import SoftRigidCoupling, shape_contact_wrenches
 from .particles import ParticleSystem
 from .rigid.system import RigidSystem
 from .tearing import Tearing
@@ -139,8 +139,7 @@ class SolverVBD(SolverBase, CouplingInterface):
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt!r}")
         contacts = owned_pipeline_contacts(self, state_in, contacts, dt)
-        if observables is not None:
-            raise ValueError("newton_vbd.SolverVBD supports no solver observables yet; pass observables=None")
+        self.validate_observables(observables, contacts)
         particles, rigid, coupling = self.particles, self.rigid, self.coupling
         if rigid:
             rigid.initialize(state_in, state_out, contacts, dt, control)
@@ -155,10 +154,37 @@ class SolverVBD(SolverBase, CouplingInterface):
                 coupling.push_to_bodies(state_in, state_out, dt)  # and push back on them
             if rigid:
                 rigid.iterate(state_in, state_out, contacts, dt)
+        self._observe(observables, state_in, state_out, contacts, dt)  # at the final iterate
         if particles:
             particles.finalize(state_in, state_out, dt)
         if rigid:
             rigid.finalize(state_in, state_out, dt)
+
+    # ---------------------------------------------------------------- observables
+
+    SUPPORTED_OBSERVABLES = frozenset({SolverBase.ObservableKind.CONTACT_F})
+    """``contact_f``: one wrench per rigid contact (force on shape 0's body, torque about its COM) and
+    per particle–shape contact record (force on the shape's body), as Newton's SolverVBD reports them."""
+
+    def _observe(self, observables, state_in: State, state_out: State, contacts: Contacts | None, dt: float) -> None:
+        if observables is None or not observables.is_requested(SolverBase.ObservableKind.CONTACT_F):
+            return
+        contact_f = observables.contact_f
+        contact_f.zero_()
+        if contacts is None:
+            return
+        if self.rigid and contacts.rigid_contact_max:
+            self.rigid.contact_wrenches(state_out, contacts, dt, contact_f[: contacts.rigid_contact_max])
+        stage = self.particles.contacts if self.particles else None
+        if stage is not None and stage.flags.shapes and contacts.soft_contact_max:
+            body_q = state_out.body_q if self.model.body_count else stage._no_bodies_q
+            wp.launch(
+                shape_contact_wrenches,
+                dim=stage.data.shapes.point.shape[0],
+                inputs=[self.model.body_com, stage.data, state_out.particle_q, state_in.particle_q, body_q, dt],
+                outputs=[contact_f[contacts.rigid_contact_max :]],
+                device=self.device,
+            )
 
     # ---------------------------------------------------------------- contacts
 
@@ -202,7 +228,9 @@ class SolverVBD(SolverBase, CouplingInterface):
         world_mask = self._normalize_reset_world_mask(world_mask)
         flags = int(StateFlags.ALL if flags is None else flags)
         if self.rigid:
-            self.rigid.reset_history(world_mask, state, bool(flags & StateFlags.BODY_Q), bool(flags & StateFlags.BODY_QD))
+            self.rigid.reset_history(
+                world_mask, state, bool(flags & StateFlags.BODY_Q), bool(flags & StateFlags.BODY_QD)
+            )
         if self.particles:
             self.particles.reset(state, world_mask, flags)
 
@@ -211,7 +239,9 @@ class SolverVBD(SolverBase, CouplingInterface):
     tearing: Tearing | None = None
     """The solver's :class:`newton_vbd.tearing.Tearing` after its first :meth:`tear` call."""
 
-    def tear(self, triangles=None, *, tets=None, springs=None, state: State | None = None, max_stretch: float | None = None) -> None:
+    def tear(
+        self, triangles=None, *, tets=None, springs=None, state: State | None = None, max_stretch: float | None = None
+    ) -> None:
         """Remove force elements at run time (paper Sec. 3.9); the coloring stays valid, no recoloring.
 
         Removes the listed elements (indices into the model's ``tri_*``, ``tet_*``, ``spring_*``

@@ -133,6 +133,7 @@ class ShapeContactData:
     local: wp.array[wp.vec3]  # the point in the body frame [m] (where a dynamic body carries it)
     normal: wp.array[wp.vec3]  # unit normal out of the shape, fixed for the step
     material: wp.array[wp.vec4]  # k_c [N/m], k_d [N·s/m], μ, contact distance r [m]
+    record: wp.array[wp.int32]  # the slot's index in Newton's Contacts.soft_contact_* (for contact_f)
 
 
 @wp.struct

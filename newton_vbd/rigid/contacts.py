@@ -205,3 +205,35 @@ def contact_block(
     if side == 0:
         return point_block(a0 - body_com_world(X0, body_com[b[0]]), -force_on_1, stiffness)
     return point_block(a1 - body_com_world(X1, body_com[b[1]]), force_on_1, stiffness)
+
+
+@wp.kernel
+def contact_wrenches(
+    # Contacts:
+    contact_count: wp.array[wp.int32],
+    contacts: RigidContactData,
+    # State:
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    dt: float,
+    friction_epsilon: float,
+    # Out:
+    wrench_out: wp.array[wp.spatial_vector],
+):
+    """Newton's ``contact_f`` convention per contact slot: the force on shape 0's body and its torque
+    about that body's COM (the world origin for a static shape), world frame, at the given poses, by
+    the same force law as the solve. Unused slots and contacts between unsolved bodies are zero."""
+    i = wp.tid()
+    wrench_out[i] = wp.spatial_vector()
+    if i >= contact_count[0]:
+        return
+    b = contacts.body[i]
+    if b[0] < 0 and b[1] < 0:
+        return
+    if b[0] >= 0:
+        f, tau, _a, _b, _c = contact_block(2 * i, contacts, body_q, body_com, dt, friction_epsilon)
+        wrench_out[i] = wp.spatial_vector(f, tau)
+        return
+    f1, _tau, _a, _b, _c = contact_block(2 * i + 1, contacts, body_q, body_com, dt, friction_epsilon)
+    anchor = contacts.anchor0[i]  # world: shape 0 is static
+    wrench_out[i] = wp.spatial_vector(-f1, wp.cross(anchor, -f1))

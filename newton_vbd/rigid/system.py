@@ -54,7 +54,7 @@ from ..config import INITIALIZATIONS, RigidConfig, VBDConfig
 from ..coupling import body_coupling, clear_body_coupling
 from ..types import BodyCoupling
 from .coloring import BodyColoring
-from .contacts import RigidContactData, contact_block, fill_body_contacts, prepare_contacts
+from .contacts import RigidContactData, contact_block, contact_wrenches, fill_body_contacts, prepare_contacts
 from .joint_axes import axis_step_start
 from .joint_model import JointSet
 from .joints import JointData, joint_block, joint_stiffness, update_joint_duals
@@ -637,6 +637,27 @@ class RigidSystem:
                 inputs=[self.joints.data, self.model.body_com, state_out.body_q],
                 device=self.device,
             )
+
+    def contact_wrenches(self, state_out: State, contacts: Contacts, dt: float, wrench_out: wp.array) -> None:
+        """One wrench per rigid contact of ``contacts`` at the poses of ``state_out`` (Newton's
+        ``contact_f`` rows ``[0, rigid_contact_max)``), see :func:`newton_vbd.rigid.contacts.contact_wrenches`."""
+        rows = min(self.contact_capacity, contacts.rigid_contact_max)
+        if rows <= 0:
+            return
+        wp.launch(
+            contact_wrenches,
+            dim=rows,
+            inputs=[
+                contacts.rigid_contact_count,
+                self.contacts,
+                state_out.body_q,
+                self.model.body_com,
+                dt,
+                self.friction_epsilon,
+            ],
+            outputs=[wrench_out],
+            device=self.device,
+        )
 
     def finalize(self, state_in: State, state_out: State, dt: float) -> None:
         """Body velocities from the step's poses (implicit Euler) into ``state_out.body_qd``."""
