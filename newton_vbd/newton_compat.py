@@ -30,6 +30,8 @@ import dataclasses
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
+import newton
+import numpy as np
 from newton.solvers import SolverBase
 
 NEWTON_SELF_CONTACT_DISTANCE = 0.2
@@ -454,6 +456,41 @@ def split(model, kwargs: Mapping[str, Any]) -> Translation:
             f"{sorted(newton_kwargs)}; pass one or the other"
         )
     return Translation({**translated.overrides, **ours}, translated.solver_base)
+
+
+def register_newton_attributes(builder) -> None:
+    """Declare Newton's ``vbd:*`` custom attributes (Newton's ``SolverVBD.register_custom_attributes``), once."""
+    namespace = getattr(builder, "custom_attributes", {}) or {}
+    if any(str(key).startswith("vbd:") for key in namespace):
+        return
+    newton.solvers.SolverVBD.register_custom_attributes(builder)
+
+
+NEWTON_ATTRIBUTES = {
+    "max_solver_iterations": "read: iterations=None takes it (newton:maxSolverIterations)",
+    "rigid_joint_linear_ke": "read: rigid_joint_linear_ke=None takes it",
+    "rigid_joint_angular_ke": "read: rigid_joint_angular_ke=None takes it",
+    "rigid_joint_linear_kd": "read: > 0 raises like the keyword (no joint damping)",
+    "rigid_joint_angular_kd": "read: > 0 raises like the keyword (no joint damping)",
+    "rigid_contact_history": "no effect, like the keyword",
+    "joint_is_hard": "no effect: every joint carries augmented-Lagrangian multipliers (RigidConfig)",
+    "dahl_eps_max": "Dahl hysteresis friction of rod joints: not modeled; authored > 0 raises",
+    "dahl_tau": "Dahl hysteresis friction of rod joints: not modeled; authored > 0 raises",
+}
+"""Newton's ``model.vbd.*`` attributes and what newton_vbd does with each."""
+
+
+def check_scene(model) -> None:
+    """Raise ``ValueError`` for Newton ``vbd:*`` attributes authored with physics newton_vbd does not model."""
+    vbd = getattr(model, "vbd", None)
+    for name in ("dahl_eps_max", "dahl_tau"):
+        values = getattr(vbd, name, None)
+        if values is not None and len(values) and float(np.max(values.numpy())) > 0.0:
+            raise ValueError(
+                f"model.vbd.{name} is authored > 0: Newton's SolverVBD then adds Dahl hysteresis friction to rod "
+                "joints, which newton_vbd does not model; leave vbd:dahl_eps_max / vbd:dahl_tau unset (0) or use "
+                "newton.solvers.SolverVBD for that scene"
+            )
 
 
 def markdown_table() -> str:

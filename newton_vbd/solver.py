@@ -66,6 +66,7 @@ class SolverVBD(SolverBase, CouplingInterface):
     def __init__(self, model: Model, config: VBDConfig | None = None, **overrides):
         # Newton SolverVBD keywords → VBDConfig overrides and SolverBase arguments (newton_compat).
         overrides, solver_base = newton_compat.split(model, overrides)
+        newton_compat.check_scene(model)
         super().__init__(model, **solver_base)
         # Settings authored on the scene (model.newton_vbd.*, see newton_vbd.usd) stand in for
         # the defaults; an explicit config and keyword overrides win over them.
@@ -89,9 +90,12 @@ class SolverVBD(SolverBase, CouplingInterface):
         Every scalar :class:`VBDConfig` field can then be authored on the USD ``PhysicsScene``
         prim as ``newton_vbd:<field>``; ``finalize()`` lands it on ``model.newton_vbd.<field>``
         and the solver uses it unless ``config=`` or a keyword override says otherwise.
-        See :mod:`newton_vbd.usd`.
+        See :mod:`newton_vbd.usd`. Newton's own ``vbd:*`` attributes are declared too, so scenes and
+        builders written for Newton's SolverVBD load unchanged (:func:`newton_compat.check_scene`
+        says which of them we read).
         """
         usd.register_custom_attributes(builder)
+        newton_compat.register_newton_attributes(builder)
 
     # ---------------------------------------------------------------- what the model has
 

@@ -389,3 +389,22 @@ def test_readme_table_is_the_translation_table():
     """The README's keyword table is generated from the code (docs match the code)."""
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert newton_compat.markdown_table().rstrip() in readme
+
+
+def test_newtons_vbd_attributes_are_declared_and_dahl_friction_raises():
+    """Builders and USD written for Newton's SolverVBD find its vbd:* attributes; authored Dahl
+    friction (not modeled) raises instead of being ignored."""
+    b = newton.ModelBuilder()
+    newton_vbd.SolverVBD.register_custom_attributes(b)
+    newton_vbd.SolverVBD.register_custom_attributes(b)  # idempotent
+    assert set(newton_compat.NEWTON_ATTRIBUTES) <= {
+        k.split(":", 1)[1] for k in b.custom_attributes if k.startswith("vbd:")
+    }
+    body = b.add_link(mass=1.0, inertia=wp.mat33(np.eye(3, dtype=np.float32) * 0.01))
+    b.add_articulation([b.add_joint_revolute(-1, body, axis=(0.0, 1.0, 0.0))])
+    model = b.finalize("cpu")
+    assert model.vbd.dahl_eps_max.shape == (1,)
+    newton_vbd.SolverVBD(model)  # unauthored: fine
+    model.vbd.dahl_eps_max.fill_(0.1)
+    with pytest.raises(ValueError, match=r"model.vbd.dahl_eps_max.*Dahl hysteresis"):
+        newton_vbd.SolverVBD(model)
