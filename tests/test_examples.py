@@ -9,7 +9,8 @@ import pytest
 from newton_vbd import examples
 
 # Example → (frames, extra arguments): a few frames each, enough for its test_final to check
-# the behaviour it demonstrates (the tear to grow past the notch, the gripper to lift the cube).
+# the behaviour it demonstrates (the tear to grow past the notch, the gripper to lift the cube and
+# hold it for 19 frames, over which its test_final checks the load the robot feels).
 CASES = {
     "beam": (10, []),
     "bowl": (10, []),
@@ -17,7 +18,7 @@ CASES = {
     "mass_ratio": (10, []),
     "pendulum": (60, []),
     "rigid_chain": (20, ["--substeps", "5"]),
-    "robot_gripper": (55, ["--speed", "2", "--substeps", "5"]),
+    "robot_gripper": (80, ["--speed", "2", "--substeps", "5"]),
     "stress": (40, ["--cells", "4"]),
     "tearing_cloth": (40, ["--resolution", "8"]),
 }
@@ -48,6 +49,8 @@ def test_example_runs_in_test_mode(name, capsys):
     if name == "robot_gripper":
         lifted = example.cube_center() - example.rest_center
         assert lifted[2] > 0.05, f"the gripper did not lift the soft cube ({lifted})"
+        assert example.held, "the run ended before the hold, so the robot's load was not checked"
+        assert "load on the robot" in out
 
 
 def test_swapping_in_newtons_solvers():
