@@ -14,17 +14,23 @@ cube against the proxies; the proxies' momentum change in VBD is harvested as th
 wrench. So the robot feels the cube: while it holds it, the vertical part of the wrench on the
 gripper balances the cube's weight, and the lift drive carries gripper and cube.
 
-Why ``--mass-scale 30``: the harvested feedback is the proxies' momentum change over one VBD
-step, so it is only as good as VBD's convergence of the pad–cube contact within the step. With
-MuJoCo's effective masses (about 1.5 kg per finger, m/h² ≈ 1e5 N/m at 300 Hz) the squeezed contact
-(about 25 particles × 5e4 N/m) is ten times stiffer than the proxies' inertia: the alternating
-particle / body sweeps then barely move the proxies, any lagged force is nearly a fixed point,
-and the feedback wanders (ours: 35× the cube's weight with chatter of ±100 N across the fingers;
-Newton's: 1.4×). Proxies 30× heavier are led by their inertia, the sweeps converge, and both
-solvers report the weight (mean over the hold, vertical force on the gripper / cube weight):
+Two settings make the harvested feedback mean what it says. It is the proxies' momentum change
+over one VBD step, so it is only as good as VBD's convergence of the pad–cube contact in the step.
 
-    speed 2, 5 substeps (CI)   newton_vbd 1.06   newton.vbd 1.07
-    speed 1, 10 substeps       newton_vbd 1.13   newton.vbd 1.00
+- ``--mass-scale 30``: with MuJoCo's effective masses (about 1.5 kg per finger, m/h² ≈ 1e5 N/m at
+  300 Hz) the squeezed contact (about 25 particles × 5e4 N/m) is ten times stiffer than the
+  proxies' inertia; the particle / body sweeps barely move the proxies, a lagged force is nearly a
+  fixed point and the feedback wanders (ours: 3.5× the cube's weight, 35× with the next setting
+  off; Newton's: 1.4×). Proxies 30× heavier are led by their inertia and the sweeps converge.
+- ``--friction-epsilon 1e-2`` (Newton's default, and its coupled example's): at our default 1e-3
+  the static-friction stiffness μN/(ε_v h) that holds the cube is ten times higher, the sweeps leave
+  it unconverged, and the load reads 6 % (5 substeps) to 13 % (10 substeps) high.
+
+Measured (mean over the hold, downward force on the gripper / cube weight; the lift drive's force
+beyond the gripper's weight agrees to 0.3 %):
+
+    speed 2, 5 substeps (CI)   newton_vbd 1.00   newton.vbd 1.07
+    speed 1, 10 substeps       newton_vbd 1.01   newton.vbd 1.00
 
 The gripper descends, closes on the cube, lifts it and holds it.
 
@@ -62,10 +68,10 @@ KEYS = np.array(
     ]
 )
 HOLD_SETTLE = 0.25  # [s] after the lift ends before the held grip is measured (the cube stops swinging)
-# Measured load / weight while held (module docstring): 1.00 to 1.13 over both solvers and both
-# step sizes; ours over-reports by 13 % at 10 substeps. 15 % passes those and still fails a
-# coupling that is one-way (0) or unconverged (35 at mass scale 1).
-WEIGHT_TOLERANCE = 0.15
+# Measured load / weight while held (module docstring): 1.00 to 1.07 over both solvers and both
+# step sizes. 10 % passes those and fails a coupling that is one-way (0) or unconverged (3.5 at
+# mass scale 1; 1.13 with our default friction_epsilon at 10 substeps).
+WEIGHT_TOLERANCE = 0.10
 
 
 def targets(t: float) -> np.ndarray:
@@ -139,7 +145,9 @@ class Example:
                 ),
                 SolverCoupledProxy.Entry(
                     name="vbd",
-                    solver=lambda view: newton_vbd.make_solver(args.solver, view, iterations=args.iterations),
+                    solver=lambda view: newton_vbd.make_solver(
+                        args.solver, view, iterations=args.iterations, friction_epsilon=args.friction_epsilon
+                    ),
                     particles=list(range(self.model.particle_count)),
                 ),
             ],
@@ -247,6 +255,9 @@ class Example:
         parser.add_argument("--cells", type=int, default=5, help="cells per cube side")
         parser.add_argument("--young", type=float, default=5.0e4, help="Young's modulus of the cube [Pa]")
         parser.add_argument("--contact-ke", type=float, default=5.0e4, help="particle contact stiffness [N/m]")
+        parser.add_argument(
+            "--friction-epsilon", type=float, default=1.0e-2, help="VBD's static-friction slip speed [m/s]"
+        )
         parser.add_argument("--substeps", type=int, default=10)
         parser.add_argument("--iterations", type=int, default=10)
         parser.add_argument("--speed", type=float, default=1.0, help="play the robot's key frames this much faster")
