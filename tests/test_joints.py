@@ -701,3 +701,55 @@ def test_rod_cantilever_bends_to_its_torque_balance(record_property):
     print(f"rod cantilever: sag {sag:.5f} rad, torque balance {phi:.5f} rad")
     assert sag == pytest.approx(phi, rel=ROD_ANGLE_RTOL)
     assert np.abs(s0.body_qd.numpy()).max() < 1e-3  # settled
+
+
+ROD_CHAIN_RTOL = 0.02  # tip deflection against the small-angle closed form (float32, 6 time constants)
+
+
+def _rod_cantilever(k_bend, kd_bend, segments=6, segment=0.1, force=0.5):
+    """A straight rod along world x (rotated anchor frames: ~0.7 quaternion components) from a
+    kinematic root segment, a transverse force −z on the tip segment's COM, no gravity."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    rod = newton.Rod.create_straight(
+        start=wp.vec3(0.0, 0.0, 0.0),
+        direction=wp.vec3(1.0, 0.0, 0.0),
+        length=segments * segment,
+        segment_count=segments,
+        radius=0.01,
+    )
+    bodies, _ = b.add_rod(
+        rod=rod, stretch_stiffness=1.0e6, bend_stiffness=k_bend, bend_damping=kd_bend, twist_stiffness=k_bend
+    )
+    root = bodies[0]
+    b.body_mass[root], b.body_inv_mass[root] = 0.0, 0.0
+    b.body_inertia[root], b.body_inv_inertia[root] = wp.mat33(0.0), wp.mat33(0.0)
+    return b.finalize("cpu"), bodies[-1]
+
+
+@pytest.mark.parametrize("k_bend, kd_bend", [(100.0, 5.0), (900.0, 45.0), (2700.0, 900.0)])
+def test_rod_cantilever_chain_deflection_times_stiffness_is_the_closed_form(k_bend, kd_bend, record_property):
+    """δ k_bend = F Σ_j (x_F − x_j)² + k_bend (n − 1) F / k_shear (joints j at the segment ends, x_F the
+    tip COM): linear in 1/k_bend and independent of the damping, which only sets the settling time
+    kd/k (kd > 0: the undamped chain rings for seconds under implicit Euler). Stiff damping
+    (kd/h ≈ 5e5 N·m/rad against a link's inertia/h² ≈ 10) makes a sweep's rotation step ~1e-8 rad
+    and a step's near equilibrium ~1e-7 rad: rounded into a float32 quaternion (components ~0.7)
+    they were dropped, and the rod stopped at a third of its deflection (Newton's
+    cable_bend_stiffness example: the stiffest cable never bent)."""
+    segments, segment, force, dt = 6, 0.1, 0.5, 1.0 / 600.0
+    model, tip = _rod_cantilever(k_bend, kd_bend, segments, segment, force)
+    system = RigidSystem(model)
+    s0, s1 = model.state(), model.state()
+    wrench = np.zeros((model.body_count, 6), np.float32)
+    wrench[tip, 2] = -force
+    z0 = float(s0.body_q.numpy()[tip][2])
+    seconds = 0.3 + 6.0 * kd_bend / k_bend
+    for _ in range(int(seconds / dt)):
+        s0.body_f.assign(wrench)
+        system.step(s0, s1, None, dt, 10)
+        s0, s1 = s1, s0
+    lever = (segments - 0.5) * segment - segment * np.arange(1, segments)  # x_F − x_j
+    closed = force * np.sum(lever**2) + k_bend * (segments - 1) * force / 1.0e6
+    measured = (z0 - float(s0.body_q.numpy()[tip][2])) * k_bend
+    record_property("rod_chain_relative_error", measured / closed - 1)
+    print(f"rod chain k={k_bend} kd={kd_bend}: delta*k {measured:.5f}, closed form {closed:.5f}")
+    assert measured == pytest.approx(closed, rel=ROD_CHAIN_RTOL)

@@ -57,7 +57,7 @@ from .coloring import BodyColoring
 from .contacts import RigidContactData, contact_block, contact_wrenches, fill_body_contacts, prepare_contacts
 from .joint_axes import axis_step_start
 from .joint_model import JointSet
-from .joints import JointData, joint_block, joint_stiffness, update_joint_duals
+from .joints import JOINT_ROD, JointData, joint_block, joint_stiffness, update_joint_duals
 from .math import body_com_world, quat_exp, quat_log, solve_block6, world_inertia
 
 wp.set_module_options({"enable_backward": False})
@@ -76,6 +76,12 @@ class BodyModel:
     com: wp.array[wp.vec3]  # COM in the body frame [m]
     world: wp.array[wp.int32]
     solved: wp.array[wp.int32]  # 1: dynamic block; 0: kinematic, moves with its velocity
+    # Accumulated iterates (1 in scenes with ROD joints, see RigidSystem._accumulates): a step's
+    # pose is (c₀ + Σ Δc, exp(Σ Δθ) q₀) from its initial guess, not the sweep-by-sweep product.
+    accumulate: int
+    guess: wp.array[wp.transform]  # (c₀, q₀): the COM and rotation of the initial guess
+    offset: wp.array[wp.spatial_vector]  # (Σ Δc, Σ Δθ) of this step's sweeps [m, rad], world
+    remainder: wp.array[wp.spatial_vector]  # what rounding the last written pose dropped [m, rad], world
 
 
 # ---------------------------------------------------------------- kernels
@@ -155,6 +161,56 @@ def predict_bodies(
 
 
 @wp.func
+def _two_sum(a: float, b: float):
+    """(s, e): s = fl(a + b) and its exact rounding error e = a + b − s (Knuth)."""
+    total = a + b
+    b_virtual = total - a
+    return total, (a - (total - b_virtual)) + (b - b_virtual)
+
+
+@wp.func
+def _write_accumulated(
+    b: int, bodies: BodyModel, step_c: wp.vec3, step_theta: wp.vec3, com: wp.vec3, body_q: wp.array[wp.transform]
+):
+    """body_q[b] = (c₀ + Σ Δc, exp(Σ Δθ) q₀), compensated: a float32 quaternion resolves ~1e-7 rad,
+    and a sweep's or a step's rotation near a stiffly damped rod's equilibrium (Δθ ≈ τ h / kd) is
+    smaller, so rounded into the pose it would be dropped every time and the rod would stop short of
+    its equilibrium. The sum is kept in a vec3 near zero instead, and what rounding the written pose
+    drops (two-sum, per component) is carried into the next step's sum: on average, nothing is lost."""
+    offset = bodies.offset[b] + wp.spatial_vector(step_c, step_theta)
+    bodies.offset[b] = offset
+    X0 = bodies.guess[b]
+    q0 = wp.transform_get_rotation(X0)
+    c0 = wp.transform_get_translation(X0)
+    theta = wp.spatial_bottom(offset)
+    angle = wp.length(theta)
+    # exp(θ) − 1 without cancellation: (sin(a/2) θ/a, −2 sin²(a/4))
+    half_sin = 0.5
+    if angle > 1.0e-4:
+        half_sin = wp.sin(0.5 * angle) / angle
+    quarter = wp.sin(0.25 * angle)
+    d = wp.quat(half_sin * theta[0], half_sin * theta[1], half_sin * theta[2], -2.0 * quarter * quarter)
+    dq = d * q0
+    q = wp.quat(0.0, 0.0, 0.0, 0.0)
+    q_error = wp.quat(0.0, 0.0, 0.0, 0.0)
+    c = wp.vec3(0.0)
+    c_error = wp.vec3(0.0)
+    dc = wp.spatial_top(offset)
+    for i in range(4):
+        qi, ei = _two_sum(q0[i], dq[i])
+        q[i] = qi
+        q_error[i] = ei
+    for i in range(3):
+        ci, ei = _two_sum(c0[i], dc[i])
+        c[i] = ci
+        c_error[i] = ei
+    # q_exact = q + ε = (1 + ε q⁻¹) q: a world rotation by 2 vec(ε q*) to first order
+    r = q_error * wp.quat_inverse(q)
+    bodies.remainder[b] = wp.spatial_vector(c_error, 2.0 * wp.vec3(r[0], r[1], r[2]))
+    body_q[b] = _pose_from_com(c, q, com)
+
+
+@wp.func
 def solve_body(
     b: int,
     bodies: BodyModel,
@@ -215,8 +271,26 @@ def solve_body(
         C += Ce
 
     step_c, step_theta = solve_block6(A, B, C, f, tau)
+    if bodies.accumulate != 0:
+        _write_accumulated(b, bodies, step_c, step_theta, com, body_q)
+        return
     q_new = wp.normalize(quat_exp(step_theta) * q)
     body_q[b] = _pose_from_com(c + step_c, q_new, com)
+
+
+@wp.kernel
+def begin_accumulation(
+    # Model:
+    bodies: BodyModel,
+    # State in:
+    body_q: wp.array[wp.transform],
+):
+    """(c₀, q₀) of every body's initial guess, Σ Δ = what the last step's rounding dropped: the start
+    of a step's accumulated iterates."""
+    b = wp.tid()
+    X = body_q[b]
+    bodies.guess[b] = wp.transform(body_com_world(X, bodies.com[b]), wp.transform_get_rotation(X))
+    bodies.offset[b] = bodies.remainder[b]
 
 
 @wp.kernel
@@ -420,6 +494,10 @@ class RigidSystem:
         self.bodies.com = model.body_com
         self.bodies.world = model.body_world
         self.bodies.solved = wp.array(solved, dtype=wp.int32, device=device)
+        self.bodies.accumulate = int(self._accumulates(model))
+        self.bodies.guess = wp.zeros(n if self.bodies.accumulate else 0, dtype=wp.transform, device=device)
+        self.bodies.offset = wp.zeros(n if self.bodies.accumulate else 0, dtype=wp.spatial_vector, device=device)
+        self.bodies.remainder = wp.zeros(n if self.bodies.accumulate else 0, dtype=wp.spatial_vector, device=device)
 
         self.target_com = wp.zeros(n, dtype=wp.vec3, device=device)
         self.target_rot = wp.zeros(n, dtype=wp.quat, device=device)
@@ -431,6 +509,12 @@ class RigidSystem:
 
         self.contact_capacity = -1
         self._allocate_contacts(rigid_contact_max if rigid_contact_max is not None else model.rigid_contact_max or 0)
+
+    def _accumulates(self, model: Model) -> bool:
+        """Whether sweeps sum their steps (BodyModel.accumulate): in scenes with a kept ROD joint only.
+        Rods are where damping far above a link's inertia makes a sweep's rotation step round away;
+        the other scenes keep the sweep-by-sweep update, bit for bit (tests/test_golden.py)."""
+        return bool(self.joints.count) and bool(np.any(self.joints.data.kind.numpy() == JOINT_ROD))
 
     def _allocate_contacts(self, capacity: int) -> None:
         n, device = self.body_count, self.device
@@ -479,6 +563,10 @@ class RigidSystem:
             outputs=[self.target_com, self.target_rot, state_out.body_q, self._v_history],
             device=self.device,
         )
+        if self.bodies.accumulate:
+            wp.launch(
+                begin_accumulation, dim=self.body_count, inputs=[self.bodies, state_out.body_q], device=self.device
+            )
         self._prepare_contacts(state_in, contacts)
         self._prepare_joints(state_in, control, dt)
         self.coloring.color_bodies()
