@@ -11,6 +11,9 @@ INITIALIZATIONS = ("previous", "inertia", "inertia_acceleration", "adaptive")
 
 COLORINGS = ("auto", "model", "recolor")
 
+TOLERANCE_MEASURES = ("residual", "loss")
+"""Convergence measures of :attr:`VBDConfig.tolerance` (see :mod:`newton_vbd.convergence`)."""
+
 MAX_COLOR_BITS = 32
 """Colors a body can take in one step: the per-body "colors in use by neighbours" set is a 32-bit mask."""
 
@@ -91,7 +94,24 @@ class VBDConfig:
     """
 
     iterations: int = 10
-    """Gauss–Seidel sweeps over all colors per step."""
+    """Gauss–Seidel sweeps over all colors per step; with :attr:`tolerance`, the most per (sub)step."""
+
+    tolerance: float | None = None
+    """Accuracy on demand: iterate until the step is solved to this relative tolerance of
+    :attr:`tolerance_measure`, at most :attr:`iterations` sweeps (decided on the device, no
+    host sync; see :meth:`SolverVBD.solve_stats`). ``None``: always :attr:`iterations` sweeps.
+    Measured per iteration, which costs about one extra force evaluation per sweep."""
+
+    tolerance_measure: str = "residual"
+    """``"residual"``: ‖∇G(x⁽ⁿ⁾)‖ ≤ tolerance · ‖∇G(x⁽⁰⁾)‖ (or below the float32 rounding
+    floor of the force sum); ``"loss"``: the last sweep's decrease of G is at most tolerance
+    times the decrease since x⁽⁰⁾, (G⁽ⁿ⁻¹⁾ − G⁽ⁿ⁾) ≤ tolerance · (G⁽⁰⁾ − G⁽ⁿ⁾). The residual
+    tracks the float64 reference's position error better (benchmarks/TOLERANCE.md)."""
+
+    max_substeps: int = 1
+    """Adaptive substeps (needs :attr:`tolerance`): a step that does not reach the tolerance
+    within :attr:`iterations` sweeps is redone from its start as 2, 4, … substeps of h/2, h/4, …
+    up to this many (the last level is kept whether or not it converged). 1 turns it off."""
 
     initialization: str = "adaptive"
     """Initial guess x⁽⁰⁾ (paper Sec. 3.7): ``"previous"`` xᵗ, ``"inertia"`` xᵗ + h vᵗ,
@@ -122,7 +142,8 @@ class VBDConfig:
     track_convergence: bool = False
     """Record G(x) and ‖∇G(x)‖ after the initial guess and after every iteration of each step
     (device-side); read the last step's record with :meth:`SolverVBD.convergence`. The record
-    covers inertia and elastic energies only, not contact energies."""
+    covers inertia, elastic and contact energies (penalty, approach damping, and friction with
+    its normal force lagged at the iterate, as the block solve sees it)."""
 
     # ---- contacts (paper Sec. 3.5–3.6; see newton_vbd.contacts and newton_vbd.self_contact)
 
@@ -183,7 +204,24 @@ class VBDConfig:
             raise ValueError(f"VBDConfig.det_epsilon must be finite and >= 0, got {self.det_epsilon!r}")
         if self.coloring not in COLORINGS:
             raise ValueError(f"VBDConfig.coloring must be one of {COLORINGS}, got {self.coloring!r}")
+        self._validate_tolerance()
         self._validate_contacts()
+
+    def _validate_tolerance(self) -> None:
+        tol = self.tolerance
+        if tol is not None and not (
+            isinstance(tol, (int, float)) and not isinstance(tol, bool) and math.isfinite(tol) and 0.0 < tol < 1.0
+        ):
+            raise ValueError(f"VBDConfig.tolerance must be None or a number in (0, 1), got {tol!r}")
+        if self.tolerance_measure not in TOLERANCE_MEASURES:
+            raise ValueError(
+                f"VBDConfig.tolerance_measure must be one of {TOLERANCE_MEASURES}, got {self.tolerance_measure!r}"
+            )
+        m = self.max_substeps
+        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+            raise ValueError(f"VBDConfig.max_substeps must be an int >= 1, got {m!r}")
+        if m > 1 and tol is None:
+            raise ValueError("VBDConfig.max_substeps > 1 splits steps that miss the tolerance; set tolerance too")
 
     def _validate_contacts(self) -> None:
         def positive(name):

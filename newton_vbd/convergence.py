@@ -3,6 +3,17 @@
 Both are accumulated in float64 with atomics into one row of a record array (one row per
 iteration), so measuring needs no host synchronisation and stays inside a CUDA graph.
 Only the free particles contribute to the residual (fixed ones have no unknowns).
+
+Contacts enter as in the block solve: each particle–shape, vertex–triangle and edge–edge slot
+in use adds its energy once (penalty, approach damping, friction with the normal force lagged
+at the iterate), and each vertex's residual includes its contact forces.
+
+A third column holds the square of a float32 rounding floor of the residual,
+ROUNDOFF · eps₃₂ · (m_i/h² + tr H_i/3)(‖x_i‖ + ‖y_i‖) per vertex (H_i the vertex's elastic and
+contact Hessian block): every force term is a stiffness times a difference of float32
+positions, so below it the float32 residual is noise. :func:`check_tolerance`
+(one thread, after each iteration) compares the record with the tolerance and clears the
+"still iterating" flag that the next iteration's conditional launch reads.
 """
 
 import functools
@@ -10,10 +21,19 @@ import functools
 import warp as wp
 
 from .energies import KINDS
-from .particle_solve import make_vertex_force_hessian
-from .types import MODULE_OPTIONS, ElementFlags, Elements, is_free
+from .energies.contact import ee_contact_energy, shape_contact_energy, vt_contact_energy
+from .particle_solve import make_vertex_contact_force_hessian, make_vertex_force_hessian
+from .types import MODULE_OPTIONS, NO_CONTACTS, ContactData, ContactFlags, ElementFlags, Elements, is_free
 
-ENERGY, RESIDUAL_SQ = 0, 1  # columns of a record row
+ENERGY, RESIDUAL_SQ, FLOOR_SQ = 0, 1, 2  # columns of a record row
+COLUMNS = 3
+
+ROUNDOFF = 1.0
+"""Multiple of eps₃₂ (m/h² + tr H/3)(‖x‖ + ‖y‖) below which a vertex's float32 residual is rounding noise."""
+
+EPS32 = 1.1920929e-07
+
+MEASURE_RESIDUAL, MEASURE_LOSS = 0, 1
 
 def _element_energy_kernel(energy_func, data_type, name: str):
     def element_energy(
@@ -36,16 +56,101 @@ ELEMENT_ENERGY_KERNELS = {
 """Per element kind: a kernel adding Σ_e E_e(x) into a record row."""
 
 
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def shape_contact_energies(
+    data: ContactData,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+    row: int,
+    record_out: wp.array2d[wp.float64],
+):
+    """Σ over particle–shape slots in use (one thread per slot) into G."""
+    slot = wp.tid()
+    cap = data.shapes.capacity
+    i = slot // cap
+    if slot - i * cap >= wp.min(data.shapes.count[i], cap):
+        return
+    energy = shape_contact_energy(slot, 0, x[i], x, x_prev, data, dt)
+    wp.atomic_add(record_out, row, ENERGY, wp.float64(energy))
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def vt_contact_energies(
+    data: ContactData,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+    row: int,
+    record_out: wp.array2d[wp.float64],
+):
+    """Σ over vertex–triangle slots in use into G (each pair once, at its vertex's slot)."""
+    slot = wp.tid()
+    s = data.surface
+    v = slot // s.vt_capacity
+    if slot - v * s.vt_capacity >= wp.min(s.vt_count[v], s.vt_capacity):
+        return
+    energy = vt_contact_energy(slot, 0, x[v], x, x_prev, data, dt)
+    wp.atomic_add(record_out, row, ENERGY, wp.float64(energy))
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def ee_contact_energies(
+    data: ContactData,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+    row: int,
+    record_out: wp.array2d[wp.float64],
+):
+    """Σ over edge–edge slots in use into G (each pair once, at its lower edge's slot)."""
+    slot = wp.tid()
+    s = data.surface
+    e = slot // s.ee_capacity
+    if slot - e * s.ee_capacity >= wp.min(s.ee_count[e], s.ee_capacity):
+        return
+    energy = ee_contact_energy(slot, 0, x[s.edges[e, 0]], x, x_prev, data, dt)
+    wp.atomic_add(record_out, row, ENERGY, wp.float64(energy))
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def check_tolerance(
+    record: wp.array2d[wp.float64],
+    row: int,
+    tolerance: float,
+    measure: int,
+    # Out:
+    active_out: wp.array[wp.int32],  # 1 while the (sub)step iterates, 0 once it has converged
+    used_out: wp.array[wp.int32],  # iterations done in this (sub)step
+):
+    """One thread, after iteration ``row``: has the step reached the tolerance?"""
+    used_out[0] = row
+    tol = wp.float64(tolerance)
+    if measure == MEASURE_RESIDUAL:
+        r = record[row, RESIDUAL_SQ]
+        if r <= tol * tol * record[0, RESIDUAL_SQ] or r <= record[row, FLOOR_SQ]:
+            active_out[0] = 0
+    else:
+        decrease = record[row - 1, ENERGY] - record[row, ENERGY]
+        if decrease <= tol * (record[0, ENERGY] - record[row, ENERGY]):
+            active_out[0] = 0
+
+
 @functools.cache
-def make_residual_kernel(flags: ElementFlags):
-    """Per vertex: inertia energy into G and ‖f_i‖² (f_i = −∂G/∂x_i) into the residual column."""
+def make_residual_kernel(flags: ElementFlags, contacts: ContactFlags = NO_CONTACTS):
+    """Per vertex: inertia energy into G, ‖f_i‖² (f_i = −∂G/∂x_i, contacts included) into the
+    residual column and the vertex's squared rounding floor into the floor column."""
     vertex_force_hessian = make_vertex_force_hessian(flags)
+    has_contacts = contacts.shapes or contacts.self_contact
+    vertex_contact_force_hessian = make_vertex_contact_force_hessian(contacts)
 
     def inertia_and_residual(
         # Model:
         mass: wp.array[float],
         particle_flags: wp.array[wp.int32],
         elements: Elements,
+        contact_data: ContactData,
         # State in:
         inertia_target: wp.array[wp.vec3],
         x: wp.array[wp.vec3],
@@ -61,13 +166,23 @@ def make_residual_kernel(flags: ElementFlags):
         stiffness = mass[i] / (dt * dt)
         d = x[i] - inertia_target[i]
         f_el, h_el = vertex_force_hessian(i, x, x_prev, elements, dt)
+        if wp.static(has_contacts):
+            f_c, h_c = vertex_contact_force_hessian(i, x, x_prev, contact_data, dt)
+            f_el += f_c
+            h_el += h_c
         f = f_el - stiffness * d
+        # Each force term is a stiffness times a difference of float32 positions.
+        floor = ROUNDOFF * EPS32 * (stiffness + wp.trace(h_el) / 3.0) * (wp.length(x[i]) + wp.length(inertia_target[i]))
         wp.atomic_add(record_out, row, ENERGY, wp.float64(0.5 * stiffness * wp.length_sq(d)))
         wp.atomic_add(record_out, row, RESIDUAL_SQ, wp.float64(wp.length_sq(f)))
+        wp.atomic_add(record_out, row, FLOOR_SQ, wp.float64(floor) * wp.float64(floor))
 
+    key = f"vbd_residual_{flags.describe().replace('+', '_')}"
+    if has_contacts:
+        key += f"_contacts_{contacts.describe().replace('+', '_')}"
     return wp.kernel(
         inertia_and_residual,
-        name=f"vbd_residual_{flags.describe().replace('+', '_')}",
+        name=key,
         module="unique",
         module_options=MODULE_OPTIONS,
     )

@@ -24,7 +24,19 @@ from newton import Model, State, StateFlags
 from . import coloring
 from .config import VBDConfig
 from .contacts import ContactStage
-from .convergence import ELEMENT_ENERGY_KERNELS, RESIDUAL_SQ, make_residual_kernel
+from .convergence import (
+    COLUMNS,
+    ELEMENT_ENERGY_KERNELS,
+    ENERGY,
+    MEASURE_LOSS,
+    MEASURE_RESIDUAL,
+    RESIDUAL_SQ,
+    check_tolerance,
+    ee_contact_energies,
+    make_residual_kernel,
+    shape_contact_energies,
+    vt_contact_energies,
+)
 from .energies import KINDS
 from .integrate import (
     INIT_MODE,
@@ -71,9 +83,17 @@ class ParticleSystem:
         self._x_cheb1 = wp.zeros(n, dtype=wp.vec3, device=device) if self._omegas else None
         self._x_cheb2 = wp.zeros(n, dtype=wp.vec3, device=device) if self._omegas else None
         self.record = None
-        if config.track_convergence:
-            self.record = wp.zeros((config.iterations + 1, 2), dtype=wp.float64, device=device)
-            self._residual_kernel = make_residual_kernel(self.flags)
+        self.tolerance = config.tolerance
+        self._measure = MEASURE_LOSS if config.tolerance_measure == "loss" else MEASURE_RESIDUAL
+        # G is needed for the record and the loss measure; the residual measure needs ‖∇G‖ only.
+        self._record_energy = config.track_convergence or self._measure == MEASURE_LOSS
+        if config.track_convergence or config.tolerance is not None:
+            self.record = wp.zeros((config.iterations + 1, COLUMNS), dtype=wp.float64, device=device)
+            self._residual_kernel = make_residual_kernel(self.flags, self.contact_flags)
+        # With a tolerance: 1 while the (sub)step iterates (the condition of each iteration's
+        # conditional launch), and the iterations it took.
+        self.active = wp.ones(1, dtype=wp.int32, device=device)
+        self.used = wp.zeros(1, dtype=wp.int32, device=device)
 
     # ---------------------------------------------------------------- setup
 
@@ -132,16 +152,28 @@ class ParticleSystem:
         """Inertial target and initial guess into ``state_out.particle_q``; step-start contacts."""
         self.predict_and_initialize(state_in, state_out, dt)
         self.contacts.begin_step(contacts, state_in, state_out.particle_q, dt)
+        if self.tolerance is not None:
+            self.active.fill_(1)
+            self.used.zero_()
         self.record_convergence(0, state_in, state_out, dt)
 
     def iterate(self, n: int, state_in: State, state_out: State, dt: float) -> None:
-        """Iteration ``n``: (re-detect self-contact), one sweep over the colors, (Chebyshev), (record)."""
+        """Iteration ``n``: (re-detect self-contact), one sweep over the colors, (Chebyshev), (record),
+        (with a tolerance: clear :attr:`active` once the record says the step is solved)."""
         self.contacts.redetect(n, state_in, state_out.particle_q)
         for color_vertices in self.color_groups:
             self._solve_color(color_vertices, state_in, state_out, dt)
         if self._omegas is not None:
             self._accelerate(n, state_out)
         self.record_convergence(n + 1, state_in, state_out, dt)
+        if self.tolerance is not None:
+            wp.launch(
+                check_tolerance,
+                dim=1,
+                inputs=[self.record, n + 1, float(self.tolerance), self._measure],
+                outputs=[self.active, self.used],
+                device=self.device,
+            )
 
     def finalize(self, state_in: State, state_out: State, dt: float) -> None:
         """Velocities v = (x − xᵗ)/h into ``state_out.particle_qd``."""
@@ -222,34 +254,59 @@ class ParticleSystem:
         if row == 0:
             self.record.zero_()
         model, x, x_prev = self.model, state_out.particle_q, state_in.particle_q
-        for kind, present in self.flags._asdict().items():
-            if present:
-                data = getattr(self.elements, kind)
-                wp.launch(
-                    ELEMENT_ENERGY_KERNELS[kind],
-                    dim=data.indices.shape[0],
-                    inputs=[data, x, x_prev, dt, row],
-                    outputs=[self.record],
-                    device=self.device,
-                )
+        if self._record_energy:
+            for kind, present in self.flags._asdict().items():
+                if present:
+                    data = getattr(self.elements, kind)
+                    wp.launch(
+                        ELEMENT_ENERGY_KERNELS[kind],
+                        dim=data.indices.shape[0],
+                        inputs=[data, x, x_prev, dt, row],
+                        outputs=[self.record],
+                        device=self.device,
+                    )
+            self._record_contact_energy(row, x, x_prev, dt)
         wp.launch(
             self._residual_kernel,
             dim=model.particle_count,
-            inputs=[model.particle_mass, model.particle_flags, self.elements, self._inertia_target, x, x_prev, dt, row],
+            inputs=[
+                model.particle_mass,
+                model.particle_flags,
+                self.elements,
+                self.contacts.data,
+                self._inertia_target,
+                x,
+                x_prev,
+                dt,
+                row,
+            ],
             outputs=[self.record],
             device=self.device,
         )
 
-    def convergence(self) -> np.ndarray:
-        """The last step's record, shape (iterations + 1, 2): columns G(x) [J] and ‖∇G(x)‖ [N].
+    def _record_contact_energy(self, row: int, x: wp.array, x_prev: wp.array, dt: float) -> None:
+        data, flags = self.contacts.data, self.contact_flags
+        launches = []
+        if flags.shapes:
+            launches.append((shape_contact_energies, data.shapes.point.shape[0]))
+        if flags.self_contact:
+            launches.append((vt_contact_energies, data.surface.vt_triangle.shape[0]))
+            launches.append((ee_contact_energies, data.surface.ee_edge.shape[0]))
+        for kernel, dim in launches:
+            wp.launch(kernel, dim=dim, inputs=[data, x, x_prev, dt, row], outputs=[self.record], device=self.device)
 
-        Row 0 is the initial guess, row n the iterate after n iterations (after acceleration).
-        Requires ``VBDConfig(track_convergence=True)``; reading it synchronizes with the device.
+    def convergence(self) -> np.ndarray:
+        """The last (sub)step's record, shape (iterations used + 1, 2): columns G(x) [J] and ‖∇G(x)‖ [N].
+
+        Row 0 is the initial guess, row n the iterate after n iterations (after acceleration);
+        without a tolerance every step uses ``iterations``. Requires
+        ``VBDConfig(track_convergence=True)``; reading it synchronizes with the device.
         """
-        if self.record is None:
+        if self.record is None or not self.config.track_convergence:
             raise RuntimeError("convergence() needs SolverVBD(..., track_convergence=True)")
-        record = self.record.numpy().copy()
-        record[:, RESIDUAL_SQ] = np.sqrt(record[:, RESIDUAL_SQ])
+        rows = self.config.iterations if self.tolerance is None else int(self.used.numpy()[0])
+        record = self.record.numpy()[: rows + 1, [ENERGY, RESIDUAL_SQ]].copy()
+        record[:, 1] = np.sqrt(record[:, 1])
         return record
 
     # ---------------------------------------------------------------- reset

@@ -2,11 +2,14 @@
 
     particles: predict y and the initial guess → collide (step start)     (newton_vbd.particles)
     bodies:    predict, initial guess, contacts, joint stiffness, colors  (newton_vbd.rigid.system)
-    for each iteration:
+    for each iteration (with a tolerance: while the step is not solved, on the device):
         particles: (collide every collision_interval) → each color: block solve → (accelerate)
         coupling:  particle contact reactions onto the dynamic bodies      (newton_vbd.coupling)
         bodies:    each body color: 6×6 block solve
     velocities of both
+
+With ``VBDConfig.tolerance`` the step is driven by :mod:`newton_vbd.adaptive`: sweeps stop once
+the step is solved, and a step that is not is redone as substeps (``max_substeps``).
 
 Everything else is a named call into the module that owns it.
 """
@@ -19,6 +22,7 @@ from newton import Contacts, Control, Model, State, StateFlags
 from newton.solvers import SolverBase
 
 from . import usd
+from .adaptive import AdaptiveStep
 from .config import VBDConfig
 from .coupling import SoftRigidCoupling
 from .particles import ParticleSystem
@@ -76,6 +80,14 @@ class SolverVBD(SolverBase):
         # Particle–shape contacts on dynamic bodies push back on them (two-way coupling).
         coupled = self.particles and self.particles.contact_flags.shapes and self.rigid and self.rigid.solved_count
         self.coupling = SoftRigidCoupling(model, self.particles.contacts, self.rigid) if coupled else None
+        self.adaptive = None
+        if cfg.tolerance is not None:
+            if self.particles is None:
+                raise ValueError("VBDConfig.tolerance measures the particles' step; this model has none")
+            histories = [self.particles._v_history, self.particles._history_valid]
+            if self.rigid:
+                histories += [self.rigid._v_history, self.rigid._history_valid]
+            self.adaptive = AdaptiveStep(model, cfg, self.particles, histories)
 
     @classmethod
     def register_custom_attributes(cls, builder) -> None:
@@ -135,24 +147,46 @@ class SolverVBD(SolverBase):
             raise ValueError(f"dt must be > 0, got {dt!r}")
         if observables is not None:
             raise ValueError("newton_vbd.SolverVBD supports no solver observables yet; pass observables=None")
-        particles, rigid, coupling = self.particles, self.rigid, self.coupling
+        if self.adaptive is None:
+            self._solve(state_in, state_out, contacts, dt)
+        else:
+            self.adaptive.step(lambda a, b, h: self._solve(a, b, contacts, h), state_in, state_out, dt)
+
+    def _solve(self, state_in: State, state_out: State, contacts: Contacts | None, dt: float) -> None:
+        """One implicit-Euler step of size ``dt``: initialize, the sweeps, finalize."""
+        particles, rigid = self.particles, self.rigid
         if rigid:
             rigid.initialize(state_in, state_out, contacts, dt)
         if particles:
             particles.initialize(state_in, state_out, contacts, dt)
         for n in range(self.config.iterations):
-            if coupling:
-                coupling.follow_bodies(state_out, dt)  # particle contacts see the bodies' iterate
-            if particles:
-                particles.iterate(n, state_in, state_out, dt)
-            if coupling:
-                coupling.push_to_bodies(state_in, state_out, dt)  # and push back on them
-            if rigid:
-                rigid.iterate(state_in, state_out, contacts, dt)
+            if self.adaptive is None:
+                self._iterate(n, state_in, state_out, contacts, dt)
+            else:  # skipped on the device once the step is solved
+                wp.capture_if(
+                    particles.active,
+                    on_true=self._iterate,
+                    n=n,
+                    state_in=state_in,
+                    state_out=state_out,
+                    contacts=contacts,
+                    dt=dt,
+                )
         if particles:
             particles.finalize(state_in, state_out, dt)
         if rigid:
             rigid.finalize(state_in, state_out, dt)
+
+    def _iterate(self, n: int, state_in: State, state_out: State, contacts: Contacts | None, dt: float) -> None:
+        particles, rigid, coupling = self.particles, self.rigid, self.coupling
+        if coupling:
+            coupling.follow_bodies(state_out, dt)  # particle contacts see the bodies' iterate
+        if particles:
+            particles.iterate(n, state_in, state_out, dt)
+        if coupling:
+            coupling.push_to_bodies(state_in, state_out, dt)  # and push back on them
+        if rigid:
+            rigid.iterate(state_in, state_out, contacts, dt)
 
     # ---------------------------------------------------------------- contacts
 
@@ -174,14 +208,28 @@ class SolverVBD(SolverBase):
     # ---------------------------------------------------------------- convergence
 
     def convergence(self) -> np.ndarray:
-        """The last step's record, shape (iterations + 1, 2): columns G(x) [J] and ‖∇G(x)‖ [N].
+        """The last (sub)step's record, shape (iterations used + 1, 2): columns G(x) [J] and ‖∇G(x)‖ [N].
 
-        Row 0 is the initial guess, row n the iterate after n iterations (after acceleration).
+        Row 0 is the initial guess, row n the iterate after n iterations (after acceleration);
+        G includes the contact energies. Without a tolerance every step uses ``iterations``.
         Requires ``VBDConfig(track_convergence=True)``; reading it synchronizes with the device.
         """
         if self.particles is None:
             raise RuntimeError("convergence() measures the particles' step; this model has none")
         return self.particles.convergence()
+
+    def solve_stats(self, reset: bool = False) -> dict[str, int]:
+        """The work of tolerance-driven steps (``VBDConfig.tolerance``), counted on the device.
+
+        ``iterations``: sweeps of the last step, over all its substeps (a redone level's too);
+        ``substeps``: substeps of the last step's kept level (1, 2, 4, …); ``total_iterations``,
+        ``total_substeps``, ``steps``: sums since construction (or the last reset);
+        ``unconverged_steps``: steps whose last level still missed the tolerance.
+        Reading synchronizes with the device.
+        """
+        if self.adaptive is None:
+            raise RuntimeError("solve_stats() counts tolerance-driven steps; set VBDConfig.tolerance")
+        return self.adaptive.stats(reset)
 
     # ---------------------------------------------------------------- reset
 
