@@ -12,6 +12,16 @@ Neo-Hookean tets, each with its damping potential) are exactly those of
 :mod:`newton_vbd.energies`.  Rows that carry no energy are dropped: triangles and tets with
 μ = λ = 0, bending rows with an opposite vertex −1 or with stiffness = damping = 0.
 
+Particle–shape contacts (:class:`ShapeContacts`, e.g. :meth:`ShapeContacts.from_solver`, the
+contacts a :class:`newton_vbd.SolverVBD` step gathered) add the energies of
+:mod:`newton_vbd.energies.contact` for the contact set held fixed over the step: penalty,
+approach damping and friction. Friction's normal force λ is lagged (IPC): :func:`solve`
+minimizes G with λ held, re-evaluates λ = k_c d at the minimizer and repeats until λ is
+unchanged, so x* satisfies the block solve's equations with λ = k_c d(x*). Damping and
+friction act where λ > 0 (held with it, which keeps G smooth; the block solve switches them
+with d > 0, the same set at the fixed point).
+Self-contact pairs are not modelled here.
+
 Everything is NumPy float64 and vectorized over elements; the Newton loop is
 :func:`solve`: analytic per-element Hessians, each projected to PSD, a sparse direct
 solve (preconditioned CG on large systems), and an Armijo line search on G.
@@ -35,6 +45,7 @@ import newton
 
 from .energies import KIND, KINDS
 from .energies.bending import dihedral_angle, wrap_angle  # noqa: F401 (part of this module's API)
+from .energies.contact import reference_shape_contact_terms
 from .energies.float64 import ElementBlock, Terms, dot, norm, np64
 from .topology import ELEMENT_KINDS, ElementTopology
 
@@ -63,6 +74,77 @@ CG_MIN_RTOL = 1.0e-12
 
 HESSIAN_CHUNK = 1 << 14
 """Elements per thread-pool task in the Hessian (bounds the (chunk, 12, 12) temporaries)."""
+
+
+FRICTION_LAG_RTOL = 1.0e-5
+"""Lagged friction: stop re-solving when max |Δλ| ≤ this × max λ between two solves."""
+
+FRICTION_LAG_MAX = 30
+"""Most re-solves for the lagged friction normal force."""
+
+
+@dataclass(frozen=True)
+class ShapeContacts:
+    """Particle–shape contacts of one step in float64, held fixed over the step (SI units)."""
+
+    particle: np.ndarray
+    """(m,) particle of each contact."""
+    point: np.ndarray
+    """(m, 3) shape surface point at the step start [m]."""
+    velocity: np.ndarray
+    """(m, 3) shape surface velocity [m/s]; the point is at ``point + h·velocity`` at the step end."""
+    normal: np.ndarray
+    """(m, 3) unit normal out of the shape."""
+    ke: np.ndarray
+    kd: np.ndarray
+    mu: np.ndarray
+    radius: np.ndarray
+    """(m,) contact distance r [m]."""
+    friction_epsilon: float
+    """ε_v [m/s] (``VBDConfig.friction_epsilon``)."""
+    normal_force: np.ndarray
+    """(m,) lagged friction normal force λ [N] (see the module docstring)."""
+
+    @classmethod
+    def from_solver(cls, solver) -> ShapeContacts | None:
+        """The particle–shape contacts the last step of ``solver`` gathered (``None`` if none).
+
+        λ starts at 0; :func:`solve` lags it to k_c d(x*). Reads the device.
+        """
+        particles = getattr(solver, "particles", None)
+        if particles is None or not particles.contact_flags.shapes:
+            return None
+        data = particles.contacts.data.shapes
+        cap = int(data.capacity)
+        count = np.minimum(data.count.numpy(), cap)
+        slots = (np.arange(count.size)[:, None] * cap + np.arange(cap)[None, :])[np.arange(cap)[None, :] < count[:, None]]
+        material = data.material.numpy().astype(np.float64)[slots]
+        return cls(
+            particle=slots // cap,
+            point=data.point.numpy().astype(np.float64)[slots],
+            velocity=data.velocity.numpy().astype(np.float64)[slots],
+            normal=data.normal.numpy().astype(np.float64)[slots],
+            ke=material[:, 0],
+            kd=material[:, 1],
+            mu=material[:, 2],
+            radius=material[:, 3],
+            friction_epsilon=float(solver.config.friction_epsilon),
+            normal_force=np.zeros(slots.size),
+        )
+
+    @property
+    def count(self) -> int:
+        return int(self.particle.size)
+
+    def terms(self, x: np.ndarray, x_prev: np.ndarray, dt: float):
+        """(energy (m,), gradient (m, 3), Hessian (m, 3, 3), penetration (m,)) at positions ``x`` (N, 3)."""
+        p = self.particle
+        return reference_shape_contact_terms(x[p], x_prev[p], self, dt)
+
+    def lagged(self, x: np.ndarray, x_prev: np.ndarray, dt: float) -> ShapeContacts:
+        """A copy with λ = k_c max(d(x), 0)."""
+        d = self.terms(x, x_prev, dt)[3]
+        return dataclasses.replace(self, normal_force=self.ke * np.maximum(d, 0.0))
 
 
 class ReferenceConvergenceError(RuntimeError):
@@ -129,6 +211,8 @@ class StepProblem:
     """g_world(i) + f_ext,i / m_i (N, 3) [m/s²] for free particles, 0 for fixed ones."""
     elements: dict[str, ElementBlock]
     """Energy-carrying elements per kind (``springs``, ``triangles``, ``bending``, ``tets``)."""
+    contacts: ShapeContacts | None = None
+    """Particle–shape contacts of the step, or ``None``."""
 
     def __post_init__(self):
         # Step-start damping quantities and the Hessian's block pattern, computed once.
@@ -137,10 +221,11 @@ class StepProblem:
         object.__setattr__(self, "_pattern", None)
 
     @classmethod
-    def from_model(cls, model, state, dt: float, control=None) -> StepProblem:
+    def from_model(cls, model, state, dt: float, control=None, contacts: ShapeContacts | None = None) -> StepProblem:
         """Read a finalized :class:`newton.Model` and the step-start :class:`newton.State`.
 
-        ``state.particle_f`` [N] is the external force held over the step.  ``control`` is
+        ``state.particle_f`` [N] is the external force held over the step; ``contacts`` the
+        step's particle–shape contacts (:meth:`ShapeContacts.from_solver`).  ``control`` is
         accepted for signature parity with ``Solver.step``; the energies have no activation
         terms, so it is not read.
         """
@@ -163,7 +248,7 @@ class StepProblem:
         f_ext = np64(state.particle_f, (n, 3)) if state.particle_f is not None else np.zeros((n, 3))
         accel = np.zeros((n, 3))
         accel[free] = g[free] + f_ext[free] / mass[free, None]
-        return cls(float(dt), x_prev, v, mass, free, accel, _read_elements(model))
+        return cls(float(dt), x_prev, v, mass, free, accel, _read_elements(model), contacts)
 
     # -- derived quantities ------------------------------------------------------------
 
@@ -198,10 +283,17 @@ class StepProblem:
         x[~self.free] = self.x_fixed[~self.free]
         return x
 
-    def next_step(self, x: np.ndarray) -> StepProblem:
-        """The problem of the following step after ending this one at ``x`` (v = (x − xᵗ)/h)."""
+    def next_step(self, x: np.ndarray, contacts: ShapeContacts | None = None) -> StepProblem:
+        """The problem of the following step after ending this one at ``x`` (v = (x − xᵗ)/h),
+        with the following step's ``contacts``."""
         x = np.array(x, dtype=np.float64)
-        return dataclasses.replace(self, x_prev=x, v=(x - self.x_prev) / self.dt)
+        return dataclasses.replace(self, x_prev=x, v=(x - self.x_prev) / self.dt, contacts=contacts)
+
+    def _contact_terms(self, x: np.ndarray):
+        """Contact terms at ``x`` (see :meth:`ShapeContacts.terms`), or ``None`` without contacts."""
+        if self.contacts is None or not self.contacts.count:
+            return None
+        return self.contacts.terms(x, self.x_prev, self.dt)
 
     # -- objective ---------------------------------------------------------------------
 
@@ -219,6 +311,8 @@ class StepProblem:
         terms = {"inertia": float(np.sum(0.5 * self.mass[self.free] / self.dt**2 * dot(d, d)))}
         for kind in ELEMENT_KINDS:
             terms[kind] = float(np.sum(self._terms(x, kind).energy)) if self.elements[kind].count else 0.0
+        contact = self._contact_terms(x)
+        terms["contacts"] = float(np.sum(contact[0])) if contact is not None else 0.0
         return terms
 
     def energy(self, x: np.ndarray) -> float:
@@ -242,6 +336,16 @@ class StepProblem:
             energy_scale += float(np.sum(terms.energy_scale))
             weights = np.repeat(terms.gradient_scale, indices.shape[1])
             gradient_scale += np.bincount(indices.reshape(-1), weights=weights, minlength=self.num_particles)
+        contact = self._contact_terms(x)
+        if contact is not None:
+            energy, gradient, _, _ = contact
+            p = self.contacts.particle
+            element_energy["contacts"] = energy
+            g += _scatter(self.num_particles, p[:, None], gradient[:, None, :])
+            energy_scale += float(np.sum(np.abs(energy)))
+            # ∇ of k d with d = r − n·(x − p): its summands are of size k (‖x‖ + ‖p‖).
+            size = self.contacts.ke * (norm(x[p]) + norm(self.contacts.point)) + norm(gradient)
+            gradient_scale += np.bincount(p, weights=size, minlength=self.num_particles)
         g[~f] = 0.0
         return Evaluation(
             x=x,
@@ -270,6 +374,9 @@ class StepProblem:
         g = (self.mass / self.dt**2)[:, None] * (x - self.y)
         for kind in self._kinds():
             g += _scatter(self.num_particles, self.elements[kind].indices, self._terms(x, kind).gradient)
+        contact = self._contact_terms(x)
+        if contact is not None:
+            g += _scatter(self.num_particles, self.contacts.particle[:, None], contact[1][:, None, :])
         g[~self.free] = 0.0
         return g
 
@@ -356,6 +463,11 @@ class StepProblem:
             # (n, c·3, c·3) → (n·c·c, 9) with rows (element, corner_i, corner_j).
             H = H.reshape(n, c, 3, c, 3).transpose(0, 1, 3, 2, 4).reshape(n * c * c, 9)
             values += scatter @ H
+        contact = self._contact_terms(x)
+        if contact is not None:
+            rows = free_index[self.contacts.particle]
+            on = rows >= 0
+            np.add.at(values, diag_slots[rows[on]], contact[2][on].reshape(-1, 9))
         n_free = self.num_free
         bsr = sp.bsr_matrix((values.reshape(-1, 3, 3), cols, indptr), shape=(3 * n_free, 3 * n_free))
         return bsr.tocsr()
@@ -461,7 +573,40 @@ def solve(
     linear_solver: str = "auto",
     raise_on_failure: bool = True,
 ) -> ReferenceResult:
-    """Minimize G by projected Newton with an Armijo backtracking line search.
+    """Minimize G by projected Newton (:func:`minimize`); with friction contacts, lagged.
+
+    With particle–shape contacts, λ starts at k_c max(d(x_init), 0) and each
+    minimization is followed by λ = k_c max(d(x*), 0) until λ changes by at most
+    FRICTION_LAG_RTOL · max λ (at most FRICTION_LAG_MAX solves, each from the last x*).
+    ``result.iterations`` counts the Newton iterations of all solves.
+    """
+    contacts = problem.contacts
+    if contacts is None or not contacts.count:
+        return minimize(problem, x_init, rtol, max_iterations, linear_solver, raise_on_failure)
+    x = problem.constrain(problem.y if x_init is None else x_init)
+    iterations = 0
+    for _ in range(FRICTION_LAG_MAX):
+        contacts = contacts.lagged(x, problem.x_prev, problem.dt)
+        held = dataclasses.replace(problem, contacts=contacts)
+        result = minimize(held, x, rtol, max_iterations, linear_solver, raise_on_failure)
+        iterations += result.iterations
+        x = result.x
+        change = np.abs(contacts.lagged(x, problem.x_prev, problem.dt).normal_force - contacts.normal_force)
+        if change.max(initial=0.0) <= FRICTION_LAG_RTOL * contacts.normal_force.max(initial=0.0):
+            break
+    result.iterations = iterations
+    return result
+
+
+def minimize(
+    problem: StepProblem,
+    x_init: np.ndarray | None = None,
+    rtol: float = 1.0e-10,
+    max_iterations: int = 200,
+    linear_solver: str = "auto",
+    raise_on_failure: bool = True,
+) -> ReferenceResult:
+    """Minimize G (friction's λ held as given) by projected Newton with an Armijo line search.
 
     Starts from ``x_init`` (default: y) with fixed rows held at xᵗ.
     Stops when ‖∇G(x)‖ ≤ max(rtol · ‖∇G(x_init)‖, gradient_floor(x)), the floor being the

@@ -42,9 +42,19 @@ class Scene:
     prepare_state: Callable[[newton.Model, newton.State], None] | None = None
     """Edits the initial state in place after ``model.state()`` (e.g. a pre-stretch)."""
     description: str = ""
+    soft_contact: tuple[float, float, float] | None = None
+    """(``soft_contact_ke`` [N/m], ``soft_contact_kd`` [N·s/m], ``soft_contact_mu``) of the model;
+    not ``None`` marks a contact scene, stepped with Newton's ``CollisionPipeline``."""
+    drive: Callable[[newton.State, float], None] | None = None
+    """Prescribes kinematic bodies before the step starting at time t [s] (``body_q``, ``body_qd``)."""
+    steps: int = 0
+    """Steps of the scene's trajectory (contact scenes)."""
 
     def finalize(self, device=None) -> newton.Model:
-        return self.builder.finalize(device=device)
+        model = self.builder.finalize(device=device)
+        if self.soft_contact is not None:
+            model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = self.soft_contact
+        return model
 
     def initial_state(self, model: newton.Model) -> newton.State:
         state = model.state()
@@ -185,6 +195,78 @@ def elastic_pendulum(links: int = 20, length: float = 1.0, stiffness: float = 1.
         builder.add_spring(i, i + 1, stiffness, 0.0, 0)
     return Scene("elastic_pendulum", builder, dt=1.0 / 60.0, substeps=1, iterations=20,
                  description=f"{links}-link spring pendulum, k = {stiffness:.0e} N/m, released horizontal")
+
+
+def _contact_cfg(builder: newton.ModelBuilder, ke: float, kd: float, mu: float):
+    cfg = builder.default_shape_cfg.copy()
+    cfg.ke, cfg.kd, cfg.mu = ke, kd, mu
+    return cfg
+
+
+def soft_cube_drop(cells: int = 2, height: float = 0.1, seconds: float = 2.0) -> Scene:
+    """A soft tet cube (0.1 m, E ≈ 2.5e5 Pa) dropped ``height`` [m] on the ground at 60 Hz: impact, then rest."""
+    builder = newton.ModelBuilder()
+    contact = (1.0e5, 10.0, 0.5)
+    builder.add_ground_plane(cfg=_contact_cfg(builder, *contact))
+    cell = 0.1 / cells
+    builder.add_soft_grid(pos=wp.vec3(0.0, 0.0, height), rot=wp.quat_identity(), vel=wp.vec3(0.0), dim_x=cells,
+                          dim_y=cells, dim_z=cells, cell_x=cell, cell_y=cell, cell_z=cell, density=1000.0, k_mu=1.0e5,
+                          k_lambda=1.0e5, k_damp=1.0e-2, particle_radius=0.005)
+    return Scene("soft_cube_drop", builder, dt=1.0 / 60.0, iterations=10, soft_contact=contact,
+                 steps=int(round(seconds * 60)), description=f"{cells}³-cell soft cube dropped {height} m on the ground")
+
+
+def squeeze(cells: int = 2, speed: float = 0.05, squeeze_time: float = 0.4, seconds: float = 1.0) -> Scene:
+    """A soft cube on the ground squeezed between two kinematic boxes closing at ``speed`` [m/s] each.
+
+    The boxes start touching the cube's sides, close for ``squeeze_time`` [s] (by 2 cm each at
+    the defaults, 40 % of the cube's half width), then hold still; friction holds the cube.
+    """
+    builder = newton.ModelBuilder()
+    contact = (1.0e5, 10.0, 0.5)
+    cfg = _contact_cfg(builder, *contact)
+    builder.add_ground_plane(cfg=cfg)
+    size, radius, half = 0.1, 0.005, 0.05
+    cell = size / cells
+    builder.add_soft_grid(pos=wp.vec3(-0.5 * size, -0.5 * size, radius), rot=wp.quat_identity(), vel=wp.vec3(0.0),
+                          dim_x=cells, dim_y=cells, dim_z=cells, cell_x=cell, cell_y=cell, cell_z=cell, density=1000.0,
+                          k_mu=1.0e5, k_lambda=1.0e5, k_damp=1.0e-2, particle_radius=radius)
+    start = 0.5 * size + radius + half
+    bodies = []
+    for side in (-1.0, 1.0):
+        body = builder.add_body(xform=wp.transform(wp.vec3(side * start, 0.0, 0.5 * size + radius), wp.quat_identity()),
+                                is_kinematic=True)
+        builder.add_shape_box(body, hx=half, hy=0.1, hz=0.1, cfg=cfg)
+        bodies.append(side)
+
+    def drive(state: newton.State, t: float) -> None:
+        closing = t < squeeze_time - 1e-9
+        travel = speed * min(t, squeeze_time)
+        q = [wp.transform(wp.vec3(side * (start - travel), 0.0, 0.5 * size + radius), wp.quat_identity()) for side in bodies]
+        qd = [wp.spatial_vector(-side * speed if closing else 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for side in bodies]
+        state.body_q.assign(q)
+        state.body_qd.assign(qd)
+
+    return Scene("squeeze", builder, dt=1.0 / 60.0, iterations=10, soft_contact=contact, drive=drive,
+                 steps=int(round(seconds * 60)),
+                 description=f"{cells}³-cell soft cube squeezed by two kinematic boxes at {speed} m/s")
+
+
+def cloth_on_sphere(cells: int = 10, seconds: float = 1.0) -> Scene:
+    """A 0.5 m cloth (``cells``² cells) dropped 5 cm onto a sphere of radius 0.15 m at 60 Hz: it drapes."""
+    builder = newton.ModelBuilder()
+    contact = (1.0e4, 1.0, 0.5)
+    builder.add_shape_sphere(body=-1, xform=wp.transform_identity(), radius=0.15, cfg=_contact_cfg(builder, *contact))
+    cell = 0.5 / cells
+    builder.add_cloth_grid(pos=wp.vec3(-0.25, -0.25, 0.2), rot=wp.quat_identity(), vel=wp.vec3(0.0), dim_x=cells,
+                           dim_y=cells, cell_x=cell, cell_y=cell, mass=0.01 * (10.0 / cells) ** 2, tri_ke=1.0e3,
+                           tri_ka=1.0e3, tri_kd=1.0e-2, edge_ke=1.0e-3, edge_kd=0.0, particle_radius=0.01)
+    return Scene("cloth_on_sphere", builder, dt=1.0 / 60.0, iterations=10, soft_contact=contact,
+                 steps=int(round(seconds * 60)), description=f"{cells}×{cells} cloth draped on a sphere")
+
+
+CONTACT_SCENES = {"soft_cube_drop": soft_cube_drop, "squeeze": squeeze, "cloth_on_sphere": cloth_on_sphere}
+"""Contact scenes of ``newton-vbd tradeoff --tolerance`` (trajectories with Newton's collision pipeline)."""
 
 
 SCENES = {

@@ -263,3 +263,48 @@ def ee_contact_energy(
     if d <= 0.0:
         return 0.0
     return _energy(d, n, rel, _surface_material(data), data.friction_epsilon * dt, dt)
+
+
+# ---------------------------------------------------------------- float64 reference (NumPy)
+
+
+def reference_shape_contact_terms(x, x_prev, contacts, dt: float):
+    """Particle–shape contact terms in float64 for :mod:`newton_vbd.reference`, vectorized over contacts.
+
+    ``x``, ``x_prev`` (m, 3): the contacts' particle positions now and at the step start;
+    ``contacts`` a :class:`newton_vbd.reference.ShapeContacts`, whose ``normal_force`` λ is the
+    lagged friction normal force (held constant here; damping and friction act where λ > 0). Returns (energy (m,) [J], gradient (m, 3)
+    ∂E/∂x [N], Hessian (m, 3, 3) [N/m], penetration d (m,) [m]). The energy is that of
+    :func:`shape_contact_energy` with λ in place of k_c d; the Hessian is the block solve's PSD
+    block (:func:`shape_contact_force_hessian`), exact but for the friction's radial term.
+    """
+    import numpy as np  # noqa: PLC0415 (NumPy is for the reference only)
+
+    c = contacts
+    n = c.normal
+    d = c.radius - np.einsum("ij,ij->i", n, x - (c.point + dt * c.velocity))
+    touching = d > 0.0
+    rel = (x - x_prev) - dt * c.velocity
+    vn = np.einsum("ij,ij->i", n, rel)
+    # The contact's active set for damping and friction is held with λ (smooth in x): both act
+    # where λ > 0. At the lagged fixed point λ = k_c max(d, 0), i.e. where the contact touches,
+    # as in the block solve; holding it keeps G smooth for the Newton line search.
+    held = c.normal_force > 0.0
+    approaching = held & (vn < 0.0) & (c.kd > 0.0)
+    eps_u = c.friction_epsilon * dt
+    u = rel - vn[:, None] * n
+    y = np.sqrt(np.einsum("ij,ij->i", u, u))
+    slow = y < eps_u
+    f0 = np.where(slow, y * y * (1.0 / eps_u - y / (3.0 * eps_u * eps_u)) + eps_u / 3.0, y)
+    f1_over_y = np.where(slow, (2.0 - y / eps_u) / eps_u, 1.0 / np.maximum(y, 1e-300))
+    mu_lam = np.where(held & (c.mu > 0.0), c.mu * c.normal_force, 0.0)
+
+    energy = np.where(touching, 0.5 * c.ke * d * d, 0.0)
+    energy += np.where(approaching, 0.5 * c.kd / dt * vn * vn, 0.0)
+    energy += mu_lam * f0
+    scale = np.where(touching, c.ke * d, 0.0) - np.where(approaching, c.kd / dt * vn, 0.0)
+    gradient = -scale[:, None] * n + (mu_lam * f1_over_y)[:, None] * u
+    nn = n[:, :, None] * n[:, None, :]
+    k = np.where(touching, c.ke, 0.0) + np.where(approaching, c.kd / dt, 0.0)
+    hessian = k[:, None, None] * nn + (mu_lam * f1_over_y)[:, None, None] * (np.eye(3)[None] - nn)
+    return energy, gradient, hessian, d

@@ -1,0 +1,168 @@
+"""Accuracy on demand (issue 14): tolerance-driven sweeps, adaptive substeps, contact energies
+in the convergence record and in the float64 reference. Small CPU scenes."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import warp as wp
+
+import newton_vbd
+from newton_vbd import reference
+from newton_vbd.apps import scenes
+from newton_vbd.apps import tolerance as study
+
+DROP_TOLERANCE = 1.0e-3
+"""Relative residual of the drop study; its worst step error (2.7e-4 m) lies between fixed 8
+sweeps' (6.8e-4 m) and 16 sweeps' (1.7e-5 m)."""
+
+SAVING = 2.0
+"""The issue's bar: the tolerance mode needs at least this many times fewer sweeps."""
+
+CAP = 100
+"""Sweeps per (sub)step at most in tolerance mode."""
+
+
+def _drop():
+    scene = scenes.soft_cube_drop()
+    return scene, study.build(scene)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="tolerance must be None or a number in"):
+        newton_vbd.VBDConfig(tolerance=0.0)
+    with pytest.raises(ValueError, match="tolerance_measure must be one of"):
+        newton_vbd.VBDConfig(tolerance=1e-3, tolerance_measure="energy")
+    with pytest.raises(ValueError, match="set tolerance too"):
+        newton_vbd.VBDConfig(max_substeps=4)
+    with pytest.raises(ValueError, match="max_substeps must be an int >= 1"):
+        newton_vbd.VBDConfig(tolerance=1e-3, max_substeps=0)
+
+
+def test_tolerance_stops_when_solved_and_reports_it():
+    """At rest a step is solved in one sweep; the record and solve_stats say how many were used."""
+    scene, (model, pipeline, contacts) = _drop()
+    solver = newton_vbd.SolverVBD(model, iterations=CAP, tolerance=DROP_TOLERANCE, track_convergence=True)
+    s0, s1 = model.state(), model.state()
+    used = []
+    for _ in range(12):  # the impact is at step 8
+        pipeline.collide(s0, contacts)
+        solver.step(s0, s1, None, contacts, scene.dt)
+        s0, s1 = s1, s0
+        used.append(solver.solve_stats()["iterations"])
+    record = solver.convergence()
+    assert record.shape == (used[-1] + 1, 2)
+    residual = record[:, 1]
+    assert residual[-1] <= DROP_TOLERANCE * residual[0] or used[-1] < CAP
+    assert min(used) == 1 and max(used) > 4  # free fall: one sweep; impact: many
+    stats = solver.solve_stats()
+    assert stats["steps"] == 12 and stats["total_iterations"] == sum(used) and stats["unconverged_steps"] == 0
+
+
+def test_contact_energy_in_record_matches_reference():
+    """G of the record (float64 sums of float32 terms) equals the float64 reference's G with the
+    solver's contacts, in contact: penalty, damping and lagged friction included."""
+    scene, (model, pipeline, contacts) = _drop()
+    solver = newton_vbd.SolverVBD(model, iterations=4, track_convergence=True)
+    s0, s1 = model.state(), model.state()
+    for _ in range(10):
+        pipeline.collide(s0, contacts)
+        solver.step(s0, s1, None, contacts, scene.dt)
+        s0, s1 = s1, s0
+    pipeline.collide(s0, contacts)
+    solver.step(s0, s1, None, contacts, scene.dt)
+    shape = reference.ShapeContacts.from_solver(solver)
+    problem = reference.StepProblem.from_model(model, s0, scene.dt, contacts=shape)
+    x = s1.particle_q.numpy().astype(np.float64)
+    problem = dataclasses.replace(problem, contacts=shape.lagged(x, problem.x_prev, problem.dt))
+    terms = problem.energy_terms(x)
+    assert shape.count > 0 and terms["contacts"] > 0.0
+    energy = solver.convergence()[-1, 0]
+    assert energy == pytest.approx(sum(terms.values()), rel=1e-4)
+    assert np.linalg.norm(problem.gradient(x)) == pytest.approx(solver.convergence()[-1, 1], rel=1e-2)
+
+
+def test_drop_tolerance_needs_half_the_sweeps_of_fixed_count(record_property):
+    """Drop–impact–rest, 2 s at 60 Hz: the tolerance run is as accurate (worst step vs the float64
+    reference) as the smallest fixed count that is, with >= 2x fewer sweeps."""
+    scene, built = _drop()
+    tol = study.run(scene, study.Mode(CAP, DROP_TOLERANCE), built=built)
+    fixed = {n: study.run(scene, study.Mode(n), built=built) for n in (8, 16)}
+    assert fixed[8].worst_error > tol.worst_error  # 8 sweeps (or fewer) are not enough ...
+    assert fixed[16].worst_error <= tol.worst_error  # ... 16 are: the smallest power of 2 that meets it
+    ratio = fixed[16].total_iterations / tol.total_iterations
+    record_property("sweeps_fixed", fixed[16].total_iterations)
+    record_property("sweeps_tolerance", tol.total_iterations)
+    print(f"drop: tolerance {DROP_TOLERANCE:g}: worst {tol.worst_error:.2e} m in {tol.total_iterations} sweeps; "
+          f"fixed 16: worst {fixed[16].worst_error:.2e} m in {fixed[16].total_iterations} sweeps ({ratio:.1f}x); "
+          f"fixed 8: worst {fixed[8].worst_error:.2e} m")
+    assert ratio >= SAVING
+
+
+CHAIN_RATIO = 2000.0
+"""Twice the heavy chain's mass ratio of paper Fig. 21."""
+
+CHAIN_CAP = 20
+"""Sweeps per (sub)step: too few for one step of the 2000:1 chain, enough for h/16."""
+
+CHAIN_FINE = 16
+"""The truth: the float64 implicit-Euler trajectory at h/16."""
+
+CHAIN_BOUND = 5.0e-3
+"""[m] error of the heavy end against the truth: 5 % of a link (the converged h-step is 2.9 mm off)."""
+
+
+def _chain_error(model, scene, truth, **config):
+    solver = newton_vbd.SolverVBD(model, **config)
+    s0, s1 = model.state(), model.state()
+    worst = 0.0
+    for x_true in truth:
+        solver.step(s0, s1, None, None, scene.dt)
+        s0, s1 = s1, s0
+        worst = max(worst, float(np.linalg.norm(s0.particle_q.numpy()[-1] - x_true[-1])))
+    return worst, solver
+
+
+def test_adaptive_substeps_hold_heavy_chain_within_bound(record_property):
+    """The heavy chain at 2x its mass ratio leaves the bound at one step of 20 sweeps; split steps hold it."""
+    scene = scenes.heavy_chain(links=20, mass_ratio=CHAIN_RATIO)
+    newton_vbd.color(scene.builder)
+    model = scene.finalize("cpu")
+    steps = 30
+    fine = reference.step_trajectory(model, model.state(), scene.dt / CHAIN_FINE, steps * CHAIN_FINE)
+    truth = fine[CHAIN_FINE - 1 :: CHAIN_FINE]
+    fixed, _ = _chain_error(model, scene, truth, iterations=CHAIN_CAP)
+    adaptive, solver = _chain_error(model, scene, truth, iterations=CHAIN_CAP, tolerance=1e-3, max_substeps=16)
+    stats = solver.solve_stats()
+    record_property("fixed_error_m", fixed)
+    record_property("adaptive_error_m", adaptive)
+    print(f"heavy chain x{CHAIN_RATIO:g}: fixed {CHAIN_CAP} sweeps: {fixed:.3e} m ({CHAIN_CAP * steps} sweeps); "
+          f"adaptive substeps: {adaptive:.3e} m, {stats}")
+    assert fixed > CHAIN_BOUND
+    assert adaptive < CHAIN_BOUND
+    assert stats["total_substeps"] > steps and stats["unconverged_steps"] == 0  # it split, and each split converged
+
+
+def test_graph_capture_with_tolerance_and_substeps_matches_direct():
+    """A tolerance step that splits (contacts, Chebyshev) replays from a CPU graph bit for bit."""
+    scene, (model, pipeline, contacts) = _drop()
+    config = newton_vbd.VBDConfig(iterations=6, tolerance=1e-4, max_substeps=4, chebyshev_rho=0.7)
+    direct, captured = newton_vbd.SolverVBD(model, config), newton_vbd.SolverVBD(model, config)
+    state = model.state()
+    q = state.particle_q.numpy()
+    q[:, 2] -= q[:, 2].min() - 0.004  # resting on the ground, slightly pressed in: the step has contacts
+    state.particle_q.assign(q)
+    state.particle_qd.fill_(wp.vec3(0.0, 0.0, -1.0))
+    pipeline.collide(state, contacts)
+    out_direct, out_graph = model.state(), model.state()
+    direct.step(state, out_direct, None, contacts, scene.dt)
+    with wp.ScopedCapture(device="cpu") as capture:
+        captured.step(state, out_graph, None, contacts, scene.dt)
+    out_graph.particle_q.fill_(np.nan)
+    wp.capture_launch(capture.graph)
+    np.testing.assert_array_equal(out_graph.particle_q.numpy(), out_direct.particle_q.numpy())
+    np.testing.assert_array_equal(out_graph.particle_qd.numpy(), out_direct.particle_qd.numpy())
+    stats = direct.solve_stats()
+    assert stats["substeps"] > 1 and 0 < stats["iterations"]  # the step split and stopped early on the device
+    assert captured.solve_stats()["substeps"] == stats["substeps"]
+    assert captured.solve_stats()["iterations"] == stats["iterations"]
