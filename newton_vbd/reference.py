@@ -584,11 +584,13 @@ def solve(
     if contacts is None or not contacts.count:
         return minimize(problem, x_init, rtol, max_iterations, linear_solver, raise_on_failure)
     x = problem.constrain(problem.y if x_init is None else x_init)
-    iterations = 0
+    iterations, target = 0, None
     for _ in range(FRICTION_LAG_MAX):
         contacts = contacts.lagged(x, problem.x_prev, problem.dt)
         held = dataclasses.replace(problem, contacts=contacts)
-        result = minimize(held, x, rtol, max_iterations, linear_solver, raise_on_failure)
+        # Every re-solve to the first solve's target: rtol of the step's own initial gradient.
+        result = minimize(held, x, rtol, max_iterations, linear_solver, raise_on_failure, target)
+        target = rtol * result.initial_gradient_norm if target is None else target
         iterations += result.iterations
         x = result.x
         change = np.abs(contacts.lagged(x, problem.x_prev, problem.dt).normal_force - contacts.normal_force)
@@ -605,8 +607,11 @@ def minimize(
     max_iterations: int = 200,
     linear_solver: str = "auto",
     raise_on_failure: bool = True,
+    gradient_target: float | None = None,
 ) -> ReferenceResult:
     """Minimize G (friction's λ held as given) by projected Newton with an Armijo line search.
+
+    ``gradient_target`` [N], if given, replaces rtol · ‖∇G(x_init)‖ as the stopping target.
 
     Starts from ``x_init`` (default: y) with fixed rows held at xᵗ.
     Stops when ‖∇G(x)‖ ≤ max(rtol · ‖∇G(x_init)‖, gradient_floor(x)), the floor being the
@@ -629,7 +634,7 @@ def minimize(
     free = problem.free
     point = problem.evaluate(x)
     g0_norm = float(norm(point.gradient.reshape(-1)))
-    target = rtol * g0_norm
+    target = rtol * g0_norm if gradient_target is None else gradient_target
     iterations = 0
     failure = None
     while True:

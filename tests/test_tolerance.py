@@ -166,3 +166,18 @@ def test_graph_capture_with_tolerance_and_substeps_matches_direct():
     assert stats["substeps"] > 1 and 0 < stats["iterations"]  # the step split and stopped early on the device
     assert captured.solve_stats()["substeps"] == stats["substeps"]
     assert captured.solve_stats()["iterations"] == stats["iterations"]
+
+
+def test_tradeoff_tolerance_outputs(tmp_path):
+    """The --tolerance study's CSV and plot, on a short squeeze (kinematic boxes, friction)."""
+    from newton_vbd.apps import plots
+
+    scene = study.dataclass_replace_steps(scenes.squeeze(), 6)
+    results = study.study(scene, [study.Mode(2), study.Mode(CAP, 1e-2)])
+    table = study.rows(scene, int(scene.builder.particle_count), results)
+    study.write_csv(tmp_path / "tolerance_squeeze.csv", table)
+    plots.tolerance_plot(str(tmp_path / "tolerance_squeeze.png"), scene.name, results)
+    text = (tmp_path / "tolerance_squeeze.csv").read_text().splitlines()
+    assert text[0].split(",") == list(study.FIELDS) and len(text) == 3
+    assert (tmp_path / "tolerance_squeeze.png").stat().st_size > 0
+    assert all(np.isfinite(r.worst_error) and r.total_iterations > 0 for r in results)

@@ -78,3 +78,30 @@ def plot_tradeoff(rows: list[dict], path: str, title: str = "") -> None:
     fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
     write_atomic(path, buffer.getvalue())
+
+
+def tolerance_plot(path: str, title: str, results) -> None:
+    """Worst step error against trajectory wall time, one curve per mode (fixed counts; tolerances),
+    each point labelled with its count or tolerance (:mod:`newton_vbd.apps.tolerance`)."""
+    fig, ax = plt.subplots(figsize=(7, 4.6))
+    for kind, color, marker in (("fixed", "tab:orange", "s"), ("tolerance", "tab:blue", "o")):
+        points = sorted((r.seconds, r.worst_error, r) for r in results if r.mode.kind == kind and _positive(r.worst_error))
+        if not points:
+            continue
+        seconds, errors, runs = zip(*points)
+        ax.plot(seconds, errors, marker=marker, color=color, label=kind)
+        for s, e, r in points:
+            text = f"{r.mode.iterations} it" if kind == "fixed" else f"tol {r.mode.tolerance:g}"
+            ax.annotate(f"{text}\n{r.total_iterations} sw", (s, e), fontsize=6, xytext=(3, 3), textcoords="offset points")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("trajectory wall time [s]")
+    ax.set_ylabel("worst step position error vs float64 [m]")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
+    plt.close(fig)
+    write_atomic(path, buffer.getvalue())

@@ -6,7 +6,7 @@ Per contact scene (:data:`newton_vbd.apps.scenes.CONTACT_SCENES`), each mode (a 
 a tolerance with ``--cap`` sweeps at most) runs the scene's trajectory with Newton's collision
 pipeline. Every step is checked against the float64 reference minimizer of the same step
 (:func:`newton_vbd.reference.solve`, from the solver's own step start, with the contacts the
-solver gathered): ``worst_error_m`` is the largest mass-weighted RMS distance
+solver gathered; started from the solver's result): ``worst_error_m`` is the largest mass-weighted RMS distance
 √(Σ m_i ‖x_i − x*_i‖² / Σ m_i) [m] over the steps. ``total_iterations`` is the sweeps of the
 whole trajectory, ``seconds`` its wall time with the reference checks excluded (the trajectory
 is run twice: once timed, once checked, identically).
@@ -32,6 +32,12 @@ from .. import SolverVBD, reference
 from ..coloring import color
 from . import scenes
 from .files import write_atomic
+
+REFERENCE_RTOL = 1.0e-8
+"""Relative gradient of the reference solves, from the solver's result (the float64 floor binds first)."""
+
+DEFAULT_FIXED = (2, 4, 8, 16, 32)
+DEFAULT_TOLERANCE_SWEEP = (1.0e-1, 1.0e-2, 1.0e-3, 1.0e-4)
 
 FIELDS = ("scene", "particles", "steps", "mode", "iterations", "tolerance", "total_iterations", "seconds",
           "worst_error_m", "mean_error_m", "unconverged_steps")
@@ -99,8 +105,11 @@ def run(scene: scenes.Scene, mode: Mode, device="cpu", check: bool = True, built
         solver.step(s0, s1, None, contacts, scene.dt)
         if check:
             problem = reference.StepProblem.from_model(model, s0, scene.dt, contacts=reference.ShapeContacts.from_solver(solver))
-            x_star = reference.solve(problem).x
-            errors.append(rms_error(mass, s1.particle_q.numpy(), x_star, problem.free))
+            x = s1.particle_q.numpy()
+            # From the solver's result: Newton then starts inside the friction's sharp smoothing zone
+            # (ε_v h = 17 µm wide) instead of creeping towards it from y with tiny steps.
+            x_star = reference.solve(problem, x_init=x, rtol=REFERENCE_RTOL).x
+            errors.append(rms_error(mass, x, x_star, problem.free))
         s0, s1 = s1, s0
     wp.synchronize_device(model.device)
     seconds = time.perf_counter() - start
@@ -174,14 +183,18 @@ def main(args) -> int:
 
     from . import plots  # noqa: PLC0415
 
+    from .tradeoff import DEFAULT_ITERATIONS, DEFAULT_TOLERANCES  # noqa: PLC0415
+
+    wp.config.log_level = wp.LOG_WARNING
     names = [args.scene] if args.scene in scenes.CONTACT_SCENES else list(scenes.CONTACT_SCENES)
-    iterations = [int(v) for v in str(args.iterations or "1,2,4,8,16,32").split(",")]
-    tolerances = [float(v) for v in str(args.tolerances or "1e-1,1e-2,1e-3,1e-4").split(",")]
+    iterations = list(DEFAULT_FIXED if list(args.iterations) == list(DEFAULT_ITERATIONS) else args.iterations)
+    tolerances = list(DEFAULT_TOLERANCE_SWEEP if list(args.tolerances) == list(DEFAULT_TOLERANCES) else args.tolerances)
+    device = args.device or "cpu"
     os.makedirs(args.out, exist_ok=True)
     for name in names:
         scene = scenes.CONTACT_SCENES[name]()
         modes = [Mode(n) for n in iterations] + [Mode(args.cap, t) for t in tolerances]
-        results = study(scene, modes, args.device)
+        results = study(scene, modes, device)
         particles = int(scene.builder.particle_count)
         table = rows(scene, particles, results)
         write_csv(os.path.join(args.out, f"tolerance_{name}.csv"), table)

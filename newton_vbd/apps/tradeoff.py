@@ -481,7 +481,8 @@ def _name_list(choices):
 
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     del command
-    parser.add_argument("--scene", default="beam_medium", choices=sorted(scenes.PRESETS), help="scene preset")
+    parser.add_argument("--scene", default="beam_medium", choices=sorted(scenes.PRESETS) + sorted(scenes.CONTACT_SCENES),
+                        help="scene preset (with --tolerance: a contact scene, default all of them)")
     parser.add_argument("--size", type=int, default=1, help="scene size (cells scale with it)")
     parser.add_argument("--iterations", type=_int_list, default=list(DEFAULT_ITERATIONS),
                         help="iteration counts per step (default %(default)s)")
@@ -508,6 +509,10 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--out", default="out/tradeoff", help="output directory")
     parser.add_argument("--no-plot", action="store_true", help="write no PNG")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--tolerance", action="store_true",
+                        help="fixed counts (--iterations) against tolerances (--tolerances) over the contact scenes' "
+                        "trajectories (newton_vbd.apps.tolerance)")
+    parser.add_argument("--cap", type=int, default=100, help="with --tolerance: sweeps per step at most (default 100)")
 
 
 def run_study(study: Study, runs: list[Variant], iterations: list[int], out_csv: str | None = None,
@@ -530,6 +535,10 @@ def run_study(study: Study, runs: list[Variant], iterations: list[int], out_csv:
 
 def main(args: argparse.Namespace, command: str) -> int:
     del command
+    if args.tolerance:
+        from . import tolerance  # noqa: PLC0415
+
+        return tolerance.main(args)
     if args.trajectory < 0 or args.start_step < 0 or args.converged_iterations < 2:
         raise ValueError("--trajectory and --start-step must be >= 0, --converged-iterations >= 2")
     wp.config.log_level = wp.LOG_WARNING  # no per-module load lines between the progress bar's

@@ -275,8 +275,10 @@ def reference_shape_contact_terms(x, x_prev, contacts, dt: float):
     ``contacts`` a :class:`newton_vbd.reference.ShapeContacts`, whose ``normal_force`` λ is the
     lagged friction normal force (held constant here; damping and friction act where λ > 0). Returns (energy (m,) [J], gradient (m, 3)
     ∂E/∂x [N], Hessian (m, 3, 3) [N/m], penetration d (m,) [m]). The energy is that of
-    :func:`shape_contact_energy` with λ in place of k_c d; the Hessian is the block solve's PSD
-    block (:func:`shape_contact_force_hessian`), exact but for the friction's radial term.
+    :func:`shape_contact_energy` with λ in place of k_c d; the Hessian is exact (with λ held) and
+    PSD: the friction block is μλ [f₁(y)/y (P − ûûᵀ) + f₁′(y) ûûᵀ], P = I − nnᵀ, û = u/‖u‖,
+    f₁′ = 2/ε_u − 2y/ε_u² ≥ 0 below ε_u and 0 above (the block solve drops the f₁′ − f₁/y radial
+    correction, which Newton here needs on sliding contacts).
     """
     import numpy as np  # noqa: PLC0415 (NumPy is for the reference only)
 
@@ -306,5 +308,9 @@ def reference_shape_contact_terms(x, x_prev, contacts, dt: float):
     gradient = -scale[:, None] * n + (mu_lam * f1_over_y)[:, None] * u
     nn = n[:, :, None] * n[:, None, :]
     k = np.where(touching, c.ke, 0.0) + np.where(approaching, c.kd / dt, 0.0)
-    hessian = k[:, None, None] * nn + (mu_lam * f1_over_y)[:, None, None] * (np.eye(3)[None] - nn)
+    u_hat = u / np.maximum(y, 1e-300)[:, None]
+    uu = np.where((y > 0.0)[:, None, None], u_hat[:, :, None] * u_hat[:, None, :], 0.0)
+    f1_prime = np.where(slow, 2.0 / eps_u - 2.0 * y / (eps_u * eps_u), 0.0)
+    tangent = f1_over_y[:, None, None] * (np.eye(3)[None] - nn - uu) + f1_prime[:, None, None] * uu
+    hessian = k[:, None, None] * nn + mu_lam[:, None, None] * tangent
     return energy, gradient, hessian, d
