@@ -9,11 +9,14 @@ Everything is decided on the device, so a step stays one graph with no host sync
 * Substeps: the step is solved at h; if it missed the tolerance in ``iterations`` sweeps, it is
   redone from its start as 2 substeps of h/2, then 4 of h/4, … up to ``max_substeps`` (each
   level a conditional node on :attr:`AdaptiveStep.pending`); the last level is kept whether or
-  not it converged. Each substep is a full implicit-Euler step of its size: predict, initial
+  not it converged. Newton's ``Contacts`` of the step are reused by every substep (re-gathered
+  at each substep start, so contact overflow is counted per substep and per tried level). Each substep is a full implicit-Euler step of its size: predict, initial
   guess, contacts gathered from the substep's start state (shape points moved by the bodies'
   pose there, friction displacements measured from the substep start, shape motion over h/m),
   and velocities v = (x − xᵗ)/(h/m), so the step's end velocity is its last substep's. A redone
-  level starts from the same adaptive-guess history as the first try (saved at the step start).
+  level starts from the same adaptive-guess history as the first try (saved at the step start);
+  the first substep of a level estimates the previous acceleration over h/m from the step's
+  velocity history, which only shapes the initial guess (clamped), not the solution.
 
 Why conditional nodes and not a ``wp.capture_while`` loop: the sweeps of a step differ by their
 index on the host (Chebyshev weight ωₙ, self-contact re-detection every ``collision_interval``),

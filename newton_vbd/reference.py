@@ -82,6 +82,13 @@ FRICTION_LAG_RTOL = 1.0e-5
 FRICTION_LAG_MAX = 30
 """Most re-solves for the lagged friction normal force."""
 
+FRICTION_LAG_LOOSE = 1.0e3
+"""While λ is still being lagged, each solve stops at this multiple of the final gradient target."""
+
+FRICTION_LAG_RELAX = 3
+"""From this re-solve on, λ is averaged with its previous value (a contact at the edge of its
+active set otherwise flips on and off between re-solves)."""
+
 
 @dataclass(frozen=True)
 class ShapeContacts:
@@ -576,25 +583,39 @@ def solve(
     """Minimize G by projected Newton (:func:`minimize`); with friction contacts, lagged.
 
     With particle–shape contacts, λ starts at k_c max(d(x_init), 0) and each
-    minimization is followed by λ = k_c max(d(x*), 0) until λ changes by at most
-    FRICTION_LAG_RTOL · max λ (at most FRICTION_LAG_MAX solves, each from the last x*).
+    minimization is followed by λ = k_c max(d(x*), 0) (averaged with the last λ after
+    FRICTION_LAG_RELAX re-solves) until λ changes by at most FRICTION_LAG_RTOL · max λ (at most
+    FRICTION_LAG_MAX solves, each from the last x*, loose until λ settles, then one to the
+    target rtol · ‖∇G(x_init)‖).
     ``result.iterations`` counts the Newton iterations of all solves.
     """
     contacts = problem.contacts
     if contacts is None or not contacts.count:
         return minimize(problem, x_init, rtol, max_iterations, linear_solver, raise_on_failure)
     x = problem.constrain(problem.y if x_init is None else x_init)
-    iterations, target = 0, None
-    for _ in range(FRICTION_LAG_MAX):
-        contacts = contacts.lagged(x, problem.x_prev, problem.dt)
+    target = rtol * float(norm(problem.gradient(x).reshape(-1)))
+    contacts = contacts.lagged(x, problem.x_prev, problem.dt)
+    iterations = 0
+    for lag in range(FRICTION_LAG_MAX):
         held = dataclasses.replace(problem, contacts=contacts)
-        # Every re-solve to the first solve's target: rtol of the step's own initial gradient.
-        result = minimize(held, x, rtol, max_iterations, linear_solver, raise_on_failure, target)
-        target = rtol * result.initial_gradient_norm if target is None else target
+        # While λ still moves, solve loosely; the solve after λ settled goes to the target.
+        loose = lag < FRICTION_LAG_MAX - 1
+        result = minimize(held, x, rtol, max_iterations, linear_solver, raise_on_failure,
+                          FRICTION_LAG_LOOSE * target if loose else target)
         iterations += result.iterations
         x = result.x
-        change = np.abs(contacts.lagged(x, problem.x_prev, problem.dt).normal_force - contacts.normal_force)
-        if change.max(initial=0.0) <= FRICTION_LAG_RTOL * contacts.normal_force.max(initial=0.0):
+        new = contacts.lagged(x, problem.x_prev, problem.dt)
+        settled = np.abs(new.normal_force - contacts.normal_force).max(initial=0.0) <= (
+            FRICTION_LAG_RTOL * new.normal_force.max(initial=0.0)
+        )
+        if lag >= FRICTION_LAG_RELAX:  # a contact on the edge of its active set can flip each lag: average
+            new = dataclasses.replace(new, normal_force=0.5 * (new.normal_force + contacts.normal_force))
+        contacts = new
+        if settled:
+            if loose:
+                held = dataclasses.replace(problem, contacts=contacts)
+                result = minimize(held, x, rtol, max_iterations, linear_solver, raise_on_failure, target)
+                iterations += result.iterations
             break
     result.iterations = iterations
     return result

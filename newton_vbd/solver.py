@@ -137,7 +137,11 @@ class SolverVBD(SolverBase):
         """Advance particles and bodies by one implicit-Euler step of size ``dt`` [s]; ``state_in`` is
         not modified.
 
-        Launches only (no host reads or allocations), so a step can be captured in a CUDA graph.
+        Launches only (no host reads or allocations), so a step can be captured in a CUDA graph
+        (or Warp's CPU graph). With ``VBDConfig.tolerance`` the sweeps and substeps are
+        conditional graph nodes decided on the device (:mod:`newton_vbd.adaptive`); launched
+        without a graph they read their flag directly on the CPU, but synchronize on CUDA, so
+        capture the step there.
         One exception: with rigid bodies, the body-contact buffers are sized from
         ``model.rigid_contact_max``, which a ``CollisionPipeline`` built on the model before the
         solver publishes; otherwise the first step with contacts allocates them, so run one step

@@ -8,8 +8,9 @@ pipeline. Every step is checked against the float64 reference minimizer of the s
 (:func:`newton_vbd.reference.solve`, from the solver's own step start, with the contacts the
 solver gathered; started from the solver's result): ``worst_error_m`` is the largest mass-weighted RMS distance
 √(Σ m_i ‖x_i − x*_i‖² / Σ m_i) [m] over the steps. ``total_iterations`` is the sweeps of the
-whole trajectory, ``seconds`` its wall time with the reference checks excluded (the trajectory
-is run twice: once timed, once checked, identically).
+whole trajectory, ``seconds`` its wall time with the reference checks excluded (the fastest of
+TIMED_RUNS unchecked runs; the checked run is the same trajectory). Steps are launched directly,
+with Newton's collision pipeline each step, as an application would without graph capture.
 
 Outputs in ``--out``: ``tolerance_<scene>.csv`` and ``tolerance_<scene>.png`` (worst error
 against total time, one curve per mode).
@@ -32,6 +33,9 @@ from .. import SolverVBD, reference
 from ..coloring import color
 from . import scenes
 from .files import write_atomic
+
+TIMED_RUNS = 3
+"""Timed trajectories per mode; the fastest counts (robust to other load on the machine)."""
 
 REFERENCE_RTOL = 1.0e-8
 """Relative gradient of the reference solves, from the solver's result (the float64 floor binds first)."""
@@ -127,9 +131,9 @@ def study(scene: scenes.Scene, modes: list[Mode], device="cpu") -> list[Result]:
     results = []
     for mode in modes:
         run(dataclass_replace_steps(scene, 2), mode, device, check=False, built=built)  # compile and warm up
-        timed = run(scene, mode, device, check=False, built=built)
+        seconds = min(run(scene, mode, device, check=False, built=built).seconds for _ in range(TIMED_RUNS))
         checked = run(scene, mode, device, check=True, built=built)
-        checked.seconds = timed.seconds
+        checked.seconds = seconds
         results.append(checked)
     return results
 
