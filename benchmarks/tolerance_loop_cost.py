@@ -29,21 +29,35 @@ def rest_state(model, pipeline, contacts, dt):
     return s0
 
 
+@wp.kernel
+def count_and_cap(cap: int, count: wp.array[wp.int32], active: wp.array[wp.int32], used: wp.array[wp.int32]):
+    count[0] += 1
+    used[0] = count[0]
+    if count[0] >= cap:
+        active[0] = 0
+
+
 def while_solve(solver):
-    """_solve with the sweeps as one wp.capture_while loop (valid here: no Chebyshev, no self-contact;
-    no cap and no sweep count: a timing stand-in, not a solver mode)."""
+    """_solve with the sweeps as one wp.capture_while loop (valid here: no Chebyshev, no
+    self-contact, whose sweeps depend on their index); a timing stand-in, not a solver mode."""
     particles = solver.particles
+    count = wp.zeros(1, dtype=wp.int32, device=solver.device)
+
+    def body(state_in, state_out, contacts, dt):
+        solver._iterate(0, state_in, state_out, contacts, dt)
+        wp.launch(count_and_cap, dim=1, inputs=[CAP, count, particles.active, particles.used], device=solver.device)
 
     def solve(state_in, state_out, contacts, dt):
         particles.initialize(state_in, state_out, contacts, dt)
-        wp.capture_while(particles.active, solver._iterate, n=0, state_in=state_in, state_out=state_out,
-                         contacts=contacts, dt=dt)
+        count.zero_()
+        wp.capture_while(particles.active, body, state_in=state_in, state_out=state_out, contacts=contacts, dt=dt)
         particles.finalize(state_in, state_out, dt)
 
     return solve
 
 
 def time_captured(step, device="cpu", batches=5, count=200):
+    step()  # warm-up: modules load outside the capture
     with wp.ScopedCapture(device=device) as capture:
         step()
     wp.capture_launch(capture.graph)

@@ -176,7 +176,7 @@ def test_tradeoff_tolerance_outputs(tmp_path):
     results = study.study(scene, [study.Mode(2), study.Mode(CAP, 1e-2)])
     table = study.rows(scene, int(scene.builder.particle_count), results)
     study.write_csv(tmp_path / "tolerance_squeeze.csv", table)
-    plots.tolerance_plot(str(tmp_path / "tolerance_squeeze.png"), scene.name, results)
+    plots.tolerance_plot(str(tmp_path / "tolerance_squeeze.png"), scene.name, study.read_csv(tmp_path / "tolerance_squeeze.csv"))
     text = (tmp_path / "tolerance_squeeze.csv").read_text().splitlines()
     assert text[0].split(",") == list(study.FIELDS) and len(text) == 3
     assert (tmp_path / "tolerance_squeeze.png").stat().st_size > 0

@@ -80,19 +80,26 @@ def plot_tradeoff(rows: list[dict], path: str, title: str = "") -> None:
     write_atomic(path, buffer.getvalue())
 
 
-def tolerance_plot(path: str, title: str, results) -> None:
-    """Worst step error against trajectory wall time, one curve per mode (fixed counts; tolerances),
-    each point labelled with its count or tolerance (:mod:`newton_vbd.apps.tolerance`)."""
+def tolerance_plot(path: str, title: str, rows: list[dict]) -> None:
+    """Worst step error against trajectory wall time, one curve per mode (fixed counts in order of
+    count, tolerances from loose to tight), each point labelled with its count or tolerance and
+    its total sweeps; ``rows`` as in the CSV of :mod:`newton_vbd.apps.tolerance`."""
     fig, ax = plt.subplots(figsize=(7, 4.6))
     for kind, color, marker in (("fixed", "tab:orange", "s"), ("tolerance", "tab:blue", "o")):
-        points = sorted((r.seconds, r.worst_error, r) for r in results if r.mode.kind == kind and _positive(r.worst_error))
-        if not points:
+        group = [r for r in rows if r["mode"] == kind and _positive(float(r["worst_error_m"]))]
+        if kind == "fixed":
+            group.sort(key=lambda r: int(r["iterations"]))
+        else:
+            group.sort(key=lambda r: -float(r["tolerance"]))
+        if not group:
             continue
-        seconds, errors, runs = zip(*points)
+        seconds = [float(r["seconds"]) for r in group]
+        errors = [float(r["worst_error_m"]) for r in group]
         ax.plot(seconds, errors, marker=marker, color=color, label=kind)
-        for s, e, r in points:
-            text = f"{r.mode.iterations} it" if kind == "fixed" else f"tol {r.mode.tolerance:g}"
-            ax.annotate(f"{text}\n{r.total_iterations} sw", (s, e), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        for r, x, y in zip(group, seconds, errors):
+            text = f"{r['iterations']} it" if kind == "fixed" else f"tol {r['tolerance']}"
+            ax.annotate(f"{text}\n{r['total_iterations']} sw", (x, y), fontsize=6, xytext=(3, 3),
+                        textcoords="offset points")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("trajectory wall time [s]")

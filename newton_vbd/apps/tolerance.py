@@ -6,7 +6,8 @@ Per contact scene (:data:`newton_vbd.apps.scenes.CONTACT_SCENES`), each mode (a 
 a tolerance with ``--cap`` sweeps at most) runs the scene's trajectory with Newton's collision
 pipeline. Every step is checked against the float64 reference minimizer of the same step
 (:func:`newton_vbd.reference.solve`, from the solver's own step start, with the contacts the
-solver gathered; started from the solver's result): ``worst_error_m`` is the largest mass-weighted RMS distance
+solver gathered; started from the solver's result): ``reference_max_gradient_n`` and ``reference_unconverged`` say how well
+the references themselves converged. ``worst_error_m`` is the largest mass-weighted RMS distance
 √(Σ m_i ‖x_i − x*_i‖² / Σ m_i) [m] over the steps. ``total_iterations`` is the sweeps of the
 whole trajectory, ``seconds`` its wall time with the reference checks excluded (the fastest of
 TIMED_RUNS unchecked runs; the checked run is the same trajectory). Steps are launched directly,
@@ -37,6 +38,10 @@ from .files import write_atomic
 TIMED_RUNS = 3
 """Timed trajectories per mode; the fastest counts (robust to other load on the machine)."""
 
+REFERENCE_MAX_ITERATIONS = 400
+"""Newton iterations per reference solve (cloth in compression converges linearly: StVK's
+projected Hessian); a step still above its target is counted in ``reference_unconverged``."""
+
 REFERENCE_RTOL = 1.0e-8
 """Relative gradient of the reference solves, from the solver's result (the float64 floor binds first)."""
 
@@ -44,7 +49,7 @@ DEFAULT_FIXED = (2, 4, 8, 16, 32)
 DEFAULT_TOLERANCE_SWEEP = (1.0e-1, 1.0e-2, 1.0e-3, 1.0e-4)
 
 FIELDS = ("scene", "particles", "steps", "mode", "iterations", "tolerance", "total_iterations", "seconds",
-          "worst_error_m", "mean_error_m", "unconverged_steps")
+          "worst_error_m", "mean_error_m", "unconverged_steps", "reference_max_gradient_n", "reference_unconverged")
 
 
 @dataclass(frozen=True)
@@ -73,6 +78,10 @@ class Result:
     seconds: float
     errors: list[float]
     unconverged_steps: int = 0
+    reference_gradient: float = 0.0
+    """Largest ‖∇G(x*)‖ [N] of the step references."""
+    reference_unconverged: int = 0
+    """Steps whose reference stopped at REFERENCE_MAX_ITERATIONS above its target (then x* is its last iterate)."""
 
     @property
     def worst_error(self) -> float:
@@ -100,6 +109,7 @@ def run(scene: scenes.Scene, mode: Mode, device="cpu", check: bool = True, built
     solver = SolverVBD(model, **mode.overrides())
     s0, s1 = scene.initial_state(model), model.state()
     errors = []
+    reference_gradient, reference_unconverged = 0.0, 0
     mass = model.particle_mass.numpy().astype(np.float64)
     start = time.perf_counter()
     for k in range(scene.steps):
@@ -112,8 +122,11 @@ def run(scene: scenes.Scene, mode: Mode, device="cpu", check: bool = True, built
             x = s1.particle_q.numpy()
             # From the solver's result: Newton then starts inside the friction's sharp smoothing zone
             # (ε_v h = 17 µm wide) instead of creeping towards it from y with tiny steps.
-            x_star = reference.solve(problem, x_init=x, rtol=REFERENCE_RTOL).x
-            errors.append(rms_error(mass, x, x_star, problem.free))
+            solved = reference.solve(problem, x_init=x, rtol=REFERENCE_RTOL, max_iterations=REFERENCE_MAX_ITERATIONS,
+                                     raise_on_failure=False)
+            errors.append(rms_error(mass, x, solved.x, problem.free))
+            reference_gradient = max(reference_gradient, solved.gradient_norm)
+            reference_unconverged += int(not solved.converged)
         s0, s1 = s1, s0
     wp.synchronize_device(model.device)
     seconds = time.perf_counter() - start
@@ -122,7 +135,7 @@ def run(scene: scenes.Scene, mode: Mode, device="cpu", check: bool = True, built
     else:
         stats = solver.solve_stats()
         total, unconverged = stats["total_iterations"], stats["unconverged_steps"]
-    return Result(mode, total, seconds, errors, unconverged)
+    return Result(mode, total, seconds, errors, unconverged, reference_gradient, reference_unconverged)
 
 
 def study(scene: scenes.Scene, modes: list[Mode], device="cpu") -> list[Result]:
@@ -168,9 +181,20 @@ def rows(scene: scenes.Scene, particles: int, results: list[Result]) -> list[dic
             "iterations": r.mode.iterations, "tolerance": "" if r.mode.tolerance is None else f"{r.mode.tolerance:g}",
             "total_iterations": r.total_iterations, "seconds": f"{r.seconds:.4f}",
             "worst_error_m": f"{r.worst_error:.4e}", "mean_error_m": f"{float(np.mean(r.errors)):.4e}",
-            "unconverged_steps": r.unconverged_steps,
+            "unconverged_steps": r.unconverged_steps, "reference_max_gradient_n": f"{r.reference_gradient:.3e}",
+            "reference_unconverged": r.reference_unconverged,
         })
     return out
+
+
+def title(scene: scenes.Scene, particles: int) -> str:
+    return (f"{scene.name}: {scene.description}; {particles} particles, {scene.steps} steps of "
+            f"{scene.dt:.4g} s (CPU, direct launches)")
+
+
+def read_csv(path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
 
 
 def write_csv(path, table: list[dict]) -> None:
@@ -202,7 +226,7 @@ def main(args) -> int:
         particles = int(scene.builder.particle_count)
         table = rows(scene, particles, results)
         write_csv(os.path.join(args.out, f"tolerance_{name}.csv"), table)
-        plots.tolerance_plot(os.path.join(args.out, f"tolerance_{name}.png"), scene.name, results)
+        plots.tolerance_plot(os.path.join(args.out, f"tolerance_{name}.png"), title(scene, particles), table)
         for row in table:
             print(", ".join(f"{k}={row[k]}" for k in ("mode", "iterations", "tolerance", "total_iterations", "seconds",
                                                      "worst_error_m")))
