@@ -2,11 +2,14 @@
 
     particles: predict y and the initial guess → collide (step start)     (newton_vbd.particles)
     bodies:    predict, initial guess, contacts, joint stiffness, colors  (newton_vbd.rigid.system)
-    for each iteration:
+    for each iteration (with a tolerance: while the step is not solved, on the device):
         particles: (collide every collision_interval) → each color: block solve → (accelerate)
         coupling:  particle contact reactions onto the dynamic bodies      (newton_vbd.coupling)
         bodies:    each body color: 6×6 block solve
     velocities of both
+
+With ``VBDConfig.tolerance`` the step is driven by :mod:`newton_vbd.adaptive`: sweeps stop once
+the step is solved, and a step that is not is redone as substeps (``max_substeps``).
 
 Everything else is a named call into the module that owns it.
 """
@@ -21,6 +24,7 @@ from newton.solvers.experimental.coupled import CouplingInterface
 
 from . import newton_compat, usd
 from ._newton_private import owned_pipeline_contacts
+from .adaptive import AdaptiveStep
 from .config import VBDConfig
 from .coupling import SoftRigidCoupling, shape_contact_wrenches
 from .particles import ParticleSystem
@@ -82,6 +86,14 @@ class SolverVBD(SolverBase, CouplingInterface):
         # Particle–shape contacts on dynamic bodies push back on them (two-way coupling).
         coupled = self.particles and self.particles.contact_flags.shapes and self.rigid and self.rigid.solved_count
         self.coupling = SoftRigidCoupling(model, self.particles.contacts, self.rigid) if coupled else None
+        self.adaptive = None
+        if cfg.tolerance is not None:
+            if self.particles is None:
+                raise ValueError("VBDConfig.tolerance measures the particles' step; this model has none")
+            histories = [self.particles._v_history, self.particles._history_valid]
+            if self.rigid:
+                histories += [self.rigid._v_history, self.rigid._history_valid]
+            self.adaptive = AdaptiveStep(model, cfg, self.particles, histories)
 
     @classmethod
     def register_custom_attributes(cls, builder) -> None:
@@ -134,7 +146,11 @@ class SolverVBD(SolverBase, CouplingInterface):
         """Advance particles and bodies by one implicit-Euler step of size ``dt`` [s]; ``state_in`` is
         not modified.
 
-        Launches only (no host reads or allocations), so a step can be captured in a CUDA graph.
+        Launches only (no host reads or allocations), so a step can be captured in a CUDA graph
+        (or Warp's CPU graph). With ``VBDConfig.tolerance`` the sweeps and substeps are
+        conditional graph nodes decided on the device (:mod:`newton_vbd.adaptive`); launched
+        without a graph they read their flag directly on the CPU, but synchronize on CUDA, so
+        capture the step there.
         One exception: with rigid bodies, the body-contact buffers are sized from
         ``model.rigid_contact_max``, which a ``CollisionPipeline`` built on the model before the
         solver publishes; otherwise the first step with contacts allocates them, so run one step
@@ -144,25 +160,48 @@ class SolverVBD(SolverBase, CouplingInterface):
             raise ValueError(f"dt must be > 0, got {dt!r}")
         contacts = owned_pipeline_contacts(self, state_in, contacts, dt)
         self.validate_observables(observables, contacts)
-        particles, rigid, coupling = self.particles, self.rigid, self.coupling
+        if self.adaptive is None:
+            self._solve(state_in, state_out, control, contacts, dt, observables)
+        else:
+            solve = lambda a, b, h: self._solve(a, b, control, contacts, h, observables)  # noqa: E731
+            self.adaptive.step(solve, state_in, state_out, dt)
+
+    def _solve(self, state_in: State, state_out: State, control, contacts, dt: float, observables=None) -> None:
+        """One implicit-Euler step of size ``dt``: initialize, the sweeps, finalize."""
+        particles, rigid = self.particles, self.rigid
         if rigid:
             rigid.initialize(state_in, state_out, contacts, dt, control)
         if particles:
             particles.initialize(state_in, state_out, contacts, dt)
         for n in range(self.config.iterations):
-            if coupling:
-                coupling.follow_bodies(state_out, dt)  # particle contacts see the bodies' iterate
-            if particles:
-                particles.iterate(n, state_in, state_out, dt)
-            if coupling:
-                coupling.push_to_bodies(state_in, state_out, dt)  # and push back on them
-            if rigid:
-                rigid.iterate(state_in, state_out, contacts, dt)
+            if self.adaptive is None:
+                self._iterate(n, state_in, state_out, contacts, dt)
+            else:  # skipped on the device once the step is solved
+                wp.capture_if(
+                    particles.iterating,
+                    on_true=self._iterate,
+                    n=n,
+                    state_in=state_in,
+                    state_out=state_out,
+                    contacts=contacts,
+                    dt=dt,
+                )
         self._observe(observables, state_in, state_out, contacts, dt)  # at the final iterate
         if particles:
             particles.finalize(state_in, state_out, dt)
         if rigid:
             rigid.finalize(state_in, state_out, dt)
+
+    def _iterate(self, n: int, state_in: State, state_out: State, contacts: Contacts | None, dt: float) -> None:
+        particles, rigid, coupling = self.particles, self.rigid, self.coupling
+        if coupling:
+            coupling.follow_bodies(state_out, dt)  # particle contacts see the bodies' iterate
+        if particles:
+            particles.iterate(n, state_in, state_out, dt)
+        if coupling:
+            coupling.push_to_bodies(state_in, state_out, dt)  # and push back on them
+        if rigid:
+            rigid.iterate(state_in, state_out, contacts, dt)
 
     # ---------------------------------------------------------------- observables
 
@@ -210,14 +249,28 @@ class SolverVBD(SolverBase, CouplingInterface):
     # ---------------------------------------------------------------- convergence
 
     def convergence(self) -> np.ndarray:
-        """The last step's record, shape (iterations + 1, 2): columns G(x) [J] and ‖∇G(x)‖ [N].
+        """The last (sub)step's record, shape (iterations used + 1, 2): columns G(x) [J] and ‖∇G(x)‖ [N].
 
-        Row 0 is the initial guess, row n the iterate after n iterations (after acceleration).
+        Row 0 is the initial guess, row n the iterate after n iterations (after acceleration);
+        G includes the contact energies. Without a tolerance every step uses ``iterations``.
         Requires ``VBDConfig(track_convergence=True)``; reading it synchronizes with the device.
         """
         if self.particles is None:
             raise RuntimeError("convergence() measures the particles' step; this model has none")
         return self.particles.convergence()
+
+    def solve_stats(self, reset: bool = False) -> dict[str, int]:
+        """The work of tolerance-driven steps (``VBDConfig.tolerance``), counted on the device.
+
+        ``iterations``: sweeps of the last step, over all its substeps (a redone level's too);
+        ``substeps``: substeps of the last step's kept level (1, 2, 4, …); ``total_iterations``,
+        ``total_substeps``, ``steps``: sums since construction (or the last reset);
+        ``unconverged_steps``: steps whose last level still missed the tolerance.
+        Reading synchronizes with the device.
+        """
+        if self.adaptive is None:
+            raise RuntimeError("solve_stats() counts tolerance-driven steps; set VBDConfig.tolerance")
+        return self.adaptive.stats(reset)
 
     # ---------------------------------------------------------------- reset
 

@@ -78,3 +78,37 @@ def plot_tradeoff(rows: list[dict], path: str, title: str = "") -> None:
     fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
     write_atomic(path, buffer.getvalue())
+
+
+def tolerance_plot(path: str, title: str, rows: list[dict]) -> None:
+    """Worst step error against trajectory wall time, one curve per mode (fixed counts in order of
+    count, tolerances from loose to tight), each point labelled with its count or tolerance and
+    its total sweeps; ``rows`` as in the CSV of :mod:`newton_vbd.apps.tolerance`."""
+    fig, ax = plt.subplots(figsize=(7, 4.6))
+    for kind, color, marker in (("fixed", "tab:orange", "s"), ("tolerance", "tab:blue", "o")):
+        group = [r for r in rows if r["mode"] == kind and _positive(float(r["worst_error_m"]))]
+        if kind == "fixed":
+            group.sort(key=lambda r: int(r["iterations"]))
+        else:
+            group.sort(key=lambda r: -float(r["tolerance"]))
+        if not group:
+            continue
+        seconds = [float(r["seconds"]) for r in group]
+        errors = [float(r["worst_error_m"]) for r in group]
+        ax.plot(seconds, errors, marker=marker, color=color, label=kind)
+        for r, x, y in zip(group, seconds, errors):
+            text = f"{r['iterations']} it" if kind == "fixed" else f"tol {r['tolerance']}"
+            ax.annotate(f"{text}\n{r['total_iterations']} sw", (x, y), fontsize=6, xytext=(3, 3),
+                        textcoords="offset points")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("trajectory wall time [s]")
+    ax.set_ylabel("worst step position error vs float64 [m]")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
+    plt.close(fig)
+    write_atomic(path, buffer.getvalue())
