@@ -8,7 +8,6 @@ The soft cube of ``soft_cube_drop`` resting on the ground is solved in one sweep
 
 import time
 
-import newton
 import warp as wp
 
 import newton_vbd
@@ -82,8 +81,12 @@ def main():
     loop._solve = while_solve(loop)
     fixed_cap = newton_vbd.SolverVBD(model, iterations=CAP)
     results = {}
-    for name, solver in (("fixed 1 sweep", fixed1), ("tolerance, conditional nodes", cond),
-                         ("tolerance, capture_while", loop), (f"fixed {CAP} sweeps", fixed_cap)):
+    for name, solver in (
+        ("fixed 1 sweep", fixed1),
+        ("tolerance, conditional nodes", cond),
+        ("tolerance, capture_while", loop),
+        (f"fixed {CAP} sweeps", fixed_cap),
+    ):
         results[name] = time_captured(lambda s=solver: s.step(state, out, None, contacts, scene.dt))
     used = cond.solve_stats()["iterations"], loop.solve_stats()["iterations"]
     print(f"sweeps used at rest (conditional, while): {used}")

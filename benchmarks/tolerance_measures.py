@@ -40,8 +40,9 @@ def measure_rows():
                 particles.iterate(n, s0, p1, scene.dt)
                 xs.append(p1.particle_q.numpy().astype(np.float64))
             rec = particles.record.numpy()
-            problem = reference.StepProblem.from_model(model, s0, scene.dt,
-                                                       contacts=reference.ShapeContacts.from_solver(probe))
+            problem = reference.StepProblem.from_model(
+                model, s0, scene.dt, contacts=reference.ShapeContacts.from_solver(probe)
+            )
             x_star = reference.solve(problem).x
             for n in range(1, SWEEPS + 1):
                 err = study.rms_error(mass, xs[n], x_star, problem.free)

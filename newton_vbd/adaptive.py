@@ -10,7 +10,8 @@ Everything is decided on the device, so a step stays one graph with no host sync
   redone from its start as 2 substeps of h/2, then 4 of h/4, … up to ``max_substeps`` (each
   level a conditional node on :attr:`AdaptiveStep.pending`); the last level is kept whether or
   not it converged. Newton's ``Contacts`` of the step are reused by every substep (re-gathered
-  at each substep start, so contact overflow is counted per substep and per tried level). Each substep is a full implicit-Euler step of its size: predict, initial
+  at each substep start, so contact overflow is counted per substep and per tried level). Each
+  substep is a full implicit-Euler step of its size: predict, initial
   guess, contacts gathered from the substep's start state (shape points moved by the bodies'
   pose there, friction displacements measured from the substep start, shape motion over h/m),
   and velocities v = (x − xᵗ)/(h/m), so the step's end velocity is its last substep's. A redone

@@ -96,7 +96,9 @@ class RigidConfig:
         ):
             raise ValueError(f"RigidConfig.max_colors must be an int in [1, {MAX_COLOR_BITS}], got {self.max_colors!r}")
         if not isinstance(self.joint_augmented_lagrangian, bool):
-            raise ValueError(f"RigidConfig.joint_augmented_lagrangian must be a bool, got {self.joint_augmented_lagrangian!r}")
+            raise ValueError(
+                f"RigidConfig.joint_augmented_lagrangian must be a bool, got {self.joint_augmented_lagrangian!r}"
+            )
         for name in ("joint_multiplier_warm_start", "joint_stabilization"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
@@ -239,9 +241,7 @@ class VBDConfig:
         if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or self.iterations < 0:
             raise ValueError(f"VBDConfig.iterations must be an int >= 0, got {self.iterations!r}")
         if self.initialization not in INITIALIZATIONS:
-            raise ValueError(
-                f"VBDConfig.initialization must be one of {INITIALIZATIONS}, got {self.initialization!r}"
-            )
+            raise ValueError(f"VBDConfig.initialization must be one of {INITIALIZATIONS}, got {self.initialization!r}")
         rho = self.chebyshev_rho
         if rho is not None and not (isinstance(rho, (int, float)) and 0.0 < rho < 1.0):
             raise ValueError(f"VBDConfig.chebyshev_rho must be None or in (0, 1), got {rho!r}")
@@ -310,9 +310,7 @@ class VBDConfig:
         names = {f.name for f in dataclasses.fields(self)}
         unknown = sorted(set(overrides) - names)
         if unknown:
-            raise ValueError(
-                f"unknown VBDConfig field(s) {unknown}; valid fields are {sorted(names)}"
-            )
+            raise ValueError(f"unknown VBDConfig field(s) {unknown}; valid fields are {sorted(names)}")
         if isinstance(overrides.get("rigid"), dict):
             overrides = {**overrides, "rigid": self.rigid.replace(**overrides["rigid"])}
         return dataclasses.replace(self, **overrides)

@@ -35,6 +35,7 @@ EPS32 = 1.1920929e-07
 
 MEASURE_RESIDUAL, MEASURE_LOSS = 0, 1
 
+
 def _element_energy_kernel(energy_func, data_type, name: str):
     def element_energy(
         data: data_type,
@@ -50,11 +51,11 @@ def _element_energy_kernel(energy_func, data_type, name: str):
 
     return wp.kernel(element_energy, name=name, module="unique", module_options=MODULE_OPTIONS)
 
+
 ELEMENT_ENERGY_KERNELS = {
     kind.name: _element_energy_kernel(kind.energy, kind.data_type, f"vbd_energy_{kind.name}") for kind in KINDS
 }
 """Per element kind: a kernel adding Σ_e E_e(x) into a record row."""
-
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)

@@ -76,7 +76,9 @@ class ParticleSystem:
         self.lane_block_solve = make_lane_block_solve_kernel(self.flags, self.contact_flags)
         self.color_lanes = [self._lanes(int(g.shape[0])) for g in self.color_groups]
         self._init_mode = INIT_MODE[config.initialization]
-        self._omegas = chebyshev_weights(config.chebyshev_rho, config.iterations) if config.chebyshev_rho is not None else None
+        self._omegas = (
+            chebyshev_weights(config.chebyshev_rho, config.iterations) if config.chebyshev_rho is not None else None
+        )
 
         n, device = model.particle_count, self.device
         self._inertia_target = wp.zeros(n, dtype=wp.vec3, device=device)
@@ -111,7 +113,9 @@ class ParticleSystem:
             colors = coloring.groups_to_colors(groups, topo.num_vertices)
             conflicts = coloring.find_conflicts(colors, topo)
             if not conflicts:
-                return self._device_groups(coloring.colors_to_groups(colors)), coloring.ColoringReport.from_colors(colors)
+                return self._device_groups(coloring.colors_to_groups(colors)), coloring.ColoringReport.from_colors(
+                    colors
+                )
             hard = [c for c in conflicts if c[0] not in _SOFT_COUPLINGS]
             kind, index = (hard or conflicts)[0]
             if mode == "model" or hard:

@@ -7,7 +7,8 @@ One implicit-Euler step of size ``h`` [s] from (xᵗ, vᵗ) is the minimizer of
 
 over the free particles.  A particle is fixed when ``particle_mass == 0`` or its
 ``ParticleFlags.ACTIVE`` bit is clear; it stays at x_i = xᵗ_i (its velocity is ignored, as in
-Newton's SolverVBD and in :class:`newton_vbd.SolverVBD`), and is not an unknown.  The element energies E_e (springs, StVK membranes, dihedral bending, stable
+Newton's SolverVBD and in :class:`newton_vbd.SolverVBD`), and is not an unknown.  The element
+energies E_e (springs, StVK membranes, dihedral bending, stable
 Neo-Hookean tets, each with its damping potential) are exactly those of
 :mod:`newton_vbd.energies`.  Rows that carry no energy are dropped: triangles and tets with
 μ = λ = 0, bending rows with an opposite vertex −1 or with stiffness = damping = 0.
@@ -37,11 +38,10 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+import newton
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-
-import newton
 
 from .energies import KIND, KINDS
 from .energies.bending import dihedral_angle, wrap_angle  # noqa: F401 (part of this module's API)
@@ -124,7 +124,9 @@ class ShapeContacts:
         data = particles.contacts.data.shapes
         cap = int(data.capacity)
         count = np.minimum(data.count.numpy(), cap)
-        slots = (np.arange(count.size)[:, None] * cap + np.arange(cap)[None, :])[np.arange(cap)[None, :] < count[:, None]]
+        slots = (np.arange(count.size)[:, None] * cap + np.arange(cap)[None, :])[
+            np.arange(cap)[None, :] < count[:, None]
+        ]
         material = data.material.numpy().astype(np.float64)[slots]
         return cls(
             particle=slots // cap,
@@ -223,7 +225,10 @@ class StepProblem:
 
     def __post_init__(self):
         # Step-start damping quantities and the Hessian's block pattern, computed once.
-        prev = {kind: KIND[kind].reference.reference_prev(self.x_prev[b.indices], b.data) for kind, b in self.elements.items()}
+        prev = {
+            kind: KIND[kind].reference.reference_prev(self.x_prev[b.indices], b.data)
+            for kind, b in self.elements.items()
+        }
         object.__setattr__(self, "_prev", prev)
         object.__setattr__(self, "_pattern", None)
 
@@ -306,7 +311,9 @@ class StepProblem:
 
     def _terms(self, x: np.ndarray, kind: str, scales: bool = False) -> Terms:
         block = self.elements[kind]
-        return KIND[kind].reference.reference_terms(x[block.indices], None, block.data, self.dt, prev=self._prev[kind], scales=scales)
+        return KIND[kind].reference.reference_terms(
+            x[block.indices], None, block.data, self.dt, prev=self._prev[kind], scales=scales
+        )
 
     def _kinds(self):
         return [kind for kind in ELEMENT_KINDS if self.elements[kind].count]
@@ -600,8 +607,15 @@ def solve(
         held = dataclasses.replace(problem, contacts=contacts)
         # While λ still moves, solve loosely; the solve after λ settled goes to the target.
         loose = lag < FRICTION_LAG_MAX - 1
-        result = minimize(held, x, rtol, max_iterations, linear_solver, raise_on_failure,
-                          FRICTION_LAG_LOOSE * target if loose else target)
+        result = minimize(
+            held,
+            x,
+            rtol,
+            max_iterations,
+            linear_solver,
+            raise_on_failure,
+            FRICTION_LAG_LOOSE * target if loose else target,
+        )
         iterations += result.iterations
         x = result.x
         new = contacts.lagged(x, problem.x_prev, problem.dt)

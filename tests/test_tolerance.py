@@ -93,9 +93,11 @@ def test_drop_tolerance_needs_half_the_sweeps_of_fixed_count(record_property):
     ratio = fixed[16].total_iterations / tol.total_iterations
     record_property("sweeps_fixed", fixed[16].total_iterations)
     record_property("sweeps_tolerance", tol.total_iterations)
-    print(f"drop: tolerance {DROP_TOLERANCE:g}: worst {tol.worst_error:.2e} m in {tol.total_iterations} sweeps; "
-          f"fixed 16: worst {fixed[16].worst_error:.2e} m in {fixed[16].total_iterations} sweeps ({ratio:.1f}x); "
-          f"fixed 8: worst {fixed[8].worst_error:.2e} m")
+    print(
+        f"drop: tolerance {DROP_TOLERANCE:g}: worst {tol.worst_error:.2e} m in {tol.total_iterations} sweeps; "
+        f"fixed 16: worst {fixed[16].worst_error:.2e} m in {fixed[16].total_iterations} sweeps ({ratio:.1f}x); "
+        f"fixed 8: worst {fixed[8].worst_error:.2e} m"
+    )
     assert ratio >= SAVING
 
 
@@ -136,8 +138,10 @@ def test_adaptive_substeps_hold_heavy_chain_within_bound(record_property):
     stats = solver.solve_stats()
     record_property("fixed_error_m", fixed)
     record_property("adaptive_error_m", adaptive)
-    print(f"heavy chain x{CHAIN_RATIO:g}: fixed {CHAIN_CAP} sweeps: {fixed:.3e} m ({CHAIN_CAP * steps} sweeps); "
-          f"adaptive substeps: {adaptive:.3e} m, {stats}")
+    print(
+        f"heavy chain x{CHAIN_RATIO:g}: fixed {CHAIN_CAP} sweeps: {fixed:.3e} m ({CHAIN_CAP * steps} sweeps); "
+        f"adaptive substeps: {adaptive:.3e} m, {stats}"
+    )
     assert fixed > CHAIN_BOUND
     assert adaptive < CHAIN_BOUND
     assert stats["total_substeps"] > steps and stats["unconverged_steps"] == 0  # it split, and each split converged
@@ -176,7 +180,9 @@ def test_tradeoff_tolerance_outputs(tmp_path):
     results = study.study(scene, [study.Mode(2), study.Mode(CAP, 1e-2)])
     table = study.rows(scene, int(scene.builder.particle_count), results)
     study.write_csv(tmp_path / "tolerance_squeeze.csv", table)
-    plots.tolerance_plot(str(tmp_path / "tolerance_squeeze.png"), scene.name, study.read_csv(tmp_path / "tolerance_squeeze.csv"))
+    plots.tolerance_plot(
+        str(tmp_path / "tolerance_squeeze.png"), scene.name, study.read_csv(tmp_path / "tolerance_squeeze.csv")
+    )
     text = (tmp_path / "tolerance_squeeze.csv").read_text().splitlines()
     assert text[0].split(",") == list(study.FIELDS) and len(text) == 3
     assert (tmp_path / "tolerance_squeeze.png").stat().st_size > 0

@@ -47,13 +47,22 @@ def plot_tradeoff(rows: list[dict], path: str, title: str = "") -> None:
         style = "-" if group[0].get("energy") == "reference" else "--"
         marker = markers[ours.index((solver, settings)) % len(markers)] if solver == "newton_vbd" else "o"
         for (key, _), (ax_it, ax_ms) in zip(metrics, axes):
-            points = [(r["iterations"] * r["substeps"], r.get("ms_per_step"), r[key]) for r in group
-                      if _positive(r.get(key)) and not (key == "error" and _unconverged(r))]
+            points = [
+                (r["iterations"] * r["substeps"], r.get("ms_per_step"), r[key])
+                for r in group
+                if _positive(r.get(key)) and not (key == "error" and _unconverged(r))
+            ]
             if not points:
                 continue
             its, ms, values = zip(*points)
-            kwargs = dict(linestyle=style, marker=marker, markersize=4, color=SOLVER_COLORS.get(solver),
-                          label=f"{solver} {settings}", alpha=0.9 if solver != "newton_vbd" else 0.75)
+            kwargs = dict(
+                linestyle=style,
+                marker=marker,
+                markersize=4,
+                color=SOLVER_COLORS.get(solver),
+                label=f"{solver} {settings}",
+                alpha=0.9 if solver != "newton_vbd" else 0.75,
+            )
             if solver == "newton_vbd":
                 kwargs["color"] = plt.cm.Blues(0.45 + 0.55 * (ours.index((solver, settings)) + 1) / (len(ours) + 1))
             ax_it.plot(its, values, **kwargs)
@@ -71,8 +80,11 @@ def plot_tradeoff(rows: list[dict], path: str, title: str = "") -> None:
     fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=7, frameon=False)
     missing = [f"{solver} {settings}" for (solver, settings), group in groups.items() if all(map(_unconverged, group))]
     note = f"\nno converged result, no error line: {'; '.join(missing)}" if missing else ""
-    fig.suptitle((title + "\n" if title else "") + "solid: vs float64 reference; dashed: vs the solver's own "
-                 "converged result" + note, fontsize=9)
+    fig.suptitle(
+        (title + "\n" if title else "") + "solid: vs float64 reference; dashed: vs the solver's own "
+        "converged result" + note,
+        fontsize=9,
+    )
     fig.tight_layout(rect=(0, 0.04 + 0.012 * math.ceil(len(groups) / 3), 1, 1))
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
@@ -98,8 +110,9 @@ def tolerance_plot(path: str, title: str, rows: list[dict]) -> None:
         ax.plot(seconds, errors, marker=marker, color=color, label=kind)
         for r, x, y in zip(group, seconds, errors):
             text = f"{r['iterations']} it" if kind == "fixed" else f"tol {r['tolerance']}"
-            ax.annotate(f"{text}\n{r['total_iterations']} sw", (x, y), fontsize=6, xytext=(3, 3),
-                        textcoords="offset points")
+            ax.annotate(
+                f"{text}\n{r['total_iterations']} sw", (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points"
+            )
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("trajectory wall time [s]")

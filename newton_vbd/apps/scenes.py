@@ -11,10 +11,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import newton
 import numpy as np
 import warp as wp
-
-import newton
 
 from ..coloring import color
 
@@ -89,8 +88,14 @@ def beam(size: int = 1, stiffness: str = "medium", poisson: float = 0.3, damping
         k_damp=damping,
         fix_left=True,
     )
-    return Scene(f"beam_{stiffness}", builder, dt=1.0 / 60.0, substeps=1, iterations=20,
-                 description=f"cantilever, E = {BEAM_STIFFNESS[stiffness]:.0e} Pa, {5 * n}×{n}×{n} cells")
+    return Scene(
+        f"beam_{stiffness}",
+        builder,
+        dt=1.0 / 60.0,
+        substeps=1,
+        iterations=20,
+        description=f"cantilever, E = {BEAM_STIFFNESS[stiffness]:.0e} Pa, {5 * n}×{n}×{n} cells",
+    )
 
 
 def stretch_release(size: int = 1, stiffer: float = 1.0, stretch: float = 1.5) -> Scene:
@@ -126,8 +131,15 @@ def stretch_release(size: int = 1, stiffer: float = 1.0, stretch: float = 1.5) -
         state.particle_q.assign(((q - center) * scale + center).astype(np.float32))
 
     name = "stretch_release" + ("" if stiffer == 1.0 else f"_x{stiffer:g}")
-    return Scene(name, builder, dt=1.0 / 30.0, substeps=1, iterations=50, prepare_state=prepare,
-                 description=f"stretched {stretch}× and released, E = {1e5 * stiffer:.0e} Pa, h = 33 ms")
+    return Scene(
+        name,
+        builder,
+        dt=1.0 / 30.0,
+        substeps=1,
+        iterations=50,
+        prepare_state=prepare,
+        description=f"stretched {stretch}× and released, E = {1e5 * stiffer:.0e} Pa, h = 33 ms",
+    )
 
 
 def heavy_chain(links: int = 20, mass_ratio: float = 1000.0, stiffness: float = 1.0e8, spacing: float = 0.1) -> Scene:
@@ -139,11 +151,19 @@ def heavy_chain(links: int = 20, mass_ratio: float = 1000.0, stiffness: float = 
     builder = newton.ModelBuilder()
     for i in range(links):
         mass = 0.0 if i == 0 else (mass_ratio if i == links - 1 else 1.0)
-        builder.add_particle(pos=wp.vec3(0.0, 0.0, 3.0 - i * spacing), vel=wp.vec3(0.0, 0.0, 0.0), mass=mass, radius=0.01)
+        builder.add_particle(
+            pos=wp.vec3(0.0, 0.0, 3.0 - i * spacing), vel=wp.vec3(0.0, 0.0, 0.0), mass=mass, radius=0.01
+        )
     for i in range(links - 1):
         builder.add_spring(i, i + 1, stiffness, 0.0, 0)
-    return Scene("heavy_chain", builder, dt=1.0 / 60.0, substeps=1, iterations=100,
-                 description=f"{links} particles, end {mass_ratio:g}× heavier, k = {stiffness:.0e} N/m")
+    return Scene(
+        "heavy_chain",
+        builder,
+        dt=1.0 / 60.0,
+        substeps=1,
+        iterations=100,
+        description=f"{links} particles, end {mass_ratio:g}× heavier, k = {stiffness:.0e} N/m",
+    )
 
 
 def hanging_cloth(size: int = 1, bending: float = 1.0e1, spring_stiffness: float = 0.0) -> Scene:
@@ -176,8 +196,14 @@ def hanging_cloth(size: int = 1, bending: float = 1.0e1, spring_stiffness: float
         spring_kd=0.0,
     )
     name = "hanging_cloth" + ("_springs" if spring_stiffness > 0.0 else "")
-    return Scene(name, builder, dt=1.0 / 600.0, substeps=10, iterations=10,
-                 description=f"{16 * size}×{8 * size} cloth fixed on one edge")
+    return Scene(
+        name,
+        builder,
+        dt=1.0 / 600.0,
+        substeps=10,
+        iterations=10,
+        description=f"{16 * size}×{8 * size} cloth fixed on one edge",
+    )
 
 
 def elastic_pendulum(links: int = 20, length: float = 1.0, stiffness: float = 1.0e7, mass: float = 0.01) -> Scene:
@@ -190,11 +216,19 @@ def elastic_pendulum(links: int = 20, length: float = 1.0, stiffness: float = 1.
     builder = newton.ModelBuilder()
     spacing = length / links
     for i in range(links + 1):
-        builder.add_particle(pos=wp.vec3(i * spacing, 0.0, 2.0), vel=wp.vec3(0.0, 0.0, 0.0), mass=0.0 if i == 0 else mass, radius=0.01)
+        builder.add_particle(
+            pos=wp.vec3(i * spacing, 0.0, 2.0), vel=wp.vec3(0.0, 0.0, 0.0), mass=0.0 if i == 0 else mass, radius=0.01
+        )
     for i in range(links):
         builder.add_spring(i, i + 1, stiffness, 0.0, 0)
-    return Scene("elastic_pendulum", builder, dt=1.0 / 60.0, substeps=1, iterations=20,
-                 description=f"{links}-link spring pendulum, k = {stiffness:.0e} N/m, released horizontal")
+    return Scene(
+        "elastic_pendulum",
+        builder,
+        dt=1.0 / 60.0,
+        substeps=1,
+        iterations=20,
+        description=f"{links}-link spring pendulum, k = {stiffness:.0e} N/m, released horizontal",
+    )
 
 
 def _contact_cfg(builder: newton.ModelBuilder, ke: float, kd: float, mu: float):
@@ -209,11 +243,31 @@ def soft_cube_drop(cells: int = 2, height: float = 0.1, seconds: float = 2.0) ->
     contact = (1.0e5, 10.0, 0.5)
     builder.add_ground_plane(cfg=_contact_cfg(builder, *contact))
     cell = 0.1 / cells
-    builder.add_soft_grid(pos=wp.vec3(0.0, 0.0, height), rot=wp.quat_identity(), vel=wp.vec3(0.0), dim_x=cells,
-                          dim_y=cells, dim_z=cells, cell_x=cell, cell_y=cell, cell_z=cell, density=1000.0, k_mu=1.0e5,
-                          k_lambda=1.0e5, k_damp=1.0e-2, particle_radius=0.005)
-    return Scene("soft_cube_drop", builder, dt=1.0 / 60.0, iterations=10, soft_contact=contact,
-                 steps=int(round(seconds * 60)), description=f"{cells}³-cell soft cube dropped {height} m on the ground")
+    builder.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, height),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=cells,
+        dim_y=cells,
+        dim_z=cells,
+        cell_x=cell,
+        cell_y=cell,
+        cell_z=cell,
+        density=1000.0,
+        k_mu=1.0e5,
+        k_lambda=1.0e5,
+        k_damp=1.0e-2,
+        particle_radius=0.005,
+    )
+    return Scene(
+        "soft_cube_drop",
+        builder,
+        dt=1.0 / 60.0,
+        iterations=10,
+        soft_contact=contact,
+        steps=int(round(seconds * 60)),
+        description=f"{cells}³-cell soft cube dropped {height} m on the ground",
+    )
 
 
 def squeeze(cells: int = 2, speed: float = 0.05, squeeze_time: float = 0.4, seconds: float = 1.0) -> Scene:
@@ -228,28 +282,52 @@ def squeeze(cells: int = 2, speed: float = 0.05, squeeze_time: float = 0.4, seco
     builder.add_ground_plane(cfg=cfg)
     size, radius, half = 0.1, 0.005, 0.05
     cell = size / cells
-    builder.add_soft_grid(pos=wp.vec3(-0.5 * size, -0.5 * size, radius), rot=wp.quat_identity(), vel=wp.vec3(0.0),
-                          dim_x=cells, dim_y=cells, dim_z=cells, cell_x=cell, cell_y=cell, cell_z=cell, density=1000.0,
-                          k_mu=1.0e5, k_lambda=1.0e5, k_damp=1.0e-2, particle_radius=radius)
+    builder.add_soft_grid(
+        pos=wp.vec3(-0.5 * size, -0.5 * size, radius),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=cells,
+        dim_y=cells,
+        dim_z=cells,
+        cell_x=cell,
+        cell_y=cell,
+        cell_z=cell,
+        density=1000.0,
+        k_mu=1.0e5,
+        k_lambda=1.0e5,
+        k_damp=1.0e-2,
+        particle_radius=radius,
+    )
     start = 0.5 * size + radius + half
     bodies = []
     for side in (-1.0, 1.0):
-        body = builder.add_body(xform=wp.transform(wp.vec3(side * start, 0.0, 0.5 * size + radius), wp.quat_identity()),
-                                is_kinematic=True)
+        body = builder.add_body(
+            xform=wp.transform(wp.vec3(side * start, 0.0, 0.5 * size + radius), wp.quat_identity()), is_kinematic=True
+        )
         builder.add_shape_box(body, hx=half, hy=0.1, hz=0.1, cfg=cfg)
         bodies.append(side)
 
     def drive(state: newton.State, t: float) -> None:
         closing = t < squeeze_time - 1e-9
         travel = speed * min(t, squeeze_time)
-        q = [wp.transform(wp.vec3(side * (start - travel), 0.0, 0.5 * size + radius), wp.quat_identity()) for side in bodies]
+        q = [
+            wp.transform(wp.vec3(side * (start - travel), 0.0, 0.5 * size + radius), wp.quat_identity())
+            for side in bodies
+        ]
         qd = [wp.spatial_vector(-side * speed if closing else 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for side in bodies]
         state.body_q.assign(q)
         state.body_qd.assign(qd)
 
-    return Scene("squeeze", builder, dt=1.0 / 60.0, iterations=10, soft_contact=contact, drive=drive,
-                 steps=int(round(seconds * 60)),
-                 description=f"{cells}³-cell soft cube squeezed by two kinematic boxes at {speed} m/s")
+    return Scene(
+        "squeeze",
+        builder,
+        dt=1.0 / 60.0,
+        iterations=10,
+        soft_contact=contact,
+        drive=drive,
+        steps=int(round(seconds * 60)),
+        description=f"{cells}³-cell soft cube squeezed by two kinematic boxes at {speed} m/s",
+    )
 
 
 def cloth_on_sphere(cells: int = 10, seconds: float = 1.0) -> Scene:
@@ -258,11 +336,31 @@ def cloth_on_sphere(cells: int = 10, seconds: float = 1.0) -> Scene:
     contact = (1.0e4, 1.0, 0.5)
     builder.add_shape_sphere(body=-1, xform=wp.transform_identity(), radius=0.15, cfg=_contact_cfg(builder, *contact))
     cell = 0.5 / cells
-    builder.add_cloth_grid(pos=wp.vec3(-0.25, -0.25, 0.2), rot=wp.quat_identity(), vel=wp.vec3(0.0), dim_x=cells,
-                           dim_y=cells, cell_x=cell, cell_y=cell, mass=0.01 * (10.0 / cells) ** 2, tri_ke=1.0e3,
-                           tri_ka=1.0e3, tri_kd=1.0e-2, edge_ke=1.0e-3, edge_kd=0.0, particle_radius=0.01)
-    return Scene("cloth_on_sphere", builder, dt=1.0 / 60.0, iterations=10, soft_contact=contact,
-                 steps=int(round(seconds * 60)), description=f"{cells}×{cells} cloth draped on a sphere")
+    builder.add_cloth_grid(
+        pos=wp.vec3(-0.25, -0.25, 0.2),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=cells,
+        dim_y=cells,
+        cell_x=cell,
+        cell_y=cell,
+        mass=0.01 * (10.0 / cells) ** 2,
+        tri_ke=1.0e3,
+        tri_ka=1.0e3,
+        tri_kd=1.0e-2,
+        edge_ke=1.0e-3,
+        edge_kd=0.0,
+        particle_radius=0.01,
+    )
+    return Scene(
+        "cloth_on_sphere",
+        builder,
+        dt=1.0 / 60.0,
+        iterations=10,
+        soft_contact=contact,
+        steps=int(round(seconds * 60)),
+        description=f"{cells}×{cells} cloth draped on a sphere",
+    )
 
 
 CONTACT_SCENES = {"soft_cube_drop": soft_cube_drop, "squeeze": squeeze, "cloth_on_sphere": cloth_on_sphere}
@@ -330,5 +428,12 @@ def replicate(scene: Scene, copies: int) -> Scene:
         def prepare(model: newton.Model, state: newton.State) -> None:
             state.particle_q.assign(start)
 
-    return Scene(f"{scene.name}_{copies}copies", builder, scene.dt, scene.substeps, scene.iterations, prepare,
-                 f"{copies} copies of: {scene.description}")
+    return Scene(
+        f"{scene.name}_{copies}copies",
+        builder,
+        scene.dt,
+        scene.substeps,
+        scene.iterations,
+        prepare,
+        f"{copies} copies of: {scene.description}",
+    )

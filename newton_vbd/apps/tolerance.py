@@ -6,7 +6,8 @@ Per contact scene (:data:`newton_vbd.apps.scenes.CONTACT_SCENES`), each mode (a 
 a tolerance with ``--cap`` sweeps at most) runs the scene's trajectory with Newton's collision
 pipeline. Every step is checked against the float64 reference minimizer of the same step
 (:func:`newton_vbd.reference.solve`, from the solver's own step start, with the contacts the
-solver gathered; started from the solver's result): ``reference_max_gradient_n`` and ``reference_unconverged`` say how well
+solver gathered; started from the solver's result): ``reference_max_gradient_n`` and
+``reference_unconverged`` say how well
 the references themselves converged. ``worst_error_m`` is the largest mass-weighted RMS distance
 √(Σ m_i ‖x_i − x*_i‖² / Σ m_i) [m] over the steps. ``total_iterations`` is the sweeps of the
 whole trajectory, ``seconds`` its wall time with the reference checks excluded (the fastest of
@@ -25,10 +26,9 @@ import math
 import time
 from dataclasses import dataclass
 
+import newton
 import numpy as np
 import warp as wp
-
-import newton
 
 from .. import SolverVBD, reference
 from ..coloring import color
@@ -48,8 +48,21 @@ REFERENCE_RTOL = 1.0e-8
 DEFAULT_FIXED = (2, 4, 8, 16, 32)
 DEFAULT_TOLERANCE_SWEEP = (1.0e-1, 1.0e-2, 1.0e-3, 1.0e-4)
 
-FIELDS = ("scene", "particles", "steps", "mode", "iterations", "tolerance", "total_iterations", "seconds",
-          "worst_error_m", "mean_error_m", "unconverged_steps", "reference_max_gradient_n", "reference_unconverged")
+FIELDS = (
+    "scene",
+    "particles",
+    "steps",
+    "mode",
+    "iterations",
+    "tolerance",
+    "total_iterations",
+    "seconds",
+    "worst_error_m",
+    "mean_error_m",
+    "unconverged_steps",
+    "reference_max_gradient_n",
+    "reference_unconverged",
+)
 
 
 @dataclass(frozen=True)
@@ -118,12 +131,15 @@ def run(scene: scenes.Scene, mode: Mode, device="cpu", check: bool = True, built
         pipeline.collide(s0, contacts)
         solver.step(s0, s1, None, contacts, scene.dt)
         if check:
-            problem = reference.StepProblem.from_model(model, s0, scene.dt, contacts=reference.ShapeContacts.from_solver(solver))
+            problem = reference.StepProblem.from_model(
+                model, s0, scene.dt, contacts=reference.ShapeContacts.from_solver(solver)
+            )
             x = s1.particle_q.numpy()
             # From the solver's result: Newton then starts inside the friction's sharp smoothing zone
             # (ε_v h = 17 µm wide) instead of creeping towards it from y with tiny steps.
-            solved = reference.solve(problem, x_init=x, rtol=REFERENCE_RTOL, max_iterations=REFERENCE_MAX_ITERATIONS,
-                                     raise_on_failure=False)
+            solved = reference.solve(
+                problem, x_init=x, rtol=REFERENCE_RTOL, max_iterations=REFERENCE_MAX_ITERATIONS, raise_on_failure=False
+            )
             errors.append(rms_error(mass, x, solved.x, problem.free))
             reference_gradient = max(reference_gradient, solved.gradient_norm)
             reference_unconverged += int(not solved.converged)
@@ -176,20 +192,31 @@ def matched_saving(results: list[Result]) -> dict | None:
 def rows(scene: scenes.Scene, particles: int, results: list[Result]) -> list[dict]:
     out = []
     for r in results:
-        out.append({
-            "scene": scene.name, "particles": particles, "steps": scene.steps, "mode": r.mode.kind,
-            "iterations": r.mode.iterations, "tolerance": "" if r.mode.tolerance is None else f"{r.mode.tolerance:g}",
-            "total_iterations": r.total_iterations, "seconds": f"{r.seconds:.4f}",
-            "worst_error_m": f"{r.worst_error:.4e}", "mean_error_m": f"{float(np.mean(r.errors)):.4e}",
-            "unconverged_steps": r.unconverged_steps, "reference_max_gradient_n": f"{r.reference_gradient:.3e}",
-            "reference_unconverged": r.reference_unconverged,
-        })
+        out.append(
+            {
+                "scene": scene.name,
+                "particles": particles,
+                "steps": scene.steps,
+                "mode": r.mode.kind,
+                "iterations": r.mode.iterations,
+                "tolerance": "" if r.mode.tolerance is None else f"{r.mode.tolerance:g}",
+                "total_iterations": r.total_iterations,
+                "seconds": f"{r.seconds:.4f}",
+                "worst_error_m": f"{r.worst_error:.4e}",
+                "mean_error_m": f"{float(np.mean(r.errors)):.4e}",
+                "unconverged_steps": r.unconverged_steps,
+                "reference_max_gradient_n": f"{r.reference_gradient:.3e}",
+                "reference_unconverged": r.reference_unconverged,
+            }
+        )
     return out
 
 
 def title(scene: scenes.Scene, particles: int) -> str:
-    return (f"{scene.name}: {scene.description}; {particles} particles, {scene.steps} steps of "
-            f"{scene.dt:.4g} s (CPU, direct launches)")
+    return (
+        f"{scene.name}: {scene.description}; {particles} particles, {scene.steps} steps of "
+        f"{scene.dt:.4g} s (CPU, direct launches)"
+    )
 
 
 def read_csv(path) -> list[dict]:
@@ -210,7 +237,6 @@ def main(args) -> int:
     import os  # noqa: PLC0415
 
     from . import plots  # noqa: PLC0415
-
     from .tradeoff import DEFAULT_ITERATIONS, DEFAULT_TOLERANCES  # noqa: PLC0415
 
     wp.config.log_level = wp.LOG_WARNING
@@ -228,12 +254,18 @@ def main(args) -> int:
         write_csv(os.path.join(args.out, f"tolerance_{name}.csv"), table)
         plots.tolerance_plot(os.path.join(args.out, f"tolerance_{name}.png"), title(scene, particles), table)
         for row in table:
-            print(", ".join(f"{k}={row[k]}" for k in ("mode", "iterations", "tolerance", "total_iterations", "seconds",
-                                                     "worst_error_m")))
+            print(
+                ", ".join(
+                    f"{k}={row[k]}"
+                    for k in ("mode", "iterations", "tolerance", "total_iterations", "seconds", "worst_error_m")
+                )
+            )
         saving = matched_saving(results)
         if saving:
             t, f = saving["tolerance"], saving["fixed"]
-            print(f"{name}: tolerance {t.mode.tolerance:g} (worst {t.worst_error:.2e} m, {t.total_iterations} sweeps) "
-                  f"vs fixed {f.mode.iterations} (worst {f.worst_error:.2e} m, {f.total_iterations} sweeps): "
-                  f"{saving['ratio']:.2f}x fewer sweeps")
+            print(
+                f"{name}: tolerance {t.mode.tolerance:g} (worst {t.worst_error:.2e} m, {t.total_iterations} sweeps) "
+                f"vs fixed {f.mode.iterations} (worst {f.worst_error:.2e} m, {f.total_iterations} sweeps): "
+                f"{saving['ratio']:.2f}x fewer sweeps"
+            )
     return 0

@@ -47,11 +47,10 @@ import numpy as np
 import warp as wp
 
 from .. import make_solver
-
-from . import scenes
-from .files import series, write_atomic
 from ..coloring import color
 from ..config import INITIALIZATIONS
+from . import scenes
+from .files import series, write_atomic
 
 try:
     from .. import reference
@@ -62,10 +61,30 @@ SOLVERS = ("newton_vbd", "newton.vbd", "newton.xpbd")
 """Solver names of :func:`newton_vbd.make_solver`, ours first."""
 
 FIELDS = (
-    "scene", "particles", "device", "mode", "dt", "solver", "settings", "initialization", "chebyshev_rho",
-    "substeps", "iterations", "ms_per_step", "ns_per_vertex_iteration", "graph", "energy",
-    "relative_loss", "relative_residual", "position_error", "self_position_error", "self_reference_gap",
-    "own_vs_reference", "error", "error_basis", "status",
+    "scene",
+    "particles",
+    "device",
+    "mode",
+    "dt",
+    "solver",
+    "settings",
+    "initialization",
+    "chebyshev_rho",
+    "substeps",
+    "iterations",
+    "ms_per_step",
+    "ns_per_vertex_iteration",
+    "graph",
+    "energy",
+    "relative_loss",
+    "relative_residual",
+    "position_error",
+    "self_position_error",
+    "self_reference_gap",
+    "own_vs_reference",
+    "error",
+    "error_basis",
+    "status",
 )
 """CSV columns, in order. ``ms_per_step`` is per step of ``dt`` [s], all its substeps included."""
 
@@ -187,6 +206,7 @@ class Runner:
             except Exception:  # noqa: BLE001 (a solver that allocates in step cannot be captured)
                 graph, run, per_call = False, self.step, 1
             wp.synchronize_device(device)
+
         def batch_seconds(count: int) -> float:
             start = time.perf_counter()
             for _ in range(count):
@@ -215,8 +235,18 @@ class Study:
     ``dt`` [s] replaces the scene's step size (e.g. its frame, ``scene.dt · scene.substeps``).
     """
 
-    def __init__(self, scene: scenes.Scene, device=None, *, dt: float | None = None, start_step: int = 0,
-                 trajectory: int = 0, converged_iterations: int = 1000, min_time_s: float = 0.1, graph: bool = True):
+    def __init__(
+        self,
+        scene: scenes.Scene,
+        device=None,
+        *,
+        dt: float | None = None,
+        start_step: int = 0,
+        trajectory: int = 0,
+        converged_iterations: int = 1000,
+        min_time_s: float = 0.1,
+        graph: bool = True,
+    ):
         if reference is None:
             raise ModuleNotFoundError(f"the float64 reference needs SciPy: {_REFERENCE_MISSING}")
         self.scene, self.dt = scene, float(dt or scene.dt)
@@ -323,12 +353,18 @@ class Study:
     def run(self, variant: Variant, iterations: int) -> dict:
         """Simulate, measure and time ``variant`` at ``iterations``; one CSV row."""
         row = {
-            "scene": self.scene.name, "particles": self.particles, "device": str(self.device), "mode": self.mode,
+            "scene": self.scene.name,
+            "particles": self.particles,
+            "device": str(self.device),
+            "mode": self.mode,
             "dt": self.dt,
-            "solver": variant.solver, "settings": variant.settings(),
+            "solver": variant.solver,
+            "settings": variant.settings(),
             "initialization": variant.initialization or ("adaptive" if variant.solver == "newton_vbd" else ""),
             "chebyshev_rho": "" if variant.chebyshev_rho is None else variant.chebyshev_rho,
-            "substeps": variant.substeps, "iterations": iterations, "energy": self.energy(variant),
+            "substeps": variant.substeps,
+            "iterations": iterations,
+            "energy": self.energy(variant),
             "status": "ok",
         }
         problem, result, x_star = self.reference(variant.substeps)
@@ -391,8 +427,10 @@ def summary_markdown(rows: list[dict], tolerances=DEFAULT_TOLERANCES, title: str
     """Per configuration: ms per step (and iterations) to reach each tolerance, error and loss."""
     heads = [f"error ≤ {t:g}" for t in tolerances] + [f"rel. loss ≤ {t:g}" for t in tolerances]
     lines = [f"## {title}", ""] if title else []
-    lines += ["| solver | settings | error basis | " + " | ".join(heads) + " |",
-              "| --- | --- | --- | " + " | ".join("---" for _ in heads) + " |"]
+    lines += [
+        "| solver | settings | error basis | " + " | ".join(heads) + " |",
+        "| --- | --- | --- | " + " | ".join("---" for _ in heads) + " |",
+    ]
     for (solver, settings), group in series(rows).items():
         cells = [_fmt_reach(reaches(group, "error", t)) for t in tolerances]
         if group[0].get("energy") == "reference" and any(_finite(r.get("relative_loss")) for r in group):
@@ -481,48 +519,92 @@ def _name_list(choices):
 
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     del command
-    parser.add_argument("--scene", default="beam_medium", choices=sorted(scenes.PRESETS) + sorted(scenes.CONTACT_SCENES),
-                        help="scene preset (with --tolerance: a contact scene, default all of them)")
+    parser.add_argument(
+        "--scene",
+        default="beam_medium",
+        choices=sorted(scenes.PRESETS) + sorted(scenes.CONTACT_SCENES),
+        help="scene preset (with --tolerance: a contact scene, default all of them)",
+    )
     parser.add_argument("--size", type=int, default=1, help="scene size (cells scale with it)")
-    parser.add_argument("--iterations", type=_int_list, default=list(DEFAULT_ITERATIONS),
-                        help="iteration counts per step (default %(default)s)")
+    parser.add_argument(
+        "--iterations",
+        type=_int_list,
+        default=list(DEFAULT_ITERATIONS),
+        help="iteration counts per step (default %(default)s)",
+    )
     parser.add_argument("--solvers", type=_name_list(SOLVERS), default=list(SOLVERS), help="solvers (default: all)")
-    parser.add_argument("--init", type=_name_list(INITIALIZATIONS), default=list(INITIALIZATIONS),
-                        help="our initial guesses (default: all)")
-    parser.add_argument("--chebyshev", type=_rho_list, default=[None, 0.9],
-                        help="our Chebyshev rho values, 'off' for none (default: off,0.9)")
-    parser.add_argument("--dt", type=float, default=None,
-                        help="step size [s] (default: the scene's; e.g. 0.016667 for hanging_cloth's frame)")
+    parser.add_argument(
+        "--init",
+        type=_name_list(INITIALIZATIONS),
+        default=list(INITIALIZATIONS),
+        help="our initial guesses (default: all)",
+    )
+    parser.add_argument(
+        "--chebyshev",
+        type=_rho_list,
+        default=[None, 0.9],
+        help="our Chebyshev rho values, 'off' for none (default: off,0.9)",
+    )
+    parser.add_argument(
+        "--dt",
+        type=float,
+        default=None,
+        help="step size [s] (default: the scene's; e.g. 0.016667 for hanging_cloth's frame)",
+    )
     parser.add_argument("--substeps", type=_int_list, default=[1], help="substeps per step, every solver (default 1)")
-    parser.add_argument("--start-step", type=int, default=0,
-                        help="start from the reference trajectory after this many steps (with velocities)")
-    parser.add_argument("--trajectory", type=int, default=0, metavar="N",
-                        help="measure the position error after N steps instead of one step")
-    parser.add_argument("--converged-iterations", type=int, default=1000,
-                        help="iterations of a solver's own converged result")
+    parser.add_argument(
+        "--start-step",
+        type=int,
+        default=0,
+        help="start from the reference trajectory after this many steps (with velocities)",
+    )
+    parser.add_argument(
+        "--trajectory",
+        type=int,
+        default=0,
+        metavar="N",
+        help="measure the position error after N steps instead of one step",
+    )
+    parser.add_argument(
+        "--converged-iterations", type=int, default=1000, help="iterations of a solver's own converged result"
+    )
     parser.add_argument("--tolerances", type=_float_list, default=list(DEFAULT_TOLERANCES))
     parser.add_argument("--min-time", type=float, default=0.1, help="seconds of timing per run")
     parser.add_argument("--device", default=None, help="Warp device (default: Warp's default)")
-    parser.add_argument("--graph", choices=("on", "off"), default="on",
-                        help="time graph replays of the step (CPU and CUDA; a solver whose step cannot be "
-                        "captured falls back to direct launches, column 'graph')")
+    parser.add_argument(
+        "--graph",
+        choices=("on", "off"),
+        default="on",
+        help="time graph replays of the step (CPU and CUDA; a solver whose step cannot be "
+        "captured falls back to direct launches, column 'graph')",
+    )
     parser.add_argument("--out", default="out/tradeoff", help="output directory")
     parser.add_argument("--no-plot", action="store_true", help="write no PNG")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    parser.add_argument("--tolerance", action="store_true",
-                        help="fixed counts (--iterations) against tolerances (--tolerances) over the contact scenes' "
-                        "trajectories (newton_vbd.apps.tolerance)")
+    parser.add_argument(
+        "--tolerance",
+        action="store_true",
+        help="fixed counts (--iterations) against tolerances (--tolerances) over the contact scenes' "
+        "trajectories (newton_vbd.apps.tolerance)",
+    )
     parser.add_argument("--cap", type=int, default=100, help="with --tolerance: sweeps per step at most (default 100)")
 
 
-def run_study(study: Study, runs: list[Variant], iterations: list[int], out_csv: str | None = None,
-              progress: bool = True, rows: list[dict] | None = None) -> list[dict]:
+def run_study(
+    study: Study,
+    runs: list[Variant],
+    iterations: list[int],
+    out_csv: str | None = None,
+    progress: bool = True,
+    rows: list[dict] | None = None,
+) -> list[dict]:
     """Every variant at every iteration count; the CSV is rewritten (atomically) after each run."""
     from tqdm import tqdm  # noqa: PLC0415 (only the command line needs it)
 
     rows = [] if rows is None else rows
-    with tqdm(total=len(runs) * len(iterations), desc=study.scene.name, unit="run", disable=not progress,
-              file=sys.stderr) as bar:
+    with tqdm(
+        total=len(runs) * len(iterations), desc=study.scene.name, unit="run", disable=not progress, file=sys.stderr
+    ) as bar:
         for variant in runs:
             for n in iterations:
                 bar.set_postfix_str(f"{variant.label()} {n} it", refresh=True)
@@ -543,17 +625,29 @@ def main(args: argparse.Namespace, command: str) -> int:
         raise ValueError("--trajectory and --start-step must be >= 0, --converged-iterations >= 2")
     wp.config.log_level = wp.LOG_WARNING  # no per-module load lines between the progress bar's
     scene = scenes.preset(args.scene, args.size)
-    study = Study(scene, args.device, dt=args.dt, start_step=args.start_step, trajectory=args.trajectory,
-                  converged_iterations=args.converged_iterations, min_time_s=args.min_time,
-                  graph=args.graph == "on")
+    study = Study(
+        scene,
+        args.device,
+        dt=args.dt,
+        start_step=args.start_step,
+        trajectory=args.trajectory,
+        converged_iterations=args.converged_iterations,
+        min_time_s=args.min_time,
+        graph=args.graph == "on",
+    )
     runs = variants(args.solvers, args.init, args.chebyshev, args.substeps)
     stem = os.path.join(args.out, f"tradeoff_{scene.name}" + (f"_traj{args.trajectory}" if args.trajectory else ""))
-    print(f"{scene.name}: {scene.description}; {study.particles} particles, {study.mode}, "
-          f"dt {study.dt:.4g} s, device {study.device}; {len(runs)} configurations × {len(args.iterations)} "
-          f"iteration counts", file=sys.stderr)
+    print(
+        f"{scene.name}: {scene.description}; {study.particles} particles, {study.mode}, "
+        f"dt {study.dt:.4g} s, device {study.device}; {len(runs)} configurations × {len(args.iterations)} "
+        f"iteration counts",
+        file=sys.stderr,
+    )
     rows = run_study(study, runs, args.iterations, stem + ".csv", progress=not args.quiet)
-    title = (f"{scene.name} (size {args.size}, {study.particles} particles, {study.mode}, dt {study.dt:.4g} s, "
-             f"{study.device})")
+    title = (
+        f"{scene.name} (size {args.size}, {study.particles} particles, {study.mode}, dt {study.dt:.4g} s, "
+        f"{study.device})"
+    )
     text = summary_markdown(rows, args.tolerances, title)
     write_atomic(stem + ".md", text)
     if not args.no_plot:

@@ -273,7 +273,8 @@ def reference_shape_contact_terms(x, x_prev, contacts, dt: float):
 
     ``x``, ``x_prev`` (m, 3): the contacts' particle positions now and at the step start;
     ``contacts`` a :class:`newton_vbd.reference.ShapeContacts`, whose ``normal_force`` λ is the
-    lagged friction normal force (held constant here; damping and friction act where λ > 0). Returns (energy (m,) [J], gradient (m, 3)
+    lagged friction normal force (held constant here; damping and friction act where λ > 0).
+    Returns (energy (m,) [J], gradient (m, 3)
     ∂E/∂x [N], Hessian (m, 3, 3) [N/m], penetration d (m,) [m]). The energy is that of
     :func:`shape_contact_energy` with λ in place of k_c d; the Hessian is exact (with λ held) and
     PSD: the friction block is μλ [f₁(y)/y (P − ûûᵀ) + f₁′(y) ûûᵀ], P = I − nnᵀ, û = u/‖u‖,
