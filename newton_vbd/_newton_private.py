@@ -32,3 +32,11 @@ def owned_pipeline_contacts(solver, state_in, contacts, dt: float):
             "before the prediction; use PRE_INIT or NONE"
         )
     return contacts
+
+
+def newton_solver_vbd():
+    """Newton's own ``SolverVBD`` class, also while ``newton.solvers.SolverVBD`` is swapped for ours
+    (``newton-vbd newton-example``): its defining module, ``newton._src.solvers.vbd.solver_vbd``."""
+    from newton._src.solvers.vbd.solver_vbd import SolverVBD  # noqa: PLC0415 (private: this module only)
+
+    return SolverVBD

@@ -30,9 +30,10 @@ import dataclasses
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
-import newton
 import numpy as np
 from newton.solvers import SolverBase
+
+from ._newton_private import newton_solver_vbd
 
 NEWTON_SELF_CONTACT_DISTANCE = 0.2
 """Newton's default self-contact interaction distance and legacy detection query radius [m]."""
@@ -463,7 +464,7 @@ def register_newton_attributes(builder) -> None:
     namespace = getattr(builder, "custom_attributes", {}) or {}
     if any(str(key).startswith("vbd:") for key in namespace):
         return
-    newton.solvers.SolverVBD.register_custom_attributes(builder)
+    newton_solver_vbd().register_custom_attributes(builder)  # Newton's, also while ours is swapped in
 
 
 NEWTON_ATTRIBUTES = {

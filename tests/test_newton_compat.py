@@ -408,3 +408,12 @@ def test_newtons_vbd_attributes_are_declared_and_dahl_friction_raises():
     model.vbd.dahl_eps_max.fill_(0.1)
     with pytest.raises(ValueError, match=r"model.vbd.dahl_eps_max.*Dahl hysteresis"):
         newton_vbd.SolverVBD(model)
+
+
+def test_register_custom_attributes_while_swapped_in(monkeypatch):
+    """With ours swapped in for newton.solvers.SolverVBD (newton-vbd newton-example), declaring Newton's
+    attributes must reach Newton's class, not ours again (it recursed once)."""
+    monkeypatch.setattr(newton.solvers, "SolverVBD", newton_vbd.SolverVBD)
+    b = newton.ModelBuilder()
+    newton.solvers.SolverVBD.register_custom_attributes(b)
+    assert "vbd:joint_is_hard" in b.custom_attributes and "newton_vbd:iterations" in b.custom_attributes
