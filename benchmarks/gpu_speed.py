@@ -51,23 +51,7 @@ def cube_scene(cells: int, name: str = "cube") -> scenes.Scene:
     cfg = b.default_shape_cfg.copy()
     cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
     b.add_ground_plane(cfg=cfg)
-    cell = 0.5 / cells
-    b.add_soft_grid(
-        pos=wp.vec3(0.0, 0.0, 0.005),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
-        dim_x=cells,
-        dim_y=cells,
-        dim_z=cells,
-        cell_x=cell,
-        cell_y=cell,
-        cell_z=cell,
-        density=500.0,
-        k_mu=2.0e4,
-        k_lambda=5.0e4,
-        k_damp=1.0e-3,
-        particle_radius=0.005,
-    )
+    scenes.add_soft_cube(b, (0.0, 0.0, 0.005), 0.5, cells, density=500.0, k_mu=2.0e4, k_lambda=5.0e4, k_damp=1.0e-3)
     return scenes.Scene(f"{name}_{cells}", b, CUBE_DT, 1, ITERATIONS)
 
 

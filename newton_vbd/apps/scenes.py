@@ -231,6 +231,38 @@ def elastic_pendulum(links: int = 20, length: float = 1.0, stiffness: float = 1.
     )
 
 
+def add_soft_cube(
+    builder: newton.ModelBuilder,
+    corner,
+    size: float,
+    cells: int,
+    *,
+    density: float,
+    k_mu: float,
+    k_lambda: float,
+    k_damp: float,
+    radius: float = 0.005,
+) -> None:
+    """A Neo-Hookean cube of edge ``size`` [m] and cells³ cells, at rest, lower corner at ``corner``."""
+    cell = size / cells
+    builder.add_soft_grid(
+        pos=wp.vec3(*corner),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=cells,
+        dim_y=cells,
+        dim_z=cells,
+        cell_x=cell,
+        cell_y=cell,
+        cell_z=cell,
+        density=density,
+        k_mu=k_mu,
+        k_lambda=k_lambda,
+        k_damp=k_damp,
+        particle_radius=radius,
+    )
+
+
 def _contact_cfg(builder: newton.ModelBuilder, ke: float, kd: float, mu: float):
     cfg = builder.default_shape_cfg.copy()
     cfg.ke, cfg.kd, cfg.mu = ke, kd, mu
@@ -242,23 +274,7 @@ def soft_cube_drop(cells: int = 2, height: float = 0.1, seconds: float = 2.0) ->
     builder = newton.ModelBuilder()
     contact = (1.0e5, 10.0, 0.5)
     builder.add_ground_plane(cfg=_contact_cfg(builder, *contact))
-    cell = 0.1 / cells
-    builder.add_soft_grid(
-        pos=wp.vec3(0.0, 0.0, height),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
-        dim_x=cells,
-        dim_y=cells,
-        dim_z=cells,
-        cell_x=cell,
-        cell_y=cell,
-        cell_z=cell,
-        density=1000.0,
-        k_mu=1.0e5,
-        k_lambda=1.0e5,
-        k_damp=1.0e-2,
-        particle_radius=0.005,
-    )
+    add_soft_cube(builder, (0.0, 0.0, height), 0.1, cells, density=1000.0, k_mu=1.0e5, k_lambda=1.0e5, k_damp=1.0e-2)
     return Scene(
         "soft_cube_drop",
         builder,
@@ -281,22 +297,16 @@ def squeeze(cells: int = 2, speed: float = 0.05, squeeze_time: float = 0.4, seco
     cfg = _contact_cfg(builder, *contact)
     builder.add_ground_plane(cfg=cfg)
     size, radius, half = 0.1, 0.005, 0.05
-    cell = size / cells
-    builder.add_soft_grid(
-        pos=wp.vec3(-0.5 * size, -0.5 * size, radius),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
-        dim_x=cells,
-        dim_y=cells,
-        dim_z=cells,
-        cell_x=cell,
-        cell_y=cell,
-        cell_z=cell,
+    add_soft_cube(
+        builder,
+        (-0.5 * size, -0.5 * size, radius),
+        size,
+        cells,
         density=1000.0,
         k_mu=1.0e5,
         k_lambda=1.0e5,
         k_damp=1.0e-2,
-        particle_radius=radius,
+        radius=radius,
     )
     start = 0.5 * size + radius + half
     bodies = []
