@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
-from newton import Contacts, Control, Model, State, StateFlags
+from newton import Contacts, Control, Model, ModelFlags, State, StateFlags
 from newton.solvers import SolverBase
 from newton.solvers.experimental.coupled import CouplingInterface
 
@@ -327,6 +327,19 @@ class SolverVBD(SolverBase, CouplingInterface):
             self.tearing.remove_stretched(state, max_stretch)
 
     # ---------------------------------------------------------------- Newton SolverVBD API
+
+    def notify_model_changed(self, flags: ModelFlags | int) -> None:
+        """Refresh what depends on model data changed after construction (Newton's contract).
+
+        ``BODY_PROPERTIES`` / ``BODY_INERTIAL_PROPERTIES``: the solved bodies are read again, so a
+        body switched between kinematic and dynamic at run time is simulated as such. Element
+        materials and particle masses are read from the model every step and need no call.
+        """
+        flags = int(flags)
+        if self.rigid and flags & int(ModelFlags.BODY_PROPERTIES | ModelFlags.BODY_INERTIAL_PROPERTIES):
+            self.rigid.refresh_bodies()
+            coupled = self.particles and self.particles.contact_flags.shapes and self.rigid.solved_count
+            self.coupling = SoftRigidCoupling(self.model, self.particles.contacts, self.rigid) if coupled else None
 
     supports_collision_pipeline = True
     """``SolverVBD(model, collision_pipeline=...)`` detects into :attr:`contacts` before each step."""

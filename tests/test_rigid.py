@@ -750,3 +750,32 @@ def test_massless_dynamic_body_holds_its_pose_like_newtons():
     q, _, _ = _simulate(model, system, 1.0)
     assert np.abs(q[:, shelf] - model.body_q.numpy()[shelf]).max() == 0.0  # the shelf never moves
     assert abs(q[-1, box, 2] - (0.5 + 0.05 + BOX)) < 2e-3  # the box rests on it (within contact compliance)
+
+
+def test_body_switched_from_kinematic_to_dynamic_falls():
+    """notify_model_changed(BODY_PROPERTIES) after a body's flag changes: a kinematic box held in the air
+    becomes dynamic and falls as implicit Euler says (Newton's contract for run-time flag changes)."""
+    import newton_vbd
+
+    b = newton.ModelBuilder()
+    box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 2.0), wp.quat_identity()), is_kinematic=True)
+    b.add_shape_box(box, hx=BOX, hy=BOX, hz=BOX, cfg=SHAPE)
+    model = b.finalize("cpu")
+    solver = newton_vbd.SolverVBD(model, iterations=4)
+    s0, s1 = model.state(), model.state()
+    dt = 1.0 / 60.0
+    for _ in range(10):
+        solver.step(s0, s1, None, None, dt)
+        s0, s1 = s1, s0
+    assert s0.body_q.numpy()[box, 2] == pytest.approx(2.0)  # kinematic: held
+    flags = model.body_flags.numpy()
+    flags[box] = int(newton.BodyFlags.DYNAMIC)
+    model.body_flags.assign(flags)
+    solver.notify_model_changed(newton.ModelFlags.BODY_PROPERTIES)
+    steps = 30
+    for _ in range(steps):
+        solver.step(s0, s1, None, None, dt)
+        s0, s1 = s1, s0
+    drop = 2.0 - float(s0.body_q.numpy()[box, 2])
+    expected = G * dt * dt * steps * (steps + 1) / 2  # implicit Euler from rest: x_N = g h² N(N+1)/2
+    assert drop == pytest.approx(expected, rel=1e-3)

@@ -537,6 +537,22 @@ class RigidSystem:
 
     # ---------------------------------------------------------------- phases
 
+    def refresh_bodies(self) -> None:
+        """Re-read which bodies are solved after the model's body flags or masses changed (e.g. a body
+        switched between kinematic and dynamic): host work, outside a captured step."""
+        solved = validate_bodies(self.model)
+        self.solved_count = int(solved.sum())
+        self.joints = JointSet.from_model(
+            self.model,
+            solved,
+            dual=self.config.joint_augmented_lagrangian,
+            stabilization=self.config.joint_stabilization,
+        )
+        self.bodies.solved.assign(solved)
+        self._history_valid.zero_()
+        self._color_launches = min(self.config.max_colors, self.solved_count)
+        self._allocate_contacts(self.contact_capacity)  # the coloring follows the new joint edges
+
     def initialize(
         self, state_in: State, state_out: State, contacts: Contacts | None, dt: float, control: Control | None = None
     ) -> None:
