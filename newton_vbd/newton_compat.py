@@ -482,7 +482,13 @@ NEWTON_ATTRIBUTES = {
 
 
 def check_scene(model) -> None:
-    """Raise ``ValueError`` for Newton ``vbd:*`` attributes authored with physics newton_vbd does not model."""
+    """Raise ``ValueError`` for model content Newton's SolverVBD simulates and newton_vbd does not: ``vbd:*``
+    attributes authored with physics we do not model, mimic constraints."""
+    if getattr(model, "constraint_mimic_count", 0):
+        raise ValueError(
+            f"model.constraint_mimic_count = {model.constraint_mimic_count}: newton_vbd.SolverVBD does not model "
+            "mimic constraints (a joint following another); remove them or use newton.solvers.SolverVBD"
+        )
     vbd = getattr(model, "vbd", None)
     for name in ("dahl_eps_max", "dahl_tau"):
         values = getattr(vbd, name, None)

@@ -180,3 +180,18 @@ def test_bad_dt_and_config_object():
     assert solver.config.iterations == 3 and solver.config.initialization == "previous"
     with pytest.raises(ValueError, match="dt must be > 0"):
         solver.step(model.state(), model.state(), None, None, 0.0)
+
+
+def test_mimic_constraints_raise_instead_of_being_ignored():
+    """Newton's mimic constraints (a joint following another) are not modeled: construction says so."""
+    b = newton.ModelBuilder()
+    inertia = wp.mat33(np.eye(3, dtype=np.float32) * 0.01)
+    a = b.add_link(mass=1.0, inertia=inertia)
+    c = b.add_link(mass=1.0, inertia=inertia)
+    j0 = b.add_joint_revolute(-1, a, axis=(0.0, 0.0, 1.0))
+    j1 = b.add_joint_revolute(-1, c, axis=(0.0, 0.0, 1.0))
+    b.add_articulation([j0])
+    b.add_articulation([j1])
+    b.add_constraint_mimic(joint0=j1, joint1=j0, coef0=0.0, coef1=1.0)
+    with pytest.raises(ValueError, match=r"constraint_mimic_count = 1.*mimic constraints"):
+        newton_vbd.SolverVBD(b.finalize("cpu"))
