@@ -84,8 +84,7 @@ class SolverVBD(SolverBase, CouplingInterface):
             else None
         )
         # Particle–shape contacts on dynamic bodies push back on them (two-way coupling).
-        coupled = self.particles and self.particles.contact_flags.shapes and self.rigid and self.rigid.solved_count
-        self.coupling = SoftRigidCoupling(model, self.particles.contacts, self.rigid) if coupled else None
+        self.coupling = self._soft_rigid_coupling()
         self.adaptive = None
         if cfg.tolerance is not None:
             if self.particles is None:
@@ -94,6 +93,11 @@ class SolverVBD(SolverBase, CouplingInterface):
             if self.rigid:
                 histories += [self.rigid._v_history, self.rigid._history_valid]
             self.adaptive = AdaptiveStep(model, cfg, self.particles, histories)
+
+    def _soft_rigid_coupling(self) -> SoftRigidCoupling | None:
+        """Two-way coupling when particle–shape contacts can touch solved (dynamic) bodies, else None."""
+        coupled = self.particles and self.particles.contact_flags.shapes and self.rigid and self.rigid.solved_count
+        return SoftRigidCoupling(self.model, self.particles.contacts, self.rigid) if coupled else None
 
     @classmethod
     def register_custom_attributes(cls, builder) -> None:
@@ -338,8 +342,7 @@ class SolverVBD(SolverBase, CouplingInterface):
         flags = int(flags)
         if self.rigid and flags & int(ModelFlags.BODY_PROPERTIES | ModelFlags.BODY_INERTIAL_PROPERTIES):
             self.rigid.refresh_bodies()
-            coupled = self.particles and self.particles.contact_flags.shapes and self.rigid.solved_count
-            self.coupling = SoftRigidCoupling(self.model, self.particles.contacts, self.rigid) if coupled else None
+            self.coupling = self._soft_rigid_coupling()
 
     supports_collision_pipeline = True
     """``SolverVBD(model, collision_pipeline=...)`` detects into :attr:`contacts` before each step."""
