@@ -6,10 +6,11 @@ Each helper names what it relies on, so a Newton upgrade that moves it breaks he
 from newton.solvers import SolverBase
 
 
-def has_full_surface_soft_contacts(contacts) -> bool:
-    """True when ``contacts`` may hold edge/face soft records (``Contacts`` private capability flag,
-    set by a ``CollisionPipeline`` built with ``enable_rigid_soft_full_surface_contact``)."""
-    return bool(getattr(contacts, "_enable_rigid_soft_full_surface_contact", False))
+def has_mesh_feature_soft_contacts(contacts) -> bool:
+    """True when ``contacts`` holds full-surface records against triangle-mesh shapes: Newton then
+    tags them with mesh features (``Contacts._soft_contact_mesh_features``, private) that select,
+    at the consumer's positions, which of the overlapping vertex/edge/face rows carry force."""
+    return getattr(contacts, "_soft_contact_mesh_features", None) is not None
 
 
 def owned_pipeline_contacts(solver, state_in, contacts, dt: float):
@@ -40,3 +41,14 @@ def newton_solver_vbd():
     from newton._src.solvers.vbd.solver_vbd import SolverVBD  # noqa: PLC0415 (private: this module only)
 
     return SolverVBD
+
+
+def estimated_rigid_contact_max(model) -> int:
+    """The rigid-contact capacity a ``CollisionPipeline(model)`` built later will choose by default
+    (Newton's private estimate, ``newton._src.sim.collide._estimate_rigid_contact_max``), so a
+    solver built before its pipeline can size its body-contact buffers at construction."""
+    if not model.shape_count:
+        return 0
+    from newton._src.sim.collide import _estimate_rigid_contact_max  # noqa: PLC0415
+
+    return int(_estimate_rigid_contact_max(model))

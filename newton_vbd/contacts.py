@@ -14,8 +14,11 @@ contact normal (held fixed for the step), and the pair material, combined as New
     μ   = √(model.soft_contact_mu · shape_material_mu[s])
     r   = particle_radius[p] + shape_margin[s]                   [m], the contact distance
 
-Only particle records (``soft_contact_particle ≥ 0``) are consumed; a pipeline built with
-``enable_rigid_soft_full_surface_contact`` is rejected. Contacts beyond a particle's capacity,
+With ``enable_rigid_soft_full_surface_contact`` the pipeline also reports edge and face records
+(``soft_contact_indices`` with ``soft_contact_barycentric``): the contact point is then the
+barycentric point of the soft edge or triangle, and each corner particle gets a slot of the
+record (see :mod:`newton_vbd.energies.contact`), so a shape can grip a mesh between its
+vertices. Contacts beyond a particle's capacity,
 and those Newton itself dropped (``soft_contact_count > soft_contact_max``), are counted.
 """
 
@@ -27,7 +30,7 @@ import numpy as np
 import warp as wp
 from newton import ShapeFlags
 
-from ._newton_private import has_full_surface_soft_contacts
+from ._newton_private import has_mesh_feature_soft_contacts
 from .self_contact import OVERFLOW_NAMES, SelfContactDetector
 from .types import MODULE_OPTIONS, ContactData, ContactFlags, ShapeContactData
 
@@ -53,6 +56,8 @@ def gather_shape_contacts(
     # Contacts (Newton's collision pipeline):
     contact_count: wp.array[wp.int32],
     contact_particle: wp.array[wp.int32],
+    contact_indices: wp.array[wp.vec3i],
+    contact_barycentric: wp.array[wp.vec3],
     contact_shape: wp.array[wp.int32],
     contact_body_pos: wp.array[wp.vec3],
     contact_body_vel: wp.array[wp.vec3],
@@ -74,8 +79,17 @@ def gather_shape_contacts(
     if tid >= wp.min(found, contact_max):
         return
     p = contact_particle[tid]
-    if p < 0:
-        return
+    feature = wp.vec3i(p, -1, -1)
+    weights = wp.vec3(1.0, 0.0, 0.0)
+    if p < 0:  # an edge or face record (enable_rigid_soft_full_surface_contact)
+        feature = contact_indices[tid]
+        weights = contact_barycentric[tid]
+        if feature[0] < 0:
+            return
+    radius = particle_radius[feature[0]]
+    for k in range(1, 3):
+        if feature[k] >= 0:
+            radius = wp.max(radius, particle_radius[feature[k]])
     s = contact_shape[tid]
     body = shape_body[s]
     X = wp.transform_identity()
@@ -91,26 +105,34 @@ def gather_shape_contacts(
             twist = body_qd[body]
             r = point - wp.transform_point(X, body_com[body])
             velocity += wp.spatial_top(twist) + wp.cross(wp.spatial_bottom(twist), r)
-    k = wp.atomic_add(data.count, p, 1)
-    if k >= data.capacity:
-        wp.atomic_add(overflow_out, OVERFLOW_SHAPE_SLOTS, 1)
-        return
     margin = float(0.0)
     if shape_margin.shape[0] > 0:
         margin = shape_margin[s]
-    slot = p * data.capacity + k
-    data.point[slot] = point
-    data.velocity[slot] = velocity
-    data.body[slot] = body
-    data.local[slot] = contact_body_pos[tid]
-    data.normal[slot] = wp.normalize(contact_normal[tid])
-    data.record[slot] = tid
-    data.material[slot] = wp.vec4(
+    material = wp.vec4(
         0.5 * (soft_ke + shape_ke[s]),
         0.5 * (soft_kd + shape_kd[s]),
         wp.sqrt(soft_mu * shape_mu[s]),
-        particle_radius[p] + margin,
+        radius + margin,
     )
+    normal = wp.normalize(contact_normal[tid])
+    for corner in range(3):  # a slot at each corner particle of the record
+        v = feature[corner]
+        if v < 0:
+            continue
+        k = wp.atomic_add(data.count, v, 1)
+        if k >= data.capacity:
+            wp.atomic_add(overflow_out, OVERFLOW_SHAPE_SLOTS, 1)
+            continue
+        slot = v * data.capacity + k
+        data.point[slot] = point
+        data.velocity[slot] = velocity
+        data.body[slot] = body
+        data.local[slot] = contact_body_pos[tid]
+        data.normal[slot] = normal
+        data.record[slot] = tid
+        data.feature[slot] = feature
+        data.weights[slot] = weights
+        data.material[slot] = material
 
 
 @wp.kernel
@@ -151,10 +173,10 @@ class ContactStage:
     def __init__(self, model, topology, config, device, color_groups):
         self.model, self.device, self.config = model, device, config
         surface = None
+        colors = np.zeros(model.particle_count, dtype=np.int32)  # each particle's color
+        for c, group in enumerate(color_groups):
+            colors[group.numpy()] = c
         if config.self_contact:
-            colors = np.zeros(model.particle_count, dtype=np.int32)
-            for c, group in enumerate(color_groups):
-                colors[group.numpy()] = c
             surface = SelfContactDetector(model, topology, config, device, colors)
             if surface.num_triangles == 0:
                 warnings.warn(
@@ -185,6 +207,9 @@ class ContactStage:
             shapes.normal = wp.zeros(n * cap, dtype=wp.vec3, device=device)
             shapes.material = wp.zeros(n * cap, dtype=wp.vec4, device=device)
             shapes.record = wp.zeros(n * cap, dtype=wp.int32, device=device)
+            shapes.feature = wp.full(n * cap, wp.vec3i(-1, -1, -1), dtype=wp.vec3i, device=device)
+            shapes.weights = wp.zeros(n * cap, dtype=wp.vec3, device=device)
+            shapes.color = wp.array(colors, dtype=wp.int32, device=device)
             self.data.shapes = shapes
         self.shape_overflow = wp.zeros(len(SHAPE_OVERFLOW_NAMES), dtype=wp.int32, device=device)
         self.vertex_contacts = wp.zeros(n if self.active else 0, dtype=wp.int32, device=device)
@@ -209,10 +234,11 @@ class ContactStage:
         if self.flags.shapes:
             self.data.shapes.count.zero_()
             if contacts is not None and contacts.soft_contact_max > 0:
-                if has_full_surface_soft_contacts(contacts):
+                if has_mesh_feature_soft_contacts(contacts):
                     raise NotImplementedError(
-                        "newton_vbd.SolverVBD consumes particle soft contacts only; build the CollisionPipeline "
-                        "without enable_rigid_soft_full_surface_contact"
+                        "newton_vbd.SolverVBD does not select among the full-surface soft contacts against "
+                        "triangle-mesh shapes (Newton's mesh-feature ownership filter); use analytic shapes, or "
+                        "build the CollisionPipeline without enable_rigid_soft_full_surface_contact"
                     )
                 body_q = state_in.body_q if model.body_count else self._no_bodies_q
                 body_qd = state_in.body_qd if model.body_count else self._no_bodies_qd
@@ -232,6 +258,8 @@ class ContactStage:
                         float(model.soft_contact_mu),
                         contacts.soft_contact_count,
                         contacts.soft_contact_particle,
+                        contacts.soft_contact_indices,
+                        contacts.soft_contact_barycentric,
                         contacts.soft_contact_shape,
                         contacts.soft_contact_body_pos,
                         contacts.soft_contact_body_vel,

@@ -67,12 +67,14 @@ def shape_contact_energies(
     row: int,
     record_out: wp.array2d[wp.float64],
 ):
-    """Σ over particle–shape slots in use (one thread per slot) into G."""
+    """Σ over particle–shape records in use (one thread per slot) into G."""
     slot = wp.tid()
     cap = data.shapes.capacity
     i = slot // cap
     if slot - i * cap >= wp.min(data.shapes.count[i], cap):
         return
+    if data.shapes.feature[slot][0] != i:
+        return  # an edge/face record counts once, at its owner slot
     energy = shape_contact_energy(slot, 0, x[i], x, x_prev, data, dt)
     wp.atomic_add(record_out, row, ENERGY, wp.float64(energy))
 

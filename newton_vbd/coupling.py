@@ -20,7 +20,7 @@ before each particle sweep and :meth:`~SoftRigidCoupling.push_to_bodies` before 
 import warp as wp
 from newton import Model, State
 
-from .energies.contact import shape_contact_force_hessian
+from .energies.contact import shape_contact_point_force_hessian
 from .rigid.math import body_com_world, point_block
 from .types import MODULE_OPTIONS, BodyCoupling, ContactData, ShapeContactData
 
@@ -107,9 +107,11 @@ def couple_shape_contacts(
     b = shapes.body[slot]
     if b < 0 or body_solved[b] == 0:
         return
-    f, h = shape_contact_force_hessian(slot, 0, x, x_prev, contacts, dt)
+    # The slot's share w of its record (w = 1 for a particle; an edge/face record's corner slots
+    # add up to the whole force on the soft point and the whole Hessian).
+    f, h, w, _w_sq = shape_contact_point_force_hessian(slot, x, x_prev, contacts, dt)
     point = shapes.point[slot] + dt * shapes.velocity[slot]
-    body_add_point_force(coupling, body_q, body_com, b, point, -f, h)
+    body_add_point_force(coupling, body_q, body_com, b, point, -(w * f), w * h)
 
 
 @wp.kernel
@@ -125,7 +127,7 @@ def shape_contact_wrenches(
     # Out (Newton's contact_f rows of the soft contacts, indexed by their soft_contact record):
     wrench_out: wp.array[wp.spatial_vector],
 ):
-    """Per particle–shape contact slot: the force on the shape's body (minus the force on the particle,
+    """Per particle–shape contact record: the force on the shape's body (minus the force on the soft point,
     by the solve's force law at ``x``) and its torque about the body's COM (the world origin for a
     static shape), world frame, into the row of the Newton soft-contact record it came from."""
     slot = wp.tid()
@@ -133,7 +135,9 @@ def shape_contact_wrenches(
     p = slot // shapes.capacity
     if slot - p * shapes.capacity >= shapes.count[p]:
         return
-    f, _h = shape_contact_force_hessian(slot, 0, x, x_prev, contacts, dt)
+    if shapes.feature[slot][0] != p:
+        return  # an edge/face record's other corners: its owner slot reports it whole
+    f, _h, _w, _w_sq = shape_contact_point_force_hessian(slot, x, x_prev, contacts, dt)
     point = shapes.point[slot] + dt * shapes.velocity[slot]  # the shape point at the step end
     b = shapes.body[slot]
     lever = point

@@ -92,10 +92,17 @@ active set otherwise flips on and off between re-solves)."""
 
 @dataclass(frozen=True)
 class ShapeContacts:
-    """Particle–shape contacts of one step in float64, held fixed over the step (SI units)."""
+    """Particle–shape contacts of one step in float64, held fixed over the step (SI units).
 
-    particle: np.ndarray
-    """(m,) particle of each contact."""
+    A contact's soft side is a particle, or with ``enable_rigid_soft_full_surface_contact`` the
+    point of an edge or triangle at barycentric weights: its energy is that of a particle
+    contact at the point c = Σ_k w_k x_k, so corner k gets w_k ∂E/∂c and the blocks w_k w_l ∂²E/∂c².
+    """
+
+    corners: np.ndarray
+    """(m, 3) soft particles of each contact, −1 padded: (p, −1, −1), an edge (a, b, −1), a face (a, b, c)."""
+    weights: np.ndarray
+    """(m, 3) their barycentric weights ((1, 0, 0) for a particle; 0 where the corner is −1)."""
     point: np.ndarray
     """(m, 3) shape surface point at the step start [m]."""
     velocity: np.ndarray
@@ -127,9 +134,13 @@ class ShapeContacts:
         slots = (np.arange(count.size)[:, None] * cap + np.arange(cap)[None, :])[
             np.arange(cap)[None, :] < count[:, None]
         ]
+        corners = data.feature.numpy().astype(np.int64)[slots]
+        slots, corners = slots[corners[:, 0] == slots // cap], corners[corners[:, 0] == slots // cap]  # owners
+        weights = np.where(corners >= 0, data.weights.numpy().astype(np.float64)[slots], 0.0)
         material = data.material.numpy().astype(np.float64)[slots]
         return cls(
-            particle=slots // cap,
+            corners=corners,
+            weights=weights,
             point=data.point.numpy().astype(np.float64)[slots],
             velocity=data.velocity.numpy().astype(np.float64)[slots],
             normal=data.normal.numpy().astype(np.float64)[slots],
@@ -143,12 +154,33 @@ class ShapeContacts:
 
     @property
     def count(self) -> int:
-        return int(self.particle.size)
+        return int(self.corners.shape[0])
+
+    def points(self, x: np.ndarray) -> np.ndarray:
+        """(m, 3) soft contact points Σ_k w_k x[corners_k] of positions ``x`` (N, 3)."""
+        return np.einsum("mk,mkj->mj", self.weights, x[np.maximum(self.corners, 0)])
 
     def terms(self, x: np.ndarray, x_prev: np.ndarray, dt: float):
-        """(energy (m,), gradient (m, 3), Hessian (m, 3, 3), penetration (m,)) at positions ``x`` (N, 3)."""
-        p = self.particle
-        return reference_shape_contact_terms(x[p], x_prev[p], self, dt)
+        """(energy (m,), gradient (m, 3), Hessian (m, 3, 3), penetration (m,)) at positions ``x`` (N, 3),
+        the gradient and Hessian in the contact point (see :meth:`scatter`, :meth:`corner_pairs`)."""
+        return reference_shape_contact_terms(self.points(x), self.points(x_prev), self, dt)
+
+    def scatter(self, num: int, values: np.ndarray) -> np.ndarray:
+        """(num, 3): per-contact point vectors ``values`` (m, 3) spread onto the corners by weight."""
+        valid = self.corners >= 0
+        return _scatter(num, np.where(valid, self.corners, 0), self.weights[:, :, None] * values[:, None, :])
+
+    def corner_pairs(self):
+        """(contact, row particle, column particle, w_k w_l) of every pair of valid corners."""
+        m = np.arange(self.count)
+        pairs = [
+            (m, self.corners[:, k], self.corners[:, l], self.weights[:, k] * self.weights[:, l])
+            for k in range(3)
+            for l in range(3)  # noqa: E741
+        ]
+        contact, row, col, weight = (np.concatenate(parts) for parts in zip(*pairs))
+        keep = (row >= 0) & (col >= 0)
+        return contact[keep], row[keep], col[keep], weight[keep]
 
     def lagged(self, x: np.ndarray, x_prev: np.ndarray, dt: float) -> ShapeContacts:
         """A copy with λ = k_c max(d(x), 0)."""
@@ -353,13 +385,13 @@ class StepProblem:
         contact = self._contact_terms(x)
         if contact is not None:
             energy, gradient, _, _ = contact
-            p = self.contacts.particle
+            c = self.contacts
             element_energy["contacts"] = energy
-            g += _scatter(self.num_particles, p[:, None], gradient[:, None, :])
+            g += c.scatter(self.num_particles, gradient)
             energy_scale += float(np.sum(np.abs(energy)))
-            # ∇ of k d with d = r − n·(x − p): its summands are of size k (‖x‖ + ‖p‖).
-            size = self.contacts.ke * (norm(x[p]) + norm(self.contacts.point)) + norm(gradient)
-            gradient_scale += np.bincount(p, weights=size, minlength=self.num_particles)
+            # ∇ of k d with d = r − n·(x_c − p): its summands are of size k (‖x_c‖ + ‖p‖), by weight.
+            size = c.ke * (norm(c.points(x)) + norm(c.point)) + norm(gradient)
+            gradient_scale += c.scatter(self.num_particles, size[:, None] * np.ones((1, 3)))[:, 0]
         g[~f] = 0.0
         return Evaluation(
             x=x,
@@ -390,7 +422,7 @@ class StepProblem:
             g += _scatter(self.num_particles, self.elements[kind].indices, self._terms(x, kind).gradient)
         contact = self._contact_terms(x)
         if contact is not None:
-            g += _scatter(self.num_particles, self.contacts.particle[:, None], contact[1][:, None, :])
+            g += self.contacts.scatter(self.num_particles, contact[1])
         g[~self.free] = 0.0
         return g
 
@@ -443,6 +475,13 @@ class StepProblem:
             keep = np.flatnonzero((r >= 0) & (q >= 0))
             corner_pairs[kind] = (active, r, q, keep)
             keys.append(r[keep] * n_free + q[keep])
+        contact_pairs = None
+        if self.contacts is not None and self.contacts.count:
+            contact, row, col, weight = self.contacts.corner_pairs()
+            r, q = free_index[row], free_index[col]
+            keep = (r >= 0) & (q >= 0)
+            contact_pairs = (contact[keep], r[keep] * n_free + q[keep], weight[keep])
+            keys.append(contact_pairs[1])
         keys = np.unique(np.concatenate(keys))
         rows, cols = np.divmod(keys, n_free)
         indptr = np.zeros(n_free + 1, dtype=np.int64)
@@ -453,7 +492,9 @@ class StepProblem:
             slots = np.searchsorted(keys, r[keep] * n_free + q[keep])
             scatter = sp.csr_matrix((np.ones(keep.size), (slots, keep)), shape=(keys.size, r.size))
             per_kind[kind] = (active, scatter)
-        pattern = (indptr, cols, diag_slots, per_kind)
+        if contact_pairs is not None:
+            contact_pairs = (contact_pairs[0], np.searchsorted(keys, contact_pairs[1]), contact_pairs[2])
+        pattern = (indptr, cols, diag_slots, per_kind, contact_pairs)
         object.__setattr__(self, "_pattern", pattern)
         return pattern
 
@@ -464,7 +505,7 @@ class StepProblem:
         (on its free block) when ``project``; then the matrix is SPD.
         """
         x = np.asarray(x, dtype=np.float64)
-        indptr, cols, diag_slots, per_kind = self._hessian_pattern()
+        indptr, cols, diag_slots, per_kind, contact_pairs = self._hessian_pattern()
         values = np.zeros((cols.size, 9))
         values[diag_slots] = (self.mass[self.free] / self.dt**2)[:, None] * np.eye(3).reshape(1, 9)
         free_index = self.free_index
@@ -479,9 +520,8 @@ class StepProblem:
             values += scatter @ H
         contact = self._contact_terms(x)
         if contact is not None:
-            rows = free_index[self.contacts.particle]
-            on = rows >= 0
-            np.add.at(values, diag_slots[rows[on]], contact[2][on].reshape(-1, 9))
+            which, slots, weight = contact_pairs
+            np.add.at(values, slots, weight[:, None] * contact[2][which].reshape(-1, 9))
         n_free = self.num_free
         bsr = sp.bsr_matrix((values.reshape(-1, 3, 3), cols, indptr), shape=(3 * n_free, 3 * n_free))
         return bsr.tocsr()

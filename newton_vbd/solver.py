@@ -250,6 +250,12 @@ class SolverVBD(SolverBase, CouplingInterface):
             self.particles.contacts.reset_overflow()
         return counts
 
+    def coupling_supports_full_surface_soft_contacts(self) -> bool:
+        """Edge and face soft contacts (``enable_rigid_soft_full_surface_contact``) are consumed,
+        their penetration evaluated at the current positions (against analytic shapes; see
+        :mod:`newton_vbd.contacts`)."""
+        return True
+
     # ---------------------------------------------------------------- convergence
 
     def convergence(self) -> np.ndarray:

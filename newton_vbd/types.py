@@ -123,7 +123,10 @@ NO_CONTACTS = ContactFlags(shapes=False, self_contact=False)
 
 @wp.struct
 class ShapeContactData:
-    """Particle–shape contacts of the step, ``capacity`` slots per particle (slot = p · capacity + k)."""
+    """Particle–shape contacts of the step, ``capacity`` slots per particle (slot = p · capacity + k).
+
+    A full-surface (edge or face) record has a slot at each of its corners; the slot whose
+    particle is ``feature[0]`` owns it (counts its energy and reports its force)."""
 
     capacity: int
     count: wp.array[wp.int32]  # (n,) contacts of a particle this step (may exceed capacity)
@@ -134,6 +137,9 @@ class ShapeContactData:
     normal: wp.array[wp.vec3]  # unit normal out of the shape, fixed for the step
     material: wp.array[wp.vec4]  # k_c [N/m], k_d [N·s/m], μ, contact distance r [m]
     record: wp.array[wp.int32]  # the slot's index in Newton's Contacts.soft_contact_* (for contact_f)
+    feature: wp.array[wp.vec3i]  # the record's soft particles: (p, -1, -1), edge (a, b, -1), face (a, b, c)
+    weights: wp.array[wp.vec3]  # their barycentric weights: the contact point is Σ_k weights[k] x[feature[k]]
+    color: wp.array[wp.int32]  # (n,) particle colors (an edge or face record's corners in one color: Jacobi)
 
 
 @wp.struct

@@ -147,13 +147,14 @@ def _eval_contact(
     hessian_out: wp.array[wp.mat33],
     energy_out: wp.array[float],
 ):
-    """Force/Hessian at x (thread 0) and the energy with the corner moved to each probe."""
+    """Force/Hessian at x (thread 0) and the energy with the corner moved to each probe
+    (particle–shape: one slot per particle, so the corner's slot is ``corner``)."""
     tid = wp.tid()
     if tid == 0:
         f = wp.vec3(0.0)
         h = wp.mat33(0.0)
         if kind == 0:
-            f, h = shape_contact_force_hessian(0, corner, x, x_prev, data, dt)
+            f, h = shape_contact_force_hessian(corner, corner, x, x_prev, data, dt)
         elif kind == 1:
             f, h = vt_contact_force_hessian(0, corner, x, x_prev, data, dt)
         else:
@@ -162,7 +163,7 @@ def _eval_contact(
         hessian_out[0] = h
     e = float(0.0)
     if kind == 0:
-        e = shape_contact_energy(0, corner, probes[tid], x, x_prev, data, dt)
+        e = shape_contact_energy(corner, corner, probes[tid], x, x_prev, data, dt)
     elif kind == 1:
         e = vt_contact_energy(0, corner, probes[tid], x, x_prev, data, dt)
     else:
@@ -170,18 +171,25 @@ def _eval_contact(
     energy_out[tid] = e
 
 
-def _contact_data(kind, ke, kd, mu, eps_v):
+def _contact_data(kind, ke, kd, mu, eps_v, feature=(0, -1, -1), weights=(1.0, 0.0, 0.0), colors=(0, 1, 2, 3)):
+    """One contact of ``kind``; for particle–shape (kind 0) a record over the soft particles
+    ``feature`` at barycentric ``weights``, with a slot at each corner (capacity 1)."""
     data = ContactData()
     data.friction_epsilon = eps_v
     i32 = lambda values: wp.array(np.asarray(values, dtype=np.int32), dtype=wp.int32, device="cpu")  # noqa: E731
     if kind == 0:
+        n = 4
+        slots = [v for v in feature if v >= 0]
         shapes = ShapeContactData()
         shapes.capacity = 1
-        shapes.count = i32([1])
-        shapes.point = wp.array([wp.vec3(0.0, 0.0, 0.0)], dtype=wp.vec3, device="cpu")
-        shapes.velocity = wp.array([wp.vec3(0.3, -0.1, 0.0)], dtype=wp.vec3, device="cpu")
-        shapes.normal = wp.array([wp.vec3(0.0, 0.6, 0.8)], dtype=wp.vec3, device="cpu")
-        shapes.material = wp.array([wp.vec4(ke, kd, mu, 0.05)], dtype=wp.vec4, device="cpu")
+        shapes.count = i32([1 if v in slots else 0 for v in range(n)])
+        shapes.point = wp.array([wp.vec3(0.0, 0.0, 0.0)] * n, dtype=wp.vec3, device="cpu")
+        shapes.velocity = wp.array([wp.vec3(0.3, -0.1, 0.0)] * n, dtype=wp.vec3, device="cpu")
+        shapes.normal = wp.array([wp.vec3(0.0, 0.6, 0.8)] * n, dtype=wp.vec3, device="cpu")
+        shapes.material = wp.array([wp.vec4(ke, kd, mu, 0.05)] * n, dtype=wp.vec4, device="cpu")
+        shapes.feature = wp.array([wp.vec3i(*feature)] * n, dtype=wp.vec3i, device="cpu")
+        shapes.weights = wp.array([wp.vec3(*weights)] * n, dtype=wp.vec3, device="cpu")
+        shapes.color = i32(colors)
         data.shapes = shapes
     else:
         s = SelfContactData()
@@ -198,10 +206,19 @@ def _contact_data(kind, ke, kd, mu, eps_v):
 
 
 CONTACT_CONFIGS = {
-    # kind, positions: the particle / the vertex and the triangle / the two edges, all in contact
+    # kind, positions: the particle (or the shape-touching edge or face) / the vertex and the
+    # triangle / the two edges, all in contact
     "shape": (0, [[0.1, 0.0, 0.02], [0, 0, 0], [0, 0, 0], [0, 0, 0]]),
+    "shape_edge": (0, [[-0.2, 0.0, 0.02], [0.3, 0.05, 0.01], [0, 0, 0], [0, 0, 0]]),
+    "shape_face": (0, [[0.0, 0.0, 0.02], [0.2, 0.0, 0.0], [0.0, 0.1, 0.03], [0, 0, 0]]),
     "vertex_triangle": (1, [[0.3, 0.3, 0.02], [0.0, 0.0, 0.0], [1.0, 0.1, 0.05], [0.1, 1.0, -0.05]]),
     "edge_edge": (2, [[-0.5, 0.1, 0.03], [0.6, 0.2, 0.01], [0.1, -0.4, -0.01], [0.2, 0.7, 0.0]]),
+}
+
+
+SHAPE_FEATURES = {  # full-surface records: soft particles, barycentric weights
+    "shape_edge": ((0, 1, -1), (0.3, 0.7, 0.0)),
+    "shape_face": ((0, 1, 2), (0.2, 0.5, 0.3)),
 }
 
 
@@ -210,11 +227,13 @@ def test_contact_force_is_energy_gradient(case):
     """Force = −∂E/∂x_c (finite differences) for the penalty energy; pair forces sum to zero; H is PSD."""
     kind, x = CONTACT_CONFIGS[case]
     x = np.array(x, dtype=np.float32)
-    data = _contact_data(kind, ke=1.0e3, kd=0.0, mu=0.0, eps_v=1e-2)
+    feature = SHAPE_FEATURES.get(case, ((0, -1, -1), (1.0, 0.0, 0.0)))
+    data = _contact_data(kind, ke=1.0e3, kd=0.0, mu=0.0, eps_v=1e-2, feature=feature[0], weights=feature[1])
     dt = 0.01
     xs = wp.array(x, dtype=wp.vec3, device="cpu")
-    corners = [0] if kind == 0 else [0, 1, 2, 3]
+    corners = [v for v in feature[0] if v >= 0] if kind == 0 else [0, 1, 2, 3]
     total = np.zeros(3)
+    blocks = {}
     for corner in corners:
         probes = np.repeat(x[corner][None], 7, axis=0)
         for axis in range(3):
@@ -238,8 +257,29 @@ def test_contact_force_is_energy_gradient(case):
         eig = np.linalg.eigvalsh(hessian.numpy()[0].astype(np.float64))
         assert eig.min() >= -1e-6 * eig.max()  # PSD up to float32 rounding
         total += f
+        blocks[corner] = hessian.numpy()[0].astype(np.float64)
     if kind != 0:
         assert np.abs(total).max() < 1e-4 * np.abs(f).max() + 1e-5  # equal and opposite (weights sum to zero)
+    if case in SHAPE_FEATURES:
+        # The record is a particle contact at the soft point c = Σ b_k x_k: its corners share that
+        # contact's force by weight (summing to it) and its Hessian by weight² (all colors distinct).
+        b = np.array(feature[1])
+        c = sum(b[k] * x[k].astype(np.float64) for k in corners)
+        point = np.zeros_like(x)
+        point[0] = c
+        f_c, h_c = _eval_at(0, 0, point, _contact_data(0, ke=1.0e3, kd=0.0, mu=0.0, eps_v=1e-2), dt)
+        np.testing.assert_allclose(total, f_c, rtol=1e-5, atol=1e-6 * np.abs(f_c).max())
+        for k in corners:
+            np.testing.assert_allclose(blocks[k], b[k] ** 2 * h_c, rtol=1e-5, atol=1e-6 * np.abs(h_c).max())
+
+
+def _eval_at(kind, corner, x, data, dt):
+    """(force, Hessian) of ``corner`` of the contact in ``data`` at positions ``x`` (float64)."""
+    xs = wp.array(np.asarray(x, dtype=np.float32), dtype=wp.vec3, device="cpu")
+    probes = wp.array(np.asarray(x, dtype=np.float32)[corner : corner + 1], dtype=wp.vec3, device="cpu")
+    force, hessian, energy = (wp.zeros(1, dtype=wp.vec3), wp.zeros(1, dtype=wp.mat33), wp.zeros(1, dtype=float))
+    wp.launch(_eval_contact, dim=1, inputs=[kind, corner, xs, xs, data, dt, probes], outputs=[force, hessian, energy])
+    return force.numpy()[0].astype(np.float64), hessian.numpy()[0].astype(np.float64)
 
 
 @wp.kernel
@@ -761,3 +801,98 @@ def test_kinematic_and_dynamic_bodies_accepted():
     assert newton_vbd.SolverVBD(b.finalize("cpu")).rigid.solved_count == 0
     b.add_body(mass=1.0, inertia=wp.mat33(np.eye(3, dtype=np.float32) * 0.01))
     assert newton_vbd.SolverVBD(b.finalize("cpu")).rigid.solved_count == 1
+
+
+# ------------------------------------------------------------------ full-surface (edge/face) contacts
+
+BAR_TOP = 0.05  # [m] the top of the static bar under the cloth
+PARTICLE_MASS = 0.1  # [kg] add_cloth_grid's mass is per particle
+SURFACE_DT = 1.0 / 600.0
+
+
+def _cloth_on_bar(full_surface: bool):
+    """A 0.2 m square of cloth (two triangles) lying flat just above a thin static bar (4 cm square,
+    10 cm tall) under its middle: no vertex is over the bar; only the diagonal edge and the two
+    faces cross it, so only full-surface contacts can hold the cloth."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    cfg = newton.ModelBuilder.ShapeConfig(ke=1.0e3, kd=10.0, mu=1.0)
+    b.add_shape_box(-1, xform=wp.transform((0.0, 0.0, 0.0), wp.quat_identity()), hx=0.02, hy=0.02, hz=BAR_TOP, cfg=cfg)
+    b.add_cloth_grid(
+        pos=wp.vec3(-0.1, -0.1, BAR_TOP + 0.01),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=1,
+        dim_y=1,
+        cell_x=0.2,
+        cell_y=0.2,
+        mass=PARTICLE_MASS,
+        particle_radius=0.01,
+        tri_ke=5.0e2,
+        tri_kd=1.0e-1,
+    )
+    b.color()
+    model = b.finalize("cpu")
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e3, 10.0, 1.0
+    pipeline = newton.CollisionPipeline(
+        model, soft_contact_gap=0.01, enable_rigid_soft_full_surface_contact=full_surface
+    )
+    return model, pipeline, pipeline.contacts()
+
+
+@pytest.mark.parametrize("full_surface", [True, False])
+def test_cloth_rests_on_a_bar_by_its_edge_and_faces(full_surface, record_property):
+    """With full-surface contacts the cloth rests on the bar between its vertices, and the contact
+    forces carry its weight (m g, the static balance); with particle contacts only it falls past."""
+    model, pipeline, contacts = _cloth_on_bar(full_surface)
+    solver = newton_vbd.SolverVBD(model, iterations=10)
+    observables = solver.observables({"contact_f"}, contacts=contacts)
+    s0, s1 = model.state(), model.state()
+    for _ in range(600):  # 1 s
+        pipeline.collide(s0, contacts)
+        solver.step(s0, s1, None, contacts, SURFACE_DT, observables=observables)
+        s0, s1 = s1, s0
+    z = s0.particle_q.numpy()[:, 2]
+    if not full_surface:
+        assert z.max() < 0.0  # nothing under a vertex: the cloth slid off the bar and fell
+        return
+    indices = contacts.soft_contact_indices.numpy()[: int(contacts.soft_contact_count.numpy()[0])]
+    assert (indices[:, 1] >= 0).all() and (indices[:, 0] >= 0).all()  # edge and face records only
+    assert z.min() > BAR_TOP  # resting on the bar (the contact distance is the 1 cm radius)
+    # At rest but for a lightly damped rocking about the bar (±1 cm/s at the diagonal's ends),
+    # which moves no mass up or down on average:
+    assert np.abs(s0.particle_qd.numpy().mean(axis=0)).max() < 1e-3
+    soft = observables.contact_f.numpy()[contacts.rigid_contact_max :]
+    on_bar = soft[: len(indices), :3].sum(axis=0)  # the force on the bar: the cloth's weight, downwards
+    weight = float(model.particle_mass.numpy().sum()) * G
+    record_property("support_over_weight", float(-on_bar[2] / weight))
+    assert -on_bar[2] == pytest.approx(weight, rel=0.02)
+    assert np.abs(on_bar[:2]).max() < 0.02 * weight
+    assert not soft[len(indices) :].any()
+
+
+def test_full_surface_contact_step_is_the_float64_minimizer():
+    """One step in edge/face contact (the cloth pressed onto the bar and sliding), solved to
+    convergence by the block solve, is the float64 reference minimizer of G with the same
+    contacts (penalty, damping, lagged friction)."""
+    from newton_vbd import reference  # noqa: PLC0415
+
+    model, pipeline, contacts = _cloth_on_bar(True)
+    s0, s1 = model.state(), model.state()
+    solver = newton_vbd.SolverVBD(model, iterations=10)
+    for _ in range(60):  # 0.1 s: landed on the bar, still moving
+        pipeline.collide(s0, contacts)
+        solver.step(s0, s1, None, contacts, SURFACE_DT)
+        s0, s1 = s1, s0
+    s0.particle_qd.assign(np.tile([0.2, 0.0, -0.5], (model.particle_count, 1)).astype(np.float32))  # sliding, pressing
+    converged = newton_vbd.SolverVBD(model, iterations=400, initialization="inertia")
+    pipeline.collide(s0, contacts)
+    converged.step(s0, s1, None, contacts, SURFACE_DT)
+    shape = reference.ShapeContacts.from_solver(converged)
+    assert shape.count == int(contacts.soft_contact_count.numpy()[0]) > 0 and (shape.corners[:, 1] >= 0).all()
+    problem = reference.StepProblem.from_model(model, s0, SURFACE_DT, contacts=shape)
+    x_star = reference.solve(problem).x
+    x = s1.particle_q.numpy().astype(np.float64)
+    assert (shape.lagged(x_star, problem.x_prev, SURFACE_DT).normal_force > 0.0).any()  # in contact
+    moved = np.abs(x_star - problem.x_prev).max()
+    print(f"edge/face step: |x - x*| {np.abs(x - x_star).max():.2e} m of a {moved:.2e} m move")
+    assert np.abs(x - x_star).max() < 1e-3 * moved + 1e-7

@@ -779,3 +779,48 @@ def test_body_switched_from_kinematic_to_dynamic_falls():
     drop = 2.0 - float(s0.body_q.numpy()[box, 2])
     expected = G * dt * dt * steps * (steps + 1) / 2  # implicit Euler from rest: x_N = g h² N(N+1)/2
     assert drop == pytest.approx(expected, rel=1e-3)
+
+
+def test_solver_built_before_its_pipeline_captures_a_graph():
+    """A solver built before its CollisionPipeline (as Newton's examples do) sizes its body contacts
+    for the pipeline Newton builds by default, so the first step can be graph-captured: a captured
+    box drop equals the direct one. A pipeline asking for more contacts is refused inside a capture."""
+    import newton_vbd  # noqa: PLC0415
+
+    def drop(capture: bool):
+        model = _box_scene([(0.0, 0.0, 0.3)])
+        solver = newton_vbd.SolverVBD(model, iterations=5)  # model.rigid_contact_max is still unset
+        pipeline = newton.CollisionPipeline(model)
+        assert solver.rigid.contact_capacity == pipeline.rigid_contact_max > 0
+        contacts = pipeline.contacts()
+        s0, s1 = model.state(), model.state()
+
+        def simulate():
+            for _ in range(2):
+                pipeline.collide(s0, contacts)
+                solver.step(s0, s1, None, contacts, 1.0 / 120.0)
+                wp.copy(s0.body_q, s1.body_q)
+                wp.copy(s0.body_qd, s1.body_qd)
+
+        if not capture:
+            for _ in range(30):
+                simulate()
+            return s0.body_q.numpy()
+        with wp.ScopedCapture(device="cpu") as cap:
+            simulate()
+        for _ in range(30):
+            wp.capture_launch(cap.graph)
+        return s0.body_q.numpy()
+
+    direct, captured = drop(False), drop(True)
+    assert captured[0, 2] < 0.3 - 0.05  # it fell
+    np.testing.assert_array_equal(captured, direct)
+
+    model = _box_scene([(0.0, 0.0, 0.3)])
+    solver = newton_vbd.SolverVBD(model, iterations=5)
+    pipeline = newton.CollisionPipeline(model, rigid_contact_max=4 * solver.rigid.contact_capacity)
+    contacts = pipeline.contacts()
+    s0, s1 = model.state(), model.state()
+    with pytest.raises(RuntimeError, match="Build the CollisionPipeline before the solver"):
+        with wp.ScopedCapture(device="cpu"):
+            solver.step(s0, s1, None, contacts, 1.0 / 120.0)

@@ -12,6 +12,7 @@ penetration d = r − s, and the normal n = ∂s/∂(contact point), held fixed 
 start, with the corner weights w of the pair (a shape side moves by its surface velocity times h):
 
     particle–shape:   w = (1),               shape point p(t+h) = p + h v_shape
+      edge or face:   w = (b₀, b₁[, b₂])      (full-surface records: the soft point Σ b_k x_k)
     vertex–triangle:  w = (1, −b₀, −b₁, −b₂)  (b the closest point's barycentric weights)
     edge–edge:        w = (1 − s, s, −(1 − t), −t)
 
@@ -21,7 +22,10 @@ so the corner c of a contact gets the force and PSD Hessian block
     H_c = ω_c ((k_c + [n·Δ < 0] k_d/h) nnᵀ + H_friction),   ω_c = |w_c| Σ_{j ~ c} |w_j|
 
 (Gauss–Newton: the curvature of s, which would make the block indefinite, is dropped). The
-weights of a pair sum to zero, so contact forces between deformables are equal and opposite.
+weights of a pair sum to zero, so contact forces between deformables are equal and opposite;
+those of an edge/face record against a shape sum to one, so its corners share the force on
+the soft point (the shape's body takes minus their sum). An edge/face record's contact
+distance is its corners' largest particle radius plus the shape margin, as in Newton's SolverVBD.
 The vertices of one VT or EE pair may share a color (contacts change every step, so the
 coloring cannot include them): they then update in the same parallel sweep, each against the
 others' previous positions (Jacobi within the color), which VBD accepts for contacts. The sum j ~ c runs over the
@@ -88,24 +92,73 @@ def _energy(d: float, n: wp.vec3, rel: wp.vec3, material: wp.vec4, eps_u: float,
 
 
 @wp.func
-def _shape_penetration(slot: int, xi: wp.vec3, data: ContactData, dt: float) -> float:
+def _shape_penetration(slot: int, point: wp.vec3, data: ContactData, dt: float) -> float:
     shapes = data.shapes
     p_end = shapes.point[slot] + dt * shapes.velocity[slot]
-    return shapes.material[slot][3] - wp.dot(shapes.normal[slot], xi - p_end)
+    return shapes.material[slot][3] - wp.dot(shapes.normal[slot], point - p_end)
+
+
+@wp.func
+def _shape_contact_point(
+    slot: int, p: wp.vec3, replace: bool, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: ContactData
+):
+    """(c, Δc, w, w_sq) of a particle–shape slot: the soft contact point c = Σ_k b_k x_k of its
+    record (the particle, or the edge/face point at barycentric weights b), its displacement
+    since the step start, the slot's corner weight w = b_i and the Jacobi weight w_sq = w Σ_j b_j
+    over the record's corners of the slot particle's color (x_i = p when ``replace``)."""
+    shapes = data.shapes
+    i = slot // shapes.capacity
+    feature = shapes.feature[slot]
+    if feature[1] < 0:  # a particle record: c = x_i
+        xi = x[i]
+        if replace:
+            xi = p
+        return xi, xi - x_prev[i], 1.0, 1.0
+    b = shapes.weights[slot]
+    mine = shapes.color[i]
+    c = wp.vec3(0.0)
+    dc = wp.vec3(0.0)
+    w = float(0.0)
+    same = float(0.0)
+    for k in range(3):
+        v = feature[k]
+        if v >= 0:
+            xv = x[v]
+            if v == i:
+                w = b[k]
+                if replace:
+                    xv = p
+            c += b[k] * xv
+            dc += b[k] * (xv - x_prev[v])
+            if shapes.color[v] == mine:
+                same += wp.abs(b[k])
+    return c, dc, w, wp.abs(w) * same
+
+
+@wp.func
+def shape_contact_point_force_hessian(
+    slot: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: ContactData, dt: float
+):
+    """(F, H, w, w_sq): the force on the soft contact point and the Hessian of the contact's
+    potential in it, the slot's corner weight and Jacobi weight (:func:`_shape_contact_point`)."""
+    c, dc, w, w_sq = _shape_contact_point(slot, wp.vec3(0.0), False, x, x_prev, data)
+    d = _shape_penetration(slot, c, data, dt)
+    if d <= 0.0:
+        return wp.vec3(0.0), wp.mat33(0.0), w, w_sq
+    shapes = data.shapes
+    rel = dc - dt * shapes.velocity[slot]
+    f, h = _response(d, shapes.normal[slot], rel, shapes.material[slot], data.friction_epsilon * dt, dt, 1.0, 1.0)
+    return f, h, w, w_sq
 
 
 @wp.func
 def shape_contact_force_hessian(
     slot: int, corner: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: ContactData, dt: float
 ):
-    i = slot // data.shapes.capacity
-    xi = x[i]
-    d = _shape_penetration(slot, xi, data, dt)
-    if d <= 0.0:
-        return wp.vec3(0.0), wp.mat33(0.0)
-    rel = (xi - x_prev[i]) - dt * data.shapes.velocity[slot]
-    shapes = data.shapes
-    return _response(d, shapes.normal[slot], rel, shapes.material[slot], data.friction_epsilon * dt, dt, 1.0, 1.0)
+    """Force and Hessian block of a particle–shape slot at its particle (``corner`` unused: a slot
+    belongs to one particle, ``slot // capacity``; it is w F and w_sq H of the record's point)."""
+    f, h, w, w_sq = shape_contact_point_force_hessian(slot, x, x_prev, data, dt)
+    return w * f, w_sq * h
 
 
 @wp.func
@@ -118,11 +171,11 @@ def shape_contact_energy(
     data: ContactData,
     dt: float,
 ) -> float:
-    i = slot // data.shapes.capacity
-    d = _shape_penetration(slot, p, data, dt)
+    c, dc, w, w_sq = _shape_contact_point(slot, p, True, x, x_prev, data)
+    d = _shape_penetration(slot, c, data, dt)
     if d <= 0.0:
         return 0.0
-    rel = (p - x_prev[i]) - dt * data.shapes.velocity[slot]
+    rel = dc - dt * data.shapes.velocity[slot]
     return _energy(d, data.shapes.normal[slot], rel, data.shapes.material[slot], data.friction_epsilon * dt, dt)
 
 

@@ -50,6 +50,7 @@ import numpy as np
 import warp as wp
 from newton import BodyFlags, Contacts, Control, Model, State
 
+from .._newton_private import estimated_rigid_contact_max
 from ..config import INITIALIZATIONS, RigidConfig, VBDConfig
 from ..coupling import body_coupling, clear_body_coupling
 from ..types import BodyCoupling
@@ -453,9 +454,10 @@ class RigidSystem:
         initialization: the initial guess, one of ``newton_vbd.config.INITIALIZATIONS``.
         friction_epsilon: ε_v [m/s] of the smoothed contact friction (``VBDConfig.friction_epsilon``).
         rigid_contact_max: contact capacity; ``None`` takes ``model.rigid_contact_max``, which a
-            :class:`newton.CollisionPipeline` built on the model before this publishes. With
-            neither, the buffers are allocated by the first :meth:`initialize` with contacts
-            (run one step before capturing a graph).
+            :class:`newton.CollisionPipeline` built on the model before this publishes, or else the
+            capacity such a pipeline will choose by default. Contacts with a larger
+            ``rigid_contact_max`` grow the buffers at the first :meth:`initialize` (host work,
+            refused inside a graph capture).
 
     Raises:
         ValueError: a dynamic body without mass or a valid inertia, an unsupported joint type
@@ -508,7 +510,11 @@ class RigidSystem:
         self._color_launches = min(self.config.max_colors, self.solved_count)
 
         self.contact_capacity = -1
-        self._allocate_contacts(rigid_contact_max if rigid_contact_max is not None else model.rigid_contact_max or 0)
+        if rigid_contact_max is None:
+            rigid_contact_max = model.rigid_contact_max
+        if rigid_contact_max is None:  # no pipeline yet: size for the one Newton will build by default
+            rigid_contact_max = estimated_rigid_contact_max(model)
+        self._allocate_contacts(rigid_contact_max)
 
     def _accumulates(self, model: Model) -> bool:
         """Whether sweeps sum their steps (BodyModel.accumulate): in scenes with a kept ROD joint only.
@@ -561,6 +567,12 @@ class RigidSystem:
         if self.body_count == 0:
             return
         if contacts is not None and contacts.rigid_contact_max > self.contact_capacity:
+            if wp.get_device(self.device).is_capturing:
+                raise RuntimeError(
+                    f"newton_vbd.SolverVBD holds {self.contact_capacity} rigid contacts but the Contacts hold "
+                    f"rigid_contact_max={contacts.rigid_contact_max}: it would allocate inside this graph capture. "
+                    "Build the CollisionPipeline before the solver, or run one step before capturing"
+                )
             self._allocate_contacts(contacts.rigid_contact_max)  # host allocation: first step only
         model = self.model
         wp.launch(
