@@ -428,7 +428,7 @@ def _setup(case, seed):
     system = RigidSystem(model, NO_CAP)
     state = model.state()
     state.body_q.assign(start_poses.astype(np.float32))
-    system._prepare_joints(state, control, DT)
+    system._prepare_joints(state.body_q, control, DT)
     start = system.joints.data.axis_start.numpy().astype(np.float64)
     np.testing.assert_allclose(start, [amounts[row[0]] for row in case.rows], atol=1e-5)
     if case.rod is not None:
@@ -753,3 +753,57 @@ def test_rod_cantilever_chain_deflection_times_stiffness_is_the_closed_form(k_be
     record_property("rod_chain_relative_error", measured / closed - 1)
     print(f"rod chain k={k_bend} kd={kd_bend}: delta*k {measured:.5f}, closed form {closed:.5f}")
     assert measured == pytest.approx(closed, rel=ROD_CHAIN_RTOL)
+
+
+ROD_TWIST_PROFILE_ATOL = (
+    2.0e-4  # [rad] vs the uniform profile (tip 0.5 rad): the links' inertia, float32 (measured 3e-5)
+)
+
+
+def test_rod_twisted_by_its_driven_end_twists_uniformly(record_property):
+    """Both ends of a straight rod are massless; the tip is driven by writing its pose each step (as
+    Newton's cable examples drive it), twisting at 2 rad/s about the rod axis. With damping
+    proportional to stiffness (kd/ke = 4 s, far above the links' inertia) and the tip's motion in the
+    dampers, each interior joint obeys (ke + kd d/dt)(φ_i − φ_i+1) = 0 from a uniform start, so the
+    twist stays uniform at all times: θ_i = i/(n − 1) θ_tip (the oracle, not a settled state). Read
+    from the step start instead, the tip's motion was a jump the dampers never saw: the last joint
+    took it and relaxed at ke/kd (Newton's cable_torsion_material_mapping: 8.7° RMS off linear)."""
+    segments, segment, k_twist, dt, rate, seconds = 6, 0.1, 50.0, 1.0 / 600.0, 2.0, 0.25
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    rod = newton.Rod.create_straight(
+        start=wp.vec3(0.0, 0.0, 0.0),
+        direction=wp.vec3(1.0, 0.0, 0.0),
+        length=segments * segment,
+        segment_count=segments,
+        radius=0.01,
+    )
+    bodies, _ = b.add_rod(
+        rod=rod,
+        stretch_stiffness=1.0e6,
+        bend_stiffness=4.0 * k_twist,
+        bend_damping=16.0 * k_twist,
+        twist_stiffness=k_twist,
+        twist_damping=4.0 * k_twist,
+    )
+    for end in (bodies[0], bodies[-1]):
+        b.body_mass[end], b.body_inv_mass[end] = 0.0, 0.0
+        b.body_inertia[end], b.body_inv_inertia[end] = wp.mat33(0.0), wp.mat33(0.0)
+    model = b.finalize("cpu")
+    system = RigidSystem(model)
+    s0, s1 = model.state(), model.state()
+    rest = s0.body_q.numpy().astype(np.float64)
+    tip = bodies[-1]
+    steps = int(round(seconds / dt))
+    for n in range(steps + 1):  # the first step holds still: it has no last step to measure motion from
+        q = s0.body_q.numpy()
+        q[tip, 3:] = _qmul(_qexp(np.array([rate * n * dt, 0.0, 0.0])), rest[tip, 3:])
+        s0.body_q.assign(q)
+        system.step(s0, s1, None, dt, 10)
+        s0, s1 = s1, s0
+    q = s0.body_q.numpy().astype(np.float64)
+    twist = np.array([_qlog(_qmul(q[k, 3:], _qinv(rest[k, 3:])))[0] for k in bodies])
+    uniform = np.linspace(0.0, rate * steps * dt, segments)
+    error = float(np.abs(twist - uniform).max())
+    record_property("rod_twist_profile_error_rad", error)
+    print(f"rod twist: {np.round(twist, 5)}, uniform {np.round(uniform, 5)}, max error {error:.2e} rad")
+    assert error < ROD_TWIST_PROFILE_ATOL

@@ -656,6 +656,42 @@ def test_kinematic_platform_drags_box_one_way():
     assert abs(final.body_q.numpy()[box, 2] - (0.1 + BOX)) < 1e-3
 
 
+def test_platform_driven_by_its_pose_drags_box():
+    """A kinematic platform driven by writing its pose each step (body_qd = 0, as Newton's examples
+    drive pulleys and rod ends) carries the box by friction just as one moving with its velocity:
+    the pose written since the last step is its motion over this step (RigidSystem.initialize)."""
+    b = newton.ModelBuilder()
+    platform = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.05), wp.quat_identity()), is_kinematic=True)
+    b.add_shape_box(platform, hx=2.0, hy=0.5, hz=0.05, cfg=SHAPE)
+    box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.1 + BOX), wp.quat_identity()))
+    b.add_shape_box(box, hx=BOX, hy=BOX, hz=BOX, cfg=SHAPE)
+    model = b.finalize("cpu")
+    speed, substeps = 0.5, 2
+    step = [0]
+
+    def drive(state):  # the platform's pose at the end of the coming step
+        q = state.body_q.numpy()
+        step[0] += 1
+        q[platform, 0] = speed * step[0] / (FPS * substeps)
+        state.body_q.assign(q)
+
+    system = RigidSystem(model)
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    s0, s1 = model.state(), model.state()
+    start = float(s0.body_q.numpy()[box, 0])
+    for _ in range(FPS):  # 1 s: μ g = 4.9 m/s² catches up in ~0.1 s
+        pipeline.collide(s0, contacts)
+        for _ in range(substeps):
+            drive(s0)
+            system.step(s0, s1, contacts, 1.0 / (FPS * substeps), 10)
+            s0, s1 = s1, s0
+    moved = float(s0.body_q.numpy()[box, 0]) - start
+    print(f"pose-driven platform moved {speed:.3f} m, the box {moved:.4f} m")
+    assert s0.body_qd.numpy()[box, 0] == pytest.approx(speed, abs=0.01)
+    assert moved == pytest.approx(speed - 0.5 * speed * speed / (0.5 * G), abs=0.01)  # slips while catching up
+
+
 # ------------------------------------------------------------------ capture
 
 

@@ -102,6 +102,7 @@ def predict_bodies(
     body_qd: wp.array[wp.spatial_vector],
     body_f: wp.array[wp.spatial_vector],
     history_valid: wp.array[wp.int32],
+    body_q_end: wp.array[wp.transform],  # the poses at the end of the last step
     dt: float,
     mode: int,
     # Out:
@@ -109,10 +110,13 @@ def predict_bodies(
     target_rot_out: wp.array[wp.quat],
     body_q_out: wp.array[wp.transform],
     v_history: wp.array[wp.vec3],  # in: vᵗ⁻¹, out: vᵗ
+    body_q_start_out: wp.array[wp.transform],
 ):
-    """Inertial target (c̃, q̃) and the initial guess of every body (paper Sec. 3.7 per body)."""
+    """Inertial target (c̃, q̃) and the initial guess of every body (paper Sec. 3.7 per body), and
+    the step-start poses the rate terms measure from (:meth:`RigidSystem.initialize`)."""
     b = wp.tid()
     X = body_q[b]
+    body_q_start_out[b] = X
     q = wp.transform_get_rotation(X)
     com = bodies.com[b]
     c = body_com_world(X, com)
@@ -121,7 +125,10 @@ def predict_bodies(
     v_before = v_history[b]
     v_history[b] = v
     if bodies.solved[b] == 0:
-        # Kinematic: the prescribed motion over the step is its target and its pose.
+        # Kinematic: the prescribed motion over the step is its target and its pose. The step starts
+        # where the last one ended: a pose assigned since then is this step's motion.
+        if history_valid[b] != 0:
+            body_q_start_out[b] = body_q_end[b]
         q_kin = wp.normalize(quat_exp(dt * omega) * q)
         c_kin = c + dt * v
         target_com_out[b] = c_kin
@@ -503,6 +510,8 @@ class RigidSystem:
         self.target_rot = wp.zeros(n, dtype=wp.quat, device=device)
         self._v_history = wp.zeros(n, dtype=wp.vec3, device=device)
         self._history_valid = wp.zeros(n, dtype=wp.int32, device=device)
+        self._body_q_end = wp.zeros(n, dtype=wp.transform, device=device)  # state_out.body_q of the last step
+        self.body_q_start = wp.zeros(n, dtype=wp.transform, device=device)
         self.coupling = body_coupling(n, device)
         # Colors tried per sweep: a proper greedy coloring never needs more than the solved bodies.
         self._color_launches = min(self.config.max_colors, self.solved_count)
@@ -556,8 +565,17 @@ class RigidSystem:
     def initialize(
         self, state_in: State, state_out: State, contacts: Contacts | None, dt: float, control: Control | None = None
     ) -> None:
-        """Inertial targets and initial guesses into ``state_out.body_q``, this step's contacts, joint
-        stiffnesses and drive targets (``control.joint_target_q/qd``; ``None``: the model's), coloring."""
+        """Inertial targets and initial guesses into ``state_out.body_q``, the step-start poses
+        :attr:`body_q_start`, this step's contacts, joint stiffnesses and drive targets
+        (``control.joint_target_q/qd``; ``None``: the model's), coloring.
+
+        The terms that see the motion over the step (contact damping and friction, the joints'
+        dampers and the multipliers' C₀) measure it from :attr:`body_q_start`: ``state_in.body_q``,
+        except for a body that is not solved (kinematic or massless) and has a last step: it starts
+        where that step ended. A pose assigned to such a body between steps (driving it by writing
+        its ``body_q``, as Newton's examples drive rod ends and pulleys) is then its motion over this
+        step; measured from ``state_in`` it would be a jump before the step, which no damper or
+        friction resists. Otherwise the two are the same poses."""
         if self.body_count == 0:
             return
         if contacts is not None and contacts.rigid_contact_max > self.contact_capacity:
@@ -573,18 +591,19 @@ class RigidSystem:
                 state_in.body_qd,
                 state_in.body_f,
                 self._history_valid,
+                self._body_q_end,
                 dt,
                 self._init_mode,
             ],
-            outputs=[self.target_com, self.target_rot, state_out.body_q, self._v_history],
+            outputs=[self.target_com, self.target_rot, state_out.body_q, self._v_history, self.body_q_start],
             device=self.device,
         )
         if self.bodies.accumulate:
             wp.launch(
                 begin_accumulation, dim=self.body_count, inputs=[self.bodies, state_out.body_q], device=self.device
             )
-        self._prepare_contacts(state_in, contacts)
-        self._prepare_joints(state_in, control, dt)
+        self._prepare_contacts(self.body_q_start, contacts)
+        self._prepare_joints(self.body_q_start, control, dt)
         self.coloring.color_bodies()
         wp.launch(
             clear_body_coupling,
@@ -594,8 +613,9 @@ class RigidSystem:
             device=self.device,
         )
 
-    def _prepare_joints(self, state_in: State, control: Control | None, dt: float) -> None:
-        """This step's joint stiffnesses (and warm-started multipliers), the axes' start coordinates and targets."""
+    def _prepare_joints(self, body_q_start: wp.array, control: Control | None, dt: float) -> None:
+        """This step's joint stiffnesses (and warm-started multipliers), the axes' start coordinates and
+        targets, from the step-start poses ``body_q_start``."""
         joints, model, cfg = self.joints, self.model, self.config
         if joints.count:
             wp.launch(
@@ -611,7 +631,7 @@ class RigidSystem:
                     cfg.joint_angular_stiffness,
                     cfg.joint_stiffness_cap,
                     cfg.joint_multiplier_warm_start,
-                    state_in.body_q,
+                    body_q_start,
                     dt,
                 ],
                 device=self.device,
@@ -634,7 +654,7 @@ class RigidSystem:
                     data.axis_angular,
                     data.axis_q_index,
                     data.axis_qd_index,
-                    state_in.body_q,
+                    body_q_start,
                     target_q if target_q is not None else model.joint_target_q,
                     target_qd if target_qd is not None else model.joint_target_qd,
                 ],
@@ -642,7 +662,7 @@ class RigidSystem:
                 device=self.device,
             )
 
-    def _prepare_contacts(self, state_in: State, contacts: Contacts | None) -> None:
+    def _prepare_contacts(self, body_q_start: wp.array, contacts: Contacts | None) -> None:
         data, model, device = self.contacts, self.model, self.device
         data.body_counts.zero_()
         self._cursor.zero_()
@@ -674,7 +694,7 @@ class RigidSystem:
                 model.shape_material_mu,
                 self.config.contact_stiffness,
                 self.bodies.solved,
-                state_in.body_q,
+                body_q_start,
                 self.coloring.static_edge_count,
             ],
             outputs=[data, self.coloring.edges],
@@ -774,6 +794,7 @@ class RigidSystem:
             outputs=[state_out.body_qd, self._history_valid],
             device=self.device,
         )
+        wp.copy(self._body_q_end, state_out.body_q)
 
     def step(
         self,
