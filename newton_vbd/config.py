@@ -56,6 +56,20 @@ class RigidConfig:
     ``joint_augmented_lagrangian`` only. 1 keeps the load a joint carries from step to step (a
     hanging chain: 0.36 mm anchor separation after 2 s at 1, 5.4 mm at 0.95)."""
 
+    joint_penalty_growth_linear: float = 1.0e6
+    """β_lin [N/m per m]: with ``joint_augmented_lagrangian``, after each multiplier update a joint's
+    linear penalty K_lin grows by β_lin ‖C_lin − αC₀‖ (AVBD's ramp; at most to
+    ``joint_linear_stiffness``), so a joint whose residual persists stiffens beyond its cap (see
+    :mod:`newton_vbd.rigid.joints`). 0: K stays at the cap."""
+
+    joint_penalty_growth_angular: float = 1.0e4
+    """β_ang [N·m/rad per rad]: the same for the angular penalty K_ang (at most
+    ``joint_angular_stiffness``). Measured: without it a gripper finger hanging from two
+    near-massless gantry links (Newton's vbd_gripper examples) swings out to 0.37 rad in 1 s."""
+
+    joint_penalty_decay: float = 0.99
+    """γ ∈ [0, 1]: the share of its grown penalty a joint keeps from one step to the next (AVBD's γ)."""
+
     joint_stabilization: float = 0.98
     """α ∈ [0, 1]: with ``joint_augmented_lagrangian``, a step drives C − α C₀ to zero (C₀ the
     violation at the step start), so an error left by one step decays by α per step instead of
@@ -79,11 +93,24 @@ class RigidConfig:
     body whose uncolored neighbours all have lower priority."""
 
     def __post_init__(self):
-        for name in ("joint_linear_stiffness", "joint_angular_stiffness", "joint_stiffness_cap", "contact_stiffness"):
+        finite = (
+            "joint_linear_stiffness",
+            "joint_angular_stiffness",
+            "joint_stiffness_cap",
+            "joint_penalty_growth_linear",
+            "joint_penalty_growth_angular",
+            "contact_stiffness",
+        )
+        for name in finite:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"RigidConfig.{name} must be a finite number, got {value!r}")
-        for name in ("joint_linear_stiffness", "joint_angular_stiffness"):
+        for name in (
+            "joint_linear_stiffness",
+            "joint_angular_stiffness",
+            "joint_penalty_growth_linear",
+            "joint_penalty_growth_angular",
+        ):
             if getattr(self, name) < 0.0:
                 raise ValueError(f"RigidConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         for name in ("joint_stiffness_cap", "contact_stiffness"):
@@ -99,7 +126,7 @@ class RigidConfig:
             raise ValueError(
                 f"RigidConfig.joint_augmented_lagrangian must be a bool, got {self.joint_augmented_lagrangian!r}"
             )
-        for name in ("joint_multiplier_warm_start", "joint_stabilization"):
+        for name in ("joint_multiplier_warm_start", "joint_stabilization", "joint_penalty_decay"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
                 raise ValueError(f"RigidConfig.{name} must be in [0, 1], got {value!r}")

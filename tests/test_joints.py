@@ -660,6 +660,66 @@ def test_augmented_lagrangian_holds_a_heavy_chain(tilt_deg, record_property):
     assert penalty[1] > 10 * dual[1]  # the scene does load the joints
 
 
+# ------------------------------------------------------------------ scenes: near-massless links
+
+GANTRY_MASS, GANTRY_INERTIA = 0.01, 1.0e-6  # [kg], [kg·m²]: Newton's vbd_gripper gantry links
+FINGER_OFFSET = 0.09  # [m] the finger's COM below its joint anchor
+
+
+def gantry_finger(light_links=2):
+    """A 6 cm, 0.216 kg finger on a PRISMATIC (y) drive, hanging FINGER_OFFSET below a gantry of
+    ``light_links`` near-massless links on PRISMATIC (z, x) drives from the world (Newton's
+    vbd_gripper examples without the soft mesh). Returns (model, finger body)."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    inertia = wp.mat33(*(GANTRY_INERTIA * np.eye(3)).flatten())
+    z, parent, joints = 0.3, -1, []
+    for k, axis in enumerate(((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))[:light_links]):
+        body = b.add_link(xform=wp.transform((0.0, 0.0, z), wp.quat_identity()), mass=GANTRY_MASS, inertia=inertia)
+        joints.append(
+            b.add_joint_prismatic(parent, body, axis=axis, target_ke=5.0e4, target_kd=5.0e3, target_q=z * (k == 0))
+        )
+        parent = body
+    finger = b.add_link(xform=wp.transform((0.0, 0.075, z - FINGER_OFFSET), wp.quat_identity()))
+    cfg = newton.ModelBuilder.ShapeConfig(density=1000.0, has_shape_collision=False)
+    b.add_shape_box(finger, hx=0.03, hy=0.03, hz=0.03, cfg=cfg)
+    anchor = wp.transform((0.0, 0.0, FINGER_OFFSET), wp.quat_identity())
+    joints.append(
+        b.add_joint_prismatic(parent, finger, axis=(0.0, 1.0, 0.0), child_xform=anchor, target_ke=1e5, target_kd=1e2)
+    )
+    b.add_articulation(joints)
+    b.joint_q[0], b.joint_q[-1] = z, 0.075
+    for k in range(len(joints)):
+        b.joint_target_q[k] = b.joint_q[k]
+    return b.finalize("cpu"), finger
+
+
+@pytest.mark.parametrize("growth", [True, False])
+def test_finger_on_near_massless_gantry_holds_still(growth, record_property):
+    """The finger hangs at rest below its gantry (closed form: it stays upright, the drives at
+    their targets) for 1 s at 1200 Hz, 5 iterations, as in Newton's vbd_gripper examples. With
+    two near-massless links the cap leaves their joint almost no stiffness and the multipliers
+    alone wind up (the finger swings out); the growing penalty holds it."""
+    model, finger = gantry_finger()
+    config = RigidConfig() if growth else RigidConfig(joint_penalty_growth_linear=0.0, joint_penalty_growth_angular=0.0)
+    system = RigidSystem(model, config)
+    s0, s1, control = model.state(), model.state(), model.control()
+    newton.eval_fk(model, model.joint_q, model.joint_qd, s0)
+    tilt = []
+    for _ in range(1200):
+        system.step(s0, s1, None, 1.0 / 1200.0, 5, control)
+        s0, s1 = s1, s0
+        q = s0.body_q.numpy()[finger]
+        tilt.append(2.0 * np.arccos(min(1.0, abs(float(q[6])))))  # rotation angle from upright
+    worst, settled = max(tilt), max(tilt[600:])
+    record_property("finger_tilt_rad", worst)
+    print(f"finger below a near-massless gantry, growth {growth}: tilt {worst:.2e} rad, {settled:.2e} after 0.5 s")
+    if growth:
+        assert worst < 5e-3 and settled < 1e-4  # a transient while the penalty grows, then upright
+        np.testing.assert_allclose(s0.body_q.numpy()[finger, :3], [0.0, 0.075, 0.3 - FINGER_OFFSET], atol=1e-3)
+    else:
+        assert worst > 0.05  # the scene does need it
+
+
 # ------------------------------------------------------------------ scenes: a rod joint
 
 ROD_ANGLE_RTOL = 0.01  # static deflection against its torque balance

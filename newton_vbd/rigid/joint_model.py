@@ -263,6 +263,7 @@ class JointSet:
         data.stiffness_angular = wp.zeros(len(keep), dtype=wp.mat33, device=device)
         data.dual = int(dual)
         data.stabilization = float(stabilization)
+        data.growth = wp.zeros(len(keep), dtype=wp.vec2, device=device)
         for name in ("lambda_lin", "lambda_ang", "residual0_lin", "residual0_ang", "bias_lin", "bias_ang"):
             setattr(data, name, wp.zeros(len(keep), dtype=wp.vec3, device=device))
         cls._upload_body_lists(data, model, mj, keep, body_solved)

@@ -48,6 +48,17 @@ end decays by α per step. Two details keep it stable: α > 0 (stabilization, as
 chain winds up and diverges; and the anchor of a loaded joint adds the tension stiffness
 (F·r)(I − r̂r̂ᵀ) to its body's rotation block (:func:`tension_stiffness`), without which a light
 link carrying a multiplier's load overshoots its rotation step and the chain explodes once it swings.
+
+Growing penalty (AVBD's ramp, Giles et al. 2025): after each multiplier update the joint's K grows
+by β ‖C − αC₀‖ (``RigidConfig.joint_penalty_growth_linear`` / ``_angular``, at most to k_lin /
+k_ang), and each step keeps ``joint_penalty_decay`` γ of what it grew. A joint whose residual
+persists stiffens, so the capped K need not be reached through the multiplier alone. That is what
+a joint between two links of near-zero inertia needs: its cap κ m_eff/h² is then near zero, the
+multiplier is the only thing holding it, and as an integral controller without a proportional
+part it winds up. Measured: a gripper finger (0.22 kg) hanging from two 0.01 kg gantry links of
+inertia 1e-6 kg·m² (Newton's vbd_gripper examples) swung out to 0.37 rad within 1 s without the
+growth and holds at 0 with it; joints that are satisfied do not grow (two-link pendulum period,
+the driven arm's float32 jitter unchanged).
 """
 
 from __future__ import annotations
@@ -92,6 +103,7 @@ class JointData:
     residual0_ang: wp.array[wp.vec3]
     bias_lin: wp.array[wp.vec3]  # λ − K α C₀: what the potential adds to K C (zero without the dual)
     bias_ang: wp.array[wp.vec3]
+    growth: wp.array[wp.vec2]  # the penalty grown on a persistent residual: + linear [N/m], angular [N·m/rad]
     body_offsets: wp.array[wp.int32]  # CSR, body_count + 1
     body_entries: wp.array[wp.int32]  # joint * 2 + side (0: parent, 1: child)
     # Limit / drive axes (joint_axes.py), CSR by joint:
@@ -129,12 +141,13 @@ def joint_stiffness(
     angular_stiffness: float,
     stiffness_cap: float,
     dual_keep: float,
+    growth_keep: float,
     # State in:
     body_q: wp.array[wp.transform],
     dt: float,
 ):
     """K_lin and K_ang of every joint for this step (module docstring), into ``joints``; the
-    multipliers keep ``dual_keep`` of their last value (warm start)."""
+    multipliers keep ``dual_keep`` of their last value (warm start), the grown penalty ``growth_keep``."""
     j = wp.tid()
     W_lin = wp.mat33(0.0)
     W_ang = wp.mat33(0.0)
@@ -153,8 +166,15 @@ def joint_stiffness(
                 W_lin += wp.identity(n=3, dtype=float) * (1.0 / body_mass[b]) + rx * inv_inertia * wp.transpose(rx)
                 W_ang += inv_inertia
     inv_cap = dt * dt / stiffness_cap
-    joints.stiffness_linear[j] = _series_stiffness(linear_stiffness, W_lin, inv_cap)
-    joints.stiffness_angular[j] = _series_stiffness(angular_stiffness, W_ang, inv_cap)
+    K_lin = _series_stiffness(linear_stiffness, W_lin, inv_cap)
+    K_ang = _series_stiffness(angular_stiffness, W_ang, inv_cap)
+    if joints.dual != 0:
+        growth = joints.growth[j] * growth_keep
+        joints.growth[j] = growth
+        K_lin += wp.identity(n=3, dtype=float) * growth[0]
+        K_ang += wp.identity(n=3, dtype=float) * growth[1]
+    joints.stiffness_linear[j] = K_lin
+    joints.stiffness_angular[j] = K_ang
     if joints.kind[j] == JOINT_ROD:
         F_p, F_c, c_p, c_c = joint_frames(j, joints, body_q, body_com)
         y, phi = rod_strains(F_p, F_c, joints.rod_rest[j])
@@ -554,15 +574,28 @@ def update_joint_duals(
     # Model:
     joints: JointData,
     body_com: wp.array[wp.vec3],
+    growth_rate: wp.vec2,  # β_lin [N/m per m], β_ang [N·m/rad per rad]
+    growth_max: wp.vec2,  # k_lin [N/m], k_ang [N·m/rad]: the grown penalty stays below them
     # State in:
     body_q: wp.array[wp.transform],
 ):
-    """λ ← λ + K (C − α C₀) after a sweep (module docstring), and the bias the potentials read."""
+    """λ ← λ + K (C − α C₀) after a sweep, then K grows by β ‖C − α C₀‖ (module docstring), and
+    the bias the potentials read."""
     j = wp.tid()
     C_lin, C_ang = locked_residual(j, joints, body_q, body_com)
-    joints.lambda_lin[j] = joints.lambda_lin[j] + joints.stiffness_linear[j] * (C_lin - joints.residual0_lin[j])
+    r_lin = C_lin - joints.residual0_lin[j]
+    r_ang = C_ang - joints.residual0_ang[j]
+    joints.lambda_lin[j] = joints.lambda_lin[j] + joints.stiffness_linear[j] * r_lin
     K_ang = joints.stiffness_angular[j]
     if joints.kind[j] == JOINT_GENERIC and joints.ang_free[j] == 2:
         K_ang = wp.identity(n=3, dtype=float) * _mean(K_ang)
-    joints.lambda_ang[j] = joints.lambda_ang[j] + K_ang * (C_ang - joints.residual0_ang[j])
+    joints.lambda_ang[j] = joints.lambda_ang[j] + K_ang * r_ang
+    growth = joints.growth[j]
+    grown = wp.vec2(
+        wp.min(growth[0] + growth_rate[0] * wp.length(r_lin), growth_max[0]),
+        wp.min(growth[1] + growth_rate[1] * wp.length(r_ang), growth_max[1]),
+    )
+    joints.growth[j] = grown
+    joints.stiffness_linear[j] = joints.stiffness_linear[j] + wp.identity(n=3, dtype=float) * (grown[0] - growth[0])
+    joints.stiffness_angular[j] = joints.stiffness_angular[j] + wp.identity(n=3, dtype=float) * (grown[1] - growth[1])
     _update_bias(j, joints)

@@ -643,6 +643,7 @@ class RigidSystem:
                     cfg.joint_angular_stiffness,
                     cfg.joint_stiffness_cap,
                     cfg.joint_multiplier_warm_start,
+                    cfg.joint_penalty_decay,
                     body_q_start,
                     dt,
                 ],
@@ -767,10 +768,17 @@ class RigidSystem:
             device=self.device,
         )
         if self.joints.data.dual and self.joints.count:  # multiplier ascent after the sweep
+            cfg = self.config
             wp.launch(
                 update_joint_duals,
                 dim=self.joints.count,
-                inputs=[self.joints.data, self.model.body_com, state_out.body_q],
+                inputs=[
+                    self.joints.data,
+                    self.model.body_com,
+                    wp.vec2(cfg.joint_penalty_growth_linear, cfg.joint_penalty_growth_angular),
+                    wp.vec2(cfg.joint_linear_stiffness, cfg.joint_angular_stiffness),
+                    state_out.body_q,
+                ],
                 device=self.device,
             )
 
