@@ -47,14 +47,14 @@ class RigidConfig:
     """Give every joint multipliers λ (AVBD-style dual ascent: λ ← λ + K (C − αC₀) after each
     sweep, K the capped stiffness; :mod:`newton_vbd.rigid.joints`). The multiplier carries the
     load, so a capped joint holds instead of stretching by h²/κ · W F (five 0.1 kg links under
-    10 kg, 60 Hz, 10 iterations: 0.36 mm instead of 33 mm; Newton's SolverVBD 1.5 mm). The
+    10 kg, 60 Hz, 10 iterations, 2 s: 0.08 mm instead of 33 mm; Newton's SolverVBD 1.5 mm). The
     default: it holds loaded joints 90× tighter at the same cost, and pendulum periods are
     unchanged. False: pure penalty (primal VBD), which stretches a loaded joint by h²/κ · W F."""
 
     joint_multiplier_warm_start: float = 1.0
     """Share of last step's λ a joint starts the step with (0 … 1); with
     ``joint_augmented_lagrangian`` only. 1 keeps the load a joint carries from step to step (a
-    hanging chain: 0.36 mm anchor separation after 2 s at 1, 5.4 mm at 0.95)."""
+    hanging chain: 0.08 mm anchor separation after 2 s at 1, 0.84 mm at 0.95)."""
 
     joint_penalty_growth_linear: float = 1.0e6
     """β_lin [N/m per m]: with ``joint_augmented_lagrangian``, after each multiplier update a joint's
@@ -76,8 +76,10 @@ class RigidConfig:
     being corrected at once, and the multiplier cannot wind up on an old error as an integral
     controller would: the hanging chain above diverges at α ≤ 0.8 and holds at 0.9 … 0.99. With
     α = 0.95 and κ = 10 a 20-link chain of 0.05 kg links under 10 kg bounced with a growing
-    amplitude at 10 iterations; α = 0.98 with κ = 20 holds it at 9.8 mm (3.8 mm after 8 s).
-    κ = 30 holds it tighter (6.7 mm) but doubles the float32 jitter of a driven arm's angles."""
+    amplitude at 10 iterations; α = 0.98 with κ = 20 held it at 9.8 mm, and with the growing
+    penalty (``joint_penalty_growth_*``) at 2.05 mm. A larger κ instead (30: 6.7 mm without the
+    growth) doubles the float32 jitter of a driven arm's angles and slows a double pendulum
+    (κ = 40: 4.5 % long period)."""
 
     contact_stiffness: float = 1.0e5
     """Contact stiffness k_e [N/m] used for a shape whose ``model.shape_material_ke`` is ≤ 0;

@@ -30,7 +30,6 @@ import dataclasses
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
-import numpy as np
 from newton.solvers import SolverBase
 
 from ._newton_private import newton_solver_vbd
@@ -475,29 +474,20 @@ NEWTON_ATTRIBUTES = {
     "rigid_joint_angular_kd": "read: > 0 raises like the keyword (no joint damping)",
     "rigid_contact_history": "no effect, like the keyword",
     "joint_is_hard": "no effect: every joint carries augmented-Lagrangian multipliers (RigidConfig)",
-    "dahl_eps_max": "Dahl hysteresis friction of rod joints: not modeled; authored > 0 raises",
-    "dahl_tau": "Dahl hysteresis friction of rod joints: not modeled; authored > 0 raises",
+    "dahl_eps_max": "read: Dahl friction of ROD joints, σ_max = ε_max × the bend/twist stiffness",
+    "dahl_tau": "read: Dahl friction of ROD joints, its strain scale τ [rad] (both > 0: on)",
 }
 """Newton's ``model.vbd.*`` attributes and what newton_vbd does with each."""
 
 
 def check_scene(model) -> None:
-    """Raise ``ValueError`` for model content Newton's SolverVBD simulates and newton_vbd does not: ``vbd:*``
-    attributes authored with physics we do not model, mimic constraints."""
+    """Raise ``ValueError`` for model content Newton's SolverVBD simulates and newton_vbd does not: mimic
+    constraints."""
     if getattr(model, "constraint_mimic_count", 0):
         raise ValueError(
             f"model.constraint_mimic_count = {model.constraint_mimic_count}: newton_vbd.SolverVBD does not model "
             "mimic constraints (a joint following another); remove them or use newton.solvers.SolverVBD"
         )
-    vbd = getattr(model, "vbd", None)
-    for name in ("dahl_eps_max", "dahl_tau"):
-        values = getattr(vbd, name, None)
-        if values is not None and len(values) and float(np.max(values.numpy())) > 0.0:
-            raise ValueError(
-                f"model.vbd.{name} is authored > 0: Newton's SolverVBD then adds Dahl hysteresis friction to rod "
-                "joints, which newton_vbd does not model; leave vbd:dahl_eps_max / vbd:dahl_tau unset (0) or use "
-                "newton.solvers.SolverVBD for that scene"
-            )
 
 
 def markdown_table() -> str:

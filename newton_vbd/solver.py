@@ -135,6 +135,19 @@ class SolverVBD(SolverBase, CouplingInterface):
         """The particle coloring's :class:`~newton_vbd.coloring.ColoringReport`."""
         return self.particles.coloring if self.particles else None
 
+    @property
+    def joint_sigma_prev(self) -> wp.array | None:
+        """Dahl friction stress σ [N·m] of each model joint at the last step end (bend x, bend y,
+        twist z; zero but on ROD joints with ``vbd:dahl_eps_max`` / ``vbd:dahl_tau``), as Newton's
+        SolverVBD names it; ``None`` without bodies."""
+        return self.rigid.joint_sigma_prev if self.rigid else None
+
+    @property
+    def joint_kappa_prev(self) -> wp.array | None:
+        """The strain φ [rad] of each ROD joint at the last step end (bend x, bend y, twist z: the
+        rotation vector of the joint's rotation from rest; zero on other joints)."""
+        return self.rigid.joint_kappa_prev if self.rigid else None
+
     # ---------------------------------------------------------------- step
 
     def step(

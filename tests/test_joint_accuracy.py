@@ -150,8 +150,8 @@ def test_two_link_arm_holds_its_load(record_property):
 CHAIN_LINKS, CHAIN_LINK_MASS, CHAIN_END_MASS = 20, 0.05, 10.0  # [kg]: 200 : 1 per link
 CHAIN_SECONDS = 2.0
 NEWTON_CHAIN_MAX = 0.01  # [m] Newton's SolverVBD, measured 8.6 mm (hanging) / 7.9 mm (released at 30°)
-OURS_CHAIN_MAX = 0.012  # [m] ours, measured 9.75 mm / 9.04 mm (50 mm before the RigidConfig defaults changed)
-OURS_OVER_NEWTON = 1.3  # measured 1.13× / 1.14×: slightly behind Newton's peak (see the docstring)
+OURS_CHAIN_MAX = 0.003  # [m] ours, measured 2.05 mm / 1.95 mm (9.75 mm before the growing joint penalty)
+OURS_OVER_NEWTON = 0.5  # measured 0.24× / 0.25× of Newton's peak
 
 
 @pytest.mark.parametrize("tilt_deg", [0.0, 30.0])
@@ -159,11 +159,12 @@ def test_heavy_chain_of_light_links(tilt_deg, record_property):
     """20 links of 0.05 kg (0.1 m, REVOLUTE) under a 10 kg end, hanging at rest or released at 30°, 2 s:
     the largest anchor separation of any joint over the run.
 
-    Measured (max / final, mm): hanging: ours 9.75 / 5.83, Newton's 8.59 / 5.07; at 30°: ours 9.04,
-    Newton's 7.90. Ours stays slightly behind Newton's peak here (1.1×) and settles below its final
-    gap (3.8 vs 5.2 mm after 8 s). With the earlier RigidConfig defaults (joint_stabilization 0.95,
-    joint_stiffness_cap 10) ours did not settle: the 10 kg end bounced along the chain with a growing
-    amplitude (50 mm in 2 s, 0.43 m at 4 s). Ours ~1.3 s, Newton's ~1.6 s of CPU per tilt.
+    Measured (max / final, mm): hanging: ours 2.05 / 0.30, Newton's 8.59 / 5.06; at 30°: ours
+    1.95 / 0.69, Newton's 7.90 / 6.19. Before the growing joint penalty
+    (``RigidConfig.joint_penalty_growth_*``) ours peaked at 9.75 / 9.04 mm, 1.1× behind Newton's;
+    with the earlier defaults (joint_stabilization 0.95, joint_stiffness_cap 10) it did not settle
+    at all (the 10 kg end bounced along the chain, 50 mm in 2 s). Ours ~1.3 s, Newton's ~1.6 s of
+    CPU per tilt.
     """
     model = hanging_chain(
         links=CHAIN_LINKS, link_mass=CHAIN_LINK_MASS, end_mass=CHAIN_END_MASS, tilt=np.radians(tilt_deg)

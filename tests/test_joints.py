@@ -573,7 +573,7 @@ def test_position_drive_reaches_control_targets(kind, record_property):
 
 CHAIN_LINK = 0.1  # [m]
 AL_FINAL_GAP = 1.5e-3  # [m] the issue's target (Newton's SolverVBD: ~1.5 mm on this scene)
-AL_MAX_GAP = 0.01  # [m] while the multipliers pick up the load in the first steps (measured 7.8 mm)
+AL_MAX_GAP = 0.01  # [m] while the multipliers pick up the load in the first steps (measured 1.1 mm)
 
 
 def hanging_chain(links=5, link_mass=0.1, end_mass=10.0, tilt=0.0):
@@ -867,3 +867,103 @@ def test_rod_twisted_by_its_driven_end_twists_uniformly(record_property):
     record_property("rod_twist_profile_error_rad", error)
     print(f"rod twist: {np.round(twist, 5)}, uniform {np.round(uniform, 5)}, max error {error:.2e} rad")
     assert error < ROD_TWIST_PROFILE_ATOL
+
+
+# ------------------------------------------------------------------ scenes: Dahl friction on a rod
+
+DAHL_K, DAHL_EPS_MAX, DAHL_TAU = 10.0, 0.3, 0.05  # [N·m/rad], σ_max = 3 N·m, [rad]
+DAHL_TORQUE, DAHL_PERIOD = 5.0, 10.0  # [N·m] peak of τ(t) = τ_max sin²(π t / T), [s]
+
+
+def _dahl_cantilever(dahl: bool):
+    """A 1 kg, 0.5 m segment on a ROD joint to the world along x, no gravity, bend stiffness DAHL_K,
+    with (or without) Newton's vbd:dahl_eps_max / vbd:dahl_tau on the joint."""
+    import newton_vbd  # noqa: PLC0415
+
+    mass, length = 1.0, 0.5
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    newton_vbd.SolverVBD.register_custom_attributes(b)
+    tangent_x = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), 0.5 * np.pi)
+    body = b.add_link(
+        xform=wp.transform(wp.vec3(0.5 * length, 0.0, 1.0), wp.quat_identity()),
+        mass=mass,
+        inertia=wp.mat33(*(mass / 12.0 * np.diag([1e-4, length**2, length**2])).flatten()),
+    )
+    joint = b.add_joint_rod(
+        -1,
+        body,
+        parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), tangent_x),
+        child_xform=wp.transform(wp.vec3(-0.5 * length, 0.0, 0.0), tangent_x),
+        stretch_stiffness=1.0e6,
+        bend_stiffness=DAHL_K,
+        bend_damping=0.1,  # its torque lags the quasi-static loop by ~kd φ̇ ≈ 0.01 N·m
+    )
+    b.add_articulation([joint])
+    model = b.finalize("cpu")
+    if dahl:
+        model.vbd.dahl_eps_max.fill_(DAHL_EPS_MAX)
+        model.vbd.dahl_tau.fill_(DAHL_TAU)
+    return model
+
+
+def _dahl_quasi_static(times):
+    """Float64 oracle: the bend angle φ(t) with τ(t) = k φ + σ, σ following dσ/dφ = (σ_max − s σ)/τ_D
+    along φ's own path (fine steps, each solved for φ by bisection)."""
+    sigma_max, phi, sigma, out = DAHL_K * DAHL_EPS_MAX, 0.0, 0.0, []
+    fine = np.linspace(0.0, times[-1], 200 * len(times) + 1)
+
+    def stress(p):
+        d = p - phi
+        if d == 0.0:
+            return sigma
+        target = np.sign(d) * sigma_max
+        return target - (target - sigma) * np.exp(-abs(d) / DAHL_TAU)
+
+    for t in fine:
+        torque = DAHL_TORQUE * np.sin(np.pi * min(t, DAHL_PERIOD) / DAHL_PERIOD) ** 2
+        lo, hi = -2.0, 2.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if DAHL_K * mid + stress(mid) < torque else (lo, mid)
+        new = 0.5 * (lo + hi)
+        sigma, phi = stress(new), new
+        out.append(phi)
+    return np.interp(times, fine, out)
+
+
+@pytest.mark.parametrize("dahl", [True, False])
+def test_rod_dahl_friction_follows_the_quasi_static_loop(dahl, record_property):
+    """A slow bending torque cycle (up to 5 N·m and back to 0 over 10 s, then 2 s at 0) on a Dahl
+    rod: the angle follows the float64 quasi-static loop of k φ + σ_Dahl(φ) = τ, with its
+    permanent set at the end; without Dahl it returns to 0 (φ = τ/k)."""
+    model = _dahl_cantilever(dahl)
+    system = RigidSystem(model)
+    s0, s1 = model.state(), model.state()
+    dt, times, angles = 1.0 / 120.0, [], []
+    for step in range(int(round((DAHL_PERIOD + 2.0) / dt))):
+        t = (step + 1) * dt
+        torque = DAHL_TORQUE * np.sin(np.pi * min(t, DAHL_PERIOD) / DAHL_PERIOD) ** 2
+        s0.body_f.assign(np.array([[0.0, 0.0, 0.0, 0.0, -torque, 0.0]], np.float32))  # tips the free end up
+        system.step(s0, s1, None, dt, 10)
+        s0, s1 = s1, s0
+        q = s0.body_q.numpy()[0].astype(np.float64)
+        times.append(t)
+        angles.append(-2.0 * np.arctan2(q[4], q[6]))
+    times, angles = np.array(times), np.array(angles)
+    expected = (
+        _dahl_quasi_static(times)
+        if dahl
+        else DAHL_TORQUE * np.sin(np.pi * np.minimum(times, DAHL_PERIOD) / DAHL_PERIOD) ** 2 / DAHL_K
+    )
+    error = np.abs(angles - expected).max()
+    peak, final = angles.max(), angles[-1]
+    record_property("dahl_max_error_rad", float(error))
+    print(
+        f"Dahl {dahl}: peak {peak:.4f} rad, final {final:.4f} rad (oracle {expected[-1]:.4f}), max |error| {error:.2e}"
+    )
+    assert error < 0.01 * peak  # measured 0.3 % (Dahl), 0.4 % (elastic: the damper and the inertia)
+    if dahl:
+        assert final > 0.1 * peak  # a permanent set ...
+        assert peak < 0.9 * DAHL_TORQUE / DAHL_K  # ... and friction took part of the load
+    else:
+        assert abs(final) < 1e-3 * peak

@@ -316,6 +316,10 @@ NEWTON_EXAMPLES = {
     "cloth_stiff_material_hanging": 10,
     "cloth_twist": 4,  # rebuild_bvh, buffer sizes
     "softbody_hanging": 20,  # tets, particle_enable_tile_solve
+    # Full-surface (edge/face) soft contacts and a PRISMATIC gripper on near-massless gantry links;
+    # test_final checks the grid / triangle is still held at the end (all 360 frames).
+    "vbd_gripper_soft_grid": 360,
+    "vbd_gripper_soft_triangle": 360,
 }
 
 
@@ -391,9 +395,9 @@ def test_readme_table_is_the_translation_table():
     assert newton_compat.markdown_table().rstrip() in readme
 
 
-def test_newtons_vbd_attributes_are_declared_and_dahl_friction_raises():
+def test_newtons_vbd_attributes_are_declared_and_dahl_friction_is_read():
     """Builders and USD written for Newton's SolverVBD find its vbd:* attributes; authored Dahl
-    friction (not modeled) raises instead of being ignored."""
+    friction is read (ROD joints only: tests/test_joints.py), a negative value raises."""
     b = newton.ModelBuilder()
     newton_vbd.SolverVBD.register_custom_attributes(b)
     newton_vbd.SolverVBD.register_custom_attributes(b)  # idempotent
@@ -406,7 +410,10 @@ def test_newtons_vbd_attributes_are_declared_and_dahl_friction_raises():
     assert model.vbd.dahl_eps_max.shape == (1,)
     newton_vbd.SolverVBD(model)  # unauthored: fine
     model.vbd.dahl_eps_max.fill_(0.1)
-    with pytest.raises(ValueError, match=r"model.vbd.dahl_eps_max.*Dahl hysteresis"):
+    model.vbd.dahl_tau.fill_(0.05)
+    assert not newton_vbd.SolverVBD(model).rigid.joints.dahl  # on a REVOLUTE joint: no rod friction
+    model.vbd.dahl_tau.fill_(-1.0)
+    with pytest.raises(ValueError, match=r"model.vbd.dahl_tau\[0\] = -1.0 .*finite and >= 0"):
         newton_vbd.SolverVBD(model)
 
 

@@ -119,6 +119,30 @@ class _Joint:
     modeled_dofs: list[tuple[int, np.ndarray, bool]]  # (local dof, joint-frame axis, angular)
 
 
+def _dahl_parameters(model: Model, mj: _ModelJoints, keep: list[int]) -> list[tuple[float, float]]:
+    """(ε_max, τ) of each kept joint: Newton's ``vbd:dahl_eps_max`` / ``vbd:dahl_tau`` on ROD joints
+    where both are authored > 0 (Dahl friction on; see :mod:`newton_vbd.rigid.joints`), else (0, 0)."""
+    vbd = getattr(model, "vbd", None)
+    arrays = [getattr(vbd, name, None) for name in ("dahl_eps_max", "dahl_tau")]
+    if any(a is None or len(a) != mj.count for a in arrays):
+        return [(0.0, 0.0)] * len(keep)
+    eps_max, tau = (np.asarray(a.numpy(), dtype=np.float64) for a in arrays)
+    for name, values in (("dahl_eps_max", eps_max), ("dahl_tau", tau)):
+        bad = np.flatnonzero(~np.isfinite(values) | (values < 0.0))
+        if bad.size:
+            raise ValueError(
+                f"model.vbd.{name}[{bad[0]}] = {float(values[bad[0]])!r} (joint {mj.labels[bad[0]]!r}): Dahl friction "
+                "parameters must be finite and >= 0 (0: no friction)"
+            )
+    rod = int(JointType.ROD)
+    return [
+        (float(eps_max[j]), float(tau[j]))
+        if int(mj.type[j]) == rod and eps_max[j] > 0.0 and tau[j] > 0.0
+        else (0.0, 0.0)
+        for j in keep
+    ]
+
+
 def _describe(mj: _ModelJoints, j: int) -> _Joint:
     """The device fields of joint ``j`` (modeled type), validated."""
     t, (n_lin, n_ang), start = int(mj.type[j]), (int(x) for x in mj.dof_dim[j]), int(mj.qd_start[j])
@@ -197,6 +221,7 @@ class JointSet:
     edges: np.ndarray  # (k, 2) int32: joints whose both ends are solved bodies
     axis_count: int
     axis_joint: wp.array  # [axis_count] int32: the (kept) joint of each limit/drive axis
+    dahl: bool = False  # some ROD joint has Dahl friction (its stress is advanced at each step end)
 
     @classmethod
     def from_model(
@@ -259,6 +284,12 @@ class JointSet:
         data.rod_kd = upload([d.rod[1] for d in described], wp.spatial_vector, (6,))
         data.rod_rest = upload([d.rod_rest for d in described], wp.quat, (4,))
         data.rod_start = wp.zeros(len(keep), dtype=wp.spatial_vector, device=device)
+        dahl = _dahl_parameters(model, mj, keep)
+        data.dahl = upload(dahl, wp.vec2, (2,))
+        data.dahl_stress = wp.zeros(len(keep), dtype=wp.vec3, device=device)
+        data.dahl_last = wp.zeros(len(keep), dtype=wp.vec3, device=device)
+        data.dahl_tangent = wp.zeros(len(keep), dtype=wp.vec3, device=device)
+        data.model_joint = wp.array(np.array(keep, np.int32), dtype=wp.int32, device=device)
         data.stiffness_linear = wp.zeros(len(keep), dtype=wp.mat33, device=device)
         data.stiffness_angular = wp.zeros(len(keep), dtype=wp.mat33, device=device)
         data.dual = int(dual)
@@ -279,6 +310,7 @@ class JointSet:
             edges=np.array(edges, np.int32).reshape(-1, 2),
             axis_count=len(axis_joint),
             axis_joint=wp.array(np.array(axis_joint, np.int32), dtype=wp.int32, device=device),
+            dahl=any(eps > 0.0 for eps, _ in dahl),
         )
 
     @staticmethod

@@ -93,6 +93,11 @@ class JointData:
     rod_kd: wp.array[wp.spatial_vector]  # ROD: their dampings [N·s/m], [N·m·s/rad]
     rod_rest: wp.array[wp.quat]  # ROD: the child anchor's rotation relative to the parent's at rest
     rod_start: wp.array[wp.spatial_vector]  # ROD: (y, φ) at the step start
+    dahl: wp.array[wp.vec2]  # ROD: Dahl friction (ε_max, τ [rad]); (0, 0): none
+    dahl_stress: wp.array[wp.vec3]  # ROD: the friction stress σ [N·m] (bend x, y, twist z) at the step start
+    dahl_last: wp.array[wp.vec3]  # ROD: the last step's strain increment Δφ [rad]
+    dahl_tangent: wp.array[wp.vec3]  # ROD: this step's friction stiffness C [N·m/rad]
+    model_joint: wp.array[wp.int32]  # the joint's index in the model
     stiffness_linear: wp.array[wp.mat33]  # K_lin of this step, world [N/m]
     stiffness_angular: wp.array[wp.mat33]  # K_ang of this step, world [N·m/rad]
     dual: int  # 1: augmented Lagrangian (module docstring)
@@ -179,6 +184,11 @@ def joint_stiffness(
         F_p, F_c, c_p, c_c = joint_frames(j, joints, body_q, body_com)
         y, phi = rod_strains(F_p, F_c, joints.rod_rest[j])
         joints.rod_start[j] = wp.spatial_vector(y, phi)
+        dahl = joints.dahl[j]
+        if dahl[0] > 0.0:
+            joints.dahl_tangent[j] = dahl_tangent(
+                wp.spatial_bottom(joints.rod_ke[j]), dahl, joints.dahl_stress[j], joints.dahl_last[j]
+            )
     if joints.dual != 0:
         joints.lambda_lin[j] = joints.lambda_lin[j] * dual_keep
         joints.lambda_ang[j] = joints.lambda_ang[j] * dual_keep
@@ -290,6 +300,65 @@ def right_jacobian_inverse(phi: wp.vec3) -> wp.mat33:
 
 
 @wp.func
+def dahl_tangent(k: wp.vec3, dahl: wp.vec2, stress: wp.vec3, last: wp.vec3) -> wp.vec3:
+    """C_i [N·m/rad]: the slope of the Dahl curve dσ/dφ = (σ_max − s σ)/τ (σ_max = k_i ε_max, s the
+    direction of motion) for this step, taken as the last step's direction and its secant over the
+    last increment a = |Δφ_i|: (σ_max − s σ)(1 − e^(−a/τ))/a (→ (σ_max − s σ)/τ at rest)."""
+    tau = dahl[1]
+    out = wp.vec3(0.0)
+    for i in range(3):
+        sigma_max = k[i] * dahl[0]
+        a = wp.abs(last[i])
+        s = wp.sign(last[i])
+        slope = 1.0 / tau
+        if a > 1.0e-6 * tau:
+            slope = (1.0 - wp.exp(-a / tau)) / a
+        out[i] = wp.max(sigma_max - s * stress[i], 0.0) * slope
+    return out
+
+
+@wp.func
+def dahl_advance(k: wp.vec3, dahl: wp.vec2, stress: wp.vec3, delta: wp.vec3) -> wp.vec3:
+    """σ after a strain increment Δφ (per axis): the exact solution of dσ/dφ = (σ_max − s σ)/τ with
+    s = sign(Δφ_i), σ = s σ_max − (s σ_max − σ₀) e^(−|Δφ_i|/τ); unchanged where Δφ_i = 0."""
+    out = stress
+    for i in range(3):
+        if delta[i] != 0.0:
+            target = wp.sign(delta[i]) * k[i] * dahl[0]
+            out[i] = target - (target - stress[i]) * wp.exp(-wp.abs(delta[i]) / dahl[1])
+    return out
+
+
+@wp.kernel
+def update_rod_friction(
+    # Model:
+    joints: JointData,
+    body_com: wp.array[wp.vec3],
+    # State out:
+    body_q: wp.array[wp.transform],
+    # Out (by model joint, Newton's SolverVBD.joint_sigma_prev / joint_kappa_prev):
+    stress_out: wp.array[wp.vec3],
+    strain_out: wp.array[wp.vec3],
+):
+    """At the step end: each rod's strain, and each Dahl rod's friction stress advanced over the
+    step's strain increment."""
+    j = wp.tid()
+    if joints.kind[j] != JOINT_ROD:
+        return
+    F_p, F_c, c_p, c_c = joint_frames(j, joints, body_q, body_com)
+    y, phi = rod_strains(F_p, F_c, joints.rod_rest[j])
+    strain_out[joints.model_joint[j]] = phi
+    dahl = joints.dahl[j]
+    if dahl[0] <= 0.0:
+        return
+    delta = phi - wp.spatial_bottom(joints.rod_start[j])
+    stress = dahl_advance(wp.spatial_bottom(joints.rod_ke[j]), dahl, joints.dahl_stress[j], delta)
+    joints.dahl_stress[j] = stress
+    joints.dahl_last[j] = delta
+    stress_out[joints.model_joint[j]] = stress
+
+
+@wp.func
 def rod_strains(F_p: wp.transform, F_c: wp.transform, rest: wp.quat):
     """(y, φ): y = R_pᵀ d (shear x, y, stretch z in the parent anchor frame), φ = log(q_rest⁻¹ q_p⁻¹ q_c)
     (bend x, y, twist z in the child anchor frame; 0 at structural rest)."""
@@ -314,6 +383,10 @@ def _rod(
     g_lin = wp.cw_mul(wp.spatial_top(ke), y) + wp.cw_mul(wp.spatial_top(kd), y - wp.spatial_top(start))
     k_ang = wp.spatial_bottom(ke) + wp.spatial_bottom(kd)
     g_ang = wp.cw_mul(wp.spatial_bottom(ke), phi) + wp.cw_mul(wp.spatial_bottom(kd), phi - wp.spatial_bottom(start))
+    if joints.dahl[j][0] > 0.0:  # Dahl friction: σ + C (φ − φ_t), linearized over the step
+        tangent = joints.dahl_tangent[j]
+        k_ang += tangent
+        g_ang += joints.dahl_stress[j] + wp.cw_mul(tangent, phi - wp.spatial_bottom(start))
     Rt = wp.transpose(wp.quat_to_matrix(wp.transform_get_rotation(F_p)))
     o_c = wp.transform_get_translation(F_c)
     J_ang = right_jacobian_inverse(phi) * wp.transpose(wp.quat_to_matrix(wp.transform_get_rotation(F_c)))

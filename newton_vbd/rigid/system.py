@@ -58,7 +58,7 @@ from .coloring import BodyColoring
 from .contacts import RigidContactData, contact_block, contact_wrenches, fill_body_contacts, prepare_contacts
 from .joint_axes import axis_step_start
 from .joint_model import JointSet
-from .joints import JOINT_ROD, JointData, joint_block, joint_stiffness, update_joint_duals
+from .joints import JOINT_ROD, JointData, joint_block, joint_stiffness, update_joint_duals, update_rod_friction
 from .math import body_com_world, quat_exp, quat_log, solve_block6, world_inertia
 
 wp.set_module_options({"enable_backward": False})
@@ -515,6 +515,10 @@ class RigidSystem:
         self._body_q_end = wp.zeros(n, dtype=wp.transform, device=device)  # state_out.body_q of the last step
         self.body_q_start = wp.zeros(n, dtype=wp.transform, device=device)
         self.coupling = body_coupling(n, device)
+        # Dahl rod friction at the last step end, by model joint (Newton's SolverVBD names): the
+        # stress σ [N·m] and the strain φ [rad] (bend x, bend y, twist z); zero elsewhere.
+        self.joint_sigma_prev = wp.zeros(model.joint_count, dtype=wp.vec3, device=device)
+        self.joint_kappa_prev = wp.zeros(model.joint_count, dtype=wp.vec3, device=device)
         # Colors tried per sweep: a proper greedy coloring never needs more than the solved bodies.
         self._color_launches = min(self.config.max_colors, self.solved_count)
 
@@ -814,6 +818,14 @@ class RigidSystem:
             outputs=[state_out.body_qd, self._history_valid],
             device=self.device,
         )
+        if self.bodies.accumulate:  # kept ROD joints: strains and Dahl stresses at the step end
+            wp.launch(
+                update_rod_friction,
+                dim=self.joints.count,
+                inputs=[self.joints.data, self.model.body_com, state_out.body_q],
+                outputs=[self.joint_sigma_prev, self.joint_kappa_prev],
+                device=self.device,
+            )
         wp.copy(self._body_q_end, state_out.body_q)
 
     def step(
