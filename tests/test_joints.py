@@ -769,21 +769,29 @@ ROD_CHAIN_RTOL = 0.02  # tip deflection against the small-angle closed form (flo
 def _rod_cantilever(k_bend, kd_bend, segments=6, segment=0.1, force=0.5):
     """A straight rod along world x (rotated anchor frames: ~0.7 quaternion components) from a
     kinematic root segment, a transverse force −z on the tip segment's COM, no gravity."""
+    bodies, model = _straight_rod(
+        segments, segment, [0], bend_stiffness=k_bend, bend_damping=kd_bend, twist_stiffness=k_bend
+    )
+    return model, bodies[-1]
+
+
+def _straight_rod(segments, segment, massless, **rod):
+    """(bodies, model): ``segments`` rod segments of ``segment`` m along world x from the origin, no
+    gravity, stretch 1e6 N/m, Newton's ``add_rod`` keywords ``rod``; the bodies at the indices
+    ``massless`` made massless (kinematic ends)."""
     b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
-    rod = newton.Rod.create_straight(
+    shape = newton.Rod.create_straight(
         start=wp.vec3(0.0, 0.0, 0.0),
         direction=wp.vec3(1.0, 0.0, 0.0),
         length=segments * segment,
         segment_count=segments,
         radius=0.01,
     )
-    bodies, _ = b.add_rod(
-        rod=rod, stretch_stiffness=1.0e6, bend_stiffness=k_bend, bend_damping=kd_bend, twist_stiffness=k_bend
-    )
-    root = bodies[0]
-    b.body_mass[root], b.body_inv_mass[root] = 0.0, 0.0
-    b.body_inertia[root], b.body_inv_inertia[root] = wp.mat33(0.0), wp.mat33(0.0)
-    return b.finalize("cpu"), bodies[-1]
+    bodies, _ = b.add_rod(rod=shape, stretch_stiffness=1.0e6, **rod)
+    for end in (bodies[k] for k in massless):
+        b.body_mass[end], b.body_inv_mass[end] = 0.0, 0.0
+        b.body_inertia[end], b.body_inv_inertia[end] = wp.mat33(0.0), wp.mat33(0.0)
+    return bodies, b.finalize("cpu")
 
 
 @pytest.mark.parametrize("k_bend, kd_bend", [(100.0, 5.0), (900.0, 45.0), (2700.0, 900.0)])
@@ -829,26 +837,15 @@ def test_rod_twisted_by_its_driven_end_twists_uniformly(record_property):
     from the step start instead, the tip's motion was a jump the dampers never saw: the last joint
     took it and relaxed at ke/kd (Newton's cable_torsion_material_mapping: 8.7° RMS off linear)."""
     segments, segment, k_twist, dt, rate, seconds = 6, 0.1, 50.0, 1.0 / 600.0, 2.0, 0.25
-    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
-    rod = newton.Rod.create_straight(
-        start=wp.vec3(0.0, 0.0, 0.0),
-        direction=wp.vec3(1.0, 0.0, 0.0),
-        length=segments * segment,
-        segment_count=segments,
-        radius=0.01,
-    )
-    bodies, _ = b.add_rod(
-        rod=rod,
-        stretch_stiffness=1.0e6,
+    bodies, model = _straight_rod(
+        segments,
+        segment,
+        [0, -1],
         bend_stiffness=4.0 * k_twist,
         bend_damping=16.0 * k_twist,
         twist_stiffness=k_twist,
         twist_damping=4.0 * k_twist,
     )
-    for end in (bodies[0], bodies[-1]):
-        b.body_mass[end], b.body_inv_mass[end] = 0.0, 0.0
-        b.body_inertia[end], b.body_inv_inertia[end] = wp.mat33(0.0), wp.mat33(0.0)
-    model = b.finalize("cpu")
     system = RigidSystem(model)
     s0, s1 = model.state(), model.state()
     rest = s0.body_q.numpy().astype(np.float64)

@@ -637,14 +637,19 @@ def test_coupling_hook_two_way_spring_and_kinematic_one_way():
             assert _angle(X[3:], np.array(wp.quat_from_axis_angle(wp.vec3(0, 0, 1), 0.5 * steps * dt))) < 1e-4
 
 
-def test_kinematic_platform_drags_box_one_way():
-    """A kinematic platform sliding at 0.5 m/s carries a box along by friction and keeps its own velocity."""
+def _platform_and_box():
+    """A kinematic 4 m × 1 m platform on the ground and a box resting on it: (model, platform, box)."""
     b = newton.ModelBuilder()
     platform = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.05), wp.quat_identity()), is_kinematic=True)
     b.add_shape_box(platform, hx=2.0, hy=0.5, hz=0.05, cfg=SHAPE)
     box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.1 + BOX), wp.quat_identity()))
     b.add_shape_box(box, hx=BOX, hy=BOX, hz=BOX, cfg=SHAPE)
-    model = b.finalize("cpu")
+    return b.finalize("cpu"), platform, box
+
+
+def test_kinematic_platform_drags_box_one_way():
+    """A kinematic platform sliding at 0.5 m/s carries a box along by friction and keeps its own velocity."""
+    model, platform, box = _platform_and_box()
     state = model.state()
     qd = state.body_qd.numpy()
     qd[platform] = [0.5, 0.0, 0.0, 0.0, 0.0, 0.0]
@@ -660,12 +665,7 @@ def test_platform_driven_by_its_pose_drags_box():
     """A kinematic platform driven by writing its pose each step (body_qd = 0, as Newton's examples
     drive pulleys and rod ends) carries the box by friction just as one moving with its velocity:
     the pose written since the last step is its motion over this step (RigidSystem.initialize)."""
-    b = newton.ModelBuilder()
-    platform = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.05), wp.quat_identity()), is_kinematic=True)
-    b.add_shape_box(platform, hx=2.0, hy=0.5, hz=0.05, cfg=SHAPE)
-    box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.1 + BOX), wp.quat_identity()))
-    b.add_shape_box(box, hx=BOX, hy=BOX, hz=BOX, cfg=SHAPE)
-    model = b.finalize("cpu")
+    model, platform, box = _platform_and_box()
     speed, substeps = 0.5, 2
     step = [0]
 
