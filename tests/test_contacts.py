@@ -896,3 +896,29 @@ def test_full_surface_contact_step_is_the_float64_minimizer():
     moved = np.abs(x_star - problem.x_prev).max()
     print(f"edge/face step: |x - x*| {np.abs(x - x_star).max():.2e} m of a {moved:.2e} m move")
     assert np.abs(x - x_star).max() < 1e-3 * moved + 1e-7
+
+
+def test_full_surface_contact_energy_in_record_matches_reference():
+    """The convergence record counts each edge/face record once (at its owner slot): its G equals the
+    float64 reference's G with the same contacts, and its ‖∇G‖ the reference gradient's norm."""
+    import dataclasses  # noqa: PLC0415
+
+    from newton_vbd import reference  # noqa: PLC0415
+
+    model, pipeline, contacts = _cloth_on_bar(True)
+    solver = newton_vbd.SolverVBD(model, iterations=4, track_convergence=True)
+    s0, s1 = model.state(), model.state()
+    for _ in range(30):
+        pipeline.collide(s0, contacts)
+        solver.step(s0, s1, None, contacts, SURFACE_DT)
+        s0, s1 = s1, s0
+    pipeline.collide(s0, contacts)
+    solver.step(s0, s1, None, contacts, SURFACE_DT)
+    shape = reference.ShapeContacts.from_solver(solver)
+    problem = reference.StepProblem.from_model(model, s0, SURFACE_DT, contacts=shape)
+    x = s1.particle_q.numpy().astype(np.float64)
+    problem = dataclasses.replace(problem, contacts=shape.lagged(x, problem.x_prev, problem.dt))
+    terms = problem.energy_terms(x)
+    assert (shape.corners[:, 1] >= 0).all() and terms["contacts"] > 0.0
+    assert solver.convergence()[-1, 0] == pytest.approx(sum(terms.values()), rel=1e-4)
+    assert np.linalg.norm(problem.gradient(x)) == pytest.approx(solver.convergence()[-1, 1], rel=1e-2)
