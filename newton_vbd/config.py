@@ -65,7 +65,7 @@ class RigidConfig:
     joint_penalty_growth_angular: float = 1.0e4
     """β_ang [N·m/rad per rad]: the same for the angular penalty K_ang (at most
     ``joint_angular_stiffness``). Measured: without it a gripper finger hanging from two
-    near-massless gantry links (Newton's vbd_gripper examples) swings out to 0.37 rad in 1 s."""
+    near-massless gantry links (Newton's vbd_gripper examples) swings out to 0.93 rad in 1 s."""
 
     joint_penalty_decay: float = 0.99
     """γ ∈ [0, 1]: the share of its grown penalty a joint keeps from one step to the next (AVBD's γ)."""

@@ -51,12 +51,13 @@ link carrying a multiplier's load overshoots its rotation step and the chain exp
 
 Growing penalty (AVBD's ramp, Giles et al. 2025): after each multiplier update the joint's K grows
 by β ‖C − αC₀‖ (``RigidConfig.joint_penalty_growth_linear`` / ``_angular``, at most to k_lin /
-k_ang), and each step keeps ``joint_penalty_decay`` γ of what it grew. A joint whose residual
+k_ang; residuals below GROWTH_FLOOR, float32 rounding of the poses, do not count), and each step
+keeps ``joint_penalty_decay`` γ of what it grew. A joint whose residual
 persists stiffens, so the capped K need not be reached through the multiplier alone. That is what
 a joint between two links of near-zero inertia needs: its cap κ m_eff/h² is then near zero, the
 multiplier is the only thing holding it, and as an integral controller without a proportional
 part it winds up. Measured: a gripper finger (0.22 kg) hanging from two 0.01 kg gantry links of
-inertia 1e-6 kg·m² (Newton's vbd_gripper examples) swung out to 0.37 rad within 1 s without the
+inertia 1e-6 kg·m² (Newton's vbd_gripper examples) swung out to 0.93 rad within 1 s without the
 growth and holds at 0 with it; joints that are satisfied do not grow (two-link pendulum period,
 the driven arm's float32 jitter unchanged).
 """
@@ -71,6 +72,9 @@ from .math import body_com_world, point_block, quat_log, world_inertia
 wp.set_module_options({"enable_backward": False})
 
 JOINT_BALL, JOINT_REVOLUTE, JOINT_FIXED, JOINT_GENERIC, JOINT_DISTANCE, JOINT_ROD = range(6)
+
+GROWTH_FLOOR = wp.constant(1.0e-6)
+"""[m or rad] a joint residual below which its penalty does not grow: ~10 float32 ulps of a pose at 1 m."""
 """Device kinds: GENERIC is PRISMATIC and D6 (free axes in ``lin_axes`` / ``ang_axes``)."""
 
 
@@ -664,9 +668,10 @@ def update_joint_duals(
         K_ang = wp.identity(n=3, dtype=float) * _mean(K_ang)
     joints.lambda_ang[j] = joints.lambda_ang[j] + K_ang * r_ang
     growth = joints.growth[j]
+    # Residuals below GROWTH_FLOOR are float32 rounding of the poses, not a joint coming apart: no growth.
     grown = wp.vec2(
-        wp.min(growth[0] + growth_rate[0] * wp.length(r_lin), growth_max[0]),
-        wp.min(growth[1] + growth_rate[1] * wp.length(r_ang), growth_max[1]),
+        wp.min(growth[0] + growth_rate[0] * wp.max(wp.length(r_lin) - GROWTH_FLOOR, 0.0), growth_max[0]),
+        wp.min(growth[1] + growth_rate[1] * wp.max(wp.length(r_ang) - GROWTH_FLOOR, 0.0), growth_max[1]),
     )
     joints.growth[j] = grown
     joints.stiffness_linear[j] = joints.stiffness_linear[j] + wp.identity(n=3, dtype=float) * (grown[0] - growth[0])
