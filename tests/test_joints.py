@@ -97,7 +97,7 @@ def _qinv(q):
 class Case:
     """A two-body scene with one joint, its free-axis motion and the oracle's description."""
 
-    def __init__(self, name, add_joint, lin=(), ang=(), distance=None, rows=(), rod=None):
+    def __init__(self, name, add_joint, lin=(), ang=(), distance=None, rows=(), rod=None, dahl=None):
         self.name, self.add_joint, self.lin, self.ang, self.distance, self.rows = (
             name,
             add_joint,
@@ -107,6 +107,7 @@ class Case:
             rows,
         )
         self.rod = rod  # (ke (6,), kd (6,), rest quaternion)
+        self.dahl = dahl  # ROD: ((ε_max, τ), stress σ (3,), last increment Δφ (3,)) set before the step
 
 
 def _axis(v):
@@ -180,6 +181,27 @@ CASES = [
             twist_damping=ROD_KD[5],
         ),
         rod=(ROD_KE[[0, 0, 2, 3, 3, 5]], ROD_KD[[0, 0, 2, 3, 3, 5]], ROD_REST),
+    ),
+    Case(
+        "rod_dahl",
+        lambda b, p, c, xp, xc: b.add_joint_rod(
+            p,
+            c,
+            parent_xform=xp,
+            child_xform=xc,
+            rest_rotation=wp.quat(*ROD_REST),
+            stretch_stiffness=ROD_KE[2],
+            stretch_damping=ROD_KD[2],
+            shear_stiffness=ROD_KE[0],
+            shear_damping=ROD_KD[0],
+            bend_stiffness=ROD_KE[3],
+            bend_damping=ROD_KD[3],
+            twist_stiffness=ROD_KE[5],
+            twist_damping=ROD_KD[5],
+        ),
+        rod=(ROD_KE[[0, 0, 2, 3, 3, 5]], ROD_KD[[0, 0, 2, 3, 3, 5]], ROD_REST),
+        # Dahl friction mid-hysteresis: σ of both signs, the last step moving up, down and not at all
+        dahl=((0.3, 0.05), np.array([4.0, -6.0, 1.5]), np.array([0.02, -0.004, 0.0])),
     ),
     # limits, drives, passive springs: (axis index in lin + ang, lower, upper, limit ke, limit kd, mode,
     # target ke, kd, joint_stiffness, joint_damping, joint_rest_q)
@@ -301,7 +323,16 @@ def _oracle_energy(case, frames, com, poses, start, targets):
     if case.rod is not None:
         ke, kd, rest = case.rod
         strain = np.concatenate([R_p.T @ d, _qlog(_qmul(_qinv(rest), _qmul(_qinv(F_p[1]), F_c[1])))])
-        return 0.5 * np.sum(ke * strain**2) + 0.5 * np.sum(kd / DT * (strain - start) ** 2)
+        energy = 0.5 * np.sum(ke * strain**2) + 0.5 * np.sum(kd / DT * (strain - start) ** 2)
+        if case.dahl is not None:  # σ (φ − φ_t) + ½ C (φ − φ_t)², C the secant of the Dahl curve
+            (eps_max, tau), sigma, last = case.dahl
+            sigma_max = ke[3:] * eps_max
+            a = np.abs(last)
+            secant = np.where(a > 1e-6 * tau, (1.0 - np.exp(-a / tau)) / np.maximum(a, 1e-300), 1.0 / tau)
+            C = np.maximum(sigma_max - np.sign(last) * sigma, 0.0) * secant
+            dphi = strain[3:] - start[3:]
+            energy += np.sum(sigma * dphi + 0.5 * C * dphi**2)
+        return energy
     if case.distance is not None:
         length = np.linalg.norm(d)
         return 0.5 * K_LIN * (length - np.clip(length, *case.distance)) ** 2
@@ -426,6 +457,11 @@ def _setup(case, seed):
         q_target[q_start + row[0]] = amounts[row[0]]
     control.joint_target_q.assign(q_target)
     system = RigidSystem(model, NO_CAP)
+    if case.dahl is not None:
+        data = system.joints.data
+        data.dahl.assign(np.array([case.dahl[0]], np.float32))
+        data.dahl_stress.assign(case.dahl[1][None].astype(np.float32))
+        data.dahl_last.assign(case.dahl[2][None].astype(np.float32))
     state = model.state()
     state.body_q.assign(start_poses.astype(np.float32))
     system._prepare_joints(state.body_q, control, DT)

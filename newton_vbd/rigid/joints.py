@@ -307,13 +307,18 @@ def right_jacobian_inverse(phi: wp.vec3) -> wp.mat33:
 def dahl_tangent(k: wp.vec3, dahl: wp.vec2, stress: wp.vec3, last: wp.vec3) -> wp.vec3:
     """C_i [N·m/rad]: the slope of the Dahl curve dσ/dφ = (σ_max − s σ)/τ (σ_max = k_i ε_max, s the
     direction of motion) for this step, taken as the last step's direction and its secant over the
-    last increment a = |Δφ_i|: (σ_max − s σ)(1 − e^(−a/τ))/a (→ (σ_max − s σ)/τ at rest)."""
+    last increment a = |Δφ_i|: (σ_max − s σ)(1 − e^(−a/τ))/a; after no motion (a = 0) s = 0, the
+    mean of both directions' slopes."""
     tau = dahl[1]
     out = wp.vec3(0.0)
     for i in range(3):
         sigma_max = k[i] * dahl[0]
         a = wp.abs(last[i])
-        s = wp.sign(last[i])
+        s = float(0.0)  # at rest: the mean of the two directions' slopes, σ_max/τ
+        if last[i] > 0.0:
+            s = 1.0
+        elif last[i] < 0.0:
+            s = -1.0
         slope = 1.0 / tau
         if a > 1.0e-6 * tau:
             slope = (1.0 - wp.exp(-a / tau)) / a
