@@ -209,7 +209,10 @@ class ContactStage:
             shapes.record = wp.zeros(n * cap, dtype=wp.int32, device=device)
             shapes.feature = wp.full(n * cap, wp.vec3i(-1, -1, -1), dtype=wp.vec3i, device=device)
             shapes.weights = wp.zeros(n * cap, dtype=wp.vec3, device=device)
-            shapes.color = wp.array(colors, dtype=wp.int32, device=device)
+            # The particle colors; self-contact already holds them on the device.
+            shapes.color = (
+                surface.data.color if surface is not None else wp.array(colors, dtype=wp.int32, device=device)
+            )
             self.data.shapes = shapes
         self.shape_overflow = wp.zeros(len(SHAPE_OVERFLOW_NAMES), dtype=wp.int32, device=device)
         self.vertex_contacts = wp.zeros(n if self.active else 0, dtype=wp.int32, device=device)

@@ -135,7 +135,8 @@ class ShapeContacts:
             np.arange(cap)[None, :] < count[:, None]
         ]
         corners = data.feature.numpy().astype(np.int64)[slots]
-        slots, corners = slots[corners[:, 0] == slots // cap], corners[corners[:, 0] == slots // cap]  # owners
+        owner = corners[:, 0] == slots // cap  # an edge/face record once, at its first corner's slot
+        slots, corners = slots[owner], corners[owner]
         weights = np.where(corners >= 0, data.weights.numpy().astype(np.float64)[slots], 0.0)
         material = data.material.numpy().astype(np.float64)[slots]
         return cls(

@@ -93,28 +93,14 @@ def _example(name: str, frames: int, extra: list[str]) -> dict[str, np.ndarray]:
 def _soft_cube_on_dynamic_box(steps: int) -> dict[str, np.ndarray]:
     """Two-way particle–body contact: a soft cube dropped on a dynamic box on the ground."""
     import newton_vbd
+    from newton_vbd.apps import scenes
 
     shape = newton.ModelBuilder.ShapeConfig(ke=1.0e5, kd=100.0, mu=0.5)
     b = newton.ModelBuilder()
     b.add_ground_plane(cfg=shape)
     box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.1), wp.quat_identity()))
     b.add_shape_box(box, hx=0.1, hy=0.1, hz=0.1, cfg=shape)
-    b.add_soft_grid(
-        pos=wp.vec3(-0.05, -0.05, 0.21),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
-        dim_x=3,
-        dim_y=3,
-        dim_z=3,
-        cell_x=0.033,
-        cell_y=0.033,
-        cell_z=0.033,
-        density=500.0,
-        k_mu=2e4,
-        k_lambda=5e4,
-        k_damp=0.0,
-        particle_radius=0.005,
-    )
+    scenes.add_soft_cube(b, (-0.05, -0.05, 0.21), 0.099, 3, density=500.0, k_mu=2e4, k_lambda=5e4, k_damp=0.0)
     model = b.finalize("cpu")
     model.soft_contact_ke, model.soft_contact_kd = 1.0e4, 10.0
     solver = newton_vbd.SolverVBD(model, iterations=10)

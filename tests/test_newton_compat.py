@@ -349,22 +349,7 @@ def test_integrate_with_external_rigid_solver_moves_colliders_from_state_in_to_s
     shape = newton.ModelBuilder.ShapeConfig(ke=1.0e4, kd=10.0, mu=0.5)
     plate = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.0), wp.quat_identity()))
     b.add_shape_box(plate, hx=0.3, hy=0.3, hz=0.05, cfg=shape)
-    b.add_soft_grid(
-        pos=wp.vec3(-0.05, -0.05, 0.06),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
-        dim_x=2,
-        dim_y=2,
-        dim_z=2,
-        cell_x=0.05,
-        cell_y=0.05,
-        cell_z=0.05,
-        density=500.0,
-        k_mu=2e4,
-        k_lambda=5e4,
-        k_damp=0.0,
-        particle_radius=0.005,
-    )
+    scenes.add_soft_cube(b, (-0.05, -0.05, 0.06), 0.1, 2, density=500.0, k_mu=2e4, k_lambda=5e4, k_damp=0.0)
     model = b.finalize("cpu")
     model.soft_contact_ke, model.soft_contact_kd = 1.0e4, 10.0
     solver = newton_vbd.SolverVBD(model, iterations=10, integrate_with_external_rigid_solver=True)

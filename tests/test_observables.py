@@ -10,6 +10,7 @@ import pytest
 import warp as wp
 
 import newton_vbd
+from newton_vbd.apps import scenes
 
 G = 9.81
 DT = 1.0 / 120.0
@@ -57,22 +58,7 @@ def test_soft_cube_contact_wrenches_carry_its_weight():
     cfg = b.default_shape_cfg.copy()
     cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
     b.add_ground_plane(cfg=cfg)
-    b.add_soft_grid(
-        pos=wp.vec3(-0.05, -0.05, 0.005),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
-        dim_x=2,
-        dim_y=2,
-        dim_z=2,
-        cell_x=0.05,
-        cell_y=0.05,
-        cell_z=0.05,
-        density=500.0,
-        k_mu=2e4,
-        k_lambda=5e4,
-        k_damp=0.0,
-        particle_radius=0.005,
-    )
+    scenes.add_soft_cube(b, (-0.05, -0.05, 0.005), 0.1, 2, density=500.0, k_mu=2e4, k_lambda=5e4, k_damp=0.0)
     model = b.finalize("cpu")
     model.soft_contact_ke, model.soft_contact_kd = 1.0e4, 10.0
     solver = newton_vbd.SolverVBD(model, iterations=10)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import warp as wp
 
+from newton_vbd.apps import scenes
 from newton_vbd.config import RigidConfig, VBDConfig
 from newton_vbd.coupling import body_add_point_force
 from newton_vbd.rigid.coloring import UNSOLVED
@@ -729,21 +730,8 @@ def test_soft_cube_rests_on_dynamic_box():
     box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, BOX), wp.quat_identity()))
     b.add_shape_box(box, hx=BOX, hy=BOX, hz=BOX, cfg=SHAPE)
     radius = 0.005
-    b.add_soft_grid(
-        pos=wp.vec3(-0.05, -0.05, 2 * BOX + 0.01),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
-        dim_x=3,
-        dim_y=3,
-        dim_z=3,
-        cell_x=0.033,
-        cell_y=0.033,
-        cell_z=0.033,
-        density=500.0,
-        k_mu=2e4,
-        k_lambda=5e4,
-        k_damp=0.0,
-        particle_radius=radius,
+    scenes.add_soft_cube(
+        b, (-0.05, -0.05, 2 * BOX + 0.01), 0.099, 3, density=500.0, k_mu=2e4, k_lambda=5e4, k_damp=0.0, radius=radius
     )
     model = b.finalize("cpu")
     model.soft_contact_ke, model.soft_contact_kd = 1.0e4, 10.0  # ~0.5 mm particle penetration under 1.15 kg
