@@ -5,35 +5,23 @@ Record anew (only when a change is *meant* to change results, and say so in the 
 
     python tests/golden.py            # writes tests/data/golden.npz
 
-Warp compiles CPU kernels with ``-march=native``, so the bits depend on the processor's
-instruction set (FMA contraction, vector width): the file stores a fingerprint of the CPU it
-was recorded on, and the bitwise comparison is made on a machine with the same fingerprint.
+The recording and the comparison compile with the test suite's settings
+(``compile_settings.py``: Warp's generic CPU target, not ``-march=native``), so the bits are the
+same on every processor of one architecture; the file stores that target's fingerprint, and the
+comparison is skipped only on another architecture or other settings.
 """
 
 from __future__ import annotations
 
-import hashlib
-import platform
 from pathlib import Path
 
 import newton
 import newton.viewer
 import numpy as np
 import warp as wp
+from compile_settings import configure, target_fingerprint
 
 GOLDEN_PATH = Path(__file__).parent / "data" / "golden.npz"
-
-
-def cpu_fingerprint() -> str:
-    """Processor model and ISA flags (what ``-march=native`` compiles for), hashed."""
-    text = platform.machine()
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-        lines = [ln for ln in info.splitlines() if ln.startswith(("model name", "flags"))][:2]
-        text += "\n".join(lines)
-    except OSError:
-        text += platform.processor()
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def _usd_scene(name: str, frames: int, substeps: int, **overrides) -> dict[str, np.ndarray]:
@@ -160,11 +148,11 @@ def record(path: Path = GOLDEN_PATH) -> None:
     data = trajectories()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, _cpu=np.array(cpu_fingerprint()), **data)
+    np.savez_compressed(tmp, _cpu=np.array(target_fingerprint()), **data)
     tmp.replace(path)
-    print(f"wrote {path}: {len(data)} arrays, CPU {cpu_fingerprint()}")
+    print(f"wrote {path}: {len(data)} arrays, target {target_fingerprint()}")
 
 
 if __name__ == "__main__":
-    wp.config.quiet = True
+    configure()
     record()

@@ -1,9 +1,9 @@
 """Golden trajectories: the test scenes after a few steps are bitwise what was recorded.
 
 The recording (``tests/golden.py``) was made before the package was restructured; a change meant
-to keep behaviour must keep every bit. CPU kernels are compiled for the host's instruction set,
-so the comparison is bitwise on a processor with the recording's fingerprint (the machine CI
-runs on); elsewhere it cannot be bitwise by construction and is skipped with that reason.
+to keep behaviour must keep every bit. The suite compiles for Warp's generic CPU target
+(``compile_settings.py``), so the comparison is bitwise on every processor of the recording's
+architecture; on another it cannot be bitwise by construction and is skipped with that reason.
 """
 
 import golden
@@ -18,10 +18,11 @@ def recorded():
 
 
 def test_trajectories_are_bitwise_unchanged(recorded):
-    if str(recorded["_cpu"]) != golden.cpu_fingerprint():
+    if str(recorded["_cpu"]) != golden.target_fingerprint():
         pytest.skip(
-            f"golden file recorded on CPU {recorded['_cpu']}, this is {golden.cpu_fingerprint()}: "
-            "-march=native kernels differ in rounding across instruction sets; re-record with python tests/golden.py"
+            f"golden file recorded for {recorded['_cpu']}, this is {golden.target_fingerprint()}: "
+            "kernels of another architecture or compile settings differ in rounding; "
+            "re-record with python tests/golden.py"
         )
     now = golden.trajectories()
     assert set(now) == set(recorded) - {"_cpu"}

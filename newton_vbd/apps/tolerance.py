@@ -237,12 +237,11 @@ def main(args) -> int:
     import os  # noqa: PLC0415
 
     from . import plots  # noqa: PLC0415
-    from .tradeoff import DEFAULT_ITERATIONS, DEFAULT_TOLERANCES  # noqa: PLC0415
 
     wp.config.log_level = wp.LOG_WARNING
     names = [args.scene] if args.scene in scenes.CONTACT_SCENES else list(scenes.CONTACT_SCENES)
-    iterations = list(DEFAULT_FIXED if list(args.iterations) == list(DEFAULT_ITERATIONS) else args.iterations)
-    tolerances = list(DEFAULT_TOLERANCE_SWEEP if list(args.tolerances) == list(DEFAULT_TOLERANCES) else args.tolerances)
+    iterations = list(args.iterations or DEFAULT_FIXED)
+    tolerances = list(args.tolerances or DEFAULT_TOLERANCE_SWEEP)
     device = args.device or "cpu"
     os.makedirs(args.out, exist_ok=True)
     for name in names:

@@ -529,8 +529,8 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument(
         "--iterations",
         type=_int_list,
-        default=list(DEFAULT_ITERATIONS),
-        help="iteration counts per step (default %(default)s)",
+        default=None,
+        help=f"iteration counts per step (default {list(DEFAULT_ITERATIONS)}; --tolerance: its fixed counts)",
     )
     parser.add_argument("--solvers", type=_name_list(SOLVERS), default=list(SOLVERS), help="solvers (default: all)")
     parser.add_argument(
@@ -568,7 +568,12 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument(
         "--converged-iterations", type=int, default=1000, help="iterations of a solver's own converged result"
     )
-    parser.add_argument("--tolerances", type=_float_list, default=list(DEFAULT_TOLERANCES))
+    parser.add_argument(
+        "--tolerances",
+        type=_float_list,
+        default=None,
+        help=f"errors to reach (default {list(DEFAULT_TOLERANCES)}; with --tolerance, that study's tolerances)",
+    )
     parser.add_argument("--min-time", type=float, default=0.1, help="seconds of timing per run")
     parser.add_argument("--device", default=None, help="Warp device (default: Warp's default)")
     parser.add_argument(
@@ -623,6 +628,8 @@ def main(args: argparse.Namespace, command: str) -> int:
         return tolerance.main(args)
     if args.trajectory < 0 or args.start_step < 0 or args.converged_iterations < 2:
         raise ValueError("--trajectory and --start-step must be >= 0, --converged-iterations >= 2")
+    iterations = list(args.iterations or DEFAULT_ITERATIONS)
+    tolerances = list(args.tolerances or DEFAULT_TOLERANCES)
     wp.config.log_level = wp.LOG_WARNING  # no per-module load lines between the progress bar's
     scene = scenes.preset(args.scene, args.size)
     study = Study(
@@ -639,16 +646,16 @@ def main(args: argparse.Namespace, command: str) -> int:
     stem = os.path.join(args.out, f"tradeoff_{scene.name}" + (f"_traj{args.trajectory}" if args.trajectory else ""))
     print(
         f"{scene.name}: {scene.description}; {study.particles} particles, {study.mode}, "
-        f"dt {study.dt:.4g} s, device {study.device}; {len(runs)} configurations × {len(args.iterations)} "
+        f"dt {study.dt:.4g} s, device {study.device}; {len(runs)} configurations × {len(iterations)} "
         f"iteration counts",
         file=sys.stderr,
     )
-    rows = run_study(study, runs, args.iterations, stem + ".csv", progress=not args.quiet)
+    rows = run_study(study, runs, iterations, stem + ".csv", progress=not args.quiet)
     title = (
         f"{scene.name} (size {args.size}, {study.particles} particles, {study.mode}, dt {study.dt:.4g} s, "
         f"{study.device})"
     )
-    text = summary_markdown(rows, args.tolerances, title)
+    text = summary_markdown(rows, tolerances, title)
     write_atomic(stem + ".md", text)
     if not args.no_plot:
         from .plots import plot_tradeoff  # noqa: PLC0415 (matplotlib only when plotting)

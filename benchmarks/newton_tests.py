@@ -1,0 +1,170 @@
+"""Newton's installed test files that construct SolverVBD, run as they are with ours swapped in.
+
+    python benchmarks/newton_tests.py [--solver newton_vbd|newton|both] [--timeout 900] [--out FILE] [FILE ...]
+
+Each file of ``newton/tests`` whose source calls ``SolverVBD(...)`` runs under pytest in a fresh
+process (CPU), once with ``newton.solvers.SolverVBD`` replaced by newton_vbd's class before the
+file is imported (the plugin :mod:`newton_tests_swap` beside this script), and, with
+``--solver both``, once with Newton's own. Per file the table has the counts of passed, failed,
+errors and skipped tests and the names of the failing ones, from pytest's JUnit XML; it is written
+atomically after each file (``--out``, default ``benchmarks/newton_tests.md``), so an interrupted
+run keeps what it measured.
+
+Tests of Newton's deprecated legacy path (``rigid_compliant_alm=False``) are counted apart: the
+drop-in promise excludes them (``newton_vbd.newton_compat``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import newton
+
+from newton_vbd.apps.files import write_atomic
+
+HERE = Path(__file__).resolve().parent
+TESTS = Path(newton.__file__).parent / "tests"
+LEGACY = "rigid_compliant_alm=False"
+
+
+def files_constructing_solver_vbd() -> list[Path]:
+    """Newton's test files whose source calls ``SolverVBD(...)`` or ``<x>.SolverVBD(...)``."""
+    found = []
+    for path in sorted(TESTS.glob("test_*.py")):
+        source = path.read_text()
+        if "SolverVBD" not in source:
+            continue
+        for node in ast.walk(ast.parse(source)):
+            func = getattr(node, "func", None) if isinstance(node, ast.Call) else None
+            name = getattr(func, "id", None) or getattr(func, "attr", None)
+            if name == "SolverVBD":
+                found.append(path)
+                break
+    return found
+
+
+def legacy_tests(path: Path) -> set[str]:
+    """Names of the test functions in ``path`` whose body passes ``rigid_compliant_alm=False``."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.FunctionDef) and LEGACY in ast.unparse(node).replace(" ", ""):
+            names.add(node.name.removeprefix("_"))
+    return names
+
+
+def run_file(path: Path, solver: str, timeout: float) -> dict:
+    """One pytest process over ``path``; counts and failing test names from its JUnit XML."""
+    with tempfile.TemporaryDirectory() as tmp:
+        xml = Path(tmp) / "junit.xml"
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
+        cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--junitxml", str(xml), str(path)]
+        if solver == "newton_vbd":
+            cmd[3:3] = ["-p", "newton_tests_swap"]
+        start = time.perf_counter()
+        try:
+            proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=tmp)
+            tail = (proc.stdout + proc.stderr).strip().splitlines()[-1:] or [""]
+        except subprocess.TimeoutExpired:
+            return dict(file=path.name, solver=solver, status=f"timeout after {timeout:.0f} s", seconds=timeout)
+        seconds = time.perf_counter() - start
+        if not xml.exists():
+            return dict(file=path.name, solver=solver, status=f"no report: {tail[0][:120]}", seconds=seconds)
+        counts = dict(passed=0, failed=0, errors=0, skipped=0)
+        failing = []
+        legacy = legacy_tests(path)
+        legacy_failing = 0
+        for case in ET.parse(xml).getroot().iter("testcase"):
+            outcome = next((child.tag for child in case if child.tag in ("failure", "error", "skipped")), "passed")
+            key = {"failure": "failed", "error": "errors", "skipped": "skipped"}.get(outcome, "passed")
+            counts[key] += 1
+            if key in ("failed", "errors"):
+                name = case.get("name", "")
+                if any(name.startswith(f"test_{n}") or name.startswith(n) for n in legacy):
+                    legacy_failing += 1
+                else:
+                    failing.append(name)
+        return dict(
+            file=path.name,
+            solver=solver,
+            status="ok",
+            seconds=seconds,
+            legacy_failing=legacy_failing,
+            failing=failing,
+            **counts,
+        )
+
+
+def markdown(rows: list[dict]) -> str:
+    lines = [
+        "# Newton's SolverVBD test files, run as they are",
+        "",
+        "`python benchmarks/newton_tests.py` (CPU). `legacy` counts failing tests of Newton's deprecated",
+        "`rigid_compliant_alm=False` path, which the drop-in promise excludes.",
+        "",
+        "| file | solver | passed | failed | errors | skipped | legacy | s | failing (not legacy) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in rows:
+        if r["status"] != "ok":
+            lines.append(f"| {r['file']} | {r['solver']} | | | | | | {r['seconds']:.0f} | {r['status']} |")
+            continue
+        failing = ", ".join(r["failing"][:12]) + (" …" if len(r["failing"]) > 12 else "")
+        lines.append(
+            f"| {r['file']} | {r['solver']} | {r['passed']} | {r['failed']} | {r['errors']} | {r['skipped']} | "
+            f"{r['legacy_failing']} | {r['seconds']:.0f} | {failing} |"
+        )
+    totals = {}
+    for r in rows:
+        if r["status"] == "ok":
+            t = totals.setdefault(r["solver"], dict(passed=0, failed=0, errors=0, legacy_failing=0))
+            for key in t:
+                t[key] += r[key]
+    lines.append("")
+    for solver, t in totals.items():
+        lines.append(
+            f"- **{solver}**: {t['passed']} passed, {t['failed']} failed, {t['errors']} errors "
+            f"({t['legacy_failing']} of the failures on the legacy path)"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("files", nargs="*", help="test file names (default: every file that constructs SolverVBD)")
+    parser.add_argument("--solver", choices=("newton_vbd", "newton", "both"), default="newton_vbd")
+    parser.add_argument("--timeout", type=float, default=900.0, help="seconds per file and solver")
+    parser.add_argument("--out", default=str(HERE / "newton_tests.md"))
+    parser.add_argument("--list", action="store_true", help="list the files and exit")
+    args = parser.parse_args()
+    files = files_constructing_solver_vbd()
+    if args.list:
+        print("\n".join(p.name for p in files))
+        return 0
+    if args.files:
+        wanted = {f if f.endswith(".py") else f + ".py" for f in args.files}
+        unknown = wanted - {p.name for p in files}
+        if unknown:
+            parser.error(f"not a Newton test file that constructs SolverVBD: {sorted(unknown)} (see --list)")
+        files = [p for p in files if p.name in wanted]
+    solvers = ("newton", "newton_vbd") if args.solver == "both" else (args.solver,)
+    rows = []
+    for path in files:
+        for solver in solvers:
+            row = run_file(path, solver, args.timeout)
+            rows.append(row)
+            counts = " ".join(f"{k}={row.get(k, '')}" for k in ("passed", "failed", "errors"))
+            print(f"{row['file']} [{solver}]: {row['status']} {counts}", flush=True)
+            write_atomic(args.out, markdown(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

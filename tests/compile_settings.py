@@ -1,0 +1,50 @@
+"""Warp compile settings of the test suite, shared by ``conftest.py`` and the golden recorder.
+
+Tests compile Warp's CPU kernels for the generic target of the processor's architecture (x86-64:
+SSE2, no FMA contraction) instead of ``-march=native``, at ``-O1``, without backward passes:
+
+* the same bits on every processor of one architecture, so the golden trajectories
+  (``test_golden.py``) are compared bitwise on every machine CI lands on, not skipped where the
+  recording's instruction set differs (as happened with ``-march=native``);
+* about 2.8× less compile time on a cold kernel cache (one soft-cube drop on the ground: 116 s of
+  compiles with Warp's defaults, 42 s with these, on this project's 2-core machine), which is most
+  of a newcomer's first test run; kernels run about 1.4× slower, which the warm suite absorbs;
+* no test records a ``wp.Tape``, so backward code would be compiled for nothing.
+
+The package itself keeps Warp's defaults: these settings belong to the tests alone.
+"""
+
+import platform
+from pathlib import Path
+
+import warp as wp
+
+CPU_COMPILER_FLAGS = ""
+"""Warp's generic CPU target (``wp.config.cpu_compiler_flags``)."""
+
+OPTIMIZATION_LEVEL = 1
+"""``-O1``: most of ``-O2``'s run time at about half its compile time on the test scenes."""
+
+
+def configure() -> None:
+    """Apply the settings; call before the first kernel launch."""
+    wp.config.quiet = True
+    wp.config.cpu_compiler_flags = CPU_COMPILER_FLAGS
+    wp.config.optimization_level = OPTIMIZATION_LEVEL
+    wp.config.enable_backward = False
+
+
+def target_fingerprint() -> str:
+    """What the compiled bits depend on: the architecture, these settings, and the processor
+    features glibc's math library dispatches on (its FMA variants of exp, sin, … may round
+    differently)."""
+    features = set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                features = set(line.split(":", 1)[1].split())
+                break
+    except OSError:
+        pass
+    libm = ",".join(sorted(features & {"avx2", "fma", "avx512f", "asimd"}))
+    return f"{platform.machine()} flags={CPU_COMPILER_FLAGS!r} O{OPTIMIZATION_LEVEL} libm:{libm}"
