@@ -157,6 +157,12 @@ def scene_settings(model) -> SceneSettings:
 def apply_scene_settings(model) -> SceneSettings:
     """Write the authored particle radius and contact material to ``model``; returns the settings."""
     settings = scene_settings(model)
+    apply_model_settings(model, settings)
+    return settings
+
+
+def apply_model_settings(model, settings: SceneSettings) -> None:
+    """Write ``settings``' particle radius and contact material (those not ``None``) to ``model``."""
     if settings.particle_radius is not None and model.particle_count:
         model.particle_radius.fill_(settings.particle_radius)
         model.particle_max_radius = settings.particle_radius
@@ -164,7 +170,6 @@ def apply_scene_settings(model) -> SceneSettings:
         value = getattr(settings, name)
         if value is not None:
             setattr(model, name, value)
-    return settings
 
 
 # ---------------------------------------------------------------- import

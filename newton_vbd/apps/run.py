@@ -11,7 +11,9 @@ using the settings authored on the scene (command-line options win), and DIR rec
     <scene>.usd            the animation (Newton's ViewerUSD, one time sample per frame)
     <scene>_last.png       the last frame
     <scene>_frames.png     a few frames side by side
-    <scene>_summary.json   frames, time per step, colors, position bounds, finiteness
+    <scene>_summary.json   frames, time per step, colors, position bounds, finiteness, the solver's
+                           work (``work``: sweeps and substeps per step) and final-state ``measures``
+                           (:func:`newton_vbd.apps.measures.final_measures`)
 
 Each file is written to a temporary name and renamed into place, so a reader never sees a
 partial file. An interrupted run (Ctrl-C, SIGTERM) still writes all four, with the frames
@@ -221,21 +223,58 @@ class LoadedScene:
     info: SceneInfo
 
 
-def load_scene(path: Path, solver_class, device=None) -> LoadedScene:
-    """Import ``path`` with Newton's USD importer into a finalized, colored model."""
-    import newton
+def open_stage(path: Path, overrides: dict | None = None):
+    """The USD stage of ``path`` with ``overrides`` ("/prim/path.attribute" → value) set in its
+    session layer (the file is not changed).
+
+    Raises:
+        UserError: the file is not USD, or an override names no attribute or has the wrong type.
+    """
     from pxr import Tf, Usd
 
-    import newton_vbd
-    from newton_vbd import usd
-
-    info = scene_info(path)
     try:
         stage = Usd.Stage.Open(str(path))
     except Tf.ErrorException as error:
         raise UserError(f"cannot open {path} as USD: {_usd_error(error)}") from None
     if stage is None:
         raise UserError(f"cannot open {path} as USD")
+    stage.SetEditTarget(stage.GetSessionLayer())
+    for target, value in (overrides or {}).items():
+        attribute = attribute_at(stage, target)
+        if attribute is None:
+            raise UserError(f"{path}: no attribute {target}")
+        try:
+            attribute.Set(value)
+        except Tf.ErrorException as error:
+            raise UserError(f"{path}: cannot set {target} to {value!r}: {_usd_error(error)}") from None
+    return stage
+
+
+def attribute_at(stage, target: str):
+    """The attribute that the property path ``target`` ("/prim/path.attribute") names, or ``None``."""
+    from pxr import Sdf
+
+    valid, _ = Sdf.Path.IsValidPathString(target)
+    path = Sdf.Path(target) if valid else None
+    if path is None or not path.IsPropertyPath() or not path.IsAbsolutePath():
+        return None
+    prim = stage.GetPrimAtPath(path.GetPrimPath())
+    if not prim or not prim.HasAttribute(path.name):
+        return None
+    return prim.GetAttribute(path.name)
+
+
+def load_scene(path: Path, solver_class, device=None, overrides: dict | None = None) -> LoadedScene:
+    """Import ``path`` with Newton's USD importer into a finalized, colored model; ``overrides``
+    ("/prim/path.attribute" → value) are set on the stage before the import (see :func:`open_stage`)."""
+    import newton
+    from pxr import Tf
+
+    import newton_vbd
+    from newton_vbd import usd
+
+    info = scene_info(path)
+    stage = open_stage(path, overrides)
     check_supported(stage, path)
     builder = newton.ModelBuilder()
     solver_class.register_custom_attributes(builder)
@@ -341,16 +380,147 @@ class Simulation:
         return np.concatenate(parts) if parts else np.zeros((0, 3))
 
 
-def make_run_solver(name: str, model, iterations: int | None):
-    """The solver ``name`` on ``model``: the scene's settings, ``iterations`` overriding theirs."""
+def make_run_solver(name: str, model, overrides: dict | None = None):
+    """The solver ``name`` on ``model``: the scene's settings, ``overrides`` (VBDConfig fields)
+    overriding theirs; Newton's solvers take ``iterations`` only. Returns (solver, iterations)."""
     import newton_vbd
     from newton_vbd import usd
 
+    overrides = {k: v for k, v in (overrides or {}).items() if v is not None or k != "iterations"}
     if name == "newton_vbd":
-        solver = newton_vbd.SolverVBD(model, **({"iterations": iterations} if iterations else {}))
+        solver = newton_vbd.SolverVBD(model, **overrides)
         return solver, solver.config.iterations
-    iterations = iterations or usd.config_from_model(model).iterations
+    other = sorted(set(overrides) - {"iterations"})
+    if other:
+        raise UserError(f"solver {name} takes iterations only; {', '.join(other)} set newton_vbd's VBDConfig")
+    iterations = overrides.get("iterations") or usd.config_from_model(model).iterations
     return newton_vbd.make_solver(name, model, iterations=iterations), iterations
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """A seeded random change of the initial state of the free particles (SI units)."""
+
+    seed: int = 0
+    position: float = 0.0
+    """Standard deviation [m] of a normal offset of each coordinate of each free particle."""
+    velocity: float = 0.0
+    """Standard deviation [m/s] of a normal change of each velocity component."""
+    initial_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Added to every free particle's velocity [m/s] (before the random part)."""
+
+    def apply(self, model) -> None:
+        """Change ``model.particle_q`` / ``particle_qd`` in place (the states a run makes start there)."""
+        import warp as wp
+
+        from .measures import _free_particles
+
+        if not model.particle_count:
+            raise UserError("the perturbation and initial_velocity act on particles; this scene has none")
+        free = _free_particles(model)
+        rng = np.random.default_rng(self.seed)
+        q, qd = model.particle_q.numpy(), model.particle_qd.numpy()
+        q[free] += rng.normal(0.0, 1.0, (int(free.sum()), 3)) * self.position
+        qd[free] += np.asarray(self.initial_velocity) + rng.normal(0.0, 1.0, (int(free.sum()), 3)) * self.velocity
+        model.particle_q.assign(wp.array(q, dtype=wp.vec3, device="cpu"))
+        model.particle_qd.assign(wp.array(qd, dtype=wp.vec3, device="cpu"))
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One run of a scene: its file, the solver, and what overrides the scene's own settings."""
+
+    scene: Path
+    solver: str = "newton_vbd"
+    config: dict = field(default_factory=dict)
+    """VBDConfig field → value (Newton's solvers: ``iterations`` only)."""
+    settings: dict = field(default_factory=dict)
+    """SceneSettings field → value (``frames``, ``substeps``, ``particle_radius``, ``soft_contact_*``)."""
+    usd: dict = field(default_factory=dict)
+    """"/prim/path.attribute" → value, set on the stage before the import."""
+    perturbation: Perturbation | None = None
+    device: str | None = None
+    """Warp device (``None``: Warp's default)."""
+    reference_check: bool = False
+    """Also measure one step from the initial state against the float64 reference (:mod:`.measures`)."""
+
+
+@dataclass
+class VariantResult:
+    scene: LoadedScene
+    sim: Simulation
+    record: Run
+    summary: dict
+    files: dict[str, Path]
+
+
+def run_variant(variant: Variant, out: Path | None = None, stem: str | None = None, progress: bool = False):
+    """Load, simulate and measure ``variant``; with ``out``, write the four files of a run there
+    (named ``stem``, default the scene's) as ``newton-vbd run`` does. Returns a :class:`VariantResult`
+    whose ``summary`` is the JSON summary (``measures``: :func:`.measures.final_measures`)."""
+    import warp as wp
+
+    import newton_vbd
+    from newton_vbd import usd
+
+    from . import measures
+
+    try:
+        device = wp.get_device(variant.device) if variant.device else wp.get_device()
+    except (ValueError, RuntimeError) as error:
+        raise UserError(f"unknown device {variant.device!r}: {_first_line(error)}") from None
+    path = variant.scene
+    scene = load_scene(path, newton_vbd.solvers()[variant.solver], device=device, overrides=variant.usd)
+    if variant.settings:
+        scene.settings = dataclasses.replace(scene.settings, **variant.settings)
+        usd.apply_model_settings(scene.model, scene.settings)
+    if variant.perturbation is not None:
+        variant.perturbation.apply(scene.model)
+    frames, substeps = scene.settings.frames, scene.settings.substeps
+    solver, iterations = make_run_solver(variant.solver, scene.model, variant.config)
+    sim = Simulation(scene, solver, substeps, device)
+
+    stem = stem or path.stem
+    outputs = Outputs(out, stem) if out is not None else None
+    with (
+        outputs.recording(scene.model, scene.fps) if outputs else _null_viewer() as viewer,
+        _progress(frames, stem, not progress) as bar,
+    ):
+        record = simulate(sim, frames, viewer, bar)
+    files = outputs.files if outputs else {}
+    summary = _summary(scene, variant.solver, sim, iterations, device, frames, record, files)
+    summary["work"] = _work(solver, iterations, record.frames_done * substeps)
+    summary["measures"] = measures.final_measures(scene.model, sim.state_0, solver)
+    if variant.reference_check:
+        summary["measures"].update(
+            measures.reference_step_error(
+                scene.model, lambda: make_run_solver(variant.solver, scene.model, variant.config)[0], sim.dt
+            )
+        )
+    if outputs:
+        outputs.write_pictures_and_summary(scene.model, record, summary)
+    return VariantResult(scene, sim, record, summary, files)
+
+
+def _work(solver, iterations: int, steps: int) -> dict:
+    """Sweeps and (adaptive) substeps per solver step: counted on the device with a tolerance."""
+    config = getattr(solver, "config", None)
+    if steps and config is not None and config.tolerance is not None and solver.adaptive is not None:
+        stats = solver.solve_stats()
+        return {
+            "steps": steps,
+            "sweeps_per_step": stats["total_iterations"] / stats["steps"] if stats["steps"] else None,
+            "substeps_per_step": stats["total_substeps"] / stats["steps"] if stats["steps"] else None,
+            "unconverged_steps": stats["unconverged_steps"],
+        }
+    return {"steps": steps, "sweeps_per_step": float(iterations), "substeps_per_step": 1.0, "unconverged_steps": 0}
+
+
+@contextmanager
+def _null_viewer():
+    import newton.viewer
+
+    yield newton.viewer.ViewerNull(num_frames=0)
 
 
 def simulate(sim: Simulation, frames: int, viewer, progress) -> Run:
@@ -430,36 +600,22 @@ class Outputs:
 
 
 def run(args: argparse.Namespace) -> int:
-    import warp as wp
-
-    import newton_vbd
-
-    path = resolve_scene(args.scene)
-    try:
-        device = wp.get_device(args.device) if args.device else wp.get_device()
-    except (ValueError, RuntimeError) as error:
-        raise UserError(f"unknown device {args.device!r}: {_first_line(error)}") from None
-    scene = load_scene(path, newton_vbd.solvers()[args.solver], device=device)
-    frames = args.frames or scene.settings.frames
-    substeps = args.substeps or scene.settings.substeps
-    solver, iterations = make_run_solver(args.solver, scene.model, args.iterations)
-    sim = Simulation(scene, solver, substeps, device)
-
-    outputs = Outputs(Path(args.out), path.stem)
-    with (
-        outputs.recording(scene.model, scene.fps) as viewer,
-        _progress(frames, path.stem, args.no_progress) as progress,
-    ):
-        record = simulate(sim, frames, viewer, progress)
-    summary = _summary(scene, args.solver, sim, iterations, device, frames, record, outputs.files)
-    outputs.write_pictures_and_summary(scene.model, record, summary)
-
+    settings = {k: v for k, v in (("frames", args.frames), ("substeps", args.substeps)) if v is not None}
+    variant = Variant(
+        resolve_scene(args.scene),
+        solver=args.solver,
+        config={"iterations": args.iterations} if args.iterations else {},
+        settings=settings,
+        device=args.device,
+    )
+    result = run_variant(variant, out=Path(args.out), progress=not args.no_progress)
+    record, summary = result.record, result.summary
     per_step = summary["time_per_step_s"]
     print(
-        f"{path.stem}: {record.frames_done} frames × {substeps} substeps"
+        f"{variant.scene.stem}: {record.frames_done} frames × {result.sim.substeps} substeps"
         f"{'' if per_step is None else f', {per_step * 1e3:.2f} ms/step'}"
         f"{'' if record.finite else ', NOT FINITE'}{', interrupted' if record.interrupted else ''}; "
-        f"wrote {', '.join(str(p) for p in outputs.files.values())}"
+        f"wrote {', '.join(str(p) for p in result.files.values())}"
     )
     if record.interrupted:
         return 130
