@@ -3,6 +3,7 @@
     newton-vbd run [SCENE.usda] ...    simulate a USD scene headless (newton_vbd.apps.run)
     newton-vbd scenes                  list the shipped USD scenes
     newton-vbd tradeoff ...            speed–accuracy trade-off study (newton_vbd.apps.tradeoff)
+    newton-vbd sweep FILE ...          a grid of scene and solver variants on Ray (newton_vbd.apps.sweep)
     newton-vbd newton-example NAME ... one of Newton's examples with our SolverVBD (newton_vbd.apps.newton_example)
 
 Errors the user can fix (a missing file, a bad option) print one line and exit non-zero.
@@ -18,6 +19,7 @@ SUBCOMMANDS = {
     "run": ("newton_vbd.apps.run", "simulate a USD scene headless and write its outputs"),
     "scenes": ("newton_vbd.apps.run", "list the shipped USD scenes"),
     "tradeoff": ("newton_vbd.apps.tradeoff", "measure accuracy against time for several solvers"),
+    "sweep": ("newton_vbd.apps.sweep", "run a sweep file's grid of scene and solver variants on Ray"),
     "newton-example": ("newton_vbd.apps.newton_example", "run one of Newton's examples with newton_vbd's SolverVBD"),
 }
 """Subcommand → (module, help). Each module provides ``add_arguments(parser, command)`` and

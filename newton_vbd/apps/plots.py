@@ -125,3 +125,88 @@ def tolerance_plot(path: str, title: str, rows: list[dict]) -> None:
     fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
     write_atomic(path, buffer.getvalue())
+
+
+def _axis_label(value) -> str:
+    if value is None:
+        return "none"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _finite_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def sweep_plots(rows: list[dict], axes: list[str], metrics, out_dir, title: str = "") -> list:
+    """One PNG per metric (``<out_dir>/<metric>.png``, atomically): a panel per axis of the sweep,
+    the metric against the axis value, one line per combination of the other axes' values. Rows of
+    status ``ok`` or ``not_finite`` with a finite value are plotted; a metric with one value for
+    all of them is not. Returns the paths written."""
+    from pathlib import Path
+
+    out_dir = Path(out_dir)
+    measured = [r for r in rows if r.get("status") in ("ok", "not_finite")]
+    axes = list(axes) or ["run"]
+    written = []
+    for metric in metrics:
+        points = [r for r in measured if _finite_number(r.get(metric))]
+        if len({r[metric] for r in points}) < 2:
+            continue  # nothing to see: no value, or the same for every run
+        fig, panels = plt.subplots(1, len(axes), figsize=(4.2 * len(axes) + 0.6, 3.6), squeeze=False)
+        for axis, ax in zip(axes, panels[0]):
+            values = sorted({json_key(r.get(axis)) for r in points})
+            numeric = all(_finite_number(r.get(axis)) for r in points)
+            others = [a for a in axes if a != axis]
+            groups: dict[str, list[dict]] = {}
+            for r in points:
+                label = ", ".join(f"{_short(a)}={_axis_label(r.get(a))}" for a in others)
+                groups.setdefault(label, []).append(r)
+            for label, group in groups.items():
+                if numeric:
+                    group.sort(key=lambda r: r[axis])
+                    xs = [r[axis] for r in group]
+                else:
+                    group.sort(key=lambda r: values.index(json_key(r.get(axis))))
+                    xs = [values.index(json_key(r.get(axis))) for r in group]
+                ax.plot(xs, [r[metric] for r in group], marker="o", markersize=4, label=label or None)
+            if numeric:
+                xs = [r[axis] for r in points]
+                if min(xs) > 0 and max(xs) >= 10 * min(xs):
+                    ax.set_xscale("log")
+            else:
+                ax.set_xticks(range(len(values)))
+                ax.set_xticklabels([_axis_label(json_value(v)) for v in values], fontsize=7)
+            ys = [r[metric] for r in points]
+            if min(ys) > 0 and max(ys) >= 100 * min(ys):
+                ax.set_yscale("log")
+            ax.set_xlabel(_short(axis))
+            ax.set_ylabel(metric)
+            ax.grid(True, which="both", alpha=0.3)
+            if 1 < len(groups) <= 8:
+                ax.legend(fontsize=6)
+        fig.suptitle(f"{title}: {metric}" if title else metric, fontsize=9)
+        fig.tight_layout()
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=90)
+        plt.close(fig)
+        path = out_dir / f"{metric}.png"
+        write_atomic(path, buffer.getvalue())
+        written.append(path)
+    return written
+
+
+def _short(axis: str) -> str:
+    """A USD attribute axis by its prim's name and attribute (``Beam.physics:youngsModulus``)."""
+    return axis.rsplit("/", 1)[-1] if axis.startswith("/") else axis
+
+
+def json_key(value) -> str:
+    import json
+
+    return json.dumps(value, sort_keys=True)
+
+
+def json_value(text: str):
+    import json
+
+    return json.loads(text)
