@@ -226,6 +226,15 @@ def test_a_dead_worker_is_retried_then_lost(local_ray, tmp_path):
     assert Path(attempts).read_text().count("attempt") == 3
 
 
+def test_shipped_sweeps_are_valid():
+    shipped = sweep_file.shipped_sweeps()
+    assert {"soft_cube_tolerance", "beam_stiffness"} <= set(shipped)
+    for name in shipped:
+        loaded = sweep_file.load(name)
+        assert len(loaded.runs) == 8 and len(loaded.axes) >= 2, name
+        assert len({r.key for r in loaded.runs}) == len(loaded.runs)
+
+
 KE_RTOL = 1e-6  # float32 masses and velocities summed in float64
 VOLUME_ATOL = 1e-5  # det F of float32 positions and rest matrices
 

@@ -3,7 +3,8 @@
     newton-vbd sweep FILE [--out DIR] [--workers N] [--address ADDR] [--gpus-per-run F]
                           [--retries R] [--keep-outputs] [--no-progress]
 
-FILE is a TOML sweep (:mod:`newton_vbd.apps.sweep_file`); it is checked completely before
+FILE is a TOML sweep (:mod:`newton_vbd.apps.sweep_file`) or the name of a shipped one
+(``usd_scenes/sweeps/``: ``soft_cube_tolerance``, ``beam_stiffness``); it is checked completely before
 anything runs. Without ``--address`` (or ``$RAY_ADDRESS``) an embedded local Ray with ``--workers``
 CPUs runs the variants on this machine; with one, the sweep joins that cluster as it is (every
 node needs this package installed; the scene travels with each task). Each run is one task of
@@ -86,7 +87,7 @@ DEFAULT_RETRIES = 2
 
 
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
-    parser.add_argument("file", help="the sweep file (TOML, see usd_scenes/sweeps/)")
+    parser.add_argument("file", help="a sweep file (TOML) or a shipped sweep's name (usd_scenes/sweeps/)")
     parser.add_argument("--out", default=None, help="output directory (default: out/sweep_<name>)")
     parser.add_argument(
         "--workers", type=_positive_int, default=None, help="runs at once (local Ray: its CPUs; default: all cores)"

@@ -258,8 +258,9 @@ class _Checker:
 
 
 def load(file) -> Sweep:
-    """Read and check the sweep ``file``; every run is checked against VBDConfig, SceneSettings and
-    the scene's stage (its prims and attributes, each override value set on it) before returning.
+    """Read and check the sweep ``file`` (a path, or the name of a shipped sweep); every run is checked
+    against VBDConfig, SceneSettings and the scene's stage (its prims and attributes, each override
+    value set on it) before returning.
 
     Raises:
         SweepFileError: naming the file, the line and the fix.
@@ -268,7 +269,11 @@ def load(file) -> Sweep:
 
     path = Path(file)
     if not path.is_file():
-        raise SweepFileError(f"sweep file {path} not found")
+        shipped = shipped_sweeps()
+        if str(file) not in shipped:
+            hint = f"; shipped sweeps: {', '.join(shipped)}" if shipped else ""
+            raise SweepFileError(f"sweep file {path} not found{hint}")
+        path = shipped[str(file)]
     text = path.read_text()
     check = _Checker(path, text)
     try:
@@ -360,6 +365,13 @@ def load(file) -> Sweep:
     return Sweep(
         path, name, scene, scene_sha256, reference_check, spread["position"], spread["velocity"], runs, varying, sources
     )
+
+
+def shipped_sweeps() -> dict[str, Path]:
+    """Name → path of the sweeps shipped with the scenes (``usd_scenes/sweeps/*.toml``)."""
+    from . import run as runner
+
+    return {p.stem: p for p in sorted((runner.scenes_dir() / "sweeps").glob("*.toml"))}
 
 
 def _resolve_scene(path: Path, scene: str, check: _Checker) -> Path:
