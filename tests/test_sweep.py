@@ -226,6 +226,33 @@ def test_a_dead_worker_is_retried_then_lost(local_ray, tmp_path):
     assert Path(attempts).read_text().count("attempt") == 3
 
 
+def test_ctrl_c_keeps_the_finished_rows(local_ray, tmp_path, monkeypatch):
+    def slow_three(task):
+        """The run with 3 iterations outlasts the test (until it is cancelled)."""
+        if task["row"].get("iterations") == 3:
+            time.sleep(TEST_TIMEOUT_S)
+        return importlib.import_module("newton_vbd.apps.sweep").execute(task)
+
+    add = sweep.ResultsStore.add
+
+    def add_then_interrupt(self, row):
+        add(self, row)
+        raise KeyboardInterrupt  # as if Ctrl-C came right after the first row was written
+
+    file = _write(tmp_path, GRID.replace(f'"{E}" = [1e5, 1e6]', "").replace("[4, 8]", "[3, 4]"))
+    monkeypatch.setattr(sweep.ResultsStore, "add", add_then_interrupt)
+    start = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep(file, out=tmp_path / "out", workers=2, task=slow_three)
+    assert time.monotonic() - start < TEST_TIMEOUT_S / 2  # the sleeping run was cancelled, not waited for
+    (row,) = _rows(tmp_path / "out")
+    assert row["iterations"] == 4 and row["status"] == "ok"
+
+    monkeypatch.setattr(sweep.ResultsStore, "add", add)
+    again = sweep.run_sweep(file, out=tmp_path / "out", workers=2)
+    assert (again["skipped"], again["ok"]) == (1, 1)
+
+
 def test_shipped_sweeps_are_valid():
     shipped = sweep_file.shipped_sweeps()
     assert {"soft_cube_tolerance", "beam_stiffness"} <= set(shipped)
