@@ -11,6 +11,9 @@ INITIALIZATIONS = ("previous", "inertia", "inertia_acceleration", "adaptive")
 
 COLORINGS = ("auto", "model", "recolor")
 
+COARSE_INTERPOLATIONS = ("smoothed", "constant")
+"""Interpolations of :attr:`VBDConfig.coarse_interpolation` (see :mod:`newton_vbd.coarse`)."""
+
 TOLERANCE_MEASURES = ("residual", "loss")
 """Convergence measures of :attr:`VBDConfig.tolerance` (see :mod:`newton_vbd.convergence`)."""
 
@@ -190,6 +193,18 @@ class VBDConfig:
     line_search_steps: int = 8
     """Halvings tried by the line search before the vertex keeps its position."""
 
+    coarse_levels: int = 0
+    """Coarse levels below the mesh (:mod:`newton_vbd.coarse`): after each fine sweep every level
+    moves groups of vertices at once (aggregates of the vertex graph, interpolated by
+    :attr:`coarse_interpolation`), with the Galerkin block of the fine energy and a descent check
+    on G, so the smooth long-range error of stiff or fine meshes falls in fewer sweeps. 0 (the
+    default): the fine solve only. A level that would not coarsen further is not built."""
+
+    coarse_interpolation: str = "smoothed"
+    """How a coarse DOF moves its fine vertices: ``"smoothed"`` (smoothed aggregation: weights
+    of one damped-Jacobi pass over the piecewise-constant aggregates, overlapping hat functions)
+    or ``"constant"`` (each aggregate moves rigidly in translation)."""
+
     det_epsilon: float = 1.0e-12
     """A vertex skips its step when |det H| ≤ det_epsilon · (tr H / 3)³ (H near singular)."""
 
@@ -276,6 +291,14 @@ class VBDConfig:
             raise ValueError(f"VBDConfig.chebyshev_rho must be None or in (0, 1), got {rho!r}")
         if not isinstance(self.line_search_steps, int) or self.line_search_steps < 1:
             raise ValueError(f"VBDConfig.line_search_steps must be an int >= 1, got {self.line_search_steps!r}")
+        levels = self.coarse_levels
+        if isinstance(levels, bool) or not isinstance(levels, int) or levels < 0:
+            raise ValueError(f"VBDConfig.coarse_levels must be an int >= 0, got {levels!r}")
+        if self.coarse_interpolation not in COARSE_INTERPOLATIONS:
+            raise ValueError(
+                f"VBDConfig.coarse_interpolation must be one of {COARSE_INTERPOLATIONS}, "
+                f"got {self.coarse_interpolation!r}"
+            )
         if not (math.isfinite(self.det_epsilon) and self.det_epsilon >= 0.0):
             raise ValueError(f"VBDConfig.det_epsilon must be finite and >= 0, got {self.det_epsilon!r}")
         if self.coloring not in COLORINGS:

@@ -5,7 +5,7 @@
 
     initialize   inertial target y and initial guess (Sec. 3.7), step-start collisions (line 2)
     iterate      (collide every collision_interval, line 5) → each color: block solve (lines 7–11)
-                 → Chebyshev (Sec. 3.8) → convergence record
+                 → (coarse levels, newton_vbd.coarse) → Chebyshev (Sec. 3.8) → convergence record
     finalize     velocities v = (x − xᵗ)/h
 
 Construction does the host work once: validation, coloring, element upload (one entry of
@@ -22,6 +22,7 @@ import warp as wp
 from newton import Model, State, StateFlags
 
 from . import coloring
+from .coarse import CoarseSpace
 from .config import VBDConfig
 from .contacts import ContactStage
 from .convergence import (
@@ -75,6 +76,11 @@ class ParticleSystem:
         self.block_solve = make_block_solve_kernel(self.flags, config.line_search, self.contact_flags)
         self.lane_block_solve = make_lane_block_solve_kernel(self.flags, self.contact_flags)
         self.color_lanes = [self._lanes(int(g.shape[0])) for g in self.color_groups]
+        self.coarse = (
+            CoarseSpace(model, self.topology, self.active, self.flags, config, self.device)
+            if config.coarse_levels
+            else None
+        )
         self._init_mode = INIT_MODE[config.initialization]
         self._omegas = (
             chebyshev_weights(config.chebyshev_rho, config.iterations) if config.chebyshev_rho is not None else None
@@ -172,6 +178,8 @@ class ParticleSystem:
         self.contacts.redetect(n, state_in, state_out.particle_q)
         for color in range(len(self.color_groups)):
             self._solve_color(color, state_in, state_out, dt)
+        if self.coarse is not None:
+            self.coarse.sweep(self, state_in, state_out, dt)
         if self._omegas is not None:
             self._accelerate(n, state_in, state_out)
         self.record_convergence(n + 1, state_in, state_out, dt)

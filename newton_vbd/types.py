@@ -190,3 +190,33 @@ class BodyCoupling:
     h_xt: wp.array[wp.mat33]
     h_tt: wp.array[wp.mat33]
     pose: wp.array[wp.transform]  # body_q when cleared: the linearization point
+
+
+# ---------------------------------------------------------------- coarse levels
+
+
+@wp.struct
+class CoarseElements:
+    """Per coarse degree of freedom (CSR): the elements of one kind its move deforms, with the
+    interpolation weight of each element corner (0 for a corner outside its support)."""
+
+    offsets: wp.array[wp.int32]
+    entries: wp.array[wp.int32]  # element index
+    weights: wp.array[wp.vec4]  # w_a of corners a = 0..3 (unused corners 0)
+    # (C,) end of DOF c's deformed elements; the rest of its list, offsets[c + 1] - deformed_end[c]
+    # elements whose corners all have one weight, only translates (no energy change) unless a
+    # corner is held out of the move at run time.
+    deformed_end: wp.array[wp.int32]
+
+
+@wp.struct
+class CoarseLevel:
+    """One coarse level (:mod:`newton_vbd.coarse`): coarse DOF c moves fine vertex i by w_ic u_c."""
+
+    support_offsets: wp.array[wp.int32]  # (C + 1,) CSR over the fine vertices a DOF moves
+    support_vertices: wp.array[wp.int32]
+    support_weights: wp.array[float]  # w_ic > 0
+    springs: CoarseElements
+    triangles: CoarseElements
+    bending: CoarseElements
+    tets: CoarseElements

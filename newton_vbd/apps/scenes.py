@@ -142,6 +142,51 @@ def stretch_release(size: int = 1, stiffer: float = 1.0, stretch: float = 1.5) -
     )
 
 
+def stretched_beam(cells: int = 3, stiffer: float = 1.0, stretch: float = 1.3) -> Scene:
+    """A cantilever released from a stretch (issue 18's beam): one step h = 33 ms, no gravity.
+
+    1.2 m × 0.3 m × 0.3 m of 4·cells × cells × cells Neo-Hookean cells (12×3×3 at the default),
+    μ = 1e5 Pa and λ = 1e6 Pa times ``stiffer``, density 1000 kg/m³, the x = 0 face fixed; the
+    initial state stretches x by ``stretch`` away from the fixed face. Gauss–Seidel needs
+    hundreds of sweeps for the 10× stiffer one: the recoil is the smoothest mode of the beam.
+    """
+    builder = newton.ModelBuilder(gravity=wp.vec3(0.0, 0.0, 0.0))
+    cell = 0.3 / cells
+    builder.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, 0.0),
+        dim_x=4 * cells,
+        dim_y=cells,
+        dim_z=cells,
+        cell_x=cell,
+        cell_y=cell,
+        cell_z=cell,
+        density=1000.0,
+        k_mu=1.0e5 * stiffer,
+        k_lambda=1.0e6 * stiffer,
+        k_damp=0.0,
+        fix_left=True,
+    )
+
+    def prepare(model: newton.Model, state: newton.State) -> None:
+        q = model.particle_q.numpy()
+        q[:, 0] *= stretch  # the fixed face is x = 0
+        state.particle_q.assign(q.astype(np.float32))
+
+    name = "stretched_beam" + ("" if stiffer == 1.0 else f"_x{stiffer:g}")
+    return Scene(
+        name,
+        builder,
+        dt=1.0 / 30.0,
+        substeps=1,
+        iterations=50,
+        prepare_state=prepare,
+        description=f"{4 * cells}×{cells}×{cells} cantilever released from {stretch}× stretch, "
+        f"μ = {1e5 * stiffer:.0e} Pa",
+    )
+
+
 def heavy_chain(links: int = 20, mass_ratio: float = 1000.0, stiffness: float = 1.0e8, spacing: float = 0.1) -> Scene:
     """A hanging chain of ``links`` particles, the top fixed, the bottom ``mass_ratio``× heavier (Fig. 21).
 
@@ -380,6 +425,7 @@ CONTACT_SCENES = {"soft_cube_drop": soft_cube_drop, "squeeze": squeeze, "cloth_o
 SCENES = {
     "beam": beam,
     "stretch_release": stretch_release,
+    "stretched_beam": stretched_beam,
     "heavy_chain": heavy_chain,
     "hanging_cloth": hanging_cloth,
     "elastic_pendulum": elastic_pendulum,
@@ -393,6 +439,8 @@ PRESETS: dict[str, Callable[[int], Scene]] = {
     "beam_stiff": lambda size: beam(size, "stiff"),
     "stretch_release": lambda size: stretch_release(size, 1.0),
     "stretch_release_x10": lambda size: stretch_release(size, 10.0),
+    "stretched_beam": lambda size: stretched_beam(3 * size),
+    "stretched_beam_x10": lambda size: stretched_beam(3 * size, 10.0),
     "hanging_cloth": lambda size: hanging_cloth(size),
     "hanging_cloth_springs": lambda size: hanging_cloth(size, spring_stiffness=1.0e3),
     "heavy_chain": lambda size: heavy_chain(links=20 * size),

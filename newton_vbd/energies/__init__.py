@@ -47,6 +47,11 @@ Each module provides, with one argument order (STYLE habit 2):
         −∂E/∂x_corner and a positive semi-definite 3×3 block of ∂²E/∂x_corner²:
         exact where the exact block is PSD, otherwise the exact block with its
         indefinite part clamped (each file says which term).
+    <name>_coarse_force_hessian(element, w, x, x_prev, data, dt) -> (vec3, mat33)
+    <name>_coarse_energy(element, w, u, x, x_prev, data, dt) -> float
+        the same two for the move x_a += w_a u of every corner a at once (w: vec4 of
+        corner weights): the Galerkin block wᵀ H_e w of a coarse degree of freedom
+        (:mod:`newton_vbd.coarse`) and the energy after its move.
 """
 
 from __future__ import annotations
@@ -74,6 +79,11 @@ class ElementKind:
     """``wp.func (element, corner, p, x, x_prev, data, dt) -> float``"""
     force_hessian: Callable
     """``wp.func (element, corner, x, x_prev, data, dt) -> (vec3, mat33)``"""
+    coarse_force_hessian: Callable
+    """``wp.func (element, w, x, x_prev, data, dt) -> (vec3, mat33)``: the same for the move
+    x_a += w_a u of all corners at once (``w`` a vec4 of corner weights; :mod:`newton_vbd.coarse`)."""
+    coarse_energy: Callable
+    """``wp.func (element, w, u, x, x_prev, data, dt) -> float``: E after the move x_a += w_a u."""
     view: Callable
     """``wp.func (elements) -> (data, adjacency)``: the kind's fields of ``Elements``."""
     upload: Callable
@@ -99,6 +109,8 @@ def _kind(module: ModuleType, name: str, corners: int, newton: str, data_type: t
         data_type,
         get("energy"),
         get("force_hessian"),
+        get("coarse_force_hessian"),
+        get("coarse_energy"),
         get("view"),
         get("upload"),
         get("active"),

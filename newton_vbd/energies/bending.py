@@ -61,6 +61,27 @@ def _positions(element: int, x: wp.array[wp.vec3], data: BendingData):
 
 
 @wp.func
+def _energy_at(
+    element: int,
+    o0: wp.vec3,
+    o1: wp.vec3,
+    v0: wp.vec3,
+    v1: wp.vec3,
+    x_prev: wp.array[wp.vec3],
+    data: BendingData,
+    dt: float,
+) -> float:
+    theta = _dihedral(o0, o1, v0, v1)
+    p0, p1, p2, p3 = _positions(element, x_prev, data)
+    rest_length = data.rest_length[element]
+    bend = theta - data.rest_angle[element]
+    rate = _wrap_angle(theta - _dihedral(p0, p1, p2, p3))
+    return (
+        0.5 * rest_length * (data.properties[element, 0] * bend * bend + data.properties[element, 1] / dt * rate * rate)
+    )
+
+
+@wp.func
 def bending_energy(
     element: int,
     corner: int,
@@ -81,25 +102,14 @@ def bending_energy(
         v0 = p
     elif corner == 3:
         v1 = p
-    theta = _dihedral(o0, o1, v0, v1)
-    p0, p1, p2, p3 = _positions(element, x_prev, data)
-    rest_length = data.rest_length[element]
-    bend = theta - data.rest_angle[element]
-    rate = _wrap_angle(theta - _dihedral(p0, p1, p2, p3))
-    return (
-        0.5 * rest_length * (data.properties[element, 0] * bend * bend + data.properties[element, 1] / dt * rate * rate)
-    )
+    return _energy_at(element, o0, o1, v0, v1, x_prev, data, dt)
 
 
 @wp.func
-def bending_force_hessian(
-    element: int,
-    corner: int,
-    x: wp.array[wp.vec3],
-    x_prev: wp.array[wp.vec3],
-    data: BendingData,
-    dt: float,
+def _force_hessian_w(
+    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
 ):
+    """−∂E/∂u and the Gauss–Newton block for the move x_a += w_a u (a corner: w its unit vector)."""
     if data.indices[element, 0] < 0 or data.indices[element, 1] < 0:
         return wp.vec3(0.0), wp.mat33(0.0)
     o0, o1, v0, v1 = _positions(element, x, data)
@@ -115,14 +125,14 @@ def bending_force_hessian(
     a1 = n1 / n1_sq
     a2 = n2 / n2_sq
     grad_theta = wp.vec3(0.0)
-    if corner == 0:
-        grad_theta = -le * a1
-    elif corner == 1:
-        grad_theta = -le * a2
-    elif corner == 2:
-        grad_theta = -(wp.dot(o0 - v1, e_hat) * a1 + wp.dot(o1 - v1, e_hat) * a2)
-    elif corner == 3:
-        grad_theta = wp.dot(o0 - v0, e_hat) * a1 + wp.dot(o1 - v0, e_hat) * a2
+    if w[0] != 0.0:
+        grad_theta += w[0] * (-le * a1)
+    if w[1] != 0.0:
+        grad_theta += w[1] * (-le * a2)
+    if w[2] != 0.0:
+        grad_theta += w[2] * (-(wp.dot(o0 - v1, e_hat) * a1 + wp.dot(o1 - v1, e_hat) * a2))
+    if w[3] != 0.0:
+        grad_theta += w[3] * (wp.dot(o0 - v0, e_hat) * a1 + wp.dot(o1 - v0, e_hat) * a2)
     theta = wp.atan2(wp.dot(wp.cross(n1, n2), e_hat), wp.dot(n1, n2))
     p0, p1, p2, p3 = _positions(element, x_prev, data)
     k = data.properties[element, 0]
@@ -132,6 +142,39 @@ def bending_force_hessian(
         k * (theta - data.rest_angle[element]) + kd_h * _wrap_angle(theta - _dihedral(p0, p1, p2, p3))
     )
     return -dE_dtheta * grad_theta, (rest_length * (k + kd_h)) * wp.outer(grad_theta, grad_theta)
+
+
+@wp.func
+def bending_force_hessian(
+    element: int,
+    corner: int,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    data: BendingData,
+    dt: float,
+):
+    w = wp.vec4(0.0)
+    w[corner] = 1.0
+    return _force_hessian_w(element, w, x, x_prev, data, dt)
+
+
+@wp.func
+def bending_coarse_force_hessian(
+    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
+):
+    """−∂E/∂u and the Gauss–Newton block k̃ L₀ (∇θ·w)(∇θ·w)ᵀ of the move x_a += w_a u, ∇θ·w = Σ_a w_a ∂θ/∂x_a."""
+    return _force_hessian_w(element, w, x, x_prev, data, dt)
+
+
+@wp.func
+def bending_coarse_energy(
+    element: int, w: wp.vec4, u: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
+) -> float:
+    """E of ``element`` after the move x_a += w_a u."""
+    if data.indices[element, 0] < 0 or data.indices[element, 1] < 0:
+        return 0.0
+    o0, o1, v0, v1 = _positions(element, x, data)
+    return _energy_at(element, o0 + w[0] * u, o1 + w[1] * u, v0 + w[2] * u, v1 + w[3] * u, x_prev, data, dt)
 
 
 # ---------------------------------------------------------------- model side (the element-kind table)

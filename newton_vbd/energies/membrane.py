@@ -74,6 +74,21 @@ def _strain_prev(element: int, x_prev: wp.array[wp.vec3], data: TriangleData) ->
 
 
 @wp.func
+def _energy_of_strain(element: int, G: wp.mat22, x_prev: wp.array[wp.vec3], data: TriangleData, dt: float) -> float:
+    mu = data.materials[element, 0]
+    lam = data.materials[element, 1]
+    if mu == 0.0 and lam == 0.0:
+        return 0.0
+    area = data.area[element]
+    trace = G[0, 0] + G[1, 1]
+    energy = area * (mu * _frobenius_sq(G) + 0.5 * lam * trace * trace)
+    kd = data.materials[element, 2]
+    if kd > 0.0:
+        energy += 2.0 * kd * area / dt * _frobenius_sq(G - _strain_prev(element, x_prev, data))
+    return energy
+
+
+@wp.func
 def membrane_energy(
     element: int,
     corner: int,
@@ -92,29 +107,17 @@ def membrane_energy(
         x1 = p
     elif corner == 2:
         x2 = p
-    mu = data.materials[element, 0]
-    lam = data.materials[element, 1]
-    if mu == 0.0 and lam == 0.0:
+    if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
         return 0.0
     f0, f1, G = _green_strain(x0, x1, x2, data.Dm_inv[element])
-    area = data.area[element]
-    trace = G[0, 0] + G[1, 1]
-    energy = area * (mu * _frobenius_sq(G) + 0.5 * lam * trace * trace)
-    kd = data.materials[element, 2]
-    if kd > 0.0:
-        energy += 2.0 * kd * area / dt * _frobenius_sq(G - _strain_prev(element, x_prev, data))
-    return energy
+    return _energy_of_strain(element, G, x_prev, data, dt)
 
 
 @wp.func
-def membrane_force_hessian(
-    element: int,
-    corner: int,
-    x: wp.array[wp.vec3],
-    x_prev: wp.array[wp.vec3],
-    data: TriangleData,
-    dt: float,
+def _force_hessian_d(
+    element: int, d: wp.vec2, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
 ):
+    """−∂E/∂u and the PSD block of ∂²E/∂u² for the move δF = u dᵀ (a corner's d or a coarse Σ_a w_a d_a)."""
     if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
         return wp.vec3(0.0), wp.mat33(0.0)
     Dm_inv = data.Dm_inv[element]
@@ -130,13 +133,57 @@ def membrane_force_hessian(
         mu_d = 2.0 * kd * area / dt
         S += 2.0 * mu_d * (G - _strain_prev(element, x_prev, data))
         mu += mu_d
-    d = _corner_weights(Dm_inv, corner)
     Sd = S * d
     Fd = f0 * d[0] + f1 * d[1]
     FFt = wp.outer(f0, f0) + wp.outer(f1, f1)
     hessian = mu * (wp.dot(d, d) * FFt + wp.outer(Fd, Fd)) + lam * wp.outer(Fd, Fd)
     hessian += wp.max(wp.dot(d, Sd), 0.0) * wp.identity(n=3, dtype=float)
     return -(f0 * Sd[0] + f1 * Sd[1]), hessian
+
+
+@wp.func
+def membrane_force_hessian(
+    element: int,
+    corner: int,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    data: TriangleData,
+    dt: float,
+):
+    return _force_hessian_d(element, _corner_weights(data.Dm_inv[element], corner), x, x_prev, data, dt)
+
+
+@wp.func
+def _coarse_d(Dm_inv: wp.mat22, w: wp.vec4) -> wp.vec2:
+    """Σ_a w_a d_a: the move x_a += w_a u changes F by u (Σ_a w_a d_a)ᵀ."""
+    return wp.transpose(Dm_inv) * wp.vec2(w[1] - w[0], w[2] - w[0])
+
+
+@wp.func
+def membrane_coarse_force_hessian(
+    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
+):
+    """−∂E/∂u and the PSD block of ∂²E/∂u² of the move x_a += w_a u (the corner formula with Σ_a w_a d_a)."""
+    return _force_hessian_d(element, _coarse_d(data.Dm_inv[element], w), x, x_prev, data, dt)
+
+
+@wp.func
+def membrane_coarse_energy(
+    element: int, w: wp.vec4, u: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
+) -> float:
+    """E of ``element`` after the move x_a += w_a u."""
+    if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
+        return 0.0
+    Dm_inv = data.Dm_inv[element]
+    d = _coarse_d(Dm_inv, w)
+    f0, f1, G = _green_strain(
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
+    )
+    f0 = f0 + d[0] * u
+    f1 = f1 + d[1] * u
+    g01 = 0.5 * wp.dot(f0, f1)
+    G = wp.mat22(0.5 * (wp.dot(f0, f0) - 1.0), g01, g01, 0.5 * (wp.dot(f1, f1) - 1.0))
+    return _energy_of_strain(element, G, x_prev, data, dt)
 
 
 # ---------------------------------------------------------------- model side (the element-kind table)

@@ -69,6 +69,26 @@ def spring_force_hessian(
     return -s * n, hessian
 
 
+@wp.func
+def spring_coarse_force_hessian(
+    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: SpringData, dt: float
+):
+    """−∂E/∂u and the PSD block of ∂²E/∂u² of the move x_a += w_a u, x_b += w_b u: E depends on
+    x_a − x_b only, which moves by (w_a − w_b) u, so both are corner 0's times (w_a − w_b)ⁿ."""
+    s = w[0] - w[1]
+    f, h = spring_force_hessian(element, 0, x, x_prev, data, dt)
+    return s * f, (s * s) * h
+
+
+@wp.func
+def spring_coarse_energy(
+    element: int, w: wp.vec4, u: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: SpringData, dt: float
+) -> float:
+    """E of ``element`` after the move x_a += w_a u (corner 0 carries the relative move)."""
+    a = data.indices[element, 0]
+    return spring_energy(element, 0, x[a] + (w[0] - w[1]) * u, x, x_prev, data, dt)
+
+
 # ---------------------------------------------------------------- model side (the element-kind table)
 
 

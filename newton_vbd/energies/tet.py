@@ -76,6 +76,36 @@ def _frobenius_sq(A: wp.mat33) -> float:
 
 
 @wp.func
+def _energy_of_F(element: int, F: wp.mat33, x_prev: wp.array[wp.vec3], data: TetData, dt: float) -> float:
+    """E of ``element`` at deformation gradient F (a disabled element: 0)."""
+    mu = data.materials[element, 0]
+    lam = data.materials[element, 1] + mu
+    if mu == 0.0 and data.materials[element, 1] == 0.0:
+        return 0.0
+    volume = data.rest_volume[element]
+    energy = float(0.0)
+    if lam > 0.0:
+        alpha = 1.0 + mu / lam
+        dJ = wp.determinant(F) - alpha
+        energy = volume * (0.5 * mu * (wp.ddot(F, F) - 3.0) + 0.5 * lam * dJ * dJ - 0.5 * mu * mu / lam)
+    kd = data.materials[element, 2]
+    if kd > 0.0:
+        energy += 2.0 * kd * volume / dt * _frobenius_sq(_green_strain(F) - _strain_prev(element, x_prev, data))
+    return energy
+
+
+@wp.func
+def _element_F(element: int, x: wp.array[wp.vec3], data: TetData) -> wp.mat33:
+    return _deformation(
+        x[data.indices[element, 0]],
+        x[data.indices[element, 1]],
+        x[data.indices[element, 2]],
+        x[data.indices[element, 3]],
+        data.Dm_inv[element],
+    )
+
+
+@wp.func
 def tet_energy(
     element: int,
     corner: int,
@@ -97,43 +127,17 @@ def tet_energy(
         x2 = p
     elif corner == 3:
         x3 = p
-    mu = data.materials[element, 0]
-    lam = data.materials[element, 1] + mu
-    if mu == 0.0 and data.materials[element, 1] == 0.0:
-        return 0.0
-    F = _deformation(x0, x1, x2, x3, data.Dm_inv[element])
-    volume = data.rest_volume[element]
-    energy = float(0.0)
-    if lam > 0.0:
-        alpha = 1.0 + mu / lam
-        dJ = wp.determinant(F) - alpha
-        energy = volume * (0.5 * mu * (wp.ddot(F, F) - 3.0) + 0.5 * lam * dJ * dJ - 0.5 * mu * mu / lam)
-    kd = data.materials[element, 2]
-    if kd > 0.0:
-        energy += 2.0 * kd * volume / dt * _frobenius_sq(_green_strain(F) - _strain_prev(element, x_prev, data))
-    return energy
+    return _energy_of_F(element, _deformation(x0, x1, x2, x3, data.Dm_inv[element]), x_prev, data, dt)
 
 
 @wp.func
-def tet_force_hessian(
-    element: int,
-    corner: int,
-    x: wp.array[wp.vec3],
-    x_prev: wp.array[wp.vec3],
-    data: TetData,
-    dt: float,
+def _force_hessian_m(
+    element: int, m: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TetData, dt: float
 ):
+    """−∂E/∂u and ∂²E/∂u² for the move δF = u mᵀ (a corner's m, or a coarse direction's Σ_a w_a m_a)."""
     if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
         return wp.vec3(0.0), wp.mat33(0.0)
-    Dm_inv = data.Dm_inv[element]
-    F = _deformation(
-        x[data.indices[element, 0]],
-        x[data.indices[element, 1]],
-        x[data.indices[element, 2]],
-        x[data.indices[element, 3]],
-        Dm_inv,
-    )
-    m = _corner_weights(Dm_inv, corner)
+    F = _element_F(element, x, data)
     volume = data.rest_volume[element]
     mu = data.materials[element, 0]
     lam = data.materials[element, 1] + mu
@@ -158,6 +162,42 @@ def tet_force_hessian(
         hessian += mu_d * (wp.dot(m, m) * (F * wp.transpose(F)) + wp.outer(Fm, Fm))
         hessian += wp.max(wp.dot(m, Sm), 0.0) * wp.identity(n=3, dtype=float)
     return -grad, hessian
+
+
+@wp.func
+def tet_force_hessian(
+    element: int,
+    corner: int,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    data: TetData,
+    dt: float,
+):
+    return _force_hessian_m(element, _corner_weights(data.Dm_inv[element], corner), x, x_prev, data, dt)
+
+
+@wp.func
+def _coarse_m(Dm_inv: wp.mat33, w: wp.vec4) -> wp.vec3:
+    """Σ_a w_a m_a: the move x_a += w_a u changes F by u (Σ_a w_a m_a)ᵀ."""
+    return wp.transpose(Dm_inv) * wp.vec3(w[1] - w[0], w[2] - w[0], w[3] - w[0])
+
+
+@wp.func
+def tet_coarse_force_hessian(
+    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TetData, dt: float
+):
+    """−∂E/∂u and ∂²E/∂u² of the move x_a += w_a u: the corner formulas with m = Σ_a w_a m_a, exact
+    for the same reason (δF = u mᵀ is rank one, so det(F + u mᵀ) is affine in u)."""
+    return _force_hessian_m(element, _coarse_m(data.Dm_inv[element], w), x, x_prev, data, dt)
+
+
+@wp.func
+def tet_coarse_energy(
+    element: int, w: wp.vec4, u: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TetData, dt: float
+) -> float:
+    """E of ``element`` after the move x_a += w_a u."""
+    F = _element_F(element, x, data) + wp.outer(u, _coarse_m(data.Dm_inv[element], w))
+    return _energy_of_F(element, F, x_prev, data, dt)
 
 
 # ---------------------------------------------------------------- model side (the element-kind table)

@@ -1,0 +1,514 @@
+"""Coarse levels: a multi-resolution correction of the VBD sweep (``VBDConfig.coarse_levels``).
+
+Gauss–Seidel over vertices moves information one element per sweep, so the smooth, long-range
+part of the error (a stretched beam's recoil) takes hundreds of sweeps on stiff or fine meshes.
+A coarse degree of freedom (DOF) c moves a group of fine vertices at once, x_i += w_ic u_c,
+and solves for its 3-vector u_c the way a vertex does (paper Algorithm 1, lines 7–11), on the
+same objective G:
+
+    f_c = Σ_i w_ic f_i                        (the restricted fine force)
+    H_c = Σ_i w_ic² m_i/h² I + Σ_e w_eᵀ H_e w_e  (the Galerkin block Pᵀ H P of DOF c)
+    u_c = H_c⁻¹ f_c, halved until G decreases
+
+where w_e are the weights of element e's corners. Each element kind gives its block for a
+weighted move of all its corners (``<kind>_coarse_force_hessian`` in :mod:`newton_vbd.energies`):
+for tets and triangles the move changes F by u (Σ_a w_a m_a)ᵀ, so the block is the corner
+formula with m = Σ_a w_a m_a — exact, off-diagonal couplings inside the element included.
+
+**Descent is kept.** Each DOF compares G before and after its move over exactly the terms the
+move changes (its support's inertia and the elements it deforms) and halves u_c until G
+decreases (at most ``VBDConfig.line_search_steps`` times, else it keeps still). DOFs of one
+color share no vertex and no element, so their local decreases add up to a decrease of G:
+no coarse move raises G, and no host read is needed (the check is inside the kernel, so the
+step stays one capturable graph).
+
+**Coarse space** (built once on the host, NumPy/SciPy): greedy aggregation of the vertex graph
+(Vaněk, Mandel, Brezina 1996: a root vertex with its unaggregated neighbours, then the rest
+joins its most connected neighbouring aggregate), repeated on the aggregate graph for each
+further level; the interpolation to the fine vertices is the product of the levels'
+prolongators, each the piecewise-constant one smoothed by one damped-Jacobi pass of its
+level's graph Laplacian (``coarse_interpolation="smoothed"``: overlapping, roughly linear
+hat functions, which represent a smooth stretch without the staircase of constant pieces),
+or left constant (``"constant"``). Fixed vertices carry weight 0 (Dirichlet: the smoothing
+lets the weights fall off towards them), aggregation follows only edges inside one world, so
+no coarse DOF spans two worlds, and aggregates of one vertex are dropped (the fine solve
+already moves it alone).
+
+Vertices in contact this step (any particle–shape, vertex–triangle or edge–edge slot) and
+vertices fixed at run time are held out of coarse moves: their weight is taken as 0, so the
+contact terms are untouched by a coarse move and the descent check stays exact.
+
+Per iteration, after the fine sweep, each level is swept once, its colors in turn (see
+:data:`LEVEL_ORDER` for the order measured).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import scipy.sparse as sp
+import warp as wp
+from newton import ParticleFlags
+
+from . import coloring
+from .energies import KINDS, ElementKind
+from .particle_solve import scene_kinds
+from .types import MODULE_OPTIONS, CoarseElements, CoarseLevel, ElementFlags, Elements
+
+SMOOTHING_OMEGA = 2.0 / 3.0
+"""Damped-Jacobi weight of the prolongator smoothing (the usual smoothed-aggregation choice)."""
+
+MIN_WEIGHT = 1.0e-2
+"""Composite interpolation weights below this are dropped: they widen a DOF's support (and its
+cost) for a move too small to matter; any weights give a valid, descent-checked coarse move."""
+
+UNIT_SNAP = 1.0e-6
+"""Weights this close to 1 are set to 1, so an element inside an aggregate is seen to translate
+only (its corners' float32 weights exactly equal) and is skipped by the coarse solve."""
+
+
+# ---------------------------------------------------------------------------------------
+# Host side: aggregation, interpolation, element lists, coloring
+# ---------------------------------------------------------------------------------------
+
+
+def _graph(n: int, edges: np.ndarray) -> sp.csr_matrix:
+    """Symmetric 0/1 adjacency of ``edges`` (E, 2)."""
+    if len(edges) == 0:
+        return sp.csr_matrix((n, n))
+    a = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    a = (a + a.T).tocsr()
+    a.data[:] = 1.0
+    return a
+
+
+def aggregate(graph: sp.csr_matrix, eligible: np.ndarray) -> np.ndarray:
+    """Aggregate index per node (−1: not eligible, or alone): greedy aggregation of ``graph``.
+
+    Pass 1 makes every eligible node whose eligible neighbours are all free a root with them;
+    pass 2 adds each remaining node to the neighbouring aggregate it has most edges to; pass 3
+    groups what is left with its free neighbours. Aggregates of one node are dropped.
+    """
+    n = graph.shape[0]
+    indptr, indices = graph.indptr, graph.indices
+    agg = np.full(n, -1, dtype=np.int64)
+    count = 0
+
+    def neighbours(i):
+        nb = indices[indptr[i] : indptr[i + 1]]
+        return nb[eligible[nb]]
+
+    for i in range(n):
+        if eligible[i] and agg[i] < 0:
+            nb = neighbours(i)
+            if not (agg[nb] >= 0).any():
+                agg[i] = agg[nb] = count
+                count += 1
+    joined = agg.copy()
+    for i in np.flatnonzero(eligible & (agg < 0)):
+        near = agg[neighbours(i)]
+        near = near[near >= 0]
+        if near.size:
+            joined[i] = np.bincount(near).argmax()
+    agg = joined
+    for i in np.flatnonzero(eligible & (agg < 0)):
+        if agg[i] < 0:
+            nb = neighbours(i)
+            agg[i] = count
+            agg[nb[agg[nb] < 0]] = count
+            count += 1
+    sizes = np.bincount(agg[agg >= 0], minlength=count)
+    remap = np.full(count, -1, dtype=np.int64)
+    remap[sizes > 1] = np.arange(int(np.count_nonzero(sizes > 1)))
+    return np.where(agg >= 0, remap[np.maximum(agg, 0)], -1)
+
+
+def _smoother(graph: sp.csr_matrix, eligible: np.ndarray) -> sp.csr_matrix:
+    """diag(eligible) (I − ω D⁻¹ L), L = D − A the graph Laplacian; ineligible rows are 0."""
+    degree = np.asarray(graph.sum(axis=1)).ravel()
+    inv = np.where(degree > 0, SMOOTHING_OMEGA / np.maximum(degree, 1.0), 0.0)
+    keep = sp.diags(eligible.astype(np.float64))
+    s = sp.identity(graph.shape[0], format="csr") - sp.diags(inv) @ (sp.diags(degree) - graph)
+    return (keep @ s).tocsr()
+
+
+def interpolations(
+    num_vertices: int, edges: np.ndarray, free: np.ndarray, levels: int, smoothed: bool = True
+) -> list[sp.csr_matrix]:
+    """The composite interpolation W_ℓ (fine vertices × DOFs of level ℓ) of each level, coarsest last.
+
+    ``edges``: the vertex graph (only edges inside one world); ``free``: vertices that may move.
+    Fewer than ``levels`` come back when a level would not coarsen (or has no DOF left).
+    """
+    graph = _graph(num_vertices, edges)
+    eligible = free.astype(bool)
+    composite = sp.diags(eligible.astype(np.float64)).tocsr()
+    out = []
+    for _ in range(levels):
+        inside = (sp.diags(eligible.astype(np.float64)) @ graph @ sp.diags(eligible.astype(np.float64))).tocsr()
+        inside.eliminate_zeros()
+        agg = aggregate(inside, eligible)
+        count = int(agg.max()) + 1 if agg.size else 0
+        if count == 0 or count >= int(np.count_nonzero(eligible)):
+            break
+        rows = np.flatnonzero(agg >= 0)
+        tentative = sp.csr_matrix((np.ones(rows.size), (rows, agg[rows])), shape=(graph.shape[0], count))
+        prolongator = _smoother(graph, eligible) @ tentative if smoothed else tentative
+        composite = (composite @ prolongator).tocsr()
+        composite.data[np.abs(composite.data) < MIN_WEIGHT] = 0.0
+        composite.data[np.abs(composite.data - 1.0) < UNIT_SNAP] = 1.0  # interior of an aggregate: exactly 1
+        composite.eliminate_zeros()
+        out.append(composite)
+        # The next level's graph: aggregates joined by an edge (inside one world, as the edges are).
+        graph = (tentative.T @ inside @ tentative).tocsr()
+        graph.setdiag(0.0)
+        graph.eliminate_zeros()
+        graph.data[:] = 1.0
+        eligible = np.ones(count, dtype=bool)
+    return out
+
+
+class HostLevel:
+    """One level's arrays (NumPy): supports, per-kind element lists with corner weights, colors."""
+
+    def __init__(self, weights: sp.csr_matrix, topology, active: dict[str, np.ndarray]):
+        n, count = weights.shape
+        self.count = count
+        by_dof = weights.tocsc()
+        by_dof.sort_indices()
+        self.support_offsets = by_dof.indptr.astype(np.int32)
+        self.support_vertices = by_dof.indices.astype(np.int32)
+        self.support_weights = by_dof.data.astype(np.float32)
+        padded = sp.vstack([weights, sp.csr_matrix((1, count))]).tocsr()  # row n: a missing corner (−1)
+        self.elements: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        conflict = (weights.T @ weights).tocsr()  # DOFs sharing a vertex
+        for kind in KINDS:
+            rows_all = topology.elements(kind.name)
+            ids = np.flatnonzero(active[kind.name]) if rows_all.shape[0] else np.zeros(0, np.int64)
+            rows = np.where(rows_all[ids] >= 0, rows_all[ids], n)
+            corner_w = [padded[rows[:, a]].tocoo() for a in range(kind.corners)]
+            pattern = sum((abs(m) for m in corner_w), sp.csr_matrix((ids.size, count))).tocsc()
+            pattern.sort_indices()
+            pattern.data[:] = 1.0
+            # Pairs (element, DOF) in DOF-major order: column c of ``pattern`` is DOF c's list.
+            dof = np.repeat(np.arange(count), np.diff(pattern.indptr))
+            elem = pattern.indices.astype(np.int64)
+            keys = dof * max(ids.size, 1) + elem
+            w = np.zeros((keys.size, 4), dtype=np.float32)
+            for a, m in enumerate(corner_w):
+                k = m.col.astype(np.int64) * max(ids.size, 1) + m.row
+                w[np.searchsorted(keys, k), a] = m.data
+            # Per DOF, the elements it deforms first, then those it only translates (every
+            # corner of one weight, exactly: F, and so E, does not change).
+            rigid = np.all(w[:, : kind.corners] == w[:, :1], axis=1)
+            order = np.lexsort((rigid, dof))
+            deformed_end = pattern.indptr[:-1] + np.bincount(dof[~rigid], minlength=count)
+            self.elements[kind.name] = (
+                pattern.indptr.astype(np.int32),
+                ids[elem[order]].astype(np.int32),
+                w[order],
+                deformed_end.astype(np.int32),
+            )
+            conflict = conflict + (pattern.T @ pattern)
+        conflict = sp.triu(conflict, k=1).tocoo()
+        edges = np.stack([conflict.row, conflict.col], axis=1).astype(np.int64)
+        colors = coloring.fewest_colors(count, edges) if count else np.zeros(0, np.int32)
+        self.colors = [g.astype(np.int32) for g in coloring.colors_to_groups(colors) if len(g)]
+
+
+def _upload(level: HostLevel, device) -> CoarseLevel:
+    out = CoarseLevel()
+    out.support_offsets = wp.array(level.support_offsets, dtype=wp.int32, device=device)
+    out.support_vertices = wp.array(level.support_vertices, dtype=wp.int32, device=device)
+    out.support_weights = wp.array(level.support_weights, dtype=float, device=device)
+    for name, (offsets, entries, weights, deformed_end) in level.elements.items():
+        ce = CoarseElements()
+        ce.offsets = wp.array(offsets, dtype=wp.int32, device=device)
+        ce.deformed_end = wp.array(deformed_end, dtype=wp.int32, device=device)
+        ce.entries = wp.array(entries, dtype=wp.int32, device=device)
+        ce.weights = wp.array(weights, dtype=wp.vec4, device=device)
+        setattr(out, name, ce)
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# Device side: the coarse block solve
+# ---------------------------------------------------------------------------------------
+
+
+@wp.func
+def _held(i: int, mass: wp.array[float], flags: wp.array[wp.int32], in_contact: wp.array[wp.int32]) -> bool:
+    """Vertex i takes no part in coarse moves: fixed (now), or in contact this step."""
+    if mass[i] <= 0.0 or (flags[i] & ParticleFlags.ACTIVE) == 0:
+        return True
+    if in_contact.shape[0] > 0:
+        return in_contact[i] > 0
+    return False
+
+
+@wp.func
+def _springs_of(level: CoarseLevel):
+    return level.springs
+
+
+@wp.func
+def _triangles_of(level: CoarseLevel):
+    return level.triangles
+
+
+@wp.func
+def _bending_of(level: CoarseLevel):
+    return level.bending
+
+
+@wp.func
+def _tets_of(level: CoarseLevel):
+    return level.tets
+
+
+_LEVEL_VIEWS = {"springs": _springs_of, "triangles": _triangles_of, "bending": _bending_of, "tets": _tets_of}
+
+
+@functools.cache
+def _kind_terms(kind: ElementKind):
+    """wp.funcs (force_hessian, energy) summing one kind's elements of a coarse DOF, held corners at weight 0."""
+    view, of_level, corners = kind.view, _LEVEL_VIEWS[kind.name], kind.corners
+    force_hessian, energy = kind.coarse_force_hessian, kind.coarse_energy
+
+    @wp.func
+    def corner_weights(
+        k: int,
+        level: CoarseLevel,
+        elements: Elements,
+        mass: wp.array[float],
+        flags: wp.array[wp.int32],
+        in_contact: wp.array[wp.int32],
+    ):
+        data, adj = view(elements)
+        ce = of_level(level)
+        e = ce.entries[k]
+        w = ce.weights[k]
+        for a in range(wp.static(corners)):
+            v = data.indices[e, a]
+            if w[a] != 0.0 and v >= 0:
+                if _held(v, mass, flags, in_contact):
+                    w[a] = 0.0
+        return e, w
+
+    @wp.func
+    def add_force_hessian(
+        c: int,
+        any_held: bool,
+        level: CoarseLevel,
+        elements: Elements,
+        mass: wp.array[float],
+        flags: wp.array[wp.int32],
+        in_contact: wp.array[wp.int32],
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        dt: float,
+        f: wp.vec3,
+        h: wp.mat33,
+    ):
+        data, adj = view(elements)
+        ce = of_level(level)
+        f_sum = wp.vec3(f)
+        h_sum = wp.mat33(h)
+        end = ce.deformed_end[c]
+        if any_held:
+            end = ce.offsets[c + 1]
+        for k in range(ce.offsets[c], end):
+            e, w = corner_weights(k, level, elements, mass, flags, in_contact)
+            fe, he = force_hessian(e, w, x, x_prev, data, dt)
+            f_sum += fe
+            h_sum += he
+        return f_sum, h_sum
+
+    @wp.func
+    def add_energy(
+        c: int,
+        any_held: bool,
+        u: wp.vec3,
+        level: CoarseLevel,
+        elements: Elements,
+        mass: wp.array[float],
+        flags: wp.array[wp.int32],
+        in_contact: wp.array[wp.int32],
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        dt: float,
+        total: float,
+    ) -> float:
+        data, adj = view(elements)
+        ce = of_level(level)
+        out = float(total)
+        end = ce.deformed_end[c]
+        if any_held:
+            end = ce.offsets[c + 1]
+        for k in range(ce.offsets[c], end):
+            e, w = corner_weights(k, level, elements, mass, flags, in_contact)
+            out += energy(e, w, u, x, x_prev, data, dt)
+        return out
+
+    return add_force_hessian, add_energy
+
+
+@functools.cache
+def make_coarse_solve_kernel(flags: ElementFlags):
+    """The per-color solve of one coarse level for a scene's element kinds (see the module docstring)."""
+    terms = tuple(_kind_terms(kind) for kind in scene_kinds(flags))
+
+    def coarse_solve(
+        # Model:
+        color_dofs: wp.array[wp.int32],
+        level: CoarseLevel,
+        mass: wp.array[float],
+        particle_flags: wp.array[wp.int32],
+        elements: Elements,
+        # State in:
+        in_contact: wp.array[wp.int32],  # (n,) contact slots in use per vertex, or empty
+        target_displacement: wp.array[wp.vec3],  # y − xᵗ
+        x_prev: wp.array[wp.vec3],
+        dt: float,
+        det_epsilon: float,
+        line_search_steps: int,
+        # Out (read and written in place): the iterate x and its displacement d = x − xᵗ
+        x_out: wp.array[wp.vec3],
+        d_out: wp.array[wp.vec3],
+    ):
+        c = color_dofs[wp.tid()]
+        start = level.support_offsets[c]
+        end = level.support_offsets[c + 1]
+        inv_h2 = 1.0 / (dt * dt)
+        f = wp.vec3(0.0)
+        h_inertia = float(0.0)
+        any_held = bool(False)
+        for k in range(start, end):
+            i = level.support_vertices[k]
+            if _held(i, mass, particle_flags, in_contact):
+                any_held = True
+            else:
+                w = level.support_weights[k]
+                s = mass[i] * inv_h2
+                f -= (w * s) * (d_out[i] - target_displacement[i])
+                h_inertia += w * w * s
+        h = h_inertia * wp.identity(n=3, dtype=float)
+        for n in range(wp.static(len(terms))):  # unrolled at codegen: one call per kind the scene has
+            f, h = wp.static(terms[n][0])(
+                c, any_held, level, elements, mass, particle_flags, in_contact, x_out, x_prev, dt, f, h
+            )
+        scale = wp.trace(h) / 3.0
+        if scale <= 0.0 or wp.abs(wp.determinant(h)) <= det_epsilon * scale * scale * scale:
+            return
+        u = wp.inverse(h) * f
+        # Descent check on the terms the move changes: its elements and its support's inertia.
+        zero = wp.vec3(0.0)
+        g0 = float(0.0)
+        for n in range(wp.static(len(terms))):
+            g0 = wp.static(terms[n][1])(
+                c, any_held, zero, level, elements, mass, particle_flags, in_contact, x_out, x_prev, dt, g0
+            )
+        accepted = int(0)
+        for _ in range(line_search_steps):
+            if accepted == 0:
+                change = float(0.0)
+                for k in range(start, end):
+                    i = level.support_vertices[k]
+                    if not _held(i, mass, particle_flags, in_contact):
+                        wu = level.support_weights[k] * u
+                        r = d_out[i] - target_displacement[i]
+                        change += (0.5 * mass[i] * inv_h2) * wp.dot(wu, 2.0 * r + wu)
+                g = float(0.0)
+                for n in range(wp.static(len(terms))):
+                    g = wp.static(terms[n][1])(
+                        c, any_held, u, level, elements, mass, particle_flags, in_contact, x_out, x_prev, dt, g
+                    )
+                if change + (g - g0) < 0.0:
+                    accepted = 1
+                else:
+                    u = 0.5 * u
+        if accepted == 0:
+            return
+        for k in range(start, end):
+            i = level.support_vertices[k]
+            if not _held(i, mass, particle_flags, in_contact):
+                d_new = d_out[i] + level.support_weights[k] * u
+                d_out[i] = d_new
+                x_out[i] = x_prev[i] + d_new
+
+    key = f"vbd_coarse_solve_{flags.describe().replace('+', '_')}"
+    return wp.kernel(coarse_solve, name=key, module="unique", module_options=MODULE_OPTIONS)
+
+
+LEVEL_ORDER = "finest_first"
+"""Order of the levels after each fine sweep: the coarsest level's large moves first, then the
+finer levels correct what it left (measured against finest-first in benchmarks/coarse.py)."""
+
+
+def level_order(levels: int, order: str) -> list[int]:
+    """The level indices (0 = finest) swept after each fine sweep, in turn."""
+    down = list(range(levels))
+    if order == "coarsest_first":
+        return down[::-1]
+    if order == "finest_first":
+        return down
+    if order == "v":
+        return down + down[-2::-1]
+    if order == "w":
+        return down + down[::-1]
+    raise ValueError(f"unknown coarse level order {order!r}")
+
+
+class CoarseSpace:
+    """The coarse levels of a :class:`~newton_vbd.particles.ParticleSystem` and their sweep."""
+
+    def __init__(self, model, topology, active: dict[str, np.ndarray], flags: ElementFlags, config, device):
+        self.device, self.config = device, config
+        n = int(model.particle_count)
+        mass = model.particle_mass.numpy()
+        pflags = model.particle_flags.numpy()
+        free = (mass > 0.0) & ((pflags & int(ParticleFlags.ACTIVE)) != 0)
+        edges = coloring.graph_edges(topology.restricted(active))
+        world = model.particle_world.numpy()
+        if len(edges):
+            edges = edges[world[edges[:, 0]] == world[edges[:, 1]]]
+        self.weights = interpolations(
+            n, edges, free, config.coarse_levels, smoothed=config.coarse_interpolation == "smoothed"
+        )
+        self.host_levels = [HostLevel(w, topology, active) for w in self.weights]
+        self.levels = [_upload(level, device) for level in self.host_levels]
+        self.colors = [[wp.array(g, dtype=wp.int32, device=device) for g in lv.colors] for lv in self.host_levels]
+        self.kernel = make_coarse_solve_kernel(flags)
+        self.order = level_order(len(self.levels), LEVEL_ORDER)
+
+    @property
+    def dof_counts(self) -> list[int]:
+        """Coarse DOFs per level, finest first."""
+        return [lv.count for lv in self.host_levels]
+
+    def sweep(self, system, state_in, state_out, dt: float) -> None:
+        """One block-descent sweep of every level, each color in turn (launches only)."""
+        cfg = self.config
+        for index in self.order:
+            level = self.levels[index]
+            for dofs in self.colors[index]:
+                wp.launch(
+                    self.kernel,
+                    dim=dofs.shape[0],
+                    inputs=[
+                        dofs,
+                        level,
+                        system.model.particle_mass,
+                        system.model.particle_flags,
+                        system.elements,
+                        system.contacts.vertex_contacts,
+                        system._target_d,
+                        state_in.particle_q,
+                        dt,
+                        cfg.det_epsilon,
+                        cfg.line_search_steps,
+                    ],
+                    outputs=[state_out.particle_q, system._d],
+                    device=self.device,
+                )

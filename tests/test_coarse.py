@@ -1,0 +1,158 @@
+"""Coarse levels (VBDConfig.coarse_levels): same answer, descent kept, fixed vertices, worlds, capture."""
+
+import newton
+import numpy as np
+import pytest
+import warp as wp
+
+import newton_vbd
+from newton_vbd import coarse, reference
+from newton_vbd.apps import scenes
+
+F32_STEP_ERROR = 1.0e-5
+"""Relative position error of a converged float32 step: the float32 floor of the small stretched beam
+is 1.9e-6 (fine-only and with coarse levels alike); 5× that leaves room for summation order."""
+
+ENERGY_NOISE = 1.0e-6
+"""Relative float32 noise allowed in a rise of G (the elastic energy is a sum of large terms)."""
+
+
+@pytest.fixture(scope="module")
+def beam():
+    """The 8×2×2-cell stretched beam (81 vertices), its start state and float64 step solution."""
+    scene = scenes.stretched_beam(cells=2)
+    newton_vbd.color(scene.builder)
+    model = scene.finalize("cpu")
+    start = scene.initial_state(model)
+    problem = reference.StepProblem.from_model(model, start, scene.dt)
+    return model, start, problem, reference.solve(problem), scene.dt
+
+
+def _step(model, start, dt, **config):
+    solver = newton_vbd.SolverVBD(model, **config)
+    out = model.state()
+    solver.step(start, out, None, None, dt)
+    return solver, out.particle_q.numpy().astype(np.float64)
+
+
+def _error(problem, start, x, x_star):
+    return reference.position_error(problem, x, start.particle_q.numpy().astype(np.float64), x_star)
+
+
+def test_converged_step_equals_fine_only_and_reference(beam):
+    model, start, problem, solution, dt = beam
+    _, fine = _step(model, start, dt, iterations=400)
+    solver, multi = _step(model, start, dt, iterations=200, coarse_levels=2)
+    assert solver.particles.coarse.dof_counts == [6, 1]
+    assert _error(problem, start, multi, solution.x) < F32_STEP_ERROR
+    assert _error(problem, start, fine, solution.x) < F32_STEP_ERROR
+    assert _error(problem, start, multi, fine) < F32_STEP_ERROR
+    # And the levels do their work: at 40 sweeps fine-only is 27x farther (measured 5.9e-2 vs 2.2e-3).
+    _, fine_40 = _step(model, start, dt, iterations=40)
+    _, multi_40 = _step(model, start, dt, iterations=40, coarse_levels=2)
+    assert _error(problem, start, multi_40, solution.x) < 0.1 * _error(problem, start, fine_40, solution.x)
+
+
+def test_coarse_moves_never_raise_G(beam):
+    """Each level's sweep, alone, lowers the float64 G of the iterate (or keeps it)."""
+    model, start, problem, solution, dt = beam
+    solver = newton_vbd.SolverVBD(model, iterations=1, coarse_levels=2)
+    particles, out = solver.particles, model.state()
+    particles.initialize(start, out, None, dt)
+    g_star = problem.energy(solution.x)
+    decreases = []
+    for sweep in range(6):
+        for index in range(len(particles.coarse.levels)):
+            before = problem.energy(out.particle_q.numpy().astype(np.float64))
+            particles.coarse.order = [index]
+            particles.coarse.sweep(particles, start, out, dt)
+            after = problem.energy(out.particle_q.numpy().astype(np.float64))
+            assert after <= before + ENERGY_NOISE * abs(before), (sweep, index, before, after)
+            decreases.append((before - after) / (before - g_star))
+        for color in range(len(particles.color_groups)):  # a fine sweep between, as in the solve
+            particles._solve_color(color, start, out, dt)
+    assert max(decreases) > 0.05, decreases  # the moves are accepted, not all rejected
+
+
+def test_G_record_is_monotone_with_coarse_levels(beam):
+    model, start, problem, solution, dt = beam
+    solver, _ = _step(model, start, dt, iterations=30, coarse_levels=2, track_convergence=True)
+    energy = solver.convergence()[:, 0]
+    rises = np.diff(energy)
+    assert np.all(rises <= ENERGY_NOISE * np.abs(energy[1:])), rises.max()
+
+
+def test_fixed_vertices_never_move(beam):
+    model, start, problem, solution, dt = beam
+    solver = newton_vbd.SolverVBD(model, iterations=10, coarse_levels=2)
+    fixed = model.particle_mass.numpy() == 0.0
+    assert fixed.any()
+    for weights in solver.particles.coarse.weights:
+        assert weights[np.flatnonzero(fixed)].nnz == 0
+    # A vertex fixed after construction (ACTIVE cleared) is held out of coarse moves at run time.
+    flags = model.particle_flags.numpy()
+    pinned = int(np.argmax(model.particle_q.numpy()[:, 0]))
+    flags[pinned] = flags[pinned] & ~int(newton.ParticleFlags.ACTIVE)
+    model.particle_flags.assign(flags)
+    try:
+        out = model.state()
+        solver.step(start, out, None, None, dt)
+    finally:
+        flags[pinned] = flags[pinned] | int(newton.ParticleFlags.ACTIVE)
+        model.particle_flags.assign(flags)
+    q0, q1 = start.particle_q.numpy(), out.particle_q.numpy()
+    np.testing.assert_array_equal(q1[fixed], q0[fixed])
+    np.testing.assert_array_equal(q1[pinned], q0[pinned])
+    assert np.abs(q1 - q0).max() > 1e-2  # the rest recoils
+
+
+def test_no_coarse_dof_spans_two_worlds():
+    scene = scenes.replicate(scenes.stretched_beam(cells=2), 3)
+    model = scene.finalize("cpu")
+    space = newton_vbd.SolverVBD(model, iterations=1, coarse_levels=2).particles.coarse
+    world = model.particle_world.numpy()
+    assert len(np.unique(world)) == 3
+    for weights in space.weights:
+        by_dof = weights.tocsc()
+        for c in range(by_dof.shape[1]):
+            rows = by_dof.indices[by_dof.indptr[c] : by_dof.indptr[c + 1]]
+            assert len(np.unique(world[rows])) == 1
+    assert space.dof_counts == [18, 3]  # each world's 6 + 1 of the single beam
+
+
+def test_graph_capture_matches_direct_launch(beam):
+    model, start, problem, solution, dt = beam
+    config = newton_vbd.VBDConfig(iterations=5, coarse_levels=2)
+    direct, captured = newton_vbd.SolverVBD(model, config), newton_vbd.SolverVBD(model, config)
+    out_direct, out_graph = model.state(), model.state()
+    direct.step(start, out_direct, None, None, dt)
+    with wp.ScopedCapture(device="cpu") as capture:
+        captured.step(start, out_graph, None, None, dt)
+    out_graph.particle_q.fill_(np.nan)
+    wp.capture_launch(capture.graph)
+    np.testing.assert_array_equal(out_graph.particle_q.numpy(), out_direct.particle_q.numpy())
+
+
+def test_aggregation_covers_free_vertices_once():
+    """Piecewise-constant weights: every free vertex of a connected mesh is in one aggregate."""
+    scene = scenes.stretched_beam(cells=2)
+    model = scene.finalize("cpu")
+    solver = newton_vbd.SolverVBD(model, iterations=1, coarse_levels=1, coarse_interpolation="constant")
+    weights = solver.particles.coarse.weights[0].toarray()
+    free = model.particle_mass.numpy() > 0.0
+    np.testing.assert_array_equal(weights[free].sum(axis=1), 1.0)
+    np.testing.assert_array_equal(np.count_nonzero(weights[free], axis=1), 1)
+    assert coarse.level_order(3, "finest_first") == [0, 1, 2]
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"coarse_levels": -1}, "coarse_levels must be an int >= 0"),
+        ({"coarse_levels": 1.5}, "coarse_levels must be an int >= 0"),
+        ({"coarse_interpolation": "linear"}, "coarse_interpolation must be one of"),
+    ],
+)
+def test_bad_coarse_settings(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        newton_vbd.VBDConfig(**overrides)
