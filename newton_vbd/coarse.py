@@ -279,22 +279,34 @@ def _kind_terms(kind: ElementKind):
     @wp.func
     def corner_weights(
         k: int,
+        any_held: bool,
         level: CoarseLevel,
         elements: Elements,
         mass: wp.array[float],
         flags: wp.array[wp.int32],
         in_contact: wp.array[wp.int32],
     ):
+        """Element and corner weights of entry k; with a held vertex in the support, its corners at 0
+        (without, every corner outside the support has weight 0 already)."""
         data, adj = view(elements)
         ce = of_level(level)
         e = ce.entries[k]
         w = ce.weights[k]
-        for a in range(wp.static(corners)):
-            v = data.indices[e, a]
-            if w[a] != 0.0 and v >= 0:
-                if _held(v, mass, flags, in_contact):
-                    w[a] = 0.0
+        if any_held:
+            for a in range(wp.static(corners)):
+                v = data.indices[e, a]
+                if w[a] != 0.0 and v >= 0:
+                    if _held(v, mass, flags, in_contact):
+                        w[a] = 0.0
         return e, w
+
+    @wp.func
+    def entries_end(c: int, any_held: bool, level: CoarseLevel) -> int:
+        """End of DOF c's entries to visit: the translated-only elements too when a corner may be held."""
+        ce = of_level(level)
+        if any_held:
+            return ce.offsets[c + 1]
+        return ce.deformed_end[c]
 
     @wp.func
     def add_force_hessian(
@@ -310,20 +322,20 @@ def _kind_terms(kind: ElementKind):
         dt: float,
         f: wp.vec3,
         h: wp.mat33,
+        energy: float,
     ):
         data, adj = view(elements)
         ce = of_level(level)
         f_sum = wp.vec3(f)
         h_sum = wp.mat33(h)
-        end = ce.deformed_end[c]
-        if any_held:
-            end = ce.offsets[c + 1]
-        for k in range(ce.offsets[c], end):
-            e, w = corner_weights(k, level, elements, mass, flags, in_contact)
-            fe, he = force_hessian(e, w, x, x_prev, data, dt)
+        e_sum = float(energy)
+        for k in range(ce.offsets[c], entries_end(c, any_held, level)):
+            e, w = corner_weights(k, any_held, level, elements, mass, flags, in_contact)
+            fe, he, ee = force_hessian(e, w, x, x_prev, data, dt)
             f_sum += fe
             h_sum += he
-        return f_sum, h_sum
+            e_sum += ee
+        return f_sum, h_sum, e_sum
 
     @wp.func
     def add_energy(
@@ -343,11 +355,8 @@ def _kind_terms(kind: ElementKind):
         data, adj = view(elements)
         ce = of_level(level)
         out = float(total)
-        end = ce.deformed_end[c]
-        if any_held:
-            end = ce.offsets[c + 1]
-        for k in range(ce.offsets[c], end):
-            e, w = corner_weights(k, level, elements, mass, flags, in_contact)
+        for k in range(ce.offsets[c], entries_end(c, any_held, level)):
+            e, w = corner_weights(k, any_held, level, elements, mass, flags, in_contact)
             out += energy(e, w, u, x, x_prev, data, dt)
         return out
 
@@ -393,32 +402,23 @@ def make_coarse_solve_kernel(flags: ElementFlags):
                 s = mass[i] * inv_h2
                 f -= (w * s) * (d_out[i] - target_displacement[i])
                 h_inertia += w * w * s
+        f_inertia = f
         h = h_inertia * wp.identity(n=3, dtype=float)
+        g0 = float(0.0)  # the energy of the elements the move deforms, before it
         for n in range(wp.static(len(terms))):  # unrolled at codegen: one call per kind the scene has
-            f, h = wp.static(terms[n][0])(
-                c, any_held, level, elements, mass, particle_flags, in_contact, x_out, x_prev, dt, f, h
+            f, h, g0 = wp.static(terms[n][0])(
+                c, any_held, level, elements, mass, particle_flags, in_contact, x_out, x_prev, dt, f, h, g0
             )
         scale = wp.trace(h) / 3.0
         if scale <= 0.0 or wp.abs(wp.determinant(h)) <= det_epsilon * scale * scale * scale:
             return
         u = wp.inverse(h) * f
         # Descent check on the terms the move changes: its elements and its support's inertia.
-        zero = wp.vec3(0.0)
-        g0 = float(0.0)
-        for n in range(wp.static(len(terms))):
-            g0 = wp.static(terms[n][1])(
-                c, any_held, zero, level, elements, mass, particle_flags, in_contact, x_out, x_prev, dt, g0
-            )
         accepted = int(0)
         for _ in range(line_search_steps):
             if accepted == 0:
-                change = float(0.0)
-                for k in range(start, end):
-                    i = level.support_vertices[k]
-                    if not _held(i, mass, particle_flags, in_contact):
-                        wu = level.support_weights[k] * u
-                        r = d_out[i] - target_displacement[i]
-                        change += (0.5 * mass[i] * inv_h2) * wp.dot(wu, 2.0 * r + wu)
+                # Σ_i ½ m_i/h² (‖r_i + w_i u‖² − ‖r_i‖²), r = d − (y − xᵗ): the inertia's exact change.
+                change = 0.5 * h_inertia * wp.dot(u, u) - wp.dot(f_inertia, u)
                 g = float(0.0)
                 for n in range(wp.static(len(terms))):
                     g = wp.static(terms[n][1])(

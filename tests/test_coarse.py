@@ -13,6 +13,9 @@ F32_STEP_ERROR = 1.0e-5
 """Relative position error of a converged float32 step: the float32 floor of the small stretched beam
 is 1.9e-6 (fine-only and with coarse levels alike); 5× that leaves room for summation order."""
 
+F32_SPACING = 2.0**-23
+"""Relative spacing of float32 numbers."""
+
 ENERGY_NOISE = 1.0e-6
 """Relative float32 noise allowed in a rise of G (the elastic energy is a sum of large terms)."""
 
@@ -156,3 +159,123 @@ def test_aggregation_covers_free_vertices_once():
 def test_bad_coarse_settings(overrides, message):
     with pytest.raises(ValueError, match=message):
         newton_vbd.VBDConfig(**overrides)
+
+
+# ------------------------------------------------------------------ with the rest of the solver
+
+
+def test_chebyshev_and_tolerance_reach_the_same_answer(beam):
+    model, start, problem, solution, dt = beam
+    _, cheb = _step(model, start, dt, iterations=200, coarse_levels=2, chebyshev_rho=0.9)
+    assert _error(problem, start, cheb, solution.x) < F32_STEP_ERROR
+    fine = newton_vbd.SolverVBD(model, iterations=400, tolerance=TOLERANCE)
+    multi = newton_vbd.SolverVBD(model, iterations=400, tolerance=TOLERANCE, coarse_levels=2)
+    for solver in (fine, multi):
+        out = model.state()
+        solver.step(start, out, None, None, dt)
+        assert _error(problem, start, out.particle_q.numpy().astype(np.float64), solution.x) < TOLERANCE_ERROR
+    # Measured: 90 fine sweeps, 41 with two levels.
+    assert multi.solve_stats()["iterations"] < 0.6 * fine.solve_stats()["iterations"]
+
+
+TOLERANCE = 1.0e-4
+TOLERANCE_ERROR = 5.0e-3
+"""Position error bound at relative residual 1e-4 on the small stretched beam (measured 2.7e-3 fine-only,
+2.0e-3 with two levels: the residual tolerance bounds the error only up to the conditioning)."""
+
+
+def test_cloth_with_coarse_levels_is_the_float64_minimizer():
+    """Triangles and bending: one frame of the hanging cloth converges to the reference, G monotone."""
+    scene = scenes.hanging_cloth()
+    newton_vbd.color(scene.builder)
+    model = scene.finalize("cpu")
+    start, dt = model.state(), 1.0 / 60.0
+    problem = reference.StepProblem.from_model(model, start, dt)
+    solution = reference.solve(problem)
+    solver, x = _step(model, start, dt, iterations=CLOTH_ITERATIONS, coarse_levels=2, track_convergence=True)
+    assert len(solver.particles.coarse.levels) == 2
+    assert _error(problem, start, x, solution.x) < CLOTH_ERROR
+    energy = solver.convergence()[:, 0]
+    assert np.all(np.diff(energy) <= ENERGY_NOISE * np.abs(energy[1:]))
+
+
+CLOTH_ITERATIONS = 100
+CLOTH_ERROR = 1.0e-4
+"""The hanging cloth's frame after 100 iterations with two levels (measured 4.3e-5, fine-only 4.1e-5:
+this soft cloth converges fast either way; the test is of the triangle and bending coarse terms)."""
+
+
+def test_heavy_chain_springs_with_coarse_levels():
+    """Springs, 1:1000 mass ratio (a stress scene): the step is the reference's, G monotone."""
+    scene = scenes.heavy_chain()
+    model = scene.finalize("cpu")
+    start = model.state()
+    problem = reference.StepProblem.from_model(model, start, scene.dt)
+    solution = reference.solve(problem)
+    solver, x = _step(model, start, scene.dt, iterations=100, coarse_levels=2, track_convergence=True)
+    energy = solver.convergence()[:, 0]
+    # Near the solution a float32 rounding δ of the positions changes G by ½ k δ² per spring (∇G ≈ 0):
+    # δ = 2⁻²³ · 3 m at the chain's height, k = 1e8 N/m; twice that per spring as headroom.
+    noise = 2.0 * model.spring_count * 0.5 * 1.0e8 * (F32_SPACING * 3.0) ** 2
+    assert np.all(np.diff(energy) <= noise), np.diff(energy).max()
+    assert _error(problem, start, x, solution.x) < CHAIN_ERROR
+
+
+CHAIN_ERROR = 3.0e-3
+"""The heavy chain after 100 iterations with two levels (measured 9.6e-4; fine-only 100 sweeps: 0.75)."""
+
+
+def test_contact_vertices_are_held_out_and_the_drop_stays_sound():
+    """Soft cube dropped on the ground: coarse moves never move a vertex in contact; no inverted tet,
+    no deeper penetration than the fine-only solve."""
+    from newton_vbd.apps import tolerance as study
+
+    scene = scenes.soft_cube_drop()
+    model, pipeline, contacts = study.build(scene)
+    depth = {}
+    for levels in (0, 1):
+        solver = newton_vbd.SolverVBD(model, iterations=scene.iterations, coarse_levels=levels)
+        s0, s1 = scene.initial_state(model), model.state()
+        deepest = 0.0
+        for step in range(DROP_STEPS):
+            pipeline.collide(s0, contacts)
+            if levels and step == IMPACT_STEP:
+                # One coarse sweep alone from the initial guess: contact vertices stay put.
+                particles = solver.particles
+                particles.initialize(s0, s1, contacts, scene.dt)
+                in_contact = particles.contacts.vertex_contacts.numpy() > 0
+                before = s1.particle_q.numpy().copy()
+                particles.coarse.sweep(particles, s0, s1, scene.dt)
+                after = s1.particle_q.numpy()
+                assert in_contact.any() and (~in_contact).any()
+                np.testing.assert_array_equal(after[in_contact], before[in_contact])
+                assert np.abs(after - before)[~in_contact].max() > 0.0
+            solver.step(s0, s1, None, contacts, scene.dt)
+            s0, s1 = s1, s0
+            q = s0.particle_q.numpy()
+            deepest = max(deepest, -float(q[:, 2].min()))
+            tets = model.tet_indices.numpy()
+            e = q[tets[:, 1:]] - q[tets[:, :1]]
+            assert np.all(np.linalg.det(e) > 0.0), f"inverted tet at step {step}"
+        depth[levels] = deepest
+    assert depth[1] <= depth[0] + PENETRATION_SLACK
+
+
+DROP_STEPS = 40
+IMPACT_STEP = 9  # the cube (0.1 m up, 60 Hz) touches the ground around step 8
+PENETRATION_SLACK = 1.0e-4
+"""[m] allowed beyond the fine-only penetration: 2 % of the 5 mm particle radius."""
+
+
+def test_tearing_takes_the_coarse_levels_along():
+    """A fully torn cloth falls freely with coarse levels on: torn elements carry no coarse energy either."""
+    scene = scenes.hanging_cloth()
+    model = scene.finalize("cpu")
+    solver = newton_vbd.SolverVBD(model, iterations=3, initialization="inertia_acceleration", coarse_levels=1)
+    solver.tear(triangles=np.arange(model.tri_count))
+    out, dt = model.state(), 1.0 / 600.0
+    solver.step(model.state(), out, None, None, dt)
+    free = model.particle_mass.numpy() > 0.0
+    gravity = model.gravity.numpy()[0]
+    expected = model.particle_q.numpy() + np.where(free[:, None], gravity * dt * dt, 0.0)
+    np.testing.assert_allclose(out.particle_q.numpy(), expected, atol=1e-6)

@@ -47,11 +47,11 @@ Each module provides, with one argument order (STYLE habit 2):
         −∂E/∂x_corner and a positive semi-definite 3×3 block of ∂²E/∂x_corner²:
         exact where the exact block is PSD, otherwise the exact block with its
         indefinite part clamped (each file says which term).
-    <name>_coarse_force_hessian(element, w, x, x_prev, data, dt) -> (vec3, mat33)
+    <name>_coarse_force_hessian(element, w, x, x_prev, data, dt) -> (vec3, mat33, float)
     <name>_coarse_energy(element, w, u, x, x_prev, data, dt) -> float
         the same two for the move x_a += w_a u of every corner a at once (w: vec4 of
         corner weights): the Galerkin block wᵀ H_e w of a coarse degree of freedom
-        (:mod:`newton_vbd.coarse`) and the energy after its move.
+        (:mod:`newton_vbd.coarse`) with E at x, and the energy after its move.
 """
 
 from __future__ import annotations
@@ -80,8 +80,9 @@ class ElementKind:
     force_hessian: Callable
     """``wp.func (element, corner, x, x_prev, data, dt) -> (vec3, mat33)``"""
     coarse_force_hessian: Callable
-    """``wp.func (element, w, x, x_prev, data, dt) -> (vec3, mat33)``: the same for the move
-    x_a += w_a u of all corners at once (``w`` a vec4 of corner weights; :mod:`newton_vbd.coarse`)."""
+    """``wp.func (element, w, x, x_prev, data, dt) -> (vec3, mat33, float)``: the same for the move
+    x_a += w_a u of all corners at once (``w`` a vec4 of corner weights; :mod:`newton_vbd.coarse`),
+    and the element's energy at x."""
     coarse_energy: Callable
     """``wp.func (element, w, u, x, x_prev, data, dt) -> float``: E after the move x_a += w_a u."""
     view: Callable

@@ -162,8 +162,10 @@ def bending_force_hessian(
 def bending_coarse_force_hessian(
     element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
 ):
-    """−∂E/∂u and the Gauss–Newton block k̃ L₀ (∇θ·w)(∇θ·w)ᵀ of the move x_a += w_a u, ∇θ·w = Σ_a w_a ∂θ/∂x_a."""
-    return _force_hessian_w(element, w, x, x_prev, data, dt)
+    """−∂E/∂u and the Gauss–Newton block k̃ L₀ (∇θ·w)(∇θ·w)ᵀ of the move x_a += w_a u, ∇θ·w = Σ_a w_a ∂θ/∂x_a,
+    and E."""
+    f, h = _force_hessian_w(element, w, x, x_prev, data, dt)
+    return f, h, bending_energy(element, -1, wp.vec3(0.0), x, x_prev, data, dt)
 
 
 @wp.func

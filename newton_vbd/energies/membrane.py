@@ -115,15 +115,17 @@ def membrane_energy(
 
 @wp.func
 def _force_hessian_d(
-    element: int, d: wp.vec2, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
+    element: int,
+    d: wp.vec2,
+    f0: wp.vec3,
+    f1: wp.vec3,
+    G: wp.mat22,
+    x_prev: wp.array[wp.vec3],
+    data: TriangleData,
+    dt: float,
 ):
-    """−∂E/∂u and the PSD block of ∂²E/∂u² for the move δF = u dᵀ (a corner's d or a coarse Σ_a w_a d_a)."""
-    if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
-        return wp.vec3(0.0), wp.mat33(0.0)
-    Dm_inv = data.Dm_inv[element]
-    f0, f1, G = _green_strain(
-        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
-    )
+    """−∂E/∂u and the PSD block of ∂²E/∂u² at F = [f0 f1] with strain G for the move δF = u dᵀ (a
+    corner's d or a coarse Σ_a w_a d_a)."""
     area = data.area[element]
     mu = area * data.materials[element, 0]
     lam = area * data.materials[element, 1]
@@ -150,7 +152,13 @@ def membrane_force_hessian(
     data: TriangleData,
     dt: float,
 ):
-    return _force_hessian_d(element, _corner_weights(data.Dm_inv[element], corner), x, x_prev, data, dt)
+    if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
+        return wp.vec3(0.0), wp.mat33(0.0)
+    Dm_inv = data.Dm_inv[element]
+    f0, f1, G = _green_strain(
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
+    )
+    return _force_hessian_d(element, _corner_weights(Dm_inv, corner), f0, f1, G, x_prev, data, dt)
 
 
 @wp.func
@@ -163,8 +171,16 @@ def _coarse_d(Dm_inv: wp.mat22, w: wp.vec4) -> wp.vec2:
 def membrane_coarse_force_hessian(
     element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
 ):
-    """−∂E/∂u and the PSD block of ∂²E/∂u² of the move x_a += w_a u (the corner formula with Σ_a w_a d_a)."""
-    return _force_hessian_d(element, _coarse_d(data.Dm_inv[element], w), x, x_prev, data, dt)
+    """−∂E/∂u and the PSD block of ∂²E/∂u² of the move x_a += w_a u (the corner formula with Σ_a w_a d_a),
+    and E."""
+    if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
+        return wp.vec3(0.0), wp.mat33(0.0), 0.0
+    Dm_inv = data.Dm_inv[element]
+    f0, f1, G = _green_strain(
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
+    )
+    f, h = _force_hessian_d(element, _coarse_d(Dm_inv, w), f0, f1, G, x_prev, data, dt)
+    return f, h, _energy_of_strain(element, G, x_prev, data, dt)
 
 
 @wp.func

@@ -74,10 +74,10 @@ def spring_coarse_force_hessian(
     element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: SpringData, dt: float
 ):
     """−∂E/∂u and the PSD block of ∂²E/∂u² of the move x_a += w_a u, x_b += w_b u: E depends on
-    x_a − x_b only, which moves by (w_a − w_b) u, so both are corner 0's times (w_a − w_b)ⁿ."""
+    x_a − x_b only, which moves by (w_a − w_b) u, so both are corner 0's times (w_a − w_b)ⁿ; and E."""
     s = w[0] - w[1]
     f, h = spring_force_hessian(element, 0, x, x_prev, data, dt)
-    return s * f, (s * s) * h
+    return s * f, (s * s) * h, spring_energy(element, -1, wp.vec3(0.0), x, x_prev, data, dt)
 
 
 @wp.func

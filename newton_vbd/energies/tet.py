@@ -131,13 +131,8 @@ def tet_energy(
 
 
 @wp.func
-def _force_hessian_m(
-    element: int, m: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TetData, dt: float
-):
-    """−∂E/∂u and ∂²E/∂u² for the move δF = u mᵀ (a corner's m, or a coarse direction's Σ_a w_a m_a)."""
-    if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
-        return wp.vec3(0.0), wp.mat33(0.0)
-    F = _element_F(element, x, data)
+def _force_hessian_m(element: int, m: wp.vec3, F: wp.mat33, x_prev: wp.array[wp.vec3], data: TetData, dt: float):
+    """−∂E/∂u and ∂²E/∂u² at F for the move δF = u mᵀ (a corner's m, or a coarse direction's Σ_a w_a m_a)."""
     volume = data.rest_volume[element]
     mu = data.materials[element, 0]
     lam = data.materials[element, 1] + mu
@@ -173,7 +168,10 @@ def tet_force_hessian(
     data: TetData,
     dt: float,
 ):
-    return _force_hessian_m(element, _corner_weights(data.Dm_inv[element], corner), x, x_prev, data, dt)
+    if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
+        return wp.vec3(0.0), wp.mat33(0.0)
+    F = _element_F(element, x, data)
+    return _force_hessian_m(element, _corner_weights(data.Dm_inv[element], corner), F, x_prev, data, dt)
 
 
 @wp.func
@@ -186,9 +184,13 @@ def _coarse_m(Dm_inv: wp.mat33, w: wp.vec4) -> wp.vec3:
 def tet_coarse_force_hessian(
     element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TetData, dt: float
 ):
-    """−∂E/∂u and ∂²E/∂u² of the move x_a += w_a u: the corner formulas with m = Σ_a w_a m_a, exact
-    for the same reason (δF = u mᵀ is rank one, so det(F + u mᵀ) is affine in u)."""
-    return _force_hessian_m(element, _coarse_m(data.Dm_inv[element], w), x, x_prev, data, dt)
+    """−∂E/∂u and ∂²E/∂u² of the move x_a += w_a u (the corner formulas with m = Σ_a w_a m_a, exact
+    for the same reason: δF = u mᵀ is rank one, so det(F + u mᵀ) is affine in u), and E."""
+    if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
+        return wp.vec3(0.0), wp.mat33(0.0), 0.0
+    F = _element_F(element, x, data)
+    f, h = _force_hessian_m(element, _coarse_m(data.Dm_inv[element], w), F, x_prev, data, dt)
+    return f, h, _energy_of_F(element, F, x_prev, data, dt)
 
 
 @wp.func
