@@ -8,7 +8,8 @@ released from 30 % stretch; μ 1e5 / λ 1e6 Pa, and 10× stiffer) and the same b
 24×6×6 cells. The error after n iterations is ‖x⁽ⁿ⁾ − x*‖_M / ‖x⁽⁰⁾ − x*‖_M against the float64
 step minimizer x* (:func:`newton_vbd.reference.position_error`), read after each iteration of
 one run (the iterations are those of a step with that many sweeps: Chebyshev's ωₙ depend on n
-only). "it to 1e-3" is the first n from which the error stays below. ms per iteration: a
+only), up to 600 iterations with coarse levels and 4000 without. "it to 1e-3" is the first n
+from which the error stays below. ms per iteration: a
 captured CPU graph of a step with 20 iterations, the fastest of 5 batches, the configurations
 interleaved so a load change on the (shared) machine hits all of them; "ms to 1e-3" is their
 product.
@@ -90,7 +91,7 @@ def time_per_iteration(model, start, dt, configs: dict[str, dict], rounds: int =
     return {name: 1.0e3 * t / TIMED_ITERATIONS for name, t in best.items()}
 
 
-def study(label: str, scene, configs: dict[str, dict], max_iterations: int) -> list[str]:
+def study(label: str, scene, configs: dict[str, dict], max_iterations: int, max_fine: int) -> list[str]:
     newton_vbd.color(scene.builder)
     model = scene.finalize("cpu")
     start = scene.initial_state(model)
@@ -99,7 +100,8 @@ def study(label: str, scene, configs: dict[str, dict], max_iterations: int) -> l
     ms = time_per_iteration(model, start, scene.dt, configs)
     lines = []
     for name, config in configs.items():
-        errors = error_curve(model, start, problem, x_star, scene.dt, config, max_iterations)
+        cap = max_iterations if config.get("coarse_levels") else max_fine
+        errors = error_curve(model, start, problem, x_star, scene.dt, config, cap)
         hits = [reached(errors, t) for t in TOLERANCES]
         its = " / ".join("—" if h is None else str(h) for h in hits)
         to_3 = "—" if hits[-1] is None else f"{hits[-1] * ms[name]:.1f}"
@@ -115,13 +117,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", default=",".join(SCENES), help="comma-separated: " + ", ".join(SCENES))
     parser.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated: " + ", ".join(CONFIGS))
-    parser.add_argument("--max-iterations", type=int, default=600)
+    parser.add_argument("--max-iterations", type=int, default=600, help="iterations measured with coarse levels")
+    parser.add_argument("--max-fine", type=int, default=4000, help="iterations measured without coarse levels")
     args = parser.parse_args()
     configs = {name: CONFIGS[name] for name in args.configs.split(",")}
     print("| beam | configuration | iterations to 1e-2 / 1e-3 | ms per iteration (× fine) | ms to 1e-3 |")
     print("| --- | --- | --- | --- | --- |")
     for label in args.scenes.split(","):
-        study(label, SCENES[label](), configs, args.max_iterations)
+        study(label, SCENES[label](), configs, args.max_iterations, args.max_fine)
 
 
 if __name__ == "__main__":

@@ -248,6 +248,26 @@ def _held(i: int, mass: wp.array[float], flags: wp.array[wp.int32], in_contact: 
 
 
 @wp.func
+def _held_out(
+    e: int,
+    w: wp.vec4,
+    indices: wp.array2d[wp.int32],
+    mass: wp.array[float],
+    flags: wp.array[wp.int32],
+    in_contact: wp.array[wp.int32],
+) -> wp.vec4:
+    """Element e's corner weights with every held corner at 0 (called only when the DOF's support has
+    one: otherwise every corner outside the support has weight 0 already)."""
+    out = wp.vec4(w)
+    for a in range(indices.shape[1]):
+        v = indices[e, a]
+        if out[a] != 0.0 and v >= 0:
+            if _held(v, mass, flags, in_contact):
+                out[a] = 0.0
+    return out
+
+
+@wp.func
 def _springs_of(level: CoarseLevel):
     return level.springs
 
@@ -273,32 +293,8 @@ _LEVEL_VIEWS = {"springs": _springs_of, "triangles": _triangles_of, "bending": _
 @functools.cache
 def _kind_terms(kind: ElementKind):
     """wp.funcs (force_hessian, energy) summing one kind's elements of a coarse DOF, held corners at weight 0."""
-    view, of_level, corners = kind.view, _LEVEL_VIEWS[kind.name], kind.corners
+    view, of_level = kind.view, _LEVEL_VIEWS[kind.name]
     force_hessian, energy = kind.coarse_force_hessian, kind.coarse_energy
-
-    @wp.func
-    def corner_weights(
-        k: int,
-        any_held: bool,
-        level: CoarseLevel,
-        elements: Elements,
-        mass: wp.array[float],
-        flags: wp.array[wp.int32],
-        in_contact: wp.array[wp.int32],
-    ):
-        """Element and corner weights of entry k; with a held vertex in the support, its corners at 0
-        (without, every corner outside the support has weight 0 already)."""
-        data, adj = view(elements)
-        ce = of_level(level)
-        e = ce.entries[k]
-        w = ce.weights[k]
-        if any_held:
-            for a in range(wp.static(corners)):
-                v = data.indices[e, a]
-                if w[a] != 0.0 and v >= 0:
-                    if _held(v, mass, flags, in_contact):
-                        w[a] = 0.0
-        return e, w
 
     @wp.func
     def entries_end(c: int, any_held: bool, level: CoarseLevel) -> int:
@@ -330,7 +326,10 @@ def _kind_terms(kind: ElementKind):
         h_sum = wp.mat33(h)
         e_sum = float(energy)
         for k in range(ce.offsets[c], entries_end(c, any_held, level)):
-            e, w = corner_weights(k, any_held, level, elements, mass, flags, in_contact)
+            e = ce.entries[k]
+            w = ce.weights[k]
+            if any_held:
+                w = _held_out(e, w, data.indices, mass, flags, in_contact)
             fe, he, ee = force_hessian(e, w, x, x_prev, data, dt)
             f_sum += fe
             h_sum += he
@@ -356,7 +355,10 @@ def _kind_terms(kind: ElementKind):
         ce = of_level(level)
         out = float(total)
         for k in range(ce.offsets[c], entries_end(c, any_held, level)):
-            e, w = corner_weights(k, any_held, level, elements, mass, flags, in_contact)
+            e = ce.entries[k]
+            w = ce.weights[k]
+            if any_held:
+                w = _held_out(e, w, data.indices, mass, flags, in_contact)
             out += energy(e, w, u, x, x_prev, data, dt)
         return out
 

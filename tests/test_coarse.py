@@ -178,6 +178,19 @@ def test_chebyshev_and_tolerance_reach_the_same_answer(beam):
     assert multi.solve_stats()["iterations"] < 0.6 * fine.solve_stats()["iterations"]
 
 
+def test_adaptive_substeps_with_coarse_levels(beam):
+    """A capped tolerance step is redone as substeps, coarse levels and all (h/2, h/4: new blocks)."""
+    model, start, problem, solution, dt = beam
+    solver = newton_vbd.SolverVBD(model, iterations=8, tolerance=1.0e-3, max_substeps=4, coarse_levels=2)
+    out = model.state()
+    solver.step(start, out, None, None, dt)
+    assert solver.solve_stats()["substeps"] > 1
+    q = out.particle_q.numpy()
+    fixed = model.particle_mass.numpy() == 0.0
+    assert np.isfinite(q).all()
+    np.testing.assert_array_equal(q[fixed], start.particle_q.numpy()[fixed])
+
+
 TOLERANCE = 1.0e-4
 TOLERANCE_ERROR = 5.0e-3
 """Position error bound at relative residual 1e-4 on the small stretched beam (measured 2.7e-3 fine-only,
@@ -279,3 +292,15 @@ def test_tearing_takes_the_coarse_levels_along():
     gravity = model.gravity.numpy()[0]
     expected = model.particle_q.numpy() + np.where(free[:, None], gravity * dt * dt, 0.0)
     np.testing.assert_allclose(out.particle_q.numpy(), expected, atol=1e-6)
+
+
+def test_tradeoff_draws_a_curve_per_coarse_level_count(tmp_path):
+    from newton_vbd.apps import cli, tradeoff
+
+    argv = "tradeoff --scene stretch_release --solvers newton_vbd --iterations 8 --init adaptive --chebyshev off"
+    argv = argv.split() + ["--coarse", "0,1", "--converged-iterations", "64", "--min-time", "0.005"]
+    assert cli.main(argv + ["--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
+    rows = tradeoff.read_csv(str(tmp_path / "tradeoff_stretch_release.csv"))
+    assert [r["coarse_levels"] for r in rows] == [0, 1]
+    assert "coarse=1" in rows[1]["settings"] and "coarse" not in rows[0]["settings"]
+    assert rows[1]["error"] < rows[0]["error"]

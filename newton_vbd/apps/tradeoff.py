@@ -2,8 +2,9 @@
 
     newton-vbd tradeoff --scene beam_stiff --iterations 1,2,4,8,16,32,64 --out out/tradeoff
     newton-vbd tradeoff --scene hanging_cloth_springs --trajectory 30
+    newton-vbd tradeoff --scene stretched_beam_x10 --solvers newton_vbd --init adaptive --coarse 0,2
 
-Each configuration (solver; for ours the initial guess and Chebyshev ρ; substeps) runs one
+Each configuration (solver; for ours the initial guess, Chebyshev ρ and coarse levels; substeps) runs one
 step of the scene (``--trajectory N``: N steps) at each iteration count, from the same start
 state, and is timed. Metrics compare the result x with ground truth, each 1 at the step
 start x₀ and 0 at the truth:
@@ -70,6 +71,7 @@ FIELDS = (
     "settings",
     "initialization",
     "chebyshev_rho",
+    "coarse_levels",
     "substeps",
     "iterations",
     "ms_per_step",
@@ -117,12 +119,16 @@ class Variant:
     """Ours only (``None`` = our default)."""
     chebyshev_rho: float | None = None
     """Ours only (``None`` = off)."""
+    coarse_levels: int = 0
+    """Ours only: ``VBDConfig.coarse_levels`` (0 = fine sweeps only)."""
 
     def settings(self) -> str:
         parts = []
         if self.solver == "newton_vbd":
             parts.append(f"init={self.initialization or 'adaptive'}")
             parts.append(f"chebyshev={'off' if self.chebyshev_rho is None else f'{self.chebyshev_rho:g}'}")
+            if self.coarse_levels:
+                parts.append(f"coarse={self.coarse_levels}")
         parts.append(f"substeps={self.substeps}")
         return " ".join(parts)
 
@@ -135,16 +141,24 @@ class Variant:
             if self.initialization is not None:
                 kwargs["initialization"] = self.initialization
             kwargs["chebyshev_rho"] = self.chebyshev_rho
+            if self.coarse_levels:
+                kwargs["coarse_levels"] = self.coarse_levels
         return make_solver(self.solver, model, iterations=iterations, **kwargs)
 
 
-def variants(solvers, initializations, chebyshev, substeps) -> list[Variant]:
-    """Every requested configuration: ours for each initial guess × Chebyshev ρ, the others once."""
+def variants(solvers, initializations, chebyshev, substeps, coarse=(0,)) -> list[Variant]:
+    """Every requested configuration: ours for each initial guess × Chebyshev ρ × coarse level count,
+    the others once."""
     out = []
     for s in substeps:
         for name in solvers:
             if name == "newton_vbd":
-                out += [Variant(name, s, init, rho) for init in initializations for rho in chebyshev]
+                out += [
+                    Variant(name, s, init, rho, levels)
+                    for levels in coarse
+                    for init in initializations
+                    for rho in chebyshev
+                ]
             else:
                 out.append(Variant(name, s))
     return out
@@ -362,6 +376,7 @@ class Study:
             "settings": variant.settings(),
             "initialization": variant.initialization or ("adaptive" if variant.solver == "newton_vbd" else ""),
             "chebyshev_rho": "" if variant.chebyshev_rho is None else variant.chebyshev_rho,
+            "coarse_levels": variant.coarse_levels if variant.solver == "newton_vbd" else "",
             "substeps": variant.substeps,
             "iterations": iterations,
             "energy": self.energy(variant),
@@ -466,7 +481,8 @@ def read_csv(path: str) -> list[dict]:
                 if value == "":
                     continue
                 try:
-                    row[key] = int(value) if key in ("particles", "substeps", "iterations") else float(value)
+                    ints = ("particles", "substeps", "iterations", "coarse_levels")
+                    row[key] = int(value) if key in ints else float(value)
                 except ValueError:
                     row[key] = value
             rows.append(row)
@@ -490,6 +506,13 @@ def _float_list(text: str) -> list[float]:
         return [float(v) for v in text.split(",") if v.strip()]
     except ValueError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def _level_list(text: str) -> list[int]:
+    values = [int(v) for v in text.split(",") if v.strip()]
+    if not values or min(values) < 0:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of ints >= 0, got {text!r}")
+    return values
 
 
 def _rho_list(text: str) -> list[float | None]:
@@ -544,6 +567,12 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
         type=_rho_list,
         default=[None, 0.9],
         help="our Chebyshev rho values, 'off' for none (default: off,0.9)",
+    )
+    parser.add_argument(
+        "--coarse",
+        type=_level_list,
+        default=[0],
+        help="our coarse level counts (VBDConfig.coarse_levels), each another curve (default 0)",
     )
     parser.add_argument(
         "--dt",
@@ -635,7 +664,7 @@ def main(args: argparse.Namespace, command: str) -> int:
         min_time_s=args.min_time,
         graph=args.graph == "on",
     )
-    runs = variants(args.solvers, args.init, args.chebyshev, args.substeps)
+    runs = variants(args.solvers, args.init, args.chebyshev, args.substeps, args.coarse)
     stem = os.path.join(args.out, f"tradeoff_{scene.name}" + (f"_traj{args.trajectory}" if args.trajectory else ""))
     print(
         f"{scene.name}: {scene.description}; {study.particles} particles, {study.mode}, "
