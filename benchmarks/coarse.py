@@ -5,14 +5,15 @@
 
 One 33 ms step of ``scenes.stretched_beam`` (12×3×3 cells, the x = 0 face fixed, no gravity,
 released from 30 % stretch; μ 1e5 / λ 1e6 Pa, and 10× stiffer) and the same beam refined to
-24×6×6 cells. The error after n iterations is ‖x⁽ⁿ⁾ − x*‖_M / ‖x⁽⁰⁾ − x*‖_M against the float64
-step minimizer x* (:func:`newton_vbd.reference.position_error`), read after each iteration of
-one run (the iterations are those of a step with that many sweeps: Chebyshev's ωₙ depend on n
-only), up to 600 iterations with coarse levels and 4000 without. "it to 1e-3" is the first n
-from which the error stays below. ms per iteration: a
-captured CPU graph of a step with 20 iterations, the fastest of 5 batches, the configurations
-interleaved so a load change on the (shared) machine hits all of them; "ms to 1e-3" is their
-product.
+24×6×6 cells; issue 18's 64×64 cloth (``stretched_cloth``: fixed along one edge, released from
+10 % stretch under gravity, one 1/60 s step). The error after n iterations is
+‖x⁽ⁿ⁾ − x*‖_M / ‖x⁽⁰⁾ − x*‖_M against the float64 step minimizer x*
+(:func:`newton_vbd.reference.position_error`), read after each iteration of one run (the
+iterations are those of a step with that many sweeps: Chebyshev's ωₙ depend on n only), up to
+600 iterations with coarse levels and 4000 without. "it to 1e-3" is the first n from which the
+error stays below. ms per iteration: a captured CPU graph of a step with 20 iterations, the
+fastest of 5 batches, the configurations interleaved so a load change on the (shared) machine
+hits all of them; "ms to 1e-3" is their product.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import time
 
+import newton
 import numpy as np
 import warp as wp
 
@@ -42,11 +44,42 @@ CONFIGS = {
     "2 levels constant": {"coarse_levels": 2, "coarse_interpolation": "constant"},
 }
 
+
+def stretched_cloth(cells: int = 64, stretch: float = 1.1) -> scenes.Scene:
+    """Issue 18's cloth: 1 m square of cells × cells StVK triangles (μ = λ = 1e3, bending 10), 0.2 kg,
+    its x = 0 edge fixed, released from ``stretch`` along x under gravity: one step h = 1/60 s."""
+    builder = newton.ModelBuilder()
+    builder.add_cloth_grid(
+        pos=wp.vec3(0.0, 0.0, 2.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=cells,
+        dim_y=cells,
+        cell_x=1.0 / cells,
+        cell_y=1.0 / cells,
+        mass=0.2 / (cells + 1) ** 2,
+        fix_left=True,
+        tri_ke=1.0e3,
+        tri_ka=1.0e3,
+        tri_kd=0.0,
+        edge_ke=10.0,
+        edge_kd=0.0,
+    )
+
+    def prepare(model, state):
+        q = model.particle_q.numpy()
+        q[:, 0] *= stretch
+        state.particle_q.assign(q.astype(np.float32))
+
+    return scenes.Scene("stretched_cloth", builder, dt=1.0 / 60.0, prepare_state=prepare)
+
+
 SCENES = {
     "soft": lambda: scenes.stretched_beam(3),
     "stiff": lambda: scenes.stretched_beam(3, 10.0),
     "refined soft": lambda: scenes.stretched_beam(6),
     "refined stiff": lambda: scenes.stretched_beam(6, 10.0),
+    "cloth 64×64": stretched_cloth,
 }
 
 

@@ -304,3 +304,43 @@ def test_tradeoff_draws_a_curve_per_coarse_level_count(tmp_path):
     assert [r["coarse_levels"] for r in rows] == [0, 1]
     assert "coarse=1" in rows[1]["settings"] and "coarse" not in rows[0]["settings"]
     assert rows[1]["error"] < rows[0]["error"]
+
+
+def test_self_contact_vertices_are_held_out_and_capture_matches():
+    """Two cubes about to touch, on the ground, with self-contact: a captured step with coarse levels
+    equals the direct one, and a coarse sweep leaves every vertex of a contact pair where it is."""
+    builder = newton.ModelBuilder()
+    cfg = builder.default_shape_cfg.copy()
+    cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
+    builder.add_ground_plane(cfg=cfg)
+    soft = {"density": 1000.0, "k_mu": 1.0e5, "k_lambda": 1.0e5, "k_damp": 1.0e-2}
+    scenes.add_soft_cube(builder, (0.0, 0.0, 0.005), 0.1, 2, **soft)
+    scenes.add_soft_cube(builder, (0.02, 0.0, 0.109), 0.1, 2, **soft)
+    model = builder.finalize("cpu")
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e4, 10.0, 0.5
+    config = newton_vbd.VBDConfig(iterations=4, self_contact=True, collision_interval=2, coarse_levels=1)
+    direct, captured = newton_vbd.SolverVBD(model, config), newton_vbd.SolverVBD(model, config)
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    state = model.state()
+    qd = state.particle_qd.numpy()
+    qd[model.particle_count // 2 :, 2] = -0.5
+    state.particle_qd.assign(qd)
+    pipeline.collide(state, contacts)
+    dt = 1.0 / 240.0
+    out_direct, out_graph = model.state(), model.state()
+    direct.step(state, out_direct, None, contacts, dt)
+    with wp.ScopedCapture(device="cpu") as capture:
+        captured.step(state, out_graph, None, contacts, dt)
+    out_graph.particle_q.fill_(np.nan)
+    wp.capture_launch(capture.graph)
+    np.testing.assert_array_equal(out_graph.particle_q.numpy(), out_direct.particle_q.numpy())
+    particles = direct.particles
+    assert particles.contacts.surface.data.vt_count.numpy().sum() > 0
+    particles.initialize(state, out_direct, contacts, dt)
+    held = particles.contacts.vertex_contacts.numpy() > 0
+    before = out_direct.particle_q.numpy().copy()
+    particles.coarse.sweep(particles, state, out_direct, dt)
+    after = out_direct.particle_q.numpy()
+    np.testing.assert_array_equal(after[held], before[held])
+    assert np.abs(after - before)[~held].max() > 0.0
