@@ -17,6 +17,9 @@ COARSE_INTERPOLATIONS = ("smoothed", "constant")
 TOLERANCE_MEASURES = ("residual", "loss")
 """Convergence measures of :attr:`VBDConfig.tolerance` (see :mod:`newton_vbd.convergence`)."""
 
+TOLERANCE_RESIDUALS = ("iterate", "sweep")
+"""Where the residual of :attr:`VBDConfig.tolerance` comes from (:attr:`VBDConfig.tolerance_residual`)."""
+
 MAX_COLOR_BITS = 32
 """Colors a body can take in one step: the per-body "colors in use by neighbours" set is a 32-bit mask."""
 
@@ -164,13 +167,21 @@ class VBDConfig:
     """Accuracy on demand: iterate until the step is solved to this relative tolerance of
     :attr:`tolerance_measure`, at most :attr:`iterations` sweeps (decided on the device, no
     host sync; see :meth:`SolverVBD.solve_stats`). ``None``: always :attr:`iterations` sweeps.
-    Measured per iteration, which costs about one extra force evaluation per sweep."""
+    Measured per iteration: one extra force evaluation per sweep, or none with
+    :attr:`tolerance_residual` ``"sweep"``."""
 
     tolerance_measure: str = "residual"
     """``"residual"``: ‖∇G(x⁽ⁿ⁾)‖ ≤ tolerance · ‖∇G(x⁽⁰⁾)‖ (or below the float32 rounding
     floor of the force sum); ``"loss"``: the last sweep's decrease of G is at most tolerance
     times the decrease since x⁽⁰⁾, (G⁽ⁿ⁻¹⁾ − G⁽ⁿ⁾) ≤ tolerance · (G⁽⁰⁾ − G⁽ⁿ⁾). The residual
     tracks the float64 reference's position error better (benchmarks/TOLERANCE.md)."""
+
+    tolerance_residual: str = "iterate"
+    """With the ``"residual"`` measure: ``"iterate"`` evaluates ‖∇G‖ of the iterate after each
+    sweep (one extra force pass per sweep); ``"sweep"`` sums it inside the block solve from each
+    vertex's force before its update (no extra pass: the sweep costs what a fixed one does), which
+    is the residual of the iterate the sweep started from, so the stop comes one sweep later.
+    Not with :attr:`track_convergence` (whose record is of the iterates)."""
 
     max_substeps: int = 1
     """Adaptive substeps (needs :attr:`tolerance`): a step that does not reach the tolerance
@@ -320,6 +331,15 @@ class VBDConfig:
         if self.tolerance_measure not in TOLERANCE_MEASURES:
             raise ValueError(
                 f"VBDConfig.tolerance_measure must be one of {TOLERANCE_MEASURES}, got {self.tolerance_measure!r}"
+            )
+        if self.tolerance_residual not in TOLERANCE_RESIDUALS:
+            raise ValueError(
+                f"VBDConfig.tolerance_residual must be one of {TOLERANCE_RESIDUALS}, got {self.tolerance_residual!r}"
+            )
+        if self.tolerance_residual == "sweep" and (self.track_convergence or self.tolerance_measure != "residual"):
+            raise ValueError(
+                "VBDConfig.tolerance_residual='sweep' sums the residual inside the sweeps; it needs "
+                "tolerance_measure='residual' and track_convergence=False (use 'iterate' for a record of the iterates)"
             )
         m = self.max_substeps
         if isinstance(m, bool) or not isinstance(m, int) or m < 1:

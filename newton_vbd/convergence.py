@@ -13,7 +13,10 @@ ROUNDOFF · eps₃₂ · (m_i/h² + tr H_i/3)(‖x_i‖ + ‖y_i‖) per vertex 
 contact Hessian block): every force term is a stiffness times a difference of float32
 positions, so below it the float32 residual is noise. :func:`check_tolerance`
 (one thread, after each iteration) compares the record with the tolerance and clears the
-"still iterating" flag that the next iteration's conditional launch reads.
+"still iterating" flag that the next iteration's conditional launch reads. With
+``VBDConfig.tolerance_residual="sweep"`` the residual and floor columns of row n + 1 are summed by
+the block solve of sweep n instead (:func:`newton_vbd.particle_solve.add_sweep_residual`), from
+each vertex's force before its update: no extra force pass.
 """
 
 import functools
@@ -23,15 +26,23 @@ import warp as wp
 from .energies import KINDS
 from .energies.contact import ee_contact_energy, shape_contact_energy, vt_contact_energy
 from .particle_solve import make_vertex_contact_force_hessian, make_vertex_force_hessian
-from .types import MODULE_OPTIONS, NO_CONTACTS, ContactData, ContactFlags, ElementFlags, Elements, is_free
+from .types import (
+    COLUMNS,
+    ENERGY,
+    EPS32,
+    FLOOR_SQ,
+    MODULE_OPTIONS,
+    NO_CONTACTS,
+    RESIDUAL_SQ,
+    ROUNDOFF,
+    ContactData,
+    ContactFlags,
+    ElementFlags,
+    Elements,
+    is_free,
+)
 
-ENERGY, RESIDUAL_SQ, FLOOR_SQ = 0, 1, 2  # columns of a record row
-COLUMNS = 3
-
-ROUNDOFF = 1.0
-"""Multiple of eps₃₂ (m/h² + tr H/3)(‖x‖ + ‖y‖) below which a vertex's float32 residual is rounding noise."""
-
-EPS32 = 1.1920929e-07
+__all__ = ["COLUMNS", "ENERGY", "EPS32", "FLOOR_SQ", "RESIDUAL_SQ", "ROUNDOFF"]  # the record layout, from types
 
 MEASURE_RESIDUAL, MEASURE_LOSS = 0, 1
 

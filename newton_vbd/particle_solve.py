@@ -30,8 +30,12 @@ from .energies.contact import (
     vt_contact_force_hessian,
 )
 from .types import (
+    EPS32,
+    FLOOR_SQ,
     MODULE_OPTIONS,
     NO_CONTACTS,
+    RESIDUAL_SQ,
+    ROUNDOFF,
     ContactData,
     ContactFlags,
     ElementFlags,
@@ -248,9 +252,34 @@ def local_newton_step(di: wp.vec3, yd: wp.vec3, stiffness: float, f_el: wp.vec3,
     return True, wp.inverse(h) * f
 
 
+@wp.func
+def add_sweep_residual(
+    i: int,
+    f_el: wp.vec3,
+    h_el: wp.mat33,
+    di: wp.vec3,
+    yd: wp.vec3,
+    stiffness: float,
+    x_prev: wp.array[wp.vec3],
+    row: int,
+    record_out: wp.array2d[wp.float64],
+):
+    """‖f_i‖² (f_i = −∂G/∂x_i before vertex i's update) and its float32 floor into ``row`` of the
+    convergence record, as :func:`newton_vbd.convergence.make_residual_kernel` would at this iterate."""
+    f = f_el - stiffness * (di - yd)
+    xi = x_prev[i] + di
+    yi = x_prev[i] + yd
+    floor = ROUNDOFF * EPS32 * (stiffness + wp.trace(h_el) / 3.0) * (wp.length(xi) + wp.length(yi))
+    wp.atomic_add(record_out, row, RESIDUAL_SQ, wp.float64(wp.length_sq(f)))
+    wp.atomic_add(record_out, row, FLOOR_SQ, wp.float64(floor) * wp.float64(floor))
+
+
 @functools.cache
-def make_block_solve_kernel(flags: ElementFlags, line_search: bool, contacts: ContactFlags = NO_CONTACTS):
-    """The per-color solve kernel for a scene's element and contact kinds, with or without line search."""
+def make_block_solve_kernel(
+    flags: ElementFlags, line_search: bool, contacts: ContactFlags = NO_CONTACTS, sweep_residual: bool = False
+):
+    """The per-color solve kernel for a scene's element and contact kinds, with or without line search;
+    with ``sweep_residual``, each vertex also adds its residual before the update to a record row."""
     vertex_force_hessian = make_vertex_force_hessian(flags)
     vertex_energy = make_vertex_energy(flags)
     has_contacts = contacts.shapes or contacts.self_contact
@@ -270,9 +299,11 @@ def make_block_solve_kernel(flags: ElementFlags, line_search: bool, contacts: Co
         dt: float,
         det_epsilon: float,
         line_search_steps: int,
+        row: int,
         # Out (read and written in place): the iterate x and its displacement d = x − xᵗ
         x_out: wp.array[wp.vec3],
         d_out: wp.array[wp.vec3],
+        record_out: wp.array2d[wp.float64],  # with sweep_residual: the residual is added to its row
     ):
         i = color_vertices[wp.tid()]
         if not is_free(i, mass, particle_flags):
@@ -286,6 +317,8 @@ def make_block_solve_kernel(flags: ElementFlags, line_search: bool, contacts: Co
             h_el += h_c
         di = d_out[i]
         yd = target_displacement[i]
+        if wp.static(sweep_residual):
+            add_sweep_residual(i, f_el, h_el, di, yd, stiffness, x_prev, row, record_out)
         solvable, dx = local_newton_step(di, yd, stiffness, f_el, h_el, det_epsilon)
         if not solvable:
             return
@@ -315,11 +348,15 @@ def make_block_solve_kernel(flags: ElementFlags, line_search: bool, contacts: Co
     key = f"vbd_block_solve_{flags.describe().replace('+', '_')}{'_ls' if line_search else ''}"
     if has_contacts:
         key += f"_contacts_{contacts.describe().replace('+', '_')}"
+    if sweep_residual:
+        key += "_residual"
     return wp.kernel(block_solve, name=key, module="unique", module_options=MODULE_OPTIONS)
 
 
 @functools.cache
-def make_lane_block_solve_kernel(flags: ElementFlags, contacts: ContactFlags = NO_CONTACTS):
+def make_lane_block_solve_kernel(
+    flags: ElementFlags, contacts: ContactFlags = NO_CONTACTS, sweep_residual: bool = False
+):
     """The per-color solve with the elements and contacts of a vertex spread over the lanes of a block.
 
     Launched with ``wp.launch_tiled(dim=[color size], block_dim=lanes)``: lane l of the block of
@@ -346,9 +383,11 @@ def make_lane_block_solve_kernel(flags: ElementFlags, contacts: ContactFlags = N
         dt: float,
         det_epsilon: float,
         line_search_steps: int,
+        row: int,
         # Out (read and written in place): the iterate x and its displacement d = x − xᵗ
         x_out: wp.array[wp.vec3],
         d_out: wp.array[wp.vec3],
+        record_out: wp.array2d[wp.float64],  # with sweep_residual: the residual is added to its row
     ):
         v, lane = wp.tid()
         i = color_vertices[v]
@@ -367,6 +406,8 @@ def make_lane_block_solve_kernel(flags: ElementFlags, contacts: ContactFlags = N
             return
         di = d_out[i]
         stiffness = mass[i] / (dt * dt)
+        if wp.static(sweep_residual):
+            add_sweep_residual(i, f_sum[0], h_sum[0], di, target_displacement[i], stiffness, x_prev, row, record_out)
         solvable, dx = local_newton_step(di, target_displacement[i], stiffness, f_sum[0], h_sum[0], det_epsilon)
         if solvable:
             d_new = di + dx
@@ -376,4 +417,6 @@ def make_lane_block_solve_kernel(flags: ElementFlags, contacts: ContactFlags = N
     key = f"vbd_block_solve_lanes_{flags.describe().replace('+', '_')}"
     if has_contacts:
         key += f"_contacts_{contacts.describe().replace('+', '_')}"
+    if sweep_residual:
+        key += "_residual"
     return wp.kernel(block_solve_lanes, name=key, module="unique", module_options=MODULE_OPTIONS)

@@ -73,8 +73,12 @@ class ParticleSystem:
         self.elements = self._upload_elements()
         self.contacts = ContactStage(model, self.topology, config, self.device, self.color_groups)
         self.contact_flags = self.contacts.flags
-        self.block_solve = make_block_solve_kernel(self.flags, config.line_search, self.contact_flags)
-        self.lane_block_solve = make_lane_block_solve_kernel(self.flags, self.contact_flags)
+        # With tolerance_residual="sweep" the block solve sums the residual (newton_vbd.convergence).
+        self._sweep_residual = config.tolerance is not None and config.tolerance_residual == "sweep"
+        self.block_solve = make_block_solve_kernel(
+            self.flags, config.line_search, self.contact_flags, self._sweep_residual
+        )
+        self.lane_block_solve = make_lane_block_solve_kernel(self.flags, self.contact_flags, self._sweep_residual)
         self.color_lanes = [self._lanes(int(g.shape[0])) for g in self.color_groups]
         self.coarse = (
             CoarseSpace(model, self.topology, self.active, self.flags, config, self.device)
@@ -102,6 +106,7 @@ class ParticleSystem:
         if config.track_convergence or config.tolerance is not None:
             self.record = wp.zeros((config.iterations + 1, COLUMNS), dtype=wp.float64, device=device)
             self._residual_kernel = make_residual_kernel(self.flags, self.contact_flags)
+        self._no_record = wp.zeros((0, COLUMNS), dtype=wp.float64, device=device)
         # With a tolerance: 1 while the (sub)step iterates (the condition of each iteration's
         # conditional launch), and the iterations it took.
         self.iterating = wp.ones(1, dtype=wp.int32, device=device)
@@ -177,12 +182,13 @@ class ParticleSystem:
         (with a tolerance: clear :attr:`active` once the record says the step is solved)."""
         self.contacts.redetect(n, state_in, state_out.particle_q)
         for color in range(len(self.color_groups)):
-            self._solve_color(color, state_in, state_out, dt)
+            self._solve_color(color, state_in, state_out, dt, row=n + 1)
         if self.coarse is not None:
             self.coarse.sweep(self, state_in, state_out, dt)
         if self._omegas is not None:
             self._accelerate(n, state_in, state_out)
-        self.record_convergence(n + 1, state_in, state_out, dt)
+        if not self._sweep_residual:  # else the sweep has summed row n + 1 (the iterate it started from)
+            self.record_convergence(n + 1, state_in, state_out, dt)
         if self.tolerance is not None:
             wp.launch(
                 check_tolerance,
@@ -235,7 +241,8 @@ class ParticleSystem:
             return 1
         return cfg.block_lanes
 
-    def _solve_color(self, color: int, state_in: State, state_out: State, dt: float) -> None:
+    def _solve_color(self, color: int, state_in: State, state_out: State, dt: float, row: int = 0) -> None:
+        """Block solve of one color; with ``tolerance_residual="sweep"`` its residual goes to record ``row``."""
         color_vertices, lanes = self.color_groups[color], self.color_lanes[color]
         args = dict(
             inputs=[
@@ -249,8 +256,9 @@ class ParticleSystem:
                 dt,
                 self.config.det_epsilon,
                 self.config.line_search_steps,
+                row,
             ],
-            outputs=[state_out.particle_q, self._d],
+            outputs=[state_out.particle_q, self._d, self.record if self._sweep_residual else self._no_record],
             device=self.device,
         )
         if lanes > 1:

@@ -14,6 +14,15 @@ from newton import ParticleFlags
 
 MODULE_OPTIONS = {"enable_backward": False}
 
+# The convergence record (newton_vbd.convergence): one float64 row per iteration.
+ENERGY, RESIDUAL_SQ, FLOOR_SQ = 0, 1, 2  # columns of a record row
+COLUMNS = 3
+
+ROUNDOFF = 1.0
+"""Multiple of eps₃₂ (m/h² + tr H/3)(‖x‖ + ‖y‖) below which a vertex's float32 residual is rounding noise."""
+
+EPS32 = 1.1920929e-07
+
 
 class ElementFlags(NamedTuple):
     """Which element kinds a model has; the key of every specialized kernel."""

@@ -187,3 +187,47 @@ def test_tradeoff_tolerance_outputs(tmp_path):
     assert text[0].split(",") == list(study.FIELDS) and len(text) == 3
     assert (tmp_path / "tolerance_squeeze.png").stat().st_size > 0
     assert all(np.isfinite(r.worst_error) and r.total_iterations > 0 for r in results)
+
+
+SWEEP_EXTRA = 1.25
+"""The residual summed inside the sweeps is that of the iterates as the sweep visits them, which on
+the stretched beam sits above the iterate's: measured 97 against 90 sweeps at 1e-4."""
+
+
+def test_sweep_residual_stops_like_the_iterate_residual():
+    """tolerance_residual='sweep' (issue 18, item 5): the block solve sums the residual, no extra force
+    pass; the stop comes a few sweeps later, with no larger error, and the step stays capturable."""
+    scene = scenes.stretched_beam(cells=2)
+    newton_vbd.color(scene.builder)
+    model = scene.finalize("cpu")
+    start = scene.initial_state(model)
+    problem = reference.StepProblem.from_model(model, start, scene.dt)
+    x_star = reference.solve(problem).x
+    x0 = start.particle_q.numpy().astype(np.float64)
+    used, error, solvers = {}, {}, {}
+    for mode in ("iterate", "sweep"):
+        solver = newton_vbd.SolverVBD(model, iterations=400, tolerance=1.0e-4, tolerance_residual=mode)
+        out = model.state()
+        solver.step(start, out, None, None, scene.dt)
+        used[mode] = solver.solve_stats()["iterations"]
+        error[mode] = reference.position_error(problem, out.particle_q.numpy().astype(np.float64), x0, x_star)
+        solvers[mode] = (solver, out)
+    assert used["iterate"] <= used["sweep"] <= SWEEP_EXTRA * used["iterate"] < 400
+    assert error["sweep"] <= error["iterate"]
+    solver, direct = solvers["sweep"]
+    graph_out = model.state()
+    with wp.ScopedCapture(device="cpu") as capture:
+        solver.step(start, graph_out, None, None, scene.dt)
+    graph_out.particle_q.fill_(np.nan)
+    wp.capture_launch(capture.graph)
+    np.testing.assert_array_equal(graph_out.particle_q.numpy(), direct.particle_q.numpy())
+    assert solver.solve_stats()["iterations"] == used["sweep"]
+
+
+def test_sweep_residual_needs_the_residual_measure_and_no_record():
+    with pytest.raises(ValueError, match="tolerance_residual must be one of"):
+        newton_vbd.VBDConfig(tolerance=1e-3, tolerance_residual="both")
+    with pytest.raises(ValueError, match="tolerance_residual='sweep'"):
+        newton_vbd.VBDConfig(tolerance=1e-3, tolerance_residual="sweep", track_convergence=True)
+    with pytest.raises(ValueError, match="tolerance_residual='sweep'"):
+        newton_vbd.VBDConfig(tolerance=1e-3, tolerance_residual="sweep", tolerance_measure="loss")
