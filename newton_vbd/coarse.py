@@ -444,8 +444,9 @@ def make_coarse_solve_kernel(flags: ElementFlags):
 
 
 LEVEL_ORDER = "finest_first"
-"""Order of the levels after each fine sweep: the coarsest level's large moves first, then the
-finer levels correct what it left (measured against finest-first in benchmarks/coarse.py)."""
+"""Order of the levels after each fine sweep (:func:`level_order`): finest first. Measured with two
+levels on the stretched beam (benchmarks/RESULTS.md): 24 / 34 iterations to 1e-3 soft / stiff,
+against 35 / 190 coarsest first and 27 / 143 for a V ("v", three levels)."""
 
 
 def level_order(levels: int, order: str) -> list[int]:
