@@ -14,6 +14,15 @@ from newton import ParticleFlags
 
 MODULE_OPTIONS = {"enable_backward": False}
 
+# The convergence record (newton_vbd.convergence): one float64 row per iteration.
+ENERGY, RESIDUAL_SQ, FLOOR_SQ = 0, 1, 2  # columns of a record row
+COLUMNS = 3
+
+ROUNDOFF = 1.0
+"""Multiple of eps₃₂ (m/h² + tr H/3)(‖x‖ + ‖y‖) below which a vertex's float32 residual is rounding noise."""
+
+EPS32 = 1.1920929e-07
+
 
 class ElementFlags(NamedTuple):
     """Which element kinds a model has; the key of every specialized kernel."""
@@ -190,3 +199,33 @@ class BodyCoupling:
     h_xt: wp.array[wp.mat33]
     h_tt: wp.array[wp.mat33]
     pose: wp.array[wp.transform]  # body_q when cleared: the linearization point
+
+
+# ---------------------------------------------------------------- coarse levels
+
+
+@wp.struct
+class CoarseElements:
+    """Per coarse degree of freedom (CSR): the elements of one kind its move deforms, with the
+    interpolation weight of each element corner (0 for a corner outside its support)."""
+
+    offsets: wp.array[wp.int32]
+    entries: wp.array[wp.int32]  # element index
+    weights: wp.array[wp.vec4]  # w_a of corners a = 0..3 (unused corners 0)
+    # (C,) end of DOF c's deformed elements; the rest of its list, offsets[c + 1] - deformed_end[c]
+    # elements whose corners all have one weight, only translates (no energy change) unless a
+    # corner is held out of the move at run time.
+    deformed_end: wp.array[wp.int32]
+
+
+@wp.struct
+class CoarseLevel:
+    """One coarse level (:mod:`newton_vbd.coarse`): coarse DOF c moves fine vertex i by w_ic u_c."""
+
+    support_offsets: wp.array[wp.int32]  # (C + 1,) CSR over the fine vertices a DOF moves
+    support_vertices: wp.array[wp.int32]
+    support_weights: wp.array[float]  # w_ic > 0
+    springs: CoarseElements
+    triangles: CoarseElements
+    bending: CoarseElements
+    tets: CoarseElements
