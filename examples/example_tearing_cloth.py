@@ -1,6 +1,6 @@
 """Tearing cloth (paper Fig. 10, Sec. 3.9): a sheet pulled apart tears, with no recoloring.
 
-A vertical 1 m × 0.5 m cloth (StVK membrane + bending) is held by its left column, and its
+A vertical 1 m × 0.5 m cloth (membrane + bending) is held by its left column, and its
 right column is pulled to the right at 0.4 m/s. A notch is cut at the top middle with the
 explicit API (``solver.tear(triangles=...)``), and after every step the triangles stretched
 beyond ``--max-stretch`` are torn (``solver.tear(state=..., max_stretch=...)``): the tear runs

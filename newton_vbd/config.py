@@ -11,6 +11,9 @@ INITIALIZATIONS = ("previous", "inertia", "inertia_acceleration", "adaptive")
 
 COLORINGS = ("auto", "model", "recolor")
 
+MEMBRANE_MODELS = ("neo_hookean", "stvk")
+"""Triangle energies of :attr:`VBDConfig.membrane` (:mod:`newton_vbd.energies`)."""
+
 TOLERANCE_MEASURES = ("residual", "loss")
 """Convergence measures of :attr:`VBDConfig.tolerance` (see :mod:`newton_vbd.convergence`)."""
 
@@ -200,6 +203,15 @@ class VBDConfig:
     the model's coloring only misses springs or bending pairs (as ``ModelBuilder.color()``
     leaves out by default), with a warning; a conflict inside a triangle or tet still raises."""
 
+    membrane: str = "neo_hookean"
+    """Energy of the triangles (``tri_*``, μ, λ, k_d = ``tri_materials[:, :3]``):
+    ``"neo_hookean"``, Newton 1.8's SolverVBD membrane, E = A (μ (½ ‖F‖² − J) + ½ (λ + μ) (J − 1)²)
+    with J the area ratio, so a scene built for Newton's solver keeps its material when swapped;
+    or ``"stvk"``, the paper's StVK membrane, E = A (μ ‖G‖² + ½ λ tr(G)²), which the paper's cloth
+    figures use. The two agree for small strains; under large stretch StVK contracts less sideways
+    (a sheet stretched 2× at ν = 0.1 keeps area ratio 1.67 against 1.51). Both have the same
+    strain-rate damping (:mod:`newton_vbd.energies`). Kernels are built for the chosen one only."""
+
     track_convergence: bool = False
     """Record G(x) and ‖∇G(x)‖ after the initial guess and after every iteration of each step
     (device-side); read the last step's record with :meth:`SolverVBD.convergence`. The record
@@ -280,6 +292,11 @@ class VBDConfig:
             raise ValueError(f"VBDConfig.det_epsilon must be finite and >= 0, got {self.det_epsilon!r}")
         if self.coloring not in COLORINGS:
             raise ValueError(f"VBDConfig.coloring must be one of {COLORINGS}, got {self.coloring!r}")
+        if self.membrane not in MEMBRANE_MODELS:
+            raise ValueError(
+                f"VBDConfig.membrane must be one of {MEMBRANE_MODELS} (Newton's Neo-Hookean membrane or the "
+                f"paper's StVK), got {self.membrane!r}"
+            )
         lanes = self.block_lanes
         if isinstance(lanes, bool) or not isinstance(lanes, int) or lanes not in (0, 1, 2, 4, 8, 16, 32, 64):
             raise ValueError(f"VBDConfig.block_lanes must be 0 or a power of two <= 64, got {lanes!r}")

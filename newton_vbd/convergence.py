@@ -20,7 +20,7 @@ import functools
 
 import warp as wp
 
-from .energies import KINDS
+from .energies import KINDS, MEMBRANES
 from .energies.contact import ee_contact_energy, shape_contact_energy, vt_contact_energy
 from .particle_solve import make_vertex_contact_force_hessian, make_vertex_force_hessian
 from .types import MODULE_OPTIONS, NO_CONTACTS, ContactData, ContactFlags, ElementFlags, Elements, is_free
@@ -53,9 +53,11 @@ def _element_energy_kernel(energy_func, data_type, name: str):
 
 
 ELEMENT_ENERGY_KERNELS = {
-    kind.name: _element_energy_kernel(kind.energy, kind.data_type, f"vbd_energy_{kind.name}") for kind in KINDS
+    kind.key: _element_energy_kernel(kind.energy, kind.data_type, f"vbd_energy_{kind.key}")
+    for kind in (*KINDS, *MEMBRANES.values())
 }
-"""Per element kind: a kernel adding Σ_e E_e(x) into a record row."""
+"""Per element kind and model (:attr:`~newton_vbd.energies.ElementKind.key`): a kernel adding Σ_e E_e(x)
+into a record row (each compiles on its first launch, so only a scene's own)."""
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)

@@ -20,7 +20,7 @@ import functools
 
 import warp as wp
 
-from .energies import KINDS, ElementKind
+from .energies import KINDS, ElementKind, kinds
 from .energies.contact import (
     ee_contact_energy,
     ee_contact_force_hessian,
@@ -42,8 +42,10 @@ from .types import (
 
 
 def scene_kinds(flags: ElementFlags) -> tuple[ElementKind, ...]:
-    """The entries of :data:`~newton_vbd.energies.KINDS` a scene has, in table order."""
-    return tuple(kind for kind in KINDS if getattr(flags, kind.name))
+    """The entries of :data:`~newton_vbd.energies.KINDS` a scene has, in table order, the triangles
+    with the scene's membrane model (:data:`~newton_vbd.energies.MEMBRANES`)."""
+    table = kinds(flags.membrane) if flags.triangles else KINDS
+    return tuple(kind for kind in table if getattr(flags, kind.name))
 
 
 @functools.cache

@@ -46,7 +46,7 @@ from .integrate import (
     predict_and_initialize,
     reset_particles,
 )
-from .particle_solve import make_block_solve_kernel, make_lane_block_solve_kernel
+from .particle_solve import make_block_solve_kernel, make_lane_block_solve_kernel, scene_kinds
 from .topology import ElementTopology, active_elements, build_adjacency, validate_model
 from .types import Adjacency, ElementFlags, Elements
 
@@ -67,7 +67,8 @@ class ParticleSystem:
         validate_model(model, self.topology)
         # Kinds and elements are fixed here: "model only what a scene requires".
         self.active = active_elements(model, self.topology)
-        self.flags = ElementFlags(**{kind: bool(mask.any()) for kind, mask in self.active.items()})
+        present = {kind: bool(mask.any()) for kind, mask in self.active.items()}
+        self.flags = ElementFlags(**present, membrane=config.membrane if present["triangles"] else "")
         self.color_groups, self.coloring = self._resolve_coloring()
         self.elements = self._upload_elements()
         self.contacts = ContactStage(model, self.topology, config, self.device, self.color_groups)
@@ -274,16 +275,15 @@ class ParticleSystem:
             self.record.zero_()
         model, x, x_prev = self.model, state_out.particle_q, state_in.particle_q
         if self._record_energy:
-            for kind, present in self.flags._asdict().items():
-                if present:
-                    data = getattr(self.elements, kind)
-                    wp.launch(
-                        ELEMENT_ENERGY_KERNELS[kind],
-                        dim=data.indices.shape[0],
-                        inputs=[data, x, x_prev, dt, row],
-                        outputs=[self.record],
-                        device=self.device,
-                    )
+            for kind in scene_kinds(self.flags):
+                data = getattr(self.elements, kind.name)
+                wp.launch(
+                    ELEMENT_ENERGY_KERNELS[kind.key],
+                    dim=data.indices.shape[0],
+                    inputs=[data, x, x_prev, dt, row],
+                    outputs=[self.record],
+                    device=self.device,
+                )
             self._record_contact_energy(row, x, x_prev, dt)
         wp.launch(
             self._residual_kernel,

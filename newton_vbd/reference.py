@@ -8,10 +8,11 @@ One implicit-Euler step of size ``h`` [s] from (xᵗ, vᵗ) is the minimizer of
 over the free particles.  A particle is fixed when ``particle_mass == 0`` or its
 ``ParticleFlags.ACTIVE`` bit is clear; it stays at x_i = xᵗ_i (its velocity is ignored, as in
 Newton's SolverVBD and in :class:`newton_vbd.SolverVBD`), and is not an unknown.  The element
-energies E_e (springs, StVK membranes, dihedral bending, stable
-Neo-Hookean tets, each with its damping potential) are exactly those of
-:mod:`newton_vbd.energies`.  Rows that carry no energy are dropped: triangles and tets with
-μ = λ = 0, bending rows with an opposite vertex −1 or with stiffness = damping = 0.
+energies E_e (springs, membranes — Neo-Hookean or StVK, as ``membrane`` says, the
+solver's ``VBDConfig.membrane`` —, dihedral bending, stable Neo-Hookean tets, each with its
+damping potential) are exactly those of :mod:`newton_vbd.energies`.  Rows that carry no
+energy are dropped: triangles and tets with μ = λ = 0, bending rows with an opposite
+vertex −1 or with stiffness = damping = 0.
 
 Particle–shape contacts (:class:`ShapeContacts`, e.g. :meth:`ShapeContacts.from_solver`, the
 contacts a :class:`newton_vbd.SolverVBD` step gathered) add the energies of
@@ -43,7 +44,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .energies import KIND, KINDS
+from .config import VBDConfig
+from .energies import KINDS, kinds
 from .energies.bending import dihedral_angle, wrap_angle  # noqa: F401 (part of this module's API)
 from .energies.contact import reference_shape_contact_terms
 from .energies.float64 import ElementBlock, Terms, dot, norm, np64
@@ -255,22 +257,33 @@ class StepProblem:
     """Energy-carrying elements per kind (``springs``, ``triangles``, ``bending``, ``tets``)."""
     contacts: ShapeContacts | None = None
     """Particle–shape contacts of the step, or ``None``."""
+    membrane: str = VBDConfig.membrane
+    """The triangles' energy model (``VBDConfig.membrane``: ``"neo_hookean"`` or ``"stvk"``)."""
 
     def __post_init__(self):
-        # Step-start damping quantities and the Hessian's block pattern, computed once.
-        prev = {
-            kind: KIND[kind].reference.reference_prev(self.x_prev[b.indices], b.data)
-            for kind, b in self.elements.items()
-        }
+        # The energy terms per kind (raises ValueError for an unknown membrane), the step-start
+        # damping quantities and the Hessian's block pattern, computed once.
+        terms = {kind.name: kind.reference for kind in kinds(self.membrane)}
+        object.__setattr__(self, "_reference", terms)
+        prev = {kind: terms[kind].reference_prev(self.x_prev[b.indices], b.data) for kind, b in self.elements.items()}
         object.__setattr__(self, "_prev", prev)
         object.__setattr__(self, "_pattern", None)
 
     @classmethod
-    def from_model(cls, model, state, dt: float, control=None, contacts: ShapeContacts | None = None) -> StepProblem:
+    def from_model(
+        cls,
+        model,
+        state,
+        dt: float,
+        control=None,
+        contacts: ShapeContacts | None = None,
+        membrane: str = VBDConfig.membrane,
+    ) -> StepProblem:
         """Read a finalized :class:`newton.Model` and the step-start :class:`newton.State`.
 
         ``state.particle_f`` [N] is the external force held over the step; ``contacts`` the
-        step's particle–shape contacts (:meth:`ShapeContacts.from_solver`).  ``control`` is
+        step's particle–shape contacts (:meth:`ShapeContacts.from_solver`); ``membrane`` the
+        triangles' model, as the solver's ``config.membrane``.  ``control`` is
         accepted for signature parity with ``Solver.step``; the energies have no activation
         terms, so it is not read.
         """
@@ -293,7 +306,7 @@ class StepProblem:
         f_ext = np64(state.particle_f, (n, 3)) if state.particle_f is not None else np.zeros((n, 3))
         accel = np.zeros((n, 3))
         accel[free] = g[free] + f_ext[free] / mass[free, None]
-        return cls(float(dt), x_prev, v, mass, free, accel, _read_elements(model), contacts)
+        return cls(float(dt), x_prev, v, mass, free, accel, _read_elements(model), contacts, membrane)
 
     # -- derived quantities ------------------------------------------------------------
 
@@ -344,7 +357,7 @@ class StepProblem:
 
     def _terms(self, x: np.ndarray, kind: str, scales: bool = False) -> Terms:
         block = self.elements[kind]
-        return KIND[kind].reference.reference_terms(
+        return self._reference[kind].reference_terms(
             x[block.indices], None, block.data, self.dt, prev=self._prev[kind], scales=scales
         )
 
@@ -451,7 +464,7 @@ class StepProblem:
         x = np.asarray(x, dtype=np.float64)
         block = self.elements[kind]
         prev = self._prev[kind]
-        return _element_hessians(kind, x[block.indices], block.data, prev, self.dt, None, project)
+        return _element_hessians(self._reference[kind], x[block.indices], block.data, prev, self.dt, None, project)
 
     def _hessian_pattern(self):
         """BSR block pattern of the free-DoF Hessian, computed once.
@@ -514,7 +527,7 @@ class StepProblem:
             block = self.elements[kind].subset(active)
             prev = {k: v[active] for k, v in self._prev[kind].items()}
             fixed = np.repeat(free_index[block.indices] < 0, 3, axis=1)
-            H = _element_hessians(kind, x[block.indices], block.data, prev, self.dt, fixed, project)
+            H = _element_hessians(self._reference[kind], x[block.indices], block.data, prev, self.dt, fixed, project)
             n, c = block.indices.shape
             # (n, c·3, c·3) → (n·c·c, 9) with rows (element, corner_i, corner_j).
             H = H.reshape(n, c, 3, c, 3).transpose(0, 1, 3, 2, 4).reshape(n * c * c, 9)
@@ -528,8 +541,9 @@ class StepProblem:
         return bsr.tocsr()
 
 
-def _element_hessians(kind, X, data, prev, dt, fixed_dofs, project) -> np.ndarray:
-    """Symmetrized Hessians (n, 3c, 3c) of one element kind, optionally projected to PSD,
+def _element_hessians(terms, X, data, prev, dt, fixed_dofs, project) -> np.ndarray:
+    """Symmetrized Hessians (n, 3c, 3c) of one element kind (``terms``: its float64 module,
+    :attr:`~newton_vbd.energies.ElementKind.reference`), optionally projected to PSD,
     in chunks of HESSIAN_CHUNK elements on a thread pool (NumPy releases the GIL).
 
     ``fixed_dofs`` (n, 3c) bool: those rows/columns are zeroed before the projection, which
@@ -543,7 +557,7 @@ def _element_hessians(kind, X, data, prev, dt, fixed_dofs, project) -> np.ndarra
         sub_data = {k: v[sl] for k, v in data.items()}
         sub_prev = {k: v[sl] for k, v in prev.items()}
         sub_fixed = None if fixed_dofs is None else fixed_dofs[sl]
-        return _element_hessian_chunk(kind, X[sl], sub_data, sub_prev, dt, sub_fixed, project)
+        return _element_hessian_chunk(terms, X[sl], sub_data, sub_prev, dt, sub_fixed, project)
 
     if len(chunks) <= 1:
         return run(slice(0, n))
@@ -551,8 +565,8 @@ def _element_hessians(kind, X, data, prev, dt, fixed_dofs, project) -> np.ndarra
         return np.concatenate(list(pool.map(run, chunks)))
 
 
-def _element_hessian_chunk(kind, X, data, prev, dt, fixed_dofs, project) -> np.ndarray:
-    H = KIND[kind].reference.reference_hessian(X, data, prev, dt)
+def _element_hessian_chunk(terms, X, data, prev, dt, fixed_dofs, project) -> np.ndarray:
+    H = terms.reference_hessian(X, data, prev, dt)
     H = 0.5 * (H + np.swapaxes(H, 1, 2))  # exact in theory; removes rounding asymmetry
     if fixed_dofs is not None:
         H[fixed_dofs[:, :, None] | fixed_dofs[:, None, :]] = 0.0
@@ -766,19 +780,24 @@ def minimize(
     return result
 
 
-def reference_step(model, state_in, dt: float, control=None, **solve_kwargs) -> tuple[StepProblem, ReferenceResult]:
-    """Build the step problem of ``model`` at ``state_in`` and solve it (see :func:`solve`)."""
-    problem = StepProblem.from_model(model, state_in, dt, control)
+def reference_step(
+    model, state_in, dt: float, control=None, membrane: str = VBDConfig.membrane, **solve_kwargs
+) -> tuple[StepProblem, ReferenceResult]:
+    """Build the step problem of ``model`` at ``state_in`` (triangles: ``membrane``) and solve it
+    (see :func:`solve`)."""
+    problem = StepProblem.from_model(model, state_in, dt, control, membrane=membrane)
     return problem, solve(problem, **solve_kwargs)
 
 
-def step_trajectory(model, state, dt: float, steps: int, control=None, **solve_kwargs) -> list[np.ndarray]:
+def step_trajectory(
+    model, state, dt: float, steps: int, control=None, membrane: str = VBDConfig.membrane, **solve_kwargs
+) -> list[np.ndarray]:
     """Positions (N, 3) [m] after each of ``steps`` reference steps from ``state``.
 
     After a step ending at x the next starts from xᵗ = x, vᵗ = (x − xᵗ)/h; the external
     force ``state.particle_f`` is held for all steps.  The initial positions are not included.
     """
-    problem = StepProblem.from_model(model, state, dt, control)
+    problem = StepProblem.from_model(model, state, dt, control, membrane=membrane)
     positions = []
     for _ in range(steps):
         x = solve(problem, **solve_kwargs).x

@@ -42,7 +42,8 @@ class SolverVBD(SolverBase, CouplingInterface):
 
     Args:
         model: a finalized :class:`newton.Model` with particles and any of springs,
-            triangles (StVK membrane), bending edges and tetrahedra (stable Neo-Hookean).
+            triangles (Newton's Neo-Hookean membrane, or StVK: ``membrane``), bending edges and
+            tetrahedra (stable Neo-Hookean).
         config: a :class:`VBDConfig`; ``None`` uses the settings authored on the model
             (``model.newton_vbd.*``, see :meth:`register_custom_attributes`), else the defaults.
         **overrides: :class:`VBDConfig` fields replacing those of ``config``, and any keyword of

@@ -16,15 +16,22 @@ MODULE_OPTIONS = {"enable_backward": False}
 
 
 class ElementFlags(NamedTuple):
-    """Which element kinds a model has; the key of every specialized kernel."""
+    """Which element kinds a model has, and the triangles' energy model; the key of every
+    specialized kernel."""
 
     springs: bool
     triangles: bool
     bending: bool
     tets: bool
+    membrane: str
+    """``VBDConfig.membrane`` when ``triangles``, else "" (a scene without triangles shares its kernels)."""
 
     def describe(self) -> str:
-        kinds = [name for name, present in self._asdict().items() if present]
+        kinds = [
+            f"triangles_{self.membrane}" if name == "triangles" else name
+            for name, present in self._asdict().items()
+            if name != "membrane" and present
+        ]
         return "+".join(kinds) if kinds else "particles"
 
 

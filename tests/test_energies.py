@@ -3,7 +3,8 @@
 The oracle is the float64 energy of :mod:`newton_vbd.reference` (first checked to equal the
 Warp energy at the same configuration), differentiated numerically: central differences for
 the force, second differences for the Hessian. Configurations are random and non-degenerate,
-stretched and compressed, with damping on and xᵗ ≠ x.
+stretched and compressed, with damping on and xᵗ ≠ x. Both membrane models are checked
+(``triangles``: the default Neo-Hookean, ``triangles_stvk``: StVK).
 """
 
 import numpy as np
@@ -11,9 +12,10 @@ import pytest
 import warp as wp
 
 from newton_vbd import reference
-from newton_vbd.energies import bending, membrane, spring, tet
+from newton_vbd.energies import bending, membrane, membrane_nh, spring, tet
 from newton_vbd.energies.bending import bending_energy, bending_force_hessian
-from newton_vbd.energies.membrane import membrane_energy, membrane_force_hessian
+from newton_vbd.energies.membrane import stvk_membrane_energy, stvk_membrane_force_hessian
+from newton_vbd.energies.membrane_nh import nh_membrane_energy, nh_membrane_force_hessian
 from newton_vbd.energies.spring import spring_energy, spring_force_hessian
 from newton_vbd.energies.tet import tet_energy, tet_force_hessian
 from newton_vbd.types import BendingData, SpringData, TetData, TriangleData
@@ -26,7 +28,8 @@ PSD_TOL = 1.0e-5  # smallest eigenvalue ≥ −PSD_TOL · ‖H‖ counts as PSD 
 
 KINDS = {
     "springs": (spring_energy, spring_force_hessian, SpringData, 2),
-    "triangles": (membrane_energy, membrane_force_hessian, TriangleData, 3),
+    "triangles": (nh_membrane_energy, nh_membrane_force_hessian, TriangleData, 3),
+    "triangles_stvk": (stvk_membrane_energy, stvk_membrane_force_hessian, TriangleData, 3),
     "bending": (bending_energy, bending_force_hessian, BendingData, 4),
     "tets": (tet_energy, tet_force_hessian, TetData, 4),
 }
@@ -48,13 +51,14 @@ def _make_eval_kernel(energy_fn, force_hessian_fn, data_type):
         force_out[0] = f
         hessian_out[0] = h
 
-    return wp.kernel(evaluate, name=f"test_eval_{data_type.key}", module="unique")
+    return wp.kernel(evaluate, name=f"test_eval_{energy_fn.key}", module="unique")
 
 
 EVAL_KERNELS = {kind: _make_eval_kernel(e, fh, d) for kind, (e, fh, d, _) in KINDS.items()}
 TERMS = {
     "springs": spring.reference_terms,
-    "triangles": membrane.reference_terms,
+    "triangles": membrane_nh.reference_terms,
+    "triangles_stvk": membrane.reference_terms,
     "bending": bending.reference_terms,
     "tets": tet.reference_terms,
 }
@@ -68,7 +72,7 @@ def _device_data(kind: str, corners: int, params: dict):
         d = SpringData()
         d.indices, d.rest_length = idx, f32(params["rest_length"])
         d.stiffness, d.damping = f32(params["stiffness"]), f32(params["damping"])
-    elif kind == "triangles":
+    elif kind.startswith("triangles"):
         d = TriangleData()
         d.indices = idx
         d.Dm_inv = wp.array(params["inv_dm"].astype(np.float32), dtype=wp.mat22)
@@ -263,16 +267,70 @@ def test_spring(seed):
     _assert_clamped_above_exact(_assert_energy_and_force("springs", X, X_prev, params), "springs", isotropic=False)
 
 
+def _assert_projected(results, kind):
+    """Ours is the exact block's PSD projection: its eigenvalues clamped at 0, eigenvectors kept."""
+    for c, (h, h_fd) in enumerate(results):
+        w, V = np.linalg.eigh(0.5 * (h_fd + h_fd.T))
+        projected = (V * np.maximum(w, 0.0)) @ V.T
+        scale = np.abs(h_fd).max()
+        np.testing.assert_allclose(h, projected, rtol=0, atol=FORCE_RTOL * scale, err_msg=f"{kind} corner {c}")
+
+
 @pytest.mark.parametrize("seed", range(3))
-def test_membrane(seed):
+def test_membrane_stvk(seed):
     rng = np.random.default_rng(10 + seed)
     X, params = _triangle_case(rng, stretch=[1.3, 1.15])
     # Stretched and stretching (G > Gᵗ): S is positive definite, the block is exact.
     X_prev = X[0] + (X - X[0]) * 0.97
-    _assert_exact(_assert_energy_and_force("triangles", X, X_prev, params), "triangles")
+    _assert_exact(_assert_energy_and_force("triangles_stvk", X, X_prev, params), "triangles_stvk")
     X, params = _triangle_case(rng, stretch=[0.7, 1.1])  # compressed: (dᵀSd) I clamped
     X_prev = X + rng.normal(scale=0.01, size=X.shape)
-    _assert_clamped_above_exact(_assert_energy_and_force("triangles", X, X_prev, params), "triangles", isotropic=True)
+    results = _assert_energy_and_force("triangles_stvk", X, X_prev, params)
+    _assert_clamped_above_exact(results, "triangles_stvk", isotropic=True)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_membrane_neo_hookean(seed):
+    rng = np.random.default_rng(60 + seed)
+    # Elastic part alone: in every state the block is the exact block's PSD projection (exact
+    # where that is PSD; where the area shrank, the normal eigenvalue is clamped at 0).
+    indefinite = 0
+    for stretch in ([1.3, 1.15], [1.4, 0.9], [0.95, 0.98], [0.6, 0.8], [0.5, 1.4]):
+        X, params = _triangle_case(rng, stretch)
+        params["damping"] = [0.0]
+        results = _assert_energy_and_force("triangles", X, X.copy(), params)
+        _assert_projected(results, "triangles")
+        indefinite += sum(np.linalg.eigvalsh(h_fd).min() < -PSD_TOL * np.abs(h_fd).max() for _, h_fd in results)
+    assert indefinite  # the clamp was exercised
+    # With damping, stretched and stretching (G > Gᵗ, J > 1): exact.
+    X, params = _triangle_case(rng, stretch=[1.3, 1.15])
+    X_prev = X[0] + (X - X[0]) * 0.97
+    _assert_exact(_assert_energy_and_force("triangles", X, X_prev, params), "triangles")
+    # Compressed with damping: the normal eigenvalue and (dᵀS_d d) I clamped.
+    X, params = _triangle_case(rng, stretch=[0.7, 1.1])
+    X_prev = X + rng.normal(scale=0.01, size=X.shape)
+    _assert_clamped_above_exact(_assert_energy_and_force("triangles", X, X_prev, params), "triangles", isotropic=False)
+
+
+def test_neo_hookean_membrane_rest_and_uniaxial_stretch():
+    """Closed form: E = 0 and zero force at rest (any rotation); a sheet stretched by s along one
+    side and free across it contracts to the area ratio J = (λ' + μ) s² / (μ + λ' s²)."""
+    rng = np.random.default_rng(70)
+    X, params = _triangle_case(rng, [1.0, 1.0])
+    energy, forces, _ = _warp_eval("triangles", X, X.copy(), params)
+    scale = params["area"][0] * params["mu"][0] / 0.1  # a force of μA over a 0.1 m element
+    assert abs(energy) < 1e-6 * params["area"][0] * params["mu"][0] and np.abs(forces).max() < 1e-5 * scale
+    # Uniaxial: E(t) of F = diag(s, t) in float64 is minimal at the closed-form t.
+    mu, lam, s = 1.0e3, 2.5e3, 2.0
+    lam_p = lam + mu
+    t_star = (lam_p + mu) * s / (mu + lam_p * s * s)
+    ts = t_star * (1.0 + np.linspace(-1e-3, 1e-3, 201))
+    X = np.zeros((ts.size, 3, 3))
+    X[:, 1, 0], X[:, 2, 1] = s, ts
+    data = {"inv_dm": np.repeat(np.eye(2)[None], ts.size, 0), "area": np.full(ts.size, 0.5)}
+    data |= {"mu": np.full(ts.size, mu), "lam": np.full(ts.size, lam), "damping": np.zeros(ts.size)}
+    energy = membrane_nh.reference_terms(X, X, data, DT).energy
+    assert abs(ts[np.argmin(energy)] / t_star - 1.0) <= 1e-5  # the grid spacing
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -312,10 +370,11 @@ def test_disabled_elements_carry_no_energy():
     params["mu"], params["lam"] = [0.0], [0.0]
     energy, forces, hessians = _warp_eval("tets", X, X + 0.01, params)
     assert energy == 0.0 and not forces.any() and not hessians.any()
-    X, params = _triangle_case(rng, [1.2, 0.9])
-    params["mu"], params["lam"] = [0.0], [0.0]
-    energy, forces, hessians = _warp_eval("triangles", X, X + 0.01, params)
-    assert energy == 0.0 and not forces.any() and not hessians.any()
+    for kind in ("triangles", "triangles_stvk"):
+        X, params = _triangle_case(rng, [1.2, 0.9])
+        params["mu"], params["lam"] = [0.0], [0.0]
+        energy, forces, hessians = _warp_eval(kind, X, X + 0.01, params)
+        assert energy == 0.0 and not forces.any() and not hessians.any()
 
 
 def test_damping_vanishes_for_rigid_motion():
@@ -325,6 +384,7 @@ def test_damping_vanishes_for_rigid_motion():
     cases = {
         "tets": _tet_case(rng, [1.0, 1.0, 1.0]),
         "triangles": _triangle_case(rng, [1.0, 1.0]),
+        "triangles_stvk": _triangle_case(rng, [1.0, 1.0]),
         "bending": _bending_case(rng, 0.4),
     }
     for kind, (X, params) in cases.items():

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from newton_vbd import reference
+from newton_vbd import VBDConfig, reference
 from newton_vbd.reference import ReferenceConvergenceError, StepProblem
 
 DT = 1.0e-2  # [s]
@@ -120,14 +120,27 @@ def _spring_model():
     return builder.finalize(device="cpu")
 
 
-SCENES = {"tets": _tet_model, "cloth": _cloth_model, "bent_cloth": _bent_cloth_model, "springs": _spring_model}
-KIND_SCENES = {"springs": "springs", "triangles": "cloth", "bending": "bent_cloth", "tets": "tets"}
+SCENES = {
+    "tets": _tet_model,
+    "cloth": _cloth_model,  # the default Neo-Hookean membrane
+    "cloth_stvk": _cloth_model,
+    "bent_cloth": _bent_cloth_model,
+    "springs": _spring_model,
+}
+MEMBRANE = {"cloth_stvk": "stvk"}  # scene → VBDConfig.membrane where not the default
+KIND_SCENES = {
+    "springs": "springs",
+    "triangles": "cloth",
+    "triangles_stvk": "cloth_stvk",
+    "bending": "bent_cloth",
+    "tets": "tets",
+}
 
 
-def _perturbed(model, scale=0.02, seed=0):
+def _perturbed(model, scale=0.02, seed=0, scene=None):
     """A step problem with random xᵗ, vᵗ and a random evaluation point x (fixed rows held at xᵗ)."""
     rng = np.random.default_rng(seed)
-    problem = StepProblem.from_model(model, model.state(), DT)
+    problem = StepProblem.from_model(model, model.state(), DT, membrane=MEMBRANE.get(scene, VBDConfig.membrane))
     n = problem.num_particles
     x_prev = problem.x_prev + scale * rng.standard_normal((n, 3))
     v = (scale / DT) * rng.standard_normal((n, 3))
@@ -150,7 +163,7 @@ def _richardson(f, step=HESSIAN_FD_STEP):
 
 @pytest.mark.parametrize("scene", SCENES)
 def test_gradient_matches_central_differences_of_energy(scene):
-    problem, x = _perturbed(SCENES[scene]())
+    problem, x = _perturbed(SCENES[scene](), scene=scene)
     g = problem.gradient(x)
     fd = np.zeros_like(x)
     for i in np.flatnonzero(problem.free):
@@ -167,9 +180,10 @@ def test_gradient_matches_central_differences_of_energy(scene):
     assert problem.energy_difference(x2, x) == pytest.approx(problem.energy(x2) - problem.energy(x), rel=1e-8)
 
 
-@pytest.mark.parametrize("kind", KIND_SCENES)
-def test_element_hessian_is_symmetric_jacobian_of_gradient(kind):
-    problem, x = _perturbed(SCENES[KIND_SCENES[kind]]())
+@pytest.mark.parametrize("case", KIND_SCENES)
+def test_element_hessian_is_symmetric_jacobian_of_gradient(case):
+    kind, scene = case.removesuffix("_stvk"), KIND_SCENES[case]
+    problem, x = _perturbed(SCENES[scene](), scene=scene)
     block = problem.elements[kind]
     assert block.count > 0
     rng = np.random.default_rng(1)
@@ -247,7 +261,7 @@ def test_dihedral_angle_convention_matches_newton():
 def test_energies_match_their_definitions():
     """One element of each kind at a hand-computed configuration.
 
-    Tet and triangle: F = s I from rest, xᵗ = rest (Gᵗ = 0).  Spring: l₀ = 1, lᵗ = 1.05,
+    Tet and triangle (both membranes): F = s I from rest, xᵗ = rest (Gᵗ = 0).  Spring: l₀ = 1, lᵗ = 1.05,
     l = s.  Hinge (flat at rest, θ₀ = 0, L₀ = 1): o₀ rotated about the edge by π − 0.1 at xᵗ
     and by π + 0.1 at x, so θ − θᵗ wraps to ±0.2 while |θ − θ₀| = π − 0.1.
     """
@@ -277,11 +291,16 @@ def test_energies_match_their_definitions():
     volume, area = 1.0 / 6.0, 0.5
     tet = volume * (0.5 * mu * (3 * s**2 - 3) + 0.5 * lam_p * (s**3 - alpha) ** 2 - mu**2 / (2 * lam_p))
     tet += 2 * kd * volume / DT * 3 * strain**2
-    tri = area * (mu * 2 * strain**2 + 0.5 * lam * (2 * strain) ** 2) + 2 * kd * area / DT * 2 * strain**2
+    tri_damping = 2 * kd * area / DT * 2 * strain**2
+    tri_stvk = area * (mu * 2 * strain**2 + 0.5 * lam * (2 * strain) ** 2) + tri_damping
+    tri = area * 0.5 * lam_p * (s**2 - 1.0) ** 2 + tri_damping  # Neo-Hookean: ½‖F‖² = J = s², no shear
     spring = 0.5 * k * (s - 1.0) ** 2 + 0.5 * kd / DT * (s - 1.05) ** 2
     bending = 0.5 * k * (np.pi - 0.1) ** 2 + 0.5 * kd / DT * 0.2**2
     assert terms["tets"] == pytest.approx(tet, rel=ENERGY_RTOL)
     assert terms["triangles"] == pytest.approx(tri, rel=ENERGY_RTOL)
+    stvk = dataclasses.replace(problem, membrane="stvk").energy_terms(x)
+    assert stvk["triangles"] == pytest.approx(tri_stvk, rel=ENERGY_RTOL)
+    assert stvk["tets"] == terms["tets"]
     assert terms["springs"] == pytest.approx(spring, rel=ENERGY_RTOL)
     assert terms["bending"] == pytest.approx(bending, rel=ENERGY_RTOL)
     assert terms["inertia"] == pytest.approx(0.5 / DT**2 * float(np.sum((x - problem.y) ** 2)), rel=1e-12)

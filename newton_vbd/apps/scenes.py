@@ -169,7 +169,7 @@ def heavy_chain(links: int = 20, mass_ratio: float = 1000.0, stiffness: float = 
 def hanging_cloth(size: int = 1, bending: float = 1.0e1, spring_stiffness: float = 0.0) -> Scene:
     """Cloth fixed along one edge hanging under gravity (Newton's cloth_hanging without the ground).
 
-    16·size × 8·size cells of 0.1 m/size, StVK μ = λ = 1e3 Pa, dihedral bending ``bending``.
+    16·size × 8·size cells of 0.1 m/size, membrane μ = λ = 1e3 Pa, dihedral bending ``bending``.
     ``spring_stiffness`` > 0 [N/m] adds Newton's grid springs (structural, shear, bend) on top of
     the membrane: Newton's SolverXPBD has no triangle constraint, so a cloth it is to hold
     together needs them (as Newton's cloth examples give XPBD).

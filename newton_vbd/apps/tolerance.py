@@ -39,8 +39,8 @@ TIMED_RUNS = 3
 """Timed trajectories per mode; the fastest counts (robust to other load on the machine)."""
 
 REFERENCE_MAX_ITERATIONS = 400
-"""Newton iterations per reference solve (cloth in compression converges linearly: StVK's
-projected Hessian); a step still above its target is counted in ``reference_unconverged``."""
+"""Newton iterations per reference solve (cloth in compression converges linearly: the
+membrane's projected Hessian); a step still above its target is counted in ``reference_unconverged``."""
 
 REFERENCE_RTOL = 1.0e-8
 """Relative gradient of the reference solves, from the solver's result (the float64 floor binds first)."""

@@ -18,8 +18,9 @@ start x₀ and 0 at the truth:
   that is from the run with half as many iterations).
 * ``error``: the headline metric of a row, ``position_error`` where the solver minimizes our G
   (``energy = reference``: ours, and Newton's SolverVBD on undamped tets: the same stable
-  Neo-Hookean), else ``self_position_error`` (``energy = own``: Newton's SolverVBD on cloth
-  has a Neo-Hookean membrane, not StVK; XPBD is another method). ``error_basis`` says which.
+  Neo-Hookean), else ``self_position_error`` (``energy = own``: Newton's SolverVBD on cloth has
+  our default Neo-Hookean membrane, but its bending is not checked to be ours; XPBD is another
+  method). ``error_basis`` says which.
 
 Outputs in ``--out``, each written to a temporary file and renamed into place:
 ``tradeoff_<scene>.csv`` (rewritten after every run, so an interrupted study keeps what it

@@ -13,9 +13,13 @@ Definitions (shared with the float64 reference in :mod:`newton_vbd.reference`):
 spring (``spring_*``), length l = ‖x_a − x_b‖:
     E = ½ k (l − l₀)² + k_d / (2h) (l − lᵗ)²
 
-membrane (StVK, ``tri_*``), F = [x₁−x₀, x₂−x₀] Dm⁻¹ (3×2), G = ½(FᵀF − I),
-rest area A, μ = tri_materials[:,0], λ = tri_materials[:,1], k_d = tri_materials[:,2]:
-    E = A (μ ‖G‖²_F + ½ λ tr(G)²) + (2 k_d A / h) ‖G − Gᵗ‖²_F
+membrane (``tri_*``), F = [x₁−x₀, x₂−x₀] Dm⁻¹ (3×2), G = ½(FᵀF − I), J = ‖f₀ × f₁‖,
+rest area A, μ = tri_materials[:,0], λ = tri_materials[:,1], k_d = tri_materials[:,2]; one of two
+models, chosen by ``VBDConfig.membrane`` (table :data:`MEMBRANES`):
+    "neo_hookean" (default, Newton 1.8's SolverVBD), λ' = λ + μ:
+        E = A (μ (½ ‖F‖²_F − J) + ½ λ' (J − 1)²) + (2 k_d A / h) ‖G − Gᵗ‖²_F
+    "stvk" (the paper's):
+        E = A (μ ‖G‖²_F + ½ λ tr(G)²) + (2 k_d A / h) ‖G − Gᵗ‖²_F
 
 bending (dihedral angle, ``edge_*``), rows (o₀, o₁, v₀, v₁) with edge v₀→v₁,
 θ the signed dihedral angle, L₀ = edge_rest_length, k, k_d = edge_bending_properties:
@@ -35,6 +39,8 @@ IPC-smoothed friction, defined in :mod:`newton_vbd.energies.contact`.
 The element kinds are the table :data:`KINDS` at the end of this file: one :class:`ElementKind`
 per energy file, and everything that loops over kinds (the block-solve and convergence kernels,
 the solver's upload, topology, coloring, validation and the float64 reference) loops over it.
+Triangles have two energy models (:data:`MEMBRANES`) on one set of Newton arrays; :func:`kinds`
+is the table with the chosen one, and the kernels of a scene are built for that one only.
 A new element energy is its file, one entry here, and its ``wp.struct`` plus two ``Elements``
 fields in :mod:`newton_vbd.types` (and one :class:`~newton_vbd.types.ElementFlags` field).
 
@@ -55,7 +61,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from types import ModuleType
 
-from . import bending, membrane, spring, tet
+from ..config import VBDConfig
+from ..types import TriangleData
+from . import bending, membrane, membrane_nh, spring, tet
 
 
 @dataclass(frozen=True)
@@ -86,6 +94,13 @@ class ElementKind:
     """Module with the float64 terms ``reference_block / _prev / _terms / _hessian`` (energies/float64.py)."""
     negative_vertex_ok: bool = False
     """Rows may hold −1 for a missing vertex (bending's opposite vertices); such corners have no adjacency."""
+    model: str = ""
+    """The energy model where a kind has several (triangles: a key of :data:`MEMBRANES`)."""
+
+    @property
+    def key(self) -> str:
+        """Unique name of the kind and its model (kernel names)."""
+        return f"{self.name}_{self.model}" if self.model else self.name
 
 
 def _kind(module: ModuleType, name: str, corners: int, newton: str, data_type: type, prefix: str, **kw) -> ElementKind:
@@ -108,12 +123,45 @@ def _kind(module: ModuleType, name: str, corners: int, newton: str, data_type: t
     )
 
 
+def _membrane(module: ModuleType, prefix: str, model: str) -> ElementKind:
+    """Triangles with the energy of ``module`` (``<prefix>_energy``, ``<prefix>_force_hessian``, its
+    float64 terms) on the shared model side of :mod:`.membrane` (Newton's ``tri_*`` arrays)."""
+    return ElementKind(
+        "triangles",
+        3,
+        "tri",
+        TriangleData,
+        getattr(module, f"{prefix}_energy"),
+        getattr(module, f"{prefix}_force_hessian"),
+        membrane.membrane_view,
+        membrane.membrane_upload,
+        membrane.membrane_active,
+        membrane.membrane_validate,
+        module,
+        model=model,
+    )
+
+
+MEMBRANES: dict[str, ElementKind] = {
+    "neo_hookean": _membrane(membrane_nh, "nh_membrane", "neo_hookean"),
+    "stvk": _membrane(membrane, "stvk_membrane", "stvk"),
+}
+"""The triangle energy models, by ``VBDConfig.membrane``."""
+
 KINDS: tuple[ElementKind, ...] = (
     _kind(spring, "springs", 2, "spring", spring.SpringData, "spring"),
-    _kind(membrane, "triangles", 3, "tri", membrane.TriangleData, "membrane"),
+    MEMBRANES[VBDConfig.membrane],
     _kind(bending, "bending", 4, "edge", bending.BendingData, "bending", negative_vertex_ok=True),
     _kind(tet, "tets", 4, "tet", tet.TetData, "tet"),
 )
-"""The element kinds, in the fixed order of adjacency, coloring, kernels and the reference."""
+"""The element kinds, in the fixed order of adjacency, coloring, kernels and the reference
+(triangles with the default membrane; :func:`kinds` for another)."""
 
 KIND = {kind.name: kind for kind in KINDS}
+
+
+def kinds(membrane_model: str) -> tuple[ElementKind, ...]:
+    """:data:`KINDS` with the triangles of ``membrane_model`` (a key of :data:`MEMBRANES`)."""
+    if membrane_model not in MEMBRANES:
+        raise ValueError(f"membrane must be one of {tuple(MEMBRANES)}, got {membrane_model!r}")
+    return tuple(MEMBRANES[membrane_model] if kind.name == "triangles" else kind for kind in KINDS)

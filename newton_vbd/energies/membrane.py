@@ -1,4 +1,5 @@
-"""StVK membrane energy of triangles (the paper's cloth model), with strain-rate damping.
+"""StVK membrane energy of triangles (the paper's cloth model), with strain-rate damping;
+``VBDConfig.membrane = "stvk"`` (the default is Newton's Neo-Hookean membrane, :mod:`.membrane_nh`).
 
     F = [x₁ − x₀, x₂ − x₀] Dm⁻¹ (3×2),  G = ½ (FᵀF − I)
     E = A (μ ‖G‖²_F + ½ λ tr(G)²) + (2 k_d A / h) ‖G − Gᵗ‖²_F
@@ -13,6 +14,9 @@ total second Piola–Kirchhoff stress S = ∂E/∂G:
 the rest is a sum of PSD outer products. The damping part vanishes for rigid motion (G is
 invariant under rotation and translation). A triangle with μ = λ = 0 carries no energy, its
 damping included (Newton's convention for a disabled element; tearing relies on it).
+
+The model side (Newton's ``tri_*`` arrays, validation) and the strain helpers are shared with
+the Neo-Hookean membrane.
 """
 
 import math
@@ -36,7 +40,7 @@ from .float64 import (
 
 
 @wp.func
-def _corner_weights(Dm_inv: wp.mat22, corner: int) -> wp.vec2:
+def corner_weights(Dm_inv: wp.mat22, corner: int) -> wp.vec2:
     """d with ∂F/∂x_corner = I ⊗ dᵀ."""
     if corner == 1:
         return wp.vec2(Dm_inv[0, 0], Dm_inv[0, 1])
@@ -46,7 +50,7 @@ def _corner_weights(Dm_inv: wp.mat22, corner: int) -> wp.vec2:
 
 
 @wp.func
-def _green_strain(x0: wp.vec3, x1: wp.vec3, x2: wp.vec3, Dm_inv: wp.mat22):
+def triangle_strain(x0: wp.vec3, x1: wp.vec3, x2: wp.vec3, Dm_inv: wp.mat22):
     """Columns f0, f1 of F and the Green strain G (symmetric 2×2)."""
     e1 = x1 - x0
     e2 = x2 - x0
@@ -58,13 +62,13 @@ def _green_strain(x0: wp.vec3, x1: wp.vec3, x2: wp.vec3, Dm_inv: wp.mat22):
 
 
 @wp.func
-def _frobenius_sq(A: wp.mat22) -> float:
+def frobenius_sq(A: wp.mat22) -> float:
     return A[0, 0] * A[0, 0] + A[0, 1] * A[0, 1] + A[1, 0] * A[1, 0] + A[1, 1] * A[1, 1]
 
 
 @wp.func
-def _strain_prev(element: int, x_prev: wp.array[wp.vec3], data: TriangleData) -> wp.mat22:
-    f0, f1, G = _green_strain(
+def triangle_strain_prev(element: int, x_prev: wp.array[wp.vec3], data: TriangleData) -> wp.mat22:
+    f0, f1, G = triangle_strain(
         x_prev[data.indices[element, 0]],
         x_prev[data.indices[element, 1]],
         x_prev[data.indices[element, 2]],
@@ -74,7 +78,7 @@ def _strain_prev(element: int, x_prev: wp.array[wp.vec3], data: TriangleData) ->
 
 
 @wp.func
-def membrane_energy(
+def stvk_membrane_energy(
     element: int,
     corner: int,
     p: wp.vec3,
@@ -96,18 +100,18 @@ def membrane_energy(
     lam = data.materials[element, 1]
     if mu == 0.0 and lam == 0.0:
         return 0.0
-    f0, f1, G = _green_strain(x0, x1, x2, data.Dm_inv[element])
+    f0, f1, G = triangle_strain(x0, x1, x2, data.Dm_inv[element])
     area = data.area[element]
     trace = G[0, 0] + G[1, 1]
-    energy = area * (mu * _frobenius_sq(G) + 0.5 * lam * trace * trace)
+    energy = area * (mu * frobenius_sq(G) + 0.5 * lam * trace * trace)
     kd = data.materials[element, 2]
     if kd > 0.0:
-        energy += 2.0 * kd * area / dt * _frobenius_sq(G - _strain_prev(element, x_prev, data))
+        energy += 2.0 * kd * area / dt * frobenius_sq(G - triangle_strain_prev(element, x_prev, data))
     return energy
 
 
 @wp.func
-def membrane_force_hessian(
+def stvk_membrane_force_hessian(
     element: int,
     corner: int,
     x: wp.array[wp.vec3],
@@ -118,7 +122,7 @@ def membrane_force_hessian(
     if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
         return wp.vec3(0.0), wp.mat33(0.0)
     Dm_inv = data.Dm_inv[element]
-    f0, f1, G = _green_strain(
+    f0, f1, G = triangle_strain(
         x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
     )
     area = data.area[element]
@@ -128,9 +132,9 @@ def membrane_force_hessian(
     kd = data.materials[element, 2]
     if kd > 0.0:
         mu_d = 2.0 * kd * area / dt
-        S += 2.0 * mu_d * (G - _strain_prev(element, x_prev, data))
+        S += 2.0 * mu_d * (G - triangle_strain_prev(element, x_prev, data))
         mu += mu_d
-    d = _corner_weights(Dm_inv, corner)
+    d = corner_weights(Dm_inv, corner)
     Sd = S * d
     Fd = f0 * d[0] + f1 * d[1]
     FFt = wp.outer(f0, f0) + wp.outer(f1, f1)

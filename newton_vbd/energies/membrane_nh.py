@@ -1,0 +1,220 @@
+"""Neo-Hookean membrane energy of triangles (Newton 1.8's SolverVBD cloth model, the default
+``VBDConfig.membrane``), with the StVK membrane's strain-rate damping.
+
+    F = [x₁ − x₀, x₂ − x₀] Dm⁻¹ (3×2) = [f₀, f₁],  J = ‖f₀ × f₁‖ (area ratio),  λ' = λ + μ
+    E = A (μ (½ ‖F‖²_F − J) + ½ λ' (J − 1)²) + (2 k_d A / h) ‖G − Gᵗ‖²_F
+
+This is Smith et al.'s stable Neo-Hookean energy on the membrane's 2-D stretch, as Newton writes
+it, ψ = ½ μ (tr FᵀF − 2) + ½ λ' (J − α)² with α = 1 + μ/λ' and Newton's Lamé mapping λ' = λ + μ
+(μ, λ = ``tri_materials[:, 0:2]``), less the rest value μ²/(2λ'); expanding (J − α)² gives the
+form above, which has no cancelling constant. In the singular values, ½ ‖F‖² − J = ½ (σ₁ − σ₂)²,
+so the rest state F = R (orthonormal columns) has E = 0 and zero stress. Under a uniaxial stretch
+s with a free transverse side the area ratio is J = λ' s² (1 + μ/λ') / (μ + λ' s²) (Newton's
+cloth_stiff_material_stretch checks it); StVK's is s √(1 − λ (s² − 1)/(2μ + λ)).
+
+Corner c enters F as ∂F/∂x_c = I ⊗ dᵀ (d: the 2-vector of Dm⁻¹ coefficients), so with n̂ the
+unit normal f₀ × f₁ / J and w = d₀ f₁ − d₁ f₀, moving x_c by u moves f₀ × f₁ by u × w (affine in
+x_c: the term d₀d₁ u × u vanishes), hence
+
+    ∂J/∂x_c = w × n̂,   ∂²J/∂x_c² = (‖w‖² I − w wᵀ − (w × n̂)(w × n̂)ᵀ) / J = (‖w‖² / J) n̂ n̂ᵀ
+    ∂E/∂x_c = A (μ F d + s ∂J/∂x_c),  s = λ' (J − α) = λ' (J − 1) − μ
+    ∂²E/∂x_c² = A (μ ‖d‖² I + λ' (w × n̂)(w × n̂)ᵀ + (s ‖w‖² / J) n̂ n̂ᵀ)
+
+(w and w × n̂ lie in the triangle's plane, orthogonal, of equal length, so {ŵ, n̂ × ŵ, n̂} is an
+eigenbasis). The block's eigenvalues are A μ ‖d‖² (along w), A (μ ‖d‖² + λ' ‖w‖²) (along w × n̂)
+and A (μ ‖d‖² + s ‖w‖² / J) (along n̂): only the last goes negative, when the triangle's area has
+shrunk (s < 0) enough. It is clamped at 0, so the block is the exact block's PSD projection
+(eigenvalues clamped, eigenvectors kept) — exact wherever the exact block is PSD. Newton drops the
+n̂ term altogether for s < 0 (max(0, s)); both are PSD, ours is the nearer one, and the solved
+step (the minimizer) is the same.
+
+The damping is the StVK membrane's (Newton's too: its metric-rate damping on C = FᵀF = 2G + I
+is this potential), with its force exact and its Hessian the Gauss–Newton part plus the
+(dᵀ S_d d) I term clamped at 0 (S_d = (4 k_d A / h) (G − Gᵗ)). A triangle with μ = λ = 0 carries
+no energy, its damping included (Newton's convention for a disabled element).
+"""
+
+import math
+
+import numpy as np
+import warp as wp
+
+from ..types import TriangleData
+from .float64 import (
+    Terms,
+    chain_stress_hessian,
+    corner_gradient,
+    deformation,
+    green_strain,
+    norm,
+    strain_prev,
+)
+from .membrane import (
+    corner_weights,
+    frobenius_sq,
+    reference_block,  # noqa: F401 (the same triangles carry energy as for StVK)
+    triangle_strain,
+    triangle_strain_prev,
+)
+
+
+@wp.func
+def _shear(f0: wp.vec3, f1: wp.vec3, J: float) -> float:
+    """½ ‖F‖² − J = ½ (σ₁ − σ₂)² without its cancellation near rest: with C = FᵀF,
+    (½ tr C)² − J² = ¼ ((C₀₀ − C₁₁)² + 4 C₀₁²), and C₀₀ − C₁₁ = (f₀ − f₁)·(f₀ + f₁) is computed
+    from differences, so the float32 rounding is relative to the shear, not to ‖F‖²."""
+    diff = wp.dot(f0 - f1, f0 + f1)
+    c01 = wp.dot(f0, f1)
+    denominator = 2.0 * (wp.dot(f0, f0) + wp.dot(f1, f1)) + 4.0 * J
+    if denominator <= 0.0:
+        return 0.0
+    return (diff * diff + 4.0 * c01 * c01) / denominator
+
+
+@wp.func
+def nh_membrane_energy(
+    element: int,
+    corner: int,
+    p: wp.vec3,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    data: TriangleData,
+    dt: float,
+) -> float:
+    x0 = x[data.indices[element, 0]]
+    x1 = x[data.indices[element, 1]]
+    x2 = x[data.indices[element, 2]]
+    if corner == 0:
+        x0 = p
+    elif corner == 1:
+        x1 = p
+    elif corner == 2:
+        x2 = p
+    mu = data.materials[element, 0]
+    lam = data.materials[element, 1]
+    if mu == 0.0 and lam == 0.0:
+        return 0.0
+    f0, f1, G = triangle_strain(x0, x1, x2, data.Dm_inv[element])
+    J = wp.length(wp.cross(f0, f1))
+    area = data.area[element]
+    energy = area * (mu * _shear(f0, f1, J) + 0.5 * (lam + mu) * (J - 1.0) * (J - 1.0))
+    kd = data.materials[element, 2]
+    if kd > 0.0:
+        energy += 2.0 * kd * area / dt * frobenius_sq(G - triangle_strain_prev(element, x_prev, data))
+    return energy
+
+
+@wp.func
+def nh_membrane_force_hessian(
+    element: int,
+    corner: int,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    data: TriangleData,
+    dt: float,
+):
+    if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
+        return wp.vec3(0.0), wp.mat33(0.0)
+    Dm_inv = data.Dm_inv[element]
+    f0, f1, G = triangle_strain(
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
+    )
+    area = data.area[element]
+    mu = area * data.materials[element, 0]
+    lam = area * (data.materials[element, 1] + data.materials[element, 0])  # A λ'
+    d = corner_weights(Dm_inv, corner)
+    dd = wp.dot(d, d)
+    Fd = f0 * d[0] + f1 * d[1]
+    force = -mu * Fd
+    hessian = mu * dd * wp.identity(n=3, dtype=float)
+    normal = wp.cross(f0, f1)
+    J = wp.length(normal)
+    if J > 0.0:  # a collapsed triangle (J = 0) has no area gradient
+        normal = normal / J
+        w = f1 * d[0] - f0 * d[1]
+        grad_J = wp.cross(w, normal)
+        s = lam * (J - 1.0) - mu  # A λ' (J − α)
+        force -= s * grad_J
+        # The normal eigenvalue A (μ‖d‖² + s‖w‖²/J) is clamped at 0 (module docstring).
+        hessian += lam * wp.outer(grad_J, grad_J) + wp.max(s * wp.dot(w, w) / J, -mu * dd) * wp.outer(normal, normal)
+    kd = data.materials[element, 2]
+    if kd > 0.0:
+        mu_d = 2.0 * kd * area / dt
+        Sd = (2.0 * mu_d * (G - triangle_strain_prev(element, x_prev, data))) * d
+        force -= f0 * Sd[0] + f1 * Sd[1]
+        FFt = wp.outer(f0, f0) + wp.outer(f1, f1)
+        hessian += mu_d * (dd * FFt + wp.outer(Fd, Fd)) + wp.max(wp.dot(d, Sd), 0.0) * wp.identity(n=3, dtype=float)
+    return force, hessian
+
+
+# ---------------------------------------------------------------- float64 reference
+# The same energy in NumPy float64 for newton_vbd.reference (conventions in energies/float64.py);
+# reference_block (the triangles that carry energy) is the StVK membrane's.
+
+
+def _area_terms(F):
+    """J = ‖f₀ × f₁‖, n̂ and ∂J/∂F = [f₁ × n̂, n̂ × f₀] (n, 3, 2) of F (n, 3, 2)."""
+    f0, f1 = F[:, :, 0], F[:, :, 1]
+    cross = np.cross(f0, f1)
+    J = norm(cross)
+    normal = cross / np.where(J > 0.0, J, 1.0)[:, None]
+    dJ = np.stack([np.cross(f1, normal), np.cross(normal, f0)], axis=2)
+    return J, normal, dJ
+
+
+def reference_terms(X, X_prev, data, dt, prev=None, scales=True) -> Terms:
+    """Neo-Hookean membrane: E = A (μ (½‖F‖² − J) + ½ λ' (J − 1)²) + (2 k_d A / h) ‖G − Gᵗ‖²_F."""
+    prev = strain_prev(X_prev, data) if prev is None else prev
+    inv_dm, area = data["inv_dm"], data["area"]
+    mu, lam_p, kd = data["mu"], data["lam"] + data["mu"], data["damping"]
+    F = deformation(X, inv_dm)
+    J, _, dJ = _area_terms(F)
+    dG = green_strain(F) - prev["strain"]
+    norm_F = norm(F, (1, 2))
+    c_damp = 2.0 * kd * area / dt
+    energy = area * (mu * (0.5 * norm_F**2 - J) + 0.5 * lam_p * (J - 1.0) ** 2) + c_damp * norm(dG, (1, 2)) ** 2
+    P = (area * mu)[:, None, None] * F + (area * (lam_p * (J - 1.0) - mu))[:, None, None] * dJ
+    P += (2.0 * c_damp)[:, None, None] * (F @ dG)
+    terms = Terms(energy, corner_gradient(P @ np.swapaxes(inv_dm, 1, 2)))
+    if scales:
+        g_abs = 0.5 * (norm_F**2 + math.sqrt(2.0))
+        gt_abs = 0.5 * (prev["norm_F"] ** 2 + math.sqrt(2.0))
+        terms.energy_scale = (
+            area * (mu * (0.5 * norm_F**2 + J) + 0.5 * lam_p * (J + 1.0) ** 2) + c_damp * (g_abs + gt_abs) ** 2
+        )
+        p_abs = area * (mu * norm_F + (lam_p * (J + 1.0) + mu) * norm(dJ, (1, 2)))
+        p_abs += 2.0 * c_damp * norm_F * (g_abs + gt_abs)
+        terms.gradient_scale = norm(inv_dm, (1, 2)) * p_abs
+    return terms
+
+
+def reference_hessian(X, data, prev, dt) -> np.ndarray:
+    """Exact ∂²E/∂x² (n, 9, 9) from the directional derivative of P = ∂E/∂F."""
+    inv_dm, area = data["inv_dm"], data["area"]
+    mu, lam_p, kd = data["mu"], data["lam"] + data["mu"], data["damping"]
+    F = deformation(X, inv_dm)
+    f0, f1 = F[:, :, 0], F[:, :, 1]
+    J, normal, dJ = _area_terms(F)
+    inv_J = 1.0 / np.where(J > 0.0, J, 1.0)
+    Ft = np.swapaxes(F, 1, 2)
+    c_damp = (2.0 * (2.0 * kd * area / dt))[:, None, None]  # S_d = c_damp (G − Gᵗ)
+    S_d = c_damp * (green_strain(F) - prev["strain"])
+    c_mu = (area * mu)[:, None, None]
+    c_lam = area * lam_p
+    c_s = (area * (lam_p * (J - 1.0) - mu))[:, None, None]
+
+    def stress_derivative(E):
+        e0, e1 = E[:, 0], E[:, 1]
+        d_cross = np.cross(e0, f1) + np.cross(f0, e1)
+        d_J = np.sum(normal * d_cross, axis=1)
+        d_normal = (d_cross - normal * d_J[:, None]) * inv_J[:, None]
+        d_dJ = np.stack(
+            [np.cross(e1, normal) + np.cross(f1, d_normal), np.cross(d_normal, f0) + np.cross(normal, e0)], 2
+        )
+        dP = c_mu * E + (c_lam * d_J)[:, None, None] * dJ + c_s * d_dJ
+        return dP + E @ S_d + F @ (c_damp * 0.5 * (E.T @ F + Ft @ E))
+
+    return chain_stress_hessian(F, inv_dm, stress_derivative)
+
+
+reference_prev = strain_prev
