@@ -104,24 +104,68 @@ def _kind_energy(kind: ElementKind):
     return add_energy
 
 
+@wp.func
+def _no_force_hessian(
+    i: int,
+    lane: int,
+    lanes: int,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    elements: Elements,
+    dt: float,
+    f: wp.vec3,
+    h: wp.mat33,
+):
+    return f, h
+
+
+@functools.cache
+def _sum_force_hessian(kinds_: tuple[ElementKind, ...]):
+    """wp.func (i, lane, lanes, x, x_prev, elements, dt, f, h) -> (f, h) plus the elements of every kind
+    of ``kinds_`` at vertex i, in order: each kind's function continues the running sum, so the order
+    of additions is one fixed sequence.
+
+    A chain of closures rather than a ``wp.static`` loop over a tuple: Warp puts every function a
+    closure refers to into the kernel's cache hash, but of ``wp.static(terms[n])`` in a loop only the
+    last kind's, so an edit of another kind's energy would load a stale cached kernel.
+    """
+    if not kinds_:
+        return _no_force_hessian
+    head, term = _sum_force_hessian(kinds_[:-1]), _kind_force_hessian(kinds_[-1])
+
+    @wp.func
+    def add_force_hessian(
+        i: int,
+        lane: int,
+        lanes: int,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        elements: Elements,
+        dt: float,
+        f: wp.vec3,
+        h: wp.mat33,
+    ):
+        f_head, h_head = head(i, lane, lanes, x, x_prev, elements, dt, f, h)
+        f_sum, h_sum = term(i, lane, lanes, x, x_prev, elements, dt, f_head, h_head)
+        return f_sum, h_sum
+
+    return add_force_hessian
+
+
 @functools.cache
 def make_lane_force_hessian(flags: ElementFlags):
     """wp.func (i, lane, lanes, x, x_prev, elements, dt) -> (f, H): the share of ``lane`` of the elastic
     force and Hessian block at vertex i (the lanes' shares sum to the whole).
 
-    The kinds of the scene are summed in table order into one accumulator (each kind's
-    function continues the running sum, so the order of additions is one fixed sequence).
+    The kinds of the scene are summed in table order into one accumulator (:func:`_sum_force_hessian`).
     """
-    terms = tuple(_kind_force_hessian(kind) for kind in scene_kinds(flags))
+    terms = _sum_force_hessian(scene_kinds(flags))
 
     @wp.func
     def lane_force_hessian(
         i: int, lane: int, lanes: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float
     ):
-        f = wp.vec3(0.0)
-        h = wp.mat33(0.0)
-        for n in range(wp.static(len(terms))):  # unrolled at codegen: one call per kind the scene has
-            f, h = wp.static(terms[n])(i, lane, lanes, x, x_prev, elements, dt, f, h)
+        f, h = terms(i, lane, lanes, x, x_prev, elements, dt, wp.vec3(0.0), wp.mat33(0.0))
         return f, h
 
     return lane_force_hessian
@@ -139,19 +183,46 @@ def make_vertex_force_hessian(flags: ElementFlags):
     return vertex_force_hessian
 
 
+@wp.func
+def _no_energy(
+    i: int, p: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float, energy: float
+) -> float:
+    return energy
+
+
+@functools.cache
+def _sum_energy(kinds_: tuple[ElementKind, ...]):
+    """wp.func (i, p, x, x_prev, elements, dt, energy) -> energy plus every kind of ``kinds_`` at vertex i
+    (x_i = p), in order; a chain of closures for the reason of :func:`_sum_force_hessian`."""
+    if not kinds_:
+        return _no_energy
+    head, term = _sum_energy(kinds_[:-1]), _kind_energy(kinds_[-1])
+
+    @wp.func
+    def add_energy(
+        i: int,
+        p: wp.vec3,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        elements: Elements,
+        dt: float,
+        energy: float,
+    ) -> float:
+        return term(i, p, x, x_prev, elements, dt, head(i, p, x, x_prev, elements, dt, energy))
+
+    return add_energy
+
+
 @functools.cache
 def make_vertex_energy(flags: ElementFlags):
     """wp.func (i, p, x, x_prev, elements, dt) -> Σ E_e over the elements of vertex i, with x_i = p."""
-    terms = tuple(_kind_energy(kind) for kind in scene_kinds(flags))
+    terms = _sum_energy(scene_kinds(flags))
 
     @wp.func
     def vertex_energy(
         i: int, p: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float
     ) -> float:
-        energy = float(0.0)
-        for n in range(wp.static(len(terms))):
-            energy = wp.static(terms[n])(i, p, x, x_prev, elements, dt, energy)
-        return energy
+        return terms(i, p, x, x_prev, elements, dt, float(0.0))
 
     return vertex_energy
 
