@@ -267,15 +267,6 @@ def test_spring(seed):
     _assert_clamped_above_exact(_assert_energy_and_force("springs", X, X_prev, params), "springs", isotropic=False)
 
 
-def _assert_projected(results, kind):
-    """Ours is the exact block's PSD projection: its eigenvalues clamped at 0, eigenvectors kept."""
-    for c, (h, h_fd) in enumerate(results):
-        w, V = np.linalg.eigh(0.5 * (h_fd + h_fd.T))
-        projected = (V * np.maximum(w, 0.0)) @ V.T
-        scale = np.abs(h_fd).max()
-        np.testing.assert_allclose(h, projected, rtol=0, atol=FORCE_RTOL * scale, err_msg=f"{kind} corner {c}")
-
-
 @pytest.mark.parametrize("seed", range(3))
 def test_membrane_stvk(seed):
     rng = np.random.default_rng(10 + seed)
@@ -289,27 +280,49 @@ def test_membrane_stvk(seed):
     _assert_clamped_above_exact(results, "triangles_stvk", isotropic=True)
 
 
+def _normal(X):
+    n = np.cross(X[1] - X[0], X[2] - X[0])
+    return n / np.linalg.norm(n)
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_membrane_neo_hookean(seed):
+    """Newton's block (membrane_nh's docstring): exact where the area ratio J ≥ α; below it, the
+    exact block plus a PSD term along the triangle's normal; the damping's Gauss–Newton part."""
     rng = np.random.default_rng(60 + seed)
-    # Elastic part alone: in every state the block is the exact block's PSD projection (exact
-    # where that is PSD; where the area shrank, the normal eigenvalue is clamped at 0).
+    # Elastic part alone. Stretched past α = 1 + μ/(λ + μ) ≤ 2 in area: exact.
+    X, params = _triangle_case(rng, [1.6, 1.4])
+    params["damping"] = [0.0]
+    _assert_exact(_assert_energy_and_force("triangles", X, X.copy(), params), "triangles")
     indefinite = 0
     for stretch in ([1.3, 1.15], [1.4, 0.9], [0.95, 0.98], [0.6, 0.8], [0.5, 1.4]):
         X, params = _triangle_case(rng, stretch)
         params["damping"] = [0.0]
-        results = _assert_energy_and_force("triangles", X, X.copy(), params)
-        _assert_projected(results, "triangles")
-        indefinite += sum(np.linalg.eigvalsh(h_fd).min() < -PSD_TOL * np.abs(h_fd).max() for _, h_fd in results)
-    assert indefinite  # the clamp was exercised
-    # With damping, stretched and stretching (G > Gᵗ, J > 1): exact.
-    X, params = _triangle_case(rng, stretch=[1.3, 1.15])
-    X_prev = X[0] + (X - X[0]) * 0.97
-    _assert_exact(_assert_energy_and_force("triangles", X, X_prev, params), "triangles")
-    # Compressed with damping: the normal eigenvalue and (dᵀS_d d) I clamped.
-    X, params = _triangle_case(rng, stretch=[0.7, 1.1])
-    X_prev = X + rng.normal(scale=0.01, size=X.shape)
-    _assert_clamped_above_exact(_assert_energy_and_force("triangles", X, X_prev, params), "triangles", isotropic=False)
+        n = _normal(X)
+        for c, (h, h_fd) in enumerate(_assert_energy_and_force("triangles", X, X.copy(), params)):
+            _assert_psd(h)
+            diff = h - h_fd  # c n̂ n̂ᵀ with c = −s ‖w‖²/J ≥ 0
+            scale = max(np.abs(h_fd).max(), np.abs(h).max())
+            along = n @ diff @ n
+            assert along >= -FORCE_RTOL * scale
+            np.testing.assert_allclose(diff, along * np.outer(n, n), atol=FORCE_RTOL * scale, err_msg=f"corner {c}")
+            indefinite += np.linalg.eigvalsh(h_fd).min() < -PSD_TOL * np.abs(h_fd).max()
+    assert indefinite  # states whose exact block is indefinite were among them
+    # Damping alone (elastic part negligible, element enabled): the exact block less (dᵀ S_d d) I.
+    for stretch in ([1.3, 1.15], [0.7, 1.1]):
+        X, params = _triangle_case(rng, stretch)
+        params["mu"], params["lam"] = [1e-30], [1e-30]
+        X_prev = X + rng.normal(scale=0.01, size=X.shape)
+        _assert_gauss_newton(_assert_energy_and_force("triangles", X, X_prev, params))
+
+
+def _assert_gauss_newton(results):
+    """Ours is PSD and the exact block minus an isotropic term (a multiple of the identity)."""
+    for c, (h, h_fd) in enumerate(results):
+        _assert_psd(h)
+        diff = h - h_fd
+        scale = max(np.abs(h_fd).max(), np.abs(h).max())
+        np.testing.assert_allclose(diff, np.trace(diff) / 3 * np.eye(3), atol=FORCE_RTOL * scale, err_msg=f"{c}")
 
 
 def test_neo_hookean_membrane_rest_and_uniaxial_stretch():

@@ -22,15 +22,20 @@ x_c: the term d₀d₁ u × u vanishes), hence
 
 (w and w × n̂ lie in the triangle's plane, orthogonal, of equal length, so {ŵ, n̂ × ŵ, n̂} is an
 eigenbasis). The block's eigenvalues are A μ ‖d‖² (along w), A (μ ‖d‖² + λ' ‖w‖²) (along w × n̂)
-and A (μ ‖d‖² + s ‖w‖² / J) (along n̂): only the last goes negative, when the triangle's area has
-shrunk (s < 0) enough. It is clamped at 0, so the block is the exact block's PSD projection
-(eigenvalues clamped, eigenvectors kept) — exact wherever the exact block is PSD. Newton drops the
-n̂ term altogether for s < 0 (max(0, s)); both are PSD, ours is the nearer one, and the solved
-step (the minimizer) is the same.
+and A (μ ‖d‖² + s ‖w‖² / J) (along n̂): only the last can go negative, when the triangle's area is
+below α (s < 0). The block keeps that term only for s > 0, as Newton's does (max(0, s)): exact for
+J ≥ α, otherwise the exact block plus the PSD correction −s (‖w‖² / J) n̂ n̂ᵀ along the normal.
 
-The damping is the StVK membrane's (Newton's too: its metric-rate damping on C = FᵀF = 2G + I
-is this potential), with its force exact and its Hessian the Gauss–Newton part plus the
-(dᵀ S_d d) I term clamped at 0 (S_d = (4 k_d A / h) (G − Gᵗ)). A triangle with μ = λ = 0 carries
+The damping is the StVK membrane's (and Newton's: its metric-rate damping on C = FᵀF = 2G + I is
+this potential), with its force exact and, as in Newton's, the Gauss–Newton part of its Hessian,
+(4 k_d A / h)·¼ Σ ∂C∂Cᵀ = μ_d (‖d‖² FFᵀ + (Fd)(Fd)ᵀ) (μ_d = 2 k_d A / h): the exact block less its
+isotropic (dᵀ S_d d) I term (S_d = 2 μ_d (G − Gᵗ)). The block is the one Newton's SolverVBD
+solves with, so a swapped scene iterates as with Newton's solver, not only ends at the same
+minimizer: the exact projection (the normal eigenvalue clamped at 0, the damping term kept) lets
+Newton's vbd_gripper_soft_grid slip out of its grip after 2 s at the example's 10 iterations,
+where this block holds it as Newton's does. The price: on a cloth near its rest shape (J ≈ 1 < α)
+the stiffer normal slows the first sweeps (hanging cloth, 600 Hz: ‖∇G‖ 1.30 after one sweep
+against 0.35 with the exact projection, equal from the fourth). A triangle with μ = λ = 0 carries
 no energy, its damping included (Newton's convention for a disabled element).
 """
 
@@ -135,15 +140,14 @@ def nh_membrane_force_hessian(
         grad_J = wp.cross(w, normal)
         s = lam * (J - 1.0) - mu  # A λ' (J − α)
         force -= s * grad_J
-        # The normal eigenvalue A (μ‖d‖² + s‖w‖²/J) is clamped at 0 (module docstring).
-        hessian += lam * wp.outer(grad_J, grad_J) + wp.max(s * wp.dot(w, w) / J, -mu * dd) * wp.outer(normal, normal)
+        # s ∂²J/∂x² = (s ‖w‖²/J) n̂ n̂ᵀ only where s > 0 (module docstring).
+        hessian += lam * wp.outer(grad_J, grad_J) + (wp.max(s, 0.0) * wp.dot(w, w) / J) * wp.outer(normal, normal)
     kd = data.materials[element, 2]
     if kd > 0.0:
         mu_d = 2.0 * kd * area / dt
         Sd = (2.0 * mu_d * (G - triangle_strain_prev(element, x_prev, data))) * d
         force -= f0 * Sd[0] + f1 * Sd[1]
-        FFt = wp.outer(f0, f0) + wp.outer(f1, f1)
-        hessian += mu_d * (dd * FFt + wp.outer(Fd, Fd)) + wp.max(wp.dot(d, Sd), 0.0) * wp.identity(n=3, dtype=float)
+        hessian += mu_d * (dd * (wp.outer(f0, f0) + wp.outer(f1, f1)) + wp.outer(Fd, Fd))  # Gauss–Newton
     return force, hessian
 
 
