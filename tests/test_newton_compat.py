@@ -317,8 +317,9 @@ NEWTON_EXAMPLES = {
     "cloth_twist": 4,  # rebuild_bvh, buffer sizes
     "softbody_hanging": 20,  # tets, particle_enable_tile_solve
     # Full-surface (edge/face) soft contacts and a PRISMATIC gripper on near-massless gantry links;
-    # test_final checks the grid is still held at the end (all 360 frames). Not its triangle twin:
-    # ours holds the triangle lower than Newton's, at the example's threshold (README).
+    # test_final checks the grid is still held at the end (all 360 frames); it holds with Newton's
+    # membrane block only (energies/membrane_nh.py). Not its triangle twin: ours holds the triangle
+    # lower than Newton's, near the example's threshold (0.317 m against 0.3, README).
     "vbd_gripper_soft_grid": 360,
 }
 
