@@ -22,7 +22,7 @@ x_c: the term d₀d₁ u × u vanishes), hence
 
 (w and w × n̂ lie in the triangle's plane, orthogonal, of equal length, so {ŵ, n̂ × ŵ, n̂} is an
 eigenbasis). The block's eigenvalues are A μ ‖d‖² (along w), A (μ ‖d‖² + λ' ‖w‖²) (along w × n̂)
-and A (μ ‖d‖² + s ‖w‖² / J) (along n̂): only the last can go negative, when the triangle's area is
+and A (μ ‖d‖² + s ‖w‖² / J) (along n̂): only the last can go negative, when the area ratio J is
 below α (s < 0). The block keeps that term only for s > 0, as Newton's does (max(0, s)): exact for
 J ≥ α, otherwise the exact block plus the PSD correction −s (‖w‖² / J) n̂ n̂ᵀ along the normal.
 
@@ -32,7 +32,7 @@ this potential), with its force exact and, as in Newton's, the Gauss–Newton pa
 isotropic (dᵀ S_d d) I term (S_d = 2 μ_d (G − Gᵗ)). The block is the one Newton's SolverVBD
 solves with, so a swapped scene iterates as with Newton's solver, not only ends at the same
 minimizer: the exact projection (the normal eigenvalue clamped at 0, the damping term kept) lets
-Newton's vbd_gripper_soft_grid slip out of its grip after 2 s at the example's 10 iterations,
+Newton's vbd_gripper_soft_grid slip out of its grip after 2 s at the example's 5 iterations,
 where this block holds it as Newton's does. The price: on a cloth near its rest shape (J ≈ 1 < α)
 the stiffer normal slows the first sweeps (hanging cloth, 600 Hz: ‖∇G‖ 1.30 after one sweep
 against 0.35 with the exact projection, equal from the fourth). A triangle with μ = λ = 0 carries
