@@ -365,10 +365,97 @@ def _kind_terms(kind: ElementKind):
     return add_force_hessian, add_energy
 
 
+@wp.func
+def _no_force_hessian(
+    c: int,
+    any_held: bool,
+    level: CoarseLevel,
+    elements: Elements,
+    mass: wp.array[float],
+    flags: wp.array[wp.int32],
+    in_contact: wp.array[wp.int32],
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+    f: wp.vec3,
+    h: wp.mat33,
+    energy: float,
+):
+    return f, h, energy
+
+
+@wp.func
+def _no_energy(
+    c: int,
+    any_held: bool,
+    u: wp.vec3,
+    level: CoarseLevel,
+    elements: Elements,
+    mass: wp.array[float],
+    flags: wp.array[wp.int32],
+    in_contact: wp.array[wp.int32],
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+    total: float,
+) -> float:
+    return total
+
+
+@functools.cache
+def _sum_terms(kinds: tuple[ElementKind, ...]):
+    """wp.funcs (force_hessian, energy) continuing their running sums over every kind of ``kinds``, in
+    order: a chain of closures, not a ``wp.static`` loop over a tuple, so that every kind's functions
+    enter the kernel's cache hash (see ``particle_solve._sum_force_hessian``)."""
+    if not kinds:
+        return _no_force_hessian, _no_energy
+    (head_fh, head_e), (term_fh, term_e) = _sum_terms(kinds[:-1]), _kind_terms(kinds[-1])
+
+    @wp.func
+    def add_force_hessian(
+        c: int,
+        any_held: bool,
+        level: CoarseLevel,
+        elements: Elements,
+        mass: wp.array[float],
+        flags: wp.array[wp.int32],
+        in_contact: wp.array[wp.int32],
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        dt: float,
+        f: wp.vec3,
+        h: wp.mat33,
+        energy: float,
+    ):
+        f1, h1, e1 = head_fh(c, any_held, level, elements, mass, flags, in_contact, x, x_prev, dt, f, h, energy)
+        f2, h2, e2 = term_fh(c, any_held, level, elements, mass, flags, in_contact, x, x_prev, dt, f1, h1, e1)
+        return f2, h2, e2
+
+    @wp.func
+    def add_energy(
+        c: int,
+        any_held: bool,
+        u: wp.vec3,
+        level: CoarseLevel,
+        elements: Elements,
+        mass: wp.array[float],
+        flags: wp.array[wp.int32],
+        in_contact: wp.array[wp.int32],
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        dt: float,
+        total: float,
+    ) -> float:
+        head = head_e(c, any_held, u, level, elements, mass, flags, in_contact, x, x_prev, dt, total)
+        return term_e(c, any_held, u, level, elements, mass, flags, in_contact, x, x_prev, dt, head)
+
+    return add_force_hessian, add_energy
+
+
 @functools.cache
 def make_coarse_solve_kernel(flags: ElementFlags):
     """The per-color solve of one coarse level for a scene's element kinds (see the module docstring)."""
-    terms = tuple(_kind_terms(kind) for kind in scene_kinds(flags))
+    sum_force_hessian, sum_energy = _sum_terms(scene_kinds(flags))
 
     def coarse_solve(
         # Model:
@@ -406,11 +493,10 @@ def make_coarse_solve_kernel(flags: ElementFlags):
                 h_inertia += w * w * s
         f_inertia = f
         h = h_inertia * wp.identity(n=3, dtype=float)
-        g0 = float(0.0)  # the energy of the elements the move deforms, before it
-        for n in range(wp.static(len(terms))):  # unrolled at codegen: one call per kind the scene has
-            f, h, g0 = wp.static(terms[n][0])(
-                c, any_held, level, elements, mass, particle_flags, in_contact, x_out, x_prev, dt, f, h, g0
-            )
+        # g0: the energy of the elements the move deforms, before it
+        f, h, g0 = sum_force_hessian(
+            c, any_held, level, elements, mass, particle_flags, in_contact, x_out, x_prev, dt, f, h, float(0.0)
+        )
         scale = wp.trace(h) / 3.0
         if scale <= 0.0 or wp.abs(wp.determinant(h)) <= det_epsilon * scale * scale * scale:
             return
@@ -421,11 +507,9 @@ def make_coarse_solve_kernel(flags: ElementFlags):
             if accepted == 0:
                 # Σ_i ½ m_i/h² (‖r_i + w_i u‖² − ‖r_i‖²), r = d − (y − xᵗ): the inertia's exact change.
                 change = 0.5 * h_inertia * wp.dot(u, u) - wp.dot(f_inertia, u)
-                g = float(0.0)
-                for n in range(wp.static(len(terms))):
-                    g = wp.static(terms[n][1])(
-                        c, any_held, u, level, elements, mass, particle_flags, in_contact, x_out, x_prev, dt, g
-                    )
+                g = sum_energy(
+                    c, any_held, u, level, elements, mass, particle_flags, in_contact, x_out, x_prev, dt, float(0.0)
+                )
                 if change + (g - g0) < 0.0:
                     accepted = 1
                 else:

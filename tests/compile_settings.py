@@ -1,7 +1,7 @@
 """Warp compile settings of the test suite, shared by ``conftest.py`` and the golden recorder.
 
 Tests compile Warp's CPU kernels for the generic target of the processor's architecture (x86-64:
-SSE2, no FMA contraction) instead of ``-march=native``, at ``-O1``, without backward passes:
+SSE2, no FMA contraction) instead of ``-march=native``, at ``-O2`` (Warp's CPU default), without backward passes:
 
 * the same bits on every processor of one architecture, so the golden trajectories
   (``test_golden.py``) are compared bitwise on every machine CI lands on, not skipped where the
@@ -22,8 +22,9 @@ import warp as wp
 CPU_COMPILER_FLAGS = ""
 """Warp's generic CPU target (``wp.config.cpu_compiler_flags``)."""
 
-OPTIMIZATION_LEVEL = 1
-"""``-O1``: most of ``-O2``'s run time at about half its compile time on the test scenes."""
+OPTIMIZATION_LEVEL = 2
+"""``-O2`` (Warp's CPU default). ``-O1`` compiles in about 0.6× the time but ran Newton's
+softbody_hanging example 2× slower (41 s against 20 s)."""
 
 
 def configure() -> None:
