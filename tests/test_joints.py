@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import warp as wp
 from newton import JointTargetMode
+from scipy.spatial.transform import Rotation
 
 from newton_vbd.config import RigidConfig
 from newton_vbd.rigid.joints import JointData, joint_block
@@ -263,6 +264,68 @@ CASES = [
         ang=[AX_W],
         rows=[(0, -1e10, 1e10, 0.0, 0.0, JointTargetMode.NONE, 0.0, 0.0, 40.0, 2.0, 0.3)],
     ),
+    # D6 with 3 free angular axes in a left-handed order, as nv_humanoid's (X, Z, Y) hips: a limit and a
+    # position drive, a passive spring and a velocity drive on Newton's successive-axis coordinates
+    Case(
+        "d6_ball_limit_spring_drives",
+        lambda b, p, c, xp, xc: b.add_joint_d6(
+            p,
+            c,
+            parent_xform=xp,
+            child_xform=xc,
+            angular_axes=[
+                DOF(
+                    axis=tuple(AX_U),
+                    limit_lower=-0.1,
+                    limit_upper=0.2,
+                    limit_ke=300.0,
+                    limit_kd=2.0,
+                    target_ke=50.0,
+                    target_kd=3.0,
+                    actuator_mode=JointTargetMode.POSITION,
+                ),
+                DOF(axis=tuple(AX_W), stiffness=40.0, damping=2.0, rest_q=0.3),
+                DOF(axis=tuple(AX_V), target_kd=4.0, actuator_mode=JointTargetMode.VELOCITY),
+            ],
+        ),
+        ang=[AX_U, AX_W, AX_V],
+        rows=[
+            (0, -0.1, 0.2, 300.0, 2.0, JointTargetMode.POSITION, 50.0, 3.0, 0.0, 0.0, 0.0),
+            (1, -1e10, 1e10, 0.0, 0.0, JointTargetMode.NONE, 0.0, 0.0, 40.0, 2.0, 0.3),
+            (2, -1e10, 1e10, 0.0, 0.0, JointTargetMode.VELOCITY, 0.0, 4.0, 0.0, 0.0, 0.0),
+        ],
+    ),
+    # D6 with a slider and 2 free angular axes (the universal): a limited position-velocity drive and a
+    # passive spring on the two angular coordinates
+    Case(
+        "d6_universal_slider_drives",
+        lambda b, p, c, xp, xc: b.add_joint_d6(
+            p,
+            c,
+            parent_xform=xp,
+            child_xform=xc,
+            linear_axes=[DOF(axis=tuple(AX_W))],
+            angular_axes=[
+                DOF(
+                    axis=tuple(AX_U),
+                    limit_lower=-0.7,
+                    limit_upper=0.7,
+                    limit_ke=200.0,
+                    limit_kd=1.0,
+                    target_ke=60.0,
+                    target_kd=2.0,
+                    actuator_mode=JointTargetMode.POSITION_VELOCITY,
+                ),
+                DOF(axis=tuple(AX_V), stiffness=30.0, damping=1.0, rest_q=-0.2),
+            ],
+        ),
+        lin=[AX_W],
+        ang=[AX_U, AX_V],
+        rows=[
+            (1, -0.7, 0.7, 200.0, 1.0, JointTargetMode.POSITION_VELOCITY, 60.0, 2.0, 0.0, 0.0, 0.0),
+            (2, -1e10, 1e10, 0.0, 0.0, JointTargetMode.NONE, 0.0, 0.0, 30.0, 1.0, -0.2),
+        ],
+    ),
 ]
 
 
@@ -314,6 +377,19 @@ def _satisfied_poses(model, case, frames, amounts):
 # ------------------------------------------------------------------ the oracle
 
 
+def _euler_coordinates(axes, R_rel):
+    """Newton's D6 coordinates of 2 or 3 angular axes from R_rel = R_pᵀ R_c, by SciPy's intrinsic XYZ
+    decomposition in a right-handed basis: 3 axes R_rel = R_a₀(q₀) R_a₁(q₁) R_a₂(q₂) (basis a₀, a₁,
+    a₀ × a₁), 2 axes R_rel = R_a₀(q₀) R_m(q_m) R_a₁(q₁), m = a₀ × a₁ (basis a₀, m, −a₁)."""
+    a0, a1 = axes[0], axes[1]
+    m = np.cross(a0, a1)
+    B = np.column_stack([a0, a1, m] if len(axes) == 3 else [a0, m, -a1])
+    x = Rotation.from_matrix(B.T @ R_rel @ B).as_euler("XYZ")
+    if len(axes) == 2:
+        return np.array([x[0], -x[2]])
+    return np.array([x[0], x[1], np.sign(np.dot(m, axes[2])) * x[2]])
+
+
 def _oracle_energy(case, frames, com, poses, start, targets):
     """E of the joint at body origins ``poses`` (float64), the module docstrings' formulas."""
     bodies = [(poses[i, :3], poses[i, 3:]) for i in range(2)]
@@ -347,7 +423,9 @@ def _oracle_energy(case, frames, com, poses, start, targets):
     axes = list(case.lin) + list(case.ang)
     for r, (index, lower, upper, lke, lkd, mode, ke, kd, pk, pd, rest) in enumerate(case.rows):
         angular = index >= len(case.lin)
-        if angular:
+        if angular and len(case.ang) > 1:
+            s = _euler_coordinates(case.ang, R_p.T @ R_c)[index - len(case.lin)]
+        elif angular:
             a = axes[index]
             b_ = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
             b_ /= np.linalg.norm(b_)
@@ -603,6 +681,93 @@ def test_position_drive_reaches_control_targets(kind, record_property):
         assert coordinate() == pytest.approx(target, rel=DRIVE_RTOL)
     record_property("reached", reached)
     print(f"{kind} drive reached {reached} for targets (0.3, -0.2)")
+
+
+UNIVERSAL_ANGLE_ATOL = 1.0e-5  # [rad] settled vs the torque balance: float32 poses, the joint's sag (measured 2.5e-7)
+
+
+def _universal_equilibrium(targets, ke, mgl):
+    """(q₀, q₁) of a pendulum of moment m g L on a D6 (x, y) driven to ``targets``: the COM at
+    R_x(q₀) R_y(q₁) (0, 0, −L) has height −L cos q₀ cos q₁, so the drive torques ke (q − q*) balance
+    −∂V/∂q = −m g L (sin q₀ cos q₁, cos q₀ sin q₁); float64 Newton iteration on those two equations."""
+    q = np.array(targets, np.float64)
+    for _ in range(50):
+        s0, c0, s1, c1 = np.sin(q[0]), np.cos(q[0]), np.sin(q[1]), np.cos(q[1])
+        r = ke * (q - targets) + mgl * np.array([s0 * c1, c0 * s1])
+        J = ke * np.eye(2) + mgl * np.array([[c0 * c1, -s0 * s1], [-s0 * s1, c0 * c1]])
+        q -= np.linalg.solve(J, r)
+    return q
+
+
+def test_d6_universal_drives_settle_at_the_gravity_torque_balance(record_property):
+    """A pendulum on a D6 with 2 free angular axes, both driven to targets under gravity, settles where
+    the drive torques balance gravity's generalized forces (Newton's D6 coordinates, read by eval_ik)."""
+    L, m, ke = 0.5, 1.0, 20.0  # [m], [kg], [N·m/rad]: gravity moves the angles ~0.07 rad off the targets
+    targets = np.array([0.3, -0.2])
+    b = newton.ModelBuilder()
+    inertia = wp.mat33(*np.diag([0.01, 0.01, 0.01]).flatten())
+    body = b.add_link(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0 - L), wp.quat_identity()), mass=m, inertia=inertia)
+    kd = 2.0 * np.sqrt(ke * m * L * L)  # critical damping about the anchor
+    joint = b.add_joint_d6(
+        -1,
+        body,
+        parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()),
+        child_xform=wp.transform(wp.vec3(0.0, 0.0, L), wp.quat_identity()),
+        angular_axes=[
+            DOF(axis=axis, target_ke=ke, target_kd=kd, actuator_mode=JointTargetMode.POSITION_VELOCITY)
+            for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+        ],
+    )
+    b.add_articulation([joint])
+    model = b.finalize("cpu")
+    system = RigidSystem(model)
+    control = model.control()
+    control.joint_target_q.assign(targets.astype(np.float32))
+    s0, s1 = model.state(), model.state()
+    for _ in range(120):  # 4 s ≈ 20 time constants of √(m L²/ke) ≈ 0.11 s
+        system.step(s0, s1, None, 1.0 / 30.0, 10, control)
+        s0, s1 = s1, s0
+    newton.eval_ik(model, s0, s0.joint_q, s0.joint_qd)
+    settled = s0.joint_q.numpy().astype(np.float64)
+    expected = _universal_equilibrium(targets, ke, m * G * L)
+    record_property("settled", settled.tolist())
+    record_property("expected", expected.tolist())
+    print(f"D6 universal settled at {settled} rad, torque balance {expected} rad, targets {targets}")
+    assert np.abs(expected - targets).min() > 0.03  # gravity moves the balance well off the targets
+    np.testing.assert_allclose(settled, expected, atol=UNIVERSAL_ANGLE_ATOL)
+    assert np.abs(s0.body_qd.numpy()).max() < 1e-3  # at rest
+
+
+JOINT_F_RTOL = 1.0e-3  # float32 velocities after 10 steps of a constant generalized force
+
+
+@pytest.mark.parametrize("kind", ["prismatic", "d6_ball"])
+def test_joint_f_accelerates_its_coordinate(kind):
+    """Control.joint_f on one coordinate of a body at its COM: q̇ = f t / (its mass or principal
+    inertia), the other coordinates at rest (D6: the left-handed (x, z, y) order, force on the last)."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    inertia = np.diag([0.1, 0.2, 0.15])
+    body = b.add_link(mass=2.0, inertia=wp.mat33(*inertia.flatten()))
+    if kind == "prismatic":
+        joint = b.add_joint_prismatic(-1, body, axis=(0.0, 1.0, 0.0))
+        force, expected = [3.0], [3.0 / 2.0]
+    else:
+        axes = ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0), (0.0, 1.0, 0.0))
+        joint = b.add_joint_d6(-1, body, angular_axes=[DOF(axis=a) for a in axes])
+        force, expected = [0.0, 0.0, 0.6], [0.0, 0.0, 0.6 / inertia[1, 1]]
+    b.add_articulation([joint])
+    model = b.finalize("cpu")
+    system = RigidSystem(model)
+    control = model.control()
+    control.joint_f.assign(np.array(force, np.float32))
+    s0, s1 = model.state(), model.state()
+    steps, h = 10, 1.0e-3
+    for _ in range(steps):
+        system.step(s0, s1, None, h, 10, control)
+        s0, s1 = s1, s0
+    newton.eval_ik(model, s0, s0.joint_q, s0.joint_qd)
+    expected = np.array(expected) * steps * h
+    np.testing.assert_allclose(s0.joint_qd.numpy(), expected, atol=JOINT_F_RTOL * np.abs(expected).max())
 
 
 # ------------------------------------------------------------------ stiff joints under load

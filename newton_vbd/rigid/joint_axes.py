@@ -14,28 +14,80 @@ The coordinate (Newton's ``joint_q`` convention, frames F_p, F_c of :mod:`newton
 
     linear:  s = u · d,  u = R_p u_joint, d = o_c − o_p;  ∂s/∂(c_c, θ_c) = (u, r_c × u),
              ∂s/∂(c_p, θ_p) = (−u, −(o_c − c_p) × u)   (the rail turns with the parent)
-    angular: s = atan2(b_c · t_p, b_c · b_p), b ⊥ a, t_p = a_p × b_p: the angle of the child's b in the
+    hinge:   s = atan2(b_c · t_p, b_c · b_p), b ⊥ a, t_p = a_p × b_p: the angle of the child's b in the
              parent's plane ⊥ a, in (−π, π]; ∂s/∂θ_c = b_c × (x t_p − y b_p)/(x² + y²) = −∂s/∂θ_p
+             (REVOLUTE, and a D6 with one free angular axis a)
+    Euler:   a D6 with 2 or 3 free angular axes a₀, a₁ (, a₂): Newton's successive-axis coordinates,
+             R_pᵀ R_c = R_a₀(q₀) R_a₁(q₁) R_a₂(q₂) (3 axes; q₁ ∈ [−π/2, π/2]) or
+             R_a₀(q₀) R_m(q_m) R_a₁(q₁), m = a₀ × a₁ the locked axis (2 axes: q₀, q₁ over the full
+             turn). Both are the angles x of R_pᵀ R_c = R_b₀(x₀) R_b₁(x₁) R_b₂(x₂) in a right-handed
+             orthonormal basis (b₀, b₁, b₂ = b₀ × b₁): 3 axes b = (a₀, a₁, a₀ × a₁), q = (x₀, x₁, σ x₂),
+             σ = a₂ · b₂ = ±1 (the (X, Z, Y) order of nv_humanoid's hips is left-handed); 2 axes
+             b = (a₀, m, −a₁), q = (x₀, −x₂). Each row stores s = w · x. With B the basis matrix
+             and M = Bᵀ R_pᵀ R_c B = R_x(x₀) R_y(x₁) R_z(x₂):
+             x₀ = atan2(−M₁₂, M₂₂), x₁ = atan2(M₀₂, √(M₁₂² + M₂₂²)), x₂ = atan2(−M₀₁, M₀₀).
+             The world rotation axes of the chain are A₀ = R_p b₀, A₁ = R_p R_b₀(x₀) b₁, A₂ = R_c b₂,
+             ω_c − ω_p = Σ ẋ_k A_k, so ∂x_k/∂θ_c = −∂x_k/∂θ_p is the dual basis (A_{k+1} × A_{k+2})/det,
+             det = A₀ · (A₁ × A₂) = cos x₁ (bounded below by GIMBAL_FLOOR)
 
 (exact derivatives; = a_p when the hinge holds). The Hessian is e'' (∂s)(∂s)ᵀ (Gauss–Newton, PSD).
 Angular differences are wrapped to (−π, π], so a target beyond ±π is reached the short way.
+
+``Control.joint_f`` (:func:`joint_force_wrenches`): a generalized force f on a coordinate s acts
+as the body wrenches f ∂s/∂(c, θ) on both ends, taken at the step-start poses and added to
+``state.body_f`` for the step's inertial targets, as in Newton's SolverVBD (PRISMATIC, REVOLUTE
+and D6 DOFs by the coordinates above, with the hinge's ∂s = a_p; FREE, DISTANCE and ROD DOFs as a
+world wrench at the child's COM and its reaction on the parent; BALL as a world torque).
 """
 
 from __future__ import annotations
 
 import warp as wp
-from newton import JointTargetMode
+from newton import JointTargetMode, JointType
 
 wp.set_module_options({"enable_backward": False})
 
 MODE_POSITION = wp.constant(int(JointTargetMode.POSITION))
 MODE_VELOCITY = wp.constant(int(JointTargetMode.VELOCITY))
 MODE_POSITION_VELOCITY = wp.constant(int(JointTargetMode.POSITION_VELOCITY))
+_TYPE_FIXED = wp.constant(int(JointType.FIXED))
+_TYPE_FREE = wp.constant(int(JointType.FREE))
+_TYPE_DISTANCE = wp.constant(int(JointType.DISTANCE))
+_TYPE_ROD = wp.constant(int(JointType.ROD))
+_TYPE_BALL = wp.constant(int(JointType.BALL))
 
 
 @wp.func
 def _wrap(angle: float) -> float:
     return wp.atan2(wp.sin(angle), wp.cos(angle))
+
+
+AXIS_LINEAR, AXIS_HINGE, AXIS_EULER = 0, 1, 2
+"""``JointData.axis_angular`` of a row: its coordinate (module docstring)."""
+
+GIMBAL_FLOOR = wp.constant(1.0e-4)
+"""|cos x₁| below which the Euler covectors stop growing: a 3-axis D6 at gimbal lock (x₁ = ±π/2)."""
+
+
+@wp.func
+def euler_coordinates(q_p: wp.quat, q_c: wp.quat, b0: wp.vec3, b1: wp.vec3):
+    """(x, D): the angles x of R_pᵀ R_c = R_b₀(x₀) R_b₁(x₁) R_b₂(x₂), b₂ = b₀ × b₁ (joint frame,
+    orthonormal), and D with rows ∂x_k/∂θ_c (world), = −∂x_k/∂θ_p (module docstring)."""
+    b2 = wp.cross(b0, b1)
+    B = wp.matrix_from_cols(b0, b1, b2)
+    M = wp.transpose(B) * wp.quat_to_matrix(wp.quat_inverse(q_p) * q_c) * B
+    x0 = wp.atan2(-M[1, 2], M[2, 2])
+    x1 = wp.atan2(M[0, 2], wp.sqrt(M[1, 2] * M[1, 2] + M[2, 2] * M[2, 2]))
+    x2 = wp.atan2(-M[0, 1], M[0, 0])
+    A0 = wp.quat_rotate(q_p, b0)
+    A1 = wp.quat_rotate(q_p * wp.quat_from_axis_angle(b0, x0), b1)
+    A2 = wp.quat_rotate(q_c, b2)
+    det = wp.dot(A0, wp.cross(A1, A2))
+    inv_det = 1.0 / wp.max(wp.abs(det), GIMBAL_FLOOR)
+    if det < 0.0:
+        inv_det = -inv_det
+    D = wp.matrix_from_rows(wp.cross(A1, A2), wp.cross(A2, A0), wp.cross(A0, A1)) * inv_det
+    return wp.vec3(x0, x1, x2), D
 
 
 @wp.func
@@ -48,12 +100,20 @@ def axis_coordinate(
     u_joint: wp.vec3,
     perp_joint: wp.vec3,
     angular: int,
+    euler: wp.vec3,
 ):
-    """(s, ∂s/∂c, ∂s/∂θ) of one axis on ``side`` (module docstring)."""
+    """(s, ∂s/∂c, ∂s/∂θ) of one axis on ``side`` (module docstring). AXIS_EULER rows: ``u_joint`` and
+    ``perp_joint`` are b₀, b₁, and s = ``euler`` · x."""
     q_p = wp.transform_get_rotation(F_p)
     o_c = wp.transform_get_translation(F_c)
+    if angular == AXIS_EULER:
+        angles, D = euler_coordinates(q_p, wp.transform_get_rotation(F_c), u_joint, perp_joint)
+        w_e = wp.transpose(D) * euler
+        if side == 0:
+            w_e = -w_e
+        return wp.dot(euler, angles), wp.vec3(0.0), w_e
     u = wp.quat_rotate(q_p, u_joint)
-    if angular == 0:
+    if angular == AXIS_LINEAR:
         s = wp.dot(u, o_c - wp.transform_get_translation(F_p))
         if side == 0:
             return s, -u, -wp.cross(o_c - c_p, u)
@@ -120,6 +180,7 @@ def axis_block(
     axis_dir: wp.array[wp.vec3],
     axis_perp: wp.array[wp.vec3],
     axis_angular: wp.array[wp.int32],
+    axis_euler: wp.array[wp.vec3],
     axis_limit: wp.array[wp.vec4],
     axis_mode: wp.array[wp.int32],
     axis_gain: wp.array[wp.vec2],
@@ -130,7 +191,7 @@ def axis_block(
 ):
     """(f, τ, A, B, C) of axis ``k`` on ``side``: −e' ∂s and e'' ∂s ∂sᵀ in blocks."""
     angular = axis_angular[k]
-    s, j_lin, j_ang = axis_coordinate(side, F_p, F_c, c_p, c_c, axis_dir[k], axis_perp[k], angular)
+    s, j_lin, j_ang = axis_coordinate(side, F_p, F_c, c_p, c_c, axis_dir[k], axis_perp[k], angular, axis_euler[k])
     g, kk = axis_energy(
         s, axis_start[k], angular, axis_limit[k], axis_mode[k], axis_gain[k], axis_target[k], axis_passive[k], dt
     )
@@ -156,6 +217,7 @@ def axis_step_start(
     axis_dir: wp.array[wp.vec3],
     axis_perp: wp.array[wp.vec3],
     axis_angular: wp.array[wp.int32],
+    axis_euler: wp.array[wp.vec3],
     axis_q_index: wp.array[wp.int32],
     axis_qd_index: wp.array[wp.int32],
     # State in:
@@ -171,6 +233,113 @@ def axis_step_start(
     j = axis_joint[k]
     F_p, F_c = _frames(joint_parent[j], joint_child[j], joint_X_p[j], joint_X_c[j], body_q)
     zero = wp.vec3(0.0)
-    s, j_lin, j_ang = axis_coordinate(1, F_p, F_c, zero, zero, axis_dir[k], axis_perp[k], axis_angular[k])
+    s, j_lin, j_ang = axis_coordinate(
+        1, F_p, F_c, zero, zero, axis_dir[k], axis_perp[k], axis_angular[k], axis_euler[k]
+    )
     axis_start_out[k] = s
     axis_target_out[k] = wp.vec2(target_q[axis_q_index[k]], target_qd[axis_qd_index[k]])
+
+
+@wp.func
+def euler_basis(a0: wp.vec3, a1: wp.vec3, a2: wp.vec3, count: int):
+    """(b₀, b₁, σ) of a D6's ``count`` (2 or 3) orthogonal angular axes (module docstring): 3 axes
+    b = (a₀, a₁), σ = sign(a₂ · (a₀ × a₁)); 2 axes b = (a₀, a₀ × a₁), σ = −1 (q₁ = −x₂)."""
+    b0 = wp.normalize(a0)
+    b1 = wp.normalize(a1)
+    if count == 2:
+        return b0, wp.normalize(wp.cross(b0, b1)), -1.0
+    sigma = float(1.0)
+    if wp.dot(wp.cross(b0, b1), a2) < 0.0:
+        sigma = -1.0
+    return b0, b1, sigma
+
+
+@wp.func
+def _add_wrenches(
+    parent: int,
+    child: int,
+    f_c: wp.vec3,
+    t_c: wp.vec3,
+    f_p: wp.vec3,
+    t_p: wp.vec3,
+    body_f: wp.array[wp.spatial_vector],
+):
+    wp.atomic_add(body_f, child, wp.spatial_vector(f_c, t_c))
+    if parent >= 0:
+        wp.atomic_add(body_f, parent, wp.spatial_vector(f_p, t_p))
+
+
+@wp.kernel
+def joint_force_wrenches(
+    # Model:
+    joint_type: wp.array[wp.int32],
+    joint_enabled: wp.array[wp.bool],
+    joint_parent: wp.array[wp.int32],
+    joint_child: wp.array[wp.int32],
+    joint_X_p: wp.array[wp.transform],
+    joint_X_c: wp.array[wp.transform],
+    joint_qd_start: wp.array[wp.int32],
+    joint_dof_dim: wp.array2d[wp.int32],
+    joint_axis: wp.array[wp.vec3],
+    body_com: wp.array[wp.vec3],
+    # State in:
+    body_q: wp.array[wp.transform],
+    joint_f: wp.array[float],  # Control.joint_f
+    # Out (accumulated into a copy of state.body_f):
+    body_f_out: wp.array[wp.spatial_vector],
+):
+    """Each joint's generalized forces ``joint_f`` as world wrenches about its bodies' COMs (module
+    docstring), at the poses ``body_q``."""
+    j = wp.tid()
+    kind = joint_type[j]
+    if not joint_enabled[j] or kind == _TYPE_FIXED:
+        return
+    parent = joint_parent[j]
+    child = joint_child[j]
+    F_p, F_c = _frames(parent, child, joint_X_p[j], joint_X_c[j], body_q)
+    c_c = wp.transform_point(body_q[child], body_com[child])
+    c_p = wp.transform_get_translation(F_p)
+    if parent >= 0:
+        c_p = wp.transform_point(body_q[parent], body_com[parent])
+    start = joint_qd_start[j]
+    zero = wp.vec3(0.0)
+    if kind == _TYPE_FREE or kind == _TYPE_DISTANCE or kind == _TYPE_ROD:
+        f = wp.vec3(joint_f[start], joint_f[start + 1], joint_f[start + 2])
+        t = wp.vec3(joint_f[start + 3], joint_f[start + 4], joint_f[start + 5])
+        _add_wrenches(parent, child, f, t, -f, -(t + wp.cross(c_c - c_p, f)), body_f_out)
+        return
+    if kind == _TYPE_BALL:
+        t = wp.vec3(joint_f[start], joint_f[start + 1], joint_f[start + 2])
+        _add_wrenches(parent, child, zero, t, zero, -t, body_f_out)
+        return
+    n_lin = joint_dof_dim[j, 0]
+    n_ang = joint_dof_dim[j, 1]
+    q_p = wp.transform_get_rotation(F_p)
+    o_c = wp.transform_get_translation(F_c)
+    force = wp.vec3(0.0)
+    for i in range(n_lin):
+        force += joint_f[start + i] * wp.quat_rotate(q_p, wp.normalize(joint_axis[start + i]))
+    torque = wp.vec3(0.0)
+    first = start + n_lin
+    if n_ang == 1:
+        torque = joint_f[first] * wp.quat_rotate(q_p, wp.normalize(joint_axis[first]))
+    elif n_ang > 1:
+        last = first + n_ang - 1
+        b0, b1, sigma = euler_basis(joint_axis[first], joint_axis[first + 1], joint_axis[last], n_ang)
+        angles, D = euler_coordinates(q_p, wp.transform_get_rotation(F_c), b0, b1)
+        weights = wp.vec3(joint_f[first], joint_f[first + 1], 0.0)  # Σ f_k w_k
+        if n_ang == 2:
+            weights = wp.vec3(joint_f[first], 0.0, -joint_f[first + 1])
+        else:
+            weights[2] = sigma * joint_f[first + 2]
+        torque = wp.transpose(D) * weights
+    # the force acts between the child's anchor and the rail point at it (turning with the parent)
+    _add_wrenches(
+        parent,
+        child,
+        force,
+        torque + wp.cross(o_c - c_c, force),
+        -force,
+        -(torque + wp.cross(o_c - c_p, force)),
+        body_f_out,
+    )

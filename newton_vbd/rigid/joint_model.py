@@ -6,12 +6,12 @@ with a ``ValueError`` that says what to do:
 * FIXED, BALL, REVOLUTE, PRISMATIC, DISTANCE, ROD: modeled; D6: any mix of free linear axes
   (orthogonal) and free angular axes (orthogonal, 0 … 3 of them).
 * FREE: nothing to model (a free body).
-* Limits, drives and passive springs (:mod:`newton_vbd.rigid.joint_axes`) on PRISMATIC, REVOLUTE
-  and D6 linear axes, and on the angular axis of a D6 with one free angular axis; set on any other
-  DOF (BALL, FREE, a D6 with 2–3 free angular axes) they are rejected rather than silently ignored.
-  ROD joints read ``joint_target_ke/kd`` as their material instead.
-* Not modeled, and not rejected: ``joint_friction``, ``joint_armature``, effort and velocity limits,
-  ``Control.joint_f``.
+* Limits, drives and passive springs (:mod:`newton_vbd.rigid.joint_axes`) on every PRISMATIC,
+  REVOLUTE and D6 DOF (a D6's 2–3 free angular axes by Newton's successive-axis coordinates); set
+  on a BALL or FREE DOF they are rejected rather than silently ignored. ROD joints read
+  ``joint_target_ke/kd`` as their material instead.
+* ``Control.joint_f`` on every DOF but FIXED's (:func:`newton_vbd.rigid.joint_axes.joint_force_wrenches`).
+* Not modeled, and not rejected: ``joint_friction``, ``joint_armature``, effort and velocity limits.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import numpy as np
 import warp as wp
 from newton import MAXVAL, JointTargetMode, JointType, Model
 
+from .joint_axes import AXIS_EULER, AXIS_HINGE, AXIS_LINEAR
 from .joints import JOINT_BALL, JOINT_DISTANCE, JOINT_FIXED, JOINT_GENERIC, JOINT_REVOLUTE, JOINT_ROD, JointData
 
 _KINDS = {
@@ -103,6 +104,22 @@ def _perpendicular(a: np.ndarray) -> np.ndarray:
     return b / np.linalg.norm(b)
 
 
+def _hinge_row(a: np.ndarray) -> tuple:
+    return a, _perpendicular(a), AXIS_HINGE, np.zeros(3)
+
+
+def _euler_rows(ang: np.ndarray) -> list[tuple]:
+    """The AXIS_EULER rows of a D6's 2 or 3 orthonormal angular axes (the basis and weights of
+    :mod:`newton_vbd.rigid.joint_axes`; its ``euler_basis`` is the device twin)."""
+    a0, a1 = ang[0], ang[1]
+    eye = np.eye(3)
+    if len(ang) == 2:  # b = (a₀, a₀ × a₁, −a₁): q₀ = x₀, q₁ = −x₂
+        b1 = np.cross(a0, a1)
+        return [(a0, b1, AXIS_EULER, eye[0]), (a0, b1, AXIS_EULER, -eye[2])]
+    sigma = 1.0 if np.dot(np.cross(a0, a1), ang[2]) >= 0.0 else -1.0  # left-handed triples: q₂ = −x₂
+    return [(a0, a1, AXIS_EULER, eye[0]), (a0, a1, AXIS_EULER, eye[1]), (a0, a1, AXIS_EULER, sigma * eye[2])]
+
+
 @dataclass
 class _Joint:
     """One modeled joint's device fields."""
@@ -116,7 +133,8 @@ class _Joint:
     distance: tuple[float, float]
     rod: np.ndarray  # (2, 6): ke, kd of (shear x, shear y, stretch z, bend x, bend y, twist z)
     rod_rest: np.ndarray
-    modeled_dofs: list[tuple[int, np.ndarray, bool]]  # (local dof, joint-frame axis, angular)
+    # (local dof, axis row: (dir, perp, joint_axes.AXIS_*, Euler weight w) or None where not a row)
+    modeled_dofs: list[tuple[int, tuple | None]]
 
 
 def _dahl_parameters(model: Model, mj: _ModelJoints, keep: list[int]) -> list[tuple[float, float]]:
@@ -167,23 +185,26 @@ def _describe(mj: _ModelJoints, j: int) -> _Joint:
         )
     if t == int(JointType.REVOLUTE):
         joint.axis = _unit_axes(mj, j, start, 1)[0]
-        joint.modeled_dofs = [(0, joint.axis, True)]
+        joint.modeled_dofs = [(0, _hinge_row(joint.axis))]
     elif t in (int(JointType.PRISMATIC), int(JointType.D6)):
         lin = _unit_axes(mj, j, start, n_lin) if n_lin else np.zeros((0, 3))
         ang = _unit_axes(mj, j, start + n_lin, n_ang) if n_ang else np.zeros((0, 3))
         joint.lin_free, joint.ang_free = n_lin, n_ang
         joint.lin_axes[:n_lin], joint.ang_axes[:n_ang] = lin, ang
-        joint.modeled_dofs = [(i, lin[i], False) for i in range(n_lin)]
+        zero = np.zeros(3)
+        joint.modeled_dofs = [(i, (lin[i], zero, AXIS_LINEAR, zero)) for i in range(n_lin)]
         if n_ang == 1:
-            joint.modeled_dofs.append((n_lin, ang[0], True))
+            joint.modeled_dofs.append((n_lin, _hinge_row(ang[0])))
+        elif n_ang > 1:
+            joint.modeled_dofs += [(n_lin + k, row) for k, row in enumerate(_euler_rows(ang))]
     elif t == int(JointType.ROD):
         joint.rod = np.stack([mj.target_ke[start : start + 6], mj.target_kd[start : start + 6]])
         rest = mj.rest_q[int(mj.q_start[j]) + 3 : int(mj.q_start[j]) + 7].astype(np.float64)
         joint.rod_rest = rest / np.linalg.norm(rest)
-        joint.modeled_dofs = [(i, None, False) for i in range(6)]  # the material, used above
+        joint.modeled_dofs = [(i, None) for i in range(6)]  # the material, used above
     elif t == int(JointType.DISTANCE):
         joint.distance = (float(mj.lower[start]), float(mj.upper[start]))
-        joint.modeled_dofs = [(0, None, False)]  # the distance bounds: its "limit", used above
+        joint.modeled_dofs = [(0, None)]  # the distance bounds: its "limit", used above
     return joint
 
 
@@ -196,7 +217,7 @@ def _check_unmodeled_dofs(mj: _ModelJoints, j: int, modeled: set[int]) -> None:
         if mj.acts(dof):
             raise ValueError(
                 f"{mj.where(j)} has a limit, drive or passive spring on DOF {dof - start}; newton_vbd models them "
-                "on PRISMATIC, REVOLUTE and D6 linear axes and on a D6 with one free angular axis only: "
+                "on PRISMATIC, REVOLUTE and D6 DOFs only (not on BALL or FREE joints): "
                 "remove them (joint_limit_ke = 0, JointTargetMode.NONE, joint_stiffness = joint_damping = 0), "
                 "use one of those joints, or simulate the model with newton.solvers.SolverVBD"
             )
@@ -243,7 +264,7 @@ class JointSet:
             if mj.parent[j] == mj.child[j]:
                 raise ValueError(f"joint {j} {mj.labels[j]!r} connects body {mj.child[j]} to itself; remove it")
             joint = _describe(mj, j)
-            _check_unmodeled_dofs(mj, j, {dof for dof, _, _ in joint.modeled_dofs})
+            _check_unmodeled_dofs(mj, j, {dof for dof, _ in joint.modeled_dofs})
             if t == int(JointType.DISTANCE) and max(joint.distance) < 0.0:
                 continue  # no bound: no constraint
             if any(b >= 0 and bool(body_solved[b]) for b in (mj.parent[j], mj.child[j])):
@@ -335,10 +356,10 @@ class JointSet:
         rows, offsets = [], [0]
         for k, (j, joint) in enumerate(zip(keep, described)):
             if joint.kind not in (JOINT_DISTANCE, JOINT_ROD):
-                for local, axis, angular in joint.modeled_dofs:
+                for local, row in joint.modeled_dofs:
                     dof = int(mj.qd_start[j]) + local
                     if mj.acts(dof):
-                        rows.append((k, dof, int(mj.q_start[j]) + local, axis, angular))
+                        rows.append((k, dof, int(mj.q_start[j]) + local, *row))
             offsets.append(len(rows))
         n = len(rows)
         dofs = np.array([r[1] for r in rows], np.int64)
@@ -350,10 +371,9 @@ class JointSet:
         limit = np.array([mj.has_limit(d) for d in dofs], bool)
         data.axis_offsets = wp.array(np.array(offsets, np.int32), dtype=wp.int32, device=device)
         data.axis_dir = wp.array(np.array([r[3] for r in rows]).reshape(n, 3), dtype=wp.vec3, device=device)
-        data.axis_perp = wp.array(
-            np.array([_perpendicular(r[3]) for r in rows]).reshape(n, 3), dtype=wp.vec3, device=device
-        )
-        data.axis_angular = wp.array(np.array([int(r[4]) for r in rows], np.int32), dtype=wp.int32, device=device)
+        data.axis_perp = wp.array(np.array([r[4] for r in rows]).reshape(n, 3), dtype=wp.vec3, device=device)
+        data.axis_angular = wp.array(np.array([r[5] for r in rows], np.int32), dtype=wp.int32, device=device)
+        data.axis_euler = wp.array(np.array([r[6] for r in rows]).reshape(n, 3), dtype=wp.vec3, device=device)
         lim = np.stack(
             [per_dof(mj.lower), per_dof(mj.upper), per_dof(mj.limit_ke) * limit, per_dof(mj.limit_kd) * limit], axis=-1
         ).reshape(n, 4)

@@ -10,7 +10,8 @@ o: frame origins, R: rotations of F_c, F_p):
     E_ang = ½ k_ang ‖R_c a − R_p a‖²            REVOLUTE, D6 with one free angular axis a
     E_ang = ¼ k_ang Σ_i ‖R_c e_i − R_p e_i‖²    FIXED, PRISMATIC, D6 with no free angular axis
     E_ang = ½ k_ang ((R_p a₀)·(R_c a₁))²        D6 with two free angular axes a₀ ⊥ a₁ (Newton's
-                                                 order: rot = R_a₀(q₀) R_a₁(q₁) keeps R_c a₁ ⊥ R_p a₀)
+                                                 order: rot = R_a₀(q₀) R_a₁(q₁) keeps R_c a₁ ⊥ R_p a₀;
+                                                 = ½ k_ang sin² q_m of the locked Euler angle q_m)
     E_dist = ½ k_lin (‖d‖ − clamp(‖d‖, lo, hi))²  DISTANCE (bounds < 0: none)
     E_rod = ½ Σ ke_i y_i² + ½ Σ ke_i φ_i²         ROD: y = R_pᵀ d (shear, shear, stretch), φ = log(q_rest⁻¹
                                                  q_p⁻¹ q_c) (bend, bend, twist), Newton's material
@@ -118,8 +119,9 @@ class JointData:
     # Limit / drive axes (joint_axes.py), CSR by joint:
     axis_offsets: wp.array[wp.int32]  # joint_count + 1
     axis_dir: wp.array[wp.vec3]  # the free axis, joint frame
-    axis_perp: wp.array[wp.vec3]  # angular: a unit vector ⊥ axis_dir (measures the angle)
-    axis_angular: wp.array[wp.int32]
+    axis_perp: wp.array[wp.vec3]  # hinge: a unit vector ⊥ axis_dir (measures the angle); Euler: b₁
+    axis_angular: wp.array[wp.int32]  # joint_axes.AXIS_LINEAR, AXIS_HINGE, AXIS_EULER
+    axis_euler: wp.array[wp.vec3]  # AXIS_EULER: s = w · x of the Euler angles x in (axis_dir, axis_perp)
     axis_limit: wp.array[wp.vec4]  # lower, upper [m or rad], ke, kd
     axis_mode: wp.array[wp.int32]  # newton.JointTargetMode
     axis_gain: wp.array[wp.vec2]  # target ke, kd
@@ -593,6 +595,7 @@ def joint_block(
             joints.axis_dir,
             joints.axis_perp,
             joints.axis_angular,
+            joints.axis_euler,
             joints.axis_limit,
             joints.axis_mode,
             joints.axis_gain,

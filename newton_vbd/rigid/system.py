@@ -67,7 +67,7 @@ from .bodies import (
 )
 from .coloring import BodyColoring
 from .contacts import RigidContactData, contact_wrenches, fill_body_contacts, prepare_contacts
-from .joint_axes import axis_step_start
+from .joint_axes import axis_step_start, joint_force_wrenches
 from .joint_model import JointSet
 from .joints import JOINT_ROD, joint_stiffness, update_joint_duals, update_rod_friction
 
@@ -134,6 +134,8 @@ class RigidSystem:
         self._history_valid = wp.zeros(n, dtype=wp.int32, device=device)
         self._body_q_end = wp.zeros(n, dtype=wp.transform, device=device)  # state_out.body_q of the last step
         self.body_q_start = wp.zeros(n, dtype=wp.transform, device=device)
+        # state.body_f plus the wrenches of Control.joint_f (joint_axes.joint_force_wrenches)
+        self._body_f = wp.zeros(n if model.joint_dof_count else 0, dtype=wp.spatial_vector, device=device)
         self.coupling = body_coupling(n, device)
         # Dahl rod friction at the last step end, by model joint (Newton's SolverVBD names): the
         # stress σ [N·m] and the strain φ [rad] (bend x, bend y, twist z); zero elsewhere.
@@ -225,7 +227,7 @@ class RigidSystem:
                 model.gravity,
                 state_in.body_q,
                 state_in.body_qd,
-                state_in.body_f,
+                self._external_wrenches(state_in, control),
                 self._history_valid,
                 self._body_q_end,
                 dt,
@@ -248,6 +250,36 @@ class RigidSystem:
             outputs=[self.coupling],
             device=self.device,
         )
+
+    def _external_wrenches(self, state_in: State, control: Control | None) -> wp.array:
+        """``state_in.body_f``, plus the body wrenches of ``control.joint_f`` where the model has joint
+        DOFs (into a scratch copy: the user's state is not changed)."""
+        joint_f = getattr(control, "joint_f", None)
+        if joint_f is None or self._body_f.shape[0] == 0:
+            return state_in.body_f
+        model = self.model
+        wp.copy(self._body_f, state_in.body_f)
+        wp.launch(
+            joint_force_wrenches,
+            dim=model.joint_count,
+            inputs=[
+                model.joint_type,
+                model.joint_enabled,
+                model.joint_parent,
+                model.joint_child,
+                model.joint_X_p,
+                model.joint_X_c,
+                model.joint_qd_start,
+                model.joint_dof_dim,
+                model.joint_axis,
+                model.body_com,
+                state_in.body_q,
+                joint_f,
+            ],
+            outputs=[self._body_f],
+            device=self.device,
+        )
+        return self._body_f
 
     def _prepare_joints(self, body_q_start: wp.array, control: Control | None, dt: float) -> None:
         """This step's joint stiffnesses (and warm-started multipliers), the axes' start coordinates and
@@ -289,6 +321,7 @@ class RigidSystem:
                     data.axis_dir,
                     data.axis_perp,
                     data.axis_angular,
+                    data.axis_euler,
                     data.axis_q_index,
                     data.axis_qd_index,
                     body_q_start,
