@@ -776,9 +776,11 @@ def test_massless_dynamic_body_holds_its_pose_like_newtons():
     assert abs(q[-1, box, 2] - (0.5 + 0.05 + BOX)) < 2e-3  # the box rests on it (within contact compliance)
 
 
-def test_body_switched_from_kinematic_to_dynamic_falls():
+def test_body_switched_kinematic_dynamic_kinematic_falls_then_stops():
     """notify_model_changed(BODY_PROPERTIES) after a body's flag changes: a kinematic box held in the air
-    becomes dynamic and falls as implicit Euler says (Newton's contract for run-time flag changes)."""
+    becomes dynamic and falls as implicit Euler says (Newton's contract for run-time flag changes), and
+    switched back to kinematic it stops where it is (its last velocity was its own, not prescribed),
+    then moves with a velocity written into its body_qd."""
     import newton_vbd
 
     b = newton.ModelBuilder()
@@ -803,6 +805,20 @@ def test_body_switched_from_kinematic_to_dynamic_falls():
     drop = 2.0 - float(s0.body_q.numpy()[box, 2])
     expected = G * dt * dt * steps * (steps + 1) / 2  # implicit Euler from rest: x_N = g h² N(N+1)/2
     assert drop == pytest.approx(expected, rel=1e-3)
+    flags[box] = int(newton.BodyFlags.KINEMATIC)
+    model.body_flags.assign(flags)
+    solver.notify_model_changed(newton.ModelFlags.BODY_PROPERTIES)
+    stopped = s0.body_q.numpy()[box].copy()
+    for _ in range(5):
+        solver.step(s0, s1, None, None, dt)
+        s0, s1 = s1, s0
+    assert np.array_equal(s0.body_q.numpy()[box], stopped)  # held exactly, though it fell at 4.9 m/s
+    assert not np.any(s0.body_qd.numpy()[box])
+    s0.body_qd.assign(np.array([[0.5, 0.0, 0.0, 0.0, 0.0, 0.0]], np.float32))  # prescribed: it moves with it
+    for _ in range(6):
+        solver.step(s0, s1, None, None, dt)
+        s0, s1 = s1, s0
+    assert s0.body_q.numpy()[box, 0] - stopped[0] == pytest.approx(0.5 * 6 * dt, rel=1e-5)
 
 
 def test_solver_built_before_its_pipeline_captures_a_graph():

@@ -26,6 +26,9 @@ wp.set_module_options({"enable_backward": False})
 INIT_PREVIOUS, INIT_INERTIA, INIT_INERTIA_ACCELERATION, INIT_ADAPTIVE = range(4)
 _INIT_MODE = {name: index for index, name in enumerate(INITIALIZATIONS)}
 
+HOLD_PENDING, HOLD_STEP = 1, 2
+"""``RigidSystem`` turned-kinematic flags: switched from solved at the last refresh; holding this step."""
+
 _GYRO_ITERATIONS = 8  # fixed-point sweeps of the momentum-conserving rotation; error ~ (h|ω|)^8
 
 
@@ -64,9 +67,11 @@ def predict_bodies(
     body_f: wp.array[wp.spatial_vector],
     history_valid: wp.array[wp.int32],
     body_q_end: wp.array[wp.transform],  # the poses at the end of the last step
+    body_qd_end: wp.array[wp.spatial_vector],  # the velocities the last step wrote
     dt: float,
     mode: int,
     # Out:
+    turned_kinematic: wp.array[wp.int32],  # in: HOLD_PENDING since it stopped being solved; out: HOLD_STEP
     target_com_out: wp.array[wp.vec3],
     target_rot_out: wp.array[wp.quat],
     body_q_out: wp.array[wp.transform],
@@ -90,6 +95,14 @@ def predict_bodies(
         # where the last one ended: a pose assigned since then is this step's motion.
         if history_valid[b] != 0:
             body_q_start_out[b] = body_q_end[b]
+        if turned_kinematic[b] == HOLD_PENDING:
+            # It was solved until now: a body_qd still the one the last step wrote is its dynamic
+            # velocity, not a prescribed one, so it holds its pose (this step's output velocity is 0).
+            turned_kinematic[b] = 0
+            if wp.length_sq(body_qd[b] - body_qd_end[b]) == 0.0:
+                turned_kinematic[b] = HOLD_STEP
+                v = wp.vec3(0.0)
+                omega = wp.vec3(0.0)
         q_kin = wp.normalize(quat_exp(dt * omega) * q)
         c_kin = c + dt * v
         target_com_out[b] = c_kin
@@ -323,12 +336,20 @@ def finalize_bodies(
     # Out:
     body_qd_out: wp.array[wp.spatial_vector],
     history_valid: wp.array[wp.int32],
+    turned_kinematic: wp.array[wp.int32],
+    body_qd_end: wp.array[wp.spatial_vector],
 ):
-    """v = (c − cᵗ)/h, ω = log(q qᵗ⁻¹)/h (implicit Euler); kinematic bodies keep their velocity."""
+    """v = (c − cᵗ)/h, ω = log(q qᵗ⁻¹)/h (implicit Euler); kinematic bodies keep their velocity
+    (one that held its pose on its first step as such: 0)."""
     b = wp.tid()
     history_valid[b] = 1
     if bodies.solved[b] == 0:
-        body_qd_out[b] = body_qd_prev[b]
+        qd = body_qd_prev[b]
+        if turned_kinematic[b] == HOLD_STEP:
+            turned_kinematic[b] = 0
+            qd = wp.spatial_vector()
+        body_qd_out[b] = qd
+        body_qd_end[b] = qd
         return
     X0 = body_q_prev[b]
     X1 = body_q[b]
@@ -336,6 +357,7 @@ def finalize_bodies(
     v = (body_com_world(X1, com) - body_com_world(X0, com)) / dt
     omega = quat_log(wp.transform_get_rotation(X1) * wp.quat_inverse(wp.transform_get_rotation(X0))) / dt
     body_qd_out[b] = wp.spatial_vector(v, omega)
+    body_qd_end[b] = wp.spatial_vector(v, omega)
 
 
 @wp.kernel

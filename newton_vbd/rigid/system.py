@@ -56,6 +56,7 @@ from ..config import INITIALIZATIONS, RigidConfig, VBDConfig
 from ..coupling import body_coupling, clear_body_coupling
 from .bodies import (
     _INIT_MODE,
+    HOLD_PENDING,
     BodyModel,
     begin_accumulation,
     finalize_bodies,
@@ -133,6 +134,10 @@ class RigidSystem:
         self._v_history = wp.zeros(n, dtype=wp.vec3, device=device)
         self._history_valid = wp.zeros(n, dtype=wp.int32, device=device)
         self._body_q_end = wp.zeros(n, dtype=wp.transform, device=device)  # state_out.body_q of the last step
+        self._body_qd_end = wp.zeros(n, dtype=wp.spatial_vector, device=device)  # its body_qd
+        self._solved_host = solved
+        # bodies.HOLD_PENDING where a body stopped being solved at the last refresh_bodies()
+        self._turned_kinematic = wp.zeros(n, dtype=wp.int32, device=device)
         self.body_q_start = wp.zeros(n, dtype=wp.transform, device=device)
         # state.body_f plus the wrenches of Control.joint_f (joint_axes.joint_force_wrenches)
         self._body_f = wp.zeros(n if model.joint_dof_count else 0, dtype=wp.spatial_vector, device=device)
@@ -182,6 +187,12 @@ class RigidSystem:
         """Re-read which bodies are solved after the model's body flags or masses changed (e.g. a body
         switched between kinematic and dynamic): host work, outside a captured step."""
         solved = validate_bodies(self.model)
+        turned = (self._solved_host != 0) & (solved == 0)
+        if turned.any():  # it holds its pose unless a velocity is prescribed (bodies.predict_bodies)
+            flags = self._turned_kinematic.numpy()
+            flags[turned] = HOLD_PENDING
+            self._turned_kinematic.assign(flags)
+        self._solved_host = solved
         self.solved_count = int(solved.sum())
         self.joints = JointSet.from_model(
             self.model,
@@ -230,10 +241,18 @@ class RigidSystem:
                 self._external_wrenches(state_in, control),
                 self._history_valid,
                 self._body_q_end,
+                self._body_qd_end,
                 dt,
                 self._init_mode,
             ],
-            outputs=[self.target_com, self.target_rot, state_out.body_q, self._v_history, self.body_q_start],
+            outputs=[
+                self._turned_kinematic,
+                self.target_com,
+                self.target_rot,
+                state_out.body_q,
+                self._v_history,
+                self.body_q_start,
+            ],
             device=self.device,
         )
         if self.bodies.accumulate:
@@ -468,7 +487,7 @@ class RigidSystem:
             finalize_bodies,
             dim=self.body_count,
             inputs=[self.bodies, state_in.body_q, state_in.body_qd, state_out.body_q, dt],
-            outputs=[state_out.body_qd, self._history_valid],
+            outputs=[state_out.body_qd, self._history_valid, self._turned_kinematic, self._body_qd_end],
             device=self.device,
         )
         if self.bodies.accumulate:  # kept ROD joints: strains and Dahl stresses at the step end
