@@ -146,6 +146,31 @@ def shape_contact_wrenches(
     wrench_out[shapes.record[slot]] = wp.spatial_vector(-f, wp.cross(lever, -f))
 
 
+@wp.kernel
+def count_body_particle_contacts(
+    # Model:
+    shape_body: wp.array[wp.int32],
+    body_solved: wp.array[wp.int32],
+    # State in:
+    soft_contact_count: wp.array[wp.int32],
+    soft_contact_shape: wp.array[wp.int32],
+    # Out:
+    counts_out: wp.array[wp.int32],
+):
+    """Newton's ``body_particle_contact_counts``: the soft contact records (particle, edge and face)
+    of this step on each solved (dynamic) body."""
+    k = wp.tid()
+    if k >= soft_contact_count[0]:
+        return
+    shape = soft_contact_shape[k]
+    if shape < 0:
+        return
+    b = shape_body[shape]
+    if b >= 0:
+        if body_solved[b] != 0:
+            wp.atomic_add(counts_out, b, 1)
+
+
 def body_coupling(count: int, device) -> BodyCoupling:
     """Zeroed coupling accumulators for ``count`` bodies (no particle contacts yet)."""
     coupling = BodyCoupling()
@@ -164,6 +189,24 @@ class SoftRigidCoupling:
 
     def __init__(self, model: Model, contacts, rigid):
         self.model, self.contacts, self.rigid, self.device = model, contacts, rigid, model.device
+
+    def count_contacts(self, contacts, counts_out: wp.array) -> None:
+        """The soft contact records of ``contacts`` (Newton's ``Contacts``) on each dynamic body, into
+        ``counts_out`` (zeroed first)."""
+        counts_out.zero_()
+        if contacts.soft_contact_max:
+            wp.launch(
+                count_body_particle_contacts,
+                dim=contacts.soft_contact_max,
+                inputs=[
+                    self.model.shape_body,
+                    self.rigid.bodies.solved,
+                    contacts.soft_contact_count,
+                    contacts.soft_contact_shape,
+                ],
+                outputs=[counts_out],
+                device=self.device,
+            )
 
     def follow_bodies(self, state_out: State, dt: float) -> None:
         """Move each contact's shape point to where its dynamic body's iterate carries it."""

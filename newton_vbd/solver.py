@@ -85,6 +85,8 @@ class SolverVBD(SolverBase, CouplingInterface):
         )
         # Particle–shape contacts on dynamic bodies push back on them (two-way coupling).
         self.coupling = self._soft_rigid_coupling()
+        # Newton's SolverVBD.body_particle_contact_counts: this step's soft contacts on each dynamic body.
+        self.body_particle_contact_counts = wp.zeros(model.body_count, dtype=wp.int32, device=model.device)
         self.adaptive = None
         if cfg.tolerance is not None:
             if self.particles is None:
@@ -186,6 +188,8 @@ class SolverVBD(SolverBase, CouplingInterface):
     def _solve(self, state_in: State, state_out: State, control, contacts, dt: float, observables=None) -> None:
         """One implicit-Euler step of size ``dt``: initialize, the sweeps, finalize."""
         particles, rigid = self.particles, self.rigid
+        if self.coupling and contacts is not None:
+            self.coupling.count_contacts(contacts, self.body_particle_contact_counts)
         if rigid:
             rigid.initialize(state_in, state_out, contacts, dt, control)
         if particles:

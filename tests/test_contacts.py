@@ -803,6 +803,39 @@ def test_kinematic_and_dynamic_bodies_accepted():
     assert newton_vbd.SolverVBD(b.finalize("cpu")).rigid.solved_count == 1
 
 
+def test_body_particle_contact_counts_lists_each_dynamic_bodys_contacts():
+    """Newton's ``solver.body_particle_contact_counts``, as its coupled solvers read it: this step's soft
+    contact records on each dynamic body (3 particles pressing on one), none on a kinematic body."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    radius, depth = 0.05, 0.01
+    plates = []
+    for x, kinematic, count in ((0.0, False, 3), (3.0, True, 2)):
+        body = b.add_body(
+            xform=wp.transform(wp.vec3(x, 0.0, 0.0), wp.quat_identity()),
+            mass=1.0e3,
+            inertia=wp.mat33(np.eye(3) * 1.0e3),
+            is_kinematic=kinematic,
+        )
+        b.add_shape_box(body, hx=0.5, hy=0.5, hz=0.1)
+        plates.append(body)
+        for i in range(count):
+            b.add_particle(
+                pos=(x + 0.2 * (i - 1), 0.0, 0.1 + radius - depth), vel=(0.0, 0.0, 0.0), mass=1.0, radius=radius
+            )
+    model = b.finalize("cpu")
+    solver = newton_vbd.SolverVBD(model, iterations=2)
+    assert solver.body_particle_contact_counts.numpy().tolist() == [0, 0]  # before any step
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    s0, s1 = model.state(), model.state()
+    pipeline.collide(s0, contacts)
+    solver.step(s0, s1, None, contacts, 1.0 / 60.0)
+    n = int(contacts.soft_contact_count.numpy()[0])
+    shape_body = model.shape_body.numpy()[contacts.soft_contact_shape.numpy()[:n]]
+    assert [int(np.sum(shape_body == p)) for p in plates] == [3, 2]  # the pipeline's records
+    assert solver.body_particle_contact_counts.numpy().tolist() == [3, 0]
+
+
 # ------------------------------------------------------------------ full-surface (edge/face) contacts
 
 BAR_TOP = 0.05  # [m] the top of the static bar under the cloth
