@@ -267,6 +267,15 @@ class SolverVBD(SolverBase, CouplingInterface):
             self.particles.contacts.reset_overflow()
         return counts
 
+    def coupling_notify_input_state_update(
+        self, state: State, flags: StateFlags | int, *, iteration_restart: bool = False, dt: float = 0.0
+    ) -> None:
+        """Newton's coupler wrote ``state`` (Newton's hook): a body pose written since the last step is
+        motion of the coming one, as in Newton's SolverVBD (:meth:`RigidSystem.absorb_pose_updates`);
+        a world ``reset`` starts a new history. ``dt = 0`` (a reset distributing state) changes nothing."""
+        if self.rigid and int(flags) & int(StateFlags.BODY_Q) and dt > 0.0:
+            self.rigid.absorb_pose_updates(state, dt, iteration_restart)
+
     def coupling_supports_full_surface_soft_contacts(self) -> bool:
         """Edge and face soft contacts (``enable_rigid_soft_full_surface_contact``) are consumed,
         their penetration evaluated at the current positions (against analytic shapes; see

@@ -821,6 +821,42 @@ def test_body_switched_kinematic_dynamic_kinematic_falls_then_stops():
     assert s0.body_q.numpy()[box, 0] - stopped[0] == pytest.approx(0.5 * 6 * dt, rel=1e-5)
 
 
+def test_coupler_pose_update_is_motion_until_reset():
+    """Newton's coupling_notify_input_state_update: a pose a coupler writes for a body with a last step
+    is motion of the next step (the body restarts where that step ended, with the velocity reaching the
+    written pose over dt); a restarted pass measures from the first pass's history; after reset() the
+    written pose is a new start."""
+    import newton_vbd
+
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    body = b.add_body(mass=1.0, inertia=wp.mat33(np.eye(3) * 0.1), com=wp.vec3(0.1, 0.0, 0.0))
+    model = b.finalize("cpu")
+    solver = newton_vbd.SolverVBD(model, iterations=0)
+    s0, s1 = model.state(), model.state()
+    dt, shift = 0.01, np.array([1.0, 0.0, 0.0])
+    solver.coupling_notify_input_state_update(s0, newton.StateFlags.BODY_Q, dt=dt)  # no last step: kept
+    solver.step(s0, s1, None, None, dt)
+    end = s1.body_q.numpy()[body].copy()
+    for restart in (False, True):  # the coupler's first pass, then the same step solved again
+        q = s1.body_q.numpy()
+        q[body, :3] = end[:3] + shift
+        s0.body_q.assign(q)
+        s0.body_qd.zero_()
+        solver.coupling_notify_input_state_update(s0, newton.StateFlags.BODY_Q, iteration_restart=restart, dt=dt)
+        np.testing.assert_allclose(s0.body_q.numpy()[body], end, atol=1e-6)
+        np.testing.assert_allclose(s0.body_qd.numpy()[body, :3], shift / dt, rtol=1e-5)
+        solver.step(s0, s1, None, None, dt)
+        np.testing.assert_allclose(s1.body_q.numpy()[body, :3], end[:3] + shift, atol=1e-5)
+    solver.reset(s1, flags=0)
+    moved = s1.body_q.numpy().copy()
+    moved[body, :3] += shift
+    s1.body_q.assign(moved)
+    s1.body_qd.zero_()
+    solver.coupling_notify_input_state_update(s1, newton.StateFlags.BODY_Q, dt=dt)
+    np.testing.assert_array_equal(s1.body_q.numpy(), moved)  # a new start: nothing to convert
+    assert not np.any(s1.body_qd.numpy())
+
+
 def test_solver_built_before_its_pipeline_captures_a_graph():
     """A solver built before its CollisionPipeline (as Newton's examples do) sizes its body contacts
     for the pipeline Newton builds by default, so the first step can be graph-captured: a captured

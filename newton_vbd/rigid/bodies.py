@@ -361,6 +361,32 @@ def finalize_bodies(
 
 
 @wp.kernel
+def absorb_pose_updates(
+    # Model:
+    bodies: BodyModel,
+    history_valid: wp.array[wp.int32],
+    body_q_end: wp.array[wp.transform],  # the poses at the end of the last step
+    dt: float,
+    # State in (updated in place):
+    body_q: wp.array[wp.transform],
+    body_qd: wp.array[wp.spatial_vector],
+):
+    """A coupler's pose update of a solved body with a last step becomes motion of the coming step, as
+    in Newton's SolverVBD: the body restarts where that step ended with the velocity that reaches the
+    written pose over ``dt`` added (linear: of the COM)."""
+    b = wp.tid()
+    if bodies.solved[b] == 0 or history_valid[b] == 0:
+        return
+    X_end = body_q_end[b]
+    X = body_q[b]
+    com = bodies.com[b]
+    dv = (body_com_world(X, com) - body_com_world(X_end, com)) / dt
+    dw = quat_log(wp.transform_get_rotation(X) * wp.quat_inverse(wp.transform_get_rotation(X_end))) / dt
+    body_qd[b] = body_qd[b] + wp.spatial_vector(dv, dw)
+    body_q[b] = X_end
+
+
+@wp.kernel
 def reset_history_kernel(
     # Model:
     body_world: wp.array[wp.int32],

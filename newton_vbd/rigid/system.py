@@ -58,6 +58,7 @@ from .bodies import (
     _INIT_MODE,
     HOLD_PENDING,
     BodyModel,
+    absorb_pose_updates,
     begin_accumulation,
     finalize_bodies,
     predict_bodies,
@@ -134,6 +135,7 @@ class RigidSystem:
         self._v_history = wp.zeros(n, dtype=wp.vec3, device=device)
         self._history_valid = wp.zeros(n, dtype=wp.int32, device=device)
         self._body_q_end = wp.zeros(n, dtype=wp.transform, device=device)  # state_out.body_q of the last step
+        self._pass_history = None  # (body_q_end, history_valid) of a coupler's first pass (absorb_pose_updates)
         self._body_qd_end = wp.zeros(n, dtype=wp.spatial_vector, device=device)  # its body_qd
         self._solved_host = solved
         # bodies.HOLD_PENDING where a body stopped being solved at the last refresh_bodies()
@@ -516,6 +518,30 @@ class RigidSystem:
         for _ in range(iterations):
             self.iterate(state_in, state_out, contacts, dt)
         self.finalize(state_in, state_out, dt)
+
+    def absorb_pose_updates(self, state: State, dt: float, restart: bool) -> None:
+        """A coupler wrote ``state.body_q`` (Newton's ``coupling_notify_input_state_update``): each solved
+        body with a last step restarts from that step's end pose, the difference becoming velocity over
+        ``dt`` (:func:`~newton_vbd.rigid.bodies.absorb_pose_updates`). A ``restart`` (the coupler solving
+        the same step again) measures from the history of the first pass, saved by it."""
+        if self.body_count == 0 or state.body_q is None or state.body_qd is None:
+            return
+        if self._pass_history is None:
+            self._pass_history = (wp.empty_like(self._body_q_end), wp.empty_like(self._history_valid))
+        saved_q, saved_valid = self._pass_history
+        if restart:
+            wp.copy(self._body_q_end, saved_q)
+            wp.copy(self._history_valid, saved_valid)
+        else:
+            wp.copy(saved_q, self._body_q_end)
+            wp.copy(saved_valid, self._history_valid)
+        wp.launch(
+            absorb_pose_updates,
+            dim=self.body_count,
+            inputs=[self.bodies, self._history_valid, self._body_q_end, dt],
+            outputs=[state.body_q, state.body_qd],
+            device=self.device,
+        )
 
     def reset_history(
         self,
