@@ -86,6 +86,8 @@ class SolverVBD(SolverBase, CouplingInterface):
         )
         # Particle–shape contacts on dynamic bodies push back on them (two-way coupling).
         self.coupling = self._soft_rigid_coupling()
+        # Newton's SolverVBD.body_particle_contact_counts: this step's soft contacts on each dynamic body.
+        self.body_particle_contact_counts = wp.zeros(model.body_count, dtype=wp.int32, device=model.device)
         self.adaptive = None
         if cfg.tolerance is not None:
             if self.particles is None:
@@ -187,6 +189,8 @@ class SolverVBD(SolverBase, CouplingInterface):
     def _solve(self, state_in: State, state_out: State, control, contacts, dt: float, observables=None) -> None:
         """One implicit-Euler step of size ``dt``: initialize, the sweeps, finalize."""
         particles, rigid = self.particles, self.rigid
+        if self.coupling and contacts is not None:
+            self.coupling.count_contacts(contacts, self.body_particle_contact_counts)
         if rigid:
             rigid.initialize(state_in, state_out, contacts, dt, control)
         if particles:
@@ -263,6 +267,15 @@ class SolverVBD(SolverBase, CouplingInterface):
         if reset and self.particles:
             self.particles.contacts.reset_overflow()
         return counts
+
+    def coupling_notify_input_state_update(
+        self, state: State, flags: StateFlags | int, *, iteration_restart: bool = False, dt: float = 0.0
+    ) -> None:
+        """Newton's coupler wrote ``state`` (Newton's hook): a body pose written since the last step is
+        motion of the coming one, as in Newton's SolverVBD (:meth:`RigidSystem.absorb_pose_updates`);
+        a world ``reset`` starts a new history. ``dt = 0`` (a reset distributing state) changes nothing."""
+        if self.rigid and int(flags) & int(StateFlags.BODY_Q) and dt > 0.0:
+            self.rigid.absorb_pose_updates(state, dt, iteration_restart)
 
     def coupling_supports_full_surface_soft_contacts(self) -> bool:
         """Edge and face soft contacts (``enable_rigid_soft_full_surface_contact``) are consumed,

@@ -776,9 +776,11 @@ def test_massless_dynamic_body_holds_its_pose_like_newtons():
     assert abs(q[-1, box, 2] - (0.5 + 0.05 + BOX)) < 2e-3  # the box rests on it (within contact compliance)
 
 
-def test_body_switched_from_kinematic_to_dynamic_falls():
+def test_body_switched_kinematic_dynamic_kinematic_falls_then_stops():
     """notify_model_changed(BODY_PROPERTIES) after a body's flag changes: a kinematic box held in the air
-    becomes dynamic and falls as implicit Euler says (Newton's contract for run-time flag changes)."""
+    becomes dynamic and falls as implicit Euler says (Newton's contract for run-time flag changes), and
+    switched back to kinematic it stops where it is (its last velocity was its own, not prescribed),
+    then moves with a velocity written into its body_qd."""
     import newton_vbd
 
     b = newton.ModelBuilder()
@@ -803,6 +805,56 @@ def test_body_switched_from_kinematic_to_dynamic_falls():
     drop = 2.0 - float(s0.body_q.numpy()[box, 2])
     expected = G * dt * dt * steps * (steps + 1) / 2  # implicit Euler from rest: x_N = g h² N(N+1)/2
     assert drop == pytest.approx(expected, rel=1e-3)
+    flags[box] = int(newton.BodyFlags.KINEMATIC)
+    model.body_flags.assign(flags)
+    solver.notify_model_changed(newton.ModelFlags.BODY_PROPERTIES)
+    stopped = s0.body_q.numpy()[box].copy()
+    for _ in range(5):
+        solver.step(s0, s1, None, None, dt)
+        s0, s1 = s1, s0
+    assert np.array_equal(s0.body_q.numpy()[box], stopped)  # held exactly, though it fell at 4.9 m/s
+    assert not np.any(s0.body_qd.numpy()[box])
+    s0.body_qd.assign(np.array([[0.5, 0.0, 0.0, 0.0, 0.0, 0.0]], np.float32))  # prescribed: it moves with it
+    for _ in range(6):
+        solver.step(s0, s1, None, None, dt)
+        s0, s1 = s1, s0
+    assert s0.body_q.numpy()[box, 0] - stopped[0] == pytest.approx(0.5 * 6 * dt, rel=1e-5)
+
+
+def test_coupler_pose_update_is_motion_until_reset():
+    """Newton's coupling_notify_input_state_update: a pose a coupler writes for a body with a last step
+    is motion of the next step (the body restarts where that step ended, with the velocity reaching the
+    written pose over dt); a restarted pass measures from the first pass's history; after reset() the
+    written pose is a new start."""
+    import newton_vbd
+
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    body = b.add_body(mass=1.0, inertia=wp.mat33(np.eye(3) * 0.1), com=wp.vec3(0.1, 0.0, 0.0))
+    model = b.finalize("cpu")
+    solver = newton_vbd.SolverVBD(model, iterations=0)
+    s0, s1 = model.state(), model.state()
+    dt, shift = 0.01, np.array([1.0, 0.0, 0.0])
+    solver.coupling_notify_input_state_update(s0, newton.StateFlags.BODY_Q, dt=dt)  # no last step: kept
+    solver.step(s0, s1, None, None, dt)
+    end = s1.body_q.numpy()[body].copy()
+    for restart in (False, True):  # the coupler's first pass, then the same step solved again
+        q = s1.body_q.numpy()
+        q[body, :3] = end[:3] + shift
+        s0.body_q.assign(q)
+        s0.body_qd.zero_()
+        solver.coupling_notify_input_state_update(s0, newton.StateFlags.BODY_Q, iteration_restart=restart, dt=dt)
+        np.testing.assert_allclose(s0.body_q.numpy()[body], end, atol=1e-6)
+        np.testing.assert_allclose(s0.body_qd.numpy()[body, :3], shift / dt, rtol=1e-5)
+        solver.step(s0, s1, None, None, dt)
+        np.testing.assert_allclose(s1.body_q.numpy()[body, :3], end[:3] + shift, atol=1e-5)
+    solver.reset(s1, flags=0)
+    moved = s1.body_q.numpy().copy()
+    moved[body, :3] += shift
+    s1.body_q.assign(moved)
+    s1.body_qd.zero_()
+    solver.coupling_notify_input_state_update(s1, newton.StateFlags.BODY_Q, dt=dt)
+    np.testing.assert_array_equal(s1.body_q.numpy(), moved)  # a new start: nothing to convert
+    assert not np.any(s1.body_qd.numpy())
 
 
 def test_solver_built_before_its_pipeline_captures_a_graph():

@@ -56,7 +56,9 @@ from ..config import INITIALIZATIONS, RigidConfig, VBDConfig
 from ..coupling import body_coupling, clear_body_coupling
 from .bodies import (
     _INIT_MODE,
+    HOLD_PENDING,
     BodyModel,
+    absorb_pose_updates,
     begin_accumulation,
     finalize_bodies,
     predict_bodies,
@@ -67,7 +69,7 @@ from .bodies import (
 )
 from .coloring import BodyColoring
 from .contacts import RigidContactData, contact_wrenches, fill_body_contacts, prepare_contacts
-from .joint_axes import axis_step_start
+from .joint_axes import axis_step_start, joint_force_wrenches
 from .joint_model import JointSet
 from .joints import JOINT_ROD, joint_stiffness, update_joint_duals, update_rod_friction
 
@@ -133,7 +135,14 @@ class RigidSystem:
         self._v_history = wp.zeros(n, dtype=wp.vec3, device=device)
         self._history_valid = wp.zeros(n, dtype=wp.int32, device=device)
         self._body_q_end = wp.zeros(n, dtype=wp.transform, device=device)  # state_out.body_q of the last step
+        self._pass_history = None  # (body_q_end, history_valid) of a coupler's first pass (absorb_pose_updates)
+        self._body_qd_end = wp.zeros(n, dtype=wp.spatial_vector, device=device)  # its body_qd
+        self._solved_host = solved
+        # bodies.HOLD_PENDING where a body stopped being solved at the last refresh_bodies()
+        self._turned_kinematic = wp.zeros(n, dtype=wp.int32, device=device)
         self.body_q_start = wp.zeros(n, dtype=wp.transform, device=device)
+        # state.body_f plus the wrenches of Control.joint_f (joint_axes.joint_force_wrenches)
+        self._body_f = wp.zeros(n if model.joint_dof_count else 0, dtype=wp.spatial_vector, device=device)
         self.coupling = body_coupling(n, device)
         # Dahl rod friction at the last step end, by model joint (Newton's SolverVBD names): the
         # stress σ [N·m] and the strain φ [rad] (bend x, bend y, twist z); zero elsewhere.
@@ -180,6 +189,12 @@ class RigidSystem:
         """Re-read which bodies are solved after the model's body flags or masses changed (e.g. a body
         switched between kinematic and dynamic): host work, outside a captured step."""
         solved = validate_bodies(self.model)
+        turned = (self._solved_host != 0) & (solved == 0)
+        if turned.any():  # it holds its pose unless a velocity is prescribed (bodies.predict_bodies)
+            flags = self._turned_kinematic.numpy()
+            flags[turned] = HOLD_PENDING
+            self._turned_kinematic.assign(flags)
+        self._solved_host = solved
         self.solved_count = int(solved.sum())
         self.joints = JointSet.from_model(
             self.model,
@@ -225,13 +240,21 @@ class RigidSystem:
                 model.gravity,
                 state_in.body_q,
                 state_in.body_qd,
-                state_in.body_f,
+                self._external_wrenches(state_in, control),
                 self._history_valid,
                 self._body_q_end,
+                self._body_qd_end,
                 dt,
                 self._init_mode,
             ],
-            outputs=[self.target_com, self.target_rot, state_out.body_q, self._v_history, self.body_q_start],
+            outputs=[
+                self._turned_kinematic,
+                self.target_com,
+                self.target_rot,
+                state_out.body_q,
+                self._v_history,
+                self.body_q_start,
+            ],
             device=self.device,
         )
         if self.bodies.accumulate:
@@ -248,6 +271,36 @@ class RigidSystem:
             outputs=[self.coupling],
             device=self.device,
         )
+
+    def _external_wrenches(self, state_in: State, control: Control | None) -> wp.array:
+        """``state_in.body_f``, plus the body wrenches of ``control.joint_f`` where the model has joint
+        DOFs (into a scratch copy: the user's state is not changed)."""
+        joint_f = getattr(control, "joint_f", None)
+        if joint_f is None or self._body_f.shape[0] == 0:
+            return state_in.body_f
+        model = self.model
+        wp.copy(self._body_f, state_in.body_f)
+        wp.launch(
+            joint_force_wrenches,
+            dim=model.joint_count,
+            inputs=[
+                model.joint_type,
+                model.joint_enabled,
+                model.joint_parent,
+                model.joint_child,
+                model.joint_X_p,
+                model.joint_X_c,
+                model.joint_qd_start,
+                model.joint_dof_dim,
+                model.joint_axis,
+                model.body_com,
+                state_in.body_q,
+                joint_f,
+            ],
+            outputs=[self._body_f],
+            device=self.device,
+        )
+        return self._body_f
 
     def _prepare_joints(self, body_q_start: wp.array, control: Control | None, dt: float) -> None:
         """This step's joint stiffnesses (and warm-started multipliers), the axes' start coordinates and
@@ -289,6 +342,7 @@ class RigidSystem:
                     data.axis_dir,
                     data.axis_perp,
                     data.axis_angular,
+                    data.axis_euler,
                     data.axis_q_index,
                     data.axis_qd_index,
                     body_q_start,
@@ -435,7 +489,7 @@ class RigidSystem:
             finalize_bodies,
             dim=self.body_count,
             inputs=[self.bodies, state_in.body_q, state_in.body_qd, state_out.body_q, dt],
-            outputs=[state_out.body_qd, self._history_valid],
+            outputs=[state_out.body_qd, self._history_valid, self._turned_kinematic, self._body_qd_end],
             device=self.device,
         )
         if self.bodies.accumulate:  # kept ROD joints: strains and Dahl stresses at the step end
@@ -464,6 +518,30 @@ class RigidSystem:
         for _ in range(iterations):
             self.iterate(state_in, state_out, contacts, dt)
         self.finalize(state_in, state_out, dt)
+
+    def absorb_pose_updates(self, state: State, dt: float, restart: bool) -> None:
+        """A coupler wrote ``state.body_q`` (Newton's ``coupling_notify_input_state_update``): each solved
+        body with a last step restarts from that step's end pose, the difference becoming velocity over
+        ``dt`` (:func:`~newton_vbd.rigid.bodies.absorb_pose_updates`). A ``restart`` (the coupler solving
+        the same step again) measures from the history of the first pass, saved by it."""
+        if self.body_count == 0 or state.body_q is None or state.body_qd is None:
+            return
+        if self._pass_history is None:
+            self._pass_history = (wp.empty_like(self._body_q_end), wp.empty_like(self._history_valid))
+        saved_q, saved_valid = self._pass_history
+        if restart:
+            wp.copy(self._body_q_end, saved_q)
+            wp.copy(self._history_valid, saved_valid)
+        else:
+            wp.copy(saved_q, self._body_q_end)
+            wp.copy(saved_valid, self._history_valid)
+        wp.launch(
+            absorb_pose_updates,
+            dim=self.body_count,
+            inputs=[self.bodies, self._history_valid, self._body_q_end, dt],
+            outputs=[state.body_q, state.body_qd],
+            device=self.device,
+        )
 
     def reset_history(
         self,
