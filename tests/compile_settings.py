@@ -6,9 +6,10 @@ SSE2, no FMA contraction) instead of ``-march=native``, at ``-O2`` (Warp's CPU d
 * the same bits on every processor of one architecture, so the golden trajectories
   (``test_golden.py``) are compared bitwise on every machine CI lands on, not skipped where the
   recording's instruction set differs (as happened with ``-march=native``);
-* about 2.8× less compile time on a cold kernel cache (one soft-cube drop on the ground: 116 s of
-  compiles with Warp's defaults, 42 s with these, on this project's 2-core machine), which is most
-  of a newcomer's first test run; kernels run about 1.4× slower, which the warm suite absorbs;
+* less compile time on a cold kernel cache, most of a newcomer's first test run (one soft-cube
+  drop on the ground: 116 s of compiles with Warp's defaults, 81 s with these, on this project's
+  2-core machine under load); run time is mixed (that drop 1.3× slower, Newton's softbody_hanging
+  example 2× faster: 20 s against 44 s);
 * no test records a ``wp.Tape``, so backward code would be compiled for nothing.
 
 The package itself keeps Warp's defaults: these settings belong to the tests alone.

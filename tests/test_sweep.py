@@ -29,6 +29,9 @@ TEST_TIMEOUT_S = 300  # a hung Ray fails the test run (with a traceback) instead
 RAY_START_TIMEOUT_S = 60  # `ray start --head` listening on its port
 STOP_GRACE_S = 3  # the head node's processes may exit after SIGTERM (Ray's often do not); then SIGKILL
 
+# One pytest-xdist worker runs this module (--dist loadgroup): its tests share one local Ray.
+pytestmark = pytest.mark.xdist_group("ray")
+
 
 @pytest.fixture(autouse=True)
 def _watchdog():
@@ -40,7 +43,18 @@ def _watchdog():
 @pytest.fixture(scope="module")
 def local_ray():
     ray = pytest.importorskip("ray")
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    # Ray's worker processes compile with the suite's Warp settings too (tests/compile_settings.py), so
+    # they load the kernels the suite compiles instead of compiling a -march=native set of their own.
+    tests_dir = os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])
+    runtime_env = {"worker_process_setup_hook": "compile_settings.configure", "env_vars": {"PYTHONPATH": tests_dir}}
+    ray.init(
+        address="local",
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        logging_level="WARNING",
+        runtime_env=runtime_env,
+    )
     try:
         yield ray
     finally:
