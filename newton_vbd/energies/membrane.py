@@ -78,6 +78,21 @@ def triangle_strain_prev(element: int, x_prev: wp.array[wp.vec3], data: Triangle
 
 
 @wp.func
+def corner_positions(element: int, corner: int, p: wp.vec3, x: wp.array[wp.vec3], data: TriangleData):
+    """The triangle's corner positions with corner ``corner`` at ``p`` (−1: none replaced)."""
+    x0 = x[data.indices[element, 0]]
+    x1 = x[data.indices[element, 1]]
+    x2 = x[data.indices[element, 2]]
+    if corner == 0:
+        x0 = p
+    elif corner == 1:
+        x1 = p
+    elif corner == 2:
+        x2 = p
+    return x0, x1, x2
+
+
+@wp.func
 def _energy_of_strain(element: int, G: wp.mat22, x_prev: wp.array[wp.vec3], data: TriangleData, dt: float) -> float:
     mu = data.materials[element, 0]
     lam = data.materials[element, 1]
@@ -102,15 +117,7 @@ def stvk_membrane_energy(
     data: TriangleData,
     dt: float,
 ) -> float:
-    x0 = x[data.indices[element, 0]]
-    x1 = x[data.indices[element, 1]]
-    x2 = x[data.indices[element, 2]]
-    if corner == 0:
-        x0 = p
-    elif corner == 1:
-        x1 = p
-    elif corner == 2:
-        x2 = p
+    x0, x1, x2 = corner_positions(element, corner, p, x, data)
     if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
         return 0.0
     f0, f1, G = triangle_strain(x0, x1, x2, data.Dm_inv[element])
@@ -166,9 +173,23 @@ def stvk_membrane_force_hessian(
 
 
 @wp.func
-def _coarse_d(Dm_inv: wp.mat22, w: wp.vec4) -> wp.vec2:
+def coarse_weights(Dm_inv: wp.mat22, w: wp.vec4) -> wp.vec2:
     """Σ_a w_a d_a: the move x_a += w_a u changes F by u (Σ_a w_a d_a)ᵀ."""
     return wp.transpose(Dm_inv) * wp.vec2(w[1] - w[0], w[2] - w[0])
+
+
+@wp.func
+def moved_strain(element: int, w: wp.vec4, u: wp.vec3, x: wp.array[wp.vec3], data: TriangleData):
+    """Columns f0, f1 of F and the Green strain G after the move x_a += w_a u."""
+    Dm_inv = data.Dm_inv[element]
+    d = coarse_weights(Dm_inv, w)
+    f0, f1, G = triangle_strain(
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
+    )
+    f0 = f0 + d[0] * u
+    f1 = f1 + d[1] * u
+    g01 = 0.5 * wp.dot(f0, f1)
+    return f0, f1, wp.mat22(0.5 * (wp.dot(f0, f0) - 1.0), g01, g01, 0.5 * (wp.dot(f1, f1) - 1.0))
 
 
 @wp.func
@@ -183,7 +204,7 @@ def stvk_membrane_coarse_force_hessian(
     f0, f1, G = triangle_strain(
         x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
     )
-    f, h = _force_hessian_d(element, _coarse_d(Dm_inv, w), f0, f1, G, x_prev, data, dt)
+    f, h = _force_hessian_d(element, coarse_weights(Dm_inv, w), f0, f1, G, x_prev, data, dt)
     return f, h, _energy_of_strain(element, G, x_prev, data, dt)
 
 
@@ -194,15 +215,7 @@ def stvk_membrane_coarse_energy(
     """E of ``element`` after the move x_a += w_a u."""
     if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
         return 0.0
-    Dm_inv = data.Dm_inv[element]
-    d = _coarse_d(Dm_inv, w)
-    f0, f1, G = triangle_strain(
-        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
-    )
-    f0 = f0 + d[0] * u
-    f1 = f1 + d[1] * u
-    g01 = 0.5 * wp.dot(f0, f1)
-    G = wp.mat22(0.5 * (wp.dot(f0, f0) - 1.0), g01, g01, 0.5 * (wp.dot(f1, f1) - 1.0))
+    f0, f1, G = moved_strain(element, w, u, x, data)
     return _energy_of_strain(element, G, x_prev, data, dt)
 
 

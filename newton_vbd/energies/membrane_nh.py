@@ -55,8 +55,11 @@ from .float64 import (
     strain_prev,
 )
 from .membrane import (
+    coarse_weights,
+    corner_positions,
     corner_weights,
     frobenius_sq,
+    moved_strain,
     reference_block,  # noqa: F401 (the same triangles carry energy as for StVK)
     triangle_strain,
     triangle_strain_prev,
@@ -102,15 +105,7 @@ def nh_membrane_energy(
     data: TriangleData,
     dt: float,
 ) -> float:
-    x0 = x[data.indices[element, 0]]
-    x1 = x[data.indices[element, 1]]
-    x2 = x[data.indices[element, 2]]
-    if corner == 0:
-        x0 = p
-    elif corner == 1:
-        x1 = p
-    elif corner == 2:
-        x2 = p
+    x0, x1, x2 = corner_positions(element, corner, p, x, data)
     if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
         return 0.0
     f0, f1, G = triangle_strain(x0, x1, x2, data.Dm_inv[element])
@@ -176,12 +171,6 @@ def _force_hessian_d(
 
 
 @wp.func
-def _coarse_d(Dm_inv: wp.mat22, w: wp.vec4) -> wp.vec2:
-    """Σ_a w_a d_a: the move x_a += w_a u changes F by u (Σ_a w_a d_a)ᵀ."""
-    return wp.transpose(Dm_inv) * wp.vec2(w[1] - w[0], w[2] - w[0])
-
-
-@wp.func
 def nh_membrane_coarse_force_hessian(
     element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
 ):
@@ -193,7 +182,7 @@ def nh_membrane_coarse_force_hessian(
     f0, f1, G = triangle_strain(
         x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
     )
-    f, h = _force_hessian_d(element, _coarse_d(Dm_inv, w), f0, f1, G, x_prev, data, dt)
+    f, h = _force_hessian_d(element, coarse_weights(Dm_inv, w), f0, f1, G, x_prev, data, dt)
     return f, h, _energy_of(element, f0, f1, G, x_prev, data, dt)
 
 
@@ -204,15 +193,7 @@ def nh_membrane_coarse_energy(
     """E of ``element`` after the move x_a += w_a u."""
     if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
         return 0.0
-    Dm_inv = data.Dm_inv[element]
-    d = _coarse_d(Dm_inv, w)
-    f0, f1, G = triangle_strain(
-        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
-    )
-    f0 = f0 + d[0] * u
-    f1 = f1 + d[1] * u
-    g01 = 0.5 * wp.dot(f0, f1)
-    G = wp.mat22(0.5 * (wp.dot(f0, f0) - 1.0), g01, g01, 0.5 * (wp.dot(f1, f1) - 1.0))
+    f0, f1, G = moved_strain(element, w, u, x, data)
     return _energy_of(element, f0, f1, G, x_prev, data, dt)
 
 
