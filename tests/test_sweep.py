@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
+import ray
 
 from newton_vbd.apps import cli, sweep, sweep_file
 
@@ -42,7 +43,6 @@ def _watchdog():
 
 @pytest.fixture(scope="module")
 def local_ray():
-    ray = pytest.importorskip("ray")
     # Ray's worker processes compile with the suite's Warp settings too (tests/compile_settings.py), so
     # they load the kernels the suite compiles instead of compiling a -march=native set of their own.
     tests_dir = os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])
@@ -103,7 +103,6 @@ def _wait_for_port(port: int, timeout: float) -> None:
 
 def test_sweep_through_the_address_of_a_head_node(tmp_path, capsys):
     """First in this file: it joins its own head node before the module's local Ray starts."""
-    ray = pytest.importorskip("ray")
     assert not ray.is_initialized()
     port = _free_port()
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
