@@ -3,7 +3,28 @@
 Each helper names what it relies on, so a Newton upgrade that moves it breaks here, loudly.
 """
 
+from typing import NamedTuple
+
+from newton._src.geometry.soft_contacts_mesh import (
+    _make_soft_contact_filter_data,
+    _soft_contact_force_enabled,
+    _SoftContactFilterData,
+)
 from newton.solvers import SolverBase
+
+MeshContactFilter = _SoftContactFilterData
+"""The references :func:`mesh_contact_force_enabled` reads (Newton's ``_SoftContactFilterData``)."""
+
+mesh_contact_force_enabled = _soft_contact_force_enabled
+"""``wp.func (record, MeshContactFilter) -> bool``: whether a soft-contact record carries force.
+
+Newton's pipeline (``newton._src.geometry.soft_contacts_mesh``, private) reports every vertex–face,
+face–vertex and edge–edge pair within the band against a triangle mesh, so one surface patch
+appears in several overlapping records (a vertex over a shared mesh edge, in both triangles); this
+is the pipeline's own per-record test for its consumers: the record's closest mesh feature must be
+owned by its triangle (one owner per shared edge or vertex) and its separation must lie in that
+feature's normal cone, at the positions bound in the filter. Records without mesh features (analytic
+shapes, plain particle records) pass."""
 
 
 def has_mesh_feature_soft_contacts(contacts) -> bool:
@@ -13,26 +34,57 @@ def has_mesh_feature_soft_contacts(contacts) -> bool:
     return getattr(contacts, "_soft_contact_mesh_features", None) is not None
 
 
-def owned_pipeline_contacts(solver, state_in, contacts, dt: float):
-    """The contacts of a step; with a solver-owned ``CollisionPipeline``, first detect into them.
+def mesh_contact_filter(model, contacts, particle_q, body_q) -> MeshContactFilter:
+    """The :data:`MeshContactFilter` of ``contacts`` evaluated at ``particle_q`` and ``body_q``.
+
+    Binds existing arrays only (no device allocation or read), so a captured step may build it.
+    Relies on ``Contacts._soft_contact_mesh_data`` (the mesh feature tables the pipeline built)
+    and Newton's binder ``_make_soft_contact_filter_data``.
+    """
+    return _make_soft_contact_filter_data(model, contacts, particle_q, body_q)
+
+
+class Redetection(NamedTuple):
+    """When a step re-runs its owned collision pipeline after the pass on ``state_in``."""
+
+    after_initialize: bool = False  # once, on the initial guess (PRE_POST_INIT)
+    every: int = 0  # k >= 1: on the iterate before iterations k, 2k, ... (1-based; ITERATIONS)
+
+    def before_iteration(self, n: int) -> bool:
+        """Whether the pass is due before iteration ``n`` (0-based)."""
+        return self.every > 0 and (n + 1) % self.every == 0
+
+
+def owned_pipeline_contacts(solver, state_in, contacts, dt: float) -> tuple:
+    """The contacts of a step and its :class:`Redetection`; with a solver-owned ``CollisionPipeline``,
+    first detect into them on ``state_in``.
 
     Relies on SolverBase's owned-pipeline protocol (``_resolve_step_contacts``,
-    ``_resolved_collision_frequency_type``, ``_run_rigid_collision``): ``step(contacts=None)``,
-    detection on ``state_in`` before the step (``PRE_INIT``; ``AUTO`` resolves to it), ``NONE``
-    leaves :attr:`SolverBase.contacts` to the user.
+    ``_resolved_collision_frequency_type``, ``_collision_frequency``, ``_run_rigid_collision``):
+    ``step(contacts=None)``; every type but ``NONE`` (which leaves :attr:`SolverBase.contacts` to
+    the user) detects on ``state_in`` before the step (``AUTO`` resolves to ``PRE_INIT``), then
+    ``PRE_POST_INIT`` once more after initialization and ``ITERATIONS`` before every k-th
+    iteration (k = ``collision_frequency[RIGID]``), as Newton's SolverVBD schedules them.
     """
     if solver.collision_pipeline is None:
-        return contacts
+        return contacts, Redetection()
     contacts = solver._resolve_step_contacts(contacts)
-    mode = solver._resolved_collision_frequency_type(SolverBase.CollisionSlot.RIGID)
-    if mode == SolverBase.CollisionFrequencyType.PRE_INIT:
-        solver._run_rigid_collision(state_in, dt)
-    elif mode != SolverBase.CollisionFrequencyType.NONE:
-        raise ValueError(
-            f"collision_frequency_type[RIGID] = {mode.name}: newton_vbd runs its collision pipeline once per step, "
-            "before the prediction; use PRE_INIT or NONE"
-        )
-    return contacts
+    slot, kind = SolverBase.CollisionSlot.RIGID, SolverBase.CollisionFrequencyType
+    mode = solver._resolved_collision_frequency_type(slot)
+    if mode == kind.NONE:
+        return contacts, Redetection()
+    solver._run_rigid_collision(state_in, dt)
+    if mode == kind.PRE_POST_INIT:
+        return contacts, Redetection(after_initialize=True)
+    if mode == kind.ITERATIONS:
+        return contacts, Redetection(every=int(solver._collision_frequency[slot]))
+    return contacts, Redetection()
+
+
+def run_owned_pipeline(solver, state, dt: float) -> None:
+    """Detect into the solver-owned contacts at ``state`` (SolverBase's ``_run_rigid_collision``, which
+    Newton's tests count)."""
+    solver._run_rigid_collision(state, dt)
 
 
 def newton_solver_vbd():

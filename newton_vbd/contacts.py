@@ -18,19 +18,29 @@ With ``enable_rigid_soft_full_surface_contact`` the pipeline also reports edge a
 (``soft_contact_indices`` with ``soft_contact_barycentric``): the contact point is then the
 barycentric point of the soft edge or triangle, and each corner particle gets a slot of the
 record (see :mod:`newton_vbd.energies.contact`), so a shape can grip a mesh between its
-vertices. Contacts beyond a particle's capacity,
+vertices. Against a triangle-mesh shape the pipeline reports every vertex–face, face–vertex and
+edge–edge pair in the band, so one surface patch appears in several records (a particle over a
+mesh edge, in both triangles); only the records that own their patch get slots, selected by the
+pipeline's own per-record test at the positions they were detected at
+(:func:`make_gather_shape_contacts`), so each contact counts once. Contacts beyond a particle's capacity,
 and those Newton itself dropped (``soft_contact_count > soft_contact_max``), are counted.
 """
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import numpy as np
 import warp as wp
 from newton import ShapeFlags
 
-from ._newton_private import has_mesh_feature_soft_contacts
+from ._newton_private import (
+    MeshContactFilter,
+    has_mesh_feature_soft_contacts,
+    mesh_contact_filter,
+    mesh_contact_force_enabled,
+)
 from .self_contact import OVERFLOW_NAMES, SelfContactDetector
 from .types import MODULE_OPTIONS, ContactData, ContactFlags, ShapeContactData
 
@@ -40,99 +50,135 @@ OVERFLOW_SHAPE_SLOTS, OVERFLOW_NEWTON_BUFFER = range(2)
 SHAPE_OVERFLOW_NAMES = ("particle_shape", "newton_soft_contact_max")
 
 
+@functools.cache
+def make_gather_shape_contacts(mesh_features: bool):
+    """The kernel that gathers Newton's soft-contact records into per-particle slots.
+
+    ``mesh_features``: the pipeline reports full-surface contacts against triangle meshes, whose
+    overlapping records (a particle over a shared mesh edge, in both triangles) Newton selects
+    with its per-record test (:data:`newton_vbd._newton_private.mesh_contact_force_enabled`, at
+    the step-start positions bound in ``mesh_filter``); only records that carry force get slots,
+    so each contact is counted once. Without it the filter is neither compiled nor read.
+    """
+
+    def gather(
+        # Model:
+        particle_radius: wp.array[float],
+        shape_body: wp.array[wp.int32],
+        shape_margin: wp.array[float],
+        shape_ke: wp.array[float],
+        shape_kd: wp.array[float],
+        shape_mu: wp.array[float],
+        body_com: wp.array[wp.vec3],
+        soft_ke: float,
+        soft_kd: float,
+        soft_mu: float,
+        # Contacts (Newton's collision pipeline):
+        contact_count: wp.array[wp.int32],
+        contact_particle: wp.array[wp.int32],
+        contact_indices: wp.array[wp.vec3i],
+        contact_barycentric: wp.array[wp.vec3],
+        contact_shape: wp.array[wp.int32],
+        contact_body_pos: wp.array[wp.vec3],
+        contact_body_vel: wp.array[wp.vec3],
+        contact_normal: wp.array[wp.vec3],
+        contact_max: int,
+        mesh_filter: MeshContactFilter,
+        # State in:
+        body_q: wp.array[wp.transform],
+        body_qd: wp.array[wp.spatial_vector],
+        body_q_end: wp.array[wp.transform],  # bodies integrated elsewhere: their pose at the step end, else empty
+        dt: float,
+        # Out:
+        data: ShapeContactData,
+        overflow_out: wp.array[wp.int32],
+    ):
+        tid = wp.tid()
+        found = contact_count[0]
+        if tid == 0 and found > contact_max:
+            wp.atomic_add(overflow_out, OVERFLOW_NEWTON_BUFFER, found - contact_max)
+        if tid >= wp.min(found, contact_max):
+            return
+        if wp.static(mesh_features):
+            if not mesh_contact_force_enabled(tid, mesh_filter):
+                return  # a record of a surface patch that another record owns
+        p = contact_particle[tid]
+        feature = wp.vec3i(p, -1, -1)
+        weights = wp.vec3(1.0, 0.0, 0.0)
+        if p < 0:  # an edge or face record (enable_rigid_soft_full_surface_contact)
+            feature = contact_indices[tid]
+            weights = contact_barycentric[tid]
+            if feature[0] < 0:
+                return
+        radius = particle_radius[feature[0]]
+        for k in range(1, 3):
+            if feature[k] >= 0:
+                radius = wp.max(radius, particle_radius[feature[k]])
+        s = contact_shape[tid]
+        body = shape_body[s]
+        X = wp.transform_identity()
+        if body >= 0:
+            X = body_q[body]
+        point = wp.transform_point(X, contact_body_pos[tid])
+        velocity = wp.transform_vector(X, contact_body_vel[tid])
+        if body >= 0:
+            if body_q_end.shape[0] > 0:
+                # Moved by another solver from body_q to body_q_end over the step (state_in → state_out).
+                velocity = (wp.transform_point(body_q_end[body], contact_body_pos[tid]) - point) / dt
+            else:
+                twist = body_qd[body]
+                r = point - wp.transform_point(X, body_com[body])
+                velocity += wp.spatial_top(twist) + wp.cross(wp.spatial_bottom(twist), r)
+        margin = float(0.0)
+        if shape_margin.shape[0] > 0:
+            margin = shape_margin[s]
+        material = wp.vec4(
+            0.5 * (soft_ke + shape_ke[s]),
+            0.5 * (soft_kd + shape_kd[s]),
+            wp.sqrt(soft_mu * shape_mu[s]),
+            radius + margin,
+        )
+        normal = wp.normalize(contact_normal[tid])
+        for corner in range(3):  # a slot at each corner particle of the record
+            v = feature[corner]
+            if v < 0:
+                continue
+            k = wp.atomic_add(data.count, v, 1)
+            if k >= data.capacity:
+                wp.atomic_add(overflow_out, OVERFLOW_SHAPE_SLOTS, 1)
+                continue
+            slot = v * data.capacity + k
+            data.point[slot] = point
+            data.velocity[slot] = velocity
+            data.body[slot] = body
+            data.local[slot] = contact_body_pos[tid]
+            data.normal[slot] = normal
+            data.record[slot] = tid
+            data.feature[slot] = feature
+            data.weights[slot] = weights
+            data.material[slot] = material
+
+    name = "gather_shape_contacts" + ("_mesh_features" if mesh_features else "")
+    return wp.kernel(gather, name=name, module="unique", module_options=MODULE_OPTIONS)
+
+
 @wp.kernel
-def gather_shape_contacts(
+def record_stiffness(
     # Model:
-    particle_radius: wp.array[float],
-    shape_body: wp.array[wp.int32],
-    shape_margin: wp.array[float],
     shape_ke: wp.array[float],
-    shape_kd: wp.array[float],
-    shape_mu: wp.array[float],
-    body_com: wp.array[wp.vec3],
     soft_ke: float,
-    soft_kd: float,
-    soft_mu: float,
     # Contacts (Newton's collision pipeline):
     contact_count: wp.array[wp.int32],
-    contact_particle: wp.array[wp.int32],
-    contact_indices: wp.array[wp.vec3i],
-    contact_barycentric: wp.array[wp.vec3],
     contact_shape: wp.array[wp.int32],
-    contact_body_pos: wp.array[wp.vec3],
-    contact_body_vel: wp.array[wp.vec3],
-    contact_normal: wp.array[wp.vec3],
     contact_max: int,
-    # State in:
-    body_q: wp.array[wp.transform],
-    body_qd: wp.array[wp.spatial_vector],
-    body_q_end: wp.array[wp.transform],  # bodies integrated elsewhere: their pose at the step end, else empty
-    dt: float,
     # Out:
-    data: ShapeContactData,
-    overflow_out: wp.array[wp.int32],
+    stiffness_out: wp.array[float],
 ):
-    tid = wp.tid()
-    found = contact_count[0]
-    if tid == 0 and found > contact_max:
-        wp.atomic_add(overflow_out, OVERFLOW_NEWTON_BUFFER, found - contact_max)
-    if tid >= wp.min(found, contact_max):
-        return
-    p = contact_particle[tid]
-    feature = wp.vec3i(p, -1, -1)
-    weights = wp.vec3(1.0, 0.0, 0.0)
-    if p < 0:  # an edge or face record (enable_rigid_soft_full_surface_contact)
-        feature = contact_indices[tid]
-        weights = contact_barycentric[tid]
-        if feature[0] < 0:
-            return
-    radius = particle_radius[feature[0]]
-    for k in range(1, 3):
-        if feature[k] >= 0:
-            radius = wp.max(radius, particle_radius[feature[k]])
-    s = contact_shape[tid]
-    body = shape_body[s]
-    X = wp.transform_identity()
-    if body >= 0:
-        X = body_q[body]
-    point = wp.transform_point(X, contact_body_pos[tid])
-    velocity = wp.transform_vector(X, contact_body_vel[tid])
-    if body >= 0:
-        if body_q_end.shape[0] > 0:
-            # Moved by another solver from body_q to body_q_end over the step (state_in → state_out).
-            velocity = (wp.transform_point(body_q_end[body], contact_body_pos[tid]) - point) / dt
-        else:
-            twist = body_qd[body]
-            r = point - wp.transform_point(X, body_com[body])
-            velocity += wp.spatial_top(twist) + wp.cross(wp.spatial_bottom(twist), r)
-    margin = float(0.0)
-    if shape_margin.shape[0] > 0:
-        margin = shape_margin[s]
-    material = wp.vec4(
-        0.5 * (soft_ke + shape_ke[s]),
-        0.5 * (soft_kd + shape_kd[s]),
-        wp.sqrt(soft_mu * shape_mu[s]),
-        radius + margin,
-    )
-    normal = wp.normalize(contact_normal[tid])
-    for corner in range(3):  # a slot at each corner particle of the record
-        v = feature[corner]
-        if v < 0:
-            continue
-        k = wp.atomic_add(data.count, v, 1)
-        if k >= data.capacity:
-            wp.atomic_add(overflow_out, OVERFLOW_SHAPE_SLOTS, 1)
-            continue
-        slot = v * data.capacity + k
-        data.point[slot] = point
-        data.velocity[slot] = velocity
-        data.body[slot] = body
-        data.local[slot] = contact_body_pos[tid]
-        data.normal[slot] = normal
-        data.record[slot] = tid
-        data.feature[slot] = feature
-        data.weights[slot] = weights
-        data.material[slot] = material
+    """Per soft-contact record, its penalty stiffness k_c = ½ (soft_ke + shape_ke[s]) [N/m]; 0 past the count."""
+    i = wp.tid()
+    stiffness_out[i] = 0.0
+    if i < wp.min(contact_count[0], contact_max):
+        stiffness_out[i] = 0.5 * (soft_ke + shape_ke[contact_shape[i]])
 
 
 @wp.kernel
@@ -218,6 +264,7 @@ class ContactStage:
         self.vertex_contacts = wp.zeros(n if self.active else 0, dtype=wp.int32, device=device)
         self._no_bodies_q = wp.zeros(0, dtype=wp.transform, device=device)
         self._no_bodies_qd = wp.zeros(0, dtype=wp.spatial_vector, device=device)
+        self._no_mesh_filter = MeshContactFilter()
 
     @property
     def active(self) -> bool:
@@ -233,53 +280,67 @@ class ContactStage:
         """
         if not self.active:
             return
-        model = self.model
-        if self.flags.shapes:
-            self.data.shapes.count.zero_()
-            if contacts is not None and contacts.soft_contact_max > 0:
-                if has_mesh_feature_soft_contacts(contacts):
-                    raise NotImplementedError(
-                        "newton_vbd.SolverVBD does not select among the full-surface soft contacts against "
-                        "triangle-mesh shapes (Newton's mesh-feature ownership filter); use analytic shapes, or "
-                        "build the CollisionPipeline without enable_rigid_soft_full_surface_contact"
-                    )
-                body_q = state_in.body_q if model.body_count else self._no_bodies_q
-                body_qd = state_in.body_qd if model.body_count else self._no_bodies_qd
-                wp.launch(
-                    gather_shape_contacts,
-                    dim=contacts.soft_contact_max,
-                    inputs=[
-                        model.particle_radius,
-                        model.shape_body,
-                        model.shape_margin,
-                        model.shape_material_ke,
-                        model.shape_material_kd,
-                        model.shape_material_mu,
-                        model.body_com,
-                        float(model.soft_contact_ke),
-                        float(model.soft_contact_kd),
-                        float(model.soft_contact_mu),
-                        contacts.soft_contact_count,
-                        contacts.soft_contact_particle,
-                        contacts.soft_contact_indices,
-                        contacts.soft_contact_barycentric,
-                        contacts.soft_contact_shape,
-                        contacts.soft_contact_body_pos,
-                        contacts.soft_contact_body_vel,
-                        contacts.soft_contact_normal,
-                        int(contacts.soft_contact_max),
-                        body_q,
-                        body_qd,
-                        body_q_end if body_q_end is not None else self._no_bodies_q,
-                        dt,
-                    ],
-                    outputs=[self.data.shapes, self.shape_overflow],
-                    device=self.device,
-                )
+        self._gather_shapes(contacts, state_in, state_in.particle_q, state_in.body_q, dt, body_q_end)
         if self.surface is not None:
+            model = self.model
             self.surface.set_material(model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu)
             self.surface.detect(state_in.particle_q, x_guess)
         self._count()
+
+    def regather(self, contacts, state_in, state, dt: float, body_q_end: wp.array | None = None) -> None:
+        """The particle–shape contacts of ``contacts`` after the pipeline re-ran on ``state`` (the
+        iterate) within the step; their friction and damping still measure the motion from ``state_in``."""
+        if self.flags.shapes:
+            self._gather_shapes(contacts, state_in, state.particle_q, state.body_q, dt, body_q_end)
+            self._count()
+
+    def _gather_shapes(self, contacts, state_in, detected_q, detected_body_q, dt: float, body_q_end) -> None:
+        """Slots of the records of ``contacts``, detected at ``detected_q`` / ``detected_body_q`` (where
+        the records of a mesh are selected), their shape points and velocities at ``state_in``."""
+        if not self.flags.shapes:
+            return
+        model = self.model
+        self.data.shapes.count.zero_()
+        if contacts is not None and contacts.soft_contact_max > 0:
+            body_q = state_in.body_q if model.body_count else self._no_bodies_q
+            body_qd = state_in.body_qd if model.body_count else self._no_bodies_qd
+            mesh_features = has_mesh_feature_soft_contacts(contacts)
+            mesh_filter = self._no_mesh_filter
+            if mesh_features:
+                detected_body_q = detected_body_q if model.body_count else self._no_bodies_q
+                mesh_filter = mesh_contact_filter(model, contacts, detected_q, detected_body_q)
+            wp.launch(
+                make_gather_shape_contacts(mesh_features),
+                dim=contacts.soft_contact_max,
+                inputs=[
+                    model.particle_radius,
+                    model.shape_body,
+                    model.shape_margin,
+                    model.shape_material_ke,
+                    model.shape_material_kd,
+                    model.shape_material_mu,
+                    model.body_com,
+                    float(model.soft_contact_ke),
+                    float(model.soft_contact_kd),
+                    float(model.soft_contact_mu),
+                    contacts.soft_contact_count,
+                    contacts.soft_contact_particle,
+                    contacts.soft_contact_indices,
+                    contacts.soft_contact_barycentric,
+                    contacts.soft_contact_shape,
+                    contacts.soft_contact_body_pos,
+                    contacts.soft_contact_body_vel,
+                    contacts.soft_contact_normal,
+                    int(contacts.soft_contact_max),
+                    mesh_filter,
+                    body_q,
+                    body_qd,
+                    body_q_end if body_q_end is not None else self._no_bodies_q,
+                    dt,
+                ],
+                outputs=[self.data.shapes, self.shape_overflow],
+                device=self.device,
+            )
 
     def redetect(self, iteration: int, state_in, x: wp.array) -> None:
         """Continuous self-contact detection over xᵗ → x every ``collision_interval`` iterations (line 5)."""
@@ -299,6 +360,25 @@ class ContactStage:
         )
 
     # ------------------------------------------------------------ reporting
+
+    def record_stiffness(self, contacts) -> wp.array:
+        """k_c [N/m] of each soft-contact record of ``contacts`` (length ``soft_contact_max``; allocates)."""
+        out = wp.zeros(contacts.soft_contact_max, dtype=float, device=self.device)
+        if contacts.soft_contact_max:
+            wp.launch(
+                record_stiffness,
+                dim=contacts.soft_contact_max,
+                inputs=[
+                    self.model.shape_material_ke,
+                    float(self.model.soft_contact_ke),
+                    contacts.soft_contact_count,
+                    contacts.soft_contact_shape,
+                    int(contacts.soft_contact_max),
+                ],
+                outputs=[out],
+                device=self.device,
+            )
+        return out
 
     def overflow(self) -> dict[str, int]:
         """Contacts dropped for lack of buffer space since construction, by kind (reads the device)."""

@@ -20,8 +20,11 @@ particular ``friction_epsilon`` defaults to 1e-3 here and 1e-2 in Newton. A keyw
 
 ``collision_pipeline``, ``collision_frequency`` and ``collision_frequency_type`` also go to
 :class:`newton.solvers.SolverBase`: with an owned pipeline the solver detects into its own
-:attr:`contacts` once per step before the prediction (``PRE_INIT``, Newton's default for the
-rigid slot).
+:attr:`contacts` on ``state_in`` before the prediction (``PRE_INIT``, Newton's default for the
+rigid slot), and for the rigid slot's ``PRE_POST_INIT`` once more on the initial guess, for
+``ITERATIONS`` with frequency k on the iterate before iterations k, 2k, … (1-based), as Newton's
+SolverVBD does; the step then takes the new contacts, bodies and particles alike
+(``SolverVBD._redetect``). ``NONE`` leaves :attr:`contacts` to the caller.
 """
 
 from __future__ import annotations
@@ -45,7 +48,6 @@ CORNERS_PER_PAIR_SLOT = 6
 defaults): a triangle-mesh vertex is a corner of about six triangles."""
 
 _Slot, _Frequency = SolverBase.CollisionSlot, SolverBase.CollisionFrequencyType
-_RIGID_SCHEDULES = (_Frequency.NONE, _Frequency.PRE_INIT, _Frequency.AUTO)
 
 
 # ---------------------------------------------------------------- kinds of entries
@@ -375,14 +377,17 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
     "deterministic": NoEffect("Warp module options of Newton's atomic-emitting kernels"),
     "enable_fast_math": NoEffect("Warp fast_math of Newton's kernels"),
     # ---- collision schedule (also SolverBase's)
-    "collision_pipeline": Converts("SolverBase", None, "solver-owned pipeline, run before each step", solver_base=True),
+    "collision_pipeline": Converts(
+        "SolverBase", None, "solver-owned pipeline, run per collision_frequency_type[RIGID]", solver_base=True
+    ),
     "collision_frequency": Converts(
         "collision_interval", _self_contact, "SOFT_SELF_CONTACT: interval of ITERATIONS", solver_base=True
     ),
     "collision_frequency_type": Converts(
         "collision_interval",
         _self_contact,
-        "SOFT: PRE_INIT/PRE_POST_INIT 0, ITERATIONS k; RIGID: AUTO/PRE_INIT/NONE",
+        "SOFT: PRE_INIT/PRE_POST_INIT 0, ITERATIONS k; RIGID: as Newton's (pipeline re-run after the "
+        "initial guess / before every k-th iteration)",
         solver_base=True,
     ),
 }
@@ -426,18 +431,7 @@ def translate(model, kwargs: Mapping[str, Any]) -> Translation:
             else:
                 overrides[field] = value
     solver_base = {name: kwargs[name] for name in kwargs if getattr(TABLE[name], "solver_base", False)}
-    _check_rigid_schedule(solver_base)
     return Translation(overrides, solver_base)
-
-
-def _check_rigid_schedule(solver_base: Mapping[str, Any]) -> None:
-    kind = _Frequency((solver_base.get("collision_frequency_type") or {}).get(_Slot.RIGID, _Frequency.AUTO))
-    if kind not in _RIGID_SCHEDULES:
-        raise ValueError(
-            f"collision_frequency_type[RIGID] = {kind.name}: newton_vbd runs an owned collision pipeline "
-            "once per step, "
-            "before the prediction; use PRE_INIT (or AUTO), or NONE to fill solver.contacts yourself"
-        )
 
 
 def split(model, kwargs: Mapping[str, Any]) -> Translation:

@@ -2,7 +2,9 @@
 
     particles: predict y and the initial guess → collide (step start)     (newton_vbd.particles)
     bodies:    predict, initial guess, contacts, joint stiffness, colors  (newton_vbd.rigid.system)
+    (owned pipeline, Newton's rigid PRE_POST_INIT: collide again on the initial guess)
     for each iteration (with a tolerance: while the step is not solved, on the device):
+        (owned pipeline, Newton's rigid ITERATIONS k: collide on the iterate every k-th)
         particles: (collide every collision_interval) → each color: block solve → (accelerate)
         coupling:  particle contact reactions onto the dynamic bodies      (newton_vbd.coupling)
         bodies:    each body color: 6×6 block solve
@@ -23,7 +25,7 @@ from newton.solvers import SolverBase
 from newton.solvers.experimental.coupled import CouplingInterface
 
 from . import newton_compat, usd
-from ._newton_private import owned_pipeline_contacts
+from ._newton_private import Redetection, owned_pipeline_contacts, run_owned_pipeline
 from .adaptive import AdaptiveStep
 from .config import VBDConfig
 from .coupling import SoftRigidCoupling, shape_contact_wrenches
@@ -88,6 +90,8 @@ class SolverVBD(SolverBase, CouplingInterface):
         self.coupling = self._soft_rigid_coupling()
         # Newton's SolverVBD.body_particle_contact_counts: this step's soft contacts on each dynamic body.
         self.body_particle_contact_counts = wp.zeros(model.body_count, dtype=wp.int32, device=model.device)
+        self._redetection = Redetection()  # this step's in-step pipeline passes (owned pipeline only)
+        self._step_contacts = None  # the Contacts of the last step
         self.adaptive = None
         if cfg.tolerance is not None:
             if self.particles is None:
@@ -178,7 +182,8 @@ class SolverVBD(SolverBase, CouplingInterface):
         """
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt!r}")
-        contacts = owned_pipeline_contacts(self, state_in, contacts, dt)
+        contacts, self._redetection = owned_pipeline_contacts(self, state_in, contacts, dt)
+        self._step_contacts = contacts
         self.validate_observables(observables, contacts)
         if self.adaptive is None:
             self._solve(state_in, state_out, control, contacts, dt, observables)
@@ -195,6 +200,8 @@ class SolverVBD(SolverBase, CouplingInterface):
             rigid.initialize(state_in, state_out, contacts, dt, control)
         if particles:
             particles.initialize(state_in, state_out, contacts, dt)
+        if self._redetection.after_initialize:
+            self._redetect(state_in, state_out, contacts, dt)
         for n in range(self.config.iterations):
             if self.adaptive is None:
                 self._iterate(n, state_in, state_out, contacts, dt)
@@ -216,6 +223,8 @@ class SolverVBD(SolverBase, CouplingInterface):
 
     def _iterate(self, n: int, state_in: State, state_out: State, contacts: Contacts | None, dt: float) -> None:
         particles, rigid, coupling = self.particles, self.rigid, self.coupling
+        if self._redetection.before_iteration(n):
+            self._redetect(state_in, state_out, contacts, dt)
         if coupling:
             coupling.follow_bodies(state_out, dt)  # particle contacts see the bodies' iterate
         if particles:
@@ -224,6 +233,22 @@ class SolverVBD(SolverBase, CouplingInterface):
             coupling.push_to_bodies(state_in, state_out, dt)  # and push back on them
         if rigid:
             rigid.iterate(state_in, state_out, contacts, dt)
+
+    def _redetect(self, state_in: State, state_out: State, contacts: Contacts, dt: float) -> None:
+        """Run the owned pipeline again on the iterate (``state_out``'s particles and bodies) and take
+        its contacts, as Newton's ``PRE_POST_INIT`` / ``ITERATIONS`` rigid schedules do; the
+        contacts' friction and damping still measure the motion from ``state_in``."""
+        iterate = State()
+        iterate.particle_q, iterate.particle_qd = state_out.particle_q, state_in.particle_qd
+        iterate.body_q, iterate.body_qd = state_out.body_q, state_in.body_qd
+        run_owned_pipeline(self, iterate, dt)
+        if self.coupling:
+            self.coupling.count_contacts(contacts, self.body_particle_contact_counts)
+        if self.rigid:
+            self.rigid.refresh_contacts(contacts)
+        if self.particles:
+            external = self.config.external_rigid_bodies and self.model.body_count
+            self.particles.contacts.regather(contacts, state_in, iterate, dt, state_out.body_q if external else None)
 
     # ---------------------------------------------------------------- observables
 
@@ -253,6 +278,17 @@ class SolverVBD(SolverBase, CouplingInterface):
 
     # ---------------------------------------------------------------- contacts
 
+    @property
+    def body_particle_contact_penalty_k(self) -> wp.array:
+        """Newton's per soft-contact record penalty stiffness [N/m] for the last step's contacts
+        (length ``soft_contact_max``, 0 past the count). Ours is fixed, k_c = ½ (soft_contact_ke +
+        shape_material_ke), where Newton's AVBD penalty may ramp up to it. Allocates; outside a step."""
+        stage = self.particles.contacts if self.particles else None
+        contacts = self._step_contacts
+        if stage is None or contacts is None:
+            return wp.zeros(0, dtype=float, device=self.device)
+        return stage.record_stiffness(contacts)
+
     def contact_overflow(self, reset: bool = False) -> dict[str, int]:
         """Contacts dropped for lack of buffer space since construction (or the last reset), by kind.
 
@@ -279,8 +315,8 @@ class SolverVBD(SolverBase, CouplingInterface):
 
     def coupling_supports_full_surface_soft_contacts(self) -> bool:
         """Edge and face soft contacts (``enable_rigid_soft_full_surface_contact``) are consumed,
-        their penetration evaluated at the current positions (against analytic shapes; see
-        :mod:`newton_vbd.contacts`)."""
+        their penetration evaluated at the current positions; against triangle meshes only the
+        records that own their surface patch carry force, as in Newton's (see :mod:`newton_vbd.contacts`)."""
         return True
 
     # ---------------------------------------------------------------- convergence

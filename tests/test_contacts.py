@@ -955,3 +955,119 @@ def test_full_surface_contact_energy_in_record_matches_reference():
     assert (shape.corners[:, 1] >= 0).all() and terms["contacts"] > 0.0
     assert solver.convergence()[-1, 0] == pytest.approx(sum(terms.values()), rel=1e-4)
     assert np.linalg.norm(problem.gradient(x)) == pytest.approx(solver.convergence()[-1, 1], rel=1e-2)
+
+
+MESH_BOX_TOP = 0.05  # [m] the top face of the 10 cm box under the particles
+# Resting spots on the box's top face: its centre (on the diagonal two triangles share), inside one
+# triangle, an edge midpoint (a top and a side triangle share it) and a corner (a mesh vertex).
+MESH_BOX_SPOTS = ((0.0, 0.0), (0.01, -0.005), (0.05, 0.0), (0.05, 0.05))
+
+
+def _particles_on_box(mesh: bool):
+    """Four particles (0.1 kg, 1 cm radius) just above a static box, as a triangle mesh or analytic."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    cfg = newton.ModelBuilder.ShapeConfig(ke=1.0e3, kd=10.0, mu=0.0, margin=0.0, gap=0.0)
+    if mesh:
+        box = newton.Mesh.create_box(0.05, 0.05, MESH_BOX_TOP, compute_inertia=False)
+        b.add_shape_mesh(-1, mesh=box, cfg=cfg)
+    else:
+        b.add_shape_box(-1, hx=0.05, hy=0.05, hz=MESH_BOX_TOP, cfg=cfg)
+    for x, y in MESH_BOX_SPOTS:
+        b.add_particle(wp.vec3(x, y, MESH_BOX_TOP + 0.011), wp.vec3(0.0), mass=PARTICLE_MASS, radius=0.01)
+    model = b.finalize("cpu")
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e3, 10.0, 0.0
+    pipeline = newton.CollisionPipeline(model, soft_contact_gap=0.01, enable_rigid_soft_full_surface_contact=True)
+    return model, pipeline, pipeline.contacts()
+
+
+def test_particles_rest_on_a_triangle_mesh_box_as_on_the_analytic_box():
+    """Against a triangle mesh the pipeline reports every vertex–face pair in the band, so a particle
+    over a shared mesh edge or vertex appears in several records; each contact is counted once
+    (one slot per particle), and every particle rests where the penalty carries its weight,
+    k_c d = m g (closed form, d = 0.981 mm), as on the analytic box. Counting the centre's two
+    records would halve its depth."""
+    heights = {}
+    for mesh in (True, False):
+        model, pipeline, contacts = _particles_on_box(mesh)
+        solver = newton_vbd.SolverVBD(model, iterations=5)
+        s0, s1 = model.state(), model.state()
+        for _ in range(300):  # 1 s: settled (contact damping ratio 0.5, period 63 ms)
+            pipeline.collide(s0, contacts)
+            solver.step(s0, s1, None, contacts, 1.0 / 300.0)
+            s0, s1 = s1, s0
+        records = int(contacts.soft_contact_count.numpy()[0])
+        slots = solver.particles.contacts.data.shapes.count.numpy()
+        if mesh:
+            assert records > len(MESH_BOX_SPOTS)  # overlapping records of the shared features
+        np.testing.assert_array_equal(slots, 1)
+        heights[mesh] = s0.particle_q.numpy()[:, 2]
+    depth = PARTICLE_MASS * G / 1.0e3  # [m] k_c = ½ (model + shape) ke = 1e3 N/m
+    np.testing.assert_allclose(heights[True], MESH_BOX_TOP + 0.01 - depth, atol=1e-3 * depth)
+    np.testing.assert_allclose(heights[True], heights[False], atol=1e-7)
+
+
+SCHEDULE_DT = 0.01  # [s]
+SCHEDULE_K = 1.0e4  # [N/m] particle–ground and box–ground penalty stiffness (both shapes' ke)
+SCHEDULE_SPEED = 2.0  # [m/s] downwards: the step-start pose is 2 cm above the contact band, x⁽⁰⁾ 1 cm in
+
+
+def _falling_onto_ground(kind, every: int):
+    """A particle (0.1 kg, 1 cm radius) and a 1 kg box, each 2 cm above the ground and falling at
+    2 m/s: out of the 5 mm detection band at the step start, 1.1 cm into contact at the inertial guess."""
+    Slot, Frequency = newton.solvers.SolverBase.CollisionSlot, newton.solvers.SolverBase.CollisionFrequencyType
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    cfg = newton.ModelBuilder.ShapeConfig(ke=SCHEDULE_K, kd=0.0, mu=0.0, gap=0.005)
+    b.add_ground_plane(cfg=cfg)
+    body = b.add_body(xform=wp.transform((0.5, 0.0, 0.07), wp.quat_identity()))
+    b.add_shape_box(body, hx=0.05, hy=0.05, hz=0.05, cfg=cfg)  # 1 kg at density 1000
+    b.add_particle(wp.vec3(0.0, 0.0, 0.03), wp.vec3(0.0, 0.0, -SCHEDULE_SPEED), mass=PARTICLE_MASS, radius=0.01)
+    model = b.finalize("cpu")
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = SCHEDULE_K, 0.0, 0.0
+    pipeline = newton.CollisionPipeline(model, broad_phase="nxn", soft_contact_gap=0.005, contact_matching="latest")
+
+    class CountingSolver(newton_vbd.SolverVBD):
+        passes = 0
+
+        def _run_rigid_collision(self, state, dt=None):
+            self.passes += 1
+            super()._run_rigid_collision(state, dt)
+
+    solver = CountingSolver(
+        model,
+        iterations=4,
+        collision_pipeline=pipeline,
+        collision_frequency={Slot.RIGID: every},
+        collision_frequency_type={Slot.RIGID: Frequency[kind]},
+    )
+    s0, s1 = model.state(), model.state()
+    s0.body_qd.assign(np.array([[0.0, 0.0, -SCHEDULE_SPEED, 0.0, 0.0, 0.0]], dtype=np.float32))
+    solver.step(s0, s1, None, None, SCHEDULE_DT)
+    return solver, s0, s1
+
+
+@pytest.mark.parametrize(
+    ("kind", "every", "passes", "caught"),
+    [
+        ("PRE_INIT", 1, 1, False),
+        ("PRE_POST_INIT", 1, 2, True),  # again on the initial guess
+        ("ITERATIONS", 2, 3, True),  # before iterations 2 and 4 (1-based)
+        ("ITERATIONS", 10, 1, False),  # k > iterations: the step-start pass only
+    ],
+)
+def test_rigid_collision_schedule_catches_contact_of_the_initial_guess(kind, every, passes, caught):
+    """Newton's rigid collision schedules: the owned pipeline runs on state_in (PRE_INIT), again on
+    the initial guess (PRE_POST_INIT) or on the iterate before every k-th iteration (ITERATIONS);
+    the step takes the new contacts. Detected at the step start only, both fall freely,
+    y = z + v h − g h²; detected in the step, each stops where its penalty balances inertia,
+    x* = (M/h² y + k_n r)/(M/h² + k_n): the particle k_n = k at the 1 cm radius, the box four
+    corner contacts, k_n = 4k at its half height (closed forms of the quadratic step energy)."""
+    solver, s0, s1 = _falling_onto_ground(kind, every)
+    assert solver.passes == passes
+    h = SCHEDULE_DT
+    for z, mass, stiffness, rest, actual in (
+        (0.03, PARTICLE_MASS, SCHEDULE_K, 0.01, s1.particle_q.numpy()[0, 2]),
+        (0.07, 1.0, 4.0 * SCHEDULE_K, 0.05, s1.body_q.numpy()[0, 2]),
+    ):
+        y = z - SCHEDULE_SPEED * h - G * h * h
+        expected = (mass / h**2 * y + stiffness * rest) / (mass / h**2 + stiffness) if caught else y
+        assert actual == pytest.approx(expected, abs=1e-6)

@@ -128,8 +128,14 @@ def test_self_contact_schedule_newton_rejects():
         )
     with pytest.raises(ValueError, match="NONE with particle_enable_self_contact=True"):
         overrides(particle_enable_self_contact=True, collision_frequency_type={Slot.SOFT_SELF_CONTACT: Frequency.NONE})
-    with pytest.raises(ValueError, match=r"collision_frequency_type\[RIGID\] = ITERATIONS"):
-        overrides(collision_frequency_type={Slot.RIGID: Frequency.ITERATIONS})
+
+
+@pytest.mark.parametrize("kind", [Frequency.PRE_POST_INIT, Frequency.ITERATIONS])
+def test_rigid_schedules_go_to_solver_base(kind):
+    """Every rigid schedule is Newton's SolverBase's to keep (the step runs it, see test_solver)."""
+    given = {"collision_frequency_type": {Slot.RIGID: kind}, "collision_frequency": {Slot.RIGID: 2}}
+    translation = newton_compat.translate(_Model(), given)
+    assert translation.solver_base == given
 
 
 @pytest.mark.parametrize(

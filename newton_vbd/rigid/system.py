@@ -400,6 +400,15 @@ class RigidSystem:
             device=device,
         )
 
+    def refresh_contacts(self, contacts: Contacts) -> None:
+        """Take the contacts of ``contacts`` again after the pipeline re-ran within the step (Newton's
+        ``PRE_POST_INIT`` / ``ITERATIONS`` schedules): their step-start quantities still come from
+        :attr:`body_q_start`, and the bodies are recolored for the new contact edges."""
+        if self.body_count == 0:
+            return
+        self._prepare_contacts(self.body_q_start, contacts)
+        self.coloring.color_bodies()
+
     def clear_coupling(self, state_out: State) -> None:
         """Zero the particle-coupling accumulators and record the current poses as their linearization point."""
         if self.body_count:
