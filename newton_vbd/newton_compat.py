@@ -381,7 +381,10 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
         "SolverBase", None, "solver-owned pipeline, run per collision_frequency_type[RIGID]", solver_base=True
     ),
     "collision_frequency": Converts(
-        "collision_interval", _self_contact, "SOFT_SELF_CONTACT: interval of ITERATIONS", solver_base=True
+        "collision_interval",
+        _self_contact,
+        "SOFT_SELF_CONTACT: interval of ITERATIONS; RIGID: k of ITERATIONS",
+        solver_base=True,
     ),
     "collision_frequency_type": Converts(
         "collision_interval",

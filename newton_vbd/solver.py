@@ -92,6 +92,7 @@ class SolverVBD(SolverBase, CouplingInterface):
         self.body_particle_contact_counts = wp.zeros(model.body_count, dtype=wp.int32, device=model.device)
         self._redetection = Redetection()  # this step's in-step pipeline passes (owned pipeline only)
         self._step_contacts = None  # the Contacts of the last step
+        self._no_body_counts = wp.zeros(model.body_count, dtype=wp.int32, device=model.device)
         self.adaptive = None
         if cfg.tolerance is not None:
             if self.particles is None:
@@ -277,6 +278,12 @@ class SolverVBD(SolverBase, CouplingInterface):
             )
 
     # ---------------------------------------------------------------- contacts
+
+    @property
+    def body_body_contact_counts(self) -> wp.array:
+        """Newton's ``body_body_contact_counts``: the rigid contacts of this step on each dynamic body
+        (0 on the others), as the step took them (the last pipeline pass of an owned pipeline)."""
+        return self.rigid.contacts.body_counts if self.rigid else self._no_body_counts
 
     @property
     def body_particle_contact_penalty_k(self) -> wp.array:
