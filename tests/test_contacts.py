@@ -1041,7 +1041,6 @@ def _falling_onto_ground(kind, every: int):
     )
     s0, s1 = model.state(), model.state()
     s0.body_qd.assign(np.array([[0.0, 0.0, -SCHEDULE_SPEED, 0.0, 0.0, 0.0]], dtype=np.float32))
-    solver.step(s0, s1, None, None, SCHEDULE_DT)
     return solver, s0, s1
 
 
@@ -1062,6 +1061,7 @@ def test_rigid_collision_schedule_catches_contact_of_the_initial_guess(kind, eve
     x* = (M/h² y + k_n r)/(M/h² + k_n): the particle k_n = k at the 1 cm radius, the box four
     corner contacts, k_n = 4k at its half height (closed forms of the quadratic step energy)."""
     solver, s0, s1 = _falling_onto_ground(kind, every)
+    solver.step(s0, s1, None, None, SCHEDULE_DT)
     assert solver.passes == passes
     h = SCHEDULE_DT
     for z, mass, stiffness, rest, actual in (
@@ -1071,3 +1071,19 @@ def test_rigid_collision_schedule_catches_contact_of_the_initial_guess(kind, eve
         y = z - SCHEDULE_SPEED * h - G * h * h
         expected = (mass / h**2 * y + stiffness * rest) / (mass / h**2 + stiffness) if caught else y
         assert actual == pytest.approx(expected, abs=1e-6)
+
+
+def test_rigid_iterations_schedule_replays_from_a_graph():
+    """The in-step pipeline passes and the retaken contacts only launch kernels: a captured step
+    replays the direct one bitwise."""
+    direct, s0, out_direct = _falling_onto_ground("ITERATIONS", 2)
+    captured, c0, out_graph = _falling_onto_ground("ITERATIONS", 2)
+    direct.step(s0, out_direct, None, None, SCHEDULE_DT)
+    with wp.ScopedCapture(device="cpu") as capture:
+        captured.step(c0, out_graph, None, None, SCHEDULE_DT)
+    out_graph.particle_q.fill_(np.nan)
+    out_graph.body_q.fill_(np.nan)
+    wp.capture_launch(capture.graph)
+    np.testing.assert_array_equal(out_graph.particle_q.numpy(), out_direct.particle_q.numpy())
+    np.testing.assert_array_equal(out_graph.body_q.numpy(), out_direct.body_q.numpy())
+    assert out_direct.particle_q.numpy()[0, 2] > 0.0095  # caught in the step (free flight ends at 9.02 mm)
