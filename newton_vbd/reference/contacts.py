@@ -1,0 +1,122 @@
+"""Particle–shape contacts of the float64 reference step (:class:`ShapeContacts`)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..energies.contact import reference_shape_contact_terms
+
+
+def scatter_to_vertices(num: int, indices: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Σ of per-corner ``values`` (n, c, 3) onto vertices ``indices`` (n, c): an (num, 3) array."""
+    flat = indices.reshape(-1)
+    out = np.empty((num, 3))
+    for axis in range(3):
+        out[:, axis] = np.bincount(flat, weights=values[..., axis].reshape(-1), minlength=num)
+    return out
+
+
+@dataclass(frozen=True)
+class ShapeContacts:
+    """Particle–shape contacts of one step in float64, held fixed over the step (SI units).
+
+    A contact's soft side is a particle, or with ``enable_rigid_soft_full_surface_contact`` the
+    point of an edge or triangle at barycentric weights: its energy is that of a particle
+    contact at the point c = Σ_k w_k x_k, so corner k gets w_k ∂E/∂c and the blocks w_k w_l ∂²E/∂c².
+    """
+
+    corners: np.ndarray
+    """(m, 3) soft particles of each contact, −1 padded: (p, −1, −1), an edge (a, b, −1), a face (a, b, c)."""
+    weights: np.ndarray
+    """(m, 3) their barycentric weights ((1, 0, 0) for a particle; 0 where the corner is −1)."""
+    point: np.ndarray
+    """(m, 3) shape surface point at the step start [m]."""
+    velocity: np.ndarray
+    """(m, 3) shape surface velocity [m/s]; the point is at ``point + h·velocity`` at the step end."""
+    normal: np.ndarray
+    """(m, 3) unit normal out of the shape."""
+    ke: np.ndarray
+    kd: np.ndarray
+    mu: np.ndarray
+    radius: np.ndarray
+    """(m,) contact distance r [m]."""
+    friction_epsilon: float
+    """ε_v [m/s] (``VBDConfig.friction_epsilon``)."""
+    normal_force: np.ndarray
+    """(m,) lagged friction normal force λ [N] (see the module docstring)."""
+
+    @classmethod
+    def from_solver(cls, solver) -> ShapeContacts | None:
+        """The particle–shape contacts the last step of ``solver`` gathered (``None`` if none).
+
+        λ starts at 0; :func:`solve` lags it to k_c d(x*). Reads the device.
+        """
+        particles = getattr(solver, "particles", None)
+        if particles is None or not particles.contact_flags.shapes:
+            return None
+        data = particles.contacts.data.shapes
+        cap = int(data.capacity)
+        count = np.minimum(data.count.numpy(), cap)
+        slots = (np.arange(count.size)[:, None] * cap + np.arange(cap)[None, :])[
+            np.arange(cap)[None, :] < count[:, None]
+        ]
+        corners = data.feature.numpy().astype(np.int64)[slots]
+        owner = corners[:, 0] == slots // cap  # an edge/face record once, at its first corner's slot
+        slots, corners = slots[owner], corners[owner]
+        weights = np.where(corners >= 0, data.weights.numpy().astype(np.float64)[slots], 0.0)
+        material = data.material.numpy().astype(np.float64)[slots]
+        return cls(
+            corners=corners,
+            weights=weights,
+            point=data.point.numpy().astype(np.float64)[slots],
+            velocity=data.velocity.numpy().astype(np.float64)[slots],
+            normal=data.normal.numpy().astype(np.float64)[slots],
+            ke=material[:, 0],
+            kd=material[:, 1],
+            mu=material[:, 2],
+            radius=material[:, 3],
+            friction_epsilon=float(solver.config.friction_epsilon),
+            normal_force=np.zeros(slots.size),
+        )
+
+    @property
+    def count(self) -> int:
+        return int(self.corners.shape[0])
+
+    def points(self, x: np.ndarray) -> np.ndarray:
+        """(m, 3) soft contact points Σ_k w_k x[corners_k] of positions ``x`` (N, 3)."""
+        return np.einsum("mk,mkj->mj", self.weights, x[np.maximum(self.corners, 0)])
+
+    def terms(self, x: np.ndarray, x_prev: np.ndarray, dt: float):
+        """(energy (m,), gradient (m, 3), Hessian (m, 3, 3), penetration (m,)) at positions ``x`` (N, 3),
+        the gradient and Hessian in the contact point (see :meth:`scatter`, :meth:`corner_pairs`)."""
+        return reference_shape_contact_terms(self.points(x), self.points(x_prev), self, dt)
+
+    def scatter(self, num: int, values: np.ndarray) -> np.ndarray:
+        """(num, 3): per-contact point vectors ``values`` (m, 3) spread onto the corners by weight."""
+        valid = self.corners >= 0
+        return scatter_to_vertices(num, np.where(valid, self.corners, 0), self.weights[:, :, None] * values[:, None, :])
+
+    def corner_pairs(self):
+        """(contact, row particle, column particle, w_k w_l) of every pair of valid corners."""
+        m = np.arange(self.count)
+        pairs = [
+            (m, self.corners[:, k], self.corners[:, l], self.weights[:, k] * self.weights[:, l])
+            for k in range(3)
+            for l in range(3)  # noqa: E741
+        ]
+        contact, row, col, weight = (np.concatenate(parts) for parts in zip(*pairs))
+        keep = (row >= 0) & (col >= 0)
+        return contact[keep], row[keep], col[keep], weight[keep]
+
+    def lagged(self, x: np.ndarray, x_prev: np.ndarray, dt: float) -> ShapeContacts:
+        """A copy with λ = k_c max(d(x), 0)."""
+        d = self.terms(x, x_prev, dt)[3]
+        return dataclasses.replace(self, normal_force=self.ke * np.maximum(d, 0.0))
+
+
+class ReferenceConvergenceError(RuntimeError):
+    """The reference Newton solve did not reach its tolerance."""
