@@ -344,3 +344,35 @@ def test_self_contact_vertices_are_held_out_and_capture_matches():
     after = out_direct.particle_q.numpy()
     np.testing.assert_array_equal(after[held], before[held])
     assert np.abs(after - before)[~held].max() > 0.0
+
+
+DRAG_SPEED = 3.0  # [m/s] of the fixed face: 5 cm a frame, a third of a cell
+DRAG_FRAMES = 60
+
+
+@pytest.mark.parametrize("coarse_levels", [0, 2])
+def test_one_iteration_per_frame_drag_keeps_descent(coarse_levels):
+    """The fixed face of the beam dragged fast with one iteration per frame (a stress scene): every
+    frame lowers G from its initial guess, no tet inverts, and the beam follows the face."""
+    scene = scenes.stretched_beam(cells=2, stretch=1.0)
+    newton_vbd.color(scene.builder)
+    model = scene.finalize("cpu")
+    dt = 1.0 / 60.0
+    solver = newton_vbd.SolverVBD(model, iterations=1, coarse_levels=coarse_levels, track_convergence=True)
+    fixed = model.particle_mass.numpy() == 0.0
+    tets = model.tet_indices.numpy()
+    s0, s1 = model.state(), model.state()
+    for _ in range(DRAG_FRAMES):
+        q = s0.particle_q.numpy()
+        q[fixed, 1] += DRAG_SPEED * dt  # sideways: the beam bends behind its face
+        s0.particle_q.assign(q)
+        solver.step(s0, s1, None, None, dt)
+        s0, s1 = s1, s0
+        energy = solver.convergence()[:, 0]
+        assert energy[1] <= energy[0] * (1.0 + ENERGY_NOISE), energy
+        x = s0.particle_q.numpy()
+        assert np.isfinite(x).all()
+        e = x[tets[:, 1:]] - x[tets[:, :1]]
+        assert np.all(np.linalg.det(e) > 0.0)
+    travel = DRAG_SPEED * dt * DRAG_FRAMES
+    assert 0.8 * travel < x[~fixed, 1].mean() < travel  # it follows (measured 0.91 and 0.93), lagging behind

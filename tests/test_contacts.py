@@ -586,8 +586,10 @@ MASS_RATIO = 2000.0
 VOLUME_KEPT = 0.9  # the issue's bound
 
 
-def test_mass_ratio_heavy_cube_on_small_cube(record_property):
-    """Paper Fig. 20: a cube 2000× heavier dropped on a small cube: the small one keeps ≥ 90 % of its volume."""
+@pytest.mark.parametrize("coarse_levels", [0, 1])
+def test_mass_ratio_heavy_cube_on_small_cube(coarse_levels, record_property):
+    """Paper Fig. 20: a cube 2000× heavier dropped on a small cube: the small one keeps ≥ 90 % of its volume
+    (also with a coarse level, issue 18's stress scenes: contact vertices are held out of coarse moves)."""
     b = newton.ModelBuilder()
     _ground(b, ke=1.0e6, kd=10.0)
     material = {"k_mu": 3.0e6, "k_lambda": 3.0e7, "k_damp": 0.0}
@@ -604,7 +606,15 @@ def test_mass_ratio_heavy_cube_on_small_cube(record_property):
     model = _finalize(b, ke=1.0e6, kd=10.0)
     mass = model.particle_mass.numpy()
     assert mass[heavy].sum() / mass[small].sum() == pytest.approx(MASS_RATIO, rel=1e-4)
-    sim = _Sim(model, SELF_DT, iterations=20, self_contact=True, self_contact_radius=0.002, self_contact_margin=0.004)
+    sim = _Sim(
+        model,
+        SELF_DT,
+        iterations=20,
+        self_contact=True,
+        self_contact_radius=0.002,
+        self_contact_margin=0.004,
+        coarse_levels=coarse_levels,
+    )
     tets = model.tet_indices.numpy()
     small_tets, heavy_tets = tets[(tets < small.stop).all(axis=1)], tets[(tets >= heavy.start).all(axis=1)]
     rest_volume = _tet_volume(sim.q, small_tets)
@@ -617,7 +627,8 @@ def test_mass_ratio_heavy_cube_on_small_cube(record_property):
     q = sim.q
     record_property("small_cube_min_volume", kept)
     print(
-        f"mass ratio {MASS_RATIO:g}: small cube keeps ≥ {kept:.2%} of its volume; heavy cube bottom at "
+        f"mass ratio {MASS_RATIO:g}, {coarse_levels} coarse levels: small cube keeps ≥ {kept:.2%} of its volume; "
+        f"heavy cube bottom at "
         f"{q[heavy, 2].min():.4f} m (rest 0.0670 m); vertices inside the other cube: {inside}"
     )
     assert np.isfinite(q).all()

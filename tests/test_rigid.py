@@ -721,8 +721,10 @@ def test_graph_capture_matches_direct_launch():
 # ------------------------------------------------------------------ soft on rigid
 
 
-def test_soft_cube_rests_on_dynamic_box():
-    """A soft cube resting on a dynamic box resting on the ground: both at rest, no interpenetration."""
+@pytest.mark.parametrize("coarse_levels", [0, 1])
+def test_soft_cube_rests_on_dynamic_box(coarse_levels):
+    """A soft cube resting on a dynamic box resting on the ground: both at rest, no interpenetration;
+    with a coarse level too (the rigid half beside coarse moves of the soft body, issue 18)."""
     import newton_vbd
 
     b = newton.ModelBuilder()
@@ -735,7 +737,8 @@ def test_soft_cube_rests_on_dynamic_box():
     )
     model = b.finalize("cpu")
     model.soft_contact_ke, model.soft_contact_kd = 1.0e4, 10.0  # ~0.5 mm particle penetration under 1.15 kg
-    solver = newton_vbd.SolverVBD(model, iterations=10)
+    solver = newton_vbd.SolverVBD(model, iterations=10, coarse_levels=coarse_levels)
+    assert (solver.particles.coarse is not None) == bool(coarse_levels)
     pipeline = newton.CollisionPipeline(model)
     contacts = pipeline.contacts()
     s0, s1 = model.state(), model.state()
