@@ -2,6 +2,8 @@
 
     python benchmarks/coarse.py                 # the table of benchmarks/RESULTS.md
     python benchmarks/coarse.py --scenes soft   # one scene
+    python benchmarks/coarse.py --device cuda:0 --timing-only --scenes "large soft,large stiff"
+
 
 One 33 ms step of ``scenes.stretched_beam`` (12×3×3 cells, the x = 0 face fixed, no gravity,
 released from 30 % stretch; μ 1e5 / λ 1e6 Pa, and 10× stiffer) and the same beam refined to
@@ -13,7 +15,9 @@ iterations are those of a step with that many sweeps: Chebyshev's ωₙ depend o
 600 iterations with coarse levels and 4000 without. "it to 1e-3" is the first n from which the
 error stays below. ms per iteration: a captured CPU graph of a step with 20 iterations, the
 fastest of 5 batches, the configurations interleaved so a load change on the (shared) machine
-hits all of them; "ms to 1e-3" is their product.
+hits all of them; "ms to 1e-3" is their product. ``--device cuda:0`` times CUDA graphs on the
+card; ``--timing-only`` skips the error curves (iterations then come from a CPU run of the same
+scene). "large soft/stiff": the beam at 56×14×14 cells, 12,825 vertices (issue 18's ≥ 10k).
 """
 
 from __future__ import annotations
@@ -42,6 +46,8 @@ CONFIGS = {
     "2 levels + Chebyshev 0.9": {"coarse_levels": 2, "chebyshev_rho": 0.9},
     "3 levels": {"coarse_levels": 3},
     "2 levels constant": {"coarse_levels": 2, "coarse_interpolation": "constant"},
+    "2 levels every 2nd + Chebyshev 0.9": {"coarse_levels": 2, "coarse_interval": 2, "chebyshev_rho": 0.9},
+    "2 levels every 4th + Chebyshev 0.9": {"coarse_levels": 2, "coarse_interval": 4, "chebyshev_rho": 0.9},
 }
 
 
@@ -80,6 +86,8 @@ SCENES = {
     "refined soft": lambda: scenes.stretched_beam(6),
     "refined stiff": lambda: scenes.stretched_beam(6, 10.0),
     "cloth 64×64": stretched_cloth,
+    "large soft": lambda: scenes.stretched_beam(14),
+    "large stiff": lambda: scenes.stretched_beam(14, 10.0),
 }
 
 
@@ -104,34 +112,52 @@ def reached(errors: np.ndarray, tolerance: float) -> int | None:
     return int(above[-1]) + 2 if above[-1] + 1 < errors.size else None
 
 
-def time_per_iteration(model, start, dt, configs: dict[str, dict], rounds: int = 5) -> dict[str, float]:
+def time_per_iteration(model, start, dt, configs: dict[str, dict], rounds: int = 5, device="cpu") -> dict[str, float]:
     """ms per iteration of each configuration (captured graphs, interleaved, fastest batch)."""
     graphs = {}
     for name, config in configs.items():
         solver = newton_vbd.SolverVBD(model, iterations=TIMED_ITERATIONS, **config)
         out = model.state()
         solver.step(start, out, None, None, dt)  # compile and load outside the capture
-        with wp.ScopedCapture(device="cpu") as capture:
+        with wp.ScopedCapture(device=device) as capture:
             solver.step(start, out, None, None, dt)
         graphs[name] = (solver, capture.graph)
     best = dict.fromkeys(configs, float("inf"))
     for _ in range(rounds):
         for name, (_, graph) in graphs.items():
+            wp.synchronize_device(device)
             begin = time.perf_counter()
             for _ in range(5):
                 wp.capture_launch(graph)
+            wp.synchronize_device(device)
             best[name] = min(best[name], (time.perf_counter() - begin) / 5)
     return {name: 1.0e3 * t / TIMED_ITERATIONS for name, t in best.items()}
 
 
-def study(label: str, scene, configs: dict[str, dict], max_iterations: int, max_fine: int) -> list[str]:
+def study(
+    label: str,
+    scene,
+    configs: dict[str, dict],
+    max_iterations: int,
+    max_fine: int,
+    device: str = "cpu",
+    timing_only: bool = False,
+) -> list[str]:
     newton_vbd.color(scene.builder)
-    model = scene.finalize("cpu")
+    model = scene.finalize(device)
     start = scene.initial_state(model)
+    ms = time_per_iteration(model, start, scene.dt, configs, device=device)
+    lines = []
+    if timing_only:
+        for name in configs:
+            ratio = ms[name] / ms["fine only"] if "fine only" in ms else float("nan")
+            lines.append(
+                f"| {label} ({model.particle_count} v) | {name} | (timing only) | {ms[name]:.3f} ({ratio:.1f}×) | |"
+            )
+            print(lines[-1], flush=True)
+        return lines
     problem = reference.StepProblem.from_model(model, start, scene.dt)
     x_star = reference.solve(problem).x
-    ms = time_per_iteration(model, start, scene.dt, configs)
-    lines = []
     for name, config in configs.items():
         cap = max_iterations if config.get("coarse_levels") else max_fine
         errors = error_curve(model, start, problem, x_star, scene.dt, config, cap)
@@ -152,12 +178,16 @@ def main() -> None:
     parser.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated: " + ", ".join(CONFIGS))
     parser.add_argument("--max-iterations", type=int, default=600, help="iterations measured with coarse levels")
     parser.add_argument("--max-fine", type=int, default=4000, help="iterations measured without coarse levels")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda:0 (timings in CUDA graphs)")
+    parser.add_argument("--timing-only", action="store_true", help="ms per iteration only, no error curves")
     args = parser.parse_args()
+    if args.device != "cpu":
+        print(f"device: {wp.get_device(args.device).name}")
     configs = {name: CONFIGS[name] for name in args.configs.split(",")}
     print("| beam | configuration | iterations to 1e-2 / 1e-3 | ms per iteration (× fine) | ms to 1e-3 |")
     print("| --- | --- | --- | --- | --- |")
     for label in args.scenes.split(","):
-        study(label, SCENES[label](), configs, args.max_iterations, args.max_fine)
+        study(label, SCENES[label](), configs, args.max_iterations, args.max_fine, args.device, args.timing_only)
 
 
 if __name__ == "__main__":

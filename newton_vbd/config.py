@@ -214,6 +214,12 @@ class VBDConfig:
     on G, so the smooth long-range error of stiff or fine meshes falls in fewer sweeps. 0 (the
     default): the fine solve only. A level that would not coarsen further is not built."""
 
+    coarse_interval: int = 1
+    """Sweep the coarse levels after every ``coarse_interval``-th fine sweep (iterations k − 1,
+    2k − 1, …; 1: after each). A coarse sweep costs several fine sweeps (each element is deformed
+    by several overlapping DOFs), so a longer interval buys cheaper iterations with more of them:
+    measured in benchmarks/RESULTS.md (issue 18). Fixed per step, so the step stays one graph."""
+
     coarse_interpolation: str = "smoothed"
     """How a coarse DOF moves its fine vertices: ``"smoothed"`` (smoothed aggregation: weights
     of one damped-Jacobi pass over the piecewise-constant aggregates, overlapping hat functions)
@@ -317,6 +323,9 @@ class VBDConfig:
         levels = self.coarse_levels
         if isinstance(levels, bool) or not isinstance(levels, int) or levels < 0:
             raise ValueError(f"VBDConfig.coarse_levels must be an int >= 0, got {levels!r}")
+        interval = self.coarse_interval
+        if isinstance(interval, bool) or not isinstance(interval, int) or interval < 1:
+            raise ValueError(f"VBDConfig.coarse_interval must be an int >= 1, got {interval!r}")
         if self.coarse_interpolation not in COARSE_INTERPOLATIONS:
             raise ValueError(
                 f"VBDConfig.coarse_interpolation must be one of {COARSE_INTERPOLATIONS}, "

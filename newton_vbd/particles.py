@@ -184,7 +184,7 @@ class ParticleSystem:
         self.contacts.redetect(n, state_in, state_out.particle_q)
         for color in range(len(self.color_groups)):
             self._solve_color(color, state_in, state_out, dt, row=n + 1)
-        if self.coarse is not None:
+        if self.coarse is not None and (n + 1) % self.config.coarse_interval == 0:
             self.coarse.sweep(self, state_in, state_out, dt)
         if self._omegas is not None:
             self._accelerate(n, state_in, state_out)

@@ -154,11 +154,31 @@ def test_aggregation_covers_free_vertices_once():
         ({"coarse_levels": -1}, "coarse_levels must be an int >= 0"),
         ({"coarse_levels": 1.5}, "coarse_levels must be an int >= 0"),
         ({"coarse_interpolation": "linear"}, "coarse_interpolation must be one of"),
+        ({"coarse_interval": 0}, "coarse_interval must be an int >= 1"),
+        ({"coarse_interval": True}, "coarse_interval must be an int >= 1"),
     ],
 )
 def test_bad_coarse_settings(overrides, message):
     with pytest.raises(ValueError, match=message):
         newton_vbd.VBDConfig(**overrides)
+
+
+def test_coarse_interval_sweeps_the_levels_every_kth_iteration(beam):
+    """coarse_interval=3: iterations 1–2 are fine sweeps only, the third is followed by the levels,
+    and the step reaches the float64 minimizer all the same."""
+    model, start, problem, solution, dt = beam
+    for iterations in (1, 2):
+        _, fine = _step(model, start, dt, iterations=iterations)
+        _, every_third = _step(model, start, dt, iterations=iterations, coarse_levels=2, coarse_interval=3)
+        np.testing.assert_array_equal(every_third, fine)
+    _, fine = _step(model, start, dt, iterations=3)
+    _, every_third = _step(model, start, dt, iterations=3, coarse_levels=2, coarse_interval=3)
+    _, every = _step(model, start, dt, iterations=3, coarse_levels=2)
+    assert not np.array_equal(every_third, fine)
+    assert _error(problem, start, every_third, solution.x) < _error(problem, start, fine, solution.x)
+    assert not np.array_equal(every_third, every)
+    _, converged = _step(model, start, dt, iterations=300, coarse_levels=2, coarse_interval=3)
+    assert _error(problem, start, converged, solution.x) < F32_STEP_ERROR
 
 
 # ------------------------------------------------------------------ with the rest of the solver
