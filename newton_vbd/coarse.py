@@ -307,6 +307,8 @@ def _kind_terms(kind: ElementKind):
     @wp.func
     def add_force_hessian(
         c: int,
+        lane: int,
+        lanes: int,
         any_held: bool,
         level: CoarseLevel,
         elements: Elements,
@@ -325,7 +327,7 @@ def _kind_terms(kind: ElementKind):
         f_sum = wp.vec3(f)
         h_sum = wp.mat33(h)
         e_sum = float(energy)
-        for k in range(ce.offsets[c], entries_end(c, any_held, level)):
+        for k in range(ce.offsets[c] + lane, entries_end(c, any_held, level), lanes):
             e = ce.entries[k]
             w = ce.weights[k]
             if any_held:
@@ -339,6 +341,8 @@ def _kind_terms(kind: ElementKind):
     @wp.func
     def add_energy(
         c: int,
+        lane: int,
+        lanes: int,
         any_held: bool,
         u: wp.vec3,
         level: CoarseLevel,
@@ -354,7 +358,7 @@ def _kind_terms(kind: ElementKind):
         data, adj = view(elements)
         ce = of_level(level)
         out = float(total)
-        for k in range(ce.offsets[c], entries_end(c, any_held, level)):
+        for k in range(ce.offsets[c] + lane, entries_end(c, any_held, level), lanes):
             e = ce.entries[k]
             w = ce.weights[k]
             if any_held:
@@ -368,6 +372,8 @@ def _kind_terms(kind: ElementKind):
 @wp.func
 def _no_force_hessian(
     c: int,
+    lane: int,
+    lanes: int,
     any_held: bool,
     level: CoarseLevel,
     elements: Elements,
@@ -387,6 +393,8 @@ def _no_force_hessian(
 @wp.func
 def _no_energy(
     c: int,
+    lane: int,
+    lanes: int,
     any_held: bool,
     u: wp.vec3,
     level: CoarseLevel,
@@ -414,6 +422,8 @@ def _sum_terms(kinds: tuple[ElementKind, ...]):
     @wp.func
     def add_force_hessian(
         c: int,
+        lane: int,
+        lanes: int,
         any_held: bool,
         level: CoarseLevel,
         elements: Elements,
@@ -427,13 +437,19 @@ def _sum_terms(kinds: tuple[ElementKind, ...]):
         h: wp.mat33,
         energy: float,
     ):
-        f1, h1, e1 = head_fh(c, any_held, level, elements, mass, flags, in_contact, x, x_prev, dt, f, h, energy)
-        f2, h2, e2 = term_fh(c, any_held, level, elements, mass, flags, in_contact, x, x_prev, dt, f1, h1, e1)
+        f1, h1, e1 = head_fh(
+            c, lane, lanes, any_held, level, elements, mass, flags, in_contact, x, x_prev, dt, f, h, energy
+        )
+        f2, h2, e2 = term_fh(
+            c, lane, lanes, any_held, level, elements, mass, flags, in_contact, x, x_prev, dt, f1, h1, e1
+        )
         return f2, h2, e2
 
     @wp.func
     def add_energy(
         c: int,
+        lane: int,
+        lanes: int,
         any_held: bool,
         u: wp.vec3,
         level: CoarseLevel,
@@ -446,15 +462,80 @@ def _sum_terms(kinds: tuple[ElementKind, ...]):
         dt: float,
         total: float,
     ) -> float:
-        head = head_e(c, any_held, u, level, elements, mass, flags, in_contact, x, x_prev, dt, total)
-        return term_e(c, any_held, u, level, elements, mass, flags, in_contact, x, x_prev, dt, head)
+        head = head_e(c, lane, lanes, any_held, u, level, elements, mass, flags, in_contact, x, x_prev, dt, total)
+        return term_e(c, lane, lanes, any_held, u, level, elements, mass, flags, in_contact, x, x_prev, dt, head)
 
     return add_force_hessian, add_energy
 
 
+@wp.func
+def gather_inertia(
+    c: int,
+    lane: int,
+    lanes: int,
+    level: CoarseLevel,
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    in_contact: wp.array[wp.int32],
+    target_displacement: wp.array[wp.vec3],
+    inv_h2: float,
+    d_out: wp.array[wp.vec3],
+):
+    """This lane's share of the inertia's restricted force and block scale, and its held count."""
+    f = wp.vec3(0.0)
+    h_inertia = float(0.0)
+    held = int(0)
+    for k in range(level.support_offsets[c] + lane, level.support_offsets[c + 1], lanes):
+        i = level.support_vertices[k]
+        if _held(i, mass, particle_flags, in_contact):
+            held += 1
+        else:
+            w = level.support_weights[k]
+            s = mass[i] * inv_h2
+            f -= (w * s) * (d_out[i] - target_displacement[i])
+            h_inertia += w * w * s
+    return f, h_inertia, held
+
+
+@wp.func
+def move_support(
+    c: int,
+    lane: int,
+    lanes: int,
+    u: wp.vec3,
+    level: CoarseLevel,
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    in_contact: wp.array[wp.int32],
+    x_prev: wp.array[wp.vec3],
+    x_out: wp.array[wp.vec3],
+    d_out: wp.array[wp.vec3],
+):
+    """Move this lane's share of DOF c's support by u (its held vertices stay)."""
+    for k in range(level.support_offsets[c] + lane, level.support_offsets[c + 1], lanes):
+        i = level.support_vertices[k]
+        if not _held(i, mass, particle_flags, in_contact):
+            d_new = d_out[i] + level.support_weights[k] * u
+            d_out[i] = d_new
+            x_out[i] = x_prev[i] + d_new
+
+
+COARSE_LANES = 64
+"""Threads per coarse DOF on a GPU (:func:`make_coarse_solve_kernel` with ``lanes=True``): a DOF
+gathers from hundreds of elements, and a level has only tens to hundreds of DOFs per color."""
+
+
 @functools.cache
-def make_coarse_solve_kernel(flags: ElementFlags):
-    """The per-color solve of one coarse level for a scene's element kinds (see the module docstring)."""
+def make_coarse_solve_kernel(flags: ElementFlags, lanes: bool = False):
+    """The per-color solve of one coarse level for a scene's element kinds (see the module docstring).
+
+    ``lanes=False``: one thread per DOF (``wp.launch``). ``lanes=True``: launched with
+    ``wp.launch_tiled(dim=[color size], block_dim=lanes)``; lane l of DOF c's block gathers every
+    lanes-th support vertex and element entry from the l-th, tile sums reduce the shares (and each
+    trial energy of the descent check), every lane takes the same step, and each lane moves its
+    share of the support. Both sum in the same order for one lane, so on the CPU (``block_dim``
+    1) the two are bitwise equal (``tests/test_coarse.py``).
+    """
     sum_force_hessian, sum_energy = _sum_terms(scene_kinds(flags))
 
     def coarse_solve(
@@ -475,31 +556,50 @@ def make_coarse_solve_kernel(flags: ElementFlags):
         x_out: wp.array[wp.vec3],
         d_out: wp.array[wp.vec3],
     ):
-        c = color_dofs[wp.tid()]
-        start = level.support_offsets[c]
-        end = level.support_offsets[c + 1]
+        if wp.static(lanes):
+            v, lane = wp.tid()
+            count = wp.block_dim()
+        else:
+            v = wp.tid()
+            lane = int(0)
+            count = int(1)
+        c = color_dofs[v]
         inv_h2 = 1.0 / (dt * dt)
-        f = wp.vec3(0.0)
-        h_inertia = float(0.0)
-        any_held = bool(False)
-        for k in range(start, end):
-            i = level.support_vertices[k]
-            if _held(i, mass, particle_flags, in_contact):
-                any_held = True
-            else:
-                w = level.support_weights[k]
-                s = mass[i] * inv_h2
-                f -= (w * s) * (d_out[i] - target_displacement[i])
-                h_inertia += w * w * s
-        f_inertia = f
-        h = h_inertia * wp.identity(n=3, dtype=float)
-        # g0: the energy of the elements the move deforms, before it
-        f, h, g0 = sum_force_hessian(
-            c, any_held, level, elements, mass, particle_flags, in_contact, x_out, x_prev, dt, f, h, float(0.0)
+        f_inertia, h_inertia, held = gather_inertia(
+            c, lane, count, level, mass, particle_flags, in_contact, target_displacement, inv_h2, d_out
         )
+        if wp.static(lanes):
+            f_inertia = wp.tile_sum(wp.tile(f_inertia, preserve_type=True))[0]
+            h_inertia = wp.tile_sum(wp.tile(h_inertia))[0]
+            held = wp.tile_sum(wp.tile(held))[0]
+        any_held = held > 0
+        # g0: the energy of the elements the move deforms, before it
+        f_e, h_e, g0 = sum_force_hessian(
+            c,
+            lane,
+            count,
+            any_held,
+            level,
+            elements,
+            mass,
+            particle_flags,
+            in_contact,
+            x_out,
+            x_prev,
+            dt,
+            wp.vec3(0.0),
+            wp.mat33(0.0),
+            float(0.0),
+        )
+        if wp.static(lanes):
+            f_e = wp.tile_sum(wp.tile(f_e, preserve_type=True))[0]
+            h_e = wp.tile_sum(wp.tile(h_e, preserve_type=True))[0]
+            g0 = wp.tile_sum(wp.tile(g0))[0]
+        f = f_inertia + f_e
+        h = h_inertia * wp.identity(n=3, dtype=float) + h_e
         scale = wp.trace(h) / 3.0
         if scale <= 0.0 or wp.abs(wp.determinant(h)) <= det_epsilon * scale * scale * scale:
-            return
+            return  # every lane alike: the sums are the block's
         u = wp.inverse(h) * f
         # Descent check on the terms the move changes: its elements and its support's inertia.
         accepted = int(0)
@@ -508,22 +608,32 @@ def make_coarse_solve_kernel(flags: ElementFlags):
                 # Σ_i ½ m_i/h² (‖r_i + w_i u‖² − ‖r_i‖²), r = d − (y − xᵗ): the inertia's exact change.
                 change = 0.5 * h_inertia * wp.dot(u, u) - wp.dot(f_inertia, u)
                 g = sum_energy(
-                    c, any_held, u, level, elements, mass, particle_flags, in_contact, x_out, x_prev, dt, float(0.0)
+                    c,
+                    lane,
+                    count,
+                    any_held,
+                    u,
+                    level,
+                    elements,
+                    mass,
+                    particle_flags,
+                    in_contact,
+                    x_out,
+                    x_prev,
+                    dt,
+                    float(0.0),
                 )
+                if wp.static(lanes):
+                    g = wp.tile_sum(wp.tile(g))[0]
                 if change + (g - g0) < 0.0:
                     accepted = 1
                 else:
                     u = 0.5 * u
         if accepted == 0:
             return
-        for k in range(start, end):
-            i = level.support_vertices[k]
-            if not _held(i, mass, particle_flags, in_contact):
-                d_new = d_out[i] + level.support_weights[k] * u
-                d_out[i] = d_new
-                x_out[i] = x_prev[i] + d_new
+        move_support(c, lane, count, u, level, mass, particle_flags, in_contact, x_prev, x_out, d_out)
 
-    key = f"vbd_coarse_solve_{flags.describe().replace('+', '_')}"
+    key = f"vbd_coarse_solve_{flags.describe().replace('+', '_')}" + ("_lanes" if lanes else "")
     return wp.kernel(coarse_solve, name=key, module="unique", module_options=MODULE_OPTIONS)
 
 
@@ -566,7 +676,10 @@ class CoarseSpace:
         self.host_levels = [HostLevel(w, topology, active) for w in self.weights]
         self.levels = [_upload(level, device) for level in self.host_levels]
         self.colors = [[wp.array(g, dtype=wp.int32, device=device) for g in lv.colors] for lv in self.host_levels]
+        self.flags = flags
         self.kernel = make_coarse_solve_kernel(flags)
+        self.lanes = COARSE_LANES if wp.get_device(device).is_cuda and config.block_lanes >= 2 else 0
+        self.lane_kernel = make_coarse_solve_kernel(flags, lanes=True) if self.lanes else None
         self.order = level_order(len(self.levels), LEVEL_ORDER)
 
     @property
@@ -574,15 +687,17 @@ class CoarseSpace:
         """Coarse DOFs per level, finest first."""
         return [lv.count for lv in self.host_levels]
 
-    def sweep(self, system, state_in, state_out, dt: float) -> None:
-        """One block-descent sweep of every level, each color in turn (launches only)."""
+    def sweep(self, system, state_in, state_out, dt: float, lanes: int | None = None) -> None:
+        """One block-descent sweep of every level, each color in turn (launches only).
+
+        ``lanes``: threads per DOF, default :attr:`lanes` (:data:`COARSE_LANES` on a GPU with
+        ``VBDConfig.block_lanes`` ≥ 2, else 0: one thread per DOF)."""
         cfg = self.config
+        lanes = self.lanes if lanes is None else lanes
         for index in self.order:
             level = self.levels[index]
             for dofs in self.colors[index]:
-                wp.launch(
-                    self.kernel,
-                    dim=dofs.shape[0],
+                args = dict(
                     inputs=[
                         dofs,
                         level,
@@ -599,3 +714,8 @@ class CoarseSpace:
                     outputs=[state_out.particle_q, system._d],
                     device=self.device,
                 )
+                if lanes:
+                    kernel = self.lane_kernel or make_coarse_solve_kernel(self.flags, lanes=True)
+                    wp.launch_tiled(kernel, dim=[dofs.shape[0]], block_dim=lanes, **args)
+                else:
+                    wp.launch(self.kernel, dim=dofs.shape[0], **args)

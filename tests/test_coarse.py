@@ -396,3 +396,106 @@ def test_one_iteration_per_frame_drag_keeps_descent(coarse_levels):
         assert np.all(np.linalg.det(e) > 0.0)
     travel = DRAG_SPEED * dt * DRAG_FRAMES
     assert 0.8 * travel < x[~fixed, 1].mean() < travel  # it follows (measured 0.91 and 0.93), lagging behind
+
+
+def test_lane_solve_equals_the_serial_solve_on_cpu(beam):
+    """The GPU's lane-parallel coarse solve, run on the CPU (one lane per block), moves every vertex
+    bitwise as the one-thread-per-DOF solve does; and the lanes' shares of every sum add up to the
+    whole (four lanes, each share gathered alone)."""
+    model, start, problem, solution, dt = beam
+    solver = newton_vbd.SolverVBD(model, iterations=2, coarse_levels=2)
+    particles, out = solver.particles, model.state()
+    particles.initialize(start, out, None, dt)
+    particles.iterate(0, start, out, dt)  # a fine sweep first: an iterate with some of everything
+    q, d = out.particle_q.numpy().copy(), particles._d.numpy().copy()  # (CPU arrays: numpy() is a view)
+    results = []
+    for lanes in (0, coarse.COARSE_LANES):
+        out.particle_q.assign(q)
+        particles._d.assign(d)
+        particles.coarse.sweep(particles, start, out, dt, lanes=lanes)
+        results.append(out.particle_q.numpy().copy())
+    np.testing.assert_array_equal(results[1], results[0])
+    assert not np.array_equal(results[0], q)  # the levels moved it
+
+    out.particle_q.assign(q)
+    particles._d.assign(d)
+    level = particles.coarse.levels[0]
+    dofs = level.support_offsets.shape[0] - 1
+    shares = wp.zeros((5, dofs, SHARE_COLUMNS), dtype=float)  # (one lane, lanes 0–3 of 4) × sums
+    wp.launch(
+        _lane_shares,
+        dim=dofs,
+        inputs=[
+            level,
+            model.particle_mass,
+            model.particle_flags,
+            particles.elements,
+            particles.contacts.vertex_contacts,
+            particles._target_d,
+            start.particle_q,
+            out.particle_q,
+            particles._d,
+            dt,
+        ],
+        outputs=[shares],
+    )
+    s = shares.numpy()
+    assert np.abs(s[0]).max() > 0.0
+    np.testing.assert_allclose(s[1:].sum(axis=0), s[0], rtol=1.0e-5, atol=1.0e-6 * np.abs(s[0]).max())
+
+
+_TETS = next(kind for kind in newton_vbd.energies.KINDS if kind.name == "tets")
+_tet_force_hessian, _tet_energy = coarse._sum_terms((_TETS,))
+SHARE_COLUMNS = 19  # f (3), H (9), g0, g(u), inertia f (3), inertia scale, held count
+
+
+@wp.kernel
+def _lane_shares(
+    level: newton_vbd.types.CoarseLevel,
+    mass: wp.array[float],
+    flags: wp.array[wp.int32],
+    elements: newton_vbd.types.Elements,
+    in_contact: wp.array[wp.int32],
+    target: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    x: wp.array[wp.vec3],
+    d: wp.array[wp.vec3],
+    dt: float,
+    out: wp.array3d[float],
+):
+    """Row 0: DOF c's sums gathered by one lane; rows 1–4: the shares of lanes 0–3 of 4."""
+    c = wp.tid()
+    u = wp.vec3(1.0e-3, -2.0e-3, 5.0e-4)
+    for row in range(5):
+        lane = wp.max(row - 1, 0)
+        lanes = wp.where(row == 0, 1, 4)
+        f_in, m_in, held = coarse.gather_inertia(
+            c, lane, lanes, level, mass, flags, in_contact, target, 1.0 / (dt * dt), d
+        )
+        f, h, g0 = _tet_force_hessian(
+            c,
+            lane,
+            lanes,
+            held > 0,
+            level,
+            elements,
+            mass,
+            flags,
+            in_contact,
+            x,
+            x_prev,
+            dt,
+            wp.vec3(0.0),
+            wp.mat33(0.0),
+            float(0.0),
+        )
+        g = _tet_energy(c, lane, lanes, held > 0, u, level, elements, mass, flags, in_contact, x, x_prev, dt, 0.0)
+        for a in range(3):
+            out[row, c, a] = f[a]
+            out[row, c, 14 + a] = f_in[a]
+            for b in range(3):
+                out[row, c, 3 + 3 * a + b] = h[a, b]
+        out[row, c, 12] = g0
+        out[row, c, 13] = g
+        out[row, c, 17] = m_in
+        out[row, c, 18] = float(held)
