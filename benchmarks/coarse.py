@@ -48,6 +48,7 @@ CONFIGS = {
     "2 levels constant": {"coarse_levels": 2, "coarse_interpolation": "constant"},
     "2 levels every 2nd + Chebyshev 0.9": {"coarse_levels": 2, "coarse_interval": 2, "chebyshev_rho": 0.9},
     "2 levels every 4th + Chebyshev 0.9": {"coarse_levels": 2, "coarse_interval": 4, "chebyshev_rho": 0.9},
+    "3 levels every 4th + Chebyshev 0.9": {"coarse_levels": 3, "coarse_interval": 4, "chebyshev_rho": 0.9},
     "2 levels, one thread per DOF": {"coarse_levels": 2, "block_lanes": 0},
 }
 
