@@ -299,6 +299,18 @@ class VBDConfig:
     colliders moving from ``state_in.body_q`` (the previous pose) to ``state_out.body_q`` (the
     pose the other solver wrote) over the step; one-way, the bodies feel no reaction."""
 
+    rigid_soft_dat: bool = False
+    """Divide and Truncate (Newton's ``rigid_soft_enable_dat``, Chen et al. 2026): every particle–shape
+    contact of the step divides its two sides by a plane, and each pass truncates the particles' and
+    bodies' motion since the step start so neither crosses it; no particle and no body point moves
+    farther than ``dat_relaxation`` × ½ the detection reach over a step. Penetration-free where
+    penalty contact alone is too soft for the speeds. Needs a solver-owned collision pipeline
+    (``SolverVBD(model, collision_pipeline=...)``); see :mod:`newton_vbd.dat`."""
+
+    dat_relaxation: float = 0.85
+    """γ in (0, 1) of ``rigid_soft_dat`` (Newton's ``dat_conservative_bound_relaxation``): a side stops at
+    γ of the way to its plane, and the per-step motion budget is ½ γ R."""
+
     rigid: RigidConfig = field(default_factory=RigidConfig)
     """Joint and contact stiffnesses and coloring limits of the 6-DoF body blocks."""
 
@@ -383,6 +395,11 @@ class VBDConfig:
         count("self_contact_capacity", 1)
         count("self_contact_corner_capacity", 1)
         count("collision_interval", 0)
+        if not isinstance(self.rigid_soft_dat, bool):
+            raise ValueError(f"VBDConfig.rigid_soft_dat must be a bool, got {self.rigid_soft_dat!r}")
+        gamma = self.dat_relaxation
+        if isinstance(gamma, bool) or not (isinstance(gamma, (int, float)) and 0.0 < gamma < 1.0):
+            raise ValueError(f"VBDConfig.dat_relaxation must be in (0, 1), got {gamma!r}")
         if not isinstance(self.self_contact, bool):
             raise ValueError(f"VBDConfig.self_contact must be a bool, got {self.self_contact!r}")
         if self.self_contact_margin < self.self_contact_radius:

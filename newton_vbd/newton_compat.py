@@ -5,7 +5,7 @@
 * :class:`Converts`: the keyword sets VBDConfig / RigidConfig fields through a converter that
   implements Newton's meaning of it (some keywords are read together, e.g. the self-contact
   distances; a converter shared by several keywords runs once);
-* :class:`NoEffect`: it only tunes Newton's implementation (kernels, DAT truncation, the AVBD
+* :class:`NoEffect`: it only tunes Newton's implementation (kernels, the AVBD
   multiplier schedule, buffer layouts newton_vbd does not have); accepted and ignored;
 * :class:`Unsupported`: it asks for physics newton_vbd does not model; a value other than
   Newton's default raises ``ValueError`` naming the keyword, what it does in Newton and the
@@ -241,6 +241,18 @@ def _no_joint_damping(newton_name: str):
     return convert
 
 
+def _dat_relaxation(given, model) -> dict:
+    """γ of rigid-soft DAT; the deprecated particle-only name overrides it, as in Newton."""
+    value = given.get("particle_conservative_bound_relaxation")
+    if value is None:
+        value = given.get("dat_conservative_bound_relaxation")
+    if value is None:
+        return {}
+    if not (0.0 < value < 1.0):
+        raise ValueError(f"dat_conservative_bound_relaxation must be in (0, 1), got {value}")
+    return {"dat_relaxation": float(value)}
+
+
 def _is(*values):
     return lambda value: any(value is v or value == v for v in values)
 
@@ -251,7 +263,10 @@ def _empty(value) -> bool:
 
 # ---------------------------------------------------------------- the table
 
-_DAT = "Divide-and-Truncate bound; newton_vbd's self-contact is swept detection with per-pair sides, no truncation"
+_DAT_RELAXATION = (
+    "γ of rigid-soft DAT (rigid_soft_enable_dat); must be in (0, 1). Newton's self-contact truncation has no "
+    "counterpart: newton_vbd's self-contact is swept detection with per-pair sides"
+)
 _AVBD = "the AVBD multiplier / penalty schedule; newton_vbd's joints and contacts are fixed-stiffness potentials"
 _FILTER = (
     "candidate filtering; newton_vbd skips topological neighbours (1-ring) closer than the detection "
@@ -268,7 +283,7 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
         "iterations", _iterations, "sweeps per step; None: the scene's newton:maxSolverIterations, else ours"
     ),
     "friction_epsilon": Converts("friction_epsilon", _friction_epsilon, "same meaning (slip speed [m/s])"),
-    "dat_conservative_bound_relaxation": NoEffect(_DAT),
+    "dat_conservative_bound_relaxation": Converts("dat_relaxation", _dat_relaxation, _DAT_RELAXATION),
     "integrate_with_external_rigid_solver": Converts(
         "external_rigid_bodies",
         lambda given, model: {"external_rigid_bodies": bool(given["integrate_with_external_rigid_solver"])},
@@ -287,7 +302,9 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
     "particle_self_contact_gap": Converts(
         "self_contact_margin", _self_contact, "self_contact_margin = margin + gap (detection reach)"
     ),
-    "particle_conservative_bound_relaxation": NoEffect(_DAT),
+    "particle_conservative_bound_relaxation": Converts(
+        "dat_relaxation", _dat_relaxation, "deprecated: overrides dat_conservative_bound_relaxation"
+    ),
     "particle_vertex_contact_buffer_size": Converts(
         "self_contact_capacity", _self_contact, "max(vertex, edge) buffer; corner capacity 6x"
     ),
@@ -364,13 +381,17 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
     "tendon_settle_tol": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
     "tendon_activation_tol": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
     # ---- rigid-soft DAT
-    "rigid_soft_enable_dat": Unsupported(
-        "truncates, when True, rigid and particle motion against per-contact division planes (penetration-free "
-        "rigid-soft contact)",
-        "keep False; newton_vbd resolves rigid-soft contact with penalty forces (raise soft_contact_ke, substep more)",
+    "rigid_soft_enable_dat": Converts(
+        "rigid_soft_dat",
+        lambda given, model: {"rigid_soft_dat": bool(given["rigid_soft_enable_dat"])},
+        "Divide and Truncate: particle and body motion truncated against per-contact division planes "
+        "(newton_vbd.dat); needs an owned collision_pipeline",
+    ),
+    "rigid_soft_dat_use_interval_arithmetic": Unsupported(
+        "certifies, when True, the whole sampled rigid trajectory with interval arithmetic (experimental)",
+        "keep False: newton_vbd samples the rigid trajectory and bisects its first crossing (Newton's default path)",
         _is(False),
     ),
-    "rigid_soft_dat_use_interval_arithmetic": NoEffect(_DAT),
     # ---- kernels
     "deterministic": NoEffect("Warp module options of Newton's atomic-emitting kernels"),
     "enable_fast_math": NoEffect("Warp fast_math of Newton's kernels"),

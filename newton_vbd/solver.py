@@ -2,10 +2,12 @@
 
     particles: predict y and the initial guess → collide (step start)     (newton_vbd.particles)
     bodies:    predict, initial guess, contacts, joint stiffness, colors  (newton_vbd.rigid.system)
+    (truncate)                                                             (newton_vbd.dat)
     for each iteration (with a tolerance: while the step is not solved, on the device):
         particles: (collide every collision_interval) → each color: block solve → (accelerate)
+        (truncate: Divide and Truncate, with VBDConfig.rigid_soft_dat)
         coupling:  particle contact reactions onto the dynamic bodies      (newton_vbd.coupling)
-        bodies:    each body color: 6×6 block solve
+        bodies:    each body color: 6×6 block solve → (truncate)
     velocities of both
 
 With ``VBDConfig.tolerance`` the step is driven by :mod:`newton_vbd.adaptive`: sweeps stop once
@@ -27,6 +29,7 @@ from ._newton_private import owned_pipeline_contacts
 from .adaptive import AdaptiveStep
 from .config import VBDConfig
 from .coupling import SoftRigidCoupling, shape_contact_wrenches
+from .dat import RigidSoftTruncation
 from .particles import ParticleSystem
 from .rigid.system import RigidSystem
 from .tearing import Tearing
@@ -86,6 +89,8 @@ class SolverVBD(SolverBase, CouplingInterface):
         )
         # Particle–shape contacts on dynamic bodies push back on them (two-way coupling).
         self.coupling = self._soft_rigid_coupling()
+        # Divide and Truncate (newton_vbd.dat): penetration-free particle–shape contact, when asked.
+        self.dat = RigidSoftTruncation(self) if cfg.rigid_soft_dat else None
         # Newton's SolverVBD.body_particle_contact_counts: this step's soft contacts on each dynamic body.
         self.body_particle_contact_counts = wp.zeros(model.body_count, dtype=wp.int32, device=model.device)
         self.adaptive = None
@@ -178,6 +183,8 @@ class SolverVBD(SolverBase, CouplingInterface):
         """
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt!r}")
+        if self.dat:
+            self.dat.check_schedule(self)
         contacts = owned_pipeline_contacts(self, state_in, contacts, dt)
         self.validate_observables(observables, contacts)
         if self.adaptive is None:
@@ -195,6 +202,8 @@ class SolverVBD(SolverBase, CouplingInterface):
             rigid.initialize(state_in, state_out, contacts, dt, control)
         if particles:
             particles.initialize(state_in, state_out, contacts, dt)
+        if self.dat:
+            self.dat.truncate(state_in, state_out, contacts)  # the initial guess
         for n in range(self.config.iterations):
             if self.adaptive is None:
                 self._iterate(n, state_in, state_out, contacts, dt)
@@ -220,10 +229,14 @@ class SolverVBD(SolverBase, CouplingInterface):
             coupling.follow_bodies(state_out, dt)  # particle contacts see the bodies' iterate
         if particles:
             particles.iterate(n, state_in, state_out, dt)
+        if self.dat:
+            self.dat.truncate(state_in, state_out, contacts)
         if coupling:
             coupling.push_to_bodies(state_in, state_out, dt)  # and push back on them
         if rigid:
             rigid.iterate(state_in, state_out, contacts, dt)
+            if self.dat:
+                self.dat.truncate(state_in, state_out, contacts)
 
     # ---------------------------------------------------------------- observables
 

@@ -1,0 +1,184 @@
+"""Divide and Truncate (newton_vbd.dat; Newton's ``rigid_soft_enable_dat``): particle–shape contact
+that no particle crosses. Oracle: the closed-form signed distance of every particle centre to the
+box or sphere, after every step. Measured numbers are printed (``pytest -s``)."""
+
+import newton
+import numpy as np
+import pytest
+import warp as wp
+
+import newton_vbd
+
+DT = 1.0 / 120.0
+RADIUS = 0.01  # [m] particle radius
+GAP = 0.05  # [m] CollisionPipeline(soft_contact_gap=...): the detection reach beyond the contact distance
+SOFT_KE = 50.0  # [N/m] contact stiffness far too low to stop the cloth: penalty contact alone tunnels
+BAND_TOL = 1.0e-6  # [m] the DAT band ε: a particle stays ε beyond its plane, the plane beyond the surface
+TUNNELED = -0.05  # [m] without DAT the cloth ends this far inside the shape or deeper
+
+
+def _box_sdf(q, center, half):
+    e = np.abs(q - center) - half
+    return np.linalg.norm(np.maximum(e, 0.0), axis=1) + np.minimum(e.max(axis=1), 0.0)
+
+
+def _cloth(builder, z, vel, pinned=False, res=8, cell=0.05):
+    builder.add_cloth_grid(
+        pos=wp.vec3(-0.5 * res * cell, -0.5 * res * cell, z),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, vel),
+        dim_x=res,
+        dim_y=res,
+        cell_x=cell,
+        cell_y=cell,
+        mass=0.01,
+        tri_ke=1.0e3,
+        tri_ka=1.0e3,
+        tri_kd=0.0,
+        particle_radius=RADIUS,
+        fix_left=pinned,
+        fix_right=pinned,
+        fix_top=pinned,
+        fix_bottom=pinned,
+    )
+
+
+def _finalize(builder, ke):
+    newton_vbd.color(builder)
+    model = builder.finalize()
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = ke, 0.0, 0.0
+    return model
+
+
+def _box_scene(vel=-4.0, ke=SOFT_KE):
+    """A cloth thrown at a static box (top face at z = 0.1)."""
+    b = newton.ModelBuilder()
+    cfg = newton.ModelBuilder.ShapeConfig(ke=ke, kd=0.0, mu=0.0)
+    b.add_shape_box(body=-1, xform=wp.transform_identity(), hx=0.5, hy=0.5, hz=0.1, cfg=cfg)
+    _cloth(b, 0.2, vel)
+    return _finalize(b, ke)
+
+
+def _solver(model, dat, **kw):
+    pipeline = newton.CollisionPipeline(model, soft_contact_gap=GAP)
+    return newton_vbd.SolverVBD(model, iterations=10, rigid_soft_enable_dat=dat, collision_pipeline=pipeline, **kw)
+
+
+def _run(model, solver, steps, measure):
+    s0, s1 = model.state(), model.state()
+    worst = np.inf
+    for _ in range(steps):
+        solver.step(s0, s1, None, None, DT)
+        s0, s1 = s1, s0
+        worst = min(worst, measure(s0))
+    return worst, s0
+
+
+def test_cloth_thrown_at_a_static_box_never_crosses_its_surface():
+    box = lambda s: _box_sdf(s.particle_q.numpy(), np.zeros(3), np.array([0.5, 0.5, 0.1])).min()  # noqa: E731
+    model = _box_scene()
+    penalty, _ = _run(model, _solver(model, False), 60, box)
+    truncated, state = _run(model, _solver(model, True), 60, box)
+    z = state.particle_q.numpy()[:, 2]
+    print(f"\nleast signed distance to the box: penalty {penalty:.4f} m, DAT {truncated:.2e} m; rest z {z.mean():.4f}")
+    assert penalty < TUNNELED
+    assert truncated >= -BAND_TOL
+    assert np.isfinite(z).all() and z.max() < 0.1 + RADIUS  # it landed, not held in the air
+
+
+def _sphere_scene(ke=SOFT_KE):
+    """A heavy (10 kg) sphere of radius 0.1 m dropped at 4 m/s onto a cloth pinned at its edges."""
+    b = newton.ModelBuilder()
+    cfg = newton.ModelBuilder.ShapeConfig(ke=ke, kd=0.0, mu=0.0)
+    body = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.25), wp.quat_identity()), mass=10.0)
+    b.add_shape_sphere(body=body, radius=0.1, cfg=cfg)
+    _cloth(b, 0.0, 0.0, pinned=True, res=12)
+    model = _finalize(b, ke)
+    qd = model.body_qd.numpy()
+    qd[0, 2] = -4.0
+    model.body_qd.assign(qd)
+    return model
+
+
+def _sphere_distance(state):
+    center = state.body_q.numpy()[0, :3]
+    return (np.linalg.norm(state.particle_q.numpy() - center, axis=1) - 0.1).min()
+
+
+def test_heavy_sphere_on_a_pinned_cloth_stays_outside_of_it():
+    model = _sphere_scene()
+    penalty, _ = _run(model, _solver(model, False), 40, _sphere_distance)
+    truncated, state = _run(model, _solver(model, True), 40, _sphere_distance)
+    sphere_z = state.body_q.numpy()[0, 2]
+    print(f"\nleast particle distance to the sphere: penalty {penalty:.4f} m, DAT {truncated:.2e} m; sphere z {sphere_z}")
+    assert penalty < TUNNELED
+    assert truncated >= -BAND_TOL
+    assert np.isfinite(state.body_q.numpy()).all()
+    assert sphere_z < 0.25 - 0.05  # it fell onto the cloth (the two sides move; neither is frozen)
+
+
+def test_dat_changes_nothing_where_no_side_reaches_its_plane():
+    """A slow cloth held by a stiff penalty: every truncation is 1, and the trajectory is bitwise
+    that of the solver without DAT."""
+    model = _box_scene(vel=-0.2, ke=1.0e4)
+    runs = [_run(model, _solver(model, dat), 30, lambda s: 0.0)[1].particle_q.numpy() for dat in (False, True)]
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert runs[0][:, 2].min() < 0.1 + RADIUS + 0.005  # it reached the box: contacts and planes were there
+
+
+def test_graph_capture_of_a_dat_step_matches_direct_launch():
+    model = _sphere_scene()
+    direct, captured = _solver(model, True), _solver(model, True)
+    s0 = model.state()
+    for _ in range(8):  # into contact; both solvers keep the same history (the adaptive guess)
+        s1 = model.state()
+        direct.step(s0, s1, None, None, DT)
+        captured.step(s0, model.state(), None, None, DT)
+        s0 = s1
+    out_direct, out_graph = model.state(), model.state()
+    direct.step(s0, out_direct, None, None, DT)
+    with wp.ScopedCapture(device="cpu") as capture:
+        captured.step(s0, out_graph, None, None, DT)
+    out_graph.particle_q.fill_(np.nan)
+    out_graph.body_q.fill_(wp.transform_identity())
+    wp.capture_launch(capture.graph)
+    np.testing.assert_array_equal(out_graph.particle_q.numpy(), out_direct.particle_q.numpy())
+    np.testing.assert_array_equal(out_graph.body_q.numpy(), out_direct.body_q.numpy())
+    assert direct.contacts.soft_contact_count.numpy()[0] > 0  # the step had division planes
+
+
+# ------------------------------------------------------------------ validation (Newton's rules)
+
+
+def test_dat_needs_an_owned_pipeline():
+    model = _box_scene()
+    with pytest.raises(ValueError, match="requires a solver-owned collision pipeline.*collision_pipeline="):
+        newton_vbd.SolverVBD(model, rigid_soft_enable_dat=True)
+
+
+def test_dat_refuses_an_external_rigid_solver():
+    model = _sphere_scene()
+    with pytest.raises(ValueError, match="not supported with an external rigid solver"):
+        _solver(model, True, integrate_with_external_rigid_solver=True)
+
+
+def test_dat_refuses_a_disabled_rigid_schedule():
+    model = _box_scene()
+    frequency = newton.solvers.SolverBase.CollisionFrequencyType
+    slot = newton.solvers.SolverBase.CollisionSlot
+    solver = _solver(model, True, collision_frequency_type={slot.RIGID: frequency.NONE})
+    with pytest.raises(ValueError, match="requires an active rigid collision schedule.*not NONE"):
+        solver.step(model.state(), model.state(), None, None, DT)
+
+
+def test_dat_relaxation_translates_and_is_checked():
+    model = _box_scene()
+    assert _solver(model, True, dat_conservative_bound_relaxation=0.5).config.dat_relaxation == 0.5
+    solver = _solver(model, True, particle_conservative_bound_relaxation=0.6, dat_conservative_bound_relaxation=0.5)
+    assert solver.config.dat_relaxation == 0.6  # the deprecated name wins, as in Newton
+    assert solver.dat.budget == pytest.approx(0.5 * 0.6 * (GAP + RADIUS))  # ½ γ R; the box has no margin
+    with pytest.raises(ValueError, match=r"dat_conservative_bound_relaxation must be in \(0, 1\)"):
+        _solver(model, True, dat_conservative_bound_relaxation=1.0)
+    with pytest.raises(ValueError, match="does not model rigid_soft_dat_use_interval_arithmetic=True"):
+        _solver(model, True, rigid_soft_dat_use_interval_arithmetic=True)
+
