@@ -110,7 +110,7 @@ def test_heavy_sphere_on_a_pinned_cloth_stays_outside_of_it():
     penalty, _ = _run(model, _solver(model, False), 40, _sphere_distance)
     truncated, state = _run(model, _solver(model, True), 40, _sphere_distance)
     sphere_z = state.body_q.numpy()[0, 2]
-    print(f"\nleast particle distance to the sphere: penalty {penalty:.4f} m, DAT {truncated:.2e} m; sphere z {sphere_z}")
+    print(f"\nleast distance to the sphere: penalty {penalty:.4f} m, DAT {truncated:.2e} m; sphere z {sphere_z:.3f}")
     assert penalty < TUNNELED
     assert truncated >= -BAND_TOL
     assert np.isfinite(state.body_q.numpy()).all()
@@ -181,4 +181,3 @@ def test_dat_relaxation_translates_and_is_checked():
         _solver(model, True, dat_conservative_bound_relaxation=1.0)
     with pytest.raises(ValueError, match="does not model rigid_soft_dat_use_interval_arithmetic=True"):
         _solver(model, True, rigid_soft_dat_use_interval_arithmetic=True)
-
