@@ -6,28 +6,31 @@ start) divides space by a plane between its two sides at the reference configura
 step-start poses (``state_in``):
 
     n       the record's normal (out of the shape, toward the soft point)
-    gap     max(n · (x_soft − a), 0): the soft point's distance from the shape's surface point a
-    plane   a + λ gap n, λ = Δ_rigid / (Δ_soft + Δ_rigid) (each side's approach along ∓n since the
-            reference), clamped to [5 %, 95 %] of the gap: the side that moves more gets more room
+    h       the rigid side's height n · a of the shape's surface point a (for a sphere, capsule or
+            box: its support max n · p over the shape, if higher)
+    gap     max(n · x_soft − h, 0): the soft point's (the record's barycentric point) height above it
+    plane   n · x = h + λ gap, λ = Δ_rigid / (Δ_soft + Δ_rigid) (each side's approach along ∓n since
+            the reference), clamped to [5 %, 95 %]: the side that moves more gets more of the gap
 
 and the motion of each side since the reference is truncated, as a fraction t ∈ [0, 1] of it, so
 that it stays on its own side of every plane it takes part in, an empty band ±ε around the plane
 between them (ε = 1 µm, more at large coordinates where float32 needs it):
 
 * soft: every corner particle of the record moves on a straight line x_ref + t d; the first
-  crossing of ``n · x = n · plane + ε`` is closed form, and t is that crossing times γ;
-* rigid: the body's surface point moves on the curved trajectory of its pose,
-  c(τ) = c₀ + τ Δc, q(τ) = exp(τ θ) q₀ (θ the shortest-arc rotation vector from q₀ to q); the
-  first crossing of ``n · p(τ) = n · plane − ε`` is bracketed by 16 samples and refined by 20
-  bisections, and t is min(γ τ, τ − 10⁻³).
+  crossing of ``n · x = plane + ε`` is closed form, and t is γ times that crossing's;
+* rigid: the body moves on the curved trajectory c(τ) = c₀ + τ Δc, q(τ) = exp(τ θ) q₀ (θ the
+  shortest-arc rotation vector from q₀ to q); the first τ at which the shape's height (support,
+  or surface point for other shapes) passes ``plane − ε`` is bracketed by 16 samples and refined
+  by 20 bisections, and t is min(γ τ, τ − 10⁻³).
 
 A particle or body takes the smallest t of its records (atomic min) and moves to
 x_ref + t d, (c₀ + t Δc, exp(t θ) q₀): every side of every plane is then where it was allowed,
-so no particle centre crosses a shape's surface at a contact of the step (for convex shapes,
-no particle crosses into them). Pairs that were not contacts at the step start are farther
-apart than the detection reach R = soft_contact_gap + min particle radius + min shape margin;
-an isotropic budget keeps them apart: no particle and no point of a body moves farther than
-½ γ R over the step (for a body, |Δc| + |θ| r_b ≤ ½ γ R with r_b the reach of its shapes from its
+so no particle centre of a record crosses into its sphere, capsule or box (the whole shape stays
+behind the plane), nor, for other shapes, past the plane at the surface point. Pairs that were
+not contacts at the step start are farther apart than the detection reach
+R = soft_contact_gap + min particle radius + min shape margin; an isotropic budget keeps them
+apart: no particle and no point of a body moves farther than ½ γ R over the step (for a body,
+|Δc| + |θ| r_b ≤ ½ γ R with r_b the reach of its shapes from its
 COM). γ is ``VBDConfig.dat_relaxation`` (Newton's ``dat_conservative_bound_relaxation``, 0.85).
 
 :class:`RigidSoftTruncation` runs one joint pass (both sides against the same planes) after the
@@ -37,8 +40,9 @@ so their trajectories are those of the solver without this module, bit for bit. 
 launched (graph-capturable).
 
 What Newton does that this does not: certifying a separator between complete mesh primitives
-(triangle-mesh shapes with ``enable_rigid_soft_full_surface_contact``; rows against analytic
-shapes and point rows use their stored surface point, as Newton's do), the interval-arithmetic
+(triangle-mesh shapes with ``enable_rigid_soft_full_surface_contact``, which newton_vbd.contacts
+does not consume; rows against analytic shapes use the shape's support, Newton's its surface
+point), Newton's per-variant body reach (bodies with variants), the interval-arithmetic
 check of rigid trajectories (``rigid_soft_dat_use_interval_arithmetic``), the self-contact DAT
 of ``particle_enable_self_contact`` (our self-contact is swept detection with per-pair sides),
 truncation after every body color (ours: after each body sweep), and Newton's ``PRE_POST_INIT``
