@@ -74,6 +74,13 @@ def _run(model, solver, steps, measure):
     return worst, s0
 
 
+def _particle_energy(model, state):
+    """Kinetic plus gravitational energy [J] of the particles."""
+    m = model.particle_mass.numpy()
+    v = state.particle_qd.numpy()
+    return float(0.5 * (m * (v * v).sum(axis=1)).sum() + 9.81 * (m * state.particle_q.numpy()[:, 2]).sum())
+
+
 def test_cloth_thrown_at_a_static_box_never_crosses_its_surface():
     box = lambda s: _box_sdf(s.particle_q.numpy(), np.zeros(3), np.array([0.5, 0.5, 0.1])).min()  # noqa: E731
     model = _box_scene()
@@ -84,6 +91,8 @@ def test_cloth_thrown_at_a_static_box_never_crosses_its_surface():
     assert penalty < TUNNELED
     assert truncated >= -BAND_TOL
     assert np.isfinite(z).all() and z.max() < 0.1 + RADIUS  # it landed, not held in the air
+    # Truncation only takes motion away: the cloth ends with less energy than it was thrown with.
+    assert _particle_energy(model, state) < _particle_energy(model, model.state())
 
 
 def _sphere_scene(ke=SOFT_KE):
