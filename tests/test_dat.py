@@ -59,8 +59,10 @@ def _box_scene(vel=-4.0, ke=SOFT_KE):
     return _finalize(b, ke)
 
 
-def _solver(model, dat, **kw):
-    pipeline = newton.CollisionPipeline(model, soft_contact_gap=GAP)
+def _solver(model, dat, full_surface=False, **kw):
+    pipeline = newton.CollisionPipeline(
+        model, soft_contact_gap=GAP, enable_rigid_soft_full_surface_contact=full_surface
+    )
     return newton_vbd.SolverVBD(model, iterations=10, rigid_soft_enable_dat=dat, collision_pipeline=pipeline, **kw)
 
 
@@ -81,16 +83,21 @@ def _particle_energy(model, state):
     return float(0.5 * (m * (v * v).sum(axis=1)).sum() + 9.81 * (m * state.particle_q.numpy()[:, 2]).sum())
 
 
-def test_cloth_thrown_at_a_static_box_never_crosses_its_surface():
+@pytest.mark.parametrize("full_surface", [False, True], ids=["particles", "full_surface"])
+def test_cloth_thrown_at_a_static_box_never_crosses_its_surface(full_surface):
+    """Particle records, or with full-surface contact also edge and face records (every corner of a
+    record is truncated against its plane)."""
     box = lambda s: _box_sdf(s.particle_q.numpy(), np.zeros(3), np.array([0.5, 0.5, 0.1])).min()  # noqa: E731
     model = _box_scene()
-    penalty, _ = _run(model, _solver(model, False), 60, box)
-    truncated, state = _run(model, _solver(model, True), 60, box)
+    penalty, _ = _run(model, _solver(model, False, full_surface), 60, box)
+    truncated, state = _run(model, _solver(model, True, full_surface), 60, box)
     z = state.particle_q.numpy()[:, 2]
     print(f"\nleast signed distance to the box: penalty {penalty:.4f} m, DAT {truncated:.2e} m; rest z {z.mean():.4f}")
     assert penalty < TUNNELED
     assert truncated >= -BAND_TOL
-    assert np.isfinite(z).all() and z.max() < 0.1 + RADIUS  # it landed, not held in the air
+    # It landed (from 0.1 m above the face), not held in the air: every particle within twice the
+    # contact distance of the face (penalty rest: 2 mm inside it with full-surface records).
+    assert np.isfinite(z).all() and z.max() < 0.1 + 2.0 * RADIUS
     # Truncation only takes motion away: the cloth ends with less energy than it was thrown with.
     assert _particle_energy(model, state) < _particle_energy(model, model.state())
 
