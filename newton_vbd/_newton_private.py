@@ -35,6 +35,12 @@ def owned_pipeline_contacts(solver, state_in, contacts, dt: float):
     return contacts
 
 
+def rigid_collision_mode(solver) -> SolverBase.CollisionFrequencyType:
+    """The RIGID slot's schedule with ``AUTO`` resolved (SolverBase's private
+    ``_resolved_collision_frequency_type``)."""
+    return solver._resolved_collision_frequency_type(SolverBase.CollisionSlot.RIGID)
+
+
 def newton_solver_vbd():
     """Newton's own ``SolverVBD`` class, also while ``newton.solvers.SolverVBD`` is swapped for ours
     (``newton-vbd newton-example``): its defining module, ``newton._src.solvers.vbd.solver_vbd``."""

@@ -59,6 +59,7 @@ import warp as wp
 from newton import GeoType, Model, State
 from newton.solvers import SolverBase
 
+from ._newton_private import rigid_collision_mode
 from .rigid.math import quat_exp, quat_log
 from .types import MODULE_OPTIONS
 
@@ -459,8 +460,7 @@ class RigidSoftTruncation:
     @staticmethod
     def check_schedule(solver) -> None:
         """Newton's rule, checked at ``step``: DAT needs the rigid detection to run (not ``NONE``)."""
-        mode = solver._resolved_collision_frequency_type(SolverBase.CollisionSlot.RIGID)
-        if mode == SolverBase.CollisionFrequencyType.NONE:
+        if rigid_collision_mode(solver) == SolverBase.CollisionFrequencyType.NONE:
             raise ValueError(
                 "rigid_soft_enable_dat requires an active rigid collision schedule: set the RIGID slot of "
                 "collision_frequency_type to PRE_INIT (or AUTO), not NONE"
