@@ -11,7 +11,11 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   vertex (``block_lanes=0``), and Newton's SolverVBD, 10 iterations per step;
 * **batched worlds**: 4,096 worlds of a 343-vertex soft cube on the ground: vertex-steps per second;
 * **contact cost**: a ≥100k-vertex pile of cubes on the ground, with and without contacts;
-* **device memory** per vertex of each solver (the pool's growth over construction and a step).
+* **device memory** per vertex of each solver (the pool's growth over construction and a step);
+* **coarse levels** (issue 18): the 10× stiffer stretched beam at 12,825 vertices, fine sweeps,
+  Chebyshev, two levels (64 lanes per coarse DOF, and one thread per DOF), three levels every
+  4th sweep with Chebyshev, and Newton's: ms per 10-iteration step (iterations to 1e-3 are the
+  CPU's, ``benchmarks/coarse.py``).
 
 Timing: one warm-up step (compiles), contacts from one collision pass, ``--steps`` solver steps
 captured in a CUDA graph, replayed until a batch lasts ``--min-time``; best of three batches,
@@ -127,15 +131,16 @@ def _make_solver(name: str, model):
     return newton_vbd.make_solver(cls, model, iterations=ITERATIONS, **spec)
 
 
-def time_solver(name: str, model, dt: float, collide: bool, steps: int, min_time: float) -> dict:
-    """ms per solver step from a captured graph (contacts from one collision pass before the clock)."""
+def time_solver(name: str, model, dt: float, collide: bool, steps: int, min_time: float, start=None) -> dict:
+    """ms per solver step from a captured graph (contacts from one collision pass before the clock);
+    ``start``: a callable making the first state (default ``model.state()``)."""
     device = model.device
     wp.synchronize_device(device)
     before = _pool_bytes(device)
     solver = _make_solver(name, model)
     pipeline = newton.CollisionPipeline(model) if collide else None
     contacts = pipeline.contacts() if collide else None
-    s0, s1 = model.state(), model.state()
+    s0, s1 = (start() if start else model.state()), model.state()
     control = model.control()
     if collide:
         pipeline.collide(s0, contacts)
@@ -205,7 +210,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=4, help="solver steps per captured graph")
     parser.add_argument("--min-time", type=float, default=0.3, help="seconds per timing batch")
     parser.add_argument("--small", action="store_true", help="tiny scenes (CPU smoke test)")
-    parser.add_argument("--parts", default="sizes,batched,contacts,lanes")
+    parser.add_argument("--parts", default="sizes,batched,contacts,lanes,coarse")
     args = parser.parse_args()
     wp.config.quiet = True
     wp.init()
@@ -249,7 +254,8 @@ def main() -> None:
                 "collide": collide,
             }
             try:
-                results.add({**base, **time_solver(name, model, dt, collide, args.steps, args.min_time)})
+                start = (lambda m=model: scene.initial_state(m)) if scene.prepare_state else None
+                results.add({**base, **time_solver(name, model, dt, collide, args.steps, args.min_time, start)})
             except Exception as error:  # noqa: BLE001 (one solver failing must not stop the others)
                 results.add({**base, "solver": name, "ms_per_step": None, "status": f"failed: {error}"[:300]})
         del model
@@ -296,6 +302,16 @@ def main() -> None:
         for kind, factory, copies in cases[:1] if args.small else cases:
             probe = factory()
             measure("lanes", f"{kind}:{probe.name}", factory, copies, probe.dt, collide=kind != "cloth", solvers=sweep)
+    if "coarse" in parts:  # issue 18: coarse levels per step at >= 10k vertices (iterations to 1e-3: the CPU's)
+        SOLVERS["ours_coarse2"] = dict(cls="newton_vbd", coarse_levels=2)
+        SOLVERS["ours_coarse2_serial"] = dict(cls="newton_vbd", coarse_levels=2, block_lanes=0)
+        SOLVERS["ours_coarse3_every4_cheb"] = dict(
+            cls="newton_vbd", coarse_levels=3, coarse_interval=4, chebyshev_rho=0.9
+        )
+        SOLVERS["ours_cheb"] = dict(cls="newton_vbd", chebyshev_rho=0.9)
+        sweep = ("ours", "ours_cheb", "ours_coarse2", "ours_coarse2_serial", "ours_coarse3_every4_cheb", "newton")
+        factory = (lambda: scenes.stretched_beam(2, 10.0)) if args.small else (lambda: scenes.stretched_beam(14, 10.0))
+        measure("coarse", "stretched_beam stiff", factory, 1, factory().dt, collide=False, solvers=sweep)
     results.data["complete"] = True
     results.flush()
     print("done", flush=True)
