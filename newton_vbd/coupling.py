@@ -18,9 +18,9 @@ before each particle sweep and :meth:`~SoftRigidCoupling.push_to_bodies` before 
 """
 
 import warp as wp
-from newton import Model, State
+from newton import BodyFlags, Model, ParticleFlags, State
 
-from .energies.contact import shape_contact_point_force_hessian
+from .energies.contact import shape_contact_particle_force, shape_contact_point_force_hessian
 from .rigid.math import body_com_world, point_block
 from .types import MODULE_OPTIONS, BodyCoupling, ContactData, ShapeContactData
 
@@ -147,6 +147,49 @@ def shape_contact_wrenches(
 
 
 @wp.kernel
+def proxy_particle_shape_forces(
+    # Model:
+    particle_flags: wp.array[wp.int32],
+    body_flags: wp.array[wp.int32],
+    body_inv_mass: wp.array[float],
+    particle_to_proxy: wp.array[int],
+    contacts: ContactData,
+    # State (the coupled step's start and end, its size):
+    x_start: wp.array[wp.vec3],
+    body_q_start: wp.array[wp.transform],
+    x: wp.array[wp.vec3],
+    body_q: wp.array[wp.transform],
+    dt: float,
+    # Out:
+    forces_out: wp.array[wp.vec3],
+):
+    """Per particle–shape contact of a proxy particle (``particle_to_proxy[p] >= 0``, flag PROXY) on a
+    dynamic, non-proxy body: the force on the particle by the solve's force law at the end of the
+    coupled step (``x``, ``body_q``), its damping and friction measured over the whole step from
+    ``x_start``, ``body_q_start``; added into ``forces_out[particle_to_proxy[p]]``. Edge and face records
+    have no single particle and are skipped, as in Newton's SolverVBD."""
+    slot = wp.tid()
+    shapes = contacts.shapes
+    p = slot // shapes.capacity
+    if slot - p * shapes.capacity >= shapes.count[p]:
+        return
+    if shapes.feature[slot][1] >= 0 or p >= particle_to_proxy.shape[0]:
+        return
+    proxy = particle_to_proxy[p]
+    if proxy < 0 or proxy >= forces_out.shape[0] or (particle_flags[p] & ParticleFlags.PROXY) == 0:
+        return
+    b = shapes.body[slot]
+    if b < 0:
+        return
+    if body_inv_mass[b] <= 0.0 or (body_flags[b] & BodyFlags.PROXY) != 0:
+        return
+    end = wp.transform_point(body_q[b], shapes.local[slot])
+    start = wp.transform_point(body_q_start[b], shapes.local[slot])
+    f = shape_contact_particle_force(slot, x[p], x[p] - x_start[p], end, end - start, contacts, dt)
+    wp.atomic_add(forces_out, proxy, f)
+
+
+@wp.kernel
 def count_body_particle_contacts(
     # Model:
     shape_body: wp.array[wp.int32],
@@ -154,11 +197,14 @@ def count_body_particle_contacts(
     # State in:
     soft_contact_count: wp.array[wp.int32],
     soft_contact_shape: wp.array[wp.int32],
+    list_capacity: int,
     # Out:
     counts_out: wp.array[wp.int32],
+    overflow_max_out: wp.array[wp.int32],
 ):
     """Newton's ``body_particle_contact_counts``: the soft contact records (particle, edge and face)
-    of this step on each solved (dynamic) body."""
+    of this step on each solved (dynamic) body; and ``body_particle_contact_overflow_max``: the
+    largest count past ``list_capacity`` (Newton's per-body list length), 0 when none is."""
     k = wp.tid()
     if k >= soft_contact_count[0]:
         return
@@ -168,7 +214,9 @@ def count_body_particle_contacts(
     b = shape_body[shape]
     if b >= 0:
         if body_solved[b] != 0:
-            wp.atomic_add(counts_out, b, 1)
+            listed = wp.atomic_add(counts_out, b, 1)
+            if listed >= list_capacity:
+                wp.atomic_max(overflow_max_out, 0, listed + 1)
 
 
 def body_coupling(count: int, device) -> BodyCoupling:
@@ -190,10 +238,12 @@ class SoftRigidCoupling:
     def __init__(self, model: Model, contacts, rigid):
         self.model, self.contacts, self.rigid, self.device = model, contacts, rigid, model.device
 
-    def count_contacts(self, contacts, counts_out: wp.array) -> None:
+    def count_contacts(self, contacts, list_capacity: int, counts_out: wp.array, overflow_max_out: wp.array) -> None:
         """The soft contact records of ``contacts`` (Newton's ``Contacts``) on each dynamic body, into
-        ``counts_out`` (zeroed first)."""
+        ``counts_out``, and the largest count above ``list_capacity`` into ``overflow_max_out[0]``
+        (both zeroed first). Nothing is dropped here: the counts only report Newton's diagnostics."""
         counts_out.zero_()
+        overflow_max_out.zero_()
         if contacts.soft_contact_max:
             wp.launch(
                 count_body_particle_contacts,
@@ -203,8 +253,9 @@ class SoftRigidCoupling:
                     self.rigid.bodies.solved,
                     contacts.soft_contact_count,
                     contacts.soft_contact_shape,
+                    list_capacity,
                 ],
-                outputs=[counts_out],
+                outputs=[counts_out, overflow_max_out],
                 device=self.device,
             )
 

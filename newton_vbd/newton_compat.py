@@ -40,6 +40,9 @@ NEWTON_SELF_CONTACT_DISTANCE = 0.2
 NEWTON_VERTEX_BUFFER, NEWTON_EDGE_BUFFER = 32, 64
 """Newton's default vertex–triangle pairs per vertex and edge–edge pairs per edge."""
 
+NEWTON_BODY_PARTICLE_BUFFER = 256
+"""Newton's default per-body soft-contact list capacity (``rigid_body_particle_contact_buffer_size``)."""
+
 CORNERS_PER_PAIR_SLOT = 6
 """``self_contact_corner_capacity`` per ``self_contact_capacity`` slot (96 / 16, VBDConfig's
 defaults): a triangle-mesh vertex is a corner of about six triangles."""
@@ -330,7 +333,10 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
     "rigid_contact_history": NoEffect("warm start of Newton's contact multipliers across steps"),
     "rigid_contact_k_start": NoEffect(_AVBD),
     "rigid_body_contact_buffer_size": NoEffect(_RIGID_BUFFERS),
-    "rigid_body_particle_contact_buffer_size": NoEffect(_RIGID_BUFFERS),
+    "rigid_body_particle_contact_buffer_size": NoEffect(
+        "per-body soft-contact list capacity; newton_vbd keeps no per-body lists (every contact acts): it only "
+        "sets when body_particle_contact_overflow_max reports Newton's overflow"
+    ),
     "rigid_soft_contact_use_log_barrier": Unsupported(
         "makes, when True, body-particle normal contact a C2 log barrier instead of a quadratic penalty",
         "keep False (newton_vbd's particle-shape contact is a quadratic penalty with stiffness soft_contact_ke)",
@@ -387,6 +393,90 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
     ),
 }
 """Every keyword of Newton 1.8's ``SolverVBD.__init__`` (bar ``model``), once."""
+
+
+# ---------------------------------------------------------------- deprecations
+
+LEGACY_AVBD_CONTROLS = (
+    "rigid_avbd_beta",
+    "rigid_avbd_linear_beta",
+    "rigid_avbd_angular_beta",
+    "rigid_contact_hard",
+    "rigid_contact_k_start",
+    "rigid_joint_linear_k_start",
+    "rigid_joint_angular_k_start",
+)
+"""Newton 1.6's deprecated penalty-ramp / hard-contact keywords: any value but None warns."""
+
+DEPRECATED = {
+    "particle_self_contact_radius": (
+        "particle_self_contact_radius is deprecated; use particle_self_contact_margin (interaction distance) and "
+        "particle_self_contact_gap (extra detection reach, query radius = margin + gap) instead. With radius set, "
+        "particle_self_contact_margin keeps its legacy meaning (detection query radius)."
+    ),
+    "particle_self_contact_margin": (
+        "particle_self_contact_margin without particle_self_contact_gap retains its deprecated meaning as the "
+        "detection query radius; pass particle_self_contact_gap explicitly to use particle_self_contact_margin as "
+        "the interaction distance."
+    ),
+    "particle_collision_detection_interval": (
+        "particle_collision_detection_interval is deprecated; use the self-contact slot of collision_frequency / "
+        "collision_frequency_type instead (PRE_INIT ~ interval < 0, PRE_POST_INIT ~ interval == 0, "
+        "ITERATIONS ~ interval >= 1)."
+    ),
+    "particle_conservative_bound_relaxation": (
+        "particle_conservative_bound_relaxation is deprecated and overrides dat_conservative_bound_relaxation; "
+        "pass only dat_conservative_bound_relaxation."
+    ),
+    "joint_is_hard": (
+        "model.vbd.joint_is_hard (per-slot joint hard/soft mode) is deprecated as of Newton 1.6 and will be removed "
+        "with the legacy path; it has no effect in newton_vbd (nor under Newton's compliant ALM)."
+    ),
+    "set_joint_constraint_mode": (
+        "SolverVBD.set_joint_constraint_mode (per-slot joint hard/soft mode) is deprecated as of Newton 1.6 and "
+        "will be removed with the legacy path; it has no effect in newton_vbd (nor under Newton's compliant ALM)."
+    ),
+}
+"""The NewtonDeprecationWarning text of each deprecated Newton keyword, scene attribute and method: Newton's
+own wording (tests match it), plus what newton_vbd does with it."""
+
+
+def deprecations(model, given: Mapping[str, Any]) -> list[str]:
+    """The ``NewtonDeprecationWarning`` messages Newton's SolverVBD emits for keywords ``given`` on ``model``,
+    in its order. ``SolverVBD.__init__`` warns them once everything is validated, as Newton's does (a warning
+    raised as an error must not hide a ``ValueError``).
+
+    Raises ``ValueError`` for ``model.vbd.joint_is_hard`` values other than 0 and 1, as Newton's does.
+    """
+    messages = []
+    if given.get("particle_self_contact_radius") is not None:
+        messages.append(DEPRECATED["particle_self_contact_radius"])
+    elif given.get("particle_self_contact_margin") is not None and given.get("particle_self_contact_gap") is None:
+        messages.append(DEPRECATED["particle_self_contact_margin"])
+    for name in ("particle_collision_detection_interval", "particle_conservative_bound_relaxation"):
+        if given.get(name) is not None:
+            messages.append(DEPRECATED[name])
+    is_hard = getattr(getattr(model, "vbd", None), "joint_is_hard", None)
+    if (
+        is_hard is not None
+        and model.joint_count
+        and model.body_count
+        and not given.get("integrate_with_external_rigid_solver")
+    ):
+        values = is_hard.numpy()
+        if not ((values == 0) | (values == 1)).all():
+            raise ValueError("model.vbd.joint_is_hard values must be 0 (soft) or 1 (hard)")
+        if (values == 0).any():  # an authored soft slot: all-hard is Newton's untouched default
+            messages.append(DEPRECATED["joint_is_hard"])
+    # (rigid_compliant_alm=False, which Newton lists first here, raises in translate(): Unsupported.)
+    legacy = [name for name in LEGACY_AVBD_CONTROLS if given.get(name) is not None]
+    if legacy:
+        messages.append(
+            f"VBD options {', '.join(legacy)} are deprecated as of Newton 1.6 and will be removed in a future "
+            "release. Omit these options and author fixed finite material stiffness (newton_vbd ignores them: its "
+            "joints and contacts are fixed-stiffness potentials)."
+        )
+    return messages
 
 
 # ---------------------------------------------------------------- applying it
@@ -456,6 +546,15 @@ def split(model, kwargs: Mapping[str, Any]) -> Translation:
             f"{sorted(newton_kwargs)}; pass one or the other"
         )
     return Translation({**translated.overrides, **ours}, translated.solver_base)
+
+
+def body_particle_list_capacity(model, kwargs: Mapping[str, Any]) -> int:
+    """Newton's per-body soft-contact list length, as its SolverVBD sizes it: the keyword
+    ``rigid_body_particle_contact_buffer_size`` (default 256), 0 without shapes or particles.
+    ``body_particle_contact_overflow_max`` reports counts beyond it; newton_vbd drops none."""
+    if not (model.shape_count and model.particle_count):
+        return 0
+    return int(kwargs.get("rigid_body_particle_contact_buffer_size", NEWTON_BODY_PARTICLE_BUFFER))
 
 
 def register_newton_attributes(builder) -> None:

@@ -16,9 +16,11 @@ Everything else is a named call into the module that owns it.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import warp as wp
-from newton import Contacts, Control, Model, ModelFlags, State, StateFlags
+from newton import Contacts, Control, Model, ModelFlags, NewtonDeprecationWarning, State, StateFlags
 from newton.solvers import SolverBase
 from newton.solvers.experimental.coupled import CouplingInterface
 
@@ -26,7 +28,7 @@ from . import newton_compat, usd
 from ._newton_private import owned_pipeline_contacts
 from .adaptive import AdaptiveStep
 from .config import VBDConfig
-from .coupling import SoftRigidCoupling, shape_contact_wrenches
+from .coupling import SoftRigidCoupling, proxy_particle_shape_forces, shape_contact_wrenches
 from .particles import ParticleSystem
 from .rigid.system import RigidSystem
 from .tearing import Tearing
@@ -70,6 +72,8 @@ class SolverVBD(SolverBase, CouplingInterface):
 
     def __init__(self, model: Model, config: VBDConfig | None = None, **overrides):
         # Newton SolverVBD keywords → VBDConfig overrides and SolverBase arguments (newton_compat).
+        list_capacity = newton_compat.body_particle_list_capacity(model, overrides)
+        deprecated = newton_compat.deprecations(model, overrides)
         overrides, solver_base = newton_compat.split(model, overrides)
         newton_compat.check_scene(model)
         super().__init__(model, **solver_base)
@@ -88,6 +92,10 @@ class SolverVBD(SolverBase, CouplingInterface):
         self.coupling = self._soft_rigid_coupling()
         # Newton's SolverVBD.body_particle_contact_counts: this step's soft contacts on each dynamic body.
         self.body_particle_contact_counts = wp.zeros(model.body_count, dtype=wp.int32, device=model.device)
+        # ... and body_particle_contact_overflow_max: the largest of them past Newton's per-body list length
+        # (rigid_body_particle_contact_buffer_size), 0 when none is; ours keeps every contact either way.
+        self.body_particle_contact_overflow_max = wp.zeros(1, dtype=wp.int32, device=model.device)
+        self._body_particle_list_capacity = list_capacity
         self.adaptive = None
         if cfg.tolerance is not None:
             if self.particles is None:
@@ -96,6 +104,9 @@ class SolverVBD(SolverBase, CouplingInterface):
             if self.rigid:
                 histories += [self.rigid._v_history, self.rigid._history_valid]
             self.adaptive = AdaptiveStep(model, cfg, self.particles, histories)
+        # Newton's deprecated keywords and scene attributes warn as in Newton: last, once all is validated.
+        for message in deprecated:
+            warnings.warn(message, NewtonDeprecationWarning, stacklevel=2)
 
     def _soft_rigid_coupling(self) -> SoftRigidCoupling | None:
         """Two-way coupling when particle–shape contacts can touch solved (dynamic) bodies, else None."""
@@ -190,7 +201,12 @@ class SolverVBD(SolverBase, CouplingInterface):
         """One implicit-Euler step of size ``dt``: initialize, the sweeps, finalize."""
         particles, rigid = self.particles, self.rigid
         if self.coupling and contacts is not None:
-            self.coupling.count_contacts(contacts, self.body_particle_contact_counts)
+            self.coupling.count_contacts(
+                contacts,
+                self._body_particle_list_capacity,
+                self.body_particle_contact_counts,
+                self.body_particle_contact_overflow_max,
+            )
         if rigid:
             rigid.initialize(state_in, state_out, contacts, dt, control)
         if particles:
@@ -276,6 +292,53 @@ class SolverVBD(SolverBase, CouplingInterface):
         a world ``reset`` starts a new history. ``dt = 0`` (a reset distributing state) changes nothing."""
         if self.rigid and int(flags) & int(StateFlags.BODY_Q) and dt > 0.0:
             self.rigid.absorb_pose_updates(state, dt, iteration_restart)
+
+    def coupling_harvest_proxy_particle_forces(
+        self,
+        particle_local_to_proxy_global: wp.array,
+        out_particle_f: wp.array,
+        *,
+        particle_qd_before: wp.array,
+        state: State,
+        state_out: State,
+        contacts: Contacts | None,
+        dt: float,
+    ) -> None:
+        """Newton's hook: the contact forces on proxy particles from dynamic, non-proxy bodies (Newton's
+        SolverVBD harvests contact forces, not momentum change, so what the destination solve adds
+        against proxies or static shapes is not fed back).
+
+        Each particle–shape contact of the last (sub)step is evaluated by the solve's force law at the
+        solved pose ``state_out``, its damping and friction over the whole coupled step from ``state``
+        (the entry's step start) and ``dt``, as Newton's; a sub-stepped entry thus reports the reaction
+        at its end, not its average. Self-contact forces on proxy particles are not harvested (Newton's
+        are).
+        """
+        del particle_qd_before, contacts
+        out_particle_f.zero_()
+        stage = self.particles.contacts if self.particles else None
+        if stage is None or not stage.flags.shapes or particle_local_to_proxy_global.shape[0] == 0:
+            return
+        model = self.model
+        no_bodies = stage._no_bodies_q
+        wp.launch(
+            proxy_particle_shape_forces,
+            dim=stage.data.shapes.point.shape[0],
+            inputs=[
+                model.particle_flags,
+                model.body_flags,
+                model.body_inv_mass,
+                particle_local_to_proxy_global,
+                stage.data,
+                state.particle_q,
+                state.body_q if model.body_count else no_bodies,
+                state_out.particle_q,
+                state_out.body_q if model.body_count else no_bodies,
+                dt,
+            ],
+            outputs=[out_particle_f],
+            device=self.device,
+        )
 
     def coupling_supports_full_surface_soft_contacts(self) -> bool:
         """Edge and face soft contacts (``enable_rigid_soft_full_surface_contact``) are consumed,
@@ -397,3 +460,22 @@ class SolverVBD(SolverBase, CouplingInterface):
         the ``Contacts`` it is given, which is what reusing them amounts to when they were not
         collided again.
         """
+
+    _joint_mode_warned = False
+
+    def set_joint_constraint_mode(self, joint_index: int, hard: bool, slot: int | None = None) -> None:
+        """Accepted for Newton's deprecated ``SolverVBD.set_joint_constraint_mode``; warns (once per solver, as
+        Newton's does) and changes nothing.
+
+        It selects hard or soft mode per joint slot on Newton's legacy AVBD path and has no effect under
+        Newton's compliant formulation, which is the one newton_vbd has.
+
+        Raises:
+            ValueError: ``joint_index`` out of range.
+        """
+        del hard, slot
+        if not self._joint_mode_warned:
+            warnings.warn(newton_compat.DEPRECATED["set_joint_constraint_mode"], NewtonDeprecationWarning, stacklevel=2)
+            self._joint_mode_warned = True
+        if not 0 <= joint_index < self.model.joint_count:
+            raise ValueError(f"joint_index={joint_index} out of range [0, {self.model.joint_count})")

@@ -2,6 +2,7 @@
 
 import inspect
 import math
+import warnings
 from pathlib import Path
 
 import newton
@@ -201,7 +202,8 @@ def test_no_effect_keywords_leave_the_config_alone(cloth):
         deterministic=wp.DeterministicMode.GPU_TO_GPU,
     )
     assert newton_compat.translate(cloth, values).overrides == {}
-    assert newton_vbd.SolverVBD(cloth, **values).config == newton_vbd.SolverVBD(cloth).config
+    with pytest.warns(newton.NewtonDeprecationWarning, match="rigid_avbd_beta"):  # as Newton's
+        assert newton_vbd.SolverVBD(cloth, **values).config == newton_vbd.SolverVBD(cloth).config
 
 
 @pytest.mark.parametrize(
@@ -221,6 +223,62 @@ def test_unsupported_physics_raises_with_the_alternative(cloth, name, value, say
     ) as error:
         newton_vbd.SolverVBD(cloth, **{name: value})
     assert says in str(error.value)
+
+
+DEPRECATED_KEYWORDS = [
+    ({"particle_self_contact_radius": 0.01}, "particle_self_contact_radius is deprecated"),
+    ({"particle_self_contact_margin": 0.3}, "margin without particle_self_contact_gap retains its deprecated"),
+    ({"particle_collision_detection_interval": 2}, "particle_collision_detection_interval is deprecated"),
+    ({"particle_conservative_bound_relaxation": 0.5}, "particle_conservative_bound_relaxation is deprecated"),
+    ({"rigid_avbd_beta": 0.0}, "VBD options rigid_avbd_beta are deprecated as of Newton 1.6"),
+    ({"rigid_contact_hard": False, "rigid_joint_angular_k_start": 10.0}, "rigid_contact_hard, rigid_joint_angular"),
+    ({"rigid_avbd_linear_beta": 1.0, "rigid_avbd_angular_beta": 1.0}, "rigid_avbd_linear_beta, rigid_avbd_angular"),
+    ({"rigid_contact_k_start": 1e2, "rigid_joint_linear_k_start": 1e2}, "rigid_contact_k_start, rigid_joint_linear"),
+]
+
+
+@pytest.mark.parametrize(("kwargs", "says"), DEPRECATED_KEYWORDS)
+def test_deprecated_keywords_warn_as_newtons(cloth, kwargs, says):
+    """Where Newton's SolverVBD emits a NewtonDeprecationWarning for a keyword, ours emits one with its
+    wording (the patterns of Newton's own tests and messages), pointing at the caller's line."""
+    with pytest.warns(newton.NewtonDeprecationWarning, match=says) as record:
+        newton_vbd.SolverVBD(cloth, **kwargs)
+    assert [w.filename for w in record if issubclass(w.category, DeprecationWarning)] == [__file__]
+
+
+def test_current_keywords_do_not_warn(cloth):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        newton_vbd.SolverVBD(
+            cloth, particle_enable_self_contact=True, particle_self_contact_margin=0.01, particle_self_contact_gap=0.005
+        )
+
+
+def _jointed_bodies(joint_is_hard: int):
+    b = newton.ModelBuilder()
+    newton_vbd.SolverVBD.register_custom_attributes(b)
+    for _ in range(2):
+        b.add_body(mass=1.0, inertia=wp.mat33(np.eye(3)))
+    b.add_joint_fixed(parent=0, child=1, custom_attributes={"vbd:joint_is_hard": joint_is_hard})
+    return b.finalize("cpu")
+
+
+def test_authored_soft_joint_slot_and_joint_mode_setter_warn_as_newtons():
+    """``model.vbd.joint_is_hard`` with a soft (0) slot warns, as in Newton (the all-hard default does not);
+    ``set_joint_constraint_mode`` warns once per solver and checks the index; neither changes the step."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        newton_vbd.SolverVBD(_jointed_bodies(1))
+    with pytest.warns(newton.NewtonDeprecationWarning, match=r"model\.vbd\.joint_is_hard .* deprecated"):
+        newton_vbd.SolverVBD(_jointed_bodies(0))
+    solver = newton_vbd.SolverVBD(_jointed_bodies(1))
+    with pytest.warns(newton.NewtonDeprecationWarning, match="set_joint_constraint_mode .* is deprecated"):
+        solver.set_joint_constraint_mode(2, hard=False)  # the bodies' free joints are 0 and 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        solver.set_joint_constraint_mode(0, hard=True)  # once per solver
+        with pytest.raises(ValueError, match="joint_index=3 out of range"):
+            solver.set_joint_constraint_mode(3, hard=True)
 
 
 def test_field_set_twice_raises(cloth):

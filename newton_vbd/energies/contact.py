@@ -152,6 +152,22 @@ def shape_contact_point_force_hessian(
 
 
 @wp.func
+def shape_contact_particle_force(
+    slot: int, x: wp.vec3, dx: wp.vec3, shape_point: wp.vec3, shape_move: wp.vec3, data: ContactData, dt: float
+) -> wp.vec3:
+    """The force on a particle at ``x`` that moved by ``dx`` over a step of size ``dt``, from slot ``slot``'s
+    shape (normal, material) at ``shape_point``, which moved by ``shape_move``: the solve's force law over
+    another history than the slot's own step (a coupler's whole step, evaluated after it)."""
+    shapes = data.shapes
+    n = shapes.normal[slot]
+    d = shapes.material[slot][3] - wp.dot(n, x - shape_point)
+    if d <= 0.0:
+        return wp.vec3(0.0)
+    f, _h = _response(d, n, dx - shape_move, shapes.material[slot], data.friction_epsilon * dt, dt, 1.0, 1.0)
+    return f
+
+
+@wp.func
 def shape_contact_force_hessian(
     slot: int, corner: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: ContactData, dt: float
 ):
