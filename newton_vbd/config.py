@@ -276,6 +276,13 @@ class VBDConfig:
     """Per vertex, the pairs it takes part in as a triangle corner, and as an edge endpoint (one
     list each; a vertex of k triangles and edges can see up to k · ``self_contact_capacity``)."""
 
+    self_contact_truncation: float | None = None
+    """Newton's penetration-free self-contact bound (Divide-and-Truncate) with relaxation γ ∈ (0, 1):
+    after the initial guess and each color, every detected pair may close at most ½ γ of its gap
+    since the step start, and no particle moves more than ½ γ ``self_contact_margin`` in a step
+    (:mod:`newton_vbd.truncation`). Not an energy: it trades the step's minimizer for bounded
+    approach speeds. ``None`` (ours): off; Newton's keywords turn it on with γ = 0.85."""
+
     collision_interval: int = 5
     """Re-run (continuous, swept) self-contact detection every this many iterations (Algorithm 1,
     line 5); 0 detects only at the step start (line 2)."""
@@ -383,6 +390,9 @@ class VBDConfig:
         count("self_contact_capacity", 1)
         count("self_contact_corner_capacity", 1)
         count("collision_interval", 0)
+        gamma = self.self_contact_truncation
+        if gamma is not None and not (isinstance(gamma, (int, float)) and 0.0 < gamma < 1.0):
+            raise ValueError(f"VBDConfig.self_contact_truncation must be None or in (0, 1), got {gamma!r}")
         if not isinstance(self.self_contact, bool):
             raise ValueError(f"VBDConfig.self_contact must be a bool, got {self.self_contact!r}")
         if self.self_contact_margin < self.self_contact_radius:

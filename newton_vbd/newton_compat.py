@@ -43,6 +43,9 @@ NEWTON_VERTEX_BUFFER, NEWTON_EDGE_BUFFER = 32, 64
 NEWTON_BODY_PARTICLE_BUFFER = 256
 """Newton's default per-body soft-contact list capacity (``rigid_body_particle_contact_buffer_size``)."""
 
+NEWTON_DAT_RELAXATION = 0.85
+"""Newton's default ``dat_conservative_bound_relaxation`` γ (newton_vbd.truncation)."""
+
 CORNERS_PER_PAIR_SLOT = 6
 """``self_contact_corner_capacity`` per ``self_contact_capacity`` slot (96 / 16, VBDConfig's
 defaults): a triangle-mesh vertex is a corner of about six triangles."""
@@ -139,7 +142,20 @@ def _self_contact(given, model) -> dict:
     interval = _self_contact_interval(given, enabled)
     if interval is not None:
         out["collision_interval"] = interval
+    gamma = _dat_relaxation(given)
+    if enabled:  # Newton's self-contact is penetration-free: its DAT bound comes with it
+        out["self_contact_truncation"] = gamma
     return out
+
+
+def _dat_relaxation(given) -> float:
+    """Newton's DAT relaxation γ: the deprecated particle-only name overrides the shared one (Newton's rule)."""
+    gamma = given.get("particle_conservative_bound_relaxation")
+    if gamma is None:
+        gamma = given.get("dat_conservative_bound_relaxation", NEWTON_DAT_RELAXATION)
+    if not 0.0 < gamma < 1.0:
+        raise ValueError(f"dat_conservative_bound_relaxation must be in (0, 1), got {gamma}")
+    return float(gamma)
 
 
 def _self_contact_distances(radius, margin, gap, enabled: bool) -> tuple[float, float]:
@@ -271,7 +287,11 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
         "iterations", _iterations, "sweeps per step; None: the scene's newton:maxSolverIterations, else ours"
     ),
     "friction_epsilon": Converts("friction_epsilon", _friction_epsilon, "same meaning (slip speed [m/s])"),
-    "dat_conservative_bound_relaxation": NoEffect(_DAT),
+    "dat_conservative_bound_relaxation": Converts(
+        "self_contact_truncation",
+        _self_contact,
+        "γ of Newton's self-contact DAT bound, on with particle_enable_self_contact (default 0.85)",
+    ),
     "integrate_with_external_rigid_solver": Converts(
         "external_rigid_bodies",
         lambda given, model: {"external_rigid_bodies": bool(given["integrate_with_external_rigid_solver"])},
@@ -279,7 +299,7 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
     ),
     # ---- particles: self-contact (one converter reads the whole group)
     "particle_enable_self_contact": Converts(
-        "self_contact", _self_contact, "switch; also Newton's default distances (0.2 m) and schedule"
+        "self_contact", _self_contact, "switch; also Newton's default distances (0.2 m), schedule and DAT bound"
     ),
     "particle_self_contact_radius": Converts(
         "self_contact_radius", _self_contact, "legacy: interaction distance (margin is then the query radius)"
@@ -290,7 +310,9 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
     "particle_self_contact_gap": Converts(
         "self_contact_margin", _self_contact, "self_contact_margin = margin + gap (detection reach)"
     ),
-    "particle_conservative_bound_relaxation": NoEffect(_DAT),
+    "particle_conservative_bound_relaxation": Converts(
+        "self_contact_truncation", _self_contact, "deprecated: overrides dat_conservative_bound_relaxation"
+    ),
     "particle_vertex_contact_buffer_size": Converts(
         "self_contact_capacity", _self_contact, "max(vertex, edge) buffer; corner capacity 6x"
     ),

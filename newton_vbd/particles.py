@@ -49,6 +49,7 @@ from .integrate import (
 )
 from .particle_solve import make_block_solve_kernel, make_lane_block_solve_kernel, scene_kinds
 from .topology import ElementTopology, active_elements, build_adjacency, validate_model
+from .truncation import SelfContactTruncation
 from .types import Adjacency, ElementFlags, Elements
 
 _SOFT_COUPLINGS = ("springs", "bending")  # what ModelBuilder.color() leaves out by default
@@ -112,6 +113,13 @@ class ParticleSystem:
         # conditional launch), and the iterations it took.
         self.iterating = wp.ones(1, dtype=wp.int32, device=device)
         self.used = wp.zeros(1, dtype=wp.int32, device=device)
+        # Newton's penetration-free self-contact bound (opt-in, newton_vbd.truncation).
+        surface = self.contacts.surface
+        self.truncation = (
+            SelfContactTruncation(surface, config.self_contact_truncation, config.self_contact_margin, n, device)
+            if surface is not None and config.self_contact_truncation is not None
+            else None
+        )
 
     # ---------------------------------------------------------------- setup
 
@@ -173,6 +181,7 @@ class ParticleSystem:
         self.predict_and_initialize(state_in, state_out, dt)
         external = self.config.external_rigid_bodies and self.model.body_count
         self.contacts.begin_step(contacts, state_in, state_out.particle_q, dt, state_out.body_q if external else None)
+        self._truncate(state_in, state_out)
         if self.tolerance is not None:
             self.iterating.fill_(1)
             self.used.zero_()
@@ -184,10 +193,13 @@ class ParticleSystem:
         self.contacts.redetect(n, state_in, state_out.particle_q)
         for color in range(len(self.color_groups)):
             self._solve_color(color, state_in, state_out, dt, row=n + 1)
+            self._truncate(state_in, state_out)
         if self.coarse is not None:
             self.coarse.sweep(self, state_in, state_out, dt)
         if self._omegas is not None:
             self._accelerate(n, state_in, state_out)
+        if self.coarse is not None or self._omegas is not None:
+            self._truncate(state_in, state_out)
         if not self._sweep_residual:  # else the sweep has summed row n + 1 (the iterate it started from)
             self.record_convergence(n + 1, state_in, state_out, dt)
         if self.tolerance is not None:
@@ -210,6 +222,10 @@ class ParticleSystem:
         )
 
     # ---------------------------------------------------------------- kernels of a phase
+
+    def _truncate(self, state_in: State, state_out: State) -> None:
+        if self.truncation is not None:
+            self.truncation.apply(state_in.particle_q, state_out.particle_q, self._d)
 
     def predict_and_initialize(self, state_in: State, state_out: State, dt: float) -> None:
         model = self.model

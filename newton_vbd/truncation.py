@@ -1,0 +1,177 @@
+"""Newton's penetration-free self-contact bound (Divide-and-Truncate, DAT): opt-in, for the drop-in.
+
+Newton's SolverVBD keeps self-contact penetration-free by truncating each particle's displacement
+d = x − xᵗ since the detection (the step start here) after the initial guess and after every
+color's solve:
+
+* planar: for each detected vertex–triangle or edge–edge pair, at distance s at xᵗ with normal
+  n (from the triangle / second edge towards the vertex / first edge), a plane halfway divides the
+  two sides, and each corner of the pair may approach it by at most ½ γ s; a corner whose
+  approach (−n·d on the first side, n·d on the other) exceeds that gets the factor
+  t = ½ γ s / approach (the smallest over its pairs), d ← t d;
+* isotropic: |d| ≤ ½ γ r_q, r_q the detection distance (``self_contact_margin``), so no particle
+  outruns the detection.
+
+So pairs never close more than γ of their gap per step, and the approach speed a stack of cloth
+layers can build up, and store in its contacts, is bounded: without it the 10 sweeps of a step
+do not stop a falling stack of 52 stiff cards (Newton's cloth_poker_cards), which then bounces
+back up. The truncation gives up part of the approach each step (it is not an energy: the
+step's result is no longer the minimizer of G), which is why newton_vbd's own self-contact keeps
+it off (``VBDConfig.self_contact_truncation = None``); the Newton keyword translation turns it on
+with Newton's γ (``dat_conservative_bound_relaxation``, default 0.85).
+"""
+
+import warp as wp
+
+from .geometry import ee_signed_distance, vt_signed_distance
+from .types import MODULE_OPTIONS, SelfContactData
+
+wp.set_module_options(MODULE_OPTIONS)
+
+
+MIN_SHARE = 0.05
+"""Each side of a pair keeps at least this fraction of the gap (as Newton's DAT plane placement)."""
+
+
+@wp.func
+def _plane_offset(gap: float, approach_pos: float, approach_neg: float) -> float:
+    """Distance of the division plane from the negative side's support: the gap split in proportion to
+    how far each side moves towards the other (a side that stays or recedes gets the least share)."""
+    share = float(0.5)
+    total = approach_pos + approach_neg
+    if total > 0.0:
+        share = wp.clamp(approach_neg / total, MIN_SHARE, 1.0 - MIN_SHARE)
+    return share * gap
+
+
+@wp.func
+def _truncate_corner(t_out: wp.array[float], v: int, clearance: float, approach: float, gamma: float):
+    """Shrink vertex v's factor so that it stops short of the plane: ``clearance`` [m] its distance to the
+    plane at xᵗ (negative: on the wrong side), ``approach`` [m] its displacement towards it."""
+    if approach <= 0.0:
+        return
+    if clearance <= 0.0:
+        wp.atomic_min(t_out, v, 0.0)
+    elif approach > clearance:
+        wp.atomic_min(t_out, v, gamma * clearance / approach)
+
+
+@wp.kernel
+def truncate_vertex_triangle(
+    data: SelfContactData,
+    gamma: float,
+    # State in (xᵗ, the displacements since):
+    x_ref: wp.array[wp.vec3],
+    d: wp.array[wp.vec3],
+    # Out:
+    t_out: wp.array[float],
+):
+    slot = wp.tid()
+    v = slot // data.vt_capacity
+    if slot - v * data.vt_capacity >= wp.min(data.vt_count[v], data.vt_capacity):
+        return
+    tri = data.vt_triangle[slot]
+    a = data.triangles[tri, 0]
+    b = data.triangles[tri, 1]
+    c = data.triangles[tri, 2]
+    gap, n, w = vt_signed_distance(x_ref[v], x_ref[a], x_ref[b], x_ref[c], data.vt_side[slot])
+    # n points from the triangle (negative side) to the vertex (positive side).
+    support = w[0] * x_ref[a] + w[1] * x_ref[b] + w[2] * x_ref[c]
+    approach_v = -wp.dot(n, d[v])
+    approach_t = wp.max(wp.max(wp.dot(n, d[a]), wp.dot(n, d[b])), wp.max(wp.dot(n, d[c]), 0.0))
+    plane = support + _plane_offset(wp.max(gap, 0.0), wp.max(approach_v, 0.0), approach_t) * n
+    _truncate_corner(t_out, v, wp.dot(n, x_ref[v] - plane), approach_v, gamma)
+    _truncate_corner(t_out, a, wp.dot(n, plane - x_ref[a]), wp.dot(n, d[a]), gamma)
+    _truncate_corner(t_out, b, wp.dot(n, plane - x_ref[b]), wp.dot(n, d[b]), gamma)
+    _truncate_corner(t_out, c, wp.dot(n, plane - x_ref[c]), wp.dot(n, d[c]), gamma)
+
+
+@wp.kernel
+def truncate_edge_edge(
+    data: SelfContactData,
+    gamma: float,
+    # State in:
+    x_ref: wp.array[wp.vec3],
+    d: wp.array[wp.vec3],
+    # Out:
+    t_out: wp.array[float],
+):
+    slot = wp.tid()
+    e = slot // data.ee_capacity
+    if slot - e * data.ee_capacity >= wp.min(data.ee_count[e], data.ee_capacity):
+        return
+    f = data.ee_edge[slot]
+    p0 = data.edges[e, 0]
+    p1 = data.edges[e, 1]
+    q0 = data.edges[f, 0]
+    q1 = data.edges[f, 1]
+    gap, n, st = ee_signed_distance(x_ref[p0], x_ref[p1], x_ref[q0], x_ref[q1], data.ee_side[slot])
+    # n points from edge q (negative side) to edge p (positive side).
+    support = x_ref[q0] + st[1] * (x_ref[q1] - x_ref[q0])
+    approach_p = wp.max(wp.max(-wp.dot(n, d[p0]), -wp.dot(n, d[p1])), 0.0)
+    approach_q = wp.max(wp.max(wp.dot(n, d[q0]), wp.dot(n, d[q1])), 0.0)
+    plane = support + _plane_offset(wp.max(gap, 0.0), approach_p, approach_q) * n
+    _truncate_corner(t_out, p0, wp.dot(n, x_ref[p0] - plane), -wp.dot(n, d[p0]), gamma)
+    _truncate_corner(t_out, p1, wp.dot(n, x_ref[p1] - plane), -wp.dot(n, d[p1]), gamma)
+    _truncate_corner(t_out, q0, wp.dot(n, plane - x_ref[q0]), wp.dot(n, d[q0]), gamma)
+    _truncate_corner(t_out, q1, wp.dot(n, plane - x_ref[q1]), wp.dot(n, d[q1]), gamma)
+
+
+@wp.kernel
+def apply_truncation(
+    x_ref: wp.array[wp.vec3],
+    max_displacement: float,
+    # In / out:
+    t: wp.array[float],
+    x: wp.array[wp.vec3],
+    d: wp.array[wp.vec3],
+):
+    """d ← t d, then |d| ≤ max_displacement; x = xᵗ + d; t reset to 1 for the next pass."""
+    i = wp.tid()
+    di = d[i]
+    changed = False
+    if t[i] < 1.0:
+        di = t[i] * di
+        changed = True
+    length = wp.length(di)
+    if length > max_displacement:
+        di = di * (max_displacement / length)
+        changed = True
+    t[i] = 1.0
+    if changed:  # untouched entries keep their bits
+        d[i] = di
+        x[i] = x_ref[i] + di
+
+
+class SelfContactTruncation:
+    """The DAT bound of one particle system: ``apply`` after each update of the iterate."""
+
+    def __init__(self, surface, gamma: float, query_radius: float, particle_count: int, device):
+        self.surface, self.gamma, self.device = surface, float(gamma), device
+        self.max_displacement = 0.5 * self.gamma * float(query_radius)
+        self.t = wp.ones(particle_count, dtype=float, device=device)
+
+    def apply(self, x_ref: wp.array, x: wp.array, d: wp.array) -> None:
+        """Truncate the displacements ``d = x − x_ref`` (and ``x``) against the detected pairs."""
+        data, device = self.surface.data, self.device
+        wp.launch(
+            truncate_vertex_triangle,
+            dim=data.vt_triangle.shape[0],
+            inputs=[data, self.gamma, x_ref, d],
+            outputs=[self.t],
+            device=device,
+        )
+        wp.launch(
+            truncate_edge_edge,
+            dim=data.ee_edge.shape[0],
+            inputs=[data, self.gamma, x_ref, d],
+            outputs=[self.t],
+            device=device,
+        )
+        wp.launch(
+            apply_truncation,
+            dim=x.shape[0],
+            inputs=[x_ref, self.max_displacement],
+            outputs=[self.t, x, d],
+            device=device,
+        )
