@@ -290,8 +290,26 @@ class SolverVBD(SolverBase, CouplingInterface):
         """Newton's coupler wrote ``state`` (Newton's hook): a body pose written since the last step is
         motion of the coming one, as in Newton's SolverVBD (:meth:`RigidSystem.absorb_pose_updates`);
         a world ``reset`` starts a new history. ``dt = 0`` (a reset distributing state) changes nothing."""
+        if self._restart_history and dt > 0.0:  # the adaptive guess's history: the first pass's again
+            for saved, live in self._restart_history:
+                if iteration_restart:
+                    wp.copy(live, saved)
+                else:
+                    wp.copy(saved, live)
         if self.rigid and int(flags) & int(StateFlags.BODY_Q) and dt > 0.0:
             self.rigid.absorb_pose_updates(state, dt, iteration_restart)
+
+    _restart_history: list | None = None
+
+    def coupling_notify_iteration_restarts(self, enabled: bool) -> None:
+        """Newton's hook: a coupler (ADMM) may solve each step again from the same input. The adaptive
+        initial guess reads the velocity history the last step left; a restarted pass then reads the
+        first pass's (saved by it in :meth:`coupling_notify_input_state_update`), so passes agree."""
+        self._restart_history = None
+        if enabled:
+            systems = [s for s in (self.particles, self.rigid) if s is not None]
+            live = [a for s in systems for a in (s._v_history, s._history_valid)]
+            self._restart_history = [(wp.empty_like(a), a) for a in live]
 
     def coupling_harvest_proxy_particle_forces(
         self,

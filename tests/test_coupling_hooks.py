@@ -75,3 +75,21 @@ def test_proxy_particle_harvest_is_the_contact_force_at_the_solved_pose():
     harvested = out.numpy()
     np.testing.assert_allclose(harvested[1], [0.0, 0.0, ke * depth], rtol=1e-4)
     np.testing.assert_array_equal(harvested[0], [0.0, 0.0, 0.0])
+
+
+def test_restarted_pass_repeats_the_first_pass_bitwise():
+    """A coupler that solves a step again from the same input (ADMM's outer loop: Newton's
+    ``iteration_restart``) gets the first pass's result: the adaptive guess reads the history the
+    step started with, not the one the first pass left."""
+    model = _particles_on_plate(3, gravity=-9.81)
+    solver = newton_vbd.SolverVBD(model, iterations=2)
+    solver.coupling_notify_iteration_restarts(True)
+    s0, s1, contacts = _step(model, solver)  # a first step: a velocity history to read
+    s0.assign(s1)
+    results = []
+    for restart in (False, True, True):
+        solver.coupling_notify_input_state_update(s0, newton.StateFlags.PARTICLE_Q, iteration_restart=restart, dt=DT)
+        solver.step(s0, s1, None, contacts, DT)
+        results.append(s1.particle_q.numpy().copy())
+    np.testing.assert_array_equal(results[1], results[0])
+    np.testing.assert_array_equal(results[2], results[0])
