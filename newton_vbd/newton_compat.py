@@ -5,7 +5,7 @@
 * :class:`Converts`: the keyword sets VBDConfig / RigidConfig fields through a converter that
   implements Newton's meaning of it (some keywords are read together, e.g. the self-contact
   distances; a converter shared by several keywords runs once);
-* :class:`NoEffect`: it only tunes Newton's implementation (kernels, DAT truncation, the AVBD
+* :class:`NoEffect`: it only tunes Newton's implementation (kernels, the AVBD
   multiplier schedule, buffer layouts newton_vbd does not have); accepted and ignored;
 * :class:`Unsupported`: it asks for physics newton_vbd does not model; a value other than
   Newton's default raises ``ValueError`` naming the keyword, what it does in Newton and the
@@ -42,9 +42,6 @@ NEWTON_VERTEX_BUFFER, NEWTON_EDGE_BUFFER = 32, 64
 
 NEWTON_BODY_PARTICLE_BUFFER = 256
 """Newton's default per-body soft-contact list capacity (``rigid_body_particle_contact_buffer_size``)."""
-
-NEWTON_DAT_RELAXATION = 0.85
-"""Newton's default ``dat_conservative_bound_relaxation`` γ (newton_vbd.truncation)."""
 
 CORNERS_PER_PAIR_SLOT = 6
 """``self_contact_corner_capacity`` per ``self_contact_capacity`` slot (96 / 16, VBDConfig's
@@ -142,20 +139,9 @@ def _self_contact(given, model) -> dict:
     interval = _self_contact_interval(given, enabled)
     if interval is not None:
         out["collision_interval"] = interval
-    gamma = _dat_relaxation(given)
-    if enabled:  # Newton's self-contact is penetration-free: its DAT bound comes with it
-        out["self_contact_truncation"] = gamma
+    if enabled:  # Newton's self-contact is penetration-free: its DAT bound (γ: dat_relaxation) comes with it
+        out["self_contact_dat"] = True
     return out
-
-
-def _dat_relaxation(given) -> float:
-    """Newton's DAT relaxation γ: the deprecated particle-only name overrides the shared one (Newton's rule)."""
-    gamma = given.get("particle_conservative_bound_relaxation")
-    if gamma is None:
-        gamma = given.get("dat_conservative_bound_relaxation", NEWTON_DAT_RELAXATION)
-    if not 0.0 < gamma < 1.0:
-        raise ValueError(f"dat_conservative_bound_relaxation must be in (0, 1), got {gamma}")
-    return float(gamma)
 
 
 def _self_contact_distances(radius, margin, gap, enabled: bool) -> tuple[float, float]:
@@ -260,6 +246,18 @@ def _no_joint_damping(newton_name: str):
     return convert
 
 
+def _dat_relaxation(given, model) -> dict:
+    """γ of rigid-soft DAT; the deprecated particle-only name overrides it, as in Newton."""
+    value = given.get("particle_conservative_bound_relaxation")
+    if value is None:
+        value = given.get("dat_conservative_bound_relaxation")
+    if value is None:
+        return {}
+    if not (0.0 < value < 1.0):
+        raise ValueError(f"dat_conservative_bound_relaxation must be in (0, 1), got {value}")
+    return {"dat_relaxation": float(value)}
+
+
 def _is(*values):
     return lambda value: any(value is v or value == v for v in values)
 
@@ -270,7 +268,10 @@ def _empty(value) -> bool:
 
 # ---------------------------------------------------------------- the table
 
-_DAT = "Divide-and-Truncate bound; newton_vbd's self-contact is swept detection with per-pair sides, no truncation"
+_DAT_RELAXATION = (
+    "γ of DAT, rigid-soft (rigid_soft_enable_dat) and self-contact (with particle_enable_self_contact: "
+    "self_contact_dat); must be in (0, 1)"
+)
 _AVBD = "the AVBD multiplier / penalty schedule; newton_vbd's joints and contacts are fixed-stiffness potentials"
 _FILTER = (
     "candidate filtering; newton_vbd skips topological neighbours (1-ring) closer than the detection "
@@ -287,11 +288,7 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
         "iterations", _iterations, "sweeps per step; None: the scene's newton:maxSolverIterations, else ours"
     ),
     "friction_epsilon": Converts("friction_epsilon", _friction_epsilon, "same meaning (slip speed [m/s])"),
-    "dat_conservative_bound_relaxation": Converts(
-        "self_contact_truncation",
-        _self_contact,
-        "γ of Newton's self-contact DAT bound, on with particle_enable_self_contact (default 0.85)",
-    ),
+    "dat_conservative_bound_relaxation": Converts("dat_relaxation", _dat_relaxation, _DAT_RELAXATION),
     "integrate_with_external_rigid_solver": Converts(
         "external_rigid_bodies",
         lambda given, model: {"external_rigid_bodies": bool(given["integrate_with_external_rigid_solver"])},
@@ -311,7 +308,7 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
         "self_contact_margin", _self_contact, "self_contact_margin = margin + gap (detection reach)"
     ),
     "particle_conservative_bound_relaxation": Converts(
-        "self_contact_truncation", _self_contact, "deprecated: overrides dat_conservative_bound_relaxation"
+        "dat_relaxation", _dat_relaxation, "deprecated: overrides dat_conservative_bound_relaxation"
     ),
     "particle_vertex_contact_buffer_size": Converts(
         "self_contact_capacity", _self_contact, "max(vertex, edge) buffer; corner capacity 6x"
@@ -392,13 +389,17 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
     "tendon_settle_tol": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
     "tendon_activation_tol": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
     # ---- rigid-soft DAT
-    "rigid_soft_enable_dat": Unsupported(
-        "truncates, when True, rigid and particle motion against per-contact division planes (penetration-free "
-        "rigid-soft contact)",
-        "keep False; newton_vbd resolves rigid-soft contact with penalty forces (raise soft_contact_ke, substep more)",
+    "rigid_soft_enable_dat": Converts(
+        "rigid_soft_dat",
+        lambda given, model: {"rigid_soft_dat": bool(given["rigid_soft_enable_dat"])},
+        "Divide and Truncate: particle and body motion truncated against per-contact division planes "
+        "(newton_vbd.dat); needs an owned collision_pipeline",
+    ),
+    "rigid_soft_dat_use_interval_arithmetic": Unsupported(
+        "certifies, when True, the whole sampled rigid trajectory with interval arithmetic (experimental)",
+        "keep False: newton_vbd samples the rigid trajectory and bisects its first crossing (Newton's default path)",
         _is(False),
     ),
-    "rigid_soft_dat_use_interval_arithmetic": NoEffect(_DAT),
     # ---- kernels
     "deterministic": NoEffect("Warp module options of Newton's atomic-emitting kernels"),
     "enable_fast_math": NoEffect("Warp fast_math of Newton's kernels"),

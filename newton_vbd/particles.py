@@ -116,8 +116,8 @@ class ParticleSystem:
         # Newton's penetration-free self-contact bound (opt-in, newton_vbd.truncation).
         surface = self.contacts.surface
         self.truncation = (
-            SelfContactTruncation(surface, config.self_contact_truncation, config.self_contact_margin, n, device)
-            if surface is not None and config.self_contact_truncation is not None
+            SelfContactTruncation(surface, config.dat_relaxation, config.self_contact_margin, n, device)
+            if surface is not None and config.self_contact_dat
             else None
         )
 
@@ -194,7 +194,7 @@ class ParticleSystem:
         for color in range(len(self.color_groups)):
             self._solve_color(color, state_in, state_out, dt, row=n + 1)
             self._truncate(state_in, state_out)
-        if self.coarse is not None:
+        if self.coarse is not None and (n + 1) % self.config.coarse_interval == 0:
             self.coarse.sweep(self, state_in, state_out, dt)
         if self._omegas is not None:
             self._accelerate(n, state_in, state_out)

@@ -4,11 +4,12 @@ Newton's SolverVBD keeps self-contact penetration-free by truncating each partic
 d = x − xᵗ since the detection (the step start here) after the initial guess and after every
 color's solve:
 
-* planar: for each detected vertex–triangle or edge–edge pair, at distance s at xᵗ with normal
-  n (from the triangle / second edge towards the vertex / first edge), a plane halfway divides the
-  two sides, and each corner of the pair may approach it by at most ½ γ s; a corner whose
-  approach (−n·d on the first side, n·d on the other) exceeds that gets the factor
-  t = ½ γ s / approach (the smallest over its pairs), d ← t d;
+* planar: for each detected vertex–triangle or edge–edge pair, at gap s at xᵗ with normal n
+  (from the triangle / second edge towards the vertex / first edge), a plane divides the two
+  sides, placed so that each side's share of s is in proportion to how far it moves towards the
+  other (at least 5 % each, as Newton's); a corner whose approach (−n·d on the first side, n·d on
+  the other) exceeds its clearance c to the plane gets the factor t = γ c / approach (the
+  smallest over its pairs), d ← t d;
 * isotropic: |d| ≤ ½ γ r_q, r_q the detection distance (``self_contact_margin``), so no particle
   outruns the detection.
 
@@ -17,8 +18,8 @@ layers can build up, and store in its contacts, is bounded: without it the 10 sw
 do not stop a falling stack of 52 stiff cards (Newton's cloth_poker_cards), which then bounces
 back up. The truncation gives up part of the approach each step (it is not an energy: the
 step's result is no longer the minimizer of G), which is why newton_vbd's own self-contact keeps
-it off (``VBDConfig.self_contact_truncation = None``); the Newton keyword translation turns it on
-with Newton's γ (``dat_conservative_bound_relaxation``, default 0.85).
+it off (``VBDConfig.self_contact_dat = False``); Newton's ``particle_enable_self_contact`` turns it on,
+with Newton's γ (``dat_conservative_bound_relaxation`` → ``VBDConfig.dat_relaxation``, default 0.85).
 """
 
 import warp as wp

@@ -185,7 +185,7 @@ def test_translated_keywords_reach_the_config(cloth):
     assert (c.iterations, c.friction_epsilon, c.self_contact, c.line_search) == (3, 1e-2, True, True)
     assert (c.self_contact_radius, c.self_contact_margin) == pytest.approx((0.01, 0.015))
     assert (c.self_contact_capacity, c.self_contact_corner_capacity, c.collision_interval) == (24, 144, 0)
-    assert c.self_contact_truncation == 0.85  # Newton's DAT bound comes with its self-contact
+    assert c.self_contact_dat and c.dat_relaxation == 0.85  # Newton's DAT bound comes with its self-contact
     assert c.rigid.joint_linear_stiffness == 1e5 and c.rigid.joint_angular_stiffness == 1e7
 
 
@@ -214,7 +214,7 @@ def test_no_effect_keywords_leave_the_config_alone(cloth):
         ("particle_external_edge_contact_filtering_map", {0: {3}}, "edge-edge pairs"),
         ("rigid_compliant_alm", False, "legacy AVBD"),
         ("rigid_soft_contact_use_log_barrier", True, "log barrier"),
-        ("rigid_soft_enable_dat", True, "division planes"),
+        ("rigid_soft_dat_use_interval_arithmetic", True, "interval arithmetic"),
     ],
 )
 def test_unsupported_physics_raises_with_the_alternative(cloth, name, value, says):

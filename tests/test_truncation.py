@@ -42,7 +42,7 @@ def _heights_after_one_step(speed: float, **config):
 def test_approach_of_a_pair_stops_at_its_share_of_the_gap():
     """8 mm of approach against a 4 mm gap whose other side stays: each vertex keeps its side of the plane
     at 95 % of the gap and may cover γ of that, so the gap left is GAP (1 − 0.95 γ) = 0.77 mm."""
-    z, _v = _heights_after_one_step(0.8, self_contact_truncation=GAMMA)
+    z, _v = _heights_after_one_step(0.8, self_contact_dat=True, dat_relaxation=GAMMA)
     np.testing.assert_allclose(z, GAP * (1.0 - (1.0 - MIN_SHARE) * GAMMA), rtol=1e-4)
     z_free, _v = _heights_after_one_step(0.8)  # without it the initial guess crosses and the contact pushes back
     assert np.abs(z_free - z).min() > 0.1 * z.min()
@@ -50,7 +50,7 @@ def test_approach_of_a_pair_stops_at_its_share_of_the_gap():
 
 def test_no_particle_moves_more_than_half_gamma_margin_in_a_step():
     """Moving up (away from the pair), the isotropic bound applies alone: |d| = ½ γ MARGIN, v = |d| / h."""
-    z, v = _heights_after_one_step(-5.0, self_contact_truncation=GAMMA)
+    z, v = _heights_after_one_step(-5.0, self_contact_dat=True, dat_relaxation=GAMMA)
     cap = 0.5 * GAMMA * MARGIN
     np.testing.assert_allclose(z, GAP + cap, rtol=1e-5)
     np.testing.assert_allclose(v[:, 2], cap / H, rtol=1e-4)
@@ -59,7 +59,7 @@ def test_no_particle_moves_more_than_half_gamma_margin_in_a_step():
 def test_newton_keywords_turn_the_bound_on():
     model = _triangle_over_triangle(0.0)
     on = newton_vbd.SolverVBD(model, particle_enable_self_contact=True, dat_conservative_bound_relaxation=0.5)
-    assert on.config.self_contact_truncation == 0.5
-    assert newton_vbd.SolverVBD(model, self_contact=True).config.self_contact_truncation is None  # ours: off
+    assert on.config.self_contact_dat and on.config.dat_relaxation == 0.5
+    assert not newton_vbd.SolverVBD(model, self_contact=True).config.self_contact_dat  # ours: off
     with pytest.raises(ValueError, match=r"dat_conservative_bound_relaxation must be in \(0, 1\)"):
         newton_vbd.SolverVBD(model, particle_enable_self_contact=True, dat_conservative_bound_relaxation=1.0)
