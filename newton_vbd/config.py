@@ -282,6 +282,14 @@ class VBDConfig:
     """Per vertex, the pairs it takes part in as a triangle corner, and as an edge endpoint (one
     list each; a vertex of k triangles and edges can see up to k · ``self_contact_capacity``)."""
 
+    self_contact_dat: bool = False
+    """Newton's penetration-free self-contact bound (Divide-and-Truncate) with relaxation γ =
+    :attr:`dat_relaxation`: after the initial guess and each color, every detected pair may close
+    at most γ of its side's share of the gap since the step start, and no particle moves more than
+    ½ γ ``self_contact_margin`` in a step (:mod:`newton_vbd.truncation`). Not an energy: it trades
+    the step's minimizer for bounded approach speeds. Off for ours; Newton's
+    ``particle_enable_self_contact`` turns it on."""
+
     collision_interval: int = 5
     """Re-run (continuous, swept) self-contact detection every this many iterations (Algorithm 1,
     line 5); 0 detects only at the step start (line 2)."""
@@ -409,6 +417,8 @@ class VBDConfig:
         gamma = self.dat_relaxation
         if isinstance(gamma, bool) or not (isinstance(gamma, (int, float)) and 0.0 < gamma < 1.0):
             raise ValueError(f"VBDConfig.dat_relaxation must be in (0, 1), got {gamma!r}")
+        if not isinstance(self.self_contact_dat, bool):
+            raise ValueError(f"VBDConfig.self_contact_dat must be a bool, got {self.self_contact_dat!r}")
         if not isinstance(self.self_contact, bool):
             raise ValueError(f"VBDConfig.self_contact must be a bool, got {self.self_contact!r}")
         if self.self_contact_margin < self.self_contact_radius:

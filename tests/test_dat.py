@@ -190,7 +190,8 @@ def test_dat_refuses_a_disabled_rigid_schedule():
 def test_dat_relaxation_translates_and_is_checked():
     model = _box_scene()
     assert _solver(model, True, dat_conservative_bound_relaxation=0.5).config.dat_relaxation == 0.5
-    solver = _solver(model, True, particle_conservative_bound_relaxation=0.6, dat_conservative_bound_relaxation=0.5)
+    with pytest.warns(newton.NewtonDeprecationWarning, match="particle_conservative_bound_relaxation is deprecated"):
+        solver = _solver(model, True, particle_conservative_bound_relaxation=0.6, dat_conservative_bound_relaxation=0.5)
     assert solver.config.dat_relaxation == 0.6  # the deprecated name wins, as in Newton
     assert solver.dat.budget == pytest.approx(0.5 * 0.6 * (GAP + RADIUS))  # ½ γ R; the box has no margin
     with pytest.raises(ValueError, match=r"dat_conservative_bound_relaxation must be in \(0, 1\)"):
