@@ -214,6 +214,12 @@ class VBDConfig:
     on G, so the smooth long-range error of stiff or fine meshes falls in fewer sweeps. 0 (the
     default): the fine solve only. A level that would not coarsen further is not built."""
 
+    coarse_interval: int = 1
+    """Sweep the coarse levels after every ``coarse_interval``-th fine sweep (iterations k − 1,
+    2k − 1, …; 1: after each). A coarse sweep costs several fine sweeps (each element is deformed
+    by several overlapping DOFs), so a longer interval buys cheaper iterations with more of them:
+    measured in benchmarks/RESULTS.md (issue 18). Fixed per step, so the step stays one graph."""
+
     coarse_interpolation: str = "smoothed"
     """How a coarse DOF moves its fine vertices: ``"smoothed"`` (smoothed aggregation: weights
     of one damped-Jacobi pass over the piecewise-constant aggregates, overlapping hat functions)
@@ -276,6 +282,14 @@ class VBDConfig:
     """Per vertex, the pairs it takes part in as a triangle corner, and as an edge endpoint (one
     list each; a vertex of k triangles and edges can see up to k · ``self_contact_capacity``)."""
 
+    self_contact_dat: bool = False
+    """Newton's penetration-free self-contact bound (Divide-and-Truncate) with relaxation γ =
+    :attr:`dat_relaxation`: after the initial guess and each color, every detected pair may close
+    at most γ of its side's share of the gap since the step start, and no particle moves more than
+    ½ γ ``self_contact_margin`` in a step (:mod:`newton_vbd.truncation`). Not an energy: it trades
+    the step's minimizer for bounded approach speeds. Off for ours; Newton's
+    ``particle_enable_self_contact`` turns it on."""
+
     collision_interval: int = 5
     """Re-run (continuous, swept) self-contact detection every this many iterations (Algorithm 1,
     line 5); 0 detects only at the step start (line 2)."""
@@ -299,6 +313,18 @@ class VBDConfig:
     colliders moving from ``state_in.body_q`` (the previous pose) to ``state_out.body_q`` (the
     pose the other solver wrote) over the step; one-way, the bodies feel no reaction."""
 
+    rigid_soft_dat: bool = False
+    """Divide and Truncate (Newton's ``rigid_soft_enable_dat``, Chen et al. 2026): every particle–shape
+    contact of the step divides its two sides by a plane, and each pass truncates the particles' and
+    bodies' motion since the step start so neither crosses it; no particle and no body point moves
+    farther than ``dat_relaxation`` × ½ the detection reach over a step. Penetration-free where
+    penalty contact alone is too soft for the speeds. Needs a solver-owned collision pipeline
+    (``SolverVBD(model, collision_pipeline=...)``); see :mod:`newton_vbd.dat`."""
+
+    dat_relaxation: float = 0.85
+    """γ in (0, 1) of ``rigid_soft_dat`` (Newton's ``dat_conservative_bound_relaxation``): a side stops at
+    γ of the way to its plane, and the per-step motion budget is ½ γ R."""
+
     rigid: RigidConfig = field(default_factory=RigidConfig)
     """Joint and contact stiffnesses and coloring limits of the 6-DoF body blocks."""
 
@@ -317,6 +343,9 @@ class VBDConfig:
         levels = self.coarse_levels
         if isinstance(levels, bool) or not isinstance(levels, int) or levels < 0:
             raise ValueError(f"VBDConfig.coarse_levels must be an int >= 0, got {levels!r}")
+        interval = self.coarse_interval
+        if isinstance(interval, bool) or not isinstance(interval, int) or interval < 1:
+            raise ValueError(f"VBDConfig.coarse_interval must be an int >= 1, got {interval!r}")
         if self.coarse_interpolation not in COARSE_INTERPOLATIONS:
             raise ValueError(
                 f"VBDConfig.coarse_interpolation must be one of {COARSE_INTERPOLATIONS}, "
@@ -383,6 +412,13 @@ class VBDConfig:
         count("self_contact_capacity", 1)
         count("self_contact_corner_capacity", 1)
         count("collision_interval", 0)
+        if not isinstance(self.rigid_soft_dat, bool):
+            raise ValueError(f"VBDConfig.rigid_soft_dat must be a bool, got {self.rigid_soft_dat!r}")
+        gamma = self.dat_relaxation
+        if isinstance(gamma, bool) or not (isinstance(gamma, (int, float)) and 0.0 < gamma < 1.0):
+            raise ValueError(f"VBDConfig.dat_relaxation must be in (0, 1), got {gamma!r}")
+        if not isinstance(self.self_contact_dat, bool):
+            raise ValueError(f"VBDConfig.self_contact_dat must be a bool, got {self.self_contact_dat!r}")
         if not isinstance(self.self_contact, bool):
             raise ValueError(f"VBDConfig.self_contact must be a bool, got {self.self_contact!r}")
         if self.self_contact_margin < self.self_contact_radius:

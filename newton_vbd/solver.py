@@ -2,12 +2,14 @@
 
     particles: predict y and the initial guess → collide (step start)     (newton_vbd.particles)
     bodies:    predict, initial guess, contacts, joint stiffness, colors  (newton_vbd.rigid.system)
+    (truncate)                                                             (newton_vbd.dat)
     (owned pipeline, Newton's rigid PRE_POST_INIT: collide again on the initial guess)
     for each iteration (with a tolerance: while the step is not solved, on the device):
         (owned pipeline, Newton's rigid ITERATIONS k: collide on the iterate every k-th)
         particles: (collide every collision_interval) → each color: block solve → (accelerate)
+        (truncate: Divide and Truncate, with VBDConfig.rigid_soft_dat)
         coupling:  particle contact reactions onto the dynamic bodies      (newton_vbd.coupling)
-        bodies:    each body color: 6×6 block solve
+        bodies:    each body color: 6×6 block solve → (truncate)
     velocities of both
 
 With ``VBDConfig.tolerance`` the step is driven by :mod:`newton_vbd.adaptive`: sweeps stop once
@@ -18,9 +20,11 @@ Everything else is a named call into the module that owns it.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import warp as wp
-from newton import Contacts, Control, Model, ModelFlags, State, StateFlags
+from newton import Contacts, Control, Model, ModelFlags, NewtonDeprecationWarning, State, StateFlags
 from newton.solvers import SolverBase
 from newton.solvers.experimental.coupled import CouplingInterface
 
@@ -28,7 +32,8 @@ from . import newton_compat, usd
 from ._newton_private import Redetection, owned_pipeline_contacts, run_owned_pipeline
 from .adaptive import AdaptiveStep
 from .config import VBDConfig
-from .coupling import SoftRigidCoupling, shape_contact_wrenches
+from .coupling import SoftRigidCoupling, proxy_particle_shape_forces, shape_contact_wrenches
+from .dat import RigidSoftTruncation
 from .particles import ParticleSystem
 from .rigid.system import RigidSystem
 from .tearing import Tearing
@@ -72,6 +77,8 @@ class SolverVBD(SolverBase, CouplingInterface):
 
     def __init__(self, model: Model, config: VBDConfig | None = None, **overrides):
         # Newton SolverVBD keywords → VBDConfig overrides and SolverBase arguments (newton_compat).
+        list_capacity = newton_compat.body_particle_list_capacity(model, overrides)
+        deprecated = newton_compat.deprecations(model, overrides)
         overrides, solver_base = newton_compat.split(model, overrides)
         newton_compat.check_scene(model)
         super().__init__(model, **solver_base)
@@ -88,8 +95,14 @@ class SolverVBD(SolverBase, CouplingInterface):
         )
         # Particle–shape contacts on dynamic bodies push back on them (two-way coupling).
         self.coupling = self._soft_rigid_coupling()
+        # Divide and Truncate (newton_vbd.dat): penetration-free particle–shape contact, when asked.
+        self.dat = RigidSoftTruncation(self) if cfg.rigid_soft_dat else None
         # Newton's SolverVBD.body_particle_contact_counts: this step's soft contacts on each dynamic body.
         self.body_particle_contact_counts = wp.zeros(model.body_count, dtype=wp.int32, device=model.device)
+        # ... and body_particle_contact_overflow_max: the largest of them past Newton's per-body list length
+        # (rigid_body_particle_contact_buffer_size), 0 when none is; ours keeps every contact either way.
+        self.body_particle_contact_overflow_max = wp.zeros(1, dtype=wp.int32, device=model.device)
+        self._body_particle_list_capacity = list_capacity
         self._redetection = Redetection()  # this step's in-step pipeline passes (owned pipeline only)
         self._step_contacts = None  # the Contacts of the last step
         self._no_body_counts = wp.zeros(model.body_count, dtype=wp.int32, device=model.device)
@@ -101,6 +114,9 @@ class SolverVBD(SolverBase, CouplingInterface):
             if self.rigid:
                 histories += [self.rigid._v_history, self.rigid._history_valid]
             self.adaptive = AdaptiveStep(model, cfg, self.particles, histories)
+        # Newton's deprecated keywords and scene attributes warn as in Newton: last, once all is validated.
+        for message in deprecated:
+            warnings.warn(message, NewtonDeprecationWarning, stacklevel=2)
 
     def _soft_rigid_coupling(self) -> SoftRigidCoupling | None:
         """Two-way coupling when particle–shape contacts can touch solved (dynamic) bodies, else None."""
@@ -183,6 +199,8 @@ class SolverVBD(SolverBase, CouplingInterface):
         """
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt!r}")
+        if self.dat:
+            self.dat.check_schedule(self)
         contacts, self._redetection = owned_pipeline_contacts(self, state_in, contacts, dt)
         self._step_contacts = contacts
         self.validate_observables(observables, contacts)
@@ -196,11 +214,18 @@ class SolverVBD(SolverBase, CouplingInterface):
         """One implicit-Euler step of size ``dt``: initialize, the sweeps, finalize."""
         particles, rigid = self.particles, self.rigid
         if self.coupling and contacts is not None:
-            self.coupling.count_contacts(contacts, self.body_particle_contact_counts)
+            self.coupling.count_contacts(
+                contacts,
+                self._body_particle_list_capacity,
+                self.body_particle_contact_counts,
+                self.body_particle_contact_overflow_max,
+            )
         if rigid:
             rigid.initialize(state_in, state_out, contacts, dt, control)
         if particles:
             particles.initialize(state_in, state_out, contacts, dt)
+        if self.dat:
+            self.dat.truncate(state_in, state_out, contacts)  # the initial guess
         if self._redetection.after_initialize:
             self._redetect(state_in, state_out, contacts, dt)
         for n in range(self.config.iterations):
@@ -230,10 +255,14 @@ class SolverVBD(SolverBase, CouplingInterface):
             coupling.follow_bodies(state_out, dt)  # particle contacts see the bodies' iterate
         if particles:
             particles.iterate(n, state_in, state_out, dt)
+        if self.dat:
+            self.dat.truncate(state_in, state_out, contacts)
         if coupling:
             coupling.push_to_bodies(state_in, state_out, dt)  # and push back on them
         if rigid:
             rigid.iterate(state_in, state_out, contacts, dt)
+            if self.dat:
+                self.dat.truncate(state_in, state_out, contacts)
 
     def _redetect(self, state_in: State, state_out: State, contacts: Contacts, dt: float) -> None:
         """Run the owned pipeline again on the iterate (``state_out``'s particles and bodies) and take
@@ -244,7 +273,12 @@ class SolverVBD(SolverBase, CouplingInterface):
         iterate.body_q, iterate.body_qd = state_out.body_q, state_in.body_qd
         run_owned_pipeline(self, iterate, dt)
         if self.coupling:
-            self.coupling.count_contacts(contacts, self.body_particle_contact_counts)
+            self.coupling.count_contacts(
+                contacts,
+                self._body_particle_list_capacity,
+                self.body_particle_contact_counts,
+                self.body_particle_contact_overflow_max,
+            )
         if self.rigid:
             self.rigid.refresh_contacts(contacts)
         if self.particles:
@@ -317,8 +351,73 @@ class SolverVBD(SolverBase, CouplingInterface):
         """Newton's coupler wrote ``state`` (Newton's hook): a body pose written since the last step is
         motion of the coming one, as in Newton's SolverVBD (:meth:`RigidSystem.absorb_pose_updates`);
         a world ``reset`` starts a new history. ``dt = 0`` (a reset distributing state) changes nothing."""
+        if self._restart_history and dt > 0.0:  # the adaptive guess's history: the first pass's again
+            for saved, live in self._restart_history:
+                if iteration_restart:
+                    wp.copy(live, saved)
+                else:
+                    wp.copy(saved, live)
         if self.rigid and int(flags) & int(StateFlags.BODY_Q) and dt > 0.0:
             self.rigid.absorb_pose_updates(state, dt, iteration_restart)
+
+    _restart_history: list | None = None
+
+    def coupling_notify_iteration_restarts(self, enabled: bool) -> None:
+        """Newton's hook: a coupler (ADMM) may solve each step again from the same input. The adaptive
+        initial guess reads the velocity history the last step left; a restarted pass then reads the
+        first pass's (saved by it in :meth:`coupling_notify_input_state_update`), so passes agree."""
+        self._restart_history = None
+        if enabled:
+            systems = [s for s in (self.particles, self.rigid) if s is not None]
+            live = [a for s in systems for a in (s._v_history, s._history_valid)]
+            self._restart_history = [(wp.empty_like(a), a) for a in live]
+
+    def coupling_harvest_proxy_particle_forces(
+        self,
+        particle_local_to_proxy_global: wp.array,
+        out_particle_f: wp.array,
+        *,
+        particle_qd_before: wp.array,
+        state: State,
+        state_out: State,
+        contacts: Contacts | None,
+        dt: float,
+    ) -> None:
+        """Newton's hook: the contact forces on proxy particles from dynamic, non-proxy bodies (Newton's
+        SolverVBD harvests contact forces, not momentum change, so what the destination solve adds
+        against proxies or static shapes is not fed back).
+
+        Each particle–shape contact of the last (sub)step is evaluated by the solve's force law at the
+        solved pose ``state_out``, its damping and friction over the whole coupled step from ``state``
+        (the entry's step start) and ``dt``, as Newton's; a sub-stepped entry thus reports the reaction
+        at its end, not its average. Self-contact forces on proxy particles are not harvested (Newton's
+        are).
+        """
+        del particle_qd_before, contacts
+        out_particle_f.zero_()
+        stage = self.particles.contacts if self.particles else None
+        if stage is None or not stage.flags.shapes or particle_local_to_proxy_global.shape[0] == 0:
+            return
+        model = self.model
+        no_bodies = stage._no_bodies_q
+        wp.launch(
+            proxy_particle_shape_forces,
+            dim=stage.data.shapes.point.shape[0],
+            inputs=[
+                model.particle_flags,
+                model.body_flags,
+                model.body_inv_mass,
+                particle_local_to_proxy_global,
+                stage.data,
+                state.particle_q,
+                state.body_q if model.body_count else no_bodies,
+                state_out.particle_q,
+                state_out.body_q if model.body_count else no_bodies,
+                dt,
+            ],
+            outputs=[out_particle_f],
+            device=self.device,
+        )
 
     def coupling_supports_full_surface_soft_contacts(self) -> bool:
         """Edge and face soft contacts (``enable_rigid_soft_full_surface_contact``) are consumed,
@@ -440,3 +539,22 @@ class SolverVBD(SolverBase, CouplingInterface):
         the ``Contacts`` it is given, which is what reusing them amounts to when they were not
         collided again.
         """
+
+    _joint_mode_warned = False
+
+    def set_joint_constraint_mode(self, joint_index: int, hard: bool, slot: int | None = None) -> None:
+        """Accepted for Newton's deprecated ``SolverVBD.set_joint_constraint_mode``; warns (once per solver, as
+        Newton's does) and changes nothing.
+
+        It selects hard or soft mode per joint slot on Newton's legacy AVBD path and has no effect under
+        Newton's compliant formulation, which is the one newton_vbd has.
+
+        Raises:
+            ValueError: ``joint_index`` out of range.
+        """
+        del hard, slot
+        if not self._joint_mode_warned:
+            warnings.warn(newton_compat.DEPRECATED["set_joint_constraint_mode"], NewtonDeprecationWarning, stacklevel=2)
+            self._joint_mode_warned = True
+        if not 0 <= joint_index < self.model.joint_count:
+            raise ValueError(f"joint_index={joint_index} out of range [0, {self.model.joint_count})")
