@@ -8,7 +8,8 @@ file is imported (the plugin :mod:`newton_tests_swap` beside this script), and, 
 ``--solver both``, once with Newton's own. Per file the table has the counts of passed, failed,
 errors and skipped tests and the names of the failing ones, from pytest's JUnit XML; it is written
 atomically after each file (``--out``, default ``benchmarks/newton_tests.md``), so an interrupted
-run keeps what it measured.
+run keeps what it measured. ``--keep`` keeps the rows of ``--out`` for the files not run now, so
+the table can be filled file by file.
 
 Tests of Newton's deprecated legacy path (``rigid_compliant_alm=False``) are counted apart: the
 drop-in promise excludes them (``newton_vbd.newton_compat``).
@@ -60,18 +61,31 @@ def legacy_tests(path: Path) -> set[str]:
     return names
 
 
-def run_file(path: Path, solver: str, timeout: float) -> dict:
-    """One pytest process over ``path``; counts and failing test names from its JUnit XML."""
+def run_file(path: Path, solver: str, timeout: float, log: Path | None = None) -> dict:
+    """One pytest process over ``path``; counts and failing test names from its JUnit XML.
+
+    With ``log``, pytest's verbose output goes to ``log/<file>.<solver>.log`` as it runs.
+    """
     with tempfile.TemporaryDirectory() as tmp:
         xml = Path(tmp) / "junit.xml"
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
         cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--junitxml", str(xml), str(path)]
         if solver == "newton_vbd":
             cmd[3:3] = ["-p", "newton_tests_swap"]
+        if log is not None:
+            log.mkdir(parents=True, exist_ok=True)
+            cmd[3:3] = ["-v", "-rfE"]
         start = time.perf_counter()
         try:
-            proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=tmp)
-            tail = (proc.stdout + proc.stderr).strip().splitlines()[-1:] or [""]
+            if log is None:
+                proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=tmp)
+                output = proc.stdout + proc.stderr
+            else:
+                out = log / f"{path.name}.{solver}.log"
+                with out.open("w") as f:
+                    subprocess.run(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, timeout=timeout, cwd=tmp)
+                output = out.read_text()
+            tail = output.strip().splitlines()[-1:] or [""]
         except subprocess.TimeoutExpired:
             return dict(file=path.name, solver=solver, status=f"timeout after {timeout:.0f} s", seconds=timeout)
         seconds = time.perf_counter() - start
@@ -102,17 +116,41 @@ def run_file(path: Path, solver: str, timeout: float) -> dict:
         )
 
 
-def markdown(rows: list[dict]) -> str:
+COLUMNS = ("file", "solver", "passed", "failed", "errors", "skipped", "legacy_failing", "seconds", "failing")
+
+
+def read_rows(path: Path) -> list[dict]:
+    """The rows of an earlier table at ``path``: counts parsed, each row's text kept as it was."""
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if not line.startswith("| test_") or len(cells) != len(COLUMNS):
+            continue
+        row = dict(zip(COLUMNS, cells), line=line)
+        row["status"] = "ok" if row["passed"] else row["failing"]
+        for key in COLUMNS[2:7]:
+            row[key] = int(row[key] or 0)
+        rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict], command: str) -> str:
     lines = [
         "# Newton's SolverVBD test files, run as they are",
         "",
         "`python benchmarks/newton_tests.py` (CPU). `legacy` counts failing tests of Newton's deprecated",
         "`rigid_compliant_alm=False` path, which the drop-in promise excludes.",
+        f"Last update: `{command}`.",
         "",
         "| file | solver | passed | failed | errors | skipped | legacy | s | failing (not legacy) |",
         "|---|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
+        if "line" in r:
+            lines.append(r["line"])
+            continue
         if r["status"] != "ok":
             lines.append(f"| {r['file']} | {r['solver']} | | | | | | {r['seconds']:.0f} | {r['status']} |")
             continue
@@ -142,6 +180,8 @@ def main() -> int:
     parser.add_argument("--solver", choices=("newton_vbd", "newton", "both"), default="newton_vbd")
     parser.add_argument("--timeout", type=float, default=900.0, help="seconds per file and solver")
     parser.add_argument("--out", default=str(HERE / "newton_tests.md"))
+    parser.add_argument("--log", type=Path, help="folder for each run's verbose pytest output, written as it runs")
+    parser.add_argument("--keep", action="store_true", help="keep the rows of --out for files not run now")
     parser.add_argument("--list", action="store_true", help="list the files and exit")
     args = parser.parse_args()
     files = files_constructing_solver_vbd()
@@ -155,14 +195,17 @@ def main() -> int:
             parser.error(f"not a Newton test file that constructs SolverVBD: {sorted(unknown)} (see --list)")
         files = [p for p in files if p.name in wanted]
     solvers = ("newton", "newton_vbd") if args.solver == "both" else (args.solver,)
+    names = {p.name for p in files}
+    kept = [r for r in read_rows(Path(args.out)) if r["file"] not in names] if args.keep else []
+    command = "python benchmarks/newton_tests.py " + " ".join(sys.argv[1:])
     rows = []
     for path in files:
         for solver in solvers:
-            row = run_file(path, solver, args.timeout)
+            row = run_file(path, solver, args.timeout, args.log)
             rows.append(row)
             counts = " ".join(f"{k}={row.get(k, '')}" for k in ("passed", "failed", "errors"))
             print(f"{row['file']} [{solver}]: {row['status']} {counts}", flush=True)
-            write_atomic(args.out, markdown(rows))
+            write_atomic(args.out, markdown(sorted(kept + rows, key=lambda r: (r["file"], r["solver"])), command))
     return 0
 
 

@@ -16,7 +16,9 @@ Newton's keywords from VBDConfig fields. Keywords that are omitted keep newton_v
 settings (``config=``, the scene's ``newton_vbd:*`` attributes, or VBDConfig's defaults); in
 particular ``friction_epsilon`` defaults to 1e-3 here and 1e-2 in Newton. A keyword passed as
 ``None`` reads Newton's scene attribute (``model.vbd.*``, declared by Newton's
-``SolverVBD.register_custom_attributes``) where Newton's does, else keeps ours.
+``SolverVBD.register_custom_attributes``) where Newton's does, else keeps ours; an omitted one
+reads it too where the scene authored another value than Newton's default
+(:data:`SCENE_ATTRIBUTES`), over ``config=`` and the ``newton_vbd:*`` settings.
 
 ``collision_pipeline``, ``collision_frequency`` and ``collision_frequency_type`` also go to
 :class:`newton.solvers.SolverBase`: with an owned pipeline the solver detects into its own
@@ -27,9 +29,13 @@ rigid slot).
 from __future__ import annotations
 
 import dataclasses
+import math
+import warnings
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
+import numpy as np
+from newton import NewtonDeprecationWarning
 from newton.solvers import SolverBase
 
 from ._newton_private import newton_solver_vbd
@@ -84,10 +90,44 @@ class Unsupported:
 # ---------------------------------------------------------------- converters
 
 
+SCENE_ATTRIBUTES = {
+    "iterations": ("max_solver_iterations", -1, "newton:maxSolverIterations"),
+    "rigid_contact_history": ("rigid_contact_history", False, "newton:vbd:rigid:contactHistory"),
+    "rigid_joint_linear_ke": ("rigid_joint_linear_ke", 1.0e5, "newton:vbd:rigid:jointLinearStiffness"),
+    "rigid_joint_angular_ke": ("rigid_joint_angular_ke", 1.0e5, "newton:vbd:rigid:jointAngularStiffness"),
+    "rigid_joint_linear_kd": ("rigid_joint_linear_kd", 0.0, "newton:vbd:rigid:jointLinearDamping"),
+    "rigid_joint_angular_kd": ("rigid_joint_angular_kd", 0.0, "newton:vbd:rigid:jointAngularDamping"),
+}
+"""Keyword → (``model.vbd`` attribute, Newton's registered default, USD attribute) of the keywords
+whose ``None`` (Newton's default) reads the scene. An omitted keyword reads it too where the scene
+holds another value than that default (authored): Newton's scene wins over newton_vbd's defaults."""
+
+
 def _scene_value(model, name: str):
     """Newton's scene attribute ``model.vbd.<name>`` (first world), or None when not declared."""
     attribute = getattr(getattr(model, "vbd", None), name, None)
     return None if attribute is None else attribute.numpy()[0].item()
+
+
+def _scene_keywords(model, kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """``kwargs`` plus ``None`` for each omitted scene keyword whose scene value is authored.
+
+    Raises ``ValueError`` naming the USD attribute for a negative or non-finite scene joint stiffness
+    or damping that no keyword overrides, as Newton's SolverVBD does.
+    """
+    out = dict(kwargs)
+    for keyword, (name, default, usd_name) in SCENE_ATTRIBUTES.items():
+        value = _scene_value(model, name)
+        if value is None or out.get(keyword) is not None:
+            continue
+        if keyword.startswith("rigid_joint_") and not (math.isfinite(value) and value >= 0.0):
+            raise ValueError(
+                f"Scene-authored {usd_name} (model.vbd.{name}) must be finite and >= 0, got {value}; "
+                f"fix the scene value or pass {keyword}= explicitly"
+            )
+        if keyword not in out and value != default:
+            out[keyword] = None
+    return out
 
 
 def _iterations(given, model) -> dict:
@@ -241,6 +281,30 @@ def _no_joint_damping(newton_name: str):
     return convert
 
 
+def _contact_history(given, model) -> dict:
+    """Newton's warm-start switch, resolved as Newton resolves it (reported as
+    ``SolverVBD.rigid_contact_history``; it changes nothing here).
+
+    A scene value is ignored without bodies VBD integrates; with an owned pipeline whose contact
+    matching is disabled, history raises as in Newton, so a scene fails alike with both solvers.
+    """
+    value = given["rigid_contact_history"]
+    scene = value is None
+    value = bool(_scene_value(model, "rigid_contact_history") if scene else value)
+    integrates = getattr(model, "body_count", 0) > 0 and not given.get("integrate_with_external_rigid_solver")
+    if scene and not integrates:
+        value = False
+    pipeline = given.get("collision_pipeline")
+    if value and pipeline is not None and getattr(pipeline, "contact_matching", None) == "disabled":
+        where = " (from the scene: model.vbd.rigid_contact_history, newton:vbd:rigid:contactHistory)" if scene else ""
+        raise ValueError(
+            f"rigid_contact_history=True{where} with an owned pipeline: Newton's SolverVBD requires contact "
+            "matching for its warm start; construct the pipeline with contact_matching='latest' (or 'sticky'), "
+            "or pass rigid_contact_history=False (newton_vbd keeps no contact history)"
+        )
+    return {"newton": {"rigid_contact_history": value}}
+
+
 def _dat_relaxation(given, model) -> dict:
     """γ of rigid-soft DAT; the deprecated particle-only name overrides it, as in Newton."""
     value = given.get("particle_conservative_bound_relaxation")
@@ -344,7 +408,12 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
     "rigid_avbd_gamma": NoEffect(_AVBD),
     # ---- rigid bodies: contacts
     "rigid_contact_hard": NoEffect(_AVBD),
-    "rigid_contact_history": NoEffect("warm start of Newton's contact multipliers across steps"),
+    "rigid_contact_history": Converts(
+        "no effect",
+        _contact_history,
+        "warm start of Newton's contact multipliers across steps; resolved (scene too) and checked against "
+        "the owned pipeline's contact matching as in Newton, reported as solver.rigid_contact_history",
+    ),
     "rigid_contact_k_start": NoEffect(_AVBD),
     "rigid_body_contact_buffer_size": NoEffect(_RIGID_BUFFERS),
     "rigid_body_particle_contact_buffer_size": NoEffect(_RIGID_BUFFERS),
@@ -418,6 +487,8 @@ class Translation(NamedTuple):
     """VBDConfig overrides; ``rigid`` as a dict of RigidConfig overrides."""
     solver_base: dict[str, Any]
     """Keyword arguments of :class:`newton.solvers.SolverBase` (``collision_pipeline`` …)."""
+    newton: dict[str, Any] = {}
+    """Resolved values of keywords with no effect that the solver reports under Newton's names."""
 
 
 def translate(model, kwargs: Mapping[str, Any]) -> Translation:
@@ -440,15 +511,60 @@ def translate(model, kwargs: Mapping[str, Any]) -> Translation:
             )
         if isinstance(entry, Converts) and entry.convert is not None and entry.convert not in converters:
             converters.append(entry.convert)
+    newton: dict[str, Any] = {}
     for convert in converters:
         for field, value in convert(kwargs, model).items():
-            if field == "rigid":
-                overrides.setdefault("rigid", {}).update(value)
+            if field in ("rigid", "newton"):
+                (newton if field == "newton" else overrides.setdefault("rigid", {})).update(value)
             else:
                 overrides[field] = value
     solver_base = {name: kwargs[name] for name in kwargs if getattr(TABLE[name], "solver_base", False)}
     _check_rigid_schedule(solver_base)
-    return Translation(overrides, solver_base)
+    _warn_deprecated(kwargs)
+    return Translation(overrides, solver_base, newton)
+
+
+DEPRECATED = {
+    "rigid_avbd_beta": "AVBD",
+    "rigid_avbd_linear_beta": "AVBD",
+    "rigid_avbd_angular_beta": "AVBD",
+    "rigid_contact_hard": "AVBD",
+    "rigid_contact_k_start": "AVBD",
+    "rigid_joint_linear_k_start": "AVBD",
+    "rigid_joint_angular_k_start": "AVBD",
+    "particle_self_contact_radius": "use particle_self_contact_margin (interaction distance) and "
+    "particle_self_contact_gap (extra detection reach)",
+    "particle_collision_detection_interval": "use the self-contact slot of collision_frequency / "
+    "collision_frequency_type",
+    "particle_conservative_bound_relaxation": "pass only dat_conservative_bound_relaxation",
+}
+"""Keywords Newton 1.8 deprecates (a value other than None warns there): AVBD controls, or what replaces them."""
+
+
+def _warn_deprecated(kwargs: Mapping[str, Any]) -> None:
+    """``NewtonDeprecationWarning`` for the deprecated keywords given, after validation (so that a
+    warnings-as-errors run still sees the ValueError), as Newton's SolverVBD warns."""
+    avbd = [name for name, use in DEPRECATED.items() if use == "AVBD" and kwargs.get(name) is not None]
+    if avbd:
+        warnings.warn(
+            f"Newton SolverVBD options {', '.join(avbd)} are deprecated as of Newton 1.6 (legacy AVBD controls); "
+            "they have no effect in newton_vbd, omit them",
+            NewtonDeprecationWarning,
+            stacklevel=4,
+        )
+    for name, use in DEPRECATED.items():
+        if use != "AVBD" and kwargs.get(name) is not None:
+            warnings.warn(f"{name} is deprecated in Newton's SolverVBD; {use}", NewtonDeprecationWarning, stacklevel=4)
+    margin_only = (
+        kwargs.get("particle_self_contact_margin") is not None and kwargs.get("particle_self_contact_gap") is None
+    )
+    if margin_only and kwargs.get("particle_self_contact_radius") is None:
+        warnings.warn(
+            "particle_self_contact_margin without particle_self_contact_gap keeps its deprecated meaning, the "
+            "detection query radius; pass particle_self_contact_gap to use it as the interaction distance",
+            NewtonDeprecationWarning,
+            stacklevel=4,
+        )
 
 
 def _check_rigid_schedule(solver_base: Mapping[str, Any]) -> None:
@@ -467,7 +583,7 @@ def split(model, kwargs: Mapping[str, Any]) -> Translation:
     Returns the VBDConfig overrides (ours as given, Newton's translated) and the SolverBase
     arguments. A field set both by one of ours and by a Newton keyword raises ``ValueError``.
     """
-    newton_kwargs = {k: v for k, v in kwargs.items() if k in TABLE}
+    newton_kwargs = _scene_keywords(model, {k: v for k, v in kwargs.items() if k in TABLE})
     ours = {k: v for k, v in kwargs.items() if k not in TABLE}
     translated = translate(model, newton_kwargs)
     both = sorted(set(ours) & set(translated.overrides))
@@ -476,7 +592,7 @@ def split(model, kwargs: Mapping[str, Any]) -> Translation:
             f"VBDConfig field(s) {both} are set both directly and through Newton SolverVBD keywords "
             f"{sorted(newton_kwargs)}; pass one or the other"
         )
-    return Translation({**translated.overrides, **ours}, translated.solver_base)
+    return Translation({**translated.overrides, **ours}, translated.solver_base, translated.newton)
 
 
 def register_newton_attributes(builder) -> None:
@@ -493,12 +609,30 @@ NEWTON_ATTRIBUTES = {
     "rigid_joint_angular_ke": "read: rigid_joint_angular_ke=None takes it",
     "rigid_joint_linear_kd": "read: > 0 raises like the keyword (no joint damping)",
     "rigid_joint_angular_kd": "read: > 0 raises like the keyword (no joint damping)",
-    "rigid_contact_history": "no effect, like the keyword",
+    "rigid_contact_history": "no effect, like the keyword (reported as SolverVBD.rigid_contact_history)",
     "joint_is_hard": "no effect: every joint carries augmented-Lagrangian multipliers (RigidConfig)",
     "dahl_eps_max": "read: Dahl friction of ROD joints, σ_max = ε_max × the bend/twist stiffness",
     "dahl_tau": "read: Dahl friction of ROD joints, its strain scale τ [rad] (both > 0: on)",
 }
 """Newton's ``model.vbd.*`` attributes and what newton_vbd does with each."""
+
+
+def check_materials(model, external_rigid_bodies: bool) -> None:
+    """Raise ``ValueError`` naming ``model.shape_material_{ke,kd,mu}`` when a shape material the step
+    reads (particle contacts, or contacts of the bodies newton_vbd integrates) is negative or not
+    finite, as Newton's SolverVBD does."""
+    if not getattr(model, "shape_count", 0):
+        return
+    if not model.particle_count and (external_rigid_bodies or not model.body_count):
+        return
+    for name in ("shape_material_ke", "shape_material_kd", "shape_material_mu"):
+        values = getattr(model, name).numpy()
+        if not np.all(np.isfinite(values)) or np.any(values < 0.0):
+            bad = int(np.flatnonzero(~(np.isfinite(values) & (values >= 0.0)))[0])
+            raise ValueError(
+                f"model.{name}[{bad}] = {values[bad]}: shape contact materials must be finite and >= 0; "
+                f"fix the shape's ShapeConfig ({name.rsplit('_', 1)[1]})"
+            )
 
 
 def check_scene(model) -> None:
@@ -516,10 +650,8 @@ def markdown_table() -> str:
     rows = ["| Newton `SolverVBD` keyword | newton_vbd | meaning |", "|---|---|---|"]
     for name, entry in TABLE.items():
         if isinstance(entry, Converts):
-            ours = (
-                "`SolverBase`"
-                if entry.fields == "SolverBase"
-                else ("Newton's default only" if not entry.fields else f"`{entry.fields}`")
+            ours = {"SolverBase": "`SolverBase`", "": "Newton's default only", "no effect": "no effect"}.get(
+                entry.fields, f"`{entry.fields}`"
             )
             rows.append(f"| `{name}` | {ours} | {entry.meaning} |")
         elif isinstance(entry, NoEffect):

@@ -72,14 +72,20 @@ class SolverVBD(SolverBase, CouplingInterface):
     """
 
     def __init__(self, model: Model, config: VBDConfig | None = None, **overrides):
+        external = overrides.get("integrate_with_external_rigid_solver", overrides.get("external_rigid_bodies"))
+        newton_compat.check_materials(
+            model, bool(config.external_rigid_bodies if external is None and config else external)
+        )
         # Newton SolverVBD keywords → VBDConfig overrides and SolverBase arguments (newton_compat).
-        overrides, solver_base = newton_compat.split(model, overrides)
+        overrides, solver_base, newton_values = newton_compat.split(model, overrides)
         newton_compat.check_scene(model)
         super().__init__(model, **solver_base)
         # Settings authored on the scene (model.newton_vbd.*, see newton_vbd.usd) stand in for
         # the defaults; an explicit config and keyword overrides win over them.
         config = config if config is not None else usd.config_from_model(model)
         self.config = config.replace(**overrides) if overrides else config
+        # Newton's warm-start switch, resolved as Newton does; newton_vbd keeps no contact history.
+        self.rigid_contact_history = bool(newton_values.get("rigid_contact_history", False))
         cfg = self.config
         self.particles = ParticleSystem(model, cfg) if model.particle_count else None
         self.rigid = (
@@ -142,6 +148,31 @@ class SolverVBD(SolverBase, CouplingInterface):
     def coloring(self):
         """The particle coloring's :class:`~newton_vbd.coloring.ColoringReport`."""
         return self.particles.coloring if self.particles else None
+
+    @property
+    def iterations(self) -> int:
+        """Sweeps per step (``VBDConfig.iterations``), under Newton's name."""
+        return self.config.iterations
+
+    @property
+    def rigid_joint_linear_ke(self) -> float:
+        """Joint linear stiffness [N/m] (``RigidConfig.joint_linear_stiffness``), under Newton's name."""
+        return self.config.rigid.joint_linear_stiffness
+
+    @property
+    def rigid_joint_angular_ke(self) -> float:
+        """Joint angular stiffness [N·m/rad] (``RigidConfig.joint_angular_stiffness``), under Newton's name."""
+        return self.config.rigid.joint_angular_stiffness
+
+    @property
+    def rigid_joint_linear_kd(self) -> float:
+        """0: newton_vbd's joints are undamped (Newton's name; a positive value raises at construction)."""
+        return 0.0
+
+    @property
+    def rigid_joint_angular_kd(self) -> float:
+        """0: newton_vbd's joints are undamped (Newton's name; a positive value raises at construction)."""
+        return 0.0
 
     @property
     def joint_sigma_prev(self) -> wp.array | None:

@@ -167,6 +167,93 @@ def test_joint_stiffness_and_damping():
         newton_compat.translate(_Model(rigid_joint_angular_kd=2.0), {"rigid_joint_angular_kd": None})
 
 
+def test_omitted_keywords_read_authored_scene_values():
+    """Newton's None default reads the scene: an omitted keyword takes an authored value, not the
+    attribute's default, and an invalid joint value raises naming the USD attribute."""
+    split = newton_compat.split
+    assert split(_Model(max_solver_iterations=-1, rigid_joint_linear_ke=1e5), {}).overrides == {}
+    assert split(_Model(max_solver_iterations=23), {}).overrides == {"iterations": 23}
+    assert split(_Model(max_solver_iterations=23), {"iterations": 10}).overrides == {"iterations": 10}
+    assert split(_Model(rigid_joint_linear_ke=1.2e5), {}).overrides == {"rigid": {"joint_linear_stiffness": 1.2e5}}
+    with pytest.raises(ValueError, match="maxSolverIterations"):
+        split(_Model(max_solver_iterations=0), {})
+    for bad in (-1.0, math.inf, math.nan):
+        with pytest.raises(ValueError, match="newton:vbd:rigid:jointAngularStiffness"):
+            split(_Model(rigid_joint_angular_ke=bad), {})
+        with pytest.raises(ValueError, match="newton:vbd:rigid:jointLinearDamping"):
+            split(_Model(rigid_joint_linear_kd=bad), {})
+        assert split(_Model(rigid_joint_angular_ke=bad), {"rigid_joint_angular_ke": 2.0}).overrides == {
+            "rigid": {"joint_angular_stiffness": 2.0}
+        }
+    with pytest.raises(ValueError, match="model.vbd.rigid_joint_linear_kd"):
+        split(_Model(rigid_joint_linear_kd=14.0), {})  # authored damping: no joint damping here
+
+
+def test_contact_history_resolved_as_newton_does():
+    """rigid_contact_history changes nothing here but is resolved and checked as in Newton."""
+
+    def history(model, **kwargs):
+        return newton_compat.split(model, kwargs).newton.get("rigid_contact_history", False)
+
+    def bodies(n, **scene):
+        model = _Model(**scene)
+        model.body_count = n
+        return model
+
+    matching_off = type("Pipeline", (), {"contact_matching": "disabled"})()
+    assert history(bodies(1)) is False
+    assert history(bodies(1, rigid_contact_history=1.0)) is True
+    assert history(bodies(0, rigid_contact_history=1.0), collision_pipeline=matching_off) is False
+    assert history(bodies(1, rigid_contact_history=1.0), integrate_with_external_rigid_solver=True) is False
+    assert history(bodies(1, rigid_contact_history=1.0), rigid_contact_history=False) is False
+    with pytest.raises(ValueError, match="newton:vbd:rigid:contactHistory"):
+        history(bodies(1, rigid_contact_history=1.0), collision_pipeline=matching_off)
+    with pytest.raises(ValueError, match="contact_matching='latest'"):
+        history(bodies(1), rigid_contact_history=True, collision_pipeline=matching_off)
+
+
+def test_deprecated_keywords_warn_as_in_newton():
+    for kwargs in (
+        {"rigid_contact_hard": True},
+        {"rigid_avbd_beta": 1e5, "rigid_joint_linear_k_start": 10.0},
+        {"particle_conservative_bound_relaxation": 0.5},
+        {"particle_collision_detection_interval": 2},
+        {"particle_self_contact_radius": 0.01},
+        {"particle_self_contact_margin": 0.3},
+    ):
+        with pytest.warns(newton.NewtonDeprecationWarning):
+            overrides(**kwargs)
+    with pytest.raises(ValueError, match="must be in"):  # validation first, then the warning
+        overrides(particle_conservative_bound_relaxation=2.0)
+
+
+def test_shape_materials_are_validated():
+    """Negative or non-finite shape materials raise naming the field where the step reads them:
+    with particles, or with bodies newton_vbd integrates (not for an external rigid solver)."""
+    builder = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    body = builder.add_body(mass=1.0)
+    builder.add_shape_box(body, hx=0.1, hy=0.1, hz=0.1)
+    model = builder.finalize("cpu")
+    for name in ("shape_material_ke", "shape_material_kd", "shape_material_mu"):
+        original = getattr(model, name).numpy().copy()
+        for bad in (-1.0, math.inf, math.nan):
+            getattr(model, name).assign(np.full_like(original, bad))
+            with pytest.raises(ValueError, match=f"model.{name}"):
+                newton_vbd.SolverVBD(model)
+            newton_vbd.SolverVBD(model, integrate_with_external_rigid_solver=True)
+        getattr(model, name).assign(original)
+    newton_vbd.SolverVBD(model)
+
+
+def test_newton_attribute_names(cloth):
+    solver = newton_vbd.SolverVBD(cloth, iterations=7, rigid_joint_linear_ke=3e5)
+    assert solver.iterations == 7
+    assert solver.rigid_joint_linear_ke == 3e5
+    assert solver.rigid_joint_angular_ke == newton_vbd.VBDConfig().rigid.joint_angular_stiffness
+    assert solver.rigid_joint_linear_kd == solver.rigid_joint_angular_kd == 0.0
+    assert solver.rigid_contact_history is False
+
+
 def test_translated_keywords_reach_the_config(cloth):
     solver = newton_vbd.SolverVBD(
         cloth,
