@@ -11,8 +11,9 @@ atomically after each file (``--out``, default ``benchmarks/newton_tests.md``), 
 run keeps what it measured. ``--keep`` keeps the rows of ``--out`` for the files not run now, so
 the table can be filled file by file.
 
-Tests of Newton's deprecated legacy path (``rigid_compliant_alm=False``) are counted apart: the
-drop-in promise excludes them (``newton_vbd.newton_compat``).
+Tests of Newton's deprecated legacy path (``rigid_compliant_alm=False`` in the test's body, or
+failing with newton_vbd's ValueError for it) are counted apart: the drop-in promise excludes them
+(``newton_vbd.newton_compat``).
 """
 
 from __future__ import annotations
@@ -34,6 +35,11 @@ from newton_vbd.apps.files import write_atomic
 HERE = Path(__file__).resolve().parent
 TESTS = Path(newton.__file__).parent / "tests"
 LEGACY = "rigid_compliant_alm=False"
+NOT_A_TEST = "fixture 'test' not found"
+"""pytest's error for Newton's module-level helpers named ``test_*(test, device)``: counted as errors
+with both solvers, left out of the failing names."""
+LEGACY_ERROR = "does not model rigid_compliant_alm=False"
+"""newton_vbd's ValueError for the legacy path: a test failing with it (through a helper) is a legacy test too."""
 
 
 def files_constructing_solver_vbd() -> list[Path]:
@@ -101,7 +107,10 @@ def run_file(path: Path, solver: str, timeout: float, log: Path | None = None) -
             counts[key] += 1
             if key in ("failed", "errors"):
                 name = case.get("name", "")
-                if any(name.startswith(f"test_{n}") or name.startswith(n) for n in legacy):
+                report = " ".join((child.get("message") or "") + (child.text or "") for child in case)
+                if NOT_A_TEST in report:
+                    continue
+                if LEGACY_ERROR in report or any(name.startswith(f"test_{n}") or name.startswith(n) for n in legacy):
                     legacy_failing += 1
                 else:
                     failing.append(name)
@@ -141,7 +150,9 @@ def markdown(rows: list[dict], command: str) -> str:
         "# Newton's SolverVBD test files, run as they are",
         "",
         "`python benchmarks/newton_tests.py` (CPU). `legacy` counts failing tests of Newton's deprecated",
-        "`rigid_compliant_alm=False` path, which the drop-in promise excludes.",
+        "`rigid_compliant_alm=False` path, which the drop-in promise excludes. `errors` are, but for the",
+        "failing names listed, Newton's module-level helpers named `test_*(test, device)` that pytest collects",
+        "and cannot call (`fixture 'test' not found`), with either solver.",
         f"Last update: `{command}`.",
         "",
         "| file | solver | passed | failed | errors | skipped | legacy | s | failing (not legacy) |",

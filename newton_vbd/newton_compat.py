@@ -269,6 +269,8 @@ def _no_joint_damping(newton_name: str):
         value = given[newton_name]
         scene = value is None
         value = _scene_value(model, newton_name) if scene else value
+        if value is not None and math.isnan(value):
+            raise ValueError(f"{newton_name} must be finite and >= 0 (< 0 is clamped to 0), got {value}")
         if value is not None and value > 0.0:
             where = f"the scene (model.vbd.{newton_name})" if scene else newton_name
             raise ValueError(
@@ -536,7 +538,7 @@ DEPRECATED = {
     "particle_self_contact_gap (extra detection reach)",
     "particle_collision_detection_interval": "use the self-contact slot of collision_frequency / "
     "collision_frequency_type",
-    "particle_conservative_bound_relaxation": "pass only dat_conservative_bound_relaxation",
+    "particle_conservative_bound_relaxation": "it overrides dat_conservative_bound_relaxation; pass only that",
 }
 """Keywords Newton 1.8 deprecates (a value other than None warns there): AVBD controls, or what replaces them."""
 
@@ -618,20 +620,23 @@ NEWTON_ATTRIBUTES = {
 
 
 def check_materials(model, external_rigid_bodies: bool) -> None:
-    """Raise ``ValueError`` naming ``model.shape_material_{ke,kd,mu}`` when a shape material the step
-    reads (particle contacts, or contacts of the bodies newton_vbd integrates) is negative or not
-    finite, as Newton's SolverVBD does."""
-    if not getattr(model, "shape_count", 0):
-        return
-    if not model.particle_count and (external_rigid_bodies or not model.body_count):
-        return
-    for name in ("shape_material_ke", "shape_material_kd", "shape_material_mu"):
+    """Raise ``ValueError`` naming ``model.shape_material_{ke,kd,mu}`` or ``model.joint_{target,limit}_{ke,kd}``
+    when a material the step reads (particle contacts; contacts, drives and limits of the bodies
+    newton_vbd integrates) is negative or not finite, as Newton's SolverVBD does."""
+    names = ()
+    if getattr(model, "shape_count", 0) and (model.particle_count or (model.body_count and not external_rigid_bodies)):
+        names += ("shape_material_ke", "shape_material_kd", "shape_material_mu")
+    if getattr(model, "joint_count", 0) and model.body_count and not external_rigid_bodies:
+        names += ("joint_target_ke", "joint_target_kd", "joint_limit_ke", "joint_limit_kd")
+    for name in names:
         values = getattr(model, name).numpy()
+        if not values.size:
+            continue
         if not np.all(np.isfinite(values)) or np.any(values < 0.0):
             bad = int(np.flatnonzero(~(np.isfinite(values) & (values >= 0.0)))[0])
             raise ValueError(
-                f"model.{name}[{bad}] = {values[bad]}: shape contact materials must be finite and >= 0; "
-                f"fix the shape's ShapeConfig ({name.rsplit('_', 1)[1]})"
+                f"model.{name}[{bad}] = {values[bad]}: contact, drive and limit coefficients must be finite "
+                f"and >= 0; fix the {'shape' if name.startswith('shape') else 'joint DOF'}'s {name.rsplit('_', 1)[1]}"
             )
 
 

@@ -165,6 +165,11 @@ class SolverVBD(SolverBase, CouplingInterface):
         return self.config.rigid.joint_angular_stiffness
 
     @property
+    def dat_conservative_bound_relaxation(self) -> float:
+        """γ of Divide and Truncate (``VBDConfig.dat_relaxation``), under Newton's name."""
+        return self.config.dat_relaxation
+
+    @property
     def rigid_joint_linear_kd(self) -> float:
         """0: newton_vbd's joints are undamped (Newton's name; a positive value raises at construction)."""
         return 0.0

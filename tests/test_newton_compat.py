@@ -225,6 +225,8 @@ def test_deprecated_keywords_warn_as_in_newton():
             overrides(**kwargs)
     with pytest.raises(ValueError, match="must be in"):  # validation first, then the warning
         overrides(particle_conservative_bound_relaxation=2.0)
+    with pytest.raises(ValueError, match="rigid_joint_angular_kd must be finite"):
+        overrides(rigid_joint_angular_kd=math.nan)
 
 
 def test_shape_materials_are_validated():
@@ -243,6 +245,22 @@ def test_shape_materials_are_validated():
             newton_vbd.SolverVBD(model, integrate_with_external_rigid_solver=True)
         getattr(model, name).assign(original)
     newton_vbd.SolverVBD(model)
+
+    builder = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    body = builder.add_link(mass=1.0)
+    builder.add_shape_box(body, hx=0.1, hy=0.1, hz=0.1)
+    joint = builder.add_joint_prismatic(-1, body, axis=(1.0, 0.0, 0.0), target_ke=100.0, limit_ke=100.0)
+    builder.add_articulation([joint])
+    model = builder.finalize("cpu")
+    for name in ("joint_target_ke", "joint_target_kd", "joint_limit_ke", "joint_limit_kd"):
+        original = getattr(model, name).numpy().copy()
+        for bad in (-1.0, math.inf, math.nan):
+            getattr(model, name).assign(np.full_like(original, bad))
+            with pytest.raises(ValueError, match=f"model.{name}"):
+                newton_vbd.SolverVBD(model)
+            newton_vbd.SolverVBD(model, integrate_with_external_rigid_solver=True)
+        getattr(model, name).assign(original)
+    assert newton_vbd.SolverVBD(model, dat_conservative_bound_relaxation=0.7).dat_conservative_bound_relaxation == 0.7
 
 
 def test_newton_attribute_names(cloth):
