@@ -78,12 +78,12 @@ class SolverVBD(SolverBase, CouplingInterface):
         )
         # Newton SolverVBD keywords → VBDConfig overrides and SolverBase arguments (newton_compat).
         overrides, solver_base, newton_values = newton_compat.split(model, overrides)
-        newton_compat.check_scene(model)
         super().__init__(model, **solver_base)
         # Settings authored on the scene (model.newton_vbd.*, see newton_vbd.usd) stand in for
         # the defaults; an explicit config and keyword overrides win over them.
         config = config if config is not None else usd.config_from_model(model)
         self.config = config.replace(**overrides) if overrides else config
+        newton_compat.check_scene(model, self.config.external_rigid_bodies)
         # Newton's warm-start switch, resolved as Newton does; newton_vbd keeps no contact history.
         self.rigid_contact_history = bool(newton_values.get("rigid_contact_history", False))
         cfg = self.config
