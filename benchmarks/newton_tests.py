@@ -35,8 +35,8 @@ from newton_vbd.apps.files import write_atomic
 HERE = Path(__file__).resolve().parent
 TESTS = Path(newton.__file__).parent / "tests"
 LEGACY = "rigid_compliant_alm=False"
-NOT_A_TEST = "fixture 'test' not found"
-"""pytest's error for Newton's module-level helpers named ``test_*(test, device)``: counted as errors
+NOT_A_TEST = ("fixture 'test' not found", "fixture 'self' not found")
+"""pytest's errors for Newton's module-level helpers named ``test_*(test, device)``: counted as errors
 with both solvers, left out of the failing names."""
 LEGACY_ERROR = "does not model rigid_compliant_alm=False"
 """newton_vbd's ValueError for the legacy path: a test failing with it (through a helper) is a legacy test too."""
@@ -108,7 +108,7 @@ def run_file(path: Path, solver: str, timeout: float, log: Path | None = None) -
             if key in ("failed", "errors"):
                 name = case.get("name", "")
                 report = " ".join((child.get("message") or "") + (child.text or "") for child in case)
-                if NOT_A_TEST in report:
+                if any(text in report for text in NOT_A_TEST):
                     continue
                 if LEGACY_ERROR in report or any(name.startswith(f"test_{n}") or name.startswith(n) for n in legacy):
                     legacy_failing += 1
