@@ -622,20 +622,24 @@ def translate(model, kwargs: Mapping[str, Any]) -> Translation:
     return Translation(overrides, solver_base, newton)
 
 
-def split(model, kwargs: Mapping[str, Any]) -> Translation:
+def split(model, kwargs: Mapping[str, Any], config_given: bool = False) -> Translation:
     """Separate Newton ``SolverVBD`` keywords from VBDConfig fields in ``kwargs`` and merge them.
 
     Returns the VBDConfig overrides (ours as given, Newton's translated) and the SolverBase
     arguments. A field set both by one of ours and by a Newton keyword raises ``ValueError``.
+    Newton's authored scene values (``model.vbd.*``) stand in for omitted keywords only where
+    nothing explicit says otherwise: not with ``config_given`` (an explicit ``config=``), and a
+    field of ours given directly wins over a scene value.
     """
-    newton_kwargs = _scene_keywords(model, {k: v for k, v in kwargs.items() if k in TABLE})
+    given = {k: v for k, v in kwargs.items() if k in TABLE}
     ours = {k: v for k, v in kwargs.items() if k not in TABLE}
-    translated = translate(model, newton_kwargs)
-    both = sorted(set(ours) & set(translated.overrides))
+    translated = translate(model, given if config_given else _scene_keywords(model, given))
+    explicit = translate(model, given).overrides if len(given) else {}
+    both = sorted(set(ours) & set(explicit))
     if both:
         raise ValueError(
             f"VBDConfig field(s) {both} are set both directly and through Newton SolverVBD keywords "
-            f"{sorted(newton_kwargs)}; pass one or the other"
+            f"{sorted(given)}; pass one or the other"
         )
     return Translation({**translated.overrides, **ours}, translated.solver_base, translated.newton)
 

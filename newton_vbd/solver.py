@@ -83,8 +83,7 @@ class SolverVBD(SolverBase, CouplingInterface):
         # Newton SolverVBD keywords → VBDConfig overrides and SolverBase arguments (newton_compat).
         list_capacity = newton_compat.body_particle_list_capacity(model, overrides)
         deprecated = newton_compat.deprecations(model, overrides)
-        overrides, solver_base, newton_values = newton_compat.split(model, overrides)
-        newton_compat.check_scene(model)
+        overrides, solver_base, newton_values = newton_compat.split(model, overrides, config is not None)
         super().__init__(model, **solver_base)
         # Settings authored on the scene (model.newton_vbd.*, see newton_vbd.usd) stand in for
         # the defaults; an explicit config and keyword overrides win over them.

@@ -219,18 +219,10 @@ def test_contact_history_resolved_as_newton_does():
         history(bodies(1), rigid_contact_history=True, collision_pipeline=matching_off)
 
 
-def test_deprecated_keywords_warn_as_in_newton():
-    for kwargs in (
-        {"rigid_contact_hard": True},
-        {"rigid_avbd_beta": 1e5, "rigid_joint_linear_k_start": 10.0},
-        {"particle_conservative_bound_relaxation": 0.5},
-        {"particle_collision_detection_interval": 2},
-        {"particle_self_contact_radius": 0.01},
-        {"particle_self_contact_margin": 0.3},
-    ):
-        with pytest.warns(newton.NewtonDeprecationWarning):
-            overrides(**kwargs)
-    with pytest.raises(ValueError, match="must be in"):  # validation first, then the warning
+def test_deprecated_keywords_are_validated_before_they_warn():
+    """A bad value of a deprecated keyword raises (the warnings themselves, at construction as in
+    Newton: ``test_deprecated_keywords_warn_as_newtons``)."""
+    with pytest.raises(ValueError, match="must be in"):
         overrides(particle_conservative_bound_relaxation=2.0)
     with pytest.raises(ValueError, match="rigid_joint_angular_kd must be finite"):
         overrides(rigid_joint_angular_kd=math.nan)
@@ -580,3 +572,18 @@ def test_register_custom_attributes_while_swapped_in(monkeypatch):
     b = newton.ModelBuilder()
     newton.solvers.SolverVBD.register_custom_attributes(b)
     assert "vbd:joint_is_hard" in b.custom_attributes and "newton_vbd:iterations" in b.custom_attributes
+
+
+def test_an_explicit_config_wins_over_newtons_scene_values():
+    """Newton's authored scene value (newton:maxSolverIterations) stands in for an omitted keyword,
+    but not against an explicit ``config=``, and a VBDConfig field given directly is no conflict."""
+    builder = newton.ModelBuilder()
+    newton_vbd.newton_compat.register_newton_attributes(builder)
+    builder.add_particle((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), 1.0)
+    model = builder.finalize("cpu")
+    values = model.vbd.max_solver_iterations.numpy()
+    values[:] = 23
+    model.vbd.max_solver_iterations.assign(values)
+    assert newton_vbd.SolverVBD(model).config.iterations == 23
+    assert newton_vbd.SolverVBD(model, iterations=5).config.iterations == 5
+    assert newton_vbd.SolverVBD(model, newton_vbd.VBDConfig(iterations=7)).config.iterations == 7
