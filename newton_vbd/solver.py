@@ -76,10 +76,6 @@ class SolverVBD(SolverBase, CouplingInterface):
     """
 
     def __init__(self, model: Model, config: VBDConfig | None = None, **overrides):
-        external = overrides.get("integrate_with_external_rigid_solver", overrides.get("external_rigid_bodies"))
-        newton_compat.check_materials(
-            model, bool(config.external_rigid_bodies if external is None and config else external)
-        )
         # Newton SolverVBD keywords → VBDConfig overrides and SolverBase arguments (newton_compat).
         list_capacity = newton_compat.body_particle_list_capacity(model, overrides)
         deprecated = newton_compat.deprecations(model, overrides)
@@ -89,6 +85,7 @@ class SolverVBD(SolverBase, CouplingInterface):
         # the defaults; an explicit config and keyword overrides win over them.
         config = config if config is not None else usd.config_from_model(model)
         self.config = config.replace(**overrides) if overrides else config
+        newton_compat.check_materials(model, self.config.external_rigid_bodies)
         newton_compat.check_scene(model, self.config.external_rigid_bodies)
         # Newton's warm-start switch, resolved as Newton does; newton_vbd keeps no contact history.
         self.rigid_contact_history = bool(newton_values.get("rigid_contact_history", False))
