@@ -47,6 +47,9 @@ class ShapeContacts:
     """ε_v [m/s] (``VBDConfig.friction_epsilon``)."""
     normal_force: np.ndarray
     """(m,) lagged friction normal force λ [N] (see the module docstring)."""
+    body: np.ndarray | None = None
+    """(m,) the shape's body (−1: static), as the solver gathered it; ``None`` when unknown. The
+    oracle of :mod:`.sensitivity` moves a kinematic body's contacts with its pose."""
 
     @classmethod
     def from_solver(cls, solver) -> ShapeContacts | None:
@@ -80,6 +83,7 @@ class ShapeContacts:
             radius=material[:, 3],
             friction_epsilon=float(solver.config.friction_epsilon),
             normal_force=np.zeros(slots.size),
+            body=data.body.numpy().astype(np.int64)[slots],
         )
 
     @property
