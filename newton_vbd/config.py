@@ -244,6 +244,15 @@ class VBDConfig:
     (a sheet stretched 2× at ν = 0.1 keeps area ratio 1.67 against 1.51). Both have the same
     strain-rate damping (:mod:`newton_vbd.energies`). Kernels are built for the chosen one only."""
 
+    adjoint_tolerance: float = 1.0e-6
+    """Gradients (:mod:`newton_vbd.adjoint`): the backward of a step recorded on a ``wp.Tape`` solves
+    H λ = ∂L/∂x* until ‖∂L/∂x* − Hλ‖ ≤ adjoint_tolerance · ‖∂L/∂x*‖ (block-Jacobi CG on the device).
+    The gradient is that of the converged step, so the forward needs iterations (or a
+    :attr:`tolerance`) enough to converge; float32 limits useful values to ≳ 1e-7."""
+
+    adjoint_max_iterations: int = 2000
+    """The most CG iterations of one step's adjoint solve."""
+
     track_convergence: bool = False
     """Record G(x) and ‖∇G(x)‖ after the initial guess and after every iteration of each step
     (device-side); read the last step's record with :meth:`SolverVBD.convergence`. The record
@@ -343,6 +352,16 @@ class VBDConfig:
         levels = self.coarse_levels
         if isinstance(levels, bool) or not isinstance(levels, int) or levels < 0:
             raise ValueError(f"VBDConfig.coarse_levels must be an int >= 0, got {levels!r}")
+        if not (math.isfinite(self.adjoint_tolerance) and 0.0 < self.adjoint_tolerance < 1.0):
+            raise ValueError(f"VBDConfig.adjoint_tolerance must be in (0, 1), got {self.adjoint_tolerance!r}")
+        if (
+            isinstance(self.adjoint_max_iterations, bool)
+            or not isinstance(self.adjoint_max_iterations, int)
+            or self.adjoint_max_iterations < 1
+        ):
+            raise ValueError(
+                f"VBDConfig.adjoint_max_iterations must be an int >= 1, got {self.adjoint_max_iterations!r}"
+            )
         interval = self.coarse_interval
         if isinstance(interval, bool) or not isinstance(interval, int) or interval < 1:
             raise ValueError(f"VBDConfig.coarse_interval must be an int >= 1, got {interval!r}")

@@ -31,6 +31,7 @@ from newton.solvers.experimental.coupled import CouplingInterface
 from . import newton_compat, usd
 from ._newton_private import Redetection, owned_pipeline_contacts, run_owned_pipeline
 from .adaptive import AdaptiveStep
+from .adjoint import StepAdjoint, active_tape, suspended_tape
 from .config import VBDConfig
 from .coupling import SoftRigidCoupling, proxy_particle_shape_forces, shape_contact_wrenches
 from .dat import RigidSoftTruncation
@@ -110,6 +111,7 @@ class SolverVBD(SolverBase, CouplingInterface):
         self._step_contacts = None  # the Contacts of the last step
         self._no_body_counts = wp.zeros(model.body_count, dtype=wp.int32, device=model.device)
         self.adaptive = None
+        self.adjoint = None  # the backward of taped steps (newton_vbd.adjoint), built on first use
         if cfg.tolerance is not None:
             if self.particles is None:
                 raise ValueError("VBDConfig.tolerance measures the particles' step; this model has none")
@@ -232,6 +234,16 @@ class SolverVBD(SolverBase, CouplingInterface):
         """
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt!r}")
+        tape = active_tape()
+        if tape is not None:  # gradients: the forward unrecorded, its implicit adjoint in its place
+            adjoint = self._step_adjoint()
+            with suspended_tape(tape):
+                self._step(state_in, state_out, control, contacts, dt, observables)
+            adjoint.record(tape, state_in, state_out, dt)
+            return
+        self._step(state_in, state_out, control, contacts, dt, observables)
+
+    def _step(self, state_in: State, state_out: State, control, contacts, dt: float, observables) -> None:
         if self.dat:
             self.dat.check_schedule(self)
         contacts, self._redetection = owned_pipeline_contacts(self, state_in, contacts, dt)
@@ -242,6 +254,26 @@ class SolverVBD(SolverBase, CouplingInterface):
         else:
             solve = lambda a, b, h: self._solve(a, b, control, contacts, h, observables)  # noqa: E731
             self.adaptive.step(solve, state_in, state_out, dt)
+
+    def _step_adjoint(self) -> StepAdjoint:
+        """The backward of a step recorded on a ``wp.Tape`` (built on first use; see :mod:`newton_vbd.adjoint`)."""
+        if self.adjoint is None:
+            unsupported = [
+                (self.rigid is not None and self.rigid.solved_count > 0, "dynamic rigid bodies"),
+                (self.coupling is not None, "soft–rigid coupling"),
+                (self.dat is not None, "VBDConfig.rigid_soft_dat"),
+                (self.config.max_substeps > 1, "VBDConfig.max_substeps > 1"),
+                (self.particles is None, "a model without particles"),
+            ]
+            named = [what for bad, what in unsupported if bad]
+            if named:
+                raise NotImplementedError(
+                    f"gradients through SolverVBD.step (a step inside wp.Tape) support particles with elements and "
+                    f"contacts against kinematic or static shapes; this solver has {', '.join(named)}. Record the "
+                    "step outside the tape, or remove these"
+                )
+            self.adjoint = StepAdjoint(self.particles, self.config)
+        return self.adjoint
 
     def _solve(self, state_in: State, state_out: State, control, contacts, dt: float, observables=None) -> None:
         """One implicit-Euler step of size ``dt``: initialize, the sweeps, finalize."""

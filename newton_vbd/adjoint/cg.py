@@ -1,0 +1,188 @@
+"""Block-Jacobi preconditioned conjugate gradients on H λ = b, on the device.
+
+H is applied matrix-free (``apply``: the residual kernel's adjoint, :mod:`.residual`), the
+preconditioner is the inverse of each vertex's 3×3 block of the block solve. Fixed particles are
+not unknowns: their rows of b, λ and every direction are zero. The scalars of an iteration
+(ρ = rᵀz, pᵀHp) are float64 atomics on the device and the step lengths are read there too, so an
+iteration launches kernels only; the host reads ‖r‖² every ``check_every`` iterations to stop.
+"""
+
+import numpy as np
+import warp as wp
+
+from ..types import MODULE_OPTIONS, is_free
+
+# Slots of the scalar array: ρ = rᵀz (this and the previous iteration), pᵀHp, ‖r‖².
+RHO, RHO_PREV, PHP, RR, BB = range(5)
+
+wp.set_module_options(MODULE_OPTIONS)
+
+
+@wp.kernel
+def invert_blocks(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    block: wp.array[wp.mat33],
+    inv_out: wp.array[wp.mat33],
+):
+    i = wp.tid()
+    if is_free(i, mass, particle_flags):
+        inv_out[i] = wp.inverse(block[i])
+    else:
+        inv_out[i] = wp.mat33(0.0)
+
+
+@wp.kernel
+def begin(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    b: wp.array[wp.vec3],
+    inv_block: wp.array[wp.mat33],
+    # Out:
+    lam_out: wp.array[wp.vec3],
+    r_out: wp.array[wp.vec3],
+    p_out: wp.array[wp.vec3],
+    scalars: wp.array[wp.float64],
+):
+    """λ = 0, r = b (free rows), p = z = M⁻¹ r; ρ and ‖b‖²."""
+    i = wp.tid()
+    r = wp.vec3(0.0)
+    if is_free(i, mass, particle_flags):
+        r = b[i]
+    z = inv_block[i] * r
+    lam_out[i] = wp.vec3(0.0)
+    r_out[i] = r
+    p_out[i] = z
+    wp.atomic_add(scalars, RHO, wp.float64(wp.dot(r, z)))
+    wp.atomic_add(scalars, RR, wp.float64(wp.dot(r, r)))
+    wp.atomic_add(scalars, BB, wp.float64(wp.dot(r, r)))
+
+
+@wp.kernel
+def curvature(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    p: wp.array[wp.vec3],
+    hp: wp.array[wp.vec3],
+    scalars: wp.array[wp.float64],
+):
+    """pᵀHp over the free rows; clears the next iteration's ρ and ‖r‖² slots."""
+    i = wp.tid()
+    if i == 0:
+        scalars[RHO_PREV] = scalars[RHO]
+    if is_free(i, mass, particle_flags):
+        wp.atomic_add(scalars, PHP, wp.float64(wp.dot(p[i], hp[i])))
+
+
+@wp.kernel
+def clear_next(scalars: wp.array[wp.float64]):
+    scalars[RHO] = wp.float64(0.0)
+    scalars[RR] = wp.float64(0.0)
+
+
+@wp.kernel
+def update(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    p: wp.array[wp.vec3],
+    hp: wp.array[wp.vec3],
+    inv_block: wp.array[wp.mat33],
+    scalars: wp.array[wp.float64],
+    # In/out:
+    lam: wp.array[wp.vec3],
+    r: wp.array[wp.vec3],
+    z_out: wp.array[wp.vec3],
+):
+    """α = ρ/pᵀHp: λ += α p, r −= α Hp, z = M⁻¹ r; the new ρ and ‖r‖²."""
+    i = wp.tid()
+    if not is_free(i, mass, particle_flags):
+        z_out[i] = wp.vec3(0.0)
+        return
+    php = scalars[PHP]
+    alpha = float(0.0)
+    if php > wp.float64(0.0):
+        alpha = float(scalars[RHO_PREV] / php)
+    lam[i] = lam[i] + alpha * p[i]
+    ri = r[i] - alpha * hp[i]
+    r[i] = ri
+    z = inv_block[i] * ri
+    z_out[i] = z
+    wp.atomic_add(scalars, RHO, wp.float64(wp.dot(ri, z)))
+    wp.atomic_add(scalars, RR, wp.float64(wp.dot(ri, ri)))
+
+
+@wp.kernel
+def next_direction(z: wp.array[wp.vec3], scalars: wp.array[wp.float64], p: wp.array[wp.vec3]):
+    """p = z + β p, β = ρ_new/ρ_old."""
+    i = wp.tid()
+    beta = float(0.0)
+    if scalars[RHO_PREV] > wp.float64(0.0):
+        beta = float(scalars[RHO] / scalars[RHO_PREV])
+    p[i] = z[i] + beta * p[i]
+
+
+@wp.kernel
+def clear_php(scalars: wp.array[wp.float64]):
+    scalars[PHP] = wp.float64(0.0)
+
+
+class BlockCG:
+    """Buffers of one PCG solve of ``count`` vertices on ``device``."""
+
+    def __init__(self, count: int, device):
+        self.count = count
+        self.device = device
+        self.lam = wp.zeros(count, dtype=wp.vec3, device=device)
+        self.r = wp.zeros(count, dtype=wp.vec3, device=device)
+        self.z = wp.zeros(count, dtype=wp.vec3, device=device)
+        self.p = wp.zeros(count, dtype=wp.vec3, device=device)
+        self.hp = wp.zeros(count, dtype=wp.vec3, device=device)
+        self.inv_block = wp.zeros(count, dtype=wp.mat33, device=device)
+        self.scalars = wp.zeros(5, dtype=wp.float64, device=device)
+        self.iterations = 0
+        """Iterations of the last solve."""
+        self.relative_residual = 0.0
+        """‖b − Hλ‖/‖b‖ of the last solve (the recurrence's residual)."""
+
+    def solve(self, apply, block, b, mass, particle_flags, tolerance: float, max_iterations: int, check_every: int = 8):
+        """λ with ‖b − Hλ‖ ≤ tolerance ‖b‖ (or after ``max_iterations``); ``apply(p, hp)`` writes H p
+        into hp, ``block`` holds the diagonal blocks. Returns :attr:`lam`."""
+        n, dev = self.count, self.device
+        wp.launch(invert_blocks, dim=n, inputs=[mass, particle_flags, block], outputs=[self.inv_block], device=dev)
+        self.scalars.zero_()
+        wp.launch(
+            begin,
+            dim=n,
+            inputs=[mass, particle_flags, b, self.inv_block],
+            outputs=[self.lam, self.r, self.p, self.scalars],
+            device=dev,
+        )
+        bb = float(self.scalars.numpy()[BB])
+        self.iterations, self.relative_residual = 0, 0.0
+        if bb == 0.0:
+            return self.lam
+        target = tolerance * tolerance * bb
+        for k in range(1, max_iterations + 1):
+            apply(self.p, self.hp)
+            wp.launch(clear_php, dim=1, inputs=[self.scalars], device=dev)
+            wp.launch(curvature, dim=n, inputs=[mass, particle_flags, self.p, self.hp, self.scalars], device=dev)
+            wp.launch(clear_next, dim=1, inputs=[self.scalars], device=dev)
+            wp.launch(
+                update,
+                dim=n,
+                inputs=[mass, particle_flags, self.p, self.hp, self.inv_block, self.scalars],
+                outputs=[self.lam, self.r, self.z],
+                device=dev,
+            )
+            if k % check_every == 0 or k == max_iterations:
+                rr = float(self.scalars.numpy()[RR])
+                if rr <= target or not np.isfinite(rr):
+                    self.iterations, self.relative_residual = k, float(np.sqrt(rr / bb))
+                    break
+            wp.launch(next_direction, dim=n, inputs=[self.z, self.scalars], outputs=[self.p], device=dev)
+        else:
+            k = max_iterations
+        if self.iterations == 0:
+            rr = float(self.scalars.numpy()[RR])
+            self.iterations, self.relative_residual = k, float(np.sqrt(rr / bb))
+        return self.lam

@@ -1,0 +1,306 @@
+"""The backward of one recorded step: the implicit adjoint of the converged minimizer.
+
+:meth:`StepAdjoint.record` runs when ``SolverVBD.step`` is called inside a ``wp.Tape``: it keeps
+what the backward needs (copies, so a rollout that reuses its states stays correct) and puts
+:meth:`StepAdjoint.backward` on the tape in the step's place; the sweeps themselves are not
+recorded. The backward reads the adjoints of the step's outputs, ``state_out.particle_q.grad``
+(ā) and ``state_out.particle_qd.grad`` (v̄), and since x* = argmin G, v = (x* − xᵗ)/h:
+
+    H λ = ā + v̄/h                       (free particles; :mod:`.cg`)
+    θ̄  += −(∂r/∂θ)ᵀ λ                   (the residual kernel's adjoint seeded with −λ, :mod:`.residual`)
+    x̄ᵗ += −v̄/h (free),  ā (fixed: x* = xᵗ there)
+
+θ: xᵗ, vᵗ, f_ext (``state_in.particle_f``), gravity, masses and the element arrays of the model
+(``tet_materials``, ``tri_materials``, ``spring_stiffness``/``spring_damping``/``spring_rest_length``,
+``edge_bending_properties``, rest shapes), each into its ``.grad`` where it has one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from ..types import MODULE_OPTIONS, is_free
+from .cg import BlockCG
+from .residual import make_residual_kernel, term_names
+
+wp.set_module_options(MODULE_OPTIONS)
+
+
+def _clone_struct(struct):
+    """A copy of a Warp struct instance whose arrays are cloned (nested structs recursively)."""
+    copy = type(struct)()
+    for name in struct._cls.vars:
+        value = getattr(struct, name)
+        if isinstance(value, wp.array):
+            value = wp.clone(value, requires_grad=False)
+        elif hasattr(value, "_cls"):
+            value = _clone_struct(value)
+        setattr(copy, name, value)
+    return copy
+
+
+def _detached(struct):
+    """The same struct over views of its arrays without gradients: adjoint launches through it leave
+    the arrays' ``.grad`` untouched (Warp accumulates a struct's array adjoints into their ``.grad``)."""
+    copy = type(struct)()
+    for name in struct._cls.vars:
+        value = getattr(struct, name)
+        if isinstance(value, wp.array) and value.ptr is not None:
+            value = wp.array(
+                ptr=value.ptr, dtype=value.dtype, shape=value.shape, strides=value.strides, device=value.device
+            )
+        elif hasattr(value, "_cls"):
+            value = _detached(value)
+        setattr(copy, name, value)
+    return copy
+
+
+@wp.kernel
+def _seed(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    adj_q_out: wp.array[wp.vec3],
+    adj_qd_out: wp.array[wp.vec3],
+    has_q: int,
+    has_qd: int,
+    dt: float,
+    # Out:
+    b_out: wp.array[wp.vec3],
+    adj_q_in: wp.array[wp.vec3],
+):
+    """b = ā + v̄/h at free particles; the direct parts of x̄ᵗ (−v̄/h free, ā fixed)."""
+    i = wp.tid()
+    a = wp.vec3(0.0)
+    v = wp.vec3(0.0)
+    if has_q != 0:
+        a = adj_q_out[i]
+    if has_qd != 0:
+        v = adj_qd_out[i]
+    if is_free(i, mass, particle_flags):
+        b_out[i] = a + v / dt
+        adj_q_in[i] = adj_q_in[i] - v / dt
+    else:
+        b_out[i] = wp.vec3(0.0)
+        adj_q_in[i] = adj_q_in[i] + a
+
+
+@wp.kernel
+def _negate(a: wp.array[wp.vec3], out: wp.array[wp.vec3]):
+    i = wp.tid()
+    out[i] = -a[i]
+
+
+class _Record:
+    """What one recorded step's backward reads: copies of its inputs, iterate and contacts."""
+
+    def __init__(self, state_in, state_out, contact_data, dt: float, f_ext):
+        self.state_in, self.state_out, self.dt = state_in, state_out, dt
+        self.x_prev = wp.clone(state_in.particle_q, requires_grad=False)
+        self.v_prev = wp.clone(state_in.particle_qd, requires_grad=False)
+        self.f_ext = wp.clone(f_ext, requires_grad=False)
+        self.x = wp.clone(state_out.particle_q, requires_grad=False)
+        self.contacts = _clone_struct(contact_data)
+
+    def nbytes(self) -> int:
+        total = sum(a.capacity for a in (self.x_prev, self.v_prev, self.f_ext, self.x))
+        stack = [self.contacts]
+        while stack:
+            s = stack.pop()
+            for name in s._cls.vars:
+                value = getattr(s, name)
+                if isinstance(value, wp.array):
+                    total += value.capacity
+                elif hasattr(value, "_cls"):
+                    stack.append(value)
+        return int(total)
+
+
+class StepAdjoint:
+    """The implicit adjoint of a particle system's step (see the module docstring).
+
+    ``config.adjoint_tolerance`` is the relative residual ‖ā + v̄/h − Hλ‖/‖ā + v̄/h‖ the solve
+    stops at, ``config.adjoint_max_iterations`` its cap.
+    """
+
+    def __init__(self, particles, config):
+        self.particles, self.config = particles, config
+        self.model, self.device = particles.model, particles.device
+        self.kernel = make_residual_kernel(particles.flags, particles.contact_flags)
+        self.terms = term_names(particles.flags, particles.contact_flags)
+        n = self.model.particle_count
+        self.scales = wp.ones(len(self.terms), dtype=float, device=self.device)
+        self.cg = BlockCG(n, self.device)
+        self._r = wp.zeros(n, dtype=wp.vec3, device=self.device)
+        self._block = wp.zeros(n, dtype=wp.mat33, device=self.device)
+        self._adj_x = wp.zeros(n, dtype=wp.vec3, device=self.device)
+        self._seed_lam = wp.zeros(n, dtype=wp.vec3, device=self.device)
+        self._b = wp.zeros(n, dtype=wp.vec3, device=self.device)
+        self._zeros = wp.zeros(n, dtype=wp.vec3, device=self.device)
+        self._zero_blocks = wp.zeros(n, dtype=wp.mat33, device=self.device)
+        self._elements_detached = _detached(particles.elements)
+        self._no_adj_elements = type(particles.elements)()  # unused: struct adjoints go to the arrays' .grad
+        self._scratch = {
+            "mass": wp.zeros(n, dtype=float, device=self.device),
+            "gravity": wp.zeros(self.model.gravity.shape[0], dtype=wp.vec3, device=self.device),
+            **{name: wp.zeros(n, dtype=wp.vec3, device=self.device) for name in ("x_prev", "v_prev", "f_ext")},
+        }
+        self.stats = {"steps": 0, "iterations": 0, "max_relative_residual": 0.0}
+        """Backward steps run, CG iterations in all, the largest final relative residual."""
+        self.last_record_nbytes = 0
+        """Bytes kept by the last recorded step (its copies)."""
+
+    def drop(self, term: str, dropped: bool = True) -> None:
+        """Test hook: scale ``term``'s share of the adjoint (:func:`~.residual.term_names`) by 0 (or back to 1)."""
+        if term not in self.terms:
+            raise ValueError(f"unknown adjoint term {term!r}; this scene's terms are {self.terms}")
+        scales = self.scales.numpy()
+        scales[self.terms.index(term)] = 0.0 if dropped else 1.0
+        self.scales.assign(scales)
+
+    # ---------------------------------------------------------------- recording
+
+    def record(self, tape: wp.Tape, state_in, state_out, dt: float) -> None:
+        """Put this step's backward on ``tape`` (after the forward ran)."""
+        f_ext = state_in.particle_f if state_in.particle_f is not None else self._zeros
+        rec = _Record(state_in, state_out, self.particles.contacts.data, dt, f_ext)
+        self.last_record_nbytes = rec.nbytes()
+        arrays = [
+            a
+            for a in (state_in.particle_q, state_in.particle_qd, state_out.particle_q, state_out.particle_qd)
+            if a is not None and a.requires_grad
+        ]
+        tape.record_func(backward=lambda: self.backward(rec), arrays=arrays)
+
+    # ---------------------------------------------------------------- backward
+
+    def _launch_adjoint(self, rec: _Record, elements, adj_r, adj_inputs) -> None:
+        model = self.model
+        wp.launch(
+            self.kernel,
+            dim=model.particle_count,
+            inputs=[
+                model.particle_mass,
+                model.particle_flags,
+                model.particle_world,
+                model.gravity,
+                elements,
+                rec.contacts,
+                rec.x_prev,
+                rec.v_prev,
+                rec.f_ext,
+                rec.x,
+                rec.dt,
+                self.scales,
+            ],
+            outputs=[self._r, self._block],
+            adj_inputs=adj_inputs,
+            adj_outputs=[adj_r, self._zero_blocks],
+            adjoint=True,
+            device=self.device,
+        )
+
+    def _hessian_product(self, rec: _Record, p: wp.array, hp: wp.array) -> None:
+        """hp = H p: the x slot of the residual's adjoint seeded with p; every other slot goes to
+        scratch and the elements are the detached views, so no ``.grad`` of the model changes."""
+        hp.zero_()
+        s = self._scratch
+        self._launch_adjoint(
+            rec,
+            self._elements_detached,
+            p,
+            [s["mass"], None, None, s["gravity"], self._no_adj_elements, rec.contacts]
+            + [s["x_prev"], s["v_prev"], s["f_ext"], hp, 0.0, None],
+        )
+
+    def backward(self, rec: _Record) -> None:
+        model, dev, n = self.model, self.device, self.model.particle_count
+        out, inp = rec.state_out, rec.state_in
+        adj_q_out = out.particle_q.grad if out.particle_q.requires_grad else None
+        adj_qd_out = out.particle_qd.grad if out.particle_qd is not None and out.particle_qd.requires_grad else None
+        adj_q_in = _grad_or(inp.particle_q, self._scratch["x_prev"])
+        wp.launch(
+            _seed,
+            dim=n,
+            inputs=[
+                model.particle_mass,
+                model.particle_flags,
+                adj_q_out if adj_q_out is not None else self._zeros,
+                adj_qd_out if adj_qd_out is not None else self._zeros,
+                int(adj_q_out is not None),
+                int(adj_qd_out is not None),
+                rec.dt,
+            ],
+            outputs=[self._b, adj_q_in],
+            device=dev,
+        )
+        # The diagonal blocks at x* (the forward pass of the residual kernel).
+        wp.launch(
+            self.kernel,
+            dim=n,
+            inputs=[
+                model.particle_mass,
+                model.particle_flags,
+                model.particle_world,
+                model.gravity,
+                self._elements_detached,
+                rec.contacts,
+                rec.x_prev,
+                rec.v_prev,
+                rec.f_ext,
+                rec.x,
+                rec.dt,
+                self.scales,
+            ],
+            outputs=[self._r, self._block],
+            device=dev,
+        )
+        lam = self.cg.solve(
+            lambda p, hp: self._hessian_product(rec, p, hp),
+            self._block,
+            self._b,
+            model.particle_mass,
+            model.particle_flags,
+            float(self.config.adjoint_tolerance),
+            int(self.config.adjoint_max_iterations),
+        )
+        self.stats["steps"] += 1
+        self.stats["iterations"] += self.cg.iterations
+        self.stats["max_relative_residual"] = max(self.stats["max_relative_residual"], self.cg.relative_residual)
+        if not np.isfinite(self.cg.relative_residual):
+            raise FloatingPointError(
+                "the adjoint solve of a VBD step diverged (non-finite residual); check that the step "
+                "converged (raise VBDConfig.iterations) and that the state has no NaN"
+            )
+        # θ̄ += −(∂r/∂θ)ᵀ λ: the model's and the step inputs' grads.
+        wp.launch(_negate, dim=n, inputs=[lam], outputs=[self._seed_lam], device=dev)
+
+        s = self._scratch
+        self._adj_x.zero_()
+        self._launch_adjoint(
+            rec,
+            self.particles.elements,
+            self._seed_lam,
+            [
+                _grad_or(model.particle_mass, s["mass"]),
+                None,
+                None,
+                _grad_or(model.gravity, s["gravity"]),
+                self._no_adj_elements,
+                rec.contacts,
+                adj_q_in,
+                _grad_or(inp.particle_qd, s["v_prev"]),
+                _grad_or(inp.particle_f, s["f_ext"]),
+                self._adj_x,
+                0.0,
+                None,
+            ],
+        )
+
+
+def _grad_or(array, scratch: wp.array) -> wp.array:
+    """``array.grad`` where ``array`` has one, else ``scratch`` (an adjoint slot Warp must not fill
+    through a missing ``.grad``)."""
+    if array is not None and array.requires_grad and array.grad is not None:
+        return array.grad
+    return scratch
