@@ -264,6 +264,7 @@ class SolverVBD(SolverBase, CouplingInterface):
                 (self.dat is not None, "VBDConfig.rigid_soft_dat"),
                 (self.config.max_substeps > 1, "VBDConfig.max_substeps > 1"),
                 (self.particles is None, "a model without particles"),
+                (self.config.external_rigid_bodies, "VBDConfig.external_rigid_bodies"),
             ]
             named = [what for bad, what in unsupported if bad]
             if named:
@@ -272,7 +273,7 @@ class SolverVBD(SolverBase, CouplingInterface):
                     f"contacts against kinematic or static shapes; this solver has {', '.join(named)}. Record the "
                     "step outside the tape, or remove these"
                 )
-            self.adjoint = StepAdjoint(self.particles, self.config)
+            self.adjoint = StepAdjoint(self.particles, self.config, self.rigid)
         return self.adjoint
 
     def _solve(self, state_in: State, state_out: State, control, contacts, dt: float, observables=None) -> None:

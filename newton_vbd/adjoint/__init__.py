@@ -13,9 +13,13 @@ kernel (:mod:`.residual`); the solve is block-Jacobi preconditioned CG on the de
 
 What is differentiated: every element kind's energy (springs, membranes, bending, tets, with their
 damping), inertia (so xᵗ, vᵗ, gravity, f_ext and masses), particle–shape and self-contact
-penalties and approach damping, with the contact set of the step held fixed. Friction enters with
-its normal force λ_c = k_c d lagged (held at its value at x*, as the block solve holds it): the
-friction force's dependence on the penetration is dropped, which keeps H symmetric.
+penalties, approach damping and friction, and kinematic bodies' poses and velocities through the
+shape contacts and their own motion (:mod:`.bodies`). Held at the step start, as the forward holds
+them: the contact set (which records exist), each contact's normal, and the shape's local contact
+point. Friction's normal force λ_c = k_c d(x*) is the one the converged step satisfies, and it is
+differentiated: holding it (the block solve's lag) would drop dλ_c/dθ, which on a sliding cube is
+most of the gradient (measured: 2.4× off in ∂L/∂μ). With it, J = ∂r/∂x is not symmetric, and the
+adjoint solve is BiCGSTAB on Jᵀ (CG on H when the scene has no contacts).
 """
 
 from __future__ import annotations

@@ -186,3 +186,129 @@ class BlockCG:
             rr = float(self.scalars.numpy()[RR])
             self.iterations, self.relative_residual = k, float(np.sqrt(rr / bb))
         return self.lam
+
+
+# ---------------------------------------------------------------- BiCGSTAB (non-symmetric H)
+
+
+@wp.kernel
+def _dot(a: wp.array[wp.vec3], b: wp.array[wp.vec3], out: wp.array[wp.float64], slot: int):
+    i = wp.tid()
+    wp.atomic_add(out, slot, wp.float64(wp.dot(a[i], b[i])))
+
+
+@wp.kernel
+def _precondition(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    inv_block: wp.array[wp.mat33],
+    a: wp.array[wp.vec3],
+    out: wp.array[wp.vec3],
+):
+    """out = M⁻¹ a on free rows, 0 on fixed ones."""
+    i = wp.tid()
+    if is_free(i, mass, particle_flags):
+        out[i] = inv_block[i] * a[i]
+    else:
+        out[i] = wp.vec3(0.0)
+
+
+@wp.kernel
+def _combine(
+    a: wp.array[wp.vec3], alpha: float, b: wp.array[wp.vec3], beta: float, c: wp.array[wp.vec3], out: wp.array[wp.vec3]
+):
+    """out = a + alpha b + beta c."""
+    i = wp.tid()
+    out[i] = a[i] + alpha * b[i] + beta * c[i]
+
+
+class BlockBiCGSTAB:
+    """Right-preconditioned BiCGSTAB on A λ = b for a non-symmetric A (friction's normal force
+    differentiated makes the step's Jacobian non-symmetric; the adjoint needs Jᵀ, which is what
+    the residual kernel's adjoint applies). Same preconditioner and fixed-row handling as
+    :class:`BlockCG`; its scalars are read on the host (two operator products per iteration)."""
+
+    def __init__(self, count: int, device):
+        self.count, self.device = count, device
+        names = ("lam", "r", "r_hat", "p", "v", "s", "t", "y", "z")
+        for name in names:
+            setattr(self, name, wp.zeros(count, dtype=wp.vec3, device=device))
+        self.inv_block = wp.zeros(count, dtype=wp.mat33, device=device)
+        self.scalars = wp.zeros(4, dtype=wp.float64, device=device)
+        self.iterations = 0
+        self.relative_residual = 0.0
+
+    def _dots(self, *pairs) -> list[float]:
+        self.scalars.zero_()
+        for slot, (a, b) in enumerate(pairs):
+            wp.launch(_dot, dim=self.count, inputs=[a, b, self.scalars, slot], device=self.device)
+        return [float(v) for v in self.scalars.numpy()[: len(pairs)]]
+
+    def solve(self, apply, block, b, mass, particle_flags, tolerance: float, max_iterations: int):
+        """λ with ‖b − Aλ‖ ≤ tolerance ‖b‖ (or after ``max_iterations``); ``apply(p, ap)`` writes A p."""
+        n, dev = self.count, self.device
+        wp.launch(invert_blocks, dim=n, inputs=[mass, particle_flags, block], outputs=[self.inv_block], device=dev)
+        identity = _identity_blocks(self)
+
+        def precondition(a, out):  # M⁻¹ a, 0 on fixed rows
+            wp.launch(_precondition, dim=n, inputs=[mass, particle_flags, self.inv_block, a], outputs=[out], device=dev)
+
+        def masked_apply(a, out):  # A a on the free rows
+            apply(a, out)
+            wp.launch(_precondition, dim=n, inputs=[mass, particle_flags, identity, out], outputs=[out], device=dev)
+
+        # r = b on free rows (λ₀ = 0).
+        wp.launch(_precondition, dim=n, inputs=[mass, particle_flags, identity, b], outputs=[self.r], device=dev)
+        wp.copy(self.r_hat, self.r)
+        self.lam.zero_()
+        self.p.zero_()
+        self.v.zero_()
+        (bb,) = self._dots((self.r, self.r))
+        self.iterations, self.relative_residual = 0, 0.0
+        if bb == 0.0:
+            return self.lam
+        rho = alpha = omega = 1.0
+        rr = bb
+        for k in range(1, max_iterations + 1):
+            (rho_new,) = self._dots((self.r_hat, self.r))
+            if rho_new == 0.0 or omega == 0.0:
+                break
+            beta = (rho_new / rho) * (alpha / omega)
+            rho = rho_new
+            # p = r + β (p − ω v)
+            wp.launch(
+                _combine, dim=n, inputs=[self.r, beta, self.p, -beta * omega, self.v], outputs=[self.p], device=dev
+            )
+            precondition(self.p, self.y)
+            masked_apply(self.y, self.v)
+            (rv,) = self._dots((self.r_hat, self.v))
+            if rv == 0.0:
+                break
+            alpha = rho / rv
+            wp.launch(_combine, dim=n, inputs=[self.r, -alpha, self.v, 0.0, self.v], outputs=[self.s], device=dev)
+            wp.launch(_combine, dim=n, inputs=[self.lam, alpha, self.y, 0.0, self.y], outputs=[self.lam], device=dev)
+            (ss,) = self._dots((self.s, self.s))
+            if ss <= tolerance * tolerance * bb:
+                self.iterations, rr = k, ss
+                break
+            precondition(self.s, self.z)
+            masked_apply(self.z, self.t)
+            ts, tt = self._dots((self.t, self.s), (self.t, self.t))
+            omega = ts / tt if tt > 0.0 else 0.0
+            wp.launch(_combine, dim=n, inputs=[self.lam, omega, self.z, 0.0, self.z], outputs=[self.lam], device=dev)
+            wp.launch(_combine, dim=n, inputs=[self.s, -omega, self.t, 0.0, self.t], outputs=[self.r], device=dev)
+            (rr,) = self._dots((self.r, self.r))
+            self.iterations = k
+            if rr <= tolerance * tolerance * bb or not np.isfinite(rr):
+                break
+        self.relative_residual = float(np.sqrt(rr / bb))
+        return self.lam
+
+
+def _identity_blocks(solver) -> wp.array:
+    """Identity blocks (cached on ``solver``): M = I selects the free rows of a vector."""
+    blocks = getattr(solver, "_identity", None)
+    if blocks is None:
+        eye = np.tile(np.eye(3, dtype=np.float32), (solver.count, 1, 1))
+        blocks = solver._identity = wp.array(eye, dtype=wp.mat33, device=solver.device)
+    return blocks

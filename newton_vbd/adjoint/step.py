@@ -6,7 +6,7 @@ what the backward needs (copies, so a rollout that reuses its states stays corre
 recorded. The backward reads the adjoints of the step's outputs, ``state_out.particle_q.grad``
 (ā) and ``state_out.particle_qd.grad`` (v̄), and since x* = argmin G, v = (x* − xᵗ)/h:
 
-    H λ = ā + v̄/h                       (free particles; :mod:`.cg`)
+    Jᵀλ = ā + v̄/h                       (free particles, J = ∂r/∂x* = H; :mod:`.cg`)
     θ̄  += −(∂r/∂θ)ᵀ λ                   (the residual kernel's adjoint seeded with −λ, :mod:`.residual`)
     x̄ᵗ += −v̄/h (free),  ā (fixed: x* = xᵗ there)
 
@@ -21,7 +21,8 @@ import numpy as np
 import warp as wp
 
 from ..types import MODULE_OPTIONS, is_free
-from .cg import BlockCG
+from .bodies import kinematic_step, slot_motion, surface_velocities
+from .cg import BlockBiCGSTAB, BlockCG
 from .residual import make_residual_kernel, term_names
 
 wp.set_module_options(MODULE_OPTIONS)
@@ -94,23 +95,34 @@ def _negate(a: wp.array[wp.vec3], out: wp.array[wp.vec3]):
 class _Record:
     """What one recorded step's backward reads: copies of its inputs, iterate and contacts."""
 
-    def __init__(self, state_in, state_out, contact_data, dt: float, f_ext):
+    def __init__(self, state_in, state_out, contact_data, dt: float, f_ext, bodies: bool):
         self.state_in, self.state_out, self.dt = state_in, state_out, dt
         self.x_prev = wp.clone(state_in.particle_q, requires_grad=False)
         self.v_prev = wp.clone(state_in.particle_qd, requires_grad=False)
         self.f_ext = wp.clone(f_ext, requires_grad=False)
         self.x = wp.clone(state_out.particle_q, requires_grad=False)
         self.contacts = _clone_struct(contact_data)
+        self.contacts_detached = self.contacts
+        self.body_q = self.body_qd = self.surface_local = None
+        if bodies:  # the shape points and velocities get adjoints, which slot_motion carries to the bodies
+            shapes = self.contacts.shapes
+            shapes.point = wp.clone(shapes.point, requires_grad=True)
+            shapes.velocity = wp.clone(shapes.velocity, requires_grad=True)
+            self.contacts_detached = _detached(self.contacts)
+            self.body_q = wp.clone(state_in.body_q, requires_grad=False)
+            self.body_qd = wp.clone(state_in.body_qd, requires_grad=False)
+            self.surface_local = wp.zeros_like(shapes.point, requires_grad=False)
 
     def nbytes(self) -> int:
-        total = sum(a.capacity for a in (self.x_prev, self.v_prev, self.f_ext, self.x))
+        own = (self.x_prev, self.v_prev, self.f_ext, self.x, self.body_q, self.body_qd, self.surface_local)
+        total = sum(a.capacity for a in own if a is not None)
         stack = [self.contacts]
         while stack:
             s = stack.pop()
             for name in s._cls.vars:
                 value = getattr(s, name)
                 if isinstance(value, wp.array):
-                    total += value.capacity
+                    total += value.capacity * (2 if value.requires_grad else 1)
                 elif hasattr(value, "_cls"):
                     stack.append(value)
         return int(total)
@@ -123,14 +135,20 @@ class StepAdjoint:
     stops at, ``config.adjoint_max_iterations`` its cap.
     """
 
-    def __init__(self, particles, config):
-        self.particles, self.config = particles, config
+    def __init__(self, particles, config, rigid=None):
+        self.particles, self.config, self.rigid = particles, config, rigid
         self.model, self.device = particles.model, particles.device
+        # Kinematic bodies (the only bodies a taped step allows) reach the loss through the shape slots.
+        self.bodies = rigid is not None and particles.contact_flags.shapes
         self.kernel = make_residual_kernel(particles.flags, particles.contact_flags)
         self.terms = term_names(particles.flags, particles.contact_flags)
         n = self.model.particle_count
         self.scales = wp.ones(len(self.terms), dtype=float, device=self.device)
-        self.cg = BlockCG(n, self.device)
+        # H is symmetric unless contacts carry friction, whose normal force λ_c = k_c d(x) is
+        # differentiated: then the adjoint operator Jᵀ is not, and BiCGSTAB replaces CG.
+        contacts = particles.contact_flags
+        self.symmetric = not (contacts.shapes or contacts.self_contact)
+        self.cg = BlockCG(n, self.device) if self.symmetric else BlockBiCGSTAB(n, self.device)
         self._r = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._block = wp.zeros(n, dtype=wp.mat33, device=self.device)
         self._adj_x = wp.zeros(n, dtype=wp.vec3, device=self.device)
@@ -139,7 +157,9 @@ class StepAdjoint:
         self._zeros = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._zero_blocks = wp.zeros(n, dtype=wp.mat33, device=self.device)
         self._elements_detached = _detached(particles.elements)
-        self._no_adj_elements = type(particles.elements)()  # unused: struct adjoints go to the arrays' .grad
+        # Adjoint slots of the structs (unused: a struct's array adjoints go to the arrays' .grad).
+        self._no_adj_elements = type(particles.elements)()
+        self._no_adj_contacts = type(particles.contacts.data)()
         self._scratch = {
             "mass": wp.zeros(n, dtype=float, device=self.device),
             "gravity": wp.zeros(self.model.gravity.shape[0], dtype=wp.vec3, device=self.device),
@@ -163,18 +183,46 @@ class StepAdjoint:
     def record(self, tape: wp.Tape, state_in, state_out, dt: float) -> None:
         """Put this step's backward on ``tape`` (after the forward ran)."""
         f_ext = state_in.particle_f if state_in.particle_f is not None else self._zeros
-        rec = _Record(state_in, state_out, self.particles.contacts.data, dt, f_ext)
+        rec = _Record(state_in, state_out, self.particles.contacts.data, dt, f_ext, self.bodies)
+        if self.bodies:
+            shapes = rec.contacts.shapes
+            wp.launch(
+                surface_velocities,
+                dim=shapes.point.shape[0],
+                inputs=[
+                    shapes.count,
+                    shapes.capacity,
+                    shapes.body,
+                    shapes.point,
+                    shapes.velocity,
+                    self.model.body_com,
+                    rec.body_q,
+                    rec.body_qd,
+                ],
+                outputs=[rec.surface_local],
+                device=self.device,
+            )
         self.last_record_nbytes = rec.nbytes()
         arrays = [
             a
-            for a in (state_in.particle_q, state_in.particle_qd, state_out.particle_q, state_out.particle_qd)
+            for a in (
+                state_in.particle_q,
+                state_in.particle_qd,
+                state_out.particle_q,
+                state_out.particle_qd,
+                state_in.body_q,
+                state_in.body_qd,
+                state_out.body_q,
+                state_out.body_qd,
+            )
             if a is not None and a.requires_grad
         ]
         tape.record_func(backward=lambda: self.backward(rec), arrays=arrays)
 
     # ---------------------------------------------------------------- backward
 
-    def _launch_adjoint(self, rec: _Record, elements, adj_r, adj_inputs) -> None:
+    def _launch_adjoint(self, rec: _Record, elements, contacts, adj_r, adj_inputs) -> None:
+        """The residual kernel's adjoint seeded with adj_r; the structs' array adjoints go to their ``.grad``."""
         model = self.model
         wp.launch(
             self.kernel,
@@ -185,7 +233,7 @@ class StepAdjoint:
                 model.particle_world,
                 model.gravity,
                 elements,
-                rec.contacts,
+                contacts,
                 rec.x_prev,
                 rec.v_prev,
                 rec.f_ext,
@@ -200,7 +248,7 @@ class StepAdjoint:
             device=self.device,
         )
 
-    def _hessian_product(self, rec: _Record, p: wp.array, hp: wp.array) -> None:
+    def _hessian_product(self, rec: _Record, p: wp.array, hp: wp.array) -> None:  # noqa: D417
         """hp = H p: the x slot of the residual's adjoint seeded with p; every other slot goes to
         scratch and the elements are the detached views, so no ``.grad`` of the model changes."""
         hp.zero_()
@@ -208,8 +256,9 @@ class StepAdjoint:
         self._launch_adjoint(
             rec,
             self._elements_detached,
+            rec.contacts_detached,
             p,
-            [s["mass"], None, None, s["gravity"], self._no_adj_elements, rec.contacts]
+            [s["mass"], None, None, s["gravity"], self._no_adj_elements, self._no_adj_contacts]
             + [s["x_prev"], s["v_prev"], s["f_ext"], hp, 0.0, None],
         )
 
@@ -244,7 +293,7 @@ class StepAdjoint:
                 model.particle_world,
                 model.gravity,
                 self._elements_detached,
-                rec.contacts,
+                rec.contacts_detached,
                 rec.x_prev,
                 rec.v_prev,
                 rec.f_ext,
@@ -280,6 +329,7 @@ class StepAdjoint:
         self._launch_adjoint(
             rec,
             self.particles.elements,
+            rec.contacts,
             self._seed_lam,
             [
                 _grad_or(model.particle_mass, s["mass"]),
@@ -287,7 +337,7 @@ class StepAdjoint:
                 None,
                 _grad_or(model.gravity, s["gravity"]),
                 self._no_adj_elements,
-                rec.contacts,
+                self._no_adj_contacts,
                 adj_q_in,
                 _grad_or(inp.particle_qd, s["v_prev"]),
                 _grad_or(inp.particle_f, s["f_ext"]),
@@ -295,6 +345,66 @@ class StepAdjoint:
                 0.0,
                 None,
             ],
+        )
+        if self.rigid is not None:
+            self._bodies_backward(rec)
+
+    def _bodies_backward(self, rec: _Record) -> None:
+        """Shape-slot adjoints → ``state_in.body_q/body_qd.grad``; the kinematic step's own chain."""
+        model, dev = self.model, self.device
+        inp, out = rec.state_in, rec.state_out
+        nb = model.body_count
+        adj_q_in = _grad_or(inp.body_q, wp.zeros(nb, dtype=wp.transform, device=dev))
+        adj_qd_in = _grad_or(inp.body_qd, wp.zeros(nb, dtype=wp.spatial_vector, device=dev))
+        body_q = rec.body_q if rec.body_q is not None else inp.body_q
+        body_qd = rec.body_qd if rec.body_qd is not None else inp.body_qd
+        if self.bodies:
+            shapes = rec.contacts.shapes
+            slots = shapes.point.shape[0]
+            wp.launch(
+                slot_motion,
+                dim=slots,
+                inputs=[
+                    shapes.count,
+                    shapes.capacity,
+                    shapes.body,
+                    shapes.local,
+                    rec.surface_local,
+                    model.body_com,
+                    body_q,
+                    body_qd,
+                ],
+                outputs=[wp.empty_like(shapes.point), wp.empty_like(shapes.velocity)],
+                adj_inputs=[
+                    None,
+                    0,
+                    None,
+                    wp.zeros_like(shapes.local),
+                    wp.zeros_like(rec.surface_local),
+                    wp.zeros(nb, dtype=wp.vec3, device=dev),
+                    adj_q_in,
+                    adj_qd_in,
+                ],
+                adj_outputs=[shapes.point.grad, shapes.velocity.grad],
+                adjoint=True,
+                device=dev,
+            )
+        adj_q_out = _grad_or(out.body_q, None)
+        adj_qd_out = _grad_or(out.body_qd, None)
+        if adj_q_out is None and adj_qd_out is None:
+            return
+        wp.launch(
+            kinematic_step,
+            dim=nb,
+            inputs=[self.rigid.bodies.solved, model.body_com, body_q, body_qd, rec.dt],
+            outputs=[wp.empty_like(body_q), wp.empty_like(body_qd)],
+            adj_inputs=[None, wp.zeros(nb, dtype=wp.vec3, device=dev), adj_q_in, adj_qd_in, 0.0],
+            adj_outputs=[
+                adj_q_out if adj_q_out is not None else wp.zeros_like(body_q),
+                adj_qd_out if adj_qd_out is not None else wp.zeros_like(body_qd),
+            ],
+            adjoint=True,
+            device=dev,
         )
 
 

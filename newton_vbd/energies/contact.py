@@ -42,7 +42,7 @@ import warp as wp
 
 from ..geometry import ee_signed_distance, vt_signed_distance
 from ..types import ContactData
-from .friction import friction_energy, friction_force_hessian, lagged
+from .friction import friction_energy, friction_force_hessian
 
 
 @wp.func
@@ -57,7 +57,7 @@ def _response(d: float, n: wp.vec3, rel: wp.vec3, material: wp.vec4, eps_u: floa
     if vn < 0.0 and kd > 0.0:
         f -= (w * kd / dt * vn) * n
         h += (w_sq * kd / dt) * nn
-    ff, hf = friction_force_hessian(material[2], lagged(ke * d), n, rel, eps_u)
+    ff, hf = friction_force_hessian(material[2], ke * d, n, rel, eps_u)
     return f + w * ff, h + w_sq * hf
 
 

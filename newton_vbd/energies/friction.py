@@ -24,18 +24,6 @@ import warp as wp
 
 
 @wp.func
-def lagged(normal_force: float) -> float:
-    """λ itself, with a zero derivative: the adjoint of a step (:mod:`newton_vbd.adjoint`) holds the
-    lagged normal force constant, as the block solve does (the forward value is unchanged)."""
-    return normal_force
-
-
-@wp.func_grad(lagged)
-def _adj_lagged(normal_force: float, adj_ret: float):
-    wp.adjoint[normal_force] += 0.0 * adj_ret
-
-
-@wp.func
 def _f1_over_y(y: float, eps_u: float) -> float:
     if y >= eps_u:
         return 1.0 / y

@@ -56,6 +56,21 @@ def _pose_from_com(c: wp.vec3, q: wp.quat, com: wp.vec3) -> wp.transform:
     return wp.transform(c - wp.quat_rotate(q, com), q)
 
 
+@wp.func
+def kinematic_motion(c: wp.vec3, q: wp.quat, v: wp.vec3, omega: wp.vec3, dt: float):
+    """(COM, rotation) of a body moving with its velocity (v, ω) over a step of ``dt`` from (c, q)."""
+    return c + dt * v, wp.normalize(quat_exp(dt * omega) * q)
+
+
+@wp.func
+def kinematic_pose(X: wp.transform, com: wp.vec3, twist: wp.spatial_vector, dt: float) -> wp.transform:
+    """The pose :func:`kinematic_motion` reaches from pose X (the kinematic step, differentiable)."""
+    c, q = kinematic_motion(
+        body_com_world(X, com), wp.transform_get_rotation(X), wp.spatial_top(twist), wp.spatial_bottom(twist), dt
+    )
+    return _pose_from_com(c, q, com)
+
+
 @wp.kernel
 def predict_bodies(
     # Model:
@@ -103,8 +118,7 @@ def predict_bodies(
                 turned_kinematic[b] = HOLD_STEP
                 v = wp.vec3(0.0)
                 omega = wp.vec3(0.0)
-        q_kin = wp.normalize(quat_exp(dt * omega) * q)
-        c_kin = c + dt * v
+        c_kin, q_kin = kinematic_motion(c, q, v, omega, dt)
         target_com_out[b] = c_kin
         target_rot_out[b] = q_kin
         body_q_out[b] = _pose_from_com(c_kin, q_kin, com)
