@@ -42,6 +42,7 @@ from collections.abc import Callable
 
 import newton
 import numpy as np
+import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..config import VBDConfig
@@ -222,8 +223,10 @@ class Rollout:
         self._x_star = None
         self._poses = self._body_poses(self.parameters)
         self._x_star, self._lambda, problems = self._run(self.parameters, "fixed_point")
-        # Perturbed steps iterate with the unperturbed step's exact Hessian at its x*, factorized once.
-        self._factors = [_factorize(q, x) for q, x in zip(problems, self._x_star[1:])]
+        # Perturbed steps iterate with the unperturbed step's exact Jacobian at its x* (per friction
+        # mode: λ held or differentiated), factorized once on first use.
+        self._problems = problems
+        self._factors = {}
 
     # -- parameters ----------------------------------------------------------------------
 
@@ -326,6 +329,14 @@ class Rollout:
         velocity[on_body] = turn(surface) + twist1[:, :3] + np.cross(twist1[:, 3:], new - C1)
         return dataclasses.replace(c, point=point, normal=normal, velocity=velocity)
 
+    def _factor(self, k: int, friction: str):
+        if friction not in self._factors:
+            coupled = friction == "fixed_point"
+            self._factors[friction] = [
+                _factorize(q, x, coupled) for q, x in zip(self._problems, self._x_star[1:], strict=True)
+            ]
+        return self._factors[friction][k]
+
     def _run(self, p: dict[str, np.ndarray], friction: str):
         """Positions [x₀ … x_K], each step's λ (or ``None``) and each step's problem with its λ held."""
         problem = self._problem(p)
@@ -340,7 +351,7 @@ class Rollout:
             if self._x_star is None:  # the unperturbed rollout
                 x_init, lam, factor = problem.y, None, None
             else:
-                x_init, lam, factor = self._x_star[k + 1], self._lambda[k], self._factors[k]
+                x_init, lam, factor = self._x_star[k + 1], self._lambda[k], self._factor(k, friction)
             x, lam, held = self._solve(problem, x_init, lam, friction, factor)
             xs.append(x)
             lambdas.append(lam)
@@ -348,20 +359,28 @@ class Rollout:
         return xs, lambdas, problems
 
     def _solve(self, problem: StepProblem, x_init: np.ndarray, lam, friction: str, factor):
-        """(x*, λ, the problem with λ held) of one step; ``factor`` the unperturbed step's Hessian."""
+        """(x*, λ, the problem with λ held) of one step; ``factor`` the unperturbed step's Jacobian."""
         contacts = problem.contacts
         if contacts is None or not contacts.count:
             return _minimize_to_floor(problem, x_init, factor), None, problem
         if friction == "lagged":
-            held = dataclasses.replace(problem, contacts=dataclasses.replace(contacts, normal_force=lam))
+            held = _held(problem, lam)
             return _minimize_to_floor(held, x_init, factor), lam, held
-        if lam is None:
-            lam = contacts.lagged(problem.constrain(x_init), problem.x_prev, problem.dt).normal_force
-        x = x_init
+        x = problem.constrain(x_init)
+        if factor is None:  # the unperturbed step: λ from x_init, one minimization, then Newton on the pair
+            x = _minimize_to_floor(_held(problem, _normal_force(problem, x)), x)
+            solved = _coupled_newton(problem, x)
+        else:
+            solved = _frozen_newton(problem, x, factor, relag=True)
+        if solved is not None:
+            lam = _normal_force(problem, solved)
+            return solved, lam, _held(problem, lam)
+        # The pair's Newton did not settle: re-solve λ by fixed-point iteration.
+        lam = _normal_force(problem, x)
         for _ in range(FIXED_POINT_MAX):
-            held = dataclasses.replace(problem, contacts=dataclasses.replace(contacts, normal_force=lam))
-            x = _minimize_to_floor(held, x, factor)
-            new = contacts.lagged(x, problem.x_prev, problem.dt).normal_force
+            held = _held(problem, lam)
+            x = _minimize_to_floor(held, x)
+            new = _normal_force(problem, x)
             if np.abs(new - lam).max(initial=0.0) <= FIXED_POINT_RTOL * new.max(initial=0.0):
                 return x, lam, held
             lam = new
@@ -397,7 +416,8 @@ class Rollout:
         direction = np.asarray(direction, dtype=np.float64)
         if np.any(direction[~self.perturbable(family)] != 0.0):
             raise ValueError(f"direction moves components of {family} that the oracle does not differentiate")
-        t = scale / np.max(np.abs(direction) / self.steps_of(family))
+        moved = direction != 0.0
+        t = scale / np.max(np.abs(direction[moved]) / self.steps_of(family)[moved])
         return self._central(loss, family, direction, t)
 
     def _central(self, loss, family: str, direction: np.ndarray, t: float) -> float:
@@ -428,33 +448,106 @@ def _element_rows(model) -> dict[str, np.ndarray]:
     return rows
 
 
-def _factorize(problem: StepProblem, x: np.ndarray):
-    """Sparse LU of the exact (unprojected) Hessian of ``problem`` at its minimizer ``x``."""
-    K = problem.hessian(x, project=False).tocsc()
-    return spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+def _held(problem: StepProblem, lam) -> StepProblem:
+    """``problem`` with its contacts' friction normal force held at ``lam``."""
+    return dataclasses.replace(problem, contacts=dataclasses.replace(problem.contacts, normal_force=lam))
+
+
+def _normal_force(problem: StepProblem, x: np.ndarray) -> np.ndarray:
+    """λ = k_c max(d(x), 0) of ``problem``'s contacts."""
+    return problem.contacts.lagged(x, problem.x_prev, problem.dt).normal_force
+
+
+def _friction_coupling(problem: StepProblem, x: np.ndarray) -> sp.csr_matrix:
+    """∂(friction force gradient)/∂λ · ∂λ/∂x over the free DoFs: the part of the Jacobian of
+    r(x) = ∇G(x; λ = k_c max(d(x), 0)) that holding λ leaves out.
+
+    The friction gradient at a contact point is μ λ f₁(y)/y u (:func:`reference_shape_contact_terms`)
+    and ∂λ/∂c = −k_c n where d > 0, so the point's block is −μ k_c f₁(y)/y u nᵀ, spread onto the
+    corners by w_k w_l.
+    """
+    c = problem.contacts
+    dt = problem.dt
+    point, start = c.points(x), c.points(problem.x_prev)
+    n = c.normal
+    d = c.radius - np.einsum("ij,ij->i", n, point - (c.point + dt * c.velocity))
+    rel = (point - start) - dt * c.velocity
+    u = rel - np.einsum("ij,ij->i", n, rel)[:, None] * n
+    y = np.linalg.norm(u, axis=1)
+    eps_u = c.friction_epsilon * dt
+    f1_over_y = np.where(y < eps_u, (2.0 - y / eps_u) / eps_u, 1.0 / np.maximum(y, 1e-300))
+    active = (c.normal_force > 0.0) & (c.mu > 0.0) & (d > 0.0)
+    scale = np.where(active, -c.mu * c.ke * f1_over_y, 0.0)
+    blocks = scale[:, None, None] * u[:, :, None] * n[:, None, :]
+    contact, row, col, weight = c.corner_pairs()
+    index = problem.free_index
+    r, q = index[row], index[col]
+    keep = (r >= 0) & (q >= 0)
+    values = weight[keep, None, None] * blocks[contact[keep]]
+    dof = np.arange(3)
+    rows = (3 * r[keep, None, None] + dof[None, :, None]) + 0 * dof[None, None, :]
+    cols = (3 * q[keep, None, None] + dof[None, None, :]) + 0 * dof[None, :, None]
+    size = 3 * problem.num_free
+    return sp.csr_matrix((values.reshape(-1), (rows.reshape(-1), cols.reshape(-1))), shape=(size, size))
+
+
+def _factorize(problem: StepProblem, x: np.ndarray, coupled: bool = False):
+    """Sparse LU of the exact (unprojected) Hessian of ``problem`` (its λ held) at its minimizer
+    ``x``; with ``coupled``, of the Jacobian with λ = k_c max(d, 0) differentiated (not symmetric)."""
+    K = problem.hessian(x, project=False)
+    if coupled and problem.contacts is not None and problem.contacts.count:
+        return spla.splu((K + _friction_coupling(problem, x)).tocsc())
+    return spla.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+
+
+def _frozen_newton(problem: StepProblem, x: np.ndarray, factor, relag: bool = False) -> np.ndarray | None:
+    """Newton's iteration on ∇G = 0 with the Jacobian ``factor`` held (that of a nearby problem at
+    its solution: a perturbation of relative size ε contracts the error by ~ε per iteration); with
+    ``relag`` λ = k_c max(d(x), 0) is re-evaluated at every iterate. Returns x once ‖∇G‖ is at the
+    float64 rounding floor (or no longer halves within FLOOR_SLACK of it), else ``None``."""
+    x = problem.constrain(x)
+    free = problem.free
+    last = np.inf
+    for _ in range(FROZEN_MAX):
+        point = (_held(problem, _normal_force(problem, x)) if relag else problem).evaluate(x)
+        g = float(np.linalg.norm(point.gradient))
+        if g <= point.gradient_floor or (g > 0.5 * last and g <= FLOOR_SLACK * point.gradient_floor):
+            return x
+        if not np.isfinite(g) or g > 2.0 * last:
+            return None
+        last = g
+        x[free] -= factor.solve(point.gradient[free].reshape(-1)).reshape(-1, 3)
+    return None
+
+
+def _coupled_newton(problem: StepProblem, x: np.ndarray) -> np.ndarray | None:
+    """Newton's iteration on ∇G(x; λ = k_c max(d(x), 0)) = 0 with the Jacobian of the pair refactorized
+    at every iterate (from a nearby ``x``: no line search), to the rounding floor; ``None`` if it
+    does not get there in FROZEN_MAX iterations."""
+    free = problem.free
+    last = np.inf
+    for _ in range(FROZEN_MAX):
+        held = _held(problem, _normal_force(problem, x))
+        point = held.evaluate(x)
+        g = float(np.linalg.norm(point.gradient))
+        if g <= point.gradient_floor or (g > 0.5 * last and g <= FLOOR_SLACK * point.gradient_floor):
+            return x
+        if not np.isfinite(g) or g > 2.0 * last:
+            return None
+        last = g
+        x = x.copy()
+        x[free] -= _factorize(held, x, coupled=True).solve(point.gradient[free].reshape(-1)).reshape(-1, 3)
+    return None
 
 
 def _minimize_to_floor(problem: StepProblem, x_init: np.ndarray, factor=None) -> np.ndarray:
-    """x* of ``problem`` to the float64 rounding floor of ∇G.
-
-    With ``factor`` (the LU of a nearby problem's Hessian at its minimizer: the unperturbed
-    step), Newton's iteration with that Hessian held: a perturbation of relative size ε
-    contracts the error by ~ε per iteration. The loop stops at the floor, or where ‖∇G‖ no
-    longer halves within FLOOR_SLACK of it; otherwise (or without ``factor``) projected Newton
-    with a line search (:func:`minimize`) finishes the step.
-    """
+    """x* of ``problem`` to the float64 rounding floor of ∇G: :func:`_frozen_newton` with ``factor``
+    (the unperturbed step's), finished (or, without ``factor``, done) by projected Newton with a
+    line search (:func:`minimize`)."""
     if factor is not None:
-        x = problem.constrain(x_init)
-        free = problem.free
-        last = np.inf
-        for _ in range(FROZEN_MAX):
-            point = problem.evaluate(x)
-            g = float(np.linalg.norm(point.gradient))
-            if g <= point.gradient_floor or (g > 0.5 * last and g <= FLOOR_SLACK * point.gradient_floor):
-                return x
-            last = g
-            x[free] -= factor.solve(point.gradient[free].reshape(-1)).reshape(-1, 3)
-        x_init = x
+        x = _frozen_newton(problem, x_init, factor)
+        if x is not None:
+            return x
     result = minimize(problem, x_init, gradient_target=0.0, max_iterations=100, raise_on_failure=False)
     if not result.gradient_norm <= FLOOR_SLACK * result.gradient_floor:
         raise ReferenceConvergenceError(

@@ -1,0 +1,402 @@
+"""Gradients through ``SolverVBD.step`` (issue 21) against the float64 finite-difference oracle
+(:mod:`newton_vbd.reference.sensitivity`): four small scenes, each parameter family they have,
+and the check that dropping any one term's adjoint fails it.
+
+The device gradient comes from Newton's differentiable-rollout pattern (``wp.Tape`` around the
+steps and a loss kernel, ``tape.backward``); the oracle differentiates the float64 reference
+rollout of the same scene, with each step's contacts held as the device forward detected them.
+The loss is L = Σ_i a_i·x_K,i + b_i·v_K,i with fixed Gaussian weights, so every particle's final
+position and velocity carry adjoint.
+
+Error measure, per family: the norm-wise relative error ‖g − g_FD‖ / ‖g_FD‖. Families of at most
+FULL_FD_MAX components are differenced component by component; larger ones along DIRECTIONS
+Gaussian directions w_j (each component scaled by its column's magnitude, so materials of
+different units weigh alike), ‖(g·w_j − FD_j)_j‖ / ‖(FD_j)_j‖: the same error in expectation
+(E (e·w)² = Σ e_i² s_i²), at 2·DIRECTIONS rollouts instead of 2·n. Measured numbers print with
+``pytest -s``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import newton
+import numpy as np
+import pytest
+import warp as wp
+
+import newton_vbd
+from newton_vbd import reference
+from newton_vbd.reference.sensitivity import Rollout
+
+G = 9.81
+ITERATIONS = 200  # forward sweeps: x* within 1e-7 m of the float64 reference in every scene (measured)
+ADJOINT_TOLERANCE = 1.0e-7  # relative residual of the adjoint solve
+GRADIENT_RTOL = 1.0e-3  # issue 21's bound on the relative error of a gradient
+DROP_MIN_ERROR = 1.0e-2  # a dropped term's adjoint must move some family's gradient by more than this
+HALVING_RTOL = 1.0e-5  # the oracle's FD changes by less than this when its step is halved
+DIRECTIONS = 6  # Gaussian directions per large family (see the module docstring)
+FULL_FD_MAX = 6  # families with at most this many components are differenced component by component
+FLOAT32_FD_RTOL = 2.0e-2  # a float32 FD of the device forward (the friction check) is this noisy
+
+RADIUS = 0.005  # [m] particle radius: the contact distance
+CONTACT_KE = 1.0e4  # [N/m] both sides: k_c = 1e4
+CONTACT_MU = 0.5
+
+
+# ------------------------------------------------------------------ scenes
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """A small scene: its builder, step size and length, the families it differentiates."""
+
+    name: str
+    build: Callable[[], newton.ModelBuilder]
+    dt: float
+    steps: int
+    families: tuple[tuple[str, tuple[int, ...] | None], ...]
+    """(family, columns or None for all) of :mod:`newton_vbd.reference.sensitivity`."""
+    contacts: bool = False
+    prepare: Callable | None = None
+    """(model, solver, pipeline, contacts, state) -> None: sets up the step-0 state."""
+
+
+def _tet_beam():
+    """A 4×1×1-cell tet beam (20 particles, 20 tets), its x = 0 end fixed, sagging under gravity."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    b.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, 0.3),
+        dim_x=4,
+        dim_y=1,
+        dim_z=1,
+        cell_x=0.05,
+        cell_y=0.05,
+        cell_z=0.05,
+        density=500.0,
+        k_mu=2.0e4,
+        k_lambda=5.0e4,
+        k_damp=1.0e-2,
+        fix_left=True,
+    )
+    return b
+
+
+def _cloth():
+    """A 4×4-cell cloth (25 particles) pinned along one edge: membranes, bending and springs."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    b.add_cloth_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=4,
+        dim_y=4,
+        cell_x=0.05,
+        cell_y=0.05,
+        mass=0.01,
+        fix_left=True,
+        tri_ke=2.0e2,
+        tri_ka=2.0e2,
+        tri_kd=1.0e-3,
+        edge_ke=1.0e-2,
+        edge_kd=1.0e-4,
+        add_springs=True,
+        spring_ke=2.0e1,
+        spring_kd=1.0e-3,
+    )
+    return b
+
+
+def _contact_shape(b):
+    cfg = b.default_shape_cfg.copy()
+    cfg.ke, cfg.kd, cfg.mu = CONTACT_KE, 0.0, CONTACT_MU
+    return cfg
+
+
+def _soft_cube(b, corner):
+    """A 2×2×2-cell tet cube (27 particles, 40 tets) of 10 cm, 1 kg, lower corner at ``corner``."""
+    b.add_soft_grid(
+        pos=wp.vec3(*corner),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=2,
+        dim_y=2,
+        dim_z=2,
+        cell_x=0.05,
+        cell_y=0.05,
+        cell_z=0.05,
+        density=1000.0,
+        k_mu=2.0e4,
+        k_lambda=5.0e4,
+        k_damp=1.0e-2,
+        particle_radius=RADIUS,
+    )
+
+
+def _ground_cube():
+    """The cube on the ground plane (contact damping 0: at rest its approach rate would flip sign)."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    b.add_ground_plane(cfg=_contact_shape(b))
+    _soft_cube(b, (-0.05, -0.05, RADIUS))
+    return b
+
+
+SLIDE_SPEED = 0.5  # [m/s] the settled cube's push along x: it slides (friction decelerates it)
+
+
+def _slide(model, solver, pipeline, contacts, state):
+    """Settle the cube on the ground (30 steps), then push it sideways: friction is sliding."""
+    other = model.state()
+    for _ in range(30):
+        pipeline.collide(state, contacts)
+        solver.step(state, other, None, contacts, GROUND.dt)
+        wp.copy(state.particle_q, other.particle_q)
+        wp.copy(state.particle_qd, other.particle_qd)
+    qd = state.particle_qd.numpy()
+    qd[:, 0] += SLIDE_SPEED
+    state.particle_qd.assign(qd)
+
+
+BOX_SPEED = 0.5  # [m/s] of the kinematic box along +x
+
+
+def _box_cube():
+    """The cube in the air, its x = −5 cm face at the contact distance of a kinematic box's face."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    box = b.add_body(xform=wp.transform(wp.vec3(-0.101, 0.0, 1.0), wp.quat_identity()), is_kinematic=True)
+    b.add_shape_box(box, hx=0.05, hy=0.1, hz=0.1, cfg=_contact_shape(b))
+    _soft_cube(b, (-0.046, -0.05, 0.95))
+    return b
+
+
+def _push(model, solver, pipeline, contacts, state):
+    """The box moves into the cube, which falls along its face (sliding friction)."""
+    state.body_qd.assign([wp.spatial_vector(BOX_SPEED, 0.0, 0.0, 0.0, 0.0, 0.0)])
+
+
+_PARTICLES = (("particle_q", None), ("particle_qd", None), ("gravity", None), ("particle_mass", None))
+_TETS = (("tet_materials", (0, 1)), ("tet_materials", (2,)))
+
+BEAM = Scene("tet_beam", _tet_beam, 1.0 / 60.0, 3, (*_PARTICLES, *_TETS))
+CLOTH = Scene(
+    "cloth",
+    _cloth,
+    1.0 / 60.0,
+    3,
+    (
+        *_PARTICLES,
+        ("tri_materials", (0, 1)),
+        ("tri_materials", (2,)),
+        ("spring_stiffness", None),
+        ("edge_bending_properties", (0,)),
+        ("edge_bending_properties", (1,)),
+    ),
+)
+GROUND = Scene("ground_cube", _ground_cube, 1.0 / 60.0, 3, (*_PARTICLES, *_TETS), contacts=True, prepare=_slide)
+BOX = Scene(
+    "box_cube",
+    _box_cube,
+    1.0 / 60.0,
+    3,
+    (*_PARTICLES, *_TETS, ("body_q", None), ("body_qd", (0, 1, 2)), ("body_qd", (3, 4, 5))),
+    contacts=True,
+    prepare=_push,
+)
+SCENES = (BEAM, CLOTH, GROUND, BOX)
+
+
+# ------------------------------------------------------------------ the device rollout
+
+
+@wp.kernel(enable_backward=True)  # the suite compiles without backward (compile_settings.py); the loss needs it
+def _final_state_loss(
+    q: wp.array[wp.vec3],
+    qd: wp.array[wp.vec3],
+    weight_q: wp.array[wp.vec3],
+    weight_qd: wp.array[wp.vec3],
+    loss: wp.array[float],
+):
+    i = wp.tid()
+    wp.atomic_add(loss, 0, wp.dot(weight_q[i], q[i]) + wp.dot(weight_qd[i], qd[i]))
+
+
+_MODEL_FAMILIES = (
+    "gravity",
+    "particle_mass",
+    "tet_materials",
+    "tri_materials",
+    "spring_stiffness",
+    "edge_bending_properties",
+)
+_STATE_FAMILIES = ("particle_q", "particle_qd", "body_q", "body_qd")
+
+
+class Sim:
+    """One scene on the device: model (requires_grad), solver, step-0 state and the loss weights."""
+
+    def __init__(self, scene: Scene):
+        self.scene = scene
+        self.model = scene.build().finalize(device="cpu", requires_grad=True)
+        if scene.contacts:
+            self.model.soft_contact_ke, self.model.soft_contact_kd = CONTACT_KE, 0.0
+            self.model.soft_contact_mu = CONTACT_MU
+        config = newton_vbd.VBDConfig(iterations=ITERATIONS, adjoint_tolerance=ADJOINT_TOLERANCE)
+        self.solver = newton_vbd.SolverVBD(self.model, config=config)
+        self.pipeline = newton.CollisionPipeline(self.model) if scene.contacts else None
+        self.contacts = self.pipeline.contacts() if scene.contacts else None
+        self.state = self.model.state()
+        if scene.prepare is not None:
+            scene.prepare(self.model, self.solver, self.pipeline, self.contacts, self.state)
+        n = self.model.particle_count
+        rng = np.random.default_rng(21)
+        self.weight_q, self.weight_qd = rng.normal(size=(n, 3)), 0.1 * rng.normal(size=(n, 3))
+        self._weights = [wp.array(w, dtype=wp.vec3, device="cpu") for w in (self.weight_q, self.weight_qd)]
+        self.shape_contacts = None
+
+    def loss(self, xs: list[np.ndarray]) -> float:
+        """The loss of a float64 trajectory [x₀ … x_K] (v_K = (x_K − x_{K−1}) / h)."""
+        v = (xs[-1] - xs[-2]) / self.scene.dt
+        return float(np.sum(self.weight_q * xs[-1]) + np.sum(self.weight_qd * v))
+
+    def _params(self, states) -> dict[str, wp.array]:
+        arrays = {name: getattr(self.model, name) for name in _MODEL_FAMILIES}
+        arrays.update({name: getattr(states[0], name) for name in _STATE_FAMILIES})
+        return {k: a for k, a in arrays.items() if a is not None and a.shape[0] and a.requires_grad}
+
+    def gradients(self, drop_terms: bool = False) -> dict[str, dict[str, np.ndarray]]:
+        """Device gradients {term dropped or "": {family: gradient}} of one taped rollout: its backward
+        in full, then (``drop_terms``) once with each adjoint term dropped, then in full again (the
+        same recorded steps; the last must reproduce the first)."""
+        model, dt = self.model, self.scene.dt
+        states = [model.state(requires_grad=True) for _ in range(self.scene.steps + 1)]
+        for name in _STATE_FAMILIES:
+            if getattr(self.state, name) is not None and getattr(self.state, name).shape[0]:
+                wp.copy(getattr(states[0], name), getattr(self.state, name))
+        loss = wp.zeros(1, dtype=float, device="cpu", requires_grad=True)
+        tape = wp.Tape()
+        shapes = []
+        for k in range(self.scene.steps):
+            if self.pipeline is not None:  # detection is not differentiated: outside the tape
+                self.pipeline.collide(states[k], self.contacts)
+            with tape:
+                self.solver.step(states[k], states[k + 1], None, self.contacts, dt)
+            if self.pipeline is not None:
+                shapes.append(reference.ShapeContacts.from_solver(self.solver))
+        with tape:
+            wp.launch(
+                _final_state_loss,
+                dim=model.particle_count,
+                inputs=[states[-1].particle_q, states[-1].particle_qd, *self._weights],
+                outputs=[loss],
+                device="cpu",
+            )
+        self.shape_contacts = shapes if self.pipeline is not None else None
+        params = self._params(states)
+        terms = self.solver.adjoint.terms if drop_terms else ()
+        out = {}
+        for term in ("", *terms, "again"):
+            tape.zero()
+            for s in states:
+                for a in (s.particle_q, s.particle_qd, s.body_q, s.body_qd):
+                    if a is not None and a.grad is not None:
+                        a.grad.zero_()
+            for a in params.values():
+                a.grad.zero_()
+            dropped = term not in ("", "again")
+            if dropped:
+                self.solver.adjoint.drop(term)
+            tape.backward(loss)
+            if dropped:
+                self.solver.adjoint.drop(term, False)
+            out[term] = {
+                k: a.grad.numpy().astype(np.float64).reshape(a.shape[0], -1).squeeze() for k, a in params.items()
+            }
+        return out
+
+
+# ------------------------------------------------------------------ the oracle's side
+
+
+def _columns(rollout: Rollout, family: str, columns) -> np.ndarray:
+    """Mask of the differentiated components of ``family`` restricted to ``columns``."""
+    mask = rollout.perturbable(family).copy()
+    if columns is not None:
+        keep = np.zeros(mask.shape[-1], dtype=bool)
+        keep[list(columns)] = True
+        mask &= keep
+    return mask
+
+
+class Oracle:
+    """The FD side of one scene: per (family, columns), either the masked FD gradient or the
+    Gaussian directions and the FD derivatives along them."""
+
+    def __init__(self, sim: Sim, friction: str = "fixed_point"):
+        self.rollout = Rollout(
+            sim.model, sim.state, sim.scene.dt, sim.scene.steps, sim.shape_contacts, friction=friction
+        )
+        self.sim = sim
+        rng = np.random.default_rng(2021)
+        self.entries = {}
+        for family, columns in sim.scene.families:
+            mask = _columns(self.rollout, family, columns)
+            if mask.sum() <= FULL_FD_MAX:
+                fd = self.rollout.gradient(sim.loss, family)
+                self.entries[family, columns] = ("full", mask, fd[mask])
+                continue
+            theta = self.rollout.parameters[family]
+            scale = np.ones(theta.shape) if family in ("particle_q", "particle_qd") else np.abs(theta).max(axis=0)
+            directions = [np.where(mask, scale * rng.normal(size=theta.shape), 0.0) for _ in range(DIRECTIONS)]
+            fd = np.array([self.rollout.directional(sim.loss, family, w) for w in directions])
+            self.entries[family, columns] = ("directions", directions, fd)
+
+    def error(self, gradients: dict[str, np.ndarray], family: str, columns) -> float:
+        """Norm-wise relative error of a device gradient of ``family`` (module docstring)."""
+        how, what, fd = self.entries[family, columns]
+        g = gradients[family].reshape(self.rollout.parameters[family].shape)  # vec3 arrays: (n, 3)
+        device = g[what] if how == "full" else np.array([np.sum(g * w) for w in what])
+        return float(np.linalg.norm(device - fd) / np.linalg.norm(fd))
+
+
+@pytest.fixture(scope="module", params=SCENES, ids=[s.name for s in SCENES])
+def measured(request):
+    """(sim, oracle, device gradients in full and per dropped term) of one scene."""
+    sim = Sim(request.param)
+    grads = sim.gradients(drop_terms=True)
+    again = grads.pop("again")
+    for family, g in grads[""].items():  # a second backward of the same tape gives the same gradient
+        np.testing.assert_allclose(again[family], g, rtol=1e-6, atol=1e-12 * np.abs(g).max(initial=0.0))
+    return sim, Oracle(sim), grads
+
+
+def _label(family, columns):
+    return family if columns is None else f"{family}{list(columns)}"
+
+
+# ------------------------------------------------------------------ tests
+
+
+def test_gradients_match_finite_differences(measured):
+    """Every family's device gradient is within 1e-3 (norm-wise relative) of the float64 FD."""
+    sim, oracle, grads = measured
+    errors = {_label(f, c): oracle.error(grads[""], f, c) for f, c in sim.scene.families}
+    print(f"\n{sim.scene.name}: " + ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
+    assert max(errors.values()) <= GRADIENT_RTOL, errors
+
+
+def test_dropping_any_term_fails_the_check(measured):
+    """With one term's adjoint dropped (inertia, each element kind, contacts), some family's
+    gradient is off by more than 1e-2: the comparison discriminates every term."""
+    sim, oracle, grads = measured
+    worst = {}
+    for term, dropped in grads.items():
+        if not term:
+            continue
+        errors = {_label(f, c): oracle.error(dropped, f, c) for f, c in sim.scene.families}
+        family = max(errors, key=errors.get)
+        worst[term] = (family, errors[family])
+    print(f"\n{sim.scene.name} dropped: " + ", ".join(f"{t} → {f} {e:.1e}" for t, (f, e) in worst.items()))
+    assert worst and all(e > DROP_MIN_ERROR for _, e in worst.values()), worst
