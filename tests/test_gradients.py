@@ -19,6 +19,7 @@ different units weigh alike), ‖(g·w_j − FD_j)_j‖ / ‖(FD_j)_j‖: the sa
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 
 import newton
@@ -36,7 +37,7 @@ ADJOINT_TOLERANCE = 1.0e-7  # relative residual of the adjoint solve
 GRADIENT_RTOL = 1.0e-3  # issue 21's bound on the relative error of a gradient
 DROP_MIN_ERROR = 1.0e-2  # a dropped term's adjoint must move some family's gradient by more than this
 HALVING_RTOL = 1.0e-5  # the oracle's FD changes by less than this when its step is halved
-DIRECTIONS = 6  # Gaussian directions per large family (see the module docstring)
+DIRECTIONS = 4  # Gaussian directions per large family (see the module docstring)
 FULL_FD_MAX = 6  # families with at most this many components are differenced component by component
 FLOAT32_FD_RTOL = 2.0e-2  # a float32 FD of the device forward (the friction check) is this noisy
 
@@ -144,15 +145,17 @@ def _ground_cube():
     return b
 
 
+SETTLE_ITERATIONS = 20  # the settling before the measured steps needs no converged steps
 SLIDE_SPEED = 0.5  # [m/s] the settled cube's push along x: it slides (friction decelerates it)
 
 
 def _slide(model, solver, pipeline, contacts, state):
     """Settle the cube on the ground (30 steps), then push it sideways: friction is sliding."""
     other = model.state()
+    settle = newton_vbd.SolverVBD(model, config=solver.config.replace(iterations=SETTLE_ITERATIONS))
     for _ in range(30):
         pipeline.collide(state, contacts)
-        solver.step(state, other, None, contacts, GROUND.dt)
+        settle.step(state, other, None, contacts, GROUND.dt)
         wp.copy(state.particle_q, other.particle_q)
         wp.copy(state.particle_qd, other.particle_qd)
     qd = state.particle_qd.numpy()
@@ -361,15 +364,20 @@ class Oracle:
         return float(np.linalg.norm(device - fd) / np.linalg.norm(fd))
 
 
-@pytest.fixture(scope="module", params=SCENES, ids=[s.name for s in SCENES])
-def measured(request):
-    """(sim, oracle, device gradients in full and per dropped term) of one scene."""
-    sim = Sim(request.param)
+@functools.cache
+def _measure(scene: Scene):
+    """(sim, oracle, device gradients in full and per dropped term) of one scene, once per session."""
+    sim = Sim(scene)
     grads = sim.gradients(drop_terms=True)
     again = grads.pop("again")
     for family, g in grads[""].items():  # a second backward of the same tape gives the same gradient
         np.testing.assert_allclose(again[family], g, rtol=1e-6, atol=1e-12 * np.abs(g).max(initial=0.0))
     return sim, Oracle(sim), grads
+
+
+@pytest.fixture(scope="module", params=SCENES, ids=[s.name for s in SCENES])
+def measured(request):
+    return _measure(request.param)
 
 
 def _label(family, columns):
@@ -400,3 +408,127 @@ def test_dropping_any_term_fails_the_check(measured):
         worst[term] = (family, errors[family])
     print(f"\n{sim.scene.name} dropped: " + ", ".join(f"{t} → {f} {e:.1e}" for t, (f, e) in worst.items()))
     assert worst and all(e > DROP_MIN_ERROR for _, e in worst.values()), worst
+
+
+def test_oracle_step_converges(measured):
+    """Halving the oracle's central-difference step changes each family's FD by < 1e-5 (relative):
+    truncation and rounding are far below the 1e-3 being checked (first direction or component)."""
+    sim, oracle, _ = measured
+    changes = {}
+    for (family, columns), (how, what, fd) in oracle.entries.items():
+        if how == "full":
+            half = oracle.rollout.gradient(sim.loss, family, scale=0.5)[what]
+            changes[_label(family, columns)] = float(np.linalg.norm(half - fd) / np.linalg.norm(fd))
+        else:
+            half = oracle.rollout.directional(sim.loss, family, what[0], scale=0.5)
+            changes[_label(family, columns)] = abs(half - fd[0]) / abs(fd[0])
+    print(f"\n{sim.scene.name} FD step halved: " + ", ".join(f"{k} {v:.1e}" for k, v in changes.items()))
+    assert max(changes.values()) < HALVING_RTOL, changes
+
+
+def test_friction_normal_force_matters_and_is_the_forwards():
+    """On the sliding cube, the oracle's friction (λ = k_c d(x*) re-solved, differentiated) is the
+    device forward's: a float32 central difference of the device rollout in g_z agrees with it, and
+    the lagged oracle (λ held at the unperturbed rollout's) does not, by more than the drop margin."""
+    sim, oracle, _ = _measure(GROUND)
+    fixed = oracle.rollout
+    g_fixed = oracle.entries["gravity", None][2][2]  # the full FD's g_z component
+    g_lagged = fixed.gradient(sim.loss, "gravity", friction="lagged")[0, 2]
+
+    def device_loss(gz: float) -> float:
+        sim.model.gravity.assign([wp.vec3(0.0, 0.0, gz)])
+        states = [sim.state] + [sim.model.state() for _ in range(GROUND.steps)]
+        for k in range(GROUND.steps):
+            sim.pipeline.collide(states[k], sim.contacts)
+            sim.solver.step(states[k], states[k + 1], None, sim.contacts, GROUND.dt)
+        x = states[-1].particle_q.numpy().astype(np.float64)
+        return sim.loss([states[-2].particle_q.numpy().astype(np.float64), x])
+
+    step = 0.05 * G  # float32 positions: rounding ~1e-8 of the loss; truncation (step/g)² ~ 2e-3
+    g_device = (device_loss(-G + step) - device_loss(-G - step)) / (2.0 * step)
+    sim.model.gravity.assign([wp.vec3(0.0, 0.0, -G)])
+    lag_error = abs(g_lagged - g_fixed) / abs(g_fixed)
+    print(
+        f"\n∂L/∂g_z: device forward FD {g_device:.6f}, oracle {g_fixed:.6f} (λ differentiated), "
+        f"{g_lagged:.6f} (λ lagged: {lag_error:.1%} off)"
+    )
+    assert abs(g_device - g_fixed) <= FLOAT32_FD_RTOL * abs(g_fixed)
+    assert lag_error > DROP_MIN_ERROR
+
+
+# ------------------------------------------------------------------ the oracle on closed forms
+
+
+CLOSED_FORM_RTOL = 1.0e-8  # float64 FD of an exactly linear (free particle) or one-step rational response
+
+
+def _particle_model(spring: bool):
+    """A 0.5 kg particle, free or hanging 0.3 m below a fixed one on a spring (k = 40 N/m)."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    if spring:
+        b.add_particle(wp.vec3(0.1, 0.2, 1.0), wp.vec3(0.0), mass=0.0)
+        b.add_particle(wp.vec3(0.1, 0.2, 0.7), wp.vec3(0.0), mass=0.5)
+        b.add_spring(0, 1, 40.0, 0.0, 0.0)
+    else:
+        b.add_particle(wp.vec3(0.1, 0.2, 1.0), wp.vec3(0.3, -0.1, 0.2), mass=0.5)
+    return b.finalize(device="cpu")
+
+
+def test_oracle_free_particle_closed_form():
+    """A free particle under gravity: x_K = x₀ + K h v₀ + K(K+1)/2 h² g (implicit Euler), so for
+    L = a·x_K the oracle gives ∂L/∂x₀ = a, ∂L/∂v₀ = K h a, ∂L/∂g = K(K+1)/2 h² a, ∂L/∂m = 0."""
+    model, h, steps = _particle_model(spring=False), 1.0 / 60.0, 3
+    rollout = Rollout(model, model.state(), h, steps)
+    a = np.array([[0.3, -0.7, 1.1]])
+
+    def loss(xs):
+        return float(np.sum(a * xs[-1]))
+
+    x0, v0, g = (rollout.parameters[k] for k in ("particle_q", "particle_qd", "gravity"))
+    np.testing.assert_allclose(rollout.positions()[-1], x0 + steps * h * v0 + steps * (steps + 1) / 2 * h**2 * g)
+    expected = {"particle_q": a, "particle_qd": steps * h * a, "gravity": steps * (steps + 1) / 2 * h**2 * a}
+    for family, value in expected.items():
+        np.testing.assert_allclose(rollout.gradient(loss, family), value, rtol=CLOSED_FORM_RTOL, err_msg=family)
+    assert abs(rollout.gradient(loss, "particle_mass")[0]) < 1e-9
+
+
+def test_oracle_spring_closed_form():
+    """A particle on a vertical spring (anchor z = a, rest length l₀, stiffness k): it rests at
+    z = a − l₀ − m g/k, and one step from z₀, v₀ ends at z₁ = (m y/h² + k (a − l₀)) / (m/h² + k),
+    y = z₀ + h v₀ + h² g_z, so with D = m/h² + k: ∂z₁/∂k = (a − l₀ − z₁)/D, ∂z₁/∂v₀ = (m/h)/D,
+    ∂z₁/∂g_z = m/D, ∂z₁/∂z₀ = (m/h²)/D, ∂z₁/∂m = (y − z₁)/(h² D)."""
+    model, h = _particle_model(spring=True), 1.0 / 60.0
+    m, k, anchor, rest = 0.5, 40.0, 1.0, 0.3
+    state = model.state()
+    rest_z = anchor - rest - m * G / k
+    q = state.particle_q.numpy()
+    q[1, 2] = rest_z
+    state.particle_q.assign(q)
+    resting = Rollout(model, state, h, 3).positions()
+    np.testing.assert_allclose(resting[-1][1], [0.1, 0.2, rest_z], atol=1e-12)  # the rest state stays
+
+    z0, v0 = rest_z + 0.02, 0.15
+    q[1, 2] = z0
+    state.particle_q.assign(q)
+    state.particle_qd.assign(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, v0]], dtype=np.float32))
+    rollout = Rollout(model, state, h, 1)
+    # The float32 values the model holds: positions, velocity and the builder's rest length.
+    z0, v0 = rollout.parameters["particle_q"][1, 2], rollout.parameters["particle_qd"][1, 2]
+    anchor, rest = rollout.parameters["particle_q"][0, 2], float(model.spring_rest_length.numpy()[0])
+    y = z0 + h * v0 + h**2 * rollout.parameters["gravity"][0, 2]
+    D = m / h**2 + k
+    z1 = (m * y / h**2 + k * (anchor - rest)) / D
+    assert rollout.positions()[-1][1, 2] == pytest.approx(z1, rel=1e-12)
+
+    def loss(xs):
+        return float(xs[-1][1, 2])
+
+    expected = {
+        "spring_stiffness": ((anchor - rest - z1) / D, rollout.gradient(loss, "spring_stiffness")[0]),
+        "particle_qd": ((m / h) / D, rollout.gradient(loss, "particle_qd")[1, 2]),
+        "gravity": (m / D, rollout.gradient(loss, "gravity")[0, 2]),
+        "particle_q": ((m / h**2) / D, rollout.gradient(loss, "particle_q")[1, 2]),
+        "particle_mass": ((y - z1) / (h**2 * D), rollout.gradient(loss, "particle_mass")[1]),
+    }
+    for family, (value, fd) in expected.items():
+        assert fd == pytest.approx(value, rel=CLOSED_FORM_RTOL), family

@@ -396,20 +396,24 @@ class Rollout:
 
     # -- derivatives -----------------------------------------------------------------------
 
-    def gradient(self, loss: Callable[[list[np.ndarray]], float], family: str, scale: float = 1.0) -> np.ndarray:
+    def gradient(
+        self, loss: Callable[[list[np.ndarray]], float], family: str, scale: float = 1.0, friction: str | None = None
+    ) -> np.ndarray:
         """∂loss/∂θ of one family by central differences, component by component (the family's
         shape; NaN where :meth:`perturbable` is False). ``scale`` multiplies every step (the
-        convergence check halves it)."""
+        convergence check halves it); ``friction`` overrides the rollout's."""
         theta = self.parameters[family]
         steps = scale * self.steps_of(family)
         mask = self.perturbable(family)
         out = np.full(theta.shape, np.nan)
         out[~mask & (family == "tri_materials")] = 0.0  # drag and lift carry no energy
         for index in zip(*np.nonzero(mask)):
-            out[index] = self._central(loss, family, _unit(theta.shape, index), steps[index])
+            out[index] = self._central(loss, family, _unit(theta.shape, index), steps[index], friction)
         return out
 
-    def directional(self, loss, family: str, direction: np.ndarray, scale: float = 1.0) -> float:
+    def directional(
+        self, loss, family: str, direction: np.ndarray, scale: float = 1.0, friction: str | None = None
+    ) -> float:
         """∇_θ loss · ``direction`` for one family (``direction`` in the family's units and shape,
         zero where :meth:`perturbable` is False), by central differences with the step t that
         moves no component by more than its :meth:`steps_of` (× ``scale``)."""
@@ -418,12 +422,12 @@ class Rollout:
             raise ValueError(f"direction moves components of {family} that the oracle does not differentiate")
         moved = direction != 0.0
         t = scale / np.max(np.abs(direction[moved]) / self.steps_of(family)[moved])
-        return self._central(loss, family, direction, t)
+        return self._central(loss, family, direction, t, friction)
 
-    def _central(self, loss, family: str, direction: np.ndarray, t: float) -> float:
+    def _central(self, loss, family: str, direction: np.ndarray, t: float, friction: str | None) -> float:
         theta = self.parameters[family]
-        plus = loss(self.positions(**{family: theta + t * direction}))
-        minus = loss(self.positions(**{family: theta - t * direction}))
+        plus = loss(self.positions(friction, **{family: theta + t * direction}))
+        minus = loss(self.positions(friction, **{family: theta - t * direction}))
         return (plus - minus) / (2.0 * t)
 
 
