@@ -234,18 +234,16 @@ def main() -> None:
     )
     print(header)
     print("|---" * (header.count("|") - 1) + "|")
+    config = newton_vbd.VBDConfig(iterations=3000, tolerance=args.tolerance, adjoint_tolerance=args.adjoint_tolerance)
     for name in [s.strip() for s in args.scenes.split(",") if s.strip()]:
         model, collide = SCENES[name](args.device)
-        config = newton_vbd.VBDConfig(
-            iterations=3000, tolerance=args.tolerance, adjoint_tolerance=args.adjoint_tolerance
-        )
         _run.solvers.clear()
         _run(model, collide, config, args.steps, dt, taped=True, backward=True)  # compile
         plain = min(_run(model, collide, config, args.steps, dt, False, False)[0] for _ in range(args.repeats))
         taped, back = np.inf, np.inf
         for _ in range(args.repeats):
             solver = _run.solvers[id(model)]
-            before = solver.adjoint.stats["iterations"] if solver.adjoint else 0
+            before = solver.adjoint.stats["iterations"]
             f, b, solver = _run(model, collide, config, args.steps, dt, True, True)
             its = (solver.adjoint.stats["iterations"] - before) / args.steps
             taped, back = min(taped, f), min(back, b)

@@ -1,10 +1,10 @@
-"""Block-Jacobi preconditioned conjugate gradients on H λ = b, on the device.
+"""Preconditioned Krylov solves of H λ = b on the device: CG (symmetric H) and BiCGSTAB.
 
-H is applied matrix-free (``apply``: the residual kernel's adjoint, :mod:`.residual`), the
-preconditioner is the inverse of each vertex's 3×3 block of the block solve. Fixed particles are
-not unknowns: their rows of b, λ and every direction are zero. The scalars of an iteration
-(ρ = rᵀz, pᵀHp) are float64 atomics on the device and the step lengths are read there too, so an
-iteration launches kernels only; the host reads ‖r‖² every ``check_every`` iterations to stop.
+H is applied matrix-free (``apply``: the residual kernel's adjoint, :mod:`.residual`); the
+preconditioner is :class:`BlockJacobi`, the inverse of each vertex's 3×3 block of the block
+solve. Fixed particles are not unknowns: their rows of b, λ and every direction are zero. CG's
+scalars (ρ = rᵀz, pᵀHp) are float64 atomics on the device and its step lengths are read there
+too, so an iteration launches kernels only; the host reads ‖r‖² every ``check_every`` iterations.
 """
 
 import numpy as np
@@ -33,70 +33,78 @@ def invert_blocks(
 
 
 @wp.kernel
-def begin(
+def _free_rows(
     mass: wp.array[float],
     particle_flags: wp.array[wp.int32],
     b: wp.array[wp.vec3],
-    inv_block: wp.array[wp.mat33],
     # Out:
-    lam_out: wp.array[wp.vec3],
     r_out: wp.array[wp.vec3],
-    p_out: wp.array[wp.vec3],
     scalars: wp.array[wp.float64],
 ):
-    """λ = 0, r = b (free rows), p = z = M⁻¹ r; ρ and ‖b‖²."""
+    """r = b on free rows (0 on fixed ones) and ‖r‖² into RR and BB."""
     i = wp.tid()
     r = wp.vec3(0.0)
     if is_free(i, mass, particle_flags):
         r = b[i]
-    z = inv_block[i] * r
-    lam_out[i] = wp.vec3(0.0)
     r_out[i] = r
-    p_out[i] = z
-    wp.atomic_add(scalars, RHO, wp.float64(wp.dot(r, z)))
     wp.atomic_add(scalars, RR, wp.float64(wp.dot(r, r)))
     wp.atomic_add(scalars, BB, wp.float64(wp.dot(r, r)))
 
 
 @wp.kernel
-def curvature(
+def block_jacobi(
     mass: wp.array[float],
     particle_flags: wp.array[wp.int32],
-    p: wp.array[wp.vec3],
-    hp: wp.array[wp.vec3],
-    scalars: wp.array[wp.float64],
+    inv_block: wp.array[wp.mat33],
+    a: wp.array[wp.vec3],
+    # Out:
+    out: wp.array[wp.vec3],
 ):
-    """pᵀHp over the free rows; clears the next iteration's ρ and ‖r‖² slots."""
+    """out = D⁻¹ a on free rows, 0 on fixed ones (D the diagonal blocks)."""
     i = wp.tid()
-    if i == 0:
-        scalars[RHO_PREV] = scalars[RHO]
     if is_free(i, mass, particle_flags):
-        wp.atomic_add(scalars, PHP, wp.float64(wp.dot(p[i], hp[i])))
+        out[i] = inv_block[i] * a[i]
+    else:
+        out[i] = wp.vec3(0.0)
 
 
 @wp.kernel
-def clear_next(scalars: wp.array[wp.float64]):
+def _dot_free(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    a: wp.array[wp.vec3],
+    b: wp.array[wp.vec3],
+    slot: int,
+    scalars: wp.array[wp.float64],
+):
+    i = wp.tid()
+    if is_free(i, mass, particle_flags):
+        wp.atomic_add(scalars, slot, wp.float64(wp.dot(a[i], b[i])))
+
+
+@wp.kernel
+def _begin_iteration(scalars: wp.array[wp.float64]):
+    """Before an iteration: ρ becomes the previous ρ; pᵀHp, ρ and ‖r‖² are summed anew."""
+    scalars[RHO_PREV] = scalars[RHO]
+    scalars[PHP] = wp.float64(0.0)
     scalars[RHO] = wp.float64(0.0)
     scalars[RR] = wp.float64(0.0)
 
 
 @wp.kernel
-def update(
+def _step(
     mass: wp.array[float],
     particle_flags: wp.array[wp.int32],
     p: wp.array[wp.vec3],
     hp: wp.array[wp.vec3],
-    inv_block: wp.array[wp.mat33],
     scalars: wp.array[wp.float64],
     # In/out:
     lam: wp.array[wp.vec3],
     r: wp.array[wp.vec3],
-    z_out: wp.array[wp.vec3],
 ):
-    """α = ρ/pᵀHp: λ += α p, r −= α Hp, z = M⁻¹ r; the new ρ and ‖r‖²."""
+    """α = ρ/pᵀHp: λ += α p, r −= α Hp (free rows); ‖r‖²."""
     i = wp.tid()
     if not is_free(i, mass, particle_flags):
-        z_out[i] = wp.vec3(0.0)
         return
     php = scalars[PHP]
     alpha = float(0.0)
@@ -105,29 +113,48 @@ def update(
     lam[i] = lam[i] + alpha * p[i]
     ri = r[i] - alpha * hp[i]
     r[i] = ri
-    z = inv_block[i] * ri
-    z_out[i] = z
-    wp.atomic_add(scalars, RHO, wp.float64(wp.dot(ri, z)))
     wp.atomic_add(scalars, RR, wp.float64(wp.dot(ri, ri)))
 
 
 @wp.kernel
-def next_direction(z: wp.array[wp.vec3], scalars: wp.array[wp.float64], p: wp.array[wp.vec3]):
-    """p = z + β p, β = ρ_new/ρ_old."""
+def next_direction(z: wp.array[wp.vec3], scalars: wp.array[wp.float64], first: int, p: wp.array[wp.vec3]):
+    """p = z + β p, β = ρ_new/ρ_old (p = z on the first iteration)."""
     i = wp.tid()
     beta = float(0.0)
-    if scalars[RHO_PREV] > wp.float64(0.0):
+    if first == 0 and scalars[RHO_PREV] > wp.float64(0.0):
         beta = float(scalars[RHO] / scalars[RHO_PREV])
     p[i] = z[i] + beta * p[i]
 
 
-@wp.kernel
-def clear_php(scalars: wp.array[wp.float64]):
-    scalars[PHP] = wp.float64(0.0)
+class BlockJacobi:
+    """The preconditioner D⁻¹ of the diagonal 3×3 blocks (``setup(block)`` inverts them)."""
+
+    def __init__(self, count: int, device):
+        self.count, self.device = count, device
+        self.inv_block = wp.zeros(count, dtype=wp.mat33, device=device)
+
+    def setup(self, block, mass, particle_flags, hessian_product=None) -> None:
+        del hessian_product
+        wp.launch(
+            invert_blocks,
+            dim=self.count,
+            inputs=[mass, particle_flags, block],
+            outputs=[self.inv_block],
+            device=self.device,
+        )
+
+    def apply(self, a, out, mass, particle_flags) -> None:
+        wp.launch(
+            block_jacobi,
+            dim=self.count,
+            inputs=[mass, particle_flags, self.inv_block, a],
+            outputs=[out],
+            device=self.device,
+        )
 
 
 class BlockCG:
-    """Buffers of one PCG solve of ``count`` vertices on ``device``."""
+    """Buffers of one preconditioned CG solve of ``count`` vertices on ``device``."""
 
     def __init__(self, count: int, device):
         self.count = count
@@ -137,54 +164,59 @@ class BlockCG:
         self.z = wp.zeros(count, dtype=wp.vec3, device=device)
         self.p = wp.zeros(count, dtype=wp.vec3, device=device)
         self.hp = wp.zeros(count, dtype=wp.vec3, device=device)
-        self.inv_block = wp.zeros(count, dtype=wp.mat33, device=device)
         self.scalars = wp.zeros(5, dtype=wp.float64, device=device)
         self.iterations = 0
         """Iterations of the last solve."""
         self.relative_residual = 0.0
         """‖b − Hλ‖/‖b‖ of the last solve (the recurrence's residual)."""
 
-    def solve(self, apply, block, b, mass, particle_flags, tolerance: float, max_iterations: int, check_every: int = 8):
+    def solve(
+        self,
+        apply,
+        preconditioner,
+        b,
+        mass,
+        particle_flags,
+        tolerance: float,
+        max_iterations: int,
+        check_every: int = 8,
+    ):
         """λ with ‖b − Hλ‖ ≤ tolerance ‖b‖ (or after ``max_iterations``); ``apply(p, hp)`` writes H p
-        into hp, ``block`` holds the diagonal blocks. Returns :attr:`lam`."""
+        into hp, ``preconditioner`` (set up) applies M⁻¹. Returns :attr:`lam`."""
         n, dev = self.count, self.device
-        wp.launch(invert_blocks, dim=n, inputs=[mass, particle_flags, block], outputs=[self.inv_block], device=dev)
         self.scalars.zero_()
-        wp.launch(
-            begin,
-            dim=n,
-            inputs=[mass, particle_flags, b, self.inv_block],
-            outputs=[self.lam, self.r, self.p, self.scalars],
-            device=dev,
-        )
+        self.lam.zero_()
+        self.p.zero_()
+        wp.launch(_free_rows, dim=n, inputs=[mass, particle_flags, b], outputs=[self.r, self.scalars], device=dev)
         bb = float(self.scalars.numpy()[BB])
         self.iterations, self.relative_residual = 0, 0.0
         if bb == 0.0:
             return self.lam
         target = tolerance * tolerance * bb
+        preconditioner.apply(self.r, self.z, mass, particle_flags)
+        wp.launch(_dot_free, dim=n, inputs=[mass, particle_flags, self.r, self.z, RHO, self.scalars], device=dev)
+        wp.launch(next_direction, dim=n, inputs=[self.z, self.scalars, 1], outputs=[self.p], device=dev)
+        rr = bb
         for k in range(1, max_iterations + 1):
             apply(self.p, self.hp)
-            wp.launch(clear_php, dim=1, inputs=[self.scalars], device=dev)
-            wp.launch(curvature, dim=n, inputs=[mass, particle_flags, self.p, self.hp, self.scalars], device=dev)
-            wp.launch(clear_next, dim=1, inputs=[self.scalars], device=dev)
+            wp.launch(_begin_iteration, dim=1, inputs=[self.scalars], device=dev)
+            wp.launch(_dot_free, dim=n, inputs=[mass, particle_flags, self.p, self.hp, PHP, self.scalars], device=dev)
             wp.launch(
-                update,
+                _step,
                 dim=n,
-                inputs=[mass, particle_flags, self.p, self.hp, self.inv_block, self.scalars],
-                outputs=[self.lam, self.r, self.z],
+                inputs=[mass, particle_flags, self.p, self.hp, self.scalars],
+                outputs=[self.lam, self.r],
                 device=dev,
             )
+            self.iterations = k
             if k % check_every == 0 or k == max_iterations:
                 rr = float(self.scalars.numpy()[RR])
                 if rr <= target or not np.isfinite(rr):
-                    self.iterations, self.relative_residual = k, float(np.sqrt(rr / bb))
                     break
-            wp.launch(next_direction, dim=n, inputs=[self.z, self.scalars], outputs=[self.p], device=dev)
-        else:
-            k = max_iterations
-        if self.iterations == 0:
-            rr = float(self.scalars.numpy()[RR])
-            self.iterations, self.relative_residual = k, float(np.sqrt(rr / bb))
+            preconditioner.apply(self.r, self.z, mass, particle_flags)
+            wp.launch(_dot_free, dim=n, inputs=[mass, particle_flags, self.r, self.z, RHO, self.scalars], device=dev)
+            wp.launch(next_direction, dim=n, inputs=[self.z, self.scalars, 0], outputs=[self.p], device=dev)
+        self.relative_residual = float(np.sqrt(rr / bb))
         return self.lam
 
 
@@ -195,22 +227,6 @@ class BlockCG:
 def _dot(a: wp.array[wp.vec3], b: wp.array[wp.vec3], out: wp.array[wp.float64], slot: int):
     i = wp.tid()
     wp.atomic_add(out, slot, wp.float64(wp.dot(a[i], b[i])))
-
-
-@wp.kernel
-def _precondition(
-    mass: wp.array[float],
-    particle_flags: wp.array[wp.int32],
-    inv_block: wp.array[wp.mat33],
-    a: wp.array[wp.vec3],
-    out: wp.array[wp.vec3],
-):
-    """out = M⁻¹ a on free rows, 0 on fixed ones."""
-    i = wp.tid()
-    if is_free(i, mass, particle_flags):
-        out[i] = inv_block[i] * a[i]
-    else:
-        out[i] = wp.vec3(0.0)
 
 
 @wp.kernel
@@ -233,7 +249,6 @@ class BlockBiCGSTAB:
         names = ("lam", "r", "r_hat", "p", "v", "s", "t", "y", "z")
         for name in names:
             setattr(self, name, wp.zeros(count, dtype=wp.vec3, device=device))
-        self.inv_block = wp.zeros(count, dtype=wp.mat33, device=device)
         self.scalars = wp.zeros(4, dtype=wp.float64, device=device)
         self.iterations = 0
         self.relative_residual = 0.0
@@ -244,21 +259,21 @@ class BlockBiCGSTAB:
             wp.launch(_dot, dim=self.count, inputs=[a, b, self.scalars, slot], device=self.device)
         return [float(v) for v in self.scalars.numpy()[: len(pairs)]]
 
-    def solve(self, apply, block, b, mass, particle_flags, tolerance: float, max_iterations: int):
-        """λ with ‖b − Aλ‖ ≤ tolerance ‖b‖ (or after ``max_iterations``); ``apply(p, ap)`` writes A p."""
+    def solve(self, apply, preconditioner, b, mass, particle_flags, tolerance: float, max_iterations: int):
+        """λ with ‖b − Aλ‖ ≤ tolerance ‖b‖ (or after ``max_iterations``); ``apply(p, ap)`` writes A p,
+        ``preconditioner`` (set up) applies M⁻¹."""
         n, dev = self.count, self.device
-        wp.launch(invert_blocks, dim=n, inputs=[mass, particle_flags, block], outputs=[self.inv_block], device=dev)
         identity = _identity_blocks(self)
 
         def precondition(a, out):  # M⁻¹ a, 0 on fixed rows
-            wp.launch(_precondition, dim=n, inputs=[mass, particle_flags, self.inv_block, a], outputs=[out], device=dev)
+            preconditioner.apply(a, out, mass, particle_flags)
 
         def masked_apply(a, out):  # A a on the free rows
             apply(a, out)
-            wp.launch(_precondition, dim=n, inputs=[mass, particle_flags, identity, out], outputs=[out], device=dev)
+            wp.launch(block_jacobi, dim=n, inputs=[mass, particle_flags, identity, out], outputs=[out], device=dev)
 
         # r = b on free rows (λ₀ = 0).
-        wp.launch(_precondition, dim=n, inputs=[mass, particle_flags, identity, b], outputs=[self.r], device=dev)
+        wp.launch(block_jacobi, dim=n, inputs=[mass, particle_flags, identity, b], outputs=[self.r], device=dev)
         wp.copy(self.r_hat, self.r)
         self.lam.zero_()
         self.p.zero_()

@@ -22,7 +22,7 @@ import warp as wp
 
 from ..types import MODULE_OPTIONS, is_free
 from .bodies import kinematic_step, slot_motion, surface_velocities
-from .cg import BlockBiCGSTAB, BlockCG
+from .cg import BlockBiCGSTAB, BlockCG, BlockJacobi
 from .residual import make_residual_kernel, term_names
 
 wp.set_module_options(MODULE_OPTIONS)
@@ -149,6 +149,7 @@ class StepAdjoint:
         contacts = particles.contact_flags
         self.symmetric = not (contacts.shapes or contacts.self_contact)
         self.cg = BlockCG(n, self.device) if self.symmetric else BlockBiCGSTAB(n, self.device)
+        self.preconditioner = BlockJacobi(n, self.device)
         self._r = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._block = wp.zeros(n, dtype=wp.mat33, device=self.device)
         self._adj_x = wp.zeros(n, dtype=wp.vec3, device=self.device)
@@ -304,9 +305,11 @@ class StepAdjoint:
             outputs=[self._r, self._block],
             device=dev,
         )
+        hessian_product = lambda p, hp: self._hessian_product(rec, p, hp)  # noqa: E731
+        self.preconditioner.setup(self._block, model.particle_mass, model.particle_flags, hessian_product)
         lam = self.cg.solve(
-            lambda p, hp: self._hessian_product(rec, p, hp),
-            self._block,
+            hessian_product,
+            self.preconditioner,
             self._b,
             model.particle_mass,
             model.particle_flags,
