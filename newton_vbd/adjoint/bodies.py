@@ -1,13 +1,15 @@
 """Kinematic bodies in the adjoint: their poses and velocities reach the loss through the shape
 contacts of the particles and through their own motion.
 
-A particle–shape slot on body b holds the shape point p = X_b ∘ p_local and its velocity
-u = R_b u_local + v_b + ω_b × (p − c_b) at the step start (:mod:`newton_vbd.contacts`); the
-contact energy measures against p + h u. :func:`slot_motion` is that map as a differentiable
-kernel, so the adjoints of p and u (from the residual's adjoint) become adjoints of
-``state_in.body_q`` and ``state_in.body_qd``. A kinematic body moves with its velocity,
-X_b(t + h) = :func:`~newton_vbd.rigid.bodies.kinematic_pose` (X_b, v_b, ω_b) and keeps its
-velocity; :func:`kinematic_step` carries ``state_out``'s body adjoints back to ``state_in``.
+A particle–shape slot on body b holds the shape point p = X_b ∘ p_local, its velocity
+u = R_b u_local + v_b + ω_b × (p − c_b) and the normal n = R_b n_local at the step start
+(:mod:`newton_vbd.contacts`); the contact energy measures against p + h u along n.
+:func:`slot_motion` is that map as a differentiable kernel, so the adjoints of p, u and n (from
+the residual's adjoint) become adjoints of ``state_in.body_q`` and ``state_in.body_qd``: the
+contact turns with its body as the pipeline would have reported it at a turned pose. A
+kinematic body moves with its velocity, X_b(t + h) = kinematic_pose(X_b, v_b, ω_b)
+(:mod:`newton_vbd.rigid.bodies`), and keeps it; :func:`kinematic_step` carries ``state_out``'s
+body adjoints back to ``state_in``.
 """
 
 import warp as wp
@@ -30,14 +32,16 @@ def slot_motion(
     body: wp.array[wp.int32],
     local: wp.array[wp.vec3],
     surface_local: wp.array[wp.vec3],
+    normal_local: wp.array[wp.vec3],
     body_com: wp.array[wp.vec3],
     body_q: wp.array[wp.transform],
     body_qd: wp.array[wp.spatial_vector],
     # Out:
     point_out: wp.array[wp.vec3],
     velocity_out: wp.array[wp.vec3],
+    normal_out: wp.array[wp.vec3],
 ):
-    """Shape point and velocity of every slot in use on a body (others untouched)."""
+    """Shape point, velocity and normal of every slot in use on a body (others untouched)."""
     slot = wp.tid()
     i = slot // capacity
     b = body[slot]
@@ -48,6 +52,7 @@ def slot_motion(
     point_out[slot] = point
     own = wp.transform_vector(X, surface_local[slot])
     velocity_out[slot] = own + _twist_velocity(X, body_com[b], body_qd[b], point)
+    normal_out[slot] = wp.transform_vector(X, normal_local[slot])
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
@@ -60,19 +65,25 @@ def surface_velocities(
     body_com: wp.array[wp.vec3],
     body_q: wp.array[wp.transform],
     body_qd: wp.array[wp.spatial_vector],
+    normal: wp.array[wp.vec3],
     # Out:
     surface_local_out: wp.array[wp.vec3],
+    normal_local_out: wp.array[wp.vec3],
 ):
-    """u_local = R⁻¹ (u − v − ω × (p − c)): the shape's own surface velocity of each body slot."""
+    """u_local = R⁻¹ (u − v − ω × (p − c)), the shape's own surface velocity, and n_local = R⁻¹ n of
+    each body slot."""
     slot = wp.tid()
     i = slot // capacity
     b = body[slot]
     surface_local_out[slot] = wp.vec3(0.0)
+    normal_local_out[slot] = wp.vec3(0.0)
     if slot - i * capacity >= wp.min(count[i], capacity) or b < 0:
         return
     X = body_q[b]
+    q = wp.transform_get_rotation(X)
     own = velocity[slot] - _twist_velocity(X, body_com[b], body_qd[b], point[slot])
-    surface_local_out[slot] = wp.quat_rotate_inv(wp.transform_get_rotation(X), own)
+    surface_local_out[slot] = wp.quat_rotate_inv(q, own)
+    normal_local_out[slot] = wp.quat_rotate_inv(q, normal[slot])
 
 
 @wp.kernel(module="unique", module_options=_DIFFERENTIABLE)

@@ -8,7 +8,7 @@ recorded. The backward reads the adjoints of the step's outputs, ``state_out.par
 
     Jᵀλ = ā + v̄/h                       (free particles, J = ∂r/∂x* = H; :mod:`.cg`)
     θ̄  += −(∂r/∂θ)ᵀ λ                   (the residual kernel's adjoint seeded with −λ, :mod:`.residual`)
-    x̄ᵗ += −v̄/h (free),  ā (fixed: x* = xᵗ there)
+    x̄ᵗ += −v̄/h (free),  ā − (∂r/∂x)ᵀλ (fixed: x* = xᵗ there, and their neighbours' forces read it)
 
 θ: xᵗ, vᵗ, f_ext (``state_in.particle_f``), gravity, masses and the element arrays of the model
 (``tet_materials``, ``tri_materials``, ``spring_stiffness``/``spring_damping``/``spring_rest_length``,
@@ -87,6 +87,19 @@ def _seed(
 
 
 @wp.kernel
+def _fixed_rows_to_start(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    adj_x: wp.array[wp.vec3],
+    # Out:
+    adj_q_in: wp.array[wp.vec3],
+):
+    i = wp.tid()
+    if not is_free(i, mass, particle_flags):
+        adj_q_in[i] = adj_q_in[i] + adj_x[i]
+
+
+@wp.kernel
 def _negate(a: wp.array[wp.vec3], out: wp.array[wp.vec3]):
     i = wp.tid()
     out[i] = -a[i]
@@ -103,18 +116,29 @@ class _Record:
         self.x = wp.clone(state_out.particle_q, requires_grad=False)
         self.contacts = _clone_struct(contact_data)
         self.contacts_detached = self.contacts
-        self.body_q = self.body_qd = self.surface_local = None
+        self.body_q = self.body_qd = self.surface_local = self.normal_local = None
         if bodies:  # the shape points and velocities get adjoints, which slot_motion carries to the bodies
             shapes = self.contacts.shapes
             shapes.point = wp.clone(shapes.point, requires_grad=True)
             shapes.velocity = wp.clone(shapes.velocity, requires_grad=True)
+            shapes.normal = wp.clone(shapes.normal, requires_grad=True)
             self.contacts_detached = _detached(self.contacts)
             self.body_q = wp.clone(state_in.body_q, requires_grad=False)
             self.body_qd = wp.clone(state_in.body_qd, requires_grad=False)
             self.surface_local = wp.zeros_like(shapes.point, requires_grad=False)
+            self.normal_local = wp.zeros_like(shapes.point, requires_grad=False)
 
     def nbytes(self) -> int:
-        own = (self.x_prev, self.v_prev, self.f_ext, self.x, self.body_q, self.body_qd, self.surface_local)
+        own = (
+            self.x_prev,
+            self.v_prev,
+            self.f_ext,
+            self.x,
+            self.body_q,
+            self.body_qd,
+            self.surface_local,
+            self.normal_local,
+        )
         total = sum(a.capacity for a in own if a is not None)
         stack = [self.contacts]
         while stack:
@@ -199,8 +223,9 @@ class StepAdjoint:
                     self.model.body_com,
                     rec.body_q,
                     rec.body_qd,
+                    shapes.normal,
                 ],
-                outputs=[rec.surface_local],
+                outputs=[rec.surface_local, rec.normal_local],
                 device=self.device,
             )
         self.last_record_nbytes = rec.nbytes()
@@ -349,6 +374,14 @@ class StepAdjoint:
                 None,
             ],
         )
+        # A fixed particle's x* is its xᵗ: the x slot's adjoint at its row belongs to xᵗ.
+        wp.launch(
+            _fixed_rows_to_start,
+            dim=n,
+            inputs=[model.particle_mass, model.particle_flags, self._adj_x],
+            outputs=[adj_q_in],
+            device=dev,
+        )
         if self.rigid is not None:
             self._bodies_backward(rec)
 
@@ -373,22 +406,24 @@ class StepAdjoint:
                     shapes.body,
                     shapes.local,
                     rec.surface_local,
+                    rec.normal_local,
                     model.body_com,
                     body_q,
                     body_qd,
                 ],
-                outputs=[wp.empty_like(shapes.point), wp.empty_like(shapes.velocity)],
+                outputs=[wp.empty_like(shapes.point), wp.empty_like(shapes.velocity), wp.empty_like(shapes.normal)],
                 adj_inputs=[
                     None,
                     0,
                     None,
                     wp.zeros_like(shapes.local),
                     wp.zeros_like(rec.surface_local),
+                    wp.zeros_like(rec.normal_local),
                     wp.zeros(nb, dtype=wp.vec3, device=dev),
                     adj_q_in,
                     adj_qd_in,
                 ],
-                adj_outputs=[shapes.point.grad, shapes.velocity.grad],
+                adj_outputs=[shapes.point.grad, shapes.velocity.grad, shapes.normal.grad],
                 adjoint=True,
                 device=dev,
             )
