@@ -231,6 +231,10 @@ class SolverVBD(SolverBase, CouplingInterface):
         ``model.rigid_contact_max``, which a ``CollisionPipeline`` built on the model before the
         solver publishes; otherwise the first step with contacts allocates them, so run one step
         before capturing.
+
+        Inside a ``wp.Tape`` the step is differentiable (:mod:`newton_vbd.adjoint`): the forward runs
+        unrecorded and the tape gets the implicit adjoint of the converged step; such a step copies
+        what its backward reads (host allocations: not for graph capture).
         """
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt!r}")
@@ -239,7 +243,8 @@ class SolverVBD(SolverBase, CouplingInterface):
             adjoint = self._step_adjoint()
             with suspended_tape(tape):
                 self._step(state_in, state_out, control, contacts, dt, observables)
-            adjoint.record(tape, state_in, state_out, dt)
+                backward, arrays = adjoint.record(state_in, state_out, dt)
+            tape.record_func(backward=backward, arrays=arrays)
             return
         self._step(state_in, state_out, control, contacts, dt, observables)
 

@@ -1,8 +1,8 @@
 """The backward of one recorded step: the implicit adjoint of the converged minimizer.
 
 :meth:`StepAdjoint.record` runs when ``SolverVBD.step`` is called inside a ``wp.Tape``: it keeps
-what the backward needs (copies, so a rollout that reuses its states stays correct) and puts
-:meth:`StepAdjoint.backward` on the tape in the step's place; the sweeps themselves are not
+what the backward needs (copies, so a rollout that reuses its states stays correct), and the step
+puts :meth:`StepAdjoint.backward` on the tape in its place; neither the sweeps nor the copies are
 recorded. The backward reads the adjoints of the step's outputs, ``state_out.particle_q.grad``
 (ā) and ``state_out.particle_qd.grad`` (v̄), and since x* = argmin G, v = (x* − xᵗ)/h:
 
@@ -205,8 +205,9 @@ class StepAdjoint:
 
     # ---------------------------------------------------------------- recording
 
-    def record(self, tape: wp.Tape, state_in, state_out, dt: float) -> None:
-        """Put this step's backward on ``tape`` (after the forward ran)."""
+    def record(self, state_in, state_out, dt: float):
+        """(backward, arrays) of the step that just ran, for ``wp.Tape.record_func``: the backward
+        closes over copies of what it reads; ``arrays`` are those it writes adjoints into."""
         f_ext = state_in.particle_f if state_in.particle_f is not None else self._zeros
         rec = _Record(state_in, state_out, self.particles.contacts.data, dt, f_ext, self.bodies)
         if self.bodies:
@@ -243,7 +244,17 @@ class StepAdjoint:
             )
             if a is not None and a.requires_grad
         ]
-        tape.record_func(backward=lambda: self.backward(rec), arrays=arrays)
+        arrays += [a for a in self._model_arrays() if a.requires_grad and a.grad is not None]
+        return (lambda: self.backward(rec)), arrays
+
+    def _model_arrays(self) -> list[wp.array]:
+        """The model arrays the backward writes adjoints into (so ``tape.zero()`` clears them too)."""
+        model = self.model
+        names = ("particle_mass", "gravity", "tet_materials", "tet_poses", "tri_materials", "tri_poses")
+        names += ("tri_areas", "spring_stiffness", "spring_damping", "spring_rest_length")
+        names += ("edge_bending_properties", "edge_rest_angle", "edge_rest_length")
+        arrays = [getattr(model, name, None) for name in names]
+        return [a for a in arrays if isinstance(a, wp.array) and a.size > 0]
 
     # ---------------------------------------------------------------- backward
 
