@@ -1,14 +1,14 @@
 """The backward of one recorded step: the implicit adjoint of the converged minimizer.
 
 :meth:`StepAdjoint.record` runs when ``SolverVBD.step`` is called inside a ``wp.Tape``: it keeps
-what the backward needs (copies, so a rollout that reuses its states stays correct) and puts
-:meth:`StepAdjoint.backward` on the tape in the step's place; the sweeps themselves are not
+what the backward needs (copies, so a rollout that reuses its states stays correct), and the step
+puts :meth:`StepAdjoint.backward` on the tape in its place; neither the sweeps nor the copies are
 recorded. The backward reads the adjoints of the step's outputs, ``state_out.particle_q.grad``
 (ā) and ``state_out.particle_qd.grad`` (v̄), and since x* = argmin G, v = (x* − xᵗ)/h:
 
     Jᵀλ = ā + v̄/h                       (free particles, J = ∂r/∂x* = H; :mod:`.cg`)
     θ̄  += −(∂r/∂θ)ᵀ λ                   (the residual kernel's adjoint seeded with −λ, :mod:`.residual`)
-    x̄ᵗ += −v̄/h (free),  ā (fixed: x* = xᵗ there)
+    x̄ᵗ += −v̄/h (free),  ā − (∂r/∂x)ᵀλ (fixed: x* = xᵗ there, and their neighbours' forces read it)
 
 θ: xᵗ, vᵗ, f_ext (``state_in.particle_f``), gravity, masses and the element arrays of the model
 (``tet_materials``, ``tri_materials``, ``spring_stiffness``/``spring_damping``/``spring_rest_length``,
@@ -22,7 +22,7 @@ import warp as wp
 
 from ..types import MODULE_OPTIONS, is_free
 from .bodies import kinematic_step, slot_motion, surface_velocities
-from .cg import BlockBiCGSTAB, BlockCG
+from .cg import BlockBiCGSTAB, BlockCG, BlockJacobi
 from .residual import make_residual_kernel, term_names
 
 wp.set_module_options(MODULE_OPTIONS)
@@ -87,6 +87,19 @@ def _seed(
 
 
 @wp.kernel
+def _fixed_rows_to_start(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    adj_x: wp.array[wp.vec3],
+    # Out:
+    adj_q_in: wp.array[wp.vec3],
+):
+    i = wp.tid()
+    if not is_free(i, mass, particle_flags):
+        adj_q_in[i] = adj_q_in[i] + adj_x[i]
+
+
+@wp.kernel
 def _negate(a: wp.array[wp.vec3], out: wp.array[wp.vec3]):
     i = wp.tid()
     out[i] = -a[i]
@@ -103,18 +116,29 @@ class _Record:
         self.x = wp.clone(state_out.particle_q, requires_grad=False)
         self.contacts = _clone_struct(contact_data)
         self.contacts_detached = self.contacts
-        self.body_q = self.body_qd = self.surface_local = None
+        self.body_q = self.body_qd = self.surface_local = self.normal_local = None
         if bodies:  # the shape points and velocities get adjoints, which slot_motion carries to the bodies
             shapes = self.contacts.shapes
             shapes.point = wp.clone(shapes.point, requires_grad=True)
             shapes.velocity = wp.clone(shapes.velocity, requires_grad=True)
+            shapes.normal = wp.clone(shapes.normal, requires_grad=True)
             self.contacts_detached = _detached(self.contacts)
             self.body_q = wp.clone(state_in.body_q, requires_grad=False)
             self.body_qd = wp.clone(state_in.body_qd, requires_grad=False)
             self.surface_local = wp.zeros_like(shapes.point, requires_grad=False)
+            self.normal_local = wp.zeros_like(shapes.point, requires_grad=False)
 
     def nbytes(self) -> int:
-        own = (self.x_prev, self.v_prev, self.f_ext, self.x, self.body_q, self.body_qd, self.surface_local)
+        own = (
+            self.x_prev,
+            self.v_prev,
+            self.f_ext,
+            self.x,
+            self.body_q,
+            self.body_qd,
+            self.surface_local,
+            self.normal_local,
+        )
         total = sum(a.capacity for a in own if a is not None)
         stack = [self.contacts]
         while stack:
@@ -149,6 +173,7 @@ class StepAdjoint:
         contacts = particles.contact_flags
         self.symmetric = not (contacts.shapes or contacts.self_contact)
         self.cg = BlockCG(n, self.device) if self.symmetric else BlockBiCGSTAB(n, self.device)
+        self.preconditioner = BlockJacobi(n, self.device)
         self._r = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._block = wp.zeros(n, dtype=wp.mat33, device=self.device)
         self._adj_x = wp.zeros(n, dtype=wp.vec3, device=self.device)
@@ -180,8 +205,9 @@ class StepAdjoint:
 
     # ---------------------------------------------------------------- recording
 
-    def record(self, tape: wp.Tape, state_in, state_out, dt: float) -> None:
-        """Put this step's backward on ``tape`` (after the forward ran)."""
+    def record(self, state_in, state_out, dt: float):
+        """(backward, arrays) of the step that just ran, for ``wp.Tape.record_func``: the backward
+        closes over copies of what it reads; ``arrays`` are those it writes adjoints into."""
         f_ext = state_in.particle_f if state_in.particle_f is not None else self._zeros
         rec = _Record(state_in, state_out, self.particles.contacts.data, dt, f_ext, self.bodies)
         if self.bodies:
@@ -198,8 +224,9 @@ class StepAdjoint:
                     self.model.body_com,
                     rec.body_q,
                     rec.body_qd,
+                    shapes.normal,
                 ],
-                outputs=[rec.surface_local],
+                outputs=[rec.surface_local, rec.normal_local],
                 device=self.device,
             )
         self.last_record_nbytes = rec.nbytes()
@@ -217,7 +244,17 @@ class StepAdjoint:
             )
             if a is not None and a.requires_grad
         ]
-        tape.record_func(backward=lambda: self.backward(rec), arrays=arrays)
+        arrays += [a for a in self._model_arrays() if a.requires_grad and a.grad is not None]
+        return (lambda: self.backward(rec)), arrays
+
+    def _model_arrays(self) -> list[wp.array]:
+        """The model arrays the backward writes adjoints into (so ``tape.zero()`` clears them too)."""
+        model = self.model
+        names = ("particle_mass", "gravity", "tet_materials", "tet_poses", "tri_materials", "tri_poses")
+        names += ("tri_areas", "spring_stiffness", "spring_damping", "spring_rest_length")
+        names += ("edge_bending_properties", "edge_rest_angle", "edge_rest_length")
+        arrays = [getattr(model, name, None) for name in names]
+        return [a for a in arrays if isinstance(a, wp.array) and a.size > 0]
 
     # ---------------------------------------------------------------- backward
 
@@ -304,9 +341,11 @@ class StepAdjoint:
             outputs=[self._r, self._block],
             device=dev,
         )
+        hessian_product = lambda p, hp: self._hessian_product(rec, p, hp)  # noqa: E731
+        self.preconditioner.setup(self._block, model.particle_mass, model.particle_flags, hessian_product)
         lam = self.cg.solve(
-            lambda p, hp: self._hessian_product(rec, p, hp),
-            self._block,
+            hessian_product,
+            self.preconditioner,
             self._b,
             model.particle_mass,
             model.particle_flags,
@@ -346,6 +385,14 @@ class StepAdjoint:
                 None,
             ],
         )
+        # A fixed particle's x* is its xᵗ: the x slot's adjoint at its row belongs to xᵗ.
+        wp.launch(
+            _fixed_rows_to_start,
+            dim=n,
+            inputs=[model.particle_mass, model.particle_flags, self._adj_x],
+            outputs=[adj_q_in],
+            device=dev,
+        )
         if self.rigid is not None:
             self._bodies_backward(rec)
 
@@ -370,22 +417,24 @@ class StepAdjoint:
                     shapes.body,
                     shapes.local,
                     rec.surface_local,
+                    rec.normal_local,
                     model.body_com,
                     body_q,
                     body_qd,
                 ],
-                outputs=[wp.empty_like(shapes.point), wp.empty_like(shapes.velocity)],
+                outputs=[wp.empty_like(shapes.point), wp.empty_like(shapes.velocity), wp.empty_like(shapes.normal)],
                 adj_inputs=[
                     None,
                     0,
                     None,
                     wp.zeros_like(shapes.local),
                     wp.zeros_like(rec.surface_local),
+                    wp.zeros_like(rec.normal_local),
                     wp.zeros(nb, dtype=wp.vec3, device=dev),
                     adj_q_in,
                     adj_qd_in,
                 ],
-                adj_outputs=[shapes.point.grad, shapes.velocity.grad],
+                adj_outputs=[shapes.point.grad, shapes.velocity.grad, shapes.normal.grad],
                 adjoint=True,
                 device=dev,
             )
