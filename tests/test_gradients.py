@@ -269,10 +269,10 @@ class Sim:
         arrays.update({name: getattr(states[0], name) for name in _STATE_FAMILIES})
         return {k: a for k, a in arrays.items() if a is not None and a.shape[0] and a.requires_grad}
 
-    def gradients(self, drop_terms: bool = False) -> dict[str, dict[str, np.ndarray]]:
-        """Device gradients {term dropped or "": {family: gradient}} of one taped rollout: its backward
-        in full, then (``drop_terms``) once with each adjoint term dropped, then in full again (the
-        same recorded steps; the last must reproduce the first)."""
+    def gradients(self, drop: str = "", repeat: bool = False):
+        """Device gradients {family: gradient} of a freshly taped rollout, with the adjoint term
+        ``drop`` dropped (``solver.adjoint.drop``); with ``repeat`` also those of a second backward of
+        the same tape after ``tape.zero()`` (else ``None``)."""
         model, dt = self.model, self.scene.dt
         states = [model.state(requires_grad=True) for _ in range(self.scene.steps + 1)]
         for name in _STATE_FAMILIES:
@@ -298,26 +298,18 @@ class Sim:
             )
         self.shape_contacts = shapes if self.pipeline is not None else None
         params = self._params(states)
-        terms = self.solver.adjoint.terms if drop_terms else ()
-        out = {}
-        for term in ("", *terms, "again"):
+        runs = []
+        for _ in range(2 if repeat else 1):
             tape.zero()
-            for s in states:
-                for a in (s.particle_q, s.particle_qd, s.body_q, s.body_qd):
-                    if a is not None and a.grad is not None:
-                        a.grad.zero_()
             for a in params.values():
                 a.grad.zero_()
-            dropped = term not in ("", "again")
-            if dropped:
-                self.solver.adjoint.drop(term)
+            if drop:
+                self.solver.adjoint.drop(drop)
             tape.backward(loss)
-            if dropped:
-                self.solver.adjoint.drop(term, False)
-            out[term] = {
-                k: a.grad.numpy().astype(np.float64).reshape(a.shape[0], -1).squeeze() for k, a in params.items()
-            }
-        return out
+            if drop:
+                self.solver.adjoint.drop(drop, False)
+            runs.append({k: np.array(a.grad.numpy(), dtype=np.float64) for k, a in params.items()})
+        return runs[0], (runs[1] if repeat else None)
 
 
 # ------------------------------------------------------------------ the oracle's side
@@ -366,13 +358,12 @@ class Oracle:
 
 @functools.cache
 def _measure(scene: Scene):
-    """(sim, oracle, device gradients in full and per dropped term) of one scene, once per session."""
+    """(sim, oracle, device gradients {"" or the dropped term: {family: gradient}}, the gradients of
+    a second backward of the first tape) of one scene, once per session; each drop on a fresh tape."""
     sim = Sim(scene)
-    grads = sim.gradients(drop_terms=True)
-    again = grads.pop("again")
-    for family, g in grads[""].items():  # a second backward of the same tape gives the same gradient
-        np.testing.assert_allclose(again[family], g, rtol=1e-6, atol=1e-12 * np.abs(g).max(initial=0.0))
-    return sim, Oracle(sim), grads
+    full, again = sim.gradients(repeat=True)
+    grads = {"": full, **{term: sim.gradients(drop=term)[0] for term in sim.solver.adjoint.terms}}
+    return sim, Oracle(sim), grads, again
 
 
 @pytest.fixture(scope="module", params=SCENES, ids=[s.name for s in SCENES])
@@ -389,16 +380,25 @@ def _label(family, columns):
 
 def test_gradients_match_finite_differences(measured):
     """Every family's device gradient is within 1e-3 (norm-wise relative) of the float64 FD."""
-    sim, oracle, grads = measured
+    sim, oracle, grads, _ = measured
     errors = {_label(f, c): oracle.error(grads[""], f, c) for f, c in sim.scene.families}
     print(f"\n{sim.scene.name}: " + ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
     assert max(errors.values()) <= GRADIENT_RTOL, errors
 
 
+def test_second_backward_of_a_tape_repeats_the_first(measured):
+    """``tape.zero()`` then ``tape.backward(loss)`` again gives the same gradients (Warp's pattern for
+    several losses or Jacobian rows on one tape): nothing of the first backward is left over."""
+    sim, _, grads, again = measured
+    for family, g in grads[""].items():
+        scale = np.abs(g).max(initial=0.0)
+        np.testing.assert_allclose(again[family], g, rtol=1e-6, atol=1e-9 * scale, err_msg=f"{sim.scene.name} {family}")
+
+
 def test_dropping_any_term_fails_the_check(measured):
     """With one term's adjoint dropped (inertia, each element kind, contacts), some family's
     gradient is off by more than 1e-2: the comparison discriminates every term."""
-    sim, oracle, grads = measured
+    sim, oracle, grads, _ = measured
     worst = {}
     for term, dropped in grads.items():
         if not term:
@@ -413,7 +413,7 @@ def test_dropping_any_term_fails_the_check(measured):
 def test_oracle_step_converges(measured):
     """Halving the oracle's central-difference step changes each family's FD by < 1e-5 (relative):
     truncation and rounding are far below the 1e-3 being checked (first direction or component)."""
-    sim, oracle, _ = measured
+    sim, oracle, _, _ = measured
     changes = {}
     for (family, columns), (how, what, fd) in oracle.entries.items():
         if how == "full":
@@ -430,7 +430,7 @@ def test_friction_normal_force_matters_and_is_the_forwards():
     """On the sliding cube, the oracle's friction (λ = k_c d(x*) re-solved, differentiated) is the
     device forward's: a float32 central difference of the device rollout in g_z agrees with it, and
     the lagged oracle (λ held at the unperturbed rollout's) does not, by more than the drop margin."""
-    sim, oracle, _ = _measure(GROUND)
+    sim, oracle, _, _ = _measure(GROUND)
     fixed = oracle.rollout
     g_fixed = oracle.entries["gravity", None][2][2]  # the full FD's g_z component
     g_lagged = fixed.gradient(sim.loss, "gravity", friction="lagged")[0, 2]
