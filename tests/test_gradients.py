@@ -204,7 +204,14 @@ BOX = Scene(
     _box_cube,
     1.0 / 60.0,
     3,
-    (*_PARTICLES, *_TETS, ("body_q", None), ("body_qd", (0, 1, 2)), ("body_qd", (3, 4, 5))),
+    (
+        *_PARTICLES,
+        *_TETS,
+        ("body_q", (0, 1, 2)),
+        ("body_q", (3, 4, 5, 6)),
+        ("body_qd", (0, 1, 2)),
+        ("body_qd", (3, 4, 5)),
+    ),
     contacts=True,
     prepare=_push,
 )
@@ -352,6 +359,10 @@ class Oracle:
         """Norm-wise relative error of a device gradient of ``family`` (module docstring)."""
         how, what, fd = self.entries[family, columns]
         g = gradients[family].reshape(self.rollout.parameters[family].shape)  # vec3 arrays: (n, 3)
+        if family == "body_q":  # the oracle's FD in q is tangent to |q| = 1: compare the tangent part
+            q = self.rollout.parameters["body_q"][:, 3:]
+            g = g.copy()
+            g[:, 3:] -= np.sum(g[:, 3:] * q, axis=1, keepdims=True) * q
         device = g[what] if how == "full" else np.array([np.sum(g * w) for w in what])
         return float(np.linalg.norm(device - fd) / np.linalg.norm(fd))
 

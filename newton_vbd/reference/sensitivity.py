@@ -12,8 +12,9 @@ as the Newton arrays whose adjoints ``wp.Tape`` fills:
     tri_materials                 (F, 5)  μ, λ [Pa], k_d [s], drag, lift (the last two carry no energy: 0)
     spring_stiffness, spring_damping  (S,)  [N/m], [N·s/m]
     edge_bending_properties       (E, 2)  k [N·m/rad], k_d [N·m·s/rad]
-    body_q, body_qd               (B, 7), (B, 6)  a kinematic body's step-0 pose (translation
-                                  only; the quaternion is not perturbed: NaN) and twist (v, ω)
+    body_q, body_qd               (B, 7), (B, 6)  a kinematic body's step-0 pose (p, q) and twist
+                                  (v, ω); q is normalized after its perturbation, so its FD is
+                                  tangent to the unit sphere (compare a gradient's tangent part)
 
 A loss is any function of the positions [x₀, x₁, …, x_K] (float64 (N, 3) arrays). The
 derivative of the loss along θ is the central difference (L(θ + s) − L(θ − s)) / 2s, each
@@ -261,8 +262,6 @@ class Rollout:
             mask[:, 3:] = False
         elif family in ("body_q", "body_qd"):
             mask &= self._kinematic[:, None]
-            if family == "body_q":
-                mask[:, 3:] = False
         return mask
 
     def steps_of(self, family: str) -> np.ndarray:
