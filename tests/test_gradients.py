@@ -194,6 +194,7 @@ CLOTH = Scene(
         ("tri_materials", (0, 1)),
         ("tri_materials", (2,)),
         ("spring_stiffness", None),
+        ("spring_damping", None),
         ("edge_bending_properties", (0,)),
         ("edge_bending_properties", (1,)),
     ),
@@ -239,6 +240,7 @@ _MODEL_FAMILIES = (
     "tet_materials",
     "tri_materials",
     "spring_stiffness",
+    "spring_damping",
     "edge_bending_properties",
 )
 _STATE_FAMILIES = ("particle_q", "particle_qd", "body_q", "body_qd")
