@@ -32,7 +32,8 @@ measure an approximate step against the minimizer x*.  SI units throughout.
 
 Modules: :mod:`.contacts` (:class:`ShapeContacts`), :mod:`.problem` (:class:`StepProblem`),
 :mod:`.solve` (:func:`solve`, :func:`minimize`, :func:`reference_step`, :func:`step_trajectory`),
-:mod:`.metrics`; everything public is importable from ``newton_vbd.reference``.
+:mod:`.metrics`, :mod:`.sensitivity` (:class:`Rollout`: float64 finite differences of a loss on
+a rollout, the gradient oracle); everything public is importable from ``newton_vbd.reference``.
 """
 
 from ..energies.bending import dihedral_angle, wrap_angle
@@ -46,6 +47,7 @@ from .problem import (
     Evaluation,
     StepProblem,
 )
+from .sensitivity import FD_RELATIVE_STEP, FD_STEP, Rollout
 from .solve import (
     ARMIJO_C,
     CG_MIN_RTOL,
@@ -68,6 +70,8 @@ __all__ = [
     "DIRECT_SOLVE_MAX_DOFS",
     "ENERGY_ROUNDOFF",
     "EPS",
+    "FD_RELATIVE_STEP",
+    "FD_STEP",
     "FRICTION_LAG_LOOSE",
     "FRICTION_LAG_MAX",
     "FRICTION_LAG_RELAX",
@@ -78,6 +82,7 @@ __all__ = [
     "Evaluation",
     "ReferenceConvergenceError",
     "ReferenceResult",
+    "Rollout",
     "ShapeContacts",
     "StepProblem",
     "dihedral_angle",

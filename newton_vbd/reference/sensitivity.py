@@ -29,11 +29,12 @@ the body goes from ``body_q`` with its twist (c += h v, q = exp(h ω) q, as the 
 kinematic bodies), and its contact points, normals and surface velocities are carried
 rigidly from the unperturbed pose to the perturbed one. Dynamic bodies are not modelled.
 
-Friction's normal force λ: ``friction="lagged"`` (default) holds each step's λ at its value
-in the unperturbed rollout, which is what an adjoint that does not differentiate λ computes;
-``friction="fixed_point"`` re-solves λ = k_c max(d(x*), 0) to :data:`FIXED_POINT_RTOL` in
-every perturbed rollout, the derivative of the solver's forward (λ differentiated). Their
-difference is the error of the lagged adjoint.
+Friction's normal force λ: ``friction="fixed_point"`` (default) solves every perturbed step
+for the pair x*, λ = k_c max(d(x*), 0) (the fixed point the solver's forward converges to, as
+:func:`solve` does, here to the rounding floor): the derivative of the forward, λ differentiated.
+``friction="lagged"`` holds each step's λ at its value in the unperturbed rollout, which is
+what an adjoint that does not differentiate λ computes; their difference is that adjoint's error
+(on a sliding cube, 77 % of ∂L/∂g: tests/test_gradients.py).
 """
 
 from __future__ import annotations
@@ -64,7 +65,8 @@ FD_STEP = {
 """Absolute central-difference steps (SI units of each family). Truncation error is
 (s/ℓ)² relative for a response varying on the scale ℓ (elements ≥ 1 cm, contact
 penetrations ≥ 5e-5 m: ≤ 4e-4 at 1e-6 m, h·1e-4 m/s ≈ 1e-6 m), rounding error the floor noise of
-x* (≈ 1e-13 m) over s. Checked by halving (tests/test_gradients.py)."""
+x* (≈ 1e-13 m) over s. Checked by halving (tests/test_gradients.py): on its four scenes the
+FD of every family changes by at most 4e-6 (most below 1e-7)."""
 
 FD_RELATIVE_STEP = {
     "particle_mass": 1.0e-4,
@@ -180,7 +182,7 @@ class Rollout:
         contacts: ``None`` or one :class:`ShapeContacts` (or ``None``) per step, as the
             solver's forward detected them.
         membrane: the triangles' model (the solver's ``config.membrane``).
-        friction: ``"lagged"`` or ``"fixed_point"`` (module docstring).
+        friction: ``"fixed_point"`` or ``"lagged"`` (module docstring).
     """
 
     def __init__(
@@ -191,7 +193,7 @@ class Rollout:
         steps: int,
         contacts: list[ShapeContacts | None] | None = None,
         membrane: str = VBDConfig.membrane,
-        friction: str = "lagged",
+        friction: str = "fixed_point",
     ):
         if friction not in ("lagged", "fixed_point"):
             raise ValueError(f"friction must be 'lagged' or 'fixed_point', not {friction!r}")
