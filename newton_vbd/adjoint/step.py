@@ -365,6 +365,9 @@ class StepAdjoint:
 
         s = self._scratch
         self._adj_x.zero_()
+        if rec.body_q is not None:  # the record's own adjoint buffers: a second backward starts from 0
+            for a in (rec.contacts.shapes.point, rec.contacts.shapes.velocity, rec.contacts.shapes.normal):
+                a.grad.zero_()
         self._launch_adjoint(
             rec,
             self.particles.elements,
