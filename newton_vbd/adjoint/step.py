@@ -320,6 +320,8 @@ class StepAdjoint:
             outputs=[self._b, adj_q_in],
             device=dev,
         )
+        # The element views without gradients, of the arrays the model holds now (tearing, model edits).
+        self._elements_detached = _detached(self.particles.elements)
         # The diagonal blocks at x* (the forward pass of the residual kernel).
         wp.launch(
             self.kernel,
