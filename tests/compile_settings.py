@@ -10,7 +10,9 @@ SSE2, no FMA contraction) instead of ``-march=native``, at ``-O2`` (Warp's CPU d
   drop on the ground: 116 s of compiles with Warp's defaults, 81 s with these, on this project's
   2-core machine under load); run time is mixed (that drop 1.3× slower, Newton's softbody_hanging
   example 2× faster: 20 s against 44 s);
-* no test records a ``wp.Tape``, so backward code would be compiled for nothing.
+* backward code only where a kernel asks for it: the gradient tests' loss kernels
+  (``enable_backward=True``) and the adjoint's residual kernels (``newton_vbd.adjoint``), which
+  set it in their own module options; every other kernel would compile it for nothing.
 
 The package itself keeps Warp's defaults: these settings belong to the tests alone.
 """
