@@ -320,6 +320,8 @@ class StepAdjoint:
             outputs=[self._b, adj_q_in],
             device=dev,
         )
+        # The element views without gradients, of the arrays the model holds now (tearing, model edits).
+        self._elements_detached = _detached(self.particles.elements)
         # The diagonal blocks at x* (the forward pass of the residual kernel).
         wp.launch(
             self.kernel,
@@ -365,6 +367,9 @@ class StepAdjoint:
 
         s = self._scratch
         self._adj_x.zero_()
+        if rec.body_q is not None:  # the record's own adjoint buffers: a second backward starts from 0
+            for a in (rec.contacts.shapes.point, rec.contacts.shapes.velocity, rec.contacts.shapes.normal):
+                a.grad.zero_()
         self._launch_adjoint(
             rec,
             self.particles.elements,
