@@ -62,11 +62,14 @@ FD_STEP = {
     "body_q": 1.0e-6,
     "body_qd": 1.0e-4,
 }
-"""Absolute central-difference steps (SI units of each family). Truncation error is
-(s/ℓ)² relative for a response varying on the scale ℓ (elements ≥ 1 cm, contact
-penetrations ≥ 5e-5 m: ≤ 4e-4 at 1e-6 m, h·1e-4 m/s ≈ 1e-6 m), rounding error the floor noise of
-x* (≈ 1e-13 m) over s. Checked by halving (tests/test_gradients.py): on its four scenes the
-FD of every family changes by at most 4e-6 (most below 1e-7)."""
+"""Absolute central-difference steps (SI units of each family; body_q: [m] and the unit
+quaternion's components). A central difference errs by ~(s/ℓ)² relative where the response
+varies on the scale ℓ: elements of ≥ 1 cm, friction's slip direction over slips ≥ 1 mm (the
+contact penalty is quadratic in the penetration, so only its on/off switch could matter, and
+the scenes keep every penetration ≥ 1e-5 m from it); a velocity step moves x by h·s ≈ 1e-6 m.
+That is ≤ 1e-6; the rounding error is the floor noise of x* (≈ 1e-13 m) over the move, ≤ 1e-6.
+Checked by halving (tests/test_gradients.py): on its four scenes the FD of every family
+changes by at most 4e-6 (most below 1e-7)."""
 
 FD_RELATIVE_STEP = {
     "particle_mass": 1.0e-4,
