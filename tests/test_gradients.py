@@ -41,6 +41,7 @@ DIRECTIONS = 4  # Gaussian directions per large family (see the module docstring
 FULL_FD_MAX = 6  # families with at most this many components are differenced component by component
 FLOAT32_FD_RTOL = 2.0e-2  # a float32 FD of the device forward (the friction check) is this noisy
 
+CONTACT_MARGIN = 1.0e-5  # [m] every contact's |d| at x*: 10× the moves of x* the FD steps cause
 RADIUS = 0.005  # [m] particle radius: the contact distance
 CONTACT_KE = 1.0e4  # [N/m] both sides: k_c = 1e4
 CONTACT_MU = 0.5
@@ -343,6 +344,8 @@ class Oracle:
             sim.model, sim.state, sim.scene.dt, sim.scene.steps, sim.shape_contacts, friction=friction
         )
         self.sim = sim
+        margin = self.rollout.contact_margin()
+        assert margin > CONTACT_MARGIN, f"{sim.scene.name}: a contact is {margin:.1e} m from switching"
         rng = np.random.default_rng(2021)
         self.entries = {}
         for family, columns in sim.scene.families:

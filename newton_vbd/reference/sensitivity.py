@@ -278,6 +278,18 @@ class Rollout:
         relative = np.asarray(FD_RELATIVE_STEP[family])
         return np.broadcast_to(relative * np.where(scale > 0.0, scale, 1.0), theta.shape).copy()
 
+    def contact_margin(self) -> float:
+        """Smallest |d(x*)| [m] of any contact of the unperturbed rollout (∞ without contacts): a
+        central difference is exact to its truncation only while no contact crosses d = 0, where the
+        penalty, damping and friction switch on or off, so this must exceed the moves of x* the
+        steps cause (~1e-6 m, :data:`FD_STEP`)."""
+        margin = np.inf
+        for problem, x in zip(self._problems, self._x_star[1:], strict=True):
+            if problem.contacts is not None and problem.contacts.count:
+                d = problem.contacts.terms(x, problem.x_prev, problem.dt)[3]
+                margin = min(margin, float(np.abs(d).min()))
+        return margin
+
     # -- one rollout -----------------------------------------------------------------------
 
     def _problem(self, p: dict[str, np.ndarray]) -> StepProblem:
