@@ -87,3 +87,11 @@ def test_taped_step_with_dynamic_bodies_raises():
 def test_bad_adjoint_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=f"VBDConfig.{field}"):
         newton_vbd.VBDConfig(**{field: value})
+
+
+def test_adjoint_solve_cut_short_warns():
+    model = _beam_model()
+    solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(iterations=50, adjoint_max_iterations=2))
+    tape, loss, _ = _taped(model, solver, steps=1)
+    with pytest.warns(RuntimeWarning, match="adjoint_max_iterations=2"):
+        tape.backward(loss)

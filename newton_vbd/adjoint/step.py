@@ -17,6 +17,8 @@ recorded. The backward reads the adjoints of the step's outputs, ``state_out.par
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import warp as wp
 
@@ -361,6 +363,15 @@ class StepAdjoint:
             raise FloatingPointError(
                 "the adjoint solve of a VBD step diverged (non-finite residual); check that the step "
                 "converged (raise VBDConfig.iterations) and that the state has no NaN"
+            )
+        if self.cg.relative_residual > self.config.adjoint_tolerance:
+            warnings.warn(
+                f"the adjoint solve of a VBD step stopped at VBDConfig.adjoint_max_iterations="
+                f"{self.config.adjoint_max_iterations} with relative residual {self.cg.relative_residual:.2e} "
+                f"> adjoint_tolerance={self.config.adjoint_tolerance:g}; the gradient is that inexact "
+                "(raise adjoint_max_iterations)",
+                RuntimeWarning,
+                stacklevel=2,
             )
         # θ̄ += −(∂r/∂θ)ᵀ λ: the model's and the step inputs' grads.
         wp.launch(_negate, dim=n, inputs=[lam], outputs=[self._seed_lam], device=dev)
