@@ -13,6 +13,7 @@ import sys
 EXAMPLES = {
     "beam": "example_beam",
     "bowl": "example_bowl",
+    "fit_moduli": "example_fit_moduli",
     "heavy_chain": "example_heavy_chain",
     "mass_ratio": "example_mass_ratio",
     "pendulum": "example_pendulum",
@@ -20,6 +21,7 @@ EXAMPLES = {
     "robot_gripper": "example_robot_gripper",
     "stress": "example_stress",
     "tearing_cloth": "example_tearing_cloth",
+    "throw_ball": "example_throw_ball",
 }
 """Example name → module in this package."""
 

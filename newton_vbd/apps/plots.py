@@ -210,3 +210,37 @@ def json_value(text: str):
     import json
 
     return json.loads(text)
+
+
+def plot_optimization(
+    rows: list[dict], params: list[str], path, truth=None, ylabel="parameter", log_params=False, title=""
+):
+    """Write the PNG of an optimization history to ``path`` (atomically): the loss against the
+    iteration (left, log scale) and each of ``params`` against it (right), a dashed line at its
+    value in ``truth`` where given. ``rows``: one dict per iteration (0 = the start) with
+    ``iteration``, ``loss`` and the ``params`` keys."""
+    truth = truth or {}
+    its = [r["iteration"] for r in rows]
+    fig, (ax_loss, ax_p) = plt.subplots(1, 2, figsize=(10, 3.6))
+    ax_loss.semilogy(its, [max(r["loss"], 1e-30) for r in rows], marker="o", markersize=3, color="k")
+    ax_loss.set_xlabel("iteration")
+    ax_loss.set_ylabel("loss")
+    for i, key in enumerate(params):
+        color = f"C{i}"
+        ax_p.plot(its, [r[key] for r in rows], marker="o", markersize=3, color=color, label=key)
+        if key in truth:
+            ax_p.axhline(truth[key], color=color, linestyle="--", linewidth=1)
+    if log_params:
+        ax_p.set_yscale("log")
+    ax_p.set_xlabel("iteration")
+    ax_p.set_ylabel(ylabel)
+    ax_p.legend(fontsize=8)
+    for ax in (ax_loss, ax_p):
+        ax.grid(True, which="both", alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=90)
+    plt.close(fig)
+    write_atomic(path, buffer.getvalue())
