@@ -1,6 +1,6 @@
 """Throw a ball (issue 21): find the initial velocity that lands a soft ball on a target.
 
-A soft Neo-Hookean tet ball (radius 0.1 m, E = 1e5 Pa, ν = 0.3, 200 kg/m³) starts at rest at
+A soft Neo-Hookean tet ball (radius 0.1 m, foam: E = 2e4 Pa, ν = 0.3, 200 kg/m³) starts at rest at
 0.5 m height. Its initial velocity is a throw with spin, v_i = v + ω × (x_i − c), and the example
 finds (v, ω) such that after ``--frames`` steps of 1/60 s the ball's centre of mass c is at the
 target point (touching the ground there: the target is one radius above it) and the marked
@@ -12,7 +12,9 @@ frame of the example is one BFGS iteration (:class:`newton_vbd.apps.optimize.BFG
 its gradient through ``SolverVBD.step`` on a ``wp.Tape`` (:mod:`newton_vbd.adjoint`) into
 ``state_0.particle_qd`` and from there into (v, ω). The flight ends above the ground and has no
 contact, so c(T) obeys the converged implicit Euler of a free body exactly: c_N = c_0 + N h v +
-h² g N(N+1)/2, which gives the v that the optimizer must find (printed as "closed form").
+h² g N(N+1)/2, which gives the v that the optimizer must find (the plot's dashed lines). The
+forward sweeps conserve momentum only as far as they converge: a stiffer ball (E = 1e5 Pa,
+spinning at π rad/s) drifts 18 mm from that c(T) in 30 steps of 200 sweeps, this one 0.08 mm.
 
 python -m newton_vbd.examples throw_ball --viewer null --num-frames 30 [--plot out/throw_ball.png]
 """
@@ -32,6 +34,9 @@ from newton_vbd.apps.scenes import lame
 
 RADIUS = 0.1
 """Ball radius [m]."""
+
+YOUNG, POISSON = 2.0e4, 0.3
+"""The ball's material [Pa, –]."""
 
 START = np.array([0.0, 0.0, 0.5])
 """The ball's centre at rest before the throw [m]."""
@@ -95,7 +100,7 @@ class Example:
     def __init__(self, viewer, args):
         self.viewer = viewer
         self.args = args
-        mu, lam = lame(1.0e5, 0.3)
+        mu, lam = lame(YOUNG, POISSON)
         vertices, tets = ball_mesh(args.cells, RADIUS)
         builder = newton.ModelBuilder()
         builder.add_soft_mesh(
@@ -132,16 +137,26 @@ class Example:
         self.closed_form_v = (self.target - self.com0 - h * h * gravity * n * (n + 1) / 2.0) / (n * h)
         """The v that puts c(T) on the target (converged implicit Euler of a free body, above)."""
         self.wall = 0.0
-        self.optimizer = BFGS(self.evaluate, np.concatenate([args.start_v, [0.0, 0.0, 0.0]]), max_step=args.max_step)
+        # The optimizer's variables are v T and ω r T [m], what each moves the landing by: in (v, ω) the
+        # loss's curvature differs ~(1/r)² = 100× between them, and BFGS would spend iterations
+        # learning that (as log μ, log K in fit_moduli).
+        self.scale = np.array([n * h] * 3 + [RADIUS * n * h] * 3)
+        start = np.concatenate([args.start_v, [0.0, 0.0, 0.0]])
+        self.optimizer = BFGS(self.evaluate, self.scale * start, max_step=args.max_step)
         self.history = [self.row()]
         self.print_row(self.history[-1])
         self.viewer.set_model(self.model)
 
     # ---------------------------------------------------------------- the loss and its gradient
 
+    def velocity(self) -> np.ndarray:
+        """The current (v [m/s], ω [rad/s])."""
+        return self.optimizer.p / self.scale
+
     def evaluate(self, p: np.ndarray) -> tuple[float, np.ndarray]:
-        """Loss [m²] and its gradient in p = (v [m/s], ω [rad/s]): one taped rollout and its backward."""
+        """Loss [m²] and its gradient in p = (v T, ω r T) [m]: one taped rollout and its backward."""
         start = time.perf_counter()
+        p = p / self.scale
         arm = self.rest - self.com0
         # Each rollout from the model's rest state and without the adaptive initial guess's velocity
         # history: a rollout must not depend on the one before (the loss is then a function of p).
@@ -174,7 +189,7 @@ class Example:
         # v_i = v + ω × r_i: ∂L/∂v = Σ v̄_i, ∂L/∂ω = Σ r_i × v̄_i.
         g = np.concatenate([dv.sum(axis=0), np.cross(arm, dv).sum(axis=0)])
         self.wall += time.perf_counter() - start
-        return float(self.loss.numpy()[0]), g
+        return float(self.loss.numpy()[0]), g / self.scale
 
     # ---------------------------------------------------------------- the Example contract
 
@@ -188,7 +203,7 @@ class Example:
 
     def row(self) -> dict:
         miss, angle = self.landing()
-        v, w = self.optimizer.p[:3], self.optimizer.p[3:]
+        v, w = self.velocity()[:3], self.velocity()[3:]
         return {
             "iteration": self.optimizer.iterations,
             "evaluations": self.optimizer.evaluations,
@@ -237,20 +252,21 @@ class Example:
         first, last = self.history[0], self.history[-1]
         assert np.isfinite(last["loss"]) and last["loss"] < first["loss"], f"the loss did not decrease: {last}"
         start_v = np.array([first[f"v{a} [m/s]"] for a in "xyz"])
-        assert np.linalg.norm(self.optimizer.p[:3] - self.closed_form_v) < np.linalg.norm(
-            start_v - self.closed_form_v
-        ), f"v = {self.optimizer.p[:3]} did not move toward the closed-form {self.closed_form_v}"
+        v = self.velocity()[:3]
+        assert np.linalg.norm(v - self.closed_form_v) < np.linalg.norm(start_v - self.closed_form_v), (
+            f"v = {v} did not move toward the closed-form {self.closed_form_v}"
+        )
 
     @staticmethod
     def create_parser():
         parser = newton.examples.create_parser()
         parser.set_defaults(num_frames=30)
-        parser.add_argument("--cells", type=int, default=4, help="cells across the ball's cube")
+        parser.add_argument("--cells", type=int, default=3, help="cells across the ball's cube")
         parser.add_argument("--frames", type=int, default=30, help="steps of 1/60 s in the flight")
         parser.add_argument("--iterations", type=int, default=200, help="VBD sweeps per step")
         parser.add_argument("--target", type=float, nargs=3, default=[1.2, 0.4, RADIUS], help="c(T) target [m]")
         parser.add_argument("--facing", type=float, nargs=3, default=[1.0, 0.0, 0.0], help="marker direction at T")
         parser.add_argument("--start-v", type=float, nargs=3, default=[1.0, 0.0, 1.0], help="first guess of v [m/s]")
-        parser.add_argument("--max-step", type=float, default=2.0, help="largest step of v [m/s] or ω [rad/s]")
+        parser.add_argument("--max-step", type=float, default=0.25, help="largest step of v T or ω r T [m]")
         parser.add_argument("--plot", default="out/throw_ball.png", help="loss and velocity against iteration (PNG)")
         return parser
