@@ -32,6 +32,9 @@ from newton_vbd.apps.optimize import BFGS
 from newton_vbd.apps.plots import plot_optimization
 from newton_vbd.apps.scenes import lame
 
+# The loss kernels below are differentiated (tape.backward) whatever wp.config.enable_backward says.
+wp.set_module_options({"enable_backward": True})
+
 RADIUS = 0.1
 """Ball radius [m]."""
 

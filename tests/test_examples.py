@@ -14,6 +14,7 @@ from newton_vbd import examples
 CASES = {
     "beam": (10, []),
     "bowl": (10, []),
+    "fit_moduli": (3, ["--cells", "3", "--frames", "8", "--iterations", "100"]),
     "heavy_chain": (10, []),
     "mass_ratio": (10, []),
     "pendulum": (60, []),
@@ -21,7 +22,14 @@ CASES = {
     "robot_gripper": (80, ["--speed", "2", "--substeps", "5"]),
     "stress": (40, ["--cells", "4"]),
     "tearing_cloth": (40, ["--resolution", "8"]),
+    "throw_ball": (3, ["--cells", "2", "--frames", "10", "--iterations", "100"]),
 }
+"""Gradient examples: frames are optimizer iterations; their test_final checks that 3 iterations
+lower the loss and move the parameters toward the truth (fit_moduli: both moduli, from 5× too
+soft; throw_ball: v toward the closed-form free-body throw)."""
+
+PLOTS = {"fit_moduli", "throw_ball"}
+"""Examples that write a plot (given a path under the test's tmp_path)."""
 
 
 def run_example(name: str, frames: int, extra: list[str]):
@@ -39,9 +47,10 @@ def test_every_example_is_registered_and_tested():
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
-def test_example_runs_in_test_mode(name, capsys):
+def test_example_runs_in_test_mode(name, capsys, tmp_path):
     frames, extra = CASES[name]
-    example = run_example(name, frames, extra)
+    plot = tmp_path / f"{name}.png"
+    example = run_example(name, frames, extra + (["--plot", str(plot)] if name in PLOTS else []))
     out = capsys.readouterr().out
     if name == "tearing_cloth":
         assert example.tearing.boundary_edge_count() > example.initial_boundary
@@ -51,6 +60,9 @@ def test_example_runs_in_test_mode(name, capsys):
         assert lifted[2] > 0.05, f"the gripper did not lift the soft cube ({lifted})"
         assert example.held, "the run ended before the hold, so the robot's load was not checked"
         assert "load on the robot" in out
+    if name in PLOTS:
+        assert plot.stat().st_size > 0, "the example wrote no plot"
+        assert example.optimizer.iterations == frames, "the optimizer stopped early"
 
 
 def test_swapping_in_newtons_solvers():
