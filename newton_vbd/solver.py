@@ -231,6 +231,10 @@ class SolverVBD(SolverBase, CouplingInterface):
         ``model.rigid_contact_max``, which a ``CollisionPipeline`` built on the model before the
         solver publishes; otherwise the first step with contacts allocates them, so run one step
         before capturing.
+
+        Inside a ``wp.Tape`` the step is differentiable (:mod:`newton_vbd.adjoint`): the forward runs
+        unrecorded and the tape gets the implicit adjoint of the converged step; such a step copies
+        what its backward reads (host allocations: not for graph capture).
         """
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt!r}")
@@ -239,7 +243,8 @@ class SolverVBD(SolverBase, CouplingInterface):
             adjoint = self._step_adjoint()
             with suspended_tape(tape):
                 self._step(state_in, state_out, control, contacts, dt, observables)
-            adjoint.record(tape, state_in, state_out, dt)
+                backward, arrays = adjoint.record(state_in, state_out, dt)
+            tape.record_func(backward=backward, arrays=arrays)
             return
         self._step(state_in, state_out, control, contacts, dt, observables)
 
@@ -264,6 +269,7 @@ class SolverVBD(SolverBase, CouplingInterface):
                 (self.dat is not None, "VBDConfig.rigid_soft_dat"),
                 (self.config.max_substeps > 1, "VBDConfig.max_substeps > 1"),
                 (self.particles is None, "a model without particles"),
+                (self.config.external_rigid_bodies, "VBDConfig.external_rigid_bodies"),
             ]
             named = [what for bad, what in unsupported if bad]
             if named:
@@ -272,7 +278,7 @@ class SolverVBD(SolverBase, CouplingInterface):
                     f"contacts against kinematic or static shapes; this solver has {', '.join(named)}. Record the "
                     "step outside the tape, or remove these"
                 )
-            self.adjoint = StepAdjoint(self.particles, self.config)
+            self.adjoint = StepAdjoint(self.particles, self.config, self.rigid)
         return self.adjoint
 
     def _solve(self, state_in: State, state_out: State, control, contacts, dt: float, observables=None) -> None:

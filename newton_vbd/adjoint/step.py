@@ -1,14 +1,14 @@
 """The backward of one recorded step: the implicit adjoint of the converged minimizer.
 
 :meth:`StepAdjoint.record` runs when ``SolverVBD.step`` is called inside a ``wp.Tape``: it keeps
-what the backward needs (copies, so a rollout that reuses its states stays correct) and puts
-:meth:`StepAdjoint.backward` on the tape in the step's place; the sweeps themselves are not
+what the backward needs (copies, so a rollout that reuses its states stays correct), and the step
+puts :meth:`StepAdjoint.backward` on the tape in its place; neither the sweeps nor the copies are
 recorded. The backward reads the adjoints of the step's outputs, ``state_out.particle_q.grad``
 (ā) and ``state_out.particle_qd.grad`` (v̄), and since x* = argmin G, v = (x* − xᵗ)/h:
 
-    H λ = ā + v̄/h                       (free particles; :mod:`.cg`)
+    Jᵀλ = ā + v̄/h                       (free particles, J = ∂r/∂x* = H; :mod:`.cg`)
     θ̄  += −(∂r/∂θ)ᵀ λ                   (the residual kernel's adjoint seeded with −λ, :mod:`.residual`)
-    x̄ᵗ += −v̄/h (free),  ā (fixed: x* = xᵗ there)
+    x̄ᵗ += −v̄/h (free),  ā − (∂r/∂x)ᵀλ (fixed: x* = xᵗ there, and their neighbours' forces read it)
 
 θ: xᵗ, vᵗ, f_ext (``state_in.particle_f``), gravity, masses and the element arrays of the model
 (``tet_materials``, ``tri_materials``, ``spring_stiffness``/``spring_damping``/``spring_rest_length``,
@@ -17,11 +17,14 @@ recorded. The backward reads the adjoints of the step's outputs, ``state_out.par
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import warp as wp
 
 from ..types import MODULE_OPTIONS, is_free
-from .cg import BlockCG
+from .bodies import kinematic_step, slot_motion, surface_velocities
+from .cg import BlockBiCGSTAB, BlockCG, BlockJacobi
 from .residual import make_residual_kernel, term_names
 
 wp.set_module_options(MODULE_OPTIONS)
@@ -86,6 +89,19 @@ def _seed(
 
 
 @wp.kernel
+def _fixed_rows_to_start(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    adj_x: wp.array[wp.vec3],
+    # Out:
+    adj_q_in: wp.array[wp.vec3],
+):
+    i = wp.tid()
+    if not is_free(i, mass, particle_flags):
+        adj_q_in[i] = adj_q_in[i] + adj_x[i]
+
+
+@wp.kernel
 def _negate(a: wp.array[wp.vec3], out: wp.array[wp.vec3]):
     i = wp.tid()
     out[i] = -a[i]
@@ -94,23 +110,45 @@ def _negate(a: wp.array[wp.vec3], out: wp.array[wp.vec3]):
 class _Record:
     """What one recorded step's backward reads: copies of its inputs, iterate and contacts."""
 
-    def __init__(self, state_in, state_out, contact_data, dt: float, f_ext):
+    def __init__(self, state_in, state_out, contact_data, dt: float, f_ext, bodies: bool):
         self.state_in, self.state_out, self.dt = state_in, state_out, dt
         self.x_prev = wp.clone(state_in.particle_q, requires_grad=False)
         self.v_prev = wp.clone(state_in.particle_qd, requires_grad=False)
         self.f_ext = wp.clone(f_ext, requires_grad=False)
         self.x = wp.clone(state_out.particle_q, requires_grad=False)
         self.contacts = _clone_struct(contact_data)
+        self.contacts_detached = self.contacts
+        self.body_q = self.body_qd = self.surface_local = self.normal_local = None
+        if bodies:  # the shape points and velocities get adjoints, which slot_motion carries to the bodies
+            shapes = self.contacts.shapes
+            shapes.point = wp.clone(shapes.point, requires_grad=True)
+            shapes.velocity = wp.clone(shapes.velocity, requires_grad=True)
+            shapes.normal = wp.clone(shapes.normal, requires_grad=True)
+            self.contacts_detached = _detached(self.contacts)
+            self.body_q = wp.clone(state_in.body_q, requires_grad=False)
+            self.body_qd = wp.clone(state_in.body_qd, requires_grad=False)
+            self.surface_local = wp.zeros_like(shapes.point, requires_grad=False)
+            self.normal_local = wp.zeros_like(shapes.point, requires_grad=False)
 
     def nbytes(self) -> int:
-        total = sum(a.capacity for a in (self.x_prev, self.v_prev, self.f_ext, self.x))
+        own = (
+            self.x_prev,
+            self.v_prev,
+            self.f_ext,
+            self.x,
+            self.body_q,
+            self.body_qd,
+            self.surface_local,
+            self.normal_local,
+        )
+        total = sum(a.capacity for a in own if a is not None)
         stack = [self.contacts]
         while stack:
             s = stack.pop()
             for name in s._cls.vars:
                 value = getattr(s, name)
                 if isinstance(value, wp.array):
-                    total += value.capacity
+                    total += value.capacity * (2 if value.requires_grad else 1)
                 elif hasattr(value, "_cls"):
                     stack.append(value)
         return int(total)
@@ -123,14 +161,21 @@ class StepAdjoint:
     stops at, ``config.adjoint_max_iterations`` its cap.
     """
 
-    def __init__(self, particles, config):
-        self.particles, self.config = particles, config
+    def __init__(self, particles, config, rigid=None):
+        self.particles, self.config, self.rigid = particles, config, rigid
         self.model, self.device = particles.model, particles.device
+        # Kinematic bodies (the only bodies a taped step allows) reach the loss through the shape slots.
+        self.bodies = rigid is not None and particles.contact_flags.shapes
         self.kernel = make_residual_kernel(particles.flags, particles.contact_flags)
         self.terms = term_names(particles.flags, particles.contact_flags)
         n = self.model.particle_count
         self.scales = wp.ones(len(self.terms), dtype=float, device=self.device)
-        self.cg = BlockCG(n, self.device)
+        # H is symmetric unless contacts carry friction, whose normal force λ_c = k_c d(x) is
+        # differentiated: then the adjoint operator Jᵀ is not, and BiCGSTAB replaces CG.
+        contacts = particles.contact_flags
+        self.symmetric = not (contacts.shapes or contacts.self_contact)
+        self.cg = BlockCG(n, self.device) if self.symmetric else BlockBiCGSTAB(n, self.device)
+        self.preconditioner = BlockJacobi(n, self.device)
         self._r = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._block = wp.zeros(n, dtype=wp.mat33, device=self.device)
         self._adj_x = wp.zeros(n, dtype=wp.vec3, device=self.device)
@@ -139,7 +184,9 @@ class StepAdjoint:
         self._zeros = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._zero_blocks = wp.zeros(n, dtype=wp.mat33, device=self.device)
         self._elements_detached = _detached(particles.elements)
-        self._no_adj_elements = type(particles.elements)()  # unused: struct adjoints go to the arrays' .grad
+        # Adjoint slots of the structs (unused: a struct's array adjoints go to the arrays' .grad).
+        self._no_adj_elements = type(particles.elements)()
+        self._no_adj_contacts = type(particles.contacts.data)()
         self._scratch = {
             "mass": wp.zeros(n, dtype=float, device=self.device),
             "gravity": wp.zeros(self.model.gravity.shape[0], dtype=wp.vec3, device=self.device),
@@ -160,21 +207,61 @@ class StepAdjoint:
 
     # ---------------------------------------------------------------- recording
 
-    def record(self, tape: wp.Tape, state_in, state_out, dt: float) -> None:
-        """Put this step's backward on ``tape`` (after the forward ran)."""
+    def record(self, state_in, state_out, dt: float):
+        """(backward, arrays) of the step that just ran, for ``wp.Tape.record_func``: the backward
+        closes over copies of what it reads; ``arrays`` are those it writes adjoints into."""
         f_ext = state_in.particle_f if state_in.particle_f is not None else self._zeros
-        rec = _Record(state_in, state_out, self.particles.contacts.data, dt, f_ext)
+        rec = _Record(state_in, state_out, self.particles.contacts.data, dt, f_ext, self.bodies)
+        if self.bodies:
+            shapes = rec.contacts.shapes
+            wp.launch(
+                surface_velocities,
+                dim=shapes.point.shape[0],
+                inputs=[
+                    shapes.count,
+                    shapes.capacity,
+                    shapes.body,
+                    shapes.point,
+                    shapes.velocity,
+                    self.model.body_com,
+                    rec.body_q,
+                    rec.body_qd,
+                    shapes.normal,
+                ],
+                outputs=[rec.surface_local, rec.normal_local],
+                device=self.device,
+            )
         self.last_record_nbytes = rec.nbytes()
         arrays = [
             a
-            for a in (state_in.particle_q, state_in.particle_qd, state_out.particle_q, state_out.particle_qd)
+            for a in (
+                state_in.particle_q,
+                state_in.particle_qd,
+                state_out.particle_q,
+                state_out.particle_qd,
+                state_in.body_q,
+                state_in.body_qd,
+                state_out.body_q,
+                state_out.body_qd,
+            )
             if a is not None and a.requires_grad
         ]
-        tape.record_func(backward=lambda: self.backward(rec), arrays=arrays)
+        arrays += [a for a in self._model_arrays() if a.requires_grad and a.grad is not None]
+        return (lambda: self.backward(rec)), arrays
+
+    def _model_arrays(self) -> list[wp.array]:
+        """The model arrays the backward writes adjoints into (so ``tape.zero()`` clears them too)."""
+        model = self.model
+        names = ("particle_mass", "gravity", "tet_materials", "tet_poses", "tri_materials", "tri_poses")
+        names += ("tri_areas", "spring_stiffness", "spring_damping", "spring_rest_length")
+        names += ("edge_bending_properties", "edge_rest_angle", "edge_rest_length")
+        arrays = [getattr(model, name, None) for name in names]
+        return [a for a in arrays if isinstance(a, wp.array) and a.size > 0]
 
     # ---------------------------------------------------------------- backward
 
-    def _launch_adjoint(self, rec: _Record, elements, adj_r, adj_inputs) -> None:
+    def _launch_adjoint(self, rec: _Record, elements, contacts, adj_r, adj_inputs) -> None:
+        """The residual kernel's adjoint seeded with adj_r; the structs' array adjoints go to their ``.grad``."""
         model = self.model
         wp.launch(
             self.kernel,
@@ -185,7 +272,7 @@ class StepAdjoint:
                 model.particle_world,
                 model.gravity,
                 elements,
-                rec.contacts,
+                contacts,
                 rec.x_prev,
                 rec.v_prev,
                 rec.f_ext,
@@ -200,7 +287,7 @@ class StepAdjoint:
             device=self.device,
         )
 
-    def _hessian_product(self, rec: _Record, p: wp.array, hp: wp.array) -> None:
+    def _hessian_product(self, rec: _Record, p: wp.array, hp: wp.array) -> None:  # noqa: D417
         """hp = H p: the x slot of the residual's adjoint seeded with p; every other slot goes to
         scratch and the elements are the detached views, so no ``.grad`` of the model changes."""
         hp.zero_()
@@ -208,8 +295,9 @@ class StepAdjoint:
         self._launch_adjoint(
             rec,
             self._elements_detached,
+            rec.contacts_detached,
             p,
-            [s["mass"], None, None, s["gravity"], self._no_adj_elements, rec.contacts]
+            [s["mass"], None, None, s["gravity"], self._no_adj_elements, self._no_adj_contacts]
             + [s["x_prev"], s["v_prev"], s["f_ext"], hp, 0.0, None],
         )
 
@@ -234,6 +322,8 @@ class StepAdjoint:
             outputs=[self._b, adj_q_in],
             device=dev,
         )
+        # The element views without gradients, of the arrays the model holds now (tearing, model edits).
+        self._elements_detached = _detached(self.particles.elements)
         # The diagonal blocks at x* (the forward pass of the residual kernel).
         wp.launch(
             self.kernel,
@@ -244,7 +334,7 @@ class StepAdjoint:
                 model.particle_world,
                 model.gravity,
                 self._elements_detached,
-                rec.contacts,
+                rec.contacts_detached,
                 rec.x_prev,
                 rec.v_prev,
                 rec.f_ext,
@@ -255,9 +345,11 @@ class StepAdjoint:
             outputs=[self._r, self._block],
             device=dev,
         )
+        hessian_product = lambda p, hp: self._hessian_product(rec, p, hp)  # noqa: E731
+        self.preconditioner.setup(self._block, model.particle_mass, model.particle_flags, hessian_product)
         lam = self.cg.solve(
-            lambda p, hp: self._hessian_product(rec, p, hp),
-            self._block,
+            hessian_product,
+            self.preconditioner,
             self._b,
             model.particle_mass,
             model.particle_flags,
@@ -272,14 +364,27 @@ class StepAdjoint:
                 "the adjoint solve of a VBD step diverged (non-finite residual); check that the step "
                 "converged (raise VBDConfig.iterations) and that the state has no NaN"
             )
+        if self.cg.relative_residual > self.config.adjoint_tolerance:
+            warnings.warn(
+                f"the adjoint solve of a VBD step stopped at VBDConfig.adjoint_max_iterations="
+                f"{self.config.adjoint_max_iterations} with relative residual {self.cg.relative_residual:.2e} "
+                f"> adjoint_tolerance={self.config.adjoint_tolerance:g}; the gradient is that inexact "
+                "(raise adjoint_max_iterations)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         # θ̄ += −(∂r/∂θ)ᵀ λ: the model's and the step inputs' grads.
         wp.launch(_negate, dim=n, inputs=[lam], outputs=[self._seed_lam], device=dev)
 
         s = self._scratch
         self._adj_x.zero_()
+        if rec.body_q is not None:  # the record's own adjoint buffers: a second backward starts from 0
+            for a in (rec.contacts.shapes.point, rec.contacts.shapes.velocity, rec.contacts.shapes.normal):
+                a.grad.zero_()
         self._launch_adjoint(
             rec,
             self.particles.elements,
+            rec.contacts,
             self._seed_lam,
             [
                 _grad_or(model.particle_mass, s["mass"]),
@@ -287,7 +392,7 @@ class StepAdjoint:
                 None,
                 _grad_or(model.gravity, s["gravity"]),
                 self._no_adj_elements,
-                rec.contacts,
+                self._no_adj_contacts,
                 adj_q_in,
                 _grad_or(inp.particle_qd, s["v_prev"]),
                 _grad_or(inp.particle_f, s["f_ext"]),
@@ -295,6 +400,76 @@ class StepAdjoint:
                 0.0,
                 None,
             ],
+        )
+        # A fixed particle's x* is its xᵗ: the x slot's adjoint at its row belongs to xᵗ.
+        wp.launch(
+            _fixed_rows_to_start,
+            dim=n,
+            inputs=[model.particle_mass, model.particle_flags, self._adj_x],
+            outputs=[adj_q_in],
+            device=dev,
+        )
+        if self.rigid is not None:
+            self._bodies_backward(rec)
+
+    def _bodies_backward(self, rec: _Record) -> None:
+        """Shape-slot adjoints → ``state_in.body_q/body_qd.grad``; the kinematic step's own chain."""
+        model, dev = self.model, self.device
+        inp, out = rec.state_in, rec.state_out
+        nb = model.body_count
+        adj_q_in = _grad_or(inp.body_q, wp.zeros(nb, dtype=wp.transform, device=dev))
+        adj_qd_in = _grad_or(inp.body_qd, wp.zeros(nb, dtype=wp.spatial_vector, device=dev))
+        body_q = rec.body_q if rec.body_q is not None else inp.body_q
+        body_qd = rec.body_qd if rec.body_qd is not None else inp.body_qd
+        if self.bodies:
+            shapes = rec.contacts.shapes
+            slots = shapes.point.shape[0]
+            wp.launch(
+                slot_motion,
+                dim=slots,
+                inputs=[
+                    shapes.count,
+                    shapes.capacity,
+                    shapes.body,
+                    shapes.local,
+                    rec.surface_local,
+                    rec.normal_local,
+                    model.body_com,
+                    body_q,
+                    body_qd,
+                ],
+                outputs=[wp.empty_like(shapes.point), wp.empty_like(shapes.velocity), wp.empty_like(shapes.normal)],
+                adj_inputs=[
+                    None,
+                    0,
+                    None,
+                    wp.zeros_like(shapes.local),
+                    wp.zeros_like(rec.surface_local),
+                    wp.zeros_like(rec.normal_local),
+                    wp.zeros(nb, dtype=wp.vec3, device=dev),
+                    adj_q_in,
+                    adj_qd_in,
+                ],
+                adj_outputs=[shapes.point.grad, shapes.velocity.grad, shapes.normal.grad],
+                adjoint=True,
+                device=dev,
+            )
+        adj_q_out = _grad_or(out.body_q, None)
+        adj_qd_out = _grad_or(out.body_qd, None)
+        if adj_q_out is None and adj_qd_out is None:
+            return
+        wp.launch(
+            kinematic_step,
+            dim=nb,
+            inputs=[self.rigid.bodies.solved, model.body_com, body_q, body_qd, rec.dt],
+            outputs=[wp.empty_like(body_q), wp.empty_like(body_qd)],
+            adj_inputs=[None, wp.zeros(nb, dtype=wp.vec3, device=dev), adj_q_in, adj_qd_in, 0.0],
+            adj_outputs=[
+                adj_q_out if adj_q_out is not None else wp.zeros_like(body_q),
+                adj_qd_out if adj_qd_out is not None else wp.zeros_like(body_qd),
+            ],
+            adjoint=True,
+            device=dev,
         )
 
 
