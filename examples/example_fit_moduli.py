@@ -121,7 +121,6 @@ class Example:
         self.set_moduli(moduli)
         self.solver.reset(self.states[0])  # rest state, no velocity history: see rollout()
         self.loss.zero_()
-        self.model.tet_materials.grad.zero_()  # not on the tape's list: tape.zero() leaves it
         tape = wp.Tape()
         with tape:
             for k in range(self.args.frames):
