@@ -334,6 +334,19 @@ class VBDConfig:
     """γ in (0, 1) of ``rigid_soft_dat`` (Newton's ``dat_conservative_bound_relaxation``): a side stops at
     γ of the way to its plane, and the per-step motion budget is ½ γ R."""
 
+    # ---- particle–body attachments (Newton's add_attachment_particle_body; newton_vbd.energies.attachment)
+
+    attachment_penalty: float = 1.0
+    """κ > 0: a hard attachment (stiffness +inf) acts with the penalty ρ = κ / (h² (w_p + w_b))
+    beside its multiplier, w the inverse mass of a solved end (0 of a fixed or kinematic one):
+    κ times the pair's effective mass over a step. Against a fixed anchor the gap then shrinks by
+    m/(m + κ m) = 1/(1 + κ) per iteration; a much larger κ makes the attachment dominate both ends'
+    block solves, and Gauss–Seidel between a particle and its body then moves the pair slowly."""
+
+    attachment_multiplier_warm_start: float = 1.0
+    """Share of last step's λ a hard attachment starts the step with (0 … 1): 1 keeps the load it
+    carries, so a loaded attachment holds from the first iteration of the next step."""
+
     rigid: RigidConfig = field(default_factory=RigidConfig)
     """Joint and contact stiffnesses and coloring limits of the 6-DoF body blocks."""
 
@@ -425,6 +438,10 @@ class VBDConfig:
                 raise ValueError(f"VBDConfig.{name} must be an int >= {minimum}, got {value!r}")
 
         positive("friction_epsilon")
+        positive("attachment_penalty")
+        keep = self.attachment_multiplier_warm_start
+        if isinstance(keep, bool) or not (isinstance(keep, (int, float)) and 0.0 <= keep <= 1.0):
+            raise ValueError(f"VBDConfig.attachment_multiplier_warm_start must be in [0, 1], got {keep!r}")
         positive("self_contact_radius")
         positive("self_contact_margin")
         count("shape_contact_capacity", 1)

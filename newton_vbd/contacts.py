@@ -42,7 +42,7 @@ from ._newton_private import (
     mesh_contact_force_enabled,
 )
 from .self_contact import OVERFLOW_NAMES, SelfContactDetector
-from .types import MODULE_OPTIONS, ContactData, ContactFlags, ShapeContactData
+from .types import MODULE_OPTIONS, AttachmentData, ContactData, ContactFlags, ShapeContactData
 
 wp.set_module_options(MODULE_OPTIONS)
 
@@ -187,10 +187,12 @@ def count_vertex_contacts(
     data: ContactData,
     has_shapes: int,
     has_surface: int,
+    has_attachments: int,
     # Out:
     count_out: wp.array[wp.int32],
 ):
-    """Per vertex, the number of contact slots in use (Chebyshev skips vertices with any)."""
+    """Per vertex, the number of contact slots in use and attachments (Chebyshev and the coarse
+    levels leave vertices with any alone)."""
     i = wp.tid()
     total = int(0)
     if has_shapes != 0:
@@ -199,7 +201,33 @@ def count_vertex_contacts(
         s = data.surface
         total += wp.min(s.vt_count[i], s.vt_capacity) + wp.min(s.corner_count[i], s.corner_capacity)
         total += wp.min(s.endpoint_count[i], s.endpoint_capacity)
+    if has_attachments != 0:
+        total += data.attachments.offsets[i + 1] - data.attachments.offsets[i]
     count_out[i] = total
+
+
+def _attachment_data(model, device) -> AttachmentData:
+    """Views of the model's particle–body attachments, their per-step buffers and each particle's
+    CSR list of them (host work, once)."""
+    count = model.attachment_particle_body_count
+    particle = model.attachment_particle_body_particle.numpy()
+    order = np.argsort(particle, kind="stable")
+    offsets = np.zeros(model.particle_count + 1, dtype=np.int32)
+    np.cumsum(np.bincount(particle, minlength=model.particle_count), out=offsets[1:])
+    data = AttachmentData()
+    data.particle = model.attachment_particle_body_particle
+    data.body = model.attachment_particle_body_body
+    data.local = model.attachment_particle_body_body_point
+    data.stiffness = model.attachment_particle_body_stiffness
+    data.damping = model.attachment_particle_body_damping
+    data.enabled = model.attachment_particle_body_enabled
+    data.anchor = wp.zeros(count, dtype=wp.vec3, device=device)
+    data.anchor_start = wp.zeros(count, dtype=wp.vec3, device=device)
+    data.rho = wp.zeros(count, dtype=float, device=device)
+    data.multiplier = wp.zeros(count, dtype=wp.vec3, device=device)
+    data.offsets = wp.array(offsets, dtype=wp.int32, device=device)
+    data.entries = wp.array(order.astype(np.int32), dtype=wp.int32, device=device)
+    return data
 
 
 def _particle_shapes(model) -> bool:
@@ -232,7 +260,11 @@ class ContactStage:
                 )
                 surface = None
         self.surface = surface
-        self.flags = ContactFlags(shapes=_particle_shapes(model), self_contact=surface is not None)
+        self.flags = ContactFlags(
+            shapes=_particle_shapes(model),
+            self_contact=surface is not None,
+            attachments=bool(getattr(model, "attachment_particle_body_count", 0)),
+        )
         n = model.particle_count
         self.data = ContactData()
         self.data.friction_epsilon = float(config.friction_epsilon)
@@ -241,6 +273,8 @@ class ContactStage:
             # self.data so the per-step material it sets is what the block solve reads.
             self.data.surface = surface.data
             surface.data = self.data.surface
+        if self.flags.attachments:
+            self.data.attachments = _attachment_data(model, device)
         if self.flags.shapes:
             cap = int(config.shape_contact_capacity)
             shapes = ShapeContactData()
@@ -268,7 +302,7 @@ class ContactStage:
 
     @property
     def active(self) -> bool:
-        return self.flags.shapes or self.flags.self_contact
+        return self.flags.any
 
     # ------------------------------------------------------------ per step
 
@@ -354,7 +388,7 @@ class ContactStage:
         wp.launch(
             count_vertex_contacts,
             dim=self.model.particle_count,
-            inputs=[self.data, int(self.flags.shapes), int(self.flags.self_contact)],
+            inputs=[self.data, int(self.flags.shapes), int(self.flags.self_contact), int(self.flags.attachments)],
             outputs=[self.vertex_contacts],
             device=self.device,
         )

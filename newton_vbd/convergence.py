@@ -6,7 +6,9 @@ Only the free particles contribute to the residual (fixed ones have no unknowns)
 
 Contacts enter as in the block solve: each particle–shape, vertex–triangle and edge–edge slot
 in use adds its energy once (penalty, approach damping, friction with the normal force lagged
-at the iterate), and each vertex's residual includes its contact forces.
+at the iterate), and each vertex's residual includes its contact forces. Particle–body
+attachments count as contacts (a hard one's energy and force with the current multiplier, so
+across its dual ascent G is not monotone).
 
 A third column holds the square of a float32 rounding floor of the residual,
 ROUNDOFF · eps₃₂ · (m_i/h² + tr H_i/3)(‖x_i‖ + ‖y_i‖) per vertex (H_i the vertex's elastic and
@@ -24,6 +26,7 @@ import functools
 import warp as wp
 
 from .energies import KINDS, MEMBRANES
+from .energies.attachment import attachment_energy
 from .energies.contact import ee_contact_energy, shape_contact_energy, vt_contact_energy
 from .particle_solve import make_vertex_contact_force_hessian, make_vertex_force_hessian
 from .types import (
@@ -131,6 +134,21 @@ def ee_contact_energies(
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def attachment_energies(
+    data: ContactData,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+    row: int,
+    record_out: wp.array2d[wp.float64],
+):
+    """Σ over particle–body attachments into G (one thread each; a hard one's with its current λ)."""
+    a = wp.tid()
+    energy = attachment_energy(a, -1, wp.vec3(0.0), x, x_prev, data, dt)
+    wp.atomic_add(record_out, row, ENERGY, wp.float64(energy))
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
 def check_tolerance(
     record: wp.array2d[wp.float64],
     row: int,
@@ -158,7 +176,7 @@ def make_residual_kernel(flags: ElementFlags, contacts: ContactFlags = NO_CONTAC
     """Per vertex: inertia energy into G, ‖f_i‖² (f_i = −∂G/∂x_i, contacts included) into the
     residual column and the vertex's squared rounding floor into the floor column."""
     vertex_force_hessian = make_vertex_force_hessian(flags)
-    has_contacts = contacts.shapes or contacts.self_contact
+    has_contacts = contacts.any
     vertex_contact_force_hessian = make_vertex_contact_force_hessian(contacts)
 
     def inertia_and_residual(

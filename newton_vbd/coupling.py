@@ -13,16 +13,30 @@ same matrix). The body solve uses the accumulated wrench linearized about the po
 ``clear_coupling``, ``f − H δ`` for a body move δ. A kinematic body is never solved, so the
 contact acts on the particles only: adding it is harmless.
 
-:class:`SoftRigidCoupling` is what ``SolverVBD.step`` calls: :meth:`~SoftRigidCoupling.follow_bodies`
-before each particle sweep and :meth:`~SoftRigidCoupling.push_to_bodies` before each body sweep.
+Particle–body attachments (Newton's ``add_attachment_particle_body``, energy in
+:mod:`newton_vbd.energies.attachment`) take the same path: before each particle sweep every
+anchor moves to where its body's iterate holds it (a kinematic body: its step-end pose), the
+particle's block solve adds the attachment like a contact, and before each body sweep the
+reaction (minus the force on the particle at the anchor, with the particle's 3×3 block) goes
+into the body's accumulators through :func:`body_add_point_force`. A hard attachment's
+multiplier ascends after the body sweep, once both ends have moved.
+
+:class:`SoftRigidCoupling` is what ``SolverVBD.step`` calls: :meth:`~SoftRigidCoupling.begin_step`
+once the bodies have their initial guess, :meth:`~SoftRigidCoupling.follow_bodies` before each
+particle sweep, :meth:`~SoftRigidCoupling.push_to_bodies` before each body sweep and
+:meth:`~SoftRigidCoupling.update_multipliers` after it.
 """
+
+import functools
 
 import warp as wp
 from newton import BodyFlags, Model, ParticleFlags, State
 
+from .energies.attachment import attachment_force_hessian
 from .energies.contact import shape_contact_particle_force, shape_contact_point_force_hessian
+from .particle_solve import make_vertex_force_hessian
 from .rigid.math import body_com_world, point_block
-from .types import MODULE_OPTIONS, BodyCoupling, ContactData, ShapeContactData
+from .types import MODULE_OPTIONS, BodyCoupling, ContactData, ElementFlags, Elements, ShapeContactData, is_free
 
 wp.set_module_options(MODULE_OPTIONS)
 
@@ -112,6 +126,146 @@ def couple_shape_contacts(
     f, h, w, _w_sq = shape_contact_point_force_hessian(slot, x, x_prev, contacts, dt)
     point = shapes.point[slot] + dt * shapes.velocity[slot]
     body_add_point_force(coupling, body_q, body_com, b, point, -(w * f), w * h)
+
+
+@wp.func
+def _row_sum_norm(h: wp.mat33) -> float:
+    """max_i Σ_j |h_ij|: a bound on the largest eigenvalue of ``h`` [N/m]."""
+    norm = float(0.0)
+    for i in range(3):
+        norm = wp.max(norm, wp.abs(h[i, 0]) + wp.abs(h[i, 1]) + wp.abs(h[i, 2]))
+    return norm
+
+
+@functools.cache
+def make_begin_attachments_kernel(flags: ElementFlags):
+    """The step-start kernel of the attachments of a scene with the element kinds ``flags``.
+
+    Per attachment: its anchor at the step-start pose and at the bodies' initial guess; a hard
+    one's penalty ρ = κ / (h² (w_p + w_b)) (:mod:`newton_vbd.energies.attachment`) and its
+    multiplier kept at ``warm_start`` (a disabled or soft one: ρ = 0, λ = 0). The particle's end
+    counts the elements that hold it too, w_p = 1 / (m + h² s) with s the row-sum norm of its
+    elastic Hessian block at the step start: a particle in a stiff cloth barely moves in its own
+    block solve, so a penalty of its mass alone would close the gap only by s h²/m per iteration.
+    """
+    vertex_force_hessian = make_vertex_force_hessian(flags)
+
+    def begin_attachments(
+        # Model:
+        particle_mass: wp.array[float],
+        particle_flags: wp.array[wp.int32],
+        elements: Elements,
+        body_mass: wp.array[float],
+        body_solved: wp.array[wp.int32],
+        penalty: float,
+        warm_start: float,
+        # State in:
+        x: wp.array[wp.vec3],
+        body_q_start: wp.array[wp.transform],
+        body_q: wp.array[wp.transform],  # the bodies' initial guess
+        dt: float,
+        # Out:
+        data: ContactData,
+    ):
+        a = wp.tid()
+        att = data.attachments
+        b = att.body[a]
+        att.anchor_start[a] = wp.transform_point(body_q_start[b], att.local[a])
+        att.anchor[a] = wp.transform_point(body_q[b], att.local[a])
+        if not att.enabled[a] or not wp.isinf(att.stiffness[a]):
+            att.rho[a] = 0.0
+            att.multiplier[a] = wp.vec3(0.0)
+            return
+        w = float(0.0)
+        p = att.particle[a]
+        if is_free(p, particle_mass, particle_flags):
+            _f, h = vertex_force_hessian(p, x, x, elements, dt)
+            w += 1.0 / (particle_mass[p] + dt * dt * _row_sum_norm(h))
+        if body_solved[b] != 0:
+            w += 1.0 / body_mass[b]
+        rho = float(0.0)
+        if w > 0.0:
+            rho = penalty / (dt * dt * w)
+        att.rho[a] = rho
+        att.multiplier[a] = warm_start * att.multiplier[a]
+
+    name = f"begin_attachments_{flags.describe().replace('+', '_')}"
+    return wp.kernel(begin_attachments, name=name, module="unique", module_options=MODULE_OPTIONS)
+
+
+@wp.kernel
+def follow_attachment_bodies(
+    # State in:
+    body_q: wp.array[wp.transform],  # the current body iterate
+    # Out:
+    data: ContactData,
+):
+    """Each attachment's anchor where its body's iterate holds it."""
+    a = wp.tid()
+    att = data.attachments
+    att.anchor[a] = wp.transform_point(body_q[att.body[a]], att.local[a])
+
+
+@wp.kernel
+def couple_attachments(
+    # Model:
+    body_solved: wp.array[wp.int32],
+    body_com: wp.array[wp.vec3],
+    contacts: ContactData,
+    # State in:
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    body_q: wp.array[wp.transform],
+    dt: float,
+    # Out:
+    coupling: BodyCoupling,
+):
+    """Each attachment's reaction on its (solved) body: minus the force on the particle, at the anchor."""
+    a = wp.tid()
+    att = contacts.attachments
+    b = att.body[a]
+    if body_solved[b] == 0:
+        return
+    f, h = attachment_force_hessian(a, 0, x, x_prev, contacts, dt)
+    body_add_point_force(coupling, body_q, body_com, b, att.anchor[a], -f, h)
+
+
+@wp.kernel
+def attachment_dual_ascent(
+    # State in:
+    x: wp.array[wp.vec3],
+    body_q: wp.array[wp.transform],  # the body iterate after the sweep
+    # Out:
+    data: ContactData,
+):
+    """λ ← λ + ρ C of each hard attachment at the iterate (soft and disabled ones have ρ = 0)."""
+    a = wp.tid()
+    att = data.attachments
+    anchor = wp.transform_point(body_q[att.body[a]], att.local[a])
+    att.anchor[a] = anchor
+    rho = att.rho[a]
+    if rho > 0.0:
+        att.multiplier[a] = att.multiplier[a] + rho * (x[att.particle[a]] - anchor)
+
+
+@wp.kernel
+def reset_attachment_multipliers(
+    # Model:
+    attachment_world: wp.array[wp.int32],
+    world_mask: wp.array[wp.bool],
+    world_count: int,
+    # Out:
+    data: ContactData,
+):
+    """Forget the multipliers of the attachments of the selected worlds (a null mask: all)."""
+    a = wp.tid()
+    if world_mask:
+        w = attachment_world[a]
+        if w < 0:
+            w = world_count
+        if not world_mask[w]:
+            return
+    data.attachments.multiplier[a] = wp.vec3(0.0)
 
 
 @wp.kernel
@@ -231,17 +385,26 @@ def body_coupling(count: int, device) -> BodyCoupling:
 
 
 class SoftRigidCoupling:
-    """Two-way particle–body contact of one solver: the particle contacts (``contacts.data``
-    of a :class:`newton_vbd.contacts.ContactStage`) and the bodies (a
-    :class:`newton_vbd.rigid.system.RigidSystem`). Only launches kernels."""
+    """Two-way particle–body coupling of one solver: the particle contacts and attachments
+    (``contacts.data`` of a :class:`newton_vbd.contacts.ContactStage`) and the bodies (a
+    :class:`newton_vbd.rigid.system.RigidSystem`). Only launches kernels.
 
-    def __init__(self, model: Model, contacts, rigid):
-        self.model, self.contacts, self.rigid, self.device = model, contacts, rigid, model.device
+    ``particles``: the :class:`newton_vbd.particles.ParticleSystem`; ``shapes``: particle–shape contacts
+    can touch solved bodies. Attachments are coupled when the particles' contact stage has them."""
+
+    def __init__(self, model: Model, particles, rigid, config, shapes: bool):
+        self.model, self.particles, self.rigid, self.device = model, particles, rigid, model.device
+        self.contacts = particles.contacts
+        self.config, self.shapes = config, shapes
+        self.attachment_count = model.attachment_particle_body_count if self.contacts.flags.attachments else 0
+        self._begin_attachments = make_begin_attachments_kernel(particles.flags) if self.attachment_count else None
 
     def count_contacts(self, contacts, list_capacity: int, counts_out: wp.array, overflow_max_out: wp.array) -> None:
         """The soft contact records of ``contacts`` (Newton's ``Contacts``) on each dynamic body, into
         ``counts_out``, and the largest count above ``list_capacity`` into ``overflow_max_out[0]``
         (both zeroed first). Nothing is dropped here: the counts only report Newton's diagnostics."""
+        if not self.shapes:
+            return
         counts_out.zero_()
         overflow_max_out.zero_()
         if contacts.soft_contact_max:
@@ -259,32 +422,97 @@ class SoftRigidCoupling:
                 device=self.device,
             )
 
-    def follow_bodies(self, state_out: State, dt: float) -> None:
-        """Move each contact's shape point to where its dynamic body's iterate carries it."""
-        shapes = self.contacts.data.shapes
+    def begin_step(self, state_in: State, state_out: State, dt: float) -> None:
+        """Attachments at the step start (after the bodies' initialization: ``state_out.body_q`` holds
+        their initial guess): anchors, the hard ones' penalties and warm-started multipliers."""
+        if not self.attachment_count:
+            return
+        model, rigid = self.model, self.rigid
         wp.launch(
-            follow_dynamic_bodies,
-            dim=shapes.point.shape[0],
-            inputs=[self.rigid.bodies.solved, state_out.body_q, dt],
-            outputs=[shapes],
-            device=self.device,
-        )
-
-    def push_to_bodies(self, state_in: State, state_out: State, dt: float) -> None:
-        """Particle contact reactions into the bodies' accumulators, linearized at the current poses."""
-        self.rigid.clear_coupling(state_out)
-        wp.launch(
-            couple_shape_contacts,
-            dim=self.contacts.data.shapes.point.shape[0],
+            self._begin_attachments,
+            dim=self.attachment_count,
             inputs=[
-                self.rigid.bodies.solved,
-                self.model.body_com,
-                self.contacts.data,
-                state_out.particle_q,
+                model.particle_mass,
+                model.particle_flags,
+                self.particles.elements,
+                model.body_mass,
+                rigid.bodies.solved,
+                float(self.config.attachment_penalty),
+                float(self.config.attachment_multiplier_warm_start),
                 state_in.particle_q,
+                rigid.body_q_start,
                 state_out.body_q,
                 dt,
             ],
-            outputs=[self.rigid.coupling],
+            outputs=[self.contacts.data],
             device=self.device,
         )
+
+    def follow_bodies(self, state_out: State, dt: float) -> None:
+        """Move each contact's shape point and each attachment's anchor to where its body's iterate carries it."""
+        if self.shapes:
+            shapes = self.contacts.data.shapes
+            wp.launch(
+                follow_dynamic_bodies,
+                dim=shapes.point.shape[0],
+                inputs=[self.rigid.bodies.solved, state_out.body_q, dt],
+                outputs=[shapes],
+                device=self.device,
+            )
+        if self.attachment_count:
+            wp.launch(
+                follow_attachment_bodies,
+                dim=self.attachment_count,
+                inputs=[state_out.body_q],
+                outputs=[self.contacts.data],
+                device=self.device,
+            )
+
+    def push_to_bodies(self, state_in: State, state_out: State, dt: float) -> None:
+        """Particle contact and attachment reactions into the bodies' accumulators, linearized at the current poses."""
+        if not self.rigid.solved_count:
+            return
+        self.rigid.clear_coupling(state_out)
+        launches = []
+        if self.shapes:
+            launches.append((couple_shape_contacts, self.contacts.data.shapes.point.shape[0]))
+        if self.attachment_count:
+            launches.append((couple_attachments, self.attachment_count))
+        for kernel, dim in launches:
+            wp.launch(
+                kernel,
+                dim=dim,
+                inputs=[
+                    self.rigid.bodies.solved,
+                    self.model.body_com,
+                    self.contacts.data,
+                    state_out.particle_q,
+                    state_in.particle_q,
+                    state_out.body_q,
+                    dt,
+                ],
+                outputs=[self.rigid.coupling],
+                device=self.device,
+            )
+
+    def update_multipliers(self, state_out: State) -> None:
+        """The hard attachments' dual ascent at the iterate, after the particle and the body sweep."""
+        if self.attachment_count:
+            wp.launch(
+                attachment_dual_ascent,
+                dim=self.attachment_count,
+                inputs=[state_out.particle_q, state_out.body_q],
+                outputs=[self.contacts.data],
+                device=self.device,
+            )
+
+    def reset(self, world_mask: wp.array | None) -> None:
+        """Forget the attachments' multipliers in the worlds of ``world_mask`` (``None``: all)."""
+        if self.attachment_count:
+            wp.launch(
+                reset_attachment_multipliers,
+                dim=self.attachment_count,
+                inputs=[self.model.attachment_particle_body_world, world_mask, int(self.model.world_count)],
+                outputs=[self.contacts.data],
+                device=self.device,
+            )

@@ -698,7 +698,15 @@ def check_materials(model, external_rigid_bodies: bool) -> None:
 
 def check_scene(model, external_rigid_bodies: bool = False) -> None:
     """Raise ``ValueError`` for model content Newton's SolverVBD simulates and newton_vbd does not: mimic
-    constraints, and joint-owned mimics (``model.joint_mimic_joint``) of the bodies newton_vbd integrates."""
+    constraints, and joint-owned mimics (``model.joint_mimic_joint``) of the bodies newton_vbd integrates;
+    and, as Newton's does, for particle–body attachments whose bodies another solver integrates."""
+    if getattr(model, "attachment_particle_body_count", 0) and external_rigid_bodies:
+        raise ValueError(
+            f"model.attachment_particle_body_count = {model.attachment_particle_body_count}: particle–body "
+            "attachments need newton_vbd.SolverVBD to integrate both endpoints, and another solver integrates the "
+            "bodies (integrate_with_external_rigid_solver=True / VBDConfig.external_rigid_bodies); drop that "
+            "option, or couple the two solvers with newton.solvers.experimental.coupled.SolverCoupledADMM"
+        )
     if getattr(model, "constraint_mimic_count", 0):
         raise ValueError(
             f"model.constraint_mimic_count = {model.constraint_mimic_count}: newton_vbd.SolverVBD does not model "

@@ -13,7 +13,8 @@ scene without contacts no contact code.
 Contacts enter a vertex's local objective like elements: the vertex walks its per-vertex
 contact lists (particle–shape slots, vertex–triangle pairs as the vertex or as a triangle
 corner, edge–edge pairs as an endpoint) and adds each contact energy's force and Hessian
-block (:mod:`newton_vbd.energies.contact`).
+block (:mod:`newton_vbd.energies.contact`); a particle attached to a body point walks its
+attachments the same way (:mod:`newton_vbd.energies.attachment`).
 """
 
 import functools
@@ -21,6 +22,7 @@ import functools
 import warp as wp
 
 from .energies import KINDS, ElementKind, kinds
+from .energies.attachment import attachment_energy, attachment_force_hessian
 from .energies.contact import (
     ee_contact_energy,
     ee_contact_force_hessian,
@@ -264,6 +266,12 @@ def make_lane_contact_force_hessian(contacts: ContactFlags):
                 fe, he = ee_contact_force_hessian(slot, corner, x, x_prev, data, dt)
                 f += fe
                 h += he
+        if wp.static(contacts.attachments):
+            att = data.attachments
+            for k in range(att.offsets[i] + lane, att.offsets[i + 1], lanes):
+                fe, he = attachment_force_hessian(att.entries[k], 0, x, x_prev, data, dt)
+                f += fe
+                h += he
         return f, h
 
     return lane_contact_force_hessian
@@ -306,6 +314,10 @@ def make_vertex_contact_energy(contacts: ContactFlags):
             for k in range(wp.min(s.endpoint_count[i], s.endpoint_capacity)):
                 slot, corner = element_corner(s.endpoint_entries[i * s.endpoint_capacity + k])
                 energy += ee_contact_energy(slot, corner, p, x, x_prev, data, dt)
+        if wp.static(contacts.attachments):
+            att = data.attachments
+            for k in range(att.offsets[i], att.offsets[i + 1]):
+                energy += attachment_energy(att.entries[k], 0, p, x, x_prev, data, dt)
         return energy
 
     return vertex_contact_energy
@@ -355,7 +367,7 @@ def make_block_solve_kernel(
     with ``sweep_residual``, each vertex also adds its residual before the update to a record row."""
     vertex_force_hessian = make_vertex_force_hessian(flags)
     vertex_energy = make_vertex_energy(flags)
-    has_contacts = contacts.shapes or contacts.self_contact
+    has_contacts = contacts.any
     vertex_contact_force_hessian = make_vertex_contact_force_hessian(contacts)
     vertex_contact_energy = make_vertex_contact_energy(contacts)
 
@@ -440,7 +452,7 @@ def make_lane_block_solve_kernel(
     the one lane walks every element in the serial kernel's order.
     """
     lane_force_hessian = make_lane_force_hessian(flags)
-    has_contacts = contacts.shapes or contacts.self_contact
+    has_contacts = contacts.any
     lane_contact_force_hessian = make_lane_contact_force_hessian(contacts)
 
     def block_solve_lanes(

@@ -32,6 +32,7 @@ from .convergence import (
     MEASURE_LOSS,
     MEASURE_RESIDUAL,
     RESIDUAL_SQ,
+    attachment_energies,
     check_tolerance,
     ee_contact_energies,
     make_residual_kernel,
@@ -343,6 +344,8 @@ class ParticleSystem:
         if flags.self_contact:
             launches.append((vt_contact_energies, data.surface.vt_triangle.shape[0]))
             launches.append((ee_contact_energies, data.surface.ee_edge.shape[0]))
+        if flags.attachments:
+            launches.append((attachment_energies, data.attachments.particle.shape[0]))
         for kernel, dim in launches:
             wp.launch(kernel, dim=dim, inputs=[data, x, x_prev, dt, row], outputs=[self.record], device=self.device)
 

@@ -8,8 +8,9 @@
         (owned pipeline, Newton's rigid ITERATIONS k: collide on the iterate every k-th)
         particles: (collide every collision_interval) → each color: block solve → (accelerate)
         (truncate: Divide and Truncate, with VBDConfig.rigid_soft_dat)
-        coupling:  particle contact reactions onto the dynamic bodies      (newton_vbd.coupling)
+        coupling:  particle contact and attachment reactions onto the dynamic bodies (newton_vbd.coupling)
         bodies:    each body color: 6×6 block solve → (truncate)
+        coupling:  the hard attachments' multipliers
     velocities of both
 
 With ``VBDConfig.tolerance`` the step is driven by :mod:`newton_vbd.adaptive`: sweeps stop once
@@ -71,6 +72,13 @@ class SolverVBD(SolverBase, CouplingInterface):
     user prescribes: over a step they move with their ``body_qd`` (``state_out.body_q`` is the
     pose h later, ``body_qd`` is kept), and their contacts act on the others only.
 
+    Particle–body attachments (``ModelBuilder.add_attachment_particle_body``): a spring of
+    stiffness k (and damping k_d) between a particle and a body point, or with k = +inf a hard
+    attachment held by an augmented Lagrangian (:mod:`newton_vbd.energies.attachment`); both
+    ends feel it, a kinematic body drags its particle along. Read ``model.attachment_particle_body_*``
+    every step (enable, stiffness and damping may change); their multipliers are
+    :attr:`attachment_multipliers`, cleared per world by :meth:`reset`.
+
     Raises:
         ValueError: bad model content (see :func:`newton_vbd.topology.validate_model`),
             an invalid coloring, or an unknown / invalid config field.
@@ -124,9 +132,15 @@ class SolverVBD(SolverBase, CouplingInterface):
             warnings.warn(message, NewtonDeprecationWarning, stacklevel=2)
 
     def _soft_rigid_coupling(self) -> SoftRigidCoupling | None:
-        """Two-way coupling when particle–shape contacts can touch solved (dynamic) bodies, else None."""
-        coupled = self.particles and self.particles.contact_flags.shapes and self.rigid and self.rigid.solved_count
-        return SoftRigidCoupling(self.model, self.particles.contacts, self.rigid) if coupled else None
+        """Two-way coupling when particle–shape contacts can touch solved (dynamic) bodies or the model
+        has particle–body attachments, else None."""
+        particles, rigid = self.particles, self.rigid
+        if not (particles and rigid):
+            return None
+        shapes = bool(particles.contact_flags.shapes and rigid.solved_count)
+        if not (shapes or particles.contact_flags.attachments):
+            return None
+        return SoftRigidCoupling(self.model, particles, rigid, self.config, shapes=shapes)
 
     @classmethod
     def register_custom_attributes(cls, builder) -> None:
@@ -207,6 +221,20 @@ class SolverVBD(SolverBase, CouplingInterface):
         rotation vector of the joint's rotation from rest; zero on other joints)."""
         return self.rigid.joint_kappa_prev if self.rigid else None
 
+    @property
+    def attachment_multipliers(self) -> wp.array:
+        """λ [N] of each particle–body attachment (world frame): a hard attachment's multiplier, the
+        force its particle exerts on the body once the gap is closed (the particle feels −λ); 0 on soft
+        and disabled attachments, whose force is their spring's. Length ``attachment_particle_body_count``."""
+        if self.contact_flags and self.contact_flags.attachments:
+            return self.particles.contacts.data.attachments.multiplier
+        return wp.zeros(0, dtype=wp.vec3, device=self.device)
+
+    @property
+    def _attachment_particle_body_lambda(self) -> wp.array:
+        """:attr:`attachment_multipliers` under Newton's SolverVBD name (which its tests read)."""
+        return self.attachment_multipliers
+
     # ---------------------------------------------------------------- step
 
     def step(
@@ -261,6 +289,7 @@ class SolverVBD(SolverBase, CouplingInterface):
             unsupported = [
                 (self.rigid is not None and self.rigid.solved_count > 0, "dynamic rigid bodies"),
                 (self.coupling is not None, "soft–rigid coupling"),
+                (bool(self.contact_flags and self.contact_flags.attachments), "particle–body attachments"),
                 (self.dat is not None, "VBDConfig.rigid_soft_dat"),
                 (self.config.max_substeps > 1, "VBDConfig.max_substeps > 1"),
                 (self.particles is None, "a model without particles"),
@@ -288,6 +317,8 @@ class SolverVBD(SolverBase, CouplingInterface):
             )
         if rigid:
             rigid.initialize(state_in, state_out, contacts, dt, control)
+        if self.coupling:
+            self.coupling.begin_step(state_in, state_out, dt)  # attachments: anchors at the bodies' initial guess
         if particles:
             particles.initialize(state_in, state_out, contacts, dt)
         if self.dat:
@@ -329,6 +360,8 @@ class SolverVBD(SolverBase, CouplingInterface):
             rigid.iterate(state_in, state_out, contacts, dt)
             if self.dat:
                 self.dat.truncate(state_in, state_out, contacts)
+        if coupling:
+            coupling.update_multipliers(state_out)  # hard attachments, once both ends have moved
 
     def _redetect(self, state_in: State, state_out: State, contacts: Contacts, dt: float) -> None:
         """Run the owned pipeline again on the iterate (``state_out``'s particles and bodies) and take
@@ -436,6 +469,8 @@ class SolverVBD(SolverBase, CouplingInterface):
         if enabled:
             systems = [s for s in (self.particles, self.rigid) if s is not None]
             live = [a for s in systems for a in (s._v_history, s._history_valid)]
+            if self.contact_flags and self.contact_flags.attachments:  # warm-started multipliers
+                live.append(self.particles.contacts.data.attachments.multiplier)
             self._restart_history = [(wp.empty_like(a), a) for a in live]
 
     def coupling_harvest_proxy_particle_forces(
@@ -535,6 +570,8 @@ class SolverVBD(SolverBase, CouplingInterface):
             )
         if self.particles:
             self.particles.reset(state, world_mask, flags)
+        if self.coupling:
+            self.coupling.reset(world_mask)
 
     # ---------------------------------------------------------------- tearing
 

@@ -160,7 +160,7 @@ def validate_model(model, topology: ElementTopology) -> None:
     negative or non-finite stiffness and damping, and content this solver does not model.
     """
     # Rigid bodies and joints are validated by newton_vbd.rigid.system.RigidSystem.
-    for name in ("tendon_count", "muscle_count", "attachment_particle_body_count"):
+    for name in ("tendon_count", "muscle_count"):
         if getattr(model, name, 0):
             raise ValueError(
                 f"model.{name} = {getattr(model, name)}: newton_vbd.SolverVBD does not model these; remove them"

@@ -124,10 +124,18 @@ class Elements:
 
 class ContactFlags(NamedTuple):
     """Which contact kinds a solver handles; with :class:`~newton_vbd.particle_solve.ElementFlags`,
-    the key of every specialized block-solve kernel (a scene without contacts compiles none)."""
+    the key of every specialized block-solve kernel (a scene without contacts compiles none).
+    Particle–body attachments (:mod:`newton_vbd.energies.attachment`) enter the block solve as
+    contacts against a moving body point do, so they are a kind here too."""
 
     shapes: bool
     self_contact: bool
+    attachments: bool = False
+
+    @property
+    def any(self) -> bool:
+        """Some kind is present: the block solve walks per-vertex contact lists."""
+        return self.shapes or self.self_contact or self.attachments
 
     def describe(self) -> str:
         kinds = [name for name, present in self._asdict().items() if present]
@@ -186,11 +194,33 @@ class SelfContactData:
 
 
 @wp.struct
+class AttachmentData:
+    """Particle–body attachments (Newton's ``model.attachment_particle_body_*``, viewed: an edit of
+    ``enabled``, ``stiffness`` or ``damping`` is seen by the next step) and each particle's list of them.
+
+    The per-step arrays are written by :class:`newton_vbd.coupling.SoftRigidCoupling`."""
+
+    particle: wp.array[wp.int32]
+    body: wp.array[wp.int32]
+    local: wp.array[wp.vec3]  # the anchor in the body frame [m]
+    stiffness: wp.array[float]  # k [N/m]; +inf: a hard attachment (augmented Lagrangian)
+    damping: wp.array[float]  # k_d [N·s/m] of a soft attachment (a hard one ignores it)
+    enabled: wp.array[wp.bool]
+    anchor: wp.array[wp.vec3]  # where the body's iterate holds the anchor [m], world
+    anchor_start: wp.array[wp.vec3]  # where the step-start pose held it [m], world
+    rho: wp.array[float]  # a hard attachment's penalty ρ of this step [N/m]; 0 on soft and disabled ones
+    multiplier: wp.array[wp.vec3]  # a hard attachment's λ [N], world (the force on the body once C = 0)
+    offsets: wp.array[wp.int32]  # (n + 1,) CSR by particle
+    entries: wp.array[wp.int32]  # attachment indices
+
+
+@wp.struct
 class ContactData:
     """Everything the block solve reads about contacts; absent kinds hold empty arrays."""
 
     shapes: ShapeContactData
     surface: SelfContactData
+    attachments: AttachmentData
     friction_epsilon: float  # ε_v [m/s]: slip speeds below it are smoothed (static friction)
 
 
