@@ -27,12 +27,14 @@ config.initialization)`` when ``model.body_count > 0``; bodies and joints are va
     rigid.initialize(state_in, state_out, contacts, dt, control)  # targets, guesses (kinematic bodies:
                                             # their end pose), contacts, joint stiffness, drive targets
                                             # (control.joint_target_q/qd; None: the model's), colors
+    coupling.begin_step(...)                              # attachments: anchors, penalties (newton_vbd.coupling)
     particles.initialize(...)                             # newton_vbd.particles
     for n in range(iterations):
-        coupling.follow_bodies(...)                       # newton_vbd.coupling (with particle–body contacts)
+        coupling.follow_bodies(...)                       # newton_vbd.coupling (particle–body contacts, attachments)
         particles.iterate(n, ...)                         # particle colors, bodies held at state_out.body_q
         coupling.push_to_bodies(...)                      # rigid.clear_coupling + body_add_point_force each
         rigid.iterate(state_in, state_out, contacts, dt)  # one sweep over the body colors (no Chebyshev)
+        coupling.update_multipliers(...)                  # hard particle–body attachments
     particles.finalize(...)
     rigid.finalize(state_in, state_out, dt)               # body velocities
 
