@@ -172,3 +172,23 @@ def test_enable_reset_and_validation():
         newton_vbd.SolverVBD(model, integrate_with_external_rigid_solver=True)
     with wp.Tape(), pytest.raises(NotImplementedError, match="particle–body attachments"):
         solver.step(state, out, None, None, DT)
+
+
+def test_restarted_coupler_pass_repeats_the_first_pass_bitwise():
+    """A coupler solving a step again from the same input (Newton's ``iteration_restart``) starts the
+    hard attachments from the multipliers the first pass started with, so the passes agree bitwise."""
+    model, _local = _hanging_particle(math.inf, kinematic=False)
+    solver = newton_vbd.SolverVBD(model, iterations=2)  # few iterations: λ still moves within a step
+    solver.coupling_notify_iteration_restarts(True)
+    s0, s1 = model.state(), model.state()
+    solver.step(s0, s1, None, None, DT)
+    s0.assign(s1)
+    results = []
+    for restart in (False, True, True):
+        solver.coupling_notify_input_state_update(s0, newton.StateFlags.PARTICLE_Q, iteration_restart=restart, dt=DT)
+        solver.step(s0, s1, None, None, DT)
+        results.append((s1.particle_q.numpy().copy(), solver.attachment_multipliers.numpy().copy()))
+    assert np.any(results[0][1] != 0.0)  # the particle's weight: restoring λ matters (without it: 3 of 3 differ)
+    for x, lam in results[1:]:
+        np.testing.assert_array_equal(x, results[0][0])
+        np.testing.assert_array_equal(lam, results[0][1])
