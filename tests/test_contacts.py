@@ -352,7 +352,7 @@ def test_soft_cube_drop_comes_to_rest(record_property):
     assert 0.0 < depth < RADIUS
     assert drift < DRIFT_BOUND
     assert np.abs(sim.qd).max() < 0.01  # at rest [m/s]
-    assert sim.solver.contact_flags == (True, False)
+    assert sim.solver.contact_flags == (True, False, False)  # shapes, no self-contact, no attachments
     _print_contact_cost(sim)
 
 
@@ -720,7 +720,7 @@ def test_contact_code_compiles_only_when_the_scene_has_contacts():
     b = newton.ModelBuilder()
     _soft_cube(b, (0.0, 0.0, 0.1), cell=0.05)
     bare = newton_vbd.SolverVBD(_finalize(b))
-    assert bare.contact_flags == (False, False)
+    assert bare.contact_flags == (False, False, False)
     assert "contact_force_hessian" not in _generated_source(bare.particles.block_solve)
     _ground(b)
     model = _finalize(b)
