@@ -343,6 +343,22 @@ class VBDConfig:
     m/(m + κ m) = 1/(1 + κ) per iteration; a much larger κ makes the attachment dominate both ends'
     block solves, and Gauss–Seidel between a particle and its body then moves the pair slowly."""
 
+    attachment_penalty_growth: float = 1.0e6
+    """β [N/m per m]: within a step, after each multiplier update a hard attachment's ρ grows by β ‖C‖
+    (AVBD's ramp, as the joints' ``RigidConfig.joint_penalty_growth_linear``), at most to κ / (h²
+    min(w_p, w_b)) between two solved ends (the heavier end's mass over a step) and to
+    :attr:`attachment_penalty_max` times its start against a fixed or kinematic one; each step
+    starts from the ρ of the masses again. Pairwise masses misjudge chains: a 0.01 kg body pinned
+    by one hard attachment and carrying a 1 kg particle by another gets ρ of its own mass at both,
+    the multipliers wind up and the chain diverges (gaps of 3e4 m after 2 s; Newton's SolverVBD
+    7e12 m); with the growth it holds within 0.3 mm (``tests/test_attachments.py``). 0: ρ stays
+    at its start."""
+
+    attachment_penalty_max: float = 1000.0
+    """≥ 1: how far ρ may grow against a fixed or kinematic end, in multiples of its start. That
+    end's block solve is exact for any ρ; the limit is float32: λ is a sum of ρ C, so its rounding
+    grows with ρ (ρ · ulp(x) = 0.04 N at 1000 m/h² for 0.1 kg, h = 1/60 s, x ≈ 1 m)."""
+
     attachment_multiplier_warm_start: float = 1.0
     """Share of last step's λ a hard attachment starts the step with (0 … 1): 1 keeps the load it
     carries, so a loaded attachment holds from the first iteration of the next step."""
@@ -439,6 +455,12 @@ class VBDConfig:
 
         positive("friction_epsilon")
         positive("attachment_penalty")
+        growth = self.attachment_penalty_growth
+        if isinstance(growth, bool) or not (isinstance(growth, (int, float)) and math.isfinite(growth) and growth >= 0):
+            raise ValueError(f"VBDConfig.attachment_penalty_growth must be finite and >= 0, got {growth!r}")
+        cap = self.attachment_penalty_max
+        if isinstance(cap, bool) or not (isinstance(cap, (int, float)) and math.isfinite(cap) and cap >= 1.0):
+            raise ValueError(f"VBDConfig.attachment_penalty_max must be finite and >= 1, got {cap!r}")
         keep = self.attachment_multiplier_warm_start
         if isinstance(keep, bool) or not (isinstance(keep, (int, float)) and 0.0 <= keep <= 1.0):
             raise ValueError(f"VBDConfig.attachment_multiplier_warm_start must be in [0, 1], got {keep!r}")

@@ -224,6 +224,7 @@ def _attachment_data(model, device) -> AttachmentData:
     data.anchor = wp.zeros(count, dtype=wp.vec3, device=device)
     data.anchor_start = wp.zeros(count, dtype=wp.vec3, device=device)
     data.rho = wp.zeros(count, dtype=float, device=device)
+    data.rho_max = wp.zeros(count, dtype=float, device=device)
     data.multiplier = wp.zeros(count, dtype=wp.vec3, device=device)
     data.offsets = wp.array(offsets, dtype=wp.int32, device=device)
     data.entries = wp.array(order.astype(np.int32), dtype=wp.int32, device=device)

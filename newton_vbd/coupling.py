@@ -35,6 +35,7 @@ from newton import BodyFlags, Model, ParticleFlags, State
 from .energies.attachment import attachment_force_hessian
 from .energies.contact import shape_contact_particle_force, shape_contact_point_force_hessian
 from .particle_solve import make_vertex_force_hessian
+from .rigid.joints import tension_stiffness
 from .rigid.math import body_com_world, point_block
 from .types import MODULE_OPTIONS, BodyCoupling, ContactData, ElementFlags, Elements, ShapeContactData, is_free
 
@@ -142,8 +143,9 @@ def make_begin_attachments_kernel(flags: ElementFlags):
     """The step-start kernel of the attachments of a scene with the element kinds ``flags``.
 
     Per attachment: its anchor at the step-start pose and at the bodies' initial guess; a hard
-    one's penalty ρ = κ / (h² (w_p + w_b)) (:mod:`newton_vbd.energies.attachment`) and its
-    multiplier kept at ``warm_start`` (a disabled or soft one: ρ = 0, λ = 0). The particle's end
+    one's penalty ρ = κ / (h² (w_p + w_b)) (:mod:`newton_vbd.energies.attachment`), the most it
+    may grow to in the step, and its multiplier kept at ``warm_start`` (a disabled or soft one:
+    ρ = 0, λ = 0). The particle's end
     counts the elements that hold it too, w_p = 1 / (m + h² s) with s the row-sum norm of its
     elastic Hessian block at the step start: a particle in a stiff cloth barely moves in its own
     block solve, so a penalty of its mass alone would close the gap only by s h²/m per iteration.
@@ -158,6 +160,7 @@ def make_begin_attachments_kernel(flags: ElementFlags):
         body_mass: wp.array[float],
         body_solved: wp.array[wp.int32],
         penalty: float,
+        penalty_max: float,
         warm_start: float,
         # State in:
         x: wp.array[wp.vec3],
@@ -176,17 +179,22 @@ def make_begin_attachments_kernel(flags: ElementFlags):
             att.rho[a] = 0.0
             att.multiplier[a] = wp.vec3(0.0)
             return
-        w = float(0.0)
+        w_p = float(0.0)
+        w_b = float(0.0)
         p = att.particle[a]
         if is_free(p, particle_mass, particle_flags):
             _f, h = vertex_force_hessian(p, x, x, elements, dt)
-            w += 1.0 / (particle_mass[p] + dt * dt * _row_sum_norm(h))
+            w_p = 1.0 / (particle_mass[p] + dt * dt * _row_sum_norm(h))
         if body_solved[b] != 0:
-            w += 1.0 / body_mass[b]
+            w_b = 1.0 / body_mass[b]
         rho = float(0.0)
-        if w > 0.0:
-            rho = penalty / (dt * dt * w)
+        if w_p + w_b > 0.0:
+            rho = penalty / (dt * dt * (w_p + w_b))
+        rho_max = penalty_max * rho  # against a fixed end: bounded by λ's float32 rounding
+        if w_p > 0.0 and w_b > 0.0:
+            rho_max = penalty / (dt * dt * wp.min(w_p, w_b))  # between solved ends: the heavier one's
         att.rho[a] = rho
+        att.rho_max[a] = rho_max
         att.multiplier[a] = warm_start * att.multiplier[a]
 
     name = f"begin_attachments_{flags.describe().replace('+', '_')}"
@@ -220,32 +228,43 @@ def couple_attachments(
     # Out:
     coupling: BodyCoupling,
 ):
-    """Each attachment's reaction on its (solved) body: minus the force on the particle, at the anchor."""
+    """Each attachment's reaction on its (solved) body: minus the force on the particle, at the anchor,
+    with the tension stiffness of that load (:func:`newton_vbd.rigid.joints.tension_stiffness`)."""
     a = wp.tid()
     att = contacts.attachments
     b = att.body[a]
     if body_solved[b] == 0:
         return
     f, h = attachment_force_hessian(a, 0, x, x_prev, contacts, dt)
-    body_add_point_force(coupling, body_q, body_com, b, att.anchor[a], -f, h)
+    anchor = att.anchor[a]
+    body_add_point_force(coupling, body_q, body_com, b, anchor, -f, h)
+    # The load turns with the body: its curvature in θ, which Gauss–Newton drops, keeps the rotation
+    # step of a light body carrying a heavy particle from overshooting (as at a loaded joint anchor).
+    r = anchor - body_com_world(body_q[b], body_com[b])
+    wp.atomic_add(coupling.h_tt, b, tension_stiffness(r, -f))
 
 
 @wp.kernel
 def attachment_dual_ascent(
+    # Model:
+    growth: float,
     # State in:
     x: wp.array[wp.vec3],
     body_q: wp.array[wp.transform],  # the body iterate after the sweep
     # Out:
     data: ContactData,
 ):
-    """λ ← λ + ρ C of each hard attachment at the iterate (soft and disabled ones have ρ = 0)."""
+    """λ ← λ + ρ C of each hard attachment at the iterate, then ρ ← min(ρ + β ‖C‖, ρ_max) (soft and
+    disabled ones have ρ = 0)."""
     a = wp.tid()
     att = data.attachments
     anchor = wp.transform_point(body_q[att.body[a]], att.local[a])
     att.anchor[a] = anchor
     rho = att.rho[a]
     if rho > 0.0:
-        att.multiplier[a] = att.multiplier[a] + rho * (x[att.particle[a]] - anchor)
+        C = x[att.particle[a]] - anchor
+        att.multiplier[a] = att.multiplier[a] + rho * C
+        att.rho[a] = wp.min(rho + growth * wp.length(C), att.rho_max[a])
 
 
 @wp.kernel
@@ -438,6 +457,7 @@ class SoftRigidCoupling:
                 model.body_mass,
                 rigid.bodies.solved,
                 float(self.config.attachment_penalty),
+                float(self.config.attachment_penalty_max),
                 float(self.config.attachment_multiplier_warm_start),
                 state_in.particle_q,
                 rigid.body_q_start,
@@ -501,7 +521,7 @@ class SoftRigidCoupling:
             wp.launch(
                 attachment_dual_ascent,
                 dim=self.attachment_count,
-                inputs=[state_out.particle_q, state_out.body_q],
+                inputs=[float(self.config.attachment_penalty_growth), state_out.particle_q, state_out.body_q],
                 outputs=[self.contacts.data],
                 device=self.device,
             )

@@ -209,6 +209,7 @@ class AttachmentData:
     anchor: wp.array[wp.vec3]  # where the body's iterate holds the anchor [m], world
     anchor_start: wp.array[wp.vec3]  # where the step-start pose held it [m], world
     rho: wp.array[float]  # a hard attachment's penalty ρ of this step [N/m]; 0 on soft and disabled ones
+    rho_max: wp.array[float]  # the most ρ grows to within this step [N/m]
     multiplier: wp.array[wp.vec3]  # a hard attachment's λ [N], world (the force on the body once C = 0)
     offsets: wp.array[wp.int32]  # (n + 1,) CSR by particle
     entries: wp.array[wp.int32]  # attachment indices

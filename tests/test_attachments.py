@@ -142,6 +142,38 @@ def test_free_pair_conserves_linear_momentum(stiffness):
     assert abs(spin[2]) > 0.1
 
 
+def test_light_body_between_a_pin_and_a_heavy_particle_holds():
+    """A 0.01 kg body (inertia 1e-6 kg·m²) hangs from a pinned particle and carries a swinging 1 kg
+    particle, both hard: ρ of the pairwise masses is the light body's at both attachments, the
+    multipliers wind up and the chain diverges (gaps of 3e4 m after 2 s without the penalty growth,
+    ``VBDConfig.attachment_penalty_growth = 0``; 7e12 m with Newton's SolverVBD); with it both gaps
+    stay under a millimetre (measured 0.27 mm)."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    body = b.add_body(
+        xform=wp.transform((0.0, 0.0, 0.9), wp.quat_identity()),
+        mass=0.01,
+        inertia=wp.mat33(np.eye(3) * 1.0e-6),
+        lock_inertia=True,
+    )
+    pin = b.add_particle(pos=(0.0, 0.0, 1.0), vel=(0.0, 0.0, 0.0), mass=0.0, radius=0.0)
+    load = b.add_particle(pos=(0.05, 0.0, 0.8), vel=(0.3, 0.0, 0.0), mass=1.0, radius=0.0)
+    points = ((0.0, 0.0, 0.1), (0.05, 0.0, -0.1))
+    for particle, point in zip((pin, load), points):
+        b.add_attachment_particle_body(particle, body, body_point=point, stiffness=math.inf)
+    b.color()
+    model = b.finalize(device="cpu")
+    solver = newton_vbd.SolverVBD(model, iterations=10)
+    s0, s1 = model.state(), model.state()
+    worst = 0.0
+    for _ in range(240):  # 2 s
+        solver.step(s0, s1, None, None, 1.0 / 120.0)
+        s0, s1 = s1, s0
+        q, x = s0.body_q.numpy()[0], s0.particle_q.numpy()
+        worst = max(worst, *(np.linalg.norm(_anchor(q, point) - x[i]) for i, point in enumerate(points)))
+    print(f"largest gap {worst:.2e} m, load at {s0.particle_q.numpy()[load]}")
+    assert worst < 1.0e-3
+
+
 def test_enable_reset_and_validation():
     """``enabled`` is read every step (a disabled hard attachment lets its particle go and forgets λ),
     ``reset`` clears λ per world, another rigid solver raises, a taped step names the attachments."""

@@ -16,9 +16,13 @@ Newton's does. ρ is the effective mass of the two ends over a step,
 
     ρ = κ / (h² (w_p + w_b)),   w = 1/m of a solved end, 0 of a fixed or kinematic one,
 
-(κ = ``VBDConfig.attachment_penalty``): stiff enough that the gap closes in a few iterations,
-soft enough not to dominate either end's block solve. λ carries over to the next step
-(``VBDConfig.attachment_multiplier_warm_start``), so a loaded attachment starts the step with its load.
+(κ = ``VBDConfig.attachment_penalty``) at the step start: stiff enough that the gap closes in a
+few iterations, soft enough not to dominate either end's block solve. The masses of the two ends
+misjudge a chain (a light body between a pin and a heavy particle), so after each multiplier
+update ρ grows by β ‖C‖ (``attachment_penalty_growth``, AVBD's ramp) up to the heavier solved
+end's mass over a step (``attachment_penalty_max`` times its start against a fixed end). λ
+carries over to the next step (``VBDConfig.attachment_multiplier_warm_start``), so a loaded
+attachment starts the step with its load; ρ starts again from the masses.
 
 E depends on x_p − P only, so the particle's block gets f = −∂E/∂x_p with the exact, PSD
 Hessian (k + k_d/h) I or ρ I, and the body takes −f at P with the same 3×3 block
