@@ -8,7 +8,8 @@ Contacts enter as in the block solve: each particle–shape, vertex–triangle a
 in use adds its energy once (penalty, approach damping, friction with the normal force lagged
 at the iterate), and each vertex's residual includes its contact forces. Particle–body
 attachments count as contacts (a hard one's energy and force with the current multiplier, so
-across its dual ascent G is not monotone).
+across its dual ascent G is not monotone; its residual adds the force of the pending multiplier
+step −ρ C, so a step is solved only once the hard attachments are closed too).
 
 A third column holds the square of a float32 rounding floor of the residual,
 ROUNDOFF · eps₃₂ · (m_i/h² + tr H_i/3)(‖x_i‖ + ‖y_i‖) per vertex (H_i the vertex's elastic and
@@ -26,7 +27,7 @@ import functools
 import warp as wp
 
 from .energies import KINDS, MEMBRANES
-from .energies.attachment import attachment_energy
+from .energies.attachment import attachment_energy, attachment_multiplier_force
 from .energies.contact import ee_contact_energy, shape_contact_energy, vt_contact_energy
 from .particle_solve import make_vertex_contact_force_hessian, make_vertex_force_hessian
 from .types import (
@@ -204,6 +205,10 @@ def make_residual_kernel(flags: ElementFlags, contacts: ContactFlags = NO_CONTAC
             f_c, h_c = vertex_contact_force_hessian(i, x, x_prev, contact_data, dt)
             f_el += f_c
             h_el += h_c
+        if wp.static(contacts.attachments):  # a hard attachment's gap counts as its pending multiplier step
+            att = contact_data.attachments
+            for k in range(att.offsets[i], att.offsets[i + 1]):
+                f_el += attachment_multiplier_force(att.entries[k], x, contact_data)
         f = f_el - stiffness * d
         # Each force term is a stiffness times a difference of float32 positions.
         floor = ROUNDOFF * EPS32 * (stiffness + wp.trace(h_el) / 3.0) * (wp.length(x[i]) + wp.length(inertia_target[i]))

@@ -174,6 +174,25 @@ def test_light_body_between_a_pin_and_a_heavy_particle_holds():
     assert worst < 1.0e-3
 
 
+def test_tolerance_driven_step_closes_hard_attachments():
+    """With ``VBDConfig.tolerance`` the stop test counts a hard attachment's gap (its pending multiplier
+    step ρ C): a particle thrown at 1 m/s off a fixed anchor is pulled back onto it, not released after
+    the first sweep (which solves the particle against the current λ exactly: an 8 mm gap was left)."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    body = b.add_body(xform=wp.transform((0.0, 0.0, 1.0), wp.quat_identity()), mass=0.0)
+    p = b.add_particle(pos=(0.0, 0.0, 1.0), vel=(1.0, 0.0, 0.0), mass=MASS, radius=0.0)
+    b.add_attachment_particle_body(p, body, stiffness=math.inf)
+    b.color()
+    model = b.finalize(device="cpu")
+    solver = newton_vbd.SolverVBD(model, iterations=20, tolerance=1.0e-3)
+    s0, s1 = model.state(), model.state()
+    solver.step(s0, s1, None, None, DT)
+    gap = np.linalg.norm(s1.particle_q.numpy()[0] - [0.0, 0.0, 1.0])
+    print(f"gap {gap:.2e} m after {solver.solve_stats()['iterations']} iterations")
+    # Solved: ρ ‖C‖ ≤ 1e-3 of the initial residual ρ h v, so ‖C‖ ≤ 1e-3 h v = 1.7e-5 m.
+    assert gap < 1.0e-3 * DT * 1.0
+
+
 def test_enable_reset_and_validation():
     """``enabled`` is read every step (a disabled hard attachment lets its particle go and forgets λ),
     ``reset`` clears λ per world, another rigid solver raises, a taped step names the attachments."""

@@ -74,3 +74,13 @@ def attachment_energy(
         return 0.5 * att.rho[a] * wp.length_sq(C) + wp.dot(att.multiplier[a], C)
     C0 = x_prev[att.particle[a]] - att.anchor_start[a]
     return 0.5 * k * wp.length_sq(C) + 0.5 * att.damping[a] / dt * wp.length_sq(C - C0)
+
+
+@wp.func
+def attachment_multiplier_force(a: int, x: wp.array[wp.vec3], data: ContactData) -> wp.vec3:
+    """−ρ C of attachment ``a`` at ``x``: the change of the force on its particle that the next
+    multiplier update λ ← λ + ρ C makes (zero on soft and disabled attachments, whose ρ is 0).
+    The step's stop test adds it to the particle's residual: a particle just solved against the
+    current λ has zero force, yet its hard attachment is not closed until this is zero too."""
+    att = data.attachments
+    return -att.rho[a] * (x[att.particle[a]] - att.anchor[a])
