@@ -243,3 +243,19 @@ def test_restarted_coupler_pass_repeats_the_first_pass_bitwise():
     for x, lam in results[1:]:
         np.testing.assert_array_equal(x, results[0][0])
         np.testing.assert_array_equal(lam, results[0][1])
+
+
+def test_graph_capture_matches_direct_launch():
+    """A step with attachments only launches kernels: replayed from a CPU graph it gives the direct
+    step's particles, bodies and multipliers bitwise."""
+    model, _local = _hanging_particle(math.inf, kinematic=True, velocity=(0.5, 0.0, 0.0))
+    direct, captured = newton_vbd.SolverVBD(model, iterations=4), newton_vbd.SolverVBD(model, iterations=4)
+    start, out_direct, out_graph = model.state(), model.state(), model.state()
+    direct.step(start, out_direct, None, None, DT)
+    with wp.ScopedCapture(device="cpu") as capture:
+        captured.step(start, out_graph, None, None, DT)
+    out_graph.particle_q.fill_(np.nan)
+    wp.capture_launch(capture.graph)
+    np.testing.assert_array_equal(out_graph.particle_q.numpy(), out_direct.particle_q.numpy())
+    np.testing.assert_array_equal(out_graph.body_q.numpy(), out_direct.body_q.numpy())
+    np.testing.assert_array_equal(captured.attachment_multipliers.numpy(), direct.attachment_multipliers.numpy())
