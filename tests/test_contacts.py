@@ -619,7 +619,9 @@ def test_mass_ratio_heavy_cube_on_small_cube(coarse_levels, record_property):
     small_tets, heavy_tets = tets[(tets < small.stop).all(axis=1)], tets[(tets >= heavy.start).all(axis=1)]
     rest_volume = _tet_volume(sim.q, small_tets)
     kept, inside = 1.0, 0
-    for _ in range(45):  # 0.75 s: fall 1 cm, impact, rest
+    # 0.33 s: fall 1 cm, impact (least volume at ~0.06 s), two bounces on the small cube; where coarse moves
+    # ignored the contact vertices the cubes crossed at 0.06 s and the small one was crushed to 57 % at 0.1 s.
+    for _ in range(20):
         sim.step(10)
         q = sim.q
         kept = min(kept, _tet_volume(q, small_tets) / rest_volume)
