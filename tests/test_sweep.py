@@ -2,8 +2,11 @@
 
 The scene is the beam (``usd_scenes/beam.usda``, 99 particles, tets only) for 1 frame at its
 authored settings but the iteration count, so the kernels are those ``tests/test_run.py``
-compiles. One local Ray (2 CPUs) serves the tests that use ``local_ray``; the head-node test
-starts and stops its own.
+compiles. One head node (``ray start --head``, 2 CPUs) serves the module: the first test joins
+it by its address through the CLI, the tests that use ``local_ray`` join it from this process
+(one cluster start instead of two). The tests that kill workers come last, in the order that
+keeps a worker which has imported Newton alive for the next one (each fresh worker spends
+6-13 s importing it on this project's 2-core machine).
 """
 
 import faulthandler
@@ -42,15 +45,35 @@ def _watchdog():
 
 
 @pytest.fixture(scope="module")
-def local_ray():
+def head_node():
+    """A `ray start --head` cluster of 2 CPUs on a free port (its own process group); yields the port."""
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    head = subprocess.Popen(
+        [str(Path(sys.executable).with_name("ray")), "start", "--head", "--node-ip-address=127.0.0.1"]
+        + [f"--port={port}", "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats", "--block"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+        start_new_session=True,  # its own process group: stopped below by that group's id
+    )
+    try:
+        _wait_for_port(port, RAY_START_TIMEOUT_S)
+        yield port
+    finally:
+        _stop_group(head)
+        _forget_cluster(port)
+
+
+@pytest.fixture(scope="module")
+def local_ray(head_node):
+    """This process connected to the module's head node (as a sweep finds Ray already initialized)."""
     # Ray's worker processes compile with the suite's Warp settings too (tests/compile_settings.py), so
     # they load the kernels the suite compiles instead of compiling a -march=native set of their own.
     tests_dir = os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])
     runtime_env = {"worker_process_setup_hook": "compile_settings.configure", "env_vars": {"PYTHONPATH": tests_dir}}
     ray.init(
-        address="local",
-        num_cpus=2,
-        include_dashboard=False,
+        address=f"127.0.0.1:{head_node}",
         log_to_driver=False,
         logging_level="WARNING",
         runtime_env=runtime_env,
@@ -101,31 +124,16 @@ def _wait_for_port(port: int, timeout: float) -> None:
     raise TimeoutError(f"ray start --head did not listen on port {port} within {timeout} s")
 
 
-def test_sweep_through_the_address_of_a_head_node(tmp_path, capsys):
-    """First in this file: it joins its own head node before the module's local Ray starts."""
+def test_sweep_through_the_address_of_a_head_node(head_node, tmp_path, capsys):
+    """First in this file: it joins the head node before this process connects to it (``local_ray``)."""
     assert not ray.is_initialized()
-    port = _free_port()
-    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-    head = subprocess.Popen(
-        [str(Path(sys.executable).with_name("ray")), "start", "--head", "--node-ip-address=127.0.0.1"]
-        + [f"--port={port}", "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats", "--block"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        env=env,
-        start_new_session=True,  # its own process group: stopped below by that group's id
-    )
-    try:
-        _wait_for_port(port, RAY_START_TIMEOUT_S)
-        file = _write(tmp_path, GRID.replace("[4, 8]", "[4]").replace("[1e5, 1e6]", "[1e6]"))
-        args = ["sweep", str(file), "--out", str(tmp_path / "out"), "--address", f"127.0.0.1:{port}", "--no-progress"]
-        assert cli.main(args) == 0, capsys.readouterr().err
-        assert "1 runs, 0 finished before, 1 ok" in capsys.readouterr().out
-        assert not ray.is_initialized()  # the sweep disconnected
-        (row,) = _rows(tmp_path / "out")
-        assert row["status"] == "ok" and row[E] == 1e6 and math.isfinite(row["time_per_step_s"])
-    finally:
-        _stop_group(head)
-        _forget_cluster(port)
+    file = _write(tmp_path, GRID.replace("[4, 8]", "[4]").replace("[1e5, 1e6]", "[1e6]"))
+    args = ["sweep", str(file), "--out", str(tmp_path / "out"), "--address", f"127.0.0.1:{head_node}", "--no-progress"]
+    assert cli.main(args) == 0, capsys.readouterr().err
+    assert "1 runs, 0 finished before, 1 ok" in capsys.readouterr().out
+    assert not ray.is_initialized()  # the sweep disconnected
+    (row,) = _rows(tmp_path / "out")
+    assert row["status"] == "ok" and row[E] == 1e6 and math.isfinite(row["time_per_step_s"])
 
 
 def _stop_group(process: subprocess.Popen) -> None:
@@ -204,42 +212,10 @@ def test_a_run_that_raises_is_an_error_row(local_ray, tmp_path):
     assert kept == {"beam.usd", "beam_last.png", "beam_frames.png", "beam_summary.json"}
 
 
-def test_a_dead_worker_is_retried_then_lost(local_ray, tmp_path):
-    attempts = str(tmp_path / "attempts.txt")
-
-    def crash_on_three(task):
-        """Exit the worker process abruptly in the run with 3 iterations, after noting the attempt."""
-        if task["row"].get("iterations") == 3:
-            with open(attempts, "a") as f:
-                f.write("attempt\n")
-            os._exit(1)
-        return importlib.import_module("newton_vbd.apps.sweep").execute(task)
-
-    file = _write(
-        tmp_path,
-        """
-        scene = "beam"
-        reference_check = false
-        [settings]
-        frames = 1
-        [grid]
-        iterations = [3, 4]
-        """,
-    )
-    summary = sweep.run_sweep(file, out=tmp_path / "out", workers=2, retries=1, task=crash_on_three)
-    assert (summary["ok"], summary["failed"]) == (1, 1)
-    rows = {r["iterations"]: r for r in _rows(tmp_path / "out")}
-    assert rows[4]["status"] == "ok"
-    assert rows[3]["status"] == "lost" and "WorkerCrashedError" in rows[3]["error"]
-    assert Path(attempts).read_text().count("attempt") == 2  # the first try and one retry
-
-    # A lost run is not finished: the next sweep runs it again (and it dies again).
-    again = sweep.run_sweep(file, out=tmp_path / "out", workers=2, retries=0, task=crash_on_three)
-    assert (again["skipped"], again["failed"]) == (1, 1)
-    assert Path(attempts).read_text().count("attempt") == 3
-
-
 def test_ctrl_c_keeps_the_finished_rows(local_ray, tmp_path, monkeypatch):
+    """Before the dead-worker test: both workers have imported Newton in the tests above, so the run
+    with 4 iterations and the re-run after the cancel take one of them."""
+
     def slow_three(task):
         """The run with 3 iterations outlasts the test (until it is cancelled)."""
         if task["row"].get("iterations") == 3:
@@ -264,6 +240,43 @@ def test_ctrl_c_keeps_the_finished_rows(local_ray, tmp_path, monkeypatch):
     monkeypatch.setattr(sweep.ResultsStore, "add", add)
     again = sweep.run_sweep(file, out=tmp_path / "out", workers=2)
     assert (again["skipped"], again["ok"]) == (1, 1)
+
+
+def test_a_dead_worker_is_retried_then_lost(local_ray, tmp_path):
+    """Last of the Ray tests: the run with 4 iterations is submitted first, to a worker that has imported
+    Newton already, and the crashing run with 3 dies in fresh ones (it crashes before importing anything)."""
+    attempts = str(tmp_path / "attempts.txt")
+
+    def crash_on_three(task):
+        """Exit the worker process abruptly in the run with 3 iterations, after noting the attempt."""
+        if task["row"].get("iterations") == 3:
+            with open(attempts, "a") as f:
+                f.write("attempt\n")
+            os._exit(1)
+        return importlib.import_module("newton_vbd.apps.sweep").execute(task)
+
+    file = _write(
+        tmp_path,
+        """
+        scene = "beam"
+        reference_check = false
+        [settings]
+        frames = 1
+        [grid]
+        iterations = [4, 3]
+        """,
+    )
+    summary = sweep.run_sweep(file, out=tmp_path / "out", workers=2, retries=1, task=crash_on_three)
+    assert (summary["ok"], summary["failed"]) == (1, 1)
+    rows = {r["iterations"]: r for r in _rows(tmp_path / "out")}
+    assert rows[4]["status"] == "ok"
+    assert rows[3]["status"] == "lost" and "WorkerCrashedError" in rows[3]["error"]
+    assert Path(attempts).read_text().count("attempt") == 2  # the first try and one retry
+
+    # A lost run is not finished: the next sweep runs it again (and it dies again).
+    again = sweep.run_sweep(file, out=tmp_path / "out", workers=2, retries=0, task=crash_on_three)
+    assert (again["skipped"], again["failed"]) == (1, 1)
+    assert Path(attempts).read_text().count("attempt") == 3
 
 
 def test_shipped_sweeps_are_valid():
