@@ -11,6 +11,7 @@ keeps a worker which has imported Newton alive for the next one (each fresh work
 
 import faulthandler
 import importlib
+import json
 import math
 import os
 import signal
@@ -65,19 +66,17 @@ def head_node():
         _forget_cluster(port)
 
 
+def _runtime_env() -> dict:
+    """Ray's worker processes compile with the suite's Warp settings too (tests/compile_settings.py), so
+    they load the kernels the suite compiles instead of compiling a -march=native set of their own."""
+    tests_dir = os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])
+    return {"worker_process_setup_hook": "compile_settings.configure", "env_vars": {"PYTHONPATH": tests_dir}}
+
+
 @pytest.fixture(scope="module")
 def local_ray(head_node):
     """This process connected to the module's head node (as a sweep finds Ray already initialized)."""
-    # Ray's worker processes compile with the suite's Warp settings too (tests/compile_settings.py), so
-    # they load the kernels the suite compiles instead of compiling a -march=native set of their own.
-    tests_dir = os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])
-    runtime_env = {"worker_process_setup_hook": "compile_settings.configure", "env_vars": {"PYTHONPATH": tests_dir}}
-    ray.init(
-        address=f"127.0.0.1:{head_node}",
-        log_to_driver=False,
-        logging_level="WARNING",
-        runtime_env=runtime_env,
-    )
+    ray.init(address=f"127.0.0.1:{head_node}", log_to_driver=False, logging_level="WARNING", runtime_env=_runtime_env())
     try:
         yield ray
     finally:
@@ -124,9 +123,11 @@ def _wait_for_port(port: int, timeout: float) -> None:
     raise TimeoutError(f"ray start --head did not listen on port {port} within {timeout} s")
 
 
-def test_sweep_through_the_address_of_a_head_node(head_node, tmp_path, capsys):
+def test_sweep_through_the_address_of_a_head_node(head_node, tmp_path, capsys, monkeypatch):
     """First in this file: it joins the head node before this process connects to it (``local_ray``)."""
     assert not ray.is_initialized()
+    # The CLI's ray.init takes the suite's runtime env the way `ray job submit` hands one to a driver.
+    monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR", json.dumps({"runtime_env": _runtime_env()}))
     file = _write(tmp_path, GRID.replace("[4, 8]", "[4]").replace("[1e5, 1e6]", "[1e6]"))
     args = ["sweep", str(file), "--out", str(tmp_path / "out"), "--address", f"127.0.0.1:{head_node}", "--no-progress"]
     assert cli.main(args) == 0, capsys.readouterr().err
