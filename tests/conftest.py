@@ -1,4 +1,5 @@
-"""Shared test setup: Warp on the CPU (CI has no GPU), quiet, with the suite's compile settings."""
+"""Shared test setup: Warp on the CPU (CI has no GPU), quiet, with the suite's compile settings;
+the ``--dist loadgroup`` scheduler of the README's test command."""
 
 import numpy as np
 import pytest
@@ -18,3 +19,27 @@ def record_property(record_property):
         record_property(name, value.item() if isinstance(value, np.generic) else value)
 
     return record
+
+
+GROUPED_MODULES = ("test_sweep.py",)
+"""Modules whose tests run in one pytest-xdist worker, in file order (``--dist loadgroup``): the
+sweep tests share one Ray head node, and its first test must join it before the others connect."""
+
+
+def pytest_xdist_make_scheduler(config, log):
+    """``--dist loadgroup``: every test its own unit of work but a grouped module's tests together.
+
+    pytest-xdist 3.8 groups ``xdist_group`` tests by a suffix it writes to ``item._nodeid``, which
+    pytest 9 no longer reads (a node's id is ``item._id``): the group's tests were spread over both
+    workers, each starting its own Ray, and ran last. Scopes with more tests are sent first, so the
+    sweep module (about 80 s, most of it in Ray's processes) starts with the run."""
+    if config.getvalue("dist") != "loadgroup":
+        return None
+    from xdist.scheduler import LoadScopeScheduling
+
+    class ModuleGroups(LoadScopeScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            module = nodeid.split("::", 1)[0]
+            return module if module.endswith(GROUPED_MODULES) else nodeid
+
+    return ModuleGroups(config, log)

@@ -34,7 +34,8 @@ TEST_TIMEOUT_S = 300  # a hung Ray fails the test run (with a traceback) instead
 RAY_START_TIMEOUT_S = 60  # `ray start --head` listening on its port
 STOP_GRACE_S = 3  # the head node's processes may exit after SIGTERM (Ray's often do not); then SIGKILL
 
-# One pytest-xdist worker runs this module (--dist loadgroup): its tests share one local Ray.
+# One pytest-xdist worker runs this module in file order (--dist loadgroup: conftest.GROUPED_MODULES;
+# the mark alone no longer groups under pytest 9): its tests share one head node.
 pytestmark = pytest.mark.xdist_group("ray")
 
 
