@@ -21,9 +21,11 @@ def record_property(record_property):
     return record
 
 
-GROUPED_MODULES = ("test_sweep.py",)
+GROUPED_MODULES = ("test_sweep.py", "test_gradients.py")
 """Modules whose tests run in one pytest-xdist worker, in file order (``--dist loadgroup``): the
-sweep tests share one Ray head node, and its first test must join it before the others connect."""
+sweep tests share one Ray head node, and its first test must join it before the others connect;
+the gradient tests share one module fixture per scene (a forward, its backward and the oracle's
+finite differences), which two workers would each compute."""
 
 
 def pytest_xdist_make_scheduler(config, log):
