@@ -12,7 +12,8 @@ recorded. The backward reads the adjoints of the step's outputs, ``state_out.par
 
 θ: xᵗ, vᵗ, f_ext (``state_in.particle_f``), gravity, masses and the element arrays of the model
 (``tet_materials``, ``tri_materials``, ``spring_stiffness``/``spring_damping``/``spring_rest_length``,
-``edge_bending_properties``, rest shapes), each into its ``.grad`` where it has one.
+``edge_bending_properties``, ``edge_rest_angle``), each into its ``.grad`` where it has one. Not the
+rest shapes: ``tet_poses.grad`` gets Dm⁻¹'s explicit use only (the rest volume is derived on the host).
 """
 
 from __future__ import annotations
