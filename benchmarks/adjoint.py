@@ -223,10 +223,14 @@ def main() -> None:
     parser.add_argument("--tolerance", type=float, default=1.0e-5, help="the forward's VBDConfig.tolerance")
     parser.add_argument("--adjoint-tolerance", type=float, default=1.0e-6)
     parser.add_argument("--no-gs", action="store_true", help="skip the Gauss–Seidel comparison")
+    parser.add_argument(
+        "--exact-blocks", choices=("auto", "on", "off"), default="auto", help="VBDConfig.adjoint_exact_blocks"
+    )
     args = parser.parse_args()
     dt = 1.0 / 60.0
     print(
         f"device {args.device}; {args.steps} steps of 1/60 s; tolerances {args.tolerance:g}, {args.adjoint_tolerance:g}"
+        + f"; exact diagonal blocks: {args.exact_blocks}"
     )
     header = (
         "| scene | particles | forward ms/step | taped forward ms/step | backward ms/step | backward / forward "
@@ -234,7 +238,12 @@ def main() -> None:
     )
     print(header)
     print("|---" * (header.count("|") - 1) + "|")
-    config = newton_vbd.VBDConfig(iterations=3000, tolerance=args.tolerance, adjoint_tolerance=args.adjoint_tolerance)
+    config = newton_vbd.VBDConfig(
+        iterations=3000,
+        tolerance=args.tolerance,
+        adjoint_tolerance=args.adjoint_tolerance,
+        adjoint_exact_blocks={"auto": None, "on": True, "off": False}[args.exact_blocks],
+    )
     for name in [s.strip() for s in args.scenes.split(",") if s.strip()]:
         model, collide = SCENES[name](args.device)
         _run.solvers.clear()

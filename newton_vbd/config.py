@@ -253,6 +253,13 @@ class VBDConfig:
     adjoint_max_iterations: int = 2000
     """The most CG iterations of one step's adjoint solve."""
 
+    adjoint_exact_blocks: bool | None = None
+    """Precondition the adjoint solve with H's exact diagonal blocks, measured each backward by
+    3 products per color (``True``), or with the block solve's PSD-approximated ones (``False``).
+    ``None``: exact where the scene has triangles and no contacts (a hanging cloth: 1,067 → 781 CG
+    iterations; a tet's block is exact already; with friction contacts BiCGSTAB needed 54 instead
+    of 21; benchmarks/RESULTS.md)."""
+
     track_convergence: bool = False
     """Record G(x) and ‖∇G(x)‖ after the initial guess and after every iteration of each step
     (device-side); read the last step's record with :meth:`SolverVBD.convergence`. The record
@@ -383,6 +390,10 @@ class VBDConfig:
             raise ValueError(f"VBDConfig.coarse_levels must be an int >= 0, got {levels!r}")
         if not (math.isfinite(self.adjoint_tolerance) and 0.0 < self.adjoint_tolerance < 1.0):
             raise ValueError(f"VBDConfig.adjoint_tolerance must be in (0, 1), got {self.adjoint_tolerance!r}")
+        if self.adjoint_exact_blocks is not None and not isinstance(self.adjoint_exact_blocks, bool):
+            raise ValueError(
+                f"VBDConfig.adjoint_exact_blocks must be None, True or False, got {self.adjoint_exact_blocks!r}"
+            )
         if (
             isinstance(self.adjoint_max_iterations, bool)
             or not isinstance(self.adjoint_max_iterations, int)

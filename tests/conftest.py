@@ -28,6 +28,7 @@ the gradient tests share one module fixture per scene (a forward, its backward a
 finite differences), which two workers would each compute."""
 
 
+@pytest.hookimpl(optionalhook=True)  # an xdist hook: runs with -p no:xdist must not fail on it
 def pytest_xdist_make_scheduler(config, log):
     """``--dist loadgroup``: every test its own unit of work but a grouped module's tests together.
 

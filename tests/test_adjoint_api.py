@@ -95,3 +95,63 @@ def test_adjoint_solve_cut_short_warns():
     tape, loss, _ = _taped(model, solver, steps=1)
     with pytest.warns(RuntimeWarning, match="adjoint_max_iterations=2"):
         tape.backward(loss)
+
+
+def _cloth_model():
+    builder = newton.ModelBuilder()
+    builder.add_cloth_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=4,
+        dim_y=4,
+        cell_x=0.1,
+        cell_y=0.1,
+        mass=0.01,
+        fix_left=True,
+        tri_ke=1.0e3,
+        tri_ka=1.0e3,
+        tri_kd=0.0,
+        edge_ke=1.0e-2,
+        edge_kd=0.0,
+        add_springs=True,
+        spring_ke=10.0,
+        spring_kd=0.0,
+    )
+    newton_vbd.color(builder)
+    return builder.finalize(device="cpu", requires_grad=True)
+
+
+def test_exact_blocks_precondition_the_same_gradient():
+    """The probed exact diagonal blocks (the default for a cloth) are H's: the same gradient as with
+    the block solve's blocks, to the adjoint tolerance, in fewer CG iterations."""
+    results = {}
+    for exact in (None, False):
+        model = _cloth_model()
+        config = newton_vbd.VBDConfig(iterations=300, adjoint_tolerance=1e-7, adjoint_exact_blocks=exact)
+        solver = newton_vbd.SolverVBD(model, config=config)
+        tape, loss, states = _taped(model, solver, steps=1)
+        tape.backward(loss)
+        results[exact] = (
+            type(solver.adjoint.preconditioner).__name__,
+            solver.adjoint.stats["iterations"],
+            np.concatenate([model.tri_materials.grad.numpy().ravel(), states[0].particle_qd.grad.numpy().ravel()]),
+        )
+        if exact is None:  # the probed blocks are H's: compare with single-vertex products
+            adjoint = solver.adjoint
+            probed = adjoint.preconditioner._exact.numpy()
+            rec_like = adjoint._last_record
+            p = wp.zeros(model.particle_count, dtype=wp.vec3)
+            hp = wp.zeros(model.particle_count, dtype=wp.vec3)
+            for i in (5, 12, 24):
+                for k in range(3):
+                    e = np.zeros((model.particle_count, 3), dtype=np.float32)
+                    e[i, k] = 1.0
+                    p.assign(e)
+                    adjoint._hessian_product(rec_like, p, hp)
+                    np.testing.assert_allclose(probed[i][:, k], hp.numpy()[i], rtol=1e-5, atol=1e-6)
+    (kind, its, g), (kind_off, its_off, g_off) = results[None], results[False]
+    assert (kind, kind_off) == ("ExactBlockJacobi", "BlockJacobi")
+    assert its < its_off
+    # Both solves stop at ‖r‖ ≤ 1e-7 ‖b‖, so λ may differ by up to κ·1e-7 (κ ≈ 6e3 for this cloth).
+    np.testing.assert_allclose(g, g_off, rtol=0.0, atol=1e-4 * np.abs(g_off).max())

@@ -25,7 +25,7 @@ import warp as wp
 
 from ..types import MODULE_OPTIONS, is_free
 from .bodies import kinematic_step, slot_motion, surface_velocities
-from .cg import BlockBiCGSTAB, BlockCG, BlockJacobi
+from .cg import BlockBiCGSTAB, BlockCG, BlockJacobi, ExactBlockJacobi
 from .residual import make_residual_kernel, term_names
 
 wp.set_module_options(MODULE_OPTIONS)
@@ -176,7 +176,12 @@ class StepAdjoint:
         contacts = particles.contact_flags
         self.symmetric = not (contacts.shapes or contacts.self_contact)
         self.cg = BlockCG(n, self.device) if self.symmetric else BlockBiCGSTAB(n, self.device)
-        self.preconditioner = BlockJacobi(n, self.device)
+        exact = config.adjoint_exact_blocks
+        if exact is None:  # measured: the membranes' blocks are where the block solve approximates
+            exact = particles.flags.triangles and self.symmetric
+        self.preconditioner = (
+            ExactBlockJacobi(n, self.device, particles.color_groups) if exact else BlockJacobi(n, self.device)
+        )
         self._r = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._block = wp.zeros(n, dtype=wp.mat33, device=self.device)
         self._adj_x = wp.zeros(n, dtype=wp.vec3, device=self.device)
@@ -303,6 +308,7 @@ class StepAdjoint:
         )
 
     def backward(self, rec: _Record) -> None:
+        self._last_record = rec  # for tests and benchmarks that probe H at the last step's x*
         model, dev, n = self.model, self.device, self.model.particle_count
         out, inp = rec.state_out, rec.state_in
         adj_q_out = out.particle_q.grad if out.particle_q.requires_grad else None
