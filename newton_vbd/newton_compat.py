@@ -591,6 +591,12 @@ class Translation(NamedTuple):
     """Resolved values of keywords with no effect that the solver reports under Newton's names."""
 
 
+def _short_repr(value: Any, limit: int = 80) -> str:
+    """``repr(value)``, cut to ``limit`` characters (a filtering map's repr runs to megabytes)."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[: limit - 3]}... ({type(value).__name__}, {len(text)} characters)"
+
+
 def translate(model, kwargs: Mapping[str, Any]) -> Translation:
     """VBDConfig overrides and SolverBase arguments for Newton ``SolverVBD`` keywords ``kwargs``.
 
@@ -606,7 +612,8 @@ def translate(model, kwargs: Mapping[str, Any]) -> Translation:
         entry = TABLE[name]
         if isinstance(entry, Unsupported) and not entry.accepts(value):
             raise ValueError(
-                f"newton_vbd.SolverVBD does not model {name}={value!r}: in Newton's SolverVBD it {entry.does}. "
+                f"newton_vbd.SolverVBD does not model {name}={_short_repr(value)}: in Newton's SolverVBD it "
+                f"{entry.does}. "
                 f"Instead: {entry.alternative}"
             )
         if isinstance(entry, Converts) and entry.convert is not None and entry.convert not in converters:

@@ -329,6 +329,15 @@ def test_unsupported_physics_raises_with_the_alternative(cloth, name, value, say
     assert says in str(error.value)
 
 
+def test_unsupported_value_is_shown_cut_short(cloth):
+    """A large unsupported value (Newton's tests pass filtering maps of thousands of sets) is named,
+    not printed whole."""
+    big = {v: set(range(v, v + 10)) for v in range(0, 6000, 2)}
+    with pytest.raises(ValueError, match=r"filtering_map=\{0: .*\.\.\. \(dict, \d+ characters\): in Newton") as error:
+        newton_vbd.SolverVBD(cloth, particle_external_vertex_contact_filtering_map=big)
+    assert len(str(error.value)) < 600
+
+
 DEPRECATED_KEYWORDS = [
     ({"particle_self_contact_radius": 0.01}, "particle_self_contact_radius is deprecated"),
     ({"particle_self_contact_margin": 0.3}, "margin without particle_self_contact_gap retains its deprecated"),
