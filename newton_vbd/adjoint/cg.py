@@ -325,6 +325,9 @@ class BlockBiCGSTAB:
         for name in names:
             setattr(self, name, wp.zeros(count, dtype=wp.vec3, device=device))
         self.scalars = wp.zeros(4, dtype=wp.float64, device=device)
+        # Identity blocks: "preconditioning" with them selects a vector's free rows.
+        eye = np.tile(np.eye(3, dtype=np.float32), (count, 1, 1))
+        self.identity = wp.array(eye, dtype=wp.mat33, device=device)
         self.iterations = 0
         self.relative_residual = 0.0
 
@@ -338,7 +341,7 @@ class BlockBiCGSTAB:
         """λ with ‖b − Aλ‖ ≤ tolerance ‖b‖ (or after ``max_iterations``); ``apply(p, ap)`` writes A p,
         ``preconditioner`` (set up) applies M⁻¹."""
         n, dev = self.count, self.device
-        identity = _identity_blocks(self)
+        identity = self.identity
 
         def precondition(a, out):  # M⁻¹ a, 0 on fixed rows
             preconditioner.apply(a, out, mass, particle_flags)
@@ -393,12 +396,3 @@ class BlockBiCGSTAB:
                 break
         self.relative_residual = float(np.sqrt(rr / bb))
         return self.lam
-
-
-def _identity_blocks(solver) -> wp.array:
-    """Identity blocks (cached on ``solver``): M = I selects the free rows of a vector."""
-    blocks = getattr(solver, "_identity", None)
-    if blocks is None:
-        eye = np.tile(np.eye(3, dtype=np.float32), (solver.count, 1, 1))
-        blocks = solver._identity = wp.array(eye, dtype=wp.mat33, device=solver.device)
-    return blocks
