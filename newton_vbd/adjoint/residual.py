@@ -7,7 +7,8 @@ functions, :mod:`newton_vbd.particle_solve`), and r_i = 0 at fixed particles. Th
 scales s (1 in use) exist for the tests: a term scaled by 0 drops out of the adjoint.
 
 Warp's adjoint of this kernel is everything the implicit adjoint needs: seeded with v it returns
-(∂r/∂x)ᵀ v = H v in the x slot (H the step's Hessian, symmetric), and (∂r/∂θ)ᵀ v in the slots
+Jᵀ v in the x slot (J = ∂r/∂x: the step's Hessian H without contacts; with them friction's
+normal force λ_c = k_c d(x) is differentiated too and J is not symmetric), and (∂r/∂θ)ᵀ v in the slots
 of xᵗ, vᵗ, gravity, f_ext, the masses and the model's element arrays (which the element structs
 view; their adjoints go to the arrays' ``.grad``). The kernel also writes the vertex's diagonal
 Hessian block of the block solve (inertia + PSD element and contact blocks), the preconditioner.
