@@ -294,7 +294,7 @@ class StepAdjoint:
         )
 
     def _hessian_product(self, rec: _Record, p: wp.array, hp: wp.array) -> None:  # noqa: D417
-        """hp = H p: the x slot of the residual's adjoint seeded with p; every other slot goes to
+        """hp = Jᵀ p (H p without contacts): the x slot of the residual's adjoint seeded with p; every other slot goes to
         scratch and the elements are the detached views, so no ``.grad`` of the model changes."""
         hp.zero_()
         s = self._scratch
