@@ -294,8 +294,8 @@ class StepAdjoint:
         )
 
     def _hessian_product(self, rec: _Record, p: wp.array, hp: wp.array) -> None:  # noqa: D417
-        """hp = Jᵀ p (H p without contacts): the x slot of the residual's adjoint seeded with p; every other slot goes to
-        scratch and the elements are the detached views, so no ``.grad`` of the model changes."""
+        """hp = Jᵀ p (H p without contacts): the x slot of the residual's adjoint seeded with p; every
+        other slot goes to scratch and the elements are the detached views, so no model ``.grad`` changes."""
         hp.zero_()
         s = self._scratch
         self._launch_adjoint(
