@@ -169,27 +169,7 @@ def _gauss_seidel_hvps(solver, model, dt: float, tolerance: float, max_sweeps: i
     rng = np.random.default_rng(1)
     free = model.particle_mass.numpy() > 0.0
     b = rng.standard_normal((n, 3)) * free[:, None]
-    # The diagonal blocks at x*.
-    wp.launch(
-        adjoint.kernel,
-        dim=n,
-        inputs=[
-            model.particle_mass,
-            model.particle_flags,
-            model.particle_world,
-            model.gravity,
-            adjoint._elements_detached,
-            rec.contacts_detached,
-            rec.x_prev,
-            rec.v_prev,
-            rec.f_ext,
-            rec.x,
-            dt,
-            adjoint.scales,
-        ],
-        outputs=[adjoint._r, adjoint._block],
-    )
-    blocks = adjoint._block.numpy().astype(np.float64)
+    blocks = adjoint.diagonal_blocks(rec).numpy().astype(np.float64)
     inv = np.linalg.inv(blocks)
     lam = np.zeros((n, 3))
     p, hp = wp.zeros(n, dtype=wp.vec3, device=model.device), wp.zeros(n, dtype=wp.vec3, device=model.device)

@@ -13,12 +13,24 @@ fall further than the float32 spacing of |x| (measured in ``tests/test_displacem
 import warp as wp
 
 from .config import INITIALIZATIONS
-from .types import MODULE_OPTIONS, is_free
+from .types import MODULE_OPTIONS, is_free, world_gravity
 
 INIT_PREVIOUS, INIT_INERTIA, INIT_INERTIA_ACCELERATION, INIT_ADAPTIVE = range(4)
 INIT_MODE = {name: index for index, name in enumerate(INITIALIZATIONS)}
 
 wp.set_module_options(MODULE_OPTIONS)
+
+
+@wp.func
+def external_acceleration(
+    i: int,
+    mass: wp.array[float],
+    particle_world: wp.array[wp.int32],
+    gravity: wp.array[wp.vec3],
+    f_ext: wp.array[wp.vec3],
+) -> wp.vec3:
+    """a_ext = g_world(i) + f_ext,i / m_i of a free particle (the inertial target's acceleration)."""
+    return world_gravity(particle_world[i], gravity) + f_ext[i] / mass[i]
 
 
 @wp.kernel
@@ -54,10 +66,7 @@ def predict_and_initialize(
         x_out[i] = xt
         displacement_out[i] = wp.vec3(0.0)
         return
-    world = particle_world[i]
-    if world < 0:
-        world = gravity.shape[0] - 1  # the global world's entry is the last (Model.gravity)
-    a_ext = gravity[world] + f_ext[i] / mass[i]
+    a_ext = external_acceleration(i, mass, particle_world, gravity, f_ext)
     inertia = dt * vt
     y = inertia + (dt * dt) * a_ext
     inertia_target_out[i] = xt + y

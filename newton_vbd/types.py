@@ -45,6 +45,14 @@ class ElementFlags(NamedTuple):
 
 
 @wp.func
+def world_gravity(world: int, gravity: wp.array[wp.vec3]) -> wp.vec3:
+    """The gravity of ``world``; world −1 (global) uses the last entry (Newton's ``Model.gravity``)."""
+    if world < 0:
+        return gravity[gravity.shape[0] - 1]
+    return gravity[world]
+
+
+@wp.func
 def is_free(i: int, mass: wp.array[float], flags: wp.array[wp.int32]) -> bool:
     """A particle is simulated when it has mass and its ACTIVE flag is set; others are fixed."""
     return mass[i] > 0.0 and (flags[i] & ParticleFlags.ACTIVE) != 0

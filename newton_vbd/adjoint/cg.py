@@ -299,9 +299,13 @@ class BlockCG:
 
 
 @wp.kernel
-def _dot(a: wp.array[wp.vec3], b: wp.array[wp.vec3], out: wp.array[wp.float64], slot: int):
+def _free_only(mass: wp.array[float], particle_flags: wp.array[wp.int32], a: wp.array[wp.vec3], out: wp.array[wp.vec3]):
+    """out = a on free rows, 0 on fixed ones."""
     i = wp.tid()
-    wp.atomic_add(out, slot, wp.float64(wp.dot(a[i], b[i])))
+    if is_free(i, mass, particle_flags):
+        out[i] = a[i]
+    else:
+        out[i] = wp.vec3(0.0)
 
 
 @wp.kernel
@@ -325,45 +329,44 @@ class BlockBiCGSTAB:
         for name in names:
             setattr(self, name, wp.zeros(count, dtype=wp.vec3, device=device))
         self.scalars = wp.zeros(4, dtype=wp.float64, device=device)
-        # Identity blocks: "preconditioning" with them selects a vector's free rows.
-        eye = np.tile(np.eye(3, dtype=np.float32), (count, 1, 1))
-        self.identity = wp.array(eye, dtype=wp.mat33, device=device)
         self.iterations = 0
         self.relative_residual = 0.0
 
-    def _dots(self, *pairs) -> list[float]:
+    def _dots(self, mass, particle_flags, *pairs) -> list[float]:
+        """aᵀb over the free rows of each pair, read on the host."""
         self.scalars.zero_()
         for slot, (a, b) in enumerate(pairs):
-            wp.launch(_dot, dim=self.count, inputs=[a, b, self.scalars, slot], device=self.device)
+            wp.launch(
+                _dot_free, dim=self.count, inputs=[mass, particle_flags, a, b, slot, self.scalars], device=self.device
+            )
         return [float(v) for v in self.scalars.numpy()[: len(pairs)]]
 
     def solve(self, apply, preconditioner, b, mass, particle_flags, tolerance: float, max_iterations: int):
         """λ with ‖b − Aλ‖ ≤ tolerance ‖b‖ (or after ``max_iterations``); ``apply(p, ap)`` writes A p,
         ``preconditioner`` (set up) applies M⁻¹."""
         n, dev = self.count, self.device
-        identity = self.identity
 
         def precondition(a, out):  # M⁻¹ a, 0 on fixed rows
             preconditioner.apply(a, out, mass, particle_flags)
 
         def masked_apply(a, out):  # A a on the free rows
             apply(a, out)
-            wp.launch(block_jacobi, dim=n, inputs=[mass, particle_flags, identity, out], outputs=[out], device=dev)
+            wp.launch(_free_only, dim=n, inputs=[mass, particle_flags, out], outputs=[out], device=dev)
 
         # r = b on free rows (λ₀ = 0).
-        wp.launch(block_jacobi, dim=n, inputs=[mass, particle_flags, identity, b], outputs=[self.r], device=dev)
+        wp.launch(_free_only, dim=n, inputs=[mass, particle_flags, b], outputs=[self.r], device=dev)
         wp.copy(self.r_hat, self.r)
         self.lam.zero_()
         self.p.zero_()
         self.v.zero_()
-        (bb,) = self._dots((self.r, self.r))
+        (bb,) = self._dots(mass, particle_flags, (self.r, self.r))
         self.iterations, self.relative_residual = 0, 0.0
         if bb == 0.0:
             return self.lam
         rho = alpha = omega = 1.0
         rr = bb
         for k in range(1, max_iterations + 1):
-            (rho_new,) = self._dots((self.r_hat, self.r))
+            (rho_new,) = self._dots(mass, particle_flags, (self.r_hat, self.r))
             if rho_new == 0.0 or omega == 0.0:
                 break
             beta = (rho_new / rho) * (alpha / omega)
@@ -374,23 +377,23 @@ class BlockBiCGSTAB:
             )
             precondition(self.p, self.y)
             masked_apply(self.y, self.v)
-            (rv,) = self._dots((self.r_hat, self.v))
+            (rv,) = self._dots(mass, particle_flags, (self.r_hat, self.v))
             if rv == 0.0:
                 break
             alpha = rho / rv
             wp.launch(_combine, dim=n, inputs=[self.r, -alpha, self.v, 0.0, self.v], outputs=[self.s], device=dev)
             wp.launch(_combine, dim=n, inputs=[self.lam, alpha, self.y, 0.0, self.y], outputs=[self.lam], device=dev)
-            (ss,) = self._dots((self.s, self.s))
+            (ss,) = self._dots(mass, particle_flags, (self.s, self.s))
             if ss <= tolerance * tolerance * bb:
                 self.iterations, rr = k, ss
                 break
             precondition(self.s, self.z)
             masked_apply(self.z, self.t)
-            ts, tt = self._dots((self.t, self.s), (self.t, self.t))
+            ts, tt = self._dots(mass, particle_flags, (self.t, self.s), (self.t, self.t))
             omega = ts / tt if tt > 0.0 else 0.0
             wp.launch(_combine, dim=n, inputs=[self.lam, omega, self.z, 0.0, self.z], outputs=[self.lam], device=dev)
             wp.launch(_combine, dim=n, inputs=[self.s, -omega, self.t, 0.0, self.t], outputs=[self.r], device=dev)
-            (rr,) = self._dots((self.r, self.r))
+            (rr,) = self._dots(mass, particle_flags, (self.r, self.r))
             self.iterations = k
             if rr <= tolerance * tolerance * bb or not np.isfinite(rr):
                 break

@@ -19,6 +19,7 @@ import functools
 import warp as wp
 
 from ..energies import ElementKind
+from ..integrate import external_acceleration
 from ..particle_solve import _kind_force_hessian, make_vertex_contact_force_hessian, scene_kinds
 from ..types import MODULE_OPTIONS, ContactData, ContactFlags, ElementFlags, Elements, is_free
 
@@ -106,12 +107,9 @@ def make_residual_kernel(flags: ElementFlags, contacts: ContactFlags):
             r_out[i] = wp.vec3(0.0)
             block_out[i] = wp.identity(n=3, dtype=float)
             return
-        world = particle_world[i]
-        if world < 0:
-            world = gravity.shape[0] - 1  # the global world's entry is the last (Model.gravity)
         stiffness = mass[i] / (dt * dt)
         # x − y as (x − xᵗ) − (y − xᵗ): the block solve's displacement form (same derivatives).
-        target = dt * v_prev[i] + (dt * dt) * (gravity[world] + f_ext[i] / mass[i])
+        target = dt * v_prev[i] + (dt * dt) * external_acceleration(i, mass, particle_world, gravity, f_ext)
         f, h = forces(i, x, x_prev, elements, dt, scales, wp.vec3(0.0), wp.mat33(0.0))
         if wp.static(has_contacts):
             f_c, h_c = contact_force_hessian(i, x, x_prev, contact_data, dt)

@@ -266,26 +266,40 @@ class StepAdjoint:
 
     # ---------------------------------------------------------------- backward
 
-    def _launch_adjoint(self, rec: _Record, elements, contacts, adj_r, adj_inputs) -> None:
-        """The residual kernel's adjoint seeded with adj_r; the structs' array adjoints go to their ``.grad``."""
+    def _residual_inputs(self, rec: _Record, elements, contacts) -> list:
         model = self.model
+        return [
+            model.particle_mass,
+            model.particle_flags,
+            model.particle_world,
+            model.gravity,
+            elements,
+            contacts,
+            rec.x_prev,
+            rec.v_prev,
+            rec.f_ext,
+            rec.x,
+            rec.dt,
+            self.scales,
+        ]
+
+    def diagonal_blocks(self, rec: _Record) -> wp.array:
+        """The block solve's diagonal blocks at the record's x* (the residual kernel's forward pass)."""
         wp.launch(
             self.kernel,
-            dim=model.particle_count,
-            inputs=[
-                model.particle_mass,
-                model.particle_flags,
-                model.particle_world,
-                model.gravity,
-                elements,
-                contacts,
-                rec.x_prev,
-                rec.v_prev,
-                rec.f_ext,
-                rec.x,
-                rec.dt,
-                self.scales,
-            ],
+            dim=self.model.particle_count,
+            inputs=self._residual_inputs(rec, self._elements_detached, rec.contacts_detached),
+            outputs=[self._r, self._block],
+            device=self.device,
+        )
+        return self._block
+
+    def _launch_adjoint(self, rec: _Record, elements, contacts, adj_r, adj_inputs) -> None:
+        """The residual kernel's adjoint seeded with adj_r; the structs' array adjoints go to their ``.grad``."""
+        wp.launch(
+            self.kernel,
+            dim=self.model.particle_count,
+            inputs=self._residual_inputs(rec, elements, contacts),
             outputs=[self._r, self._block],
             adj_inputs=adj_inputs,
             adj_outputs=[adj_r, self._zero_blocks],
@@ -331,29 +345,9 @@ class StepAdjoint:
         )
         # The element views without gradients, of the arrays the model holds now (tearing, model edits).
         self._elements_detached = _detached(self.particles.elements)
-        # The diagonal blocks at x* (the forward pass of the residual kernel).
-        wp.launch(
-            self.kernel,
-            dim=n,
-            inputs=[
-                model.particle_mass,
-                model.particle_flags,
-                model.particle_world,
-                model.gravity,
-                self._elements_detached,
-                rec.contacts_detached,
-                rec.x_prev,
-                rec.v_prev,
-                rec.f_ext,
-                rec.x,
-                rec.dt,
-                self.scales,
-            ],
-            outputs=[self._r, self._block],
-            device=dev,
-        )
+        block = self.diagonal_blocks(rec)
         hessian_product = lambda p, hp: self._hessian_product(rec, p, hp)  # noqa: E731
-        self.preconditioner.setup(self._block, model.particle_mass, model.particle_flags, hessian_product)
+        self.preconditioner.setup(block, model.particle_mass, model.particle_flags, hessian_product)
         lam = self.cg.solve(
             hessian_product,
             self.preconditioner,

@@ -16,7 +16,7 @@ import warp as wp
 from newton import BodyFlags, Model
 
 from ..config import INITIALIZATIONS
-from ..types import BodyCoupling
+from ..types import BodyCoupling, world_gravity
 from .contacts import RigidContactData, contact_block
 from .joints import JointData, joint_block
 from .math import body_com_world, quat_exp, quat_log, solve_block6, world_inertia
@@ -123,11 +123,8 @@ def predict_bodies(
         target_rot_out[b] = q_kin
         body_q_out[b] = _pose_from_com(c_kin, q_kin, com)
         return
-    world = bodies.world[b]
-    if world < 0:
-        world = gravity.shape[0] - 1  # the global world's entry is the last (Model.gravity)
     m = bodies.mass[b]
-    a_ext = gravity[world] + wp.spatial_top(body_f[b]) / m
+    a_ext = world_gravity(bodies.world[b], gravity) + wp.spatial_top(body_f[b]) / m
     # Free rotation conserving the world angular momentum L = I(q) ω over the step.
     momentum = world_inertia(q, bodies.inertia[b]) * omega
     w_free = omega
