@@ -45,6 +45,15 @@ class RigidConfig:
     rotations φ (FIXED: all of φ; REVOLUTE: the part of φ off the hinge axis; BALL: none),
     before the cap of ``joint_stiffness_cap``."""
 
+    joint_linear_damping: float = 0.0
+    """c_lin [N·s/m] of the joints' linear damper c_lin/(2h) ‖C_lin − C_lin,t‖² on the locked linear
+    residual C_lin (the anchor separation off the free axes; C_t at the step start): implicit
+    Euler's damper −c_lin Ċ_lin, not capped (Newton's ``rigid_joint_linear_kd``). 0: undamped."""
+
+    joint_angular_damping: float = 0.0
+    """c_ang [N·m·s/rad] of the same damper on the locked angular residual (Newton's
+    ``rigid_joint_angular_kd``). Neither acts on DISTANCE or ROD joints (ROD: its own material)."""
+
     joint_stiffness_cap: float = 20.0
     """κ > 0: each step a joint acts with k in series with κ m_eff/h² in every direction,
     K = (I/k + h²/κ · W)⁻¹, W the Delassus operator (inverse effective mass) of its anchors
@@ -108,6 +117,8 @@ class RigidConfig:
             "joint_linear_stiffness",
             "joint_angular_stiffness",
             "joint_stiffness_cap",
+            "joint_linear_damping",
+            "joint_angular_damping",
             "joint_penalty_growth_linear",
             "joint_penalty_growth_angular",
             "contact_stiffness",
@@ -119,6 +130,8 @@ class RigidConfig:
         for name in (
             "joint_linear_stiffness",
             "joint_angular_stiffness",
+            "joint_linear_damping",
+            "joint_angular_damping",
             "joint_penalty_growth_linear",
             "joint_penalty_growth_angular",
         ):

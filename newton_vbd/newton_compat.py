@@ -269,21 +269,21 @@ def _joint_stiffness(newton_name: str, ours: str):
     return convert
 
 
-def _no_joint_damping(newton_name: str):
+def _joint_damping(newton_name: str, ours: str):
+    """Newton's structural joint damping [N·s/m or N·m·s/rad]: ``None`` reads the scene (checked by
+    :func:`_scene_keywords`); an explicit negative value is clamped to 0 and a non-finite one raises,
+    as in Newton's SolverVBD."""
+
     def convert(given, model) -> dict:
         value = given[newton_name]
-        scene = value is None
-        value = _scene_value(model, newton_name) if scene else value
-        if value is not None and math.isnan(value):
-            raise ValueError(f"{newton_name} must be finite and >= 0 (< 0 is clamped to 0), got {value}")
-        if value is not None and value > 0.0:
-            where = f"the scene (model.vbd.{newton_name})" if scene else newton_name
-            raise ValueError(
-                f"{where} = {value}: Newton's SolverVBD damps its structural joint rows with this absolute damping; "
-                "newton_vbd's joints are undamped stiff potentials (implicit Euler dissipates their high "
-                "frequencies). Remove the damping, or use newton.solvers.SolverVBD"
-            )
-        return {}
+        if value is None:
+            value = _scene_value(model, newton_name)
+            if value is None:
+                return {}
+        value = float(value)
+        if not math.isfinite(value):
+            raise ValueError(f"{newton_name} must be finite (a negative value is clamped to 0), got {value}")
+        return {"rigid": {ours: max(0.0, value)}}
 
     return convert
 
@@ -446,14 +446,15 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
     "rigid_joint_linear_k_start": NoEffect(_AVBD),
     "rigid_joint_angular_k_start": NoEffect(_AVBD),
     "rigid_joint_linear_kd": Converts(
-        "",
-        _no_joint_damping("rigid_joint_linear_kd"),
-        "0 or None (also from the scene) accepted; > 0 raises (no joint damping)",
+        "rigid.joint_linear_damping",
+        _joint_damping("rigid_joint_linear_kd", "joint_linear_damping"),
+        "same meaning [N·s/m]: implicit Euler's damper on the locked linear residual (not DISTANCE, ROD); "
+        "< 0 clamped to 0; None: scene, else ours (0)",
     ),
     "rigid_joint_angular_kd": Converts(
-        "",
-        _no_joint_damping("rigid_joint_angular_kd"),
-        "0 or None (also from the scene) accepted; > 0 raises (no joint damping)",
+        "rigid.joint_angular_damping",
+        _joint_damping("rigid_joint_angular_kd", "joint_angular_damping"),
+        "same meaning [N·m·s/rad], on the locked angular residual; < 0 clamped to 0; None: scene, else ours (0)",
     ),
     # ---- tendons (validate_model rejects models with tendons)
     "tendon_max_sweeps": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
@@ -672,8 +673,8 @@ NEWTON_ATTRIBUTES = {
     "max_solver_iterations": "read: iterations=None takes it (newton:maxSolverIterations)",
     "rigid_joint_linear_ke": "read: rigid_joint_linear_ke=None takes it",
     "rigid_joint_angular_ke": "read: rigid_joint_angular_ke=None takes it",
-    "rigid_joint_linear_kd": "read: > 0 raises like the keyword (no joint damping)",
-    "rigid_joint_angular_kd": "read: > 0 raises like the keyword (no joint damping)",
+    "rigid_joint_linear_kd": "read: rigid_joint_linear_kd=None takes it",
+    "rigid_joint_angular_kd": "read: rigid_joint_angular_kd=None takes it",
     "rigid_contact_history": "no effect, like the keyword (reported as SolverVBD.rigid_contact_history)",
     "joint_is_hard": "no effect: every joint carries augmented-Lagrangian multipliers (RigidConfig)",
     "dahl_eps_max": "read: Dahl friction of ROD joints, σ_max = ε_max × the bend/twist stiffness",

@@ -200,13 +200,13 @@ class SolverVBD(SolverBase, CouplingInterface):
 
     @property
     def rigid_joint_linear_kd(self) -> float:
-        """0: newton_vbd's joints are undamped (Newton's name; a positive value raises at construction)."""
-        return 0.0
+        """Joint linear damping [N·s/m] (``RigidConfig.joint_linear_damping``), under Newton's name."""
+        return self.config.rigid.joint_linear_damping
 
     @property
     def rigid_joint_angular_kd(self) -> float:
-        """0: newton_vbd's joints are undamped (Newton's name; a positive value raises at construction)."""
-        return 0.0
+        """Joint angular damping [N·m·s/rad] (``RigidConfig.joint_angular_damping``), under Newton's name."""
+        return self.config.rigid.joint_angular_damping
 
     @property
     def joint_sigma_prev(self) -> wp.array | None:

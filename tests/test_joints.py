@@ -436,9 +436,10 @@ def _oracle_energy(case, frames, com, poses, start, targets):
         else:
             s = np.dot(R_p @ axes[index], d)
         moved = _wrap(s - start[r]) if angular else s - start[r]
-        if s < lower or s > upper:
-            outside = s - np.clip(s, lower, upper)
-            energy += 0.5 * lke * outside**2 + 0.5 * lkd / DT * moved**2
+        if lke > 0.0:  # the nearest bound's row, pushing into its side only (μ = 0, ρ → ∞ without the cap)
+            sigma, bound = (-1.0, lower) if s - lower <= upper - s else (1.0, upper)
+            force = lke * (s - bound) + lkd / DT * moved
+            energy += max(sigma * force, 0.0) ** 2 / (2.0 * (lke + lkd / DT))
         if mode in (JointTargetMode.POSITION, JointTargetMode.POSITION_VELOCITY):
             error = _wrap(s - targets[r, 0]) if angular else s - targets[r, 0]
             energy += 0.5 * ke * error**2
@@ -598,6 +599,7 @@ G = 9.81
 CLOSED_FORM_RTOL = 0.01  # the issue's bound on the slide against implicit Euler's closed form
 LIMIT_TOLERANCE = 2.0e-3  # [m] rest at the limit: penetration m a / limit_ke ≈ 5e-5 m, plus the joint sag
 DRIVE_RTOL = 0.01  # of the target, after ~10 time constants of a critically damped drive
+LIMIT_EQUILIBRIUM_ATOL = 1.0e-6  # [m] ~16 float32 ulps of a 1 m coordinate
 
 
 def _slider(theta, upper, limit_ke=1.0e5):
@@ -620,10 +622,13 @@ def _slider(theta, upper, limit_ke=1.0e5):
     return b.finalize("cpu"), np.array(axis)
 
 
-def test_slider_follows_implicit_euler_and_stops_at_limit(record_property):
-    """Frictionless slide down a 30° rail: x_N = a h² N(N+1)/2 (a = g sin θ) until the limit at 1 m holds it."""
+@pytest.mark.parametrize("limit_ke", [1.0e5, 1.0e12])
+def test_slider_follows_implicit_euler_and_stops_at_limit(limit_ke, record_property):
+    """Frictionless slide down a 30° rail: x_N = a h² N(N+1)/2 (a = g sin θ) until the limit at 1 m holds
+    it at its material equilibrium 1 m + m a/ke (the limit's multiplier carries the load, so a limit of
+    ke = 1e12 N/m holds too)."""
     theta, h, limit = np.radians(30.0), 1.0 / 60.0, 1.0
-    model, axis = _slider(theta, limit)
+    model, axis = _slider(theta, limit, limit_ke)
     system = RigidSystem(model)
     s0, s1 = model.state(), model.state()
     start = s0.body_q.numpy()[0, :3].astype(np.float64)
@@ -644,6 +649,7 @@ def test_slider_follows_implicit_euler_and_stops_at_limit(record_property):
     assert error < CLOSED_FORM_RTOL
     assert np.abs(rest - limit).max() < LIMIT_TOLERANCE
     assert np.abs(np.diff(rest)).max() < 1e-4  # at rest, not bouncing
+    np.testing.assert_allclose(rest, limit + G * np.sin(theta) / limit_ke, atol=LIMIT_EQUILIBRIUM_ATOL)
 
 
 @pytest.mark.parametrize("kind", ["prismatic", "revolute"])
@@ -770,6 +776,221 @@ def test_joint_f_accelerates_its_coordinate(kind):
     newton.eval_ik(model, s0, s0.joint_q, s0.joint_qd)
     expected = np.array(expected) * steps * h
     np.testing.assert_allclose(s0.joint_qd.numpy(), expected, atol=JOINT_F_RTOL * np.abs(expected).max())
+
+
+def test_drive_target_beyond_the_limit_is_clamped_to_it(record_property):
+    """A position drive aimed past its axis's limit pulls to the limit (Newton's compliant path clamps the
+    target into the limits): the slider rests at the limit, not at the drive–limit balance
+    (ke_d t + ke_l u)/(ke_d + ke_l) = 0.203 m."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    body = b.add_link(mass=1.0, inertia=wp.mat33(*np.diag([0.01, 0.01, 0.01]).flatten()))
+    gains = dict(target_ke=100.0, target_kd=20.0)  # critical damping of 1 kg
+    joint = b.add_joint_prismatic(
+        -1, body, axis=(1.0, 0.0, 0.0), limit_lower=-0.2, limit_upper=0.2, limit_ke=1.0e4, limit_kd=1.0, **gains
+    )
+    b.add_articulation([joint])
+    model = b.finalize("cpu")
+    system = RigidSystem(model)
+    control = model.control()
+    control.joint_target_q.assign(np.array([0.5], np.float32))
+    s0, s1 = model.state(), model.state()
+    for _ in range(120):  # 2 s = 20 time constants
+        system.step(s0, s1, None, 1.0 / 60.0, 10, control)
+        s0, s1 = s1, s0
+    rest = float(s0.body_q.numpy()[0, 0])
+    record_property("rest_m", rest)
+    assert rest == pytest.approx(0.2, abs=LIMIT_EQUILIBRIUM_ATOL)
+
+
+# ------------------------------------------------------------------ multi-turn hinges
+
+WINDING_ATOL = 1.0e-4  # [rad] at rest after 2 s: the drive's or limit's equilibrium, float32 angles ~5e-7
+
+
+def _z_angles(body_q, angles):
+    """Accumulated rotation angles about z (each step's increment taken the short way), the oracle of
+    a coordinate that keeps its turns."""
+    samples = 2.0 * np.arctan2(body_q[:, 5], body_q[:, 6]).astype(np.float64)
+    return angles + _wrap(samples - angles)
+
+
+def test_hinge_limits_and_drive_beyond_a_turn(record_property):
+    """REVOLUTE coordinates keep their turns (Newton's joint_q): a torque ±τ winds one hinge onto its
+    limit at 7 rad or −8 rad (beyond ±2π), where it rests at the limit + τ/ke; a position drive turns
+    another to ∓(2π + 1) the long way round. ``reset_history`` between the two (the bodies back at
+    θ = 0) restarts the winding from joint_q."""
+    inertia, tau, limit_ke, drive_ke = 0.1, 1.0, 1.0e3, 20.0  # [kg·m²], [N·m], [N·m/rad], [N·m/rad]
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    for i in range(2):
+        body = b.add_link(
+            xform=wp.transform(wp.vec3(float(i), 0.0, 0.0), wp.quat_identity()),
+            mass=1.0,
+            inertia=wp.mat33(*(inertia * np.eye(3)).flatten()),
+        )
+        axis = dict(parent_xform=wp.transform(wp.vec3(float(i), 0.0, 0.0), wp.quat_identity()), axis=(0.0, 0.0, 1.0))
+        if i == 0:
+            joint = b.add_joint_revolute(
+                -1, body, limit_lower=-8.0, limit_upper=7.0, limit_ke=limit_ke, limit_kd=10.0, **axis
+            )
+        else:  # critically damped
+            joint = b.add_joint_revolute(
+                -1, body, target_ke=drive_ke, target_kd=2.0 * np.sqrt(drive_ke * inertia), **axis
+            )
+        b.add_articulation([joint])
+    model = b.finalize("cpu")
+    system = RigidSystem(model)
+    control = model.control()
+    s0, s1 = model.state(), model.state()
+    reached = []
+    for sign in (1.0, -1.0):
+        control.joint_f.assign(np.array([sign * tau, 0.0], np.float32))
+        control.joint_target_q.assign(np.array([0.0, -sign * (2.0 * np.pi + 1.0)], np.float32))
+        system.reset_history(state=s0, copy_q=True, copy_qd=True)
+        angles = np.zeros(2)
+        for _ in range(120):  # 2 s; at most ~0.6 rad per step
+            system.step(s0, s1, None, 1.0 / 60.0, 10, control)
+            s0, s1 = s1, s0
+            angles = _z_angles(s0.body_q.numpy(), angles)
+        reached.append(angles.tolist())
+    record_property("reached", reached)
+    print(f"hinges: {reached} rad (limits 7, -8 + τ/ke; drive ∓(2π + 1))")
+    expected = [[7.0 + tau / limit_ke, -2.0 * np.pi - 1.0], [-8.0 - tau / limit_ke, 2.0 * np.pi + 1.0]]
+    np.testing.assert_allclose(reached, expected, atol=WINDING_ATOL)
+
+
+# ------------------------------------------------------------------ structural damping
+
+C_LIN, C_ANG = 50.0, 5.0  # [N·s/m], [N·m·s/rad]: c/h = 3000, 300, comparable to K_LIN, K_ANG
+DAMPED = RigidConfig(
+    joint_linear_stiffness=0.0,
+    joint_angular_stiffness=0.0,
+    joint_stiffness_cap=1.0e30,
+    joint_linear_damping=C_LIN,
+    joint_angular_damping=C_ANG,
+)
+DAMPED_CASES = [  # (case, its locked angular residual: "weld", "hinge", "universal" or None)
+    (Case("ball", lambda b, p, c, xp, xc: b.add_joint_ball(p, c, parent_xform=xp, child_xform=xc)), None),
+    (
+        Case(
+            "revolute",
+            lambda b, p, c, xp, xc: b.add_joint_revolute(p, c, parent_xform=xp, child_xform=xc, axis=tuple(AX_V)),
+            ang=[AX_V],
+        ),
+        "hinge",
+    ),
+    (Case("fixed", lambda b, p, c, xp, xc: b.add_joint_fixed(p, c, parent_xform=xp, child_xform=xc)), "weld"),
+    (CASES[0], "weld"),  # prismatic
+    (CASES[2], "hinge"),  # d6_hinge
+    (CASES[3], "universal"),  # d6_universal_slider
+]
+
+
+def _locked_residuals(case, locked, frames, poses):
+    """(C_lin, C_ang) of joints.locked_residual in float64: P d, and the weld's ½ Σ R_p e_i × R_c e_i,
+    the hinge's R_p a × R_c a or the universal's (R_p a₀ · R_c a₁, 0, 0)."""
+    F_p = _compose((poses[0, :3], poses[0, 3:]), frames[0])
+    F_c = _compose((poses[1, :3], poses[1, 3:]), frames[1])
+    R_p, R_c = _rot(F_p[1]), _rot(F_c[1])
+    P = np.eye(3) - sum((np.outer(R_p @ u, R_p @ u) for u in case.lin), np.zeros((3, 3)))
+    C_ang = np.zeros(3)
+    if locked == "weld":
+        C_ang = 0.5 * sum(np.cross(R_p[:, i], R_c[:, i]) for i in range(3))
+    elif locked == "hinge":
+        C_ang = np.cross(R_p @ case.ang[0], R_c @ case.ang[0])
+    elif locked == "universal":
+        C_ang[0] = np.dot(R_p @ case.ang[0], R_c @ case.ang[1])
+    return P @ (F_c[0] - F_p[0]), C_ang
+
+
+@pytest.mark.parametrize(("case", "locked"), DAMPED_CASES, ids=[c.name for c, _ in DAMPED_CASES])
+def test_structural_damper_is_minus_gradient(case, locked):
+    """The joint damper c/(2h) ‖C − C_t‖² on the locked residuals (C_t at a violated step start, no
+    stiffness): f, τ = −∂E off the start, and the Gauss–Newton block the FD Hessian at it (exact there)."""
+    rng = np.random.default_rng(3)
+    model, frames = _build(case, rng)
+    system = RigidSystem(model, DAMPED)
+    start = model.body_q.numpy().astype(np.float64)  # random poses: the joint is violated
+    system._prepare_joints(model.body_q, None, DT)
+    com = model.body_com.numpy().astype(np.float64)
+    C_t = _locked_residuals(case, locked, frames, start)
+
+    def energy(poses):
+        C = _locked_residuals(case, locked, frames, poses)
+        return sum(0.5 * c / DT * np.sum((C[i] - C_t[i]) ** 2) for i, c in enumerate((C_LIN, C_ANG)))
+
+    for _ in range(2):
+        poses = _perturbed(start, com, 1, rng.normal(0.0, 0.05, 6))
+        wrench, _ = _kernel_blocks(system, poses)
+        for body in range(2):
+            expected = -_fd_gradient(energy, poses, com, body)
+            scale = np.abs(expected).max()
+            assert scale > 1.0  # the damper acts
+            np.testing.assert_allclose(wrench[body], expected, atol=FORCE_RTOL * scale, err_msg=f"{case.name} {body}")
+    wrench, hessian = _kernel_blocks(system, start)
+    assert np.abs(wrench).max() < 1e-3 * C_LIN  # no motion, no force
+    for body in range(2):
+        expected = _fd_hessian(energy, start, com, body, FD_STEP_HESSIAN)
+        scale = np.abs(expected).max()
+        np.testing.assert_allclose(hessian[body], expected, atol=HESSIAN_RTOL * scale, err_msg=f"{case.name} {body}")
+
+
+DECAY_RTOL = 1.0e-4  # float32 poses: a step's motion of ~5 mm or ~30 mrad to ~6e-8 absolute
+
+
+def test_structural_damper_decays_like_implicit_euler(record_property):
+    """Bodies held only by joint dampers (stiffness 0, no gravity): a BALL's linear damper slows a sliding
+    body as implicit Euler does, v_{n+1} = v_n / (1 + c h/m), and a FIXED joint's angular damper a
+    spinning one as the float64 minimizer of I/(2h²)(θ − θ_n − h ω_n)² + c/(2h)(sin θ − sin θ_n)² (its
+    locked residual about the spin axis is sin θ)."""
+    mass, inertia, v0, w0 = 2.0, 0.1, 0.3, 2.0  # [kg], [kg·m²], [m/s], [rad/s]
+    c_lin, c_ang, h, steps = 6.0, 0.2, 1.0 / 60.0, 30
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    slider = b.add_link(mass=mass, inertia=wp.mat33(*(inertia * np.eye(3)).flatten()))
+    spinner = b.add_link(
+        xform=wp.transform(wp.vec3(1.0, 0.0, 0.0), wp.quat_identity()),
+        mass=mass,
+        inertia=wp.mat33(*(inertia * np.eye(3)).flatten()),
+    )
+    b.add_articulation([b.add_joint_ball(-1, slider)])
+    b.add_articulation(
+        [b.add_joint_fixed(-1, spinner, parent_xform=wp.transform(wp.vec3(1.0, 0.0, 0.0), wp.quat_identity()))]
+    )
+    model = b.finalize("cpu")
+    config = RigidConfig(
+        joint_linear_stiffness=0.0,
+        joint_angular_stiffness=0.0,
+        joint_linear_damping=c_lin,
+        joint_angular_damping=c_ang,
+    )
+    system = RigidSystem(model, config)
+    s0, s1 = model.state(), model.state()
+    s0.body_qd.assign(np.array([[0.0, v0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, w0]], np.float32))
+    v, w = [], []
+    for _ in range(steps):
+        system.step(s0, s1, None, h, 10)
+        s0, s1 = s1, s0
+        qd = s0.body_qd.numpy().astype(np.float64)
+        v.append(qd[0, 1])
+        w.append(qd[1, 5])
+    expected_v = v0 / (1.0 + c_lin * h / mass) ** np.arange(1, steps + 1)
+    theta, omega, expected_w = 0.0, w0, []
+    for _ in range(steps):
+        x = theta + h * omega  # Newton's method on the step's 1-D objective, float64
+        for _ in range(50):
+            g = inertia / h**2 * (x - theta - h * omega) + c_ang / h * (np.sin(x) - np.sin(theta)) * np.cos(x)
+            H = inertia / h**2 + c_ang / h * (np.cos(x) ** 2 - (np.sin(x) - np.sin(theta)) * np.sin(x))
+            x -= g / H
+        theta, omega = x, (x - theta) / h
+        expected_w.append(omega)
+    record_property("v_final", v[-1])
+    record_property("w_final", w[-1])
+    print(
+        f"damped: v {v[-1]:.6f} m/s (closed form {expected_v[-1]:.6f}), "
+        f"ω {w[-1]:.6f} rad/s (oracle {expected_w[-1]:.6f})"
+    )
+    assert expected_v[-1] < 0.5 * v0 and expected_w[-1] < 0.5 * w0  # the dampers acted
+    np.testing.assert_allclose(v, expected_v, rtol=DECAY_RTOL)
+    np.testing.assert_allclose(w, expected_w, rtol=DECAY_RTOL)
 
 
 # ------------------------------------------------------------------ stiff joints under load

@@ -169,9 +169,15 @@ def test_joint_stiffness_and_damping():
     assert newton_compat.translate(_Model(rigid_joint_linear_ke=5e4), {"rigid_joint_linear_ke": None}).overrides == {
         "rigid": {"joint_linear_stiffness": 5e4}
     }
-    assert overrides(rigid_joint_linear_kd=0.0, rigid_joint_angular_kd=-1.0) == {}  # Newton clamps < 0 to 0
-    with pytest.raises(ValueError, match="model.vbd.rigid_joint_angular_kd"):
-        newton_compat.translate(_Model(rigid_joint_angular_kd=2.0), {"rigid_joint_angular_kd": None})
+    assert overrides(rigid_joint_linear_kd=3.0, rigid_joint_angular_kd=-1.0) == {  # Newton clamps < 0 to 0
+        "rigid": {"joint_linear_damping": 3.0, "joint_angular_damping": 0.0}
+    }
+    assert newton_compat.translate(_Model(rigid_joint_angular_kd=2.0), {"rigid_joint_angular_kd": None}).overrides == {
+        "rigid": {"joint_angular_damping": 2.0}
+    }
+    for bad in (math.inf, math.nan):
+        with pytest.raises(ValueError, match="rigid_joint_linear_kd must be finite"):
+            overrides(rigid_joint_linear_kd=bad)
 
 
 def test_omitted_keywords_read_authored_scene_values():
@@ -192,8 +198,7 @@ def test_omitted_keywords_read_authored_scene_values():
         assert split(_Model(rigid_joint_angular_ke=bad), {"rigid_joint_angular_ke": 2.0}).overrides == {
             "rigid": {"joint_angular_stiffness": 2.0}
         }
-    with pytest.raises(ValueError, match="model.vbd.rigid_joint_linear_kd"):
-        split(_Model(rigid_joint_linear_kd=14.0), {})  # authored damping: no joint damping here
+    assert split(_Model(rigid_joint_linear_kd=14.0), {}).overrides == {"rigid": {"joint_linear_damping": 14.0}}
 
 
 def test_contact_history_resolved_as_newton_does():

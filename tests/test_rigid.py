@@ -5,6 +5,7 @@ Scenes run at 60 Hz frames with a few substeps, collision detection once per fra
 Newton's CollisionPipeline, and the rigid phases driven by ``RigidSystem.step``.
 """
 
+import math
 import time
 
 import newton
@@ -505,6 +506,9 @@ def test_bad_bodies_and_config_raise():
         RigidSystem(_box_scene([(0, 0, BOX)]), friction_epsilon=0.0)
     with pytest.raises(ValueError, match="joint_linear_stiffness"):
         RigidConfig(joint_linear_stiffness=-1.0)
+    for name, bad in (("joint_linear_damping", -1.0), ("joint_angular_damping", math.nan)):
+        with pytest.raises(ValueError, match=f"RigidConfig.{name}"):
+            RigidConfig(**{name: bad})
     with pytest.raises(ValueError, match="unknown RigidConfig field"):
         RigidConfig().replace(stiffness=1.0)
     with pytest.raises(ValueError, match="initialization"):

@@ -5,17 +5,36 @@ An axis of a PRISMATIC, REVOLUTE or D6 joint with a finite limit (``joint_limit_
 or a passive spring (``joint_stiffness``, ``joint_damping`` about ``joint_rest_q``) adds, with s_t
 its coordinate at the step start, s* and v* the targets of ``Control`` this step:
 
-    e_limit   = ½ ke (s − clamp(s, lower, upper))² + kd/(2h) (s − s_t)²   (the second only while outside)
+    e_limit   = max(0, σ F)² / (2k),  F = k e + a μ                        (the nearest bound's row)
     e_drive   = ½ ke (s − s*)² + kd/(2h) (s − s_t − h v*)²                 (no ke term in VELOCITY mode)
     e_passive = ½ k (s − s_rest)² + d/(2h) (s − s_t)²
 
 kd/(2h)(s − s_t − h v*)² is implicit Euler's damper: its force −kd (ṡ − v*) with ṡ = (s − s_t)/h.
+A limited axis's position target s* is clamped into [lower, upper] (as Newton's compliant path
+does), so a drive aimed past its limit pulls to the limit instead of pressing into it.
+
+The limit is a one-sided row with a multiplier μ (Newton's compliant augmented Lagrangian): b the
+nearer bound (σ = +1 upper, −1 lower), e = (ke (s − b) + kd (s − s_t)/h)/K its residual,
+K = ke + kd/h, ρ = κ/(h² w) with w = ∂s M⁻¹ ∂sᵀ the axis's inverse inertia (κ =
+:data:`LIMIT_SUPPORT_SCALE`), k = K/(1 + K/ρ), a = (K/ρ)/(1 + K/ρ). It pushes only into its
+bound's side: force F and stiffness k while σF > 0, nothing otherwise (also inside the range while
+μ holds a load there). After every sweep μ ← a μ + k e, kept with σ μ ≥ 0 (cleared once the body
+leaves the bound), carried across steps as the joints' λ (``RigidConfig.joint_multiplier_warm_start``).
+Its fixed point μ = K e gives the material force F = ke (s − b) + kd ṡ: a loaded limit rests at
+b + load/ke, however large ke is, without the primal step ever seeing more than k ≤ ρ. Without
+``joint_augmented_lagrangian`` ρ = ∞: μ = 0, k = K, the penalty ½ ke (s − b)² + kd/(2h)(s − s_t)²
+while it pushes.
+
 The coordinate (Newton's ``joint_q`` convention, frames F_p, F_c of :mod:`newton_vbd.rigid.joints`):
 
     linear:  s = u · d,  u = R_p u_joint, d = o_c − o_p;  ∂s/∂(c_c, θ_c) = (u, r_c × u),
              ∂s/∂(c_p, θ_p) = (−u, −(o_c − c_p) × u)   (the rail turns with the parent)
-    hinge:   s = atan2(b_c · t_p, b_c · b_p), b ⊥ a, t_p = a_p × b_p: the angle of the child's b in the
-             parent's plane ⊥ a, in (−π, π]; ∂s/∂θ_c = b_c × (x t_p − y b_p)/(x² + y²) = −∂s/∂θ_p
+    hinge:   s = atan2(b_c · t_p, b_c · b_p) + 2π n, b ⊥ a, t_p = a_p × b_p: the angle of the child's b
+             in the parent's plane ⊥ a, unwound (:func:`unwind`) to the turn n nearest the step start's
+             coordinate s_t, which is itself unwound nearest the last step's (from ``joint_q`` at
+             construction and after ``reset``), so the coordinate keeps its turns as Newton's joint_q
+             does (limits and targets beyond ±π; less than π per step);
+             ∂s/∂θ_c = b_c × (x t_p − y b_p)/(x² + y²) = −∂s/∂θ_p
              (REVOLUTE, and a D6 with one free angular axis a)
     Euler:   a D6 with 2 or 3 free angular axes a₀, a₁ (, a₂): Newton's successive-axis coordinates,
              R_pᵀ R_c = R_a₀(q₀) R_a₁(q₁) R_a₂(q₂) (3 axes; q₁ ∈ [−π/2, π/2]) or
@@ -31,7 +50,8 @@ The coordinate (Newton's ``joint_q`` convention, frames F_p, F_c of :mod:`newton
              det = A₀ · (A₁ × A₂) = cos x₁ (bounded below by GIMBAL_FLOOR)
 
 (exact derivatives; = a_p when the hinge holds). The Hessian is e'' (∂s)(∂s)ᵀ (Gauss–Newton, PSD).
-Angular differences are wrapped to (−π, π], so a target beyond ±π is reached the short way.
+Differences of Euler angles are wrapped to (−π, π] (a target beyond ±π is reached the short way);
+those of hinge coordinates are not (a target two turns away is turned to).
 
 ``Control.joint_f`` (:func:`joint_force_wrenches`): a generalized force f on a coordinate s acts
 as the body wrenches f ∂s/∂(c, θ) on both ends, taken at the step-start poses and added to
@@ -64,6 +84,12 @@ def _wrap(angle: float) -> float:
 
 AXIS_LINEAR, AXIS_HINGE, AXIS_EULER = 0, 1, 2
 """``JointData.axis_angular`` of a row: its coordinate (module docstring)."""
+
+LIMIT_SUPPORT_SCALE = 1.0
+"""κ of the limit rows' ρ = κ/(h² w) (w = ∂s M⁻¹ ∂sᵀ): at 1, ρ is the axis's inertia over a step, so
+the multiplier step k e from a sweep that ended past the bound with the row off is at most the load
+that pushed it there (Newton's choice). At the joints' κ = 20 a loaded slider's limit switched on and
+off every sweep, the multiplier 10× too large and then cleared, and the body slid through its limit."""
 
 GIMBAL_FLOOR = wp.constant(1.0e-4)
 """|cos x₁| below which the Euler covectors stop growing: a 3-axis D6 at gimbal lock (x₁ = ±π/2)."""
@@ -130,6 +156,46 @@ def axis_coordinate(
 
 
 @wp.func
+def unwind(angle: float, reference: float) -> float:
+    """The angle ≡ ``angle`` (mod 2π) nearest ``reference``: a hinge coordinate that keeps its turns."""
+    return angle + 2.0 * wp.pi * wp.round((reference - angle) / (2.0 * wp.pi))
+
+
+@wp.func
+def axis_motion(s: float, start: float, angular: int) -> float:
+    """s − s_t: the motion over the step so far (Euler angles wrapped; hinge coordinates are unwound)."""
+    if angular == AXIS_EULER:
+        return _wrap(s - start)
+    return s - start
+
+
+@wp.func
+def limit_row(s: float, moved: float, limit: wp.vec4, compliance: float, dt: float):
+    """(σ, e, k, a) of the limit row at s (module docstring): σ = ±1 for the nearest bound b (upper: +1),
+    e = (ke (s − b) + kd (s − s_t)/h)/K its residual (``moved`` = s − s_t), K = ke + kd/h,
+    k = K/(1 + K/ρ) its stiffness and a = (K/ρ)/(1 + K/ρ) the share of μ it applies (1/ρ = ``compliance``)."""
+    sigma = float(1.0)
+    bound = limit[1]
+    if s - limit[0] <= limit[1] - s:
+        sigma = -1.0
+        bound = limit[0]
+    K = limit[2] + limit[3] / dt
+    residual = (limit[2] * (s - bound) + limit[3] / dt * moved) / K
+    ratio = K * compliance
+    return sigma, residual, K / (1.0 + ratio), ratio / (1.0 + ratio)
+
+
+@wp.func
+def limit_multiplier(s: float, moved: float, limit: wp.vec4, mu: float, compliance: float, dt: float) -> float:
+    """μ after a sweep: μ ← a μ + k e (= a (μ + ρ e)), kept on its bound's side (σ μ ≥ 0); 0 without a
+    limit. Its fixed point μ = K e makes the row's force the material's, ke (s − b) + kd ṡ."""
+    if limit[2] <= 0.0:
+        return 0.0
+    sigma, residual, k, a = limit_row(s, moved, limit, compliance, dt)
+    return sigma * wp.max(sigma * (a * mu + k * residual), 0.0)
+
+
+@wp.func
 def axis_energy(
     s: float,
     start: float,
@@ -139,28 +205,27 @@ def axis_energy(
     gain: wp.vec2,
     target: wp.vec2,
     passive: wp.vec3,
+    mu: float,
+    compliance: float,
     dt: float,
 ):
     """(e'(s), e''(s)) of the axis's limit, drive and passive spring (module docstring)."""
-    moved = s - start
+    moved = axis_motion(s, start, angular)
     rest = s - passive[2]
-    if angular != 0:
-        moved = _wrap(moved)
+    if angular == AXIS_EULER:  # hinge coordinates are unwound: their differences keep the turns
         rest = _wrap(rest)
     g = passive[0] * rest + passive[1] / dt * moved
     k = passive[0] + passive[1] / dt
-    outside = float(0.0)
-    if s < limit[0]:
-        outside = s - limit[0]
-    elif s > limit[1]:
-        outside = s - limit[1]
-    if outside != 0.0 and limit[2] > 0.0:
-        g += limit[2] * outside + limit[3] / dt * moved
-        k += limit[2] + limit[3] / dt
+    if limit[2] > 0.0:
+        sigma, residual, k_row, a = limit_row(s, moved, limit, compliance, dt)
+        force = k_row * residual + a * mu
+        if sigma * force > 0.0:  # pushes into the bound's side only
+            g += force
+            k += k_row
     if mode == MODE_POSITION or mode == MODE_VELOCITY or mode == MODE_POSITION_VELOCITY:
         if mode != MODE_VELOCITY:
             error = s - target[0]
-            if angular != 0:
+            if angular == AXIS_EULER:
                 error = _wrap(error)
             g += gain[0] * error
             k += gain[0]
@@ -187,13 +252,28 @@ def axis_block(
     axis_start: wp.array[float],
     axis_target: wp.array[wp.vec2],
     axis_passive: wp.array[wp.vec3],
+    axis_lambda: wp.array[float],
+    axis_compliance: wp.array[float],
     dt: float,
 ):
     """(f, τ, A, B, C) of axis ``k`` on ``side``: −e' ∂s and e'' ∂s ∂sᵀ in blocks."""
     angular = axis_angular[k]
     s, j_lin, j_ang = axis_coordinate(side, F_p, F_c, c_p, c_c, axis_dir[k], axis_perp[k], angular, axis_euler[k])
+    start = axis_start[k]
+    if angular == AXIS_HINGE:
+        s = unwind(s, start)
     g, kk = axis_energy(
-        s, axis_start[k], angular, axis_limit[k], axis_mode[k], axis_gain[k], axis_target[k], axis_passive[k], dt
+        s,
+        start,
+        angular,
+        axis_limit[k],
+        axis_mode[k],
+        axis_gain[k],
+        axis_target[k],
+        axis_passive[k],
+        axis_lambda[k],
+        axis_compliance[k],
+        dt,
     )
     return -g * j_lin, -g * j_ang, kk * wp.outer(j_lin, j_lin), kk * wp.outer(j_lin, j_ang), kk * wp.outer(j_ang, j_ang)
 
@@ -204,6 +284,26 @@ def _frames(parent: int, child: int, X_p: wp.transform, X_c: wp.transform, body_
     if parent >= 0:
         X_parent = body_q[parent]
     return X_parent * X_p, body_q[child] * X_c
+
+
+@wp.func
+def _axis_inverse_mass(
+    b: int,
+    j_lin: wp.vec3,
+    j_ang: wp.vec3,
+    body_q: wp.array[wp.transform],
+    body_mass: wp.array[float],
+    body_inv_inertia: wp.array[wp.mat33],
+    body_solved: wp.array[wp.int32],
+) -> float:
+    """∂s M⁻¹ ∂sᵀ of body ``b`` (0 for the world and bodies not solved)."""
+    if b < 0:
+        return 0.0
+    if body_solved[b] == 0:
+        return 0.0
+    R = wp.quat_to_matrix(wp.transform_get_rotation(body_q[b]))
+    inv_inertia = R * body_inv_inertia[b] * wp.transpose(R)
+    return wp.dot(j_lin, j_lin) / body_mass[b] + wp.dot(j_ang, inv_inertia * j_ang)
 
 
 @wp.kernel
@@ -220,24 +320,78 @@ def axis_step_start(
     axis_euler: wp.array[wp.vec3],
     axis_q_index: wp.array[wp.int32],
     axis_qd_index: wp.array[wp.int32],
+    axis_limit: wp.array[wp.vec4],
+    body_mass: wp.array[float],
+    body_inv_inertia: wp.array[wp.mat33],
+    body_com: wp.array[wp.vec3],
+    body_solved: wp.array[wp.int32],
+    limit_cap: float,  # κ of the limit rows' ρ = κ/(h² w) (LIMIT_SUPPORT_SCALE); 0: pure penalty (no multiplier)
+    dual_keep: float,  # the share of μ a step starts with
     # State in:
     body_q: wp.array[wp.transform],
     target_q: wp.array[float],  # Control.joint_target_q (or the model's)
     target_qd: wp.array[float],  # Control.joint_target_qd (or the model's)
+    dt: float,
+    # In/out:
+    axis_start_out: wp.array[float],  # in: the last step's start (hinge rows: the winding reference)
+    axis_lambda_out: wp.array[float],
     # Out:
-    axis_start_out: wp.array[float],
     axis_target_out: wp.array[wp.vec2],
+    axis_compliance_out: wp.array[float],
 ):
-    """Each axis's coordinate at the step start and this step's targets (read on the device)."""
+    """Each axis's coordinate at the step start (hinge rows unwound nearest the last step's), this
+    step's targets (a limited axis's position target clamped to its limits, as Newton's compliant
+    path does, so a drive never pushes against its own limit) and its limit row's 1/ρ (read on the device)."""
     k = wp.tid()
     j = axis_joint[k]
-    F_p, F_c = _frames(joint_parent[j], joint_child[j], joint_X_p[j], joint_X_c[j], body_q)
-    zero = wp.vec3(0.0)
-    s, j_lin, j_ang = axis_coordinate(
-        1, F_p, F_c, zero, zero, axis_dir[k], axis_perp[k], axis_angular[k], axis_euler[k]
-    )
+    parent = joint_parent[j]
+    child = joint_child[j]
+    F_p, F_c = _frames(parent, child, joint_X_p[j], joint_X_c[j], body_q)
+    c_c = wp.transform_point(body_q[child], body_com[child])
+    c_p = wp.transform_get_translation(F_p)
+    if parent >= 0:
+        c_p = wp.transform_point(body_q[parent], body_com[parent])
+    angular = axis_angular[k]
+    s, jl_c, ja_c = axis_coordinate(1, F_p, F_c, c_p, c_c, axis_dir[k], axis_perp[k], angular, axis_euler[k])
+    if angular == AXIS_HINGE:
+        s = unwind(s, axis_start_out[k])
     axis_start_out[k] = s
-    axis_target_out[k] = wp.vec2(target_q[axis_q_index[k]], target_qd[axis_qd_index[k]])
+    limit = axis_limit[k]
+    target = target_q[axis_q_index[k]]
+    compliance = float(0.0)
+    if limit[2] > 0.0:
+        target = wp.clamp(target, limit[0], limit[1])
+        if limit_cap > 0.0:
+            s_p, jl_p, ja_p = axis_coordinate(0, F_p, F_c, c_p, c_c, axis_dir[k], axis_perp[k], angular, axis_euler[k])
+            w = _axis_inverse_mass(parent, jl_p, ja_p, body_q, body_mass, body_inv_inertia, body_solved)
+            w += _axis_inverse_mass(child, jl_c, ja_c, body_q, body_mass, body_inv_inertia, body_solved)
+            compliance = dt * dt * w / limit_cap
+    axis_target_out[k] = wp.vec2(target, target_qd[axis_qd_index[k]])
+    axis_compliance_out[k] = compliance
+    axis_lambda_out[k] = axis_lambda_out[k] * dual_keep * float(compliance > 0.0)
+
+
+@wp.kernel
+def reset_axis_winding(
+    # Model:
+    axis_joint: wp.array[wp.int32],
+    model_joint: wp.array[wp.int32],
+    joint_world: wp.array[wp.int32],
+    axis_rest: wp.array[float],
+    world_mask: wp.array[wp.bool],
+    world_count: int,
+    # Out:
+    axis_start_out: wp.array[float],
+):
+    """Hinge rows of the selected worlds unwind from their construction coordinate (``joint_q``) again."""
+    k = wp.tid()
+    if world_mask:
+        w = joint_world[model_joint[axis_joint[k]]]
+        if w < 0:
+            w = world_count
+        if not world_mask[w]:
+            return
+    axis_start_out[k] = axis_rest[k]
 
 
 @wp.func

@@ -62,6 +62,7 @@ class _ModelJoints:
         self.limit_ke, self.limit_kd = dof(model.joint_limit_ke), dof(model.joint_limit_kd)
         self.mode = dof(model.joint_target_mode).astype(np.int64)
         self.rest_q = model.joint_rest_q.numpy() if model.joint_coord_count else np.zeros(0)
+        self.joint_q = model.joint_q.numpy() if model.joint_coord_count else np.zeros(0)
         self.target_ke, self.target_kd = dof(model.joint_target_ke), dof(model.joint_target_kd)
         self.stiffness, self.damping = dof(model.joint_stiffness), dof(model.joint_damping)
 
@@ -246,7 +247,12 @@ class JointSet:
 
     @classmethod
     def from_model(
-        cls, model: Model, body_solved: np.ndarray, dual: bool = False, stabilization: float = 0.0
+        cls,
+        model: Model,
+        body_solved: np.ndarray,
+        dual: bool = False,
+        stabilization: float = 0.0,
+        damping: tuple[float, float] = (0.0, 0.0),
     ) -> JointSet:
         """Validate ``model``'s joints and upload the ones that act on a solved (dynamic) body.
 
@@ -273,10 +279,10 @@ class JointSet:
         for j in range(mj.count):  # FREE joints and disabled ones: nothing to drive either
             if int(mj.type[j]) == int(JointType.FREE) and mj.enabled[j]:
                 _check_unmodeled_dofs(mj, j, set())
-        return cls._upload(model, mj, keep, described, body_solved, dual, stabilization)
+        return cls._upload(model, mj, keep, described, body_solved, dual, stabilization, damping)
 
     @classmethod
-    def _upload(cls, model, mj, keep, described, body_solved, dual, stabilization) -> JointSet:
+    def _upload(cls, model, mj, keep, described, body_solved, dual, stabilization, damping) -> JointSet:
         device = model.device
         keep = np.array(keep, dtype=np.int64)
 
@@ -316,6 +322,9 @@ class JointSet:
         data.dual = int(dual)
         data.stabilization = float(stabilization)
         data.growth = wp.zeros(len(keep), dtype=wp.vec2, device=device)
+        data.damping = wp.vec2(float(damping[0]), float(damping[1]))
+        data.damper_start_lin = wp.zeros(len(keep), dtype=wp.vec3, device=device)
+        data.damper_start_ang = wp.zeros(len(keep), dtype=wp.vec3, device=device)
         for name in ("lambda_lin", "lambda_ang", "residual0_lin", "residual0_ang", "bias_lin", "bias_ang"):
             setattr(data, name, wp.zeros(len(keep), dtype=wp.vec3, device=device))
         cls._upload_body_lists(data, model, mj, keep, body_solved)
@@ -386,6 +395,11 @@ class JointSet:
         rest = mj.rest_q[np.array([r[2] for r in rows], np.int64)] if n else np.zeros(0)
         passive = np.stack([per_dof(mj.stiffness), per_dof(mj.damping), rest], axis=-1).reshape(n, 3)
         data.axis_passive = wp.array(passive, dtype=wp.vec3, device=device)
-        data.axis_start = wp.zeros(n, dtype=float, device=device)
+        # hinge rows unwrap their coordinate nearest the last step's (Newton's joint_q winding), from joint_q
+        rest_q = mj.joint_q[np.array([r[2] for r in rows], np.int64)] if n else np.zeros(0)
+        data.axis_rest = wp.array(np.asarray(rest_q, np.float32), dtype=float, device=device)
+        data.axis_start = wp.clone(data.axis_rest)
+        data.axis_lambda = wp.zeros(n, dtype=float, device=device)
+        data.axis_compliance = wp.zeros(n, dtype=float, device=device)
         data.axis_target = wp.zeros(n, dtype=wp.vec2, device=device)
         return [r[0] for r in rows]

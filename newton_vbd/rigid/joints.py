@@ -18,7 +18,11 @@ o: frame origins, R: rotations of F_c, F_p):
                                                  joint_target_ke/kd (uncapped: they are the material)
 
 so E_ang ≈ ½ k_ang ‖φ_locked‖² at a small relative rotation φ; BALL and D6 with three free angular
-axes have no E_ang. The free axes' limits, drives and passive springs are scalar potentials of the
+axes have no E_ang. With ``RigidConfig.joint_linear_damping`` / ``_angular`` c > 0 (Newton's
+``rigid_joint_*_kd``) every joint but DISTANCE and ROD also carries implicit Euler's damper
+c/(2h) ‖C − C_t‖² on its locked residuals C (those of the augmented Lagrangian below, C_t at the
+step start; :func:`_structural_damper`): the force −c Ċ, uncapped, Gauss–Newton blocks Jᵀ (c/h) J.
+The free axes' limits, drives and passive springs are scalar potentials of the
 joint coordinate (:mod:`newton_vbd.rigid.joint_axes`). Host side (validation, upload):
 :mod:`newton_vbd.rigid.joint_model`.
 
@@ -67,7 +71,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .joint_axes import axis_block
+from .joint_axes import AXIS_HINGE, axis_block, axis_coordinate, axis_motion, limit_multiplier, unwind
 from .math import body_com_world, point_block, quat_log, world_inertia
 
 wp.set_module_options({"enable_backward": False})
@@ -114,6 +118,9 @@ class JointData:
     bias_lin: wp.array[wp.vec3]  # λ − K α C₀: what the potential adds to K C (zero without the dual)
     bias_ang: wp.array[wp.vec3]
     growth: wp.array[wp.vec2]  # the penalty grown on a persistent residual: + linear [N/m], angular [N·m/rad]
+    damping: wp.vec2  # c_lin [N·s/m], c_ang [N·m·s/rad] of the structural damper (RigidConfig); 0: none
+    damper_start_lin: wp.array[wp.vec3]  # C_lin at the step start, world (with damping only)
+    damper_start_ang: wp.array[wp.vec3]  # C_ang at the step start
     body_offsets: wp.array[wp.int32]  # CSR, body_count + 1
     body_entries: wp.array[wp.int32]  # joint * 2 + side (0: parent, 1: child)
     # Limit / drive axes (joint_axes.py), CSR by joint:
@@ -130,6 +137,9 @@ class JointData:
     axis_start: wp.array[float]  # the coordinate at the step start
     axis_target: wp.array[wp.vec2]  # this step's (position, velocity) target
     axis_passive: wp.array[wp.vec3]  # joint_stiffness, joint_damping, joint_rest_q
+    axis_rest: wp.array[float]  # hinge rows: the winding reference after construction and reset (joint_q)
+    axis_lambda: wp.array[float]  # limit rows: the multiplier μ [N or N·m] (joint_axes.py), kept across steps
+    axis_compliance: wp.array[float]  # limit rows: 1/ρ = h² w/κ of this step [m/N or rad/(N·m)]; 0: pure penalty
 
 
 @wp.func
@@ -195,6 +205,10 @@ def joint_stiffness(
             joints.dahl_tangent[j] = dahl_tangent(
                 wp.spatial_bottom(joints.rod_ke[j]), dahl, joints.dahl_stress[j], joints.dahl_last[j]
             )
+    if joints.damping[0] > 0.0 or joints.damping[1] > 0.0:
+        C_lin, C_ang = locked_residual(j, joints, body_q, body_com)
+        joints.damper_start_lin[j] = C_lin
+        joints.damper_start_ang[j] = C_ang
     if joints.dual != 0:
         joints.lambda_lin[j] = joints.lambda_lin[j] * dual_keep
         joints.lambda_ang[j] = joints.lambda_ang[j] * dual_keep
@@ -571,6 +585,75 @@ def _structural_block(
 
 
 @wp.func
+def _locked_angular_jacobian(side: int, j: int, joints: JointData, q_p: wp.quat, q_c: wp.quat) -> wp.mat33:
+    """∂C_ang/∂θ of ``side`` for the locked angular residual of :func:`locked_residual` (rows; zero
+    where a joint locks no rotation): weld C = ½ Σ p_i × c_i (p_i = R_p e_i, c_i = R_c e_i):
+    ∂C/∂θ_p = ½ Σ [c_i]×[p_i]×, ∂C/∂θ_c = −½ Σ [p_i]×[c_i]×; hinge C = a_p × a_c: [a_c]×[a_p]×,
+    −[a_p]×[a_c]×; universal C = (a₀_p · a₁_c, 0, 0): first row ±(a₀_p × a₁_c)."""
+    kind = joints.kind[j]
+    free = joints.ang_free[j]
+    if kind != JOINT_GENERIC:
+        free = 3 - 3 * int(kind == JOINT_FIXED) - 2 * int(kind == JOINT_REVOLUTE)  # BALL 3, REVOLUTE 1, FIXED 0
+    J = wp.mat33(0.0)
+    if free == 0:
+        for i in range(3):
+            e = wp.vec3(0.0)
+            e[i] = 1.0
+            p = wp.skew(wp.quat_rotate(q_p, e))
+            c = wp.skew(wp.quat_rotate(q_c, e))
+            if side == 0:
+                J += 0.5 * (c * p)
+            else:
+                J -= 0.5 * (p * c)
+    elif free == 1:
+        a = joints.axis[j]
+        if kind == JOINT_GENERIC:
+            a = joints.ang_axes[j][0]
+        p = wp.skew(wp.quat_rotate(q_p, a))
+        c = wp.skew(wp.quat_rotate(q_c, a))
+        J = c * p
+        if side == 1:
+            J = -(p * c)
+    elif free == 2:
+        row = wp.cross(wp.quat_rotate(q_p, joints.ang_axes[j][0]), wp.quat_rotate(q_c, joints.ang_axes[j][1]))
+        if side == 1:
+            row = -row
+        J = wp.matrix_from_rows(row, wp.vec3(0.0), wp.vec3(0.0))
+    return J
+
+
+@wp.func
+def _structural_damper(
+    side: int, j: int, joints: JointData, F_p: wp.transform, F_c: wp.transform, c_p: wp.vec3, c_c: wp.vec3, dt: float
+):
+    """(f, τ, A, B, C) of the structural damper c_lin/(2h) ‖C_lin − C_lin,t‖² + c_ang/(2h) ‖C_ang − C_ang,t‖²
+    (``RigidConfig.joint_linear_damping`` / ``_angular``; C the locked residuals of :func:`locked_residual`,
+    C_t at the step start): implicit Euler's damper −c Ċ on the joint's locked directions, Newton's
+    ``rigid_joint_*_kd``. Gauss–Newton blocks Jᵀ (c/h) J (PSD); DISTANCE and ROD joints have none."""
+    zero = wp.mat33(0.0)
+    kind = joints.kind[j]
+    if kind == JOINT_DISTANCE or kind == JOINT_ROD:
+        return wp.vec3(0.0), wp.vec3(0.0), zero, zero, zero
+    q_p = wp.transform_get_rotation(F_p)
+    C_lin, C_ang = locked_frame_residual(j, joints, F_p, F_c)
+    rate = joints.damping / dt
+    o_c = wp.transform_get_translation(F_c)
+    P = wp.identity(n=3, dtype=float)
+    if kind == JOINT_GENERIC:
+        P = locked_projector(q_p, joints.lin_axes[j], joints.lin_free[j])
+    gradient = rate[0] * (C_lin - joints.damper_start_lin[j])
+    K = wp.identity(n=3, dtype=float) * rate[0]
+    if side == 0:  # ∂(P d)/∂θ_p = P[o_c − c_p]× − [P d]× (P turns with the parent), as in _projected_linear
+        f, tau, A, B, C = vector_block(-P, P * wp.skew(o_c - c_p) - wp.skew(C_lin), gradient, K)
+    else:
+        f, tau, A, B, C = vector_block(P, -(P * wp.skew(o_c - c_c)), gradient, K)
+    J_ang = _locked_angular_jacobian(side, j, joints, q_p, wp.transform_get_rotation(F_c))
+    gradient = rate[1] * (C_ang - joints.damper_start_ang[j])
+    fa, ta, Aa, Ba, Ca = vector_block(zero, J_ang, gradient, wp.identity(n=3, dtype=float) * rate[1])
+    return f, tau + ta, A, B, C + Ca
+
+
+@wp.func
 def joint_block(
     entry: int,
     joints: JointData,
@@ -584,6 +667,13 @@ def joint_block(
     side = entry & 1
     F_p, F_c, c_p, c_c = joint_frames(j, joints, body_q, body_com)
     f, tau, A, B, C = _structural_block(side, j, joints, F_p, F_c, c_p, c_c, dt)
+    if joints.damping[0] > 0.0 or joints.damping[1] > 0.0:
+        fd, td, Ad, Bd, Cd = _structural_damper(side, j, joints, F_p, F_c, c_p, c_c, dt)
+        f += fd
+        tau += td
+        A += Ad
+        B += Bd
+        C += Cd
     for k in range(joints.axis_offsets[j], joints.axis_offsets[j + 1]):
         fa, ta, Aa, Ba, Ca = axis_block(
             k,
@@ -602,6 +692,8 @@ def joint_block(
             joints.axis_start,
             joints.axis_target,
             joints.axis_passive,
+            joints.axis_lambda,
+            joints.axis_compliance,
             dt,
         )
         f += fa
@@ -620,6 +712,12 @@ def locked_residual(j: int, joints: JointData, body_q: wp.array[wp.transform], b
     """(C_lin, C_ang), world: the violation of the joint's locked directions (the y of its potentials:
     P d; the weld's rotation vector, the hinge's a_p × a_c, the universal's (C, 0, 0)); DISTANCE: none."""
     F_p, F_c, c_p, c_c = joint_frames(j, joints, body_q, body_com)
+    return locked_frame_residual(j, joints, F_p, F_c)
+
+
+@wp.func
+def locked_frame_residual(j: int, joints: JointData, F_p: wp.transform, F_c: wp.transform):
+    """:func:`locked_residual` from the world anchor frames."""
     q_p = wp.transform_get_rotation(F_p)
     q_c = wp.transform_get_rotation(F_c)
     kind = joints.kind[j]
@@ -663,10 +761,12 @@ def update_joint_duals(
     growth_max: wp.vec2,  # k_lin [N/m], k_ang [N·m/rad]: the grown penalty stays below them
     # State in:
     body_q: wp.array[wp.transform],
+    dt: float,
 ):
     """λ ← λ + K (C − α C₀) after a sweep, then K grows by β ‖C − α C₀‖ (module docstring), and
-    the bias the potentials read."""
+    the bias the potentials read; the limit rows' multipliers μ (:func:`update_limit_multipliers`)."""
     j = wp.tid()
+    update_limit_multipliers(j, joints, body_q, body_com, dt)
     C_lin, C_ang = locked_residual(j, joints, body_q, body_com)
     r_lin = C_lin - joints.residual0_lin[j]
     r_ang = C_ang - joints.residual0_ang[j]
@@ -685,3 +785,29 @@ def update_joint_duals(
     joints.stiffness_linear[j] = joints.stiffness_linear[j] + wp.identity(n=3, dtype=float) * (grown[0] - growth[0])
     joints.stiffness_angular[j] = joints.stiffness_angular[j] + wp.identity(n=3, dtype=float) * (grown[1] - growth[1])
     _update_bias(j, joints)
+
+
+@wp.func
+def update_limit_multipliers(
+    j: int, joints: JointData, body_q: wp.array[wp.transform], body_com: wp.array[wp.vec3], dt: float
+):
+    """μ of each limit row of joint j after a sweep (:func:`newton_vbd.rigid.joint_axes.limit_multiplier`)."""
+    first = joints.axis_offsets[j]
+    last = joints.axis_offsets[j + 1]
+    if first == last:
+        return
+    F_p, F_c, c_p, c_c = joint_frames(j, joints, body_q, body_com)
+    for k in range(first, last):
+        limit = joints.axis_limit[k]
+        if limit[2] > 0.0:
+            angular = joints.axis_angular[k]
+            s, j_lin, j_ang = axis_coordinate(
+                1, F_p, F_c, c_p, c_c, joints.axis_dir[k], joints.axis_perp[k], angular, joints.axis_euler[k]
+            )
+            start = joints.axis_start[k]
+            if angular == AXIS_HINGE:
+                s = unwind(s, start)
+            moved = axis_motion(s, start, angular)
+            joints.axis_lambda[k] = limit_multiplier(
+                s, moved, limit, joints.axis_lambda[k], joints.axis_compliance[k], dt
+            )

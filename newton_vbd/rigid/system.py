@@ -71,7 +71,7 @@ from .bodies import (
 )
 from .coloring import BodyColoring
 from .contacts import RigidContactData, contact_wrenches, fill_body_contacts, prepare_contacts
-from .joint_axes import axis_step_start, joint_force_wrenches
+from .joint_axes import LIMIT_SUPPORT_SCALE, axis_step_start, joint_force_wrenches, reset_axis_winding
 from .joint_model import JointSet
 from .joints import JOINT_ROD, joint_stiffness, update_joint_duals, update_rod_friction
 
@@ -115,9 +115,7 @@ class RigidSystem:
         solved = validate_bodies(model)
         self.body_count = n = model.body_count
         self.solved_count = int(solved.sum())
-        self.joints = JointSet.from_model(
-            model, solved, dual=self.config.joint_augmented_lagrangian, stabilization=self.config.joint_stabilization
-        )
+        self.joints = self._joint_set(solved)
 
         device = self.device
         self.bodies = BodyModel()
@@ -160,6 +158,16 @@ class RigidSystem:
             rigid_contact_max = estimated_rigid_contact_max(model)
         self._allocate_contacts(rigid_contact_max)
 
+    def _joint_set(self, solved: np.ndarray) -> JointSet:
+        cfg = self.config
+        return JointSet.from_model(
+            self.model,
+            solved,
+            dual=cfg.joint_augmented_lagrangian,
+            stabilization=cfg.joint_stabilization,
+            damping=(cfg.joint_linear_damping, cfg.joint_angular_damping),
+        )
+
     def _accumulates(self, model: Model) -> bool:
         """Whether sweeps sum their steps (BodyModel.accumulate): in scenes with a kept ROD joint only.
         Rods are where damping far above a link's inertia makes a sweep's rotation step round away;
@@ -198,12 +206,7 @@ class RigidSystem:
             self._turned_kinematic.assign(flags)
         self._solved_host = solved
         self.solved_count = int(solved.sum())
-        self.joints = JointSet.from_model(
-            self.model,
-            solved,
-            dual=self.config.joint_augmented_lagrangian,
-            stabilization=self.config.joint_stabilization,
-        )
+        self.joints = self._joint_set(solved)
         self.bodies.solved.assign(solved)
         self._history_valid.zero_()
         self._color_launches = min(self.config.max_colors, self.solved_count)
@@ -347,11 +350,19 @@ class RigidSystem:
                     data.axis_euler,
                     data.axis_q_index,
                     data.axis_qd_index,
+                    data.axis_limit,
+                    model.body_mass,
+                    model.body_inv_inertia,
+                    model.body_com,
+                    self.bodies.solved,
+                    LIMIT_SUPPORT_SCALE if cfg.joint_augmented_lagrangian else 0.0,
+                    cfg.joint_multiplier_warm_start,
                     body_q_start,
                     target_q if target_q is not None else model.joint_target_q,
                     target_qd if target_qd is not None else model.joint_target_qd,
+                    dt,
                 ],
-                outputs=[data.axis_start, data.axis_target],
+                outputs=[data.axis_start, data.axis_lambda, data.axis_target, data.axis_compliance],
                 device=self.device,
             )
 
@@ -467,6 +478,7 @@ class RigidSystem:
                     wp.vec2(cfg.joint_penalty_growth_linear, cfg.joint_penalty_growth_angular),
                     wp.vec2(cfg.joint_linear_stiffness, cfg.joint_angular_stiffness),
                     state_out.body_q,
+                    dt,
                 ],
                 device=self.device,
             )
@@ -580,6 +592,22 @@ class RigidSystem:
                     int(qd_out is not None),
                 ],
                 outputs=[self._history_valid, q_out, qd_out],
+                device=self.device,
+            )
+        if self.joints.axis_count:  # hinge rows start their winding again from joint_q
+            data = self.joints.data
+            wp.launch(
+                reset_axis_winding,
+                dim=self.joints.axis_count,
+                inputs=[
+                    self.joints.axis_joint,
+                    data.model_joint,
+                    self.model.joint_world,
+                    data.axis_rest,
+                    world_mask,
+                    int(self.model.world_count),
+                ],
+                outputs=[data.axis_start],
                 device=self.device,
             )
 
