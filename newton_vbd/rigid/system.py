@@ -573,8 +573,10 @@ class RigidSystem:
         copy_q: bool = False,
         copy_qd: bool = False,
     ) -> None:
-        """Forget the adaptive guess's velocity history (per world; ``None``: all) and, into
-        ``state``, copy ``model.body_q`` / ``body_qd`` where asked. Graph-capturable."""
+        """Forget the adaptive guess's velocity history (per world; ``None``: all), restart the hinge
+        coordinates' winding from ``joint_q`` (as Newton's reset re-anchors it) and, into ``state``, copy
+        ``model.body_q`` / ``body_qd`` where asked. The joints' and limits' multipliers are kept (a
+        limit's clears itself once its body leaves the bound). Graph-capturable."""
         if self.body_count:
             model = self.model
             q_out = state.body_q if copy_q and state is not None and state.body_q is not None else None
