@@ -50,6 +50,11 @@ class Redetection(NamedTuple):
     after_initialize: bool = False  # once, on the initial guess (PRE_POST_INIT)
     every: int = 0  # k >= 1: on the iterate before iterations k, 2k, ... (1-based; ITERATIONS)
 
+    @property
+    def in_step(self) -> bool:
+        """Whether any pass is due inside the step (the DAT reference then moves with it)."""
+        return self.after_initialize or self.every > 0
+
     def before_iteration(self, n: int) -> bool:
         """Whether the pass is due before iteration ``n`` (0-based)."""
         return self.every > 0 and (n + 1) % self.every == 0

@@ -1,9 +1,12 @@
 """Divide and Truncate (Chen et al. 2026, Planar-DAT): penetration-free particle–shape contact.
 
 Newton's ``SolverVBD(rigid_soft_enable_dat=True)``; here ``VBDConfig.rigid_soft_dat``. Each
-particle–shape contact record of the step (``Contacts.soft_contact_*``, detected at the step
-start) divides space by a plane between its two sides at the reference configuration, the
-step-start poses (``state_in``):
+particle–shape contact record (``Contacts.soft_contact_*``) divides space by a plane between its
+two sides at the reference configuration, the poses it was detected at: the step start
+(``state_in``), and with Newton's in-step rigid schedules (``collision_frequency_type[RIGID]``
+``PRE_POST_INIT``, ``ITERATIONS``) the iterate of each later detection, where the reference and
+the budget below start again (:meth:`RigidSoftTruncation.rebase`, Newton's reset of its DAT
+reference at each rigid detection):
 
     n       the record's normal (out of the shape, toward the soft point)
     h       the rigid side's height n · a of the shape's surface point a (for a sphere, capsule or
@@ -27,11 +30,12 @@ A particle or body takes the smallest t of its records (atomic min) and moves to
 x_ref + t d, (c₀ + t Δc, exp(t θ) q₀): every side of every plane is then where it was allowed,
 so no particle centre of a record crosses into its sphere, capsule or box (the whole shape stays
 behind the plane), nor, for other shapes, past the plane at the surface point. Pairs that were
-not contacts at the step start are farther apart than the detection reach
+not contacts at the reference are farther apart than the detection reach
 R = soft_contact_gap + min particle radius + min shape margin; an isotropic budget keeps them
-apart: no particle and no point of a body moves farther than ½ γ R over the step (for a body,
-|Δc| + |θ| r_b ≤ ½ γ R with r_b the reach of its shapes from its
-COM). γ is ``VBDConfig.dat_relaxation`` (Newton's ``dat_conservative_bound_relaxation``, 0.85).
+apart: no particle and no point of a body moves farther than ½ γ R from the reference (for a body,
+|Δc| + |θ| r_b ≤ ½ γ R with r_b the reach of its shapes from its COM), so a step moves at most
+one budget per detection (PRE_INIT 1, PRE_POST_INIT 2, ITERATIONS k: 1 + ⌊iterations / k⌋). γ is
+``VBDConfig.dat_relaxation`` (Newton's ``dat_conservative_bound_relaxation``, 0.85).
 
 :class:`RigidSoftTruncation` runs one joint pass (both sides against the same planes) after the
 initial guess, after each particle sweep and after each body sweep (``SolverVBD._solve``). A
@@ -45,9 +49,7 @@ does not consume; rows against analytic shapes use the shape's support, Newton's
 point), Newton's per-variant body reach (bodies with variants), the interval-arithmetic
 check of rigid trajectories (``rigid_soft_dat_use_interval_arithmetic``), the self-contact DAT
 of ``particle_enable_self_contact`` (our self-contact is swept detection with per-pair sides),
-truncation after every body color (ours: after each body sweep), and Newton's ``PRE_POST_INIT``
-re-detection after the initial guess (ours detects once per step, so the initial guess counts
-against the budget too).
+and truncation after every body color (ours: after each body sweep).
 """
 
 from __future__ import annotations
@@ -300,13 +302,15 @@ def truncate_particles(
     # Model:
     budget: float,
     # State in:
+    x_start: wp.array[wp.vec3],
     x_ref: wp.array[wp.vec3],
     particle_t: wp.array[float],
     # Out (read and written in place):
     x: wp.array[wp.vec3],
-    d: wp.array[wp.vec3],  # the solver's x − x_ref, kept in step
+    d: wp.array[wp.vec3],  # the solver's x − x_start, kept in step
 ):
-    """x = x_ref + t d, also within the isotropic budget |t d| ≤ ½ γ R; untouched where nothing cuts."""
+    """x = x_ref + t (x − x_ref), also within the isotropic budget t |x − x_ref| ≤ ½ γ R; untouched
+    where nothing cuts. ``x_ref`` is the last detection's pose, ``x_start`` the step start's."""
     i = wp.tid()
     move = x[i] - x_ref[i]
     t = particle_t[i]
@@ -314,7 +318,7 @@ def truncate_particles(
     if t * length > budget:
         t = budget / length
     if t < 1.0:
-        d[i] = t * move
+        d[i] = (x_ref[i] - x_start[i]) + t * move  # exactly t * move while x_ref is x_start
         x[i] = x_ref[i] + t * move
 
 
@@ -443,8 +447,9 @@ class RigidSoftTruncation:
         reach = detection_reach(model, solver.collision_pipeline)
         if not reach > 0.0:
             raise ValueError(
-                f"rigid_soft_enable_dat requires a positive rigid-soft detection reach (soft_contact_gap + minimum "
-                f"particle radius + minimum shape margin), got {reach}; raise CollisionPipeline(soft_contact_gap=...)"
+                f"rigid_soft_enable_dat requires a positive minimum rigid-soft query radius (the detection reach "
+                f"CollisionPipeline soft_contact_gap + minimum particle radius + minimum shape margin), got {reach}; "
+                "raise CollisionPipeline(soft_contact_gap=...), the particle radii or the shapes' margin"
             )
         self.model, self.device = model, model.device
         self.particles, self.rigid = solver.particles, solver.rigid
@@ -456,6 +461,11 @@ class RigidSoftTruncation:
         self.body_reach = wp.array(body_reach(model), dtype=float, device=self.device)
         self._no_bodies_q = wp.zeros(0, dtype=wp.transform, device=self.device)
         self._no_solved = wp.zeros(0, dtype=wp.int32, device=self.device)
+        # The reference of steps that detect again inside (Newton's rigid PRE_POST_INIT, ITERATIONS): the
+        # poses of the last detection, copied in at each (:meth:`begin`, :meth:`rebase`).
+        self._x_detected = wp.zeros(model.particle_count, dtype=wp.vec3, device=self.device)
+        self._body_q_detected = wp.zeros(model.body_count, dtype=wp.transform, device=self.device)
+        self._x_ref = self._body_q_ref = None
 
     @staticmethod
     def check_schedule(solver) -> None:
@@ -466,18 +476,43 @@ class RigidSoftTruncation:
                 "collision_frequency_type to PRE_INIT (or AUTO), not NONE"
             )
 
+    def begin(self, state_in: State, redetects: bool) -> None:
+        """Start a step at the reference ``state_in``, where its first contacts were detected.
+
+        ``redetects``: the step runs the pipeline again inside (:meth:`rebase`); its reference then
+        lives in this object's buffers from the start, so which arrays a pass reads is fixed before
+        the iterations (a captured conditional iteration that is skipped changes nothing)."""
+        if not redetects:
+            self._x_ref, self._body_q_ref = state_in.particle_q, state_in.body_q
+            return
+        self._x_ref, self._body_q_ref = self._x_detected, self._body_q_detected
+        self._copy_reference(state_in)
+
+    def rebase(self, state: State) -> None:
+        """Contacts were detected again at ``state`` (the iterate): their planes and the motion budget
+        start there, as Newton resets its DAT reference at every rigid detection; the next passes
+        truncate the motion since ``state``, each detection interval with its own budget ½ γ R."""
+        self._copy_reference(state)
+
+    def _copy_reference(self, state: State) -> None:
+        if self.model.particle_count:
+            wp.copy(self._x_detected, state.particle_q)
+        if self.model.body_count:
+            wp.copy(self._body_q_detected, state.body_q)
+
     def truncate(self, state_in: State, state_out: State, contacts) -> None:
         """One joint pass: ``state_out``'s particles and bodies truncated against the planes of
-        ``contacts`` (reference: ``state_in``)."""
+        ``contacts`` (reference: the poses of their detection, :meth:`begin` / :meth:`rebase`)."""
         model, particles, rigid = self.model, self.particles, self.rigid
         if particles is None:
             return
+        x_ref = self._x_ref
+        body_q_ref = self._body_q_ref if model.body_count else self._no_bodies_q
         bodies = rigid is not None and rigid.solved_count > 0
         self.particle_t.fill_(1.0)
         if bodies:
             self.body_t.fill_(1.0)
         if contacts is not None and contacts.soft_contact_max > 0:
-            body_q_ref = state_in.body_q if model.body_count else self._no_bodies_q
             body_q = state_out.body_q if model.body_count else self._no_bodies_q
             wp.launch(
                 truncate_against_planes,
@@ -498,7 +533,7 @@ class RigidSoftTruncation:
                     contacts.soft_contact_body_pos,
                     contacts.soft_contact_normal,
                     int(contacts.soft_contact_max),
-                    state_in.particle_q,
+                    x_ref,
                     state_out.particle_q,
                     body_q_ref,
                     body_q,
@@ -509,7 +544,7 @@ class RigidSoftTruncation:
         wp.launch(
             truncate_particles,
             dim=model.particle_count,
-            inputs=[self.budget, state_in.particle_q, self.particle_t],
+            inputs=[self.budget, state_in.particle_q, x_ref, self.particle_t],
             outputs=[state_out.particle_q, particles._d],
             device=self.device,
         )
@@ -522,7 +557,7 @@ class RigidSoftTruncation:
                     model.body_com,
                     self.body_reach,
                     self.budget,
-                    state_in.body_q,
+                    body_q_ref,
                     self.body_t,
                 ],
                 outputs=[state_out.body_q],

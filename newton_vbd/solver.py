@@ -5,7 +5,7 @@
     (truncate)                                                             (newton_vbd.dat)
     (owned pipeline, Newton's rigid PRE_POST_INIT: collide again on the initial guess)
     for each iteration (with a tolerance: while the step is not solved, on the device):
-        (owned pipeline, Newton's rigid ITERATIONS k: collide on the iterate every k-th)
+        (owned pipeline, Newton's rigid ITERATIONS k: collide on the iterate every k-th; DAT re-based there)
         particles: (collide every collision_interval) → each color: block solve → (accelerate)
         (truncate: Divide and Truncate, with VBDConfig.rigid_soft_dat)
         coupling:  particle contact and attachment reactions onto the dynamic bodies (newton_vbd.coupling)
@@ -327,6 +327,7 @@ class SolverVBD(SolverBase, CouplingInterface):
         if particles:
             particles.initialize(state_in, state_out, contacts, dt)
         if self.dat:
+            self.dat.begin(state_in, self._redetection.in_step)
             self.dat.truncate(state_in, state_out, contacts)  # the initial guess
         if self._redetection.after_initialize:
             self._redetect(state_in, state_out, contacts, dt)
@@ -388,6 +389,8 @@ class SolverVBD(SolverBase, CouplingInterface):
         if self.particles:
             external = self.config.external_rigid_bodies and self.model.body_count
             self.particles.contacts.regather(contacts, state_in, iterate, dt, state_out.body_q if external else None)
+        if self.dat:
+            self.dat.rebase(iterate)  # the planes and the motion budget start where detection ran
 
     # ---------------------------------------------------------------- observables
 

@@ -59,9 +59,9 @@ def _box_scene(vel=-4.0, ke=SOFT_KE):
     return _finalize(b, ke)
 
 
-def _solver(model, dat, full_surface=False, **kw):
+def _solver(model, dat, full_surface=False, matching="disabled", **kw):
     pipeline = newton.CollisionPipeline(
-        model, soft_contact_gap=GAP, enable_rigid_soft_full_surface_contact=full_surface
+        model, soft_contact_gap=GAP, enable_rigid_soft_full_surface_contact=full_surface, contact_matching=matching
     )
     return newton_vbd.SolverVBD(model, iterations=10, rigid_soft_enable_dat=dat, collision_pipeline=pipeline, **kw)
 
@@ -160,6 +160,105 @@ def test_graph_capture_of_a_dat_step_matches_direct_launch():
     wp.capture_launch(capture.graph)
     np.testing.assert_array_equal(out_graph.particle_q.numpy(), out_direct.particle_q.numpy())
     np.testing.assert_array_equal(out_graph.body_q.numpy(), out_direct.body_q.numpy())
+    assert direct.contacts.soft_contact_count.numpy()[0] > 0  # the step had division planes
+
+
+# ------------------------------------------------------------------ in-step detection renews the reference
+
+G = 9.81  # [m/s²] ModelBuilder's default gravity, along −z
+DROP_Z = 1.0  # [m] the particle's start height, 0.9 m above the box's top face (z = 0.1)
+DROP_SPEED = 8.0  # [m/s] downwards: 6.7 cm per step, 2.6 times the 2.55 cm budget ½ γ (GAP + RADIUS)
+
+
+def _drop_scene():
+    """A particle (10 g, radius RADIUS) thrown down at DROP_SPEED onto the static box of ``_box_scene``."""
+    b = newton.ModelBuilder()
+    cfg = newton.ModelBuilder.ShapeConfig(ke=SOFT_KE, kd=0.0, mu=0.0)
+    b.add_shape_box(body=-1, xform=wp.transform_identity(), hx=0.5, hy=0.5, hz=0.1, cfg=cfg)
+    b.add_particle(wp.vec3(0.0, 0.0, DROP_Z), wp.vec3(0.0, 0.0, -DROP_SPEED), mass=0.01, radius=RADIUS)
+    return _finalize(b, SOFT_KE)
+
+
+def _budgeted_fall(steps, budget):
+    """Closed form (float64) of a free particle whose step displacement is cut to ``budget``: heights
+    after each step, x' = x + max(h v − g h², −budget), v' = (x' − x) / h (implicit Euler's free fall
+    x' = x + h v − g h², its step solved exactly, then the isotropic truncation along the fall)."""
+    z, v, heights = DROP_Z, -DROP_SPEED, []
+    for _ in range(steps):
+        move = max(DT * v - G * DT * DT, -budget)
+        z, v = z + move, move / DT
+        heights.append(z)
+    return np.array(heights)
+
+
+@pytest.mark.parametrize(
+    ("kind", "intervals"),
+    [("PRE_INIT", 1), ("PRE_POST_INIT", 2), ("ITERATIONS", 11)],  # detections per step: ITERATIONS k = 1, 10 its
+)
+def test_each_in_step_detection_renews_the_motion_budget(kind, intervals):
+    """Newton's rule: the reference of the planes and of the budget ½ γ R is reset at every rigid
+    detection, so a step moves at most ``intervals`` budgets far from any shape it did not touch.
+    Oracle: the closed-form budgeted fall (:func:`_budgeted_fall`) until the particle nears the box;
+    with RIGID = ITERATIONS (k = 1) that is the free fall, and the particle then lands on the box
+    without crossing into it (every step, the centre's signed distance to the box ≥ −ε)."""
+    slot, frequency = newton.solvers.SolverBase.CollisionSlot, newton.solvers.SolverBase.CollisionFrequencyType
+    model = _drop_scene()
+    solver = _solver(
+        model,
+        True,
+        matching="latest",  # Newton's rule for ITERATIONS
+        collision_frequency={slot.RIGID: 1},
+        collision_frequency_type={slot.RIGID: frequency[kind]},
+    )
+    budget = solver.dat.budget
+    free = _budgeted_fall(40, np.inf)
+    expected = _budgeted_fall(40, intervals * budget)
+    s0, s1 = model.state(), model.state()
+    heights, distances = [], []
+    for _ in range(40 if kind == "ITERATIONS" else 12):
+        solver.step(s0, s1, None, None, DT)
+        s0, s1 = s1, s0
+        q = s0.particle_q.numpy()
+        heights.append(q[0, 2])
+        distances.append(_box_sdf(q, np.zeros(3), np.array([0.5, 0.5, 0.1]))[0])
+    heights = np.array(heights)
+    far = expected[: len(heights)] > 0.1 + RADIUS + GAP  # no detection reaches the box over the step
+    assert far.sum() >= 10
+    np.testing.assert_allclose(heights[far], expected[: len(heights)][far], atol=2.0e-6)
+    kept = (DROP_Z - heights[far][-1]) / (DROP_Z - free[: len(heights)][far][-1])
+    print(f"\n{kind}: {kept:.4f} of the free fall's displacement kept over {far.sum()} steps; budget {budget:.4f} m")
+    if kind == "ITERATIONS":
+        assert kept >= 0.9  # it is the free fall (1.0000)
+        assert min(distances) >= -BAND_TOL
+        assert heights[-1] < 0.1 + 2.0 * RADIUS  # it landed
+    else:
+        assert kept < 0.9  # throttled: 1 or 2 budgets per step are less than the fall's 6.7 cm
+
+
+def test_graph_capture_of_a_dat_step_with_in_step_detection_matches_direct_launch():
+    """The re-based reference is copied by kernels only: a captured RIGID = ITERATIONS step with
+    DAT in contact replays the direct one bitwise."""
+    slot, frequency = newton.solvers.SolverBase.CollisionSlot, newton.solvers.SolverBase.CollisionFrequencyType
+    model = _drop_scene()
+    schedule = {
+        "matching": "latest",
+        "collision_frequency": {slot.RIGID: 2},
+        "collision_frequency_type": {slot.RIGID: frequency.ITERATIONS},
+    }
+    direct, captured = _solver(model, True, **schedule), _solver(model, True, **schedule)
+    s0 = model.state()
+    for _ in range(13):  # to the box, where the planes cut; both keep the same history
+        s1 = model.state()
+        direct.step(s0, s1, None, None, DT)
+        captured.step(s0, model.state(), None, None, DT)
+        s0 = s1
+    out_direct, out_graph = model.state(), model.state()
+    direct.step(s0, out_direct, None, None, DT)
+    with wp.ScopedCapture(device="cpu") as capture:
+        captured.step(s0, out_graph, None, None, DT)
+    out_graph.particle_q.fill_(np.nan)
+    wp.capture_launch(capture.graph)
+    np.testing.assert_array_equal(out_graph.particle_q.numpy(), out_direct.particle_q.numpy())
     assert direct.contacts.soft_contact_count.numpy()[0] > 0  # the step had division planes
 
 
