@@ -339,14 +339,15 @@ def proxy_particle_shape_forces(
     """Per particle–shape contact of a proxy particle (``particle_to_proxy[p] >= 0``, flag PROXY) on a
     dynamic, non-proxy body: the force on the particle by the solve's force law at the end of the
     coupled step (``x``, ``body_q``), its damping and friction measured over the whole step from
-    ``x_start``, ``body_q_start``; added into ``forces_out[particle_to_proxy[p]]``. Edge and face records
-    have no single particle and are skipped, as in Newton's SolverVBD."""
+    ``x_start``, ``body_q_start``; added into ``forces_out[particle_to_proxy[p]]``. An edge or face record
+    (full-surface contact) gives each corner particle its barycentric share of the record's force, as
+    the solve does (Newton's SolverVBD raises for full-surface contacts here)."""
     slot = wp.tid()
     shapes = contacts.shapes
     p = slot // shapes.capacity
     if slot - p * shapes.capacity >= shapes.count[p]:
         return
-    if shapes.feature[slot][1] >= 0 or p >= particle_to_proxy.shape[0]:
+    if p >= particle_to_proxy.shape[0]:
         return
     proxy = particle_to_proxy[p]
     if proxy < 0 or proxy >= forces_out.shape[0] or (particle_flags[p] & ParticleFlags.PROXY) == 0:
@@ -358,7 +359,7 @@ def proxy_particle_shape_forces(
         return
     end = wp.transform_point(body_q[b], shapes.local[slot])
     start = wp.transform_point(body_q_start[b], shapes.local[slot])
-    f = shape_contact_particle_force(slot, x[p], x[p] - x_start[p], end, end - start, contacts, dt)
+    f = shape_contact_particle_force(slot, x, x_start, end, end - start, contacts, dt)
     wp.atomic_add(forces_out, proxy, f)
 
 

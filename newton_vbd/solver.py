@@ -499,8 +499,10 @@ class SolverVBD(SolverBase, CouplingInterface):
         Each particle–shape contact of the last (sub)step is evaluated by the solve's force law at the
         solved pose ``state_out``, its damping and friction over the whole coupled step from ``state``
         (the entry's step start) and ``dt``, as Newton's; a sub-stepped entry thus reports the reaction
-        at its end, not its average. Self-contact forces on proxy particles are not harvested (Newton's
-        are).
+        at its end, not its average. Edge and face records (``enable_rigid_soft_full_surface_contact``)
+        give each corner its barycentric share of the record's force, as the solve does (Newton's
+        raises NotImplementedError for such contacts). Self-contact forces on proxy particles are not
+        harvested (Newton's are).
         """
         del particle_qd_before, contacts
         out_particle_f.zero_()

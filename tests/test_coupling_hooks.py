@@ -93,3 +93,55 @@ def test_restarted_pass_repeats_the_first_pass_bitwise():
         results.append(s1.particle_q.numpy().copy())
     np.testing.assert_array_equal(results[1], results[0])
     np.testing.assert_array_equal(results[2], results[0])
+
+
+BALL_RADIUS, POKE = 0.1, 0.005  # [m] a sphere whose top pokes POKE through the triangle's plane
+TRIANGLE = ((-0.3, -0.2, 0.0), (0.3, -0.2, 0.0), (0.0, 0.3, 0.0))
+BALL_XY = (0.02, 0.01)  # [m] under the face, 0.2 m or more from every corner and edge: one face record
+
+
+def test_proxy_particle_harvest_shares_a_face_record_by_its_barycentric_weights():
+    """With full-surface contact a sphere poking through a triangle's face is one face record; the solve
+    pushes each corner with its barycentric share b_k of the record's force k_c d n, and so does the
+    harvest (Newton's raises NotImplementedError for such contacts). Oracle, closed form at ``state_out``:
+    b from the triangle and the sphere's position, n = +z, d = (body z + R) − Σ b_k z_k."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    ball = b.add_body(
+        xform=wp.transform((*BALL_XY, POKE - BALL_RADIUS), wp.quat_identity()),
+        mass=1.0e3,
+        inertia=wp.mat33(np.eye(3) * 1.0e3),
+    )
+    b.add_shape_sphere(ball, radius=BALL_RADIUS, cfg=newton.ModelBuilder.ShapeConfig(kd=0.0, mu=0.0))
+    corners = [b.add_particle(pos=wp.vec3(*p), vel=wp.vec3(0.0), mass=1.0, radius=0.0) for p in TRIANGLE]
+    b.add_triangle(*corners)
+    newton_vbd.color(b)
+    model = b.finalize("cpu")
+    model.soft_contact_kd, model.soft_contact_mu = 0.0, 0.0
+    model.particle_flags.assign(model.particle_flags.numpy() | int(newton.ParticleFlags.PROXY))
+    pipeline = newton.CollisionPipeline(
+        model, broad_phase="nxn", soft_contact_gap=0.02, enable_rigid_soft_full_surface_contact=True
+    )
+    contacts = pipeline.contacts()
+    solver = newton_vbd.SolverVBD(model, iterations=4)
+    s0, s1 = model.state(), model.state()
+    pipeline.collide(s0, contacts)
+    assert contacts.soft_contact_count.numpy()[0] == 1 and (contacts.soft_contact_indices.numpy()[0] >= 0).all()
+    solver.step(s0, s1, None, contacts, DT)
+    out = wp.full(3, wp.vec3(np.nan, np.nan, np.nan), dtype=wp.vec3, device="cpu")
+    solver.coupling_harvest_proxy_particle_forces(
+        wp.array([2, 0, 1], dtype=int, device="cpu"),
+        out,
+        particle_qd_before=s0.particle_qd,
+        state=s0,
+        state_out=s1,
+        contacts=contacts,
+        dt=DT,
+    )
+    # The sphere's top, straight above its centre, is the face point Σ b_k x_k with Σ b_k = 1.
+    weights = np.linalg.solve(np.vstack([np.array(TRIANGLE)[:, :2].T, np.ones(3)]), [*BALL_XY, 1.0])
+    ke = 0.5 * (model.soft_contact_ke + float(model.shape_material_ke.numpy()[0]))
+    depth = float(s1.body_q.numpy()[0, 2]) + BALL_RADIUS - weights @ s1.particle_q.numpy()[:, 2]
+    assert 0.5 * POKE < depth < POKE  # the face was pushed up, not off
+    expected = np.zeros((3, 3))
+    expected[[2, 0, 1], 2] = weights * ke * depth
+    np.testing.assert_allclose(out.numpy(), expected, rtol=1e-4, atol=1e-4 * ke * depth)

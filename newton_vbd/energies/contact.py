@@ -153,18 +153,27 @@ def shape_contact_point_force_hessian(
 
 @wp.func
 def shape_contact_particle_force(
-    slot: int, x: wp.vec3, dx: wp.vec3, shape_point: wp.vec3, shape_move: wp.vec3, data: ContactData, dt: float
+    slot: int,
+    x: wp.array[wp.vec3],
+    x_start: wp.array[wp.vec3],
+    shape_point: wp.vec3,
+    shape_move: wp.vec3,
+    data: ContactData,
+    dt: float,
 ) -> wp.vec3:
-    """The force on a particle at ``x`` that moved by ``dx`` over a step of size ``dt``, from slot ``slot``'s
-    shape (normal, material) at ``shape_point``, which moved by ``shape_move``: the solve's force law over
-    another history than the slot's own step (a coupler's whole step, evaluated after it)."""
+    """The force on slot ``slot``'s particle from its shape (normal, material) at ``shape_point``, which
+    moved by ``shape_move``, for soft points at ``x`` that moved from ``x_start`` over a step of size ``dt``:
+    the solve's force law over another history than the slot's own step (a coupler's whole step,
+    evaluated after it). An edge or face record's force acts at its point c = Σ_k b_k x_k; the slot's
+    particle gets its barycentric share b_i of it, as in the solve."""
+    c, dc, w, _w_sq = _shape_contact_point(slot, wp.vec3(0.0), False, x, x_start, data)
     shapes = data.shapes
     n = shapes.normal[slot]
-    d = shapes.material[slot][3] - wp.dot(n, x - shape_point)
+    d = shapes.material[slot][3] - wp.dot(n, c - shape_point)
     if d <= 0.0:
         return wp.vec3(0.0)
-    f, _h = _response(d, n, dx - shape_move, shapes.material[slot], data.friction_epsilon * dt, dt, 1.0, 1.0)
-    return f
+    f, _h = _response(d, n, dc - shape_move, shapes.material[slot], data.friction_epsilon * dt, dt, 1.0, 1.0)
+    return w * f
 
 
 @wp.func
