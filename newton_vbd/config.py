@@ -332,14 +332,23 @@ class VBDConfig:
     rigid_soft_dat: bool = False
     """Divide and Truncate (Newton's ``rigid_soft_enable_dat``, Chen et al. 2026): every particle–shape
     contact of the step divides its two sides by a plane, and each pass truncates the particles' and
-    bodies' motion since the step start so neither crosses it; no particle and no body point moves
-    farther than ``dat_relaxation`` × ½ the detection reach over a step. Penetration-free where
+    bodies' motion since the contacts' detection so neither crosses it; no particle and no body point
+    moves farther than ``dat_relaxation`` × ½ the detection reach from where it was detected (each
+    in-step rigid detection starts the planes and this budget again). Penetration-free where
     penalty contact alone is too soft for the speeds. Needs a solver-owned collision pipeline
     (``SolverVBD(model, collision_pipeline=...)``); see :mod:`newton_vbd.dat`."""
 
     dat_relaxation: float = 0.85
     """γ in (0, 1) of ``rigid_soft_dat`` (Newton's ``dat_conservative_bound_relaxation``): a side stops at
     γ of the way to its plane, and the per-step motion budget is ½ γ R."""
+
+    dat_certify_rigid: bool = False
+    """With ``rigid_soft_dat``: certify each body's truncated arc as a whole, not only at its 16 samples
+    (Newton's ``rigid_soft_dat_use_interval_arithmetic``, by a rate bound instead of intervals): no point
+    of a body rises toward a plane faster than n · Δc + |θ| r_b, and conservative advancement takes the
+    body only as far as that bound proves it stays behind the plane. A sampled crossing that returns
+    between samples is then caught; the price is a shorter step where rotation dominates
+    (:func:`newton_vbd.dat.certified_curved_truncation`)."""
 
     # ---- particle–body attachments (Newton's add_attachment_particle_body; newton_vbd.energies.attachment)
 
@@ -483,6 +492,8 @@ class VBDConfig:
         count("collision_interval", 0)
         if not isinstance(self.rigid_soft_dat, bool):
             raise ValueError(f"VBDConfig.rigid_soft_dat must be a bool, got {self.rigid_soft_dat!r}")
+        if not isinstance(self.dat_certify_rigid, bool):
+            raise ValueError(f"VBDConfig.dat_certify_rigid must be a bool, got {self.dat_certify_rigid!r}")
         gamma = self.dat_relaxation
         if isinstance(gamma, bool) or not (isinstance(gamma, (int, float)) and 0.0 < gamma < 1.0):
             raise ValueError(f"VBDConfig.dat_relaxation must be in (0, 1), got {gamma!r}")

@@ -24,7 +24,11 @@ between them (ε = 1 µm, more at large coordinates where float32 needs it):
 * rigid: the body moves on the curved trajectory c(τ) = c₀ + τ Δc, q(τ) = exp(τ θ) q₀ (θ the
   shortest-arc rotation vector from q₀ to q); the first τ at which the shape's height (support,
   or surface point for other shapes) passes ``plane − ε`` is bracketed by 16 samples and refined
-  by 20 bisections, and t is min(γ τ, τ − 10⁻³).
+  by 20 bisections, and t is min(γ τ, τ − 10⁻³). With ``VBDConfig.dat_certify_rigid`` (Newton's
+  ``rigid_soft_dat_use_interval_arithmetic``, whose interval enclosures certify the whole arc) τ is
+  further cut to what conservative advancement proves: the shape rises along n at most at the rate
+  n · Δc + |θ| r_b, so from g below the plane it stays below for g / rate more of τ
+  (:func:`certified_curved_truncation`; float32 rounding of g is left to the band ε).
 
 A particle or body takes the smallest t of its records (atomic min) and moves to
 x_ref + t d, (c₀ + t Δc, exp(t θ) q₀): every side of every plane is then where it was allowed,
@@ -46,14 +50,14 @@ launched (graph-capturable).
 What Newton does that this does not: certifying a separator between complete mesh primitives
 (triangle-mesh shapes with ``enable_rigid_soft_full_surface_contact``, which newton_vbd.contacts
 does not consume; rows against analytic shapes use the shape's support, Newton's its surface
-point), Newton's per-variant body reach (bodies with variants), the interval-arithmetic
-check of rigid trajectories (``rigid_soft_dat_use_interval_arithmetic``), the self-contact DAT
+point), Newton's per-variant body reach (bodies with variants), the self-contact DAT
 of ``particle_enable_self_contact`` (our self-contact is swept detection with per-pair sides),
 and truncation after every body color (ours: after each body sweep).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -84,6 +88,9 @@ BISECTIONS = 20
 
 PARAMETER_BACKOFF = 1.0e-3
 """Rigid truncation backs off at least this much in τ before the crossing (float32 clearance)."""
+
+ADVANCEMENT_STEPS = 32
+"""Conservative-advancement steps of a certified rigid truncation (``VBDConfig.dat_certify_rigid``)."""
 
 _SPHERE = wp.constant(int(GeoType.SPHERE))
 _CAPSULE = wp.constant(int(GeoType.CAPSULE))
@@ -152,6 +159,41 @@ def straight_truncation(s0: float, ds: float, gamma: float) -> float:
 
 
 @wp.func
+def first_crossing(
+    n: wp.vec3,
+    plane: float,
+    kind: int,
+    scale: wp.vec3,
+    X_bs: wp.transform,
+    local: wp.vec3,
+    c0: wp.vec3,
+    dc: wp.vec3,
+    theta: wp.vec3,
+    q0: wp.quat,
+    com: wp.vec3,
+):
+    """(τ, crossed) for a start on the near side (``support_height ≤ plane`` at τ = 0): τ the near end of
+    the first sampled crossing's bracket, refined by bisection; (1, False) where no sample crosses."""
+    lo = float(0.0)
+    hi = float(-1.0)
+    for k in range(TRAJECTORY_SAMPLES):
+        tau = float(k + 1) / float(TRAJECTORY_SAMPLES)
+        if support_height(kind, scale, X_bs, local, pose_at(tau, c0, dc, theta, q0, com), n) > plane:
+            hi = tau
+            break
+        lo = tau
+    if hi < 0.0:
+        return 1.0, False
+    for _j in range(BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        if support_height(kind, scale, X_bs, local, pose_at(mid, c0, dc, theta, q0, com), n) > plane:
+            hi = mid
+        else:
+            lo = mid
+    return lo, True
+
+
+@wp.func
 def curved_truncation(
     n: wp.vec3,
     plane: float,
@@ -179,122 +221,170 @@ def curved_truncation(
                 return 0.0
             g_prev = g
         return 1.0
-    lo = float(0.0)
-    hi = float(-1.0)
-    for k in range(TRAJECTORY_SAMPLES):
-        tau = float(k + 1) / float(TRAJECTORY_SAMPLES)
-        if support_height(kind, scale, X_bs, local, pose_at(tau, c0, dc, theta, q0, com), n) > plane:
-            hi = tau
-            break
-        lo = tau
-    if hi < 0.0:
+    lo, crossed = first_crossing(n, plane, kind, scale, X_bs, local, c0, dc, theta, q0, com)
+    if not crossed:
         return 1.0
-    for _j in range(BISECTIONS):
-        mid = 0.5 * (lo + hi)
-        if support_height(kind, scale, X_bs, local, pose_at(mid, c0, dc, theta, q0, com), n) > plane:
-            hi = mid
-        else:
-            lo = mid
     return wp.clamp(wp.min(gamma * lo, lo - PARAMETER_BACKOFF), 0.0, 1.0)
 
 
-@wp.kernel
-def truncate_against_planes(
-    # Model:
-    shape_body: wp.array[wp.int32],
-    shape_type: wp.array[wp.int32],
-    shape_transform: wp.array[wp.transform],
-    shape_scale: wp.array[wp.vec3],
-    body_solved: wp.array[wp.int32],
-    body_com: wp.array[wp.vec3],
+@wp.func
+def certified_curved_truncation(
+    n: wp.vec3,
+    plane: float,
+    kind: int,
+    scale: wp.vec3,
+    X_bs: wp.transform,
+    local: wp.vec3,
+    c0: wp.vec3,
+    dc: wp.vec3,
+    theta: wp.vec3,
+    q0: wp.quat,
+    com: wp.vec3,
+    reach: float,
     gamma: float,
-    # Contacts (Newton's collision pipeline, detected at the reference):
-    contact_count: wp.array[wp.int32],
-    contact_particle: wp.array[wp.int32],
-    contact_indices: wp.array[wp.vec3i],
-    contact_barycentric: wp.array[wp.vec3],
-    contact_shape: wp.array[wp.int32],
-    contact_body_pos: wp.array[wp.vec3],
-    contact_normal: wp.array[wp.vec3],
-    contact_max: int,
-    # State in:
-    x_ref: wp.array[wp.vec3],
-    x: wp.array[wp.vec3],
-    body_q_ref: wp.array[wp.transform],
-    body_q: wp.array[wp.transform],
-    # Out (min-reduced, pre-filled with 1):
-    particle_t: wp.array[float],
-    body_t: wp.array[float],
-):
-    """One thread per contact record: its division plane, then both sides' truncation against it."""
-    k = wp.tid()
-    if k >= wp.min(contact_count[0], contact_max):
-        return
-    feature = wp.vec3i(contact_particle[k], -1, -1)
-    weights = wp.vec3(1.0, 0.0, 0.0)
-    if feature[0] < 0:  # an edge or face record (full-surface contact)
-        feature = contact_indices[k]
-        weights = contact_barycentric[k]
-        if feature[0] < 0:
+) -> float:
+    """:func:`curved_truncation` certified on the whole arc τ ∈ [0, t], not only at its samples.
+
+    Along n no point of the body rises faster than ρ = n · Δc + |θ| r per unit τ (r: the body's reach
+    from its COM), nor, so, its shape's support. A start beyond the plane is released only where
+    ρ ≤ 0 (it cannot rise anywhere), else it holds; from a start g below the plane, conservative
+    advancement τ ← τ + g(τ)/ρ moves through an arc that provably stays below, up to the sampled
+    crossing (or the whole motion) or ``ADVANCEMENT_STEPS`` steps, and t backs off from there."""
+    rate = wp.dot(n, dc) + wp.length(theta) * reach
+    g0 = support_height(kind, scale, X_bs, local, pose_at(0.0, c0, dc, theta, q0, com), n) - plane
+    if g0 > 0.0:
+        if rate <= 0.0:
+            return 1.0
+        return 0.0
+    target, _crossed = first_crossing(n, plane, kind, scale, X_bs, local, c0, dc, theta, q0, com)
+    tau = target
+    if rate > 0.0:
+        tau = float(0.0)
+        below = -g0
+        for _k in range(ADVANCEMENT_STEPS):
+            tau = wp.min(tau + below / rate, target)
+            if tau >= target:
+                break
+            below = plane - support_height(kind, scale, X_bs, local, pose_at(tau, c0, dc, theta, q0, com), n)
+            if below <= 0.0:
+                break
+    if tau >= 1.0:
+        return 1.0
+    return wp.clamp(wp.min(gamma * tau, tau - PARAMETER_BACKOFF), 0.0, 1.0)
+
+
+@functools.cache
+def make_plane_truncation(certify: bool):
+    """The kernel of a truncation pass against the division planes; ``certify``
+    (``VBDConfig.dat_certify_rigid``): bodies by :func:`certified_curved_truncation`, else
+    :func:`curved_truncation` (sampled)."""
+
+    def truncate_against_planes(
+        # Model:
+        shape_body: wp.array[wp.int32],
+        shape_type: wp.array[wp.int32],
+        shape_transform: wp.array[wp.transform],
+        shape_scale: wp.array[wp.vec3],
+        body_solved: wp.array[wp.int32],
+        body_com: wp.array[wp.vec3],
+        body_reach: wp.array[float],
+        gamma: float,
+        # Contacts (Newton's collision pipeline, detected at the reference):
+        contact_count: wp.array[wp.int32],
+        contact_particle: wp.array[wp.int32],
+        contact_indices: wp.array[wp.vec3i],
+        contact_barycentric: wp.array[wp.vec3],
+        contact_shape: wp.array[wp.int32],
+        contact_body_pos: wp.array[wp.vec3],
+        contact_normal: wp.array[wp.vec3],
+        contact_max: int,
+        # State in:
+        x_ref: wp.array[wp.vec3],
+        x: wp.array[wp.vec3],
+        body_q_ref: wp.array[wp.transform],
+        body_q: wp.array[wp.transform],
+        # Out (min-reduced, pre-filled with 1):
+        particle_t: wp.array[float],
+        body_t: wp.array[float],
+    ):
+        """One thread per contact record: its division plane, then both sides' truncation against it."""
+        k = wp.tid()
+        if k >= wp.min(contact_count[0], contact_max):
             return
-    soft = wp.vec3(0.0)
-    extent = float(1.0)
-    for i in range(3):
-        v = feature[i]
-        if v >= 0:
-            soft += weights[i] * x_ref[v]
-            extent = wp.max(extent, _abs_max(x_ref[v]))
-    shape = contact_shape[k]
-    b = shape_body[shape]
-    X_ref = wp.transform_identity()
-    if b >= 0:
-        X_ref = body_q_ref[b]
-    kind = shape_type[shape]
-    X_bs = shape_transform[shape]
-    scale = shape_scale[shape]
-    local = contact_body_pos[k]
-    anchor = wp.transform_point(X_ref, local)
-    n = wp.normalize(contact_normal[k])
-    # The rigid side's height along n: its surface point, or its support if that is higher (the two
-    # agree for a convex shape up to the rounding of n).
-    base = support_height(kind, scale, X_bs, local, X_ref, n)
-    base = wp.max(base, wp.dot(n, anchor))
-    gap = wp.max(wp.dot(n, soft) - base, 0.0)  # a start inside the shape divides at its surface
-    band = _band(wp.max(extent, _abs_max(anchor)))
+        feature = wp.vec3i(contact_particle[k], -1, -1)
+        weights = wp.vec3(1.0, 0.0, 0.0)
+        if feature[0] < 0:  # an edge or face record (full-surface contact)
+            feature = contact_indices[k]
+            weights = contact_barycentric[k]
+            if feature[0] < 0:
+                return
+        soft = wp.vec3(0.0)
+        extent = float(1.0)
+        for i in range(3):
+            v = feature[i]
+            if v >= 0:
+                soft += weights[i] * x_ref[v]
+                extent = wp.max(extent, _abs_max(x_ref[v]))
+        shape = contact_shape[k]
+        b = shape_body[shape]
+        X_ref = wp.transform_identity()
+        if b >= 0:
+            X_ref = body_q_ref[b]
+        kind = shape_type[shape]
+        X_bs = shape_transform[shape]
+        scale = shape_scale[shape]
+        local = contact_body_pos[k]
+        anchor = wp.transform_point(X_ref, local)
+        n = wp.normalize(contact_normal[k])
+        # The rigid side's height along n: its surface point, or its support if that is higher (the two
+        # agree for a convex shape up to the rounding of n).
+        base = support_height(kind, scale, X_bs, local, X_ref, n)
+        base = wp.max(base, wp.dot(n, anchor))
+        gap = wp.max(wp.dot(n, soft) - base, 0.0)  # a start inside the shape divides at its surface
+        band = _band(wp.max(extent, _abs_max(anchor)))
 
-    soft_approach = float(0.0)
-    for i in range(3):
-        v = feature[i]
-        if v >= 0:
-            soft_approach = wp.max(soft_approach, -wp.dot(n, x[v] - x_ref[v]))
-    rigid_approach = float(0.0)
-    if b >= 0:
-        rigid_approach = wp.max(support_height(kind, scale, X_bs, local, body_q[b], n) - base, 0.0)
+        soft_approach = float(0.0)
+        for i in range(3):
+            v = feature[i]
+            if v >= 0:
+                soft_approach = wp.max(soft_approach, -wp.dot(n, x[v] - x_ref[v]))
+        rigid_approach = float(0.0)
+        if b >= 0:
+            rigid_approach = wp.max(support_height(kind, scale, X_bs, local, body_q[b], n) - base, 0.0)
 
-    share = float(0.5)  # λ: the rigid side's share of the gap
-    if gap >= 2.0 * band:
-        if soft_approach + rigid_approach > 0.0:
-            share = rigid_approach / (soft_approach + rigid_approach)
-        least = wp.max(SIDE_FRACTION, band / gap)
-        share = wp.clamp(share, least, 1.0 - least)
-    plane = base + share * gap
+        share = float(0.5)  # λ: the rigid side's share of the gap
+        if gap >= 2.0 * band:
+            if soft_approach + rigid_approach > 0.0:
+                share = rigid_approach / (soft_approach + rigid_approach)
+            least = wp.max(SIDE_FRACTION, band / gap)
+            share = wp.clamp(share, least, 1.0 - least)
+        plane = base + share * gap
 
-    for i in range(3):
-        v = feature[i]
-        if v >= 0:
-            t = straight_truncation(wp.dot(n, x_ref[v]) - plane - band, wp.dot(n, x[v] - x_ref[v]), gamma)
-            if t < 1.0:
-                wp.atomic_min(particle_t, v, t)
-
-    if b >= 0:
-        if body_solved[b] != 0:  # kinematic bodies move as prescribed
-            com = body_com[b]
-            c0, dc, theta = pose_delta(X_ref, body_q[b], com)
-            if wp.length_sq(dc) > 0.0 or wp.length_sq(theta) > 0.0:
-                q0 = wp.transform_get_rotation(X_ref)
-                t = curved_truncation(n, plane - band, kind, scale, X_bs, local, c0, dc, theta, q0, com, gamma)
+        for i in range(3):
+            v = feature[i]
+            if v >= 0:
+                t = straight_truncation(wp.dot(n, x_ref[v]) - plane - band, wp.dot(n, x[v] - x_ref[v]), gamma)
                 if t < 1.0:
-                    wp.atomic_min(body_t, b, t)
+                    wp.atomic_min(particle_t, v, t)
+
+        if b >= 0:
+            if body_solved[b] != 0:  # kinematic bodies move as prescribed
+                com = body_com[b]
+                c0, dc, theta = pose_delta(X_ref, body_q[b], com)
+                if wp.length_sq(dc) > 0.0 or wp.length_sq(theta) > 0.0:
+                    q0 = wp.transform_get_rotation(X_ref)
+                    if wp.static(certify):
+                        reach = body_reach[b]
+                        t = certified_curved_truncation(
+                            n, plane - band, kind, scale, X_bs, local, c0, dc, theta, q0, com, reach, gamma
+                        )
+                    else:
+                        t = curved_truncation(n, plane - band, kind, scale, X_bs, local, c0, dc, theta, q0, com, gamma)
+                    if t < 1.0:
+                        wp.atomic_min(body_t, b, t)
+
+    name = f"dat_truncate_against_planes_{'certified' if certify else 'sampled'}"
+    return wp.kernel(truncate_against_planes, name=name, module="unique", module_options=MODULE_OPTIONS)
 
 
 @wp.kernel
@@ -459,6 +549,7 @@ class RigidSoftTruncation:
         self.particle_t = wp.ones(model.particle_count, dtype=float, device=self.device)
         self.body_t = wp.ones(model.body_count, dtype=float, device=self.device)
         self.body_reach = wp.array(body_reach(model), dtype=float, device=self.device)
+        self._plane_truncation = make_plane_truncation(bool(cfg.dat_certify_rigid))
         self._no_bodies_q = wp.zeros(0, dtype=wp.transform, device=self.device)
         self._no_solved = wp.zeros(0, dtype=wp.int32, device=self.device)
         # The reference of steps that detect again inside (Newton's rigid PRE_POST_INIT, ITERATIONS): the
@@ -515,7 +606,7 @@ class RigidSoftTruncation:
         if contacts is not None and contacts.soft_contact_max > 0:
             body_q = state_out.body_q if model.body_count else self._no_bodies_q
             wp.launch(
-                truncate_against_planes,
+                self._plane_truncation,
                 dim=contacts.soft_contact_max,
                 inputs=[
                     model.shape_body,
@@ -524,6 +615,7 @@ class RigidSoftTruncation:
                     model.shape_scale,
                     rigid.bodies.solved if rigid is not None else self._no_solved,
                     model.body_com,
+                    self.body_reach,
                     self.gamma,
                     contacts.soft_contact_count,
                     contacts.soft_contact_particle,

@@ -466,10 +466,11 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
         "Divide and Truncate: particle and body motion truncated against per-contact division planes "
         "(newton_vbd.dat); needs an owned collision_pipeline",
     ),
-    "rigid_soft_dat_use_interval_arithmetic": Unsupported(
-        "certifies, when True, the whole sampled rigid trajectory with interval arithmetic (experimental)",
-        "keep False: newton_vbd samples the rigid trajectory and bisects its first crossing (Newton's default path)",
-        _is(False),
+    "rigid_soft_dat_use_interval_arithmetic": Converts(
+        "dat_certify_rigid",
+        lambda given, model: {"dat_certify_rigid": bool(given["rigid_soft_dat_use_interval_arithmetic"])},
+        "True: each body's truncated arc certified as a whole, not only at its samples (Newton: interval "
+        "arithmetic; ours: a rate bound and conservative advancement, newton_vbd.dat)",
     ),
     # ---- kernels
     "deterministic": NoEffect("Warp module options of Newton's atomic-emitting kernels"),

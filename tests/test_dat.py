@@ -262,6 +262,62 @@ def test_graph_capture_of_a_dat_step_with_in_step_detection_matches_direct_launc
     assert direct.contacts.soft_contact_count.numpy()[0] > 0  # the step had division planes
 
 
+# ------------------------------------------------------------------ certified rigid arcs (dat_certify_rigid)
+
+ARC_OFFSET, ARC_RADIUS = 1.0, 0.01  # [m] a sphere 1 m from its body's COM
+ARC_ANGLE = 0.5 * np.pi * 16.0 / 8.5  # [rad] about −y: the sphere's height sin(τ Θ) peaks between samples 8 and 9
+ARC_PLANE = 0.998 + ARC_RADIUS  # [m] below the peak (1 + r), above both samples (0.99564 + r)
+
+
+@wp.kernel
+def _arc_truncations(dc: wp.vec3, theta: wp.vec3, plane: float, gamma: float, reach: float, t_out: wp.array[float]):
+    X_bs = wp.transform(wp.vec3(ARC_OFFSET, 0.0, 0.0), wp.quat_identity())
+    n, c0, com, q0 = wp.vec3(0.0, 0.0, 1.0), wp.vec3(0.0), wp.vec3(0.0), wp.quat_identity()
+    scale, kind = wp.vec3(ARC_RADIUS, 0.0, 0.0), int(newton.GeoType.SPHERE)
+    t_out[0] = newton_vbd.dat.curved_truncation(n, plane, kind, scale, X_bs, c0, c0, dc, theta, q0, com, gamma)
+    t_out[1] = newton_vbd.dat.certified_curved_truncation(
+        n, plane, kind, scale, X_bs, c0, c0, dc, theta, q0, com, reach, gamma
+    )
+
+
+def _arc(dc, theta, plane):
+    t = wp.zeros(2, dtype=float, device="cpu")
+    wp.launch(_arc_truncations, dim=1, inputs=[dc, theta, plane, 0.85, ARC_OFFSET + ARC_RADIUS, t], device="cpu")
+    return t.numpy()
+
+
+def test_certified_rigid_arc_catches_a_crossing_between_samples():
+    """A sphere swung on a 1 m arm rises through a plane and back between two of the 16 samples: the
+    sampled truncation lets the whole arc through, the certified one stops before it crosses. Oracle,
+    closed form: the sphere's highest point over τ ∈ [0, t] is sin(min(t, τ*) Θ) + r, τ* = π / (2 Θ)."""
+    sampled, certified = _arc(wp.vec3(0.0), wp.vec3(0.0, -ARC_ANGLE, 0.0), ARC_PLANE)
+    highest = lambda t: np.sin(min(t, 0.5 * np.pi / ARC_ANGLE) * ARC_ANGLE) + ARC_RADIUS  # noqa: E731
+    print(
+        f"\nsampled t {sampled:.4f} (top {highest(sampled):.5f} m), certified t {certified:.4f} "
+        f"(top {highest(certified):.5f} m); plane {ARC_PLANE:.5f} m"
+    )
+    assert sampled == 1.0 and highest(sampled) > ARC_PLANE  # the miss that certification exists for
+    assert highest(certified) <= ARC_PLANE
+    assert certified > 0.3  # not frozen: most of the way to the crossing (τ = 0.51)
+    # A pure translation rises at exactly the bound: certification takes the sampled truncation.
+    sampled, certified = _arc(wp.vec3(0.0, 0.0, 0.5), wp.vec3(0.0), 0.2 + ARC_RADIUS)
+    assert certified == pytest.approx(sampled, abs=1e-5) and sampled == pytest.approx(0.85 * 0.4, abs=1e-5)
+    # From beyond the plane a body may leave only where the bound proves it never rises.
+    assert _arc(wp.vec3(0.0, 0.0, -0.5), wp.vec3(0.0), -0.1)[1] == 1.0
+    assert _arc(wp.vec3(0.0, 0.0, -0.5), wp.vec3(0.0, -ARC_ANGLE, 0.0), -0.1)[1] == 0.0
+
+
+def test_interval_arithmetic_keyword_certifies_and_the_sphere_stays_outside():
+    """Newton's ``rigid_soft_dat_use_interval_arithmetic=True`` is ``dat_certify_rigid``; the heavy
+    sphere dropped on the pinned cloth stays outside with it too (oracle as above)."""
+    model = _sphere_scene()
+    solver = _solver(model, True, rigid_soft_dat_use_interval_arithmetic=True)
+    assert solver.config.dat_certify_rigid
+    truncated, state = _run(model, solver, 40, _sphere_distance)
+    assert truncated >= -BAND_TOL
+    assert state.body_q.numpy()[0, 2] < 0.25 - 0.05
+
+
 # ------------------------------------------------------------------ validation (Newton's rules)
 
 
@@ -295,5 +351,3 @@ def test_dat_relaxation_translates_and_is_checked():
     assert solver.dat.budget == pytest.approx(0.5 * 0.6 * (GAP + RADIUS))  # ½ γ R; the box has no margin
     with pytest.raises(ValueError, match=r"dat_conservative_bound_relaxation must be in \(0, 1\)"):
         _solver(model, True, dat_conservative_bound_relaxation=1.0)
-    with pytest.raises(ValueError, match="does not model rigid_soft_dat_use_interval_arithmetic=True"):
-        _solver(model, True, rigid_soft_dat_use_interval_arithmetic=True)

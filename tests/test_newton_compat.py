@@ -317,7 +317,6 @@ def test_no_effect_keywords_leave_the_config_alone(cloth):
         ("particle_external_edge_contact_filtering_map", {0: {3}}, "edge-edge pairs"),
         ("rigid_compliant_alm", False, "legacy AVBD"),
         ("rigid_soft_contact_use_log_barrier", True, "log barrier"),
-        ("rigid_soft_dat_use_interval_arithmetic", True, "interval arithmetic"),
     ],
 )
 def test_unsupported_physics_raises_with_the_alternative(cloth, name, value, says):
