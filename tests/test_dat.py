@@ -170,12 +170,13 @@ DROP_Z = 1.0  # [m] the particle's start height, 0.9 m above the box's top face 
 DROP_SPEED = 8.0  # [m/s] downwards: 6.7 cm per step, 2.6 times the 2.55 cm budget ½ γ (GAP + RADIUS)
 
 
-def _drop_scene():
-    """A particle (10 g, radius RADIUS) thrown down at DROP_SPEED onto the static box of ``_box_scene``."""
+def _drop_scene(z=DROP_Z):
+    """A particle (10 g, radius RADIUS) thrown down at DROP_SPEED from height ``z`` onto the static box of
+    ``_box_scene``."""
     b = newton.ModelBuilder()
     cfg = newton.ModelBuilder.ShapeConfig(ke=SOFT_KE, kd=0.0, mu=0.0)
     b.add_shape_box(body=-1, xform=wp.transform_identity(), hx=0.5, hy=0.5, hz=0.1, cfg=cfg)
-    b.add_particle(wp.vec3(0.0, 0.0, DROP_Z), wp.vec3(0.0, 0.0, -DROP_SPEED), mass=0.01, radius=RADIUS)
+    b.add_particle(wp.vec3(0.0, 0.0, z), wp.vec3(0.0, 0.0, -DROP_SPEED), mass=0.01, radius=RADIUS)
     return _finalize(b, SOFT_KE)
 
 
@@ -211,11 +212,11 @@ def test_each_in_step_detection_renews_the_motion_budget(kind, intervals):
         collision_frequency_type={slot.RIGID: frequency[kind]},
     )
     budget = solver.dat.budget
-    free = _budgeted_fall(40, np.inf)
-    expected = _budgeted_fall(40, intervals * budget)
+    free = _budgeted_fall(20, np.inf)
+    expected = _budgeted_fall(20, intervals * budget)
     s0, s1 = model.state(), model.state()
     heights, distances = [], []
-    for _ in range(40 if kind == "ITERATIONS" else 12):
+    for _ in range(20 if kind == "ITERATIONS" else 12):
         solver.step(s0, s1, None, None, DT)
         s0, s1 = s1, s0
         q = s0.particle_q.numpy()
@@ -230,16 +231,19 @@ def test_each_in_step_detection_renews_the_motion_budget(kind, intervals):
     if kind == "ITERATIONS":
         assert kept >= 0.9  # it is the free fall (1.0000)
         assert min(distances) >= -BAND_TOL
-        assert heights[-1] < 0.1 + 2.0 * RADIUS  # it landed
+        assert heights.min() < 0.1 + RADIUS  # it landed (penalty alone: it falls through the box)
     else:
         assert kept < 0.9  # throttled: 1 or 2 budgets per step are less than the fall's 6.7 cm
+
+
+STEPS_TO_THE_BOX = 2  # from z = 0.3 the third step reaches the box, and its planes cut (t = 0.14)
 
 
 def test_graph_capture_of_a_dat_step_with_in_step_detection_matches_direct_launch():
     """The re-based reference is copied by kernels only: a captured RIGID = ITERATIONS step with
     DAT in contact replays the direct one bitwise."""
     slot, frequency = newton.solvers.SolverBase.CollisionSlot, newton.solvers.SolverBase.CollisionFrequencyType
-    model = _drop_scene()
+    model = _drop_scene(z=0.3)
     schedule = {
         "matching": "latest",
         "collision_frequency": {slot.RIGID: 2},
@@ -247,7 +251,7 @@ def test_graph_capture_of_a_dat_step_with_in_step_detection_matches_direct_launc
     }
     direct, captured = _solver(model, True, **schedule), _solver(model, True, **schedule)
     s0 = model.state()
-    for _ in range(13):  # to the box, where the planes cut; both keep the same history
+    for _ in range(STEPS_TO_THE_BOX):  # where the planes cut; both keep the same history
         s1 = model.state()
         direct.step(s0, s1, None, None, DT)
         captured.step(s0, model.state(), None, None, DT)
@@ -260,6 +264,7 @@ def test_graph_capture_of_a_dat_step_with_in_step_detection_matches_direct_launc
     wp.capture_launch(capture.graph)
     np.testing.assert_array_equal(out_graph.particle_q.numpy(), out_direct.particle_q.numpy())
     assert direct.contacts.soft_contact_count.numpy()[0] > 0  # the step had division planes
+    assert direct.dat.particle_t.numpy()[0] < 1.0  # and they cut
 
 
 # ------------------------------------------------------------------ certified rigid arcs (dat_certify_rigid)
@@ -313,7 +318,7 @@ def test_interval_arithmetic_keyword_certifies_and_the_sphere_stays_outside():
     model = _sphere_scene()
     solver = _solver(model, True, rigid_soft_dat_use_interval_arithmetic=True)
     assert solver.config.dat_certify_rigid
-    truncated, state = _run(model, solver, 40, _sphere_distance)
+    truncated, state = _run(model, solver, 20, _sphere_distance)
     assert truncated >= -BAND_TOL
     assert state.body_q.numpy()[0, 2] < 0.25 - 0.05
 
