@@ -704,8 +704,8 @@ def check_materials(model, external_rigid_bodies: bool) -> None:
 
 
 def check_scene(model, external_rigid_bodies: bool = False) -> None:
-    """Raise ``ValueError`` for model content Newton's SolverVBD simulates and newton_vbd does not: mimic
-    constraints, and joint-owned mimics (``model.joint_mimic_joint``) of the bodies newton_vbd integrates;
+    """Raise ``ValueError`` for model content Newton's SolverVBD simulates and newton_vbd does not: the
+    deprecated sparse mimic constraints (joint-owned mimics are modeled: :mod:`newton_vbd.rigid.mimic`);
     and, as Newton's does, for particle–body attachments whose bodies another solver integrates."""
     if getattr(model, "attachment_particle_body_count", 0) and external_rigid_bodies:
         raise ValueError(
@@ -719,14 +719,6 @@ def check_scene(model, external_rigid_bodies: bool = False) -> None:
             f"model.constraint_mimic_count = {model.constraint_mimic_count}: newton_vbd.SolverVBD does not model "
             "mimic constraints (a joint following another); remove them or use newton.solvers.SolverVBD"
         )
-    mimic = getattr(model, "joint_mimic_joint", None)
-    if mimic is not None and mimic.shape[0] and model.body_count and not external_rigid_bodies:
-        followers = np.flatnonzero(mimic.numpy() >= 0)
-        if followers.size:
-            raise ValueError(
-                f"model.joint_mimic_joint: joints {followers[:8].tolist()} mimic another joint; newton_vbd.SolverVBD "
-                "does not model joint mimics (they would move freely); remove them or use newton.solvers.SolverVBD"
-            )
 
 
 def markdown_table() -> str:

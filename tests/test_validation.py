@@ -195,21 +195,3 @@ def test_mimic_constraints_raise_instead_of_being_ignored():
     b.add_constraint_mimic(joint0=j1, joint1=j0, coef0=0.0, coef1=1.0)
     with pytest.raises(ValueError, match=r"constraint_mimic_count = 1.*mimic constraints"):
         newton_vbd.SolverVBD(b.finalize("cpu"))
-
-
-def test_joint_mimics_raise_instead_of_being_ignored():
-    """Joint-owned mimics (``ModelBuilder.set_joint_mimic``) are not modeled either: construction says
-    so (they moved freely before, as Newton's test_solver_mimic found), unless another solver
-    integrates the bodies."""
-    b = newton.ModelBuilder()
-    inertia = wp.mat33(np.eye(3, dtype=np.float32) * 0.01)
-    a = b.add_link(mass=1.0, inertia=inertia)
-    c = b.add_link(mass=1.0, inertia=inertia)
-    j0 = b.add_joint_revolute(-1, a, axis=(0.0, 0.0, 1.0))
-    j1 = b.add_joint_revolute(a, c, axis=(0.0, 0.0, 1.0))
-    b.add_articulation([j0, j1])
-    b.set_joint_mimic(j1, j0, coeffs=(0.1, 2.0))
-    model = b.finalize("cpu")
-    with pytest.raises(ValueError, match=r"joint_mimic_joint: joints \[1\] mimic another joint"):
-        newton_vbd.SolverVBD(model)
-    newton_vbd.SolverVBD(model, integrate_with_external_rigid_solver=True)

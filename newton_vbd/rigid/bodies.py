@@ -20,6 +20,7 @@ from ..types import BodyCoupling, world_gravity
 from .contacts import RigidContactData, contact_block
 from .joints import JointData, joint_block
 from .math import body_com_world, quat_exp, quat_log, solve_block6, world_inertia
+from .mimic import MimicData, mimic_block
 
 wp.set_module_options({"enable_backward": False})
 
@@ -210,6 +211,7 @@ def solve_body(
     target_rot: wp.array[wp.quat],
     contacts: RigidContactData,
     joints: JointData,
+    mimics: MimicData,
     coupling: BodyCoupling,
     dt: float,
     friction_epsilon: float,
@@ -261,6 +263,13 @@ def solve_body(
         A += Ae
         B += Be
         C += Ce
+    for k in range(mimics.body_offsets[b], mimics.body_offsets[b + 1]):
+        fe, te, Ae, Be, Ce = mimic_block(mimics.body_entries[k], b, mimics, body_q, bodies.com)
+        f += fe
+        tau += te
+        A += Ae
+        B += Be
+        C += Ce
 
     step_c, step_theta = solve_block6(A, B, C, f, tau)
     if bodies.accumulate != 0:
@@ -293,6 +302,7 @@ def solve_color(
     bodies: BodyModel,
     contacts: RigidContactData,
     joints: JointData,
+    mimics: MimicData,
     coupling: BodyCoupling,
     # State in:
     target_com: wp.array[wp.vec3],
@@ -306,7 +316,7 @@ def solve_color(
     b = wp.tid()
     if body_color[b] != color:
         return
-    solve_body(b, bodies, target_com, target_rot, contacts, joints, coupling, dt, friction_epsilon, body_q)
+    solve_body(b, bodies, target_com, target_rot, contacts, joints, mimics, coupling, dt, friction_epsilon, body_q)
 
 
 @wp.kernel
@@ -318,6 +328,7 @@ def solve_serial(
     bodies: BodyModel,
     contacts: RigidContactData,
     joints: JointData,
+    mimics: MimicData,
     coupling: BodyCoupling,
     # State in:
     target_com: wp.array[wp.vec3],
@@ -332,7 +343,9 @@ def solve_serial(
         return
     for b in range(body_color.shape[0]):
         if body_color[b] == color:
-            solve_body(b, bodies, target_com, target_rot, contacts, joints, coupling, dt, friction_epsilon, body_q)
+            solve_body(
+                b, bodies, target_com, target_rot, contacts, joints, mimics, coupling, dt, friction_epsilon, body_q
+            )
 
 
 @wp.kernel

@@ -208,6 +208,13 @@ def _describe(mj: _ModelJoints, j: int) -> _Joint:
     return joint
 
 
+def dof_rows(model: Model):
+    """``rows(j)``: joint j's DOF axis rows (dir, perp, ``joint_axes.AXIS_*``, Euler weight) in DOF order,
+    for PRISMATIC, REVOLUTE and D6 joints (the coordinates :mod:`newton_vbd.rigid.mimic` reads)."""
+    mj = _ModelJoints(model)
+    return lambda j: [row for _, row in sorted(_describe(mj, j).modeled_dofs, key=lambda item: item[0])]
+
+
 def _check_unmodeled_dofs(mj: _ModelJoints, j: int, modeled: set[int]) -> None:
     """Raise if a DOF that newton_vbd cannot limit or drive has a limit or a drive set."""
     start, end = int(mj.qd_start[j]), int(mj.qd_start[j + 1])

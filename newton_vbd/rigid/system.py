@@ -72,8 +72,9 @@ from .bodies import (
 from .coloring import BodyColoring
 from .contacts import RigidContactData, contact_wrenches, fill_body_contacts, prepare_contacts
 from .joint_axes import axis_step_start, joint_force_wrenches
-from .joint_model import JointSet
+from .joint_model import JointSet, dof_rows
 from .joints import JOINT_ROD, joint_stiffness, update_joint_duals, update_rod_friction
+from .mimic import MimicSet, mimic_stiffness, update_mimic_multipliers
 
 
 class RigidSystem:
@@ -118,6 +119,7 @@ class RigidSystem:
         self.joints = JointSet.from_model(
             model, solved, dual=self.config.joint_augmented_lagrangian, stabilization=self.config.joint_stabilization
         )
+        self.mimics = self._mimics(model, solved)
 
         device = self.device
         self.bodies = BodyModel()
@@ -160,6 +162,12 @@ class RigidSystem:
             rigid_contact_max = estimated_rigid_contact_max(model)
         self._allocate_contacts(rigid_contact_max)
 
+    def _mimics(self, model: Model, solved: np.ndarray) -> MimicSet:
+        cfg = self.config
+        return MimicSet.from_model(
+            model, solved, dof_rows(model), cfg.joint_linear_stiffness, cfg.joint_angular_stiffness
+        )
+
     def _accumulates(self, model: Model) -> bool:
         """Whether sweeps sum their steps (BodyModel.accumulate): in scenes with a kept ROD joint only.
         Rods are where damping far above a link's inertia makes a sweep's rotation step round away;
@@ -181,7 +189,11 @@ class RigidSystem:
         self.contacts = data
         self._cursor = wp.zeros(n, dtype=wp.int32, device=device)
         self.coloring = BodyColoring(
-            self.bodies.solved, self.joints.edges, capacity, self.config.max_colors, self.config.coloring_rounds
+            self.bodies.solved,
+            np.concatenate([self.joints.edges, self.mimics.edges]),
+            capacity,
+            self.config.max_colors,
+            self.config.coloring_rounds,
         )
         self.contact_capacity = capacity
 
@@ -204,6 +216,7 @@ class RigidSystem:
             dual=self.config.joint_augmented_lagrangian,
             stabilization=self.config.joint_stabilization,
         )
+        self.mimics = self._mimics(self.model, solved)
         self.bodies.solved.assign(solved)
         self._history_valid.zero_()
         self._color_launches = min(self.config.max_colors, self.solved_count)
@@ -328,6 +341,22 @@ class RigidSystem:
                 ],
                 device=self.device,
             )
+        if self.mimics.count:
+            wp.launch(
+                mimic_stiffness,
+                dim=self.mimics.count,
+                inputs=[
+                    self.mimics.data,
+                    model.body_mass,
+                    model.body_inv_inertia,
+                    model.body_com,
+                    self.bodies.solved,
+                    cfg.joint_stiffness_cap,
+                    body_q_start,
+                    dt,
+                ],
+                device=self.device,
+            )
         if joints.axis_count:
             target_q = getattr(control, "joint_target_q", None)
             target_qd = getattr(control, "joint_target_qd", None)
@@ -434,6 +463,7 @@ class RigidSystem:
             self.bodies,
             self.contacts,
             self.joints.data,
+            self.mimics.data,
             self.coupling,
             self.target_com,
             self.target_rot,
@@ -456,6 +486,13 @@ class RigidSystem:
             outputs=[state_out.body_q],
             device=self.device,
         )
+        if self.mimics.count:
+            wp.launch(
+                update_mimic_multipliers,
+                dim=self.mimics.count,
+                inputs=[self.mimics.data, self.model.body_com, state_out.body_q],
+                device=self.device,
+            )
         if self.joints.data.dual and self.joints.count:  # multiplier ascent after the sweep
             cfg = self.config
             wp.launch(
