@@ -6,18 +6,21 @@ counts) by ``q_F,i = c₀ + c₁ q_R,i`` on every DOF i (``model.joint_mimic_joi
 XPBD-style correction, not an energy). Here each DOF row is one more potential of the bodies at
 the two joints' ends,
 
-    E_m = ½ K C²,   C = s_F − c₀ − c₁ s_R,
+    E_m = ½ K C² + λ C,   C = s_F − c₀ − c₁ s_R,
 
 with s the joint coordinates of :mod:`newton_vbd.rigid.joint_axes` (``axis_coordinate``: the
 linear coordinate along the rail, the hinge angle in (−π, π], a D6's successive-axis angles), so
 every local solve still decreases the step's objective. Its block on a body b is
-−K C ∂C/∂b and the Gauss–Newton K ∂C/∂b ∂C/∂bᵀ, ∂C/∂b = ∂s_F/∂b − c₁ ∂s_R/∂b (a body can be an end
-of both joints). K is the joints' capped stiffness (:mod:`newton_vbd.rigid.joints`): the uncapped
-k (``RigidConfig.joint_linear_stiffness`` for a linear follower DOF, ``joint_angular_stiffness``
-for an angular one) in series with κ/(h² W), W = Σ_b ∂C/∂bᵀ M_b⁻¹ ∂C/∂b the inverse effective mass
-of the row at the step start (κ = ``joint_stiffness_cap``), so within one step a mismatch C₀ is
-left at ≈ C₀ / (1 + κ) and a row carrying a load F stretches by ≈ h² W F / κ. The follower's and
-the reference's solved bodies are colored apart.
+−(K C + λ) ∂C/∂b and the Gauss–Newton K ∂C/∂b ∂C/∂bᵀ, ∂C/∂b = ∂s_F/∂b − c₁ ∂s_R/∂b (a body can be
+an end of both joints). K is the joints' capped stiffness (:mod:`newton_vbd.rigid.joints`): the
+uncapped k (``RigidConfig.joint_linear_stiffness`` for a linear follower DOF,
+``joint_angular_stiffness`` for an angular one) in series with κ/(h² W), W = Σ_b ∂C/∂bᵀ M_b⁻¹ ∂C/∂b
+the inverse effective mass of the row at the step start (κ = ``joint_stiffness_cap``). The
+multiplier λ starts each step at 0 and takes λ ← λ + K C after every sweep (augmented Lagrangian
+within the step; not carried across steps, so nothing winds up), so the sweeps drive C to 0
+rather than to the penalty's C₀/(1 + κ), and the converged step is the inertia-weighted
+projection onto the relation (``tests/test_mimic.py``). The follower's and the reference's solved
+bodies are colored apart.
 
 Not modeled: hinge winding (a mimic of a hinge past ±π measures the short way), and Newton's
 deprecated sparse mimic constraints (``model.constraint_mimic_*``; they raise in
