@@ -1,12 +1,15 @@
 """Newton's installed examples that construct SolverVBD, run with Newton's solver and with ours swapped in.
 
-    python benchmarks/newton_examples.py [--out benchmarks/newton_examples.md] [--timeout 300] [NAME ...]
+    python benchmarks/newton_examples.py [--out benchmarks/newton_examples.md] [--timeout 300] [--ours-only] [NAME ...]
 
 Each example runs ``--viewer null --test`` at the frame count Newton's own test harness
 (``newton/tests/test_examples.py``) uses for it on the CPU (its ``test_options_cpu``, else
 ``test_options``, else the example's default), in a fresh process per run, once with Newton's
 SolverVBD and once with ours (``newton-vbd newton-example --solver ...``). The table records pass
-or the first line of the failure, and ms per frame of both. Written atomically after each example.
+or the first line of the failure, and ms per frame of both. Written atomically after each example:
+the rows of the examples run replace theirs in the table of ``--out``, the other rows and the
+text around the table stay. ``--ours-only`` runs ours alone and keeps Newton's columns of the
+table (Newton's solver does not change between our runs).
 """
 
 from __future__ import annotations
@@ -75,31 +78,56 @@ def run(name: str, solver: str, args: list[str], timeout: float) -> tuple[str, f
     return "fail: " + (lines[-1][:160] if lines else f"exit {done.returncode}"), float(ms[-1]) if ms else None
 
 
+HEADER = [
+    "| example | frames | Newton's SolverVBD | ours | ms/frame Newton | ms/frame ours |",
+    "|---|---:|---|---|---:|---:|",
+]
+
+
+def read_table(path: Path) -> tuple[list[str], dict[str, list[str]], list[str]]:
+    """(text before the table, example → its row's cells, text after) of a table written here."""
+    lines = path.read_text().splitlines() if path.exists() else []
+    start = next((i for i, line in enumerate(lines) if line.startswith("| example |")), len(lines))
+    end = start
+    while end < len(lines) and lines[end].startswith("|"):
+        end += 1
+    rows = {}
+    for line in lines[start + 2 : end]:
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        rows.setdefault(cells[0], cells)
+    return lines[:start], rows, lines[end:]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("names", nargs="*")
     parser.add_argument("--out", default=str(Path(__file__).parent / "newton_examples.md"))
     parser.add_argument("--timeout", type=float, default=300.0)
+    parser.add_argument("--ours-only", action="store_true", help="run ours alone; keep Newton's columns of --out")
     args = parser.parse_args()
     options = harness_options()
     names = args.names or examples_using_solver()
-    rows = [
-        "| example | frames | Newton's SolverVBD | ours | ms/frame Newton | ms/frame ours |",
-        "|---|---:|---|---|---:|---:|",
-    ]
+    out = Path(args.out)
+    head, rows, tail = read_table(out)
     for name in names:
         opts = dict(options.get(name, {}))
         extra = ["--viewer", "null", "--test"]
         for key, value in opts.items():
             extra += [f"--{key.replace('_', '-')}"] + ([] if value is True else [str(value)])
         t0 = time.perf_counter()
-        theirs, ms_theirs = run(name, "newton", extra, args.timeout)
+        fmt = lambda v: "" if v is None else f"{v:.1f}"  # noqa: E731
+        old = rows.get(name, [name, "", "", "", "", ""])
+        if args.ours_only:
+            theirs, ms_theirs = old[2], old[4]
+        else:
+            theirs, ms_theirs = run(name, "newton", extra, args.timeout)
+            ms_theirs = fmt(ms_theirs)
         ours, ms_ours = run(name, "newton_vbd", extra, args.timeout)
         frames = opts.get("num-frames", "default")
-        fmt = lambda v: "" if v is None else f"{v:.1f}"  # noqa: E731
-        rows.append(f"| {name} | {frames} | {theirs} | {ours} | {fmt(ms_theirs)} | {fmt(ms_ours)} |")
-        print(rows[-1], f"({time.perf_counter() - t0:.0f} s)", flush=True)
-        write_atomic(args.out, "\n".join(rows) + "\n")
+        rows[name] = [name, str(frames), theirs, ours, ms_theirs, fmt(ms_ours)]
+        print("| " + " | ".join(rows[name]) + " |", f"({time.perf_counter() - t0:.0f} s)", flush=True)
+        table = HEADER + ["| " + " | ".join(cells) + " |" for cells in rows.values()]
+        write_atomic(out, "\n".join(head + table + tail) + "\n")
 
 
 if __name__ == "__main__":
