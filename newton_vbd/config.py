@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass, field
 
 INITIALIZATIONS = ("previous", "inertia", "inertia_acceleration", "adaptive")
@@ -154,6 +155,14 @@ class RigidConfig:
         return dataclasses.replace(self, **overrides)
 
 
+def _index_pair(pair) -> bool:
+    return (
+        isinstance(pair, tuple)
+        and len(pair) == 2
+        and all(isinstance(i, numbers.Integral) and not isinstance(i, bool) and i >= 0 for i in pair)
+    )
+
+
 @dataclass(frozen=True)
 class VBDConfig:
     """Settings of :class:`newton_vbd.SolverVBD`; pass as ``config=`` or as keyword overrides.
@@ -297,6 +306,15 @@ class VBDConfig:
     self_contact_corner_capacity: int = 96
     """Per vertex, the pairs it takes part in as a triangle corner, and as an edge endpoint (one
     list each; a vertex of k triangles and edges can see up to k · ``self_contact_capacity``)."""
+
+    self_contact_exclude_vertex_triangle: tuple[tuple[int, int], ...] = ()
+    """(vertex, triangle) pairs never paired by self-contact: the triangle is the row of
+    ``model.tri_indices`` (Newton's ``particle_external_vertex_contact_filtering_map``, e.g. the
+    seams of a garment that touch by construction)."""
+
+    self_contact_exclude_edge_edge: tuple[tuple[int, int], ...] = ()
+    """(edge, edge) pairs never paired by self-contact, rows of ``model.edge_indices`` (either order;
+    Newton's ``particle_external_edge_contact_filtering_map``)."""
 
     self_contact_dat: bool = False
     """Newton's penetration-free self-contact bound (Divide-and-Truncate) with relaxation γ =
@@ -488,6 +506,11 @@ class VBDConfig:
             raise ValueError(f"VBDConfig.dat_relaxation must be in (0, 1), got {gamma!r}")
         if not isinstance(self.self_contact_dat, bool):
             raise ValueError(f"VBDConfig.self_contact_dat must be a bool, got {self.self_contact_dat!r}")
+        for name in ("self_contact_exclude_vertex_triangle", "self_contact_exclude_edge_edge"):
+            pairs = getattr(self, name)
+            if not isinstance(pairs, tuple) or not all(_index_pair(p) for p in pairs):
+                shown = repr(pairs) if len(repr(pairs)) <= 80 else repr(pairs)[:77] + "..."
+                raise ValueError(f"VBDConfig.{name} must be a tuple of (int, int) index pairs >= 0, got {shown}")
         if not isinstance(self.self_contact, bool):
             raise ValueError(f"VBDConfig.self_contact must be a bool, got {self.self_contact!r}")
         if self.self_contact_margin < self.self_contact_radius:

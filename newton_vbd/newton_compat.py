@@ -324,6 +324,26 @@ def _dat_relaxation(given, model) -> dict:
     return {"dat_relaxation": float(value)}
 
 
+_FILTER_FIELDS = {
+    "particle_external_vertex_contact_filtering_map": "self_contact_exclude_vertex_triangle",
+    "particle_external_edge_contact_filtering_map": "self_contact_exclude_edge_edge",
+}
+
+
+def _filtering_map(given, name: str) -> dict:
+    """Newton's {index: indices} exclusion map as VBDConfig's sorted (index, index) pairs."""
+    value = given.get(name)
+    if not value:
+        return {}
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{name} must map an index to the indices it is not paired with, got {_short_repr(value)}")
+    try:
+        pairs = sorted({(int(i), int(j)) for i, others in value.items() for j in others})
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name}: {error}; it maps an index to an iterable of indices") from None
+    return {_FILTER_FIELDS[name]: tuple(pairs)}
+
+
 def _is(*values):
     return lambda value: any(value is v or value == v for v in values)
 
@@ -389,15 +409,15 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
     "particle_enable_tile_solve": NoEffect("Warp tile kernels of Newton's elasticity solve"),
     "particle_topological_contact_filter_threshold": NoEffect(_FILTER),
     "particle_rest_shape_contact_exclusion_radius": NoEffect(_FILTER),
-    "particle_external_vertex_contact_filtering_map": Unsupported(
-        "excludes the listed vertex-triangle pairs from self-contact",
-        "drop the map (newton_vbd already skips rest-shape neighbours) or use newton.solvers.SolverVBD",
-        _empty,
+    "particle_external_vertex_contact_filtering_map": Converts(
+        "self_contact_exclude_vertex_triangle",
+        lambda given, model: _filtering_map(given, "particle_external_vertex_contact_filtering_map"),
+        "vertex → model triangles never paired with it by self-contact",
     ),
-    "particle_external_edge_contact_filtering_map": Unsupported(
-        "excludes the listed edge-edge pairs from self-contact",
-        "drop the map (newton_vbd already skips rest-shape neighbours) or use newton.solvers.SolverVBD",
-        _empty,
+    "particle_external_edge_contact_filtering_map": Converts(
+        "self_contact_exclude_edge_edge",
+        lambda given, model: _filtering_map(given, "particle_external_edge_contact_filtering_map"),
+        "edge → model edges never paired with it by self-contact",
     ),
     # ---- rigid bodies: formulation
     "rigid_compliant_alm": Unsupported(

@@ -12,7 +12,10 @@ Pairs of topological neighbours (a triangle with a corner in the vertex's 1-ring
 an endpoint in the other edge's 1-ring) are skipped when they are closer than the detection
 margin in the rest shape (``model.particle_q``): on a mesh finer than the margin they touch
 by construction, not by contact. On coarser meshes they are kept, so a sharp crease cannot
-fold a triangle through its neighbour.
+fold a triangle through its neighbour. Pairs listed in ``VBDConfig.self_contact_exclude_vertex_triangle``
+/ ``self_contact_exclude_edge_edge`` (Newton's external filtering maps, by ``model.tri_indices`` and
+``model.edge_indices`` rows) are never recorded: each vertex and edge has a sorted CSR list of what
+it skips, searched by bisection.
 
 Detection is a swept query: the bounding boxes span each feature's motion from the step-start
 positions xᵗ to the current iterate x (at the step start, x is the initial guess), and a pair
@@ -72,6 +75,20 @@ def _in_ring(v: int, u: int, ring_offsets: wp.array[wp.int32], ring: wp.array[wp
     return False
 
 
+@wp.func
+def _excluded(i: int, j: int, offsets: wp.array[wp.int32], entries: wp.array[wp.int32]) -> bool:
+    """True when j is in i's sorted exclusion list (bisection)."""
+    lo = offsets[i]
+    hi = offsets[i + 1]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if entries[mid] < j:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo < offsets[i + 1] and entries[lo] == j
+
+
 @wp.kernel
 def triangle_bounds(
     # Model:
@@ -122,6 +139,8 @@ def detect_vertex_triangle(
     ring: wp.array[wp.int32],
     particle_world: wp.array[wp.int32],
     x_rest: wp.array[wp.vec3],
+    exclude_offsets: wp.array[wp.int32],  # per vertex, CSR into exclude
+    exclude: wp.array[wp.int32],  # sorted collision-triangle indices
     # State in:
     x_start: wp.array[wp.vec3],
     x_now: wp.array[wp.vec3],
@@ -146,6 +165,8 @@ def detect_vertex_triangle(
         if a == v or b == v or c == v:
             continue
         if not _same_world(world, particle_world[a]):
+            continue
+        if _excluded(v, t, exclude_offsets, exclude):
             continue
         neighbours = _in_ring(v, a, ring_offsets, ring) or _in_ring(v, b, ring_offsets, ring)
         if neighbours or _in_ring(v, c, ring_offsets, ring):
@@ -185,6 +206,8 @@ def detect_edge_edge(
     ring: wp.array[wp.int32],
     particle_world: wp.array[wp.int32],
     x_rest: wp.array[wp.vec3],
+    exclude_offsets: wp.array[wp.int32],  # per edge, CSR into exclude
+    exclude: wp.array[wp.int32],  # sorted collision-edge indices (both directions)
     # State in:
     x_start: wp.array[wp.vec3],
     x_now: wp.array[wp.vec3],
@@ -212,6 +235,8 @@ def detect_edge_edge(
         if q0 == p0 or q0 == p1 or q1 == p0 or q1 == p1:
             continue
         if not _same_world(world, particle_world[q0]):
+            continue
+        if _excluded(e, f, exclude_offsets, exclude):
             continue
         if (
             _in_ring(p0, q0, ring_offsets, ring)
@@ -290,6 +315,57 @@ def _ring_csr(num_vertices: int, edges: np.ndarray) -> tuple[np.ndarray, np.ndar
     return offsets, both[order, 1].astype(np.int32)
 
 
+def _csr(count: int, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row CSR of the sorted, unique second entries of ``pairs`` (k, 2)."""
+    pairs = np.unique(pairs.reshape(-1, 2), axis=0) if len(pairs) else np.zeros((0, 2), np.int64)
+    offsets = np.zeros(count + 1, np.int32)
+    np.cumsum(np.bincount(pairs[:, 0], minlength=count), out=offsets[1:])
+    return offsets, pairs[:, 1].astype(np.int32)  # np.unique sorts by row, then by the second entry
+
+
+def exclusion_lists(model, triangles: np.ndarray, edges: np.ndarray, config) -> tuple[np.ndarray, ...]:
+    """(vertex offsets, triangles, edge offsets, edges): ``config``'s excluded pairs as CSR lists over
+    the collision surface's triangles and edges (from rows of ``model.tri_indices`` / ``model.edge_indices``).
+
+    Raises:
+        ValueError: an index out of range, or a triangle / edge that is not on the collision surface.
+    """
+    n = model.particle_count
+    vt = np.asarray(config.self_contact_exclude_vertex_triangle, np.int64).reshape(-1, 2)
+    ee = np.asarray(config.self_contact_exclude_edge_edge, np.int64).reshape(-1, 2)
+    surface_tri = {tuple(sorted(t)): i for i, t in enumerate(triangles.tolist())}
+    surface_edge = {tuple(e): i for i, e in enumerate(edges.tolist())}
+    pairs_vt, pairs_ee = np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64)
+    if len(vt):
+        tris = model.tri_indices.numpy() if model.tri_count else np.zeros((0, 3), np.int64)
+        bad = (vt[:, 0] >= n) | (vt[:, 1] >= len(tris))
+        if bad.any():
+            v, t = vt[np.flatnonzero(bad)[0]]
+            raise ValueError(
+                f"VBDConfig.self_contact_exclude_vertex_triangle: ({v}, {t}) is out of range "
+                f"({n} particles, {len(tris)} rows of model.tri_indices); fix the filtering map"
+            )
+        pairs_vt = np.array([(v, surface_tri[tuple(sorted(tris[t]))]) for v, t in vt], np.int64)
+    if len(ee):
+        rows = model.edge_indices.numpy() if model.edge_count else np.zeros((0, 4), np.int64)
+        bad = ee.max(axis=1) >= len(rows)
+        if bad.any():
+            raise ValueError(
+                f"VBDConfig.self_contact_exclude_edge_edge: {tuple(ee[np.flatnonzero(bad)[0]])} is out of range "
+                f"({len(rows)} rows of model.edge_indices); fix the filtering map"
+            )
+        ours = np.array([surface_edge.get(tuple(sorted(r[2:4])), -1) for r in rows.tolist()], np.int64)
+        mapped = ours[ee]
+        missing = np.flatnonzero((mapped < 0).any(axis=1))
+        if missing.size:
+            raise ValueError(
+                f"VBDConfig.self_contact_exclude_edge_edge: {tuple(ee[missing[0]])} names an edge that is not "
+                "an edge of a collision triangle; fix the filtering map"
+            )
+        pairs_ee = np.concatenate([mapped, mapped[:, ::-1]])  # a pair is detected from one of its edges
+    return (*_csr(n, pairs_vt), *_csr(len(edges), pairs_ee))
+
+
 class SelfContactDetector:
     """Owns the collision surface, its BVHs and the pair buffers; :meth:`detect` only launches."""
 
@@ -305,6 +381,9 @@ class SelfContactDetector:
         self.ring = wp.array(ring, dtype=wp.int32, device=device)
         self.particle_world = model.particle_world
         self.x_rest = wp.clone(model.particle_q)
+        self.exclude = [
+            wp.array(a, dtype=wp.int32, device=device) for a in exclusion_lists(model, triangles, edges, config)
+        ]
 
         cap = int(config.self_contact_capacity)
         data = SelfContactData()
@@ -383,6 +462,8 @@ class SelfContactDetector:
                 self.ring,
                 self.particle_world,
                 self.x_rest,
+                self.exclude[0],
+                self.exclude[1],
                 x_start,
                 x_now,
                 self.margin,
@@ -399,6 +480,8 @@ class SelfContactDetector:
                 self.ring,
                 self.particle_world,
                 self.x_rest,
+                self.exclude[2],
+                self.exclude[3],
                 x_start,
                 x_now,
                 self.margin,

@@ -1100,3 +1100,64 @@ def test_rigid_iterations_schedule_replays_from_a_graph():
     np.testing.assert_array_equal(out_graph.particle_q.numpy(), out_direct.particle_q.numpy())
     np.testing.assert_array_equal(out_graph.body_q.numpy(), out_direct.body_q.numpy())
     assert out_direct.particle_q.numpy()[0, 2] > 0.0095  # caught in the step (free flight ends at 9.02 mm)
+
+
+def _self_pairs(solver):
+    """This step's (vertex, collision triangle) and (edge, edge) self-contact pairs, as sets."""
+    data = solver.particles.contacts.surface.data
+    vt = {
+        (v, int(t))
+        for v, n in enumerate(data.vt_count.numpy())
+        for t in data.vt_triangle.numpy()[v * data.vt_capacity : v * data.vt_capacity + n]
+    }
+    ee = {
+        (e, int(f))
+        for e, n in enumerate(data.ee_count.numpy())
+        for f in data.ee_edge.numpy()[e * data.ee_capacity : e * data.ee_capacity + n]
+    }
+    return vt, ee
+
+
+def test_self_contact_exclusion_maps_drop_exactly_the_listed_pairs():
+    """Newton's external filtering maps (``particle_external_{vertex,edge}_contact_filtering_map``, by
+    rows of model.tri_indices / edge_indices): two sheets 4 mm apart detect the same pairs with a
+    map as without, minus exactly the listed ones (a third of them, of each kind)."""
+    b = newton.ModelBuilder()
+    _cloth(b, (0.0, 0.0, 1.0), 0.002)
+    _cloth(b, (0.01, 0.01, 1.004), 0.002)
+    model = _finalize(b, gravity=(0.0, 0.0, 0.0))
+    config = {"iterations": 1, "self_contact": True, "collision_interval": 0, "self_contact_radius": 0.002}
+
+    def detect(**exclusions):
+        solver = newton_vbd.SolverVBD(model, **config, **exclusions)
+        solver.step(model.state(), model.state(), None, None, CLOTH_DT)
+        return solver, _self_pairs(solver)
+
+    solver, (vt, ee) = detect()
+    data = solver.particles.contacts.surface.data
+    tri_row = {tuple(sorted(t)): i for i, t in enumerate(model.tri_indices.numpy().tolist())}
+    ours_tri = [tri_row[tuple(sorted(t))] for t in data.triangles.numpy().tolist()]  # ours → model row
+    edge_row = {tuple(sorted(e[2:])): i for i, e in enumerate(model.edge_indices.numpy().tolist())}
+    ours_edge = [edge_row[tuple(e)] for e in data.edges.numpy().tolist()]
+    rng = np.random.default_rng(7)
+    drop_vt = {p for p in sorted(vt) if rng.random() < 1 / 3}
+    drop_ee = {p for p in sorted(ee) if rng.random() < 1 / 3}
+    assert len(vt) > 100 and len(ee) > 100 and drop_vt and drop_ee
+    vertex_map, edge_map = {}, {}
+    for v, t in drop_vt:
+        vertex_map.setdefault(v, set()).add(ours_tri[t])
+    for e, f in drop_ee:  # listed under either edge: a pair is excluded whichever edge lists it
+        a, c = (ours_edge[e], ours_edge[f]) if (e + f) % 2 else (ours_edge[f], ours_edge[e])
+        edge_map.setdefault(a, set()).add(c)
+    translated = newton_vbd.newton_compat.translate(
+        model,
+        {
+            "particle_external_vertex_contact_filtering_map": vertex_map,
+            "particle_external_edge_contact_filtering_map": edge_map,
+        },
+    ).overrides
+    _, (vt_kept, ee_kept) = detect(**translated)
+    assert vt_kept == vt - drop_vt
+    assert ee_kept == ee - drop_ee
+    with pytest.raises(ValueError, match=r"self_contact_exclude_vertex_triangle: \(0, 9999\) is out of range"):
+        newton_vbd.SolverVBD(model, **config, self_contact_exclude_vertex_triangle=((0, 9999),))

@@ -313,8 +313,6 @@ def test_no_effect_keywords_leave_the_config_alone(cloth):
 @pytest.mark.parametrize(
     ("name", "value", "says"),
     [
-        ("particle_external_vertex_contact_filtering_map", {0: [1]}, "vertex-triangle pairs"),
-        ("particle_external_edge_contact_filtering_map", {0: {3}}, "edge-edge pairs"),
         ("rigid_compliant_alm", False, "legacy AVBD"),
         ("rigid_soft_contact_use_log_barrier", True, "log barrier"),
         ("rigid_soft_dat_use_interval_arithmetic", True, "interval arithmetic"),
@@ -330,11 +328,14 @@ def test_unsupported_physics_raises_with_the_alternative(cloth, name, value, say
 
 
 def test_unsupported_value_is_shown_cut_short(cloth):
-    """A large unsupported value (Newton's tests pass filtering maps of thousands of sets) is named,
-    not printed whole."""
+    """A large value (Newton's tests pass filtering maps of thousands of sets) is named, not printed
+    whole: an unsupported keyword's, and a malformed filtering map's."""
     big = {v: set(range(v, v + 10)) for v in range(0, 6000, 2)}
-    with pytest.raises(ValueError, match=r"filtering_map=\{0: .*\.\.\. \(dict, \d+ characters\): in Newton") as error:
-        newton_vbd.SolverVBD(cloth, particle_external_vertex_contact_filtering_map=big)
+    with pytest.raises(ValueError, match=r"log_barrier=\{0: .*\.\.\. \(dict, \d+ characters\): in Newton") as error:
+        newton_vbd.SolverVBD(cloth, rigid_soft_contact_use_log_barrier=big)
+    assert len(str(error.value)) < 600
+    with pytest.raises(ValueError, match=r"filtering_map must map an index to the indices") as error:
+        newton_vbd.SolverVBD(cloth, particle_external_edge_contact_filtering_map=list(big.items()))
     assert len(str(error.value)) < 600
 
 
