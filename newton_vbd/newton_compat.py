@@ -475,7 +475,7 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
         _no_joint_damping("rigid_joint_angular_kd"),
         "0 or None (also from the scene) accepted; > 0 raises (no joint damping)",
     ),
-    # ---- tendons (validate_model rejects models with tendons)
+    # ---- tendons (check_scene rejects models with tendons)
     "tendon_max_sweeps": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
     "tendon_settle_tol": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
     "tendon_activation_tol": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
@@ -725,8 +725,8 @@ def check_materials(model, external_rigid_bodies: bool) -> None:
 
 def check_scene(model, external_rigid_bodies: bool = False) -> None:
     """Raise ``ValueError`` for model content Newton's SolverVBD simulates and newton_vbd does not: the
-    deprecated sparse mimic constraints (joint-owned mimics are modeled: :mod:`newton_vbd.rigid.mimic`);
-    and, as Newton's does, for particle–body attachments whose bodies another solver integrates."""
+    deprecated sparse mimic constraints (joint-owned mimics are modeled: :mod:`newton_vbd.rigid.mimic`),
+    tendons and muscles; and, as Newton's does, for particle–body attachments whose bodies another solver integrates."""
     if getattr(model, "attachment_particle_body_count", 0) and external_rigid_bodies:
         raise ValueError(
             f"model.attachment_particle_body_count = {model.attachment_particle_body_count}: particle–body "
@@ -734,6 +734,12 @@ def check_scene(model, external_rigid_bodies: bool = False) -> None:
             "bodies (integrate_with_external_rigid_solver=True / VBDConfig.external_rigid_bodies); drop that "
             "option, or couple the two solvers with newton.solvers.experimental.coupled.SolverCoupledADMM"
         )
+    for name in ("tendon_count", "muscle_count"):
+        if getattr(model, name, 0):
+            raise ValueError(
+                f"model.{name} = {getattr(model, name)}: newton_vbd.SolverVBD does not model tendons or muscles "
+                "(they would be ignored); remove them or use newton.solvers.SolverVBD"
+            )
     if getattr(model, "constraint_mimic_count", 0):
         raise ValueError(
             f"model.constraint_mimic_count = {model.constraint_mimic_count}: newton_vbd.SolverVBD does not model "

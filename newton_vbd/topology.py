@@ -159,12 +159,8 @@ def validate_model(model, topology: ElementTopology) -> None:
     Checks particle state and masses, element indices, degenerate or inverted rest elements,
     negative or non-finite stiffness and damping, and content this solver does not model.
     """
-    # Rigid bodies and joints are validated by newton_vbd.rigid.system.RigidSystem.
-    for name in ("tendon_count", "muscle_count"):
-        if getattr(model, name, 0):
-            raise ValueError(
-                f"model.{name} = {getattr(model, name)}: newton_vbd.SolverVBD does not model these; remove them"
-            )
+    # Rigid bodies and joints are validated by newton_vbd.rigid.system.RigidSystem; tendons and
+    # muscles (of bodies too) by newton_compat.check_scene.
     n = topology.num_vertices
     if n == 0:
         return

@@ -195,3 +195,20 @@ def test_mimic_constraints_raise_instead_of_being_ignored():
     b.add_constraint_mimic(joint0=j1, joint1=j0, coef0=0.0, coef1=1.0)
     with pytest.raises(ValueError, match=r"constraint_mimic_count = 1.*mimic constraints"):
         newton_vbd.SolverVBD(b.finalize("cpu"))
+
+
+def test_tendons_raise_instead_of_being_ignored():
+    """Tendons are not modeled: a model with one raises at construction, also without particles (a
+    rigid-only scene stepped them as if absent before, as Newton's test_tendon_state found)."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    body = b.add_body(mass=1.0, inertia=wp.mat33(np.eye(3, dtype=np.float32) * 0.01))
+    b.add_tendon(
+        [
+            newton.TendonGuide(body=-1, offset=wp.vec3(0.0, 0.0, 1.0)),
+            newton.TendonGuide(body=body, offset=wp.vec3(0.0), compliance=1.0e-5, rest_length=0.9),
+        ]
+    )
+    model = b.finalize("cpu")
+    assert model.particle_count == 0
+    with pytest.raises(ValueError, match=r"tendon_count = 1: newton_vbd.SolverVBD does not model tendons"):
+        newton_vbd.SolverVBD(model)
