@@ -197,19 +197,18 @@ def test_mimic_constraints_raise_instead_of_being_ignored():
         newton_vbd.SolverVBD(b.finalize("cpu"))
 
 
-def test_joint_mimics_raise_instead_of_being_ignored():
-    """Joint-owned mimics (``ModelBuilder.set_joint_mimic``) are not modeled either: construction says
-    so (they moved freely before, as Newton's test_solver_mimic found), unless another solver
-    integrates the bodies."""
-    b = newton.ModelBuilder()
-    inertia = wp.mat33(np.eye(3, dtype=np.float32) * 0.01)
-    a = b.add_link(mass=1.0, inertia=inertia)
-    c = b.add_link(mass=1.0, inertia=inertia)
-    j0 = b.add_joint_revolute(-1, a, axis=(0.0, 0.0, 1.0))
-    j1 = b.add_joint_revolute(a, c, axis=(0.0, 0.0, 1.0))
-    b.add_articulation([j0, j1])
-    b.set_joint_mimic(j1, j0, coeffs=(0.1, 2.0))
+def test_tendons_raise_instead_of_being_ignored():
+    """Tendons are not modeled: a model with one raises at construction, also without particles (a
+    rigid-only scene stepped them as if absent before, as Newton's test_tendon_state found)."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    body = b.add_body(mass=1.0, inertia=wp.mat33(np.eye(3, dtype=np.float32) * 0.01))
+    b.add_tendon(
+        [
+            newton.TendonGuide(body=-1, offset=wp.vec3(0.0, 0.0, 1.0)),
+            newton.TendonGuide(body=body, offset=wp.vec3(0.0), compliance=1.0e-5, rest_length=0.9),
+        ]
+    )
     model = b.finalize("cpu")
-    with pytest.raises(ValueError, match=r"joint_mimic_joint: joints \[1\] mimic another joint"):
+    assert model.particle_count == 0
+    with pytest.raises(ValueError, match=r"tendon_count = 1: newton_vbd.SolverVBD does not model tendons"):
         newton_vbd.SolverVBD(model)
-    newton_vbd.SolverVBD(model, integrate_with_external_rigid_solver=True)
