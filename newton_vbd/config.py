@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass, field
 
 INITIALIZATIONS = ("previous", "inertia", "inertia_acceleration", "adaptive")
@@ -167,6 +168,14 @@ class RigidConfig:
         return dataclasses.replace(self, **overrides)
 
 
+def _index_pair(pair) -> bool:
+    return (
+        isinstance(pair, tuple)
+        and len(pair) == 2
+        and all(isinstance(i, numbers.Integral) and not isinstance(i, bool) and i >= 0 for i in pair)
+    )
+
+
 @dataclass(frozen=True)
 class VBDConfig:
     """Settings of :class:`newton_vbd.SolverVBD`; pass as ``config=`` or as keyword overrides.
@@ -311,6 +320,15 @@ class VBDConfig:
     """Per vertex, the pairs it takes part in as a triangle corner, and as an edge endpoint (one
     list each; a vertex of k triangles and edges can see up to k · ``self_contact_capacity``)."""
 
+    self_contact_exclude_vertex_triangle: tuple[tuple[int, int], ...] = ()
+    """(vertex, triangle) pairs never paired by self-contact: the triangle is the row of
+    ``model.tri_indices`` (Newton's ``particle_external_vertex_contact_filtering_map``, e.g. the
+    seams of a garment that touch by construction)."""
+
+    self_contact_exclude_edge_edge: tuple[tuple[int, int], ...] = ()
+    """(edge, edge) pairs never paired by self-contact, rows of ``model.edge_indices`` (either order;
+    Newton's ``particle_external_edge_contact_filtering_map``)."""
+
     self_contact_dat: bool = False
     """Newton's penetration-free self-contact bound (Divide-and-Truncate) with relaxation γ =
     :attr:`dat_relaxation`: after the initial guess and each color, every detected pair may close
@@ -345,14 +363,23 @@ class VBDConfig:
     rigid_soft_dat: bool = False
     """Divide and Truncate (Newton's ``rigid_soft_enable_dat``, Chen et al. 2026): every particle–shape
     contact of the step divides its two sides by a plane, and each pass truncates the particles' and
-    bodies' motion since the step start so neither crosses it; no particle and no body point moves
-    farther than ``dat_relaxation`` × ½ the detection reach over a step. Penetration-free where
+    bodies' motion since the contacts' detection so neither crosses it; no particle and no body point
+    moves farther than ``dat_relaxation`` × ½ the detection reach from where it was detected (each
+    in-step rigid detection starts the planes and this budget again). Penetration-free where
     penalty contact alone is too soft for the speeds. Needs a solver-owned collision pipeline
     (``SolverVBD(model, collision_pipeline=...)``); see :mod:`newton_vbd.dat`."""
 
     dat_relaxation: float = 0.85
     """γ in (0, 1) of ``rigid_soft_dat`` (Newton's ``dat_conservative_bound_relaxation``): a side stops at
     γ of the way to its plane, and the per-step motion budget is ½ γ R."""
+
+    dat_certify_rigid: bool = False
+    """With ``rigid_soft_dat``: certify each body's truncated arc as a whole, not only at its 16 samples
+    (Newton's ``rigid_soft_dat_use_interval_arithmetic``, by a rate bound instead of intervals): no point
+    of a body rises toward a plane faster than n · Δc + |θ| r_b, and conservative advancement takes the
+    body only as far as that bound proves it stays behind the plane. A sampled crossing that returns
+    between samples is then caught; the price is a shorter step where rotation dominates
+    (:func:`newton_vbd.dat.certified_curved_truncation`)."""
 
     # ---- particle–body attachments (Newton's add_attachment_particle_body; newton_vbd.energies.attachment)
 
@@ -496,11 +523,18 @@ class VBDConfig:
         count("collision_interval", 0)
         if not isinstance(self.rigid_soft_dat, bool):
             raise ValueError(f"VBDConfig.rigid_soft_dat must be a bool, got {self.rigid_soft_dat!r}")
+        if not isinstance(self.dat_certify_rigid, bool):
+            raise ValueError(f"VBDConfig.dat_certify_rigid must be a bool, got {self.dat_certify_rigid!r}")
         gamma = self.dat_relaxation
         if isinstance(gamma, bool) or not (isinstance(gamma, (int, float)) and 0.0 < gamma < 1.0):
             raise ValueError(f"VBDConfig.dat_relaxation must be in (0, 1), got {gamma!r}")
         if not isinstance(self.self_contact_dat, bool):
             raise ValueError(f"VBDConfig.self_contact_dat must be a bool, got {self.self_contact_dat!r}")
+        for name in ("self_contact_exclude_vertex_triangle", "self_contact_exclude_edge_edge"):
+            pairs = getattr(self, name)
+            if not isinstance(pairs, tuple) or not all(_index_pair(p) for p in pairs):
+                shown = repr(pairs) if len(repr(pairs)) <= 80 else repr(pairs)[:77] + "..."
+                raise ValueError(f"VBDConfig.{name} must be a tuple of (int, int) index pairs >= 0, got {shown}")
         if not isinstance(self.self_contact, bool):
             raise ValueError(f"VBDConfig.self_contact must be a bool, got {self.self_contact!r}")
         if self.self_contact_margin < self.self_contact_radius:

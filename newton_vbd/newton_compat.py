@@ -324,6 +324,26 @@ def _dat_relaxation(given, model) -> dict:
     return {"dat_relaxation": float(value)}
 
 
+_FILTER_FIELDS = {
+    "particle_external_vertex_contact_filtering_map": "self_contact_exclude_vertex_triangle",
+    "particle_external_edge_contact_filtering_map": "self_contact_exclude_edge_edge",
+}
+
+
+def _filtering_map(given, name: str) -> dict:
+    """Newton's {index: indices} exclusion map as VBDConfig's sorted (index, index) pairs."""
+    value = given.get(name)
+    if not value:
+        return {}
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{name} must map an index to the indices it is not paired with, got {_short_repr(value)}")
+    try:
+        pairs = sorted({(int(i), int(j)) for i, others in value.items() for j in others})
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name}: {error}; it maps an index to an iterable of indices") from None
+    return {_FILTER_FIELDS[name]: tuple(pairs)}
+
+
 def _is(*values):
     return lambda value: any(value is v or value == v for v in values)
 
@@ -389,15 +409,15 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
     "particle_enable_tile_solve": NoEffect("Warp tile kernels of Newton's elasticity solve"),
     "particle_topological_contact_filter_threshold": NoEffect(_FILTER),
     "particle_rest_shape_contact_exclusion_radius": NoEffect(_FILTER),
-    "particle_external_vertex_contact_filtering_map": Unsupported(
-        "excludes the listed vertex-triangle pairs from self-contact",
-        "drop the map (newton_vbd already skips rest-shape neighbours) or use newton.solvers.SolverVBD",
-        _empty,
+    "particle_external_vertex_contact_filtering_map": Converts(
+        "self_contact_exclude_vertex_triangle",
+        lambda given, model: _filtering_map(given, "particle_external_vertex_contact_filtering_map"),
+        "vertex → model triangles never paired with it by self-contact",
     ),
-    "particle_external_edge_contact_filtering_map": Unsupported(
-        "excludes the listed edge-edge pairs from self-contact",
-        "drop the map (newton_vbd already skips rest-shape neighbours) or use newton.solvers.SolverVBD",
-        _empty,
+    "particle_external_edge_contact_filtering_map": Converts(
+        "self_contact_exclude_edge_edge",
+        lambda given, model: _filtering_map(given, "particle_external_edge_contact_filtering_map"),
+        "edge → model edges never paired with it by self-contact",
     ),
     # ---- rigid bodies: formulation
     "rigid_compliant_alm": Unsupported(
@@ -456,7 +476,7 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
         _joint_damping("rigid_joint_angular_kd", "joint_angular_damping"),
         "same meaning [N·m·s/rad], on the locked angular residual; < 0 clamped to 0; None: scene, else ours (0)",
     ),
-    # ---- tendons (validate_model rejects models with tendons)
+    # ---- tendons (check_scene rejects models with tendons)
     "tendon_max_sweeps": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
     "tendon_settle_tol": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
     "tendon_activation_tol": NoEffect("Newton's capstan relaxation; newton_vbd does not model tendons"),
@@ -467,10 +487,11 @@ TABLE: dict[str, Converts | NoEffect | Unsupported] = {
         "Divide and Truncate: particle and body motion truncated against per-contact division planes "
         "(newton_vbd.dat); needs an owned collision_pipeline",
     ),
-    "rigid_soft_dat_use_interval_arithmetic": Unsupported(
-        "certifies, when True, the whole sampled rigid trajectory with interval arithmetic (experimental)",
-        "keep False: newton_vbd samples the rigid trajectory and bisects its first crossing (Newton's default path)",
-        _is(False),
+    "rigid_soft_dat_use_interval_arithmetic": Converts(
+        "dat_certify_rigid",
+        lambda given, model: {"dat_certify_rigid": bool(given["rigid_soft_dat_use_interval_arithmetic"])},
+        "True: each body's truncated arc certified as a whole, not only at its samples (Newton: interval "
+        "arithmetic; ours: a rate bound and conservative advancement, newton_vbd.dat)",
     ),
     # ---- kernels
     "deterministic": NoEffect("Warp module options of Newton's atomic-emitting kernels"),
@@ -705,9 +726,9 @@ def check_materials(model, external_rigid_bodies: bool) -> None:
 
 
 def check_scene(model, external_rigid_bodies: bool = False) -> None:
-    """Raise ``ValueError`` for model content Newton's SolverVBD simulates and newton_vbd does not: mimic
-    constraints, and joint-owned mimics (``model.joint_mimic_joint``) of the bodies newton_vbd integrates;
-    and, as Newton's does, for particle–body attachments whose bodies another solver integrates."""
+    """Raise ``ValueError`` for model content Newton's SolverVBD simulates and newton_vbd does not: the
+    deprecated sparse mimic constraints (joint-owned mimics are modeled: :mod:`newton_vbd.rigid.mimic`),
+    tendons and muscles; and, as Newton's does, for particle–body attachments whose bodies another solver integrates."""
     if getattr(model, "attachment_particle_body_count", 0) and external_rigid_bodies:
         raise ValueError(
             f"model.attachment_particle_body_count = {model.attachment_particle_body_count}: particle–body "
@@ -715,19 +736,17 @@ def check_scene(model, external_rigid_bodies: bool = False) -> None:
             "bodies (integrate_with_external_rigid_solver=True / VBDConfig.external_rigid_bodies); drop that "
             "option, or couple the two solvers with newton.solvers.experimental.coupled.SolverCoupledADMM"
         )
+    for name in ("tendon_count", "muscle_count"):
+        if getattr(model, name, 0):
+            raise ValueError(
+                f"model.{name} = {getattr(model, name)}: newton_vbd.SolverVBD does not model tendons or muscles "
+                "(they would be ignored); remove them or use newton.solvers.SolverVBD"
+            )
     if getattr(model, "constraint_mimic_count", 0):
         raise ValueError(
             f"model.constraint_mimic_count = {model.constraint_mimic_count}: newton_vbd.SolverVBD does not model "
             "mimic constraints (a joint following another); remove them or use newton.solvers.SolverVBD"
         )
-    mimic = getattr(model, "joint_mimic_joint", None)
-    if mimic is not None and mimic.shape[0] and model.body_count and not external_rigid_bodies:
-        followers = np.flatnonzero(mimic.numpy() >= 0)
-        if followers.size:
-            raise ValueError(
-                f"model.joint_mimic_joint: joints {followers[:8].tolist()} mimic another joint; newton_vbd.SolverVBD "
-                "does not model joint mimics (they would move freely); remove them or use newton.solvers.SolverVBD"
-            )
 
 
 def markdown_table() -> str:

@@ -5,7 +5,7 @@
     (truncate)                                                             (newton_vbd.dat)
     (owned pipeline, Newton's rigid PRE_POST_INIT: collide again on the initial guess)
     for each iteration (with a tolerance: while the step is not solved, on the device):
-        (owned pipeline, Newton's rigid ITERATIONS k: collide on the iterate every k-th)
+        (owned pipeline, Newton's rigid ITERATIONS k: collide on the iterate every k-th; DAT re-based there)
         particles: (collide every collision_interval) → each color: block solve → (accelerate)
         (truncate: Divide and Truncate, with VBDConfig.rigid_soft_dat)
         coupling:  particle contact and attachment reactions onto the dynamic bodies (newton_vbd.coupling)
@@ -327,6 +327,7 @@ class SolverVBD(SolverBase, CouplingInterface):
         if particles:
             particles.initialize(state_in, state_out, contacts, dt)
         if self.dat:
+            self.dat.begin(state_in, self._redetection.in_step)
             self.dat.truncate(state_in, state_out, contacts)  # the initial guess
         if self._redetection.after_initialize:
             self._redetect(state_in, state_out, contacts, dt)
@@ -388,6 +389,8 @@ class SolverVBD(SolverBase, CouplingInterface):
         if self.particles:
             external = self.config.external_rigid_bodies and self.model.body_count
             self.particles.contacts.regather(contacts, state_in, iterate, dt, state_out.body_q if external else None)
+        if self.dat:
+            self.dat.rebase(iterate)  # the planes and the motion budget start where detection ran
 
     # ---------------------------------------------------------------- observables
 
@@ -496,8 +499,10 @@ class SolverVBD(SolverBase, CouplingInterface):
         Each particle–shape contact of the last (sub)step is evaluated by the solve's force law at the
         solved pose ``state_out``, its damping and friction over the whole coupled step from ``state``
         (the entry's step start) and ``dt``, as Newton's; a sub-stepped entry thus reports the reaction
-        at its end, not its average. Self-contact forces on proxy particles are not harvested (Newton's
-        are).
+        at its end, not its average. Edge and face records (``enable_rigid_soft_full_surface_contact``)
+        give each corner its barycentric share of the record's force, as the solve does (Newton's
+        raises NotImplementedError for such contacts). Self-contact forces on proxy particles are not
+        harvested (Newton's are).
         """
         del particle_qd_before, contacts
         out_particle_f.zero_()

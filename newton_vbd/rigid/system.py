@@ -72,8 +72,9 @@ from .bodies import (
 from .coloring import BodyColoring
 from .contacts import RigidContactData, contact_wrenches, fill_body_contacts, prepare_contacts
 from .joint_axes import LIMIT_SUPPORT_SCALE, axis_step_start, joint_force_wrenches, reset_axis_winding
-from .joint_model import JointSet
+from .joint_model import JointSet, dof_rows
 from .joints import JOINT_ROD, joint_stiffness, update_joint_duals, update_rod_friction
+from .mimic import MimicSet, mimic_stiffness, update_mimic_multipliers
 
 
 class RigidSystem:
@@ -116,6 +117,7 @@ class RigidSystem:
         self.body_count = n = model.body_count
         self.solved_count = int(solved.sum())
         self.joints = self._joint_set(solved)
+        self.mimics = self._mimics(model, solved)
 
         device = self.device
         self.bodies = BodyModel()
@@ -168,6 +170,12 @@ class RigidSystem:
             damping=(cfg.joint_linear_damping, cfg.joint_angular_damping),
         )
 
+    def _mimics(self, model: Model, solved: np.ndarray) -> MimicSet:
+        cfg = self.config
+        return MimicSet.from_model(
+            model, solved, dof_rows(model), cfg.joint_linear_stiffness, cfg.joint_angular_stiffness
+        )
+
     def _accumulates(self, model: Model) -> bool:
         """Whether sweeps sum their steps (BodyModel.accumulate): in scenes with a kept ROD joint only.
         Rods are where damping far above a link's inertia makes a sweep's rotation step round away;
@@ -189,7 +197,11 @@ class RigidSystem:
         self.contacts = data
         self._cursor = wp.zeros(n, dtype=wp.int32, device=device)
         self.coloring = BodyColoring(
-            self.bodies.solved, self.joints.edges, capacity, self.config.max_colors, self.config.coloring_rounds
+            self.bodies.solved,
+            np.concatenate([self.joints.edges, self.mimics.edges]),
+            capacity,
+            self.config.max_colors,
+            self.config.coloring_rounds,
         )
         self.contact_capacity = capacity
 
@@ -207,6 +219,7 @@ class RigidSystem:
         self._solved_host = solved
         self.solved_count = int(solved.sum())
         self.joints = self._joint_set(solved)
+        self.mimics = self._mimics(self.model, solved)
         self.bodies.solved.assign(solved)
         self._history_valid.zero_()
         self._color_launches = min(self.config.max_colors, self.solved_count)
@@ -331,6 +344,22 @@ class RigidSystem:
                 ],
                 device=self.device,
             )
+        if self.mimics.count:
+            wp.launch(
+                mimic_stiffness,
+                dim=self.mimics.count,
+                inputs=[
+                    self.mimics.data,
+                    model.body_mass,
+                    model.body_inv_inertia,
+                    model.body_com,
+                    self.bodies.solved,
+                    cfg.joint_stiffness_cap,
+                    body_q_start,
+                    dt,
+                ],
+                device=self.device,
+            )
         if joints.axis_count:
             target_q = getattr(control, "joint_target_q", None)
             target_qd = getattr(control, "joint_target_qd", None)
@@ -445,6 +474,7 @@ class RigidSystem:
             self.bodies,
             self.contacts,
             self.joints.data,
+            self.mimics.data,
             self.coupling,
             self.target_com,
             self.target_rot,
@@ -467,6 +497,13 @@ class RigidSystem:
             outputs=[state_out.body_q],
             device=self.device,
         )
+        if self.mimics.count:
+            wp.launch(
+                update_mimic_multipliers,
+                dim=self.mimics.count,
+                inputs=[self.mimics.data, self.model.body_com, state_out.body_q],
+                device=self.device,
+            )
         if self.joints.data.dual and self.joints.count:  # multiplier ascent after the sweep
             cfg = self.config
             wp.launch(
