@@ -71,7 +71,7 @@ from .bodies import (
 )
 from .coloring import BodyColoring
 from .contacts import RigidContactData, contact_wrenches, fill_body_contacts, prepare_contacts
-from .joint_axes import axis_step_start, joint_force_wrenches
+from .joint_axes import LIMIT_SUPPORT_SCALE, axis_step_start, joint_force_wrenches, reset_axis_winding
 from .joint_model import JointSet, dof_rows
 from .joints import JOINT_ROD, joint_stiffness, update_joint_duals, update_rod_friction
 from .mimic import MimicSet, mimic_stiffness, update_mimic_multipliers
@@ -116,9 +116,7 @@ class RigidSystem:
         solved = validate_bodies(model)
         self.body_count = n = model.body_count
         self.solved_count = int(solved.sum())
-        self.joints = JointSet.from_model(
-            model, solved, dual=self.config.joint_augmented_lagrangian, stabilization=self.config.joint_stabilization
-        )
+        self.joints = self._joint_set(solved)
         self.mimics = self._mimics(model, solved)
 
         device = self.device
@@ -161,6 +159,16 @@ class RigidSystem:
         if rigid_contact_max is None:  # no pipeline yet: size for the one Newton will build by default
             rigid_contact_max = estimated_rigid_contact_max(model)
         self._allocate_contacts(rigid_contact_max)
+
+    def _joint_set(self, solved: np.ndarray) -> JointSet:
+        cfg = self.config
+        return JointSet.from_model(
+            self.model,
+            solved,
+            dual=cfg.joint_augmented_lagrangian,
+            stabilization=cfg.joint_stabilization,
+            damping=(cfg.joint_linear_damping, cfg.joint_angular_damping),
+        )
 
     def _mimics(self, model: Model, solved: np.ndarray) -> MimicSet:
         cfg = self.config
@@ -210,12 +218,7 @@ class RigidSystem:
             self._turned_kinematic.assign(flags)
         self._solved_host = solved
         self.solved_count = int(solved.sum())
-        self.joints = JointSet.from_model(
-            self.model,
-            solved,
-            dual=self.config.joint_augmented_lagrangian,
-            stabilization=self.config.joint_stabilization,
-        )
+        self.joints = self._joint_set(solved)
         self.mimics = self._mimics(self.model, solved)
         self.bodies.solved.assign(solved)
         self._history_valid.zero_()
@@ -376,11 +379,19 @@ class RigidSystem:
                     data.axis_euler,
                     data.axis_q_index,
                     data.axis_qd_index,
+                    data.axis_limit,
+                    model.body_mass,
+                    model.body_inv_inertia,
+                    model.body_com,
+                    self.bodies.solved,
+                    LIMIT_SUPPORT_SCALE if cfg.joint_augmented_lagrangian else 0.0,
+                    cfg.joint_multiplier_warm_start,
                     body_q_start,
                     target_q if target_q is not None else model.joint_target_q,
                     target_qd if target_qd is not None else model.joint_target_qd,
+                    dt,
                 ],
-                outputs=[data.axis_start, data.axis_target],
+                outputs=[data.axis_start, data.axis_lambda, data.axis_target, data.axis_compliance],
                 device=self.device,
             )
 
@@ -504,6 +515,7 @@ class RigidSystem:
                     wp.vec2(cfg.joint_penalty_growth_linear, cfg.joint_penalty_growth_angular),
                     wp.vec2(cfg.joint_linear_stiffness, cfg.joint_angular_stiffness),
                     state_out.body_q,
+                    dt,
                 ],
                 device=self.device,
             )
@@ -598,8 +610,10 @@ class RigidSystem:
         copy_q: bool = False,
         copy_qd: bool = False,
     ) -> None:
-        """Forget the adaptive guess's velocity history (per world; ``None``: all) and, into
-        ``state``, copy ``model.body_q`` / ``body_qd`` where asked. Graph-capturable."""
+        """Forget the adaptive guess's velocity history (per world; ``None``: all), restart the hinge
+        coordinates' winding from ``joint_q`` (as Newton's reset re-anchors it) and, into ``state``, copy
+        ``model.body_q`` / ``body_qd`` where asked. The joints' and limits' multipliers are kept (a
+        limit's clears itself once its body leaves the bound). Graph-capturable."""
         if self.body_count:
             model = self.model
             q_out = state.body_q if copy_q and state is not None and state.body_q is not None else None
@@ -617,6 +631,22 @@ class RigidSystem:
                     int(qd_out is not None),
                 ],
                 outputs=[self._history_valid, q_out, qd_out],
+                device=self.device,
+            )
+        if self.joints.axis_count:  # hinge rows start their winding again from joint_q
+            data = self.joints.data
+            wp.launch(
+                reset_axis_winding,
+                dim=self.joints.axis_count,
+                inputs=[
+                    self.joints.axis_joint,
+                    data.model_joint,
+                    self.model.joint_world,
+                    data.axis_rest,
+                    world_mask,
+                    int(self.model.world_count),
+                ],
+                outputs=[data.axis_start],
                 device=self.device,
             )
 
