@@ -100,3 +100,23 @@ def test_follower_tracks_a_kinematic_reference():
     theta = 2.0 * 12 * DT
     np.testing.assert_allclose(q[0], theta, atol=1e-5)
     np.testing.assert_allclose(q[1], c0 + c1 * theta, atol=2e-5)
+
+
+def test_hinge_mimic_keeps_the_turns_past_pi():
+    """A kinematic reference hinge turning at 2 rad/s for 2.5 s (to 5 rad, past π) drives a hinge at half
+    its angle: the follower ends at 2.5 rad; measured the short way, the reference's −1.28 rad would
+    have sent it to −0.64 rad."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    reference, follower = _link(b), _link(b)
+    j_r = b.add_joint_revolute(-1, reference, axis=newton.Axis.Z)
+    j_f = b.add_joint_revolute(-1, follower, axis=newton.Axis.Z)
+    b.add_articulation([j_r, j_f])
+    b.body_flags[reference] = int(newton.BodyFlags.KINEMATIC)
+    b.set_joint_mimic(j_f, j_r, coeffs=(0.0, 0.5))
+    b.color()
+    model = b.finalize("cpu")
+    model.joint_qd.assign(np.array([2.0, 0.0], np.float32))
+    q = _step(model, iterations=4, steps=150)
+    theta = 2.0 * 150 * DT
+    turns = np.angle(np.exp(1j * (q - [theta, 0.5 * theta])))  # modulo 2π: eval_ik may keep turns or not
+    np.testing.assert_allclose(turns, 0.0, atol=1e-4)

@@ -22,8 +22,10 @@ rather than to the penalty's C₀/(1 + κ), and the converged step is the inerti
 projection onto the relation (``tests/test_mimic.py``). The follower's and the reference's solved
 bodies are colored apart.
 
-Not modeled: hinge winding (a mimic of a hinge past ±π measures the short way), and Newton's
-deprecated sparse mimic constraints (``model.constraint_mimic_*``; they raise in
+Hinge coordinates keep their turns as the joints' axes do (:func:`newton_vbd.rigid.joint_axes.unwind`):
+each is unwound nearest its step-start value, itself unwound nearest the last step's, from
+``joint_q`` at construction and after ``reset``. Not modeled: Newton's deprecated sparse mimic
+constraints (``model.constraint_mimic_*``; they raise in
 :func:`newton_vbd.newton_compat.check_scene`).
 """
 
@@ -36,7 +38,7 @@ import numpy as np
 import warp as wp
 from newton import JointType, Model
 
-from .joint_axes import AXIS_LINEAR, axis_coordinate
+from .joint_axes import AXIS_HINGE, AXIS_LINEAR, axis_coordinate, unwind
 from .joints import scalar_block
 from .math import body_com_world, world_inertia
 
@@ -61,6 +63,9 @@ class MimicData:
     k: wp.array[float]  # uncapped stiffness [N/m or N·m/rad]
     stiffness: wp.array[float]  # K of this step
     multiplier: wp.array[float]  # λ of this step [N or N·m]
+    start: wp.array[float]  # per joint field: its coordinate at the step start (hinges: the winding reference)
+    rest: wp.array[float]  # per joint field: its joint_q at construction (the winding after reset)
+    world: wp.array[wp.int32]  # per row: the follower joint's world
     body_offsets: wp.array[wp.int32]  # CSR, body_count + 1
     body_entries: wp.array[wp.int32]  # rows
 
@@ -90,6 +95,8 @@ def _coordinate(i: int, b: int, data: MimicData, body_q: wp.array[wp.transform],
         data.axis_angular[i],
         data.axis_euler[i],
     )
+    if data.axis_angular[i] == AXIS_HINGE:
+        s = unwind(s, data.start[i])
     if b != parent and b != child:
         return s, wp.vec3(0.0), wp.vec3(0.0)
     return s, j_lin, j_ang
@@ -127,6 +134,9 @@ def mimic_stiffness(
 ):
     """K of every row for this step, from the step-start poses ``body_q`` (module docstring)."""
     r = wp.tid()
+    for i in range(2 * r, 2 * r + 2):  # the winding: each hinge nearest its last step-start value
+        s, j_lin, j_ang = _coordinate(i, -1, data, body_q, body_com)
+        data.start[i] = s
     W = float(0.0)
     for e in range(4):
         b = data.child[2 * r + e // 2]
@@ -163,6 +173,25 @@ def update_mimic_multipliers(
     data.multiplier[r] = data.multiplier[r] + data.stiffness[r] * C
 
 
+@wp.kernel
+def reset_mimic_winding(
+    # Model:
+    data: MimicData,
+    world_mask: wp.array[wp.bool],
+    world_count: int,
+):
+    """Rows of the selected worlds unwind their hinges from ``joint_q`` at construction again."""
+    r = wp.tid()
+    if world_mask:
+        w = data.world[r]
+        if w < 0:
+            w = world_count
+        if not world_mask[w]:
+            return
+    data.start[2 * r] = data.rest[2 * r]
+    data.start[2 * r + 1] = data.rest[2 * r + 1]
+
+
 @dataclass(frozen=True)
 class MimicSet:
     """Host side: the model's supported mimics with a solved body, uploaded, and their coloring edges."""
@@ -186,7 +215,10 @@ class MimicSet:
         child = model.joint_child.numpy() if n else np.zeros(0)
         X_p = model.joint_X_p.numpy() if n else np.zeros((0, 7))
         X_c = model.joint_X_c.numpy() if n else np.zeros((0, 7))
-        fields, row_coeffs, row_k, edges, ends_of = [], [], [], set(), []
+        q_start = model.joint_q_start.numpy() if n else np.zeros(1, np.int32)
+        joint_q = model.joint_q.numpy() if model.joint_coord_count else np.zeros(0)
+        joint_world = model.joint_world.numpy() if n else np.zeros(0, np.int32)
+        fields, row_coeffs, row_k, row_world, edges, ends_of = [], [], [], [], set(), []
         unsupported = []
         for f, ref in enumerate(mimic):
             if ref < 0:
@@ -205,10 +237,11 @@ class MimicSet:
                     f"model.joint_mimic_joint[{f}] = {ref}: joint {f} has {len(rows_f)} DOFs, its reference "
                     f"{len(rows_r)}; a mimic needs matching DOF counts (ModelBuilder.set_joint_mimic checks this)"
                 )
-            for row_f, row_r in zip(rows_f, rows_r):
+            for i, (row_f, row_r) in enumerate(zip(rows_f, rows_r)):
                 for j, row in ((f, row_f), (ref, row_r)):
-                    fields.append((parent[j], child[j], X_p[j], X_c[j], *row))
+                    fields.append((parent[j], child[j], X_p[j], X_c[j], *row, joint_q[q_start[j] + i]))
                 row_coeffs.append(coeffs[f])
+                row_world.append(joint_world[f])
                 row_k.append(linear_stiffness if row_f[2] == AXIS_LINEAR else angular_stiffness)
                 ends_of.append(sorted(set(ends)))
             edges.update((a, b) for a in ends for b in ends if a < b)
@@ -219,10 +252,10 @@ class MimicSet:
                 UserWarning,
                 stacklevel=4,
             )
-        return cls._upload(model, fields, row_coeffs, row_k, ends_of, edges)
+        return cls._upload(model, fields, row_coeffs, row_k, row_world, ends_of, edges)
 
     @classmethod
-    def _upload(cls, model, fields, row_coeffs, row_k, ends_of, edges) -> MimicSet:
+    def _upload(cls, model, fields, row_coeffs, row_k, row_world, ends_of, edges) -> MimicSet:
         device, rows = model.device, len(row_coeffs)
 
         def upload(values, dtype, width=0):
@@ -243,6 +276,9 @@ class MimicSet:
         data.k = upload(row_k, float)
         data.stiffness = wp.zeros(rows, dtype=float, device=device)
         data.multiplier = wp.zeros(rows, dtype=float, device=device)
+        data.rest = upload([f[8] for f in fields], float)
+        data.start = wp.clone(data.rest)
+        data.world = upload(row_world, wp.int32)
         counts = np.zeros(model.body_count + 1, np.int32)
         entries = sorted((b, r) for r, ends in enumerate(ends_of) for b in ends)
         for b, _ in entries:

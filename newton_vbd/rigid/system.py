@@ -74,7 +74,7 @@ from .contacts import RigidContactData, contact_wrenches, fill_body_contacts, pr
 from .joint_axes import LIMIT_SUPPORT_SCALE, axis_step_start, joint_force_wrenches, reset_axis_winding
 from .joint_model import JointSet, dof_rows
 from .joints import JOINT_ROD, joint_stiffness, update_joint_duals, update_rod_friction
-from .mimic import MimicSet, mimic_stiffness, update_mimic_multipliers
+from .mimic import MimicSet, mimic_stiffness, reset_mimic_winding, update_mimic_multipliers
 
 
 class RigidSystem:
@@ -647,6 +647,14 @@ class RigidSystem:
                     int(self.model.world_count),
                 ],
                 outputs=[data.axis_start],
+                device=self.device,
+            )
+
+        if self.mimics.count:  # and the mimics' hinges
+            wp.launch(
+                reset_mimic_winding,
+                dim=self.mimics.count,
+                inputs=[self.mimics.data, world_mask, int(self.model.world_count)],
                 device=self.device,
             )
 
