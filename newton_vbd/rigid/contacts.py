@@ -49,7 +49,7 @@ class RigidContactData:
     normal: wp.array[wp.vec3]  # world, from shape 0 to shape 1
     margin: wp.array[float]  # m₀ + m₁ [m]
     material: wp.array[wp.vec3]  # (k_e [N/m], k_d [N·s/m], μ)
-    penetration_start: wp.array[float]  # dᵗ [m]
+    penetration_start: wp.array[float]  # max(dᵗ, 0) [m]: where the damper counts the approach from
     anchor0_start: wp.array[wp.vec3]  # aᵗ, world [m]
     anchor1_start: wp.array[wp.vec3]
     body_offsets: wp.array[wp.int32]  # CSR start per body (exclusive scan of body_counts)
@@ -140,7 +140,10 @@ def prepare_contacts(
     contacts.material[i] = wp.vec3(0.5 * (ke0 + ke1), kd, mu)
     X0 = _pose(b0, body_q_start)
     X1 = _pose(b1, body_q_start)
-    contacts.penetration_start[i] = _penetration(i, contacts, X0, X1)
+    # The damper counts the approach from where the contact closes: a contact that opens the step
+    # apart starts at 0, or its force would jump by (k_d/h)|dᵗ| as it closes (the minimum then sits
+    # on the jump, and the block step hops across it every sweep: a light body bounces).
+    contacts.penetration_start[i] = wp.max(_penetration(i, contacts, X0, X1), 0.0)
     contacts.anchor0_start[i] = wp.transform_point(X0, contacts.anchor0[i])
     contacts.anchor1_start[i] = wp.transform_point(X1, contacts.anchor1[i])
     if solved0:
@@ -200,11 +203,25 @@ def contact_block(
     a1 = wp.transform_point(X1, contacts.anchor1[i])
     rel = (a1 - contacts.anchor1_start[i]) - (a0 - contacts.anchor0_start[i])
     friction, friction_hessian = friction_force_hessian(material[2], ke * penetration, n, rel, friction_epsilon * dt)
-    force_on_1 = normal_force * n + friction
-    stiffness = normal_stiffness * wp.outer(n, n) + friction_hessian
+    # The normal force is −∂E/∂x of d(x), which moves with the support point p, so it acts at p's
+    # lever; friction acts where the surfaces slide, at the anchor's. At the anchor's lever the
+    # normal force of a round shape (anchor = p + radius · body-frame offset) would torque it about
+    # its own axis once it turns (no such term is in the energy): a capsule's axial spin feeds itself.
+    sign = 1.0
+    X = X1
+    point = contacts.point1[i]
+    anchor = a1
     if side == 0:
-        return point_block(a0 - body_com_world(X0, body_com[b[0]]), -force_on_1, stiffness)
-    return point_block(a1 - body_com_world(X1, body_com[b[1]]), force_on_1, stiffness)
+        sign = -1.0
+        X = X0
+        point = contacts.point0[i]
+        anchor = a0
+    c = body_com_world(X, body_com[b[side]])
+    f, tau, A, B, C = point_block(
+        wp.transform_point(X, point) - c, sign * normal_force * n, normal_stiffness * wp.outer(n, n)
+    )
+    ff, tf, Af, Bf, Cf = point_block(anchor - c, sign * friction, friction_hessian)
+    return f + ff, tau + tf, A + Af, B + Bf, C + Cf
 
 
 @wp.kernel
