@@ -40,6 +40,10 @@ from .particles import ParticleSystem
 from .rigid.system import RigidSystem
 from .tearing import Tearing
 
+_JOINT_FLAGS = (
+    ModelFlags.JOINT_PROPERTIES | ModelFlags.JOINT_DOF_PROPERTIES | ModelFlags.JOINT_REFERENCE_POSE_PROPERTIES
+)
+
 
 class SolverVBD(SolverBase, CouplingInterface):
     """Vertex Block Descent: cloth, soft bodies, mass–spring systems and rigid bodies.
@@ -621,11 +625,15 @@ class SolverVBD(SolverBase, CouplingInterface):
         ``BODY_PROPERTIES`` / ``BODY_INERTIAL_PROPERTIES``: the solved bodies are read again, so a
         body switched between kinematic and dynamic at run time is simulated as such. Element
         materials and particle masses are read from the model every step and need no call.
+        ``JOINT_PROPERTIES`` / ``JOINT_DOF_PROPERTIES`` / ``JOINT_REFERENCE_POSE_PROPERTIES``: the joints
+        are read again (``joint_enabled`` alone needs no call: it is read every step).
         """
         flags = int(flags)
         if self.rigid and flags & int(ModelFlags.BODY_PROPERTIES | ModelFlags.BODY_INERTIAL_PROPERTIES):
             self.rigid.refresh_bodies()
             self.coupling = self._soft_rigid_coupling()
+        elif self.rigid and flags & int(_JOINT_FLAGS):
+            self.rigid.refresh_joints()
 
     supports_collision_pipeline = True
     """``SolverVBD(model, collision_pipeline=...)`` detects into :attr:`contacts` before each step."""

@@ -233,6 +233,43 @@ def _validate_types(mj: _ModelJoints) -> None:
             )
 
 
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of (x, y, z, w) quaternions, rows broadcast."""
+    av, aw, bv, bw = a[..., :3], a[..., 3:], b[..., :3], b[..., 3:]
+    return np.concatenate([aw * bv + bw * av + np.cross(av, bv), aw * bw - np.sum(av * bv, -1, keepdims=True)], -1)
+
+
+def _quat_conj(q: np.ndarray) -> np.ndarray:
+    return np.concatenate([-q[..., :3], q[..., 3:]], -1)
+
+
+_REST_WELD_ANGLE = 1.0e-5  # [rad] rest mismatches below this are float32 authoring rounding: X_c kept bit for bit
+
+
+def _welded_at_rest(model: Model, mj: _ModelJoints, keep: list[int], described: list[_Joint]) -> np.ndarray:
+    """joint_X_c of the kept joints, with the child anchor of every joint that locks all rotation
+    (FIXED, PRISMATIC, D6 without free angular axes) turned so that its rotation in ``model.body_q``
+    is the rest: Newton's SolverVBD takes ``model.body_q`` as such a joint's structural rest pose, so
+    a weld authored between frames that do not coincide (a FIXED world joint on a rod's end, whose
+    capsule lies along x while the world frame's z is up) holds that relative rotation instead of
+    turning the body by it: X_c ← X_c · (q_p⁻¹ q_c)⁻¹ at rest."""
+    X_c = model.joint_X_c.numpy()[keep].astype(np.float64) if mj.count else np.zeros((0, 7))
+    if not len(keep):
+        return X_c
+    body_q = model.body_q.numpy().astype(np.float64)
+    X_p = model.joint_X_p.numpy()[keep].astype(np.float64)
+    for k, (j, joint) in enumerate(zip(keep, described)):
+        if joint.kind not in (JOINT_FIXED, JOINT_GENERIC) or joint.ang_free != 0:
+            continue
+        q_p = X_p[k, 3:] if mj.parent[j] < 0 else _quat_mul(body_q[mj.parent[j], 3:], X_p[k, 3:])
+        q_c = _quat_mul(body_q[mj.child[j], 3:], X_c[k, 3:])
+        rest = _quat_mul(_quat_conj(q_p), q_c)
+        rest /= np.linalg.norm(rest)
+        if 2.0 * np.arccos(min(1.0, abs(rest[3]))) > _REST_WELD_ANGLE:
+            X_c[k, 3:] = _quat_mul(X_c[k, 3:], _quat_conj(rest))
+    return X_c
+
+
 @dataclass(frozen=True)
 class JointSet:
     """Host side of the joints: validated, uploaded, with the coloring edges they impose."""
@@ -259,7 +296,7 @@ class JointSet:
         keep, described = [], []
         for j in range(mj.count):
             t = int(mj.type[j])
-            if t not in _KINDS or not mj.enabled[j]:
+            if t not in _KINDS:
                 continue
             if mj.parent[j] == mj.child[j]:
                 raise ValueError(f"joint {j} {mj.labels[j]!r} connects body {mj.child[j]} to itself; remove it")
@@ -294,7 +331,7 @@ class JointSet:
         data.kind = upload([d.kind for d in described], wp.int32)
         transforms = (lambda a: a.numpy()[keep]) if mj.count else (lambda a: np.zeros((0, 7)))
         data.X_p = upload(transforms(model.joint_X_p), wp.transform, (7,))
-        data.X_c = upload(transforms(model.joint_X_c), wp.transform, (7,))
+        data.X_c = upload(_welded_at_rest(model, mj, keep, described), wp.transform, (7,))
         data.axis = upload([d.axis for d in described], wp.vec3, (3,))
         data.lin_free = upload([d.lin_free for d in described], wp.int32)
         data.lin_axes = upload([d.lin_axes for d in described], wp.mat33, (3, 3))
@@ -311,6 +348,9 @@ class JointSet:
         data.dahl_last = wp.zeros(len(keep), dtype=wp.vec3, device=device)
         data.dahl_tangent = wp.zeros(len(keep), dtype=wp.vec3, device=device)
         data.model_joint = wp.array(np.array(keep, np.int32), dtype=wp.int32, device=device)
+        data.enabled = (
+            model.joint_enabled if mj.count else wp.zeros(1, dtype=wp.bool, device=device)
+        )  # the model's array: joint_enabled assigned at run time switches a joint off and on
         data.stiffness_linear = wp.zeros(len(keep), dtype=wp.mat33, device=device)
         data.stiffness_angular = wp.zeros(len(keep), dtype=wp.mat33, device=device)
         data.dual = int(dual)

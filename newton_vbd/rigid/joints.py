@@ -103,6 +103,7 @@ class JointData:
     dahl_last: wp.array[wp.vec3]  # ROD: the last step's strain increment Δφ [rad]
     dahl_tangent: wp.array[wp.vec3]  # ROD: this step's friction stiffness C [N·m/rad]
     model_joint: wp.array[wp.int32]  # the joint's index in the model
+    enabled: wp.array[wp.bool]  # the model's joint_enabled (by model joint), read each step: a disabled joint acts not
     stiffness_linear: wp.array[wp.mat33]  # K_lin of this step, world [N/m]
     stiffness_angular: wp.array[wp.mat33]  # K_ang of this step, world [N·m/rad]
     dual: int  # 1: augmented Lagrangian (module docstring)
@@ -196,6 +197,9 @@ def joint_stiffness(
                 wp.spatial_bottom(joints.rod_ke[j]), dahl, joints.dahl_stress[j], joints.dahl_last[j]
             )
     if joints.dual != 0:
+        if not joints.enabled[joints.model_joint[j]]:  # switched off: re-enabled, it starts unloaded
+            dual_keep = 0.0
+            joints.growth[j] = wp.vec2(0.0)
         joints.lambda_lin[j] = joints.lambda_lin[j] * dual_keep
         joints.lambda_ang[j] = joints.lambda_ang[j] * dual_keep
         C_lin, C_ang = locked_residual(j, joints, body_q, body_com)
@@ -582,6 +586,9 @@ def joint_block(
     its own potential plus its limit and drive axes."""
     j = entry >> 1
     side = entry & 1
+    if not joints.enabled[joints.model_joint[j]]:
+        zero = wp.mat33(0.0)
+        return wp.vec3(0.0), wp.vec3(0.0), zero, zero, zero
     F_p, F_c, c_p, c_c = joint_frames(j, joints, body_q, body_com)
     f, tau, A, B, C = _structural_block(side, j, joints, F_p, F_c, c_p, c_c, dt)
     for k in range(joints.axis_offsets[j], joints.axis_offsets[j + 1]):
@@ -667,6 +674,8 @@ def update_joint_duals(
     """λ ← λ + K (C − α C₀) after a sweep, then K grows by β ‖C − α C₀‖ (module docstring), and
     the bias the potentials read."""
     j = wp.tid()
+    if not joints.enabled[joints.model_joint[j]]:
+        return
     C_lin, C_ang = locked_residual(j, joints, body_q, body_com)
     r_lin = C_lin - joints.residual0_lin[j]
     r_ang = C_ang - joints.residual0_ang[j]

@@ -198,15 +198,21 @@ class RigidSystem:
             self._turned_kinematic.assign(flags)
         self._solved_host = solved
         self.solved_count = int(solved.sum())
-        self.joints = JointSet.from_model(
-            self.model,
-            solved,
-            dual=self.config.joint_augmented_lagrangian,
-            stabilization=self.config.joint_stabilization,
-        )
         self.bodies.solved.assign(solved)
         self._history_valid.zero_()
         self._color_launches = min(self.config.max_colors, self.solved_count)
+        self.refresh_joints()
+
+    def refresh_joints(self) -> None:
+        """Re-read the model's joints (frames, axes, gains, materials) after they changed: host work,
+        outside a captured step; their multipliers start again from zero. ``joint_enabled`` needs no
+        call: it is read every step."""
+        self.joints = JointSet.from_model(
+            self.model,
+            self._solved_host,
+            dual=self.config.joint_augmented_lagrangian,
+            stabilization=self.config.joint_stabilization,
+        )
         self._allocate_contacts(self.contact_capacity)  # the coloring follows the new joint edges
 
     def initialize(
