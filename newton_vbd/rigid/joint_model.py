@@ -247,21 +247,23 @@ _REST_WELD_ANGLE = 1.0e-5  # [rad] rest mismatches below this are float32 author
 
 
 def _welded_at_rest(model: Model, mj: _ModelJoints, keep: list[int], described: list[_Joint]) -> np.ndarray:
-    """joint_X_c of the kept joints, with the child anchor of every joint that locks all rotation
-    (FIXED, PRISMATIC, D6 without free angular axes) turned so that its rotation in ``model.body_q``
-    is the rest: Newton's SolverVBD takes ``model.body_q`` as such a joint's structural rest pose, so
-    a weld authored between frames that do not coincide (a FIXED world joint on a rod's end, whose
-    capsule lies along x while the world frame's z is up) holds that relative rotation instead of
-    turning the body by it: X_c ← X_c · (q_p⁻¹ q_c)⁻¹ at rest."""
+    """joint_X_c of the kept joints, with the child anchor of every world joint that locks all
+    rotation (FIXED, PRISMATIC, D6 without free angular axes) turned so that its rotation in
+    ``model.body_q`` is the rest: Newton's SolverVBD takes ``model.body_q`` as a joint's structural
+    rest pose, so a weld authored between frames that do not coincide (a FIXED world joint on a rod's
+    end, whose capsule lies along x while the world frame's z is up) holds that relative rotation
+    instead of turning the body by it: X_c ← X_c · (q_p⁻¹ q_c)⁻¹ at rest. Joints between two bodies
+    keep their authored frames (the model's absolute convention, which tests/test_joints.py's
+    oracles use)."""
     X_c = model.joint_X_c.numpy()[keep].astype(np.float64) if mj.count else np.zeros((0, 7))
     if not len(keep):
         return X_c
     body_q = model.body_q.numpy().astype(np.float64)
     X_p = model.joint_X_p.numpy()[keep].astype(np.float64)
     for k, (j, joint) in enumerate(zip(keep, described)):
-        if joint.kind not in (JOINT_FIXED, JOINT_GENERIC) or joint.ang_free != 0:
+        if joint.kind not in (JOINT_FIXED, JOINT_GENERIC) or joint.ang_free != 0 or mj.parent[j] >= 0:
             continue
-        q_p = X_p[k, 3:] if mj.parent[j] < 0 else _quat_mul(body_q[mj.parent[j], 3:], X_p[k, 3:])
+        q_p = X_p[k, 3:]
         q_c = _quat_mul(body_q[mj.child[j], 3:], X_c[k, 3:])
         rest = _quat_mul(_quat_conj(q_p), q_c)
         rest /= np.linalg.norm(rest)
