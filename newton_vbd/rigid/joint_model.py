@@ -12,6 +12,10 @@ with a ``ValueError`` that says what to do:
   ``joint_target_ke/kd`` as their material instead.
 * ``Control.joint_f`` on every DOF but FIXED's (:func:`newton_vbd.rigid.joint_axes.joint_force_wrenches`).
 * Not modeled, and not rejected: ``joint_friction``, ``joint_armature``, effort and velocity limits.
+* ``joint_enabled``: every modeled joint is uploaded; the kernels read the model's array each step,
+  so a joint switched off at run time exerts nothing (:func:`newton_vbd.rigid.joints.joint_block`).
+* A world joint locking all rotation takes its relative rotation in ``model.body_q`` as rest
+  (:func:`_welded_at_rest`), as Newton's SolverVBD does.
 """
 
 from __future__ import annotations
