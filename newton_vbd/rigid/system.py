@@ -218,11 +218,17 @@ class RigidSystem:
             self._turned_kinematic.assign(flags)
         self._solved_host = solved
         self.solved_count = int(solved.sum())
-        self.joints = self._joint_set(solved)
-        self.mimics = self._mimics(self.model, solved)
         self.bodies.solved.assign(solved)
         self._history_valid.zero_()
         self._color_launches = min(self.config.max_colors, self.solved_count)
+        self.refresh_joints()
+
+    def refresh_joints(self) -> None:
+        """Re-read the model's joints (frames, axes, gains, materials) after they changed: host work,
+        outside a captured step; their multipliers start again from zero. ``joint_enabled`` needs no
+        call: it is read every step."""
+        self.joints = self._joint_set(self._solved_host)
+        self.mimics = self._mimics(self.model, self._solved_host)
         self._allocate_contacts(self.contact_capacity)  # the coloring follows the new joint edges
 
     def initialize(
