@@ -40,6 +40,7 @@ import numpy as np
 from newton.solvers import SolverBase
 
 from ._newton_private import newton_solver_vbd
+from .config import VBDConfig
 
 NEWTON_SELF_CONTACT_DISTANCE = 0.2
 """Newton's default self-contact interaction distance and legacy detection query radius [m]."""
@@ -49,6 +50,13 @@ NEWTON_VERTEX_BUFFER, NEWTON_EDGE_BUFFER = 32, 64
 
 NEWTON_BODY_PARTICLE_BUFFER = 256
 """Newton's default per-body soft-contact list capacity (``rigid_body_particle_contact_buffer_size``)."""
+
+NEWTON_INITIALIZATION = "inertia_acceleration"
+"""Newton's one initial guess, x⁽⁰⁾ = xᵗ + h vᵗ + h² a_ext for particles and bodies (its
+``forward_step`` kernels). With fixed, unconverged sweeps on stiff contacts the guess shapes the
+step's result: under ours' ``"adaptive"`` guess a 6 mg box on a pinned cloth sheet (Newton's
+vbd_soft_rigid_mix_contact materials, 15 sweeps) is lifted 2 cm and jitters at 0.2–0.4 m/s,
+under Newton's it rests 1 cm lower, as with Newton's solver (``benchmarks/soft_rigid_rest.py``)."""
 
 CORNERS_PER_PAIR_SLOT = 6
 """``self_contact_corner_capacity`` per ``self_contact_capacity`` slot (96 / 16, VBDConfig's
@@ -636,11 +644,21 @@ def split(model, kwargs: Mapping[str, Any], config_given: bool = False) -> Trans
     arguments. A field set both by one of ours and by a Newton keyword raises ``ValueError``.
     Newton's authored scene values (``model.vbd.*``) stand in for omitted keywords only where
     nothing explicit says otherwise: not with ``config_given`` (an explicit ``config=``), and a
-    field of ours given directly wins over a scene value.
+    field of ours given directly wins over a scene value. Without ``config_given`` and without
+    ``initialization``, a keyword of Newton's SolverVBD that is no VBDConfig field and no
+    SolverBase argument (the drop-in's use: ``particle_enable_self_contact``,
+    ``rigid_body_particle_contact_buffer_size`` …) also selects Newton's initial guess,
+    :data:`NEWTON_INITIALIZATION`; shared names alone (``iterations``, ``collision_pipeline``)
+    keep ours.
     """
     given = {k: v for k, v in kwargs.items() if k in TABLE}
     ours = {k: v for k, v in kwargs.items() if k not in TABLE}
     translated = translate(model, given if config_given else _scene_keywords(model, given))
+    newtons_own = {k for k in given if k not in _CONFIG_FIELDS and not getattr(TABLE[k], "solver_base", False)}
+    if not config_given and "initialization" not in ours and newtons_own:
+        # Built in Newton's SolverVBD vocabulary (a keyword neither VBDConfig nor SolverBase shares):
+        # Newton's initial guess.
+        translated.overrides.setdefault("initialization", NEWTON_INITIALIZATION)
     explicit = translate(model, given).overrides if len(given) else {}
     both = sorted(set(ours) & set(explicit))
     if both:
@@ -658,6 +676,10 @@ def body_particle_list_capacity(model, kwargs: Mapping[str, Any]) -> int:
     if not (model.shape_count and model.particle_count):
         return 0
     return int(kwargs.get("rigid_body_particle_contact_buffer_size", NEWTON_BODY_PARTICLE_BUFFER))
+
+
+_CONFIG_FIELDS = frozenset(f.name for f in dataclasses.fields(VBDConfig))
+"""VBDConfig's field names: keywords ours shares with Newton's (``iterations``) are among them."""
 
 
 def register_newton_attributes(builder) -> None:

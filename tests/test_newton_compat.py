@@ -190,7 +190,8 @@ def test_omitted_keywords_read_authored_scene_values():
         with pytest.raises(ValueError, match="newton:vbd:rigid:jointLinearDamping"):
             split(_Model(rigid_joint_linear_kd=bad), {})
         assert split(_Model(rigid_joint_angular_ke=bad), {"rigid_joint_angular_ke": 2.0}).overrides == {
-            "rigid": {"joint_angular_stiffness": 2.0}
+            "rigid": {"joint_angular_stiffness": 2.0},
+            "initialization": newton_compat.NEWTON_INITIALIZATION,  # a keyword only Newton's has
         }
     with pytest.raises(ValueError, match="model.vbd.rigid_joint_linear_kd"):
         split(_Model(rigid_joint_linear_kd=14.0), {})  # authored damping: no joint damping here
@@ -307,7 +308,20 @@ def test_no_effect_keywords_leave_the_config_alone(cloth):
     )
     assert newton_compat.translate(cloth, values).overrides == {}
     with pytest.warns(newton.NewtonDeprecationWarning, match="rigid_avbd_beta"):  # as Newton's
-        assert newton_vbd.SolverVBD(cloth, **values).config == newton_vbd.SolverVBD(cloth).config
+        config = newton_vbd.SolverVBD(cloth, **values).config
+    # Newton's vocabulary selects Newton's initial guess (test_newton_vocabulary_selects_newtons_guess), nothing else
+    assert config == newton_vbd.SolverVBD(cloth, initialization=newton_compat.NEWTON_INITIALIZATION).config
+
+
+def test_newton_vocabulary_selects_newtons_guess(cloth):
+    """A keyword only Newton's SolverVBD has selects its initial guess; shared names, an explicit
+    ``initialization`` or ``config=`` keep ours."""
+    guess = lambda **kw: newton_vbd.SolverVBD(cloth, **kw).config.initialization  # noqa: E731
+    assert guess(particle_enable_self_contact=False) == "inertia_acceleration"
+    assert guess(rigid_body_particle_contact_buffer_size=64, iterations=3) == "inertia_acceleration"
+    assert guess() == guess(iterations=3) == "adaptive"
+    assert guess(particle_enable_self_contact=False, initialization="previous") == "previous"
+    assert guess(config=newton_vbd.VBDConfig(), particle_enable_self_contact=False) == "adaptive"
 
 
 @pytest.mark.parametrize(

@@ -756,6 +756,67 @@ def test_soft_cube_rests_on_dynamic_box(coarse_levels):
     assert np.abs(s0.body_qd.numpy()).max() < REST_SPEED
 
 
+SHEET_RADIUS, SHEET_BOX_MARGIN, SHEET_BOX = 0.003, 0.005, 0.02  # [m] vbd_soft_rigid_mix_contact's sizes
+
+
+def test_box_on_pinned_sheet_comes_to_rest_as_a_drop_in():
+    """A 6.4 g box dropped on a cloth sheet pinned along its border (Newton's vbd_soft_rigid_mix_contact
+    materials and step: 15 sweeps, 5 substeps at 60 Hz), the solver built with Newton's keywords:
+    Newton's initial guess, and the box comes to rest on the sheet. Under the adaptive guess it
+    kept jittering at 0.16–0.32 m/s (Newton's solver: rest within 0.001 m/s in 0.7 s)."""
+    import newton_vbd
+
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    size, res = 0.12, 12
+    b.add_cloth_grid(
+        pos=wp.vec3(-0.5 * size, -0.5 * size, 0.3),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=res,
+        dim_y=res,
+        cell_x=size / res,
+        cell_y=size / res,
+        mass=0.08 * size * size / (res + 1) ** 2,
+        fix_left=True,
+        fix_right=True,
+        fix_top=True,
+        fix_bottom=True,
+        tri_ke=1e5,
+        tri_ka=1e5,
+        tri_kd=1e2,
+        edge_ke=50.0,
+        edge_kd=0.5,
+        particle_radius=SHEET_RADIUS,
+    )
+    cfg = newton.ModelBuilder.ShapeConfig(density=100.0, ke=1e3, kd=0.1, mu=0.5, margin=SHEET_BOX_MARGIN)
+    box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.3 + SHEET_BOX + 0.01), wp.quat_identity()))
+    b.add_shape_box(box, hx=SHEET_BOX, hy=SHEET_BOX, hz=SHEET_BOX, cfg=cfg)
+    b.color(include_bending=True)
+    model = b.finalize("cpu")
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1e3, 1.0, 0.8
+    solver = newton_vbd.SolverVBD(model, iterations=15, rigid_body_particle_contact_buffer_size=256)
+    assert solver.config.initialization == "inertia_acceleration"
+    pipeline = newton.CollisionPipeline(model, broad_phase="nxn", soft_contact_gap=0.01)
+    contacts = pipeline.contacts()
+    s0, s1 = model.state(), model.state()
+    speeds = []
+    for _ in range(40):
+        for _ in range(5):
+            pipeline.collide(s0, contacts)
+            solver.step(s0, s1, None, contacts, 1.0 / FPS / 5)
+            s0, s1 = s1, s0
+        speeds.append(np.abs(s0.body_qd.numpy()).max())
+    q, x = s0.body_q.numpy()[box], s0.particle_q.numpy()
+    assert max(speeds[-5:]) < REST_SPEED, speeds[-10:]
+    # On the sheet, not through it: the particles under the box's bottom face are at least the
+    # contact distance r + margin below it, less the deepest a contact can press, m g / k (the
+    # whole weight on one contact, k = ½ (1e3 + 1e3) N/m), and the sheet is in reach (gap < 1 cm).
+    under = (np.abs(x[:, 0] - q[0]) < SHEET_BOX) & (np.abs(x[:, 1] - q[1]) < SHEET_BOX)
+    gap = (q[2] - SHEET_BOX) - x[under, 2].max()
+    weight = model.body_mass.numpy()[box] * G
+    assert SHEET_RADIUS + SHEET_BOX_MARGIN - weight / 1e3 <= gap < 0.01
+
+
 def test_massless_dynamic_body_holds_its_pose_like_newtons():
     """A dynamic body of mass 0 (no shape density) is not solved, as in Newton's SolverVBD (inverse mass
     0): it stays where it is, and a box dropped on it comes to rest on top of it."""
