@@ -182,7 +182,9 @@ class ParticleSystem:
         self.predict_and_initialize(state_in, state_out, dt)
         external = self.config.external_rigid_bodies and self.model.body_count
         self.contacts.begin_step(contacts, state_in, state_out.particle_q, dt, state_out.body_q if external else None)
-        self._truncate(state_in, state_out)
+        if self.truncation is not None:  # against xᵗ, then the sweeps against x⁽⁰⁾ (newton_vbd.truncation)
+            self.truncation.apply(state_in.particle_q, state_out.particle_q, self._d)
+            self.truncation.rebase(state_out.particle_q, self._d)
         if self.tolerance is not None:
             self.iterating.fill_(1)
             self.used.zero_()
@@ -226,7 +228,7 @@ class ParticleSystem:
 
     def _truncate(self, state_in: State, state_out: State) -> None:
         if self.truncation is not None:
-            self.truncation.apply(state_in.particle_q, state_out.particle_q, self._d)
+            self.truncation.apply_since_rebase(state_in.particle_q, state_out.particle_q, self._d)
 
     def predict_and_initialize(self, state_in: State, state_out: State, dt: float) -> None:
         model = self.model

@@ -144,17 +144,95 @@ def apply_truncation(
         x[i] = x_ref[i] + di
 
 
+@wp.kernel
+def displacement_since(d: wp.array[wp.vec3], d_ref: wp.array[wp.vec3], d_out: wp.array[wp.vec3]):
+    """d_out = d − d_ref: the displacement since the reference x⁽⁰⁾ = xᵗ + d_ref."""
+    i = wp.tid()
+    d_out[i] = d[i] - d_ref[i]
+
+
+@wp.kernel
+def apply_truncation_since(
+    x_start: wp.array[wp.vec3],
+    d_ref: wp.array[wp.vec3],
+    max_displacement: float,
+    # In / out:
+    t: wp.array[float],
+    d_rel: wp.array[wp.vec3],
+    x: wp.array[wp.vec3],
+    d: wp.array[wp.vec3],
+):
+    """:func:`apply_truncation` on d_rel = d − d_ref, the motion since the reference: d = d_ref + t d_rel
+    (at most max_displacement from the reference), x = xᵗ + d."""
+    i = wp.tid()
+    di = d_rel[i]
+    changed = False
+    if t[i] < 1.0:
+        di = t[i] * di
+        changed = True
+    length = wp.length(di)
+    if length > max_displacement:
+        di = di * (max_displacement / length)
+        changed = True
+    t[i] = 1.0
+    if changed:
+        d[i] = d_ref[i] + di
+        x[i] = x_start[i] + d[i]
+
+
 class SelfContactTruncation:
-    """The DAT bound of one particle system: ``apply`` after each update of the iterate."""
+    """The DAT bound of one particle system: ``apply`` after the initial guess (against the step
+    start xᵗ), ``rebase`` at the initial guess x⁽⁰⁾, then ``apply_since_rebase`` after each update of
+    the iterate (against x⁽⁰⁾).
+
+    The two references are Newton's default self-contact schedule (``PRE_POST_INIT``): it detects
+    at xᵗ and again at x⁽⁰⁾ and resets its DAT reference there, so the sweeps may move a particle
+    ½ γ r_q from x⁽⁰⁾ (a step at most γ r_q from xᵗ) and close γ of the gaps left at x⁽⁰⁾. With one
+    reference at xᵗ, a stack of Newton's cards falling back onto itself after its first bounce
+    landed at no more than ½ γ r_q / h = 0.77 m/s, Newton's at up to 1.1 m/s."""
 
     def __init__(self, surface, gamma: float, query_radius: float, particle_count: int, device):
         self.surface, self.gamma, self.device = surface, float(gamma), device
         self.max_displacement = 0.5 * self.gamma * float(query_radius)
         self.t = wp.ones(particle_count, dtype=float, device=device)
+        self.x_ref = wp.zeros(particle_count, dtype=wp.vec3, device=device)  # x⁽⁰⁾
+        self.d_ref = wp.zeros(particle_count, dtype=wp.vec3, device=device)  # x⁽⁰⁾ − xᵗ
+        self.d_rel = wp.zeros(particle_count, dtype=wp.vec3, device=device)  # x − x⁽⁰⁾
+
+    def rebase(self, x: wp.array, d: wp.array) -> None:
+        """Take the iterate ``x`` (displacement ``d`` since xᵗ) as the reference of the sweeps' bound."""
+        wp.copy(self.x_ref, x)
+        wp.copy(self.d_ref, d)
+
+    def apply_since_rebase(self, x_start: wp.array, x: wp.array, d: wp.array) -> None:
+        """Truncate the motion since the reference x⁽⁰⁾ (``rebase``) against the detected pairs, at
+        their gaps at x⁽⁰⁾; ``d`` (= x − xᵗ) and ``x`` are updated."""
+        data, device = self.surface.data, self.device
+        wp.launch(displacement_since, dim=x.shape[0], inputs=[d, self.d_ref], outputs=[self.d_rel], device=device)
+        self._planar(data, self.x_ref, self.d_rel)
+        wp.launch(
+            apply_truncation_since,
+            dim=x.shape[0],
+            inputs=[x_start, self.d_ref, self.max_displacement],
+            outputs=[self.t, self.d_rel, x, d],
+            device=device,
+        )
 
     def apply(self, x_ref: wp.array, x: wp.array, d: wp.array) -> None:
         """Truncate the displacements ``d = x − x_ref`` (and ``x``) against the detected pairs."""
         data, device = self.surface.data, self.device
+        self._planar(data, x_ref, d)
+        wp.launch(
+            apply_truncation,
+            dim=x.shape[0],
+            inputs=[x_ref, self.max_displacement],
+            outputs=[self.t, x, d],
+            device=device,
+        )
+
+    def _planar(self, data, x_ref: wp.array, d: wp.array) -> None:
+        """Each detected pair's factors t (smallest over a vertex's pairs) for the motion ``d`` from ``x_ref``."""
+        device = self.device
         wp.launch(
             truncate_vertex_triangle,
             dim=data.vt_triangle.shape[0],
@@ -167,12 +245,5 @@ class SelfContactTruncation:
             dim=data.ee_edge.shape[0],
             inputs=[data, self.gamma, x_ref, d],
             outputs=[self.t],
-            device=device,
-        )
-        wp.launch(
-            apply_truncation,
-            dim=x.shape[0],
-            inputs=[x_ref, self.max_displacement],
-            outputs=[self.t, x, d],
             device=device,
         )

@@ -41,17 +41,20 @@ def _heights_after_one_step(speed: float, **config):
 
 def test_approach_of_a_pair_stops_at_its_share_of_the_gap():
     """8 mm of approach against a 4 mm gap whose other side stays: each vertex keeps its side of the plane
-    at 95 % of the gap and may cover γ of that, so the gap left is GAP (1 − 0.95 γ) = 0.77 mm."""
+    at 95 % of the gap and may cover γ of that, so the initial guess leaves GAP (1 − 0.95 γ) = 0.77 mm;
+    the sweeps, bounded from there (Newton's PRE_POST_INIT reference), close as much of what is left:
+    GAP (1 − 0.95 γ)² = 0.15 mm."""
     z, _v = _heights_after_one_step(0.8, self_contact_dat=True, dat_relaxation=GAMMA)
-    np.testing.assert_allclose(z, GAP * (1.0 - (1.0 - MIN_SHARE) * GAMMA), rtol=1e-4)
+    np.testing.assert_allclose(z, GAP * (1.0 - (1.0 - MIN_SHARE) * GAMMA) ** 2, rtol=1e-3)
     z_free, _v = _heights_after_one_step(0.8)  # without it the initial guess crosses and the contact pushes back
     assert np.abs(z_free - z).min() > 0.1 * z.min()
 
 
-def test_no_particle_moves_more_than_half_gamma_margin_in_a_step():
-    """Moving up (away from the pair), the isotropic bound applies alone: |d| = ½ γ MARGIN, v = |d| / h."""
+def test_no_particle_moves_more_than_gamma_margin_in_a_step():
+    """Moving up (away from the pair), the isotropic bound applies alone: ½ γ MARGIN for the initial
+    guess from xᵗ and ½ γ MARGIN for the sweeps from there, |d| = γ MARGIN, v = |d| / h."""
     z, v = _heights_after_one_step(-5.0, self_contact_dat=True, dat_relaxation=GAMMA)
-    cap = 0.5 * GAMMA * MARGIN
+    cap = 2.0 * 0.5 * GAMMA * MARGIN
     np.testing.assert_allclose(z, GAP + cap, rtol=1e-5)
     np.testing.assert_allclose(v[:, 2], cap / H, rtol=1e-4)
 
