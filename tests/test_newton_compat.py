@@ -502,10 +502,10 @@ def test_zero_iterations_is_prediction_and_velocity_update(cloth, extra):
 # as its test_final demands (ours settles by frame ~450, Newton's by ~350).
 NEWTON_EXAMPLES = {
     "cloth_bending": 500,  # a solver-owned CollisionPipeline
-    "cloth_hanging": 20,  # self-contact, margin + gap
+    "cloth_hanging": 10,  # self-contact, margin + gap (Newton's harness runs it 10 frames on the CPU)
     "cloth_stiff_material_hanging": 10,
     "cloth_twist": 4,  # rebuild_bvh, buffer sizes
-    "softbody_hanging": 20,  # tets, particle_enable_tile_solve
+    "softbody_hanging": 10,  # tets, particle_enable_tile_solve (Newton's harness: 2 frames)
     # Full-surface (edge/face) soft contacts and a PRISMATIC gripper on near-massless gantry links;
     # test_final checks the grid is still held at the end (all 360 frames); it holds with Newton's
     # membrane block only (energies/membrane_nh.py). Not its triangle twin: ours holds the triangle
