@@ -2,9 +2,9 @@
 
     python benchmarks/newton_tests.py [--solver newton_vbd|newton|both] [--timeout 900] [--out FILE] [FILE ...]
 
-Each file of ``newton/tests`` whose source calls ``SolverVBD(...)`` runs under pytest in a fresh
-process (CPU), once with ``newton.solvers.SolverVBD`` replaced by newton_vbd's class before the
-file is imported (the plugin :mod:`newton_tests_swap` beside this script), and, with
+Each file of ``newton/tests`` whose code names ``SolverVBD`` (:func:`files_constructing_solver_vbd`)
+runs under pytest in a fresh process (CPU), once with ``newton.solvers.SolverVBD`` replaced by
+newton_vbd's class before the file is imported (the plugin :mod:`newton_tests_swap` beside this script), and, with
 ``--solver both``, once with Newton's own. Per file the table has the counts of passed, failed,
 errors and skipped tests and the names of the failing ones, from pytest's JUnit XML; it is written
 atomically after each file (``--out``, default ``benchmarks/newton_tests.md``), so an interrupted
@@ -43,16 +43,18 @@ LEGACY_ERROR = "does not model rigid_compliant_alm=False"
 
 
 def files_constructing_solver_vbd() -> list[Path]:
-    """Newton's test files whose source calls ``SolverVBD(...)`` or ``<x>.SolverVBD(...)``."""
+    """Newton's test files whose code names ``SolverVBD`` (a call ``SolverVBD(...)`` or
+    ``<x>.SolverVBD(...)``, or the class passed on: ``for solver_type in (..., SolverVBD)``,
+    ``Entry(solver=SolverVBD)``); imports and docstrings do not count."""
     found = []
     for path in sorted(TESTS.glob("test_*.py")):
         source = path.read_text()
         if "SolverVBD" not in source:
             continue
         for node in ast.walk(ast.parse(source)):
-            func = getattr(node, "func", None) if isinstance(node, ast.Call) else None
-            name = getattr(func, "id", None) or getattr(func, "attr", None)
-            if name == "SolverVBD":
+            if (isinstance(node, ast.Name) and node.id == "SolverVBD") or (
+                isinstance(node, ast.Attribute) and node.attr == "SolverVBD"
+            ):
                 found.append(path)
                 break
     return found
