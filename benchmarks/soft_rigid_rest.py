@@ -15,44 +15,18 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-import warp as wp
 
 
 def build(solver_name: str, iterations: int, overrides: dict, boxes: int = 1):
     import newton
 
     import newton_vbd
+    from newton_vbd.apps import scenes
 
     builder = newton.ModelBuilder(gravity=(0.0, 0.0, -9.8))
-    res, size = 20, 0.12
-    builder.add_cloth_grid(
-        pos=wp.vec3(-0.5 * size, -0.5 * size, 0.3),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
-        dim_x=res,
-        dim_y=res,
-        cell_x=size / res,
-        cell_y=size / res,
-        mass=0.08 * size * size / (res + 1) ** 2,
-        fix_left=True,
-        fix_right=True,
-        fix_top=True,
-        fix_bottom=True,
-        tri_ke=1e5,
-        tri_ka=1e5,
-        tri_kd=1e2,
-        edge_ke=50.0,
-        edge_kd=0.5,
-        particle_radius=0.003,
-    )
-    cfg = newton.ModelBuilder.ShapeConfig()
-    cfg.density, cfg.ke, cfg.kd, cfg.mu, cfg.margin = 100.0, 1e3, 1e-1, 0.5, 0.005
-    for i in range(boxes):
-        body = builder.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.33 + 0.05 * i), wp.quat_identity()))
-        builder.add_shape_box(body, hx=0.02, hy=0.02, hz=0.02, cfg=cfg)
-    builder.color(include_bending=True)
+    scenes.add_boxes_on_pinned_sheet(builder, resolution=20, boxes=boxes)
     model = builder.finalize()
-    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1e3, 1.0, 0.8
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = scenes.SHEET_SOFT_CONTACT
     cls = newton_vbd.SolverVBD if solver_name == "newton_vbd" else newton.solvers.SolverVBD
     solver = cls(model=model, iterations=iterations, rigid_body_particle_contact_buffer_size=1024, **overrides)
     pipeline = newton.CollisionPipeline(model, broad_phase="nxn", soft_contact_gap=0.01)

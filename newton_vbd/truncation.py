@@ -118,6 +118,21 @@ def truncate_edge_edge(
     _truncate_corner(t_out, q1, wp.dot(n, plane - x_ref[q1]), wp.dot(n, d[q1]), gamma)
 
 
+@wp.func
+def _bounded(t: float, d: wp.vec3, max_displacement: float):
+    """(t d cut to length ``max_displacement``, whether either changed d)."""
+    di = d
+    changed = False
+    if t < 1.0:
+        di = t * di
+        changed = True
+    length = wp.length(di)
+    if length > max_displacement:
+        di = di * (max_displacement / length)
+        changed = True
+    return di, changed
+
+
 @wp.kernel
 def apply_truncation(
     x_ref: wp.array[wp.vec3],
@@ -129,15 +144,7 @@ def apply_truncation(
 ):
     """d ← t d, then |d| ≤ max_displacement; x = xᵗ + d; t reset to 1 for the next pass."""
     i = wp.tid()
-    di = d[i]
-    changed = False
-    if t[i] < 1.0:
-        di = t[i] * di
-        changed = True
-    length = wp.length(di)
-    if length > max_displacement:
-        di = di * (max_displacement / length)
-        changed = True
+    di, changed = _bounded(t[i], d[i], max_displacement)
     t[i] = 1.0
     if changed:  # untouched entries keep their bits
         d[i] = di
@@ -165,15 +172,7 @@ def apply_truncation_since(
     """:func:`apply_truncation` on d_rel = d − d_ref, the motion since the reference: d = d_ref + t d_rel
     (at most max_displacement from the reference), x = xᵗ + d."""
     i = wp.tid()
-    di = d_rel[i]
-    changed = False
-    if t[i] < 1.0:
-        di = t[i] * di
-        changed = True
-    length = wp.length(di)
-    if length > max_displacement:
-        di = di * (max_displacement / length)
-        changed = True
+    di, changed = _bounded(t[i], d_rel[i], max_displacement)
     t[i] = 1.0
     if changed:
         d[i] = d_ref[i] + di

@@ -760,7 +760,7 @@ def test_soft_cube_rests_on_dynamic_box(coarse_levels):
     assert np.abs(s0.body_qd.numpy()).max() < REST_SPEED
 
 
-SHEET_RADIUS, SHEET_BOX_MARGIN, SHEET_BOX = 0.003, 0.005, 0.02  # [m] vbd_soft_rigid_mix_contact's sizes
+SHEET_RADIUS, SHEET_BOX_MARGIN, SHEET_BOX = scenes.SHEET_RADIUS, scenes.SHEET_BOX_MARGIN, scenes.SHEET_BOX
 
 
 def test_box_on_pinned_sheet_comes_to_rest_as_a_drop_in():
@@ -771,33 +771,9 @@ def test_box_on_pinned_sheet_comes_to_rest_as_a_drop_in():
     import newton_vbd
 
     b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
-    size, res = 0.12, 12
-    b.add_cloth_grid(
-        pos=wp.vec3(-0.5 * size, -0.5 * size, 0.3),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
-        dim_x=res,
-        dim_y=res,
-        cell_x=size / res,
-        cell_y=size / res,
-        mass=0.08 * size * size / (res + 1) ** 2,
-        fix_left=True,
-        fix_right=True,
-        fix_top=True,
-        fix_bottom=True,
-        tri_ke=1e5,
-        tri_ka=1e5,
-        tri_kd=1e2,
-        edge_ke=50.0,
-        edge_kd=0.5,
-        particle_radius=SHEET_RADIUS,
-    )
-    cfg = newton.ModelBuilder.ShapeConfig(density=100.0, ke=1e3, kd=0.1, mu=0.5, margin=SHEET_BOX_MARGIN)
-    box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.3 + SHEET_BOX + 0.01), wp.quat_identity()))
-    b.add_shape_box(box, hx=SHEET_BOX, hy=SHEET_BOX, hz=SHEET_BOX, cfg=cfg)
-    b.color(include_bending=True)
+    (box,) = scenes.add_boxes_on_pinned_sheet(b, resolution=12)
     model = b.finalize("cpu")
-    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1e3, 1.0, 0.8
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = scenes.SHEET_SOFT_CONTACT
     solver = newton_vbd.SolverVBD(model, iterations=15, rigid_body_particle_contact_buffer_size=256)
     assert solver.config.initialization == "inertia_acceleration"
     pipeline = newton.CollisionPipeline(model, broad_phase="nxn", soft_contact_gap=0.01)

@@ -308,6 +308,49 @@ def add_soft_cube(
     )
 
 
+SHEET_RADIUS, SHEET_BOX_MARGIN, SHEET_BOX = 0.003, 0.005, 0.02
+"""[m] particle radius, box shape margin and box half size of :func:`add_boxes_on_pinned_sheet`."""
+
+SHEET_SOFT_CONTACT = (1.0e3, 1.0, 0.8)
+"""The model's ``soft_contact_ke``, ``soft_contact_kd``, ``soft_contact_mu`` for that scene."""
+
+
+def add_boxes_on_pinned_sheet(builder: newton.ModelBuilder, resolution: int = 20, boxes: int = 1) -> list[int]:
+    """Newton's vbd_soft_rigid_mix_contact in small: its bag's bottom as a 12 cm cloth sheet of
+    ``resolution``² cells pinned along its border at z = 0.3 m (tri_ke 1e5), and ``boxes`` 4 cm boxes of
+    density 100 (shape ke 1e3, kd 0.1, mu 0.5) stacked 5 cm apart from 1 cm above it; colored with
+    bending. Returns the boxes' bodies; set the model's soft contact to :data:`SHEET_SOFT_CONTACT`."""
+    size = 0.12
+    builder.add_cloth_grid(
+        pos=wp.vec3(-0.5 * size, -0.5 * size, 0.3),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=resolution,
+        dim_y=resolution,
+        cell_x=size / resolution,
+        cell_y=size / resolution,
+        mass=0.08 * size * size / (resolution + 1) ** 2,
+        fix_left=True,
+        fix_right=True,
+        fix_top=True,
+        fix_bottom=True,
+        tri_ke=1e5,
+        tri_ka=1e5,
+        tri_kd=1e2,
+        edge_ke=50.0,
+        edge_kd=0.5,
+        particle_radius=SHEET_RADIUS,
+    )
+    cfg = newton.ModelBuilder.ShapeConfig(density=100.0, ke=1e3, kd=0.1, mu=0.5, margin=SHEET_BOX_MARGIN)
+    bodies = []
+    for i in range(boxes):
+        z = 0.3 + SHEET_BOX + 0.01 + 0.05 * i
+        bodies.append(builder.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, z), wp.quat_identity())))
+        builder.add_shape_box(bodies[-1], hx=SHEET_BOX, hy=SHEET_BOX, hz=SHEET_BOX, cfg=cfg)
+    builder.color(include_bending=True)
+    return bodies
+
+
 def _contact_cfg(builder: newton.ModelBuilder, ke: float, kd: float, mu: float):
     cfg = builder.default_shape_cfg.copy()
     cfg.ke, cfg.kd, cfg.mu = ke, kd, mu
