@@ -134,19 +134,8 @@ def ee_contact_energies(
     wp.atomic_add(record_out, row, ENERGY, wp.float64(energy))
 
 
-@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def attachment_energies(
-    data: ContactData,
-    x: wp.array[wp.vec3],
-    x_prev: wp.array[wp.vec3],
-    dt: float,
-    row: int,
-    record_out: wp.array2d[wp.float64],
-):
-    """Σ over particle–body attachments into G (one thread each; a hard one's with its current λ)."""
-    a = wp.tid()
-    energy = attachment_energy(a, -1, wp.vec3(0.0), x, x_prev, data, dt)
-    wp.atomic_add(record_out, row, ENERGY, wp.float64(energy))
+attachment_energies = _element_energy_kernel(attachment_energy, ContactData, "attachment_energies")
+"""Σ over particle–body attachments into G (one thread each; a hard one's with its current λ)."""
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
