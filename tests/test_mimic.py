@@ -35,26 +35,70 @@ def _step(model, iterations=10, steps=1, kinematic_rate=None):
     return q.numpy().astype(np.float64)
 
 
-def test_slider_follows_hinge_at_the_step_minimizer():
-    """A slider mimics a hinge (a lead screw, q_F = 0.1 − 1.5 q_R) from a 0.02 m mismatch: after one
-    step the relation holds and the split is the projection weighted by m and I_zz."""
+C0, C1 = 0.1, -1.5  # the lead screw: q_F = 0.1 − 1.5 q_R
+Q0 = np.array([0.35, -0.405])  # a 0.02 m mismatch
+
+
+def _lead_screw():
+    """A slider (the nut, joint 1) mimics a hinge (the screw, joint 0), both at rest at ``Q0``."""
     b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
     screw, nut = _link(b), _link(b)
     j_r = b.add_joint_revolute(-1, screw, axis=newton.Axis.Z)
     j_f = b.add_joint_prismatic(-1, nut, axis=newton.Axis.X)
     b.add_articulation([j_r, j_f])
-    c0, c1 = 0.1, -1.5
-    b.set_joint_mimic(j_f, j_r, coeffs=(c0, c1))
+    b.set_joint_mimic(j_f, j_r, coeffs=(C0, C1))
     b.color()
     model = b.finalize("cpu")
-    q0 = np.array([0.35, -0.405])
-    model.joint_q.assign(q0.astype(np.float32))
-    q = _step(model)
-    mismatch = q0[1] - c0 - c1 * q0[0]
-    w_f, w_r = 1.0 / MASS, c1**2 / INERTIA[2]
-    expected = q0 + mismatch * np.array([c1 / INERTIA[2], -1.0 / MASS]) / (w_f + w_r)
-    assert abs(q[1] - c0 - c1 * q[0]) < 1e-5
-    np.testing.assert_allclose(q, expected, atol=2e-5)
+    model.joint_q.assign(Q0.astype(np.float32))
+    return model
+
+
+def _projection(q0):
+    """The step's minimizer from rest: q0 projected onto the relation, weighted by m and I_zz."""
+    mismatch = q0[1] - C0 - C1 * q0[0]
+    w_f, w_r = 1.0 / MASS, C1**2 / INERTIA[2]
+    return q0 + mismatch * np.array([C1 / INERTIA[2], -1.0 / MASS]) / (w_f + w_r)
+
+
+def test_slider_follows_hinge_at_the_step_minimizer():
+    """A slider mimics a hinge (a lead screw) from a 0.02 m mismatch: after one step the relation holds
+    and the split is the projection weighted by m and I_zz."""
+    q = _step(_lead_screw())
+    assert abs(q[1] - C0 - C1 * q[0]) < 1e-5
+    np.testing.assert_allclose(q, _projection(Q0), atol=2e-5)
+
+
+def test_mimic_reads_joint_enabled_every_step():
+    """``model.joint_enabled`` switched at run time switches the mimic, as Newton's projection reads it: a
+    solver built with the follower joint off leaves the mismatch (bodies at rest, no forces) until
+    the joint is switched on, then takes the projection; one built with it on and switched off
+    before its step leaves the mismatch too."""
+    model = _lead_screw()
+    enabled = model.joint_enabled.numpy()
+    enabled[1] = False
+    model.joint_enabled.assign(enabled)
+    solver = newton_vbd.SolverVBD(model, iterations=10)
+    s0, s1 = model.state(), model.state()
+    newton.eval_fk(model, model.joint_q, model.joint_qd, s0)
+    q, qd = wp.empty_like(model.joint_q), wp.empty_like(model.joint_qd)
+
+    def step():
+        solver.step(s0, s1, None, None, DT)
+        s0.assign(s1)
+        newton.eval_ik(model, s0, q, qd)
+        return q.numpy().astype(np.float64)
+
+    np.testing.assert_allclose(step(), Q0, atol=1e-6)
+    enabled[1] = True
+    model.joint_enabled.assign(enabled)
+    np.testing.assert_allclose(step(), _projection(Q0), atol=2e-5)
+
+    model = _lead_screw()
+    solver = newton_vbd.SolverVBD(model, iterations=10)
+    model.joint_enabled.assign(np.array([True, False]))
+    s0, s1 = model.state(), model.state()
+    newton.eval_fk(model, model.joint_q, model.joint_qd, s0)
+    np.testing.assert_allclose(step(), Q0, atol=1e-6)
 
 
 def test_hinge_on_hinge_mimic_couples_a_shared_body():

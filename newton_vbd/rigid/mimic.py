@@ -24,7 +24,8 @@ bodies are colored apart.
 
 Hinge coordinates keep their turns as the joints' axes do (:func:`newton_vbd.rigid.joint_axes.unwind`):
 each is unwound nearest its step-start value, itself unwound nearest the last step's, from
-``joint_q`` at construction and after ``reset``. Not modeled: Newton's deprecated sparse mimic
+``joint_q`` at construction and after ``reset``. A row acts while both its joints are enabled: ``model.joint_enabled``
+is read every step, as Newton's projection reads it. Not modeled: Newton's deprecated sparse mimic
 constraints (``model.constraint_mimic_*``; they raise in
 :func:`newton_vbd.newton_compat.check_scene`).
 """
@@ -66,6 +67,8 @@ class MimicData:
     start: wp.array[float]  # per joint field: its coordinate at the step start (hinges: the winding reference)
     rest: wp.array[float]  # per joint field: its joint_q at construction (the winding after reset)
     world: wp.array[wp.int32]  # per row: the follower joint's world
+    joint: wp.array[wp.int32]  # per joint field: its model joint
+    enabled: wp.array[wp.bool]  # the model's joint_enabled, read each step: a row acts while both joints are on
     body_offsets: wp.array[wp.int32]  # CSR, body_count + 1
     body_entries: wp.array[wp.int32]  # rows
 
@@ -156,6 +159,8 @@ def mimic_stiffness(
                 W += wp.dot(j_lin, j_lin) / body_mass[b] + wp.dot(j_ang, inv_inertia * j_ang)
     k = data.k[r]
     data.stiffness[r] = 1.0 / (1.0 / k + dt * dt / stiffness_cap * W)
+    if not (data.enabled[data.joint[2 * r]] and data.enabled[data.joint[2 * r + 1]]):
+        data.stiffness[r] = 0.0  # switched off: no force, no Hessian, its multiplier stays 0
     data.multiplier[r] = 0.0
 
 
@@ -210,7 +215,6 @@ class MimicSet:
         mimic = model.joint_mimic_joint.numpy() if n else np.zeros(0, np.int32)
         coeffs = model.joint_mimic_coeffs.numpy() if n else np.zeros((0, 2))
         types = model.joint_type.numpy() if n else np.zeros(0)
-        enabled = model.joint_enabled.numpy() if n else np.zeros(0, bool)
         parent = model.joint_parent.numpy() if n else np.zeros(0)
         child = model.joint_child.numpy() if n else np.zeros(0)
         X_p = model.joint_X_p.numpy() if n else np.zeros((0, 7))
@@ -226,8 +230,6 @@ class MimicSet:
             if int(types[f]) not in _SUPPORTED or int(types[ref]) not in _SUPPORTED:
                 unsupported.append(f)
                 continue
-            if not (enabled[f] and enabled[ref]):
-                continue
             ends = [int(b) for b in (parent[f], child[f], parent[ref], child[ref]) if b >= 0 and body_solved[b]]
             if not ends:
                 continue
@@ -239,7 +241,7 @@ class MimicSet:
                 )
             for i, (row_f, row_r) in enumerate(zip(rows_f, rows_r)):
                 for j, row in ((f, row_f), (ref, row_r)):
-                    fields.append((parent[j], child[j], X_p[j], X_c[j], *row, joint_q[q_start[j] + i]))
+                    fields.append((parent[j], child[j], X_p[j], X_c[j], *row, joint_q[q_start[j] + i], j))
                 row_coeffs.append(coeffs[f])
                 row_world.append(joint_world[f])
                 row_k.append(linear_stiffness if row_f[2] == AXIS_LINEAR else angular_stiffness)
@@ -279,6 +281,8 @@ class MimicSet:
         data.rest = upload([f[8] for f in fields], float)
         data.start = wp.clone(data.rest)
         data.world = upload(row_world, wp.int32)
+        data.joint = upload([f[9] for f in fields], wp.int32)
+        data.enabled = model.joint_enabled if model.joint_count else wp.zeros(1, dtype=wp.bool, device=device)
         counts = np.zeros(model.body_count + 1, np.int32)
         entries = sorted((b, r) for r, ends in enumerate(ends_of) for b in ends)
         for b, _ in entries:
