@@ -15,7 +15,8 @@ Everything is decided on the device, so a step stays one graph with no host sync
   guess, contacts gathered from the substep's start state (shape points moved by the bodies'
   pose there, friction displacements measured from the substep start, shape motion over h/m),
   and velocities v = (x − xᵗ)/(h/m), so the step's end velocity is its last substep's. A redone
-  level starts from the same adaptive-guess history as the first try (saved at the step start);
+  level starts from what the first try started from (saved at the step start: the adaptive-guess
+  history, the bodies' end poses, the multipliers, Dahl stresses and windings kept across steps);
   the first substep of a level estimates the previous acceleration over h/m from the step's
   velocity history, which only shapes the initial guess (clamped), not the solution.
 
@@ -99,8 +100,9 @@ class AdaptiveStep:
     """The device flags, counters and scratch states of tolerance-driven steps for one solver.
 
     ``solve(state_in, state_out, dt)`` is the solver's single implicit-Euler step (initialize,
-    conditional sweeps, finalize); ``histories`` are the arrays the step's initial guess reads
-    and ``finalize`` writes (restored before a level is redone).
+    conditional sweeps, finalize); ``histories`` are the arrays a step reads of the last step's end
+    (the initial guess's history, multipliers kept across steps, …), saved at the step start and
+    restored before a level is redone, so a redone level is the same substeps taken fresh.
     """
 
     def __init__(self, model, config, particles, histories: list[wp.array]):
@@ -110,9 +112,14 @@ class AdaptiveStep:
         self.stats_array = wp.zeros(len(STAT_NAMES), dtype=wp.int32, device=device)
         self.pending = wp.ones(1, dtype=wp.int32, device=device)
         self.level_ok = wp.ones(1, dtype=wp.int32, device=device)
-        self._histories = [(a, wp.empty_like(a)) for a in histories if a is not None and a.shape[0]]
+        self.rebind(histories)
         # Intermediate states of a split step, ping-ponged (allocated once, here).
         self._scratch = [model.state(), model.state()] if len(self.levels) > 1 else []
+
+    def rebind(self, histories: list[wp.array]) -> None:
+        """Save and restore these arrays from now on (the solver's rebuilt ones after a model change):
+        host allocation, outside a captured step."""
+        self._histories = [(a, wp.empty_like(a)) for a in histories if a is not None and a.shape[0]]
 
     def step(self, solve, state_in, state_out, dt: float) -> None:
         wp.launch(begin_step, dim=1, outputs=[self.pending, self.stats_array], device=self.device)

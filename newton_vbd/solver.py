@@ -127,13 +127,21 @@ class SolverVBD(SolverBase, CouplingInterface):
         if cfg.tolerance is not None:
             if self.particles is None:
                 raise ValueError("VBDConfig.tolerance measures the particles' step; this model has none")
-            histories = [self.particles._v_history, self.particles._history_valid]
-            if self.rigid:
-                histories += [self.rigid._v_history, self.rigid._history_valid]
-            self.adaptive = AdaptiveStep(model, cfg, self.particles, histories)
+            self.adaptive = AdaptiveStep(model, cfg, self.particles, self._carried_state())
         # Newton's deprecated keywords and scene attributes warn as in Newton: last, once all is validated.
         for message in deprecated:
             warnings.warn(message, NewtonDeprecationWarning, stacklevel=2)
+
+    def _carried_state(self) -> list[wp.array]:
+        """The arrays a step reads of the last one's end (the adaptive guess's history, the bodies' and
+        joints' (:meth:`RigidSystem.carried_state`), the attachments' multipliers): what a redone
+        solve restores (:class:`newton_vbd.adaptive.AdaptiveStep`)."""
+        arrays = [self.particles._v_history, self.particles._history_valid]
+        if self.rigid:
+            arrays += self.rigid.carried_state()
+        if self.coupling and self.coupling.attachment_count:
+            arrays.append(self.coupling.contacts.data.attachments.multiplier)
+        return arrays
 
     def _soft_rigid_coupling(self) -> SoftRigidCoupling | None:
         """Two-way coupling when particle–shape contacts can touch solved (dynamic) bodies or the model
@@ -639,6 +647,10 @@ class SolverVBD(SolverBase, CouplingInterface):
             self.coupling = self._soft_rigid_coupling()
         elif self.rigid and flags & int(_JOINT_FLAGS):
             self.rigid.refresh_joints()
+        else:
+            return
+        if self.adaptive:  # the rebuilt joints' and coupling's arrays
+            self.adaptive.rebind(self._carried_state())
 
     supports_collision_pipeline = True
     """``SolverVBD(model, collision_pipeline=...)`` detects into :attr:`contacts` before each step."""

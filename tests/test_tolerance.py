@@ -3,6 +3,7 @@ in the convergence record and in the float64 reference. Small CPU scenes."""
 
 import dataclasses
 
+import newton
 import numpy as np
 import pytest
 import warp as wp
@@ -145,6 +146,71 @@ def test_adaptive_substeps_hold_heavy_chain_within_bound(record_property):
     assert fixed > CHAIN_BOUND
     assert adaptive < CHAIN_BOUND
     assert stats["total_substeps"] > steps and stats["unconverged_steps"] == 0  # it split, and each split converged
+
+
+def _conveyor():
+    """A box on a kinematic conveyor (1 m/s, friction), a pendulum on a revolute joint, and a small
+    cloth far away (the tolerance measures the particles' step)."""
+    b = newton.ModelBuilder()
+    b.add_cloth_grid(
+        pos=wp.vec3(5.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=2,
+        dim_y=2,
+        cell_x=0.1,
+        cell_y=0.1,
+        mass=0.01,
+    )
+    shape = newton.ModelBuilder.ShapeConfig(mu=0.8)
+    belt = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.1), wp.quat_identity()))
+    b.add_shape_box(belt, hx=0.5, hy=0.5, hz=0.1, cfg=shape)
+    b.body_flags[belt] = int(newton.BodyFlags.KINEMATIC)
+    box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.249), wp.quat_identity()))
+    b.add_shape_box(box, hx=0.05, hy=0.05, hz=0.05, cfg=shape)
+    bob = b.add_link(xform=wp.transform(wp.vec3(-2.3, 0.0, 1.0), wp.quat_identity()))
+    b.add_shape_sphere(bob, radius=0.05)
+    b.add_articulation(
+        [
+            b.add_joint_revolute(
+                -1,
+                bob,
+                parent_xform=wp.transform(wp.vec3(-2.0, 0.0, 1.0), wp.quat_identity()),
+                child_xform=wp.transform(wp.vec3(0.3, 0.0, 0.0), wp.quat_identity()),
+                axis=newton.Axis.Y,
+            )
+        ]
+    )
+    b.color()
+    return b.finalize("cpu")
+
+
+def test_redone_level_is_the_same_substeps_taken_fresh():
+    """A step that never meets its tolerance is redone as 2, then 4 substeps; the kept level must equal
+    4 plain steps of h/4 bit for bit: a redone level starts from what the first try started from (a
+    kinematic body's step-start pose and the joints' multipliers kept across steps among them; with
+    the first try's left in place the box on the belt was carried 3.8 mm instead of 6.2 mm)."""
+    dt, steps = 0.01, 4
+    runs = []
+    for adaptive in (True, False):
+        model = _conveyor()
+        pipeline = newton.CollisionPipeline(model)
+        contacts = pipeline.contacts()
+        extra = {"tolerance": 1e-12, "max_substeps": 4} if adaptive else {}
+        solver = newton_vbd.SolverVBD(model, newton_vbd.VBDConfig(iterations=3, initialization="inertia", **extra))
+        s0, s1 = model.state(), model.state()
+        s0.body_qd.assign(np.array([[1.0, 0, 0, 0, 0, 0], [0] * 6, [0] * 6], np.float32))
+        for _ in range(steps):
+            pipeline.collide(s0, contacts)
+            for _ in range(1 if adaptive else 4):
+                solver.step(s0, s1, None, contacts, dt if adaptive else dt / 4)
+                s0, s1 = s1, s0
+        runs.append(s0.body_q.numpy())
+        if adaptive:
+            stats = solver.solve_stats()
+            assert stats["total_substeps"] == 4 * steps and stats["unconverged_steps"] == steps  # every step redone
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert runs[0][1, 0] > 5e-3  # the belt carried the box
 
 
 def test_graph_capture_with_tolerance_and_substeps_matches_direct():

@@ -609,6 +609,30 @@ class RigidSystem:
             device=self.device,
         )
 
+    def carried_state(self) -> list[wp.array]:
+        """Every array a step reads of the last step's end, which a solve that is redone restores
+        (:class:`newton_vbd.adaptive.AdaptiveStep`): the velocity history and its flags, the end poses
+        and velocities (a kinematic body's step start, a turned-kinematic body's check), the joints'
+        multipliers, grown penalties, Dahl stresses and hinge windings, the mimics' windings."""
+        joints, mimics = self.joints.data, self.mimics.data
+        return [
+            self._v_history,
+            self._history_valid,
+            self._body_q_end,
+            self._body_qd_end,
+            self._turned_kinematic,
+            self.joint_sigma_prev,
+            self.joint_kappa_prev,
+            joints.lambda_lin,
+            joints.lambda_ang,
+            joints.growth,
+            joints.axis_lambda,
+            joints.axis_start,
+            joints.dahl_stress,
+            joints.dahl_last,
+            mimics.start,
+        ]
+
     def reset_history(
         self,
         world_mask: wp.array | None = None,
