@@ -337,6 +337,15 @@ class VBDConfig:
     the step's minimizer for bounded approach speeds. Off for ours; Newton's
     ``particle_enable_self_contact`` turns it on."""
 
+    self_contact_jacobi_hessian: bool = True
+    """Scale each self-contact Hessian block of a corner c from w_c² to |w_c| Σ_j |w_j|, the sum over
+    the pair's vertices of c's color (:mod:`newton_vbd.energies.contact`): vertices of one color on
+    opposite sides of a contact update in parallel (Jacobi), and the larger block keeps that update
+    from overshooting. Forces and the fixed point are unchanged; within a fixed number of sweeps the
+    larger blocks resolve less of a contact's penetration per sweep. False: Newton's block w_c² k nnᵀ,
+    whose overshoot Newton's DAT bound (:attr:`self_contact_dat`) cuts back instead; Newton's
+    ``particle_enable_self_contact`` selects it together with that bound."""
+
     collision_interval: int = 5
     """Re-run (continuous, swept) self-contact detection every this many iterations (Algorithm 1,
     line 5); 0 detects only at the step start (line 2)."""
@@ -530,6 +539,10 @@ class VBDConfig:
             raise ValueError(f"VBDConfig.dat_relaxation must be in (0, 1), got {gamma!r}")
         if not isinstance(self.self_contact_dat, bool):
             raise ValueError(f"VBDConfig.self_contact_dat must be a bool, got {self.self_contact_dat!r}")
+        if not isinstance(self.self_contact_jacobi_hessian, bool):
+            raise ValueError(
+                f"VBDConfig.self_contact_jacobi_hessian must be a bool, got {self.self_contact_jacobi_hessian!r}"
+            )
         for name in ("self_contact_exclude_vertex_triangle", "self_contact_exclude_edge_edge"):
             pairs = getattr(self, name)
             if not isinstance(pairs, tuple) or not all(_index_pair(p) for p in pairs):

@@ -187,8 +187,9 @@ def _self_contact(given, model) -> dict:
     interval = _self_contact_interval(given, enabled)
     if interval is not None:
         out["collision_interval"] = interval
-    if enabled:  # Newton's self-contact is penetration-free: its DAT bound (γ: dat_relaxation) comes with it
-        out["self_contact_dat"] = True
+    if enabled:  # Newton's self-contact is penetration-free: its DAT bound (γ: dat_relaxation) comes with it,
+        out["self_contact_dat"] = True  # and its contact Hessian blocks are w_c² k nnᵀ (no Jacobi row sum)
+        out["self_contact_jacobi_hessian"] = False
     return out
 
 

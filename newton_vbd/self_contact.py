@@ -405,6 +405,7 @@ class SelfContactDetector:
         data.endpoint_entries = wp.zeros(n * data.endpoint_capacity, dtype=wp.int32, device=device)
         data.color = wp.array(colors.astype(np.int32), dtype=wp.int32, device=device)
         data.radius = float(config.self_contact_radius)
+        data.plain_hessian = int(not config.self_contact_jacobi_hessian)
         self.data = data
         self.overflow = wp.zeros(len(OVERFLOW_NAMES), dtype=wp.int32, device=device)
 

@@ -196,6 +196,7 @@ class SelfContactData:
     endpoint_entries: wp.array[wp.int32]  # (n · endpoint_capacity,) ee_slot · 4 + corner (0..3)
     color: wp.array[wp.int32]  # (n,) color of each vertex in the solver's sweep order
     radius: float  # contact thickness r [m]: surfaces are kept r apart
+    plain_hessian: int  # 1: corner Hessian weights w_c² (Newton's; VBDConfig.self_contact_jacobi_hessian)
     ke: float  # k_c [N/m] (model.soft_contact_ke)
     kd: float  # [N·s/m] (model.soft_contact_kd)
     mu: float  # friction coefficient (model.soft_contact_mu)

@@ -282,6 +282,38 @@ def _eval_at(kind, corner, x, data, dt):
     return force.numpy()[0].astype(np.float64), hessian.numpy()[0].astype(np.float64)
 
 
+@pytest.mark.parametrize("plain", [False, True])
+def test_self_contact_hessian_weight_of_corners_sharing_a_color(plain):
+    """A vertex–triangle pair whose vertex and first triangle corner share a color: corner c's block
+    is ω_c k_c nnᵀ with the Jacobi row sum ω_c = |w_c| (|w_0| + |w_1|) (ours), or Newton's ω_c = w_c²
+    (``self_contact_jacobi_hessian=False``), w = (1, −b) from the closed-form projection onto the
+    face; the forces are the same either way."""
+    _kind, x = CONTACT_CONFIGS["vertex_triangle"]
+    x = np.array(x, dtype=np.float64)
+    ke = 1.0e3
+    data = _contact_data(1, ke=ke, kd=0.0, mu=0.0, eps_v=1e-2)
+    surface = data.surface
+    surface.color = wp.array(np.array([0, 0, 2, 3], np.int32), dtype=wp.int32, device="cpu")
+    surface.plain_hessian = int(plain)
+    data.surface = surface
+    # Closed form: the vertex projects inside the face, so n is the face normal on its side.
+    p, a, b, c = x
+    n = np.cross(b - a, c - a)
+    n /= np.linalg.norm(n)
+    n *= np.sign(np.dot(p - a, n))
+    foot = p - np.dot(p - a, n) * n
+    bary = np.linalg.lstsq(np.vstack([np.stack([a, b, c], axis=1), np.ones(3)]), np.append(foot, 1.0), rcond=None)[0]
+    assert bary.min() > 0.0  # interior: a face contact
+    w = np.array([1.0, -bary[0], -bary[1], -bary[2]])
+    same = np.abs(w[0]) + np.abs(w[1])  # the corners of color 0
+    for corner in range(4):
+        f, h = _eval_at(1, corner, x, data, 0.01)
+        omega = w[corner] ** 2 if plain or corner > 1 else np.abs(w[corner]) * same
+        np.testing.assert_allclose(h, omega * ke * np.outer(n, n), rtol=1e-4, atol=1e-4 * ke)
+        penetration = 0.05 - np.dot(p - foot, n)
+        np.testing.assert_allclose(f, w[corner] * ke * penetration * n, rtol=1e-4, atol=1e-6)
+
+
 @wp.kernel
 def _eval_friction(
     deltas: wp.array[wp.vec3], n: wp.vec3, eps_u: float, f_out: wp.array[wp.vec3], e_out: wp.array[float]

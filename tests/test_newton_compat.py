@@ -295,6 +295,7 @@ def test_translated_keywords_reach_the_config(cloth):
     assert (c.self_contact_radius, c.self_contact_margin) == pytest.approx((0.01, 0.015))
     assert (c.self_contact_capacity, c.self_contact_corner_capacity, c.collision_interval) == (24, 144, 0)
     assert c.self_contact_dat and c.dat_relaxation == 0.85  # Newton's DAT bound comes with its self-contact
+    assert not c.self_contact_jacobi_hessian  # and so do its w_c² contact Hessian blocks
     assert c.rigid.joint_linear_stiffness == 1e5 and c.rigid.joint_angular_stiffness == 1e7
 
 

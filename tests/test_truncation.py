@@ -63,6 +63,8 @@ def test_newton_keywords_turn_the_bound_on():
     model = _triangle_over_triangle(0.0)
     on = newton_vbd.SolverVBD(model, particle_enable_self_contact=True, dat_conservative_bound_relaxation=0.5)
     assert on.config.self_contact_dat and on.config.dat_relaxation == 0.5
-    assert not newton_vbd.SolverVBD(model, self_contact=True).config.self_contact_dat  # ours: off
+    assert not on.config.self_contact_jacobi_hessian  # Newton's contact Hessian blocks with it
+    ours = newton_vbd.SolverVBD(model, self_contact=True).config
+    assert not ours.self_contact_dat and ours.self_contact_jacobi_hessian  # ours: off, Jacobi row sums
     with pytest.raises(ValueError, match=r"dat_conservative_bound_relaxation must be in \(0, 1\)"):
         newton_vbd.SolverVBD(model, particle_enable_self_contact=True, dat_conservative_bound_relaxation=1.0)

@@ -31,7 +31,8 @@ coloring cannot include them): they then update in the same parallel sweep, each
 others' previous positions (Jacobi within the color), which VBD accepts for contacts. The sum j ~ c runs over the
 pair's vertices of c's color (c included), so ω_c = w_c² unless a partner shares the color;
 then the larger Hessian keeps the Jacobi step from overshooting (forces and fixed point are
-unchanged).
+unchanged). With ``VBDConfig.self_contact_jacobi_hessian = False`` a self-contact corner takes
+Newton's ω_c = w_c² (Newton's SolverVBD, whose DAT bound cuts such an overshoot back).
 
 Signatures follow the elastic energies (habit 2): ``<name>_force_hessian(slot, corner, x,
 x_prev, data, dt)`` and ``<name>_energy(slot, corner, p, x, x_prev, data, dt)``, where ``slot``
@@ -76,6 +77,15 @@ def _jacobi_weight_sq(indices: wp.vec4i, weights: wp.vec4, corner: int, color: w
         if color[indices[j]] == mine:
             total += wp.abs(weights[j])
     return wp.abs(weights[corner]) * total
+
+
+@wp.func
+def _corner_weight_sq(indices: wp.vec4i, weights: wp.vec4, corner: int, data: ContactData) -> float:
+    """The Hessian weight of a self-contact corner: :func:`_jacobi_weight_sq`, or Newton's w_c²
+    (``VBDConfig.self_contact_jacobi_hessian = False``)."""
+    if data.surface.plain_hessian != 0:
+        return weights[corner] * weights[corner]
+    return _jacobi_weight_sq(indices, weights, corner, data.surface.color)
 
 
 @wp.func
@@ -263,7 +273,7 @@ def vt_contact_force_hessian(
     d, n, rel, weights, indices = _vt_evaluate(slot, corner, wp.vec3(0.0), False, x, x_prev, data)
     if d <= 0.0:
         return wp.vec3(0.0), wp.mat33(0.0)
-    w_sq = _jacobi_weight_sq(indices, weights, corner, data.surface.color)
+    w_sq = _corner_weight_sq(indices, weights, corner, data)
     return _response(d, n, rel, _surface_material(data), data.friction_epsilon * dt, dt, weights[corner], w_sq)
 
 
@@ -323,7 +333,7 @@ def ee_contact_force_hessian(
     d, n, rel, weights, indices = _ee_evaluate(slot, corner, wp.vec3(0.0), False, x, x_prev, data)
     if d <= 0.0:
         return wp.vec3(0.0), wp.mat33(0.0)
-    w_sq = _jacobi_weight_sq(indices, weights, corner, data.surface.color)
+    w_sq = _corner_weight_sq(indices, weights, corner, data)
     return _response(d, n, rel, _surface_material(data), data.friction_epsilon * dt, dt, weights[corner], w_sq)
 
 
