@@ -8,6 +8,7 @@ import newton
 import numpy as np
 import pytest
 import warp as wp
+from graphs import GraphLoop
 
 import newton_vbd
 from newton_vbd.energies.contact import (
@@ -71,21 +72,32 @@ def _finalize(builder, ke=1.0e4, kd=10.0, mu=0.5, gravity=(0.0, 0.0, -G)):
 
 
 class _Sim:
-    """Collide (Newton's pipeline) and step; ``q`` / ``qd`` read the current state."""
+    """Collide (Newton's pipeline) and step, replayed from CPU graphs (``graphs.GraphLoop``: the bits
+    of launching every step); ``q`` / ``qd`` read the current state."""
 
     def __init__(self, model, dt, collide=True, **config):
         self.model, self.dt = model, dt
         self.solver = newton_vbd.SolverVBD(model, **config)
         self.pipeline = newton.CollisionPipeline(model) if collide else None
         self.contacts = self.pipeline.contacts() if collide else None
-        self.s0, self.s1 = model.state(), model.state()
+        self.loop = GraphLoop(self._step, model.state(), model.state())
+
+    def _step(self, s0, s1):
+        if self.pipeline is not None:
+            self.pipeline.collide(s0, self.contacts)
+        self.solver.step(s0, s1, None, self.contacts, self.dt)
+        return s1, s0
 
     def step(self, n=1):
-        for _ in range(n):
-            if self.pipeline is not None:
-                self.pipeline.collide(self.s0, self.contacts)
-            self.solver.step(self.s0, self.s1, None, self.contacts, self.dt)
-            self.s0, self.s1 = self.s1, self.s0
+        self.loop.run(n)
+
+    @property
+    def s0(self):
+        return self.loop.s0
+
+    @property
+    def s1(self):
+        return self.loop.s1
 
     @property
     def q(self):

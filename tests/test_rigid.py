@@ -12,6 +12,7 @@ import newton
 import numpy as np
 import pytest
 import warp as wp
+from graphs import GraphLoop
 
 from newton_vbd.apps import scenes
 from newton_vbd.config import RigidConfig, VBDConfig
@@ -28,24 +29,29 @@ SHAPE = newton.ModelBuilder.ShapeConfig(ke=CONTACT_KE, kd=100.0, mu=0.5)
 
 
 def _simulate(model, system, seconds, substeps=2, iterations=10, state=None, collide=True, on_frame=None):
-    """Run ``seconds`` of 60 Hz frames; returns (body_q per frame (frames, n, 7), final state, wall time)."""
+    """Run ``seconds`` of 60 Hz frames, replayed from CPU graphs (``graphs.GraphLoop``); returns (body_q
+    per frame (frames, n, 7), final state, wall time)."""
     pipeline = newton.CollisionPipeline(model) if collide else None
     contacts = pipeline.contacts() if collide else None
-    s0 = state if state is not None else model.state()
-    s1 = model.state()
     dt = 1.0 / FPS / substeps
-    frames = []
-    start = time.perf_counter()
-    for frame in range(int(round(seconds * FPS))):
+
+    def frame_unit(s0, s1):
         if collide:
             pipeline.collide(s0, contacts)
         for _ in range(substeps):
             system.step(s0, s1, contacts, dt, iterations)
             s0, s1 = s1, s0
-        frames.append(s0.body_q.numpy().copy())
+        return s0, s1
+
+    loop = GraphLoop(frame_unit, state if state is not None else model.state(), model.state())
+    frames = []
+    start = time.perf_counter()
+    for frame in range(int(round(seconds * FPS))):
+        loop.run()
+        frames.append(loop.s0.body_q.numpy().copy())
         if on_frame is not None:
-            on_frame(frame, s0)
-    return np.array(frames), s0, time.perf_counter() - start
+            on_frame(frame, loop.s0)
+    return np.array(frames), loop.s0, time.perf_counter() - start
 
 
 def _box_scene(positions, rotations=None, half=BOX):

@@ -32,7 +32,8 @@ E = "/World/Materials/Beam.physics:youngsModulus"
 FIXED = "/World/Beam/sim.newton_vbd:fixedPoints"
 TEST_TIMEOUT_S = 300  # a hung Ray fails the test run (with a traceback) instead of hanging CI
 RAY_START_TIMEOUT_S = 60  # `ray start --head` listening on its port
-STOP_GRACE_S = 3  # the head node's processes may exit after SIGTERM (Ray's often do not); then SIGKILL
+STOP_GRACE_S = 0.5  # after SIGTERM, then SIGKILL: what of the head node exits on SIGTERM does so within
+# 0.1 s; `ray start --block`, its monitor and raylet never do (measured: alive 20 s on), so a longer wait is idle
 
 # One pytest-xdist worker runs this module in file order (--dist loadgroup: conftest.GROUPED_MODULES;
 # the mark alone no longer groups under pytest 9): its tests share one head node.
