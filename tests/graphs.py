@@ -36,3 +36,13 @@ class GraphLoop:
                 self._graphs[key] = (capture.graph, after)
             graph, (self.s0, self.s1) = self._graphs[key]
             wp.capture_launch(graph)
+
+
+def stepping(step, s0, s1, device="cpu") -> GraphLoop:
+    """A :class:`GraphLoop` of ``step(a, b)`` (one step from ``a`` into ``b``), the states swapped after each."""
+
+    def unit(a, b):
+        step(a, b)
+        return b, a
+
+    return GraphLoop(unit, s0, s1, device)

@@ -14,6 +14,7 @@ import newton
 import numpy as np
 import pytest
 import warp as wp
+from graphs import stepping
 from newton import JointTargetMode
 from scipy.spatial.transform import Rotation
 
@@ -1051,16 +1052,16 @@ def anchor_separation(model, body_q):
 def simulate_chain(model, solver, seconds=2.0, iterations=10):
     """(largest, final) anchor separation [m] over ``seconds`` at 60 Hz; ``solver`` is a RigidSystem
     or a Newton solver."""
-    s0, s1, control = model.state(), model.state(), model.control()
+    control = model.control()
     h, worst = 1.0 / 60.0, 0.0
+    if isinstance(solver, RigidSystem):
+        loop = stepping(lambda a, b: solver.step(a, b, None, h, iterations, control), model.state(), model.state())
+    else:
+        loop = stepping(lambda a, b: solver.step(a, b, control, None, h), model.state(), model.state())
     for _ in range(int(round(seconds * 60))):
-        if isinstance(solver, RigidSystem):
-            solver.step(s0, s1, None, h, iterations, control)
-        else:
-            solver.step(s0, s1, control, None, h)
-        s0, s1 = s1, s0
-        worst = max(worst, anchor_separation(model, s0.body_q.numpy()))
-    return worst, anchor_separation(model, s0.body_q.numpy())
+        loop.run()
+        worst = max(worst, anchor_separation(model, loop.s0.body_q.numpy()))
+    return worst, anchor_separation(model, loop.s0.body_q.numpy())
 
 
 @pytest.mark.parametrize("tilt_deg", [0.0, 30.0])
@@ -1129,9 +1130,10 @@ def test_finger_on_near_massless_gantry_holds_still(growth, record_property):
     s0, s1, control = model.state(), model.state(), model.control()
     newton.eval_fk(model, model.joint_q, model.joint_qd, s0)
     tilt = []
+    loop = stepping(lambda a, b: system.step(a, b, None, 1.0 / 1200.0, 5, control), s0, s1)
     for _ in range(1200):
-        system.step(s0, s1, None, 1.0 / 1200.0, 5, control)
-        s0, s1 = s1, s0
+        loop.run()
+        s0 = loop.s0
         q = s0.body_q.numpy()[finger]
         tilt.append(2.0 * np.arccos(min(1.0, abs(float(q[6])))))  # rotation angle from upright
     worst, settled = max(tilt), max(tilt[600:])
@@ -1235,10 +1237,11 @@ def test_rod_cantilever_chain_deflection_times_stiffness_is_the_closed_form(k_be
     wrench[tip, 2] = -force
     z0 = float(s0.body_q.numpy()[tip][2])
     seconds = 0.3 + 6.0 * kd_bend / k_bend
+    loop = stepping(lambda a, b: system.step(a, b, None, dt, 10), s0, s1)
     for _ in range(int(seconds / dt)):
-        s0.body_f.assign(wrench)
-        system.step(s0, s1, None, dt, 10)
-        s0, s1 = s1, s0
+        loop.s0.body_f.assign(wrench)
+        loop.run()
+    s0 = loop.s0
     lever = (segments - 0.5) * segment - segment * np.arange(1, segments)  # x_F − x_j
     closed = force * np.sum(lever**2) + k_bend * (segments - 1) * force / 1.0e6
     measured = (z0 - float(s0.body_q.numpy()[tip][2])) * k_bend
@@ -1370,15 +1373,14 @@ def test_rod_dahl_friction_follows_the_quasi_static_loop(dahl, record_property):
     permanent set at the end; without Dahl it returns to 0 (φ = τ/k)."""
     model = _dahl_cantilever(dahl)
     system = RigidSystem(model)
-    s0, s1 = model.state(), model.state()
     dt, times, angles = 1.0 / 120.0, [], []
+    loop = stepping(lambda a, b: system.step(a, b, None, dt, 10), model.state(), model.state())
     for step in range(int(round((DAHL_PERIOD + 2.0) / dt))):
         t = (step + 1) * dt
         torque = DAHL_TORQUE * np.sin(np.pi * min(t, DAHL_PERIOD) / DAHL_PERIOD) ** 2
-        s0.body_f.assign(np.array([[0.0, 0.0, 0.0, 0.0, -torque, 0.0]], np.float32))  # tips the free end up
-        system.step(s0, s1, None, dt, 10)
-        s0, s1 = s1, s0
-        q = s0.body_q.numpy()[0].astype(np.float64)
+        loop.s0.body_f.assign(np.array([[0.0, 0.0, 0.0, 0.0, -torque, 0.0]], np.float32))  # tips the free end up
+        loop.run()
+        q = loop.s0.body_q.numpy()[0].astype(np.float64)
         times.append(t)
         angles.append(-2.0 * np.arctan2(q[4], q[6]))
     times, angles = np.array(times), np.array(angles)
