@@ -15,6 +15,7 @@ import newton
 import numpy as np
 import pytest
 import warp as wp
+from graphs import GraphLoop
 from test_joints import _rot, hanging_chain, simulate_chain
 
 import newton_vbd
@@ -96,14 +97,19 @@ def arm_equilibrium(ke=ARM_KE):
 
 def simulate_arm(model, solver, seconds=ARM_SECONDS):
     """The two drive angles [rad] after every step (steps, 2), read back with ``newton.eval_ik``."""
-    s0, s1, control = model.state(), model.state(), model.control()
+    control = model.control()
     joint_q = wp.zeros(model.joint_coord_count, dtype=float, device="cpu")
     joint_qd = wp.zeros(model.joint_dof_count, dtype=float, device="cpu")
+
+    def step(s0, s1):
+        solver.step(s0, s1, control, None, 1.0 / FPS)
+        newton.eval_ik(model, s1, joint_q, joint_qd)
+        return s1, s0
+
+    loop = GraphLoop(step, model.state(), model.state())
     angles = []
     for _ in range(int(round(seconds * FPS))):
-        solver.step(s0, s1, control, None, 1.0 / FPS)
-        s0, s1 = s1, s0
-        newton.eval_ik(model, s0, joint_q, joint_qd)
+        loop.run()
         angles.append(joint_q.numpy()[:2].astype(np.float64))
     return np.array(angles)
 
@@ -279,12 +285,16 @@ def test_prismatic_fingers_squeeze_with_the_drive_force(record_property):
     ):
         pipeline = newton.CollisionPipeline(model)
         contacts = pipeline.contacts()
-        s0, s1, control = model.state(), model.state(), model.control()
-        for _ in range(int(round(FINGER_SECONDS * FPS))):
+        control = model.control()
+
+        def step(s0, s1):
             pipeline.collide(s0, contacts)
             solver.step(s0, s1, control, contacts, 1.0 / FPS)
-            s0, s1 = s1, s0
-        body_q = s0.body_q.numpy()
+            return s1, s0
+
+        loop = GraphLoop(step, model.state(), model.state())
+        loop.run(int(round(FINGER_SECONDS * FPS)))
+        body_q = loop.s0.body_q.numpy()
         reach = BOX_HALF + FINGER_GAP + FINGER_HALF
         q = np.array([body_q[1, 0] + reach, reach - body_q[2, 0]], np.float64)  # finger travel [m]
         squeeze = FINGER_KE * (FINGER_GAP + FINGER_PAST - q)

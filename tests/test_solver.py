@@ -4,6 +4,7 @@ import newton
 import numpy as np
 import pytest
 import warp as wp
+from graphs import stepping
 
 import newton_vbd
 from newton_vbd import reference
@@ -14,12 +15,11 @@ F32_POSITION = 1.2e-7  # float32 spacing relative to a coordinate (2⁻²³): th
 
 def _simulate(model, solver, state, dt, steps, control=None):
     """``steps`` steps from ``state``; returns the positions after each step, (steps, n, 3)."""
-    s0, s1 = state, model.state()
+    loop = stepping(lambda a, b: solver.step(a, b, control, None, dt), state, model.state())
     out = []
     for _ in range(steps):
-        solver.step(s0, s1, control, None, dt)
-        s0, s1 = s1, s0
-        out.append(s0.particle_q.numpy().copy())
+        loop.run()
+        out.append(loop.s0.particle_q.numpy().copy())
     return np.array(out)
 
 
