@@ -12,6 +12,7 @@ import newton
 import numpy as np
 import pytest
 import warp as wp
+from graphs import GraphLoop, stepping
 
 import newton_vbd
 
@@ -47,12 +48,15 @@ def _hanging_particle(stiffness: float, kinematic: bool, velocity=(0.0, 0.0, 0.0
 
 def _run(model, steps: int, iterations: int, dt: float = DT, **config):
     solver = newton_vbd.SolverVBD(model, iterations=iterations, **config)
-    s0, s1 = model.state(), model.state()
-    for _ in range(steps):
+
+    def step(s0, s1):
         s0.clear_forces()
         solver.step(s0, s1, None, None, dt)
-        s0, s1 = s1, s0
-    return solver, s0
+        return s1, s0
+
+    loop = GraphLoop(step, model.state(), model.state())
+    loop.run(steps)
+    return solver, loop.s0
 
 
 def _anchor(body_q: np.ndarray, local) -> np.ndarray:
@@ -96,11 +100,11 @@ def test_body_hanging_from_a_pinned_particle_swings_with_the_physical_pendulum_p
     b.color()
     model = b.finalize(device="cpu")
     solver = newton_vbd.SolverVBD(model, iterations=10)
-    s0, s1 = model.state(), model.state()
+    loop = stepping(lambda a, b: solver.step(a, b, None, None, dt), model.state(), model.state())
     xs, gaps = [], []
     for _ in range(400):  # 1.67 s: the crossings at T/4 and 5T/4
-        solver.step(s0, s1, None, None, dt)
-        s0, s1 = s1, s0
+        loop.run()
+        s0 = loop.s0
         q = s0.body_q.numpy()[0]
         xs.append(q[0])
         gaps.append(np.linalg.norm(_anchor(q, (0.0, 0.0, L)) - pivot))
@@ -163,11 +167,11 @@ def test_light_body_between_a_pin_and_a_heavy_particle_holds():
     b.color()
     model = b.finalize(device="cpu")
     solver = newton_vbd.SolverVBD(model, iterations=10)
-    s0, s1 = model.state(), model.state()
+    loop = stepping(lambda a, b: solver.step(a, b, None, None, 1.0 / 120.0), model.state(), model.state())
     worst = 0.0
     for _ in range(240):  # 2 s
-        solver.step(s0, s1, None, None, 1.0 / 120.0)
-        s0, s1 = s1, s0
+        loop.run()
+        s0 = loop.s0
         q, x = s0.body_q.numpy()[0], s0.particle_q.numpy()
         worst = max(worst, *(np.linalg.norm(_anchor(q, point) - x[i]) for i, point in enumerate(points)))
     print(f"largest gap {worst:.2e} m, load at {s0.particle_q.numpy()[load]}")

@@ -6,6 +6,7 @@ import newton
 import numpy as np
 import pytest
 import warp as wp
+from graphs import stepping
 
 import newton_vbd
 
@@ -67,13 +68,12 @@ def _solver(model, dat, full_surface=False, matching="disabled", **kw):
 
 
 def _run(model, solver, steps, measure):
-    s0, s1 = model.state(), model.state()
+    loop = stepping(lambda a, b: solver.step(a, b, None, None, DT), model.state(), model.state())
     worst = np.inf
     for _ in range(steps):
-        solver.step(s0, s1, None, None, DT)
-        s0, s1 = s1, s0
-        worst = min(worst, measure(s0))
-    return worst, s0
+        loop.run()
+        worst = min(worst, measure(loop.s0))
+    return worst, loop.s0
 
 
 def _particle_energy(model, state):
