@@ -17,9 +17,8 @@ FLOOR = 2.0e-6  # well below the 5.5e-6 that absolute-position updates reached
 VS_NEWTON = 1.5  # the two floors are rounding noise of the same size; ours must not be worse beyond it
 
 
-def _one_step_error(solver_class, model, scene) -> float:
+def _one_step_error(solver_class, model, scene, problem, ref) -> float:
     state = scene.initial_state(model)
-    problem, ref = reference.reference_step(model, state, scene.dt)
     x0 = state.particle_q.numpy().astype(np.float64)
     solver = solver_class(model, iterations=ITERATIONS)
     out = model.state()
@@ -31,8 +30,9 @@ def test_position_error_floor_matches_newtons():
     scene = scenes.stretch_release(3)
     color(scene.builder)  # Newton's SolverVBD needs a coloring on the model
     model = scene.finalize("cpu")
-    ours = _one_step_error(SolverVBD, model, scene)
-    theirs = _one_step_error(newton.solvers.SolverVBD, model, scene)
+    problem, ref = reference.reference_step(model, scene.initial_state(model), scene.dt)  # one minimizer for both
+    ours = _one_step_error(SolverVBD, model, scene, problem, ref)
+    theirs = _one_step_error(newton.solvers.SolverVBD, model, scene, problem, ref)
     print(f"position error after {ITERATIONS} iterations: ours {ours:.3g}, Newton's SolverVBD {theirs:.3g}")
     assert ours < FLOOR
     assert ours < VS_NEWTON * theirs
