@@ -936,11 +936,15 @@ def test_cloth_rests_on_a_bar_by_its_edge_and_faces(full_surface, record_propert
     model, pipeline, contacts = _cloth_on_bar(full_surface)
     solver = newton_vbd.SolverVBD(model, iterations=10)
     observables = solver.observables({"contact_f"}, contacts=contacts)
-    s0, s1 = model.state(), model.state()
-    for _ in range(600):  # 1 s
+
+    def step(s0, s1):
         pipeline.collide(s0, contacts)
         solver.step(s0, s1, None, contacts, SURFACE_DT, observables=observables)
-        s0, s1 = s1, s0
+        return s1, s0
+
+    loop = GraphLoop(step, model.state(), model.state())
+    loop.run(600)  # 1 s
+    s0 = loop.s0
     z = s0.particle_q.numpy()[:, 2]
     if not full_surface:
         assert z.max() < 0.0  # nothing under a vertex: the cloth slid off the bar and fell
