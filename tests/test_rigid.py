@@ -751,12 +751,17 @@ def test_soft_cube_rests_on_dynamic_box(coarse_levels):
     assert (solver.particles.coarse is not None) == bool(coarse_levels)
     pipeline = newton.CollisionPipeline(model)
     contacts = pipeline.contacts()
-    s0, s1 = model.state(), model.state()
-    for _ in range(2 * FPS):
+
+    def frame(s0, s1):
         pipeline.collide(s0, contacts)
         for _ in range(2):
             solver.step(s0, s1, None, contacts, 1.0 / FPS / 2)
             s0, s1 = s1, s0
+        return s0, s1
+
+    loop = GraphLoop(frame, model.state(), model.state())
+    loop.run(2 * FPS)
+    s0 = loop.s0
     x = s0.particle_q.numpy()
     box_top = s0.body_q.numpy()[box, 2] + BOX
     assert np.isfinite(x).all() and np.isfinite(s0.body_q.numpy()).all()
@@ -784,14 +789,18 @@ def test_box_on_pinned_sheet_comes_to_rest_as_a_drop_in():
     assert solver.config.initialization == "inertia_acceleration"
     pipeline = newton.CollisionPipeline(model, broad_phase="nxn", soft_contact_gap=0.01)
     contacts = pipeline.contacts()
-    s0, s1 = model.state(), model.state()
+
+    def step(s0, s1):
+        pipeline.collide(s0, contacts)
+        solver.step(s0, s1, None, contacts, 1.0 / FPS / 5)
+        return s1, s0
+
+    loop = GraphLoop(step, model.state(), model.state())
     speeds = []
     for _ in range(40):
-        for _ in range(5):
-            pipeline.collide(s0, contacts)
-            solver.step(s0, s1, None, contacts, 1.0 / FPS / 5)
-            s0, s1 = s1, s0
-        speeds.append(np.abs(s0.body_qd.numpy()).max())
+        loop.run(5)
+        speeds.append(np.abs(loop.s0.body_qd.numpy()).max())
+    s0 = loop.s0
     q, x = s0.body_q.numpy()[box], s0.particle_q.numpy()
     assert max(speeds[-5:]) < REST_SPEED, speeds[-10:]
     # On the sheet, not through it: the particles under the box's bottom face are at least the
