@@ -4,9 +4,9 @@ On the CPU most of a small scene's step is Warp's per-launch Python cost (argume
 tens of µs a launch, hundreds of launches a step), not the kernels. A step captured once
 (``wp.ScopedCapture``, Warp's CPU capture records the launches and ``capture_launch`` replays them
 in C++) runs the same kernels on the same arrays: the same bits as launching every step (checked
-for every loop that uses it against its direct run), in a tenth of the time. ``step()`` is
-graph-capturable by contract (no host reads or allocations, no data-dependent host branches),
-so every test that replays its steps checks that too.
+for every loop that uses it against its direct run), 2 to 12 times faster (the rod chain of
+test_joints: 5.6 s -> 0.44 s). ``step()`` is graph-capturable by contract (no host reads or
+allocations, no data-dependent host branches), so every test that replays its steps checks that too.
 """
 
 import warp as wp
