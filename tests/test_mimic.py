@@ -39,17 +39,21 @@ C0, C1 = 0.1, -1.5  # the lead screw: q_F = 0.1 − 1.5 q_R
 Q0 = np.array([0.35, -0.405])  # a 0.02 m mismatch
 
 
-def _lead_screw():
-    """A slider (the nut, joint 1) mimics a hinge (the screw, joint 0), both at rest at ``Q0``."""
+def _lead_screw(coeffs=(C0, C1), q0=Q0, kinematic_screw=False):
+    """A slider (the nut, joint 1) mimics a hinge (the screw, joint 0) by ``coeffs``, both at rest at
+    ``q0`` (None: at 0); the screw kinematic if ``kinematic_screw``."""
     b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
     screw, nut = _link(b), _link(b)
     j_r = b.add_joint_revolute(-1, screw, axis=newton.Axis.Z)
     j_f = b.add_joint_prismatic(-1, nut, axis=newton.Axis.X)
     b.add_articulation([j_r, j_f])
-    b.set_joint_mimic(j_f, j_r, coeffs=(C0, C1))
+    if kinematic_screw:
+        b.body_flags[screw] = int(newton.BodyFlags.KINEMATIC)
+    b.set_joint_mimic(j_f, j_r, coeffs=coeffs)
     b.color()
     model = b.finalize("cpu")
-    model.joint_q.assign(Q0.astype(np.float32))
+    if q0 is not None:
+        model.joint_q.assign(np.asarray(q0, np.float32))
     return model
 
 
@@ -129,16 +133,8 @@ def test_hinge_on_hinge_mimic_couples_a_shared_body():
 def test_follower_tracks_a_kinematic_reference():
     """A kinematic reference hinge turning at 2 rad/s drives a slider (c₁ = 0.05 m/rad): the slider
     sits on c₀ + c₁ θ_R(t) at every step end while the reference keeps its prescribed motion."""
-    b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
-    screw, nut = _link(b), _link(b)
-    j_r = b.add_joint_revolute(-1, screw, axis=newton.Axis.Z)
-    j_f = b.add_joint_prismatic(-1, nut, axis=newton.Axis.X)
-    b.add_articulation([j_r, j_f])
-    b.body_flags[screw] = int(newton.BodyFlags.KINEMATIC)
     c0, c1 = 0.0, 0.05
-    b.set_joint_mimic(j_f, j_r, coeffs=(c0, c1))
-    b.color()
-    model = b.finalize("cpu")
+    model = _lead_screw((c0, c1), q0=None, kinematic_screw=True)
     model.joint_qd.assign(np.array([2.0, 0.0], np.float32))
     q = _step(model, iterations=4, steps=12)
     theta = 2.0 * 12 * DT
