@@ -142,11 +142,14 @@ def test_dat_changes_nothing_where_no_side_reaches_its_plane():
     assert runs[0][:, 2].min() < 0.1 + RADIUS + 0.005  # it reached the box: contacts and planes were there
 
 
-def test_graph_capture_of_a_dat_step_matches_direct_launch():
-    model = _sphere_scene()
-    direct, captured = _solver(model, True), _solver(model, True)
+def _direct_and_captured_step(model, steps, **options):
+    """Two DAT solvers stepped alike for ``steps`` (the same history: the adaptive guess), then one
+    more step each: launched directly, and captured into a CPU graph replayed into an output
+    overwritten first (NaN particles, identity bodies). Returns (the direct solver, its output, the
+    replay's output)."""
+    direct, captured = _solver(model, True, **options), _solver(model, True, **options)
     s0 = model.state()
-    for _ in range(8):  # into contact; both solvers keep the same history (the adaptive guess)
+    for _ in range(steps):
         s1 = model.state()
         direct.step(s0, s1, None, None, DT)
         captured.step(s0, model.state(), None, None, DT)
@@ -156,8 +159,15 @@ def test_graph_capture_of_a_dat_step_matches_direct_launch():
     with wp.ScopedCapture(device="cpu") as capture:
         captured.step(s0, out_graph, None, None, DT)
     out_graph.particle_q.fill_(np.nan)
-    out_graph.body_q.fill_(wp.transform_identity())
+    if model.body_count:
+        out_graph.body_q.fill_(wp.transform_identity())
     wp.capture_launch(capture.graph)
+    return direct, out_direct, out_graph
+
+
+def test_graph_capture_of_a_dat_step_matches_direct_launch():
+    model = _sphere_scene()
+    direct, out_direct, out_graph = _direct_and_captured_step(model, 8)  # into contact
     np.testing.assert_array_equal(out_graph.particle_q.numpy(), out_direct.particle_q.numpy())
     np.testing.assert_array_equal(out_graph.body_q.numpy(), out_direct.body_q.numpy())
     assert direct.contacts.soft_contact_count.numpy()[0] > 0  # the step had division planes
@@ -249,19 +259,7 @@ def test_graph_capture_of_a_dat_step_with_in_step_detection_matches_direct_launc
         "collision_frequency": {slot.RIGID: 2},
         "collision_frequency_type": {slot.RIGID: frequency.ITERATIONS},
     }
-    direct, captured = _solver(model, True, **schedule), _solver(model, True, **schedule)
-    s0 = model.state()
-    for _ in range(STEPS_TO_THE_BOX):  # where the planes cut; both keep the same history
-        s1 = model.state()
-        direct.step(s0, s1, None, None, DT)
-        captured.step(s0, model.state(), None, None, DT)
-        s0 = s1
-    out_direct, out_graph = model.state(), model.state()
-    direct.step(s0, out_direct, None, None, DT)
-    with wp.ScopedCapture(device="cpu") as capture:
-        captured.step(s0, out_graph, None, None, DT)
-    out_graph.particle_q.fill_(np.nan)
-    wp.capture_launch(capture.graph)
+    direct, out_direct, out_graph = _direct_and_captured_step(model, STEPS_TO_THE_BOX, **schedule)  # planes cut
     np.testing.assert_array_equal(out_graph.particle_q.numpy(), out_direct.particle_q.numpy())
     assert direct.contacts.soft_contact_count.numpy()[0] > 0  # the step had division planes
     assert direct.dat.particle_t.numpy()[0] < 1.0  # and they cut
