@@ -279,11 +279,23 @@ def axis_block(
 
 
 @wp.func
-def _frames(parent: int, child: int, X_p: wp.transform, X_c: wp.transform, body_q: wp.array[wp.transform]):
+def _frames(
+    parent: int,
+    child: int,
+    X_p: wp.transform,
+    X_c: wp.transform,
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+):
+    """(F_p, F_c, c_p, c_c): the world anchor frames and the two COMs (c_p = F_p's origin for the world)."""
     X_parent = wp.transform_identity()
     if parent >= 0:
         X_parent = body_q[parent]
-    return X_parent * X_p, body_q[child] * X_c
+    F_p = X_parent * X_p
+    c_p = wp.transform_get_translation(F_p)
+    if parent >= 0:
+        c_p = wp.transform_point(body_q[parent], body_com[parent])
+    return F_p, body_q[child] * X_c, c_p, wp.transform_point(body_q[child], body_com[child])
 
 
 @wp.func
@@ -346,11 +358,7 @@ def axis_step_start(
     j = axis_joint[k]
     parent = joint_parent[j]
     child = joint_child[j]
-    F_p, F_c = _frames(parent, child, joint_X_p[j], joint_X_c[j], body_q)
-    c_c = wp.transform_point(body_q[child], body_com[child])
-    c_p = wp.transform_get_translation(F_p)
-    if parent >= 0:
-        c_p = wp.transform_point(body_q[parent], body_com[parent])
+    F_p, F_c, c_p, c_c = _frames(parent, child, joint_X_p[j], joint_X_c[j], body_q, body_com)
     angular = axis_angular[k]
     s, jl_c, ja_c = axis_coordinate(1, F_p, F_c, c_p, c_c, axis_dir[k], axis_perp[k], angular, axis_euler[k])
     if angular == AXIS_HINGE:
@@ -450,11 +458,7 @@ def joint_force_wrenches(
         return
     parent = joint_parent[j]
     child = joint_child[j]
-    F_p, F_c = _frames(parent, child, joint_X_p[j], joint_X_c[j], body_q)
-    c_c = wp.transform_point(body_q[child], body_com[child])
-    c_p = wp.transform_get_translation(F_p)
-    if parent >= 0:
-        c_p = wp.transform_point(body_q[parent], body_com[parent])
+    F_p, F_c, c_p, c_c = _frames(parent, child, joint_X_p[j], joint_X_c[j], body_q, body_com)
     start = joint_qd_start[j]
     zero = wp.vec3(0.0)
     if kind == _TYPE_FREE or kind == _TYPE_DISTANCE or kind == _TYPE_ROD:
