@@ -46,3 +46,19 @@ def pytest_xdist_make_scheduler(config, log):
             return module if module.endswith(GROUPED_MODULES) else nodeid
 
     return ModuleGroups(config, log)
+
+
+_SUMMARY_PROPERTIES = ("golden",)
+"""``record_property`` names whose values the run's summary prints (the golden test says whether it
+compared bitwise or within its tolerance): ``-q`` and pytest-xdist hide a passing test's output."""
+_summary: list[str] = []
+
+
+def pytest_runtest_logreport(report):
+    if report.when == "call":
+        _summary.extend(f"{name}: {value}" for name, value in report.user_properties if name in _SUMMARY_PROPERTIES)
+
+
+def pytest_terminal_summary(terminalreporter):
+    for line in _summary:
+        terminalreporter.write_line(line)
