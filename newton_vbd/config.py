@@ -585,11 +585,11 @@ class SceneSettings:
     particle_radius: float | None = None
     """Radius [m] of every particle (``model.particle_radius``), the particle side of the contact
     distance (``None``: as imported; Newton gives tet-mesh vertices ``default_particle_radius``,
-    0.1 m, and cloth vertices half the authored thickness). Applied by :func:`apply_scene_settings`."""
+    0.1 m, and cloth vertices half the authored thickness). Applied by :func:`~newton_vbd.usd.apply_scene_settings`."""
 
     soft_contact_ke: float | None = None
     """``model.soft_contact_ke`` [N/m], the particle side of every particle contact
-    (``None``: Newton's default). Applied by :func:`apply_scene_settings`."""
+    (``None``: Newton's default). Applied by :func:`~newton_vbd.usd.apply_scene_settings`."""
 
     soft_contact_kd: float | None = None
     """``model.soft_contact_kd`` [N·s/m] (``None``: Newton's default)."""

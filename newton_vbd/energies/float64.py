@@ -10,7 +10,7 @@ float32 Warp functions, the same energy in float64 NumPy, vectorized over elemen
 
 Element energies.  ``_<kind>_terms(X, X_prev, data, dt, prev=None, scales=True)`` takes the
 corner positions X, X_prev (n, corners, 3) and the element parameters ``data`` (float64
-arrays over the n elements) and returns a :class:`_Terms`.  ``prev`` holds the
+arrays over the n elements) and returns a :class:`Terms`.  ``prev`` holds the
 quantities of X_prev that the damping needs (``_<kind>_prev``), precomputed once per step.
 The scales are sums of |summands| before cancellation: eps·scale bounds the rounding
 error of the energy and of each corner's gradient (None unless ``scales``).
