@@ -29,7 +29,7 @@ def public_aliases() -> dict[str, str]:
     package = importlib.import_module(PUBLIC)
     aliases = {}
     for name in package.__all__:
-        obj = getattr(package, name)
+        obj = getattr(package, name, None)  # None: __all__ names what is not there (autodoc says so)
         module = getattr(obj, "__module__", None)
         if module and module != PUBLIC:
             aliases[f"{module}.{name}"] = f"{PUBLIC}.{name}"
