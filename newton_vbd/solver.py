@@ -71,7 +71,7 @@ class SolverVBD(SolverBase, CouplingInterface):
 
     Rigid bodies (paper Sec. 6.2, :mod:`newton_vbd.rigid.system`): every dynamic body is a 6-DoF
     block solved after the particles in each iteration, with body–body and body–shape contacts
-    (``Contacts.rigid_contact_*``), FIXED / BALL / REVOLUTE joints as stiff potentials, and
+    (``Contacts.rigid_contact_*``), joints of every Newton joint type (:mod:`newton_vbd.rigid.joints`), and
     two-way particle–body contact. Kinematic bodies (``is_kinematic=True``) are colliders the
     user prescribes: over a step they move with their ``body_qd`` (``state_out.body_q`` is the
     pose h later, ``body_qd`` is kept), and their contacts act on the others only.
