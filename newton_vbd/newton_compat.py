@@ -74,7 +74,7 @@ class Converts:
     all the Newton keywords given (a group shares one converter, run once)."""
 
     fields: str
-    """The field it sets, for the README table ("" none: only checked)."""
+    """The field it sets, for the keyword table of docs/newton.md ("" none: only checked)."""
     convert: Callable[[Mapping[str, Any], Any], dict[str, Any]] | None
     meaning: str
     """Newton's meaning, in our terms."""
@@ -773,7 +773,7 @@ def check_scene(model, external_rigid_bodies: bool = False) -> None:
 
 
 def markdown_table() -> str:
-    """The README table: Newton keyword → ours."""
+    """The keyword table of docs/newton.md ("Newton's keywords"): Newton keyword → ours."""
     rows = ["| Newton `SolverVBD` keyword | newton_vbd | meaning |", "|---|---|---|"]
     for name, entry in TABLE.items():
         if isinstance(entry, Converts):

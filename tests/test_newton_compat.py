@@ -510,7 +510,7 @@ NEWTON_EXAMPLES = {
     # Full-surface (edge/face) soft contacts and a PRISMATIC gripper on near-massless gantry links;
     # test_final checks the grid is still held at the end (all 360 frames); it holds with Newton's
     # membrane block only (energies/membrane_nh.py). Not its triangle twin: ours holds the triangle
-    # lower than Newton's, near the example's threshold (0.317 m against 0.3, README).
+    # lower than Newton's, near the example's threshold (0.317 m against 0.3, docs/newton.md).
     "vbd_gripper_soft_grid": 360,
 }
 
@@ -566,10 +566,10 @@ def test_integrate_with_external_rigid_solver_moves_colliders_from_state_in_to_s
     assert abs(float(s0.particle_qd.numpy()[:, 2].mean()) - lift) < 0.05 * lift
 
 
-def test_readme_table_is_the_translation_table():
-    """The README's keyword table is generated from the code (docs match the code)."""
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert newton_compat.markdown_table().rstrip() in readme
+def test_docs_table_is_the_translation_table():
+    """The keyword table of docs/newton.md is generated from the code (docs match the code)."""
+    page = (Path(__file__).resolve().parents[1] / "docs" / "newton.md").read_text()
+    assert newton_compat.markdown_table().rstrip() in page
 
 
 def test_newtons_vbd_attributes_are_declared_and_dahl_friction_is_read():
