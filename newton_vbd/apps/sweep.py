@@ -10,6 +10,13 @@ CPUs runs the variants on this machine; with one, the sweep joins that cluster a
 node needs this package installed; the scene travels with each task). Each run is one task of
 one CPU (and ``--gpus-per-run`` GPUs, then on ``cuda:0`` of what Ray assigns it, else on the CPU).
 
+A cluster takes the token its head node was started with (Ray's token authentication, on by
+default since Ray 2.61), found as Ray finds it: ``$RAY_AUTH_TOKEN``, else the file
+``$RAY_AUTH_TOKEN_PATH`` names, else ``~/.ray/auth_token`` (``ray get-auth-token`` on the head node
+prints it). A missing, unreadable or refused token is one line saying which, and exit status 2.
+The embedded local Ray uses the same sources, and Ray writes a new ``~/.ray/auth_token`` when none
+holds a token.
+
 DIR (default ``out/sweep_<name>``) receives, each file written to a temporary name and renamed:
 
     results.parquet, results.csv   one row per run (:data:`METRICS`, :data:`BOOKKEEPING`), rewritten as runs finish
@@ -37,6 +44,7 @@ import math
 import os
 import platform
 import socket
+import sys
 import tempfile
 import time
 import traceback
@@ -92,7 +100,12 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument(
         "--workers", type=_positive_int, default=None, help="runs at once (local Ray: its CPUs; default: all cores)"
     )
-    parser.add_argument("--address", default=None, help="a Ray cluster to join (default: $RAY_ADDRESS, else local)")
+    parser.add_argument(
+        "--address",
+        default=None,
+        help="a Ray cluster to join, HEAD:PORT (default: $RAY_ADDRESS, else a local Ray); its token from "
+        "$RAY_AUTH_TOKEN, $RAY_AUTH_TOKEN_PATH or ~/.ray/auth_token (`ray get-auth-token` on the head node)",
+    )
     parser.add_argument(
         "--gpus-per-run", type=_fraction, default=0.0, help="GPUs per run (fractions share one; default 0: CPU)"
     )
@@ -299,20 +312,102 @@ def ray_session(address: str | None, workers: int | None):
     """Ray for the sweep: a running one as it is, the cluster at ``address``, else a local one
     with ``workers`` CPUs (shut down afterwards)."""
     import ray
+    from ray._raylet import AuthenticationTokenLoader
 
     if ray.is_initialized():
         yield ray
         return
     quiet = dict(logging_level=logging.WARNING, log_to_driver=False)
-    if address:
-        ray.init(address=address, **quiet)
-    else:
-        # "local": a new instance even where `ray start` left one running (ray.init would join that).
-        ray.init(address="local", num_cpus=workers or os.cpu_count() or 1, include_dashboard=False, **quiet)
+    # The token the environment names now: Ray keeps the first one it loaded for the process's life
+    # (a notebook that sets RAY_AUTH_TOKEN after a refused sweep would send the refused one again).
+    AuthenticationTokenLoader.instance().reset_cache()
+    try:
+        if address:
+            with _stderr_dropped_on(ray.exceptions.AuthenticationError):
+                ray.init(address=address, **quiet)
+        else:
+            # "local": a new instance even where `ray start` left one running (ray.init would join that).
+            ray.init(address="local", num_cpus=workers or os.cpu_count() or 1, include_dashboard=False, **quiet)
+    except ray.exceptions.AuthenticationError as error:
+        raise UserError(token_trouble(address, error)) from None
     try:
         yield ray
     finally:
         ray.shutdown()
+
+
+TOKEN_FIX = (
+    "set RAY_AUTH_TOKEN to the head node's token (`ray get-auth-token` there) "
+    "or RAY_AUTH_TOKEN_PATH to a file holding it"
+)
+
+
+def token_trouble(address: str | None, error: Exception) -> str:
+    """The one line for Ray's ``AuthenticationError`` joining ``address`` (None: the local Ray): which
+    token was wrong or missing, and what to set.
+
+    Ray raises the one exception type for every case, so the case is read from this process's token
+    sources (as Ray's ``AuthenticationTokenLoader`` reads them) and, for a token the cluster refused,
+    from whether Ray's message says the cluster has token authentication disabled."""
+    from ray._raylet import AuthenticationMode, AuthenticationTokenLoader, get_authentication_mode
+    from ray.exceptions import AuthenticationError
+
+    where = f"the cluster at {address}" if address else "the local Ray"
+    path = os.environ.get("RAY_AUTH_TOKEN_PATH")
+    if get_authentication_mode() != AuthenticationMode.TOKEN:
+        mode = os.environ.get("RAY_AUTH_MODE")
+        return f"{where} requires a Ray token and this driver has RAY_AUTH_MODE={mode}: unset it and {TOKEN_FIX}"
+    try:
+        has_token = AuthenticationTokenLoader.instance().has_token(ignore_auth_mode=True)
+    except AuthenticationError:  # RAY_AUTH_TOKEN_PATH names a file that is missing, unreadable or empty
+        fix = (
+            "write the head node's token there (`ray get-auth-token` on the head)"
+            if address
+            else "write a token there or unset it (a new local Ray then makes ~/.ray/auth_token)"
+        )
+        return f"cannot read a Ray token from RAY_AUTH_TOKEN_PATH={path} (a missing or empty file): {fix}"
+    if not has_token:
+        return (
+            f"{where} requires a Ray token and this driver has none: {TOKEN_FIX} "
+            "(or RAY_AUTH_MODE=disabled, if the cluster was started with it)"
+        )
+    if not address:  # a new local Ray makes a token where it finds none: this is none of the above
+        return f"Ray: {_first_line(error)}"
+    source = "RAY_AUTH_TOKEN" if os.environ.get("RAY_AUTH_TOKEN") else path or "~/.ray/auth_token"
+    if "token authentication disabled" in str(error):
+        return (
+            f"{where} runs without token authentication and refused this driver's token (from {source}): "
+            "set RAY_AUTH_MODE=disabled here too"
+        )
+    return f"{where} refused this driver's Ray token (from {source}): {TOKEN_FIX}"
+
+
+@contextmanager
+def _stderr_dropped_on(kind: type[BaseException]):
+    """Hold what the block writes to file descriptor 2; write it back unless the block raises ``kind``.
+
+    Ray's C++ GCS client logs a refused token on stderr before Python raises the error (gcs_client.cc,
+    in a process whose Ray logging has not started yet), a line the user's one line would follow."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    held = tempfile.TemporaryFile()
+    os.dup2(held.fileno(), 2)
+    keep = True
+    try:
+        yield
+    except kind:
+        keep = False
+        raise
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, 2)
+        os.close(saved)
+        if keep:
+            held.seek(0)
+            data = held.read()
+            while data:
+                data = data[os.write(2, data) :]
+        held.close()
 
 
 def run_sweep(
