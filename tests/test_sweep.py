@@ -2,11 +2,15 @@
 
 The scene is the beam (``usd_scenes/beam.usda``, 99 particles, tets only) for 1 frame at its
 authored settings but the iteration count, so the kernels are those ``tests/test_run.py``
-compiles. One head node (``ray start --head``, 2 CPUs) serves the module: the first test joins
-it by its address through the CLI, the tests that use ``local_ray`` join it from this process
-(one cluster start instead of two). The tests that kill workers come last, in the order that
-keeps a worker which has imported Newton alive for the next one (each fresh worker spends
-6-13 s importing it on this project's 2-core machine).
+compiles. One head node (``ray start --head``, 2 CPUs) serves the module: the first tests join
+it by its address through the CLI (without its token, with a wrong one, then with the right one),
+the tests that use ``local_ray`` join it from this process (one cluster start instead of two).
+The tests that kill workers come last, in the order that keeps a worker which has imported Newton
+alive for the next one (each fresh worker spends 6-13 s importing it on this project's 2-core machine).
+
+The head node and this process take the module's own Ray token (``ray_token``), from a file in a
+temporary directory: nothing here reads or writes the user's home directory, where Ray keeps its
+default token (``~/.ray/auth_token``, which ``ray.init`` of a new local Ray would create).
 """
 
 import faulthandler
@@ -14,17 +18,19 @@ import importlib
 import json
 import math
 import os
+import secrets
 import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import textwrap
 import time
 from pathlib import Path
 
 import pytest
 import ray
+from ray._common.utils import get_ray_address_file
+from ray._raylet import AuthenticationTokenLoader
 
 from newton_vbd.apps import cli, sweep, sweep_file
 
@@ -32,6 +38,8 @@ E = "/World/Materials/Beam.physics:youngsModulus"
 FIXED = "/World/Beam/sim.newton_vbd:fixedPoints"
 TEST_TIMEOUT_S = 300  # a hung Ray fails the test run (with a traceback) instead of hanging CI
 RAY_START_TIMEOUT_S = 60  # `ray start --head` listening on its port
+TOKEN_ERROR_S = 10.0  # a refused or missing token fails at once (measured: 0.1 s), not after the 20 tries
+# 1 s apart with which Ray joins a GCS (ray_constants.NUM_REDIS_GET_RETRIES)
 STOP_GRACE_S = 0.5  # after SIGTERM, then SIGKILL: what of the head node exits on SIGTERM does so within
 # 0.1 s; `ray start --block`, its monitor and raylet never do (measured: alive 20 s on), so a longer wait is idle
 
@@ -47,9 +55,32 @@ def _watchdog():
     faulthandler.cancel_dump_traceback_later()
 
 
+@pytest.fixture(scope="module", autouse=True)
+def ray_token(tmp_path_factory):
+    """The module's Ray token, for its head node and for this process (the driver), in a file that
+    RAY_AUTH_TOKEN_PATH names, so that Ray neither reads nor makes ``~/.ray/auth_token``; checks
+    afterwards that the home directory got no ``.ray``. Yields the token."""
+    home_ray = Path.home() / ".ray"
+    had_home_ray = home_ray.exists()
+    token = secrets.token_hex(32)  # as `ray get-auth-token --generate` makes one: 256 random bits
+    path = tmp_path_factory.mktemp("ray_token") / "auth_token"
+    path.write_text(token)
+    path.chmod(0o600)
+    with pytest.MonkeyPatch.context() as env:
+        env.setenv("RAY_AUTH_MODE", "token")  # Ray's default, whatever the user's environment says
+        env.setenv("RAY_AUTH_TOKEN_PATH", str(path))
+        env.delenv("RAY_AUTH_TOKEN", raising=False)  # it would come before the file
+        env.setenv("RAY_USAGE_STATS_ENABLED", "0")  # else Ray reads ~/.ray/config.json
+        AuthenticationTokenLoader.instance().reset_cache()
+        yield token
+    AuthenticationTokenLoader.instance().reset_cache()
+    assert had_home_ray or not home_ray.exists(), f"the sweep tests made {home_ray}"
+
+
 @pytest.fixture(scope="module")
-def head_node():
-    """A `ray start --head` cluster of 2 CPUs on a free port (its own process group); yields the port."""
+def head_node(ray_token):
+    """A `ray start --head` cluster of 2 CPUs on a free port (its own process group), started with the
+    module's token; yields the port."""
     port = _free_port()
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     head = subprocess.Popen(
@@ -78,6 +109,7 @@ def _runtime_env() -> dict:
 @pytest.fixture(scope="module")
 def local_ray(head_node):
     """This process connected to the module's head node (as a sweep finds Ray already initialized)."""
+    AuthenticationTokenLoader.instance().reset_cache()  # the module's token: the token tests left theirs
     ray.init(address=f"127.0.0.1:{head_node}", log_to_driver=False, logging_level="WARNING", runtime_env=_runtime_env())
     try:
         yield ray
@@ -125,8 +157,56 @@ def _wait_for_port(port: int, timeout: float) -> None:
     raise TimeoutError(f"ray start --head did not listen on port {port} within {timeout} s")
 
 
+TOKENS = {
+    "missing": "requires a Ray token and this driver has none: set RAY_AUTH_TOKEN",
+    "wrong": "refused this driver's Ray token (from RAY_AUTH_TOKEN): set RAY_AUTH_TOKEN",
+    "unreadable": "cannot read a Ray token from RAY_AUTH_TOKEN_PATH=",
+}
+"""The driver's token → what its one line says."""
+
+
+@pytest.mark.parametrize(
+    ("token", "via"),
+    [
+        ("missing", "--address"),
+        ("missing", "RAY_ADDRESS"),
+        ("wrong", "--address"),
+        ("wrong", "RAY_ADDRESS"),
+        ("unreadable", "--address"),
+    ],
+)
+def test_a_driver_without_the_clusters_token_gets_one_line(token, via, head_node, tmp_path, capfd, monkeypatch):
+    """Before the first test that connects: in a process not yet connected to Ray, Ray's C++ client logs a
+    refused token on stderr, a line the sweep holds back (later its logging goes to the session's files)."""
+    address = f"127.0.0.1:{head_node}"
+    home = tmp_path / "home"  # Ray's default token file would be read from here
+    home.mkdir()
+    monkeypatch.setenv("HOME", str(home))
+    if token == "missing":
+        monkeypatch.delenv("RAY_AUTH_TOKEN_PATH")
+    elif token == "wrong":
+        monkeypatch.setenv("RAY_AUTH_TOKEN", secrets.token_hex(32))
+    else:
+        monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", str(tmp_path / "no_token"))
+    args = ["sweep", str(_write(tmp_path, GRID)), "--out", str(tmp_path / "out"), "--no-progress"]
+    if via == "RAY_ADDRESS":
+        monkeypatch.setenv("RAY_ADDRESS", address)
+    else:
+        args += ["--address", address]
+    start = time.monotonic()
+    assert cli.main(args) == 2
+    assert time.monotonic() - start < TOKEN_ERROR_S
+    out, err = capfd.readouterr()
+    assert out == "" and err.count("\n") == 1, err
+    assert err.startswith("newton-vbd sweep: error: ") and TOKENS[token] in err, err
+    if token != "unreadable":
+        assert f"the cluster at {address} " in err, err
+    assert not ray.is_initialized() and not list(home.iterdir())
+    assert not (tmp_path / "out" / "results.parquet").exists()
+
+
 def test_sweep_through_the_address_of_a_head_node(head_node, tmp_path, capsys, monkeypatch):
-    """First in this file: it joins the head node before this process connects to it (``local_ray``)."""
+    """The first test that connects: it joins the head node before this process connects to it (``local_ray``)."""
     assert not ray.is_initialized()
     # The CLI's ray.init takes the suite's runtime env the way `ray job submit` hands one to a driver.
     monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR", json.dumps({"runtime_env": _runtime_env()}))
@@ -156,7 +236,7 @@ def _stop_group(process: subprocess.Popen) -> None:
 
 def _forget_cluster(port: int) -> None:
     """Remove Ray's note of the latest `ray start` cluster if it is this test's (stopped) one."""
-    note = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
+    note = Path(get_ray_address_file(None))  # in Ray's temp dir: $RAY_TMPDIR, else $TMPDIR, else /tmp
     if note.is_file() and note.read_text().strip().endswith(f":{port}"):
         note.unlink()
 
