@@ -27,6 +27,13 @@ feature's normal cone, at the positions bound in the filter. Records without mes
 shapes, plain particle records) pass."""
 
 
+def full_surface_soft_contacts(contacts) -> bool:
+    """True when ``contacts`` may hold edge and face records (a ``CollisionPipeline`` built with
+    ``enable_rigid_soft_full_surface_contact``): a particle is then a corner of several records per
+    shape. Relies on the pipeline's private flag ``Contacts._enable_rigid_soft_full_surface_contact``."""
+    return bool(getattr(contacts, "_enable_rigid_soft_full_surface_contact", False))
+
+
 def has_mesh_feature_soft_contacts(contacts) -> bool:
     """True when ``contacts`` holds full-surface records against triangle-mesh shapes: Newton then
     tags them with mesh features (``Contacts._soft_contact_mesh_features``, private) that select,

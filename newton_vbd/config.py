@@ -296,8 +296,14 @@ class VBDConfig:
     ε_v (1 − √(1 − W/(μλ))) < ε_v (W the tangential load). Smaller is stickier and stiffer."""
 
     shape_contact_capacity: int = 8
-    """Particle–shape contact slots per particle (Newton's ``Contacts.soft_contact_*`` records of
-    one particle in one step); extra contacts are counted in :meth:`SolverVBD.contact_overflow`."""
+    """The most particle–shape contact slots per particle (Newton's ``Contacts.soft_contact_*``
+    records of one particle in one step); extra contacts are counted in
+    :meth:`SolverVBD.contact_overflow`. The solver allocates fewer where it can: as many as the
+    shapes a particle pairs with (its world's and the global ones), since Newton's
+    ``CollisionPipeline`` writes at most one vertex record a particle–shape pair (one slot with a
+    lone ground plane). Full-surface records (``enable_rigid_soft_full_surface_contact``: a
+    particle is a corner of edge and face records) take this many, allocated at the first step that
+    has them (so run that step before capturing a graph)."""
 
     self_contact: bool = False
     """Vertex–triangle and edge–edge contact between the surfaces (triangles, tet boundary

@@ -2,7 +2,9 @@
 self-contact pairs of :mod:`newton_vbd.self_contact`, as per-vertex lists for the block solve.
 
 Particle–shape contacts (``Contacts.soft_contact_*``) are gathered once at the step start
-(Algorithm 1, line 2) into ``shape_contact_capacity`` slots per particle. Each slot holds the
+(Algorithm 1, line 2) into slots per particle: as many as the shapes a particle pairs with
+(:func:`shape_pairs_per_particle`, Newton's pipeline writes at most one vertex record a pair),
+at most ``shape_contact_capacity``, which full-surface records get. Each slot holds the
 shape's surface point at the step start (``soft_contact_body_pos`` moved by the body pose of
 ``state_in``), the shape surface velocity there (body twist from ``state_in.body_qd`` plus
 ``soft_contact_body_vel``, so kinematic bodies and robot links drag particles by friction), the
@@ -37,6 +39,7 @@ from newton import ShapeFlags
 
 from ._newton_private import (
     MeshContactFilter,
+    full_surface_soft_contacts,
     has_mesh_feature_soft_contacts,
     mesh_contact_filter,
     mesh_contact_force_enabled,
@@ -110,6 +113,9 @@ def make_gather_shape_contacts(mesh_features: bool):
             weights = contact_barycentric[tid]
             if feature[0] < 0:
                 return
+            if data.feature.shape[0] == 0:  # Contacts not flagged full-surface (_fit_shape_slots): no room
+                wp.atomic_add(overflow_out, OVERFLOW_SHAPE_SLOTS, 1)
+                return
         radius = particle_radius[feature[0]]
         for k in range(1, 3):
             if feature[k] >= 0:
@@ -151,11 +157,13 @@ def make_gather_shape_contacts(mesh_features: bool):
             data.point[slot] = point
             data.velocity[slot] = velocity
             data.body[slot] = body
-            data.local[slot] = contact_body_pos[tid]
+            if data.local.shape[0] > 0:
+                data.local[slot] = contact_body_pos[tid]
             data.normal[slot] = normal
             data.record[slot] = tid
-            data.feature[slot] = feature
-            data.weights[slot] = weights
+            if data.feature.shape[0] > 0:
+                data.feature[slot] = feature
+                data.weights[slot] = weights
             data.material[slot] = material
 
     name = "gather_shape_contacts" + ("_mesh_features" if mesh_features else "")
@@ -238,6 +246,24 @@ def _particle_shapes(model) -> bool:
     return bool((model.shape_flags.numpy() & int(ShapeFlags.COLLIDE_PARTICLES)).any())
 
 
+def shape_pairs_per_particle(model) -> int:
+    """The most particle–shape pairs of one particle: the shapes of its world and the global ones
+    (every shape, for a global particle), as Newton's ``CollisionPipeline`` pairs them for vertex
+    records, at most one record a pair and step. Every shape counts, whether it collides with
+    particles now or not: the pipeline reads ``COLLIDE_PARTICLES`` per step (host work, once)."""
+    if not model.shape_count or not model.particle_count:
+        return 0
+    shape_world, particle_world = model.shape_world.numpy(), model.particle_world.numpy()
+    worlds = int(model.world_count)
+    global_shapes = int(np.count_nonzero(shape_world < 0))
+    local = shape_world[(shape_world >= 0) & (shape_world < worlds)]
+    per_world = np.bincount(local, minlength=worlds) + global_shapes
+    present = np.unique(particle_world)
+    most = model.shape_count if (present < 0).any() else 0
+    present = present[(present >= 0) & (present < worlds)]
+    return max(most, int(per_world[present].max()) if present.size else 0)
+
+
 class ContactStage:
     """The contact buffers of one solver, sized from the model at construction.
 
@@ -277,29 +303,59 @@ class ContactStage:
         if self.flags.attachments:
             self.data.attachments = _attachment_data(model, device)
         if self.flags.shapes:
-            cap = int(config.shape_contact_capacity)
-            shapes = ShapeContactData()
-            shapes.capacity = cap
-            shapes.count = wp.zeros(n, dtype=wp.int32, device=device)
-            shapes.point = wp.zeros(n * cap, dtype=wp.vec3, device=device)
-            shapes.velocity = wp.zeros(n * cap, dtype=wp.vec3, device=device)
-            shapes.body = wp.full(n * cap, -1, dtype=wp.int32, device=device)
-            shapes.local = wp.zeros(n * cap, dtype=wp.vec3, device=device)
-            shapes.normal = wp.zeros(n * cap, dtype=wp.vec3, device=device)
-            shapes.material = wp.zeros(n * cap, dtype=wp.vec4, device=device)
-            shapes.record = wp.zeros(n * cap, dtype=wp.int32, device=device)
-            shapes.feature = wp.full(n * cap, wp.vec3i(-1, -1, -1), dtype=wp.vec3i, device=device)
-            shapes.weights = wp.zeros(n * cap, dtype=wp.vec3, device=device)
             # The particle colors; self-contact already holds them on the device.
-            shapes.color = (
+            self._colors = (
                 surface.data.color if surface is not None else wp.array(colors, dtype=wp.int32, device=device)
             )
-            self.data.shapes = shapes
+            # Vertex records never exceed a particle's shape pairs (one record a pair): that many slots,
+            # at most shape_contact_capacity. Not 8 for every particle: with one ground plane it is one
+            # slot of 60 B, where 8 slots of 96 B were most of the solver's memory (issue 32, RESULTS.md).
+            # Full-surface records raise it to shape_contact_capacity at their first step (_fit_shape_slots).
+            cap = max(1, min(int(config.shape_contact_capacity), shape_pairs_per_particle(model)))
+            self._allocate_shape_slots(cap, full_surface=False)
         self.shape_overflow = wp.zeros(len(SHAPE_OVERFLOW_NAMES), dtype=wp.int32, device=device)
         self.vertex_contacts = wp.zeros(n if self.active else 0, dtype=wp.int32, device=device)
         self._no_bodies_q = wp.zeros(0, dtype=wp.transform, device=device)
         self._no_bodies_qd = wp.zeros(0, dtype=wp.spatial_vector, device=device)
         self._no_mesh_filter = MeshContactFilter()
+
+    def _allocate_shape_slots(self, cap: int, full_surface: bool) -> None:
+        """``cap`` particle–shape slots per particle (host allocation); with ``full_surface``, room for
+        edge and face records' corners and weights (a particle record's are implied: ``slot_feature``)."""
+        n, device = self.model.particle_count, self.device
+        surface = n * cap if full_surface else 0
+        shapes = ShapeContactData()
+        shapes.capacity = cap
+        shapes.count = wp.zeros(n, dtype=wp.int32, device=device)
+        shapes.point = wp.zeros(n * cap, dtype=wp.vec3, device=device)
+        shapes.velocity = wp.zeros(n * cap, dtype=wp.vec3, device=device)
+        shapes.body = wp.full(n * cap, -1, dtype=wp.int32, device=device)
+        # The body-frame point, for bodies that move the slot's shape point (read where body >= 0 only).
+        shapes.local = wp.zeros(n * cap if self.model.body_count else 0, dtype=wp.vec3, device=device)
+        shapes.normal = wp.zeros(n * cap, dtype=wp.vec3, device=device)
+        shapes.material = wp.zeros(n * cap, dtype=wp.vec4, device=device)
+        shapes.record = wp.zeros(n * cap, dtype=wp.int32, device=device)
+        shapes.feature = wp.full(surface, wp.vec3i(-1, -1, -1), dtype=wp.vec3i, device=device)
+        shapes.weights = wp.zeros(surface, dtype=wp.vec3, device=device)
+        shapes.color = self._colors
+        self.data.shapes = shapes
+
+    def _fit_shape_slots(self, contacts) -> None:
+        """Slots for full-surface records: the first ``contacts`` that may hold edge and face records
+        (``enable_rigid_soft_full_surface_contact``) raise the slots per particle to
+        ``shape_contact_capacity``, as a particle is a corner of several records per shape then.
+        Host allocation, once; refused inside a graph capture."""
+        shapes, cap = self.data.shapes, int(self.config.shape_contact_capacity)
+        if shapes.feature.shape[0] or not full_surface_soft_contacts(contacts):
+            return
+        if wp.get_device(self.device).is_capturing:
+            raise RuntimeError(
+                f"newton_vbd.SolverVBD holds {shapes.capacity} particle–shape contact slots per particle "
+                "(its particles' shape pairs), but these Contacts hold full-surface (edge and face) records, which "
+                f"take shape_contact_capacity={cap} and their corners: it would allocate inside this graph capture. "
+                "Run one step with these Contacts before capturing"
+            )
+        self._allocate_shape_slots(cap, full_surface=True)
 
     @property
     def active(self) -> bool:
@@ -335,6 +391,8 @@ class ContactStage:
         if not self.flags.shapes:
             return
         model = self.model
+        if contacts is not None:
+            self._fit_shape_slots(contacts)
         self.data.shapes.count.zero_()
         if contacts is not None and contacts.soft_contact_max > 0:
             body_q = state_in.body_q if model.body_count else self._no_bodies_q

@@ -44,6 +44,7 @@ from .types import (
     ElementFlags,
     Elements,
     is_free,
+    slot_feature,
 )
 
 __all__ = ["COLUMNS", "ENERGY", "EPS32", "FLOOR_SQ", "RESIDUAL_SQ", "ROUNDOFF"]  # the record layout, from types
@@ -90,7 +91,7 @@ def shape_contact_energies(
     i = slot // cap
     if slot - i * cap >= wp.min(data.shapes.count[i], cap):
         return
-    if data.shapes.feature[slot][0] != i:
+    if slot_feature(data.shapes, slot)[0] != i:
         return  # an edge/face record counts once, at its owner slot
     energy = shape_contact_energy(slot, 0, x[i], x, x_prev, data, dt)
     wp.atomic_add(record_out, row, ENERGY, wp.float64(energy))

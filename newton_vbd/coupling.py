@@ -37,7 +37,16 @@ from .energies.contact import shape_contact_particle_force, shape_contact_point_
 from .particle_solve import make_vertex_force_hessian
 from .rigid.joints import tension_stiffness
 from .rigid.math import body_com_world, point_block
-from .types import MODULE_OPTIONS, BodyCoupling, ContactData, ElementFlags, Elements, ShapeContactData, is_free
+from .types import (
+    MODULE_OPTIONS,
+    BodyCoupling,
+    ContactData,
+    ElementFlags,
+    Elements,
+    ShapeContactData,
+    is_free,
+    slot_feature,
+)
 
 wp.set_module_options(MODULE_OPTIONS)
 
@@ -308,7 +317,7 @@ def shape_contact_wrenches(
     p = slot // shapes.capacity
     if slot - p * shapes.capacity >= shapes.count[p]:
         return
-    if shapes.feature[slot][0] != p:
+    if slot_feature(shapes, slot)[0] != p:
         return  # an edge/face record's other corners: its owner slot reports it whole
     f, _h, _w, _w_sq = shape_contact_point_force_hessian(slot, x, x_prev, contacts, dt)
     point = shapes.point[slot] + dt * shapes.velocity[slot]  # the shape point at the step end

@@ -267,10 +267,12 @@ class SolverVBD(SolverBase, CouplingInterface):
         conditional graph nodes decided on the device (:mod:`newton_vbd.adaptive`); launched
         without a graph they read their flag directly on the CPU, but synchronize on CUDA, so
         capture the step there.
-        One exception: with rigid bodies, the body-contact buffers are sized from
+        Two exceptions, where the first step with such contacts allocates, so run one step before
+        capturing: with rigid bodies, the body-contact buffers are sized from
         ``model.rigid_contact_max``, which a ``CollisionPipeline`` built on the model before the
-        solver publishes; otherwise the first step with contacts allocates them, so run one step
-        before capturing.
+        solver publishes (else the first step with contacts allocates them); and full-surface
+        particle–shape records (``enable_rigid_soft_full_surface_contact``) take
+        ``VBDConfig.shape_contact_capacity`` slots per particle where vertex records take one per shape.
 
         Inside a ``wp.Tape`` the step is differentiable (:mod:`newton_vbd.adjoint`): the forward runs
         unrecorded and the tape gets the implicit adjoint of the converged step; such a step copies
@@ -452,7 +454,7 @@ class SolverVBD(SolverBase, CouplingInterface):
     def contact_overflow(self, reset: bool = False) -> dict[str, int]:
         """Contacts dropped for lack of buffer space since construction (or the last reset), by kind.
 
-        Kinds: ``particle_shape`` (``VBDConfig.shape_contact_capacity`` per particle),
+        Kinds: ``particle_shape`` (at most ``VBDConfig.shape_contact_capacity`` per particle),
         ``newton_soft_contact_max`` (dropped by Newton's pipeline), and for self-contact
         ``vertex_triangle``, ``edge_edge`` (``self_contact_capacity`` per vertex / edge),
         ``triangle_corner``, ``edge_endpoint`` (``self_contact_corner_capacity`` per vertex).

@@ -158,20 +158,30 @@ class ShapeContactData:
     """Particle–shape contacts of the step, ``capacity`` slots per particle (slot = p · capacity + k).
 
     A full-surface (edge or face) record has a slot at each of its corners; the slot whose
-    particle is ``feature[0]`` owns it (counts its energy and reports its force)."""
+    particle is ``feature[0]`` owns it (counts its energy and reports its force). ``feature`` and
+    ``weights`` are empty until full-surface records come (a particle record's are (p, −1, −1) and
+    (1, 0, 0): read them with :func:`slot_feature`), ``local`` is empty in a scene without bodies."""
 
     capacity: int
     count: wp.array[wp.int32]  # (n,) contacts of a particle this step (may exceed capacity)
     point: wp.array[wp.vec3]  # shape surface point at the step start [m], world frame
     velocity: wp.array[wp.vec3]  # shape surface velocity at the point [m/s], world frame
     body: wp.array[wp.int32]  # the shape's body (-1: static)
-    local: wp.array[wp.vec3]  # the point in the body frame [m] (where a dynamic body carries it)
+    local: wp.array[wp.vec3]  # the point in the body frame [m] (where a dynamic body carries it), or empty
     normal: wp.array[wp.vec3]  # unit normal out of the shape, fixed for the step
     material: wp.array[wp.vec4]  # k_c [N/m], k_d [N·s/m], μ, contact distance r [m]
     record: wp.array[wp.int32]  # the slot's index in Newton's Contacts.soft_contact_* (for contact_f)
     feature: wp.array[wp.vec3i]  # the record's soft particles: (p, -1, -1), edge (a, b, -1), face (a, b, c)
     weights: wp.array[wp.vec3]  # their barycentric weights: the contact point is Σ_k weights[k] x[feature[k]]
     color: wp.array[wp.int32]  # (n,) particle colors (an edge or face record's corners in one color: Jacobi)
+
+
+@wp.func
+def slot_feature(shapes: ShapeContactData, slot: int) -> wp.vec3i:
+    """The soft particles of a slot's record; (its particle, −1, −1) where no full-surface record came."""
+    if shapes.feature.shape[0] == 0:
+        return wp.vec3i(slot // shapes.capacity, -1, -1)
+    return shapes.feature[slot]
 
 
 @wp.struct

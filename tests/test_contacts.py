@@ -964,6 +964,26 @@ def test_cloth_rests_on_a_bar_by_its_edge_and_faces(full_surface, record_propert
     assert not soft[len(indices) :].any()
 
 
+def test_full_surface_records_get_the_full_capacity_at_their_first_step():
+    """Slots are sized for vertex records (one a particle–shape pair: the bar's, here); the first step
+    with a full-surface pipeline's Contacts raises them to shape_contact_capacity (a host allocation,
+    refused inside a graph capture), and every record of the cloth's edge and faces gets its slots."""
+    model, pipeline, contacts = _cloth_on_bar(True)
+    solver = newton_vbd.SolverVBD(model, iterations=2)
+    stage = solver.particles.contacts
+    assert stage.data.shapes.capacity == 1 and stage.data.shapes.feature.shape[0] == 0
+    s0, s1 = model.state(), model.state()
+    pipeline.collide(s0, contacts)
+    with pytest.raises(RuntimeError, match="before capturing"), wp.ScopedCapture(device="cpu"):
+        solver.step(s0, s1, None, contacts, SURFACE_DT)
+    solver.step(s0, s1, None, contacts, SURFACE_DT)
+    assert stage.data.shapes.capacity == solver.config.shape_contact_capacity
+    assert stage.data.shapes.feature.shape[0] == stage.data.shapes.point.shape[0]
+    records = contacts.soft_contact_indices.numpy()[: int(contacts.soft_contact_count.numpy()[0])]
+    assert stage.data.shapes.count.numpy().sum() == (records >= 0).sum() > model.particle_count
+    assert not any(stage.shape_overflow.numpy())
+
+
 def test_full_surface_contact_step_is_the_float64_minimizer():
     """One step in edge/face contact (the cloth pressed onto the bar and sliding), solved to
     convergence by the block solve, is the float64 reference minimizer of G with the same

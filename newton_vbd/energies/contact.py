@@ -42,7 +42,7 @@ indexes the contact buffers of :class:`newton_vbd.contacts.ContactData`.
 import warp as wp
 
 from ..geometry import ee_signed_distance, vt_signed_distance
-from ..types import ContactData
+from ..types import ContactData, slot_feature
 from .friction import friction_energy, friction_force_hessian
 
 
@@ -118,7 +118,7 @@ def _shape_contact_point(
     over the record's corners of the slot particle's color (x_i = p when ``replace``)."""
     shapes = data.shapes
     i = slot // shapes.capacity
-    feature = shapes.feature[slot]
+    feature = slot_feature(shapes, slot)
     if feature[1] < 0:  # a particle record: c = x_i
         xi = x[i]
         if replace:

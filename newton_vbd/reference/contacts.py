@@ -66,10 +66,15 @@ class ShapeContacts:
         slots = (np.arange(count.size)[:, None] * cap + np.arange(cap)[None, :])[
             np.arange(cap)[None, :] < count[:, None]
         ]
-        corners = data.feature.numpy().astype(np.int64)[slots]
+        if data.feature.shape[0]:
+            corners = data.feature.numpy().astype(np.int64)[slots]
+            weights = data.weights.numpy().astype(np.float64)[slots]
+        else:  # particle records only (no full-surface records came): (p, -1, -1) at weights (1, 0, 0)
+            corners = np.stack([slots // cap, np.full_like(slots, -1), np.full_like(slots, -1)], axis=1)
+            weights = np.tile(np.array([1.0, 0.0, 0.0]), (slots.size, 1))
         owner = corners[:, 0] == slots // cap  # an edge/face record once, at its first corner's slot
         slots, corners = slots[owner], corners[owner]
-        weights = np.where(corners >= 0, data.weights.numpy().astype(np.float64)[slots], 0.0)
+        weights = np.where(corners >= 0, weights[owner], 0.0)
         material = data.material.numpy().astype(np.float64)[slots]
         return cls(
             corners=corners,
