@@ -314,7 +314,9 @@ class ContactStage:
             cap = max(1, min(int(config.shape_contact_capacity), shape_pairs_per_particle(model)))
             self._allocate_shape_slots(cap, full_surface=False)
         self.shape_overflow = wp.zeros(len(SHAPE_OVERFLOW_NAMES), dtype=wp.int32, device=device)
-        self.vertex_contacts = wp.zeros(n if self.active else 0, dtype=wp.int32, device=device)
+        # Contacts per vertex, for the two that leave vertices in contact alone: Chebyshev, the coarse levels.
+        counted = self.active and (config.chebyshev_rho is not None or bool(config.coarse_levels))
+        self.vertex_contacts = wp.zeros(n if counted else 0, dtype=wp.int32, device=device)
         self._no_bodies_q = wp.zeros(0, dtype=wp.transform, device=device)
         self._no_bodies_qd = wp.zeros(0, dtype=wp.spatial_vector, device=device)
         self._no_mesh_filter = MeshContactFilter()
@@ -444,6 +446,8 @@ class ContactStage:
         self._count()
 
     def _count(self) -> None:
+        if not self.vertex_contacts.shape[0]:
+            return
         wp.launch(
             count_vertex_contacts,
             dim=self.model.particle_count,

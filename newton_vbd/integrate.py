@@ -48,7 +48,7 @@ def predict_and_initialize(
     dt: float,
     mode: int,
     # Out:
-    inertia_target_out: wp.array[wp.vec3],
+    inertia_target_out: wp.array[wp.vec3],  # y, or empty (no convergence record reads it)
     target_displacement_out: wp.array[wp.vec3],
     x_out: wp.array[wp.vec3],
     displacement_out: wp.array[wp.vec3],
@@ -60,8 +60,10 @@ def predict_and_initialize(
     vt = v[i]
     v_before = v_history[i]
     v_history[i] = vt
+    keep_y = inertia_target_out.shape[0] > 0
     if not is_free(i, mass, particle_flags):
-        inertia_target_out[i] = xt
+        if keep_y:
+            inertia_target_out[i] = xt
         target_displacement_out[i] = wp.vec3(0.0)
         x_out[i] = xt
         displacement_out[i] = wp.vec3(0.0)
@@ -69,7 +71,8 @@ def predict_and_initialize(
     a_ext = external_acceleration(i, mass, particle_world, gravity, f_ext)
     inertia = dt * vt
     y = inertia + (dt * dt) * a_ext
-    inertia_target_out[i] = xt + y
+    if keep_y:
+        inertia_target_out[i] = xt + y
     target_displacement_out[i] = y
     d0 = y
     if mode == INIT_PREVIOUS:

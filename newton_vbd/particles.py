@@ -94,7 +94,9 @@ class ParticleSystem:
         )
 
         n, device = model.particle_count, self.device
-        self._inertia_target = wp.zeros(n, dtype=wp.vec3, device=device)
+        # y itself (xᵗ + (y − xᵗ) rounded once) only for the convergence record's residual; the sweeps read y − xᵗ.
+        recorded = config.track_convergence or config.tolerance is not None
+        self._inertia_target = wp.zeros(n if recorded else 0, dtype=wp.vec3, device=device)
         self._target_d = wp.zeros(n, dtype=wp.vec3, device=device)  # y − xᵗ
         self._d = wp.zeros(n, dtype=wp.vec3, device=device)  # the iterate's displacement x − xᵗ
         self._v_history = wp.zeros(n, dtype=wp.vec3, device=device)
@@ -106,7 +108,7 @@ class ParticleSystem:
         self._measure = MEASURE_LOSS if config.tolerance_measure == "loss" else MEASURE_RESIDUAL
         # G is needed for the record and the loss measure; the residual measure needs ‖∇G‖ only.
         self._record_energy = config.track_convergence or self._measure == MEASURE_LOSS
-        if config.track_convergence or config.tolerance is not None:
+        if recorded:
             self.record = wp.zeros((config.iterations + 1, COLUMNS), dtype=wp.float64, device=device)
             self._residual_kernel = make_residual_kernel(self.flags, self.contact_flags)
         self._no_record = wp.zeros((0, COLUMNS), dtype=wp.float64, device=device)

@@ -131,5 +131,8 @@ def test_lane_shares_sum_to_the_whole(case):
     assert np.abs(f8 - f1).max() <= SHARE_RTOL * f_scale
     assert np.abs(h8 - h1).max() <= SHARE_RTOL * h_scale
     assert np.abs(f1).max() > 0.0 and np.abs(h1).max() > 0.0
-    if p.contact_flags.shapes or p.contact_flags.self_contact:
-        assert p.contacts.vertex_contacts.numpy().sum() > 0, "the case must exercise contacts"
+    data = p.contacts.data
+    if p.contact_flags.shapes:
+        assert data.shapes.count.numpy().sum() > 0, "the case must exercise shape contacts"
+    if p.contact_flags.self_contact:
+        assert data.surface.vt_count.numpy().sum() + data.surface.ee_count.numpy().sum() > 0, "and self-contacts"
