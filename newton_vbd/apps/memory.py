@@ -27,7 +27,8 @@ import warp as wp
 
 PURPOSES: tuple[tuple[str, str], ...] = (
     # ours (newton_vbd.SolverVBD): attribute paths from the solver
-    (r"\.particles\.contacts\.data\.shapes\.color$", "coloring"),
+    (r"^\.body_particle_contact_overflow_max$", "contact counts"),
+    (r"\.particles\.contacts\.(data\.shapes\.color|_colors)$", "coloring"),
     (r"\.particles\.contacts\.data\.shapes\.", "particle–shape contact slots"),
     (r"\.particles\.contacts\.(data\.surface|surface)\b", "self-contact"),
     (r"\.particles\.contacts\.data\.attachments\.", "attachments"),
