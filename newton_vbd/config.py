@@ -302,8 +302,10 @@ class VBDConfig:
     shapes a particle pairs with (its world's and the global ones), since Newton's
     ``CollisionPipeline`` writes at most one vertex record a particle–shape pair (one slot with a
     lone ground plane). Full-surface records (``enable_rigid_soft_full_surface_contact``: a
-    particle is a corner of edge and face records) take this many, allocated at the first step that
-    has them (so run that step before capturing a graph)."""
+    particle is a corner of edge and face records) take this many: allocated at construction when
+    such a pipeline was built on the model before the solver, else at the first step that has them
+    (inside a graph capture too, as Newton's SolverVBD grows its soft-contact buffers: on the CPU
+    and on CUDA with the memory pool)."""
 
     self_contact: bool = False
     """Vertex–triangle and edge–edge contact between the surfaces (triangles, tet boundary

@@ -3,7 +3,7 @@ self-contact pairs of :mod:`newton_vbd.self_contact`, as per-vertex lists for th
 
 Particle–shape contacts (``Contacts.soft_contact_*``) are gathered once at the step start
 (Algorithm 1, line 2) into slots per particle: as many as the shapes a particle pairs with
-(:func:`shape_pairs_per_particle`, Newton's pipeline writes at most one vertex record a pair),
+(:func:`shape_pairs`, Newton's pipeline writes at most one vertex record a pair),
 at most ``shape_contact_capacity``, which full-surface records get. Each slot holds the
 shape's surface point at the step start (``soft_contact_body_pos`` moved by the body pose of
 ``state_in``), the shape surface velocity there (body twist from ``state_in.body_qd`` plus
@@ -246,22 +246,29 @@ def _particle_shapes(model) -> bool:
     return bool((model.shape_flags.numpy() & int(ShapeFlags.COLLIDE_PARTICLES)).any())
 
 
-def shape_pairs_per_particle(model) -> int:
-    """The most particle–shape pairs of one particle: the shapes of its world and the global ones
-    (every shape, for a global particle), as Newton's ``CollisionPipeline`` pairs them for vertex
-    records, at most one record a pair and step. Every shape counts, whether it collides with
-    particles now or not: the pipeline reads ``COLLIDE_PARTICLES`` per step (host work, once)."""
+def shape_pairs(model) -> np.ndarray:
+    """Per particle, its particle–shape pairs: the shapes of its world and the global ones (every
+    shape, for a global particle), as Newton's ``CollisionPipeline`` pairs them for vertex records,
+    at most one record a pair and step. Every shape counts, whether it collides with particles now
+    or not: the pipeline reads ``COLLIDE_PARTICLES`` per step (host work, once)."""
     if not model.shape_count or not model.particle_count:
-        return 0
+        return np.zeros(model.particle_count, dtype=np.int64)
     shape_world, particle_world = model.shape_world.numpy(), model.particle_world.numpy()
     worlds = int(model.world_count)
-    global_shapes = int(np.count_nonzero(shape_world < 0))
     local = shape_world[(shape_world >= 0) & (shape_world < worlds)]
-    per_world = np.bincount(local, minlength=worlds) + global_shapes
-    present = np.unique(particle_world)
-    most = model.shape_count if (present < 0).any() else 0
-    present = present[(present >= 0) & (present < worlds)]
-    return max(most, int(per_world[present].max()) if present.size else 0)
+    per_world = np.bincount(local, minlength=worlds) + int(np.count_nonzero(shape_world < 0))
+    pairs = np.zeros(particle_world.shape[0], dtype=np.int64)
+    pairs[particle_world < 0] = model.shape_count
+    in_world = (particle_world >= 0) & (particle_world < worlds)
+    pairs[in_world] = per_world[particle_world[in_world]]
+    return pairs
+
+
+def _can_allocate_in_capture(device) -> bool:
+    """Newton's rule for buffers grown during a graph capture (``newton._src.utils.
+    is_graph_capture_allocation_enabled``): plain host allocation on the CPU, a captured
+    stream-ordered allocation on CUDA with the memory pool on."""
+    return device.is_cpu or device.is_mempool_enabled
 
 
 class ContactStage:
@@ -310,9 +317,16 @@ class ContactStage:
             # Vertex records never exceed a particle's shape pairs (one record a pair): that many slots,
             # at most shape_contact_capacity. Not 8 for every particle: with one ground plane it is one
             # slot of 60 B, where 8 slots of 96 B were most of the solver's memory (issue 32, RESULTS.md).
-            # Full-surface records raise it to shape_contact_capacity at their first step (_fit_shape_slots).
-            cap = max(1, min(int(config.shape_contact_capacity), shape_pairs_per_particle(model)))
-            self._allocate_shape_slots(cap, full_surface=False)
+            # Full-surface records take shape_contact_capacity: now, where a pipeline built before the
+            # solver reserved room for edge and face records (model.soft_contact_max above the vertex
+            # pairs), else at their first step (_fit_shape_slots).
+            pairs = shape_pairs(model)
+            reserved = getattr(model, "soft_contact_max", None)
+            if reserved is not None and reserved > int(pairs.sum()):
+                self._allocate_shape_slots(int(config.shape_contact_capacity), full_surface=True)
+            else:
+                cap = max(1, min(int(config.shape_contact_capacity), int(pairs.max())))
+                self._allocate_shape_slots(cap, full_surface=False)
         self.shape_overflow = wp.zeros(len(SHAPE_OVERFLOW_NAMES), dtype=wp.int32, device=device)
         # Contacts per vertex, for the two that leave vertices in contact alone: Chebyshev, the coarse levels.
         counted = self.active and (config.chebyshev_rho is not None or bool(config.coarse_levels))
@@ -346,16 +360,20 @@ class ContactStage:
         """Slots for full-surface records: the first ``contacts`` that may hold edge and face records
         (``enable_rigid_soft_full_surface_contact``) raise the slots per particle to
         ``shape_contact_capacity``, as a particle is a corner of several records per shape then.
-        Host allocation, once; refused inside a graph capture."""
+        Allocates once; inside a graph capture where Newton's SolverVBD grows its soft-contact buffers
+        (the CPU, CUDA with the memory pool: Newton's vbd_gripper_soft_grid captures its first step),
+        else refused."""
         shapes, cap = self.data.shapes, int(self.config.shape_contact_capacity)
         if shapes.feature.shape[0] or not full_surface_soft_contacts(contacts):
             return
-        if wp.get_device(self.device).is_capturing:
+        device = wp.get_device(self.device)
+        if device.is_capturing and not _can_allocate_in_capture(device):
             raise RuntimeError(
                 f"newton_vbd.SolverVBD holds {shapes.capacity} particle–shape contact slots per particle "
                 "(its particles' shape pairs), but these Contacts hold full-surface (edge and face) records, which "
-                f"take shape_contact_capacity={cap} and their corners: it would allocate inside this graph capture. "
-                "Run one step with these Contacts before capturing"
+                f"take shape_contact_capacity={cap} and their corners: it would allocate inside this graph capture, "
+                "and this device has no memory pool. Run one step with these Contacts before capturing, or build "
+                "the CollisionPipeline before the solver"
             )
         self._allocate_shape_slots(cap, full_surface=True)
 

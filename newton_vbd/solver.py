@@ -267,12 +267,14 @@ class SolverVBD(SolverBase, CouplingInterface):
         conditional graph nodes decided on the device (:mod:`newton_vbd.adaptive`); launched
         without a graph they read their flag directly on the CPU, but synchronize on CUDA, so
         capture the step there.
-        Two exceptions, where the first step with such contacts allocates, so run one step before
-        capturing: with rigid bodies, the body-contact buffers are sized from
-        ``model.rigid_contact_max``, which a ``CollisionPipeline`` built on the model before the
-        solver publishes (else the first step with contacts allocates them); and full-surface
-        particle–shape records (``enable_rigid_soft_full_surface_contact``) take
-        ``VBDConfig.shape_contact_capacity`` slots per particle where vertex records take one per shape.
+        Two exceptions, where the first step with such contacts allocates unless a
+        ``CollisionPipeline`` was built on the model before the solver: with rigid bodies, the
+        body-contact buffers are sized from the ``model.rigid_contact_max`` such a pipeline
+        publishes (else the first step with contacts allocates them; run one step before capturing);
+        full-surface particle–shape records (``enable_rigid_soft_full_surface_contact``) take
+        ``VBDConfig.shape_contact_capacity`` slots per particle where vertex records take one per
+        shape (the first step with them allocates, inside a capture too where Newton's SolverVBD
+        does: on the CPU and on CUDA with the memory pool).
 
         Inside a ``wp.Tape`` the step is differentiable (:mod:`newton_vbd.adjoint`): the forward runs
         unrecorded and the tape gets the implicit adjoint of the converged step; such a step copies

@@ -904,6 +904,18 @@ def _cloth_on_bar(full_surface: bool):
     """A 0.2 m square of cloth (two triangles) lying flat just above a thin static bar (4 cm square,
     10 cm tall) under its middle: no vertex is over the bar; only the diagonal edge and the two
     faces cross it, so only full-surface contacts can hold the cloth."""
+    model = _cloth_on_bar_model()
+    return (model, *_bar_pipeline(model, full_surface))
+
+
+def _bar_pipeline(model, full_surface: bool):
+    pipeline = newton.CollisionPipeline(
+        model, soft_contact_gap=0.01, enable_rigid_soft_full_surface_contact=full_surface
+    )
+    return pipeline, pipeline.contacts()
+
+
+def _cloth_on_bar_model():
     b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
     cfg = newton.ModelBuilder.ShapeConfig(ke=1.0e3, kd=10.0, mu=1.0)
     b.add_shape_box(-1, xform=wp.transform((0.0, 0.0, 0.0), wp.quat_identity()), hx=0.02, hy=0.02, hz=BAR_TOP, cfg=cfg)
@@ -923,10 +935,7 @@ def _cloth_on_bar(full_surface: bool):
     b.color()
     model = b.finalize("cpu")
     model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e3, 10.0, 1.0
-    pipeline = newton.CollisionPipeline(
-        model, soft_contact_gap=0.01, enable_rigid_soft_full_surface_contact=full_surface
-    )
-    return model, pipeline, pipeline.contacts()
+    return model
 
 
 @pytest.mark.parametrize("full_surface", [True, False])
@@ -964,24 +973,49 @@ def test_cloth_rests_on_a_bar_by_its_edge_and_faces(full_surface, record_propert
     assert not soft[len(indices) :].any()
 
 
-def test_full_surface_records_get_the_full_capacity_at_their_first_step():
-    """Slots are sized for vertex records (one a particle–shape pair: the bar's, here); the first step
-    with a full-surface pipeline's Contacts raises them to shape_contact_capacity (a host allocation,
-    refused inside a graph capture), and every record of the cloth's edge and faces gets its slots."""
-    model, pipeline, contacts = _cloth_on_bar(True)
-    solver = newton_vbd.SolverVBD(model, iterations=2)
-    stage = solver.particles.contacts
+def test_full_surface_records_get_the_full_capacity():
+    """Slots are sized for vertex records (one a particle–shape pair: the bar's, here) unless a pipeline
+    built before the solver reserved room for edge and face records; a solver built first grows them to
+    shape_contact_capacity at its first step with full-surface Contacts, inside a graph capture too
+    (as Newton's SolverVBD, where the device can allocate there: the CPU, CUDA's memory pool), and its
+    replay is the direct step of a solver sized at construction."""
+    model = _cloth_on_bar_model()
+    grown = newton_vbd.SolverVBD(model, iterations=2)
+    stage = grown.particles.contacts
     assert stage.data.shapes.capacity == 1 and stage.data.shapes.feature.shape[0] == 0
-    s0, s1 = model.state(), model.state()
+    pipeline, contacts = _bar_pipeline(model, True)
+    sized = newton_vbd.SolverVBD(model, iterations=2)  # after the pipeline: room at construction
+    cap = sized.config.shape_contact_capacity
+    assert sized.particles.contacts.data.shapes.capacity == cap
+    s0, direct, replayed = model.state(), model.state(), model.state()
     pipeline.collide(s0, contacts)
-    with pytest.raises(RuntimeError, match="before capturing"), wp.ScopedCapture(device="cpu"):
-        solver.step(s0, s1, None, contacts, SURFACE_DT)
-    solver.step(s0, s1, None, contacts, SURFACE_DT)
-    assert stage.data.shapes.capacity == solver.config.shape_contact_capacity
-    assert stage.data.shapes.feature.shape[0] == stage.data.shapes.point.shape[0]
+    with wp.ScopedCapture(device="cpu") as capture:
+        grown.step(s0, replayed, None, contacts, SURFACE_DT)
+    replayed.particle_q.fill_(np.nan)
+    wp.capture_launch(capture.graph)
+    sized.step(s0, direct, None, contacts, SURFACE_DT)
+    assert stage.data.shapes.capacity == cap and stage.data.shapes.feature.shape[0] == stage.data.shapes.point.shape[0]
+    np.testing.assert_array_equal(replayed.particle_q.numpy(), direct.particle_q.numpy())
     records = contacts.soft_contact_indices.numpy()[: int(contacts.soft_contact_count.numpy()[0])]
     assert stage.data.shapes.count.numpy().sum() == (records >= 0).sum() > model.particle_count
     assert not any(stage.shape_overflow.numpy())
+
+
+def test_full_surface_growth_is_refused_where_a_capture_cannot_allocate(monkeypatch):
+    """Where the device cannot allocate inside a capture (CUDA without the memory pool), the first
+    step with full-surface Contacts says what to do instead of recording a stale buffer."""
+    import newton_vbd.contacts as stage_module  # noqa: PLC0415
+
+    model = _cloth_on_bar_model()
+    solver = newton_vbd.SolverVBD(model, iterations=2)
+    pipeline, contacts = _bar_pipeline(model, True)
+    s0, s1 = model.state(), model.state()
+    pipeline.collide(s0, contacts)
+    monkeypatch.setattr(stage_module, "_can_allocate_in_capture", lambda device: False)
+    with pytest.raises(RuntimeError, match="before capturing"), wp.ScopedCapture(device="cpu"):
+        solver.step(s0, s1, None, contacts, SURFACE_DT)
+    solver.step(s0, s1, None, contacts, SURFACE_DT)  # outside a capture it grows
+    assert solver.particles.contacts.data.shapes.capacity == solver.config.shape_contact_capacity
 
 
 def test_full_surface_contact_step_is_the_float64_minimizer():

@@ -9,7 +9,7 @@ import warp as wp
 
 import newton_vbd
 from newton_vbd.apps import memory, scenes
-from newton_vbd.contacts import shape_pairs_per_particle
+from newton_vbd.contacts import shape_pairs
 
 CELLS = 3  # a 4×4×4-vertex cube: 64 vertices, 135 tets
 
@@ -87,7 +87,7 @@ def test_contact_slots_per_particle_are_the_shapes_it_pairs_with():
     alone = newton_vbd.SolverVBD(_cube(ground=True))
     assert alone.particles.contacts.data.shapes.capacity == 1
     model = _cube(ground=True, worlds=3, shapes_per_world=2)  # the ground and its world's two boxes
-    assert shape_pairs_per_particle(model) == 3
+    assert (shape_pairs(model) == 3).all()
     assert newton_vbd.SolverVBD(model).particles.contacts.data.shapes.capacity == 3
     assert newton_vbd.SolverVBD(model, shape_contact_capacity=2).particles.contacts.data.shapes.capacity == 2
     crowded = _cube(ground=False, shapes_per_world=12)
