@@ -9,7 +9,8 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   springs, from ~500 to ~1M vertices (the large ones as copies of a ~10k body, one world each);
   ours with the lane-parallel block solve for small colors (the default), ours with one thread per
   vertex (``block_lanes=0``), and Newton's SolverVBD, 10 iterations per step;
-* **batched worlds**: 4,096 worlds of a 343-vertex soft cube on the ground: vertex-steps per second;
+* **batched worlds**: ``--worlds`` (default 4,096) worlds of a 343-vertex soft cube on the ground:
+  vertex-steps per second;
 * **contact cost**: a ≥100k-vertex pile of cubes on the ground, with and without contacts;
 * **device memory** per vertex of each solver (the pool's growth over construction and a step);
 * **coarse levels** (issue 18): the 10× stiffer stretched beam at 12,825 vertices, fine sweeps,
@@ -74,6 +75,11 @@ SIZES = [  # (kind, scene factory, copies)
     ("cloth", lambda: cloth_scene(9), 1),  # 10,585
     ("cloth", lambda: cloth_scene(9), 10),  # 105,850
     ("cloth", lambda: cloth_scene(9), 100),  # 1,058,500
+    # membrane + bending, no springs (issue 32: where ours was slower than Newton's)
+    ("membrane", lambda: scenes.hanging_cloth(4), 1),  # 2,145
+    ("membrane", lambda: scenes.hanging_cloth(8), 1),  # 8,385
+    ("membrane", lambda: scenes.hanging_cloth(23), 1),  # 68,265
+    ("membrane", lambda: scenes.hanging_cloth(23), 4),  # 273,060
 ]
 SMALL_SIZES = [("tets+ground", lambda: cube_scene(3), 1), ("cloth", lambda: cloth_scene(1), 2)]
 
@@ -211,6 +217,7 @@ def main() -> None:
     parser.add_argument("--min-time", type=float, default=0.3, help="seconds per timing batch")
     parser.add_argument("--small", action="store_true", help="tiny scenes (CPU smoke test)")
     parser.add_argument("--parts", default="sizes,batched,contacts,lanes,coarse")
+    parser.add_argument("--worlds", default="4096", help="world counts of the batched part, comma-separated")
     args = parser.parse_args()
     wp.config.quiet = True
     wp.init()
@@ -265,18 +272,18 @@ def main() -> None:
         for kind, factory, copies in SMALL_SIZES if args.small else SIZES:
             probe = factory()
             dt = probe.dt
-            measure("size", f"{kind}:{probe.name}", factory, copies, dt, collide=kind != "cloth")
-    if "batched" in parts:
-        worlds = 8 if args.small else 4096
-        measure(
-            "batched",
-            "cube_6 (343 vertices) per world",
-            lambda: cube_scene(6),
-            worlds,
-            CUBE_DT,
-            collide=True,
-            solvers=("ours", "newton"),
-        )
+            measure("size", f"{kind}:{probe.name}", factory, copies, dt, collide=kind == "tets+ground")
+    if "batched" in parts:  # the throughput curve over world counts (vertex-steps per second)
+        for worlds in [8] if args.small else [int(w) for w in args.worlds.split(",")]:
+            measure(
+                "batched",
+                f"cube_6 (343 vertices) per world, {worlds} worlds",
+                lambda: cube_scene(6),
+                worlds,
+                CUBE_DT,
+                collide=True,
+                solvers=("ours", "newton"),
+            )
     if "contacts" in parts:
         copies = 2 if args.small else 10
         for collide in (True, False):
@@ -291,8 +298,8 @@ def main() -> None:
             )
     if "lanes" in parts:  # lanes per vertex and the color size where one thread per vertex wins
         for lanes in (4, 8, 32):
-            SOLVERS[f"ours_lanes{lanes}"] = dict(cls="newton_vbd", block_lanes=lanes, lane_color_max=1 << 30)
-        SOLVERS["ours_lanes16"] = dict(cls="newton_vbd", block_lanes=16, lane_color_max=1 << 30)
+            SOLVERS[f"ours_lanes{lanes}"] = dict(cls="newton_vbd", block_lanes=lanes, lane_vertices_per_sm=1 << 30)
+        SOLVERS["ours_lanes16"] = dict(cls="newton_vbd", block_lanes=16, lane_vertices_per_sm=1 << 30)
         sweep = ("ours_serial", "ours_lanes4", "ours_lanes8", "ours_lanes16", "ours_lanes32")
         cases = [
             ("tets+ground", lambda: cube_scene(21), 10),

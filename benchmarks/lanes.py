@@ -7,7 +7,7 @@ For each scene kind (soft tet cube on the ground, hanging cloth with springs, ha
 neo-Hookean membrane and dihedral bending) at sizes whose colors hold from ~100 to ~300k vertices,
 every color's block solve is timed alone: ``ParticleSystem._solve_color`` launched ``REPEAT`` times in
 one CUDA graph, replayed until a batch lasts ``--min-time``, best of three, for one thread per vertex
-and 4, 8, 16, 32 lanes per vertex (``lane_color_max`` lifted so every color takes the lanes asked for).
+and 4, 8, 16, 32 lanes per vertex (``lane_vertices_per_sm`` lifted so every color takes the lanes asked for).
 A row is one color: its vertex count, the mean number of element corners per vertex (the work one
 vertex's solve has), and µs per launch of each variant. The crossover (the color size above which one
 thread per vertex wins) is what ``VBDConfig`` then chooses by; see ``benchmarks/RESULTS.md``.
@@ -34,7 +34,7 @@ from newton_vbd.energies import KINDS
 ITERATIONS = 10
 REPEAT = 20  # launches of one color per captured graph
 VARIANTS = {"serial": dict(block_lanes=0)} | {
-    f"lanes{n}": dict(block_lanes=n, lane_color_max=1 << 30) for n in (4, 8, 16, 32)
+    f"lanes{n}": dict(block_lanes=n, lane_vertices_per_sm=1 << 30) for n in (4, 8, 16, 32)
 }
 
 

@@ -360,14 +360,23 @@ class VBDConfig:
 
     # ---- GPU execution (results agree to rounding; see newton_vbd.particle_solve)
 
-    block_lanes: int = 16
+    block_lanes: int = 32
     """Threads per vertex of the lane-parallel block solve on CUDA (a power of two ≤ 64); 0 or 1:
     one thread per vertex always. A vertex's ~20 elements are spread over its lanes, which pays
-    where a color is too small to fill the GPU. Ignored on the CPU and with ``line_search``."""
+    where a color is too small to fill the GPU. Ignored on the CPU and with ``line_search``.
+    32, measured per color on an H100 (``benchmarks/lanes.py``): as fast as 16 or up to 8 % faster
+    on every color that takes lanes (tets, spring cloth, membrane cloth; 4 and 8 are 1.4-2.2×
+    slower than 32 there)."""
 
-    lane_color_max: int = 32768
-    """Colors with at most this many vertices use the lane-parallel solve (``block_lanes``);
-    larger colors fill the GPU with one thread per vertex."""
+    lane_vertices_per_sm: int = 124
+    """Colors with at most this many vertices per streaming multiprocessor of the CUDA device use
+    the lane-parallel solve (``block_lanes``); larger ones fill the GPU with one thread per vertex.
+    Measured per color on an H100 (132 SMs; ``benchmarks/lanes.py``, ``benchmarks/RESULTS.md``,
+    "Issue 32: lanes by measurement"): one thread per vertex costs about 3 µs per incident element
+    corner at any color size up to where it fills the card (its floor: one thread walks the vertex's
+    elements in turn), 32 lanes about 0.18 ns per vertex and corner; the corners cancel, so the
+    crossover is a color size — 15,800 to 20,900 vertices there (membrane cloth, tets, spring cloth),
+    i.e. 120-158 per SM — and scales with the SMs that share the lanes' work."""
 
     # ---- rigid bodies (paper Sec. 6.2; see newton_vbd.rigid.system)
 
@@ -479,8 +488,9 @@ class VBDConfig:
         lanes = self.block_lanes
         if isinstance(lanes, bool) or not isinstance(lanes, int) or lanes not in (0, 1, 2, 4, 8, 16, 32, 64):
             raise ValueError(f"VBDConfig.block_lanes must be 0 or a power of two <= 64, got {lanes!r}")
-        if isinstance(self.lane_color_max, bool) or not isinstance(self.lane_color_max, int) or self.lane_color_max < 0:
-            raise ValueError(f"VBDConfig.lane_color_max must be an int >= 0, got {self.lane_color_max!r}")
+        per_sm = self.lane_vertices_per_sm
+        if isinstance(per_sm, bool) or not isinstance(per_sm, int) or per_sm < 0:
+            raise ValueError(f"VBDConfig.lane_vertices_per_sm must be an int >= 0, got {per_sm!r}")
         self._validate_tolerance()
         self._validate_contacts()
 

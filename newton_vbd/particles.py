@@ -257,11 +257,13 @@ class ParticleSystem:
             wp.copy(self._d_cheb2, self._d)
 
     def _lanes(self, color_size: int) -> int:
-        """Lanes per vertex for a color of ``color_size`` vertices: 1 = the one-thread-per-vertex kernel."""
+        """Lanes per vertex for a color of ``color_size`` vertices: 1 = the one-thread-per-vertex kernel.
+        Lanes while the color holds at most ``lane_vertices_per_sm`` vertices per SM of the device
+        (the crossover measured per color, ``VBDConfig.lane_vertices_per_sm``)."""
         cfg = self.config
-        if not self.device.is_cuda or cfg.line_search or cfg.block_lanes < 2 or color_size > cfg.lane_color_max:
+        if not self.device.is_cuda or cfg.line_search or cfg.block_lanes < 2:
             return 1
-        return cfg.block_lanes
+        return cfg.block_lanes if color_size <= cfg.lane_vertices_per_sm * self.device.sm_count else 1
 
     def _solve_color(self, color: int, state_in: State, state_out: State, dt: float, row: int = 0) -> None:
         """Block solve of one color; with ``tolerance_residual="sweep"`` its residual goes to record ``row``."""
