@@ -12,6 +12,9 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
 * **batched worlds**: ``--worlds`` (default 4,096) worlds of a 343-vertex soft cube on the ground:
   vertex-steps per second;
 * **contact cost**: a ≥100k-vertex pile of cubes on the ground, with and without contacts;
+* **lanes**: the lane rule (``VBDConfig.lane_vertices_per_sm``) on whole steps whose colors hold
+  ~5k-17k vertices (tets, spring cloth, membrane cloth): the rule against one thread per vertex
+  and 32 lanes on every color;
 * **device memory** per vertex of each solver (the pool's growth over construction and a step);
 * **coarse levels** (issue 18): the 10× stiffer stretched beam at 12,825 vertices, fine sweeps,
   Chebyshev, two levels (64 lanes per coarse DOF, and one thread per DOF), three levels every
@@ -296,19 +299,26 @@ def main() -> None:
                 collide=collide,
                 solvers=("ours", "newton"),
             )
-    if "lanes" in parts:  # lanes per vertex and the color size where one thread per vertex wins
-        for lanes in (4, 8, 32):
-            SOLVERS[f"ours_lanes{lanes}"] = dict(cls="newton_vbd", block_lanes=lanes, lane_vertices_per_sm=1 << 30)
-        SOLVERS["ours_lanes16"] = dict(cls="newton_vbd", block_lanes=16, lane_vertices_per_sm=1 << 30)
-        sweep = ("ours_serial", "ours_lanes4", "ours_lanes8", "ours_lanes16", "ours_lanes32")
+    if "lanes" in parts:  # the lane rule checked on whole steps: colors of ~5k-17k vertices, forced either way
+        SOLVERS["ours_lanes32"] = dict(cls="newton_vbd", block_lanes=32, lane_vertices_per_sm=1 << 30)
+        sweep = ("ours", "ours_serial", "ours_lanes32")
         cases = [
-            ("tets+ground", lambda: cube_scene(21), 10),
-            ("tets+ground", lambda: cube_scene(21), 100),
-            ("cloth", lambda: cloth_scene(9), 10),
+            ("tets+ground", lambda: cube_scene(21), 2),  # colors of ~5.3k vertices
+            ("tets+ground", lambda: cube_scene(21), 3),  # ~8k
+            ("tets+ground", lambda: cube_scene(21), 5),  # ~13.3k
+            ("cloth", lambda: cloth_scene(9), 2),
+            ("cloth", lambda: cloth_scene(9), 3),
+            ("cloth", lambda: cloth_scene(9), 5),
+            ("membrane", lambda: scenes.hanging_cloth(12), 1),  # ~4.8k
+            ("membrane", lambda: scenes.hanging_cloth(16), 1),  # ~8.3k
+            ("membrane", lambda: scenes.hanging_cloth(19), 1),  # ~11.7k
+            ("membrane", lambda: scenes.hanging_cloth(21), 1),  # ~14.3k
+            ("membrane", lambda: scenes.hanging_cloth(23), 1),  # ~17k
         ]
         for kind, factory, copies in cases[:1] if args.small else cases:
             probe = factory()
-            measure("lanes", f"{kind}:{probe.name}", factory, copies, probe.dt, collide=kind != "cloth", solvers=sweep)
+            collide = kind == "tets+ground"
+            measure("lanes", f"{kind}:{probe.name}", factory, copies, probe.dt, collide=collide, solvers=sweep)
     if "coarse" in parts:  # issue 18: coarse levels per step at >= 10k vertices (iterations to 1e-3: the CPU's)
         SOLVERS["ours_coarse2"] = dict(cls="newton_vbd", coarse_levels=2)
         SOLVERS["ours_coarse2_serial"] = dict(cls="newton_vbd", coarse_levels=2, block_lanes=0)
