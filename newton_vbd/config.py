@@ -247,6 +247,15 @@ class VBDConfig:
     of one damped-Jacobi pass over the piecewise-constant aggregates, overlapping hat functions)
     or ``"constant"`` (each aggregate moves rigidly in translation)."""
 
+    multilevel: bool = False
+    """The accuracy mode (:mod:`newton_vbd.multilevel`): each iteration is a VBD sweep, a coarse
+    correction on G from a smoothed-aggregation hierarchy with six rigid-body modes per aggregate
+    (Galerkin operators of the step's projected Hessian, levels down to a dense Cholesky, the
+    correction line-searched so G never rises), and a VBD sweep. An iteration costs a few fine
+    sweeps and the count to a given accuracy stays flat as the mesh is refined (benchmarks/RESULTS.md,
+    issue 30). The coarse operator holds tets and springs; without either there is nothing to coarsen.
+    Not with :attr:`coarse_levels` (the older, translation-only levels): choose one."""
+
     det_epsilon: float = 1.0e-12
     """A vertex skips its step when |det H| ≤ det_epsilon · (tr H / 3)³ (H near singular)."""
 
@@ -458,6 +467,12 @@ class VBDConfig:
         ):
             raise ValueError(
                 f"VBDConfig.adjoint_max_iterations must be an int >= 1, got {self.adjoint_max_iterations!r}"
+            )
+        if not isinstance(self.multilevel, bool):
+            raise ValueError(f"VBDConfig.multilevel must be True or False, got {self.multilevel!r}")
+        if self.multilevel and self.coarse_levels:
+            raise ValueError(
+                "VBDConfig.multilevel and coarse_levels are two coarse corrections; set coarse_levels=0 with multilevel=True"
             )
         interval = self.coarse_interval
         if isinstance(interval, bool) or not isinstance(interval, int) or interval < 1:

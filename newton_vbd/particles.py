@@ -88,6 +88,15 @@ class ParticleSystem:
             if config.coarse_levels
             else None
         )
+        self.multilevel = None
+        if config.multilevel:
+            from .multilevel import Multilevel  # warp.sparse and its kernels only where asked for
+
+            if not (self.flags.tets or self.flags.springs):
+                raise ValueError(
+                    "VBDConfig.multilevel coarsens tets and springs; this model has neither (leave multilevel off)"
+                )
+            self.multilevel = Multilevel(model, self.topology, self.active, self.flags, self.device)
         self._init_mode = INIT_MODE[config.initialization]
         self._omegas = (
             chebyshev_weights(config.chebyshev_rho, config.iterations) if config.chebyshev_rho is not None else None
@@ -112,6 +121,8 @@ class ParticleSystem:
             self.record = wp.zeros((config.iterations + 1, COLUMNS), dtype=wp.float64, device=device)
             self._residual_kernel = make_residual_kernel(self.flags, self.contact_flags)
         self._no_record = wp.zeros((0, COLUMNS), dtype=wp.float64, device=device)
+        # The multilevel cycle's second sweep sums its residual here (the record's row is the first's).
+        self._scratch_record = wp.zeros_like(self.record) if self.multilevel and self._sweep_residual else None
         # With a tolerance: 1 while the (sub)step iterates (the condition of each iteration's
         # conditional launch), and the iterations it took.
         self.iterating = wp.ones(1, dtype=wp.int32, device=device)
@@ -199,6 +210,11 @@ class ParticleSystem:
         for color in range(len(self.color_groups)):
             self._solve_color(color, state_in, state_out, dt, row=n + 1)
             self._truncate(state_in, state_out)
+        if self.multilevel is not None:  # a cycle: sweep (above), coarse correction, sweep
+            self.multilevel.correct(self, state_in, state_out, dt, n)
+            for color in range(len(self.color_groups)):
+                self._solve_color(color, state_in, state_out, dt, row=n + 1, residual=False)
+                self._truncate(state_in, state_out)
         if self.coarse is not None and (n + 1) % self.config.coarse_interval == 0:
             self.coarse.sweep(self, state_in, state_out, dt)
         if self._omegas is not None:
@@ -263,8 +279,11 @@ class ParticleSystem:
             return 1
         return cfg.block_lanes
 
-    def _solve_color(self, color: int, state_in: State, state_out: State, dt: float, row: int = 0) -> None:
-        """Block solve of one color; with ``tolerance_residual="sweep"`` its residual goes to record ``row``."""
+    def _solve_color(
+        self, color: int, state_in: State, state_out: State, dt: float, row: int = 0, residual: bool = True
+    ) -> None:
+        """Block solve of one color; with ``tolerance_residual="sweep"`` its residual goes to record ``row``
+        (``residual=False``: to a scratch record, for a second sweep of one iteration)."""
         color_vertices, lanes = self.color_groups[color], self.color_lanes[color]
         args = dict(
             inputs=[
@@ -280,13 +299,18 @@ class ParticleSystem:
                 self.config.line_search_steps,
                 row,
             ],
-            outputs=[state_out.particle_q, self._d, self.record if self._sweep_residual else self._no_record],
+            outputs=[state_out.particle_q, self._d, self._sweep_record(residual)],
             device=self.device,
         )
         if lanes > 1:
             wp.launch_tiled(self.lane_block_solve, dim=[color_vertices.shape[0]], block_dim=lanes, **args)
         else:
             wp.launch(self.block_solve, dim=color_vertices.shape[0], **args)
+
+    def _sweep_record(self, residual: bool) -> wp.array:
+        if not self._sweep_residual:
+            return self._no_record
+        return self.record if residual else self._scratch_record
 
     def _accelerate(self, n: int, state_in: State, state_out: State) -> None:
         wp.launch(

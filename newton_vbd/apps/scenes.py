@@ -142,16 +142,17 @@ def stretch_release(size: int = 1, stiffer: float = 1.0, stretch: float = 1.5) -
     )
 
 
-def stretched_beam(cells: int = 3, stiffer: float = 1.0, stretch: float = 1.3) -> Scene:
+def stretched_beam(cells: int = 3, stiffer: float = 1.0, stretch: float = 1.3, side: float = 0.3) -> Scene:
     """A cantilever released from a stretch (issue 18's beam): one step h = 33 ms, no gravity.
 
-    1.2 m × 0.3 m × 0.3 m of 4·cells × cells × cells Neo-Hookean cells (12×3×3 at the default),
+    4·side × side × side (1.2 m × 0.3 m × 0.3 m at the default; issue 30's bar: ``side=1``) of
+    4·cells × cells × cells Neo-Hookean cells (12×3×3 at the default),
     μ = 1e5 Pa and λ = 1e6 Pa times ``stiffer``, density 1000 kg/m³, the x = 0 face fixed; the
     initial state stretches x by ``stretch`` away from the fixed face. Gauss–Seidel needs
     hundreds of sweeps for the 10× stiffer one: the recoil is the smoothest mode of the beam.
     """
     builder = newton.ModelBuilder(gravity=wp.vec3(0.0, 0.0, 0.0))
-    cell = 0.3 / cells
+    cell = side / cells
     builder.add_soft_grid(
         pos=wp.vec3(0.0, 0.0, 1.0),
         rot=wp.quat_identity(),
@@ -174,7 +175,7 @@ def stretched_beam(cells: int = 3, stiffer: float = 1.0, stretch: float = 1.3) -
         q[:, 0] *= stretch  # the fixed face is x = 0
         state.particle_q.assign(q.astype(np.float32))
 
-    name = "stretched_beam" + ("" if stiffer == 1.0 else f"_x{stiffer:g}")
+    name = "stretched_beam" + ("" if stiffer == 1.0 else f"_x{stiffer:g}") + ("" if side == 0.3 else f"_side{side:g}")
     return Scene(
         name,
         builder,
@@ -484,13 +485,15 @@ PRESETS: dict[str, Callable[[int], Scene]] = {
     "stretch_release_x10": lambda size: stretch_release(size, 10.0),
     "stretched_beam": lambda size: stretched_beam(3 * size),
     "stretched_beam_x10": lambda size: stretched_beam(3 * size, 10.0),
+    "stiff_bar": lambda size: stretched_beam(3 * size, 10.0, side=1.0),
     "hanging_cloth": lambda size: hanging_cloth(size),
     "hanging_cloth_springs": lambda size: hanging_cloth(size, spring_stiffness=1.0e3),
     "heavy_chain": lambda size: heavy_chain(links=20 * size),
     "elastic_pendulum": lambda size: elastic_pendulum(links=20 * size),
 }
 """Named scene variants for studies, each scaled by one ``size`` (chains: 20·size links):
-the three beams of Fig. 13, the soft and 10× stiffer stretch-and-release of Fig. 17, the cloth
+the three beams of Fig. 13, the soft and 10× stiffer stretch-and-release of Fig. 17, issue 30's
+4 × 1 × 1 m bar (μ 1e6 / λ 1e7 Pa, 12·size × 3·size × 3·size cells), the cloth
 (with springs, for XPBD), the heavy chain of Fig. 21 and the pendulum of Fig. 5."""
 
 

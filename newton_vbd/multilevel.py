@@ -1,0 +1,1153 @@
+"""The multilevel accuracy mode (``VBDConfig.multilevel``, issue 30): a smoothed-aggregation cycle
+around the VBD sweep.
+
+Each iteration is one cycle on the step objective G:
+
+    VBD sweep                      (the fine smoother: nonlinear, every vertex's block descent)
+    coarse correction d = P e      (linear: Galerkin problem Pᵀ H P e = Pᵀ f, f = −∇G, H the
+                                    projected Hessian at x; line-searched on G, so G never rises)
+    VBD sweep
+
+**Coarse space** (Vaněk, Mandel, Brezina 1996; what PETSc GAMG and Trilinos ML do for elasticity).
+Level 1 aggregates the free vertices (greedy aggregation of the vertex graph, per world, as
+:func:`newton_vbd.coarse.aggregate`); each aggregate A carries the six rigid-body modes of its
+vertices, a translation t and a linearized rotation θ about its centroid c_A:
+
+    x_i += t_A + θ_A × (x_i − c_A)            (the tentative prolongator P̃, one 3×6 block per vertex)
+
+smoothed once by damped block Jacobi on the step's Hessian, P = (I − ω D⁻¹ H) P̃, so a DOF moves its
+aggregate and fades out over the ring around it (a DOF spans an aggregate and its neighbours, never
+thousands of vertices). Coarser levels aggregate the aggregates, again with six rigid modes each,
+P̃ₗ mapping a parent's (T, Θ) to a child's (T + Θ × (c_child − c_parent), Θ); every operator is
+the Galerkin product of the level below, Aₗ₊₁ = Pₗᵀ Aₗ Pₗ (``warp.sparse``), down to a coarsest
+problem of at most :data:`COARSEST_DOFS` per world, factorized densely (Cholesky, float64, one
+thread per world). Level 1's problem is solved by :data:`LEVEL1_CG_ITERATIONS` steps of CG
+preconditioned by a V-cycle over the coarser levels (one damped block-Jacobi sweep down and up).
+
+**Measured design choices** (``benchmarks/RESULTS.md``, "Issue 30: multilevel"): rigid modes
+against translations only and the smoothed against the tentative prolongator (the tentative one's
+count grows with the mesh: 16 → 25 cycles to 1e-3 from 208 to 1,225 vertices, smoothed 10 → 10);
+the projected Newton–Krylov alternative (issue item 3) needs 2.5× the cycles' work at 1,225
+vertices, since the VBD sweep already handles the nonlinearity that makes Newton re-linearize.
+
+**Descent is kept.** The correction's step α starts at the quadratic model's minimizer
+(Pᵀf)·e / eᵀ(PᵀHP)e and is halved (:data:`LINE_SEARCH_TRIALS` tries) until G(x + α d) < G(x),
+computed as a sum of per-element energy changes in float64; a correction that never decreases G
+is dropped. Vertices in contact this step and vertices fixed at run time are held out (their
+rows of P are 0), so the contact terms never change under a correction. All of it is launches on
+fixed buffers: ``step()`` stays one capturable graph; the hierarchy is rebuilt on the device every
+:data:`REBUILD_INTERVAL` iterations (the Hessian, P, every Galerkin product and the Cholesky).
+
+The coarse operator holds the tets' and springs' Hessians; triangles and bending are smoothed by
+the fine sweeps only (their terms are in G, so the line search still sees them).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import scipy.sparse as sp
+import warp as wp
+import warp.sparse as wps
+from newton import ParticleFlags
+
+from . import coloring
+from .coarse import _graph, aggregate
+from .energies import KINDS
+from .energies.spring import spring_force_hessian
+from .particle_solve import make_vertex_force_hessian, scene_kinds
+from .types import MODULE_OPTIONS, ElementFlags, Elements, SpringData, TetData
+
+mat36 = wp.types.matrix(shape=(3, 6), dtype=float)
+mat63 = wp.types.matrix(shape=(6, 3), dtype=float)
+mat66 = wp.types.matrix(shape=(6, 6), dtype=float)
+vec6 = wp.types.vector(6, float)
+
+SMOOTHING_OMEGA = 0.5
+"""Damped block-Jacobi weight of the prolongator smoothing P = (I − ω D⁻¹ H) P̃. Measured on the
+1,225-vertex bar (host prototype): 9 / 13 cycles to 1e-3 / 1e-4 with 0.5, 9 / 14 with 2/3 and with
+4/(3 ρ(D⁻¹H)) (ρ from a Lanczos estimate, 0.44 there): a fixed weight needs no eigenvalue estimate."""
+
+REBUILD_INTERVAL = 4
+"""Iterations between rebuilds of the hierarchy (Hessian, P, Galerkin products, Cholesky) inside a
+step. Measured on the 1,225-vertex bar: every 1 or every 4 iterations 10 / 14 cycles to 1e-3 / 1e-4,
+once per step 10 / 18."""
+
+COARSEST_DOFS = 300
+"""Coarsening stops once every world's level has at most this many DOFs (50 aggregates): its dense
+Cholesky is (300³/3 ≈ 9·10⁶ flops) per rebuild, well under a fine sweep of the meshes that need it."""
+
+LEVEL1_CG_ITERATIONS = 2
+"""CG steps on level 1 after the first preconditioned residual, each preconditioned by one V-cycle
+of the coarser levels: as good as an exact level-1 solve on the 1,225-vertex bar (10 / 15 cycles
+against 10 / 14), where a single V-cycle needs 17 / 25."""
+
+JACOBI_OMEGA = 0.7
+"""Damping of the block-Jacobi smoother of the coarse levels' V-cycle."""
+
+LINE_SEARCH_TRIALS = 4
+"""Step lengths tried for a correction: α₀ (the quadratic model's), α₀/2, α₀/4, α₀/8."""
+
+REGULARIZATION = 1.0e-6
+"""Relative shift of a coarse diagonal block or the coarsest matrix before it is inverted: a
+collinear aggregate's rotation about its own line moves nothing (a 0 eigenvalue)."""
+
+# Device scalars of a cycle (float64 slots).
+_RZ, _RZ_OLD, _PAP, _RE, _EAE, _ALPHA = range(6)
+_SCALARS = 8
+
+
+# ---------------------------------------------------------------------------------------
+# Element Hessians, projected to PSD
+# ---------------------------------------------------------------------------------------
+
+
+@wp.func
+def _cofactor(F: wp.mat33) -> wp.mat33:
+    """∂J/∂F: columns f1×f2, f2×f0, f0×f1."""
+    f0 = wp.vec3(F[0, 0], F[1, 0], F[2, 0])
+    f1 = wp.vec3(F[0, 1], F[1, 1], F[2, 1])
+    f2 = wp.vec3(F[0, 2], F[1, 2], F[2, 2])
+    return wp.matrix_from_cols(wp.cross(f1, f2), wp.cross(f2, f0), wp.cross(f0, f1))
+
+
+@wp.func
+def _stress_derivative(F: wp.mat33, cof: wp.mat33, mu: float, lam: float, s: float, E: wp.mat33) -> wp.mat33:
+    """C : E for the stable Neo-Hookean C = μ I + λ' cof ⊗ cof + λ'(J − α) ∂²J/∂F² (s = λ'(J − α))."""
+    f0 = wp.vec3(F[0, 0], F[1, 0], F[2, 0])
+    f1 = wp.vec3(F[0, 1], F[1, 1], F[2, 1])
+    f2 = wp.vec3(F[0, 2], F[1, 2], F[2, 2])
+    e0 = wp.vec3(E[0, 0], E[1, 0], E[2, 0])
+    e1 = wp.vec3(E[0, 1], E[1, 1], E[2, 1])
+    e2 = wp.vec3(E[0, 2], E[1, 2], E[2, 2])
+    dcof = wp.matrix_from_cols(
+        wp.cross(e1, f2) + wp.cross(f1, e2), wp.cross(e2, f0) + wp.cross(f2, e0), wp.cross(e0, f1) + wp.cross(f0, e1)
+    )
+    return mu * E + (lam * wp.ddot(cof, E)) * cof + s * dcof
+
+
+@wp.func
+def _corner_m(Dm_inv: wp.mat33, a: int) -> wp.vec3:
+    """m_a with ∂F/∂x_a = I ⊗ m_aᵀ."""
+    if a == 0:
+        return -(
+            wp.vec3(Dm_inv[0, 0], Dm_inv[0, 1], Dm_inv[0, 2])
+            + wp.vec3(Dm_inv[1, 0], Dm_inv[1, 1], Dm_inv[1, 2])
+            + wp.vec3(Dm_inv[2, 0], Dm_inv[2, 1], Dm_inv[2, 2])
+        )
+    return wp.vec3(Dm_inv[a - 1, 0], Dm_inv[a - 1, 1], Dm_inv[a - 1, 2])
+
+
+@wp.func
+def _add_mode(
+    H: wp.array[wp.mat33], slots: wp.array2d[wp.int32], e: int, Q: wp.mat33, weight: float, Dm_inv: wp.mat33
+):
+    """H_ab += weight (Q m_a)(Q m_b)ᵀ over the element's corner pairs with a slot."""
+    if weight <= 0.0:
+        return
+    w0 = Q * _corner_m(Dm_inv, 0)
+    w1 = Q * _corner_m(Dm_inv, 1)
+    w2 = Q * _corner_m(Dm_inv, 2)
+    w3 = Q * _corner_m(Dm_inv, 3)
+    for a in range(4):
+        wa = w0
+        if a == 1:
+            wa = w1
+        elif a == 2:
+            wa = w2
+        elif a == 3:
+            wa = w3
+        for b in range(4):
+            k = slots[e, 4 * a + b]
+            if k >= 0:
+                wb = w0
+                if b == 1:
+                    wb = w1
+                elif b == 2:
+                    wb = w2
+                elif b == 3:
+                    wb = w3
+                wp.atomic_add(H, k, weight * wp.outer(wa, wb))
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def assemble_tets(
+    # Model:
+    tets: TetData,
+    slots: wp.array2d[wp.int32],  # (tets, 16): H's block of corner pair (a, b), −1 when a corner is fixed
+    # State in:
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+    # Out:
+    h_out: wp.array[wp.mat33],
+):
+    """Each tet's Hessian V Dᵀ C₊ D into H, C₊ the stable Neo-Hookean ∂²Ψ/∂F² with its negative
+    eigenvalues clamped at 0. C's eigenvectors are known in closed form (Smith et al. 2019, analytic
+    eigensystems of isotropic energies): with F = U Σ Vᵀ, the six twist/flip matrices U (eᵢeⱼᵀ ± eⱼeᵢᵀ)
+    Vᵀ/√2 and the 3-space of scalings U diag(·) Vᵀ; their eigenvalues come from Rayleigh quotients of
+    C (exact: C maps each of these spaces to itself). The damping term adds its Gauss–Newton part."""
+    e = wp.tid()
+    mu = tets.materials[e, 0]
+    lam = tets.materials[e, 1] + mu
+    if mu == 0.0 and tets.materials[e, 1] == 0.0:
+        return
+    Dm_inv = tets.Dm_inv[e]
+    i0 = tets.indices[e, 0]
+    i1 = tets.indices[e, 1]
+    i2 = tets.indices[e, 2]
+    i3 = tets.indices[e, 3]
+    F = wp.matrix_from_cols(x[i1] - x[i0], x[i2] - x[i0], x[i3] - x[i0]) * Dm_inv
+    volume = tets.rest_volume[e]
+    cof = _cofactor(F)
+    s = float(0.0)
+    if lam > 0.0:
+        s = lam * (wp.determinant(F) - (1.0 + mu / lam))
+    else:
+        lam = 0.0
+    U, sigma, V = wp.svd3(F)
+    r = 0.70710678
+    for pair in range(3):
+        i = pair
+        j = (pair + 1) % 3
+        for sign in range(2):
+            B = wp.mat33(0.0)
+            B[i, j] = r
+            if sign == 0:
+                B[j, i] = r
+            else:
+                B[j, i] = -r
+            Q = U * B * wp.transpose(V)
+            ev = wp.ddot(Q, _stress_derivative(F, cof, mu, lam, s, Q))
+            _add_mode(h_out, slots, e, Q, volume * ev, Dm_inv)
+    D0 = U * wp.diag(wp.vec3(1.0, 0.0, 0.0)) * wp.transpose(V)
+    D1 = U * wp.diag(wp.vec3(0.0, 1.0, 0.0)) * wp.transpose(V)
+    D2 = U * wp.diag(wp.vec3(0.0, 0.0, 1.0)) * wp.transpose(V)
+    C0 = _stress_derivative(F, cof, mu, lam, s, D0)
+    C1 = _stress_derivative(F, cof, mu, lam, s, D1)
+    C2 = _stress_derivative(F, cof, mu, lam, s, D2)
+    S = wp.mat33(
+        wp.ddot(D0, C0),
+        wp.ddot(D0, C1),
+        wp.ddot(D0, C2),
+        wp.ddot(D1, C0),
+        wp.ddot(D1, C1),
+        wp.ddot(D1, C2),
+        wp.ddot(D2, C0),
+        wp.ddot(D2, C1),
+        wp.ddot(D2, C2),
+    )
+    S = 0.5 * (S + wp.transpose(S))
+    evecs, evals = wp.eig3(S)
+    for k in range(3):
+        Q = evecs[0, k] * D0 + evecs[1, k] * D1 + evecs[2, k] * D2
+        _add_mode(h_out, slots, e, Q, volume * evals[k], Dm_inv)
+    kd = tets.materials[e, 2]
+    if kd > 0.0:
+        # Gauss–Newton part of the strain-rate damping 2 k_d V/h ‖G − Gᵗ‖²: 4 k_d V/h ‖sym(Fᵀ δF)‖², whose
+        # entries are ⟨Q_pq, δF⟩ with Q_pq = ½ F (e_p e_qᵀ + e_q e_pᵀ) (weight 2 off the diagonal).
+        c = 4.0 * kd * volume / dt
+        for p in range(3):
+            for q in range(p, 3):
+                B = wp.mat33(0.0)
+                B[p, q] = 0.5
+                B[q, p] = B[q, p] + 0.5
+                w = c
+                if p != q:
+                    w = 2.0 * c
+                _add_mode(h_out, slots, e, F * B, w, Dm_inv)
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def assemble_springs(
+    springs: SpringData,
+    slots: wp.array2d[wp.int32],  # (springs, 4): blocks (0,0), (0,1), (1,0), (1,1)
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+    h_out: wp.array[wp.mat33],
+):
+    """A spring's Hessian [[K, −K], [−K, K]] with K its (PSD) corner block of the block solve."""
+    e = wp.tid()
+    f, K = spring_force_hessian(e, 0, x, x_prev, springs, dt)
+    for k in range(4):
+        slot = slots[e, k]
+        if slot >= 0:
+            if k == 0 or k == 3:
+                wp.atomic_add(h_out, slot, K)
+            else:
+                wp.atomic_add(h_out, slot, -K)
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def assemble_diagonal(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    diag_slot: wp.array[wp.int32],
+    dt: float,
+    h_out: wp.array[wp.mat33],
+):
+    """H's diagonal blocks start at M/h² (free vertices) or I (fixed: a decoupled row)."""
+    i = wp.tid()
+    s = float(1.0)
+    if mass[i] > 0.0 and (particle_flags[i] & ParticleFlags.ACTIVE) != 0:
+        s = mass[i] / (dt * dt)
+    h_out[diag_slot[i]] = s * wp.identity(n=3, dtype=float)
+
+
+# ---------------------------------------------------------------------------------------
+# Prolongators
+# ---------------------------------------------------------------------------------------
+
+
+@wp.func
+def _skew(r: wp.vec3) -> wp.mat33:
+    return wp.mat33(0.0, -r[2], r[1], r[2], 0.0, -r[0], -r[1], r[0], 0.0)
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def centroids(
+    offsets: wp.array[wp.int32],
+    members: wp.array[wp.int32],
+    member_weight: wp.array[float],
+    points: wp.array[wp.vec3],
+    c_out: wp.array[wp.vec3],
+):
+    """c_A = Σ w_j p_j / Σ w_j over the members j of node A (vertices, or child nodes weighted by size)."""
+    a = wp.tid()
+    c = wp.vec3(0.0)
+    w = float(0.0)
+    for k in range(offsets[a], offsets[a + 1]):
+        j = members[k]
+        c += member_weight[j] * points[j]
+        w += member_weight[j]
+    c_out[a] = c / wp.max(w, 1.0e-30)
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def tentative_fine(
+    rows: wp.array[wp.int32],
+    cols: wp.array[wp.int32],
+    x: wp.array[wp.vec3],
+    c: wp.array[wp.vec3],
+    p_out: wp.array[mat36],
+):
+    """P̃'s block of vertex i in aggregate A: [I, −[x_i − c_A]×] (x_i += t + θ × (x_i − c_A))."""
+    k = wp.tid()
+    S = -_skew(x[rows[k]] - c[cols[k]])
+    out = mat36(0.0)
+    for a in range(3):
+        out[a, a] = 1.0
+        for b in range(3):
+            out[a, 3 + b] = S[a, b]
+    p_out[k] = out
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def tentative_coarse(
+    rows: wp.array[wp.int32],
+    cols: wp.array[wp.int32],
+    c_child: wp.array[wp.vec3],
+    c_parent: wp.array[wp.vec3],
+    p_out: wp.array[mat66],
+):
+    """P̃ₗ's block of child node j in parent A: (t, θ)_j = (T + Θ × (c_j − c_A), Θ)."""
+    k = wp.tid()
+    S = -_skew(c_child[rows[k]] - c_parent[cols[k]])
+    out = mat66(0.0)
+    for a in range(6):
+        out[a, a] = 1.0
+    for a in range(3):
+        for b in range(3):
+            out[a, 3 + b] = S[a, b]
+    p_out[k] = out
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def invert_diagonal3(
+    diag_slot: wp.array[wp.int32], h: wp.array[wp.mat33], inv_out: wp.array[wp.mat33]
+):
+    i = wp.tid()
+    inv_out[i] = wp.inverse(h[diag_slot[i]])
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def smooth_prolongator(
+    # Model:
+    block_row: wp.array[wp.int32],  # row (vertex) of each block of W = H P̃ (and of P: same topology)
+    tentative_slot: wp.array[wp.int32],  # P̃'s block at the same (row, column), or −1
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    in_contact: wp.array[wp.int32],
+    omega: float,
+    # In:
+    inv_diag: wp.array[wp.mat33],
+    tentative: wp.array[mat36],
+    w: wp.array[mat36],
+    # Out:
+    p_out: wp.array[mat36],
+):
+    """P = (I − ω D⁻¹ H) P̃ on free vertices not held this step; held rows are 0 (they never move)."""
+    k = wp.tid()
+    i = block_row[k]
+    if _held(i, mass, particle_flags, in_contact):
+        p_out[k] = mat36(0.0)
+        return
+    out = -omega * (inv_diag[i] * w[k])
+    t = tentative_slot[k]
+    if t >= 0:
+        out += tentative[t]
+    p_out[k] = out
+
+
+@wp.func
+def _held(i: int, mass: wp.array[float], flags: wp.array[wp.int32], in_contact: wp.array[wp.int32]) -> bool:
+    """Vertex i takes no part in corrections: fixed (now), or in contact this step."""
+    if mass[i] <= 0.0 or (flags[i] & ParticleFlags.ACTIVE) == 0:
+        return True
+    if in_contact.shape[0] > 0:
+        return in_contact[i] > 0
+    return False
+
+
+# ---------------------------------------------------------------------------------------
+# Coarse levels: block Jacobi, dense coarsest
+# ---------------------------------------------------------------------------------------
+
+
+@wp.func
+def _inverse66(A: mat66) -> mat66:
+    """Inverse of an SPD 6×6 block (Gauss–Jordan without pivoting, shifted by REGULARIZATION tr/6)."""
+    shift = float(REGULARIZATION) * wp.trace(A) / 6.0 + 1.0e-30
+    M = A
+    for a in range(6):
+        M[a, a] = M[a, a] + shift
+    inv = mat66(0.0)
+    for a in range(6):
+        inv[a, a] = 1.0
+    for c in range(6):
+        p = 1.0 / M[c, c]
+        for j in range(6):
+            M[c, j] = M[c, j] * p
+            inv[c, j] = inv[c, j] * p
+        for r in range(6):
+            if r != c:
+                q = M[r, c]
+                for j in range(6):
+                    M[r, j] = M[r, j] - q * M[c, j]
+                    inv[r, j] = inv[r, j] - q * inv[c, j]
+    return inv
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def invert_diagonal6(diag_slot: wp.array[wp.int32], a: wp.array[mat66], inv_out: wp.array[mat66]):
+    i = wp.tid()
+    inv_out[i] = _inverse66(a[diag_slot[i]])
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def scatter_dense(
+    block_row: wp.array[wp.int32],
+    block_col: wp.array[wp.int32],
+    node_world: wp.array[wp.int32],
+    node_local: wp.array[wp.int32],
+    world_offset: wp.array[wp.int32],  # start of each world's dense block in the flat array
+    world_size: wp.array[wp.int32],  # DOFs of each world's block
+    a: wp.array[mat66],
+    dense_out: wp.array[wp.float64],
+):
+    """The coarsest matrix's blocks into each world's dense (row-major) block."""
+    k = wp.tid()
+    r = block_row[k]
+    c = block_col[k]
+    w = node_world[r]
+    if node_world[c] != w:
+        return
+    n = world_size[w]
+    base = world_offset[w]
+    A = a[k]
+    for p in range(6):
+        for q in range(6):
+            dense_out[base + (6 * node_local[r] + p) * n + 6 * node_local[c] + q] = wp.float64(A[p, q])
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def cholesky_worlds(world_offset: wp.array[wp.int32], world_size: wp.array[wp.int32], dense: wp.array[wp.float64]):
+    """In place: each world's block L Lᵀ (lower triangle), after a relative REGULARIZATION shift."""
+    w = wp.tid()
+    n = world_size[w]
+    base = world_offset[w]
+    trace = wp.float64(0.0)
+    for i in range(n):
+        trace += dense[base + i * n + i]
+    shift = wp.float64(REGULARIZATION) * trace / wp.float64(wp.max(n, 1)) + wp.float64(1.0e-30)
+    for j in range(n):
+        d = dense[base + j * n + j] + shift
+        for k in range(j):
+            d -= dense[base + j * n + k] * dense[base + j * n + k]
+        d = wp.sqrt(wp.max(d, shift))
+        dense[base + j * n + j] = d
+        for i in range(j + 1, n):
+            v = dense[base + i * n + j]
+            for k in range(j):
+                v -= dense[base + i * n + k] * dense[base + j * n + k]
+            dense[base + i * n + j] = v / d
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def cholesky_solve_worlds(
+    world_offset: wp.array[wp.int32],
+    world_size: wp.array[wp.int32],
+    world_node_start: wp.array[wp.int32],  # CSR offsets into world_nodes
+    world_nodes: wp.array[wp.int32],  # the coarsest nodes, world by world, in their dense order
+    dense: wp.array[wp.float64],
+    b: wp.array[vec6],
+    scratch: wp.array[wp.float64],
+    z_out: wp.array[vec6],
+):
+    """z = (L Lᵀ)⁻¹ b per world."""
+    w = wp.tid()
+    n = world_size[w]
+    base = world_offset[w]
+    s0 = 6 * world_node_start[w]
+    for i in range(n):
+        v = wp.float64(b[world_nodes[world_node_start[w] + i // 6]][i % 6])
+        for k in range(i):
+            v -= dense[base + i * n + k] * scratch[s0 + k]
+        scratch[s0 + i] = v / dense[base + i * n + i]
+    for ii in range(n):
+        i = n - 1 - ii
+        v = scratch[s0 + i]
+        for k in range(i + 1, n):
+            v -= dense[base + k * n + i] * scratch[s0 + k]
+        scratch[s0 + i] = v / dense[base + i * n + i]
+    for i in range(n):
+        node = world_nodes[world_node_start[w] + i // 6]
+        z = z_out[node]
+        z[i % 6] = float(scratch[s0 + i])
+        z_out[node] = z
+
+
+# ---------------------------------------------------------------------------------------
+# Vector kernels of the cycle (device scalars, float64 sums)
+# ---------------------------------------------------------------------------------------
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def jacobi(inv_diag: wp.array[mat66], b: wp.array[vec6], omega: float, z_out: wp.array[vec6]):
+    i = wp.tid()
+    z_out[i] = omega * (inv_diag[i] * b[i])
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def jacobi_update(inv_diag: wp.array[mat66], r: wp.array[vec6], omega: float, z_out: wp.array[vec6]):
+    """z += ω D⁻¹ r."""
+    i = wp.tid()
+    z_out[i] = z_out[i] + omega * (inv_diag[i] * r[i])
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def dot6(a: wp.array[vec6], b: wp.array[vec6], slot: int, scalars: wp.array[wp.float64]):
+    i = wp.tid()
+    wp.atomic_add(scalars, slot, wp.float64(wp.dot(a[i], b[i])))
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def cg_step(
+    scalars: wp.array[wp.float64],
+    p: wp.array[vec6],
+    ap: wp.array[vec6],
+    x_out: wp.array[vec6],
+    r_out: wp.array[vec6],
+):
+    """α = rᵀz / pᵀAp: x += α p, r −= α Ap."""
+    i = wp.tid()
+    alpha = float(0.0)
+    if scalars[_PAP] > wp.float64(0.0):
+        alpha = float(scalars[_RZ] / scalars[_PAP])
+    x_out[i] = x_out[i] + alpha * p[i]
+    r_out[i] = r_out[i] - alpha * ap[i]
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def cg_direction(scalars: wp.array[wp.float64], z: wp.array[vec6], p_out: wp.array[vec6]):
+    """β = rᵀz (new) / rᵀz (old): p = z + β p."""
+    i = wp.tid()
+    beta = float(0.0)
+    if scalars[_RZ_OLD] > wp.float64(0.0):
+        beta = float(scalars[_RZ] / scalars[_RZ_OLD])
+    p_out[i] = z[i] + beta * p_out[i]
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def shift_scalars(scalars: wp.array[wp.float64]):
+    """Before a new rᵀz: keep the old one, clear the sums of this CG step."""
+    scalars[_RZ_OLD] = scalars[_RZ]
+    scalars[_RZ] = wp.float64(0.0)
+    scalars[_PAP] = wp.float64(0.0)
+
+
+@functools.cache
+def make_force_kernel(flags: ElementFlags):
+    """f = −∇G at the vertices a correction moves (0 elsewhere): elastic force and inertia."""
+    vertex_force_hessian = make_vertex_force_hessian(flags)
+
+    def force(
+        mass: wp.array[float],
+        particle_flags: wp.array[wp.int32],
+        in_contact: wp.array[wp.int32],
+        elements: Elements,
+        target_displacement: wp.array[wp.vec3],
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        d: wp.array[wp.vec3],
+        dt: float,
+        f_out: wp.array[wp.vec3],
+    ):
+        i = wp.tid()
+        if _held(i, mass, particle_flags, in_contact):
+            f_out[i] = wp.vec3(0.0)
+            return
+        f_el, h_el = vertex_force_hessian(i, x, x_prev, elements, dt)
+        f_out[i] = f_el - (mass[i] / (dt * dt)) * (d[i] - target_displacement[i])
+
+    return wp.kernel(
+        force, name=f"vbd_multilevel_force_{flags.describe().replace('+', '_')}", module="unique",
+        module_options=MODULE_OPTIONS,
+    )
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def begin_line_search(scalars: wp.array[wp.float64], trials: wp.array[wp.float64], state: wp.array[wp.int32]):
+    """α₀ = (Pᵀf)·e / eᵀ(PᵀHP)e (the quadratic model's minimizer along d); the trial sums cleared."""
+    a = wp.float64(0.0)
+    if scalars[_EAE] > wp.float64(0.0) and scalars[_RE] > wp.float64(0.0):
+        a = scalars[_RE] / scalars[_EAE]
+    scalars[_ALPHA] = a
+    for k in range(trials.shape[0]):
+        trials[k] = wp.float64(0.0)
+    state[0] = 0  # accepted trial + 1 (0: none yet)
+    if a == wp.float64(0.0):
+        state[0] = -1  # nothing to try
+
+
+@wp.func
+def _trial_alpha(scalars: wp.array[wp.float64], trial: int) -> float:
+    return float(scalars[_ALPHA]) * wp.pow(0.5, float(trial))
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def trial_positions(
+    state: wp.array[wp.int32],
+    scalars: wp.array[wp.float64],
+    trial: int,
+    mass: wp.array[float],
+    target_displacement: wp.array[wp.vec3],
+    x: wp.array[wp.vec3],
+    disp: wp.array[wp.vec3],
+    direction: wp.array[wp.vec3],
+    dt: float,
+    x_trial_out: wp.array[wp.vec3],
+    trials_out: wp.array[wp.float64],
+):
+    """x + α d, and the inertia's change Σ m/h² (α rᵢ·dᵢ + ½ α² ‖dᵢ‖²), r = (x − xᵗ) − (y − xᵗ)."""
+    i = wp.tid()
+    if state[0] != 0:
+        return
+    alpha = _trial_alpha(scalars, trial)
+    step = alpha * direction[i]
+    x_trial_out[i] = x[i] + step
+    if mass[i] > 0.0:
+        r = disp[i] - target_displacement[i]
+        s = mass[i] / (dt * dt)
+        wp.atomic_add(trials_out, trial, wp.float64(s * (wp.dot(r, step) + 0.5 * wp.dot(step, step))))
+
+
+@functools.cache
+def make_trial_energy_kernel(kind_index: int):
+    """Σ_e E_e(x + α d) − E_e(x) of one element kind into the trial's sum (skipped once a trial was accepted)."""
+    kind = KINDS[kind_index]
+    energy, view = kind.energy, kind.view
+
+    def trial_energy(
+        state: wp.array[wp.int32],
+        trial: int,
+        elements: Elements,
+        x: wp.array[wp.vec3],
+        x_trial: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        dt: float,
+        trials_out: wp.array[wp.float64],
+    ):
+        e = wp.tid()
+        if state[0] != 0:
+            return
+        data, adj = view(elements)
+        p = wp.vec3(0.0)
+        change = energy(e, -1, p, x_trial, x_prev, data, dt) - energy(e, -1, p, x, x_prev, data, dt)
+        if change != 0.0:
+            wp.atomic_add(trials_out, trial, wp.float64(change))
+
+    return wp.kernel(
+        trial_energy, name=f"vbd_multilevel_trial_energy_{kind.key}", module="unique", module_options=MODULE_OPTIONS
+    )
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def judge_trial(trial: int, trials: wp.array[wp.float64], state: wp.array[wp.int32]):
+    if state[0] == 0 and trials[trial] < wp.float64(0.0):
+        state[0] = trial + 1
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def apply_correction(
+    state: wp.array[wp.int32],
+    scalars: wp.array[wp.float64],
+    direction: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    x_out: wp.array[wp.vec3],
+    d_out: wp.array[wp.vec3],
+):
+    """The accepted trial's move: d += α direction, x = xᵗ + d."""
+    i = wp.tid()
+    if state[0] <= 0:
+        return
+    alpha = _trial_alpha(scalars, state[0] - 1)
+    d = d_out[i] + alpha * direction[i]
+    d_out[i] = d
+    x_out[i] = x_prev[i] + d
+
+
+# ---------------------------------------------------------------------------------------
+# Host: the hierarchy's structure, built once
+# ---------------------------------------------------------------------------------------
+
+
+def _aggregates(graph: sp.csr_matrix, eligible: np.ndarray) -> np.ndarray:
+    """Aggregate per node (−1: ineligible or alone), by :func:`newton_vbd.coarse.aggregate`."""
+    inside = (sp.diags(eligible.astype(np.float64)) @ graph @ sp.diags(eligible.astype(np.float64))).tocsr()
+    inside.eliminate_zeros()
+    return aggregate(inside, eligible)
+
+
+def _node_graph(graph: sp.csr_matrix, agg: np.ndarray) -> sp.csr_matrix:
+    keep = np.flatnonzero(agg >= 0)
+    count = int(agg.max()) + 1
+    t = sp.csr_matrix((np.ones(keep.size), (keep, agg[keep])), shape=(graph.shape[0], count))
+    g = (t.T @ graph @ t).tocsr()
+    g.setdiag(0.0)
+    g.eliminate_zeros()
+    g.data[:] = 1.0
+    return g
+
+
+class _Level:
+    """One coarse level ℓ ≥ 1: its operator Aₗ (6×6 blocks), smoother and prolongator to ℓ + 1."""
+
+
+def _csr_slots(indptr: np.ndarray, indices: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Position of (row, col) in a CSR pattern with sorted columns per row (−1 where absent)."""
+    out = np.full(rows.shape, -1, dtype=np.int64)
+    for k in range(rows.size):
+        r, c = rows[k], cols[k]
+        lo, hi = indptr[r], indptr[r + 1]
+        j = lo + np.searchsorted(indices[lo:hi], c)
+        if j < hi and indices[j] == c:
+            out[k] = j
+    return out
+
+
+def _slots(offsets: np.ndarray, columns: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Vectorized :func:`_csr_slots` (columns sorted within each row)."""
+    n = offsets.size - 1
+    width = int(max(cols.max(initial=0), columns.max(initial=0))) + 1
+    keys = np.repeat(np.arange(n, dtype=np.int64), np.diff(offsets)) * width + columns.astype(np.int64)
+    query = rows.astype(np.int64) * width + cols.astype(np.int64)
+    pos = np.searchsorted(keys, query)
+    pos = np.minimum(pos, keys.size - 1)
+    return np.where(keys[pos] == query, pos, -1)
+
+
+class Multilevel:
+    """The hierarchy of a :class:`~newton_vbd.particles.ParticleSystem` and its cycle (module docstring)."""
+
+    def __init__(self, model, topology, active: dict[str, np.ndarray], flags: ElementFlags, device):
+        self.device = device
+        n = int(model.particle_count)
+        self.n = n
+        mass = model.particle_mass.numpy()
+        pflags = model.particle_flags.numpy()
+        free = (mass > 0.0) & ((pflags & int(ParticleFlags.ACTIVE)) != 0)
+        world = model.particle_world.numpy() if model.particle_world is not None else np.zeros(n, np.int32)
+        world = np.unique(world, return_inverse=True)[1].reshape(n)  # 0, 1, … (world −1, global, too)
+        edges = coloring.graph_edges(topology.restricted(active))
+        if len(edges):
+            edges = edges[world[edges[:, 0]] == world[edges[:, 1]]]
+        graph = _graph(n, edges)
+        self.flags = flags
+        self.kinds = [k for k in scene_kinds(flags)]
+        self.kind_indices = [next(i for i, k in enumerate(KINDS) if k is kind) for kind in self.kinds]
+        x0 = model.particle_q.numpy()
+
+        # ---- level 1 aggregates of the free vertices, then aggregates of aggregates
+        agg = _aggregates(graph, free)
+        if not (agg >= 0).any():
+            raise ValueError(
+                "VBDConfig.multilevel needs free vertices joined by elements to aggregate; this model has none "
+                "(leave multilevel off)"
+            )
+        aggs = [agg]
+        node_world = [np.zeros(int(agg.max()) + 1, np.int64)]
+        node_world[0][agg[agg >= 0]] = world[agg >= 0]
+        g = _node_graph(graph, agg)
+        while True:
+            count = g.shape[0]
+            per_world = np.bincount(node_world[-1], minlength=1)
+            if 6 * per_world.max() <= COARSEST_DOFS:
+                break
+            nxt = _aggregates(g, np.ones(count, dtype=bool))
+            alone = np.flatnonzero(nxt < 0)  # a node no aggregate took: its own parent
+            base = int(nxt.max()) + 1 if (nxt >= 0).any() else 0
+            nxt[alone] = base + np.arange(alone.size)
+            if int(nxt.max()) + 1 >= count:
+                break
+            w = np.zeros(int(nxt.max()) + 1, np.int64)
+            w[nxt] = node_world[-1]
+            aggs.append(nxt)
+            node_world.append(w)
+            g = _node_graph(g, nxt)
+        self.aggs = aggs
+        self.dof_counts = [6 * (int(a.max()) + 1) for a in aggs]
+        dev = device
+
+        # ---- the fine Hessian H: pattern = diagonal + corner pairs of free corners
+        rows, cols = [np.arange(n)], [np.arange(n)]
+        self._element_pairs = {}
+        for kind in self.kinds:
+            if kind.name not in ("tets", "springs"):
+                continue
+            ids = np.flatnonzero(active[kind.name])
+            elem = topology.elements(kind.name)[ids]
+            c = kind.corners
+            a_idx = np.repeat(np.arange(c), c)
+            b_idx = np.tile(np.arange(c), c)
+            r = elem[:, a_idx]
+            q = elem[:, b_idx]
+            ok = free[r] & free[q]
+            self._element_pairs[kind.name] = (ids, r, q, ok)
+            rows.append(r[ok])
+            cols.append(q[ok])
+        rows = np.concatenate(rows)
+        cols = np.concatenate(cols)
+        pattern = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
+        pattern.sum_duplicates()
+        pattern.sort_indices()
+        self.H = wps.bsr_from_triplets(
+            n,
+            n,
+            wp.array(np.repeat(np.arange(n), np.diff(pattern.indptr)).astype(np.int32), device=dev),
+            wp.array(pattern.indices.astype(np.int32), device=dev),
+            wp.array(np.tile(np.eye(3, dtype=np.float32), (pattern.nnz, 1, 1)), dtype=wp.mat33, device=dev),
+            prune_numerical_zeros=False,
+        )
+        h_off, h_col = self.H.offsets.numpy()[: n + 1], self.H.columns.numpy()[: self.H.nnz]
+        self.diag_slot = wp.array(_slots(h_off, h_col, np.arange(n), np.arange(n)).astype(np.int32), device=dev)
+        self.element_slots = {}
+        for name, (ids, r, q, ok) in self._element_pairs.items():
+            s = np.full(r.shape, -1, dtype=np.int64)
+            s[ok] = _slots(h_off, h_col, r[ok], q[ok])
+            full = np.full((topology.elements(name).shape[0], s.shape[1]), -1, dtype=np.int32)
+            full[ids] = s
+            self.element_slots[name] = wp.array(full, dtype=wp.int32, device=dev)
+
+        # ---- level 1: tentative P̃ (one block per aggregated vertex), W = H P̃, P (W's topology)
+        na = int(agg.max()) + 1
+        members = np.flatnonzero(agg >= 0)
+        self.fine_rows = wp.array(members.astype(np.int32), device=dev)
+        self.fine_cols = wp.array(agg[members].astype(np.int32), device=dev)
+        order = np.argsort(agg[members], kind="stable")
+        counts = np.bincount(agg[members], minlength=na)
+        self.agg_offsets = wp.array(np.concatenate([[0], np.cumsum(counts)]).astype(np.int32), device=dev)
+        self.agg_members = wp.array(members[order].astype(np.int32), device=dev)
+        self.vertex_weight = wp.array(np.ones(n, np.float32), device=dev)
+        self.tentative = wps.bsr_from_triplets(
+            n, na, self.fine_rows, self.fine_cols,
+            wp.array(np.zeros((members.size, 3, 6), np.float32), dtype=mat36, device=dev),
+            prune_numerical_zeros=False,
+        )
+        self.centroid = [wp.zeros(na, dtype=wp.vec3, device=dev)]
+        self._mm = {}
+        self.W = wps.bsr_mm(self.H, self.tentative, work_arrays=self._work("W"))
+        w_off = self.W.offsets.numpy()[: n + 1]
+        w_col = self.W.columns.numpy()[: self.W.nnz]
+        w_row = np.repeat(np.arange(n), np.diff(w_off))
+        self.W_row = wp.array(w_row.astype(np.int32), device=dev)
+        t_off = self.tentative.offsets.numpy()[: n + 1]
+        t_col = self.tentative.columns.numpy()[: self.tentative.nnz]
+        self.W_tentative_slot = wp.array(_slots(t_off, t_col, w_row, w_col).astype(np.int32), device=dev)
+        self.P = wps.bsr_copy(self.W)
+        self.PT = wps.bsr_zeros(na, n, mat63, device=dev)
+        wps.bsr_set_transpose(self.PT, self.P)
+        self.HP = wps.bsr_mm(self.H, self.P, work_arrays=self._work("HP"))
+        self.inv_diag3 = wp.zeros(n, dtype=wp.mat33, device=dev)
+
+        # ---- coarse levels ℓ = 1..L: A₁ = Pᵀ H P, Aₗ₊₁ = P̃ₗᵀ Aₗ P̃ₗ
+        self.levels = []
+        A = wps.bsr_mm(self.PT, self.HP, work_arrays=self._work("A1"))
+        child_weight = counts.astype(np.float32)
+        for li in range(len(aggs)):
+            lv = _Level()
+            lv.A = A
+            m = A.nrow
+            a_off, a_col = A.offsets.numpy()[: m + 1], A.columns.numpy()[: A.nnz]
+            lv.diag_slot = wp.array(_slots(a_off, a_col, np.arange(m), np.arange(m)).astype(np.int32), device=dev)
+            lv.inv_diag = wp.zeros(m, dtype=mat66, device=dev)
+            lv.b = wp.zeros(m, dtype=vec6, device=dev)
+            lv.z = wp.zeros(m, dtype=vec6, device=dev)
+            lv.r = wp.zeros(m, dtype=vec6, device=dev)
+            lv.buf = wp.zeros(m, dtype=vec6, device=dev)
+            lv.weight = wp.array(child_weight, device=dev)  # fine vertices per node
+            self.levels.append(lv)
+            if li + 1 < len(aggs):
+                nxt = aggs[li + 1]
+                mc = int(nxt.max()) + 1
+                lv.rows = wp.array(np.arange(m, dtype=np.int32), device=dev)
+                lv.cols = wp.array(nxt.astype(np.int32), device=dev)
+                order = np.argsort(nxt, kind="stable")
+                c_counts = np.bincount(nxt, minlength=mc)
+                lv.child_offsets = wp.array(np.concatenate([[0], np.cumsum(c_counts)]).astype(np.int32), device=dev)
+                lv.children = wp.array(order.astype(np.int32), device=dev)
+                lv.P = wps.bsr_from_triplets(
+                    m, mc, lv.rows, lv.cols, wp.array(np.zeros((m, 6, 6), np.float32), dtype=mat66, device=dev),
+                    prune_numerical_zeros=False,
+                )
+                lv.PT = wps.bsr_zeros(mc, m, mat66, device=dev)
+                wps.bsr_set_transpose(lv.PT, lv.P)
+                lv.AP = wps.bsr_mm(A, lv.P, work_arrays=self._work(f"AP{li}"))
+                A = wps.bsr_mm(lv.PT, lv.AP, work_arrays=self._work(f"A{li + 2}"))
+                self.centroid.append(wp.zeros(mc, dtype=wp.vec3, device=dev))
+                child_weight = np.bincount(nxt, weights=child_weight, minlength=mc).astype(np.float32)
+
+        # ---- the coarsest level: dense per world
+        last = self.levels[-1]
+        worlds = node_world[-1]
+        m = last.A.nrow
+        order = np.argsort(worlds, kind="stable")
+        wids, size = np.unique(worlds, return_counts=True)
+        start = np.concatenate([[0], np.cumsum(size)])
+        dofs = 6 * size
+        self.world_count = int(wids.size)
+        self.world_node_start = wp.array(start.astype(np.int32), device=dev)
+        self.world_nodes = wp.array(order.astype(np.int32), device=dev)
+        self.world_size = wp.array(dofs.astype(np.int32), device=dev)
+        offsets = np.concatenate([[0], np.cumsum(dofs.astype(np.int64) ** 2)[:-1]])
+        self.world_offset = wp.array(offsets.astype(np.int32), device=dev)
+        local = np.empty(m, dtype=np.int64)
+        local[order] = np.arange(m) - start[np.searchsorted(wids, worlds[order])]
+        self.node_world = wp.array(np.searchsorted(wids, worlds).astype(np.int32), device=dev)
+        self.node_local = wp.array(local.astype(np.int32), device=dev)
+        self.dense = wp.zeros(int((dofs.astype(np.int64) ** 2).sum()), dtype=wp.float64, device=dev)
+        self.dense_scratch = wp.zeros(6 * m, dtype=wp.float64, device=dev)
+        a_off = last.A.offsets.numpy()[: m + 1]
+        self.coarsest_row = wp.array(np.repeat(np.arange(m), np.diff(a_off)).astype(np.int32), device=dev)
+        self.coarsest_col = wp.array(last.A.columns.numpy()[: last.A.nnz].astype(np.int32), device=dev)
+
+        # ---- cycle buffers
+        self.force = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.direction = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.x_trial = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.fine_buf = wp.zeros(n, dtype=wp.vec3, device=dev)
+        m1 = self.levels[0].A.nrow
+        self.cg = {name: wp.zeros(m1, dtype=vec6, device=dev) for name in ("x", "r", "z", "p", "ap")}
+        self.rhs = wp.zeros(m1, dtype=vec6, device=dev)
+        self.rhs_scratch = wp.zeros(m1, dtype=vec6, device=dev)
+        self.W_nnz = int(self.W.nnz)
+        self.coarsest_nnz = int(last.A.nnz)
+        self.scalars = wp.zeros(_SCALARS, dtype=wp.float64, device=dev)
+        self.trials = wp.zeros(LINE_SEARCH_TRIALS, dtype=wp.float64, device=dev)
+        self.state = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.force_kernel = make_force_kernel(flags)
+        self.trial_kernels = [make_trial_energy_kernel(i) for i in self.kind_indices]
+        del x0
+
+    def _work(self, name: str) -> wps.bsr_mm_work_arrays:
+        self._mm[name] = wps.bsr_mm_work_arrays()
+        return self._mm[name]
+
+    # ------------------------------------------------------------------ device: rebuild
+
+    def rebuild(self, system, state_in, state_out, dt: float) -> None:
+        """The hierarchy at the iterate: H, P̃, P, every Galerkin product, block inverses, Cholesky."""
+        dev, model = self.device, system.model
+        x, x_prev = state_out.particle_q, state_in.particle_q
+        in_contact = system.contacts.vertex_contacts
+        self.H.values.zero_()
+        wp.launch(
+            assemble_diagonal, dim=self.n, inputs=[model.particle_mass, model.particle_flags, self.diag_slot, dt],
+            outputs=[self.H.values], device=dev,
+        )
+        if "tets" in self.element_slots:
+            tets = system.elements.tets
+            wp.launch(
+                assemble_tets, dim=tets.indices.shape[0], inputs=[tets, self.element_slots["tets"], x, x_prev, dt],
+                outputs=[self.H.values], device=dev,
+            )
+        if "springs" in self.element_slots:
+            springs = system.elements.springs
+            wp.launch(
+                assemble_springs, dim=springs.indices.shape[0],
+                inputs=[springs, self.element_slots["springs"], x, x_prev, dt], outputs=[self.H.values], device=dev,
+            )
+        # P̃ at the iterate's centroids, then P = (I − ω D⁻¹ H) P̃
+        wp.launch(
+            centroids, dim=self.centroid[0].shape[0],
+            inputs=[self.agg_offsets, self.agg_members, self.vertex_weight, x], outputs=[self.centroid[0]], device=dev,
+        )
+        wp.launch(
+            tentative_fine, dim=self.fine_rows.shape[0], inputs=[self.fine_rows, self.fine_cols, x, self.centroid[0]],
+            outputs=[self.tentative.values], device=dev,
+        )
+        wp.launch(invert_diagonal3, dim=self.n, inputs=[self.diag_slot, self.H.values], outputs=[self.inv_diag3], device=dev)
+        wps.bsr_mm(self.H, self.tentative, self.W, work_arrays=self._mm["W"], reuse_topology=True)
+        wp.launch(
+            smooth_prolongator, dim=self.W_nnz,
+            inputs=[
+                self.W_row, self.W_tentative_slot, model.particle_mass, model.particle_flags, in_contact,
+                SMOOTHING_OMEGA, self.inv_diag3, self.tentative.values, self.W.values,
+            ],
+            outputs=[self.P.values], device=dev,
+        )
+        wps.bsr_set_transpose(self.PT, self.P, topology="masked")
+        wps.bsr_mm(self.H, self.P, self.HP, work_arrays=self._mm["HP"], reuse_topology=True)
+        wps.bsr_mm(self.PT, self.HP, self.levels[0].A, work_arrays=self._mm["A1"], reuse_topology=True)
+        for li, lv in enumerate(self.levels):
+            wp.launch(invert_diagonal6, dim=lv.A.nrow, inputs=[lv.diag_slot, lv.A.values], outputs=[lv.inv_diag], device=dev)
+            if li + 1 < len(self.levels):
+                wp.launch(
+                    centroids, dim=self.centroid[li + 1].shape[0],
+                    inputs=[lv.child_offsets, lv.children, lv.weight, self.centroid[li]],
+                    outputs=[self.centroid[li + 1]], device=dev,
+                )
+                wp.launch(
+                    tentative_coarse, dim=lv.A.nrow, inputs=[lv.rows, lv.cols, self.centroid[li], self.centroid[li + 1]],
+                    outputs=[lv.P.values], device=dev,
+                )
+                wps.bsr_set_transpose(lv.PT, lv.P, topology="masked")
+                wps.bsr_mm(lv.A, lv.P, lv.AP, work_arrays=self._mm[f"AP{li}"], reuse_topology=True)
+                wps.bsr_mm(lv.PT, lv.AP, self.levels[li + 1].A, work_arrays=self._mm[f"A{li + 2}"], reuse_topology=True)
+        last = self.levels[-1]
+        self.dense.zero_()
+        wp.launch(
+            scatter_dense, dim=self.coarsest_nnz,
+            inputs=[
+                self.coarsest_row, self.coarsest_col, self.node_world, self.node_local, self.world_offset,
+                self.world_size, last.A.values,
+            ],
+            outputs=[self.dense], device=dev,
+        )
+        wp.launch(cholesky_worlds, dim=self.world_count, inputs=[self.world_offset, self.world_size, self.dense], device=dev)
+
+    # ------------------------------------------------------------------ device: cycle
+
+    def _vcycle(self, li: int, b: wp.array, z: wp.array) -> None:
+        """z ≈ Aₗ⁻¹ b: damped block Jacobi, the next level's correction, damped block Jacobi; exact at the coarsest."""
+        dev = self.device
+        lv = self.levels[li]
+        if li == len(self.levels) - 1:
+            wp.launch(
+                cholesky_solve_worlds, dim=self.world_count,
+                inputs=[
+                    self.world_offset, self.world_size, self.world_node_start, self.world_nodes, self.dense, b,
+                    self.dense_scratch,
+                ],
+                outputs=[z], device=dev,
+            )
+            return
+        nxt = self.levels[li + 1]
+        wp.launch(jacobi, dim=lv.A.nrow, inputs=[lv.inv_diag, b, JACOBI_OMEGA], outputs=[z], device=dev)
+        wp.copy(lv.r, b)
+        wps.bsr_mv(lv.A, z, lv.r, alpha=-1.0, beta=1.0, work_buffer=lv.buf)
+        wps.bsr_mv(lv.PT, lv.r, nxt.b, work_buffer=nxt.buf)
+        self._vcycle(li + 1, nxt.b, nxt.z)
+        wps.bsr_mv(lv.P, nxt.z, z, alpha=1.0, beta=1.0, work_buffer=lv.buf)
+        wp.copy(lv.r, b)
+        wps.bsr_mv(lv.A, z, lv.r, alpha=-1.0, beta=1.0, work_buffer=lv.buf)
+        wp.launch(jacobi_update, dim=lv.A.nrow, inputs=[lv.inv_diag, lv.r, JACOBI_OMEGA], outputs=[z], device=dev)
+
+    def _precondition(self, r: wp.array, z: wp.array) -> None:
+        self._vcycle(0, r, z)
+
+    def _level1_solve(self, b: wp.array) -> wp.array:
+        """e ≈ A₁⁻¹ b: CG preconditioned by the V-cycle, LEVEL1_CG_ITERATIONS steps after the first."""
+        dev, cg, s = self.device, self.cg, self.scalars
+        A = self.levels[0].A
+        m = A.nrow
+        cg["x"].zero_()
+        wp.copy(cg["r"], b)
+        self._precondition(cg["r"], cg["z"])
+        if LEVEL1_CG_ITERATIONS == 0 or len(self.levels) == 1:  # one level: the Cholesky solve is exact
+            wp.copy(cg["x"], cg["z"])
+            return cg["x"]
+        s.zero_()
+        wp.launch(dot6, dim=m, inputs=[cg["r"], cg["z"], _RZ, s], device=dev)
+        wp.copy(cg["p"], cg["z"])
+        for k in range(LEVEL1_CG_ITERATIONS + 1):
+            wps.bsr_mv(A, cg["p"], cg["ap"], work_buffer=self.levels[0].buf)
+            wp.launch(dot6, dim=m, inputs=[cg["p"], cg["ap"], _PAP, s], device=dev)
+            wp.launch(cg_step, dim=m, inputs=[s, cg["p"], cg["ap"]], outputs=[cg["x"], cg["r"]], device=dev)
+            if k == LEVEL1_CG_ITERATIONS:
+                break
+            self._precondition(cg["r"], cg["z"])
+            wp.launch(shift_scalars, dim=1, inputs=[s], device=dev)
+            wp.launch(dot6, dim=m, inputs=[cg["r"], cg["z"], _RZ, s], device=dev)
+            wp.launch(cg_direction, dim=m, inputs=[s, cg["z"]], outputs=[cg["p"]], device=dev)
+        return cg["x"]
+
+    def correct(self, system, state_in, state_out, dt: float, iteration: int) -> None:
+        """One coarse correction of the iterate (launches only; rebuilds every REBUILD_INTERVAL)."""
+        dev, model = self.device, system.model
+        if iteration % REBUILD_INTERVAL == 0:
+            self.rebuild(system, state_in, state_out, dt)
+        x, x_prev = state_out.particle_q, state_in.particle_q
+        in_contact = system.contacts.vertex_contacts
+        wp.launch(
+            self.force_kernel, dim=self.n,
+            inputs=[
+                model.particle_mass, model.particle_flags, in_contact, system.elements, system._target_d, x, x_prev,
+                system._d, dt,
+            ],
+            outputs=[self.force], device=dev,
+        )
+        lv = self.levels[0]
+        b, ae = self.rhs, self.rhs_scratch
+        wps.bsr_mv(self.PT, self.force, b, work_buffer=lv.buf)
+        e = self._level1_solve(b)
+        # α₀ from the model: (Pᵀf)·e / eᵀ A₁ e
+        self.scalars.zero_()
+        wp.launch(dot6, dim=lv.A.nrow, inputs=[b, e, _RE, self.scalars], device=dev)
+        wps.bsr_mv(lv.A, e, ae, work_buffer=lv.buf)
+        wp.launch(dot6, dim=lv.A.nrow, inputs=[e, ae, _EAE, self.scalars], device=dev)
+        wps.bsr_mv(self.P, e, self.direction, work_buffer=self.fine_buf)
+        wp.launch(begin_line_search, dim=1, inputs=[self.scalars, self.trials, self.state], device=dev)
+        for trial in range(LINE_SEARCH_TRIALS):
+            wp.launch(
+                trial_positions, dim=self.n,
+                inputs=[
+                    self.state, self.scalars, trial, model.particle_mass, system._target_d, x, system._d,
+                    self.direction, dt,
+                ],
+                outputs=[self.x_trial, self.trials], device=dev,
+            )
+            for kind, kernel in zip(self.kinds, self.trial_kernels):
+                count = getattr(system.elements, kind.name).indices.shape[0]
+                wp.launch(
+                    kernel, dim=count,
+                    inputs=[self.state, trial, system.elements, x, self.x_trial, x_prev, dt], outputs=[self.trials],
+                    device=dev,
+                )
+            wp.launch(judge_trial, dim=1, inputs=[trial, self.trials, self.state], device=dev)
+        wp.launch(
+            apply_correction, dim=self.n, inputs=[self.state, self.scalars, self.direction, x_prev],
+            outputs=[x, system._d], device=dev,
+        )
