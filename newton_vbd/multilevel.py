@@ -42,14 +42,12 @@ The coarse operator holds the tets' and springs' Hessians; triangles and bending
 the fine sweeps only (their terms are in G, so the line search still sees them).
 """
 
-from __future__ import annotations
 
 import functools
 
 import numpy as np
 import scipy.sparse as sp
 import warp as wp
-import warp.sparse as wps
 from newton import ParticleFlags
 
 from . import coloring
@@ -720,6 +718,159 @@ def apply_correction(
 
 
 # ---------------------------------------------------------------------------------------
+# Block-sparse matrices and their products (fixed patterns, gathered: no atomics, no allocation)
+# ---------------------------------------------------------------------------------------
+
+
+@functools.cache
+def _product_kernel(x_type, y_type, z_type, transpose_x: bool):
+    """Z[k] = Σ X[a]ᵀ? Y[b] over block k's pairs (a, b): one thread per block of Z."""
+
+    def product(
+        pair_offsets: wp.array[wp.int32],
+        pair_x: wp.array[wp.int32],
+        pair_y: wp.array[wp.int32],
+        x: wp.array[x_type],
+        y: wp.array[y_type],
+        z_out: wp.array[z_type],
+    ):
+        k = wp.tid()
+        acc = z_type(0.0)
+        for p in range(pair_offsets[k], pair_offsets[k + 1]):
+            if wp.static(transpose_x):
+                acc += wp.transpose(x[pair_x[p]]) * y[pair_y[p]]
+            else:
+                acc += x[pair_x[p]] * y[pair_y[p]]
+        z_out[k] = acc
+
+    name = f"vbd_multilevel_product_{x_type._shape_[0]}{x_type._shape_[1]}_{y_type._shape_[1]}_{int(transpose_x)}"
+    return wp.kernel(product, name=name, module="unique", module_options=MODULE_OPTIONS)
+
+
+@functools.cache
+def _mv_kernel(block_type, x_type, y_type, transpose: bool):
+    """y_r = α Σ_k B_kᵀ? x_c(k) + β y_r over row r's blocks (for a transpose: over column r's, listed)."""
+
+    def mv(
+        offsets: wp.array[wp.int32],
+        blocks: wp.array[wp.int32],
+        other: wp.array[wp.int32],
+        values: wp.array[block_type],
+        x: wp.array[x_type],
+        alpha: float,
+        beta: float,
+        y_out: wp.array[y_type],
+    ):
+        r = wp.tid()
+        acc = y_type(0.0)
+        for k in range(offsets[r], offsets[r + 1]):
+            if wp.static(transpose):
+                acc += wp.transpose(values[blocks[k]]) * x[other[k]]
+            else:
+                acc += values[blocks[k]] * x[other[k]]
+        if beta == 0.0:
+            y_out[r] = alpha * acc
+        else:
+            y_out[r] = alpha * acc + beta * y_out[r]
+
+    name = f"vbd_multilevel_mv_{block_type._shape_[0]}{block_type._shape_[1]}_{int(transpose)}"
+    return wp.kernel(mv, name=name, module="unique", module_options=MODULE_OPTIONS)
+
+
+_VECTORS = {3: wp.vec3, 6: vec6}
+_BLOCKS = {(3, 3): wp.mat33, (3, 6): mat36, (6, 6): mat66}
+
+
+class _Bsr:
+    """A block matrix of fixed pattern: rows, cols (CSR order) on the host, values on the device."""
+
+    def __init__(self, shape: tuple[int, int], block: tuple[int, int], rows: np.ndarray, cols: np.ndarray, device):
+        order = np.lexsort((cols, rows))
+        self.rows, self.cols = rows[order].astype(np.int64), cols[order].astype(np.int64)
+        self.shape, self.block, self.device = shape, block, device
+        self.nnz = self.rows.size
+        self.dtype = _BLOCKS[block]
+        self.values = wp.zeros(self.nnz, dtype=self.dtype, device=device)
+        counts = np.bincount(self.rows, minlength=shape[0])
+        self.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self._d_offsets = wp.array(self.offsets.astype(np.int32), device=device)
+        self._d_blocks = wp.array(np.arange(self.nnz, dtype=np.int32), device=device)
+        self._d_cols = wp.array(self.cols.astype(np.int32), device=device)
+        t = np.lexsort((self.rows, self.cols))
+        t_counts = np.bincount(self.cols, minlength=shape[1])
+        self._t_offsets = wp.array(np.concatenate([[0], np.cumsum(t_counts)]).astype(np.int32), device=device)
+        self._t_blocks = wp.array(t.astype(np.int32), device=device)
+        self._t_rows = wp.array(self.rows[t].astype(np.int32), device=device)
+
+    def index(self) -> sp.csr_matrix:
+        """The pattern with data = block index + 1."""
+        return sp.csr_matrix(
+            (np.arange(1, self.nnz + 1, dtype=np.float64), (self.rows, self.cols)), shape=self.shape
+        )
+
+    def slots(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        return _slots(self.offsets, self.cols, rows, cols)
+
+    def mv(self, x: wp.array, y: wp.array, alpha: float = 1.0, beta: float = 0.0, transpose: bool = False) -> None:
+        """y = α B x + β y (Bᵀ with ``transpose``)."""
+        rows, cols = self.block
+        if transpose:
+            kernel = _mv_kernel(self.dtype, _VECTORS[rows], _VECTORS[cols], True)
+            inputs = [self._t_offsets, self._t_blocks, self._t_rows]
+            dim = self.shape[1]
+        else:
+            kernel = _mv_kernel(self.dtype, _VECTORS[cols], _VECTORS[rows], False)
+            inputs = [self._d_offsets, self._d_blocks, self._d_cols]
+            dim = self.shape[0]
+        wp.launch(kernel, dim=dim, inputs=[*inputs, self.values, x, alpha, beta], outputs=[y], device=self.device)
+
+
+class _Product:
+    """Z = Xᵀ? Y on fixed patterns: Z's pattern and, per block of Z, its (X block, Y block) pairs."""
+
+    def __init__(self, x: _Bsr, y: _Bsr, transpose_x: bool = False):
+        xi = x.index().T.tocsr() if transpose_x else x.index()
+        yi = y.index().tocsr()
+        # Every pair (X block (i, j), Y block (j, k)) → Z block (i, k).
+        xc = xi.tocsc()
+        ycounts = np.diff(yi.indptr)
+        x_rows = np.repeat(np.arange(xc.shape[1]), 0)  # placeholder for clarity
+        del x_rows
+        xcoo = xi.tocoo()
+        reps = ycounts[xcoo.col]
+        zi = np.repeat(xcoo.row, reps)
+        xb = np.repeat(xcoo.data.astype(np.int64) - 1, reps)
+        starts = yi.indptr[xcoo.col]
+        within = np.arange(reps.sum()) - np.repeat(np.cumsum(reps) - reps, reps)
+        pos = np.repeat(starts, reps) + within
+        zk = yi.indices[pos]
+        yb = yi.data[pos].astype(np.int64) - 1
+        del xc
+        shape = (xi.shape[0], yi.shape[1])
+        block = (x.block[1] if transpose_x else x.block[0], y.block[1])
+        key = zi.astype(np.int64) * shape[1] + zk
+        unique, inverse = np.unique(key, return_inverse=True)
+        self.z = _Bsr(shape, block, unique // shape[1], unique % shape[1], x.device)
+        order = np.argsort(inverse, kind="stable")
+        counts = np.bincount(inverse, minlength=unique.size)
+        dev = x.device
+        self.pair_offsets = wp.array(np.concatenate([[0], np.cumsum(counts)]).astype(np.int32), device=dev)
+        self.pair_x = wp.array(xb[order].astype(np.int32), device=dev)
+        self.pair_y = wp.array(yb[order].astype(np.int32), device=dev)
+        self.x, self.y = x, y
+        self.kernel = _product_kernel(x.dtype, y.dtype, self.z.dtype, transpose_x)
+
+    def run(self) -> None:
+        wp.launch(
+            self.kernel,
+            dim=self.z.nnz,
+            inputs=[self.pair_offsets, self.pair_x, self.pair_y, self.x.values, self.y.values],
+            outputs=[self.z.values],
+            device=self.x.device,
+        )
+
+
+# ---------------------------------------------------------------------------------------
 # Host: the hierarchy's structure, built once
 # ---------------------------------------------------------------------------------------
 
@@ -746,26 +897,13 @@ class _Level:
     """One coarse level ℓ ≥ 1: its operator Aₗ (6×6 blocks), smoother and prolongator to ℓ + 1."""
 
 
-def _csr_slots(indptr: np.ndarray, indices: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """Position of (row, col) in a CSR pattern with sorted columns per row (−1 where absent)."""
-    out = np.full(rows.shape, -1, dtype=np.int64)
-    for k in range(rows.size):
-        r, c = rows[k], cols[k]
-        lo, hi = indptr[r], indptr[r + 1]
-        j = lo + np.searchsorted(indices[lo:hi], c)
-        if j < hi and indices[j] == c:
-            out[k] = j
-    return out
-
-
 def _slots(offsets: np.ndarray, columns: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """Vectorized :func:`_csr_slots` (columns sorted within each row)."""
+    """Position of each (row, col) in a CSR pattern with sorted columns per row (−1 where absent)."""
     n = offsets.size - 1
     width = int(max(cols.max(initial=0), columns.max(initial=0))) + 1
     keys = np.repeat(np.arange(n, dtype=np.int64), np.diff(offsets)) * width + columns.astype(np.int64)
     query = rows.astype(np.int64) * width + cols.astype(np.int64)
-    pos = np.searchsorted(keys, query)
-    pos = np.minimum(pos, keys.size - 1)
+    pos = np.minimum(np.searchsorted(keys, query), max(keys.size - 1, 0))
     return np.where(keys[pos] == query, pos, -1)
 
 
@@ -823,116 +961,87 @@ class Multilevel:
 
         # ---- the fine Hessian H: pattern = diagonal + corner pairs of free corners
         rows, cols = [np.arange(n)], [np.arange(n)]
-        self._element_pairs = {}
+        pairs = {}
         for kind in self.kinds:
             if kind.name not in ("tets", "springs"):
                 continue
             ids = np.flatnonzero(active[kind.name])
             elem = topology.elements(kind.name)[ids]
             c = kind.corners
-            a_idx = np.repeat(np.arange(c), c)
-            b_idx = np.tile(np.arange(c), c)
-            r = elem[:, a_idx]
-            q = elem[:, b_idx]
+            r = elem[:, np.repeat(np.arange(c), c)]
+            q = elem[:, np.tile(np.arange(c), c)]
             ok = free[r] & free[q]
-            self._element_pairs[kind.name] = (ids, r, q, ok)
+            pairs[kind.name] = (ids, r, q, ok)
             rows.append(r[ok])
             cols.append(q[ok])
-        rows = np.concatenate(rows)
-        cols = np.concatenate(cols)
-        pattern = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
-        pattern.sum_duplicates()
-        pattern.sort_indices()
-        self.H = wps.bsr_from_triplets(
-            n,
-            n,
-            wp.array(np.repeat(np.arange(n), np.diff(pattern.indptr)).astype(np.int32), device=dev),
-            wp.array(pattern.indices.astype(np.int32), device=dev),
-            wp.array(np.tile(np.eye(3, dtype=np.float32), (pattern.nnz, 1, 1)), dtype=wp.mat33, device=dev),
-            prune_numerical_zeros=False,
-        )
-        h_off, h_col = self.H.offsets.numpy()[: n + 1], self.H.columns.numpy()[: self.H.nnz]
-        self.diag_slot = wp.array(_slots(h_off, h_col, np.arange(n), np.arange(n)).astype(np.int32), device=dev)
+        key = np.unique(np.concatenate(rows).astype(np.int64) * n + np.concatenate(cols))
+        self.H = _Bsr((n, n), (3, 3), key // n, key % n, dev)
+        self.diag_slot = wp.array(self.H.slots(np.arange(n), np.arange(n)).astype(np.int32), device=dev)
         self.element_slots = {}
-        for name, (ids, r, q, ok) in self._element_pairs.items():
-            s = np.full(r.shape, -1, dtype=np.int64)
-            s[ok] = _slots(h_off, h_col, r[ok], q[ok])
-            full = np.full((topology.elements(name).shape[0], s.shape[1]), -1, dtype=np.int32)
-            full[ids] = s
+        for name, (ids, r, q, ok) in pairs.items():
+            slot = np.full(r.shape, -1, dtype=np.int64)
+            slot[ok] = self.H.slots(r[ok], q[ok])
+            full = np.full((topology.elements(name).shape[0], slot.shape[1]), -1, dtype=np.int32)
+            full[ids] = slot
             self.element_slots[name] = wp.array(full, dtype=wp.int32, device=dev)
 
-        # ---- level 1: tentative P̃ (one block per aggregated vertex), W = H P̃, P (W's topology)
+        # ---- level 1: tentative P̃ (one block per aggregated vertex), W = H P̃, P (W's pattern)
         na = int(agg.max()) + 1
         members = np.flatnonzero(agg >= 0)
-        self.fine_rows = wp.array(members.astype(np.int32), device=dev)
-        self.fine_cols = wp.array(agg[members].astype(np.int32), device=dev)
+        self.tentative = _Bsr((n, na), (3, 6), members, agg[members], dev)
+        self.fine_rows = wp.array(self.tentative.rows.astype(np.int32), device=dev)
+        self.fine_cols = wp.array(self.tentative.cols.astype(np.int32), device=dev)
         order = np.argsort(agg[members], kind="stable")
         counts = np.bincount(agg[members], minlength=na)
         self.agg_offsets = wp.array(np.concatenate([[0], np.cumsum(counts)]).astype(np.int32), device=dev)
         self.agg_members = wp.array(members[order].astype(np.int32), device=dev)
         self.vertex_weight = wp.array(np.ones(n, np.float32), device=dev)
-        self.tentative = wps.bsr_from_triplets(
-            n, na, self.fine_rows, self.fine_cols,
-            wp.array(np.zeros((members.size, 3, 6), np.float32), dtype=mat36, device=dev),
-            prune_numerical_zeros=False,
-        )
         self.centroid = [wp.zeros(na, dtype=wp.vec3, device=dev)]
-        self._mm = {}
-        self.W = wps.bsr_mm(self.H, self.tentative, work_arrays=self._work("W"))
-        w_off = self.W.offsets.numpy()[: n + 1]
-        w_col = self.W.columns.numpy()[: self.W.nnz]
-        w_row = np.repeat(np.arange(n), np.diff(w_off))
-        self.W_row = wp.array(w_row.astype(np.int32), device=dev)
-        t_off = self.tentative.offsets.numpy()[: n + 1]
-        t_col = self.tentative.columns.numpy()[: self.tentative.nnz]
-        self.W_tentative_slot = wp.array(_slots(t_off, t_col, w_row, w_col).astype(np.int32), device=dev)
-        self.P = wps.bsr_copy(self.W)
-        self.PT = wps.bsr_zeros(na, n, mat63, device=dev)
-        wps.bsr_set_transpose(self.PT, self.P)
-        self.HP = wps.bsr_mm(self.H, self.P, work_arrays=self._work("HP"))
+        self.W = _Product(self.H, self.tentative)
+        W = self.W.z
+        self.W_row = wp.array(W.rows.astype(np.int32), device=dev)
+        self.W_tentative_slot = wp.array(self.tentative.slots(W.rows, W.cols).astype(np.int32), device=dev)
+        self.P = _Bsr((n, na), (3, 6), W.rows, W.cols, dev)  # W's pattern, in the same order
+        self.HP = _Product(self.H, self.P)
         self.inv_diag3 = wp.zeros(n, dtype=wp.mat33, device=dev)
 
         # ---- coarse levels ℓ = 1..L: A₁ = Pᵀ H P, Aₗ₊₁ = P̃ₗᵀ Aₗ P̃ₗ
         self.levels = []
-        A = wps.bsr_mm(self.PT, self.HP, work_arrays=self._work("A1"))
+        self.A1 = _Product(self.P, self.HP.z, transpose_x=True)
+        A = self.A1.z
         child_weight = counts.astype(np.float32)
         for li in range(len(aggs)):
             lv = _Level()
             lv.A = A
-            m = A.nrow
-            a_off, a_col = A.offsets.numpy()[: m + 1], A.columns.numpy()[: A.nnz]
-            lv.diag_slot = wp.array(_slots(a_off, a_col, np.arange(m), np.arange(m)).astype(np.int32), device=dev)
+            m = A.shape[0]
+            lv.count = m
+            lv.diag_slot = wp.array(A.slots(np.arange(m), np.arange(m)).astype(np.int32), device=dev)
             lv.inv_diag = wp.zeros(m, dtype=mat66, device=dev)
-            lv.b = wp.zeros(m, dtype=vec6, device=dev)
             lv.z = wp.zeros(m, dtype=vec6, device=dev)
+            lv.b = wp.zeros(m, dtype=vec6, device=dev)
             lv.r = wp.zeros(m, dtype=vec6, device=dev)
-            lv.buf = wp.zeros(m, dtype=vec6, device=dev)
             lv.weight = wp.array(child_weight, device=dev)  # fine vertices per node
             self.levels.append(lv)
             if li + 1 < len(aggs):
                 nxt = aggs[li + 1]
                 mc = int(nxt.max()) + 1
-                lv.rows = wp.array(np.arange(m, dtype=np.int32), device=dev)
-                lv.cols = wp.array(nxt.astype(np.int32), device=dev)
+                lv.P = _Bsr((m, mc), (6, 6), np.arange(m), nxt, dev)
+                lv.rows = wp.array(lv.P.rows.astype(np.int32), device=dev)
+                lv.cols = wp.array(lv.P.cols.astype(np.int32), device=dev)
                 order = np.argsort(nxt, kind="stable")
                 c_counts = np.bincount(nxt, minlength=mc)
                 lv.child_offsets = wp.array(np.concatenate([[0], np.cumsum(c_counts)]).astype(np.int32), device=dev)
                 lv.children = wp.array(order.astype(np.int32), device=dev)
-                lv.P = wps.bsr_from_triplets(
-                    m, mc, lv.rows, lv.cols, wp.array(np.zeros((m, 6, 6), np.float32), dtype=mat66, device=dev),
-                    prune_numerical_zeros=False,
-                )
-                lv.PT = wps.bsr_zeros(mc, m, mat66, device=dev)
-                wps.bsr_set_transpose(lv.PT, lv.P)
-                lv.AP = wps.bsr_mm(A, lv.P, work_arrays=self._work(f"AP{li}"))
-                A = wps.bsr_mm(lv.PT, lv.AP, work_arrays=self._work(f"A{li + 2}"))
+                lv.AP = _Product(A, lv.P)
+                lv.galerkin = _Product(lv.P, lv.AP.z, transpose_x=True)
+                A = lv.galerkin.z
                 self.centroid.append(wp.zeros(mc, dtype=wp.vec3, device=dev))
                 child_weight = np.bincount(nxt, weights=child_weight, minlength=mc).astype(np.float32)
 
         # ---- the coarsest level: dense per world
         last = self.levels[-1]
         worlds = node_world[-1]
-        m = last.A.nrow
+        m = last.count
         order = np.argsort(worlds, kind="stable")
         wids, size = np.unique(worlds, return_counts=True)
         start = np.concatenate([[0], np.cumsum(size)])
@@ -949,31 +1058,24 @@ class Multilevel:
         self.node_local = wp.array(local.astype(np.int32), device=dev)
         self.dense = wp.zeros(int((dofs.astype(np.int64) ** 2).sum()), dtype=wp.float64, device=dev)
         self.dense_scratch = wp.zeros(6 * m, dtype=wp.float64, device=dev)
-        a_off = last.A.offsets.numpy()[: m + 1]
-        self.coarsest_row = wp.array(np.repeat(np.arange(m), np.diff(a_off)).astype(np.int32), device=dev)
-        self.coarsest_col = wp.array(last.A.columns.numpy()[: last.A.nnz].astype(np.int32), device=dev)
+        self.coarsest_row = wp.array(last.A.rows.astype(np.int32), device=dev)
+        self.coarsest_col = wp.array(last.A.cols.astype(np.int32), device=dev)
 
         # ---- cycle buffers
         self.force = wp.zeros(n, dtype=wp.vec3, device=dev)
         self.direction = wp.zeros(n, dtype=wp.vec3, device=dev)
         self.x_trial = wp.zeros(n, dtype=wp.vec3, device=dev)
-        self.fine_buf = wp.zeros(n, dtype=wp.vec3, device=dev)
-        m1 = self.levels[0].A.nrow
+        m1 = self.levels[0].count
         self.cg = {name: wp.zeros(m1, dtype=vec6, device=dev) for name in ("x", "r", "z", "p", "ap")}
         self.rhs = wp.zeros(m1, dtype=vec6, device=dev)
         self.rhs_scratch = wp.zeros(m1, dtype=vec6, device=dev)
-        self.W_nnz = int(self.W.nnz)
-        self.coarsest_nnz = int(last.A.nnz)
+
         self.scalars = wp.zeros(_SCALARS, dtype=wp.float64, device=dev)
         self.trials = wp.zeros(LINE_SEARCH_TRIALS, dtype=wp.float64, device=dev)
         self.state = wp.zeros(1, dtype=wp.int32, device=dev)
         self.force_kernel = make_force_kernel(flags)
         self.trial_kernels = [make_trial_energy_kernel(i) for i in self.kind_indices]
         del x0
-
-    def _work(self, name: str) -> wps.bsr_mm_work_arrays:
-        self._mm[name] = wps.bsr_mm_work_arrays()
-        return self._mm[name]
 
     # ------------------------------------------------------------------ device: rebuild
 
@@ -1009,20 +1111,19 @@ class Multilevel:
             outputs=[self.tentative.values], device=dev,
         )
         wp.launch(invert_diagonal3, dim=self.n, inputs=[self.diag_slot, self.H.values], outputs=[self.inv_diag3], device=dev)
-        wps.bsr_mm(self.H, self.tentative, self.W, work_arrays=self._mm["W"], reuse_topology=True)
+        self.W.run()
         wp.launch(
-            smooth_prolongator, dim=self.W_nnz,
+            smooth_prolongator, dim=self.P.nnz,
             inputs=[
                 self.W_row, self.W_tentative_slot, model.particle_mass, model.particle_flags, in_contact,
-                SMOOTHING_OMEGA, self.inv_diag3, self.tentative.values, self.W.values,
+                SMOOTHING_OMEGA, self.inv_diag3, self.tentative.values, self.W.z.values,
             ],
             outputs=[self.P.values], device=dev,
         )
-        wps.bsr_set_transpose(self.PT, self.P, topology="masked")
-        wps.bsr_mm(self.H, self.P, self.HP, work_arrays=self._mm["HP"], reuse_topology=True)
-        wps.bsr_mm(self.PT, self.HP, self.levels[0].A, work_arrays=self._mm["A1"], reuse_topology=True)
+        self.HP.run()
+        self.A1.run()
         for li, lv in enumerate(self.levels):
-            wp.launch(invert_diagonal6, dim=lv.A.nrow, inputs=[lv.diag_slot, lv.A.values], outputs=[lv.inv_diag], device=dev)
+            wp.launch(invert_diagonal6, dim=lv.count, inputs=[lv.diag_slot, lv.A.values], outputs=[lv.inv_diag], device=dev)
             if li + 1 < len(self.levels):
                 wp.launch(
                     centroids, dim=self.centroid[li + 1].shape[0],
@@ -1030,16 +1131,15 @@ class Multilevel:
                     outputs=[self.centroid[li + 1]], device=dev,
                 )
                 wp.launch(
-                    tentative_coarse, dim=lv.A.nrow, inputs=[lv.rows, lv.cols, self.centroid[li], self.centroid[li + 1]],
+                    tentative_coarse, dim=lv.count, inputs=[lv.rows, lv.cols, self.centroid[li], self.centroid[li + 1]],
                     outputs=[lv.P.values], device=dev,
                 )
-                wps.bsr_set_transpose(lv.PT, lv.P, topology="masked")
-                wps.bsr_mm(lv.A, lv.P, lv.AP, work_arrays=self._mm[f"AP{li}"], reuse_topology=True)
-                wps.bsr_mm(lv.PT, lv.AP, self.levels[li + 1].A, work_arrays=self._mm[f"A{li + 2}"], reuse_topology=True)
+                lv.AP.run()
+                lv.galerkin.run()
         last = self.levels[-1]
         self.dense.zero_()
         wp.launch(
-            scatter_dense, dim=self.coarsest_nnz,
+            scatter_dense, dim=last.A.nnz,
             inputs=[
                 self.coarsest_row, self.coarsest_col, self.node_world, self.node_local, self.world_offset,
                 self.world_size, last.A.values,
@@ -1065,15 +1165,15 @@ class Multilevel:
             )
             return
         nxt = self.levels[li + 1]
-        wp.launch(jacobi, dim=lv.A.nrow, inputs=[lv.inv_diag, b, JACOBI_OMEGA], outputs=[z], device=dev)
+        wp.launch(jacobi, dim=lv.count, inputs=[lv.inv_diag, b, JACOBI_OMEGA], outputs=[z], device=dev)
         wp.copy(lv.r, b)
-        wps.bsr_mv(lv.A, z, lv.r, alpha=-1.0, beta=1.0, work_buffer=lv.buf)
-        wps.bsr_mv(lv.PT, lv.r, nxt.b, work_buffer=nxt.buf)
+        lv.A.mv(z, lv.r, alpha=-1.0, beta=1.0)
+        lv.P.mv(lv.r, nxt.b, transpose=True)
         self._vcycle(li + 1, nxt.b, nxt.z)
-        wps.bsr_mv(lv.P, nxt.z, z, alpha=1.0, beta=1.0, work_buffer=lv.buf)
+        lv.P.mv(nxt.z, z, alpha=1.0, beta=1.0)
         wp.copy(lv.r, b)
-        wps.bsr_mv(lv.A, z, lv.r, alpha=-1.0, beta=1.0, work_buffer=lv.buf)
-        wp.launch(jacobi_update, dim=lv.A.nrow, inputs=[lv.inv_diag, lv.r, JACOBI_OMEGA], outputs=[z], device=dev)
+        lv.A.mv(z, lv.r, alpha=-1.0, beta=1.0)
+        wp.launch(jacobi_update, dim=lv.count, inputs=[lv.inv_diag, lv.r, JACOBI_OMEGA], outputs=[z], device=dev)
 
     def _precondition(self, r: wp.array, z: wp.array) -> None:
         self._vcycle(0, r, z)
@@ -1082,7 +1182,7 @@ class Multilevel:
         """e ≈ A₁⁻¹ b: CG preconditioned by the V-cycle, LEVEL1_CG_ITERATIONS steps after the first."""
         dev, cg, s = self.device, self.cg, self.scalars
         A = self.levels[0].A
-        m = A.nrow
+        m = A.shape[0]
         cg["x"].zero_()
         wp.copy(cg["r"], b)
         self._precondition(cg["r"], cg["z"])
@@ -1093,7 +1193,7 @@ class Multilevel:
         wp.launch(dot6, dim=m, inputs=[cg["r"], cg["z"], _RZ, s], device=dev)
         wp.copy(cg["p"], cg["z"])
         for k in range(LEVEL1_CG_ITERATIONS + 1):
-            wps.bsr_mv(A, cg["p"], cg["ap"], work_buffer=self.levels[0].buf)
+            A.mv(cg["p"], cg["ap"])
             wp.launch(dot6, dim=m, inputs=[cg["p"], cg["ap"], _PAP, s], device=dev)
             wp.launch(cg_step, dim=m, inputs=[s, cg["p"], cg["ap"]], outputs=[cg["x"], cg["r"]], device=dev)
             if k == LEVEL1_CG_ITERATIONS:
@@ -1121,14 +1221,14 @@ class Multilevel:
         )
         lv = self.levels[0]
         b, ae = self.rhs, self.rhs_scratch
-        wps.bsr_mv(self.PT, self.force, b, work_buffer=lv.buf)
+        self.P.mv(self.force, b, transpose=True)
         e = self._level1_solve(b)
         # α₀ from the model: (Pᵀf)·e / eᵀ A₁ e
         self.scalars.zero_()
-        wp.launch(dot6, dim=lv.A.nrow, inputs=[b, e, _RE, self.scalars], device=dev)
-        wps.bsr_mv(lv.A, e, ae, work_buffer=lv.buf)
-        wp.launch(dot6, dim=lv.A.nrow, inputs=[e, ae, _EAE, self.scalars], device=dev)
-        wps.bsr_mv(self.P, e, self.direction, work_buffer=self.fine_buf)
+        wp.launch(dot6, dim=lv.count, inputs=[b, e, _RE, self.scalars], device=dev)
+        lv.A.mv(e, ae)
+        wp.launch(dot6, dim=lv.count, inputs=[e, ae, _EAE, self.scalars], device=dev)
+        self.P.mv(e, self.direction)
         wp.launch(begin_line_search, dim=1, inputs=[self.scalars, self.trials, self.state], device=dev)
         for trial in range(LINE_SEARCH_TRIALS):
             wp.launch(
