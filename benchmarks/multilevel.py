@@ -153,7 +153,9 @@ def main() -> None:
     args = parser.parse_args()
     configs = {name: CONFIGS[name] for name in args.configs.split(",")}
     caps = {
-        name: args.max_multilevel if c.get("multilevel") else (args.max_coarse if c.get("coarse_levels") else args.max_fine)
+        name: args.max_multilevel
+        if c.get("multilevel")
+        else (args.max_coarse if c.get("coarse_levels") else args.max_fine)
         for name, c in configs.items()
     }
     print(f"device: {wp.get_device(args.device).name}")

@@ -472,7 +472,8 @@ class VBDConfig:
             raise ValueError(f"VBDConfig.multilevel must be True or False, got {self.multilevel!r}")
         if self.multilevel and self.coarse_levels:
             raise ValueError(
-                "VBDConfig.multilevel and coarse_levels are two coarse corrections; set coarse_levels=0 with multilevel=True"
+                "VBDConfig.multilevel and coarse_levels are two coarse corrections: choose one "
+                "(coarse_levels=0 with multilevel=True)"
             )
         interval = self.coarse_interval
         if isinstance(interval, bool) or not isinstance(interval, int) or interval < 1:

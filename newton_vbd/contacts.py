@@ -328,8 +328,11 @@ class ContactStage:
                 cap = max(1, min(int(config.shape_contact_capacity), int(pairs.max())))
                 self._allocate_shape_slots(cap, full_surface=False)
         self.shape_overflow = wp.zeros(len(SHAPE_OVERFLOW_NAMES), dtype=wp.int32, device=device)
-        # Contacts per vertex, for the two that leave vertices in contact alone: Chebyshev, the coarse levels.
-        counted = self.active and (config.chebyshev_rho is not None or bool(config.coarse_levels))
+        # Contacts per vertex, for those that leave vertices in contact alone: Chebyshev, the coarse
+        # levels, the multilevel corrections.
+        counted = self.active and (
+            config.chebyshev_rho is not None or bool(config.coarse_levels) or bool(config.multilevel)
+        )
         self.vertex_contacts = wp.zeros(n if counted else 0, dtype=wp.int32, device=device)
         self._no_bodies_q = wp.zeros(0, dtype=wp.transform, device=device)
         self._no_bodies_qd = wp.zeros(0, dtype=wp.spatial_vector, device=device)

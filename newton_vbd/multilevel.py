@@ -42,7 +42,6 @@ The coarse operator holds the tets' and springs' Hessians; triangles and bending
 the fine sweeps only (their terms are in G, so the line search still sees them).
 """
 
-
 import functools
 
 import numpy as np
@@ -138,9 +137,7 @@ def _corner_m(Dm_inv: wp.mat33, a: int) -> wp.vec3:
 
 
 @wp.func
-def _add_mode(
-    H: wp.array[wp.mat33], slots: wp.array2d[wp.int32], e: int, Q: wp.mat33, weight: float, Dm_inv: wp.mat33
-):
+def _add_mode(H: wp.array[wp.mat33], slots: wp.array2d[wp.int32], e: int, Q: wp.mat33, weight: float, Dm_inv: wp.mat33):
     """H_ab += weight (Q m_a)(Q m_b)ᵀ over the element's corner pairs with a slot."""
     if weight <= 0.0:
         return
@@ -363,9 +360,7 @@ def tentative_coarse(
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def invert_diagonal3(
-    diag_slot: wp.array[wp.int32], h: wp.array[wp.mat33], inv_out: wp.array[wp.mat33]
-):
+def invert_diagonal3(diag_slot: wp.array[wp.int32], h: wp.array[wp.mat33], inv_out: wp.array[wp.mat33]):
     i = wp.tid()
     inv_out[i] = wp.inverse(h[diag_slot[i]])
 
@@ -611,7 +606,9 @@ def make_force_kernel(flags: ElementFlags):
         f_out[i] = f_el - (mass[i] / (dt * dt)) * (d[i] - target_displacement[i])
 
     return wp.kernel(
-        force, name=f"vbd_multilevel_force_{flags.describe().replace('+', '_')}", module="unique",
+        force,
+        name=f"vbd_multilevel_force_{flags.describe().replace('+', '_')}",
+        module="unique",
         module_options=MODULE_OPTIONS,
     )
 
@@ -804,9 +801,7 @@ class _Bsr:
 
     def index(self) -> sp.csr_matrix:
         """The pattern with data = block index + 1."""
-        return sp.csr_matrix(
-            (np.arange(1, self.nnz + 1, dtype=np.float64), (self.rows, self.cols)), shape=self.shape
-        )
+        return sp.csr_matrix((np.arange(1, self.nnz + 1, dtype=np.float64), (self.rows, self.cols)), shape=self.shape)
 
     def slots(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         return _slots(self.offsets, self.cols, rows, cols)
@@ -832,10 +827,7 @@ class _Product:
         xi = x.index().T.tocsr() if transpose_x else x.index()
         yi = y.index().tocsr()
         # Every pair (X block (i, j), Y block (j, k)) → Z block (i, k).
-        xc = xi.tocsc()
         ycounts = np.diff(yi.indptr)
-        x_rows = np.repeat(np.arange(xc.shape[1]), 0)  # placeholder for clarity
-        del x_rows
         xcoo = xi.tocoo()
         reps = ycounts[xcoo.col]
         zi = np.repeat(xcoo.row, reps)
@@ -845,7 +837,6 @@ class _Product:
         pos = np.repeat(starts, reps) + within
         zk = yi.indices[pos]
         yb = yi.data[pos].astype(np.int64) - 1
-        del xc
         shape = (xi.shape[0], yi.shape[1])
         block = (x.block[1] if transpose_x else x.block[0], y.block[1])
         key = zi.astype(np.int64) * shape[1] + zk
@@ -926,7 +917,6 @@ class Multilevel:
         self.flags = flags
         self.kinds = [k for k in scene_kinds(flags)]
         self.kind_indices = [next(i for i, k in enumerate(KINDS) if k is kind) for kind in self.kinds]
-        x0 = model.particle_q.numpy()
 
         # ---- level 1 aggregates of the free vertices, then aggregates of aggregates
         agg = _aggregates(graph, free)
@@ -1075,7 +1065,6 @@ class Multilevel:
         self.state = wp.zeros(1, dtype=wp.int32, device=dev)
         self.force_kernel = make_force_kernel(flags)
         self.trial_kernels = [make_trial_energy_kernel(i) for i in self.kind_indices]
-        del x0
 
     # ------------------------------------------------------------------ device: rebuild
 
@@ -1086,67 +1075,109 @@ class Multilevel:
         in_contact = system.contacts.vertex_contacts
         self.H.values.zero_()
         wp.launch(
-            assemble_diagonal, dim=self.n, inputs=[model.particle_mass, model.particle_flags, self.diag_slot, dt],
-            outputs=[self.H.values], device=dev,
+            assemble_diagonal,
+            dim=self.n,
+            inputs=[model.particle_mass, model.particle_flags, self.diag_slot, dt],
+            outputs=[self.H.values],
+            device=dev,
         )
         if "tets" in self.element_slots:
             tets = system.elements.tets
             wp.launch(
-                assemble_tets, dim=tets.indices.shape[0], inputs=[tets, self.element_slots["tets"], x, x_prev, dt],
-                outputs=[self.H.values], device=dev,
+                assemble_tets,
+                dim=tets.indices.shape[0],
+                inputs=[tets, self.element_slots["tets"], x, x_prev, dt],
+                outputs=[self.H.values],
+                device=dev,
             )
         if "springs" in self.element_slots:
             springs = system.elements.springs
             wp.launch(
-                assemble_springs, dim=springs.indices.shape[0],
-                inputs=[springs, self.element_slots["springs"], x, x_prev, dt], outputs=[self.H.values], device=dev,
+                assemble_springs,
+                dim=springs.indices.shape[0],
+                inputs=[springs, self.element_slots["springs"], x, x_prev, dt],
+                outputs=[self.H.values],
+                device=dev,
             )
         # P̃ at the iterate's centroids, then P = (I − ω D⁻¹ H) P̃
         wp.launch(
-            centroids, dim=self.centroid[0].shape[0],
-            inputs=[self.agg_offsets, self.agg_members, self.vertex_weight, x], outputs=[self.centroid[0]], device=dev,
+            centroids,
+            dim=self.centroid[0].shape[0],
+            inputs=[self.agg_offsets, self.agg_members, self.vertex_weight, x],
+            outputs=[self.centroid[0]],
+            device=dev,
         )
         wp.launch(
-            tentative_fine, dim=self.fine_rows.shape[0], inputs=[self.fine_rows, self.fine_cols, x, self.centroid[0]],
-            outputs=[self.tentative.values], device=dev,
+            tentative_fine,
+            dim=self.fine_rows.shape[0],
+            inputs=[self.fine_rows, self.fine_cols, x, self.centroid[0]],
+            outputs=[self.tentative.values],
+            device=dev,
         )
-        wp.launch(invert_diagonal3, dim=self.n, inputs=[self.diag_slot, self.H.values], outputs=[self.inv_diag3], device=dev)
+        wp.launch(
+            invert_diagonal3, dim=self.n, inputs=[self.diag_slot, self.H.values], outputs=[self.inv_diag3], device=dev
+        )
         self.W.run()
         wp.launch(
-            smooth_prolongator, dim=self.P.nnz,
+            smooth_prolongator,
+            dim=self.P.nnz,
             inputs=[
-                self.W_row, self.W_tentative_slot, model.particle_mass, model.particle_flags, in_contact,
-                SMOOTHING_OMEGA, self.inv_diag3, self.tentative.values, self.W.z.values,
+                self.W_row,
+                self.W_tentative_slot,
+                model.particle_mass,
+                model.particle_flags,
+                in_contact,
+                SMOOTHING_OMEGA,
+                self.inv_diag3,
+                self.tentative.values,
+                self.W.z.values,
             ],
-            outputs=[self.P.values], device=dev,
+            outputs=[self.P.values],
+            device=dev,
         )
         self.HP.run()
         self.A1.run()
         for li, lv in enumerate(self.levels):
-            wp.launch(invert_diagonal6, dim=lv.count, inputs=[lv.diag_slot, lv.A.values], outputs=[lv.inv_diag], device=dev)
+            wp.launch(
+                invert_diagonal6, dim=lv.count, inputs=[lv.diag_slot, lv.A.values], outputs=[lv.inv_diag], device=dev
+            )
             if li + 1 < len(self.levels):
                 wp.launch(
-                    centroids, dim=self.centroid[li + 1].shape[0],
+                    centroids,
+                    dim=self.centroid[li + 1].shape[0],
                     inputs=[lv.child_offsets, lv.children, lv.weight, self.centroid[li]],
-                    outputs=[self.centroid[li + 1]], device=dev,
+                    outputs=[self.centroid[li + 1]],
+                    device=dev,
                 )
                 wp.launch(
-                    tentative_coarse, dim=lv.count, inputs=[lv.rows, lv.cols, self.centroid[li], self.centroid[li + 1]],
-                    outputs=[lv.P.values], device=dev,
+                    tentative_coarse,
+                    dim=lv.count,
+                    inputs=[lv.rows, lv.cols, self.centroid[li], self.centroid[li + 1]],
+                    outputs=[lv.P.values],
+                    device=dev,
                 )
                 lv.AP.run()
                 lv.galerkin.run()
         last = self.levels[-1]
         self.dense.zero_()
         wp.launch(
-            scatter_dense, dim=last.A.nnz,
+            scatter_dense,
+            dim=last.A.nnz,
             inputs=[
-                self.coarsest_row, self.coarsest_col, self.node_world, self.node_local, self.world_offset,
-                self.world_size, last.A.values,
+                self.coarsest_row,
+                self.coarsest_col,
+                self.node_world,
+                self.node_local,
+                self.world_offset,
+                self.world_size,
+                last.A.values,
             ],
-            outputs=[self.dense], device=dev,
+            outputs=[self.dense],
+            device=dev,
         )
-        wp.launch(cholesky_worlds, dim=self.world_count, inputs=[self.world_offset, self.world_size, self.dense], device=dev)
+        wp.launch(
+            cholesky_worlds, dim=self.world_count, inputs=[self.world_offset, self.world_size, self.dense], device=dev
+        )
 
     # ------------------------------------------------------------------ device: cycle
 
@@ -1156,12 +1187,19 @@ class Multilevel:
         lv = self.levels[li]
         if li == len(self.levels) - 1:
             wp.launch(
-                cholesky_solve_worlds, dim=self.world_count,
+                cholesky_solve_worlds,
+                dim=self.world_count,
                 inputs=[
-                    self.world_offset, self.world_size, self.world_node_start, self.world_nodes, self.dense, b,
+                    self.world_offset,
+                    self.world_size,
+                    self.world_node_start,
+                    self.world_nodes,
+                    self.dense,
+                    b,
                     self.dense_scratch,
                 ],
-                outputs=[z], device=dev,
+                outputs=[z],
+                device=dev,
             )
             return
         nxt = self.levels[li + 1]
@@ -1212,12 +1250,21 @@ class Multilevel:
         x, x_prev = state_out.particle_q, state_in.particle_q
         in_contact = system.contacts.vertex_contacts
         wp.launch(
-            self.force_kernel, dim=self.n,
+            self.force_kernel,
+            dim=self.n,
             inputs=[
-                model.particle_mass, model.particle_flags, in_contact, system.elements, system._target_d, x, x_prev,
-                system._d, dt,
+                model.particle_mass,
+                model.particle_flags,
+                in_contact,
+                system.elements,
+                system._target_d,
+                x,
+                x_prev,
+                system._d,
+                dt,
             ],
-            outputs=[self.force], device=dev,
+            outputs=[self.force],
+            device=dev,
         )
         lv = self.levels[0]
         b, ae = self.rhs, self.rhs_scratch
@@ -1232,22 +1279,36 @@ class Multilevel:
         wp.launch(begin_line_search, dim=1, inputs=[self.scalars, self.trials, self.state], device=dev)
         for trial in range(LINE_SEARCH_TRIALS):
             wp.launch(
-                trial_positions, dim=self.n,
+                trial_positions,
+                dim=self.n,
                 inputs=[
-                    self.state, self.scalars, trial, model.particle_mass, system._target_d, x, system._d,
-                    self.direction, dt,
+                    self.state,
+                    self.scalars,
+                    trial,
+                    model.particle_mass,
+                    system._target_d,
+                    x,
+                    system._d,
+                    self.direction,
+                    dt,
                 ],
-                outputs=[self.x_trial, self.trials], device=dev,
+                outputs=[self.x_trial, self.trials],
+                device=dev,
             )
             for kind, kernel in zip(self.kinds, self.trial_kernels):
                 count = getattr(system.elements, kind.name).indices.shape[0]
                 wp.launch(
-                    kernel, dim=count,
-                    inputs=[self.state, trial, system.elements, x, self.x_trial, x_prev, dt], outputs=[self.trials],
+                    kernel,
+                    dim=count,
+                    inputs=[self.state, trial, system.elements, x, self.x_trial, x_prev, dt],
+                    outputs=[self.trials],
                     device=dev,
                 )
             wp.launch(judge_trial, dim=1, inputs=[trial, self.trials, self.state], device=dev)
         wp.launch(
-            apply_correction, dim=self.n, inputs=[self.state, self.scalars, self.direction, x_prev],
-            outputs=[x, system._d], device=dev,
+            apply_correction,
+            dim=self.n,
+            inputs=[self.state, self.scalars, self.direction, x_prev],
+            outputs=[x, system._d],
+            device=dev,
         )
