@@ -45,6 +45,7 @@ from newton_vbd.apps import scenes
 from newton_vbd.apps.files import write_atomic
 
 ITERATIONS = 10
+ALWAYS_LANES = tuple((kind, 1 << 30) for kind in newton_vbd.config.LANE_KINDS)  # lanes on every color
 CUBE_DT = 1.0 / 240.0  # [s] a soft cube at rest on the ground, 4 substeps of a 60 Hz frame
 SOLVERS = {
     "ours": dict(cls="newton_vbd"),
@@ -300,7 +301,7 @@ def main() -> None:
                 solvers=("ours", "newton"),
             )
     if "lanes" in parts:  # the lane rule checked on whole steps: colors of ~5k-17k vertices, forced either way
-        SOLVERS["ours_lanes32"] = dict(cls="newton_vbd", block_lanes=32, lane_vertices_per_sm=1 << 30)
+        SOLVERS["ours_lanes32"] = dict(cls="newton_vbd", block_lanes=32, lane_vertices_per_sm=ALWAYS_LANES)
         sweep = ("ours", "ours_serial", "ours_lanes32")
         cases = [
             ("tets+ground", lambda: cube_scene(21), 2),  # colors of ~5.3k vertices

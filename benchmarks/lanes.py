@@ -24,7 +24,7 @@ import time
 import newton
 import numpy as np
 import warp as wp
-from gpu_speed import build, cloth_scene, cube_scene  # the same scenes as the speed table (run from benchmarks/)
+from gpu_speed import ALWAYS_LANES, build, cloth_scene, cube_scene  # the speed table's scenes (run in benchmarks/)
 
 import newton_vbd
 from newton_vbd.apps import scenes
@@ -34,7 +34,7 @@ from newton_vbd.energies import KINDS
 ITERATIONS = 10
 REPEAT = 20  # launches of one color per captured graph
 VARIANTS = {"serial": dict(block_lanes=0)} | {
-    f"lanes{n}": dict(block_lanes=n, lane_vertices_per_sm=1 << 30) for n in (4, 8, 16, 32)
+    f"lanes{n}": dict(block_lanes=n, lane_vertices_per_sm=ALWAYS_LANES) for n in (4, 8, 16, 32)
 }
 
 

@@ -18,6 +18,9 @@ COARSE_INTERPOLATIONS = ("smoothed", "constant")
 MEMBRANE_MODELS = ("neo_hookean", "stvk")
 """Triangle energies of :attr:`VBDConfig.membrane` (:mod:`newton_vbd.energies`)."""
 
+LANE_KINDS = ("tets", "springs", "triangles", "bending")
+"""Element kinds ``VBDConfig.lane_vertices_per_sm`` keys its crossovers by."""
+
 TOLERANCE_MEASURES = ("residual", "loss")
 """Convergence measures of :attr:`VBDConfig.tolerance` (see :mod:`newton_vbd.convergence`)."""
 
@@ -377,15 +380,16 @@ class VBDConfig:
     on every color that takes lanes (tets, spring cloth, membrane cloth; 4 and 8 are 1.4-2.2×
     slower than 32 there)."""
 
-    lane_vertices_per_sm: int = 124
-    """Colors with at most this many vertices per streaming multiprocessor of the CUDA device use
-    the lane-parallel solve (``block_lanes``); larger ones fill the GPU with one thread per vertex.
-    Measured per color on an H100 (132 SMs; ``benchmarks/lanes.py``, ``benchmarks/RESULTS.md``,
-    "Issue 32: lanes by measurement"): one thread per vertex costs about 3 µs per incident element
-    corner at any color size up to where it fills the card (its floor: one thread walks the vertex's
-    elements in turn), 32 lanes about 0.18 ns per vertex and corner; the corners cancel, so the
-    crossover is a color size — 15,800 to 20,900 vertices there (membrane cloth, tets, spring cloth),
-    i.e. 120-158 per SM — and scales with the SMs that share the lanes' work."""
+    lane_vertices_per_sm: tuple[tuple[str, int], ...] = (("tets", 158), ("springs", 114), ("triangles", 98))
+    """The largest color, in vertices per streaming multiprocessor of the CUDA device, that takes the
+    lane-parallel solve (``block_lanes``); larger colors fill the GPU with one thread per vertex. By
+    element kind (``"tets"``, ``"springs"``, ``"triangles"``, ``"bending"``): the first entry whose
+    kind the scene has, else the last. Measured on an H100 (132 SMs; ``benchmarks/RESULTS.md``,
+    "Issue 32: lanes by measurement"): one thread per vertex has a latency floor of about 3 µs per
+    incident element corner, the lanes cost about 0.18 ns per vertex and corner, so the crossover
+    is a color size that scales with the SMs sharing the lanes' work, and a kind's own per-corner
+    costs move it: tets 20,900 vertices (158 per SM), spring cloth 13,200-17,500 (114), membrane
+    cloth with bending 11,700-14,200 (98), from whole steps with colors on either side."""
 
     # ---- rigid bodies (paper Sec. 6.2; see newton_vbd.rigid.system)
 
@@ -505,8 +509,23 @@ class VBDConfig:
         if isinstance(lanes, bool) or not isinstance(lanes, int) or lanes not in (0, 1, 2, 4, 8, 16, 32, 64):
             raise ValueError(f"VBDConfig.block_lanes must be 0 or a power of two <= 64, got {lanes!r}")
         per_sm = self.lane_vertices_per_sm
-        if isinstance(per_sm, bool) or not isinstance(per_sm, int) or per_sm < 0:
-            raise ValueError(f"VBDConfig.lane_vertices_per_sm must be an int >= 0, got {per_sm!r}")
+        if (
+            not isinstance(per_sm, tuple)
+            or not per_sm
+            or not all(
+                isinstance(e, tuple)
+                and len(e) == 2
+                and e[0] in LANE_KINDS
+                and isinstance(e[1], int)
+                and not isinstance(e[1], bool)
+                and e[1] >= 0
+                for e in per_sm
+            )
+        ):
+            raise ValueError(
+                "VBDConfig.lane_vertices_per_sm must be a non-empty tuple of (kind, vertices per SM >= 0) pairs, "
+                f"kind one of {LANE_KINDS}, got {per_sm!r}"
+            )
         self._validate_tolerance()
         self._validate_contacts()
 

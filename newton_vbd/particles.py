@@ -56,6 +56,13 @@ from .types import Adjacency, ElementFlags, Elements
 _SOFT_COUPLINGS = ("springs", "bending")  # what ModelBuilder.color() leaves out by default
 
 
+def lane_crossover(flags: ElementFlags, config: VBDConfig) -> int:
+    """Vertices per SM up to which a color takes the lanes: ``VBDConfig.lane_vertices_per_sm``'s entry
+    for the first kind the scene has, else its last."""
+    present = flags._asdict()
+    return next((v for kind, v in config.lane_vertices_per_sm if present[kind]), config.lane_vertices_per_sm[-1][1])
+
+
 class ParticleSystem:
     """Particles of ``model`` with their force elements and contacts, as one VBD system.
 
@@ -274,12 +281,12 @@ class ParticleSystem:
 
     def _lanes(self, color_size: int) -> int:
         """Lanes per vertex for a color of ``color_size`` vertices: 1 = the one-thread-per-vertex kernel.
-        Lanes while the color holds at most ``lane_vertices_per_sm`` vertices per SM of the device
-        (the crossover measured per color, ``VBDConfig.lane_vertices_per_sm``)."""
+        Lanes while the color holds at most the scene's crossover vertices per SM of the device
+        (``VBDConfig.lane_vertices_per_sm``: the entry of the first kind the scene has, else the last)."""
         cfg = self.config
         if not self.device.is_cuda or cfg.line_search or cfg.block_lanes < 2:
             return 1
-        return cfg.block_lanes if color_size <= cfg.lane_vertices_per_sm * self.device.sm_count else 1
+        return cfg.block_lanes if color_size <= lane_crossover(self.flags, cfg) * self.device.sm_count else 1
 
     def _solve_color(
         self, color: int, state_in: State, state_out: State, dt: float, row: int = 0, residual: bool = True

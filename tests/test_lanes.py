@@ -136,3 +136,20 @@ def test_lane_shares_sum_to_the_whole(case):
         assert data.shapes.count.numpy().sum() > 0, "the case must exercise shape contacts"
     if p.contact_flags.self_contact:
         assert data.surface.vt_count.numpy().sum() + data.surface.ee_count.numpy().sum() > 0, "and self-contacts"
+
+
+def test_lane_crossover_is_the_first_kind_the_scene_has():
+    """The lane rule's crossover (vertices per SM) by element kind, first match in the table's order,
+    else its last entry; a malformed table is refused naming the field."""
+    from newton_vbd.particles import lane_crossover
+    from newton_vbd.types import ElementFlags
+
+    config = newton_vbd.VBDConfig(lane_vertices_per_sm=(("tets", 3), ("springs", 2), ("triangles", 1)))
+    flags = dict(springs=False, triangles=False, bending=False, tets=False, membrane="")
+    assert lane_crossover(ElementFlags(**(flags | {"tets": True, "triangles": True})), config) == 3
+    assert lane_crossover(ElementFlags(**(flags | {"springs": True, "triangles": True})), config) == 2
+    assert lane_crossover(ElementFlags(**(flags | {"triangles": True, "bending": True})), config) == 1
+    assert lane_crossover(ElementFlags(**(flags | {"bending": True})), config) == 1  # none listed: the last
+    for bad in ((), (("tet", 3),), (("tets", -1),), (("tets", 1.5),), ("tets", 3)):
+        with pytest.raises(ValueError, match="lane_vertices_per_sm"):
+            newton_vbd.VBDConfig(lane_vertices_per_sm=bad)
