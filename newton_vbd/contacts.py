@@ -264,7 +264,7 @@ def shape_pairs(model) -> np.ndarray:
     return pairs
 
 
-def _can_allocate_in_capture(device) -> bool:
+def can_allocate_in_capture(device) -> bool:
     """Newton's rule for buffers grown during a graph capture (``newton._src.utils.
     is_graph_capture_allocation_enabled``): plain host allocation on the CPU, a captured
     stream-ordered allocation on CUDA with the memory pool on."""
@@ -367,7 +367,7 @@ class ContactStage:
         if shapes.feature.shape[0] or not full_surface_soft_contacts(contacts):
             return
         device = wp.get_device(self.device)
-        if device.is_capturing and not _can_allocate_in_capture(device):
+        if device.is_capturing and not can_allocate_in_capture(device):
             raise RuntimeError(
                 f"newton_vbd.SolverVBD holds {shapes.capacity} particle–shape contact slots per particle "
                 "(its particles' shape pairs), but these Contacts hold full-surface (edge and face) records, which "

@@ -128,6 +128,10 @@ class SolverVBD(SolverBase, CouplingInterface):
             if self.particles is None:
                 raise ValueError("VBDConfig.tolerance measures the particles' step; this model has none")
             self.adaptive = AdaptiveStep(model, cfg, self.particles, self._carried_state())
+        # A differentiable model's adjoint buffers now, so a first taped step inside a graph capture
+        # allocates only its record (newton_vbd.adjoint; a scene the adjoint does not support raises there).
+        if model.requires_grad and not self._adjoint_unsupported():
+            self._step_adjoint()
         # Newton's deprecated keywords and scene attributes warn as in Newton: last, once all is validated.
         for message in deprecated:
             warnings.warn(message, NewtonDeprecationWarning, stacklevel=2)
@@ -278,7 +282,9 @@ class SolverVBD(SolverBase, CouplingInterface):
 
         Inside a ``wp.Tape`` the step is differentiable (:mod:`newton_vbd.adjoint`): the forward runs
         unrecorded and the tape gets the implicit adjoint of the converged step; such a step copies
-        what its backward reads (host allocations: not for graph capture).
+        what its backward reads (allocations, which a graph capture takes on the CPU and on CUDA with
+        the memory pool), and forward and backward replay from one graph, as Newton's diffsim
+        examples capture them (:meth:`adjoint_stats` then reports the backward's solves).
         """
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt!r}")
@@ -307,24 +313,34 @@ class SolverVBD(SolverBase, CouplingInterface):
     def _step_adjoint(self) -> StepAdjoint:
         """The backward of a step recorded on a ``wp.Tape`` (built on first use; see :mod:`newton_vbd.adjoint`)."""
         if self.adjoint is None:
-            unsupported = [
-                (self.rigid is not None and self.rigid.solved_count > 0, "dynamic rigid bodies"),
-                (self.coupling is not None, "soft–rigid coupling"),
-                (bool(self.contact_flags and self.contact_flags.attachments), "particle–body attachments"),
-                (self.dat is not None, "VBDConfig.rigid_soft_dat"),
-                (self.config.max_substeps > 1, "VBDConfig.max_substeps > 1"),
-                (self.particles is None, "a model without particles"),
-                (self.config.external_rigid_bodies, "VBDConfig.external_rigid_bodies"),
-            ]
-            named = [what for bad, what in unsupported if bad]
+            named = self._adjoint_unsupported()
             if named:
                 raise NotImplementedError(
                     f"gradients through SolverVBD.step (a step inside wp.Tape) support particles with elements and "
                     f"contacts against kinematic or static shapes; this solver has {', '.join(named)}. Record the "
                     "step outside the tape, or remove these"
                 )
+            if wp.get_device(self.model.device).is_capturing:
+                raise RuntimeError(
+                    "the first SolverVBD.step inside wp.Tape builds the adjoint's buffers, and a graph capture would "
+                    "defer their initialization to its launch; finalize the model with requires_grad=True (the "
+                    "solver then builds them at construction), or record one taped step before capturing"
+                )
             self.adjoint = StepAdjoint(self.particles, self.config, self.rigid)
         return self.adjoint
+
+    def _adjoint_unsupported(self) -> list[str]:
+        """What this solver has that a taped step does not differentiate (empty: gradients work)."""
+        unsupported = [
+            (self.rigid is not None and self.rigid.solved_count > 0, "dynamic rigid bodies"),
+            (self.coupling is not None, "soft–rigid coupling"),
+            (bool(self.contact_flags and self.contact_flags.attachments), "particle–body attachments"),
+            (self.dat is not None, "VBDConfig.rigid_soft_dat"),
+            (self.config.max_substeps > 1, "VBDConfig.max_substeps > 1"),
+            (self.particles is None, "a model without particles"),
+            (self.config.external_rigid_bodies, "VBDConfig.external_rigid_bodies"),
+        ]
+        return [what for bad, what in unsupported if bad]
 
     def _solve(self, state_in: State, state_out: State, control, contacts, dt: float, observables=None) -> None:
         """One implicit-Euler step of size ``dt``: initialize, the sweeps, finalize."""
@@ -577,6 +593,20 @@ class SolverVBD(SolverBase, CouplingInterface):
         if self.adaptive is None:
             raise RuntimeError("solve_stats() counts tolerance-driven steps; set VBDConfig.tolerance")
         return self.adaptive.stats(reset)
+
+    def adjoint_stats(self, reset: bool = False) -> dict[str, float]:
+        """What the backward steps of taped steps did, counted on the device
+        (:attr:`newton_vbd.adjoint.StepAdjoint.stats`): ``steps``, ``iterations``,
+        ``max_relative_residual``, ``unconverged`` and ``diverged``. Outside a graph capture a
+        diverged solve raises and one cut short warns at once; a captured backward reports only
+        here, so read it after replaying one. Reading synchronizes with the device.
+        """
+        if self.adjoint is None:
+            raise RuntimeError("adjoint_stats() counts the backward of steps taken inside wp.Tape; none was")
+        stats = self.adjoint.stats
+        if reset:
+            self.adjoint.reset_stats()
+        return stats
 
     # ---------------------------------------------------------------- reset
 

@@ -155,3 +155,111 @@ def test_exact_blocks_precondition_the_same_gradient():
     assert its < its_off
     # Both solves stop at ‖r‖ ≤ 1e-7 ‖b‖, so λ may differ by up to κ·1e-7 (κ ≈ 6e3 for this cloth).
     np.testing.assert_allclose(g, g_off, rtol=0.0, atol=1e-4 * np.abs(g_off).max())
+
+
+# ------------------------------------------------------------------ a captured backward (issue 31 item 5)
+
+
+def _ball_model():
+    """One particle 5 cm above the ground plane, falling onto it: shape contacts, so BiCGSTAB."""
+    builder = newton.ModelBuilder()
+    builder.add_particle(pos=wp.vec3(0.0, 0.0, 0.05), vel=wp.vec3(0.3, 0.0, -2.0), mass=1.0, radius=0.01)
+    builder.add_ground_plane()
+    model = builder.finalize(device="cpu", requires_grad=True)
+    model.soft_contact_ke, model.soft_contact_mu = 1.0e4, 0.5
+    return model
+
+
+def _rollout(model, solver, contacts, steps, record):
+    """``steps`` taped steps and the loss from the model's state; ``record(body)`` runs ``body`` directly
+    or inside a graph capture and returns the graph (or ``None``). The states, the loss and the graph."""
+    states = [model.state(requires_grad=True) for _ in range(steps + 1)]
+    loss = wp.zeros(1, dtype=float, requires_grad=True, device="cpu")
+
+    def forward_backward():
+        loss.zero_()
+        solver.reset(states[0], flags=0)  # each replay from a fresh initial-guess history, as the direct run
+        tape = wp.Tape()
+        with tape:
+            for k in range(steps):
+                solver.step(states[k], states[k + 1], None, contacts, DT)
+            wp.launch(_sum_z, dim=model.particle_count, inputs=[states[-1].particle_q], outputs=[loss])
+        tape.backward(loss)
+        return tape
+
+    return states, loss, record(forward_backward)
+
+
+def _direct(body):
+    body()
+
+
+def _captured(body):
+    with wp.ScopedCapture(device="cpu") as capture:
+        _captured.tape = body()
+    return capture.graph
+
+
+@pytest.mark.parametrize("scene", ["cloth", "ball"])
+def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
+    """Newton's diffsim pattern: a taped rollout and its backward captured as one CPU graph, replayed
+    with capture_launch (twice, tape.zero() between), give the direct run's gradients bit for bit (the
+    solves iterate on a device flag: same kernels, same order). CG on the cloth, BiCGSTAB on the ball."""
+    steps = 3
+    runs = []
+    for record in (_direct, _captured):
+        model = _cloth_model() if scene == "cloth" else _ball_model()
+        contacts = None
+        if scene == "ball":
+            pipeline = newton.CollisionPipeline(model, soft_contact_gap=0.1)
+            contacts = pipeline.contacts()
+            pipeline.collide(model.state(), contacts)
+        solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(iterations=50))
+        assert solver.adjoint is not None  # built at construction for a requires_grad model
+        assert type(solver.adjoint.cg).__name__ == ("BlockCG" if scene == "cloth" else "BlockBiCGSTAB")
+        states, loss, graph = _rollout(model, solver, contacts, steps, record)
+        grads = []
+        for _ in range(1 if graph is None else 2):
+            if graph is not None:
+                _captured.tape.zero()  # the backward adds into the grads, as Newton's examples zero them
+                wp.capture_launch(graph)
+            grads.append((loss.numpy().copy(), states[0].particle_qd.grad.numpy().copy()))
+        runs.append((grads, solver.adjoint_stats()))
+    (direct, direct_stats), (replayed, replay_stats) = runs
+    assert np.abs(direct[0][1]).max() > 0.0
+    for loss_value, grad in replayed:
+        np.testing.assert_array_equal(loss_value, direct[0][0])
+        np.testing.assert_array_equal(grad, direct[0][1])
+    # The device counters saw every solve: the direct run's 3 and the two replays' 6, none failed.
+    assert (direct_stats["steps"], replay_stats["steps"]) == (steps, 2 * steps)
+    assert replay_stats["iterations"] == 2 * direct_stats["iterations"]
+    assert replay_stats["unconverged"] == replay_stats["diverged"] == 0
+
+
+def test_first_taped_step_inside_a_capture_says_what_to_do():
+    """A model finalized without requires_grad has no adjoint until its first taped step; inside a
+    capture that step refuses (its buffers' zeroing would wait for the graph's launch)."""
+    builder = newton.ModelBuilder()
+    builder.add_particle(pos=wp.vec3(0.0, 0.0, 1.0), vel=wp.vec3(0.0), mass=1.0)
+    model = builder.finalize(device="cpu")
+    solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(iterations=2))
+    assert solver.adjoint is None
+    with pytest.raises(RuntimeError, match="requires_grad=True"), wp.ScopedCapture(device="cpu"):
+        _rollout(model, solver, None, 1, _direct)
+
+
+def test_captured_solve_cut_short_is_counted_not_warned():
+    """Inside a capture the host cannot read the residual: a solve that stops at its budget warns
+    nothing at capture time and is counted in adjoint_stats() at each replay."""
+    model = _beam_model()
+    solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(iterations=50, adjoint_max_iterations=2))
+    import warnings  # noqa: PLC0415
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _, _, graph = _rollout(model, solver, None, 1, _captured)
+    assert solver.adjoint_stats()["steps"] == 0
+    wp.capture_launch(graph)
+    stats = solver.adjoint_stats(reset=True)
+    assert (stats["steps"], stats["iterations"], stats["unconverged"]) == (1, 2, 1)
+    assert solver.adjoint_stats()["steps"] == 0

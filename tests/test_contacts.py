@@ -1011,7 +1011,7 @@ def test_full_surface_growth_is_refused_where_a_capture_cannot_allocate(monkeypa
     pipeline, contacts = _bar_pipeline(model, True)
     s0, s1 = model.state(), model.state()
     pipeline.collide(s0, contacts)
-    monkeypatch.setattr(stage_module, "_can_allocate_in_capture", lambda device: False)
+    monkeypatch.setattr(stage_module, "can_allocate_in_capture", lambda device: False)
     with pytest.raises(RuntimeError, match="before capturing"), wp.ScopedCapture(device="cpu"):
         solver.step(s0, s1, None, contacts, SURFACE_DT)
     solver.step(s0, s1, None, contacts, SURFACE_DT)  # outside a capture it grows

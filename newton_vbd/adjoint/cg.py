@@ -2,20 +2,44 @@
 
 H is applied matrix-free (``apply``: the residual kernel's adjoint, :mod:`.residual`); the
 preconditioner is :class:`BlockJacobi`, the inverse of each vertex's 3×3 block of the block
-solve. Fixed particles are not unknowns: their rows of b, λ and every direction are zero. CG's
-scalars (ρ = rᵀz, pᵀHp) are float64 atomics on the device and its step lengths are read there
-too, so an iteration launches kernels only; the host reads ‖r‖² every ``check_every`` iterations.
+solve. Fixed particles are not unknowns: their rows of b, λ and every direction are zero.
+
+Everything is decided on the device, so a solve is graph-capturable (``wp.ScopedCapture`` on CUDA
+and the CPU) and reads nothing on the host: the scalars (ρ = rᵀz, pᵀHp, ‖r‖², …) are float64
+atomics in a device array, the step lengths are read there by the kernels that use them, and the
+iteration loop is ``wp.capture_while`` on a device flag that a one-thread kernel clears once
+‖r‖² ≤ tolerance² ‖b‖², ‖r‖² is not finite, a breakdown (BiCGSTAB) or ``max_iterations``.
+Each kernel of an iteration returns at once while the flag is clear, so the loop body may hold
+several iterations (``check_every``) and the solve still stops at the first converged one: the
+budget is exact and the result does not depend on the body's length. Uncaptured, the flag is
+read after each body (directly on the CPU, so one iteration a body there; a synchronizing copy on
+CUDA, so ``check_every`` iterations a body); inside a capture a body is one iteration (the
+conditional node costs no synchronization). ``result`` holds the iterations and the final
+relative residual ‖b − Hλ‖/‖b‖ (the recurrence's) of the last solve, on the device.
 """
 
-import numpy as np
+import math
+
 import warp as wp
 
 from ..types import MODULE_OPTIONS, is_free
 
-# Slots of the scalar array: ρ = rᵀz (this and the previous iteration), pᵀHp, ‖r‖².
+# Slots of the CG scalar array: ρ = rᵀz (this and the previous iteration), pᵀHp, ‖r‖², ‖b‖².
 RHO, RHO_PREV, PHP, RR, BB = range(5)
+# Slots of a solve's ``result`` array (float64): iterations and the final relative residual.
+ITERATIONS, RELATIVE_RESIDUAL = range(2)
+
+UNCAPTURED_CUDA_CHECK_EVERY = 8
+"""Iterations between the host's reads of the loop flag on CUDA without a graph (each read
+synchronizes; on the CPU the flag is read in place after every iteration)."""
 
 wp.set_module_options(MODULE_OPTIONS)
+
+
+def body_iterations(device, check_every: int) -> int:
+    """Iterations per ``wp.capture_while`` body: 1 on the CPU and inside a capture, else ``check_every``."""
+    device = wp.get_device(device)
+    return 1 if device.is_cpu or device.is_capturing else max(1, int(check_every))
 
 
 @wp.kernel
@@ -37,18 +61,147 @@ def _free_rows(
     mass: wp.array[float],
     particle_flags: wp.array[wp.int32],
     b: wp.array[wp.vec3],
+    slot: int,
     # Out:
     r_out: wp.array[wp.vec3],
     scalars: wp.array[wp.float64],
 ):
-    """r = b on free rows (0 on fixed ones) and ‖r‖² into RR and BB."""
+    """r = b on free rows (0 on fixed ones) and ‖r‖² into ``slot``."""
     i = wp.tid()
     r = wp.vec3(0.0)
     if is_free(i, mass, particle_flags):
         r = b[i]
     r_out[i] = r
-    wp.atomic_add(scalars, RR, wp.float64(wp.dot(r, r)))
-    wp.atomic_add(scalars, BB, wp.float64(wp.dot(r, r)))
+    wp.atomic_add(scalars, slot, wp.float64(wp.dot(r, r)))
+
+
+@wp.kernel
+def _dot_free(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    a: wp.array[wp.vec3],
+    b: wp.array[wp.vec3],
+    slot: int,
+    active: wp.array[wp.int32],
+    scalars: wp.array[wp.float64],
+):
+    """scalars[slot] += aᵀb over the free rows (nothing once the solve has stopped)."""
+    if active[0] == 0:
+        return
+    i = wp.tid()
+    if is_free(i, mass, particle_flags):
+        wp.atomic_add(scalars, slot, wp.float64(wp.dot(a[i], b[i])))
+
+
+@wp.kernel
+def _start(
+    scalars: wp.array[wp.float64],
+    bb_slot: int,
+    # Out:
+    active_out: wp.array[wp.int32],
+    count_out: wp.array[wp.int32],
+):
+    """Iterate unless b = 0 (λ = 0 is exact) or ‖b‖² is not finite (λ stays 0; the result is NaN)."""
+    bb = scalars[bb_slot]
+    count_out[0] = 0
+    active_out[0] = 0
+    if bb > wp.float64(0.0) and wp.isfinite(bb):
+        active_out[0] = 1
+
+
+@wp.kernel
+def _finish(
+    scalars: wp.array[wp.float64],
+    rr_slot: int,
+    bb_slot: int,
+    count: wp.array[wp.int32],
+    result_out: wp.array[wp.float64],
+):
+    """The solve's iterations and relative residual √(‖r‖²/‖b‖²) (0 for b = 0, NaN if not finite)."""
+    bb = scalars[bb_slot]
+    rel = wp.float64(0.0)
+    if bb != wp.float64(0.0):
+        rel = wp.sqrt(scalars[rr_slot] / bb)
+        if not wp.isfinite(rel):
+            rel = wp.float64(math.nan)
+    result_out[ITERATIONS] = wp.float64(count[0])
+    result_out[RELATIVE_RESIDUAL] = rel
+
+
+# ---------------------------------------------------------------- CG
+
+
+@wp.kernel
+def _cg_begin_iteration(active: wp.array[wp.int32], scalars: wp.array[wp.float64]):
+    """Before an iteration: ρ becomes the previous ρ; pᵀHp, ρ and ‖r‖² are summed anew."""
+    if active[0] == 0:
+        return
+    scalars[RHO_PREV] = scalars[RHO]
+    scalars[PHP] = wp.float64(0.0)
+    scalars[RHO] = wp.float64(0.0)
+    scalars[RR] = wp.float64(0.0)
+
+
+@wp.kernel
+def _cg_step(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    p: wp.array[wp.vec3],
+    hp: wp.array[wp.vec3],
+    active: wp.array[wp.int32],
+    scalars: wp.array[wp.float64],
+    # In/out:
+    lam: wp.array[wp.vec3],
+    r: wp.array[wp.vec3],
+):
+    """α = ρ/pᵀHp: λ += α p, r −= α Hp (free rows); ‖r‖²."""
+    if active[0] == 0:
+        return
+    i = wp.tid()
+    if not is_free(i, mass, particle_flags):
+        return
+    php = scalars[PHP]
+    alpha = float(0.0)
+    if php > wp.float64(0.0):
+        alpha = float(scalars[RHO_PREV] / php)
+    lam[i] = lam[i] + alpha * p[i]
+    ri = r[i] - alpha * hp[i]
+    r[i] = ri
+    wp.atomic_add(scalars, RR, wp.float64(wp.dot(ri, ri)))
+
+
+@wp.kernel
+def _check_stop(
+    scalars: wp.array[wp.float64],
+    rr_slot: int,
+    bb_slot: int,
+    tolerance_sq: wp.float64,
+    max_iterations: int,
+    # In/out:
+    active: wp.array[wp.int32],
+    count: wp.array[wp.int32],
+):
+    """After an iteration: count it; stop at ‖r‖² ≤ tol² ‖b‖², a non-finite ‖r‖², or the budget."""
+    if active[0] == 0:
+        return
+    count[0] = count[0] + 1
+    rr = scalars[rr_slot]
+    if rr <= tolerance_sq * scalars[bb_slot] or not wp.isfinite(rr) or count[0] >= max_iterations:
+        active[0] = 0
+
+
+@wp.kernel
+def _cg_next_direction(
+    z: wp.array[wp.vec3], active: wp.array[wp.int32], scalars: wp.array[wp.float64], first: int, p: wp.array[wp.vec3]
+):
+    """p = z + β p, β = ρ_new/ρ_old (p = z on the first iteration)."""
+    if active[0] == 0:
+        return
+    i = wp.tid()
+    beta = float(0.0)
+    if first == 0 and scalars[RHO_PREV] > wp.float64(0.0):
+        beta = float(scalars[RHO] / scalars[RHO_PREV])
+    p[i] = z[i] + beta * p[i]
 
 
 @wp.kernel
@@ -66,64 +219,6 @@ def block_jacobi(
         out[i] = inv_block[i] * a[i]
     else:
         out[i] = wp.vec3(0.0)
-
-
-@wp.kernel
-def _dot_free(
-    mass: wp.array[float],
-    particle_flags: wp.array[wp.int32],
-    a: wp.array[wp.vec3],
-    b: wp.array[wp.vec3],
-    slot: int,
-    scalars: wp.array[wp.float64],
-):
-    i = wp.tid()
-    if is_free(i, mass, particle_flags):
-        wp.atomic_add(scalars, slot, wp.float64(wp.dot(a[i], b[i])))
-
-
-@wp.kernel
-def _begin_iteration(scalars: wp.array[wp.float64]):
-    """Before an iteration: ρ becomes the previous ρ; pᵀHp, ρ and ‖r‖² are summed anew."""
-    scalars[RHO_PREV] = scalars[RHO]
-    scalars[PHP] = wp.float64(0.0)
-    scalars[RHO] = wp.float64(0.0)
-    scalars[RR] = wp.float64(0.0)
-
-
-@wp.kernel
-def _step(
-    mass: wp.array[float],
-    particle_flags: wp.array[wp.int32],
-    p: wp.array[wp.vec3],
-    hp: wp.array[wp.vec3],
-    scalars: wp.array[wp.float64],
-    # In/out:
-    lam: wp.array[wp.vec3],
-    r: wp.array[wp.vec3],
-):
-    """α = ρ/pᵀHp: λ += α p, r −= α Hp (free rows); ‖r‖²."""
-    i = wp.tid()
-    if not is_free(i, mass, particle_flags):
-        return
-    php = scalars[PHP]
-    alpha = float(0.0)
-    if php > wp.float64(0.0):
-        alpha = float(scalars[RHO_PREV] / php)
-    lam[i] = lam[i] + alpha * p[i]
-    ri = r[i] - alpha * hp[i]
-    r[i] = ri
-    wp.atomic_add(scalars, RR, wp.float64(wp.dot(ri, ri)))
-
-
-@wp.kernel
-def next_direction(z: wp.array[wp.vec3], scalars: wp.array[wp.float64], first: int, p: wp.array[wp.vec3]):
-    """p = z + β p, β = ρ_new/ρ_old (p = z on the first iteration)."""
-    i = wp.tid()
-    beta = float(0.0)
-    if first == 0 and scalars[RHO_PREV] > wp.float64(0.0):
-        beta = float(scalars[RHO] / scalars[RHO_PREV])
-    p[i] = z[i] + beta * p[i]
 
 
 class BlockJacobi:
@@ -228,22 +323,68 @@ class ExactBlockJacobi(BlockJacobi):
         )
 
 
-class BlockCG:
+class _DeviceLoop:
+    """The device flag, counter and result of one Krylov solve, and its ``wp.capture_while`` loop."""
+
+    def __init__(self, count: int, device, scalars: int):
+        self.count = count
+        self.device = device
+        self.scalars = wp.zeros(scalars, dtype=wp.float64, device=device)
+        self.active = wp.zeros(1, dtype=wp.int32, device=device)
+        """1 while the solve iterates (the loop's condition)."""
+        self.counter = wp.zeros(1, dtype=wp.int32, device=device)
+        self.result = wp.zeros(2, dtype=wp.float64, device=device)
+        """Iterations and final relative residual of the last solve (:data:`ITERATIONS`, :data:`RELATIVE_RESIDUAL`)."""
+
+    def _loop(self, iteration, check_every: int) -> None:
+        """``iteration()`` until the device flag clears, ``check_every`` of them per loop body (see the module)."""
+        per_body = body_iterations(self.device, check_every)
+
+        def body():
+            for _ in range(per_body):
+                iteration()
+
+        wp.capture_while(self.active, body)
+
+    def _stop_check(self, rr_slot: int, bb_slot: int, tolerance: float, max_iterations: int) -> None:
+        wp.launch(
+            _check_stop,
+            dim=1,
+            inputs=[self.scalars, rr_slot, bb_slot, wp.float64(tolerance * tolerance), int(max_iterations)],
+            outputs=[self.active, self.counter],
+            device=self.device,
+        )
+
+    def _write_result(self, rr_slot: int, bb_slot: int) -> None:
+        wp.launch(
+            _finish,
+            dim=1,
+            inputs=[self.scalars, rr_slot, bb_slot, self.counter],
+            outputs=[self.result],
+            device=self.device,
+        )
+
+    @property
+    def iterations(self) -> int:
+        """Iterations of the last solve (reads the device)."""
+        return int(self.result.numpy()[ITERATIONS])
+
+    @property
+    def relative_residual(self) -> float:
+        """‖b − Hλ‖/‖b‖ of the last solve, the recurrence's (reads the device; NaN if it diverged)."""
+        return float(self.result.numpy()[RELATIVE_RESIDUAL])
+
+
+class BlockCG(_DeviceLoop):
     """Buffers of one preconditioned CG solve of ``count`` vertices on ``device``."""
 
     def __init__(self, count: int, device):
-        self.count = count
-        self.device = device
+        super().__init__(count, device, scalars=5)
         self.lam = wp.zeros(count, dtype=wp.vec3, device=device)
         self.r = wp.zeros(count, dtype=wp.vec3, device=device)
         self.z = wp.zeros(count, dtype=wp.vec3, device=device)
         self.p = wp.zeros(count, dtype=wp.vec3, device=device)
         self.hp = wp.zeros(count, dtype=wp.vec3, device=device)
-        self.scalars = wp.zeros(5, dtype=wp.float64, device=device)
-        self.iterations = 0
-        """Iterations of the last solve."""
-        self.relative_residual = 0.0
-        """‖b − Hλ‖/‖b‖ of the last solve (the recurrence's residual)."""
 
     def solve(
         self,
@@ -254,48 +395,205 @@ class BlockCG:
         particle_flags,
         tolerance: float,
         max_iterations: int,
-        check_every: int = 8,
+        check_every: int = UNCAPTURED_CUDA_CHECK_EVERY,
     ):
         """λ with ‖b − Hλ‖ ≤ tolerance ‖b‖ (or after ``max_iterations``); ``apply(p, hp)`` writes H p
-        into hp, ``preconditioner`` (set up) applies M⁻¹. Returns :attr:`lam`."""
+        into hp, ``preconditioner`` (set up) applies M⁻¹. Returns :attr:`lam`; launches only."""
         n, dev = self.count, self.device
         self.scalars.zero_()
         self.lam.zero_()
         self.p.zero_()
-        wp.launch(_free_rows, dim=n, inputs=[mass, particle_flags, b], outputs=[self.r, self.scalars], device=dev)
-        bb = float(self.scalars.numpy()[BB])
-        self.iterations, self.relative_residual = 0, 0.0
-        if bb == 0.0:
-            return self.lam
-        target = tolerance * tolerance * bb
+        wp.launch(_free_rows, dim=n, inputs=[mass, particle_flags, b, BB], outputs=[self.r, self.scalars], device=dev)
+        wp.copy(self.scalars, self.scalars, dest_offset=RR, src_offset=BB, count=1)
+        wp.launch(_start, dim=1, inputs=[self.scalars, BB], outputs=[self.active, self.counter], device=dev)
         preconditioner.apply(self.r, self.z, mass, particle_flags)
-        wp.launch(_dot_free, dim=n, inputs=[mass, particle_flags, self.r, self.z, RHO, self.scalars], device=dev)
-        wp.launch(next_direction, dim=n, inputs=[self.z, self.scalars, 1], outputs=[self.p], device=dev)
-        rr = bb
-        for k in range(1, max_iterations + 1):
+        self._dot(mass, particle_flags, self.r, self.z, RHO)
+        wp.launch(
+            _cg_next_direction, dim=n, inputs=[self.z, self.active, self.scalars, 1], outputs=[self.p], device=dev
+        )
+
+        def iteration():
             apply(self.p, self.hp)
-            wp.launch(_begin_iteration, dim=1, inputs=[self.scalars], device=dev)
-            wp.launch(_dot_free, dim=n, inputs=[mass, particle_flags, self.p, self.hp, PHP, self.scalars], device=dev)
+            wp.launch(_cg_begin_iteration, dim=1, inputs=[self.active, self.scalars], device=dev)
+            self._dot(mass, particle_flags, self.p, self.hp, PHP)
             wp.launch(
-                _step,
+                _cg_step,
                 dim=n,
-                inputs=[mass, particle_flags, self.p, self.hp, self.scalars],
+                inputs=[mass, particle_flags, self.p, self.hp, self.active, self.scalars],
                 outputs=[self.lam, self.r],
                 device=dev,
             )
-            self.iterations = k
-            if k % check_every == 0 or k == max_iterations:
-                rr = float(self.scalars.numpy()[RR])
-                if rr <= target or not np.isfinite(rr):
-                    break
+            self._stop_check(RR, BB, tolerance, max_iterations)
             preconditioner.apply(self.r, self.z, mass, particle_flags)
-            wp.launch(_dot_free, dim=n, inputs=[mass, particle_flags, self.r, self.z, RHO, self.scalars], device=dev)
-            wp.launch(next_direction, dim=n, inputs=[self.z, self.scalars, 0], outputs=[self.p], device=dev)
-        self.relative_residual = float(np.sqrt(rr / bb))
+            self._dot(mass, particle_flags, self.r, self.z, RHO)
+            wp.launch(
+                _cg_next_direction, dim=n, inputs=[self.z, self.active, self.scalars, 0], outputs=[self.p], device=dev
+            )
+
+        self._loop(iteration, check_every)
+        self._write_result(RR, BB)
         return self.lam
+
+    def _dot(self, mass, particle_flags, a, b, slot: int) -> None:
+        wp.launch(
+            _dot_free,
+            dim=self.count,
+            inputs=[mass, particle_flags, a, b, slot, self.active],
+            outputs=[self.scalars],
+            device=self.device,
+        )
 
 
 # ---------------------------------------------------------------- BiCGSTAB (non-symmetric H)
+
+# Slots of the BiCGSTAB scalar array.
+(BI_RHO, BI_ALPHA, BI_OMEGA, BI_BETA, BI_RHO_NEW, BI_RV, BI_SS, BI_TS, BI_TT, BI_RR, BI_BB) = range(11)
+# Stages of one BiCGSTAB iteration that the one-thread kernel :func:`_bicg_scalars` closes.
+STAGE_RHO, STAGE_ALPHA, STAGE_HALF, STAGE_OMEGA = range(4)
+
+
+@wp.kernel
+def _bicg_init(scalars: wp.array[wp.float64]):
+    """ρ = α = ω = 1 and ‖r‖² = ‖b‖² before the first iteration."""
+    scalars[BI_RHO] = wp.float64(1.0)
+    scalars[BI_ALPHA] = wp.float64(1.0)
+    scalars[BI_OMEGA] = wp.float64(1.0)
+    scalars[BI_RR] = scalars[BI_BB]
+    scalars[BI_RHO_NEW] = wp.float64(0.0)
+
+
+@wp.kernel
+def _bicg_scalars(
+    stage: int,
+    tolerance_sq: wp.float64,
+    # In/out:
+    scalars: wp.array[wp.float64],
+    active: wp.array[wp.int32],
+    count: wp.array[wp.int32],
+):
+    """The scalar steps of an iteration, after the reduction each needs; zeroes the next one's sums.
+
+    STAGE_RHO (ρ_new = r̂ᵀr summed): stop on breakdown (ρ_new = 0 or ω = 0), else β = (ρ_new/ρ)(α/ω).
+    STAGE_ALPHA (r̂ᵀv summed): stop on r̂ᵀv = 0, else α = ρ/r̂ᵀv.
+    STAGE_HALF (‖s‖² summed): converged at the half step when ‖s‖² ≤ tol² ‖b‖² (counted, ‖r‖² = ‖s‖²).
+    STAGE_OMEGA (tᵀs, tᵀt summed): ω = tᵀs/tᵀt (0 if tᵀt = 0).
+    """
+    if active[0] == 0:
+        return
+    if stage == STAGE_RHO:
+        rho_new = scalars[BI_RHO_NEW]
+        if rho_new == wp.float64(0.0) or scalars[BI_OMEGA] == wp.float64(0.0):
+            active[0] = 0
+            return
+        scalars[BI_BETA] = (rho_new / scalars[BI_RHO]) * (scalars[BI_ALPHA] / scalars[BI_OMEGA])
+        scalars[BI_RHO] = rho_new
+        scalars[BI_RV] = wp.float64(0.0)
+    elif stage == STAGE_ALPHA:
+        rv = scalars[BI_RV]
+        if rv == wp.float64(0.0):
+            active[0] = 0
+            return
+        scalars[BI_ALPHA] = scalars[BI_RHO] / rv
+        scalars[BI_SS] = wp.float64(0.0)
+    elif stage == STAGE_HALF:
+        if scalars[BI_SS] <= tolerance_sq * scalars[BI_BB]:
+            count[0] = count[0] + 1
+            scalars[BI_RR] = scalars[BI_SS]
+            active[0] = 0
+            return
+        scalars[BI_TS] = wp.float64(0.0)
+        scalars[BI_TT] = wp.float64(0.0)
+    else:
+        tt = scalars[BI_TT]
+        omega = wp.float64(0.0)
+        if tt > wp.float64(0.0):
+            omega = scalars[BI_TS] / tt
+        scalars[BI_OMEGA] = omega
+        scalars[BI_RR] = wp.float64(0.0)
+        scalars[BI_RHO_NEW] = wp.float64(0.0)
+
+
+@wp.kernel
+def _bicg_direction(
+    r: wp.array[wp.vec3],
+    v: wp.array[wp.vec3],
+    active: wp.array[wp.int32],
+    scalars: wp.array[wp.float64],
+    p: wp.array[wp.vec3],
+):
+    """p = r + β (p − ω v)."""
+    if active[0] == 0:
+        return
+    i = wp.tid()
+    beta = float(scalars[BI_BETA])
+    p[i] = r[i] + beta * (p[i] - float(scalars[BI_OMEGA]) * v[i])
+
+
+@wp.kernel
+def _bicg_half(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    r: wp.array[wp.vec3],
+    v: wp.array[wp.vec3],
+    y: wp.array[wp.vec3],
+    active: wp.array[wp.int32],
+    # In/out:
+    scalars: wp.array[wp.float64],
+    s_out: wp.array[wp.vec3],
+    lam: wp.array[wp.vec3],
+):
+    """s = r − α v, λ += α y; ‖s‖² over the free rows."""
+    if active[0] == 0:
+        return
+    i = wp.tid()
+    alpha = float(scalars[BI_ALPHA])
+    s = r[i] - alpha * v[i]
+    s_out[i] = s
+    lam[i] = lam[i] + alpha * y[i]
+    if is_free(i, mass, particle_flags):
+        wp.atomic_add(scalars, BI_SS, wp.float64(wp.dot(s, s)))
+
+
+@wp.kernel
+def _bicg_dots_ts_tt(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    t: wp.array[wp.vec3],
+    s: wp.array[wp.vec3],
+    active: wp.array[wp.int32],
+    scalars: wp.array[wp.float64],
+):
+    if active[0] == 0:
+        return
+    i = wp.tid()
+    if is_free(i, mass, particle_flags):
+        wp.atomic_add(scalars, BI_TS, wp.float64(wp.dot(t[i], s[i])))
+        wp.atomic_add(scalars, BI_TT, wp.float64(wp.dot(t[i], t[i])))
+
+
+@wp.kernel
+def _bicg_update(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    s: wp.array[wp.vec3],
+    t: wp.array[wp.vec3],
+    z: wp.array[wp.vec3],
+    active: wp.array[wp.int32],
+    # In/out:
+    scalars: wp.array[wp.float64],
+    lam: wp.array[wp.vec3],
+    r_out: wp.array[wp.vec3],
+):
+    """λ += ω z, r = s − ω t; ‖r‖² over the free rows."""
+    if active[0] == 0:
+        return
+    i = wp.tid()
+    omega = float(scalars[BI_OMEGA])
+    lam[i] = lam[i] + omega * z[i]
+    r = s[i] - omega * t[i]
+    r_out[i] = r
+    if is_free(i, mass, particle_flags):
+        wp.atomic_add(scalars, BI_RR, wp.float64(wp.dot(r, r)))
 
 
 @wp.kernel
@@ -308,94 +606,100 @@ def _free_only(mass: wp.array[float], particle_flags: wp.array[wp.int32], a: wp.
         out[i] = wp.vec3(0.0)
 
 
-@wp.kernel
-def _combine(
-    a: wp.array[wp.vec3], alpha: float, b: wp.array[wp.vec3], beta: float, c: wp.array[wp.vec3], out: wp.array[wp.vec3]
-):
-    """out = a + alpha b + beta c."""
-    i = wp.tid()
-    out[i] = a[i] + alpha * b[i] + beta * c[i]
-
-
-class BlockBiCGSTAB:
+class BlockBiCGSTAB(_DeviceLoop):
     """Right-preconditioned BiCGSTAB on A λ = b for a non-symmetric A (friction's normal force
     differentiated makes the step's Jacobian non-symmetric; the adjoint needs Jᵀ, which is what
-    the residual kernel's adjoint applies). Same preconditioner and fixed-row handling as
-    :class:`BlockCG`; its scalars are read on the host (two operator products per iteration)."""
+    the residual kernel's adjoint applies). Same preconditioner, fixed-row handling and device
+    loop as :class:`BlockCG` (two operator products per iteration)."""
 
     def __init__(self, count: int, device):
-        self.count, self.device = count, device
-        names = ("lam", "r", "r_hat", "p", "v", "s", "t", "y", "z")
-        for name in names:
+        super().__init__(count, device, scalars=11)
+        for name in ("lam", "r", "r_hat", "p", "v", "s", "t", "y", "z"):
             setattr(self, name, wp.zeros(count, dtype=wp.vec3, device=device))
-        self.scalars = wp.zeros(4, dtype=wp.float64, device=device)
-        self.iterations = 0
-        self.relative_residual = 0.0
 
-    def _dots(self, mass, particle_flags, *pairs) -> list[float]:
-        """aᵀb over the free rows of each pair, read on the host."""
-        self.scalars.zero_()
-        for slot, (a, b) in enumerate(pairs):
-            wp.launch(
-                _dot_free, dim=self.count, inputs=[mass, particle_flags, a, b, slot, self.scalars], device=self.device
-            )
-        return [float(v) for v in self.scalars.numpy()[: len(pairs)]]
-
-    def solve(self, apply, preconditioner, b, mass, particle_flags, tolerance: float, max_iterations: int):
+    def solve(
+        self,
+        apply,
+        preconditioner,
+        b,
+        mass,
+        particle_flags,
+        tolerance: float,
+        max_iterations: int,
+        check_every: int = UNCAPTURED_CUDA_CHECK_EVERY,
+    ):
         """λ with ‖b − Aλ‖ ≤ tolerance ‖b‖ (or after ``max_iterations``); ``apply(p, ap)`` writes A p,
-        ``preconditioner`` (set up) applies M⁻¹."""
+        ``preconditioner`` (set up) applies M⁻¹. Returns :attr:`lam`; launches only."""
         n, dev = self.count, self.device
-
-        def precondition(a, out):  # M⁻¹ a, 0 on fixed rows
-            preconditioner.apply(a, out, mass, particle_flags)
+        tol_sq = wp.float64(tolerance * tolerance)
+        free = [mass, particle_flags]
 
         def masked_apply(a, out):  # A a on the free rows
             apply(a, out)
-            wp.launch(_free_only, dim=n, inputs=[mass, particle_flags, out], outputs=[out], device=dev)
+            wp.launch(_free_only, dim=n, inputs=[*free, out], outputs=[out], device=dev)
 
-        # r = b on free rows (λ₀ = 0).
-        wp.launch(_free_only, dim=n, inputs=[mass, particle_flags, b], outputs=[self.r], device=dev)
+        def scalars(stage):
+            wp.launch(
+                _bicg_scalars,
+                dim=1,
+                inputs=[stage, tol_sq],
+                outputs=[self.scalars, self.active, self.counter],
+                device=dev,
+            )
+
+        # r = b on free rows (λ₀ = 0), r̂ = r.
+        self.scalars.zero_()
+        wp.launch(_free_rows, dim=n, inputs=[*free, b, BI_BB], outputs=[self.r, self.scalars], device=dev)
         wp.copy(self.r_hat, self.r)
         self.lam.zero_()
         self.p.zero_()
         self.v.zero_()
-        (bb,) = self._dots(mass, particle_flags, (self.r, self.r))
-        self.iterations, self.relative_residual = 0, 0.0
-        if bb == 0.0:
-            return self.lam
-        rho = alpha = omega = 1.0
-        rr = bb
-        for k in range(1, max_iterations + 1):
-            (rho_new,) = self._dots(mass, particle_flags, (self.r_hat, self.r))
-            if rho_new == 0.0 or omega == 0.0:
-                break
-            beta = (rho_new / rho) * (alpha / omega)
-            rho = rho_new
-            # p = r + β (p − ω v)
+        wp.launch(_bicg_init, dim=1, inputs=[self.scalars], device=dev)
+        wp.launch(_start, dim=1, inputs=[self.scalars, BI_BB], outputs=[self.active, self.counter], device=dev)
+
+        def iteration():
             wp.launch(
-                _combine, dim=n, inputs=[self.r, beta, self.p, -beta * omega, self.v], outputs=[self.p], device=dev
+                _dot_free,
+                dim=n,
+                inputs=[*free, self.r_hat, self.r, BI_RHO_NEW, self.active],
+                outputs=[self.scalars],
+                device=dev,
             )
-            precondition(self.p, self.y)
+            scalars(STAGE_RHO)
+            wp.launch(
+                _bicg_direction, dim=n, inputs=[self.r, self.v, self.active, self.scalars], outputs=[self.p], device=dev
+            )
+            preconditioner.apply(self.p, self.y, mass, particle_flags)
             masked_apply(self.y, self.v)
-            (rv,) = self._dots(mass, particle_flags, (self.r_hat, self.v))
-            if rv == 0.0:
-                break
-            alpha = rho / rv
-            wp.launch(_combine, dim=n, inputs=[self.r, -alpha, self.v, 0.0, self.v], outputs=[self.s], device=dev)
-            wp.launch(_combine, dim=n, inputs=[self.lam, alpha, self.y, 0.0, self.y], outputs=[self.lam], device=dev)
-            (ss,) = self._dots(mass, particle_flags, (self.s, self.s))
-            if ss <= tolerance * tolerance * bb:
-                self.iterations, rr = k, ss
-                break
-            precondition(self.s, self.z)
+            wp.launch(
+                _dot_free,
+                dim=n,
+                inputs=[*free, self.r_hat, self.v, BI_RV, self.active],
+                outputs=[self.scalars],
+                device=dev,
+            )
+            scalars(STAGE_ALPHA)
+            wp.launch(
+                _bicg_half,
+                dim=n,
+                inputs=[*free, self.r, self.v, self.y, self.active],
+                outputs=[self.scalars, self.s, self.lam],
+                device=dev,
+            )
+            scalars(STAGE_HALF)
+            preconditioner.apply(self.s, self.z, mass, particle_flags)
             masked_apply(self.z, self.t)
-            ts, tt = self._dots(mass, particle_flags, (self.t, self.s), (self.t, self.t))
-            omega = ts / tt if tt > 0.0 else 0.0
-            wp.launch(_combine, dim=n, inputs=[self.lam, omega, self.z, 0.0, self.z], outputs=[self.lam], device=dev)
-            wp.launch(_combine, dim=n, inputs=[self.s, -omega, self.t, 0.0, self.t], outputs=[self.r], device=dev)
-            (rr,) = self._dots(mass, particle_flags, (self.r, self.r))
-            self.iterations = k
-            if rr <= tolerance * tolerance * bb or not np.isfinite(rr):
-                break
-        self.relative_residual = float(np.sqrt(rr / bb))
+            wp.launch(_bicg_dots_ts_tt, dim=n, inputs=[*free, self.t, self.s, self.active, self.scalars], device=dev)
+            scalars(STAGE_OMEGA)
+            wp.launch(
+                _bicg_update,
+                dim=n,
+                inputs=[*free, self.s, self.t, self.z, self.active],
+                outputs=[self.scalars, self.lam, self.r],
+                device=dev,
+            )
+            self._stop_check(BI_RR, BI_BB, tolerance, max_iterations)
+
+        self._loop(iteration, check_every)
+        self._write_result(BI_RR, BI_BB)
         return self.lam

@@ -14,6 +14,14 @@ recorded. The backward reads the adjoints of the step's outputs, ``state_out.par
 (``tet_materials``, ``tri_materials``, ``spring_stiffness``/``spring_damping``/``spring_rest_length``,
 ``edge_bending_properties``, ``edge_rest_angle``), each into its ``.grad`` where it has one. Not the
 rest shapes: ``tet_poses.grad`` gets Dm⁻¹'s explicit use only (the rest volume is derived on the host).
+
+Graph capture: recording and the backward only launch kernels and copy arrays (the record's
+copies are allocations, which a capture takes where the device can allocate inside one: the CPU,
+CUDA with the memory pool), and the solve decides its iterations on the device (:mod:`.cg`), so
+Newton's diffsim pattern (``wp.ScopedCapture`` around a taped rollout and its ``tape.backward``,
+replayed with ``wp.capture_launch``) replays the gradients. What each solve did is counted on
+the device (:attr:`StepAdjoint.stats`); outside a capture a solve that diverged raises and one
+cut short warns at once, inside one only the counters say so.
 """
 
 from __future__ import annotations
@@ -23,12 +31,32 @@ import warnings
 import numpy as np
 import warp as wp
 
+from ..contacts import can_allocate_in_capture
 from ..types import MODULE_OPTIONS, is_free
 from .bodies import kinematic_step, slot_motion, surface_velocities
-from .cg import BlockBiCGSTAB, BlockCG, BlockJacobi, ExactBlockJacobi
+from .cg import ITERATIONS, RELATIVE_RESIDUAL, BlockBiCGSTAB, BlockCG, BlockJacobi, ExactBlockJacobi
 from .residual import make_residual_kernel, term_names
 
 wp.set_module_options(MODULE_OPTIONS)
+
+STAT_NAMES = ("steps", "iterations", "max_relative_residual", "unconverged", "diverged")
+"""Entries of :attr:`StepAdjoint.stats` (the device counters), in order."""
+STAT_STEPS, STAT_ITERATIONS, STAT_MAX_RESIDUAL, STAT_UNCONVERGED, STAT_DIVERGED = range(len(STAT_NAMES))
+
+
+@wp.kernel
+def _account(result: wp.array[wp.float64], tolerance: wp.float64, stats: wp.array[wp.float64]):
+    """Add one backward step's solve to the counters: its iterations, its final relative residual's
+    maximum, whether it stopped above the tolerance or diverged (a non-finite residual)."""
+    stats[STAT_STEPS] += wp.float64(1.0)
+    stats[STAT_ITERATIONS] += result[ITERATIONS]
+    rel = result[RELATIVE_RESIDUAL]
+    if not wp.isfinite(rel):
+        stats[STAT_DIVERGED] += wp.float64(1.0)
+        return
+    stats[STAT_MAX_RESIDUAL] = wp.max(stats[STAT_MAX_RESIDUAL], rel)
+    if rel > tolerance:
+        stats[STAT_UNCONVERGED] += wp.float64(1.0)
 
 
 def _clone_struct(struct):
@@ -130,6 +158,10 @@ class _Record:
             self.body_qd = wp.clone(state_in.body_qd, requires_grad=False)
             self.surface_local = wp.zeros_like(shapes.point, requires_grad=False)
             self.normal_local = wp.zeros_like(shapes.point, requires_grad=False)
+            # What the backward's slot_motion adjoint writes and nobody reads (allocated here, with the
+            # record: the backward allocates nothing).
+            self.slot_scratch = [wp.zeros_like(a, requires_grad=False) for a in (shapes.point,) * 3 + (shapes.local,)]
+            self.slot_scratch += [wp.zeros_like(shapes.point, requires_grad=False) for _ in range(2)]
 
     def nbytes(self) -> int:
         own = (
@@ -198,10 +230,37 @@ class StepAdjoint:
             "gravity": wp.zeros(self.model.gravity.shape[0], dtype=wp.vec3, device=self.device),
             **{name: wp.zeros(n, dtype=wp.vec3, device=self.device) for name in ("x_prev", "v_prev", "f_ext")},
         }
-        self.stats = {"steps": 0, "iterations": 0, "max_relative_residual": 0.0}
-        """Backward steps run, CG iterations in all, the largest final relative residual."""
+        self._stats = wp.zeros(len(STAT_NAMES), dtype=wp.float64, device=self.device)
+        # The kinematic bodies' adjoint scratch (the slots' is the record's own).
+        nb = self.model.body_count if rigid is not None else 0
+        self._body_scratch = {
+            "q": wp.zeros(nb, dtype=wp.transform, device=self.device),
+            "qd": wp.zeros(nb, dtype=wp.spatial_vector, device=self.device),
+            "com": wp.zeros(nb, dtype=wp.vec3, device=self.device),
+            "q_out": wp.zeros(nb, dtype=wp.transform, device=self.device),
+            "qd_out": wp.zeros(nb, dtype=wp.spatial_vector, device=self.device),
+            "q_seed": wp.zeros(nb, dtype=wp.transform, device=self.device),
+            "qd_seed": wp.zeros(nb, dtype=wp.spatial_vector, device=self.device),
+        }
         self.last_record_nbytes = 0
         """Bytes kept by the last recorded step (its copies)."""
+
+    @property
+    def stats(self) -> dict[str, float]:
+        """Counters of the backward steps since construction (or :meth:`reset_stats`), kept on the
+        device (reading synchronizes): ``steps``, ``iterations`` (Krylov iterations in all),
+        ``max_relative_residual`` (the largest final ‖b − Jᵀλ‖/‖b‖ of a finite solve),
+        ``unconverged`` (solves that stopped at ``adjoint_max_iterations`` above
+        ``adjoint_tolerance``: their gradient is that inexact) and ``diverged`` (solves whose residual
+        was not finite: their gradient is NaN). Inside a graph capture these are the only report."""
+        values = self._stats.numpy()
+        return {
+            name: (float(v) if name == "max_relative_residual" else int(v))
+            for name, v in zip(STAT_NAMES, values, strict=True)
+        }
+
+    def reset_stats(self) -> None:
+        self._stats.zero_()
 
     def drop(self, term: str, dropped: bool = True) -> None:
         """Test hook: scale ``term``'s share of the adjoint (:func:`~.residual.term_names`) by 0 (or back to 1)."""
@@ -216,6 +275,13 @@ class StepAdjoint:
     def record(self, state_in, state_out, dt: float):
         """(backward, arrays) of the step that just ran, for ``wp.Tape.record_func``: the backward
         closes over copies of what it reads; ``arrays`` are those it writes adjoints into."""
+        device = wp.get_device(self.device)
+        if device.is_capturing and not can_allocate_in_capture(device):
+            raise RuntimeError(
+                "a SolverVBD.step inside wp.Tape copies what its backward reads (its start state, end state and "
+                "contacts), and this graph capture cannot allocate: the device has no memory pool. Enable it "
+                f"(wp.set_mempool_enabled({device.alias!r}, True)) or record the tape without a capture"
+            )
         f_ext = state_in.particle_f if state_in.particle_f is not None else self._zeros
         rec = _Record(state_in, state_out, self.particles.contacts.data, dt, f_ext, self.bodies)
         if self.bodies:
@@ -344,7 +410,8 @@ class StepAdjoint:
             device=dev,
         )
         # The element views without gradients, of the arrays the model holds now (tearing, model edits).
-        self._elements_detached = _detached(self.particles.elements)
+        elements = self.particles.elements
+        self._elements_detached = _detached(elements)
         block = self.diagonal_blocks(rec)
         hessian_product = lambda p, hp: self._hessian_product(rec, p, hp)  # noqa: E731
         self.preconditioner.setup(block, model.particle_mass, model.particle_flags, hessian_product)
@@ -357,23 +424,15 @@ class StepAdjoint:
             float(self.config.adjoint_tolerance),
             int(self.config.adjoint_max_iterations),
         )
-        self.stats["steps"] += 1
-        self.stats["iterations"] += self.cg.iterations
-        self.stats["max_relative_residual"] = max(self.stats["max_relative_residual"], self.cg.relative_residual)
-        if not np.isfinite(self.cg.relative_residual):
-            raise FloatingPointError(
-                "the adjoint solve of a VBD step diverged (non-finite residual); check that the step "
-                "converged (raise VBDConfig.iterations) and that the state has no NaN"
-            )
-        if self.cg.relative_residual > self.config.adjoint_tolerance:
-            warnings.warn(
-                f"the adjoint solve of a VBD step stopped at VBDConfig.adjoint_max_iterations="
-                f"{self.config.adjoint_max_iterations} with relative residual {self.cg.relative_residual:.2e} "
-                f"> adjoint_tolerance={self.config.adjoint_tolerance:g}; the gradient is that inexact "
-                "(raise adjoint_max_iterations)",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+        wp.launch(
+            _account,
+            dim=1,
+            inputs=[self.cg.result, wp.float64(self.config.adjoint_tolerance)],
+            outputs=[self._stats],
+            device=dev,
+        )
+        if not wp.get_device(dev).is_capturing:  # inside a capture the counters report it
+            self._check_solve()
         # θ̄ += −(∂r/∂θ)ᵀ λ: the model's and the step inputs' grads.
         wp.launch(_negate, dim=n, inputs=[lam], outputs=[self._seed_lam], device=dev)
 
@@ -384,7 +443,7 @@ class StepAdjoint:
                 a.grad.zero_()
         self._launch_adjoint(
             rec,
-            self.particles.elements,
+            elements,
             rec.contacts,
             self._seed_lam,
             [
@@ -413,13 +472,32 @@ class StepAdjoint:
         if self.rigid is not None:
             self._bodies_backward(rec)
 
+    def _check_solve(self) -> None:
+        """Raise for a diverged solve, warn for one cut short (reads the last solve's result)."""
+        iterations, residual = (float(v) for v in self.cg.result.numpy())
+        if not np.isfinite(residual):
+            raise FloatingPointError(
+                "the adjoint solve of a VBD step diverged (non-finite residual); check that the step "
+                "converged (raise VBDConfig.iterations) and that the state has no NaN"
+            )
+        if residual > self.config.adjoint_tolerance:
+            warnings.warn(
+                f"the adjoint solve of a VBD step stopped at VBDConfig.adjoint_max_iterations="
+                f"{self.config.adjoint_max_iterations} ({int(iterations)} iterations) with relative residual "
+                f"{residual:.2e} > adjoint_tolerance={self.config.adjoint_tolerance:g}; the gradient is that "
+                "inexact (raise adjoint_max_iterations)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+
     def _bodies_backward(self, rec: _Record) -> None:
         """Shape-slot adjoints → ``state_in.body_q/body_qd.grad``; the kinematic step's own chain."""
         model, dev = self.model, self.device
         inp, out = rec.state_in, rec.state_out
         nb = model.body_count
-        adj_q_in = _grad_or(inp.body_q, wp.zeros(nb, dtype=wp.transform, device=dev))
-        adj_qd_in = _grad_or(inp.body_qd, wp.zeros(nb, dtype=wp.spatial_vector, device=dev))
+        scratch = self._body_scratch
+        adj_q_in = _grad_or(inp.body_q, scratch["q"])
+        adj_qd_in = _grad_or(inp.body_qd, scratch["qd"])
         body_q = rec.body_q if rec.body_q is not None else inp.body_q
         body_qd = rec.body_qd if rec.body_qd is not None else inp.body_qd
         if self.bodies:
@@ -439,15 +517,13 @@ class StepAdjoint:
                     body_q,
                     body_qd,
                 ],
-                outputs=[wp.empty_like(shapes.point), wp.empty_like(shapes.velocity), wp.empty_like(shapes.normal)],
+                outputs=rec.slot_scratch[:3],
                 adj_inputs=[
                     None,
                     0,
                     None,
-                    wp.zeros_like(shapes.local),
-                    wp.zeros_like(rec.surface_local),
-                    wp.zeros_like(rec.normal_local),
-                    wp.zeros(nb, dtype=wp.vec3, device=dev),
+                    *rec.slot_scratch[3:],
+                    scratch["com"],
                     adj_q_in,
                     adj_qd_in,
                 ],
@@ -459,15 +535,18 @@ class StepAdjoint:
         adj_qd_out = _grad_or(out.body_qd, None)
         if adj_q_out is None and adj_qd_out is None:
             return
+        if adj_q_out is None or adj_qd_out is None:  # the missing seed is zero
+            scratch["q_seed"].zero_()
+            scratch["qd_seed"].zero_()
         wp.launch(
             kinematic_step,
             dim=nb,
             inputs=[self.rigid.bodies.solved, model.body_com, body_q, body_qd, rec.dt],
-            outputs=[wp.empty_like(body_q), wp.empty_like(body_qd)],
-            adj_inputs=[None, wp.zeros(nb, dtype=wp.vec3, device=dev), adj_q_in, adj_qd_in, 0.0],
+            outputs=[scratch["q_out"], scratch["qd_out"]],
+            adj_inputs=[None, scratch["com"], adj_q_in, adj_qd_in, 0.0],
             adj_outputs=[
-                adj_q_out if adj_q_out is not None else wp.zeros_like(body_q),
-                adj_qd_out if adj_qd_out is not None else wp.zeros_like(body_qd),
+                adj_q_out if adj_q_out is not None else scratch["q_seed"],
+                adj_qd_out if adj_qd_out is not None else scratch["qd_seed"],
             ],
             adjoint=True,
             device=dev,
