@@ -83,6 +83,8 @@ class ParticleSystem:
         )
         self.lane_block_solve = make_lane_block_solve_kernel(self.flags, self.contact_flags, self._sweep_residual)
         self.color_lanes = [self._lanes(int(g.shape[0])) for g in self.color_groups]
+        # Kinds with step-start quantities of their own (aero's D from xᵗ, vᵗ), computed before the sweeps.
+        self._step_start_kinds = [kind for kind in scene_kinds(self.flags) if kind.begin_step is not None]
         self.coarse = (
             CoarseSpace(model, self.topology, self.active, self.flags, config, self.device)
             if config.coarse_levels
@@ -180,8 +182,11 @@ class ParticleSystem:
     # ---------------------------------------------------------------- phases
 
     def initialize(self, state_in: State, state_out: State, contacts, dt: float) -> None:
-        """Inertial target and initial guess into ``state_out.particle_q``; step-start contacts."""
+        """Inertial target and initial guess into ``state_out.particle_q``; step-start contacts and
+        the step-start quantities of kinds that have them (aero's D)."""
         self.predict_and_initialize(state_in, state_out, dt)
+        for kind in self._step_start_kinds:
+            kind.begin_step(getattr(self.elements, kind.name), state_in.particle_q, state_in.particle_qd, self.device)
         external = self.config.external_rigid_bodies and self.model.body_count
         self.contacts.begin_step(contacts, state_in, state_out.particle_q, dt, state_out.body_q if external else None)
         if self.truncation is not None:  # against xᵗ, then the sweeps against x⁽⁰⁾ (newton_vbd.truncation)

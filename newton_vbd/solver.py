@@ -651,6 +651,8 @@ class SolverVBD(SolverBase, CouplingInterface):
             elements, owned = self.particles.elements, self.tearing
             if self.flags.triangles:
                 elements.triangles.materials = owned.tri_materials
+            if self.flags.aero:  # a torn triangle's drag and lift go with it
+                elements.aero.materials = owned.tri_materials
             if self.flags.bending:
                 elements.bending.properties = owned.edge_bending_properties
             if self.flags.tets:

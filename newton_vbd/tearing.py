@@ -53,7 +53,7 @@ def _tear_stretched_triangles(
     # Out:
     materials_out: wp.array2d[float],
 ):
-    """Zero μ, λ, k_d of a triangle whose largest principal stretch exceeds the limit."""
+    """Zero μ, λ, k_d (and drag, lift) of a triangle whose largest principal stretch exceeds the limit."""
     t = wp.tid()
     if materials_out[t, 0] == 0.0 and materials_out[t, 1] == 0.0:
         return
@@ -73,6 +73,9 @@ def _tear_stretched_triangles(
         materials_out[t, 0] = 0.0
         materials_out[t, 1] = 0.0
         materials_out[t, 2] = 0.0
+        if materials_out.shape[1] == 5:  # Newton's drag and lift
+            materials_out[t, 3] = 0.0
+            materials_out[t, 4] = 0.0
 
 
 @wp.kernel
@@ -173,8 +176,13 @@ class Tearing:
             if rows.shape[0] == 0:
                 continue
             if kind == "triangles":
+                columns = self.tri_materials.shape[1]  # μ, λ, k_d, drag, lift: a torn triangle feels no wind
                 wp.launch(
-                    _zero_rows, dim=rows.shape[0], inputs=[rows, 3], outputs=[self.tri_materials], device=self.device
+                    _zero_rows,
+                    dim=rows.shape[0],
+                    inputs=[rows, columns],
+                    outputs=[self.tri_materials],
+                    device=self.device,
                 )
             elif kind == "tets":
                 wp.launch(

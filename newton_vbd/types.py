@@ -34,6 +34,8 @@ class ElementFlags(NamedTuple):
     tets: bool
     membrane: str
     """``VBDConfig.membrane`` when ``triangles``, else "" (a scene without triangles shares its kernels)."""
+    aero: bool = False
+    """Triangles with aerodynamic drag or lift (:mod:`newton_vbd.energies.aero`)."""
 
     def describe(self) -> str:
         kinds = [
@@ -91,7 +93,14 @@ class TriangleData:
     indices: wp.array2d[wp.int32]  # (n, 3)
     Dm_inv: wp.array[wp.mat22]  # inverse rest shape in the triangle's 2-D frame
     area: wp.array[float]  # rest area [m²]
-    materials: wp.array2d[float]  # (n, 5): μ [Pa], λ [Pa], k_d [Pa·s], drag, lift (unused)
+    materials: wp.array2d[float]  # (n, 5): μ [Pa], λ [Pa], k_d [Pa·s], drag, lift (AeroData's)
+
+
+@wp.struct
+class AeroData:
+    indices: wp.array2d[wp.int32]  # (n, 3) = the triangles'
+    materials: wp.array2d[float]  # (n, 5) = the triangles': drag k_d [kg/m³] at 3, lift k_l [kg/m³] at 4
+    coefficients: wp.array[wp.mat33]  # (n,) D of the step [kg/s], from its start state (energies/aero.py)
 
 
 @wp.struct
@@ -125,6 +134,8 @@ class Elements:
     bending_adj: Adjacency
     tets: TetData
     tets_adj: Adjacency
+    aero: AeroData
+    aero_adj: Adjacency
 
 
 # ---------------------------------------------------------------- contacts

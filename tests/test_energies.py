@@ -12,13 +12,14 @@ import pytest
 import warp as wp
 
 from newton_vbd import reference
-from newton_vbd.energies import bending, membrane, membrane_nh, spring, tet
+from newton_vbd.energies import aero, bending, membrane, membrane_nh, spring, tet
+from newton_vbd.energies.aero import aero_energy, aero_force_hessian
 from newton_vbd.energies.bending import bending_energy, bending_force_hessian
 from newton_vbd.energies.membrane import stvk_membrane_energy, stvk_membrane_force_hessian
 from newton_vbd.energies.membrane_nh import nh_membrane_energy, nh_membrane_force_hessian
 from newton_vbd.energies.spring import spring_energy, spring_force_hessian
 from newton_vbd.energies.tet import tet_energy, tet_force_hessian
-from newton_vbd.types import BendingData, SpringData, TetData, TriangleData
+from newton_vbd.types import AeroData, BendingData, SpringData, TetData, TriangleData
 
 DT = 1.0 / 60.0
 FD_STEP = 1.0e-4  # [m] on ~0.1–1 m elements: truncation ~1e-8, float64 rounding ~1e-12 relative
@@ -407,3 +408,96 @@ def test_damping_vanishes_for_rigid_motion():
         X_prev = (X - X.mean(0)) @ R.T + X.mean(0) + t
         _, forces, _ = _warp_eval(kind, X, X_prev, params)
         assert np.abs(forces).max() < 1e-5, (kind, forces)
+
+
+# ------------------------------------------------------------------ aerodynamic drag and lift
+
+AERO_RTOL = 1.0e-5  # float32 D and forces against float64: a few ulps of the largest entry
+
+
+@wp.kernel(module="unique")
+def _eval_aero(
+    data: AeroData,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+    corner: int,
+    energy_out: wp.array[float],
+    force_out: wp.array[wp.vec3],
+    hessian_out: wp.array[wp.mat33],
+):
+    energy_out[0] = aero_energy(0, -1, wp.vec3(0.0), x, x_prev, data, dt)
+    f, h = aero_force_hessian(0, corner, x, x_prev, data, dt)
+    force_out[0] = f
+    hessian_out[0] = h
+
+
+def _newton_aero_force(X, V, drag, lift):
+    """Newton's SolverSemiImplicit force on each corner (eval_triangle, written out in float64)."""
+    n = np.cross(X[1] - X[0], X[2] - X[0])
+    area = 0.5 * np.linalg.norm(n)
+    n /= np.linalg.norm(n)
+    v = (V[0] + V[1] + V[2]) * 0.3333
+    v_hat = v / np.linalg.norm(v)
+    f_drag = v * (drag * area * abs(np.dot(n, v)))
+    f_lift = n * (lift * area * (0.5 * np.pi - np.arccos(np.clip(np.dot(n, v_hat), -1.0, 1.0)))) * np.dot(v, v)
+    return -(f_drag + f_lift)
+
+
+@pytest.mark.parametrize("flow", ["oblique", "face_on", "edge_on", "grazing"])
+def test_aero_is_newtons_force_and_its_energy(flow):
+    """energies/aero.py: at the step start D vᵗ is Newton's semi-implicit drag and lift (both signs of
+    n·v, face-on flow where asin's slope is infinite, edge-on flow where lift vanishes, and a grazing
+    angle below the asin c / c series' switch); at x ≠ xᵗ the Warp force −D v̄ and block (a/h) D are
+    the float64 energy's central differences, the block exact and PSD."""
+    rng = np.random.default_rng(80)
+    X_prev, _ = _triangle_case(rng, [1.1, 0.9])
+    n = _normal(X_prev)
+    tangent = np.cross(n, rng.normal(size=3))
+    tangent /= np.linalg.norm(tangent)
+    direction = {"oblique": 0.6 * n + 0.8 * tangent, "face_on": -n, "edge_on": tangent, "grazing": 5e-4 * n + tangent}
+    V = 2.5 * direction[flow] / (3 * 0.3333) + rng.normal(scale=0.2, size=(3, 3)) * (flow == "oblique")
+    drag, lift = 3.0, 7.0
+    dev = {"x_prev": wp.array(X_prev.astype(np.float32), dtype=wp.vec3)}
+    data = AeroData()
+    data.indices = wp.array(np.arange(3, dtype=np.int32).reshape(1, 3), dtype=wp.int32)
+    data.materials = wp.array(np.array([[0.0, 0.0, 0.0, drag, lift]], np.float32), dtype=float)
+    data.coefficients = wp.full(1, wp.mat33(np.full(9, np.nan)), dtype=wp.mat33)
+    aero.begin_step(data, dev["x_prev"], wp.array(V.astype(np.float32), dtype=wp.vec3), "cpu")
+    D = data.coefficients.numpy()[0].astype(np.float64)
+    # Newton's force at the step start (in float64 from the float32 inputs the kernel saw).
+    X32, V32 = X_prev.astype(np.float32).astype(np.float64), V.astype(np.float32).astype(np.float64)
+    force = _newton_aero_force(X32, V32, drag, lift)
+    v_bar = 0.3333 * V32.sum(axis=0)
+    # Forces against their face-on size A (k_d + k_l) |v̄|² (edge-on flow has almost none).
+    area = 0.5 * np.linalg.norm(np.cross(X32[1] - X32[0], X32[2] - X32[0]))
+    scale = area * (drag + lift) * (v_bar @ v_bar)
+    np.testing.assert_allclose(-D @ v_bar, force, rtol=0.0, atol=AERO_RTOL * scale)
+    params = {"drag": np.array([drag]), "lift": np.array([lift])}
+    D64 = aero.reference_matrix(X32[None], V32[None], params)[0]
+    np.testing.assert_allclose(D, D64, rtol=0.0, atol=AERO_RTOL * np.abs(D64).max())
+    assert np.linalg.eigvalsh(D64).min() >= -1e-12 * np.abs(D64).max()
+    if flow == "edge_on":
+        assert np.abs(force).max() < AERO_RTOL * scale  # no drag (|n·v̄| = 0) and no lift (asin 0)
+    # The term at an iterate x: energy, force and block against the float64 energy.
+    # (float32 values: v̄(x) = a Σ (x − xᵗ)/h cancels, so the oracle takes the kernel's own inputs)
+    X = (X_prev + DT * V + rng.normal(scale=0.003, size=(3, 3))).astype(np.float32).astype(np.float64)
+    prev = aero.reference_prev(X32[None], params, V32[None])
+    prev["D"] = D[None]  # the device's D (checked above): the rest checks the term given D
+
+    def energy(Y):
+        return aero.reference_terms(Y, None, params, DT, prev={k: np.repeat(v, Y.shape[0], 0) for k, v in prev.items()})
+
+    x = wp.array(X.astype(np.float32), dtype=wp.vec3)
+    e_out = wp.full(1, np.nan, dtype=float)
+    for c in range(3):
+        f_out = wp.full(1, wp.vec3(np.nan), dtype=wp.vec3)
+        h_out = wp.full(1, wp.mat33(np.full(9, np.nan)), dtype=wp.mat33)
+        wp.launch(_eval_aero, dim=1, inputs=[data, x, dev["x_prev"], DT, c], outputs=[e_out, f_out, h_out])
+        e = np.eye(3) * FD_STEP
+        plus = energy(np.array([X + np.outer(np.eye(3)[c], e[a]) for a in range(3)])).energy
+        minus = energy(np.array([X - np.outer(np.eye(3)[c], e[a]) for a in range(3)])).energy
+        f_fd = -(plus - minus) / (2 * FD_STEP)
+        np.testing.assert_allclose(f_out.numpy()[0], f_fd, rtol=0.0, atol=FORCE_RTOL * np.abs(f_fd).max())
+        np.testing.assert_allclose(h_out.numpy()[0], (0.3333 / DT) * D, rtol=0.0, atol=AERO_RTOL * np.abs(D).max() / DT)
+    assert float(e_out.numpy()[0]) == pytest.approx(float(energy(X[None]).energy[0]), rel=ENERGY_RTOL)

@@ -87,13 +87,17 @@ def _tet_beam():
     return b
 
 
+CLOTH_SPEED = (1.0, 0.3, -1.0)  # [m/s] the cloth's start velocity: drag and lift of half its weight
+
+
 def _cloth():
-    """A 4×4-cell cloth (25 particles) pinned along one edge: membranes, bending and springs."""
+    """A 4×4-cell cloth (25 particles) pinned along one edge, thrown through still air: membranes,
+    bending, springs, aerodynamic drag and lift."""
     b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
     b.add_cloth_grid(
         pos=wp.vec3(0.0, 0.0, 1.0),
         rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
+        vel=wp.vec3(*CLOTH_SPEED),
         dim_x=4,
         dim_y=4,
         cell_x=0.05,
@@ -108,6 +112,8 @@ def _cloth():
         add_springs=True,
         spring_ke=2.0e1,
         spring_kd=1.0e-3,
+        tri_drag=20.0,
+        tri_lift=20.0,
     )
     return b
 
@@ -194,6 +200,7 @@ CLOTH = Scene(
         *_PARTICLES,
         ("tri_materials", (0, 1)),
         ("tri_materials", (2,)),
+        ("tri_materials", (3, 4)),
         ("spring_stiffness", None),
         ("spring_damping", None),
         ("edge_bending_properties", (0,)),

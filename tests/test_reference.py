@@ -71,6 +71,8 @@ def _cloth_model():
         tri_kd=1.0e-2,
         edge_ke=1.0,
         edge_kd=1.0e-2,
+        tri_drag=2.0,
+        tri_lift=3.0,
     )
     return builder.finalize(device="cpu")
 
@@ -134,6 +136,7 @@ KIND_SCENES = {
     "triangles_stvk": "cloth_stvk",
     "bending": "bent_cloth",
     "tets": "tets",
+    "aero": "cloth",
 }
 
 
@@ -206,7 +209,10 @@ def test_element_hessian_is_symmetric_jacobian_of_gradient(case):
     projected = problem.element_hessians(x, kind, project=True)
     w, w_exact = np.linalg.eigvalsh(projected), np.linalg.eigvalsh(H)
     tol = PSD_RTOL * np.abs(w_exact).max(axis=1, keepdims=True)
-    assert np.any(w_exact < -tol)  # the scene exercises the clamp
+    if kind == "aero":  # a convex quadratic: exact and PSD, nothing to clamp
+        assert np.all(w_exact >= -tol)
+    else:
+        assert np.any(w_exact < -tol)  # the scene exercises the clamp
     np.testing.assert_allclose(w, np.maximum(w_exact, 0.0), rtol=0.0, atol=tol.max())
     np.testing.assert_allclose(projected @ H, H @ projected, rtol=0.0, atol=1e-9 * np.abs(H).max() ** 2)
 
@@ -394,6 +400,32 @@ def test_hanging_spring_step_matches_closed_form(damping):
     for x, (z_a, z) in zip(steps, expected):
         assert x[0, 2] == pytest.approx(z_a, rel=CLOSED_FORM_RTOL)
         assert x[1, 2] == pytest.approx(z, rel=CLOSED_FORM_RTOL)
+
+
+def test_triangle_in_a_wind_step_matches_closed_form():
+    """A lone triangle (no membrane energy, no gravity) moving obliquely through still air: every
+    corner gets the same drag and lift −D v̄ (D of the step start, v̄ = 0.3333 · 3v), so it translates
+    with (m/h + 0.9999 D) v = (m/h) vᵗ; D vᵗ is Newton's eval_triangle force, written out here."""
+    drag, lift, mass = 3.0, 7.0, 0.1
+    v0 = np.array([0.4, -0.3, 2.0])
+    builder = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    for p in [(0.0, 0.0, 1.0), (0.2, 0.0, 1.0), (0.05, 0.15, 1.05)]:
+        builder.add_particle(wp.vec3(*p), wp.vec3(*v0), mass)
+    builder.add_triangle(0, 1, 2, tri_ke=0.0, tri_ka=0.0, tri_kd=0.0, tri_drag=drag, tri_lift=lift)
+    model = builder.finalize(device="cpu")
+    problem, result = reference.reference_step(model, model.state(), DT)
+    X, v = problem.x_prev, problem.v[0]
+    n = np.cross(X[1] - X[0], X[2] - X[0])
+    area = 0.5 * np.linalg.norm(n)
+    n /= np.linalg.norm(n)
+    v_bar = 0.3333 * 3.0 * v
+    newton_force = -v_bar * (drag * area * abs(n @ v_bar))
+    newton_force -= n * (lift * area * (0.5 * np.pi - np.arccos(n @ v_bar / np.linalg.norm(v_bar)))) * (v_bar @ v_bar)
+    D = problem._prev["aero"]["D"][0]
+    np.testing.assert_allclose(-D @ v_bar, newton_force, rtol=CLOSED_FORM_RTOL)
+    v_end = np.linalg.solve(mass / DT * np.eye(3) + 0.3333 * 3.0 * D, mass / DT * v)
+    np.testing.assert_allclose(result.x, X + DT * v_end, rtol=0.0, atol=CLOSED_FORM_RTOL * DT * np.linalg.norm(v))
+    assert np.linalg.norm(v_end - v) > 1e-3 * np.linalg.norm(v)  # drag and lift mattered
 
 
 def test_tet_block_at_rest_stays_at_rest():

@@ -32,6 +32,7 @@ import numpy as np
 import warp as wp
 
 from ..contacts import can_allocate_in_capture
+from ..energies.aero import aero_coefficients
 from ..types import MODULE_OPTIONS, is_free
 from .bodies import kinematic_step, slot_motion, surface_velocities
 from .cg import ITERATIONS, RELATIVE_RESIDUAL, BlockBiCGSTAB, BlockCG, BlockJacobi, ExactBlockJacobi
@@ -69,6 +70,14 @@ def _clone_struct(struct):
         elif hasattr(value, "_cls"):
             value = _clone_struct(value)
         setattr(copy, name, value)
+    return copy
+
+
+def _shallow(struct):
+    """A copy of a Warp struct instance holding the same arrays (a field can then be replaced)."""
+    copy = type(struct)()
+    for name in struct._cls.vars:
+        setattr(copy, name, getattr(struct, name))
     return copy
 
 
@@ -221,7 +230,14 @@ class StepAdjoint:
         self._b = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._zeros = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._zero_blocks = wp.zeros(n, dtype=wp.mat33, device=self.device)
-        self._elements_detached = _detached(particles.elements)
+        # Aero's D is recomputed from each record's xᵗ, vᵗ into an array of the adjoint's own, whose
+        # .grad takes D̄ from the residual's adjoint, carried on to xᵗ, vᵗ and tri_materials.
+        self._aero = (
+            wp.zeros(self.model.tri_count, dtype=wp.mat33, device=self.device, requires_grad=True)
+            if particles.flags.aero
+            else None
+        )
+        self._elements_detached = _detached(self._elements())
         # Adjoint slots of the structs (unused: a struct's array adjoints go to the arrays' .grad).
         self._no_adj_elements = type(particles.elements)()
         self._no_adj_contacts = type(particles.contacts.data)()
@@ -230,6 +246,8 @@ class StepAdjoint:
             "gravity": wp.zeros(self.model.gravity.shape[0], dtype=wp.vec3, device=self.device),
             **{name: wp.zeros(n, dtype=wp.vec3, device=self.device) for name in ("x_prev", "v_prev", "f_ext")},
         }
+        if particles.flags.aero:
+            self._scratch["tri_materials"] = wp.zeros_like(self.model.tri_materials, requires_grad=False)
         self._stats = wp.zeros(len(STAT_NAMES), dtype=wp.float64, device=self.device)
         # The kinematic bodies' adjoint scratch (the slots' is the record's own).
         nb = self.model.body_count if rigid is not None else 0
@@ -332,6 +350,43 @@ class StepAdjoint:
 
     # ---------------------------------------------------------------- backward
 
+    def _elements(self):
+        """The particle system's elements, the aero term's D replaced by the adjoint's own array."""
+        elements = self.particles.elements
+        if self._aero is None:
+            return elements
+        copy = _shallow(elements)
+        copy.aero = _shallow(elements.aero)
+        copy.aero.coefficients = self._aero
+        return copy
+
+    def _aero_forward(self, rec: _Record) -> None:
+        """D of the record's step start, as the forward's :func:`~newton_vbd.energies.aero.begin_step`."""
+        aero = self.particles.elements.aero
+        wp.launch(
+            aero_coefficients,
+            dim=self._aero.shape[0],
+            inputs=[aero.indices, aero.materials, rec.x_prev, rec.v_prev],
+            outputs=[self._aero],
+            device=self.device,
+        )
+        self._aero.grad.zero_()
+
+    def _aero_backward(self, rec: _Record, adj_x_prev, adj_v_prev) -> None:
+        """D̄ → x̄ᵗ, v̄ᵗ and the drag and lift columns of ``tri_materials.grad``."""
+        model, aero = self.model, self.particles.elements.aero
+        s = self._scratch
+        wp.launch(
+            aero_coefficients,
+            dim=self._aero.shape[0],
+            inputs=[aero.indices, aero.materials, rec.x_prev, rec.v_prev],
+            outputs=[self._aero],
+            adj_inputs=[None, _grad_or(model.tri_materials, s["tri_materials"]), adj_x_prev, adj_v_prev],
+            adj_outputs=[self._aero.grad],
+            adjoint=True,
+            device=self.device,
+        )
+
     def _residual_inputs(self, rec: _Record, elements, contacts) -> list:
         model = self.model
         return [
@@ -410,8 +465,10 @@ class StepAdjoint:
             device=dev,
         )
         # The element views without gradients, of the arrays the model holds now (tearing, model edits).
-        elements = self.particles.elements
+        elements = self._elements()
         self._elements_detached = _detached(elements)
+        if self._aero is not None:
+            self._aero_forward(rec)
         block = self.diagonal_blocks(rec)
         hessian_product = lambda p, hp: self._hessian_product(rec, p, hp)  # noqa: E731
         self.preconditioner.setup(block, model.particle_mass, model.particle_flags, hessian_product)
@@ -461,6 +518,8 @@ class StepAdjoint:
                 None,
             ],
         )
+        if self._aero is not None:
+            self._aero_backward(rec, adj_q_in, _grad_or(inp.particle_qd, s["v_prev"]))
         # A fixed particle's x* is its xᵗ: the x slot's adjoint at its row belongs to xᵗ.
         wp.launch(
             _fixed_rows_to_start,

@@ -29,8 +29,13 @@ tetrahedron (stable Neo-Hookean, ``tet_*``), F = [x₁−x₀, x₂−x₀, x₃
 J = det F, rest volume V, μ, λ, k_d = tet_materials, λ' = λ + μ, α = 1 + μ/λ':
     E = V (½ μ (tr FᵀF − 3) + ½ λ' (J − α)² − μ² / (2λ')) + (2 k_d V / h) ‖G − Gᵗ‖²_F
 
+aerodynamic drag and lift (``tri_materials[:, 3:5]``, Newton's semi-implicit forces, :mod:`.aero`),
+v̄ = 0.3333 Σ_c (x_c − xᵗ_c)/h, D the drag/lift matrix of the step start (xᵗ, vᵗ), a = 0.3333:
+    E = h/(2a) v̄ᵀ D v̄    (a damping term: its force −D v̄ is Newton's, v̄ taken at the step end)
+
 Triangles and tets with μ = λ = 0 carry no energy, damping included (Newton's convention for
-a disabled element), and bending rows with a missing opposite vertex (−1) carry none.
+a disabled element; aero is its own kind and acts on them, as in Newton), and bending rows with a
+missing opposite vertex (−1) carry none.
 
 Contacts (:mod:`.contact`, with :mod:`.friction`) follow the same pattern on contact slots
 instead of elements: a penalty ½ k_c d² on the penetration d, approach-rate damping and
@@ -67,8 +72,8 @@ from dataclasses import dataclass
 from types import ModuleType
 
 from ..config import VBDConfig
-from ..types import TriangleData
-from . import bending, membrane, membrane_nh, spring, tet
+from ..types import AeroData, TriangleData
+from . import aero, bending, membrane, membrane_nh, spring, tet
 
 
 @dataclass(frozen=True)
@@ -107,6 +112,10 @@ class ElementKind:
     """Rows may hold −1 for a missing vertex (bending's opposite vertices); such corners have no adjacency."""
     model: str = ""
     """The energy model where a kind has several (triangles: a key of :data:`MEMBRANES`)."""
+    begin_step: Callable | None = None
+    """``(data, x_prev, v_prev, device) -> None`` for a kind whose terms read the step-start velocity
+    vᵗ (aero's D): launched once a step before the sweeps, and its ``reference_prev`` takes
+    ``(X_prev, data, V_prev)``. The other kinds read xᵗ only, inside their functions."""
 
     @property
     def key(self) -> str:
@@ -169,9 +178,12 @@ KINDS: tuple[ElementKind, ...] = (
     MEMBRANES[VBDConfig.membrane],
     _kind(bending, "bending", 4, "edge", bending.BendingData, "bending", negative_vertex_ok=True),
     _kind(tet, "tets", 4, "tet", tet.TetData, "tet"),
+    _kind(aero, "aero", 3, "tri", AeroData, "aero", begin_step=aero.begin_step),
 )
 """The element kinds, in the fixed order of adjacency, coloring, kernels and the reference
-(triangles with the default membrane; :func:`kinds` for another)."""
+(triangles with the default membrane; :func:`kinds` for another). ``aero`` is the triangles'
+aerodynamic drag and lift, a kind of its own on the same ``tri_*`` arrays (its own adjacency: the
+triangles that carry drag or lift), last so that a scene without it sums the others as before."""
 
 KIND = {kind.name: kind for kind in KINDS}
 

@@ -78,7 +78,7 @@ class StepProblem:
     accel: np.ndarray
     """g_world(i) + f_ext,i / m_i (N, 3) [m/s²] for free particles, 0 for fixed ones."""
     elements: dict[str, ElementBlock]
-    """Energy-carrying elements per kind (``springs``, ``triangles``, ``bending``, ``tets``)."""
+    """Energy-carrying elements per kind (``springs``, ``triangles``, ``bending``, ``tets``, ``aero``)."""
     contacts: ShapeContacts | None = None
     """Particle–shape contacts of the step, or ``None``."""
     membrane: str = VBDConfig.membrane
@@ -87,9 +87,15 @@ class StepProblem:
     def __post_init__(self):
         # The energy terms per kind (raises ValueError for an unknown membrane), the step-start
         # damping quantities and the Hessian's block pattern, computed once.
-        terms = {kind.name: kind.reference for kind in kinds(self.membrane)}
+        table = {kind.name: kind for kind in kinds(self.membrane)}
+        terms = {name: kind.reference for name, kind in table.items()}
         object.__setattr__(self, "_reference", terms)
-        prev = {kind: terms[kind].reference_prev(self.x_prev[b.indices], b.data) for kind, b in self.elements.items()}
+        prev = {}
+        for kind, b in self.elements.items():
+            args = (self.x_prev[b.indices], b.data)
+            if table[kind].begin_step is not None:  # a kind whose step start reads vᵗ (aero's D)
+                args += (self.v[b.indices],)
+            prev[kind] = terms[kind].reference_prev(*args)
         object.__setattr__(self, "_prev", prev)
         object.__setattr__(self, "_pattern", None)
 
@@ -189,7 +195,7 @@ class StepProblem:
         return [kind for kind in ELEMENT_KINDS if self.elements[kind].count]
 
     def energy_terms(self, x: np.ndarray) -> dict[str, float]:
-        """G split into ``inertia``, ``springs``, ``triangles``, ``bending``, ``tets`` [J]."""
+        """G split into ``inertia``, ``springs``, ``triangles``, ``bending``, ``tets``, ``aero`` [J]."""
         x = np.asarray(x, dtype=np.float64)
         d = (x - self.y)[self.free]
         terms = {"inertia": float(np.sum(0.5 * self.mass[self.free] / self.dt**2 * dot(d, d)))}

@@ -9,7 +9,8 @@ as the Newton arrays whose adjoints ``wp.Tape`` fills:
     gravity                       (W, 3)  [m/s²]
     particle_mass                 (N,)    [kg]; fixed particles (mass 0) are not perturbed (NaN)
     tet_materials                 (T, 3)  μ, λ [Pa], k_d [s]
-    tri_materials                 (F, 5)  μ, λ [Pa], k_d [s], drag, lift (the last two carry no energy: 0)
+    tri_materials                 (F, 5)  μ, λ [Pa], k_d [s], drag, lift (the last two where a triangle has
+                                  either ≠ 0: elsewhere the term is not modelled, and its FD is 0)
     spring_stiffness, spring_damping  (S,)  [N/m], [N·s/m]
     edge_bending_properties       (E, 2)  k [N·m/rad], k_d [N·m·s/rad]
     body_q, body_qd               (B, 7), (B, 6)  a kinematic body's step-0 pose (p, q) and twist
@@ -74,7 +75,7 @@ changes by at most 4e-6 (most below 1e-7)."""
 FD_RELATIVE_STEP = {
     "particle_mass": 1.0e-4,
     "tet_materials": (1.0e-4, 1.0e-4, 1.0e-2),
-    "tri_materials": (1.0e-4, 1.0e-4, 1.0e-2, 0.0, 0.0),
+    "tri_materials": (1.0e-4, 1.0e-4, 1.0e-2, 1.0e-2, 1.0e-2),
     "spring_stiffness": 1.0e-4,
     "spring_damping": 1.0e-2,
     "edge_bending_properties": (1.0e-4, 1.0e-2),
@@ -82,7 +83,8 @@ FD_RELATIVE_STEP = {
 """The other families: s = this × the largest |θ| of the component's column. x*(θ) varies on
 the scale of θ itself (stiffnesses, masses), so the truncation error is ~1e-8; a damping k_d
 moves x* by ~k_d / (h μ) of what μ does (1e-4 in soft scenes) and is linear in k_d up to
-k_d ~ h μ, so its step is 100× larger to rise above the floor noise."""
+k_d ~ h μ, so its step is 100× larger to rise above the floor noise. Drag and lift (aerodynamic damping)
+likewise: they move x* by h² D v/m ≪ what the elastic terms do and linearly up to D ~ m/h."""
 
 FROZEN_MAX = 12
 """Most iterations with the unperturbed step's Hessian before the line-searched Newton takes over."""
@@ -118,6 +120,7 @@ _ELEMENT_PARAMETERS = (
     ("springs", "spring_stiffness", {"stiffness": None}),
     ("springs", "spring_damping", {"damping": None}),
     ("bending", "edge_bending_properties", {"stiffness": 0, "damping": 1}),
+    ("aero", "tri_materials", {"drag": 3, "lift": 4}),
 )
 
 
@@ -264,7 +267,9 @@ class Rollout:
         if family == "particle_mass":
             mask &= self._base.free
         elif family == "tri_materials":
-            mask[:, 3:] = False
+            aero = np.zeros(theta.shape[0], dtype=bool)
+            aero[self._rows["aero"]] = True
+            mask[:, 3:] &= aero[:, None]  # drag and lift where the reference has the term
         elif family in ("body_q", "body_qd"):
             mask &= self._kinematic[:, None]
         return mask
@@ -422,7 +427,7 @@ class Rollout:
         steps = scale * self.steps_of(family)
         mask = self.perturbable(family)
         out = np.full(theta.shape, np.nan)
-        out[~mask & (family == "tri_materials")] = 0.0  # drag and lift carry no energy
+        out[~mask & (family == "tri_materials")] = 0.0  # drag and lift of triangles without the term
         for index in zip(*np.nonzero(mask)):
             out[index] = self._central(loss, family, _unit(theta.shape, index), steps[index], friction)
         return out
