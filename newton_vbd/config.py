@@ -280,7 +280,9 @@ class VBDConfig:
     3 products per color (``True``), or with the block solve's PSD-approximated ones (``False``).
     ``None``: exact where the scene has triangles and no contacts (a hanging cloth: 1,067 → 781 CG
     iterations; a tet's block is exact already; with friction contacts BiCGSTAB needed 54 instead
-    of 21; benchmarks/RESULTS.md)."""
+    of 21; benchmarks/RESULTS.md), and only at steps whose h lets some element block outweigh
+    its vertex's inertia (``newton_vbd.adjoint.cg.EXACT_BLOCKS_MIN_STIFFNESS``: Newton's
+    diffsim_cloth at h = 1/960 s needs the same 13 iterations either way, 2.2× faster unprobed)."""
 
     track_convergence: bool = False
     """Record G(x) and ‖∇G(x)‖ after the initial guess and after every iteration of each step

@@ -8,6 +8,7 @@ import pytest
 import warp as wp
 
 import newton_vbd
+from newton_vbd.adjoint.cg import EXACT_BLOCKS_MIN_STIFFNESS
 
 DT = 1.0 / 60.0
 
@@ -139,6 +140,11 @@ def test_exact_blocks_precondition_the_same_gradient():
         )
         if exact is None:  # the probed blocks are H's: compare with single-vertex products
             adjoint = solver.adjoint
+            # Probed at h = 1/60 (the membranes outweigh inertia), not at a step so small that inertia
+            # dominates every block (there the probing could not pay: EXACT_BLOCKS_MIN_STIFFNESS).
+            assert adjoint.preconditioner.probed
+            assert adjoint.preconditioner.stiffness_ratio(DT) > EXACT_BLOCKS_MIN_STIFFNESS
+            assert adjoint.preconditioner.stiffness_ratio(1.0e-4) < EXACT_BLOCKS_MIN_STIFFNESS
             probed = adjoint.preconditioner._exact.numpy()
             rec_like = adjoint._last_record
             p = wp.zeros(model.particle_count, dtype=wp.vec3)

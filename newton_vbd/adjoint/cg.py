@@ -20,6 +20,7 @@ relative residual ‖b − Hλ‖/‖b‖ (the recurrence's) of the last solve, 
 
 import math
 
+import numpy as np
 import warp as wp
 
 from ..types import MODULE_OPTIONS, is_free
@@ -228,8 +229,8 @@ class BlockJacobi:
         self.count, self.device = count, device
         self.inv_block = wp.zeros(count, dtype=wp.mat33, device=device)
 
-    def setup(self, block, mass, particle_flags, hessian_product=None) -> None:
-        del hessian_product
+    def setup(self, block, mass, particle_flags, hessian_product=None, dt: float = 0.0) -> None:
+        del hessian_product, dt
         wp.launch(
             invert_blocks,
             dim=self.count,
@@ -285,26 +286,56 @@ def _invert_exact(
         inv_out[i] = wp.inverse(fallback[i])
 
 
+EXACT_BLOCKS_MIN_STIFFNESS = 1.0
+"""Probe the exact blocks only where some free vertex's element block outweighs its inertia at the
+step's h, max_i tr(K_i + C_i/h) h²/(3 m_i) > this (K, C: the element blocks' elastic and damping
+parts at the rest state, measured once): below it the exact and the block solve's blocks differ by
+less than the inertia they share, so the probing (3 products per color) cannot pay for itself in
+saved iterations. Measured: Newton's diffsim_cloth (h = 1/960 s, ratio 0.01) takes 13 CG
+iterations a step with either preconditioner, and its backward 2.2× longer with the probing; the
+289-vertex hanging cloth of benchmarks/adjoint.py (h = 1/60 s) saves 27 % of its iterations."""
+
+
 class ExactBlockJacobi(BlockJacobi):
     """D⁻¹ of H's exact diagonal blocks, measured by probing: vertices of one color share no element,
     so one product H (Σ_{i ∈ color} e_i,k) holds column k of every block of the color (3 products
     per color). The block solve's blocks are PSD approximations (the Neo-Hookean membrane's
     projected); the exact ones halve the scaled condition number of a hanging cloth (13,500 → 6,300).
     Contacts can couple vertices of one color: a measured block that is not positive definite
-    falls back to the block solve's."""
+    falls back to the block solve's. Where inertia dominates every block at the step's h
+    (:data:`EXACT_BLOCKS_MIN_STIFFNESS`, from ``stiffness``: per free vertex its mass and the traces
+    of its rest element blocks' elastic and damping parts) the block solve's blocks are used unprobed,
+    decided on the host from h (:attr:`probed`)."""
 
-    def __init__(self, count: int, device, color_groups):
+    def __init__(
+        self, count: int, device, color_groups, stiffness: tuple[np.ndarray, np.ndarray, np.ndarray], always=False
+    ):
         super().__init__(count, device)
+        self.always = always
+        """Probe at every step (``VBDConfig.adjoint_exact_blocks=True``), not only where it pays."""
         self.groups = color_groups
+        self._mass, self._elastic, self._damping = stiffness
         self._exact = wp.zeros(count, dtype=wp.mat33, device=device)
         self._probe = wp.zeros(count, dtype=wp.vec3, device=device)
         self._hp = wp.zeros(count, dtype=wp.vec3, device=device)
+        self.probed = False
+        """Whether the last setup probed the exact blocks (else it kept the block solve's)."""
 
     @property
     def products(self) -> int:
-        return 3 * len(self.groups)
+        return 3 * len(self.groups) if self.probed else 0
 
-    def setup(self, block, mass, particle_flags, hessian_product=None) -> None:
+    def stiffness_ratio(self, dt: float) -> float:
+        """max over free vertices of tr(K + C/h) h² / (3 m) at step size ``dt``."""
+        if not self._mass.size:
+            return 0.0
+        return float(np.max((self._elastic + self._damping / dt) * dt * dt / (3.0 * self._mass)))
+
+    def setup(self, block, mass, particle_flags, hessian_product=None, dt: float = 0.0) -> None:
+        self.probed = self.always or self.stiffness_ratio(dt) > EXACT_BLOCKS_MIN_STIFFNESS
+        if not self.probed:
+            super().setup(block, mass, particle_flags)
+            return
         dev = self.device
         for group in self.groups:
             for axis in range(3):

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import warnings
 
+import newton
 import numpy as np
 import warp as wp
 
@@ -217,12 +218,6 @@ class StepAdjoint:
         contacts = particles.contact_flags
         self.symmetric = not (contacts.shapes or contacts.self_contact)
         self.cg = BlockCG(n, self.device) if self.symmetric else BlockBiCGSTAB(n, self.device)
-        exact = config.adjoint_exact_blocks
-        if exact is None:  # measured: the membranes' blocks are where the block solve approximates
-            exact = particles.flags.triangles and self.symmetric
-        self.preconditioner = (
-            ExactBlockJacobi(n, self.device, particles.color_groups) if exact else BlockJacobi(n, self.device)
-        )
         self._r = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._block = wp.zeros(n, dtype=wp.mat33, device=self.device)
         self._adj_x = wp.zeros(n, dtype=wp.vec3, device=self.device)
@@ -262,6 +257,20 @@ class StepAdjoint:
         }
         self.last_record_nbytes = 0
         """Bytes kept by the last recorded step (its copies)."""
+        exact = config.adjoint_exact_blocks
+        if exact is None:  # measured: the membranes' blocks are where the block solve approximates
+            exact = particles.flags.triangles and self.symmetric
+        self.preconditioner = (
+            ExactBlockJacobi(
+                n,
+                self.device,
+                particles.color_groups,
+                self._rest_stiffness(),
+                always=config.adjoint_exact_blocks is True,
+            )
+            if exact
+            else BlockJacobi(n, self.device)
+        )
 
     @property
     def stats(self) -> dict[str, float]:
@@ -279,6 +288,42 @@ class StepAdjoint:
 
     def reset_stats(self) -> None:
         self._stats.zero_()
+
+    def _rest_stiffness(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(m, tr K, tr C) of every free vertex: its mass and the traces of its element blocks' elastic
+        and damping parts at the model's rest state (the residual kernel's blocks less inertia at h = 1
+        and h = 1/2; the damping part is C/h), for :class:`ExactBlockJacobi`'s choice. Host reads, once."""
+        model, n = self.model, self.model.particle_count
+        x = model.particle_q
+        traces = []
+        for dt in (1.0, 0.5):
+            wp.launch(
+                self.kernel,
+                dim=n,
+                inputs=[
+                    model.particle_mass,
+                    model.particle_flags,
+                    model.particle_world,
+                    model.gravity,
+                    self._elements_detached,
+                    self.particles.contacts.data,
+                    x,
+                    self._zeros,
+                    self._zeros,
+                    x,
+                    dt,
+                    self.scales,
+                ],
+                outputs=[self._r, self._block],
+                device=self.device,
+            )
+            mass = model.particle_mass.numpy().astype(np.float64)
+            traces.append(np.trace(self._block.numpy().astype(np.float64), axis1=1, axis2=2) - 3.0 * mass / dt**2)
+        flags = model.particle_flags.numpy()
+        free = (mass > 0.0) & ((flags & int(newton.ParticleFlags.ACTIVE)) != 0)
+        damping = np.maximum(traces[1] - traces[0], 0.0)
+        elastic = np.maximum(traces[0] - damping, 0.0)
+        return mass[free], elastic[free], damping[free]
 
     def drop(self, term: str, dropped: bool = True) -> None:
         """Test hook: scale ``term``'s share of the adjoint (:func:`~.residual.term_names`) by 0 (or back to 1)."""
@@ -471,7 +516,7 @@ class StepAdjoint:
             self._aero_forward(rec)
         block = self.diagonal_blocks(rec)
         hessian_product = lambda p, hp: self._hessian_product(rec, p, hp)  # noqa: E731
-        self.preconditioner.setup(block, model.particle_mass, model.particle_flags, hessian_product)
+        self.preconditioner.setup(block, model.particle_mass, model.particle_flags, hessian_product, rec.dt)
         lam = self.cg.solve(
             hessian_product,
             self.preconditioner,
