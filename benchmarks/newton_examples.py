@@ -30,6 +30,18 @@ from newton_vbd.apps.newton_example import examples_using_solver
 MS = re.compile(r"(\d+(?:\.\d+)?) ms/frame")
 
 
+def _literal(node: ast.AST):
+    """``ast.literal_eval`` that also multiplies and adds numbers (the harness writes ``2 * 36``)."""
+    if isinstance(node, ast.BinOp) and isinstance(node.op, (ast.Mult, ast.Add)):
+        left, right = _literal(node.left), _literal(node.right)
+        if not all(isinstance(v, int | float) for v in (left, right)):
+            raise ValueError("not a number")
+        return left * right if isinstance(node.op, ast.Mult) else left + right
+    if isinstance(node, ast.Dict):
+        return {_literal(k): _literal(v) for k, v in zip(node.keys, node.values, strict=True)}
+    return ast.literal_eval(node)
+
+
 def harness_options() -> dict[str, dict]:
     """Example name → the CPU test options of Newton's test harness."""
     source = Path(newton.__file__).parent / "tests" / "test_examples.py"
@@ -37,7 +49,8 @@ def harness_options() -> dict[str, dict]:
     options = {}
     for node in ast.walk(tree):
         if not (
-            isinstance(node, ast.Call) and getattr(node.func, "id", "") in ("add_example_test", "add_example_batch")
+            isinstance(node, ast.Call)
+            and getattr(node.func, "id", "") in ("add_example_test", "add_example_batch", "add_diffsim_example_test")
         ):
             continue
         kw = {k.arg: k.value for k in node.keywords}
@@ -57,7 +70,7 @@ def harness_options() -> dict[str, dict]:
         for key in ("test_options", "test_options_cpu"):
             if key in variants[0]:
                 try:
-                    chosen.update(ast.literal_eval(variants[0][key]))
+                    chosen.update(_literal(variants[0][key]))
                 except ValueError:
                     pass
         options.setdefault(name, chosen)

@@ -772,6 +772,33 @@ def check_scene(model, external_rigid_bodies: bool = False) -> None:
         )
 
 
+NEWTON_MAX_VELOCITY = 1.0e5
+"""``Model.particle_max_velocity``'s default [m/s]: no clamp in practice."""
+
+
+def warn_unmodelled(model) -> None:
+    """Warn, naming the field, for model terms other Newton solvers simulate and newton_vbd ignores:
+    triangle and tet activations (SolverSemiImplicit's area and volume targets), the particle speed
+    clamp (``particle_max_velocity``: SolverSemiImplicit and SolverXPBD clamp, ours does not) and a
+    soft-contact restitution (SolverXPBD's; our contacts are penalties with damping). Host reads, once."""
+    import warnings  # noqa: PLC0415
+
+    ignored = []
+    for name, count in (("tri_activations", "tri_count"), ("tet_activations", "tet_count")):
+        values = getattr(model, name, None)
+        if getattr(model, count, 0) and values is not None and np.any(values.numpy() != 0.0):
+            ignored.append(f"model.{name} (nonzero: newton_vbd.SolverVBD has no activated rest shapes)")
+    if model.particle_count and getattr(model, "particle_max_velocity", NEWTON_MAX_VELOCITY) < NEWTON_MAX_VELOCITY:
+        ignored.append(f"model.particle_max_velocity = {model.particle_max_velocity:g} (newton_vbd clamps no velocity)")
+    if model.particle_count and getattr(model, "soft_contact_restitution", 0.0) != 0.0:
+        ignored.append(
+            f"model.soft_contact_restitution = {model.soft_contact_restitution:g} (newton_vbd's particle contacts are "
+            "penalties with damping shape_material_kd; the bounce is what the implicit step keeps of them)"
+        )
+    for what in ignored:
+        warnings.warn(f"newton_vbd.SolverVBD ignores {what}", UserWarning, stacklevel=3)
+
+
 def markdown_table() -> str:
     """The keyword table of docs/newton.md ("Newton's keywords"): Newton keyword → ours."""
     rows = ["| Newton `SolverVBD` keyword | newton_vbd | meaning |", "|---|---|---|"]

@@ -100,6 +100,7 @@ class SolverVBD(SolverBase, CouplingInterface):
         self.config = config.replace(**overrides) if overrides else config
         newton_compat.check_materials(model, self.config.external_rigid_bodies)
         newton_compat.check_scene(model, self.config.external_rigid_bodies)
+        newton_compat.warn_unmodelled(model)
         # Newton's warm-start switch, resolved as Newton does; newton_vbd keeps no contact history.
         self.rigid_contact_history = bool(newton_values.get("rigid_contact_history", False))
         cfg = self.config

@@ -1,4 +1,7 @@
-"""Bad input gets a ValueError naming the field or element and the fix, at construction."""
+"""Bad input gets a ValueError naming the field or element and the fix, at construction; a model
+term ours does not simulate warns naming it."""
+
+import warnings
 
 import newton
 import numpy as np
@@ -211,4 +214,45 @@ def test_tendons_raise_instead_of_being_ignored():
     model = b.finalize("cpu")
     assert model.particle_count == 0
     with pytest.raises(ValueError, match=r"tendon_count = 1: newton_vbd.SolverVBD does not model tendons"):
+        newton_vbd.SolverVBD(model)
+
+
+def _cloth():
+    b = newton.ModelBuilder()
+    b.add_cloth_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=2,
+        dim_y=2,
+        cell_x=0.1,
+        cell_y=0.1,
+        mass=0.1,
+    )
+    return b.finalize("cpu")
+
+
+@pytest.mark.parametrize(
+    ("edit", "field"),
+    [
+        (lambda m: m.tri_activations.fill_(0.2), "model.tri_activations"),
+        (lambda m: setattr(m, "particle_max_velocity", 50.0), "model.particle_max_velocity = 50"),
+        (lambda m: setattr(m, "soft_contact_restitution", 1.0), "model.soft_contact_restitution = 1"),
+    ],
+)
+def test_unmodelled_terms_warn_naming_the_field(edit, field):
+    """A Newton model term other solvers simulate and ours does not is never silently dropped."""
+    model = _cloth()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        newton_vbd.SolverVBD(model)  # the defaults: nothing to warn about
+    edit(model)
+    with pytest.warns(UserWarning, match=f"ignores {field}"):
+        newton_vbd.SolverVBD(model)
+
+
+def test_drag_and_lift_must_be_nonnegative():
+    model = _cloth()
+    _edit(model.tri_materials, lambda m: m.__setitem__((1, 3), -1.0))
+    with pytest.raises(ValueError, match=r"tri_materials\[:, 3:5\] \(drag, lift\)\[1\]"):
         newton_vbd.SolverVBD(model)
