@@ -201,7 +201,7 @@ class HostLevel:
                 w[np.searchsorted(keys, k), a] = m.data
             # Per DOF, the elements it deforms first, then those it only translates (every
             # corner of one weight, exactly: F, and so E, does not change).
-            rigid = np.all(w[:, : kind.corners] == w[:, :1], axis=1)
+            rigid = np.all(w[:, : kind.corners] == w[:, :1], axis=1) & kind.translation_invariant
             order = np.lexsort((rigid, dof))
             deformed_end = pattern.indptr[:-1] + np.bincount(dof[~rigid], minlength=count)
             self.elements[kind.name] = (
@@ -287,7 +287,18 @@ def _tets_of(level: CoarseLevel):
     return level.tets
 
 
-_LEVEL_VIEWS = {"springs": _springs_of, "triangles": _triangles_of, "bending": _bending_of, "tets": _tets_of}
+@wp.func
+def _aero_of(level: CoarseLevel):
+    return level.aero
+
+
+_LEVEL_VIEWS = {
+    "springs": _springs_of,
+    "triangles": _triangles_of,
+    "bending": _bending_of,
+    "tets": _tets_of,
+    "aero": _aero_of,
+}
 
 
 @functools.cache

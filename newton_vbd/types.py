@@ -297,3 +297,4 @@ class CoarseLevel:
     triangles: CoarseElements
     bending: CoarseElements
     tets: CoarseElements
+    aero: CoarseElements

@@ -238,6 +238,44 @@ CLOTH_ERROR = 1.0e-4
 this soft cloth converges fast either way; the test is of the triangle and bending coarse terms)."""
 
 
+def test_cloth_in_a_wind_with_coarse_levels_is_the_float64_minimizer():
+    """Aerodynamic drag and lift on the coarse levels: a coarse move that translates an element changes
+    its drag (unlike an elastic energy's), so none is skipped; the step converges to the reference and
+    G (which includes the drag potential) never rises."""
+    b = newton.ModelBuilder()
+    b.add_cloth_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(1.0, 0.5, -2.0),
+        dim_x=8,
+        dim_y=8,
+        cell_x=0.05,
+        cell_y=0.05,
+        mass=0.01,
+        fix_left=True,
+        tri_ke=1.0e3,
+        tri_ka=1.0e3,
+        tri_kd=1.0e-3,
+        tri_drag=20.0,
+        tri_lift=20.0,
+    )
+    newton_vbd.color(b)
+    model = b.finalize("cpu")
+    start, dt = model.state(), 1.0 / 60.0
+    problem = reference.StepProblem.from_model(model, start, dt)
+    solution = reference.solve(problem)
+    solver, x = _step(model, start, dt, iterations=WIND_ITERATIONS, coarse_levels=1, track_convergence=True)
+    assert solver.particles.flags.aero
+    assert _error(problem, start, x, solution.x) < CLOTH_ERROR
+    energy = solver.convergence()[:, 0]
+    assert np.all(np.diff(energy) <= ENERGY_NOISE * np.abs(energy[1:]))
+
+
+WIND_ITERATIONS = 400
+"""The thrown cloth's step after 400 iterations with one level: 8.8e-6 of its move off the reference
+(measured; fine sweeps alone are 0.19 off: this stiff light cloth needs the coarse level)."""
+
+
 def test_heavy_chain_springs_with_coarse_levels():
     """Springs, 1:1000 mass ratio (a stress scene): the step is the reference's, G monotone."""
     scene = scenes.heavy_chain()

@@ -112,6 +112,10 @@ class ElementKind:
     """Rows may hold −1 for a missing vertex (bending's opposite vertices); such corners have no adjacency."""
     model: str = ""
     """The energy model where a kind has several (triangles: a key of :data:`MEMBRANES`)."""
+    translation_invariant: bool = True
+    """E is unchanged when every corner moves by the same u (elastic energies and their damping): a
+    coarse move that only translates an element skips it (:mod:`newton_vbd.coarse`). Not aero's, whose
+    E measures the motion against still air."""
     begin_step: Callable | None = None
     """``(data, x_prev, v_prev, device) -> None`` for a kind whose terms read the step-start velocity
     vᵗ (aero's D): launched once a step before the sweeps, and its ``reference_prev`` takes
@@ -178,7 +182,7 @@ KINDS: tuple[ElementKind, ...] = (
     MEMBRANES[VBDConfig.membrane],
     _kind(bending, "bending", 4, "edge", bending.BendingData, "bending", negative_vertex_ok=True),
     _kind(tet, "tets", 4, "tet", tet.TetData, "tet"),
-    _kind(aero, "aero", 3, "tri", AeroData, "aero", begin_step=aero.begin_step),
+    _kind(aero, "aero", 3, "tri", AeroData, "aero", translation_invariant=False, begin_step=aero.begin_step),
 )
 """The element kinds, in the fixed order of adjacency, coloring, kernels and the reference
 (triangles with the default membrane; :func:`kinds` for another). ``aero`` is the triangles'
