@@ -5,9 +5,10 @@
 Each example of ``newton/examples/diffsim/`` that constructs SolverSemiImplicit runs unchanged,
 ``--viewer null --test --num-frames N``, in a fresh process per run, with Newton's solver and with
 ours swapped in (``newton-vbd newton-example --in-place-of SolverSemiImplicit [--solver newton]``):
-N = 2 (what issue 31 measured) and the CPU options of Newton's own test harness
-(``newton/tests/test_examples.py``: a diffsim example's frames are its training iterations times its
-rendered frames per iteration). One markdown row per run: the status (pass, or the last line of the
+N = 2 (what issue 31 measured: one training iteration) and the CPU options of Newton's own test
+harness (``newton/tests/test_examples.py``: a diffsim example's frames are its training iterations
+times its rendered frames per iteration; its other options, diffsim_bear's ``--sim-steps 10``, hold
+for both). One markdown row per run: the status (pass, or the last line of the
 failure), the losses of the first and last training iteration, the run's wall time inside the process
 (construction and graph capture, the training iterations, ``test_final``) and the whole process's
 (imports and kernel loading too), and the command.
@@ -51,10 +52,15 @@ def run(name: str, solver: str, frames: list[str], timeout: float) -> dict:
     wall = time.perf_counter() - start
     text = done.stdout + done.stderr
     found = SUMMARY.search(text)
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.startswith(("Module ", "Warp", "   "))]
+    raw = text.splitlines()
+    lines = [ln.strip() for ln in raw if ln.strip() and not ln.startswith(("Module ", "Warp", "   "))]
     failure = next(
         (ln for ln in reversed(lines) if re.match(r"^\w*(Error|Exception)\b", ln)), lines[-1] if lines else ""
     )
+    if failure == "AssertionError" and failure in raw:  # a bare assert: its source line says which
+        at = len(raw) - 1 - raw[::-1].index(failure)
+        if at and raw[at - 1].startswith("    "):
+            failure = f"AssertionError: {raw[at - 1].strip()}"
     return {
         "status": "pass" if done.returncode == 0 else "fail: " + failure[:200],
         "loss": f"{found.group(4)} → {found.group(5)}" if found and found.group(4) else "",
@@ -77,13 +83,12 @@ def main() -> None:
     print("|---|---|---|---|---|---:|---:|---|")
     for name in names:
         for frames in args.frames.split(","):
-            if frames == "harness":
-                extra = []
-                for key, value in options.get(name, {}).items():
-                    if key != "usd_required":  # a condition of the harness, not an option of the example
-                        extra += [f"--{key}", str(value)]
-            else:
-                extra = ["--num-frames", frames]
+            extra = [] if frames == "harness" else ["--num-frames", frames]
+            for key, value in options.get(name, {}).items():
+                # usd_required: a condition of the harness, not an option of the example; the harness's
+                # other options (diffsim_bear's --sim-steps 10) hold for both frame counts
+                if key != "usd_required" and not (key == "num-frames" and frames != "harness"):
+                    extra += [f"--{key}", str(value)]
             label = " ".join(extra)
             for solver in args.solvers.split(","):
                 r = run(name, solver, extra, args.timeout)

@@ -524,6 +524,49 @@ def test_newton_example_runs_with_ours(name):
     assert newton.solvers.SolverVBD is not newton_vbd.SolverVBD  # restored afterwards
 
 
+DIFFSIM_EXAMPLES = {"diffsim_spring_cage": 60}
+"""Newton's diffsim examples (SolverSemiImplicit) whose test_final passes with ours in its place, at the CPU
+frame count of Newton's harness (two training iterations); the spring cage's test_final compares the
+captured backward's rest-length gradient with its own central differences of the forward."""
+
+
+@pytest.fixture
+def example_backward(monkeypatch):
+    """The example's own kernels (its loss) compiled with backward passes: the suite turns them off
+    (compile_settings.py), and a diffsim example differentiates them."""
+    monkeypatch.setattr(wp.config, "enable_backward", True)
+
+
+@pytest.mark.parametrize("name", sorted(DIFFSIM_EXAMPLES))
+def test_newton_diffsim_example_passes_with_ours(name, example_backward):
+    args = ["--viewer", "null", "--test", "--num-frames", str(DIFFSIM_EXAMPLES[name])]
+    run = newton_example.run_example(name, args, replaced="SolverSemiImplicit")
+    assert run.solvers() == ["newton_vbd.SolverVBD"] and len(run.losses()) == 2
+    assert newton.solvers.SolverSemiImplicit is not newton_vbd.SolverVBD  # restored afterwards
+
+
+BALL_GRADIENT_TOL = 5.0e-2  # diffsim_ball's own tolerance (test_final's assert_np_equal)
+
+
+def test_newton_diffsim_ball_gradient_matches_its_differences(capsys, example_backward):
+    """diffsim_ball (a particle bouncing off a wall and the ground, forward and backward captured as one
+    graph): the captured backward through shape contacts gives its own central differences of the forward
+    (check_grad). Its test_final then fails on the loss bound (< 10): implicit Euler keeps less of each
+    penalty bounce than Newton's explicit step (its first loss 13.1 against Newton's 9.1)."""
+    with pytest.raises(AssertionError):
+        newton_example.run_example(
+            "diffsim_ball", ["--viewer", "null", "--test", "--num-frames", "2"], replaced="SolverSemiImplicit"
+        )
+    out = capsys.readouterr().out
+    grads = {kind: None for kind in ("numeric", "analytic")}
+    for line in out.splitlines():
+        for kind in grads:
+            if line.startswith(f"{kind} grad:"):
+                grads[kind] = np.array([float(v) for v in line.split("[", 1)[1].strip(" ]").split()])
+    assert np.abs(grads["analytic"]).max() > 1.0
+    np.testing.assert_allclose(grads["analytic"], grads["numeric"], rtol=0.0, atol=BALL_GRADIENT_TOL)
+
+
 def test_newton_example_command(capsys):
     assert cli.main(["newton-example", "--list"]) == 0
     listed = capsys.readouterr().out.split()
