@@ -533,8 +533,13 @@ captured backward's rest-length gradient with its own central differences of the
 @pytest.fixture
 def example_backward(monkeypatch):
     """The example's own kernels (its loss) compiled with backward passes: the suite turns them off
-    (compile_settings.py), and a diffsim example differentiates them."""
+    (compile_settings.py), and a diffsim example differentiates them. Every example runs as
+    ``__main__``, whose Warp module an earlier example may have created already, with its options."""
     monkeypatch.setattr(wp.config, "enable_backward", True)
+    before = wp.get_module_options("__main__").get("enable_backward", False)
+    wp.set_module_options({"enable_backward": True}, module="__main__")
+    yield
+    wp.set_module_options({"enable_backward": before}, module="__main__")
 
 
 @pytest.mark.parametrize("name", sorted(DIFFSIM_EXAMPLES))
