@@ -337,13 +337,14 @@ def _generated_source(kernel) -> str:
 
 def test_kernels_compile_only_the_scene_terms():
     cloth = newton_vbd.SolverVBD(_cloth())
-    assert cloth.flags == (False, True, True, False, "neo_hookean")  # the default membrane
+    assert cloth.flags == (False, True, True, False, "neo_hookean", False)  # the default membrane, no drag or lift
     src = _generated_source(cloth.particles.block_solve)
     assert "nh_membrane_force_hessian" in src and "bending_force_hessian" in src
     assert "stvk_membrane_force_hessian" not in src  # one membrane model per kernel
     assert "tet_force_hessian" not in src and "spring_force_hessian" not in src
+    assert "aero_force_hessian" not in src  # no drag or lift in the scene
     chain = newton_vbd.SolverVBD(_chain(), membrane="stvk")
-    assert chain.flags == (True, False, False, False, "")  # no triangles: the membrane does not key it
+    assert chain.flags == (True, False, False, False, "", False)  # no triangles: the membrane does not key it
     src = _generated_source(chain.particles.block_solve)
     assert "spring_force_hessian" in src and "membrane_force_hessian" not in src and "tet_force_hessian" not in src
 
