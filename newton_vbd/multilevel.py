@@ -50,7 +50,7 @@ import warp as wp
 from newton import ParticleFlags
 
 from . import coloring
-from .coarse import _graph, aggregate
+from .coarse import _graph, _held, aggregate  # _held: fixed now or in contact, as for coarse moves
 from .energies import KINDS
 from .energies.spring import spring_force_hessian
 from .particle_solve import make_vertex_force_hessian, scene_kinds
@@ -392,16 +392,6 @@ def smooth_prolongator(
     if t >= 0:
         out += tentative[t]
     p_out[k] = out
-
-
-@wp.func
-def _held(i: int, mass: wp.array[float], flags: wp.array[wp.int32], in_contact: wp.array[wp.int32]) -> bool:
-    """Vertex i takes no part in corrections: fixed (now), or in contact this step."""
-    if mass[i] <= 0.0 or (flags[i] & ParticleFlags.ACTIVE) == 0:
-        return True
-    if in_contact.shape[0] > 0:
-        return in_contact[i] > 0
-    return False
 
 
 # ---------------------------------------------------------------------------------------

@@ -415,21 +415,7 @@ def test_damping_vanishes_for_rigid_motion():
 AERO_RTOL = 1.0e-5  # float32 D and forces against float64: a few ulps of the largest entry
 
 
-@wp.kernel(module="unique")
-def _eval_aero(
-    data: AeroData,
-    x: wp.array[wp.vec3],
-    x_prev: wp.array[wp.vec3],
-    dt: float,
-    corner: int,
-    energy_out: wp.array[float],
-    force_out: wp.array[wp.vec3],
-    hessian_out: wp.array[wp.mat33],
-):
-    energy_out[0] = aero_energy(0, -1, wp.vec3(0.0), x, x_prev, data, dt)
-    f, h = aero_force_hessian(0, corner, x, x_prev, data, dt)
-    force_out[0] = f
-    hessian_out[0] = h
+_eval_aero = _make_eval_kernel(aero_energy, aero_force_hessian, AeroData)
 
 
 def _newton_aero_force(X, V, drag, lift):
