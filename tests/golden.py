@@ -152,6 +152,11 @@ def _soft_cube_on_dynamic_box(steps: int) -> dict[str, np.ndarray]:
     return {"particle_q": s0.particle_q.numpy(), "body_q": s0.body_q.numpy(), "body_qd": s0.body_qd.numpy()}
 
 
+def _beam(perturb=None) -> dict[str, np.ndarray]:
+    """The beam case: 3 frames of 2 substeps (one definition for the recording and ``beam``)."""
+    return _usd_scene("beam", 3, 2, perturb)
+
+
 def trajectories() -> dict[str, np.ndarray]:
     """Every golden case, flattened to ``case/array`` keys."""
     from newton_vbd.apps import scenes
@@ -159,7 +164,7 @@ def trajectories() -> dict[str, np.ndarray]:
     with wp.ScopedDevice("cpu"):
         cases = {
             # tets, default adaptive initialization
-            "beam": lambda: _usd_scene("beam", 3, 2),
+            "beam": _beam,
             # tets + Chebyshev
             "stretch_release_chebyshev": lambda: _code_scene(scenes.stretch_release(), 2, chebyshev_rho=0.9),
             # springs + line search
@@ -197,7 +202,7 @@ def trajectories() -> dict[str, np.ndarray]:
 def beam(perturb=None) -> dict[str, np.ndarray]:
     """The golden case "beam" alone (``perturb(model)`` first, if given), keyed as in ``trajectories``."""
     with wp.ScopedDevice("cpu"):
-        return {f"beam/{key}": np.ascontiguousarray(v) for key, v in _usd_scene("beam", 3, 2, perturb).items()}
+        return {f"beam/{key}": np.ascontiguousarray(v) for key, v in _beam(perturb).items()}
 
 
 def load(path: Path = GOLDEN_PATH) -> tuple[dict[str, np.ndarray], list[str]]:
