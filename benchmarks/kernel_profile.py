@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import time
 
@@ -125,7 +126,11 @@ def main() -> None:
     wp.init()
     device = wp.get_device(args.device)
     os.makedirs(args.out, exist_ok=True)
-    data = {"device_name": device.name, "warp": wp.config.version, "cases": []}
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        commit = ""
+    data = {"device_name": device.name, "commit": commit, "warp": wp.config.version, "cases": []}
     table = SMALL if args.small else CASES
     for name in (SMALL if args.small else args.cases.split(",")):
         factory, copies, collide, solvers = table[name]
