@@ -81,7 +81,10 @@ def profile(model, dt, collide, keywords, steps, start=None) -> dict:
         entry[0] += 1
         entry[1] += r.elapsed  # ms
     rows = sorted(
-        ({"kernel": k, "launches_per_step": n / steps, "us_per_step": 1.0e3 * ms / steps} for k, (n, ms) in kernels.items()),
+        (
+            {"kernel": k, "launches_per_step": n / steps, "us_per_step": 1.0e3 * ms / steps}
+            for k, (n, ms) in kernels.items()
+        ),
         key=lambda r: -r["us_per_step"],
     )
     return {
@@ -132,7 +135,7 @@ def main() -> None:
         commit = ""
     data = {"device_name": device.name, "commit": commit, "warp": wp.config.version, "cases": []}
     table = SMALL if args.small else CASES
-    for name in (SMALL if args.small else args.cases.split(",")):
+    for name in SMALL if args.small else args.cases.split(","):
         factory, copies, collide, solvers = table[name]
         scene, model, _ = gpu_speed.build(factory, copies, device)
         for label, keywords in solvers.items():
@@ -143,8 +146,11 @@ def main() -> None:
                 row = {"wall_ms_per_step": 0.0, "kernel_ms_per_step": 0.0, "launches_per_step": 0, "kernels": []}
                 row["error"] = str(error)[:300]
             data["cases"].append({"case": name, "solver": label, "vertices": int(model.particle_count), **row})
-            print(f"{name} {label}: wall {row['wall_ms_per_step']:.3f} ms kernels {row['kernel_ms_per_step']:.3f} ms "
-                  f"{row.get('error', '')}", flush=True)
+            print(
+                f"{name} {label}: wall {row['wall_ms_per_step']:.3f} ms kernels {row['kernel_ms_per_step']:.3f} ms "
+                f"{row.get('error', '')}",
+                flush=True,
+            )
             for r in row["kernels"][:8]:
                 print(f"    {r['us_per_step']:9.1f} us  x{r['launches_per_step']:.0f}  {r['kernel'][:80]}", flush=True)
             write_atomic(os.path.join(args.out, "kernel_profile.json"), json.dumps(data, indent=1) + "\n")

@@ -3,6 +3,7 @@
 The float64 reference and the metrics' end points are tested in test_reference.py.
 """
 
+import argparse
 import math
 import os
 
@@ -67,6 +68,25 @@ def test_relative_loss_falls_monotonically_with_iterations_on_beam(stiffness):
         if before > LOSS_FLOOR:
             assert after < before * (1.0 + DESCENT_SLACK), (stiffness, n, losses)
     assert losses[-1] < 0.1 * losses[0]
+
+
+def test_multilevel_is_a_curve_of_its_own_and_beats_fine_sweeps_per_iteration(tmp_path):
+    """``--multilevel off,on`` adds ours with ``VBDConfig.multilevel`` as another configuration; on the
+    10× stiffer stretched beam (208 vertices) its error after 8 iterations is below the fine sweeps'
+    after 8 (issue 30's table: 10 cycles to 1e-3, fine sweeps with Chebyshev 119)."""
+    out = tmp_path / "ml"
+    argv = ["tradeoff", "--scene", "stretched_beam_x10", "--solvers", "newton_vbd", "--iterations", "8"]
+    argv += ["--init", "inertia", "--chebyshev", "off", "--multilevel", "off,on", "--min-time", "0.005"]
+    argv += ["--no-plot", "--quiet", "--out", str(out)]
+    assert cli.main(argv) == 0
+    rows = tradeoff.read_csv(str(out / "tradeoff_stretched_beam_x10.csv"))
+    by = {r["settings"]: r for r in rows}
+    assert set(by) == {"init=inertia chebyshev=off substeps=1", "init=inertia chebyshev=off multilevel substeps=1"}
+    fine, ml = by["init=inertia chebyshev=off substeps=1"], by["init=inertia chebyshev=off multilevel substeps=1"]
+    assert fine["status"] == ml["status"] == "ok"
+    assert ml["position_error"] < 0.1 * fine["position_error"], (ml["position_error"], fine["position_error"])
+    with pytest.raises(argparse.ArgumentTypeError, match="off, on or off,on"):
+        tradeoff._switch_list("maybe")
 
 
 def test_trajectory_error_falls_with_iterations():

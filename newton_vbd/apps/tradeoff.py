@@ -3,8 +3,10 @@
     newton-vbd tradeoff --scene beam_stiff --iterations 1,2,4,8,16,32,64 --out out/tradeoff
     newton-vbd tradeoff --scene hanging_cloth_springs --trajectory 30
     newton-vbd tradeoff --scene stretched_beam_x10 --solvers newton_vbd --init adaptive --coarse 0,2
+    newton-vbd tradeoff --scene stretched_beam_x10 --solvers newton_vbd,newton.vbd --multilevel off,on
 
-Each configuration (solver; for ours the initial guess, Chebyshev ρ and coarse levels; substeps) runs one
+Each configuration (solver; for ours the initial guess, Chebyshev ρ, coarse levels and the multilevel
+mode; substeps) runs one
 step of the scene (``--trajectory N``: N steps) at each iteration count, from the same start
 state, and is timed. Metrics compare the result x with ground truth, each 1 at the step
 start x₀ and 0 at the truth:
@@ -122,6 +124,8 @@ class Variant:
     """Ours only (``None`` = off)."""
     coarse_levels: int = 0
     """Ours only: ``VBDConfig.coarse_levels`` (0 = fine sweeps only)."""
+    multilevel: bool = False
+    """Ours only: ``VBDConfig.multilevel`` (the accuracy mode's cycle around each sweep pair)."""
 
     def settings(self) -> str:
         parts = []
@@ -130,6 +134,8 @@ class Variant:
             parts.append(f"chebyshev={'off' if self.chebyshev_rho is None else f'{self.chebyshev_rho:g}'}")
             if self.coarse_levels:
                 parts.append(f"coarse={self.coarse_levels}")
+            if self.multilevel:
+                parts.append("multilevel")
         parts.append(f"substeps={self.substeps}")
         return " ".join(parts)
 
@@ -144,19 +150,23 @@ class Variant:
             kwargs["chebyshev_rho"] = self.chebyshev_rho
             if self.coarse_levels:
                 kwargs["coarse_levels"] = self.coarse_levels
+            if self.multilevel:
+                kwargs["multilevel"] = True
         return make_solver(self.solver, model, iterations=iterations, **kwargs)
 
 
-def variants(solvers, initializations, chebyshev, substeps, coarse=(0,)) -> list[Variant]:
-    """Every requested configuration: ours for each initial guess × Chebyshev ρ × coarse level count,
-    the others once."""
+def variants(solvers, initializations, chebyshev, substeps, coarse=(0,), multilevel=(False,)) -> list[Variant]:
+    """Every requested configuration: ours for each initial guess × Chebyshev ρ × coarse level count
+    × multilevel off/on (the multilevel mode once per initial guess and ρ, without coarse levels), the
+    others once."""
     out = []
     for s in substeps:
         for name in solvers:
             if name == "newton_vbd":
                 out += [
-                    Variant(name, s, init, rho, levels)
-                    for levels in coarse
+                    Variant(name, s, init, rho, levels, ml)
+                    for ml in multilevel
+                    for levels in ((0,) if ml else coarse)
                     for init in initializations
                     for rho in chebyshev
                 ]
@@ -495,6 +505,13 @@ def read_csv(path: str) -> list[dict]:
 # ---------------------------------------------------------------------------------------
 
 
+def _switch_list(text: str) -> list[bool]:
+    words = [w.strip() for w in text.split(",") if w.strip()]
+    if not words or any(w not in ("off", "on") for w in words):
+        raise argparse.ArgumentTypeError(f"expected off, on or off,on, got {text!r}")
+    return [w == "on" for w in dict.fromkeys(words)]
+
+
 def _int_list(text: str) -> list[int]:
     values = [int(v) for v in text.split(",") if v.strip()]
     if not values or min(values) < 1:
@@ -574,6 +591,12 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
         type=_level_list,
         default=[0],
         help="our coarse level counts (VBDConfig.coarse_levels), each another curve (default 0)",
+    )
+    parser.add_argument(
+        "--multilevel",
+        type=_switch_list,
+        default=[False],
+        help="our multilevel mode (VBDConfig.multilevel) off, on or off,on: each another curve (default off)",
     )
     parser.add_argument(
         "--dt",
@@ -672,7 +695,7 @@ def main(args: argparse.Namespace, command: str) -> int:
         min_time_s=args.min_time,
         graph=args.graph == "on",
     )
-    runs = variants(args.solvers, args.init, args.chebyshev, args.substeps, args.coarse)
+    runs = variants(args.solvers, args.init, args.chebyshev, args.substeps, args.coarse, args.multilevel)
     stem = os.path.join(args.out, f"tradeoff_{scene.name}" + (f"_traj{args.trajectory}" if args.trajectory else ""))
     print(
         f"{scene.name}: {scene.description}; {study.particles} particles, {study.mode}, "
