@@ -3,6 +3,13 @@
     python benchmarks/multilevel.py                          # n = 3, 6, 12 (the RESULTS.md table)
     python benchmarks/multilevel.py --sizes 24 --max-fine 4096
     python benchmarks/multilevel.py --device cuda:0          # CUDA graphs (error curves on the device too)
+    python benchmarks/multilevel.py --sizes 6,12 --stiffer 20 # the same bar 20× stiffer
+    python benchmarks/multilevel.py --sizes "" --bunnies 0.036,0.0167  # the bunny drop, ~10k and ~100k tets
+
+The bunny (:func:`multilevel_reference.bunny`, the ``scenes`` extra tetrahedralizes it): Newton's
+``bunny.usd`` through fTetWild, the bar's material, falling into the ground at 2 m/s, one 33 ms step
+with gravity and its ground contacts (from one collision pass at the step's start, held over the
+step, in the solver and in the float64 reference alike).
 
 One 33 ms step of issue 30's bar (:func:`multilevel_reference.bar`: 4n × n × n cells of 4 × 1 × 1 m,
 μ 1e6 / λ 1e7 Pa, density 1000 kg/m³, the x = 0 end fixed, released from 30 % stretch, no gravity).
@@ -28,7 +35,8 @@ import newton_vbd
 from newton_vbd import reference
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from multilevel_reference import bar, bar_reference  # noqa: E402
+import newton  # noqa: E402
+from multilevel_reference import bar, bar_reference, bunny  # noqa: E402
 
 wp.config.quiet = True
 
@@ -46,11 +54,11 @@ STAY_BELOW = 16
 """The error curve stops once the error has stayed below the smallest tolerance this many iterations."""
 
 
-def error_curve(model, start, problem, x_star, dt, config: dict, cap: int, device) -> np.ndarray:
+def error_curve(model, start, problem, x_star, dt, config: dict, cap: int, device, contacts=None) -> np.ndarray:
     solver = newton_vbd.SolverVBD(model, iterations=cap, **config)
     particles, out = solver.particles, model.state()
     x0 = start.particle_q.numpy().astype(np.float64)
-    particles.initialize(start, out, None, dt)
+    particles.initialize(start, out, contacts, dt)
     errors, below = [], 0
     for k in range(cap):
         particles.iterate(k, start, out, dt)
@@ -68,13 +76,13 @@ def reached(errors: np.ndarray, tolerance: float, capped: bool) -> int | None:
     return int(above[-1]) + 2 if above[-1] + 1 < errors.size or not capped else None
 
 
-def step_seconds(model, start, dt, config: dict, iterations: int, device, repeats: int = 3) -> float:
+def step_seconds(model, start, dt, config: dict, iterations: int, device, repeats: int = 3, contacts=None) -> float:
     """Wall time of one captured step with ``iterations`` iterations (fastest of ``repeats``)."""
     solver = newton_vbd.SolverVBD(model, iterations=iterations, **config)
     out = model.state()
-    solver.step(start, out, None, None, dt)  # compile and load outside the capture
+    solver.step(start, out, None, contacts, dt)  # compile and load outside the capture
     with wp.ScopedCapture(device=device) as capture:
-        solver.step(start, out, None, None, dt)
+        solver.step(start, out, None, contacts, dt)
     best = float("inf")
     for _ in range(repeats):
         wp.synchronize_device(device)
@@ -85,17 +93,40 @@ def step_seconds(model, start, dt, config: dict, iterations: int, device, repeat
     return best
 
 
-def study(n: int, configs: dict[str, dict], caps: dict[str, int], device, max_seconds: float) -> list[dict]:
-    scene = bar(n)
+def _contacts(scene, model):
+    """The step-start contacts of a contact scene (one collision pass), or ``None``."""
+    if scene.soft_contact is None:
+        return None
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    pipeline.collide(scene.initial_state(model), contacts)
+    return contacts
+
+
+def study(
+    n: int, configs: dict[str, dict], caps: dict[str, int], device, max_seconds: float, stiffer: float = 1.0, scene=None
+) -> list[dict]:
+    """One bar (``n``, ``stiffer``), or ``scene`` (a contact scene: the bunny)."""
+    name = scene.name if scene is not None else ""
+    scene = scene if scene is not None else bar(n, stiffer)
     newton_vbd.color(scene.builder)
     model = scene.finalize(device)
     start = scene.initial_state(model)
-    problem, x_star = bar_reference(n, scene.finalize("cpu"), scene.initial_state(scene.finalize("cpu")), scene.dt)
+    contacts = _contacts(scene, model)
+    cpu = scene.finalize("cpu")
+    cpu_start, shapes = scene.initial_state(cpu), None
+    if scene.soft_contact is not None:  # the contacts the solver gathers at the step's start, for the reference
+        probe = newton_vbd.SolverVBD(cpu, iterations=1)
+        probe.particles.initialize(cpu_start, cpu.state(), _contacts(scene, cpu), scene.dt)
+        shapes = reference.ShapeContacts.from_solver(probe)
+    problem, x_star = bar_reference(n, cpu, cpu_start, scene.dt, stiffer, contacts=shapes, name=name)
     rows = []
     for name, config in configs.items():
-        errors, capped = error_curve(model, start, problem, x_star, scene.dt, config, caps[name], device)
-        per_it = step_seconds(model, start, scene.dt, config, TIMED_ITERATIONS, device) / TIMED_ITERATIONS
+        errors, capped = error_curve(model, start, problem, x_star, scene.dt, config, caps[name], device, contacts)
+        per_it = step_seconds(model, start, scene.dt, config, TIMED_ITERATIONS, device, contacts=contacts)
+        per_it /= TIMED_ITERATIONS
         row = {"n": n, "vertices": model.particle_count, "config": name, "cap": caps[name], "ms_per_it": 1e3 * per_it}
+        row["scene"] = scene.name
         for tol in TOLERANCES:
             it = reached(errors, tol, capped)
             row[f"it {tol:g}"] = it
@@ -103,7 +134,7 @@ def study(n: int, configs: dict[str, dict], caps: dict[str, int], device, max_se
                 row[f"s {tol:g}"], row[f"exact {tol:g}"] = None, False
             elif it * per_it <= max_seconds:
                 repeats = 3 if it * per_it < 5.0 else 1
-                seconds = step_seconds(model, start, scene.dt, config, it, device, repeats)
+                seconds = step_seconds(model, start, scene.dt, config, it, device, repeats, contacts)
                 row[f"s {tol:g}"], row[f"exact {tol:g}"] = seconds, True
             else:
                 row[f"s {tol:g}"], row[f"exact {tol:g}"] = it * per_it, False
@@ -120,7 +151,7 @@ def _time(seconds: float | None, exact: bool) -> str:
 
 
 def format_row(row: dict, baseline: dict) -> str:
-    cells = [f"{row['vertices']:,}", row["config"], f"{row['ms_per_it']:.2f}"]
+    cells = [f"{row['scene']}: {row['vertices']:,}", row["config"], f"{row['ms_per_it']:.2f}"]
     for tol in TOLERANCES:
         it = row[f"it {tol:g}"]
         cells.append(f"> {row['cap']}" if it is None else str(it))
@@ -136,7 +167,7 @@ def format_row(row: dict, baseline: dict) -> str:
 
 
 HEADER = (
-    "| vertices | configuration | ms / iteration | it to 1e-3 | time to 1e-3 | it to 1e-4 | time to 1e-4 | "
+    "| scene: vertices | configuration | ms / iteration | it to 1e-3 | time to 1e-3 | it to 1e-4 | time to 1e-4 | "
     f"time to 1e-3 / {BASELINE}'s |\n| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"
 )
 
@@ -150,6 +181,8 @@ def main() -> None:
     parser.add_argument("--max-multilevel", type=int, default=128, help="iteration cap with multilevel")
     parser.add_argument("--max-seconds", type=float, default=20.0, help="longest step timed directly")
     parser.add_argument("--device", default="cpu", help="cpu or cuda:0")
+    parser.add_argument("--stiffer", type=float, default=1.0, help="the bar's moduli times this")
+    parser.add_argument("--bunnies", default="", help="comma-separated fTetWild edge-length factors of bunny drops")
     args = parser.parse_args()
     configs = {name: CONFIGS[name] for name in args.configs.split(",")}
     caps = {
@@ -160,8 +193,10 @@ def main() -> None:
     }
     print(f"device: {wp.get_device(args.device).name}")
     print(HEADER)
-    for n in (int(v) for v in args.sizes.split(",")):
-        study(n, configs, caps, args.device, args.max_seconds)
+    for n in (int(v) for v in args.sizes.split(",") if v):
+        study(n, configs, caps, args.device, args.max_seconds, args.stiffer)
+    for fac in (float(v) for v in args.bunnies.split(",") if v):
+        study(0, configs, caps, args.device, args.max_seconds, scene=bunny(fac))
 
 
 if __name__ == "__main__":

@@ -30,11 +30,20 @@ def _author(path, **values) -> None:
 
 
 def test_the_shipped_scenes_are_there():
-    expected = {"beam", "heavy_chain", "stretch_release", "soft_cube", "cloth_drape", "mass_ratio", "rigid_pile"}
+    expected = {
+        "beam",
+        "heavy_chain",
+        "stretch_release",
+        "soft_cube",
+        "cloth_drape",
+        "mass_ratio",
+        "rigid_pile",
+        "bunny_drop",
+    }
     assert expected <= set(SCENES)
     assert run.DEFAULT_SCENE in SCENES
     for path in SCENES.values():
-        assert path.suffix == ".usda" and path.stat().st_size < 64_000, f"{path.name} should be small text USD"
+        assert path.suffix == ".usda" and path.stat().st_size < 100_000, f"{path.name} should be small text USD"
         info = run.scene_info(path)
         assert info.doc, f"{path.name} has no doc string"
         assert info.requires in ("", "contacts", "rigid_bodies")

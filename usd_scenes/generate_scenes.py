@@ -383,6 +383,75 @@ def rigid_pile() -> Path:
     return w.save()
 
 
+BUNNY_CACHE = Path.home() / ".cache" / "newton_vbd" / "bunny"
+BUNNY_HEIGHT = 0.8
+"""[m] the tetrahedralized bunny's height (Newton's asset is 1.6 units tall, y up)."""
+
+
+def bunny_mesh(edge_length_fac: float = 0.036, epsilon: float = 1.0e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Points (n, 3) [m] and tets (m, 4) of Newton's ``bunny.usd`` surface tetrahedralized by fTetWild
+    (``pytetwild.tetrahedralize``, what Newton's remeshing uses; the ``scenes`` extra), turned z up,
+    scaled to :data:`BUNNY_HEIGHT`, centered over the origin, resting on z = 0. ``edge_length_fac``
+    is fTetWild's target edge length over the bounding-box diagonal (0.036: 17k tets, 0.0167: 81k; the
+    surface's 12k triangles bound the count from below), ``epsilon`` its surface envelope (larger
+    simplifies the surface: 0.08 at 5e-3 gives the shipped scene's small bunny).
+    Cached in ``~/.cache/newton_vbd/bunny`` (fTetWild takes minutes on one core)."""
+    path = BUNNY_CACHE / (f"bunny_{edge_length_fac:g}" + ("" if epsilon == 1.0e-3 else f"_eps{epsilon:g}") + ".npz")
+    if path.exists():
+        data = np.load(path)
+        return data["points"], data["tets"]
+    try:
+        import pytetwild
+    except ImportError as error:
+        raise ImportError(
+            "tetrahedralizing the bunny needs pytetwild (and its pyvista): pip install -e '.[scenes]'"
+        ) from error
+    import newton.examples
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(newton.examples.get_asset("bunny.usd"))
+    mesh = next(UsdGeom.Mesh(p) for p in stage.Traverse() if p.IsA(UsdGeom.Mesh))
+    surface = np.ascontiguousarray(np.array(mesh.GetPointsAttr().Get(), dtype=np.float64))
+    faces = np.ascontiguousarray(np.array(mesh.GetFaceVertexIndicesAttr().Get(), dtype=np.int32).reshape(-1, 3))
+    points, tets = pytetwild.tetrahedralize(
+        surface, faces, edge_length_fac=edge_length_fac, epsilon=epsilon, coarsen=True, num_threads=1, num_opt_iter=20
+    )
+    points = points[:, [0, 2, 1]] * np.array([1.0, -1.0, 1.0])  # y up -> z up (a proper rotation)
+    points = points * (BUNNY_HEIGHT / np.ptp(points[:, 2]))
+    points -= np.array([*(0.5 * (points.min(0) + points.max(0)))[:2], points[:, 2].min()])
+    tets = np.asarray(tets, dtype=np.int64)
+    a, b, c, d = (points[tets[:, k]] for k in range(4))
+    flip = np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) < 0.0  # positive orientation for Newton
+    tets[flip] = tets[flip][:, [0, 2, 1, 3]]
+    BUNNY_CACHE.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, points=points, tets=tets)
+    return points, tets
+
+
+def bunny_drop() -> Path:
+    points, tets = bunny_mesh(0.08, 5.0e-3)
+    w = SceneWriter(
+        "bunny_drop",
+        f"Bunny drop: Newton's bunny.usd tetrahedralized by fTetWild ({tets.shape[0]:,} tets, "
+        f"{points.shape[0]:,} vertices), {BUNNY_HEIGHT} m tall, a stiff rubber (E = 2.9e6 Pa, nu = 0.45, "
+        "1000 kg/m^3), dropped from 0.2 m onto a ground plane collider.",
+        frames=60,
+        requires="contacts",
+    )
+    w.settings(
+        iterations=10,
+        substeps=2,
+        particle_radius=0.005,
+        soft_contact_ke=1.0e6,
+        soft_contact_kd=0.0,
+        soft_contact_mu=0.5,
+    )
+    points = np.round(points + np.array([0.0, 0.0, 0.2]), 4)  # 0.1 mm: the file stays small text
+    w.tetmesh("Bunny", points, tets, w.volume_material("StiffRubber", 2.9e6, 0.45, 1000.0))
+    w.ground(w.contact_material("Floor", stiffness=1.0e6, friction=0.5))
+    return w.save()
+
+
 SCENES = {
     "beam": beam,
     "heavy_chain": heavy_chain,
@@ -391,6 +460,7 @@ SCENES = {
     "cloth_drape": cloth_drape,
     "mass_ratio": mass_ratio,
     "rigid_pile": rigid_pile,
+    "bunny_drop": bunny_drop,
 }
 
 
