@@ -15,6 +15,11 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
 * **lanes**: the lane rule (``VBDConfig.lane_vertices_per_sm``) on whole steps whose colors hold
   ~5k-17k vertices (tets, spring cloth, membrane cloth): the rule against one thread per vertex
   and 32 lanes on every color;
+* **unroll** (issue 32): the one-thread-per-vertex block solve walking each vertex's elements in
+  groups (``VBDConfig.block_unroll``) with and without a software prefetch of each group's rows and
+  corners (``block_prefetch``), on the membrane cloth at 68k and 8,385 vertices, tets and spring
+  cloth at ~106k and ~1M: ours, ours with the groups, ours_serial with and without them, Newton's
+  (``--solvers`` picks a subset of ``UNROLL_SOLVERS``);
 * **device memory** per vertex of each solver (the pool's growth over construction and a step);
 * **coarse levels** (issue 18): the 10× stiffer stretched beam at 12,825 vertices, fine sweeps,
   Chebyshev, two levels (64 lanes per coarse DOF, and one thread per DOF), three levels every
@@ -52,6 +57,26 @@ SOLVERS = {
     "ours_serial": dict(cls="newton_vbd", block_lanes=0),
     "newton": dict(cls="newton.vbd"),
 }
+UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_serial and newton from SOLVERS)
+    "ours_unroll2": dict(cls="newton_vbd", block_unroll=2),
+    "ours_unroll4": dict(cls="newton_vbd", block_unroll=4),
+    "ours_unroll1_L1": dict(cls="newton_vbd", block_prefetch="L1"),
+    "ours_unroll2_L1": dict(cls="newton_vbd", block_unroll=2, block_prefetch="L1"),
+    "ours_unroll2_L2": dict(cls="newton_vbd", block_unroll=2, block_prefetch="L2"),
+    "ours_unroll4_L1": dict(cls="newton_vbd", block_unroll=4, block_prefetch="L1"),
+    "ours_serial_unroll2": dict(cls="newton_vbd", block_lanes=0, block_unroll=2),
+    "ours_serial_unroll2_L1": dict(cls="newton_vbd", block_lanes=0, block_unroll=2, block_prefetch="L1"),
+}
+UNROLL_DEFAULT = (
+    "ours",
+    "ours_unroll2",
+    "ours_unroll2_L1",
+    "ours_unroll4_L1",
+    "ours_serial",
+    "ours_serial_unroll2",
+    "ours_serial_unroll2_L1",
+    "newton",
+)
 
 
 def cube_scene(cells: int, name: str = "cube") -> scenes.Scene:
@@ -222,6 +247,11 @@ def main() -> None:
     parser.add_argument("--small", action="store_true", help="tiny scenes (CPU smoke test)")
     parser.add_argument("--parts", default="sizes,batched,contacts,lanes,coarse")
     parser.add_argument("--worlds", default="4096", help="world counts of the batched part, comma-separated")
+    parser.add_argument(
+        "--solvers",
+        default=",".join(UNROLL_DEFAULT),
+        help=f"solvers of the unroll part, comma-separated, from {sorted(SOLVERS) + sorted(UNROLL_SOLVERS)}",
+    )
     args = parser.parse_args()
     wp.config.quiet = True
     wp.init()
@@ -320,6 +350,29 @@ def main() -> None:
             probe = factory()
             collide = kind == "tets+ground"
             measure("lanes", f"{kind}:{probe.name}", factory, copies, probe.dt, collide=collide, solvers=sweep)
+    if "unroll" in parts:  # issue 32: the serial block solve's elements in groups, with and without prefetch
+        SOLVERS.update(UNROLL_SOLVERS)
+        sweep = tuple(args.solvers.split(","))
+        unknown = sorted(set(sweep) - set(SOLVERS))
+        if unknown:
+            raise SystemExit(f"--solvers: unknown {unknown}; choose from {sorted(SOLVERS)}")
+        cases = [
+            ("membrane", lambda: scenes.hanging_cloth(23), 1),  # 68,265: 4 colors of ~17k (serial)
+            ("membrane", lambda: scenes.hanging_cloth(8), 1),  # 8,385: ~2k colors (lanes in "ours")
+            ("tets+ground", lambda: cube_scene(21), 100),  # 1,064,800
+            ("tets+ground", lambda: cube_scene(21), 10),  # 106,480
+            ("cloth", lambda: cloth_scene(9), 100),  # 1,058,500
+            ("cloth", lambda: cloth_scene(9), 10),  # 105,850
+        ]
+        small = [
+            ("membrane", lambda: scenes.hanging_cloth(1), 1),
+            ("tets+ground", lambda: cube_scene(3), 1),
+            ("cloth", lambda: cloth_scene(1), 2),
+        ]
+        for kind, factory, copies in small if args.small else cases:
+            probe = factory()
+            collide = kind == "tets+ground"
+            measure("unroll", f"{kind}:{probe.name}", factory, copies, probe.dt, collide=collide, solvers=sweep)
     if "coarse" in parts:  # issue 18: coarse levels per step at >= 10k vertices (iterations to 1e-3: the CPU's)
         SOLVERS["ours_coarse2"] = dict(cls="newton_vbd", coarse_levels=2)
         SOLVERS["ours_coarse2_serial"] = dict(cls="newton_vbd", coarse_levels=2, block_lanes=0)

@@ -21,6 +21,9 @@ MEMBRANE_MODELS = ("neo_hookean", "stvk")
 LANE_KINDS = ("tets", "springs", "triangles", "bending")
 """Element kinds ``VBDConfig.lane_vertices_per_sm`` keys its crossovers by."""
 
+BLOCK_PREFETCH = ("off", "L1", "L2")
+"""Values of ``VBDConfig.block_prefetch`` (the keys of ``newton_vbd.prefetch.PREFETCH_LEVELS``)."""
+
 TOLERANCE_MEASURES = ("residual", "loss")
 """Convergence measures of :attr:`VBDConfig.tolerance` (see :mod:`newton_vbd.convergence`)."""
 
@@ -393,6 +396,20 @@ class VBDConfig:
     costs move it: tets 20,900 vertices (158 per SM), spring cloth 13,200-17,500 (114), membrane
     cloth with bending 11,700-14,200 (98), from whole steps with colors on either side."""
 
+    block_unroll: int = 1
+    """Incident elements per loop iteration of the one-thread-per-vertex block solve (1 to 8): each
+    thread loads the adjacency entries of a group of ``block_unroll`` elements together, then adds
+    their forces and Hessians one by one in the same order as the plain loop (the same sums, bitwise).
+    An experiment for the latency-bound large colors (``benchmarks/gpu_speed.py --parts unroll``,
+    issue 32); 1 is the plain loop. Not used by the lane-parallel solve (``block_lanes``)."""
+
+    block_prefetch: str = "off"
+    """``"off"``, ``"L1"`` or ``"L2"``: with the one-thread-per-vertex block solve on CUDA, each group
+    of ``block_unroll`` elements first loads its corner indices and prefetches (PTX ``prefetch``
+    into that cache level) every element's rows and corner positions, so the group waits on memory
+    about once rather than once per dependent load (:mod:`newton_vbd.prefetch`). A prefetch changes
+    no value; nothing is prefetched on the CPU. An experiment like ``block_unroll``."""
+
     # ---- rigid bodies (paper Sec. 6.2; see newton_vbd.rigid.system)
 
     external_rigid_bodies: bool = False
@@ -510,6 +527,11 @@ class VBDConfig:
         lanes = self.block_lanes
         if isinstance(lanes, bool) or not isinstance(lanes, int) or lanes not in (0, 1, 2, 4, 8, 16, 32, 64):
             raise ValueError(f"VBDConfig.block_lanes must be 0 or a power of two <= 64, got {lanes!r}")
+        unroll = self.block_unroll
+        if isinstance(unroll, bool) or not isinstance(unroll, int) or not 1 <= unroll <= 8:
+            raise ValueError(f"VBDConfig.block_unroll must be an int from 1 (the plain loop) to 8, got {unroll!r}")
+        if self.block_prefetch not in BLOCK_PREFETCH:
+            raise ValueError(f"VBDConfig.block_prefetch must be one of {BLOCK_PREFETCH}, got {self.block_prefetch!r}")
         per_sm = self.lane_vertices_per_sm
         if (
             not isinstance(per_sm, tuple)

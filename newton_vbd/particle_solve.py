@@ -31,6 +31,8 @@ from .energies.contact import (
     vt_contact_energy,
     vt_contact_force_hessian,
 )
+from .prefetch import PREFETCH_LEVELS, prefetch_rows
+from .prefetch import prefetch as prefetch_array
 from .types import (
     EPS32,
     FLOOR_SQ,
@@ -54,10 +56,21 @@ def scene_kinds(flags: ElementFlags) -> tuple[ElementKind, ...]:
     return tuple(kind for kind in table if getattr(flags, kind.name))
 
 
+def _grouping(unroll: int, prefetch: str) -> tuple:
+    """The (unroll, prefetch) arguments to pass down the factories below: none for the plain loop, so
+    a factory's default call and the block solve's share one cached function."""
+    return () if (unroll, prefetch) == (1, "off") else (unroll, prefetch)
+
+
 @functools.cache
-def _kind_force_hessian(kind: ElementKind):
+def _kind_force_hessian(kind: ElementKind, unroll: int = 1, prefetch: str = "off"):
     """wp.func (i, lane, lanes, x, x_prev, elements, dt, f, h) -> (f, h) plus the kind's elements of
-    vertex i that fall to ``lane`` of ``lanes`` (every lanes-th, from the lane-th; 0 of 1: all)."""
+    vertex i that fall to ``lane`` of ``lanes`` (every lanes-th, from the lane-th; 0 of 1: all).
+
+    ``unroll`` > 1 walks them in groups of ``unroll`` (:func:`_kind_force_hessian_groups`); the sums
+    are the same additions in the same order, so the result is the same bits."""
+    if unroll > 1 or prefetch != "off":
+        return _kind_force_hessian_groups(kind, unroll, prefetch)
     view, force_hessian = kind.view, kind.force_hessian
 
     @wp.func
@@ -76,6 +89,78 @@ def _kind_force_hessian(kind: ElementKind):
         f_sum = wp.vec3(f)
         h_sum = wp.mat33(h)
         for k in range(adj.offsets[i] + lane, adj.offsets[i + 1], lanes):
+            element, corner = element_corner(adj.entries[k])
+            fe, he = force_hessian(element, corner, x, x_prev, data, dt)
+            f_sum += fe
+            h_sum += he
+        return f_sum, h_sum
+
+    return add_force_hessian
+
+
+def _kind_force_hessian_groups(kind: ElementKind, unroll: int, prefetch: str):
+    """:func:`_kind_force_hessian` for ``VBDConfig.block_unroll`` / ``block_prefetch``: memory-level
+    parallelism for the latency-bound one-thread-per-vertex solve (benchmarks/RESULTS.md, issue 32).
+
+    A group of ``unroll`` elements loads its ``unroll`` adjacency entries together; with
+    ``prefetch`` ("L1" or "L2") it then loads the group's corner indices together and prefetches
+    every element's rows (:func:`newton_vbd.prefetch.prefetch_rows`) and corner positions (x and
+    xᵗ) before the first element's force and Hessian, so the group waits on memory about once
+    instead of once per dependent load of each element (each ``*_force_hessian`` branches on its
+    first loads, and the compiler issues no load of the next element across those branches).
+    The elements' terms are added one by one in adjacency order, the remainder (fewer than
+    ``unroll``) after the groups as in the plain loop: the same sums as the plain loop, bitwise.
+    """
+    view, force_hessian, corners = kind.view, kind.force_hessian, kind.corners
+    level = PREFETCH_LEVELS[prefetch]
+    entries_type = wp.types.vector(length=unroll, dtype=wp.int32)
+    corners_type = wp.types.vector(length=unroll * corners, dtype=wp.int32)
+
+    @wp.func
+    def add_force_hessian(
+        i: int,
+        lane: int,
+        lanes: int,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        elements: Elements,
+        dt: float,
+        f: wp.vec3,
+        h: wp.mat33,
+    ):
+        data, adj = view(elements)
+        f_sum = wp.vec3(f)
+        h_sum = wp.mat33(h)
+        begin = adj.offsets[i] + lane
+        end = adj.offsets[i + 1]
+        count = wp.max(end - begin + lanes - 1, 0) // lanes  # this lane's elements
+        groups = count // wp.static(unroll)
+        if wp.static(level > 0):
+            if end > begin:  # the vertex's entries: one or two cache lines
+                prefetch_array(adj.entries, begin, wp.static(level))
+                prefetch_array(adj.entries, end - 1, wp.static(level))
+        for g in range(groups):
+            k = begin + g * wp.static(unroll) * lanes
+            entries = entries_type()
+            for u in range(wp.static(unroll)):
+                entries[u] = adj.entries[k + u * lanes]
+            if wp.static(level > 0):
+                vertices = corners_type()
+                for u in range(wp.static(unroll)):
+                    element = entries[u] >> 2
+                    prefetch_rows(element, data, wp.static(level))
+                    for c in range(wp.static(corners)):
+                        vertices[u * wp.static(corners) + c] = data.indices[element, c]
+                for j in range(wp.static(unroll * corners)):
+                    v = wp.max(vertices[j], 0)  # bending's missing opposite vertex is -1
+                    prefetch_array(x, v, wp.static(level))
+                    prefetch_array(x_prev, v, wp.static(level))
+            for u in range(wp.static(unroll)):
+                element, corner = element_corner(entries[u])
+                fe, he = force_hessian(element, corner, x, x_prev, data, dt)
+                f_sum += fe
+                h_sum += he
+        for k in range(begin + groups * wp.static(unroll) * lanes, end, lanes):
             element, corner = element_corner(adj.entries[k])
             fe, he = force_hessian(element, corner, x, x_prev, data, dt)
             f_sum += fe
@@ -126,10 +211,10 @@ def _no_force_hessian(
 
 
 @functools.cache
-def _sum_force_hessian(kinds_: tuple[ElementKind, ...]):
+def _sum_force_hessian(kinds_: tuple[ElementKind, ...], unroll: int = 1, prefetch: str = "off"):
     """wp.func (i, lane, lanes, x, x_prev, elements, dt, f, h) -> (f, h) plus the elements of every kind
     of ``kinds_`` at vertex i, in order: each kind's function continues the running sum, so the order
-    of additions is one fixed sequence.
+    of additions is one fixed sequence (``unroll``, ``prefetch``: :func:`_kind_force_hessian`).
 
     A chain of closures rather than a ``wp.static`` loop over a tuple: Warp puts every function a
     closure refers to into the kernel's cache hash, but of ``wp.static(terms[n])`` in a loop only the
@@ -137,7 +222,8 @@ def _sum_force_hessian(kinds_: tuple[ElementKind, ...]):
     """
     if not kinds_:
         return _no_force_hessian
-    head, term = _sum_force_hessian(kinds_[:-1]), _kind_force_hessian(kinds_[-1])
+    group = _grouping(unroll, prefetch)
+    head, term = _sum_force_hessian(kinds_[:-1], *group), _kind_force_hessian(kinds_[-1], *group)
 
     @wp.func
     def add_force_hessian(
@@ -159,13 +245,14 @@ def _sum_force_hessian(kinds_: tuple[ElementKind, ...]):
 
 
 @functools.cache
-def make_lane_force_hessian(flags: ElementFlags):
+def make_lane_force_hessian(flags: ElementFlags, unroll: int = 1, prefetch: str = "off"):
     """wp.func (i, lane, lanes, x, x_prev, elements, dt) -> (f, H): the share of ``lane`` of the elastic
     force and Hessian block at vertex i (the lanes' shares sum to the whole).
 
-    The kinds of the scene are summed in table order into one accumulator (:func:`_sum_force_hessian`).
+    The kinds of the scene are summed in table order into one accumulator (:func:`_sum_force_hessian`);
+    ``unroll`` and ``prefetch`` group each kind's elements (:func:`_kind_force_hessian_groups`).
     """
-    terms = _sum_force_hessian(scene_kinds(flags))
+    terms = _sum_force_hessian(scene_kinds(flags), *_grouping(unroll, prefetch))
 
     @wp.func
     def lane_force_hessian(
@@ -178,9 +265,10 @@ def make_lane_force_hessian(flags: ElementFlags):
 
 
 @functools.cache
-def make_vertex_force_hessian(flags: ElementFlags):
-    """wp.func (i, x, x_prev, elements, dt) -> (f, H): elastic force and Hessian block at vertex i."""
-    lane_force_hessian = make_lane_force_hessian(flags)
+def make_vertex_force_hessian(flags: ElementFlags, unroll: int = 1, prefetch: str = "off"):
+    """wp.func (i, x, x_prev, elements, dt) -> (f, H): elastic force and Hessian block at vertex i
+    (``unroll``, ``prefetch``: :func:`make_lane_force_hessian`)."""
+    lane_force_hessian = make_lane_force_hessian(flags, *_grouping(unroll, prefetch))
 
     @wp.func
     def vertex_force_hessian(i: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float):
@@ -361,11 +449,19 @@ def add_sweep_residual(
 
 @functools.cache
 def make_block_solve_kernel(
-    flags: ElementFlags, line_search: bool, contacts: ContactFlags = NO_CONTACTS, sweep_residual: bool = False
+    flags: ElementFlags,
+    line_search: bool,
+    contacts: ContactFlags = NO_CONTACTS,
+    sweep_residual: bool = False,
+    unroll: int = 1,
+    prefetch: str = "off",
 ):
     """The per-color solve kernel for a scene's element and contact kinds, with or without line search;
-    with ``sweep_residual``, each vertex also adds its residual before the update to a record row."""
-    vertex_force_hessian = make_vertex_force_hessian(flags)
+    with ``sweep_residual``, each vertex also adds its residual before the update to a record row.
+    ``unroll`` and ``prefetch`` (``VBDConfig.block_unroll``, ``block_prefetch``) group the walk over
+    each kind's elements for memory-level parallelism (:func:`_kind_force_hessian_groups`): the same
+    sums, bitwise."""
+    vertex_force_hessian = make_vertex_force_hessian(flags, *_grouping(unroll, prefetch))
     vertex_energy = make_vertex_energy(flags)
     has_contacts = contacts.any
     vertex_contact_force_hessian = make_vertex_contact_force_hessian(contacts)
@@ -435,6 +531,10 @@ def make_block_solve_kernel(
         key += f"_contacts_{contacts.describe().replace('+', '_')}"
     if sweep_residual:
         key += "_residual"
+    if unroll > 1:
+        key += f"_unroll{unroll}"
+    if prefetch != "off":
+        key += f"_prefetch{prefetch}"
     return wp.kernel(block_solve, name=key, module="unique", module_options=MODULE_OPTIONS)
 
 

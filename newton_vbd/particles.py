@@ -86,7 +86,12 @@ class ParticleSystem:
         # With tolerance_residual="sweep" the block solve sums the residual (newton_vbd.convergence).
         self._sweep_residual = config.tolerance is not None and config.tolerance_residual == "sweep"
         self.block_solve = make_block_solve_kernel(
-            self.flags, config.line_search, self.contact_flags, self._sweep_residual
+            self.flags,
+            config.line_search,
+            self.contact_flags,
+            self._sweep_residual,
+            config.block_unroll,
+            config.block_prefetch,
         )
         self.lane_block_solve = make_lane_block_solve_kernel(self.flags, self.contact_flags, self._sweep_residual)
         self.color_lanes = [self._lanes(int(g.shape[0])) for g in self.color_groups]

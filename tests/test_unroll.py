@@ -1,0 +1,101 @@
+"""The grouped walk over a vertex's elements (``VBDConfig.block_unroll``, ``block_prefetch``; a GPU
+speed experiment) computes what the plain loop computes: the same additions in the same order.
+
+One tiny scene has every kind the grouped loop specializes on (springs, membrane triangles,
+bending, tets) and ground contacts, so one extra kernel covers them; a group of 3 leaves
+remainders of 1 and 2 (checked on the scene's adjacency), and the prefetch code is compiled and
+runs its index loads (its prefetch instructions are CUDA only).
+"""
+
+import newton
+import numpy as np
+import pytest
+import warp as wp
+
+import newton_vbd
+
+UNROLL = 3  # groups of 3: vertices with remainders 0, 1 and 2 after the groups
+
+
+def _scene():
+    b = newton.ModelBuilder()
+    cfg = b.default_shape_cfg.copy()
+    cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
+    b.add_ground_plane(cfg=cfg)
+    b.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 0.004),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, -0.5),
+        dim_x=2,
+        dim_y=2,
+        dim_z=2,
+        cell_x=0.05,
+        cell_y=0.05,
+        cell_z=0.05,
+        density=1000.0,
+        k_mu=1.0e5,
+        k_lambda=1.0e5,
+        k_damp=1.0e-2,
+        particle_radius=0.005,
+    )
+    b.add_cloth_grid(
+        pos=wp.vec3(0.3, 0.0, 0.5),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, 0.0),
+        dim_x=4,
+        dim_y=3,
+        cell_x=0.05,
+        cell_y=0.05,
+        mass=0.01,
+        fix_left=True,
+        tri_ke=1.0e3,
+        tri_ka=1.0e3,
+        tri_kd=1.0e-2,
+        edge_ke=1.0,
+        edge_kd=1.0e-3,
+        add_springs=True,
+        spring_ke=1.0e3,
+        spring_kd=1.0e-2,
+        particle_radius=0.01,
+    )
+    model = b.finalize("cpu")
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e4, 10.0, 0.5
+    return model
+
+
+def _run(model, steps, **config):
+    solver = newton_vbd.SolverVBD(model, iterations=4, **config)
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    s0, s1 = model.state(), model.state()
+    for _ in range(steps):
+        pipeline.collide(s0, contacts)
+        solver.step(s0, s1, None, contacts, 1.0 / 240.0)
+        s0, s1 = s1, s0
+    return solver, s0
+
+
+def test_grouped_walk_matches_the_plain_loop_bitwise_on_cpu():
+    model = _scene()
+    solver, plain = _run(model, 3)
+    grouped_solver, grouped = _run(model, 3, block_unroll=UNROLL, block_prefetch="L1")
+    assert grouped_solver.particles.block_solve.key.endswith(f"_unroll{UNROLL}_prefetchL1")
+    p = solver.particles
+    assert p.flags.springs and p.flags.triangles and p.flags.bending and p.flags.tets and p.contact_flags.shapes
+    assert p.contacts.data.shapes.count.numpy().sum() > 0, "the case must exercise ground contacts"
+    for name in ("springs", "triangles", "bending", "tets"):  # groups and both remainders, per kind
+        counts = np.diff(getattr(p.elements, f"{name}_adj").offsets.numpy())
+        assert counts.max() >= UNROLL and {1, 2} <= set(counts % UNROLL), name
+    q = plain.particle_q.numpy()
+    assert np.isfinite(q).all() and np.abs(q - model.particle_q.numpy()).max() > 1.0e-4  # it moved
+    assert q.tobytes() == grouped.particle_q.numpy().tobytes()
+    assert plain.particle_qd.numpy().tobytes() == grouped.particle_qd.numpy().tobytes()
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("block_unroll", 0), ("block_unroll", 9), ("block_unroll", 2.0), ("block_unroll", True), ("block_prefetch", "l1")],
+)
+def test_grouping_fields_are_validated(field, value):
+    with pytest.raises(ValueError, match=f"VBDConfig.{field}"):
+        newton_vbd.VBDConfig(**{field: value})
