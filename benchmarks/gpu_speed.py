@@ -19,7 +19,7 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   groups (``VBDConfig.block_unroll``) with and without a software prefetch of each group's rows and
   corners (``block_prefetch``), on the membrane cloth at 68k and 8,385 vertices, tets and spring
   cloth at ~106k and ~1M: ours, ours with the groups, ours_serial with and without them, Newton's
-  (``--solvers`` picks a subset of ``UNROLL_SOLVERS``);
+  (``--cases`` picks scenes, ``--solvers`` solvers from ``SOLVERS`` and ``UNROLL_SOLVERS``);
 * **device memory** per vertex of each solver (the pool's growth over construction and a step);
 * **coarse levels** (issue 18): the 10× stiffer stretched beam at 12,825 vertices, fine sweeps,
   Chebyshev, two levels (64 lanes per coarse DOF, and one thread per DOF), three levels every
@@ -64,12 +64,14 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
     "ours_unroll2_L1": dict(cls="newton_vbd", block_unroll=2, block_prefetch="L1"),
     "ours_unroll2_L2": dict(cls="newton_vbd", block_unroll=2, block_prefetch="L2"),
     "ours_unroll4_L1": dict(cls="newton_vbd", block_unroll=4, block_prefetch="L1"),
+    "ours_unroll4_L2": dict(cls="newton_vbd", block_unroll=4, block_prefetch="L2"),
     "ours_serial_unroll2": dict(cls="newton_vbd", block_lanes=0, block_unroll=2),
     "ours_serial_unroll2_L1": dict(cls="newton_vbd", block_lanes=0, block_unroll=2, block_prefetch="L1"),
 }
 UNROLL_DEFAULT = (
     "ours",
     "ours_unroll2",
+    "ours_unroll1_L1",
     "ours_unroll2_L1",
     "ours_unroll4_L1",
     "ours_serial",
@@ -248,6 +250,12 @@ def main() -> None:
     parser.add_argument("--parts", default="sizes,batched,contacts,lanes,coarse")
     parser.add_argument("--worlds", default="4096", help="world counts of the batched part, comma-separated")
     parser.add_argument(
+        "--cases",
+        default="all",
+        help="scenes of the unroll part, comma-separated: membrane_68k, membrane_8k, tets_1m, tets_106k, "
+        "springs_1m, springs_106k (--small: the first of each kind, tiny)",
+    )
+    parser.add_argument(
         "--solvers",
         default=",".join(UNROLL_DEFAULT),
         help=f"solvers of the unroll part, comma-separated, from {sorted(SOLVERS) + sorted(UNROLL_SOLVERS)}",
@@ -356,20 +364,25 @@ def main() -> None:
         unknown = sorted(set(sweep) - set(SOLVERS))
         if unknown:
             raise SystemExit(f"--solvers: unknown {unknown}; choose from {sorted(SOLVERS)}")
-        cases = [
-            ("membrane", lambda: scenes.hanging_cloth(23), 1),  # 68,265: 4 colors of ~17k (serial)
-            ("membrane", lambda: scenes.hanging_cloth(8), 1),  # 8,385: ~2k colors (lanes in "ours")
-            ("tets+ground", lambda: cube_scene(21), 100),  # 1,064,800
-            ("tets+ground", lambda: cube_scene(21), 10),  # 106,480
-            ("cloth", lambda: cloth_scene(9), 100),  # 1,058,500
-            ("cloth", lambda: cloth_scene(9), 10),  # 105,850
-        ]
-        small = [
-            ("membrane", lambda: scenes.hanging_cloth(1), 1),
-            ("tets+ground", lambda: cube_scene(3), 1),
-            ("cloth", lambda: cloth_scene(1), 2),
-        ]
-        for kind, factory, copies in small if args.small else cases:
+        cases = {
+            "membrane_68k": ("membrane", lambda: scenes.hanging_cloth(23), 1),  # 4 colors of ~17k (serial)
+            "membrane_8k": ("membrane", lambda: scenes.hanging_cloth(8), 1),  # 8,385: ~2k colors (lanes in "ours")
+            "tets_1m": ("tets+ground", lambda: cube_scene(21), 100),  # 1,064,800
+            "tets_106k": ("tets+ground", lambda: cube_scene(21), 10),  # 106,480
+            "springs_1m": ("cloth", lambda: cloth_scene(9), 100),  # 1,058,500
+            "springs_106k": ("cloth", lambda: cloth_scene(9), 10),  # 105,850
+        }
+        if args.small:
+            cases = {
+                "membrane_68k": ("membrane", lambda: scenes.hanging_cloth(1), 1),
+                "tets_1m": ("tets+ground", lambda: cube_scene(3), 1),
+                "springs_1m": ("cloth", lambda: cloth_scene(1), 2),
+            }
+        names = list(cases) if args.cases == "all" else args.cases.split(",")
+        unknown = sorted(set(names) - set(cases))
+        if unknown:
+            raise SystemExit(f"--cases: unknown {unknown}; choose from {list(cases)}")
+        for kind, factory, copies in (cases[name] for name in names):
             probe = factory()
             collide = kind == "tets+ground"
             measure("unroll", f"{kind}:{probe.name}", factory, copies, probe.dt, collide=collide, solvers=sweep)

@@ -31,7 +31,7 @@ from .energies.contact import (
     vt_contact_energy,
     vt_contact_force_hessian,
 )
-from .prefetch import PREFETCH_LEVELS, prefetch_rows
+from .prefetch import PREFETCH_LEVELS, prefetch_row, prefetch_rows
 from .prefetch import prefetch as prefetch_array
 from .types import (
     EPS32,
@@ -102,19 +102,51 @@ def _kind_force_hessian_groups(kind: ElementKind, unroll: int, prefetch: str):
     """:func:`_kind_force_hessian` for ``VBDConfig.block_unroll`` / ``block_prefetch``: memory-level
     parallelism for the latency-bound one-thread-per-vertex solve (benchmarks/RESULTS.md, issue 32).
 
-    A group of ``unroll`` elements loads its ``unroll`` adjacency entries together; with
-    ``prefetch`` ("L1" or "L2") it then loads the group's corner indices together and prefetches
-    every element's rows (:func:`newton_vbd.prefetch.prefetch_rows`) and corner positions (x and
-    xᵗ) before the first element's force and Hessian, so the group waits on memory about once
-    instead of once per dependent load of each element (each ``*_force_hessian`` branches on its
-    first loads, and the compiler issues no load of the next element across those branches).
-    The elements' terms are added one by one in adjacency order, the remainder (fewer than
-    ``unroll``) after the groups as in the plain loop: the same sums as the plain loop, bitwise.
+    A group of ``unroll`` elements loads its ``unroll`` adjacency entries together, then adds the
+    elements' forces and Hessians one by one in adjacency order; the remainder (fewer than
+    ``unroll``) follows the groups as in the plain loop: the same sums as the plain loop, bitwise.
+
+    With ``prefetch`` ("L1" or "L2") the walk is a two-stage software pipeline one group ahead:
+    while a group computes, the next group's element rows (:func:`newton_vbd.prefetch.prefetch_rows`)
+    and index rows are prefetched at its start, its corner indices loaded (from cache) and its
+    corner positions (x and xᵗ) prefetched at its end; the vertex's adjacency entries are prefetched
+    once. Without it each element waits on a chain of dependent loads (entry → rows → corners),
+    and each ``*_force_hessian`` branches on its first loads, across which the compiler issues no
+    load of the next element. The last group prefetches the remainder.
     """
-    view, force_hessian, corners = kind.view, kind.force_hessian, kind.corners
+    view, force_hessian, corners, data_type = kind.view, kind.force_hessian, kind.corners, kind.data_type
     level = PREFETCH_LEVELS[prefetch]
     entries_type = wp.types.vector(length=unroll, dtype=wp.int32)
     corners_type = wp.types.vector(length=unroll * corners, dtype=wp.int32)
+
+    @wp.func
+    def prefetch_group_rows(k0: int, end: int, lanes: int, entries: wp.array[wp.int32], data: data_type):
+        """Stage 1 for the group at ``k0`` (< end): its elements' rows and index rows."""
+        for u in range(wp.static(unroll)):
+            element = entries[wp.min(k0 + u * lanes, end - 1)] >> 2  # a short group repeats its last
+            prefetch_rows(element, data, wp.static(level))
+            prefetch_row(data.indices, element, wp.static(level))
+
+    @wp.func
+    def prefetch_group_corners(
+        k0: int,
+        end: int,
+        lanes: int,
+        entries: wp.array[wp.int32],
+        data: data_type,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+    ):
+        """Stage 2 for the group at ``k0`` (< end): its corner indices, then x and xᵗ at the corners."""
+        vertices = corners_type()
+        for u in range(wp.static(unroll)):
+            element = entries[wp.min(k0 + u * lanes, end - 1)] >> 2
+            for c in range(wp.static(corners)):
+                vertices[u * wp.static(corners) + c] = data.indices[element, c]
+        for j in range(wp.static(unroll * corners)):
+            v = wp.max(vertices[j], 0)  # bending's missing opposite vertex is -1
+            prefetch_array(x, v, wp.static(level))
+            prefetch_array(x_prev, v, wp.static(level))
 
     @wp.func
     def add_force_hessian(
@@ -135,32 +167,30 @@ def _kind_force_hessian_groups(kind: ElementKind, unroll: int, prefetch: str):
         end = adj.offsets[i + 1]
         count = wp.max(end - begin + lanes - 1, 0) // lanes  # this lane's elements
         groups = count // wp.static(unroll)
+        stride = wp.static(unroll) * lanes
         if wp.static(level > 0):
-            if end > begin:  # the vertex's entries: one or two cache lines
+            if begin < end:  # the vertex's entries (one or two cache lines), then the first group
                 prefetch_array(adj.entries, begin, wp.static(level))
                 prefetch_array(adj.entries, end - 1, wp.static(level))
+                prefetch_group_rows(begin, end, lanes, adj.entries, data)
+                prefetch_group_corners(begin, end, lanes, adj.entries, data, x, x_prev)
         for g in range(groups):
-            k = begin + g * wp.static(unroll) * lanes
+            k = begin + g * stride
             entries = entries_type()
             for u in range(wp.static(unroll)):
                 entries[u] = adj.entries[k + u * lanes]
             if wp.static(level > 0):
-                vertices = corners_type()
-                for u in range(wp.static(unroll)):
-                    element = entries[u] >> 2
-                    prefetch_rows(element, data, wp.static(level))
-                    for c in range(wp.static(corners)):
-                        vertices[u * wp.static(corners) + c] = data.indices[element, c]
-                for j in range(wp.static(unroll * corners)):
-                    v = wp.max(vertices[j], 0)  # bending's missing opposite vertex is -1
-                    prefetch_array(x, v, wp.static(level))
-                    prefetch_array(x_prev, v, wp.static(level))
+                if k + stride < end:
+                    prefetch_group_rows(k + stride, end, lanes, adj.entries, data)
             for u in range(wp.static(unroll)):
                 element, corner = element_corner(entries[u])
                 fe, he = force_hessian(element, corner, x, x_prev, data, dt)
                 f_sum += fe
                 h_sum += he
-        for k in range(begin + groups * wp.static(unroll) * lanes, end, lanes):
+            if wp.static(level > 0):
+                if k + stride < end:
+                    prefetch_group_corners(k + stride, end, lanes, adj.entries, data, x, x_prev)
+        for k in range(begin + groups * stride, end, lanes):
             element, corner = element_corner(adj.entries[k])
             fe, he = force_hessian(element, corner, x, x_prev, data, dt)
             f_sum += fe
