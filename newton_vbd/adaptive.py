@@ -121,7 +121,9 @@ class AdaptiveStep:
         host allocation, outside a captured step."""
         self._histories = [(a, wp.empty_like(a)) for a in histories if a is not None and a.shape[0]]
 
-    def step(self, solve, state_in, state_out, dt: float) -> None:
+    def step(self, solve, state_in, state_out, dt: float, recorder=None) -> None:
+        """``recorder`` (a taped step, :class:`newton_vbd.adjoint.step.SubstepRecords`): told of every
+        substep as it ends and of each level's end, inside the level's conditional node."""
         wp.launch(begin_step, dim=1, outputs=[self.pending, self.stats_array], device=self.device)
         if len(self.levels) > 1:
             for live, saved in self._histories:
@@ -134,7 +136,7 @@ class AdaptiveStep:
         for k, substeps in enumerate(self.levels):
             last = int(k == len(self.levels) - 1)
             if k == 0:
-                self._level(solve, state_in, state_out, dt, substeps, last, restore=False)
+                self._level(solve, state_in, state_out, dt, substeps, last, restore=False, recorder=recorder)
             else:
                 wp.capture_if(
                     self.pending,
@@ -146,9 +148,13 @@ class AdaptiveStep:
                     substeps=substeps,
                     last=last,
                     restore=True,
+                    level=k,
+                    recorder=recorder,
                 )
 
-    def _level(self, solve, state_in, state_out, dt: float, substeps: int, last: int, restore: bool) -> None:
+    def _level(
+        self, solve, state_in, state_out, dt: float, substeps: int, last: int, restore: bool, level=0, recorder=None
+    ) -> None:
         if restore:
             for live, saved in self._histories:
                 wp.copy(live, saved)
@@ -165,6 +171,8 @@ class AdaptiveStep:
                 outputs=[self.level_ok, self.stats_array],
                 device=self.device,
             )
+            if recorder is not None:
+                recorder.substep(level, j, src, dst, h)
             src = dst
         wp.launch(
             end_level,
@@ -173,6 +181,8 @@ class AdaptiveStep:
             outputs=[self.pending, self.stats_array],
             device=self.device,
         )
+        if recorder is not None:
+            recorder.level_end(level, self.pending)
 
     def stats(self, reset: bool = False) -> dict[str, int]:
         values = dict(zip(STAT_NAMES, (int(v) for v in self.stats_array.numpy())))

@@ -398,6 +398,7 @@ def truncate_particles(
     # Out (read and written in place):
     x: wp.array[wp.vec3],
     d: wp.array[wp.vec3],  # the solver's x − x_start, kept in step
+    truncated_out: wp.array[wp.int32],  # + the particles this pass cuts
 ):
     """x = x_ref + t (x − x_ref), also within the isotropic budget t |x − x_ref| ≤ ½ γ R; untouched
     where nothing cuts. ``x_ref`` is the last detection's pose, ``x_start`` the step start's."""
@@ -410,6 +411,7 @@ def truncate_particles(
     if t < 1.0:
         d[i] = (x_ref[i] - x_start[i]) + t * move  # exactly t * move while x_ref is x_start
         x[i] = x_ref[i] + t * move
+        wp.atomic_add(truncated_out, 0, 1)
 
 
 @wp.kernel
@@ -549,6 +551,9 @@ class RigidSoftTruncation:
         self.particle_t = wp.ones(model.particle_count, dtype=float, device=self.device)
         self.body_t = wp.ones(model.body_count, dtype=float, device=self.device)
         self.body_reach = wp.array(body_reach(model), dtype=float, device=self.device)
+        self.truncated = wp.zeros(1, dtype=wp.int32, device=self.device)
+        """Particles the last pass cut: a taped step's adjoint refuses a step whose last pass cut any
+        (its x* is then not the step's minimizer; :mod:`newton_vbd.adjoint`)."""
         self._plane_truncation = make_plane_truncation(bool(cfg.dat_certify_rigid))
         self._no_bodies_q = wp.zeros(0, dtype=wp.transform, device=self.device)
         self._no_solved = wp.zeros(0, dtype=wp.int32, device=self.device)
@@ -633,11 +638,12 @@ class RigidSoftTruncation:
                 outputs=[self.particle_t, self.body_t],
                 device=self.device,
             )
+        self.truncated.zero_()
         wp.launch(
             truncate_particles,
             dim=model.particle_count,
             inputs=[self.budget, state_in.particle_q, x_ref, self.particle_t],
-            outputs=[state_out.particle_q, particles._d],
+            outputs=[state_out.particle_q, particles._d, self.truncated],
             device=self.device,
         )
         if bodies:

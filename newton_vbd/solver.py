@@ -291,15 +291,28 @@ class SolverVBD(SolverBase, CouplingInterface):
             raise ValueError(f"dt must be > 0, got {dt!r}")
         tape = active_tape()
         if tape is not None:  # gradients: the forward unrecorded, its implicit adjoint in its place
+            if self._coupled:
+                raise NotImplementedError(
+                    "gradients through SolverVBD.step driven by a Newton coupler (SolverCoupled, SolverCoupledProxy, "
+                    "e.g. with MuJoCo): coupled steps are not differentiated, whichever solver the other one is; "
+                    "record only uncoupled SolverVBD steps on the tape"
+                )
             adjoint = self._step_adjoint()
             with suspended_tape(tape):
-                self._step(state_in, state_out, control, contacts, dt, observables)
-                backward, arrays = adjoint.record(state_in, state_out, dt)
+                if self.adaptive is not None and len(self.adaptive.levels) > 1:  # each kept substep recorded
+                    substeps = adjoint.substeps(self.adaptive.levels)
+                    self._step(state_in, state_out, control, contacts, dt, observables, substeps)
+                    backward, arrays = substeps.backward, adjoint.tape_arrays(state_in, state_out)
+                else:
+                    self._step(state_in, state_out, control, contacts, dt, observables)
+                    backward, arrays = adjoint.record(state_in, state_out, dt)
             tape.record_func(backward=backward, arrays=arrays)
             return
         self._step(state_in, state_out, control, contacts, dt, observables)
 
-    def _step(self, state_in: State, state_out: State, control, contacts, dt: float, observables) -> None:
+    def _step(
+        self, state_in: State, state_out: State, control, contacts, dt: float, observables, recorder=None
+    ) -> None:
         if self.dat:
             self.dat.check_schedule(self)
         contacts, self._redetection = owned_pipeline_contacts(self, state_in, contacts, dt)
@@ -309,7 +322,7 @@ class SolverVBD(SolverBase, CouplingInterface):
             self._solve(state_in, state_out, control, contacts, dt, observables)
         else:
             solve = lambda a, b, h: self._solve(a, b, control, contacts, h, observables)  # noqa: E731
-            self.adaptive.step(solve, state_in, state_out, dt)
+            self.adaptive.step(solve, state_in, state_out, dt, recorder)
 
     def _step_adjoint(self) -> StepAdjoint:
         """The backward of a step recorded on a ``wp.Tape`` (built on first use; see :mod:`newton_vbd.adjoint`)."""
@@ -317,8 +330,9 @@ class SolverVBD(SolverBase, CouplingInterface):
             named = self._adjoint_unsupported()
             if named:
                 raise NotImplementedError(
-                    f"gradients through SolverVBD.step (a step inside wp.Tape) support particles with elements and "
-                    f"contacts against kinematic or static shapes; this solver has {', '.join(named)}. Record the "
+                    f"gradients through SolverVBD.step (a step inside wp.Tape) support particles with elements, "
+                    f"contacts against kinematic or static shapes and attachments to kinematic or static bodies; "
+                    f"this solver has {', '.join(named)}. Record the "
                     "step outside the tape, or remove these"
                 )
             if wp.get_device(self.model.device).is_capturing:
@@ -327,21 +341,26 @@ class SolverVBD(SolverBase, CouplingInterface):
                     "defer their initialization to its launch; finalize the model with requires_grad=True (the "
                     "solver then builds them at construction), or record one taped step before capturing"
                 )
-            self.adjoint = StepAdjoint(self.particles, self.config, self.rigid)
+            self.adjoint = StepAdjoint(self.particles, self.config, self.rigid, self.dat)
         return self.adjoint
 
     def _adjoint_unsupported(self) -> list[str]:
         """What this solver has that a taped step does not differentiate (empty: gradients work)."""
+        attachments = bool(self.contact_flags and self.contact_flags.attachments)
         unsupported = [
             (self.rigid is not None and self.rigid.solved_count > 0, "dynamic rigid bodies"),
-            (self.coupling is not None, "soft–rigid coupling"),
-            (bool(self.contact_flags and self.contact_flags.attachments), "particle–body attachments"),
-            (self.dat is not None, "VBDConfig.rigid_soft_dat"),
-            (self.config.max_substeps > 1, "VBDConfig.max_substeps > 1"),
+            (self.coupling is not None and self.rigid.solved_count > 0, "soft–rigid coupling"),
+            (attachments and self._attached_to_dynamic_bodies(), "particle–body attachments to dynamic bodies"),
             (self.particles is None, "a model without particles"),
             (self.config.external_rigid_bodies, "VBDConfig.external_rigid_bodies"),
         ]
         return [what for bad, what in unsupported if bad]
+
+    def _attached_to_dynamic_bodies(self) -> bool:
+        """Some particle–body attachment's body is solved (host reads, outside any step)."""
+        if self.rigid is None or not self.model.attachment_particle_body_count:
+            return False
+        return bool(self.rigid._solved_host[self.model.attachment_particle_body_body.numpy()].any())
 
     def _solve(self, state_in: State, state_out: State, control, contacts, dt: float, observables=None) -> None:
         """One implicit-Euler step of size ``dt``: initialize, the sweeps, finalize."""
@@ -490,7 +509,9 @@ class SolverVBD(SolverBase, CouplingInterface):
     ) -> None:
         """Newton's coupler wrote ``state`` (Newton's hook): a body pose written since the last step is
         motion of the coming one, as in Newton's SolverVBD (:meth:`RigidSystem.absorb_pose_updates`);
-        a world ``reset`` starts a new history. ``dt = 0`` (a reset distributing state) changes nothing."""
+        a world ``reset`` starts a new history. ``dt = 0`` (a reset distributing state) changes nothing.
+        From then on the solver is a coupler's entry, whose steps a tape does not differentiate."""
+        self._coupled = True
         if self._restart_history and dt > 0.0:  # the adaptive guess's history: the first pass's again
             for saved, live in self._restart_history:
                 if iteration_restart:
@@ -501,6 +522,7 @@ class SolverVBD(SolverBase, CouplingInterface):
             self.rigid.absorb_pose_updates(state, dt, iteration_restart)
 
     _restart_history: list | None = None
+    _coupled = False  # a Newton coupler drives the steps (its first hook call says so)
 
     def coupling_notify_iteration_restarts(self, enabled: bool) -> None:
         """Newton's hook: a coupler (ADMM) may solve each step again from the same input. The adaptive

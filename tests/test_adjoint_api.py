@@ -269,3 +269,86 @@ def test_captured_solve_cut_short_is_counted_not_warned():
     stats = solver.adjoint_stats(reset=True)
     assert (stats["steps"], stats["iterations"], stats["unconverged"]) == (1, 2, 1)
     assert solver.adjoint_stats()["steps"] == 0
+
+
+# ------------------------------------------------------------------ substeps, DAT, attachments, couplers (issue 31 item 2)
+
+
+def _substep_solver(model, max_substeps, iterations=200):
+    config = newton_vbd.VBDConfig(iterations=iterations, tolerance=1.0e-6, max_substeps=max_substeps)
+    return newton_vbd.SolverVBD(model, config=config)
+
+
+@pytest.mark.parametrize("record", [_direct, _captured], ids=["direct", "captured"])
+def test_substeps_replay_and_an_unsplit_level_is_the_unsplit_gradient(record):
+    """Adaptive substeps on the tape: steps that are solved at once (level 1 kept) give the gradients of
+    the same solver without substeps bit for bit (the redone levels' records stay off the tape), and
+    steps that split (3 sweeps: each redone as 2 substeps, the last level, kept) backward through both
+    substeps; a captured forward + backward (the levels and their backward conditional nodes) replays
+    the direct run's gradients bit for bit (tests/test_gradients.py checks the numbers by FD)."""
+    steps = 2
+    grads, stats = {}, {}
+    for name, max_substeps, iterations in (("plain", 1, 200), ("kept1", 2, 200), ("split", 2, 3)):
+        model = _beam_model()
+        solver = _substep_solver(model, max_substeps, iterations)
+        states, loss, graph = _rollout(model, solver, None, steps, record if name == "split" else _direct)
+        if graph is not None:
+            _captured.tape.zero()
+            wp.capture_launch(graph)
+        grads[name] = (states[0].particle_qd.grad.numpy().copy(), model.tet_materials.grad.numpy().copy())
+        stats[name] = (solver.solve_stats()["substeps"], solver.adjoint_stats()["steps"])
+    for a, b in zip(grads["kept1"], grads["plain"], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert stats["kept1"] == (1, steps)
+    assert stats["split"] == (2, 2 * steps)  # captured: one replay
+    assert np.abs(grads["split"][0]).max() > 0.0 and not np.allclose(grads["split"][0], grads["plain"][0])
+    if record is _captured:
+        direct_model = _beam_model()
+        direct = _substep_solver(direct_model, 2, 3)
+        states, _, _ = _rollout(direct_model, direct, None, steps, _direct)
+        np.testing.assert_array_equal(grads["split"][0], states[0].particle_qd.grad.numpy())
+
+
+def _dat_drop(speed):
+    """A particle over a static box, thrown down at ``speed`` (8 m/s: 13 cm a step, past DAT's budget)."""
+    builder = newton.ModelBuilder()
+    cfg = newton.ModelBuilder.ShapeConfig(ke=1.0e4, kd=0.0, mu=0.0)
+    builder.add_shape_box(body=-1, xform=wp.transform_identity(), hx=0.5, hy=0.5, hz=0.1, cfg=cfg)
+    builder.add_particle(wp.vec3(0.0, 0.0, 0.3), wp.vec3(0.0, 0.0, -speed), mass=0.01, radius=0.01)
+    model = builder.finalize(device="cpu", requires_grad=True)
+    pipeline = newton.CollisionPipeline(model, soft_contact_gap=0.02)
+    solver = newton_vbd.SolverVBD(model, iterations=20, rigid_soft_enable_dat=True, collision_pipeline=pipeline)
+    return model, solver
+
+
+def test_taped_step_that_dat_truncates_says_so_at_backward():
+    """DAT active at the end of a taped step: the backward (where the host may read) raises, naming it;
+    inside a capture it is counted in adjoint_stats()["truncated"]. Inactive: tests/test_gradients.py."""
+    model, solver = _dat_drop(8.0)
+    tape, loss, _ = _taped(model, solver, steps=1)
+    with pytest.raises(NotImplementedError, match=r"Divide and Truncate \(VBDConfig.rigid_soft_dat\) was active"):
+        tape.backward(loss)
+    model, solver = _dat_drop(8.0)
+    _, _, graph = _rollout(model, solver, None, 1, _captured)
+    assert solver.adjoint_stats()["truncated"] == 0  # captured: nothing ran yet
+    wp.capture_launch(graph)
+    assert solver.adjoint_stats()["truncated"] == 1
+
+
+def test_taped_attachment_to_a_dynamic_body_and_a_coupled_step_raise():
+    """Attachments differentiate on kinematic and static bodies; on a dynamic one the taped step names it.
+    A step driven by a Newton coupler (its hooks called) is not differentiated, and says so."""
+    builder = newton.ModelBuilder()
+    body = builder.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), mass=1.0)
+    builder.add_shape_sphere(body, radius=0.05)
+    p = builder.add_particle(pos=wp.vec3(0.0, 0.0, 0.9), vel=wp.vec3(0.0), mass=0.1)
+    builder.add_attachment_particle_body(p, body, body_point=(0.0, 0.0, -0.1), stiffness=100.0, damping=0.0)
+    model = builder.finalize(device="cpu", requires_grad=True)
+    solver = newton_vbd.SolverVBD(model, iterations=2)
+    with pytest.raises(NotImplementedError, match="particle–body attachments to dynamic bodies"):
+        _taped(model, solver, steps=1)
+    model = _beam_model()
+    solver = newton_vbd.SolverVBD(model, iterations=2)
+    solver.coupling_notify_input_state_update(model.state(), newton.StateFlags.PARTICLE_Q, dt=DT)
+    with pytest.raises(NotImplementedError, match="coupled steps are not differentiated"):
+        _taped(model, solver, steps=1)

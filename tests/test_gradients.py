@@ -19,6 +19,7 @@ different units weigh alike), ‖(g·w_j − FD_j)_j‖ / ‖(FD_j)_j‖: the sa
 from __future__ import annotations
 
 import dataclasses
+import math
 import functools
 from collections.abc import Callable
 
@@ -63,9 +64,15 @@ class Scene:
     contacts: bool = False
     prepare: Callable | None = None
     """(model, solver, pipeline, contacts, state) -> None: sets up the step-0 state."""
+    config: tuple[tuple[str, object], ...] = ()
+    """VBDConfig overrides of the scene."""
+    substeps: int = 1
+    """Substeps the forward takes of each step (every step: its oracle is steps × substeps of dt / substeps)."""
+    owned_pipeline: bool = False
+    """The solver owns the collision pipeline (``step(contacts=None)``), as Divide and Truncate needs."""
 
 
-def _tet_beam():
+def _tet_beam(fix_left: bool = True):
     """A 4×1×1-cell tet beam (20 particles, 20 tets), its x = 0 end fixed, sagging under gravity."""
     b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
     b.add_soft_grid(
@@ -82,7 +89,7 @@ def _tet_beam():
         k_mu=2.0e4,
         k_lambda=5.0e4,
         k_damp=1.0e-2,
-        fix_left=True,
+        fix_left=fix_left,
     )
     return b
 
@@ -187,6 +194,36 @@ def _push(model, solver, pipeline, contacts, state):
     state.body_qd.assign([wp.spatial_vector(BOX_SPEED, 0.0, 0.0, 0.0, 0.0, 0.0)])
 
 
+ATTACH_K = 200.0  # [N/m] soft attachments: the beam end's 4 particles hang ~ m g / k = 1 mm off their anchors
+ATTACH_KD = 1.0  # [N·s/m]
+ATTACH_TWIST = (0.2, -0.1, 0.3, 0.5, -0.4, 0.8)  # (v [m/s], ω [rad/s]) of the kinematic holder
+
+
+def _attached_beam():
+    """The tet beam held by a kinematic body that moves and turns (ATTACH_TWIST): its x = 0 end's
+    four particles hard-attached (two) and soft-attached (two), a soft attachment at its far end."""
+    b = _tet_beam(fix_left=False)
+    q = np.array(b.particle_q)
+    holder = b.add_body(
+        xform=wp.transform((0.0, 0.02, 1.0), wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), 0.3)),
+        mass=1.0,
+        inertia=wp.mat33(np.eye(3)),
+        lock_inertia=True,
+        is_kinematic=True,
+    )
+    b.body_qd[holder] = ATTACH_TWIST
+    X = b.body_q[holder]
+    left = np.flatnonzero(q[:, 0] < 1e-6)
+    right = np.flatnonzero(q[:, 0] > q[:, 0].max() - 1e-6)[:1]
+    for n, p in enumerate([*left, *right]):
+        local = wp.transform_point(wp.transform_inverse(X), wp.vec3(*q[p]))
+        hard = n < 2
+        b.add_attachment_particle_body(
+            int(p), holder, body_point=local, stiffness=math.inf if hard else ATTACH_K, damping=ATTACH_KD
+        )
+    return b
+
+
 _PARTICLES = (("particle_q", None), ("particle_qd", None), ("gravity", None), ("particle_mass", None))
 _TETS = (("tet_materials", (0, 1)), ("tet_materials", (2,)))
 
@@ -224,7 +261,77 @@ BOX = Scene(
     contacts=True,
     prepare=_push,
 )
-SCENES = (BEAM, CLOTH, GROUND, BOX)
+ATTACHED = Scene(
+    "attached_beam",
+    _attached_beam,
+    1.0 / 60.0,
+    3,
+    (
+        *_PARTICLES,
+        *_TETS,
+        ("body_q", (0, 1, 2)),
+        ("body_q", (3, 4, 5, 6)),
+        ("body_qd", (0, 1, 2)),
+        ("body_qd", (3, 4, 5)),
+        ("attachment_particle_body_stiffness", None),
+        ("attachment_particle_body_damping", None),
+    ),
+)
+# Adaptive substeps (issue 31): at h = 1/15 s no step is solved in ITERATIONS sweeps and every one
+# is redone as 2 substeps of h/2, which are (measured: 6 substeps, 0 unconverged): the tape holds
+# the kept substeps only, the oracle 6 steps of h/2. A tolerance-driven substep stops at the float32
+# rounding floor of ‖∇G‖ (the tolerance is below it), not after ITERATIONS sweeps: its x* is that much
+# less exact, which is this scene's gradient error (measured: 7.5e-4 at most, tet damping; an unsplit
+# tolerance-driven rollout of 6 steps of h/2 errs alike), "sweep" residuals stopping one sweep later.
+SUBSTEPPED = Scene(
+    "substepped_beam",
+    _tet_beam,
+    1.0 / 15.0,
+    3,
+    (*_PARTICLES, *_TETS),
+    config=(("tolerance", 1.0e-6), ("tolerance_residual", "sweep"), ("max_substeps", 2)),
+    substeps=2,
+)
+DAT_GAP = 0.02  # [m] the pipeline's soft_contact_gap: DAT's budget ½ γ (gap + radius) = 1.1 cm a step
+
+
+def _dat_cube():
+    """The cube on a static box (its top at z = 0.1), for Divide and Truncate."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    b.add_shape_box(body=-1, xform=wp.transform_identity(), hx=0.5, hy=0.5, hz=0.1, cfg=_contact_shape(b))
+    _soft_cube(b, (-0.05, -0.05, 0.1 + RADIUS))
+    return b
+
+
+def _dat_slide(model, solver, pipeline, contacts, state):
+    """Settle the cube on the box (30 steps, DAT on), then push it sideways at SLIDE_SPEED: 8 mm a step,
+    within DAT's budget, so no pass truncates."""
+    other = model.state()
+    own = newton.CollisionPipeline(model, soft_contact_gap=DAT_GAP)
+    config = solver.config.replace(iterations=SETTLE_ITERATIONS)
+    settle = newton_vbd.SolverVBD(model, config=config, collision_pipeline=own)
+    for _ in range(30):
+        settle.step(state, other, None, None, DAT.dt)
+        wp.copy(state.particle_q, other.particle_q)
+        wp.copy(state.particle_qd, other.particle_qd)
+    qd = state.particle_qd.numpy()
+    qd[:, 0] += SLIDE_SPEED
+    state.particle_qd.assign(qd)
+
+
+# Divide and Truncate on, inactive (no pass cuts the slide): the step is the minimizer and differentiated.
+DAT = Scene(
+    "dat_cube",
+    _dat_cube,
+    1.0 / 60.0,
+    3,
+    (*_PARTICLES, *_TETS),
+    contacts=True,
+    prepare=_dat_slide,
+    config=(("rigid_soft_dat", True),),
+    owned_pipeline=True,
+)
+SCENES = (BEAM, CLOTH, GROUND, BOX, ATTACHED, SUBSTEPPED, DAT)
 
 
 # ------------------------------------------------------------------ the device rollout
@@ -250,6 +357,8 @@ _MODEL_FAMILIES = (
     "spring_stiffness",
     "spring_damping",
     "edge_bending_properties",
+    "attachment_particle_body_stiffness",
+    "attachment_particle_body_damping",
 )
 _STATE_FAMILIES = ("particle_q", "particle_qd", "body_q", "body_qd")
 
@@ -263,9 +372,13 @@ class Sim:
         if scene.contacts:
             self.model.soft_contact_ke, self.model.soft_contact_kd = CONTACT_KE, 0.0
             self.model.soft_contact_mu = CONTACT_MU
-        config = newton_vbd.VBDConfig(iterations=ITERATIONS, adjoint_tolerance=ADJOINT_TOLERANCE)
-        self.solver = newton_vbd.SolverVBD(self.model, config=config)
-        self.pipeline = newton.CollisionPipeline(self.model) if scene.contacts else None
+        config = newton_vbd.VBDConfig(iterations=ITERATIONS, adjoint_tolerance=ADJOINT_TOLERANCE, **dict(scene.config))
+        if scene.owned_pipeline:
+            self.pipeline = newton.CollisionPipeline(self.model, soft_contact_gap=DAT_GAP)
+            self.solver = newton_vbd.SolverVBD(self.model, config=config, collision_pipeline=self.pipeline)
+        else:
+            self.solver = newton_vbd.SolverVBD(self.model, config=config)
+            self.pipeline = newton.CollisionPipeline(self.model) if scene.contacts else None
         self.contacts = self.pipeline.contacts() if scene.contacts else None
         self.state = self.model.state()
         if scene.prepare is not None:
@@ -277,8 +390,8 @@ class Sim:
         self.shape_contacts = None
 
     def loss(self, xs: list[np.ndarray]) -> float:
-        """The loss of a float64 trajectory [x₀ … x_K] (v_K = (x_K − x_{K−1}) / h)."""
-        v = (xs[-1] - xs[-2]) / self.scene.dt
+        """The loss of a float64 trajectory [x₀ … x_K] (v_K = (x_K − x_{K−1}) / h, h the (sub)step)."""
+        v = (xs[-1] - xs[-2]) / (self.scene.dt / self.scene.substeps)
         return float(np.sum(self.weight_q * xs[-1]) + np.sum(self.weight_qd * v))
 
     def _params(self, states) -> dict[str, wp.array]:
@@ -299,10 +412,10 @@ class Sim:
         tape = wp.Tape()
         shapes = []
         for k in range(self.scene.steps):
-            if self.pipeline is not None:  # detection is not differentiated: outside the tape
+            if self.pipeline is not None and not self.scene.owned_pipeline:  # detection is not differentiated
                 self.pipeline.collide(states[k], self.contacts)
-            with tape:
-                self.solver.step(states[k], states[k + 1], None, self.contacts, dt)
+            with tape:  # an owned pipeline detects inside the step, unrecorded
+                self.solver.step(states[k], states[k + 1], None, None if self.scene.owned_pipeline else self.contacts, dt)
             if self.pipeline is not None:
                 shapes.append(reference.ShapeContacts.from_solver(self.solver))
         with tape:
@@ -347,8 +460,14 @@ class Oracle:
     Gaussian directions and the FD derivatives along them."""
 
     def __init__(self, sim: Sim, friction: str = "fixed_point"):
+        scene = sim.scene
         self.rollout = Rollout(
-            sim.model, sim.state, sim.scene.dt, sim.scene.steps, sim.shape_contacts, friction=friction
+            sim.model,
+            sim.state,
+            scene.dt / scene.substeps,
+            scene.steps * scene.substeps,
+            sim.shape_contacts,
+            friction=friction,
         )
         self.sim = sim
         margin = self.rollout.contact_margin()
@@ -407,6 +526,10 @@ def test_gradients_match_finite_differences(measured):
     errors = {_label(f, c): oracle.error(grads[""], f, c) for f, c in sim.scene.families}
     print(f"\n{sim.scene.name}: " + ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
     assert max(errors.values()) <= GRADIENT_RTOL, errors
+    if sim.scene.substeps > 1:  # the oracle's substeps are the forward's
+        assert sim.solver.solve_stats()["substeps"] == sim.scene.substeps
+    if sim.solver.dat is not None:  # the scene is the inactive case
+        assert sim.solver.adjoint_stats()["truncated"] == 0
 
 
 def test_second_backward_of_a_tape_repeats_the_first(measured):

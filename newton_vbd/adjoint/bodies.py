@@ -10,6 +10,11 @@ contact turns with its body as the pipeline would have reported it at a turned p
 kinematic body moves with its velocity, X_b(t + h) = kinematic_pose(X_b, v_b, ω_b)
 (:mod:`newton_vbd.rigid.bodies`), and keeps it; :func:`kinematic_step` carries ``state_out``'s
 body adjoints back to ``state_in``.
+
+A particle–body attachment on a kinematic or static body holds its particle at the anchor
+P = X_b(t + h) p_local, the body's step-end pose, and measures its damping from Pᵗ = X_b(t) p_local
+(:mod:`newton_vbd.energies.attachment`); :func:`attachment_anchors` is that map, whose adjoint
+takes the anchors' adjoints to ``state_in.body_q``, ``body_qd`` and the body points.
 """
 
 import warp as wp
@@ -103,3 +108,23 @@ def kinematic_step(
         return
     body_q_out[b] = kinematic_pose(body_q[b], body_com[b], body_qd[b], dt)
     body_qd_out[b] = body_qd[b]
+
+
+@wp.kernel(module="unique", module_options=_DIFFERENTIABLE)
+def attachment_anchors(
+    body: wp.array[wp.int32],
+    local: wp.array[wp.vec3],
+    body_com: wp.array[wp.vec3],
+    body_q: wp.array[wp.transform],
+    body_qd: wp.array[wp.spatial_vector],
+    dt: float,
+    # Out:
+    anchor_out: wp.array[wp.vec3],
+    anchor_start_out: wp.array[wp.vec3],
+):
+    """Each attachment's anchor at its (kinematic or static) body's step-end pose and at its step start."""
+    a = wp.tid()
+    b = body[a]
+    X = body_q[b]
+    anchor_start_out[a] = wp.transform_point(X, local[a])
+    anchor_out[a] = wp.transform_point(kinematic_pose(X, body_com[b], body_qd[b], dt), local[a])

@@ -1,16 +1,20 @@
 """The step's residual r(x; θ) = ∇ₓG as a differentiable kernel: one thread per vertex.
 
-    r_i = s₀ m_i/h² (x_i − y_i) − Σ_k s_k f_k,i(x) − s_c f_c,i(x),   y_i = xᵗ_i + h vᵗ_i + h² (g + f_ext,i/m_i)
+    r_i = s₀ m_i/h² (x_i − y_i) − Σ_k s_k f_k,i(x) − s_c f_c,i(x) − s_a f_a,i(x),
+    y_i = xᵗ_i + h vᵗ_i + h² (g + f_ext,i/m_i)
 
-with f_k the force of element kind k at vertex i and f_c its contact force (the block solve's
-functions, :mod:`newton_vbd.particle_solve`), and r_i = 0 at fixed particles. The per-term
+with f_k the force of element kind k at vertex i, f_c its contact force and f_a its soft
+particle–body attachments' (the block solve's functions, :mod:`newton_vbd.particle_solve`,
+:mod:`newton_vbd.energies.attachment`), and r_i = 0 at fixed particles (and at particles a hard
+attachment holds: the step's adjoint passes them as fixed, :mod:`.step`). The per-term
 scales s (1 in use) exist for the tests: a term scaled by 0 drops out of the adjoint.
 
 Warp's adjoint of this kernel is everything the implicit adjoint needs: seeded with v it returns
 Jᵀ v in the x slot (J = ∂r/∂x: the step's Hessian H without contacts; with them friction's
 normal force λ_c = k_c d(x) is differentiated too and J is not symmetric), and (∂r/∂θ)ᵀ v in the slots
 of xᵗ, vᵗ, gravity, f_ext, the masses and the model's element arrays (which the element structs
-view; their adjoints go to the arrays' ``.grad``). The kernel also writes the vertex's diagonal
+view; their adjoints go to the arrays' ``.grad``; so do the attachments' stiffness and damping, and
+their anchors', which :mod:`.bodies` carries to the bodies' poses). The kernel also writes the vertex's diagonal
 Hessian block of the block solve (inertia + PSD element and contact blocks), the preconditioner.
 """
 
@@ -19,6 +23,7 @@ import functools
 import warp as wp
 
 from ..energies import ElementKind
+from ..energies.attachment import attachment_force_hessian
 from ..integrate import external_acceleration
 from ..particle_solve import _kind_force_hessian, make_vertex_contact_force_hessian, scene_kinds
 from ..types import MODULE_OPTIONS, ContactData, ContactFlags, ElementFlags, Elements, is_free
@@ -28,9 +33,11 @@ TERM_INERTIA = 0
 
 
 def term_names(flags: ElementFlags, contacts: ContactFlags) -> tuple[str, ...]:
-    """The scales array's entries: ``inertia``, the scene's element kinds, ``contacts`` (if any)."""
+    """The scales array's entries: ``inertia``, the scene's element kinds, ``contacts`` and
+    ``attachments`` (those the scene has)."""
     names = ("inertia", *(kind.name for kind in scene_kinds(flags)))
-    return (*names, "contacts") if contacts.shapes or contacts.self_contact else names
+    names = (*names, "contacts") if contacts.shapes or contacts.self_contact else names
+    return (*names, "attachments") if contacts.attachments else names
 
 
 @wp.func
@@ -80,8 +87,11 @@ def make_residual_kernel(flags: ElementFlags, contacts: ContactFlags):
     kinds_ = scene_kinds(flags)
     forces = _scaled_forces(kinds_)
     has_contacts = contacts.shapes or contacts.self_contact
-    contact_force_hessian = make_vertex_contact_force_hessian(contacts)
+    has_attachments = contacts.attachments
+    # Contacts and attachments apart, each with its own scale (the attachments' list walked here).
+    contact_force_hessian = make_vertex_contact_force_hessian(contacts._replace(attachments=False))
     contact_term = 1 + len(kinds_)
+    attachment_term = contact_term + int(has_contacts)
 
     def step_residual(
         # Model:
@@ -115,11 +125,17 @@ def make_residual_kernel(flags: ElementFlags, contacts: ContactFlags):
             f_c, h_c = contact_force_hessian(i, x, x_prev, contact_data, dt)
             f += scales[contact_term] * f_c
             h += h_c
+        if wp.static(has_attachments):
+            att = contact_data.attachments
+            for k in range(att.offsets[i], att.offsets[i + 1]):
+                f_a, h_a = attachment_force_hessian(att.entries[k], 0, x, x_prev, contact_data, dt)
+                f += scales[attachment_term] * f_a
+                h += h_a
         r_out[i] = scales[TERM_INERTIA] * stiffness * ((x[i] - x_prev[i]) - target) - f
         block_out[i] = stiffness * wp.identity(n=3, dtype=float) + h
 
     key = f"vbd_adjoint_residual_{flags.describe().replace('+', '_')}"
-    if has_contacts:
+    if contacts.any:
         key += f"_contacts_{contacts.describe().replace('+', '_')}"
     return wp.kernel(
         step_residual, name=key, module="unique", module_options={**MODULE_OPTIONS, "enable_backward": True}

@@ -30,27 +30,36 @@ import warnings
 
 import newton
 import numpy as np
+from newton import ParticleFlags
 import warp as wp
 
 from ..contacts import can_allocate_in_capture
 from ..energies.aero import aero_coefficients
-from ..types import MODULE_OPTIONS, is_free
-from .bodies import kinematic_step, slot_motion, surface_velocities
+from ..types import MODULE_OPTIONS, ContactData, is_free
+from .bodies import attachment_anchors, kinematic_step, slot_motion, surface_velocities
 from .cg import ITERATIONS, RELATIVE_RESIDUAL, BlockBiCGSTAB, BlockCG, BlockJacobi, ExactBlockJacobi
 from .residual import make_residual_kernel, term_names
 
 wp.set_module_options(MODULE_OPTIONS)
 
-STAT_NAMES = ("steps", "iterations", "max_relative_residual", "unconverged", "diverged")
-"""Entries of :attr:`StepAdjoint.stats` (the device counters), in order."""
-STAT_STEPS, STAT_ITERATIONS, STAT_MAX_RESIDUAL, STAT_UNCONVERGED, STAT_DIVERGED = range(len(STAT_NAMES))
+STAT_NAMES = ("steps", "iterations", "max_relative_residual", "unconverged", "diverged", "truncated")
+"""Entries of :attr:`StepAdjoint.stats` (the device counters), in order; ``truncated``: backward steps
+whose forward ended truncated by Divide and Truncate (not differentiated, :meth:`StepAdjoint.backward`)."""
+STAT_STEPS, STAT_ITERATIONS, STAT_MAX_RESIDUAL, STAT_UNCONVERGED, STAT_DIVERGED, STAT_TRUNCATED = range(
+    len(STAT_NAMES)
+)
 
 
 @wp.kernel
-def _account(result: wp.array[wp.float64], tolerance: wp.float64, stats: wp.array[wp.float64]):
+def _account(
+    result: wp.array[wp.float64], truncated: wp.array[wp.int32], tolerance: wp.float64, stats: wp.array[wp.float64]
+):
     """Add one backward step's solve to the counters: its iterations, its final relative residual's
-    maximum, whether it stopped above the tolerance or diverged (a non-finite residual)."""
+    maximum, whether it stopped above the tolerance or diverged (a non-finite residual), whether its
+    forward ended truncated."""
     stats[STAT_STEPS] += wp.float64(1.0)
+    if truncated[0] != 0:
+        stats[STAT_TRUNCATED] += wp.float64(1.0)
     stats[STAT_ITERATIONS] += result[ITERATIONS]
     rel = result[RELATIVE_RESIDUAL]
     if not wp.isfinite(rel):
@@ -61,17 +70,42 @@ def _account(result: wp.array[wp.float64], tolerance: wp.float64, stats: wp.arra
         stats[STAT_UNCONVERGED] += wp.float64(1.0)
 
 
-def _clone_struct(struct):
-    """A copy of a Warp struct instance whose arrays are cloned (nested structs recursively)."""
+_MODEL_ATTACHMENT_FIELDS = ("particle", "body", "local", "stiffness", "damping", "enabled", "offsets", "entries")
+"""The attachments' arrays that are the model's (read live by the backward, as the elements are; their
+adjoints go to the model's ``.grad``); the others are per-step state, copied into each record."""
+
+
+def _empty_struct(struct, keep: tuple[str, ...] = ()):
+    """A Warp struct instance shaped as ``struct`` with arrays of its own (uninitialized; nested structs
+    recursively), but the fields named in ``keep``, which stay ``struct``'s arrays."""
     copy = type(struct)()
     for name in struct._cls.vars:
         value = getattr(struct, name)
-        if isinstance(value, wp.array):
-            value = wp.clone(value, requires_grad=False)
+        if isinstance(value, wp.array) and name not in keep:
+            value = wp.empty_like(value, requires_grad=False)
         elif hasattr(value, "_cls"):
-            value = _clone_struct(value)
+            value = _empty_struct(value, _MODEL_ATTACHMENT_FIELDS if name == "attachments" else ())
         setattr(copy, name, value)
     return copy
+
+
+def _copy_struct(dst, src) -> None:
+    """``dst`` ← ``src`` (:func:`_empty_struct`'s arrays copied, scalars set; shared arrays left)."""
+    for name in src._cls.vars:
+        value, own = getattr(src, name), getattr(dst, name)
+        if isinstance(value, wp.array):
+            if own is value:
+                continue
+            if own.shape != value.shape:
+                raise RuntimeError(
+                    f"the contact buffers of a SolverVBD step changed size within a taped step ({name}: "
+                    f"{value.shape} for {own.shape}); run one step before taping substeps"
+                )
+            wp.copy(own, value)
+        elif hasattr(value, "_cls"):
+            _copy_struct(own, value)
+        else:
+            setattr(dst, name, value)
 
 
 def _shallow(struct):
@@ -102,6 +136,7 @@ def _detached(struct):
 def _seed(
     mass: wp.array[float],
     particle_flags: wp.array[wp.int32],
+    held: wp.array[wp.int32],
     adj_q_out: wp.array[wp.vec3],
     adj_qd_out: wp.array[wp.vec3],
     has_q: int,
@@ -111,7 +146,8 @@ def _seed(
     b_out: wp.array[wp.vec3],
     adj_q_in: wp.array[wp.vec3],
 ):
-    """b = ā + v̄/h at free particles; the direct parts of x̄ᵗ (−v̄/h free, ā fixed)."""
+    """b = ā + v̄/h at free particles; the direct parts of x̄ᵗ (−v̄/h free, ā fixed; a particle held
+    by a hard attachment is :func:`_held_rows_to_anchors`'s)."""
     i = wp.tid()
     a = wp.vec3(0.0)
     v = wp.vec3(0.0)
@@ -124,20 +160,84 @@ def _seed(
         adj_q_in[i] = adj_q_in[i] - v / dt
     else:
         b_out[i] = wp.vec3(0.0)
-        adj_q_in[i] = adj_q_in[i] + a
+        if held[i] == 0:
+            adj_q_in[i] = adj_q_in[i] + a
 
 
 @wp.kernel
 def _fixed_rows_to_start(
     mass: wp.array[float],
     particle_flags: wp.array[wp.int32],
+    held: wp.array[wp.int32],
     adj_x: wp.array[wp.vec3],
     # Out:
     adj_q_in: wp.array[wp.vec3],
 ):
     i = wp.tid()
-    if not is_free(i, mass, particle_flags):
+    if not is_free(i, mass, particle_flags) and held[i] == 0:
         adj_q_in[i] = adj_q_in[i] + adj_x[i]
+
+
+@wp.kernel
+def _hold_hard_attachments(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    contacts: ContactData,
+    # Out:
+    flags_out: wp.array[wp.int32],
+    held_out: wp.array[wp.int32],
+):
+    """A free particle with an enabled hard attachment is held at its anchor once the step has
+    converged (C = 0): for the adjoint it is fixed (ACTIVE cleared in ``flags_out``, a copy of the
+    flags), and ``held_out`` names the attachment (index + 1; the last, of several) that holds it."""
+    a = wp.tid()
+    att = contacts.attachments
+    p = att.particle[a]
+    if att.enabled[a] and wp.isinf(att.stiffness[a]) and is_free(p, mass, particle_flags):
+        flags_out[p] = particle_flags[p] - (particle_flags[p] & ParticleFlags.ACTIVE)
+        wp.atomic_max(held_out, p, a + 1)
+
+
+@wp.kernel
+def _held_rows_to_anchors(
+    held: wp.array[wp.int32],
+    contacts: ContactData,
+    adj_q_out: wp.array[wp.vec3],
+    adj_qd_out: wp.array[wp.vec3],
+    has_q: int,
+    has_qd: int,
+    adj_x: wp.array[wp.vec3],
+    dt: float,
+    # Out:
+    adj_anchor: wp.array[wp.vec3],
+    adj_q_in: wp.array[wp.vec3],
+):
+    """A held particle's x* is its anchor P and its velocity (P − xᵗ)/h: ā + v̄/h and the x slot's
+    adjoint (its neighbours' forces read it) go to P̄, −v̄/h to x̄ᵗ."""
+    a = wp.tid()
+    p = contacts.attachments.particle[a]
+    if held[p] != a + 1:
+        return
+    g = adj_x[p]
+    v = wp.vec3(0.0)
+    if has_q != 0:
+        g += adj_q_out[p]
+    if has_qd != 0:
+        v = adj_qd_out[p]
+    adj_anchor[a] = adj_anchor[a] + g + v / dt
+    adj_q_in[p] = adj_q_in[p] - v / dt
+
+
+@wp.kernel
+def _mark_kept(pending: wp.array[wp.int32], kept_out: wp.array[wp.int32]):
+    """After a level of substeps ran: it is the kept one when it cleared ``pending``."""
+    kept_out[0] = 1 - pending[0]
+
+
+@wp.kernel
+def _accumulate(a: wp.array[wp.vec3], out: wp.array[wp.vec3]):
+    i = wp.tid()
+    out[i] = out[i] + a[i]
 
 
 @wp.kernel
@@ -147,31 +247,74 @@ def _negate(a: wp.array[wp.vec3], out: wp.array[wp.vec3]):
 
 
 class _Record:
-    """What one recorded step's backward reads: copies of its inputs, iterate and contacts."""
+    """What one recorded step's backward reads: copies of its inputs, iterate and contacts.
 
-    def __init__(self, state_in, state_out, contact_data, dt: float, f_ext, bodies: bool):
-        self.state_in, self.state_out, self.dt = state_in, state_out, dt
-        self.x_prev = wp.clone(state_in.particle_q, requires_grad=False)
-        self.v_prev = wp.clone(state_in.particle_qd, requires_grad=False)
-        self.f_ext = wp.clone(f_ext, requires_grad=False)
-        self.x = wp.clone(state_out.particle_q, requires_grad=False)
-        self.contacts = _clone_struct(contact_data)
+    Allocated first (:meth:`__init__`, from the solver's buffers as templates), then filled by
+    :meth:`fill` once the step has run: a substepped step allocates the records of all its substeps
+    before its conditional levels and fills them inside, where nothing is allocated."""
+
+    def __init__(self, adjoint: StepAdjoint):
+        zeros, particles = adjoint._zeros, adjoint.particles
+        n = zeros.shape[0]
+        self.state_in = self.state_out = None
+        self.dt = 0.0
+        self.x_prev, self.v_prev, self.f_ext, self.x = (wp.empty_like(zeros) for _ in range(4))
+        self.contacts = _empty_struct(particles.contacts.data)
         self.contacts_detached = self.contacts
         self.body_q = self.body_qd = self.surface_local = self.normal_local = None
+        self.flags, self.held = adjoint.model.particle_flags, adjoint._no_held
+        self.truncated = adjoint._no_truncation
+        bodies, attachments = adjoint.bodies, adjoint.attachments
         if bodies:  # the shape points and velocities get adjoints, which slot_motion carries to the bodies
             shapes = self.contacts.shapes
-            shapes.point = wp.clone(shapes.point, requires_grad=True)
-            shapes.velocity = wp.clone(shapes.velocity, requires_grad=True)
-            shapes.normal = wp.clone(shapes.normal, requires_grad=True)
-            self.contacts_detached = _detached(self.contacts)
-            self.body_q = wp.clone(state_in.body_q, requires_grad=False)
-            self.body_qd = wp.clone(state_in.body_qd, requires_grad=False)
+            shapes.point = wp.empty_like(shapes.point, requires_grad=True)
+            shapes.velocity = wp.empty_like(shapes.velocity, requires_grad=True)
+            shapes.normal = wp.empty_like(shapes.normal, requires_grad=True)
             self.surface_local = wp.zeros_like(shapes.point, requires_grad=False)
             self.normal_local = wp.zeros_like(shapes.point, requires_grad=False)
             # What the backward's slot_motion adjoint writes and nobody reads (allocated here, with the
             # record: the backward allocates nothing).
             self.slot_scratch = [wp.zeros_like(a, requires_grad=False) for a in (shapes.point,) * 3 + (shapes.local,)]
             self.slot_scratch += [wp.zeros_like(shapes.point, requires_grad=False) for _ in range(2)]
+        if attachments:  # the anchors get adjoints, which attachment_anchors carries to the bodies
+            att = self.contacts.attachments
+            att.anchor = wp.empty_like(att.anchor, requires_grad=True)
+            att.anchor_start = wp.empty_like(att.anchor_start, requires_grad=True)
+            self.flags = wp.empty_like(adjoint.model.particle_flags, requires_grad=False)
+            self.held = wp.zeros(n, dtype=wp.int32, device=zeros.device)
+            self.anchor_scratch = [wp.zeros_like(att.anchor, requires_grad=False) for _ in range(3)]
+        if bodies or attachments:
+            self.contacts_detached = _detached(self.contacts)
+            nb = adjoint.model.body_count
+            self.body_q = wp.zeros(nb, dtype=wp.transform, device=zeros.device)
+            self.body_qd = wp.zeros(nb, dtype=wp.spatial_vector, device=zeros.device)
+        if adjoint.dat is not None:
+            self.truncated = wp.zeros(1, dtype=wp.int32, device=zeros.device)
+
+    def fill(self, adjoint: StepAdjoint, state_in, state_out, dt: float) -> None:
+        """Copy in what the step that just ran (``state_in`` → ``state_out`` over ``dt``) leaves."""
+        self.state_in, self.state_out, self.dt = state_in, state_out, float(dt)
+        wp.copy(self.x_prev, state_in.particle_q)
+        wp.copy(self.v_prev, state_in.particle_qd)
+        wp.copy(self.f_ext, state_in.particle_f if state_in.particle_f is not None else adjoint._zeros)
+        wp.copy(self.x, state_out.particle_q)
+        _copy_struct(self.contacts, adjoint.particles.contacts.data)
+        if self.body_q is not None and self.body_q.shape[0]:
+            wp.copy(self.body_q, state_in.body_q)
+            wp.copy(self.body_qd, state_in.body_qd)
+        if adjoint.attachments:
+            model = adjoint.model
+            wp.copy(self.flags, model.particle_flags)
+            self.held.zero_()
+            wp.launch(
+                _hold_hard_attachments,
+                dim=model.attachment_particle_body_count,
+                inputs=[model.particle_mass, model.particle_flags, self.contacts],
+                outputs=[self.flags, self.held],
+                device=adjoint.device,
+            )
+        if adjoint.dat is not None:
+            wp.copy(self.truncated, adjoint.dat.truncated)
 
     def nbytes(self) -> int:
         own = (
@@ -185,16 +328,71 @@ class _Record:
             self.normal_local,
         )
         total = sum(a.capacity for a in own if a is not None)
-        stack = [self.contacts]
+        stack = [(self.contacts, ())]
         while stack:
-            s = stack.pop()
+            s, shared = stack.pop()
             for name in s._cls.vars:
                 value = getattr(s, name)
                 if isinstance(value, wp.array):
-                    total += value.capacity * (2 if value.requires_grad else 1)
+                    if name not in shared:
+                        total += value.capacity * (2 if value.requires_grad else 1)
                 elif hasattr(value, "_cls"):
-                    stack.append(value)
+                    stack.append((value, _MODEL_ATTACHMENT_FIELDS if name == "attachments" else ()))
         return int(total)
+
+
+def _zero_state_grads(state) -> None:
+    for name in ("particle_q", "particle_qd", "body_q", "body_qd"):
+        a = getattr(state, name, None)
+        if a is not None and a.requires_grad and a.grad is not None:
+            a.grad.zero_()
+
+
+class SubstepRecords:
+    """The records of one taped step that :class:`newton_vbd.adaptive.AdaptiveStep` may split:
+    every substep of every level it may try, allocated before the step (its levels are conditional
+    graph nodes, which allocate nothing), each filled as its substep ends, and per level a device
+    flag set when that level is the one kept. The backward (:meth:`backward`, on the tape) walks the
+    kept level's substeps in reverse, each the implicit adjoint of its converged substep, through
+    the intermediate states' adjoints; levels that were tried and redone are not on it.
+    """
+
+    def __init__(self, adjoint: StepAdjoint, levels: list[int]):
+        self.adjoint = adjoint
+        self.records = [[adjoint.allocate() for _ in range(m)] for m in levels]
+        self.kept = [wp.zeros(1, dtype=wp.int32, device=adjoint.device) for _ in levels]
+        self.state_in = None
+
+    def substep(self, level: int, j: int, src, dst, h: float) -> None:
+        """Substep ``j`` of level ``level`` ran from ``src`` to ``dst`` over ``h``."""
+        if level == 0 and j == 0:
+            self.state_in = src
+        self.adjoint.fill(self.records[level][j], src, dst, h)
+
+    def level_end(self, level: int, pending: wp.array) -> None:
+        """Level ``level`` ended; ``pending`` is clear when it is kept."""
+        wp.launch(_mark_kept, dim=1, inputs=[pending], outputs=[self.kept[level]], device=self.adjoint.device)
+
+    def backward(self) -> None:
+        for level in reversed(range(len(self.records))):
+            wp.capture_if(self.kept[level], on_true=self._backward_level, level=level)
+
+    def _backward_level(self, level: int) -> None:
+        records = self.records[level]
+        adjoint, state_in = self.adjoint, self.state_in
+        scratch = [r.state_in for r in records[1:]]
+        forces = [s.particle_f for s in scratch if s.particle_f is not None and s.particle_f.requires_grad]
+        forces = list({id(f): f for f in forces}.values())
+        for f in forces:
+            f.grad.zero_()
+        for j in reversed(range(len(records))):
+            if j > 0:  # an intermediate state: its adjoint starts here (it held a later substep's)
+                _zero_state_grads(records[j].state_in)
+            adjoint.backward(records[j])
+        f_in = state_in.particle_f
+        if f_in is not None and f_in.requires_grad and f_in.grad is not None:
+            for f in forces:  # the substeps' f_ext are copies of the step's
+                wp.launch(_accumulate, dim=f.shape[0], inputs=[f.grad], outputs=[f_in.grad], device=adjoint.device)
 
 
 class StepAdjoint:
@@ -204,11 +402,13 @@ class StepAdjoint:
     stops at, ``config.adjoint_max_iterations`` its cap.
     """
 
-    def __init__(self, particles, config, rigid=None):
-        self.particles, self.config, self.rigid = particles, config, rigid
+    def __init__(self, particles, config, rigid=None, dat=None):
+        self.particles, self.config, self.rigid, self.dat = particles, config, rigid, dat
         self.model, self.device = particles.model, particles.device
-        # Kinematic bodies (the only bodies a taped step allows) reach the loss through the shape slots.
+        # Kinematic bodies (the only bodies a taped step allows) reach the loss through the shape slots
+        # and through the anchors of particle–body attachments.
         self.bodies = rigid is not None and particles.contact_flags.shapes
+        self.attachments = rigid is not None and particles.contact_flags.attachments
         self.kernel = make_residual_kernel(particles.flags, particles.contact_flags)
         self.terms = term_names(particles.flags, particles.contact_flags)
         n = self.model.particle_count
@@ -225,6 +425,8 @@ class StepAdjoint:
         self._b = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._zeros = wp.zeros(n, dtype=wp.vec3, device=self.device)
         self._zero_blocks = wp.zeros(n, dtype=wp.mat33, device=self.device)
+        self._no_held = wp.zeros(n, dtype=wp.int32, device=self.device)  # no hard attachments
+        self._no_truncation = wp.zeros(1, dtype=wp.int32, device=self.device)
         # Aero's D is recomputed from each record's xᵗ, vᵗ into an array of the adjoint's own, whose
         # .grad takes D̄ from the residual's adjoint, carried on to xᵗ, vᵗ and tri_materials.
         self._aero = (
@@ -338,6 +540,16 @@ class StepAdjoint:
     def record(self, state_in, state_out, dt: float):
         """(backward, arrays) of the step that just ran, for ``wp.Tape.record_func``: the backward
         closes over copies of what it reads; ``arrays`` are those it writes adjoints into."""
+        rec = self.allocate()
+        self.fill(rec, state_in, state_out, dt)
+        return (lambda: self.backward(rec)), self.tape_arrays(state_in, state_out)
+
+    def substeps(self, levels: list[int]) -> SubstepRecords:
+        """Records for a step that :class:`newton_vbd.adaptive.AdaptiveStep` splits into ``levels``."""
+        return SubstepRecords(self, levels)
+
+    def allocate(self) -> _Record:
+        """An empty record (allocations: a graph capture must be able to take them)."""
         device = wp.get_device(self.device)
         if device.is_capturing and not can_allocate_in_capture(device):
             raise RuntimeError(
@@ -345,8 +557,11 @@ class StepAdjoint:
                 "contacts), and this graph capture cannot allocate: the device has no memory pool. Enable it "
                 f"(wp.set_mempool_enabled({device.alias!r}, True)) or record the tape without a capture"
             )
-        f_ext = state_in.particle_f if state_in.particle_f is not None else self._zeros
-        rec = _Record(state_in, state_out, self.particles.contacts.data, dt, f_ext, self.bodies)
+        return _Record(self)
+
+    def fill(self, rec: _Record, state_in, state_out, dt: float) -> None:
+        """Copy the step (or substep) that just ran into ``rec`` (launches and copies only)."""
+        rec.fill(self, state_in, state_out, dt)
         if self.bodies:
             shapes = rec.contacts.shapes
             wp.launch(
@@ -367,6 +582,9 @@ class StepAdjoint:
                 device=self.device,
             )
         self.last_record_nbytes = rec.nbytes()
+
+    def tape_arrays(self, state_in, state_out) -> list[wp.array]:
+        """The arrays a recorded step writes adjoints into (``tape.zero()`` clears them)."""
         arrays = [
             a
             for a in (
@@ -381,8 +599,7 @@ class StepAdjoint:
             )
             if a is not None and a.requires_grad
         ]
-        arrays += [a for a in self._model_arrays() if a.requires_grad and a.grad is not None]
-        return (lambda: self.backward(rec)), arrays
+        return arrays + [a for a in self._model_arrays() if a.requires_grad and a.grad is not None]
 
     def _model_arrays(self) -> list[wp.array]:
         """The model arrays the backward writes adjoints into (so ``tape.zero()`` clears them too)."""
@@ -390,6 +607,8 @@ class StepAdjoint:
         names = ("particle_mass", "gravity", "tet_materials", "tet_poses", "tri_materials", "tri_poses")
         names += ("tri_areas", "spring_stiffness", "spring_damping", "spring_rest_length")
         names += ("edge_bending_properties", "edge_rest_angle", "edge_rest_length")
+        names += ("attachment_particle_body_stiffness", "attachment_particle_body_damping")
+        names += ("attachment_particle_body_body_point",)
         arrays = [getattr(model, name, None) for name in names]
         return [a for a in arrays if isinstance(a, wp.array) and a.size > 0]
 
@@ -436,7 +655,7 @@ class StepAdjoint:
         model = self.model
         return [
             model.particle_mass,
-            model.particle_flags,
+            rec.flags,
             model.particle_world,
             model.gravity,
             elements,
@@ -494,12 +713,16 @@ class StepAdjoint:
         adj_q_out = out.particle_q.grad if out.particle_q.requires_grad else None
         adj_qd_out = out.particle_qd.grad if out.particle_qd is not None and out.particle_qd.requires_grad else None
         adj_q_in = _grad_or(inp.particle_q, self._scratch["x_prev"])
+        capturing = wp.get_device(dev).is_capturing
+        if self.dat is not None and not capturing:  # inside a capture the counters report it
+            self._check_truncation(rec)
         wp.launch(
             _seed,
             dim=n,
             inputs=[
                 model.particle_mass,
-                model.particle_flags,
+                rec.flags,
+                rec.held,
                 adj_q_out if adj_q_out is not None else self._zeros,
                 adj_qd_out if adj_qd_out is not None else self._zeros,
                 int(adj_q_out is not None),
@@ -516,33 +739,37 @@ class StepAdjoint:
             self._aero_forward(rec)
         block = self.diagonal_blocks(rec)
         hessian_product = lambda p, hp: self._hessian_product(rec, p, hp)  # noqa: E731
-        self.preconditioner.setup(block, model.particle_mass, model.particle_flags, hessian_product, rec.dt)
+        self.preconditioner.setup(block, model.particle_mass, rec.flags, hessian_product, rec.dt)
         lam = self.cg.solve(
             hessian_product,
             self.preconditioner,
             self._b,
             model.particle_mass,
-            model.particle_flags,
+            rec.flags,
             float(self.config.adjoint_tolerance),
             int(self.config.adjoint_max_iterations),
         )
         wp.launch(
             _account,
             dim=1,
-            inputs=[self.cg.result, wp.float64(self.config.adjoint_tolerance)],
+            inputs=[self.cg.result, rec.truncated, wp.float64(self.config.adjoint_tolerance)],
             outputs=[self._stats],
             device=dev,
         )
-        if not wp.get_device(dev).is_capturing:  # inside a capture the counters report it
+        if not capturing:  # inside a capture the counters report it
             self._check_solve()
         # θ̄ += −(∂r/∂θ)ᵀ λ: the model's and the step inputs' grads.
         wp.launch(_negate, dim=n, inputs=[lam], outputs=[self._seed_lam], device=dev)
 
         s = self._scratch
         self._adj_x.zero_()
-        if rec.body_q is not None:  # the record's own adjoint buffers: a second backward starts from 0
+        # The record's own adjoint buffers: a second backward starts from 0.
+        if self.bodies:
             for a in (rec.contacts.shapes.point, rec.contacts.shapes.velocity, rec.contacts.shapes.normal):
                 a.grad.zero_()
+        if self.attachments:
+            rec.contacts.attachments.anchor.grad.zero_()
+            rec.contacts.attachments.anchor_start.grad.zero_()
         self._launch_adjoint(
             rec,
             elements,
@@ -569,12 +796,40 @@ class StepAdjoint:
         wp.launch(
             _fixed_rows_to_start,
             dim=n,
-            inputs=[model.particle_mass, model.particle_flags, self._adj_x],
+            inputs=[model.particle_mass, rec.flags, rec.held, self._adj_x],
             outputs=[adj_q_in],
             device=dev,
         )
+        if self.attachments:  # a held particle's x* is its anchor
+            wp.launch(
+                _held_rows_to_anchors,
+                dim=model.attachment_particle_body_count,
+                inputs=[
+                    rec.held,
+                    rec.contacts,
+                    adj_q_out if adj_q_out is not None else self._zeros,
+                    adj_qd_out if adj_qd_out is not None else self._zeros,
+                    int(adj_q_out is not None),
+                    int(adj_qd_out is not None),
+                    self._adj_x,
+                    rec.dt,
+                ],
+                outputs=[rec.contacts.attachments.anchor.grad, adj_q_in],
+                device=dev,
+            )
         if self.rigid is not None:
             self._bodies_backward(rec)
+
+    def _check_truncation(self, rec: _Record) -> None:
+        """Raise where Divide and Truncate cut the step's last pass (reads the record's count)."""
+        count = int(rec.truncated.numpy()[0])
+        if count:
+            raise NotImplementedError(
+                f"gradients through a SolverVBD step where Divide and Truncate (VBDConfig.rigid_soft_dat) was "
+                f"active: its last pass held {count} particle(s) short of the solve, so x* is not the step's "
+                "minimizer and is not differentiated; take smaller steps (or more of them) so the truncation "
+                "stays inactive, or turn rigid_soft_dat off for the taped steps"
+            )
 
     def _check_solve(self) -> None:
         """Raise for a diverged solve, warn for one cut short (reads the last solve's result)."""
@@ -632,6 +887,19 @@ class StepAdjoint:
                     adj_qd_in,
                 ],
                 adj_outputs=[shapes.point.grad, shapes.velocity.grad, shapes.normal.grad],
+                adjoint=True,
+                device=dev,
+            )
+        if self.attachments:
+            att = rec.contacts.attachments
+            local_grad = _grad_or(model.attachment_particle_body_body_point, rec.anchor_scratch[2])
+            wp.launch(
+                attachment_anchors,
+                dim=model.attachment_particle_body_count,
+                inputs=[att.body, att.local, model.body_com, body_q, body_qd, rec.dt],
+                outputs=rec.anchor_scratch[:2],
+                adj_inputs=[None, local_grad, scratch["com"], adj_q_in, adj_qd_in, 0.0],
+                adj_outputs=[att.anchor.grad, att.anchor_start.grad],
                 adjoint=True,
                 device=dev,
             )

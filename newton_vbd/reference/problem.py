@@ -16,6 +16,7 @@ from ..config import VBDConfig
 from ..energies import KINDS, kinds
 from ..energies.float64 import ElementBlock, Terms, dot, norm, np64
 from ..topology import ELEMENT_KINDS, ElementTopology
+from .attachments import SoftAttachments
 from .contacts import ShapeContacts, scatter_to_vertices
 
 EPS = float(np.finfo(np.float64).eps)
@@ -83,6 +84,11 @@ class StepProblem:
     """Particle–shape contacts of the step, or ``None``."""
     membrane: str = VBDConfig.membrane
     """The triangles' energy model (``VBDConfig.membrane``: ``"neo_hookean"`` or ``"stvk"``)."""
+    attachments: SoftAttachments | None = None
+    """Soft particle–body attachments of the step (:mod:`.attachments`), or ``None``."""
+    fixed_at: np.ndarray | None = None
+    """(N, 3) end-of-step positions of the fixed rows [m] where they are not xᵗ (particles a hard
+    attachment holds at its anchor), or ``None``: every fixed row stays at xᵗ."""
 
     def __post_init__(self):
         # The energy terms per kind (raises ValueError for an unknown membrane), the step-start
@@ -155,8 +161,8 @@ class StepProblem:
 
     @property
     def x_fixed(self) -> np.ndarray:
-        """End-of-step positions of fixed rows (N, 3) [m]: they stay at xᵗ."""
-        return self.x_prev
+        """End-of-step positions of fixed rows (N, 3) [m]: xᵗ, or :attr:`fixed_at`."""
+        return self.x_prev if self.fixed_at is None else self.fixed_at
 
     @property
     def free_index(self) -> np.ndarray:
@@ -177,6 +183,12 @@ class StepProblem:
         x = np.array(x, dtype=np.float64)
         return dataclasses.replace(self, x_prev=x, v=(x - self.x_prev) / self.dt, contacts=contacts)
 
+    def _attachment_terms(self, x: np.ndarray):
+        """Soft attachments' terms at ``x`` (:meth:`SoftAttachments.terms`), or ``None`` without them."""
+        if self.attachments is None or not self.attachments.count:
+            return None
+        return self.attachments.terms(x, self.x_prev, self.dt)
+
     def _contact_terms(self, x: np.ndarray):
         """Contact terms at ``x`` (see :meth:`ShapeContacts.terms`), or ``None`` without contacts."""
         if self.contacts is None or not self.contacts.count:
@@ -195,7 +207,8 @@ class StepProblem:
         return [kind for kind in ELEMENT_KINDS if self.elements[kind].count]
 
     def energy_terms(self, x: np.ndarray) -> dict[str, float]:
-        """G split into ``inertia``, ``springs``, ``triangles``, ``bending``, ``tets``, ``aero`` [J]."""
+        """G split into ``inertia``, ``springs``, ``triangles``, ``bending``, ``tets``, ``aero``,
+        ``contacts``, ``attachments`` [J]."""
         x = np.asarray(x, dtype=np.float64)
         d = (x - self.y)[self.free]
         terms = {"inertia": float(np.sum(0.5 * self.mass[self.free] / self.dt**2 * dot(d, d)))}
@@ -203,6 +216,8 @@ class StepProblem:
             terms[kind] = float(np.sum(self._terms(x, kind).energy)) if self.elements[kind].count else 0.0
         contact = self._contact_terms(x)
         terms["contacts"] = float(np.sum(contact[0])) if contact is not None else 0.0
+        attachment = self._attachment_terms(x)
+        terms["attachments"] = float(np.sum(attachment[0])) if attachment is not None else 0.0
         return terms
 
     def energy(self, x: np.ndarray) -> float:
@@ -236,6 +251,13 @@ class StepProblem:
             # ∇ of k d with d = r − n·(x_c − p): its summands are of size k (‖x_c‖ + ‖p‖), by weight.
             size = c.ke * (norm(c.points(x)) + norm(c.point)) + norm(gradient)
             gradient_scale += c.scatter(self.num_particles, size[:, None] * np.ones((1, 3)))[:, 0]
+        attachment = self._attachment_terms(x)
+        if attachment is not None:
+            energy, gradient, _, size = attachment
+            element_energy["attachments"] = energy
+            g += self.attachments.scatter(self.num_particles, gradient)
+            energy_scale += float(np.sum(np.abs(energy)))
+            gradient_scale += self.attachments.scatter(self.num_particles, size)
         g[~f] = 0.0
         return Evaluation(
             x=x,
@@ -267,6 +289,9 @@ class StepProblem:
         contact = self._contact_terms(x)
         if contact is not None:
             g += self.contacts.scatter(self.num_particles, contact[1])
+        attachment = self._attachment_terms(x)
+        if attachment is not None:
+            g += self.attachments.scatter(self.num_particles, attachment[1])
         g[~self.free] = 0.0
         return g
 
@@ -351,7 +376,11 @@ class StepProblem:
         x = np.asarray(x, dtype=np.float64)
         indptr, cols, diag_slots, per_kind, contact_pairs = self._hessian_pattern()
         values = np.zeros((cols.size, 9))
-        values[diag_slots] = (self.mass[self.free] / self.dt**2)[:, None] * np.eye(3).reshape(1, 9)
+        diagonal = self.mass / self.dt**2
+        attachment = self._attachment_terms(x)
+        if attachment is not None:
+            diagonal = diagonal + self.attachments.scatter(self.num_particles, attachment[2])
+        values[diag_slots] = diagonal[self.free][:, None] * np.eye(3).reshape(1, 9)
         free_index = self.free_index
         for kind, (active, scatter) in per_kind.items():
             block = self.elements[kind].subset(active)

@@ -16,6 +16,8 @@ as the Newton arrays whose adjoints ``wp.Tape`` fills:
     body_q, body_qd               (B, 7), (B, 6)  a kinematic body's step-0 pose (p, q) and twist
                                   (v, ω); q is normalized after its perturbation, so its FD is
                                   tangent to the unit sphere (compare a gradient's tangent part)
+    attachment_particle_body_stiffness, attachment_particle_body_damping  (A,)  k [N/m], k_d [N·s/m]
+                                  of the soft particle–body attachments (hard ones, k = inf: NaN)
 
 A loss is any function of the positions [x₀, x₁, …, x_K] (float64 (N, 3) arrays). The
 derivative of the loss along θ is the central difference (L(θ + s) − L(θ − s)) / 2s, each
@@ -29,6 +31,11 @@ contact of a kinematic body (``ShapeContacts.body``) moves with the body's pose 
 the body goes from ``body_q`` with its twist (c += h v, q = exp(h ω) q, as the solver moves
 kinematic bodies), and its contact points, normals and surface velocities are carried
 rigidly from the unperturbed pose to the perturbed one. Dynamic bodies are not modelled.
+
+Particle–body attachments (:mod:`.attachments`) on kinematic or static bodies: each step's anchors
+are the body points at the body's poses of that step (start and end), so they move with
+``body_q``, ``body_qd``; a soft one is an energy term of the step, a hard one holds its particle
+at the anchor (out of the unknowns).
 
 Friction's normal force λ: ``friction="fixed_point"`` (default) solves every perturbed step
 for the pair x*, λ = k_c max(d(x*), 0) (the fixed point the solver's forward converges to, as
@@ -52,6 +59,7 @@ from ..config import VBDConfig
 from ..energies import KINDS
 from ..energies.float64 import np64
 from ..topology import ElementTopology
+from .attachments import SoftAttachments
 from .contacts import ReferenceConvergenceError, ShapeContacts
 from .problem import StepProblem
 from .solve import minimize
@@ -79,6 +87,8 @@ FD_RELATIVE_STEP = {
     "spring_stiffness": 1.0e-4,
     "spring_damping": 1.0e-2,
     "edge_bending_properties": (1.0e-4, 1.0e-2),
+    "attachment_particle_body_stiffness": 1.0e-4,
+    "attachment_particle_body_damping": 1.0e-2,
 }
 """The other families: s = this × the largest |θ| of the component's column. x*(θ) varies on
 the scale of θ itself (stiffnesses, masses), so the truncation error is ~1e-8; a damping k_d
@@ -111,6 +121,8 @@ FAMILIES = (
     "edge_bending_properties",
     "body_q",
     "body_qd",
+    "attachment_particle_body_stiffness",
+    "attachment_particle_body_damping",
 )
 
 # (kind, family, {data key: column}) of the element parameters; column None: a 1-D family.
@@ -223,6 +235,7 @@ class Rollout:
         if model.body_count:
             body_flags = np.asarray(model.body_flags.numpy(), dtype=np.int64)
             self._kinematic = (body_flags & int(newton.BodyFlags.KINEMATIC)) != 0
+        self._attachments = _read_attachments(model)
         self._contacts = list(contacts) if contacts is not None else [None] * self.steps
         for c in self._contacts:
             if c is not None and c.count and c.body is not None and (c.body >= 0).any():
@@ -258,6 +271,9 @@ class Rollout:
             p["body_qd"] = np64(state.body_qd, (-1, 6)).copy()
         else:
             p["body_q"], p["body_qd"] = np.zeros((0, 7)), np.zeros((0, 6))
+        count = int(getattr(model, "attachment_particle_body_count", 0) or 0)
+        for family in ("attachment_particle_body_stiffness", "attachment_particle_body_damping"):
+            p[family] = np64(getattr(model, family), (count,)).copy() if count else np.zeros(0)
         return p
 
     def perturbable(self, family: str) -> np.ndarray:
@@ -272,6 +288,9 @@ class Rollout:
             mask[:, 3:] &= aero[:, None]  # drag and lift where the reference has the term
         elif family in ("body_q", "body_qd"):
             mask &= self._kinematic[:, None]
+        elif family.startswith("attachment_particle_body_"):
+            a = self._attachments
+            mask &= a["enabled"] & np.isfinite(self.parameters["attachment_particle_body_stiffness"])
         return mask
 
     def steps_of(self, family: str) -> np.ndarray:
@@ -279,7 +298,7 @@ class Rollout:
         theta = self.parameters[family]
         if family in FD_STEP:
             return np.full(theta.shape, FD_STEP[family])
-        scale = np.abs(theta).max(axis=0, initial=0.0)
+        scale = np.abs(np.where(np.isfinite(theta), theta, 0.0)).max(axis=0, initial=0.0)  # hard attachments: inf
         relative = np.asarray(FD_RELATIVE_STEP[family])
         return np.broadcast_to(relative * np.where(scale > 0.0, scale, 1.0), theta.shape).copy()
 
@@ -320,7 +339,7 @@ class Rollout:
         )
 
     def _body_poses(self, p):
-        if not self._kinematic.any():
+        if not (self._kinematic.any() or self._attachments["enabled"].any()):
             return None
         return kinematic_poses(p["body_q"], p["body_qd"], self._com, self.dt, self.steps)
 
@@ -350,6 +369,30 @@ class Rollout:
         velocity[on_body] = turn(surface) + twist1[:, :3] + np.cross(twist1[:, 3:], new - C1)
         return dataclasses.replace(c, point=point, normal=normal, velocity=velocity)
 
+    def _attach(self, problem: StepProblem, k: int, poses, p) -> StepProblem:
+        """Step k's attachments: the soft ones as a term, the hard ones holding their particles."""
+        a = self._attachments
+        if not a["enabled"].any():
+            return problem
+        positions, rotations = poses[0], poses[1]
+        b, local = a["body"], a["local"]
+
+        def anchor(step):
+            return positions[step][b] + np.einsum("mij,mj->mi", rotations[step][b], local)
+
+        start, end = anchor(k), anchor(k + 1)
+        k_s, k_d = p["attachment_particle_body_stiffness"], p["attachment_particle_body_damping"]
+        soft = a["enabled"] & np.isfinite(k_s)
+        hard = a["enabled"] & np.isinf(k_s)
+        unknown = (p["particle_mass"] > 0.0) & self._active
+        hard &= unknown[a["particle"]]
+        free = unknown.copy()
+        free[a["particle"][hard]] = False
+        fixed_at = problem.x_prev.copy()
+        fixed_at[a["particle"][hard]] = end[hard]
+        attachments = SoftAttachments(a["particle"][soft], end[soft], start[soft], k_s[soft], k_d[soft])
+        return dataclasses.replace(problem, free=free, fixed_at=fixed_at, attachments=attachments)
+
     def _factor(self, k: int, friction: str):
         if friction not in self._factors:
             coupled = friction == "fixed_point"
@@ -369,6 +412,7 @@ class Rollout:
                 problem = problem.next_step(xs[-1], contacts)
             else:
                 problem = dataclasses.replace(problem, contacts=contacts)
+            problem = self._attach(problem, k, poses, p)
             if self._x_star is None:  # the unperturbed rollout
                 x_init, lam, factor = problem.y, None, None
             else:
@@ -450,6 +494,19 @@ class Rollout:
         plus = loss(self.positions(friction, **{family: theta + t * direction}))
         minus = loss(self.positions(friction, **{family: theta - t * direction}))
         return (plus - minus) / (2.0 * t)
+
+
+def _read_attachments(model) -> dict[str, np.ndarray]:
+    """The model's particle–body attachments (host reads, once); an empty set without them."""
+    count = int(getattr(model, "attachment_particle_body_count", 0) or 0)
+    if not count:
+        return {"enabled": np.zeros(0, dtype=bool)}
+    return {
+        "particle": np.asarray(model.attachment_particle_body_particle.numpy(), dtype=np.int64),
+        "body": np.asarray(model.attachment_particle_body_body.numpy(), dtype=np.int64),
+        "local": np64(model.attachment_particle_body_body_point, (count, 3)),
+        "enabled": np.asarray(model.attachment_particle_body_enabled.numpy(), dtype=bool),
+    }
 
 
 def _unit(shape, index) -> np.ndarray:
