@@ -22,7 +22,6 @@ import numpy as np
 import warp as wp
 
 import newton_vbd
-from newton_vbd.adjoint.step import _Record
 
 wp.config.quiet = True
 
@@ -97,8 +96,48 @@ def _cube_on_ground(n: int, device):
     return model, True
 
 
+def _attached_beam(device):
+    """The beam's fixed end replaced by attachments to a kinematic body that moves and turns: its 9
+    end particles hard-attached, the far end's 9 soft (k 2e3 N/m, k_d 10 N·s/m)."""
+    builder = newton.ModelBuilder()
+    nx, ny, nz = 8, 2, 2
+    builder.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=nx,
+        dim_y=ny,
+        dim_z=nz,
+        cell_x=0.4 / nx,
+        cell_y=0.1 / ny,
+        cell_z=0.1 / nz,
+        density=1000.0,
+        k_mu=2.0e5,
+        k_lambda=5.0e5,
+        k_damp=0.0,
+    )
+    holder = builder.add_body(
+        xform=wp.transform_identity(), mass=1.0, inertia=wp.mat33(np.eye(3)), lock_inertia=True, is_kinematic=True
+    )
+    builder.body_qd[holder] = (0.2, 0.0, 0.1, 0.0, 0.5, 0.0)
+    q = np.array(builder.particle_q)
+    for p in np.flatnonzero(q[:, 0] < 1e-6):
+        builder.add_attachment_particle_body(int(p), holder, body_point=q[p].tolist(), stiffness=float("inf"))
+    for p in np.flatnonzero(q[:, 0] > 0.4 - 1e-6):
+        builder.add_attachment_particle_body(int(p), holder, body_point=q[p].tolist(), stiffness=2.0e3, damping=10.0)
+    newton_vbd.color(builder)
+    return builder.finalize(device=device, requires_grad=True), False
+
+
+SUBSTEP_ITERATIONS = 40
+"""Sweeps per (sub)step of "substepped beam": too few for a step of 1/60 s to reach the tolerance,
+so it is redone as substeps (up to 4), each recorded on the tape."""
+
+
 SCENES = {
     "beam": lambda d: _beam((8, 2, 2), d),
+    "attached beam": _attached_beam,
+    "substepped beam": lambda d: (*_beam((8, 2, 2), d), {"iterations": SUBSTEP_ITERATIONS, "max_substeps": 4}),
     "large beam": lambda d: _beam((32, 8, 8), d),
     "cloth": lambda d: _cloth(16, d),
     "large cloth": lambda d: _cloth(64, d),
@@ -164,7 +203,8 @@ def _gauss_seidel_hvps(solver, model, dt: float, tolerance: float, max_sweeps: i
     adjoint = solver.adjoint
     state_in, state_out = model.state(), model.state()
     solver.step(state_in, state_out, None, None, dt)
-    rec = _Record(state_in, state_out, solver.particles.contacts.data, dt, state_in.particle_f, False)
+    rec = adjoint.allocate()
+    adjoint.fill(rec, state_in, state_out, dt)
     n = model.particle_count
     rng = np.random.default_rng(1)
     free = model.particle_mass.numpy() > 0.0
@@ -197,7 +237,9 @@ def _gauss_seidel_hvps(solver, model, dt: float, tolerance: float, max_sweeps: i
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--scenes", default="beam,cloth,cube on ground,large beam,large cloth")
+    parser.add_argument(
+        "--scenes", default="beam,attached beam,substepped beam,cloth,cube on ground,large beam,large cloth"
+    )
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--tolerance", type=float, default=1.0e-5, help="the forward's VBDConfig.tolerance")
@@ -214,7 +256,7 @@ def main() -> None:
     )
     header = (
         "| scene | particles | forward ms/step | taped forward ms/step | backward ms/step | backward / forward "
-        "| adjoint its/step | recorded KiB/step | GS H-products vs Krylov |"
+        "| adjoint its/step | recorded KiB/step | GS H-products vs Krylov | substeps/step |"
     )
     print(header)
     print("|---" * (header.count("|") - 1) + "|")
@@ -224,8 +266,10 @@ def main() -> None:
         adjoint_tolerance=args.adjoint_tolerance,
         adjoint_exact_blocks={"auto": None, "on": True, "off": False}[args.exact_blocks],
     )
+    base = config
     for name in [s.strip() for s in args.scenes.split(",") if s.strip()]:
-        model, collide = SCENES[name](args.device)
+        model, collide, *overrides = SCENES[name](args.device)
+        config = base.replace(**overrides[0]) if overrides else base
         _run.solvers.clear()
         _run(model, collide, config, args.steps, dt, taped=True, backward=True)  # compile
         plain = min(_run(model, collide, config, args.steps, dt, False, False)[0] for _ in range(args.repeats))
@@ -238,13 +282,14 @@ def main() -> None:
             taped, back = min(taped, f), min(back, b)
         kib = solver.adjoint.last_record_nbytes / 1024.0
         gs = ""
-        if not args.no_gs and not collide and model.particle_count <= 2000:
+        substeps = solver.solve_stats()["substeps"] if config.max_substeps > 1 else 1
+        if not args.no_gs and not collide and config.max_substeps == 1 and model.particle_count <= 2000:
             products, rel = _gauss_seidel_hvps(solver, model, dt, args.adjoint_tolerance, 400)
             gs = f"{products} (rel {rel:.1e}) vs {its:.0f}"
         ms = 1000.0 / args.steps
         print(
             f"| {name} | {model.particle_count} | {plain * ms:.1f} | {taped * ms:.1f} | {back * ms:.1f} | "
-            f"{back / plain:.2f} | {its:.0f} | {kib:.0f} | {gs} |",
+            f"{back / plain:.2f} | {its:.0f} | {kib:.0f} | {gs} | {substeps} |",
             flush=True,
         )
 

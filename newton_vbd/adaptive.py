@@ -20,6 +20,10 @@ Everything is decided on the device, so a step stays one graph with no host sync
   the first substep of a level estimates the previous acceleration over h/m from the step's
   velocity history, which only shapes the initial guess (clamped), not the solution.
 
+Inside a ``wp.Tape`` (:class:`newton_vbd.adjoint.step.SubstepRecords`) each substep is recorded as it
+ends and each level marks, on the device, whether it is the kept one; the backward differentiates
+the kept level's substeps only, so the redo logic stays off the tape.
+
 Why conditional nodes and not a ``wp.capture_while`` loop: the sweeps of a step differ by their
 index on the host (Chebyshev weight ωₙ, self-contact re-detection every ``collision_interval``),
 which a while-body recorded once cannot see; on the CPU both cost about the same per skipped

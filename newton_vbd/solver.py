@@ -285,7 +285,9 @@ class SolverVBD(SolverBase, CouplingInterface):
         unrecorded and the tape gets the implicit adjoint of the converged step; such a step copies
         what its backward reads (allocations, which a graph capture takes on the CPU and on CUDA with
         the memory pool), and forward and backward replay from one graph, as Newton's diffsim
-        examples capture them (:meth:`adjoint_stats` then reports the backward's solves).
+        examples capture them (:meth:`adjoint_stats` then reports the backward's solves). With adaptive
+        substeps each kept substep is recorded (the redone levels are not); a step driven by a Newton
+        coupler raises (coupled steps are not differentiated).
         """
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt!r}")
@@ -620,7 +622,8 @@ class SolverVBD(SolverBase, CouplingInterface):
     def adjoint_stats(self, reset: bool = False) -> dict[str, float]:
         """What the backward steps of taped steps did, counted on the device
         (:attr:`newton_vbd.adjoint.StepAdjoint.stats`): ``steps``, ``iterations``,
-        ``max_relative_residual``, ``unconverged`` and ``diverged``. Outside a graph capture a
+        ``max_relative_residual``, ``unconverged``, ``diverged`` and ``truncated`` (backward steps whose
+        forward Divide and Truncate cut: not differentiated, raised outside a capture). Outside a graph capture a
         diverged solve raises and one cut short warns at once; a captured backward reports only
         here, so read it after replaying one. Reading synchronizes with the device.
         """

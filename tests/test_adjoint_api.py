@@ -271,7 +271,7 @@ def test_captured_solve_cut_short_is_counted_not_warned():
     assert solver.adjoint_stats()["steps"] == 0
 
 
-# ------------------------------------------------------------------ substeps, DAT, attachments, couplers (issue 31 item 2)
+# ------------------------------------------------------------------ substeps, DAT, attachments, couplers
 
 
 def _substep_solver(model, max_substeps, iterations=200):

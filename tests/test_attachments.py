@@ -199,7 +199,8 @@ def test_tolerance_driven_step_closes_hard_attachments():
 
 def test_enable_reset_and_validation():
     """``enabled`` is read every step (a disabled hard attachment lets its particle go and forgets λ),
-    ``reset`` clears λ per world, another rigid solver raises, a taped step names the attachments."""
+    ``reset`` clears λ per world, another rigid solver raises (taped steps: tests/test_gradients.py,
+    tests/test_adjoint_api.py)."""
     template = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
     body = template.add_body(mass=0.0)
     particle = template.add_particle(pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), mass=MASS, radius=0.0)
@@ -225,8 +226,6 @@ def test_enable_reset_and_validation():
 
     with pytest.raises(ValueError, match="integrate both endpoints"):
         newton_vbd.SolverVBD(model, integrate_with_external_rigid_solver=True)
-    with wp.Tape(), pytest.raises(NotImplementedError, match="particle–body attachments"):
-        solver.step(state, out, None, None, DT)
 
 
 def test_restarted_coupler_pass_repeats_the_first_pass_bitwise():

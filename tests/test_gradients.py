@@ -19,8 +19,8 @@ different units weigh alike), ‖(g·w_j − FD_j)_j‖ / ‖(FD_j)_j‖: the sa
 from __future__ import annotations
 
 import dataclasses
-import math
 import functools
+import math
 from collections.abc import Callable
 
 import newton
@@ -414,8 +414,9 @@ class Sim:
         for k in range(self.scene.steps):
             if self.pipeline is not None and not self.scene.owned_pipeline:  # detection is not differentiated
                 self.pipeline.collide(states[k], self.contacts)
-            with tape:  # an owned pipeline detects inside the step, unrecorded
-                self.solver.step(states[k], states[k + 1], None, None if self.scene.owned_pipeline else self.contacts, dt)
+            contacts = None if self.scene.owned_pipeline else self.contacts  # owned: detected in the step
+            with tape:
+                self.solver.step(states[k], states[k + 1], None, contacts, dt)
             if self.pipeline is not None:
                 shapes.append(reference.ShapeContacts.from_solver(self.solver))
         with tape:

@@ -13,8 +13,11 @@ kernel (:mod:`.residual`); the solve is block-Jacobi preconditioned CG on the de
 
 What is differentiated: every element kind's energy (springs, membranes, bending, tets, with their
 damping), inertia (so xᵗ, vᵗ, gravity, f_ext and masses), particle–shape and self-contact
-penalties, approach damping and friction, and kinematic bodies' poses and velocities through the
-shape contacts and their own motion (:mod:`.bodies`). Held at the step start, as the forward holds
+penalties, approach damping and friction, particle–body attachments on kinematic or static bodies
+(soft: their stiffness and damping; hard: the particle held at the anchor), and kinematic bodies'
+poses and velocities through the shape contacts, the attachments' anchors and their own motion
+(:mod:`.bodies`). A step that adaptive substeps split is the kept substeps' adjoints in reverse
+(:class:`.step.SubstepRecords`). Held at the step start, as the forward holds
 them: the contact set (which records exist), each contact's normal, and the shape's local contact
 point. Friction's normal force λ_c = k_c d(x*) is the one the converged step satisfies, and it is
 differentiated: holding it (the block solve's lag) would drop dλ_c/dθ, which on a sliding cube is

@@ -12,8 +12,20 @@ recorded. The backward reads the adjoints of the step's outputs, ``state_out.par
 
 θ: xᵗ, vᵗ, f_ext (``state_in.particle_f``), gravity, masses and the element arrays of the model
 (``tet_materials``, ``tri_materials``, ``spring_stiffness``/``spring_damping``/``spring_rest_length``,
-``edge_bending_properties``, ``edge_rest_angle``), each into its ``.grad`` where it has one. Not the
+``edge_bending_properties``, ``edge_rest_angle``, the soft attachments' ``attachment_particle_body_*``
+stiffness, damping and body point), each into its ``.grad`` where it has one. Not the
 rest shapes: ``tet_poses.grad`` gets Dm⁻¹'s explicit use only (the rest volume is derived on the host).
+
+Particle–body attachments (kinematic or static bodies): a soft one is a term of r, its anchors' adjoints
+go to the bodies (:func:`~.bodies.attachment_anchors`); a hard one holds its particle at the anchor P
+once the step has converged, so the record marks that particle fixed (``_Record.flags``) and its
+x* = P: ā + v̄/h and its x slot's adjoint go to P̄, −v̄/h to x̄ᵗ (:func:`_held_rows_to_anchors`).
+
+Adaptive substeps (:class:`SubstepRecords`): the records of every substep the step may try, each
+filled as its substep ends; the backward walks the kept level's substeps in reverse (``wp.capture_if``
+on a device flag per level), the intermediate states' adjoints carrying one substep's x̄ᵗ, v̄ᵗ into the
+previous one's ā, v̄. Divide and Truncate: a step whose last pass cut some particle is not a minimizer;
+its backward raises (outside a capture) or counts it (``stats["truncated"]``).
 
 Graph capture: recording and the backward only launch kernels and copy arrays (the record's
 copies are allocations, which a capture takes where the device can allocate inside one: the CPU,
@@ -30,8 +42,8 @@ import warnings
 
 import newton
 import numpy as np
-from newton import ParticleFlags
 import warp as wp
+from newton import ParticleFlags
 
 from ..contacts import can_allocate_in_capture
 from ..energies.aero import aero_coefficients
@@ -45,9 +57,7 @@ wp.set_module_options(MODULE_OPTIONS)
 STAT_NAMES = ("steps", "iterations", "max_relative_residual", "unconverged", "diverged", "truncated")
 """Entries of :attr:`StepAdjoint.stats` (the device counters), in order; ``truncated``: backward steps
 whose forward ended truncated by Divide and Truncate (not differentiated, :meth:`StepAdjoint.backward`)."""
-STAT_STEPS, STAT_ITERATIONS, STAT_MAX_RESIDUAL, STAT_UNCONVERGED, STAT_DIVERGED, STAT_TRUNCATED = range(
-    len(STAT_NAMES)
-)
+STAT_STEPS, STAT_ITERATIONS, STAT_MAX_RESIDUAL, STAT_UNCONVERGED, STAT_DIVERGED, STAT_TRUNCATED = range(len(STAT_NAMES))
 
 
 @wp.kernel
