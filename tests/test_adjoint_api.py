@@ -176,6 +176,35 @@ def _ball_model():
     return model
 
 
+def _attached_model():
+    """The 2-cell beam held at one end by a kinematic body that moves and turns: two hard and two soft
+    attachments (the held particles are fixed rows of the adjoint), so CG."""
+    builder = newton.ModelBuilder()
+    builder.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=2,
+        dim_y=1,
+        dim_z=1,
+        cell_x=0.1,
+        cell_y=0.1,
+        cell_z=0.1,
+        density=1000.0,
+        k_mu=2.0e4,
+        k_lambda=5.0e4,
+        k_damp=0.0,
+    )
+    holder = builder.add_body(mass=1.0, inertia=wp.mat33(np.eye(3)), lock_inertia=True, is_kinematic=True)
+    builder.body_qd[holder] = (0.1, 0.0, 0.2, 0.3, 0.0, 0.5)
+    q = np.array(builder.particle_q)
+    for n, p in enumerate(np.flatnonzero(q[:, 0] < 1e-6)):
+        k = float("inf") if n < 2 else 1.0e3
+        builder.add_attachment_particle_body(int(p), holder, body_point=q[p].tolist(), stiffness=k, damping=1.0)
+    newton_vbd.color(builder)
+    return builder.finalize(device="cpu", requires_grad=True)
+
+
 def _rollout(model, solver, contacts, steps, record):
     """``steps`` taped steps and the loss from the model's state; ``record(body)`` runs ``body`` directly
     or inside a graph capture and returns the graph (or ``None``). The states, the loss and the graph."""
@@ -206,15 +235,16 @@ def _captured(body):
     return capture.graph
 
 
-@pytest.mark.parametrize("scene", ["cloth", "ball"])
+@pytest.mark.parametrize("scene", ["cloth", "ball", "attached"])
 def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
     """Newton's diffsim pattern: a taped rollout and its backward captured as one CPU graph, replayed
     with capture_launch (twice, tape.zero() between), give the direct run's gradients bit for bit (the
-    solves iterate on a device flag: same kernels, same order). CG on the cloth, BiCGSTAB on the ball."""
+    solves iterate on a device flag: same kernels, same order). CG on the cloth, BiCGSTAB on the ball,
+    CG on the attached beam (hard and soft attachments to a moving kinematic body)."""
     steps = 3
     runs = []
     for record in (_direct, _captured):
-        model = _cloth_model() if scene == "cloth" else _ball_model()
+        model = {"cloth": _cloth_model, "ball": _ball_model, "attached": _attached_model}[scene]()
         contacts = None
         if scene == "ball":
             pipeline = newton.CollisionPipeline(model, soft_contact_gap=0.1)
@@ -222,20 +252,24 @@ def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
             pipeline.collide(model.state(), contacts)
         solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(iterations=50))
         assert solver.adjoint is not None  # built at construction for a requires_grad model
-        assert type(solver.adjoint.cg).__name__ == ("BlockCG" if scene == "cloth" else "BlockBiCGSTAB")
+        assert type(solver.adjoint.cg).__name__ == ("BlockBiCGSTAB" if scene == "ball" else "BlockCG")
         states, loss, graph = _rollout(model, solver, contacts, steps, record)
         grads = []
         for _ in range(1 if graph is None else 2):
             if graph is not None:
                 _captured.tape.zero()  # the backward adds into the grads, as Newton's examples zero them
                 wp.capture_launch(graph)
-            grads.append((loss.numpy().copy(), states[0].particle_qd.grad.numpy().copy()))
+            body = states[0].body_qd.grad.numpy().copy() if model.body_count else None
+            grads.append((loss.numpy().copy(), states[0].particle_qd.grad.numpy().copy(), body))
         runs.append((grads, solver.adjoint_stats()))
     (direct, direct_stats), (replayed, replay_stats) = runs
     assert np.abs(direct[0][1]).max() > 0.0
-    for loss_value, grad in replayed:
+    for loss_value, grad, body in replayed:
         np.testing.assert_array_equal(loss_value, direct[0][0])
         np.testing.assert_array_equal(grad, direct[0][1])
+        if body is not None:  # the holder's velocity, through the anchors
+            assert np.abs(direct[0][2]).max() > 0.0
+            np.testing.assert_array_equal(body, direct[0][2])
     # The device counters saw every solve: the direct run's 3 and the two replays' 6, none failed.
     assert (direct_stats["steps"], replay_stats["steps"]) == (steps, 2 * steps)
     assert replay_stats["iterations"] == 2 * direct_stats["iterations"]
