@@ -43,6 +43,7 @@ the fine sweeps only (their terms are in G, so the line search still sees them).
 """
 
 import functools
+import typing
 
 import numpy as np
 import scipy.sparse as sp
@@ -136,34 +137,55 @@ def _corner_m(Dm_inv: wp.mat33, a: int) -> wp.vec3:
     return wp.vec3(Dm_inv[a - 1, 0], Dm_inv[a - 1, 1], Dm_inv[a - 1, 2])
 
 
+vec9 = wp.types.vector(9, float)
+mat99 = wp.types.matrix(shape=(9, 9), dtype=float)
+
+
 @wp.func
-def _add_mode(H: wp.array[wp.mat33], slots: wp.array2d[wp.int32], e: int, Q: wp.mat33, weight: float, Dm_inv: wp.mat33):
-    """H_ab += weight (Q m_a)(Q m_b)ᵀ over the element's corner pairs with a slot."""
+def _add_mode(C: mat99, Q: wp.mat33, weight: float) -> mat99:
+    """C + weight vec(Q) vec(Q)ᵀ (vec(Q)[3i + k] = Q[i, k]); a mode of weight ≤ 0 is clamped away."""
     if weight <= 0.0:
-        return
-    w0 = Q * _corner_m(Dm_inv, 0)
-    w1 = Q * _corner_m(Dm_inv, 1)
-    w2 = Q * _corner_m(Dm_inv, 2)
-    w3 = Q * _corner_m(Dm_inv, 3)
-    for a in range(4):
-        wa = w0
-        if a == 1:
-            wa = w1
-        elif a == 2:
-            wa = w2
-        elif a == 3:
-            wa = w3
-        for b in range(4):
+        return C
+    q = vec9(Q[0, 0], Q[0, 1], Q[0, 2], Q[1, 0], Q[1, 1], Q[1, 2], Q[2, 0], Q[2, 1], Q[2, 2])
+    return C + weight * wp.outer(q, q)
+
+
+@wp.func
+def _scatter_tet(H: wp.array[wp.mat33], slots: wp.array2d[wp.int32], e: int, C: mat99, Dm_inv: wp.mat33):
+    """H_ab += ∂F/∂x_aᵀ C ∂F/∂x_b, i.e. [Σ_kl C[3i+k, 3j+l] m_a[k] m_b[l]]_ij, over the corner pairs
+    with a slot: one atomic add per block (the modes summed in registers first)."""
+    for b in range(4):
+        mb = _corner_m(Dm_inv, b)
+        # T[r, j] = Σ_l C[r, 3j + l] m_b[l]: the 9×3 of column corner b
+        t0 = wp.vec3(0.0)
+        t1 = wp.vec3(0.0)
+        t2 = wp.vec3(0.0)
+        t3 = wp.vec3(0.0)
+        t4 = wp.vec3(0.0)
+        t5 = wp.vec3(0.0)
+        t6 = wp.vec3(0.0)
+        t7 = wp.vec3(0.0)
+        t8 = wp.vec3(0.0)
+        for j in range(3):
+            t0[j] = C[0, 3 * j] * mb[0] + C[0, 3 * j + 1] * mb[1] + C[0, 3 * j + 2] * mb[2]
+            t1[j] = C[1, 3 * j] * mb[0] + C[1, 3 * j + 1] * mb[1] + C[1, 3 * j + 2] * mb[2]
+            t2[j] = C[2, 3 * j] * mb[0] + C[2, 3 * j + 1] * mb[1] + C[2, 3 * j + 2] * mb[2]
+            t3[j] = C[3, 3 * j] * mb[0] + C[3, 3 * j + 1] * mb[1] + C[3, 3 * j + 2] * mb[2]
+            t4[j] = C[4, 3 * j] * mb[0] + C[4, 3 * j + 1] * mb[1] + C[4, 3 * j + 2] * mb[2]
+            t5[j] = C[5, 3 * j] * mb[0] + C[5, 3 * j + 1] * mb[1] + C[5, 3 * j + 2] * mb[2]
+            t6[j] = C[6, 3 * j] * mb[0] + C[6, 3 * j + 1] * mb[1] + C[6, 3 * j + 2] * mb[2]
+            t7[j] = C[7, 3 * j] * mb[0] + C[7, 3 * j + 1] * mb[1] + C[7, 3 * j + 2] * mb[2]
+            t8[j] = C[8, 3 * j] * mb[0] + C[8, 3 * j + 1] * mb[1] + C[8, 3 * j + 2] * mb[2]
+        for a in range(4):
             k = slots[e, 4 * a + b]
             if k >= 0:
-                wb = w0
-                if b == 1:
-                    wb = w1
-                elif b == 2:
-                    wb = w2
-                elif b == 3:
-                    wb = w3
-                wp.atomic_add(H, k, weight * wp.outer(wa, wb))
+                ma = _corner_m(Dm_inv, a)
+                block = wp.matrix_from_rows(
+                    ma[0] * t0 + ma[1] * t1 + ma[2] * t2,
+                    ma[0] * t3 + ma[1] * t4 + ma[2] * t5,
+                    ma[0] * t6 + ma[1] * t7 + ma[2] * t8,
+                )
+                wp.atomic_add(H, k, block)
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
@@ -202,6 +224,7 @@ def assemble_tets(
     else:
         lam = 0.0
     U, sigma, V = wp.svd3(F)
+    C = mat99(0.0)  # the projected ∂²Ψ/∂F², mode by mode
     r = 0.70710678
     for pair in range(3):
         i = pair
@@ -215,7 +238,7 @@ def assemble_tets(
                 B[j, i] = -r
             Q = U * B * wp.transpose(V)
             ev = wp.ddot(Q, _stress_derivative(F, cof, mu, lam, s, Q))
-            _add_mode(h_out, slots, e, Q, volume * ev, Dm_inv)
+            C = _add_mode(C, Q, volume * ev)
     D0 = U * wp.diag(wp.vec3(1.0, 0.0, 0.0)) * wp.transpose(V)
     D1 = U * wp.diag(wp.vec3(0.0, 1.0, 0.0)) * wp.transpose(V)
     D2 = U * wp.diag(wp.vec3(0.0, 0.0, 1.0)) * wp.transpose(V)
@@ -237,7 +260,7 @@ def assemble_tets(
     evecs, evals = wp.eig3(S)
     for k in range(3):
         Q = evecs[0, k] * D0 + evecs[1, k] * D1 + evecs[2, k] * D2
-        _add_mode(h_out, slots, e, Q, volume * evals[k], Dm_inv)
+        C = _add_mode(C, Q, volume * evals[k])
     kd = tets.materials[e, 2]
     if kd > 0.0:
         # Gauss–Newton part of the strain-rate damping 2 k_d V/h ‖G − Gᵗ‖²: 4 k_d V/h ‖sym(Fᵀ δF)‖², whose
@@ -251,7 +274,8 @@ def assemble_tets(
                 w = c
                 if p != q:
                     w = 2.0 * c
-                _add_mode(h_out, slots, e, F * B, w, Dm_inv)
+                C = _add_mode(C, F * B, w)
+    _scatter_tet(h_out, slots, e, C, Dm_inv)
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
@@ -455,60 +479,95 @@ def scatter_dense(
             dense_out[base + (6 * node_local[r] + p) * n + 6 * node_local[c] + q] = wp.float64(A[p, q])
 
 
+COARSEST_LANES = 128
+"""Threads per world of the coarsest inversion and solve on a GPU (:func:`invert_worlds`,
+:func:`coarsest_solve`): a world's dense block has at most :data:`COARSEST_DOFS` rows."""
+
+vec6d = wp.types.vector(6, wp.float64)
+
+
+@wp.func
+def _barrier():
+    """Every lane of the block waits here, and sees the others' writes before it (a tile sum syncs
+    the block; on the CPU without blocks a block is one lane)."""
+    wp.tile_sum(wp.tile(int(0)))
+
+
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def cholesky_worlds(world_offset: wp.array[wp.int32], world_size: wp.array[wp.int32], dense: wp.array[wp.float64]):
-    """In place: each world's block L Lᵀ (lower triangle), after a relative REGULARIZATION shift."""
-    w = wp.tid()
+def invert_worlds(world_offset: wp.array[wp.int32], world_size: wp.array[wp.int32], dense: wp.array[wp.float64]):
+    """In place: each world's block A → (A + shift I)⁻¹, shift the relative REGULARIZATION.
+
+    Gauss–Jordan without pivoting (A is SPD: every pivot is a Schur complement's diagonal, > 0),
+    launched with ``wp.launch_tiled(dim=[worlds], block_dim=COARSEST_LANES)``: lane l owns the rows
+    l, l + lanes, …; per pivot k the rows i ≠ k take a_ij −= a_ik a_kj / a_kk and a_ik = −a_ik / a_kk,
+    then (after a barrier) row k is divided by a_kk and a_kk = 1 / a_kk. The solves then are a dense
+    product (:func:`coarsest_solve`) instead of two serial triangular solves."""
+    w, lane = wp.tid()
+    lanes = wp.block_dim()
     n = world_size[w]
     base = world_offset[w]
     trace = wp.float64(0.0)
     for i in range(n):
         trace += dense[base + i * n + i]
     shift = wp.float64(REGULARIZATION) * trace / wp.float64(wp.max(n, 1)) + wp.float64(1.0e-30)
-    for j in range(n):
-        d = dense[base + j * n + j] + shift
-        for k in range(j):
-            d -= dense[base + j * n + k] * dense[base + j * n + k]
-        d = wp.sqrt(wp.max(d, shift))
-        dense[base + j * n + j] = d
-        for i in range(j + 1, n):
-            v = dense[base + i * n + j]
-            for k in range(j):
-                v -= dense[base + i * n + k] * dense[base + j * n + k]
-            dense[base + i * n + j] = v / d
+    for i in range(lane, n, lanes):
+        dense[base + i * n + i] = dense[base + i * n + i] + shift
+    _barrier()
+    for k in range(n):
+        p = dense[base + k * n + k]
+        p = wp.where(p > shift, p, shift)  # a pivot lost to rounding (A only semidefinite)
+        for i in range(lane, n, lanes):
+            if i != k:
+                q = dense[base + i * n + k] / p
+                for j in range(n):
+                    if j != k:
+                        dense[base + i * n + j] = dense[base + i * n + j] - q * dense[base + k * n + j]
+                dense[base + i * n + k] = -q
+        _barrier()
+        if lane == k % lanes:
+            for j in range(n):
+                if j != k:
+                    dense[base + k * n + j] = dense[base + k * n + j] / p
+            dense[base + k * n + k] = wp.float64(1.0) / p
+        _barrier()
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def cholesky_solve_worlds(
+def coarsest_solve(
     world_offset: wp.array[wp.int32],
     world_size: wp.array[wp.int32],
     world_node_start: wp.array[wp.int32],  # CSR offsets into world_nodes
     world_nodes: wp.array[wp.int32],  # the coarsest nodes, world by world, in their dense order
-    dense: wp.array[wp.float64],
+    node_world: wp.array[wp.int32],
+    node_local: wp.array[wp.int32],
+    inverse: wp.array[wp.float64],
     b: wp.array[vec6],
-    scratch: wp.array[wp.float64],
     z_out: wp.array[vec6],
 ):
-    """z = (L Lᵀ)⁻¹ b per world."""
-    w = wp.tid()
+    """z = A⁻¹ b per world, the inverse from :func:`invert_worlds` (float64 sums): one block of
+    lanes per coarsest node (``wp.launch_tiled(dim=[nodes], block_dim=COARSEST_LANES)``), lane l
+    summing the world's nodes l, l + lanes, … and a tile sum adding the shares. Row i of the node
+    is read as column i of the inverse (symmetric; consecutive in memory)."""
+    node, lane = wp.tid()
+    lanes = wp.block_dim()
+    w = node_world[node]
     n = world_size[w]
     base = world_offset[w]
-    s0 = 6 * world_node_start[w]
-    for i in range(n):
-        v = wp.float64(b[world_nodes[world_node_start[w] + i // 6]][i % 6])
-        for k in range(i):
-            v -= dense[base + i * n + k] * scratch[s0 + k]
-        scratch[s0 + i] = v / dense[base + i * n + i]
-    for ii in range(n):
-        i = n - 1 - ii
-        v = scratch[s0 + i]
-        for k in range(i + 1, n):
-            v -= dense[base + k * n + i] * scratch[s0 + k]
-        scratch[s0 + i] = v / dense[base + i * n + i]
-    for i in range(n):
-        node = world_nodes[world_node_start[w] + i // 6]
-        z = z_out[node]
-        z[i % 6] = float(scratch[s0 + i])
+    start = world_node_start[w]
+    col = 6 * node_local[node]
+    acc = vec6d(wp.float64(0.0))
+    for jn in range(lane, world_node_start[w + 1] - start, lanes):
+        bj = b[world_nodes[start + jn]]
+        for q in range(6):
+            row = base + (6 * jn + q) * n + col
+            bq = wp.float64(bj[q])
+            for c in range(6):
+                acc[c] = acc[c] + inverse[row + c] * bq
+    acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
+    if lane == 0:
+        z = vec6(0.0)
+        for c in range(6):
+            z[c] = float(acc[c])
         z_out[node] = z
 
 
@@ -734,9 +793,64 @@ def _product_kernel(x_type, y_type, z_type, transpose_x: bool):
     return wp.kernel(product, name=name, module="unique", module_options=MODULE_OPTIONS)
 
 
+MV_LANES = 32
+"""Threads per row of a block mat-vec whose rows are long (:func:`_mv_kernel` with ``lanes=True``):
+a level-1 row of the 12,825-vertex beam holds 44 blocks (at most 70), a column of P 56 (at most
+103), while the level has only 903 rows: one thread per row walking them serially left the GPU
+latency bound (62 µs a product on an H100, where the block reads take ~2 µs in parallel)."""
+
+MV_LANES_MIN_BLOCKS = 8
+"""Mean blocks per row from which a mat-vec runs on :data:`MV_LANES` lanes per row (shorter rows,
+such as P's ~4 per fine vertex, keep one thread per row)."""
+
+
+@wp.func
+def _row_share(
+    offsets: wp.array[wp.int32],
+    blocks: wp.array[wp.int32],
+    other: wp.array[wp.int32],
+    values: wp.array[typing.Any],
+    x: wp.array[typing.Any],
+    r: int,
+    lane: int,
+    lanes: int,
+    acc: typing.Any,
+):
+    """acc + Σ B_k x_c(k) over every lanes-th block of row r from its lane-th (lanes 1: the row)."""
+    for k in range(offsets[r] + lane, offsets[r + 1], lanes):
+        acc += values[blocks[k]] * x[other[k]]
+    return acc
+
+
+@wp.func
+def _row_share_t(
+    offsets: wp.array[wp.int32],
+    blocks: wp.array[wp.int32],
+    other: wp.array[wp.int32],
+    values: wp.array[typing.Any],
+    x: wp.array[typing.Any],
+    r: int,
+    lane: int,
+    lanes: int,
+    acc: typing.Any,
+):
+    """As :func:`_row_share` with the blocks transposed (a column r of B, listed)."""
+    for k in range(offsets[r] + lane, offsets[r + 1], lanes):
+        acc += wp.transpose(values[blocks[k]]) * x[other[k]]
+    return acc
+
+
 @functools.cache
-def _mv_kernel(block_type, x_type, y_type, transpose: bool):
-    """y_r = α Σ_k B_kᵀ? x_c(k) + β y_r over row r's blocks (for a transpose: over column r's, listed)."""
+def _mv_kernel(block_type, x_type, y_type, transpose: bool, lanes: bool = False):
+    """y_r = α Σ_k B_kᵀ? x_c(k) + β y_in_r over row r's blocks (for a transpose: over column r's,
+    listed); with ``dot_slot`` ≥ 0 also scalars[dot_slot] += x_r · y_r (a square B: the pᵀAp of CG).
+
+    ``lanes=False``: one thread per row (``wp.launch``). ``lanes=True``: launched with
+    ``wp.launch_tiled(dim=[rows], block_dim=MV_LANES)``; lane l sums every lanes-th block of the
+    row from the l-th and a tile sum adds the shares. For one lane both sum in the same order, so
+    on the CPU (``block_dim`` 1) they are bitwise equal (``tests/test_multilevel.py``)."""
+    share = _row_share_t if transpose else _row_share
+    square = x_type == y_type
 
     def mv(
         offsets: wp.array[wp.int32],
@@ -746,21 +860,31 @@ def _mv_kernel(block_type, x_type, y_type, transpose: bool):
         x: wp.array[x_type],
         alpha: float,
         beta: float,
+        y_in: wp.array[y_type],
+        dot_slot: int,
+        scalars: wp.array[wp.float64],
         y_out: wp.array[y_type],
     ):
-        r = wp.tid()
-        acc = y_type(0.0)
-        for k in range(offsets[r], offsets[r + 1]):
-            if wp.static(transpose):
-                acc += wp.transpose(values[blocks[k]]) * x[other[k]]
-            else:
-                acc += values[blocks[k]] * x[other[k]]
-        if beta == 0.0:
-            y_out[r] = alpha * acc
+        if wp.static(lanes):
+            r, lane = wp.tid()
+            count = wp.block_dim()
         else:
-            y_out[r] = alpha * acc + beta * y_out[r]
+            r = wp.tid()
+            lane = int(0)
+            count = int(1)
+        acc = share(offsets, blocks, other, values, x, r, lane, count, y_type(0.0))
+        if wp.static(lanes):
+            acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
+        if lane == 0:
+            y = alpha * acc
+            if beta != 0.0:
+                y = alpha * acc + beta * y_in[r]
+            y_out[r] = y
+            if wp.static(square):
+                if dot_slot >= 0:
+                    wp.atomic_add(scalars, dot_slot, wp.float64(wp.dot(x[r], y)))
 
-    name = f"vbd_multilevel_mv_{block_type._shape_[0]}{block_type._shape_[1]}_{int(transpose)}"
+    name = f"vbd_multilevel_mv_{block_type._shape_[0]}{block_type._shape_[1]}_{int(transpose)}{'_lanes' if lanes else ''}"
     return wp.kernel(mv, name=name, module="unique", module_options=MODULE_OPTIONS)
 
 
@@ -788,6 +912,7 @@ class _Bsr:
         self._t_offsets = wp.array(np.concatenate([[0], np.cumsum(t_counts)]).astype(np.int32), device=device)
         self._t_blocks = wp.array(t.astype(np.int32), device=device)
         self._t_rows = wp.array(self.rows[t].astype(np.int32), device=device)
+        self._no_scalars = wp.zeros(1, dtype=wp.float64, device=device)
 
     def index(self) -> sp.csr_matrix:
         """The pattern with data = block index + 1."""
@@ -796,18 +921,38 @@ class _Bsr:
     def slots(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         return _slots(self.offsets, self.cols, rows, cols)
 
-    def mv(self, x: wp.array, y: wp.array, alpha: float = 1.0, beta: float = 0.0, transpose: bool = False) -> None:
-        """y = α B x + β y (Bᵀ with ``transpose``)."""
+    def mv(
+        self,
+        x: wp.array,
+        y: wp.array,
+        alpha: float = 1.0,
+        beta: float = 0.0,
+        transpose: bool = False,
+        y_in: wp.array | None = None,
+        dot: tuple[int, wp.array] | None = None,
+    ) -> None:
+        """y = α B x + β y_in (Bᵀ with ``transpose``; y_in defaults to y); ``dot`` = (slot, scalars):
+        also scalars[slot] += x · y (B square)."""
         rows, cols = self.block
         if transpose:
-            kernel = _mv_kernel(self.dtype, _VECTORS[rows], _VECTORS[cols], True)
+            key = (self.dtype, _VECTORS[rows], _VECTORS[cols], True)
             inputs = [self._t_offsets, self._t_blocks, self._t_rows]
             dim = self.shape[1]
         else:
-            kernel = _mv_kernel(self.dtype, _VECTORS[cols], _VECTORS[rows], False)
+            key = (self.dtype, _VECTORS[cols], _VECTORS[rows], False)
             inputs = [self._d_offsets, self._d_blocks, self._d_cols]
             dim = self.shape[0]
-        wp.launch(kernel, dim=dim, inputs=[*inputs, self.values, x, alpha, beta], outputs=[y], device=self.device)
+        lanes = self.nnz >= MV_LANES_MIN_BLOCKS * max(dim, 1)
+        slot, scalars = dot if dot is not None else (-1, self._no_scalars)
+        args = dict(
+            inputs=[*inputs, self.values, x, alpha, beta, y if y_in is None else y_in, slot, scalars],
+            outputs=[y],
+            device=self.device,
+        )
+        if lanes:
+            wp.launch_tiled(_mv_kernel(*key, True), dim=[dim], block_dim=MV_LANES, **args)
+        else:
+            wp.launch(_mv_kernel(*key, False), dim=dim, **args)
 
 
 class _Product:
@@ -1037,7 +1182,6 @@ class Multilevel:
         self.node_world = wp.array(np.searchsorted(wids, worlds).astype(np.int32), device=dev)
         self.node_local = wp.array(local.astype(np.int32), device=dev)
         self.dense = wp.zeros(int((dofs.astype(np.int64) ** 2).sum()), dtype=wp.float64, device=dev)
-        self.dense_scratch = wp.zeros(6 * m, dtype=wp.float64, device=dev)
         self.coarsest_row = wp.array(last.A.rows.astype(np.int32), device=dev)
         self.coarsest_col = wp.array(last.A.cols.astype(np.int32), device=dev)
 
@@ -1165,8 +1309,12 @@ class Multilevel:
             outputs=[self.dense],
             device=dev,
         )
-        wp.launch(
-            cholesky_worlds, dim=self.world_count, inputs=[self.world_offset, self.world_size, self.dense], device=dev
+        wp.launch_tiled(
+            invert_worlds,
+            dim=[self.world_count],
+            block_dim=COARSEST_LANES,
+            inputs=[self.world_offset, self.world_size, self.dense],
+            device=dev,
         )
 
     # ------------------------------------------------------------------ device: cycle
@@ -1176,17 +1324,19 @@ class Multilevel:
         dev = self.device
         lv = self.levels[li]
         if li == len(self.levels) - 1:
-            wp.launch(
-                cholesky_solve_worlds,
-                dim=self.world_count,
+            wp.launch_tiled(
+                coarsest_solve,
+                dim=[lv.count],
+                block_dim=COARSEST_LANES,
                 inputs=[
                     self.world_offset,
                     self.world_size,
                     self.world_node_start,
                     self.world_nodes,
+                    self.node_world,
+                    self.node_local,
                     self.dense,
                     b,
-                    self.dense_scratch,
                 ],
                 outputs=[z],
                 device=dev,
@@ -1194,13 +1344,11 @@ class Multilevel:
             return
         nxt = self.levels[li + 1]
         wp.launch(jacobi, dim=lv.count, inputs=[lv.inv_diag, b, JACOBI_OMEGA], outputs=[z], device=dev)
-        wp.copy(lv.r, b)
-        lv.A.mv(z, lv.r, alpha=-1.0, beta=1.0)
+        lv.A.mv(z, lv.r, alpha=-1.0, beta=1.0, y_in=b)
         lv.P.mv(lv.r, nxt.b, transpose=True)
         self._vcycle(li + 1, nxt.b, nxt.z)
         lv.P.mv(nxt.z, z, alpha=1.0, beta=1.0)
-        wp.copy(lv.r, b)
-        lv.A.mv(z, lv.r, alpha=-1.0, beta=1.0)
+        lv.A.mv(z, lv.r, alpha=-1.0, beta=1.0, y_in=b)
         wp.launch(jacobi_update, dim=lv.count, inputs=[lv.inv_diag, lv.r, JACOBI_OMEGA], outputs=[z], device=dev)
 
     def _precondition(self, r: wp.array, z: wp.array) -> None:
@@ -1221,8 +1369,7 @@ class Multilevel:
         wp.launch(dot6, dim=m, inputs=[cg["r"], cg["z"], _RZ, s], device=dev)
         wp.copy(cg["p"], cg["z"])
         for k in range(LEVEL1_CG_ITERATIONS + 1):
-            A.mv(cg["p"], cg["ap"])
-            wp.launch(dot6, dim=m, inputs=[cg["p"], cg["ap"], _PAP, s], device=dev)
+            A.mv(cg["p"], cg["ap"], dot=(_PAP, s))
             wp.launch(cg_step, dim=m, inputs=[s, cg["p"], cg["ap"]], outputs=[cg["x"], cg["r"]], device=dev)
             if k == LEVEL1_CG_ITERATIONS:
                 break
@@ -1263,8 +1410,7 @@ class Multilevel:
         # α₀ from the model: (Pᵀf)·e / eᵀ A₁ e
         self.scalars.zero_()
         wp.launch(dot6, dim=lv.count, inputs=[b, e, _RE, self.scalars], device=dev)
-        lv.A.mv(e, ae)
-        wp.launch(dot6, dim=lv.count, inputs=[e, ae, _EAE, self.scalars], device=dev)
+        lv.A.mv(e, ae, dot=(_EAE, self.scalars))
         self.P.mv(e, self.direction)
         wp.launch(begin_line_search, dim=1, inputs=[self.scalars, self.trials, self.state], device=dev)
         for trial in range(LINE_SEARCH_TRIALS):
