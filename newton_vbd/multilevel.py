@@ -91,9 +91,13 @@ REGULARIZATION = 1.0e-6
 """Relative shift of a coarse diagonal block or the coarsest matrix before it is inverted: a
 collinear aggregate's rotation about its own line moves nothing (a 0 eigenvalue)."""
 
-# Device scalars of a cycle (float64 slots).
-_RZ, _RZ_OLD, _PAP, _RE, _EAE, _ALPHA = range(6)
-_SCALARS = 8
+# Device scalars of a correction (float64 sums, cleared once at its start): the model's (Pᵀf)·e and
+# eᵀA₁e, the line search's trial changes of G, and CG step k's pᵀAp and rᵀz (a slot per step).
+_RE, _EAE = 0, 1
+_TRIAL = 2
+_PAP = _TRIAL + LINE_SEARCH_TRIALS
+_RZ = _PAP + LEVEL1_CG_ITERATIONS + 1
+_SCALARS = _RZ + LEVEL1_CG_ITERATIONS + 1
 
 
 # ---------------------------------------------------------------------------------------
@@ -583,51 +587,67 @@ def jacobi(inv_diag: wp.array[mat66], b: wp.array[vec6], omega: float, z_out: wp
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def jacobi_update(inv_diag: wp.array[mat66], r: wp.array[vec6], omega: float, z_out: wp.array[vec6]):
-    """z += ω D⁻¹ r."""
-    i = wp.tid()
-    z_out[i] = z_out[i] + omega * (inv_diag[i] * r[i])
-
-
-@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
 def dot6(a: wp.array[vec6], b: wp.array[vec6], slot: int, scalars: wp.array[wp.float64]):
     i = wp.tid()
     wp.atomic_add(scalars, slot, wp.float64(wp.dot(a[i], b[i])))
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def cg_step(
-    scalars: wp.array[wp.float64],
-    p: wp.array[vec6],
-    ap: wp.array[vec6],
+def cg_start(
+    inv_diag: wp.array[mat66],
+    b: wp.array[vec6],
+    omega: float,
     x_out: wp.array[vec6],
     r_out: wp.array[vec6],
+    z_out: wp.array[vec6],
 ):
-    """α = rᵀz / pᵀAp: x += α p, r −= α Ap."""
+    """x = 0, r = b, and the V-cycle's first smoothing z = ω D⁻¹ r."""
+    i = wp.tid()
+    x_out[i] = vec6(0.0)
+    r_out[i] = b[i]
+    z_out[i] = omega * (inv_diag[i] * b[i])
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def cg_step(
+    scalars: wp.array[wp.float64],
+    rz_slot: int,
+    pap_slot: int,
+    p: wp.array[vec6],
+    ap: wp.array[vec6],
+    inv_diag: wp.array[mat66],
+    omega: float,
+    smooth: int,
+    b: wp.array[vec6],
+    re_slot: int,
+    x_out: wp.array[vec6],
+    r_out: wp.array[vec6],
+    z_out: wp.array[vec6],
+):
+    """α = rᵀz / pᵀAp: x += α p, r −= α Ap; with ``smooth`` the next V-cycle's first smoothing
+    z = ω D⁻¹ r, with re_slot ≥ 0 (the last step) scalars[re_slot] += b · x."""
     i = wp.tid()
     alpha = float(0.0)
-    if scalars[_PAP] > wp.float64(0.0):
-        alpha = float(scalars[_RZ] / scalars[_PAP])
-    x_out[i] = x_out[i] + alpha * p[i]
-    r_out[i] = r_out[i] - alpha * ap[i]
+    if scalars[pap_slot] > wp.float64(0.0):
+        alpha = float(scalars[rz_slot] / scalars[pap_slot])
+    x = x_out[i] + alpha * p[i]
+    r = r_out[i] - alpha * ap[i]
+    x_out[i] = x
+    r_out[i] = r
+    if smooth != 0:
+        z_out[i] = omega * (inv_diag[i] * r)
+    if re_slot >= 0:
+        wp.atomic_add(scalars, re_slot, wp.float64(wp.dot(b[i], x)))
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def cg_direction(scalars: wp.array[wp.float64], z: wp.array[vec6], p_out: wp.array[vec6]):
-    """β = rᵀz (new) / rᵀz (old): p = z + β p."""
+def cg_direction(scalars: wp.array[wp.float64], rz_slot: int, z: wp.array[vec6], p_out: wp.array[vec6]):
+    """β = rᵀz (step k, slot rz_slot) / rᵀz (step k − 1, the slot before): p = z + β p."""
     i = wp.tid()
     beta = float(0.0)
-    if scalars[_RZ_OLD] > wp.float64(0.0):
-        beta = float(scalars[_RZ] / scalars[_RZ_OLD])
+    if scalars[rz_slot - 1] > wp.float64(0.0):
+        beta = float(scalars[rz_slot] / scalars[rz_slot - 1])
     p_out[i] = z[i] + beta * p_out[i]
-
-
-@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def shift_scalars(scalars: wp.array[wp.float64]):
-    """Before a new rᵀz: keep the old one, clear the sums of this CG step."""
-    scalars[_RZ_OLD] = scalars[_RZ]
-    scalars[_RZ] = wp.float64(0.0)
-    scalars[_PAP] = wp.float64(0.0)
 
 
 @functools.cache
@@ -662,76 +682,76 @@ def make_force_kernel(flags: ElementFlags):
     )
 
 
-@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def begin_line_search(scalars: wp.array[wp.float64], trials: wp.array[wp.float64], state: wp.array[wp.int32]):
-    """α₀ = (Pᵀf)·e / eᵀ(PᵀHP)e (the quadratic model's minimizer along d); the trial sums cleared."""
+@wp.func
+def _alpha0(scalars: wp.array[wp.float64]) -> wp.float64:
+    """α₀ = (Pᵀf)·e / eᵀ(PᵀHP)e (the quadratic model's minimizer along d), 0 when the model has none."""
     a = wp.float64(0.0)
     if scalars[_EAE] > wp.float64(0.0) and scalars[_RE] > wp.float64(0.0):
         a = scalars[_RE] / scalars[_EAE]
-    scalars[_ALPHA] = a
-    for k in range(trials.shape[0]):
-        trials[k] = wp.float64(0.0)
-    state[0] = 0  # accepted trial + 1 (0: none yet)
-    if a == wp.float64(0.0):
-        state[0] = -1  # nothing to try
+    return a
 
 
 @wp.func
-def _trial_alpha(scalars: wp.array[wp.float64], trial: int) -> float:
-    return float(scalars[_ALPHA]) * wp.pow(0.5, float(trial))
+def _trial_alpha(a0: wp.float64, trial: int) -> float:
+    return float(a0) * wp.pow(0.5, float(trial))
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
 def trial_positions(
-    state: wp.array[wp.int32],
     scalars: wp.array[wp.float64],
-    trial: int,
     mass: wp.array[float],
     target_displacement: wp.array[wp.vec3],
     x: wp.array[wp.vec3],
     disp: wp.array[wp.vec3],
     direction: wp.array[wp.vec3],
     dt: float,
-    x_trial_out: wp.array[wp.vec3],
-    trials_out: wp.array[wp.float64],
+    x_trial_out: wp.array2d[wp.vec3],
 ):
-    """x + α d, and the inertia's change Σ m/h² (α rᵢ·dᵢ + ½ α² ‖dᵢ‖²), r = (x − xᵗ) − (y − xᵗ)."""
+    """Every trial's x + α d, and the inertia's change Σ m/h² (α rᵢ·dᵢ + ½ α² ‖dᵢ‖²) into its slot,
+    r = (x − xᵗ) − (y − xᵗ)."""
     i = wp.tid()
-    if state[0] != 0:
+    a0 = _alpha0(scalars)
+    if a0 == wp.float64(0.0):
         return
-    alpha = _trial_alpha(scalars, trial)
-    step = alpha * direction[i]
-    x_trial_out[i] = x[i] + step
-    if mass[i] > 0.0:
-        r = disp[i] - target_displacement[i]
-        s = mass[i] / (dt * dt)
-        wp.atomic_add(trials_out, trial, wp.float64(s * (wp.dot(r, step) + 0.5 * wp.dot(step, step))))
+    for trial in range(LINE_SEARCH_TRIALS):
+        step = _trial_alpha(a0, trial) * direction[i]
+        x_trial_out[trial, i] = x[i] + step
+        if mass[i] > 0.0:
+            r = disp[i] - target_displacement[i]
+            s = mass[i] / (dt * dt)
+            wp.atomic_add(scalars, _TRIAL + trial, wp.float64(s * (wp.dot(r, step) + 0.5 * wp.dot(step, step))))
 
 
 @functools.cache
 def make_trial_energy_kernel(kind_index: int):
-    """Σ_e E_e(x + α d) − E_e(x) of one element kind into the trial's sum (skipped once a trial was accepted)."""
+    """Σ_e E_e(x + α d) − E_e(x) of one element kind into the slots of trials first … first + count − 1,
+    skipped when an earlier trial decreased G already (launched for trial 0, then for the rest)."""
     kind = KINDS[kind_index]
     energy, view = kind.energy, kind.view
 
     def trial_energy(
-        state: wp.array[wp.int32],
-        trial: int,
+        scalars: wp.array[wp.float64],
+        first: int,
+        count: int,
         elements: Elements,
         x: wp.array[wp.vec3],
-        x_trial: wp.array[wp.vec3],
+        x_trial: wp.array2d[wp.vec3],
         x_prev: wp.array[wp.vec3],
         dt: float,
-        trials_out: wp.array[wp.float64],
     ):
         e = wp.tid()
-        if state[0] != 0:
+        if _alpha0(scalars) == wp.float64(0.0):
             return
+        for trial in range(first):
+            if scalars[_TRIAL + trial] < wp.float64(0.0):
+                return
         data, adj = view(elements)
         p = wp.vec3(0.0)
-        change = energy(e, -1, p, x_trial, x_prev, data, dt) - energy(e, -1, p, x, x_prev, data, dt)
-        if change != 0.0:
-            wp.atomic_add(trials_out, trial, wp.float64(change))
+        before = energy(e, -1, p, x, x_prev, data, dt)
+        for trial in range(first, first + count):
+            change = energy(e, -1, p, x_trial[trial], x_prev, data, dt) - before
+            if change != 0.0:
+                wp.atomic_add(scalars, _TRIAL + trial, wp.float64(change))
 
     return wp.kernel(
         trial_energy, name=f"vbd_multilevel_trial_energy_{kind.key}", module="unique", module_options=MODULE_OPTIONS
@@ -739,26 +759,25 @@ def make_trial_energy_kernel(kind_index: int):
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def judge_trial(trial: int, trials: wp.array[wp.float64], state: wp.array[wp.int32]):
-    if state[0] == 0 and trials[trial] < wp.float64(0.0):
-        state[0] = trial + 1
-
-
-@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
 def apply_correction(
-    state: wp.array[wp.int32],
     scalars: wp.array[wp.float64],
     direction: wp.array[wp.vec3],
     x_prev: wp.array[wp.vec3],
     x_out: wp.array[wp.vec3],
     d_out: wp.array[wp.vec3],
 ):
-    """The accepted trial's move: d += α direction, x = xᵗ + d."""
+    """The first trial that decreased G (each thread judges the sums alike): d += α direction, x = xᵗ + d."""
     i = wp.tid()
-    if state[0] <= 0:
+    a0 = _alpha0(scalars)
+    if a0 == wp.float64(0.0):
         return
-    alpha = _trial_alpha(scalars, state[0] - 1)
-    d = d_out[i] + alpha * direction[i]
+    accepted = int(-1)
+    for trial in range(LINE_SEARCH_TRIALS):
+        if accepted < 0 and scalars[_TRIAL + trial] < wp.float64(0.0):
+            accepted = trial
+    if accepted < 0:
+        return
+    d = d_out[i] + _trial_alpha(a0, accepted) * direction[i]
     d_out[i] = d
     x_out[i] = x_prev[i] + d
 
@@ -843,7 +862,8 @@ def _row_share_t(
 @functools.cache
 def _mv_kernel(block_type, x_type, y_type, transpose: bool, lanes: bool = False):
     """y_r = α Σ_k B_kᵀ? x_c(k) + β y_in_r over row r's blocks (for a transpose: over column r's,
-    listed); with ``dot_slot`` ≥ 0 also scalars[dot_slot] += x_r · y_r (a square B: the pᵀAp of CG).
+    listed); with ``dot_slot`` ≥ 0 also scalars[dot_slot] += x_r · y_r (a square B: the pᵀAp of CG);
+    with ``smooth`` ≠ 0 also z_r = ω D_r⁻¹ y_r (the next level's first Jacobi smoothing of y = Pᵀ r).
 
     ``lanes=False``: one thread per row (``wp.launch``). ``lanes=True``: launched with
     ``wp.launch_tiled(dim=[rows], block_dim=MV_LANES)``; lane l sums every lanes-th block of the
@@ -851,6 +871,7 @@ def _mv_kernel(block_type, x_type, y_type, transpose: bool, lanes: bool = False)
     on the CPU (``block_dim`` 1) they are bitwise equal (``tests/test_multilevel.py``)."""
     share = _row_share_t if transpose else _row_share
     square = x_type == y_type
+    six = y_type == vec6
 
     def mv(
         offsets: wp.array[wp.int32],
@@ -863,7 +884,11 @@ def _mv_kernel(block_type, x_type, y_type, transpose: bool, lanes: bool = False)
         y_in: wp.array[y_type],
         dot_slot: int,
         scalars: wp.array[wp.float64],
+        smooth: int,
+        smooth_inv_diag: wp.array[mat66],
+        smooth_omega: float,
         y_out: wp.array[y_type],
+        z_out: wp.array[y_type],
     ):
         if wp.static(lanes):
             r, lane = wp.tid()
@@ -883,9 +908,63 @@ def _mv_kernel(block_type, x_type, y_type, transpose: bool, lanes: bool = False)
             if wp.static(square):
                 if dot_slot >= 0:
                     wp.atomic_add(scalars, dot_slot, wp.float64(wp.dot(x[r], y)))
+            if wp.static(six):
+                if smooth != 0:
+                    z_out[r] = smooth_omega * (smooth_inv_diag[r] * y)
 
     name = f"vbd_multilevel_mv_{block_type._shape_[0]}{block_type._shape_[1]}_{int(transpose)}{'_lanes' if lanes else ''}"
     return wp.kernel(mv, name=name, module="unique", module_options=MODULE_OPTIONS)
+
+
+@wp.func
+def _prolonged(p_values: wp.array[mat66], parent: wp.array[wp.int32], zt: wp.array[vec6], zc: wp.array[vec6], k: int):
+    """z_k + P_k z_c(parent k): a node's iterate after the coarse correction (P̃ₗ: one block a row)."""
+    return 1.0 * (p_values[k] * zc[parent[k]]) + 1.0 * zt[k]
+
+
+@functools.cache
+def _post_smooth_kernel(lanes: bool):
+    """The V-cycle's way up on level ℓ in one pass: z₂ = z + P z_c, r = b − A z₂, z = z₂ + ω D⁻¹ r
+    (z₂ of the neighbours recomputed per block rather than stored: no second launch); with
+    ``dot_slot`` ≥ 0 also scalars[dot_slot] += b · z (the rᵀz of CG). Lanes as :func:`_mv_kernel`."""
+
+    def post_smooth(
+        offsets: wp.array[wp.int32],
+        blocks: wp.array[wp.int32],
+        cols: wp.array[wp.int32],
+        values: wp.array[mat66],
+        p_values: wp.array[mat66],
+        parent: wp.array[wp.int32],
+        zt: wp.array[vec6],
+        zc: wp.array[vec6],
+        b: wp.array[vec6],
+        inv_diag: wp.array[mat66],
+        omega: float,
+        dot_slot: int,
+        scalars: wp.array[wp.float64],
+        z_out: wp.array[vec6],
+    ):
+        if wp.static(lanes):
+            r, lane = wp.tid()
+            count = wp.block_dim()
+        else:
+            r = wp.tid()
+            lane = int(0)
+            count = int(1)
+        acc = vec6(0.0)
+        for k in range(offsets[r] + lane, offsets[r + 1], count):
+            acc += values[blocks[k]] * _prolonged(p_values, parent, zt, zc, cols[k])
+        if wp.static(lanes):
+            acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
+        if lane == 0:
+            residual = -1.0 * acc + 1.0 * b[r]
+            z = _prolonged(p_values, parent, zt, zc, r) + omega * (inv_diag[r] * residual)
+            z_out[r] = z
+            if dot_slot >= 0:
+                wp.atomic_add(scalars, dot_slot, wp.float64(wp.dot(b[r], z)))
+
+    name = f"vbd_multilevel_post_smooth{'_lanes' if lanes else ''}"
+    return wp.kernel(post_smooth, name=name, module="unique", module_options=MODULE_OPTIONS)
 
 
 _VECTORS = {3: wp.vec3, 6: vec6}
@@ -913,6 +992,7 @@ class _Bsr:
         self._t_blocks = wp.array(t.astype(np.int32), device=device)
         self._t_rows = wp.array(self.rows[t].astype(np.int32), device=device)
         self._no_scalars = wp.zeros(1, dtype=wp.float64, device=device)
+        self._no_blocks = wp.zeros(1, dtype=mat66, device=device)
 
     def index(self) -> sp.csr_matrix:
         """The pattern with data = block index + 1."""
@@ -920,6 +1000,10 @@ class _Bsr:
 
     def slots(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         return _slots(self.offsets, self.cols, rows, cols)
+
+    def lanes(self, transpose: bool) -> bool:
+        """Whether a product walks the rows (columns) on :data:`MV_LANES` lanes each: long ones."""
+        return self.nnz >= MV_LANES_MIN_BLOCKS * max(self.shape[1 if transpose else 0], 1)
 
     def mv(
         self,
@@ -930,9 +1014,10 @@ class _Bsr:
         transpose: bool = False,
         y_in: wp.array | None = None,
         dot: tuple[int, wp.array] | None = None,
+        smooth: tuple[wp.array, float, wp.array] | None = None,
     ) -> None:
         """y = α B x + β y_in (Bᵀ with ``transpose``; y_in defaults to y); ``dot`` = (slot, scalars):
-        also scalars[slot] += x · y (B square)."""
+        also scalars[slot] += x · y (B square); ``smooth`` = (D⁻¹, ω, z): also z = ω D⁻¹ y."""
         rows, cols = self.block
         if transpose:
             key = (self.dtype, _VECTORS[rows], _VECTORS[cols], True)
@@ -942,11 +1027,13 @@ class _Bsr:
             key = (self.dtype, _VECTORS[cols], _VECTORS[rows], False)
             inputs = [self._d_offsets, self._d_blocks, self._d_cols]
             dim = self.shape[0]
-        lanes = self.nnz >= MV_LANES_MIN_BLOCKS * max(dim, 1)
+        lanes = self.lanes(transpose)
         slot, scalars = dot if dot is not None else (-1, self._no_scalars)
+        inv_diag, omega, z = smooth if smooth is not None else (self._no_blocks, 0.0, y)
         args = dict(
-            inputs=[*inputs, self.values, x, alpha, beta, y if y_in is None else y_in, slot, scalars],
-            outputs=[y],
+            inputs=[*inputs, self.values, x, alpha, beta, y if y_in is None else y_in, slot, scalars]
+            + [int(smooth is not None), inv_diag, omega],
+            outputs=[y, z],
             device=self.device,
         )
         if lanes:
@@ -1143,6 +1230,7 @@ class Multilevel:
             lv.diag_slot = wp.array(A.slots(np.arange(m), np.arange(m)).astype(np.int32), device=dev)
             lv.inv_diag = wp.zeros(m, dtype=mat66, device=dev)
             lv.z = wp.zeros(m, dtype=vec6, device=dev)
+            lv.zt = wp.zeros(m, dtype=vec6, device=dev)  # the iterate before the way up
             lv.b = wp.zeros(m, dtype=vec6, device=dev)
             lv.r = wp.zeros(m, dtype=vec6, device=dev)
             lv.weight = wp.array(child_weight, device=dev)  # fine vertices per node
@@ -1188,15 +1276,13 @@ class Multilevel:
         # ---- cycle buffers
         self.force = wp.zeros(n, dtype=wp.vec3, device=dev)
         self.direction = wp.zeros(n, dtype=wp.vec3, device=dev)
-        self.x_trial = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.x_trials = wp.zeros((LINE_SEARCH_TRIALS, n), dtype=wp.vec3, device=dev)
         m1 = self.levels[0].count
         self.cg = {name: wp.zeros(m1, dtype=vec6, device=dev) for name in ("x", "r", "z", "p", "ap")}
         self.rhs = wp.zeros(m1, dtype=vec6, device=dev)
         self.rhs_scratch = wp.zeros(m1, dtype=vec6, device=dev)
 
         self.scalars = wp.zeros(_SCALARS, dtype=wp.float64, device=dev)
-        self.trials = wp.zeros(LINE_SEARCH_TRIALS, dtype=wp.float64, device=dev)
-        self.state = wp.zeros(1, dtype=wp.int32, device=dev)
         self.force_kernel = make_force_kernel(flags)
         self.trial_kernels = [make_trial_energy_kernel(i) for i in self.kind_indices]
 
@@ -1319,8 +1405,11 @@ class Multilevel:
 
     # ------------------------------------------------------------------ device: cycle
 
-    def _vcycle(self, li: int, b: wp.array, z: wp.array) -> None:
-        """z ≈ Aₗ⁻¹ b: damped block Jacobi, the next level's correction, damped block Jacobi; exact at the coarsest."""
+    def _vcycle(self, li: int, b: wp.array, z: wp.array, presmoothed: bool = False, rz_slot: int = -1) -> None:
+        """z ≈ Aₗ⁻¹ b: damped block Jacobi, the next level's correction, damped block Jacobi; exact at the coarsest.
+
+        ``presmoothed``: the level's zt holds the first smoothing ω D⁻¹ b already (fused into the
+        kernel that made b); ``rz_slot`` ≥ 0: the last smoothing also sums b · z there (the rᵀz of CG)."""
         dev = self.device
         lv = self.levels[li]
         if li == len(self.levels) - 1:
@@ -1341,42 +1430,62 @@ class Multilevel:
                 outputs=[z],
                 device=dev,
             )
+            if rz_slot >= 0:
+                wp.launch(dot6, dim=lv.count, inputs=[b, z, rz_slot, self.scalars], device=dev)
             return
         nxt = self.levels[li + 1]
-        wp.launch(jacobi, dim=lv.count, inputs=[lv.inv_diag, b, JACOBI_OMEGA], outputs=[z], device=dev)
-        lv.A.mv(z, lv.r, alpha=-1.0, beta=1.0, y_in=b)
-        lv.P.mv(lv.r, nxt.b, transpose=True)
-        self._vcycle(li + 1, nxt.b, nxt.z)
-        lv.P.mv(nxt.z, z, alpha=1.0, beta=1.0)
-        lv.A.mv(z, lv.r, alpha=-1.0, beta=1.0, y_in=b)
-        wp.launch(jacobi_update, dim=lv.count, inputs=[lv.inv_diag, lv.r, JACOBI_OMEGA], outputs=[z], device=dev)
-
-    def _precondition(self, r: wp.array, z: wp.array) -> None:
-        self._vcycle(0, r, z)
+        coarsest = li + 1 == len(self.levels) - 1
+        if not presmoothed:
+            wp.launch(jacobi, dim=lv.count, inputs=[lv.inv_diag, b, JACOBI_OMEGA], outputs=[lv.zt], device=dev)
+        lv.A.mv(lv.zt, lv.r, alpha=-1.0, beta=1.0, y_in=b)
+        lv.P.mv(lv.r, nxt.b, transpose=True, smooth=None if coarsest else (nxt.inv_diag, JACOBI_OMEGA, nxt.zt))
+        self._vcycle(li + 1, nxt.b, nxt.z, presmoothed=not coarsest)
+        A = lv.A
+        args = dict(
+            inputs=[A._d_offsets, A._d_blocks, A._d_cols, A.values, lv.P.values, lv.cols, lv.zt, nxt.z, b]
+            + [lv.inv_diag, JACOBI_OMEGA, rz_slot, self.scalars],
+            outputs=[z],
+            device=dev,
+        )
+        if A.lanes(transpose=False):
+            wp.launch_tiled(_post_smooth_kernel(True), dim=[lv.count], block_dim=MV_LANES, **args)
+        else:
+            wp.launch(_post_smooth_kernel(False), dim=lv.count, **args)
 
     def _level1_solve(self, b: wp.array) -> wp.array:
-        """e ≈ A₁⁻¹ b: CG preconditioned by the V-cycle, LEVEL1_CG_ITERATIONS steps after the first."""
+        """e ≈ A₁⁻¹ b: CG preconditioned by the V-cycle, LEVEL1_CG_ITERATIONS steps after the first;
+        scalars[_RE] += b · e on the way (the scalars cleared before)."""
         dev, cg, s = self.device, self.cg, self.scalars
-        A = self.levels[0].A
-        m = A.shape[0]
-        cg["x"].zero_()
-        wp.copy(cg["r"], b)
-        self._precondition(cg["r"], cg["z"])
-        if LEVEL1_CG_ITERATIONS == 0 or len(self.levels) == 1:  # one level: the Cholesky solve is exact
-            wp.copy(cg["x"], cg["z"])
+        lv = self.levels[0]
+        m = lv.count
+        if len(self.levels) == 1:  # one level: the dense solve is exact
+            self._vcycle(0, b, cg["x"])
+            wp.launch(dot6, dim=m, inputs=[b, cg["x"], _RE, s], device=dev)
             return cg["x"]
-        s.zero_()
-        wp.launch(dot6, dim=m, inputs=[cg["r"], cg["z"], _RZ, s], device=dev)
+        wp.launch(
+            cg_start, dim=m, inputs=[lv.inv_diag, b, JACOBI_OMEGA], outputs=[cg["x"], cg["r"], lv.zt], device=dev
+        )
+        if LEVEL1_CG_ITERATIONS == 0:
+            self._vcycle(0, cg["r"], cg["x"], presmoothed=True)
+            wp.launch(dot6, dim=m, inputs=[b, cg["x"], _RE, s], device=dev)
+            return cg["x"]
+        self._vcycle(0, cg["r"], cg["z"], presmoothed=True, rz_slot=_RZ)
         wp.copy(cg["p"], cg["z"])
         for k in range(LEVEL1_CG_ITERATIONS + 1):
-            A.mv(cg["p"], cg["ap"], dot=(_PAP, s))
-            wp.launch(cg_step, dim=m, inputs=[s, cg["p"], cg["ap"]], outputs=[cg["x"], cg["r"]], device=dev)
-            if k == LEVEL1_CG_ITERATIONS:
+            last = k == LEVEL1_CG_ITERATIONS
+            lv.A.mv(cg["p"], cg["ap"], dot=(_PAP + k, s))
+            wp.launch(
+                cg_step,
+                dim=m,
+                inputs=[s, _RZ + k, _PAP + k, cg["p"], cg["ap"], lv.inv_diag, JACOBI_OMEGA, int(not last), b]
+                + [_RE if last else -1],
+                outputs=[cg["x"], cg["r"], lv.zt],
+                device=dev,
+            )
+            if last:
                 break
-            self._precondition(cg["r"], cg["z"])
-            wp.launch(shift_scalars, dim=1, inputs=[s], device=dev)
-            wp.launch(dot6, dim=m, inputs=[cg["r"], cg["z"], _RZ, s], device=dev)
-            wp.launch(cg_direction, dim=m, inputs=[s, cg["z"]], outputs=[cg["p"]], device=dev)
+            self._vcycle(0, cg["r"], cg["z"], presmoothed=True, rz_slot=_RZ + k + 1)
+            wp.launch(cg_direction, dim=m, inputs=[s, _RZ + k + 1, cg["z"]], outputs=[cg["p"]], device=dev)
         return cg["x"]
 
     def correct(self, system, state_in, state_out, dt: float, iteration: int) -> None:
@@ -1405,46 +1514,30 @@ class Multilevel:
         )
         lv = self.levels[0]
         b, ae = self.rhs, self.rhs_scratch
-        self.P.mv(self.force, b, transpose=True)
-        e = self._level1_solve(b)
-        # α₀ from the model: (Pᵀf)·e / eᵀ A₁ e
         self.scalars.zero_()
-        wp.launch(dot6, dim=lv.count, inputs=[b, e, _RE, self.scalars], device=dev)
-        lv.A.mv(e, ae, dot=(_EAE, self.scalars))
+        self.P.mv(self.force, b, transpose=True)
+        e = self._level1_solve(b)  # and (Pᵀf)·e
+        lv.A.mv(e, ae, dot=(_EAE, self.scalars))  # eᵀ A₁ e
         self.P.mv(e, self.direction)
-        wp.launch(begin_line_search, dim=1, inputs=[self.scalars, self.trials, self.state], device=dev)
-        for trial in range(LINE_SEARCH_TRIALS):
-            wp.launch(
-                trial_positions,
-                dim=self.n,
-                inputs=[
-                    self.state,
-                    self.scalars,
-                    trial,
-                    model.particle_mass,
-                    system._target_d,
-                    x,
-                    system._d,
-                    self.direction,
-                    dt,
-                ],
-                outputs=[self.x_trial, self.trials],
-                device=dev,
-            )
+        wp.launch(
+            trial_positions,
+            dim=self.n,
+            inputs=[self.scalars, model.particle_mass, system._target_d, x, system._d, self.direction, dt],
+            outputs=[self.x_trials],
+            device=dev,
+        )
+        for first, count in ((0, 1), (1, LINE_SEARCH_TRIALS - 1)):  # α₀ is taken mostly: its pass alone first
             for kind, kernel in zip(self.kinds, self.trial_kernels):
-                count = getattr(system.elements, kind.name).indices.shape[0]
                 wp.launch(
                     kernel,
-                    dim=count,
-                    inputs=[self.state, trial, system.elements, x, self.x_trial, x_prev, dt],
-                    outputs=[self.trials],
+                    dim=getattr(system.elements, kind.name).indices.shape[0],
+                    inputs=[self.scalars, first, count, system.elements, x, self.x_trials, x_prev, dt],
                     device=dev,
                 )
-            wp.launch(judge_trial, dim=1, inputs=[trial, self.trials, self.state], device=dev)
         wp.launch(
             apply_correction,
             dim=self.n,
-            inputs=[self.state, self.scalars, self.direction, x_prev],
+            inputs=[self.scalars, self.direction, x_prev],
             outputs=[x, system._d],
             device=dev,
         )
