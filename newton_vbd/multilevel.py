@@ -514,6 +514,7 @@ def invert_worlds(world_offset: wp.array[wp.int32], world_size: wp.array[wp.int3
     for i in range(n):
         trace += dense[base + i * n + i]
     shift = wp.float64(REGULARIZATION) * trace / wp.float64(wp.max(n, 1)) + wp.float64(1.0e-30)
+    _barrier()  # every lane has read the diagonal before any shifts it
     for i in range(lane, n, lanes):
         dense[base + i * n + i] = dense[base + i * n + i] + shift
     _barrier()

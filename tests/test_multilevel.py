@@ -176,3 +176,187 @@ def test_a_model_without_tets_or_springs_is_refused():
     model = scene.finalize("cpu")
     with pytest.raises(ValueError, match="multilevel coarsens tets and springs"):
         newton_vbd.SolverVBD(model, multilevel=True)
+
+
+# ---------------------------------------------------------------------------------------
+# The GPU-shaped kernels against float64 NumPy, on tiny random systems. ``cpu_blocks``: Warp's
+# cooperative CPU fibers, so a block of lanes runs as on a GPU (without it a CPU block is one lane).
+# ---------------------------------------------------------------------------------------
+
+F32_ROUNDING = 1.0e-6
+"""Relative error of a float32 sum of tens of products against its float64 value."""
+
+
+@pytest.fixture(params=[False, True], ids=["one_lane", "cpu_blocks"])
+def cpu_blocks(request):
+    previous = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = request.param
+    yield request.param
+    wp.config.enable_cpu_blocks = previous
+
+
+def _random_bsr(rng, rows, cols, per_row, symmetric=False):
+    from newton_vbd import multilevel as ml
+
+    pairs = {(r, c) for r in range(rows) for c in rng.choice(cols, size=per_row, replace=False)}
+    if symmetric:
+        pairs |= {(c, r) for r, c in pairs} | {(r, r) for r in range(rows)}
+    r, c = np.array(sorted(pairs)).T
+    B = ml._Bsr((rows, cols), (6, 6), r, c, "cpu")
+    values = rng.standard_normal((B.nnz, 6, 6)).astype(np.float32)
+    B.values.assign(values)
+    dense = np.zeros((6 * rows, 6 * cols))
+    for k in range(B.nnz):
+        dense[6 * B.rows[k] : 6 * B.rows[k] + 6, 6 * B.cols[k] : 6 * B.cols[k] + 6] = values[k]
+    return B, dense
+
+
+def test_lane_mat_vec_equals_the_serial_one_and_float64(cpu_blocks):
+    """Rows of 10 blocks (lanes: ≥ MV_LANES_MIN_BLOCKS): y = α B x + β y_in, Bᵀ x, and the fused x·y."""
+    from newton_vbd import multilevel as ml
+
+    rng = np.random.default_rng(3)
+    B, dense = _random_bsr(rng, 12, 12, 10, symmetric=True)
+    assert B.lanes(False) and B.lanes(True)
+    x = rng.standard_normal((12, 6)).astype(np.float32)
+    y_in = rng.standard_normal((12, 6)).astype(np.float32)
+    xs, ys_in = wp.array(x, dtype=ml.vec6), wp.array(y_in, dtype=ml.vec6)
+    scalars = wp.zeros(2, dtype=wp.float64)
+    y, yt = wp.zeros_like(xs), wp.zeros_like(xs)
+    B.mv(xs, y, alpha=-1.0, beta=1.0, y_in=ys_in, dot=(1, scalars))
+    B.mv(xs, yt, transpose=True)
+    expect = -dense @ x.reshape(-1).astype(np.float64) + y_in.reshape(-1)
+    scale = np.abs(dense).sum(axis=1).max() * np.abs(x).max()
+    np.testing.assert_allclose(y.numpy().reshape(-1), expect, rtol=0, atol=F32_ROUNDING * scale)
+    np.testing.assert_allclose(yt.numpy().reshape(-1), dense.T @ x.reshape(-1), rtol=0, atol=F32_ROUNDING * scale)
+    products = x.reshape(-1).astype(np.float64) * y.numpy().reshape(-1)  # each row's x·y is a float32 sum
+    assert abs(scalars.numpy()[1] - products.sum()) <= F32_ROUNDING * np.abs(products).sum()
+    if not cpu_blocks:  # one lane: the lane kernel sums in the serial kernel's order, bitwise
+        serial = wp.zeros_like(xs)
+        key = (B.dtype, ml.vec6, ml.vec6, False)
+        wp.launch(
+            ml._mv_kernel(*key, False),
+            dim=12,
+            inputs=[B._d_offsets, B._d_blocks, B._d_cols, B.values, xs, -1.0, 1.0, ys_in, -1, scalars, 0]
+            + [B._no_blocks, 0.0],
+            outputs=[serial, serial],
+        )
+        np.testing.assert_array_equal(serial.numpy(), y.numpy())
+
+
+def test_post_smoothing_pass_equals_its_three_steps_in_float64(cpu_blocks):
+    """z = z₂ + ω D⁻¹ (b − A z₂), z₂ = zt + P z_c with P one block a row, and the fused b · z."""
+    from newton_vbd import multilevel as ml
+
+    rng = np.random.default_rng(4)
+    m, mc = 12, 3
+    A, dense = _random_bsr(rng, m, m, 10, symmetric=True)
+    parent = rng.integers(0, mc, size=m)
+    P = ml._Bsr((m, mc), (6, 6), np.arange(m), parent, "cpu")
+    p_blocks = rng.standard_normal((m, 6, 6)).astype(np.float32)
+    P.values.assign(p_blocks)
+    inv_diag = rng.standard_normal((m, 6, 6)).astype(np.float32)
+    zt, zc, b = (rng.standard_normal((k, 6)).astype(np.float32) for k in (m, mc, m))
+    scalars = wp.zeros(1, dtype=wp.float64)
+    z = wp.zeros(m, dtype=ml.vec6)
+    args = [A._d_offsets, A._d_blocks, A._d_cols, A.values, P.values, wp.array(parent.astype(np.int32))]
+    args += [wp.array(v, dtype=ml.vec6) for v in (zt, zc, b)] + [wp.array(inv_diag, dtype=ml.mat66), 0.7, 0, scalars]
+    wp.launch_tiled(ml._post_smooth_kernel(True), dim=[m], block_dim=ml.MV_LANES, inputs=args, outputs=[z])
+    z2 = zt.astype(np.float64) + np.einsum("kij,kj->ki", p_blocks, zc[parent])
+    r = b.reshape(-1) - dense @ z2.reshape(-1)
+    expect = z2 + 0.7 * np.einsum("kij,kj->ki", inv_diag, r.reshape(m, 6))
+    scale = np.abs(expect).max() * 10.0
+    np.testing.assert_allclose(z.numpy(), expect, rtol=0, atol=F32_ROUNDING * scale)
+    products = b.reshape(-1).astype(np.float64) * z.numpy().reshape(-1)
+    assert abs(scalars.numpy()[0] - products.sum()) <= F32_ROUNDING * np.abs(products).sum()
+
+
+def _coarsest_inverse_and_solve(blocks, sizes, b):
+    from newton_vbd import multilevel as ml
+
+    offsets = np.array([0, sizes[0] ** 2], np.int32)
+    dense = wp.array(np.concatenate([a.reshape(-1) for a in blocks]), dtype=wp.float64)
+    world_offset, world_size = wp.array(offsets), wp.array(np.array(sizes, np.int32))
+    wp.launch_tiled(ml.invert_worlds, dim=[2], block_dim=ml.COARSEST_LANES, inputs=[world_offset, world_size, dense])
+    # nodes 0–1 world 0, nodes 2–4 world 1; the dense order of world 1 lists its nodes as 4, 2, 3
+    world_nodes = np.array([1, 0, 4, 2, 3], np.int32)
+    node_local = np.empty(5, np.int32)
+    node_local[world_nodes[:2]] = [0, 1]
+    node_local[world_nodes[2:]] = [0, 1, 2]
+    z = wp.zeros(5, dtype=ml.vec6)
+    inputs = [world_offset, world_size, wp.array(np.array([0, 2, 5], np.int32)), wp.array(world_nodes)]
+    inputs += [wp.array(np.array([0, 0, 1, 1, 1], np.int32)), wp.array(node_local), dense, wp.array(b, dtype=ml.vec6)]
+    wp.launch_tiled(ml.coarsest_solve, dim=[5], block_dim=ml.COARSEST_LANES, inputs=inputs, outputs=[z])
+    inverses = dense.numpy()
+    return [inverses[o : o + n * n].reshape(n, n) for o, n in zip(offsets, sizes)], z.numpy(), world_nodes
+
+
+def test_coarsest_inverse_and_solve_per_world_equal_numpy():
+    """Two worlds of 2 and 3 nodes (12 and 18 DOFs), each SPD block inverted in place by
+    Gauss–Jordan (with the relative REGULARIZATION shift) and applied to b node by node; the lanes
+    of a block (CPU fibers) update every entry as one lane does, so the two are bitwise equal (a
+    lane reading an entry before its barrier would show here)."""
+    from newton_vbd import multilevel as ml
+
+    rng = np.random.default_rng(5)
+    sizes = [12, 18]
+    blocks = []
+    for n in sizes:
+        X = rng.standard_normal((n, n))
+        blocks.append(X @ X.T + 0.1 * np.eye(n))
+    b = rng.standard_normal((5, 6)).astype(np.float32)
+    previous = wp.config.enable_cpu_blocks
+    try:
+        wp.config.enable_cpu_blocks = False
+        one = _coarsest_inverse_and_solve(blocks, sizes, b)
+        wp.config.enable_cpu_blocks = True
+        lanes = _coarsest_inverse_and_solve(blocks, sizes, b)
+    finally:
+        wp.config.enable_cpu_blocks = previous
+    for a, c in zip(one[0], lanes[0]):
+        np.testing.assert_array_equal(a, c)
+    np.testing.assert_allclose(lanes[1], one[1], rtol=1e-6, atol=1e-6 * np.abs(one[1]).max())  # the tile sum's order
+    shifted = [a + (ml.REGULARIZATION * np.trace(a) / a.shape[0] + 1e-30) * np.eye(a.shape[0]) for a in blocks]
+    for a, inverse in zip(shifted, one[0]):
+        exact = np.linalg.inv(a)
+        assert np.abs(inverse - exact).max() <= 1e-13 * np.linalg.cond(a) * np.abs(exact).max()
+    world_nodes = one[2]
+    for w, nodes in ((0, world_nodes[:2]), (1, world_nodes[2:])):
+        expect = np.linalg.solve(shifted[w], b[nodes].reshape(-1).astype(np.float64)).reshape(-1, 6)
+        np.testing.assert_allclose(one[1][nodes], expect, rtol=0, atol=1e-6 * np.abs(expect).max())
+
+
+def test_assembled_hessian_is_the_float64_hessian_where_nothing_is_clamped():
+    """At F = α^⅓ I (J = α: the ∂²J/∂F² term vanishes, every mode of ∂²Ψ/∂F² is ≥ 0) the projected
+    Hessian is the exact one: H against the reference's float64 Hessian of G; at the bar's 30 %
+    stretch (modes clamped) H is still symmetric and PSD."""
+    scene = scenes.stretched_beam(2, 10.0, side=1.0)
+    newton_vbd.color(scene.builder)
+    model = scene.finalize("cpu")
+    start = scene.initial_state(model)
+    solver = newton_vbd.SolverVBD(model, iterations=1, multilevel=True)
+    particles, out = solver.particles, model.state()
+    particles.initialize(start, out, None, scene.dt)
+    problem = reference.StepProblem.from_model(model, start, scene.dt)
+    ml = particles.multilevel
+    mu, lam = model.tet_materials.numpy()[0, :2]
+    rest = model.particle_q.numpy().astype(np.float64)
+    rest[:, 0] /= 1.3  # the model holds the bar stretched; its rest shape is 4×1×1 m
+    free = np.flatnonzero(np.repeat(problem.free, 3))
+
+    def assembled(x):
+        out.particle_q.assign(x.astype(np.float32))
+        ml.rebuild(particles, start, out, scene.dt)
+        H = np.zeros((3 * ml.n, 3 * ml.n))
+        for k, block in enumerate(ml.H.values.numpy()):
+            r, c = ml.H.rows[k], ml.H.cols[k]
+            H[3 * r : 3 * r + 3, 3 * c : 3 * c + 3] = block
+        return H[np.ix_(free, free)]
+
+    x = rest * (1.0 + mu / (lam + mu)) ** (1.0 / 3.0)
+    exact = problem.hessian(x, project=False).toarray()
+    H = assembled(x)
+    assert np.abs(H - exact).max() < 1.0e-5 * np.abs(exact).max()
+    H = assembled(start.particle_q.numpy().astype(np.float64))
+    np.testing.assert_allclose(H, H.T, rtol=0, atol=1.0e-6 * np.abs(H).max())
+    assert np.linalg.eigvalsh(0.5 * (H + H.T)).min() > -1.0e-6 * np.abs(H).max()
