@@ -697,6 +697,23 @@ def _trial_alpha(a0: wp.float64, trial: int) -> float:
     return float(a0) * wp.pow(0.5, float(trial))
 
 
+SUM_CHUNK = 256
+"""Items (vertices, elements) per block of the line search's sums: a block adds its items' terms
+(lanes striding over the chunk, then a tile sum) and makes one atomic add per trial, where one per
+item (55k tets into one float64 slot) serialized on the GPU."""
+
+SUM_LANES = 256
+"""Lanes of such a block on a GPU (on the CPU a block is one lane walking its chunk)."""
+
+vec4d = wp.types.vector(LINE_SEARCH_TRIALS, wp.float64)
+
+
+@wp.func
+def _chunk_end(block: int, count: int) -> int:
+    """The end of block's items [block · SUM_CHUNK, end) (its lanes stride over them)."""
+    return wp.min((block + 1) * SUM_CHUNK, count)
+
+
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
 def trial_positions(
     scalars: wp.array[wp.float64],
@@ -709,24 +726,31 @@ def trial_positions(
     x_trial_out: wp.array2d[wp.vec3],
 ):
     """Every trial's x + α d, and the inertia's change Σ m/h² (α rᵢ·dᵢ + ½ α² ‖dᵢ‖²) into its slot,
-    r = (x − xᵗ) − (y − xᵗ)."""
-    i = wp.tid()
+    r = (x − xᵗ) − (y − xᵗ). ``wp.launch_tiled(dim=[⌈n / SUM_CHUNK⌉], block_dim=SUM_LANES)``."""
+    block, lane = wp.tid()
     a0 = _alpha0(scalars)
     if a0 == wp.float64(0.0):
         return
-    for trial in range(LINE_SEARCH_TRIALS):
-        step = _trial_alpha(a0, trial) * direction[i]
-        x_trial_out[trial, i] = x[i] + step
-        if mass[i] > 0.0:
-            r = disp[i] - target_displacement[i]
-            s = mass[i] / (dt * dt)
-            wp.atomic_add(scalars, _TRIAL + trial, wp.float64(s * (wp.dot(r, step) + 0.5 * wp.dot(step, step))))
+    acc = vec4d(wp.float64(0.0))
+    for i in range(block * SUM_CHUNK + lane, _chunk_end(block, x.shape[0]), wp.block_dim()):
+        r = disp[i] - target_displacement[i]
+        s = mass[i] / (dt * dt)
+        for trial in range(LINE_SEARCH_TRIALS):
+            step = _trial_alpha(a0, trial) * direction[i]
+            x_trial_out[trial, i] = x[i] + step
+            if mass[i] > 0.0:
+                acc[trial] = acc[trial] + wp.float64(s * (wp.dot(r, step) + 0.5 * wp.dot(step, step)))
+    acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
+    if lane == 0:
+        for trial in range(LINE_SEARCH_TRIALS):
+            wp.atomic_add(scalars, _TRIAL + trial, acc[trial])
 
 
 @functools.cache
 def make_trial_energy_kernel(kind_index: int):
     """Σ_e E_e(x + α d) − E_e(x) of one element kind into the slots of trials first … first + count − 1,
-    skipped when an earlier trial decreased G already (launched for trial 0, then for the rest)."""
+    skipped when an earlier trial decreased G already (launched for trial 0, then for the rest);
+    chunked as :func:`trial_positions`."""
     kind = KINDS[kind_index]
     energy, view = kind.energy, kind.view
 
@@ -734,13 +758,14 @@ def make_trial_energy_kernel(kind_index: int):
         scalars: wp.array[wp.float64],
         first: int,
         count: int,
+        count_elements: int,
         elements: Elements,
         x: wp.array[wp.vec3],
         x_trial: wp.array2d[wp.vec3],
         x_prev: wp.array[wp.vec3],
         dt: float,
     ):
-        e = wp.tid()
+        block, lane = wp.tid()
         if _alpha0(scalars) == wp.float64(0.0):
             return
         for trial in range(first):
@@ -748,11 +773,15 @@ def make_trial_energy_kernel(kind_index: int):
                 return
         data, adj = view(elements)
         p = wp.vec3(0.0)
-        before = energy(e, -1, p, x, x_prev, data, dt)
-        for trial in range(first, first + count):
-            change = energy(e, -1, p, x_trial[trial], x_prev, data, dt) - before
-            if change != 0.0:
-                wp.atomic_add(scalars, _TRIAL + trial, wp.float64(change))
+        acc = vec4d(wp.float64(0.0))
+        for e in range(block * SUM_CHUNK + lane, _chunk_end(block, count_elements), wp.block_dim()):
+            before = energy(e, -1, p, x, x_prev, data, dt)
+            for trial in range(first, first + count):
+                acc[trial] = acc[trial] + wp.float64(energy(e, -1, p, x_trial[trial], x_prev, data, dt) - before)
+        acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
+        if lane == 0:
+            for trial in range(first, first + count):
+                wp.atomic_add(scalars, _TRIAL + trial, acc[trial])
 
     return wp.kernel(
         trial_energy, name=f"vbd_multilevel_trial_energy_{kind.key}", module="unique", module_options=MODULE_OPTIONS
@@ -1520,19 +1549,23 @@ class Multilevel:
         e = self._level1_solve(b)  # and (Pᵀf)·e
         lv.A.mv(e, ae, dot=(_EAE, self.scalars))  # eᵀ A₁ e
         self.P.mv(e, self.direction)
-        wp.launch(
+        chunks = (self.n + SUM_CHUNK - 1) // SUM_CHUNK
+        wp.launch_tiled(
             trial_positions,
-            dim=self.n,
+            dim=[chunks],
+            block_dim=SUM_LANES,
             inputs=[self.scalars, model.particle_mass, system._target_d, x, system._d, self.direction, dt],
             outputs=[self.x_trials],
             device=dev,
         )
         for first, count in ((0, 1), (1, LINE_SEARCH_TRIALS - 1)):  # α₀ is taken mostly: its pass alone first
             for kind, kernel in zip(self.kinds, self.trial_kernels):
-                wp.launch(
+                elements = getattr(system.elements, kind.name).indices.shape[0]
+                wp.launch_tiled(
                     kernel,
-                    dim=getattr(system.elements, kind.name).indices.shape[0],
-                    inputs=[self.scalars, first, count, system.elements, x, self.x_trials, x_prev, dt],
+                    dim=[(elements + SUM_CHUNK - 1) // SUM_CHUNK],
+                    block_dim=SUM_LANES,
+                    inputs=[self.scalars, first, count, elements, system.elements, x, self.x_trials, x_prev, dt],
                     device=dev,
                 )
         wp.launch(
