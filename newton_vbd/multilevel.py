@@ -20,8 +20,9 @@ aggregate and fades out over the ring around it (a DOF spans an aggregate and it
 thousands of vertices). Coarser levels aggregate the aggregates, again with six rigid modes each,
 P̃ₗ mapping a parent's (T, Θ) to a child's (T + Θ × (c_child − c_parent), Θ); every operator is
 the Galerkin product of the level below, Aₗ₊₁ = Pₗᵀ Aₗ Pₗ (``warp.sparse``), down to a coarsest
-problem of at most :data:`COARSEST_DOFS` per world, factorized densely (Cholesky, float64, one
-thread per world). Level 1's problem is solved by :data:`LEVEL1_CG_ITERATIONS` steps of CG
+problem of at most :data:`COARSEST_DOFS` per world, inverted densely at each rebuild (float64
+Gauss–Jordan, one block of lanes per world: :func:`invert_worlds`), so each coarsest solve is a
+dense product (:func:`coarsest_solve`). Level 1's problem is solved by :data:`LEVEL1_CG_ITERATIONS` steps of CG
 preconditioned by a V-cycle over the coarser levels (one damped block-Jacobi sweep down and up).
 
 **Measured design choices** (``benchmarks/RESULTS.md``, "Issue 30: multilevel"): rigid modes
@@ -36,7 +37,13 @@ computed as a sum of per-element energy changes in float64; a correction that ne
 is dropped. Vertices in contact this step and vertices fixed at run time are held out (their
 rows of P are 0), so the contact terms never change under a correction. All of it is launches on
 fixed buffers: ``step()`` stays one capturable graph; the hierarchy is rebuilt on the device every
-:data:`REBUILD_INTERVAL` iterations (the Hessian, P, every Galerkin product and the Cholesky).
+:data:`REBUILD_INTERVAL` iterations (the Hessian, P, every Galerkin product and the coarsest inverse).
+
+**On a GPU** every kernel runs on many threads: a mat-vec with long rows on :data:`MV_LANES` lanes a
+row, the coarsest inversion and solve on :data:`COARSEST_LANES` lanes a world, the line search's
+sums by chunks with one atomic add per block; the V-cycle's smoothing steps ride on the kernels
+before them (``cg_start``, ``cg_step``, the Pᵀ product, ``post_smooth``), so an iteration is about
+50 launches (``benchmarks/RESULTS.md``, "Issue 30: multilevel", for the count and the profile).
 
 The coarse operator holds the tets' and springs' Hessians; triangles and bending are smoothed by
 the fine sweeps only (their terms are in G, so the line search still sees them).
@@ -68,13 +75,16 @@ SMOOTHING_OMEGA = 0.5
 4/(3 ρ(D⁻¹H)) (ρ from a Lanczos estimate, 0.44 there): a fixed weight needs no eigenvalue estimate."""
 
 REBUILD_INTERVAL = 4
-"""Iterations between rebuilds of the hierarchy (Hessian, P, Galerkin products, Cholesky) inside a
+"""Iterations between rebuilds of the hierarchy (Hessian, P, Galerkin products, coarsest inverse) inside a
 step. Measured on the 1,225-vertex bar: every 1 or every 4 iterations 10 / 14 cycles to 1e-3 / 1e-4,
 once per step 10 / 18."""
 
-COARSEST_DOFS = 300
-"""Coarsening stops once every world's level has at most this many DOFs (50 aggregates): its dense
-Cholesky is (300³/3 ≈ 9·10⁶ flops) per rebuild, well under a fine sweep of the meshes that need it."""
+COARSEST_DOFS = 96
+"""Coarsening stops once every world's level has at most this many DOFs (16 aggregates): its dense
+Gauss–Jordan inverse is ≤ 96³ ≈ 9·10⁵ updates per rebuild. With 300 (the first choice) the bars of
+208 and 8,281 vertices ended on 114 and 210 DOFs, whose inverse cost 4 and 26 ms a rebuild on the
+CPU (more than the iterations it serves); with 96 they get one more level: iterations to 1e-3 / 1e-4
+10 / 14 (208 v), 8 / 13 (1,225 v, unchanged), 9 / 13 against 8 / 12 (8,281 v)."""
 
 LEVEL1_CG_ITERATIONS = 2
 """CG steps on level 1 after the first preconditioned residual, each preconditioned by one V-cycle
@@ -524,16 +534,17 @@ def invert_worlds(world_offset: wp.array[wp.int32], world_size: wp.array[wp.int3
         for i in range(lane, n, lanes):
             if i != k:
                 q = dense[base + i * n + k] / p
-                for j in range(n):
-                    if j != k:
-                        dense[base + i * n + j] = dense[base + i * n + j] - q * dense[base + k * n + j]
-                dense[base + i * n + k] = -q
+                row = base + i * n
+                pivot_row = base + k * n
+                for j in range(n):  # j = k too (a branch-free loop): a_ik is overwritten next
+                    dense[row + j] = dense[row + j] - q * dense[pivot_row + j]
+                dense[row + k] = -q
         _barrier()
         if lane == k % lanes:
+            inv_p = wp.float64(1.0) / p
             for j in range(n):
-                if j != k:
-                    dense[base + k * n + j] = dense[base + k * n + j] / p
-            dense[base + k * n + k] = wp.float64(1.0) / p
+                dense[base + k * n + j] = dense[base + k * n + j] * inv_p
+            dense[base + k * n + k] = inv_p
         _barrier()
 
 
@@ -1319,7 +1330,7 @@ class Multilevel:
     # ------------------------------------------------------------------ device: rebuild
 
     def rebuild(self, system, state_in, state_out, dt: float) -> None:
-        """The hierarchy at the iterate: H, P̃, P, every Galerkin product, block inverses, Cholesky."""
+        """The hierarchy at the iterate: H, P̃, P, every Galerkin product, block inverses, the coarsest inverse."""
         dev, model = self.device, system.model
         x, x_prev = state_out.particle_q, state_in.particle_q
         in_contact = system.contacts.vertex_contacts
