@@ -829,8 +829,10 @@ def apply_correction(
 
 
 @functools.cache
-def _product_kernel(x_type, y_type, z_type, transpose_x: bool):
-    """Z[k] = Σ X[a]ᵀ? Y[b] over block k's pairs (a, b): one thread per block of Z."""
+def _product_kernel(x_type, y_type, z_type, transpose_x: bool, lanes: bool = False):
+    """Z[k] = Σ X[a]ᵀ? Y[b] over block k's pairs (a, b): one thread per block of Z, or (``lanes``,
+    blocks of many pairs) ``wp.launch_tiled(dim=[blocks], block_dim=MV_LANES)`` with lane l summing
+    every lanes-th pair from the l-th and a tile sum (one lane: the same order, bitwise)."""
 
     def product(
         pair_offsets: wp.array[wp.int32],
@@ -840,16 +842,26 @@ def _product_kernel(x_type, y_type, z_type, transpose_x: bool):
         y: wp.array[y_type],
         z_out: wp.array[z_type],
     ):
-        k = wp.tid()
+        if wp.static(lanes):
+            k, lane = wp.tid()
+            count = wp.block_dim()
+        else:
+            k = wp.tid()
+            lane = int(0)
+            count = int(1)
         acc = z_type(0.0)
-        for p in range(pair_offsets[k], pair_offsets[k + 1]):
+        for p in range(pair_offsets[k] + lane, pair_offsets[k + 1], count):
             if wp.static(transpose_x):
                 acc += wp.transpose(x[pair_x[p]]) * y[pair_y[p]]
             else:
                 acc += x[pair_x[p]] * y[pair_y[p]]
-        z_out[k] = acc
+        if wp.static(lanes):
+            acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
+        if lane == 0:
+            z_out[k] = acc
 
     name = f"vbd_multilevel_product_{x_type._shape_[0]}{x_type._shape_[1]}_{y_type._shape_[1]}_{int(transpose_x)}"
+    name += "_lanes" if lanes else ""
     return wp.kernel(product, name=name, module="unique", module_options=MODULE_OPTIONS)
 
 
@@ -862,6 +874,10 @@ latency bound (62 µs a product on an H100, where the block reads take ~2 µs in
 MV_LANES_MIN_BLOCKS = 8
 """Mean blocks per row from which a mat-vec runs on :data:`MV_LANES` lanes per row (shorter rows,
 such as P's ~4 per fine vertex, keep one thread per row)."""
+
+PRODUCT_LANES_MIN_PAIRS = 8
+"""Mean block pairs per block of a Galerkin product from which it runs on :data:`MV_LANES` lanes a
+block (the beam's A₁ = Pᵀ(HP): 16 pairs a block, at most 103; HP: 4.6)."""
 
 
 @wp.func
@@ -1112,16 +1128,19 @@ class _Product:
         self.pair_x = wp.array(xb[order].astype(np.int32), device=dev)
         self.pair_y = wp.array(yb[order].astype(np.int32), device=dev)
         self.x, self.y = x, y
-        self.kernel = _product_kernel(x.dtype, y.dtype, self.z.dtype, transpose_x)
+        self.lanes = xb.size >= PRODUCT_LANES_MIN_PAIRS * max(self.z.nnz, 1)
+        self.kernel = _product_kernel(x.dtype, y.dtype, self.z.dtype, transpose_x, self.lanes)
 
     def run(self) -> None:
-        wp.launch(
-            self.kernel,
-            dim=self.z.nnz,
+        args = dict(
             inputs=[self.pair_offsets, self.pair_x, self.pair_y, self.x.values, self.y.values],
             outputs=[self.z.values],
             device=self.x.device,
         )
+        if self.lanes:
+            wp.launch_tiled(self.kernel, dim=[self.z.nnz], block_dim=MV_LANES, **args)
+        else:
+            wp.launch(self.kernel, dim=self.z.nnz, **args)
 
 
 # ---------------------------------------------------------------------------------------

@@ -244,6 +244,24 @@ def test_lane_mat_vec_equals_the_serial_one_and_float64(cpu_blocks):
         np.testing.assert_array_equal(serial.numpy(), y.numpy())
 
 
+def test_lane_galerkin_product_equals_float64(cpu_blocks):
+    """Z = Xᵀ Y on its fixed pattern, blocks of ≥ PRODUCT_LANES_MIN_PAIRS pairs on lanes."""
+    from newton_vbd import multilevel as ml
+
+    rng = np.random.default_rng(6)
+    X, dense_x = _random_bsr(rng, 12, 4, 3)
+    Y, dense_y = _random_bsr(rng, 12, 4, 4)
+    product = ml._Product(X, Y, transpose_x=True)
+    assert product.lanes
+    product.run()
+    Z = product.z
+    dense = np.zeros((6 * Z.shape[0], 6 * Z.shape[1]))
+    for k, block in enumerate(Z.values.numpy()):
+        dense[6 * Z.rows[k] : 6 * Z.rows[k] + 6, 6 * Z.cols[k] : 6 * Z.cols[k] + 6] = block
+    expect = dense_x.T @ dense_y
+    np.testing.assert_allclose(dense, expect, rtol=0, atol=F32_ROUNDING * np.abs(dense_x).T.dot(np.abs(dense_y)).max())
+
+
 def test_post_smoothing_pass_equals_its_three_steps_in_float64(cpu_blocks):
     """z = z₂ + ω D⁻¹ (b − A z₂), z₂ = zt + P z_c with P one block a row, and the fused b · z."""
     from newton_vbd import multilevel as ml
