@@ -79,12 +79,15 @@ REBUILD_INTERVAL = 4
 step. Measured on the 1,225-vertex bar: every 1 or every 4 iterations 10 / 14 cycles to 1e-3 / 1e-4,
 once per step 10 / 18."""
 
-COARSEST_DOFS = 96
-"""Coarsening stops once every world's level has at most this many DOFs (16 aggregates): its dense
-Gauss–Jordan inverse is ≤ 96³ ≈ 9·10⁵ updates per rebuild. With 300 (the first choice) the bars of
-208 and 8,281 vertices ended on 114 and 210 DOFs, whose inverse cost 4 and 26 ms a rebuild on the
-CPU (more than the iterations it serves); with 96 they get one more level: iterations to 1e-3 / 1e-4
-10 / 14 (208 v), 8 / 13 (1,225 v, unchanged), 9 / 13 against 8 / 12 (8,281 v)."""
+COARSEST_DOFS = 108
+"""Coarsening stops once every world's level has at most this many DOFs (18 aggregates): its dense
+Gauss–Jordan inverse is ≤ 108³ ≈ 1.3·10⁶ updates per rebuild. Measured on issue 30's bars (CPU):
+with 300 (the first choice) the 208- and 8,281-vertex bars ended on 114 and 210 DOFs, whose
+inverse cost 4 and 26 ms a rebuild (at 208 vertices more than the rest of the step: slower than
+fine sweeps with Chebyshev); with 96 the 60,625-vertex bar's last level (17 aggregates, 102 DOFs)
+got a fourth level below it and needed 12 / 16 iterations to 1e-3 / 1e-4 instead of 10 / 14. With
+108: 10 / 14 (208 v), 8 / 13 (1,225 v), 9 / 13 (8,281 v; 8 / 12 with its 210-DOF coarsest),
+10 / 14 (60,625 v)."""
 
 LEVEL1_CG_ITERATIONS = 2
 """CG steps on level 1 after the first preconditioned residual, each preconditioned by one V-cycle
