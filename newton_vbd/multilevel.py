@@ -61,7 +61,7 @@ from . import coloring
 from .coarse import _graph, _held, aggregate  # _held: fixed now or in contact, as for coarse moves
 from .energies import KINDS
 from .energies.spring import spring_force_hessian
-from .particle_solve import make_vertex_force_hessian, scene_kinds
+from .particle_solve import make_lane_force_hessian, scene_kinds
 from .types import MODULE_OPTIONS, ElementFlags, Elements, SpringData, TetData
 
 mat36 = wp.types.matrix(shape=(3, 6), dtype=float)
@@ -667,8 +667,13 @@ def cg_direction(scalars: wp.array[wp.float64], rz_slot: int, z: wp.array[vec6],
 
 @functools.cache
 def make_force_kernel(flags: ElementFlags):
-    """f = −∇G at the vertices a correction moves (0 elsewhere): elastic force and inertia."""
-    vertex_force_hessian = make_vertex_force_hessian(flags)
+    """f = −∇G at the vertices a correction moves (0 elsewhere): elastic force and inertia.
+
+    Launched with ``wp.launch_tiled(dim=[vertices], block_dim=MV_LANES)``: lane l of vertex i's
+    block sums every lanes-th element of i from the l-th, a tile sum adds the shares (one lane on
+    the CPU: the sum of :func:`~newton_vbd.particle_solve.make_vertex_force_hessian`, bitwise). All
+    vertices at once, one thread each, filled ~5 % of an H100 (42 µs a pass on the 12,825-vertex beam)."""
+    lane_force_hessian = make_lane_force_hessian(flags)
 
     def force(
         mass: wp.array[float],
@@ -682,12 +687,15 @@ def make_force_kernel(flags: ElementFlags):
         dt: float,
         f_out: wp.array[wp.vec3],
     ):
-        i = wp.tid()
-        if _held(i, mass, particle_flags, in_contact):
-            f_out[i] = wp.vec3(0.0)
+        i, lane = wp.tid()
+        if _held(i, mass, particle_flags, in_contact):  # alike for every lane of the block
+            if lane == 0:
+                f_out[i] = wp.vec3(0.0)
             return
-        f_el, h_el = vertex_force_hessian(i, x, x_prev, elements, dt)
-        f_out[i] = f_el - (mass[i] / (dt * dt)) * (d[i] - target_displacement[i])
+        f_el, h_el = lane_force_hessian(i, lane, wp.block_dim(), x, x_prev, elements, dt)
+        f_el = wp.tile_sum(wp.tile(f_el, preserve_type=True))[0]
+        if lane == 0:
+            f_out[i] = f_el - (mass[i] / (dt * dt)) * (d[i] - target_displacement[i])
 
     return wp.kernel(
         force,
@@ -1558,9 +1566,10 @@ class Multilevel:
             self.rebuild(system, state_in, state_out, dt)
         x, x_prev = state_out.particle_q, state_in.particle_q
         in_contact = system.contacts.vertex_contacts
-        wp.launch(
+        wp.launch_tiled(
             self.force_kernel,
-            dim=self.n,
+            dim=[self.n],
+            block_dim=MV_LANES,
             inputs=[
                 model.particle_mass,
                 model.particle_flags,
