@@ -655,16 +655,6 @@ def cg_step(
         wp.atomic_add(scalars, re_slot, wp.float64(wp.dot(b[i], x)))
 
 
-@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def cg_direction(scalars: wp.array[wp.float64], rz_slot: int, z: wp.array[vec6], p_out: wp.array[vec6]):
-    """β = rᵀz (step k, slot rz_slot) / rᵀz (step k − 1, the slot before): p = z + β p."""
-    i = wp.tid()
-    beta = float(0.0)
-    if scalars[rz_slot - 1] > wp.float64(0.0):
-        beta = float(scalars[rz_slot] / scalars[rz_slot - 1])
-    p_out[i] = z[i] + beta * p_out[i]
-
-
 @functools.cache
 def make_force_kernel(flags: ElementFlags):
     """f = −∇G at the vertices a correction moves (0 elsewhere): elastic force and inertia.
@@ -1035,6 +1025,60 @@ def _post_smooth_kernel(lanes: bool):
     return wp.kernel(post_smooth, name=name, module="unique", module_options=MODULE_OPTIONS)
 
 
+@wp.func
+def _direction(z: wp.array[vec6], p_old: wp.array[vec6], beta: float, first: int, k: int) -> vec6:
+    """CG's p_k = z_k + β p_k (the first step: z_k)."""
+    if first != 0:
+        return z[k]
+    return z[k] + beta * p_old[k]
+
+
+@functools.cache
+def _direction_product_kernel(lanes: bool):
+    """CG's new direction and its product in one pass: p = z + β p_old (β = rᵀz / the previous rᵀz;
+    the first step p = z), Ap, and scalars[pap_slot] += p · Ap (p of the neighbours recomputed per
+    block, written to a second buffer). Lanes as :func:`_mv_kernel`."""
+
+    def direction_product(
+        offsets: wp.array[wp.int32],
+        blocks: wp.array[wp.int32],
+        cols: wp.array[wp.int32],
+        values: wp.array[mat66],
+        scalars: wp.array[wp.float64],
+        rz_slot: int,
+        first: int,
+        z: wp.array[vec6],
+        p_old: wp.array[vec6],
+        pap_slot: int,
+        p_out: wp.array[vec6],
+        ap_out: wp.array[vec6],
+    ):
+        if wp.static(lanes):
+            r, lane = wp.tid()
+            count = wp.block_dim()
+        else:
+            r = wp.tid()
+            lane = int(0)
+            count = int(1)
+        beta = float(0.0)
+        if first == 0 and scalars[rz_slot - 1] > wp.float64(0.0):
+            beta = float(scalars[rz_slot] / scalars[rz_slot - 1])
+        acc = vec6(0.0)
+        for k in range(offsets[r] + lane, offsets[r + 1], count):
+            acc += values[blocks[k]] * _direction(z, p_old, beta, first, cols[k])
+        if wp.static(lanes):
+            acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
+        if lane == 0:
+            p = _direction(z, p_old, beta, first, r)
+            y = 1.0 * acc
+            p_out[r] = p
+            ap_out[r] = y
+            wp.atomic_add(scalars, pap_slot, wp.float64(wp.dot(p, y)))
+
+    name = f"vbd_multilevel_direction_product{'_lanes' if lanes else ''}"
+    return wp.kernel(direction_product, name=name, module="unique", module_options=MODULE_OPTIONS)
+
+
 _VECTORS = {3: wp.vec3, 6: vec6}
 _BLOCKS = {(3, 3): wp.mat33, (3, 6): mat36, (6, 6): mat66}
 
@@ -1349,7 +1393,7 @@ class Multilevel:
         self.direction = wp.zeros(n, dtype=wp.vec3, device=dev)
         self.x_trials = wp.zeros((LINE_SEARCH_TRIALS, n), dtype=wp.vec3, device=dev)
         m1 = self.levels[0].count
-        self.cg = {name: wp.zeros(m1, dtype=vec6, device=dev) for name in ("x", "r", "z", "p", "ap")}
+        self.cg = {name: wp.zeros(m1, dtype=vec6, device=dev) for name in ("x", "r", "z", "p", "p_old", "ap")}
         self.rhs = wp.zeros(m1, dtype=vec6, device=dev)
         self.rhs_scratch = wp.zeros(m1, dtype=vec6, device=dev)
 
@@ -1541,14 +1585,24 @@ class Multilevel:
             wp.launch(dot6, dim=m, inputs=[b, cg["x"], _RE, s], device=dev)
             return cg["x"]
         self._vcycle(0, cg["r"], cg["z"], presmoothed=True, rz_slot=_RZ)
-        wp.copy(cg["p"], cg["z"])
+        A = lv.A
         for k in range(LEVEL1_CG_ITERATIONS + 1):
             last = k == LEVEL1_CG_ITERATIONS
-            lv.A.mv(cg["p"], cg["ap"], dot=(_PAP + k, s))
+            p, p_old = (cg["p"], cg["p_old"]) if k % 2 == 0 else (cg["p_old"], cg["p"])
+            args = dict(
+                inputs=[A._d_offsets, A._d_blocks, A._d_cols, A.values, s, _RZ + k, int(k == 0), cg["z"], p_old]
+                + [_PAP + k],
+                outputs=[p, cg["ap"]],
+                device=dev,
+            )
+            if A.lanes(transpose=False):
+                wp.launch_tiled(_direction_product_kernel(True), dim=[m], block_dim=MV_LANES, **args)
+            else:
+                wp.launch(_direction_product_kernel(False), dim=m, **args)
             wp.launch(
                 cg_step,
                 dim=m,
-                inputs=[s, _RZ + k, _PAP + k, cg["p"], cg["ap"], lv.inv_diag, JACOBI_OMEGA, int(not last), b]
+                inputs=[s, _RZ + k, _PAP + k, p, cg["ap"], lv.inv_diag, JACOBI_OMEGA, int(not last), b]
                 + [_RE if last else -1],
                 outputs=[cg["x"], cg["r"], lv.zt],
                 device=dev,
@@ -1556,7 +1610,6 @@ class Multilevel:
             if last:
                 break
             self._vcycle(0, cg["r"], cg["z"], presmoothed=True, rz_slot=_RZ + k + 1)
-            wp.launch(cg_direction, dim=m, inputs=[s, _RZ + k + 1, cg["z"]], outputs=[cg["p"]], device=dev)
         return cg["x"]
 
     def correct(self, system, state_in, state_out, dt: float, iteration: int) -> None:

@@ -262,6 +262,28 @@ def test_lane_galerkin_product_equals_float64(cpu_blocks):
     np.testing.assert_allclose(dense, expect, rtol=0, atol=F32_ROUNDING * np.abs(dense_x).T.dot(np.abs(dense_y)).max())
 
 
+def test_cg_direction_and_its_product_in_one_pass_equal_float64(cpu_blocks):
+    """p = z + β p_old (β = rz_new / rz_old from the scalars), Ap and p · Ap; the first step p = z."""
+    from newton_vbd import multilevel as ml
+
+    rng = np.random.default_rng(7)
+    A, dense = _random_bsr(rng, 12, 12, 10, symmetric=True)
+    z, p_old = (rng.standard_normal((12, 6)).astype(np.float32) for _ in range(2))
+    for first in (1, 0):
+        scalars = wp.array(np.array([2.0, 3.0, 0.0]), dtype=wp.float64)  # rz_old, rz_new, pAp
+        p, ap = wp.zeros(12, dtype=ml.vec6), wp.zeros(12, dtype=ml.vec6)
+        inputs = [A._d_offsets, A._d_blocks, A._d_cols, A.values, scalars, 1, first]
+        inputs += [wp.array(z, dtype=ml.vec6), wp.array(p_old, dtype=ml.vec6), 2]
+        wp.launch_tiled(ml._direction_product_kernel(True), dim=[12], block_dim=ml.MV_LANES, inputs=inputs, outputs=[p, ap])
+        expect_p = z.astype(np.float64) if first else z + np.float32(1.5) * p_old
+        np.testing.assert_allclose(p.numpy(), expect_p, rtol=0, atol=1e-6)
+        expect_ap = dense @ p.numpy().reshape(-1).astype(np.float64)
+        scale = np.abs(dense).sum(axis=1).max() * np.abs(expect_p).max()
+        np.testing.assert_allclose(ap.numpy().reshape(-1), expect_ap, rtol=0, atol=F32_ROUNDING * scale)
+        products = p.numpy().reshape(-1).astype(np.float64) * ap.numpy().reshape(-1)
+        assert abs(scalars.numpy()[2] - products.sum()) <= F32_ROUNDING * np.abs(products).sum()
+
+
 def test_post_smoothing_pass_equals_its_three_steps_in_float64(cpu_blocks):
     """z = z₂ + ω D⁻¹ (b − A z₂), z₂ = zt + P z_c with P one block a row, and the fused b · z."""
     from newton_vbd import multilevel as ml
