@@ -970,7 +970,9 @@ def _mv_kernel(block_type, x_type, y_type, transpose: bool, lanes: bool = False)
                 if smooth != 0:
                     z_out[r] = smooth_omega * (smooth_inv_diag[r] * y)
 
-    name = f"vbd_multilevel_mv_{block_type._shape_[0]}{block_type._shape_[1]}_{int(transpose)}{'_lanes' if lanes else ''}"
+    name = (
+        f"vbd_multilevel_mv_{block_type._shape_[0]}{block_type._shape_[1]}_{int(transpose)}{'_lanes' if lanes else ''}"
+    )
     return wp.kernel(mv, name=name, module="unique", module_options=MODULE_OPTIONS)
 
 
@@ -1577,9 +1579,7 @@ class Multilevel:
             self._vcycle(0, b, cg["x"])
             wp.launch(dot6, dim=m, inputs=[b, cg["x"], _RE, s], device=dev)
             return cg["x"]
-        wp.launch(
-            cg_start, dim=m, inputs=[lv.inv_diag, b, JACOBI_OMEGA], outputs=[cg["x"], cg["r"], lv.zt], device=dev
-        )
+        wp.launch(cg_start, dim=m, inputs=[lv.inv_diag, b, JACOBI_OMEGA], outputs=[cg["x"], cg["r"], lv.zt], device=dev)
         if LEVEL1_CG_ITERATIONS == 0:
             self._vcycle(0, cg["r"], cg["x"], presmoothed=True)
             wp.launch(dot6, dim=m, inputs=[b, cg["x"], _RE, s], device=dev)

@@ -274,7 +274,9 @@ def test_cg_direction_and_its_product_in_one_pass_equal_float64(cpu_blocks):
         p, ap = wp.zeros(12, dtype=ml.vec6), wp.zeros(12, dtype=ml.vec6)
         inputs = [A._d_offsets, A._d_blocks, A._d_cols, A.values, scalars, 1, first]
         inputs += [wp.array(z, dtype=ml.vec6), wp.array(p_old, dtype=ml.vec6), 2]
-        wp.launch_tiled(ml._direction_product_kernel(True), dim=[12], block_dim=ml.MV_LANES, inputs=inputs, outputs=[p, ap])
+        wp.launch_tiled(
+            ml._direction_product_kernel(True), dim=[12], block_dim=ml.MV_LANES, inputs=inputs, outputs=[p, ap]
+        )
         expect_p = z.astype(np.float64) if first else z + np.float32(1.5) * p_old
         np.testing.assert_allclose(p.numpy(), expect_p, rtol=0, atol=1e-6)
         expect_ap = dense @ p.numpy().reshape(-1).astype(np.float64)
