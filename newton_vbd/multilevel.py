@@ -50,7 +50,6 @@ the fine sweeps only (their terms are in G, so the line search still sees them).
 """
 
 import functools
-import typing
 
 import numpy as np
 import scipy.sparse as sp
@@ -881,42 +880,6 @@ PRODUCT_LANES_MIN_PAIRS = 8
 block (the beam's A₁ = Pᵀ(HP): 16 pairs a block, at most 103; HP: 4.6)."""
 
 
-@wp.func
-def _row_share(
-    offsets: wp.array[wp.int32],
-    blocks: wp.array[wp.int32],
-    other: wp.array[wp.int32],
-    values: wp.array[typing.Any],
-    x: wp.array[typing.Any],
-    r: int,
-    lane: int,
-    lanes: int,
-    acc: typing.Any,
-):
-    """acc + Σ B_k x_c(k) over every lanes-th block of row r from its lane-th (lanes 1: the row)."""
-    for k in range(offsets[r] + lane, offsets[r + 1], lanes):
-        acc += values[blocks[k]] * x[other[k]]
-    return acc
-
-
-@wp.func
-def _row_share_t(
-    offsets: wp.array[wp.int32],
-    blocks: wp.array[wp.int32],
-    other: wp.array[wp.int32],
-    values: wp.array[typing.Any],
-    x: wp.array[typing.Any],
-    r: int,
-    lane: int,
-    lanes: int,
-    acc: typing.Any,
-):
-    """As :func:`_row_share` with the blocks transposed (a column r of B, listed)."""
-    for k in range(offsets[r] + lane, offsets[r + 1], lanes):
-        acc += wp.transpose(values[blocks[k]]) * x[other[k]]
-    return acc
-
-
 @functools.cache
 def _mv_kernel(block_type, x_type, y_type, transpose: bool, lanes: bool = False):
     """y_r = α Σ_k B_kᵀ? x_c(k) + β y_in_r over row r's blocks (for a transpose: over column r's,
@@ -927,7 +890,6 @@ def _mv_kernel(block_type, x_type, y_type, transpose: bool, lanes: bool = False)
     ``wp.launch_tiled(dim=[rows], block_dim=MV_LANES)``; lane l sums every lanes-th block of the
     row from the l-th and a tile sum adds the shares. For one lane both sum in the same order, so
     on the CPU (``block_dim`` 1) they are bitwise equal (``tests/test_multilevel.py``)."""
-    share = _row_share_t if transpose else _row_share
     square = x_type == y_type
     six = y_type == vec6
 
@@ -955,7 +917,12 @@ def _mv_kernel(block_type, x_type, y_type, transpose: bool, lanes: bool = False)
             r = wp.tid()
             lane = int(0)
             count = int(1)
-        acc = share(offsets, blocks, other, values, x, r, lane, count, y_type(0.0))
+        acc = y_type(0.0)
+        for k in range(offsets[r] + lane, offsets[r + 1], count):
+            if wp.static(transpose):
+                acc += wp.transpose(values[blocks[k]]) * x[other[k]]
+            else:
+                acc += values[blocks[k]] * x[other[k]]
         if wp.static(lanes):
             acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
         if lane == 0:
