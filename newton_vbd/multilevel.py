@@ -20,8 +20,9 @@ aggregate and fades out over the ring around it (a DOF spans an aggregate and it
 thousands of vertices). Coarser levels aggregate the aggregates, again with six rigid modes each,
 P̃ₗ mapping a parent's (T, Θ) to a child's (T + Θ × (c_child − c_parent), Θ); every operator is
 the Galerkin product of the level below, Aₗ₊₁ = Pₗᵀ Aₗ Pₗ (``warp.sparse``), down to a coarsest
-problem of at most :data:`COARSEST_DOFS` per world, factorized densely (Cholesky, float64, one
-thread per world). Level 1's problem is solved by :data:`LEVEL1_CG_ITERATIONS` steps of CG
+problem of at most :data:`COARSEST_DOFS` per world, inverted densely at each rebuild (float64
+Gauss–Jordan, one block of lanes per world: :func:`invert_worlds`), so each coarsest solve is a
+dense product (:func:`coarsest_solve`). Level 1's problem is solved by :data:`LEVEL1_CG_ITERATIONS` steps of CG
 preconditioned by a V-cycle over the coarser levels (one damped block-Jacobi sweep down and up).
 
 **Measured design choices** (``benchmarks/RESULTS.md``, "Issue 30: multilevel"): rigid modes
@@ -36,7 +37,13 @@ computed as a sum of per-element energy changes in float64; a correction that ne
 is dropped. Vertices in contact this step and vertices fixed at run time are held out (their
 rows of P are 0), so the contact terms never change under a correction. All of it is launches on
 fixed buffers: ``step()`` stays one capturable graph; the hierarchy is rebuilt on the device every
-:data:`REBUILD_INTERVAL` iterations (the Hessian, P, every Galerkin product and the Cholesky).
+:data:`REBUILD_INTERVAL` iterations (the Hessian, P, every Galerkin product and the coarsest inverse).
+
+**On a GPU** every kernel runs on many threads: a mat-vec with long rows on :data:`MV_LANES` lanes a
+row, the coarsest inversion and solve on :data:`COARSEST_LANES` lanes a world, the line search's
+sums by chunks with one atomic add per block; the V-cycle's smoothing steps ride on the kernels
+before them (``cg_start``, ``cg_step``, the Pᵀ product, ``post_smooth``), so an iteration is about
+50 launches (``benchmarks/RESULTS.md``, "Issue 30: multilevel", for the count and the profile).
 
 The coarse operator holds the tets' and springs' Hessians; triangles and bending are smoothed by
 the fine sweeps only (their terms are in G, so the line search still sees them).
@@ -53,7 +60,7 @@ from . import coloring
 from .coarse import _graph, _held, aggregate  # _held: fixed now or in contact, as for coarse moves
 from .energies import KINDS
 from .energies.spring import spring_force_hessian
-from .particle_solve import make_vertex_force_hessian, scene_kinds
+from .particle_solve import make_lane_force_hessian, scene_kinds
 from .types import MODULE_OPTIONS, ElementFlags, Elements, SpringData, TetData
 
 mat36 = wp.types.matrix(shape=(3, 6), dtype=float)
@@ -67,13 +74,19 @@ SMOOTHING_OMEGA = 0.5
 4/(3 ρ(D⁻¹H)) (ρ from a Lanczos estimate, 0.44 there): a fixed weight needs no eigenvalue estimate."""
 
 REBUILD_INTERVAL = 4
-"""Iterations between rebuilds of the hierarchy (Hessian, P, Galerkin products, Cholesky) inside a
+"""Iterations between rebuilds of the hierarchy (Hessian, P, Galerkin products, coarsest inverse) inside a
 step. Measured on the 1,225-vertex bar: every 1 or every 4 iterations 10 / 14 cycles to 1e-3 / 1e-4,
 once per step 10 / 18."""
 
-COARSEST_DOFS = 300
-"""Coarsening stops once every world's level has at most this many DOFs (50 aggregates): its dense
-Cholesky is (300³/3 ≈ 9·10⁶ flops) per rebuild, well under a fine sweep of the meshes that need it."""
+COARSEST_DOFS = 108
+"""Coarsening stops once every world's level has at most this many DOFs (18 aggregates): its dense
+Gauss–Jordan inverse is ≤ 108³ ≈ 1.3·10⁶ updates per rebuild. Measured on issue 30's bars (CPU):
+with 300 (the first choice) the 208- and 8,281-vertex bars ended on 114 and 210 DOFs, whose
+inverse cost 4 and 26 ms a rebuild (at 208 vertices more than the rest of the step: slower than
+fine sweeps with Chebyshev); with 96 the 60,625-vertex bar's last level (17 aggregates, 102 DOFs)
+got a fourth level below it and needed 12 / 16 iterations to 1e-3 / 1e-4 instead of 10 / 14. With
+108: 10 / 14 (208 v), 8 / 13 (1,225 v), 9 / 13 (8,281 v; 8 / 12 with its 210-DOF coarsest),
+10 / 14 (60,625 v)."""
 
 LEVEL1_CG_ITERATIONS = 2
 """CG steps on level 1 after the first preconditioned residual, each preconditioned by one V-cycle
@@ -90,9 +103,13 @@ REGULARIZATION = 1.0e-6
 """Relative shift of a coarse diagonal block or the coarsest matrix before it is inverted: a
 collinear aggregate's rotation about its own line moves nothing (a 0 eigenvalue)."""
 
-# Device scalars of a cycle (float64 slots).
-_RZ, _RZ_OLD, _PAP, _RE, _EAE, _ALPHA = range(6)
-_SCALARS = 8
+# Device scalars of a correction (float64 sums, cleared once at its start): the model's (Pᵀf)·e and
+# eᵀA₁e, the line search's trial changes of G, and CG step k's pᵀAp and rᵀz (a slot per step).
+_RE, _EAE = 0, 1
+_TRIAL = 2
+_PAP = _TRIAL + LINE_SEARCH_TRIALS
+_RZ = _PAP + LEVEL1_CG_ITERATIONS + 1
+_SCALARS = _RZ + LEVEL1_CG_ITERATIONS + 1
 
 
 # ---------------------------------------------------------------------------------------
@@ -136,34 +153,55 @@ def _corner_m(Dm_inv: wp.mat33, a: int) -> wp.vec3:
     return wp.vec3(Dm_inv[a - 1, 0], Dm_inv[a - 1, 1], Dm_inv[a - 1, 2])
 
 
+vec9 = wp.types.vector(9, float)
+mat99 = wp.types.matrix(shape=(9, 9), dtype=float)
+
+
 @wp.func
-def _add_mode(H: wp.array[wp.mat33], slots: wp.array2d[wp.int32], e: int, Q: wp.mat33, weight: float, Dm_inv: wp.mat33):
-    """H_ab += weight (Q m_a)(Q m_b)ᵀ over the element's corner pairs with a slot."""
+def _add_mode(C: mat99, Q: wp.mat33, weight: float) -> mat99:
+    """C + weight vec(Q) vec(Q)ᵀ (vec(Q)[3i + k] = Q[i, k]); a mode of weight ≤ 0 is clamped away."""
     if weight <= 0.0:
-        return
-    w0 = Q * _corner_m(Dm_inv, 0)
-    w1 = Q * _corner_m(Dm_inv, 1)
-    w2 = Q * _corner_m(Dm_inv, 2)
-    w3 = Q * _corner_m(Dm_inv, 3)
-    for a in range(4):
-        wa = w0
-        if a == 1:
-            wa = w1
-        elif a == 2:
-            wa = w2
-        elif a == 3:
-            wa = w3
-        for b in range(4):
+        return C
+    q = vec9(Q[0, 0], Q[0, 1], Q[0, 2], Q[1, 0], Q[1, 1], Q[1, 2], Q[2, 0], Q[2, 1], Q[2, 2])
+    return C + weight * wp.outer(q, q)
+
+
+@wp.func
+def _scatter_tet(H: wp.array[wp.mat33], slots: wp.array2d[wp.int32], e: int, C: mat99, Dm_inv: wp.mat33):
+    """H_ab += ∂F/∂x_aᵀ C ∂F/∂x_b, i.e. [Σ_kl C[3i+k, 3j+l] m_a[k] m_b[l]]_ij, over the corner pairs
+    with a slot: one atomic add per block (the modes summed in registers first)."""
+    for b in range(4):
+        mb = _corner_m(Dm_inv, b)
+        # T[r, j] = Σ_l C[r, 3j + l] m_b[l]: the 9×3 of column corner b
+        t0 = wp.vec3(0.0)
+        t1 = wp.vec3(0.0)
+        t2 = wp.vec3(0.0)
+        t3 = wp.vec3(0.0)
+        t4 = wp.vec3(0.0)
+        t5 = wp.vec3(0.0)
+        t6 = wp.vec3(0.0)
+        t7 = wp.vec3(0.0)
+        t8 = wp.vec3(0.0)
+        for j in range(3):
+            t0[j] = C[0, 3 * j] * mb[0] + C[0, 3 * j + 1] * mb[1] + C[0, 3 * j + 2] * mb[2]
+            t1[j] = C[1, 3 * j] * mb[0] + C[1, 3 * j + 1] * mb[1] + C[1, 3 * j + 2] * mb[2]
+            t2[j] = C[2, 3 * j] * mb[0] + C[2, 3 * j + 1] * mb[1] + C[2, 3 * j + 2] * mb[2]
+            t3[j] = C[3, 3 * j] * mb[0] + C[3, 3 * j + 1] * mb[1] + C[3, 3 * j + 2] * mb[2]
+            t4[j] = C[4, 3 * j] * mb[0] + C[4, 3 * j + 1] * mb[1] + C[4, 3 * j + 2] * mb[2]
+            t5[j] = C[5, 3 * j] * mb[0] + C[5, 3 * j + 1] * mb[1] + C[5, 3 * j + 2] * mb[2]
+            t6[j] = C[6, 3 * j] * mb[0] + C[6, 3 * j + 1] * mb[1] + C[6, 3 * j + 2] * mb[2]
+            t7[j] = C[7, 3 * j] * mb[0] + C[7, 3 * j + 1] * mb[1] + C[7, 3 * j + 2] * mb[2]
+            t8[j] = C[8, 3 * j] * mb[0] + C[8, 3 * j + 1] * mb[1] + C[8, 3 * j + 2] * mb[2]
+        for a in range(4):
             k = slots[e, 4 * a + b]
             if k >= 0:
-                wb = w0
-                if b == 1:
-                    wb = w1
-                elif b == 2:
-                    wb = w2
-                elif b == 3:
-                    wb = w3
-                wp.atomic_add(H, k, weight * wp.outer(wa, wb))
+                ma = _corner_m(Dm_inv, a)
+                block = wp.matrix_from_rows(
+                    ma[0] * t0 + ma[1] * t1 + ma[2] * t2,
+                    ma[0] * t3 + ma[1] * t4 + ma[2] * t5,
+                    ma[0] * t6 + ma[1] * t7 + ma[2] * t8,
+                )
+                wp.atomic_add(H, k, block)
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
@@ -202,6 +240,7 @@ def assemble_tets(
     else:
         lam = 0.0
     U, sigma, V = wp.svd3(F)
+    C = mat99(0.0)  # the projected ∂²Ψ/∂F², mode by mode
     r = 0.70710678
     for pair in range(3):
         i = pair
@@ -215,7 +254,7 @@ def assemble_tets(
                 B[j, i] = -r
             Q = U * B * wp.transpose(V)
             ev = wp.ddot(Q, _stress_derivative(F, cof, mu, lam, s, Q))
-            _add_mode(h_out, slots, e, Q, volume * ev, Dm_inv)
+            C = _add_mode(C, Q, volume * ev)
     D0 = U * wp.diag(wp.vec3(1.0, 0.0, 0.0)) * wp.transpose(V)
     D1 = U * wp.diag(wp.vec3(0.0, 1.0, 0.0)) * wp.transpose(V)
     D2 = U * wp.diag(wp.vec3(0.0, 0.0, 1.0)) * wp.transpose(V)
@@ -237,7 +276,7 @@ def assemble_tets(
     evecs, evals = wp.eig3(S)
     for k in range(3):
         Q = evecs[0, k] * D0 + evecs[1, k] * D1 + evecs[2, k] * D2
-        _add_mode(h_out, slots, e, Q, volume * evals[k], Dm_inv)
+        C = _add_mode(C, Q, volume * evals[k])
     kd = tets.materials[e, 2]
     if kd > 0.0:
         # Gauss–Newton part of the strain-rate damping 2 k_d V/h ‖G − Gᵗ‖²: 4 k_d V/h ‖sym(Fᵀ δF)‖², whose
@@ -251,7 +290,8 @@ def assemble_tets(
                 w = c
                 if p != q:
                     w = 2.0 * c
-                _add_mode(h_out, slots, e, F * B, w, Dm_inv)
+                C = _add_mode(C, F * B, w)
+    _scatter_tet(h_out, slots, e, C, Dm_inv)
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
@@ -455,60 +495,97 @@ def scatter_dense(
             dense_out[base + (6 * node_local[r] + p) * n + 6 * node_local[c] + q] = wp.float64(A[p, q])
 
 
+COARSEST_LANES = 128
+"""Threads per world of the coarsest inversion and solve on a GPU (:func:`invert_worlds`,
+:func:`coarsest_solve`): a world's dense block has at most :data:`COARSEST_DOFS` rows."""
+
+vec6d = wp.types.vector(6, wp.float64)
+
+
+@wp.func
+def _barrier():
+    """Every lane of the block waits here, and sees the others' writes before it (a tile sum syncs
+    the block; on the CPU without blocks a block is one lane)."""
+    wp.tile_sum(wp.tile(int(0)))
+
+
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def cholesky_worlds(world_offset: wp.array[wp.int32], world_size: wp.array[wp.int32], dense: wp.array[wp.float64]):
-    """In place: each world's block L Lᵀ (lower triangle), after a relative REGULARIZATION shift."""
-    w = wp.tid()
+def invert_worlds(world_offset: wp.array[wp.int32], world_size: wp.array[wp.int32], dense: wp.array[wp.float64]):
+    """In place: each world's block A → (A + shift I)⁻¹, shift the relative REGULARIZATION.
+
+    Gauss–Jordan without pivoting (A is SPD: every pivot is a Schur complement's diagonal, > 0),
+    launched with ``wp.launch_tiled(dim=[worlds], block_dim=COARSEST_LANES)``: lane l owns the rows
+    l, l + lanes, …; per pivot k the rows i ≠ k take a_ij −= a_ik a_kj / a_kk and a_ik = −a_ik / a_kk,
+    then (after a barrier) row k is divided by a_kk and a_kk = 1 / a_kk. The solves then are a dense
+    product (:func:`coarsest_solve`) instead of two serial triangular solves."""
+    w, lane = wp.tid()
+    lanes = wp.block_dim()
     n = world_size[w]
     base = world_offset[w]
     trace = wp.float64(0.0)
     for i in range(n):
         trace += dense[base + i * n + i]
     shift = wp.float64(REGULARIZATION) * trace / wp.float64(wp.max(n, 1)) + wp.float64(1.0e-30)
-    for j in range(n):
-        d = dense[base + j * n + j] + shift
-        for k in range(j):
-            d -= dense[base + j * n + k] * dense[base + j * n + k]
-        d = wp.sqrt(wp.max(d, shift))
-        dense[base + j * n + j] = d
-        for i in range(j + 1, n):
-            v = dense[base + i * n + j]
-            for k in range(j):
-                v -= dense[base + i * n + k] * dense[base + j * n + k]
-            dense[base + i * n + j] = v / d
+    _barrier()  # every lane has read the diagonal before any shifts it
+    for i in range(lane, n, lanes):
+        dense[base + i * n + i] = dense[base + i * n + i] + shift
+    _barrier()
+    for k in range(n):
+        p = dense[base + k * n + k]
+        p = wp.where(p > shift, p, shift)  # a pivot lost to rounding (A only semidefinite)
+        for i in range(lane, n, lanes):
+            if i != k:
+                q = dense[base + i * n + k] / p
+                row = base + i * n
+                pivot_row = base + k * n
+                for j in range(n):  # j = k too (a branch-free loop): a_ik is overwritten next
+                    dense[row + j] = dense[row + j] - q * dense[pivot_row + j]
+                dense[row + k] = -q
+        _barrier()
+        if lane == k % lanes:
+            inv_p = wp.float64(1.0) / p
+            for j in range(n):
+                dense[base + k * n + j] = dense[base + k * n + j] * inv_p
+            dense[base + k * n + k] = inv_p
+        _barrier()
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def cholesky_solve_worlds(
+def coarsest_solve(
     world_offset: wp.array[wp.int32],
     world_size: wp.array[wp.int32],
     world_node_start: wp.array[wp.int32],  # CSR offsets into world_nodes
     world_nodes: wp.array[wp.int32],  # the coarsest nodes, world by world, in their dense order
-    dense: wp.array[wp.float64],
+    node_world: wp.array[wp.int32],
+    node_local: wp.array[wp.int32],
+    inverse: wp.array[wp.float64],
     b: wp.array[vec6],
-    scratch: wp.array[wp.float64],
     z_out: wp.array[vec6],
 ):
-    """z = (L Lᵀ)⁻¹ b per world."""
-    w = wp.tid()
+    """z = A⁻¹ b per world, the inverse from :func:`invert_worlds` (float64 sums): one block of
+    lanes per coarsest node (``wp.launch_tiled(dim=[nodes], block_dim=COARSEST_LANES)``), lane l
+    summing the world's nodes l, l + lanes, … and a tile sum adding the shares. Row i of the node
+    is read as column i of the inverse (symmetric; consecutive in memory)."""
+    node, lane = wp.tid()
+    lanes = wp.block_dim()
+    w = node_world[node]
     n = world_size[w]
     base = world_offset[w]
-    s0 = 6 * world_node_start[w]
-    for i in range(n):
-        v = wp.float64(b[world_nodes[world_node_start[w] + i // 6]][i % 6])
-        for k in range(i):
-            v -= dense[base + i * n + k] * scratch[s0 + k]
-        scratch[s0 + i] = v / dense[base + i * n + i]
-    for ii in range(n):
-        i = n - 1 - ii
-        v = scratch[s0 + i]
-        for k in range(i + 1, n):
-            v -= dense[base + k * n + i] * scratch[s0 + k]
-        scratch[s0 + i] = v / dense[base + i * n + i]
-    for i in range(n):
-        node = world_nodes[world_node_start[w] + i // 6]
-        z = z_out[node]
-        z[i % 6] = float(scratch[s0 + i])
+    start = world_node_start[w]
+    col = 6 * node_local[node]
+    acc = vec6d(wp.float64(0.0))
+    for jn in range(lane, world_node_start[w + 1] - start, lanes):
+        bj = b[world_nodes[start + jn]]
+        for q in range(6):
+            row = base + (6 * jn + q) * n + col
+            bq = wp.float64(bj[q])
+            for c in range(6):
+                acc[c] = acc[c] + inverse[row + c] * bq
+    acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
+    if lane == 0:
+        z = vec6(0.0)
+        for c in range(6):
+            z[c] = float(acc[c])
         z_out[node] = z
 
 
@@ -524,57 +601,68 @@ def jacobi(inv_diag: wp.array[mat66], b: wp.array[vec6], omega: float, z_out: wp
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def jacobi_update(inv_diag: wp.array[mat66], r: wp.array[vec6], omega: float, z_out: wp.array[vec6]):
-    """z += ω D⁻¹ r."""
-    i = wp.tid()
-    z_out[i] = z_out[i] + omega * (inv_diag[i] * r[i])
-
-
-@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
 def dot6(a: wp.array[vec6], b: wp.array[vec6], slot: int, scalars: wp.array[wp.float64]):
     i = wp.tid()
     wp.atomic_add(scalars, slot, wp.float64(wp.dot(a[i], b[i])))
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def cg_step(
-    scalars: wp.array[wp.float64],
-    p: wp.array[vec6],
-    ap: wp.array[vec6],
+def cg_start(
+    inv_diag: wp.array[mat66],
+    b: wp.array[vec6],
+    omega: float,
     x_out: wp.array[vec6],
     r_out: wp.array[vec6],
+    z_out: wp.array[vec6],
 ):
-    """α = rᵀz / pᵀAp: x += α p, r −= α Ap."""
+    """x = 0, r = b, and the V-cycle's first smoothing z = ω D⁻¹ r."""
+    i = wp.tid()
+    x_out[i] = vec6(0.0)
+    r_out[i] = b[i]
+    z_out[i] = omega * (inv_diag[i] * b[i])
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def cg_step(
+    scalars: wp.array[wp.float64],
+    rz_slot: int,
+    pap_slot: int,
+    p: wp.array[vec6],
+    ap: wp.array[vec6],
+    inv_diag: wp.array[mat66],
+    omega: float,
+    smooth: int,
+    b: wp.array[vec6],
+    re_slot: int,
+    x_out: wp.array[vec6],
+    r_out: wp.array[vec6],
+    z_out: wp.array[vec6],
+):
+    """α = rᵀz / pᵀAp: x += α p, r −= α Ap; with ``smooth`` the next V-cycle's first smoothing
+    z = ω D⁻¹ r, with re_slot ≥ 0 (the last step) scalars[re_slot] += b · x."""
     i = wp.tid()
     alpha = float(0.0)
-    if scalars[_PAP] > wp.float64(0.0):
-        alpha = float(scalars[_RZ] / scalars[_PAP])
-    x_out[i] = x_out[i] + alpha * p[i]
-    r_out[i] = r_out[i] - alpha * ap[i]
-
-
-@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def cg_direction(scalars: wp.array[wp.float64], z: wp.array[vec6], p_out: wp.array[vec6]):
-    """β = rᵀz (new) / rᵀz (old): p = z + β p."""
-    i = wp.tid()
-    beta = float(0.0)
-    if scalars[_RZ_OLD] > wp.float64(0.0):
-        beta = float(scalars[_RZ] / scalars[_RZ_OLD])
-    p_out[i] = z[i] + beta * p_out[i]
-
-
-@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def shift_scalars(scalars: wp.array[wp.float64]):
-    """Before a new rᵀz: keep the old one, clear the sums of this CG step."""
-    scalars[_RZ_OLD] = scalars[_RZ]
-    scalars[_RZ] = wp.float64(0.0)
-    scalars[_PAP] = wp.float64(0.0)
+    if scalars[pap_slot] > wp.float64(0.0):
+        alpha = float(scalars[rz_slot] / scalars[pap_slot])
+    x = x_out[i] + alpha * p[i]
+    r = r_out[i] - alpha * ap[i]
+    x_out[i] = x
+    r_out[i] = r
+    if smooth != 0:
+        z_out[i] = omega * (inv_diag[i] * r)
+    if re_slot >= 0:
+        wp.atomic_add(scalars, re_slot, wp.float64(wp.dot(b[i], x)))
 
 
 @functools.cache
 def make_force_kernel(flags: ElementFlags):
-    """f = −∇G at the vertices a correction moves (0 elsewhere): elastic force and inertia."""
-    vertex_force_hessian = make_vertex_force_hessian(flags)
+    """f = −∇G at the vertices a correction moves (0 elsewhere): elastic force and inertia.
+
+    Launched with ``wp.launch_tiled(dim=[vertices], block_dim=MV_LANES)``: lane l of vertex i's
+    block sums every lanes-th element of i from the l-th, a tile sum adds the shares (one lane on
+    the CPU: the sum of :func:`~newton_vbd.particle_solve.make_vertex_force_hessian`, bitwise). All
+    vertices at once, one thread each, filled ~5 % of an H100 (42 µs a pass on the 12,825-vertex beam)."""
+    lane_force_hessian = make_lane_force_hessian(flags)
 
     def force(
         mass: wp.array[float],
@@ -588,12 +676,15 @@ def make_force_kernel(flags: ElementFlags):
         dt: float,
         f_out: wp.array[wp.vec3],
     ):
-        i = wp.tid()
-        if _held(i, mass, particle_flags, in_contact):
-            f_out[i] = wp.vec3(0.0)
+        i, lane = wp.tid()
+        if _held(i, mass, particle_flags, in_contact):  # alike for every lane of the block
+            if lane == 0:
+                f_out[i] = wp.vec3(0.0)
             return
-        f_el, h_el = vertex_force_hessian(i, x, x_prev, elements, dt)
-        f_out[i] = f_el - (mass[i] / (dt * dt)) * (d[i] - target_displacement[i])
+        f_el, h_el = lane_force_hessian(i, lane, wp.block_dim(), x, x_prev, elements, dt)
+        f_el = wp.tile_sum(wp.tile(f_el, preserve_type=True))[0]
+        if lane == 0:
+            f_out[i] = f_el - (mass[i] / (dt * dt)) * (d[i] - target_displacement[i])
 
     return wp.kernel(
         force,
@@ -603,76 +694,105 @@ def make_force_kernel(flags: ElementFlags):
     )
 
 
-@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def begin_line_search(scalars: wp.array[wp.float64], trials: wp.array[wp.float64], state: wp.array[wp.int32]):
-    """α₀ = (Pᵀf)·e / eᵀ(PᵀHP)e (the quadratic model's minimizer along d); the trial sums cleared."""
+@wp.func
+def _alpha0(scalars: wp.array[wp.float64]) -> wp.float64:
+    """α₀ = (Pᵀf)·e / eᵀ(PᵀHP)e (the quadratic model's minimizer along d), 0 when the model has none."""
     a = wp.float64(0.0)
     if scalars[_EAE] > wp.float64(0.0) and scalars[_RE] > wp.float64(0.0):
         a = scalars[_RE] / scalars[_EAE]
-    scalars[_ALPHA] = a
-    for k in range(trials.shape[0]):
-        trials[k] = wp.float64(0.0)
-    state[0] = 0  # accepted trial + 1 (0: none yet)
-    if a == wp.float64(0.0):
-        state[0] = -1  # nothing to try
+    return a
 
 
 @wp.func
-def _trial_alpha(scalars: wp.array[wp.float64], trial: int) -> float:
-    return float(scalars[_ALPHA]) * wp.pow(0.5, float(trial))
+def _trial_alpha(a0: wp.float64, trial: int) -> float:
+    return float(a0) * wp.pow(0.5, float(trial))
+
+
+SUM_CHUNK = 256
+"""Items (vertices, elements) per block of the line search's sums: a block adds its items' terms
+(lanes striding over the chunk, then a tile sum) and makes one atomic add per trial, where one per
+item (55k tets into one float64 slot) serialized on the GPU."""
+
+SUM_LANES = 256
+"""Lanes of such a block on a GPU (on the CPU a block is one lane walking its chunk)."""
+
+vec4d = wp.types.vector(LINE_SEARCH_TRIALS, wp.float64)
+
+
+@wp.func
+def _chunk_end(block: int, count: int) -> int:
+    """The end of block's items [block · SUM_CHUNK, end) (its lanes stride over them)."""
+    return wp.min((block + 1) * SUM_CHUNK, count)
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
 def trial_positions(
-    state: wp.array[wp.int32],
     scalars: wp.array[wp.float64],
-    trial: int,
     mass: wp.array[float],
     target_displacement: wp.array[wp.vec3],
     x: wp.array[wp.vec3],
     disp: wp.array[wp.vec3],
     direction: wp.array[wp.vec3],
     dt: float,
-    x_trial_out: wp.array[wp.vec3],
-    trials_out: wp.array[wp.float64],
+    x_trial_out: wp.array2d[wp.vec3],
 ):
-    """x + α d, and the inertia's change Σ m/h² (α rᵢ·dᵢ + ½ α² ‖dᵢ‖²), r = (x − xᵗ) − (y − xᵗ)."""
-    i = wp.tid()
-    if state[0] != 0:
+    """Every trial's x + α d, and the inertia's change Σ m/h² (α rᵢ·dᵢ + ½ α² ‖dᵢ‖²) into its slot,
+    r = (x − xᵗ) − (y − xᵗ). ``wp.launch_tiled(dim=[⌈n / SUM_CHUNK⌉], block_dim=SUM_LANES)``."""
+    block, lane = wp.tid()
+    a0 = _alpha0(scalars)
+    if a0 == wp.float64(0.0):
         return
-    alpha = _trial_alpha(scalars, trial)
-    step = alpha * direction[i]
-    x_trial_out[i] = x[i] + step
-    if mass[i] > 0.0:
+    acc = vec4d(wp.float64(0.0))
+    for i in range(block * SUM_CHUNK + lane, _chunk_end(block, x.shape[0]), wp.block_dim()):
         r = disp[i] - target_displacement[i]
         s = mass[i] / (dt * dt)
-        wp.atomic_add(trials_out, trial, wp.float64(s * (wp.dot(r, step) + 0.5 * wp.dot(step, step))))
+        for trial in range(LINE_SEARCH_TRIALS):
+            step = _trial_alpha(a0, trial) * direction[i]
+            x_trial_out[trial, i] = x[i] + step
+            if mass[i] > 0.0:
+                acc[trial] = acc[trial] + wp.float64(s * (wp.dot(r, step) + 0.5 * wp.dot(step, step)))
+    acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
+    if lane == 0:
+        for trial in range(LINE_SEARCH_TRIALS):
+            wp.atomic_add(scalars, _TRIAL + trial, acc[trial])
 
 
 @functools.cache
 def make_trial_energy_kernel(kind_index: int):
-    """Σ_e E_e(x + α d) − E_e(x) of one element kind into the trial's sum (skipped once a trial was accepted)."""
+    """Σ_e E_e(x + α d) − E_e(x) of one element kind into the slots of trials first … first + count − 1,
+    skipped when an earlier trial decreased G already (launched for trial 0, then for the rest);
+    chunked as :func:`trial_positions`."""
     kind = KINDS[kind_index]
     energy, view = kind.energy, kind.view
 
     def trial_energy(
-        state: wp.array[wp.int32],
-        trial: int,
+        scalars: wp.array[wp.float64],
+        first: int,
+        count: int,
+        count_elements: int,
         elements: Elements,
         x: wp.array[wp.vec3],
-        x_trial: wp.array[wp.vec3],
+        x_trial: wp.array2d[wp.vec3],
         x_prev: wp.array[wp.vec3],
         dt: float,
-        trials_out: wp.array[wp.float64],
     ):
-        e = wp.tid()
-        if state[0] != 0:
+        block, lane = wp.tid()
+        if _alpha0(scalars) == wp.float64(0.0):
             return
+        for trial in range(first):
+            if scalars[_TRIAL + trial] < wp.float64(0.0):
+                return
         data, adj = view(elements)
         p = wp.vec3(0.0)
-        change = energy(e, -1, p, x_trial, x_prev, data, dt) - energy(e, -1, p, x, x_prev, data, dt)
-        if change != 0.0:
-            wp.atomic_add(trials_out, trial, wp.float64(change))
+        acc = vec4d(wp.float64(0.0))
+        for e in range(block * SUM_CHUNK + lane, _chunk_end(block, count_elements), wp.block_dim()):
+            before = energy(e, -1, p, x, x_prev, data, dt)
+            for trial in range(first, first + count):
+                acc[trial] = acc[trial] + wp.float64(energy(e, -1, p, x_trial[trial], x_prev, data, dt) - before)
+        acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
+        if lane == 0:
+            for trial in range(first, first + count):
+                wp.atomic_add(scalars, _TRIAL + trial, acc[trial])
 
     return wp.kernel(
         trial_energy, name=f"vbd_multilevel_trial_energy_{kind.key}", module="unique", module_options=MODULE_OPTIONS
@@ -680,26 +800,25 @@ def make_trial_energy_kernel(kind_index: int):
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
-def judge_trial(trial: int, trials: wp.array[wp.float64], state: wp.array[wp.int32]):
-    if state[0] == 0 and trials[trial] < wp.float64(0.0):
-        state[0] = trial + 1
-
-
-@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
 def apply_correction(
-    state: wp.array[wp.int32],
     scalars: wp.array[wp.float64],
     direction: wp.array[wp.vec3],
     x_prev: wp.array[wp.vec3],
     x_out: wp.array[wp.vec3],
     d_out: wp.array[wp.vec3],
 ):
-    """The accepted trial's move: d += α direction, x = xᵗ + d."""
+    """The first trial that decreased G (each thread judges the sums alike): d += α direction, x = xᵗ + d."""
     i = wp.tid()
-    if state[0] <= 0:
+    a0 = _alpha0(scalars)
+    if a0 == wp.float64(0.0):
         return
-    alpha = _trial_alpha(scalars, state[0] - 1)
-    d = d_out[i] + alpha * direction[i]
+    accepted = int(-1)
+    for trial in range(LINE_SEARCH_TRIALS):
+        if accepted < 0 and scalars[_TRIAL + trial] < wp.float64(0.0):
+            accepted = trial
+    if accepted < 0:
+        return
+    d = d_out[i] + _trial_alpha(a0, accepted) * direction[i]
     d_out[i] = d
     x_out[i] = x_prev[i] + d
 
@@ -710,8 +829,10 @@ def apply_correction(
 
 
 @functools.cache
-def _product_kernel(x_type, y_type, z_type, transpose_x: bool):
-    """Z[k] = Σ X[a]ᵀ? Y[b] over block k's pairs (a, b): one thread per block of Z."""
+def _product_kernel(x_type, y_type, z_type, transpose_x: bool, lanes: bool = False):
+    """Z[k] = Σ X[a]ᵀ? Y[b] over block k's pairs (a, b): one thread per block of Z, or (``lanes``,
+    blocks of many pairs) ``wp.launch_tiled(dim=[blocks], block_dim=MV_LANES)`` with lane l summing
+    every lanes-th pair from the l-th and a tile sum (one lane: the same order, bitwise)."""
 
     def product(
         pair_offsets: wp.array[wp.int32],
@@ -721,22 +842,56 @@ def _product_kernel(x_type, y_type, z_type, transpose_x: bool):
         y: wp.array[y_type],
         z_out: wp.array[z_type],
     ):
-        k = wp.tid()
+        if wp.static(lanes):
+            k, lane = wp.tid()
+            count = wp.block_dim()
+        else:
+            k = wp.tid()
+            lane = int(0)
+            count = int(1)
         acc = z_type(0.0)
-        for p in range(pair_offsets[k], pair_offsets[k + 1]):
+        for p in range(pair_offsets[k] + lane, pair_offsets[k + 1], count):
             if wp.static(transpose_x):
                 acc += wp.transpose(x[pair_x[p]]) * y[pair_y[p]]
             else:
                 acc += x[pair_x[p]] * y[pair_y[p]]
-        z_out[k] = acc
+        if wp.static(lanes):
+            acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
+        if lane == 0:
+            z_out[k] = acc
 
     name = f"vbd_multilevel_product_{x_type._shape_[0]}{x_type._shape_[1]}_{y_type._shape_[1]}_{int(transpose_x)}"
+    name += "_lanes" if lanes else ""
     return wp.kernel(product, name=name, module="unique", module_options=MODULE_OPTIONS)
 
 
+MV_LANES = 32
+"""Threads per row of a block mat-vec whose rows are long (:func:`_mv_kernel` with ``lanes=True``):
+a level-1 row of the 12,825-vertex beam holds 44 blocks (at most 70), a column of P 56 (at most
+103), while the level has only 903 rows: one thread per row walking them serially left the GPU
+latency bound (62 µs a product on an H100, where the block reads take ~2 µs in parallel)."""
+
+MV_LANES_MIN_BLOCKS = 8
+"""Mean blocks per row from which a mat-vec runs on :data:`MV_LANES` lanes per row (shorter rows,
+such as P's ~4 per fine vertex, keep one thread per row)."""
+
+PRODUCT_LANES_MIN_PAIRS = 8
+"""Mean block pairs per block of a Galerkin product from which it runs on :data:`MV_LANES` lanes a
+block (the beam's A₁ = Pᵀ(HP): 16 pairs a block, at most 103; HP: 4.6)."""
+
+
 @functools.cache
-def _mv_kernel(block_type, x_type, y_type, transpose: bool):
-    """y_r = α Σ_k B_kᵀ? x_c(k) + β y_r over row r's blocks (for a transpose: over column r's, listed)."""
+def _mv_kernel(block_type, x_type, y_type, transpose: bool, lanes: bool = False):
+    """y_r = α Σ_k B_kᵀ? x_c(k) + β y_in_r over row r's blocks (for a transpose: over column r's,
+    listed); with ``dot_slot`` ≥ 0 also scalars[dot_slot] += x_r · y_r (a square B: the pᵀAp of CG);
+    with ``smooth`` ≠ 0 also z_r = ω D_r⁻¹ y_r (the next level's first Jacobi smoothing of y = Pᵀ r).
+
+    ``lanes=False``: one thread per row (``wp.launch``). ``lanes=True``: launched with
+    ``wp.launch_tiled(dim=[rows], block_dim=MV_LANES)``; lane l sums every lanes-th block of the
+    row from the l-th and a tile sum adds the shares. For one lane both sum in the same order, so
+    on the CPU (``block_dim`` 1) they are bitwise equal (``tests/test_multilevel.py``)."""
+    square = x_type == y_type
+    six = y_type == vec6
 
     def mv(
         offsets: wp.array[wp.int32],
@@ -746,22 +901,151 @@ def _mv_kernel(block_type, x_type, y_type, transpose: bool):
         x: wp.array[x_type],
         alpha: float,
         beta: float,
+        y_in: wp.array[y_type],
+        dot_slot: int,
+        scalars: wp.array[wp.float64],
+        smooth: int,
+        smooth_inv_diag: wp.array[mat66],
+        smooth_omega: float,
         y_out: wp.array[y_type],
+        z_out: wp.array[y_type],
     ):
-        r = wp.tid()
+        if wp.static(lanes):
+            r, lane = wp.tid()
+            count = wp.block_dim()
+        else:
+            r = wp.tid()
+            lane = int(0)
+            count = int(1)
         acc = y_type(0.0)
-        for k in range(offsets[r], offsets[r + 1]):
+        for k in range(offsets[r] + lane, offsets[r + 1], count):
             if wp.static(transpose):
                 acc += wp.transpose(values[blocks[k]]) * x[other[k]]
             else:
                 acc += values[blocks[k]] * x[other[k]]
-        if beta == 0.0:
-            y_out[r] = alpha * acc
-        else:
-            y_out[r] = alpha * acc + beta * y_out[r]
+        if wp.static(lanes):
+            acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
+        if lane == 0:
+            y = alpha * acc
+            if beta != 0.0:
+                y = alpha * acc + beta * y_in[r]
+            y_out[r] = y
+            if wp.static(square):
+                if dot_slot >= 0:
+                    wp.atomic_add(scalars, dot_slot, wp.float64(wp.dot(x[r], y)))
+            if wp.static(six):
+                if smooth != 0:
+                    z_out[r] = smooth_omega * (smooth_inv_diag[r] * y)
 
-    name = f"vbd_multilevel_mv_{block_type._shape_[0]}{block_type._shape_[1]}_{int(transpose)}"
+    name = (
+        f"vbd_multilevel_mv_{block_type._shape_[0]}{block_type._shape_[1]}_{int(transpose)}{'_lanes' if lanes else ''}"
+    )
     return wp.kernel(mv, name=name, module="unique", module_options=MODULE_OPTIONS)
+
+
+@wp.func
+def _prolonged(p_values: wp.array[mat66], parent: wp.array[wp.int32], zt: wp.array[vec6], zc: wp.array[vec6], k: int):
+    """z_k + P_k z_c(parent k): a node's iterate after the coarse correction (P̃ₗ: one block a row)."""
+    return 1.0 * (p_values[k] * zc[parent[k]]) + 1.0 * zt[k]
+
+
+@functools.cache
+def _post_smooth_kernel(lanes: bool):
+    """The V-cycle's way up on level ℓ in one pass: z₂ = z + P z_c, r = b − A z₂, z = z₂ + ω D⁻¹ r
+    (z₂ of the neighbours recomputed per block rather than stored: no second launch); with
+    ``dot_slot`` ≥ 0 also scalars[dot_slot] += b · z (the rᵀz of CG). Lanes as :func:`_mv_kernel`."""
+
+    def post_smooth(
+        offsets: wp.array[wp.int32],
+        blocks: wp.array[wp.int32],
+        cols: wp.array[wp.int32],
+        values: wp.array[mat66],
+        p_values: wp.array[mat66],
+        parent: wp.array[wp.int32],
+        zt: wp.array[vec6],
+        zc: wp.array[vec6],
+        b: wp.array[vec6],
+        inv_diag: wp.array[mat66],
+        omega: float,
+        dot_slot: int,
+        scalars: wp.array[wp.float64],
+        z_out: wp.array[vec6],
+    ):
+        if wp.static(lanes):
+            r, lane = wp.tid()
+            count = wp.block_dim()
+        else:
+            r = wp.tid()
+            lane = int(0)
+            count = int(1)
+        acc = vec6(0.0)
+        for k in range(offsets[r] + lane, offsets[r + 1], count):
+            acc += values[blocks[k]] * _prolonged(p_values, parent, zt, zc, cols[k])
+        if wp.static(lanes):
+            acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
+        if lane == 0:
+            residual = -1.0 * acc + 1.0 * b[r]
+            z = _prolonged(p_values, parent, zt, zc, r) + omega * (inv_diag[r] * residual)
+            z_out[r] = z
+            if dot_slot >= 0:
+                wp.atomic_add(scalars, dot_slot, wp.float64(wp.dot(b[r], z)))
+
+    name = f"vbd_multilevel_post_smooth{'_lanes' if lanes else ''}"
+    return wp.kernel(post_smooth, name=name, module="unique", module_options=MODULE_OPTIONS)
+
+
+@wp.func
+def _direction(z: wp.array[vec6], p_old: wp.array[vec6], beta: float, first: int, k: int) -> vec6:
+    """CG's p_k = z_k + β p_k (the first step: z_k)."""
+    if first != 0:
+        return z[k]
+    return z[k] + beta * p_old[k]
+
+
+@functools.cache
+def _direction_product_kernel(lanes: bool):
+    """CG's new direction and its product in one pass: p = z + β p_old (β = rᵀz / the previous rᵀz;
+    the first step p = z), Ap, and scalars[pap_slot] += p · Ap (p of the neighbours recomputed per
+    block, written to a second buffer). Lanes as :func:`_mv_kernel`."""
+
+    def direction_product(
+        offsets: wp.array[wp.int32],
+        blocks: wp.array[wp.int32],
+        cols: wp.array[wp.int32],
+        values: wp.array[mat66],
+        scalars: wp.array[wp.float64],
+        rz_slot: int,
+        first: int,
+        z: wp.array[vec6],
+        p_old: wp.array[vec6],
+        pap_slot: int,
+        p_out: wp.array[vec6],
+        ap_out: wp.array[vec6],
+    ):
+        if wp.static(lanes):
+            r, lane = wp.tid()
+            count = wp.block_dim()
+        else:
+            r = wp.tid()
+            lane = int(0)
+            count = int(1)
+        beta = float(0.0)
+        if first == 0 and scalars[rz_slot - 1] > wp.float64(0.0):
+            beta = float(scalars[rz_slot] / scalars[rz_slot - 1])
+        acc = vec6(0.0)
+        for k in range(offsets[r] + lane, offsets[r + 1], count):
+            acc += values[blocks[k]] * _direction(z, p_old, beta, first, cols[k])
+        if wp.static(lanes):
+            acc = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
+        if lane == 0:
+            p = _direction(z, p_old, beta, first, r)
+            y = 1.0 * acc
+            p_out[r] = p
+            ap_out[r] = y
+            wp.atomic_add(scalars, pap_slot, wp.float64(wp.dot(p, y)))
+
+    name = f"vbd_multilevel_direction_product{'_lanes' if lanes else ''}"
+    return wp.kernel(direction_product, name=name, module="unique", module_options=MODULE_OPTIONS)
 
 
 _VECTORS = {3: wp.vec3, 6: vec6}
@@ -788,6 +1072,8 @@ class _Bsr:
         self._t_offsets = wp.array(np.concatenate([[0], np.cumsum(t_counts)]).astype(np.int32), device=device)
         self._t_blocks = wp.array(t.astype(np.int32), device=device)
         self._t_rows = wp.array(self.rows[t].astype(np.int32), device=device)
+        self._no_scalars = wp.zeros(1, dtype=wp.float64, device=device)
+        self._no_blocks = wp.zeros(1, dtype=mat66, device=device)
 
     def index(self) -> sp.csr_matrix:
         """The pattern with data = block index + 1."""
@@ -796,18 +1082,45 @@ class _Bsr:
     def slots(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         return _slots(self.offsets, self.cols, rows, cols)
 
-    def mv(self, x: wp.array, y: wp.array, alpha: float = 1.0, beta: float = 0.0, transpose: bool = False) -> None:
-        """y = α B x + β y (Bᵀ with ``transpose``)."""
+    def lanes(self, transpose: bool) -> bool:
+        """Whether a product walks the rows (columns) on :data:`MV_LANES` lanes each: long ones."""
+        return self.nnz >= MV_LANES_MIN_BLOCKS * max(self.shape[1 if transpose else 0], 1)
+
+    def mv(
+        self,
+        x: wp.array,
+        y: wp.array,
+        alpha: float = 1.0,
+        beta: float = 0.0,
+        transpose: bool = False,
+        y_in: wp.array | None = None,
+        dot: tuple[int, wp.array] | None = None,
+        smooth: tuple[wp.array, float, wp.array] | None = None,
+    ) -> None:
+        """y = α B x + β y_in (Bᵀ with ``transpose``; y_in defaults to y); ``dot`` = (slot, scalars):
+        also scalars[slot] += x · y (B square); ``smooth`` = (D⁻¹, ω, z): also z = ω D⁻¹ y."""
         rows, cols = self.block
         if transpose:
-            kernel = _mv_kernel(self.dtype, _VECTORS[rows], _VECTORS[cols], True)
+            key = (self.dtype, _VECTORS[rows], _VECTORS[cols], True)
             inputs = [self._t_offsets, self._t_blocks, self._t_rows]
             dim = self.shape[1]
         else:
-            kernel = _mv_kernel(self.dtype, _VECTORS[cols], _VECTORS[rows], False)
+            key = (self.dtype, _VECTORS[cols], _VECTORS[rows], False)
             inputs = [self._d_offsets, self._d_blocks, self._d_cols]
             dim = self.shape[0]
-        wp.launch(kernel, dim=dim, inputs=[*inputs, self.values, x, alpha, beta], outputs=[y], device=self.device)
+        lanes = self.lanes(transpose)
+        slot, scalars = dot if dot is not None else (-1, self._no_scalars)
+        inv_diag, omega, z = smooth if smooth is not None else (self._no_blocks, 0.0, y)
+        args = dict(
+            inputs=[*inputs, self.values, x, alpha, beta, y if y_in is None else y_in, slot, scalars]
+            + [int(smooth is not None), inv_diag, omega],
+            outputs=[y, z],
+            device=self.device,
+        )
+        if lanes:
+            wp.launch_tiled(_mv_kernel(*key, True), dim=[dim], block_dim=MV_LANES, **args)
+        else:
+            wp.launch(_mv_kernel(*key, False), dim=dim, **args)
 
 
 class _Product:
@@ -839,16 +1152,19 @@ class _Product:
         self.pair_x = wp.array(xb[order].astype(np.int32), device=dev)
         self.pair_y = wp.array(yb[order].astype(np.int32), device=dev)
         self.x, self.y = x, y
-        self.kernel = _product_kernel(x.dtype, y.dtype, self.z.dtype, transpose_x)
+        self.lanes = xb.size >= PRODUCT_LANES_MIN_PAIRS * max(self.z.nnz, 1)
+        self.kernel = _product_kernel(x.dtype, y.dtype, self.z.dtype, transpose_x, self.lanes)
 
     def run(self) -> None:
-        wp.launch(
-            self.kernel,
-            dim=self.z.nnz,
+        args = dict(
             inputs=[self.pair_offsets, self.pair_x, self.pair_y, self.x.values, self.y.values],
             outputs=[self.z.values],
             device=self.x.device,
         )
+        if self.lanes:
+            wp.launch_tiled(self.kernel, dim=[self.z.nnz], block_dim=MV_LANES, **args)
+        else:
+            wp.launch(self.kernel, dim=self.z.nnz, **args)
 
 
 # ---------------------------------------------------------------------------------------
@@ -998,6 +1314,7 @@ class Multilevel:
             lv.diag_slot = wp.array(A.slots(np.arange(m), np.arange(m)).astype(np.int32), device=dev)
             lv.inv_diag = wp.zeros(m, dtype=mat66, device=dev)
             lv.z = wp.zeros(m, dtype=vec6, device=dev)
+            lv.zt = wp.zeros(m, dtype=vec6, device=dev)  # the iterate before the way up
             lv.b = wp.zeros(m, dtype=vec6, device=dev)
             lv.r = wp.zeros(m, dtype=vec6, device=dev)
             lv.weight = wp.array(child_weight, device=dev)  # fine vertices per node
@@ -1037,29 +1354,26 @@ class Multilevel:
         self.node_world = wp.array(np.searchsorted(wids, worlds).astype(np.int32), device=dev)
         self.node_local = wp.array(local.astype(np.int32), device=dev)
         self.dense = wp.zeros(int((dofs.astype(np.int64) ** 2).sum()), dtype=wp.float64, device=dev)
-        self.dense_scratch = wp.zeros(6 * m, dtype=wp.float64, device=dev)
         self.coarsest_row = wp.array(last.A.rows.astype(np.int32), device=dev)
         self.coarsest_col = wp.array(last.A.cols.astype(np.int32), device=dev)
 
         # ---- cycle buffers
         self.force = wp.zeros(n, dtype=wp.vec3, device=dev)
         self.direction = wp.zeros(n, dtype=wp.vec3, device=dev)
-        self.x_trial = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.x_trials = wp.zeros((LINE_SEARCH_TRIALS, n), dtype=wp.vec3, device=dev)
         m1 = self.levels[0].count
-        self.cg = {name: wp.zeros(m1, dtype=vec6, device=dev) for name in ("x", "r", "z", "p", "ap")}
+        self.cg = {name: wp.zeros(m1, dtype=vec6, device=dev) for name in ("x", "r", "z", "p", "p_old", "ap")}
         self.rhs = wp.zeros(m1, dtype=vec6, device=dev)
         self.rhs_scratch = wp.zeros(m1, dtype=vec6, device=dev)
 
         self.scalars = wp.zeros(_SCALARS, dtype=wp.float64, device=dev)
-        self.trials = wp.zeros(LINE_SEARCH_TRIALS, dtype=wp.float64, device=dev)
-        self.state = wp.zeros(1, dtype=wp.int32, device=dev)
         self.force_kernel = make_force_kernel(flags)
         self.trial_kernels = [make_trial_energy_kernel(i) for i in self.kind_indices]
 
     # ------------------------------------------------------------------ device: rebuild
 
     def rebuild(self, system, state_in, state_out, dt: float) -> None:
-        """The hierarchy at the iterate: H, P̃, P, every Galerkin product, block inverses, Cholesky."""
+        """The hierarchy at the iterate: H, P̃, P, every Galerkin product, block inverses, the coarsest inverse."""
         dev, model = self.device, system.model
         x, x_prev = state_out.particle_q, state_in.particle_q
         in_contact = system.contacts.vertex_contacts
@@ -1165,71 +1479,104 @@ class Multilevel:
             outputs=[self.dense],
             device=dev,
         )
-        wp.launch(
-            cholesky_worlds, dim=self.world_count, inputs=[self.world_offset, self.world_size, self.dense], device=dev
+        wp.launch_tiled(
+            invert_worlds,
+            dim=[self.world_count],
+            block_dim=COARSEST_LANES,
+            inputs=[self.world_offset, self.world_size, self.dense],
+            device=dev,
         )
 
     # ------------------------------------------------------------------ device: cycle
 
-    def _vcycle(self, li: int, b: wp.array, z: wp.array) -> None:
-        """z ≈ Aₗ⁻¹ b: damped block Jacobi, the next level's correction, damped block Jacobi; exact at the coarsest."""
+    def _vcycle(self, li: int, b: wp.array, z: wp.array, presmoothed: bool = False, rz_slot: int = -1) -> None:
+        """z ≈ Aₗ⁻¹ b: damped block Jacobi, the next level's correction, damped block Jacobi; exact at the coarsest.
+
+        ``presmoothed``: the level's zt holds the first smoothing ω D⁻¹ b already (fused into the
+        kernel that made b); ``rz_slot`` ≥ 0: the last smoothing also sums b · z there (the rᵀz of CG)."""
         dev = self.device
         lv = self.levels[li]
         if li == len(self.levels) - 1:
-            wp.launch(
-                cholesky_solve_worlds,
-                dim=self.world_count,
+            wp.launch_tiled(
+                coarsest_solve,
+                dim=[lv.count],
+                block_dim=COARSEST_LANES,
                 inputs=[
                     self.world_offset,
                     self.world_size,
                     self.world_node_start,
                     self.world_nodes,
+                    self.node_world,
+                    self.node_local,
                     self.dense,
                     b,
-                    self.dense_scratch,
                 ],
                 outputs=[z],
                 device=dev,
             )
+            if rz_slot >= 0:
+                wp.launch(dot6, dim=lv.count, inputs=[b, z, rz_slot, self.scalars], device=dev)
             return
         nxt = self.levels[li + 1]
-        wp.launch(jacobi, dim=lv.count, inputs=[lv.inv_diag, b, JACOBI_OMEGA], outputs=[z], device=dev)
-        wp.copy(lv.r, b)
-        lv.A.mv(z, lv.r, alpha=-1.0, beta=1.0)
-        lv.P.mv(lv.r, nxt.b, transpose=True)
-        self._vcycle(li + 1, nxt.b, nxt.z)
-        lv.P.mv(nxt.z, z, alpha=1.0, beta=1.0)
-        wp.copy(lv.r, b)
-        lv.A.mv(z, lv.r, alpha=-1.0, beta=1.0)
-        wp.launch(jacobi_update, dim=lv.count, inputs=[lv.inv_diag, lv.r, JACOBI_OMEGA], outputs=[z], device=dev)
-
-    def _precondition(self, r: wp.array, z: wp.array) -> None:
-        self._vcycle(0, r, z)
+        coarsest = li + 1 == len(self.levels) - 1
+        if not presmoothed:
+            wp.launch(jacobi, dim=lv.count, inputs=[lv.inv_diag, b, JACOBI_OMEGA], outputs=[lv.zt], device=dev)
+        lv.A.mv(lv.zt, lv.r, alpha=-1.0, beta=1.0, y_in=b)
+        lv.P.mv(lv.r, nxt.b, transpose=True, smooth=None if coarsest else (nxt.inv_diag, JACOBI_OMEGA, nxt.zt))
+        self._vcycle(li + 1, nxt.b, nxt.z, presmoothed=not coarsest)
+        A = lv.A
+        args = dict(
+            inputs=[A._d_offsets, A._d_blocks, A._d_cols, A.values, lv.P.values, lv.cols, lv.zt, nxt.z, b]
+            + [lv.inv_diag, JACOBI_OMEGA, rz_slot, self.scalars],
+            outputs=[z],
+            device=dev,
+        )
+        if A.lanes(transpose=False):
+            wp.launch_tiled(_post_smooth_kernel(True), dim=[lv.count], block_dim=MV_LANES, **args)
+        else:
+            wp.launch(_post_smooth_kernel(False), dim=lv.count, **args)
 
     def _level1_solve(self, b: wp.array) -> wp.array:
-        """e ≈ A₁⁻¹ b: CG preconditioned by the V-cycle, LEVEL1_CG_ITERATIONS steps after the first."""
+        """e ≈ A₁⁻¹ b: CG preconditioned by the V-cycle, LEVEL1_CG_ITERATIONS steps after the first;
+        scalars[_RE] += b · e on the way (the scalars cleared before)."""
         dev, cg, s = self.device, self.cg, self.scalars
-        A = self.levels[0].A
-        m = A.shape[0]
-        cg["x"].zero_()
-        wp.copy(cg["r"], b)
-        self._precondition(cg["r"], cg["z"])
-        if LEVEL1_CG_ITERATIONS == 0 or len(self.levels) == 1:  # one level: the Cholesky solve is exact
-            wp.copy(cg["x"], cg["z"])
+        lv = self.levels[0]
+        m = lv.count
+        if len(self.levels) == 1:  # one level: the dense solve is exact
+            self._vcycle(0, b, cg["x"])
+            wp.launch(dot6, dim=m, inputs=[b, cg["x"], _RE, s], device=dev)
             return cg["x"]
-        s.zero_()
-        wp.launch(dot6, dim=m, inputs=[cg["r"], cg["z"], _RZ, s], device=dev)
-        wp.copy(cg["p"], cg["z"])
+        wp.launch(cg_start, dim=m, inputs=[lv.inv_diag, b, JACOBI_OMEGA], outputs=[cg["x"], cg["r"], lv.zt], device=dev)
+        if LEVEL1_CG_ITERATIONS == 0:
+            self._vcycle(0, cg["r"], cg["x"], presmoothed=True)
+            wp.launch(dot6, dim=m, inputs=[b, cg["x"], _RE, s], device=dev)
+            return cg["x"]
+        self._vcycle(0, cg["r"], cg["z"], presmoothed=True, rz_slot=_RZ)
+        A = lv.A
         for k in range(LEVEL1_CG_ITERATIONS + 1):
-            A.mv(cg["p"], cg["ap"])
-            wp.launch(dot6, dim=m, inputs=[cg["p"], cg["ap"], _PAP, s], device=dev)
-            wp.launch(cg_step, dim=m, inputs=[s, cg["p"], cg["ap"]], outputs=[cg["x"], cg["r"]], device=dev)
-            if k == LEVEL1_CG_ITERATIONS:
+            last = k == LEVEL1_CG_ITERATIONS
+            p, p_old = (cg["p"], cg["p_old"]) if k % 2 == 0 else (cg["p_old"], cg["p"])
+            args = dict(
+                inputs=[A._d_offsets, A._d_blocks, A._d_cols, A.values, s, _RZ + k, int(k == 0), cg["z"], p_old]
+                + [_PAP + k],
+                outputs=[p, cg["ap"]],
+                device=dev,
+            )
+            if A.lanes(transpose=False):
+                wp.launch_tiled(_direction_product_kernel(True), dim=[m], block_dim=MV_LANES, **args)
+            else:
+                wp.launch(_direction_product_kernel(False), dim=m, **args)
+            wp.launch(
+                cg_step,
+                dim=m,
+                inputs=[s, _RZ + k, _PAP + k, p, cg["ap"], lv.inv_diag, JACOBI_OMEGA, int(not last), b]
+                + [_RE if last else -1],
+                outputs=[cg["x"], cg["r"], lv.zt],
+                device=dev,
+            )
+            if last:
                 break
-            self._precondition(cg["r"], cg["z"])
-            wp.launch(shift_scalars, dim=1, inputs=[s], device=dev)
-            wp.launch(dot6, dim=m, inputs=[cg["r"], cg["z"], _RZ, s], device=dev)
-            wp.launch(cg_direction, dim=m, inputs=[s, cg["z"]], outputs=[cg["p"]], device=dev)
+            self._vcycle(0, cg["r"], cg["z"], presmoothed=True, rz_slot=_RZ + k + 1)
         return cg["x"]
 
     def correct(self, system, state_in, state_out, dt: float, iteration: int) -> None:
@@ -1239,9 +1586,10 @@ class Multilevel:
             self.rebuild(system, state_in, state_out, dt)
         x, x_prev = state_out.particle_q, state_in.particle_q
         in_contact = system.contacts.vertex_contacts
-        wp.launch(
+        wp.launch_tiled(
             self.force_kernel,
-            dim=self.n,
+            dim=[self.n],
+            block_dim=MV_LANES,
             inputs=[
                 model.particle_mass,
                 model.particle_flags,
@@ -1258,47 +1606,34 @@ class Multilevel:
         )
         lv = self.levels[0]
         b, ae = self.rhs, self.rhs_scratch
-        self.P.mv(self.force, b, transpose=True)
-        e = self._level1_solve(b)
-        # α₀ from the model: (Pᵀf)·e / eᵀ A₁ e
         self.scalars.zero_()
-        wp.launch(dot6, dim=lv.count, inputs=[b, e, _RE, self.scalars], device=dev)
-        lv.A.mv(e, ae)
-        wp.launch(dot6, dim=lv.count, inputs=[e, ae, _EAE, self.scalars], device=dev)
+        self.P.mv(self.force, b, transpose=True)
+        e = self._level1_solve(b)  # and (Pᵀf)·e
+        lv.A.mv(e, ae, dot=(_EAE, self.scalars))  # eᵀ A₁ e
         self.P.mv(e, self.direction)
-        wp.launch(begin_line_search, dim=1, inputs=[self.scalars, self.trials, self.state], device=dev)
-        for trial in range(LINE_SEARCH_TRIALS):
-            wp.launch(
-                trial_positions,
-                dim=self.n,
-                inputs=[
-                    self.state,
-                    self.scalars,
-                    trial,
-                    model.particle_mass,
-                    system._target_d,
-                    x,
-                    system._d,
-                    self.direction,
-                    dt,
-                ],
-                outputs=[self.x_trial, self.trials],
-                device=dev,
-            )
+        chunks = (self.n + SUM_CHUNK - 1) // SUM_CHUNK
+        wp.launch_tiled(
+            trial_positions,
+            dim=[chunks],
+            block_dim=SUM_LANES,
+            inputs=[self.scalars, model.particle_mass, system._target_d, x, system._d, self.direction, dt],
+            outputs=[self.x_trials],
+            device=dev,
+        )
+        for first, count in ((0, 1), (1, LINE_SEARCH_TRIALS - 1)):  # α₀ is taken mostly: its pass alone first
             for kind, kernel in zip(self.kinds, self.trial_kernels):
-                count = getattr(system.elements, kind.name).indices.shape[0]
-                wp.launch(
+                elements = getattr(system.elements, kind.name).indices.shape[0]
+                wp.launch_tiled(
                     kernel,
-                    dim=count,
-                    inputs=[self.state, trial, system.elements, x, self.x_trial, x_prev, dt],
-                    outputs=[self.trials],
+                    dim=[(elements + SUM_CHUNK - 1) // SUM_CHUNK],
+                    block_dim=SUM_LANES,
+                    inputs=[self.scalars, first, count, elements, system.elements, x, self.x_trials, x_prev, dt],
                     device=dev,
                 )
-            wp.launch(judge_trial, dim=1, inputs=[trial, self.trials, self.state], device=dev)
         wp.launch(
             apply_correction,
             dim=self.n,
-            inputs=[self.state, self.scalars, self.direction, x_prev],
+            inputs=[self.scalars, self.direction, x_prev],
             outputs=[x, system._d],
             device=dev,
         )
