@@ -10,6 +10,9 @@ Each scene runs ``--steps`` steps of 1/60 s three ways: plain (the forward alone
 positions. The forward converges to ``VBDConfig.tolerance`` (relative residual; the gradient is
 that of the converged step), the backward to ``adjoint_tolerance``. Times are the fastest of
 ``--repeats`` runs after a warm-up (kernels compiled); on CUDA every run synchronizes at its end.
+Every rollout starts from ``solver.reset`` (a fresh initial-guess history, as the first one), unless
+``--keep-history``: then a rollout's first guess comes from the previous rollout's last step, which
+took the hanging cloth's third step to a saddle (H's lowest eigenvalue −7.9) where CG cannot converge.
 """
 
 from __future__ import annotations
@@ -167,6 +170,8 @@ def _run(model, collide: bool, config, steps: int, dt: float, taped: bool, backw
     loss = wp.zeros(1, dtype=float, device=device, requires_grad=taped)
     contact_sets = [pipeline.contacts() if collide else None for _ in range(steps)]
     tape = wp.Tape() if taped else None
+    if not _run.keep_history:  # every rollout from the model's state with a fresh initial-guess history
+        solver.reset(states[0], flags=0)
     wp.synchronize_device(device)
     start = time.perf_counter()
     if tape is not None:
@@ -194,6 +199,7 @@ def _run(model, collide: bool, config, steps: int, dt: float, taped: bool, backw
 
 
 _run.solvers = {}
+_run.keep_history = False
 
 
 def _gauss_seidel_hvps(solver, model, dt: float, tolerance: float, max_sweeps: int) -> tuple[int, float]:
@@ -248,11 +254,18 @@ def main() -> None:
     parser.add_argument(
         "--exact-blocks", choices=("auto", "on", "off"), default="auto", help="VBDConfig.adjoint_exact_blocks"
     )
+    parser.add_argument("--assemble", choices=("auto", "on", "off"), default="auto", help="VBDConfig.adjoint_assemble")
+    parser.add_argument(
+        "--keep-history",
+        action="store_true",
+        help="start each rollout with the previous rollout's initial-guess history (no solver.reset)",
+    )
     args = parser.parse_args()
+    _run.keep_history = args.keep_history
     dt = 1.0 / 60.0
     print(
         f"device {args.device}; {args.steps} steps of 1/60 s; tolerances {args.tolerance:g}, {args.adjoint_tolerance:g}"
-        + f"; exact diagonal blocks: {args.exact_blocks}"
+        + f"; exact diagonal blocks: {args.exact_blocks}; assembled operator: {args.assemble}"
     )
     header = (
         "| scene | particles | forward ms/step | taped forward ms/step | backward ms/step | backward / forward "
@@ -265,6 +278,7 @@ def main() -> None:
         tolerance=args.tolerance,
         adjoint_tolerance=args.adjoint_tolerance,
         adjoint_exact_blocks={"auto": None, "on": True, "off": False}[args.exact_blocks],
+        adjoint_assemble={"auto": None, "on": True, "off": False}[args.assemble],
     )
     base = config
     for name in [s.strip() for s in args.scenes.split(",") if s.strip()]:

@@ -299,6 +299,17 @@ class VBDConfig:
     its vertex's inertia (``newton_vbd.adjoint.cg.EXACT_BLOCKS_MIN_STIFFNESS``: Newton's
     diffsim_cloth at h = 1/960 s needs the same 13 iterations either way, 2.2× faster unprobed)."""
 
+    adjoint_assemble: bool | None = None
+    """Assemble the adjoint operator's 3×3 blocks once per backward step (3 matrix-free products per
+    distance-2 color of the vertex graph: 54 for a cloth with bending) and iterate on them, with one
+    symmetric block Gauss–Seidel sweep as the preconditioner (``True``), or iterate matrix-free with
+    block Jacobi (``False``). ``None``: assemble where the exact diagonal blocks would be probed
+    (:attr:`adjoint_exact_blocks`: triangles, no contacts, a step whose h lets the membranes outweigh
+    inertia): the hanging cloth of benchmarks/adjoint.py goes from 188 matrix-free iterations to 76
+    on the blocks, backward 2.6× → 0.53× its forward (benchmarks/RESULTS.md). A tet grid needs 75
+    products, more than its iterations, hence not by default. With self-contact ``True`` raises
+    (its couplings are outside the element graph)."""
+
     track_convergence: bool = False
     """Record G(x) and ‖∇G(x)‖ after the initial guess and after every iteration of each step
     (device-side); read the last step's record with :meth:`SolverVBD.convergence`. The record
@@ -492,6 +503,8 @@ class VBDConfig:
             raise ValueError(
                 f"VBDConfig.adjoint_exact_blocks must be None, True or False, got {self.adjoint_exact_blocks!r}"
             )
+        if self.adjoint_assemble is not None and not isinstance(self.adjoint_assemble, bool):
+            raise ValueError(f"VBDConfig.adjoint_assemble must be None, True or False, got {self.adjoint_assemble!r}")
         if (
             isinstance(self.adjoint_max_iterations, bool)
             or not isinstance(self.adjoint_max_iterations, int)

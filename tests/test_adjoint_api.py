@@ -8,6 +8,7 @@ import pytest
 import warp as wp
 
 import newton_vbd
+from newton_vbd.adjoint.assembled import SymmetricGaussSeidel
 from newton_vbd.adjoint.cg import EXACT_BLOCKS_MIN_STIFFNESS
 
 DT = 1.0 / 60.0
@@ -83,7 +84,12 @@ def test_taped_step_with_dynamic_bodies_raises():
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("adjoint_tolerance", 0.0), ("adjoint_tolerance", float("nan")), ("adjoint_max_iterations", 0)],
+    [
+        ("adjoint_tolerance", 0.0),
+        ("adjoint_tolerance", float("nan")),
+        ("adjoint_max_iterations", 0),
+        ("adjoint_assemble", 1),
+    ],
 )
 def test_bad_adjoint_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=f"VBDConfig.{field}"):
@@ -161,6 +167,46 @@ def test_exact_blocks_precondition_the_same_gradient():
     assert its < its_off
     # Both solves stop at ‖r‖ ≤ 1e-7 ‖b‖, so λ may differ by up to κ·1e-7 (κ ≈ 6e3 for this cloth).
     np.testing.assert_allclose(g, g_off, rtol=0.0, atol=1e-4 * np.abs(g_off).max())
+
+
+@pytest.mark.parametrize("scene", ["cloth", "beam"])
+def test_assembled_operator_is_the_matrix_free_product(scene):
+    """The blocks probed per distance-2 color multiply as the matrix-free adjoint product does (random
+    vectors, fixed rows included), and its Gauss–Seidel preconditioner is symmetric (CG needs it): on
+    the cloth by default (where the exact blocks are probed), on a tet beam when asked; the beam's
+    gradient is the matrix-free solve's to the adjoint tolerance."""
+    grads = []
+    for assemble in (True, False) if scene == "beam" else (None,):
+        model = _cloth_model() if scene == "cloth" else _beam_model()
+        config = newton_vbd.VBDConfig(iterations=300, adjoint_tolerance=1e-7, adjoint_assemble=assemble)
+        solver = newton_vbd.SolverVBD(model, config=config)
+        tape, loss, states = _taped(model, solver, steps=1)
+        tape.backward(loss)
+        adjoint = solver.adjoint
+        grads.append(states[0].particle_qd.grad.numpy().copy())
+        if assemble is False:
+            assert adjoint.assembled is None and not adjoint.last_assembled
+            continue
+        assert adjoint.last_assembled
+        n, rng = model.particle_count, np.random.default_rng(3)
+        p, hp, ap = (wp.zeros(n, dtype=wp.vec3) for _ in range(3))
+        for _ in range(2):
+            p.assign(rng.standard_normal((n, 3)).astype(np.float32))
+            adjoint._hessian_product(adjoint._last_record, p, hp)
+            adjoint.assembled.multiply(p, ap)
+            np.testing.assert_allclose(ap.numpy(), hp.numpy(), rtol=0.0, atol=1e-5 * np.abs(hp.numpy()).max())
+        # The preconditioner's symmetry: uᵀ M⁻¹ v = vᵀ M⁻¹ u on the free rows.
+        pre = SymmetricGaussSeidel(adjoint.assembled, adjoint._measured.inv_block)
+        flags, mass = adjoint._last_record.flags, model.particle_mass
+        u, v = (rng.standard_normal((n, 3)).astype(np.float32) for _ in range(2))
+        mu, mv = wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=wp.vec3)
+        pre.apply(wp.array(u, dtype=wp.vec3), mv, mass, flags)
+        pre.apply(wp.array(v, dtype=wp.vec3), mu, mass, flags)
+        free = (mass.numpy() > 0.0)[:, None]
+        a, b = np.sum(u * free * mu.numpy()), np.sum(v * free * mv.numpy())
+        assert abs(a - b) <= 1e-5 * max(abs(a), abs(b)) and abs(a) > 0.0
+    if scene == "beam":  # κ·1e-7 apart at most, as the exact-blocks comparison
+        np.testing.assert_allclose(grads[0], grads[1], rtol=0.0, atol=1e-4 * np.abs(grads[1]).max())
 
 
 # ------------------------------------------------------------------ a captured backward (issue 31 item 5)

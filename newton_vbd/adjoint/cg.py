@@ -2,7 +2,8 @@
 
 H is applied matrix-free (``apply``: the residual kernel's adjoint, :mod:`.residual`); the
 preconditioner is :class:`BlockJacobi`, the inverse of each vertex's 3×3 block of the block
-solve. Fixed particles are not unknowns: their rows of b, λ and every direction are zero.
+solve (or H's exact blocks, :class:`ExactBlockJacobi`; the solves take any operator and
+preconditioner, e.g. :mod:`.assembled`'s blocks and Gauss–Seidel sweep). Fixed particles are not unknowns: their rows of b, λ and every direction are zero.
 
 Everything is decided on the device, so a solve is graph-capturable (``wp.ScopedCapture`` on CUDA
 and the CPU) and reads nothing on the host: the scalars (ρ = rᵀz, pᵀHp, ‖r‖², …) are float64
@@ -351,6 +352,18 @@ class ExactBlockJacobi(BlockJacobi):
             inputs=[mass, particle_flags, self._exact, block],
             outputs=[self.inv_block],
             device=dev,
+        )
+
+    def setup_measured(self, exact, block, mass, particle_flags) -> None:
+        """Set up from exact diagonal blocks measured elsewhere (an assembled operator's), no probing."""
+        self.probed = True
+        wp.copy(self._exact, exact)
+        wp.launch(
+            _invert_exact,
+            dim=self.count,
+            inputs=[mass, particle_flags, self._exact, block],
+            outputs=[self.inv_block],
+            device=self.device,
         )
 
 

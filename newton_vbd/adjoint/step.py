@@ -6,7 +6,8 @@ puts :meth:`StepAdjoint.backward` on the tape in its place; neither the sweeps n
 recorded. The backward reads the adjoints of the step's outputs, ``state_out.particle_q.grad``
 (ā) and ``state_out.particle_qd.grad`` (v̄), and since x* = argmin G, v = (x* − xᵗ)/h:
 
-    Jᵀλ = ā + v̄/h                       (free particles, J = ∂r/∂x* = H; :mod:`.cg`)
+    Jᵀλ = ā + v̄/h                       (free particles, J = ∂r/∂x* = H; :mod:`.cg`, on the
+                                          assembled blocks where that pays, :mod:`.assembled`)
     θ̄  += −(∂r/∂θ)ᵀ λ                   (the residual kernel's adjoint seeded with −λ, :mod:`.residual`)
     x̄ᵗ += −v̄/h (free),  ā − (∂r/∂x)ᵀλ (fixed: x* = xᵗ there, and their neighbours' forces read it)
 
@@ -48,8 +49,17 @@ from newton import ParticleFlags
 from ..contacts import can_allocate_in_capture
 from ..energies.aero import aero_coefficients
 from ..types import MODULE_OPTIONS, ContactData, is_free
+from .assembled import AssembledOperator, SymmetricGaussSeidel, assembly_supported
 from .bodies import attachment_anchors, kinematic_step, slot_motion, surface_velocities
-from .cg import ITERATIONS, RELATIVE_RESIDUAL, BlockBiCGSTAB, BlockCG, BlockJacobi, ExactBlockJacobi
+from .cg import (
+    EXACT_BLOCKS_MIN_STIFFNESS,
+    ITERATIONS,
+    RELATIVE_RESIDUAL,
+    BlockBiCGSTAB,
+    BlockCG,
+    BlockJacobi,
+    ExactBlockJacobi,
+)
 from .residual import make_residual_kernel, term_names
 
 wp.set_module_options(MODULE_OPTIONS)
@@ -483,6 +493,23 @@ class StepAdjoint:
             if exact
             else BlockJacobi(n, self.device)
         )
+        assemble = config.adjoint_assemble
+        if assemble and not assembly_supported(contacts):
+            raise ValueError(
+                "VBDConfig.adjoint_assemble=True assembles the adjoint operator on the elements' vertex graph, "
+                "and self-contact couples particles outside it; leave adjoint_assemble at None (or False)"
+            )
+        if assemble is None:  # where the exact blocks pay, so does the assembly (decided per step from h)
+            assemble = isinstance(self.preconditioner, ExactBlockJacobi) and assembly_supported(contacts)
+        self.assembled = AssembledOperator(self.model, self.device) if assemble else None
+        """The assembled operator (:mod:`.assembled`) where the backward may assemble, else None."""
+        self._measured = (
+            ExactBlockJacobi(n, self.device, [], (np.zeros(0),) * 3)
+            if self.assembled is not None and not isinstance(self.preconditioner, ExactBlockJacobi)
+            else self.preconditioner
+        )
+        self.last_assembled = False
+        """Whether the last backward step assembled the operator (host-side: decided from its h)."""
 
     @property
     def stats(self) -> dict[str, float]:
@@ -749,10 +776,18 @@ class StepAdjoint:
             self._aero_forward(rec)
         block = self.diagonal_blocks(rec)
         hessian_product = lambda p, hp: self._hessian_product(rec, p, hp)  # noqa: E731
-        self.preconditioner.setup(block, model.particle_mass, rec.flags, hessian_product, rec.dt)
+        operator, preconditioner = hessian_product, self.preconditioner
+        self.last_assembled = self._assembles(rec.dt)
+        if self.last_assembled:
+            self.assembled.assemble(hessian_product)
+            self._measured.setup_measured(self.assembled.diagonal, block, model.particle_mass, rec.flags)
+            operator = self.assembled.multiply
+            preconditioner = SymmetricGaussSeidel(self.assembled, self._measured.inv_block)
+        else:
+            self.preconditioner.setup(block, model.particle_mass, rec.flags, hessian_product, rec.dt)
         lam = self.cg.solve(
-            hessian_product,
-            self.preconditioner,
+            operator,
+            preconditioner,
             self._b,
             model.particle_mass,
             rec.flags,
@@ -829,6 +864,16 @@ class StepAdjoint:
             )
         if self.rigid is not None:
             self._bodies_backward(rec)
+
+    def _assembles(self, dt: float) -> bool:
+        """Whether a backward step of size ``dt`` assembles the operator (``VBDConfig.adjoint_assemble``;
+        ``None``: where the exact diagonal blocks are probed, from h on the host)."""
+        if self.assembled is None:
+            return False
+        if self.config.adjoint_assemble is True:
+            return True
+        pre = self.preconditioner
+        return pre.always or pre.stiffness_ratio(dt) > EXACT_BLOCKS_MIN_STIFFNESS
 
     def _check_truncation(self, rec: _Record) -> None:
         """Raise where Divide and Truncate cut the step's last pass (reads the record's count)."""
