@@ -300,15 +300,17 @@ class VBDConfig:
     diffsim_cloth at h = 1/960 s needs the same 13 iterations either way, 2.2× faster unprobed)."""
 
     adjoint_assemble: bool | None = None
-    """Assemble the adjoint operator's 3×3 blocks once per backward step (3 matrix-free products per
-    distance-2 color of the vertex graph: 54 for a cloth with bending) and iterate on them, with one
-    symmetric block Gauss–Seidel sweep as the preconditioner (``True``), or iterate matrix-free with
-    block Jacobi (``False``). ``None``: assemble where the exact diagonal blocks would be probed
-    (:attr:`adjoint_exact_blocks`: triangles, no contacts, a step whose h lets the membranes outweigh
-    inertia): the hanging cloth of benchmarks/adjoint.py goes from 188 matrix-free iterations to 76
-    on the blocks, backward 2.6× → 0.53× its forward (benchmarks/RESULTS.md). A tet grid needs 75
-    products, more than its iterations, hence not by default. With self-contact ``True`` raises
-    (its couplings are outside the element graph)."""
+    """Assemble the adjoint operator's 3×3 blocks (3 matrix-free products per distance-2 color of the
+    vertex graph: 54 for a cloth with bending, 75 for a tet grid) and iterate on them, with one
+    symmetric block Gauss–Seidel sweep as the preconditioner (``True``: every backward step), or
+    iterate matrix-free with block Jacobi (``False``). ``None``: assemble at once where the exact
+    diagonal blocks would be probed (:attr:`adjoint_exact_blocks`: triangles, no contacts, a step
+    whose h lets the membranes outweigh inertia; the hanging cloth of benchmarks/adjoint.py goes
+    from 188 matrix-free iterations to 76 on the blocks, backward 2.6× → 0.53× its forward), and
+    in the other CG solves once as many matrix-free iterations as the assembly costs have not
+    converged (decided on the device; CG restarts on the blocks); benchmarks/RESULTS.md. Never with
+    self-contact (its couplings are outside the element graph: ``True`` raises) or BiCGSTAB's
+    contact scenes under ``None``."""
 
     track_convergence: bool = False
     """Record G(x) and ‖∇G(x)‖ after the initial guess and after every iteration of each step

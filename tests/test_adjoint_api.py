@@ -209,6 +209,29 @@ def test_assembled_operator_is_the_matrix_free_product(scene):
         np.testing.assert_allclose(grads[0], grads[1], rtol=0.0, atol=1e-4 * np.abs(grads[1]).max())
 
 
+def test_a_slow_solve_switches_to_the_assembled_operator():
+    """A matrix-free CG solve not converged after ``switch_after`` iterations assembles the operator
+    and restarts on it (decided on the device, inside ``wp.capture_if``): the beam's gradient is the
+    unswitched one's to the adjoint tolerance, converged, and a captured replay gives it bit for bit."""
+    runs = []
+    for switch_after, record in ((0, _direct), (3, _direct), (3, _captured)):
+        model = _beam_model()
+        config = newton_vbd.VBDConfig(iterations=300, adjoint_tolerance=1e-7)
+        solver = newton_vbd.SolverVBD(model, config=config)
+        solver.adjoint.switch_after = switch_after  # 0: never (a solve of ~20 iterations)
+        states, loss, graph = _rollout(model, solver, None, 1, record)
+        if graph is not None:
+            _captured.tape.zero()
+            wp.capture_launch(graph)
+        stats = solver.adjoint_stats()
+        assert stats["unconverged"] == stats["diverged"] == 0
+        runs.append((states[0].particle_qd.grad.numpy().copy(), stats["iterations"]))
+    (g_plain, its_plain), (g_switched, its_switched), (g_replayed, _) = runs
+    assert its_switched != its_plain and its_switched > 3
+    np.testing.assert_allclose(g_switched, g_plain, rtol=0.0, atol=1e-4 * np.abs(g_plain).max())
+    np.testing.assert_array_equal(g_replayed, g_switched)
+
+
 # ------------------------------------------------------------------ a captured backward (issue 31 item 5)
 
 

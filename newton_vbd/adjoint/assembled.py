@@ -16,6 +16,10 @@ Gauss–Seidel sweep from zero, M = (D + L) D⁻¹ (D + U) (D the exact diagonal
 couplings to earlier/later colors of a distance-1 coloring, one launch per color each way): SPD
 where H is, so CG takes it.
 
+:class:`~.step.StepAdjoint` assembles at once where the exact diagonal blocks pay
+(``VBDConfig.adjoint_assemble``), and otherwise lets a CG solve switch to the blocks once it has
+spent as many matrix-free iterations as the assembly costs (:meth:`.cg.BlockCG.solve`'s ``switch``).
+
 Self-contact couples a particle to vertices outside its elements: such scenes stay matrix-free
 (:func:`assembly_supported`). Tearing only removes elements, so the pattern stays a superset.
 Everything after construction only launches kernels (capturable, no host reads, deterministic:

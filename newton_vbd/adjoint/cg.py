@@ -3,7 +3,9 @@
 H is applied matrix-free (``apply``: the residual kernel's adjoint, :mod:`.residual`); the
 preconditioner is :class:`BlockJacobi`, the inverse of each vertex's 3×3 block of the block
 solve (or H's exact blocks, :class:`ExactBlockJacobi`; the solves take any operator and
-preconditioner, e.g. :mod:`.assembled`'s blocks and Gauss–Seidel sweep). Fixed particles are not unknowns: their rows of b, λ and every direction are zero.
+preconditioner, e.g. :mod:`.assembled`'s blocks and Gauss–Seidel sweep; CG may switch to them
+mid-solve, ``switch``). Fixed particles are not unknowns: their rows of b, λ and every direction
+are zero.
 
 Everything is decided on the device, so a solve is graph-capturable (``wp.ScopedCapture`` on CUDA
 and the CPU) and reads nothing on the host: the scalars (ρ = rᵀz, pᵀHp, ‖r‖², …) are float64
@@ -204,6 +206,46 @@ def _cg_next_direction(
     if first == 0 and scalars[RHO_PREV] > wp.float64(0.0):
         beta = float(scalars[RHO] / scalars[RHO_PREV])
     p[i] = z[i] + beta * p[i]
+
+
+@wp.kernel
+def _resume(
+    scalars: wp.array[wp.float64],
+    tolerance_sq: wp.float64,
+    count: wp.array[wp.int32],
+    max_iterations: int,
+    active_out: wp.array[wp.int32],
+):
+    """After a first budget: go on (with the switched operator) unless converged, not finite or done."""
+    rr = scalars[RR]
+    active_out[0] = 0
+    if rr > tolerance_sq * scalars[BB] and wp.isfinite(rr) and count[0] < max_iterations:
+        active_out[0] = 1
+
+
+@wp.kernel
+def _cg_restart_scalars(scalars: wp.array[wp.float64]):
+    scalars[RR] = wp.float64(0.0)
+    scalars[RHO] = wp.float64(0.0)
+
+
+@wp.kernel
+def _restart_residual(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    b: wp.array[wp.vec3],
+    hp: wp.array[wp.vec3],
+    # Out:
+    r_out: wp.array[wp.vec3],
+    scalars: wp.array[wp.float64],
+):
+    """r = b − Hλ on free rows (0 on fixed ones), ‖r‖²."""
+    i = wp.tid()
+    r = wp.vec3(0.0)
+    if is_free(i, mass, particle_flags):
+        r = b[i] - hp[i]
+    r_out[i] = r
+    wp.atomic_add(scalars, RR, wp.float64(wp.dot(r, r)))
 
 
 @wp.kernel
@@ -440,9 +482,16 @@ class BlockCG(_DeviceLoop):
         tolerance: float,
         max_iterations: int,
         check_every: int = UNCAPTURED_CUDA_CHECK_EVERY,
+        switch=None,
+        switch_after: int = 0,
     ):
         """λ with ‖b − Hλ‖ ≤ tolerance ‖b‖ (or after ``max_iterations``); ``apply(p, hp)`` writes H p
-        into hp, ``preconditioner`` (set up) applies M⁻¹. Returns :attr:`lam`; launches only."""
+        into hp, ``preconditioner`` (set up) applies M⁻¹. Returns :attr:`lam`; launches only.
+
+        ``switch``: a callable returning another (apply, preconditioner) of the same H (the assembled
+        blocks, :mod:`.assembled`): where the solve has not converged after ``switch_after``
+        iterations, it is called (inside ``wp.capture_if`` on the device's verdict) and CG restarts
+        from the current λ with them, the iterations counting on to ``max_iterations``."""
         n, dev = self.count, self.device
         self.scalars.zero_()
         self.lam.zero_()
@@ -450,11 +499,51 @@ class BlockCG(_DeviceLoop):
         wp.launch(_free_rows, dim=n, inputs=[mass, particle_flags, b, BB], outputs=[self.r, self.scalars], device=dev)
         wp.copy(self.scalars, self.scalars, dest_offset=RR, src_offset=BB, count=1)
         wp.launch(_start, dim=1, inputs=[self.scalars, BB], outputs=[self.active, self.counter], device=dev)
+        self._begin_directions(preconditioner, mass, particle_flags)
+        switching = switch is not None and 0 < switch_after < max_iterations
+        first = min(max_iterations, switch_after) if switching else max_iterations
+        self._iterate(apply, preconditioner, mass, particle_flags, tolerance, first, check_every)
+        if switching:
+            wp.launch(
+                _resume,
+                dim=1,
+                inputs=[self.scalars, wp.float64(tolerance * tolerance), self.counter, int(max_iterations)],
+                outputs=[self.active],
+                device=dev,
+            )
+
+            def restart():
+                apply2, preconditioner2 = switch()
+                apply2(self.lam, self.hp)
+                wp.launch(_cg_restart_scalars, dim=1, inputs=[self.scalars], device=dev)
+                wp.launch(
+                    _restart_residual,
+                    dim=n,
+                    inputs=[mass, particle_flags, b, self.hp],
+                    outputs=[self.r, self.scalars],
+                    device=dev,
+                )
+                self._begin_directions(preconditioner2, mass, particle_flags)
+                self._iterate(apply2, preconditioner2, mass, particle_flags, tolerance, max_iterations, check_every)
+
+            wp.capture_if(self.active, on_true=restart)
+        self._write_result(RR, BB)
+        return self.lam
+
+    def _begin_directions(self, preconditioner, mass, particle_flags) -> None:
+        """z = M⁻¹ r, ρ = rᵀz, p = z (ρ's slot zero before)."""
         preconditioner.apply(self.r, self.z, mass, particle_flags)
         self._dot(mass, particle_flags, self.r, self.z, RHO)
         wp.launch(
-            _cg_next_direction, dim=n, inputs=[self.z, self.active, self.scalars, 1], outputs=[self.p], device=dev
+            _cg_next_direction,
+            dim=self.count,
+            inputs=[self.z, self.active, self.scalars, 1],
+            outputs=[self.p],
+            device=self.device,
         )
+
+    def _iterate(self, apply, preconditioner, mass, particle_flags, tolerance, max_iterations, check_every) -> None:
+        n, dev = self.count, self.device
 
         def iteration():
             apply(self.p, self.hp)
@@ -475,8 +564,6 @@ class BlockCG(_DeviceLoop):
             )
 
         self._loop(iteration, check_every)
-        self._write_result(RR, BB)
-        return self.lam
 
     def _dot(self, mass, particle_flags, a, b, slot: int) -> None:
         wp.launch(

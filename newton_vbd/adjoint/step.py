@@ -499,10 +499,15 @@ class StepAdjoint:
                 "VBDConfig.adjoint_assemble=True assembles the adjoint operator on the elements' vertex graph, "
                 "and self-contact couples particles outside it; leave adjoint_assemble at None (or False)"
             )
-        if assemble is None:  # where the exact blocks pay, so does the assembly (decided per step from h)
-            assemble = isinstance(self.preconditioner, ExactBlockJacobi) and assembly_supported(contacts)
+        if assemble is None:  # at once where the exact blocks pay; in CG after switch_after iterations
+            assemble = assembly_supported(contacts) and (
+                isinstance(self.preconditioner, ExactBlockJacobi) or self.symmetric
+            )
         self.assembled = AssembledOperator(self.model, self.device) if assemble else None
         """The assembled operator (:mod:`.assembled`) where the backward may assemble, else None."""
+        self.switch_after = self.assembled.products if self.assembled is not None else 0
+        """Matrix-free CG iterations after which a solve that has not converged assembles the operator and
+        restarts on it (``adjoint_assemble=None``, steps not assembled at once): the assembly's cost."""
         self._measured = (
             ExactBlockJacobi(n, self.device, [], (np.zeros(0),) * 3)
             if self.assembled is not None and not isinstance(self.preconditioner, ExactBlockJacobi)
@@ -776,15 +781,21 @@ class StepAdjoint:
             self._aero_forward(rec)
         block = self.diagonal_blocks(rec)
         hessian_product = lambda p, hp: self._hessian_product(rec, p, hp)  # noqa: E731
-        operator, preconditioner = hessian_product, self.preconditioner
-        self.last_assembled = self._assembles(rec.dt)
-        if self.last_assembled:
+
+        def assembled():  # the operator's blocks, exact diagonal-block inverses, Gauss–Seidel on them
             self.assembled.assemble(hessian_product)
             self._measured.setup_measured(self.assembled.diagonal, block, model.particle_mass, rec.flags)
-            operator = self.assembled.multiply
-            preconditioner = SymmetricGaussSeidel(self.assembled, self._measured.inv_block)
+            return self.assembled.multiply, SymmetricGaussSeidel(self.assembled, self._measured.inv_block)
+
+        self.last_assembled = self._assembles(rec.dt)
+        switch = {}
+        if self.last_assembled:
+            operator, preconditioner = assembled()
         else:
+            operator, preconditioner = hessian_product, self.preconditioner
             self.preconditioner.setup(block, model.particle_mass, rec.flags, hessian_product, rec.dt)
+            if self.assembled is not None and self.symmetric and self.config.adjoint_assemble is None:
+                switch = {"switch": assembled, "switch_after": int(self.switch_after)}
         lam = self.cg.solve(
             operator,
             preconditioner,
@@ -793,6 +804,7 @@ class StepAdjoint:
             rec.flags,
             float(self.config.adjoint_tolerance),
             int(self.config.adjoint_max_iterations),
+            **switch,
         )
         wp.launch(
             _account,
@@ -873,6 +885,8 @@ class StepAdjoint:
         if self.config.adjoint_assemble is True:
             return True
         pre = self.preconditioner
+        if not isinstance(pre, ExactBlockJacobi):
+            return False
         return pre.always or pre.stiffness_ratio(dt) > EXACT_BLOCKS_MIN_STIFFNESS
 
     def _check_truncation(self, rec: _Record) -> None:
