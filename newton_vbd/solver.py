@@ -33,6 +33,7 @@ from . import newton_compat, usd
 from ._newton_private import Redetection, owned_pipeline_contacts, run_owned_pipeline
 from .adaptive import AdaptiveStep
 from .adjoint import StepAdjoint, active_tape, suspended_tape
+from .adjoint.rigid import RigidStepAdjoint
 from .config import VBDConfig
 from .coupling import SoftRigidCoupling, proxy_particle_shape_forces, shape_contact_wrenches
 from .dat import RigidSoftTruncation
@@ -294,7 +295,10 @@ class SolverVBD(SolverBase, CouplingInterface):
             adjoint = self._step_adjoint()
             with suspended_tape(tape):
                 self._step(state_in, state_out, control, contacts, dt, observables)
-                backward, arrays = adjoint.record(state_in, state_out, dt)
+                if isinstance(adjoint, RigidStepAdjoint):  # dynamic bodies, no particles (adjoint/rigid.py)
+                    backward, arrays = adjoint.record(state_in, state_out, control, contacts, dt)
+                else:
+                    backward, arrays = adjoint.record(state_in, state_out, dt)
             tape.record_func(backward=backward, arrays=arrays)
             return
         self._step(state_in, state_out, control, contacts, dt, observables)
@@ -318,7 +322,8 @@ class SolverVBD(SolverBase, CouplingInterface):
             if named:
                 raise NotImplementedError(
                     f"gradients through SolverVBD.step (a step inside wp.Tape) support particles with elements and "
-                    f"contacts against kinematic or static shapes; this solver has {', '.join(named)}. Record the "
+                    f"contacts against kinematic or static shapes, and dynamic rigid bodies without particles on "
+                    f"joints with drives; this solver has {', '.join(named)}. Record the "
                     "step outside the tape, or remove these"
                 )
             if wp.get_device(self.model.device).is_capturing:
@@ -327,11 +332,24 @@ class SolverVBD(SolverBase, CouplingInterface):
                     "defer their initialization to its launch; finalize the model with requires_grad=True (the "
                     "solver then builds them at construction), or record one taped step before capturing"
                 )
-            self.adjoint = StepAdjoint(self.particles, self.config, self.rigid)
+            if self._rigid_only_adjoint():
+                self.adjoint = RigidStepAdjoint(self.rigid, self.config)
+            else:
+                self.adjoint = StepAdjoint(self.particles, self.config, self.rigid)
         return self.adjoint
+
+    def _rigid_only_adjoint(self) -> bool:
+        """A model of dynamic rigid bodies and no particles: its taped steps use :mod:`newton_vbd.adjoint.rigid`."""
+        return self.particles is None and self.rigid is not None and self.rigid.solved_count > 0
 
     def _adjoint_unsupported(self) -> list[str]:
         """What this solver has that a taped step does not differentiate (empty: gradients work)."""
+        if self._rigid_only_adjoint():  # bodies, joints and drives without particles (adjoint/rigid.py)
+            unsupported = [
+                (self.config.max_substeps > 1, "VBDConfig.max_substeps > 1"),
+                (self.config.external_rigid_bodies, "VBDConfig.external_rigid_bodies"),
+            ]
+            return RigidStepAdjoint.unsupported(self.rigid, self.config) + [what for bad, what in unsupported if bad]
         unsupported = [
             (self.rigid is not None and self.rigid.solved_count > 0, "dynamic rigid bodies"),
             (self.coupling is not None, "soft–rigid coupling"),

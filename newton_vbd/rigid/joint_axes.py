@@ -431,9 +431,9 @@ def _add_wrenches(
         wp.atomic_add(body_f, parent, wp.spatial_vector(f_p, t_p))
 
 
-@wp.kernel
-def joint_force_wrenches(
-    # Model:
+@wp.func
+def joint_force_wrench(
+    j: int,
     joint_type: wp.array[wp.int32],
     joint_enabled: wp.array[wp.bool],
     joint_parent: wp.array[wp.int32],
@@ -444,15 +444,12 @@ def joint_force_wrenches(
     joint_dof_dim: wp.array2d[wp.int32],
     joint_axis: wp.array[wp.vec3],
     body_com: wp.array[wp.vec3],
-    # State in:
     body_q: wp.array[wp.transform],
-    joint_f: wp.array[float],  # Control.joint_f
-    # Out (accumulated into a copy of state.body_f):
+    joint_f: wp.array[float],
     body_f_out: wp.array[wp.spatial_vector],
 ):
-    """Each joint's generalized forces ``joint_f`` as world wrenches about its bodies' COMs (module
-    docstring), at the poses ``body_q``."""
-    j = wp.tid()
+    """Joint ``j``'s generalized forces ``joint_f`` as world wrenches about its bodies' COMs, added to
+    ``body_f_out`` (:func:`joint_force_wrenches`; differentiable, :mod:`newton_vbd.adjoint.rigid`)."""
     kind = joint_type[j]
     if not joint_enabled[j] or kind == _TYPE_FIXED:
         return
@@ -475,8 +472,9 @@ def joint_force_wrenches(
     q_p = wp.transform_get_rotation(F_p)
     o_c = wp.transform_get_translation(F_c)
     force = wp.vec3(0.0)
-    for i in range(n_lin):
-        force += joint_f[start + i] * wp.quat_rotate(q_p, wp.normalize(joint_axis[start + i]))
+    for i in range(3):  # a constant bound (unrolled): Warp differentiates it (newton_vbd.adjoint.rigid)
+        if i < n_lin:
+            force += joint_f[start + i] * wp.quat_rotate(q_p, wp.normalize(joint_axis[start + i]))
     torque = wp.vec3(0.0)
     first = start + n_lin
     if n_ang == 1:
@@ -499,5 +497,44 @@ def joint_force_wrenches(
         torque + wp.cross(o_c - c_c, force),
         -force,
         -(torque + wp.cross(o_c - c_p, force)),
+        body_f_out,
+    )
+
+
+@wp.kernel
+def joint_force_wrenches(
+    # Model:
+    joint_type: wp.array[wp.int32],
+    joint_enabled: wp.array[wp.bool],
+    joint_parent: wp.array[wp.int32],
+    joint_child: wp.array[wp.int32],
+    joint_X_p: wp.array[wp.transform],
+    joint_X_c: wp.array[wp.transform],
+    joint_qd_start: wp.array[wp.int32],
+    joint_dof_dim: wp.array2d[wp.int32],
+    joint_axis: wp.array[wp.vec3],
+    body_com: wp.array[wp.vec3],
+    # State in:
+    body_q: wp.array[wp.transform],
+    joint_f: wp.array[float],  # Control.joint_f
+    # Out (accumulated into a copy of state.body_f):
+    body_f_out: wp.array[wp.spatial_vector],
+):
+    """Each joint's generalized forces ``joint_f`` as world wrenches about its bodies' COMs (module
+    docstring), at the poses ``body_q``."""
+    joint_force_wrench(
+        wp.tid(),
+        joint_type,
+        joint_enabled,
+        joint_parent,
+        joint_child,
+        joint_X_p,
+        joint_X_c,
+        joint_qd_start,
+        joint_dof_dim,
+        joint_axis,
+        body_com,
+        body_q,
+        joint_f,
         body_f_out,
     )

@@ -1,0 +1,1001 @@
+"""The implicit adjoint of a rigid step: dynamic bodies on joints with drives (issue 31, item 1).
+
+What a converged rigid step satisfies. With ``RigidConfig.joint_augmented_lagrangian`` (the
+default) each joint's multiplier update λ ← λ + K (C − αC₀) stops moving only where C(x*) = αC₀,
+so the step's limit is the KKT point of the bodies' implicit-Euler objective (paper Sec. 6.2, the
+terms of :mod:`newton_vbd.rigid.system`) under hard joints, whatever the stiffness K, its cap, its
+growth and the multipliers' warm start were:
+
+    f_b(x*) − Σ_j J_jᵀ λ_j = 0     (every solved body b: its force and torque, 6 rows)
+    ρ_j(x*) = 0                   (every joint j: its locked rows, ≤ 6)
+
+f_b = m/h² (c̃ − c) and −Ĩ log(q q̃⁻¹)/h² (the inertia, with the targets c̃, q̃ of gravity, xᵗ, vᵗ,
+``state.body_f`` and ``Control.joint_f``, :func:`~newton_vbd.rigid.bodies.predict_bodies`), plus
+−e'(s) ∂s of every drive and passive spring on a free axis (:func:`~newton_vbd.rigid.joint_axes.axis_energy`).
+The joints' structural damper acts along the locked directions only, which the multiplier absorbs:
+it does not move x*. The locked rows ρ_j are the forward's own residuals C − αC₀
+(:func:`~newton_vbd.rigid.joints.locked_frame_residual`, C₀ at the step start), in the components
+that are independent: all three of the point's d = o_c − o_p and of the weld's mismatch (world); of
+a prismatic's P d and of a hinge's a_p × a_c, those along the parent frame's two locked axes
+(the third component is identically zero, as in the forward).
+
+The backward differentiates that system implicitly. With z = (δ, λ) (δ: each body's tangent
+(Δc, δθ) at x*, ``q = exp(δθ) q*``), F(z; θ) = 0 the rows above and y the step's outputs
+(``body_q``, ``body_qd = ((c − cᵗ)/h, log(q qᵗ⁻¹)/h)``):
+
+    Mᵀ μ = (∂y/∂δ)ᵀ ȳ,    M = ∂F/∂z at (0, λ*)       (dense, float64, on the device)
+    θ̄ += (∂y/∂θ)ᵀ ȳ − (∂F/∂θ)ᵀ μ
+
+M is Warp's adjoint of one residual kernel launched over N copies of the system (N = 6 × bodies +
+6 × joints), each seeded with one unit row; λ* is the least-squares multiplier of the body rows at
+x* (the forward's multipliers measure the same forces in other components). Unused rows (a hinge's
+third, a free joint's, a body not solved) are identity rows, so M is square and regular. θ: the
+step-start ``body_q`` / ``body_qd`` / ``body_f``, ``body_mass``, ``body_inertia`` and
+``body_inv_inertia`` (the forward reads both), ``gravity``, ``Control.joint_target_q`` /
+``joint_target_qd`` / ``joint_f``, and the drive gains ``joint_target_ke`` / ``joint_target_kd``.
+
+Scope (:meth:`RigidStepAdjoint.unsupported` names the rest): REVOLUTE, PRISMATIC, BALL, FIXED and
+D6 joints with at most one free angular axis, drives and passive springs, no limits, no contacts,
+no mimics; every body solved. The dense solve costs O(N³) on one device thread: small
+articulations only (a gripper, an arm), a block-sparse solve is the way to more.
+Graph capture: the record copies (allocations) and the backward only launches kernels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+from newton import JointType
+
+from ..rigid.joint_axes import AXIS_EULER, AXIS_HINGE, axis_coordinate, axis_energy, joint_force_wrench, unwind
+from ..rigid.joints import (
+    JOINT_BALL,
+    JOINT_DISTANCE,
+    JOINT_FIXED,
+    JOINT_GENERIC,
+    JOINT_REVOLUTE,
+    JOINT_ROD,
+    JointData,
+    fixed_mismatch,
+    locked_frame_residual,
+)
+from ..rigid.math import body_com_world, quat_exp, quat_log, world_inertia
+from ..types import world_gravity
+
+wp.set_module_options({"enable_backward": True})
+
+_GYRO_ITERATIONS = 8  # as newton_vbd.rigid.bodies: the targets are recomputed with the forward's arithmetic
+ROWS = 6  # unknowns per body (Δc, δθ) and constraint slots per joint (linear 3, angular 3)
+
+
+# ---------------------------------------------------------------- the step's targets (differentiable)
+
+
+@wp.kernel
+def joint_f_wrenches(
+    # Model:
+    joint_type: wp.array[wp.int32],
+    joint_enabled: wp.array[wp.bool],
+    joint_parent: wp.array[wp.int32],
+    joint_child: wp.array[wp.int32],
+    joint_X_p: wp.array[wp.transform],
+    joint_X_c: wp.array[wp.transform],
+    joint_qd_start: wp.array[wp.int32],
+    joint_dof_dim: wp.array2d[wp.int32],
+    joint_axis: wp.array[wp.vec3],
+    body_com: wp.array[wp.vec3],
+    # State in:
+    body_q: wp.array[wp.transform],
+    joint_f: wp.array[float],
+    # Out:
+    body_f_out: wp.array[wp.spatial_vector],
+):
+    """The forward's ``joint_force_wrenches``, in this module so it has an adjoint."""
+    joint_force_wrench(
+        wp.tid(),
+        joint_type,
+        joint_enabled,
+        joint_parent,
+        joint_child,
+        joint_X_p,
+        joint_X_c,
+        joint_qd_start,
+        joint_dof_dim,
+        joint_axis,
+        body_com,
+        body_q,
+        joint_f,
+        body_f_out,
+    )
+
+
+@wp.kernel
+def body_targets(
+    # Model:
+    body_mass: wp.array[float],
+    body_inertia: wp.array[wp.mat33],
+    body_inv_inertia: wp.array[wp.mat33],
+    body_com: wp.array[wp.vec3],
+    body_world: wp.array[wp.int32],
+    gravity: wp.array[wp.vec3],
+    # State in:
+    body_q: wp.array[wp.transform],
+    body_qd: wp.array[wp.spatial_vector],
+    body_f: wp.array[wp.spatial_vector],
+    dt: float,
+    # Out:
+    target_com_out: wp.array[wp.vec3],
+    target_rot_out: wp.array[wp.quat],
+):
+    """(c̃, q̃) of every body, the arithmetic of :func:`~newton_vbd.rigid.bodies.predict_bodies`."""
+    b = wp.tid()
+    X = body_q[b]
+    q = wp.transform_get_rotation(X)
+    c = body_com_world(X, body_com[b])
+    v = wp.spatial_top(body_qd[b])
+    omega = wp.spatial_bottom(body_qd[b])
+    a_ext = world_gravity(body_world[b], gravity) + wp.spatial_top(body_f[b]) / body_mass[b]
+    momentum = world_inertia(q, body_inertia[b]) * omega
+    w_free = omega
+    for _ in range(_GYRO_ITERATIONS):
+        w_free = world_inertia(quat_exp(dt * w_free) * q, body_inv_inertia[b]) * momentum
+    q_free = wp.normalize(quat_exp(dt * w_free) * q)
+    alpha = world_inertia(q_free, body_inv_inertia[b]) * wp.spatial_bottom(body_f[b])
+    target_com_out[b] = c + dt * v + (dt * dt) * a_ext
+    target_rot_out[b] = wp.normalize(quat_exp((dt * dt) * alpha) * q_free)
+
+
+# ---------------------------------------------------------------- the KKT rows
+
+
+@wp.func
+def _moved(X: wp.transform, com: wp.vec3, d: wp.spatial_vector) -> wp.transform:
+    """Pose X moved by the tangent d = (Δc, δθ) (COM shift, world rotation on the left; first order in δθ)."""
+    q = wp.transform_get_rotation(X)
+    theta = 0.5 * wp.spatial_bottom(d)
+    q_new = wp.normalize(wp.quat(theta[0], theta[1], theta[2], 1.0) * q)
+    c_new = body_com_world(X, com) + wp.spatial_top(d)
+    return wp.transform(c_new - wp.quat_rotate(q_new, com), q_new)
+
+
+@wp.func
+def _pose(k: int, b: int, body_q: wp.array[wp.transform], body_com: wp.array[wp.vec3], delta: wp.array2d[wp.spatial_vector]):
+    return _moved(body_q[b], body_com[b], delta[k, b])
+
+
+@wp.func
+def _anchor_frames(
+    k: int,
+    j: int,
+    joints: JointData,
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    delta: wp.array2d[wp.spatial_vector],
+):
+    """(F_p, F_c, c_p, c_c) of joint j at the moved poses of copy k (c_p = F_p's origin for the world)."""
+    parent = joints.parent[j]
+    child = joints.child[j]
+    X_parent = wp.transform_identity()
+    if parent >= 0:
+        X_parent = _pose(k, parent, body_q, body_com, delta)
+    F_p = X_parent * joints.X_p[j]
+    c_p = wp.transform_get_translation(F_p)
+    if parent >= 0:
+        c_p = body_com_world(X_parent, body_com[parent])
+    X_child = _pose(k, child, body_q, body_com, delta)
+    return F_p, X_child * joints.X_c[j], c_p, body_com_world(X_child, body_com[child])
+
+
+@wp.func
+def _start_frames(j: int, joints: JointData, body_q: wp.array[wp.transform], body_com: wp.array[wp.vec3]):
+    parent = joints.parent[j]
+    X_parent = wp.transform_identity()
+    c_p = wp.vec3(0.0)
+    if parent >= 0:
+        X_parent = body_q[parent]
+    F_p = X_parent * joints.X_p[j]
+    c_p = wp.transform_get_translation(F_p)
+    if parent >= 0:
+        c_p = body_com_world(X_parent, body_com[parent])
+    X_child = body_q[joints.child[j]]
+    return F_p, X_child * joints.X_c[j], c_p, body_com_world(X_child, body_com[joints.child[j]])
+
+
+@wp.func
+def _add_wrench(F: wp.array2d[float], k: int, b: int, f: wp.vec3, t: wp.vec3):
+    if b >= 0:
+        for i in range(3):
+            wp.atomic_add(F, k, ROWS * b + i, f[i])
+            wp.atomic_add(F, k, ROWS * b + 3 + i, t[i])
+
+
+@wp.func
+def _perpendicular(a: wp.vec3) -> wp.vec3:
+    e = wp.vec3(1.0, 0.0, 0.0)
+    if wp.abs(a[0]) > 0.9:
+        e = wp.vec3(0.0, 1.0, 0.0)
+    return wp.normalize(wp.cross(a, e))
+
+
+@wp.func
+def _locked_axis(axes: wp.mat33, free: int, i: int) -> wp.vec3:
+    """The i-th locked direction (free ≤ i < 3) of a joint whose first ``free`` rows of ``axes`` are its
+    free axes (joint frame): the orthonormal complement, constant in the joint frame."""
+    e = wp.vec3(0.0)
+    e[i] = 1.0
+    if free == 1:
+        b1 = _perpendicular(axes[0])
+        e = b1
+        if i == 2:
+            e = wp.cross(axes[0], b1)
+    elif free == 2:
+        e = wp.normalize(wp.cross(axes[0], axes[1]))
+    return e
+
+
+@wp.func
+def _angular_mode(j: int, joints: JointData) -> int:
+    """0: weld (3 rows), 1: hinge (2 rows), 3: none (BALL; D6 with 3 free axes)."""
+    kind = joints.kind[j]
+    if kind == JOINT_GENERIC:
+        return joints.ang_free[j]
+    if kind == JOINT_FIXED:
+        return 0
+    if kind == JOINT_REVOLUTE:
+        return 1
+    return 3
+
+
+@wp.func
+def _joint_rows(
+    k: int,
+    j: int,
+    row0: int,
+    joints: JointData,
+    enabled: wp.array[wp.bool],
+    body_q: wp.array[wp.transform],
+    body_q_start: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    delta: wp.array2d[wp.spatial_vector],
+    lam: wp.array2d[float],
+    F: wp.array2d[float],
+):
+    """Joint j's six slots ρ (identity rows λ where unused) and its −Jᵀλ on both bodies (exact J)."""
+    slot = ROWS * j
+    if not enabled[joints.model_joint[j]]:
+        for i in range(ROWS):
+            wp.atomic_add(F, k, row0 + slot + i, lam[k, slot + i])
+        return
+    F_p, F_c, c_p, c_c = _anchor_frames(k, j, joints, body_q, body_com, delta)
+    # The step-start residual αC₀ (the forward's residual0), from the step-start poses.
+    S_p, S_c, s_cp, s_cc = _start_frames(j, joints, body_q_start, body_com)
+    C0_lin, C0_ang = locked_frame_residual(j, joints, S_p, S_c)
+    alpha = joints.stabilization
+    q_p = wp.transform_get_rotation(F_p)
+    q_c = wp.transform_get_rotation(F_c)
+    o_p = wp.transform_get_translation(F_p)
+    o_c = wp.transform_get_translation(F_c)
+    r_p = o_p - c_p
+    r_c = o_c - c_c
+    e = o_c - o_p - alpha * C0_lin
+    f_c = wp.vec3(0.0)
+    t_c = wp.vec3(0.0)
+    f_p = wp.vec3(0.0)
+    t_p = wp.vec3(0.0)
+    kind = joints.kind[j]
+    generic = kind == JOINT_GENERIC
+    for i in range(3):
+        li = lam[k, slot + i]
+        active = True
+        w = wp.vec3(0.0)
+        w[i] = 1.0
+        if generic:
+            active = i >= joints.lin_free[j]
+            w = wp.quat_rotate(q_p, _locked_axis(joints.lin_axes[j], joints.lin_free[j], i))
+        if active:
+            wp.atomic_add(F, k, row0 + slot + i, wp.dot(w, e))
+            f_c -= li * w
+            t_c -= li * wp.cross(r_c, w)
+            f_p += li * w
+            t_p += li * wp.cross(r_p, w)
+            if generic:  # the rail turns with the parent: ∂(w · e)/∂θ_p ∋ w × e
+                t_p -= li * wp.cross(w, e)
+        else:
+            wp.atomic_add(F, k, row0 + slot + i, li)
+    mode = _angular_mode(j, joints)
+    if mode == 0:
+        C = fixed_mismatch(q_p, q_c) - alpha * C0_ang
+        lam_ang = wp.vec3(lam[k, slot + 3], lam[k, slot + 4], lam[k, slot + 5])
+        J_p = wp.mat33(0.0)
+        J_c = wp.mat33(0.0)
+        for i in range(3):
+            ei = wp.vec3(0.0)
+            ei[i] = 1.0
+            p = wp.skew(wp.quat_rotate(q_p, ei))
+            c = wp.skew(wp.quat_rotate(q_c, ei))
+            J_p += 0.5 * (c * p)
+            J_c -= 0.5 * (p * c)
+            wp.atomic_add(F, k, row0 + slot + 3 + i, C[i])
+        t_p -= wp.transpose(J_p) * lam_ang
+        t_c -= wp.transpose(J_c) * lam_ang
+    elif mode == 1:
+        a = joints.axis[j]
+        b1 = _perpendicular(a)
+        b2 = wp.cross(a, b1)
+        if generic:
+            a = joints.ang_axes[j][0]
+            b1 = _perpendicular(a)
+            b2 = wp.cross(a, b1)
+        a_p = wp.quat_rotate(q_p, a)
+        a_c = wp.quat_rotate(q_c, a)
+        C = wp.cross(a_p, a_c) - alpha * C0_ang
+        J_p = wp.skew(a_c) * wp.skew(a_p)
+        J_c = -(wp.skew(a_p) * wp.skew(a_c))
+        wp.atomic_add(F, k, row0 + slot + 3, lam[k, slot + 3])
+        for i in range(2):
+            t = wp.quat_rotate(q_p, b1)
+            if i == 1:
+                t = wp.quat_rotate(q_p, b2)
+            li = lam[k, slot + 4 + i]
+            wp.atomic_add(F, k, row0 + slot + 4 + i, wp.dot(t, C))
+            t_p -= li * (wp.transpose(J_p) * t + wp.cross(t, C))
+            t_c -= li * (wp.transpose(J_c) * t)
+    else:
+        for i in range(3):
+            wp.atomic_add(F, k, row0 + slot + 3 + i, lam[k, slot + 3 + i])
+    _add_wrench(F, k, joints.child[j], f_c, t_c)
+    _add_wrench(F, k, joints.parent[j], f_p, t_p)
+
+
+@wp.kernel
+def kkt_residual(
+    # Model:
+    body_mass: wp.array[float],
+    body_inertia: wp.array[wp.mat33],
+    body_com: wp.array[wp.vec3],
+    body_solved: wp.array[wp.int32],
+    joints: JointData,
+    enabled: wp.array[wp.bool],
+    axis_joint: wp.array[wp.int32],
+    target_ke: wp.array[float],  # model.joint_target_ke (by DOF)
+    target_kd: wp.array[float],
+    # State in:
+    body_q_start: wp.array[wp.transform],
+    target_com: wp.array[wp.vec3],
+    target_rot: wp.array[wp.quat],
+    axis_reference: wp.array[float],  # the forward's axis_start of this step (hinge winding)
+    target_q: wp.array[float],
+    target_qd: wp.array[float],
+    dt: float,
+    scales: wp.array[float],  # [inertia, drives]: 1, or 0 where a test drops the term (RigidStepAdjoint.drop)
+    # The linearization point x* and the unknowns of each copy k:
+    body_q: wp.array[wp.transform],
+    delta: wp.array2d[wp.spatial_vector],
+    lam: wp.array2d[float],
+    # Out:
+    F: wp.array2d[float],
+):
+    """F[k] += one term's rows (module docstring): thread (k, t), t over bodies, joints, then axes."""
+    k, t = wp.tid()
+    nb = body_q.shape[0]
+    nj = joints.parent.shape[0]
+    row0 = ROWS * nb
+    if t < nb:
+        b = t
+        if body_solved[b] == 0:
+            for i in range(ROWS):
+                wp.atomic_add(F, k, ROWS * b + i, delta[k, b][i])
+            return
+        X = _pose(k, b, body_q, body_com, delta)
+        q = wp.transform_get_rotation(X)
+        inv_h2 = 1.0 / (dt * dt)
+        f = (body_mass[b] * inv_h2) * (target_com[b] - body_com_world(X, body_com[b]))
+        q_target = target_rot[b]
+        tau = -((world_inertia(q_target, body_inertia[b]) * inv_h2) * quat_log(q * wp.quat_inverse(q_target)))
+        _add_wrench(F, k, b, scales[0] * f, scales[0] * tau)
+        return
+    if t < nb + nj:
+        _joint_rows(k, t - nb, row0, joints, enabled, body_q, body_q_start, body_com, delta, lam, F)
+        return
+    a = t - nb - nj
+    j = axis_joint[a]
+    if not enabled[joints.model_joint[j]]:
+        return
+    F_p, F_c, c_p, c_c = _anchor_frames(k, j, joints, body_q, body_com, delta)
+    S_p, S_c, s_cp, s_cc = _start_frames(j, joints, body_q_start, body_com)
+    angular = joints.axis_angular[a]
+    u = joints.axis_dir[a]
+    perp = joints.axis_perp[a]
+    euler = joints.axis_euler[a]
+    start, sl, sa = axis_coordinate(1, S_p, S_c, s_cp, s_cc, u, perp, angular, euler)
+    s, jl_c, ja_c = axis_coordinate(1, F_p, F_c, c_p, c_c, u, perp, angular, euler)
+    s_p, jl_p, ja_p = axis_coordinate(0, F_p, F_c, c_p, c_c, u, perp, angular, euler)
+    if angular == AXIS_HINGE:
+        start = unwind(start, axis_reference[a])
+        s = unwind(s, start)
+    dof = joints.axis_qd_index[a]
+    g, kk = axis_energy(
+        s,
+        start,
+        angular,
+        wp.vec4(0.0),
+        joints.axis_mode[a],
+        wp.vec2(target_ke[dof], target_kd[dof]),
+        wp.vec2(target_q[joints.axis_q_index[a]], target_qd[dof]),
+        joints.axis_passive[a],
+        0.0,
+        0.0,
+        dt,
+    )
+    g *= scales[1]
+    _add_wrench(F, k, joints.child[j], -g * jl_c, -g * ja_c)
+    _add_wrench(F, k, joints.parent[j], -g * jl_p, -g * ja_p)
+
+
+@wp.kernel
+def step_outputs(
+    # Model:
+    body_com: wp.array[wp.vec3],
+    # State in:
+    body_q_start: wp.array[wp.transform],
+    body_q: wp.array[wp.transform],  # x*
+    delta: wp.array[wp.spatial_vector],
+    dt: float,
+    # Out:
+    body_q_out: wp.array[wp.transform],
+    body_qd_out: wp.array[wp.spatial_vector],
+):
+    """The step's outputs at x* moved by δ: its poses and :func:`~newton_vbd.rigid.bodies.finalize_bodies`'s velocities."""
+    b = wp.tid()
+    com = body_com[b]
+    X = _moved(body_q[b], com, delta[b])
+    X0 = body_q_start[b]
+    v = (body_com_world(X, com) - body_com_world(X0, com)) / dt
+    omega = quat_log(wp.transform_get_rotation(X) * wp.quat_inverse(wp.transform_get_rotation(X0))) / dt
+    body_q_out[b] = X
+    body_qd_out[b] = wp.spatial_vector(v, omega)
+
+
+# ---------------------------------------------------------------- the dense solves
+
+
+@wp.kernel(enable_backward=False)
+def _gather_rows(
+    adj_delta: wp.array2d[wp.spatial_vector],
+    adj_lam: wp.array2d[float],
+    # Out:
+    M: wp.array2d[wp.float64],
+):
+    """Row k of M = ∂F_k/∂z: the adjoint of copy k seeded with the unit row k."""
+    k, col = wp.tid()
+    nd = adj_delta.shape[1] * ROWS
+    if col < nd:
+        M[k, col] = wp.float64(adj_delta[k, col // ROWS][col % ROWS])
+    else:
+        M[k, col] = wp.float64(adj_lam[k, col - nd])
+
+
+@wp.func
+def _lu_solve(A: wp.array2d[wp.float64], x: wp.array[wp.float64], n: int):
+    """Solve A x = x in place (Gaussian elimination, partial pivoting; A is overwritten)."""
+    for c in range(n):
+        p = c
+        best = wp.abs(A[c, c])
+        for r in range(c + 1, n):
+            if wp.abs(A[r, c]) > best:
+                best = wp.abs(A[r, c])
+                p = r
+        if p != c:
+            for cc in range(n):
+                tmp = A[c, cc]
+                A[c, cc] = A[p, cc]
+                A[p, cc] = tmp
+            tmp = x[c]
+            x[c] = x[p]
+            x[p] = tmp
+        pivot = A[c, c]
+        for r in range(c + 1, n):
+            factor = A[r, c] / pivot
+            if factor != wp.float64(0.0):
+                for cc in range(c, n):
+                    A[r, cc] = A[r, cc] - factor * A[c, cc]
+                x[r] = x[r] - factor * x[c]
+    for i in range(n):
+        c = n - 1 - i
+        total = x[c]
+        for cc in range(c + 1, n):
+            total = total - A[c, cc] * x[cc]
+        x[c] = total / A[c, c]
+
+
+@wp.kernel(enable_backward=False)
+def _solve_multipliers(
+    M: wp.array2d[wp.float64],
+    F0: wp.array2d[float],
+    body_rows: int,
+    # Scratch:
+    A: wp.array2d[wp.float64],
+    x: wp.array[wp.float64],
+    # Out:
+    lam: wp.array2d[float],
+):
+    """λ* = argmin ‖f₀ − Jᵀλ‖ (normal equations J Jᵀ λ = J f₀; Jᵀ = −M[body rows, λ columns]); unused
+    slots (no body row reads them) get λ = 0. One thread; lam's rows all get λ*."""
+    n = M.shape[0]
+    nc = n - body_rows
+    for a in range(nc):
+        x[a] = wp.float64(0.0)
+        for r in range(body_rows):
+            x[a] = x[a] - M[r, body_rows + a] * wp.float64(F0[0, r])
+        for c in range(nc):
+            total = wp.float64(0.0)
+            for r in range(body_rows):
+                total = total + M[r, body_rows + a] * M[r, body_rows + c]
+            A[a, c] = total
+        if A[a, a] == wp.float64(0.0):
+            A[a, a] = wp.float64(1.0)
+    _lu_solve(A, x, nc)
+    for k in range(lam.shape[0]):
+        for a in range(nc):
+            lam[k, a] = float(x[a])
+
+
+@wp.kernel(enable_backward=False)
+def _solve_adjoint(
+    M: wp.array2d[wp.float64],
+    seed: wp.array[wp.spatial_vector],  # (∂y/∂δ)ᵀ ȳ by body
+    # Scratch:
+    A: wp.array2d[wp.float64],
+    x: wp.array[wp.float64],
+    # Out:
+    neg_mu: wp.array2d[float],  # [1, N]: −μ, the seed of the contraction
+):
+    """Mᵀ μ = (seed, 0), one thread."""
+    n = M.shape[0]
+    nd = seed.shape[0] * ROWS
+    for r in range(n):
+        for c in range(n):
+            A[r, c] = M[c, r]
+        x[r] = wp.float64(0.0)
+        if r < nd:
+            x[r] = wp.float64(seed[r // ROWS][r % ROWS])
+    _lu_solve(A, x, n)
+    for r in range(n):
+        neg_mu[0, r] = -float(x[r])
+
+
+@wp.kernel(enable_backward=False)
+def _broadcast_identity(out: wp.array2d[float]):
+    i, j = wp.tid()
+    out[i, j] = float(i == j)
+
+
+# ---------------------------------------------------------------- host side
+
+
+def _grad_or(array, scratch):
+    if array is not None and array.requires_grad and array.grad is not None:
+        return array.grad
+    return scratch
+
+
+class _Record:
+    """Copies of what one step's backward reads."""
+
+    def __init__(self, adjoint, state_in, state_out, control, dt):
+        model, rigid = adjoint.model, adjoint.rigid
+        self.state_in, self.state_out, self.control, self.dt = state_in, state_out, control, float(dt)
+        clone = lambda a: wp.clone(a, requires_grad=False)  # noqa: E731
+        self.body_q_start = clone(state_in.body_q)
+        self.body_qd_start = clone(state_in.body_qd)
+        self.body_f = clone(state_in.body_f) if state_in.body_f is not None else wp.zeros_like(self.body_qd_start)
+        self.body_q = clone(state_out.body_q)
+        target_q = getattr(control, "joint_target_q", None)
+        target_qd = getattr(control, "joint_target_qd", None)
+        self.target_q_src = target_q if target_q is not None else model.joint_target_q
+        self.target_qd_src = target_qd if target_qd is not None else model.joint_target_qd
+        self.target_q = clone(self.target_q_src)
+        self.target_qd = clone(self.target_qd_src)
+        joint_f = getattr(control, "joint_f", None)
+        self.joint_f_src = joint_f
+        self.joint_f = clone(joint_f) if joint_f is not None else None
+        self.axis_reference = clone(rigid.joints.data.axis_start) if rigid.joints.axis_count else adjoint._no_axes
+
+
+class RigidStepAdjoint:
+    """The backward of taped steps of a model with dynamic rigid bodies and no particles (module docstring)."""
+
+    def __init__(self, rigid, config):
+        self.rigid, self.config = rigid, config
+        self.model = model = rigid.model
+        self.device = dev = rigid.device
+        self.nb = nb = model.body_count
+        self.nj = nj = rigid.joints.count
+        self.na = rigid.joints.axis_count
+        self.n = n = ROWS * (nb + nj)
+        self.terms = nb + nj + self.na
+        z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
+        nl = max(ROWS * nj, 1)  # λ columns (one unused where there are no joints)
+        self._delta_n = z((n, nb), wp.spatial_vector)
+        self._adj_delta_n = z((n, nb), wp.spatial_vector)
+        self._lam_n = z((n, nl), float)
+        self._adj_lam_n = z((n, nl), float)
+        self._F_n = z((n, n), float)
+        self._identity = z((n, n), float)
+        wp.launch(_broadcast_identity, dim=(n, n), outputs=[self._identity], device=dev)
+        self._delta_1 = z((1, nb), wp.spatial_vector)
+        self._adj_delta_1 = z((1, nb), wp.spatial_vector)
+        self._lam_1 = z((1, nl), float)
+        self._adj_lam_1 = z((1, nl), float)
+        self._F_1 = z((1, n), float)
+        self._neg_mu = z((1, n), float)
+        self._M = z((n, n), wp.float64)
+        self._A = z((n, n), wp.float64)
+        self._x = z(n, wp.float64)
+        self._delta = z(nb, wp.spatial_vector)
+        self._seed = z(nb, wp.spatial_vector)
+        self._q_out = z(nb, wp.transform)
+        self._qd_out = z(nb, wp.spatial_vector)
+        self._target_com = wp.zeros(nb, dtype=wp.vec3, device=dev, requires_grad=True)
+        self._target_rot = wp.zeros(nb, dtype=wp.quat, device=dev, requires_grad=True)
+        self._wrench = wp.zeros(nb, dtype=wp.spatial_vector, device=dev, requires_grad=True)
+        self._no_axes = z(0, float)
+        self._axis_joint = rigid.joints.axis_joint if self.na else z(0, wp.int32)
+        self._joints = _detached_joints(rigid.joints.data)
+        self._no_adj_joints = JointData()
+        # Adjoint slots nobody reads (the backward allocates nothing).
+        self._scratch = {
+            "mass": z(nb, float),
+            "inertia": z(nb, wp.mat33),
+            "inv_inertia": z(nb, wp.mat33),
+            "com": z(nb, wp.vec3),
+            "gravity": z(model.gravity.shape[0], wp.vec3),
+            "q_start": z(nb, wp.transform),
+            "qd_start": z(nb, wp.spatial_vector),
+            "body_f": z(nb, wp.spatial_vector),
+            "body_q": z(nb, wp.transform),
+            "target_com": z(nb, wp.vec3),
+            "target_rot": z(nb, wp.quat),
+            "ke": z(model.joint_dof_count, float),
+            "kd": z(model.joint_dof_count, float),
+            "target_q": z(model.joint_coord_count, float),
+            "target_qd": z(model.joint_dof_count, float),
+            "joint_f": z(model.joint_dof_count, float),
+            "axis_reference": z(self.na, float),
+        }
+        self._scales = wp.ones(2, dtype=float, device=dev)
+        self.dropped: set[str] = set()
+        self.last_record_nbytes = 0
+
+    TERMS = ("inertia", "drives", "multipliers", "targets", "outputs")
+    """The backward's terms a test can drop (:meth:`drop`): the inertia rows and the drives' (in M and
+    ∂F/∂θ), the multipliers' curvature Σ λ ∂²ρ (λ* = 0 in M), the targets' chain to the step inputs
+    and the model (c̃, q̃, joint_f), the outputs' direct dependence on the step start (v = (c − cᵗ)/h)."""
+
+    def drop(self, term: str, dropped: bool = True) -> None:
+        """Test hook: leave ``term`` (one of :attr:`TERMS`) out of the backward (or put it back)."""
+        if term not in self.TERMS:
+            raise ValueError(f"unknown rigid adjoint term {term!r}; the terms are {self.TERMS}")
+        (self.dropped.add if dropped else self.dropped.discard)(term)
+        self._scales.assign(np.array([term_kept not in self.dropped for term_kept in ("inertia", "drives")], np.float32))
+
+    # ---------------------------------------------------------------- what is supported
+
+    @staticmethod
+    def unsupported(rigid, config) -> list[str]:
+        """What a taped rigid-only step cannot differentiate yet (host reads; at construction)."""
+        named = []
+        model = rigid.model
+        if rigid.solved_count < rigid.body_count:
+            named.append("kinematic or massless bodies beside dynamic ones")
+        if not config.rigid.joint_augmented_lagrangian:
+            named.append("penalty joints (RigidConfig.joint_augmented_lagrangian=False)")
+        if rigid.mimics.count:
+            named.append("mimic constraints")
+        if rigid.joints.count:
+            data = rigid.joints.data
+            kind = data.kind.numpy()
+            ang_free = data.ang_free.numpy()
+            if np.any(np.isin(kind, (JOINT_DISTANCE, JOINT_ROD))):
+                named.append("DISTANCE or ROD joints")
+            if np.any((kind == JOINT_GENERIC) & (ang_free == 2)):
+                named.append("D6 joints with two free angular axes")
+            if rigid.joints.axis_count:
+                if np.any(data.axis_limit.numpy()[:, 2] > 0.0):
+                    named.append("joint limits (joint_limit_ke > 0 on a finite range)")
+                if np.any(data.axis_angular.numpy() == AXIS_EULER):
+                    named.append("drives or springs on D6 axes with several free angles (Euler coordinates)")
+        if model.joint_count:
+            types = model.joint_type.numpy()
+            dims = model.joint_dof_dim.numpy()
+            euler = (np.isin(types, (int(JointType.D6),))) & (dims[:, 1] > 1)
+            if np.any(euler):
+                named.append("Control.joint_f on D6 joints with several free angles")
+        return named
+
+    # ---------------------------------------------------------------- recording
+
+    def record(self, state_in, state_out, control, contacts, dt: float):
+        if contacts is not None and self._bodies_collide():
+            raise NotImplementedError(
+                "gradients through SolverVBD.step with dynamic rigid bodies cover joints, drives and gravity; "
+                "this step was given Contacts and the model has collision shapes on dynamic bodies "
+                "(body–body and body–shape contacts are not differentiated yet). Pass contacts=None, or record "
+                "the step outside the tape"
+            )
+        rec = _Record(self, state_in, state_out, control, dt)
+        arrays = [a for a in (state_in.body_q, state_in.body_qd, state_in.body_f, state_out.body_q, state_out.body_qd)]
+        arrays += [rec.target_q_src, rec.target_qd_src, rec.joint_f_src]
+        model = self.model
+        arrays += [model.body_mass, model.body_inertia, model.body_inv_inertia, model.gravity]
+        arrays += [model.joint_target_ke, model.joint_target_kd]
+        arrays = [a for a in arrays if a is not None and a.requires_grad]
+        return (lambda: self.backward(rec)), arrays
+
+    def _bodies_collide(self) -> bool:
+        model = self.model
+        if not model.shape_count:
+            return False
+        from newton import ShapeFlags
+
+        body = model.shape_body.numpy()
+        flags = model.shape_flags.numpy()
+        solved = self.rigid._solved_host
+        on_solved = (body >= 0) & (solved[np.maximum(body, 0)] != 0)
+        return bool(np.any(on_solved & ((flags & int(ShapeFlags.COLLIDE_SHAPES)) != 0)))
+
+    # ---------------------------------------------------------------- backward
+
+    def _residual_args(self, rec, delta, lam, F):
+        model, rigid = self.model, self.rigid
+        return [
+            model.body_mass,
+            model.body_inertia,
+            model.body_com,
+            rigid.bodies.solved,
+            self._joints,
+            model.joint_enabled,
+            self._axis_joint,
+            model.joint_target_ke,
+            model.joint_target_kd,
+            rec.body_q_start,
+            self._target_com,
+            self._target_rot,
+            rec.axis_reference,
+            rec.target_q,
+            rec.target_qd,
+            rec.dt,
+            self._scales,
+            rec.body_q,
+            delta,
+            lam,
+        ], [F]
+
+    def backward(self, rec) -> None:
+        model, dev, s = self.model, self.device, self._scratch
+        inp, out = rec.state_in, rec.state_out
+        nb, n = self.nb, self.n
+        adj_q_start = _grad_or(inp.body_q, s["q_start"])
+        adj_qd_start = _grad_or(inp.body_qd, s["qd_start"])
+        # The targets of the step (forward pass).
+        self._targets(rec, adjoint=False)
+        # b = (∂y/∂δ)ᵀ ȳ, and the outputs' direct share of x̄ᵗ.
+        self._seed.zero_()
+        adj_q_out = _grad_or(out.body_q, None)
+        adj_qd_out = _grad_or(out.body_qd, None)
+        if adj_q_out is not None or adj_qd_out is not None:
+            wp.launch(
+                step_outputs,
+                dim=nb,
+                inputs=[model.body_com, rec.body_q_start, rec.body_q, self._delta, rec.dt],
+                outputs=[self._q_out, self._qd_out],
+                adj_inputs=[s["com"], s["q_start"] if "outputs" in self.dropped else adj_q_start, s["body_q"], self._seed, 0.0],
+                adj_outputs=[
+                    adj_q_out if adj_q_out is not None else self._q_out_zero(),
+                    adj_qd_out if adj_qd_out is not None else self._qd_out_zero(),
+                ],
+                adjoint=True,
+                device=dev,
+            )
+        # λ*: the body rows' multipliers at x* (M's λ columns do not depend on λ).
+        self._lam_1.zero_()
+        self._lam_n.zero_()
+        self._F_1.zero_()
+        inputs, outputs = self._residual_args(rec, self._delta_1, self._lam_1, self._F_1)
+        wp.launch(kkt_residual, dim=(1, self.terms), inputs=inputs, outputs=outputs, device=dev)
+        self._jacobian(rec)
+        wp.launch(
+            _solve_multipliers,
+            dim=1,
+            inputs=[self._M, self._F_1, ROWS * nb, self._A, self._x],
+            outputs=[self._lam_n],
+            device=dev,
+        )
+        if "multipliers" in self.dropped:
+            self._lam_n.zero_()
+        self._jacobian(rec)  # M at (0, λ*)
+        wp.launch(_solve_adjoint, dim=1, inputs=[self._M, self._seed, self._A, self._x], outputs=[self._neg_mu], device=dev)
+        # θ̄ += −(∂F/∂θ)ᵀ μ
+        wp.copy(self._lam_1, self._lam_n, count=self._lam_1.size)
+        self._target_com.grad.zero_()
+        self._target_rot.grad.zero_()
+        control = rec.control
+        inputs, outputs = self._residual_args(rec, self._delta_1, self._lam_1, self._F_1)
+        wp.launch(
+            kkt_residual,
+            dim=(1, self.terms),
+            inputs=inputs,
+            outputs=outputs,
+            adj_inputs=[
+                _grad_or(model.body_mass, s["mass"]),
+                _grad_or(model.body_inertia, s["inertia"]),
+                s["com"],
+                None,
+                self._no_adj_joints,
+                None,
+                None,
+                _grad_or(model.joint_target_ke, s["ke"]),
+                _grad_or(model.joint_target_kd, s["kd"]),
+                adj_q_start,
+                self._target_com.grad,
+                self._target_rot.grad,
+                s["axis_reference"],
+                _grad_or(rec.target_q_src, s["target_q"]),
+                _grad_or(rec.target_qd_src, s["target_qd"]),
+                0.0,
+                None,
+                s["body_q"],
+                self._adj_delta_1,
+                self._adj_lam_1,
+            ],
+            adj_outputs=[self._neg_mu],
+            adjoint=True,
+            device=dev,
+        )
+        if "targets" not in self.dropped:
+            self._targets(rec, adjoint=True)
+
+    def _q_out_zero(self):
+        self._q_out.zero_()
+        return self._q_out
+
+    def _qd_out_zero(self):
+        self._qd_out.zero_()
+        return self._qd_out
+
+    def _jacobian(self, rec) -> None:
+        """M = ∂F/∂z at (0, λ of self._lam_n): N copies, copy k seeded with the unit row k."""
+        dev, s = self.device, self._scratch
+        self._adj_delta_n.zero_()
+        self._adj_lam_n.zero_()
+        inputs, outputs = self._residual_args(rec, self._delta_n, self._lam_n, self._F_n)
+        wp.launch(
+            kkt_residual,
+            dim=(self.n, self.terms),
+            inputs=inputs,
+            outputs=outputs,
+            adj_inputs=[
+                s["mass"],
+                s["inertia"],
+                s["com"],
+                None,
+                self._no_adj_joints,
+                None,
+                None,
+                s["ke"],
+                s["kd"],
+                s["q_start"],
+                s["target_com"],
+                s["target_rot"],
+                s["axis_reference"],
+                s["target_q"],
+                s["target_qd"],
+                0.0,
+                None,
+                s["body_q"],
+                self._adj_delta_n,
+                self._adj_lam_n,
+            ],
+            adj_outputs=[self._identity],
+            adjoint=True,
+            device=dev,
+        )
+        wp.launch(_gather_rows, dim=(self.n, self.n), inputs=[self._adj_delta_n, self._adj_lam_n], outputs=[self._M], device=dev)
+
+    def _targets(self, rec, adjoint: bool) -> None:
+        """The wrenches of body_f and joint_f and the targets (c̃, q̃); ``adjoint``: their backward from
+        the targets' ``.grad`` into the step inputs and the model."""
+        model, dev, s = self.model, self.device, self._scratch
+        inp = rec.state_in
+        wp.copy(self._wrench, rec.body_f)
+        joint_inputs = None
+        if rec.joint_f is not None and model.joint_count:
+            joint_inputs = [
+                model.joint_type,
+                model.joint_enabled,
+                model.joint_parent,
+                model.joint_child,
+                model.joint_X_p,
+                model.joint_X_c,
+                model.joint_qd_start,
+                model.joint_dof_dim,
+                model.joint_axis,
+                model.body_com,
+                rec.body_q_start,
+                rec.joint_f,
+            ]
+            wp.launch(joint_f_wrenches, dim=model.joint_count, inputs=joint_inputs, outputs=[self._wrench], device=dev)
+        target_inputs = [
+            model.body_mass,
+            model.body_inertia,
+            model.body_inv_inertia,
+            model.body_com,
+            model.body_world,
+            model.gravity,
+            rec.body_q_start,
+            rec.body_qd_start,
+            self._wrench,
+            rec.dt,
+        ]
+        if not adjoint:
+            wp.launch(
+                body_targets,
+                dim=self.nb,
+                inputs=target_inputs,
+                outputs=[self._target_com, self._target_rot],
+                device=dev,
+            )
+            return
+        self._wrench.grad.zero_()
+        adj_q_start = _grad_or(inp.body_q, s["q_start"])
+        wp.launch(
+            body_targets,
+            dim=self.nb,
+            inputs=target_inputs,
+            outputs=[self._target_com, self._target_rot],
+            adj_inputs=[
+                _grad_or(model.body_mass, s["mass"]),
+                _grad_or(model.body_inertia, s["inertia"]),
+                _grad_or(model.body_inv_inertia, s["inv_inertia"]),
+                s["com"],
+                None,
+                _grad_or(model.gravity, s["gravity"]),
+                adj_q_start,
+                _grad_or(inp.body_qd, s["qd_start"]),
+                self._wrench.grad,
+                0.0,
+            ],
+            adj_outputs=[self._target_com.grad, self._target_rot.grad],
+            adjoint=True,
+            device=dev,
+        )
+        if inp.body_f is not None and inp.body_f.requires_grad:
+            wp.launch(_accumulate, dim=self.nb, inputs=[self._wrench.grad], outputs=[inp.body_f.grad], device=dev)
+        if joint_inputs is not None:
+            wp.launch(
+                joint_f_wrenches,
+                dim=model.joint_count,
+                inputs=joint_inputs,
+                outputs=[self._wrench],
+                adj_inputs=[None] * 10 + [adj_q_start, _grad_or(rec.joint_f_src, s["joint_f"])],
+                adj_outputs=[self._wrench.grad],
+                adjoint=True,
+                device=dev,
+            )
+
+
+@wp.kernel(enable_backward=False)
+def _accumulate(a: wp.array[wp.spatial_vector], out: wp.array[wp.spatial_vector]):
+    i = wp.tid()
+    out[i] = out[i] + a[i]
+
+
+def _detached_joints(data):
+    """The joints' struct over views without gradients (adjoint launches leave their arrays alone)."""
+    copy = JointData()
+    for name in data._cls.vars:
+        value = getattr(data, name)
+        if isinstance(value, wp.array) and value.ptr is not None:
+            value = wp.array(ptr=value.ptr, dtype=value.dtype, shape=value.shape, strides=value.strides, device=value.device)
+        setattr(copy, name, value)
+    return copy

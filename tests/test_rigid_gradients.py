@@ -1,0 +1,255 @@
+"""Gradients through taped steps of dynamic rigid bodies on joints with drives (issue 31, items 1 and 7).
+
+Oracle: central finite differences of the float64 reference (newton_vbd.reference.rigid: the same
+converged step, solved by Newton's method in NumPy), over 3 steps of a 3-body scene: a link on a
+driven hinge from the world, a link on a driven rail from it, and a free tumbling body pushed by
+Control.joint_f; gravity on. Each parameter family is checked along one random direction.
+"""
+
+import numpy as np
+import newton
+import pytest
+import warp as wp
+from newton import JointTargetMode
+
+import newton_vbd
+from newton_vbd.config import VBDConfig
+from newton_vbd.reference.rigid import RigidRollout, default_params, qexp, qmul
+
+GRADIENT_RTOL = 1.0e-3  # the issue's bound: adjoint vs float64 finite differences of the reference
+STATE_ATOL = 1.0e-5  # [m] the float32 step against the reference's (measured 1.6e-7: float32 poses)
+DROP_MIN_CHANGE = 0.10  # the issue's bound: leaving a term out moves some family by at least this
+ITERATIONS = 300  # the forward converged to float32 (its multipliers too)
+DT, STEPS = 1.0 / 60.0, 3
+DROP_DT = 0.05  # [s] the term-dropping scene's step
+FD_EPS = 1.0e-4  # of a unit direction: truncation ~1e-8 relative, the reference's noise ~1e-8 / 1e-4
+
+
+@wp.kernel(enable_backward=True)  # the suite compiles without backward (compile_settings.py); the loss needs it
+def _loss(
+    q: wp.array[wp.transform],
+    qd: wp.array[wp.spatial_vector],
+    wq: wp.array[wp.transform],
+    wqd: wp.array[wp.spatial_vector],
+    out: wp.array[float],
+):
+    b = wp.tid()
+    s = float(0.0)
+    for i in range(7):
+        s += q[b][i] * wq[b][i]
+    for i in range(6):
+        s += qd[b][i] * wqd[b][i]
+    wp.atomic_add(out, 0, s)
+
+
+def _scene(free_body: bool = True, payload: float = 0.7, up_axis: str = "Z"):
+    b = newton.ModelBuilder(up_axis=up_axis)
+    inertia1 = wp.mat33(*np.diag([0.02, 0.03, 0.025]).flatten())
+    inertia2 = wp.mat33(*np.diag([0.01, 0.012, 0.008]).flatten())
+    l1 = b.add_link(xform=wp.transform(wp.vec3(0.3, 0.0, 1.0), wp.quat_identity()), mass=1.2, inertia=inertia1)
+    l2 = b.add_link(xform=wp.transform(wp.vec3(0.6, 0.0, 1.0), wp.quat_identity()), mass=payload, inertia=inertia2)
+    mode = JointTargetMode.POSITION_VELOCITY
+    j1 = b.add_joint_revolute(
+        -1,
+        l1,
+        axis=(0.0, 1.0, 0.0),
+        parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()),
+        child_xform=wp.transform(wp.vec3(-0.3, 0.0, 0.0), wp.quat_identity()),
+        target_ke=40.0,
+        target_kd=2.0,
+        actuator_mode=mode,
+    )
+    j2 = b.add_joint_prismatic(
+        l1,
+        l2,
+        axis=(1.0, 0.0, 0.0),
+        parent_xform=wp.transform(wp.vec3(0.3, 0.0, 0.0), wp.quat_identity()),
+        target_ke=80.0,
+        target_kd=3.0,
+        actuator_mode=mode,
+    )
+    b.add_articulation([j1, j2])
+    if free_body:
+        inertia3 = wp.mat33(0.02, 0.003, 0.0, 0.003, 0.015, 0.001, 0.0, 0.001, 0.01)
+        tumbler = b.add_body(
+            xform=wp.transform(wp.vec3(0.0, 1.0, 2.0), wp.quat_rpy(0.3, -0.2, 0.5)), mass=0.9, inertia=inertia3
+        )
+        assert tumbler == 2
+    model = b.finalize("cpu", requires_grad=True)
+    if free_body:
+        qd = model.body_qd.numpy()
+        qd[2] = [0.2, -0.1, 0.5, 3.0, -2.0, 4.0]  # fast enough to precess over the steps
+        model.body_qd.assign(qd)
+    return model
+
+
+def _taped(model, solver, control, weights, dt=DT):
+    states = [model.state(requires_grad=True) for _ in range(STEPS + 1)]
+    loss = wp.zeros(1, dtype=float, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        for n in range(STEPS):
+            solver.step(states[n], states[n + 1], control, None, dt)
+        wp.launch(_loss, model.body_count, [states[-1].body_q, states[-1].body_qd, *weights], [loss])
+    tape.backward(loss)
+    return tape, loss, states
+
+
+def _control(model, rng, joint_f: bool):
+    control = model.control()
+    tq = model.joint_target_q.numpy()
+    tq[:2] = [0.2, 0.05]
+    control.joint_target_q = wp.array(tq, dtype=float, requires_grad=True)
+    tqd = model.joint_target_qd.numpy()
+    tqd[:2] = [0.1, -0.2]
+    control.joint_target_qd = wp.array(tqd, dtype=float, requires_grad=True)
+    if joint_f:
+        f = rng.normal(size=model.joint_dof_count) * 0.5
+        control.joint_f = wp.array(f, dtype=float, requires_grad=True)
+    return control
+
+
+def _weights(model, rng):
+    n = model.body_count
+    wq, wqd = rng.normal(size=(n, 7)), rng.normal(size=(n, 6)) * 0.05
+    return (wp.array(wq, dtype=wp.transform), wp.array(wqd, dtype=wp.spatial_vector)), wq, wqd
+
+
+@pytest.fixture(scope="module")
+def taped():
+    rng = np.random.default_rng(3)
+    model = _scene()
+    solver = newton_vbd.SolverVBD(model, config=VBDConfig(iterations=ITERATIONS))
+    control = _control(model, rng, joint_f=True)
+    weights, wq, wqd = _weights(model, rng)
+    tape, loss, states = _taped(model, solver, control, weights)
+    return model, solver, control, states, loss, wq, wqd, rng
+
+
+def test_rigid_step_matches_the_reference(taped):
+    model, solver, control, states, loss, wq, wqd, rng = taped
+    rollout = RigidRollout(solver, DT, STEPS)
+    X, V, trajectory = rollout.run(states[0].body_q.numpy(), states[0].body_qd.numpy(), default_params(solver, control))
+    for n, (Xn, Vn) in enumerate(trajectory):
+        np.testing.assert_allclose(states[n + 1].body_q.numpy(), Xn, atol=STATE_ATOL)
+        np.testing.assert_allclose(states[n + 1].body_qd.numpy(), Vn, atol=STATE_ATOL / DT)
+
+
+def test_rigid_gradients_match_float64_finite_differences(taped, record_property):
+    model, solver, control, states, loss, wq, wqd, rng = taped
+    rollout = RigidRollout(solver, DT, STEPS)
+    P0 = default_params(solver, control)
+    X0 = states[0].body_q.numpy().astype(np.float64)
+    V0 = states[0].body_qd.numpy().astype(np.float64)
+
+    def L(X=X0, V=V0, P=P0):
+        XN, VN, _ = rollout.run(X, V, P)
+        return float((XN * wq).sum() + (VN * wqd).sum())
+
+    def central(fn):
+        return (fn(FD_EPS) - fn(-FD_EPS)) / (2.0 * FD_EPS)
+
+    def param(name, d):
+        return lambda e: L(P={**P0, name: P0[name] + e * d})
+
+    checks = {}
+    # body_q: a shift of every body and a rotation exp(e ω) q of each (the tangent of the unit quaternion)
+    dp, omega = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+
+    def moved(e):
+        X = X0.copy()
+        X[:, :3] += e * dp
+        for b in range(3):
+            X[b, 3:] = qmul(qexp(e * omega[b]), X0[b, 3:])
+        return L(X=X)
+
+    g = states[0].body_q.grad.numpy().astype(np.float64)
+    dq = np.array([0.5 * qmul(np.concatenate([omega[b], [0.0]]), X0[b, 3:]) for b in range(3)])
+    checks["body_q"] = ((g[:, :3] * dp).sum() + (g[:, 3:] * dq).sum(), central(moved))
+    d = rng.normal(size=(3, 6))
+    checks["body_qd"] = ((states[0].body_qd.grad.numpy() * d).sum(), central(lambda e: L(V=V0 + e * d)))
+    for name, array, key in [
+        ("body_mass", model.body_mass, "mass"),
+        ("gravity", model.gravity, "gravity"),
+        ("joint_target_ke", model.joint_target_ke, "ke"),
+        ("joint_target_kd", model.joint_target_kd, "kd"),
+        ("joint_target_q", control.joint_target_q, "target_q"),
+        ("joint_target_qd", control.joint_target_qd, "target_qd"),
+        ("joint_f", control.joint_f, "joint_f"),
+    ]:
+        d = rng.normal(size=P0[key].shape)
+        checks[name] = ((array.grad.numpy() * d).sum(), central(param(key, d)))
+    # inertia: the forward reads body_inertia and body_inv_inertia; d(I⁻¹) = −I⁻¹ dI I⁻¹
+    d = rng.normal(size=(3, 3, 3)) * 1e-3
+    d = d + d.transpose(0, 2, 1)
+    inv = np.linalg.inv(P0["inertia"])
+    g_inertia = model.body_inertia.grad.numpy().astype(np.float64)
+    g_inverse = model.body_inv_inertia.grad.numpy().astype(np.float64)
+    adjoint = (g_inertia * d).sum() - (g_inverse * (inv @ d @ inv)).sum()
+    checks["body_inertia"] = (adjoint, central(param("inertia", d)))
+
+    worst = 0.0
+    for name, (adj, fd) in checks.items():
+        rel = abs(adj - fd) / abs(fd)
+        worst = max(worst, rel)
+        print(f"{name:16s} adjoint {adj: .6e}  fd {fd: .6e}  relative {rel:.1e}")
+        record_property(f"{name}_relative_error", rel)
+        assert abs(fd) > 1e-6, f"{name}: the finite difference is ~0; the check would be empty"
+        assert rel < GRADIENT_RTOL, f"{name}: adjoint {adj} vs float64 finite difference {fd}"
+    record_property("worst_relative_error", worst)
+
+
+def test_each_rigid_adjoint_term_matters():
+    """Leaving each term out of the backward moves some gradient family by ≥ 10 % (2-link arm: its
+    drives keep M regular with the inertia rows left out; gravity along the arm on a 4 kg payload at
+    20 Hz, so the joints' load along their lever arms (the multipliers' curvature λ·r) is comparable
+    to the inertia over a step)."""
+    rng = np.random.default_rng(5)
+    model = _scene(free_body=False, payload=4.0, up_axis="X")
+    solver = newton_vbd.SolverVBD(model, config=VBDConfig(iterations=ITERATIONS))
+    control = _control(model, rng, joint_f=True)
+    weights, _, _ = _weights(model, rng)
+    tape, loss, states = _taped(model, solver, control, weights, dt=DROP_DT)
+
+    def families():
+        arrays = {
+            "body_q": states[0].body_q,
+            "body_qd": states[0].body_qd,
+            "body_mass": model.body_mass,
+            "body_inertia": model.body_inertia,
+            "joint_target_q": control.joint_target_q,
+            "joint_target_ke": model.joint_target_ke,
+            "joint_f": control.joint_f,
+        }
+        return {name: a.grad.numpy().astype(np.float64).ravel().copy() for name, a in arrays.items()}
+
+    full = families()
+    adjoint = solver.adjoint
+    for term in adjoint.TERMS:
+        tape.zero()
+        adjoint.drop(term)
+        tape.backward(loss)
+        adjoint.drop(term, dropped=False)
+        dropped = families()
+        change = {
+            name: np.linalg.norm(dropped[name] - full[name]) / max(np.linalg.norm(full[name]), 1e-30) for name in full
+        }
+        name = max(change, key=change.get)
+        print(f"without {term}: {name} moves {change[name]:.2f}")
+        assert change[name] >= DROP_MIN_CHANGE, f"dropping {term} moved no family by 10 %: {change}"
+    tape.zero()
+    tape.backward(loss)
+    for name, g in families().items():
+        np.testing.assert_array_equal(g, full[name], err_msg=f"{name}: the backward is not repeatable")
+
+
+def test_unsupported_rigid_part_is_named():
+    b = newton.ModelBuilder()
+    body = b.add_link(mass=1.0, inertia=wp.mat33(*np.diag([0.01, 0.01, 0.01]).flatten()))
+    joint = b.add_joint_prismatic(-1, body, axis=(1.0, 0.0, 0.0), limit_lower=-0.1, limit_upper=0.1, limit_ke=1e4)
+    b.add_articulation([joint])
+    model = b.finalize("cpu", requires_grad=True)
+    solver = newton_vbd.SolverVBD(model, config=VBDConfig(iterations=2))
+    s0, s1 = model.state(requires_grad=True), model.state(requires_grad=True)
+    with wp.Tape(), pytest.raises(NotImplementedError, match="joint limits"):
+        solver.step(s0, s1, None, None, DT)
