@@ -142,7 +142,7 @@ class SolverVBD(SolverBase, CouplingInterface):
         """The arrays a step reads of the last one's end (the adaptive guess's history, the bodies' and
         joints' (:meth:`RigidSystem.carried_state`), the attachments' multipliers): what a redone
         solve restores (:class:`newton_vbd.adaptive.AdaptiveStep`)."""
-        arrays = [self.particles._v_history, self.particles._history_valid]
+        arrays = [self.particles._v_history, self.particles._history_valid] if self.particles else []
         if self.rigid:
             arrays += self.rigid.carried_state()
         if self.coupling and self.coupling.attachment_count:

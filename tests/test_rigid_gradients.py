@@ -253,3 +253,51 @@ def test_unsupported_rigid_part_is_named():
     s0, s1 = model.state(requires_grad=True), model.state(requires_grad=True)
     with wp.Tape(), pytest.raises(NotImplementedError, match="joint limits"):
         solver.step(s0, s1, None, None, DT)
+
+
+def test_captured_rigid_forward_and_backward_replay_the_direct_gradients():
+    """Forward and backward of 3 taped steps captured as one CPU graph (Newton's diffsim pattern) and
+    replayed twice (tape.zero() between) give the direct run's gradients bit for bit: the backward
+    launches kernels only (its dense solves decide nothing on the host)."""
+    runs = []
+    for captured in (False, True):
+        rng = np.random.default_rng(7)
+        model = _scene(free_body=False)
+        solver = newton_vbd.SolverVBD(model, config=VBDConfig(iterations=20))
+        control = _control(model, rng, joint_f=True)
+        weights, _, _ = _weights(model, rng)
+        states = [model.state(requires_grad=True) for _ in range(STEPS + 1)]
+        loss = wp.zeros(1, dtype=float, requires_grad=True)
+        tape = wp.Tape()
+
+        def forward_backward(tape=tape, states=states, loss=loss, solver=solver, control=control, weights=weights):
+            with tape:
+                for n in range(STEPS):
+                    solver.step(states[n], states[n + 1], control, None, DT)
+                wp.launch(_loss, model.body_count, [states[-1].body_q, states[-1].body_qd, *weights], [loss])
+            tape.backward(loss)
+
+        if not captured:
+            forward_backward()
+            runs.append([(states[0].body_q.grad.numpy().copy(), control.joint_target_q.grad.numpy().copy())])
+            continue
+        with wp.ScopedCapture(device="cpu") as capture:  # records the launches; the CPU runs none yet
+            forward_backward()
+        # What a step carries to the next (the joints' warm-started multipliers, windings): each replay
+        # starts from the direct run's, so the forward, not only the backward, repeats bit for bit.
+        start = [wp.clone(a) for a in solver._carried_state()]
+        replays = []
+        for _ in range(2):
+            for a, saved in zip(solver._carried_state(), start, strict=True):
+                wp.copy(a, saved)
+            tape.zero()
+            loss.zero_()
+            wp.capture_launch(capture.graph)
+            replays.append((states[0].body_q.grad.numpy().copy(), control.joint_target_q.grad.numpy().copy()))
+        runs.append(replays)
+    (direct,), replays = runs
+    assert np.abs(direct[0]).max() > 0.0 and np.abs(direct[1]).max() > 0.0
+    for i, (q_grad, target_grad) in enumerate(replays):
+        print("replay", i, np.abs(q_grad - direct[0]).max())
+        np.testing.assert_array_equal(q_grad, direct[0])
+        np.testing.assert_array_equal(target_grad, direct[1])

@@ -663,6 +663,7 @@ class RigidStepAdjoint:
             "joint_f": z(model.joint_dof_count, float),
             "axis_reference": z(self.na, float),
         }
+        self._collide = self._bodies_collide()  # host reads here, not in a (captured) step
         self._scales = wp.ones(2, dtype=float, device=dev)
         self.dropped: set[str] = set()
         self.last_record_nbytes = 0
@@ -716,7 +717,7 @@ class RigidStepAdjoint:
     # ---------------------------------------------------------------- recording
 
     def record(self, state_in, state_out, control, contacts, dt: float):
-        if contacts is not None and self._bodies_collide():
+        if contacts is not None and self._collide:
             raise NotImplementedError(
                 "gradients through SolverVBD.step with dynamic rigid bodies cover joints, drives and gravity; "
                 "this step was given Contacts and the model has collision shapes on dynamic bodies "
