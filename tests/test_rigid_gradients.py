@@ -21,7 +21,7 @@ STATE_ATOL = 1.0e-5  # [m] the float32 step against the reference's (measured 1.
 DROP_MIN_CHANGE = 0.10  # the issue's bound: leaving a term out moves some family by at least this
 ITERATIONS = 300  # the forward converged to float32 (its multipliers too)
 DT, STEPS = 1.0 / 60.0, 3
-DROP_DT = 0.05  # [s] the term-dropping scene's step
+DROP_DT = 0.1  # [s] the term-dropping scene's step
 FD_EPS = 1.0e-4  # of a unit direction: truncation ~1e-8 relative, the reference's noise ~1e-8 / 1e-4
 
 
@@ -83,6 +83,48 @@ def _scene(free_body: bool = True, payload: float = 0.7, up_axis: str = "Z"):
     return model
 
 
+def _linkage():
+    """A body on a BALL joint from the world (spinning), one welded to it (FIXED), and one on a D6 from
+    that with a driven rail and a driven hinge in tilted frames; gravity on."""
+    DOF = newton.ModelBuilder.JointDofConfig
+    b = newton.ModelBuilder()
+    inertia = wp.mat33(0.02, 0.002, 0.0, 0.002, 0.03, 0.001, 0.0, 0.001, 0.025)
+    a = b.add_link(xform=wp.transform(wp.vec3(0.1, 0.0, 0.8), wp.quat_identity()), mass=1.0, inertia=inertia)
+    w = b.add_link(xform=wp.transform(wp.vec3(0.3, 0.0, 0.8), wp.quat_identity()), mass=0.5, inertia=inertia)
+    tilt = wp.quat_rpy(0.2, 0.1, -0.3)
+    c = b.add_link(xform=wp.transform(wp.vec3(0.5, 0.0, 0.8), tilt), mass=0.8, inertia=inertia)
+    gains = dict(target_ke=60.0, target_kd=2.0, actuator_mode=JointTargetMode.POSITION_VELOCITY)
+    j0 = b.add_joint_ball(
+        -1,
+        a,
+        parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()),
+        child_xform=wp.transform(wp.vec3(-0.1, 0.0, 0.2), wp.quat_identity()),
+    )
+    j1 = b.add_joint_fixed(
+        a,
+        w,
+        parent_xform=wp.transform(wp.vec3(0.1, 0.0, 0.0), wp.quat_identity()),
+        child_xform=wp.transform(wp.vec3(-0.1, 0.0, 0.0), wp.quat_identity()),
+    )
+    j2 = b.add_joint_d6(
+        w,
+        c,
+        parent_xform=wp.transform(wp.vec3(0.2, 0.0, 0.0), tilt),
+        child_xform=wp.transform_identity(),
+        linear_axes=[DOF(axis=(1.0, 0.0, 0.0), **gains)],
+        angular_axes=[DOF(axis=(0.0, 0.0, 1.0), **gains)],
+    )
+    b.add_articulation([j0, j1, j2])
+    model = b.finalize("cpu", requires_grad=True)
+    qd = model.body_qd.numpy()
+    qd[0, 3:] = [0.5, -1.0, 0.8]
+    model.body_qd.assign(qd)
+    return model
+
+
+SCENES = {"arm": _scene, "linkage": _linkage}
+
+
 def _taped(model, solver, control, weights, dt=DT):
     states = [model.state(requires_grad=True) for _ in range(STEPS + 1)]
     loss = wp.zeros(1, dtype=float, requires_grad=True)
@@ -97,11 +139,10 @@ def _taped(model, solver, control, weights, dt=DT):
 
 def _control(model, rng, joint_f: bool):
     control = model.control()
-    tq = model.joint_target_q.numpy()
-    tq[:2] = [0.2, 0.05]
+    # targets off the start on every coordinate (those without a drive are not read)
+    tq = model.joint_target_q.numpy() + 0.2 * rng.normal(size=model.joint_coord_count)
     control.joint_target_q = wp.array(tq, dtype=float, requires_grad=True)
-    tqd = model.joint_target_qd.numpy()
-    tqd[:2] = [0.1, -0.2]
+    tqd = 0.2 * rng.normal(size=model.joint_dof_count)
     control.joint_target_qd = wp.array(tqd, dtype=float, requires_grad=True)
     if joint_f:
         f = rng.normal(size=model.joint_dof_count) * 0.5
@@ -115,10 +156,10 @@ def _weights(model, rng):
     return (wp.array(wq, dtype=wp.transform), wp.array(wqd, dtype=wp.spatial_vector)), wq, wqd
 
 
-@pytest.fixture(scope="module")
-def taped():
+@pytest.fixture(scope="module", params=list(SCENES))
+def taped(request):
     rng = np.random.default_rng(3)
-    model = _scene()
+    model = SCENES[request.param]()
     solver = newton_vbd.SolverVBD(model, config=VBDConfig(iterations=ITERATIONS))
     control = _control(model, rng, joint_f=True)
     weights, wq, wqd = _weights(model, rng)
@@ -154,19 +195,20 @@ def test_rigid_gradients_match_float64_finite_differences(taped, record_property
 
     checks = {}
     # body_q: a shift of every body and a rotation exp(e ω) q of each (the tangent of the unit quaternion)
-    dp, omega = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+    nb = model.body_count
+    dp, omega = rng.normal(size=(nb, 3)), rng.normal(size=(nb, 3))
 
     def moved(e):
         X = X0.copy()
         X[:, :3] += e * dp
-        for b in range(3):
+        for b in range(nb):
             X[b, 3:] = qmul(qexp(e * omega[b]), X0[b, 3:])
         return L(X=X)
 
     g = states[0].body_q.grad.numpy().astype(np.float64)
-    dq = np.array([0.5 * qmul(np.concatenate([omega[b], [0.0]]), X0[b, 3:]) for b in range(3)])
+    dq = np.array([0.5 * qmul(np.concatenate([omega[b], [0.0]]), X0[b, 3:]) for b in range(nb)])
     checks["body_q"] = ((g[:, :3] * dp).sum() + (g[:, 3:] * dq).sum(), central(moved))
-    d = rng.normal(size=(3, 6))
+    d = rng.normal(size=(nb, 6))
     checks["body_qd"] = ((states[0].body_qd.grad.numpy() * d).sum(), central(lambda e: L(V=V0 + e * d)))
     for name, array, key in [
         ("body_mass", model.body_mass, "mass"),
@@ -180,7 +222,7 @@ def test_rigid_gradients_match_float64_finite_differences(taped, record_property
         d = rng.normal(size=P0[key].shape)
         checks[name] = ((array.grad.numpy() * d).sum(), central(param(key, d)))
     # inertia: the forward reads body_inertia and body_inv_inertia; d(I⁻¹) = −I⁻¹ dI I⁻¹
-    d = rng.normal(size=(3, 3, 3)) * 1e-3
+    d = rng.normal(size=(nb, 3, 3)) * 1e-3
     d = d + d.transpose(0, 2, 1)
     inv = np.linalg.inv(P0["inertia"])
     g_inertia = model.body_inertia.grad.numpy().astype(np.float64)
@@ -202,7 +244,7 @@ def test_rigid_gradients_match_float64_finite_differences(taped, record_property
 def test_each_rigid_adjoint_term_matters():
     """Leaving each term out of the backward moves some gradient family by ≥ 10 % (2-link arm: its
     drives keep M regular with the inertia rows left out; gravity along the arm on a 4 kg payload at
-    20 Hz, so the joints' load along their lever arms (the multipliers' curvature λ·r) is comparable
+    10 Hz, so the joints' load along their lever arms (the multipliers' curvature λ·r) is comparable
     to the inertia over a step)."""
     rng = np.random.default_rng(5)
     model = _scene(free_body=False, payload=4.0, up_axis="X")

@@ -276,6 +276,7 @@ def _tangent_gradient(fn, X, com, nb, bodies=None):
 
 def joint_f_wrenches(S: RigidScene, X: np.ndarray, joint_f: np.ndarray) -> np.ndarray:
     """(nb, 6) world wrenches of ``Control.joint_f`` at poses X (the forward's joint_force_wrenches)."""
+    import newton
     W = np.zeros((S.nb, 6))
     for j in range(len(S.joint_type)):
         t = int(S.joint_type[j])
@@ -287,7 +288,6 @@ def joint_f_wrenches(S: RigidScene, X: np.ndarray, joint_f: np.ndarray) -> np.nd
         c_c = X[c][:3] + qmat(X[c][3:]) @ S.com[c]
         start = S.joint_qd_start[j]
         n_lin, n_ang = S.joint_dof_dim[j]
-        import newton
 
         if t == int(newton.JointType.FREE):
             f, tq = joint_f[start : start + 3], joint_f[start + 3 : start + 6]
@@ -297,6 +297,13 @@ def joint_f_wrenches(S: RigidScene, X: np.ndarray, joint_f: np.ndarray) -> np.nd
             continue
         if t == int(newton.JointType.FIXED) or n_lin + n_ang == 0:
             continue
+        if t == int(newton.JointType.BALL):  # a world torque on the child, its reaction on the parent
+            W[c, 3:] += joint_f[start : start + 3]
+            if p >= 0:
+                W[p, 3:] -= joint_f[start : start + 3]
+            continue
+        if n_ang > 1:
+            raise NotImplementedError("the reference's Control.joint_f covers D6 joints with at most one free angle")
         Rp = qmat(F_p[3:])
         force = sum((joint_f[start + i] * Rp @ (S.joint_axis[start + i] / np.linalg.norm(S.joint_axis[start + i])) for i in range(n_lin)), np.zeros(3))
         torque = np.zeros(3)
