@@ -22,7 +22,7 @@ DROP_MIN_CHANGE = 0.10  # the issue's bound: leaving a term out moves some famil
 ITERATIONS = 300  # the forward converged to float32 (its multipliers too)
 DT, STEPS = 1.0 / 60.0, 3
 DROP_DT = 0.1  # [s] the term-dropping scene's step
-FD_EPS = 1.0e-4  # of a unit direction: truncation ~1e-8 relative, the reference's noise ~1e-8 / 1e-4
+FD_EPS = 1.0e-3  # of a unit direction: truncation ~1e-6 relative; the reference solves to ~1e-12, ~1e-9 of this
 
 
 @wp.kernel(enable_backward=True)  # the suite compiles without backward (compile_settings.py); the loss needs it
@@ -122,7 +122,35 @@ def _linkage():
     return model
 
 
-SCENES = {"arm": _scene, "linkage": _linkage}
+def _carried():
+    """A kinematic base moving and turning with its velocity, a link on a driven hinge from it and a link
+    on a driven rail from that: the base's pose and velocity reach the loss through the joints."""
+    b = newton.ModelBuilder()
+    inertia = wp.mat33(*np.diag([0.02, 0.03, 0.025]).flatten())
+    base = b.add_link(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), mass=5.0, inertia=inertia, is_kinematic=True)
+    l1 = b.add_link(xform=wp.transform(wp.vec3(0.3, 0.0, 1.0), wp.quat_identity()), mass=1.0, inertia=inertia)
+    l2 = b.add_link(xform=wp.transform(wp.vec3(0.6, 0.0, 1.0), wp.quat_identity()), mass=0.6, inertia=inertia)
+    gains = dict(target_ke=40.0, target_kd=2.0, actuator_mode=JointTargetMode.POSITION_VELOCITY)
+    j0 = b.add_joint_fixed(-1, base)
+    j1 = b.add_joint_revolute(
+        base,
+        l1,
+        axis=(0.0, 1.0, 0.0),
+        child_xform=wp.transform(wp.vec3(-0.3, 0.0, 0.0), wp.quat_identity()),
+        **gains,
+    )
+    j2 = b.add_joint_prismatic(
+        l1, l2, axis=(1.0, 0.0, 0.0), parent_xform=wp.transform(wp.vec3(0.3, 0.0, 0.0), wp.quat_identity()), **gains
+    )
+    b.add_articulation([j0, j1, j2])
+    model = b.finalize("cpu", requires_grad=True)
+    qd = model.body_qd.numpy()
+    qd[base] = [0.3, 0.1, 0.2, 0.5, 0.8, -0.4]
+    model.body_qd.assign(qd)
+    return model
+
+
+SCENES = {"arm": _scene, "linkage": _linkage, "carried": _carried}
 
 
 def _taped(model, solver, control, weights, dt=DT):

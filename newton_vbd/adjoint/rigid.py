@@ -34,9 +34,12 @@ step-start ``body_q`` / ``body_qd`` / ``body_f``, ``body_mass``, ``body_inertia`
 ``body_inv_inertia`` (the forward reads both), ``gravity``, ``Control.joint_target_q`` /
 ``joint_target_qd`` / ``joint_f``, and the drive gains ``joint_target_ke`` / ``joint_target_kd``.
 
-Scope (:meth:`RigidStepAdjoint.unsupported` names the rest): REVOLUTE, PRISMATIC, BALL, FIXED and
-D6 joints with at most one free angular axis, drives and passive springs, no limits, no contacts,
-no mimics; every body solved. The dense solve costs O(N³) on one device thread: small
+Kinematic and massless bodies move with their velocity over the step (their rows are identity
+rows; their step-start pose and velocity reach the loss through the joints): a pose written into
+such a body's ``body_q`` between steps is differentiated as its step-start pose, not as the motion
+the forward makes of it. Scope (:meth:`RigidStepAdjoint.unsupported` names the rest): REVOLUTE,
+PRISMATIC, BALL, FIXED and D6 joints with at most one free angular axis, drives and passive
+springs, ``Control.joint_f``; no limits, no contacts, no mimics, no particles. The dense solve costs O(N³) on one device thread: small
 articulations only (a gripper, an arm), a block-sparse solve is the way to more.
 Graph capture: the record copies (allocations) and the backward only launches kernels.
 """
@@ -59,6 +62,7 @@ from ..rigid.joints import (
     fixed_mismatch,
     locked_frame_residual,
 )
+from ..rigid.bodies import kinematic_pose
 from ..rigid.math import body_com_world, quat_exp, quat_log, world_inertia
 from ..types import world_gravity
 
@@ -117,6 +121,7 @@ def body_targets(
     body_inv_inertia: wp.array[wp.mat33],
     body_com: wp.array[wp.vec3],
     body_world: wp.array[wp.int32],
+    body_solved: wp.array[wp.int32],
     gravity: wp.array[wp.vec3],
     # State in:
     body_q: wp.array[wp.transform],
@@ -127,11 +132,16 @@ def body_targets(
     target_com_out: wp.array[wp.vec3],
     target_rot_out: wp.array[wp.quat],
 ):
-    """(c̃, q̃) of every body, the arithmetic of :func:`~newton_vbd.rigid.bodies.predict_bodies`."""
+    """(c̃, q̃) of every solved body, the arithmetic of :func:`~newton_vbd.rigid.bodies.predict_bodies`
+    (the others' are unused: their step is their prescribed motion, :func:`_pose`)."""
     b = wp.tid()
     X = body_q[b]
     q = wp.transform_get_rotation(X)
     c = body_com_world(X, body_com[b])
+    if body_solved[b] == 0:
+        target_com_out[b] = c
+        target_rot_out[b] = q
+        return
     v = wp.spatial_top(body_qd[b])
     omega = wp.spatial_bottom(body_qd[b])
     a_ext = world_gravity(body_world[b], gravity) + wp.spatial_top(body_f[b]) / body_mass[b]
@@ -158,8 +168,29 @@ def _moved(X: wp.transform, com: wp.vec3, d: wp.spatial_vector) -> wp.transform:
     return wp.transform(c_new - wp.quat_rotate(q_new, com), q_new)
 
 
+@wp.struct
+class StepStart:
+    """What the rows read of the step start: poses, velocities, which bodies are solved."""
+
+    body_q: wp.array[wp.transform]
+    body_qd: wp.array[wp.spatial_vector]
+    solved: wp.array[wp.int32]
+    dt: float
+
+
 @wp.func
-def _pose(k: int, b: int, body_q: wp.array[wp.transform], body_com: wp.array[wp.vec3], delta: wp.array2d[wp.spatial_vector]):
+def _pose(
+    k: int,
+    b: int,
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    delta: wp.array2d[wp.spatial_vector],
+    start: StepStart,
+):
+    """Body b's pose in copy k: x* moved by δ (solved), or its prescribed motion over the step from the
+    step start (kinematic and massless bodies, :func:`~newton_vbd.rigid.bodies.kinematic_pose`)."""
+    if start.solved[b] == 0:
+        return kinematic_pose(start.body_q[b], body_com[b], start.body_qd[b], start.dt)
     return _moved(body_q[b], body_com[b], delta[k, b])
 
 
@@ -171,18 +202,19 @@ def _anchor_frames(
     body_q: wp.array[wp.transform],
     body_com: wp.array[wp.vec3],
     delta: wp.array2d[wp.spatial_vector],
+    start: StepStart,
 ):
     """(F_p, F_c, c_p, c_c) of joint j at the moved poses of copy k (c_p = F_p's origin for the world)."""
     parent = joints.parent[j]
     child = joints.child[j]
     X_parent = wp.transform_identity()
     if parent >= 0:
-        X_parent = _pose(k, parent, body_q, body_com, delta)
+        X_parent = _pose(k, parent, body_q, body_com, delta, start)
     F_p = X_parent * joints.X_p[j]
     c_p = wp.transform_get_translation(F_p)
     if parent >= 0:
         c_p = body_com_world(X_parent, body_com[parent])
-    X_child = _pose(k, child, body_q, body_com, delta)
+    X_child = _pose(k, child, body_q, body_com, delta, start)
     return F_p, X_child * joints.X_c[j], c_p, body_com_world(X_child, body_com[child])
 
 
@@ -202,8 +234,10 @@ def _start_frames(j: int, joints: JointData, body_q: wp.array[wp.transform], bod
 
 
 @wp.func
-def _add_wrench(F: wp.array2d[float], k: int, b: int, f: wp.vec3, t: wp.vec3):
-    if b >= 0:
+def _add_wrench(F: wp.array2d[float], k: int, b: int, f: wp.vec3, t: wp.vec3, solved: wp.array[wp.int32]):
+    """F[k]'s rows of body b += (f, t); none for the world and for bodies not solved (their rows are
+    identity rows: nothing else reads their δ, and their λ* must not fit forces they do not balance)."""
+    if b >= 0 and solved[b] != 0:
         for i in range(3):
             wp.atomic_add(F, k, ROWS * b + i, f[i])
             wp.atomic_add(F, k, ROWS * b + 3 + i, t[i])
@@ -254,7 +288,7 @@ def _joint_rows(
     joints: JointData,
     enabled: wp.array[wp.bool],
     body_q: wp.array[wp.transform],
-    body_q_start: wp.array[wp.transform],
+    start: StepStart,
     body_com: wp.array[wp.vec3],
     delta: wp.array2d[wp.spatial_vector],
     lam: wp.array2d[float],
@@ -266,9 +300,9 @@ def _joint_rows(
         for i in range(ROWS):
             wp.atomic_add(F, k, row0 + slot + i, lam[k, slot + i])
         return
-    F_p, F_c, c_p, c_c = _anchor_frames(k, j, joints, body_q, body_com, delta)
+    F_p, F_c, c_p, c_c = _anchor_frames(k, j, joints, body_q, body_com, delta, start)
     # The step-start residual αC₀ (the forward's residual0), from the step-start poses.
-    S_p, S_c, s_cp, s_cc = _start_frames(j, joints, body_q_start, body_com)
+    S_p, S_c, s_cp, s_cc = _start_frames(j, joints, start.body_q, body_com)
     C0_lin, C0_ang = locked_frame_residual(j, joints, S_p, S_c)
     alpha = joints.stabilization
     q_p = wp.transform_get_rotation(F_p)
@@ -343,8 +377,8 @@ def _joint_rows(
     else:
         for i in range(3):
             wp.atomic_add(F, k, row0 + slot + 3 + i, lam[k, slot + 3 + i])
-    _add_wrench(F, k, joints.child[j], f_c, t_c)
-    _add_wrench(F, k, joints.parent[j], f_p, t_p)
+    _add_wrench(F, k, joints.child[j], f_c, t_c, start.solved)
+    _add_wrench(F, k, joints.parent[j], f_p, t_p, start.solved)
 
 
 @wp.kernel
@@ -360,7 +394,7 @@ def kkt_residual(
     target_ke: wp.array[float],  # model.joint_target_ke (by DOF)
     target_kd: wp.array[float],
     # State in:
-    body_q_start: wp.array[wp.transform],
+    start: StepStart,
     target_com: wp.array[wp.vec3],
     target_rot: wp.array[wp.quat],
     axis_reference: wp.array[float],  # the forward's axis_start of this step (hinge winding)
@@ -386,37 +420,37 @@ def kkt_residual(
             for i in range(ROWS):
                 wp.atomic_add(F, k, ROWS * b + i, delta[k, b][i])
             return
-        X = _pose(k, b, body_q, body_com, delta)
+        X = _pose(k, b, body_q, body_com, delta, start)
         q = wp.transform_get_rotation(X)
         inv_h2 = 1.0 / (dt * dt)
         f = (body_mass[b] * inv_h2) * (target_com[b] - body_com_world(X, body_com[b]))
         q_target = target_rot[b]
         tau = -((world_inertia(q_target, body_inertia[b]) * inv_h2) * quat_log(q * wp.quat_inverse(q_target)))
-        _add_wrench(F, k, b, scales[0] * f, scales[0] * tau)
+        _add_wrench(F, k, b, scales[0] * f, scales[0] * tau, start.solved)
         return
     if t < nb + nj:
-        _joint_rows(k, t - nb, row0, joints, enabled, body_q, body_q_start, body_com, delta, lam, F)
+        _joint_rows(k, t - nb, row0, joints, enabled, body_q, start, body_com, delta, lam, F)
         return
     a = t - nb - nj
     j = axis_joint[a]
     if not enabled[joints.model_joint[j]]:
         return
-    F_p, F_c, c_p, c_c = _anchor_frames(k, j, joints, body_q, body_com, delta)
-    S_p, S_c, s_cp, s_cc = _start_frames(j, joints, body_q_start, body_com)
+    F_p, F_c, c_p, c_c = _anchor_frames(k, j, joints, body_q, body_com, delta, start)
+    S_p, S_c, s_cp, s_cc = _start_frames(j, joints, start.body_q, body_com)
     angular = joints.axis_angular[a]
     u = joints.axis_dir[a]
     perp = joints.axis_perp[a]
     euler = joints.axis_euler[a]
-    start, sl, sa = axis_coordinate(1, S_p, S_c, s_cp, s_cc, u, perp, angular, euler)
+    s_t, sl, sa = axis_coordinate(1, S_p, S_c, s_cp, s_cc, u, perp, angular, euler)
     s, jl_c, ja_c = axis_coordinate(1, F_p, F_c, c_p, c_c, u, perp, angular, euler)
     s_p, jl_p, ja_p = axis_coordinate(0, F_p, F_c, c_p, c_c, u, perp, angular, euler)
     if angular == AXIS_HINGE:
-        start = unwind(start, axis_reference[a])
-        s = unwind(s, start)
+        s_t = unwind(s_t, axis_reference[a])
+        s = unwind(s, s_t)
     dof = joints.axis_qd_index[a]
     g, kk = axis_energy(
         s,
-        start,
+        s_t,
         angular,
         wp.vec4(0.0),
         joints.axis_mode[a],
@@ -428,16 +462,18 @@ def kkt_residual(
         dt,
     )
     g *= scales[1]
-    _add_wrench(F, k, joints.child[j], -g * jl_c, -g * ja_c)
-    _add_wrench(F, k, joints.parent[j], -g * jl_p, -g * ja_p)
+    _add_wrench(F, k, joints.child[j], -g * jl_c, -g * ja_c, start.solved)
+    _add_wrench(F, k, joints.parent[j], -g * jl_p, -g * ja_p, start.solved)
 
 
 @wp.kernel
 def step_outputs(
     # Model:
     body_com: wp.array[wp.vec3],
+    body_solved: wp.array[wp.int32],
     # State in:
     body_q_start: wp.array[wp.transform],
+    body_qd_start: wp.array[wp.spatial_vector],
     body_q: wp.array[wp.transform],  # x*
     delta: wp.array[wp.spatial_vector],
     dt: float,
@@ -445,9 +481,14 @@ def step_outputs(
     body_q_out: wp.array[wp.transform],
     body_qd_out: wp.array[wp.spatial_vector],
 ):
-    """The step's outputs at x* moved by δ: its poses and :func:`~newton_vbd.rigid.bodies.finalize_bodies`'s velocities."""
+    """The step's outputs at x* moved by δ: its poses and :func:`~newton_vbd.rigid.bodies.finalize_bodies`'s
+    velocities; a body not solved moves with its velocity, which it keeps."""
     b = wp.tid()
     com = body_com[b]
+    if body_solved[b] == 0:
+        body_q_out[b] = kinematic_pose(body_q_start[b], com, body_qd_start[b], dt)
+        body_qd_out[b] = body_qd_start[b]
+        return
     X = _moved(body_q[b], com, delta[b])
     X0 = body_q_start[b]
     v = (body_com_world(X, com) - body_com_world(X0, com)) / dt
@@ -600,6 +641,29 @@ class _Record:
         self.joint_f_src = joint_f
         self.joint_f = clone(joint_f) if joint_f is not None else None
         self.axis_reference = clone(rigid.joints.data.axis_start) if rigid.joints.axis_count else adjoint._no_axes
+        s = adjoint._scratch
+        # The step start as the rows read it: views whose adjoints go to scratch (the Jacobian passes)
+        # and to the inputs' .grad (the contraction; Warp adds a struct's array adjoints to their .grad).
+        self.start_scratch = _step_start(self, rigid, s["q_start"], s["qd_start"])
+        self.start = _step_start(
+            self, rigid, _grad_or(state_in.body_q, s["q_start"]), _grad_or(state_in.body_qd, s["qd_start"])
+        )
+
+
+def _view(array, grad):
+    """``array`` without a copy, its adjoint accumulated into ``grad``."""
+    view = wp.array(ptr=array.ptr, dtype=array.dtype, shape=array.shape, device=array.device)
+    view.grad = grad
+    return view
+
+
+def _step_start(rec, rigid, adj_q, adj_qd) -> StepStart:
+    start = StepStart()
+    start.body_q = _view(rec.body_q_start, adj_q)
+    start.body_qd = _view(rec.body_qd_start, adj_qd)
+    start.solved = rigid.bodies.solved
+    start.dt = rec.dt
+    return start
 
 
 class RigidStepAdjoint:
@@ -643,6 +707,7 @@ class RigidStepAdjoint:
         self._axis_joint = rigid.joints.axis_joint if self.na else z(0, wp.int32)
         self._joints = _detached_joints(rigid.joints.data)
         self._no_adj_joints = JointData()
+        self._no_adj_start = StepStart()
         # Adjoint slots nobody reads (the backward allocates nothing).
         self._scratch = {
             "mass": z(nb, float),
@@ -687,8 +752,6 @@ class RigidStepAdjoint:
         """What a taped rigid-only step cannot differentiate yet (host reads; at construction)."""
         named = []
         model = rigid.model
-        if rigid.solved_count < rigid.body_count:
-            named.append("kinematic or massless bodies beside dynamic ones")
         if not config.rigid.joint_augmented_lagrangian:
             named.append("penalty joints (RigidConfig.joint_augmented_lagrangian=False)")
         if rigid.mimics.count:
@@ -747,7 +810,7 @@ class RigidStepAdjoint:
 
     # ---------------------------------------------------------------- backward
 
-    def _residual_args(self, rec, delta, lam, F):
+    def _residual_args(self, rec, delta, lam, F, start=None):
         model, rigid = self.model, self.rigid
         return [
             model.body_mass,
@@ -759,7 +822,7 @@ class RigidStepAdjoint:
             self._axis_joint,
             model.joint_target_ke,
             model.joint_target_kd,
-            rec.body_q_start,
+            start if start is not None else rec.start_scratch,
             self._target_com,
             self._target_rot,
             rec.axis_reference,
@@ -788,9 +851,25 @@ class RigidStepAdjoint:
             wp.launch(
                 step_outputs,
                 dim=nb,
-                inputs=[model.body_com, rec.body_q_start, rec.body_q, self._delta, rec.dt],
+                inputs=[
+                    model.body_com,
+                    self.rigid.bodies.solved,
+                    rec.body_q_start,
+                    rec.body_qd_start,
+                    rec.body_q,
+                    self._delta,
+                    rec.dt,
+                ],
                 outputs=[self._q_out, self._qd_out],
-                adj_inputs=[s["com"], s["q_start"] if "outputs" in self.dropped else adj_q_start, s["body_q"], self._seed, 0.0],
+                adj_inputs=[
+                    s["com"],
+                    None,
+                    s["q_start"] if "outputs" in self.dropped else adj_q_start,
+                    s["qd_start"] if "outputs" in self.dropped else adj_qd_start,
+                    s["body_q"],
+                    self._seed,
+                    0.0,
+                ],
                 adj_outputs=[
                     adj_q_out if adj_q_out is not None else self._q_out_zero(),
                     adj_qd_out if adj_qd_out is not None else self._qd_out_zero(),
@@ -821,7 +900,7 @@ class RigidStepAdjoint:
         self._target_com.grad.zero_()
         self._target_rot.grad.zero_()
         control = rec.control
-        inputs, outputs = self._residual_args(rec, self._delta_1, self._lam_1, self._F_1)
+        inputs, outputs = self._residual_args(rec, self._delta_1, self._lam_1, self._F_1, rec.start)
         wp.launch(
             kkt_residual,
             dim=(1, self.terms),
@@ -837,7 +916,7 @@ class RigidStepAdjoint:
                 None,
                 _grad_or(model.joint_target_ke, s["ke"]),
                 _grad_or(model.joint_target_kd, s["kd"]),
-                adj_q_start,
+                self._no_adj_start,
                 self._target_com.grad,
                 self._target_rot.grad,
                 s["axis_reference"],
@@ -885,7 +964,7 @@ class RigidStepAdjoint:
                 None,
                 s["ke"],
                 s["kd"],
-                s["q_start"],
+                self._no_adj_start,
                 s["target_com"],
                 s["target_rot"],
                 s["axis_reference"],
@@ -932,6 +1011,7 @@ class RigidStepAdjoint:
             model.body_inv_inertia,
             model.body_com,
             model.body_world,
+            self.rigid.bodies.solved,
             model.gravity,
             rec.body_q_start,
             rec.body_qd_start,
@@ -959,6 +1039,7 @@ class RigidStepAdjoint:
                 _grad_or(model.body_inertia, s["inertia"]),
                 _grad_or(model.body_inv_inertia, s["inv_inertia"]),
                 s["com"],
+                None,
                 None,
                 _grad_or(model.gravity, s["gravity"]),
                 adj_q_start,

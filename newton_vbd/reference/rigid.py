@@ -13,6 +13,8 @@ with the parameters passed to it, so a finite difference of any of them is a rol
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 GYRO_ITERATIONS = 8
@@ -32,8 +34,16 @@ def cross(a, b):
 
 
 def qmul(a, b):
-    av, aw, bv, bw = a[:3], a[3], b[:3], b[3]
-    return np.concatenate([aw * bv + bw * av + cross(av, bv), [aw * bw - av @ bv]])
+    ax, ay, az, aw = (float(v) for v in a)
+    bx, by, bz, bw = (float(v) for v in b)
+    return np.array(
+        [
+            aw * bx + bw * ax + ay * bz - az * by,
+            aw * by + bw * ay + az * bx - ax * bz,
+            aw * bz + bw * az + ax * by - ay * bx,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )
 
 
 def qconj(q):
@@ -41,7 +51,9 @@ def qconj(q):
 
 
 def qmat(q):
-    x, y, z, w = q / np.linalg.norm(q)
+    x, y, z, w = (float(v) for v in q)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -100,6 +112,7 @@ class RigidScene:
         self.com = f64(model.body_com)
         self.world = model.body_world.numpy()
         self.nb = model.body_count
+        self.solved = rigid.bodies.solved.numpy() != 0  # the others move with their velocity
         self.alpha = float(rigid.joints.data.stabilization)
         d = rigid.joints.data
         self.nj = rigid.joints.count
@@ -198,10 +211,11 @@ def _locked_axes(axes, free):
     return []
 
 
-def constraint_rows(S: RigidScene, X: np.ndarray, C0: list) -> np.ndarray:
-    """ρ(x): every joint's independent locked rows of C − αC₀ (6 slots a joint, unused ones NaN)."""
+def constraint_rows(S: RigidScene, X: np.ndarray, C0: list, joints=None) -> np.ndarray:
+    """ρ(x): every joint's independent locked rows of C − αC₀ (6 slots a joint, unused ones NaN);
+    ``joints``: only those (the other slots NaN)."""
     rho = np.full(6 * S.nj, np.nan)
-    for j in range(S.nj):
+    for j in range(S.nj) if joints is None else joints:
         F_p, _, _, _ = _frames(S, j, X)
         Rp = qmat(F_p[3:])
         C_lin, C_ang = _locked(S, j, X)
@@ -325,6 +339,11 @@ def targets(S: RigidScene, X, V, body_f, P, dt):
         q = X[b, 3:]
         c = X[b, :3] + qmat(q) @ S.com[b]
         v, w = V[b, :3], V[b, 3:]
+        if not S.solved[b]:  # prescribed motion (kinematic_motion)
+            c_t.append(c + dt * v)
+            qk = qmul(qexp(dt * w), q)
+            q_t.append(qk / np.linalg.norm(qk))
+            continue
         I = P["inertia"][b]
         I_inv = np.linalg.inv(I)
         world = S.world[b]
@@ -356,8 +375,8 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
     C0 = [_locked(S, j, X0) for j in range(nj)]
     starts = np.array([axis_coordinate(S, a, X0, axis_reference[a]) for a in range(S.na)])
     rows = 6 * nb
-    axis_bodies = [{S.parent[S.axis_joint[a]], S.child[S.axis_joint[a]]} for a in range(S.na)]
-    joint_bodies = set(S.parent[:nj]) | set(S.child[:nj]) if nj else set()
+    solved = {b for b in range(nb) if S.solved[b]}  # the unknowns: the others hold their prescribed pose
+    axis_bodies = [{S.parent[S.axis_joint[a]], S.child[S.axis_joint[a]]} & solved for a in range(S.na)]
 
     def coordinate_gradients(X):
         return [
@@ -367,7 +386,7 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
 
     def body_forces(X, ds_all):
         F = np.zeros(rows)
-        for b in range(nb):
+        for b in solved:
             q = X[b, 3:]
             c = X[b, :3] + qmat(q) @ S.com[b]
             F[6 * b : 6 * b + 3] = P["mass"][b] / dt**2 * (c_tgt[b] - c)
@@ -385,7 +404,10 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
             return F, np.zeros(0), np.zeros((rows, 0))
         rho = constraint_rows(S, X, C0)
         active = ~np.isnan(rho)
-        J = _tangent_gradient(lambda Y: np.nan_to_num(constraint_rows(S, Y, C0)), X, S.com, nb, joint_bodies)
+        J = np.zeros((rows, 6 * nj))
+        for j in range(nj):  # joint by joint: each reads its two bodies only
+            ends = {S.parent[j], S.child[j]} & solved
+            J += _tangent_gradient(lambda Y, j=j: np.nan_to_num(constraint_rows(S, Y, C0, [j])), X, S.com, nb, ends)
         J = J[:, active]
         return F - J @ lam, rho[active], J
 
@@ -394,6 +416,9 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
         converges to the residual's root whatever the matrix; its neglected terms only slow it)."""
         H = np.zeros((rows, rows))
         for b in range(nb):
+            if b not in solved:
+                H[6 * b : 6 * b + 6, 6 * b : 6 * b + 6] = np.eye(6)
+                continue
             H[6 * b : 6 * b + 3, 6 * b : 6 * b + 3] = np.eye(3) * P["mass"][b] / dt**2
             Rt = qmat(q_tgt[b])
             H[6 * b + 3 : 6 * b + 6, 6 * b + 3 : 6 * b + 6] = Rt @ P["inertia"][b] @ Rt.T / dt**2
@@ -423,6 +448,9 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
         raise RuntimeError(f"the reference rigid step did not converge (last step {np.abs(dz[:rows]).max():.2e})")
     V = np.zeros((nb, 6))
     for b in range(nb):
+        if b not in solved:
+            V[b] = V0[b]
+            continue
         c1 = X[b, :3] + qmat(X[b, 3:]) @ S.com[b]
         c0 = X0[b, :3] + qmat(X0[b, 3:]) @ S.com[b]
         V[b, :3] = (c1 - c0) / dt
