@@ -30,14 +30,24 @@ def chain(links: int, device):
     joints, parent, length = [], -1, 0.3
     inertia = wp.mat33(*np.diag([0.02, 0.03, 0.025]).flatten())
     for i in range(links):
-        body = b.add_link(xform=wp.transform(wp.vec3(length * (i + 0.5), 0.0, 1.0), wp.quat_identity()), mass=1.0, inertia=inertia)
-        at = wp.transform(wp.vec3(0.0 if parent < 0 else 0.5 * length, 0.0, 1.0 if parent < 0 else 0.0), wp.quat_identity())
+        body = b.add_link(
+            xform=wp.transform(wp.vec3(length * (i + 0.5), 0.0, 1.0), wp.quat_identity()), mass=1.0, inertia=inertia
+        )
+        at = wp.transform(
+            wp.vec3(0.0 if parent < 0 else 0.5 * length, 0.0, 1.0 if parent < 0 else 0.0), wp.quat_identity()
+        )
         child_at = wp.transform(wp.vec3(-0.5 * length, 0.0, 0.0), wp.quat_identity())
         gains = dict(target_ke=40.0, target_kd=2.0, actuator_mode=JointTargetMode.POSITION_VELOCITY)
         if i % 2 == 0:
-            joints.append(b.add_joint_revolute(parent, body, axis=(0.0, 1.0, 0.0), parent_xform=at, child_xform=child_at, **gains))
+            joints.append(
+                b.add_joint_revolute(parent, body, axis=(0.0, 1.0, 0.0), parent_xform=at, child_xform=child_at, **gains)
+            )
         else:
-            joints.append(b.add_joint_prismatic(parent, body, axis=(1.0, 0.0, 0.0), parent_xform=at, child_xform=child_at, **gains))
+            joints.append(
+                b.add_joint_prismatic(
+                    parent, body, axis=(1.0, 0.0, 0.0), parent_xform=at, child_xform=child_at, **gains
+                )
+            )
         parent = body
     b.add_articulation(joints)
     return b.finalize(device=device, requires_grad=True)

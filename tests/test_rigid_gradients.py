@@ -6,8 +6,8 @@ driven hinge from the world, a link on a driven rail from it, and a free tumblin
 Control.joint_f; gravity on. Each parameter family is checked along one random direction.
 """
 
-import numpy as np
 import newton
+import numpy as np
 import pytest
 import warp as wp
 from newton import JointTargetMode
@@ -127,7 +127,8 @@ def _carried():
     on a driven rail from that: the base's pose and velocity reach the loss through the joints."""
     b = newton.ModelBuilder()
     inertia = wp.mat33(*np.diag([0.02, 0.03, 0.025]).flatten())
-    base = b.add_link(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), mass=5.0, inertia=inertia, is_kinematic=True)
+    start = wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity())
+    base = b.add_link(xform=start, mass=5.0, inertia=inertia, is_kinematic=True)
     l1 = b.add_link(xform=wp.transform(wp.vec3(0.3, 0.0, 1.0), wp.quat_identity()), mass=1.0, inertia=inertia)
     l2 = b.add_link(xform=wp.transform(wp.vec3(0.6, 0.0, 1.0), wp.quat_identity()), mass=0.6, inertia=inertia)
     gains = dict(target_ke=40.0, target_kd=2.0, actuator_mode=JointTargetMode.POSITION_VELOCITY)
@@ -192,6 +193,7 @@ def taped(request):
     control = _control(model, rng, joint_f=True)
     weights, wq, wqd = _weights(model, rng)
     tape, loss, states = _taped(model, solver, control, weights)
+    assert solver.adjoint.stats["steps"] == STEPS and solver.adjoint.stats["diverged"] == 0
     return model, solver, control, states, loss, wq, wqd, rng
 
 
@@ -371,3 +373,19 @@ def test_captured_rigid_forward_and_backward_replay_the_direct_gradients():
         print("replay", i, np.abs(q_grad - direct[0]).max())
         np.testing.assert_array_equal(q_grad, direct[0])
         np.testing.assert_array_equal(target_grad, direct[1])
+
+
+def test_rigid_contacts_on_the_tape_are_named():
+    """Contacts given to a taped step of bodies with collision shapes: not differentiated yet, said so."""
+    b = newton.ModelBuilder()
+    body = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.5), wp.quat_identity()))
+    b.add_shape_box(body, hx=0.1, hy=0.1, hz=0.1)
+    b.add_ground_plane()
+    model = b.finalize("cpu", requires_grad=True)
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    solver = newton_vbd.SolverVBD(model, config=VBDConfig(iterations=2))
+    s0, s1 = model.state(requires_grad=True), model.state(requires_grad=True)
+    pipeline.collide(s0, contacts)
+    with wp.Tape(), pytest.raises(NotImplementedError, match="body–body and body–shape contacts"):
+        solver.step(s0, s1, None, contacts, DT)

@@ -39,8 +39,9 @@ rows; their step-start pose and velocity reach the loss through the joints): a p
 such a body's ``body_q`` between steps is differentiated as its step-start pose, not as the motion
 the forward makes of it. Scope (:meth:`RigidStepAdjoint.unsupported` names the rest): REVOLUTE,
 PRISMATIC, BALL, FIXED and D6 joints with at most one free angular axis, drives and passive
-springs, ``Control.joint_f``; no limits, no contacts, no mimics, no particles. The dense solve costs O(N³) on one device thread: small
-articulations only (a gripper, an arm), a block-sparse solve is the way to more.
+springs, ``Control.joint_f``; no limits, no contacts, no mimics, no particles. The dense solve
+costs O(N³) on one device thread: small articulations only (a gripper, an arm), a block-sparse
+solve is the way to more.
 Graph capture: the record copies (allocations) and the backward only launches kernels.
 """
 
@@ -50,9 +51,9 @@ import numpy as np
 import warp as wp
 from newton import JointType
 
+from ..rigid.bodies import kinematic_pose
 from ..rigid.joint_axes import AXIS_EULER, AXIS_HINGE, axis_coordinate, axis_energy, joint_force_wrench, unwind
 from ..rigid.joints import (
-    JOINT_BALL,
     JOINT_DISTANCE,
     JOINT_FIXED,
     JOINT_GENERIC,
@@ -62,7 +63,6 @@ from ..rigid.joints import (
     fixed_mismatch,
     locked_frame_residual,
 )
-from ..rigid.bodies import kinematic_pose
 from ..rigid.math import body_com_world, quat_exp, quat_log, world_inertia
 from ..types import world_gravity
 
@@ -605,6 +605,20 @@ def _solve_adjoint(
         neg_mu[0, r] = -float(x[r])
 
 
+STAT_NAMES = ("steps", "iterations", "max_relative_residual", "unconverged", "diverged")
+"""Entries of :attr:`RigidStepAdjoint.stats`, as the particle adjoint's (a direct solve: no iterations)."""
+
+
+@wp.kernel(enable_backward=False)
+def _account(neg_mu: wp.array2d[float], stats: wp.array[wp.float64]):
+    """Count one backward step; a solve whose μ is not finite (a singular M) diverged."""
+    stats[0] += wp.float64(1.0)
+    for r in range(neg_mu.shape[1]):
+        if not wp.isfinite(neg_mu[0, r]):
+            stats[4] += wp.float64(1.0)
+            return
+
+
 @wp.kernel(enable_backward=False)
 def _broadcast_identity(out: wp.array2d[float]):
     i, j = wp.tid()
@@ -729,9 +743,23 @@ class RigidStepAdjoint:
             "axis_reference": z(self.na, float),
         }
         self._collide = self._bodies_collide()  # host reads here, not in a (captured) step
+        self._stats = z(len(STAT_NAMES), wp.float64)
         self._scales = wp.ones(2, dtype=float, device=dev)
         self.dropped: set[str] = set()
         self.last_record_nbytes = 0
+
+    @property
+    def stats(self) -> dict[str, float]:
+        """Counters since construction (or :meth:`reset_stats`), on the device: ``steps`` and ``diverged``
+        (a non-finite solve); the direct solve has no iterations or residual to report."""
+        values = self._stats.numpy()
+        return {
+            name: (float(v) if name == "max_relative_residual" else int(v))
+            for name, v in zip(STAT_NAMES, values, strict=True)
+        }
+
+    def reset_stats(self) -> None:
+        self._stats.zero_()
 
     TERMS = ("inertia", "drives", "multipliers", "targets", "outputs")
     """The backward's terms a test can drop (:meth:`drop`): the inertia rows and the drives' (in M and
@@ -743,7 +771,9 @@ class RigidStepAdjoint:
         if term not in self.TERMS:
             raise ValueError(f"unknown rigid adjoint term {term!r}; the terms are {self.TERMS}")
         (self.dropped.add if dropped else self.dropped.discard)(term)
-        self._scales.assign(np.array([term_kept not in self.dropped for term_kept in ("inertia", "drives")], np.float32))
+        self._scales.assign(
+            np.array([term_kept not in self.dropped for term_kept in ("inertia", "drives")], np.float32)
+        )
 
     # ---------------------------------------------------------------- what is supported
 
@@ -788,6 +818,8 @@ class RigidStepAdjoint:
                 "the step outside the tape"
             )
         rec = _Record(self, state_in, state_out, control, dt)
+        kept = (rec.body_q_start, rec.body_qd_start, rec.body_f, rec.body_q, rec.target_q, rec.target_qd, rec.joint_f)
+        self.last_record_nbytes = int(sum(a.capacity for a in kept if a is not None))
         arrays = [a for a in (state_in.body_q, state_in.body_qd, state_in.body_f, state_out.body_q, state_out.body_qd)]
         arrays += [rec.target_q_src, rec.target_qd_src, rec.joint_f_src]
         model = self.model
@@ -838,7 +870,7 @@ class RigidStepAdjoint:
     def backward(self, rec) -> None:
         model, dev, s = self.model, self.device, self._scratch
         inp, out = rec.state_in, rec.state_out
-        nb, n = self.nb, self.n
+        nb = self.nb
         adj_q_start = _grad_or(inp.body_q, s["q_start"])
         adj_qd_start = _grad_or(inp.body_qd, s["qd_start"])
         # The targets of the step (forward pass).
@@ -894,12 +926,19 @@ class RigidStepAdjoint:
         if "multipliers" in self.dropped:
             self._lam_n.zero_()
         self._jacobian(rec)  # M at (0, λ*)
-        wp.launch(_solve_adjoint, dim=1, inputs=[self._M, self._seed, self._A, self._x], outputs=[self._neg_mu], device=dev)
+        wp.launch(
+            _solve_adjoint, dim=1, inputs=[self._M, self._seed, self._A, self._x], outputs=[self._neg_mu], device=dev
+        )
+        wp.launch(_account, dim=1, inputs=[self._neg_mu], outputs=[self._stats], device=dev)
+        if not wp.get_device(dev).is_capturing and not np.isfinite(self._neg_mu.numpy()).all():
+            raise FloatingPointError(
+                "the adjoint solve of a rigid VBD step is singular or not finite; check that the step converged "
+                "(raise VBDConfig.iterations) and that the state has no NaN"
+            )
         # θ̄ += −(∂F/∂θ)ᵀ μ
         wp.copy(self._lam_1, self._lam_n, count=self._lam_1.size)
         self._target_com.grad.zero_()
         self._target_rot.grad.zero_()
-        control = rec.control
         inputs, outputs = self._residual_args(rec, self._delta_1, self._lam_1, self._F_1, rec.start)
         wp.launch(
             kkt_residual,
@@ -980,7 +1019,13 @@ class RigidStepAdjoint:
             adjoint=True,
             device=dev,
         )
-        wp.launch(_gather_rows, dim=(self.n, self.n), inputs=[self._adj_delta_n, self._adj_lam_n], outputs=[self._M], device=dev)
+        wp.launch(
+            _gather_rows,
+            dim=(self.n, self.n),
+            inputs=[self._adj_delta_n, self._adj_lam_n],
+            outputs=[self._M],
+            device=dev,
+        )
 
     def _targets(self, rec, adjoint: bool) -> None:
         """The wrenches of body_f and joint_f and the targets (c̃, q̃); ``adjoint``: their backward from
@@ -1078,6 +1123,8 @@ def _detached_joints(data):
     for name in data._cls.vars:
         value = getattr(data, name)
         if isinstance(value, wp.array) and value.ptr is not None:
-            value = wp.array(ptr=value.ptr, dtype=value.dtype, shape=value.shape, strides=value.strides, device=value.device)
+            value = wp.array(
+                ptr=value.ptr, dtype=value.dtype, shape=value.shape, strides=value.strides, device=value.device
+            )
         setattr(copy, name, value)
     return copy

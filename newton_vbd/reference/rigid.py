@@ -291,6 +291,7 @@ def _tangent_gradient(fn, X, com, nb, bodies=None):
 def joint_f_wrenches(S: RigidScene, X: np.ndarray, joint_f: np.ndarray) -> np.ndarray:
     """(nb, 6) world wrenches of ``Control.joint_f`` at poses X (the forward's joint_force_wrenches)."""
     import newton
+
     W = np.zeros((S.nb, 6))
     for j in range(len(S.joint_type)):
         t = int(S.joint_type[j])
@@ -319,7 +320,13 @@ def joint_f_wrenches(S: RigidScene, X: np.ndarray, joint_f: np.ndarray) -> np.nd
         if n_ang > 1:
             raise NotImplementedError("the reference's Control.joint_f covers D6 joints with at most one free angle")
         Rp = qmat(F_p[3:])
-        force = sum((joint_f[start + i] * Rp @ (S.joint_axis[start + i] / np.linalg.norm(S.joint_axis[start + i])) for i in range(n_lin)), np.zeros(3))
+        force = sum(
+            (
+                joint_f[start + i] * Rp @ (S.joint_axis[start + i] / np.linalg.norm(S.joint_axis[start + i]))
+                for i in range(n_lin)
+            ),
+            np.zeros(3),
+        )
         torque = np.zeros(3)
         if n_ang == 1:
             a = S.joint_axis[start + n_lin]
@@ -344,11 +351,11 @@ def targets(S: RigidScene, X, V, body_f, P, dt):
             qk = qmul(qexp(dt * w), q)
             q_t.append(qk / np.linalg.norm(qk))
             continue
-        I = P["inertia"][b]
-        I_inv = np.linalg.inv(I)
+        inertia = P["inertia"][b]
+        I_inv = np.linalg.inv(inertia)
         world = S.world[b]
         a_ext = (g[world] if world >= 0 else g[-1]) + body_f[b, :3] / P["mass"][b]
-        L = qmat(q) @ I @ qmat(q).T @ w
+        L = qmat(q) @ inertia @ qmat(q).T @ w
         w_free = w
         for _ in range(GYRO_ITERATIONS):
             R = qmat(qmul(qexp(dt * w_free), q))
