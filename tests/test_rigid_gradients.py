@@ -151,7 +151,50 @@ def _carried():
     return model
 
 
-SCENES = {"arm": _scene, "linkage": _linkage, "carried": _carried}
+def _limited():
+    """A link on a hinge from the world that gravity presses onto its upper limit (a weak drive holds
+    it back), and a link thrown along a rail from it into the rail's upper limit."""
+    b = newton.ModelBuilder()
+    inertia = wp.mat33(*np.diag([0.02, 0.03, 0.025]).flatten())
+    l1 = b.add_link(xform=wp.transform(wp.vec3(0.3, 0.0, 1.0), wp.quat_identity()), mass=1.0, inertia=inertia)
+    l2 = b.add_link(xform=wp.transform(wp.vec3(0.6, 0.0, 1.0), wp.quat_identity()), mass=0.5, inertia=inertia)
+    mode = JointTargetMode.POSITION_VELOCITY
+    j1 = b.add_joint_revolute(
+        -1,
+        l1,
+        axis=(0.0, 1.0, 0.0),
+        parent_xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()),
+        child_xform=wp.transform(wp.vec3(-0.3, 0.0, 0.0), wp.quat_identity()),
+        limit_lower=-0.5,
+        limit_upper=0.002,
+        limit_ke=2.0e3,
+        limit_kd=5.0,
+        target_ke=5.0,
+        target_kd=0.5,
+        actuator_mode=mode,
+    )
+    j2 = b.add_joint_prismatic(
+        l1,
+        l2,
+        axis=(1.0, 0.0, 0.0),
+        parent_xform=wp.transform(wp.vec3(0.3, 0.0, 0.0), wp.quat_identity()),
+        limit_lower=-0.2,
+        limit_upper=0.01,
+        limit_ke=5.0e3,
+        limit_kd=10.0,
+        target_ke=20.0,
+        target_kd=1.0,
+        actuator_mode=mode,
+    )
+    b.add_articulation([j1, j2])
+    model = b.finalize("cpu", requires_grad=True)
+    qd = model.body_qd.numpy()
+    qd[1, 0] = 1.0  # [m/s] along the rail: past its upper limit within the first step
+    model.body_qd.assign(qd)
+    return model
+
+
+SCENES = {"arm": _scene, "linkage": _linkage, "carried": _carried, "limited": _limited}
 
 
 def _taped(model, solver, control, weights, dt=DT):
@@ -191,6 +234,8 @@ def taped(request):
     model = SCENES[request.param]()
     solver = newton_vbd.SolverVBD(model, config=VBDConfig(iterations=ITERATIONS))
     control = _control(model, rng, joint_f=True)
+    if request.param == "limited":  # targets inside the ranges (a clamped target has no gradient)
+        control.joint_target_q.assign(np.array([-0.05, -0.1], np.float32))
     weights, wq, wqd = _weights(model, rng)
     tape, loss, states = _taped(model, solver, control, weights)
     assert solver.adjoint.stats["steps"] == STEPS and solver.adjoint.stats["diverged"] == 0
@@ -297,7 +342,7 @@ def test_each_rigid_adjoint_term_matters():
 
     full = families()
     adjoint = solver.adjoint
-    for term in adjoint.TERMS:
+    for term in [t for t in adjoint.TERMS if t != "limits"]:  # no limit in this scene: the next test
         tape.zero()
         adjoint.drop(term)
         tape.backward(loss)
@@ -316,14 +361,16 @@ def test_each_rigid_adjoint_term_matters():
 
 
 def test_unsupported_rigid_part_is_named():
+    """A D6 with two free angles (a universal joint) is not differentiated yet: the error names it."""
+    DOF = newton.ModelBuilder.JointDofConfig
     b = newton.ModelBuilder()
     body = b.add_link(mass=1.0, inertia=wp.mat33(*np.diag([0.01, 0.01, 0.01]).flatten()))
-    joint = b.add_joint_prismatic(-1, body, axis=(1.0, 0.0, 0.0), limit_lower=-0.1, limit_upper=0.1, limit_ke=1e4)
+    joint = b.add_joint_d6(-1, body, angular_axes=[DOF(axis=(1.0, 0.0, 0.0)), DOF(axis=(0.0, 1.0, 0.0))])
     b.add_articulation([joint])
     model = b.finalize("cpu", requires_grad=True)
     solver = newton_vbd.SolverVBD(model, config=VBDConfig(iterations=2))
     s0, s1 = model.state(requires_grad=True), model.state(requires_grad=True)
-    with wp.Tape(), pytest.raises(NotImplementedError, match="joint limits"):
+    with wp.Tape(), pytest.raises(NotImplementedError, match="D6 joints with two free angular axes"):
         solver.step(s0, s1, None, None, DT)
 
 
@@ -389,3 +436,24 @@ def test_rigid_contacts_on_the_tape_are_named():
     pipeline.collide(s0, contacts)
     with wp.Tape(), pytest.raises(NotImplementedError, match="body–body and body–shape contacts"):
         solver.step(s0, s1, None, contacts, DT)
+
+
+def test_limit_term_matters():
+    """In the limited scene (both limits pushing over the 3 steps) leaving the limits' rows out of the
+    backward moves some family by ≥ 10 %."""
+    rng = np.random.default_rng(3)
+    model = _limited()
+    solver = newton_vbd.SolverVBD(model, config=VBDConfig(iterations=ITERATIONS))
+    control = _control(model, rng, joint_f=False)
+    control.joint_target_q.assign(np.array([-0.05, -0.1], np.float32))
+    weights, _, _ = _weights(model, rng)
+    tape, loss, states = _taped(model, solver, control, weights)
+    arrays = (states[0].body_q, states[0].body_qd, model.body_mass, control.joint_target_q)
+    full = [a.grad.numpy().astype(np.float64).copy() for a in arrays]
+    tape.zero()
+    solver.adjoint.drop("limits")
+    tape.backward(loss)
+    dropped = [a.grad.numpy().astype(np.float64) for a in arrays]
+    change = max(np.linalg.norm(d - f) / np.linalg.norm(f) for d, f in zip(dropped, full, strict=True))
+    print(f"without limits: {change:.2f}")
+    assert change >= DROP_MIN_CHANGE

@@ -38,10 +38,11 @@ Kinematic and massless bodies move with their velocity over the step (their rows
 rows; their step-start pose and velocity reach the loss through the joints): a pose written into
 such a body's ``body_q`` between steps is differentiated as its step-start pose, not as the motion
 the forward makes of it. Scope (:meth:`RigidStepAdjoint.unsupported` names the rest): REVOLUTE,
-PRISMATIC, BALL, FIXED and D6 joints with at most one free angular axis, drives and passive
-springs, ``Control.joint_f``; no limits, no contacts, no mimics, no particles. The dense solve
-costs O(N³) on one device thread: small articulations only (a gripper, an arm), a block-sparse
-solve is the way to more.
+PRISMATIC, BALL, FIXED and D6 joints with at most one free angular axis, drives, passive
+springs and limits (a limit that pushes at x* is the material spring ke (s − b) + kd ṡ its
+multiplier converges to; which limits push is held at x*), ``Control.joint_f``; no contacts, no
+mimics, no particles. The dense solve costs O(N³) on one device thread: small articulations only
+(a gripper, an arm), a block-sparse solve is the way to more.
 Graph capture: the record copies (allocations) and the backward only launches kernels.
 """
 
@@ -381,6 +382,24 @@ def _joint_rows(
     _add_wrench(F, k, joints.parent[j], f_p, t_p, start.solved)
 
 
+@wp.func
+def _limit_force(s: float, moved: float, limit: wp.vec4, dt: float) -> float:
+    """The converged limit row's force: its multiplier's fixed point μ = K e makes it the material's,
+    ke (s − b) + kd (s − s_t)/h (:func:`~newton_vbd.rigid.joint_axes.limit_row`), where it pushes into
+    its bound's side at x* (the active set held there, as the contact set is)."""
+    if limit[2] <= 0.0:
+        return 0.0
+    sigma = float(1.0)
+    bound = limit[1]
+    if s - limit[0] <= limit[1] - s:
+        sigma = -1.0
+        bound = limit[0]
+    force = limit[2] * (s - bound) + limit[3] / dt * moved
+    if sigma * force > 0.0:
+        return force
+    return 0.0
+
+
 @wp.kernel
 def kkt_residual(
     # Model:
@@ -401,7 +420,7 @@ def kkt_residual(
     target_q: wp.array[float],
     target_qd: wp.array[float],
     dt: float,
-    scales: wp.array[float],  # [inertia, drives]: 1, or 0 where a test drops the term (RigidStepAdjoint.drop)
+    scales: wp.array[float],  # [inertia, drives, limits]: 1, or 0 where a test drops it (RigidStepAdjoint.drop)
     # The linearization point x* and the unknowns of each copy k:
     body_q: wp.array[wp.transform],
     delta: wp.array2d[wp.spatial_vector],
@@ -448,6 +467,10 @@ def kkt_residual(
         s_t = unwind(s_t, axis_reference[a])
         s = unwind(s, s_t)
     dof = joints.axis_qd_index[a]
+    limit = joints.axis_limit[a]
+    target = target_q[joints.axis_q_index[a]]
+    if limit[2] > 0.0:  # as axis_step_start: a limited axis's target is clamped into its range
+        target = wp.clamp(target, limit[0], limit[1])
     g, kk = axis_energy(
         s,
         s_t,
@@ -455,12 +478,13 @@ def kkt_residual(
         wp.vec4(0.0),
         joints.axis_mode[a],
         wp.vec2(target_ke[dof], target_kd[dof]),
-        wp.vec2(target_q[joints.axis_q_index[a]], target_qd[dof]),
+        wp.vec2(target, target_qd[dof]),
         joints.axis_passive[a],
         0.0,
         0.0,
         dt,
     )
+    g += scales[2] * _limit_force(s, s - s_t, limit, dt)
     g *= scales[1]
     _add_wrench(F, k, joints.child[j], -g * jl_c, -g * ja_c, start.solved)
     _add_wrench(F, k, joints.parent[j], -g * jl_p, -g * ja_p, start.solved)
@@ -744,7 +768,7 @@ class RigidStepAdjoint:
         }
         self._collide = self._bodies_collide()  # host reads here, not in a (captured) step
         self._stats = z(len(STAT_NAMES), wp.float64)
-        self._scales = wp.ones(2, dtype=float, device=dev)
+        self._scales = wp.ones(3, dtype=float, device=dev)
         self.dropped: set[str] = set()
         self.last_record_nbytes = 0
 
@@ -761,19 +785,18 @@ class RigidStepAdjoint:
     def reset_stats(self) -> None:
         self._stats.zero_()
 
-    TERMS = ("inertia", "drives", "multipliers", "targets", "outputs")
-    """The backward's terms a test can drop (:meth:`drop`): the inertia rows and the drives' (in M and
-    ∂F/∂θ), the multipliers' curvature Σ λ ∂²ρ (λ* = 0 in M), the targets' chain to the step inputs
-    and the model (c̃, q̃, joint_f), the outputs' direct dependence on the step start (v = (c − cᵗ)/h)."""
+    TERMS = ("inertia", "drives", "limits", "multipliers", "targets", "outputs")
+    """The backward's terms a test can drop (:meth:`drop`): the inertia rows, the drives' and passive
+    springs', the limits' (in M and ∂F/∂θ), the multipliers' curvature Σ λ ∂²ρ (λ* = 0 in M), the
+    targets' chain to the step inputs and the model (c̃, q̃, joint_f), the outputs' direct dependence
+    on the step start (v = (c − cᵗ)/h)."""
 
     def drop(self, term: str, dropped: bool = True) -> None:
         """Test hook: leave ``term`` (one of :attr:`TERMS`) out of the backward (or put it back)."""
         if term not in self.TERMS:
             raise ValueError(f"unknown rigid adjoint term {term!r}; the terms are {self.TERMS}")
         (self.dropped.add if dropped else self.dropped.discard)(term)
-        self._scales.assign(
-            np.array([term_kept not in self.dropped for term_kept in ("inertia", "drives")], np.float32)
-        )
+        self._scales.assign(np.array([t not in self.dropped for t in ("inertia", "drives", "limits")], np.float32))
 
     # ---------------------------------------------------------------- what is supported
 
@@ -795,8 +818,6 @@ class RigidStepAdjoint:
             if np.any((kind == JOINT_GENERIC) & (ang_free == 2)):
                 named.append("D6 joints with two free angular axes")
             if rigid.joints.axis_count:
-                if np.any(data.axis_limit.numpy()[:, 2] > 0.0):
-                    named.append("joint limits (joint_limit_ke > 0 on a finite range)")
                 if np.any(data.axis_angular.numpy() == AXIS_EULER):
                     named.append("drives or springs on D6 axes with several free angles (Euler coordinates)")
         if model.joint_count:

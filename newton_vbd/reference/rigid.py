@@ -129,6 +129,7 @@ class RigidScene:
             self.axis_angular, self.axis_mode = d.axis_angular.numpy(), d.axis_mode.numpy()
             self.axis_q_index, self.axis_qd_index = d.axis_q_index.numpy(), d.axis_qd_index.numpy()
             self.axis_passive = f64(d.axis_passive)
+            self.axis_limit = f64(d.axis_limit)
             self.axis_rest = f64(d.axis_rest)
         self.joint_type = model.joint_type.numpy()
         self.joint_parent, self.joint_child = model.joint_parent.numpy(), model.joint_child.numpy()
@@ -255,14 +256,22 @@ def axis_coordinate(S: RigidScene, a: int, X: np.ndarray, reference: float) -> f
 
 
 def _drive_slope(S, a, s, start, P, dt):
-    """e'(s) of axis a: passive spring and damper, position and velocity drive (no limit)."""
+    """e'(s) of axis a: passive spring and damper, limit (where it pushes), position and velocity drive."""
     dof = S.axis_qd_index[a]
     stiff, damp, rest = S.axis_passive[a]
     g = stiff * (s - rest) + damp / dt * (s - start)
+    lower, upper, limit_ke, limit_kd = S.axis_limit[a]
+    target = P["target_q"][S.axis_q_index[a]]
+    if limit_ke > 0.0:  # the material force of a limit that pushes into its side; the target clamped
+        target = min(max(target, lower), upper)
+        sigma, bound = (-1.0, lower) if s - lower <= upper - s else (1.0, upper)
+        force = limit_ke * (s - bound) + limit_kd / dt * (s - start)
+        if sigma * force > 0.0:
+            g += force
     mode = S.axis_mode[a]
     if mode in (MODE_POSITION, MODE_VELOCITY, MODE_POSITION_VELOCITY):
         if mode != MODE_VELOCITY:
-            g += P["ke"][dof] * (s - P["target_q"][S.axis_q_index[a]])
+            g += P["ke"][dof] * (s - target)
         g += P["kd"][dof] / dt * (s - start - dt * P["target_qd"][dof])
     return g
 
@@ -418,7 +427,7 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
         J = J[:, active]
         return F - J @ lam, rho[active], J
 
-    def approximate_hessian(ds_all):
+    def approximate_hessian(X, ds_all):
         """Inertia and the drives' Gauss–Newton blocks: the Newton matrix's main part (the iteration
         converges to the residual's root whatever the matrix; its neglected terms only slow it)."""
         H = np.zeros((rows, rows))
@@ -432,6 +441,11 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
         for a in range(S.na):
             dof = S.axis_qd_index[a]
             k = S.axis_passive[a][0] + S.axis_passive[a][1] / dt + P["ke"][dof] + P["kd"][dof] / dt
+            lower, upper, limit_ke, limit_kd = S.axis_limit[a]
+            s = axis_coordinate(S, a, X, starts[a])
+            sigma, bound = (-1.0, lower) if s - lower <= upper - s else (1.0, upper)
+            if limit_ke > 0.0 and sigma * (limit_ke * (s - bound) + limit_kd / dt * (s - starts[a])) > 0.0:
+                k += limit_ke + limit_kd / dt
             H += k * np.outer(ds_all[a], ds_all[a])
         return H
 
@@ -443,7 +457,7 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
     for _ in range(200):
         ds_all = coordinate_gradients(X)
         F, rho, J = residual(X, lam, ds_all)
-        H = approximate_hessian(ds_all)
+        H = approximate_hessian(X, ds_all)
         M = np.block([[H, J], [J.T, np.zeros((n_active, n_active))]])
         dz = np.linalg.solve(M, np.concatenate([F, -rho]))
         for b in range(nb):
