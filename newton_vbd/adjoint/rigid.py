@@ -71,6 +71,9 @@ wp.set_module_options({"enable_backward": True})
 
 _GYRO_ITERATIONS = 8  # as newton_vbd.rigid.bodies: the targets are recomputed with the forward's arithmetic
 ROWS = 6  # unknowns per body (Δc, δθ) and constraint slots per joint (linear 3, angular 3)
+MAX_UNKNOWNS = 600
+"""The largest KKT system the backward solves (N = 6 × (bodies + joints)): its dense matrices take
+~30 N² bytes and its one-thread LU N³/3 operations (600: ~10 MB, ~0.1 s a step on a CPU core)."""
 
 
 # ---------------------------------------------------------------- the step's targets (differentiable)
@@ -805,6 +808,12 @@ class RigidStepAdjoint:
         """What a taped rigid-only step cannot differentiate yet (host reads; at construction)."""
         named = []
         model = rigid.model
+        unknowns = ROWS * (rigid.body_count + rigid.joints.count)
+        if unknowns > MAX_UNKNOWNS:
+            named.append(
+                f"{rigid.body_count} bodies and {rigid.joints.count} joints ({unknowns} KKT unknowns > {MAX_UNKNOWNS}: "
+                "the backward's dense solve; worlds are not split into blocks yet)"
+            )
         if not config.rigid.joint_augmented_lagrangian:
             named.append("penalty joints (RigidConfig.joint_augmented_lagrangian=False)")
         if rigid.mimics.count:
