@@ -646,12 +646,6 @@ def _account(neg_mu: wp.array2d[float], stats: wp.array[wp.float64]):
             return
 
 
-@wp.kernel(enable_backward=False)
-def _broadcast_identity(out: wp.array2d[float]):
-    i, j = wp.tid()
-    out[i, j] = float(i == j)
-
-
 # ---------------------------------------------------------------- host side
 
 
@@ -726,8 +720,8 @@ class RigidStepAdjoint:
         self._lam_n = z((n, nl), float)
         self._adj_lam_n = z((n, nl), float)
         self._F_n = z((n, n), float)
-        self._identity = z((n, n), float)
-        wp.launch(_broadcast_identity, dim=(n, n), outputs=[self._identity], device=dev)
+        # the Jacobian pass's seeds (uploaded, not launched: building the solver compiles nothing)
+        self._identity = wp.array(np.eye(n, dtype=np.float32), dtype=float, device=dev)
         self._delta_1 = z((1, nb), wp.spatial_vector)
         self._adj_delta_1 = z((1, nb), wp.spatial_vector)
         self._lam_1 = z((1, nl), float)
