@@ -22,6 +22,7 @@ DROP_MIN_CHANGE = 0.10  # the issue's bound: leaving a term out moves some famil
 ITERATIONS = 300  # the forward converged to float32 (its multipliers too)
 DT, STEPS = 1.0 / 60.0, 3
 DROP_DT = 0.1  # [s] the term-dropping scene's step
+CONTACT_FD_EPS = 1.0e-6  # with contacts: below friction's smoothing width ε_v h = 1.7e-5 m, which 1e-3 would cross
 FD_EPS = 1.0e-3  # of a unit direction: truncation ~1e-6 relative; the reference solves to ~1e-12, ~1e-9 of this
 
 
@@ -194,16 +195,34 @@ def _limited():
     return model
 
 
-SCENES = {"arm": _scene, "linkage": _linkage, "carried": _carried, "limited": _limited}
+def _stacked():
+    """A box sliding on the ground with a box resting on it (body–shape and body–body contacts with
+    friction), each starting 1 mm into what it rests on."""
+    b = newton.ModelBuilder()
+    b.add_ground_plane()
+    cfg = newton.ModelBuilder.ShapeConfig(mu=0.4, ke=2.0e4, kd=20.0)
+    lower = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.099), wp.quat_identity()))
+    b.add_shape_box(lower, hx=0.2, hy=0.15, hz=0.1, cfg=cfg)
+    upper = b.add_body(xform=wp.transform(wp.vec3(0.02, 0.01, 0.248), wp.quat_rpy(0.0, 0.0, 0.2)))
+    b.add_shape_box(upper, hx=0.08, hy=0.08, hz=0.05, cfg=cfg)
+    model = b.finalize("cpu", requires_grad=True)
+    qd = model.body_qd.numpy()
+    qd[lower] = [0.5, 0.1, 0.0, 0.0, 0.0, 0.3]
+    model.body_qd.assign(qd)
+    return model
 
 
-def _taped(model, solver, control, weights, dt=DT):
+SCENES = {"arm": _scene, "linkage": _linkage, "carried": _carried, "limited": _limited, "stacked": _stacked}
+CONTACT_SCENES = {"stacked"}  # collided once at the start; every step takes those contacts
+
+
+def _taped(model, solver, control, weights, dt=DT, contacts=None):
     states = [model.state(requires_grad=True) for _ in range(STEPS + 1)]
     loss = wp.zeros(1, dtype=float, requires_grad=True)
     tape = wp.Tape()
     with tape:
         for n in range(STEPS):
-            solver.step(states[n], states[n + 1], control, None, dt)
+            solver.step(states[n], states[n + 1], control, contacts, dt)
         wp.launch(_loss, model.body_count, [states[-1].body_q, states[-1].body_qd, *weights], [loss])
     tape.backward(loss)
     return tape, loss, states
@@ -228,6 +247,11 @@ def _weights(model, rng):
     return (wp.array(wq, dtype=wp.transform), wp.array(wqd, dtype=wp.spatial_vector)), wq, wqd
 
 
+def _has_contacts(solver) -> bool:
+    body = solver.rigid.contacts.body.numpy()
+    return bool(len(body) and (body >= 0).any())
+
+
 @pytest.fixture(scope="module", params=list(SCENES))
 def taped(request):
     rng = np.random.default_rng(3)
@@ -236,8 +260,13 @@ def taped(request):
     control = _control(model, rng, joint_f=True)
     if request.param == "limited":  # targets inside the ranges (a clamped target has no gradient)
         control.joint_target_q.assign(np.array([-0.05, -0.1], np.float32))
+    contacts = None
+    if request.param in CONTACT_SCENES:
+        pipeline = newton.CollisionPipeline(model)
+        contacts = pipeline.contacts()
+        pipeline.collide(model.state(), contacts)
     weights, wq, wqd = _weights(model, rng)
-    tape, loss, states = _taped(model, solver, control, weights)
+    tape, loss, states = _taped(model, solver, control, weights, contacts=contacts)
     assert solver.adjoint.stats["steps"] == STEPS and solver.adjoint.stats["diverged"] == 0
     return model, solver, control, states, loss, wq, wqd, rng
 
@@ -262,8 +291,10 @@ def test_rigid_gradients_match_float64_finite_differences(taped, record_property
         XN, VN, _ = rollout.run(X, V, P)
         return float((XN * wq).sum() + (VN * wqd).sum())
 
+    eps = CONTACT_FD_EPS if _has_contacts(solver) else FD_EPS
+
     def central(fn):
-        return (fn(FD_EPS) - fn(-FD_EPS)) / (2.0 * FD_EPS)
+        return (fn(eps) - fn(-eps)) / (2.0 * eps)
 
     def param(name, d):
         return lambda e: L(P={**P0, name: P0[name] + e * d})
@@ -285,15 +316,16 @@ def test_rigid_gradients_match_float64_finite_differences(taped, record_property
     checks["body_q"] = ((g[:, :3] * dp).sum() + (g[:, 3:] * dq).sum(), central(moved))
     d = rng.normal(size=(nb, 6))
     checks["body_qd"] = ((states[0].body_qd.grad.numpy() * d).sum(), central(lambda e: L(V=V0 + e * d)))
-    for name, array, key in [
-        ("body_mass", model.body_mass, "mass"),
-        ("gravity", model.gravity, "gravity"),
-        ("joint_target_ke", model.joint_target_ke, "ke"),
-        ("joint_target_kd", model.joint_target_kd, "kd"),
-        ("joint_target_q", control.joint_target_q, "target_q"),
-        ("joint_target_qd", control.joint_target_qd, "target_qd"),
-        ("joint_f", control.joint_f, "joint_f"),
-    ]:
+    families = [("body_mass", model.body_mass, "mass"), ("gravity", model.gravity, "gravity")]
+    if solver.rigid.joints.axis_count:  # drives
+        families += [
+            ("joint_target_ke", model.joint_target_ke, "ke"),
+            ("joint_target_kd", model.joint_target_kd, "kd"),
+            ("joint_target_q", control.joint_target_q, "target_q"),
+            ("joint_target_qd", control.joint_target_qd, "target_qd"),
+        ]
+    families.append(("joint_f", control.joint_f, "joint_f"))
+    for name, array, key in families:
         d = rng.normal(size=P0[key].shape)
         checks[name] = ((array.grad.numpy() * d).sum(), central(param(key, d)))
     # inertia: the forward reads body_inertia and body_inv_inertia; d(I⁻¹) = −I⁻¹ dI I⁻¹
@@ -342,7 +374,7 @@ def test_each_rigid_adjoint_term_matters():
 
     full = families()
     adjoint = solver.adjoint
-    for term in [t for t in adjoint.TERMS if t != "limits"]:  # no limit in this scene: the next test
+    for term in [t for t in adjoint.TERMS if t not in ("limits", "contacts")]:  # none here: the next test
         tape.zero()
         adjoint.drop(term)
         tape.backward(loss)
@@ -422,38 +454,29 @@ def test_captured_rigid_forward_and_backward_replay_the_direct_gradients():
         np.testing.assert_array_equal(target_grad, direct[1])
 
 
-def test_rigid_contacts_on_the_tape_are_named():
-    """Contacts given to a taped step of bodies with collision shapes: not differentiated yet, said so."""
-    b = newton.ModelBuilder()
-    body = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.5), wp.quat_identity()))
-    b.add_shape_box(body, hx=0.1, hy=0.1, hz=0.1)
-    b.add_ground_plane()
-    model = b.finalize("cpu", requires_grad=True)
-    pipeline = newton.CollisionPipeline(model)
-    contacts = pipeline.contacts()
-    solver = newton_vbd.SolverVBD(model, config=VBDConfig(iterations=2))
-    s0, s1 = model.state(requires_grad=True), model.state(requires_grad=True)
-    pipeline.collide(s0, contacts)
-    with wp.Tape(), pytest.raises(NotImplementedError, match="body–body and body–shape contacts"):
-        solver.step(s0, s1, None, contacts, DT)
-
-
-def test_limit_term_matters():
-    """In the limited scene (both limits pushing over the 3 steps) leaving the limits' rows out of the
-    backward moves some family by ≥ 10 %."""
+@pytest.mark.parametrize("term", ["limits", "contacts"])
+def test_limit_and_contact_terms_matter(term):
+    """In the limited scene (both limits pushing over the 3 steps) and the stacked boxes, leaving the
+    limits' or the contacts' rows out of the backward moves some family by ≥ 10 %."""
     rng = np.random.default_rng(3)
-    model = _limited()
+    model = _limited() if term == "limits" else _stacked()
     solver = newton_vbd.SolverVBD(model, config=VBDConfig(iterations=ITERATIONS))
     control = _control(model, rng, joint_f=False)
-    control.joint_target_q.assign(np.array([-0.05, -0.1], np.float32))
+    contacts = None
+    if term == "limits":
+        control.joint_target_q.assign(np.array([-0.05, -0.1], np.float32))
+    else:
+        pipeline = newton.CollisionPipeline(model)
+        contacts = pipeline.contacts()
+        pipeline.collide(model.state(), contacts)
     weights, _, _ = _weights(model, rng)
-    tape, loss, states = _taped(model, solver, control, weights)
-    arrays = (states[0].body_q, states[0].body_qd, model.body_mass, control.joint_target_q)
+    tape, loss, states = _taped(model, solver, control, weights, contacts=contacts)
+    arrays = (states[0].body_q, states[0].body_qd, model.body_mass, model.gravity)
     full = [a.grad.numpy().astype(np.float64).copy() for a in arrays]
     tape.zero()
-    solver.adjoint.drop("limits")
+    solver.adjoint.drop(term)
     tape.backward(loss)
     dropped = [a.grad.numpy().astype(np.float64) for a in arrays]
     change = max(np.linalg.norm(d - f) / np.linalg.norm(f) for d, f in zip(dropped, full, strict=True))
-    print(f"without limits: {change:.2f}")
+    print(f"without {term}: {change:.2f}")
     assert change >= DROP_MIN_CHANGE

@@ -40,7 +40,10 @@ such a body's ``body_q`` between steps is differentiated as its step-start pose,
 the forward makes of it. Scope (:meth:`RigidStepAdjoint.unsupported` names the rest): REVOLUTE,
 PRISMATIC, BALL, FIXED and D6 joints with at most one free angular axis, drives, passive
 springs and limits (a limit that pushes at x* is the material spring ke (s − b) + kd ṡ its
-multiplier converges to; which limits push is held at x*), ``Control.joint_f``; no contacts, no
+multiplier converges to; which limits push is held at x*), ``Control.joint_f``, and body–shape
+and body–body contacts with friction (the forward's penalty forces, the contact set, normals and
+body-frame points held at the step start, the step-start penetration and anchors recomputed from
+the step-start poses; their materials get no gradient yet); no
 mimics, no particles. The dense solve costs O(N³) on one device thread: small articulations only
 (a gripper, an arm), a block-sparse solve is the way to more.
 Graph capture: the record copies (allocations) and the backward only launches kernels.
@@ -53,6 +56,7 @@ import warp as wp
 from newton import JointType
 
 from ..rigid.bodies import kinematic_pose
+from ..rigid.contacts import RigidContactData, contact_side_block
 from ..rigid.joint_axes import AXIS_EULER, AXIS_HINGE, axis_coordinate, axis_energy, joint_force_wrench, unwind
 from ..rigid.joints import (
     JOINT_DISTANCE,
@@ -66,6 +70,7 @@ from ..rigid.joints import (
 )
 from ..rigid.math import body_com_world, quat_exp, quat_log, world_inertia
 from ..types import world_gravity
+from .step import _clone_struct
 
 wp.set_module_options({"enable_backward": True})
 
@@ -403,6 +408,49 @@ def _limit_force(s: float, moved: float, limit: wp.vec4, dt: float) -> float:
     return 0.0
 
 
+@wp.func
+def _contact_rows(
+    k: int,
+    i: int,
+    contacts: RigidContactData,
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    delta: wp.array2d[wp.spatial_vector],
+    start: StepStart,
+    friction_epsilon: float,
+    scale: float,
+    F: wp.array2d[float],
+):
+    """Contact i's force and torque on each solved side (the forward's contact_block), its step-start
+    penetration and anchors recomputed from the step-start poses (so they carry their adjoints)."""
+    b = contacts.body[i]
+    if b[0] < 0 and b[1] < 0:
+        return
+    X0 = wp.transform_identity()
+    X1 = wp.transform_identity()
+    S0 = wp.transform_identity()
+    S1 = wp.transform_identity()
+    if b[0] >= 0:
+        X0 = _pose(k, b[0], body_q, body_com, delta, start)
+        S0 = start.body_q[b[0]]
+    if b[1] >= 0:
+        X1 = _pose(k, b[1], body_q, body_com, delta, start)
+        S1 = start.body_q[b[1]]
+    p0 = wp.transform_point(S0, contacts.point0[i])
+    p1 = wp.transform_point(S1, contacts.point1[i])
+    penetration_start = wp.max(contacts.margin[i] - wp.dot(contacts.normal[i], p1 - p0), 0.0)
+    a0 = wp.transform_point(S0, contacts.anchor0[i])
+    a1 = wp.transform_point(S1, contacts.anchor1[i])
+    for side in range(2):
+        body = b[side]
+        if body >= 0:
+            if start.solved[body] != 0:
+                f, tau, A, B, C = contact_side_block(
+                    i, side, contacts, X0, X1, a0, a1, penetration_start, body_com[body], start.dt, friction_epsilon
+                )
+                _add_wrench(F, k, body, scale * f, scale * tau, start.solved)
+
+
 @wp.kernel
 def kkt_residual(
     # Model:
@@ -422,8 +470,10 @@ def kkt_residual(
     axis_reference: wp.array[float],  # the forward's axis_start of this step (hinge winding)
     target_q: wp.array[float],
     target_qd: wp.array[float],
+    contacts: RigidContactData,  # the step's rigid contacts (set, normals, points: held)
+    friction_epsilon: float,
     dt: float,
-    scales: wp.array[float],  # [inertia, drives, limits]: 1, or 0 where a test drops it (RigidStepAdjoint.drop)
+    scales: wp.array[float],  # [inertia, drives, limits, contacts]: 1, or 0 where a test drops it (.drop)
     # The linearization point x* and the unknowns of each copy k:
     body_q: wp.array[wp.transform],
     delta: wp.array2d[wp.spatial_vector],
@@ -431,10 +481,14 @@ def kkt_residual(
     # Out:
     F: wp.array2d[float],
 ):
-    """F[k] += one term's rows (module docstring): thread (k, t), t over bodies, joints, then axes."""
+    """F[k] += one term's rows (module docstring): thread (k, t), t over bodies, joints, axes, then contacts."""
     k, t = wp.tid()
     nb = body_q.shape[0]
     nj = joints.parent.shape[0]
+    na = axis_joint.shape[0]
+    if t >= nb + nj + na:
+        _contact_rows(k, t - nb - nj - na, contacts, body_q, body_com, delta, start, friction_epsilon, scales[3], F)
+        return
     row0 = ROWS * nb
     if t < nb:
         b = t
@@ -676,6 +730,8 @@ class _Record:
         self.joint_f_src = joint_f
         self.joint_f = clone(joint_f) if joint_f is not None else None
         self.axis_reference = clone(rigid.joints.data.axis_start) if rigid.joints.axis_count else adjoint._no_axes
+        self.contacts = _clone_struct(rigid.contacts)  # this step's contact set, normals, points, materials
+        self.terms = adjoint.terms + rigid.contact_capacity
         s = adjoint._scratch
         # The step start as the rows read it: views whose adjoints go to scratch (the Jacobian passes)
         # and to the inputs' .grad (the contraction; Warp adds a struct's array adjoints to their .grad).
@@ -712,7 +768,7 @@ class RigidStepAdjoint:
         self.nj = nj = rigid.joints.count
         self.na = rigid.joints.axis_count
         self.n = n = ROWS * (nb + nj)
-        self.terms = nb + nj + self.na
+        self.terms = nb + nj + self.na  # + the contact slots of each record (the capacity may grow)
         z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
         nl = max(ROWS * nj, 1)  # λ columns (one unused where there are no joints)
         self._delta_n = z((n, nb), wp.spatial_vector)
@@ -743,6 +799,7 @@ class RigidStepAdjoint:
         self._joints = _detached_joints(rigid.joints.data)
         self._no_adj_joints = JointData()
         self._no_adj_start = StepStart()
+        self._no_adj_contacts = RigidContactData()
         # Adjoint slots nobody reads (the backward allocates nothing).
         self._scratch = {
             "mass": z(nb, float),
@@ -763,9 +820,8 @@ class RigidStepAdjoint:
             "joint_f": z(model.joint_dof_count, float),
             "axis_reference": z(self.na, float),
         }
-        self._collide = self._bodies_collide()  # host reads here, not in a (captured) step
         self._stats = z(len(STAT_NAMES), wp.float64)
-        self._scales = wp.ones(3, dtype=float, device=dev)
+        self._scales = wp.ones(4, dtype=float, device=dev)
         self.dropped: set[str] = set()
         self.last_record_nbytes = 0
 
@@ -782,9 +838,9 @@ class RigidStepAdjoint:
     def reset_stats(self) -> None:
         self._stats.zero_()
 
-    TERMS = ("inertia", "drives", "limits", "multipliers", "targets", "outputs")
+    TERMS = ("inertia", "drives", "limits", "contacts", "multipliers", "targets", "outputs")
     """The backward's terms a test can drop (:meth:`drop`): the inertia rows, the drives' and passive
-    springs', the limits' (in M and ∂F/∂θ), the multipliers' curvature Σ λ ∂²ρ (λ* = 0 in M), the
+    springs', the limits', the contacts' (in M and ∂F/∂θ), the multipliers' curvature Σ λ ∂²ρ (λ* = 0 in M), the
     targets' chain to the step inputs and the model (c̃, q̃, joint_f), the outputs' direct dependence
     on the step start (v = (c − cᵗ)/h)."""
 
@@ -793,7 +849,8 @@ class RigidStepAdjoint:
         if term not in self.TERMS:
             raise ValueError(f"unknown rigid adjoint term {term!r}; the terms are {self.TERMS}")
         (self.dropped.add if dropped else self.dropped.discard)(term)
-        self._scales.assign(np.array([t not in self.dropped for t in ("inertia", "drives", "limits")], np.float32))
+        kept = [t not in self.dropped for t in ("inertia", "drives", "limits", "contacts")]
+        self._scales.assign(np.array(kept, np.float32))
 
     # ---------------------------------------------------------------- what is supported
 
@@ -834,13 +891,6 @@ class RigidStepAdjoint:
     # ---------------------------------------------------------------- recording
 
     def record(self, state_in, state_out, control, contacts, dt: float):
-        if contacts is not None and self._collide:
-            raise NotImplementedError(
-                "gradients through SolverVBD.step with dynamic rigid bodies cover joints, drives and gravity; "
-                "this step was given Contacts and the model has collision shapes on dynamic bodies "
-                "(body–body and body–shape contacts are not differentiated yet). Pass contacts=None, or record "
-                "the step outside the tape"
-            )
         rec = _Record(self, state_in, state_out, control, dt)
         kept = (rec.body_q_start, rec.body_qd_start, rec.body_f, rec.body_q, rec.target_q, rec.target_qd, rec.joint_f)
         self.last_record_nbytes = int(sum(a.capacity for a in kept if a is not None))
@@ -851,18 +901,6 @@ class RigidStepAdjoint:
         arrays += [model.joint_target_ke, model.joint_target_kd]
         arrays = [a for a in arrays if a is not None and a.requires_grad]
         return (lambda: self.backward(rec)), arrays
-
-    def _bodies_collide(self) -> bool:
-        model = self.model
-        if not model.shape_count:
-            return False
-        from newton import ShapeFlags
-
-        body = model.shape_body.numpy()
-        flags = model.shape_flags.numpy()
-        solved = self.rigid._solved_host
-        on_solved = (body >= 0) & (solved[np.maximum(body, 0)] != 0)
-        return bool(np.any(on_solved & ((flags & int(ShapeFlags.COLLIDE_SHAPES)) != 0)))
 
     # ---------------------------------------------------------------- backward
 
@@ -884,6 +922,8 @@ class RigidStepAdjoint:
             rec.axis_reference,
             rec.target_q,
             rec.target_qd,
+            rec.contacts,
+            self.rigid.friction_epsilon,
             rec.dt,
             self._scales,
             rec.body_q,
@@ -938,7 +978,7 @@ class RigidStepAdjoint:
         self._lam_n.zero_()
         self._F_1.zero_()
         inputs, outputs = self._residual_args(rec, self._delta_1, self._lam_1, self._F_1)
-        wp.launch(kkt_residual, dim=(1, self.terms), inputs=inputs, outputs=outputs, device=dev)
+        wp.launch(kkt_residual, dim=(1, rec.terms), inputs=inputs, outputs=outputs, device=dev)
         self._jacobian(rec)
         wp.launch(
             _solve_multipliers,
@@ -966,7 +1006,7 @@ class RigidStepAdjoint:
         inputs, outputs = self._residual_args(rec, self._delta_1, self._lam_1, self._F_1, rec.start)
         wp.launch(
             kkt_residual,
-            dim=(1, self.terms),
+            dim=(1, rec.terms),
             inputs=inputs,
             outputs=outputs,
             adj_inputs=[
@@ -985,6 +1025,8 @@ class RigidStepAdjoint:
                 s["axis_reference"],
                 _grad_or(rec.target_q_src, s["target_q"]),
                 _grad_or(rec.target_qd_src, s["target_qd"]),
+                self._no_adj_contacts,
+                0.0,
                 0.0,
                 None,
                 s["body_q"],
@@ -1014,7 +1056,7 @@ class RigidStepAdjoint:
         inputs, outputs = self._residual_args(rec, self._delta_n, self._lam_n, self._F_n)
         wp.launch(
             kkt_residual,
-            dim=(self.n, self.terms),
+            dim=(self.n, rec.terms),
             inputs=inputs,
             outputs=outputs,
             adj_inputs=[
@@ -1033,6 +1075,8 @@ class RigidStepAdjoint:
                 s["axis_reference"],
                 s["target_q"],
                 s["target_qd"],
+                self._no_adj_contacts,
+                0.0,
                 0.0,
                 None,
                 s["body_q"],

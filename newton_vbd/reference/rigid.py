@@ -136,6 +136,21 @@ class RigidScene:
         self.joint_X_p, self.joint_X_c = f64(model.joint_X_p), f64(model.joint_X_c)
         self.joint_qd_start, self.joint_dof_dim = model.joint_qd_start.numpy(), model.joint_dof_dim.numpy()
         self.joint_axis = f64(model.joint_axis)
+        # The rigid contacts of the solver's last step (its set, points, normals, materials held; the
+        # step-start quantities are recomputed from each step's start).
+        self.friction_epsilon = float(rigid.friction_epsilon)
+        c = rigid.contacts
+        body = c.body.numpy() if rigid.contact_capacity else np.zeros((0, 2), np.int32)
+        live = np.flatnonzero((body[:, 0] >= 0) | (body[:, 1] >= 0)) if len(body) else np.zeros(0, int)
+        self.contact_body = body[live]
+        self.contact = (
+            {
+                name: f64(getattr(c, name))[live]
+                for name in ("point0", "point1", "anchor0", "anchor1", "normal", "margin", "material")
+            }
+            if len(live)
+            else {}
+        )
 
 
 def default_params(solver, control=None) -> dict:
@@ -297,6 +312,66 @@ def _tangent_gradient(fn, X, com, nb, bodies=None):
     return np.array(rows)
 
 
+def _point(X, b, p):
+    """World point of body-frame point p on body b (p is world for b = −1)."""
+    return p if b < 0 else X[b, :3] + qmat(X[b, 3:]) @ p
+
+
+def _penetrations(S: RigidScene, X: np.ndarray) -> np.ndarray:
+    C = S.contact
+    return np.array(
+        [
+            C["margin"][i] - C["normal"][i] @ (_point(X, b1, C["point1"][i]) - _point(X, b0, C["point0"][i]))
+            for i, (b0, b1) in enumerate(S.contact_body)
+        ]
+    )
+
+
+def contact_wrenches(S: RigidScene, X, start, dt):
+    """(nb, 6) contact wrenches and the Gauss–Newton blocks (6nb, 6nb) of the penalty contacts at X
+    (rigid/contacts.py's model): normal force k_e d + k_d/h (d − dᵗ)⁺ at the support points, smoothed
+    Coulomb friction μ k_e d f₁(‖u‖) u/‖u‖ at the anchors; ``start`` = (dᵗ, a₀ᵗ, a₁ᵗ) per contact."""
+    C, nb = S.contact, S.nb
+    W = np.zeros((nb, 6))
+    H = np.zeros((6 * nb, 6 * nb))
+    if not len(S.contact_body):
+        return W, H
+    eps_u = S.friction_epsilon * dt
+    pen = _penetrations(S, X)
+    for i, (b0, b1) in enumerate(S.contact_body):
+        if pen[i] <= 0.0:
+            continue
+        ke, kd, mu = C["material"][i]
+        n = C["normal"][i]
+        normal, k_n = ke * pen[i], ke
+        if pen[i] - start[0][i] > 0.0:
+            normal += kd / dt * (pen[i] - start[0][i])
+            k_n += kd / dt
+        a0, a1 = _point(X, b0, C["anchor0"][i]), _point(X, b1, C["anchor1"][i])
+        rel = (a1 - start[2][i]) - (a0 - start[1][i])
+        u = rel - (n @ rel) * n
+        y = np.linalg.norm(u)
+        friction, k_f = np.zeros(3), 0.0
+        if mu > 0.0 and ke * pen[i] > 0.0:
+            f1_y = 1.0 / y if y >= eps_u else (2.0 - y / eps_u) / eps_u
+            k_f = mu * ke * pen[i] * f1_y
+            friction = -k_f * u
+        for side, b, sign, point, anchor in ((0, b0, -1.0, C["point0"][i], a0), (1, b1, 1.0, C["point1"][i], a1)):
+            if b < 0 or not S.solved[b]:
+                continue
+            c = X[b, :3] + qmat(X[b, 3:]) @ S.com[b]
+            for force, at, K in (
+                (sign * normal * n, _point(X, b, point), k_n * np.outer(n, n)),
+                (sign * friction, anchor, k_f * (np.eye(3) - np.outer(n, n))),
+            ):
+                r = at - c
+                W[b, :3] += force
+                W[b, 3:] += cross(r, force)
+                Jp = np.hstack([np.eye(3), -np.array([[0, -r[2], r[1]], [r[2], 0, -r[0]], [-r[1], r[0], 0]])])
+                H[6 * b : 6 * b + 6, 6 * b : 6 * b + 6] += Jp.T @ K @ Jp
+    return W, H
+
+
 def joint_f_wrenches(S: RigidScene, X: np.ndarray, joint_f: np.ndarray) -> np.ndarray:
     """(nb, 6) world wrenches of ``Control.joint_f`` at poses X (the forward's joint_force_wrenches)."""
     import newton
@@ -390,6 +465,11 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
     c_tgt, q_tgt = targets(S, X0, V0, wrench, P, dt)
     C0 = [_locked(S, j, X0) for j in range(nj)]
     starts = np.array([axis_coordinate(S, a, X0, axis_reference[a]) for a in range(S.na)])
+    contact_start = (
+        np.maximum(_penetrations(S, X0), 0.0) if len(S.contact_body) else np.zeros(0),
+        [_point(X0, b0, S.contact["anchor0"][i]) for i, (b0, _) in enumerate(S.contact_body)],
+        [_point(X0, b1, S.contact["anchor1"][i]) for i, (_, b1) in enumerate(S.contact_body)],
+    )
     rows = 6 * nb
     solved = {b for b in range(nb) if S.solved[b]}  # the unknowns: the others hold their prescribed pose
     axis_bodies = [{S.parent[S.axis_joint[a]], S.child[S.axis_joint[a]]} & solved for a in range(S.na)]
@@ -411,6 +491,7 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
         for a in range(S.na):
             s = axis_coordinate(S, a, X, starts[a])
             F -= _drive_slope(S, a, s, starts[a], P, dt) * ds_all[a]
+        F += contact_wrenches(S, X, contact_start, dt)[0].ravel()
         return F
 
     def residual(X, lam, ds_all):
@@ -447,7 +528,7 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
             if limit_ke > 0.0 and sigma * (limit_ke * (s - bound) + limit_kd / dt * (s - starts[a])) > 0.0:
                 k += limit_ke + limit_kd / dt
             H += k * np.outer(ds_all[a], ds_all[a])
-        return H
+        return H + contact_wrenches(S, X, contact_start, dt)[1]
 
     X = X0.copy()
     for b in range(nb):  # start from the inertial targets
@@ -457,9 +538,21 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
     for _ in range(200):
         ds_all = coordinate_gradients(X)
         F, rho, J = residual(X, lam, ds_all)
-        H = approximate_hessian(X, ds_all)
+        if nj == 0:  # no joint rows to difference: the exact Newton matrix, by central differences
+            H = -_tangent_gradient(lambda Y: body_forces(Y, coordinate_gradients(Y)), X, S.com, nb, solved).T
+            for b in set(range(nb)) - solved:
+                H[6 * b : 6 * b + 6, 6 * b : 6 * b + 6] = np.eye(6)
+        else:
+            H = approximate_hessian(X, ds_all)
         M = np.block([[H, J], [J.T, np.zeros((n_active, n_active))]])
         dz = np.linalg.solve(M, np.concatenate([F, -rho]))
+        if nj == 0:  # contacts switch on and off: halve the step until the force residual decreases
+            merit = np.linalg.norm(F)
+            for _ in range(30):
+                trial = np.array([moved(X[b], S.com[b], dz[6 * b : 6 * b + 6]) for b in range(nb)])
+                if np.linalg.norm(body_forces(trial, coordinate_gradients(trial))) < merit or merit < 1e-9:
+                    break
+                dz = 0.5 * dz
         for b in range(nb):
             X[b] = moved(X[b], S.com[b], dz[6 * b : 6 * b + 6])
         lam = lam + dz[rows:]

@@ -170,20 +170,21 @@ def fill_body_contacts(
 
 
 @wp.func
-def contact_block(
-    entry: int,
+def contact_side_block(
+    i: int,
+    side: int,
     contacts: RigidContactData,
-    body_q: wp.array[wp.transform],
-    body_com: wp.array[wp.vec3],
+    X0: wp.transform,
+    X1: wp.transform,
+    anchor0_start: wp.vec3,
+    anchor1_start: wp.vec3,
+    penetration_start: float,
+    com: wp.vec3,  # the side's body's COM, body frame
     dt: float,
     friction_epsilon: float,
 ):
-    """(f, τ, A, B, C) of contact ``entry >> 1`` on its side ``entry & 1`` (see the module docstring)."""
-    i = entry >> 1
-    side = entry & 1
-    b = contacts.body[i]
-    X0 = _pose(b[0], body_q)
-    X1 = _pose(b[1], body_q)
+    """:func:`contact_block` at the poses X0, X1 with the step-start quantities given (the adjoint
+    recomputes them from the step-start poses, :mod:`newton_vbd.adjoint.rigid`)."""
     penetration = _penetration(i, contacts, X0, X1)
     zero3 = wp.vec3(0.0)
     zero33 = wp.mat33(0.0)
@@ -195,13 +196,13 @@ def contact_block(
     n = contacts.normal[i]
     normal_force = ke * penetration
     normal_stiffness = ke
-    approach = penetration - contacts.penetration_start[i]
+    approach = penetration - penetration_start
     if approach > 0.0:
         normal_force += kd_h * approach
         normal_stiffness += kd_h
     a0 = wp.transform_point(X0, contacts.anchor0[i])
     a1 = wp.transform_point(X1, contacts.anchor1[i])
-    rel = (a1 - contacts.anchor1_start[i]) - (a0 - contacts.anchor0_start[i])
+    rel = (a1 - anchor1_start) - (a0 - anchor0_start)
     friction, friction_hessian = friction_force_hessian(material[2], ke * penetration, n, rel, friction_epsilon * dt)
     # The normal force is −∂E/∂x of d(x), which moves with the support point p, so it acts at p's
     # lever; friction acts where the surfaces slide, at the anchor's. At the anchor's lever the
@@ -216,12 +217,40 @@ def contact_block(
         X = X0
         point = contacts.point0[i]
         anchor = a0
-    c = body_com_world(X, body_com[b[side]])
+    c = body_com_world(X, com)
     f, tau, A, B, C = point_block(
         wp.transform_point(X, point) - c, sign * normal_force * n, normal_stiffness * wp.outer(n, n)
     )
     ff, tf, Af, Bf, Cf = point_block(anchor - c, sign * friction, friction_hessian)
     return f + ff, tau + tf, A + Af, B + Bf, C + Cf
+
+
+@wp.func
+def contact_block(
+    entry: int,
+    contacts: RigidContactData,
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    dt: float,
+    friction_epsilon: float,
+):
+    """(f, τ, A, B, C) of contact ``entry >> 1`` on its side ``entry & 1`` (see the module docstring)."""
+    i = entry >> 1
+    side = entry & 1
+    b = contacts.body[i]
+    return contact_side_block(
+        i,
+        side,
+        contacts,
+        _pose(b[0], body_q),
+        _pose(b[1], body_q),
+        contacts.anchor0_start[i],
+        contacts.anchor1_start[i],
+        contacts.penetration_start[i],
+        body_com[b[side]],
+        dt,
+        friction_epsilon,
+    )
 
 
 @wp.kernel
