@@ -268,12 +268,12 @@ def taped(request):
     weights, wq, wqd = _weights(model, rng)
     tape, loss, states = _taped(model, solver, control, weights, contacts=contacts)
     assert solver.adjoint.stats["steps"] == STEPS and solver.adjoint.stats["diverged"] == 0
-    return model, solver, control, states, loss, wq, wqd, rng
+    return model, solver, control, states, loss, wq, wqd, rng, contacts
 
 
 def test_rigid_step_matches_the_reference(taped):
-    model, solver, control, states, loss, wq, wqd, rng = taped
-    rollout = RigidRollout(solver, DT, STEPS)
+    model, solver, control, states, loss, wq, wqd, rng, contacts = taped
+    rollout = RigidRollout(solver, DT, STEPS, contacts)
     X, V, trajectory = rollout.run(states[0].body_q.numpy(), states[0].body_qd.numpy(), default_params(solver, control))
     for n, (Xn, Vn) in enumerate(trajectory):
         np.testing.assert_allclose(states[n + 1].body_q.numpy(), Xn, atol=STATE_ATOL)
@@ -281,8 +281,8 @@ def test_rigid_step_matches_the_reference(taped):
 
 
 def test_rigid_gradients_match_float64_finite_differences(taped, record_property):
-    model, solver, control, states, loss, wq, wqd, rng = taped
-    rollout = RigidRollout(solver, DT, STEPS)
+    model, solver, control, states, loss, wq, wqd, rng, contacts = taped
+    rollout = RigidRollout(solver, DT, STEPS, contacts)
     P0 = default_params(solver, control)
     X0 = states[0].body_q.numpy().astype(np.float64)
     V0 = states[0].body_qd.numpy().astype(np.float64)
@@ -325,6 +325,12 @@ def test_rigid_gradients_match_float64_finite_differences(taped, record_property
             ("joint_target_qd", control.joint_target_qd, "target_qd"),
         ]
     families.append(("joint_f", control.joint_f, "joint_f"))
+    if _has_contacts(solver):
+        families += [
+            ("shape_material_mu", model.shape_material_mu, "shape_mu"),
+            ("shape_material_ke", model.shape_material_ke, "shape_ke"),
+            ("shape_material_kd", model.shape_material_kd, "shape_kd"),
+        ]
     for name, array, key in families:
         d = rng.normal(size=P0[key].shape)
         checks[name] = ((array.grad.numpy() * d).sum(), central(param(key, d)))

@@ -43,7 +43,7 @@ springs and limits (a limit that pushes at x* is the material spring ke (s − b
 multiplier converges to; which limits push is held at x*), ``Control.joint_f``, and body–shape
 and body–body contacts with friction (the forward's penalty forces, the contact set, normals and
 body-frame points held at the step start, the step-start penetration and anchors recomputed from
-the step-start poses; their materials get no gradient yet); no
+the step-start poses; the materials from the shapes', so ``shape_material_*`` get gradients); no
 mimics, no particles. The dense solve costs O(N³) on one device thread: small articulations only
 (a gripper, an arm), a block-sparse solve is the way to more.
 Graph capture: the record copies (allocations) and the backward only launches kernels.
@@ -408,6 +408,35 @@ def _limit_force(s: float, moved: float, limit: wp.vec4, dt: float) -> float:
     return 0.0
 
 
+@wp.struct
+class ContactShapes:
+    """The two shapes of each contact slot (Newton's ``rigid_contact_shape0/1`` of the step) and the
+    model's materials, so the contacts' (k_e, k_d, μ) carry adjoints to ``shape_material_*``."""
+
+    shape0: wp.array[wp.int32]
+    shape1: wp.array[wp.int32]
+    ke: wp.array[float]
+    kd: wp.array[float]
+    mu: wp.array[float]
+    default_ke: float  # RigidConfig.contact_stiffness, for a shape with k_e ≤ 0
+
+
+@wp.func
+def _material(i: int, shapes: ContactShapes) -> wp.vec3:
+    """(k_e, k_d, μ) of contact slot i, the averaging of :func:`~newton_vbd.rigid.contacts.prepare_contacts`."""
+    s0 = shapes.shape0[i]
+    s1 = shapes.shape1[i]
+    ke0 = shapes.ke[s0]
+    ke1 = shapes.ke[s1]
+    if ke0 <= 0.0:
+        ke0 = shapes.default_ke
+    if ke1 <= 0.0:
+        ke1 = shapes.default_ke
+    mu = wp.sqrt(wp.max(shapes.mu[s0], 0.0) * wp.max(shapes.mu[s1], 0.0))
+    kd = wp.max(0.5 * (shapes.kd[s0] + shapes.kd[s1]), 0.0)
+    return wp.vec3(0.5 * (ke0 + ke1), kd, mu)
+
+
 @wp.func
 def _contact_rows(
     k: int,
@@ -418,6 +447,7 @@ def _contact_rows(
     delta: wp.array2d[wp.spatial_vector],
     start: StepStart,
     friction_epsilon: float,
+    shapes: ContactShapes,
     scale: float,
     F: wp.array2d[float],
 ):
@@ -441,12 +471,24 @@ def _contact_rows(
     penetration_start = wp.max(contacts.margin[i] - wp.dot(contacts.normal[i], p1 - p0), 0.0)
     a0 = wp.transform_point(S0, contacts.anchor0[i])
     a1 = wp.transform_point(S1, contacts.anchor1[i])
+    material = _material(i, shapes)
     for side in range(2):
         body = b[side]
         if body >= 0:
             if start.solved[body] != 0:
                 f, tau, A, B, C = contact_side_block(
-                    i, side, contacts, X0, X1, a0, a1, penetration_start, body_com[body], start.dt, friction_epsilon
+                    i,
+                    side,
+                    contacts,
+                    X0,
+                    X1,
+                    a0,
+                    a1,
+                    penetration_start,
+                    material,
+                    body_com[body],
+                    start.dt,
+                    friction_epsilon,
                 )
                 _add_wrench(F, k, body, scale * f, scale * tau, start.solved)
 
@@ -472,6 +514,7 @@ def kkt_residual(
     target_qd: wp.array[float],
     contacts: RigidContactData,  # the step's rigid contacts (set, normals, points: held)
     friction_epsilon: float,
+    shapes: ContactShapes,
     dt: float,
     scales: wp.array[float],  # [inertia, drives, limits, contacts]: 1, or 0 where a test drops it (.drop)
     # The linearization point x* and the unknowns of each copy k:
@@ -487,7 +530,9 @@ def kkt_residual(
     nj = joints.parent.shape[0]
     na = axis_joint.shape[0]
     if t >= nb + nj + na:
-        _contact_rows(k, t - nb - nj - na, contacts, body_q, body_com, delta, start, friction_epsilon, scales[3], F)
+        _contact_rows(
+            k, t - nb - nj - na, contacts, body_q, body_com, delta, start, friction_epsilon, shapes, scales[3], F
+        )
         return
     row0 = ROWS * nb
     if t < nb:
@@ -712,7 +757,7 @@ def _grad_or(array, scratch):
 class _Record:
     """Copies of what one step's backward reads."""
 
-    def __init__(self, adjoint, state_in, state_out, control, dt):
+    def __init__(self, adjoint, state_in, state_out, control, contacts, dt):
         model, rigid = adjoint.model, adjoint.rigid
         self.state_in, self.state_out, self.control, self.dt = state_in, state_out, control, float(dt)
         clone = lambda a: wp.clone(a, requires_grad=False)  # noqa: E731
@@ -731,6 +776,7 @@ class _Record:
         self.joint_f = clone(joint_f) if joint_f is not None else None
         self.axis_reference = clone(rigid.joints.data.axis_start) if rigid.joints.axis_count else adjoint._no_axes
         self.contacts = _clone_struct(rigid.contacts)  # this step's contact set, normals, points, materials
+        self.shapes_scratch, self.shapes = adjoint._contact_shapes(contacts)
         self.terms = adjoint.terms + rigid.contact_capacity
         s = adjoint._scratch
         # The step start as the rows read it: views whose adjoints go to scratch (the Jacobian passes)
@@ -743,6 +789,8 @@ class _Record:
 
 def _view(array, grad):
     """``array`` without a copy, its adjoint accumulated into ``grad``."""
+    if array.size == 0:
+        return grad
     view = wp.array(ptr=array.ptr, dtype=array.dtype, shape=array.shape, device=array.device)
     view.grad = grad
     return view
@@ -800,6 +848,7 @@ class RigidStepAdjoint:
         self._no_adj_joints = JointData()
         self._no_adj_start = StepStart()
         self._no_adj_contacts = RigidContactData()
+        self._no_adj_shapes = ContactShapes()
         # Adjoint slots nobody reads (the backward allocates nothing).
         self._scratch = {
             "mass": z(nb, float),
@@ -819,6 +868,10 @@ class RigidStepAdjoint:
             "target_qd": z(model.joint_dof_count, float),
             "joint_f": z(model.joint_dof_count, float),
             "axis_reference": z(self.na, float),
+            **{
+                name: z(model.shape_count, float)
+                for name in ("shape_material_ke", "shape_material_kd", "shape_material_mu")
+            },
         }
         self._stats = z(len(STAT_NAMES), wp.float64)
         self._scales = wp.ones(4, dtype=float, device=dev)
@@ -891,7 +944,7 @@ class RigidStepAdjoint:
     # ---------------------------------------------------------------- recording
 
     def record(self, state_in, state_out, control, contacts, dt: float):
-        rec = _Record(self, state_in, state_out, control, dt)
+        rec = _Record(self, state_in, state_out, control, contacts, dt)
         kept = (rec.body_q_start, rec.body_qd_start, rec.body_f, rec.body_q, rec.target_q, rec.target_qd, rec.joint_f)
         self.last_record_nbytes = int(sum(a.capacity for a in kept if a is not None))
         arrays = [a for a in (state_in.body_q, state_in.body_qd, state_in.body_f, state_out.body_q, state_out.body_qd)]
@@ -899,12 +952,37 @@ class RigidStepAdjoint:
         model = self.model
         arrays += [model.body_mass, model.body_inertia, model.body_inv_inertia, model.gravity]
         arrays += [model.joint_target_ke, model.joint_target_kd]
-        arrays = [a for a in arrays if a is not None and a.requires_grad]
+        arrays += [model.shape_material_ke, model.shape_material_kd, model.shape_material_mu]
+        arrays = [a for a in arrays if a is not None and a.requires_grad and a.grad is not None and a.size]
         return (lambda: self.backward(rec)), arrays
+
+    def _contact_shapes(self, contacts):
+        """(scratch, live) ContactShapes of this step: the shape pairs copied (the pipeline rewrites
+        them), the model's materials as views whose adjoints go to scratch (the Jacobian passes) or to
+        ``shape_material_*.grad`` (the contraction)."""
+        model, dev, cap = self.model, self.device, self.rigid.contact_capacity
+        pairs = []
+        for name in ("rigid_contact_shape0", "rigid_contact_shape1"):
+            source = getattr(contacts, name, None) if contacts is not None else None
+            pair = wp.zeros(cap, dtype=wp.int32, device=dev)  # no contacts: slot body (-1, -1), never read
+            if source is not None and cap:
+                wp.copy(pair, source, count=min(cap, source.shape[0]))
+            pairs.append(pair)
+        out = []
+        for live in (False, True):
+            shapes = ContactShapes()
+            shapes.shape0, shapes.shape1 = pairs
+            for field, name in (("ke", "shape_material_ke"), ("kd", "shape_material_kd"), ("mu", "shape_material_mu")):
+                array = getattr(model, name)
+                grad = _grad_or(array, self._scratch[name]) if live else self._scratch[name]
+                setattr(shapes, field, _view(array, grad))
+            shapes.default_ke = float(self.config.rigid.contact_stiffness)
+            out.append(shapes)
+        return out
 
     # ---------------------------------------------------------------- backward
 
-    def _residual_args(self, rec, delta, lam, F, start=None):
+    def _residual_args(self, rec, delta, lam, F, start=None, shapes=None):
         model, rigid = self.model, self.rigid
         return [
             model.body_mass,
@@ -924,6 +1002,7 @@ class RigidStepAdjoint:
             rec.target_qd,
             rec.contacts,
             self.rigid.friction_epsilon,
+            shapes if shapes is not None else rec.shapes_scratch,
             rec.dt,
             self._scales,
             rec.body_q,
@@ -1003,7 +1082,7 @@ class RigidStepAdjoint:
         wp.copy(self._lam_1, self._lam_n, count=self._lam_1.size)
         self._target_com.grad.zero_()
         self._target_rot.grad.zero_()
-        inputs, outputs = self._residual_args(rec, self._delta_1, self._lam_1, self._F_1, rec.start)
+        inputs, outputs = self._residual_args(rec, self._delta_1, self._lam_1, self._F_1, rec.start, rec.shapes)
         wp.launch(
             kkt_residual,
             dim=(1, rec.terms),
@@ -1027,6 +1106,7 @@ class RigidStepAdjoint:
                 _grad_or(rec.target_qd_src, s["target_qd"]),
                 self._no_adj_contacts,
                 0.0,
+                self._no_adj_shapes,
                 0.0,
                 None,
                 s["body_q"],
@@ -1077,6 +1157,7 @@ class RigidStepAdjoint:
                 s["target_qd"],
                 self._no_adj_contacts,
                 0.0,
+                self._no_adj_shapes,
                 0.0,
                 None,
                 s["body_q"],

@@ -99,7 +99,7 @@ def moved(X, com, d):
 class RigidScene:
     """The solver's bodies and joints as float64 NumPy (host reads of ``solver.rigid``, once)."""
 
-    def __init__(self, solver):
+    def __init__(self, solver, contacts=None):
         import newton
 
         assert (MODE_POSITION, MODE_VELOCITY, MODE_POSITION_VELOCITY) == (
@@ -151,6 +151,14 @@ class RigidScene:
             if len(live)
             else {}
         )
+        # The shapes of each contact (``contacts``: the Newton Contacts the steps took), so the
+        # materials follow the parameters' shape_ke / shape_kd / shape_mu; without: as the solver had them.
+        self.contact_shapes = None
+        if contacts is not None and len(live):
+            self.contact_shapes = np.stack(
+                [contacts.rigid_contact_shape0.numpy()[live], contacts.rigid_contact_shape1.numpy()[live]], axis=1
+            )
+        self.default_ke = float(solver.config.rigid.contact_stiffness)
 
 
 def default_params(solver, control=None) -> dict:
@@ -169,6 +177,9 @@ def default_params(solver, control=None) -> dict:
         "target_q": f64(target_q if target_q is not None else model.joint_target_q),
         "target_qd": f64(target_qd if target_qd is not None else model.joint_target_qd),
         "joint_f": f64(joint_f) if joint_f is not None else np.zeros(model.joint_dof_count),
+        "shape_ke": f64(model.shape_material_ke),
+        "shape_kd": f64(model.shape_material_kd),
+        "shape_mu": f64(model.shape_material_mu),
     }
 
 
@@ -327,7 +338,19 @@ def _penetrations(S: RigidScene, X: np.ndarray) -> np.ndarray:
     )
 
 
-def contact_wrenches(S: RigidScene, X, start, dt):
+def contact_materials(S: RigidScene, P) -> np.ndarray:
+    """(k_e, k_d, μ) per contact: the shapes' means (k_e ≤ 0: RigidConfig.contact_stiffness), μ their
+    geometric mean, as prepare_contacts averages them."""
+    if S.contact_shapes is None:
+        return S.contact["material"]
+    s0, s1 = S.contact_shapes[:, 0], S.contact_shapes[:, 1]
+    ke = np.where(P["shape_ke"] <= 0.0, S.default_ke, P["shape_ke"])
+    mu = np.sqrt(np.maximum(P["shape_mu"][s0], 0.0) * np.maximum(P["shape_mu"][s1], 0.0))
+    kd = np.maximum(0.5 * (P["shape_kd"][s0] + P["shape_kd"][s1]), 0.0)
+    return np.stack([0.5 * (ke[s0] + ke[s1]), kd, mu], axis=1)
+
+
+def contact_wrenches(S: RigidScene, X, start, dt, materials):
     """(nb, 6) contact wrenches and the Gauss–Newton blocks (6nb, 6nb) of the penalty contacts at X
     (rigid/contacts.py's model): normal force k_e d + k_d/h (d − dᵗ)⁺ at the support points, smoothed
     Coulomb friction μ k_e d f₁(‖u‖) u/‖u‖ at the anchors; ``start`` = (dᵗ, a₀ᵗ, a₁ᵗ) per contact."""
@@ -341,7 +364,7 @@ def contact_wrenches(S: RigidScene, X, start, dt):
     for i, (b0, b1) in enumerate(S.contact_body):
         if pen[i] <= 0.0:
             continue
-        ke, kd, mu = C["material"][i]
+        ke, kd, mu = materials[i]
         n = C["normal"][i]
         normal, k_n = ke * pen[i], ke
         if pen[i] - start[0][i] > 0.0:
@@ -465,6 +488,7 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
     c_tgt, q_tgt = targets(S, X0, V0, wrench, P, dt)
     C0 = [_locked(S, j, X0) for j in range(nj)]
     starts = np.array([axis_coordinate(S, a, X0, axis_reference[a]) for a in range(S.na)])
+    materials = contact_materials(S, P) if len(S.contact_body) else None
     contact_start = (
         np.maximum(_penetrations(S, X0), 0.0) if len(S.contact_body) else np.zeros(0),
         [_point(X0, b0, S.contact["anchor0"][i]) for i, (b0, _) in enumerate(S.contact_body)],
@@ -491,7 +515,7 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
         for a in range(S.na):
             s = axis_coordinate(S, a, X, starts[a])
             F -= _drive_slope(S, a, s, starts[a], P, dt) * ds_all[a]
-        F += contact_wrenches(S, X, contact_start, dt)[0].ravel()
+        F += contact_wrenches(S, X, contact_start, dt, materials)[0].ravel()
         return F
 
     def residual(X, lam, ds_all):
@@ -528,7 +552,7 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
             if limit_ke > 0.0 and sigma * (limit_ke * (s - bound) + limit_kd / dt * (s - starts[a])) > 0.0:
                 k += limit_ke + limit_kd / dt
             H += k * np.outer(ds_all[a], ds_all[a])
-        return H + contact_wrenches(S, X, contact_start, dt)[1]
+        return H + contact_wrenches(S, X, contact_start, dt, materials)[1]
 
     X = X0.copy()
     for b in range(nb):  # start from the inertial targets
@@ -575,8 +599,8 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
 class RigidRollout:
     """``steps`` converged steps of the scene from (X0, V0) with parameters P: the final (X, V)."""
 
-    def __init__(self, solver, dt: float, steps: int):
-        self.scene = RigidScene(solver)
+    def __init__(self, solver, dt: float, steps: int, contacts=None):
+        self.scene = RigidScene(solver, contacts)
         self.dt, self.steps = float(dt), int(steps)
 
     def run(self, X0, V0, P, body_f=None):

@@ -179,6 +179,7 @@ def contact_side_block(
     anchor0_start: wp.vec3,
     anchor1_start: wp.vec3,
     penetration_start: float,
+    material: wp.vec3,  # (k_e, k_d, μ) of the contact
     com: wp.vec3,  # the side's body's COM, body frame
     dt: float,
     friction_epsilon: float,
@@ -190,7 +191,6 @@ def contact_side_block(
     zero33 = wp.mat33(0.0)
     if penetration <= 0.0:
         return zero3, zero3, zero33, zero33, zero33
-    material = contacts.material[i]
     ke = material[0]
     kd_h = material[1] / dt
     n = contacts.normal[i]
@@ -247,6 +247,7 @@ def contact_block(
         contacts.anchor0_start[i],
         contacts.anchor1_start[i],
         contacts.penetration_start[i],
+        contacts.material[i],
         body_com[b[side]],
         dt,
         friction_epsilon,
