@@ -32,7 +32,8 @@ x* (the forward's multipliers measure the same forces in other components). Unus
 third, a free joint's, a body not solved) are identity rows, so M is square and regular. θ: the
 step-start ``body_q`` / ``body_qd`` / ``body_f``, ``body_mass``, ``body_inertia`` and
 ``body_inv_inertia`` (the forward reads both), ``gravity``, ``Control.joint_target_q`` /
-``joint_target_qd`` / ``joint_f``, and the drive gains ``joint_target_ke`` / ``joint_target_kd``.
+``joint_target_qd`` / ``joint_f``, the drive gains ``joint_target_ke`` / ``joint_target_kd``, and
+the contacts' ``shape_material_mu`` / ``_ke`` / ``_kd``.
 
 Kinematic and massless bodies move with their velocity over the step (their rows are identity
 rows; their step-start pose and velocity reach the loss through the joints): a pose written into
