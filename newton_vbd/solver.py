@@ -33,6 +33,7 @@ from . import newton_compat, usd
 from ._newton_private import Redetection, owned_pipeline_contacts, run_owned_pipeline
 from .adaptive import AdaptiveStep
 from .adjoint import StepAdjoint, active_tape, suspended_tape
+from .adjoint.rigid import RigidStepAdjoint
 from .config import VBDConfig
 from .coupling import SoftRigidCoupling, proxy_particle_shape_forces, shape_contact_wrenches
 from .dat import RigidSoftTruncation
@@ -141,7 +142,7 @@ class SolverVBD(SolverBase, CouplingInterface):
         """The arrays a step reads of the last one's end (the adaptive guess's history, the bodies' and
         joints' (:meth:`RigidSystem.carried_state`), the attachments' multipliers): what a redone
         solve restores (:class:`newton_vbd.adaptive.AdaptiveStep`)."""
-        arrays = [self.particles._v_history, self.particles._history_valid]
+        arrays = [self.particles._v_history, self.particles._history_valid] if self.particles else []
         if self.rigid:
             arrays += self.rigid.carried_state()
         if self.coupling and self.coupling.attachment_count:
@@ -301,7 +302,10 @@ class SolverVBD(SolverBase, CouplingInterface):
                 )
             adjoint = self._step_adjoint()
             with suspended_tape(tape):
-                if self.adaptive is not None and len(self.adaptive.levels) > 1:  # each kept substep recorded
+                if isinstance(adjoint, RigidStepAdjoint):  # dynamic bodies, no particles (adjoint/rigid.py)
+                    self._step(state_in, state_out, control, contacts, dt, observables)
+                    backward, arrays = adjoint.record(state_in, state_out, control, contacts, dt)
+                elif self.adaptive is not None and len(self.adaptive.levels) > 1:  # each kept substep recorded
                     substeps = adjoint.substeps(self.adaptive.levels)
                     self._step(state_in, state_out, control, contacts, dt, observables, substeps)
                     backward, arrays = substeps.backward, adjoint.tape_arrays(state_in, state_out)
@@ -333,8 +337,9 @@ class SolverVBD(SolverBase, CouplingInterface):
             if named:
                 raise NotImplementedError(
                     f"gradients through SolverVBD.step (a step inside wp.Tape) support particles with elements, "
-                    f"contacts against kinematic or static shapes and attachments to kinematic or static bodies; "
-                    f"this solver has {', '.join(named)}. Record the "
+                    f"contacts against kinematic or static shapes and attachments to kinematic or static bodies, and "
+                    f"dynamic rigid bodies without particles on joints with drives; this solver has "
+                    f"{', '.join(named)}. Record the "
                     "step outside the tape, or remove these"
                 )
             if wp.get_device(self.model.device).is_capturing:
@@ -343,14 +348,27 @@ class SolverVBD(SolverBase, CouplingInterface):
                     "defer their initialization to its launch; finalize the model with requires_grad=True (the "
                     "solver then builds them at construction), or record one taped step before capturing"
                 )
-            self.adjoint = StepAdjoint(self.particles, self.config, self.rigid, self.dat)
+            if self._rigid_only_adjoint():
+                self.adjoint = RigidStepAdjoint(self.rigid, self.config)
+            else:
+                self.adjoint = StepAdjoint(self.particles, self.config, self.rigid, self.dat)
         return self.adjoint
+
+    def _rigid_only_adjoint(self) -> bool:
+        """A model of dynamic rigid bodies and no particles: its taped steps use :mod:`newton_vbd.adjoint.rigid`."""
+        return self.particles is None and self.rigid is not None and self.rigid.solved_count > 0
 
     def _adjoint_unsupported(self) -> list[str]:
         """What this solver has that a taped step does not differentiate (empty: gradients work)."""
+        if self._rigid_only_adjoint():  # bodies, joints and drives without particles (adjoint/rigid.py)
+            unsupported = [
+                (self.config.max_substeps > 1, "VBDConfig.max_substeps > 1"),
+                (self.config.external_rigid_bodies, "VBDConfig.external_rigid_bodies"),
+            ]
+            return RigidStepAdjoint.unsupported(self.rigid, self.config) + [what for bad, what in unsupported if bad]
         attachments = bool(self.contact_flags and self.contact_flags.attachments)
         unsupported = [
-            (self.rigid is not None and self.rigid.solved_count > 0, "dynamic rigid bodies"),
+            (self.rigid is not None and self.rigid.solved_count > 0, "dynamic rigid bodies beside particles"),
             (self.coupling is not None and self.rigid.solved_count > 0, "soft–rigid coupling"),
             (attachments and self._attached_to_dynamic_bodies(), "particle–body attachments to dynamic bodies"),
             (self.particles is None, "a model without particles"),
