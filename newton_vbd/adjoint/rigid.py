@@ -71,7 +71,7 @@ from ..rigid.joints import (
 )
 from ..rigid.math import body_com_world, quat_exp, quat_log, world_inertia
 from ..types import world_gravity
-from .step import _clone_struct
+from .step import _copy_struct, _empty_struct
 
 wp.set_module_options({"enable_backward": True})
 
@@ -786,6 +786,13 @@ class _Record:
         self.start = _step_start(
             self, rigid, _grad_or(state_in.body_q, s["q_start"]), _grad_or(state_in.body_qd, s["qd_start"])
         )
+
+
+def _clone_struct(struct):
+    """A copy of a Warp struct instance with arrays of its own (the step's contact buffers, kept)."""
+    copy = _empty_struct(struct)
+    _copy_struct(copy, struct)
+    return copy
 
 
 def _view(array, grad):
