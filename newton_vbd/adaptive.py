@@ -20,6 +20,10 @@ Everything is decided on the device, so a step stays one graph with no host sync
   the first substep of a level estimates the previous acceleration over h/m from the step's
   velocity history, which only shapes the initial guess (clamped), not the solution.
 
+Inside a ``wp.Tape`` (:class:`newton_vbd.adjoint.step.SubstepRecords`) each substep is recorded as it
+ends and each level marks, on the device, whether it is the kept one; the backward differentiates
+the kept level's substeps only, so the redo logic stays off the tape.
+
 Why conditional nodes and not a ``wp.capture_while`` loop: the sweeps of a step differ by their
 index on the host (Chebyshev weight ωₙ, self-contact re-detection every ``collision_interval``),
 which a while-body recorded once cannot see; on the CPU both cost about the same per skipped
@@ -121,7 +125,9 @@ class AdaptiveStep:
         host allocation, outside a captured step."""
         self._histories = [(a, wp.empty_like(a)) for a in histories if a is not None and a.shape[0]]
 
-    def step(self, solve, state_in, state_out, dt: float) -> None:
+    def step(self, solve, state_in, state_out, dt: float, recorder=None) -> None:
+        """``recorder`` (a taped step, :class:`newton_vbd.adjoint.step.SubstepRecords`): told of every
+        substep as it ends and of each level's end, inside the level's conditional node."""
         wp.launch(begin_step, dim=1, outputs=[self.pending, self.stats_array], device=self.device)
         if len(self.levels) > 1:
             for live, saved in self._histories:
@@ -134,7 +140,7 @@ class AdaptiveStep:
         for k, substeps in enumerate(self.levels):
             last = int(k == len(self.levels) - 1)
             if k == 0:
-                self._level(solve, state_in, state_out, dt, substeps, last, restore=False)
+                self._level(solve, state_in, state_out, dt, substeps, last, restore=False, recorder=recorder)
             else:
                 wp.capture_if(
                     self.pending,
@@ -146,9 +152,13 @@ class AdaptiveStep:
                     substeps=substeps,
                     last=last,
                     restore=True,
+                    level=k,
+                    recorder=recorder,
                 )
 
-    def _level(self, solve, state_in, state_out, dt: float, substeps: int, last: int, restore: bool) -> None:
+    def _level(
+        self, solve, state_in, state_out, dt: float, substeps: int, last: int, restore: bool, level=0, recorder=None
+    ) -> None:
         if restore:
             for live, saved in self._histories:
                 wp.copy(live, saved)
@@ -165,6 +175,8 @@ class AdaptiveStep:
                 outputs=[self.level_ok, self.stats_array],
                 device=self.device,
             )
+            if recorder is not None:
+                recorder.substep(level, j, src, dst, h)
             src = dst
         wp.launch(
             end_level,
@@ -173,6 +185,8 @@ class AdaptiveStep:
             outputs=[self.pending, self.stats_array],
             device=self.device,
         )
+        if recorder is not None:
+            recorder.level_end(level, self.pending)
 
     def stats(self, reset: bool = False) -> dict[str, int]:
         values = dict(zip(STAT_NAMES, (int(v) for v in self.stats_array.numpy())))
