@@ -1348,6 +1348,9 @@ class Multilevel:
         self.scalars = wp.zeros(_SCALARS, dtype=wp.float64, device=dev)
         self.force_kernel = make_force_kernel(flags)
         self.trial_kernels = [make_trial_energy_kernel(i) for i in self.kind_indices]
+        from .multilevel_contacts import ContactTerms  # particle–shape contacts in the correction (its hooks)
+
+        self.contact_terms = ContactTerms(n, dev)
 
     # ------------------------------------------------------------------ device: rebuild
 
@@ -1355,7 +1358,7 @@ class Multilevel:
         """The hierarchy at the iterate: H, P̃, P, every Galerkin product, block inverses, the coarsest inverse."""
         dev, model = self.device, system.model
         x, x_prev = state_out.particle_q, state_in.particle_q
-        in_contact = system.contacts.vertex_contacts
+        in_contact = self.contact_terms.held(system)  # > 0: contact terms not in H (multilevel_contacts)
         self.H.values.zero_()
         wp.launch(
             assemble_diagonal,
@@ -1364,6 +1367,7 @@ class Multilevel:
             outputs=[self.H.values],
             device=dev,
         )
+        self.contact_terms.assemble(system, in_contact, self.diag_slot, x, x_prev, dt, self.H.values)  # H_ii += H_c
         if "tets" in self.element_slots:
             tets = system.elements.tets
             wp.launch(
@@ -1557,7 +1561,7 @@ class Multilevel:
         if iteration % REBUILD_INTERVAL == 0:
             self.rebuild(system, state_in, state_out, dt)
         x, x_prev = state_out.particle_q, state_in.particle_q
-        in_contact = system.contacts.vertex_contacts
+        in_contact = self.contact_terms.held(system)  # > 0: contact terms not in f (multilevel_contacts)
         wp.launch(
             self.force_kernel,
             dim=self.n,
@@ -1575,6 +1579,7 @@ class Multilevel:
             outputs=[self.force],
             device=dev,
         )
+        self.contact_terms.add_force(system, in_contact, x, x_prev, dt, self.force)  # f += f_c
         lv = self.levels[0]
         b, ae = self.rhs, self.rhs_scratch
         self.scalars.zero_()
@@ -1601,6 +1606,7 @@ class Multilevel:
                     inputs=[self.scalars, first, count, elements, system.elements, x, self.x_trials, x_prev, dt],
                     device=dev,
                 )
+            self.contact_terms.trial_energy(system, first, count, self.scalars, x, self.x_trials, x_prev, dt)  # + ΔE_c
         wp.launch(
             apply_correction,
             dim=self.n,

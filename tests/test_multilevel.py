@@ -132,34 +132,92 @@ def test_tolerance_stop_with_multilevel(bar):
     assert _error(problem, start, x, x_star) < 1.0e-3
 
 
-def test_contact_vertices_stay_put_in_a_correction_and_the_drop_stays_sound():
+TRIAL_SUM_NOISE = 3.0e-5
+"""Relative (to G) float32 noise of the line search's device sums of per-element energy changes
+against the float64 change (measured ≤ 1.3e-5 on the soft cube drop)."""
+
+
+def _cube_drop_in_contact():
+    """The soft cube drop at its first step with ground contacts (step 9), initialized."""
     from newton_vbd.apps import tolerance as study
 
     scene = scenes.soft_cube_drop()
     model, pipeline, contacts = study.build(scene)
     solver = newton_vbd.SolverVBD(model, iterations=scene.iterations, multilevel=True)
     s0, s1 = scene.initial_state(model), model.state()
-    checked = False
-    for step in range(24):
+    for _ in range(9):
         pipeline.collide(s0, contacts)
-        particles = solver.particles
-        if step >= 9 and not checked:
-            particles.initialize(s0, s1, contacts, scene.dt)
-            in_contact = particles.contacts.vertex_contacts.numpy() > 0
-            if in_contact.any():
-                before = s1.particle_q.numpy().copy()
-                particles.multilevel.correct(particles, s0, s1, scene.dt, 0)
-                np.testing.assert_array_equal(s1.particle_q.numpy()[in_contact], before[in_contact])
-                checked = True
+        solver.step(s0, s1, None, contacts, scene.dt)
+        s0, s1 = s1, s0
+    pipeline.collide(s0, contacts)
+    solver.particles.initialize(s0, s1, contacts, scene.dt)
+    return scene, model, pipeline, contacts, solver, s0, s1
+
+
+def _inverted_tets(model, q):
+    tets = model.tet_indices.numpy()
+    e = q[tets[:, 1:]] - q[tets[:, :1]]
+    return int(np.sum(np.linalg.det(e) <= 0.0))
+
+
+def test_contact_terms_are_in_the_correction_and_the_drop_stays_sound():
+    """Particle–shape contact vertices move in a correction (their contact block in H, force in f,
+    energy in the line search: newton_vbd.multilevel_contacts); each correction still never raises
+    G (float64, friction's λ lagged at the iterate as the force lags it), its line search's trial
+    sums are the float64 change of G, contact energy included, and no correction inverts a tet."""
+    from newton_vbd import multilevel as ml
+
+    scene, model, pipeline, contacts, solver, s0, s1 = _cube_drop_in_contact()
+    particles, dt = solver.particles, scene.dt
+    in_contact = particles.contacts.vertex_contacts.numpy() > 0
+    assert in_contact.any()
+    shapes = reference.ShapeContacts.from_solver(solver)
+    x_prev = s0.particle_q.numpy().astype(np.float64)
+    moved = 0.0
+    for n in range(6):
+        for color in range(len(particles.color_groups)):
+            particles._solve_color(color, s0, s1, dt)
+        before = s1.particle_q.numpy().astype(np.float64)
+        problem = reference.StepProblem.from_model(model, s0, dt, contacts=shapes.lagged(before, x_prev, dt))
+        particles.multilevel.correct(particles, s0, s1, dt, n)
+        after = s1.particle_q.numpy().astype(np.float64)
+        scale = abs(problem.energy(before))
+        assert problem.energy_difference(after, before) <= ENERGY_NOISE * scale, n
+        assert _inverted_tets(model, after) == 0, n
+        moved = max(moved, float(np.abs(after - before)[in_contact].max()))
+        # The line search's first trial x + α₀ d against float64: the sum holds the contact energy.
+        trial = particles.multilevel.x_trials.numpy()[0].astype(np.float64)
+        expected = problem.energy_difference(trial, before)
+        contact_part = problem.energy_terms(trial)["contacts"] - problem.energy_terms(before)["contacts"]
+        got = particles.multilevel.scalars.numpy()[ml._TRIAL]
+        assert abs(got - expected) <= TRIAL_SUM_NOISE * scale, (n, got, expected)
+        if n == 0:
+            assert abs(contact_part) > 100.0 * TRIAL_SUM_NOISE * scale  # omitting it would fail above
+    assert moved > 1.0e-3  # [m]: the first correction moves the contact layer (2.1 mm measured)
+    for step in range(9, 24):
         solver.step(s0, s1, None, contacts, scene.dt)
         s0, s1 = s1, s0
         q = s0.particle_q.numpy()
         assert np.all(np.isfinite(q))
-        tets = model.tet_indices.numpy()
-        e = q[tets[:, 1:]] - q[tets[:, :1]]
-        assert np.all(np.linalg.det(e) > 0.0), f"inverted tet at step {step}"
+        assert _inverted_tets(model, q) == 0, f"inverted tet at step {step}"
         assert q[:, 2].min() > -0.01
-    assert checked
+        pipeline.collide(s0, contacts)
+
+
+def test_holding_contacts_out_leaves_them_in_place(monkeypatch):
+    """With the contact terms off (multilevel_contacts.SHAPE_CONTACTS_IN_COARSE) the vertices in
+    contact are held: a correction moves none of them (rows of P are 0)."""
+    from newton_vbd import multilevel_contacts
+
+    monkeypatch.setattr(multilevel_contacts, "SHAPE_CONTACTS_IN_COARSE", False)
+    scene, model, pipeline, contacts, solver, s0, s1 = _cube_drop_in_contact()
+    particles = solver.particles
+    in_contact = particles.contacts.vertex_contacts.numpy() > 0
+    before = s1.particle_q.numpy().copy()
+    particles.multilevel.correct(particles, s0, s1, scene.dt, 0)
+    after = s1.particle_q.numpy()
+    np.testing.assert_array_equal(after[in_contact], before[in_contact])
+    assert np.abs(after - before).max() > 0.0  # the others moved
 
 
 @pytest.mark.parametrize(
