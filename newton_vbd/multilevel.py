@@ -34,8 +34,9 @@ vertices, since the VBD sweep already handles the nonlinearity that makes Newton
 **Descent is kept.** The correction's step α starts at the quadratic model's minimizer
 (Pᵀf)·e / eᵀ(PᵀHP)e and is halved (:data:`LINE_SEARCH_TRIALS` tries) until G(x + α d) < G(x),
 computed as a sum of per-element energy changes in float64; a correction that never decreases G
-is dropped. Vertices in contact this step and vertices fixed at run time are held out (their
-rows of P are 0), so the contact terms never change under a correction. All of it is launches on
+is dropped. Particle–shape contacts are in the correction (their block in H, force in f, energy
+in the trials: :mod:`newton_vbd.multilevel_contacts`); vertices fixed at run time or with other
+contact terms this step are held out (their rows of P are 0). All of it is launches on
 fixed buffers: ``step()`` stays one capturable graph; the hierarchy is rebuilt on the device every
 :data:`REBUILD_INTERVAL` iterations (the Hessian, P, every Galerkin product and the coarsest inverse).
 

@@ -13,19 +13,29 @@ This module does the second for **particle records of particle–shape contacts*
 shape: the ground, a body): their energy depends on the one vertex, so H_c is a diagonal block and
 H's pattern does not change. Force and Hessian are the block solve's
 (:func:`~newton_vbd.energies.contact.shape_contact_force_hessian`: penalty, approach damping and
-friction with its lagged PSD block), the energy is the block solve's line-search energy
-(:func:`~newton_vbd.energies.contact.shape_contact_energy`), walked over the vertex's slots as
-:func:`~newton_vbd.particle_solve.make_vertex_contact_energy` does, so the line search sees the
-same G as the sweeps and G never rises.
+friction with its lagged PSD block), walked over the vertex's slots as particle_solve.py walks
+them. The trials' energy holds friction's normal force at the iterate, λ = k_c max(d(x), 0), as the
+force does (:func:`_lagged_energy`; the reference's lagged G): its slope at α = 0 is then −f · d.
+With λ taken at each trial (the block solve's ``shape_contact_energy``) the slope differs by
+μ k_c f₀(‖u‖) n · d, as large as the normal force near the solution: measured, the 5,030-vertex
+bunny then rejected 215 of 256 corrections and did not reach 1e-3 (with the first correction below).
 
 A vertex with any other contact term this step (a vertex–triangle or edge–edge pair, an
 attachment, a corner of an edge or face record) stays held, as do the vertices fixed at run time:
 :func:`held_contacts` counts those terms per vertex, and the multilevel kernels read that count
 where they read the step's contact count before (``_held``: held when it is > 0).
 
-Measured (``benchmarks/RESULTS.md``, "Issue 30: multilevel"): on the tetrahedralized bunny dropped
-into the ground, holding the contact vertices out leaves the body's contact layer to the fine
-sweeps, and the 15,891-vertex bunny's error stalls at 3e-2.
+**The step's first iteration starts with a correction** (``ParticleSystem.iterate``, before the
+first sweep): where the initial guess puts a body's bottom deep into the ground, the correction,
+which now sees the contacts, lifts the body as a whole (a smooth mode), where the first sweep alone
+throws each contact vertex out on its own and crushes the contact layer (1,706 inverted tets of the
+80,529-tet bunny after it), a state the iterate never left (the error stalled at 3e-2, G 89 J above
+the minimizer's, the excess in the contact layer's flattened tets).
+
+Measured (CPU, ``benchmarks/RESULTS.md``, "Issue 30: multilevel"), iterations to 1e-3 on the
+bunny dropped into the ground: 5,030 vertices 84 (held out) → 38 (contacts in) → 42 (and the
+first correction); 15,891 vertices > 256 (stalls at 3.2e-2) → > 256 (4.1e-2) → 36. Both are
+needed: with the contacts held out, the first correction cannot lift the body (84 / stall).
 """
 
 import warp as wp

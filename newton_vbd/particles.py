@@ -224,6 +224,8 @@ class ParticleSystem:
         """Iteration ``n``: (re-detect self-contact), one sweep over the colors, (Chebyshev), (record),
         (with a tolerance: clear :attr:`active` once the record says the step is solved)."""
         self.contacts.redetect(n, state_in, state_out.particle_q)
+        if self.multilevel is not None and n == 0:  # the initial guess's smooth error before any sweep
+            self.multilevel.correct(self, state_in, state_out, dt, n)  # (the bunny: RESULTS.md, issue 30)
         for color in range(len(self.color_groups)):
             self._solve_color(color, state_in, state_out, dt, row=n + 1)
             self._truncate(state_in, state_out)

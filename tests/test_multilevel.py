@@ -220,6 +220,24 @@ def test_holding_contacts_out_leaves_them_in_place(monkeypatch):
     assert np.abs(after - before).max() > 0.0  # the others moved
 
 
+def test_a_step_starts_with_a_correction_before_its_first_sweep(bar, monkeypatch):
+    """Iteration 0 runs a coarse correction on the initial guess before any sweep (then the cycle),
+    later iterations only the cycle's: sweep, correction, sweep (RESULTS.md, the bunny)."""
+    model, start, problem, x_star, dt = bar
+    solver = newton_vbd.SolverVBD(model, iterations=2, multilevel=True)
+    particles, out = solver.particles, model.state()
+    calls = []
+    correct, solve = particles.multilevel.correct, particles._solve_color
+    monkeypatch.setattr(particles.multilevel, "correct", lambda *a: calls.append("c") or correct(*a))
+    monkeypatch.setattr(particles, "_solve_color", lambda *a, **k: calls.append("s") or solve(*a, **k))
+    particles.initialize(start, out, None, dt)
+    sweep = "s" * len(particles.color_groups)
+    for n in range(2):
+        calls.clear()
+        particles.iterate(n, start, out, dt)
+        assert "".join(calls) == ("c" if n == 0 else "") + sweep + "c" + sweep, n
+
+
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [({"multilevel": 1}, "multilevel must be True or False"), ({"multilevel": True, "coarse_levels": 2}, "choose")],
