@@ -34,8 +34,9 @@ vertices, since the VBD sweep already handles the nonlinearity that makes Newton
 **Descent is kept.** The correction's step α starts at the quadratic model's minimizer
 (Pᵀf)·e / eᵀ(PᵀHP)e and is halved (:data:`LINE_SEARCH_TRIALS` tries) until G(x + α d) < G(x),
 computed as a sum of per-element energy changes in float64; a correction that never decreases G
-is dropped. Vertices in contact this step and vertices fixed at run time are held out (their
-rows of P are 0), so the contact terms never change under a correction. All of it is launches on
+is dropped. Particle–shape contacts are in the correction (their block in H, force in f, energy
+in the trials: :mod:`newton_vbd.multilevel_contacts`); vertices fixed at run time or with other
+contact terms this step are held out (their rows of P are 0). All of it is launches on
 fixed buffers: ``step()`` stays one capturable graph; the hierarchy is rebuilt on the device every
 :data:`REBUILD_INTERVAL` iterations (the Hessian, P, every Galerkin product and the coarsest inverse).
 
@@ -1369,6 +1370,9 @@ class Multilevel:
         self.scalars = wp.zeros(_SCALARS, dtype=wp.float64, device=dev)
         self.force_kernel = make_force_kernel(flags)
         self.trial_kernels = [make_trial_energy_kernel(i) for i in self.kind_indices]
+        from .multilevel_contacts import ContactTerms  # particle–shape contacts in the correction (its hooks)
+
+        self.contact_terms = ContactTerms(n, dev)
 
     # ------------------------------------------------------------------ device: rebuild
 
@@ -1376,7 +1380,7 @@ class Multilevel:
         """The hierarchy at the iterate: H, P̃, P, every Galerkin product, block inverses, the coarsest inverse."""
         dev, model = self.device, system.model
         x, x_prev = state_out.particle_q, state_in.particle_q
-        in_contact = system.contacts.vertex_contacts
+        in_contact = self.contact_terms.held(system)  # > 0: contact terms not in H (multilevel_contacts)
         self.H.values.zero_()
         wp.launch(
             assemble_diagonal,
@@ -1385,6 +1389,7 @@ class Multilevel:
             outputs=[self.H.values],
             device=dev,
         )
+        self.contact_terms.assemble(system, in_contact, self.diag_slot, x, x_prev, dt, self.H.values)  # H_ii += H_c
         if "tets" in self.element_slots:
             tets = system.elements.tets
             wp.launch(
@@ -1585,7 +1590,7 @@ class Multilevel:
         if iteration % REBUILD_INTERVAL == 0:
             self.rebuild(system, state_in, state_out, dt)
         x, x_prev = state_out.particle_q, state_in.particle_q
-        in_contact = system.contacts.vertex_contacts
+        in_contact = self.contact_terms.held(system)  # > 0: contact terms not in f (multilevel_contacts)
         wp.launch_tiled(
             self.force_kernel,
             dim=[self.n],
@@ -1604,6 +1609,7 @@ class Multilevel:
             outputs=[self.force],
             device=dev,
         )
+        self.contact_terms.add_force(system, in_contact, x, x_prev, dt, self.force)  # f += f_c
         lv = self.levels[0]
         b, ae = self.rhs, self.rhs_scratch
         self.scalars.zero_()
@@ -1630,6 +1636,7 @@ class Multilevel:
                     inputs=[self.scalars, first, count, elements, system.elements, x, self.x_trials, x_prev, dt],
                     device=dev,
                 )
+            self.contact_terms.trial_energy(system, first, count, self.scalars, x, self.x_trials, x_prev, dt)  # + ΔE_c
         wp.launch(
             apply_correction,
             dim=self.n,
