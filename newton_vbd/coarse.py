@@ -53,8 +53,8 @@ from newton import ParticleFlags
 
 from . import coloring
 from .energies import KINDS, ElementKind
-from .particle_solve import scene_kinds
-from .types import MODULE_OPTIONS, CoarseElements, CoarseLevel, ElementFlags, Elements
+from .particle_solve import move_vertex, scene_kinds
+from .types import MODULE_OPTIONS, CoarseElements, CoarseLevel, ElementFlags, SweepStage
 
 SMOOTHING_OMEGA = 2.0 / 3.0
 """Damped-Jacobi weight of the prolongator smoothing (the usual smoothed-aggregation choice)."""
@@ -248,21 +248,20 @@ def _held(i: int, mass: wp.array[float], flags: wp.array[wp.int32], in_contact: 
 
 
 @wp.func
-def _held_out(
-    e: int,
-    w: wp.vec4,
-    indices: wp.array2d[wp.int32],
-    mass: wp.array[float],
-    flags: wp.array[wp.int32],
-    in_contact: wp.array[wp.int32],
-) -> wp.vec4:
+def _held_in(i: int, stage: SweepStage) -> bool:
+    """:func:`_held` of the stage's vertex i."""
+    return _held(i, stage.mass, stage.particle_flags, stage.in_contact)
+
+
+@wp.func
+def _held_out(e: int, w: wp.vec4, indices: wp.array2d[wp.int32], stage: SweepStage) -> wp.vec4:
     """Element e's corner weights with every held corner at 0 (called only when the DOF's support has
     one: otherwise every corner outside the support has weight 0 already)."""
     out = wp.vec4(w)
     for a in range(indices.shape[1]):
         v = indices[e, a]
         if out[a] != 0.0 and v >= 0:
-            if _held(v, mass, flags, in_contact):
+            if _held_in(v, stage):
                 out[a] = 0.0
     return out
 
@@ -322,18 +321,12 @@ def _kind_terms(kind: ElementKind):
         lanes: int,
         any_held: bool,
         level: CoarseLevel,
-        elements: Elements,
-        mass: wp.array[float],
-        flags: wp.array[wp.int32],
-        in_contact: wp.array[wp.int32],
-        x: wp.array[wp.vec3],
-        x_prev: wp.array[wp.vec3],
-        dt: float,
+        stage: SweepStage,
         f: wp.vec3,
         h: wp.mat33,
         energy: float,
     ):
-        data, adj = view(elements)
+        data, adj = view(stage.elements)
         ce = of_level(level)
         f_sum = wp.vec3(f)
         h_sum = wp.mat33(h)
@@ -342,8 +335,8 @@ def _kind_terms(kind: ElementKind):
             e = ce.entries[k]
             w = ce.weights[k]
             if any_held:
-                w = _held_out(e, w, data.indices, mass, flags, in_contact)
-            fe, he, ee = force_hessian(e, w, x, x_prev, data, dt)
+                w = _held_out(e, w, data.indices, stage)
+            fe, he, ee = force_hessian(e, w, stage.x, stage.x_prev, data, stage.dt)
             f_sum += fe
             h_sum += he
             e_sum += ee
@@ -351,30 +344,17 @@ def _kind_terms(kind: ElementKind):
 
     @wp.func
     def add_energy(
-        c: int,
-        lane: int,
-        lanes: int,
-        any_held: bool,
-        u: wp.vec3,
-        level: CoarseLevel,
-        elements: Elements,
-        mass: wp.array[float],
-        flags: wp.array[wp.int32],
-        in_contact: wp.array[wp.int32],
-        x: wp.array[wp.vec3],
-        x_prev: wp.array[wp.vec3],
-        dt: float,
-        total: float,
+        c: int, lane: int, lanes: int, any_held: bool, u: wp.vec3, level: CoarseLevel, stage: SweepStage, total: float
     ) -> float:
-        data, adj = view(elements)
+        data, adj = view(stage.elements)
         ce = of_level(level)
         out = float(total)
         for k in range(ce.offsets[c] + lane, entries_end(c, any_held, level), lanes):
             e = ce.entries[k]
             w = ce.weights[k]
             if any_held:
-                w = _held_out(e, w, data.indices, mass, flags, in_contact)
-            out += energy(e, w, u, x, x_prev, data, dt)
+                w = _held_out(e, w, data.indices, stage)
+            out += energy(e, w, u, stage.x, stage.x_prev, data, stage.dt)
         return out
 
     return add_force_hessian, add_energy
@@ -387,13 +367,7 @@ def _no_force_hessian(
     lanes: int,
     any_held: bool,
     level: CoarseLevel,
-    elements: Elements,
-    mass: wp.array[float],
-    flags: wp.array[wp.int32],
-    in_contact: wp.array[wp.int32],
-    x: wp.array[wp.vec3],
-    x_prev: wp.array[wp.vec3],
-    dt: float,
+    stage: SweepStage,
     f: wp.vec3,
     h: wp.mat33,
     energy: float,
@@ -403,20 +377,7 @@ def _no_force_hessian(
 
 @wp.func
 def _no_energy(
-    c: int,
-    lane: int,
-    lanes: int,
-    any_held: bool,
-    u: wp.vec3,
-    level: CoarseLevel,
-    elements: Elements,
-    mass: wp.array[float],
-    flags: wp.array[wp.int32],
-    in_contact: wp.array[wp.int32],
-    x: wp.array[wp.vec3],
-    x_prev: wp.array[wp.vec3],
-    dt: float,
-    total: float,
+    c: int, lane: int, lanes: int, any_held: bool, u: wp.vec3, level: CoarseLevel, stage: SweepStage, total: float
 ) -> float:
     return total
 
@@ -437,98 +398,51 @@ def _sum_terms(kinds: tuple[ElementKind, ...]):
         lanes: int,
         any_held: bool,
         level: CoarseLevel,
-        elements: Elements,
-        mass: wp.array[float],
-        flags: wp.array[wp.int32],
-        in_contact: wp.array[wp.int32],
-        x: wp.array[wp.vec3],
-        x_prev: wp.array[wp.vec3],
-        dt: float,
+        stage: SweepStage,
         f: wp.vec3,
         h: wp.mat33,
         energy: float,
     ):
-        f1, h1, e1 = head_fh(
-            c, lane, lanes, any_held, level, elements, mass, flags, in_contact, x, x_prev, dt, f, h, energy
-        )
-        f2, h2, e2 = term_fh(
-            c, lane, lanes, any_held, level, elements, mass, flags, in_contact, x, x_prev, dt, f1, h1, e1
-        )
+        f1, h1, e1 = head_fh(c, lane, lanes, any_held, level, stage, f, h, energy)
+        f2, h2, e2 = term_fh(c, lane, lanes, any_held, level, stage, f1, h1, e1)
         return f2, h2, e2
 
     @wp.func
     def add_energy(
-        c: int,
-        lane: int,
-        lanes: int,
-        any_held: bool,
-        u: wp.vec3,
-        level: CoarseLevel,
-        elements: Elements,
-        mass: wp.array[float],
-        flags: wp.array[wp.int32],
-        in_contact: wp.array[wp.int32],
-        x: wp.array[wp.vec3],
-        x_prev: wp.array[wp.vec3],
-        dt: float,
-        total: float,
+        c: int, lane: int, lanes: int, any_held: bool, u: wp.vec3, level: CoarseLevel, stage: SweepStage, total: float
     ) -> float:
-        head = head_e(c, lane, lanes, any_held, u, level, elements, mass, flags, in_contact, x, x_prev, dt, total)
-        return term_e(c, lane, lanes, any_held, u, level, elements, mass, flags, in_contact, x, x_prev, dt, head)
+        head = head_e(c, lane, lanes, any_held, u, level, stage, total)
+        return term_e(c, lane, lanes, any_held, u, level, stage, head)
 
     return add_force_hessian, add_energy
 
 
 @wp.func
-def gather_inertia(
-    c: int,
-    lane: int,
-    lanes: int,
-    level: CoarseLevel,
-    mass: wp.array[float],
-    particle_flags: wp.array[wp.int32],
-    in_contact: wp.array[wp.int32],
-    target_displacement: wp.array[wp.vec3],
-    inv_h2: float,
-    d_out: wp.array[wp.vec3],
-):
+def gather_inertia(c: int, lane: int, lanes: int, level: CoarseLevel, stage: SweepStage):
     """This lane's share of the inertia's restricted force and block scale, and its held count."""
+    inv_h2 = 1.0 / (stage.dt * stage.dt)
     f = wp.vec3(0.0)
     h_inertia = float(0.0)
     held = int(0)
     for k in range(level.support_offsets[c] + lane, level.support_offsets[c + 1], lanes):
         i = level.support_vertices[k]
-        if _held(i, mass, particle_flags, in_contact):
+        if _held_in(i, stage):
             held += 1
         else:
             w = level.support_weights[k]
-            s = mass[i] * inv_h2
-            f -= (w * s) * (d_out[i] - target_displacement[i])
+            s = stage.mass[i] * inv_h2
+            f -= (w * s) * (stage.d[i] - stage.target_displacement[i])
             h_inertia += w * w * s
     return f, h_inertia, held
 
 
 @wp.func
-def move_support(
-    c: int,
-    lane: int,
-    lanes: int,
-    u: wp.vec3,
-    level: CoarseLevel,
-    mass: wp.array[float],
-    particle_flags: wp.array[wp.int32],
-    in_contact: wp.array[wp.int32],
-    x_prev: wp.array[wp.vec3],
-    x_out: wp.array[wp.vec3],
-    d_out: wp.array[wp.vec3],
-):
+def move_support(c: int, lane: int, lanes: int, u: wp.vec3, level: CoarseLevel, stage: SweepStage):
     """Move this lane's share of DOF c's support by u (its held vertices stay)."""
     for k in range(level.support_offsets[c] + lane, level.support_offsets[c + 1], lanes):
         i = level.support_vertices[k]
-        if not _held(i, mass, particle_flags, in_contact):
-            d_new = d_out[i] + level.support_weights[k] * u
-            d_out[i] = d_new
-            x_out[i] = x_prev[i] + d_new
+        if not _held_in(i, stage):
+            move_vertex(i, stage.d[i] + level.support_weights[k] * u, stage)
 
 
 COARSE_LANES = 64
@@ -549,24 +463,7 @@ def make_coarse_solve_kernel(flags: ElementFlags, lanes: bool = False):
     """
     sum_force_hessian, sum_energy = _sum_terms(scene_kinds(flags))
 
-    def coarse_solve(
-        # Model:
-        color_dofs: wp.array[wp.int32],
-        level: CoarseLevel,
-        mass: wp.array[float],
-        particle_flags: wp.array[wp.int32],
-        elements: Elements,
-        # State in:
-        in_contact: wp.array[wp.int32],  # (n,) contact slots in use per vertex, or empty
-        target_displacement: wp.array[wp.vec3],  # y − xᵗ
-        x_prev: wp.array[wp.vec3],
-        dt: float,
-        det_epsilon: float,
-        line_search_steps: int,
-        # Out (read and written in place): the iterate x and its displacement d = x − xᵗ
-        x_out: wp.array[wp.vec3],
-        d_out: wp.array[wp.vec3],
-    ):
+    def coarse_solve(color_dofs: wp.array[wp.int32], level: CoarseLevel, stage: SweepStage):
         if wp.static(lanes):
             v, lane = wp.tid()
             count = wp.block_dim()
@@ -575,33 +472,14 @@ def make_coarse_solve_kernel(flags: ElementFlags, lanes: bool = False):
             lane = int(0)
             count = int(1)
         c = color_dofs[v]
-        inv_h2 = 1.0 / (dt * dt)
-        f_inertia, h_inertia, held = gather_inertia(
-            c, lane, count, level, mass, particle_flags, in_contact, target_displacement, inv_h2, d_out
-        )
+        f_inertia, h_inertia, held = gather_inertia(c, lane, count, level, stage)
         if wp.static(lanes):
             f_inertia = wp.tile_sum(wp.tile(f_inertia, preserve_type=True))[0]
             h_inertia = wp.tile_sum(wp.tile(h_inertia))[0]
             held = wp.tile_sum(wp.tile(held))[0]
         any_held = held > 0
         # g0: the energy of the elements the move deforms, before it
-        f_e, h_e, g0 = sum_force_hessian(
-            c,
-            lane,
-            count,
-            any_held,
-            level,
-            elements,
-            mass,
-            particle_flags,
-            in_contact,
-            x_out,
-            x_prev,
-            dt,
-            wp.vec3(0.0),
-            wp.mat33(0.0),
-            float(0.0),
-        )
+        f_e, h_e, g0 = sum_force_hessian(c, lane, count, any_held, level, stage, wp.vec3(0.0), wp.mat33(0.0), 0.0)
         if wp.static(lanes):
             f_e = wp.tile_sum(wp.tile(f_e, preserve_type=True))[0]
             h_e = wp.tile_sum(wp.tile(h_e, preserve_type=True))[0]
@@ -609,31 +487,16 @@ def make_coarse_solve_kernel(flags: ElementFlags, lanes: bool = False):
         f = f_inertia + f_e
         h = h_inertia * wp.identity(n=3, dtype=float) + h_e
         scale = wp.trace(h) / 3.0
-        if scale <= 0.0 or wp.abs(wp.determinant(h)) <= det_epsilon * scale * scale * scale:
+        if scale <= 0.0 or wp.abs(wp.determinant(h)) <= stage.det_epsilon * scale * scale * scale:
             return  # every lane alike: the sums are the block's
         u = wp.inverse(h) * f
         # Descent check on the terms the move changes: its elements and its support's inertia.
         accepted = int(0)
-        for _ in range(line_search_steps):
+        for _ in range(stage.line_search_steps):
             if accepted == 0:
                 # Σ_i ½ m_i/h² (‖r_i + w_i u‖² − ‖r_i‖²), r = d − (y − xᵗ): the inertia's exact change.
                 change = 0.5 * h_inertia * wp.dot(u, u) - wp.dot(f_inertia, u)
-                g = sum_energy(
-                    c,
-                    lane,
-                    count,
-                    any_held,
-                    u,
-                    level,
-                    elements,
-                    mass,
-                    particle_flags,
-                    in_contact,
-                    x_out,
-                    x_prev,
-                    dt,
-                    float(0.0),
-                )
+                g = sum_energy(c, lane, count, any_held, u, level, stage, 0.0)
                 if wp.static(lanes):
                     g = wp.tile_sum(wp.tile(g))[0]
                 if change + (g - g0) < 0.0:
@@ -642,7 +505,7 @@ def make_coarse_solve_kernel(flags: ElementFlags, lanes: bool = False):
                     u = 0.5 * u
         if accepted == 0:
             return
-        move_support(c, lane, count, u, level, mass, particle_flags, in_contact, x_prev, x_out, d_out)
+        move_support(c, lane, count, u, level, stage)
 
     key = f"vbd_coarse_solve_{flags.describe().replace('+', '_')}" + ("_lanes" if lanes else "")
     return wp.kernel(coarse_solve, name=key, module="unique", module_options=MODULE_OPTIONS)
@@ -703,28 +566,12 @@ class CoarseSpace:
 
         ``lanes``: threads per DOF, default :attr:`lanes` (:data:`COARSE_LANES` on a GPU with
         ``VBDConfig.block_lanes`` ≥ 2, else 0: one thread per DOF)."""
-        cfg = self.config
         lanes = self.lanes if lanes is None else lanes
+        stage = system.stage(state_in, state_out, dt)
         for index in self.order:
             level = self.levels[index]
             for dofs in self.colors[index]:
-                args = dict(
-                    inputs=[
-                        dofs,
-                        level,
-                        system.model.particle_mass,
-                        system.model.particle_flags,
-                        system.elements,
-                        system.contacts.vertex_contacts,
-                        system._target_d,
-                        state_in.particle_q,
-                        dt,
-                        cfg.det_epsilon,
-                        cfg.line_search_steps,
-                    ],
-                    outputs=[state_out.particle_q, system._d],
-                    device=self.device,
-                )
+                args = dict(inputs=[dofs, level, stage], device=self.device)
                 if lanes:
                     kernel = self.lane_kernel or make_coarse_solve_kernel(self.flags, lanes=True)
                     wp.launch_tiled(kernel, dim=[dofs.shape[0]], block_dim=lanes, **args)

@@ -44,6 +44,7 @@ from .types import (
     ContactFlags,
     ElementFlags,
     Elements,
+    SweepStage,
     element_corner,
     is_free,
 )
@@ -477,6 +478,13 @@ def add_sweep_residual(
     wp.atomic_add(record_out, row, FLOOR_SQ, wp.float64(floor) * wp.float64(floor))
 
 
+@wp.func
+def move_vertex(i: int, d_new: wp.vec3, stage: SweepStage):
+    """Vertex i to displacement ``d_new``: d and x = xᵗ + d of the stage's iterate."""
+    stage.d[i] = d_new
+    stage.x[i] = stage.x_prev[i] + d_new
+
+
 @functools.cache
 def make_block_solve_kernel(
     flags: ElementFlags,
@@ -498,52 +506,41 @@ def make_block_solve_kernel(
     vertex_contact_energy = make_vertex_contact_energy(contacts)
 
     def block_solve(
-        # Model:
         color_vertices: wp.array[wp.int32],
-        mass: wp.array[float],
-        particle_flags: wp.array[wp.int32],
-        elements: Elements,
+        stage: SweepStage,
         contacts: ContactData,
-        # State in:
-        target_displacement: wp.array[wp.vec3],  # y − xᵗ
-        x_prev: wp.array[wp.vec3],
-        dt: float,
-        det_epsilon: float,
-        line_search_steps: int,
         row: int,
-        # Out (read and written in place): the iterate x and its displacement d = x − xᵗ
-        x_out: wp.array[wp.vec3],
-        d_out: wp.array[wp.vec3],
         record_out: wp.array2d[wp.float64],  # with sweep_residual: the residual is added to its row
     ):
         i = color_vertices[wp.tid()]
-        if not is_free(i, mass, particle_flags):
+        if not is_free(i, stage.mass, stage.particle_flags):
             return
+        x_out, x_prev, dt = stage.x, stage.x_prev, stage.dt
         xi = x_out[i]
-        stiffness = mass[i] / (dt * dt)
-        f_el, h_el = vertex_force_hessian(i, x_out, x_prev, elements, dt)
+        stiffness = stage.mass[i] / (dt * dt)
+        f_el, h_el = vertex_force_hessian(i, x_out, x_prev, stage.elements, dt)
         if wp.static(has_contacts):
             f_c, h_c = vertex_contact_force_hessian(i, x_out, x_prev, contacts, dt)
             f_el += f_c
             h_el += h_c
-        di = d_out[i]
-        yd = target_displacement[i]
+        di = stage.d[i]
+        yd = stage.target_displacement[i]
         if wp.static(sweep_residual):
             add_sweep_residual(i, f_el, h_el, di, yd, stiffness, x_prev, row, record_out)
-        solvable, dx = local_newton_step(di, yd, stiffness, f_el, h_el, det_epsilon)
+        solvable, dx = local_newton_step(di, yd, stiffness, f_el, h_el, stage.det_epsilon)
         if not solvable:
             return
         if wp.static(line_search):
             # Backtrack on G_i (paper Sec. 3.4): keep the first halving that does not increase it.
-            g0 = 0.5 * stiffness * wp.length_sq(di - yd) + vertex_energy(i, xi, x_out, x_prev, elements, dt)
+            g0 = 0.5 * stiffness * wp.length_sq(di - yd) + vertex_energy(i, xi, x_out, x_prev, stage.elements, dt)
             if wp.static(has_contacts):
                 g0 += vertex_contact_energy(i, xi, x_out, x_prev, contacts, dt)
             accepted = int(0)
-            for _ in range(line_search_steps):
+            for _ in range(stage.line_search_steps):
                 if accepted == 0:
                     p = x_prev[i] + (di + dx)
                     g = 0.5 * stiffness * wp.length_sq(di + dx - yd)
-                    g += vertex_energy(i, p, x_out, x_prev, elements, dt)
+                    g += vertex_energy(i, p, x_out, x_prev, stage.elements, dt)
                     if wp.static(has_contacts):
                         g += vertex_contact_energy(i, p, x_out, x_prev, contacts, dt)
                     if g <= g0:
@@ -552,9 +549,7 @@ def make_block_solve_kernel(
                         dx = 0.5 * dx
             if accepted == 0:
                 return
-        d_new = di + dx
-        d_out[i] = d_new
-        x_out[i] = x_prev[i] + d_new
+        move_vertex(i, di + dx, stage)
 
     key = f"vbd_block_solve_{flags.describe().replace('+', '_')}{'_ls' if line_search else ''}"
     if has_contacts:
@@ -586,48 +581,37 @@ def make_lane_block_solve_kernel(
     lane_contact_force_hessian = make_lane_contact_force_hessian(contacts)
 
     def block_solve_lanes(
-        # Model:
         color_vertices: wp.array[wp.int32],
-        mass: wp.array[float],
-        particle_flags: wp.array[wp.int32],
-        elements: Elements,
+        stage: SweepStage,
         contacts: ContactData,
-        # State in:
-        target_displacement: wp.array[wp.vec3],  # y − xᵗ
-        x_prev: wp.array[wp.vec3],
-        dt: float,
-        det_epsilon: float,
-        line_search_steps: int,
         row: int,
-        # Out (read and written in place): the iterate x and its displacement d = x − xᵗ
-        x_out: wp.array[wp.vec3],
-        d_out: wp.array[wp.vec3],
         record_out: wp.array2d[wp.float64],  # with sweep_residual: the residual is added to its row
     ):
         v, lane = wp.tid()
         i = color_vertices[v]
-        free = is_free(i, mass, particle_flags)
+        free = is_free(i, stage.mass, stage.particle_flags)
         f = wp.vec3(0.0)
         h = wp.mat33(0.0)
         if free:  # every lane reaches the tile sums below, free or not
-            f, h = lane_force_hessian(i, lane, wp.block_dim(), x_out, x_prev, elements, dt)
+            f, h = lane_force_hessian(i, lane, wp.block_dim(), stage.x, stage.x_prev, stage.elements, stage.dt)
             if wp.static(has_contacts):
-                f_c, h_c = lane_contact_force_hessian(i, lane, wp.block_dim(), x_out, x_prev, contacts, dt)
+                f_c, h_c = lane_contact_force_hessian(
+                    i, lane, wp.block_dim(), stage.x, stage.x_prev, contacts, stage.dt
+                )
                 f += f_c
                 h += h_c
         f_sum = wp.tile_sum(wp.tile(f, preserve_type=True))
         h_sum = wp.tile_sum(wp.tile(h, preserve_type=True))
         if lane != 0 or not free:
             return
-        di = d_out[i]
-        stiffness = mass[i] / (dt * dt)
+        di = stage.d[i]
+        yd = stage.target_displacement[i]
+        stiffness = stage.mass[i] / (stage.dt * stage.dt)
         if wp.static(sweep_residual):
-            add_sweep_residual(i, f_sum[0], h_sum[0], di, target_displacement[i], stiffness, x_prev, row, record_out)
-        solvable, dx = local_newton_step(di, target_displacement[i], stiffness, f_sum[0], h_sum[0], det_epsilon)
+            add_sweep_residual(i, f_sum[0], h_sum[0], di, yd, stiffness, stage.x_prev, row, record_out)
+        solvable, dx = local_newton_step(di, yd, stiffness, f_sum[0], h_sum[0], stage.det_epsilon)
         if solvable:
-            d_new = di + dx
-            d_out[i] = d_new
-            x_out[i] = x_prev[i] + d_new
+            move_vertex(i, di + dx, stage)
 
     key = f"vbd_block_solve_lanes_{flags.describe().replace('+', '_')}"
     if has_contacts:

@@ -51,7 +51,7 @@ from .integrate import (
 from .particle_solve import make_block_solve_kernel, make_lane_block_solve_kernel, scene_kinds
 from .topology import ElementTopology, active_elements, build_adjacency, validate_model
 from .truncation import SelfContactTruncation
-from .types import Adjacency, ElementFlags, Elements
+from .types import Adjacency, ElementFlags, Elements, SweepStage
 
 _SOFT_COUPLINGS = ("springs", "bending")  # what ModelBuilder.color() leaves out by default
 
@@ -80,7 +80,12 @@ class ParticleSystem:
         present = {kind: bool(mask.any()) for kind, mask in self.active.items()}
         self.flags = ElementFlags(**present, membrane=config.membrane if present["triangles"] else "")
         self.color_groups, self.coloring = self._resolve_coloring()
-        self.elements = self._upload_elements()
+        # The sweeps' stage (newton_vbd.types.SweepStage) holds the elements; assigning a nested struct
+        # copies it, so self.elements is rebound to the copy: what is set on it later (tear()'s owned
+        # materials) is what the sweeps read.
+        self._stage = SweepStage()
+        self._stage.elements = self._upload_elements()
+        self.elements = self._stage.elements
         self.contacts = ContactStage(model, self.topology, config, self.device, self.color_groups)
         self.contact_flags = self.contacts.flags
         # With tolerance_residual="sweep" the block solve sums the residual (newton_vbd.convergence).
@@ -148,6 +153,7 @@ class ParticleSystem:
             if surface is not None and config.self_contact_dat
             else None
         )
+        self._fill_stage()
 
     # ---------------------------------------------------------------- setup
 
@@ -187,6 +193,33 @@ class ParticleSystem:
 
     def _device_groups(self, groups: list[np.ndarray]) -> list[wp.array]:
         return [wp.array(g.astype(np.int32), dtype=wp.int32, device=self.device) for g in groups if len(g)]
+
+    def _fill_stage(self) -> None:
+        """The sweeps' arrays that live as long as the solver (the states come in :meth:`stage`)."""
+        stage = self._stage
+        stage.in_contact = self.contacts.vertex_contacts
+        stage.target_displacement = self._target_d
+        stage.d = self._d
+        stage.det_epsilon = self.config.det_epsilon
+        stage.line_search_steps = self.config.line_search_steps
+        self._stage_dt = None
+
+    def stage(self, state_in: State, state_out: State, dt: float) -> SweepStage:
+        """The sweeps' stage for a (sub)step from ``state_in`` into ``state_out`` of ``dt``: the one struct
+        built at construction, its states, step and the model's mass and flags set where they changed
+        (host only, no allocation: capturable)."""
+        stage, model = self._stage, self.model
+        if stage.x_prev is not state_in.particle_q:
+            stage.x_prev = state_in.particle_q
+        if stage.x is not state_out.particle_q:
+            stage.x = state_out.particle_q
+        if stage.mass is not model.particle_mass:
+            stage.mass = model.particle_mass
+        if stage.particle_flags is not model.particle_flags:
+            stage.particle_flags = model.particle_flags
+        if self._stage_dt != dt:
+            stage.dt, self._stage_dt = dt, dt
+        return stage
 
     def _upload_elements(self) -> Elements:
         """Views of the model's element arrays plus our CSR adjacency, as one kernel struct."""
@@ -305,20 +338,8 @@ class ParticleSystem:
         (``residual=False``: to a scratch record, for a second sweep of one iteration)."""
         color_vertices, lanes = self.color_groups[color], self.color_lanes[color]
         args = dict(
-            inputs=[
-                color_vertices,
-                self.model.particle_mass,
-                self.model.particle_flags,
-                self.elements,
-                self.contacts.data,
-                self._target_d,
-                state_in.particle_q,
-                dt,
-                self.config.det_epsilon,
-                self.config.line_search_steps,
-                row,
-            ],
-            outputs=[state_out.particle_q, self._d, self._sweep_record(residual)],
+            inputs=[color_vertices, self.stage(state_in, state_out, dt), self.contacts.data, row],
+            outputs=[self._sweep_record(residual)],
             device=self.device,
         )
         if lanes > 1:

@@ -138,6 +138,31 @@ class Elements:
     aero_adj: Adjacency
 
 
+@wp.struct
+class SweepStage:
+    """What a sweep of the particle block solve reads and writes, for the fine vertices
+    (:mod:`newton_vbd.particle_solve`) and the coarse levels (:mod:`newton_vbd.coarse`) alike.
+
+    Built once by :class:`newton_vbd.particles.ParticleSystem` (``stage()`` points ``x_prev``,
+    ``x`` and ``dt`` at a step's states); a launch copies it by value, so a captured graph keeps
+    the arrays it was captured with, as it would keep them as separate arguments. The contacts
+    (:class:`ContactData`) stay an argument of their own: their per-step fields are set in place.
+    """
+
+    elements: Elements
+    mass: wp.array[float]  # the model's particle_mass
+    particle_flags: wp.array[wp.int32]  # the model's particle_flags
+    in_contact: wp.array[wp.int32]  # (n,) contact slots in use per vertex, or empty (not counted)
+    target_displacement: wp.array[wp.vec3]  # y − xᵗ
+    x_prev: wp.array[wp.vec3]  # xᵗ
+    # Read and written in place: the iterate x and its displacement d = x − xᵗ
+    x: wp.array[wp.vec3]
+    d: wp.array[wp.vec3]
+    dt: float
+    det_epsilon: float
+    line_search_steps: int
+
+
 # ---------------------------------------------------------------- contacts
 
 

@@ -463,18 +463,7 @@ def test_lane_solve_equals_the_serial_solve_on_cpu(beam):
     wp.launch(
         _lane_shares,
         dim=dofs,
-        inputs=[
-            level,
-            model.particle_mass,
-            model.particle_flags,
-            particles.elements,
-            particles.contacts.vertex_contacts,
-            particles._target_d,
-            start.particle_q,
-            out.particle_q,
-            particles._d,
-            dt,
-        ],
+        inputs=[level, particles.stage(start, out, dt)],
         outputs=[shares],
     )
     s = shares.numpy()
@@ -488,46 +477,16 @@ SHARE_COLUMNS = 19  # f (3), H (9), g0, g(u), inertia f (3), inertia scale, held
 
 
 @wp.kernel
-def _lane_shares(
-    level: newton_vbd.types.CoarseLevel,
-    mass: wp.array[float],
-    flags: wp.array[wp.int32],
-    elements: newton_vbd.types.Elements,
-    in_contact: wp.array[wp.int32],
-    target: wp.array[wp.vec3],
-    x_prev: wp.array[wp.vec3],
-    x: wp.array[wp.vec3],
-    d: wp.array[wp.vec3],
-    dt: float,
-    out: wp.array3d[float],
-):
+def _lane_shares(level: newton_vbd.types.CoarseLevel, stage: newton_vbd.types.SweepStage, out: wp.array3d[float]):
     """Row 0: DOF c's sums gathered by one lane; rows 1–4: the shares of lanes 0–3 of 4."""
     c = wp.tid()
     u = wp.vec3(1.0e-3, -2.0e-3, 5.0e-4)
     for row in range(5):
         lane = wp.max(row - 1, 0)
         lanes = wp.where(row == 0, 1, 4)
-        f_in, m_in, held = coarse.gather_inertia(
-            c, lane, lanes, level, mass, flags, in_contact, target, 1.0 / (dt * dt), d
-        )
-        f, h, g0 = _tet_force_hessian(
-            c,
-            lane,
-            lanes,
-            held > 0,
-            level,
-            elements,
-            mass,
-            flags,
-            in_contact,
-            x,
-            x_prev,
-            dt,
-            wp.vec3(0.0),
-            wp.mat33(0.0),
-            float(0.0),
-        )
-        g = _tet_energy(c, lane, lanes, held > 0, u, level, elements, mass, flags, in_contact, x, x_prev, dt, 0.0)
+        f_in, m_in, held = coarse.gather_inertia(c, lane, lanes, level, stage)
+        f, h, g0 = _tet_force_hessian(c, lane, lanes, held > 0, level, stage, wp.vec3(0.0), wp.mat33(0.0), 0.0)
+        g = _tet_energy(c, lane, lanes, held > 0, u, level, stage, 0.0)
         for a in range(3):
             out[row, c, a] = f[a]
             out[row, c, 14 + a] = f_in[a]

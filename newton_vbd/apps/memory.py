@@ -25,6 +25,8 @@ import newton
 import numpy as np
 import warp as wp
 
+from ..types import SweepStage
+
 PURPOSES: tuple[tuple[str, str], ...] = (
     # ours (newton_vbd.SolverVBD): attribute paths from the solver
     (r"^\.body_particle_contact_overflow_max$", "contact counts"),
@@ -61,8 +63,16 @@ PURPOSES: tuple[tuple[str, str], ...] = (
 
 OTHER = "other"
 
-_SKIP = (newton.Model, newton.State, newton.Control, newton.Contacts, newton.CollisionPipeline)
-"""Objects a solver refers to but does not own: their arrays are the user's or the pipeline's."""
+_SKIP = (
+    newton.Model,
+    newton.State,
+    newton.Control,
+    newton.Contacts,
+    newton.CollisionPipeline,
+    SweepStage.instance_type,
+)
+"""Objects a solver refers to but does not own: their arrays are the user's or the pipeline's (the
+sweeps' stage: views of the model's, the states' and arrays the solver holds under their own names)."""
 
 
 @dataclass(frozen=True)
