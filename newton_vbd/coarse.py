@@ -237,6 +237,28 @@ def _upload(level: HostLevel, device) -> CoarseLevel:
 # ---------------------------------------------------------------------------------------
 
 
+@wp.struct
+class CoarseWalk:
+    """The share of coarse DOF ``dof`` one thread gathers: every ``lanes``-th entry from the
+    ``lane``-th; ``any_held``: a vertex of its support is held (then its elements' held corners are
+    zeroed, and the elements it only translates are visited too)."""
+
+    dof: int
+    lane: int
+    lanes: int
+    any_held: bool
+
+
+@wp.func
+def coarse_walk(dof: int, lane: int, lanes: int, any_held: bool) -> CoarseWalk:
+    walk = CoarseWalk()
+    walk.dof = dof
+    walk.lane = lane
+    walk.lanes = lanes
+    walk.any_held = any_held
+    return walk
+
+
 @wp.func
 def _held(i: int, mass: wp.array[float], flags: wp.array[wp.int32], in_contact: wp.array[wp.int32]) -> bool:
     """Vertex i takes no part in coarse moves: fixed (now), or in contact this step."""
@@ -307,34 +329,28 @@ def _kind_terms(kind: ElementKind):
     force_hessian, energy = kind.coarse_force_hessian, kind.coarse_energy
 
     @wp.func
-    def entries_end(c: int, any_held: bool, level: CoarseLevel) -> int:
-        """End of DOF c's entries to visit: the translated-only elements too when a corner may be held."""
+    def entries(walk: CoarseWalk, level: CoarseLevel):
+        """The level's entries of this kind and the range of them the walk visits: its DOF's deformed
+        elements, and the translated-only ones too when a corner may be held."""
         ce = of_level(level)
-        if any_held:
-            return ce.offsets[c + 1]
-        return ce.deformed_end[c]
+        end = ce.deformed_end[walk.dof]
+        if walk.any_held:
+            end = ce.offsets[walk.dof + 1]
+        return ce, ce.offsets[walk.dof] + walk.lane, end
 
     @wp.func
     def add_force_hessian(
-        c: int,
-        lane: int,
-        lanes: int,
-        any_held: bool,
-        level: CoarseLevel,
-        stage: SweepStage,
-        f: wp.vec3,
-        h: wp.mat33,
-        energy: float,
+        walk: CoarseWalk, level: CoarseLevel, stage: SweepStage, f: wp.vec3, h: wp.mat33, energy: float
     ):
         data, adj = view(stage.elements)
-        ce = of_level(level)
+        ce, begin, end = entries(walk, level)
         f_sum = wp.vec3(f)
         h_sum = wp.mat33(h)
         e_sum = float(energy)
-        for k in range(ce.offsets[c] + lane, entries_end(c, any_held, level), lanes):
+        for k in range(begin, end, walk.lanes):
             e = ce.entries[k]
             w = ce.weights[k]
-            if any_held:
+            if walk.any_held:
                 w = _held_out(e, w, data.indices, stage)
             fe, he, ee = force_hessian(e, w, stage.x, stage.x_prev, data, stage.dt)
             f_sum += fe
@@ -343,16 +359,14 @@ def _kind_terms(kind: ElementKind):
         return f_sum, h_sum, e_sum
 
     @wp.func
-    def add_energy(
-        c: int, lane: int, lanes: int, any_held: bool, u: wp.vec3, level: CoarseLevel, stage: SweepStage, total: float
-    ) -> float:
+    def add_energy(walk: CoarseWalk, u: wp.vec3, level: CoarseLevel, stage: SweepStage, total: float) -> float:
         data, adj = view(stage.elements)
-        ce = of_level(level)
+        ce, begin, end = entries(walk, level)
         out = float(total)
-        for k in range(ce.offsets[c] + lane, entries_end(c, any_held, level), lanes):
+        for k in range(begin, end, walk.lanes):
             e = ce.entries[k]
             w = ce.weights[k]
-            if any_held:
+            if walk.any_held:
                 w = _held_out(e, w, data.indices, stage)
             out += energy(e, w, u, stage.x, stage.x_prev, data, stage.dt)
         return out
@@ -361,24 +375,12 @@ def _kind_terms(kind: ElementKind):
 
 
 @wp.func
-def _no_force_hessian(
-    c: int,
-    lane: int,
-    lanes: int,
-    any_held: bool,
-    level: CoarseLevel,
-    stage: SweepStage,
-    f: wp.vec3,
-    h: wp.mat33,
-    energy: float,
-):
+def _no_force_hessian(walk: CoarseWalk, level: CoarseLevel, stage: SweepStage, f: wp.vec3, h: wp.mat33, energy: float):
     return f, h, energy
 
 
 @wp.func
-def _no_energy(
-    c: int, lane: int, lanes: int, any_held: bool, u: wp.vec3, level: CoarseLevel, stage: SweepStage, total: float
-) -> float:
+def _no_energy(walk: CoarseWalk, u: wp.vec3, level: CoarseLevel, stage: SweepStage, total: float) -> float:
     return total
 
 
@@ -393,26 +395,16 @@ def _sum_terms(kinds: tuple[ElementKind, ...]):
 
     @wp.func
     def add_force_hessian(
-        c: int,
-        lane: int,
-        lanes: int,
-        any_held: bool,
-        level: CoarseLevel,
-        stage: SweepStage,
-        f: wp.vec3,
-        h: wp.mat33,
-        energy: float,
+        walk: CoarseWalk, level: CoarseLevel, stage: SweepStage, f: wp.vec3, h: wp.mat33, energy: float
     ):
-        f1, h1, e1 = head_fh(c, lane, lanes, any_held, level, stage, f, h, energy)
-        f2, h2, e2 = term_fh(c, lane, lanes, any_held, level, stage, f1, h1, e1)
+        f1, h1, e1 = head_fh(walk, level, stage, f, h, energy)
+        f2, h2, e2 = term_fh(walk, level, stage, f1, h1, e1)
         return f2, h2, e2
 
     @wp.func
-    def add_energy(
-        c: int, lane: int, lanes: int, any_held: bool, u: wp.vec3, level: CoarseLevel, stage: SweepStage, total: float
-    ) -> float:
-        head = head_e(c, lane, lanes, any_held, u, level, stage, total)
-        return term_e(c, lane, lanes, any_held, u, level, stage, head)
+    def add_energy(walk: CoarseWalk, u: wp.vec3, level: CoarseLevel, stage: SweepStage, total: float) -> float:
+        head = head_e(walk, u, level, stage, total)
+        return term_e(walk, u, level, stage, head)
 
     return add_force_hessian, add_energy
 
@@ -477,9 +469,9 @@ def make_coarse_solve_kernel(flags: ElementFlags, lanes: bool = False):
             f_inertia = wp.tile_sum(wp.tile(f_inertia, preserve_type=True))[0]
             h_inertia = wp.tile_sum(wp.tile(h_inertia))[0]
             held = wp.tile_sum(wp.tile(held))[0]
-        any_held = held > 0
+        walk = coarse_walk(c, lane, count, held > 0)
         # g0: the energy of the elements the move deforms, before it
-        f_e, h_e, g0 = sum_force_hessian(c, lane, count, any_held, level, stage, wp.vec3(0.0), wp.mat33(0.0), 0.0)
+        f_e, h_e, g0 = sum_force_hessian(walk, level, stage, wp.vec3(0.0), wp.mat33(0.0), 0.0)
         if wp.static(lanes):
             f_e = wp.tile_sum(wp.tile(f_e, preserve_type=True))[0]
             h_e = wp.tile_sum(wp.tile(h_e, preserve_type=True))[0]
@@ -496,7 +488,7 @@ def make_coarse_solve_kernel(flags: ElementFlags, lanes: bool = False):
             if accepted == 0:
                 # Σ_i ½ m_i/h² (‖r_i + w_i u‖² − ‖r_i‖²), r = d − (y − xᵗ): the inertia's exact change.
                 change = 0.5 * h_inertia * wp.dot(u, u) - wp.dot(f_inertia, u)
-                g = sum_energy(c, lane, count, any_held, u, level, stage, 0.0)
+                g = sum_energy(walk, u, level, stage, 0.0)
                 if wp.static(lanes):
                     g = wp.tile_sum(wp.tile(g))[0]
                 if change + (g - g0) < 0.0:

@@ -485,8 +485,9 @@ def _lane_shares(level: newton_vbd.types.CoarseLevel, stage: newton_vbd.types.Sw
         lane = wp.max(row - 1, 0)
         lanes = wp.where(row == 0, 1, 4)
         f_in, m_in, held = coarse.gather_inertia(c, lane, lanes, level, stage)
-        f, h, g0 = _tet_force_hessian(c, lane, lanes, held > 0, level, stage, wp.vec3(0.0), wp.mat33(0.0), 0.0)
-        g = _tet_energy(c, lane, lanes, held > 0, u, level, stage, 0.0)
+        walk = coarse.coarse_walk(c, lane, lanes, held > 0)
+        f, h, g0 = _tet_force_hessian(walk, level, stage, wp.vec3(0.0), wp.mat33(0.0), 0.0)
+        g = _tet_energy(walk, u, level, stage, 0.0)
         for a in range(3):
             out[row, c, a] = f[a]
             out[row, c, 14 + a] = f_in[a]
