@@ -455,7 +455,12 @@ def make_coarse_solve_kernel(flags: ElementFlags, lanes: bool = False):
     """
     sum_force_hessian, sum_energy = _sum_terms(scene_kinds(flags))
 
-    def coarse_solve(color_dofs: wp.array[wp.int32], level: CoarseLevel, stage: SweepStage):
+    def coarse_solve(
+        # Model and state in (the stage's x and d are read and written in place):
+        color_dofs: wp.array[wp.int32],
+        level: CoarseLevel,
+        stage: SweepStage,
+    ):
         if wp.static(lanes):
             v, lane = wp.tid()
             count = wp.block_dim()

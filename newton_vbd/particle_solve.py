@@ -506,10 +506,12 @@ def make_block_solve_kernel(
     vertex_contact_energy = make_vertex_contact_energy(contacts)
 
     def block_solve(
+        # Model and state in (the stage's x and d are read and written in place):
         color_vertices: wp.array[wp.int32],
         stage: SweepStage,
         contacts: ContactData,
         row: int,
+        # Out:
         record_out: wp.array2d[wp.float64],  # with sweep_residual: the residual is added to its row
     ):
         i = color_vertices[wp.tid()]
@@ -581,10 +583,12 @@ def make_lane_block_solve_kernel(
     lane_contact_force_hessian = make_lane_contact_force_hessian(contacts)
 
     def block_solve_lanes(
+        # Model and state in (the stage's x and d are read and written in place):
         color_vertices: wp.array[wp.int32],
         stage: SweepStage,
         contacts: ContactData,
         row: int,
+        # Out:
         record_out: wp.array2d[wp.float64],  # with sweep_residual: the residual is added to its row
     ):
         v, lane = wp.tid()
