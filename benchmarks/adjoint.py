@@ -254,7 +254,9 @@ def main() -> None:
     parser.add_argument(
         "--exact-blocks", choices=("auto", "on", "off"), default="auto", help="VBDConfig.adjoint_exact_blocks"
     )
-    parser.add_argument("--assemble", choices=("auto", "on", "off"), default="auto", help="VBDConfig.adjoint_assemble")
+    parser.add_argument(
+        "--assemble", choices=("auto", "on", "off", "switch"), default="auto", help="VBDConfig.adjoint_assemble"
+    )
     parser.add_argument(
         "--keep-history",
         action="store_true",
@@ -278,7 +280,7 @@ def main() -> None:
         tolerance=args.tolerance,
         adjoint_tolerance=args.adjoint_tolerance,
         adjoint_exact_blocks={"auto": None, "on": True, "off": False}[args.exact_blocks],
-        adjoint_assemble={"auto": None, "on": True, "off": False}[args.assemble],
+        adjoint_assemble={"auto": None, "on": True, "off": False, "switch": "switch"}[args.assemble],
     )
     base = config
     for name in [s.strip() for s in args.scenes.split(",") if s.strip()]:

@@ -299,18 +299,21 @@ class VBDConfig:
     its vertex's inertia (``newton_vbd.adjoint.cg.EXACT_BLOCKS_MIN_STIFFNESS``: Newton's
     diffsim_cloth at h = 1/960 s needs the same 13 iterations either way, 2.2× faster unprobed)."""
 
-    adjoint_assemble: bool | None = None
+    adjoint_assemble: bool | str | None = None
     """Assemble the adjoint operator's 3×3 blocks (3 matrix-free products per distance-2 color of the
     vertex graph: 54 for a cloth with bending, 75 for a tet grid) and iterate on them, with one
     symmetric block Gauss–Seidel sweep as the preconditioner (``True``: every backward step), or
     iterate matrix-free with block Jacobi (``False``). ``None``: assemble at once where the exact
     diagonal blocks would be probed (:attr:`adjoint_exact_blocks`: triangles, no contacts, a step
     whose h lets the membranes outweigh inertia; the hanging cloth of benchmarks/adjoint.py goes
-    from 188 matrix-free iterations to 76 on the blocks, backward 2.6× → 0.53× its forward), and
-    in the other CG solves once as many matrix-free iterations as the assembly costs have not
-    converged (decided on the device; CG restarts on the blocks); benchmarks/RESULTS.md. Never with
+    from 188 matrix-free iterations to 76 on the blocks, backward 2.6× → 0.53× its forward), else
+    matrix-free. ``"switch"``: as ``None``, and the other CG solves switch to the blocks once as many
+    matrix-free iterations as the assembly costs have not converged (decided on the device; CG
+    restarts on the blocks: a 32×8×8 beam's backward 1.50× → 0.68× its forward); not the default
+    because a captured backward records the switch's assembly for every step (Newton's
+    diffsim_cloth captures 96 steps: 1.8× the time at 2 frames). benchmarks/RESULTS.md. Never with
     self-contact (its couplings are outside the element graph: ``True`` raises) or BiCGSTAB's
-    contact scenes under ``None``."""
+    contact scenes under ``None`` / ``"switch"``."""
 
     track_convergence: bool = False
     """Record G(x) and ‖∇G(x)‖ after the initial guess and after every iteration of each step
@@ -505,8 +508,14 @@ class VBDConfig:
             raise ValueError(
                 f"VBDConfig.adjoint_exact_blocks must be None, True or False, got {self.adjoint_exact_blocks!r}"
             )
-        if self.adjoint_assemble is not None and not isinstance(self.adjoint_assemble, bool):
-            raise ValueError(f"VBDConfig.adjoint_assemble must be None, True or False, got {self.adjoint_assemble!r}")
+        if (
+            self.adjoint_assemble is not None
+            and not isinstance(self.adjoint_assemble, bool)
+            and (self.adjoint_assemble != "switch")
+        ):
+            raise ValueError(
+                f"VBDConfig.adjoint_assemble must be None, True, False or 'switch', got {self.adjoint_assemble!r}"
+            )
         if (
             isinstance(self.adjoint_max_iterations, bool)
             or not isinstance(self.adjoint_max_iterations, int)

@@ -216,7 +216,7 @@ def test_a_slow_solve_switches_to_the_assembled_operator():
     runs = []
     for switch_after, record in ((0, _direct), (3, _direct), (3, _captured)):
         model = _beam_model()
-        config = newton_vbd.VBDConfig(iterations=300, adjoint_tolerance=1e-7)
+        config = newton_vbd.VBDConfig(iterations=300, adjoint_tolerance=1e-7, adjoint_assemble="switch")
         solver = newton_vbd.SolverVBD(model, config=config)
         solver.adjoint.switch_after = switch_after  # 0: never (a solve of ~20 iterations)
         states, loss, graph = _rollout(model, solver, None, 1, record)

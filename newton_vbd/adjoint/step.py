@@ -494,20 +494,20 @@ class StepAdjoint:
             else BlockJacobi(n, self.device)
         )
         assemble = config.adjoint_assemble
-        if assemble and not assembly_supported(contacts):
+        if assemble is True and not assembly_supported(contacts):
             raise ValueError(
                 "VBDConfig.adjoint_assemble=True assembles the adjoint operator on the elements' vertex graph, "
                 "and self-contact couples particles outside it; leave adjoint_assemble at None (or False)"
             )
-        if assemble is None:  # at once where the exact blocks pay; in CG after switch_after iterations
+        if assemble is None or assemble == "switch":  # at once where the exact blocks pay ("switch": in CG too)
             assemble = assembly_supported(contacts) and (
-                isinstance(self.preconditioner, ExactBlockJacobi) or self.symmetric
+                isinstance(self.preconditioner, ExactBlockJacobi) or (assemble == "switch" and self.symmetric)
             )
         self.assembled = AssembledOperator(self.model, self.device) if assemble else None
         """The assembled operator (:mod:`.assembled`) where the backward may assemble, else None."""
         self.switch_after = self.assembled.products if self.assembled is not None else 0
         """Matrix-free CG iterations after which a solve that has not converged assembles the operator and
-        restarts on it (``adjoint_assemble=None``, steps not assembled at once): the assembly's cost."""
+        restarts on it (``adjoint_assemble="switch"``, steps not assembled at once): the assembly's cost."""
         self._measured = (
             ExactBlockJacobi(n, self.device, [], (np.zeros(0),) * 3)
             if self.assembled is not None and not isinstance(self.preconditioner, ExactBlockJacobi)
@@ -794,7 +794,7 @@ class StepAdjoint:
         else:
             operator, preconditioner = hessian_product, self.preconditioner
             self.preconditioner.setup(block, model.particle_mass, rec.flags, hessian_product, rec.dt)
-            if self.assembled is not None and self.symmetric and self.config.adjoint_assemble is None:
+            if self.assembled is not None and self.symmetric and self.config.adjoint_assemble == "switch":
                 switch = {"switch": assembled, "switch_after": int(self.switch_after)}
         lam = self.cg.solve(
             operator,
