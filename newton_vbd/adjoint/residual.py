@@ -14,8 +14,9 @@ Jᵀ v in the x slot (J = ∂r/∂x: the step's Hessian H without contacts; with
 normal force λ_c = k_c d(x) is differentiated too and J is not symmetric), and (∂r/∂θ)ᵀ v in the slots
 of xᵗ, vᵗ, gravity, f_ext, the masses and the model's element arrays (which the element structs
 view; their adjoints go to the arrays' ``.grad``; so do the attachments' stiffness and damping, and
-their anchors', which :mod:`newton_vbd.adjoint.bodies` carries to the bodies' poses). The kernel also writes the vertex's diagonal
-Hessian block of the block solve (inertia + PSD element and contact blocks), the preconditioner.
+their anchors', which :mod:`newton_vbd.adjoint.bodies` carries to the bodies' poses). The kernel also
+writes the vertex's diagonal Hessian block of the block solve (inertia + PSD element and contact
+blocks), the preconditioner.
 """
 
 import functools
