@@ -229,6 +229,14 @@ def time_solver(name: str, model, dt: float, collide: bool, steps: int, min_time
     return row
 
 
+def git_commit() -> str:
+    """The checkout's short HEAD ("" without git)."""
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        return ""
+
+
 def build(factory, copies, device):
     scene = factory()
     scene = scenes.replicate(scene, copies) if copies > 1 else scene
@@ -264,10 +272,7 @@ def main() -> None:
     wp.config.quiet = True
     wp.init()
     device = wp.get_device(args.device)
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        commit = ""
+    commit = git_commit()
     results = Results(
         args.out,
         {

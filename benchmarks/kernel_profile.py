@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 
@@ -26,6 +25,7 @@ import warp as wp
 sys.path.insert(0, os.path.dirname(__file__))
 import gpu_speed  # noqa: E402 (the scenes and solver settings of the speed benchmark)
 
+import newton_vbd  # noqa: E402
 from newton_vbd.apps import scenes  # noqa: E402
 from newton_vbd.apps.files import write_atomic  # noqa: E402
 
@@ -54,8 +54,6 @@ SMALL = {
 def profile(model, dt, collide, keywords, steps, start=None) -> dict:
     keywords = dict(keywords)
     cls = keywords.pop("cls", "newton_vbd")
-    import newton_vbd
-
     solver = newton_vbd.make_solver(cls, model, iterations=gpu_speed.ITERATIONS, **keywords)
     pipeline = newton.CollisionPipeline(model) if collide else None
     contacts = pipeline.contacts() if collide else None
@@ -129,11 +127,7 @@ def main() -> None:
     wp.init()
     device = wp.get_device(args.device)
     os.makedirs(args.out, exist_ok=True)
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        commit = ""
-    data = {"device_name": device.name, "commit": commit, "warp": wp.config.version, "cases": []}
+    data = {"device_name": device.name, "commit": gpu_speed.git_commit(), "warp": wp.config.version, "cases": []}
     table = SMALL if args.small else CASES
     for name in SMALL if args.small else args.cases.split(","):
         factory, copies, collide, solvers = table[name]
