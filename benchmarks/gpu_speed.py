@@ -20,6 +20,13 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   corners (``block_prefetch``), on the membrane cloth at 68k and 8,385 vertices, tets and spring
   cloth at ~106k and ~1M: ours, ours with the groups, ours_serial with and without them, Newton's
   (``--cases`` picks scenes, ``--solvers`` solvers from ``SOLVERS`` and ``UNROLL_SOLVERS``);
+* **split** (issue 32 item 3): the split block solve (``VBDConfig.block_split``: per color one
+  thread per incident element corner into a slot, then one thread per vertex summing its slots)
+  against the one-thread-per-vertex solve, with the lane rule (``ours`` / ``ours_split``) and
+  without lanes (``ours_serial`` / ``ours_serial_split``), and Newton's, on the ``--cases`` of the
+  unroll part (default: membrane cloth 68k and 8,385, tets and spring cloth ~106k); each split row
+  records its slot memory per vertex and its largest position difference from the unsplit solver
+  after a few uncaptured steps from the same start (``--device cpu``: ``block_split="always"``);
 * **device memory** per vertex of each solver (the pool's growth over construction and a step);
 * **coarse levels** (issue 18): the 10× stiffer stretched beam at 12,825 vertices, fine sweeps,
   Chebyshev, two levels (64 lanes per coarse DOF, and one thread per DOF), three levels every
@@ -68,6 +75,12 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
     "ours_serial_unroll2": dict(cls="newton_vbd", block_lanes=0, block_unroll=2),
     "ours_serial_unroll2_L1": dict(cls="newton_vbd", block_lanes=0, block_unroll=2, block_prefetch="L1"),
 }
+SPLIT_SOLVERS = {  # the split part: the split block solve with the lane rule and without lanes
+    "ours_split": dict(cls="newton_vbd", block_split=True),
+    "ours_serial_split": dict(cls="newton_vbd", block_lanes=0, block_split=True),
+}
+SPLIT_DEFAULT = ("ours", "ours_split", "ours_serial", "ours_serial_split", "newton")
+SPLIT_CASES = ("membrane_68k", "membrane_8k", "tets_106k", "springs_106k")
 UNROLL_DEFAULT = (
     "ours",
     "ours_unroll2",
@@ -226,7 +239,29 @@ def time_solver(name: str, model, dt: float, collide: bool, steps: int, min_time
     if name.startswith("ours"):
         row["colors"] = len(solver.particles.color_groups)
         row["lane_colors"] = sum(1 for lanes in solver.particles.color_lanes if lanes > 1)
+        split = solver.particles.split
+        if split is not None:
+            row["split_colors"] = row["colors"] - row["lane_colors"]
+            row["split_bytes_per_vertex"] = round(split.nbytes() / model.particle_count, 1)
     return row
+
+
+def trajectory_difference(name: str, reference: str, model, dt: float, collide: bool, steps: int, start=None) -> float:
+    """Largest |x_name − x_reference| [m] after ``steps`` uncaptured steps of both from the same start."""
+    final = []
+    for solver_name in (name, reference):
+        solver = _make_solver(solver_name, model)
+        pipeline = newton.CollisionPipeline(model) if collide else None
+        contacts = pipeline.contacts() if collide else None
+        s0, s1 = (start() if start else model.state()), model.state()
+        control = model.control()
+        for _ in range(steps):
+            if collide:
+                pipeline.collide(s0, contacts)
+            solver.step(s0, s1, control, contacts, dt)
+            s0, s1 = s1, s0
+        final.append(s0.particle_q.numpy().astype(np.float64))
+    return float(np.abs(final[0] - final[1]).max())
 
 
 def git_commit() -> str:
@@ -247,6 +282,43 @@ def build(factory, copies, device):
     return scene, model, time.perf_counter() - t0
 
 
+def part_cases(small: bool) -> dict:
+    """The scenes of the unroll and split parts: name -> (kind, scene factory, copies)."""
+    if small:
+        return {
+            "membrane_68k": ("membrane", lambda: scenes.hanging_cloth(1), 1),
+            "tets_1m": ("tets+ground", lambda: cube_scene(3), 1),
+            "springs_1m": ("cloth", lambda: cloth_scene(1), 2),
+        }
+    return {
+        "membrane_68k": ("membrane", lambda: scenes.hanging_cloth(23), 1),  # 4 colors of ~17k (serial)
+        "membrane_8k": ("membrane", lambda: scenes.hanging_cloth(8), 1),  # 8,385: ~2k colors (lanes in "ours")
+        "membrane_273k": ("membrane", lambda: scenes.hanging_cloth(23), 4),  # 273,060
+        "tets_1m": ("tets+ground", lambda: cube_scene(21), 100),  # 1,064,800
+        "tets_106k": ("tets+ground", lambda: cube_scene(21), 10),  # 106,480
+        "springs_1m": ("cloth", lambda: cloth_scene(9), 100),  # 1,058,500
+        "springs_106k": ("cloth", lambda: cloth_scene(9), 10),  # 105,850
+    }
+
+
+def case_names(arg: str, cases: dict, default: list[str]) -> list[str]:
+    """``--cases`` resolved against a part's scenes ("all": the part's default list)."""
+    names = default if arg == "all" else arg.split(",")
+    unknown = sorted(set(names) - set(cases))
+    if unknown:
+        raise SystemExit(f"--cases: unknown {unknown}; choose from {list(cases)}")
+    return names
+
+
+def solver_names(arg: str | None, default: tuple[str, ...]) -> tuple[str, ...]:
+    """``--solvers`` (or a part's default) checked against ``SOLVERS``."""
+    names = tuple(arg.split(",")) if arg else default
+    unknown = sorted(set(names) - set(SOLVERS))
+    if unknown:
+        raise SystemExit(f"--solvers: unknown {unknown}; choose from {sorted(SOLVERS)}")
+    return names
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default=None)
@@ -260,13 +332,16 @@ def main() -> None:
     parser.add_argument(
         "--cases",
         default="all",
-        help="scenes of the unroll part, comma-separated: membrane_68k, membrane_8k, tets_1m, tets_106k, "
-        "springs_1m, springs_106k (--small: the first of each kind, tiny)",
+        help="scenes of the unroll and split parts, comma-separated: membrane_68k, membrane_8k, membrane_273k, "
+        "tets_1m, tets_106k, springs_1m, springs_106k (--small: the first of each kind, tiny; default all for "
+        f"unroll but membrane_273k, {','.join(SPLIT_CASES)} for split)",
     )
     parser.add_argument(
         "--solvers",
-        default=",".join(UNROLL_DEFAULT),
-        help=f"solvers of the unroll part, comma-separated, from {sorted(SOLVERS) + sorted(UNROLL_SOLVERS)}",
+        default=None,
+        help="solvers of the unroll or split part, comma-separated, from "
+        f"{sorted(SOLVERS) + sorted(UNROLL_SOLVERS) + sorted(SPLIT_SOLVERS)} (default: unroll "
+        f"{','.join(UNROLL_DEFAULT)}; split {','.join(SPLIT_DEFAULT)})",
     )
     args = parser.parse_args()
     wp.config.quiet = True
@@ -314,6 +389,23 @@ def main() -> None:
                 results.add({**base, "solver": name, "ms_per_step": None, "status": f"failed: {error}"[:300]})
         del model
         gc.collect()
+
+    def compare(label, factory, copies, dt, collide, names, steps=3):
+        """Each split solver against the same solver unsplit: largest position difference after ``steps``."""
+        for name in names:
+            if time.perf_counter() > t_end:
+                return
+            reference = name.removesuffix("_split")
+            try:
+                scene, model, _ = build(factory, copies, device)
+                start = (lambda m=model: scene.initial_state(m)) if scene.prepare_state else None
+                diff = trajectory_difference(name, reference, model, dt, collide, steps, start)
+                note = f"split {label}: {name} vs {reference} after {steps} steps: max |dx| = {diff:.3e} m"
+            except Exception as error:  # noqa: BLE001 (record and go on)
+                note = f"split {label}: {name} vs {reference}: comparison failed: {error}"[:300]
+            print(" ", note, flush=True)
+            results.data["notes"].append(note)
+            results.flush()
 
     if "sizes" in parts:
         for kind, factory, copies in SMALL_SIZES if args.small else SIZES:
@@ -365,32 +457,29 @@ def main() -> None:
             measure("lanes", f"{kind}:{probe.name}", factory, copies, probe.dt, collide=collide, solvers=sweep)
     if "unroll" in parts:  # issue 32: the serial block solve's elements in groups, with and without prefetch
         SOLVERS.update(UNROLL_SOLVERS)
-        sweep = tuple(args.solvers.split(","))
-        unknown = sorted(set(sweep) - set(SOLVERS))
-        if unknown:
-            raise SystemExit(f"--solvers: unknown {unknown}; choose from {sorted(SOLVERS)}")
-        cases = {
-            "membrane_68k": ("membrane", lambda: scenes.hanging_cloth(23), 1),  # 4 colors of ~17k (serial)
-            "membrane_8k": ("membrane", lambda: scenes.hanging_cloth(8), 1),  # 8,385: ~2k colors (lanes in "ours")
-            "tets_1m": ("tets+ground", lambda: cube_scene(21), 100),  # 1,064,800
-            "tets_106k": ("tets+ground", lambda: cube_scene(21), 10),  # 106,480
-            "springs_1m": ("cloth", lambda: cloth_scene(9), 100),  # 1,058,500
-            "springs_106k": ("cloth", lambda: cloth_scene(9), 10),  # 105,850
-        }
-        if args.small:
-            cases = {
-                "membrane_68k": ("membrane", lambda: scenes.hanging_cloth(1), 1),
-                "tets_1m": ("tets+ground", lambda: cube_scene(3), 1),
-                "springs_1m": ("cloth", lambda: cloth_scene(1), 2),
-            }
-        names = list(cases) if args.cases == "all" else args.cases.split(",")
-        unknown = sorted(set(names) - set(cases))
-        if unknown:
-            raise SystemExit(f"--cases: unknown {unknown}; choose from {list(cases)}")
-        for kind, factory, copies in (cases[name] for name in names):
+        sweep = solver_names(args.solvers, UNROLL_DEFAULT)
+        cases = part_cases(args.small)
+        default = [name for name in cases if name != "membrane_273k"]
+        for name in case_names(args.cases, cases, default):
+            kind, factory, copies = cases[name]
             probe = factory()
             collide = kind == "tets+ground"
             measure("unroll", f"{kind}:{probe.name}", factory, copies, probe.dt, collide=collide, solvers=sweep)
+    if "split" in parts:  # issue 32 item 3: the split block solve (corners, then vertices) against one pass
+        SOLVERS.update(SPLIT_SOLVERS)
+        if not device.is_cuda:  # block_split=True is CUDA only: the smoke run takes the split on the CPU too
+            for name in SPLIT_SOLVERS:
+                SOLVERS[name] = {**SPLIT_SOLVERS[name], "block_split": "always"}
+        sweep = solver_names(args.solvers, SPLIT_DEFAULT)
+        cases = part_cases(args.small)
+        default = list(cases) if args.small else list(SPLIT_CASES)
+        for name in case_names(args.cases, cases, default):
+            kind, factory, copies = cases[name]
+            probe = factory()
+            collide = kind == "tets+ground"
+            label = f"{kind}:{probe.name}"
+            measure("split", label, factory, copies, probe.dt, collide=collide, solvers=sweep)
+            compare(label, factory, copies, probe.dt, collide, [n for n in sweep if n.endswith("_split")])
     if "coarse" in parts:  # issue 18: coarse levels per step at >= 10k vertices (iterations to 1e-3: the CPU's)
         SOLVERS["ours_coarse2"] = dict(cls="newton_vbd", coarse_levels=2)
         SOLVERS["ours_coarse2_serial"] = dict(cls="newton_vbd", coarse_levels=2, block_lanes=0)

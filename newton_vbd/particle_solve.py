@@ -486,41 +486,36 @@ def move_vertex(i: int, d_new: wp.vec3, stage: SweepStage):
 
 
 @functools.cache
-def make_block_solve_kernel(
-    flags: ElementFlags,
-    line_search: bool,
-    contacts: ContactFlags = NO_CONTACTS,
-    sweep_residual: bool = False,
-    unroll: int = 1,
-    prefetch: str = "off",
+def make_vertex_update(
+    flags: ElementFlags, line_search: bool, contacts: ContactFlags = NO_CONTACTS, sweep_residual: bool = False
 ):
-    """The per-color solve kernel for a scene's element and contact kinds, with or without line search;
-    with ``sweep_residual``, each vertex also adds its residual before the update to a record row.
-    ``unroll`` and ``prefetch`` (``VBDConfig.block_unroll``, ``block_prefetch``) group the walk over
-    each kind's elements for memory-level parallelism (:func:`_kind_force_hessian_groups`): the same
-    sums, bitwise."""
-    vertex_force_hessian = make_vertex_force_hessian(flags, *_grouping(unroll, prefetch))
+    """wp.func (i, xi, stiffness, f_elastic, h_elastic, stage, contacts, row, record_out): the block solve
+    of free vertex i at x_i = ``xi`` with inertia m_i/h² = ``stiffness``, given its elastic force and
+    Hessian block (the sums over its incident elements):
+    its contacts added, (its residual before the update added to ``row``), the local Newton step,
+    (the line search on G_i) and the move. Shared by the one-thread-per-vertex kernel
+    (:func:`make_block_solve_kernel`) and the split solve's second pass
+    (:mod:`newton_vbd.split_solve`), which differ only in how they sum the elements."""
     vertex_energy = make_vertex_energy(flags)
     has_contacts = contacts.any
     vertex_contact_force_hessian = make_vertex_contact_force_hessian(contacts)
     vertex_contact_energy = make_vertex_contact_energy(contacts)
 
-    def block_solve(
-        # Model and state in (the stage's x and d are read and written in place):
-        color_vertices: wp.array[wp.int32],
+    @wp.func
+    def vertex_update(
+        i: int,
+        xi: wp.vec3,
+        stiffness: float,
+        f_elastic: wp.vec3,
+        h_elastic: wp.mat33,
         stage: SweepStage,
         contacts: ContactData,
         row: int,
-        # Out:
-        record_out: wp.array2d[wp.float64],  # with sweep_residual: the residual is added to its row
+        record_out: wp.array2d[wp.float64],
     ):
-        i = color_vertices[wp.tid()]
-        if not is_free(i, stage.mass, stage.particle_flags):
-            return
         x_out, x_prev, dt = stage.x, stage.x_prev, stage.dt
-        xi = x_out[i]
-        stiffness = stage.mass[i] / (dt * dt)
-        f_el, h_el = vertex_force_hessian(i, x_out, x_prev, stage.elements, dt)
+        f_el = f_elastic
+        h_el = h_elastic
         if wp.static(has_contacts):
             f_c, h_c = vertex_contact_force_hessian(i, x_out, x_prev, contacts, dt)
             f_el += f_c
@@ -553,11 +548,55 @@ def make_block_solve_kernel(
                 return
         move_vertex(i, di + dx, stage)
 
-    key = f"vbd_block_solve_{flags.describe().replace('+', '_')}{'_ls' if line_search else ''}"
-    if has_contacts:
+    return vertex_update
+
+
+def solve_kernel_suffix(flags: ElementFlags, line_search: bool, contacts: ContactFlags, sweep_residual: bool) -> str:
+    """The part of a block-solve kernel's name its specialization sets (kinds, line search, contacts, residual)."""
+    key = f"{flags.describe().replace('+', '_')}{'_ls' if line_search else ''}"
+    if contacts.any:
         key += f"_contacts_{contacts.describe().replace('+', '_')}"
     if sweep_residual:
         key += "_residual"
+    return key
+
+
+@functools.cache
+def make_block_solve_kernel(
+    flags: ElementFlags,
+    line_search: bool,
+    contacts: ContactFlags = NO_CONTACTS,
+    sweep_residual: bool = False,
+    unroll: int = 1,
+    prefetch: str = "off",
+):
+    """The per-color solve kernel for a scene's element and contact kinds, with or without line search;
+    with ``sweep_residual``, each vertex also adds its residual before the update to a record row.
+    ``unroll`` and ``prefetch`` (``VBDConfig.block_unroll``, ``block_prefetch``) group the walk over
+    each kind's elements for memory-level parallelism (:func:`_kind_force_hessian_groups`): the same
+    sums, bitwise. The rest of a vertex's solve is :func:`make_vertex_update`."""
+    vertex_force_hessian = make_vertex_force_hessian(flags, *_grouping(unroll, prefetch))
+    vertex_update = make_vertex_update(flags, line_search, contacts, sweep_residual)
+
+    def block_solve(
+        # Model and state in (the stage's x and d are read and written in place):
+        color_vertices: wp.array[wp.int32],
+        stage: SweepStage,
+        contacts: ContactData,
+        row: int,
+        # Out:
+        record_out: wp.array2d[wp.float64],  # with sweep_residual: the residual is added to its row
+    ):
+        i = color_vertices[wp.tid()]
+        if not is_free(i, stage.mass, stage.particle_flags):
+            return
+        x_out, x_prev, dt = stage.x, stage.x_prev, stage.dt
+        xi = x_out[i]
+        stiffness = stage.mass[i] / (dt * dt)
+        f_el, h_el = vertex_force_hessian(i, x_out, x_prev, stage.elements, dt)
+        vertex_update(i, xi, stiffness, f_el, h_el, stage, contacts, row, record_out)
+
+    key = "vbd_block_solve_" + solve_kernel_suffix(flags, line_search, contacts, sweep_residual)
     if unroll > 1:
         key += f"_unroll{unroll}"
     if prefetch != "off":

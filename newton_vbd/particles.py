@@ -100,6 +100,20 @@ class ParticleSystem:
         )
         self.lane_block_solve = make_lane_block_solve_kernel(self.flags, self.contact_flags, self._sweep_residual)
         self.color_lanes = [self._lanes(int(g.shape[0])) for g in self.color_groups]
+        # VBDConfig.block_split: the one-thread-per-vertex colors in two passes (newton_vbd.split_solve).
+        self.split = None
+        if config.block_split == "always" or (config.block_split is True and self.device.is_cuda):
+            from .split_solve import SplitSolve
+
+            self.split = SplitSolve(
+                self.flags,
+                self.elements,
+                self.color_groups,
+                config.line_search,
+                self.contact_flags,
+                self._sweep_residual,
+                self.device,
+            )
         # Kinds with step-start quantities of their own (aero's D from xᵗ, vᵗ), computed before the sweeps.
         self._step_start_kinds = [kind for kind in scene_kinds(self.flags) if kind.begin_step is not None]
         self.coarse = (
@@ -339,9 +353,13 @@ class ParticleSystem:
         """Block solve of one color; with ``tolerance_residual="sweep"`` its residual goes to record ``row``
         (``residual=False``: to a scratch record, for a second sweep of one iteration)."""
         color_vertices, lanes = self.color_groups[color], self.color_lanes[color]
+        stage, record = self.stage(state_in, state_out, dt), self._sweep_record(residual)
+        if lanes == 1 and self.split is not None:  # VBDConfig.block_split
+            self.split.solve(color, color_vertices, stage, self.contacts.data, row, record)
+            return
         args = dict(
-            inputs=[color_vertices, self.stage(state_in, state_out, dt), self.contacts.data, row],
-            outputs=[self._sweep_record(residual)],
+            inputs=[color_vertices, stage, self.contacts.data, row],
+            outputs=[record],
             device=self.device,
         )
         if lanes > 1:

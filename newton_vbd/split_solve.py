@@ -1,0 +1,251 @@
+"""The split block solve (``VBDConfig.block_split``; a GPU experiment, issue 32 item 3).
+
+The one-thread-per-vertex solve (:func:`newton_vbd.particle_solve.make_block_solve_kernel`) has
+each thread walk its vertex's ~15 incident element corners in turn: on a color that fits the
+card at once its time is one thread's chain of dependent loads and arithmetic, ~37 µs a color
+on an H100 whatever the color's size (``benchmarks/RESULTS.md``, "where a step's GPU time goes").
+The split solve spreads that walk over the card in two launches per color:
+
+1. **corners**: one thread per (vertex of the color, incident element) adjacency entry computes
+   that corner's force and 3×3 Hessian block with the kind's own ``*_force_hessian`` (the
+   function the serial walk calls) and writes it to the entry's slot;
+2. **vertices**: one thread per vertex of the color sums its slots in adjacency order (so the sums
+   are the serial walk's additions in its order: bitwise the same on the CPU) and finishes with
+   the serial kernel's own update (:func:`newton_vbd.particle_solve.make_vertex_update`:
+   contacts, residual, Newton step, line search, move).
+
+The slots of a color are laid out kind by kind (all its triangle corners, then all its bending
+corners, ...), within a kind vertex by vertex in the color's order and within a vertex in
+adjacency order, so a warp of the first pass mostly runs one kind's code. Built at construction
+(host work once): per color the packed ``element * 4 + corner`` of every slot and the slot
+ranges of each (kind, vertex); one slot buffer sized for the largest color. The launches read
+and allocate nothing on the host (graph-capturable).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import warp as wp
+
+from .energies import ElementKind
+from .particle_solve import make_vertex_update, scene_kinds, solve_kernel_suffix
+from .types import (
+    MODULE_OPTIONS,
+    NO_CONTACTS,
+    ContactData,
+    ContactFlags,
+    ElementFlags,
+    Elements,
+    SweepStage,
+    element_corner,
+    is_free,
+)
+
+
+@wp.struct
+class SplitColor:
+    """One color's adjacency entries as slots of the split solve (:mod:`newton_vbd.split_solve`)."""
+
+    entries: wp.array[wp.int32]  # (slots,) element * 4 + corner of each slot
+    starts: wp.array2d[
+        wp.int32
+    ]  # (scene kinds, color vertices + 1): kind q of the j-th vertex in [starts[q, j], starts[q, j + 1])
+
+
+@wp.struct
+class SplitSlots:
+    """Each slot's corner force and 3×3 Hessian block (sized for the largest color)."""
+
+    f: wp.array[wp.vec3]
+    h: wp.array[wp.mat33]
+
+
+@wp.func
+def _no_corner(
+    s: int,
+    entry: wp.int32,
+    color: SplitColor,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    elements: Elements,
+    dt: float,
+):
+    return wp.vec3(0.0), wp.mat33(0.0)
+
+
+@functools.cache
+def _corner_force_hessian(kinds_: tuple[ElementKind, ...]):
+    """wp.func (s, entry, color, x, x_prev, elements, dt) -> (f, H) of slot ``s`` (``entry`` = its
+    element and corner) by the kind of ``kinds_`` whose segment holds it (the last whose first slot
+    is at or before ``s``). A chain of closures, as
+    :func:`newton_vbd.particle_solve._sum_force_hessian`, for Warp's cache hash."""
+    if not kinds_:
+        return _no_corner
+    head, kind, q = _corner_force_hessian(kinds_[:-1]), kinds_[-1], len(kinds_) - 1
+    view, force_hessian = kind.view, kind.force_hessian
+
+    @wp.func
+    def corner_force_hessian(
+        s: int,
+        entry: wp.int32,
+        color: SplitColor,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        elements: Elements,
+        dt: float,
+    ):
+        f = wp.vec3(0.0)
+        h = wp.mat33(0.0)
+        if s >= color.starts[wp.static(q), 0]:  # this kind's segment (the later kinds' were tested first)
+            data, adj = view(elements)
+            element, corner = element_corner(entry)
+            f, h = force_hessian(element, corner, x, x_prev, data, dt)
+        else:
+            f, h = head(s, entry, color, x, x_prev, elements, dt)
+        return f, h
+
+    return corner_force_hessian
+
+
+@functools.cache
+def make_split_corner_kernel(flags: ElementFlags):
+    """Pass 1: one thread per slot of a color, its corner's force and Hessian into the slot."""
+    corner_force_hessian = _corner_force_hessian(scene_kinds(flags))
+
+    def split_corners(color: SplitColor, stage: SweepStage, slots: SplitSlots):
+        s = wp.tid()
+        f, h = corner_force_hessian(s, color.entries[s], color, stage.x, stage.x_prev, stage.elements, stage.dt)
+        slots.f[s] = f
+        slots.h[s] = h
+
+    key = f"vbd_split_corners_{flags.describe().replace('+', '_')}"
+    return wp.kernel(split_corners, name=key, module="unique", module_options=MODULE_OPTIONS)
+
+
+@functools.cache
+def make_split_vertex_kernel(
+    flags: ElementFlags, line_search: bool, contacts: ContactFlags = NO_CONTACTS, sweep_residual: bool = False
+):
+    """Pass 2: one thread per vertex of a color, its slots summed in adjacency order, then the serial
+    kernel's update (:func:`newton_vbd.particle_solve.make_vertex_update`)."""
+    vertex_update = make_vertex_update(flags, line_search, contacts, sweep_residual)
+
+    def split_vertices(
+        # Model and state in (the stage's x and d are read and written in place):
+        color_vertices: wp.array[wp.int32],
+        color: SplitColor,
+        slots: SplitSlots,
+        stage: SweepStage,
+        contacts: ContactData,
+        row: int,
+        # Out:
+        record_out: wp.array2d[wp.float64],  # with sweep_residual: the residual is added to its row
+    ):
+        j = wp.tid()
+        i = color_vertices[j]
+        if not is_free(i, stage.mass, stage.particle_flags):
+            return
+        xi = stage.x[i]
+        stiffness = stage.mass[i] / (stage.dt * stage.dt)
+        f = wp.vec3(0.0)
+        h = wp.mat33(0.0)
+        for q in range(color.starts.shape[0]):  # the kinds in table order, as the serial walk
+            for s in range(color.starts[q, j], color.starts[q, j + 1]):
+                f += slots.f[s]
+                h += slots.h[s]
+        vertex_update(i, xi, stiffness, f, h, stage, contacts, row, record_out)
+
+    key = "vbd_split_vertices_" + solve_kernel_suffix(flags, line_search, contacts, sweep_residual)
+    return wp.kernel(split_vertices, name=key, module="unique", module_options=MODULE_OPTIONS)
+
+
+def color_slots(vertices: np.ndarray, adjacency: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """(entries, starts) of one color (:class:`SplitColor`) from its vertices and each scene kind's CSR
+    adjacency (offsets, entries), in table order."""
+    vertices = np.asarray(vertices, dtype=np.int64)
+    starts = np.zeros((len(adjacency), len(vertices) + 1), dtype=np.int64)
+    parts, base = [], 0
+    for q, (offsets, entries) in enumerate(adjacency):
+        first = offsets[vertices].astype(np.int64)
+        counts = offsets[vertices + 1].astype(np.int64) - first
+        starts[q, 0] = base
+        np.cumsum(counts, out=starts[q, 1:])
+        starts[q, 1:] += base
+        total = int(counts.sum())
+        # Entry k of vertex j's run: first[j] + k, runs in the color's vertex order.
+        local = np.arange(total, dtype=np.int64) - np.repeat(starts[q, :-1] - base, counts)
+        parts.append(entries[np.repeat(first, counts) + local])
+        base += total
+    flat = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int32)
+    if base >= 2**31:
+        raise ValueError(f"VBDConfig.block_split: a color has {base} adjacency entries, more than int32 slots hold")
+    return flat.astype(np.int32), starts.astype(np.int32)
+
+
+class SplitSolve:
+    """The split block solve of a particle system's colors (:mod:`newton_vbd.split_solve`)."""
+
+    def __init__(
+        self,
+        flags: ElementFlags,
+        elements: Elements,
+        color_groups: list[wp.array],
+        line_search: bool,
+        contacts: ContactFlags,
+        sweep_residual: bool,
+        device,
+    ):
+        self.device = device
+        adjacency = [
+            (
+                getattr(elements, f"{kind.name}_adj").offsets.numpy(),
+                getattr(elements, f"{kind.name}_adj").entries.numpy(),
+            )
+            for kind in scene_kinds(flags)
+        ]
+        self.colors, self.slot_counts = [], []
+        for group in color_groups:
+            entries, starts = color_slots(group.numpy(), adjacency)
+            color = SplitColor()
+            color.entries = wp.array(entries, dtype=wp.int32, device=device)
+            color.starts = wp.array(starts, dtype=wp.int32, device=device)
+            self.colors.append(color)
+            self.slot_counts.append(int(entries.shape[0]))
+        capacity = max(self.slot_counts, default=0)
+        self.slots = SplitSlots()
+        self.slots.f = wp.zeros(capacity, dtype=wp.vec3, device=device)
+        self.slots.h = wp.zeros(capacity, dtype=wp.mat33, device=device)
+        self.corner_kernel = make_split_corner_kernel(flags)
+        self.vertex_kernel = make_split_vertex_kernel(flags, line_search, contacts, sweep_residual)
+
+    def nbytes(self) -> int:
+        """Device bytes of the split solve's own arrays (slot buffer, per-color entries and ranges)."""
+        arrays = [self.slots.f, self.slots.h] + [a for c in self.colors for a in (c.entries, c.starts)]
+        return sum(a.capacity for a in arrays)
+
+    def solve(
+        self,
+        color: int,
+        color_vertices: wp.array,
+        stage: SweepStage,
+        contacts: ContactData,
+        row: int,
+        record: wp.array,
+    ) -> None:
+        """The two passes of one color (``color_vertices`` = its group)."""
+        split = self.colors[color]
+        wp.launch(
+            self.corner_kernel,
+            dim=self.slot_counts[color],
+            inputs=[split, stage, self.slots],
+            device=self.device,
+        )
+        wp.launch(
+            self.vertex_kernel,
+            dim=color_vertices.shape[0],
+            inputs=[color_vertices, split, self.slots, stage, contacts, row],
+            outputs=[record],
+            device=self.device,
+        )

@@ -1,0 +1,101 @@
+"""The split block solve (``VBDConfig.block_split``; a GPU speed experiment, issue 32) computes what
+the one-thread-per-vertex solve computes: each corner's force and Hessian in a slot, summed per
+vertex in adjacency order, then the same update, so whole trajectories agree bitwise on the CPU.
+
+Two tiny scenes: the membrane cloth the experiment is for (triangles + bending, a pinned edge whose
+vertices pass 2 skips), and one with every kind the first pass dispatches on (springs, membrane
+triangles, bending, tets: four slot segments per color) plus ground contacts, whose serial kernel
+``tests/test_unroll.py`` compiles too.
+"""
+
+import newton
+import numpy as np
+import pytest
+import warp as wp
+from test_unroll import _scene as _every_kind
+
+import newton_vbd
+from newton_vbd.apps import scenes
+from newton_vbd.split_solve import color_slots
+
+
+def _membrane_cloth():
+    model = scenes.hanging_cloth(1).finalize("cpu")
+    return model, 1.0 / 600.0, False
+
+
+def _every_kind_on_ground():
+    return _every_kind(), 1.0 / 240.0, True
+
+
+def _run(model, dt, collide, steps, **config):
+    solver = newton_vbd.SolverVBD(model, iterations=4, **config)
+    if solver.particles.split is not None:  # a slot the first pass does not write poisons the trajectory
+        solver.particles.split.slots.f.fill_(wp.vec3(np.nan))
+        solver.particles.split.slots.h.fill_(wp.mat33(np.nan))
+    pipeline = newton.CollisionPipeline(model) if collide else None
+    contacts = pipeline.contacts() if collide else None
+    s0, s1 = model.state(), model.state()
+    for _ in range(steps):
+        if collide:
+            pipeline.collide(s0, contacts)
+        solver.step(s0, s1, None, contacts, dt)
+        s0, s1 = s1, s0
+    return solver, s0
+
+
+@pytest.mark.parametrize("case", [_membrane_cloth, _every_kind_on_ground], ids=["membrane_cloth", "every_kind"])
+def test_split_solve_matches_the_serial_solve_bitwise_on_cpu(case):
+    model, dt, collide = case()
+    serial_solver, serial = _run(model, dt, collide, 3)
+    solver, split = _run(model, dt, collide, 3, block_split="always")
+    p = solver.particles
+    assert serial_solver.particles.split is None and p.split is not None
+    assert p.split.vertex_kernel.key.startswith("vbd_split_vertices_" + serial_solver.particles.block_solve.key[16:])
+    kinds = [k for k in ("springs", "triangles", "bending", "tets") if getattr(p.flags, k)]
+    assert kinds == (["springs", "triangles", "bending", "tets"] if collide else ["triangles", "bending"])
+    # Every adjacency entry of every color has a slot, and the solve wrote (then read) them.
+    total = sum(getattr(p.elements, f"{k}_adj").entries.shape[0] for k in kinds)
+    assert sum(p.split.slot_counts) == total > 0
+    assert np.isfinite(p.split.slots.h.numpy()[: max(p.split.slot_counts)]).all()
+    if collide:
+        assert p.contacts.data.shapes.count.numpy().sum() > 0, "the case must exercise ground contacts"
+    else:
+        assert (model.particle_mass.numpy() == 0.0).any(), "the case must have pinned vertices"
+    q = serial.particle_q.numpy()
+    assert np.isfinite(q).all() and np.abs(q - model.particle_q.numpy()).max() > 1.0e-4  # it moved
+    assert q.tobytes() == split.particle_q.numpy().tobytes()
+    assert serial.particle_qd.numpy().tobytes() == split.particle_qd.numpy().tobytes()
+
+
+def test_color_slots_lay_out_kinds_then_vertices_in_adjacency_order():
+    """Slots of a color: kind by kind, within a kind the color's vertices in order, within a vertex its
+    adjacency entries in order; ``starts`` brackets each (kind, vertex) run."""
+    rng = np.random.default_rng(3)
+    adjacency = []
+    for _ in range(3):
+        counts = rng.integers(0, 4, size=10)
+        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+        adjacency.append((offsets, rng.integers(0, 1000, size=offsets[-1]).astype(np.int32)))
+    vertices = np.array([7, 2, 9, 0], dtype=np.int32)
+    entries, starts = color_slots(vertices, adjacency)
+    expected, runs = [], []
+    for offsets, kind_entries in adjacency:
+        row = []
+        for v in vertices:
+            row.append(len(expected))
+            expected.extend(kind_entries[offsets[v] : offsets[v + 1]])
+        runs.append(row + [len(expected)])
+    assert entries.dtype == np.int32 and entries.tolist() == expected
+    assert starts.shape == (3, len(vertices) + 1) and starts.tolist() == runs
+
+
+def test_split_is_cuda_only_unless_always():
+    model = scenes.hanging_cloth(1).finalize("cpu")
+    assert newton_vbd.SolverVBD(model, block_split=True).particles.split is None  # CPU: the serial solve
+
+
+@pytest.mark.parametrize("value", ["on", 1, 0, "cuda", None])
+def test_block_split_is_validated(value):
+    with pytest.raises(ValueError, match="VBDConfig.block_split"):
+        newton_vbd.VBDConfig(block_split=value)
