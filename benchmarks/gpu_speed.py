@@ -363,7 +363,8 @@ def main() -> None:
     t_end = time.perf_counter() + args.budget_s
     parts = args.parts.split(",")
 
-    def measure(part, label, factory, copies, dt, collide, solvers=tuple(SOLVERS)):
+    def measure(part, label, factory, copies, dt, collide, solvers=tuple(SOLVERS), after=None):
+        """Time ``solvers`` on the scene; ``after(scene, model)`` then runs on the same model."""
         if time.perf_counter() > t_end:
             results.data["notes"].append(f"{part} {label} ×{copies}: not measured (budget)")
             results.flush()
@@ -387,25 +388,31 @@ def main() -> None:
                 results.add({**base, **time_solver(name, model, dt, collide, args.steps, args.min_time, start)})
             except Exception as error:  # noqa: BLE001 (one solver failing must not stop the others)
                 results.add({**base, "solver": name, "ms_per_step": None, "status": f"failed: {error}"[:300]})
+        if after is not None:
+            after(scene, model)
         del model
         gc.collect()
 
-    def compare(label, factory, copies, dt, collide, names, steps=3):
-        """Each split solver against the same solver unsplit: largest position difference after ``steps``."""
-        for name in names:
-            if time.perf_counter() > t_end:
-                return
-            reference = name.removesuffix("_split")
-            try:
-                scene, model, _ = build(factory, copies, device)
-                start = (lambda m=model: scene.initial_state(m)) if scene.prepare_state else None
-                diff = trajectory_difference(name, reference, model, dt, collide, steps, start)
-                note = f"split {label}: {name} vs {reference} after {steps} steps: max |dx| = {diff:.3e} m"
-            except Exception as error:  # noqa: BLE001 (record and go on)
-                note = f"split {label}: {name} vs {reference}: comparison failed: {error}"[:300]
-            print(" ", note, flush=True)
-            results.data["notes"].append(note)
-            results.flush()
+    def compare(label, dt, collide, names, steps=3):
+        """``after`` for ``measure``: each split solver of ``names`` against the same solver unsplit, the
+        largest position difference after ``steps`` uncaptured steps from the same start (a note)."""
+
+        def after(scene, model):
+            for name in names:
+                if time.perf_counter() > t_end:
+                    return
+                reference = name.removesuffix("_split")
+                try:
+                    start = (lambda m=model: scene.initial_state(m)) if scene.prepare_state else None
+                    diff = trajectory_difference(name, reference, model, dt, collide, steps, start)
+                    note = f"split {label}: {name} vs {reference} after {steps} steps: max |dx| = {diff:.3e} m"
+                except Exception as error:  # noqa: BLE001 (record and go on)
+                    note = f"split {label}: {name} vs {reference}: comparison failed: {error}"[:300]
+                print(" ", note, flush=True)
+                results.data["notes"].append(note)
+                results.flush()
+
+        return after
 
     if "sizes" in parts:
         for kind, factory, copies in SMALL_SIZES if args.small else SIZES:
@@ -455,8 +462,13 @@ def main() -> None:
             probe = factory()
             collide = kind == "tets+ground"
             measure("lanes", f"{kind}:{probe.name}", factory, copies, probe.dt, collide=collide, solvers=sweep)
-    if "unroll" in parts:  # issue 32: the serial block solve's elements in groups, with and without prefetch
+    if "unroll" in parts or "split" in parts:  # the experiments' solvers, for either part's --solvers
         SOLVERS.update(UNROLL_SOLVERS)
+        SOLVERS.update(SPLIT_SOLVERS)
+        if not device.is_cuda:  # block_split=True is CUDA only: the smoke run takes the split on the CPU too
+            for name in SPLIT_SOLVERS:
+                SOLVERS[name] = {**SPLIT_SOLVERS[name], "block_split": "always"}
+    if "unroll" in parts:  # issue 32: the serial block solve's elements in groups, with and without prefetch
         sweep = solver_names(args.solvers, UNROLL_DEFAULT)
         cases = part_cases(args.small)
         default = [name for name in cases if name != "membrane_273k"]
@@ -466,10 +478,6 @@ def main() -> None:
             collide = kind == "tets+ground"
             measure("unroll", f"{kind}:{probe.name}", factory, copies, probe.dt, collide=collide, solvers=sweep)
     if "split" in parts:  # issue 32 item 3: the split block solve (corners, then vertices) against one pass
-        SOLVERS.update(SPLIT_SOLVERS)
-        if not device.is_cuda:  # block_split=True is CUDA only: the smoke run takes the split on the CPU too
-            for name in SPLIT_SOLVERS:
-                SOLVERS[name] = {**SPLIT_SOLVERS[name], "block_split": "always"}
         sweep = solver_names(args.solvers, SPLIT_DEFAULT)
         cases = part_cases(args.small)
         default = list(cases) if args.small else list(SPLIT_CASES)
@@ -478,8 +486,9 @@ def main() -> None:
             probe = factory()
             collide = kind == "tets+ground"
             label = f"{kind}:{probe.name}"
-            measure("split", label, factory, copies, probe.dt, collide=collide, solvers=sweep)
-            compare(label, factory, copies, probe.dt, collide, [n for n in sweep if n.endswith("_split")])
+            split = [n for n in sweep if n.endswith("_split") and n.removesuffix("_split") in SOLVERS]
+            after = compare(label, probe.dt, collide, split)
+            measure("split", label, factory, copies, probe.dt, collide=collide, solvers=sweep, after=after)
     if "coarse" in parts:  # issue 18: coarse levels per step at >= 10k vertices (iterations to 1e-3: the CPU's)
         SOLVERS["ours_coarse2"] = dict(cls="newton_vbd", coarse_levels=2)
         SOLVERS["ours_coarse2_serial"] = dict(cls="newton_vbd", coarse_levels=2, block_lanes=0)

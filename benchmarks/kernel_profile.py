@@ -34,7 +34,12 @@ CASES = {  # name: (scene factory, copies, collide, solvers: {label: make_solver
         lambda: scenes.hanging_cloth(23),
         1,
         False,
-        {"ours": {}, "ours_serial": {"block_lanes": 0}, "newton": {"cls": "newton.vbd"}},
+        {
+            "ours": {},
+            "ours_serial": {"block_lanes": 0},
+            "ours_split": {"block_split": True},  # issue 32 item 3: the two passes' kernels
+            "newton": {"cls": "newton.vbd"},
+        },
     ),
     "tets_1m": (lambda: gpu_speed.cube_scene(21), 100, True, {"ours": {}, "newton": {"cls": "newton.vbd"}}),
     "cloth_1m": (lambda: gpu_speed.cloth_scene(9), 100, False, {"ours": {}, "newton": {"cls": "newton.vbd"}}),

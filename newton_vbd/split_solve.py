@@ -124,6 +124,35 @@ def make_split_corner_kernel(flags: ElementFlags):
     return wp.kernel(split_corners, name=key, module="unique", module_options=MODULE_OPTIONS)
 
 
+@wp.func
+def sum_slots(j: int, color: SplitColor, slots: SplitSlots):
+    """(f, H): the slots of the color's j-th vertex summed kind by kind, each kind's in adjacency order
+    (the serial walk's additions in its order), four slots loaded at a time before they are added,
+    so a thread has four slots' loads in flight rather than one or two."""
+    f = wp.vec3(0.0)
+    h = wp.mat33(0.0)
+    for q in range(color.starts.shape[0]):  # the kinds in table order, as the serial walk
+        begin = color.starts[q, j]
+        end = color.starts[q, j + 1]
+        groups = (end - begin) // 4
+        for g in range(groups):
+            s = begin + g * 4
+            f0, f1, f2, f3 = slots.f[s], slots.f[s + 1], slots.f[s + 2], slots.f[s + 3]
+            h0, h1, h2, h3 = slots.h[s], slots.h[s + 1], slots.h[s + 2], slots.h[s + 3]
+            f += f0
+            h += h0
+            f += f1
+            h += h1
+            f += f2
+            h += h2
+            f += f3
+            h += h3
+        for s in range(begin + groups * 4, end):
+            f += slots.f[s]
+            h += slots.h[s]
+    return f, h
+
+
 @functools.cache
 def make_split_vertex_kernel(
     flags: ElementFlags, line_search: bool, contacts: ContactFlags = NO_CONTACTS, sweep_residual: bool = False
@@ -149,12 +178,7 @@ def make_split_vertex_kernel(
             return
         xi = stage.x[i]
         stiffness = stage.mass[i] / (stage.dt * stage.dt)
-        f = wp.vec3(0.0)
-        h = wp.mat33(0.0)
-        for q in range(color.starts.shape[0]):  # the kinds in table order, as the serial walk
-            for s in range(color.starts[q, j], color.starts[q, j + 1]):
-                f += slots.f[s]
-                h += slots.h[s]
+        f, h = sum_slots(j, color, slots)
         vertex_update(i, xi, stiffness, f, h, stage, contacts, row, record_out)
 
     key = "vbd_split_vertices_" + solve_kernel_suffix(flags, line_search, contacts, sweep_residual)

@@ -58,6 +58,8 @@ def test_split_solve_matches_the_serial_solve_bitwise_on_cpu(case):
     total = sum(getattr(p.elements, f"{k}_adj").entries.shape[0] for k in kinds)
     assert sum(p.split.slot_counts) == total > 0
     assert np.isfinite(p.split.slots.h.numpy()[: max(p.split.slot_counts)]).all()
+    runs = np.concatenate([np.diff(c.starts.numpy(), axis=1).ravel() for c in p.split.colors])
+    assert runs.max() >= 4 and {1, 2, 3} <= set(runs % 4)  # the grouped sum's groups and remainders
     if collide:
         assert p.contacts.data.shapes.count.numpy().sum() > 0, "the case must exercise ground contacts"
     else:
