@@ -23,7 +23,8 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
 * **split** (issue 32 item 3): the split block solve (``VBDConfig.block_split``: per color one
   thread per incident element corner into a slot, then one thread per vertex summing its slots)
   against the one-thread-per-vertex solve, with the lane rule (``ours`` / ``ours_split``) and
-  without lanes (``ours_serial`` / ``ours_serial_split``), and Newton's, on the ``--cases`` of the
+  without lanes (``ours_serial`` / ``ours_serial_split``), the split with Warp's 256 threads a block in
+  both passes (``ours_split_b256``; its own 128 / 64), and Newton's, on the ``--cases`` of the
   unroll part (default: membrane cloth 68k and 8,385, tets and spring cloth ~106k); each split row
   records its slot memory per vertex and its largest position difference from the unsplit solver
   after a few uncaptured steps from the same start (``--device cpu``: ``block_split="always"``);
@@ -78,8 +79,10 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
 SPLIT_SOLVERS = {  # the split part: the split block solve with the lane rule and without lanes
     "ours_split": dict(cls="newton_vbd", block_split=True),
     "ours_serial_split": dict(cls="newton_vbd", block_lanes=0, block_split=True),
+    # both passes at Warp's default 256 threads per block (the split's own: 128 and 64)
+    "ours_split_b256": dict(cls="newton_vbd", block_split=True, split_block_dims=(256, 256)),
 }
-SPLIT_DEFAULT = ("ours", "ours_split", "ours_serial", "ours_serial_split", "newton")
+SPLIT_DEFAULT = ("ours", "ours_split", "ours_split_b256", "ours_serial", "ours_serial_split", "newton")
 SPLIT_CASES = ("membrane_68k", "membrane_8k", "tets_106k", "springs_106k")
 UNROLL_DEFAULT = (
     "ours",
@@ -178,7 +181,11 @@ def _pool_bytes(device) -> int | None:
 def _make_solver(name: str, model):
     spec = dict(SOLVERS[name])
     cls = spec.pop("cls")
-    return newton_vbd.make_solver(cls, model, iterations=ITERATIONS, **spec)
+    split_block_dims = spec.pop("split_block_dims", None)  # the split solve's threads per block (CUDA)
+    solver = newton_vbd.make_solver(cls, model, iterations=ITERATIONS, **spec)
+    if split_block_dims is not None and solver.particles.split is not None and model.device.is_cuda:
+        solver.particles.split.block_dims = split_block_dims
+    return solver
 
 
 def time_solver(name: str, model, dt: float, collide: bool, steps: int, min_time: float, start=None) -> dict:

@@ -208,8 +208,20 @@ def color_slots(vertices: np.ndarray, adjacency: list[tuple[np.ndarray, np.ndarr
     return flat.astype(np.int32), starts.astype(np.int32)
 
 
+CORNER_BLOCK_DIM = 128
+"""CUDA threads per block of pass 1. Its ~71 registers a thread (membrane, sm_90) hold 7 blocks of 128
+on an SM (896 threads) against 3 of Warp's default 256 (768)."""
+
+VERTEX_BLOCK_DIM = 64
+"""CUDA threads per block of pass 2: a color of ~17k vertices makes 266 blocks, enough for every SM of
+an H100 or H200 (132), where 256 a block make 67 and leave half the SMs idle (the serial kernel's
+threads-per-block probe on an H200, ``benchmarks/RESULTS.md``: 128 a block 6 % faster there)."""
+
+
 class SplitSolve:
-    """The split block solve of a particle system's colors (:mod:`newton_vbd.split_solve`)."""
+    """The split block solve of a particle system's colors (:mod:`newton_vbd.split_solve`).
+
+    ``block_dims`` (pass 1, pass 2) are the CUDA launches' threads per block (ignored on the CPU)."""
 
     def __init__(
         self,
@@ -241,6 +253,7 @@ class SplitSolve:
         self.slots = SplitSlots()
         self.slots.f = wp.zeros(capacity, dtype=wp.vec3, device=device)
         self.slots.h = wp.zeros(capacity, dtype=wp.mat33, device=device)
+        self.block_dims = (CORNER_BLOCK_DIM, VERTEX_BLOCK_DIM) if wp.get_device(device).is_cuda else (None, None)
         self.corner_kernel = make_split_corner_kernel(flags)
         self.vertex_kernel = make_split_vertex_kernel(flags, line_search, contacts, sweep_residual)
 
@@ -265,6 +278,7 @@ class SplitSolve:
             dim=self.slot_counts[color],
             inputs=[split, stage, self.slots],
             device=self.device,
+            block_dim=self.block_dims[0],
         )
         wp.launch(
             self.vertex_kernel,
@@ -272,4 +286,5 @@ class SplitSolve:
             inputs=[color_vertices, split, self.slots, stage, contacts, row],
             outputs=[record],
             device=self.device,
+            block_dim=self.block_dims[1],
         )
