@@ -49,9 +49,9 @@ class SplitColor:
     """One color's adjacency entries as slots of the split solve (:mod:`newton_vbd.split_solve`)."""
 
     entries: wp.array[wp.int32]  # (slots,) element * 4 + corner of each slot
-    starts: wp.array2d[
-        wp.int32
-    ]  # (scene kinds, color vertices + 1): kind q of the j-th vertex in [starts[q, j], starts[q, j + 1])
+    # (scene kinds, color vertices + 1): the slots of kind q of the color's j-th vertex are
+    # [starts[q, j], starts[q, j + 1]); starts[q, 0] is the first slot of kind q's segment.
+    starts: wp.array2d[wp.int32]
 
 
 @wp.struct
@@ -234,13 +234,8 @@ class SplitSolve:
         device,
     ):
         self.device = device
-        adjacency = [
-            (
-                getattr(elements, f"{kind.name}_adj").offsets.numpy(),
-                getattr(elements, f"{kind.name}_adj").entries.numpy(),
-            )
-            for kind in scene_kinds(flags)
-        ]
+        csr = [getattr(elements, f"{kind.name}_adj") for kind in scene_kinds(flags)]
+        adjacency = [(adj.offsets.numpy(), adj.entries.numpy()) for adj in csr]
         self.colors, self.slot_counts = [], []
         for group in color_groups:
             entries, starts = color_slots(group.numpy(), adjacency)
