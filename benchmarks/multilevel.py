@@ -49,6 +49,11 @@ CONFIGS = {
     "3 levels every 4th + Chebyshev 0.9": {"coarse_levels": 3, "coarse_interval": 4, "chebyshev_rho": 0.9},
     "multilevel": {"multilevel": True},
 }
+EXTRA_CONFIGS = {  # not run by default: --configs names them (issue 30 item 5, Chebyshev with multilevel)
+    "multilevel + Chebyshev 0.9": {"multilevel": True, "chebyshev_rho": 0.9},
+    "multilevel + Chebyshev 0.5": {"multilevel": True, "chebyshev_rho": 0.5},
+    "multilevel + Chebyshev 0.2": {"multilevel": True, "chebyshev_rho": 0.2},
+}
 TIMED_ITERATIONS = 32
 STAY_BELOW = 16
 """The error curve stops once the error has stayed below the smallest tolerance this many iterations."""
@@ -175,7 +180,7 @@ HEADER = (
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="3,6,12", help="comma-separated n (4n×n×n cells): 3, 6, 12, 24")
-    parser.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated: " + ", ".join(CONFIGS))
+    parser.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated: " + ", ".join({**CONFIGS, **EXTRA_CONFIGS}))
     parser.add_argument("--max-fine", type=int, default=8192, help="iteration cap without coarse corrections")
     parser.add_argument("--max-coarse", type=int, default=1024, help="iteration cap with coarse_levels")
     parser.add_argument("--max-multilevel", type=int, default=128, help="iteration cap with multilevel")
@@ -184,7 +189,7 @@ def main() -> None:
     parser.add_argument("--stiffer", type=float, default=1.0, help="the bar's moduli times this")
     parser.add_argument("--bunnies", default="", help="comma-separated fTetWild edge-length factors of bunny drops")
     args = parser.parse_args()
-    configs = {name: CONFIGS[name] for name in args.configs.split(",")}
+    configs = {name: {**CONFIGS, **EXTRA_CONFIGS}[name] for name in args.configs.split(",")}
     caps = {
         name: args.max_multilevel
         if c.get("multilevel")

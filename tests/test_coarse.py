@@ -408,15 +408,18 @@ DRAG_SPEED = 3.0  # [m/s] of the fixed face: 5 cm a frame, a third of a cell
 DRAG_FRAMES = 60
 
 
-@pytest.mark.parametrize("coarse_levels", [0, 2])
-def test_one_iteration_per_frame_drag_keeps_descent(coarse_levels):
+@pytest.mark.parametrize(
+    "config", [{"coarse_levels": 0}, {"coarse_levels": 2}, {"multilevel": True}], ids=["0", "2", "multilevel"]
+)
+def test_one_iteration_per_frame_drag_keeps_descent(config):
     """The fixed face of the beam dragged fast with one iteration per frame (a stress scene): every
-    frame lowers G from its initial guess, no tet inverts, and the beam follows the face."""
+    frame lowers G from its initial guess, no tet inverts, and the beam follows the face (with coarse
+    levels and with the multilevel cycle, issue 30 item 5)."""
     scene = scenes.stretched_beam(cells=2, stretch=1.0)
     newton_vbd.color(scene.builder)
     model = scene.finalize("cpu")
     dt = 1.0 / 60.0
-    solver = newton_vbd.SolverVBD(model, iterations=1, coarse_levels=coarse_levels, track_convergence=True)
+    solver = newton_vbd.SolverVBD(model, iterations=1, track_convergence=True, **config)
     fixed = model.particle_mass.numpy() == 0.0
     tets = model.tet_indices.numpy()
     s0, s1 = model.state(), model.state()
@@ -433,7 +436,7 @@ def test_one_iteration_per_frame_drag_keeps_descent(coarse_levels):
         e = x[tets[:, 1:]] - x[tets[:, :1]]
         assert np.all(np.linalg.det(e) > 0.0)
     travel = DRAG_SPEED * dt * DRAG_FRAMES
-    assert 0.8 * travel < x[~fixed, 1].mean() < travel  # it follows (measured 0.91 and 0.93), lagging behind
+    assert 0.8 * travel < x[~fixed, 1].mean() < travel  # it follows (measured 0.91, 0.93, 0.94), lagging behind
 
 
 def test_lane_solve_equals_the_serial_solve_on_cpu(beam):

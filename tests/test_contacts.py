@@ -627,13 +627,20 @@ def test_head_on_soft_bodies_conserve_momentum(record_property):
 
 
 MASS_RATIO = 2000.0
+MULTILEVEL_CHUNKS = 10
+"""With the multilevel cycle the scene runs its first 0.17 s of 10 steps a chunk (11.2 s for all 20 chunks,
+its slowest test): the fall, the impact and its least volume (98.95 % at 0.07 s, measured), the rebound and
+the second touch-down, in contact at the end (0.9951 kept then; 98.95 % over all 20 chunks)."""
 VOLUME_KEPT = 0.9  # the issue's bound
 
 
-@pytest.mark.parametrize("coarse_levels", [0, 1])
-def test_mass_ratio_heavy_cube_on_small_cube(coarse_levels, record_property):
+@pytest.mark.parametrize(
+    ("coarse_levels", "multilevel"), [(0, False), (1, False), (0, True)], ids=["0", "1", "multilevel"]
+)
+def test_mass_ratio_heavy_cube_on_small_cube(coarse_levels, multilevel, record_property):
     """Paper Fig. 20: a cube 2000× heavier dropped on a small cube: the small one keeps ≥ 90 % of its volume
-    (also with a coarse level, issue 18's stress scenes: contact vertices are held out of coarse moves)."""
+    (also with a coarse level, issue 18's stress scenes: contact vertices are held out of coarse moves;
+    and with the multilevel cycle, issue 30 item 5, whose corrections hold the self-contact vertices)."""
     b = newton.ModelBuilder()
     _ground(b, ke=1.0e6, kd=10.0)
     material = {"k_mu": 3.0e6, "k_lambda": 3.0e7, "k_damp": 0.0}
@@ -658,6 +665,7 @@ def test_mass_ratio_heavy_cube_on_small_cube(coarse_levels, record_property):
         self_contact_radius=0.002,
         self_contact_margin=0.004,
         coarse_levels=coarse_levels,
+        multilevel=multilevel,
     )
     tets = model.tet_indices.numpy()
     small_tets, heavy_tets = tets[(tets < small.stop).all(axis=1)], tets[(tets >= heavy.start).all(axis=1)]
@@ -665,7 +673,7 @@ def test_mass_ratio_heavy_cube_on_small_cube(coarse_levels, record_property):
     kept, inside = 1.0, 0
     # 0.33 s: fall 1 cm, impact (least volume at ~0.06 s), two bounces on the small cube; where coarse moves
     # ignored the contact vertices the cubes crossed at 0.06 s and the small one was crushed to 57 % at 0.1 s.
-    for _ in range(20):
+    for _ in range(MULTILEVEL_CHUNKS if multilevel else 20):
         sim.step(10)
         q = sim.q
         kept = min(kept, _tet_volume(q, small_tets) / rest_volume)
@@ -673,7 +681,7 @@ def test_mass_ratio_heavy_cube_on_small_cube(coarse_levels, record_property):
     q = sim.q
     record_property("small_cube_min_volume", kept)
     print(
-        f"mass ratio {MASS_RATIO:g}, {coarse_levels} coarse levels: small cube keeps ≥ {kept:.2%} of its volume; "
+        f"mass ratio {MASS_RATIO:g}, {coarse_levels} coarse levels, multilevel {multilevel}: small cube keeps ≥ {kept:.2%} of its volume; "
         f"heavy cube bottom at "
         f"{q[heavy, 2].min():.4f} m (rest 0.0670 m); vertices inside the other cube: {inside}"
     )
@@ -681,6 +689,18 @@ def test_mass_ratio_heavy_cube_on_small_cube(coarse_levels, record_property):
     assert kept >= VOLUME_KEPT
     assert inside == 0
     assert q[heavy, 2].min() > 3 * small_cell * 0.8  # it rests on the small cube, not beside or through it
+    if multilevel:  # resting on it: a correction moves no vertex of a vertex–triangle or edge–edge pair
+        particles, s0, s1 = sim.solver.particles, sim.s0, sim.s1
+        sim.pipeline.collide(s0, sim.contacts)
+        particles.initialize(s0, s1, sim.contacts, SELF_DT)
+        surface = particles.contacts.surface.data
+        held = (surface.vt_count.numpy() > 0) | (surface.corner_count.numpy() > 0) | (surface.endpoint_count.numpy() > 0)
+        before = s1.particle_q.numpy().copy()
+        particles.multilevel.correct(particles, s0, s1, SELF_DT, 0)
+        after = s1.particle_q.numpy()
+        assert held[small].any() and held[heavy].any()
+        np.testing.assert_array_equal(after[held], before[held])
+        assert np.abs(after - before)[~held].max() > 0.0
 
 
 def test_cloth_folding_on_itself_does_not_self_intersect(record_property):
