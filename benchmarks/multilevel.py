@@ -180,7 +180,8 @@ HEADER = (
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="3,6,12", help="comma-separated n (4n×n×n cells): 3, 6, 12, 24")
-    parser.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated: " + ", ".join({**CONFIGS, **EXTRA_CONFIGS}))
+    named = ", ".join({**CONFIGS, **EXTRA_CONFIGS})
+    parser.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated: " + named)
     parser.add_argument("--max-fine", type=int, default=8192, help="iteration cap without coarse corrections")
     parser.add_argument("--max-coarse", type=int, default=1024, help="iteration cap with coarse_levels")
     parser.add_argument("--max-multilevel", type=int, default=128, help="iteration cap with multilevel")

@@ -681,7 +681,8 @@ def test_mass_ratio_heavy_cube_on_small_cube(coarse_levels, multilevel, record_p
     q = sim.q
     record_property("small_cube_min_volume", kept)
     print(
-        f"mass ratio {MASS_RATIO:g}, {coarse_levels} coarse levels, multilevel {multilevel}: small cube keeps ≥ {kept:.2%} of its volume; "
+        f"mass ratio {MASS_RATIO:g}, {coarse_levels} coarse levels, multilevel {multilevel}: small cube keeps "
+        f"≥ {kept:.2%} of its volume; "
         f"heavy cube bottom at "
         f"{q[heavy, 2].min():.4f} m (rest 0.0670 m); vertices inside the other cube: {inside}"
     )
@@ -694,7 +695,8 @@ def test_mass_ratio_heavy_cube_on_small_cube(coarse_levels, multilevel, record_p
         sim.pipeline.collide(s0, sim.contacts)
         particles.initialize(s0, s1, sim.contacts, SELF_DT)
         surface = particles.contacts.surface.data
-        held = (surface.vt_count.numpy() > 0) | (surface.corner_count.numpy() > 0) | (surface.endpoint_count.numpy() > 0)
+        counts = (surface.vt_count, surface.corner_count, surface.endpoint_count)
+        held = np.logical_or.reduce([c.numpy() > 0 for c in counts])
         before = s1.particle_q.numpy().copy()
         particles.multilevel.correct(particles, s0, s1, SELF_DT, 0)
         after = s1.particle_q.numpy()
