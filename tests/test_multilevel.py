@@ -51,9 +51,12 @@ def test_step_converges_to_the_float64_minimizer(bar):
     assert _error(problem, start, fine, x_star) > 1.0e-2  # the same count of fine sweeps is far off
 
 
-def _corrections_never_raise_G(model, start, problem, dt, iterations):
-    """G (float64) right before and after each coarse correction of a multilevel solve."""
+def _corrections_never_raise_G(model, start, problem, dt, iterations, torn_tets=None):
+    """G (float64) right before and after each coarse correction of a multilevel solve (of a solver
+    with ``torn_tets`` torn, when given)."""
     solver = newton_vbd.SolverVBD(model, iterations=1, multilevel=True)
+    if torn_tets is not None:
+        solver.tear(tets=torn_tets)
     particles, out = solver.particles, model.state()
     particles.initialize(start, out, None, dt)
     drops = []
@@ -130,6 +133,68 @@ def test_tolerance_stop_with_multilevel(bar):
     used = solver.solve_stats()["iterations"]
     assert used < 60
     assert _error(problem, start, x, x_star) < 1.0e-3
+
+
+def test_adaptive_substeps_redo_the_step_as_fresh_multilevel_substeps(bar):
+    """A step that misses the tolerance is redone as 2, then 4 substeps (max_substeps): each substep
+    rebuilds the hierarchy for its h/m, so the kept level is bitwise the step of a fresh solver taking
+    those substeps one by one (measured: 4 of 4 iterations at h, 2 × 4 at h/2, 4 × 4 at h/4)."""
+    model, start, problem, x_star, dt = bar
+    config = dict(iterations=4, tolerance=1.0e-4, multilevel=True)
+    adaptive, out = newton_vbd.SolverVBD(model, max_substeps=4, **config), model.state()
+    adaptive.step(start, out, None, None, dt)
+    stats = adaptive.solve_stats()
+    assert stats["substeps"] == 4 and stats["total_iterations"] == 28, stats
+    fresh = newton_vbd.SolverVBD(model, **config)
+    a, b, spare = start, model.state(), model.state()
+    for j in range(4):
+        fresh.step(a, b, None, None, dt / 4)
+        a, b = b, (spare if j == 0 else a)  # start is never written
+    np.testing.assert_array_equal(a.particle_q.numpy(), out.particle_q.numpy())
+
+
+def _cut_bar(model):
+    """The tets of the bar's fifth cell layer along x (between its vertex planes 4 and 5): torn, they
+    cut the bar in two."""
+    q, tets = model.particle_q.numpy(), model.tet_indices.numpy()
+    planes = np.unique(q[:, 0])
+    centre = q[tets].mean(axis=1)[:, 0]
+    cut = np.flatnonzero((centre > planes[4]) & (centre < planes[5]))
+    return cut, q[:, 0] <= planes[4] + 0.5 * (planes[5] - planes[4])
+
+
+def test_a_torn_bar_is_the_float64_minimizer_of_the_torn_energy(bar):
+    """Tearing (solver.tear) zeroes the torn tets' materials in the arrays the cycle
+    reads: the Hessian (the hierarchy sees a torn tet as no energy), the force and the line search.
+    An aggregate built before the tear may span the cut (its rigid modes move both pieces: still a
+    descent direction, line-searched): every correction lowers the torn G, and the step converges
+    to the torn bar's float64 minimizer (measured 1.3e-6 at 40 iterations; the untorn one is 0.96 away)."""
+    model, start, problem, x_star, dt = bar
+    cut, left = _cut_bar(model)
+    untorn = model.tet_materials.numpy().copy()  # (a CPU array's numpy() is a view)
+    torn = untorn.copy()
+    torn[cut] = 0.0
+    model.tet_materials.assign(torn)  # the float64 problem of the torn bar (the solver tears its own copy)
+    try:
+        torn_problem = reference.StepProblem.from_model(model, start, dt)
+    finally:
+        model.tet_materials.assign(untorn)
+    torn_star = reference.solve(torn_problem).x
+    assert _error(torn_problem, start, x_star, torn_star) > 0.5  # tearing matters
+    drops = _corrections_never_raise_G(model, start, torn_problem, dt, 6, torn_tets=cut)
+    assert drops[0] > 0.0
+    solver = newton_vbd.SolverVBD(model, iterations=40, multilevel=True)
+    solver.tear(tets=cut)
+    agg = solver.particles.multilevel.aggs[0]
+    assert any(left[agg == a].any() and not left[agg == a].all() for a in range(agg.max() + 1))  # one spans the cut
+    out = model.state()
+    solver.step(start, out, None, None, dt)
+    assert _error(torn_problem, start, out.particle_q.numpy().astype(np.float64), torn_star) < F32_STEP_ERROR
+    # The hierarchy's H is the torn bar's float64 Hessian where nothing is clamped (no torn-tet block in it).
+    particles = solver.particles
+    H, x = _assembled_hessian(particles, start, out, dt, _unclamped(model, start, torn_problem))
+    exact = torn_problem.hessian(x, project=False).toarray()
+    assert np.abs(H - exact).max() < 1.0e-5 * np.abs(exact).max()
 
 
 TRIAL_SUM_NOISE = 3.0e-5
@@ -456,25 +521,31 @@ def test_assembled_hessian_is_the_float64_hessian_where_nothing_is_clamped():
     particles, out = solver.particles, model.state()
     particles.initialize(start, out, None, scene.dt)
     problem = reference.StepProblem.from_model(model, start, scene.dt)
-    ml = particles.multilevel
+    H, x = _assembled_hessian(particles, start, out, scene.dt, _unclamped(model, start, problem), problem)
+    exact = problem.hessian(x, project=False).toarray()
+    assert np.abs(H - exact).max() < 1.0e-5 * np.abs(exact).max()
+    H, _ = _assembled_hessian(particles, start, out, scene.dt, start.particle_q.numpy().astype(np.float64), problem)
+    np.testing.assert_allclose(H, H.T, rtol=0, atol=1.0e-6 * np.abs(H).max())
+    assert np.linalg.eigvalsh(0.5 * (H + H.T)).min() > -1.0e-6 * np.abs(H).max()
+
+
+def _unclamped(model, start, problem):
+    """The bar at F = α^⅓ I (J = α = 1 + μ/λ'): every mode of its ∂²Ψ/∂F² ≥ 0, nothing projected."""
     mu, lam = model.tet_materials.numpy()[0, :2]
     rest = model.particle_q.numpy().astype(np.float64)
     rest[:, 0] /= 1.3  # the model holds the bar stretched; its rest shape is 4×1×1 m
+    return rest * (1.0 + mu / (lam + mu)) ** (1.0 / 3.0)
+
+
+def _assembled_hessian(particles, start, out, dt, x, problem=None):
+    """The multilevel hierarchy's fine H rebuilt at x, dense over the free DOFs; and x."""
+    ml = particles.multilevel
+    problem = problem or reference.StepProblem.from_model(particles.model, start, dt)
     free = np.flatnonzero(np.repeat(problem.free, 3))
-
-    def assembled(x):
-        out.particle_q.assign(x.astype(np.float32))
-        ml.rebuild(particles, start, out, scene.dt)
-        H = np.zeros((3 * ml.n, 3 * ml.n))
-        for k, block in enumerate(ml.H.values.numpy()):
-            r, c = ml.H.rows[k], ml.H.cols[k]
-            H[3 * r : 3 * r + 3, 3 * c : 3 * c + 3] = block
-        return H[np.ix_(free, free)]
-
-    x = rest * (1.0 + mu / (lam + mu)) ** (1.0 / 3.0)
-    exact = problem.hessian(x, project=False).toarray()
-    H = assembled(x)
-    assert np.abs(H - exact).max() < 1.0e-5 * np.abs(exact).max()
-    H = assembled(start.particle_q.numpy().astype(np.float64))
-    np.testing.assert_allclose(H, H.T, rtol=0, atol=1.0e-6 * np.abs(H).max())
-    assert np.linalg.eigvalsh(0.5 * (H + H.T)).min() > -1.0e-6 * np.abs(H).max()
+    out.particle_q.assign(x.astype(np.float32))
+    ml.rebuild(particles, start, out, dt)
+    H = np.zeros((3 * ml.n, 3 * ml.n))
+    for k, block in enumerate(ml.H.values.numpy()):
+        r, c = ml.H.rows[k], ml.H.cols[k]
+        H[3 * r : 3 * r + 3, 3 * c : 3 * c + 3] = block
+    return H[np.ix_(free, free)], x
