@@ -197,6 +197,10 @@ def test_a_torn_bar_is_the_float64_minimizer_of_the_torn_energy(bar):
     assert np.abs(H - exact).max() < 1.0e-5 * np.abs(exact).max()
 
 
+SOFT_ON_BOX_DRIFT = 2.0e-4
+"""[m] The soft cube on the dynamic box after 30 steps of 10 multilevel iterations against the recorded
+10 fine sweeps (measured 5.7e-5 m: neither is converged; 4 % of the particle radius)."""
+
 TRIAL_SUM_NOISE = 3.0e-5
 """Relative (to G) float32 noise of the line search's device sums of per-element energy changes
 against the float64 change (measured ≤ 1.3e-5 on the soft cube drop)."""
@@ -549,3 +553,79 @@ def _assembled_hessian(particles, start, out, dt, x, problem=None):
         r, c = ml.H.rows[k], ml.H.cols[k]
         H[3 * r : 3 * r + 3, 3 * c : 3 * c + 3] = block
     return H[np.ix_(free, free)], x
+
+
+def test_soft_cube_on_a_dynamic_box_and_a_body_attachment():
+    """The rigid half and the coupling: the golden scene of a soft cube dropped on a dynamic box
+    (particle–body contacts, two-way) stays sound with the multilevel cycle and ends within
+    SOFT_ON_BOX_DRIFT of the recorded fine-only trajectory; a vertex attached to a dynamic body is
+    held out of every correction (its attachment is not in the coarse problem)."""
+    import golden
+    import newton
+
+    shape = newton.ModelBuilder.ShapeConfig(ke=1.0e5, kd=100.0, mu=0.5)
+    b = newton.ModelBuilder()
+    b.add_ground_plane(cfg=shape)
+    box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.1), wp.quat_identity()))
+    b.add_shape_box(box, hx=0.1, hy=0.1, hz=0.1, cfg=shape)
+    scenes.add_soft_cube(b, (-0.05, -0.05, 0.21), 0.099, 3, density=500.0, k_mu=2e4, k_lambda=5e4, k_damp=0.0)
+    model = b.finalize("cpu")
+    model.soft_contact_ke, model.soft_contact_kd = 1.0e4, 10.0
+    solver = newton_vbd.SolverVBD(model, iterations=10, multilevel=True)
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    s0, s1 = model.state(), model.state()
+    for step in range(30):  # the golden case's steps
+        pipeline.collide(s0, contacts)
+        solver.step(s0, s1, None, contacts, 1.0 / 120.0)
+        s0, s1 = s1, s0
+        q = s0.particle_q.numpy()
+        assert np.all(np.isfinite(q)) and _inverted_tets(model, q) == 0, step
+    recorded = golden.load()[0]
+    drift = np.abs(q - recorded["soft_on_dynamic_box/particle_q"]).max()
+    print(f"soft cube on a dynamic box, multilevel against the recorded fine solve: {drift:.2e} m")
+    assert drift < SOFT_ON_BOX_DRIFT
+    box_top = s0.body_q.numpy()[box, 2] + 0.1
+    assert box_top < q[:, 2].min() < box_top + 2.0 * 0.005  # resting on the box, a particle radius up
+
+    # A 2×1×1-cell bar hanging by its x = 0 face from a free dynamic body (soft attachments), falling.
+    b = newton.ModelBuilder()
+    b.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=2,
+        dim_y=1,
+        dim_z=1,
+        cell_x=0.1,
+        cell_y=0.1,
+        cell_z=0.1,
+        density=1000.0,
+        k_mu=2.0e4,
+        k_lambda=5.0e4,
+        k_damp=0.0,
+    )
+    body = b.add_body(xform=wp.transform((0.0, 0.05, 1.05), wp.quat_identity()), mass=1.0, inertia=wp.mat33(np.eye(3)))
+    q = np.array(b.particle_q)
+    attached = np.flatnonzero(q[:, 0] < 1e-6)
+    for p in attached:
+        b.add_attachment_particle_body(int(p), body, body_point=(q[p] - (0.0, 0.05, 1.05)).tolist(), stiffness=1.0e3)
+    newton_vbd.color(b)
+    model = b.finalize("cpu")
+    solver = newton_vbd.SolverVBD(model, iterations=4, multilevel=True)
+    s0, s1 = model.state(), model.state()
+    for _ in range(6):
+        solver.step(s0, s1, None, None, 1.0 / 60.0)
+        s0, s1 = s1, s0
+    particles = solver.particles
+    particles.initialize(s0, s1, None, 1.0 / 60.0)
+    for color in range(len(particles.color_groups)):
+        particles._solve_color(color, s0, s1, 1.0 / 60.0)
+    before = s1.particle_q.numpy().copy()
+    particles.multilevel.correct(particles, s0, s1, 1.0 / 60.0, 0)
+    after = s1.particle_q.numpy()
+    held = np.zeros(model.particle_count, dtype=bool)
+    held[attached] = True
+    np.testing.assert_array_equal(after[held], before[held])
+    assert np.abs(after - before)[~held].max() > 0.0
+    assert np.all(np.isfinite(after)) and _inverted_tets(model, after) == 0
