@@ -260,7 +260,10 @@ class VBDConfig:
     correction line-searched so G never rises), and a VBD sweep. An iteration costs a few fine
     sweeps and the count to a given accuracy stays flat as the mesh is refined (benchmarks/RESULTS.md,
     issue 30). The coarse operator holds tets and springs; without either there is nothing to coarsen.
-    Not with :attr:`coarse_levels` (the older, translation-only levels): choose one."""
+    Not with :attr:`coarse_levels` (the older, translation-only levels): choose one. With
+    :attr:`chebyshev_rho`, ρ must fit the cycle's contraction, far below a sweep's: measured on issue
+    30's bar (208 / 1,225 vertices, iterations to 1e-3), 10 / 8 without, 8 / 7 with ρ = 0.5, 18 / 17
+    with the fine sweeps' 0.9 (benchmarks/RESULTS.md, "Item 5")."""
 
     det_epsilon: float = 1.0e-12
     """A vertex skips its step when |det H| ≤ det_epsilon · (tr H / 3)³ (H near singular)."""

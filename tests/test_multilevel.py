@@ -51,6 +51,14 @@ def test_step_converges_to_the_float64_minimizer(bar):
     assert _error(problem, start, fine, x_star) > 1.0e-2  # the same count of fine sweeps is far off
 
 
+def test_chebyshev_on_the_cycle_converges_to_the_float64_minimizer(bar):
+    """Chebyshev over multilevel iterations (VBDConfig.chebyshev_rho, documented there: the cycle's
+    contraction is far below a sweep's, so ρ ≈ 0.5, not 0.9) still reaches the float64 step."""
+    model, start, problem, x_star, dt = bar
+    _, x = _step(model, start, dt, iterations=40, multilevel=True, chebyshev_rho=0.5)
+    assert _error(problem, start, x, x_star) < F32_STEP_ERROR
+
+
 def _corrections_never_raise_G(model, start, problem, dt, iterations, torn_tets=None):
     """G (float64) right before and after each coarse correction of a multilevel solve (of a solver
     with ``torn_tets`` torn, when given)."""
@@ -263,14 +271,28 @@ def test_contact_terms_are_in_the_correction_and_the_drop_stays_sound():
         if n == 0:
             assert abs(contact_part) > 100.0 * TRIAL_SUM_NOISE * scale  # omitting it would fail above
     assert moved > 1.0e-3  # [m]: the first correction moves the contact layer (2.1 mm measured)
-    for step in range(9, 24):
+    lowest = np.inf
+    for step in range(9, DROP_STEPS):  # the soft cube drop's stress criteria (tests/test_coarse.py)
         solver.step(s0, s1, None, contacts, scene.dt)
         s0, s1 = s1, s0
         q = s0.particle_q.numpy()
         assert np.all(np.isfinite(q))
         assert _inverted_tets(model, q) == 0, f"inverted tet at step {step}"
-        assert q[:, 2].min() > -0.01
+        lowest = min(lowest, float(q[:, 2].min()))
         pipeline.collide(s0, contacts)
+    fine = newton_vbd.SolverVBD(model, iterations=scene.iterations)
+    s0, s1, fine_lowest = scene.initial_state(model), model.state(), np.inf
+    for _ in range(DROP_STEPS):
+        pipeline.collide(s0, contacts)
+        fine.step(s0, s1, None, contacts, scene.dt)
+        s0, s1 = s1, s0
+        fine_lowest = min(fine_lowest, float(s0.particle_q.numpy()[:, 2].min()))
+    assert lowest >= fine_lowest - PENETRATION_SLACK  # no deeper than fine sweeps (measured 1.900 mm both)
+
+
+DROP_STEPS = 40
+PENETRATION_SLACK = 1.0e-4
+"""[m] allowed below the fine-only solve's lowest vertex: 2 % of the 5 mm particle radius (as tests/test_coarse.py)."""
 
 
 def test_holding_contacts_out_leaves_them_in_place(monkeypatch):
