@@ -259,11 +259,13 @@ class ParticleSystem:
         self.contacts.redetect(n, state_in, state_out.particle_q)
         if self.multilevel is not None and n == 0:  # the initial guess's smooth error before any sweep
             self.multilevel.correct(self, state_in, state_out, dt, n)  # (the bunny: RESULTS.md, issue 30)
+            self._truncate(state_in, state_out)  # a correction is bounded as a color's update is
         for color in range(len(self.color_groups)):
             self._solve_color(color, state_in, state_out, dt, row=n + 1)
             self._truncate(state_in, state_out)
         if self.multilevel is not None:  # a cycle: sweep (above), coarse correction, sweep
             self.multilevel.correct(self, state_in, state_out, dt, n)
+            self._truncate(state_in, state_out)
             for color in range(len(self.color_groups)):
                 self._solve_color(color, state_in, state_out, dt, row=n + 1, residual=False)
                 self._truncate(state_in, state_out)

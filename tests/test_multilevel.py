@@ -651,3 +651,55 @@ def test_soft_cube_on_a_dynamic_box_and_a_body_attachment():
     np.testing.assert_array_equal(after[held], before[held])
     assert np.abs(after - before)[~held].max() > 0.0
     assert np.all(np.isfinite(after)) and _inverted_tets(model, after) == 0
+
+
+TRUNCATION_ROUNDING = 1.0e-6
+"""[m] What the DAT bound may still change at a sweep's start: float32 rounding (measured 1.5e-8 m; a
+correction left unbounded: 7.3e-3 m against the 4.25 mm bound)."""
+
+
+def test_corrections_are_bounded_by_the_self_contact_truncation(monkeypatch):
+    """With Newton's DAT bound (self_contact_dat) every update of the iterate is truncated, and a
+    coarse correction too (ParticleSystem.iterate): a sweep never starts from a state the bound would
+    change. Two cubes on the ground, the upper one falling at 5 m/s (2 cm a step) onto the lower one."""
+    import newton
+
+    builder = newton.ModelBuilder()
+    cfg = builder.default_shape_cfg.copy()
+    cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
+    builder.add_ground_plane(cfg=cfg)
+    soft = {"density": 1000.0, "k_mu": 1.0e5, "k_lambda": 1.0e5, "k_damp": 1.0e-2}
+    scenes.add_soft_cube(builder, (0.0, 0.0, 0.005), 0.1, 2, **soft)
+    scenes.add_soft_cube(builder, (0.02, 0.0, 0.109), 0.1, 2, **soft)
+    model = builder.finalize("cpu")
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e4, 10.0, 0.5
+    config = newton_vbd.VBDConfig(
+        iterations=4, self_contact=True, collision_interval=2, self_contact_dat=True, multilevel=True
+    )
+    solver = newton_vbd.SolverVBD(model, config)
+    particles = solver.particles
+    solve, worst = particles._solve_color, [0.0]
+
+    def checked(color, state_in, state_out, dt, **kwargs):
+        x, d = state_out.particle_q, particles._d
+        saved_x, saved_d = x.numpy().copy(), d.numpy().copy()
+        particles.truncation.apply_since_rebase(state_in.particle_q, x, d)
+        worst[0] = max(worst[0], float(np.abs(x.numpy() - saved_x).max()))
+        x.assign(saved_x)
+        d.assign(saved_d)
+        return solve(color, state_in, state_out, dt, **kwargs)
+
+    monkeypatch.setattr(particles, "_solve_color", checked)
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    s0, s1 = model.state(), model.state()
+    qd = s0.particle_qd.numpy()
+    qd[model.particle_count // 2 :, 2] = -5.0
+    s0.particle_qd.assign(qd)
+    for _ in range(10):
+        pipeline.collide(s0, contacts)
+        solver.step(s0, s1, None, contacts, 1.0 / 240.0)
+        s0, s1 = s1, s0
+    assert particles.contacts.surface.data.vt_count.numpy().sum() > 0  # in contact
+    assert np.all(np.isfinite(s0.particle_q.numpy()))
+    assert worst[0] < TRUNCATION_ROUNDING
