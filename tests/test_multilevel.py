@@ -703,3 +703,37 @@ def test_corrections_are_bounded_by_the_self_contact_truncation(monkeypatch):
     assert particles.contacts.surface.data.vt_count.numpy().sum() > 0  # in contact
     assert np.all(np.isfinite(s0.particle_q.numpy()))
     assert worst[0] < TRUNCATION_ROUNDING
+
+
+@wp.kernel(enable_backward=True)  # the suite compiles without backward (compile_settings.py); the loss needs it
+def _loss(q: wp.array[wp.vec3], loss: wp.array[float]):
+    i = wp.tid()
+    wp.atomic_add(loss, 0, q[i][0] * q[i][0] + q[i][1])
+
+
+GRADIENT_RTOL = 1.0e-4
+"""A taped multilevel step's gradients against the converged fine step's (measured ≤ 1.5e-6 relative)."""
+
+
+def test_gradients_through_a_multilevel_step_are_the_converged_steps():
+    """A step inside wp.Tape runs its forward unrecorded and differentiates the converged step
+    implicitly (newton_vbd.adjoint): with multilevel on, dL/dx⁰, dL/dv⁰ and dL/d(materials) are those of
+    400 fine sweeps (whose gradients tests/test_gradients.py checks against finite differences)."""
+    grads = []
+    for config in ({"iterations": 400}, {"iterations": 40, "multilevel": True}):
+        scene = scenes.stretched_beam(2, 10.0, side=1.0)
+        newton_vbd.color(scene.builder)
+        model = scene.builder.finalize(device="cpu", requires_grad=True)
+        s0, s1 = model.state(requires_grad=True), model.state(requires_grad=True)
+        scene.prepare_state(model, s0)
+        solver = newton_vbd.SolverVBD(model, **config)
+        loss = wp.zeros(1, dtype=float, requires_grad=True)
+        tape = wp.Tape()
+        with tape:
+            solver.step(s0, s1, None, None, scene.dt)
+            wp.launch(_loss, dim=model.particle_count, inputs=[s1.particle_q], outputs=[loss])
+        tape.backward(loss)
+        grads.append([a.grad.numpy().copy() for a in (s0.particle_q, s0.particle_qd, model.tet_materials)])
+    for fine, multi in zip(*grads):
+        assert np.abs(fine).max() > 0.0
+        np.testing.assert_allclose(multi, fine, rtol=0, atol=GRADIENT_RTOL * np.abs(fine).max())
