@@ -146,7 +146,8 @@ def test_tolerance_stop_with_multilevel(bar):
 def test_adaptive_substeps_redo_the_step_as_fresh_multilevel_substeps(bar):
     """A step that misses the tolerance is redone as 2, then 4 substeps (max_substeps): each substep
     rebuilds the hierarchy for its h/m, so the kept level is bitwise the step of a fresh solver taking
-    those substeps one by one (measured: 4 of 4 iterations at h, 2 × 4 at h/2, 4 × 4 at h/4)."""
+    those substeps one by one (measured: 4 of 4 iterations at h, 2 × 4 at h/2, 4 × 4 at h/4), and a
+    captured step replays it."""
     model, start, problem, x_star, dt = bar
     config = dict(iterations=4, tolerance=1.0e-4, multilevel=True)
     adaptive, out = newton_vbd.SolverVBD(model, max_substeps=4, **config), model.state()
@@ -158,6 +159,11 @@ def test_adaptive_substeps_redo_the_step_as_fresh_multilevel_substeps(bar):
     for j in range(4):
         fresh.step(a, b, None, None, dt / 4)
         a, b = b, (spare if j == 0 else a)  # start is never written
+    np.testing.assert_array_equal(a.particle_q.numpy(), out.particle_q.numpy())
+    with wp.ScopedCapture(device="cpu") as capture:  # the levels' conditional nodes around the cycles
+        adaptive.step(start, out, None, None, dt)
+    out.particle_q.zero_()
+    wp.capture_launch(capture.graph)
     np.testing.assert_array_equal(a.particle_q.numpy(), out.particle_q.numpy())
 
 
