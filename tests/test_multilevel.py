@@ -1,4 +1,5 @@
-"""The multilevel accuracy mode (VBDConfig.multilevel): the float64 step, descent, worlds, capture, contacts."""
+"""The multilevel accuracy mode (VBDConfig.multilevel): the float64 step, descent, worlds, capture, contacts, and
+the rest of the solver with it (issue 30 item 5: substeps, tearing, self-contact, bodies, gradients, Chebyshev)."""
 
 import numpy as np
 import pytest
