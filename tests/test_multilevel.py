@@ -137,11 +137,19 @@ def test_worlds_are_never_joined_and_solve_alike():
 
 
 def test_tolerance_stop_with_multilevel(bar):
+    """Both residuals stop the cycle early; the sweep's (of the iterate each iteration starts from)
+    stops later, so at least as accurately (measured: 14 iterations, 3.2e-5 against 15, 1.7e-5; RESULTS.md,
+    "Item 5": why "iterate" stays the default)."""
     model, start, problem, x_star, dt = bar
-    solver, x = _step(model, start, dt, iterations=60, multilevel=True, tolerance=1.0e-5, tolerance_residual="sweep")
-    used = solver.solve_stats()["iterations"]
-    assert used < 60
-    assert _error(problem, start, x, x_star) < 1.0e-3
+    results = {}
+    for residual in ("iterate", "sweep"):
+        config = dict(iterations=60, multilevel=True, tolerance=1.0e-5, tolerance_residual=residual)
+        solver, x = _step(model, start, dt, **config)
+        results[residual] = (solver.solve_stats()["iterations"], _error(problem, start, x, x_star))
+        assert results[residual][0] < 60, results
+        assert results[residual][1] < 1.0e-3, results
+    assert results["sweep"][0] >= results["iterate"][0]
+    assert results["sweep"][1] <= results["iterate"][1]
 
 
 def test_adaptive_substeps_redo_the_step_as_fresh_multilevel_substeps(bar):
