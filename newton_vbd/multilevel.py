@@ -36,7 +36,8 @@ vertices, since the VBD sweep already handles the nonlinearity that makes Newton
 computed as a sum of per-element energy changes in float64; a correction that never decreases G
 is dropped. Particle–shape contacts are in the correction (their block in H, force in f, energy
 in the trials: :mod:`newton_vbd.multilevel_contacts`); vertices fixed at run time or with other
-contact terms this step are held out (their rows of P are 0). All of it is launches on
+contact terms this step are held out (their rows of P are 0, and the direction is zeroed on those
+held since the last rebuild: :func:`hold_direction`). All of it is launches on
 fixed buffers: ``step()`` stays one capturable graph; the hierarchy is rebuilt on the device every
 :data:`REBUILD_INTERVAL` iterations (the Hessian, P, every Galerkin product and the coarsest inverse).
 
@@ -798,6 +799,20 @@ def make_trial_energy_kernel(kind_index: int):
     return wp.kernel(
         trial_energy, name=f"vbd_multilevel_trial_energy_{kind.key}", module="unique", module_options=MODULE_OPTIONS
     )
+
+
+@wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+def hold_direction(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],
+    in_contact: wp.array[wp.int32],
+    direction: wp.array[wp.vec3],
+):
+    """direction = 0 on the vertices held now: P's rows are 0 on those held at the last rebuild, and
+    this holds the ones held since (self-contact re-detected, contacts regathered, a vertex fixed)."""
+    i = wp.tid()
+    if _held(i, mass, particle_flags, in_contact):
+        direction[i] = wp.vec3(0.0)
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
@@ -1617,6 +1632,12 @@ class Multilevel:
         e = self._level1_solve(b)  # and (Pᵀf)·e
         lv.A.mv(e, ae, dot=(_EAE, self.scalars))  # eᵀ A₁ e
         self.P.mv(e, self.direction)
+        wp.launch(
+            hold_direction,
+            dim=self.n,
+            inputs=[model.particle_mass, model.particle_flags, in_contact, self.direction],
+            device=dev,
+        )
         chunks = (self.n + SUM_CHUNK - 1) // SUM_CHUNK
         wp.launch_tiled(
             trial_positions,

@@ -673,10 +673,13 @@ TRUNCATION_ROUNDING = 1.0e-6
 correction left unbounded: 7.3e-3 m against the 4.25 mm bound)."""
 
 
-def test_corrections_are_bounded_by_the_self_contact_truncation(monkeypatch):
-    """With Newton's DAT bound (self_contact_dat) every update of the iterate is truncated, and a
-    coarse correction too (ParticleSystem.iterate): a sweep never starts from a state the bound would
-    change. Two cubes on the ground, the upper one falling at 5 m/s (2 cm a step) onto the lower one."""
+def test_corrections_hold_redetected_self_contact_and_are_truncated(monkeypatch):
+    """Two cubes on the ground, the upper one falling at 5 m/s (2 cm a step) onto the lower one, self-contact
+    re-detected every 2nd iteration (between the hierarchy's rebuilds, every 4th): a correction moves no
+    vertex of a pair detected since the last rebuild either (multilevel.hold_direction; measured before:
+    up to 2.4e-5 m at 2 m/s); and with Newton's DAT bound (self_contact_dat) a correction is truncated as
+    every update of the iterate is (ParticleSystem.iterate): a sweep never starts from a state the bound
+    would change."""
     import newton
 
     builder = newton.ModelBuilder()
@@ -705,6 +708,18 @@ def test_corrections_are_bounded_by_the_self_contact_truncation(monkeypatch):
         return solve(color, state_in, state_out, dt, **kwargs)
 
     monkeypatch.setattr(particles, "_solve_color", checked)
+    correct, held_moves = particles.multilevel.correct, []
+
+    def held_still(system, state_in, state_out, dt, iteration):
+        surface = particles.contacts.surface.data
+        counts = (surface.vt_count, surface.corner_count, surface.endpoint_count)
+        held = np.logical_or.reduce([c.numpy() > 0 for c in counts])
+        before = state_out.particle_q.numpy().copy()
+        correct(system, state_in, state_out, dt, iteration)
+        if held.any():
+            held_moves.append((iteration, float(np.abs(state_out.particle_q.numpy() - before)[held].max())))
+
+    monkeypatch.setattr(particles.multilevel, "correct", held_still)
     pipeline = newton.CollisionPipeline(model)
     contacts = pipeline.contacts()
     s0, s1 = model.state(), model.state()
@@ -718,6 +733,8 @@ def test_corrections_are_bounded_by_the_self_contact_truncation(monkeypatch):
     assert particles.contacts.surface.data.vt_count.numpy().sum() > 0  # in contact
     assert np.all(np.isfinite(s0.particle_q.numpy()))
     assert worst[0] < TRUNCATION_ROUNDING
+    assert any(iteration % 4 for iteration, _ in held_moves)  # pairs held between rebuilds were seen
+    assert max(move for _, move in held_moves) == 0.0, held_moves
 
 
 @wp.kernel(enable_backward=True)  # the suite compiles without backward (compile_settings.py); the loss needs it
