@@ -679,7 +679,7 @@ def test_corrections_hold_redetected_self_contact_and_are_truncated(monkeypatch)
     vertex of a pair detected since the last rebuild either (multilevel.hold_direction; measured before:
     up to 2.4e-5 m at 2 m/s); and with Newton's DAT bound (self_contact_dat) a correction is truncated as
     every update of the iterate is (ParticleSystem.iterate): a sweep never starts from a state the bound
-    would change."""
+    would change. A captured first step replays the direct one bitwise."""
     import newton
 
     builder = newton.ModelBuilder()
@@ -694,7 +694,7 @@ def test_corrections_hold_redetected_self_contact_and_are_truncated(monkeypatch)
     config = newton_vbd.VBDConfig(
         iterations=4, self_contact=True, collision_interval=2, self_contact_dat=True, multilevel=True
     )
-    solver = newton_vbd.SolverVBD(model, config)
+    solver, captured = newton_vbd.SolverVBD(model, config), newton_vbd.SolverVBD(model, config)
     particles = solver.particles
     solve, worst = particles._solve_color, [0.0]
 
@@ -726,9 +726,17 @@ def test_corrections_hold_redetected_self_contact_and_are_truncated(monkeypatch)
     qd = s0.particle_qd.numpy()
     qd[model.particle_count // 2 :, 2] = -5.0
     s0.particle_qd.assign(qd)
-    for _ in range(10):
+    pipeline.collide(s0, contacts)
+    with wp.ScopedCapture(device="cpu") as capture:  # the first step, captured: replays the direct one
+        captured.step(s0, s1, None, contacts, 1.0 / 240.0)
+    s1.particle_q.fill_(np.nan)
+    wp.capture_launch(capture.graph)
+    replayed = s1.particle_q.numpy().copy()
+    for step in range(10):
         pipeline.collide(s0, contacts)
         solver.step(s0, s1, None, contacts, 1.0 / 240.0)
+        if step == 0:
+            np.testing.assert_array_equal(s1.particle_q.numpy(), replayed)
         s0, s1 = s1, s0
     assert particles.contacts.surface.data.vt_count.numpy().sum() > 0  # in contact
     assert np.all(np.isfinite(s0.particle_q.numpy()))
