@@ -116,6 +116,8 @@ class ParticleSystem:
                     "VBDConfig.multilevel coarsens tets and springs; this model has neither (leave multilevel off)"
                 )
             self.multilevel = Multilevel(model, self.topology, self.active, self.flags, self.device)
+        self._multilevel_active = {kind: mask.copy() for kind, mask in self.active.items()}
+        self._stepped = False  # set by the first initialize (a direct or a captured step)
         self._init_mode = INIT_MODE[config.initialization]
         self._omegas = (
             chebyshev_weights(config.chebyshev_rho, config.iterations) if config.chebyshev_rho is not None else None
@@ -235,11 +237,40 @@ class ParticleSystem:
             setattr(elements, f"{kind.name}_adj", adj)
         return elements
 
+    def reaggregate(self, torn: dict[str, np.ndarray]) -> bool:
+        """Before the first step (host work): the multilevel hierarchy built again without the ``torn``
+        element rows (per kind), so no aggregate spans a tear (``SolverVBD.tear``); afterwards, or when
+        nothing would be left to aggregate, the hierarchy is kept (a torn element carries no energy in
+        it either). Returns whether it was rebuilt."""
+        if self.multilevel is None or self._stepped:
+            return False
+        from .multilevel import Multilevel
+
+        active = {kind: mask.copy() for kind, mask in self._multilevel_active.items()}
+        for kind, rows in torn.items():
+            active[kind][np.asarray(rows, dtype=np.int64)] = False
+        if "triangles" in torn:  # their wind and the hinges across them go too (as tearing.py tears them)
+            if active["aero"].shape == active["triangles"].shape:
+                active["aero"] &= active["triangles"]
+            if active["bending"].size:
+                from .tearing import bending_triangles
+
+                sides = bending_triangles(self.topology)
+                gone = ((sides >= 0) & ~active["triangles"][np.maximum(sides, 0)]).any(axis=1)
+                active["bending"] &= ~gone
+        try:
+            multilevel = Multilevel(self.model, self.topology, active, self.flags, self.device)
+        except ValueError:  # every free vertex torn loose: nothing to aggregate
+            return False
+        self.multilevel, self._multilevel_active = multilevel, active
+        return True
+
     # ---------------------------------------------------------------- phases
 
     def initialize(self, state_in: State, state_out: State, contacts, dt: float) -> None:
         """Inertial target and initial guess into ``state_out.particle_q``; step-start contacts and
         the step-start quantities of kinds that have them (aero's D)."""
+        self._stepped = True
         self.predict_and_initialize(state_in, state_out, dt)
         for kind in self._step_start_kinds:
             kind.begin_step(getattr(self.elements, kind.name), state_in.particle_q, state_in.particle_qd, self.device)

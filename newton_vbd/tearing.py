@@ -230,13 +230,17 @@ class Tearing:
             device=self.device,
         )
 
-    def _rows(self, kind: str, rows) -> wp.array:
+    def rows(self, kind: str, rows) -> np.ndarray:
+        """The listed ``kind`` rows as a host int64 array, checked against the model's element count."""
         count = self.topology.elements(kind).shape[0]
         rows = np.asarray(rows.numpy() if hasattr(rows, "numpy") else rows, dtype=np.int64).reshape(-1)
         bad = rows[(rows < 0) | (rows >= count)]
         if bad.size:
             raise ValueError(f"cannot tear {kind} {int(bad[0])}: the model has {count} {kind}")
-        return wp.array(rows.astype(np.int32), dtype=wp.int32, device=self.device)
+        return rows
+
+    def _rows(self, kind: str, rows) -> wp.array:
+        return wp.array(self.rows(kind, rows).astype(np.int32), dtype=wp.int32, device=self.device)
 
     def visible_triangle_indices(self, out: wp.array | None = None) -> wp.array:
         """Flat (3·tri_count,) int32 triangle indices with every torn triangle collapsed to a point.

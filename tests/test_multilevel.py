@@ -62,9 +62,10 @@ def test_chebyshev_on_the_cycle_converges_to_the_float64_minimizer(bar):
 
 def _corrections_never_raise_G(model, start, problem, dt, iterations, torn_tets=None):
     """G (float64) right before and after each coarse correction of a multilevel solve (of a solver
-    with ``torn_tets`` torn, when given)."""
+    with ``torn_tets`` torn after a first step, when given: the hierarchy is kept)."""
     solver = newton_vbd.SolverVBD(model, iterations=1, multilevel=True)
     if torn_tets is not None:
+        solver.step(start, model.state(), None, None, dt)
         solver.tear(tets=torn_tets)
     particles, out = solver.particles, model.state()
     particles.initialize(start, out, None, dt)
@@ -187,11 +188,14 @@ def _cut_bar(model):
 
 
 def test_a_torn_bar_is_the_float64_minimizer_of_the_torn_energy(bar):
-    """Tearing (solver.tear) zeroes the torn tets' materials in the arrays the cycle
-    reads: the Hessian (the hierarchy sees a torn tet as no energy), the force and the line search.
-    An aggregate built before the tear may span the cut (its rigid modes move both pieces: still a
-    descent direction, line-searched): every correction lowers the torn G, and the step converges
-    to the torn bar's float64 minimizer (measured 1.3e-6 at 40 iterations; the untorn one is 0.96 away)."""
+    """Tearing (solver.tear) zeroes the torn tets' materials in the arrays the cycle reads: the Hessian
+    (the hierarchy sees a torn tet as no energy), the force and the line search. Torn after the first
+    step, the hierarchy is kept and an aggregate spans the cut (its rigid modes move both pieces: still
+    a descent direction, line-searched): every correction lowers the torn G, and the step converges to
+    the torn bar's float64 minimizer (measured 1.3e-6 at 40 iterations; the untorn one is 0.96 away).
+    Torn before the first step, the hierarchy is built again without the torn tets: no aggregate spans
+    the cut, and 12 iterations are within 1e-4 (measured 8 / 11 to 1e-3 / 1e-4, 16 / 24 with the spanning
+    aggregate)."""
     model, start, problem, x_star, dt = bar
     cut, left = _cut_bar(model)
     untorn = model.tet_materials.numpy().copy()  # (a CPU array's numpy() is a view)
@@ -203,14 +207,19 @@ def test_a_torn_bar_is_the_float64_minimizer_of_the_torn_energy(bar):
     finally:
         model.tet_materials.assign(untorn)
     torn_star = reference.solve(torn_problem).x
+
+    def spans(solver):
+        agg = solver.particles.multilevel.aggs[0]
+        return any(left[agg == a].any() and not left[agg == a].all() for a in range(agg.max() + 1))
+
     assert _error(torn_problem, start, x_star, torn_star) > 0.5  # tearing matters
     drops = _corrections_never_raise_G(model, start, torn_problem, dt, 6, torn_tets=cut)
     assert drops[0] > 0.0
-    solver = newton_vbd.SolverVBD(model, iterations=40, multilevel=True)
+    solver, out = newton_vbd.SolverVBD(model, iterations=40, multilevel=True), model.state()
+    solver.step(start, out, None, None, dt)
+    assert spans(solver)  # the untorn bar's aggregates
     solver.tear(tets=cut)
-    agg = solver.particles.multilevel.aggs[0]
-    assert any(left[agg == a].any() and not left[agg == a].all() for a in range(agg.max() + 1))  # one spans the cut
-    out = model.state()
+    assert spans(solver)  # kept after the first step
     solver.step(start, out, None, None, dt)
     assert _error(torn_problem, start, out.particle_q.numpy().astype(np.float64), torn_star) < F32_STEP_ERROR
     # The hierarchy's H is the torn bar's float64 Hessian where nothing is clamped (no torn-tet block in it).
@@ -218,6 +227,12 @@ def test_a_torn_bar_is_the_float64_minimizer_of_the_torn_energy(bar):
     H, x = _assembled_hessian(particles, start, out, dt, _unclamped(model, start, torn_problem))
     exact = torn_problem.hessian(x, project=False).toarray()
     assert np.abs(H - exact).max() < 1.0e-5 * np.abs(exact).max()
+
+    early = newton_vbd.SolverVBD(model, iterations=12, multilevel=True)
+    early.tear(tets=cut)
+    assert not spans(early)
+    early.step(start, out, None, None, dt)
+    assert _error(torn_problem, start, out.particle_q.numpy().astype(np.float64), torn_star) < 1.0e-4
 
 
 SOFT_ON_BOX_DRIFT = 2.0e-4
