@@ -1,4 +1,5 @@
-"""The multilevel accuracy mode (VBDConfig.multilevel): the float64 step, descent, worlds, capture, contacts."""
+"""The multilevel accuracy mode (VBDConfig.multilevel): the float64 step, descent, worlds, capture, contacts, and
+the rest of the solver with it (issue 30 item 5: substeps, tearing, self-contact, bodies, gradients, Chebyshev)."""
 
 import numpy as np
 import pytest
@@ -51,9 +52,21 @@ def test_step_converges_to_the_float64_minimizer(bar):
     assert _error(problem, start, fine, x_star) > 1.0e-2  # the same count of fine sweeps is far off
 
 
-def _corrections_never_raise_G(model, start, problem, dt, iterations):
-    """G (float64) right before and after each coarse correction of a multilevel solve."""
+def test_chebyshev_on_the_cycle_converges_to_the_float64_minimizer(bar):
+    """Chebyshev over multilevel iterations (VBDConfig.chebyshev_rho, documented there: the cycle's
+    contraction is far below a sweep's, so ρ ≈ 0.5, not 0.9) still reaches the float64 step."""
+    model, start, problem, x_star, dt = bar
+    _, x = _step(model, start, dt, iterations=40, multilevel=True, chebyshev_rho=0.5)
+    assert _error(problem, start, x, x_star) < F32_STEP_ERROR
+
+
+def _corrections_never_raise_G(model, start, problem, dt, iterations, torn_tets=None):
+    """G (float64) right before and after each coarse correction of a multilevel solve (of a solver
+    with ``torn_tets`` torn after a first step, when given: the hierarchy is kept)."""
     solver = newton_vbd.SolverVBD(model, iterations=1, multilevel=True)
+    if torn_tets is not None:
+        solver.step(start, model.state(), None, None, dt)
+        solver.tear(tets=torn_tets)
     particles, out = solver.particles, model.state()
     particles.initialize(start, out, None, dt)
     drops = []
@@ -125,12 +138,106 @@ def test_worlds_are_never_joined_and_solve_alike():
 
 
 def test_tolerance_stop_with_multilevel(bar):
+    """Both residuals stop the cycle early; the sweep's (of the iterate each iteration starts from)
+    stops later, so at least as accurately (measured: 14 iterations, 3.2e-5 against 15, 1.7e-5; RESULTS.md,
+    "Item 5": why "iterate" stays the default)."""
     model, start, problem, x_star, dt = bar
-    solver, x = _step(model, start, dt, iterations=60, multilevel=True, tolerance=1.0e-5, tolerance_residual="sweep")
-    used = solver.solve_stats()["iterations"]
-    assert used < 60
-    assert _error(problem, start, x, x_star) < 1.0e-3
+    results = {}
+    for residual in ("iterate", "sweep"):
+        config = dict(iterations=60, multilevel=True, tolerance=1.0e-5, tolerance_residual=residual)
+        solver, x = _step(model, start, dt, **config)
+        results[residual] = (solver.solve_stats()["iterations"], _error(problem, start, x, x_star))
+        assert results[residual][0] < 60, results
+        assert results[residual][1] < 1.0e-3, results
+    assert results["sweep"][0] >= results["iterate"][0]
+    assert results["sweep"][1] <= results["iterate"][1]
 
+
+def test_adaptive_substeps_redo_the_step_as_fresh_multilevel_substeps(bar):
+    """A step that misses the tolerance is redone as 2, then 4 substeps (max_substeps): each substep
+    rebuilds the hierarchy for its h/m, so the kept level is bitwise the step of a fresh solver taking
+    those substeps one by one (measured: 4 of 4 iterations at h, 2 × 4 at h/2, 4 × 4 at h/4), and a
+    captured step replays it."""
+    model, start, problem, x_star, dt = bar
+    config = dict(iterations=4, tolerance=1.0e-4, multilevel=True)
+    adaptive, out = newton_vbd.SolverVBD(model, max_substeps=4, **config), model.state()
+    adaptive.step(start, out, None, None, dt)
+    stats = adaptive.solve_stats()
+    assert stats["substeps"] == 4 and stats["total_iterations"] == 28, stats
+    fresh = newton_vbd.SolverVBD(model, **config)
+    a, b, spare = start, model.state(), model.state()
+    for j in range(4):
+        fresh.step(a, b, None, None, dt / 4)
+        a, b = b, (spare if j == 0 else a)  # start is never written
+    np.testing.assert_array_equal(a.particle_q.numpy(), out.particle_q.numpy())
+    with wp.ScopedCapture(device="cpu") as capture:  # the levels' conditional nodes around the cycles
+        adaptive.step(start, out, None, None, dt)
+    out.particle_q.zero_()
+    wp.capture_launch(capture.graph)
+    np.testing.assert_array_equal(a.particle_q.numpy(), out.particle_q.numpy())
+
+
+def _cut_bar(model):
+    """The tets of the bar's fifth cell layer along x (between its vertex planes 4 and 5): torn, they
+    cut the bar in two."""
+    q, tets = model.particle_q.numpy(), model.tet_indices.numpy()
+    planes = np.unique(q[:, 0])
+    centre = q[tets].mean(axis=1)[:, 0]
+    cut = np.flatnonzero((centre > planes[4]) & (centre < planes[5]))
+    return cut, q[:, 0] <= planes[4] + 0.5 * (planes[5] - planes[4])
+
+
+def test_a_torn_bar_is_the_float64_minimizer_of_the_torn_energy(bar):
+    """Tearing (solver.tear) zeroes the torn tets' materials in the arrays the cycle reads: the Hessian
+    (the hierarchy sees a torn tet as no energy), the force and the line search. Torn after the first
+    step, the hierarchy is kept and an aggregate spans the cut (its rigid modes move both pieces: still
+    a descent direction, line-searched): every correction lowers the torn G, and the step converges to
+    the torn bar's float64 minimizer (measured 1.3e-6 at 40 iterations; the untorn one is 0.96 away).
+    Torn before the first step, the hierarchy is built again without the torn tets: no aggregate spans
+    the cut, and 12 iterations are within 1e-4 (measured 8 / 11 to 1e-3 / 1e-4, 16 / 24 with the spanning
+    aggregate)."""
+    model, start, problem, x_star, dt = bar
+    cut, left = _cut_bar(model)
+    untorn = model.tet_materials.numpy().copy()  # (a CPU array's numpy() is a view)
+    torn = untorn.copy()
+    torn[cut] = 0.0
+    model.tet_materials.assign(torn)  # the float64 problem of the torn bar (the solver tears its own copy)
+    try:
+        torn_problem = reference.StepProblem.from_model(model, start, dt)
+    finally:
+        model.tet_materials.assign(untorn)
+    torn_star = reference.solve(torn_problem).x
+
+    def spans(solver):
+        agg = solver.particles.multilevel.aggs[0]
+        return any(left[agg == a].any() and not left[agg == a].all() for a in range(agg.max() + 1))
+
+    assert _error(torn_problem, start, x_star, torn_star) > 0.5  # tearing matters
+    drops = _corrections_never_raise_G(model, start, torn_problem, dt, 6, torn_tets=cut)
+    assert drops[0] > 0.0
+    solver, out = newton_vbd.SolverVBD(model, iterations=40, multilevel=True), model.state()
+    solver.step(start, out, None, None, dt)
+    assert spans(solver)  # the untorn bar's aggregates
+    solver.tear(tets=cut)
+    assert spans(solver)  # kept after the first step
+    solver.step(start, out, None, None, dt)
+    assert _error(torn_problem, start, out.particle_q.numpy().astype(np.float64), torn_star) < F32_STEP_ERROR
+    # The hierarchy's H is the torn bar's float64 Hessian where nothing is clamped (no torn-tet block in it).
+    particles = solver.particles
+    H, x = _assembled_hessian(particles, start, out, dt, _unclamped(model, start, torn_problem))
+    exact = torn_problem.hessian(x, project=False).toarray()
+    assert np.abs(H - exact).max() < 1.0e-5 * np.abs(exact).max()
+
+    early = newton_vbd.SolverVBD(model, iterations=12, multilevel=True)
+    early.tear(tets=cut)
+    assert not spans(early)
+    early.step(start, out, None, None, dt)
+    assert _error(torn_problem, start, out.particle_q.numpy().astype(np.float64), torn_star) < 1.0e-4
+
+
+SOFT_ON_BOX_DRIFT = 2.0e-4
+"""[m] The soft cube on the dynamic box after 30 steps of 10 multilevel iterations against the recorded
+10 fine sweeps (measured 5.7e-5 m: neither is converged; 4 % of the particle radius)."""
 
 TRIAL_SUM_NOISE = 3.0e-5
 """Relative (to G) float32 noise of the line search's device sums of per-element energy changes
@@ -194,14 +301,28 @@ def test_contact_terms_are_in_the_correction_and_the_drop_stays_sound():
         if n == 0:
             assert abs(contact_part) > 100.0 * TRIAL_SUM_NOISE * scale  # omitting it would fail above
     assert moved > 1.0e-3  # [m]: the first correction moves the contact layer (2.1 mm measured)
-    for step in range(9, 24):
+    lowest = np.inf
+    for step in range(9, DROP_STEPS):  # the soft cube drop's stress criteria (tests/test_coarse.py)
         solver.step(s0, s1, None, contacts, scene.dt)
         s0, s1 = s1, s0
         q = s0.particle_q.numpy()
         assert np.all(np.isfinite(q))
         assert _inverted_tets(model, q) == 0, f"inverted tet at step {step}"
-        assert q[:, 2].min() > -0.01
+        lowest = min(lowest, float(q[:, 2].min()))
         pipeline.collide(s0, contacts)
+    fine = newton_vbd.SolverVBD(model, iterations=scene.iterations)
+    s0, s1, fine_lowest = scene.initial_state(model), model.state(), np.inf
+    for _ in range(DROP_STEPS):
+        pipeline.collide(s0, contacts)
+        fine.step(s0, s1, None, contacts, scene.dt)
+        s0, s1 = s1, s0
+        fine_lowest = min(fine_lowest, float(s0.particle_q.numpy()[:, 2].min()))
+    assert lowest >= fine_lowest - PENETRATION_SLACK  # no deeper than fine sweeps (measured 1.900 mm both)
+
+
+DROP_STEPS = 40
+PENETRATION_SLACK = 1.0e-4
+"""[m] allowed below the fine-only solve's lowest vertex: 2 % of the 5 mm particle radius (as tests/test_coarse.py)."""
 
 
 def test_holding_contacts_out_leaves_them_in_place(monkeypatch):
@@ -456,25 +577,218 @@ def test_assembled_hessian_is_the_float64_hessian_where_nothing_is_clamped():
     particles, out = solver.particles, model.state()
     particles.initialize(start, out, None, scene.dt)
     problem = reference.StepProblem.from_model(model, start, scene.dt)
-    ml = particles.multilevel
+    H, x = _assembled_hessian(particles, start, out, scene.dt, _unclamped(model, start, problem), problem)
+    exact = problem.hessian(x, project=False).toarray()
+    assert np.abs(H - exact).max() < 1.0e-5 * np.abs(exact).max()
+    H, _ = _assembled_hessian(particles, start, out, scene.dt, start.particle_q.numpy().astype(np.float64), problem)
+    np.testing.assert_allclose(H, H.T, rtol=0, atol=1.0e-6 * np.abs(H).max())
+    assert np.linalg.eigvalsh(0.5 * (H + H.T)).min() > -1.0e-6 * np.abs(H).max()
+
+
+def _unclamped(model, start, problem):
+    """The bar at F = α^⅓ I (J = α = 1 + μ/λ'): every mode of its ∂²Ψ/∂F² ≥ 0, nothing projected."""
     mu, lam = model.tet_materials.numpy()[0, :2]
     rest = model.particle_q.numpy().astype(np.float64)
     rest[:, 0] /= 1.3  # the model holds the bar stretched; its rest shape is 4×1×1 m
+    return rest * (1.0 + mu / (lam + mu)) ** (1.0 / 3.0)
+
+
+def _assembled_hessian(particles, start, out, dt, x, problem=None):
+    """The multilevel hierarchy's fine H rebuilt at x, dense over the free DOFs; and x."""
+    ml = particles.multilevel
+    problem = problem or reference.StepProblem.from_model(particles.model, start, dt)
     free = np.flatnonzero(np.repeat(problem.free, 3))
+    out.particle_q.assign(x.astype(np.float32))
+    ml.rebuild(particles, start, out, dt)
+    H = np.zeros((3 * ml.n, 3 * ml.n))
+    for k, block in enumerate(ml.H.values.numpy()):
+        r, c = ml.H.rows[k], ml.H.cols[k]
+        H[3 * r : 3 * r + 3, 3 * c : 3 * c + 3] = block
+    return H[np.ix_(free, free)], x
 
-    def assembled(x):
-        out.particle_q.assign(x.astype(np.float32))
-        ml.rebuild(particles, start, out, scene.dt)
-        H = np.zeros((3 * ml.n, 3 * ml.n))
-        for k, block in enumerate(ml.H.values.numpy()):
-            r, c = ml.H.rows[k], ml.H.cols[k]
-            H[3 * r : 3 * r + 3, 3 * c : 3 * c + 3] = block
-        return H[np.ix_(free, free)]
 
-    x = rest * (1.0 + mu / (lam + mu)) ** (1.0 / 3.0)
-    exact = problem.hessian(x, project=False).toarray()
-    H = assembled(x)
-    assert np.abs(H - exact).max() < 1.0e-5 * np.abs(exact).max()
-    H = assembled(start.particle_q.numpy().astype(np.float64))
-    np.testing.assert_allclose(H, H.T, rtol=0, atol=1.0e-6 * np.abs(H).max())
-    assert np.linalg.eigvalsh(0.5 * (H + H.T)).min() > -1.0e-6 * np.abs(H).max()
+def test_soft_cube_on_a_dynamic_box_and_a_body_attachment():
+    """The rigid half and the coupling: the golden scene of a soft cube dropped on a dynamic box
+    (particle–body contacts, two-way) stays sound with the multilevel cycle and ends within
+    SOFT_ON_BOX_DRIFT of the recorded fine-only trajectory; a vertex attached to a dynamic body is
+    held out of every correction (its attachment is not in the coarse problem)."""
+    import golden
+    import newton
+
+    shape = newton.ModelBuilder.ShapeConfig(ke=1.0e5, kd=100.0, mu=0.5)
+    b = newton.ModelBuilder()
+    b.add_ground_plane(cfg=shape)
+    box = b.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 0.1), wp.quat_identity()))
+    b.add_shape_box(box, hx=0.1, hy=0.1, hz=0.1, cfg=shape)
+    scenes.add_soft_cube(b, (-0.05, -0.05, 0.21), 0.099, 3, density=500.0, k_mu=2e4, k_lambda=5e4, k_damp=0.0)
+    model = b.finalize("cpu")
+    model.soft_contact_ke, model.soft_contact_kd = 1.0e4, 10.0
+    solver = newton_vbd.SolverVBD(model, iterations=10, multilevel=True)
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    s0, s1 = model.state(), model.state()
+    for step in range(30):  # the golden case's steps
+        pipeline.collide(s0, contacts)
+        solver.step(s0, s1, None, contacts, 1.0 / 120.0)
+        s0, s1 = s1, s0
+        q = s0.particle_q.numpy()
+        assert np.all(np.isfinite(q)) and _inverted_tets(model, q) == 0, step
+    recorded = golden.load()[0]
+    drift = np.abs(q - recorded["soft_on_dynamic_box/particle_q"]).max()
+    print(f"soft cube on a dynamic box, multilevel against the recorded fine solve: {drift:.2e} m")
+    assert drift < SOFT_ON_BOX_DRIFT
+    box_top = s0.body_q.numpy()[box, 2] + 0.1
+    assert box_top < q[:, 2].min() < box_top + 2.0 * 0.005  # resting on the box, a particle radius up
+
+    # A 2×1×1-cell bar hanging by its x = 0 face from a free dynamic body (soft attachments), falling.
+    b = newton.ModelBuilder()
+    b.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=2,
+        dim_y=1,
+        dim_z=1,
+        cell_x=0.1,
+        cell_y=0.1,
+        cell_z=0.1,
+        density=1000.0,
+        k_mu=2.0e4,
+        k_lambda=5.0e4,
+        k_damp=0.0,
+    )
+    body = b.add_body(xform=wp.transform((0.0, 0.05, 1.05), wp.quat_identity()), mass=1.0, inertia=wp.mat33(np.eye(3)))
+    q = np.array(b.particle_q)
+    attached = np.flatnonzero(q[:, 0] < 1e-6)
+    for p in attached:
+        b.add_attachment_particle_body(int(p), body, body_point=(q[p] - (0.0, 0.05, 1.05)).tolist(), stiffness=1.0e3)
+    newton_vbd.color(b)
+    model = b.finalize("cpu")
+    solver = newton_vbd.SolverVBD(model, iterations=4, multilevel=True)
+    s0, s1 = model.state(), model.state()
+    for _ in range(6):
+        solver.step(s0, s1, None, None, 1.0 / 60.0)
+        s0, s1 = s1, s0
+    particles = solver.particles
+    particles.initialize(s0, s1, None, 1.0 / 60.0)
+    for color in range(len(particles.color_groups)):
+        particles._solve_color(color, s0, s1, 1.0 / 60.0)
+    before = s1.particle_q.numpy().copy()
+    particles.multilevel.correct(particles, s0, s1, 1.0 / 60.0, 0)
+    after = s1.particle_q.numpy()
+    held = np.zeros(model.particle_count, dtype=bool)
+    held[attached] = True
+    np.testing.assert_array_equal(after[held], before[held])
+    assert np.abs(after - before)[~held].max() > 0.0
+    assert np.all(np.isfinite(after)) and _inverted_tets(model, after) == 0
+
+
+TRUNCATION_ROUNDING = 1.0e-6
+"""[m] What the DAT bound may still change at a sweep's start: float32 rounding (measured 1.5e-8 m; a
+correction left unbounded: 7.3e-3 m against the 4.25 mm bound)."""
+
+
+def test_corrections_hold_redetected_self_contact_and_are_truncated(monkeypatch):
+    """Two cubes on the ground, the upper one falling at 5 m/s (2 cm a step) onto the lower one, self-contact
+    re-detected every 2nd iteration (between the hierarchy's rebuilds, every 4th): a correction moves no
+    vertex of a pair detected since the last rebuild either (multilevel.hold_direction; measured before:
+    up to 2.4e-5 m at 2 m/s); and with Newton's DAT bound (self_contact_dat) a correction is truncated as
+    every update of the iterate is (ParticleSystem.iterate): a sweep never starts from a state the bound
+    would change. A captured first step replays the direct one bitwise."""
+    import newton
+
+    builder = newton.ModelBuilder()
+    cfg = builder.default_shape_cfg.copy()
+    cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
+    builder.add_ground_plane(cfg=cfg)
+    soft = {"density": 1000.0, "k_mu": 1.0e5, "k_lambda": 1.0e5, "k_damp": 1.0e-2}
+    scenes.add_soft_cube(builder, (0.0, 0.0, 0.005), 0.1, 2, **soft)
+    scenes.add_soft_cube(builder, (0.02, 0.0, 0.109), 0.1, 2, **soft)
+    model = builder.finalize("cpu")
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e4, 10.0, 0.5
+    config = newton_vbd.VBDConfig(
+        iterations=4, self_contact=True, collision_interval=2, self_contact_dat=True, multilevel=True
+    )
+    solver, captured = newton_vbd.SolverVBD(model, config), newton_vbd.SolverVBD(model, config)
+    particles = solver.particles
+    solve, worst = particles._solve_color, [0.0]
+
+    def checked(color, state_in, state_out, dt, **kwargs):
+        x, d = state_out.particle_q, particles._d
+        saved_x, saved_d = x.numpy().copy(), d.numpy().copy()
+        particles.truncation.apply_since_rebase(state_in.particle_q, x, d)
+        worst[0] = max(worst[0], float(np.abs(x.numpy() - saved_x).max()))
+        x.assign(saved_x)
+        d.assign(saved_d)
+        return solve(color, state_in, state_out, dt, **kwargs)
+
+    monkeypatch.setattr(particles, "_solve_color", checked)
+    correct, held_moves = particles.multilevel.correct, []
+
+    def held_still(system, state_in, state_out, dt, iteration):
+        surface = particles.contacts.surface.data
+        counts = (surface.vt_count, surface.corner_count, surface.endpoint_count)
+        held = np.logical_or.reduce([c.numpy() > 0 for c in counts])
+        before = state_out.particle_q.numpy().copy()
+        correct(system, state_in, state_out, dt, iteration)
+        if held.any():
+            held_moves.append((iteration, float(np.abs(state_out.particle_q.numpy() - before)[held].max())))
+
+    monkeypatch.setattr(particles.multilevel, "correct", held_still)
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    s0, s1 = model.state(), model.state()
+    qd = s0.particle_qd.numpy()
+    qd[model.particle_count // 2 :, 2] = -5.0
+    s0.particle_qd.assign(qd)
+    pipeline.collide(s0, contacts)
+    with wp.ScopedCapture(device="cpu") as capture:  # the first step, captured: replays the direct one
+        captured.step(s0, s1, None, contacts, 1.0 / 240.0)
+    s1.particle_q.fill_(np.nan)
+    wp.capture_launch(capture.graph)
+    replayed = s1.particle_q.numpy().copy()
+    for step in range(10):
+        pipeline.collide(s0, contacts)
+        solver.step(s0, s1, None, contacts, 1.0 / 240.0)
+        if step == 0:
+            np.testing.assert_array_equal(s1.particle_q.numpy(), replayed)
+        s0, s1 = s1, s0
+    assert particles.contacts.surface.data.vt_count.numpy().sum() > 0  # in contact
+    assert np.all(np.isfinite(s0.particle_q.numpy()))
+    assert worst[0] < TRUNCATION_ROUNDING
+    assert any(iteration % 4 for iteration, _ in held_moves)  # pairs held between rebuilds were seen
+    assert max(move for _, move in held_moves) == 0.0, held_moves
+
+
+@wp.kernel(enable_backward=True)  # the suite compiles without backward (compile_settings.py); the loss needs it
+def _loss(q: wp.array[wp.vec3], loss: wp.array[float]):
+    i = wp.tid()
+    wp.atomic_add(loss, 0, q[i][0] * q[i][0] + q[i][1])
+
+
+GRADIENT_RTOL = 1.0e-4
+"""A taped multilevel step's gradients against the converged fine step's (measured ≤ 1.5e-6 relative)."""
+
+
+def test_gradients_through_a_multilevel_step_are_the_converged_steps():
+    """A step inside wp.Tape runs its forward unrecorded and differentiates the converged step
+    implicitly (newton_vbd.adjoint): with multilevel on, dL/dx⁰, dL/dv⁰ and dL/d(materials) are those of
+    400 fine sweeps (whose gradients tests/test_gradients.py checks against finite differences)."""
+    grads = []
+    for config in ({"iterations": 400}, {"iterations": 40, "multilevel": True}):
+        scene = scenes.stretched_beam(2, 10.0, side=1.0)
+        newton_vbd.color(scene.builder)
+        model = scene.builder.finalize(device="cpu", requires_grad=True)
+        s0, s1 = model.state(requires_grad=True), model.state(requires_grad=True)
+        scene.prepare_state(model, s0)
+        solver = newton_vbd.SolverVBD(model, **config)
+        loss = wp.zeros(1, dtype=float, requires_grad=True)
+        tape = wp.Tape()
+        with tape:
+            solver.step(s0, s1, None, None, scene.dt)
+            wp.launch(_loss, dim=model.particle_count, inputs=[s1.particle_q], outputs=[loss])
+        tape.backward(loss)
+        grads.append([a.grad.numpy().copy() for a in (s0.particle_q, s0.particle_qd, model.tet_materials)])
+    for fine, multi in zip(*grads):
+        assert np.abs(fine).max() > 0.0
+        np.testing.assert_allclose(multi, fine, rtol=0, atol=GRADIENT_RTOL * np.abs(fine).max())
