@@ -28,6 +28,10 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   unroll part (default: membrane cloth 68k and 8,385, tets and spring cloth ~106k); each split row
   records its slot memory per vertex and its largest position difference from the unsplit solver
   after a few uncaptured steps from the same start (``--device cpu``: ``block_split="always"``);
+  ``--solvers`` from ``SPLIT_VARIANTS`` adds pass 1 under a register cap (``_r64``, ``_r48``), pass 2
+  summing its slots first (``_sum_first``), pass 1 with the kinds' first loads unconditional
+  (``_eager``), ``block_split="auto"`` and the lanes forced on every
+  color with 16 and 8 lanes (``ours_lanes16_all``, ``ours_lanes8_all``);
 * **device memory** per vertex of each solver (the pool's growth over construction and a step);
 * **coarse levels** (issue 18): the 10× stiffer stretched beam at 12,825 vertices, fine sweeps,
   Chebyshev, two levels (64 lanes per coarse DOF, and one thread per DOF), three levels every
@@ -81,8 +85,42 @@ SPLIT_SOLVERS = {  # the split part: the split block solve with the lane rule an
     "ours_serial_split": dict(cls="newton_vbd", block_lanes=0, block_split=True),
     # both passes at Warp's default 256 threads per block (the split's own: 128 and 64)
     "ours_split_b256": dict(cls="newton_vbd", block_split=True, split_block_dims=(256, 256)),
+    # pass 1 under a CUDA register cap (ptxas' own: 71 on the membrane cloth): more resident threads
+    "ours_split_r64": dict(cls="newton_vbd", block_split=True, split_options=dict(corner_registers=64)),
+    "ours_split_r48": dict(cls="newton_vbd", block_split=True, split_options=dict(corner_registers=48)),
+    # pass 2 loads and sums the slots before the vertex's index, mass and flags (and the pinned branch)
+    "ours_split_sum_first": dict(cls="newton_vbd", block_split=True, split_options=dict(vertex_sum_first=True)),
+    "ours_split_r64_sum_first": dict(
+        cls="newton_vbd", block_split=True, split_options=dict(corner_registers=64, vertex_sum_first=True)
+    ),
+    # pass 1 with the kinds' first loads unconditional (bending: entry -> indices -> x, not one index at a time)
+    "ours_split_eager": dict(cls="newton_vbd", block_split=True, split_options=dict(eager=True)),
+    "ours_split_eager_r64": dict(cls="newton_vbd", block_split=True, split_options=dict(eager=True, corner_registers=64)),
+    "ours_split_eager_r64_sum_first": dict(
+        cls="newton_vbd", block_split=True, split_options=dict(eager=True, corner_registers=64, vertex_sum_first=True)
+    ),
+    # the split only on a membrane cloth's colors of split_solve.AUTO_VERTICES_PER_SM (none elsewhere)
+    "ours_split_auto": dict(cls="newton_vbd", block_split="auto"),
+    # no split: the lane-parallel solve on every color, 16 and 8 lanes a vertex
+    "ours_lanes16_all": dict(cls="newton_vbd", block_lanes=16, lane_vertices_per_sm=ALWAYS_LANES),
+    "ours_lanes8_all": dict(cls="newton_vbd", block_lanes=8, lane_vertices_per_sm=ALWAYS_LANES),
 }
 SPLIT_DEFAULT = ("ours", "ours_split", "ours_split_b256", "ours_serial", "ours_serial_split", "newton")
+SPLIT_VARIANTS = (  # the split's variants, for --solvers (membrane_68k, membrane_8k)
+    "ours",
+    "ours_split",
+    "ours_split_r64",
+    "ours_split_r48",
+    "ours_split_sum_first",
+    "ours_split_r64_sum_first",
+    "ours_split_eager",
+    "ours_split_eager_r64",
+    "ours_split_eager_r64_sum_first",
+    "ours_split_auto",
+    "ours_lanes16_all",
+    "ours_lanes8_all",
+    "newton",
+)
 SPLIT_CASES = ("membrane_68k", "membrane_8k", "tets_106k", "springs_106k")
 UNROLL_DEFAULT = (
     "ours",
@@ -182,7 +220,13 @@ def _make_solver(name: str, model):
     spec = dict(SOLVERS[name])
     cls = spec.pop("cls")
     split_block_dims = spec.pop("split_block_dims", None)  # the split solve's threads per block (CUDA)
+    split_options = spec.pop("split_options", None)  # the split solve's variant (SplitSolve's keywords)
     solver = newton_vbd.make_solver(cls, model, iterations=ITERATIONS, **spec)
+    if split_options is not None and solver.particles.split is not None:
+        from newton_vbd.split_solve import SplitSolve
+
+        particles = solver.particles
+        particles.split = SplitSolve.of(particles, split_colors=particles.split.split_colors, **split_options)
     if split_block_dims is not None and solver.particles.split is not None and model.device.is_cuda:
         solver.particles.split.block_dims = split_block_dims
     return solver
@@ -408,7 +452,7 @@ def main() -> None:
             for name in names:
                 if time.perf_counter() > t_end:
                     return
-                reference = name.removesuffix("_split")
+                reference = "ours_serial" if SOLVERS[name].get("block_lanes") == 0 else "ours"
                 try:
                     start = (lambda m=model: scene.initial_state(m)) if scene.prepare_state else None
                     diff = trajectory_difference(name, reference, model, dt, collide, steps, start)
@@ -473,8 +517,9 @@ def main() -> None:
         SOLVERS.update(UNROLL_SOLVERS)
         SOLVERS.update(SPLIT_SOLVERS)
         if not device.is_cuda:  # block_split=True is CUDA only: the smoke run takes the split on the CPU too
-            for name in SPLIT_SOLVERS:
-                SOLVERS[name] = {**SPLIT_SOLVERS[name], "block_split": "always"}
+            for name, spec in SPLIT_SOLVERS.items():
+                if spec.get("block_split"):
+                    SOLVERS[name] = {**spec, "block_split": "always"}
     if "unroll" in parts:  # issue 32: the serial block solve's elements in groups, with and without prefetch
         sweep = solver_names(args.solvers, UNROLL_DEFAULT)
         cases = part_cases(args.small)
@@ -493,7 +538,7 @@ def main() -> None:
             probe = factory()
             collide = kind == "tets+ground"
             label = f"{kind}:{probe.name}"
-            split = [n for n in sweep if n.endswith("_split") and n.removesuffix("_split") in SOLVERS]
+            split = [n for n in sweep if SOLVERS[n].get("block_split")]
             after = compare(label, probe.dt, collide, split)
             measure("split", label, factory, copies, probe.dt, collide=collide, solvers=sweep, after=after)
     if "coarse" in parts:  # issue 18: coarse levels per step at >= 10k vertices (iterations to 1e-3: the CPU's)

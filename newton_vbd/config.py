@@ -435,8 +435,11 @@ class VBDConfig:
     with ``block_lanes=0`` or ``line_search``): per color one thread per incident element corner writes
     that corner's force and Hessian to a slot, then one thread per vertex sums its slots in adjacency
     order and takes the same Newton step (the same sums, bitwise on the CPU). ``True``: on CUDA only;
-    ``"always"``: on the CPU too (for tests); ``False``: off. Costs 48 B per adjacency entry of the
-    largest color and 4 B per adjacency entry and per vertex and kind, allocated at construction.
+    ``"auto"``: on CUDA, only the one-thread colors of a membrane cloth (triangles and bending only) of
+    ``newton_vbd.split_solve.AUTO_VERTICES_PER_SM`` vertices per SM, where it measured faster (an
+    experiment: not the default); ``"always"``: on the CPU too (for tests); ``False``: off. Costs 48 B
+    per adjacency entry of the largest split color and 4 B per adjacency entry and per vertex and kind
+    of the split colors, allocated at construction.
     ``benchmarks/gpu_speed.py --parts split``."""
 
     # ---- rigid bodies (paper Sec. 6.2; see newton_vbd.rigid.system)
@@ -567,10 +570,11 @@ class VBDConfig:
         unroll = self.block_unroll
         if isinstance(unroll, bool) or not isinstance(unroll, int) or not 1 <= unroll <= 8:
             raise ValueError(f"VBDConfig.block_unroll must be an int from 1 (the plain loop) to 8, got {unroll!r}")
-        if not (self.block_split is True or self.block_split is False or self.block_split == "always"):
+        if not (self.block_split is True or self.block_split is False or self.block_split in ("always", "auto")):
             raise ValueError(
-                "VBDConfig.block_split must be False (off), True (the split block solve on CUDA) or "
-                f'"always" (on the CPU too), got {self.block_split!r}'
+                "VBDConfig.block_split must be False (off), True (the split block solve on CUDA), "
+                '"auto" (on CUDA, the membrane cloth\'s colors of newton_vbd.split_solve.AUTO_VERTICES_PER_SM '
+                f'only) or "always" (on the CPU too), got {self.block_split!r}'
             )
         if self.block_prefetch not in BLOCK_PREFETCH:
             raise ValueError(f"VBDConfig.block_prefetch must be one of {BLOCK_PREFETCH}, got {self.block_prefetch!r}")

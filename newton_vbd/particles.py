@@ -102,18 +102,15 @@ class ParticleSystem:
         self.color_lanes = [self._lanes(int(g.shape[0])) for g in self.color_groups]
         # VBDConfig.block_split: the one-thread-per-vertex colors in two passes (newton_vbd.split_solve).
         self.split = None
-        if config.block_split == "always" or (config.block_split is True and self.device.is_cuda):
-            from .split_solve import SplitSolve
+        if config.block_split == "always" or (config.block_split in (True, "auto") and self.device.is_cuda):
+            from .split_solve import SplitSolve, auto_split_colors
 
-            self.split = SplitSolve(
-                self.flags,
-                self.elements,
-                self.color_groups,
-                config.line_search,
-                self.contact_flags,
-                self._sweep_residual,
-                self.device,
-            )
+            split_colors = None
+            if config.block_split == "auto":  # the membrane cloth's colors of the measured range only
+                sizes = [int(g.shape[0]) for g in self.color_groups]
+                split_colors = auto_split_colors(self.flags, sizes, self.device.sm_count)
+            if split_colors is None or any(split_colors):
+                self.split = SplitSolve.of(self, split_colors=split_colors)
         # Kinds with step-start quantities of their own (aero's D from xᵗ, vᵗ), computed before the sweeps.
         self._step_start_kinds = [kind for kind in scene_kinds(self.flags) if kind.begin_step is not None]
         self.coarse = (
@@ -387,7 +384,7 @@ class ParticleSystem:
         (``residual=False``: to a scratch record, for a second sweep of one iteration)."""
         color_vertices, lanes = self.color_groups[color], self.color_lanes[color]
         stage, record = self.stage(state_in, state_out, dt), self._sweep_record(residual)
-        if lanes == 1 and self.split is not None:  # VBDConfig.block_split
+        if lanes == 1 and self.split is not None and self.split.covers(color):  # VBDConfig.block_split
             self.split.solve(color, color_vertices, stage, self.contacts.data, row, record)
             return
         args = dict(

@@ -29,16 +29,20 @@ import functools
 import numpy as np
 import warp as wp
 
+from newton import ParticleFlags
+
 from .energies import ElementKind
 from .particle_solve import make_vertex_update, scene_kinds, solve_kernel_suffix
 from .types import (
     MODULE_OPTIONS,
     NO_CONTACTS,
+    BendingData,
     ContactData,
     ContactFlags,
     ElementFlags,
     Elements,
     SweepStage,
+    TriangleData,
     element_corner,
     is_free,
 )
@@ -76,15 +80,65 @@ def _no_corner(
 
 
 @functools.cache
-def _corner_force_hessian(kinds_: tuple[ElementKind, ...]):
+def _eager(kind: ElementKind):
+    """The kind's ``force_hessian`` with its first loads unconditional (``SplitSolve(eager=True)``), or
+    the kind's own where there is no such wrapper.
+
+    The kinds' functions branch right after their first load and the compiler issues no load across a
+    branch, so a corner waits on dependent loads one at a time: bending loads its o0, tests it, loads
+    o1, tests it, loads v0 and v1, then the four positions (entry → o0 → o1 → v0, v1 → x: four waits
+    after the entry); the membrane loads μ, tests it, then its corner indices and D_m⁻¹, then the
+    positions (three). The wrappers load every index (and the membrane's μ and λ) at once and take
+    the same early exit on them, then call the kind's own function, whose loads of the same
+    addresses the compiler reuses (no store comes between): entry → indices → x, two waits. The
+    values are the kind's own: the wrappers' exit also on a negative v0, v1 or triangle index, which
+    a valid model has none of (the kind's own function would read x out of bounds there)."""
+    force_hessian = kind.force_hessian
+    if kind.name == "bending":
+
+        @wp.func
+        def bending_eager(
+            element: int, corner: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
+        ):
+            i0 = data.indices[element, 0]
+            i1 = data.indices[element, 1]
+            i2 = data.indices[element, 2]
+            i3 = data.indices[element, 3]
+            if wp.min(wp.min(i0, i1), wp.min(i2, i3)) < 0:  # a boundary edge (o0 or o1 = -1): no bending
+                return wp.vec3(0.0), wp.mat33(0.0)
+            return force_hessian(element, corner, x, x_prev, data, dt)
+
+        return bending_eager
+    if kind.name == "triangles":
+
+        @wp.func
+        def membrane_eager(
+            element: int, corner: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
+        ):
+            mu = data.materials[element, 0]
+            lam = data.materials[element, 1]
+            i0 = data.indices[element, 0]
+            i1 = data.indices[element, 1]
+            i2 = data.indices[element, 2]
+            # μ = λ = 0 (a disabled or torn triangle) is the kind's own early exit: |μ| + |λ| = 0 exactly then.
+            if wp.abs(mu) + wp.abs(lam) == 0.0 or wp.min(wp.min(i0, i1), i2) < 0:
+                return wp.vec3(0.0), wp.mat33(0.0)
+            return force_hessian(element, corner, x, x_prev, data, dt)
+
+        return membrane_eager
+    return force_hessian
+
+
+@functools.cache
+def _corner_force_hessian(kinds_: tuple[ElementKind, ...], eager: bool = False):
     """wp.func (s, entry, color, x, x_prev, elements, dt) -> (f, H) of slot ``s`` (``entry`` = its
     element and corner) by the kind of ``kinds_`` whose segment holds it (the last whose first slot
-    is at or before ``s``). A chain of closures, as
+    is at or before ``s``); ``eager``: the kinds' :func:`_eager` wrappers. A chain of closures, as
     :func:`newton_vbd.particle_solve._sum_force_hessian`, for Warp's cache hash."""
     if not kinds_:
         return _no_corner
-    head, kind, q = _corner_force_hessian(kinds_[:-1]), kinds_[-1], len(kinds_) - 1
-    view, force_hessian = kind.view, kind.force_hessian
+    head, kind, q = _corner_force_hessian(kinds_[:-1], eager), kinds_[-1], len(kinds_) - 1
+    view, force_hessian = kind.view, (_eager(kind) if eager else kind.force_hessian)
 
     @wp.func
     def corner_force_hessian(
@@ -110,9 +164,14 @@ def _corner_force_hessian(kinds_: tuple[ElementKind, ...]):
 
 
 @functools.cache
-def make_split_corner_kernel(flags: ElementFlags):
-    """Pass 1: one thread per slot of a color, its corner's force and Hessian into the slot."""
-    corner_force_hessian = _corner_force_hessian(scene_kinds(flags))
+def make_split_corner_kernel(flags: ElementFlags, max_registers: int | None = None, eager: bool = False):
+    """Pass 1: one thread per slot of a color, its corner's force and Hessian into the slot.
+
+    GPU speed experiments (``SplitSolve(corner_registers=..., eager=...)``), the same values:
+    ``max_registers``, a CUDA register cap per thread (Warp's ``cuda_max_registers``, ``__maxnreg__``;
+    None: ptxas' choice, 71 on the membrane cloth) for more resident threads per SM (the CPU code is
+    the same); ``eager``, the kinds' first loads unconditional (:func:`_eager`)."""
+    corner_force_hessian = _corner_force_hessian(scene_kinds(flags), eager)
 
     def split_corners(color: SplitColor, stage: SweepStage, slots: SplitSlots):
         s = wp.tid()
@@ -120,8 +179,16 @@ def make_split_corner_kernel(flags: ElementFlags):
         slots.f[s] = f
         slots.h[s] = h
 
-    key = f"vbd_split_corners_{flags.describe().replace('+', '_')}"
-    return wp.kernel(split_corners, name=key, module="unique", module_options=MODULE_OPTIONS)
+    key = f"vbd_split_corners_{flags.describe().replace('+', '_')}" + ("_eager" if eager else "")
+    if max_registers is None:
+        return wp.kernel(split_corners, name=key, module="unique", module_options=MODULE_OPTIONS)
+    return wp.kernel(
+        split_corners,
+        name=f"{key}_r{max_registers}",
+        module="unique",
+        module_options=MODULE_OPTIONS,
+        cuda_max_registers=max_registers,
+    )
 
 
 @wp.func
@@ -155,11 +222,43 @@ def sum_slots(j: int, color: SplitColor, slots: SplitSlots):
 
 @functools.cache
 def make_split_vertex_kernel(
-    flags: ElementFlags, line_search: bool, contacts: ContactFlags = NO_CONTACTS, sweep_residual: bool = False
+    flags: ElementFlags,
+    line_search: bool,
+    contacts: ContactFlags = NO_CONTACTS,
+    sweep_residual: bool = False,
+    sum_first: bool = False,
 ):
     """Pass 2: one thread per vertex of a color, its slots summed in adjacency order, then the serial
-    kernel's update (:func:`newton_vbd.particle_solve.make_vertex_update`)."""
+    kernel's update (:func:`newton_vbd.particle_solve.make_vertex_update`).
+
+    ``sum_first``: the slots are loaded and summed before the pinned-vertex branch (the default kernel
+    waits on j → color_vertices → mass → flags and branches twice before its first slot load, and the
+    compiler moves no load above a branch): the vertex's index is loaded first, the slot ranges and
+    slots (which do not need it) next, then its mass and flags together (one wait), and
+    the branch comes after the sum; a pinned vertex sums its slots for nothing. The same values (is_free's test and the serial
+    kernel's stiffness on the same loads; a GPU speed experiment, ``SplitSolve(vertex_sum_first=True)``)."""
     vertex_update = make_vertex_update(flags, line_search, contacts, sweep_residual)
+
+    def split_vertices_sum_first(
+        color_vertices: wp.array[wp.int32],
+        color: SplitColor,
+        slots: SplitSlots,
+        stage: SweepStage,
+        contacts: ContactData,
+        row: int,
+        record_out: wp.array2d[wp.float64],
+    ):
+        j = wp.tid()
+        i = color_vertices[j]  # issued first, back by the time the sum is done
+        f, h = sum_slots(j, color, slots)
+        mass = stage.mass[i]
+        active = stage.particle_flags[i] & ParticleFlags.ACTIVE
+        # is_free's test on the same loads, as one select: an `and` would branch on the mass and only
+        # then load the flags.
+        if wp.where(mass > 0.0, active, 0) == 0:
+            return
+        xi = stage.x[i]
+        vertex_update(i, xi, mass / (stage.dt * stage.dt), f, h, stage, contacts, row, record_out)
 
     def split_vertices(
         # Model and state in (the stage's x and d are read and written in place):
@@ -182,6 +281,10 @@ def make_split_vertex_kernel(
         vertex_update(i, xi, stiffness, f, h, stage, contacts, row, record_out)
 
     key = "vbd_split_vertices_" + solve_kernel_suffix(flags, line_search, contacts, sweep_residual)
+    if sum_first:
+        return wp.kernel(
+            split_vertices_sum_first, name=key + "_sum_first", module="unique", module_options=MODULE_OPTIONS
+        )
     return wp.kernel(split_vertices, name=key, module="unique", module_options=MODULE_OPTIONS)
 
 
@@ -218,10 +321,40 @@ an H100 or H200 (132), where 256 a block make 67 and leave half the SMs idle (th
 threads-per-block probe on an H200, ``benchmarks/RESULTS.md``: 128 a block 6 % faster there)."""
 
 
+AUTO_KINDS = frozenset(("triangles", "bending"))
+"""``VBDConfig.block_split="auto"`` splits only scenes whose element kinds are among these (the membrane
+cloth, where the split measured faster: ``benchmarks/RESULTS.md``, "the split block solve")."""
+
+AUTO_VERTICES_PER_SM = (0, 256)
+"""``block_split="auto"``: the colors split are those of (lower, upper) vertices per SM of the device,
+bounds included, among the one-thread-per-vertex colors (the lane rule's smaller colors take the
+lanes first). Measured on an H200 (132 SMs): the split wins at ~17k-vertex colors (129 per SM,
+membrane 68k: 1.385 against 1.542 ms/step) and loses at ~68k (517 per SM, membrane 273k: 4.155
+against 2.864); 256 is between the two, to be measured (``gpu_speed.py --parts split``)."""
+
+
+def auto_split_colors(
+    flags: ElementFlags, color_sizes: list[int], sm_count: int, per_sm: tuple[int, int] = AUTO_VERTICES_PER_SM
+) -> list[bool]:
+    """Which colors ``block_split="auto"`` splits: on a scene of only ``AUTO_KINDS`` element kinds, those of
+    ``per_sm`` (lower, upper) vertices per SM, bounds included; none on other scenes."""
+    kinds = {kind.name for kind in scene_kinds(flags)}
+    lower, upper = per_sm
+    if not kinds or not kinds <= AUTO_KINDS:
+        return [False] * len(color_sizes)
+    return [lower * sm_count <= n <= upper * sm_count for n in color_sizes]
+
+
 class SplitSolve:
     """The split block solve of a particle system's colors (:mod:`newton_vbd.split_solve`).
 
-    ``block_dims`` (pass 1, pass 2) are the CUDA launches' threads per block (ignored on the CPU)."""
+    ``block_dims`` (pass 1, pass 2) are the CUDA launches' threads per block (ignored on the CPU).
+    ``split_colors``: which colors it solves (None: all; the others keep the one-thread kernel and
+    get no slots or layout, :meth:`covers`). GPU speed experiments (``benchmarks/gpu_speed.py --parts
+    split``), the same values on the CPU: ``corner_registers``, pass 1's CUDA register cap
+    (:func:`make_split_corner_kernel`); ``eager``, pass 1 with the kinds' first loads unconditional
+    (:func:`_eager`); ``vertex_sum_first``, pass 2 sums the slots before it reads the vertex
+    (:func:`make_split_vertex_kernel`)."""
 
     def __init__(
         self,
@@ -232,12 +365,23 @@ class SplitSolve:
         contacts: ContactFlags,
         sweep_residual: bool,
         device,
+        split_colors: list[bool] | None = None,
+        corner_registers: int | None = None,
+        vertex_sum_first: bool = False,
+        eager: bool = False,
     ):
         self.device = device
         csr = [getattr(elements, f"{kind.name}_adj") for kind in scene_kinds(flags)]
         adjacency = [(adj.offsets.numpy(), adj.entries.numpy()) for adj in csr]
+        self.split_colors = [True] * len(color_groups) if split_colors is None else [bool(c) for c in split_colors]
+        if len(self.split_colors) != len(color_groups):
+            raise ValueError(f"SplitSolve: split_colors has {len(self.split_colors)} entries for {len(color_groups)} colors")
         self.colors, self.slot_counts = [], []
-        for group in color_groups:
+        for group, split in zip(color_groups, self.split_colors, strict=True):
+            if not split:
+                self.colors.append(None)
+                self.slot_counts.append(0)
+                continue
             entries, starts = color_slots(group.numpy(), adjacency)
             color = SplitColor()
             color.entries = wp.array(entries, dtype=wp.int32, device=device)
@@ -249,13 +393,32 @@ class SplitSolve:
         self.slots.f = wp.zeros(capacity, dtype=wp.vec3, device=device)
         self.slots.h = wp.zeros(capacity, dtype=wp.mat33, device=device)
         self.block_dims = (CORNER_BLOCK_DIM, VERTEX_BLOCK_DIM) if wp.get_device(device).is_cuda else (None, None)
-        self.corner_kernel = make_split_corner_kernel(flags)
-        self.vertex_kernel = make_split_vertex_kernel(flags, line_search, contacts, sweep_residual)
+        self.corner_kernel = make_split_corner_kernel(flags, corner_registers, eager)
+        self.vertex_kernel = make_split_vertex_kernel(flags, line_search, contacts, sweep_residual, vertex_sum_first)
+
+    @classmethod
+    def of(cls, particles, **options) -> SplitSolve:
+        """The split solve of a :class:`newton_vbd.particles.ParticleSystem`'s colors (``options``: the
+        keyword arguments of the constructor after ``device``)."""
+        return cls(
+            particles.flags,
+            particles.elements,
+            particles.color_groups,
+            particles.config.line_search,
+            particles.contact_flags,
+            particles._sweep_residual,
+            particles.device,
+            **options,
+        )
+
+    def covers(self, color: int) -> bool:
+        """Whether :meth:`solve` solves ``color`` (``split_colors``)."""
+        return self.split_colors[color]
 
     def nbytes(self) -> int:
         """Device bytes of the split solve's own arrays (slot buffer, per-color entries and ranges)."""
-        arrays = [self.slots.f, self.slots.h] + [a for c in self.colors for a in (c.entries, c.starts)]
-        return sum(a.capacity for a in arrays)
+        layouts = [a for c in self.colors if c is not None for a in (c.entries, c.starts)]
+        return sum(a.capacity for a in [self.slots.f, self.slots.h] + layouts)
 
     def solve(
         self,

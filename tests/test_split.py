@@ -16,7 +16,7 @@ from test_unroll import _scene as _every_kind
 
 import newton_vbd
 from newton_vbd.apps import scenes
-from newton_vbd.split_solve import color_slots
+from newton_vbd.split_solve import SplitSolve, auto_split_colors, color_slots
 
 
 def _membrane_cloth():
@@ -28,8 +28,10 @@ def _every_kind_on_ground():
     return _every_kind(), 1.0 / 240.0, True
 
 
-def _run(model, dt, collide, steps, **config):
+def _run(model, dt, collide, steps, split_options=None, **config):
     solver = newton_vbd.SolverVBD(model, iterations=4, **config)
+    if split_options is not None:  # a variant of the split (gpu_speed.py's split_options)
+        solver.particles.split = SplitSolve.of(solver.particles, **split_options)
     if solver.particles.split is not None:  # a slot the first pass does not write poisons the trajectory
         solver.particles.split.slots.f.fill_(wp.vec3(np.nan))
         solver.particles.split.slots.h.fill_(wp.mat33(np.nan))
@@ -68,6 +70,37 @@ def test_split_solve_matches_the_serial_solve_bitwise_on_cpu(case):
     assert np.isfinite(q).all() and np.abs(q - model.particle_q.numpy()).max() > 1.0e-4  # it moved
     assert q.tobytes() == split.particle_q.numpy().tobytes()
     assert serial.particle_qd.numpy().tobytes() == split.particle_qd.numpy().tobytes()
+
+
+def test_split_variants_match_the_serial_solve_bitwise_on_cpu():
+    """The GPU experiments' variants compute the same: pass 1 under a register cap (CUDA only; the CPU
+    code is the same) with the kinds' first loads unconditional (bending's boundary edges take its
+    early exit: the cloth's border), pass 2 summing its slots before it reads the vertex, and only
+    some colors split (``block_split="auto"``'s mask; the others take the one-thread kernel)."""
+    model, dt, collide = _membrane_cloth()
+    _, serial = _run(model, dt, collide, 3)
+    colors = len(newton_vbd.SolverVBD(model).particles.color_groups)
+    mask = [c % 2 == 0 for c in range(colors)]
+    options = dict(split_colors=mask, corner_registers=48, eager=True, vertex_sum_first=True)
+    solver, split = _run(model, dt, collide, 3, split_options=options, block_split="always")
+    p = solver.particles
+    assert colors >= 2 and [p.split.covers(c) for c in range(colors)] == mask
+    assert p.split.corner_kernel.options["cuda_max_registers"] == 48
+    assert p.split.corner_kernel.key.endswith("_eager_r48") and p.split.vertex_kernel.key.endswith("_sum_first")
+    assert [n > 0 for n in p.split.slot_counts] == mask  # no slots or layout for the colors not split
+    assert (p.elements.bending.indices.numpy()[:, :2] < 0).any()  # boundary edges: the early exit runs
+    assert serial.particle_q.numpy().tobytes() == split.particle_q.numpy().tobytes()
+    assert serial.particle_qd.numpy().tobytes() == split.particle_qd.numpy().tobytes()
+
+
+def test_auto_splits_membrane_colors_within_the_bounds_only():
+    cloth = newton_vbd.SolverVBD(scenes.hanging_cloth(1).finalize("cpu")).particles.flags
+    tets = newton_vbd.SolverVBD(_every_kind()).particles.flags
+    sizes = [99, 100, 250, 251, 7]
+    assert auto_split_colors(cloth, sizes, 10, (10, 25)) == [False, True, True, False, False]
+    assert auto_split_colors(tets, sizes, 10, (10, 25)) == [False] * 5  # not only triangles and bending
+    # "auto" is CUDA only: the CPU keeps the serial solve.
+    assert newton_vbd.SolverVBD(scenes.hanging_cloth(1).finalize("cpu"), block_split="auto").particles.split is None
 
 
 def test_color_slots_lay_out_kinds_then_vertices_in_adjacency_order():
