@@ -292,7 +292,7 @@ def time_solver(name: str, model, dt: float, collide: bool, steps: int, min_time
         row["lane_colors"] = sum(1 for lanes in solver.particles.color_lanes if lanes > 1)
         split = solver.particles.split
         if split is not None:
-            row["split_colors"] = row["colors"] - row["lane_colors"]
+            row["split_colors"] = sum(split.split_colors)
             row["split_bytes_per_vertex"] = round(split.nbytes() / model.particle_count, 1)
     return row
 

@@ -105,11 +105,14 @@ class ParticleSystem:
         if config.block_split == "always" or (config.block_split in (True, "auto") and self.device.is_cuda):
             from .split_solve import SplitSolve, auto_split_colors
 
-            split_colors = None
-            if config.block_split == "auto":  # the membrane cloth's colors of the measured range only
+            # Only the one-thread colors (the lanes' colors get no slots); "auto": of those, the membrane
+            # cloth's colors of the measured range only.
+            split_colors = [lanes == 1 for lanes in self.color_lanes]
+            if config.block_split == "auto":
                 sizes = [int(g.shape[0]) for g in self.color_groups]
-                split_colors = auto_split_colors(self.flags, sizes, self.device.sm_count)
-            if split_colors is None or any(split_colors):
+                auto = auto_split_colors(self.flags, sizes, self.device.sm_count)
+                split_colors = [a and b for a, b in zip(auto, split_colors, strict=True)]
+            if any(split_colors):
                 self.split = SplitSolve.of(self, split_colors=split_colors)
         # Kinds with step-start quantities of their own (aero's D from xᵗ, vᵗ), computed before the sweeps.
         self._step_start_kinds = [kind for kind in scene_kinds(self.flags) if kind.begin_step is not None]
