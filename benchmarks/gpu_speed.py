@@ -30,7 +30,7 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   after a few uncaptured steps from the same start (``--device cpu``: ``block_split="always"``);
   ``--solvers`` from ``SPLIT_VARIANTS`` adds pass 1 under a register cap (``_r64``, ``_r48``), pass 2
   summing its slots first (``_sum_first``), pass 1 with the kinds' first loads unconditional
-  (``_eager``), ``block_split="auto"`` and the lanes forced on every
+  (``_eager``), the column layout (``_columns``: both passes coalesced), ``block_split="auto"`` and the lanes forced on every
   color with 16 and 8 lanes (``ours_lanes16_all``, ``ours_lanes8_all``);
 * **device memory** per vertex of each solver (the pool's growth over construction and a step);
 * **coarse levels** (issue 18): the 10× stiffer stretched beam at 12,825 vertices, fine sweeps,
@@ -99,6 +99,12 @@ SPLIT_SOLVERS = {  # the split part: the split block solve with the lane rule an
     "ours_split_eager_r64_sum_first": dict(
         cls="newton_vbd", block_split=True, split_options=dict(eager=True, corner_registers=64, vertex_sum_first=True)
     ),
+    # the column layout: slot k * n + j of the k-th entry of vertex j, 12 float arrays (coalesced in both passes)
+    "ours_split_columns": dict(cls="newton_vbd", block_split=True, split_options=dict(columns=True)),
+    "ours_split_columns_eager": dict(cls="newton_vbd", block_split=True, split_options=dict(columns=True, eager=True)),
+    "ours_split_columns_eager_r64": dict(
+        cls="newton_vbd", block_split=True, split_options=dict(columns=True, eager=True, corner_registers=64)
+    ),
     # the split only on a membrane cloth's colors of split_solve.AUTO_VERTICES_PER_SM (none elsewhere)
     "ours_split_auto": dict(cls="newton_vbd", block_split="auto"),
     # no split: the lane-parallel solve on every color, 16 and 8 lanes a vertex
@@ -116,6 +122,9 @@ SPLIT_VARIANTS = (  # the split's variants, for --solvers (membrane_68k, membran
     "ours_split_eager",
     "ours_split_eager_r64",
     "ours_split_eager_r64_sum_first",
+    "ours_split_columns",
+    "ours_split_columns_eager",
+    "ours_split_columns_eager_r64",
     "ours_split_auto",
     "ours_lanes16_all",
     "ours_lanes8_all",

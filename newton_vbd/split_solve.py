@@ -311,6 +311,177 @@ def color_slots(vertices: np.ndarray, adjacency: list[tuple[np.ndarray, np.ndarr
     return flat.astype(np.int32), starts.astype(np.int32)
 
 
+# ---- the column layout (SplitSolve(columns=True)): slots coalesced in both passes
+
+@wp.struct
+class SplitColumns:
+    """One color's adjacency entries in columns (``SplitSolve(columns=True)``): the k-th entry of the
+    color's j-th vertex (its entries kind by kind in table order, each kind's in adjacency order) at
+    ``[k, j]``, and its slot at ``k * n + j`` (n = the color's vertices), so that consecutive threads of
+    either pass touch consecutive slots."""
+
+    entries: wp.array2d[wp.int32]  # (depth, n): element * 4 + corner; -1 past the vertex's count
+    # (scene kinds + 1, n): the entries of kind q of the j-th vertex are k in [kinds[q, j], kinds[q + 1, j])
+    kinds: wp.array2d[wp.int32]
+
+
+@wp.struct
+class SplitColumnSlots:
+    """Each slot's force (components 0-2) and Hessian block (3 + 3 r + c) as 12 float arrays."""
+
+    v: wp.array2d[float]  # (12, depth * n of the largest color)
+
+
+@wp.func
+def _no_column_corner(
+    k: int, j: int, entry: wp.int32, color: SplitColumns, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3],
+    elements: Elements, dt: float,
+):
+    return wp.vec3(0.0), wp.mat33(0.0)
+
+
+@functools.cache
+def _column_force_hessian(kinds_: tuple[ElementKind, ...], eager: bool):
+    """As :func:`_corner_force_hessian` for the column layout: entry k of vertex j is of the last kind q
+    of ``kinds_`` with ``k >= kinds[q, j]``."""
+    if not kinds_:
+        return _no_column_corner
+    head, kind, q = _column_force_hessian(kinds_[:-1], eager), kinds_[-1], len(kinds_) - 1
+    view, force_hessian = kind.view, (_eager(kind) if eager else kind.force_hessian)
+
+    @wp.func
+    def column_force_hessian(
+        k: int, j: int, entry: wp.int32, color: SplitColumns, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3],
+        elements: Elements, dt: float,
+    ):
+        f = wp.vec3(0.0)
+        h = wp.mat33(0.0)
+        if k >= color.kinds[wp.static(q), j]:
+            data, adj = view(elements)
+            element, corner = element_corner(entry)
+            f, h = force_hessian(element, corner, x, x_prev, data, dt)
+        else:
+            f, h = head(k, j, entry, color, x, x_prev, elements, dt)
+        return f, h
+
+    return column_force_hessian
+
+
+@functools.cache
+def make_column_corner_kernel(flags: ElementFlags, max_registers: int | None = None, eager: bool = False):
+    """Pass 1 of the column layout: one thread per (k, j) of a color's columns (``depth * n``; the
+    threads past a vertex's count do nothing), its corner's force and Hessian into slot k * n + j."""
+    column_force_hessian = _column_force_hessian(scene_kinds(flags), eager)
+
+    def split_column_corners(color: SplitColumns, stage: SweepStage, slots: SplitColumnSlots):
+        t = wp.tid()
+        n = color.entries.shape[1]
+        k = t // n
+        j = t - k * n
+        entry = color.entries[k, j]
+        if entry < 0:
+            return
+        f, h = column_force_hessian(k, j, entry, color, stage.x, stage.x_prev, stage.elements, stage.dt)
+        for c in range(3):
+            slots.v[c, t] = f[c]
+        for r in range(3):
+            for c in range(3):
+                slots.v[3 + 3 * r + c, t] = h[r, c]
+
+    key = f"vbd_split_column_corners_{flags.describe().replace('+', '_')}" + ("_eager" if eager else "")
+    if max_registers is None:
+        return wp.kernel(split_column_corners, name=key, module="unique", module_options=MODULE_OPTIONS)
+    return wp.kernel(
+        split_column_corners,
+        name=f"{key}_r{max_registers}",
+        module="unique",
+        module_options=MODULE_OPTIONS,
+        cuda_max_registers=max_registers,
+    )
+
+
+@wp.func
+def _column_slot(slots: SplitColumnSlots, p: int):
+    v = slots.v
+    f = wp.vec3(v[0, p], v[1, p], v[2, p])
+    h = wp.mat33(v[3, p], v[4, p], v[5, p], v[6, p], v[7, p], v[8, p], v[9, p], v[10, p], v[11, p])
+    return f, h
+
+
+@wp.func
+def sum_columns(j: int, count: int, n: int, slots: SplitColumnSlots):
+    """(f, H): slots k * n + j of k = 0 .. count - 1 summed in k's order (kind by kind, each in
+    adjacency order: the serial walk's additions), two slots loaded at a time before they are added."""
+    f = wp.vec3(0.0)
+    h = wp.mat33(0.0)
+    pairs = count // 2
+    for g in range(pairs):
+        p = (2 * g) * n + j
+        f0, h0 = _column_slot(slots, p)
+        f1, h1 = _column_slot(slots, p + n)
+        f += f0
+        h += h0
+        f += f1
+        h += h1
+    if count > 2 * pairs:
+        f2, h2 = _column_slot(slots, (count - 1) * n + j)
+        f += f2
+        h += h2
+    return f, h
+
+
+@functools.cache
+def make_column_vertex_kernel(
+    flags: ElementFlags, line_search: bool, contacts: ContactFlags = NO_CONTACTS, sweep_residual: bool = False
+):
+    """Pass 2 of the column layout: one thread per vertex of a color, its slots summed in order
+    (:func:`sum_columns`, issued before the pinned-vertex branch as ``sum_first`` does), then the
+    serial kernel's update."""
+    vertex_update = make_vertex_update(flags, line_search, contacts, sweep_residual)
+
+    def split_column_vertices(
+        color_vertices: wp.array[wp.int32],
+        color: SplitColumns,
+        slots: SplitColumnSlots,
+        stage: SweepStage,
+        contacts: ContactData,
+        row: int,
+        record_out: wp.array2d[wp.float64],
+    ):
+        j = wp.tid()
+        i = color_vertices[j]
+        count = color.kinds[color.kinds.shape[0] - 1, j]
+        f, h = sum_columns(j, count, color.entries.shape[1], slots)
+        mass = stage.mass[i]
+        active = stage.particle_flags[i] & ParticleFlags.ACTIVE
+        if wp.where(mass > 0.0, active, 0) == 0:  # is_free's test (see make_split_vertex_kernel)
+            return
+        vertex_update(i, stage.x[i], mass / (stage.dt * stage.dt), f, h, stage, contacts, row, record_out)
+
+    key = "vbd_split_column_vertices_" + solve_kernel_suffix(flags, line_search, contacts, sweep_residual)
+    return wp.kernel(split_column_vertices, name=key, module="unique", module_options=MODULE_OPTIONS)
+
+
+def color_columns(vertices: np.ndarray, adjacency: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """(entries, kinds) of one color in the column layout (:class:`SplitColumns`) from its vertices and
+    each scene kind's CSR adjacency (offsets, entries), in table order."""
+    vertices = np.asarray(vertices, dtype=np.int64)
+    n = len(vertices)
+    counts = np.array([off[vertices + 1].astype(np.int64) - off[vertices] for off, _ in adjacency]).reshape(-1, n)
+    kinds = np.zeros((len(adjacency) + 1, n), dtype=np.int64)
+    np.cumsum(counts, axis=0, out=kinds[1:])
+    depth = int(kinds[-1].max(initial=0))
+    if depth * n >= 2**31:
+        raise ValueError(f"VBDConfig.block_split: a color has {depth} x {n} column slots, more than int32 indices hold")
+    table = np.full((depth, n), -1, dtype=np.int32)
+    for q, (offsets, entries) in enumerate(adjacency):
+        c = counts[q]
+        jj = np.repeat(np.arange(n), c)
+        r = np.arange(int(c.sum()), dtype=np.int64) - np.repeat(np.cumsum(c) - c, c)
+        table[kinds[q, jj] + r, jj] = entries[np.repeat(offsets[vertices].astype(np.int64), c) + r]
+    return table, kinds.astype(np.int32)
+
+
 CORNER_BLOCK_DIM = 128
 """CUDA threads per block of pass 1. Its ~71 registers a thread (membrane, sm_90) hold 7 blocks of 128
 on an SM (896 threads) against 3 of Warp's default 256 (768)."""
@@ -354,7 +525,9 @@ class SplitSolve:
     split``), the same values on the CPU: ``corner_registers``, pass 1's CUDA register cap
     (:func:`make_split_corner_kernel`); ``eager``, pass 1 with the kinds' first loads unconditional
     (:func:`_eager`); ``vertex_sum_first``, pass 2 sums the slots before it reads the vertex
-    (:func:`make_split_vertex_kernel`)."""
+    (:func:`make_split_vertex_kernel`); ``columns``, the column layout (:class:`SplitColumns`: slot
+    k * n + j for the k-th entry of the j-th vertex, 12 float arrays, so both passes' loads and
+    stores are coalesced; pass 2 as ``vertex_sum_first``; ``vertex_sum_first`` is then ignored)."""
 
     def __init__(
         self,
@@ -369,6 +542,7 @@ class SplitSolve:
         corner_registers: int | None = None,
         vertex_sum_first: bool = False,
         eager: bool = False,
+        columns: bool = False,
     ):
         self.device = device
         csr = [getattr(elements, f"{kind.name}_adj") for kind in scene_kinds(flags)]
@@ -382,19 +556,33 @@ class SplitSolve:
                 self.colors.append(None)
                 self.slot_counts.append(0)
                 continue
-            entries, starts = color_slots(group.numpy(), adjacency)
-            color = SplitColor()
+            if columns:
+                entries, starts = color_columns(group.numpy(), adjacency)
+                color = SplitColumns()
+                color.kinds = wp.array(starts, dtype=wp.int32, device=device)
+            else:
+                entries, starts = color_slots(group.numpy(), adjacency)
+                color = SplitColor()
+                color.starts = wp.array(starts, dtype=wp.int32, device=device)
             color.entries = wp.array(entries, dtype=wp.int32, device=device)
-            color.starts = wp.array(starts, dtype=wp.int32, device=device)
             self.colors.append(color)
-            self.slot_counts.append(int(entries.shape[0]))
+            self.slot_counts.append(int(entries.size))  # pass 1's threads (columns: with the padding)
         capacity = max(self.slot_counts, default=0)
-        self.slots = SplitSlots()
-        self.slots.f = wp.zeros(capacity, dtype=wp.vec3, device=device)
-        self.slots.h = wp.zeros(capacity, dtype=wp.mat33, device=device)
+        self.columns = columns
+        if columns:
+            self.slots = SplitColumnSlots()
+            self.slots.v = wp.zeros((12, capacity), dtype=float, device=device)
+            self.corner_kernel = make_column_corner_kernel(flags, corner_registers, eager)
+            self.vertex_kernel = make_column_vertex_kernel(flags, line_search, contacts, sweep_residual)
+        else:
+            self.slots = SplitSlots()
+            self.slots.f = wp.zeros(capacity, dtype=wp.vec3, device=device)
+            self.slots.h = wp.zeros(capacity, dtype=wp.mat33, device=device)
+            self.corner_kernel = make_split_corner_kernel(flags, corner_registers, eager)
+            self.vertex_kernel = make_split_vertex_kernel(
+                flags, line_search, contacts, sweep_residual, vertex_sum_first
+            )
         self.block_dims = (CORNER_BLOCK_DIM, VERTEX_BLOCK_DIM) if wp.get_device(device).is_cuda else (None, None)
-        self.corner_kernel = make_split_corner_kernel(flags, corner_registers, eager)
-        self.vertex_kernel = make_split_vertex_kernel(flags, line_search, contacts, sweep_residual, vertex_sum_first)
 
     @classmethod
     def of(cls, particles, **options) -> SplitSolve:
@@ -417,8 +605,13 @@ class SplitSolve:
 
     def nbytes(self) -> int:
         """Device bytes of the split solve's own arrays (slot buffer, per-color entries and ranges)."""
-        layouts = [a for c in self.colors if c is not None for a in (c.entries, c.starts)]
-        return sum(a.capacity for a in [self.slots.f, self.slots.h] + layouts)
+        if self.columns:
+            slots = [self.slots.v]
+            layouts = [a for c in self.colors if c is not None for a in (c.entries, c.kinds)]
+        else:
+            slots = [self.slots.f, self.slots.h]
+            layouts = [a for c in self.colors if c is not None for a in (c.entries, c.starts)]
+        return sum(a.capacity for a in slots + layouts)
 
     def solve(
         self,

@@ -15,8 +15,9 @@ import warp as wp
 from test_unroll import _scene as _every_kind
 
 import newton_vbd
+import newton_vbd.particle_solve
 from newton_vbd.apps import scenes
-from newton_vbd.split_solve import SplitSolve, auto_split_colors, color_slots
+from newton_vbd.split_solve import SplitSolve, auto_split_colors, color_columns, color_slots
 
 
 def _membrane_cloth():
@@ -32,9 +33,12 @@ def _run(model, dt, collide, steps, split_options=None, **config):
     solver = newton_vbd.SolverVBD(model, iterations=4, **config)
     if split_options is not None:  # a variant of the split (gpu_speed.py's split_options)
         solver.particles.split = SplitSolve.of(solver.particles, **split_options)
-    if solver.particles.split is not None:  # a slot the first pass does not write poisons the trajectory
-        solver.particles.split.slots.f.fill_(wp.vec3(np.nan))
-        solver.particles.split.slots.h.fill_(wp.mat33(np.nan))
+    split = solver.particles.split
+    if split is not None and split.columns:  # a slot the first pass does not write poisons the trajectory
+        split.slots.v.fill_(np.nan)
+    elif split is not None:
+        split.slots.f.fill_(wp.vec3(np.nan))
+        split.slots.h.fill_(wp.mat33(np.nan))
     pipeline = newton.CollisionPipeline(model) if collide else None
     contacts = pipeline.contacts() if collide else None
     s0, s1 = model.state(), model.state()
@@ -91,6 +95,44 @@ def test_split_variants_match_the_serial_solve_bitwise_on_cpu():
     assert (p.elements.bending.indices.numpy()[:, :2] < 0).any()  # boundary edges: the early exit runs
     assert serial.particle_q.numpy().tobytes() == split.particle_q.numpy().tobytes()
     assert serial.particle_qd.numpy().tobytes() == split.particle_qd.numpy().tobytes()
+
+
+@pytest.mark.parametrize("case", [_membrane_cloth, _every_kind_on_ground], ids=["membrane_cloth", "every_kind"])
+def test_column_layout_matches_the_serial_solve_bitwise_on_cpu(case):
+    """The column layout (slot k * n + j, 12 float arrays) computes the same: on the membrane cloth with
+    the eager first loads, on every kind (four kinds per vertex column) plain."""
+    model, dt, collide = case()
+    _, serial = _run(model, dt, collide, 3)
+    options = dict(columns=True, eager=not collide)
+    solver, split = _run(model, dt, collide, 3, split_options=options, block_split="always")
+    p = solver.particles
+    assert p.split.columns and p.split.corner_kernel.key.startswith("vbd_split_column_corners_")
+    # Padding: the columns are as deep as the color's largest vertex; every other slot is written.
+    total = sum(getattr(p.elements, f"{k.name}_adj").entries.shape[0] for k in newton_vbd.particle_solve.scene_kinds(p.flags))
+    entries = [c.entries.numpy() for c in p.split.colors]
+    assert sum(int((e >= 0).sum()) for e in entries) == total and any((e < 0).any() for e in entries)
+    assert serial.particle_q.numpy().tobytes() == split.particle_q.numpy().tobytes()
+    assert serial.particle_qd.numpy().tobytes() == split.particle_qd.numpy().tobytes()
+
+
+def test_color_columns_hold_each_vertex_entries_in_slot_order():
+    """Column j of a color holds its j-th vertex's slots of :func:`color_slots` kind by kind, -1 below."""
+    rng = np.random.default_rng(4)
+    adjacency = []
+    for _ in range(3):
+        counts = rng.integers(0, 4, size=10)
+        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+        adjacency.append((offsets, rng.integers(0, 1000, size=offsets[-1]).astype(np.int32)))
+    vertices = np.array([7, 2, 9, 0, 5], dtype=np.int32)
+    flat, starts = color_slots(vertices, adjacency)
+    table, kinds = color_columns(vertices, adjacency)
+    assert table.dtype == np.int32 and kinds.shape == (4, len(vertices)) and (kinds[0] == 0).all()
+    for j in range(len(vertices)):
+        runs = [flat[starts[q, j] : starts[q, j + 1]] for q in range(3)]
+        assert np.diff(kinds[:, j]).tolist() == [len(r) for r in runs]
+        assert table[: kinds[-1, j], j].tolist() == np.concatenate(runs).tolist()
+        assert (table[kinds[-1, j] :, j] == -1).all()
+    assert table.shape[0] == kinds[-1].max()
 
 
 def test_auto_splits_membrane_colors_within_the_bounds_only():
