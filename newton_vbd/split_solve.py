@@ -411,22 +411,29 @@ def _column_slot(slots: SplitColumnSlots, p: int):
 @wp.func
 def sum_columns(j: int, count: int, n: int, slots: SplitColumnSlots):
     """(f, H): slots k * n + j of k = 0 .. count - 1 summed in k's order (kind by kind, each in
-    adjacency order: the serial walk's additions), two slots loaded at a time before they are added."""
+    adjacency order: the serial walk's additions), four slots loaded at a time before they are added
+    (a color of ~17k vertices gives an SM ~4 warps of this pass: its latency is one thread's chain)."""
     f = wp.vec3(0.0)
     h = wp.mat33(0.0)
-    pairs = count // 2
-    for g in range(pairs):
-        p = (2 * g) * n + j
+    groups = count // 4
+    for g in range(groups):
+        p = (4 * g) * n + j
         f0, h0 = _column_slot(slots, p)
         f1, h1 = _column_slot(slots, p + n)
+        f2, h2 = _column_slot(slots, p + 2 * n)
+        f3, h3 = _column_slot(slots, p + 3 * n)
         f += f0
         h += h0
         f += f1
         h += h1
-    if count > 2 * pairs:
-        f2, h2 = _column_slot(slots, (count - 1) * n + j)
         f += f2
         h += h2
+        f += f3
+        h += h3
+    for k in range(groups * 4, count):
+        f4, h4 = _column_slot(slots, k * n + j)
+        f += f4
+        h += h4
     return f, h
 
 
