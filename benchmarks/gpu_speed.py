@@ -30,8 +30,8 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   after a few uncaptured steps from the same start (``--device cpu``: ``block_split="always"``);
   ``--solvers`` from ``SPLIT_VARIANTS`` adds pass 1 under a register cap (``_r64``, ``_r48``), pass 2
   summing its slots first (``_sum_first``), pass 1 with the kinds' first loads unconditional
-  (``_eager``), the column layout (``_columns``: both passes coalesced), ``block_split="auto"`` and the lanes forced on every
-  color with 16 and 8 lanes (``ours_lanes16_all``, ``ours_lanes8_all``);
+  (``_eager``), the column layout (``_columns``: both passes coalesced), ``block_split="auto"`` and
+  the lanes forced on every color with 16 and 8 lanes (``ours_lanes16_all``, ``ours_lanes8_all``);
 * **device memory** per vertex of each solver (the pool's growth over construction and a step);
 * **coarse levels** (issue 18): the 10× stiffer stretched beam at 12,825 vertices, fine sweeps,
   Chebyshev, two levels (64 lanes per coarse DOF, and one thread per DOF), three levels every
@@ -95,7 +95,9 @@ SPLIT_SOLVERS = {  # the split part: the split block solve with the lane rule an
     ),
     # pass 1 with the kinds' first loads unconditional (bending: entry -> indices -> x, not one index at a time)
     "ours_split_eager": dict(cls="newton_vbd", block_split=True, split_options=dict(eager=True)),
-    "ours_split_eager_r64": dict(cls="newton_vbd", block_split=True, split_options=dict(eager=True, corner_registers=64)),
+    "ours_split_eager_r64": dict(
+        cls="newton_vbd", block_split=True, split_options=dict(eager=True, corner_registers=64)
+    ),
     "ours_split_eager_r64_sum_first": dict(
         cls="newton_vbd", block_split=True, split_options=dict(eager=True, corner_registers=64, vertex_sum_first=True)
     ),

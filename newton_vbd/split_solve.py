@@ -28,7 +28,6 @@ import functools
 
 import numpy as np
 import warp as wp
-
 from newton import ParticleFlags
 
 from .energies import ElementKind
@@ -234,9 +233,10 @@ def make_split_vertex_kernel(
     ``sum_first``: the slots are loaded and summed before the pinned-vertex branch (the default kernel
     waits on j → color_vertices → mass → flags and branches twice before its first slot load, and the
     compiler moves no load above a branch): the vertex's index is loaded first, the slot ranges and
-    slots (which do not need it) next, then its mass and flags together (one wait), and
-    the branch comes after the sum; a pinned vertex sums its slots for nothing. The same values (is_free's test and the serial
-    kernel's stiffness on the same loads; a GPU speed experiment, ``SplitSolve(vertex_sum_first=True)``)."""
+    slots (which do not need it) next, then its mass and flags together (one wait), and the branch
+    comes after the sum; a pinned vertex sums its slots for nothing. The same values (is_free's test
+    and the serial kernel's stiffness on the same loads; a GPU speed experiment,
+    ``SplitSolve(vertex_sum_first=True)``)."""
     vertex_update = make_vertex_update(flags, line_search, contacts, sweep_residual)
 
     def split_vertices_sum_first(
@@ -313,6 +313,7 @@ def color_slots(vertices: np.ndarray, adjacency: list[tuple[np.ndarray, np.ndarr
 
 # ---- the column layout (SplitSolve(columns=True)): slots coalesced in both passes
 
+
 @wp.struct
 class SplitColumns:
     """One color's adjacency entries in columns (``SplitSolve(columns=True)``): the k-th entry of the
@@ -334,8 +335,14 @@ class SplitColumnSlots:
 
 @wp.func
 def _no_column_corner(
-    k: int, j: int, entry: wp.int32, color: SplitColumns, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3],
-    elements: Elements, dt: float,
+    k: int,
+    j: int,
+    entry: wp.int32,
+    color: SplitColumns,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    elements: Elements,
+    dt: float,
 ):
     return wp.vec3(0.0), wp.mat33(0.0)
 
@@ -351,8 +358,14 @@ def _column_force_hessian(kinds_: tuple[ElementKind, ...], eager: bool):
 
     @wp.func
     def column_force_hessian(
-        k: int, j: int, entry: wp.int32, color: SplitColumns, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3],
-        elements: Elements, dt: float,
+        k: int,
+        j: int,
+        entry: wp.int32,
+        color: SplitColumns,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        elements: Elements,
+        dt: float,
     ):
         f = wp.vec3(0.0)
         h = wp.mat33(0.0)
@@ -469,7 +482,9 @@ def make_column_vertex_kernel(
     return wp.kernel(split_column_vertices, name=key, module="unique", module_options=MODULE_OPTIONS)
 
 
-def color_columns(vertices: np.ndarray, adjacency: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+def color_columns(
+    vertices: np.ndarray, adjacency: list[tuple[np.ndarray, np.ndarray]]
+) -> tuple[np.ndarray, np.ndarray]:
     """(entries, kinds) of one color in the column layout (:class:`SplitColumns`) from its vertices and
     each scene kind's CSR adjacency (offsets, entries), in table order."""
     vertices = np.asarray(vertices, dtype=np.int64)
@@ -556,7 +571,9 @@ class SplitSolve:
         adjacency = [(adj.offsets.numpy(), adj.entries.numpy()) for adj in csr]
         self.split_colors = [True] * len(color_groups) if split_colors is None else [bool(c) for c in split_colors]
         if len(self.split_colors) != len(color_groups):
-            raise ValueError(f"SplitSolve: split_colors has {len(self.split_colors)} entries for {len(color_groups)} colors")
+            raise ValueError(
+                f"SplitSolve: split_colors has {len(self.split_colors)} entries for {len(color_groups)} colors"
+            )
         self.colors, self.slot_counts = [], []
         for group, split in zip(color_groups, self.split_colors, strict=True):
             if not split:

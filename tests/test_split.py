@@ -108,7 +108,8 @@ def test_column_layout_matches_the_serial_solve_bitwise_on_cpu(case):
     p = solver.particles
     assert p.split.columns and p.split.corner_kernel.key.startswith("vbd_split_column_corners_")
     # Padding: the columns are as deep as the color's largest vertex; every other slot is written.
-    total = sum(getattr(p.elements, f"{k.name}_adj").entries.shape[0] for k in newton_vbd.particle_solve.scene_kinds(p.flags))
+    kinds = newton_vbd.particle_solve.scene_kinds(p.flags)
+    total = sum(getattr(p.elements, f"{k.name}_adj").entries.shape[0] for k in kinds)
     entries = [c.entries.numpy() for c in p.split.colors]
     assert sum(int((e >= 0).sum()) for e in entries) == total and any((e < 0).any() for e in entries)
     assert serial.particle_q.numpy().tobytes() == split.particle_q.numpy().tobytes()
