@@ -441,7 +441,7 @@ def _material(i: int, shapes: ContactShapes) -> wp.vec3:
 @wp.func
 def _contact_rows(
     k: int,
-    i: int,
+    b: int,
     contacts: RigidContactData,
     body_q: wp.array[wp.transform],
     body_com: wp.array[wp.vec3],
@@ -452,46 +452,45 @@ def _contact_rows(
     scale: float,
     F: wp.array2d[float],
 ):
-    """Contact i's force and torque on each solved side (the forward's contact_block), its step-start
-    penetration and anchors recomputed from the step-start poses (so they carry their adjoints)."""
-    b = contacts.body[i]
-    if b[0] < 0 and b[1] < 0:
-        return
-    X0 = wp.transform_identity()
-    X1 = wp.transform_identity()
-    S0 = wp.transform_identity()
-    S1 = wp.transform_identity()
-    if b[0] >= 0:
-        X0 = _pose(k, b[0], body_q, body_com, delta, start)
-        S0 = start.body_q[b[0]]
-    if b[1] >= 0:
-        X1 = _pose(k, b[1], body_q, body_com, delta, start)
-        S1 = start.body_q[b[1]]
-    p0 = wp.transform_point(S0, contacts.point0[i])
-    p1 = wp.transform_point(S1, contacts.point1[i])
-    penetration_start = wp.max(contacts.margin[i] - wp.dot(contacts.normal[i], p1 - p0), 0.0)
-    a0 = wp.transform_point(S0, contacts.anchor0[i])
-    a1 = wp.transform_point(S1, contacts.anchor1[i])
-    material = _material(i, shapes)
-    for side in range(2):
-        body = b[side]
-        if body >= 0:
-            if start.solved[body] != 0:
-                f, tau, A, B, C = contact_side_block(
-                    i,
-                    side,
-                    contacts,
-                    X0,
-                    X1,
-                    a0,
-                    a1,
-                    penetration_start,
-                    material,
-                    body_com[body],
-                    start.dt,
-                    friction_epsilon,
-                )
-                _add_wrench(F, k, body, scale * f, scale * tau, start.solved)
+    """The force and torque on body b of each contact in its list (the forward's contact_block, one side
+    each: every solved side of a contact is in its body's list once), the step-start penetration and
+    anchors recomputed from the step-start poses (so they carry their adjoints)."""
+    first = contacts.body_offsets[b]
+    for e in range(first, first + contacts.body_counts[b]):
+        entry = contacts.body_entries[e]
+        i = entry // 2
+        side = entry - 2 * i
+        pair = contacts.body[i]
+        X0 = wp.transform_identity()
+        X1 = wp.transform_identity()
+        S0 = wp.transform_identity()
+        S1 = wp.transform_identity()
+        if pair[0] >= 0:
+            X0 = _pose(k, pair[0], body_q, body_com, delta, start)
+            S0 = start.body_q[pair[0]]
+        if pair[1] >= 0:
+            X1 = _pose(k, pair[1], body_q, body_com, delta, start)
+            S1 = start.body_q[pair[1]]
+        p0 = wp.transform_point(S0, contacts.point0[i])
+        p1 = wp.transform_point(S1, contacts.point1[i])
+        penetration_start = wp.max(contacts.margin[i] - wp.dot(contacts.normal[i], p1 - p0), 0.0)
+        a0 = wp.transform_point(S0, contacts.anchor0[i])
+        a1 = wp.transform_point(S1, contacts.anchor1[i])
+        f, tau, A, B, C = contact_side_block(
+            i,
+            side,
+            contacts,
+            X0,
+            X1,
+            a0,
+            a1,
+            penetration_start,
+            _material(i, shapes),
+            body_com[b],
+            start.dt,
+            friction_epsilon,
+        )
+        _add_wrench(F, k, b, scale * f, scale * tau, start.solved)
 
 
 @wp.kernel
@@ -522,14 +521,21 @@ def kkt_residual(
     body_q: wp.array[wp.transform],
     delta: wp.array2d[wp.spatial_vector],
     lam: wp.array2d[float],
+    row_terms: wp.array2d[wp.int32],  # the Jacobian's launch: the terms that write row k (-1: none); else empty
     # Out:
     F: wp.array2d[float],
 ):
-    """F[k] += one term's rows (module docstring): thread (k, t), t over bodies, joints, axes, then contacts."""
+    """F[k] += one term's rows (module docstring): thread (k, t), t over bodies, joints, axes, then each
+    body's contacts. The Jacobian's launch, thread (k, s), runs copy k's s-th term that writes row k
+    (copy k is seeded with the unit row k only: the terms that do not write it have no adjoint there)."""
     k, t = wp.tid()
     nb = body_q.shape[0]
     nj = joints.parent.shape[0]
     na = axis_joint.shape[0]
+    if row_terms.shape[0] > 0:
+        t = row_terms[k, t]
+        if t < 0:
+            return
     if t >= nb + nj + na:
         _contact_rows(
             k, t - nb - nj - na, contacts, body_q, body_com, delta, start, friction_epsilon, shapes, scales[3], F
@@ -778,7 +784,7 @@ class _Record:
         self.axis_reference = clone(rigid.joints.data.axis_start) if rigid.joints.axis_count else adjoint._no_axes
         self.contacts = _clone_struct(rigid.contacts)  # this step's contact set, normals, points, materials
         self.shapes_scratch, self.shapes = adjoint._contact_shapes(contacts)
-        self.terms = adjoint.terms + rigid.contact_capacity
+        self.terms = adjoint.terms
         s = adjoint._scratch
         # The step start as the rows read it: views whose adjoints go to scratch (the Jacobian passes)
         # and to the inputs' .grad (the contraction; Warp adds a struct's array adjoints to their .grad).
@@ -824,7 +830,9 @@ class RigidStepAdjoint:
         self.nj = nj = rigid.joints.count
         self.na = rigid.joints.axis_count
         self.n = n = ROWS * (nb + nj)
-        self.terms = nb + nj + self.na  # + the contact slots of each record (the capacity may grow)
+        self.terms = nb + nj + self.na + nb  # the last nb: each body's contacts
+        self._row_terms = wp.array(self._terms_by_row(rigid), dtype=wp.int32, device=dev)
+        self._no_row_terms = wp.zeros((0, 0), dtype=wp.int32, device=dev)
         z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
         nl = max(ROWS * nj, 1)  # λ columns (one unused where there are no joints)
         self._delta_n = z((n, nb), wp.spatial_vector)
@@ -885,6 +893,30 @@ class RigidStepAdjoint:
         self._scales = wp.ones(4, dtype=float, device=dev)
         self.dropped: set[str] = set()
         self.last_record_nbytes = 0
+
+    def _terms_by_row(self, rigid) -> np.ndarray:
+        """[n, most terms of a row]: the kkt_residual terms that write each row (-1 pads): a body row's
+        are its inertia, its joints', their axes' and its contacts'; a joint slot's, its joint's."""
+        nb, nj, na = self.nb, self.nj, self.na
+        by_body = [[b] for b in range(nb)]
+        incident = []
+        if nj:
+            parent = rigid.joints.data.parent.numpy()
+            child = rigid.joints.data.child.numpy()
+            incident = [(nb + j, parent[j], child[j]) for j in range(nj)]
+            axis_joint = rigid.joints.axis_joint.numpy() if na else np.zeros(0, np.int32)
+            incident += [(nb + nj + a, parent[axis_joint[a]], child[axis_joint[a]]) for a in range(na)]
+        for t, p, c in incident:
+            for b in {int(p), int(c)}:
+                if b >= 0:
+                    by_body[b].append(t)
+        for b in range(nb):
+            by_body[b].append(nb + nj + na + b)
+        rows = [by_body[k // ROWS] for k in range(ROWS * nb)] + [[nb + k // ROWS] for k in range(ROWS * nj)]
+        table = np.full((self.n, max(len(r) for r in rows)), -1, np.int32)
+        for k, terms in enumerate(rows):
+            table[k, : len(terms)] = terms
+        return table
 
     @property
     def stats(self) -> dict[str, float]:
@@ -990,7 +1022,7 @@ class RigidStepAdjoint:
 
     # ---------------------------------------------------------------- backward
 
-    def _residual_args(self, rec, delta, lam, F, start=None, shapes=None):
+    def _residual_args(self, rec, delta, lam, F, start=None, shapes=None, jacobian=False):
         model, rigid = self.model, self.rigid
         return [
             model.body_mass,
@@ -1016,6 +1048,7 @@ class RigidStepAdjoint:
             rec.body_q,
             delta,
             lam,
+            self._row_terms if jacobian else self._no_row_terms,
         ], [F]
 
     def backward(self, rec) -> None:
@@ -1063,19 +1096,20 @@ class RigidStepAdjoint:
         # λ*: the body rows' multipliers at x* (M's λ columns do not depend on λ).
         self._lam_1.zero_()
         self._lam_n.zero_()
-        self._F_1.zero_()
-        inputs, outputs = self._residual_args(rec, self._delta_1, self._lam_1, self._F_1)
-        wp.launch(kkt_residual, dim=(1, rec.terms), inputs=inputs, outputs=outputs, device=dev)
-        self._jacobian(rec)
-        wp.launch(
-            _solve_multipliers,
-            dim=1,
-            inputs=[self._M, self._F_1, ROWS * nb, self._A, self._x],
-            outputs=[self._lam_n],
-            device=dev,
-        )
-        if "multipliers" in self.dropped:
-            self._lam_n.zero_()
+        if self.nj:  # (no joints: no multipliers)
+            self._F_1.zero_()
+            inputs, outputs = self._residual_args(rec, self._delta_1, self._lam_1, self._F_1)
+            wp.launch(kkt_residual, dim=(1, rec.terms), inputs=inputs, outputs=outputs, device=dev)
+            self._jacobian(rec)
+            wp.launch(
+                _solve_multipliers,
+                dim=1,
+                inputs=[self._M, self._F_1, ROWS * nb, self._A, self._x],
+                outputs=[self._lam_n],
+                device=dev,
+            )
+            if "multipliers" in self.dropped:
+                self._lam_n.zero_()
         self._jacobian(rec)  # M at (0, λ*)
         wp.launch(
             _solve_adjoint, dim=1, inputs=[self._M, self._seed, self._A, self._x], outputs=[self._neg_mu], device=dev
@@ -1120,6 +1154,7 @@ class RigidStepAdjoint:
                 s["body_q"],
                 self._adj_delta_1,
                 self._adj_lam_1,
+                None,
             ],
             adj_outputs=[self._neg_mu],
             adjoint=True,
@@ -1141,10 +1176,10 @@ class RigidStepAdjoint:
         dev, s = self.device, self._scratch
         self._adj_delta_n.zero_()
         self._adj_lam_n.zero_()
-        inputs, outputs = self._residual_args(rec, self._delta_n, self._lam_n, self._F_n)
+        inputs, outputs = self._residual_args(rec, self._delta_n, self._lam_n, self._F_n, jacobian=True)
         wp.launch(
             kkt_residual,
-            dim=(self.n, rec.terms),
+            dim=self._row_terms.shape,
             inputs=inputs,
             outputs=outputs,
             adj_inputs=[
@@ -1171,6 +1206,7 @@ class RigidStepAdjoint:
                 s["body_q"],
                 self._adj_delta_n,
                 self._adj_lam_n,
+                None,
             ],
             adj_outputs=[self._identity],
             adjoint=True,
