@@ -550,6 +550,15 @@ def test_newton_diffsim_example_passes_with_ours(name, example_backward):
     assert newton.solvers.SolverSemiImplicit is not newton_vbd.SolverVBD  # restored afterwards
 
 
+def test_newton_diffsim_drone_passes_with_ours(example_backward):
+    """diffsim_drone (16 rigid quadrotor rollouts, no particles; forward and backward of 30 steps captured
+    as one graph, replayed 20 times a frame): its test_final passes with ours (the losses fall, below 2)."""
+    args = ["--viewer", "null", "--test", "--num-frames", "2"]
+    run = newton_example.run_example("diffsim_drone", args, replaced="SolverSemiImplicit")
+    assert run.solvers() == ["newton_vbd.SolverVBD"] and len(run.example.cost_history) == 2
+    assert run.example.solver_rollouts.adjoint is not None  # the rigid adjoint differentiated the rollouts
+
+
 BALL_GRADIENT_TOL = 5.0e-2  # diffsim_ball's own tolerance (test_final's assert_np_equal)
 
 

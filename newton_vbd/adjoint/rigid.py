@@ -26,9 +26,11 @@ The backward differentiates that system implicitly. With z = (δ, λ) (δ: each 
     Mᵀ μ = (∂y/∂δ)ᵀ ȳ,    M = ∂F/∂z at (0, λ*)       (dense, float64, on the device)
     θ̄ += (∂y/∂θ)ᵀ ȳ − (∂F/∂θ)ᵀ μ
 
-M is Warp's adjoint of one residual kernel launched over N copies of the system (N = 6 × bodies +
-6 × joints), each seeded with one unit row; λ* is the least-squares multiplier of the body rows at
-x* (the forward's multipliers measure the same forces in other components). Unused rows (a hinge's
+Row k of M is Warp's adjoint of the residual kernel's copy k of the system (N = 6 × bodies + 6 ×
+joints copies), seeded with the unit row k, run only over the terms that write row k (a static
+row → terms table for the joints and axes, each body's contact list; the inertia blocks in closed
+form, :func:`kkt_inertia_blocks`); λ* is the least-squares multiplier of the body rows at x* (the
+forward's multipliers measure the same forces in other components). Unused rows (a hinge's
 third, a free joint's, a body not solved) are identity rows, so M is square and regular. θ: the
 step-start ``body_q`` / ``body_qd`` / ``body_f``, ``body_mass``, ``body_inertia`` and
 ``body_inv_inertia`` (the forward reads both), ``gravity``, ``Control.joint_target_q`` /
@@ -45,8 +47,9 @@ multiplier converges to; which limits push is held at x*), ``Control.joint_f``, 
 and body–body contacts with friction (the forward's penalty forces, the contact set, normals and
 body-frame points held at the step start, the step-start penetration and anchors recomputed from
 the step-start poses; the materials from the shapes', so ``shape_material_*`` get gradients); no
-mimics, no particles. The dense solve costs O(N³) on one device thread: small articulations only
-(a gripper, an arm), a block-sparse solve is the way to more.
+mimics, no particles. The dense solve costs O(N³) on one device thread over the unknowns that joints and
+contacts couple (a body that touches nothing this step is solved as its own 6×6 block): small
+articulations only (a gripper, an arm), a block-sparse solve is the way to more.
 Graph capture: the record copies (allocations) and the backward only launches kernels.
 """
 
@@ -493,6 +496,104 @@ def _contact_rows(
         _add_wrench(F, k, b, scale * f, scale * tau, start.solved)
 
 
+@wp.func
+def _inertia_rows(
+    k: int,
+    b: int,
+    body_mass: wp.array[float],
+    body_inertia: wp.array[wp.mat33],
+    body_com: wp.array[wp.vec3],
+    body_solved: wp.array[wp.int32],
+    start: StepStart,
+    target_com: wp.array[wp.vec3],
+    target_rot: wp.array[wp.quat],
+    dt: float,
+    scales: wp.array[float],
+    body_q: wp.array[wp.transform],
+    delta: wp.array2d[wp.spatial_vector],
+    F: wp.array2d[float],
+):
+    """Body b's inertia rows in copy k (identity rows for a body not solved)."""
+    if body_solved[b] == 0:
+        for i in range(ROWS):
+            wp.atomic_add(F, k, ROWS * b + i, delta[k, b][i])
+        return
+    X = _pose(k, b, body_q, body_com, delta, start)
+    q = wp.transform_get_rotation(X)
+    inv_h2 = 1.0 / (dt * dt)
+    f = (body_mass[b] * inv_h2) * (target_com[b] - body_com_world(X, body_com[b]))
+    q_target = target_rot[b]
+    tau = -((world_inertia(q_target, body_inertia[b]) * inv_h2) * quat_log(q * wp.quat_inverse(q_target)))
+    _add_wrench(F, k, b, scales[0] * f, scales[0] * tau, start.solved)
+
+
+@wp.func
+def _log_jacobian_inverse(phi: wp.vec3) -> wp.mat33:
+    """∂ log(exp(δ) r)/∂δ at δ = 0 for the rotation r = exp(φ): SO(3)'s inverse left Jacobian
+    J_l⁻¹(φ) = I − ½[φ]× + (1/θ² − (1 + cos θ)/(2θ sin θ)) [φ]×², θ = |φ| (the last factor → 1/12)."""
+    theta = wp.length(phi)
+    P = wp.skew(phi)
+    c = 1.0 / 12.0 + theta * theta / 720.0
+    if theta > 1.0e-2:
+        c = 1.0 / (theta * theta) - (1.0 + wp.cos(theta)) / (2.0 * theta * wp.sin(theta))
+    return wp.identity(3, float) - 0.5 * P + c * (P * P)
+
+
+@wp.kernel(enable_backward=False)
+def kkt_inertia_blocks(
+    body_mass: wp.array[float],
+    body_inertia: wp.array[wp.mat33],
+    body_solved: wp.array[wp.int32],
+    target_rot: wp.array[wp.quat],
+    body_q: wp.array[wp.transform],  # x*
+    dt: float,
+    scales: wp.array[float],
+    # Out:
+    adj_delta: wp.array2d[wp.spatial_vector],  # M's rows by copy (as the Jacobian's adjoint passes leave them)
+):
+    """The Jacobian's inertia terms, each body's 6×6 block of M = ∂F/∂δ at δ = 0 in closed form:
+    ∂f/∂Δc = −m/h² I, ∂τ/∂δθ = −Ĩ/h² J_l⁻¹(log(q* q̃⁻¹)) (:func:`_inertia_rows`; identity rows for a
+    body not solved), added into the rows k = 6b … 6b + 5 of body b's column block."""
+    b = wp.tid()
+    r0 = ROWS * b
+    if body_solved[b] == 0:
+        for i in range(ROWS):
+            e = wp.spatial_vector(wp.vec3(0.0), wp.vec3(0.0))
+            e[i] = 1.0
+            adj_delta[r0 + i, b] = adj_delta[r0 + i, b] + e
+        return
+    inv_h2 = scales[0] / (dt * dt)
+    q_target = target_rot[b]
+    q = wp.transform_get_rotation(body_q[b])
+    T = -(world_inertia(q_target, body_inertia[b]) * inv_h2) * _log_jacobian_inverse(
+        quat_log(q * wp.quat_inverse(q_target))
+    )
+    for i in range(3):
+        e = wp.spatial_vector(wp.vec3(0.0), wp.vec3(0.0))
+        e[i] = -body_mass[b] * inv_h2
+        adj_delta[r0 + i, b] = adj_delta[r0 + i, b] + e
+        t = wp.spatial_vector(wp.vec3(0.0), wp.vec3(T[i, 0], T[i, 1], T[i, 2]))
+        adj_delta[r0 + 3 + i, b] = adj_delta[r0 + 3 + i, b] + t
+
+
+@wp.kernel
+def kkt_contact_rows(
+    body_com: wp.array[wp.vec3],
+    start: StepStart,
+    contacts: RigidContactData,
+    friction_epsilon: float,
+    shapes: ContactShapes,
+    scales: wp.array[float],
+    body_q: wp.array[wp.transform],
+    delta: wp.array2d[wp.spatial_vector],
+    # Out:
+    F: wp.array2d[float],
+):
+    """The Jacobian's contact terms: thread k (a body row), copy k, the contacts of the row's body."""
+    k = wp.tid()
+    _contact_rows(k, k // ROWS, contacts, body_q, body_com, delta, start, friction_epsilon, shapes, scales[3], F)
+
+
 @wp.kernel
 def kkt_residual(
     # Model:
@@ -543,18 +644,22 @@ def kkt_residual(
         return
     row0 = ROWS * nb
     if t < nb:
-        b = t
-        if body_solved[b] == 0:
-            for i in range(ROWS):
-                wp.atomic_add(F, k, ROWS * b + i, delta[k, b][i])
-            return
-        X = _pose(k, b, body_q, body_com, delta, start)
-        q = wp.transform_get_rotation(X)
-        inv_h2 = 1.0 / (dt * dt)
-        f = (body_mass[b] * inv_h2) * (target_com[b] - body_com_world(X, body_com[b]))
-        q_target = target_rot[b]
-        tau = -((world_inertia(q_target, body_inertia[b]) * inv_h2) * quat_log(q * wp.quat_inverse(q_target)))
-        _add_wrench(F, k, b, scales[0] * f, scales[0] * tau, start.solved)
+        _inertia_rows(
+            k,
+            t,
+            body_mass,
+            body_inertia,
+            body_com,
+            body_solved,
+            start,
+            target_com,
+            target_rot,
+            dt,
+            scales,
+            body_q,
+            delta,
+            F,
+        )
         return
     if t < nb + nj:
         _joint_rows(k, t - nb, row0, joints, enabled, body_q, start, body_com, delta, lam, F)
@@ -633,6 +738,15 @@ def step_outputs(
 # ---------------------------------------------------------------- the dense solves
 
 
+@wp.func
+def _entry(adj_delta: wp.array2d[wp.spatial_vector], adj_lam: wp.array2d[float], k: int, col: int):
+    """M[k, col] = ∂F_k/∂z_col: the adjoint of copy k (seeded with the unit row k) in column col."""
+    nd = adj_delta.shape[1] * ROWS
+    if col < nd:
+        return wp.float64(adj_delta[k, col // ROWS][col % ROWS])
+    return wp.float64(adj_lam[k, col - nd])
+
+
 @wp.kernel(enable_backward=False)
 def _gather_rows(
     adj_delta: wp.array2d[wp.spatial_vector],
@@ -642,11 +756,7 @@ def _gather_rows(
 ):
     """Row k of M = ∂F_k/∂z: the adjoint of copy k seeded with the unit row k."""
     k, col = wp.tid()
-    nd = adj_delta.shape[1] * ROWS
-    if col < nd:
-        M[k, col] = wp.float64(adj_delta[k, col // ROWS][col % ROWS])
-    else:
-        M[k, col] = wp.float64(adj_lam[k, col - nd])
+    M[k, col] = _entry(adj_delta, adj_lam, k, col)
 
 
 @wp.func
@@ -714,28 +824,64 @@ def _solve_multipliers(
             lam[k, a] = float(x[a])
 
 
+@wp.func
+def _isolated(b: int, jointless: wp.array[wp.int32], solved: wp.array[wp.int32], contact_counts: wp.array[wp.int32]):
+    """Body b's rows and columns of M meet no other unknown's this step: it is not solved (identity
+    rows), or it has no joint and no contact."""
+    if solved[b] == 0:
+        return True
+    return jointless[b] != 0 and contact_counts[b] == 0
+
+
 @wp.kernel(enable_backward=False)
 def _solve_adjoint(
-    M: wp.array2d[wp.float64],
+    adj_delta: wp.array2d[wp.spatial_vector],  # M's rows, as the Jacobian's copies left them (_entry)
+    adj_lam: wp.array2d[float],
     seed: wp.array[wp.spatial_vector],  # (∂y/∂δ)ᵀ ȳ by body
+    jointless: wp.array[wp.int32],  # by body: no joint (or axis) term reads it
+    solved: wp.array[wp.int32],
+    contact_counts: wp.array[wp.int32],  # by body: its contacts this step
     # Scratch:
     A: wp.array2d[wp.float64],
     x: wp.array[wp.float64],
+    order: wp.array[wp.int32],
     # Out:
     neg_mu: wp.array2d[float],  # [1, N]: −μ, the seed of the contraction
 ):
-    """Mᵀ μ = (seed, 0), one thread."""
-    n = M.shape[0]
-    nd = seed.shape[0] * ROWS
+    """Mᵀ μ = (seed, 0), one thread: each isolated body's 6×6 block alone (:func:`_isolated`), the
+    unknowns coupled by joints and contacts as one dense system (the rows and columns between the two
+    groups are zero, so this is the same solve)."""
+    n = adj_delta.shape[0]
+    nb = seed.shape[0]
+    nd = nb * ROWS
+    m = int(0)
     for r in range(n):
-        for c in range(n):
-            A[r, c] = M[c, r]
-        x[r] = wp.float64(0.0)
+        coupled = True
         if r < nd:
-            x[r] = wp.float64(seed[r // ROWS][r % ROWS])
-    _lu_solve(A, x, n)
-    for r in range(n):
-        neg_mu[0, r] = -float(x[r])
+            coupled = not _isolated(r // ROWS, jointless, solved, contact_counts)
+        if coupled:
+            order[m] = r
+            m += 1
+    for i in range(m):
+        ri = order[i]
+        for j in range(m):
+            A[i, j] = _entry(adj_delta, adj_lam, order[j], ri)
+        x[i] = wp.float64(0.0)
+        if ri < nd:
+            x[i] = wp.float64(seed[ri // ROWS][ri % ROWS])
+    _lu_solve(A, x, m)
+    for i in range(m):
+        neg_mu[0, order[i]] = -float(x[i])
+    for b in range(nb):
+        if _isolated(b, jointless, solved, contact_counts):
+            r0 = ROWS * b
+            for i in range(ROWS):
+                for j in range(ROWS):
+                    A[i, j] = _entry(adj_delta, adj_lam, r0 + j, r0 + i)
+                x[i] = wp.float64(seed[b][i])
+            _lu_solve(A, x, ROWS)
+            for i in range(ROWS):
+                neg_mu[0, r0 + i] = -float(x[i])
 
 
 STAT_NAMES = ("steps", "iterations", "max_relative_residual", "unconverged", "diverged")
@@ -782,8 +928,10 @@ class _Record:
         self.joint_f_src = joint_f
         self.joint_f = clone(joint_f) if joint_f is not None else None
         self.axis_reference = clone(rigid.joints.data.axis_start) if rigid.joints.axis_count else adjoint._no_axes
-        self.contacts = _clone_struct(rigid.contacts)  # this step's contact set, normals, points, materials
-        self.shapes_scratch, self.shapes = adjoint._contact_shapes(contacts)
+        # this step's contact set, normals, points, materials (none: a step without Contacts has none)
+        self.has_contacts = contacts is not None and rigid.contact_capacity > 0
+        self.contacts = _clone_struct(rigid.contacts) if self.has_contacts else adjoint._no_contacts
+        self.shapes_scratch, self.shapes = adjoint._contact_shapes(contacts if self.has_contacts else None)
         self.terms = adjoint.terms
         s = adjoint._scratch
         # The step start as the rows read it: views whose adjoints go to scratch (the Jacobian passes)
@@ -831,9 +979,14 @@ class RigidStepAdjoint:
         self.na = rigid.joints.axis_count
         self.n = n = ROWS * (nb + nj)
         self.terms = nb + nj + self.na + nb  # the last nb: each body's contacts
-        self._row_terms = wp.array(self._terms_by_row(rigid), dtype=wp.int32, device=dev)
+        row_terms = self._terms_by_row(rigid)
+        self._row_terms = wp.array(row_terms, dtype=wp.int32, device=dev)
+        # by body: only its inertia and contact terms write its rows
+        jointless = (row_terms[: ROWS * nb : ROWS] < 0).all(axis=1) if nb else np.zeros(0, bool)
+        self._jointless = wp.array(jointless.astype(np.int32), dtype=wp.int32, device=dev)
         self._no_row_terms = wp.zeros((0, 0), dtype=wp.int32, device=dev)
         z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
+        self._order = z(n, wp.int32)
         nl = max(ROWS * nj, 1)  # λ columns (one unused where there are no joints)
         self._delta_n = z((n, nb), wp.spatial_vector)
         self._adj_delta_n = z((n, nb), wp.spatial_vector)
@@ -889,14 +1042,21 @@ class RigidStepAdjoint:
                 for name in ("shape_material_ke", "shape_material_kd", "shape_material_mu")
             },
         }
+        # A step without Contacts: every body's contact list empty (the other arrays are never read).
+        self._no_contacts = _empty_struct(rigid.contacts)
+        self._no_contacts.body_counts.zero_()
+        self._no_contacts.body_offsets.zero_()
+        self._no_contacts.body.fill_(wp.vec2i(-1, -1))
+        self._no_pairs = [z(rigid.contact_capacity, wp.int32) for _ in range(2)]
         self._stats = z(len(STAT_NAMES), wp.float64)
         self._scales = wp.ones(4, dtype=float, device=dev)
         self.dropped: set[str] = set()
         self.last_record_nbytes = 0
 
     def _terms_by_row(self, rigid) -> np.ndarray:
-        """[n, most terms of a row]: the kkt_residual terms that write each row (-1 pads): a body row's
-        are its inertia, its joints', their axes' and its contacts'; a joint slot's, its joint's."""
+        """[n, most terms of a row]: the joint and axis terms of kkt_residual that write each row (-1 pads):
+        a body row's, its joints' and their axes'; a joint slot's, its joint's (a body row's inertia and
+        contacts: kkt_inertia_blocks, kkt_contact_rows)."""
         nb, nj, na = self.nb, self.nj, self.na
         by_body = [[b] for b in range(nb)]
         incident = []
@@ -910,10 +1070,8 @@ class RigidStepAdjoint:
             for b in {int(p), int(c)}:
                 if b >= 0:
                     by_body[b].append(t)
-        for b in range(nb):
-            by_body[b].append(nb + nj + na + b)
-        rows = [by_body[k // ROWS] for k in range(ROWS * nb)] + [[nb + k // ROWS] for k in range(ROWS * nj)]
-        table = np.full((self.n, max(len(r) for r in rows)), -1, np.int32)
+        rows = [by_body[k // ROWS][1:] for k in range(ROWS * nb)] + [[nb + k // ROWS] for k in range(ROWS * nj)]
+        table = np.full((self.n, max([len(r) for r in rows] + [0])), -1, np.int32)
         for k, terms in enumerate(rows):
             table[k, : len(terms)] = terms
         return table
@@ -1000,7 +1158,12 @@ class RigidStepAdjoint:
         """(scratch, live) ContactShapes of this step: the shape pairs copied (the pipeline rewrites
         them), the model's materials as views whose adjoints go to scratch (the Jacobian passes) or to
         ``shape_material_*.grad`` (the contraction)."""
-        model, dev, cap = self.model, self.device, self.rigid.contact_capacity
+        if contacts is None:  # no contact slot is read: the shared pair
+            return self._shapes_of(self._no_pairs)
+        return self._shapes_of(self._copied_pairs(contacts))
+
+    def _copied_pairs(self, contacts):
+        dev, cap = self.device, self.rigid.contact_capacity
         pairs = []
         for name in ("rigid_contact_shape0", "rigid_contact_shape1"):
             source = getattr(contacts, name, None) if contacts is not None else None
@@ -1008,6 +1171,10 @@ class RigidStepAdjoint:
             if source is not None and cap:
                 wp.copy(pair, source, count=min(cap, source.shape[0]))
             pairs.append(pair)
+        return pairs
+
+    def _shapes_of(self, pairs):
+        model = self.model
         out = []
         for live in (False, True):
             shapes = ContactShapes()
@@ -1110,9 +1277,23 @@ class RigidStepAdjoint:
             )
             if "multipliers" in self.dropped:
                 self._lam_n.zero_()
-        self._jacobian(rec)  # M at (0, λ*)
+        self._jacobian(rec, gather=False)  # M at (0, λ*), read by _solve_adjoint from the copies
         wp.launch(
-            _solve_adjoint, dim=1, inputs=[self._M, self._seed, self._A, self._x], outputs=[self._neg_mu], device=dev
+            _solve_adjoint,
+            dim=1,
+            inputs=[
+                self._adj_delta_n,
+                self._adj_lam_n,
+                self._seed,
+                self._jointless,
+                self.rigid.bodies.solved,
+                rec.contacts.body_counts,
+                self._A,
+                self._x,
+                self._order,
+            ],
+            outputs=[self._neg_mu],
+            device=dev,
         )
         wp.launch(_account, dim=1, inputs=[self._neg_mu], outputs=[self._stats], device=dev)
         if not wp.get_device(dev).is_capturing and not np.isfinite(self._neg_mu.numpy()).all():
@@ -1171,11 +1352,60 @@ class RigidStepAdjoint:
         self._qd_out.zero_()
         return self._qd_out
 
-    def _jacobian(self, rec) -> None:
+    def _jacobian(self, rec, gather: bool = True) -> None:
         """M = ∂F/∂z at (0, λ of self._lam_n): N copies, copy k seeded with the unit row k."""
         dev, s = self.device, self._scratch
         self._adj_delta_n.zero_()
         self._adj_lam_n.zero_()
+        nd, model, rigid = ROWS * self.nb, self.model, self.rigid
+        wp.launch(
+            kkt_inertia_blocks,
+            dim=self.nb,
+            inputs=[
+                model.body_mass,
+                model.body_inertia,
+                rigid.bodies.solved,
+                self._target_rot,
+                rec.body_q,
+                rec.dt,
+                self._scales,
+            ],
+            outputs=[self._adj_delta_n],
+            device=dev,
+        )
+        if rec.has_contacts:
+            wp.launch(
+                kkt_contact_rows,
+                dim=nd,
+                inputs=[
+                    model.body_com,
+                    rec.start_scratch,
+                    rec.contacts,
+                    rigid.friction_epsilon,
+                    rec.shapes_scratch,
+                    self._scales,
+                    rec.body_q,
+                    self._delta_n,
+                ],
+                outputs=[self._F_n],
+                adj_inputs=[
+                    s["com"],
+                    self._no_adj_start,
+                    self._no_adj_contacts,
+                    0.0,
+                    self._no_adj_shapes,
+                    None,
+                    s["body_q"],
+                    self._adj_delta_n,
+                ],
+                adj_outputs=[self._identity],
+                adjoint=True,
+                device=dev,
+            )
+        if self._row_terms.shape[1] == 0:  # no joints
+            if gather:
+                self._gather(rec)
+            return
         inputs, outputs = self._residual_args(rec, self._delta_n, self._lam_n, self._F_n, jacobian=True)
         wp.launch(
             kkt_residual,
@@ -1212,12 +1442,16 @@ class RigidStepAdjoint:
             adjoint=True,
             device=dev,
         )
+        if gather:
+            self._gather(rec)
+
+    def _gather(self, rec) -> None:
         wp.launch(
             _gather_rows,
             dim=(self.n, self.n),
             inputs=[self._adj_delta_n, self._adj_lam_n],
             outputs=[self._M],
-            device=dev,
+            device=self.device,
         )
 
     def _targets(self, rec, adjoint: bool) -> None:

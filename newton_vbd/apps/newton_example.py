@@ -118,12 +118,20 @@ class ExampleRun:
 
     example: object = None
     frame_seconds: list[float] = field(default_factory=list)
+    frame_cpu_seconds: list[float] = field(default_factory=list)
+    """This process's CPU time of each frame (``time.process_time``): on a shared machine the wall
+    time also counts the other processes' turns."""
     total_seconds: float = float("nan")
     """Wall time of the whole run: construction (a graph capture), the frames and ``test_final``."""
 
     def ms_per_frame(self) -> float:
         """Mean frame time after the first frame (which may compile kernels) [ms]; nan with < 2 frames."""
         timed = self.frame_seconds[1:]
+        return 1e3 * sum(timed) / len(timed) if timed else float("nan")
+
+    def cpu_ms_per_frame(self) -> float:
+        """As :meth:`ms_per_frame`, in this process's CPU time [ms]."""
+        timed = self.frame_cpu_seconds[1:]
         return 1e3 * sum(timed) / len(timed) if timed else float("nan")
 
     def solvers(self) -> list[str]:
@@ -144,7 +152,8 @@ class ExampleRun:
         losses = self.losses()
         trained = f", loss {losses[0]:.6g} -> {losses[-1]:.6g} ({len(losses)} iterations)" if losses else ""
         return (
-            f"{len(self.frame_seconds)} frames, {self.ms_per_frame():.1f} ms/frame (after the first), "
+            f"{len(self.frame_seconds)} frames, {self.ms_per_frame():.1f} ms/frame (after the first; "
+            f"{self.cpu_ms_per_frame():.1f} ms of CPU), "
             f"{self.total_seconds:.1f} s in all{trained}; {solvers}"
         )
 
@@ -212,9 +221,10 @@ def _timed_run(record: ExampleRun):
         step = example.step
 
         def timed_step():
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), time.process_time()
             step()
             record.frame_seconds.append(time.perf_counter() - start)
+            record.frame_cpu_seconds.append(time.process_time() - cpu)
 
         example.step = timed_step
         return original(example, args)

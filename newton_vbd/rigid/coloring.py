@@ -98,10 +98,12 @@ def _scan_edges(
 @wp.kernel
 def _assign(
     max_colors: int,
+    round: int,
     last_round: int,
     color: wp.array[wp.int32],
     forbidden: wp.array[wp.int32],
     candidate: wp.array[wp.int32],
+    pending: wp.array[wp.int32],  # [rounds]: bodies left uncolored after each round
 ):
     b = wp.tid()
     if color[b] != UNCOLORED:
@@ -115,6 +117,8 @@ def _assign(
         color[b] = chosen
     elif last_round != 0:
         color[b] = max_colors
+    else:
+        wp.atomic_add(pending, round, 1)
     candidate[b] = 1
 
 
@@ -132,8 +136,12 @@ def _report(max_colors: int, color: wp.array[wp.int32], report: wp.array[wp.int3
 
 
 @wp.kernel
-def _report_serial_max(report: wp.array[wp.int32]):
+def _report_serial_max(report: wp.array[wp.int32], used: wp.array[wp.int32]):
+    """report[3]; used[c] = 1 for each parallel color c this step uses (they are 0 … report[0] − 1: each
+    body takes the smallest color free among its neighbours)."""
     report[3] = wp.max(report[3], report[1])
+    for c in range(used.shape[0]):
+        used[c] = wp.where(c < report[0], 1, 0)
 
 
 class BodyColoring:
@@ -154,6 +162,12 @@ class BodyColoring:
         self._candidate = wp.zeros(n, dtype=wp.int32, device=device)
         self._degree = wp.zeros(n, dtype=wp.int32, device=device)
         self.report = wp.zeros(4, dtype=wp.int32, device=device)
+        self.used = wp.zeros(max_colors, dtype=wp.int32, device=device)  # by parallel color: used this step
+        self._pending = wp.zeros(rounds, dtype=wp.int32, device=device)
+        # On the CPU, rounds after the one that colored every body, and the sweeps' launches of colors
+        # no body has, are skipped on the device (wp.capture_if: a host read there, a conditional node of
+        # a CPU graph): a step of bodies that touch nothing launches one color, not max_colors.
+        self.conditional = device.is_cpu
         edges = np.full((self.static_edge_count + contact_capacity, 2), -1, np.int32)
         edges[: self.static_edge_count] = static_edges
         self.edges = wp.array(edges, dtype=wp.vec2i, device=device)
@@ -173,22 +187,30 @@ class BodyColoring:
         m = self.edges.shape[0]
         if m:
             wp.launch(_count_degree, dim=m, inputs=[self.edges], outputs=[self._degree], device=device)
+        self._pending.zero_()
         for r in range(self.rounds):
-            if m:
-                wp.launch(
-                    _scan_edges,
-                    dim=m,
-                    inputs=[self.max_colors, self.edges, self._degree],
-                    outputs=[self.color, self._forbidden, self._candidate],
-                    device=device,
-                )
+            if r and self.conditional:  # a round only while some body is left
+                wp.capture_if(self._pending[r - 1 : r], on_true=self._round, r=r)
+            else:
+                self._round(r)
+        self.report[0:2].zero_()
+        wp.launch(_report, dim=n, inputs=[self.max_colors, self.color], outputs=[self.report], device=device)
+        wp.launch(_report_serial_max, dim=1, inputs=[], outputs=[self.report, self.used], device=device)
+
+    def _round(self, r: int) -> None:
+        n, m, device = self.color.shape[0], self.edges.shape[0], self.color.device
+        if m:
             wp.launch(
-                _assign,
-                dim=n,
-                inputs=[self.max_colors, int(r == self.rounds - 1)],
+                _scan_edges,
+                dim=m,
+                inputs=[self.max_colors, self.edges, self._degree],
                 outputs=[self.color, self._forbidden, self._candidate],
                 device=device,
             )
-        self.report[0:2].zero_()
-        wp.launch(_report, dim=n, inputs=[self.max_colors, self.color], outputs=[self.report], device=device)
-        wp.launch(_report_serial_max, dim=1, inputs=[], outputs=[self.report], device=device)
+        wp.launch(
+            _assign,
+            dim=n,
+            inputs=[self.max_colors, r, int(r == self.rounds - 1)],
+            outputs=[self.color, self._forbidden, self._candidate, self._pending],
+            device=device,
+        )

@@ -487,22 +487,16 @@ class RigidSystem:
             dt,
             self.friction_epsilon,
         ]
-        color = self.coloring.color
+        coloring = self.coloring
         for c in range(self._color_launches):
-            wp.launch(
-                solve_color,
-                dim=self.body_count,
-                inputs=[c, color, *args],
-                outputs=[state_out.body_q],
-                device=self.device,
-            )
-        wp.launch(
-            solve_serial,
-            dim=1,
-            inputs=[self.coloring.serial, color, self.coloring.report, *args],
-            outputs=[state_out.body_q],
-            device=self.device,
-        )
+            if coloring.conditional:  # only the colors this step uses
+                wp.capture_if(coloring.used[c : c + 1], on_true=self._solve_color, c=c, args=args, state_out=state_out)
+            else:
+                self._solve_color(c, args, state_out)
+        if coloring.conditional:  # only with bodies in the serial color
+            wp.capture_if(coloring.report[1:2], on_true=self._solve_serial, args=args, state_out=state_out)
+        else:
+            self._solve_serial(args, state_out)
         if self.mimics.count:
             wp.launch(
                 update_mimic_multipliers,
@@ -525,6 +519,25 @@ class RigidSystem:
                 ],
                 device=self.device,
             )
+
+    def _solve_color(self, c: int, args: list, state_out: State) -> None:
+        wp.launch(
+            solve_color,
+            dim=self.body_count,
+            inputs=[c, self.coloring.color, *args],
+            outputs=[state_out.body_q],
+            device=self.device,
+        )
+
+    def _solve_serial(self, args: list, state_out: State) -> None:
+        coloring = self.coloring
+        wp.launch(
+            solve_serial,
+            dim=1,
+            inputs=[coloring.serial, coloring.color, coloring.report, *args],
+            outputs=[state_out.body_q],
+            device=self.device,
+        )
 
     def contact_wrenches(self, state_out: State, contacts: Contacts, dt: float, wrench_out: wp.array) -> None:
         """One wrench per rigid contact of ``contacts`` at the poses of ``state_out`` (Newton's
