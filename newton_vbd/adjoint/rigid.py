@@ -577,6 +577,43 @@ def kkt_inertia_blocks(
 
 
 @wp.kernel
+def kkt_inertia_rows(
+    body_mass: wp.array[float],
+    body_inertia: wp.array[wp.mat33],
+    body_com: wp.array[wp.vec3],
+    body_solved: wp.array[wp.int32],
+    start: StepStart,
+    target_com: wp.array[wp.vec3],
+    target_rot: wp.array[wp.quat],
+    dt: float,
+    scales: wp.array[float],
+    body_q: wp.array[wp.transform],
+    delta: wp.array2d[wp.spatial_vector],
+    # Out:
+    F: wp.array2d[float],
+):
+    """The inertia terms of copy 0, thread b (the residual and the contraction; kkt_residual has the
+    others, kkt_inertia_blocks their Jacobian)."""
+    b = wp.tid()
+    _inertia_rows(
+        0,
+        b,
+        body_mass,
+        body_inertia,
+        body_com,
+        body_solved,
+        start,
+        target_com,
+        target_rot,
+        dt,
+        scales,
+        body_q,
+        delta,
+        F,
+    )
+
+
+@wp.kernel
 def kkt_contact_rows(
     body_com: wp.array[wp.vec3],
     start: StepStart,
@@ -622,7 +659,7 @@ def kkt_residual(
     body_q: wp.array[wp.transform],
     delta: wp.array2d[wp.spatial_vector],
     lam: wp.array2d[float],
-    row_terms: wp.array2d[wp.int32],  # the Jacobian's launch: the terms that write row k (-1: none); else empty
+    row_terms: wp.array2d[wp.int32],  # thread (k, s) runs term row_terms[k, s] of copy k (-1: none)
     # Out:
     F: wp.array2d[float],
 ):
@@ -633,33 +670,16 @@ def kkt_residual(
     nb = body_q.shape[0]
     nj = joints.parent.shape[0]
     na = axis_joint.shape[0]
-    if row_terms.shape[0] > 0:
-        t = row_terms[k, t]
-        if t < 0:
-            return
+    t = row_terms[k, t]
+    if t < 0:
+        return
     if t >= nb + nj + na:
         _contact_rows(
             k, t - nb - nj - na, contacts, body_q, body_com, delta, start, friction_epsilon, shapes, scales[3], F
         )
         return
     row0 = ROWS * nb
-    if t < nb:
-        _inertia_rows(
-            k,
-            t,
-            body_mass,
-            body_inertia,
-            body_com,
-            body_solved,
-            start,
-            target_com,
-            target_rot,
-            dt,
-            scales,
-            body_q,
-            delta,
-            F,
-        )
+    if t < nb:  # the inertia terms: kkt_inertia_rows, kkt_inertia_blocks
         return
     if t < nb + nj:
         _joint_rows(k, t - nb, row0, joints, enabled, body_q, start, body_com, delta, lam, F)
@@ -931,8 +951,8 @@ class _Record:
         # this step's contact set, normals, points, materials (none: a step without Contacts has none)
         self.has_contacts = contacts is not None and rigid.contact_capacity > 0
         self.contacts = _clone_struct(rigid.contacts) if self.has_contacts else adjoint._no_contacts
+        self.single_terms = adjoint._single_terms if self.has_contacts else adjoint._single_terms_nc
         self.shapes_scratch, self.shapes = adjoint._contact_shapes(contacts if self.has_contacts else None)
-        self.terms = adjoint.terms
         s = adjoint._scratch
         # The step start as the rows read it: views whose adjoints go to scratch (the Jacobian passes)
         # and to the inputs' .grad (the contraction; Warp adds a struct's array adjoints to their .grad).
@@ -984,7 +1004,10 @@ class RigidStepAdjoint:
         # by body: only its inertia and contact terms write its rows
         jointless = (row_terms[: ROWS * nb : ROWS] < 0).all(axis=1) if nb else np.zeros(0, bool)
         self._jointless = wp.array(jointless.astype(np.int32), dtype=wp.int32, device=dev)
-        self._no_row_terms = wp.zeros((0, 0), dtype=wp.int32, device=dev)
+        # copy 0's terms (joints, axes, each body's contacts; or without the contacts)
+        single = np.arange(nb, self.terms, dtype=np.int32)[None, :]
+        self._single_terms = wp.array(single, dtype=wp.int32, device=dev)
+        self._single_terms_nc = wp.array(single[:, : nj + self.na].copy(), dtype=wp.int32, device=dev)
         z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
         self._order = z(n, wp.int32)
         nl = max(ROWS * nj, 1)  # λ columns (one unused where there are no joints)
@@ -1215,7 +1238,7 @@ class RigidStepAdjoint:
             rec.body_q,
             delta,
             lam,
-            self._row_terms if jacobian else self._no_row_terms,
+            self._row_terms if jacobian else rec.single_terms,
         ], [F]
 
     def backward(self, rec) -> None:
@@ -1265,8 +1288,15 @@ class RigidStepAdjoint:
         self._lam_n.zero_()
         if self.nj:  # (no joints: no multipliers)
             self._F_1.zero_()
+            wp.launch(
+                kkt_inertia_rows,
+                dim=nb,
+                inputs=self._inertia_args(rec, rec.start_scratch),
+                outputs=[self._F_1],
+                device=dev,
+            )
             inputs, outputs = self._residual_args(rec, self._delta_1, self._lam_1, self._F_1)
-            wp.launch(kkt_residual, dim=(1, rec.terms), inputs=inputs, outputs=outputs, device=dev)
+            wp.launch(kkt_residual, dim=rec.single_terms.shape, inputs=inputs, outputs=outputs, device=dev)
             self._jacobian(rec)
             wp.launch(
                 _solve_multipliers,
@@ -1305,10 +1335,56 @@ class RigidStepAdjoint:
         wp.copy(self._lam_1, self._lam_n, count=self._lam_1.size)
         self._target_com.grad.zero_()
         self._target_rot.grad.zero_()
+        wp.launch(
+            kkt_inertia_rows,
+            dim=nb,
+            inputs=self._inertia_args(rec, rec.start),
+            outputs=[self._F_1],
+            adj_inputs=[
+                _grad_or(model.body_mass, s["mass"]),
+                _grad_or(model.body_inertia, s["inertia"]),
+                s["com"],
+                None,
+                self._no_adj_start,
+                self._target_com.grad,
+                self._target_rot.grad,
+                0.0,
+                None,
+                s["body_q"],
+                self._adj_delta_1,
+            ],
+            adj_outputs=[self._neg_mu],
+            adjoint=True,
+            device=dev,
+        )
+        if rec.single_terms.shape[1]:
+            self._contract_terms(rec)
+        if "targets" not in self.dropped:
+            self._targets(rec, adjoint=True)
+
+    def _inertia_args(self, rec, start):
+        model = self.model
+        return [
+            model.body_mass,
+            model.body_inertia,
+            model.body_com,
+            self.rigid.bodies.solved,
+            start,
+            self._target_com,
+            self._target_rot,
+            rec.dt,
+            self._scales,
+            rec.body_q,
+            self._delta_1,
+        ]
+
+    def _contract_terms(self, rec) -> None:
+        """θ̄ −= (∂F/∂θ)ᵀ μ of the joints', axes' and contacts' terms."""
+        model, dev, s = self.model, self.device, self._scratch
         inputs, outputs = self._residual_args(rec, self._delta_1, self._lam_1, self._F_1, rec.start, rec.shapes)
         wp.launch(
             kkt_residual,
-            dim=(1, rec.terms),
+            dim=rec.single_terms.shape,
             inputs=inputs,
             outputs=outputs,
             adj_inputs=[
@@ -1341,8 +1417,6 @@ class RigidStepAdjoint:
             adjoint=True,
             device=dev,
         )
-        if "targets" not in self.dropped:
-            self._targets(rec, adjoint=True)
 
     def _q_out_zero(self):
         self._q_out.zero_()
