@@ -488,10 +488,11 @@ class RigidSystem:
             self.friction_epsilon,
         ]
         coloring = self.coloring
-        for c in range(self._color_launches):
-            if coloring.conditional:  # only the colors this step uses
-                wp.capture_if(coloring.used[c : c + 1], on_true=self._solve_color, c=c, args=args, state_out=state_out)
-            else:
+        if coloring.conditional:  # only the colors this step uses: color c + 1 inside color c's branch
+            if self._color_launches:
+                wp.capture_if(coloring.used[0:1], on_true=self._solve_colors_from, c=0, args=args, state_out=state_out)
+        else:
+            for c in range(self._color_launches):
                 self._solve_color(c, args, state_out)
         if coloring.conditional:  # only with bodies in the serial color
             wp.capture_if(coloring.report[1:2], on_true=self._solve_serial, args=args, state_out=state_out)
@@ -528,6 +529,14 @@ class RigidSystem:
             outputs=[state_out.body_q],
             device=self.device,
         )
+
+    def _solve_colors_from(self, c: int, args: list, state_out: State) -> None:
+        """Color c, then (where the step uses it) color c + 1 and on: the colors in use are 0 … k − 1,
+        so a step of k colors evaluates k + 1 conditions, not max_colors."""
+        self._solve_color(c, args, state_out)
+        if c + 1 < self._color_launches:
+            used = self.coloring.used[c + 1 : c + 2]
+            wp.capture_if(used, on_true=self._solve_colors_from, c=c + 1, args=args, state_out=state_out)
 
     def _solve_serial(self, args: list, state_out: State) -> None:
         coloring = self.coloring
