@@ -938,6 +938,10 @@ class _Record:
         self.body_qd_start = clone(state_in.body_qd)
         self.body_f = clone(state_in.body_f) if state_in.body_f is not None else wp.zeros_like(self.body_qd_start)
         self.body_q = clone(state_out.body_q)
+        # the step's targets (c̃, q̃) as the forward's predict_bodies computed them (the arithmetic of
+        # body_targets, whose adjoint carries them back to the step inputs)
+        self.target_com = clone(rigid.target_com)
+        self.target_rot = clone(rigid.target_rot)
         target_q = getattr(control, "joint_target_q", None)
         target_qd = getattr(control, "joint_target_qd", None)
         self.target_q_src = target_q if target_q is not None else model.joint_target_q
@@ -1225,8 +1229,8 @@ class RigidStepAdjoint:
             model.joint_target_ke,
             model.joint_target_kd,
             start if start is not None else rec.start_scratch,
-            self._target_com,
-            self._target_rot,
+            rec.target_com,
+            rec.target_rot,
             rec.axis_reference,
             rec.target_q,
             rec.target_qd,
@@ -1247,8 +1251,6 @@ class RigidStepAdjoint:
         nb = self.nb
         adj_q_start = _grad_or(inp.body_q, s["q_start"])
         adj_qd_start = _grad_or(inp.body_qd, s["qd_start"])
-        # The targets of the step (forward pass).
-        self._targets(rec, adjoint=False)
         # b = (∂y/∂δ)ᵀ ȳ, and the outputs' direct share of x̄ᵗ.
         self._seed.zero_()
         adj_q_out = _grad_or(out.body_q, None)
@@ -1360,7 +1362,7 @@ class RigidStepAdjoint:
         if rec.single_terms.shape[1]:
             self._contract_terms(rec)
         if "targets" not in self.dropped:
-            self._targets(rec, adjoint=True)
+            self._targets_adjoint(rec)
 
     def _inertia_args(self, rec, start):
         model = self.model
@@ -1370,8 +1372,8 @@ class RigidStepAdjoint:
             model.body_com,
             self.rigid.bodies.solved,
             start,
-            self._target_com,
-            self._target_rot,
+            rec.target_com,
+            rec.target_rot,
             rec.dt,
             self._scales,
             rec.body_q,
@@ -1439,7 +1441,7 @@ class RigidStepAdjoint:
                 model.body_mass,
                 model.body_inertia,
                 rigid.bodies.solved,
-                self._target_rot,
+                rec.target_rot,
                 rec.body_q,
                 rec.dt,
                 self._scales,
@@ -1528,9 +1530,9 @@ class RigidStepAdjoint:
             device=self.device,
         )
 
-    def _targets(self, rec, adjoint: bool) -> None:
-        """The wrenches of body_f and joint_f and the targets (c̃, q̃); ``adjoint``: their backward from
-        the targets' ``.grad`` into the step inputs and the model."""
+    def _targets_adjoint(self, rec) -> None:
+        """The wrenches of body_f and joint_f and the targets (c̃, q̃), backward from the targets' ``.grad``
+        into the step inputs and the model."""
         model, dev, s = self.model, self.device, self._scratch
         inp = rec.state_in
         wp.copy(self._wrench, rec.body_f)
@@ -1564,15 +1566,6 @@ class RigidStepAdjoint:
             self._wrench,
             rec.dt,
         ]
-        if not adjoint:
-            wp.launch(
-                body_targets,
-                dim=self.nb,
-                inputs=target_inputs,
-                outputs=[self._target_com, self._target_rot],
-                device=dev,
-            )
-            return
         self._wrench.grad.zero_()
         adj_q_start = _grad_or(inp.body_q, s["q_start"])
         wp.launch(
