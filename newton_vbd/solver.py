@@ -369,7 +369,10 @@ class SolverVBD(SolverBase, CouplingInterface):
         attachments = bool(self.contact_flags and self.contact_flags.attachments)
         unsupported = [
             (self.rigid is not None and self.rigid.solved_count > 0, "dynamic rigid bodies beside particles"),
-            (self.coupling is not None and self.rigid.solved_count > 0, "soft–rigid coupling"),
+            (
+                self.coupling is not None and self.coupling.shapes,
+                "body–particle contacts with dynamic bodies (soft–rigid coupling through their shapes)",
+            ),
             (attachments and self._attached_to_dynamic_bodies(), "particle–body attachments to dynamic bodies"),
             (self.particles is None, "a model without particles"),
             (self.config.external_rigid_bodies, "VBDConfig.external_rigid_bodies"),

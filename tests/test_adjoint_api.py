@@ -448,8 +448,10 @@ def test_taped_attachment_to_a_dynamic_body_and_a_coupled_step_raise():
     builder.add_attachment_particle_body(p, body, body_point=(0.0, 0.0, -0.1), stiffness=100.0, damping=0.0)
     model = builder.finalize(device="cpu", requires_grad=True)
     solver = newton_vbd.SolverVBD(model, iterations=2)
-    with pytest.raises(NotImplementedError, match="particle–body attachments to dynamic bodies"):
+    with pytest.raises(NotImplementedError, match="particle–body attachments to dynamic bodies") as raised:
         _taped(model, solver, steps=1)
+    # the particle can also touch the body's sphere: those contacts are named too
+    assert "body–particle contacts with dynamic bodies" in str(raised.value)
     model = _beam_model()
     solver = newton_vbd.SolverVBD(model, iterations=2)
     solver.coupling_notify_input_state_update(model.state(), newton.StateFlags.PARTICLE_Q, dt=DT)
