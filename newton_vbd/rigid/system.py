@@ -487,22 +487,17 @@ class RigidSystem:
             dt,
             self.friction_epsilon,
         ]
-        color = self.coloring.color
-        for c in range(self._color_launches):
-            wp.launch(
-                solve_color,
-                dim=self.body_count,
-                inputs=[c, color, *args],
-                outputs=[state_out.body_q],
-                device=self.device,
-            )
-        wp.launch(
-            solve_serial,
-            dim=1,
-            inputs=[self.coloring.serial, color, self.coloring.report, *args],
-            outputs=[state_out.body_q],
-            device=self.device,
-        )
+        coloring = self.coloring
+        if coloring.conditional:  # only the colors this step uses: color c + 1 inside color c's branch
+            if self._color_launches:
+                wp.capture_if(coloring.used[0:1], on_true=self._solve_colors_from, c=0, args=args, state_out=state_out)
+        else:
+            for c in range(self._color_launches):
+                self._solve_color(c, args, state_out)
+        if coloring.conditional:  # only with bodies in the serial color
+            wp.capture_if(coloring.report[1:2], on_true=self._solve_serial, args=args, state_out=state_out)
+        else:
+            self._solve_serial(args, state_out)
         if self.mimics.count:
             wp.launch(
                 update_mimic_multipliers,
@@ -525,6 +520,33 @@ class RigidSystem:
                 ],
                 device=self.device,
             )
+
+    def _solve_color(self, c: int, args: list, state_out: State) -> None:
+        wp.launch(
+            solve_color,
+            dim=self.body_count,
+            inputs=[c, self.coloring.color, *args],
+            outputs=[state_out.body_q],
+            device=self.device,
+        )
+
+    def _solve_colors_from(self, c: int, args: list, state_out: State) -> None:
+        """Color c, then (where the step uses it) color c + 1 and on: the colors in use are 0 … k − 1,
+        so a step of k colors evaluates k + 1 conditions, not max_colors."""
+        self._solve_color(c, args, state_out)
+        if c + 1 < self._color_launches:
+            used = self.coloring.used[c + 1 : c + 2]
+            wp.capture_if(used, on_true=self._solve_colors_from, c=c + 1, args=args, state_out=state_out)
+
+    def _solve_serial(self, args: list, state_out: State) -> None:
+        coloring = self.coloring
+        wp.launch(
+            solve_serial,
+            dim=1,
+            inputs=[coloring.serial, coloring.color, coloring.report, *args],
+            outputs=[state_out.body_q],
+            device=self.device,
+        )
 
     def contact_wrenches(self, state_out: State, contacts: Contacts, dt: float, wrench_out: wp.array) -> None:
         """One wrench per rigid contact of ``contacts`` at the poses of ``state_out`` (Newton's
