@@ -5,6 +5,7 @@
     python benchmarks/multilevel.py --device cuda:0          # CUDA graphs (error curves on the device too)
     python benchmarks/multilevel.py --sizes 6,12 --stiffer 20 # the same bar 20× stiffer
     python benchmarks/multilevel.py --sizes "" --bunnies 0.036,0.0167  # the bunny drop, ~10k and ~100k tets
+    python benchmarks/multilevel.py --sizes "" --cloths 64,128,256 --configs "fine + Chebyshev 0.9,multilevel"
 
 The bunny (:func:`multilevel_reference.bunny`, the ``scenes`` extra tetrahedralizes it): Newton's
 ``bunny.usd`` through fTetWild, the bar's material, falling into the ground at 2 m/s, one 33 ms step
@@ -36,7 +37,7 @@ from newton_vbd import reference
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import newton  # noqa: E402
-from multilevel_reference import bar, bar_reference, bunny  # noqa: E402
+from multilevel_reference import bar, bar_reference, bunny, cloth  # noqa: E402
 
 wp.config.quiet = True
 
@@ -183,6 +184,7 @@ def main() -> None:
     parser.add_argument("--device", default="cpu", help="cpu or cuda:0")
     parser.add_argument("--stiffer", type=float, default=1.0, help="the bar's moduli times this")
     parser.add_argument("--bunnies", default="", help="comma-separated fTetWild edge-length factors of bunny drops")
+    parser.add_argument("--cloths", default="", help="comma-separated cells per side of the cloth family: 64,128,256")
     args = parser.parse_args()
     configs = {name: CONFIGS[name] for name in args.configs.split(",")}
     caps = {
@@ -197,6 +199,8 @@ def main() -> None:
         study(n, configs, caps, args.device, args.max_seconds, args.stiffer)
     for fac in (float(v) for v in args.bunnies.split(",") if v):
         study(0, configs, caps, args.device, args.max_seconds, scene=bunny(fac))
+    for cells in (int(v) for v in args.cloths.split(",") if v):
+        study(0, configs, caps, args.device, args.max_seconds, scene=cloth(cells))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,9 @@
 """The float64 steps of issue 30's scenes, cached on disk: the bar (``scenes.stretched_beam(3 n, 10,
-side=1)``) and the tetrahedralized bunny dropped on the ground.
+side=1)``), the tetrahedralized bunny dropped on the ground and the cloth family
+(``scenes.stretched_cloth(cells)``).
 
     python benchmarks/multilevel_reference.py 24     # solve and cache n = 24 (60,625 vertices)
+    python benchmarks/multilevel_reference.py cloth256   # the 256×256 cloth (66,049 vertices)
 
 :func:`bar_reference` is what ``benchmarks/multilevel.py`` reads: the minimizer x* of the step
 (``reference.solve``, projected Newton to ‖∇G‖ ≤ 1e-10 ‖∇G(y)‖), kept in
@@ -76,6 +78,11 @@ def bunny(edge_length_fac: float) -> scenes.Scene:
     )
 
 
+def cloth(cells: int) -> scenes.Scene:
+    """Issue 30's cloth family: ``cells`` × ``cells`` (64, 128, 256), 10 % in-plane stretch, one edge fixed."""
+    return scenes.stretched_cloth(cells)
+
+
 def bar_reference(n: int, model, start, dt: float, stiffer: float = 1.0, contacts=None, name: str = ""):
     """(problem, x*) of one step of the bar at ``n`` from ``start`` (cached by n), or of the scene
     ``name`` with its step-start ``contacts`` (:class:`reference.ShapeContacts`)."""
@@ -99,7 +106,7 @@ def bar_reference(n: int, model, start, dt: float, stiffer: float = 1.0, contact
 if __name__ == "__main__":
     wp.config.quiet = True
     for arg in sys.argv[1:]:
-        scene = bar(int(arg))
+        scene = cloth(int(arg[5:])) if arg.startswith("cloth") else bar(int(arg))
         newton_vbd.color(scene.builder)
         model = scene.finalize("cpu")
-        bar_reference(int(arg), model, scene.initial_state(model), scene.dt)
+        bar_reference(0, model, scene.initial_state(model), scene.dt, name=scene.name if arg.startswith("cloth") else "")

@@ -46,8 +46,14 @@ sums by chunks with one atomic add per block; the V-cycle's smoothing steps ride
 before them (``cg_start``, ``cg_step``, the Pᵀ product, ``post_smooth``), so an iteration is about
 50 launches (``benchmarks/RESULTS.md``, "Issue 30: multilevel", for the count and the profile).
 
-The coarse operator holds the tets' and springs' Hessians; triangles and bending are smoothed by
-the fine sweeps only (their terms are in G, so the line search still sees them).
+The coarse operator holds every elastic kind's Hessian with its corner-pair (off-diagonal) blocks:
+tets (the eigen-projected Neo-Hookean above), springs, and, through each kind's ``pair_hessian``
+(:class:`~newton_vbd.energies.ElementKind`), triangles and bending, Gauss–Newton approximations
+whose diagonal blocks are the block solve's: the Neo-Hookean membrane keeps the normal part of its
+area term's stress s ∂²J only where s > 0 and drops its in-plane part, the StVK membrane clamps its
+stress S at its PSD part S₊, both keep the damping's Gauss–Newton part, and bending is
+(k + k_d/h) L₀ ∇θ∇θᵀ. Aero (drag and lift) is smoothed by the fine sweeps only (its term is in G
+and f, so the line search and the right-hand side still see it).
 """
 
 import functools
@@ -59,7 +65,7 @@ from newton import ParticleFlags
 
 from . import coloring
 from .coarse import _graph, _held, aggregate  # _held: fixed now or in contact, as for coarse moves
-from .energies import KINDS
+from .energies import ElementKind
 from .energies.spring import spring_force_hessian
 from .particle_solve import make_lane_force_hessian, scene_kinds
 from .types import MODULE_OPTIONS, ElementFlags, Elements, SpringData, TetData
@@ -314,6 +320,34 @@ def assemble_springs(
                 wp.atomic_add(h_out, slot, K)
             else:
                 wp.atomic_add(h_out, slot, -K)
+
+
+@functools.cache
+def make_assemble_kernel(kind: ElementKind):
+    """Each element's corner-pair blocks ``kind.pair_hessian`` (triangles, bending: Gauss–Newton PSD
+    approximations whose diagonal blocks are the block solve's) into H, the pairs with a slot."""
+    pair_hessian, view = kind.pair_hessian, kind.view
+    corners = kind.corners
+
+    def assemble(
+        elements: Elements,
+        slots: wp.array2d[wp.int32],  # (elements, corners²): H's block of corner pair (a, b), −1 when not in H
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        dt: float,
+        h_out: wp.array[wp.mat33],
+    ):
+        e = wp.tid()
+        data, adj = view(elements)
+        for a in range(corners):
+            for b in range(corners):
+                k = slots[e, corners * a + b]
+                if k >= 0:
+                    wp.atomic_add(h_out, k, pair_hessian(e, a, b, x, x_prev, data, dt))
+
+    return wp.kernel(
+        assemble, name=f"vbd_multilevel_assemble_{kind.key}", module="unique", module_options=MODULE_OPTIONS
+    )
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
@@ -759,11 +793,10 @@ def trial_positions(
 
 
 @functools.cache
-def make_trial_energy_kernel(kind_index: int):
+def make_trial_energy_kernel(kind: ElementKind):
     """Σ_e E_e(x + α d) − E_e(x) of one element kind into the slots of trials first … first + count − 1,
     skipped when an earlier trial decreased G already (launched for trial 0, then for the rest);
     chunked as :func:`trial_positions`."""
-    kind = KINDS[kind_index]
     energy, view = kind.energy, kind.view
 
     def trial_energy(
@@ -1223,7 +1256,6 @@ class Multilevel:
         graph = _graph(n, edges)
         self.flags = flags
         self.kinds = [k for k in scene_kinds(flags)]
-        self.kind_indices = [next(i for i, k in enumerate(KINDS) if k is kind) for kind in self.kinds]
 
         # ---- level 1 aggregates of the free vertices, then aggregates of aggregates
         agg = _aggregates(graph, free)
@@ -1259,15 +1291,14 @@ class Multilevel:
         # ---- the fine Hessian H: pattern = diagonal + corner pairs of free corners
         rows, cols = [np.arange(n)], [np.arange(n)]
         pairs = {}
-        for kind in self.kinds:
-            if kind.name not in ("tets", "springs"):
-                continue
+        self.assembled = [k for k in self.kinds if k.name in ("tets", "springs") or k.pair_hessian is not None]
+        for kind in self.assembled:
             ids = np.flatnonzero(active[kind.name])
             elem = topology.elements(kind.name)[ids]
             c = kind.corners
             r = elem[:, np.repeat(np.arange(c), c)]
             q = elem[:, np.tile(np.arange(c), c)]
-            ok = free[r] & free[q]
+            ok = (r >= 0) & (q >= 0) & free[np.maximum(r, 0)] & free[np.maximum(q, 0)]
             pairs[kind.name] = (ids, r, q, ok)
             rows.append(r[ok])
             cols.append(q[ok])
@@ -1369,7 +1400,7 @@ class Multilevel:
 
         self.scalars = wp.zeros(_SCALARS, dtype=wp.float64, device=dev)
         self.force_kernel = make_force_kernel(flags)
-        self.trial_kernels = [make_trial_energy_kernel(i) for i in self.kind_indices]
+        self.trial_kernels = [make_trial_energy_kernel(kind) for kind in self.kinds]
         from .multilevel_contacts import ContactTerms  # particle–shape contacts in the correction (its hooks)
 
         self.contact_terms = ContactTerms(n, dev)
@@ -1408,6 +1439,15 @@ class Multilevel:
                 outputs=[self.H.values],
                 device=dev,
             )
+        for kind in self.assembled:
+            if kind.pair_hessian is not None:
+                wp.launch(
+                    make_assemble_kernel(kind),
+                    dim=self.element_slots[kind.name].shape[0],
+                    inputs=[system.elements, self.element_slots[kind.name], x, x_prev, dt],
+                    outputs=[self.H.values],
+                    device=dev,
+                )
         # P̃ at the iterate's centroids, then P = (I − ω D⁻¹ H) P̃
         wp.launch(
             centroids,

@@ -111,9 +111,10 @@ class ParticleSystem:
         if config.multilevel:
             from .multilevel import Multilevel  # warp.sparse and its kernels only where asked for
 
-            if not (self.flags.tets or self.flags.springs):
+            if not (self.flags.tets or self.flags.springs or self.flags.triangles or self.flags.bending):
                 raise ValueError(
-                    "VBDConfig.multilevel coarsens tets and springs; this model has neither (leave multilevel off)"
+                    "VBDConfig.multilevel coarsens tets, springs, triangles and bending; this model has none "
+                    "(leave multilevel off)"
                 )
             self.multilevel = Multilevel(model, self.topology, self.active, self.flags, self.device)
         self._init_mode = INIT_MODE[config.initialization]

@@ -188,6 +188,52 @@ def stretched_beam(cells: int = 3, stiffer: float = 1.0, stretch: float = 1.3, s
     )
 
 
+def stretched_cloth(cells: int = 64, stretch: float = 1.1, side: float = 1.0) -> Scene:
+    """Issue 30's cloth family: a square cloth released from an in-plane stretch, one step h = 33 ms,
+    no gravity (the bar's cloth counterpart, :func:`stretched_beam`).
+
+    ``cells`` × ``cells`` cells of Newton's ``add_cloth_grid`` (membrane and dihedral bending), ``side``
+    [m] square, the material of :func:`hanging_cloth` (membrane μ = λ = 1e3 Pa, k_d 1e-2, bending
+    1e1, 10 kg/m²), the x = 0 edge fixed; the initial state scales both in-plane axes by
+    ``stretch`` about the fixed edge's midpoint (the fixed edge too), so the minimizer is unique.
+    """
+    builder = newton.ModelBuilder(gravity=wp.vec3(0.0, 0.0, 0.0))
+    cell = side / cells
+    builder.add_cloth_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, 0.0),
+        dim_x=cells,
+        dim_y=cells,
+        cell_x=cell,
+        cell_y=cell,
+        mass=10.0 * cell * cell,
+        fix_left=True,
+        tri_ke=1.0e3,
+        tri_ka=1.0e3,
+        tri_kd=1.0e-2,
+        edge_ke=1.0e1,
+        edge_kd=0.0,
+        particle_radius=0.5 * cell,
+    )
+
+    def prepare(model: newton.Model, state: newton.State) -> None:
+        q = model.particle_q.numpy()
+        q[:, 0] *= stretch  # the fixed edge is x = 0
+        q[:, 1] = 0.5 * side + stretch * (q[:, 1] - 0.5 * side)
+        state.particle_q.assign(q.astype(np.float32))
+
+    return Scene(
+        f"stretched_cloth_{cells}",
+        builder,
+        dt=1.0 / 30.0,
+        substeps=1,
+        iterations=50,
+        prepare_state=prepare,
+        description=f"{cells}×{cells} cloth released from {stretch}× in-plane stretch, one edge fixed",
+    )
+
+
 def heavy_chain(links: int = 20, mass_ratio: float = 1000.0, stiffness: float = 1.0e8, spacing: float = 0.1) -> Scene:
     """A hanging chain of ``links`` particles, the top fixed, the bottom ``mass_ratio``× heavier (Fig. 21).
 

@@ -63,6 +63,9 @@ Each module provides, with one argument order (STYLE habit 2):
         the same two for the move x_a += w_a u of every corner a at once (w: vec4 of
         corner weights): the Galerkin block wᵀ H_e w of a coarse degree of freedom
         (:mod:`newton_vbd.coarse`) with E at x, and the energy after its move.
+    <name>_pair_hessian(element, a, b, x, x_prev, data, dt) -> mat33    (triangles, bending)
+        the block (a, b) of a PSD approximation of the element Hessian whose (a, a) blocks
+        are the force_hessian ones (the multilevel Hessian, :mod:`newton_vbd.multilevel`).
 """
 
 from __future__ import annotations
@@ -120,6 +123,11 @@ class ElementKind:
     """``(data, x_prev, v_prev, device) -> None`` for a kind whose terms read the step-start velocity
     vᵗ (aero's D): launched once a step before the sweeps, and its ``reference_prev`` takes
     ``(X_prev, data, V_prev)``. The other kinds read xᵗ only, inside their functions."""
+    pair_hessian: Callable | None = None
+    """``wp.func (element, a, b, x, x_prev, data, dt) -> mat33``: the block ∂²E/∂x_a∂x_b of a PSD
+    approximation of the element's Hessian, whose diagonal blocks are the block solve's (the
+    multilevel Hessian, :mod:`newton_vbd.multilevel`; ``<prefix>_pair_hessian``). Tets and springs
+    have their own assembly there."""
 
     @property
     def key(self) -> str:
@@ -145,6 +153,7 @@ def _kind(module: ModuleType, name: str, corners: int, newton: str, data_type: t
         get("active"),
         get("validate"),
         module,
+        pair_hessian=getattr(module, f"{prefix}_pair_hessian", None),
         **kw,
     )
 
@@ -168,6 +177,7 @@ def _membrane(module: ModuleType, prefix: str, model: str) -> ElementKind:
         membrane.membrane_validate,
         module,
         model=model,
+        pair_hessian=getattr(module, f"{prefix}_pair_hessian"),
     )
 
 

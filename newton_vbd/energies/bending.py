@@ -106,24 +106,30 @@ def bending_energy(
 
 
 @wp.func
-def _force_hessian_w(
-    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
-):
-    """−∂E/∂u and the Gauss–Newton block for the move x_a += w_a u (a corner: w its unit vector)."""
-    if data.indices[element, 0] < 0 or data.indices[element, 1] < 0:
-        return wp.vec3(0.0), wp.mat33(0.0)
+def _frame(element: int, x: wp.array[wp.vec3], data: BendingData):
+    """The corners o₀, o₁, v₀, v₁, the normals n₁, n₂, ‖e‖, and whether both triangles and the edge
+    are non-degenerate (else the row has no force)."""
     o0, o1, v0, v1 = _positions(element, x, data)
     n1 = wp.cross(v0 - o0, v1 - o0)
     n2 = wp.cross(v1 - o1, v0 - o1)
-    e = v1 - v0
-    n1_sq = wp.dot(n1, n1)
-    n2_sq = wp.dot(n2, n2)
-    le = wp.length(e)
-    if n1_sq < _MIN_AREA2 or n2_sq < _MIN_AREA2 or le == 0.0:
-        return wp.vec3(0.0), wp.mat33(0.0)
-    e_hat = e / le
-    a1 = n1 / n1_sq
-    a2 = n2 / n2_sq
+    le = wp.length(v1 - v0)
+    valid = not (wp.dot(n1, n1) < _MIN_AREA2 or wp.dot(n2, n2) < _MIN_AREA2 or le == 0.0)
+    return o0, o1, v0, v1, n1, n2, le, valid
+
+
+@wp.func
+def _angle_gradient(
+    w: wp.vec4,
+    o0: wp.vec3,
+    o1: wp.vec3,
+    v0: wp.vec3,
+    v1: wp.vec3,
+    a1: wp.vec3,
+    a2: wp.vec3,
+    le: float,
+    e_hat: wp.vec3,
+) -> wp.vec3:
+    """Σ_a w_a ∂θ/∂x_a (module docstring; a1 = n₁/‖n₁‖², a2 = n₂/‖n₂‖², le = ‖e‖)."""
     grad_theta = wp.vec3(0.0)
     if w[0] != 0.0:
         grad_theta += w[0] * (-le * a1)
@@ -133,6 +139,45 @@ def _force_hessian_w(
         grad_theta += w[2] * (-(wp.dot(o0 - v1, e_hat) * a1 + wp.dot(o1 - v1, e_hat) * a2))
     if w[3] != 0.0:
         grad_theta += w[3] * (wp.dot(o0 - v0, e_hat) * a1 + wp.dot(o1 - v0, e_hat) * a2)
+    return grad_theta
+
+
+@wp.func
+def bending_pair_hessian(
+    element: int, a: int, b: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
+) -> wp.mat33:
+    """The Gauss–Newton block (k + k_d/h) L₀ ∂θ/∂x_a ∂θ/∂x_bᵀ of corners a, b (a PSD 12×12 over the
+    corner pairs, exact where θ = θ₀ and θ = θᵗ; a = b: the block solve's block)."""
+    if data.indices[element, 0] < 0 or data.indices[element, 1] < 0:
+        return wp.mat33(0.0)
+    o0, o1, v0, v1, n1, n2, le, valid = _frame(element, x, data)
+    if not valid:
+        return wp.mat33(0.0)
+    e_hat = (v1 - v0) / le
+    wa = wp.vec4(0.0)
+    wa[a] = 1.0
+    wb = wp.vec4(0.0)
+    wb[b] = 1.0
+    a1 = n1 / wp.dot(n1, n1)
+    a2 = n2 / wp.dot(n2, n2)
+    grad_a = _angle_gradient(wa, o0, o1, v0, v1, a1, a2, le, e_hat)
+    grad_b = _angle_gradient(wb, o0, o1, v0, v1, a1, a2, le, e_hat)
+    stiffness = data.rest_length[element] * (data.properties[element, 0] + data.properties[element, 1] / dt)
+    return stiffness * wp.outer(grad_a, grad_b)
+
+
+@wp.func
+def _force_hessian_w(
+    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
+):
+    """−∂E/∂u and the Gauss–Newton block for the move x_a += w_a u (a corner: w its unit vector)."""
+    if data.indices[element, 0] < 0 or data.indices[element, 1] < 0:
+        return wp.vec3(0.0), wp.mat33(0.0)
+    o0, o1, v0, v1, n1, n2, le, valid = _frame(element, x, data)
+    if not valid:
+        return wp.vec3(0.0), wp.mat33(0.0)
+    e_hat = (v1 - v0) / le
+    grad_theta = _angle_gradient(w, o0, o1, v0, v1, n1 / wp.dot(n1, n1), n2 / wp.dot(n2, n2), le, e_hat)
     theta = wp.atan2(wp.dot(wp.cross(n1, n2), e_hat), wp.dot(n1, n2))
     p0, p1, p2, p3 = _positions(element, x_prev, data)
     k = data.properties[element, 0]

@@ -137,6 +137,16 @@ def _force_hessian_d(
 ):
     """−∂E/∂u and the PSD block of ∂²E/∂u² at F = [f0 f1] with strain G for the move δF = u dᵀ (a
     corner's d or a coarse Σ_a w_a d_a)."""
+    S, mu, lam = _stress(element, G, x_prev, data, dt)
+    Sd = S * d
+    hessian = _gauss_newton(mu, lam, f0, f1, d, d)
+    hessian += wp.max(wp.dot(d, Sd), 0.0) * wp.identity(n=3, dtype=float)
+    return -(f0 * Sd[0] + f1 * Sd[1]), hessian
+
+
+@wp.func
+def _stress(element: int, G: wp.mat22, x_prev: wp.array[wp.vec3], data: TriangleData, dt: float):
+    """The total second Piola–Kirchhoff stress S = ∂E/∂G, μ̃ = Aμ + 2k_d A/h and λ̃ = Aλ."""
     area = data.area[element]
     mu = area * data.materials[element, 0]
     lam = area * data.materials[element, 1]
@@ -146,12 +156,51 @@ def _force_hessian_d(
         mu_d = 2.0 * kd * area / dt
         S += 2.0 * mu_d * (G - triangle_strain_prev(element, x_prev, data))
         mu += mu_d
-    Sd = S * d
-    Fd = f0 * d[0] + f1 * d[1]
+    return S, mu, lam
+
+
+@wp.func
+def _gauss_newton(mu: float, lam: float, f0: wp.vec3, f1: wp.vec3, da: wp.vec2, db: wp.vec2) -> wp.mat33:
+    """The block of μ̃ ‖δG‖²-type terms for the moves δF = u_a d_aᵀ, u_b d_bᵀ: μ̃ ((d_a·d_b) FFᵀ +
+    (F d_b)(F d_a)ᵀ) + λ̃ (F d_a)(F d_b)ᵀ (a = b: the corner block's)."""
+    Fda = f0 * da[0] + f1 * da[1]
+    Fdb = f0 * db[0] + f1 * db[1]
     FFt = wp.outer(f0, f0) + wp.outer(f1, f1)
-    hessian = mu * (wp.dot(d, d) * FFt + wp.outer(Fd, Fd)) + lam * wp.outer(Fd, Fd)
-    hessian += wp.max(wp.dot(d, Sd), 0.0) * wp.identity(n=3, dtype=float)
-    return -(f0 * Sd[0] + f1 * Sd[1]), hessian
+    return mu * (wp.dot(da, db) * FFt + wp.outer(Fdb, Fda)) + lam * wp.outer(Fda, Fdb)
+
+
+@wp.func
+def _psd2(S: wp.mat22) -> wp.mat22:
+    """S (symmetric 2×2) with its negative eigenvalues clamped at 0."""
+    half_trace = 0.5 * (S[0, 0] + S[1, 1])
+    half_diff = 0.5 * (S[0, 0] - S[1, 1])
+    radius = wp.sqrt(half_diff * half_diff + S[0, 1] * S[0, 1])
+    high = half_trace + radius
+    low = half_trace - radius
+    if low >= 0.0:
+        return S
+    if high <= 0.0:
+        return wp.mat22(0.0)
+    return (high / (high - low)) * (S - low * wp.identity(n=2, dtype=float))  # high · its eigenprojector
+
+
+@wp.func
+def stvk_membrane_pair_hessian(
+    element: int, a: int, b: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
+) -> wp.mat33:
+    """The PSD block ∂²E/∂x_a∂x_b of corners a, b: the Gauss–Newton terms and (d_aᵀ S₊ d_b) I, S₊ the
+    stress with its negative eigenvalue clamped at 0 (a PSD 9×9 over the corner pairs; exact where S
+    is PSD, where a = b gives the block solve's block)."""
+    if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
+        return wp.mat33(0.0)
+    Dm_inv = data.Dm_inv[element]
+    f0, f1, G = triangle_strain(
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
+    )
+    S, mu, lam = _stress(element, G, x_prev, data, dt)
+    da = corner_weights(Dm_inv, a)
+    db = corner_weights(Dm_inv, b)
+    return _gauss_newton(mu, lam, f0, f1, da, db) + wp.dot(da, _psd2(S) * db) * wp.identity(n=3, dtype=float)
 
 
 @wp.func

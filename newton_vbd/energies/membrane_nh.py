@@ -147,27 +147,63 @@ def _force_hessian_d(
     area = data.area[element]
     mu = area * data.materials[element, 0]
     lam = area * (data.materials[element, 1] + data.materials[element, 0])  # A λ'
-    dd = wp.dot(d, d)
     Fd = f0 * d[0] + f1 * d[1]
     force = -mu * Fd
+    normal = wp.cross(f0, f1)
+    J = wp.length(normal)
+    if J > 0.0:  # a collapsed triangle (J = 0) has no area gradient
+        w = f1 * d[0] - f0 * d[1]
+        force -= (lam * (J - 1.0) - mu) * wp.cross(w, normal / J)  # s ∂J/∂x, s = A λ' (J − α)
+    kd = data.materials[element, 2]
+    if kd > 0.0:
+        Sd = (2.0 * (2.0 * kd * area / dt) * (G - triangle_strain_prev(element, x_prev, data))) * d
+        force -= f0 * Sd[0] + f1 * Sd[1]
+    return force, _pair_hessian(element, d, d, f0, f1, data, dt)
+
+
+@wp.func
+def _pair_hessian(element: int, da: wp.vec2, db: wp.vec2, f0: wp.vec3, f1: wp.vec3, data: TriangleData, dt: float):
+    """The block ∂²E/∂u_a∂u_b of the moves δF = u_a d_aᵀ and u_b d_bᵀ, Gauss–Newton (module docstring):
+    A (μ (d_a·d_b) I + λ' ∂J_a ∂J_bᵀ + max(s, 0) (w_a·w_b / J) n̂ n̂ᵀ) + μ_d ((d_a·d_b) FFᵀ + (F d_b)(F d_a)ᵀ),
+    the out-of-plane part of s ∂²J only, the damping's strain-rate stress dropped. For d_a = d_b it is
+    the corner (or coarse) block; over the corner pairs a PSD 9×9 (a sum of Gram matrices)."""
+    area = data.area[element]
+    mu = area * data.materials[element, 0]
+    lam = area * (data.materials[element, 1] + data.materials[element, 0])  # A λ'
+    dd = wp.dot(da, db)
     hessian = mu * dd * wp.identity(n=3, dtype=float)
     normal = wp.cross(f0, f1)
     J = wp.length(normal)
     if J > 0.0:  # a collapsed triangle (J = 0) has no area gradient
         normal = normal / J
-        w = f1 * d[0] - f0 * d[1]
-        grad_J = wp.cross(w, normal)
+        wa = f1 * da[0] - f0 * da[1]
+        wb = f1 * db[0] - f0 * db[1]
         s = lam * (J - 1.0) - mu  # A λ' (J − α)
-        force -= s * grad_J
         # s ∂²J/∂x² = (s ‖w‖²/J) n̂ n̂ᵀ only where s > 0 (module docstring).
-        hessian += lam * wp.outer(grad_J, grad_J) + (wp.max(s, 0.0) * wp.dot(w, w) / J) * wp.outer(normal, normal)
+        hessian += lam * wp.outer(wp.cross(wa, normal), wp.cross(wb, normal)) + (
+            wp.max(s, 0.0) * wp.dot(wa, wb) / J
+        ) * wp.outer(normal, normal)
     kd = data.materials[element, 2]
     if kd > 0.0:
         mu_d = 2.0 * kd * area / dt
-        Sd = (2.0 * mu_d * (G - triangle_strain_prev(element, x_prev, data))) * d
-        force -= f0 * Sd[0] + f1 * Sd[1]
-        hessian += mu_d * (dd * (wp.outer(f0, f0) + wp.outer(f1, f1)) + wp.outer(Fd, Fd))  # Gauss–Newton
-    return force, hessian
+        Fda = f0 * da[0] + f1 * da[1]
+        Fdb = f0 * db[0] + f1 * db[1]
+        hessian += mu_d * (dd * (wp.outer(f0, f0) + wp.outer(f1, f1)) + wp.outer(Fdb, Fda))  # Gauss–Newton
+    return hessian
+
+
+@wp.func
+def nh_membrane_pair_hessian(
+    element: int, a: int, b: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
+) -> wp.mat33:
+    """The Gauss–Newton block ∂²E/∂x_a∂x_b of corners a, b (:func:`_pair_hessian`; a = b: the block solve's)."""
+    if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
+        return wp.mat33(0.0)
+    Dm_inv = data.Dm_inv[element]
+    f0, f1, G = triangle_strain(
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
+    )
+    return _pair_hessian(element, corner_weights(Dm_inv, a), corner_weights(Dm_inv, b), f0, f1, data, dt)
 
 
 @wp.func
