@@ -247,11 +247,123 @@ def test_bad_multilevel_settings(overrides, message):
         newton_vbd.VBDConfig(**overrides)
 
 
-def test_a_model_without_tets_or_springs_is_refused():
-    scene = scenes.hanging_cloth()
-    model = scene.finalize("cpu")
-    with pytest.raises(ValueError, match="multilevel coarsens tets and springs"):
+def test_a_model_without_elements_is_refused():
+    import newton
+
+    builder = newton.ModelBuilder()
+    for i in range(3):
+        builder.add_particle(pos=(float(i), 0.0, 1.0), vel=(0.0, 0.0, 0.0), mass=1.0)
+    model = builder.finalize("cpu")
+    with pytest.raises(ValueError, match="multilevel coarsens tets, springs, triangles and bending"):
         newton_vbd.SolverVBD(model, multilevel=True)
+
+
+# ---------------------------------------------------------------------------------------
+# Cloth: triangles and bending in H (their pair_hessian blocks), one tiny cloth
+# ---------------------------------------------------------------------------------------
+
+
+def _cloth(cells=4):
+    """Issue 30's stretched cloth (one edge fixed, 10 % in-plane stretch), ``cells`` × ``cells``."""
+    scene = scenes.stretched_cloth(cells)
+    newton_vbd.color(scene.builder)
+    model = scene.finalize("cpu")
+    return scene, model
+
+
+def _assembled_hessian(ml, particles, x_prev_state, state, x, dt, free):
+    """H (dense, free DoFs) assembled at x."""
+    state.particle_q.assign(x.astype(np.float32))
+    ml.rebuild(particles, x_prev_state, state, dt)
+    H = np.zeros((3 * ml.n, 3 * ml.n))
+    for k, block in enumerate(ml.H.values.numpy()):
+        r, c = ml.H.rows[k], ml.H.cols[k]
+        H[3 * r : 3 * r + 3, 3 * c : 3 * c + 3] = block
+    return H[np.ix_(free, free)]
+
+
+def _rolled(model, scale, radius):
+    """The cloth's rest grid scaled by ``scale`` and rolled onto a cylinder of ``radius`` about an axis
+    along y, isometrically per triangle (neighbours along x a chord of the scaled spacing apart)."""
+    rest = model.particle_q.numpy().astype(np.float64)
+    xs = np.unique(np.round(rest[:, 0], 9))
+    column = np.searchsorted(xs, np.round(rest[:, 0], 9))
+    spacing = scale * (xs[1] - xs[0])
+    phi = 2.0 * np.arcsin(spacing / (2.0 * radius)) * column
+    x = rest.copy()
+    x[:, 0] = radius * np.sin(phi)
+    x[:, 1] = scale * rest[:, 1]
+    x[:, 2] = rest[:, 2] + radius * (1.0 - np.cos(phi))
+    return x
+
+
+@pytest.mark.parametrize("membrane", ["neo_hookean", "stvk"])
+def test_cloth_hessian_is_the_float64_hessian_where_nothing_is_clamped(membrane):
+    """Triangles and bending in H with their off-diagonal corner blocks. On the rest grid rolled
+    isometrically onto a cylinder, scaled where the membrane drops or clamps nothing (Neo-Hookean:
+    by α^½, J = α, the area term's stress s = 0; StVK: by 1.1, its stress S ≻ 0), with the bending
+    rest angles set to the rolled ones and xᵗ = x (no bending or damping stress: Gauss–Newton is
+    exact), H is the float64 Hessian of G, every block. Where terms are clamped (the step's start,
+    10 % stretch; Neo-Hookean rolled at 1.3×, s > 0, its in-plane ∂²J part dropped; StVK rolled at
+    0.9×, S ≺ 0) H is still symmetric and PSD."""
+    scene, model = _cloth()
+    if membrane == "neo_hookean":
+        mu, lam = model.tri_materials.numpy()[0, :2]
+        clean, clamped = (1.0 + mu / (lam + mu)) ** 0.5, 1.3
+    else:
+        clean, clamped = 1.1, 0.9
+    x = _rolled(model, clean, 0.4)
+    rows = model.edge_indices.numpy()
+    pair = (rows[:, 0] >= 0) & (rows[:, 1] >= 0)
+    angles = model.edge_rest_angle.numpy()
+    angles[pair] = reference.dihedral_angle(x[rows[pair]])
+    model.edge_rest_angle.assign(angles)
+    rolled = model.state()
+    rolled.particle_q.assign(x.astype(np.float32))
+    solver = newton_vbd.SolverVBD(model, iterations=1, multilevel=True, membrane=membrane)
+    particles, out = solver.particles, model.state()
+    particles.initialize(rolled, out, None, scene.dt)
+    ml = particles.multilevel
+    problem = reference.StepProblem.from_model(model, rolled, scene.dt, membrane=membrane)
+    free = np.flatnonzero(np.repeat(problem.free, 3))
+    assert {"triangles", "bending"} <= {kind.name for kind in ml.assembled}
+    exact = problem.hessian(x, project=False).toarray()
+    H = _assembled_hessian(ml, particles, rolled, out, x, scene.dt, free)
+    bending = problem.element_hessians(x, "bending")
+    assert np.abs(bending).max() > 1.0e-3 * np.abs(exact).max()  # curved: bending is in the comparison
+    assert np.abs(H - exact).max() < 1.0e-5 * np.abs(exact).max()
+    start = scene.initial_state(model)
+    for state, x in ((start, start.particle_q.numpy()), (rolled, _rolled(model, clamped, 0.4))):
+        H = _assembled_hessian(ml, particles, state, out, x.astype(np.float64), scene.dt, free)
+        np.testing.assert_allclose(H, H.T, rtol=0, atol=1.0e-6 * np.abs(H).max())
+        assert np.linalg.eigvalsh(0.5 * (H + H.T)).min() > -1.0e-6 * np.abs(H).max()
+        if state is rolled:
+            assert np.abs(H - problem.hessian(x, project=False).toarray()).max() > 1.0e-3 * np.abs(H).max()
+
+
+CLOTH_ITERATIONS_TO_1E3 = 20
+"""The bumped 8×8 cloth reaches 1e-3 within this many multilevel iterations (measured 3.6e-4 after
+20; fine sweeps with Chebyshev 0.9: 3.4e-2 after 20, 3.6e-3 after 40)."""
+
+
+def test_cloth_step_descends_and_converges_to_the_float64_minimizer():
+    """The 8×8 stretched cloth with an out-of-plane bump (5 cm; bending and the membrane's normal
+    terms act): every correction lowers G (float64), the step reaches the float64 minimizer."""
+    scene, model = _cloth(8)
+    start = scene.initial_state(model)
+    q = start.particle_q.numpy()
+    q[:, 2] += 0.05 * np.sin(np.pi * q[:, 0] / 1.1) * np.cos(np.pi * (q[:, 1] - 0.5))
+    start.particle_q.assign(q)
+    problem = reference.StepProblem.from_model(model, start, scene.dt)
+    x_star = reference.solve(problem).x
+    drops = _corrections_never_raise_G(model, start, problem, scene.dt, 8)
+    assert drops[0] > 0.0
+    _, x = _step(model, start, scene.dt, iterations=60, multilevel=True)
+    assert _error(problem, start, x, x_star) < F32_STEP_ERROR
+    _, x = _step(model, start, scene.dt, iterations=CLOTH_ITERATIONS_TO_1E3, multilevel=True)
+    assert _error(problem, start, x, x_star) < 1.0e-3
+    _, fine = _step(model, start, scene.dt, iterations=CLOTH_ITERATIONS_TO_1E3, chebyshev_rho=0.9)
+    assert _error(problem, start, fine, x_star) > 1.0e-2
 
 
 # ---------------------------------------------------------------------------------------
