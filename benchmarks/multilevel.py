@@ -185,6 +185,7 @@ def main() -> None:
     parser.add_argument("--stiffer", type=float, default=1.0, help="the bar's moduli times this")
     parser.add_argument("--bunnies", default="", help="comma-separated fTetWild edge-length factors of bunny drops")
     parser.add_argument("--cloths", default="", help="comma-separated cells per side of the cloth family: 64,128,256")
+    parser.add_argument("--cloth-bump", type=float, default=0.0, help="[m] the cloths lifted out of their plane too")
     args = parser.parse_args()
     configs = {name: CONFIGS[name] for name in args.configs.split(",")}
     caps = {
@@ -200,7 +201,7 @@ def main() -> None:
     for fac in (float(v) for v in args.bunnies.split(",") if v):
         study(0, configs, caps, args.device, args.max_seconds, scene=bunny(fac))
     for cells in (int(v) for v in args.cloths.split(",") if v):
-        study(0, configs, caps, args.device, args.max_seconds, scene=cloth(cells))
+        study(0, configs, caps, args.device, args.max_seconds, scene=cloth(cells, args.cloth_bump))
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ side=1)``), the tetrahedralized bunny dropped on the ground and the cloth family
 
     python benchmarks/multilevel_reference.py 24     # solve and cache n = 24 (60,625 vertices)
     python benchmarks/multilevel_reference.py cloth256   # the 256×256 cloth (66,049 vertices)
+    python benchmarks/multilevel_reference.py cloth128:0.05   # the 128×128 cloth with a 5 cm bump
 
 :func:`bar_reference` is what ``benchmarks/multilevel.py`` reads: the minimizer x* of the step
 (``reference.solve``, projected Newton to ‖∇G‖ ≤ 1e-10 ‖∇G(y)‖), kept in
@@ -78,9 +79,10 @@ def bunny(edge_length_fac: float) -> scenes.Scene:
     )
 
 
-def cloth(cells: int) -> scenes.Scene:
-    """Issue 30's cloth family: ``cells`` × ``cells`` (64, 128, 256), 10 % in-plane stretch, one edge fixed."""
-    return scenes.stretched_cloth(cells)
+def cloth(cells: int, bump: float = 0.0) -> scenes.Scene:
+    """Issue 30's cloth family: ``cells`` × ``cells`` (64, 128, 256), 10 % in-plane stretch, one edge
+    fixed; ``bump`` [m] lifts it out of its plane too (``scenes.stretched_cloth``)."""
+    return scenes.stretched_cloth(cells, bump=bump)
 
 
 def bar_reference(n: int, model, start, dt: float, stiffer: float = 1.0, contacts=None, name: str = ""):
@@ -106,7 +108,10 @@ def bar_reference(n: int, model, start, dt: float, stiffer: float = 1.0, contact
 if __name__ == "__main__":
     wp.config.quiet = True
     for arg in sys.argv[1:]:
-        scene = cloth(int(arg[5:])) if arg.startswith("cloth") else bar(int(arg))
+        is_cloth = arg.startswith("cloth")
+        cells, _, bump = arg[5:].partition(":")
+        scene = cloth(int(cells), float(bump or 0.0)) if is_cloth else bar(int(arg))
         newton_vbd.color(scene.builder)
         model = scene.finalize("cpu")
-        bar_reference(0, model, scene.initial_state(model), scene.dt, name=scene.name if arg.startswith("cloth") else "")
+        n = 0 if is_cloth else int(arg)
+        bar_reference(n, model, scene.initial_state(model), scene.dt, name=scene.name if is_cloth else "")

@@ -263,9 +263,9 @@ def test_a_model_without_elements_is_refused():
 # ---------------------------------------------------------------------------------------
 
 
-def _cloth(cells=4):
+def _cloth(cells=4, bump=0.0):
     """Issue 30's stretched cloth (one edge fixed, 10 % in-plane stretch), ``cells`` × ``cells``."""
-    scene = scenes.stretched_cloth(cells)
+    scene = scenes.stretched_cloth(cells, bump=bump)
     newton_vbd.color(scene.builder)
     model = scene.finalize("cpu")
     return scene, model
@@ -349,11 +349,8 @@ CLOTH_ITERATIONS_TO_1E3 = 20
 def test_cloth_step_descends_and_converges_to_the_float64_minimizer():
     """The 8×8 stretched cloth with an out-of-plane bump (5 cm; bending and the membrane's normal
     terms act): every correction lowers G (float64), the step reaches the float64 minimizer."""
-    scene, model = _cloth(8)
+    scene, model = _cloth(8, bump=0.05)
     start = scene.initial_state(model)
-    q = start.particle_q.numpy()
-    q[:, 2] += 0.05 * np.sin(np.pi * q[:, 0] / 1.1) * np.cos(np.pi * (q[:, 1] - 0.5))
-    start.particle_q.assign(q)
     problem = reference.StepProblem.from_model(model, start, scene.dt)
     x_star = reference.solve(problem).x
     drops = _corrections_never_raise_G(model, start, problem, scene.dt, 8)

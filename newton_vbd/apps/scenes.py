@@ -188,7 +188,7 @@ def stretched_beam(cells: int = 3, stiffer: float = 1.0, stretch: float = 1.3, s
     )
 
 
-def stretched_cloth(cells: int = 64, stretch: float = 1.1, side: float = 1.0) -> Scene:
+def stretched_cloth(cells: int = 64, stretch: float = 1.1, side: float = 1.0, bump: float = 0.0) -> Scene:
     """Issue 30's cloth family: a square cloth released from an in-plane stretch, one step h = 33 ms,
     no gravity (the bar's cloth counterpart, :func:`stretched_beam`).
 
@@ -196,6 +196,8 @@ def stretched_cloth(cells: int = 64, stretch: float = 1.1, side: float = 1.0) ->
     [m] square, the material of :func:`hanging_cloth` (membrane μ = λ = 1e3 Pa, k_d 1e-2, bending
     1e1, 10 kg/m²), the x = 0 edge fixed; the initial state scales both in-plane axes by
     ``stretch`` about the fixed edge's midpoint (the fixed edge too), so the minimizer is unique.
+    ``bump`` [m] > 0 lifts it out of its plane by bump · sin(π x / (stretch · side)) cos(π (y/side − ½))
+    as well (flat, the step stays in the plane and bending does nothing).
     """
     builder = newton.ModelBuilder(gravity=wp.vec3(0.0, 0.0, 0.0))
     cell = side / cells
@@ -221,16 +223,19 @@ def stretched_cloth(cells: int = 64, stretch: float = 1.1, side: float = 1.0) ->
         q = model.particle_q.numpy()
         q[:, 0] *= stretch  # the fixed edge is x = 0
         q[:, 1] = 0.5 * side + stretch * (q[:, 1] - 0.5 * side)
+        q[:, 2] += bump * np.sin(np.pi * q[:, 0] / (stretch * side)) * np.cos(np.pi * (q[:, 1] / side - 0.5))
         state.particle_q.assign(q.astype(np.float32))
 
     return Scene(
-        f"stretched_cloth_{cells}",
+        f"stretched_cloth_{cells}" + (f"_bump{bump:g}" if bump else ""),
         builder,
         dt=1.0 / 30.0,
         substeps=1,
         iterations=50,
         prepare_state=prepare,
-        description=f"{cells}×{cells} cloth released from {stretch}× in-plane stretch, one edge fixed",
+        description=f"{cells}×{cells} cloth released from {stretch}× in-plane stretch"
+        + (f" and a {bump} m bump" if bump else "")
+        + ", one edge fixed",
     )
 
 
