@@ -259,7 +259,8 @@ class VBDConfig:
     (Galerkin operators of the step's projected Hessian, levels down to a dense Cholesky, the
     correction line-searched so G never rises), and a VBD sweep. An iteration costs a few fine
     sweeps and the count to a given accuracy stays flat as the mesh is refined (benchmarks/RESULTS.md,
-    issue 30). The coarse operator holds tets and springs; without either there is nothing to coarsen.
+    issue 30). The coarse operator holds tets, springs, triangles and bending (PSD approximations of
+    their Hessians); without any of them there is nothing to coarsen.
     Not with :attr:`coarse_levels` (the older, translation-only levels): choose one."""
 
     det_epsilon: float = 1.0e-12

@@ -303,9 +303,11 @@ def test_cloth_hessian_is_the_float64_hessian_where_nothing_is_clamped(membrane)
     isometrically onto a cylinder, scaled where the membrane drops or clamps nothing (Neo-Hookean:
     by α^½, J = α, the area term's stress s = 0; StVK: by 1.1, its stress S ≻ 0), with the bending
     rest angles set to the rolled ones and xᵗ = x (no bending or damping stress: Gauss–Newton is
-    exact), H is the float64 Hessian of G, every block. Where terms are clamped (the step's start,
-    10 % stretch; Neo-Hookean rolled at 1.3×, s > 0, its in-plane ∂²J part dropped; StVK rolled at
-    0.9×, S ≺ 0) H is still symmetric and PSD."""
+    exact), H is the float64 Hessian of G, every block. Where terms are dropped or clamped
+    (Neo-Hookean rolled at 1.3×, s > 0: its in-plane part of s ∂²J dropped; StVK rolled at 0.9×:
+    S ≺ 0) H is still symmetric and PSD, and so at the step's start (flat, 10 % stretch, xᵗ = x),
+    where the Neo-Hookean membrane's normal part is exact (s < 0, its coefficient K ≻ 0: H's z rows
+    and columns are the float64 Hessian's)."""
     scene, model = _cloth()
     if membrane == "neo_hookean":
         mu, lam = model.tri_materials.numpy()[0, :2]
@@ -337,8 +339,13 @@ def test_cloth_hessian_is_the_float64_hessian_where_nothing_is_clamped(membrane)
         H = _assembled_hessian(ml, particles, state, out, x.astype(np.float64), scene.dt, free)
         np.testing.assert_allclose(H, H.T, rtol=0, atol=1.0e-6 * np.abs(H).max())
         assert np.linalg.eigvalsh(0.5 * (H + H.T)).min() > -1.0e-6 * np.abs(H).max()
+        exact = reference.StepProblem.from_model(model, state, scene.dt, membrane=membrane).hessian(x, project=False)
+        exact = exact.toarray()
         if state is rolled:
-            assert np.abs(H - problem.hessian(x, project=False).toarray()).max() > 1.0e-3 * np.abs(H).max()
+            assert np.abs(H - exact).max() > 1.0e-3 * np.abs(H).max()  # something is dropped there
+        elif membrane == "neo_hookean":
+            z = slice(2, None, 3)
+            assert np.abs(H[z, z] - exact[z, z]).max() < 1.0e-5 * np.abs(exact[z, z]).max()
 
 
 CLOTH_ITERATIONS_TO_1E3 = 20

@@ -55,6 +55,7 @@ from .float64 import (
     strain_prev,
 )
 from .membrane import (
+    _psd2,
     coarse_weights,
     corner_positions,
     corner_weights,
@@ -196,14 +197,41 @@ def _pair_hessian(element: int, da: wp.vec2, db: wp.vec2, f0: wp.vec3, f1: wp.ve
 def nh_membrane_pair_hessian(
     element: int, a: int, b: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
 ) -> wp.mat33:
-    """The Gauss–Newton block ∂²E/∂x_a∂x_b of corners a, b (:func:`_pair_hessian`; a = b: the block solve's)."""
+    """The block ∂²E/∂x_a∂x_b of corners a, b of a PSD approximation of the element Hessian (the
+    multilevel Hessian). The exact Hessian splits into an in-plane and a normal part (∂²J couples
+    no in-plane move with a normal one; ∂J and the damping's Gauss–Newton terms lie in the plane).
+    In the plane it is :func:`_pair_hessian`'s (the indefinite in-plane part of s ∂²J and the
+    damping's stress term dropped); along the normal the exact (d_aᵀ K d_b) n̂ n̂ᵀ (less the
+    damping's stress term), K = A μ I + (s/J) Rᵀ FᵀF R (w = F R d), K clamped at its PSD part, where
+    the block solve keeps A μ ‖d‖² + max(s, 0) ‖w‖²/J: near rest (s < 0) that is stiffer than the
+    cloth is out of its plane, and a coarse correction of a bent cloth built on it moves too little
+    (the 64×64 cloth with a 5 cm bump: 36 / 79 cycles to 1e-3 / 1e-4 with the block solve's normal
+    term, 10 / 18 with this one; benchmarks/RESULTS.md, "Cloth family")."""
     if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
         return wp.mat33(0.0)
     Dm_inv = data.Dm_inv[element]
     f0, f1, G = triangle_strain(
         x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
     )
-    return _pair_hessian(element, corner_weights(Dm_inv, a), corner_weights(Dm_inv, b), f0, f1, data, dt)
+    da = corner_weights(Dm_inv, a)
+    db = corner_weights(Dm_inv, b)
+    hessian = _pair_hessian(element, da, db, f0, f1, data, dt)
+    normal = wp.cross(f0, f1)
+    J = wp.length(normal)
+    if J > 0.0:  # the normal part: exact, its 2×2 coefficient projected (docstring)
+        normal = normal / J
+        area = data.area[element]
+        mu = area * data.materials[element, 0]
+        s = area * (data.materials[element, 1] + data.materials[element, 0]) * (J - 1.0) - mu
+        c00 = wp.dot(f0, f0)
+        c01 = wp.dot(f0, f1)
+        c11 = wp.dot(f1, f1)
+        rcr = wp.mat22(c11, -c01, -c01, c00)  # Rᵀ FᵀF R: w = F R d
+        eye = wp.identity(n=2, dtype=float)
+        K = mu * eye + (s / J) * rcr
+        K_gn = mu * eye + (wp.max(s, 0.0) / J) * rcr  # the normal part of _pair_hessian
+        hessian += wp.dot(da, (_psd2(K) - K_gn) * db) * wp.outer(normal, normal)
+    return hessian
 
 
 @wp.func
