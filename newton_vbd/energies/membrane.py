@@ -170,7 +170,7 @@ def _gauss_newton(mu: float, lam: float, f0: wp.vec3, f1: wp.vec3, da: wp.vec2, 
 
 
 @wp.func
-def _psd2(S: wp.mat22) -> wp.mat22:
+def psd_part(S: wp.mat22) -> wp.mat22:
     """S (symmetric 2×2) with its negative eigenvalues clamped at 0."""
     half_trace = 0.5 * (S[0, 0] + S[1, 1])
     half_diff = 0.5 * (S[0, 0] - S[1, 1])
@@ -200,7 +200,7 @@ def stvk_membrane_pair_hessian(
     S, mu, lam = _stress(element, G, x_prev, data, dt)
     da = corner_weights(Dm_inv, a)
     db = corner_weights(Dm_inv, b)
-    return _gauss_newton(mu, lam, f0, f1, da, db) + wp.dot(da, _psd2(S) * db) * wp.identity(n=3, dtype=float)
+    return _gauss_newton(mu, lam, f0, f1, da, db) + wp.dot(da, psd_part(S) * db) * wp.identity(n=3, dtype=float)
 
 
 @wp.func

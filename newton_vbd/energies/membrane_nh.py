@@ -55,12 +55,12 @@ from .float64 import (
     strain_prev,
 )
 from .membrane import (
-    _psd2,
     coarse_weights,
     corner_positions,
     corner_weights,
     frobenius_sq,
     moved_strain,
+    psd_part,
     reference_block,  # noqa: F401 (the same triangles carry energy as for StVK)
     triangle_strain,
     triangle_strain_prev,
@@ -230,7 +230,7 @@ def nh_membrane_pair_hessian(
         eye = wp.identity(n=2, dtype=float)
         K = mu * eye + (s / J) * rcr
         K_gn = mu * eye + (wp.max(s, 0.0) / J) * rcr  # the normal part of _pair_hessian
-        hessian += wp.dot(da, (_psd2(K) - K_gn) * db) * wp.outer(normal, normal)
+        hessian += wp.dot(da, (psd_part(K) - K_gn) * db) * wp.outer(normal, normal)
     return hessian
 
 
