@@ -47,13 +47,16 @@ before them (``cg_start``, ``cg_step``, the Pᵀ product, ``post_smooth``), so a
 50 launches (``benchmarks/RESULTS.md``, "Issue 30: multilevel", for the count and the profile).
 
 The coarse operator holds every elastic kind's Hessian with its corner-pair (off-diagonal) blocks:
-tets (the eigen-projected Neo-Hookean above), springs, and, through each kind's ``pair_hessian``
-(:class:`~newton_vbd.energies.ElementKind`), triangles and bending, Gauss–Newton approximations
-whose diagonal blocks are the block solve's: the Neo-Hookean membrane keeps the normal part of its
-area term's stress s ∂²J only where s > 0 and drops its in-plane part, the StVK membrane clamps its
-stress S at its PSD part S₊, both keep the damping's Gauss–Newton part, and bending is
-(k + k_d/h) L₀ ∇θ∇θᵀ. Aero (drag and lift) is smoothed by the fine sweeps only (its term is in G
-and f, so the line search and the right-hand side still see it).
+tets (the eigen-projected Neo-Hookean of :func:`assemble_tets`), springs, and, through each kind's ``pair_hessian``
+(:class:`~newton_vbd.energies.ElementKind`), triangles and bending, PSD approximations: the
+Neo-Hookean membrane Gauss–Newton in its plane (the indefinite in-plane part of its area term's
+s ∂²J dropped) and exact along its normal with the 2×2 coefficient clamped at its PSD part (the
+block solve's normal term, kept only where s > 0, is too stiff out of the plane near rest: a bent
+cloth's corrections moved too little), the StVK membrane with its stress S clamped at its PSD part
+S₊, both with the damping's Gauss–Newton part, and bending (k + k_d/h) L₀ ∇θ∇θᵀ (the block
+solve's). Measured on issue 30's cloth family: benchmarks/RESULTS.md, "Cloth family". Aero (drag
+and lift) is smoothed by the fine sweeps only (its term is in G and f, so the line search and the
+right-hand side still see it).
 """
 
 import functools

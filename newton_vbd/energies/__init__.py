@@ -64,8 +64,8 @@ Each module provides, with one argument order (STYLE habit 2):
         corner weights): the Galerkin block wᵀ H_e w of a coarse degree of freedom
         (:mod:`newton_vbd.coarse`) with E at x, and the energy after its move.
     <name>_pair_hessian(element, a, b, x, x_prev, data, dt) -> mat33    (triangles, bending)
-        the block (a, b) of a PSD approximation of the element Hessian whose (a, a) blocks
-        are the force_hessian ones (the multilevel Hessian, :mod:`newton_vbd.multilevel`).
+        the block (a, b) of a PSD approximation of the element Hessian (the multilevel
+        Hessian, :mod:`newton_vbd.multilevel`).
 """
 
 from __future__ import annotations
@@ -125,9 +125,9 @@ class ElementKind:
     ``(X_prev, data, V_prev)``. The other kinds read xᵗ only, inside their functions."""
     pair_hessian: Callable | None = None
     """``wp.func (element, a, b, x, x_prev, data, dt) -> mat33``: the block ∂²E/∂x_a∂x_b of a PSD
-    approximation of the element's Hessian, whose diagonal blocks are the block solve's (the
-    multilevel Hessian, :mod:`newton_vbd.multilevel`; ``<prefix>_pair_hessian``). Tets and springs
-    have their own assembly there."""
+    approximation of the element's Hessian (the multilevel Hessian, :mod:`newton_vbd.multilevel`;
+    ``<prefix>_pair_hessian``; each file says what it projects). Tets and springs have their own
+    assembly there."""
 
     @property
     def key(self) -> str:
