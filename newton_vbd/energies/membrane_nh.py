@@ -60,6 +60,7 @@ from .membrane import (
     corner_weights,
     frobenius_sq,
     moved_strain,
+    psd_part,
     reference_block,  # noqa: F401 (the same triangles carry energy as for StVK)
     triangle_strain,
     triangle_strain_prev,
@@ -147,27 +148,90 @@ def _force_hessian_d(
     area = data.area[element]
     mu = area * data.materials[element, 0]
     lam = area * (data.materials[element, 1] + data.materials[element, 0])  # A λ'
-    dd = wp.dot(d, d)
     Fd = f0 * d[0] + f1 * d[1]
     force = -mu * Fd
+    normal = wp.cross(f0, f1)
+    J = wp.length(normal)
+    if J > 0.0:  # a collapsed triangle (J = 0) has no area gradient
+        w = f1 * d[0] - f0 * d[1]
+        force -= (lam * (J - 1.0) - mu) * wp.cross(w, normal / J)  # s ∂J/∂x, s = A λ' (J − α)
+    kd = data.materials[element, 2]
+    if kd > 0.0:
+        Sd = (2.0 * (2.0 * kd * area / dt) * (G - triangle_strain_prev(element, x_prev, data))) * d
+        force -= f0 * Sd[0] + f1 * Sd[1]
+    return force, _pair_hessian(element, d, d, f0, f1, data, dt)
+
+
+@wp.func
+def _pair_hessian(element: int, da: wp.vec2, db: wp.vec2, f0: wp.vec3, f1: wp.vec3, data: TriangleData, dt: float):
+    """The block ∂²E/∂u_a∂u_b of the moves δF = u_a d_aᵀ and u_b d_bᵀ, Gauss–Newton (module docstring):
+    A (μ (d_a·d_b) I + λ' ∂J_a ∂J_bᵀ + max(s, 0) (w_a·w_b / J) n̂ n̂ᵀ) + μ_d ((d_a·d_b) FFᵀ + (F d_b)(F d_a)ᵀ),
+    the out-of-plane part of s ∂²J only, the damping's strain-rate stress dropped. For d_a = d_b it is
+    the corner (or coarse) block; over the corner pairs a PSD 9×9 (a sum of Gram matrices)."""
+    area = data.area[element]
+    mu = area * data.materials[element, 0]
+    lam = area * (data.materials[element, 1] + data.materials[element, 0])  # A λ'
+    dd = wp.dot(da, db)
     hessian = mu * dd * wp.identity(n=3, dtype=float)
     normal = wp.cross(f0, f1)
     J = wp.length(normal)
     if J > 0.0:  # a collapsed triangle (J = 0) has no area gradient
         normal = normal / J
-        w = f1 * d[0] - f0 * d[1]
-        grad_J = wp.cross(w, normal)
+        wa = f1 * da[0] - f0 * da[1]
+        wb = f1 * db[0] - f0 * db[1]
         s = lam * (J - 1.0) - mu  # A λ' (J − α)
-        force -= s * grad_J
         # s ∂²J/∂x² = (s ‖w‖²/J) n̂ n̂ᵀ only where s > 0 (module docstring).
-        hessian += lam * wp.outer(grad_J, grad_J) + (wp.max(s, 0.0) * wp.dot(w, w) / J) * wp.outer(normal, normal)
+        hessian += lam * wp.outer(wp.cross(wa, normal), wp.cross(wb, normal)) + (
+            wp.max(s, 0.0) * wp.dot(wa, wb) / J
+        ) * wp.outer(normal, normal)
     kd = data.materials[element, 2]
     if kd > 0.0:
         mu_d = 2.0 * kd * area / dt
-        Sd = (2.0 * mu_d * (G - triangle_strain_prev(element, x_prev, data))) * d
-        force -= f0 * Sd[0] + f1 * Sd[1]
-        hessian += mu_d * (dd * (wp.outer(f0, f0) + wp.outer(f1, f1)) + wp.outer(Fd, Fd))  # Gauss–Newton
-    return force, hessian
+        Fda = f0 * da[0] + f1 * da[1]
+        Fdb = f0 * db[0] + f1 * db[1]
+        hessian += mu_d * (dd * (wp.outer(f0, f0) + wp.outer(f1, f1)) + wp.outer(Fdb, Fda))  # Gauss–Newton
+    return hessian
+
+
+@wp.func
+def nh_membrane_pair_hessian(
+    element: int, a: int, b: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
+) -> wp.mat33:
+    """The block ∂²E/∂x_a∂x_b of corners a, b of a PSD approximation of the element Hessian (the
+    multilevel Hessian). The exact Hessian splits into an in-plane and a normal part (∂²J couples
+    no in-plane move with a normal one; ∂J and the damping's Gauss–Newton terms lie in the plane).
+    In the plane it is :func:`_pair_hessian`'s (the indefinite in-plane part of s ∂²J and the
+    damping's stress term dropped); along the normal the exact (d_aᵀ K d_b) n̂ n̂ᵀ (less the
+    damping's stress term), K = A μ I + (s/J) Rᵀ FᵀF R (w = F R d), K clamped at its PSD part, where
+    the block solve keeps A μ ‖d‖² + max(s, 0) ‖w‖²/J: near rest (s < 0) that is stiffer than the
+    cloth is out of its plane, and a coarse correction of a bent cloth built on it moves too little
+    (the 64×64 cloth with a 5 cm bump: 36 / 79 cycles to 1e-3 / 1e-4 with the block solve's normal
+    term, 10 / 18 with this one; benchmarks/RESULTS.md, "Cloth family")."""
+    if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
+        return wp.mat33(0.0)
+    Dm_inv = data.Dm_inv[element]
+    f0, f1, G = triangle_strain(
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
+    )
+    da = corner_weights(Dm_inv, a)
+    db = corner_weights(Dm_inv, b)
+    hessian = _pair_hessian(element, da, db, f0, f1, data, dt)
+    normal = wp.cross(f0, f1)
+    J = wp.length(normal)
+    if J > 0.0:  # the normal part: exact, its 2×2 coefficient projected (docstring)
+        normal = normal / J
+        area = data.area[element]
+        mu = area * data.materials[element, 0]
+        s = area * (data.materials[element, 1] + data.materials[element, 0]) * (J - 1.0) - mu
+        c00 = wp.dot(f0, f0)
+        c01 = wp.dot(f0, f1)
+        c11 = wp.dot(f1, f1)
+        rcr = wp.mat22(c11, -c01, -c01, c00)  # Rᵀ FᵀF R: w = F R d
+        eye = wp.identity(n=2, dtype=float)
+        K = mu * eye + (s / J) * rcr
+        K_gn = mu * eye + (wp.max(s, 0.0) / J) * rcr  # the normal part of _pair_hessian
+        hessian += wp.dot(da, (psd_part(K) - K_gn) * db) * wp.outer(normal, normal)
+    return hessian
 
 
 @wp.func
