@@ -256,7 +256,7 @@ class VBDConfig:
     multilevel: bool = False
     """The accuracy mode (:mod:`newton_vbd.multilevel`): each iteration is a VBD sweep, a coarse
     correction on G from a smoothed-aggregation hierarchy with six rigid-body modes per aggregate
-    (Galerkin operators of the step's projected Hessian, levels down to a dense Cholesky, the
+    (Galerkin operators of the step's projected Hessian, levels down to a dense inverse, the
     correction line-searched so G never rises), and a VBD sweep. An iteration costs a few fine
     sweeps and the count to a given accuracy stays flat as the mesh is refined (benchmarks/RESULTS.md,
     issue 30). The coarse operator holds tets, springs, triangles and bending (PSD approximations of

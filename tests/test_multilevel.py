@@ -392,17 +392,6 @@ def _cloth(cells=4, bump=0.0):
     return scene, model
 
 
-def _assembled_hessian(ml, particles, x_prev_state, state, x, dt, free):
-    """H (dense, free DoFs) assembled at x."""
-    state.particle_q.assign(x.astype(np.float32))
-    ml.rebuild(particles, x_prev_state, state, dt)
-    H = np.zeros((3 * ml.n, 3 * ml.n))
-    for k, block in enumerate(ml.H.values.numpy()):
-        r, c = ml.H.rows[k], ml.H.cols[k]
-        H[3 * r : 3 * r + 3, 3 * c : 3 * c + 3] = block
-    return H[np.ix_(free, free)]
-
-
 def _rolled(model, scale, radius):
     """The cloth's rest grid scaled by ``scale`` and rolled onto a cylinder of ``radius`` about an axis
     along y, isometrically per triangle (neighbours along x a chord of the scaled spacing apart)."""
@@ -448,16 +437,15 @@ def test_cloth_hessian_is_the_float64_hessian_where_nothing_is_clamped(membrane)
     particles.initialize(rolled, out, None, scene.dt)
     ml = particles.multilevel
     problem = reference.StepProblem.from_model(model, rolled, scene.dt, membrane=membrane)
-    free = np.flatnonzero(np.repeat(problem.free, 3))
     assert {"triangles", "bending"} <= {kind.name for kind in ml.assembled}
     exact = problem.hessian(x, project=False).toarray()
-    H = _assembled_hessian(ml, particles, rolled, out, x, scene.dt, free)
+    H, _ = _assembled_hessian(particles, rolled, out, scene.dt, x, problem)
     bending = problem.element_hessians(x, "bending")
     assert np.abs(bending).max() > 1.0e-3 * np.abs(exact).max()  # curved: bending is in the comparison
     assert np.abs(H - exact).max() < 1.0e-5 * np.abs(exact).max()
     start = scene.initial_state(model)
     for state, x in ((start, start.particle_q.numpy()), (rolled, _rolled(model, clamped, 0.4))):
-        H = _assembled_hessian(ml, particles, state, out, x.astype(np.float64), scene.dt, free)
+        H, _ = _assembled_hessian(particles, state, out, scene.dt, x.astype(np.float64), problem)
         np.testing.assert_allclose(H, H.T, rtol=0, atol=1.0e-6 * np.abs(H).max())
         assert np.linalg.eigvalsh(0.5 * (H + H.T)).min() > -1.0e-6 * np.abs(H).max()
         exact = reference.StepProblem.from_model(model, state, scene.dt, membrane=membrane).hessian(x, project=False)
