@@ -7,8 +7,10 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
 
 * **sizes**: a soft tet cube resting on a ground plane (contacts on) and a hanging cloth with
   springs, from ~500 to ~1M vertices (the large ones as copies of a ~10k body, one world each);
-  ours with the lane-parallel block solve for small colors (the default), ours with one thread per
-  vertex (``block_lanes=0``), and Newton's SolverVBD, 10 iterations per step;
+  ours with the lane-parallel block solve for small colors and the split block solve on a membrane
+  cloth's larger colors (the defaults), ours with one thread per vertex (``block_lanes=0``,
+  ``block_split=False``), and Newton's SolverVBD, 10 iterations per step (``--kinds`` picks the scene
+  kinds, ``--solvers`` the solvers);
 * **batched worlds**: ``--worlds`` (default 4,096) worlds of a 343-vertex soft cube on the ground:
   vertex-steps per second;
 * **contact cost**: a ≥100k-vertex pile of cubes on the ground, with and without contacts;
@@ -21,17 +23,14 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   cloth at ~106k and ~1M: ours, ours with the groups, ours_serial with and without them, Newton's
   (``--cases`` picks scenes, ``--solvers`` solvers from ``SOLVERS`` and ``UNROLL_SOLVERS``);
 * **split** (issue 32 item 3): the split block solve (``VBDConfig.block_split``: per color one
-  thread per incident element corner into a slot, then one thread per vertex summing its slots)
-  against the one-thread-per-vertex solve, with the lane rule (``ours`` / ``ours_split``) and
-  without lanes (``ours_serial`` / ``ours_serial_split``), the split with Warp's 256 threads a block in
-  both passes (``ours_split_b256``; its own 128 / 64), and Newton's, on the ``--cases`` of the
-  unroll part (default: membrane cloth 68k and 8,385, tets and spring cloth ~106k); each split row
-  records its slot memory per vertex and its largest position difference from the unsplit solver
-  after a few uncaptured steps from the same start (``--device cpu``: ``block_split="always"``);
-  ``--solvers`` from ``SPLIT_VARIANTS`` adds pass 1 under a register cap (``_r64``, ``_r48``), pass 2
-  summing its slots first (``_sum_first``), pass 1 with the kinds' first loads unconditional
-  (``_eager``), the column layout (``_columns``: both passes coalesced), ``block_split="auto"`` and
-  the lanes forced on every color with 16 and 8 lanes (``ours_lanes16_all``, ``ours_lanes8_all``);
+  thread per incident element corner into a column slot, then one thread per vertex summing its
+  slots) against the one-thread-per-vertex solve: ``ours`` (the default, ``block_split="auto"``: a
+  membrane cloth's one-thread colors of ≤ 256 vertices per SM), ``ours_unsplit``
+  (``block_split=False``), ``ours_split`` (``True``: every one-thread color), without lanes
+  (``ours_serial`` unsplit / ``ours_serial_split``), and Newton's, on the ``--cases`` of the unroll
+  part (default: membrane cloth 68k and 8,385, tets and spring cloth ~106k); each split row records
+  its slot memory per vertex and its largest position difference from the unsplit solver after a
+  few uncaptured steps from the same start (``--device cpu``: ``block_split="always"``);
 * **device memory** per vertex of each solver (the pool's growth over construction and a step);
 * **coarse levels** (issue 18): the 10× stiffer stretched beam at 12,825 vertices, fine sweeps,
   Chebyshev, two levels (64 lanes per coarse DOF, and one thread per DOF), three levels every
@@ -66,72 +65,31 @@ ALWAYS_LANES = tuple((kind, 1 << 30) for kind in newton_vbd.config.LANE_KINDS)  
 CUBE_DT = 1.0 / 240.0  # [s] a soft cube at rest on the ground, 4 substeps of a 60 Hz frame
 SOLVERS = {
     "ours": dict(cls="newton_vbd"),
-    "ours_serial": dict(cls="newton_vbd", block_lanes=0),
+    "ours_serial": dict(cls="newton_vbd", block_lanes=0, block_split=False),  # one thread per vertex
     "newton": dict(cls="newton.vbd"),
 }
+SIZES_DEFAULT = ("ours", "ours_serial", "newton")
+NO_SPLIT = dict(cls="newton_vbd", block_split=False)  # the one-thread kernel wherever it runs (unroll's subject)
 UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_serial and newton from SOLVERS)
-    "ours_unroll2": dict(cls="newton_vbd", block_unroll=2),
-    "ours_unroll4": dict(cls="newton_vbd", block_unroll=4),
-    "ours_unroll1_L1": dict(cls="newton_vbd", block_prefetch="L1"),
-    "ours_unroll2_L1": dict(cls="newton_vbd", block_unroll=2, block_prefetch="L1"),
-    "ours_unroll2_L2": dict(cls="newton_vbd", block_unroll=2, block_prefetch="L2"),
-    "ours_unroll4_L1": dict(cls="newton_vbd", block_unroll=4, block_prefetch="L1"),
-    "ours_unroll4_L2": dict(cls="newton_vbd", block_unroll=4, block_prefetch="L2"),
-    "ours_serial_unroll2": dict(cls="newton_vbd", block_lanes=0, block_unroll=2),
-    "ours_serial_unroll2_L1": dict(cls="newton_vbd", block_lanes=0, block_unroll=2, block_prefetch="L1"),
+    "ours_unroll2": dict(NO_SPLIT, block_unroll=2),
+    "ours_unroll4": dict(NO_SPLIT, block_unroll=4),
+    "ours_unroll1_L1": dict(NO_SPLIT, block_prefetch="L1"),
+    "ours_unroll2_L1": dict(NO_SPLIT, block_unroll=2, block_prefetch="L1"),
+    "ours_unroll2_L2": dict(NO_SPLIT, block_unroll=2, block_prefetch="L2"),
+    "ours_unroll4_L1": dict(NO_SPLIT, block_unroll=4, block_prefetch="L1"),
+    "ours_unroll4_L2": dict(NO_SPLIT, block_unroll=4, block_prefetch="L2"),
+    "ours_serial_unroll2": dict(NO_SPLIT, block_lanes=0, block_unroll=2),
+    "ours_serial_unroll2_L1": dict(NO_SPLIT, block_lanes=0, block_unroll=2, block_prefetch="L1"),
 }
 SPLIT_SOLVERS = {  # the split part: the split block solve with the lane rule and without lanes
-    "ours_split": dict(cls="newton_vbd", block_split=True),
-    "ours_serial_split": dict(cls="newton_vbd", block_lanes=0, block_split=True),
-    # both passes at Warp's default 256 threads per block (the split's own: 128 and 64)
-    "ours_split_b256": dict(cls="newton_vbd", block_split=True, split_block_dims=(256, 256)),
-    # pass 1 under a CUDA register cap (ptxas' own: 71 on the membrane cloth): more resident threads
-    "ours_split_r64": dict(cls="newton_vbd", block_split=True, split_options=dict(corner_registers=64)),
-    "ours_split_r48": dict(cls="newton_vbd", block_split=True, split_options=dict(corner_registers=48)),
-    # pass 2 loads and sums the slots before the vertex's index, mass and flags (and the pinned branch)
-    "ours_split_sum_first": dict(cls="newton_vbd", block_split=True, split_options=dict(vertex_sum_first=True)),
-    "ours_split_r64_sum_first": dict(
-        cls="newton_vbd", block_split=True, split_options=dict(corner_registers=64, vertex_sum_first=True)
-    ),
-    # pass 1 with the kinds' first loads unconditional (bending: entry -> indices -> x, not one index at a time)
-    "ours_split_eager": dict(cls="newton_vbd", block_split=True, split_options=dict(eager=True)),
-    "ours_split_eager_r64": dict(
-        cls="newton_vbd", block_split=True, split_options=dict(eager=True, corner_registers=64)
-    ),
-    "ours_split_eager_r64_sum_first": dict(
-        cls="newton_vbd", block_split=True, split_options=dict(eager=True, corner_registers=64, vertex_sum_first=True)
-    ),
-    # the column layout: slot k * n + j of the k-th entry of vertex j, 12 float arrays (coalesced in both passes)
-    "ours_split_columns": dict(cls="newton_vbd", block_split=True, split_options=dict(columns=True)),
-    "ours_split_columns_eager": dict(cls="newton_vbd", block_split=True, split_options=dict(columns=True, eager=True)),
-    "ours_split_columns_eager_r64": dict(
-        cls="newton_vbd", block_split=True, split_options=dict(columns=True, eager=True, corner_registers=64)
-    ),
-    # the split only on a membrane cloth's colors of split_solve.AUTO_VERTICES_PER_SM (none elsewhere)
+    "ours_unsplit": dict(NO_SPLIT),  # "ours" without the split (block_split=False)
+    "ours_split": dict(cls="newton_vbd", block_split=True),  # the split on every one-thread color
+    # block_split="auto", the default (= "ours"): the split only on a membrane cloth's colors of
+    # split_solve.AUTO_VERTICES_PER_SM (none elsewhere)
     "ours_split_auto": dict(cls="newton_vbd", block_split="auto"),
-    # no split: the lane-parallel solve on every color, 16 and 8 lanes a vertex
-    "ours_lanes16_all": dict(cls="newton_vbd", block_lanes=16, lane_vertices_per_sm=ALWAYS_LANES),
-    "ours_lanes8_all": dict(cls="newton_vbd", block_lanes=8, lane_vertices_per_sm=ALWAYS_LANES),
+    "ours_serial_split": dict(cls="newton_vbd", block_lanes=0, block_split=True),
 }
-SPLIT_DEFAULT = ("ours", "ours_split", "ours_split_b256", "ours_serial", "ours_serial_split", "newton")
-SPLIT_VARIANTS = (  # the split's variants, for --solvers (membrane_68k, membrane_8k)
-    "ours",
-    "ours_split",
-    "ours_split_r64",
-    "ours_split_r48",
-    "ours_split_sum_first",
-    "ours_split_r64_sum_first",
-    "ours_split_eager",
-    "ours_split_eager_r64",
-    "ours_split_eager_r64_sum_first",
-    "ours_split_columns",
-    "ours_split_columns_eager",
-    "ours_split_columns_eager_r64",
-    "ours_split_auto",
-    "ours_lanes16_all",
-    "ours_lanes8_all",
-    "newton",
-)
+SPLIT_DEFAULT = ("ours", "ours_unsplit", "ours_split", "ours_serial", "ours_serial_split", "newton")
 SPLIT_CASES = ("membrane_68k", "membrane_8k", "tets_106k", "springs_106k")
 UNROLL_DEFAULT = (
     "ours",
@@ -177,7 +135,11 @@ SIZES = [  # (kind, scene factory, copies)
     ("membrane", lambda: scenes.hanging_cloth(23), 1),  # 68,265
     ("membrane", lambda: scenes.hanging_cloth(23), 4),  # 273,060
 ]
-SMALL_SIZES = [("tets+ground", lambda: cube_scene(3), 1), ("cloth", lambda: cloth_scene(1), 2)]
+SMALL_SIZES = [
+    ("tets+ground", lambda: cube_scene(3), 1),
+    ("cloth", lambda: cloth_scene(1), 2),
+    ("membrane", lambda: scenes.hanging_cloth(1), 1),
+]
 
 
 class Results:
@@ -230,17 +192,7 @@ def _pool_bytes(device) -> int | None:
 def _make_solver(name: str, model):
     spec = dict(SOLVERS[name])
     cls = spec.pop("cls")
-    split_block_dims = spec.pop("split_block_dims", None)  # the split solve's threads per block (CUDA)
-    split_options = spec.pop("split_options", None)  # the split solve's variant (SplitSolve's keywords)
-    solver = newton_vbd.make_solver(cls, model, iterations=ITERATIONS, **spec)
-    if split_options is not None and solver.particles.split is not None:
-        from newton_vbd.split_solve import SplitSolve
-
-        particles = solver.particles
-        particles.split = SplitSolve.of(particles, split_colors=particles.split.split_colors, **split_options)
-    if split_block_dims is not None and solver.particles.split is not None and model.device.is_cuda:
-        solver.particles.split.block_dims = split_block_dims
-    return solver
+    return newton_vbd.make_solver(cls, model, iterations=ITERATIONS, **spec)
 
 
 def time_solver(name: str, model, dt: float, collide: bool, steps: int, min_time: float, start=None) -> dict:
@@ -353,6 +305,7 @@ def part_cases(small: bool) -> dict:
             "springs_1m": ("cloth", lambda: cloth_scene(1), 2),
         }
     return {
+        "membrane_2k": ("membrane", lambda: scenes.hanging_cloth(4), 1),  # 2,145
         "membrane_68k": ("membrane", lambda: scenes.hanging_cloth(23), 1),  # 4 colors of ~17k (serial)
         "membrane_8k": ("membrane", lambda: scenes.hanging_cloth(8), 1),  # 8,385: ~2k colors (lanes in "ours")
         "membrane_273k": ("membrane", lambda: scenes.hanging_cloth(23), 4),  # 273,060
@@ -390,20 +343,26 @@ def main() -> None:
     parser.add_argument("--min-time", type=float, default=0.3, help="seconds per timing batch")
     parser.add_argument("--small", action="store_true", help="tiny scenes (CPU smoke test)")
     parser.add_argument("--parts", default="sizes,batched,contacts,lanes,coarse")
+    parser.add_argument(
+        "--kinds",
+        default="all",
+        help="scene kinds of the sizes part, comma-separated: tets+ground, cloth, membrane (default all)",
+    )
     parser.add_argument("--worlds", default="4096", help="world counts of the batched part, comma-separated")
     parser.add_argument(
         "--cases",
         default="all",
-        help="scenes of the unroll and split parts, comma-separated: membrane_68k, membrane_8k, membrane_273k, "
+        help="scenes of the unroll and split parts, comma-separated: membrane_2k, membrane_68k, membrane_8k, "
+        "membrane_273k, "
         "tets_1m, tets_106k, springs_1m, springs_106k (--small: the first of each kind, tiny; default all for "
         f"unroll but membrane_273k, {','.join(SPLIT_CASES)} for split)",
     )
     parser.add_argument(
         "--solvers",
         default=None,
-        help="solvers of the unroll or split part, comma-separated, from "
-        f"{sorted(SOLVERS) + sorted(UNROLL_SOLVERS) + sorted(SPLIT_SOLVERS)} (default: unroll "
-        f"{','.join(UNROLL_DEFAULT)}; split {','.join(SPLIT_DEFAULT)})",
+        help="solvers of the sizes, unroll or split part, comma-separated, from "
+        f"{sorted(SOLVERS) + sorted(UNROLL_SOLVERS) + sorted(SPLIT_SOLVERS)} (default: sizes "
+        f"{','.join(SIZES_DEFAULT)}; unroll {','.join(UNROLL_DEFAULT)}; split {','.join(SPLIT_DEFAULT)})",
     )
     args = parser.parse_args()
     wp.config.quiet = True
@@ -424,8 +383,14 @@ def main() -> None:
     )
     t_end = time.perf_counter() + args.budget_s
     parts = args.parts.split(",")
+    SOLVERS.update(UNROLL_SOLVERS)  # the experiments' solvers, for the parts' --solvers
+    SOLVERS.update(SPLIT_SOLVERS)
+    if not device.is_cuda:  # block_split=True is CUDA only: the smoke run takes the split on the CPU too
+        for name, spec in SPLIT_SOLVERS.items():
+            if spec.get("block_split"):
+                SOLVERS[name] = {**spec, "block_split": "always"}
 
-    def measure(part, label, factory, copies, dt, collide, solvers=tuple(SOLVERS), after=None):
+    def measure(part, label, factory, copies, dt, collide, solvers=SIZES_DEFAULT, after=None):
         """Time ``solvers`` on the scene; ``after(scene, model)`` then runs on the same model."""
         if time.perf_counter() > t_end:
             results.data["notes"].append(f"{part} {label} ×{copies}: not measured (budget)")
@@ -463,7 +428,7 @@ def main() -> None:
             for name in names:
                 if time.perf_counter() > t_end:
                     return
-                reference = "ours_serial" if SOLVERS[name].get("block_lanes") == 0 else "ours"
+                reference = "ours_serial" if SOLVERS[name].get("block_lanes") == 0 else "ours_unsplit"
                 try:
                     start = (lambda m=model: scene.initial_state(m)) if scene.prepare_state else None
                     diff = trajectory_difference(name, reference, model, dt, collide, steps, start)
@@ -477,10 +442,18 @@ def main() -> None:
         return after
 
     if "sizes" in parts:
-        for kind, factory, copies in SMALL_SIZES if args.small else SIZES:
+        sweep = solver_names(args.solvers, SIZES_DEFAULT)
+        sizes = SMALL_SIZES if args.small else SIZES
+        kinds = sorted({kind for kind, _, _ in SIZES} | {kind for kind, _, _ in sizes})
+        chosen = kinds if args.kinds == "all" else args.kinds.split(",")
+        if set(chosen) - set(kinds):
+            raise SystemExit(f"--kinds: unknown {sorted(set(chosen) - set(kinds))}; choose from {kinds}")
+        for kind, factory, copies in sizes:
+            if kind not in chosen:
+                continue
             probe = factory()
             dt = probe.dt
-            measure("size", f"{kind}:{probe.name}", factory, copies, dt, collide=kind == "tets+ground")
+            measure("size", f"{kind}:{probe.name}", factory, copies, dt, collide=kind == "tets+ground", solvers=sweep)
     if "batched" in parts:  # the throughput curve over world counts (vertex-steps per second)
         for worlds in [8] if args.small else [int(w) for w in args.worlds.split(",")]:
             measure(
@@ -524,13 +497,6 @@ def main() -> None:
             probe = factory()
             collide = kind == "tets+ground"
             measure("lanes", f"{kind}:{probe.name}", factory, copies, probe.dt, collide=collide, solvers=sweep)
-    if "unroll" in parts or "split" in parts:  # the experiments' solvers, for either part's --solvers
-        SOLVERS.update(UNROLL_SOLVERS)
-        SOLVERS.update(SPLIT_SOLVERS)
-        if not device.is_cuda:  # block_split=True is CUDA only: the smoke run takes the split on the CPU too
-            for name, spec in SPLIT_SOLVERS.items():
-                if spec.get("block_split"):
-                    SOLVERS[name] = {**spec, "block_split": "always"}
     if "unroll" in parts:  # issue 32: the serial block solve's elements in groups, with and without prefetch
         sweep = solver_names(args.solvers, UNROLL_DEFAULT)
         cases = part_cases(args.small)
@@ -549,7 +515,10 @@ def main() -> None:
             probe = factory()
             collide = kind == "tets+ground"
             label = f"{kind}:{probe.name}"
-            split = [n for n in sweep if SOLVERS[n].get("block_split")]
+            # the solvers that may split ("ours": the default "auto"), each against its unsplit reference
+            split = [
+                n for n in sweep if SOLVERS[n].get("cls") == "newton_vbd" and SOLVERS[n].get("block_split", "auto")
+            ]
             after = compare(label, probe.dt, collide, split)
             measure("split", label, factory, copies, probe.dt, collide=collide, solvers=sweep, after=after)
     if "coarse" in parts:  # issue 18: coarse levels per step at >= 10k vertices (iterations to 1e-3: the CPU's)

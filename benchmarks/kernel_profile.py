@@ -35,12 +35,9 @@ CASES = {  # name: (scene factory, copies, collide, solvers: {label: make_solver
         1,
         False,
         {
-            "ours": {},
-            "ours_serial": {"block_lanes": 0},
-            "ours_split": {"block_split": True},  # issue 32 item 3: the two passes' kernels
-            # its variants' passes (gpu_speed.SPLIT_SOLVERS)
-            "ours_split_eager_r64_sum_first": gpu_speed.SPLIT_SOLVERS["ours_split_eager_r64_sum_first"],
-            "ours_split_columns_eager": gpu_speed.SPLIT_SOLVERS["ours_split_columns_eager"],
+            "ours": {},  # the default: block_split="auto" splits this cloth's 4 colors (issue 32 item 3)
+            "ours_unsplit": {"block_split": False},
+            "ours_serial": {"block_lanes": 0, "block_split": False},
             "newton": {"cls": "newton.vbd"},
         },
     ),
@@ -62,13 +59,7 @@ SMALL = {
 def profile(model, dt, collide, keywords, steps, start=None) -> dict:
     keywords = dict(keywords)
     cls = keywords.pop("cls", "newton_vbd")
-    split_options = keywords.pop("split_options", None)  # a variant of the split solve (gpu_speed's)
     solver = newton_vbd.make_solver(cls, model, iterations=gpu_speed.ITERATIONS, **keywords)
-    if split_options is not None and solver.particles.split is not None:
-        from newton_vbd.split_solve import SplitSolve
-
-        particles = solver.particles
-        particles.split = SplitSolve.of(particles, split_colors=particles.split.split_colors, **split_options)
     pipeline = newton.CollisionPipeline(model) if collide else None
     contacts = pipeline.contacts() if collide else None
     s0, s1 = (start() if start else model.state()), model.state()

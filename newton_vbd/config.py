@@ -429,17 +429,25 @@ class VBDConfig:
     about once rather than once per dependent load (:mod:`newton_vbd.prefetch`). A prefetch changes
     no value; nothing is prefetched on the CPU. An experiment like ``block_unroll``."""
 
-    block_split: bool | str = False
-    """The split block solve (an experiment, issue 32; :mod:`newton_vbd.split_solve`) in place of the
+    block_split: bool | str = "auto"
+    """The split block solve (issue 32 item 3; :mod:`newton_vbd.split_solve`) in place of the
     one-thread-per-vertex solve, wherever that one runs (colors above the lane crossover, every color
     with ``block_lanes=0`` or ``line_search``): per color one thread per incident element corner writes
-    that corner's force and Hessian to a slot, then one thread per vertex sums its slots in adjacency
-    order and takes the same Newton step (the same sums, bitwise on the CPU). ``True``: on CUDA only;
-    ``"auto"``: on CUDA, only the one-thread colors of a membrane cloth (triangles and bending only) of
-    ``newton_vbd.split_solve.AUTO_VERTICES_PER_SM`` vertices per SM, where it measured faster (an
-    experiment: not the default); ``"always"``: on the CPU too (for tests); ``False``: off. Costs 48 B
-    per adjacency entry of the largest split color and 4 B per adjacency entry and per vertex and kind
-    of the split colors, allocated at construction.
+    that corner's force and Hessian to a slot (coalesced column slots), then one thread per vertex sums
+    its slots in adjacency order and takes the same Newton step (the same sums, bitwise on the CPU).
+    ``"auto"`` (the default): on CUDA only, only the one-thread colors of a membrane cloth (triangles
+    and bending only) of ``newton_vbd.split_solve.AUTO_VERTICES_PER_SM`` (0 to 256) vertices per SM;
+    no split elsewhere and never on the CPU. ``True``: every one-thread color, CUDA only; ``"always"``:
+    the CPU too (for tests); ``False``: off. Measured on an H200 (``benchmarks/RESULTS.md``, "the
+    split's variants"): membrane cloth 68,265 vertices (4 colors of ~17k, 129 per SM) 1.162 against
+    1.550 ms/step unsplit, 1.31× Newton's SolverVBD (1.517); it loses where the colors fill the card
+    (membrane 273,060, 517 per SM: 3.814 against 2.874; spring cloth 105,850: 3.179 against 2.931) and
+    is equal on tets 106,480 (2.492 against 2.509), which is why ``"auto"`` splits only the window
+    between (256 per SM is a bound between the two membrane measurements). Memory, allocated at
+    construction: 48 B per slot of the largest split color (its adjacency entries, padded to its
+    deepest vertex) and 4 B per slot and per vertex and kind + 1 of every split color; on the
+    membrane cloth at 68,265 vertices 302 B/vertex (slots 218, entry table 72, ranges 12; measured on
+    the CPU), so ours takes ~505 B/vertex there against 203 unsplit (Newton's 196).
     ``benchmarks/gpu_speed.py --parts split``."""
 
     # ---- rigid bodies (paper Sec. 6.2; see newton_vbd.rigid.system)

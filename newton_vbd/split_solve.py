@@ -1,4 +1,4 @@
-"""The split block solve (``VBDConfig.block_split``; a GPU experiment, issue 32 item 3).
+"""The split block solve (``VBDConfig.block_split``, on by default on CUDA for the membrane cloth; issue 32 item 3).
 
 The one-thread-per-vertex solve (:func:`newton_vbd.particle_solve.make_block_solve_kernel`) has
 each thread walk its vertex's ~15 incident element corners in turn: on a color that fits the
@@ -6,20 +6,25 @@ card at once its time is one thread's chain of dependent loads and arithmetic, ~
 on an H100 whatever the color's size (``benchmarks/RESULTS.md``, "where a step's GPU time goes").
 The split solve spreads that walk over the card in two launches per color:
 
-1. **corners**: one thread per (vertex of the color, incident element) adjacency entry computes
-   that corner's force and 3×3 Hessian block with the kind's own ``*_force_hessian`` (the
-   function the serial walk calls) and writes it to the entry's slot;
-2. **vertices**: one thread per vertex of the color sums its slots in adjacency order (so the sums
-   are the serial walk's additions in its order: bitwise the same on the CPU) and finishes with
-   the serial kernel's own update (:func:`newton_vbd.particle_solve.make_vertex_update`:
-   contacts, residual, Newton step, line search, move).
+1. **corners**: one thread per (entry k, vertex j) of the color's columns computes the k-th
+   incident element corner's force and 3×3 Hessian block of the color's j-th vertex with the
+   kind's own ``*_force_hessian`` (the function the serial walk calls; its first loads issued at
+   once, :func:`_eager`) and writes it to slot ``k * n + j`` (n = the color's vertices);
+2. **vertices**: one thread per vertex of the color sums its slots in k's order, which is the
+   serial walk's order (kind by kind in table order, each kind's entries in adjacency order), so
+   the sums are the serial walk's additions in its order (bitwise the same on the CPU), and
+   finishes with the serial kernel's own update
+   (:func:`newton_vbd.particle_solve.make_vertex_update`: contacts, residual, Newton step, line
+   search, move).
 
-The slots of a color are laid out kind by kind (all its triangle corners, then all its bending
-corners, ...), within a kind vertex by vertex in the color's order and within a vertex in
-adjacency order, so a warp of the first pass mostly runs one kind's code. Built at construction
-(host work once): per color the packed ``element * 4 + corner`` of every slot and the slot
-ranges of each (kind, vertex); one slot buffer sized for the largest color. The launches read
-and allocate nothing on the host (graph-capturable).
+The column layout (:class:`SplitColumns`, slots as 12 float arrays) makes consecutive threads of
+either pass touch consecutive slots: both passes' loads and stores are coalesced. Built at
+construction (host work once): per color a (depth, n) table of the packed ``element * 4 + corner``
+of every entry (-1 below a vertex's count; depth = the color's largest count) and each vertex's
+entry range per kind; one slot buffer sized for the largest color. The launches read and
+allocate nothing on the host (graph-capturable). Measured on an H200 (``benchmarks/RESULTS.md``,
+"the split's variants"): the column layout with the eager loads was the fastest of the variants
+tried (AoS slots, register caps, the slot sum first), so it is the only one kept.
 """
 
 from __future__ import annotations
@@ -43,45 +48,13 @@ from .types import (
     SweepStage,
     TriangleData,
     element_corner,
-    is_free,
 )
-
-
-@wp.struct
-class SplitColor:
-    """One color's adjacency entries as slots of the split solve (:mod:`newton_vbd.split_solve`)."""
-
-    entries: wp.array[wp.int32]  # (slots,) element * 4 + corner of each slot
-    # (scene kinds, color vertices + 1): the slots of kind q of the color's j-th vertex are
-    # [starts[q, j], starts[q, j + 1]); starts[q, 0] is the first slot of kind q's segment.
-    starts: wp.array2d[wp.int32]
-
-
-@wp.struct
-class SplitSlots:
-    """Each slot's corner force and 3×3 Hessian block (sized for the largest color)."""
-
-    f: wp.array[wp.vec3]
-    h: wp.array[wp.mat33]
-
-
-@wp.func
-def _no_corner(
-    s: int,
-    entry: wp.int32,
-    color: SplitColor,
-    x: wp.array[wp.vec3],
-    x_prev: wp.array[wp.vec3],
-    elements: Elements,
-    dt: float,
-):
-    return wp.vec3(0.0), wp.mat33(0.0)
 
 
 @functools.cache
 def _eager(kind: ElementKind):
-    """The kind's ``force_hessian`` with its first loads unconditional (``SplitSolve(eager=True)``), or
-    the kind's own where there is no such wrapper.
+    """The kind's ``force_hessian`` with its first loads unconditional (pass 1's), or the kind's own
+    where there is no such wrapper.
 
     The kinds' functions branch right after their first load and the compiler issues no load across a
     branch, so a corner waits on dependent loads one at a time: bending loads its o0, tests it, loads
@@ -128,198 +101,12 @@ def _eager(kind: ElementKind):
     return force_hessian
 
 
-@functools.cache
-def _corner_force_hessian(kinds_: tuple[ElementKind, ...], eager: bool = False):
-    """wp.func (s, entry, color, x, x_prev, elements, dt) -> (f, H) of slot ``s`` (``entry`` = its
-    element and corner) by the kind of ``kinds_`` whose segment holds it (the last whose first slot
-    is at or before ``s``); ``eager``: the kinds' :func:`_eager` wrappers. A chain of closures, as
-    :func:`newton_vbd.particle_solve._sum_force_hessian`, for Warp's cache hash."""
-    if not kinds_:
-        return _no_corner
-    head, kind, q = _corner_force_hessian(kinds_[:-1], eager), kinds_[-1], len(kinds_) - 1
-    view, force_hessian = kind.view, (_eager(kind) if eager else kind.force_hessian)
-
-    @wp.func
-    def corner_force_hessian(
-        s: int,
-        entry: wp.int32,
-        color: SplitColor,
-        x: wp.array[wp.vec3],
-        x_prev: wp.array[wp.vec3],
-        elements: Elements,
-        dt: float,
-    ):
-        f = wp.vec3(0.0)
-        h = wp.mat33(0.0)
-        if s >= color.starts[wp.static(q), 0]:  # this kind's segment (the later kinds' were tested first)
-            data, adj = view(elements)
-            element, corner = element_corner(entry)
-            f, h = force_hessian(element, corner, x, x_prev, data, dt)
-        else:
-            f, h = head(s, entry, color, x, x_prev, elements, dt)
-        return f, h
-
-    return corner_force_hessian
-
-
-@functools.cache
-def make_split_corner_kernel(flags: ElementFlags, max_registers: int | None = None, eager: bool = False):
-    """Pass 1: one thread per slot of a color, its corner's force and Hessian into the slot.
-
-    GPU speed experiments (``SplitSolve(corner_registers=..., eager=...)``), the same values:
-    ``max_registers``, a CUDA register cap per thread (Warp's ``cuda_max_registers``, ``__maxnreg__``;
-    None: ptxas' choice, 71 on the membrane cloth) for more resident threads per SM (the CPU code is
-    the same); ``eager``, the kinds' first loads unconditional (:func:`_eager`)."""
-    corner_force_hessian = _corner_force_hessian(scene_kinds(flags), eager)
-
-    def split_corners(color: SplitColor, stage: SweepStage, slots: SplitSlots):
-        s = wp.tid()
-        f, h = corner_force_hessian(s, color.entries[s], color, stage.x, stage.x_prev, stage.elements, stage.dt)
-        slots.f[s] = f
-        slots.h[s] = h
-
-    key = f"vbd_split_corners_{flags.describe().replace('+', '_')}" + ("_eager" if eager else "")
-    if max_registers is None:
-        return wp.kernel(split_corners, name=key, module="unique", module_options=MODULE_OPTIONS)
-    return wp.kernel(
-        split_corners,
-        name=f"{key}_r{max_registers}",
-        module="unique",
-        module_options=MODULE_OPTIONS,
-        cuda_max_registers=max_registers,
-    )
-
-
-@wp.func
-def sum_slots(j: int, color: SplitColor, slots: SplitSlots):
-    """(f, H): the slots of the color's j-th vertex summed kind by kind, each kind's in adjacency order
-    (the serial walk's additions in its order), four slots loaded at a time before they are added,
-    so a thread has four slots' loads in flight rather than one or two."""
-    f = wp.vec3(0.0)
-    h = wp.mat33(0.0)
-    for q in range(color.starts.shape[0]):  # the kinds in table order, as the serial walk
-        begin = color.starts[q, j]
-        end = color.starts[q, j + 1]
-        groups = (end - begin) // 4
-        for g in range(groups):
-            s = begin + g * 4
-            f0, f1, f2, f3 = slots.f[s], slots.f[s + 1], slots.f[s + 2], slots.f[s + 3]
-            h0, h1, h2, h3 = slots.h[s], slots.h[s + 1], slots.h[s + 2], slots.h[s + 3]
-            f += f0
-            h += h0
-            f += f1
-            h += h1
-            f += f2
-            h += h2
-            f += f3
-            h += h3
-        for s in range(begin + groups * 4, end):
-            f += slots.f[s]
-            h += slots.h[s]
-    return f, h
-
-
-@functools.cache
-def make_split_vertex_kernel(
-    flags: ElementFlags,
-    line_search: bool,
-    contacts: ContactFlags = NO_CONTACTS,
-    sweep_residual: bool = False,
-    sum_first: bool = False,
-):
-    """Pass 2: one thread per vertex of a color, its slots summed in adjacency order, then the serial
-    kernel's update (:func:`newton_vbd.particle_solve.make_vertex_update`).
-
-    ``sum_first``: the slots are loaded and summed before the pinned-vertex branch (the default kernel
-    waits on j → color_vertices → mass → flags and branches twice before its first slot load, and the
-    compiler moves no load above a branch): the vertex's index is loaded first, the slot ranges and
-    slots (which do not need it) next, then its mass and flags together (one wait), and the branch
-    comes after the sum; a pinned vertex sums its slots for nothing. The same values (is_free's test
-    and the serial kernel's stiffness on the same loads; a GPU speed experiment,
-    ``SplitSolve(vertex_sum_first=True)``)."""
-    vertex_update = make_vertex_update(flags, line_search, contacts, sweep_residual)
-
-    def split_vertices_sum_first(
-        color_vertices: wp.array[wp.int32],
-        color: SplitColor,
-        slots: SplitSlots,
-        stage: SweepStage,
-        contacts: ContactData,
-        row: int,
-        record_out: wp.array2d[wp.float64],
-    ):
-        j = wp.tid()
-        i = color_vertices[j]  # issued first, back by the time the sum is done
-        f, h = sum_slots(j, color, slots)
-        mass = stage.mass[i]
-        active = stage.particle_flags[i] & ParticleFlags.ACTIVE
-        # is_free's test on the same loads, as one select: an `and` would branch on the mass and only
-        # then load the flags.
-        if wp.where(mass > 0.0, active, 0) == 0:
-            return
-        xi = stage.x[i]
-        vertex_update(i, xi, mass / (stage.dt * stage.dt), f, h, stage, contacts, row, record_out)
-
-    def split_vertices(
-        # Model and state in (the stage's x and d are read and written in place):
-        color_vertices: wp.array[wp.int32],
-        color: SplitColor,
-        slots: SplitSlots,
-        stage: SweepStage,
-        contacts: ContactData,
-        row: int,
-        # Out:
-        record_out: wp.array2d[wp.float64],  # with sweep_residual: the residual is added to its row
-    ):
-        j = wp.tid()
-        i = color_vertices[j]
-        if not is_free(i, stage.mass, stage.particle_flags):
-            return
-        xi = stage.x[i]
-        stiffness = stage.mass[i] / (stage.dt * stage.dt)
-        f, h = sum_slots(j, color, slots)
-        vertex_update(i, xi, stiffness, f, h, stage, contacts, row, record_out)
-
-    key = "vbd_split_vertices_" + solve_kernel_suffix(flags, line_search, contacts, sweep_residual)
-    if sum_first:
-        return wp.kernel(
-            split_vertices_sum_first, name=key + "_sum_first", module="unique", module_options=MODULE_OPTIONS
-        )
-    return wp.kernel(split_vertices, name=key, module="unique", module_options=MODULE_OPTIONS)
-
-
-def color_slots(vertices: np.ndarray, adjacency: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    """(entries, starts) of one color (:class:`SplitColor`) from its vertices and each scene kind's CSR
-    adjacency (offsets, entries), in table order."""
-    vertices = np.asarray(vertices, dtype=np.int64)
-    starts = np.zeros((len(adjacency), len(vertices) + 1), dtype=np.int64)
-    parts, base = [], 0
-    for q, (offsets, entries) in enumerate(adjacency):
-        first = offsets[vertices].astype(np.int64)
-        counts = offsets[vertices + 1].astype(np.int64) - first
-        starts[q, 0] = base
-        np.cumsum(counts, out=starts[q, 1:])
-        starts[q, 1:] += base
-        total = int(counts.sum())
-        # Entry k of vertex j's run: first[j] + k, runs in the color's vertex order.
-        local = np.arange(total, dtype=np.int64) - np.repeat(starts[q, :-1] - base, counts)
-        parts.append(entries[np.repeat(first, counts) + local])
-        base += total
-    flat = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int32)
-    if base >= 2**31:
-        raise ValueError(f"VBDConfig.block_split: a color has {base} adjacency entries, more than int32 slots hold")
-    return flat.astype(np.int32), starts.astype(np.int32)
-
-
-# ---- the column layout (SplitSolve(columns=True)): slots coalesced in both passes
-
-
 @wp.struct
 class SplitColumns:
-    """One color's adjacency entries in columns (``SplitSolve(columns=True)``): the k-th entry of the
-    color's j-th vertex (its entries kind by kind in table order, each kind's in adjacency order) at
-    ``[k, j]``, and its slot at ``k * n + j`` (n = the color's vertices), so that consecutive threads of
-    either pass touch consecutive slots."""
+    """One color's adjacency entries in columns: the k-th entry of the color's j-th vertex (its entries
+    kind by kind in table order, each kind's in adjacency order) at ``[k, j]``, and its slot at
+    ``k * n + j`` (n = the color's vertices), so that consecutive threads of either pass touch
+    consecutive slots."""
 
     entries: wp.array2d[wp.int32]  # (depth, n): element * 4 + corner; -1 past the vertex's count
     # (scene kinds + 1, n): the entries of kind q of the j-th vertex are k in [kinds[q, j], kinds[q + 1, j])
@@ -348,13 +135,15 @@ def _no_column_corner(
 
 
 @functools.cache
-def _column_force_hessian(kinds_: tuple[ElementKind, ...], eager: bool):
-    """As :func:`_corner_force_hessian` for the column layout: entry k of vertex j is of the last kind q
-    of ``kinds_`` with ``k >= kinds[q, j]``."""
+def _column_force_hessian(kinds_: tuple[ElementKind, ...]):
+    """wp.func (k, j, entry, color, x, x_prev, elements, dt) -> (f, H) of entry k of the color's j-th
+    vertex (``entry`` = its element and corner), by the last kind q of ``kinds_`` with
+    ``k >= kinds[q, j]``, through the kind's :func:`_eager` wrapper. A chain of closures, as
+    :func:`newton_vbd.particle_solve._sum_force_hessian`, for Warp's cache hash."""
     if not kinds_:
         return _no_column_corner
-    head, kind, q = _column_force_hessian(kinds_[:-1], eager), kinds_[-1], len(kinds_) - 1
-    view, force_hessian = kind.view, (_eager(kind) if eager else kind.force_hessian)
+    head, kind, q = _column_force_hessian(kinds_[:-1]), kinds_[-1], len(kinds_) - 1
+    view, force_hessian = kind.view, _eager(kind)
 
     @wp.func
     def column_force_hessian(
@@ -381,12 +170,12 @@ def _column_force_hessian(kinds_: tuple[ElementKind, ...], eager: bool):
 
 
 @functools.cache
-def make_column_corner_kernel(flags: ElementFlags, max_registers: int | None = None, eager: bool = False):
-    """Pass 1 of the column layout: one thread per (k, j) of a color's columns (``depth * n``; the
-    threads past a vertex's count do nothing), its corner's force and Hessian into slot k * n + j."""
-    column_force_hessian = _column_force_hessian(scene_kinds(flags), eager)
+def make_split_corner_kernel(flags: ElementFlags):
+    """Pass 1: one thread per (k, j) of a color's columns (``depth * n``; the threads past a vertex's
+    count do nothing), its corner's force and Hessian into slot k * n + j."""
+    column_force_hessian = _column_force_hessian(scene_kinds(flags))
 
-    def split_column_corners(color: SplitColumns, stage: SweepStage, slots: SplitColumnSlots):
+    def split_corners(color: SplitColumns, stage: SweepStage, slots: SplitColumnSlots):
         t = wp.tid()
         n = color.entries.shape[1]
         k = t // n
@@ -401,16 +190,8 @@ def make_column_corner_kernel(flags: ElementFlags, max_registers: int | None = N
             for c in range(3):
                 slots.v[3 + 3 * r + c, t] = h[r, c]
 
-    key = f"vbd_split_column_corners_{flags.describe().replace('+', '_')}" + ("_eager" if eager else "")
-    if max_registers is None:
-        return wp.kernel(split_column_corners, name=key, module="unique", module_options=MODULE_OPTIONS)
-    return wp.kernel(
-        split_column_corners,
-        name=f"{key}_r{max_registers}",
-        module="unique",
-        module_options=MODULE_OPTIONS,
-        cuda_max_registers=max_registers,
-    )
+    key = f"vbd_split_corners_{flags.describe().replace('+', '_')}"
+    return wp.kernel(split_corners, name=key, module="unique", module_options=MODULE_OPTIONS)
 
 
 @wp.func
@@ -451,15 +232,19 @@ def sum_columns(j: int, count: int, n: int, slots: SplitColumnSlots):
 
 
 @functools.cache
-def make_column_vertex_kernel(
+def make_split_vertex_kernel(
     flags: ElementFlags, line_search: bool, contacts: ContactFlags = NO_CONTACTS, sweep_residual: bool = False
 ):
-    """Pass 2 of the column layout: one thread per vertex of a color, its slots summed in order
-    (:func:`sum_columns`, issued before the pinned-vertex branch as ``sum_first`` does), then the
-    serial kernel's update."""
+    """Pass 2: one thread per vertex of a color, its slots summed in order (:func:`sum_columns`), then
+    the serial kernel's update.
+
+    The vertex's index is loaded first, the slots (which do not need it) next, then its mass and
+    flags together, and the pinned-vertex branch comes after the sum (the compiler moves no load
+    above a branch: testing first would wait on index → mass → flags before the first slot load);
+    a pinned vertex sums its slots for nothing."""
     vertex_update = make_vertex_update(flags, line_search, contacts, sweep_residual)
 
-    def split_column_vertices(
+    def split_vertices(
         color_vertices: wp.array[wp.int32],
         color: SplitColumns,
         slots: SplitColumnSlots,
@@ -474,18 +259,20 @@ def make_column_vertex_kernel(
         f, h = sum_columns(j, count, color.entries.shape[1], slots)
         mass = stage.mass[i]
         active = stage.particle_flags[i] & ParticleFlags.ACTIVE
-        if wp.where(mass > 0.0, active, 0) == 0:  # is_free's test (see make_split_vertex_kernel)
+        # is_free's test on the same loads, as one select: an `and` would branch on the mass and only
+        # then load the flags.
+        if wp.where(mass > 0.0, active, 0) == 0:
             return
         vertex_update(i, stage.x[i], mass / (stage.dt * stage.dt), f, h, stage, contacts, row, record_out)
 
-    key = "vbd_split_column_vertices_" + solve_kernel_suffix(flags, line_search, contacts, sweep_residual)
-    return wp.kernel(split_column_vertices, name=key, module="unique", module_options=MODULE_OPTIONS)
+    key = "vbd_split_vertices_" + solve_kernel_suffix(flags, line_search, contacts, sweep_residual)
+    return wp.kernel(split_vertices, name=key, module="unique", module_options=MODULE_OPTIONS)
 
 
 def color_columns(
     vertices: np.ndarray, adjacency: list[tuple[np.ndarray, np.ndarray]]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(entries, kinds) of one color in the column layout (:class:`SplitColumns`) from its vertices and
+    """(entries, kinds) of one color (:class:`SplitColumns`) from its vertices and
     each scene kind's CSR adjacency (offsets, entries), in table order."""
     vertices = np.asarray(vertices, dtype=np.int64)
     n = len(vertices)
@@ -505,7 +292,7 @@ def color_columns(
 
 
 CORNER_BLOCK_DIM = 128
-"""CUDA threads per block of pass 1. Its ~71 registers a thread (membrane, sm_90) hold 7 blocks of 128
+"""CUDA threads per block of pass 1. Its ~72 registers a thread (membrane, sm_90) hold 7 blocks of 128
 on an SM (896 threads) against 3 of Warp's default 256 (768)."""
 
 VERTEX_BLOCK_DIM = 64
@@ -521,9 +308,11 @@ cloth, where the split measured faster: ``benchmarks/RESULTS.md``, "the split bl
 AUTO_VERTICES_PER_SM = (0, 256)
 """``block_split="auto"``: the colors split are those of (lower, upper) vertices per SM of the device,
 bounds included, among the one-thread-per-vertex colors (the lane rule's smaller colors take the
-lanes first). Measured on an H200 (132 SMs): the split wins at ~17k-vertex colors (129 per SM,
-membrane 68k: 1.385 against 1.542 ms/step) and loses at ~68k (517 per SM, membrane 273k: 4.155
-against 2.864); 256 is between the two, to be measured (``gpu_speed.py --parts split``)."""
+lanes first). The upper bound lies between two measurements, not at a measured crossover. On an
+H200 (132 SMs; ``benchmarks/RESULTS.md``, "the split's variants"): the split wins at ~17k-vertex
+colors (129 per SM, membrane 68,265: 1.162 against 1.550 ms/step, Newton 1.517) and loses at ~68k
+(517 per SM, membrane 273,060: 3.814 against 2.874); 256 is between the two (the crossover is to
+be measured with ``gpu_speed.py --parts split`` on colors of 129-517 per SM)."""
 
 
 def auto_split_colors(
@@ -541,15 +330,9 @@ def auto_split_colors(
 class SplitSolve:
     """The split block solve of a particle system's colors (:mod:`newton_vbd.split_solve`).
 
-    ``block_dims`` (pass 1, pass 2) are the CUDA launches' threads per block (ignored on the CPU).
     ``split_colors``: which colors it solves (None: all; the others keep the one-thread kernel and
-    get no slots or layout, :meth:`covers`). GPU speed experiments (``benchmarks/gpu_speed.py --parts
-    split``), the same values on the CPU: ``corner_registers``, pass 1's CUDA register cap
-    (:func:`make_split_corner_kernel`); ``eager``, pass 1 with the kinds' first loads unconditional
-    (:func:`_eager`); ``vertex_sum_first``, pass 2 sums the slots before it reads the vertex
-    (:func:`make_split_vertex_kernel`); ``columns``, the column layout (:class:`SplitColumns`: slot
-    k * n + j for the k-th entry of the j-th vertex, 12 float arrays, so both passes' loads and
-    stores are coalesced; pass 2 as ``vertex_sum_first``; ``vertex_sum_first`` is then ignored)."""
+    get no slots or layout, :meth:`covers`). ``block_dims`` (pass 1, pass 2) are the CUDA launches'
+    threads per block (ignored on the CPU)."""
 
     def __init__(
         self,
@@ -561,10 +344,6 @@ class SplitSolve:
         sweep_residual: bool,
         device,
         split_colors: list[bool] | None = None,
-        corner_registers: int | None = None,
-        vertex_sum_first: bool = False,
-        eager: bool = False,
-        columns: bool = False,
     ):
         self.device = device
         csr = [getattr(elements, f"{kind.name}_adj") for kind in scene_kinds(flags)]
@@ -580,32 +359,16 @@ class SplitSolve:
                 self.colors.append(None)
                 self.slot_counts.append(0)
                 continue
-            if columns:
-                entries, starts = color_columns(group.numpy(), adjacency)
-                color = SplitColumns()
-                color.kinds = wp.array(starts, dtype=wp.int32, device=device)
-            else:
-                entries, starts = color_slots(group.numpy(), adjacency)
-                color = SplitColor()
-                color.starts = wp.array(starts, dtype=wp.int32, device=device)
+            entries, kinds = color_columns(group.numpy(), adjacency)
+            color = SplitColumns()
             color.entries = wp.array(entries, dtype=wp.int32, device=device)
+            color.kinds = wp.array(kinds, dtype=wp.int32, device=device)
             self.colors.append(color)
-            self.slot_counts.append(int(entries.size))  # pass 1's threads (columns: with the padding)
-        capacity = max(self.slot_counts, default=0)
-        self.columns = columns
-        if columns:
-            self.slots = SplitColumnSlots()
-            self.slots.v = wp.zeros((12, capacity), dtype=float, device=device)
-            self.corner_kernel = make_column_corner_kernel(flags, corner_registers, eager)
-            self.vertex_kernel = make_column_vertex_kernel(flags, line_search, contacts, sweep_residual)
-        else:
-            self.slots = SplitSlots()
-            self.slots.f = wp.zeros(capacity, dtype=wp.vec3, device=device)
-            self.slots.h = wp.zeros(capacity, dtype=wp.mat33, device=device)
-            self.corner_kernel = make_split_corner_kernel(flags, corner_registers, eager)
-            self.vertex_kernel = make_split_vertex_kernel(
-                flags, line_search, contacts, sweep_residual, vertex_sum_first
-            )
+            self.slot_counts.append(int(entries.size))  # pass 1's threads, with the columns' padding
+        self.slots = SplitColumnSlots()
+        self.slots.v = wp.zeros((12, max(self.slot_counts, default=0)), dtype=float, device=device)
+        self.corner_kernel = make_split_corner_kernel(flags)
+        self.vertex_kernel = make_split_vertex_kernel(flags, line_search, contacts, sweep_residual)
         self.block_dims = (CORNER_BLOCK_DIM, VERTEX_BLOCK_DIM) if wp.get_device(device).is_cuda else (None, None)
 
     @classmethod
@@ -629,13 +392,8 @@ class SplitSolve:
 
     def nbytes(self) -> int:
         """Device bytes of the split solve's own arrays (slot buffer, per-color entries and ranges)."""
-        if self.columns:
-            slots = [self.slots.v]
-            layouts = [a for c in self.colors if c is not None for a in (c.entries, c.kinds)]
-        else:
-            slots = [self.slots.f, self.slots.h]
-            layouts = [a for c in self.colors if c is not None for a in (c.entries, c.starts)]
-        return sum(a.capacity for a in slots + layouts)
+        layouts = [a for c in self.colors if c is not None for a in (c.entries, c.kinds)]
+        return sum(a.capacity for a in [self.slots.v] + layouts)
 
     def solve(
         self,
