@@ -17,8 +17,12 @@ The split solve spreads that walk over the card in two launches per color:
    (:func:`newton_vbd.particle_solve.make_vertex_update`: contacts, residual, Newton step, line
    search, move).
 
-The column layout (:class:`SplitColumns`, slots as 12 float arrays) makes consecutive threads of
-either pass touch consecutive slots: both passes' loads and stores are coalesced. Built at
+The column layout (:class:`SplitColumns`, slots as 9 float arrays: the force and the Hessian
+block's upper triangle) makes consecutive threads of either pass touch consecutive slots: both
+passes' loads and stores are coalesced. Every kind's corner Hessian is exactly symmetric as
+computed (sums of scaled outer products ``a aᵀ`` and identities, whose (r, c) and (c, r) entries are
+the same operations on the same operands), so pass 2 rebuilds the block from its upper triangle and
+its sums are the full blocks' sums, bitwise (``tests/test_split.py`` checks it on every kind). Built at
 construction (host work once): per color a (depth, n) table of the packed ``element * 4 + corner``
 of every entry (-1 below a vertex's count; depth = the color's largest count) and each vertex's
 entry range per kind; one slot buffer sized for the largest color. The launches read and
@@ -115,9 +119,10 @@ class SplitColumns:
 
 @wp.struct
 class SplitColumnSlots:
-    """Each slot's force (components 0-2) and Hessian block (3 + 3 r + c) as 12 float arrays."""
+    """Each slot's force (rows 0-2) and its Hessian block's upper triangle (rows 3-8: (0, 0), (0, 1),
+    (0, 2), (1, 1), (1, 2), (2, 2)) as 9 float arrays: the block is symmetric (module docstring)."""
 
-    v: wp.array2d[float]  # (12, depth * n of the largest color)
+    v: wp.array2d[float]  # (9, depth * n of the largest color)
 
 
 @wp.func
@@ -184,11 +189,16 @@ def make_split_corner_kernel(flags: ElementFlags):
         if entry < 0:
             return
         f, h = column_force_hessian(k, j, entry, color, stage.x, stage.x_prev, stage.elements, stage.dt)
-        for c in range(3):
-            slots.v[c, t] = f[c]
-        for r in range(3):
-            for c in range(3):
-                slots.v[3 + 3 * r + c, t] = h[r, c]
+        v = slots.v
+        v[0, t] = f[0]
+        v[1, t] = f[1]
+        v[2, t] = f[2]
+        v[3, t] = h[0, 0]
+        v[4, t] = h[0, 1]
+        v[5, t] = h[0, 2]
+        v[6, t] = h[1, 1]
+        v[7, t] = h[1, 2]
+        v[8, t] = h[2, 2]
 
     key = f"vbd_split_corners_{flags.describe().replace('+', '_')}"
     return wp.kernel(split_corners, name=key, module="unique", module_options=MODULE_OPTIONS)
@@ -198,7 +208,8 @@ def make_split_corner_kernel(flags: ElementFlags):
 def _column_slot(slots: SplitColumnSlots, p: int):
     v = slots.v
     f = wp.vec3(v[0, p], v[1, p], v[2, p])
-    h = wp.mat33(v[3, p], v[4, p], v[5, p], v[6, p], v[7, p], v[8, p], v[9, p], v[10, p], v[11, p])
+    h01, h02, h12 = v[4, p], v[5, p], v[7, p]
+    h = wp.mat33(v[3, p], h01, h02, h01, v[6, p], h12, h02, h12, v[8, p])
     return f, h
 
 
@@ -366,7 +377,7 @@ class SplitSolve:
             self.colors.append(color)
             self.slot_counts.append(int(entries.size))  # pass 1's threads, with the columns' padding
         self.slots = SplitColumnSlots()
-        self.slots.v = wp.zeros((12, max(self.slot_counts, default=0)), dtype=float, device=device)
+        self.slots.v = wp.zeros((9, max(self.slot_counts, default=0)), dtype=float, device=device)
         self.corner_kernel = make_split_corner_kernel(flags)
         self.vertex_kernel = make_split_vertex_kernel(flags, line_search, contacts, sweep_residual)
         self.block_dims = (CORNER_BLOCK_DIM, VERTEX_BLOCK_DIM) if wp.get_device(device).is_cuda else (None, None)

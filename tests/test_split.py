@@ -1,7 +1,8 @@
 """The split block solve (``VBDConfig.block_split``, issue 32 item 3; "auto" by default, CUDA only)
 computes what the one-thread-per-vertex solve computes: each corner's force and Hessian in a column
-slot, summed per vertex in adjacency order, then the same update, so whole trajectories agree
-bitwise on the CPU.
+slot (the Hessian as its upper triangle: every kind's corner block is exactly symmetric, which the
+bitwise trajectories check), summed per vertex in adjacency order, then the same update, so whole
+trajectories agree bitwise on the CPU.
 
 Two tiny scenes: the membrane cloth the default splits on CUDA (triangles + bending, a pinned edge
 whose vertices pass 2 skips, boundary edges whose bending takes the eager early exit), and one with
