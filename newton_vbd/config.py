@@ -444,10 +444,11 @@ class VBDConfig:
     (membrane 273,060, 517 per SM: 3.814 against 2.874; spring cloth 105,850: 3.179 against 2.931) and
     is equal on tets 106,480 (2.492 against 2.509), which is why ``"auto"`` splits only the window
     between (256 per SM is a bound between the two membrane measurements). Memory, allocated at
-    construction: 48 B per slot of the largest split color (its adjacency entries, padded to its
-    deepest vertex) and 4 B per slot and per vertex and kind + 1 of every split color; on the
-    membrane cloth at 68,265 vertices 302 B/vertex (slots 218, entry table 72, ranges 12; measured on
-    the CPU), so ours takes ~505 B/vertex there against 203 unsplit (Newton's 196).
+    construction: 36 B per slot of the largest split color (its adjacency entries, padded to its
+    deepest vertex; the force and the symmetric Hessian's upper triangle) and 4 B per slot and per
+    vertex and kind + 1 of every split color; on the membrane cloth at 68,265 vertices 247 B/vertex
+    (slots 163, entry table 72, ranges 12; measured on the CPU), so ours takes ~450 B/vertex there
+    against 203 unsplit (Newton's 196).
     ``benchmarks/gpu_speed.py --parts split``."""
 
     # ---- rigid bodies (paper Sec. 6.2; see newton_vbd.rigid.system)
