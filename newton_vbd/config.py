@@ -420,7 +420,8 @@ class VBDConfig:
     thread loads the adjacency entries of a group of ``block_unroll`` elements together, then adds
     their forces and Hessians one by one in the same order as the plain loop (the same sums, bitwise).
     An experiment for the latency-bound large colors (``benchmarks/gpu_speed.py --parts unroll``,
-    issue 32); 1 is the plain loop. Not used by the lane-parallel solve (``block_lanes``)."""
+    issue 32); 1 is the plain loop. Not used by the lane-parallel solve (``block_lanes``) nor on the
+    colors the split solve takes (``block_split``; ``block_split=False`` to measure it there)."""
 
     block_prefetch: str = "off"
     """``"off"``, ``"L1"`` or ``"L2"``: with the one-thread-per-vertex block solve on CUDA, each group
