@@ -33,6 +33,7 @@ from . import newton_compat, usd
 from ._newton_private import Redetection, owned_pipeline_contacts, run_owned_pipeline
 from .adaptive import AdaptiveStep
 from .adjoint import StepAdjoint, active_tape, suspended_tape
+from .adjoint.coupled import CoupledStepAdjoint
 from .adjoint.rigid import RigidStepAdjoint
 from .config import VBDConfig
 from .coupling import SoftRigidCoupling, proxy_particle_shape_forces, shape_contact_wrenches
@@ -302,7 +303,7 @@ class SolverVBD(SolverBase, CouplingInterface):
                 )
             adjoint = self._step_adjoint()
             with suspended_tape(tape):
-                if isinstance(adjoint, RigidStepAdjoint):  # dynamic bodies, no particles (adjoint/rigid.py)
+                if isinstance(adjoint, (RigidStepAdjoint, CoupledStepAdjoint)):  # dynamic bodies (adjoint/rigid.py)
                     self._step(state_in, state_out, control, contacts, dt, observables)
                     backward, arrays = adjoint.record(state_in, state_out, control, contacts, dt)
                 elif self.adaptive is not None and len(self.adaptive.levels) > 1:  # each kept substep recorded
@@ -337,8 +338,9 @@ class SolverVBD(SolverBase, CouplingInterface):
             if named:
                 raise NotImplementedError(
                     f"gradients through SolverVBD.step (a step inside wp.Tape) support particles with elements, "
-                    f"contacts against kinematic or static shapes and attachments to kinematic or static bodies, and "
-                    f"dynamic rigid bodies without particles on joints with drives; this solver has "
+                    f"contacts against kinematic or static shapes and attachments to kinematic or static bodies, "
+                    f"dynamic rigid bodies without particles on joints with drives, and particles softly attached to "
+                    f"dynamic bodies without joints; this solver has "
                     f"{', '.join(named)}. Record the "
                     "step outside the tape, or remove these"
                 )
@@ -350,6 +352,11 @@ class SolverVBD(SolverBase, CouplingInterface):
                 )
             if self._rigid_only_adjoint():
                 self.adjoint = RigidStepAdjoint(self.rigid, self.config)
+            elif self._coupled_adjoint():
+                self.adjoint = CoupledStepAdjoint(
+                    StepAdjoint(self.particles, self.config, self.rigid, self.dat),
+                    RigidStepAdjoint(self.rigid, self.config),
+                )
             else:
                 self.adjoint = StepAdjoint(self.particles, self.config, self.rigid, self.dat)
         return self.adjoint
@@ -358,22 +365,22 @@ class SolverVBD(SolverBase, CouplingInterface):
         """A model of dynamic rigid bodies and no particles: its taped steps use :mod:`newton_vbd.adjoint.rigid`."""
         return self.particles is None and self.rigid is not None and self.rigid.solved_count > 0
 
+    def _coupled_adjoint(self) -> bool:
+        """Particles beside dynamic rigid bodies: taped steps use :mod:`newton_vbd.adjoint.coupled`."""
+        return self.particles is not None and self.rigid is not None and self.rigid.solved_count > 0
+
     def _adjoint_unsupported(self) -> list[str]:
         """What this solver has that a taped step does not differentiate (empty: gradients work)."""
+        if self._coupled_adjoint():  # soft attachments to free bodies (adjoint/coupled.py)
+            named = CoupledStepAdjoint.unsupported(self)
+            return named + (["VBDConfig.external_rigid_bodies"] if self.config.external_rigid_bodies else [])
         if self._rigid_only_adjoint():  # bodies, joints and drives without particles (adjoint/rigid.py)
             unsupported = [
                 (self.config.max_substeps > 1, "VBDConfig.max_substeps > 1"),
                 (self.config.external_rigid_bodies, "VBDConfig.external_rigid_bodies"),
             ]
             return RigidStepAdjoint.unsupported(self.rigid, self.config) + [what for bad, what in unsupported if bad]
-        attachments = bool(self.contact_flags and self.contact_flags.attachments)
         unsupported = [
-            (self.rigid is not None and self.rigid.solved_count > 0, "dynamic rigid bodies beside particles"),
-            (
-                self.coupling is not None and self.coupling.shapes,
-                "body–particle contacts with dynamic bodies (soft–rigid coupling through their shapes)",
-            ),
-            (attachments and self._attached_to_dynamic_bodies(), "particle–body attachments to dynamic bodies"),
             (self.particles is None, "a model without particles"),
             (self.config.external_rigid_bodies, "VBDConfig.external_rigid_bodies"),
         ]

@@ -78,7 +78,7 @@ def test_taped_step_with_dynamic_bodies_raises():
     builder.add_shape_box(body, hx=0.1, hy=0.1, hz=0.1)
     model = builder.finalize(device="cpu", requires_grad=True)
     solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(iterations=2))
-    with pytest.raises(NotImplementedError, match="dynamic rigid bodies"):
+    with pytest.raises(NotImplementedError, match="body–particle contacts with dynamic bodies"):
         _taped(model, solver, steps=1)
 
 
@@ -439,7 +439,8 @@ def test_taped_step_that_dat_truncates_says_so_at_backward():
 
 
 def test_taped_attachment_to_a_dynamic_body_and_a_coupled_step_raise():
-    """Attachments differentiate on kinematic and static bodies; on a dynamic one the taped step names it.
+    """Soft attachments differentiate on dynamic bodies too (tests/test_coupled_gradients.py), but not
+    beside body–particle contacts with them, which the taped step names (and not the attachment).
     A step driven by a Newton coupler (its hooks called) is not differentiated, and says so."""
     builder = newton.ModelBuilder()
     body = builder.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), mass=1.0)
@@ -448,10 +449,9 @@ def test_taped_attachment_to_a_dynamic_body_and_a_coupled_step_raise():
     builder.add_attachment_particle_body(p, body, body_point=(0.0, 0.0, -0.1), stiffness=100.0, damping=0.0)
     model = builder.finalize(device="cpu", requires_grad=True)
     solver = newton_vbd.SolverVBD(model, iterations=2)
-    with pytest.raises(NotImplementedError, match="particle–body attachments to dynamic bodies") as raised:
+    with pytest.raises(NotImplementedError, match="body–particle contacts with dynamic bodies") as raised:
         _taped(model, solver, steps=1)
-    # the particle can also touch the body's sphere: those contacts are named too
-    assert "body–particle contacts with dynamic bodies" in str(raised.value)
+    assert "attachments" not in str(raised.value).split("this solver has")[1]
     model = _beam_model()
     solver = newton_vbd.SolverVBD(model, iterations=2)
     solver.coupling_notify_input_state_update(model.state(), newton.StateFlags.PARTICLE_Q, dt=DT)

@@ -1169,6 +1169,12 @@ class RigidStepAdjoint:
     # ---------------------------------------------------------------- recording
 
     def record(self, state_in, state_out, control, contacts, dt: float):
+        rec, arrays = self.record_step(state_in, state_out, control, contacts, dt)
+        return (lambda: self.backward(rec)), arrays
+
+    def record_step(self, state_in, state_out, control, contacts, dt: float):
+        """(record, arrays) of the step that just ran: the copies its backward reads, the arrays it
+        writes adjoints into."""
         rec = _Record(self, state_in, state_out, control, contacts, dt)
         kept = (rec.body_q_start, rec.body_qd_start, rec.body_f, rec.body_q, rec.target_q, rec.target_qd, rec.joint_f)
         self.last_record_nbytes = int(sum(a.capacity for a in kept if a is not None))
@@ -1179,7 +1185,7 @@ class RigidStepAdjoint:
         arrays += [model.joint_target_ke, model.joint_target_kd]
         arrays += [model.shape_material_ke, model.shape_material_kd, model.shape_material_mu]
         arrays = [a for a in arrays if a is not None and a.requires_grad and a.grad is not None and a.size]
-        return (lambda: self.backward(rec)), arrays
+        return rec, arrays
 
     def _contact_shapes(self, contacts):
         """(scratch, live) ContactShapes of this step: the shape pairs copied (the pipeline rewrites
@@ -1246,6 +1252,12 @@ class RigidStepAdjoint:
         ], [F]
 
     def backward(self, rec) -> None:
+        self._seed_outputs(rec)
+        self._solve(rec)
+        self._contract(rec)
+
+    def _seed_outputs(self, rec) -> None:
+        """b = (∂y/∂δ)ᵀ ȳ into ``self._seed``, and the outputs' direct share of x̄ᵗ."""
         model, dev, s = self.model, self.device, self._scratch
         inp, out = rec.state_in, rec.state_out
         nb = self.nb
@@ -1285,6 +1297,10 @@ class RigidStepAdjoint:
                 adjoint=True,
                 device=dev,
             )
+
+    def _solve(self, rec) -> None:
+        """−μ of Mᵀ μ = (b, 0) into ``self._neg_mu``."""
+        dev, nb = self.device, self.nb
         # λ*: the body rows' multipliers at x* (M's λ columns do not depend on λ).
         self._lam_1.zero_()
         self._lam_n.zero_()
@@ -1333,7 +1349,11 @@ class RigidStepAdjoint:
                 "the adjoint solve of a rigid VBD step is singular or not finite; check that the step converged "
                 "(raise VBDConfig.iterations) and that the state has no NaN"
             )
-        # θ̄ += −(∂F/∂θ)ᵀ μ
+
+    def _contract(self, rec) -> None:
+        """θ̄ += −(∂F/∂θ)ᵀ μ, μ from ``self._neg_mu`` (and λ* from ``self._lam_n``)."""
+        model, dev, s = self.model, self.device, self._scratch
+        nb = self.nb
         wp.copy(self._lam_1, self._lam_n, count=self._lam_1.size)
         self._target_com.grad.zero_()
         self._target_rot.grad.zero_()

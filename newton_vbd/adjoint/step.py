@@ -748,7 +748,9 @@ class StepAdjoint:
             + [s["x_prev"], s["v_prev"], s["f_ext"], hp, 0.0, None],
         )
 
-    def backward(self, rec: _Record) -> None:
+    def _seed_rhs(self, rec: _Record):
+        """b = ā + v̄/h into ``self._b`` and the outputs' direct share of x̄ᵗ; the element views of this
+        backward. Returns (adj_q_out, adj_qd_out, adj_q_in, elements)."""
         self._last_record = rec  # for tests and benchmarks that probe H at the last step's x*
         model, dev, n = self.model, self.device, self.model.particle_count
         out, inp = rec.state_out, rec.state_in
@@ -779,6 +781,12 @@ class StepAdjoint:
         self._elements_detached = _detached(elements)
         if self._aero is not None:
             self._aero_forward(rec)
+        return adj_q_out, adj_qd_out, adj_q_in, elements
+
+    def backward(self, rec: _Record) -> None:
+        model, dev = self.model, self.device
+        capturing = wp.get_device(dev).is_capturing
+        adj_q_out, adj_qd_out, adj_q_in, elements = self._seed_rhs(rec)
         block = self.diagonal_blocks(rec)
         hessian_product = lambda p, hp: self._hessian_product(rec, p, hp)  # noqa: E731
 
@@ -815,7 +823,15 @@ class StepAdjoint:
         )
         if not capturing:  # inside a capture the counters report it
             self._check_solve()
-        # θ̄ += −(∂r/∂θ)ᵀ λ: the model's and the step inputs' grads.
+        self._contract(rec, lam, adj_q_out, adj_qd_out, adj_q_in, elements)
+        if self.rigid is not None:
+            self._bodies_backward(rec)
+
+    def _contract(self, rec: _Record, lam, adj_q_out, adj_qd_out, adj_q_in, elements) -> None:
+        """θ̄ += −(∂r/∂θ)ᵀ λ: the model's and the step inputs' grads (the bodies' chain excepted:
+        :meth:`_bodies_backward`)."""
+        model, dev, n = self.model, self.device, self.model.particle_count
+        inp = rec.state_in
         wp.launch(_negate, dim=n, inputs=[lam], outputs=[self._seed_lam], device=dev)
 
         s = self._scratch
@@ -874,8 +890,6 @@ class StepAdjoint:
                 outputs=[rec.contacts.attachments.anchor.grad, adj_q_in],
                 device=dev,
             )
-        if self.rigid is not None:
-            self._bodies_backward(rec)
 
     def _assembles(self, dt: float) -> bool:
         """Whether a backward step of size ``dt`` assembles the operator (``VBDConfig.adjoint_assemble``;
@@ -918,8 +932,9 @@ class StepAdjoint:
                 stacklevel=3,
             )
 
-    def _bodies_backward(self, rec: _Record) -> None:
-        """Shape-slot adjoints → ``state_in.body_q/body_qd.grad``; the kinematic step's own chain."""
+    def _bodies_backward(self, rec: _Record, kinematic_outputs: bool = True) -> None:
+        """Shape-slot adjoints → ``state_in.body_q/body_qd.grad``; the kinematic step's own chain (unless
+        ``kinematic_outputs`` is False: the rigid adjoint's outputs carry it, :mod:`.coupled`)."""
         model, dev = self.model, self.device
         inp, out = rec.state_in, rec.state_out
         nb = model.body_count
@@ -974,7 +989,7 @@ class StepAdjoint:
             )
         adj_q_out = _grad_or(out.body_q, None)
         adj_qd_out = _grad_or(out.body_qd, None)
-        if adj_q_out is None and adj_qd_out is None:
+        if (adj_q_out is None and adj_qd_out is None) or not kinematic_outputs:
             return
         if adj_q_out is None or adj_qd_out is None:  # the missing seed is zero
             scratch["q_seed"].zero_()

@@ -1,0 +1,391 @@
+"""The implicit adjoint of a coupled step: particles softly attached to dynamic rigid bodies (issue 31,
+items 1–2, "stage B").
+
+What the converged step satisfies. A soft attachment's energy reads the particle x_p and its anchor
+P = X_b p_local only through C = x_p − P, and the forward (:mod:`newton_vbd.coupling`) applies its
+gradient g = k C + k_d/h (C − C₀) to the particle (−g) and its reaction to the body (+g at P, torque
+r × g, r = P − c_b): action and reaction of one potential. So the step's limit is the root of the
+particle step's residual R(x; P(X)) (:mod:`.step`, its anchors at the bodies' end poses) stacked
+with the rigid step's rows F(δ) + G(x, δ) (:mod:`.rigid`; G the attachments' wrenches on the bodies),
+as :mod:`newton_vbd.reference.coupled` solves it in float64 (and the forward meets it to float32
+round-off: ``tests/test_coupled_gradients.py``).
+
+The backward differentiates that system implicitly, dense and in float64 on one device thread, as
+:mod:`.rigid` does (unknowns z = (x, δ), N = 3 × particles + 6 × bodies):
+
+    M = [[∂R/∂x, ∂R/∂P ∂P/∂δ], [∂G/∂x, M_rigid + ∂G/∂δ]],   Mᵀ μ = (b_particles, b_bodies)
+
+Row k of ∂R/∂x and of ∂R/∂P come from the particle residual's Warp adjoint seeded with the unit row
+k (3 × particles launches: the particle adjoint's Hessian products, their anchor slot kept); M_rigid
+from :meth:`RigidStepAdjoint._jacobian`; G's blocks and its parameter derivatives in closed form
+(:func:`_coupling_blocks`, :func:`_coupling_contract`). Then μ's particle part goes through the
+particle adjoint's contraction and its body part through the rigid adjoint's, so every parameter
+either of them differentiates gets its gradient, and the attachments' stiffness, damping and body
+points theirs from both sides. Graph capture: the record copies, the backward only launches.
+
+Scope (:meth:`CoupledStepAdjoint.unsupported` names the rest): soft attachments to dynamic bodies,
+bodies without joints (their multipliers would read G), with or without body–shape contacts; not
+body–particle contacts on dynamic bodies, hard attachments to them, substeps; N ≤ 600.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from ..rigid.math import body_com_world
+from ..types import MODULE_OPTIONS, AttachmentData, is_free
+from .rigid import MAX_UNKNOWNS, _lu_solve, _view
+from .step import _shallow
+
+wp.set_module_options(MODULE_OPTIONS)
+
+
+@wp.func
+def _coupled(a: int, att: AttachmentData, solved: wp.array[wp.int32]) -> bool:
+    """Attachment a is enabled, soft and on a solved body."""
+    b = att.body[a]
+    if b < 0 or not att.enabled[a] or wp.isinf(att.stiffness[a]):
+        return False
+    return solved[b] != 0
+
+
+@wp.func
+def _skew(r: wp.vec3) -> wp.mat33:
+    return wp.mat33(0.0, -r[2], r[1], r[2], 0.0, -r[0], -r[1], r[0], 0.0)
+
+
+@wp.kernel
+def _dynamic_anchors(att: AttachmentData, solved: wp.array[wp.int32], body_q: wp.array[wp.transform]):
+    """Each coupled attachment's anchor P at its body's end pose X* (the rows' linearization point)."""
+    a = wp.tid()
+    if _coupled(a, att, solved):
+        att.anchor[a] = wp.transform_point(body_q[att.body[a]], att.local[a])
+
+
+@wp.kernel
+def _unit(k: int, seed: wp.array[wp.vec3]):
+    i = wp.tid()
+    v = wp.vec3(0.0)
+    if i == k // 3:
+        v[k % 3] = 1.0
+    seed[i] = v
+
+
+@wp.kernel
+def _particle_row(
+    k: int,
+    hp: wp.array[wp.vec3],  # row k of ∂R/∂x (the residual's adjoint seeded with e_k)
+    adj_anchor: wp.array[wp.vec3],  # row k of ∂R/∂P
+    mass: wp.array[float],
+    flags: wp.array[wp.int32],
+    att: AttachmentData,
+    solved: wp.array[wp.int32],
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    # Out:
+    M: wp.array2d[wp.float64],
+):
+    """Row k of M (a particle row): its particle columns (identity for a fixed particle, zero in a fixed
+    particle's columns), then (thread 3n) its bodies' columns ∂R_k/∂P ∂P/∂(Δc, δθ) = (P̄, r × P̄)."""
+    j = wp.tid()
+    n3 = hp.shape[0] * 3
+    p = k // 3
+    if j < n3:
+        value = wp.float64(hp[j // 3][j % 3])
+        if not is_free(p, mass, flags):
+            value = wp.float64(0.0)
+            if j == k:
+                value = wp.float64(1.0)
+        elif not is_free(j // 3, mass, flags):
+            value = wp.float64(0.0)
+        M[k, j] = value
+        return
+    if not is_free(p, mass, flags):
+        return
+    for a in range(att.particle.shape[0]):
+        if not _coupled(a, att, solved):
+            continue
+        b = att.body[a]
+        g = adj_anchor[a]
+        r = att.anchor[a] - body_com_world(body_q[b], body_com[b])
+        t = wp.cross(r, g)
+        col = n3 + 6 * b
+        for i in range(3):
+            M[k, col + i] = M[k, col + i] + wp.float64(g[i])
+            M[k, col + 3 + i] = M[k, col + 3 + i] + wp.float64(t[i])
+
+
+@wp.kernel
+def _rigid_block(n3: int, M_rigid: wp.array2d[wp.float64], M: wp.array2d[wp.float64]):
+    i, j = wp.tid()
+    M[n3 + i, n3 + j] = M_rigid[i, j]
+
+
+@wp.func
+def _force(a: int, att: AttachmentData, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], dt: float):
+    """(C, C₀, g) of attachment a."""
+    p = att.particle[a]
+    C = x[p] - att.anchor[a]
+    C0 = x_prev[p] - att.anchor_start[a]
+    return C, C0, att.stiffness[a] * C + (att.damping[a] / dt) * (C - C0)
+
+
+@wp.kernel
+def _coupling_blocks(
+    mass: wp.array[float],
+    flags: wp.array[wp.int32],
+    att: AttachmentData,
+    solved: wp.array[wp.int32],
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+    # Out:
+    M: wp.array2d[wp.float64],
+):
+    """G's blocks in the body rows (one thread): ∂(g, r × g)/∂x_p = s (I, [r]×), ∂/∂Δc = −s (I, [r]×),
+    ∂/∂δθ = (s [r]×, [g]×[r]× + s [r]×[r]×), s = k + k_d/h (P moves by Δc + δθ × r, r by δθ × r)."""
+    n3 = x.shape[0] * 3
+    for a in range(att.particle.shape[0]):
+        if not _coupled(a, att, solved):
+            continue
+        p, b = att.particle[a], att.body[a]
+        s = att.stiffness[a] + att.damping[a] / dt
+        _C, _C0, g = _force(a, att, x, x_prev, dt)
+        R = _skew(att.anchor[a] - body_com_world(body_q[b], body_com[b]))
+        T = _skew(g) * R + s * (R * R)
+        row = n3 + 6 * b
+        free = is_free(p, mass, flags)
+        for i in range(3):
+            for j in range(3):
+                eye = 0.0
+                if i == j:
+                    eye = s
+                if free:
+                    M[row + i, 3 * p + j] = M[row + i, 3 * p + j] + wp.float64(eye)
+                    M[row + 3 + i, 3 * p + j] = M[row + 3 + i, 3 * p + j] + wp.float64(s * R[i, j])
+                M[row + i, row + j] = M[row + i, row + j] - wp.float64(eye)
+                M[row + i, row + 3 + j] = M[row + i, row + 3 + j] + wp.float64(s * R[i, j])
+                M[row + 3 + i, row + j] = M[row + 3 + i, row + j] - wp.float64(s * R[i, j])
+                M[row + 3 + i, row + 3 + j] = M[row + 3 + i, row + 3 + j] + wp.float64(T[i, j])
+
+
+@wp.kernel
+def _solve_coupled(
+    M: wp.array2d[wp.float64],
+    b_particles: wp.array[wp.vec3],
+    b_bodies: wp.array[wp.spatial_vector],
+    # Scratch:
+    A: wp.array2d[wp.float64],
+    x: wp.array[wp.float64],
+    # Out:
+    lam: wp.array[wp.vec3],  # μ's particle part (the particle adjoint's λ)
+    neg_mu: wp.array2d[float],  # [1, rigid unknowns]: −μ's body part (the rigid adjoint's seed)
+):
+    """Mᵀ μ = b, one thread, float64 LU."""
+    n = M.shape[0]
+    n3 = b_particles.shape[0] * 3
+    nd = b_bodies.shape[0] * 6
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = M[j, i]
+        x[i] = wp.float64(0.0)
+        if i < n3:
+            x[i] = wp.float64(b_particles[i // 3][i % 3])
+        elif i - n3 < nd:
+            x[i] = wp.float64(b_bodies[(i - n3) // 6][(i - n3) % 6])
+    _lu_solve(A, x, n)
+    for p in range(b_particles.shape[0]):
+        lam[p] = wp.vec3(float(x[3 * p]), float(x[3 * p + 1]), float(x[3 * p + 2]))
+    for r in range(n - n3):
+        neg_mu[0, r] = -float(x[n3 + r])
+
+
+@wp.kernel
+def _coupling_contract(
+    att: AttachmentData,
+    solved: wp.array[wp.int32],
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+    neg_mu: wp.array2d[float],
+    # In and out:
+    adj_anchor: wp.array[wp.vec3],  # the particle contraction's P̄: moved to the body point, then zeroed
+    # Out (accumulated):
+    adj_stiffness: wp.array[float],
+    adj_damping: wp.array[float],
+    adj_x_prev: wp.array[wp.vec3],
+    adj_anchor_start: wp.array[wp.vec3],
+    adj_local: wp.array[wp.vec3],
+):
+    """θ̄ −= (∂G/∂θ)ᵀ μ_b per attachment, w = μ_f + μ_τ × r: k̄ −= w·C, k̄_d −= w·(C − C₀)/h,
+    x̄ᵗ_p += (k_d/h) w, P̄ᵗ −= (k_d/h) w; the end anchor P = X* p_local is an unknown's function
+    (its δ columns are M's): P̄ (the particle rows' and G's, s w + μ_τ × g) goes to p_local only."""
+    a = wp.tid()
+    if not _coupled(a, att, solved):
+        return
+    p, b = att.particle[a], att.body[a]
+    mu_f = -wp.vec3(neg_mu[0, 6 * b], neg_mu[0, 6 * b + 1], neg_mu[0, 6 * b + 2])
+    mu_t = -wp.vec3(neg_mu[0, 6 * b + 3], neg_mu[0, 6 * b + 4], neg_mu[0, 6 * b + 5])
+    X = body_q[b]
+    r = att.anchor[a] - body_com_world(X, body_com[b])
+    w = mu_f + wp.cross(mu_t, r)
+    C, C0, g = _force(a, att, x, x_prev, dt)
+    kd_h = att.damping[a] / dt
+    adj_stiffness[a] = adj_stiffness[a] - wp.dot(w, C)
+    adj_damping[a] = adj_damping[a] - wp.dot(w, C - C0) / dt
+    wp.atomic_add(adj_x_prev, p, kd_h * w)
+    adj_anchor_start[a] = adj_anchor_start[a] - kd_h * w
+    P_bar = adj_anchor[a] + (att.stiffness[a] + kd_h) * w + wp.cross(mu_t, g)
+    adj_local[a] = adj_local[a] + wp.quat_rotate_inv(wp.transform_get_rotation(X), P_bar)
+    adj_anchor[a] = wp.vec3(0.0)
+
+
+def _grad_or(array, scratch):
+    if array is not None and array.requires_grad and array.grad is not None:
+        return array.grad
+    return scratch
+
+
+class CoupledStepAdjoint:
+    """The backward of taped steps of particles coupled to dynamic bodies (module docstring): the
+    particle adjoint (``.particles``, a :class:`~.step.StepAdjoint`) and the rigid one (``.rigid``, a
+    :class:`~.rigid.RigidStepAdjoint`) share one dense solve."""
+
+    def __init__(self, particle_adjoint, rigid_adjoint):
+        self.particles, self.rigid = particle_adjoint, rigid_adjoint
+        self.model, self.device = model, dev = particle_adjoint.model, particle_adjoint.device
+        n = model.particle_count
+        self.n3 = 3 * n
+        self.n = self.n3 + rigid_adjoint.n
+        z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
+        self._M = z((self.n, self.n), wp.float64)
+        self._A = z((self.n, self.n), wp.float64)
+        self._x = z(self.n, wp.float64)
+        self._e = z(n, wp.vec3)
+        self._hp = z(n, wp.vec3)
+        self._lam = z(n, wp.vec3)
+        count = int(model.attachment_particle_body_count or 0)
+        self._anchor_grad = z(count, wp.vec3)
+        self._scratch = {name: z(count, float) for name in ("stiffness", "damping")}
+        self._scratch["x_prev"] = z(n, wp.vec3)
+        self._scratch["local"] = z(count, wp.vec3)
+        self.last_record_nbytes = 0
+
+    @staticmethod
+    def unsupported(solver) -> list[str]:
+        """What a taped coupled step cannot differentiate yet (host reads; at construction)."""
+        from .rigid import RigidStepAdjoint
+
+        rigid, model, config = solver.rigid, solver.model, solver.config
+        named = RigidStepAdjoint.unsupported(rigid, config)
+        named = [what for what in named if "KKT unknowns" not in what]
+        unknowns = 3 * model.particle_count + 6 * (rigid.body_count + rigid.joints.count)
+        if unknowns > MAX_UNKNOWNS:
+            named.append(
+                f"{model.particle_count} particles beside {rigid.body_count} bodies and {rigid.joints.count} joints "
+                f"({unknowns} coupled unknowns > {MAX_UNKNOWNS}: the backward's dense solve)"
+            )
+        if solver.coupling is not None and solver.coupling.shapes:
+            named.append("body–particle contacts with dynamic bodies (soft–rigid coupling through their shapes)")
+        if rigid.joints.count:
+            named.append("joints beside particles (a coupled step's joint multipliers)")
+        if model.attachment_particle_body_count and solver._attached_to_dynamic_bodies():
+            stiffness = model.attachment_particle_body_stiffness.numpy()
+            on_solved = rigid._solved_host[model.attachment_particle_body_body.numpy()].astype(bool)
+            if np.isinf(stiffness[on_solved]).any():
+                named.append("hard particle–body attachments to dynamic bodies")
+        if config.max_substeps > 1:
+            named.append("VBDConfig.max_substeps > 1 beside dynamic bodies")
+        if solver.dat is not None:
+            named.append("Divide and Truncate (VBDConfig.rigid_soft_dat) beside dynamic bodies")
+        return named
+
+    def record(self, state_in, state_out, control, contacts, dt: float):
+        P, R = self.particles, self.rigid
+        rec_p = P.allocate()
+        P.fill(rec_p, state_in, state_out, dt)
+        rec_r, arrays_r = R.record_step(state_in, state_out, control, contacts, dt)
+        self.last_record_nbytes = P.last_record_nbytes + R.last_record_nbytes
+        arrays = P.tape_arrays(state_in, state_out)
+        arrays += [a for a in arrays_r if all(a is not b for b in arrays)]
+        return (lambda: self.backward(rec_p, rec_r)), arrays
+
+    def backward(self, rec_p, rec_r) -> None:
+        P, R, model, dev = self.particles, self.rigid, self.model, self.device
+        solved = R.rigid.bodies.solved
+        att = rec_p.contacts.attachments
+        count = att.particle.shape[0]
+        if count:
+            wp.launch(_dynamic_anchors, dim=count, inputs=[att, solved, rec_r.body_q], device=dev)
+        adj_q_out, adj_qd_out, adj_q_in, elements = P._seed_rhs(rec_p)
+        R._seed_outputs(rec_r)
+        R._lam_1.zero_()
+        R._lam_n.zero_()
+        R._jacobian(rec_r, gather=True)
+        self._M.zero_()
+        wp.launch(_rigid_block, dim=(R.n, R.n), inputs=[self.n3, R._M], outputs=[self._M], device=dev)
+        # The particle rows: the residual's adjoint seeded with each unit row, its anchor slot kept.
+        contacts = _shallow(rec_p.contacts_detached)
+        contacts.attachments = _shallow(rec_p.contacts_detached.attachments)
+        contacts.attachments.anchor = _view(att.anchor, self._anchor_grad)
+        s = P._scratch
+        adj_inputs = [s["mass"], None, None, s["gravity"], P._no_adj_elements, P._no_adj_contacts]
+        adj_inputs += [s["x_prev"], s["v_prev"], s["f_ext"], self._hp, 0.0, None]
+        row_inputs = [model.particle_mass, rec_p.flags, att, solved, rec_r.body_q, model.body_com]
+        for k in range(self.n3):
+            wp.launch(_unit, dim=model.particle_count, inputs=[k], outputs=[self._e], device=dev)
+            self._hp.zero_()
+            self._anchor_grad.zero_()
+            P._launch_adjoint(rec_p, P._elements_detached, contacts, self._e, adj_inputs)
+            wp.launch(
+                _particle_row,
+                dim=self.n3 + 1,
+                inputs=[k, self._hp, self._anchor_grad, *row_inputs],
+                outputs=[self._M],
+                device=dev,
+            )
+        wp.launch(
+            _coupling_blocks,
+            dim=1,
+            inputs=[*row_inputs[:2], att, solved, rec_r.body_q, model.body_com, rec_p.x, rec_p.x_prev, rec_p.dt],
+            outputs=[self._M],
+            device=dev,
+        )
+        wp.launch(
+            _solve_coupled,
+            dim=1,
+            inputs=[self._M, P._b, R._seed, self._A, self._x],
+            outputs=[self._lam, R._neg_mu],
+            device=dev,
+        )
+        if not wp.get_device(dev).is_capturing and not np.isfinite(self._x.numpy()).all():
+            raise FloatingPointError(
+                "the adjoint solve of a coupled VBD step is singular or not finite; check that the step converged "
+                "(raise VBDConfig.iterations) and that the state has no NaN"
+            )
+        # θ̄ += −(∂F/∂θ)ᵀ μ: the particle rows', G's, then the rigid rows'.
+        P._contract(rec_p, self._lam, adj_q_out, adj_qd_out, adj_q_in, elements)
+        if count:
+            sc = self._scratch
+            wp.launch(
+                _coupling_contract,
+                dim=count,
+                inputs=[att, solved, rec_r.body_q, model.body_com, rec_p.x, rec_p.x_prev, rec_p.dt, R._neg_mu],
+                outputs=[
+                    att.anchor.grad,
+                    _grad_or(model.attachment_particle_body_stiffness, sc["stiffness"]),
+                    _grad_or(model.attachment_particle_body_damping, sc["damping"]),
+                    adj_q_in,
+                    att.anchor_start.grad,
+                    _grad_or(model.attachment_particle_body_body_point, rec_p.anchor_scratch[2]),
+                ],
+                device=dev,
+            )
+        P._bodies_backward(rec_p, kinematic_outputs=False)
+        R._contract(rec_r)
+

@@ -1,0 +1,174 @@
+"""Gradients through ``SolverVBD.step`` of particles softly attached to a dynamic body (issue 31,
+items 1–2, "stage B": :mod:`newton_vbd.adjoint.coupled`) against float64 finite differences of the
+coupled reference (:mod:`newton_vbd.reference.coupled`), which shares no arithmetic with the solver.
+
+The scene: a 2×2×1-cell tet pad (18 particles) whose bottom layer (9 particles) is softly attached to
+a free box, the two thrown and spinning under gravity, 3 steps of 1/60 s. The loss weighs every final
+particle position and velocity and the box's final pose and twist, so every unknown carries adjoint.
+Error per family: |g·w − FD_w| / |FD_w| along one Gaussian direction w (the central difference of the
+reference rollout, its step halving-checked when the scene was written: the FD moves by < 1e-6).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import newton
+import numpy as np
+import pytest
+import warp as wp
+
+import newton_vbd
+from newton_vbd.reference.coupled import CoupledRollout
+
+G = 9.81
+DT, STEPS = 1.0 / 60.0, 3
+ITERATIONS = 200  # forward sweeps: x*, X* within 2e-7 of the float64 reference (measured, below)
+FORWARD_ATOL = 1.0e-6  # [m] the forward's converged step against the reference's, every step
+GRADIENT_RTOL = 1.0e-3  # issue 21's bound on a gradient's relative error
+ATTACH_K, ATTACH_KD = 300.0, 0.5  # [N/m], [N·s/m]: the pad hangs ~1 mm off its anchors under 1 g of relative load
+BOX_TWIST = (0.1, -0.05, 0.2, 0.3, -0.2, 0.4)  # (v [m/s], ω [rad/s]) at the start
+FD_STEP = {
+    "particle_q": 1.0e-5,
+    "particle_qd": 1.0e-4,
+    "body_q": 1.0e-5,
+    "body_qd": 1.0e-4,
+    "attachment_particle_body_stiffness": 1.0e-1,
+    "attachment_particle_body_damping": 1.0e-3,
+}
+
+
+def _attached_pad(stiffness: float = ATTACH_K):
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    box = b.add_body(
+        xform=wp.transform((0.05, 0.05, 0.95), wp.quat_identity()),
+        mass=0.5,
+        inertia=wp.mat33(np.diag([2.0e-3, 2.0e-3, 3.0e-3])),
+        lock_inertia=True,
+    )
+    b.body_qd[box] = BOX_TWIST
+    b.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, 0.3),
+        dim_x=2,
+        dim_y=2,
+        dim_z=1,
+        cell_x=0.05,
+        cell_y=0.05,
+        cell_z=0.05,
+        density=500.0,
+        k_mu=2.0e4,
+        k_lambda=5.0e4,
+        k_damp=1.0e-2,
+    )
+    q = np.array(b.particle_q)
+    X_inv = wp.transform_inverse(b.body_q[box])
+    for p in np.flatnonzero(q[:, 2] < 1.0 + 1.0e-6):
+        local = wp.transform_point(X_inv, wp.vec3(*q[p]))
+        b.add_attachment_particle_body(int(p), box, body_point=local, stiffness=stiffness, damping=ATTACH_KD)
+    b.color()
+    return b
+
+
+@wp.kernel(enable_backward=True)  # the suite compiles without backward (compile_settings.py); the loss needs it
+def _loss(
+    q: wp.array[wp.vec3],
+    qd: wp.array[wp.vec3],
+    body_q: wp.array[wp.transform],
+    body_qd: wp.array[wp.spatial_vector],
+    w_q: wp.array[wp.vec3],
+    w_qd: wp.array[wp.vec3],
+    w_body_q: wp.array[wp.transform],
+    w_body_qd: wp.array[wp.spatial_vector],
+    loss: wp.array[float],
+):
+    i = wp.tid()
+    value = wp.dot(w_q[i], q[i]) + wp.dot(w_qd[i], qd[i])
+    if i < body_q.shape[0]:
+        X, W = body_q[i], w_body_q[i]
+        for j in range(7):
+            value += W[j] * X[j]
+        value += wp.dot(w_body_qd[i], body_qd[i])
+    wp.atomic_add(loss, 0, value)
+
+
+class Coupled:
+    """The taped rollout, its gradients and the float64 reference (one per module: compiles and rollouts)."""
+
+    def __init__(self):
+        model = self.model = _attached_pad().finalize(device="cpu", requires_grad=True)
+        self.solver = newton_vbd.SolverVBD(model, iterations=ITERATIONS)
+        states = [model.state(requires_grad=True) for _ in range(STEPS + 1)]
+        self.reference = CoupledRollout(self.solver, states[0], DT, STEPS)
+        n, nb = model.particle_count, model.body_count
+        rng = np.random.default_rng(31)
+        self.w = [rng.normal(size=(n, 3)), 0.1 * rng.normal(size=(n, 3))]
+        self.w += [rng.normal(size=(nb, 7)), 0.1 * rng.normal(size=(nb, 6))]
+        dtypes = (wp.vec3, wp.vec3, wp.transform, wp.spatial_vector)
+        weights = [wp.array(w, dtype=t, device="cpu") for w, t in zip(self.w, dtypes, strict=True)]
+        loss = wp.zeros(1, dtype=float, device="cpu", requires_grad=True)
+        tape = wp.Tape()
+        self.trajectory = []
+        with tape:
+            for k in range(STEPS):
+                self.solver.step(states[k], states[k + 1], None, None, DT)
+                s = states[k + 1]
+                self.trajectory.append([a.numpy().astype(np.float64) for a in (s.particle_q, s.body_q)])
+            s = states[-1]
+            wp.launch(
+                _loss, dim=n, inputs=[s.particle_q, s.particle_qd, s.body_q, s.body_qd, *weights], outputs=[loss]
+            )
+        tape.backward(loss)
+        self.gradients = {
+            name: getattr(states[0], name).grad.numpy().astype(np.float64)
+            for name in ("particle_q", "particle_qd", "body_q", "body_qd")
+        }
+        for name in ("attachment_particle_body_stiffness", "attachment_particle_body_damping"):
+            self.gradients[name] = getattr(model, name).grad.numpy().astype(np.float64)
+
+    def loss(self, final) -> float:
+        x, v, X, V = final
+        return float(sum(np.sum(w * a) for w, a in zip(self.w, (x, v, X, V), strict=True)))
+
+
+@functools.cache
+def _coupled() -> Coupled:
+    return Coupled()
+
+
+def test_forward_meets_the_coupled_reference():
+    """The design's premise: the solver's converged coupled step is the root of the stacked particle and
+    body rows (action and reaction of the attachments' potential), to float32 round-off."""
+    sim = _coupled()
+    reference = sim.reference.run()
+    for k, ((x, X), (x_ref, _, X_ref, _)) in enumerate(zip(sim.trajectory, reference, strict=True)):
+        dx, dX = np.abs(x - x_ref).max(), np.abs(X - X_ref).max()
+        print(f"step {k}: |x − x_ref| {dx:.1e} m, |X − X_ref| {dX:.1e}")
+        assert dx < FORWARD_ATOL and dX < FORWARD_ATOL
+
+
+FAMILIES = tuple(FD_STEP)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_gradient_matches_float64_finite_differences(family):
+    sim = _coupled()
+    g = sim.gradients[family]
+    direction = np.random.default_rng(FAMILIES.index(family)).normal(size=g.shape)
+    if family == "body_q":  # the position only: a quaternion's 4 components are not independent
+        direction[:, 3:] = 0.0
+    fd = sim.reference.directional(sim.loss, family, direction, FD_STEP[family])
+    ad = float(np.sum(g * direction))
+    error = abs(ad - fd) / abs(fd)
+    print(f"{family}: adjoint {ad:.6e}, FD {fd:.6e}, relative error {error:.1e}")
+    assert error < GRADIENT_RTOL
+
+
+def test_hard_attachment_to_a_dynamic_body_names_what_is_unsupported():
+    model = _attached_pad(stiffness=float("inf")).finalize(device="cpu", requires_grad=True)
+    solver = newton_vbd.SolverVBD(model, iterations=2)
+    s0, s1 = model.state(requires_grad=True), model.state(requires_grad=True)
+    with pytest.raises(NotImplementedError, match="hard particle–body attachments to dynamic bodies"):
+        with wp.Tape():
+            solver.step(s0, s1, None, None, DT)
