@@ -116,9 +116,7 @@ class Coupled:
                 s = states[k + 1]
                 self.trajectory.append([a.numpy().astype(np.float64) for a in (s.particle_q, s.body_q)])
             s = states[-1]
-            wp.launch(
-                _loss, dim=n, inputs=[s.particle_q, s.particle_qd, s.body_q, s.body_qd, *weights], outputs=[loss]
-            )
+            wp.launch(_loss, dim=n, inputs=[s.particle_q, s.particle_qd, s.body_q, s.body_qd, *weights], outputs=[loss])
         tape.backward(loss)
         self.gradients = {
             name: getattr(states[0], name).grad.numpy().astype(np.float64)

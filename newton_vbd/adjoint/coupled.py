@@ -388,4 +388,3 @@ class CoupledStepAdjoint:
             )
         P._bodies_backward(rec_p, kinematic_outputs=False)
         R._contract(rec_r)
-
