@@ -1,0 +1,128 @@
+"""Gradients of coupled soft–rigid steps (issue 31, items 1–2, stage B): backward time per step
+against forward time per step.
+
+    python benchmarks/coupled_adjoint.py                          # CPU: 2×2×1- and 3×3×1-cell pads
+    python benchmarks/coupled_adjoint.py --cells 2,3,4 --iterations 50,200 --device cuda:0
+
+A tet pad of ``cells``×``cells``×1 cells whose bottom layer is softly attached to a free box, thrown
+and spinning under gravity (``tests/test_coupled_gradients.py``'s scene), runs ``--steps`` steps of
+1/60 s three ways: plain (the forward alone), inside a ``wp.Tape`` (forward + the record's copies),
+and ``tape.backward`` of a loss on the last positions, velocities and the box's pose
+(newton_vbd.adjoint.coupled: 3 × particles residual-adjoint launches to build the dense KKT, one
+float64 LU on one thread). Times are the fastest of ``--repeats`` runs after a warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import newton
+import numpy as np
+import warp as wp
+
+import newton_vbd
+
+wp.config.quiet = True
+
+
+def pad(cells: int, device):
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -9.81))
+    box = b.add_body(
+        xform=wp.transform((0.025 * cells, 0.025 * cells, 0.95), wp.quat_identity()),
+        mass=0.5,
+        inertia=wp.mat33(np.diag([2.0e-3, 2.0e-3, 3.0e-3])),
+        lock_inertia=True,
+    )
+    b.body_qd[box] = (0.1, -0.05, 0.2, 0.3, -0.2, 0.4)
+    b.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, 0.3),
+        dim_x=cells,
+        dim_y=cells,
+        dim_z=1,
+        cell_x=0.05,
+        cell_y=0.05,
+        cell_z=0.05,
+        density=500.0,
+        k_mu=2.0e4,
+        k_lambda=5.0e4,
+        k_damp=1.0e-2,
+    )
+    q = np.array(b.particle_q)
+    X_inv = wp.transform_inverse(b.body_q[box])
+    for p in np.flatnonzero(q[:, 2] < 1.0 + 1.0e-6):
+        b.add_attachment_particle_body(
+            int(p), box, body_point=wp.transform_point(X_inv, wp.vec3(*q[p])), stiffness=300.0, damping=0.5
+        )
+    b.color()
+    return b.finalize(device=device, requires_grad=True)
+
+
+@wp.kernel
+def _loss(q: wp.array[wp.vec3], qd: wp.array[wp.vec3], body_q: wp.array[wp.transform], loss: wp.array[float]):
+    i = wp.tid()
+    value = q[i][2] + 0.1 * qd[i][0]
+    if i < body_q.shape[0]:
+        value += body_q[i][0] + body_q[i][3]
+    wp.atomic_add(loss, 0, value)
+
+
+def run(cells: int, iterations: int, steps: int, repeats: int, device) -> dict:
+    model = pad(cells, device)
+    solver = newton_vbd.SolverVBD(model, iterations=iterations)
+    states = [model.state(requires_grad=True) for _ in range(steps + 1)]
+    loss = wp.zeros(1, dtype=float, device=device, requires_grad=True)
+    best = {"plain": np.inf, "taped": np.inf, "backward": np.inf}
+    for _ in range(repeats + 1):  # the first: warm-up (compiles)
+        wp.synchronize_device(device)
+        t = time.perf_counter()
+        for k in range(steps):
+            solver.step(states[k], states[k + 1], None, None, 1.0 / 60.0)
+        wp.synchronize_device(device)
+        plain = time.perf_counter() - t
+        tape = wp.Tape()
+        t = time.perf_counter()
+        with tape:
+            for k in range(steps):
+                solver.step(states[k], states[k + 1], None, None, 1.0 / 60.0)
+            s = states[-1]
+            wp.launch(_loss, dim=model.particle_count, inputs=[s.particle_q, s.particle_qd, s.body_q], outputs=[loss])
+        wp.synchronize_device(device)
+        taped = time.perf_counter() - t
+        t = time.perf_counter()
+        tape.backward(loss)
+        wp.synchronize_device(device)
+        backward = time.perf_counter() - t
+        for name, value in (("plain", plain), ("taped", taped), ("backward", backward)):
+            best[name] = min(best[name], value)
+        tape.zero()
+    unknowns = solver.adjoint.n
+    return {"particles": model.particle_count, "unknowns": unknowns, **{k: 1e3 * v / steps for k, v in best.items()}}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--cells", default="2,3")
+    parser.add_argument("--iterations", default="50,200")
+    parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    header = ("pad cells", "particles", "KKT unknowns", "iterations", "forward ms/step", "taped forward ms/step")
+    header += ("backward ms/step", "backward / forward")
+    print("| " + " | ".join(header) + " |")
+    print("|---" * len(header) + "|")
+    for cells in (int(c) for c in args.cells.split(",")):
+        for iterations in (int(i) for i in args.iterations.split(",")):
+            r = run(cells, iterations, args.steps, args.repeats, args.device)
+            print(
+                f"| {cells}×{cells}×1 | {r['particles']} | {r['unknowns']} | {iterations} | {r['plain']:.1f} | "
+                f"{r['taped']:.1f} | {r['backward']:.1f} | {r['backward'] / r['plain']:.2f} |",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
