@@ -71,14 +71,16 @@ def test_taped_forward_equals_untaped_and_zero_clears():
     assert not states[0].particle_qd.grad.numpy().any()
 
 
-def test_taped_step_with_dynamic_bodies_raises():
+def test_taped_step_with_joints_beside_particles_raises():
+    """Particles beside dynamic bodies differentiate (tests/test_coupled_gradients.py), not yet with joints."""
     builder = newton.ModelBuilder()
     builder.add_particle(pos=wp.vec3(0.0, 0.0, 1.0), vel=wp.vec3(0.0), mass=1.0)
-    body = builder.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 2.0), wp.quat_identity()))
+    body = builder.add_link(xform=wp.transform(wp.vec3(0.0, 0.0, 2.0), wp.quat_identity()))
     builder.add_shape_box(body, hx=0.1, hy=0.1, hz=0.1)
+    builder.add_articulation([builder.add_joint_revolute(-1, body, axis=(0.0, 1.0, 0.0))])
     model = builder.finalize(device="cpu", requires_grad=True)
     solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(iterations=2))
-    with pytest.raises(NotImplementedError, match="body–particle contacts with dynamic bodies"):
+    with pytest.raises(NotImplementedError, match="joints beside particles"):
         _taped(model, solver, steps=1)
 
 
@@ -439,19 +441,19 @@ def test_taped_step_that_dat_truncates_says_so_at_backward():
 
 
 def test_taped_attachment_to_a_dynamic_body_and_a_coupled_step_raise():
-    """Soft attachments differentiate on dynamic bodies too (tests/test_coupled_gradients.py), but not
-    beside body–particle contacts with them, which the taped step names (and not the attachment).
+    """Soft attachments and body–particle contacts differentiate on dynamic bodies too
+    (tests/test_coupled_gradients.py), hard attachments to them not yet: the taped step names them.
     A step driven by a Newton coupler (its hooks called) is not differentiated, and says so."""
     builder = newton.ModelBuilder()
     body = builder.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), mass=1.0)
     builder.add_shape_sphere(body, radius=0.05)
     p = builder.add_particle(pos=wp.vec3(0.0, 0.0, 0.9), vel=wp.vec3(0.0), mass=0.1)
-    builder.add_attachment_particle_body(p, body, body_point=(0.0, 0.0, -0.1), stiffness=100.0, damping=0.0)
+    builder.add_attachment_particle_body(p, body, body_point=(0.0, 0.0, -0.1), stiffness=float("inf"))
     model = builder.finalize(device="cpu", requires_grad=True)
     solver = newton_vbd.SolverVBD(model, iterations=2)
-    with pytest.raises(NotImplementedError, match="body–particle contacts with dynamic bodies") as raised:
+    with pytest.raises(NotImplementedError, match="hard particle–body attachments to dynamic bodies") as raised:
         _taped(model, solver, steps=1)
-    assert "attachments" not in str(raised.value).split("this solver has")[1]
+    assert "contacts" not in str(raised.value).split("this solver has")[1]
     model = _beam_model()
     solver = newton_vbd.SolverVBD(model, iterations=2)
     solver.coupling_notify_input_state_update(model.state(), newton.StateFlags.PARTICLE_Q, dt=DT)

@@ -1,10 +1,13 @@
-"""Gradients through ``SolverVBD.step`` of particles softly attached to a dynamic body (issue 31,
-items 1–2, "stage B": :mod:`newton_vbd.adjoint.coupled`) against float64 finite differences of the
-coupled reference (:mod:`newton_vbd.reference.coupled`), which shares no arithmetic with the solver.
+"""Gradients through ``SolverVBD.step`` of particles coupled to a dynamic body (issue 31, items 1–2,
+"stage B": :mod:`newton_vbd.adjoint.coupled`) against float64 finite differences of the coupled
+reference (:mod:`newton_vbd.reference.coupled`), which shares no arithmetic with the solver.
 
-The scene: a 2×2×1-cell tet pad (18 particles) whose bottom layer (9 particles) is softly attached to
-a free box, the two thrown and spinning under gravity, 3 steps of 1/60 s. The loss weighs every final
-particle position and velocity and the box's final pose and twist, so every unknown carries adjoint.
+Two scenes, 3 steps of 1/60 s each: a 2×2×1-cell tet pad (18 particles) whose bottom layer (9
+particles) is softly attached to a free box, the two thrown and spinning under gravity; and a soft
+cube (27 particles) on a free box that a constant force pushes up while it slides and turns under
+the cube (9 body–particle contacts, all pressed through the 3 steps, sliding friction; each step's
+contacts held as the forward detected them). The loss weighs every final particle position and
+velocity and the box's final pose and twist, so every unknown carries adjoint.
 Error per family: |g·w − FD_w| / |FD_w| along one Gaussian direction w (the central difference of the
 reference rollout, its step halving-checked when the scene was written: the FD moves by < 1e-6).
 """
@@ -19,7 +22,7 @@ import pytest
 import warp as wp
 
 import newton_vbd
-from newton_vbd.reference.coupled import CoupledRollout
+from newton_vbd.reference.coupled import BodyContacts, CoupledRollout
 
 G = 9.81
 DT, STEPS = 1.0 / 60.0, 3
@@ -71,6 +74,43 @@ def _attached_pad(stiffness: float = ATTACH_K):
     return b
 
 
+CONTACT_KE, CONTACT_MU, RADIUS = 1.0e4, 0.5, 0.005
+PUSH = 70.0  # [N] up on the 2 kg box under the 1 kg cube: the 9 contacts stay pressed (d ≥ 3e-5 m, measured)
+SLIDE = (2.0, 0.0, 0.3, 0.0, 0.0, 0.2)  # the box's twist: it slides under the cube (friction slides too)
+
+
+def _cube_on_box():
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    cfg = b.default_shape_cfg.copy()
+    cfg.ke, cfg.kd, cfg.mu = CONTACT_KE, 0.0, CONTACT_MU
+    box = b.add_body(
+        xform=wp.transform((0.0, 0.0, 0.9), wp.quat_identity()),
+        mass=2.0,
+        inertia=wp.mat33(np.diag([0.01, 0.01, 0.015])),
+        lock_inertia=True,
+    )
+    b.add_shape_box(box, hx=0.1, hy=0.1, hz=0.05, cfg=cfg)
+    b.body_qd[box] = SLIDE
+    b.add_soft_grid(
+        pos=wp.vec3(-0.05, -0.05, 0.95 + RADIUS - 1.0e-3),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=2,
+        dim_y=2,
+        dim_z=2,
+        cell_x=0.05,
+        cell_y=0.05,
+        cell_z=0.05,
+        density=1000.0,
+        k_mu=2.0e4,
+        k_lambda=5.0e4,
+        k_damp=1.0e-2,
+        particle_radius=RADIUS,
+    )
+    b.color()
+    return b
+
+
 @wp.kernel(enable_backward=True)  # the suite compiles without backward (compile_settings.py); the loss needs it
 def _loss(
     q: wp.array[wp.vec3],
@@ -96,11 +136,17 @@ def _loss(
 class Coupled:
     """The taped rollout, its gradients and the float64 reference (one per module: compiles and rollouts)."""
 
-    def __init__(self):
-        model = self.model = _attached_pad().finalize(device="cpu", requires_grad=True)
+    def __init__(self, contacts: bool = False):
+        model = self.model = (_cube_on_box() if contacts else _attached_pad()).finalize(
+            device="cpu", requires_grad=True
+        )
+        pipeline = None
+        if contacts:
+            model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = CONTACT_KE, 0.0, CONTACT_MU
+            pipeline = newton.CollisionPipeline(model)
+            detected = pipeline.contacts()
         self.solver = newton_vbd.SolverVBD(model, iterations=ITERATIONS)
         states = [model.state(requires_grad=True) for _ in range(STEPS + 1)]
-        self.reference = CoupledRollout(self.solver, states[0], DT, STEPS)
         n, nb = model.particle_count, model.body_count
         rng = np.random.default_rng(31)
         self.w = [rng.normal(size=(n, 3)), 0.1 * rng.normal(size=(n, 3))]
@@ -109,12 +155,19 @@ class Coupled:
         weights = [wp.array(w, dtype=t, device="cpu") for w, t in zip(self.w, dtypes, strict=True)]
         loss = wp.zeros(1, dtype=float, device="cpu", requires_grad=True)
         tape = wp.Tape()
-        self.trajectory = []
+        self.trajectory, held = [], []
+        for k in range(STEPS):
+            if pipeline is not None:
+                states[k].body_f.assign(np.array([[0.0, 0.0, PUSH, 0.0, 0.0, 0.0]]))
+                pipeline.collide(states[k], detected)
+            with tape:
+                self.solver.step(states[k], states[k + 1], None, detected if pipeline else None, DT)
+            if pipeline is not None:
+                held.append(BodyContacts.from_solver(self.solver, states[k].body_q.numpy().astype(np.float64)))
+            s = states[k + 1]
+            self.trajectory.append([a.numpy().astype(np.float64) for a in (s.particle_q, s.body_q)])
+        self.reference = CoupledRollout(self.solver, states[0], DT, STEPS, contacts=held if pipeline else None)
         with tape:
-            for k in range(STEPS):
-                self.solver.step(states[k], states[k + 1], None, None, DT)
-                s = states[k + 1]
-                self.trajectory.append([a.numpy().astype(np.float64) for a in (s.particle_q, s.body_q)])
             s = states[-1]
             wp.launch(_loss, dim=n, inputs=[s.particle_q, s.particle_qd, s.body_q, s.body_qd, *weights], outputs=[loss])
         tape.backward(loss)
@@ -123,7 +176,8 @@ class Coupled:
             for name in ("particle_q", "particle_qd", "body_q", "body_qd")
         }
         for name in ("attachment_particle_body_stiffness", "attachment_particle_body_damping"):
-            self.gradients[name] = getattr(model, name).grad.numpy().astype(np.float64)
+            if not contacts:
+                self.gradients[name] = getattr(model, name).grad.numpy().astype(np.float64)
 
     def loss(self, final) -> float:
         x, v, X, V = final
@@ -131,14 +185,18 @@ class Coupled:
 
 
 @functools.cache
-def _coupled() -> Coupled:
-    return Coupled()
+def _coupled(contacts: bool = False) -> Coupled:
+    return Coupled(contacts)
 
 
-def test_forward_meets_the_coupled_reference():
+SCENES = {"attached": False, "contacts": True}
+
+
+@pytest.mark.parametrize("scene", SCENES)
+def test_forward_meets_the_coupled_reference(scene):
     """The design's premise: the solver's converged coupled step is the root of the stacked particle and
-    body rows (action and reaction of the attachments' potential), to float32 round-off."""
-    sim = _coupled()
+    body rows (action and reaction of the attachments' and contacts' potentials), to float32 round-off."""
+    sim = _coupled(SCENES[scene])
     reference = sim.reference.run()
     for k, ((x, X), (x_ref, _, X_ref, _)) in enumerate(zip(sim.trajectory, reference, strict=True)):
         dx, dX = np.abs(x - x_ref).max(), np.abs(X - X_ref).max()
@@ -147,11 +205,12 @@ def test_forward_meets_the_coupled_reference():
 
 
 FAMILIES = tuple(FD_STEP)
+CASES = [("attached", f) for f in FAMILIES] + [("contacts", f) for f in FAMILIES[:4]]
 
 
-@pytest.mark.parametrize("family", FAMILIES)
-def test_gradient_matches_float64_finite_differences(family):
-    sim = _coupled()
+@pytest.mark.parametrize(("scene", "family"), CASES)
+def test_gradient_matches_float64_finite_differences(scene, family):
+    sim = _coupled(SCENES[scene])
     g = sim.gradients[family]
     direction = np.random.default_rng(FAMILIES.index(family)).normal(size=g.shape)
     if family == "body_q":  # the position only: a quaternion's 4 components are not independent

@@ -1,10 +1,13 @@
-"""The implicit adjoint of a coupled step: particles softly attached to dynamic rigid bodies (issue 31,
-items 1–2, "stage B").
+"""The implicit adjoint of a coupled step: particles softly attached to dynamic rigid bodies and in
+contact with their shapes (issue 31, items 1–2, "stage B").
 
 What the converged step satisfies. A soft attachment's energy reads the particle x_p and its anchor
 P = X_b p_local only through C = x_p − P, and the forward (:mod:`newton_vbd.coupling`) applies its
 gradient g = k C + k_d/h (C − C₀) to the particle (−g) and its reaction to the body (+g at P, torque
-r × g, r = P − c_b): action and reaction of one potential. So the step's limit is the root of the
+r × g, r = P − c_b): action and reaction of one potential. A body–particle contact alike: its shape
+point P = X p_local rides on the body's iterate (the slot's velocity (P − point)/h, the normal held at
+the step start), the particle feels the contact force f and the body −f at P. So the step's limit is
+the root of the
 particle step's residual R(x; P(X)) (:mod:`.step`, its anchors at the bodies' end poses) stacked
 with the rigid step's rows F(δ) + G(x, δ) (:mod:`.rigid`; G the attachments' wrenches on the bodies),
 as :mod:`newton_vbd.reference.coupled` solves it in float64 (and the forward meets it to float32
@@ -15,17 +18,20 @@ The backward differentiates that system implicitly, dense and in float64 on one 
 
     M = [[∂R/∂x, ∂R/∂P ∂P/∂δ], [∂G/∂x, M_rigid + ∂G/∂δ]],   Mᵀ μ = (b_particles, b_bodies)
 
-Row k of ∂R/∂x and of ∂R/∂P come from the particle residual's Warp adjoint seeded with the unit row
-k (3 × particles launches: the particle adjoint's Hessian products, their anchor slot kept); M_rigid
-from :meth:`RigidStepAdjoint._jacobian`; G's blocks and its parameter derivatives in closed form
-(:func:`_coupling_blocks`, :func:`_coupling_contract`). Then μ's particle part goes through the
+Row k of ∂R/∂x, ∂R/∂P and ∂R/∂v (the contact slots' velocities) come from the particle residual's
+Warp adjoint seeded with the unit row k (3 × particles launches: the particle adjoint's Hessian
+products, their anchor and slot-velocity adjoints kept); M_rigid from
+:meth:`RigidStepAdjoint._jacobian`; the attachments' G, its blocks and parameter derivatives in
+closed form (:func:`_coupling_blocks`, :func:`_coupling_contract`); the contacts' G by the Warp
+adjoint of :func:`_contact_wrenches` (6 × bodies launches for its rows, one for its contraction: the
+friction's λ = k_c d(x) differentiated, as the particle contacts'). Then μ's particle part goes through the
 particle adjoint's contraction and its body part through the rigid adjoint's, so every parameter
 either of them differentiates gets its gradient, and the attachments' stiffness, damping and body
 points theirs from both sides. Graph capture: the record copies, the backward only launches.
 
-Scope (:meth:`CoupledStepAdjoint.unsupported` names the rest): soft attachments to dynamic bodies,
-bodies without joints (their multipliers would read G), with or without body–shape contacts; not
-body–particle contacts on dynamic bodies, hard attachments to them, substeps; N ≤ 600.
+Scope (:meth:`CoupledStepAdjoint.unsupported` names the rest): soft attachments to dynamic bodies
+and body–particle contacts with them, bodies without joints (their multipliers would read G), with or
+without body–shape contacts; not hard attachments to dynamic bodies, substeps, DAT; N ≤ 600.
 """
 
 from __future__ import annotations
@@ -33,9 +39,10 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from ..energies.contact import shape_contact_particle_force
 from ..rigid.math import body_com_world
-from ..types import MODULE_OPTIONS, AttachmentData, is_free
-from .rigid import MAX_UNKNOWNS, _lu_solve, _view
+from ..types import MODULE_OPTIONS, AttachmentData, ContactData, ShapeContactData, is_free
+from .rigid import MAX_UNKNOWNS, _lu_solve, _moved, _view
 from .step import _shallow
 
 wp.set_module_options(MODULE_OPTIONS)
@@ -63,6 +70,111 @@ def _dynamic_anchors(att: AttachmentData, solved: wp.array[wp.int32], body_q: wp
         att.anchor[a] = wp.transform_point(body_q[att.body[a]], att.local[a])
 
 
+@wp.func
+def _dynamic_slot(slot: int, shapes: ShapeContactData, solved: wp.array[wp.int32]) -> bool:
+    """Slot ``slot`` is in use and on a solved body."""
+    p = slot // shapes.capacity
+    if slot - p * shapes.capacity >= wp.min(shapes.count[p], shapes.capacity):
+        return False
+    b = shapes.body[slot]
+    if b < 0:
+        return False
+    return solved[b] != 0
+
+
+@wp.kernel
+def _dynamic_slot_velocities(
+    shapes: ShapeContactData, solved: wp.array[wp.int32], body_q: wp.array[wp.transform], dt: float
+):
+    """A dynamic slot's velocity (P − point)/h with P = X* p_local, its point carried to the end pose
+    (what the forward's follow_dynamic_bodies converges to)."""
+    slot = wp.tid()
+    if _dynamic_slot(slot, shapes, solved):
+        b = shapes.body[slot]
+        shapes.velocity[slot] = (wp.transform_point(body_q[b], shapes.local[slot]) - shapes.point[slot]) / dt
+
+
+@wp.kernel
+def _dynamic_slot_grads(
+    shapes: ShapeContactData,
+    solved: wp.array[wp.int32],
+    dt: float,
+    adj_point: wp.array[wp.vec3],
+    adj_velocity: wp.array[wp.vec3],
+):
+    """v = (X* p_local − point)/h of a dynamic slot is an unknown's function (M's δ columns): its
+    adjoint's share goes to the step-start point (−v̄/h), the rest is the matrix's."""
+    slot = wp.tid()
+    if _dynamic_slot(slot, shapes, solved):
+        adj_point[slot] = adj_point[slot] - adj_velocity[slot] / dt
+        adj_velocity[slot] = wp.vec3(0.0)
+
+
+@wp.kernel(module="unique", module_options={**MODULE_OPTIONS, "enable_backward": True})
+def _contact_wrenches(
+    solved: wp.array[wp.int32],
+    body_com: wp.array[wp.vec3],
+    body_q: wp.array[wp.transform],  # x*
+    delta: wp.array[wp.spatial_vector],  # the bodies' moves (0: the linearization point)
+    contacts: ContactData,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+    # Out:
+    F: wp.array[float],  # the body rows, 6 a body
+):
+    """G of the body–particle contacts: minus the force on the slot's particle, at the shape point
+    P = X p_local carried by the moved body, with its torque about the moved COM (the forward's
+    couple_shape_contacts, as a function of the bodies' moves and the particles)."""
+    slot = wp.tid()
+    shapes = contacts.shapes
+    if not _dynamic_slot(slot, shapes, solved):
+        return
+    b = shapes.body[slot]
+    X = _moved(body_q[b], body_com[b], delta[b])
+    P = wp.transform_point(X, shapes.local[slot])
+    f = -shape_contact_particle_force(slot, x, x_prev, P, P - shapes.point[slot], contacts, dt)
+    t = wp.cross(P - body_com_world(X, body_com[b]), f)
+    for i in range(3):
+        wp.atomic_add(F, 6 * b + i, f[i])
+        wp.atomic_add(F, 6 * b + 3 + i, t[i])
+
+
+@wp.kernel
+def _unit_row(k: int, seed: wp.array[float]):
+    i = wp.tid()
+    seed[i] = 0.0
+    if i == k:
+        seed[i] = 1.0
+
+
+@wp.kernel
+def _body_seed(neg_mu: wp.array2d[float], seed: wp.array[float]):
+    i = wp.tid()
+    seed[i] = neg_mu[0, i]
+
+
+@wp.kernel
+def _body_row(
+    row: int,
+    adj_x: wp.array[wp.vec3],  # ∂G_row/∂x
+    adj_delta: wp.array[wp.spatial_vector],  # ∂G_row/∂δ
+    mass: wp.array[float],
+    flags: wp.array[wp.int32],
+    # Out:
+    M: wp.array2d[wp.float64],
+):
+    """Add G's row ``row`` (a body row) of the particle and body columns into M."""
+    j = wp.tid()
+    n3 = adj_x.shape[0] * 3
+    if j < n3:
+        if is_free(j // 3, mass, flags):
+            M[row, j] = M[row, j] + wp.float64(adj_x[j // 3][j % 3])
+        return
+    b = (j - n3) // 6
+    M[row, j] = M[row, j] + wp.float64(adj_delta[b][(j - n3) % 6])
+
+
 @wp.kernel
 def _unit(k: int, seed: wp.array[wp.vec3]):
     i = wp.tid()
@@ -77,8 +189,11 @@ def _particle_row(
     k: int,
     hp: wp.array[wp.vec3],  # row k of ∂R/∂x (the residual's adjoint seeded with e_k)
     adj_anchor: wp.array[wp.vec3],  # row k of ∂R/∂P
+    adj_velocity: wp.array[wp.vec3],  # row k of ∂R/∂v of the contact slots
+    dt: float,
     mass: wp.array[float],
     flags: wp.array[wp.int32],
+    shapes: ShapeContactData,
     att: AttachmentData,
     solved: wp.array[wp.int32],
     body_q: wp.array[wp.transform],
@@ -109,6 +224,18 @@ def _particle_row(
         b = att.body[a]
         g = adj_anchor[a]
         r = att.anchor[a] - body_com_world(body_q[b], body_com[b])
+        t = wp.cross(r, g)
+        col = n3 + 6 * b
+        for i in range(3):
+            M[k, col + i] = M[k, col + i] + wp.float64(g[i])
+            M[k, col + 3 + i] = M[k, col + 3 + i] + wp.float64(t[i])
+    for slot in range(adj_velocity.shape[0]):  # v = (X p_local − point)/h: ∂v/∂(Δc, δθ) = (I, −[r]×)/h
+        if not _dynamic_slot(slot, shapes, solved):
+            continue
+        b = shapes.body[slot]
+        g = adj_velocity[slot] / dt
+        X = body_q[b]
+        r = wp.transform_point(X, shapes.local[slot]) - body_com_world(X, body_com[b])
         t = wp.cross(r, g)
         col = n3 + 6 * b
         for i in range(3):
@@ -274,6 +401,15 @@ class CoupledStepAdjoint:
         self._scratch = {name: z(count, float) for name in ("stiffness", "damping")}
         self._scratch["x_prev"] = z(n, wp.vec3)
         self._scratch["local"] = z(count, wp.vec3)
+        nb = model.body_count
+        self.shapes = particle_adjoint.bodies  # body–particle contacts: their slots' adjoints are kept
+        slots = particle_adjoint.particles.contacts.data.shapes.point.shape[0] if self.shapes else 0
+        self._velocity_grad = z(slots, wp.vec3)
+        self._F = z(6 * nb, float)
+        self._seed_F = z(6 * nb, float)
+        self._adj_x = z(n, wp.vec3)
+        self._adj_delta = z(nb, wp.spatial_vector)
+        self._delta0 = z(nb, wp.spatial_vector)
         self.last_record_nbytes = 0
 
     @staticmethod
@@ -290,8 +426,6 @@ class CoupledStepAdjoint:
                 f"{model.particle_count} particles beside {rigid.body_count} bodies and {rigid.joints.count} joints "
                 f"({unknowns} coupled unknowns > {MAX_UNKNOWNS}: the backward's dense solve)"
             )
-        if solver.coupling is not None and solver.coupling.shapes:
-            named.append("body–particle contacts with dynamic bodies (soft–rigid coupling through their shapes)")
         if rigid.joints.count:
             named.append("joints beside particles (a coupled step's joint multipliers)")
         if model.attachment_particle_body_count and solver._attached_to_dynamic_bodies():
@@ -319,9 +453,13 @@ class CoupledStepAdjoint:
         P, R, model, dev = self.particles, self.rigid, self.model, self.device
         solved = R.rigid.bodies.solved
         att = rec_p.contacts.attachments
-        count = att.particle.shape[0]
+        count = att.particle.shape[0] if att.particle is not None else 0
         if count:
             wp.launch(_dynamic_anchors, dim=count, inputs=[att, solved, rec_r.body_q], device=dev)
+        shapes = rec_p.contacts.shapes
+        slots = self._velocity_grad.shape[0]
+        if slots:
+            wp.launch(_dynamic_slot_velocities, dim=slots, inputs=[shapes, solved, rec_r.body_q, rec_p.dt], device=dev)
         adj_q_out, adj_qd_out, adj_q_in, elements = P._seed_rhs(rec_p)
         R._seed_outputs(rec_r)
         R._lam_1.zero_()
@@ -331,28 +469,57 @@ class CoupledStepAdjoint:
         wp.launch(_rigid_block, dim=(R.n, R.n), inputs=[self.n3, R._M], outputs=[self._M], device=dev)
         # The particle rows: the residual's adjoint seeded with each unit row, its anchor slot kept.
         contacts = _shallow(rec_p.contacts_detached)
-        contacts.attachments = _shallow(rec_p.contacts_detached.attachments)
-        contacts.attachments.anchor = _view(att.anchor, self._anchor_grad)
+        if count:
+            contacts.attachments = _shallow(rec_p.contacts_detached.attachments)
+            contacts.attachments.anchor = _view(att.anchor, self._anchor_grad)
+        if slots:
+            contacts.shapes = _shallow(rec_p.contacts_detached.shapes)
+            contacts.shapes.velocity = _view(shapes.velocity, self._velocity_grad)
         s = P._scratch
         adj_inputs = [s["mass"], None, None, s["gravity"], P._no_adj_elements, P._no_adj_contacts]
         adj_inputs += [s["x_prev"], s["v_prev"], s["f_ext"], self._hp, 0.0, None]
-        row_inputs = [model.particle_mass, rec_p.flags, att, solved, rec_r.body_q, model.body_com]
+        row_inputs = [model.particle_mass, rec_p.flags, rec_p.contacts_detached.shapes, att, solved]
+        row_inputs += [rec_r.body_q, model.body_com]
         for k in range(self.n3):
             wp.launch(_unit, dim=model.particle_count, inputs=[k], outputs=[self._e], device=dev)
             self._hp.zero_()
             self._anchor_grad.zero_()
+            self._velocity_grad.zero_()
             P._launch_adjoint(rec_p, P._elements_detached, contacts, self._e, adj_inputs)
             wp.launch(
                 _particle_row,
                 dim=self.n3 + 1,
-                inputs=[k, self._hp, self._anchor_grad, *row_inputs],
+                inputs=[k, self._hp, self._anchor_grad, self._velocity_grad, rec_p.dt, *row_inputs],
                 outputs=[self._M],
                 device=dev,
             )
+        if slots:  # the contacts' wrenches G: the body rows' particle and body columns
+            for k in range(6 * model.body_count):
+                wp.launch(_unit_row, dim=6 * model.body_count, inputs=[k], outputs=[self._seed_F], device=dev)
+                self._adj_x.zero_()
+                self._adj_delta.zero_()
+                self._contact_wrenches(rec_p, rec_r, rec_p.contacts_detached, self._adj_x, s["x_prev"])
+                wp.launch(
+                    _body_row,
+                    dim=self.n,
+                    inputs=[self.n3 + k, self._adj_x, self._adj_delta, model.particle_mass, rec_p.flags],
+                    outputs=[self._M],
+                    device=dev,
+                )
         wp.launch(
             _coupling_blocks,
             dim=1,
-            inputs=[*row_inputs[:2], att, solved, rec_r.body_q, model.body_com, rec_p.x, rec_p.x_prev, rec_p.dt],
+            inputs=[
+                model.particle_mass,
+                rec_p.flags,
+                att,
+                solved,
+                rec_r.body_q,
+                model.body_com,
+                rec_p.x,
+                rec_p.x_prev,
+                rec_p.dt,
+            ],
             outputs=[self._M],
             device=dev,
         )
@@ -386,5 +553,48 @@ class CoupledStepAdjoint:
                 ],
                 device=dev,
             )
+        if slots:
+            wp.launch(
+                _dynamic_slot_grads,
+                dim=slots,
+                inputs=[shapes, solved, rec_p.dt],
+                outputs=[shapes.point.grad, shapes.velocity.grad],
+                device=dev,
+            )
+            wp.launch(_body_seed, dim=6 * model.body_count, inputs=[R._neg_mu], outputs=[self._seed_F], device=dev)
+            self._contact_wrenches(rec_p, rec_r, rec_p.contacts, self._adj_x, adj_q_in)
         P._bodies_backward(rec_p, kinematic_outputs=False)
         R._contract(rec_r)
+
+    def _contact_wrenches(self, rec_p, rec_r, contacts, adj_x, adj_x_prev) -> None:
+        """The adjoint of G seeded with ``self._seed_F``: x̄ into ``adj_x``, x̄ᵗ into ``adj_x_prev``, δ̄ into
+        ``self._adj_delta``, and (``contacts`` the record's own) the slots' points' and normals' ``.grad``."""
+        s = self.rigid._scratch
+        wp.launch(
+            _contact_wrenches,
+            dim=self._velocity_grad.shape[0],
+            inputs=[
+                self.rigid.rigid.bodies.solved,
+                self.model.body_com,
+                rec_r.body_q,
+                self._delta0,
+                contacts,
+                rec_p.x,
+                rec_p.x_prev,
+                rec_p.dt,
+            ],
+            outputs=[self._F],
+            adj_inputs=[
+                None,
+                s["com"],
+                s["body_q"],
+                self._adj_delta,
+                self.particles._no_adj_contacts,
+                adj_x,
+                adj_x_prev,
+                0.0,
+            ],
+            adj_outputs=[self._seed_F],
+            adjoint=True,
+            device=self.device,
+        )

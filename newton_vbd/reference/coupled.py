@@ -13,16 +13,22 @@ torque (P − c_b) × g_a). So the converged step is the root of
                                             :func:`newton_vbd.reference.rigid.step`, plus the reactions)
 
 over the free particles' x and every solved body's tangent (Δc, δθ), ``q = exp(δθ) q``. This module
-solves it by Newton's method to round-off in float64: the particle block is
-:meth:`StepProblem.hessian` (unprojected), the bodies' columns central differences of the whole
-residual, the bodies' rows in the particles' columns the attachments' (k + k_d/h)(I, [P − c]×)
-(the only particle terms they read). It shares no arithmetic with the solver: the two meet only
-through the physics, so a test of the solver's converged step against it checks the claim above.
+solves it by Newton's method to round-off in float64, with a backtracking line search on the
+residual: the particle block is :meth:`StepProblem.hessian` (unprojected), the bodies' columns and
+the contacting particles' (friction's λ = k_c d(x) couples them) central differences of the whole
+residual, the bodies' rows in the other particles' columns the attachments' (k + k_d/h)(I, [P − c]×).
+It shares no arithmetic with the solver: the two meet only through the physics, so a test of the
+solver's converged step against it checks the claim above.
 
-Scope: soft attachments (finite stiffness) to free dynamic bodies without joints or rigid contacts,
-no particle–shape contacts (:class:`CoupledRollout` raises otherwise). Hard attachments, joints and
-body–particle contacts are the next pieces (their rows are the rigid reference's and the contact
-reference's, stacked the same way).
+Body–particle contacts take the same path (``contacts``: each step's :class:`BodyContacts`, as the
+solver detected them): a contact on a solved body has its shape point P = X p_local carried by the
+body's end pose (the step-start point Xᵗ p_local, the normal turned with Xᵗ, both held over the step),
+its particle gets the contact force of :class:`~.contacts.ShapeContacts` (friction's normal force
+λ = k_c d(x) at x: the converged fixed point) and the body its reaction at P.
+
+Scope: soft attachments (finite stiffness) and body–particle contacts on free dynamic bodies without
+joints or rigid contacts (:class:`CoupledRollout` raises otherwise). Hard attachments and joints are
+the next pieces (their rows are the rigid reference's, stacked the same way).
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ import numpy as np
 
 from ..config import VBDConfig
 from .attachments import SoftAttachments
+from .contacts import ShapeContacts
 from .problem import StepProblem
 from .rigid import EPS_TANGENT, RigidScene, cross, default_params, moved, qconj, qlog, qmat, qmul, targets
 
@@ -43,74 +50,164 @@ def _np64(a, shape):
     return np.asarray(a.numpy(), dtype=np.float64).reshape(shape)
 
 
+@dataclasses.dataclass(frozen=True)
+class BodyContacts:
+    """One step's particle–shape contacts (:class:`ShapeContacts`, particle records) and, for those on
+    bodies, the point and normal in the body frame."""
+
+    contacts: ShapeContacts
+    local: np.ndarray
+    """(m, 3) the shape point in its body's frame [m] (unused on static shapes)."""
+    normal_local: np.ndarray
+    """(m, 3) the normal in its body's frame at the step start."""
+
+    @classmethod
+    def from_solver(cls, solver, body_q_start: np.ndarray) -> BodyContacts | None:
+        """The contacts of the solver's last step, which started at body poses ``body_q_start`` (nb, 7)."""
+        contacts = ShapeContacts.from_solver(solver)
+        if contacts is None or not contacts.count:
+            return None
+        data = solver.particles.contacts.data.shapes
+        cap = int(data.capacity)
+        count = np.minimum(data.count.numpy(), cap)
+        slots = (np.arange(count.size)[:, None] * cap + np.arange(cap)[None, :])[
+            np.arange(cap)[None, :] < count[:, None]
+        ]
+        if (contacts.corners[:, 1:] >= 0).any():
+            raise ValueError("BodyContacts models particle records only, not edge or face records")
+        local = _np64(data.local, (-1, 3))[slots]
+        body = contacts.body
+        normal_local = contacts.normal.copy()
+        for m in np.flatnonzero(body >= 0):
+            normal_local[m] = qmat(body_q_start[body[m], 3:]).T @ contacts.normal[m]
+        return cls(contacts, local, normal_local)
+
+
 class CoupledRollout:
     """``steps`` converged coupled steps of ``model`` from ``state`` (host reads, once), with the
     parameters of :meth:`run` so a finite difference of any of them is a rollout away.
 
     Args:
         solver: the :class:`newton_vbd.SolverVBD` of ``model`` (its bodies' description is read).
-        state: the step-0 :class:`newton.State`.
+        state: the step-0 :class:`newton.State` (its ``body_f`` held over the rollout).
         dt: step size h [s].
         steps: K.
+        contacts: ``None`` or one :class:`BodyContacts` (or ``None``) per step, as the solver detected them.
         membrane: the triangles' model (the solver's ``config.membrane``).
     """
 
-    def __init__(self, solver, state, dt: float, steps: int, membrane: str = VBDConfig.membrane):
+    def __init__(self, solver, state, dt: float, steps: int, contacts=None, membrane: str = VBDConfig.membrane):
         model = solver.model
         self.dt, self.steps = float(dt), int(steps)
         self.scene = S = RigidScene(solver)
         if S.nj or len(S.contact_body):
             raise ValueError("CoupledRollout models free bodies: no joints and no rigid contacts")
+        self.contacts = list(contacts) if contacts is not None else [None] * self.steps
+        if len(self.contacts) != self.steps:
+            raise ValueError(f"contacts: one BodyContacts (or None) per step, got {len(self.contacts)}")
+        for c in self.contacts:
+            if c is not None and ((c.contacts.body >= 0) & ~S.solved[np.maximum(c.contacts.body, 0)]).any():
+                raise ValueError("contacts: static shapes and dynamic bodies are modelled, not kinematic ones")
         count = int(getattr(model, "attachment_particle_body_count", 0) or 0)
-        if not count:
-            raise ValueError("CoupledRollout needs particle–body attachments")
-        enabled = model.attachment_particle_body_enabled.numpy().astype(bool)
-        self.particle = model.attachment_particle_body_particle.numpy().astype(np.int64)[enabled]
-        self.body = model.attachment_particle_body_body.numpy().astype(np.int64)[enabled]
-        self.local = _np64(model.attachment_particle_body_body_point, (count, 3))[enabled]
+        enabled = model.attachment_particle_body_enabled.numpy().astype(bool) if count else np.zeros(0, dtype=bool)
+        self.particle = (
+            model.attachment_particle_body_particle.numpy().astype(np.int64)[enabled] if count else np.zeros(0, int)
+        )
+        self.body = model.attachment_particle_body_body.numpy().astype(np.int64)[enabled] if count else self.particle
+        self.local = (
+            _np64(model.attachment_particle_body_body_point, (count, 3))[enabled] if count else np.zeros((0, 3))
+        )
         self.enabled = enabled
         self.base = StepProblem.from_model(model, state, dt, membrane=membrane)
         self.rigid_params = default_params(solver)
+        self.body_f = (
+            _np64(state.body_f, (model.body_count, 6)).copy()
+            if state.body_f is not None
+            else np.zeros((model.body_count, 6))
+        )
+        """(nb, 6) ``state.body_f`` (force, torque at the COM [N, N·m], world), held over the rollout."""
         nb = model.body_count
         self.parameters = {
             "particle_q": self.base.x_prev.copy(),
             "particle_qd": self.base.v.copy(),
             "body_q": _np64(state.body_q, (nb, 7)).copy(),
             "body_qd": _np64(state.body_qd, (nb, 6)).copy(),
-            "attachment_particle_body_stiffness": _np64(model.attachment_particle_body_stiffness, (count,)).copy(),
-            "attachment_particle_body_damping": _np64(model.attachment_particle_body_damping, (count,)).copy(),
+            "attachment_particle_body_stiffness": (
+                _np64(model.attachment_particle_body_stiffness, (count,)).copy() if count else np.zeros(0)
+            ),
+            "attachment_particle_body_damping": (
+                _np64(model.attachment_particle_body_damping, (count,)).copy() if count else np.zeros(0)
+            ),
         }
         if not np.isfinite(self.parameters["attachment_particle_body_stiffness"][enabled]).all():
             raise ValueError("CoupledRollout models soft attachments only (finite stiffness)")
         self.last_newton_iterations: list[int] = []
+        self._warm = None
 
     # ---------------------------------------------------------------- one step
 
     def _anchors(self, X: np.ndarray) -> np.ndarray:
-        return np.array([X[b, :3] + qmat(X[b, 3:]) @ p for b, p in zip(self.body, self.local, strict=True)])
+        return np.array([X[b, :3] + qmat(X[b, 3:]) @ p for b, p in zip(self.body, self.local, strict=True)]).reshape(
+            -1, 3
+        )
 
-    def step(self, x_prev, v_prev, X0, V0, k, kd):
-        """One converged step: (x, v, X, V) at its end."""
+    def _start_contacts(self, c: BodyContacts | None, X0: np.ndarray):
+        """The step's contacts with the body ones' points and normals at the step-start poses X0."""
+        if c is None:
+            return None
+        on_body = np.flatnonzero(c.contacts.body >= 0)
+        point, normal = c.contacts.point.copy(), c.contacts.normal.copy()
+        for m in on_body:
+            b = c.contacts.body[m]
+            R = qmat(X0[b, 3:])
+            point[m] = X0[b, :3] + R @ c.local[m]
+            normal[m] = R @ c.normal_local[m]
+        return dataclasses.replace(c.contacts, point=point, normal=normal), on_body
+
+    def step(self, x_prev, v_prev, X0, V0, k, kd, contacts: BodyContacts | None = None, guess=None):
+        """One converged step: (x, v, X, V) at its end (Newton from ``guess`` (x, X), else the inertial targets)."""
         S, dt, P = self.scene, self.dt, self.rigid_params
         nb = S.nb
         problem = dataclasses.replace(self.base, x_prev=x_prev, v=v_prev)
         free = problem.free
         nf = int(free.sum())
         solved = [b for b in range(nb) if S.solved[b]]
-        c_tgt, q_tgt = targets(S, X0, V0, np.zeros((nb, 6)), P, dt)
+        c_tgt, q_tgt = targets(S, X0, V0, self.body_f, P, dt)
         anchor_start = self._anchors(X0)
         k, kd = k[self.enabled], kd[self.enabled]
 
-        def attached(X):
-            return dataclasses.replace(
+        start = self._start_contacts(contacts, X0)
+
+        def attached(X, x=None):
+            """The step's problem with the bodies at X (attachments anchored, body contacts carried; with
+            ``x``: friction's normal force λ = k_c d(x))."""
+            pr = dataclasses.replace(
                 problem, attachments=SoftAttachments(self.particle, self._anchors(X), anchor_start, k, kd)
             )
+            if start is None:
+                return pr
+            shape, on_body = start
+            velocity = shape.velocity.copy()
+            for m in on_body:
+                b = shape.body[m]
+                velocity[m] = (X[b, :3] + qmat(X[b, 3:]) @ contacts.local[m] - shape.point[m]) / dt
+            shape = dataclasses.replace(shape, velocity=velocity)
+            if x is not None:
+                shape = shape.lagged(x, x_prev, dt)
+            return dataclasses.replace(pr, contacts=shape)
 
         def residual(x, X):
-            pr = attached(X)
+            pr = attached(X, x)
             gx = pr.gradient(x)[free].ravel()
             _, g_a, _, _ = pr.attachments.terms(x, x_prev, dt)
-            anchors = pr.attachments.anchor
+            anchors, bodies = pr.attachments.anchor, self.body
+            if start is not None:  # the body contacts' reactions: +∂E/∂c at the carried point
+                on_body = start[1]
+                g_c = pr.contacts.terms(x, x_prev, dt)[1][on_body]
+                points = pr.contacts.point[on_body] + dt * pr.contacts.velocity[on_body]
+                g_a = np.concatenate([g_a, g_c])
+                anchors = np.concatenate([anchors, points])
+                bodies = np.concatenate([bodies, pr.contacts.body[on_body]])
             F = np.zeros(6 * nb)
             for b in solved:
                 q = X[b, 3:]
@@ -118,7 +215,7 @@ class CoupledRollout:
                 F[6 * b : 6 * b + 3] = P["mass"][b] / dt**2 * (c_tgt[b] - c)
                 Rt = qmat(q_tgt[b])
                 F[6 * b + 3 : 6 * b + 6] = -(Rt @ P["inertia"][b] @ Rt.T / dt**2) @ qlog(qmul(q, qconj(q_tgt[b])))
-                for a in np.flatnonzero(self.body == b):
+                for a in np.flatnonzero(bodies == b):
                     F[6 * b : 6 * b + 3] += g_a[a]
                     F[6 * b + 3 : 6 * b + 6] += cross(anchors[a] - c, g_a[a])
             return np.concatenate([gx, -F[[6 * b + i for b in solved for i in range(6)]]])
@@ -127,12 +224,14 @@ class CoupledRollout:
         X = X0.copy()
         for b in solved:  # start from the inertial targets
             X[b] = np.concatenate([c_tgt[b] - qmat(q_tgt[b]) @ S.com[b], q_tgt[b]])
+        if guess is not None:
+            x, X = problem.constrain(guess[0]), guess[1].copy()
         free_index = problem.free_index
         n_unknowns = 3 * nf + 6 * len(solved)
-        for it in range(100):
+        for it in range(200):
             R = residual(x, X)
             J = np.zeros((n_unknowns, n_unknowns))
-            J[: 3 * nf, : 3 * nf] = attached(X).hessian(x, project=False).toarray()
+            J[: 3 * nf, : 3 * nf] = attached(X, x).hessian(x, project=False).toarray()
             for j, b in enumerate(solved):  # the bodies' columns: central differences of the whole residual
                 for i in range(6):
                     d = np.zeros(6)
@@ -152,11 +251,33 @@ class CoupledRollout:
                 cols = slice(3 * free_index[p], 3 * free_index[p] + 3)
                 J[3 * nf + 6 * j : 3 * nf + 6 * j + 3, cols] -= s * np.eye(3)
                 J[3 * nf + 6 * j + 3 : 3 * nf + 6 * j + 6, cols] -= s * rx
+            if (
+                start is not None
+            ):  # friction's λ = k_c d(x) couples the rows: contacting particles' columns by differences
+                touching = np.unique(start[0].corners[:, 0])
+                for p in touching[free_index[touching] >= 0]:
+                    for axis in range(3):
+                        xp, xm = x.copy(), x.copy()
+                        xp[p, axis] += EPS_TANGENT
+                        xm[p, axis] -= EPS_TANGENT
+                        J[:, 3 * free_index[p] + axis] = (residual(xp, X) - residual(xm, X)) / (2 * EPS_TANGENT)
             dz = -np.linalg.solve(J, R)
-            x = x.copy()
-            x[free] += dz[: 3 * nf].reshape(nf, 3)
-            for j, b in enumerate(solved):
-                X[b] = moved(X[b], S.com[b], dz[3 * nf + 6 * j : 3 * nf + 6 * j + 6])
+
+            def trial(dz, x=x, X=X):
+                x = x.copy()
+                x[free] += dz[: 3 * nf].reshape(nf, 3)
+                X = X.copy()
+                for j, b in enumerate(solved):
+                    X[b] = moved(X[b], S.com[b], dz[3 * nf + 6 * j : 3 * nf + 6 * j + 6])
+                return x, X
+
+            merit = np.linalg.norm(R)
+            for _ in range(30):  # contacts switch on and off: halve the step until the residual decreases
+                x_t, X_t = trial(dz)
+                if merit < 1e-9 or np.linalg.norm(residual(x_t, X_t)) < merit:
+                    break
+                dz = 0.5 * dz
+            x, X = x_t, X_t
             if np.abs(dz).max() < NEWTON_TOLERANCE:
                 break
         else:
@@ -177,10 +298,13 @@ class CoupledRollout:
         p = {**self.parameters, **{name: np.asarray(v, np.float64) for name, v in overrides.items()}}
         x, v, X, V = p["particle_q"], p["particle_qd"], p["body_q"], p["body_qd"]
         trajectory = []
-        for _ in range(self.steps):
+        for step in range(self.steps):
             k, kd = p["attachment_particle_body_stiffness"], p["attachment_particle_body_damping"]
-            x, v, X, V = self.step(x, v, X, V, k, kd)
+            guess = (self._warm[step][0], self._warm[step][2]) if self._warm is not None else None
+            x, v, X, V = self.step(x, v, X, V, k, kd, self.contacts[step], guess)
             trajectory.append((x, v, X, V))
+        if not overrides:  # the unperturbed rollout: its steps start the perturbed ones' Newton
+            self._warm = trajectory
         return trajectory
 
     def directional(self, loss, family: str, direction: np.ndarray, t: float) -> float:
