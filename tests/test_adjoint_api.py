@@ -306,16 +306,25 @@ def _captured(body):
     return capture.graph
 
 
-@pytest.mark.parametrize("scene", ["cloth", "ball", "attached"])
+def _coupled_model():
+    """tests/test_coupled_gradients.py's pad softly attached to a free box (the coupled dense adjoint)."""
+    from test_coupled_gradients import _attached_pad  # noqa: PLC0415
+
+    return _attached_pad().finalize(device="cpu", requires_grad=True)
+
+
+@pytest.mark.parametrize("scene", ["cloth", "ball", "attached", "coupled"])
 def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
     """Newton's diffsim pattern: a taped rollout and its backward captured as one CPU graph, replayed
     with capture_launch (twice, tape.zero() between), give the direct run's gradients bit for bit (the
     solves iterate on a device flag: same kernels, same order). CG on the cloth, BiCGSTAB on the ball,
-    CG on the attached beam (hard and soft attachments to a moving kinematic body)."""
+    CG on the attached beam (hard and soft attachments to a moving kinematic body), the dense coupled
+    solve on the pad attached to a free box."""
     steps = 3
     runs = []
     for record in (_direct, _captured):
-        model = {"cloth": _cloth_model, "ball": _ball_model, "attached": _attached_model}[scene]()
+        models = {"cloth": _cloth_model, "ball": _ball_model, "attached": _attached_model, "coupled": _coupled_model}
+        model = models[scene]()
         contacts = None
         if scene == "ball":
             pipeline = newton.CollisionPipeline(model, soft_contact_gap=0.1)
@@ -323,7 +332,8 @@ def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
             pipeline.collide(model.state(), contacts)
         solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(iterations=50))
         assert solver.adjoint is not None  # built at construction for a requires_grad model
-        assert type(solver.adjoint.cg).__name__ == ("BlockBiCGSTAB" if scene == "ball" else "BlockCG")
+        if scene != "coupled":
+            assert type(solver.adjoint.cg).__name__ == ("BlockBiCGSTAB" if scene == "ball" else "BlockCG")
         states, loss, graph = _rollout(model, solver, contacts, steps, record)
         grads = []
         for _ in range(1 if graph is None else 2):

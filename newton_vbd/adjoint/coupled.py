@@ -42,7 +42,7 @@ import warp as wp
 from ..energies.contact import shape_contact_particle_force
 from ..rigid.math import body_com_world
 from ..types import MODULE_OPTIONS, AttachmentData, ContactData, ShapeContactData, is_free
-from .rigid import MAX_UNKNOWNS, _lu_solve, _moved, _view
+from .rigid import MAX_UNKNOWNS, _account, _lu_solve, _moved, _view
 from .step import _shallow
 
 wp.set_module_options(MODULE_OPTIONS)
@@ -412,6 +412,15 @@ class CoupledStepAdjoint:
         self._delta0 = z(nb, wp.spatial_vector)
         self.last_record_nbytes = 0
 
+    @property
+    def stats(self) -> dict[str, float]:
+        """Counters since construction (or :meth:`reset_stats`), as the rigid adjoint's: ``steps`` and
+        ``diverged`` (a non-finite solve); the direct solve has no iterations or residual to report."""
+        return self.rigid.stats
+
+    def reset_stats(self) -> None:
+        self.rigid.reset_stats()
+
     @staticmethod
     def unsupported(solver) -> list[str]:
         """What a taped coupled step cannot differentiate yet (host reads; at construction)."""
@@ -530,6 +539,7 @@ class CoupledStepAdjoint:
             outputs=[self._lam, R._neg_mu],
             device=dev,
         )
+        wp.launch(_account, dim=1, inputs=[R._neg_mu], outputs=[R._stats], device=dev)
         if not wp.get_device(dev).is_capturing and not np.isfinite(self._x.numpy()).all():
             raise FloatingPointError(
                 "the adjoint solve of a coupled VBD step is singular or not finite; check that the step converged "
