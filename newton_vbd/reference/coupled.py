@@ -307,6 +307,11 @@ class CoupledRollout:
             self._warm = trajectory
         return trajectory
 
+    def start_from(self, guesses) -> None:
+        """Start each step's Newton from ``guesses`` [(x, X) per step] (e.g. the solver's forward) until
+        the unperturbed rollout has run; the root is the same, Newton only gets there sooner."""
+        self._warm = [(np.asarray(x, np.float64), None, np.asarray(X, np.float64), None) for x, X in guesses]
+
     def directional(self, loss, family: str, direction: np.ndarray, t: float) -> float:
         """d loss(trajectory[-1]) / dε along ``direction`` of ``family``, by central differences of step t."""
         theta = self.parameters[family]
