@@ -71,14 +71,16 @@ def test_taped_forward_equals_untaped_and_zero_clears():
     assert not states[0].particle_qd.grad.numpy().any()
 
 
-def test_taped_step_with_dynamic_bodies_raises():
+def test_taped_step_with_joints_beside_particles_raises():
+    """Particles beside dynamic bodies differentiate (tests/test_coupled_gradients.py), not yet with joints."""
     builder = newton.ModelBuilder()
     builder.add_particle(pos=wp.vec3(0.0, 0.0, 1.0), vel=wp.vec3(0.0), mass=1.0)
-    body = builder.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 2.0), wp.quat_identity()))
+    body = builder.add_link(xform=wp.transform(wp.vec3(0.0, 0.0, 2.0), wp.quat_identity()))
     builder.add_shape_box(body, hx=0.1, hy=0.1, hz=0.1)
+    builder.add_articulation([builder.add_joint_revolute(-1, body, axis=(0.0, 1.0, 0.0))])
     model = builder.finalize(device="cpu", requires_grad=True)
     solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(iterations=2))
-    with pytest.raises(NotImplementedError, match="dynamic rigid bodies"):
+    with pytest.raises(NotImplementedError, match="joints beside particles"):
         _taped(model, solver, steps=1)
 
 
@@ -304,16 +306,25 @@ def _captured(body):
     return capture.graph
 
 
-@pytest.mark.parametrize("scene", ["cloth", "ball", "attached"])
+def _coupled_model():
+    """tests/test_coupled_gradients.py's pad softly attached to a free box (the coupled dense adjoint)."""
+    from test_coupled_gradients import _attached_pad  # noqa: PLC0415
+
+    return _attached_pad().finalize(device="cpu", requires_grad=True)
+
+
+@pytest.mark.parametrize("scene", ["cloth", "ball", "attached", "coupled"])
 def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
     """Newton's diffsim pattern: a taped rollout and its backward captured as one CPU graph, replayed
     with capture_launch (twice, tape.zero() between), give the direct run's gradients bit for bit (the
     solves iterate on a device flag: same kernels, same order). CG on the cloth, BiCGSTAB on the ball,
-    CG on the attached beam (hard and soft attachments to a moving kinematic body)."""
+    CG on the attached beam (hard and soft attachments to a moving kinematic body), the dense coupled
+    solve on the pad attached to a free box."""
     steps = 3
     runs = []
     for record in (_direct, _captured):
-        model = {"cloth": _cloth_model, "ball": _ball_model, "attached": _attached_model}[scene]()
+        models = {"cloth": _cloth_model, "ball": _ball_model, "attached": _attached_model, "coupled": _coupled_model}
+        model = models[scene]()
         contacts = None
         if scene == "ball":
             pipeline = newton.CollisionPipeline(model, soft_contact_gap=0.1)
@@ -321,7 +332,8 @@ def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
             pipeline.collide(model.state(), contacts)
         solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(iterations=50))
         assert solver.adjoint is not None  # built at construction for a requires_grad model
-        assert type(solver.adjoint.cg).__name__ == ("BlockBiCGSTAB" if scene == "ball" else "BlockCG")
+        if scene != "coupled":
+            assert type(solver.adjoint.cg).__name__ == ("BlockBiCGSTAB" if scene == "ball" else "BlockCG")
         states, loss, graph = _rollout(model, solver, contacts, steps, record)
         grads = []
         for _ in range(1 if graph is None else 2):
@@ -439,19 +451,19 @@ def test_taped_step_that_dat_truncates_says_so_at_backward():
 
 
 def test_taped_attachment_to_a_dynamic_body_and_a_coupled_step_raise():
-    """Attachments differentiate on kinematic and static bodies; on a dynamic one the taped step names it.
+    """Soft attachments and body–particle contacts differentiate on dynamic bodies too
+    (tests/test_coupled_gradients.py), hard attachments to them not yet: the taped step names them.
     A step driven by a Newton coupler (its hooks called) is not differentiated, and says so."""
     builder = newton.ModelBuilder()
     body = builder.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), mass=1.0)
     builder.add_shape_sphere(body, radius=0.05)
     p = builder.add_particle(pos=wp.vec3(0.0, 0.0, 0.9), vel=wp.vec3(0.0), mass=0.1)
-    builder.add_attachment_particle_body(p, body, body_point=(0.0, 0.0, -0.1), stiffness=100.0, damping=0.0)
+    builder.add_attachment_particle_body(p, body, body_point=(0.0, 0.0, -0.1), stiffness=float("inf"))
     model = builder.finalize(device="cpu", requires_grad=True)
     solver = newton_vbd.SolverVBD(model, iterations=2)
-    with pytest.raises(NotImplementedError, match="particle–body attachments to dynamic bodies") as raised:
+    with pytest.raises(NotImplementedError, match="hard particle–body attachments to dynamic bodies") as raised:
         _taped(model, solver, steps=1)
-    # the particle can also touch the body's sphere: those contacts are named too
-    assert "body–particle contacts with dynamic bodies" in str(raised.value)
+    assert "contacts" not in str(raised.value).split("this solver has")[1]
     model = _beam_model()
     solver = newton_vbd.SolverVBD(model, iterations=2)
     solver.coupling_notify_input_state_update(model.state(), newton.StateFlags.PARTICLE_Q, dt=DT)
