@@ -21,7 +21,11 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   groups (``VBDConfig.block_unroll``) with and without a software prefetch of each group's rows and
   corners (``block_prefetch``), on the membrane cloth at 68k and 8,385 vertices, tets and spring
   cloth at ~106k and ~1M: ours, ours with the groups, ours_serial with and without them, Newton's
-  (``--cases`` picks scenes, ``--solvers`` solvers from ``SOLVERS`` and ``UNROLL_SOLVERS``);
+  (``--cases`` picks scenes, ``--solvers`` solvers from ``SOLVERS`` and ``UNROLL_SOLVERS``, e.g.
+  ``ours_sliced`` / ``ours_serial_sliced``: the adjacency in the sliced layout,
+  ``VBDConfig.adjacency_layout="sliced"``, ``ours_sliced_sorted``: its colors ordered by degree,
+  ``ours_sorted``: the CSR on those colors; below ~1M vertices a note gives each layout's largest
+  position difference from the CSR solver after 3 uncaptured steps from the same start);
 * **split** (issue 32 item 3): the split block solve (``VBDConfig.block_split``: per color one
   thread per incident element corner into a column slot, then one thread per vertex summing its
   slots) against the one-thread-per-vertex solve: ``ours`` (the default, ``block_split="auto"``: a
@@ -80,6 +84,12 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
     "ours_unroll4_L2": dict(NO_SPLIT, block_unroll=4, block_prefetch="L2"),
     "ours_serial_unroll2": dict(NO_SPLIT, block_lanes=0, block_unroll=2),
     "ours_serial_unroll2_L1": dict(NO_SPLIT, block_lanes=0, block_unroll=2, block_prefetch="L1"),
+    # the adjacency sliced per 32 vertices of a color, entry-major (VBDConfig.adjacency_layout): coalesced entries
+    "ours_sliced": dict(NO_SPLIT, adjacency_layout="sliced"),
+    "ours_serial_sliced": dict(NO_SPLIT, block_lanes=0, adjacency_layout="sliced"),
+    # sliced, each color's vertices ordered by degree first (SELL-C-sigma): like-degree slices, ~no padding
+    "ours_sliced_sorted": dict(NO_SPLIT, adjacency_layout="sliced_sorted"),
+    "ours_sorted": dict(NO_SPLIT, adjacency_layout="csr_sorted"),  # the sorting alone, CSR
 }
 SPLIT_SOLVERS = {  # the split part: the split block solve with the lane rule and without lanes
     "ours_unsplit": dict(NO_SPLIT),  # "ours" without the split (block_split=False)
@@ -420,7 +430,7 @@ def main() -> None:
         del model
         gc.collect()
 
-    def compare(label, dt, collide, names, steps=3):
+    def compare(label, dt, collide, names, steps=3, part="split"):
         """``after`` for ``measure``: each split solver of ``names`` against the same solver unsplit, the
         largest position difference after ``steps`` uncaptured steps from the same start (a note)."""
 
@@ -432,9 +442,9 @@ def main() -> None:
                 try:
                     start = (lambda m=model: scene.initial_state(m)) if scene.prepare_state else None
                     diff = trajectory_difference(name, reference, model, dt, collide, steps, start)
-                    note = f"split {label}: {name} vs {reference} after {steps} steps: max |dx| = {diff:.3e} m"
+                    note = f"{part} {label}: {name} vs {reference} after {steps} steps: max |dx| = {diff:.3e} m"
                 except Exception as error:  # noqa: BLE001 (record and go on)
-                    note = f"split {label}: {name} vs {reference}: comparison failed: {error}"[:300]
+                    note = f"{part} {label}: {name} vs {reference}: comparison failed: {error}"[:300]
                 print(" ", note, flush=True)
                 results.data["notes"].append(note)
                 results.flush()
@@ -505,7 +515,11 @@ def main() -> None:
             kind, factory, copies = cases[name]
             probe = factory()
             collide = kind == "tets+ground"
-            measure("unroll", f"{kind}:{probe.name}", factory, copies, probe.dt, collide=collide, solvers=sweep)
+            label = f"{kind}:{probe.name}"
+            # the adjacency layouts against the CSR (the same sums): a note, below ~1M vertices (time)
+            layouts = [n for n in sweep if SOLVERS[n].get("adjacency_layout", "csr") != "csr"]
+            after = compare(label, probe.dt, collide, layouts, part="unroll") if layouts and copies <= 10 else None
+            measure("unroll", label, factory, copies, probe.dt, collide=collide, solvers=sweep, after=after)
     if "split" in parts:  # issue 32 item 3: the split block solve (corners, then vertices) against one pass
         sweep = solver_names(args.solvers, SPLIT_DEFAULT)
         cases = part_cases(args.small)

@@ -24,6 +24,9 @@ LANE_KINDS = ("tets", "springs", "triangles", "bending")
 BLOCK_PREFETCH = ("off", "L1", "L2")
 """Values of ``VBDConfig.block_prefetch`` (the keys of ``newton_vbd.prefetch.PREFETCH_LEVELS``)."""
 
+ADJACENCY_LAYOUTS = ("csr", "sliced", "csr_sorted", "sliced_sorted")
+"""Values of ``VBDConfig.adjacency_layout``."""
+
 TOLERANCE_MEASURES = ("residual", "loss")
 """Convergence measures of :attr:`VBDConfig.tolerance` (see :mod:`newton_vbd.convergence`)."""
 
@@ -431,6 +434,20 @@ class VBDConfig:
     about once rather than once per dependent load (:mod:`newton_vbd.prefetch`). A prefetch changes
     no value; nothing is prefetched on the CPU. An experiment like ``block_unroll``."""
 
+    adjacency_layout: str = "csr"
+    """How the one-thread-per-vertex block solve reads each vertex's incident elements: ``"csr"``
+    (per-vertex lists one after another: at step k a warp's threads load 32 words strided by their
+    degrees) or ``"sliced"`` (SELL-32: per 32 consecutive vertices of a color, the lists padded to the
+    slice's largest degree and stored entry-major, so a warp loads 32 consecutive words; built at
+    construction, in addition to the CSR the other paths read). The same elements in the same order:
+    the same sums, bitwise. An experiment (issue 32, ``benchmarks/gpu_speed.py --parts unroll``); the
+    lane-parallel and split solves and the line search read the CSR. ``"sliced_sorted"``: sliced,
+    with each color's vertices first ordered by their number of incident elements, most first
+    (stable; SELL-C-σ with σ the color), so a slice holds vertices of like degree (less padding, and
+    a warp's threads walk lists of like length). Vertices of one color are independent: the order
+    changes no position, only the order of the sweep residual's additions. ``"csr_sorted"``: the CSR
+    on colors ordered so (what the sorting alone does)."""
+
     block_split: bool | str = "auto"
     """The split block solve (issue 32 item 3; :mod:`newton_vbd.split_solve`) in place of the
     one-thread-per-vertex solve, wherever that one runs (colors above the lane crossover, every color
@@ -586,6 +603,11 @@ class VBDConfig:
                 "VBDConfig.block_split must be False (off), True (the split block solve on CUDA), "
                 '"auto" (on CUDA, the membrane cloth\'s colors of newton_vbd.split_solve.AUTO_VERTICES_PER_SM '
                 f'only) or "always" (on the CPU too), got {self.block_split!r}'
+            )
+        if self.adjacency_layout not in ADJACENCY_LAYOUTS:
+            raise ValueError(
+                f"VBDConfig.adjacency_layout must be one of {ADJACENCY_LAYOUTS} (per-vertex lists, or sliced "
+                f"per 32 vertices of a color, in the colors' order or by degree), got {self.adjacency_layout!r}"
             )
         if self.block_prefetch not in BLOCK_PREFETCH:
             raise ValueError(f"VBDConfig.block_prefetch must be one of {BLOCK_PREFETCH}, got {self.block_prefetch!r}")

@@ -40,6 +40,7 @@ from .types import (
     NO_CONTACTS,
     RESIDUAL_SQ,
     ROUNDOFF,
+    SLICE_WIDTH,
     ContactData,
     ContactFlags,
     ElementFlags,
@@ -57,22 +58,25 @@ def scene_kinds(flags: ElementFlags) -> tuple[ElementKind, ...]:
     return tuple(kind for kind in table if getattr(flags, kind.name))
 
 
-def _grouping(unroll: int, prefetch: str) -> tuple:
-    """The (unroll, prefetch) arguments to pass down the factories below: none for the plain loop, so
-    a factory's default call and the block solve's share one cached function."""
-    return () if (unroll, prefetch) == (1, "off") else (unroll, prefetch)
+def _grouping(unroll: int, prefetch: str, layout: str = "csr") -> tuple:
+    """The (unroll, prefetch, layout) arguments to pass down the factories below: none for the plain
+    CSR loop, so a factory's default call and the block solve's share one cached function."""
+    return () if (unroll, prefetch, layout) == (1, "off", "csr") else (unroll, prefetch, layout)
 
 
 @functools.cache
-def _kind_force_hessian(kind: ElementKind, unroll: int = 1, prefetch: str = "off"):
+def _kind_force_hessian(kind: ElementKind, unroll: int = 1, prefetch: str = "off", layout: str = "csr"):
     """wp.func (i, lane, lanes, x, x_prev, elements, dt, f, h) -> (f, h) plus the kind's elements of
     vertex i that fall to ``lane`` of ``lanes`` (every lanes-th, from the lane-th; 0 of 1: all).
 
     ``unroll`` > 1 walks them in groups of ``unroll`` (:func:`_kind_force_hessian_groups`); the sums
-    are the same additions in the same order, so the result is the same bits."""
+    are the same additions in the same order, so the result is the same bits. ``layout="sliced"``
+    (``VBDConfig.adjacency_layout``) reads the vertex's list from the sliced arrays of its
+    :class:`~newton_vbd.types.Adjacency`, all of it (one lane only): the same entries in the same order."""
     if unroll > 1 or prefetch != "off":
-        return _kind_force_hessian_groups(kind, unroll, prefetch)
+        return _kind_force_hessian_groups(kind, unroll, prefetch, layout)
     view, force_hessian = kind.view, kind.force_hessian
+    sliced = layout == "sliced"
 
     @wp.func
     def add_force_hessian(
@@ -89,17 +93,24 @@ def _kind_force_hessian(kind: ElementKind, unroll: int = 1, prefetch: str = "off
         data, adj = view(elements)
         f_sum = wp.vec3(f)
         h_sum = wp.mat33(h)
-        for k in range(adj.offsets[i] + lane, adj.offsets[i + 1], lanes):
-            element, corner = element_corner(adj.entries[k])
-            fe, he = force_hessian(element, corner, x, x_prev, data, dt)
-            f_sum += fe
-            h_sum += he
+        if wp.static(sliced):
+            for k in range(adj.sliced_begin[i], adj.sliced_end[i], wp.static(SLICE_WIDTH)):
+                element, corner = element_corner(adj.sliced_entries[k])
+                fe, he = force_hessian(element, corner, x, x_prev, data, dt)
+                f_sum += fe
+                h_sum += he
+        else:
+            for k in range(adj.offsets[i] + lane, adj.offsets[i + 1], lanes):
+                element, corner = element_corner(adj.entries[k])
+                fe, he = force_hessian(element, corner, x, x_prev, data, dt)
+                f_sum += fe
+                h_sum += he
         return f_sum, h_sum
 
     return add_force_hessian
 
 
-def _kind_force_hessian_groups(kind: ElementKind, unroll: int, prefetch: str):
+def _kind_force_hessian_groups(kind: ElementKind, unroll: int, prefetch: str, layout: str = "csr"):
     """:func:`_kind_force_hessian` for ``VBDConfig.block_unroll`` / ``block_prefetch``: memory-level
     parallelism for the latency-bound one-thread-per-vertex solve (benchmarks/RESULTS.md, issue 32).
 
@@ -114,8 +125,12 @@ def _kind_force_hessian_groups(kind: ElementKind, unroll: int, prefetch: str):
     once. Without it each element waits on a chain of dependent loads (entry → rows → corners),
     and each ``*_force_hessian`` branches on its first loads, across which the compiler issues no
     load of the next element. The last group prefetches the remainder.
+
+    ``layout="sliced"``: the walk over the sliced arrays, the vertex's entries ``SLICE_WIDTH`` apart
+    (in the place of the lanes' stride; one lane only).
     """
     view, force_hessian, corners, data_type = kind.view, kind.force_hessian, kind.corners, kind.data_type
+    sliced = layout == "sliced"
     level = PREFETCH_LEVELS[prefetch]
     entries_type = wp.types.vector(length=unroll, dtype=wp.int32)
     corners_type = wp.types.vector(length=unroll * corners, dtype=wp.int32)
@@ -164,25 +179,33 @@ def _kind_force_hessian_groups(kind: ElementKind, unroll: int, prefetch: str):
         data, adj = view(elements)
         f_sum = wp.vec3(f)
         h_sum = wp.mat33(h)
-        begin = adj.offsets[i] + lane
-        end = adj.offsets[i + 1]
-        count = wp.max(end - begin + lanes - 1, 0) // lanes  # this lane's elements
+        if wp.static(sliced):
+            table = adj.sliced_entries
+            begin = adj.sliced_begin[i]
+            end = adj.sliced_end[i]
+            step = int(wp.static(SLICE_WIDTH))
+        else:
+            table = adj.entries
+            begin = adj.offsets[i] + lane
+            end = adj.offsets[i + 1]
+            step = lanes
+        count = wp.max(end - begin + step - 1, 0) // step  # this lane's elements
         groups = count // wp.static(unroll)
-        stride = wp.static(unroll) * lanes
+        stride = wp.static(unroll) * step
         if wp.static(level > 0):
-            if begin < end:  # the vertex's entries (one or two cache lines), then the first group
-                prefetch_array(adj.entries, begin, wp.static(level))
-                prefetch_array(adj.entries, end - 1, wp.static(level))
-                prefetch_group_rows(begin, end, lanes, adj.entries, data)
-                prefetch_group_corners(begin, end, lanes, adj.entries, data, x, x_prev)
+            if begin < end:  # the vertex's entries (one or two cache lines in CSR), then the first group
+                prefetch_array(table, begin, wp.static(level))
+                prefetch_array(table, end - 1, wp.static(level))
+                prefetch_group_rows(begin, end, step, table, data)
+                prefetch_group_corners(begin, end, step, table, data, x, x_prev)
         for g in range(groups):
             k = begin + g * stride
             entries = entries_type()
             for u in range(wp.static(unroll)):
-                entries[u] = adj.entries[k + u * lanes]
+                entries[u] = table[k + u * step]
             if wp.static(level > 0):
                 if k + stride < end:
-                    prefetch_group_rows(k + stride, end, lanes, adj.entries, data)
+                    prefetch_group_rows(k + stride, end, step, table, data)
             for u in range(wp.static(unroll)):
                 element, corner = element_corner(entries[u])
                 fe, he = force_hessian(element, corner, x, x_prev, data, dt)
@@ -190,9 +213,9 @@ def _kind_force_hessian_groups(kind: ElementKind, unroll: int, prefetch: str):
                 h_sum += he
             if wp.static(level > 0):
                 if k + stride < end:
-                    prefetch_group_corners(k + stride, end, lanes, adj.entries, data, x, x_prev)
-        for k in range(begin + groups * stride, end, lanes):
-            element, corner = element_corner(adj.entries[k])
+                    prefetch_group_corners(k + stride, end, step, table, data, x, x_prev)
+        for k in range(begin + groups * stride, end, step):
+            element, corner = element_corner(table[k])
             fe, he = force_hessian(element, corner, x, x_prev, data, dt)
             f_sum += fe
             h_sum += he
@@ -242,10 +265,10 @@ def _no_force_hessian(
 
 
 @functools.cache
-def _sum_force_hessian(kinds_: tuple[ElementKind, ...], unroll: int = 1, prefetch: str = "off"):
+def _sum_force_hessian(kinds_: tuple[ElementKind, ...], unroll: int = 1, prefetch: str = "off", layout: str = "csr"):
     """wp.func (i, lane, lanes, x, x_prev, elements, dt, f, h) -> (f, h) plus the elements of every kind
     of ``kinds_`` at vertex i, in order: each kind's function continues the running sum, so the order
-    of additions is one fixed sequence (``unroll``, ``prefetch``: :func:`_kind_force_hessian`).
+    of additions is one fixed sequence (``unroll``, ``prefetch``, ``layout``: :func:`_kind_force_hessian`).
 
     A chain of closures rather than a ``wp.static`` loop over a tuple: Warp puts every function a
     closure refers to into the kernel's cache hash, but of ``wp.static(terms[n])`` in a loop only the
@@ -253,7 +276,7 @@ def _sum_force_hessian(kinds_: tuple[ElementKind, ...], unroll: int = 1, prefetc
     """
     if not kinds_:
         return _no_force_hessian
-    group = _grouping(unroll, prefetch)
+    group = _grouping(unroll, prefetch, layout)
     head, term = _sum_force_hessian(kinds_[:-1], *group), _kind_force_hessian(kinds_[-1], *group)
 
     @wp.func
@@ -276,14 +299,15 @@ def _sum_force_hessian(kinds_: tuple[ElementKind, ...], unroll: int = 1, prefetc
 
 
 @functools.cache
-def make_lane_force_hessian(flags: ElementFlags, unroll: int = 1, prefetch: str = "off"):
+def make_lane_force_hessian(flags: ElementFlags, unroll: int = 1, prefetch: str = "off", layout: str = "csr"):
     """wp.func (i, lane, lanes, x, x_prev, elements, dt) -> (f, H): the share of ``lane`` of the elastic
     force and Hessian block at vertex i (the lanes' shares sum to the whole).
 
     The kinds of the scene are summed in table order into one accumulator (:func:`_sum_force_hessian`);
-    ``unroll`` and ``prefetch`` group each kind's elements (:func:`_kind_force_hessian_groups`).
+    ``unroll`` and ``prefetch`` group each kind's elements (:func:`_kind_force_hessian_groups`);
+    ``layout="sliced"`` reads the sliced lists (one lane only: :func:`_kind_force_hessian`).
     """
-    terms = _sum_force_hessian(scene_kinds(flags), *_grouping(unroll, prefetch))
+    terms = _sum_force_hessian(scene_kinds(flags), *_grouping(unroll, prefetch, layout))
 
     @wp.func
     def lane_force_hessian(
@@ -296,10 +320,10 @@ def make_lane_force_hessian(flags: ElementFlags, unroll: int = 1, prefetch: str 
 
 
 @functools.cache
-def make_vertex_force_hessian(flags: ElementFlags, unroll: int = 1, prefetch: str = "off"):
+def make_vertex_force_hessian(flags: ElementFlags, unroll: int = 1, prefetch: str = "off", layout: str = "csr"):
     """wp.func (i, x, x_prev, elements, dt) -> (f, H): elastic force and Hessian block at vertex i
-    (``unroll``, ``prefetch``: :func:`make_lane_force_hessian`)."""
-    lane_force_hessian = make_lane_force_hessian(flags, *_grouping(unroll, prefetch))
+    (``unroll``, ``prefetch``, ``layout``: :func:`make_lane_force_hessian`)."""
+    lane_force_hessian = make_lane_force_hessian(flags, *_grouping(unroll, prefetch, layout))
 
     @wp.func
     def vertex_force_hessian(i: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float):
@@ -569,13 +593,16 @@ def make_block_solve_kernel(
     sweep_residual: bool = False,
     unroll: int = 1,
     prefetch: str = "off",
+    layout: str = "csr",
 ):
     """The per-color solve kernel for a scene's element and contact kinds, with or without line search;
     with ``sweep_residual``, each vertex also adds its residual before the update to a record row.
     ``unroll`` and ``prefetch`` (``VBDConfig.block_unroll``, ``block_prefetch``) group the walk over
     each kind's elements for memory-level parallelism (:func:`_kind_force_hessian_groups`): the same
-    sums, bitwise. The rest of a vertex's solve is :func:`make_vertex_update`."""
-    vertex_force_hessian = make_vertex_force_hessian(flags, *_grouping(unroll, prefetch))
+    sums, bitwise; ``layout`` (``VBDConfig.adjacency_layout``) is where it reads each vertex's list
+    (the sliced arrays: their slices must be of the colors the kernel is launched on). The rest of a
+    vertex's solve is :func:`make_vertex_update`."""
+    vertex_force_hessian = make_vertex_force_hessian(flags, *_grouping(unroll, prefetch, layout))
     vertex_update = make_vertex_update(flags, line_search, contacts, sweep_residual)
 
     def block_solve(
@@ -601,6 +628,8 @@ def make_block_solve_kernel(
         key += f"_unroll{unroll}"
     if prefetch != "off":
         key += f"_prefetch{prefetch}"
+    if layout != "csr":
+        key += f"_{layout}"
     return wp.kernel(block_solve, name=key, module="unique", module_options=MODULE_OPTIONS)
 
 

@@ -49,9 +49,16 @@ from .integrate import (
     reset_particles,
 )
 from .particle_solve import make_block_solve_kernel, make_lane_block_solve_kernel, scene_kinds
-from .topology import ElementTopology, active_elements, build_adjacency, validate_model
+from .topology import (
+    ElementTopology,
+    active_elements,
+    build_adjacency,
+    build_sliced_adjacency,
+    by_degree,
+    validate_model,
+)
 from .truncation import SelfContactTruncation
-from .types import Adjacency, ElementFlags, Elements, SweepStage
+from .types import SLICE_WIDTH, Adjacency, ElementFlags, Elements, SweepStage
 
 _SOFT_COUPLINGS = ("springs", "bending")  # what ModelBuilder.color() leaves out by default
 
@@ -80,6 +87,8 @@ class ParticleSystem:
         present = {kind: bool(mask.any()) for kind, mask in self.active.items()}
         self.flags = ElementFlags(**present, membrane=config.membrane if present["triangles"] else "")
         self.color_groups, self.coloring = self._resolve_coloring()
+        if config.adjacency_layout.endswith("_sorted"):  # each color's vertices by degree, most first
+            self.color_groups = self._device_groups(by_degree(self.color_groups, self.topology, self.active))
         # The sweeps' stage (newton_vbd.types.SweepStage) holds the elements; assigning a nested struct
         # copies it, so self.elements is rebound to the copy: what is set on it later (tear()'s owned
         # materials) is what the sweeps read.
@@ -97,6 +106,7 @@ class ParticleSystem:
             self._sweep_residual,
             config.block_unroll,
             config.block_prefetch,
+            config.adjacency_layout.removesuffix("_sorted"),
         )
         self.lane_block_solve = make_lane_block_solve_kernel(self.flags, self.contact_flags, self._sweep_residual)
         self.color_lanes = [self._lanes(int(g.shape[0])) for g in self.color_groups]
@@ -248,6 +258,11 @@ class ParticleSystem:
             adj = Adjacency()
             adj.offsets = wp.array(csr.offsets, dtype=wp.int32, device=self.device)
             adj.entries = wp.array(csr.entries, dtype=wp.int32, device=self.device)
+            if self.config.adjacency_layout.startswith("sliced"):  # VBDConfig.adjacency_layout, for the block solve
+                sliced = build_sliced_adjacency(csr, [g.numpy() for g in self.color_groups], SLICE_WIDTH)
+                adj.sliced_begin = wp.array(sliced.begin, dtype=wp.int32, device=self.device)
+                adj.sliced_end = wp.array(sliced.end, dtype=wp.int32, device=self.device)
+                adj.sliced_entries = wp.array(sliced.entries, dtype=wp.int32, device=self.device)
             setattr(elements, kind.name, kind.upload(self.model, self.device))
             setattr(elements, f"{kind.name}_adj", adj)
         return elements

@@ -127,6 +127,67 @@ def build_adjacency(num_vertices: int, elements: np.ndarray, valid: np.ndarray |
     return Adjacency(offsets=offsets, entries=entries)
 
 
+@dataclass
+class SlicedAdjacency:
+    """The lists of an :class:`Adjacency` in the sliced layout (SELL-C with C = ``width``).
+
+    Per color, slice s holds the color's vertices at positions ``s * width`` to ``s * width + width - 1``
+    (the order of the color's group, which is the order of the threads that solve it); a slice stores
+    entry k of its vertex at lane l at ``base_s + k * width + l`` for k below the slice's largest degree
+    (padding: -1). ``begin[i] = base_s + l`` and ``end[i] = begin[i] + degree_i * width``; a vertex in
+    no color has ``begin = end = 0``. Entry k of a vertex is its k-th CSR entry: the same list, in order.
+    """
+
+    begin: np.ndarray
+    end: np.ndarray
+    entries: np.ndarray
+
+
+def by_degree(groups, topology: ElementTopology, active: dict[str, np.ndarray]) -> list[np.ndarray]:
+    """Each color group (device or host array of vertex ids) ordered by its vertices' incident active
+    elements of every kind, most first; ties keep the group's order."""
+    degree = np.zeros(topology.num_vertices, np.int64)
+    for kind in ELEMENT_KINDS:
+        rows = topology.elements(kind)[active[kind]].reshape(-1)
+        degree += np.bincount(rows[rows >= 0], minlength=topology.num_vertices)
+    hosted = [g.numpy() if hasattr(g, "numpy") else np.asarray(g) for g in groups]
+    return [g[np.argsort(-degree[g], kind="stable")] for g in hosted]
+
+
+def build_sliced_adjacency(csr: Adjacency, groups: list[np.ndarray], width: int) -> SlicedAdjacency:
+    """:class:`SlicedAdjacency` of ``csr`` for the color ``groups`` (vertex ids per color, each vertex in
+    at most one)."""
+    n = csr.offsets.shape[0] - 1
+    degree = np.diff(csr.offsets).astype(np.int64)
+    groups = [np.asarray(g, dtype=np.int64) for g in groups]
+    vertices = np.concatenate(groups) if groups else np.zeros(0, np.int64)
+    # Global slice of each position: the colors' slices one after another.
+    slices = [(len(g) + width - 1) // width for g in groups]
+    first = np.concatenate(([0], np.cumsum(slices)))
+    slice_of = np.concatenate([first[c] + np.arange(len(g)) // width for c, g in enumerate(groups)] or [[]])
+    slice_of = slice_of.astype(np.int64)
+    lane = np.concatenate([np.arange(len(g)) % width for g in groups] or [[]]).astype(np.int64)
+    deg = degree[vertices]
+    widest = np.zeros(int(first[-1]), np.int64)
+    np.maximum.at(widest, slice_of, deg)
+    base = np.concatenate(([0], np.cumsum(widest * width)))
+    total = int(base[-1])
+    if total > np.iinfo(np.int32).max:
+        raise ValueError(
+            f"the sliced adjacency needs {total} entries, more than int32 indexes; "
+            'use VBDConfig.adjacency_layout="csr" for this model'
+        )
+    begin = np.zeros(n, np.int32)
+    end = np.zeros(n, np.int32)
+    b = base[slice_of] + lane
+    begin[vertices] = b
+    end[vertices] = b + deg * width
+    entries = np.full(total, -1, np.int32)
+    k = np.arange(int(deg.sum())) - np.repeat(np.cumsum(deg) - deg, deg)
+    entries[np.repeat(b, deg) + k * width] = csr.entries[np.repeat(csr.offsets[vertices].astype(np.int64), deg) + k]
+    return SlicedAdjacency(begin=begin, end=end, entries=entries)
+
+
 # ---------------------------------------------------------------------------------------
 # Validation: bad input gets a ValueError naming the element or field and the fix.
 

@@ -72,12 +72,23 @@ def element_corner(packed: wp.int32):
     return packed >> 2, packed & 3
 
 
+SLICE_WIDTH = 32
+"""Vertices per slice of the sliced adjacency layout (``VBDConfig.adjacency_layout="sliced"``): a warp."""
+
+
 @wp.struct
 class Adjacency:
-    """CSR list of ``element * 4 + corner`` per vertex (see :func:`newton_vbd.topology.build_adjacency`)."""
+    """CSR list of ``element * 4 + corner`` per vertex (see :func:`newton_vbd.topology.build_adjacency`),
+    and with ``VBDConfig.adjacency_layout="sliced"`` the same lists sliced (SELL-C,
+    :func:`newton_vbd.topology.build_sliced_adjacency`): the k-th entry of vertex i at
+    ``sliced_begin[i] + k * SLICE_WIDTH`` (< ``sliced_end[i]``), so the k-th entries of the 32
+    consecutive vertices of a slice of a color are 32 consecutive words; empty in the CSR layout."""
 
     offsets: wp.array[wp.int32]
     entries: wp.array[wp.int32]
+    sliced_begin: wp.array[wp.int32]  # (n,)
+    sliced_end: wp.array[wp.int32]  # (n,) sliced_begin + degree * SLICE_WIDTH
+    sliced_entries: wp.array[wp.int32]  # per slice, its widest vertex's degree × SLICE_WIDTH words
 
 
 @wp.struct

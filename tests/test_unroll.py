@@ -99,3 +99,64 @@ def test_grouped_walk_matches_the_plain_loop_bitwise_on_cpu():
 def test_grouping_fields_are_validated(field, value):
     with pytest.raises(ValueError, match=f"VBDConfig.{field}"):
         newton_vbd.VBDConfig(**{field: value})
+
+
+def test_sliced_adjacency_matches_the_csr_lists():
+    """Every vertex's sliced list is its CSR list in order, entry k of a slice's 32 vertices in 32
+    consecutive words; slices of colors of 70 and 5 vertices (full, partial and short slices)."""
+    from newton_vbd.topology import Adjacency, build_sliced_adjacency
+
+    rng = np.random.default_rng(3)
+    n = 80
+    degree = rng.integers(0, 9, n)
+    offsets = np.concatenate(([0], np.cumsum(degree))).astype(np.int32)
+    csr = Adjacency(offsets=offsets, entries=rng.integers(0, 1000, offsets[-1]).astype(np.int32))
+    order = rng.permutation(n)
+    groups = [order[:70], order[70:75]]  # 5 vertices in no color
+    sliced = build_sliced_adjacency(csr, groups, 32)
+    base = 0
+    for group in groups:
+        for s in range(0, len(group), 32):
+            members = group[s : s + 32]
+            width = degree[members].max()
+            for lane, v in enumerate(members):
+                assert sliced.begin[v] == base + lane and sliced.end[v] == base + lane + 32 * degree[v]
+                got = sliced.entries[sliced.begin[v] : sliced.end[v] : 32]
+                assert got.tolist() == csr.entries[offsets[v] : offsets[v + 1]].tolist()
+            base += 32 * width
+    assert sliced.entries.shape[0] == base
+    for v in order[75:]:
+        assert sliced.begin[v] == sliced.end[v] == 0
+
+
+def test_sliced_layout_matches_the_csr_layout_bitwise_on_cpu():
+    """``VBDConfig.adjacency_layout="sliced"``: the same entries in the same order, so the same bits,
+    plain and grouped (the tiny scene of every kind with ground contacts); ``"sliced_sorted"`` and
+    ``"csr_sorted"`` (colors ordered by degree): the same positions."""
+    model = _scene()
+    solver, plain = _run(model, 3)
+    sliced_solver, sliced = _run(model, 3, adjacency_layout="sliced")
+    assert sliced_solver.particles.block_solve.key.endswith("_sliced")
+    _, grouped = _run(model, 3, adjacency_layout="sliced", block_unroll=UNROLL, block_prefetch="L1")
+    # "sliced_sorted": the same kernel on colors reordered by degree (most first)
+    sorted_solver, by_degree = _run(model, 3, adjacency_layout="sliced_sorted")
+    assert sorted_solver.particles.block_solve is sliced_solver.particles.block_solve
+    before = [g.numpy() for g in sliced_solver.particles.color_groups]
+    after = [g.numpy() for g in sorted_solver.particles.color_groups]
+    assert any(a.tolist() != b.tolist() for a, b in zip(before, after, strict=True))  # reordered
+    assert [sorted(a.tolist()) for a in before] == [sorted(b.tolist()) for b in after]  # the same colors
+    elements = sorted_solver.particles.elements
+    kinds = ("springs", "triangles", "bending", "tets")
+    degree = sum(np.diff(getattr(elements, f"{name}_adj").offsets.numpy()) for name in kinds)
+    assert all((np.diff(degree[g]) <= 0).all() for g in after)  # most elements first
+    csr_sorted_solver, csr_sorted = _run(model, 3, adjacency_layout="csr_sorted")  # the CSR kernel, sorted colors
+    assert csr_sorted_solver.particles.block_solve is solver.particles.block_solve
+    assert [g.numpy().tolist() for g in csr_sorted_solver.particles.color_groups] == [g.tolist() for g in after]
+    for run in (sliced, grouped, by_degree, csr_sorted):
+        assert plain.particle_q.numpy().tobytes() == run.particle_q.numpy().tobytes()
+        assert plain.particle_qd.numpy().tobytes() == run.particle_qd.numpy().tobytes()
+
+
+def test_adjacency_layout_is_validated():
+    with pytest.raises(ValueError, match="VBDConfig.adjacency_layout"):
+        newton_vbd.VBDConfig(adjacency_layout="ell")

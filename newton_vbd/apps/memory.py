@@ -35,6 +35,7 @@ PURPOSES: tuple[tuple[str, str], ...] = (
     (r"\.particles\.contacts\.(data\.surface|surface)\b", "self-contact"),
     (r"\.particles\.contacts\.data\.attachments\.", "attachments"),
     (r"\.particles\.contacts\.", "contact counts"),
+    (r"\.particles\.elements\.\w+_adj\.sliced_", "adjacency (sliced)"),
     (r"\.particles\.elements\.\w+_adj\.", "adjacency"),
     (r"\.particles\.elements\.", "per-element caches"),
     (r"\.particles\.color_groups", "coloring"),
