@@ -3,6 +3,7 @@ against forward time per step.
 
     python benchmarks/coupled_adjoint.py             # CPU: 2×2×1- and 3×3×1-cell pads, the cube on the box
     python benchmarks/coupled_adjoint.py --cells 2,3,4 --iterations 50,200 --device cuda:0
+    python benchmarks/coupled_adjoint.py --cells 2 --joints slider,hinge   # the pad's box on a driven joint
 
 A tet pad of ``cells``×``cells``×1 cells whose bottom layer is softly attached to a free box, thrown
 and spinning under gravity (``tests/test_coupled_gradients.py``'s scene), runs ``--steps`` steps of
@@ -26,15 +27,26 @@ import newton_vbd
 wp.config.quiet = True
 
 
-def pad(cells: int, device):
+def pad(cells: int, device, joint: str = "free"):
+    """``joint``: the box free, on a prismatic joint along x to the world ("slider") or hanging from a
+    hinge about y 0.25 m above it ("hinge"), position-driven (``tests/test_coupled_gradients.py``'s)."""
     b = newton.ModelBuilder(gravity=(0.0, 0.0, -9.81))
-    box = b.add_body(
-        xform=wp.transform((0.025 * cells, 0.025 * cells, 0.95), wp.quat_identity()),
-        mass=0.5,
-        inertia=wp.mat33(np.diag([2.0e-3, 2.0e-3, 3.0e-3])),
-        lock_inertia=True,
-    )
+    pose = wp.transform((0.025 * cells, 0.025 * cells, 0.95), wp.quat_identity())
+    add = b.add_body if joint == "free" else b.add_link
+    box = add(xform=pose, mass=0.5, inertia=wp.mat33(np.diag([2.0e-3, 2.0e-3, 3.0e-3])), lock_inertia=True)
     b.body_qd[box] = (0.1, -0.05, 0.2, 0.3, -0.2, 0.4)
+    if joint == "slider":
+        b.body_qd[box] = (0.2, 0.0, 0.0, 0.0, 0.0, 0.0)
+        drive = {"target_ke": 60.0, "target_kd": 2.0, "actuator_mode": newton.JointTargetMode.POSITION}
+        b.add_articulation([b.add_joint_prismatic(-1, box, axis=(1.0, 0.0, 0.0), parent_xform=pose, **drive)])
+    elif joint == "hinge":
+        b.body_qd[box] = (-0.25, 0.0, 0.0, 0.0, 1.0, 0.0)
+        drive = {"target_ke": 5.0, "target_kd": 0.2, "actuator_mode": newton.JointTargetMode.POSITION}
+        pivot = wp.vec3(0.0, 0.0, 0.25)
+        parent = wp.transform(wp.transform_get_translation(pose) + pivot, wp.quat_identity())
+        child = wp.transform(pivot, wp.quat_identity())
+        j = b.add_joint_revolute(-1, box, axis=(0.0, 1.0, 0.0), parent_xform=parent, child_xform=child, **drive)
+        b.add_articulation([j])
     b.add_soft_grid(
         pos=wp.vec3(0.0, 0.0, 1.0),
         rot=wp.quat_identity(),
@@ -105,9 +117,9 @@ def _loss(q: wp.array[wp.vec3], qd: wp.array[wp.vec3], body_q: wp.array[wp.trans
     wp.atomic_add(loss, 0, value)
 
 
-def run(cells: int, iterations: int, steps: int, repeats: int, device) -> dict:
+def run(cells: int, iterations: int, steps: int, repeats: int, device, joint: str = "free") -> dict:
     """``cells`` 0: the cube on the box (its contacts detected once per step before the timed runs)."""
-    model = pad(cells, device) if cells else cube_on_box(device)
+    model = pad(cells, device, joint) if cells else cube_on_box(device)
     solver = newton_vbd.SolverVBD(model, iterations=iterations)
     states = [model.state(requires_grad=True) for _ in range(steps + 1)]
     detected = [None] * steps
@@ -155,20 +167,23 @@ def main():
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--joints", default="free", help="the pads' box: free, slider, hinge (comma-separated)")
     args = parser.parse_args()
     header = ("scene", "particles", "KKT unknowns", "iterations", "forward ms/step", "taped forward ms/step")
     header += ("backward ms/step", "backward / forward")
     print("| " + " | ".join(header) + " |")
     print("|---" * len(header) + "|")
     for cells in (int(c) for c in args.cells.split(",")):
-        for iterations in (int(i) for i in args.iterations.split(",")):
-            r = run(cells, iterations, args.steps, args.repeats, args.device)
-            name = f"{cells}×{cells}×1 pad" if cells else "cube on box"
-            print(
-                f"| {name} | {r['particles']} | {r['unknowns']} | {iterations} | {r['plain']:.1f} | "
-                f"{r['taped']:.1f} | {r['backward']:.1f} | {r['backward'] / r['plain']:.2f} |",
-                flush=True,
-            )
+        for joint in args.joints.split(",") if cells else ["free"]:
+            for iterations in (int(i) for i in args.iterations.split(",")):
+                r = run(cells, iterations, args.steps, args.repeats, args.device, joint)
+                name = f"{cells}×{cells}×1 pad" if cells else "cube on box"
+                name += f" on a {joint}" if joint != "free" else ""
+                print(
+                    f"| {name} | {r['particles']} | {r['unknowns']} | {iterations} | {r['plain']:.1f} | "
+                    f"{r['taped']:.1f} | {r['backward']:.1f} | {r['backward'] / r['plain']:.2f} |",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

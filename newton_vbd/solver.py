@@ -339,8 +339,8 @@ class SolverVBD(SolverBase, CouplingInterface):
                 raise NotImplementedError(
                     f"gradients through SolverVBD.step (a step inside wp.Tape) support particles with elements, "
                     f"contacts against kinematic or static shapes and attachments to kinematic or static bodies, "
-                    f"dynamic rigid bodies without particles on joints with drives, and particles softly attached "
-                    f"to or touching dynamic bodies without joints; this solver has "
+                    f"dynamic rigid bodies on joints with drives, and particles softly attached to or touching "
+                    f"them; this solver has "
                     f"{', '.join(named)}. Record the "
                     "step outside the tape, or remove these"
                 )

@@ -2,14 +2,19 @@
 "stage B": :mod:`newton_vbd.adjoint.coupled`) against float64 finite differences of the coupled
 reference (:mod:`newton_vbd.reference.coupled`), which shares no arithmetic with the solver.
 
-Two scenes, 3 steps of 1/60 s each: a 2×2×1-cell tet pad (18 particles) whose bottom layer (9
+Four scenes, 3 steps of 1/60 s each: a 2×2×1-cell tet pad (18 particles) whose bottom layer (9
 particles) is softly attached to a free box, the two thrown and spinning under gravity; and a soft
 cube (27 particles) on a free box that a constant force pushes up while it slides and turns under
 the cube (9 body–particle contacts, all pressed through the 3 steps, sliding friction; each step's
-contacts held as the forward detected them). The loss weighs every final particle position and
+contacts held as the forward detected them); and the pad's box on a position-driven joint to the
+world instead of free (issue 31's gripper, item 4, in its smallest form; 66 unknowns with the joint's
+6 multiplier slots): a prismatic along x (the "slider", a finger) or a hinge about y 0.25 m above it
+(the "hinge", the pad hanging on it; Control.joint_target_q and joint_target_ke among the families).
+The loss weighs every final particle position and
 velocity and the box's final pose and twist, so every unknown carries adjoint.
 Error per family: |g·w − FD_w| / |FD_w| along one Gaussian direction w (the central difference of the
-reference rollout, its step halving-checked when the scene was written: the FD moves by < 1e-6).
+reference rollout, its step halving-checked when the scene was written: the FD moves by < 1e-6, by
+< 1e-5 for the jointed pads' families in the suite).
 """
 
 from __future__ import annotations
@@ -38,18 +43,41 @@ FD_STEP = {
     "body_qd": 1.0e-4,
     "attachment_particle_body_stiffness": 1.0e-1,
     "attachment_particle_body_damping": 1.0e-3,
+    "joint_target_q": 1.0e-4,
+    "joint_target_ke": 1.0e-1,
 }
 
 
-def _attached_pad(stiffness: float = ATTACH_K):
+# The jointed scenes' position drives: (ke, kd, target) [N/m, N·s/m, m] or [N·m/rad, N·m·s/rad, rad].
+DRIVES = {"slider": (60.0, 2.0, 0.03), "hinge": (5.0, 0.2, 0.1)}
+PIVOT = 0.25  # [m] the hinge's axis above the box's COM
+TWISTS = {"slider": (0.2, 0.0, 0.0, 0.0, 0.0, 0.0), "hinge": (-PIVOT, 0.0, 0.0, 0.0, 1.0, 0.0)}  # along the joint
+
+
+def _attached_pad(stiffness: float = ATTACH_K, joint: str | None = None, density: float = 500.0):
+    """The pad on a box: free (``joint`` None), on a prismatic joint along x to the world ("slider",
+    a gripper's finger) or hanging from a hinge about y ``PIVOT`` above it ("hinge"), position-driven."""
     b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
-    box = b.add_body(
-        xform=wp.transform((0.05, 0.05, 0.95), wp.quat_identity()),
-        mass=0.5,
-        inertia=wp.mat33(np.diag([2.0e-3, 2.0e-3, 3.0e-3])),
-        lock_inertia=True,
-    )
-    b.body_qd[box] = BOX_TWIST
+    pose = wp.transform((0.05, 0.05, 0.95), wp.quat_identity())
+    add = b.add_link if joint else b.add_body  # add_body: a free joint
+    box = add(xform=pose, mass=0.5, inertia=wp.mat33(np.diag([2.0e-3, 2.0e-3, 3.0e-3])), lock_inertia=True)
+    b.body_qd[box] = TWISTS[joint] if joint else BOX_TWIST
+    if joint:
+        ke, kd, _ = DRIVES[joint]
+        drive = {"target_ke": ke, "target_kd": kd, "actuator_mode": newton.JointTargetMode.POSITION}
+        if joint == "slider":
+            j = b.add_joint_prismatic(-1, box, axis=(1.0, 0.0, 0.0), parent_xform=pose, **drive)
+        else:
+            pivot = wp.vec3(0.0, 0.0, PIVOT)
+            j = b.add_joint_revolute(
+                -1,
+                box,
+                axis=(0.0, 1.0, 0.0),
+                parent_xform=wp.transform(wp.transform_get_translation(pose) + pivot, wp.quat_identity()),
+                child_xform=wp.transform(pivot, wp.quat_identity()),
+                **drive,
+            )
+        b.add_articulation([j])
     b.add_soft_grid(
         pos=wp.vec3(0.0, 0.0, 1.0),
         rot=wp.quat_identity(),
@@ -60,7 +88,7 @@ def _attached_pad(stiffness: float = ATTACH_K):
         cell_x=0.05,
         cell_y=0.05,
         cell_z=0.05,
-        density=500.0,
+        density=density,
         k_mu=2.0e4,
         k_lambda=5.0e4,
         k_damp=1.0e-2,
@@ -136,10 +164,13 @@ def _loss(
 class Coupled:
     """The taped rollout, its gradients and the float64 reference (one per module: compiles and rollouts)."""
 
-    def __init__(self, contacts: bool = False):
-        model = self.model = (_cube_on_box() if contacts else _attached_pad()).finalize(
-            device="cpu", requires_grad=True
-        )
+    def __init__(self, contacts: bool = False, joint: str | None = None, dt: float = DT, density: float = 500.0):
+        builder = _cube_on_box() if contacts else _attached_pad(joint=joint, density=density)
+        model = self.model = builder.finalize(device="cpu", requires_grad=True)
+        control = None
+        if joint:
+            control = model.control()
+            control.joint_target_q = wp.array([DRIVES[joint][2]], dtype=float, device="cpu", requires_grad=True)
         pipeline = None
         if contacts:
             model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = CONTACT_KE, 0.0, CONTACT_MU
@@ -161,13 +192,16 @@ class Coupled:
                 states[k].body_f.assign(np.array([[0.0, 0.0, PUSH, 0.0, 0.0, 0.0]]))
                 pipeline.collide(states[k], detected)
             with tape:
-                self.solver.step(states[k], states[k + 1], None, detected if pipeline else None, DT)
+                self.solver.step(states[k], states[k + 1], control, detected if pipeline else None, dt)
             if pipeline is not None:
                 held.append(BodyContacts.from_solver(self.solver, states[k].body_q.numpy().astype(np.float64)))
             s = states[k + 1]
             self.trajectory.append([a.numpy().astype(np.float64) for a in (s.particle_q, s.body_q)])
-        self.reference = CoupledRollout(self.solver, states[0], DT, STEPS, contacts=held if pipeline else None)
+        self.reference = CoupledRollout(
+            self.solver, states[0], dt, STEPS, contacts=held if pipeline else None, control=control
+        )
         self.reference.start_from(self.trajectory)  # Newton from the forward's steps: the same roots, sooner
+        self.tape, self.loss_array, self.states = tape, loss, states
         with tape:
             s = states[-1]
             wp.launch(_loss, dim=n, inputs=[s.particle_q, s.particle_qd, s.body_q, s.body_qd, *weights], outputs=[loss])
@@ -179,6 +213,10 @@ class Coupled:
         for name in ("attachment_particle_body_stiffness", "attachment_particle_body_damping"):
             if not contacts:
                 self.gradients[name] = getattr(model, name).grad.numpy().astype(np.float64)
+        if joint:
+            self.control = control
+            self.gradients["joint_target_q"] = control.joint_target_q.grad.numpy().astype(np.float64)
+            self.gradients["joint_target_ke"] = model.joint_target_ke.grad.numpy().astype(np.float64)
 
     def loss(self, final) -> float:
         x, v, X, V = final
@@ -186,18 +224,18 @@ class Coupled:
 
 
 @functools.cache
-def _coupled(contacts: bool = False) -> Coupled:
-    return Coupled(contacts)
+def _coupled(scene: str = "attached") -> Coupled:
+    return Coupled(contacts=scene == "contacts", joint=scene if scene in DRIVES else None)
 
 
-SCENES = {"attached": False, "contacts": True}
+SCENES = ("attached", "contacts", "slider", "hinge")
 
 
 @pytest.mark.parametrize("scene", SCENES)
 def test_forward_meets_the_coupled_reference(scene):
     """The design's premise: the solver's converged coupled step is the root of the stacked particle and
     body rows (action and reaction of the attachments' and contacts' potentials), to float32 round-off."""
-    sim = _coupled(SCENES[scene])
+    sim = _coupled(scene)
     reference = sim.reference.run()
     for k, ((x, X), (x_ref, _, X_ref, _)) in enumerate(zip(sim.trajectory, reference, strict=True)):
         dx, dX = np.abs(x - x_ref).max(), np.abs(X - X_ref).max()
@@ -208,12 +246,17 @@ def test_forward_meets_the_coupled_reference(scene):
 FAMILIES = tuple(FD_STEP)
 # The cube's particle_q is left to the pad (each of the cube's FD rollouts costs ~1.3 s: its contacting
 # particles' Newton columns are differences); its body_q reaches the loss through the contact points.
-CASES = [("attached", f) for f in FAMILIES] + [("contacts", f) for f in ("particle_qd", "body_q", "body_qd")]
+CASES = [("attached", f) for f in FAMILIES[:6]] + [("contacts", f) for f in ("particle_qd", "body_q", "body_qd")]
+# The jointed pads (all four families measured once on both, within 1.5e-4; the suite keeps five): the
+# slider (a gripper's finger: its gradients do not read λ*) and the hinge (whose do, through the pad
+# its multipliers carry: leaving G out of their fit moves these ~1 %, 1000× the FD agreement).
+CASES += [("slider", f) for f in ("particle_qd", "joint_target_ke")]
+CASES += [("hinge", f) for f in ("particle_qd", "body_qd", "joint_target_q")]
 
 
 @pytest.mark.parametrize(("scene", "family"), CASES)
 def test_gradient_matches_float64_finite_differences(scene, family):
-    sim = _coupled(SCENES[scene])
+    sim = _coupled(scene)
     g = sim.gradients[family]
     direction = np.random.default_rng(FAMILIES.index(family)).normal(size=g.shape)
     if family == "body_q":  # the position only: a quaternion's 4 components are not independent
@@ -232,3 +275,40 @@ def test_hard_attachment_to_a_dynamic_body_names_what_is_unsupported():
     with pytest.raises(NotImplementedError, match="hard particle–body attachments to dynamic bodies"):
         with wp.Tape():
             solver.step(s0, s1, None, None, DT)
+
+
+DROP_DT, DROP_DENSITY = 0.1, 2000.0  # [s], [kg/m³]: the hinge's load (a 1 kg pad on the 0.5 kg box) against its inertia
+DROP_MIN_CHANGE = 0.1
+
+
+def test_each_coupled_joint_term_matters():
+    """Leaving the coupling wrenches G out of the multipliers' fit (λ* then carries the box, not the pad
+    it holds), or λ* altogether, moves some gradient family by ≥ 10 % (the hinge at 10 Hz steps with a
+    heavy pad: the multipliers' curvature λ·r, the pendulum's gravity stiffness, is comparable to the
+    inertia over a step; at 60 Hz it moves the gradients ~1 %, which the FD cases resolve to 1e-5)."""
+    sim = Coupled(joint="hinge", dt=DROP_DT, density=DROP_DENSITY)
+    adjoint = sim.solver.adjoint
+    assert adjoint.stats["steps"] == STEPS and adjoint.stats["diverged"] == 0
+
+    def families():
+        s0 = sim.states[0]
+        arrays = {
+            "particle_q": s0.particle_q,
+            "particle_qd": s0.particle_qd,
+            "body_qd": s0.body_qd,
+            "joint_target_q": sim.control.joint_target_q,
+            "joint_target_ke": sim.model.joint_target_ke,
+        }
+        return {name: a.grad.numpy().astype(np.float64).ravel().copy() for name, a in arrays.items()}
+
+    full = families()
+    for term in ("coupling", "multipliers"):
+        sim.tape.zero()
+        adjoint.drop(term)
+        sim.tape.backward(sim.loss_array)
+        adjoint.drop(term, dropped=False)
+        dropped = families()
+        change = {name: np.linalg.norm(dropped[name] - full[name]) / np.linalg.norm(full[name]) for name in full}
+        name = max(change, key=change.get)
+        print(f"without {term}: {name} moves {change[name]:.2f}")
+        assert change[name] >= DROP_MIN_CHANGE, f"dropping {term} moved no family by 10 %: {change}"

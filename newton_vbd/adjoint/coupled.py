@@ -14,7 +14,7 @@ as :mod:`newton_vbd.reference.coupled` solves it in float64 (and the forward mee
 round-off: ``tests/test_coupled_gradients.py``).
 
 The backward differentiates that system implicitly, dense and in float64 on one device thread, as
-:mod:`.rigid` does (unknowns z = (x, δ), N = 3 × particles + 6 × bodies):
+:mod:`.rigid` does (unknowns z = (x, δ, λ), N = 3 × particles + 6 × (bodies + joints)):
 
     M = [[∂R/∂x, ∂R/∂P ∂P/∂δ], [∂G/∂x, M_rigid + ∂G/∂δ]],   Mᵀ μ = (b_particles, b_bodies)
 
@@ -29,9 +29,17 @@ particle adjoint's contraction and its body part through the rigid adjoint's, so
 either of them differentiates gets its gradient, and the attachments' stiffness, damping and body
 points theirs from both sides. Graph capture: the record copies, the backward only launches.
 
+Joints (and their drives, springs and limits) are the rigid Jacobian's: its λ rows and columns sit in
+M's body block as they are (the locked rows ρ read the bodies only), and the rows' multipliers λ*,
+at which M_rigid is taken (the curvature Σ λ ∂²ρ), are the least-squares fit of the body rows with
+the coupling wrenches among their forces, min ‖(F + G)(x*) − Jᵀλ‖ (:meth:`CoupledStepAdjoint._multipliers`,
+:func:`_coupling_wrenches`): the joints carry the particles the bodies hold. (The fit matters only
+where ρ curves along the free motion: a hinge's pendulum stiffness; a prismatic's rows are linear in
+its slide, so a slider's gradients do not read λ* at all.)
+
 Scope (:meth:`CoupledStepAdjoint.unsupported` names the rest): soft attachments to dynamic bodies
-and body–particle contacts with them, bodies without joints (their multipliers would read G), with or
-without body–shape contacts; not hard attachments to dynamic bodies, substeps, DAT; N ≤ 600.
+and body–particle contacts with them, bodies on joints or free, with or without body–shape contacts;
+not hard attachments to dynamic bodies, substeps, DAT; N ≤ 600 (N = 3 × particles + 6 × (bodies + joints)).
 """
 
 from __future__ import annotations
@@ -42,7 +50,17 @@ import warp as wp
 from ..energies.contact import shape_contact_particle_force
 from ..rigid.math import body_com_world
 from ..types import MODULE_OPTIONS, AttachmentData, ContactData, ShapeContactData, is_free
-from .rigid import MAX_UNKNOWNS, _account, _lu_solve, _moved, _view
+from .rigid import (
+    MAX_UNKNOWNS,
+    ROWS,
+    _account,
+    _lu_solve,
+    _moved,
+    _solve_multipliers,
+    _view,
+    kkt_inertia_rows,
+    kkt_residual,
+)
 from .step import _shallow
 
 wp.set_module_options(MODULE_OPTIONS)
@@ -300,6 +318,34 @@ def _coupling_blocks(
 
 
 @wp.kernel
+def _coupling_wrenches(
+    att: AttachmentData,
+    solved: wp.array[wp.int32],
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+    contact_wrenches: wp.array[float],  # G of the body–particle contacts at x* (6 a body; empty: none)
+    # In and out:
+    F: wp.array2d[float],  # [1, rigid unknowns]: the rigid rows at (x*, λ = 0); G added to the body rows
+):
+    """F + G at x*, one thread: the attachments' reactions (g, r × g) and the contacts' wrenches, so the
+    multipliers' least-squares fit reads every force on the bodies."""
+    for a in range(att.particle.shape[0]):
+        if not _coupled(a, att, solved):
+            continue
+        b = att.body[a]
+        _C, _C0, g = _force(a, att, x, x_prev, dt)
+        t = wp.cross(att.anchor[a] - body_com_world(body_q[b], body_com[b]), g)
+        for i in range(3):
+            F[0, 6 * b + i] = F[0, 6 * b + i] + g[i]
+            F[0, 6 * b + 3 + i] = F[0, 6 * b + 3 + i] + t[i]
+    for r in range(contact_wrenches.shape[0]):
+        F[0, r] = F[0, r] + contact_wrenches[r]
+
+
+@wp.kernel
 def _solve_coupled(
     M: wp.array2d[wp.float64],
     b_particles: wp.array[wp.vec3],
@@ -407,10 +453,20 @@ class CoupledStepAdjoint:
         self._velocity_grad = z(slots, wp.vec3)
         self._F = z(6 * nb, float)
         self._seed_F = z(6 * nb, float)
+        self._no_wrenches = z(0, float)
         self._adj_x = z(n, wp.vec3)
         self._adj_delta = z(nb, wp.spatial_vector)
         self._delta0 = z(nb, wp.spatial_vector)
         self.last_record_nbytes = 0
+        self.dropped: set[str] = set()
+
+    def drop(self, term: str, dropped: bool = True) -> None:
+        """Leave a term out (tests: each term moves a gradient): ``"coupling"`` (G in the multipliers'
+        fit), or any of :attr:`RigidStepAdjoint.TERMS` (passed on to the rigid adjoint)."""
+        if term == "coupling":
+            (self.dropped.add if dropped else self.dropped.discard)(term)
+        else:
+            self.rigid.drop(term, dropped)
 
     @property
     def stats(self) -> dict[str, float]:
@@ -435,8 +491,6 @@ class CoupledStepAdjoint:
                 f"{model.particle_count} particles beside {rigid.body_count} bodies and {rigid.joints.count} joints "
                 f"({unknowns} coupled unknowns > {MAX_UNKNOWNS}: the backward's dense solve)"
             )
-        if rigid.joints.count:
-            named.append("joints beside particles (a coupled step's joint multipliers)")
         if model.attachment_particle_body_count and solver._attached_to_dynamic_bodies():
             stiffness = model.attachment_particle_body_stiffness.numpy()
             on_solved = rigid._solved_host[model.attachment_particle_body_body.numpy()].astype(bool)
@@ -473,7 +527,9 @@ class CoupledStepAdjoint:
         R._seed_outputs(rec_r)
         R._lam_1.zero_()
         R._lam_n.zero_()
-        R._jacobian(rec_r, gather=True)
+        if R.nj:  # λ*: the body rows' multipliers at x*, the coupling wrenches G among their forces
+            self._multipliers(rec_p, rec_r, att, count, slots)
+        R._jacobian(rec_r, gather=True)  # M_rigid at (0, λ*)
         self._M.zero_()
         wp.launch(_rigid_block, dim=(R.n, R.n), inputs=[self.n3, R._M], outputs=[self._M], device=dev)
         # The particle rows: the residual's adjoint seeded with each unit row, its anchor slot kept.
@@ -575,6 +631,62 @@ class CoupledStepAdjoint:
             self._contact_wrenches(rec_p, rec_r, rec_p.contacts, self._adj_x, adj_q_in)
         P._bodies_backward(rec_p, kinematic_outputs=False)
         R._contract(rec_r)
+
+    def _multipliers(self, rec_p, rec_r, att, count: int, slots: int) -> None:
+        """λ* = argmin ‖(F + G)(x*) − Jᵀλ‖ into the rigid adjoint's ``_lam_n`` (as its ``_solve``, with the
+        attachments' and contacts' wrenches on the bodies added to the rigid rows)."""
+        R, dev = self.rigid, self.device
+        R._F_1.zero_()
+        wp.launch(
+            kkt_inertia_rows, dim=R.nb, inputs=R._inertia_args(rec_r, rec_r.start_scratch), outputs=[R._F_1], device=dev
+        )
+        inputs, outputs = R._residual_args(rec_r, R._delta_1, R._lam_1, R._F_1)
+        wp.launch(kkt_residual, dim=rec_r.single_terms.shape, inputs=inputs, outputs=outputs, device=dev)
+        if slots:  # G of the contacts at x* (the body moves δ = 0)
+            self._F.zero_()
+            wp.launch(
+                _contact_wrenches,
+                dim=slots,
+                inputs=[
+                    R.rigid.bodies.solved,
+                    self.model.body_com,
+                    rec_r.body_q,
+                    self._delta0,
+                    rec_p.contacts_detached,
+                    rec_p.x,
+                    rec_p.x_prev,
+                    rec_p.dt,
+                ],
+                outputs=[self._F],
+                device=dev,
+            )
+        if "coupling" not in self.dropped:
+            wp.launch(
+                _coupling_wrenches,
+                dim=1,
+                inputs=[
+                    att,
+                    R.rigid.bodies.solved,
+                    rec_r.body_q,
+                    self.model.body_com,
+                    rec_p.x,
+                    rec_p.x_prev,
+                    rec_p.dt,
+                    self._F if slots else self._no_wrenches,
+                ],
+                outputs=[R._F_1],
+                device=dev,
+            )
+        R._jacobian(rec_r)  # M_rigid's λ columns (−Jᵀ; they do not read λ)
+        wp.launch(
+            _solve_multipliers,
+            dim=1,
+            inputs=[R._M, R._F_1, ROWS * R.nb, R._A, R._x],
+            outputs=[R._lam_n],
+            device=dev,
+        )
+        if "multipliers" in R.dropped:
+            R._lam_n.zero_()
 
     def _contact_wrenches(self, rec_p, rec_r, contacts, adj_x, adj_x_prev) -> None:
         """The adjoint of G seeded with ``self._seed_F``: x̄ into ``adj_x``, x̄ᵗ into ``adj_x_prev``, δ̄ into

@@ -26,9 +26,14 @@ body's end pose (the step-start point Xᵗ p_local, the normal turned with Xᵗ,
 its particle gets the contact force of :class:`~.contacts.ShapeContacts` (friction's normal force
 λ = k_c d(x) at x: the converged fixed point) and the body its reaction at P.
 
-Scope: soft attachments (finite stiffness) and body–particle contacts on free dynamic bodies without
-joints or rigid contacts (:class:`CoupledRollout` raises otherwise). Hard attachments and joints are
-the next pieces (their rows are the rigid reference's, stacked the same way).
+Joints take :func:`newton_vbd.reference.rigid.step`'s rows, stacked the same way: the body rows get
+the drives', springs' and limits' −e'(s) ∂s and −Jᵀλ, and the unknowns the multipliers λ of the
+locked rows ρ = C − αC₀ = 0 (J = ∂ρ/∂tangent by central differences; ``Control.joint_target_q`` /
+``_qd`` / ``joint_f`` and the gains are :attr:`CoupledRollout.parameters`).
+
+Scope: soft attachments (finite stiffness) and body–particle contacts on dynamic bodies, free or on
+joints, without rigid contacts (:class:`CoupledRollout` raises otherwise). Hard attachments are the
+next piece.
 """
 
 from __future__ import annotations
@@ -41,9 +46,34 @@ from ..config import VBDConfig
 from .attachments import SoftAttachments
 from .contacts import ShapeContacts
 from .problem import StepProblem
-from .rigid import EPS_TANGENT, RigidScene, cross, default_params, moved, qconj, qlog, qmat, qmul, targets
+from .rigid import (
+    EPS_TANGENT,
+    RigidScene,
+    _drive_slope,
+    _locked,
+    _tangent_gradient,
+    axis_coordinate,
+    constraint_rows,
+    cross,
+    default_params,
+    joint_f_wrenches,
+    moved,
+    qconj,
+    qlog,
+    qmat,
+    qmul,
+    targets,
+)
 
 NEWTON_TOLERANCE = 1.0e-12  # [m, rad] the last Newton step
+RIGID_FAMILIES = {
+    "joint_target_q": "target_q",
+    "joint_target_qd": "target_qd",
+    "joint_target_ke": "ke",
+    "joint_target_kd": "kd",
+    "joint_f": "joint_f",
+}
+"""The rollout's parameters that are the rigid reference's (:func:`~.rigid.default_params` keys)."""
 
 
 def _np64(a, shape):
@@ -94,14 +124,17 @@ class CoupledRollout:
         steps: K.
         contacts: ``None`` or one :class:`BodyContacts` (or ``None``) per step, as the solver detected them.
         membrane: the triangles' model (the solver's ``config.membrane``).
+        control: the steps' :class:`newton.Control` (its joint targets and forces; None: the model's).
     """
 
-    def __init__(self, solver, state, dt: float, steps: int, contacts=None, membrane: str = VBDConfig.membrane):
+    def __init__(
+        self, solver, state, dt: float, steps: int, contacts=None, membrane: str = VBDConfig.membrane, control=None
+    ):
         model = solver.model
         self.dt, self.steps = float(dt), int(steps)
         self.scene = S = RigidScene(solver)
-        if S.nj or len(S.contact_body):
-            raise ValueError("CoupledRollout models free bodies: no joints and no rigid contacts")
+        if len(S.contact_body):
+            raise ValueError("CoupledRollout models dynamic bodies without rigid contacts")
         self.contacts = list(contacts) if contacts is not None else [None] * self.steps
         if len(self.contacts) != self.steps:
             raise ValueError(f"contacts: one BodyContacts (or None) per step, got {len(self.contacts)}")
@@ -119,7 +152,7 @@ class CoupledRollout:
         )
         self.enabled = enabled
         self.base = StepProblem.from_model(model, state, dt, membrane=membrane)
-        self.rigid_params = default_params(solver)
+        self.rigid_params = default_params(solver, control)
         self.body_f = (
             _np64(state.body_f, (model.body_count, 6)).copy()
             if state.body_f is not None
@@ -139,6 +172,8 @@ class CoupledRollout:
                 _np64(model.attachment_particle_body_damping, (count,)).copy() if count else np.zeros(0)
             ),
         }
+        for name, key in RIGID_FAMILIES.items():  # the joints' drives (Control's targets, the model's gains)
+            self.parameters[name] = self.rigid_params[key].copy()
         if not np.isfinite(self.parameters["attachment_particle_body_stiffness"][enabled]).all():
             raise ValueError("CoupledRollout models soft attachments only (finite stiffness)")
         self.last_newton_iterations: list[int] = []
@@ -164,15 +199,44 @@ class CoupledRollout:
             normal[m] = R @ c.normal_local[m]
         return dataclasses.replace(c.contacts, point=point, normal=normal), on_body
 
-    def step(self, x_prev, v_prev, X0, V0, k, kd, contacts: BodyContacts | None = None, guess=None):
-        """One converged step: (x, v, X, V) at its end (Newton from ``guess`` (x, X), else the inertial targets)."""
-        S, dt, P = self.scene, self.dt, self.rigid_params
-        nb = S.nb
+    def step(
+        self, x_prev, v_prev, X0, V0, k, kd, contacts: BodyContacts | None = None, guess=None, P=None, reference=None
+    ):
+        """One converged step: (x, v, X, V, axis_start) at its end (Newton from ``guess`` (x, X), else the
+        inertial targets; ``P`` the rigid parameters, ``reference`` the axes' unwrapping references)."""
+        S, dt = self.scene, self.dt
+        P = self.rigid_params if P is None else P
+        nb, nj = S.nb, S.nj
         problem = dataclasses.replace(self.base, x_prev=x_prev, v=v_prev)
         free = problem.free
         nf = int(free.sum())
         solved = [b for b in range(nb) if S.solved[b]]
-        c_tgt, q_tgt = targets(S, X0, V0, self.body_f, P, dt)
+        wrench = self.body_f + joint_f_wrenches(S, X0, P["joint_f"]) if nj else self.body_f
+        c_tgt, q_tgt = targets(S, X0, V0, wrench, P, dt)
+        # The joints (reference.rigid's rows): locked rows ρ = C − αC₀ with multipliers, the axes' drives.
+        C0 = [_locked(S, j, X0) for j in range(nj)]
+        reference = S.axis_rest.copy() if reference is None else reference
+        starts = np.array([axis_coordinate(S, a, X0, reference[a]) for a in range(S.na)])
+        axis_bodies = [{S.parent[S.axis_joint[a]], S.child[S.axis_joint[a]]} & set(solved) for a in range(S.na)]
+        body_rows = [6 * b + i for b in solved for i in range(6)]
+
+        def joint_terms(X):
+            """(−Σ e'(s) ∂s (6 nb), ρ (active rows), J = ∂ρ/∂tangent (6 nb × active)) at X."""
+            F = np.zeros(6 * nb)
+            for a in range(S.na):
+                ds = _tangent_gradient(lambda Y, a=a: axis_coordinate(S, a, Y, starts[a]), X, S.com, nb, axis_bodies[a])
+                F -= _drive_slope(S, a, axis_coordinate(S, a, X, starts[a]), starts[a], P, dt) * ds
+            if nj == 0:
+                return F, np.zeros(0), np.zeros((6 * nb, 0))
+            rho = constraint_rows(S, X, C0)
+            active = ~np.isnan(rho)
+            J = np.zeros((6 * nb, 6 * nj))
+            for j in range(nj):
+                ends = {S.parent[j], S.child[j]} & set(solved)
+                J += _tangent_gradient(lambda Y, j=j: np.nan_to_num(constraint_rows(S, Y, C0, [j])), X, S.com, nb, ends)
+            return F, rho[active], J[:, active]
+
+        n_active = len(joint_terms(X0)[1])
         anchor_start = self._anchors(X0)
         k, kd = k[self.enabled], kd[self.enabled]
 
@@ -196,7 +260,7 @@ class CoupledRollout:
                 shape = shape.lagged(x, x_prev, dt)
             return dataclasses.replace(pr, contacts=shape)
 
-        def residual(x, X):
+        def residual(x, X, lam=None):
             pr = attached(X, x)
             gx = pr.gradient(x)[free].ravel()
             _, g_a, _, _ = pr.attachments.terms(x, x_prev, dt)
@@ -218,7 +282,11 @@ class CoupledRollout:
                 for a in np.flatnonzero(bodies == b):
                     F[6 * b : 6 * b + 3] += g_a[a]
                     F[6 * b + 3 : 6 * b + 6] += cross(anchors[a] - c, g_a[a])
-            return np.concatenate([gx, -F[[6 * b + i for b in solved for i in range(6)]]])
+            if nj == 0 and S.na == 0:
+                return np.concatenate([gx, -F[body_rows]])
+            F_joints, rho, J = joint_terms(X)
+            F = F + F_joints - J @ (np.zeros(n_active) if lam is None else lam)
+            return np.concatenate([gx, -F[body_rows], rho])
 
         x = problem.constrain(problem.y)
         X = X0.copy()
@@ -227,10 +295,14 @@ class CoupledRollout:
         if guess is not None:
             x, X = problem.constrain(guess[0]), guess[1].copy()
         free_index = problem.free_index
-        n_unknowns = 3 * nf + 6 * len(solved)
+        n_moves = 3 * nf + 6 * len(solved)
+        n_unknowns = n_moves + n_active
+        lam = np.zeros(n_active)
         for it in range(200):
-            R = residual(x, X)
+            R = residual(x, X, lam)
             J = np.zeros((n_unknowns, n_unknowns))
+            if n_active:  # the multipliers' columns: +J in the body rows (−(F − Jᵀλ))
+                J[3 * nf : n_moves, n_moves:] = joint_terms(X)[2][body_rows]
             J[: 3 * nf, : 3 * nf] = attached(X, x).hessian(x, project=False).toarray()
             for j, b in enumerate(solved):  # the bodies' columns: central differences of the whole residual
                 for i in range(6):
@@ -238,7 +310,7 @@ class CoupledRollout:
                     d[i] = EPS_TANGENT
                     Xp, Xm = X.copy(), X.copy()
                     Xp[b], Xm[b] = moved(X[b], S.com[b], d), moved(X[b], S.com[b], -d)
-                    J[:, 3 * nf + 6 * j + i] = (residual(x, Xp) - residual(x, Xm)) / (2 * EPS_TANGENT)
+                    J[:, 3 * nf + 6 * j + i] = (residual(x, Xp, lam) - residual(x, Xm, lam)) / (2 * EPS_TANGENT)
             anchors = self._anchors(X)
             for a, (p, b) in enumerate(zip(self.particle, self.body, strict=True)):
                 if free_index[p] < 0 or b not in solved:
@@ -260,28 +332,32 @@ class CoupledRollout:
                         xp, xm = x.copy(), x.copy()
                         xp[p, axis] += EPS_TANGENT
                         xm[p, axis] -= EPS_TANGENT
-                        J[:, 3 * free_index[p] + axis] = (residual(xp, X) - residual(xm, X)) / (2 * EPS_TANGENT)
+                        J[:, 3 * free_index[p] + axis] = (residual(xp, X, lam) - residual(xm, X, lam)) / (
+                            2 * EPS_TANGENT
+                        )
             dz = -np.linalg.solve(J, R)
 
-            def trial(dz, x=x, X=X):
+            def trial(dz, x=x, X=X, lam=lam):
                 x = x.copy()
                 x[free] += dz[: 3 * nf].reshape(nf, 3)
                 X = X.copy()
                 for j, b in enumerate(solved):
                     X[b] = moved(X[b], S.com[b], dz[3 * nf + 6 * j : 3 * nf + 6 * j + 6])
-                return x, X
+                return x, X, lam + dz[n_moves:]
 
             merit = np.linalg.norm(R)
             for _ in range(30):  # contacts switch on and off: halve the step until the residual decreases
-                x_t, X_t = trial(dz)
-                if merit < 1e-9 or np.linalg.norm(residual(x_t, X_t)) < merit:
+                x_t, X_t, lam_t = trial(dz)
+                if merit < 1e-9 or np.linalg.norm(residual(x_t, X_t, lam_t)) < merit:
                     break
                 dz = 0.5 * dz
-            x, X = x_t, X_t
-            if np.abs(dz).max() < NEWTON_TOLERANCE:
+            x, X, lam = x_t, X_t, lam_t
+            if np.abs(dz[:n_moves]).max() < NEWTON_TOLERANCE:
                 break
         else:
-            raise RuntimeError(f"the coupled reference step did not converge (last step {np.abs(dz).max():.2e})")
+            raise RuntimeError(
+                f"the coupled reference step did not converge (last step {np.abs(dz[:n_moves]).max():.2e})"
+            )
         self.last_newton_iterations.append(it + 1)
         V = V0.copy()
         for b in solved:
@@ -289,7 +365,7 @@ class CoupledRollout:
             c0 = X0[b, :3] + qmat(X0[b, 3:]) @ S.com[b]
             V[b, :3] = (c1 - c0) / dt
             V[b, 3:] = qlog(qmul(X[b, 3:], qconj(X0[b, 3:]))) / dt
-        return x, (x - x_prev) / dt, X, V
+        return x, (x - x_prev) / dt, X, V, starts
 
     # ---------------------------------------------------------------- the rollout
 
@@ -297,11 +373,13 @@ class CoupledRollout:
         """The trajectory [(x, v, X, V) per step] with ``overrides`` of :attr:`parameters`."""
         p = {**self.parameters, **{name: np.asarray(v, np.float64) for name, v in overrides.items()}}
         x, v, X, V = p["particle_q"], p["particle_qd"], p["body_q"], p["body_qd"]
+        P = {**self.rigid_params, **{key: p[name] for name, key in RIGID_FAMILIES.items()}}
+        reference = self.scene.axis_rest.copy() if self.scene.na else np.zeros(0)
         trajectory = []
         for step in range(self.steps):
             k, kd = p["attachment_particle_body_stiffness"], p["attachment_particle_body_damping"]
             guess = (self._warm[step][0], self._warm[step][2]) if self._warm is not None else None
-            x, v, X, V = self.step(x, v, X, V, k, kd, self.contacts[step], guess)
+            x, v, X, V, reference = self.step(x, v, X, V, k, kd, self.contacts[step], guess, P, reference)
             trajectory.append((x, v, X, V))
         if not overrides:  # the unperturbed rollout: its steps start the perturbed ones' Newton
             self._warm = trajectory
