@@ -192,7 +192,16 @@ def main() -> None:
     parser.add_argument("--bunnies", default="", help="comma-separated fTetWild edge-length factors of bunny drops")
     parser.add_argument("--cloths", default="", help="comma-separated cells per side of the cloth family: 64,128,256")
     parser.add_argument("--cloth-bump", type=float, default=0.0, help="[m] the cloths lifted out of their plane too")
+    parser.add_argument("--cg-cap", type=int, default=None, help="multilevel.LEVEL1_CG_ITERATIONS for this run")
+    parser.add_argument("--cg-tol", type=float, default=None, help="multilevel.LEVEL1_CG_TOLERANCE for this run")
     args = parser.parse_args()
+    from newton_vbd import multilevel
+
+    if args.cg_cap is not None:
+        multilevel.LEVEL1_CG_ITERATIONS = args.cg_cap
+    if args.cg_tol is not None:
+        multilevel.LEVEL1_CG_TOLERANCE = args.cg_tol
+    print(f"level-1 CG: cap {multilevel.LEVEL1_CG_ITERATIONS}, tolerance {multilevel.LEVEL1_CG_TOLERANCE}")
     configs = {name: {**CONFIGS, **EXTRA_CONFIGS}[name] for name in args.configs.split(",")}
     caps = {
         name: args.max_multilevel

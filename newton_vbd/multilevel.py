@@ -22,8 +22,10 @@ P̃ₗ mapping a parent's (T, Θ) to a child's (T + Θ × (c_child − c_parent)
 the Galerkin product of the level below, Aₗ₊₁ = Pₗᵀ Aₗ Pₗ (``warp.sparse``), down to a coarsest
 problem of at most :data:`COARSEST_DOFS` per world, inverted densely at each rebuild (float64
 Gauss–Jordan, one block of lanes per world: :func:`invert_worlds`), so each coarsest solve is a
-dense product (:func:`coarsest_solve`). Level 1's problem is solved by :data:`LEVEL1_CG_ITERATIONS` steps of CG
-preconditioned by a V-cycle over the coarser levels (one damped block-Jacobi sweep down and up).
+dense product (:func:`coarsest_solve`). Level 1's problem is solved by CG preconditioned by a V-cycle
+over the coarser levels (one damped block-Jacobi sweep down and up), stopped on the device once its
+rᵀz has fallen by :data:`LEVEL1_CG_TOLERANCE`² (at most :data:`LEVEL1_CG_ITERATIONS` steps after the
+first; the cap's remaining launches test the stop and do nothing: no host read).
 
 **Measured design choices** (``benchmarks/RESULTS.md``, "Issue 30: multilevel"): rigid modes
 against translations only and the smoothed against the tentative prolongator (the tentative one's
@@ -99,10 +101,23 @@ got a fourth level below it and needed 12 / 16 iterations to 1e-3 / 1e-4 instead
 108: 10 / 14 (208 v), 8 / 13 (1,225 v), 9 / 13 (8,281 v; 8 / 12 with its 210-DOF coarsest),
 10 / 14 (60,625 v)."""
 
-LEVEL1_CG_ITERATIONS = 2
-"""CG steps on level 1 after the first preconditioned residual, each preconditioned by one V-cycle
-of the coarser levels: as good as an exact level-1 solve on the 1,225-vertex bar (10 / 15 cycles
-against 10 / 14), where a single V-cycle needs 17 / 25."""
+LEVEL1_CG_ITERATIONS = 8
+"""The cap of level 1's CG: at most this many steps after the first, each preconditioned by one
+V-cycle of the coarser levels, stopped earlier on the device by :data:`LEVEL1_CG_TOLERANCE`.
+Measured (CPU, ``benchmarks/RESULTS.md``, "Cloth family"): two fixed steps were as good as an exact
+level-1 solve on the bar (10 / 15 cycles to 1e-3 / 1e-4 at 1,225 vertices against 10 / 14; a single
+V-cycle 17 / 25) but not on a cloth bent out of its plane (10 / 21 / > 256 cycles to 1e-3 at
+64 / 128 / 256 cells); eight fixed steps fixed the cloth (9 at 128, 11 at 256) at 15–32 % more CPU
+time an iteration on the bar for no fewer cycles. With the stop at 0.1 the bar takes 2–5 steps
+(10 / 8 / 8 cycles to 1e-3 at n = 3 / 6 / 12, ≤ 8 % more CPU time an iteration than two fixed
+steps), the bent cloth up to the cap: 9 / 11 cycles to 1e-3 at 128 / 256 cells."""
+
+LEVEL1_CG_TOLERANCE = 0.1
+"""Level 1's CG stops once rᵀz ≤ tol² r₀ᵀz₀ (the V-cycle-preconditioned residual down by tol), tested
+on the device by every kernel of the steps after (:func:`_cg_stopped`): their launches stay in the
+graph and do nothing once it has stopped, so a capped step costs about what its converged steps cost
+(on a GPU each skipped launch still costs its latency). 0.2 measured no cheaper on the bar at
+n = 12 (1–4 steps), 0.05 dearer (4–6 steps)."""
 
 JACOBI_OMEGA = 0.7
 """Damping of the block-Jacobi smoother of the coarse levels' V-cycle."""
@@ -115,12 +130,11 @@ REGULARIZATION = 1.0e-6
 collinear aggregate's rotation about its own line moves nothing (a 0 eigenvalue)."""
 
 # Device scalars of a correction (float64 sums, cleared once at its start): the model's (Pᵀf)·e and
-# eᵀA₁e, the line search's trial changes of G, and CG step k's pᵀAp and rᵀz (a slot per step).
+# eᵀA₁e, the line search's trial changes of G, CG step k's rᵀz (slot _RZ + k) and, after the cap's
+# cap + 1 of those, its pᵀAp (a slot per step; the layout per hierarchy: ``_Hierarchy.pap``).
 _RE, _EAE = 0, 1
 _TRIAL = 2
-_PAP = _TRIAL + LINE_SEARCH_TRIALS
-_RZ = _PAP + LEVEL1_CG_ITERATIONS + 1
-_SCALARS = _RZ + LEVEL1_CG_ITERATIONS + 1
+_RZ = _TRIAL + LINE_SEARCH_TRIALS
 
 
 # ---------------------------------------------------------------------------------------
@@ -599,13 +613,19 @@ def coarsest_solve(
     node_local: wp.array[wp.int32],
     inverse: wp.array[wp.float64],
     b: wp.array[vec6],
+    scalars: wp.array[wp.float64],
+    gate: int,
+    gate_tol2: float,
     z_out: wp.array[vec6],
 ):
     """z = A⁻¹ b per world, the inverse from :func:`invert_worlds` (float64 sums): one block of
     lanes per coarsest node (``wp.launch_tiled(dim=[nodes], block_dim=COARSEST_LANES)``), lane l
     summing the world's nodes l, l + lanes, … and a tile sum adding the shares. Row i of the node
-    is read as column i of the inverse (symmetric; consecutive in memory)."""
+    is read as column i of the inverse (symmetric; consecutive in memory). Nothing once
+    :func:`_cg_stopped` (``gate``)."""
     node, lane = wp.tid()
+    if _cg_stopped(scalars, gate, gate_tol2):
+        return
     lanes = wp.block_dim()
     w = node_world[node]
     n = world_size[w]
@@ -631,6 +651,15 @@ def coarsest_solve(
 # ---------------------------------------------------------------------------------------
 # Vector kernels of the cycle (device scalars, float64 sums)
 # ---------------------------------------------------------------------------------------
+
+
+@wp.func
+def _cg_stopped(scalars: wp.array[wp.float64], gate: int, tol2: float) -> bool:
+    """Level 1's CG has stopped by the step whose rᵀz is in slot ``gate``: rᵀz ≤ tol² |r₀ᵀz₀| (gate < 0:
+    never). A stopped step's V-cycle is skipped too, leaving the next step's rᵀz at 0: it stays stopped."""
+    if gate < 0:
+        return False
+    return scalars[gate] <= wp.float64(tol2) * wp.abs(scalars[_RZ])
 
 
 @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
@@ -673,13 +702,20 @@ def cg_step(
     smooth: int,
     b: wp.array[vec6],
     re_slot: int,
+    gate: int,
+    gate_tol2: float,
     x_out: wp.array[vec6],
     r_out: wp.array[vec6],
     z_out: wp.array[vec6],
 ):
     """α = rᵀz / pᵀAp: x += α p, r −= α Ap; with ``smooth`` the next V-cycle's first smoothing
-    z = ω D⁻¹ r, with re_slot ≥ 0 (the last step) scalars[re_slot] += b · x."""
+    z = ω D⁻¹ r, with re_slot ≥ 0 (the last step) scalars[re_slot] += b · x. Once
+    :func:`_cg_stopped` (``gate``) only the last step's b · x, of x as it is."""
     i = wp.tid()
+    if _cg_stopped(scalars, gate, gate_tol2):
+        if re_slot >= 0:
+            wp.atomic_add(scalars, re_slot, wp.float64(wp.dot(b[i], x_out[i])))
+        return
     alpha = float(0.0)
     if scalars[pap_slot] > wp.float64(0.0):
         alpha = float(scalars[rz_slot] / scalars[pap_slot])
@@ -936,7 +972,8 @@ block (the beam's A₁ = Pᵀ(HP): 16 pairs a block, at most 103; HP: 4.6)."""
 def _mv_kernel(block_type, x_type, y_type, transpose: bool, lanes: bool = False):
     """y_r = α Σ_k B_kᵀ? x_c(k) + β y_in_r over row r's blocks (for a transpose: over column r's,
     listed); with ``dot_slot`` ≥ 0 also scalars[dot_slot] += x_r · y_r (a square B: the pᵀAp of CG);
-    with ``smooth`` ≠ 0 also z_r = ω D_r⁻¹ y_r (the next level's first Jacobi smoothing of y = Pᵀ r).
+    with ``smooth`` ≠ 0 also z_r = ω D_r⁻¹ y_r (the next level's first Jacobi smoothing of y = Pᵀ r);
+    nothing once :func:`_cg_stopped` (``gate`` ≥ 0, in ``scalars``: a V-cycle of a stopped CG).
 
     ``lanes=False``: one thread per row (``wp.launch``). ``lanes=True``: launched with
     ``wp.launch_tiled(dim=[rows], block_dim=MV_LANES)``; lane l sums every lanes-th block of the
@@ -959,6 +996,8 @@ def _mv_kernel(block_type, x_type, y_type, transpose: bool, lanes: bool = False)
         smooth: int,
         smooth_inv_diag: wp.array[mat66],
         smooth_omega: float,
+        gate: int,
+        gate_tol2: float,
         y_out: wp.array[y_type],
         z_out: wp.array[y_type],
     ):
@@ -969,6 +1008,8 @@ def _mv_kernel(block_type, x_type, y_type, transpose: bool, lanes: bool = False)
             r = wp.tid()
             lane = int(0)
             count = int(1)
+        if _cg_stopped(scalars, gate, gate_tol2):
+            return
         acc = y_type(0.0)
         for k in range(offsets[r] + lane, offsets[r + 1], count):
             if wp.static(transpose):
@@ -1005,7 +1046,8 @@ def _prolonged(p_values: wp.array[mat66], parent: wp.array[wp.int32], zt: wp.arr
 def _post_smooth_kernel(lanes: bool):
     """The V-cycle's way up on level ℓ in one pass: z₂ = z + P z_c, r = b − A z₂, z = z₂ + ω D⁻¹ r
     (z₂ of the neighbours recomputed per block rather than stored: no second launch); with
-    ``dot_slot`` ≥ 0 also scalars[dot_slot] += b · z (the rᵀz of CG). Lanes as :func:`_mv_kernel`."""
+    ``dot_slot`` ≥ 0 also scalars[dot_slot] += b · z (the rᵀz of CG); nothing once :func:`_cg_stopped`
+    (``gate``). Lanes as :func:`_mv_kernel`."""
 
     def post_smooth(
         offsets: wp.array[wp.int32],
@@ -1021,6 +1063,8 @@ def _post_smooth_kernel(lanes: bool):
         omega: float,
         dot_slot: int,
         scalars: wp.array[wp.float64],
+        gate: int,
+        gate_tol2: float,
         z_out: wp.array[vec6],
     ):
         if wp.static(lanes):
@@ -1030,6 +1074,8 @@ def _post_smooth_kernel(lanes: bool):
             r = wp.tid()
             lane = int(0)
             count = int(1)
+        if _cg_stopped(scalars, gate, gate_tol2):
+            return
         acc = vec6(0.0)
         for k in range(offsets[r] + lane, offsets[r + 1], count):
             acc += values[blocks[k]] * _prolonged(p_values, parent, zt, zc, cols[k])
@@ -1058,7 +1104,8 @@ def _direction(z: wp.array[vec6], p_old: wp.array[vec6], beta: float, first: int
 def _direction_product_kernel(lanes: bool):
     """CG's new direction and its product in one pass: p = z + β p_old (β = rᵀz / the previous rᵀz;
     the first step p = z), Ap, and scalars[pap_slot] += p · Ap (p of the neighbours recomputed per
-    block, written to a second buffer). Lanes as :func:`_mv_kernel`."""
+    block, written to a second buffer); nothing once :func:`_cg_stopped` (``gate``). Lanes as
+    :func:`_mv_kernel`."""
 
     def direction_product(
         offsets: wp.array[wp.int32],
@@ -1071,6 +1118,8 @@ def _direction_product_kernel(lanes: bool):
         z: wp.array[vec6],
         p_old: wp.array[vec6],
         pap_slot: int,
+        gate: int,
+        gate_tol2: float,
         p_out: wp.array[vec6],
         ap_out: wp.array[vec6],
     ):
@@ -1081,6 +1130,8 @@ def _direction_product_kernel(lanes: bool):
             r = wp.tid()
             lane = int(0)
             count = int(1)
+        if _cg_stopped(scalars, gate, gate_tol2):
+            return
         beta = float(0.0)
         if first == 0 and scalars[rz_slot - 1] > wp.float64(0.0):
             beta = float(scalars[rz_slot] / scalars[rz_slot - 1])
@@ -1148,9 +1199,11 @@ class _Bsr:
         y_in: wp.array | None = None,
         dot: tuple[int, wp.array] | None = None,
         smooth: tuple[wp.array, float, wp.array] | None = None,
+        gate: tuple[int, float, wp.array] | None = None,
     ) -> None:
         """y = α B x + β y_in (Bᵀ with ``transpose``; y_in defaults to y); ``dot`` = (slot, scalars):
-        also scalars[slot] += x · y (B square); ``smooth`` = (D⁻¹, ω, z): also z = ω D⁻¹ y."""
+        also scalars[slot] += x · y (B square); ``smooth`` = (D⁻¹, ω, z): also z = ω D⁻¹ y; ``gate`` =
+        (slot, tol², scalars): nothing once :func:`_cg_stopped` (scalars the dot's, if both)."""
         rows, cols = self.block
         if transpose:
             key = (self.dtype, _VECTORS[rows], _VECTORS[cols], True)
@@ -1162,10 +1215,15 @@ class _Bsr:
             dim = self.shape[0]
         lanes = self.lanes(transpose)
         slot, scalars = dot if dot is not None else (-1, self._no_scalars)
+        gate_slot, tol2 = -1, 0.0
+        if gate is not None:
+            gate_slot, tol2, gate_scalars = gate
+            assert dot is None or gate_scalars is scalars, "a gated product sums into its gate's scalars"
+            scalars = gate_scalars
         inv_diag, omega, z = smooth if smooth is not None else (self._no_blocks, 0.0, y)
         args = dict(
             inputs=[*inputs, self.values, x, alpha, beta, y if y_in is None else y_in, slot, scalars]
-            + [int(smooth is not None), inv_diag, omega],
+            + [int(smooth is not None), inv_diag, omega, gate_slot, tol2],
             outputs=[y, z],
             device=self.device,
         )
@@ -1416,7 +1474,10 @@ class Multilevel:
         self.rhs = wp.zeros(m1, dtype=vec6, device=dev)
         self.rhs_scratch = wp.zeros(m1, dtype=vec6, device=dev)
 
-        self.scalars = wp.zeros(_SCALARS, dtype=wp.float64, device=dev)
+        self.cg_cap = LEVEL1_CG_ITERATIONS  # read when built (tests and probes set the module's constants)
+        self.cg_tol2 = LEVEL1_CG_TOLERANCE**2
+        self.pap = _RZ + self.cg_cap + 1  # CG step k's pᵀAp in slot pap + k
+        self.scalars = wp.zeros(self.pap + self.cg_cap + 1, dtype=wp.float64, device=dev)
         self.force_kernel = make_force_kernel(flags)
         self.trial_kernels = [make_trial_energy_kernel(kind) for kind in self.kinds]
         from .multilevel_contacts import ContactTerms  # particle–shape contacts in the correction (its hooks)
@@ -1552,13 +1613,17 @@ class Multilevel:
 
     # ------------------------------------------------------------------ device: cycle
 
-    def _vcycle(self, li: int, b: wp.array, z: wp.array, presmoothed: bool = False, rz_slot: int = -1) -> None:
+    def _vcycle(
+        self, li: int, b: wp.array, z: wp.array, presmoothed: bool = False, rz_slot: int = -1, gate: int = -1
+    ) -> None:
         """z ≈ Aₗ⁻¹ b: damped block Jacobi, the next level's correction, damped block Jacobi; exact at the coarsest.
 
         ``presmoothed``: the level's zt holds the first smoothing ω D⁻¹ b already (fused into the
-        kernel that made b); ``rz_slot`` ≥ 0: the last smoothing also sums b · z there (the rᵀz of CG)."""
+        kernel that made b); ``rz_slot`` ≥ 0: the last smoothing also sums b · z there (the rᵀz of CG);
+        ``gate`` ≥ 0: every launch does nothing once level 1's CG has stopped (:func:`_cg_stopped`)."""
         dev = self.device
         lv = self.levels[li]
+        gated = (gate, self.cg_tol2)
         if li == len(self.levels) - 1:
             wp.launch_tiled(
                 coarsest_solve,
@@ -1573,6 +1638,8 @@ class Multilevel:
                     self.node_local,
                     self.dense,
                     b,
+                    self.scalars,
+                    *gated,
                 ],
                 outputs=[z],
                 device=dev,
@@ -1584,13 +1651,14 @@ class Multilevel:
         coarsest = li + 1 == len(self.levels) - 1
         if not presmoothed:
             wp.launch(jacobi, dim=lv.count, inputs=[lv.inv_diag, b, JACOBI_OMEGA], outputs=[lv.zt], device=dev)
-        lv.A.mv(lv.zt, lv.r, alpha=-1.0, beta=1.0, y_in=b)
-        lv.P.mv(lv.r, nxt.b, transpose=True, smooth=None if coarsest else (nxt.inv_diag, JACOBI_OMEGA, nxt.zt))
-        self._vcycle(li + 1, nxt.b, nxt.z, presmoothed=not coarsest)
+        lv.A.mv(lv.zt, lv.r, alpha=-1.0, beta=1.0, y_in=b, gate=(*gated, self.scalars))
+        smooth = None if coarsest else (nxt.inv_diag, JACOBI_OMEGA, nxt.zt)
+        lv.P.mv(lv.r, nxt.b, transpose=True, smooth=smooth, gate=(*gated, self.scalars))
+        self._vcycle(li + 1, nxt.b, nxt.z, presmoothed=not coarsest, gate=gate)
         A = lv.A
         args = dict(
             inputs=[A._d_offsets, A._d_blocks, A._d_cols, A.values, lv.P.values, lv.cols, lv.zt, nxt.z, b]
-            + [lv.inv_diag, JACOBI_OMEGA, rz_slot, self.scalars],
+            + [lv.inv_diag, JACOBI_OMEGA, rz_slot, self.scalars, *gated],
             outputs=[z],
             device=dev,
         )
@@ -1600,8 +1668,10 @@ class Multilevel:
             wp.launch(_post_smooth_kernel(False), dim=lv.count, **args)
 
     def _level1_solve(self, b: wp.array) -> wp.array:
-        """e ≈ A₁⁻¹ b: CG preconditioned by the V-cycle, LEVEL1_CG_ITERATIONS steps after the first;
-        scalars[_RE] += b · e on the way (the scalars cleared before)."""
+        """e ≈ A₁⁻¹ b: CG preconditioned by the V-cycle, at most ``cg_cap`` (LEVEL1_CG_ITERATIONS)
+        steps after the first, stopped on the device at rᵀz ≤ tol² r₀ᵀz₀ (LEVEL1_CG_TOLERANCE): step k's
+        launches and the V-cycle after it test step k's rᵀz (:func:`_cg_stopped`) and do nothing once
+        stopped, the last step still summing scalars[_RE] += b · e (the scalars cleared before)."""
         dev, cg, s = self.device, self.cg, self.scalars
         lv = self.levels[0]
         m = lv.count
@@ -1610,18 +1680,19 @@ class Multilevel:
             wp.launch(dot6, dim=m, inputs=[b, cg["x"], _RE, s], device=dev)
             return cg["x"]
         wp.launch(cg_start, dim=m, inputs=[lv.inv_diag, b, JACOBI_OMEGA], outputs=[cg["x"], cg["r"], lv.zt], device=dev)
-        if LEVEL1_CG_ITERATIONS == 0:
+        if self.cg_cap == 0:
             self._vcycle(0, cg["r"], cg["x"], presmoothed=True)
             wp.launch(dot6, dim=m, inputs=[b, cg["x"], _RE, s], device=dev)
             return cg["x"]
         self._vcycle(0, cg["r"], cg["z"], presmoothed=True, rz_slot=_RZ)
         A = lv.A
-        for k in range(LEVEL1_CG_ITERATIONS + 1):
-            last = k == LEVEL1_CG_ITERATIONS
+        for k in range(self.cg_cap + 1):
+            last = k == self.cg_cap
+            gate = _RZ + k if k > 0 else -1  # step 0 always runs
             p, p_old = (cg["p"], cg["p_old"]) if k % 2 == 0 else (cg["p_old"], cg["p"])
             args = dict(
                 inputs=[A._d_offsets, A._d_blocks, A._d_cols, A.values, s, _RZ + k, int(k == 0), cg["z"], p_old]
-                + [_PAP + k],
+                + [self.pap + k, gate, self.cg_tol2],
                 outputs=[p, cg["ap"]],
                 device=dev,
             )
@@ -1632,14 +1703,14 @@ class Multilevel:
             wp.launch(
                 cg_step,
                 dim=m,
-                inputs=[s, _RZ + k, _PAP + k, p, cg["ap"], lv.inv_diag, JACOBI_OMEGA, int(not last), b]
-                + [_RE if last else -1],
+                inputs=[s, _RZ + k, self.pap + k, p, cg["ap"], lv.inv_diag, JACOBI_OMEGA, int(not last), b]
+                + [_RE if last else -1, gate, self.cg_tol2],
                 outputs=[cg["x"], cg["r"], lv.zt],
                 device=dev,
             )
             if last:
                 break
-            self._vcycle(0, cg["r"], cg["z"], presmoothed=True, rz_slot=_RZ + k + 1)
+            self._vcycle(0, cg["r"], cg["z"], presmoothed=True, rz_slot=_RZ + k + 1, gate=gate)
         return cg["x"]
 
     def correct(self, system, state_in, state_out, dt: float, iteration: int) -> None:

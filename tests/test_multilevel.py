@@ -359,6 +359,46 @@ def test_a_step_starts_with_a_correction_before_its_first_sweep(bar, monkeypatch
         assert "".join(calls) == ("c" if n == 0 else "") + sweep + "c" + sweep, n
 
 
+def test_level1_cg_stops_on_the_device_and_its_skipped_steps_change_nothing(bar, monkeypatch):
+    """Level 1's CG stops where rᵀz ≤ tol² r₀ᵀz₀, tested by the kernels themselves: the steps after it
+    write nothing (their pᵀAp and rᵀz slots stay 0) and leave e and (Pᵀf)·e bitwise those of a solve
+    capped at the steps taken; the capped solve replays bitwise from a captured graph (no host read)."""
+    from newton_vbd import multilevel as ml
+
+    model, start, problem, x_star, dt = bar
+    monkeypatch.setattr(ml, "COARSEST_DOFS", 24)  # the 81-vertex bar on two levels: a level-1 CG
+    monkeypatch.setattr(ml, "LEVEL1_CG_ITERATIONS", 8)
+    solver, _ = _step(model, start, dt, iterations=1, multilevel=True)
+    h = solver.particles.multilevel
+    assert len(h.levels) >= 2 and h.cg_cap == 8
+    b = wp.clone(h.rhs)  # the last correction's Pᵀf
+
+    def solve():
+        h.scalars.zero_()
+        return h._level1_solve(b).numpy().copy(), h.scalars.numpy().copy()
+
+    h.cg_tol2 = 1.0e-2**2
+    e, scalars = solve()
+    rz, pap = scalars[ml._RZ : h.pap], scalars[h.pap : h.pap + h.cg_cap + 1]
+    taken = int(np.count_nonzero(pap))
+    assert 2 <= taken <= h.cg_cap, taken  # stopped before the cap's cap + 1 steps
+    assert np.all(pap[:taken] > 0.0) and np.all(rz[: taken + 1] != 0.0)
+    assert np.all(pap[taken:] == 0.0) and np.all(rz[taken + 1 :] == 0.0)  # the skipped launches wrote nothing
+    assert np.all(rz[1:taken] > h.cg_tol2 * rz[0]) and rz[taken] <= h.cg_tol2 * rz[0]
+    with wp.ScopedCapture(device="cpu") as capture:
+        h._level1_solve(b)
+    h.scalars.zero_()
+    wp.capture_launch(capture.graph)
+    np.testing.assert_array_equal(h.cg["x"].numpy(), e)
+    np.testing.assert_array_equal(h.scalars.numpy(), scalars)
+
+    h.cg_cap, h.cg_tol2 = taken - 1, 0.0  # no stop, as many steps as were taken (the scalars array is longer)
+    h.pap = ml._RZ + h.cg_cap + 1
+    capped, capped_scalars = solve()
+    np.testing.assert_array_equal(capped, e)
+    assert capped_scalars[ml._RE] == scalars[ml._RE] != 0.0
+
+
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [({"multilevel": 1}, "multilevel must be True or False"), ({"multilevel": True, "coarse_levels": 2}, "choose")],
@@ -539,7 +579,7 @@ def test_lane_mat_vec_equals_the_serial_one_and_float64(cpu_blocks):
             ml._mv_kernel(*key, False),
             dim=12,
             inputs=[B._d_offsets, B._d_blocks, B._d_cols, B.values, xs, -1.0, 1.0, ys_in, -1, scalars, 0]
-            + [B._no_blocks, 0.0],
+            + [B._no_blocks, 0.0, -1, 0.0],
             outputs=[serial, serial],
         )
         np.testing.assert_array_equal(serial.numpy(), y.numpy())
@@ -574,7 +614,7 @@ def test_cg_direction_and_its_product_in_one_pass_equal_float64(cpu_blocks):
         scalars = wp.array(np.array([2.0, 3.0, 0.0]), dtype=wp.float64)  # rz_old, rz_new, pAp
         p, ap = wp.zeros(12, dtype=ml.vec6), wp.zeros(12, dtype=ml.vec6)
         inputs = [A._d_offsets, A._d_blocks, A._d_cols, A.values, scalars, 1, first]
-        inputs += [wp.array(z, dtype=ml.vec6), wp.array(p_old, dtype=ml.vec6), 2]
+        inputs += [wp.array(z, dtype=ml.vec6), wp.array(p_old, dtype=ml.vec6), 2, -1, 0.0]
         wp.launch_tiled(
             ml._direction_product_kernel(True), dim=[12], block_dim=ml.MV_LANES, inputs=inputs, outputs=[p, ap]
         )
@@ -603,7 +643,7 @@ def test_post_smoothing_pass_equals_its_three_steps_in_float64(cpu_blocks):
     scalars = wp.zeros(1, dtype=wp.float64)
     z = wp.zeros(m, dtype=ml.vec6)
     args = [A._d_offsets, A._d_blocks, A._d_cols, A.values, P.values, wp.array(parent.astype(np.int32))]
-    args += [wp.array(v, dtype=ml.vec6) for v in (zt, zc, b)] + [wp.array(inv_diag, dtype=ml.mat66), 0.7, 0, scalars]
+    args += [wp.array(v, dtype=ml.vec6) for v in (zt, zc, b)] + [wp.array(inv_diag, dtype=ml.mat66), 0.7, 0, scalars, -1, 0.0]
     wp.launch_tiled(ml._post_smooth_kernel(True), dim=[m], block_dim=ml.MV_LANES, inputs=args, outputs=[z])
     z2 = zt.astype(np.float64) + np.einsum("kij,kj->ki", p_blocks, zc[parent])
     r = b.reshape(-1) - dense @ z2.reshape(-1)
@@ -629,6 +669,7 @@ def _coarsest_inverse_and_solve(blocks, sizes, b):
     z = wp.zeros(5, dtype=ml.vec6)
     inputs = [world_offset, world_size, wp.array(np.array([0, 2, 5], np.int32)), wp.array(world_nodes)]
     inputs += [wp.array(np.array([0, 0, 1, 1, 1], np.int32)), wp.array(node_local), dense, wp.array(b, dtype=ml.vec6)]
+    inputs += [wp.zeros(1, dtype=wp.float64), -1, 0.0]
     wp.launch_tiled(ml.coarsest_solve, dim=[5], block_dim=ml.COARSEST_LANES, inputs=inputs, outputs=[z])
     inverses = dense.numpy()
     return [inverses[o : o + n * n].reshape(n, n) for o, n in zip(offsets, sizes)], z.numpy(), world_nodes
