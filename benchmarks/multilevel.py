@@ -6,6 +6,7 @@
     python benchmarks/multilevel.py --sizes 6,12 --stiffer 20 # the same bar 20× stiffer
     python benchmarks/multilevel.py --sizes "" --bunnies 0.036,0.0167  # the bunny drop, ~10k and ~100k tets
     python benchmarks/multilevel.py --sizes "" --cloths 64,128,256 --configs "fine + Chebyshev 0.9,multilevel"
+    python benchmarks/multilevel.py --configs multilevel --cg-cap 2 --cg-tol 0  # level-1 CG: 2 fixed steps
 
 The bunny (:func:`multilevel_reference.bunny`, the ``scenes`` extra tetrahedralizes it): Newton's
 ``bunny.usd`` through fTetWild, the bar's material, falling into the ground at 2 m/s, one 33 ms step

@@ -46,8 +46,10 @@ fixed buffers: ``step()`` stays one capturable graph; the hierarchy is rebuilt o
 **On a GPU** every kernel runs on many threads: a mat-vec with long rows on :data:`MV_LANES` lanes a
 row, the coarsest inversion and solve on :data:`COARSEST_LANES` lanes a world, the line search's
 sums by chunks with one atomic add per block; the V-cycle's smoothing steps ride on the kernels
-before them (``cg_start``, ``cg_step``, the Pᵀ product, ``post_smooth``), so an iteration is about
-50 launches (``benchmarks/RESULTS.md``, "Issue 30: multilevel", for the count and the profile).
+before them (``cg_start``, ``cg_step``, the Pᵀ product, ``post_smooth``), so an iteration was about
+50 launches with two fixed level-1 CG steps (``benchmarks/RESULTS.md``, "Issue 30: multilevel", for the
+count and the profile); the cap of :data:`LEVEL1_CG_ITERATIONS` adds its steps' launches (≈ 9 a step
+on three levels), which do nothing past the stop but still cost their latency on a GPU.
 
 The coarse operator holds every elastic kind's Hessian with its corner-pair (off-diagonal) blocks:
 tets (the eigen-projected Neo-Hookean of :func:`assemble_tets`), springs, and, through each kind's ``pair_hessian``
