@@ -643,7 +643,8 @@ def test_post_smoothing_pass_equals_its_three_steps_in_float64(cpu_blocks):
     scalars = wp.zeros(1, dtype=wp.float64)
     z = wp.zeros(m, dtype=ml.vec6)
     args = [A._d_offsets, A._d_blocks, A._d_cols, A.values, P.values, wp.array(parent.astype(np.int32))]
-    args += [wp.array(v, dtype=ml.vec6) for v in (zt, zc, b)] + [wp.array(inv_diag, dtype=ml.mat66), 0.7, 0, scalars, -1, 0.0]
+    args += [wp.array(v, dtype=ml.vec6) for v in (zt, zc, b)]
+    args += [wp.array(inv_diag, dtype=ml.mat66), 0.7, 0, scalars, -1, 0.0]  # no CG gate
     wp.launch_tiled(ml._post_smooth_kernel(True), dim=[m], block_dim=ml.MV_LANES, inputs=args, outputs=[z])
     z2 = zt.astype(np.float64) + np.einsum("kij,kj->ki", p_blocks, zc[parent])
     r = b.reshape(-1) - dense @ z2.reshape(-1)
