@@ -6,6 +6,7 @@
     python benchmarks/multilevel.py --sizes 6,12 --stiffer 20 # the same bar 20× stiffer
     python benchmarks/multilevel.py --sizes "" --bunnies 0.036,0.0167  # the bunny drop, ~10k and ~100k tets
     python benchmarks/multilevel.py --sizes "" --cloths 64,128,256 --configs "fine + Chebyshev 0.9,multilevel"
+    python benchmarks/multilevel.py --configs multilevel --cg-cap 2 --cg-tol 0  # level-1 CG: 2 fixed steps
 
 The bunny (:func:`multilevel_reference.bunny`, the ``scenes`` extra tetrahedralizes it): Newton's
 ``bunny.usd`` through fTetWild, the bar's material, falling into the ground at 2 m/s, one 33 ms step
@@ -192,7 +193,16 @@ def main() -> None:
     parser.add_argument("--bunnies", default="", help="comma-separated fTetWild edge-length factors of bunny drops")
     parser.add_argument("--cloths", default="", help="comma-separated cells per side of the cloth family: 64,128,256")
     parser.add_argument("--cloth-bump", type=float, default=0.0, help="[m] the cloths lifted out of their plane too")
+    parser.add_argument("--cg-cap", type=int, default=None, help="multilevel.LEVEL1_CG_ITERATIONS for this run")
+    parser.add_argument("--cg-tol", type=float, default=None, help="multilevel.LEVEL1_CG_TOLERANCE for this run")
     args = parser.parse_args()
+    from newton_vbd import multilevel
+
+    if args.cg_cap is not None:
+        multilevel.LEVEL1_CG_ITERATIONS = args.cg_cap
+    if args.cg_tol is not None:
+        multilevel.LEVEL1_CG_TOLERANCE = args.cg_tol
+    print(f"level-1 CG: cap {multilevel.LEVEL1_CG_ITERATIONS}, tolerance {multilevel.LEVEL1_CG_TOLERANCE}")
     configs = {name: {**CONFIGS, **EXTRA_CONFIGS}[name] for name in args.configs.split(",")}
     caps = {
         name: args.max_multilevel
