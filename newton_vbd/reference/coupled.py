@@ -56,6 +56,7 @@ from .rigid import (
     constraint_rows,
     cross,
     default_params,
+    inertia_forces,
     joint_f_wrenches,
     moved,
     qconj,
@@ -273,15 +274,11 @@ class CoupledRollout:
                 anchors = np.concatenate([anchors, points])
                 bodies = np.concatenate([bodies, pr.contacts.body[on_body]])
             F = np.zeros(6 * nb)
+            c = inertia_forces(X, solved, S.com, P, c_tgt, q_tgt, dt, F)
             for b in solved:
-                q = X[b, 3:]
-                c = X[b, :3] + qmat(q) @ S.com[b]
-                F[6 * b : 6 * b + 3] = P["mass"][b] / dt**2 * (c_tgt[b] - c)
-                Rt = qmat(q_tgt[b])
-                F[6 * b + 3 : 6 * b + 6] = -(Rt @ P["inertia"][b] @ Rt.T / dt**2) @ qlog(qmul(q, qconj(q_tgt[b])))
                 for a in np.flatnonzero(bodies == b):
                     F[6 * b : 6 * b + 3] += g_a[a]
-                    F[6 * b + 3 : 6 * b + 6] += cross(anchors[a] - c, g_a[a])
+                    F[6 * b + 3 : 6 * b + 6] += cross(anchors[a] - c[b], g_a[a])
             if nj == 0 and S.na == 0:
                 return np.concatenate([gx, -F[body_rows]])
             F_joints, rho, J = joint_terms(X)

@@ -480,6 +480,19 @@ def targets(S: RigidScene, X, V, body_f, P, dt):
 # ---------------------------------------------------------------- the solve
 
 
+def inertia_forces(X, bodies, com, P, c_tgt, q_tgt, dt, F) -> dict:
+    """The inertia rows of −∇G (6 a body: force, torque) of ``bodies`` at poses X into F, toward the
+    step's targets (COM ``c_tgt``, rotation ``q_tgt``); returns each body's world COM there."""
+    c = {}
+    for b in bodies:
+        q = X[b, 3:]
+        c[b] = X[b, :3] + qmat(q) @ com[b]
+        F[6 * b : 6 * b + 3] = P["mass"][b] / dt**2 * (c_tgt[b] - c[b])
+        Rt = qmat(q_tgt[b])
+        F[6 * b + 3 : 6 * b + 6] = -(Rt @ P["inertia"][b] @ Rt.T / dt**2) @ qlog(qmul(q, qconj(q_tgt[b])))
+    return c
+
+
 def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
     """One converged step: (X, V, axis_start) at its end. X (nb, 7), V (nb, 6), float64."""
     nb, nj = S.nb, S.nj
@@ -506,12 +519,7 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
 
     def body_forces(X, ds_all):
         F = np.zeros(rows)
-        for b in solved:
-            q = X[b, 3:]
-            c = X[b, :3] + qmat(q) @ S.com[b]
-            F[6 * b : 6 * b + 3] = P["mass"][b] / dt**2 * (c_tgt[b] - c)
-            Rt = qmat(q_tgt[b])
-            F[6 * b + 3 : 6 * b + 6] = -(Rt @ P["inertia"][b] @ Rt.T / dt**2) @ qlog(qmul(q, qconj(q_tgt[b])))
+        inertia_forces(X, solved, S.com, P, c_tgt, q_tgt, dt, F)
         for a in range(S.na):
             s = axis_coordinate(S, a, X, starts[a])
             F -= _drive_slope(S, a, s, starts[a], P, dt) * ds_all[a]
