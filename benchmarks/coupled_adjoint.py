@@ -23,88 +23,27 @@ import numpy as np
 import warp as wp
 
 import newton_vbd
+from newton_vbd.apps import scenes
 
 wp.config.quiet = True
 
 
 def pad(cells: int, device, joint: str = "free"):
-    """``joint``: the box free, on a prismatic joint along x to the world ("slider") or hanging from a
-    hinge about y 0.25 m above it ("hinge"), position-driven (``tests/test_coupled_gradients.py``'s)."""
-    b = newton.ModelBuilder(gravity=(0.0, 0.0, -9.81))
-    pose = wp.transform((0.025 * cells, 0.025 * cells, 0.95), wp.quat_identity())
-    add = b.add_body if joint == "free" else b.add_link
-    box = add(xform=pose, mass=0.5, inertia=wp.mat33(np.diag([2.0e-3, 2.0e-3, 3.0e-3])), lock_inertia=True)
-    b.body_qd[box] = (0.1, -0.05, 0.2, 0.3, -0.2, 0.4)
-    if joint == "slider":
-        b.body_qd[box] = (0.2, 0.0, 0.0, 0.0, 0.0, 0.0)
-        drive = {"target_ke": 60.0, "target_kd": 2.0, "actuator_mode": newton.JointTargetMode.POSITION}
-        b.add_articulation([b.add_joint_prismatic(-1, box, axis=(1.0, 0.0, 0.0), parent_xform=pose, **drive)])
-    elif joint == "hinge":
-        b.body_qd[box] = (-0.25, 0.0, 0.0, 0.0, 1.0, 0.0)
-        drive = {"target_ke": 5.0, "target_kd": 0.2, "actuator_mode": newton.JointTargetMode.POSITION}
-        pivot = wp.vec3(0.0, 0.0, 0.25)
-        parent = wp.transform(wp.transform_get_translation(pose) + pivot, wp.quat_identity())
-        child = wp.transform(pivot, wp.quat_identity())
-        j = b.add_joint_revolute(-1, box, axis=(0.0, 1.0, 0.0), parent_xform=parent, child_xform=child, **drive)
-        b.add_articulation([j])
-    b.add_soft_grid(
-        pos=wp.vec3(0.0, 0.0, 1.0),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0, 0.0, 0.3),
-        dim_x=cells,
-        dim_y=cells,
-        dim_z=1,
-        cell_x=0.05,
-        cell_y=0.05,
-        cell_z=0.05,
-        density=500.0,
-        k_mu=2.0e4,
-        k_lambda=5.0e4,
-        k_damp=1.0e-2,
-    )
-    q = np.array(b.particle_q)
-    X_inv = wp.transform_inverse(b.body_q[box])
-    for p in np.flatnonzero(q[:, 2] < 1.0 + 1.0e-6):
-        b.add_attachment_particle_body(
-            int(p), box, body_point=wp.transform_point(X_inv, wp.vec3(*q[p])), stiffness=300.0, damping=0.5
-        )
-    b.color()
-    return b.finalize(device=device, requires_grad=True)
+    """``scenes.attached_pad``: the box free, on a prismatic joint along x to the world ("slider") or
+    hanging from a hinge about y above it ("hinge"), position-driven."""
+    builder = scenes.attached_pad(cells, joint=None if joint == "free" else joint)
+    return builder.finalize(device=device, requires_grad=True)
 
 
 def cube_on_box(device):
-    """``tests/test_coupled_gradients.py``'s second scene: a 27-particle soft cube on a free box that
-    slides and turns under it, pushed up (``body_f``): 9 body–particle contacts with sliding friction."""
-    b = newton.ModelBuilder(gravity=(0.0, 0.0, -9.81))
-    cfg = b.default_shape_cfg.copy()
-    cfg.ke, cfg.kd, cfg.mu = 1.0e4, 0.0, 0.5
-    box = b.add_body(
-        xform=wp.transform((0.0, 0.0, 0.9), wp.quat_identity()),
-        mass=2.0,
-        inertia=wp.mat33(np.diag([0.01, 0.01, 0.015])),
-        lock_inertia=True,
+    """``scenes.cube_on_box``: a 27-particle soft cube on a free box that slides and turns under it,
+    pushed up (``body_f``): 9 body–particle contacts with sliding friction."""
+    model = scenes.cube_on_box().finalize(device=device, requires_grad=True)
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = (
+        scenes.CUBE_CONTACT_KE,
+        0.0,
+        scenes.CUBE_CONTACT_MU,
     )
-    b.add_shape_box(box, hx=0.1, hy=0.1, hz=0.05, cfg=cfg)
-    b.body_qd[box] = (2.0, 0.0, 0.3, 0.0, 0.0, 0.2)
-    b.add_soft_grid(
-        pos=wp.vec3(-0.05, -0.05, 0.954),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
-        dim_x=2,
-        dim_y=2,
-        dim_z=2,
-        cell_x=0.05,
-        cell_y=0.05,
-        cell_z=0.05,
-        density=1000.0,
-        k_mu=2.0e4,
-        k_lambda=5.0e4,
-        k_damp=1.0e-2,
-        particle_radius=0.005,
-    )
-    b.color()
-    model = b.finalize(device=device, requires_grad=True)
-    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e4, 0.0, 0.5
     return model
 
 
@@ -126,7 +65,7 @@ def run(cells: int, iterations: int, steps: int, repeats: int, device, joint: st
     if not cells:
         pipeline = newton.CollisionPipeline(model)
         detected = [pipeline.contacts() for _ in range(steps)]
-        push = np.array([[0.0, 0.0, 70.0, 0.0, 0.0, 0.0]], dtype=np.float32)
+        push = np.array([[0.0, 0.0, scenes.CUBE_PUSH, 0.0, 0.0, 0.0]], dtype=np.float32)
         for k in range(steps):
             states[k].body_f.assign(push)
             pipeline.collide(states[k], detected[k])

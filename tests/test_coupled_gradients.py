@@ -27,15 +27,13 @@ import pytest
 import warp as wp
 
 import newton_vbd
+from newton_vbd.apps import scenes
 from newton_vbd.reference.coupled import BodyContacts, CoupledRollout
 
-G = 9.81
 DT, STEPS = 1.0 / 60.0, 3
 ITERATIONS = 200  # forward sweeps: x*, X* within 2e-7 of the float64 reference (measured, below)
 FORWARD_ATOL = 1.0e-6  # [m] the forward's converged step against the reference's, every step
 GRADIENT_RTOL = 1.0e-3  # issue 21's bound on a gradient's relative error
-ATTACH_K, ATTACH_KD = 300.0, 0.5  # [N/m], [N·s/m]: the pad hangs ~1 mm off its anchors under 1 g of relative load
-BOX_TWIST = (0.1, -0.05, 0.2, 0.3, -0.2, 0.4)  # (v [m/s], ω [rad/s]) at the start
 FD_STEP = {
     "particle_q": 1.0e-5,
     "particle_qd": 1.0e-4,
@@ -48,95 +46,11 @@ FD_STEP = {
 }
 
 
-# The jointed scenes' position drives: (ke, kd, target) [N/m, N·s/m, m] or [N·m/rad, N·m·s/rad, rad].
-DRIVES = {"slider": (60.0, 2.0, 0.03), "hinge": (5.0, 0.2, 0.1)}
-PIVOT = 0.25  # [m] the hinge's axis above the box's COM
-TWISTS = {"slider": (0.2, 0.0, 0.0, 0.0, 0.0, 0.0), "hinge": (-PIVOT, 0.0, 0.0, 0.0, 1.0, 0.0)}  # along the joint
-
-
-def _attached_pad(stiffness: float = ATTACH_K, joint: str | None = None, density: float = 500.0):
-    """The pad on a box: free (``joint`` None), on a prismatic joint along x to the world ("slider",
-    a gripper's finger) or hanging from a hinge about y ``PIVOT`` above it ("hinge"), position-driven."""
-    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
-    pose = wp.transform((0.05, 0.05, 0.95), wp.quat_identity())
-    add = b.add_link if joint else b.add_body  # add_body: a free joint
-    box = add(xform=pose, mass=0.5, inertia=wp.mat33(np.diag([2.0e-3, 2.0e-3, 3.0e-3])), lock_inertia=True)
-    b.body_qd[box] = TWISTS[joint] if joint else BOX_TWIST
-    if joint:
-        ke, kd, _ = DRIVES[joint]
-        drive = {"target_ke": ke, "target_kd": kd, "actuator_mode": newton.JointTargetMode.POSITION}
-        if joint == "slider":
-            j = b.add_joint_prismatic(-1, box, axis=(1.0, 0.0, 0.0), parent_xform=pose, **drive)
-        else:
-            pivot = wp.vec3(0.0, 0.0, PIVOT)
-            j = b.add_joint_revolute(
-                -1,
-                box,
-                axis=(0.0, 1.0, 0.0),
-                parent_xform=wp.transform(wp.transform_get_translation(pose) + pivot, wp.quat_identity()),
-                child_xform=wp.transform(pivot, wp.quat_identity()),
-                **drive,
-            )
-        b.add_articulation([j])
-    b.add_soft_grid(
-        pos=wp.vec3(0.0, 0.0, 1.0),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0, 0.0, 0.3),
-        dim_x=2,
-        dim_y=2,
-        dim_z=1,
-        cell_x=0.05,
-        cell_y=0.05,
-        cell_z=0.05,
-        density=density,
-        k_mu=2.0e4,
-        k_lambda=5.0e4,
-        k_damp=1.0e-2,
-    )
-    q = np.array(b.particle_q)
-    X_inv = wp.transform_inverse(b.body_q[box])
-    for p in np.flatnonzero(q[:, 2] < 1.0 + 1.0e-6):
-        local = wp.transform_point(X_inv, wp.vec3(*q[p]))
-        b.add_attachment_particle_body(int(p), box, body_point=local, stiffness=stiffness, damping=ATTACH_KD)
-    b.color()
-    return b
-
-
-CONTACT_KE, CONTACT_MU, RADIUS = 1.0e4, 0.5, 0.005
-PUSH = 70.0  # [N] up on the 2 kg box under the 1 kg cube: the 9 contacts stay pressed (d ≥ 3e-5 m, measured)
-SLIDE = (2.0, 0.0, 0.3, 0.0, 0.0, 0.2)  # the box's twist: it slides under the cube (friction slides too)
-
-
-def _cube_on_box():
-    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
-    cfg = b.default_shape_cfg.copy()
-    cfg.ke, cfg.kd, cfg.mu = CONTACT_KE, 0.0, CONTACT_MU
-    box = b.add_body(
-        xform=wp.transform((0.0, 0.0, 0.9), wp.quat_identity()),
-        mass=2.0,
-        inertia=wp.mat33(np.diag([0.01, 0.01, 0.015])),
-        lock_inertia=True,
-    )
-    b.add_shape_box(box, hx=0.1, hy=0.1, hz=0.05, cfg=cfg)
-    b.body_qd[box] = SLIDE
-    b.add_soft_grid(
-        pos=wp.vec3(-0.05, -0.05, 0.95 + RADIUS - 1.0e-3),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
-        dim_x=2,
-        dim_y=2,
-        dim_z=2,
-        cell_x=0.05,
-        cell_y=0.05,
-        cell_z=0.05,
-        density=1000.0,
-        k_mu=2.0e4,
-        k_lambda=5.0e4,
-        k_damp=1.0e-2,
-        particle_radius=RADIUS,
-    )
-    b.color()
-    return b
+# The scenes (newton_vbd.apps.scenes, shared with benchmarks/coupled_adjoint.py) and their constants.
+DRIVES, PIVOT = scenes.PAD_DRIVES, scenes.PAD_PIVOT
+CONTACT_KE, CONTACT_MU, RADIUS = scenes.CUBE_CONTACT_KE, scenes.CUBE_CONTACT_MU, scenes.CUBE_RADIUS
+PUSH = scenes.CUBE_PUSH
+_attached_pad, _cube_on_box = scenes.attached_pad, scenes.cube_on_box
 
 
 @wp.kernel(enable_backward=True)  # the suite compiles without backward (compile_settings.py); the loss needs it

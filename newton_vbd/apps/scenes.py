@@ -513,6 +513,112 @@ def cloth_on_sphere(cells: int = 10, seconds: float = 1.0) -> Scene:
     )
 
 
+# ---- Particles coupled to a dynamic box (issue 31 stage B: tests/test_coupled_gradients.py,
+#      benchmarks/coupled_adjoint.py)
+
+PAD_ATTACHMENT = (300.0, 0.5)
+"""The pad's soft attachments: stiffness [N/m], damping [N·s/m] (it hangs ~1 mm off its anchors under
+1 g of relative load)."""
+PAD_TWIST = (0.1, -0.05, 0.2, 0.3, -0.2, 0.4)  # the free box's (v [m/s], ω [rad/s]) at the start
+# The jointed pads' position drives: (ke, kd, target) [N/m, N·s/m, m] or [N·m/rad, N·m·s/rad, rad].
+PAD_DRIVES = {"slider": (60.0, 2.0, 0.03), "hinge": (5.0, 0.2, 0.1)}
+PAD_PIVOT = 0.25  # [m] the hinge's axis above the box's COM
+PAD_TWISTS = {
+    "slider": (0.2, 0.0, 0.0, 0.0, 0.0, 0.0),
+    "hinge": (-PAD_PIVOT, 0.0, 0.0, 0.0, 1.0, 0.0),
+}  # along the joint
+
+
+def attached_pad(
+    cells: int = 2, stiffness: float = PAD_ATTACHMENT[0], joint: str | None = None, density: float = 500.0
+) -> newton.ModelBuilder:
+    """A ``cells``×``cells``×1-cell tet pad whose bottom layer is softly attached to a box: free
+    (``joint`` None), on a prismatic joint along x to the world ("slider", a gripper's finger) or
+    hanging from a hinge about y ``PAD_PIVOT`` above it ("hinge"), position-driven."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -9.81))
+    pose = wp.transform((0.025 * cells, 0.025 * cells, 0.95), wp.quat_identity())
+    add = b.add_link if joint else b.add_body  # add_body: a free joint
+    box = add(xform=pose, mass=0.5, inertia=wp.mat33(np.diag([2.0e-3, 2.0e-3, 3.0e-3])), lock_inertia=True)
+    b.body_qd[box] = PAD_TWISTS[joint] if joint else PAD_TWIST
+    if joint:
+        ke, kd, _ = PAD_DRIVES[joint]
+        drive = {"target_ke": ke, "target_kd": kd, "actuator_mode": newton.JointTargetMode.POSITION}
+        if joint == "slider":
+            j = b.add_joint_prismatic(-1, box, axis=(1.0, 0.0, 0.0), parent_xform=pose, **drive)
+        else:
+            pivot = wp.vec3(0.0, 0.0, PAD_PIVOT)
+            j = b.add_joint_revolute(
+                -1,
+                box,
+                axis=(0.0, 1.0, 0.0),
+                parent_xform=wp.transform(wp.transform_get_translation(pose) + pivot, wp.quat_identity()),
+                child_xform=wp.transform(pivot, wp.quat_identity()),
+                **drive,
+            )
+        b.add_articulation([j])
+    b.add_soft_grid(
+        pos=wp.vec3(0.0, 0.0, 1.0),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, 0.3),
+        dim_x=cells,
+        dim_y=cells,
+        dim_z=1,
+        cell_x=0.05,
+        cell_y=0.05,
+        cell_z=0.05,
+        density=density,
+        k_mu=2.0e4,
+        k_lambda=5.0e4,
+        k_damp=1.0e-2,
+    )
+    q = np.array(b.particle_q)
+    X_inv = wp.transform_inverse(b.body_q[box])
+    for p in np.flatnonzero(q[:, 2] < 1.0 + 1.0e-6):
+        local = wp.transform_point(X_inv, wp.vec3(*q[p]))
+        b.add_attachment_particle_body(int(p), box, body_point=local, stiffness=stiffness, damping=PAD_ATTACHMENT[1])
+    b.color()
+    return b
+
+
+CUBE_CONTACT_KE, CUBE_CONTACT_MU, CUBE_RADIUS = 1.0e4, 0.5, 0.005
+CUBE_PUSH = 70.0  # [N] up on the 2 kg box under the 1 kg cube: the 9 contacts stay pressed (d ≥ 3e-5 m, measured)
+CUBE_SLIDE = (2.0, 0.0, 0.3, 0.0, 0.0, 0.2)  # the box's twist: it slides under the cube (friction slides too)
+
+
+def cube_on_box() -> newton.ModelBuilder:
+    """A 27-particle soft cube on a free 2 kg box that slides and turns under it (``CUBE_SLIDE``); pushed
+    up by ``CUBE_PUSH`` (``body_f``, the caller's) its 9 body–particle contacts stay pressed."""
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -9.81))
+    cfg = b.default_shape_cfg.copy()
+    cfg.ke, cfg.kd, cfg.mu = CUBE_CONTACT_KE, 0.0, CUBE_CONTACT_MU
+    box = b.add_body(
+        xform=wp.transform((0.0, 0.0, 0.9), wp.quat_identity()),
+        mass=2.0,
+        inertia=wp.mat33(np.diag([0.01, 0.01, 0.015])),
+        lock_inertia=True,
+    )
+    b.add_shape_box(box, hx=0.1, hy=0.1, hz=0.05, cfg=cfg)
+    b.body_qd[box] = CUBE_SLIDE
+    b.add_soft_grid(
+        pos=wp.vec3(-0.05, -0.05, 0.95 + CUBE_RADIUS - 1.0e-3),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0),
+        dim_x=2,
+        dim_y=2,
+        dim_z=2,
+        cell_x=0.05,
+        cell_y=0.05,
+        cell_z=0.05,
+        density=1000.0,
+        k_mu=2.0e4,
+        k_lambda=5.0e4,
+        k_damp=1.0e-2,
+        particle_radius=CUBE_RADIUS,
+    )
+    b.color()
+    return b
+
+
 CONTACT_SCENES = {"soft_cube_drop": soft_cube_drop, "squeeze": squeeze, "cloth_on_sphere": cloth_on_sphere}
 """Contact scenes of ``newton-vbd tradeoff --tolerance`` (trajectories with Newton's collision pipeline)."""
 
