@@ -61,7 +61,15 @@ from newton import JointType
 
 from ..rigid.bodies import kinematic_pose
 from ..rigid.contacts import RigidContactData, contact_side_block
-from ..rigid.joint_axes import AXIS_EULER, AXIS_HINGE, axis_coordinate, axis_energy, joint_force_wrench, unwind
+from ..rigid.joint_axes import (
+    AXIS_EULER,
+    AXIS_HINGE,
+    axis_coordinate,
+    axis_energy,
+    joint_force_inputs,
+    joint_force_wrench,
+    unwind,
+)
 from ..rigid.joints import (
     JOINT_DISTANCE,
     JOINT_FIXED,
@@ -74,7 +82,7 @@ from ..rigid.joints import (
 )
 from ..rigid.math import body_com_world, quat_exp, quat_log, world_inertia
 from ..types import world_gravity
-from .step import _copy_struct, _empty_struct
+from .step import _copy_struct, _empty_struct, read_stats
 
 wp.set_module_options({"enable_backward": True})
 
@@ -1107,11 +1115,7 @@ class RigidStepAdjoint:
     def stats(self) -> dict[str, float]:
         """Counters since construction (or :meth:`reset_stats`), on the device: ``steps`` and ``diverged``
         (a non-finite solve); the direct solve has no iterations or residual to report."""
-        values = self._stats.numpy()
-        return {
-            name: (float(v) if name == "max_relative_residual" else int(v))
-            for name, v in zip(STAT_NAMES, values, strict=True)
-        }
+        return read_stats(self._stats, STAT_NAMES)
 
     def reset_stats(self) -> None:
         self._stats.zero_()
@@ -1558,20 +1562,7 @@ class RigidStepAdjoint:
         wp.copy(self._wrench, rec.body_f)
         joint_inputs = None
         if rec.joint_f is not None and model.joint_count:
-            joint_inputs = [
-                model.joint_type,
-                model.joint_enabled,
-                model.joint_parent,
-                model.joint_child,
-                model.joint_X_p,
-                model.joint_X_c,
-                model.joint_qd_start,
-                model.joint_dof_dim,
-                model.joint_axis,
-                model.body_com,
-                rec.body_q_start,
-                rec.joint_f,
-            ]
+            joint_inputs = joint_force_inputs(model, rec.body_q_start, rec.joint_f)
             wp.launch(joint_f_wrenches, dim=model.joint_count, inputs=joint_inputs, outputs=[self._wrench], device=dev)
         target_inputs = [
             model.body_mass,

@@ -70,6 +70,15 @@ whose forward ended truncated by Divide and Truncate (not differentiated, :meth:
 STAT_STEPS, STAT_ITERATIONS, STAT_MAX_RESIDUAL, STAT_UNCONVERGED, STAT_DIVERGED, STAT_TRUNCATED = range(len(STAT_NAMES))
 
 
+def read_stats(stats: wp.array, names: tuple[str, ...]) -> dict[str, float]:
+    """An adjoint's device counters by name (reading synchronizes): ``max_relative_residual`` a float,
+    the others counts (shared by the particle and the rigid adjoint)."""
+    return {
+        name: (float(v) if name == "max_relative_residual" else int(v))
+        for name, v in zip(names, stats.numpy(), strict=True)
+    }
+
+
 @wp.kernel
 def _account(
     result: wp.array[wp.float64], truncated: wp.array[wp.int32], tolerance: wp.float64, stats: wp.array[wp.float64]
@@ -524,11 +533,7 @@ class StepAdjoint:
         ``unconverged`` (solves that stopped at ``adjoint_max_iterations`` above
         ``adjoint_tolerance``: their gradient is that inexact) and ``diverged`` (solves whose residual
         was not finite: their gradient is NaN). Inside a graph capture these are the only report."""
-        values = self._stats.numpy()
-        return {
-            name: (float(v) if name == "max_relative_residual" else int(v))
-            for name, v in zip(STAT_NAMES, values, strict=True)
-        }
+        return read_stats(self._stats, STAT_NAMES)
 
     def reset_stats(self) -> None:
         self._stats.zero_()

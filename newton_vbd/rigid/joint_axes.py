@@ -501,6 +501,25 @@ def joint_force_wrench(
     )
 
 
+def joint_force_inputs(model, body_q: wp.array, joint_f: wp.array) -> list:
+    """The inputs of :func:`joint_force_wrenches` (and of its differentiable twin in
+    :mod:`newton_vbd.adjoint.rigid`): the model's joint arrays, the bodies' poses and ``joint_f``."""
+    return [
+        model.joint_type,
+        model.joint_enabled,
+        model.joint_parent,
+        model.joint_child,
+        model.joint_X_p,
+        model.joint_X_c,
+        model.joint_qd_start,
+        model.joint_dof_dim,
+        model.joint_axis,
+        model.body_com,
+        body_q,
+        joint_f,
+    ]
+
+
 @wp.kernel
 def joint_force_wrenches(
     # Model:

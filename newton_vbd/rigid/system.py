@@ -71,7 +71,13 @@ from .bodies import (
 )
 from .coloring import BodyColoring
 from .contacts import RigidContactData, contact_wrenches, fill_body_contacts, prepare_contacts
-from .joint_axes import LIMIT_SUPPORT_SCALE, axis_step_start, joint_force_wrenches, reset_axis_winding
+from .joint_axes import (
+    LIMIT_SUPPORT_SCALE,
+    axis_step_start,
+    joint_force_inputs,
+    joint_force_wrenches,
+    reset_axis_winding,
+)
 from .joint_model import JointSet, dof_rows
 from .joints import JOINT_ROD, joint_stiffness, update_joint_duals, update_rod_friction
 from .mimic import MimicSet, mimic_stiffness, reset_mimic_winding, update_mimic_multipliers
@@ -307,20 +313,7 @@ class RigidSystem:
         wp.launch(
             joint_force_wrenches,
             dim=model.joint_count,
-            inputs=[
-                model.joint_type,
-                model.joint_enabled,
-                model.joint_parent,
-                model.joint_child,
-                model.joint_X_p,
-                model.joint_X_c,
-                model.joint_qd_start,
-                model.joint_dof_dim,
-                model.joint_axis,
-                model.body_com,
-                state_in.body_q,
-                joint_f,
-            ],
+            inputs=joint_force_inputs(model, state_in.body_q, joint_f),
             outputs=[self._body_f],
             device=self.device,
         )
