@@ -24,7 +24,8 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   (``--cases`` picks scenes, ``--solvers`` solvers from ``SOLVERS`` and ``UNROLL_SOLVERS``, e.g.
   ``ours_sliced`` / ``ours_serial_sliced``: the adjacency in the sliced layout,
   ``VBDConfig.adjacency_layout="sliced"``, ``ours_sliced_sorted``: its colors ordered by degree,
-  ``ours_sorted``: the CSR on those colors; below ~1M vertices a note gives each layout's largest
+  ``ours_sorted``: the CSR on those colors, ``ours_r80`` / ``_r72`` / ``_r64``: the one-thread kernel
+  under a CUDA register cap; below ~1M vertices a note gives each layout's largest
   position difference from the CSR solver after 3 uncaptured steps from the same start);
 * **split** (issue 32 item 3): the split block solve (``VBDConfig.block_split``: per color one
   thread per incident element corner into a column slot, then one thread per vertex summing its
@@ -90,6 +91,11 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
     # sliced, each color's vertices ordered by degree first (SELL-C-sigma): like-degree slices, ~no padding
     "ours_sliced_sorted": dict(NO_SPLIT, adjacency_layout="sliced_sorted"),
     "ours_sorted": dict(NO_SPLIT, adjacency_layout="csr_sorted"),  # the sorting alone, CSR
+    # the one-thread kernel under a register cap (tets + ground 94, springs 80 registers uncapped; 256
+    # threads a block: 2 / 3 resident blocks per SM uncapped, 3 at 80, 4 at 64): occupancy against spills
+    "ours_r80": dict(NO_SPLIT, max_registers=80),
+    "ours_r72": dict(NO_SPLIT, max_registers=72),
+    "ours_r64": dict(NO_SPLIT, max_registers=64),
 }
 SPLIT_SOLVERS = {  # the split part: the split block solve with the lane rule and without lanes
     "ours_unsplit": dict(NO_SPLIT),  # "ours" without the split (block_split=False)
@@ -202,7 +208,25 @@ def _pool_bytes(device) -> int | None:
 def _make_solver(name: str, model):
     spec = dict(SOLVERS[name])
     cls = spec.pop("cls")
-    return newton_vbd.make_solver(cls, model, iterations=ITERATIONS, **spec)
+    registers = spec.pop("max_registers", None)
+    solver = newton_vbd.make_solver(cls, model, iterations=ITERATIONS, **spec)
+    if registers is not None:  # the one-thread block solve recompiled under a CUDA register cap
+        solver.particles.block_solve = _register_capped(solver.particles.block_solve, registers)
+    return solver
+
+
+def _register_capped(kernel, registers: int):
+    """``kernel``'s function compiled again with ``cuda_max_registers`` (ptxas' ``__maxnreg__``): the
+    same code and values (the CPU ignores the cap); more resident warps per SM on a card."""
+    from newton_vbd.types import MODULE_OPTIONS
+
+    return wp.kernel(
+        kernel.func,
+        name=f"{kernel.key}_r{registers}",
+        module="unique",
+        module_options=MODULE_OPTIONS,
+        cuda_max_registers=registers,
+    )
 
 
 def time_solver(name: str, model, dt: float, collide: bool, steps: int, min_time: float, start=None) -> dict:
