@@ -35,6 +35,8 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   part (default: membrane cloth 68k and 8,385, tets and spring cloth ~106k); each split row records
   its slot memory per vertex and its largest position difference from the unsplit solver after a
   few uncaptured steps from the same start (``--device cpu``: ``block_split="always"``);
+  ``ours_split_p1`` / ``_p4`` / ``_p9`` / ``_p12``: the default's split with
+  ``VBDConfig.block_split_prefix`` 1 (a slot per entry), 4, 9, 12 (the default 6 is ``ours``);
 * **device memory** per vertex of each solver (the pool's growth over construction and a step);
 * **coarse levels** (issue 18): the 10× stiffer stretched beam at 12,825 vertices, fine sweeps,
   Chebyshev, two levels (64 lanes per coarse DOF, and one thread per DOF), three levels every
@@ -98,6 +100,9 @@ SPLIT_SOLVERS = {  # the split part: the split block solve with the lane rule an
     # split_solve.AUTO_VERTICES_PER_SM (none elsewhere)
     "ours_split_auto": dict(cls="newton_vbd", block_split="auto"),
     "ours_serial_split": dict(cls="newton_vbd", block_lanes=0, block_split=True),
+    # the default's split ("auto") with other VBDConfig.block_split_prefix values (the default 6: "ours"):
+    # the entries a vertex's first pass-1 thread sums itself; p1: a slot per entry, as before the prefix
+    **{f"ours_split_p{m}": dict(cls="newton_vbd", block_split="auto", block_split_prefix=m) for m in (1, 4, 9, 12)},
 }
 SPLIT_DEFAULT = ("ours", "ours_unsplit", "ours_split", "ours_serial", "ours_serial_split", "newton")
 SPLIT_CASES = ("membrane_68k", "membrane_8k", "tets_106k", "springs_106k")
@@ -267,6 +272,7 @@ def time_solver(name: str, model, dt: float, collide: bool, steps: int, min_time
         if split is not None:
             row["split_colors"] = sum(split.split_colors)
             row["split_bytes_per_vertex"] = round(split.nbytes() / model.particle_count, 1)
+            row["split_prefix"] = split.prefix
     return row
 
 

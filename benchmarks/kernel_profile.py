@@ -36,6 +36,7 @@ CASES = {  # name: (scene factory, copies, collide, solvers: {label: make_solver
         False,
         {
             "ours": {},  # the default: block_split="auto" splits this cloth's 4 colors (issue 32 item 3)
+            "ours_split_p1": {"block_split_prefix": 1},  # a slot per entry (the default sums 6 in pass 1's row 0)
             "ours_unsplit": {"block_split": False},
             "ours_serial": {"block_lanes": 0, "block_split": False},
             "newton": {"cls": "newton.vbd"},

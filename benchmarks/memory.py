@@ -5,7 +5,9 @@
     python benchmarks/memory.py --quick             # the smallest size of each scene only
 
 For each scene (gpu_speed.py's builders: a soft tet cube on the ground with contacts, the hanging
-spring cloth, and batched worlds of the 343-vertex cube on the ground) and size, both solvers,
+spring cloth, batched worlds of the 343-vertex cube on the ground, and the membrane cloth of the split
+part, ours with ``block_split`` off and on: ``"always"``, which on CUDA splits gpu_speed's
+``membrane_68k`` as the default ``"auto"`` does) and size, both solvers,
 10 iterations, bytes per vertex:
 
 * by purpose: the arrays each solver holds (``newton_vbd.apps.memory.solver_arrays``: reachable
@@ -36,12 +38,13 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from gpu_speed import CUBE_DT, ITERATIONS, build, cloth_scene, cube_scene  # noqa: E402
 
 import newton_vbd  # noqa: E402
-from newton_vbd.apps import memory  # noqa: E402
+from newton_vbd.apps import memory, scenes  # noqa: E402
 from newton_vbd.apps.files import write_atomic  # noqa: E402
 
 SOLVERS = ("ours", "newton")
 CLASSES = {"ours": "newton_vbd", "newton": "newton.vbd"}
-SCENES = [  # (kind, label, factory, copies, collide)
+UNSPLIT, SPLIT = {"block_split": False}, {"block_split": "always"}  # "always": the split on the CPU too
+SCENES = [  # (kind, label, factory, copies, collide[, ours' VBDConfig overrides])
     ("tets+ground", "cube_7", lambda: cube_scene(7), 1, True),  # 512 vertices
     ("tets+ground", "cube_16", lambda: cube_scene(16), 1, True),  # 4,913
     ("tets+ground", "cube_21", lambda: cube_scene(21), 1, True),  # 10,648
@@ -50,14 +53,20 @@ SCENES = [  # (kind, label, factory, copies, collide)
     ("cloth, springs", "cloth_9", lambda: cloth_scene(9), 1, False),  # 10,585
     ("batched worlds", "cube_6 × 16 worlds", lambda: cube_scene(6), 16, True),  # 5,488
     ("batched worlds", "cube_6 × 256 worlds", lambda: cube_scene(6), 256, True),  # 87,808
+    # gpu_speed's membrane_68k: block_split="auto" (the default) splits its 4 colors on CUDA
+    ("cloth, membrane + bending", "membrane_1, unsplit", lambda: scenes.hanging_cloth(1), 1, False, UNSPLIT),
+    ("cloth, membrane + bending", "membrane_1, split", lambda: scenes.hanging_cloth(1), 1, False, SPLIT),
+    ("cloth, membrane + bending", "membrane_23, unsplit", lambda: scenes.hanging_cloth(23), 1, False, UNSPLIT),
+    ("cloth, membrane + bending", "membrane_23, split", lambda: scenes.hanging_cloth(23), 1, False, SPLIT),
 ]
-QUICK = {"cube_7", "cloth_2", "cube_6 × 16 worlds"}
+QUICK = {"cube_7", "cloth_2", "cube_6 × 16 worlds", "membrane_1, unsplit", "membrane_1, split"}
 
 
-def measure(model, name: str, dt: float, collide: bool) -> dict:
-    """Bytes per vertex of solver ``name`` on ``model``: by purpose, solver-held, gpu_speed's measure."""
+def measure(model, name: str, dt: float, collide: bool, options: dict | None = None) -> dict:
+    """Bytes per vertex of solver ``name`` on ``model`` (``options``: its config overrides): by purpose,
+    solver-held, gpu_speed's measure."""
     n = model.particle_count
-    make = lambda m: newton_vbd.make_solver(CLASSES[name], m, iterations=ITERATIONS)  # noqa: E731
+    make = lambda m: newton_vbd.make_solver(CLASSES[name], m, iterations=ITERATIONS, **(options or {}))  # noqa: E731
     growth, solver = memory.allocation_growth(make, model, dt, collide)
     arrays = memory.solver_arrays(solver, model)
     held = sum(a.nbytes for a in arrays)
@@ -128,14 +137,14 @@ def main() -> None:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     data = {"device": device.name if device.is_cuda else str(device), "commit": commit, "scenes": []}
     os.makedirs(args.out, exist_ok=True)
-    for kind, label, factory, copies, collide in SCENES:
+    for kind, label, factory, copies, collide, *ours_options in SCENES:
         if args.quick and label not in QUICK:
             continue
         _scene, model, _ = build(factory, copies, device)
         dt = CUBE_DT if collide else _scene.dt
         row = {"kind": kind, "label": label, "vertices": int(model.particle_count), "solvers": {}}
         for name in SOLVERS:
-            row["solvers"][name] = measure(model, name, dt, collide)
+            row["solvers"][name] = measure(model, name, dt, collide, ours_options[0] if name == "ours" and ours_options else None)
         row["newton_model_adjacency"] = memory.model_held_adjacency(model) / model.particle_count
         data["scenes"].append(row)
         print(markdown({**data, "scenes": [row]}), flush=True)

@@ -463,12 +463,24 @@ class VBDConfig:
     (membrane 273,060, 517 per SM: 3.814 against 2.874; spring cloth 105,850: 3.179 against 2.931) and
     is equal on tets 106,480 (2.492 against 2.509), which is why ``"auto"`` splits only the window
     between (256 per SM is a bound between the two membrane measurements). Memory, allocated at
-    construction: 36 B per slot of the largest split color (its adjacency entries, padded to its
-    deepest vertex; the force and the symmetric Hessian's upper triangle) and 4 B per slot and per
-    vertex and kind + 1 of every split color; on the membrane cloth at 68,265 vertices 247 B/vertex
-    (slots 163, entry table 72, ranges 12; measured on the CPU), so ours takes ~450 B/vertex there
-    against 203 unsplit (Newton's 196).
+    construction: ``block_split_prefix``'s; on the membrane cloth at 68,265 vertices 85.6 B/vertex, so
+    ours takes 289 B/vertex there against 203 unsplit (Newton's 196).
     ``benchmarks/gpu_speed.py --parts split``."""
+
+    block_split_prefix: int = 6
+    """The leading entries of a vertex (its incident element corners, kind by kind in table order) that
+    the split block solve's first pass sums in one thread (the serial walk's first additions, so the
+    sums stay the serial walk's, bitwise on the CPU); every later entry gets a thread and a slot of its
+    own: 20 B for a bending corner (its rank-one block s g gᵀ and force c g as c, s, g), 36 B for the
+    other kinds' (the force and the Hessian block's upper triangle). Memory: those slots of the largest
+    split color's vertices (per kind, its vertices' most entries past the prefix), one 36-B slot per
+    vertex of it for the prefix's sum, and 8 B per split vertex and kind (where its entries lie in the
+    CSR adjacency). The default 6 is the membrane cloth's triangles per vertex (at most 6): the first
+    pass's row-0 thread walks a vertex's triangles, every bending corner has its own thread. On
+    gpu_speed's membrane cloth at 68,265 vertices the split then takes 85.6 B/vertex (slots 69.6,
+    ranges 16; measured on the CPU), ours 289 against Newton's 196 (1.47×; 1: 334, 11: 264). The longer
+    the prefix, the longer that thread's walk (a chain of dependent loads per corner) and the fewer
+    slots. ≥ 1; ``benchmarks/gpu_speed.py --parts split`` (``ours_split_p*``) measures it."""
 
     # ---- rigid bodies (paper Sec. 6.2; see newton_vbd.rigid.system)
 
@@ -603,6 +615,12 @@ class VBDConfig:
                 "VBDConfig.block_split must be False (off), True (the split block solve on CUDA), "
                 '"auto" (on CUDA, the membrane cloth\'s colors of newton_vbd.split_solve.AUTO_VERTICES_PER_SM '
                 f'only) or "always" (on the CPU too), got {self.block_split!r}'
+            )
+        prefix = self.block_split_prefix
+        if isinstance(prefix, bool) or not isinstance(prefix, int) or prefix < 1:
+            raise ValueError(
+                "VBDConfig.block_split_prefix must be an int >= 1 (the entries of a vertex the split solve's "
+                f"first pass sums in one thread), got {prefix!r}"
             )
         if self.adjacency_layout not in ADJACENCY_LAYOUTS:
             raise ValueError(

@@ -5,6 +5,7 @@ the CPU allocator's live bytes), as ``benchmarks/memory.py`` does for the table 
 """
 
 import newton
+import numpy as np
 import warp as wp
 
 import newton_vbd
@@ -107,3 +108,49 @@ def test_slot_fields_of_absent_terms_are_empty():
     shapes = newton_vbd.SolverVBD(b.finalize("cpu")).particles.contacts.data.shapes
     assert shapes.capacity == 2 and shapes.local.shape[0] == 2 * shapes.count.shape[0]
     assert shapes.feature.shape[0] == 0
+
+
+SLOT = 9 * 4
+"""[B] one slot of the split block solve: a corner's force and its Hessian block's upper triangle (float32)."""
+RANK_ONE_SLOT = 5 * 4
+"""[B] a bending corner's slot: its rank-one parts c, s, g of the force c g and the block s g gᵀ."""
+RANGES = 2 * 4
+"""[B] per split vertex and element kind: where its entries of the kind end and start in the kind's CSR."""
+
+
+def test_split_block_solve_bytes_per_vertex_of_a_small_membrane_cloth():
+    """The split (``block_split="always"``, which on CUDA the default ``"auto"`` is on gpu_speed's 68k
+    membrane cloth) holds what its design says and nothing else: per split color its vertices' entry
+    ranges, and slots for the largest color: one for the sum of a vertex's first
+    ``block_split_prefix`` entries, and per kind as many rows as its vertices' most entries of the kind
+    past the prefix (bending's of the rank-one size)."""
+    model = scenes.hanging_cloth(1).finalize("cpu")
+    n = model.particle_count
+    unsplit_held, _ = _held(newton_vbd.SolverVBD(model, block_split=False))
+    sizes = {}
+    for prefix in (1, 6):
+        with memory.live_bytes("cpu") as live:
+            before = live()
+            solver = newton_vbd.SolverVBD(model, block_split="always", block_split_prefix=prefix)
+            kept = live() - before
+        held, purposes = _held(solver)
+        p = solver.particles
+        kinds = [k for k in ("springs", "triangles", "bending", "tets", "aero") if getattr(p.flags, k)]
+        assert kinds == ["triangles", "bending"]
+        offsets = [getattr(p.elements, f"{k}_adj").offsets.numpy() for k in kinds]
+        triangles, bending, largest, ranges = 0, 0, 0, 0
+        for group in p.color_groups:  # every color splits on the CPU with "always"
+            g = group.numpy()
+            t, b = (o[g + 1] - o[g] for o in offsets)
+            triangles = max(triangles, int(np.maximum(t - prefix, 0).max()))
+            bending = max(bending, int((t + b - np.maximum(t, prefix)).max()))
+            largest = max(largest, len(g))
+            ranges += RANGES * len(kinds) * len(g)
+        slots = largest * (SLOT * (1 + triangles) + RANK_ONE_SLOT * bending) + 4 * len(kinds)  # + each kind's first row
+        design = slots + ranges
+        sizes[prefix] = design / n
+        print(f"prefix {prefix}: split {design / n:.1f} B/vertex (slots {slots / n:.1f}, ranges {ranges / n:.1f})")
+        assert held == kept and p.split.nbytes() == design == purposes["split block solve"]
+        assert held - unsplit_held == design  # the split allocates nothing else
+        assert (triangles == 0) == (prefix == 6) and bending == 12  # the cloth's 6 triangles and 12 hinges a vertex
+    assert sizes[6] < sizes[1]

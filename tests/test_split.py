@@ -18,7 +18,7 @@ from test_unroll import _scene as _every_kind
 import newton_vbd
 import newton_vbd.particle_solve
 from newton_vbd.apps import scenes
-from newton_vbd.split_solve import SplitSolve, auto_split_colors, color_columns
+from newton_vbd.split_solve import SplitSolve, auto_split_colors, color_ranges, slot_rows
 
 
 def _membrane_cloth():
@@ -37,6 +37,7 @@ def _run(model, dt, collide, steps, split_colors=None, **config):
     split = solver.particles.split
     if split is not None:  # a slot the first pass does not write poisons the trajectory
         split.slots.v.fill_(np.nan)
+        split.slots.c.fill_(np.nan)
     pipeline = newton.CollisionPipeline(model) if collide else None
     contacts = pipeline.contacts() if collide else None
     s0, s1 = model.state(), model.state()
@@ -48,24 +49,45 @@ def _run(model, dt, collide, steps, split_colors=None, **config):
     return solver, s0
 
 
-@pytest.mark.parametrize("case", [_membrane_cloth, _every_kind_on_ground], ids=["membrane_cloth", "every_kind"])
-def test_split_solve_matches_the_serial_solve_bitwise_on_cpu(case):
+@pytest.mark.parametrize(
+    ("case", "prefix"),
+    [(_membrane_cloth, None), (_membrane_cloth, 1), (_membrane_cloth, 40), (_every_kind_on_ground, None)],
+    ids=["membrane_cloth", "membrane_cloth_prefix1", "membrane_cloth_prefix_all", "every_kind"],
+)
+def test_split_solve_matches_the_serial_solve_bitwise_on_cpu(case, prefix):
+    """Bitwise the serial solve with the default prefix (row 0 sums a vertex's first 6 entries: the
+    membrane's triangles, then bending's rank-one slots), with prefix 1 (a slot per entry, triangles'
+    too) and with one longer than any vertex's entries (row 0 sums them all)."""
     model, dt, collide = case()
     serial_solver, serial = _run(model, dt, collide, 3)  # the default ("auto"): no split on the CPU
-    solver, split = _run(model, dt, collide, 3, block_split="always")
+    options = {} if prefix is None else {"block_split_prefix": prefix}
+    solver, split = _run(model, dt, collide, 3, block_split="always", **options)
     p = solver.particles
     assert serial_solver.config.block_split == "auto"
     assert serial_solver.particles.split is None and p.split is not None
+    assert p.split.prefix == (newton_vbd.VBDConfig().block_split_prefix if prefix is None else prefix)
     assert p.split.vertex_kernel.key == "vbd_split_vertices_" + serial_solver.particles.block_solve.key[16:]
     kinds = [k for k in ("springs", "triangles", "bending", "tets") if getattr(p.flags, k)]
     assert kinds == (["springs", "triangles", "bending", "tets"] if collide else ["triangles", "bending"])
-    # Every adjacency entry of every color has a slot (the columns are as deep as the color's largest
-    # vertex: padding below the others, -1), and the solve wrote (then read) them.
+    # Every adjacency entry of every color is in its vertex's ranges, and the slots cover every entry
+    # past the prefix (rows below the deepest vertex's: padding for the others).
     total = sum(getattr(p.elements, f"{k}_adj").entries.shape[0] for k in kinds)
-    entries = [c.entries.numpy() for c in p.split.colors]
-    assert sum(int((e >= 0).sum()) for e in entries) == total > 0 and any((e < 0).any() for e in entries)
-    counts = np.concatenate([c.kinds.numpy()[-1] for c in p.split.colors])
-    assert counts.max() >= 4 and {1, 2, 3} <= set(counts % 4)  # the grouped sum's groups and remainders
+    counts = [c.ends.numpy()[-1] for c in p.split.colors]
+    assert sum(int(c.sum()) for c in counts) == total > 0
+    depth = max(int(c.max()) for c in counts)
+    rows = [slot_rows(int(c.max()), p.split.prefix) for c in counts]
+    assert p.split.slot_counts == [r * len(c) for r, c in zip(rows, counts, strict=True)]
+    if prefix == 40:
+        assert depth < 40 and rows == [1] * len(rows)  # every entry in row 0
+    else:
+        assert max(rows) > 1 and any(((c > p.split.prefix) & (c < depth)).any() for c in counts)
+        # slot rows per kind: bending's rank-one ones, and the full ones of the other kinds past the prefix
+        bending = kinds.index("bending")
+        assert p.split.rows[bending] > 0 and p.split.slots.c.shape[1] > 0
+        assert (p.split.rows.sum() - p.split.rows[bending] > 0) == (prefix == 1 or collide)
+    # the grouped slot sum's groups and remainders
+    sums = np.concatenate([1 + np.maximum(c - p.split.prefix, 0) for c in counts])
+    assert prefix == 40 or (sums.max() >= 4 and {1, 2, 3} <= set(sums % 4))
     if collide:
         assert p.contacts.data.shapes.count.numpy().sum() > 0, "the case must exercise ground contacts"
     else:
@@ -92,9 +114,9 @@ def test_split_of_some_colors_matches_the_serial_solve_bitwise_on_cpu():
     assert serial.particle_qd.numpy().tobytes() == split.particle_qd.numpy().tobytes()
 
 
-def test_color_columns_hold_each_vertex_entries_kind_by_kind_in_adjacency_order():
-    """Column j of a color holds its j-th vertex's adjacency entries kind by kind (table order), each
-    kind's in adjacency order, -1 below; ``kinds`` brackets each kind's run."""
+def test_color_ranges_hold_each_vertex_entries_kind_by_kind_in_adjacency_order():
+    """Entry k of a color's j-th vertex runs over its entries kind by kind (table order), each kind's in
+    adjacency order: kind q for k in [ends[q - 1, j], ends[q, j]), at base[q, j] + k of its CSR."""
     rng = np.random.default_rng(4)
     adjacency = []
     for _ in range(3):
@@ -102,14 +124,17 @@ def test_color_columns_hold_each_vertex_entries_kind_by_kind_in_adjacency_order(
         offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
         adjacency.append((offsets, rng.integers(0, 1000, size=offsets[-1]).astype(np.int32)))
     vertices = np.array([7, 2, 9, 0, 5], dtype=np.int32)
-    table, kinds = color_columns(vertices, adjacency)
-    assert table.dtype == np.int32 and kinds.shape == (4, len(vertices)) and (kinds[0] == 0).all()
+    ends, base = color_ranges(vertices, adjacency)
+    assert ends.dtype == base.dtype == np.int32 and ends.shape == base.shape == (3, len(vertices))
     for j, v in enumerate(vertices):
-        runs = [entries[offsets[v] : offsets[v + 1]] for offsets, entries in adjacency]
-        assert np.diff(kinds[:, j]).tolist() == [len(r) for r in runs]
-        assert table[: kinds[-1, j], j].tolist() == np.concatenate(runs).tolist()
-        assert (table[kinds[-1, j] :, j] == -1).all()
-    assert table.shape[0] == kinds[-1].max()
+        walk = [(q, e) for q, (offsets, entries) in enumerate(adjacency) for e in entries[offsets[v] : offsets[v + 1]]]
+        assert ends[-1, j] == len(walk)
+        columns = []
+        for k in range(ends[-1, j]):
+            q = int((k >= ends[:-1, j]).sum())  # the kernels' select: the last kind whose run starts at or before k
+            columns.append((q, adjacency[q][1][base[q, j] + k]))
+        assert columns == walk
+    assert slot_rows(18, 11) == 8 and slot_rows(5, 11) == 1 and slot_rows(18, 1) == 18 and slot_rows(0, 1) == 1
 
 
 def test_auto_splits_membrane_colors_within_the_bounds_only():

@@ -41,6 +41,7 @@ PURPOSES: tuple[tuple[str, str], ...] = (
     (r"\.particles\.color_groups", "coloring"),
     (r"\.particles\.(record|iterating|used)$", "convergence record"),
     (r"\.particles\.coarse\.", "coarse levels"),
+    (r"\.particles\.split\.", "split block solve"),
     (r"\.particles\.truncation\.|\.dat\.", "truncation"),
     (r"\.particles\._d_cheb", "acceleration"),
     (r"\.particles\.", "per-vertex step state"),

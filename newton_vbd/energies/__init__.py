@@ -128,6 +128,12 @@ class ElementKind:
     approximation of the element's Hessian (the multilevel Hessian, :mod:`newton_vbd.multilevel`;
     ``<prefix>_pair_hessian``; each file says what it projects). Tets and springs have their own
     assembly there."""
+    force_hessian_parts: Callable | None = None
+    """``wp.func (element, corner, x, x_prev, data, dt) -> (c, s, g)`` for a kind whose corner block is
+    rank one, with ``force_hessian`` = ``expand`` of them: the split block solve
+    (:mod:`newton_vbd.split_solve`) stores (c, s, g), 5 floats a slot, not 9. Bending's."""
+    expand: Callable | None = None
+    """``wp.func (c, s, g) -> (vec3, mat33)``: (c g, s g gᵀ), with ``force_hessian_parts``."""
 
     @property
     def key(self) -> str:
@@ -190,7 +196,17 @@ MEMBRANES: dict[str, ElementKind] = {
 KINDS: tuple[ElementKind, ...] = (
     _kind(spring, "springs", 2, "spring", spring.SpringData, "spring"),
     MEMBRANES[VBDConfig.membrane],
-    _kind(bending, "bending", 4, "edge", bending.BendingData, "bending", negative_vertex_ok=True),
+    _kind(
+        bending,
+        "bending",
+        4,
+        "edge",
+        bending.BendingData,
+        "bending",
+        negative_vertex_ok=True,
+        force_hessian_parts=bending.bending_force_hessian_parts,
+        expand=bending.bending_expand,
+    ),
     _kind(tet, "tets", 4, "tet", tet.TetData, "tet"),
     _kind(aero, "aero", 3, "tri", AeroData, "aero", translation_invariant=False, begin_step=aero.begin_step),
 )

@@ -167,15 +167,29 @@ def bending_pair_hessian(
 
 
 @wp.func
-def _force_hessian_w(
-    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
+def bending_expand(c: float, s: float, g: wp.vec3):
+    """(c g, s g gᵀ): a bending force and its Gauss–Newton block from their rank-one parts
+    (:func:`bending_force_hessian_parts`; the split block solve stores the parts, 5 floats)."""
+    return c * g, s * wp.outer(g, g)
+
+
+@wp.func
+def _parts_at(
+    element: int,
+    w: wp.vec4,
+    x_prev: wp.array[wp.vec3],
+    data: BendingData,
+    dt: float,
+    o0: wp.vec3,
+    o1: wp.vec3,
+    v0: wp.vec3,
+    v1: wp.vec3,
+    n1: wp.vec3,
+    n2: wp.vec3,
+    le: float,
 ):
-    """−∂E/∂u and the Gauss–Newton block for the move x_a += w_a u (a corner: w its unit vector)."""
-    if data.indices[element, 0] < 0 or data.indices[element, 1] < 0:
-        return wp.vec3(0.0), wp.mat33(0.0)
-    o0, o1, v0, v1, n1, n2, le, valid = _frame(element, x, data)
-    if not valid:
-        return wp.vec3(0.0), wp.mat33(0.0)
+    """(c, s, g) of a valid row at its frame (:func:`_frame`): −∂E/∂u = c g and the Gauss–Newton block
+    s g gᵀ of the move x_a += w_a u, g = ∇θ·w, c = −∂E/∂θ, s = (k + k_d/h) L₀."""
     e_hat = (v1 - v0) / le
     grad_theta = _angle_gradient(w, o0, o1, v0, v1, n1 / wp.dot(n1, n1), n2 / wp.dot(n2, n2), le, e_hat)
     theta = wp.atan2(wp.dot(wp.cross(n1, n2), e_hat), wp.dot(n1, n2))
@@ -186,7 +200,42 @@ def _force_hessian_w(
     dE_dtheta = rest_length * (
         k * (theta - data.rest_angle[element]) + kd_h * _wrap_angle(theta - _dihedral(p0, p1, p2, p3))
     )
-    return -dE_dtheta * grad_theta, (rest_length * (k + kd_h)) * wp.outer(grad_theta, grad_theta)
+    return -dE_dtheta, rest_length * (k + kd_h), grad_theta
+
+
+@wp.func
+def _force_hessian_w(
+    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
+):
+    """−∂E/∂u and the Gauss–Newton block for the move x_a += w_a u (a corner: w its unit vector)."""
+    if data.indices[element, 0] < 0 or data.indices[element, 1] < 0:
+        return wp.vec3(0.0), wp.mat33(0.0)
+    o0, o1, v0, v1, n1, n2, le, valid = _frame(element, x, data)
+    if not valid:
+        return wp.vec3(0.0), wp.mat33(0.0)
+    c, s, g = _parts_at(element, w, x_prev, data, dt, o0, o1, v0, v1, n1, n2, le)
+    return bending_expand(c, s, g)
+
+
+@wp.func
+def bending_force_hessian_parts(
+    element: int,
+    corner: int,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    data: BendingData,
+    dt: float,
+):
+    """(c, s, g) of :func:`bending_force_hessian`, which is :func:`bending_expand` of them (a row without
+    force: (0, 0, 0), which expands to zeros)."""
+    w = wp.vec4(0.0)
+    w[corner] = 1.0
+    if data.indices[element, 0] < 0 or data.indices[element, 1] < 0:
+        return 0.0, 0.0, wp.vec3(0.0)
+    o0, o1, v0, v1, n1, n2, le, valid = _frame(element, x, data)
+    if not valid:
+        return 0.0, 0.0, wp.vec3(0.0)
+    return _parts_at(element, w, x_prev, data, dt, o0, o1, v0, v1, n1, n2, le)
 
 
 @wp.func
