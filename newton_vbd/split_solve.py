@@ -311,9 +311,10 @@ def make_split_corner_kernel(flags: ElementFlags):
             _store_slot(slots, j, f, h)
             return
         k = prefix + r - 1
+        # the entry's kind and position before the count's branch: their loads and the count's in flight at once
+        q, p, start = column_position(k, j, color)
         if k >= count:
             return
-        q, p, start = column_position(k, j, color)
         row = slots.rows[q] + k - wp.max(start, prefix)
         column_store(q, p, row * n + j, stage.x, stage.x_prev, stage.elements, stage.dt, slots)
 
