@@ -36,7 +36,7 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   its slot memory per vertex and its largest position difference from the unsplit solver after a
   few uncaptured steps from the same start (``--device cpu``: ``block_split="always"``);
   ``ours_split_p1`` / ``_p4`` / ``_p9`` / ``_p12``: the default's split with
-  ``VBDConfig.block_split_prefix`` 1 (a slot per entry), 4, 9, 12 (the default 6 is ``ours``);
+  ``VBDConfig.block_split_prefix`` 1 (a slot per entry), 4, 9, 12 (the default, 6 on the membrane, is ``ours``);
 * **device memory** per vertex of each solver (the pool's growth over construction and a step);
 * **coarse levels** (issue 18): the 10× stiffer stretched beam at 12,825 vertices, fine sweeps,
   Chebyshev, two levels (64 lanes per coarse DOF, and one thread per DOF), three levels every
@@ -100,7 +100,7 @@ SPLIT_SOLVERS = {  # the split part: the split block solve with the lane rule an
     # split_solve.AUTO_VERTICES_PER_SM (none elsewhere)
     "ours_split_auto": dict(cls="newton_vbd", block_split="auto"),
     "ours_serial_split": dict(cls="newton_vbd", block_lanes=0, block_split=True),
-    # the default's split ("auto") with other VBDConfig.block_split_prefix values (the default 6: "ours"):
+    # the default's split ("auto") with other VBDConfig.block_split_prefix values (the default None, 6 here: "ours"):
     # the entries a vertex's first pass-1 thread sums itself; p1: a slot per entry, as before the prefix
     **{f"ours_split_p{m}": dict(cls="newton_vbd", block_split="auto", block_split_prefix=m) for m in (1, 4, 9, 12)},
 }

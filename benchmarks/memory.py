@@ -144,7 +144,8 @@ def main() -> None:
         dt = CUBE_DT if collide else _scene.dt
         row = {"kind": kind, "label": label, "vertices": int(model.particle_count), "solvers": {}}
         for name in SOLVERS:
-            row["solvers"][name] = measure(model, name, dt, collide, ours_options[0] if name == "ours" and ours_options else None)
+            options = ours_options[0] if name == "ours" and ours_options else None
+            row["solvers"][name] = measure(model, name, dt, collide, options)
         row["newton_model_adjacency"] = memory.model_held_adjacency(model) / model.particle_count
         data["scenes"].append(row)
         print(markdown({**data, "scenes": [row]}), flush=True)

@@ -467,20 +467,21 @@ class VBDConfig:
     ours takes 289 B/vertex there against 203 unsplit (Newton's 196).
     ``benchmarks/gpu_speed.py --parts split``."""
 
-    block_split_prefix: int = 6
+    block_split_prefix: int | None = None
     """The leading entries of a vertex (its incident element corners, kind by kind in table order) that
     the split block solve's first pass sums in one thread (the serial walk's first additions, so the
     sums stay the serial walk's, bitwise on the CPU); every later entry gets a thread and a slot of its
     own: 20 B for a bending corner (its rank-one block s g gᵀ and force c g as c, s, g), 36 B for the
-    other kinds' (the force and the Hessian block's upper triangle). Memory: those slots of the largest
-    split color's vertices (per kind, its vertices' most entries past the prefix), one 36-B slot per
-    vertex of it for the prefix's sum, and 8 B per split vertex and kind (where its entries lie in the
-    CSR adjacency). The default 6 is the membrane cloth's triangles per vertex (at most 6): the first
-    pass's row-0 thread walks a vertex's triangles, every bending corner has its own thread. On
-    gpu_speed's membrane cloth at 68,265 vertices the split then takes 85.6 B/vertex (slots 69.6,
-    ranges 16; measured on the CPU), ours 289 against Newton's 196 (1.47×; 1: 334, 11: 264). The longer
-    the prefix, the longer that thread's walk (a chain of dependent loads per corner) and the fewer
-    slots. ≥ 1; ``benchmarks/gpu_speed.py --parts split`` (``ours_split_p*``) measures it."""
+    other kinds' (the force and the Hessian block's upper triangle). None (the default): the most
+    entries a vertex has of the kinds before bending (the membrane cloth's triangles: 6), so that every
+    bending corner has its thread and rank-one slot; 1 (a slot per entry) without bending. Memory:
+    those slots of the largest split color's vertices (per kind, its vertices' most entries past the
+    prefix), one 36-B slot per vertex of it for the prefix's sum, and 8 B per split vertex and kind
+    (where its entries lie in the CSR adjacency). On gpu_speed's membrane cloth at 68,265 vertices
+    (prefix 6) the split takes 85.6 B/vertex (slots 69.6, ranges 16; measured on the CPU), ours 289
+    against Newton's 196 (1.47×; prefix 1: 334, 11: 264). The longer the prefix, the longer that
+    thread's walk (a chain of dependent loads per corner) and the fewer slots. None or ≥ 1;
+    ``benchmarks/gpu_speed.py --parts split`` (``ours_split_p*``) measures it."""
 
     # ---- rigid bodies (paper Sec. 6.2; see newton_vbd.rigid.system)
 
@@ -617,10 +618,10 @@ class VBDConfig:
                 f'only) or "always" (on the CPU too), got {self.block_split!r}'
             )
         prefix = self.block_split_prefix
-        if isinstance(prefix, bool) or not isinstance(prefix, int) or prefix < 1:
+        if prefix is not None and (isinstance(prefix, bool) or not isinstance(prefix, int) or prefix < 1):
             raise ValueError(
-                "VBDConfig.block_split_prefix must be an int >= 1 (the entries of a vertex the split solve's "
-                f"first pass sums in one thread), got {prefix!r}"
+                "VBDConfig.block_split_prefix must be None (the entries before bending's) or an int >= 1 (the "
+                f"entries of a vertex the split solve's first pass sums in one thread), got {prefix!r}"
             )
         if self.adjacency_layout not in ADJACENCY_LAYOUTS:
             raise ValueError(

@@ -34,7 +34,7 @@ read, no copy of it); slot rows for the largest color (per kind, the most entrie
 the prefix). The launches read and allocate nothing on the host (graph-capturable).
 
 Memory (issue 32 item 2, measured on the CPU, gpu_speed's 68,265-vertex membrane cloth: ≤ 6
-triangles and ≤ 12 bending corners a vertex): the default prefix 6 (a vertex's triangles) leaves 12
+triangles and ≤ 12 bending corners a vertex): the default prefix, 6 (a vertex's triangles), leaves 12
 bending rows, 85.6 B/vertex (slots 69.6, ranges 16), ours 289 against Newton's 196 (1.47×); prefix 1
 takes 131 (ours 334). Before the prefix, the rank-one slots and the CSR reads, 9 floats a slot of
 every entry and a (depth, n) table of the entries (a copy of the CSR, 72 B/vertex) took ours to 451.
@@ -506,6 +506,19 @@ def kind_rows(ends: np.ndarray, prefix: int) -> np.ndarray:
     return np.maximum(ends - np.maximum(starts, prefix), 0).max(axis=1, initial=0)
 
 
+def default_prefix(flags: ElementFlags, adjacency: list[tuple[np.ndarray, np.ndarray]]) -> int:
+    """``VBDConfig.block_split_prefix=None``: the most entries a vertex has of the kinds before the scene's
+    first rank-one kind (the membrane cloth's triangles: 6), so that every later entry has a rank-one
+    slot of its own; 1 (a slot per entry) in a scene without a rank-one kind, where a prefix would only
+    lengthen the first pass's walk."""
+    kinds_ = scene_kinds(flags)
+    first = next((q for q, kind in enumerate(kinds_) if rank_one(kind)), None)
+    if first is None or first == 0:
+        return 1
+    before = sum(np.diff(offsets.astype(np.int64)) for offsets, _ in adjacency[:first])
+    return max(1, int(before.max(initial=0)))
+
+
 CORNER_BLOCK_DIM = 128
 """CUDA threads per block of pass 1. Its ~72 registers a thread (membrane, sm_90) hold 7 blocks of 128
 on an SM (896 threads) against 3 of Warp's default 256 (768)."""
@@ -547,8 +560,8 @@ class SplitSolve:
 
     ``split_colors``: which colors it solves (None: all; the others keep the one-thread kernel and
     get no slots or ranges, :meth:`covers`). ``prefix``: the entries of a vertex that pass 1's row-0
-    thread sums itself (``VBDConfig.block_split_prefix``). ``block_dims`` (pass 1, pass 2) are the CUDA
-    launches' threads per block (ignored on the CPU)."""
+    thread sums itself (``VBDConfig.block_split_prefix``; None: :func:`default_prefix`). ``block_dims``
+    (pass 1, pass 2) are the CUDA launches' threads per block (ignored on the CPU)."""
 
     def __init__(
         self,
@@ -560,12 +573,11 @@ class SplitSolve:
         sweep_residual: bool,
         device,
         split_colors: list[bool] | None = None,
-        prefix: int = 1,
+        prefix: int | None = None,
     ):
         self.device = device
-        if isinstance(prefix, bool) or not isinstance(prefix, int) or prefix < 1:
-            raise ValueError(f"VBDConfig.block_split_prefix must be an int >= 1, got {prefix!r}")
-        self.prefix = prefix
+        if prefix is not None and (isinstance(prefix, bool) or not isinstance(prefix, int) or prefix < 1):
+            raise ValueError(f"VBDConfig.block_split_prefix must be None or an int >= 1, got {prefix!r}")
         csr = [getattr(elements, f"{kind.name}_adj") for kind in scene_kinds(flags)]
         adjacency = [(adj.offsets.numpy(), adj.entries.numpy()) for adj in csr]
         self.split_colors = [True] * len(color_groups) if split_colors is None else [bool(c) for c in split_colors]
@@ -573,6 +585,8 @@ class SplitSolve:
             raise ValueError(
                 f"SplitSolve: split_colors has {len(self.split_colors)} entries for {len(color_groups)} colors"
             )
+        self.prefix = default_prefix(flags, adjacency) if prefix is None else prefix
+        prefix = self.prefix
         self.colors, self.slot_counts = [], []
         kinds_ = scene_kinds(flags)
         rows, largest = np.zeros(len(kinds_), dtype=np.int64), 0
@@ -606,7 +620,9 @@ class SplitSolve:
         self.slots.c = wp.zeros((5, int(rows[~full].sum()) * largest), dtype=float, device=device)
         self.slots.rows = wp.array(first.astype(np.int32), dtype=wp.int32, device=device)
         if max(self.slots.v.shape[1], self.slots.c.shape[1]) >= 2**31:
-            raise ValueError("VBDConfig.block_split: more slots than int32 indices hold (raise VBDConfig.block_split_prefix)")
+            raise ValueError(
+                "VBDConfig.block_split: more slots than int32 indices hold (raise VBDConfig.block_split_prefix)"
+            )
         self.corner_kernel = make_split_corner_kernel(flags)
         self.vertex_kernel = make_split_vertex_kernel(flags, line_search, contacts, sweep_residual)
         self.block_dims = (CORNER_BLOCK_DIM, VERTEX_BLOCK_DIM) if wp.get_device(device).is_cuda else (None, None)

@@ -18,7 +18,7 @@ from test_unroll import _scene as _every_kind
 import newton_vbd
 import newton_vbd.particle_solve
 from newton_vbd.apps import scenes
-from newton_vbd.split_solve import SplitSolve, auto_split_colors, color_ranges, slot_rows
+from newton_vbd.split_solve import SplitSolve, auto_split_colors, color_ranges, default_prefix, slot_rows
 
 
 def _membrane_cloth():
@@ -51,13 +51,20 @@ def _run(model, dt, collide, steps, split_colors=None, **config):
 
 @pytest.mark.parametrize(
     ("case", "prefix"),
-    [(_membrane_cloth, None), (_membrane_cloth, 1), (_membrane_cloth, 40), (_every_kind_on_ground, None)],
-    ids=["membrane_cloth", "membrane_cloth_prefix1", "membrane_cloth_prefix_all", "every_kind"],
+    [
+        (_membrane_cloth, None),
+        (_membrane_cloth, 1),
+        (_membrane_cloth, 40),
+        (_every_kind_on_ground, None),
+        (_every_kind_on_ground, 1),
+    ],
+    ids=["membrane_cloth", "membrane_cloth_prefix1", "membrane_cloth_prefix_all", "every_kind", "every_kind_prefix1"],
 )
 def test_split_solve_matches_the_serial_solve_bitwise_on_cpu(case, prefix):
-    """Bitwise the serial solve with the default prefix (row 0 sums a vertex's first 6 entries: the
-    membrane's triangles, then bending's rank-one slots), with prefix 1 (a slot per entry, triangles'
-    too) and with one longer than any vertex's entries (row 0 sums them all)."""
+    """Bitwise the serial solve with the default prefix (row 0 sums a vertex's entries before its bending
+    ones: the membrane's 6 triangles; then bending's rank-one slots), with prefix 1 (a slot per entry,
+    triangles' too; on the scene of every kind also the tets' full slots after bending's rank-one ones)
+    and with one longer than any vertex's entries (row 0 sums them all)."""
     model, dt, collide = case()
     serial_solver, serial = _run(model, dt, collide, 3)  # the default ("auto"): no split on the CPU
     options = {} if prefix is None else {"block_split_prefix": prefix}
@@ -65,7 +72,13 @@ def test_split_solve_matches_the_serial_solve_bitwise_on_cpu(case, prefix):
     p = solver.particles
     assert serial_solver.config.block_split == "auto"
     assert serial_solver.particles.split is None and p.split is not None
-    assert p.split.prefix == (newton_vbd.VBDConfig().block_split_prefix if prefix is None else prefix)
+    if prefix is None:  # the default: a vertex's most entries before its bending ones (the membrane's triangles)
+        before_bending = [k for k in ("springs", "triangles") if getattr(p.flags, k)]
+        offsets = [getattr(p.elements, f"{k}_adj").offsets.numpy() for k in before_bending]
+        before = int(max(sum(np.diff(o) for o in offsets)))
+        assert p.split.prefix == before > 1 and (collide or before == 6)
+    else:
+        assert p.split.prefix == prefix
     assert p.split.vertex_kernel.key == "vbd_split_vertices_" + serial_solver.particles.block_solve.key[16:]
     kinds = [k for k in ("springs", "triangles", "bending", "tets") if getattr(p.flags, k)]
     assert kinds == (["springs", "triangles", "bending", "tets"] if collide else ["triangles", "bending"])
@@ -84,10 +97,22 @@ def test_split_solve_matches_the_serial_solve_bitwise_on_cpu(case, prefix):
         # slot rows per kind: bending's rank-one ones, and the full ones of the other kinds past the prefix
         bending = kinds.index("bending")
         assert p.split.rows[bending] > 0 and p.split.slots.c.shape[1] > 0
-        assert (p.split.rows.sum() - p.split.rows[bending] > 0) == (prefix == 1 or collide)
-    # the grouped slot sum's groups and remainders
-    sums = np.concatenate([1 + np.maximum(c - p.split.prefix, 0) for c in counts])
-    assert prefix == 40 or (sums.max() >= 4 and {1, 2, 3} <= set(sums % 4))
+        # prefix 1: full slots of every kind beside bending's (after them too: tets); the default: bending's only
+        assert (p.split.rows.sum() - p.split.rows[bending] > 0) == (prefix == 1)
+        if collide and prefix == 1:
+            assert p.split.rows[kinds.index("tets")] > 0
+    # pass 2's per-kind slot sums (four loads at a time): groups and remainders of full and rank-one slots
+    remainders, largest = {False: set(), True: set()}, {False: 0, True: 0}
+    for c in p.split.colors:
+        ends = c.ends.numpy().astype(np.int64)
+        starts = np.concatenate([np.zeros_like(ends[:1]), ends[:-1]])
+        for kind, n in zip(kinds, np.maximum(ends - np.maximum(starts, p.split.prefix), 0), strict=True):
+            remainders[kind == "bending"] |= set((n[n > 0] % 4).tolist())
+            largest[kind == "bending"] = max(largest[kind == "bending"], int(n.max()))
+    if prefix != 40 and not (collide and prefix is None):
+        assert largest[True] >= 4 and {1, 2, 3} <= remainders[True]
+    if collide and prefix == 1:
+        assert largest[False] >= 4 and {1, 2, 3} <= remainders[False]
     if collide:
         assert p.contacts.data.shapes.count.numpy().sum() > 0, "the case must exercise ground contacts"
     else:
@@ -148,6 +173,16 @@ def test_auto_splits_membrane_colors_within_the_bounds_only():
     assert newton_vbd.SolverVBD(scenes.hanging_cloth(1).finalize("cpu")).particles.split is None
 
 
+def test_default_prefix_is_one_without_bending():
+    """Without a rank-one kind a prefix would only lengthen the first pass's walk: a slot per entry."""
+    b = newton.ModelBuilder()
+    scenes.add_soft_cube(b, (0.0, 0.0, 0.5), 0.1, 2, density=500.0, k_mu=2.0e4, k_lambda=5.0e4, k_damp=0.0)
+    flags = newton_vbd.SolverVBD(b.finalize("cpu")).particles.flags
+    assert flags.tets and not flags.bending
+    adjacency = [(np.array([0, 3, 5]), np.zeros(5, dtype=np.int32))]
+    assert default_prefix(flags, adjacency) == 1
+
+
 def test_split_is_cuda_only_unless_always():
     model = scenes.hanging_cloth(1).finalize("cpu")
     assert newton_vbd.SolverVBD(model, block_split=True).particles.split is None  # CPU: the serial solve
@@ -157,3 +192,9 @@ def test_split_is_cuda_only_unless_always():
 def test_block_split_is_validated(value):
     with pytest.raises(ValueError, match="VBDConfig.block_split"):
         newton_vbd.VBDConfig(block_split=value)
+
+
+@pytest.mark.parametrize("value", [0, -1, True, 2.5, "6"])
+def test_block_split_prefix_is_validated(value):
+    with pytest.raises(ValueError, match="VBDConfig.block_split_prefix"):
+        newton_vbd.VBDConfig(block_split_prefix=value)
