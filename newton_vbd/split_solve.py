@@ -520,8 +520,9 @@ def default_prefix(flags: ElementFlags, adjacency: list[tuple[np.ndarray, np.nda
 
 
 CORNER_BLOCK_DIM = 128
-"""CUDA threads per block of pass 1. Its ~72 registers a thread (membrane, sm_90) hold 7 blocks of 128
-on an SM (896 threads) against 3 of Warp's default 256 (768)."""
+"""CUDA threads per block of pass 1. Measured with the kernel before the prefix (~72 registers a thread,
+membrane, sm_90: 7 blocks of 128 on an SM, 896 threads, against 3 of Warp's default 256, 768); with the
+prefix's walk in row 0 it takes 80 (ptxas 13.0), 6 blocks of 128 or 3 of 256 (768 threads either way)."""
 
 VERTEX_BLOCK_DIM = 64
 """CUDA threads per block of pass 2: a color of ~17k vertices makes 266 blocks, enough for every SM of
