@@ -183,35 +183,59 @@ def _column_position(count: int):
 
 
 @wp.func
-def _no_column_corner(q: int, p: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float):
-    return wp.vec3(0.0), wp.mat33(0.0)
+def _no_prefix_walk(
+    j: int,
+    prefix: int,
+    color: SplitColumns,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    elements: Elements,
+    dt: float,
+    f: wp.vec3,
+    h: wp.mat33,
+):
+    return f, h
 
 
 @functools.cache
-def _column_force_hessian(kinds_: tuple[ElementKind, ...]):
-    """wp.func (q, p, x, x_prev, elements, dt) -> (f, H) of entry p of kind q's CSR adjacency (q indexes
-    ``kinds_``), through the kind's :func:`_eager` wrapper. A chain of closures, as
-    :func:`newton_vbd.particle_solve._sum_force_hessian`, for Warp's cache hash."""
+def _prefix_walk(kinds_: tuple[ElementKind, ...]):
+    """wp.func (j, prefix, color, x, x_prev, elements, dt, f, h) -> (f, h) plus the color's j-th vertex's
+    entries k < ``prefix``, kind by kind in table order, each kind's in adjacency order (the serial
+    walk's first additions): row 0 of pass 1. A loop per kind, as the serial walk's, with no per-entry
+    dispatch; a chain of closures, as :func:`newton_vbd.particle_solve._sum_force_hessian`, for Warp's cache
+    hash."""
     if not kinds_:
-        return _no_column_corner
-    head, kind, index = _column_force_hessian(kinds_[:-1]), kinds_[-1], len(kinds_) - 1
-    view, force_hessian = kind.view, _eager(kind)
+        return _no_prefix_walk
+    head, kind, q = _prefix_walk(kinds_[:-1]), kinds_[-1], len(kinds_) - 1
+    view, force_hessian, previous = kind.view, _eager(kind), max(q - 1, 0)
 
     @wp.func
-    def column_force_hessian(
-        q: int, p: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float
+    def prefix_walk(
+        j: int,
+        prefix: int,
+        color: SplitColumns,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        elements: Elements,
+        dt: float,
+        f: wp.vec3,
+        h: wp.mat33,
     ):
-        f = wp.vec3(0.0)
-        h = wp.mat33(0.0)
-        if q == wp.static(index):
-            data, adj = view(elements)
-            element, corner = element_corner(adj.entries[p])
-            f, h = force_hessian(element, corner, x, x_prev, data, dt)
-        else:
-            f, h = head(q, p, x, x_prev, elements, dt)
-        return f, h
+        f_sum, h_sum = head(j, prefix, color, x, x_prev, elements, dt, f, h)
+        start = int(0)
+        if wp.static(q > 0):
+            start = color.ends[wp.static(previous), j]
+        end = wp.min(color.ends[wp.static(q), j], prefix)
+        base = color.base[wp.static(q), j]
+        data, adj = view(elements)
+        for k in range(start, end):
+            element, corner = element_corner(adj.entries[base + k])
+            fe, he = force_hessian(element, corner, x, x_prev, data, dt)
+            f_sum += fe
+            h_sum += he
+        return f_sum, h_sum
 
-    return column_force_hessian
+    return prefix_walk
 
 
 @wp.func
@@ -245,7 +269,8 @@ def _no_column_store(
 @functools.cache
 def _column_store(kinds_: tuple[ElementKind, ...]):
     """wp.func (q, p, t, x, x_prev, elements, dt, slots): entry p of kind q's CSR adjacency into slot t
-    of its kind's array: a full kind's (f, H) into ``v``, a rank-one kind's parts into ``c``."""
+    of its kind's array (q indexes ``kinds_``; through the kind's :func:`_eager` wrapper): a full kind's
+    (f, H) into ``v``, a rank-one kind's parts into ``c``. A chain of closures, as :func:`_prefix_walk`."""
     if not kinds_:
         return _no_column_store
     head, kind, index = _column_store(kinds_[:-1]), kinds_[-1], len(kinds_) - 1
@@ -290,7 +315,7 @@ def make_split_corner_kernel(flags: ElementFlags):
     a shorter walk), into slot j of ``v``; r >= 1: entry k = ``prefix + r - 1`` alone (the threads past
     a vertex's count do nothing), into its kind's row (``SplitColumnSlots.rows``)."""
     kinds_ = scene_kinds(flags)
-    column_force_hessian = _column_force_hessian(kinds_)
+    prefix_walk = _prefix_walk(kinds_)
     column_store = _column_store(kinds_)
     column_position = _column_position(len(kinds_))
 
@@ -299,17 +324,12 @@ def make_split_corner_kernel(flags: ElementFlags):
         n = color.ends.shape[1]
         r = t // n
         j = t - r * n
-        count = color.ends[color.ends.shape[0] - 1, j]
         if r == 0:
-            f = wp.vec3(0.0)
-            h = wp.mat33(0.0)
-            for k in range(wp.min(prefix, count)):
-                q, p, _start = column_position(k, j, color)
-                fk, hk = column_force_hessian(q, p, stage.x, stage.x_prev, stage.elements, stage.dt)
-                f += fk
-                h += hk
+            zero_f, zero_h = wp.vec3(0.0), wp.mat33(0.0)
+            f, h = prefix_walk(j, prefix, color, stage.x, stage.x_prev, stage.elements, stage.dt, zero_f, zero_h)
             _store_slot(slots, j, f, h)
             return
+        count = color.ends[color.ends.shape[0] - 1, j]
         k = prefix + r - 1
         # the entry's kind and position before the count's branch: their loads and the count's in flight at once
         q, p, start = column_position(k, j, color)
@@ -415,7 +435,7 @@ def _no_sum(j: int, prefix: int, color: SplitColumns, slots: SplitColumnSlots, f
 def _sum_columns(kinds_: tuple[ElementKind, ...]):
     """wp.func (j, prefix, color, slots, f, h) -> (f, h) plus the color's j-th vertex's slots after the
     prefix, kind by kind in table order (each kind's entries k >= prefix, in k's order): a chain of
-    closures, as :func:`_column_force_hessian`."""
+    closures, as :func:`_prefix_walk`."""
     if not kinds_:
         return _no_sum
     head, kind, q = _sum_columns(kinds_[:-1]), kinds_[-1], len(kinds_) - 1
