@@ -619,6 +619,134 @@ def cube_on_box() -> newton.ModelBuilder:
     return b
 
 
+# ---- A two-finger gripper, all bodies ours (issue 31 item 4: examples/example_grasp_optimize.py)
+
+GRIP_DT, GRIP_ITERATIONS = 1.0 / 60.0, 200
+"""The gripper's step [s] and VBD sweeps per step."""
+GRIP_CUBE_SIZE, GRIP_CUBE_CELLS, GRIP_CUBE_RADIUS = 0.06, 3, 0.004
+"""[m] the soft cube's edge, its cells a side (3: 64 particles, 162 tets), its particles' contact radius [m]."""
+GRIP_CUBE_DENSITY, GRIP_YOUNG, GRIP_POISSON, GRIP_DAMP = 1000.0, 3.0e4, 0.3, 1.0e-2
+"""The cube's material: density [kg/m³] (0.216 kg), Young's modulus [Pa], Poisson's ratio, k_damp."""
+GRIP_CONTACT_KE, GRIP_CONTACT_KD = 1.0e4, 0.0
+"""Contact stiffness [N/m] and damping [N·s/m] of every shape and of the model's particle side."""
+GRIP_MU, GRIP_GROUND_MU = 0.8, 0.5
+"""Friction coefficients: the fingers' and the model's particle side (μ = √(0.8 · 0.8)), the ground's
+(μ = √(0.8 · 0.5))."""
+GRIP_PALM_MASS, GRIP_FINGER_MASS = 0.5, 0.1
+"""[kg] the palm (carriage) and each finger."""
+GRIP_FINGER_HALF = (0.01, 0.04, 0.025)
+"""[m] the finger boxes' half extents (x: the closing axis; they span the cube's 6 cm face in y)."""
+GRIP_CLEARANCE = 0.005
+"""[m] each finger's gap to the cube's particles' contact surface at the start (open)."""
+GRIP_PALM_HEIGHT = 0.12
+"""[m] the palm's height above the table at the start."""
+GRIP_LIFT_DRIVE = (2.0e4, 50.0)
+"""The lift's position drive (ke [N/m], kd [N·s/m]): the 0.7 kg carriage sags 0.34 mm under gravity."""
+GRIP_FINGER_DRIVE = (300.0, 5.0)
+"""Each finger's position drive (ke [N/m], kd [N·s/m]): squeezing the cube by target − q ≈ 5 mm is 1.5 N."""
+GRIP_LIFT_JOINT, GRIP_FINGER_JOINTS = 0, (1, 2)
+"""Joint indices (= their DoF indices in ``Control.joint_target_q``, one DoF each): the palm's prismatic z
+to the world, the fingers' prismatic x to the palm (left +x, right −x: a positive coordinate closes both)."""
+GRIP_PALM, GRIP_FINGERS = 0, (1, 2)
+"""Body indices: the palm and the two fingers (left at −x, right at +x)."""
+GRIP_TOUCH = GRIP_CLEARANCE
+"""[m] the finger coordinate at which a finger touches the cube's contact surface (q = 0 is open)."""
+
+
+def gripper(
+    cells: int = GRIP_CUBE_CELLS,
+    young: float = GRIP_YOUNG,
+    mu: float = GRIP_MU,
+    finger_drive: tuple[float, float] = GRIP_FINGER_DRIVE,
+    lift_drive: tuple[float, float] = GRIP_LIFT_DRIVE,
+) -> Scene:
+    """A two-finger gripper over a soft cube on a table, every body ours (no MuJoCo).
+
+    A palm (carriage, ``GRIP_PALM_MASS``) on a prismatic z joint to the world with a position drive
+    (the lift, joint ``GRIP_LIFT_JOINT``), two finger boxes (``GRIP_FINGER_HALF``) on prismatic x
+    joints to the palm with position drives (the closing, ``GRIP_FINGER_JOINTS``; a positive
+    coordinate moves a finger toward the cube, 0 is open with ``GRIP_CLEARANCE`` to the cube), around a
+    ``GRIP_CUBE_SIZE`` Neo-Hookean tet cube of cells³ cells (density ``GRIP_CUBE_DENSITY``, Young's
+    modulus ``young``, ν ``GRIP_POISSON``) resting on a ground plane (the table). The fingers touch the
+    cube only (their shapes collide with particles, not with shapes: no body–body contacts), with
+    friction √(``mu`` · ``mu``) against the particles; the ground's is √(``mu`` · ``GRIP_GROUND_MU``).
+    The cube's particles start ``GRIP_CUBE_RADIUS`` above the table (touching). The palm has no shape
+    that collides. Step ``GRIP_DT``, ``GRIP_ITERATIONS`` sweeps; the Scene's ``soft_contact`` sets the
+    model's particle side (ke, kd, μ). Drive the joints through ``Control.joint_target_q`` (3 DoFs).
+    """
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -9.81))
+    ground = b.default_shape_cfg.copy()
+    ground.ke, ground.kd, ground.mu = GRIP_CONTACT_KE, GRIP_CONTACT_KD, GRIP_GROUND_MU
+    b.add_ground_plane(cfg=ground)
+    half = 0.5 * GRIP_CUBE_SIZE
+    k_mu, k_lambda = lame(young, GRIP_POISSON)
+    add_soft_cube(
+        b,
+        (-half, -half, GRIP_CUBE_RADIUS),
+        GRIP_CUBE_SIZE,
+        cells,
+        density=GRIP_CUBE_DENSITY,
+        k_mu=k_mu,
+        k_lambda=k_lambda,
+        k_damp=GRIP_DAMP,
+        radius=GRIP_CUBE_RADIUS,
+    )
+    palm_pose = wp.transform((0.0, 0.0, GRIP_PALM_HEIGHT), wp.quat_identity())
+    palm = b.add_link(
+        xform=palm_pose, mass=GRIP_PALM_MASS, inertia=wp.mat33(np.diag([2.0e-3, 2.0e-3, 2.0e-3])), lock_inertia=True
+    )
+    visual = b.default_shape_cfg.copy()
+    visual.density, visual.has_shape_collision, visual.has_particle_collision = 0.0, False, False
+    b.add_shape_box(
+        palm, hx=half + GRIP_CUBE_RADIUS + GRIP_CLEARANCE + 2.0 * GRIP_FINGER_HALF[0], hy=0.02, hz=0.01, cfg=visual
+    )
+    finger_cfg = b.default_shape_cfg.copy()
+    finger_cfg.density, finger_cfg.ke, finger_cfg.kd, finger_cfg.mu = 0.0, GRIP_CONTACT_KE, GRIP_CONTACT_KD, mu
+    finger_cfg.margin, finger_cfg.has_shape_collision = 0.0, False
+    hx, hy, hz = GRIP_FINGER_HALF
+    z = GRIP_CUBE_RADIUS + half  # the fingers' centres at the cube's mid height
+    joints = [
+        b.add_joint_prismatic(
+            -1,
+            palm,
+            axis=(0.0, 0.0, 1.0),
+            parent_xform=palm_pose,
+            target_ke=lift_drive[0],
+            target_kd=lift_drive[1],
+            actuator_mode=newton.JointTargetMode.POSITION,
+        )
+    ]
+    finger_inertia = GRIP_FINGER_MASS / 3.0 * np.array([hy * hy + hz * hz, hx * hx + hz * hz, hx * hx + hy * hy])
+    for side in (-1.0, 1.0):
+        x = side * (half + GRIP_CUBE_RADIUS + GRIP_CLEARANCE + hx)
+        pose = wp.transform((x, 0.0, z), wp.quat_identity())
+        finger = b.add_link(
+            xform=pose, mass=GRIP_FINGER_MASS, inertia=wp.mat33(np.diag(finger_inertia)), lock_inertia=True
+        )
+        b.add_shape_box(finger, hx=hx, hy=hy, hz=hz, cfg=finger_cfg)
+        joints.append(
+            b.add_joint_prismatic(
+                palm,
+                finger,
+                axis=(-side, 0.0, 0.0),
+                parent_xform=wp.transform((x, 0.0, z - GRIP_PALM_HEIGHT), wp.quat_identity()),
+                target_ke=finger_drive[0],
+                target_kd=finger_drive[1],
+                actuator_mode=newton.JointTargetMode.POSITION,
+            )
+        )
+    b.add_articulation(joints)
+    b.color()
+    return Scene(
+        "gripper",
+        b,
+        dt=GRIP_DT,
+        iterations=GRIP_ITERATIONS,
+        soft_contact=(GRIP_CONTACT_KE, GRIP_CONTACT_KD, mu),
+        description=f"two-finger gripper over a {cells}³-cell soft cube (E = {young:.0e} Pa) on a table",
+    )
+
+
 CONTACT_SCENES = {"soft_cube_drop": soft_cube_drop, "squeeze": squeeze, "cloth_on_sphere": cloth_on_sphere}
 """Contact scenes of ``newton-vbd tradeoff --tolerance`` (trajectories with Newton's collision pipeline)."""
 
