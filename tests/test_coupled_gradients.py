@@ -53,6 +53,17 @@ PUSH = scenes.CUBE_PUSH
 _attached_pad, _cube_on_box = scenes.attached_pad, scenes.cube_on_box
 
 
+# The gripper (scenes.gripper, examples/example_grasp_optimize.py) with a one-cell cube (8 particles, 4 a finger,
+# 4 on the table): GRIPPER_WARMUP untaped steps toward GRIPPER_TARGETS (lift, left, right finger [m]: the fingers
+# squeeze it on the table), then GRIPPER_STEPS taped ones, the fingers' and the table's friction sticking (slip
+# within ε_v h = 1.7e-5 m). Sticking friction converges slowly: GRIPPER_ITERATIONS sweeps put the forward within
+# 1.5e-8 m of the reference (200: 1.7e-6 m, and the gradient 2.3e-3 off the FD; 1000: 2.0e-5, measured). Its FD
+# step is 1e-6: at 1e-4 the lift's perturbation moves the palm past ε_v h and the FD off by 20 % (2e-5: 5 %).
+GRIPPER_CELLS, GRIPPER_WARMUP, GRIPPER_STEPS, GRIPPER_ITERATIONS = 1, 12, 1, 1000
+GRIPPER_TARGETS = [0.0, scenes.GRIP_TOUCH + 0.02, scenes.GRIP_TOUCH + 0.02]
+GRIPPER_FD_STEP = 1.0e-6
+
+
 @wp.kernel(enable_backward=True)  # the suite compiles without backward (compile_settings.py); the loss needs it
 def _loss(
     q: wp.array[wp.vec3],
@@ -78,20 +89,43 @@ def _loss(
 class Coupled:
     """The taped rollout, its gradients and the float64 reference (one per module: compiles and rollouts)."""
 
-    def __init__(self, contacts: bool = False, joint: str | None = None, dt: float = DT, density: float = 500.0):
-        builder = _cube_on_box() if contacts else _attached_pad(joint=joint, density=density)
+    def __init__(
+        self,
+        contacts: bool = False,
+        joint: str | None = None,
+        dt: float = DT,
+        density: float = 500.0,
+        gripper: bool = False,
+        steps: int = STEPS,
+    ):
+        if gripper:  # the gripper's fingers pressing the cube (GRIPPER_WARMUP untaped steps), its lift starting
+            builder = scenes.gripper(cells=GRIPPER_CELLS).builder
+            contacts, joint = True, "gripper"
+        else:
+            builder = _cube_on_box() if contacts else _attached_pad(joint=joint, density=density)
         model = self.model = builder.finalize(device="cpu", requires_grad=True)
         control = None
         if joint:
             control = model.control()
-            control.joint_target_q = wp.array([DRIVES[joint][2]], dtype=float, device="cpu", requires_grad=True)
+            target = GRIPPER_TARGETS if gripper else [DRIVES[joint][2]]
+            control.joint_target_q = wp.array(target, dtype=float, device="cpu", requires_grad=True)
         pipeline = None
         if contacts:
-            model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = CONTACT_KE, 0.0, CONTACT_MU
+            ke, mu = (scenes.GRIP_CONTACT_KE, scenes.GRIP_MU) if gripper else (CONTACT_KE, CONTACT_MU)
+            model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = ke, 0.0, mu
             pipeline = newton.CollisionPipeline(model)
             detected = pipeline.contacts()
-        self.solver = newton_vbd.SolverVBD(model, iterations=ITERATIONS)
-        states = [model.state(requires_grad=True) for _ in range(STEPS + 1)]
+        self.solver = newton_vbd.SolverVBD(model, iterations=GRIPPER_ITERATIONS if gripper else ITERATIONS)
+        states = [model.state(requires_grad=True) for _ in range(steps + 1)]
+        if gripper:
+            warm = [model.state(), model.state()]
+            for _ in range(GRIPPER_WARMUP):
+                pipeline.collide(warm[0], detected)
+                self.solver.step(warm[0], warm[1], control, detected, dt)
+                warm.reverse()
+            for name in ("particle_q", "particle_qd", "body_q", "body_qd"):
+                getattr(states[0], name).assign(getattr(warm[0], name))
+            self.solver.reset(states[0], flags=0)  # the adaptive guess's history only
         n, nb = model.particle_count, model.body_count
         rng = np.random.default_rng(31)
         self.w = [rng.normal(size=(n, 3)), 0.1 * rng.normal(size=(n, 3))]
@@ -101,9 +135,10 @@ class Coupled:
         loss = wp.zeros(1, dtype=float, device="cpu", requires_grad=True)
         tape = wp.Tape()
         self.trajectory, held = [], []
-        for k in range(STEPS):
+        for k in range(steps):
             if pipeline is not None:
-                states[k].body_f.assign(np.array([[0.0, 0.0, PUSH, 0.0, 0.0, 0.0]]))
+                if not gripper:
+                    states[k].body_f.assign(np.array([[0.0, 0.0, PUSH, 0.0, 0.0, 0.0]]))
                 pipeline.collide(states[k], detected)
             with tape:
                 self.solver.step(states[k], states[k + 1], control, detected if pipeline else None, dt)
@@ -112,7 +147,7 @@ class Coupled:
             s = states[k + 1]
             self.trajectory.append([a.numpy().astype(np.float64) for a in (s.particle_q, s.body_q)])
         self.reference = CoupledRollout(
-            self.solver, states[0], dt, STEPS, contacts=held if pipeline else None, control=control
+            self.solver, states[0], dt, steps, contacts=held if pipeline else None, control=control
         )
         self.reference.start_from(self.trajectory)  # Newton from the forward's steps: the same roots, sooner
         self.tape, self.loss_array, self.states = tape, loss, states
@@ -139,13 +174,15 @@ class Coupled:
 
 @functools.cache
 def _coupled(scene: str = "attached") -> Coupled:
+    if scene == "gripper":
+        return Coupled(gripper=True, steps=GRIPPER_STEPS)
     return Coupled(contacts=scene == "contacts", joint=scene if scene in DRIVES else None)
 
 
-SCENES = ("attached", "contacts", "slider", "hinge")
+SCENES = ("attached", "contacts", "slider", "hinge", "gripper")
 
 
-@pytest.mark.parametrize("scene", SCENES)
+@pytest.mark.parametrize("scene", SCENES[:-1])  # the gripper's FD case (below) reads its forward at 1.5e-8 m
 def test_forward_meets_the_coupled_reference(scene):
     """The design's premise: the solver's converged coupled step is the root of the stacked particle and
     body rows (action and reaction of the attachments' and contacts' potentials), to float32 round-off."""
@@ -166,6 +203,7 @@ CASES = [("attached", f) for f in FAMILIES[:6]] + [("contacts", f) for f in ("pa
 # its multipliers carry: leaving G out of their fit moves these ~1 %, 1000× the FD agreement).
 CASES += [("slider", f) for f in ("particle_qd", "joint_target_ke")]
 CASES += [("hinge", f) for f in ("particle_qd", "body_qd", "joint_target_q")]
+CASES += [("gripper", "joint_target_q")]  # the grasp example's parameters (lift and finger targets)
 
 
 @pytest.mark.parametrize(("scene", "family"), CASES)
@@ -175,7 +213,9 @@ def test_gradient_matches_float64_finite_differences(scene, family):
     direction = np.random.default_rng(FAMILIES.index(family)).normal(size=g.shape)
     if family == "body_q":  # the position only: a quaternion's 4 components are not independent
         direction[:, 3:] = 0.0
-    fd = sim.reference.directional(sim.loss, family, direction, FD_STEP[family])
+    fd = sim.reference.directional(
+        sim.loss, family, direction, GRIPPER_FD_STEP if scene == "gripper" else FD_STEP[family]
+    )
     ad = float(np.sum(g * direction))
     error = abs(ad - fd) / abs(fd)
     print(f"{family}: adjoint {ad:.6e}, FD {fd:.6e}, relative error {error:.1e}")

@@ -182,7 +182,8 @@ def _body_row(
     # Out:
     M: wp.array2d[wp.float64],
 ):
-    """Add G's row ``row`` (a body row) of the particle and body columns into M."""
+    """Add G's row ``row`` (a body row) of the particle and body columns into M (the joints' multiplier
+    columns past them: G does not read λ)."""
     j = wp.tid()
     n3 = adj_x.shape[0] * 3
     if j < n3:
@@ -190,7 +191,8 @@ def _body_row(
             M[row, j] = M[row, j] + wp.float64(adj_x[j // 3][j % 3])
         return
     b = (j - n3) // 6
-    M[row, j] = M[row, j] + wp.float64(adj_delta[b][(j - n3) % 6])
+    if b < adj_delta.shape[0]:
+        M[row, j] = M[row, j] + wp.float64(adj_delta[b][(j - n3) % 6])
 
 
 @wp.kernel

@@ -221,8 +221,17 @@ class CoupledRollout:
         axis_bodies = [{S.parent[S.axis_joint[a]], S.child[S.axis_joint[a]]} & set(solved) for a in range(S.na)]
         body_rows = [6 * b + i for b in solved for i in range(6)]
 
+        memo = {}  # the last X's joint terms: the particles' difference columns reread them at one X
+
         def joint_terms(X):
             """(−Σ e'(s) ∂s (6 nb), ρ (active rows), J = ∂ρ/∂tangent (6 nb × active)) at X."""
+            key = X.tobytes()
+            if key not in memo:
+                memo.clear()
+                memo[key] = _joint_terms(X)
+            return memo[key]
+
+        def _joint_terms(X):
             F = np.zeros(6 * nb)
             for a in range(S.na):
                 ds = _tangent_gradient(lambda Y, a=a: axis_coordinate(S, a, Y, starts[a]), X, S.com, nb, axis_bodies[a])
