@@ -14,6 +14,7 @@ EXAMPLES = {
     "beam": "example_beam",
     "bowl": "example_bowl",
     "fit_moduli": "example_fit_moduli",
+    "grasp_optimize": "example_grasp_optimize",
     "heavy_chain": "example_heavy_chain",
     "mass_ratio": "example_mass_ratio",
     "pendulum": "example_pendulum",

@@ -2,14 +2,17 @@
 "stage B": :mod:`newton_vbd.adjoint.coupled`) against float64 finite differences of the coupled
 reference (:mod:`newton_vbd.reference.coupled`), which shares no arithmetic with the solver.
 
-Four scenes, 3 steps of 1/60 s each: a 2×2×1-cell tet pad (18 particles) whose bottom layer (9
+Five scenes, 3 steps of 1/60 s each (the gripper 1): a 2×2×1-cell tet pad (18 particles) whose bottom layer (9
 particles) is softly attached to a free box, the two thrown and spinning under gravity; and a soft
 cube (27 particles) on a free box that a constant force pushes up while it slides and turns under
 the cube (9 body–particle contacts, all pressed through the 3 steps, sliding friction; each step's
 contacts held as the forward detected them); and the pad's box on a position-driven joint to the
 world instead of free (issue 31's gripper, item 4, in its smallest form; 66 unknowns with the joint's
 6 multiplier slots): a prismatic along x (the "slider", a finger) or a hinge about y 0.25 m above it
-(the "hinge", the pad hanging on it; Control.joint_target_q and joint_target_ke among the families).
+(the "hinge", the pad hanging on it; Control.joint_target_q and joint_target_ke among the families); and
+the gripper itself (scenes.gripper, examples/example_grasp_optimize.py) with a one-cell cube squeezed on
+the table, one step: a palm on a prismatic z, two fingers on prismatic x joints to it, all position-driven,
+the fingers' and the table's contacts with sticking friction (its lift and finger targets).
 The loss weighs every final particle position and
 velocity and the box's final pose and twist, so every unknown carries adjoint.
 Error per family: |g·w − FD_w| / |FD_w| along one Gaussian direction w (the central difference of the
@@ -56,8 +59,8 @@ _attached_pad, _cube_on_box = scenes.attached_pad, scenes.cube_on_box
 # The gripper (scenes.gripper, examples/example_grasp_optimize.py) with a one-cell cube (8 particles, 4 a finger,
 # 4 on the table): GRIPPER_WARMUP untaped steps toward GRIPPER_TARGETS (lift, left, right finger [m]: the fingers
 # squeeze it on the table), then GRIPPER_STEPS taped ones, the fingers' and the table's friction sticking (slip
-# within ε_v h = 1.7e-5 m). Sticking friction converges slowly: GRIPPER_ITERATIONS sweeps put the forward within
-# 1.5e-8 m of the reference (200: 1.7e-6 m, and the gradient 2.3e-3 off the FD; 1000: 2.0e-5, measured). Its FD
+# within ε_v h = 1.7e-5 m). Sticking friction converges slowly: GRIPPER_ITERATIONS sweeps put the taped step within
+# 1.2e-8 m of the reference (200: 1.7e-6 m, and the gradient 2.3e-3 off the FD; 1000: 3e-5 to 5e-5, measured). Its FD
 # step is 1e-6: at 1e-4 the lift's perturbation moves the palm past ε_v h and the FD off by 20 % (2e-5: 5 %).
 GRIPPER_CELLS, GRIPPER_WARMUP, GRIPPER_STEPS, GRIPPER_ITERATIONS = 1, 12, 1, 1000
 GRIPPER_TARGETS = [0.0, scenes.GRIP_TOUCH + 0.02, scenes.GRIP_TOUCH + 0.02]
@@ -118,14 +121,13 @@ class Coupled:
         self.solver = newton_vbd.SolverVBD(model, iterations=GRIPPER_ITERATIONS if gripper else ITERATIONS)
         states = [model.state(requires_grad=True) for _ in range(steps + 1)]
         if gripper:
-            warm = [model.state(), model.state()]
-            for _ in range(GRIPPER_WARMUP):
+            warm, solver = [model.state(), model.state()], newton_vbd.SolverVBD(model, iterations=ITERATIONS)
+            for _ in range(GRIPPER_WARMUP):  # the start state only: its own sweeps need not converge
                 pipeline.collide(warm[0], detected)
-                self.solver.step(warm[0], warm[1], control, detected, dt)
+                solver.step(warm[0], warm[1], control, detected, dt)
                 warm.reverse()
             for name in ("particle_q", "particle_qd", "body_q", "body_qd"):
                 getattr(states[0], name).assign(getattr(warm[0], name))
-            self.solver.reset(states[0], flags=0)  # the adaptive guess's history only
         n, nb = model.particle_count, model.body_count
         rng = np.random.default_rng(31)
         self.w = [rng.normal(size=(n, 3)), 0.1 * rng.normal(size=(n, 3))]
@@ -182,7 +184,7 @@ def _coupled(scene: str = "attached") -> Coupled:
 SCENES = ("attached", "contacts", "slider", "hinge", "gripper")
 
 
-@pytest.mark.parametrize("scene", SCENES[:-1])  # the gripper's FD case (below) reads its forward at 1.5e-8 m
+@pytest.mark.parametrize("scene", SCENES[:-1])  # the gripper's step meets it at 1.2e-8 m (measured; its FD case)
 def test_forward_meets_the_coupled_reference(scene):
     """The design's premise: the solver's converged coupled step is the root of the stacked particle and
     body rows (action and reaction of the attachments' and contacts' potentials), to float32 round-off."""

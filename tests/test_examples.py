@@ -15,6 +15,7 @@ CASES = {
     "beam": (10, []),
     "bowl": (10, []),
     "fit_moduli": (3, ["--cells", "3", "--frames", "8", "--iterations", "100"]),
+    "grasp_optimize": (2, ["--cells", "2", "--frames", "18", "--iterations", "100"]),
     "heavy_chain": (10, []),
     "mass_ratio": (10, []),
     "pendulum": (60, []),
@@ -26,9 +27,10 @@ CASES = {
 }
 """Gradient examples: frames are optimizer iterations; their test_final checks that 3 iterations
 lower the loss and move the parameters toward the truth (fit_moduli: both moduli, from 5× too
-soft; throw_ball: v toward the closed-form free-body throw)."""
+soft; throw_ball: v toward the closed-form free-body throw); grasp_optimize's that 2 iterations lower the
+loss and the peak squeeze and move the lift toward 5 cm."""
 
-PLOTS = {"fit_moduli", "throw_ball"}
+PLOTS = {"fit_moduli", "grasp_optimize", "throw_ball"}
 """Examples that write a plot (given a path under the test's tmp_path)."""
 
 
