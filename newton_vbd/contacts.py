@@ -280,6 +280,9 @@ class ContactStage:
 
     def __init__(self, model, topology, config, device, color_groups):
         self.model, self.device, self.config = model, device, config
+        self.shape_records = None
+        """The Newton ``Contacts`` the particle–shape slots were last gathered from (each slot's
+        ``record`` indexes its ``soft_contact_*``; the adjoint reads the slots' shapes from it)."""
         surface = None
         colors = np.zeros(model.particle_count, dtype=np.int32)  # each particle's color
         for c, group in enumerate(color_groups):
@@ -414,6 +417,7 @@ class ContactStage:
         if not self.flags.shapes:
             return
         model = self.model
+        self.shape_records = contacts
         if contacts is not None:
             self._fit_shape_slots(contacts)
         self.data.shapes.count.zero_()

@@ -43,6 +43,8 @@ FD_STEP = {
     "attachment_particle_body_damping": 1.0e-3,
     "joint_target_q": 1.0e-4,
     "joint_target_ke": 1.0e-1,
+    "shape_material_ke": 1.0e-1,
+    "shape_material_mu": 1.0e-4,
 }
 
 
@@ -127,6 +129,9 @@ class Coupled:
         for name in ("attachment_particle_body_stiffness", "attachment_particle_body_damping"):
             if not contacts:
                 self.gradients[name] = getattr(model, name).grad.numpy().astype(np.float64)
+        for name in ("shape_material_ke", "shape_material_mu"):  # the box's, against the cube
+            if contacts:
+                self.gradients[name] = getattr(model, name).grad.numpy().astype(np.float64)
         if joint:
             self.control = control
             self.gradients["joint_target_q"] = control.joint_target_q.grad.numpy().astype(np.float64)
@@ -161,6 +166,8 @@ FAMILIES = tuple(FD_STEP)
 # The cube's particle_q is left to the pad (each of the cube's FD rollouts costs ~1.3 s: its contacting
 # particles' Newton columns are differences); its body_q reaches the loss through the contact points.
 CASES = [("attached", f) for f in FAMILIES[:6]] + [("contacts", f) for f in ("particle_qd", "body_q", "body_qd")]
+# The box's contact materials (the cube slides on it: μ through sliding friction, |v_t| ≫ ε_v).
+CASES += [("contacts", f) for f in ("shape_material_ke", "shape_material_mu")]
 # The jointed pads (all four families measured once on both, within 1.5e-4; the suite keeps five): the
 # slider (a gripper's finger: its gradients do not read λ*) and the hinge (whose do, through the pad
 # its multipliers carry: leaving G out of their fit moves these ~1 %, 1000× the FD agreement).

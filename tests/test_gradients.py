@@ -180,11 +180,16 @@ def _slide(model, solver, pipeline, contacts, state):
 BOX_SPEED = 0.5  # [m/s] of the kinematic box along +x
 
 
+BOX_KD = 10.0  # [N·s/m] the box's contact damping (k_d = 5 with the particles' 0): the box approaches
+
+
 def _box_cube():
     """The cube in the air, its x = −5 cm face at the contact distance of a kinematic box's face."""
     b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
     box = b.add_body(xform=wp.transform(wp.vec3(-0.101, 0.0, 1.0), wp.quat_identity()), is_kinematic=True)
-    b.add_shape_box(box, hx=0.05, hy=0.1, hz=0.1, cfg=_contact_shape(b))
+    cfg = _contact_shape(b)
+    cfg.kd = BOX_KD
+    b.add_shape_box(box, hx=0.05, hy=0.1, hz=0.1, cfg=cfg)
     _soft_cube(b, (-0.046, -0.05, 0.95))
     return b
 
@@ -244,7 +249,19 @@ CLOTH = Scene(
         ("edge_bending_properties", (1,)),
     ),
 )
-GROUND = Scene("ground_cube", _ground_cube, 1.0 / 60.0, 3, (*_PARTICLES, *_TETS), contacts=True, prepare=_slide)
+# The contacts' shape materials (issue 31): the ground's ke and μ; the cube slides on it, so μ acts
+# through sliding friction (|v_t| ≫ ε_v at every contact), not the sticking branch. (Its kd is 0, where
+# contact damping switches on: the box's, below, is the damped one.)
+_SHAPE_MATERIALS = (("shape_material_ke", None), ("shape_material_mu", None))
+GROUND = Scene(
+    "ground_cube",
+    _ground_cube,
+    1.0 / 60.0,
+    3,
+    (*_PARTICLES, *_TETS, *_SHAPE_MATERIALS),
+    contacts=True,
+    prepare=_slide,
+)
 BOX = Scene(
     "box_cube",
     _box_cube,
@@ -257,6 +274,8 @@ BOX = Scene(
         ("body_q", (3, 4, 5, 6)),
         ("body_qd", (0, 1, 2)),
         ("body_qd", (3, 4, 5)),
+        ("shape_material_kd", None),
+        ("shape_material_mu", None),
     ),
     contacts=True,
     prepare=_push,
@@ -359,6 +378,9 @@ _MODEL_FAMILIES = (
     "edge_bending_properties",
     "attachment_particle_body_stiffness",
     "attachment_particle_body_damping",
+    "shape_material_ke",
+    "shape_material_kd",
+    "shape_material_mu",
 )
 _STATE_FAMILIES = ("particle_q", "particle_qd", "body_q", "body_qd")
 

@@ -629,6 +629,7 @@ class CoupledStepAdjoint:
             )
             wp.launch(_body_seed, dim=6 * model.body_count, inputs=[R._neg_mu], outputs=[self._seed_F], device=dev)
             self._contact_wrenches(rec_p, rec_r, rec_p.contacts, self._adj_x, adj_q_in)
+        P._materials_backward(rec_p)  # the slots' k_c, k_d, μ (particle rows and G) → shape_material_*
         P._bodies_backward(rec_p, kinematic_outputs=False)
         R._contract(rec_r)
 

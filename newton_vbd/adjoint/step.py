@@ -14,7 +14,8 @@ recorded. The backward reads the adjoints of the step's outputs, ``state_out.par
 θ: xᵗ, vᵗ, f_ext (``state_in.particle_f``), gravity, masses and the element arrays of the model
 (``tet_materials``, ``tri_materials``, ``spring_stiffness``/``spring_damping``/``spring_rest_length``,
 ``edge_bending_properties``, ``edge_rest_angle``, the soft attachments' ``attachment_particle_body_*``
-stiffness, damping and body point), each into its ``.grad`` where it has one. Not the
+stiffness, damping and body point), the particle–shape contacts' ``shape_material_ke/kd/mu`` (through
+the slots' pair material, :mod:`.materials`), each into its ``.grad`` where it has one. Not the
 rest shapes: ``tet_poses.grad`` gets Dm⁻¹'s explicit use only (the rest volume is derived on the host).
 
 Particle–body attachments (kinematic or static bodies): a soft one is a term of r, its anchors' adjoints
@@ -60,6 +61,7 @@ from .cg import (
     BlockJacobi,
     ExactBlockJacobi,
 )
+from .materials import MATERIAL_FIELDS, differentiated, material_to_shapes, slot_shapes
 from .residual import make_residual_kernel, term_names
 
 wp.set_module_options(MODULE_OPTIONS)
@@ -294,6 +296,12 @@ class _Record:
         self.flags, self.held = adjoint.model.particle_flags, adjoint._no_held
         self.truncated = adjoint._no_truncation
         bodies, attachments = adjoint.bodies, adjoint.attachments
+        self.slot_shape = None
+        materials = adjoint.materials_differentiated()
+        if materials:  # the slots' materials get adjoints, which material_to_shapes carries to the shapes
+            shapes = self.contacts.shapes
+            shapes.material = wp.empty_like(shapes.material, requires_grad=True)
+            self.slot_shape = wp.full(shapes.material.shape[0], -1, dtype=wp.int32, device=zeros.device)
         if bodies:  # the shape points and velocities get adjoints, which slot_motion carries to the bodies
             shapes = self.contacts.shapes
             shapes.point = wp.empty_like(shapes.point, requires_grad=True)
@@ -312,8 +320,9 @@ class _Record:
             self.flags = wp.empty_like(adjoint.model.particle_flags, requires_grad=False)
             self.held = wp.zeros(n, dtype=wp.int32, device=zeros.device)
             self.anchor_scratch = [wp.zeros_like(att.anchor, requires_grad=False) for _ in range(3)]
-        if bodies or attachments:
+        if bodies or attachments or materials:
             self.contacts_detached = _detached(self.contacts)
+        if bodies or attachments:
             nb = adjoint.model.body_count
             self.body_q = wp.zeros(nb, dtype=wp.transform, device=zeros.device)
             self.body_qd = wp.zeros(nb, dtype=wp.spatial_vector, device=zeros.device)
@@ -328,6 +337,16 @@ class _Record:
         wp.copy(self.f_ext, state_in.particle_f if state_in.particle_f is not None else adjoint._zeros)
         wp.copy(self.x, state_out.particle_q)
         _copy_struct(self.contacts, adjoint.particles.contacts.data)
+        records = adjoint.particles.contacts.shape_records
+        if self.slot_shape is not None and records is not None and records.soft_contact_max > 0:
+            shapes = self.contacts.shapes
+            wp.launch(
+                slot_shapes,
+                dim=self.slot_shape.shape[0],
+                inputs=[shapes.count, shapes.capacity, shapes.record, records.soft_contact_shape],
+                outputs=[self.slot_shape],
+                device=adjoint.device,
+            )
         if self.body_q is not None and self.body_q.shape[0]:
             wp.copy(self.body_q, state_in.body_q)
             wp.copy(self.body_qd, state_in.body_qd)
@@ -355,6 +374,7 @@ class _Record:
             self.body_qd,
             self.surface_local,
             self.normal_local,
+            self.slot_shape,
         )
         total = sum(a.capacity for a in own if a is not None)
         stack = [(self.contacts, ())]
@@ -472,6 +492,9 @@ class StepAdjoint:
             "gravity": wp.zeros(self.model.gravity.shape[0], dtype=wp.vec3, device=self.device),
             **{name: wp.zeros(n, dtype=wp.vec3, device=self.device) for name in ("x_prev", "v_prev", "f_ext")},
         }
+        if particles.contact_flags.shapes:  # where a shape material has no .grad (materials_backward)
+            for name in MATERIAL_FIELDS:
+                self._scratch[name] = wp.zeros_like(getattr(self.model, name), requires_grad=False)
         if particles.flags.aero:
             self._scratch["tri_materials"] = wp.zeros_like(self.model.tri_materials, requires_grad=False)
         self._stats = wp.zeros(len(STAT_NAMES), dtype=wp.float64, device=self.device)
@@ -656,6 +679,8 @@ class StepAdjoint:
         names += ("edge_bending_properties", "edge_rest_angle", "edge_rest_length")
         names += ("attachment_particle_body_stiffness", "attachment_particle_body_damping")
         names += ("attachment_particle_body_body_point",)
+        if self.particles.contact_flags.shapes:
+            names += MATERIAL_FIELDS
         arrays = [getattr(model, name, None) for name in names]
         return [a for a in arrays if isinstance(a, wp.array) and a.size > 0]
 
@@ -829,8 +854,33 @@ class StepAdjoint:
         if not capturing:  # inside a capture the counters report it
             self._check_solve()
         self._contract(rec, lam, adj_q_out, adj_qd_out, adj_q_in, elements)
+        self._materials_backward(rec)
         if self.rigid is not None:
             self._bodies_backward(rec)
+
+    def materials_differentiated(self) -> bool:
+        """Whether a record now carries the contact slots' material adjoint to ``shape_material_*``
+        (:mod:`.materials`): the scene has particle–shape contacts and one of those arrays a ``.grad``."""
+        return self.particles.contact_flags.shapes and differentiated(self.model)
+
+    def _materials_backward(self, rec: _Record) -> None:
+        """The slots' material adjoints (the contraction's, all of it: :mod:`.coupled` adds its contacts'
+        wrenches' first) → ``shape_material_ke/kd/mu.grad`` (:mod:`.materials`)."""
+        if rec.slot_shape is None:
+            return
+        model, s = self.model, self._scratch
+        wp.launch(
+            material_to_shapes,
+            dim=rec.slot_shape.shape[0],
+            inputs=[
+                rec.slot_shape,
+                rec.contacts.shapes.material.grad,
+                model.shape_material_mu,
+                float(model.soft_contact_mu),
+            ],
+            outputs=[_grad_or(getattr(model, name), s[name]) for name in MATERIAL_FIELDS],
+            device=self.device,
+        )
 
     def _contract(self, rec: _Record, lam, adj_q_out, adj_qd_out, adj_q_in, elements) -> None:
         """θ̄ += −(∂r/∂θ)ᵀ λ: the model's and the step inputs' grads (the bodies' chain excepted:
@@ -845,6 +895,8 @@ class StepAdjoint:
         if self.bodies:
             for a in (rec.contacts.shapes.point, rec.contacts.shapes.velocity, rec.contacts.shapes.normal):
                 a.grad.zero_()
+        if rec.slot_shape is not None:
+            rec.contacts.shapes.material.grad.zero_()
         if self.attachments:
             rec.contacts.attachments.anchor.grad.zero_()
             rec.contacts.attachments.anchor_start.grad.zero_()

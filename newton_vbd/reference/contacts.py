@@ -50,6 +50,9 @@ class ShapeContacts:
     body: np.ndarray | None = None
     """(m,) the shape's body (−1: static), as the solver gathered it; ``None`` when unknown. The
     oracle of :mod:`.sensitivity` moves a kinematic body's contacts with its pose."""
+    shape: np.ndarray | None = None
+    """(m,) the contact's shape (Newton's ``soft_contact_shape`` of its record); ``None`` when unknown.
+    With it the oracles recompute ke, kd, μ from the shapes' materials (:meth:`with_materials`)."""
 
     @classmethod
     def from_solver(cls, solver) -> ShapeContacts | None:
@@ -76,6 +79,10 @@ class ShapeContacts:
         slots, corners = slots[owner], corners[owner]
         weights = np.where(corners >= 0, weights[owner], 0.0)
         material = data.material.numpy().astype(np.float64)[slots]
+        records = particles.contacts.shape_records
+        shape = None
+        if records is not None:
+            shape = records.soft_contact_shape.numpy().astype(np.int64)[data.record.numpy()[slots]]
         return cls(
             corners=corners,
             weights=weights,
@@ -89,6 +96,18 @@ class ShapeContacts:
             friction_epsilon=float(solver.config.friction_epsilon),
             normal_force=np.zeros(slots.size),
             body=data.body.numpy().astype(np.int64)[slots],
+            shape=shape,
+        )
+
+    def with_materials(self, soft: tuple[float, float, float], ke, kd, mu) -> ShapeContacts:
+        """A copy whose pair materials combine the particle side ``soft`` = (ke, kd, μ) of the model with
+        the shapes' ``ke``, ``kd``, ``mu`` (per shape) as the solver's gather does: ½ (soft + shape) for
+        k_c and k_d, √(soft · shape) for μ."""
+        if self.shape is None:
+            raise ValueError("ShapeContacts.with_materials needs each contact's shape (ShapeContacts.shape)")
+        s = self.shape
+        return dataclasses.replace(
+            self, ke=0.5 * (soft[0] + ke[s]), kd=0.5 * (soft[1] + kd[s]), mu=np.sqrt(soft[2] * mu[s])
         )
 
     @property

@@ -67,6 +67,8 @@ from .rigid import (
 )
 
 NEWTON_TOLERANCE = 1.0e-12  # [m, rad] the last Newton step
+MATERIAL_FAMILIES = ("shape_material_ke", "shape_material_kd", "shape_material_mu")
+"""The rollout's parameters that are the shapes' contact materials (body–particle contacts)."""
 RIGID_FAMILIES = {
     "joint_target_q": "target_q",
     "joint_target_qd": "target_qd",
@@ -175,6 +177,11 @@ class CoupledRollout:
         }
         for name, key in RIGID_FAMILIES.items():  # the joints' drives (Control's targets, the model's gains)
             self.parameters[name] = self.rigid_params[key].copy()
+        # The shapes' contact materials: each contact's pair material recombined from them
+        # (ShapeContacts.with_materials) where its shape is known.
+        self.soft_material = (float(model.soft_contact_ke), float(model.soft_contact_kd), float(model.soft_contact_mu))
+        for name in MATERIAL_FAMILIES:
+            self.parameters[name] = _np64(getattr(model, name), (model.shape_count,)).copy()
         if not np.isfinite(self.parameters["attachment_particle_body_stiffness"][enabled]).all():
             raise ValueError("CoupledRollout models soft attachments only (finite stiffness)")
         self.last_newton_iterations: list[int] = []
@@ -376,7 +383,13 @@ class CoupledRollout:
         for step in range(self.steps):
             k, kd = p["attachment_particle_body_stiffness"], p["attachment_particle_body_damping"]
             guess = (self._warm[step][0], self._warm[step][2]) if self._warm is not None else None
-            x, v, X, V, reference = self.step(x, v, X, V, k, kd, self.contacts[step], guess, P, reference)
+            contacts = self.contacts[step]
+            if contacts is not None and contacts.contacts.shape is not None:
+                materials = [p[name] for name in MATERIAL_FAMILIES]
+                contacts = dataclasses.replace(
+                    contacts, contacts=contacts.contacts.with_materials(self.soft_material, *materials)
+                )
+            x, v, X, V, reference = self.step(x, v, X, V, k, kd, contacts, guess, P, reference)
             trajectory.append((x, v, X, V))
         if not overrides:  # the unperturbed rollout: its steps start the perturbed ones' Newton
             self._warm = trajectory

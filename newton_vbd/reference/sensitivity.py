@@ -18,6 +18,10 @@ as the Newton arrays whose adjoints ``wp.Tape`` fills:
                                   tangent to the unit sphere (compare a gradient's tangent part)
     attachment_particle_body_stiffness, attachment_particle_body_damping  (A,)  k [N/m], k_d [N·s/m]
                                   of the soft particle–body attachments (hard ones, k = inf: NaN)
+    shape_material_ke, shape_material_kd, shape_material_mu  (S,)  [N/m], [N·s/m], μ of the shapes:
+                                  each contact's pair material is recombined from them and the model's
+                                  ``soft_contact_*`` (:meth:`ShapeContacts.with_materials`; contacts
+                                  whose shape is unknown keep the material the solver gathered)
 
 A loss is any function of the positions [x₀, x₁, …, x_K] (float64 (N, 3) arrays). The
 derivative of the loss along θ is the central difference (L(θ + s) − L(θ − s)) / 2s, each
@@ -89,6 +93,9 @@ FD_RELATIVE_STEP = {
     "edge_bending_properties": (1.0e-4, 1.0e-2),
     "attachment_particle_body_stiffness": 1.0e-4,
     "attachment_particle_body_damping": 1.0e-2,
+    "shape_material_ke": 1.0e-4,
+    "shape_material_kd": 1.0e-2,
+    "shape_material_mu": 1.0e-4,
 }
 """The other families: s = this × the largest |θ| of the component's column. x*(θ) varies on
 the scale of θ itself (stiffnesses, masses), so the truncation error is ~1e-8; a damping k_d
@@ -123,6 +130,9 @@ FAMILIES = (
     "body_qd",
     "attachment_particle_body_stiffness",
     "attachment_particle_body_damping",
+    "shape_material_ke",
+    "shape_material_kd",
+    "shape_material_mu",
 )
 
 # (kind, family, {data key: column}) of the element parameters; column None: a 1-D family.
@@ -274,6 +284,9 @@ class Rollout:
         count = int(getattr(model, "attachment_particle_body_count", 0) or 0)
         for family in ("attachment_particle_body_stiffness", "attachment_particle_body_damping"):
             p[family] = np64(getattr(model, family), (count,)).copy() if count else np.zeros(0)
+        self._soft = (float(model.soft_contact_ke), float(model.soft_contact_kd), float(model.soft_contact_mu))
+        for family in ("shape_material_ke", "shape_material_kd", "shape_material_mu"):
+            p[family] = np64(getattr(model, family), (model.shape_count,)).copy() if model.shape_count else np.zeros(0)
         return p
 
     def perturbable(self, family: str) -> np.ndarray:
@@ -408,6 +421,10 @@ class Rollout:
         xs, lambdas, problems = [problem.x_prev], [], []
         for k in range(self.steps):
             contacts = self._step_contacts(k, poses, p["body_qd"])
+            if contacts is not None and contacts.shape is not None:  # the pair materials from the shapes'
+                contacts = contacts.with_materials(
+                    self._soft, p["shape_material_ke"], p["shape_material_kd"], p["shape_material_mu"]
+                )
             if k:
                 problem = problem.next_step(xs[-1], contacts)
             else:
