@@ -81,7 +81,7 @@ class Coupled:
     """The taped rollout, its gradients and the float64 reference (one per module: compiles and rollouts)."""
 
     def __init__(self, contacts: bool = False, joint: str | None = None, dt: float = DT, density: float = 500.0):
-        builder = _cube_on_box() if contacts else _attached_pad(joint=joint, density=density)
+        builder = _cube_on_box(slider=joint == "slider") if contacts else _attached_pad(joint=joint, density=density)
         model = self.model = builder.finalize(device="cpu", requires_grad=True)
         control = None
         if joint:
@@ -144,10 +144,12 @@ class Coupled:
 
 @functools.cache
 def _coupled(scene: str = "attached") -> Coupled:
+    if scene == "cube_slider":
+        return Coupled(contacts=True, joint="slider")
     return Coupled(contacts=scene == "contacts", joint=scene if scene in DRIVES else None)
 
 
-SCENES = ("attached", "contacts", "slider", "hinge")
+SCENES = ("attached", "contacts", "slider", "hinge", "cube_slider")
 
 
 @pytest.mark.parametrize("scene", SCENES)
@@ -168,6 +170,9 @@ FAMILIES = tuple(FD_STEP)
 CASES = [("attached", f) for f in FAMILIES[:6]] + [("contacts", f) for f in ("particle_qd", "body_q", "body_qd")]
 # The box's contact materials (the cube slides on it: μ through sliding friction, |v_t| ≫ ε_v).
 CASES += [("contacts", f) for f in ("shape_material_ke", "shape_material_mu")]
+# The cube on a box on a driven slider (joints beside body–particle contacts: the body rows' contact
+# wrenches have no multiplier columns, which the backward once read past its arrays).
+CASES += [("cube_slider", f) for f in ("body_qd", "shape_material_mu")]
 # The jointed pads (all four families measured once on both, within 1.5e-4; the suite keeps five): the
 # slider (a gripper's finger: its gradients do not read λ*) and the hinge (whose do, through the pad
 # its multipliers carry: leaving G out of their fit moves these ~1 %, 1000× the FD agreement).

@@ -190,6 +190,8 @@ def _body_row(
             M[row, j] = M[row, j] + wp.float64(adj_x[j // 3][j % 3])
         return
     b = (j - n3) // 6
+    if b >= adj_delta.shape[0]:  # the joints' multiplier columns: G does not read λ
+        return
     M[row, j] = M[row, j] + wp.float64(adj_delta[b][(j - n3) % 6])
 
 

@@ -585,20 +585,23 @@ CUBE_PUSH = 70.0  # [N] up on the 2 kg box under the 1 kg cube: the 9 contacts s
 CUBE_SLIDE = (2.0, 0.0, 0.3, 0.0, 0.0, 0.2)  # the box's twist: it slides under the cube (friction slides too)
 
 
-def cube_on_box() -> newton.ModelBuilder:
+def cube_on_box(slider: bool = False) -> newton.ModelBuilder:
     """A 27-particle soft cube on a free 2 kg box that slides and turns under it (``CUBE_SLIDE``); pushed
-    up by ``CUBE_PUSH`` (``body_f``, the caller's) its 9 body–particle contacts stay pressed."""
+    up by ``CUBE_PUSH`` (``body_f``, the caller's) its 9 body–particle contacts stay pressed. ``slider``:
+    the box on a prismatic joint along x to the world instead, position-driven (``PAD_DRIVES["slider"]``'s
+    gains), sliding under the cube at ``CUBE_SLIDE``'s x speed (joints beside body–particle contacts)."""
     b = newton.ModelBuilder(gravity=(0.0, 0.0, -9.81))
     cfg = b.default_shape_cfg.copy()
     cfg.ke, cfg.kd, cfg.mu = CUBE_CONTACT_KE, 0.0, CUBE_CONTACT_MU
-    box = b.add_body(
-        xform=wp.transform((0.0, 0.0, 0.9), wp.quat_identity()),
-        mass=2.0,
-        inertia=wp.mat33(np.diag([0.01, 0.01, 0.015])),
-        lock_inertia=True,
-    )
+    pose = wp.transform((0.0, 0.0, 0.9), wp.quat_identity())
+    add = b.add_link if slider else b.add_body  # add_body: a free joint
+    box = add(xform=pose, mass=2.0, inertia=wp.mat33(np.diag([0.01, 0.01, 0.015])), lock_inertia=True)
     b.add_shape_box(box, hx=0.1, hy=0.1, hz=0.05, cfg=cfg)
-    b.body_qd[box] = CUBE_SLIDE
+    b.body_qd[box] = (CUBE_SLIDE[0], 0.0, 0.0, 0.0, 0.0, 0.0) if slider else CUBE_SLIDE
+    if slider:
+        ke, kd, _ = PAD_DRIVES["slider"]
+        drive = {"target_ke": ke, "target_kd": kd, "actuator_mode": newton.JointTargetMode.POSITION}
+        b.add_articulation([b.add_joint_prismatic(-1, box, axis=(1.0, 0.0, 0.0), parent_xform=pose, **drive)])
     b.add_soft_grid(
         pos=wp.vec3(-0.05, -0.05, 0.95 + CUBE_RADIUS - 1.0e-3),
         rot=wp.quat_identity(),
