@@ -15,6 +15,7 @@ EXAMPLES = {
     "bowl": "example_bowl",
     "fit_moduli": "example_fit_moduli",
     "heavy_chain": "example_heavy_chain",
+    "identify_grasp": "example_identify_grasp",
     "mass_ratio": "example_mass_ratio",
     "pendulum": "example_pendulum",
     "rigid_chain": "example_rigid_chain",
