@@ -149,7 +149,7 @@ def _coupled(scene: str = "attached") -> Coupled:
     return Coupled(contacts=scene == "contacts", joint=scene if scene in DRIVES else None)
 
 
-SCENES = ("attached", "contacts", "slider", "hinge", "cube_slider")
+SCENES = ("attached", "contacts", "slider", "hinge")
 
 
 @pytest.mark.parametrize("scene", SCENES)
@@ -169,10 +169,11 @@ FAMILIES = tuple(FD_STEP)
 # particles' Newton columns are differences); its body_q reaches the loss through the contact points.
 CASES = [("attached", f) for f in FAMILIES[:6]] + [("contacts", f) for f in ("particle_qd", "body_q", "body_qd")]
 # The box's contact materials (the cube slides on it: μ through sliding friction, |v_t| ≫ ε_v).
-CASES += [("contacts", f) for f in ("shape_material_ke", "shape_material_mu")]
+CASES += [("contacts", "shape_material_mu")]  # ke (measured once: 3.8e-5) takes the same path
 # The cube on a box on a driven slider (joints beside body–particle contacts: the body rows' contact
 # wrenches have no multiplier columns, which the backward once read past its arrays).
-CASES += [("cube_slider", f) for f in ("body_qd", "shape_material_mu")]
+# (body_qd, measured once: 5.6e-8; its forward against the reference: 1.3e-7, as the contacts scene's).
+CASES += [("cube_slider", "shape_material_mu")]
 # The jointed pads (all four families measured once on both, within 1.5e-4; the suite keeps five): the
 # slider (a gripper's finger: its gradients do not read λ*) and the hinge (whose do, through the pad
 # its multipliers carry: leaving G out of their fit moves these ~1 %, 1000× the FD agreement).

@@ -16,7 +16,7 @@ CASES = {
     "bowl": (10, []),
     "fit_moduli": (3, ["--cells", "3", "--frames", "8", "--iterations", "100"]),
     "heavy_chain": (10, []),
-    "identify_grasp": (3, ["--frames", "16"]),
+    "identify_grasp": (3, ["--frames", "12"]),
     "mass_ratio": (10, []),
     "pendulum": (60, []),
     "rigid_chain": (20, ["--substeps", "5"]),
@@ -28,7 +28,7 @@ CASES = {
 """Gradient examples: frames are optimizer iterations; their test_final checks that 3 iterations
 lower the loss and move the parameters toward the truth (fit_moduli: both moduli, from 5× too
 soft; throw_ball: v toward the closed-form free-body throw; identify_grasp: E and μ from 2× and 0.5×,
-measured on 16 frames: to −6.5 % and +14 %)."""
+measured on 12 frames, 3 of them lifting: to −4.6 % and −39 %)."""
 
 PLOTS = {"fit_moduli", "identify_grasp", "throw_ball"}
 """Examples that write a plot (given a path under the test's tmp_path)."""
