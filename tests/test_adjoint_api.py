@@ -342,6 +342,8 @@ def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
                 _captured.tape.zero()  # the backward adds into the grads, as Newton's examples zero them
                 wp.capture_launch(graph)
             body = states[0].body_qd.grad.numpy().copy() if model.body_count else None
+            if scene == "ball":  # the ground's contact stiffness, through the slots' material (adjoint/materials.py)
+                body = model.shape_material_ke.grad.numpy().copy()
             grads.append((loss.numpy().copy(), states[0].particle_qd.grad.numpy().copy(), body))
         runs.append((grads, solver.adjoint_stats()))
     (direct, direct_stats), (replayed, replay_stats) = runs
@@ -349,7 +351,7 @@ def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
     for loss_value, grad, body in replayed:
         np.testing.assert_array_equal(loss_value, direct[0][0])
         np.testing.assert_array_equal(grad, direct[0][1])
-        if body is not None:  # the holder's velocity, through the anchors
+        if body is not None:  # the holder's velocity, through the anchors (the ball: the ground's ke)
             assert np.abs(direct[0][2]).max() > 0.0
             np.testing.assert_array_equal(body, direct[0][2])
     # The device counters saw every solve: the direct run's 3 and the two replays' 6, none failed.
