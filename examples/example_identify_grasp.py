@@ -26,9 +26,15 @@ friction) into ``model.tet_materials.grad`` (k_mu, k_lambda ∝ E at fixed ν) a
 Measured (CPU, 2 shared cores; the defaults: 2 cells a side, 27 particles and 40 tets, 30 frames,
 200 sweeps a step): both estimates within 2 % after 6 iterations (E +0.005 %, μ −1.3 %), at
 iteration 9 (11 evaluations, the BFGS step below 1e-4) E within 2.6e-6 and μ within 8.1e-7 of the
-truth, loss 1.5e2 → 1.3e-7; 1.7–3.5 s an evaluation (30 steps and their backward), 37 s in all. The
-first gradient against a float32 central difference of the device loss (step 1e-2 in log): E
-0.07 %, μ 0.7 % (tests/test_examples.py checks it on 12 frames).
+truth, loss 1.5e2 → 1.3e-7 (the same iterates on every run); 1.7–3.6 s an evaluation (30 steps
+and their backward; 30–37 s for the 11, other jobs sharing the cores), 37–44 s in all.
+The gradient: two taped steps of this grasp against float64 central differences of the coupled
+reference (:mod:`newton_vbd.reference.coupled`, contacts held as detected) agree to ≤ 1e-4 while the
+fingers squeeze and ≤ 5.3e-4 while they slide (``particle_qd``, ``body_qd``, ``shape_material_mu``,
+``_ke``). Against central differences of this example's own float32 loss they differ by 0.07–0.7 % at
+the 30-frame start and up to 20 % at some iterates: the forward re-detects each step's contact normals
+and points (the finger boxes' edges graze the cube's top and bottom rows), which the adjoint holds
+per step; the loss is still zero at the truth, which the fit reaches.
 
 python -m newton_vbd.examples identify_grasp --viewer null --num-frames 12 [--plot out/identify_grasp.png]
 """
