@@ -16,6 +16,7 @@ EXAMPLES = {
     "fit_moduli": "example_fit_moduli",
     "grasp_optimize": "example_grasp_optimize",
     "heavy_chain": "example_heavy_chain",
+    "identify_grasp": "example_identify_grasp",
     "mass_ratio": "example_mass_ratio",
     "pendulum": "example_pendulum",
     "rigid_chain": "example_rigid_chain",
