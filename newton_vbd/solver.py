@@ -339,7 +339,7 @@ class SolverVBD(SolverBase, CouplingInterface):
                 raise NotImplementedError(
                     f"gradients through SolverVBD.step (a step inside wp.Tape) support particles with elements, "
                     f"contacts against kinematic or static shapes and attachments to kinematic or static bodies, "
-                    f"dynamic rigid bodies on joints with drives, and particles softly attached to or touching "
+                    f"dynamic rigid bodies on joints with drives, and particles attached to or touching "
                     f"them; this solver has "
                     f"{', '.join(named)}. Record the "
                     "step outside the tape, or remove these"
@@ -371,7 +371,7 @@ class SolverVBD(SolverBase, CouplingInterface):
 
     def _adjoint_unsupported(self) -> list[str]:
         """What this solver has that a taped step does not differentiate (empty: gradients work)."""
-        if self._coupled_adjoint():  # soft attachments to free bodies (adjoint/coupled.py)
+        if self._coupled_adjoint():  # particles attached to or touching dynamic bodies (adjoint/coupled.py)
             named = CoupledStepAdjoint.unsupported(self)
             return named + (["VBDConfig.external_rigid_bodies"] if self.config.external_rigid_bodies else [])
         if self._rigid_only_adjoint():  # bodies, joints and drives without particles (adjoint/rigid.py)

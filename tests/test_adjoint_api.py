@@ -452,17 +452,18 @@ def test_taped_step_that_dat_truncates_says_so_at_backward():
 
 
 def test_taped_attachment_to_a_dynamic_body_and_a_coupled_step_raise():
-    """Soft attachments and body–particle contacts differentiate on dynamic bodies too
-    (tests/test_coupled_gradients.py), hard attachments to them not yet: the taped step names them.
-    A step driven by a Newton coupler (its hooks called) is not differentiated, and says so."""
+    """Attachments (soft and hard) and body–particle contacts differentiate on dynamic bodies too
+    (tests/test_coupled_gradients.py), a fixed particle hard-attached to one (a pin of the body) not
+    yet: the taped step names it. A step driven by a Newton coupler (its hooks called) is not
+    differentiated, and says so."""
     builder = newton.ModelBuilder()
     body = builder.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), mass=1.0)
     builder.add_shape_sphere(body, radius=0.05)
-    p = builder.add_particle(pos=wp.vec3(0.0, 0.0, 0.9), vel=wp.vec3(0.0), mass=0.1)
+    p = builder.add_particle(pos=wp.vec3(0.0, 0.0, 0.9), vel=wp.vec3(0.0), mass=0.0)
     builder.add_attachment_particle_body(p, body, body_point=(0.0, 0.0, -0.1), stiffness=float("inf"))
     model = builder.finalize(device="cpu", requires_grad=True)
     solver = newton_vbd.SolverVBD(model, iterations=2)
-    with pytest.raises(NotImplementedError, match="hard particle–body attachments to dynamic bodies") as raised:
+    with pytest.raises(NotImplementedError, match="a fixed particle hard-attached to a dynamic body") as raised:
         _taped(model, solver, steps=1)
     assert "contacts" not in str(raised.value).split("this solver has")[1]
     model = _beam_model()

@@ -43,6 +43,8 @@ FD_STEP = {
     "attachment_particle_body_damping": 1.0e-3,
     "joint_target_q": 1.0e-4,
     "joint_target_ke": 1.0e-1,
+    "attachment_particle_body_body_point": 1.0e-5,
+    "tet_materials": 1.0e-4,  # relative: the direction is scaled by |θ| (μ, λ ~ 1e4 Pa, k_d ~ 1e-2 s)
 }
 
 
@@ -78,8 +80,15 @@ def _loss(
 class Coupled:
     """The taped rollout, its gradients and the float64 reference (one per module: compiles and rollouts)."""
 
-    def __init__(self, contacts: bool = False, joint: str | None = None, dt: float = DT, density: float = 500.0):
-        builder = _cube_on_box() if contacts else _attached_pad(joint=joint, density=density)
+    def __init__(
+        self,
+        contacts: bool = False,
+        joint: str | None = None,
+        dt: float = DT,
+        density: float = 500.0,
+        stiffness: float = scenes.PAD_ATTACHMENT[0],
+    ):
+        builder = _cube_on_box() if contacts else _attached_pad(joint=joint, density=density, stiffness=stiffness)
         model = self.model = builder.finalize(device="cpu", requires_grad=True)
         control = None
         if joint:
@@ -124,7 +133,8 @@ class Coupled:
             name: getattr(states[0], name).grad.numpy().astype(np.float64)
             for name in ("particle_q", "particle_qd", "body_q", "body_qd")
         }
-        for name in ("attachment_particle_body_stiffness", "attachment_particle_body_damping"):
+        families = ("stiffness", "damping", "body_point")
+        for name in [f"attachment_particle_body_{f}" for f in families] + ["tet_materials"]:
             if not contacts:
                 self.gradients[name] = getattr(model, name).grad.numpy().astype(np.float64)
         if joint:
@@ -139,10 +149,14 @@ class Coupled:
 
 @functools.cache
 def _coupled(scene: str = "attached") -> Coupled:
-    return Coupled(contacts=scene == "contacts", joint=scene if scene in DRIVES else None)
+    hard = scene.startswith("hard")  # the pad's bottom layer held hard: a soft tool held by an arm
+    joint = scene.removeprefix("hard_")
+    joint = joint if joint in DRIVES else None
+    stiffness = float("inf") if hard else scenes.PAD_ATTACHMENT[0]
+    return Coupled(contacts=scene == "contacts", joint=joint, stiffness=stiffness)
 
 
-SCENES = ("attached", "contacts", "slider", "hinge")
+SCENES = ("attached", "contacts", "slider", "hinge", "hard", "hard_hinge")
 
 
 @pytest.mark.parametrize("scene", SCENES)
@@ -166,6 +180,13 @@ CASES = [("attached", f) for f in FAMILIES[:6]] + [("contacts", f) for f in ("pa
 # its multipliers carry: leaving G out of their fit moves these ~1 %, 1000× the FD agreement).
 CASES += [("slider", f) for f in ("particle_qd", "joint_target_ke")]
 CASES += [("hinge", f) for f in ("particle_qd", "body_qd", "joint_target_q")]
+# The hard pads: their 9 held particles ride the box (x_p = X p_local), their forces −R_p its wrench;
+# free (leaving out the lever's turn [f]×[r]× moves body_q 5 %, r's share of the body point's adjoint
+# body_point 4 %) and on the hinge (the held wrenches among the multipliers' forces). Halving-checked
+# when written: every FD within 5e-5 of its half step's.
+HARD = ("particle_q", "particle_qd", "body_q", "body_qd", "attachment_particle_body_body_point", "tet_materials")
+CASES += [("hard", f) for f in HARD]
+CASES += [("hard_hinge", f) for f in ("joint_target_q", "attachment_particle_body_body_point")]
 
 
 @pytest.mark.parametrize(("scene", "family"), CASES)
@@ -175,6 +196,8 @@ def test_gradient_matches_float64_finite_differences(scene, family):
     direction = np.random.default_rng(FAMILIES.index(family)).normal(size=g.shape)
     if family == "body_q":  # the position only: a quaternion's 4 components are not independent
         direction[:, 3:] = 0.0
+    if family == "tet_materials":  # relative: μ, λ and k_d differ by 6 orders
+        direction *= np.abs(sim.reference.parameters[family])
     fd = sim.reference.directional(sim.loss, family, direction, FD_STEP[family])
     ad = float(np.sum(g * direction))
     error = abs(ad - fd) / abs(fd)
@@ -182,11 +205,14 @@ def test_gradient_matches_float64_finite_differences(scene, family):
     assert error < GRADIENT_RTOL
 
 
-def test_hard_attachment_to_a_dynamic_body_names_what_is_unsupported():
-    model = _attached_pad(stiffness=float("inf")).finalize(device="cpu", requires_grad=True)
+def test_a_fixed_particle_hard_attached_to_a_dynamic_body_names_what_is_unsupported():
+    """A hard attachment of a fixed particle pins the body (no particle rides it): named, not differentiated."""
+    builder = _attached_pad(stiffness=float("inf"))
+    builder.particle_flags[0] = builder.particle_flags[0] & ~int(newton.ParticleFlags.ACTIVE)
+    model = builder.finalize(device="cpu", requires_grad=True)
     solver = newton_vbd.SolverVBD(model, iterations=2)
     s0, s1 = model.state(requires_grad=True), model.state(requires_grad=True)
-    with pytest.raises(NotImplementedError, match="hard particle–body attachments to dynamic bodies"):
+    with pytest.raises(NotImplementedError, match="a fixed particle hard-attached to a dynamic body"):
         with wp.Tape():
             solver.step(s0, s1, None, None, DT)
 
@@ -195,12 +221,19 @@ DROP_DT, DROP_DENSITY = 0.1, 2000.0  # [s], [kg/m³]: the hinge's load (a 1 kg p
 DROP_MIN_CHANGE = 0.1
 
 
-def test_each_coupled_joint_term_matters():
+DROP_TERMS = {"soft": ("coupling", "multipliers"), "hard": ("coupling", "turn", "lever")}
+
+
+@pytest.mark.parametrize("held", tuple(DROP_TERMS))
+def test_each_coupled_joint_term_matters(held):
     """Leaving the coupling wrenches G out of the multipliers' fit (λ* then carries the box, not the pad
     it holds), or λ* altogether, moves some gradient family by ≥ 10 % (the hinge at 10 Hz steps with a
     heavy pad: the multipliers' curvature λ·r, the pendulum's gravity stiffness, is comparable to the
-    inertia over a step; at 60 Hz it moves the gradients ~1 %, which the FD cases resolve to 1e-5)."""
-    sim = Coupled(joint="hinge", dt=DROP_DT, density=DROP_DENSITY)
+    inertia over a step; at 60 Hz it moves the gradients ~1 %, which the FD cases resolve to 1e-5). With
+    the pad held hard, so do a held particle's lever turning with the box ("turn") and the lever's share
+    of the body point's adjoint ("lever"; 37 % and 30 % measured)."""
+    stiffness = float("inf") if held == "hard" else scenes.PAD_ATTACHMENT[0]
+    sim = Coupled(joint="hinge", dt=DROP_DT, density=DROP_DENSITY, stiffness=stiffness)
     adjoint = sim.solver.adjoint
     assert adjoint.stats["steps"] == STEPS and adjoint.stats["diverged"] == 0
 
@@ -212,11 +245,12 @@ def test_each_coupled_joint_term_matters():
             "body_qd": s0.body_qd,
             "joint_target_q": sim.control.joint_target_q,
             "joint_target_ke": sim.model.joint_target_ke,
+            "attachment_particle_body_body_point": sim.model.attachment_particle_body_body_point,
         }
         return {name: a.grad.numpy().astype(np.float64).ravel().copy() for name, a in arrays.items()}
 
     full = families()
-    for term in ("coupling", "multipliers"):
+    for term in DROP_TERMS[held]:
         sim.tape.zero()
         adjoint.drop(term)
         sim.tape.backward(sim.loss_array)

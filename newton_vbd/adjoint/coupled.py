@@ -1,5 +1,5 @@
-"""The implicit adjoint of a coupled step: particles softly attached to dynamic rigid bodies and in
-contact with their shapes (issue 31, items 1–2, "stage B").
+"""The implicit adjoint of a coupled step: particles attached (softly or hard) to dynamic rigid bodies
+and in contact with their shapes (issue 31, items 1–2, "stage B").
 
 What the converged step satisfies. A soft attachment's energy reads the particle x_p and its anchor
 P = X_b p_local only through C = x_p − P, and the forward (:mod:`newton_vbd.coupling`) applies its
@@ -37,15 +37,30 @@ the coupling wrenches among their forces, min ‖(F + G)(x*) − Jᵀλ‖ (:met
 where ρ curves along the free motion: a hinge's pendulum stiffness; a prismatic's rows are linear in
 its slide, so a slider's gradients do not read λ* at all.)
 
-Scope (:meth:`CoupledStepAdjoint.unsupported` names the rest): soft attachments to dynamic bodies
-and body–particle contacts with them, bodies on joints or free, with or without body–shape contacts;
-not hard attachments to dynamic bodies, substeps, DAT; N ≤ 600 (N = 3 × particles + 6 × (bodies + joints)).
+Hard attachments. A hard one's augmented Lagrangian (:mod:`newton_vbd.energies.attachment`) stops
+moving only where C = 0, so its free particle rides the body, x_p = X* p_local, and its multiplier is
+the particle's residual without it: R_p + λ = 0, the force −R_p (inertia, elements, gravity, other
+contacts) its body takes at P. So the step's limit has no unknown x_p: its row R_p = 0 is replaced by
+the wrench (−R_p, r × (−R_p)), r = P − c, in its body's rows. The record takes the particle as free
+without the attachment's term (:func:`_release_held`), M is assembled as if x_p were an unknown, and
+then reduced to the true unknowns: its columns folded into the body's, ∂x_p/∂(Δc, δθ) = (I, −[r]×)
+(:func:`_fold_held_columns`), its rows into the body's rows as −(I, [r]×) R_p, plus the lever's turn
+∂(r × f)/∂δθ = [f]×[r]× (:func:`_fold_held_rows`), its own rows identity rows. Its ā + v̄/h is its
+body's right-hand side (:func:`_held_seed`); after the solve its multiplier in the particle
+contraction is −(μ_f + μ_τ × r) (:func:`_held_multipliers`: every parameter its row reads gets that
+share), and its body point the explicit share (:func:`_held_contract`).
+
+Scope (:meth:`CoupledStepAdjoint.unsupported` names the rest): soft and hard attachments to dynamic
+bodies (a hard one holding a free particle of its own) and body–particle contacts with them, bodies on
+joints or free, with or without body–shape contacts; not a fixed particle hard-attached to a dynamic
+body (a pin), substeps, DAT; N ≤ 600 (N = 3 × particles + 6 × (bodies + joints)).
 """
 
 from __future__ import annotations
 
 import numpy as np
 import warp as wp
+from newton import ParticleFlags
 
 from ..energies.contact import shape_contact_particle_force
 from ..rigid.math import body_com_world
@@ -78,6 +93,185 @@ def _coupled(a: int, att: AttachmentData, solved: wp.array[wp.int32]) -> bool:
 @wp.func
 def _skew(r: wp.vec3) -> wp.mat33:
     return wp.mat33(0.0, -r[2], r[1], r[2], 0.0, -r[0], -r[1], r[0], 0.0)
+
+
+@wp.func
+def _held(a: int, att: AttachmentData, held: wp.array[wp.int32]) -> bool:
+    """Attachment a is the hard one that holds its particle on a solved body (:func:`_release_held`)."""
+    return held[att.particle[a]] == a + 1
+
+
+@wp.kernel
+def _release_held(
+    mass: wp.array[float],
+    particle_flags: wp.array[wp.int32],  # the model's
+    solved: wp.array[wp.int32],
+    # In and out (the record's):
+    contacts: ContactData,
+    flags: wp.array[wp.int32],
+    held_kinematic: wp.array[wp.int32],
+    # Out:
+    held_out: wp.array[wp.int32],
+):
+    """A free particle hard-attached to a solved body rides it, x_p = X* p_local: the record's residual
+    takes it as free again (its flag restored, the kinematic hold undone) without the attachment's
+    term (ρ = 0, λ = 0), so its row is R_p, the force −R_p its attachment passes to the body, and
+    ``held_out[p]`` names the attachment (index + 1) whose body the backward folds its row and column
+    into (:func:`_fold_held_columns`, :func:`_fold_held_rows`)."""
+    a = wp.tid()
+    att = contacts.attachments
+    p, b = att.particle[a], att.body[a]
+    if not att.enabled[a] or not wp.isinf(att.stiffness[a]) or not is_free(p, mass, particle_flags):
+        return
+    if solved[b] == 0:
+        return
+    flags[p] = particle_flags[p]
+    held_kinematic[p] = 0
+    held_out[p] = a + 1
+    att.rho[a] = 0.0
+    att.multiplier[a] = wp.vec3(0.0)
+
+
+@wp.func
+def _lever(a: int, att: AttachmentData, body_q: wp.array[wp.transform], body_com: wp.array[wp.vec3]) -> wp.vec3:
+    """r = P − c of attachment a at its body's pose: the anchor P = X p_local about the COM."""
+    X = body_q[att.body[a]]
+    return wp.transform_point(X, att.local[a]) - body_com_world(X, body_com[att.body[a]])
+
+
+@wp.kernel
+def _held_seed(
+    att: AttachmentData,
+    held: wp.array[wp.int32],
+    body_q: wp.array[wp.transform],  # X*
+    body_com: wp.array[wp.vec3],
+    # In and out:
+    b_particles: wp.array[wp.vec3],  # ā + v̄/h: a held particle's moved to its body
+    b_bodies: wp.array[wp.spatial_vector],
+    # Out:
+    g_out: wp.array[wp.vec3],  # a held particle's ā + v̄/h (its body point's explicit share)
+):
+    """x_p = X* p_local moves with the body's tangent by Δc + δθ × r: b_body += (g, r × g), g = ā + v̄/h."""
+    a = wp.tid()
+    if not _held(a, att, held):
+        return
+    p = att.particle[a]
+    g = b_particles[p]
+    g_out[a] = g
+    wp.atomic_add(b_bodies, att.body[a], wp.spatial_vector(g, wp.cross(_lever(a, att, body_q, body_com), g)))
+    b_particles[p] = wp.vec3(0.0)
+
+
+@wp.kernel
+def _fold_held_columns(
+    n3: int,
+    att: AttachmentData,
+    held: wp.array[wp.int32],
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    # In and out:
+    M: wp.array2d[wp.float64],
+):
+    """Row i of M (one thread): a held particle's columns ∂F_i/∂x_p go to its body's, ∂x_p/∂(Δc, δθ) =
+    (I, −[r]×): (g, r × g); the particle's columns are zeroed."""
+    i = wp.tid()
+    for a in range(att.particle.shape[0]):
+        if not _held(a, att, held):
+            continue
+        p = att.particle[a]
+        g = wp.vec3(float(M[i, 3 * p]), float(M[i, 3 * p + 1]), float(M[i, 3 * p + 2]))
+        t = wp.cross(_lever(a, att, body_q, body_com), g)
+        col = n3 + 6 * att.body[a]
+        for k in range(3):
+            M[i, col + k] = M[i, col + k] + wp.float64(g[k])
+            M[i, col + 3 + k] = M[i, col + 3 + k] + wp.float64(t[k])
+            M[i, 3 * p + k] = wp.float64(0.0)
+
+
+@wp.kernel
+def _fold_held_rows(
+    n3: int,
+    att: AttachmentData,
+    held: wp.array[wp.int32],
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    residual: wp.array[wp.vec3],  # R at x*: a held particle's R_p (the force −R_p on its body)
+    lever: int,  # 0: the lever's turn left out (a test's drop)
+    # In and out:
+    M: wp.array2d[wp.float64],
+):
+    """Column j of M (one thread): a held particle's rows leave R_p = 0 and enter its body's as the
+    wrench (f, r × f), f = −R_p: body rows −= (d, r × d) with d its rows' entries, plus the lever's
+    turn ∂(r × f)/∂δθ = [f]×[r]× in the torque rows; the particle's rows become identity rows."""
+    j = wp.tid()
+    for a in range(att.particle.shape[0]):
+        if not _held(a, att, held):
+            continue
+        p = att.particle[a]
+        r = _lever(a, att, body_q, body_com)
+        d = wp.vec3(float(M[3 * p, j]), float(M[3 * p + 1, j]), float(M[3 * p + 2, j]))
+        t = wp.cross(r, d)
+        row = n3 + 6 * att.body[a]
+        for k in range(3):
+            M[row + k, j] = M[row + k, j] - wp.float64(d[k])
+            M[row + 3 + k, j] = M[row + 3 + k, j] - wp.float64(t[k])
+            value = wp.float64(0.0)
+            if j == 3 * p + k:
+                value = wp.float64(1.0)
+            M[3 * p + k, j] = value
+        if lever != 0 and j >= row + 3 and j < row + 6:
+            T = _skew(-residual[p]) * _skew(r)
+            for k in range(3):
+                M[row + 3 + k, j] = M[row + 3 + k, j] + wp.float64(T[k, j - row - 3])
+
+
+@wp.kernel
+def _held_multipliers(
+    att: AttachmentData,
+    held: wp.array[wp.int32],
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    neg_mu: wp.array2d[float],
+    # Out:
+    lam: wp.array[wp.vec3],
+):
+    """A held particle's row R_p is its body's −(I, [r]×) R_p: its multiplier in the particle
+    contraction is −w, w = μ_f + μ_τ × r (θ̄ −= (∂F/∂θ)ᵀ μ through the residual's adjoint)."""
+    a = wp.tid()
+    if not _held(a, att, held):
+        return
+    b = att.body[a]
+    mu_f = -wp.vec3(neg_mu[0, 6 * b], neg_mu[0, 6 * b + 1], neg_mu[0, 6 * b + 2])
+    mu_t = -wp.vec3(neg_mu[0, 6 * b + 3], neg_mu[0, 6 * b + 4], neg_mu[0, 6 * b + 5])
+    lam[att.particle[a]] = -(mu_f + wp.cross(mu_t, _lever(a, att, body_q, body_com)))
+
+
+@wp.kernel
+def _held_contract(
+    att: AttachmentData,
+    held: wp.array[wp.int32],
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    residual: wp.array[wp.vec3],
+    neg_mu: wp.array2d[float],
+    g: wp.array[wp.vec3],  # ā + v̄/h at the held particle (:func:`_held_seed`)
+    adj_x: wp.array[wp.vec3],  # the particle contraction's x slot
+    lever: int,  # 0: the lever's share left out (a test's drop)
+    # Out (accumulated):
+    adj_local: wp.array[wp.vec3],
+):
+    """x_p = X* p_local with X* an unknown's function (M's δ columns): the body point's explicit share,
+    P̄ = ā + v̄/h + x̄_p (the rows that read x_p, the held rows' −w included) + μ_τ × f (the lever of
+    f = −R_p), into p_local."""
+    a = wp.tid()
+    if not _held(a, att, held):
+        return
+    p, b = att.particle[a], att.body[a]
+    mu_t = -wp.vec3(neg_mu[0, 6 * b + 3], neg_mu[0, 6 * b + 4], neg_mu[0, 6 * b + 5])
+    P_bar = g[a] + adj_x[p]
+    if lever != 0:
+        P_bar -= wp.cross(mu_t, residual[p])
+    adj_local[a] = adj_local[a] + wp.quat_rotate_inv(wp.transform_get_rotation(body_q[b]), P_bar)
 
 
 @wp.kernel
@@ -326,18 +520,24 @@ def _coupling_wrenches(
     x: wp.array[wp.vec3],
     x_prev: wp.array[wp.vec3],
     dt: float,
+    held: wp.array[wp.int32],  # the particles hard attachments hold (:func:`_release_held`)
+    residual: wp.array[wp.vec3],  # R at x*: a held particle's force on its body is −R_p
     contact_wrenches: wp.array[float],  # G of the body–particle contacts at x* (6 a body; empty: none)
     # In and out:
     F: wp.array2d[float],  # [1, rigid unknowns]: the rigid rows at (x*, λ = 0); G added to the body rows
 ):
-    """F + G at x*, one thread: the attachments' reactions (g, r × g) and the contacts' wrenches, so the
-    multipliers' least-squares fit reads every force on the bodies."""
+    """F + G at x*, one thread: the attachments' reactions (g, r × g) (a hard one's g = −R_p) and the
+    contacts' wrenches, so the multipliers' least-squares fit reads every force on the bodies."""
     for a in range(att.particle.shape[0]):
-        if not _coupled(a, att, solved):
-            continue
         b = att.body[a]
-        _C, _C0, g = _force(a, att, x, x_prev, dt)
-        t = wp.cross(att.anchor[a] - body_com_world(body_q[b], body_com[b]), g)
+        g = wp.vec3(0.0)
+        if _held(a, att, held):
+            g = -residual[att.particle[a]]
+        elif _coupled(a, att, solved):
+            _C, _C0, g = _force(a, att, x, x_prev, dt)
+        else:
+            continue
+        t = wp.cross(_lever(a, att, body_q, body_com), g)
         for i in range(3):
             F[0, 6 * b + i] = F[0, 6 * b + i] + g[i]
             F[0, 6 * b + 3 + i] = F[0, 6 * b + 3 + i] + t[i]
@@ -444,6 +644,8 @@ class CoupledStepAdjoint:
         self._lam = z(n, wp.vec3)
         count = int(model.attachment_particle_body_count or 0)
         self._anchor_grad = z(count, wp.vec3)
+        self._held_g = z(count, wp.vec3)
+        self._residual = z(n, wp.vec3)
         self._scratch = {name: z(count, float) for name in ("stiffness", "damping")}
         self._scratch["x_prev"] = z(n, wp.vec3)
         self._scratch["local"] = z(count, wp.vec3)
@@ -454,16 +656,22 @@ class CoupledStepAdjoint:
         self._F = z(6 * nb, float)
         self._seed_F = z(6 * nb, float)
         self._no_wrenches = z(0, float)
+        self._no_held = z(n, wp.int32)
         self._adj_x = z(n, wp.vec3)
         self._adj_delta = z(nb, wp.spatial_vector)
         self._delta0 = z(nb, wp.spatial_vector)
         self.last_record_nbytes = 0
         self.dropped: set[str] = set()
 
+    TERMS = ("coupling", "turn", "lever")
+    """The terms :meth:`drop` leaves out: ``"coupling"`` (G in the multipliers' fit), ``"turn"`` (a held
+    particle's lever r = P − c turning with its body, [f]×[r]× in M) and ``"lever"`` (r's share of the
+    body point's adjoint, μ_τ × f)."""
+
     def drop(self, term: str, dropped: bool = True) -> None:
-        """Leave a term out (tests: each term moves a gradient): ``"coupling"`` (G in the multipliers'
-        fit), or any of :attr:`RigidStepAdjoint.TERMS` (passed on to the rigid adjoint)."""
-        if term == "coupling":
+        """Leave a term out (tests: each term moves a gradient): one of :attr:`TERMS`, or any of
+        :attr:`RigidStepAdjoint.TERMS` (passed on to the rigid adjoint)."""
+        if term in self.TERMS:
             (self.dropped.add if dropped else self.dropped.discard)(term)
         else:
             self.rigid.drop(term, dropped)
@@ -492,20 +700,48 @@ class CoupledStepAdjoint:
                 f"({unknowns} coupled unknowns > {MAX_UNKNOWNS}: the backward's dense solve)"
             )
         if model.attachment_particle_body_count and solver._attached_to_dynamic_bodies():
-            stiffness = model.attachment_particle_body_stiffness.numpy()
-            on_solved = rigid._solved_host[model.attachment_particle_body_body.numpy()].astype(bool)
-            if np.isinf(stiffness[on_solved]).any():
-                named.append("hard particle–body attachments to dynamic bodies")
+            named += CoupledStepAdjoint._unsupported_holds(solver)
         if config.max_substeps > 1:
             named.append("VBDConfig.max_substeps > 1 beside dynamic bodies")
         if solver.dat is not None:
             named.append("Divide and Truncate (VBDConfig.rigid_soft_dat) beside dynamic bodies")
         return named
 
+    @staticmethod
+    def _unsupported_holds(solver) -> list[str]:
+        """Hard attachments to dynamic bodies that do not hold a free particle of their own (host reads)."""
+        model, rigid = solver.model, solver.rigid
+        hard = np.isinf(model.attachment_particle_body_stiffness.numpy())
+        hard &= model.attachment_particle_body_enabled.numpy().astype(bool)
+        particle = model.attachment_particle_body_particle.numpy()
+        on_solved = rigid._solved_host[model.attachment_particle_body_body.numpy()].astype(bool)
+        flags = model.particle_flags.numpy()
+        free = (model.particle_mass.numpy() > 0.0) & ((flags & int(ParticleFlags.ACTIVE)) != 0)
+        named = []
+        if (hard & on_solved & ~free[particle]).any():
+            named.append(
+                "a fixed particle hard-attached to a dynamic body (a pin of the body, not a particle it holds)"
+            )
+        holds = np.bincount(particle[hard], minlength=model.particle_count)
+        if (holds[particle[hard & on_solved]] > 1).any():
+            named.append("a particle held by more than one hard attachment, one of them to a dynamic body")
+        return named
+
     def record(self, state_in, state_out, control, contacts, dt: float):
         P, R = self.particles, self.rigid
         rec_p = P.allocate()
         P.fill(rec_p, state_in, state_out, dt)
+        rec_p.held_dynamic = self._no_held
+        count = int(self.model.attachment_particle_body_count or 0)
+        if count and P.attachments:  # hard attachments to dynamic bodies: their particles ride the bodies
+            rec_p.held_dynamic = wp.zeros(self.model.particle_count, dtype=wp.int32, device=self.device)
+            wp.launch(
+                _release_held,
+                dim=count,
+                inputs=[self.model.particle_mass, self.model.particle_flags, R.rigid.bodies.solved],
+                outputs=[rec_p.contacts, rec_p.flags, rec_p.held, rec_p.held_dynamic],
+                device=self.device,
+            )
         rec_r, arrays_r = R.record_step(state_in, state_out, control, contacts, dt)
         self.last_record_nbytes = P.last_record_nbytes + R.last_record_nbytes
         arrays = P.tape_arrays(state_in, state_out)
@@ -525,6 +761,14 @@ class CoupledStepAdjoint:
             wp.launch(_dynamic_slot_velocities, dim=slots, inputs=[shapes, solved, rec_r.body_q, rec_p.dt], device=dev)
         adj_q_out, adj_qd_out, adj_q_in, elements = P._seed_rhs(rec_p)
         R._seed_outputs(rec_r)
+        held = rec_p.held_dynamic
+        body = [rec_r.body_q, model.body_com]  # X*, the COMs: the held particles' levers
+        if count:  # a held particle's x_p = X* p_local: its ā + v̄/h is its body's; R_p at x*, its force
+            wp.launch(
+                _held_seed, dim=count, inputs=[att, held, *body], outputs=[P._b, R._seed, self._held_g], device=dev
+            )
+            P.diagonal_blocks(rec_p)  # (and the residual)
+            wp.copy(self._residual, P._r)
         R._lam_1.zero_()
         R._lam_n.zero_()
         if R.nj:  # λ*: the body rows' multipliers at x*, the coupling wrenches G among their forces
@@ -588,6 +832,15 @@ class CoupledStepAdjoint:
             outputs=[self._M],
             device=dev,
         )
+        if count:  # the held particles ride their bodies: their columns and rows folded into the bodies'
+            wp.launch(_fold_held_columns, dim=self.n, inputs=[self.n3, att, held, *body], outputs=[self._M], device=dev)
+            wp.launch(
+                _fold_held_rows,
+                dim=self.n,
+                inputs=[self.n3, att, held, *body, self._residual, int("turn" not in self.dropped)],
+                outputs=[self._M],
+                device=dev,
+            )
         wp.launch(
             _solve_coupled,
             dim=1,
@@ -601,9 +854,30 @@ class CoupledStepAdjoint:
                 "the adjoint solve of a coupled VBD step is singular or not finite; check that the step converged "
                 "(raise VBDConfig.iterations) and that the state has no NaN"
             )
-        # θ̄ += −(∂F/∂θ)ᵀ μ: the particle rows', G's, then the rigid rows'.
+        # θ̄ += −(∂F/∂θ)ᵀ μ: the particle rows' (the held ones' too, as their bodies' rows), G's, the rigid rows'.
+        if count:
+            wp.launch(
+                _held_multipliers, dim=count, inputs=[att, held, *body, R._neg_mu], outputs=[self._lam], device=dev
+            )
         P._contract(rec_p, self._lam, adj_q_out, adj_qd_out, adj_q_in, elements)
         if count:
+            local_grad = _grad_or(model.attachment_particle_body_body_point, rec_p.anchor_scratch[2])
+            wp.launch(
+                _held_contract,
+                dim=count,
+                inputs=[
+                    att,
+                    held,
+                    *body,
+                    self._residual,
+                    R._neg_mu,
+                    self._held_g,
+                    P._adj_x,
+                    int("lever" not in self.dropped),
+                ],
+                outputs=[local_grad],
+                device=dev,
+            )
             sc = self._scratch
             wp.launch(
                 _coupling_contract,
@@ -672,6 +946,8 @@ class CoupledStepAdjoint:
                     rec_p.x,
                     rec_p.x_prev,
                     rec_p.dt,
+                    rec_p.held_dynamic,
+                    self._residual,
                     self._F if slots else self._no_wrenches,
                 ],
                 outputs=[R._F_1],

@@ -31,9 +31,14 @@ the drives', springs' and limits' −e'(s) ∂s and −Jᵀλ, and the unknowns 
 locked rows ρ = C − αC₀ = 0 (J = ∂ρ/∂tangent by central differences; ``Control.joint_target_q`` /
 ``_qd`` / ``joint_f`` and the gains are :attr:`CoupledRollout.parameters`).
 
-Scope: soft attachments (finite stiffness) and body–particle contacts on dynamic bodies, free or on
-joints, without rigid contacts (:class:`CoupledRollout` raises otherwise). Hard attachments are the
-next piece.
+Hard attachments (k = +inf) hold their free particle on the body: x_p = P(X) is no unknown, its
+row of ∇ₓG (the hard attachment aside) R_p is the multiplier the solver's augmented Lagrangian
+converges to, and the body takes the force −R_p at P (torque (P − c_b) × (−R_p)) in its rows. The
+Newton Jacobian's body rows read the held rows of the Hessian over the free and held particles.
+
+Scope: soft and hard attachments (a hard one holding a free particle of its own) and body–particle
+contacts on dynamic bodies, free or on joints, without rigid contacts (:class:`CoupledRollout` raises
+otherwise). ``tet_materials`` and the attachments' body points are parameters too.
 """
 
 from __future__ import annotations
@@ -65,6 +70,7 @@ from .rigid import (
     qmul,
     targets,
 )
+from .sensitivity import _element_rows
 
 NEWTON_TOLERANCE = 1.0e-12  # [m, rad] the last Newton step
 RIGID_FAMILIES = {
@@ -144,15 +150,20 @@ class CoupledRollout:
                 raise ValueError("contacts: static shapes and dynamic bodies are modelled, not kinematic ones")
         count = int(getattr(model, "attachment_particle_body_count", 0) or 0)
         enabled = model.attachment_particle_body_enabled.numpy().astype(bool) if count else np.zeros(0, dtype=bool)
-        self.particle = (
-            model.attachment_particle_body_particle.numpy().astype(np.int64)[enabled] if count else np.zeros(0, int)
-        )
-        self.body = model.attachment_particle_body_body.numpy().astype(np.int64)[enabled] if count else self.particle
-        self.local = (
-            _np64(model.attachment_particle_body_body_point, (count, 3))[enabled] if count else np.zeros((0, 3))
-        )
-        self.enabled = enabled
+        particle = model.attachment_particle_body_particle.numpy().astype(np.int64) if count else np.zeros(0, int)
+        body = model.attachment_particle_body_body.numpy().astype(np.int64) if count else particle
+        hard = np.isinf(model.attachment_particle_body_stiffness.numpy()) if count else enabled
+        self.soft, self.hard = enabled & ~hard, enabled & hard
+        """(count,) bool: the enabled soft and the enabled hard attachments."""
+        self.particle, self.body = particle[self.soft], body[self.soft]
+        self.held, self.held_body = particle[self.hard], body[self.hard]
+        """The particles the hard attachments hold and their bodies."""
         self.base = StepProblem.from_model(model, state, dt, membrane=membrane)
+        if not S.solved[self.held_body].all():
+            raise ValueError("CoupledRollout models hard attachments to dynamic bodies only")
+        if (~self.base.free[self.held]).any() or len(np.unique(self.held)) < len(self.held):
+            raise ValueError("CoupledRollout models hard attachments that each hold a free particle of their own")
+        self._rows = _element_rows(model)
         self.rigid_params = default_params(solver, control)
         self.body_f = (
             _np64(state.body_f, (model.body_count, 6)).copy()
@@ -172,20 +183,33 @@ class CoupledRollout:
             "attachment_particle_body_damping": (
                 _np64(model.attachment_particle_body_damping, (count,)).copy() if count else np.zeros(0)
             ),
+            "attachment_particle_body_body_point": (
+                _np64(model.attachment_particle_body_body_point, (count, 3)).copy() if count else np.zeros((0, 3))
+            ),
+            "tet_materials": _np64(model.tet_materials, (model.tet_count, 3)).copy(),
         }
         for name, key in RIGID_FAMILIES.items():  # the joints' drives (Control's targets, the model's gains)
             self.parameters[name] = self.rigid_params[key].copy()
-        if not np.isfinite(self.parameters["attachment_particle_body_stiffness"][enabled]).all():
-            raise ValueError("CoupledRollout models soft attachments only (finite stiffness)")
         self.last_newton_iterations: list[int] = []
         self._warm = None
 
     # ---------------------------------------------------------------- one step
 
-    def _anchors(self, X: np.ndarray) -> np.ndarray:
-        return np.array([X[b, :3] + qmat(X[b, 3:]) @ p for b, p in zip(self.body, self.local, strict=True)]).reshape(
-            -1, 3
-        )
+    @staticmethod
+    def _points(X: np.ndarray, body: np.ndarray, local: np.ndarray) -> np.ndarray:
+        """The body points ``local`` (m, 3) of ``body`` (m,) at poses X, world."""
+        return np.array([X[b, :3] + qmat(X[b, 3:]) @ p for b, p in zip(body, local, strict=True)]).reshape(-1, 3)
+
+    def _with_materials(self, tet_materials: np.ndarray) -> StepProblem:
+        """The base problem with the tets' μ, λ, k_d of ``tet_materials`` (T, 3)."""
+        block = self.base.elements["tets"]
+        if not block.count:
+            return self.base
+        rows = self._rows["tets"]
+        data = {**block.data, "mu": tet_materials[rows, 0], "lam": tet_materials[rows, 1]}
+        data["damping"] = tet_materials[rows, 2]
+        elements = {**self.base.elements, "tets": dataclasses.replace(block, data=data)}
+        return dataclasses.replace(self.base, elements=elements)
 
     def _start_contacts(self, c: BodyContacts | None, X0: np.ndarray):
         """The step's contacts with the body ones' points and normals at the step-start poses X0."""
@@ -201,15 +225,44 @@ class CoupledRollout:
         return dataclasses.replace(c.contacts, point=point, normal=normal), on_body
 
     def step(
-        self, x_prev, v_prev, X0, V0, k, kd, contacts: BodyContacts | None = None, guess=None, P=None, reference=None
+        self,
+        x_prev,
+        v_prev,
+        X0,
+        V0,
+        k,
+        kd,
+        contacts: BodyContacts | None = None,
+        guess=None,
+        P=None,
+        reference=None,
+        local=None,
+        base=None,
     ):
         """One converged step: (x, v, X, V, axis_start) at its end (Newton from ``guess`` (x, X), else the
-        inertial targets; ``P`` the rigid parameters, ``reference`` the axes' unwrapping references)."""
+        inertial targets; ``P`` the rigid parameters, ``reference`` the axes' unwrapping references,
+        ``local`` the attachments' body points, ``base`` the step problem's elements)."""
         S, dt = self.scene, self.dt
         P = self.rigid_params if P is None else P
+        local = self.parameters["attachment_particle_body_body_point"] if local is None else local
+        soft_local, held_local = local[self.soft], local[self.hard]
         nb, nj = S.nb, S.nj
-        problem = dataclasses.replace(self.base, x_prev=x_prev, v=v_prev)
-        free = problem.free
+        # A held particle rides its body (x_p = X p_local): no unknown; its row R_p (the step's gradient
+        # there, the hard attachment aside) is the force −R_p its attachment passes to the body.
+        whole = dataclasses.replace(self.base if base is None else base, x_prev=x_prev, v=v_prev)
+        free = whole.free.copy()
+        free[self.held] = False
+        problem = dataclasses.replace(whole, free=free)
+        held = self.held
+
+        def hold(x, X):
+            x = x.copy()
+            x[held] = self._points(X, self.held_body, held_local)
+            return x
+
+        def anchors(X):
+            return self._points(X, self.body, soft_local)
+
         nf = int(free.sum())
         solved = [b for b in range(nb) if S.solved[b]]
         wrench = self.body_f + joint_f_wrenches(S, X0, P["joint_f"]) if nj else self.body_f
@@ -238,17 +291,15 @@ class CoupledRollout:
             return F, rho[active], J[:, active]
 
         n_active = len(joint_terms(X0)[1])
-        anchor_start = self._anchors(X0)
-        k, kd = k[self.enabled], kd[self.enabled]
+        anchor_start = anchors(X0)
+        k, kd = k[self.soft], kd[self.soft]
 
         start = self._start_contacts(contacts, X0)
 
-        def attached(X, x=None):
-            """The step's problem with the bodies at X (attachments anchored, body contacts carried; with
-            ``x``: friction's normal force λ = k_c d(x))."""
-            pr = dataclasses.replace(
-                problem, attachments=SoftAttachments(self.particle, self._anchors(X), anchor_start, k, kd)
-            )
+        def attached(X, x=None, pr=problem):
+            """The step's problem (``pr``) with the bodies at X (attachments anchored, body contacts carried;
+            with ``x``: friction's normal force λ = k_c d(x))."""
+            pr = dataclasses.replace(pr, attachments=SoftAttachments(self.particle, anchors(X), anchor_start, k, kd))
             if start is None:
                 return pr
             shape, on_body = start
@@ -262,23 +313,29 @@ class CoupledRollout:
             return dataclasses.replace(pr, contacts=shape)
 
         def residual(x, X, lam=None):
-            pr = attached(X, x)
-            gx = pr.gradient(x)[free].ravel()
+            x = hold(x, X)
+            pr = attached(X, x, whole)
+            g = pr.gradient(x)
+            gx = g[free].ravel()
             _, g_a, _, _ = pr.attachments.terms(x, x_prev, dt)
-            anchors, bodies = pr.attachments.anchor, self.body
+            points, bodies = pr.attachments.anchor, self.body
             if start is not None:  # the body contacts' reactions: +∂E/∂c at the carried point
                 on_body = start[1]
                 g_c = pr.contacts.terms(x, x_prev, dt)[1][on_body]
-                points = pr.contacts.point[on_body] + dt * pr.contacts.velocity[on_body]
+                carried = pr.contacts.point[on_body] + dt * pr.contacts.velocity[on_body]
                 g_a = np.concatenate([g_a, g_c])
-                anchors = np.concatenate([anchors, points])
+                points = np.concatenate([points, carried])
                 bodies = np.concatenate([bodies, pr.contacts.body[on_body]])
+            if len(held):  # the held particles' forces −R_p at their points
+                g_a = np.concatenate([g_a, -g[held]])
+                points = np.concatenate([points, x[held]])
+                bodies = np.concatenate([bodies, self.held_body])
             F = np.zeros(6 * nb)
             c = inertia_forces(X, solved, S.com, P, c_tgt, q_tgt, dt, F)
             for b in solved:
                 for a in np.flatnonzero(bodies == b):
                     F[6 * b : 6 * b + 3] += g_a[a]
-                    F[6 * b + 3 : 6 * b + 6] += cross(anchors[a] - c[b], g_a[a])
+                    F[6 * b + 3 : 6 * b + 6] += cross(points[a] - c[b], g_a[a])
             if nj == 0 and S.na == 0:
                 return np.concatenate([gx, -F[body_rows]])
             F_joints, rho, J = joint_terms(X)
@@ -291,6 +348,7 @@ class CoupledRollout:
             X[b] = np.concatenate([c_tgt[b] - qmat(q_tgt[b]) @ S.com[b], q_tgt[b]])
         if guess is not None:
             x, X = problem.constrain(guess[0]), guess[1].copy()
+        x = hold(x, X)
         free_index = problem.free_index
         n_moves = 3 * nf + 6 * len(solved)
         n_unknowns = n_moves + n_active
@@ -300,7 +358,19 @@ class CoupledRollout:
             J = np.zeros((n_unknowns, n_unknowns))
             if n_active:  # the multipliers' columns: +J in the body rows (−(F − Jᵀλ))
                 J[3 * nf : n_moves, n_moves:] = joint_terms(X)[2][body_rows]
-            J[: 3 * nf, : 3 * nf] = attached(X, x).hessian(x, project=False).toarray()
+            x = hold(x, X)
+            # G's Hessian over the free and the held particles: the free block, and the held rows, whose
+            # forces −R_p on their bodies read the free particles (∂R_p/∂x, the residual's rows +R_p, r × R_p)
+            H = attached(X, x, whole).hessian(x, project=False).toarray()
+            dofs = (3 * whole.free_index[free][:, None] + np.arange(3)).ravel()
+            J[: 3 * nf, : 3 * nf] = H[np.ix_(dofs, dofs)]
+            for p, b in zip(held, self.held_body, strict=True):
+                rows = 3 * whole.free_index[p] + np.arange(3)
+                H_p = H[np.ix_(rows, dofs)]
+                j = solved.index(b)
+                r = x[p] - (X[b, :3] + qmat(X[b, 3:]) @ S.com[b])
+                J[3 * nf + 6 * j : 3 * nf + 6 * j + 3, : 3 * nf] += H_p
+                J[3 * nf + 6 * j + 3 : 3 * nf + 6 * j + 6, : 3 * nf] += np.cross(r, H_p.T).T
             for j, b in enumerate(solved):  # the bodies' columns: central differences of the whole residual
                 for i in range(6):
                     d = np.zeros(6)
@@ -308,13 +378,13 @@ class CoupledRollout:
                     Xp, Xm = X.copy(), X.copy()
                     Xp[b], Xm[b] = moved(X[b], S.com[b], d), moved(X[b], S.com[b], -d)
                     J[:, 3 * nf + 6 * j + i] = (residual(x, Xp, lam) - residual(x, Xm, lam)) / (2 * EPS_TANGENT)
-            anchors = self._anchors(X)
+            at = anchors(X)
             for a, (p, b) in enumerate(zip(self.particle, self.body, strict=True)):
                 if free_index[p] < 0 or b not in solved:
                     continue
                 j = solved.index(b)
                 c = X[b, :3] + qmat(X[b, 3:]) @ S.com[b]
-                r = anchors[a] - c
+                r = at[a] - c
                 s = k[a] + kd[a] / dt
                 rx = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
                 cols = slice(3 * free_index[p], 3 * free_index[p] + 3)
@@ -356,6 +426,7 @@ class CoupledRollout:
                 f"the coupled reference step did not converge (last step {np.abs(dz[:n_moves]).max():.2e})"
             )
         self.last_newton_iterations.append(it + 1)
+        x = hold(x, X)
         V = V0.copy()
         for b in solved:
             c1 = X[b, :3] + qmat(X[b, 3:]) @ S.com[b]
@@ -372,11 +443,15 @@ class CoupledRollout:
         x, v, X, V = p["particle_q"], p["particle_qd"], p["body_q"], p["body_qd"]
         P = {**self.rigid_params, **{key: p[name] for name, key in RIGID_FAMILIES.items()}}
         reference = self.scene.axis_rest.copy() if self.scene.na else np.zeros(0)
+        base = self._with_materials(p["tet_materials"]) if "tet_materials" in overrides else self.base
+        local = p["attachment_particle_body_body_point"]
         trajectory = []
         for step in range(self.steps):
             k, kd = p["attachment_particle_body_stiffness"], p["attachment_particle_body_damping"]
             guess = (self._warm[step][0], self._warm[step][2]) if self._warm is not None else None
-            x, v, X, V, reference = self.step(x, v, X, V, k, kd, self.contacts[step], guess, P, reference)
+            x, v, X, V, reference = self.step(
+                x, v, X, V, k, kd, self.contacts[step], guess, P, reference, local=local, base=base
+            )
             trajectory.append((x, v, X, V))
         if not overrides:  # the unperturbed rollout: its steps start the perturbed ones' Newton
             self._warm = trajectory
