@@ -4,6 +4,7 @@ against forward time per step.
     python benchmarks/coupled_adjoint.py             # CPU: 2×2×1- and 3×3×1-cell pads, the cube on the box
     python benchmarks/coupled_adjoint.py --cells 2,3,4 --iterations 50,200 --device cuda:0
     python benchmarks/coupled_adjoint.py --cells 2 --joints slider,hinge   # the pad's box on a driven joint
+    python benchmarks/coupled_adjoint.py --cells 2 --held soft,hard        # the bottom layer held hard too
 
 A tet pad of ``cells``×``cells``×1 cells whose bottom layer is softly attached to a free box, thrown
 and spinning under gravity (``tests/test_coupled_gradients.py``'s scene), runs ``--steps`` steps of
@@ -28,10 +29,12 @@ from newton_vbd.apps import scenes
 wp.config.quiet = True
 
 
-def pad(cells: int, device, joint: str = "free"):
+def pad(cells: int, device, joint: str = "free", held: str = "soft"):
     """``scenes.attached_pad``: the box free, on a prismatic joint along x to the world ("slider") or
-    hanging from a hinge about y above it ("hinge"), position-driven."""
-    builder = scenes.attached_pad(cells, joint=None if joint == "free" else joint)
+    hanging from a hinge about y above it ("hinge"), position-driven; the bottom layer attached softly
+    or (``held`` "hard") hard."""
+    stiffness = float("inf") if held == "hard" else scenes.PAD_ATTACHMENT[0]
+    builder = scenes.attached_pad(cells, joint=None if joint == "free" else joint, stiffness=stiffness)
     return builder.finalize(device=device, requires_grad=True)
 
 
@@ -56,9 +59,9 @@ def _loss(q: wp.array[wp.vec3], qd: wp.array[wp.vec3], body_q: wp.array[wp.trans
     wp.atomic_add(loss, 0, value)
 
 
-def run(cells: int, iterations: int, steps: int, repeats: int, device, joint: str = "free") -> dict:
+def run(cells: int, iterations: int, steps: int, repeats: int, device, joint: str = "free", held: str = "soft") -> dict:
     """``cells`` 0: the cube on the box (its contacts detected once per step before the timed runs)."""
-    model = pad(cells, device, joint) if cells else cube_on_box(device)
+    model = pad(cells, device, joint, held) if cells else cube_on_box(device)
     solver = newton_vbd.SolverVBD(model, iterations=iterations)
     states = [model.state(requires_grad=True) for _ in range(steps + 1)]
     detected = [None] * steps
@@ -107,6 +110,7 @@ def main():
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--joints", default="free", help="the pads' box: free, slider, hinge (comma-separated)")
+    parser.add_argument("--held", default="soft", help="the pads' attachments: soft, hard (comma-separated)")
     args = parser.parse_args()
     header = ("scene", "particles", "KKT unknowns", "iterations", "forward ms/step", "taped forward ms/step")
     header += ("backward ms/step", "backward / forward")
@@ -114,15 +118,17 @@ def main():
     print("|---" * len(header) + "|")
     for cells in (int(c) for c in args.cells.split(",")):
         for joint in args.joints.split(",") if cells else ["free"]:
-            for iterations in (int(i) for i in args.iterations.split(",")):
-                r = run(cells, iterations, args.steps, args.repeats, args.device, joint)
-                name = f"{cells}×{cells}×1 pad" if cells else "cube on box"
-                name += f" on a {joint}" if joint != "free" else ""
-                print(
-                    f"| {name} | {r['particles']} | {r['unknowns']} | {iterations} | {r['plain']:.1f} | "
-                    f"{r['taped']:.1f} | {r['backward']:.1f} | {r['backward'] / r['plain']:.2f} |",
-                    flush=True,
-                )
+            for held in args.held.split(",") if cells else ["soft"]:
+                for iterations in (int(i) for i in args.iterations.split(",")):
+                    r = run(cells, iterations, args.steps, args.repeats, args.device, joint, held)
+                    name = f"{cells}×{cells}×1 pad" if cells else "cube on box"
+                    name += " held hard" if held == "hard" else ""
+                    name += f" on a {joint}" if joint != "free" else ""
+                    print(
+                        f"| {name} | {r['particles']} | {r['unknowns']} | {iterations} | {r['plain']:.1f} | "
+                        f"{r['taped']:.1f} | {r['backward']:.1f} | {r['backward'] / r['plain']:.2f} |",
+                        flush=True,
+                    )
 
 
 if __name__ == "__main__":
