@@ -302,11 +302,19 @@ class SolverVBD(SolverBase, CouplingInterface):
                     "record only uncoupled SolverVBD steps on the tape"
                 )
             adjoint = self._step_adjoint()
+            substepped = self.adaptive is not None and len(self.adaptive.levels) > 1
             with suspended_tape(tape):
-                if isinstance(adjoint, (RigidStepAdjoint, CoupledStepAdjoint)):  # dynamic bodies (adjoint/rigid.py)
+                if isinstance(adjoint, CoupledStepAdjoint) and substepped:  # each kept substep recorded
+                    substeps = adjoint.substeps(self.adaptive.levels, state_in, control, contacts)
+                    self._step(state_in, state_out, control, contacts, dt, observables, substeps)
+                    backward, arrays = (
+                        substeps.backward,
+                        adjoint.tape_arrays(state_in, state_out, substeps.records[0][0]),
+                    )
+                elif isinstance(adjoint, (RigidStepAdjoint, CoupledStepAdjoint)):  # dynamic bodies (adjoint/rigid.py)
                     self._step(state_in, state_out, control, contacts, dt, observables)
                     backward, arrays = adjoint.record(state_in, state_out, control, contacts, dt)
-                elif self.adaptive is not None and len(self.adaptive.levels) > 1:  # each kept substep recorded
+                elif substepped:  # each kept substep recorded
                     substeps = adjoint.substeps(self.adaptive.levels)
                     self._step(state_in, state_out, control, contacts, dt, observables, substeps)
                     backward, arrays = substeps.backward, adjoint.tape_arrays(state_in, state_out)

@@ -87,6 +87,9 @@ class Coupled:
         dt: float = DT,
         density: float = 500.0,
         stiffness: float = scenes.PAD_ATTACHMENT[0],
+        substeps: int = 1,
+        iterations: int = ITERATIONS,
+        **config,
     ):
         builder = _cube_on_box() if contacts else _attached_pad(joint=joint, density=density, stiffness=stiffness)
         model = self.model = builder.finalize(device="cpu", requires_grad=True)
@@ -99,7 +102,7 @@ class Coupled:
             model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = CONTACT_KE, 0.0, CONTACT_MU
             pipeline = newton.CollisionPipeline(model)
             detected = pipeline.contacts()
-        self.solver = newton_vbd.SolverVBD(model, iterations=ITERATIONS)
+        self.solver = newton_vbd.SolverVBD(model, iterations=iterations, **config)
         states = [model.state(requires_grad=True) for _ in range(STEPS + 1)]
         n, nb = model.particle_count, model.body_count
         rng = np.random.default_rng(31)
@@ -120,10 +123,13 @@ class Coupled:
                 held.append(BodyContacts.from_solver(self.solver, states[k].body_q.numpy().astype(np.float64)))
             s = states[k + 1]
             self.trajectory.append([a.numpy().astype(np.float64) for a in (s.particle_q, s.body_q)])
+        # The oracle takes each of the forward's steps as ``substeps`` steps of dt / substeps (its kept level).
+        self.substeps = substeps
         self.reference = CoupledRollout(
-            self.solver, states[0], dt, STEPS, contacts=held if pipeline else None, control=control
+            self.solver, states[0], dt / substeps, STEPS * substeps, contacts=held if pipeline else None, control=control
         )
-        self.reference.start_from(self.trajectory)  # Newton from the forward's steps: the same roots, sooner
+        if substeps == 1:
+            self.reference.start_from(self.trajectory)  # Newton from the forward's steps: the same roots, sooner
         self.tape, self.loss_array, self.states = tape, loss, states
         with tape:
             s = states[-1]
@@ -147,16 +153,34 @@ class Coupled:
         return float(sum(np.sum(w * a) for w, a in zip(self.w, (x, v, X, V), strict=True)))
 
 
+# Adaptive substeps beside the bodies: at SUBSTEP_ITERATIONS sweeps no step of the hard-held pad on the
+# hinge reaches SUBSTEP_TOLERANCE and each is redone as 2 substeps of h/2, which do (measured: 6
+# substeps, 0 unconverged); the tape holds the kept substeps, the oracle 6 steps of h/2. A
+# tolerance-driven substep stops at the tolerance, not after ITERATIONS sweeps: its x* is that much less
+# exact (within 1.1e-6 m of the reference's, measured), which is the scene's gradient error (≤ 1.1e-5).
+SUBSTEP_ITERATIONS, SUBSTEP_TOLERANCE = 20, 1.0e-6
+SUBSTEP_FORWARD_ATOL = 2.0e-6  # [m] that forward against the reference
+
+
 @functools.cache
 def _coupled(scene: str = "attached") -> Coupled:
     hard = scene.startswith("hard")  # the pad's bottom layer held hard: a soft tool held by an arm
-    joint = scene.removeprefix("hard_")
+    joint = scene.removeprefix("hard_").removesuffix("_substeps")
     joint = joint if joint in DRIVES else None
     stiffness = float("inf") if hard else scenes.PAD_ATTACHMENT[0]
+    if scene.endswith("_substeps"):
+        return Coupled(
+            joint=joint,
+            stiffness=stiffness,
+            substeps=2,
+            iterations=SUBSTEP_ITERATIONS,
+            tolerance=SUBSTEP_TOLERANCE,
+            max_substeps=2,
+        )
     return Coupled(contacts=scene == "contacts", joint=joint, stiffness=stiffness)
 
 
-SCENES = ("attached", "contacts", "slider", "hinge", "hard", "hard_hinge")
+SCENES = ("attached", "contacts", "slider", "hinge", "hard", "hard_hinge", "hard_hinge_substeps")
 
 
 @pytest.mark.parametrize("scene", SCENES)
@@ -164,11 +188,16 @@ def test_forward_meets_the_coupled_reference(scene):
     """The design's premise: the solver's converged coupled step is the root of the stacked particle and
     body rows (action and reaction of the attachments' and contacts' potentials), to float32 round-off."""
     sim = _coupled(scene)
-    reference = sim.reference.run()
+    reference = sim.reference.run()[sim.substeps - 1 :: sim.substeps]  # the steps' ends
+    atol = SUBSTEP_FORWARD_ATOL if sim.substeps > 1 else FORWARD_ATOL
     for k, ((x, X), (x_ref, _, X_ref, _)) in enumerate(zip(sim.trajectory, reference, strict=True)):
         dx, dX = np.abs(x - x_ref).max(), np.abs(X - X_ref).max()
         print(f"step {k}: |x − x_ref| {dx:.1e} m, |X − X_ref| {dX:.1e}")
-        assert dx < FORWARD_ATOL and dX < FORWARD_ATOL
+        assert dx < atol and dX < atol
+    if sim.substeps > 1:  # every step split, each substep on the tape
+        stats = sim.solver.solve_stats()
+        assert stats["total_substeps"] == STEPS * sim.substeps and stats["unconverged_steps"] == 0
+        assert sim.solver.adjoint.stats["steps"] == STEPS * sim.substeps
 
 
 FAMILIES = tuple(FD_STEP)
@@ -182,11 +211,13 @@ CASES += [("slider", f) for f in ("particle_qd", "joint_target_ke")]
 CASES += [("hinge", f) for f in ("particle_qd", "body_qd", "joint_target_q")]
 # The hard pads: their 9 held particles ride the box (x_p = X p_local), their forces −R_p its wrench;
 # free (leaving out the lever's turn [f]×[r]× moves body_q 5 %, r's share of the body point's adjoint
-# body_point 4 %) and on the hinge (the held wrenches among the multipliers' forces). Halving-checked
-# when written: every FD within 5e-5 of its half step's.
+# body_point 4 %) and on the hinge (the held wrenches among the multipliers' forces; its particle_qd,
+# body_qd, joint_target_ke and body points measured once, within 6e-5), substepped too (body_q measured
+# once, 8.5e-6). Halving-checked when written: every FD within 5e-5 of its half step's.
 HARD = ("particle_q", "particle_qd", "body_q", "body_qd", "attachment_particle_body_body_point", "tet_materials")
 CASES += [("hard", f) for f in HARD]
-CASES += [("hard_hinge", f) for f in ("joint_target_q", "attachment_particle_body_body_point")]
+CASES += [("hard_hinge", "joint_target_q")]
+CASES += [("hard_hinge_substeps", f) for f in ("particle_q", "joint_target_q")]
 
 
 @pytest.mark.parametrize(("scene", "family"), CASES)

@@ -69,6 +69,7 @@ from .rigid import (
     MAX_UNKNOWNS,
     ROWS,
     _account,
+    _accumulate,
     _lu_solve,
     _moved,
     _solve_multipliers,
@@ -76,7 +77,7 @@ from .rigid import (
     kkt_inertia_rows,
     kkt_residual,
 )
-from .step import _shallow
+from .step import SubstepRecords, _shallow
 
 wp.set_module_options(MODULE_OPTIONS)
 
@@ -618,6 +619,34 @@ def _coupling_contract(
     adj_anchor[a] = wp.vec3(0.0)
 
 
+class _CoupledRecord:
+    """One coupled step's records: the particle adjoint's (``p``) and the rigid one's (``r``)."""
+
+    def __init__(self, p, r):
+        self.p, self.r = p, r
+
+    @property
+    def state_in(self):
+        return self.p.state_in
+
+
+class _CoupledSubsteps(SubstepRecords):
+    """:class:`~.step.SubstepRecords` of coupled substeps: the intermediate states' ``body_f`` are copies
+    of the step's (as their ``particle_f``), so their adjoints add up into the step's."""
+
+    def _backward_level(self, level: int) -> None:
+        scratch = [r.state_in for r in self.records[level][1:]]
+        wrenches = [s.body_f for s in scratch if s.body_f is not None and s.body_f.requires_grad]
+        wrenches = list({id(f): f for f in wrenches}.values())
+        for f in wrenches:
+            f.grad.zero_()
+        super()._backward_level(level)
+        f_in = self.state_in.body_f
+        if f_in is not None and f_in.requires_grad and f_in.grad is not None:
+            for f in wrenches:
+                wp.launch(_accumulate, dim=f.shape[0], inputs=[f.grad], outputs=[f_in.grad], device=self.adjoint.device)
+
+
 def _grad_or(array, scratch):
     if array is not None and array.requires_grad and array.grad is not None:
         return array.grad
@@ -701,8 +730,6 @@ class CoupledStepAdjoint:
             )
         if model.attachment_particle_body_count and solver._attached_to_dynamic_bodies():
             named += CoupledStepAdjoint._unsupported_holds(solver)
-        if config.max_substeps > 1:
-            named.append("VBDConfig.max_substeps > 1 beside dynamic bodies")
         if solver.dat is not None:
             named.append("Divide and Truncate (VBDConfig.rigid_soft_dat) beside dynamic bodies")
         return named
@@ -728,28 +755,52 @@ class CoupledStepAdjoint:
         return named
 
     def record(self, state_in, state_out, control, contacts, dt: float):
+        """(backward, arrays) of the step that just ran (as :meth:`StepAdjoint.record`)."""
+        self._pending = (state_in, control, contacts)
+        rec = self.allocate()
+        self.fill(rec, state_in, state_out, dt)
+        return (lambda: self.backward(rec)), self.tape_arrays(state_in, state_out, rec)
+
+    def substeps(self, levels: list[int], state_in, control, contacts) -> SubstepRecords:
+        """Records for a step that :class:`newton_vbd.adaptive.AdaptiveStep` splits into ``levels`` (each
+        kept substep recorded as it ends, as the particle adjoint's)."""
+        self._pending = (state_in, control, contacts)
+        return _CoupledSubsteps(self, levels)
+
+    def allocate(self) -> _CoupledRecord:
+        """An empty record of the pending step (:meth:`record`, :meth:`substeps`): allocations only."""
+        state, control, contacts = self._pending
+        rec = _CoupledRecord(self.particles.allocate(), self.rigid.allocate(state, control, contacts))
+        rec.p.held_dynamic = self._no_held
+        if self.model.attachment_particle_body_count and self.particles.attachments:
+            rec.p.held_dynamic = wp.zeros(self.model.particle_count, dtype=wp.int32, device=self.device)
+        return rec
+
+    def fill(self, rec: _CoupledRecord, state_in, state_out, dt: float) -> None:
+        """Copy the step (or substep) that just ran into ``rec`` (launches and copies only)."""
         P, R = self.particles, self.rigid
-        rec_p = P.allocate()
-        P.fill(rec_p, state_in, state_out, dt)
-        rec_p.held_dynamic = self._no_held
-        count = int(self.model.attachment_particle_body_count or 0)
-        if count and P.attachments:  # hard attachments to dynamic bodies: their particles ride the bodies
-            rec_p.held_dynamic = wp.zeros(self.model.particle_count, dtype=wp.int32, device=self.device)
+        P.fill(rec.p, state_in, state_out, dt)
+        R.fill(rec.r, state_in, state_out, self._pending[2], dt)
+        if rec.p.held_dynamic is not self._no_held:  # hard attachments to dynamic bodies: riding particles
             wp.launch(
                 _release_held,
-                dim=count,
+                dim=self.model.attachment_particle_body_count,
                 inputs=[self.model.particle_mass, self.model.particle_flags, R.rigid.bodies.solved],
-                outputs=[rec_p.contacts, rec_p.flags, rec_p.held, rec_p.held_dynamic],
+                outputs=[rec.p.contacts, rec.p.flags, rec.p.held, rec.p.held_dynamic],
                 device=self.device,
             )
-        rec_r, arrays_r = R.record_step(state_in, state_out, control, contacts, dt)
         self.last_record_nbytes = P.last_record_nbytes + R.last_record_nbytes
-        arrays = P.tape_arrays(state_in, state_out)
-        arrays += [a for a in arrays_r if all(a is not b for b in arrays)]
-        return (lambda: self.backward(rec_p, rec_r)), arrays
 
-    def backward(self, rec_p, rec_r) -> None:
+    def tape_arrays(self, state_in, state_out, rec: _CoupledRecord) -> list[wp.array]:
+        """The arrays a recorded step writes adjoints into: the particle adjoint's and the rigid one's."""
+        arrays = self.particles.tape_arrays(state_in, state_out)
+        return arrays + [
+            a for a in self.rigid.tape_arrays(state_in, state_out, rec.r) if all(a is not b for b in arrays)
+        ]
+
+    def backward(self, rec: _CoupledRecord) -> None:
         P, R, model, dev = self.particles, self.rigid, self.model, self.device
+        rec_p, rec_r = rec.p, rec.r
         solved = R.rigid.bodies.solved
         att = rec_p.contacts.attachments
         count = att.particle.shape[0] if att.particle is not None else 0

@@ -936,35 +936,63 @@ def _grad_or(array, scratch):
 
 
 class _Record:
-    """Copies of what one step's backward reads."""
+    """Copies of what one step's backward reads: allocated first (:meth:`__init__`, shaped as the step's
+    ``state``, ``control`` and ``contacts``), then filled by :meth:`fill` once the step has run (a
+    substepped step allocates all its substeps' records before its conditional levels, which allocate
+    nothing, and fills each inside as it ends)."""
 
-    def __init__(self, adjoint, state_in, state_out, control, contacts, dt):
+    def __init__(self, adjoint, state, control, contacts):
         model, rigid = adjoint.model, adjoint.rigid
-        self.state_in, self.state_out, self.control, self.dt = state_in, state_out, control, float(dt)
-        clone = lambda a: wp.clone(a, requires_grad=False)  # noqa: E731
-        self.body_q_start = clone(state_in.body_q)
-        self.body_qd_start = clone(state_in.body_qd)
-        self.body_f = clone(state_in.body_f) if state_in.body_f is not None else wp.zeros_like(self.body_qd_start)
-        self.body_q = clone(state_out.body_q)
+        self.state_in = self.state_out = None
+        self.control, self.dt = control, 0.0
+        empty = lambda a: wp.empty_like(a, requires_grad=False)  # noqa: E731
+        self.body_q_start = empty(state.body_q)
+        self.body_qd_start = empty(state.body_qd)
+        self.body_f = empty(state.body_qd)  # state_in.body_f, or zero
+        self.body_q = empty(state.body_q)
         # the step's targets (c̃, q̃) as the forward's predict_bodies computed them (the arithmetic of
         # body_targets, whose adjoint carries them back to the step inputs)
-        self.target_com = clone(rigid.target_com)
-        self.target_rot = clone(rigid.target_rot)
+        self.target_com = empty(rigid.target_com)
+        self.target_rot = empty(rigid.target_rot)
         target_q = getattr(control, "joint_target_q", None)
         target_qd = getattr(control, "joint_target_qd", None)
         self.target_q_src = target_q if target_q is not None else model.joint_target_q
         self.target_qd_src = target_qd if target_qd is not None else model.joint_target_qd
-        self.target_q = clone(self.target_q_src)
-        self.target_qd = clone(self.target_qd_src)
+        self.target_q = empty(self.target_q_src)
+        self.target_qd = empty(self.target_qd_src)
         joint_f = getattr(control, "joint_f", None)
         self.joint_f_src = joint_f
-        self.joint_f = clone(joint_f) if joint_f is not None else None
-        self.axis_reference = clone(rigid.joints.data.axis_start) if rigid.joints.axis_count else adjoint._no_axes
+        self.joint_f = empty(joint_f) if joint_f is not None else None
+        self.axis_reference = empty(rigid.joints.data.axis_start) if rigid.joints.axis_count else adjoint._no_axes
         # this step's contact set, normals, points, materials (none: a step without Contacts has none)
         self.has_contacts = contacts is not None and rigid.contact_capacity > 0
-        self.contacts = _clone_struct(rigid.contacts) if self.has_contacts else adjoint._no_contacts
+        self.contacts = _empty_struct(rigid.contacts) if self.has_contacts else adjoint._no_contacts
         self.single_terms = adjoint._single_terms if self.has_contacts else adjoint._single_terms_nc
-        self.shapes_scratch, self.shapes = adjoint._contact_shapes(contacts if self.has_contacts else None)
+        self.pairs = adjoint._allocate_pairs() if self.has_contacts else adjoint._no_pairs
+        self.shapes_scratch, self.shapes = adjoint._shapes_of(self.pairs)
+
+    def fill(self, adjoint, state_in, state_out, contacts, dt) -> None:
+        """Copy in what the step that just ran (``state_in`` → ``state_out`` over ``dt``) leaves."""
+        rigid = adjoint.rigid
+        self.state_in, self.state_out, self.dt = state_in, state_out, float(dt)
+        wp.copy(self.body_q_start, state_in.body_q)
+        wp.copy(self.body_qd_start, state_in.body_qd)
+        if state_in.body_f is not None:
+            wp.copy(self.body_f, state_in.body_f)
+        else:
+            self.body_f.zero_()
+        wp.copy(self.body_q, state_out.body_q)
+        wp.copy(self.target_com, rigid.target_com)
+        wp.copy(self.target_rot, rigid.target_rot)
+        wp.copy(self.target_q, self.target_q_src)
+        wp.copy(self.target_qd, self.target_qd_src)
+        if self.joint_f is not None:
+            wp.copy(self.joint_f, self.joint_f_src)
+        if rigid.joints.axis_count:
+            wp.copy(self.axis_reference, rigid.joints.data.axis_start)
+        if self.has_contacts:
+            _copy_struct(self.contacts, rigid.contacts)
+            adjoint._copy_pairs(self.pairs, contacts)
         s = adjoint._scratch
         # The step start as the rows read it: views whose adjoints go to scratch (the Jacobian passes)
         # and to the inputs' .grad (the contraction; Warp adds a struct's array adjoints to their .grad).
@@ -972,13 +1000,6 @@ class _Record:
         self.start = _step_start(
             self, rigid, _grad_or(state_in.body_q, s["q_start"]), _grad_or(state_in.body_qd, s["qd_start"])
         )
-
-
-def _clone_struct(struct):
-    """A copy of a Warp struct instance with arrays of its own (the step's contact buffers, kept)."""
-    copy = _empty_struct(struct)
-    _copy_struct(copy, struct)
-    return copy
 
 
 def _view(array, grad):
@@ -1179,38 +1200,44 @@ class RigidStepAdjoint:
     def record_step(self, state_in, state_out, control, contacts, dt: float):
         """(record, arrays) of the step that just ran: the copies its backward reads, the arrays it
         writes adjoints into."""
-        rec = _Record(self, state_in, state_out, control, contacts, dt)
+        rec = self.allocate(state_in, control, contacts)
+        self.fill(rec, state_in, state_out, contacts, dt)
+        return rec, self.tape_arrays(state_in, state_out, rec)
+
+    def allocate(self, state, control, contacts) -> _Record:
+        """An empty record of a step from a state shaped as ``state`` with ``control`` and ``contacts``."""
+        return _Record(self, state, control, contacts)
+
+    def fill(self, rec: _Record, state_in, state_out, contacts, dt: float) -> None:
+        """Copy the step (or substep) that just ran into ``rec``."""
+        rec.fill(self, state_in, state_out, contacts, dt)
         kept = (rec.body_q_start, rec.body_qd_start, rec.body_f, rec.body_q, rec.target_q, rec.target_qd, rec.joint_f)
         self.last_record_nbytes = int(sum(a.capacity for a in kept if a is not None))
+
+    def tape_arrays(self, state_in, state_out, rec: _Record) -> list[wp.array]:
+        """The arrays a recorded step writes adjoints into (``tape.zero()`` clears them)."""
         arrays = [a for a in (state_in.body_q, state_in.body_qd, state_in.body_f, state_out.body_q, state_out.body_qd)]
         arrays += [rec.target_q_src, rec.target_qd_src, rec.joint_f_src]
         model = self.model
         arrays += [model.body_mass, model.body_inertia, model.body_inv_inertia, model.gravity]
         arrays += [model.joint_target_ke, model.joint_target_kd]
         arrays += [model.shape_material_ke, model.shape_material_kd, model.shape_material_mu]
-        arrays = [a for a in arrays if a is not None and a.requires_grad and a.grad is not None and a.size]
-        return rec, arrays
+        return [a for a in arrays if a is not None and a.requires_grad and a.grad is not None and a.size]
 
-    def _contact_shapes(self, contacts):
-        """(scratch, live) ContactShapes of this step: the shape pairs copied (the pipeline rewrites
-        them), the model's materials as views whose adjoints go to scratch (the Jacobian passes) or to
-        ``shape_material_*.grad`` (the contraction)."""
-        if contacts is None:  # no contact slot is read: the shared pair
-            return self._shapes_of(self._no_pairs)
-        return self._shapes_of(self._copied_pairs(contacts))
+    def _allocate_pairs(self):
+        """A record's copy of the step's shape pairs (the pipeline rewrites them)."""
+        return [wp.zeros(self.rigid.contact_capacity, dtype=wp.int32, device=self.device) for _ in range(2)]
 
-    def _copied_pairs(self, contacts):
-        dev, cap = self.device, self.rigid.contact_capacity
-        pairs = []
-        for name in ("rigid_contact_shape0", "rigid_contact_shape1"):
+    def _copy_pairs(self, pairs, contacts) -> None:
+        cap = self.rigid.contact_capacity
+        for pair, name in zip(pairs, ("rigid_contact_shape0", "rigid_contact_shape1"), strict=True):
             source = getattr(contacts, name, None) if contacts is not None else None
-            pair = wp.zeros(cap, dtype=wp.int32, device=dev)  # no contacts: slot body (-1, -1), never read
-            if source is not None and cap:
+            if source is not None and cap:  # else slot body (-1, -1), never read
                 wp.copy(pair, source, count=min(cap, source.shape[0]))
-            pairs.append(pair)
-        return pairs
 
     def _shapes_of(self, pairs):
+        """(scratch, live) ContactShapes over the shape ``pairs``: the model's materials as views whose
+        adjoints go to scratch (the Jacobian passes) or to ``shape_material_*.grad`` (the contraction)."""
         model = self.model
         out = []
         for live in (False, True):
