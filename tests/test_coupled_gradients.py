@@ -126,7 +126,12 @@ class Coupled:
         # The oracle takes each of the forward's steps as ``substeps`` steps of dt / substeps (its kept level).
         self.substeps = substeps
         self.reference = CoupledRollout(
-            self.solver, states[0], dt / substeps, STEPS * substeps, contacts=held if pipeline else None, control=control
+            self.solver,
+            states[0],
+            dt / substeps,
+            STEPS * substeps,
+            contacts=held if pipeline else None,
+            control=control,
         )
         if substeps == 1:
             self.reference.start_from(self.trajectory)  # Newton from the forward's steps: the same roots, sooner
