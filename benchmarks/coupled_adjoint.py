@@ -5,6 +5,8 @@ against forward time per step.
     python benchmarks/coupled_adjoint.py --cells 2,3,4 --iterations 50,200 --device cuda:0
     python benchmarks/coupled_adjoint.py --cells 2 --joints slider,hinge   # the pad's box on a driven joint
     python benchmarks/coupled_adjoint.py --cells 2 --held soft,hard        # the bottom layer held hard too
+    python benchmarks/coupled_adjoint.py --cells 2 --held hard --joints hinge --iterations 20 --max-substeps 2
+                                              # adaptive substeps (tolerance 1e-6): each step split in 2
 
 A tet pad of ``cells``×``cells``×1 cells whose bottom layer is softly attached to a free box, thrown
 and spinning under gravity (``tests/test_coupled_gradients.py``'s scene), runs ``--steps`` steps of
@@ -27,6 +29,7 @@ import newton_vbd
 from newton_vbd.apps import scenes
 
 wp.config.quiet = True
+SUBSTEP_TOLERANCE = 1.0e-6  # tests/test_coupled_gradients.py's: its hinge's steps split at 20 sweeps
 
 
 def pad(cells: int, device, joint: str = "free", held: str = "soft"):
@@ -59,10 +62,21 @@ def _loss(q: wp.array[wp.vec3], qd: wp.array[wp.vec3], body_q: wp.array[wp.trans
     wp.atomic_add(loss, 0, value)
 
 
-def run(cells: int, iterations: int, steps: int, repeats: int, device, joint: str = "free", held: str = "soft") -> dict:
-    """``cells`` 0: the cube on the box (its contacts detected once per step before the timed runs)."""
+def run(
+    cells: int,
+    iterations: int,
+    steps: int,
+    repeats: int,
+    device,
+    joint: str = "free",
+    held: str = "soft",
+    max_substeps: int = 1,
+) -> dict:
+    """``cells`` 0: the cube on the box (its contacts detected once per step before the timed runs);
+    ``max_substeps`` > 1: tolerance-driven steps (``SUBSTEP_TOLERANCE``) split up to that many substeps."""
     model = pad(cells, device, joint, held) if cells else cube_on_box(device)
-    solver = newton_vbd.SolverVBD(model, iterations=iterations)
+    adaptive = {"tolerance": SUBSTEP_TOLERANCE, "max_substeps": max_substeps} if max_substeps > 1 else {}
+    solver = newton_vbd.SolverVBD(model, iterations=iterations, **adaptive)
     states = [model.state(requires_grad=True) for _ in range(steps + 1)]
     detected = [None] * steps
     if not cells:
@@ -111,6 +125,7 @@ def main():
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--joints", default="free", help="the pads' box: free, slider, hinge (comma-separated)")
     parser.add_argument("--held", default="soft", help="the pads' attachments: soft, hard (comma-separated)")
+    parser.add_argument("--max-substeps", type=int, default=1, help="> 1: adaptive substeps (tolerance 1e-6)")
     args = parser.parse_args()
     header = ("scene", "particles", "KKT unknowns", "iterations", "forward ms/step", "taped forward ms/step")
     header += ("backward ms/step", "backward / forward")
@@ -120,10 +135,11 @@ def main():
         for joint in args.joints.split(",") if cells else ["free"]:
             for held in args.held.split(",") if cells else ["soft"]:
                 for iterations in (int(i) for i in args.iterations.split(",")):
-                    r = run(cells, iterations, args.steps, args.repeats, args.device, joint, held)
+                    r = run(cells, iterations, args.steps, args.repeats, args.device, joint, held, args.max_substeps)
                     name = f"{cells}×{cells}×1 pad" if cells else "cube on box"
                     name += " held hard" if held == "hard" else ""
                     name += f" on a {joint}" if joint != "free" else ""
+                    name += f", ≤ {args.max_substeps} substeps" if args.max_substeps > 1 else ""
                     print(
                         f"| {name} | {r['particles']} | {r['unknowns']} | {iterations} | {r['plain']:.1f} | "
                         f"{r['taped']:.1f} | {r['backward']:.1f} | {r['backward'] / r['plain']:.2f} |",

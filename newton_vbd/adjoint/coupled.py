@@ -50,10 +50,15 @@ body's right-hand side (:func:`_held_seed`); after the solve its multiplier in t
 contraction is −(μ_f + μ_τ × r) (:func:`_held_multipliers`: every parameter its row reads gets that
 share), and its body point the explicit share (:func:`_held_contract`).
 
+Adaptive substeps (``max_substeps > 1``): :class:`~.step.SubstepRecords` over coupled records, each
+allocated before the step and filled as its substep ends (the rigid record split into allocate and
+fill as the particle one is); the backward walks the kept level's substeps in reverse, each this
+implicit adjoint of its converged substep.
+
 Scope (:meth:`CoupledStepAdjoint.unsupported` names the rest): soft and hard attachments to dynamic
 bodies (a hard one holding a free particle of its own) and body–particle contacts with them, bodies on
-joints or free, with or without body–shape contacts; not a fixed particle hard-attached to a dynamic
-body (a pin), substeps, DAT; N ≤ 600 (N = 3 × particles + 6 × (bodies + joints)).
+joints or free, with or without body–shape contacts, substeps; not a fixed particle hard-attached to a
+dynamic body (a pin), DAT; N ≤ 600 (N = 3 × particles + 6 × (bodies + joints)).
 """
 
 from __future__ import annotations
