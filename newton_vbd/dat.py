@@ -552,8 +552,9 @@ class RigidSoftTruncation:
         self.body_t = wp.ones(model.body_count, dtype=float, device=self.device)
         self.body_reach = wp.array(body_reach(model), dtype=float, device=self.device)
         self.truncated = wp.zeros(1, dtype=wp.int32, device=self.device)
-        """Particles the last pass cut: a taped step's adjoint refuses a step whose last pass cut any
-        (its x* is then not the step's minimizer; :mod:`newton_vbd.adjoint`)."""
+        """Particles the last iteration's passes cut (after its particle sweep and after its body sweep,
+        whose pass sees them truncated already): a taped step's adjoint refuses a step whose last
+        iteration cut any (its x* is then not the step's minimizer; :mod:`newton_vbd.adjoint`)."""
         self._plane_truncation = make_plane_truncation(bool(cfg.dat_certify_rigid))
         self._no_bodies_q = wp.zeros(0, dtype=wp.transform, device=self.device)
         self._no_solved = wp.zeros(0, dtype=wp.int32, device=self.device)
@@ -596,9 +597,11 @@ class RigidSoftTruncation:
         if self.model.body_count:
             wp.copy(self._body_q_detected, state.body_q)
 
-    def truncate(self, state_in: State, state_out: State, contacts) -> None:
+    def truncate(self, state_in: State, state_out: State, contacts, accumulate: bool = False) -> None:
         """One joint pass: ``state_out``'s particles and bodies truncated against the planes of
-        ``contacts`` (reference: the poses of their detection, :meth:`begin` / :meth:`rebase`)."""
+        ``contacts`` (reference: the poses of their detection, :meth:`begin` / :meth:`rebase`); its
+        cuts into :attr:`truncated`, added to the last pass's with ``accumulate`` (the pass after an
+        iteration's body sweep: the iteration's count is both of its passes')."""
         model, particles, rigid = self.model, self.particles, self.rigid
         if particles is None:
             return
@@ -638,7 +641,8 @@ class RigidSoftTruncation:
                 outputs=[self.particle_t, self.body_t],
                 device=self.device,
             )
-        self.truncated.zero_()
+        if not accumulate:
+            self.truncated.zero_()
         wp.launch(
             truncate_particles,
             dim=model.particle_count,

@@ -454,8 +454,8 @@ class SolverVBD(SolverBase, CouplingInterface):
             coupling.push_to_bodies(state_in, state_out, dt)  # and push back on them
         if rigid:
             rigid.iterate(state_in, state_out, contacts, dt)
-            if self.dat:
-                self.dat.truncate(state_in, state_out, contacts)
+            if self.dat:  # its cuts add to the particle pass's: the iteration's count
+                self.dat.truncate(state_in, state_out, contacts, accumulate=True)
         if coupling:
             coupling.update_multipliers(state_out)  # hard attachments, once both ends have moved
 

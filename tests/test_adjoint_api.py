@@ -426,11 +426,13 @@ def test_substeps_replay_and_an_unsplit_level_is_the_unsplit_gradient(record):
         np.testing.assert_array_equal(grads["split"][0], states[0].particle_qd.grad.numpy())
 
 
-def _dat_drop(speed):
-    """A particle over a static box, thrown down at ``speed`` (8 m/s: 13 cm a step, past DAT's budget)."""
+def _dat_drop(speed, kinematic=False):
+    """A particle over a static box (or one on a kinematic body), thrown down at ``speed`` (8 m/s: 13 cm
+    a step, past DAT's budget)."""
     builder = newton.ModelBuilder()
     cfg = newton.ModelBuilder.ShapeConfig(ke=1.0e4, kd=0.0, mu=0.0)
-    builder.add_shape_box(body=-1, xform=wp.transform_identity(), hx=0.5, hy=0.5, hz=0.1, cfg=cfg)
+    body = builder.add_body(xform=wp.transform_identity(), is_kinematic=True) if kinematic else -1
+    builder.add_shape_box(body=body, xform=wp.transform_identity(), hx=0.5, hy=0.5, hz=0.1, cfg=cfg)
     builder.add_particle(wp.vec3(0.0, 0.0, 0.3), wp.vec3(0.0, 0.0, -speed), mass=0.01, radius=0.01)
     model = builder.finalize(device="cpu", requires_grad=True)
     pipeline = newton.CollisionPipeline(model, soft_contact_gap=0.02)
@@ -450,6 +452,16 @@ def test_taped_step_that_dat_truncates_says_so_at_backward():
     assert solver.adjoint_stats()["truncated"] == 0  # captured: nothing ran yet
     wp.capture_launch(graph)
     assert solver.adjoint_stats()["truncated"] == 1
+
+
+def test_dat_beside_a_kinematic_body_counts_the_particle_pass():
+    """With bodies the step's iteration ends with a pass after the body sweep, which sees the particles
+    truncated already: the count is the iteration's (both passes'), so the cut step still raises."""
+    model, solver = _dat_drop(8.0, kinematic=True)
+    tape, loss, _ = _taped(model, solver, steps=1)
+    assert solver.rigid is not None and int(solver.dat.truncated.numpy()[0]) > 0
+    with pytest.raises(NotImplementedError, match=r"Divide and Truncate \(VBDConfig.rigid_soft_dat\) was active"):
+        tape.backward(loss)
 
 
 def test_taped_attachment_to_a_dynamic_body_and_a_coupled_step_raise():
