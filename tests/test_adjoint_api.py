@@ -308,33 +308,42 @@ def _captured(body):
     return capture.graph
 
 
-def _coupled_model():
+def _coupled_model(**pad):
     """tests/test_coupled_gradients.py's pad softly attached to a free box (the coupled dense adjoint)."""
     from test_coupled_gradients import _attached_pad  # noqa: PLC0415
 
-    return _attached_pad().finalize(device="cpu", requires_grad=True)
+    return _attached_pad(**pad).finalize(device="cpu", requires_grad=True)
 
 
-@pytest.mark.parametrize("scene", ["cloth", "ball", "attached", "coupled"])
+# The coupled scenes: the pad softly attached to the free box, and held hard by it with adaptive substeps
+# (20 sweeps miss the tolerance at h: every step redone as 2 substeps, each recorded).
+_COUPLED = {
+    "coupled": ({}, {}),
+    "coupled_substeps": ({"stiffness": float("inf")}, {"iterations": 20, "tolerance": 1.0e-6, "max_substeps": 2}),
+}
+
+
+@pytest.mark.parametrize("scene", ["cloth", "ball", "attached", *_COUPLED])
 def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
     """Newton's diffsim pattern: a taped rollout and its backward captured as one CPU graph, replayed
     with capture_launch (twice, tape.zero() between), give the direct run's gradients bit for bit (the
     solves iterate on a device flag: same kernels, same order). CG on the cloth, BiCGSTAB on the ball,
     CG on the attached beam (hard and soft attachments to a moving kinematic body), the dense coupled
-    solve on the pad attached to a free box."""
+    solve on the pad attached to a free box (and held hard by it, substepped)."""
     steps = 3
     runs = []
     for record in (_direct, _captured):
-        models = {"cloth": _cloth_model, "ball": _ball_model, "attached": _attached_model, "coupled": _coupled_model}
-        model = models[scene]()
+        models = {"cloth": _cloth_model, "ball": _ball_model, "attached": _attached_model}
+        model = models[scene]() if scene in models else _coupled_model(**_COUPLED[scene][0])
         contacts = None
         if scene == "ball":
             pipeline = newton.CollisionPipeline(model, soft_contact_gap=0.1)
             contacts = pipeline.contacts()
             pipeline.collide(model.state(), contacts)
-        solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(iterations=50))
+        config = {"iterations": 50, **(_COUPLED[scene][1] if scene in _COUPLED else {})}
+        solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(**config))
         assert solver.adjoint is not None  # built at construction for a requires_grad model
-        if scene != "coupled":
+        if scene not in _COUPLED:
             assert type(solver.adjoint.cg).__name__ == ("BlockBiCGSTAB" if scene == "ball" else "BlockCG")
         states, loss, graph = _rollout(model, solver, contacts, steps, record)
         grads = []
@@ -353,8 +362,9 @@ def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
         if body is not None:  # the holder's velocity, through the anchors
             assert np.abs(direct[0][2]).max() > 0.0
             np.testing.assert_array_equal(body, direct[0][2])
-    # The device counters saw every solve: the direct run's 3 and the two replays' 6, none failed.
-    assert (direct_stats["steps"], replay_stats["steps"]) == (steps, 2 * steps)
+    # The device counters saw every solve: the direct run's 3 (6 substeps) and the two replays', none failed.
+    solves = 2 * steps if scene == "coupled_substeps" else steps
+    assert (direct_stats["steps"], replay_stats["steps"]) == (solves, 2 * solves)
     assert replay_stats["iterations"] == 2 * direct_stats["iterations"]
     assert replay_stats["unconverged"] == replay_stats["diverged"] == 0
 
