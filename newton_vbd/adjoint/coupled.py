@@ -696,6 +696,7 @@ class CoupledStepAdjoint:
         self._delta0 = z(nb, wp.spatial_vector)
         self.last_record_nbytes = 0
         self.dropped: set[str] = set()
+        self._pending = None  # (state_in, control, contacts) of the step being recorded: the records' shapes
 
     TERMS = ("coupling", "turn", "lever")
     """The terms :meth:`drop` leaves out: ``"coupling"`` (G in the multipliers' fit), ``"turn"`` (a held
