@@ -399,6 +399,7 @@ def truncate_particles(
     x: wp.array[wp.vec3],
     d: wp.array[wp.vec3],  # the solver's x − x_start, kept in step
     truncated_out: wp.array[wp.int32],  # + the particles this pass cuts
+    step_truncated_out: wp.array[wp.int32],  # + the same, over the step
 ):
     """x = x_ref + t (x − x_ref), also within the isotropic budget t |x − x_ref| ≤ ½ γ R; untouched
     where nothing cuts. ``x_ref`` is the last detection's pose, ``x_start`` the step start's."""
@@ -412,6 +413,7 @@ def truncate_particles(
         d[i] = (x_ref[i] - x_start[i]) + t * move  # exactly t * move while x_ref is x_start
         x[i] = x_ref[i] + t * move
         wp.atomic_add(truncated_out, 0, 1)
+        wp.atomic_add(step_truncated_out, 0, 1)
 
 
 @wp.kernel
@@ -426,6 +428,7 @@ def truncate_bodies(
     body_t: wp.array[float],
     # Out (read and written in place):
     body_q: wp.array[wp.transform],
+    step_truncated_out: wp.array[wp.int32],  # + the bodies this pass cuts, over the step
 ):
     """(c₀ + t Δc, exp(t θ) q₀), also within the budget t (|Δc| + |θ| r_b) ≤ ½ γ R; untouched where
     nothing cuts."""
@@ -441,6 +444,7 @@ def truncate_bodies(
         t = budget / bound
     if t < 1.0:
         body_q[b] = pose_at(t, c0, dc, theta, wp.transform_get_rotation(X_ref), com)
+        wp.atomic_add(step_truncated_out, 0, 1)
 
 
 # ---------------------------------------------------------------- host side
@@ -555,6 +559,10 @@ class RigidSoftTruncation:
         """Particles the last iteration's passes cut (after its particle sweep and after its body sweep,
         whose pass sees them truncated already): a taped step's adjoint refuses a step whose last
         iteration cut any (its x* is then not the step's minimizer; :mod:`newton_vbd.adjoint`)."""
+        self.step_truncated = wp.zeros(1, dtype=wp.int32, device=self.device)
+        """Particles and bodies every pass of the step cut, summed (the initial guess's included): beside
+        dynamic bodies a taped step is differentiated only where this is 0 (the step then is the one
+        without DAT; a cut the sweeps left to undo may not be undone, however the last pass ends)."""
         self._plane_truncation = make_plane_truncation(bool(cfg.dat_certify_rigid))
         self._no_bodies_q = wp.zeros(0, dtype=wp.transform, device=self.device)
         self._no_solved = wp.zeros(0, dtype=wp.int32, device=self.device)
@@ -579,6 +587,7 @@ class RigidSoftTruncation:
         ``redetects``: the step runs the pipeline again inside (:meth:`rebase`); its reference then
         lives in this object's buffers from the start, so which arrays a pass reads is fixed before
         the iterations (a captured conditional iteration that is skipped changes nothing)."""
+        self.step_truncated.zero_()
         if not redetects:
             self._x_ref, self._body_q_ref = state_in.particle_q, state_in.body_q
             return
@@ -647,7 +656,7 @@ class RigidSoftTruncation:
             truncate_particles,
             dim=model.particle_count,
             inputs=[self.budget, state_in.particle_q, x_ref, self.particle_t],
-            outputs=[state_out.particle_q, particles._d, self.truncated],
+            outputs=[state_out.particle_q, particles._d, self.truncated, self.step_truncated],
             device=self.device,
         )
         if bodies:
@@ -662,6 +671,6 @@ class RigidSoftTruncation:
                     body_q_ref,
                     self.body_t,
                 ],
-                outputs=[state_out.body_q],
+                outputs=[state_out.body_q, self.step_truncated],
                 device=self.device,
             )

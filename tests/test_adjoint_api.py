@@ -71,21 +71,6 @@ def test_taped_forward_equals_untaped_and_zero_clears():
     assert not states[0].particle_qd.grad.numpy().any()
 
 
-def test_taped_step_with_dat_beside_jointed_bodies_raises():
-    """Particles beside jointed dynamic bodies differentiate (tests/test_coupled_gradients.py), with
-    adaptive substeps too, not yet with Divide and Truncate."""
-    builder = newton.ModelBuilder()
-    builder.add_particle(pos=wp.vec3(0.0, 0.0, 1.0), vel=wp.vec3(0.0), mass=1.0)
-    body = builder.add_link(xform=wp.transform(wp.vec3(0.0, 0.0, 2.0), wp.quat_identity()))
-    builder.add_shape_box(body, hx=0.1, hy=0.1, hz=0.1)
-    builder.add_articulation([builder.add_joint_revolute(-1, body, axis=(0.0, 1.0, 0.0))])
-    model = builder.finalize(device="cpu", requires_grad=True)
-    config = newton_vbd.VBDConfig(iterations=2, rigid_soft_dat=True)
-    solver = newton_vbd.SolverVBD(model, config=config, collision_pipeline=newton.CollisionPipeline(model))
-    with pytest.raises(NotImplementedError, match=r"Divide and Truncate \(VBDConfig.rigid_soft_dat\) beside dynamic"):
-        _taped(model, solver, steps=1)
-
-
 @pytest.mark.parametrize(
     ("field", "value"),
     [

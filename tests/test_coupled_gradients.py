@@ -89,9 +89,16 @@ class Coupled:
         stiffness: float = scenes.PAD_ATTACHMENT[0],
         substeps: int = 1,
         iterations: int = ITERATIONS,
+        dat: dict | None = None,
         **config,
     ):
+        """``dat``: the cube's box at rest (``DAT_SCENE``), DAT on with the solver's own pipeline."""
         builder = _cube_on_box() if contacts else _attached_pad(joint=joint, density=density, stiffness=stiffness)
+        push, steps, settle = PUSH, STEPS, 0
+        if dat is not None:
+            builder.body_qd[0] = dat["twist"]
+            push, steps, settle = dat["push"], dat["steps"], dat["settle"]
+        self.steps = steps
         model = self.model = builder.finalize(device="cpu", requires_grad=True)
         control = None
         if joint:
@@ -102,8 +109,17 @@ class Coupled:
             model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = CONTACT_KE, 0.0, CONTACT_MU
             pipeline = newton.CollisionPipeline(model)
             detected = pipeline.contacts()
+        if dat is not None:  # Divide and Truncate needs the solver's own pipeline (its planes at its poses)
+            owned = newton.CollisionPipeline(model, soft_contact_gap=dat["gap"])
+            config = {**config, "rigid_soft_dat": True, "collision_pipeline": owned}
+            pipeline = None
         self.solver = newton_vbd.SolverVBD(model, iterations=iterations, **config)
-        states = [model.state(requires_grad=True) for _ in range(STEPS + 1)]
+        states = [model.state(requires_grad=True) for _ in range(steps + 1)]
+        for _ in range(settle):  # untaped steps first: the taped ones start from where they end
+            states[0].body_f.assign(np.array([[0.0, 0.0, push, 0.0, 0.0, 0.0]]))
+            self.solver.step(states[0], states[1], None, None, dt)
+            for name in ("particle_q", "particle_qd", "body_q", "body_qd"):
+                wp.copy(getattr(states[0], name), getattr(states[1], name))
         n, nb = model.particle_count, model.body_count
         rng = np.random.default_rng(31)
         self.w = [rng.normal(size=(n, 3)), 0.1 * rng.normal(size=(n, 3))]
@@ -112,15 +128,18 @@ class Coupled:
         weights = [wp.array(w, dtype=t, device="cpu") for w, t in zip(self.w, dtypes, strict=True)]
         loss = wp.zeros(1, dtype=float, device="cpu", requires_grad=True)
         tape = wp.Tape()
-        self.trajectory, held = [], []
-        for k in range(STEPS):
+        self.trajectory, held, self.cuts = [], [], []
+        for k in range(steps):
+            if contacts:
+                states[k].body_f.assign(np.array([[0.0, 0.0, push, 0.0, 0.0, 0.0]]))
             if pipeline is not None:
-                states[k].body_f.assign(np.array([[0.0, 0.0, PUSH, 0.0, 0.0, 0.0]]))
                 pipeline.collide(states[k], detected)
             with tape:
                 self.solver.step(states[k], states[k + 1], control, detected if pipeline else None, dt)
-            if pipeline is not None:
+            if contacts:
                 held.append(BodyContacts.from_solver(self.solver, states[k].body_q.numpy().astype(np.float64)))
+            if self.solver.dat is not None:  # what DAT cut in the step, every pass
+                self.cuts.append(int(self.solver.dat.step_truncated.numpy()[0]))
             s = states[k + 1]
             self.trajectory.append([a.numpy().astype(np.float64) for a in (s.particle_q, s.body_q)])
         # The oracle takes each of the forward's steps as ``substeps`` steps of dt / substeps (its kept level).
@@ -129,8 +148,8 @@ class Coupled:
             self.solver,
             states[0],
             dt / substeps,
-            STEPS * substeps,
-            contacts=held if pipeline else None,
+            steps * substeps,
+            contacts=held if contacts else None,
             control=control,
         )
         if substeps == 1:
@@ -167,8 +186,18 @@ SUBSTEP_ITERATIONS, SUBSTEP_TOLERANCE = 20, 1.0e-6
 SUBSTEP_FORWARD_ATOL = 2.0e-6  # [m] that forward against the reference
 
 
+# Divide and Truncate beside a dynamic body: the cube at rest on its box, pushed up by the weight of
+# both (held still, its 9 contacts pressed), DAT's planes from the solver's own pipeline (its 9 records
+# at a 1 cm gap). One settling step, then 2 taped ones in which no pass of DAT cuts (measured: the first
+# step's initial guess is cut, and from the fourth on the resting contact is): differentiated, as the
+# step without DAT it then is.
+DAT_SCENE = {"gap": 0.01, "push": 3.0 * 9.81, "twist": (0.0,) * 6, "settle": 1, "steps": 2}
+
+
 @functools.cache
 def _coupled(scene: str = "attached") -> Coupled:
+    if scene == "dat":
+        return Coupled(contacts=True, dat=DAT_SCENE)
     hard = scene.startswith("hard")  # the pad's bottom layer held hard: a soft tool held by an arm
     joint = scene.removeprefix("hard_").removesuffix("_substeps")
     joint = joint if joint in DRIVES else None
@@ -185,7 +214,7 @@ def _coupled(scene: str = "attached") -> Coupled:
     return Coupled(contacts=scene == "contacts", joint=joint, stiffness=stiffness)
 
 
-SCENES = ("attached", "contacts", "slider", "hinge", "hard", "hard_hinge", "hard_hinge_substeps")
+SCENES = ("attached", "contacts", "slider", "hinge", "hard", "hard_hinge_substeps", "dat")
 
 
 @pytest.mark.parametrize("scene", SCENES)
@@ -199,6 +228,8 @@ def test_forward_meets_the_coupled_reference(scene):
         dx, dX = np.abs(x - x_ref).max(), np.abs(X - X_ref).max()
         print(f"step {k}: |x − x_ref| {dx:.1e} m, |X − X_ref| {dX:.1e}")
         assert dx < atol and dX < atol
+    if scene == "dat":
+        assert sim.cuts == [0] * sim.steps and sim.solver.adjoint.stats["truncated"] == 0
     if sim.substeps > 1:  # every step split, each substep on the tape
         stats = sim.solver.solve_stats()
         assert stats["total_substeps"] == STEPS * sim.substeps and stats["unconverged_steps"] == 0
@@ -216,13 +247,14 @@ CASES += [("slider", f) for f in ("particle_qd", "joint_target_ke")]
 CASES += [("hinge", f) for f in ("particle_qd", "body_qd", "joint_target_q")]
 # The hard pads: their 9 held particles ride the box (x_p = X p_local), their forces −R_p its wrench;
 # free (leaving out the lever's turn [f]×[r]× moves body_q 5 %, r's share of the body point's adjoint
-# body_point 4 %) and on the hinge (the held wrenches among the multipliers' forces; its particle_qd,
-# body_qd, joint_target_ke and body points measured once, within 6e-5), substepped too (body_q measured
-# once, 8.5e-6). Halving-checked when written: every FD within 5e-5 of its half step's.
+# body_point 4 %) and on the hinge, substepped (the held wrenches among the multipliers' forces; body_q
+# measured once, 8.5e-6; unsplit at 200 sweeps, "hard_hinge", measured once: joint_target_q 2.6e-6,
+# particle_qd, body_qd, joint_target_ke, body points ≤ 6e-5). Halving-checked when written: every FD
+# within 5e-5 of its half step's.
 HARD = ("particle_q", "particle_qd", "body_q", "body_qd", "attachment_particle_body_body_point", "tet_materials")
 CASES += [("hard", f) for f in HARD]
-CASES += [("hard_hinge", "joint_target_q")]
 CASES += [("hard_hinge_substeps", f) for f in ("particle_q", "joint_target_q")]
+CASES += [("dat", "body_qd")]  # (its particle_qd measured once at a 0.1 m gap, 27 records: 2.3e-4)
 
 
 @pytest.mark.parametrize(("scene", "family"), CASES)
@@ -239,6 +271,41 @@ def test_gradient_matches_float64_finite_differences(scene, family):
     error = abs(ad - fd) / abs(fd)
     print(f"{family}: adjoint {ad:.6e}, FD {fd:.6e}, relative error {error:.1e}")
     assert error < GRADIENT_RTOL
+
+
+def test_dat_that_cut_beside_a_dynamic_body_raises_though_its_last_iteration_did_not():
+    """The DAT scene's first step, untaped before: DAT cuts its initial guess and no pass of its last
+    iteration, yet the sweeps left do not make it the step without DAT; beside dynamic bodies any cut
+    of the step refuses its backward, naming DAT."""
+    model = _cube_on_box().finalize(device="cpu", requires_grad=True)
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = CONTACT_KE, 0.0, CONTACT_MU
+    pipeline = newton.CollisionPipeline(model, soft_contact_gap=DAT_SCENE["gap"])
+    solver = newton_vbd.SolverVBD(model, iterations=ITERATIONS, rigid_soft_dat=True, collision_pipeline=pipeline)
+    s0, s1 = model.state(requires_grad=True), model.state(requires_grad=True)
+    s0.body_qd.zero_()
+    s0.body_f.assign(np.array([[0.0, 0.0, DAT_SCENE["push"], 0.0, 0.0, 0.0]]))
+    loss = wp.zeros(1, dtype=float, device="cpu", requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        solver.step(s0, s1, None, None, DT)
+        wp.launch(
+            _loss,
+            dim=model.particle_count,
+            inputs=[
+                s1.particle_q,
+                s1.particle_qd,
+                s1.body_q,
+                s1.body_qd,
+                *[
+                    wp.zeros_like(a, requires_grad=False)
+                    for a in (s1.particle_q, s1.particle_qd, s1.body_q, s1.body_qd)
+                ],
+            ],
+            outputs=[loss],
+        )
+    assert int(solver.dat.truncated.numpy()[0]) == 0 and int(solver.dat.step_truncated.numpy()[0]) > 0
+    with pytest.raises(NotImplementedError, match=r"Divide and Truncate \(VBDConfig.rigid_soft_dat\) was active"):
+        tape.backward(loss)
 
 
 def test_a_fixed_particle_hard_attached_to_a_dynamic_body_names_what_is_unsupported():

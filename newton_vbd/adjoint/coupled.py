@@ -55,10 +55,16 @@ allocated before the step and filled as its substep ends (the rigid record split
 fill as the particle one is); the backward walks the kept level's substeps in reverse, each this
 implicit adjoint of its converged substep.
 
+Divide and Truncate (``rigid_soft_dat``): a step that no pass of DAT cut (its initial guess's, every
+iteration's; :attr:`RigidSoftTruncation.step_truncated`) is the step without DAT and is differentiated;
+one that any pass cut raises at its backward (outside a capture; inside one ``stats["truncated"]``
+counts it). Beside dynamic bodies the last iteration's count is not enough: sweeps after a cut do not
+bring the coupled step back to its root (measured, benchmarks/RESULTS.md).
+
 Scope (:meth:`CoupledStepAdjoint.unsupported` names the rest): soft and hard attachments to dynamic
 bodies (a hard one holding a free particle of its own) and body–particle contacts with them, bodies on
-joints or free, with or without body–shape contacts, substeps; not a fixed particle hard-attached to a
-dynamic body (a pin), DAT; N ≤ 600 (N = 3 × particles + 6 × (bodies + joints)).
+joints or free, with or without body–shape contacts, substeps, DAT where it cut nothing; not a fixed
+particle hard-attached to a dynamic body (a pin); N ≤ 600 (N = 3 × particles + 6 × (bodies + joints)).
 """
 
 from __future__ import annotations
@@ -356,6 +362,12 @@ def _contact_wrenches(
     for i in range(3):
         wp.atomic_add(F, 6 * b + i, f[i])
         wp.atomic_add(F, 6 * b + 3 + i, t[i])
+
+
+@wp.kernel
+def _count_truncated(truncated: wp.array[wp.int32], count: wp.array[wp.int32]):
+    if truncated[0] != 0:
+        count[0] = count[0] + 1
 
 
 @wp.kernel
@@ -691,6 +703,7 @@ class CoupledStepAdjoint:
         self._seed_F = z(6 * nb, float)
         self._no_wrenches = z(0, float)
         self._no_held = z(n, wp.int32)
+        self._truncated = z(1, wp.int32)
         self._adj_x = z(n, wp.vec3)
         self._adj_delta = z(nb, wp.spatial_vector)
         self._delta0 = z(nb, wp.spatial_vector)
@@ -714,11 +727,17 @@ class CoupledStepAdjoint:
     @property
     def stats(self) -> dict[str, float]:
         """Counters since construction (or :meth:`reset_stats`), as the rigid adjoint's: ``steps`` and
-        ``diverged`` (a non-finite solve); the direct solve has no iterations or residual to report."""
-        return self.rigid.stats
+        ``diverged`` (a non-finite solve); the direct solve has no iterations or residual to report.
+        With DAT, ``truncated``: backward steps whose forward DAT cut (any pass of the step: not
+        differentiated; outside a capture their backward raises)."""
+        stats = self.rigid.stats
+        if self.particles.dat is not None:
+            stats["truncated"] = int(self._truncated.numpy()[0])
+        return stats
 
     def reset_stats(self) -> None:
         self.rigid.reset_stats()
+        self._truncated.zero_()
 
     @staticmethod
     def unsupported(solver) -> list[str]:
@@ -736,8 +755,6 @@ class CoupledStepAdjoint:
             )
         if model.attachment_particle_body_count and solver._attached_to_dynamic_bodies():
             named += CoupledStepAdjoint._unsupported_holds(solver)
-        if solver.dat is not None:
-            named.append("Divide and Truncate (VBDConfig.rigid_soft_dat) beside dynamic bodies")
         return named
 
     @staticmethod
@@ -786,6 +803,8 @@ class CoupledStepAdjoint:
         """Copy the step (or substep) that just ran into ``rec`` (launches and copies only)."""
         P, R = self.particles, self.rigid
         P.fill(rec.p, state_in, state_out, dt)
+        if P.dat is not None:  # beside dynamic bodies DAT must have cut nothing in the whole step
+            wp.copy(rec.p.truncated, P.dat.step_truncated)
         R.fill(rec.r, state_in, state_out, self._pending[2], dt)
         if rec.p.held_dynamic is not self._no_held:  # hard attachments to dynamic bodies: riding particles
             wp.launch(
@@ -906,6 +925,8 @@ class CoupledStepAdjoint:
             device=dev,
         )
         wp.launch(_account, dim=1, inputs=[R._neg_mu], outputs=[R._stats], device=dev)
+        if P.dat is not None:  # outside a capture P._seed_rhs raised for it; inside, counted
+            wp.launch(_count_truncated, dim=1, inputs=[rec_p.truncated], outputs=[self._truncated], device=dev)
         if not wp.get_device(dev).is_capturing and not np.isfinite(self._x.numpy()).all():
             raise FloatingPointError(
                 "the adjoint solve of a coupled VBD step is singular or not finite; check that the step converged "

@@ -914,7 +914,8 @@ class StepAdjoint:
         if count:
             raise NotImplementedError(
                 f"gradients through a SolverVBD step where Divide and Truncate (VBDConfig.rigid_soft_dat) was "
-                f"active: its last pass held {count} particle(s) short of the solve, so x* is not the step's "
+                f"active: it held {count} particle or body move(s) short of the solve (in its last iteration; "
+                "beside dynamic bodies in any pass of the step), so x* is not the step's "
                 "minimizer and is not differentiated; take smaller steps (or more of them) so the truncation "
                 "stays inactive, or turn rigid_soft_dat off for the taped steps"
             )
