@@ -93,6 +93,14 @@ def owned_pipeline_contacts(solver, state_in, contacts, dt: float) -> tuple:
     return contacts, Redetection()
 
 
+def step_contacts(solver, contacts):
+    """The ``Contacts`` a step reads: ``contacts``, or with a solver-owned pipeline its own buffer
+    (SolverBase's ``_resolve_step_contacts``; nothing detected here): what a taped step's record keeps."""
+    if solver.collision_pipeline is None:
+        return contacts
+    return solver._resolve_step_contacts(contacts)
+
+
 def run_owned_pipeline(solver, state, dt: float) -> None:
     """Detect into the solver-owned contacts at ``state`` (SolverBase's ``_run_rigid_collision``, which
     Newton's tests count)."""

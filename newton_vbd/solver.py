@@ -30,7 +30,7 @@ from newton.solvers import SolverBase
 from newton.solvers.experimental.coupled import CouplingInterface
 
 from . import newton_compat, usd
-from ._newton_private import Redetection, owned_pipeline_contacts, run_owned_pipeline
+from ._newton_private import Redetection, owned_pipeline_contacts, run_owned_pipeline, step_contacts
 from .adaptive import AdaptiveStep
 from .adjoint import StepAdjoint, active_tape, suspended_tape
 from .adjoint.coupled import CoupledStepAdjoint
@@ -303,9 +303,10 @@ class SolverVBD(SolverBase, CouplingInterface):
                 )
             adjoint = self._step_adjoint()
             substepped = self.adaptive is not None and len(self.adaptive.levels) > 1
+            recorded = step_contacts(self, contacts)  # a solver-owned pipeline's buffer: the bodies' contacts
             with suspended_tape(tape):
                 if isinstance(adjoint, CoupledStepAdjoint) and substepped:  # each kept substep recorded
-                    substeps = adjoint.substeps(self.adaptive.levels, state_in, control, contacts)
+                    substeps = adjoint.substeps(self.adaptive.levels, state_in, control, recorded)
                     self._step(state_in, state_out, control, contacts, dt, observables, substeps)
                     backward, arrays = (
                         substeps.backward,
@@ -313,7 +314,7 @@ class SolverVBD(SolverBase, CouplingInterface):
                     )
                 elif isinstance(adjoint, (RigidStepAdjoint, CoupledStepAdjoint)):  # dynamic bodies (adjoint/rigid.py)
                     self._step(state_in, state_out, control, contacts, dt, observables)
-                    backward, arrays = adjoint.record(state_in, state_out, control, contacts, dt)
+                    backward, arrays = adjoint.record(state_in, state_out, control, recorded, dt)
                 elif substepped:  # each kept substep recorded
                     substeps = adjoint.substeps(self.adaptive.levels)
                     self._step(state_in, state_out, control, contacts, dt, observables, substeps)

@@ -486,3 +486,33 @@ def test_limit_and_contact_terms_matter(term):
     change = max(np.linalg.norm(d - f) / np.linalg.norm(f) for d, f in zip(dropped, full, strict=True))
     print(f"without {term}: {change:.2f}")
     assert change >= DROP_MIN_CHANGE
+
+
+def test_a_solver_owned_pipeline_records_its_contacts():
+    """The stacked boxes with the solver's own pipeline (step(contacts=None), detected at each step's
+    start) differentiate as with the same pipeline run by the caller before each step: the taped
+    steps record the owned buffer's contacts (not the None passed), bit for bit."""
+    grads = []
+    for owned in (False, True):
+        model = _stacked()
+        pipeline = newton.CollisionPipeline(model)
+        config = VBDConfig(iterations=ITERATIONS)
+        solver = newton_vbd.SolverVBD(model, config=config, collision_pipeline=pipeline if owned else None)
+        contacts = None if owned else pipeline.contacts()
+        weights, _, _ = _weights(model, np.random.default_rng(3))
+        states = [model.state(requires_grad=True) for _ in range(STEPS + 1)]
+        loss = wp.zeros(1, dtype=float, requires_grad=True)
+        tape = wp.Tape()
+        for n in range(STEPS):
+            if not owned:
+                pipeline.collide(states[n], contacts)
+            with tape:
+                solver.step(states[n], states[n + 1], None, contacts, DT)
+        with tape:
+            wp.launch(_loss, model.body_count, [states[-1].body_q, states[-1].body_qd, *weights], [loss])
+        tape.backward(loss)
+        assert _has_contacts(solver)
+        grads.append([a.grad.numpy().copy() for a in (states[0].body_q, states[0].body_qd, model.shape_material_mu)])
+    assert np.abs(grads[0][1]).max() > 0.0 and np.abs(grads[0][2]).max() > 0.0
+    for a, b in zip(*grads, strict=True):
+        np.testing.assert_array_equal(a, b)
