@@ -30,7 +30,7 @@ from newton.solvers import SolverBase
 from newton.solvers.experimental.coupled import CouplingInterface
 
 from . import newton_compat, usd
-from ._newton_private import Redetection, owned_pipeline_contacts, run_owned_pipeline
+from ._newton_private import Redetection, owned_pipeline_contacts, run_owned_pipeline, step_contacts
 from .adaptive import AdaptiveStep
 from .adjoint import StepAdjoint, active_tape, suspended_tape
 from .adjoint.coupled import CoupledStepAdjoint
@@ -302,11 +302,20 @@ class SolverVBD(SolverBase, CouplingInterface):
                     "record only uncoupled SolverVBD steps on the tape"
                 )
             adjoint = self._step_adjoint()
+            substepped = self.adaptive is not None and len(self.adaptive.levels) > 1
+            recorded = step_contacts(self, contacts)  # a solver-owned pipeline's buffer: the bodies' contacts
             with suspended_tape(tape):
-                if isinstance(adjoint, (RigidStepAdjoint, CoupledStepAdjoint)):  # dynamic bodies (adjoint/rigid.py)
+                if isinstance(adjoint, CoupledStepAdjoint) and substepped:  # each kept substep recorded
+                    substeps = adjoint.substeps(self.adaptive.levels, state_in, control, recorded)
+                    self._step(state_in, state_out, control, contacts, dt, observables, substeps)
+                    backward, arrays = (
+                        substeps.backward,
+                        adjoint.tape_arrays(state_in, state_out, substeps.records[0][0]),
+                    )
+                elif isinstance(adjoint, (RigidStepAdjoint, CoupledStepAdjoint)):  # dynamic bodies (adjoint/rigid.py)
                     self._step(state_in, state_out, control, contacts, dt, observables)
-                    backward, arrays = adjoint.record(state_in, state_out, control, contacts, dt)
-                elif self.adaptive is not None and len(self.adaptive.levels) > 1:  # each kept substep recorded
+                    backward, arrays = adjoint.record(state_in, state_out, control, recorded, dt)
+                elif substepped:  # each kept substep recorded
                     substeps = adjoint.substeps(self.adaptive.levels)
                     self._step(state_in, state_out, control, contacts, dt, observables, substeps)
                     backward, arrays = substeps.backward, adjoint.tape_arrays(state_in, state_out)
@@ -339,7 +348,7 @@ class SolverVBD(SolverBase, CouplingInterface):
                 raise NotImplementedError(
                     f"gradients through SolverVBD.step (a step inside wp.Tape) support particles with elements, "
                     f"contacts against kinematic or static shapes and attachments to kinematic or static bodies, "
-                    f"dynamic rigid bodies on joints with drives, and particles softly attached to or touching "
+                    f"dynamic rigid bodies on joints with drives, and particles attached to or touching "
                     f"them; this solver has "
                     f"{', '.join(named)}. Record the "
                     "step outside the tape, or remove these"
@@ -371,7 +380,7 @@ class SolverVBD(SolverBase, CouplingInterface):
 
     def _adjoint_unsupported(self) -> list[str]:
         """What this solver has that a taped step does not differentiate (empty: gradients work)."""
-        if self._coupled_adjoint():  # soft attachments to free bodies (adjoint/coupled.py)
+        if self._coupled_adjoint():  # particles attached to or touching dynamic bodies (adjoint/coupled.py)
             named = CoupledStepAdjoint.unsupported(self)
             return named + (["VBDConfig.external_rigid_bodies"] if self.config.external_rigid_bodies else [])
         if self._rigid_only_adjoint():  # bodies, joints and drives without particles (adjoint/rigid.py)
@@ -446,8 +455,8 @@ class SolverVBD(SolverBase, CouplingInterface):
             coupling.push_to_bodies(state_in, state_out, dt)  # and push back on them
         if rigid:
             rigid.iterate(state_in, state_out, contacts, dt)
-            if self.dat:
-                self.dat.truncate(state_in, state_out, contacts)
+            if self.dat:  # its cuts add to the particle pass's: the iteration's count
+                self.dat.truncate(state_in, state_out, contacts, accumulate=True)
         if coupling:
             coupling.update_multipliers(state_out)  # hard attachments, once both ends have moved
 

@@ -71,20 +71,6 @@ def test_taped_forward_equals_untaped_and_zero_clears():
     assert not states[0].particle_qd.grad.numpy().any()
 
 
-def test_taped_step_with_substeps_beside_jointed_bodies_raises():
-    """Particles beside jointed dynamic bodies differentiate (tests/test_coupled_gradients.py), not yet with
-    adaptive substeps."""
-    builder = newton.ModelBuilder()
-    builder.add_particle(pos=wp.vec3(0.0, 0.0, 1.0), vel=wp.vec3(0.0), mass=1.0)
-    body = builder.add_link(xform=wp.transform(wp.vec3(0.0, 0.0, 2.0), wp.quat_identity()))
-    builder.add_shape_box(body, hx=0.1, hy=0.1, hz=0.1)
-    builder.add_articulation([builder.add_joint_revolute(-1, body, axis=(0.0, 1.0, 0.0))])
-    model = builder.finalize(device="cpu", requires_grad=True)
-    solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(iterations=2, tolerance=1.0e-6, max_substeps=2))
-    with pytest.raises(NotImplementedError, match=r"VBDConfig.max_substeps > 1 beside dynamic bodies"):
-        _taped(model, solver, steps=1)
-
-
 @pytest.mark.parametrize(
     ("field", "value"),
     [
@@ -307,33 +293,42 @@ def _captured(body):
     return capture.graph
 
 
-def _coupled_model():
+def _coupled_model(**pad):
     """tests/test_coupled_gradients.py's pad softly attached to a free box (the coupled dense adjoint)."""
     from test_coupled_gradients import _attached_pad  # noqa: PLC0415
 
-    return _attached_pad().finalize(device="cpu", requires_grad=True)
+    return _attached_pad(**pad).finalize(device="cpu", requires_grad=True)
 
 
-@pytest.mark.parametrize("scene", ["cloth", "ball", "attached", "coupled"])
+# The coupled scenes: the pad softly attached to the free box, and held hard by it with adaptive substeps
+# (20 sweeps miss the tolerance at h: every step redone as 2 substeps, each recorded).
+_COUPLED = {
+    "coupled": ({}, {}),
+    "coupled_substeps": ({"stiffness": float("inf")}, {"iterations": 20, "tolerance": 1.0e-6, "max_substeps": 2}),
+}
+
+
+@pytest.mark.parametrize("scene", ["cloth", "ball", "attached", *_COUPLED])
 def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
     """Newton's diffsim pattern: a taped rollout and its backward captured as one CPU graph, replayed
     with capture_launch (twice, tape.zero() between), give the direct run's gradients bit for bit (the
     solves iterate on a device flag: same kernels, same order). CG on the cloth, BiCGSTAB on the ball,
     CG on the attached beam (hard and soft attachments to a moving kinematic body), the dense coupled
-    solve on the pad attached to a free box."""
+    solve on the pad attached to a free box (and held hard by it, substepped)."""
     steps = 3
     runs = []
     for record in (_direct, _captured):
-        models = {"cloth": _cloth_model, "ball": _ball_model, "attached": _attached_model, "coupled": _coupled_model}
-        model = models[scene]()
+        models = {"cloth": _cloth_model, "ball": _ball_model, "attached": _attached_model}
+        model = models[scene]() if scene in models else _coupled_model(**_COUPLED[scene][0])
         contacts = None
         if scene == "ball":
             pipeline = newton.CollisionPipeline(model, soft_contact_gap=0.1)
             contacts = pipeline.contacts()
             pipeline.collide(model.state(), contacts)
-        solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(iterations=50))
+        config = {"iterations": 50, **(_COUPLED[scene][1] if scene in _COUPLED else {})}
+        solver = newton_vbd.SolverVBD(model, config=newton_vbd.VBDConfig(**config))
         assert solver.adjoint is not None  # built at construction for a requires_grad model
-        if scene != "coupled":
+        if scene not in _COUPLED:
             assert type(solver.adjoint.cg).__name__ == ("BlockBiCGSTAB" if scene == "ball" else "BlockCG")
         states, loss, graph = _rollout(model, solver, contacts, steps, record)
         grads = []
@@ -354,8 +349,9 @@ def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
         if body is not None:  # the holder's velocity, through the anchors (the ball: the ground's ke)
             assert np.abs(direct[0][2]).max() > 0.0
             np.testing.assert_array_equal(body, direct[0][2])
-    # The device counters saw every solve: the direct run's 3 and the two replays' 6, none failed.
-    assert (direct_stats["steps"], replay_stats["steps"]) == (steps, 2 * steps)
+    # The device counters saw every solve: the direct run's 3 (6 substeps) and the two replays', none failed.
+    solves = 2 * steps if scene == "coupled_substeps" else steps
+    assert (direct_stats["steps"], replay_stats["steps"]) == (solves, 2 * solves)
     assert replay_stats["iterations"] == 2 * direct_stats["iterations"]
     assert replay_stats["unconverged"] == replay_stats["diverged"] == 0
 
@@ -427,11 +423,13 @@ def test_substeps_replay_and_an_unsplit_level_is_the_unsplit_gradient(record):
         np.testing.assert_array_equal(grads["split"][0], states[0].particle_qd.grad.numpy())
 
 
-def _dat_drop(speed):
-    """A particle over a static box, thrown down at ``speed`` (8 m/s: 13 cm a step, past DAT's budget)."""
+def _dat_drop(speed, kinematic=False):
+    """A particle over a static box (or one on a kinematic body), thrown down at ``speed`` (8 m/s: 13 cm
+    a step, past DAT's budget)."""
     builder = newton.ModelBuilder()
     cfg = newton.ModelBuilder.ShapeConfig(ke=1.0e4, kd=0.0, mu=0.0)
-    builder.add_shape_box(body=-1, xform=wp.transform_identity(), hx=0.5, hy=0.5, hz=0.1, cfg=cfg)
+    body = builder.add_body(xform=wp.transform_identity(), is_kinematic=True) if kinematic else -1
+    builder.add_shape_box(body=body, xform=wp.transform_identity(), hx=0.5, hy=0.5, hz=0.1, cfg=cfg)
     builder.add_particle(wp.vec3(0.0, 0.0, 0.3), wp.vec3(0.0, 0.0, -speed), mass=0.01, radius=0.01)
     model = builder.finalize(device="cpu", requires_grad=True)
     pipeline = newton.CollisionPipeline(model, soft_contact_gap=0.02)
@@ -453,18 +451,29 @@ def test_taped_step_that_dat_truncates_says_so_at_backward():
     assert solver.adjoint_stats()["truncated"] == 1
 
 
+def test_dat_beside_a_kinematic_body_counts_the_particle_pass():
+    """With bodies the step's iteration ends with a pass after the body sweep, which sees the particles
+    truncated already: the count is the iteration's (both passes'), so the cut step still raises."""
+    model, solver = _dat_drop(8.0, kinematic=True)
+    tape, loss, _ = _taped(model, solver, steps=1)
+    assert solver.rigid is not None and int(solver.dat.truncated.numpy()[0]) > 0
+    with pytest.raises(NotImplementedError, match=r"Divide and Truncate \(VBDConfig.rigid_soft_dat\) was active"):
+        tape.backward(loss)
+
+
 def test_taped_attachment_to_a_dynamic_body_and_a_coupled_step_raise():
-    """Soft attachments and body–particle contacts differentiate on dynamic bodies too
-    (tests/test_coupled_gradients.py), hard attachments to them not yet: the taped step names them.
-    A step driven by a Newton coupler (its hooks called) is not differentiated, and says so."""
+    """Attachments (soft and hard) and body–particle contacts differentiate on dynamic bodies too
+    (tests/test_coupled_gradients.py), a fixed particle hard-attached to one (a pin of the body) not
+    yet: the taped step names it. A step driven by a Newton coupler (its hooks called) is not
+    differentiated, and says so."""
     builder = newton.ModelBuilder()
     body = builder.add_body(xform=wp.transform(wp.vec3(0.0, 0.0, 1.0), wp.quat_identity()), mass=1.0)
     builder.add_shape_sphere(body, radius=0.05)
-    p = builder.add_particle(pos=wp.vec3(0.0, 0.0, 0.9), vel=wp.vec3(0.0), mass=0.1)
+    p = builder.add_particle(pos=wp.vec3(0.0, 0.0, 0.9), vel=wp.vec3(0.0), mass=0.0)
     builder.add_attachment_particle_body(p, body, body_point=(0.0, 0.0, -0.1), stiffness=float("inf"))
     model = builder.finalize(device="cpu", requires_grad=True)
     solver = newton_vbd.SolverVBD(model, iterations=2)
-    with pytest.raises(NotImplementedError, match="hard particle–body attachments to dynamic bodies") as raised:
+    with pytest.raises(NotImplementedError, match="a fixed particle hard-attached to a dynamic body") as raised:
         _taped(model, solver, steps=1)
     assert "contacts" not in str(raised.value).split("this solver has")[1]
     model = _beam_model()

@@ -48,6 +48,8 @@ FD_STEP = {
     "joint_target_ke": 1.0e-1,
     "shape_material_ke": 1.0e-1,
     "shape_material_mu": 1.0e-4,
+    "attachment_particle_body_body_point": 1.0e-5,
+    "tet_materials": 1.0e-4,  # relative: the direction is scaled by |θ| (μ, λ ~ 1e4 Pa, k_d ~ 1e-2 s)
 }
 
 
@@ -102,12 +104,24 @@ class Coupled:
         density: float = 500.0,
         gripper: bool = False,
         steps: int = STEPS,
+        stiffness: float = scenes.PAD_ATTACHMENT[0],
+        substeps: int = 1,
+        iterations: int = ITERATIONS,
+        dat: dict | None = None,
+        **config,
     ):
-        if gripper:  # the gripper's fingers pressing the cube (GRIPPER_WARMUP untaped steps), its lift starting
+        """``gripper``: the gripper's fingers pressing the cube (``GRIPPER_WARMUP`` untaped steps), its lift
+        starting; ``dat``: the cube's box at rest (``DAT_SCENE``), DAT on with the solver's own pipeline."""
+        push, settle = PUSH, 0
+        if gripper:
             builder = scenes.gripper(cells=GRIPPER_CELLS).builder
             contacts, joint = True, "gripper"
         else:
-            builder = _cube_on_box() if contacts else _attached_pad(joint=joint, density=density)
+            builder = _cube_on_box() if contacts else _attached_pad(joint=joint, density=density, stiffness=stiffness)
+        if dat is not None:
+            builder.body_qd[0] = dat["twist"]
+            push, steps, settle = dat["push"], dat["steps"], dat["settle"]
+        self.steps = steps
         model = self.model = builder.finalize(device="cpu", requires_grad=True)
         control = None
         if joint:
@@ -120,7 +134,11 @@ class Coupled:
             model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = ke, 0.0, mu
             pipeline = newton.CollisionPipeline(model)
             detected = pipeline.contacts()
-        self.solver = newton_vbd.SolverVBD(model, iterations=GRIPPER_ITERATIONS if gripper else ITERATIONS)
+        if dat is not None:  # Divide and Truncate needs the solver's own pipeline (its planes at its poses)
+            owned = newton.CollisionPipeline(model, soft_contact_gap=dat["gap"])
+            config = {**config, "rigid_soft_dat": True, "collision_pipeline": owned}
+            pipeline = None
+        self.solver = newton_vbd.SolverVBD(model, iterations=GRIPPER_ITERATIONS if gripper else iterations, **config)
         states = [model.state(requires_grad=True) for _ in range(steps + 1)]
         if gripper:
             warm, solver = [model.state(), model.state()], newton_vbd.SolverVBD(model, iterations=ITERATIONS)
@@ -130,6 +148,11 @@ class Coupled:
                 warm.reverse()
             for name in ("particle_q", "particle_qd", "body_q", "body_qd"):
                 getattr(states[0], name).assign(getattr(warm[0], name))
+        for _ in range(settle):  # untaped steps first: the taped ones start from where they end
+            states[0].body_f.assign(np.array([[0.0, 0.0, push, 0.0, 0.0, 0.0]]))
+            self.solver.step(states[0], states[1], None, None, dt)
+            for name in ("particle_q", "particle_qd", "body_q", "body_qd"):
+                wp.copy(getattr(states[0], name), getattr(states[1], name))
         n, nb = model.particle_count, model.body_count
         rng = np.random.default_rng(31)
         self.w = [rng.normal(size=(n, 3)), 0.1 * rng.normal(size=(n, 3))]
@@ -138,22 +161,32 @@ class Coupled:
         weights = [wp.array(w, dtype=t, device="cpu") for w, t in zip(self.w, dtypes, strict=True)]
         loss = wp.zeros(1, dtype=float, device="cpu", requires_grad=True)
         tape = wp.Tape()
-        self.trajectory, held = [], []
+        self.trajectory, held, self.cuts = [], [], []
         for k in range(steps):
+            if contacts and not gripper:
+                states[k].body_f.assign(np.array([[0.0, 0.0, push, 0.0, 0.0, 0.0]]))
             if pipeline is not None:
-                if not gripper:
-                    states[k].body_f.assign(np.array([[0.0, 0.0, PUSH, 0.0, 0.0, 0.0]]))
                 pipeline.collide(states[k], detected)
             with tape:
                 self.solver.step(states[k], states[k + 1], control, detected if pipeline else None, dt)
-            if pipeline is not None:
+            if contacts:
                 held.append(BodyContacts.from_solver(self.solver, states[k].body_q.numpy().astype(np.float64)))
+            if self.solver.dat is not None:  # what DAT cut in the step, every pass
+                self.cuts.append(int(self.solver.dat.step_truncated.numpy()[0]))
             s = states[k + 1]
             self.trajectory.append([a.numpy().astype(np.float64) for a in (s.particle_q, s.body_q)])
+        # The oracle takes each of the forward's steps as ``substeps`` steps of dt / substeps (its kept level).
+        self.substeps = substeps
         self.reference = CoupledRollout(
-            self.solver, states[0], dt, steps, contacts=held if pipeline else None, control=control
+            self.solver,
+            states[0],
+            dt / substeps,
+            steps * substeps,
+            contacts=held if contacts else None,
+            control=control,
         )
-        self.reference.start_from(self.trajectory)  # Newton from the forward's steps: the same roots, sooner
+        if substeps == 1:
+            self.reference.start_from(self.trajectory)  # Newton from the forward's steps: the same roots, sooner
         self.tape, self.loss_array, self.states = tape, loss, states
         with tape:
             s = states[-1]
@@ -163,7 +196,8 @@ class Coupled:
             name: getattr(states[0], name).grad.numpy().astype(np.float64)
             for name in ("particle_q", "particle_qd", "body_q", "body_qd")
         }
-        for name in ("attachment_particle_body_stiffness", "attachment_particle_body_damping"):
+        families = ("stiffness", "damping", "body_point")
+        for name in [f"attachment_particle_body_{f}" for f in families] + ["tet_materials"]:
             if not contacts:
                 self.gradients[name] = getattr(model, name).grad.numpy().astype(np.float64)
         for name in ("shape_material_ke", "shape_material_mu"):  # the box's, against the cube
@@ -179,14 +213,46 @@ class Coupled:
         return float(sum(np.sum(w * a) for w, a in zip(self.w, (x, v, X, V), strict=True)))
 
 
+# Adaptive substeps beside the bodies: at SUBSTEP_ITERATIONS sweeps no step of the hard-held pad on the
+# hinge reaches SUBSTEP_TOLERANCE and each is redone as 2 substeps of h/2, which do (measured: 6
+# substeps, 0 unconverged); the tape holds the kept substeps, the oracle 6 steps of h/2. A
+# tolerance-driven substep stops at the tolerance, not after ITERATIONS sweeps: its x* is that much less
+# exact (within 1.1e-6 m of the reference's, measured), which is the scene's gradient error (≤ 1.1e-5).
+SUBSTEP_ITERATIONS, SUBSTEP_TOLERANCE = 20, 1.0e-6
+SUBSTEP_FORWARD_ATOL = 2.0e-6  # [m] that forward against the reference
+
+
+# Divide and Truncate beside a dynamic body: the cube at rest on its box, pushed up by the weight of
+# both (held still, its 9 contacts pressed), DAT's planes from the solver's own pipeline (its 9 records
+# at a 1 cm gap). One settling step, then 2 taped ones in which no pass of DAT cuts (measured: the first
+# step's initial guess is cut, and from the fourth on the resting contact is): differentiated, as the
+# step without DAT it then is.
+DAT_SCENE = {"gap": 0.01, "push": 3.0 * 9.81, "twist": (0.0,) * 6, "settle": 1, "steps": 2}
+
+
 @functools.cache
 def _coupled(scene: str = "attached") -> Coupled:
     if scene == "gripper":
         return Coupled(gripper=True, steps=GRIPPER_STEPS)
-    return Coupled(contacts=scene == "contacts", joint=scene if scene in DRIVES else None)
+    if scene == "dat":
+        return Coupled(contacts=True, dat=DAT_SCENE)
+    hard = scene.startswith("hard")  # the pad's bottom layer held hard: a soft tool held by an arm
+    joint = scene.removeprefix("hard_").removesuffix("_substeps")
+    joint = joint if joint in DRIVES else None
+    stiffness = float("inf") if hard else scenes.PAD_ATTACHMENT[0]
+    if scene.endswith("_substeps"):
+        return Coupled(
+            joint=joint,
+            stiffness=stiffness,
+            substeps=2,
+            iterations=SUBSTEP_ITERATIONS,
+            tolerance=SUBSTEP_TOLERANCE,
+            max_substeps=2,
+        )
+    return Coupled(contacts=scene == "contacts", joint=joint, stiffness=stiffness)
 
 
-SCENES = ("attached", "contacts", "slider", "hinge", "gripper")
+SCENES = ("attached", "contacts", "slider", "hinge", "hard", "hard_hinge_substeps", "dat", "gripper")
 
 
 @pytest.mark.parametrize("scene", SCENES[:-1])  # the gripper's step meets it at 1.2e-8 m (measured; its FD case)
@@ -194,11 +260,18 @@ def test_forward_meets_the_coupled_reference(scene):
     """The design's premise: the solver's converged coupled step is the root of the stacked particle and
     body rows (action and reaction of the attachments' and contacts' potentials), to float32 round-off."""
     sim = _coupled(scene)
-    reference = sim.reference.run()
+    reference = sim.reference.run()[sim.substeps - 1 :: sim.substeps]  # the steps' ends
+    atol = SUBSTEP_FORWARD_ATOL if sim.substeps > 1 else FORWARD_ATOL
     for k, ((x, X), (x_ref, _, X_ref, _)) in enumerate(zip(sim.trajectory, reference, strict=True)):
         dx, dX = np.abs(x - x_ref).max(), np.abs(X - X_ref).max()
         print(f"step {k}: |x − x_ref| {dx:.1e} m, |X − X_ref| {dX:.1e}")
-        assert dx < FORWARD_ATOL and dX < FORWARD_ATOL
+        assert dx < atol and dX < atol
+    if scene == "dat":
+        assert sim.cuts == [0] * sim.steps and sim.solver.adjoint.stats["truncated"] == 0
+    if sim.substeps > 1:  # every step split, each substep on the tape
+        stats = sim.solver.solve_stats()
+        assert stats["total_substeps"] == STEPS * sim.substeps and stats["unconverged_steps"] == 0
+        assert sim.solver.adjoint.stats["steps"] == STEPS * sim.substeps
 
 
 FAMILIES = tuple(FD_STEP)
@@ -213,6 +286,16 @@ CASES += [("contacts", "shape_material_mu")]  # ke (measured once: 3.8e-5) takes
 CASES += [("slider", f) for f in ("particle_qd", "joint_target_ke")]
 CASES += [("hinge", f) for f in ("particle_qd", "body_qd", "joint_target_q")]
 CASES += [("gripper", "joint_target_q")]  # the grasp example's parameters (lift and finger targets)
+# The hard pads: their 9 held particles ride the box (x_p = X p_local), their forces −R_p its wrench;
+# free (leaving out the lever's turn [f]×[r]× moves body_q 5 %, r's share of the body point's adjoint
+# body_point 4 %) and on the hinge, substepped (the held wrenches among the multipliers' forces; body_q
+# measured once, 8.5e-6; unsplit at 200 sweeps, "hard_hinge", measured once: joint_target_q 2.6e-6,
+# particle_qd, body_qd, joint_target_ke, body points ≤ 6e-5). Halving-checked when written: every FD
+# within 5e-5 of its half step's.
+HARD = ("particle_q", "particle_qd", "body_q", "body_qd", "attachment_particle_body_body_point", "tet_materials")
+CASES += [("hard", f) for f in HARD]
+CASES += [("hard_hinge_substeps", f) for f in ("particle_q", "joint_target_q")]
+CASES += [("dat", "body_qd")]  # (its particle_qd measured once at a 0.1 m gap, 27 records: 2.3e-4)
 
 
 @pytest.mark.parametrize(("scene", "family"), CASES)
@@ -222,6 +305,8 @@ def test_gradient_matches_float64_finite_differences(scene, family):
     direction = np.random.default_rng(FAMILIES.index(family)).normal(size=g.shape)
     if family == "body_q":  # the position only: a quaternion's 4 components are not independent
         direction[:, 3:] = 0.0
+    if family == "tet_materials":  # relative: μ, λ and k_d differ by 6 orders
+        direction *= np.abs(sim.reference.parameters[family])
     fd = sim.reference.directional(
         sim.loss, family, direction, GRIPPER_FD_STEP if scene == "gripper" else FD_STEP[family]
     )
@@ -231,11 +316,49 @@ def test_gradient_matches_float64_finite_differences(scene, family):
     assert error < GRADIENT_RTOL
 
 
-def test_hard_attachment_to_a_dynamic_body_names_what_is_unsupported():
-    model = _attached_pad(stiffness=float("inf")).finalize(device="cpu", requires_grad=True)
+def test_dat_that_cut_beside_a_dynamic_body_raises_though_its_last_iteration_did_not():
+    """The DAT scene's first step, untaped before: DAT cuts its initial guess and no pass of its last
+    iteration, yet the sweeps left do not make it the step without DAT; beside dynamic bodies any cut
+    of the step refuses its backward, naming DAT."""
+    model = _cube_on_box().finalize(device="cpu", requires_grad=True)
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = CONTACT_KE, 0.0, CONTACT_MU
+    pipeline = newton.CollisionPipeline(model, soft_contact_gap=DAT_SCENE["gap"])
+    solver = newton_vbd.SolverVBD(model, iterations=ITERATIONS, rigid_soft_dat=True, collision_pipeline=pipeline)
+    s0, s1 = model.state(requires_grad=True), model.state(requires_grad=True)
+    s0.body_qd.zero_()
+    s0.body_f.assign(np.array([[0.0, 0.0, DAT_SCENE["push"], 0.0, 0.0, 0.0]]))
+    loss = wp.zeros(1, dtype=float, device="cpu", requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        solver.step(s0, s1, None, None, DT)
+        wp.launch(
+            _loss,
+            dim=model.particle_count,
+            inputs=[
+                s1.particle_q,
+                s1.particle_qd,
+                s1.body_q,
+                s1.body_qd,
+                *[
+                    wp.zeros_like(a, requires_grad=False)
+                    for a in (s1.particle_q, s1.particle_qd, s1.body_q, s1.body_qd)
+                ],
+            ],
+            outputs=[loss],
+        )
+    assert int(solver.dat.truncated.numpy()[0]) == 0 and int(solver.dat.step_truncated.numpy()[0]) > 0
+    with pytest.raises(NotImplementedError, match=r"Divide and Truncate \(VBDConfig.rigid_soft_dat\) was active"):
+        tape.backward(loss)
+
+
+def test_a_fixed_particle_hard_attached_to_a_dynamic_body_names_what_is_unsupported():
+    """A hard attachment of a fixed particle pins the body (no particle rides it): named, not differentiated."""
+    builder = _attached_pad(stiffness=float("inf"))
+    builder.particle_flags[0] = builder.particle_flags[0] & ~int(newton.ParticleFlags.ACTIVE)
+    model = builder.finalize(device="cpu", requires_grad=True)
     solver = newton_vbd.SolverVBD(model, iterations=2)
     s0, s1 = model.state(requires_grad=True), model.state(requires_grad=True)
-    with pytest.raises(NotImplementedError, match="hard particle–body attachments to dynamic bodies"):
+    with pytest.raises(NotImplementedError, match="a fixed particle hard-attached to a dynamic body"):
         with wp.Tape():
             solver.step(s0, s1, None, None, DT)
 
@@ -244,12 +367,19 @@ DROP_DT, DROP_DENSITY = 0.1, 2000.0  # [s], [kg/m³]: the hinge's load (a 1 kg p
 DROP_MIN_CHANGE = 0.1
 
 
-def test_each_coupled_joint_term_matters():
+DROP_TERMS = {"soft": ("coupling", "multipliers"), "hard": ("coupling", "turn", "lever")}
+
+
+@pytest.mark.parametrize("held", tuple(DROP_TERMS))
+def test_each_coupled_joint_term_matters(held):
     """Leaving the coupling wrenches G out of the multipliers' fit (λ* then carries the box, not the pad
     it holds), or λ* altogether, moves some gradient family by ≥ 10 % (the hinge at 10 Hz steps with a
     heavy pad: the multipliers' curvature λ·r, the pendulum's gravity stiffness, is comparable to the
-    inertia over a step; at 60 Hz it moves the gradients ~1 %, which the FD cases resolve to 1e-5)."""
-    sim = Coupled(joint="hinge", dt=DROP_DT, density=DROP_DENSITY)
+    inertia over a step; at 60 Hz it moves the gradients ~1 %, which the FD cases resolve to 1e-5). With
+    the pad held hard, so do a held particle's lever turning with the box ("turn") and the lever's share
+    of the body point's adjoint ("lever"; 37 % and 30 % measured)."""
+    stiffness = float("inf") if held == "hard" else scenes.PAD_ATTACHMENT[0]
+    sim = Coupled(joint="hinge", dt=DROP_DT, density=DROP_DENSITY, stiffness=stiffness)
     adjoint = sim.solver.adjoint
     assert adjoint.stats["steps"] == STEPS and adjoint.stats["diverged"] == 0
 
@@ -261,11 +391,12 @@ def test_each_coupled_joint_term_matters():
             "body_qd": s0.body_qd,
             "joint_target_q": sim.control.joint_target_q,
             "joint_target_ke": sim.model.joint_target_ke,
+            "attachment_particle_body_body_point": sim.model.attachment_particle_body_body_point,
         }
         return {name: a.grad.numpy().astype(np.float64).ravel().copy() for name, a in arrays.items()}
 
     full = families()
-    for term in ("coupling", "multipliers"):
+    for term in DROP_TERMS[held]:
         sim.tape.zero()
         adjoint.drop(term)
         sim.tape.backward(sim.loss_array)
