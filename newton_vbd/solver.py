@@ -674,7 +674,15 @@ class SolverVBD(SolverBase, CouplingInterface):
     # ---------------------------------------------------------------- reset
 
     def reset(self, state: State, world_mask: wp.array | None = None, flags: StateFlags | int | None = None) -> None:
-        """Forget the adaptive guess's velocity history and restore particle and body state, per world.
+        """Forget what a step carries from the last one and restore particle and body state, per world.
+
+        Forgotten whatever ``flags`` say: the adaptive guess's velocity history (particles and
+        bodies), the joints' multipliers and grown penalties, the limits' multipliers, the ROD joints'
+        Dahl friction state (:attr:`joint_sigma_prev`, :attr:`joint_kappa_prev`), the hinges' winding
+        (restarted from ``joint_q``) and the attachments' multipliers (:attr:`attachment_multipliers`),
+        as Newton's SolverVBD reset clears its duals and penalties. A rollout after ``reset`` is then
+        the same, bit for bit, as a new solver's from the same state and control, and so is every
+        replay of a graph that captured the reset and the steps (Newton's diffsim pattern).
 
         ``flags`` (default: all) selects ``PARTICLE_Q`` / ``PARTICLE_QD`` / ``BODY_Q`` / ``BODY_QD``
         to copy from the model's ``particle_q`` / ``particle_qd`` / ``body_q`` / ``body_qd`` into

@@ -300,10 +300,14 @@ def _coupled_model(**pad):
     return _attached_pad(**pad).finalize(device="cpu", requires_grad=True)
 
 
-# The coupled scenes: the pad softly attached to the free box, and held hard by it with adaptive substeps
-# (20 sweeps miss the tolerance at h: every step redone as 2 substeps, each recorded).
+# The coupled scenes: the pad softly attached to the free box, the box hanging on the driven hinge instead
+# (the joint's multipliers and grown penalty carry from step to step: reset must clear them, or the second
+# replay starts from the first's: 7e-7 relative in x, up to 2.8e-6 in the gradients at 20 sweeps, measured),
+# and held hard by it with adaptive substeps (20 sweeps miss the tolerance at h: every step redone as 2
+# substeps, each recorded).
 _COUPLED = {
     "coupled": ({}, {}),
+    "coupled_hinge": ({"joint": "hinge"}, {"iterations": 20}),
     "coupled_substeps": ({"stiffness": float("inf")}, {"iterations": 20, "tolerance": 1.0e-6, "max_substeps": 2}),
 }
 
@@ -314,7 +318,8 @@ def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
     with capture_launch (twice, tape.zero() between), give the direct run's gradients bit for bit (the
     solves iterate on a device flag: same kernels, same order). CG on the cloth, BiCGSTAB on the ball,
     CG on the attached beam (hard and soft attachments to a moving kinematic body), the dense coupled
-    solve on the pad attached to a free box (and held hard by it, substepped)."""
+    solve on the pad attached to a free box (and on a hinge, whose multipliers ``reset`` clears: each replay
+    starts from the same joint state; held hard by the free box, substepped)."""
     steps = 3
     runs = []
     for record in (_direct, _captured):

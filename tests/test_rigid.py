@@ -880,6 +880,78 @@ def test_body_switched_kinematic_dynamic_kinematic_falls_then_stops():
     assert s0.body_q.numpy()[box, 0] - stopped[0] == pytest.approx(0.5 * 6 * dt, rel=1e-5)
 
 
+def _limited_chains(worlds: int = 2):
+    """Per world a two-link chain on revolute joints about y from the world, released horizontal onto
+    limits of ±0.05 rad: the joints carry multipliers, their limit rows too."""
+    template = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    parent, joints = -1, []
+    for i in range(2):
+        link = template.add_link(
+            xform=wp.transform(wp.vec3(0.2 * i + 0.1, 0.0, 1.0), wp.quat_identity()),
+            mass=0.5,
+            inertia=wp.mat33(np.eye(3) * 1.0e-3),
+        )
+        anchor = wp.vec3(0.0, 0.0, 1.0) if parent < 0 else wp.vec3(0.1, 0.0, 0.0)
+        joints.append(
+            template.add_joint_revolute(
+                parent,
+                link,
+                axis=(0.0, 1.0, 0.0),
+                parent_xform=wp.transform(anchor, wp.quat_identity()),
+                child_xform=wp.transform(wp.vec3(-0.1, 0.0, 0.0), wp.quat_identity()),
+                limit_lower=-0.05,
+                limit_upper=0.05,
+                limit_ke=1.0e3,
+                limit_kd=1.0,
+            )
+        )
+        parent = link
+    template.add_articulation(joints)
+    b = newton.ModelBuilder(gravity=(0.0, 0.0, -G))
+    for w in range(worlds):
+        b.add_world(template, xform=wp.transform((float(w), 0.0, 0.0), wp.quat_identity()))
+    return b.finalize(device="cpu")
+
+
+def test_reset_forgets_what_the_joints_carry():
+    """``reset`` clears what a joint carries from step to step (multipliers, grown penalty, limit
+    multipliers, Dahl stress and strain increment, the step-end σ and φ) in the selected worlds only,
+    so a rollout after a reset is a new solver's bit for bit (a captured rollout then replays the same
+    each time: tests/test_adjoint_api.py). Kept by reset, as they were, the limit rows' 1.1 to 4.8 N·m
+    moved the second rollout's links 5.3e-3 m off the first's (10 sweeps, measured)."""
+    import newton_vbd  # noqa: PLC0415
+
+    model = _limited_chains()
+
+    def rollout(solver):
+        s0, s1 = model.state(), model.state()
+        solver.reset(s0)
+        for _ in range(6):
+            solver.step(s0, s1, None, None, 1.0 / FPS)
+            s0, s1 = s1, s0
+        return s0.body_q.numpy(), s0.body_qd.numpy()
+
+    fresh = rollout(newton_vbd.SolverVBD(model, iterations=10))
+    solver = newton_vbd.SolverVBD(model, iterations=10)
+    rollout(solver)
+    data, rigid = solver.rigid.joints.data, solver.rigid
+    world = model.joint_world.numpy()[data.model_joint.numpy()]  # of each joint (one axis each)
+    assert np.all(np.abs(data.lambda_lin.numpy()).max(axis=1) > 0.0)
+    assert np.all(np.abs(data.axis_lambda.numpy()) > 0.0)  # both limits pressed, in both worlds
+    carried = [data.lambda_lin, data.lambda_ang, data.growth, data.axis_lambda, data.dahl_stress, data.dahl_last]
+    carried += [rigid.joint_sigma_prev, rigid.joint_kappa_prev]  # by model joint: the same order here
+    for a in carried:  # every field nonzero (the rods' fields too: the kernel clears what it is given)
+        a.assign(np.full(a.numpy().shape, 0.5, np.float32))
+    solver.reset(model.state(), world_mask=wp.array([True, False, False], dtype=wp.bool), flags=0)
+    for a in carried:
+        values = a.numpy().reshape(a.shape[0], -1)
+        np.testing.assert_array_equal(values[world == 0], 0.0)
+        np.testing.assert_array_equal(values[world == 1], 0.5)
+    again = rollout(solver)
+    np.testing.assert_array_equal(again[0], fresh[0])
+    np.testing.assert_array_equal(again[1], fresh[1])
+
+
 def test_coupler_pose_update_is_motion_until_reset():
     """Newton's coupling_notify_input_state_update: a pose a coupler writes for a body with a last step
     is motion of the next step (the body restarts where that step ended, with the velocity reaching the

@@ -46,7 +46,8 @@ Augmented Lagrangian (``RigidConfig.joint_augmented_lagrangian``, AVBD's dual as
 al. 2025): each joint also carries multipliers λ_lin, λ_ang (world) on its locked residual C (P d,
 and the weld's rotation vector, the hinge's a_p × a_c, the universal's scalar), and its potential
 becomes ½ (C − αC₀)ᵀ K (C − αC₀) + λᵀ(C − αC₀), C₀ the residual at the step start. After every sweep
-λ ← λ + K (C − αC₀); λ is kept across steps (``joint_multiplier_warm_start``). The multiplier
+λ ← λ + K (C − αC₀); λ is kept across steps (``joint_multiplier_warm_start``) until a reset
+(:func:`reset_joint_history`). The multiplier
 carries the load, so a capped joint no longer stretches by h²/κ · W F: an error left at a step's
 end decays by α per step. Two details keep it stable: α > 0 (stabilization, as AVBD's α): at
 α = 0 a warm-started λ integrates the step-end error like an integral controller and a hanging
@@ -385,6 +386,40 @@ def update_rod_friction(
     joints.dahl_stress[j] = stress
     joints.dahl_last[j] = delta
     stress_out[joints.model_joint[j]] = stress
+
+
+@wp.kernel
+def reset_joint_history(
+    # Model:
+    joints: JointData,
+    joint_world: wp.array[wp.int32],
+    world_mask: wp.array[wp.bool],
+    world_count: int,
+    # Out (by model joint, Newton's SolverVBD.joint_sigma_prev / joint_kappa_prev):
+    stress_out: wp.array[wp.vec3],
+    strain_out: wp.array[wp.vec3],
+):
+    """What the joints of the selected worlds (a null mask: all) carry from step to step, back to its
+    value at construction: the multipliers λ_lin, λ_ang, the grown penalties, the limit rows' μ, the
+    Dahl stresses and strain increments (and the step-end σ, φ reported by model joint). A step after
+    the reset then starts as a new solver's first step does."""
+    j = wp.tid()
+    m = joints.model_joint[j]
+    if world_mask:
+        w = joint_world[m]
+        if w < 0:
+            w = world_count
+        if not world_mask[w]:
+            return
+    joints.lambda_lin[j] = wp.vec3(0.0)
+    joints.lambda_ang[j] = wp.vec3(0.0)
+    joints.growth[j] = wp.vec2(0.0)
+    joints.dahl_stress[j] = wp.vec3(0.0)
+    joints.dahl_last[j] = wp.vec3(0.0)
+    for k in range(joints.axis_offsets[j], joints.axis_offsets[j + 1]):
+        joints.axis_lambda[k] = 0.0
+    stress_out[m] = wp.vec3(0.0)
+    strain_out[m] = wp.vec3(0.0)
 
 
 @wp.func

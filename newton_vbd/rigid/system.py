@@ -79,7 +79,13 @@ from .joint_axes import (
     reset_axis_winding,
 )
 from .joint_model import JointSet, dof_rows
-from .joints import JOINT_ROD, joint_stiffness, update_joint_duals, update_rod_friction
+from .joints import (
+    JOINT_ROD,
+    joint_stiffness,
+    reset_joint_history,
+    update_joint_duals,
+    update_rod_friction,
+)
 from .mimic import MimicSet, mimic_stiffness, reset_mimic_winding, update_mimic_multipliers
 
 
@@ -655,10 +661,14 @@ class RigidSystem:
         copy_q: bool = False,
         copy_qd: bool = False,
     ) -> None:
-        """Forget the adaptive guess's velocity history (per world; ``None``: all), restart the hinge
-        coordinates' winding from ``joint_q`` (as Newton's reset re-anchors it) and, into ``state``, copy
-        ``model.body_q`` / ``body_qd`` where asked. The joints' and limits' multipliers are kept (a
-        limit's clears itself once its body leaves the bound). Graph-capturable."""
+        """Forget what a step carries from the last one (per world; ``None``: all) and, into ``state``, copy
+        ``model.body_q`` / ``body_qd`` where asked: the adaptive guess's velocity history, the joints'
+        multipliers, grown penalties, limit multipliers and Dahl friction state
+        (:func:`~newton_vbd.rigid.joints.reset_joint_history`; Newton's reset clears its duals and
+        penalties too), and the hinge coordinates' winding, restarted from ``joint_q`` (as Newton's
+        reset re-anchors it). Everything :meth:`carried_state` lists is then as at construction, so
+        a rollout after a reset is the same, bit for bit, as a new solver's from the same state, and
+        so is every replay of a graph that captured both. Graph-capturable."""
         if self.body_count:
             model = self.model
             q_out = state.body_q if copy_q and state is not None and state.body_q is not None else None
@@ -676,6 +686,14 @@ class RigidSystem:
                     int(qd_out is not None),
                 ],
                 outputs=[self._history_valid, q_out, qd_out],
+                device=self.device,
+            )
+        if self.joints.count:  # multipliers, grown penalties, Dahl stresses: a new solver's
+            wp.launch(
+                reset_joint_history,
+                dim=self.joints.count,
+                inputs=[self.joints.data, self.model.joint_world, world_mask, int(self.model.world_count)],
+                outputs=[self.joint_sigma_prev, self.joint_kappa_prev],
                 device=self.device,
             )
         if self.joints.axis_count:  # hinge rows start their winding again from joint_q
