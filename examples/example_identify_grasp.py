@@ -25,9 +25,11 @@ friction) into ``model.tet_materials.grad`` (k_mu, k_lambda ∝ E at fixed ν) a
 
 Measured (CPU, 2 shared cores; the defaults: 2 cells a side, 27 particles and 40 tets, 30 frames,
 200 sweeps a step): both estimates within 2 % after 6 iterations (E +0.005 %, μ −1.3 %), at
-iteration 9 (11 evaluations, the BFGS step below 1e-4) E within 2.6e-6 and μ within 8.1e-7 of the
-truth, loss 1.5e2 → 1.3e-7 (the same iterates on every run); 1.7–3.6 s an evaluation (30 steps
-and their backward; 30–37 s for the 11, other jobs sharing the cores), 37–44 s in all.
+iteration 9 (10 evaluations, the BFGS step below 1e-4) E within 9.6e-7 and μ within 2.8e-6 of the
+truth, loss 1.5e2 → 6.0e-8 (the same iterates on every run; before ``SolverVBD.reset`` cleared the
+joints' carried multipliers, each evaluation's rollout started from the previous one's joint state,
+and 11 evaluations ended at 2.6e-6 / 8.1e-7); 1.9–2.6 s an evaluation (30 steps and their backward;
+19–23 s for the 10 on a quiet machine), 35 s in all.
 The gradient: two taped steps of this grasp against float64 central differences of the coupled
 reference (:mod:`newton_vbd.reference.coupled`, contacts held as detected) agree to ≤ 1e-4 while the
 fingers squeeze and ≤ 5.3e-4 while they slide (``particle_qd``, ``body_qd``, ``shape_material_mu``,
