@@ -28,9 +28,11 @@ Measured (CPU, 2 cores shared, load ~4; the defaults: 36 steps, 3 knots, 200 swe
 loss 114.3 → 20.7 (26 evaluations); the cube lifted 4.27 → 4.98 cm; peak |det F − 1| 0.112 → 0.070 (the
 surrogate S 7.5 % → 3.6 %); slip, the largest |s_k|, 1.40 → 1.88 mm (it counts the hanging cube's elastic
 sag and its friction's creep: the optimizer gives 0.5 mm of it for 38 % less squeeze); closing knots
-3.5 cm → (1.85, 2.04, 1.63) cm (the fingers touch at 0.5 cm), lift knots (0, 2, 4.5) → (−0.02, 1.91,
+3.5 cm → (1.85, 2.05, 1.64) cm (the fingers touch at 0.5 cm), lift knots (0, 2, 4.5) → (−0.02, 1.91,
 5.27) cm. One evaluation ≈ 6 s (forward ≈ 3.1 s, backward ≈ 2.9 s: 81 ms a step), 240 s in all (4 min 34 s
-for the process). At 200 sweeps a step the forward is within ~2e-6 m of the converged step and the
+for the process; re-measured after ``SolverVBD.reset`` cleared the joints' multipliers, on a quiet
+machine: the same figures to the digits above, 116 s for the 26 evaluations). At 200 sweeps a step
+the forward is within ~2e-6 m of the converged step and the
 gradient ~2e-3 of the converged one's (tests/test_coupled_gradients.py's gripper case: at 1000 sweeps,
 within 5e-5 of the float64 FD): a descent direction BFGS's line search checks.
 
