@@ -21,11 +21,17 @@ def record_property(record_property):
     return record
 
 
-GROUPED_MODULES = ("test_sweep.py", "test_gradients.py")
+GROUPED_MODULES = (
+    "test_sweep.py",
+    "test_gradients.py",
+    "test_coupled_gradients.py",
+    "test_rigid_gradients.py",
+)
 """Modules whose tests run in one pytest-xdist worker, in file order (``--dist loadgroup``): the
 sweep tests share one Ray head node, and its first test must join it before the others connect;
-the gradient tests share one module fixture per scene (a forward, its backward and the oracle's
-finite differences), which two workers would each compute."""
+the gradient tests share one cached simulation per scene (a forward, its backward and the oracle's
+finite differences), which two workers would each compute (test_coupled_gradients.py: 51 s of CPU
+over two workers against 39 s in one)."""
 
 
 @pytest.hookimpl(optionalhook=True)  # an xdist hook: runs with -p no:xdist must not fail on it

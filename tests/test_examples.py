@@ -15,9 +15,9 @@ CASES = {
     "beam": (10, []),
     "bowl": (10, []),
     "fit_moduli": (3, ["--cells", "3", "--frames", "8", "--iterations", "100"]),
-    "grasp_optimize": (2, ["--cells", "2", "--frames", "18", "--iterations", "100"]),
+    "grasp_optimize": (2, ["--cells", "2", "--frames", "18", "--iterations", "50"]),
     "heavy_chain": (10, []),
-    "identify_grasp": (3, ["--frames", "12"]),
+    "identify_grasp": (3, ["--frames", "12", "--iterations", "100"]),
     "mass_ratio": (10, []),
     "pendulum": (60, []),
     "rigid_chain": (20, ["--substeps", "5"]),
@@ -29,8 +29,8 @@ CASES = {
 """Gradient examples: frames are optimizer iterations; their test_final checks that 3 iterations
 lower the loss and move the parameters toward the truth (fit_moduli: both moduli, from 5× too
 soft; throw_ball: v toward the closed-form free-body throw; identify_grasp: E and μ from 2× and 0.5×,
-measured on 12 frames, 3 of them lifting: to −4.6 % and −39 %); grasp_optimize's that 2 iterations lower
-the loss and the peak squeeze and move the lift toward 5 cm."""
+measured on 12 frames, 3 of them lifting, 100 sweeps a step: to −4.6 % and −39 %); grasp_optimize's
+that 2 iterations lower the loss and the peak squeeze and move the lift toward 5 cm."""
 
 PLOTS = {"fit_moduli", "grasp_optimize", "identify_grasp", "throw_ball"}
 """Examples that write a plot (given a path under the test's tmp_path)."""
