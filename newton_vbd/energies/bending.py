@@ -204,16 +204,23 @@ def _parts_at(
 
 
 @wp.func
+def _parts_w(element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float):
+    """(c, s, g) of the move x_a += w_a u (:func:`_parts_at`); a boundary edge's or a degenerate row's
+    (0, 0, 0), which :func:`bending_expand` makes zeros."""
+    if data.indices[element, 0] < 0 or data.indices[element, 1] < 0:
+        return 0.0, 0.0, wp.vec3(0.0)
+    o0, o1, v0, v1, n1, n2, le, valid = _frame(element, x, data)
+    if not valid:
+        return 0.0, 0.0, wp.vec3(0.0)
+    return _parts_at(element, w, x_prev, data, dt, o0, o1, v0, v1, n1, n2, le)
+
+
+@wp.func
 def _force_hessian_w(
     element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
 ):
     """−∂E/∂u and the Gauss–Newton block for the move x_a += w_a u (a corner: w its unit vector)."""
-    if data.indices[element, 0] < 0 or data.indices[element, 1] < 0:
-        return wp.vec3(0.0), wp.mat33(0.0)
-    o0, o1, v0, v1, n1, n2, le, valid = _frame(element, x, data)
-    if not valid:
-        return wp.vec3(0.0), wp.mat33(0.0)
-    c, s, g = _parts_at(element, w, x_prev, data, dt, o0, o1, v0, v1, n1, n2, le)
+    c, s, g = _parts_w(element, w, x, x_prev, data, dt)
     return bending_expand(c, s, g)
 
 
@@ -230,12 +237,7 @@ def bending_force_hessian_parts(
     force: (0, 0, 0), which expands to zeros)."""
     w = wp.vec4(0.0)
     w[corner] = 1.0
-    if data.indices[element, 0] < 0 or data.indices[element, 1] < 0:
-        return 0.0, 0.0, wp.vec3(0.0)
-    o0, o1, v0, v1, n1, n2, le, valid = _frame(element, x, data)
-    if not valid:
-        return 0.0, 0.0, wp.vec3(0.0)
-    return _parts_at(element, w, x_prev, data, dt, o0, o1, v0, v1, n1, n2, le)
+    return _parts_w(element, w, x, x_prev, data, dt)
 
 
 @wp.func
