@@ -30,6 +30,7 @@ import warp as wp
 
 import newton_vbd
 from newton_vbd import reference
+from newton_vbd.apps.scenes import add_soft_cube
 from newton_vbd.reference.sensitivity import Rollout
 
 G = 9.81
@@ -133,22 +134,7 @@ def _contact_shape(b):
 
 def _soft_cube(b, corner):
     """A 2×2×2-cell tet cube (27 particles, 40 tets) of 10 cm, 1 kg, lower corner at ``corner``."""
-    b.add_soft_grid(
-        pos=wp.vec3(*corner),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
-        dim_x=2,
-        dim_y=2,
-        dim_z=2,
-        cell_x=0.05,
-        cell_y=0.05,
-        cell_z=0.05,
-        density=1000.0,
-        k_mu=2.0e4,
-        k_lambda=5.0e4,
-        k_damp=1.0e-2,
-        particle_radius=RADIUS,
-    )
+    add_soft_cube(b, corner, 0.1, 2, density=1000.0, k_mu=2.0e4, k_lambda=5.0e4, k_damp=1.0e-2, radius=RADIUS)
 
 
 def _ground_cube():

@@ -599,21 +599,16 @@ def cube_on_box() -> newton.ModelBuilder:
     )
     b.add_shape_box(box, hx=0.1, hy=0.1, hz=0.05, cfg=cfg)
     b.body_qd[box] = CUBE_SLIDE
-    b.add_soft_grid(
-        pos=wp.vec3(-0.05, -0.05, 0.95 + CUBE_RADIUS - 1.0e-3),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
-        dim_x=2,
-        dim_y=2,
-        dim_z=2,
-        cell_x=0.05,
-        cell_y=0.05,
-        cell_z=0.05,
+    add_soft_cube(
+        b,
+        (-0.05, -0.05, 0.95 + CUBE_RADIUS - 1.0e-3),
+        0.1,
+        2,
         density=1000.0,
         k_mu=2.0e4,
         k_lambda=5.0e4,
         k_damp=1.0e-2,
-        particle_radius=CUBE_RADIUS,
+        radius=CUBE_RADIUS,
     )
     b.color()
     return b
