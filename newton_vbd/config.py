@@ -27,6 +27,9 @@ BLOCK_PREFETCH = ("off", "L1", "L2")
 ADJACENCY_LAYOUTS = ("csr", "sliced", "csr_sorted", "sliced_sorted")
 """Values of ``VBDConfig.adjacency_layout``."""
 
+TET_LAYOUTS = ("arrays", "packed")
+"""Values of ``VBDConfig.tet_layout``."""
+
 TOLERANCE_MEASURES = ("residual", "loss")
 """Convergence measures of :attr:`VBDConfig.tolerance` (see :mod:`newton_vbd.convergence`)."""
 
@@ -448,6 +451,18 @@ class VBDConfig:
     changes no position, only the order of the sweep residual's additions. ``"csr_sorted"``: the CSR
     on colors ordered so (what the sorting alone does)."""
 
+    tet_layout: str = "arrays"
+    """Where the one-thread-per-vertex block solve reads a tet's numbers: ``"arrays"`` (the model's
+    ``tet_indices``, ``tet_poses``, ``tet_materials`` and the rest volumes: four arrays, ~5-6 memory
+    sectors a tet corner) or ``"packed"`` (one 64-byte record per tet, :class:`newton_vbd.types.TetRecord`:
+    its indices, Dm⁻¹ and the moduli times the rest volume, V μ, V λ, V k_d; two sectors), built at
+    construction as an extra copy (64 B a tet, ~310 B/vertex on a tet cube) and packed again by
+    ``SolverVBD.tear`` and ``notify_model_changed``, so a later edit of ``model.tet_materials`` or
+    ``tet_poses`` is seen only after one of those. The same energy: trajectories agree to float32
+    rounding (V μ is rounded once more), not bitwise. The lane-parallel and split solves, the line
+    search's energies, the convergence record, coarse levels, multilevel and the adjoint read the
+    arrays. An experiment (issue 32 item 4, ``benchmarks/gpu_speed.py --parts unroll``)."""
+
     block_split: bool | str = "auto"
     """The split block solve (issue 32 item 3; :mod:`newton_vbd.split_solve`) in place of the
     one-thread-per-vertex solve, wherever that one runs (colors above the lane crossover, every color
@@ -627,6 +642,11 @@ class VBDConfig:
             raise ValueError(
                 f"VBDConfig.adjacency_layout must be one of {ADJACENCY_LAYOUTS} (per-vertex lists, or sliced "
                 f"per 32 vertices of a color, in the colors' order or by degree), got {self.adjacency_layout!r}"
+            )
+        if self.tet_layout not in TET_LAYOUTS:
+            raise ValueError(
+                f"VBDConfig.tet_layout must be one of {TET_LAYOUTS} (the model's tet arrays, or one 64-byte "
+                f"record per tet for the one-thread block solve), got {self.tet_layout!r}"
             )
         if self.block_prefetch not in BLOCK_PREFETCH:
             raise ValueError(f"VBDConfig.block_prefetch must be one of {BLOCK_PREFETCH}, got {self.block_prefetch!r}")

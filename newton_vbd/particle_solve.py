@@ -21,7 +21,7 @@ import functools
 
 import warp as wp
 
-from .energies import KINDS, ElementKind, kinds
+from .energies import KINDS, TET_LAYOUTS, ElementKind, kinds
 from .energies.attachment import attachment_energy, attachment_force_hessian
 from .energies.contact import (
     ee_contact_energy,
@@ -51,17 +51,21 @@ from .types import (
 )
 
 
-def scene_kinds(flags: ElementFlags) -> tuple[ElementKind, ...]:
+def scene_kinds(flags: ElementFlags, tet_layout: str = "arrays") -> tuple[ElementKind, ...]:
     """The entries of :data:`~newton_vbd.energies.KINDS` a scene has, in table order, the triangles
-    with the scene's membrane model (:data:`~newton_vbd.energies.MEMBRANES`)."""
+    with the scene's membrane model (:data:`~newton_vbd.energies.MEMBRANES`); the tets read from
+    ``tet_layout`` (:data:`~newton_vbd.energies.TET_LAYOUTS`: "packed" only for the one-thread block solve)."""
     table = kinds(flags.membrane) if flags.triangles else KINDS
-    return tuple(kind for kind in table if getattr(flags, kind.name))
+    tets = TET_LAYOUTS[tet_layout]
+    return tuple(tets if kind.name == "tets" else kind for kind in table if getattr(flags, kind.name))
 
 
-def _grouping(unroll: int, prefetch: str, layout: str = "csr") -> tuple:
-    """The (unroll, prefetch, layout) arguments to pass down the factories below: none for the plain
-    CSR loop, so a factory's default call and the block solve's share one cached function."""
-    return () if (unroll, prefetch, layout) == (1, "off", "csr") else (unroll, prefetch, layout)
+def _grouping(unroll: int, prefetch: str, layout: str = "csr", tet_layout: str = "arrays") -> tuple:
+    """The (unroll, prefetch, layout, tet_layout) arguments to pass down the factories below: none for
+    the plain CSR loop on the arrays, so a factory's default call and the block solve's share one
+    cached function."""
+    key = (unroll, prefetch, layout) + (() if tet_layout == "arrays" else (tet_layout,))
+    return () if key == (1, "off", "csr") else key
 
 
 @functools.cache
@@ -299,15 +303,18 @@ def _sum_force_hessian(kinds_: tuple[ElementKind, ...], unroll: int = 1, prefetc
 
 
 @functools.cache
-def make_lane_force_hessian(flags: ElementFlags, unroll: int = 1, prefetch: str = "off", layout: str = "csr"):
+def make_lane_force_hessian(
+    flags: ElementFlags, unroll: int = 1, prefetch: str = "off", layout: str = "csr", tet_layout: str = "arrays"
+):
     """wp.func (i, lane, lanes, x, x_prev, elements, dt) -> (f, H): the share of ``lane`` of the elastic
     force and Hessian block at vertex i (the lanes' shares sum to the whole).
 
     The kinds of the scene are summed in table order into one accumulator (:func:`_sum_force_hessian`);
     ``unroll`` and ``prefetch`` group each kind's elements (:func:`_kind_force_hessian_groups`);
-    ``layout="sliced"`` reads the sliced lists (one lane only: :func:`_kind_force_hessian`).
+    ``layout="sliced"`` reads the sliced lists (one lane only: :func:`_kind_force_hessian`);
+    ``tet_layout="packed"`` reads the tets' records (``VBDConfig.tet_layout``).
     """
-    terms = _sum_force_hessian(scene_kinds(flags), *_grouping(unroll, prefetch, layout))
+    terms = _sum_force_hessian(scene_kinds(flags, tet_layout), *_grouping(unroll, prefetch, layout))
 
     @wp.func
     def lane_force_hessian(
@@ -320,10 +327,12 @@ def make_lane_force_hessian(flags: ElementFlags, unroll: int = 1, prefetch: str 
 
 
 @functools.cache
-def make_vertex_force_hessian(flags: ElementFlags, unroll: int = 1, prefetch: str = "off", layout: str = "csr"):
+def make_vertex_force_hessian(
+    flags: ElementFlags, unroll: int = 1, prefetch: str = "off", layout: str = "csr", tet_layout: str = "arrays"
+):
     """wp.func (i, x, x_prev, elements, dt) -> (f, H): elastic force and Hessian block at vertex i
-    (``unroll``, ``prefetch``, ``layout``: :func:`make_lane_force_hessian`)."""
-    lane_force_hessian = make_lane_force_hessian(flags, *_grouping(unroll, prefetch, layout))
+    (``unroll``, ``prefetch``, ``layout``, ``tet_layout``: :func:`make_lane_force_hessian`)."""
+    lane_force_hessian = make_lane_force_hessian(flags, *_grouping(unroll, prefetch, layout, tet_layout))
 
     @wp.func
     def vertex_force_hessian(i: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float):
@@ -594,15 +603,18 @@ def make_block_solve_kernel(
     unroll: int = 1,
     prefetch: str = "off",
     layout: str = "csr",
+    tet_layout: str = "arrays",
 ):
     """The per-color solve kernel for a scene's element and contact kinds, with or without line search;
     with ``sweep_residual``, each vertex also adds its residual before the update to a record row.
     ``unroll`` and ``prefetch`` (``VBDConfig.block_unroll``, ``block_prefetch``) group the walk over
     each kind's elements for memory-level parallelism (:func:`_kind_force_hessian_groups`): the same
     sums, bitwise; ``layout`` (``VBDConfig.adjacency_layout``) is where it reads each vertex's list
-    (the sliced arrays: their slices must be of the colors the kernel is launched on). The rest of a
-    vertex's solve is :func:`make_vertex_update`."""
-    vertex_force_hessian = make_vertex_force_hessian(flags, *_grouping(unroll, prefetch, layout))
+    (the sliced arrays: their slices must be of the colors the kernel is launched on); ``tet_layout``
+    (``VBDConfig.tet_layout``) where it reads the tets' force and Hessian (the records: ``TetData.records``
+    must be packed; the line search's energies read the arrays). The rest of a vertex's solve is
+    :func:`make_vertex_update`."""
+    vertex_force_hessian = make_vertex_force_hessian(flags, *_grouping(unroll, prefetch, layout, tet_layout))
     vertex_update = make_vertex_update(flags, line_search, contacts, sweep_residual)
 
     def block_solve(
@@ -630,6 +642,8 @@ def make_block_solve_kernel(
         key += f"_prefetch{prefetch}"
     if layout != "csr":
         key += f"_{layout}"
+    if tet_layout != "arrays":
+        key += f"_tets_{tet_layout}"
     return wp.kernel(block_solve, name=key, module="unique", module_options=MODULE_OPTIONS)
 
 

@@ -40,6 +40,7 @@ from .convergence import (
     vt_contact_energies,
 )
 from .energies import KINDS
+from .energies.tet import pack_tet_records
 from .integrate import (
     INIT_MODE,
     chebyshev_update,
@@ -107,6 +108,7 @@ class ParticleSystem:
             config.block_unroll,
             config.block_prefetch,
             config.adjacency_layout.removesuffix("_sorted"),
+            config.tet_layout if self.flags.tets else "arrays",
         )
         self.lane_block_solve = make_lane_block_solve_kernel(self.flags, self.contact_flags, self._sweep_residual)
         self.color_lanes = [self._lanes(int(g.shape[0])) for g in self.color_groups]
@@ -263,9 +265,19 @@ class ParticleSystem:
                 adj.sliced_begin = wp.array(sliced.begin, dtype=wp.int32, device=self.device)
                 adj.sliced_end = wp.array(sliced.end, dtype=wp.int32, device=self.device)
                 adj.sliced_entries = wp.array(sliced.entries, dtype=wp.int32, device=self.device)
-            setattr(elements, kind.name, kind.upload(self.model, self.device))
+            data = kind.upload(self.model, self.device)
+            if kind.name == "tets" and self.config.tet_layout == "packed":  # VBDConfig.tet_layout: an extra copy
+                pack_tet_records(data, self.device)
+            setattr(elements, kind.name, data)
             setattr(elements, f"{kind.name}_adj", adj)
         return elements
+
+    def repack_tets(self) -> None:
+        """With ``VBDConfig.tet_layout="packed"``: the tets' records again from the arrays the other
+        paths read (after a tear or a model edit of the tets' materials or rest shapes); a launch, no
+        allocation (capturable). Nothing otherwise."""
+        if self.flags.tets and self.config.tet_layout == "packed":
+            pack_tet_records(self.elements.tets, self.device)
 
     def reaggregate(self, torn: dict[str, np.ndarray]) -> bool:
         """Before the first step (host work): the multilevel hierarchy built again without the ``torn``

@@ -1,7 +1,8 @@
 """Structs, flags and options the kernels share. No logic beyond one-line predicates.
 
 Each element ``*Data`` struct views the Newton model arrays of one element kind (no copies,
-except the derived ``rest_volume``), so a model edit of a material is seen by the next step.
+except the derived ``rest_volume`` and, with ``VBDConfig.tet_layout="packed"``, the tets' records),
+so a model edit of a material is seen by the next step.
 The contact structs hold the fixed-capacity contact buffers of :mod:`newton_vbd.contacts` and
 :mod:`newton_vbd.self_contact`. :class:`ElementFlags` and :class:`ContactFlags` are the keys of
 every specialized kernel ("model only what a scene requires").
@@ -123,11 +124,26 @@ class BendingData:
 
 
 @wp.struct
+class TetRecord:
+    """One tet in one 64-byte record (``VBDConfig.tet_layout="packed"``): what ``tet_force_hessian``
+    reads of it, the rest volume folded into the moduli. 16 + 36 + 12 = 64 B, no padding (every
+    member 4-byte aligned), so record e starts at 64 e of a 64-byte (CPU) or 256-byte (CUDA)
+    aligned allocation: two 32-byte sectors, half a cache line."""
+
+    indices: wp.vec4i  # the tet's vertices (model.tet_indices)
+    Dm_inv: wp.mat33  # inverse rest shape (model.tet_poses)
+    moduli: wp.vec3  # V μ [N·m], V λ [N·m], V k_d [N·s·m]: rest volume times model.tet_materials
+
+
+@wp.struct
 class TetData:
     indices: wp.array2d[wp.int32]  # (n, 4)
     Dm_inv: wp.array[wp.mat33]  # inverse rest shape
     rest_volume: wp.array[float]  # V [m³]
     materials: wp.array2d[float]  # (n, 3): μ [Pa], λ [Pa], k_d [Pa·s]
+    # (n,) the same per tet in one record, with VBDConfig.tet_layout="packed" (an extra copy, read by the
+    # one-thread-per-vertex block solve); empty otherwise
+    records: wp.array[TetRecord]
 
 
 @wp.struct

@@ -71,7 +71,7 @@ Each module provides, with one argument order (STYLE habit 2):
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from types import ModuleType
 
 from ..config import VBDConfig
@@ -216,6 +216,15 @@ aerodynamic drag and lift, a kind of its own on the same ``tri_*`` arrays (its o
 triangles that carry drag or lift), last so that a scene without it sums the others as before."""
 
 KIND = {kind.name: kind for kind in KINDS}
+
+TET_LAYOUTS: dict[str, ElementKind] = {
+    "arrays": KIND["tets"],
+    "packed": replace(KIND["tets"], force_hessian=tet.tet_functions("packed").force_hessian),
+}
+"""The tets by ``VBDConfig.tet_layout``: the force and Hessian read from the model's four arrays, or
+from one :class:`~newton_vbd.types.TetRecord` per tet (``TetData.records``), the walk of the
+one-thread-per-vertex block solve (:func:`newton_vbd.particle_solve.scene_kinds`); its line search's
+energies and every other path read the arrays."""
 
 
 def kinds(membrane_model: str) -> tuple[ElementKind, ...]:

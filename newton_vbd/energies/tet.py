@@ -15,13 +15,15 @@ The damping part is the membrane's on 3×3 F; its (mᵀ S_d m) I term is clamped
 A tet with μ = λ = 0 carries no energy, its damping included (Newton's disabled element).
 """
 
+import functools
 import math
+from typing import NamedTuple
 
 import numpy as np
 import warp as wp
 
 from ..checks import MIN_REST_MEASURE, check_finite_nonnegative, first_bad, host
-from ..types import Elements, TetData
+from ..types import MODULE_OPTIONS, Elements, TetData, TetRecord
 from .float64 import (
     ElementBlock,
     Terms,
@@ -59,119 +61,8 @@ def _green_strain(F: wp.mat33) -> wp.mat33:
 
 
 @wp.func
-def _strain_prev(element: int, x_prev: wp.array[wp.vec3], data: TetData) -> wp.mat33:
-    F = _deformation(
-        x_prev[data.indices[element, 0]],
-        x_prev[data.indices[element, 1]],
-        x_prev[data.indices[element, 2]],
-        x_prev[data.indices[element, 3]],
-        data.Dm_inv[element],
-    )
-    return _green_strain(F)
-
-
-@wp.func
 def _frobenius_sq(A: wp.mat33) -> float:
     return wp.ddot(A, A)
-
-
-@wp.func
-def _energy_of_F(element: int, F: wp.mat33, x_prev: wp.array[wp.vec3], data: TetData, dt: float) -> float:
-    """E of ``element`` at deformation gradient F (a disabled element: 0)."""
-    mu = data.materials[element, 0]
-    lam = data.materials[element, 1] + mu
-    if mu == 0.0 and data.materials[element, 1] == 0.0:
-        return 0.0
-    volume = data.rest_volume[element]
-    energy = float(0.0)
-    if lam > 0.0:
-        alpha = 1.0 + mu / lam
-        dJ = wp.determinant(F) - alpha
-        energy = volume * (0.5 * mu * (wp.ddot(F, F) - 3.0) + 0.5 * lam * dJ * dJ - 0.5 * mu * mu / lam)
-    kd = data.materials[element, 2]
-    if kd > 0.0:
-        energy += 2.0 * kd * volume / dt * _frobenius_sq(_green_strain(F) - _strain_prev(element, x_prev, data))
-    return energy
-
-
-@wp.func
-def _element_F(element: int, x: wp.array[wp.vec3], data: TetData) -> wp.mat33:
-    return _deformation(
-        x[data.indices[element, 0]],
-        x[data.indices[element, 1]],
-        x[data.indices[element, 2]],
-        x[data.indices[element, 3]],
-        data.Dm_inv[element],
-    )
-
-
-@wp.func
-def tet_energy(
-    element: int,
-    corner: int,
-    p: wp.vec3,
-    x: wp.array[wp.vec3],
-    x_prev: wp.array[wp.vec3],
-    data: TetData,
-    dt: float,
-) -> float:
-    x0 = x[data.indices[element, 0]]
-    x1 = x[data.indices[element, 1]]
-    x2 = x[data.indices[element, 2]]
-    x3 = x[data.indices[element, 3]]
-    if corner == 0:
-        x0 = p
-    elif corner == 1:
-        x1 = p
-    elif corner == 2:
-        x2 = p
-    elif corner == 3:
-        x3 = p
-    return _energy_of_F(element, _deformation(x0, x1, x2, x3, data.Dm_inv[element]), x_prev, data, dt)
-
-
-@wp.func
-def _force_hessian_m(element: int, m: wp.vec3, F: wp.mat33, x_prev: wp.array[wp.vec3], data: TetData, dt: float):
-    """−∂E/∂u and ∂²E/∂u² at F for the move δF = u mᵀ (a corner's m, or a coarse direction's Σ_a w_a m_a)."""
-    volume = data.rest_volume[element]
-    mu = data.materials[element, 0]
-    lam = data.materials[element, 1] + mu
-    Fm = F * m
-    grad = wp.vec3(0.0)
-    hessian = wp.mat33(0.0)
-    if lam > 0.0:
-        f0 = wp.vec3(F[0, 0], F[1, 0], F[2, 0])
-        f1 = wp.vec3(F[0, 1], F[1, 1], F[2, 1])
-        f2 = wp.vec3(F[0, 2], F[1, 2], F[2, 2])
-        # cof(F) m = Σ_a m_a ∂J/∂f_a with ∂J/∂f0 = f1 × f2 and cyclic.
-        cof_m = m[0] * wp.cross(f1, f2) + m[1] * wp.cross(f2, f0) + m[2] * wp.cross(f0, f1)
-        alpha = 1.0 + mu / lam
-        grad = volume * (mu * Fm + lam * (wp.determinant(F) - alpha) * cof_m)
-        hessian = volume * (mu * wp.dot(m, m) * wp.identity(n=3, dtype=float) + lam * wp.outer(cof_m, cof_m))
-    kd = data.materials[element, 2]
-    if kd > 0.0:
-        mu_d = 2.0 * kd * volume / dt
-        S = 2.0 * mu_d * (_green_strain(F) - _strain_prev(element, x_prev, data))
-        Sm = S * m
-        grad += F * Sm
-        hessian += mu_d * (wp.dot(m, m) * (F * wp.transpose(F)) + wp.outer(Fm, Fm))
-        hessian += wp.max(wp.dot(m, Sm), 0.0) * wp.identity(n=3, dtype=float)
-    return -grad, hessian
-
-
-@wp.func
-def tet_force_hessian(
-    element: int,
-    corner: int,
-    x: wp.array[wp.vec3],
-    x_prev: wp.array[wp.vec3],
-    data: TetData,
-    dt: float,
-):
-    if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
-        return wp.vec3(0.0), wp.mat33(0.0)
-    F = _element_F(element, x, data)
-    return _force_hessian_m(element, _corner_weights(data.Dm_inv[element], corner), F, x_prev, data, dt)
 
 
 @wp.func
@@ -180,26 +71,199 @@ def _coarse_m(Dm_inv: wp.mat33, w: wp.vec4) -> wp.vec3:
     return wp.transpose(Dm_inv) * wp.vec3(w[1] - w[0], w[2] - w[0], w[3] - w[0])
 
 
-@wp.func
-def tet_coarse_force_hessian(
-    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TetData, dt: float
-):
-    """−∂E/∂u and ∂²E/∂u² of the move x_a += w_a u (the corner formulas with m = Σ_a w_a m_a, exact
-    for the same reason: δF = u mᵀ is rank one, so det(F + u mᵀ) is affine in u), and E."""
-    if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:
-        return wp.vec3(0.0), wp.mat33(0.0), 0.0
-    F = _element_F(element, x, data)
-    f, h = _force_hessian_m(element, _coarse_m(data.Dm_inv[element], w), F, x_prev, data, dt)
-    return f, h, _energy_of_F(element, F, x_prev, data, dt)
+# ---------------------------------------------------------------- where a tet's numbers are read
+# Two layouts of the same numbers (VBDConfig.tet_layout), one accessor each per number, so the energy
+# below is one code path read through either (STYLE: one definition). "arrays": the model's
+# tet_indices, tet_poses, tet_materials and our rest volumes V, four arrays; "packed": one 64-byte
+# TetRecord per tet with V folded into the moduli (V μ, V λ, V k_d), so its volume factor is 1.
+# Every term of E is V times a modulus (the constant V μ²/λ' = (V μ)²/(V λ')), α = 1 + μ/λ' is a ratio
+# of moduli, and μ = λ = 0 (a disabled tet) iff V μ = V λ = 0 (V > 0, validated).
 
 
 @wp.func
-def tet_coarse_energy(
-    element: int, w: wp.vec4, u: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TetData, dt: float
-) -> float:
-    """E of ``element`` after the move x_a += w_a u."""
-    F = _element_F(element, x, data) + wp.outer(u, _coarse_m(data.Dm_inv[element], w))
-    return _energy_of_F(element, F, x_prev, data, dt)
+def _arrays_index(element: int, corner: int, data: TetData) -> int:
+    return data.indices[element, corner]
+
+
+@wp.func
+def _arrays_Dm_inv(element: int, data: TetData) -> wp.mat33:
+    return data.Dm_inv[element]
+
+
+@wp.func
+def _arrays_modulus(element: int, k: int, data: TetData) -> float:
+    """μ (k = 0), λ (1), k_d (2) [per m³ of rest volume]."""
+    return data.materials[element, k]
+
+
+@wp.func
+def _arrays_volume(element: int, data: TetData) -> float:
+    """The factor of every modulus: V."""
+    return data.rest_volume[element]
+
+
+@wp.func
+def _packed_index(element: int, corner: int, data: TetData) -> int:
+    return data.records[element].indices[corner]
+
+
+@wp.func
+def _packed_Dm_inv(element: int, data: TetData) -> wp.mat33:
+    return data.records[element].Dm_inv
+
+
+@wp.func
+def _packed_modulus(element: int, k: int, data: TetData) -> float:
+    """V μ (k = 0), V λ (1), V k_d (2)."""
+    return data.records[element].moduli[k]
+
+
+@wp.func
+def _packed_volume(element: int, data: TetData) -> float:
+    """The factor of every modulus: 1 (V is in the moduli)."""
+    return 1.0
+
+
+class TetFunctions(NamedTuple):
+    """The tet energy's ``wp.func`` s of :data:`~newton_vbd.energies.KINDS` (signatures there) for one layout."""
+
+    energy: object
+    force_hessian: object
+    coarse_force_hessian: object
+    coarse_energy: object
+
+
+@functools.cache
+def tet_functions(layout: str) -> TetFunctions:
+    """The tet energy read from ``layout`` (``VBDConfig.tet_layout``: "arrays" or "packed")."""
+    index, Dm_inv_of, modulus, volume_of = {
+        "arrays": (_arrays_index, _arrays_Dm_inv, _arrays_modulus, _arrays_volume),
+        "packed": (_packed_index, _packed_Dm_inv, _packed_modulus, _packed_volume),
+    }[layout]
+
+    @wp.func
+    def _element_F(element: int, x: wp.array[wp.vec3], data: TetData) -> wp.mat33:
+        return _deformation(
+            x[index(element, 0, data)],
+            x[index(element, 1, data)],
+            x[index(element, 2, data)],
+            x[index(element, 3, data)],
+            Dm_inv_of(element, data),
+        )
+
+    @wp.func
+    def _strain_prev(element: int, x_prev: wp.array[wp.vec3], data: TetData) -> wp.mat33:
+        return _green_strain(_element_F(element, x_prev, data))
+
+    @wp.func
+    def _energy_of_F(element: int, F: wp.mat33, x_prev: wp.array[wp.vec3], data: TetData, dt: float) -> float:
+        """E of ``element`` at deformation gradient F (a disabled element: 0)."""
+        mu = modulus(element, 0, data)
+        lam = modulus(element, 1, data) + mu
+        if mu == 0.0 and modulus(element, 1, data) == 0.0:
+            return 0.0
+        volume = volume_of(element, data)
+        energy = float(0.0)
+        if lam > 0.0:
+            alpha = 1.0 + mu / lam
+            dJ = wp.determinant(F) - alpha
+            energy = volume * (0.5 * mu * (wp.ddot(F, F) - 3.0) + 0.5 * lam * dJ * dJ - 0.5 * mu * mu / lam)
+        kd = modulus(element, 2, data)
+        if kd > 0.0:
+            energy += 2.0 * kd * volume / dt * _frobenius_sq(_green_strain(F) - _strain_prev(element, x_prev, data))
+        return energy
+
+    @wp.func
+    def tet_energy(
+        element: int,
+        corner: int,
+        p: wp.vec3,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        data: TetData,
+        dt: float,
+    ) -> float:
+        x0 = x[index(element, 0, data)]
+        x1 = x[index(element, 1, data)]
+        x2 = x[index(element, 2, data)]
+        x3 = x[index(element, 3, data)]
+        if corner == 0:
+            x0 = p
+        elif corner == 1:
+            x1 = p
+        elif corner == 2:
+            x2 = p
+        elif corner == 3:
+            x3 = p
+        return _energy_of_F(element, _deformation(x0, x1, x2, x3, Dm_inv_of(element, data)), x_prev, data, dt)
+
+    @wp.func
+    def _force_hessian_m(element: int, m: wp.vec3, F: wp.mat33, x_prev: wp.array[wp.vec3], data: TetData, dt: float):
+        """−∂E/∂u and ∂²E/∂u² at F for the move δF = u mᵀ (a corner's m, or a coarse direction's Σ_a w_a m_a)."""
+        volume = volume_of(element, data)
+        mu = modulus(element, 0, data)
+        lam = modulus(element, 1, data) + mu
+        Fm = F * m
+        grad = wp.vec3(0.0)
+        hessian = wp.mat33(0.0)
+        if lam > 0.0:
+            f0 = wp.vec3(F[0, 0], F[1, 0], F[2, 0])
+            f1 = wp.vec3(F[0, 1], F[1, 1], F[2, 1])
+            f2 = wp.vec3(F[0, 2], F[1, 2], F[2, 2])
+            # cof(F) m = Σ_a m_a ∂J/∂f_a with ∂J/∂f0 = f1 × f2 and cyclic.
+            cof_m = m[0] * wp.cross(f1, f2) + m[1] * wp.cross(f2, f0) + m[2] * wp.cross(f0, f1)
+            alpha = 1.0 + mu / lam
+            grad = volume * (mu * Fm + lam * (wp.determinant(F) - alpha) * cof_m)
+            hessian = volume * (mu * wp.dot(m, m) * wp.identity(n=3, dtype=float) + lam * wp.outer(cof_m, cof_m))
+        kd = modulus(element, 2, data)
+        if kd > 0.0:
+            mu_d = 2.0 * kd * volume / dt
+            S = 2.0 * mu_d * (_green_strain(F) - _strain_prev(element, x_prev, data))
+            Sm = S * m
+            grad += F * Sm
+            hessian += mu_d * (wp.dot(m, m) * (F * wp.transpose(F)) + wp.outer(Fm, Fm))
+            hessian += wp.max(wp.dot(m, Sm), 0.0) * wp.identity(n=3, dtype=float)
+        return -grad, hessian
+
+    @wp.func
+    def tet_force_hessian(
+        element: int,
+        corner: int,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        data: TetData,
+        dt: float,
+    ):
+        if modulus(element, 0, data) == 0.0 and modulus(element, 1, data) == 0.0:
+            return wp.vec3(0.0), wp.mat33(0.0)
+        F = _element_F(element, x, data)
+        return _force_hessian_m(element, _corner_weights(Dm_inv_of(element, data), corner), F, x_prev, data, dt)
+
+    @wp.func
+    def tet_coarse_force_hessian(
+        element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TetData, dt: float
+    ):
+        """−∂E/∂u and ∂²E/∂u² of the move x_a += w_a u (the corner formulas with m = Σ_a w_a m_a, exact
+        for the same reason: δF = u mᵀ is rank one, so det(F + u mᵀ) is affine in u), and E."""
+        if modulus(element, 0, data) == 0.0 and modulus(element, 1, data) == 0.0:
+            return wp.vec3(0.0), wp.mat33(0.0), 0.0
+        F = _element_F(element, x, data)
+        f, h = _force_hessian_m(element, _coarse_m(Dm_inv_of(element, data), w), F, x_prev, data, dt)
+        return f, h, _energy_of_F(element, F, x_prev, data, dt)
+
+    @wp.func
+    def tet_coarse_energy(
+        element: int, w: wp.vec4, u: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TetData, dt: float
+    ) -> float:
+        """E of ``element`` after the move x_a += w_a u."""
+        F = _element_F(element, x, data) + wp.outer(u, _coarse_m(Dm_inv_of(element, data), w))
+        return _energy_of_F(element, F, x_prev, data, dt)
+
+    return TetFunctions(tet_energy, tet_force_hessian, tet_coarse_force_hessian, tet_coarse_energy)
+
+
+# The tets of every path but the packed one-thread block solve (VBDConfig.tet_layout="arrays" everywhere).
+tet_energy, tet_force_hessian, tet_coarse_force_hessian, tet_coarse_energy = tet_functions("arrays")
 
 
 # ---------------------------------------------------------------- model side (the element-kind table)
@@ -228,6 +292,43 @@ def tet_upload(model, device) -> TetData:
     data.rest_volume = wp.array(volume, dtype=float, device=device)
     data.materials = model.tet_materials
     return data
+
+
+def _pack_records(
+    indices: wp.array2d[wp.int32],
+    Dm_inv: wp.array[wp.mat33],
+    rest_volume: wp.array[float],
+    materials: wp.array2d[float],
+    records_out: wp.array[TetRecord],
+):
+    e = wp.tid()
+    volume = rest_volume[e]
+    record = TetRecord()
+    record.indices = wp.vec4i(indices[e, 0], indices[e, 1], indices[e, 2], indices[e, 3])
+    record.Dm_inv = Dm_inv[e]
+    record.moduli = wp.vec3(volume * materials[e, 0], volume * materials[e, 1], volume * materials[e, 2])
+    records_out[e] = record
+
+
+@functools.cache
+def _pack_kernel():
+    """Compiled only where ``VBDConfig.tet_layout="packed"`` asks for it."""
+    return wp.kernel(_pack_records, name="vbd_pack_tet_records", module="unique", module_options=MODULE_OPTIONS)
+
+
+def pack_tet_records(data: TetData, device) -> None:
+    """``data.records`` (allocated on the first call) from ``data``'s arrays: one :class:`TetRecord` per
+    tet (``VBDConfig.tet_layout="packed"``). Launches only after the first call (capturable: tearing)."""
+    n = data.indices.shape[0]
+    if data.records is None or data.records.shape[0] != n:
+        data.records = wp.empty(n, dtype=TetRecord, device=device)
+    wp.launch(
+        _pack_kernel(),
+        dim=n,
+        inputs=[data.indices, data.Dm_inv, data.rest_volume, data.materials],
+        outputs=[data.records],
+        device=device,
+    )
 
 
 def tet_active(model, rows: np.ndarray) -> np.ndarray:
