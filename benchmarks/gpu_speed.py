@@ -25,8 +25,10 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   ``ours_sliced`` / ``ours_serial_sliced``: the adjacency in the sliced layout,
   ``VBDConfig.adjacency_layout="sliced"``, ``ours_sliced_sorted``: its colors ordered by degree,
   ``ours_sorted``: the CSR on those colors, ``ours_r80`` / ``_r72`` / ``_r64``: the one-thread kernel
-  under a CUDA register cap; below ~1M vertices a note gives each layout's largest
-  position difference from the CSR solver after 3 uncaptured steps from the same start);
+  under a CUDA register cap, ``ours_packed`` / ``ours_packed_sliced``: the tets read from one 64-byte
+  record each, ``VBDConfig.tet_layout="packed"``, with the CSR / sliced adjacency; below ~1M vertices a
+  note gives each layout's largest position difference from the CSR solver on the arrays after 3
+  uncaptured steps from the same start);
 * **split** (issue 32 item 3): the split block solve (``VBDConfig.block_split``: per color one
   thread per incident element corner into a column slot, then one thread per vertex summing its
   slots) against the one-thread-per-vertex solve: ``ours`` (the default, ``block_split="auto"``: a
@@ -93,6 +95,9 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
     # sliced, each color's vertices ordered by degree first (SELL-C-sigma): like-degree slices, ~no padding
     "ours_sliced_sorted": dict(NO_SPLIT, adjacency_layout="sliced_sorted"),
     "ours_sorted": dict(NO_SPLIT, adjacency_layout="csr_sorted"),  # the sorting alone, CSR
+    # one 64-byte record per tet (VBDConfig.tet_layout="packed"): 2 sectors a tet corner instead of ~5-6
+    "ours_packed": dict(NO_SPLIT, tet_layout="packed"),
+    "ours_packed_sliced": dict(NO_SPLIT, tet_layout="packed", adjacency_layout="sliced"),
     # the one-thread kernel under a register cap (tets + ground 94, springs 80 registers uncapped; 256
     # threads a block: 2 / 3 resident blocks per SM uncapped, 3 at 80, 4 at 64): occupancy against spills
     "ours_r80": dict(NO_SPLIT, max_registers=80),
@@ -546,8 +551,13 @@ def main() -> None:
             probe = factory()
             collide = kind == "tets+ground"
             label = f"{kind}:{probe.name}"
-            # the adjacency layouts against the CSR (the same sums): a note, below ~1M vertices (time)
-            layouts = [n for n in sweep if SOLVERS[n].get("adjacency_layout", "csr") != "csr"]
+            # the adjacency and tet layouts against the CSR on the arrays (the same sums; the packed tets to
+            # float32 rounding): a note, below ~1M vertices (time)
+            layouts = [
+                n
+                for n in sweep
+                if SOLVERS[n].get("adjacency_layout", "csr") != "csr" or SOLVERS[n].get("tet_layout", "arrays") != "arrays"
+            ]
             after = compare(label, probe.dt, collide, layouts, part="unroll") if layouts and copies <= 10 else None
             measure("unroll", label, factory, copies, probe.dt, collide=collide, solvers=sweep, after=after)
     if "split" in parts:  # issue 32 item 3: the split block solve (corners, then vertices) against one pass

@@ -3,6 +3,7 @@ ptxas on Warp's sm_90 PTX (no GPU needed: NVRTC on the CPU, then ptxas -v).
 
     python benchmarks/kernel_registers.py                      # csr and sliced, membrane / tets / springs
     python benchmarks/kernel_registers.py --layouts csr,sliced --arch 90
+    python benchmarks/kernel_registers.py --layouts csr --tet-layouts arrays,packed   # VBDConfig.tet_layout
 
 The PTX's ``.version`` is lowered to what the local ptxas reads (``--ptx-version``, 9.0 for ptxas
 13.0 on NVRTC 13.4's PTX); the kernel specialization depends on the scene's kinds only, so tiny
@@ -28,6 +29,7 @@ from newton_vbd.particles import ParticleSystem
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--layouts", default="csr,sliced")
+    parser.add_argument("--tet-layouts", default="arrays", help="VBDConfig.tet_layout values (tet scenes)")
     parser.add_argument("--arch", type=int, default=90)
     parser.add_argument("--ptx-version", default="9.0")
     args = parser.parse_args()
@@ -35,9 +37,11 @@ def main() -> None:
     out = tempfile.mkdtemp()
     for name, (_kind, factory, copies) in part_cases(True).items():
         _, model, _ = build(factory, copies, "cpu")
-        for layout in args.layouts.split(","):
-            kernel = ParticleSystem(model, newton_vbd.VBDConfig(adjacency_layout=layout)).block_solve
-            folder = os.path.join(out, f"{name}_{layout}")
+        tet_layouts = args.tet_layouts.split(",") if model.tet_count else ["arrays"]
+        for layout, tet_layout in [(a, t) for a in args.layouts.split(",") for t in tet_layouts]:
+            config = newton_vbd.VBDConfig(adjacency_layout=layout, tet_layout=tet_layout)
+            kernel = ParticleSystem(model, config).block_solve
+            folder = os.path.join(out, f"{name}_{layout}_{tet_layout}")
             wp.compile_aot_module(kernel.module, arch=args.arch, use_ptx=True, module_dir=folder)
             ptx = glob.glob(os.path.join(folder, "*.ptx"))[0]
             with open(ptx) as f:
@@ -50,9 +54,10 @@ def main() -> None:
             )
             log = result.stdout + result.stderr
             registers = re.search(r"Used (\d+) registers", log)
+            loads = len(re.findall(r"^\s*ld\.global", text, flags=re.M))  # static count in the PTX
             spills = re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", log)
             print(
-                f"{name:14s} {layout:14s} {kernel.key}: "
+                f"{name:14s} {layout:14s} {tet_layout:7s} {kernel.key}: {loads} ld.global, "
                 + (f"{registers.group(1)} registers" if registers else f"ptxas failed: {log.strip()[:200]}")
                 + (f", spill {spills.group(1)}/{spills.group(2)} B" if spills else ""),
                 flush=True,

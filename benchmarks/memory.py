@@ -48,6 +48,9 @@ SCENES = [  # (kind, label, factory, copies, collide[, ours' VBDConfig overrides
     ("tets+ground", "cube_7", lambda: cube_scene(7), 1, True),  # 512 vertices
     ("tets+ground", "cube_16", lambda: cube_scene(16), 1, True),  # 4,913
     ("tets+ground", "cube_21", lambda: cube_scene(21), 1, True),  # 10,648
+    # VBDConfig.tet_layout="packed" (issue 32 item 4): one 64-byte record per tet on top of the arrays
+    ("tets+ground", "cube_7, packed", lambda: cube_scene(7), 1, True, {"tet_layout": "packed"}),
+    ("tets+ground", "cube_21, packed", lambda: cube_scene(21), 1, True, {"tet_layout": "packed"}),
     ("cloth, springs", "cloth_2", lambda: cloth_scene(2), 1, False),  # 561
     ("cloth, springs", "cloth_6", lambda: cloth_scene(6), 1, False),  # 4,753
     ("cloth, springs", "cloth_9", lambda: cloth_scene(9), 1, False),  # 10,585
@@ -59,7 +62,7 @@ SCENES = [  # (kind, label, factory, copies, collide[, ours' VBDConfig overrides
     ("cloth, membrane + bending", "membrane_23, unsplit", lambda: scenes.hanging_cloth(23), 1, False, UNSPLIT),
     ("cloth, membrane + bending", "membrane_23, split", lambda: scenes.hanging_cloth(23), 1, False, SPLIT),
 ]
-QUICK = {"cube_7", "cloth_2", "cube_6 × 16 worlds", "membrane_1, unsplit", "membrane_1, split"}
+QUICK = {"cube_7", "cube_7, packed", "cloth_2", "cube_6 × 16 worlds", "membrane_1, unsplit", "membrane_1, split"}
 
 
 def measure(model, name: str, dt: float, collide: bool, options: dict | None = None) -> dict:

@@ -37,6 +37,7 @@ PURPOSES: tuple[tuple[str, str], ...] = (
     (r"\.particles\.contacts\.", "contact counts"),
     (r"\.particles\.elements\.\w+_adj\.sliced_", "adjacency (sliced)"),
     (r"\.particles\.elements\.\w+_adj\.", "adjacency"),
+    (r"\.particles\.elements\.tets\.records$", "packed tet records"),
     (r"\.particles\.elements\.", "per-element caches"),
     (r"\.particles\.color_groups", "coloring"),
     (r"\.particles\.(record|iterating|used)$", "convergence record"),
