@@ -27,7 +27,7 @@ BLOCK_PREFETCH = ("off", "L1", "L2")
 ADJACENCY_LAYOUTS = ("csr", "sliced", "csr_sorted", "sliced_sorted")
 """Values of ``VBDConfig.adjacency_layout``."""
 
-TET_LAYOUTS = ("arrays", "packed")
+TET_LAYOUTS = ("arrays", "packed", "packed_v4")
 """Values of ``VBDConfig.tet_layout``."""
 
 TOLERANCE_MEASURES = ("residual", "loss")
@@ -461,7 +461,9 @@ class VBDConfig:
     ``tet_poses`` is seen only after one of those. The same energy: trajectories agree to float32
     rounding (V μ is rounded once more), not bitwise. The lane-parallel and split solves, the line
     search's energies, the convergence record, coarse levels, multilevel and the adjoint read the
-    arrays. An experiment (issue 32 item 4, ``benchmarks/gpu_speed.py --parts unroll``)."""
+    arrays. ``"packed_v4"``: the same records, each read in four 16-byte loads on CUDA (``ld.global.nc.v4``:
+    4 load instructions a record instead of 16; the same words, so the same values as ``"packed"``). An
+    experiment (issue 32 item 4, ``benchmarks/gpu_speed.py --parts unroll``)."""
 
     block_split: bool | str = "auto"
     """The split block solve (issue 32 item 3; :mod:`newton_vbd.split_solve`) in place of the

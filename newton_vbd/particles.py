@@ -266,7 +266,7 @@ class ParticleSystem:
                 adj.sliced_end = wp.array(sliced.end, dtype=wp.int32, device=self.device)
                 adj.sliced_entries = wp.array(sliced.entries, dtype=wp.int32, device=self.device)
             data = kind.upload(self.model, self.device)
-            if kind.name == "tets" and self.config.tet_layout == "packed":  # VBDConfig.tet_layout: an extra copy
+            if kind.name == "tets" and self.config.tet_layout != "arrays":  # VBDConfig.tet_layout: an extra copy
                 pack_tet_records(data, self.device)
             setattr(elements, kind.name, data)
             setattr(elements, f"{kind.name}_adj", adj)
@@ -276,7 +276,7 @@ class ParticleSystem:
         """With ``VBDConfig.tet_layout="packed"``: the tets' records again from the arrays the other
         paths read (after a tear or a model edit of the tets' materials or rest shapes); a launch, no
         allocation (capturable). Nothing otherwise."""
-        if self.flags.tets and self.config.tet_layout == "packed":
+        if self.flags.tets and self.config.tet_layout != "arrays":
             pack_tet_records(self.elements.tets, self.device)
 
     def reaggregate(self, torn: dict[str, np.ndarray]) -> bool:

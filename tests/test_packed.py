@@ -9,7 +9,8 @@ different in every tet, one tet disabled with μ = λ = 0 and k_d ≠ 0). Checke
   twice fails here, and in the next check);
 * every tet corner's force and Hessian from the records against the arrays' at a moving state
   (xᵗ ≠ x), to 1e-6 of the element's float64 gradient scale / largest Hessian entry; the damping term
-  is checked to matter there by more than 100× that tolerance;
+  is checked to matter there by more than 100× that tolerance; ``"packed_v4"`` (the same records read
+  four words at a time on CUDA) bitwise ``"packed"``'s;
 * the trajectory of the packed one-thread block solve against the arrays' to 1e-6 of |x|, with the
   block solve reading the records only (an edit of ``model.tet_materials`` changes nothing until
   ``notify_model_changed`` packs again).
@@ -27,6 +28,7 @@ DT = 1.0 / 240.0
 TOL = 1.0e-6
 ARRAYS_FH = TET_LAYOUTS["arrays"].force_hessian
 PACKED_FH = TET_LAYOUTS["packed"].force_hessian
+V4_FH = TET_LAYOUTS["packed_v4"].force_hessian
 
 
 def _both_layouts(
@@ -44,9 +46,12 @@ def _both_layouts(
     f, h = PACKED_FH(e, c, x, x_prev, data, dt)
     f_out[1, e * 4 + c] = f
     h_out[1, e * 4 + c] = h
+    f, h = V4_FH(e, c, x, x_prev, data, dt)
+    f_out[2, e * 4 + c] = f
+    h_out[2, e * 4 + c] = h
 
 
-BOTH_LAYOUTS = wp.kernel(_both_layouts, name="test_tet_both_layouts", module="unique")
+BOTH_LAYOUTS = wp.kernel(_both_layouts, name="test_tet_layouts", module="unique")
 
 
 def _model():
@@ -128,10 +133,12 @@ def test_packed_tets_compute_what_the_arrays_compute():
 
     # Every corner of every tet at a moving state, both layouts in one kernel.
     n = tets.indices.shape[0]
-    f = wp.zeros((2, 4 * n), dtype=wp.vec3)
-    h = wp.zeros((2, 4 * n), dtype=wp.mat33)
+    f = wp.zeros((3, 4 * n), dtype=wp.vec3)
+    h = wp.zeros((3, 4 * n), dtype=wp.mat33)
     wp.launch(BOTH_LAYOUTS, dim=(n, 4), inputs=[tets, packed.particle_q, before.particle_q, DT], outputs=[f, h])
-    f, h = f.numpy().reshape(2, n, 4, 3), h.numpy().reshape(2, n, 4, 9)
+    f, h = f.numpy().reshape(3, n, 4, 3), h.numpy().reshape(3, n, 4, 9)
+    # "packed_v4" reads the same words (four at a time on CUDA; on the CPU one by one): the same bits
+    assert f[2].tobytes() == f[1].tobytes() and h[2].tobytes() == h[1].tobytes()
     X, X_prev = packed.particle_q.numpy().astype(np.float64), before.particle_q.numpy().astype(np.float64)
     block = tet.reference_block(model, tets.indices.numpy())
     assert block.count == n - 1  # tet 0 is disabled
@@ -152,12 +159,12 @@ def test_packed_tets_compute_what_the_arrays_compute():
     m[:, 2] = 0.0
     undamped.materials = wp.array(m, dtype=float)
     undamped.records = tets.records
-    f0 = wp.zeros((2, 4 * n), dtype=wp.vec3)
-    h0 = wp.zeros((2, 4 * n), dtype=wp.mat33)
+    f0 = wp.zeros((3, 4 * n), dtype=wp.vec3)
+    h0 = wp.zeros((3, 4 * n), dtype=wp.mat33)
     wp.launch(
         BOTH_LAYOUTS, dim=(n, 4), inputs=[undamped, packed.particle_q, before.particle_q, DT], outputs=[f0, h0]
     )
-    damping = np.abs(h0.numpy().reshape(2, n, 4, 9)[0] - h[0]).max(axis=(1, 2))[1:] / h_scale
+    damping = np.abs(h0.numpy().reshape(3, n, 4, 9)[0] - h[0]).max(axis=(1, 2))[1:] / h_scale
     assert damping.min() > 100.0 * TOL, damping.min()
 
     # The trajectories, to float32 rounding of the positions.

@@ -220,6 +220,7 @@ KIND = {kind.name: kind for kind in KINDS}
 TET_LAYOUTS: dict[str, ElementKind] = {
     "arrays": KIND["tets"],
     "packed": replace(KIND["tets"], force_hessian=tet.tet_functions("packed").force_hessian),
+    "packed_v4": replace(KIND["tets"], force_hessian=tet.tet_functions("packed_v4").force_hessian),
 }
 """The tets by ``VBDConfig.tet_layout``: the force and Hessian read from the model's four arrays, or
 from one :class:`~newton_vbd.types.TetRecord` per tet (``TetData.records``), the walk of the

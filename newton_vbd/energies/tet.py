@@ -124,6 +124,52 @@ def _packed_volume(element: int, data: TetData) -> float:
     return 1.0
 
 
+# "packed_v4": the same records read as four 16-byte loads (CUDA: ld.global.nc.v4, the record's 16
+# words in 4 load instructions instead of one a word; the CPU reads the same words one by one). A
+# record is 16-byte aligned (64 e bytes into a 256-byte aligned CUDA allocation). Words: 0-3 the
+# indices, 4-12 Dm⁻¹ row-major, 13-15 the moduli.
+_QUAD = """
+#if defined(__CUDA_ARCH__)
+    const {t}4 v = __ldg(reinterpret_cast<const {t}4*>(wp::address(records, i)) + q);
+    return {r}(v.x, v.y, v.z, v.w);
+#else
+    const {t}* p = reinterpret_cast<const {t}*>(wp::address(records, i)) + 4 * q;
+    return {r}(p[0], p[1], p[2], p[3]);
+#endif
+"""
+
+
+@wp.func_native(_QUAD.format(t="float", r="wp::vec4"))
+def _record_quad(records: wp.array(dtype=TetRecord), i: int, q: int) -> wp.vec4:
+    """Words 4q … 4q + 3 of record i (q = 1, 2, 3)."""
+    ...
+
+
+@wp.func_native(_QUAD.format(t="int", r="wp::vec4i"))
+def _record_indices(records: wp.array(dtype=TetRecord), i: int, q: int) -> wp.vec4i:
+    """Words 0 … 3 of record i (q = 0): its indices."""
+    ...
+
+
+@wp.func
+def _quad_index(element: int, corner: int, data: TetData) -> int:
+    return _record_indices(data.records, element, 0)[corner]
+
+
+@wp.func
+def _quad_Dm_inv(element: int, data: TetData) -> wp.mat33:
+    a = _record_quad(data.records, element, 1)
+    b = _record_quad(data.records, element, 2)
+    c = _record_quad(data.records, element, 3)
+    return wp.mat33(a[0], a[1], a[2], a[3], b[0], b[1], b[2], b[3], c[0])
+
+
+@wp.func
+def _quad_modulus(element: int, k: int, data: TetData) -> float:
+    """V μ (k = 0), V λ (1), V k_d (2): words 13 + k."""
+    return _record_quad(data.records, element, 3)[1 + k]
+
+
 class TetFunctions(NamedTuple):
     """The tet energy's ``wp.func`` s of :data:`~newton_vbd.energies.KINDS` (signatures there) for one layout."""
 
@@ -135,10 +181,11 @@ class TetFunctions(NamedTuple):
 
 @functools.cache
 def tet_functions(layout: str) -> TetFunctions:
-    """The tet energy read from ``layout`` (``VBDConfig.tet_layout``: "arrays" or "packed")."""
+    """The tet energy read from ``layout`` (``VBDConfig.tet_layout``: "arrays", "packed" or "packed_v4")."""
     index, Dm_inv_of, modulus, volume_of = {
         "arrays": (_arrays_index, _arrays_Dm_inv, _arrays_modulus, _arrays_volume),
         "packed": (_packed_index, _packed_Dm_inv, _packed_modulus, _packed_volume),
+        "packed_v4": (_quad_index, _quad_Dm_inv, _quad_modulus, _packed_volume),
     }[layout]
 
     @wp.func
