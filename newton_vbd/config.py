@@ -456,7 +456,7 @@ class VBDConfig:
     ``tet_indices``, ``tet_poses``, ``tet_materials`` and the rest volumes: four arrays, ~5-6 memory
     sectors a tet corner) or ``"packed"`` (one 64-byte record per tet, :class:`newton_vbd.types.TetRecord`:
     its indices, Dm⁻¹ and the moduli times the rest volume, V μ, V λ, V k_d; two sectors), built at
-    construction as an extra copy (64 B a tet, ~310 B/vertex on a tet cube) and packed again by
+    construction as an extra copy (64 B a tet: +278 B/vertex on the tet cube) and packed again by
     ``SolverVBD.tear`` and ``notify_model_changed``, so a later edit of ``model.tet_materials`` or
     ``tet_poses`` is seen only after one of those. The same energy: trajectories agree to float32
     rounding (V μ is rounded once more), not bitwise. The lane-parallel and split solves, the line
