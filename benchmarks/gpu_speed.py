@@ -25,9 +25,10 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   ``ours_sliced`` / ``ours_serial_sliced``: the adjacency in the sliced layout,
   ``VBDConfig.adjacency_layout="sliced"``, ``ours_sliced_sorted``: its colors ordered by degree,
   ``ours_sorted``: the CSR on those colors, ``ours_r80`` / ``_r72`` / ``_r64``: the one-thread kernel
-  under a CUDA register cap, ``ours_packed`` / ``ours_packed_sliced``: the tets read from one 64-byte
-  record each, ``VBDConfig.tet_layout="packed"``, with the CSR / sliced adjacency, ``ours_packed_v4`` /
-  ``ours_packed_v4_sliced``: the records read in four 16-byte loads each (``"packed_v4"``); below ~1M vertices a
+  under a CUDA register cap, ``ours_packed`` / ``ours_packed_sliced``: the tets and springs read from one
+  record each (64 / 32 B), ``VBDConfig.tet_layout="packed"``, ``spring_layout="packed"``, with the CSR /
+  sliced adjacency, ``ours_packed_v4`` / ``ours_packed_v4_sliced``: the tet records read in four 16-byte
+  loads each (``"packed_v4"``); below ~1M vertices a
   note gives each layout's largest position difference from the CSR solver on the arrays after 3
   uncaptured steps from the same start);
 * **split** (issue 32 item 3): the split block solve (``VBDConfig.block_split``: per color one
@@ -96,12 +97,15 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
     # sliced, each color's vertices ordered by degree first (SELL-C-sigma): like-degree slices, ~no padding
     "ours_sliced_sorted": dict(NO_SPLIT, adjacency_layout="sliced_sorted"),
     "ours_sorted": dict(NO_SPLIT, adjacency_layout="csr_sorted"),  # the sorting alone, CSR
-    # one 64-byte record per tet (VBDConfig.tet_layout="packed"): 2 sectors a tet corner instead of ~5-6
-    "ours_packed": dict(NO_SPLIT, tet_layout="packed"),
-    "ours_packed_sliced": dict(NO_SPLIT, tet_layout="packed", adjacency_layout="sliced"),
-    # the same records in four 16-byte loads each (ld.global.nc.v4: 4 load instructions a record, not 16)
-    "ours_packed_v4": dict(NO_SPLIT, tet_layout="packed_v4"),
-    "ours_packed_v4_sliced": dict(NO_SPLIT, tet_layout="packed_v4", adjacency_layout="sliced"),
+    # one 64-byte record per tet, one 32-byte record per spring (VBDConfig.tet_layout, spring_layout): 2
+    # sectors a tet corner instead of ~5, 1 a spring corner instead of 4 (a scene packs the kinds it has)
+    "ours_packed": dict(NO_SPLIT, tet_layout="packed", spring_layout="packed"),
+    "ours_packed_sliced": dict(NO_SPLIT, tet_layout="packed", spring_layout="packed", adjacency_layout="sliced"),
+    # the tet records in four 16-byte loads each (ld.global.nc.v4: 4 load instructions a record, not 16)
+    "ours_packed_v4": dict(NO_SPLIT, tet_layout="packed_v4", spring_layout="packed"),
+    "ours_packed_v4_sliced": dict(
+        NO_SPLIT, tet_layout="packed_v4", spring_layout="packed", adjacency_layout="sliced"
+    ),
     # the one-thread kernel under a register cap (tets + ground 94, springs 80 registers uncapped; 256
     # threads a block: 2 / 3 resident blocks per SM uncapped, 3 at 80, 4 at 64): occupancy against spills
     "ours_r80": dict(NO_SPLIT, max_registers=80),
@@ -560,7 +564,9 @@ def main() -> None:
             layouts = [
                 n
                 for n in sweep
-                if SOLVERS[n].get("adjacency_layout", "csr") != "csr" or SOLVERS[n].get("tet_layout", "arrays") != "arrays"
+                if SOLVERS[n].get("adjacency_layout", "csr") != "csr"
+                or SOLVERS[n].get("tet_layout", "arrays") != "arrays"
+                or SOLVERS[n].get("spring_layout", "arrays") != "arrays"
             ]
             after = compare(label, probe.dt, collide, layouts, part="unroll") if layouts and copies <= 10 else None
             measure("unroll", label, factory, copies, probe.dt, collide=collide, solvers=sweep, after=after)

@@ -3,7 +3,7 @@ ptxas on Warp's sm_90 PTX (no GPU needed: NVRTC on the CPU, then ptxas -v).
 
     python benchmarks/kernel_registers.py                      # csr and sliced, membrane / tets / springs
     python benchmarks/kernel_registers.py --layouts csr,sliced --arch 90
-    python benchmarks/kernel_registers.py --layouts csr --tet-layouts arrays,packed   # VBDConfig.tet_layout
+    python benchmarks/kernel_registers.py --records arrays,packed,packed_v4   # VBDConfig.tet_layout / spring_layout
 
 The PTX's ``.version`` is lowered to what the local ptxas reads (``--ptx-version``, 9.0 for ptxas
 13.0 on NVRTC 13.4's PTX); the kernel specialization depends on the scene's kinds only, so tiny
@@ -29,7 +29,11 @@ from newton_vbd.particles import ParticleSystem
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--layouts", default="csr,sliced")
-    parser.add_argument("--tet-layouts", default="arrays", help="VBDConfig.tet_layout values (tet scenes)")
+    parser.add_argument(
+        "--records",
+        default="arrays",
+        help="VBDConfig.tet_layout values; but for arrays, spring_layout='packed' with each (scenes with tets or springs)",
+    )
     parser.add_argument("--arch", type=int, default=90)
     parser.add_argument("--ptx-version", default="9.0")
     args = parser.parse_args()
@@ -37,9 +41,12 @@ def main() -> None:
     out = tempfile.mkdtemp()
     for name, (_kind, factory, copies) in part_cases(True).items():
         _, model, _ = build(factory, copies, "cpu")
-        tet_layouts = args.tet_layouts.split(",") if model.tet_count else ["arrays"]
-        for layout, tet_layout in [(a, t) for a in args.layouts.split(",") for t in tet_layouts]:
-            config = newton_vbd.VBDConfig(adjacency_layout=layout, tet_layout=tet_layout)
+        records = args.records.split(",") if model.tet_count or model.spring_count else ["arrays"]
+        if not model.tet_count:  # the springs have one packed layout
+            records = list(dict.fromkeys("packed" if r == "packed_v4" else r for r in records))
+        for layout, tet_layout in [(a, t) for a in args.layouts.split(",") for t in records]:
+            spring_layout = "arrays" if tet_layout == "arrays" else "packed"
+            config = newton_vbd.VBDConfig(adjacency_layout=layout, tet_layout=tet_layout, spring_layout=spring_layout)
             kernel = ParticleSystem(model, config).block_solve
             folder = os.path.join(out, f"{name}_{layout}_{tet_layout}")
             wp.compile_aot_module(kernel.module, arch=args.arch, use_ptx=True, module_dir=folder)

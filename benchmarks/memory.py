@@ -54,6 +54,7 @@ SCENES = [  # (kind, label, factory, copies, collide[, ours' VBDConfig overrides
     ("cloth, springs", "cloth_2", lambda: cloth_scene(2), 1, False),  # 561
     ("cloth, springs", "cloth_6", lambda: cloth_scene(6), 1, False),  # 4,753
     ("cloth, springs", "cloth_9", lambda: cloth_scene(9), 1, False),  # 10,585
+    ("cloth, springs", "cloth_9, packed", lambda: cloth_scene(9), 1, False, {"spring_layout": "packed"}),
     ("batched worlds", "cube_6 × 16 worlds", lambda: cube_scene(6), 16, True),  # 5,488
     ("batched worlds", "cube_6 × 256 worlds", lambda: cube_scene(6), 256, True),  # 87,808
     # gpu_speed's membrane_68k: block_split="auto" (the default) splits its 4 colors on CUDA

@@ -30,6 +30,9 @@ ADJACENCY_LAYOUTS = ("csr", "sliced", "csr_sorted", "sliced_sorted")
 TET_LAYOUTS = ("arrays", "packed", "packed_v4")
 """Values of ``VBDConfig.tet_layout``."""
 
+SPRING_LAYOUTS = ("arrays", "packed")
+"""Values of ``VBDConfig.spring_layout``."""
+
 TOLERANCE_MEASURES = ("residual", "loss")
 """Convergence measures of :attr:`VBDConfig.tolerance` (see :mod:`newton_vbd.convergence`)."""
 
@@ -465,6 +468,14 @@ class VBDConfig:
     4 load instructions a record instead of 16; the same words, so the same values as ``"packed"``). An
     experiment (issue 32 item 4, ``benchmarks/gpu_speed.py --parts unroll``)."""
 
+    spring_layout: str = "arrays"
+    """Where the one-thread-per-vertex block solve reads a spring's numbers: ``"arrays"`` (the model's
+    ``spring_indices``, ``spring_rest_length``, ``spring_stiffness``, ``spring_damping``: four arrays, four
+    memory sectors a spring corner) or ``"packed"`` (one 32-byte record per spring,
+    :class:`newton_vbd.types.SpringRecord`: one sector), an extra copy as ``tet_layout``'s, packed again
+    by ``SolverVBD.tear`` and ``notify_model_changed``. The same values: the same bits. An experiment
+    (issue 32 item 4) like ``tet_layout``, with the same paths reading the arrays."""
+
     block_split: bool | str = "auto"
     """The split block solve (issue 32 item 3; :mod:`newton_vbd.split_solve`) in place of the
     one-thread-per-vertex solve, wherever that one runs (colors above the lane crossover, every color
@@ -649,6 +660,11 @@ class VBDConfig:
             raise ValueError(
                 f"VBDConfig.tet_layout must be one of {TET_LAYOUTS} (the model's tet arrays, or one 64-byte "
                 f"record per tet for the one-thread block solve), got {self.tet_layout!r}"
+            )
+        if self.spring_layout not in SPRING_LAYOUTS:
+            raise ValueError(
+                f"VBDConfig.spring_layout must be one of {SPRING_LAYOUTS} (the model's spring arrays, or one "
+                f"32-byte record per spring for the one-thread block solve), got {self.spring_layout!r}"
             )
         if self.block_prefetch not in BLOCK_PREFETCH:
             raise ValueError(f"VBDConfig.block_prefetch must be one of {BLOCK_PREFETCH}, got {self.block_prefetch!r}")

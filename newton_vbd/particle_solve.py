@@ -21,7 +21,7 @@ import functools
 
 import warp as wp
 
-from .energies import KINDS, TET_LAYOUTS, ElementKind, kinds
+from .energies import KINDS, RECORD_LAYOUTS, ElementKind, kinds
 from .energies.attachment import attachment_energy, attachment_force_hessian
 from .energies.contact import (
     ee_contact_energy,
@@ -51,20 +51,32 @@ from .types import (
 )
 
 
-def scene_kinds(flags: ElementFlags, tet_layout: str = "arrays") -> tuple[ElementKind, ...]:
+def scene_kinds(flags: ElementFlags, records: tuple[tuple[str, str], ...] = ()) -> tuple[ElementKind, ...]:
     """The entries of :data:`~newton_vbd.energies.KINDS` a scene has, in table order, the triangles
-    with the scene's membrane model (:data:`~newton_vbd.energies.MEMBRANES`); the tets read from
-    ``tet_layout`` (:data:`~newton_vbd.energies.TET_LAYOUTS`: "packed" only for the one-thread block solve)."""
+    with the scene's membrane model (:data:`~newton_vbd.energies.MEMBRANES`); ``records``: (kind name,
+    layout) pairs of kinds read from their packed records (:data:`~newton_vbd.energies.RECORD_LAYOUTS`,
+    ``VBDConfig.tet_layout`` / ``spring_layout``: the one-thread block solve only)."""
     table = kinds(flags.membrane) if flags.triangles else KINDS
-    tets = TET_LAYOUTS[tet_layout]
-    return tuple(tets if kind.name == "tets" else kind for kind in table if getattr(flags, kind.name))
+    layouts = dict(records)
+    return tuple(
+        RECORD_LAYOUTS[kind.name][layouts[kind.name]] if kind.name in layouts else kind
+        for kind in table
+        if getattr(flags, kind.name)
+    )
 
 
-def _grouping(unroll: int, prefetch: str, layout: str = "csr", tet_layout: str = "arrays") -> tuple:
-    """The (unroll, prefetch, layout, tet_layout) arguments to pass down the factories below: none for
-    the plain CSR loop on the arrays, so a factory's default call and the block solve's share one
-    cached function."""
-    key = (unroll, prefetch, layout) + (() if tet_layout == "arrays" else (tet_layout,))
+def record_layouts(flags: ElementFlags, spring_layout: str, tet_layout: str) -> tuple[tuple[str, str], ...]:
+    """The ``records`` argument of the factories below for ``VBDConfig.spring_layout`` / ``tet_layout``: the
+    (kind, layout) pairs not read from the arrays, of the kinds the scene has, in table order."""
+    chosen = (("springs", spring_layout), ("tets", tet_layout))
+    return tuple((name, layout) for name, layout in chosen if layout != "arrays" and getattr(flags, name))
+
+
+def _grouping(unroll: int, prefetch: str, layout: str = "csr", records: tuple = ()) -> tuple:
+    """The (unroll, prefetch, layout, records) arguments to pass down the factories below: none for the
+    plain CSR loop on the arrays, so a factory's default call and the block solve's share one cached
+    function."""
+    key = (unroll, prefetch, layout) + ((records,) if records else ())
     return () if key == (1, "off", "csr") else key
 
 
@@ -304,7 +316,7 @@ def _sum_force_hessian(kinds_: tuple[ElementKind, ...], unroll: int = 1, prefetc
 
 @functools.cache
 def make_lane_force_hessian(
-    flags: ElementFlags, unroll: int = 1, prefetch: str = "off", layout: str = "csr", tet_layout: str = "arrays"
+    flags: ElementFlags, unroll: int = 1, prefetch: str = "off", layout: str = "csr", records: tuple = ()
 ):
     """wp.func (i, lane, lanes, x, x_prev, elements, dt) -> (f, H): the share of ``lane`` of the elastic
     force and Hessian block at vertex i (the lanes' shares sum to the whole).
@@ -312,9 +324,9 @@ def make_lane_force_hessian(
     The kinds of the scene are summed in table order into one accumulator (:func:`_sum_force_hessian`);
     ``unroll`` and ``prefetch`` group each kind's elements (:func:`_kind_force_hessian_groups`);
     ``layout="sliced"`` reads the sliced lists (one lane only: :func:`_kind_force_hessian`);
-    ``tet_layout="packed"`` reads the tets' records (``VBDConfig.tet_layout``).
+    ``records`` reads those kinds from their records (:func:`record_layouts`).
     """
-    terms = _sum_force_hessian(scene_kinds(flags, tet_layout), *_grouping(unroll, prefetch, layout))
+    terms = _sum_force_hessian(scene_kinds(flags, records), *_grouping(unroll, prefetch, layout))
 
     @wp.func
     def lane_force_hessian(
@@ -328,11 +340,11 @@ def make_lane_force_hessian(
 
 @functools.cache
 def make_vertex_force_hessian(
-    flags: ElementFlags, unroll: int = 1, prefetch: str = "off", layout: str = "csr", tet_layout: str = "arrays"
+    flags: ElementFlags, unroll: int = 1, prefetch: str = "off", layout: str = "csr", records: tuple = ()
 ):
     """wp.func (i, x, x_prev, elements, dt) -> (f, H): elastic force and Hessian block at vertex i
-    (``unroll``, ``prefetch``, ``layout``, ``tet_layout``: :func:`make_lane_force_hessian`)."""
-    lane_force_hessian = make_lane_force_hessian(flags, *_grouping(unroll, prefetch, layout, tet_layout))
+    (``unroll``, ``prefetch``, ``layout``, ``records``: :func:`make_lane_force_hessian`)."""
+    lane_force_hessian = make_lane_force_hessian(flags, *_grouping(unroll, prefetch, layout, records))
 
     @wp.func
     def vertex_force_hessian(i: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float):
@@ -603,18 +615,18 @@ def make_block_solve_kernel(
     unroll: int = 1,
     prefetch: str = "off",
     layout: str = "csr",
-    tet_layout: str = "arrays",
+    records: tuple[tuple[str, str], ...] = (),
 ):
     """The per-color solve kernel for a scene's element and contact kinds, with or without line search;
     with ``sweep_residual``, each vertex also adds its residual before the update to a record row.
     ``unroll`` and ``prefetch`` (``VBDConfig.block_unroll``, ``block_prefetch``) group the walk over
     each kind's elements for memory-level parallelism (:func:`_kind_force_hessian_groups`): the same
     sums, bitwise; ``layout`` (``VBDConfig.adjacency_layout``) is where it reads each vertex's list
-    (the sliced arrays: their slices must be of the colors the kernel is launched on); ``tet_layout``
-    (``VBDConfig.tet_layout``) where it reads the tets' force and Hessian (the records: ``TetData.records``
-    must be packed; the line search's energies read the arrays). The rest of a vertex's solve is
-    :func:`make_vertex_update`."""
-    vertex_force_hessian = make_vertex_force_hessian(flags, *_grouping(unroll, prefetch, layout, tet_layout))
+    (the sliced arrays: their slices must be of the colors the kernel is launched on); ``records``
+    (:func:`record_layouts`: ``VBDConfig.spring_layout``, ``tet_layout``) the kinds whose force and Hessian
+    it reads from their records (each ``*Data.records`` must be packed; the line search's energies read
+    the arrays). The rest of a vertex's solve is :func:`make_vertex_update`."""
+    vertex_force_hessian = make_vertex_force_hessian(flags, *_grouping(unroll, prefetch, layout, records))
     vertex_update = make_vertex_update(flags, line_search, contacts, sweep_residual)
 
     def block_solve(
@@ -642,8 +654,8 @@ def make_block_solve_kernel(
         key += f"_prefetch{prefetch}"
     if layout != "csr":
         key += f"_{layout}"
-    if tet_layout != "arrays":
-        key += f"_tets_{tet_layout}"
+    for name, record_layout in records:
+        key += f"_{name}_{record_layout}"
     return wp.kernel(block_solve, name=key, module="unique", module_options=MODULE_OPTIONS)
 
 

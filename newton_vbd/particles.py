@@ -39,8 +39,7 @@ from .convergence import (
     shape_contact_energies,
     vt_contact_energies,
 )
-from .energies import KINDS
-from .energies.tet import pack_tet_records
+from .energies import KINDS, PACK_RECORDS
 from .integrate import (
     INIT_MODE,
     chebyshev_update,
@@ -49,7 +48,7 @@ from .integrate import (
     predict_and_initialize,
     reset_particles,
 )
-from .particle_solve import make_block_solve_kernel, make_lane_block_solve_kernel, scene_kinds
+from .particle_solve import make_block_solve_kernel, make_lane_block_solve_kernel, record_layouts, scene_kinds
 from .topology import (
     ElementTopology,
     active_elements,
@@ -88,6 +87,8 @@ class ParticleSystem:
         present = {kind: bool(mask.any()) for kind, mask in self.active.items()}
         self.flags = ElementFlags(**present, membrane=config.membrane if present["triangles"] else "")
         self.color_groups, self.coloring = self._resolve_coloring()
+        # VBDConfig.spring_layout / tet_layout: the kinds the one-thread block solve reads from packed records
+        self.records = record_layouts(self.flags, config.spring_layout, config.tet_layout)
         if config.adjacency_layout.endswith("_sorted"):  # each color's vertices by degree, most first
             self.color_groups = self._device_groups(by_degree(self.color_groups, self.topology, self.active))
         # The sweeps' stage (newton_vbd.types.SweepStage) holds the elements; assigning a nested struct
@@ -108,7 +109,7 @@ class ParticleSystem:
             config.block_unroll,
             config.block_prefetch,
             config.adjacency_layout.removesuffix("_sorted"),
-            config.tet_layout if self.flags.tets else "arrays",
+            self.records,
         )
         self.lane_block_solve = make_lane_block_solve_kernel(self.flags, self.contact_flags, self._sweep_residual)
         self.color_lanes = [self._lanes(int(g.shape[0])) for g in self.color_groups]
@@ -266,18 +267,18 @@ class ParticleSystem:
                 adj.sliced_end = wp.array(sliced.end, dtype=wp.int32, device=self.device)
                 adj.sliced_entries = wp.array(sliced.entries, dtype=wp.int32, device=self.device)
             data = kind.upload(self.model, self.device)
-            if kind.name == "tets" and self.config.tet_layout != "arrays":  # VBDConfig.tet_layout: an extra copy
-                pack_tet_records(data, self.device)
+            if kind.name in dict(self.records):  # VBDConfig.spring_layout / tet_layout: an extra copy
+                PACK_RECORDS[kind.name](data, self.device)
             setattr(elements, kind.name, data)
             setattr(elements, f"{kind.name}_adj", adj)
         return elements
 
-    def repack_tets(self) -> None:
-        """With ``VBDConfig.tet_layout="packed"``: the tets' records again from the arrays the other
-        paths read (after a tear or a model edit of the tets' materials or rest shapes); a launch, no
-        allocation (capturable). Nothing otherwise."""
-        if self.flags.tets and self.config.tet_layout != "arrays":
-            pack_tet_records(self.elements.tets, self.device)
+    def repack_records(self) -> None:
+        """The packed records (``VBDConfig.spring_layout`` / ``tet_layout``) again from the arrays the
+        other paths read (after a tear or a model edit of their materials); a launch a kind, no
+        allocation (capturable). Nothing without records."""
+        for name, _layout in self.records:
+            PACK_RECORDS[name](getattr(self.elements, name), self.device)
 
     def reaggregate(self, torn: dict[str, np.ndarray]) -> bool:
         """Before the first step (host work): the multilevel hierarchy built again without the ``torn``

@@ -735,8 +735,8 @@ class SolverVBD(SolverBase, CouplingInterface):
                 elements.springs.stiffness = owned.spring_stiffness
                 elements.springs.damping = owned.spring_damping
         self.tearing.remove(triangles=triangles, tets=tets, springs=springs)
-        if tets is not None and self.particles is not None:  # VBDConfig.tet_layout="packed": the records follow
-            self.particles.repack_tets()
+        if (tets is not None or springs is not None) and self.particles is not None:  # packed records follow
+            self.particles.repack_records()
         if self.particles is not None:  # VBDConfig.multilevel before the first step: aggregates follow the tear
             listed = {"triangles": triangles, "tets": tets, "springs": springs}
             rows = {kind: self.tearing.rows(kind, r) for kind, r in listed.items() if r is not None}
@@ -754,13 +754,13 @@ class SolverVBD(SolverBase, CouplingInterface):
         ``BODY_PROPERTIES`` / ``BODY_INERTIAL_PROPERTIES``: the solved bodies are read again, so a
         body switched between kinematic and dynamic at run time is simulated as such. Element
         materials and particle masses are read from the model every step and need no call, except
-        with ``VBDConfig.tet_layout="packed"``: any call packs the tets' records again.
+        with ``VBDConfig.tet_layout`` or ``spring_layout`` ``"packed"``: any call packs the records again.
         ``JOINT_PROPERTIES`` / ``JOINT_DOF_PROPERTIES`` / ``JOINT_REFERENCE_POSE_PROPERTIES``: the joints
         are read again (``joint_enabled`` alone needs no call: it is read every step).
         """
         flags = int(flags)
-        if self.particles is not None:  # VBDConfig.tet_layout="packed": the records from the model's arrays again
-            self.particles.repack_tets()
+        if self.particles is not None:  # VBDConfig.tet_layout / spring_layout: the records from the arrays again
+            self.particles.repack_records()
         if self.rigid and flags & int(ModelFlags.BODY_PROPERTIES | ModelFlags.BODY_INERTIAL_PROPERTIES):
             self.rigid.refresh_bodies()
             self.coupling = self._soft_rigid_coupling()

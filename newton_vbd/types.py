@@ -1,7 +1,7 @@
 """Structs, flags and options the kernels share. No logic beyond one-line predicates.
 
 Each element ``*Data`` struct views the Newton model arrays of one element kind (no copies,
-except the derived ``rest_volume`` and, with ``VBDConfig.tet_layout="packed"``, the tets' records),
+except the derived ``rest_volume`` and the packed records of ``VBDConfig.tet_layout`` / ``spring_layout``),
 so a model edit of a material is seen by the next step.
 The contact structs hold the fixed-capacity contact buffers of :mod:`newton_vbd.contacts` and
 :mod:`newton_vbd.self_contact`. :class:`ElementFlags` and :class:`ContactFlags` are the keys of
@@ -93,11 +93,27 @@ class Adjacency:
 
 
 @wp.struct
+class SpringRecord:
+    """One spring in one 32-byte record (``VBDConfig.spring_layout="packed"``): 8 + 3 · 4 B and 12 B of
+    padding, so record e is the 32-byte sector 32 e of a 64-byte (CPU) or 256-byte (CUDA) aligned
+    allocation."""
+
+    indices: wp.vec2i  # the spring's two particles (model.spring_indices)
+    rest_length: float  # [m]
+    stiffness: float  # k [N/m]
+    damping: float  # k_d [N·s/m]
+    padding: wp.vec3  # unused: the record fills its sector
+
+
+@wp.struct
 class SpringData:
     indices: wp.array2d[wp.int32]  # (n, 2)
     rest_length: wp.array[float]  # [m]
     stiffness: wp.array[float]  # k [N/m]
     damping: wp.array[float]  # k_d [N·s/m]
+    # (n,) the same per spring in one record, with VBDConfig.spring_layout="packed" (an extra copy, read by
+    # the one-thread-per-vertex block solve); empty otherwise
+    records: wp.array[SpringRecord]
 
 
 @wp.struct

@@ -1,9 +1,11 @@
-"""The packed tet record (``VBDConfig.tet_layout="packed"``; a GPU memory-traffic experiment, issue 32
-item 4) computes what the four arrays compute, to float32 rounding.
+"""The packed element records (``VBDConfig.tet_layout="packed"``, ``spring_layout="packed"``; a GPU
+memory-traffic experiment, issue 32 item 4) compute what the arrays compute: the springs' bitwise (the
+same values), the tets' to float32 rounding.
 
-The record folds the rest volume into the moduli (V μ, V λ, V k_d), so it rounds once more than the
-arrays do: not bitwise. One tiny tet cube falls onto the ground (contacts on, damping on, μ, λ, k_d
-different in every tet, one tet disabled with μ = λ = 0 and k_d ≠ 0). Checked:
+The tet record folds the rest volume into the moduli (V μ, V λ, V k_d), so it rounds once more than
+the arrays do. One tiny tet cube falls onto the ground (contacts on, damping on, μ, λ, k_d different in
+every tet, one tet disabled with μ = λ = 0 and k_d ≠ 0) beside a hanging spring cloth (k, k_d
+different in every spring), both kinds packed in one kernel. Checked:
 
 * the records are the arrays, V times each modulus (a modulus left out, swapped or multiplied by V
   twice fails here, and in the next check);
@@ -11,9 +13,10 @@ different in every tet, one tet disabled with μ = λ = 0 and k_d ≠ 0). Checke
   (xᵗ ≠ x), to 1e-6 of the element's float64 gradient scale / largest Hessian entry; the damping term
   is checked to matter there by more than 100× that tolerance; ``"packed_v4"`` (the same records read
   four words at a time on CUDA) bitwise ``"packed"``'s;
+* every spring corner's force and Hessian from its record, bitwise the arrays';
 * the trajectory of the packed one-thread block solve against the arrays' to 1e-6 of |x|, with the
-  block solve reading the records only (an edit of ``model.tet_materials`` changes nothing until
-  ``notify_model_changed`` packs again).
+  block solve reading the records only (an edit of ``model.tet_materials`` and ``spring_stiffness``
+  changes nothing until ``notify_model_changed`` packs again).
 """
 
 import newton
@@ -21,14 +24,16 @@ import numpy as np
 import warp as wp
 
 import newton_vbd
-from newton_vbd.energies import TET_LAYOUTS, tet
-from newton_vbd.types import TetData
+from newton_vbd.energies import KIND, RECORD_LAYOUTS, tet
+from newton_vbd.types import SpringData, TetData
 
 DT = 1.0 / 240.0
 TOL = 1.0e-6
-ARRAYS_FH = TET_LAYOUTS["arrays"].force_hessian
-PACKED_FH = TET_LAYOUTS["packed"].force_hessian
-V4_FH = TET_LAYOUTS["packed_v4"].force_hessian
+ARRAYS_FH = KIND["tets"].force_hessian
+PACKED_FH = RECORD_LAYOUTS["tets"]["packed"].force_hessian
+V4_FH = RECORD_LAYOUTS["tets"]["packed_v4"].force_hessian
+SPRING_FH = KIND["springs"].force_hessian
+PACKED_SPRING_FH = RECORD_LAYOUTS["springs"]["packed"].force_hessian
 
 
 def _both_layouts(
@@ -51,7 +56,25 @@ def _both_layouts(
     h_out[2, e * 4 + c] = h
 
 
+def _spring_layouts(
+    data: SpringData,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+    f_out: wp.array2d[wp.vec3],
+    h_out: wp.array2d[wp.mat33],
+):
+    e, c = wp.tid()
+    f, h = SPRING_FH(e, c, x, x_prev, data, dt)
+    f_out[0, e * 2 + c] = f
+    h_out[0, e * 2 + c] = h
+    f, h = PACKED_SPRING_FH(e, c, x, x_prev, data, dt)
+    f_out[1, e * 2 + c] = f
+    h_out[1, e * 2 + c] = h
+
+
 BOTH_LAYOUTS = wp.kernel(_both_layouts, name="test_tet_layouts", module="unique")
+SPRING_LAYOUTS = wp.kernel(_spring_layouts, name="test_spring_layouts", module="unique")
 
 
 def _model():
@@ -75,6 +98,26 @@ def _model():
         k_damp=1.0e-1,
         particle_radius=0.005,
     )
+    b.add_cloth_grid(
+        pos=wp.vec3(0.3, 0.0, 0.5),
+        rot=wp.quat_identity(),
+        vel=wp.vec3(0.0, 0.0, 0.0),
+        dim_x=4,
+        dim_y=3,
+        cell_x=0.05,
+        cell_y=0.05,
+        mass=0.01,
+        fix_left=True,
+        tri_ke=1.0e3,
+        tri_ka=1.0e3,
+        tri_kd=1.0e-2,
+        edge_ke=1.0,
+        edge_kd=1.0e-3,
+        add_springs=True,
+        spring_ke=1.0e3,
+        spring_kd=1.0e-2,
+        particle_radius=0.01,
+    )
     newton_vbd.color(b)
     model = b.finalize("cpu")
     model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e4, 10.0, 0.5
@@ -83,6 +126,9 @@ def _model():
     m *= rng.uniform(0.5, 1.5, size=m.shape).astype(np.float32)  # every tet, every modulus its own
     m[0, :2] = 0.0  # disabled (Newton's convention), its damping left on: no energy either way
     model.tet_materials.assign(m)
+    for name in ("spring_stiffness", "spring_damping", "spring_rest_length"):
+        a = getattr(model, name)
+        a.assign(a.numpy() * rng.uniform(0.8, 1.2, size=a.shape).astype(np.float32))
     return model
 
 
@@ -110,26 +156,42 @@ def _expected_records(tets: TetData) -> dict:
     }
 
 
-def _assert_records(tets: TetData):
+def _assert_records(tets: TetData, springs: SpringData):
     records = tets.records.numpy()
     expected = _expected_records(tets)
     assert records.dtype.itemsize == 64 and tets.records.strides == (64,)
     for name, value in expected.items():
         np.testing.assert_array_equal(records[name].reshape(value.shape), value, err_msg=name)
+    records = springs.records.numpy()
+    assert records.dtype.itemsize == 32 and springs.records.strides == (32,) and springs.records.ptr % 32 == 0
+    for name in ("indices", "rest_length", "stiffness", "damping"):
+        value = getattr(springs, name).numpy()
+        np.testing.assert_array_equal(records[name].reshape(value.shape), value, err_msg=name)
 
 
-def test_packed_tets_compute_what_the_arrays_compute():
+def test_packed_records_compute_what_the_arrays_compute():
     model = _model()
     arrays_solver, _, arrays = _run(model, 3)
-    packed_solver, before, packed = _run(model, 3, tet_layout="packed")
-    assert packed_solver.particles.block_solve.key.endswith("_tets_packed")
-    assert not arrays_solver.particles.block_solve.key.endswith("_tets_packed")
+    packed_solver, before, packed = _run(model, 3, tet_layout="packed", spring_layout="packed")
+    assert packed_solver.particles.block_solve.key.endswith("_springs_packed_tets_packed")
+    assert "packed" not in arrays_solver.particles.block_solve.key
     p = packed_solver.particles
+    assert p.flags.springs and p.flags.tets and p.flags.triangles and p.flags.bending
     assert p.contacts.data.shapes.count.numpy().sum() > 0, "the case must exercise ground contacts"
-    tets = p.elements.tets
-    assert arrays_solver.particles.elements.tets.records is None  # the default packs nothing
-    _assert_records(tets)
+    tets, springs = p.elements.tets, p.elements.springs
+    default = arrays_solver.particles.elements
+    assert default.tets.records is None and default.springs.records is None  # the default packs nothing
+    _assert_records(tets, springs)
     assert tets.records.ptr % 64 == 0
+
+    # Every spring corner at a moving state: the same values, the same bits.
+    ns = springs.indices.shape[0]
+    f = wp.zeros((2, 2 * ns), dtype=wp.vec3)
+    h = wp.zeros((2, 2 * ns), dtype=wp.mat33)
+    wp.launch(SPRING_LAYOUTS, dim=(ns, 2), inputs=[springs, packed.particle_q, before.particle_q, DT], outputs=[f, h])
+    f, h = f.numpy(), h.numpy()
+    assert np.abs(f[0]).max() > 0.0 and np.abs(h[0]).max() > 0.0
+    assert f[1].tobytes() == f[0].tobytes() and h[1].tobytes() == h[0].tobytes()
 
     # Every corner of every tet at a moving state, both layouts in one kernel.
     n = tets.indices.shape[0]
@@ -174,11 +236,15 @@ def test_packed_tets_compute_what_the_arrays_compute():
     assert np.abs(qp - qa).max() <= TOL * np.abs(qa).max(), np.abs(qp - qa).max()
 
     # The block solve reads the records only: an edit of the model's materials is seen after a repack.
-    m = model.tet_materials.numpy()
-    model.tet_materials.assign(m * np.float32(2.0))
-    _, _, unchanged = _run(model, 3, solver=packed_solver)
-    assert unchanged.particle_q.numpy().tobytes() == packed.particle_q.numpy().tobytes()
-    packed_solver.notify_model_changed(newton.ModelFlags.MODEL_PROPERTIES)
-    _assert_records(tets)
-    _, _, stiffer = _run(model, 3, solver=packed_solver)
-    assert np.abs(stiffer.particle_q.numpy() - packed.particle_q.numpy()).max() > 1.0e-5
+    tet_rows, spring_rows = model.tet_indices.numpy(), model.spring_indices.numpy().reshape(-1, 2)
+    for name, rows in (("tet_materials", tet_rows), ("spring_stiffness", spring_rows)):
+        a = getattr(model, name)
+        a.assign(a.numpy() * np.float32(2.0))
+        _, _, unchanged = _run(model, 3, solver=packed_solver)
+        assert unchanged.particle_q.numpy().tobytes() == packed.particle_q.numpy().tobytes(), name
+        packed_solver.notify_model_changed(newton.ModelFlags.MODEL_PROPERTIES)
+        _assert_records(tets, springs)
+        _, _, stiffer = _run(model, 3, solver=packed_solver)
+        moved = np.abs(stiffer.particle_q.numpy() - packed.particle_q.numpy()).max(axis=1)
+        assert moved[np.unique(rows)].max() > 1.0e-5, name  # the edited kind's vertices move differently
+        packed = stiffer

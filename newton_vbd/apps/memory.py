@@ -37,7 +37,7 @@ PURPOSES: tuple[tuple[str, str], ...] = (
     (r"\.particles\.contacts\.", "contact counts"),
     (r"\.particles\.elements\.\w+_adj\.sliced_", "adjacency (sliced)"),
     (r"\.particles\.elements\.\w+_adj\.", "adjacency"),
-    (r"\.particles\.elements\.tets\.records$", "packed tet records"),
+    (r"\.particles\.elements\.(tets|springs)\.records$", "packed element records"),
     (r"\.particles\.elements\.", "per-element caches"),
     (r"\.particles\.color_groups", "coloring"),
     (r"\.particles\.(record|iterating|used)$", "convergence record"),

@@ -217,15 +217,20 @@ triangles that carry drag or lift), last so that a scene without it sums the oth
 
 KIND = {kind.name: kind for kind in KINDS}
 
-TET_LAYOUTS: dict[str, ElementKind] = {
-    "arrays": KIND["tets"],
-    "packed": replace(KIND["tets"], force_hessian=tet.tet_functions("packed").force_hessian),
-    "packed_v4": replace(KIND["tets"], force_hessian=tet.tet_functions("packed_v4").force_hessian),
+RECORD_LAYOUTS: dict[str, dict[str, ElementKind]] = {
+    "springs": {"packed": replace(KIND["springs"], force_hessian=spring.spring_functions("packed").force_hessian)},
+    "tets": {
+        "packed": replace(KIND["tets"], force_hessian=tet.tet_functions("packed").force_hessian),
+        "packed_v4": replace(KIND["tets"], force_hessian=tet.tet_functions("packed_v4").force_hessian),
+    },
 }
-"""The tets by ``VBDConfig.tet_layout``: the force and Hessian read from the model's four arrays, or
-from one :class:`~newton_vbd.types.TetRecord` per tet (``TetData.records``), the walk of the
-one-thread-per-vertex block solve (:func:`newton_vbd.particle_solve.scene_kinds`); its line search's
-energies and every other path read the arrays."""
+"""Kinds whose force and Hessian the one-thread-per-vertex block solve can read from one record per
+element (``VBDConfig.spring_layout``, ``tet_layout``; ``types.SpringRecord``, ``types.TetRecord``): kind
+name → layout → the kind with that ``force_hessian`` (:func:`newton_vbd.particle_solve.scene_kinds`);
+its line search's energies and every other path read the arrays ("arrays", the table's own entry)."""
+
+PACK_RECORDS: dict[str, Callable] = {"springs": spring.pack_spring_records, "tets": tet.pack_tet_records}
+"""Kind name → ``(data, device) -> None``: fills (first call: allocates) ``data.records`` from ``data``'s arrays."""
 
 
 def kinds(membrane_model: str) -> tuple[ElementKind, ...]:

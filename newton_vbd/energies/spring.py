@@ -6,87 +6,164 @@ The Hessian block is exact except that the transverse coefficient s / l, negativ
 compressed spring, is clamped at 0 (the block stays PSD).
 """
 
+import functools
+from typing import NamedTuple
+
 import numpy as np
 import warp as wp
 
 from ..checks import check_finite_nonnegative, host
-from ..types import Elements, SpringData
+from ..types import MODULE_OPTIONS, Elements, SpringData, SpringRecord
 from .float64 import ElementBlock, Terms, norm, np64
 
 _MIN_LENGTH = 1.0e-12  # [m] coincident endpoints: no direction, no force
 
 
-@wp.func
-def spring_energy(
-    element: int,
-    corner: int,
-    p: wp.vec3,
-    x: wp.array[wp.vec3],
-    x_prev: wp.array[wp.vec3],
-    data: SpringData,
-    dt: float,
-) -> float:
-    a = data.indices[element, 0]
-    b = data.indices[element, 1]
-    xa = x[a]
-    xb = x[b]
-    if corner == 0:
-        xa = p
-    elif corner == 1:
-        xb = p
-    length = wp.length(xa - xb)
-    stretch = length - data.rest_length[element]
-    rate = length - wp.length(x_prev[a] - x_prev[b])
-    return 0.5 * data.stiffness[element] * stretch * stretch + 0.5 * data.damping[element] / dt * rate * rate
+# ---------------------------------------------------------------- where a spring's numbers are read
+# Two layouts of the same numbers (VBDConfig.spring_layout), one accessor each per number: "arrays",
+# the model's spring_indices, spring_rest_length, spring_stiffness, spring_damping; "packed", one
+# 32-byte SpringRecord per spring (the same values, so the same bits).
 
 
 @wp.func
-def spring_force_hessian(
-    element: int,
-    corner: int,
-    x: wp.array[wp.vec3],
-    x_prev: wp.array[wp.vec3],
-    data: SpringData,
-    dt: float,
-):
-    a = data.indices[element, 0]
-    b = data.indices[element, 1]
-    other = b
-    if corner == 1:
-        other = a
-    me = a + b - other
-    d = x[me] - x[other]
-    length = wp.length(d)
-    if length < _MIN_LENGTH:
-        return wp.vec3(0.0), wp.mat33(0.0)
-    n = d / length
-    k = data.stiffness[element]
-    kd_h = data.damping[element] / dt
-    # s = dE/dl: elastic tension plus the damping "tension" of the length change this step.
-    s = k * (length - data.rest_length[element]) + kd_h * (length - wp.length(x_prev[a] - x_prev[b]))
-    nn = wp.outer(n, n)
-    hessian = (k + kd_h) * nn + (wp.max(s, 0.0) / length) * (wp.identity(n=3, dtype=float) - nn)
-    return -s * n, hessian
+def _arrays_index(element: int, corner: int, data: SpringData) -> int:
+    return data.indices[element, corner]
 
 
 @wp.func
-def spring_coarse_force_hessian(
-    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: SpringData, dt: float
-):
-    """−∂E/∂u and the PSD block of ∂²E/∂u² of the move x_a += w_a u, x_b += w_b u: E depends on
-    x_a − x_b only, which moves by (w_a − w_b) u, so both are corner 0's times (w_a − w_b)ⁿ; and E."""
-    s = w[0] - w[1]
-    f, h = spring_force_hessian(element, 0, x, x_prev, data, dt)
-    return s * f, (s * s) * h, spring_energy(element, -1, wp.vec3(0.0), x, x_prev, data, dt)
+def _arrays_rest_length(element: int, data: SpringData) -> float:
+    return data.rest_length[element]
 
 
 @wp.func
-def spring_coarse_energy(
-    element: int, w: wp.vec4, u: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: SpringData, dt: float
-) -> float:
-    """E of ``element`` after the move x_a += w_a u (corner 0 carries the relative move)."""
-    a = data.indices[element, 0]
-    return spring_energy(element, 0, x[a] + (w[0] - w[1]) * u, x, x_prev, data, dt)
+def _arrays_stiffness(element: int, data: SpringData) -> float:
+    return data.stiffness[element]
+
+
+@wp.func
+def _arrays_damping(element: int, data: SpringData) -> float:
+    return data.damping[element]
+
+
+@wp.func
+def _packed_index(element: int, corner: int, data: SpringData) -> int:
+    return data.records[element].indices[corner]
+
+
+@wp.func
+def _packed_rest_length(element: int, data: SpringData) -> float:
+    return data.records[element].rest_length
+
+
+@wp.func
+def _packed_stiffness(element: int, data: SpringData) -> float:
+    return data.records[element].stiffness
+
+
+@wp.func
+def _packed_damping(element: int, data: SpringData) -> float:
+    return data.records[element].damping
+
+
+class SpringFunctions(NamedTuple):
+    """The spring energy's ``wp.func`` s of :data:`~newton_vbd.energies.KINDS` (signatures there) for one layout."""
+
+    energy: object
+    force_hessian: object
+    coarse_force_hessian: object
+    coarse_energy: object
+
+
+@functools.cache
+def spring_functions(layout: str) -> SpringFunctions:
+    """The spring energy read from ``layout`` (``VBDConfig.spring_layout``: "arrays" or "packed")."""
+    index, rest_length_of, stiffness_of, damping_of = {
+        "arrays": (_arrays_index, _arrays_rest_length, _arrays_stiffness, _arrays_damping),
+        "packed": (_packed_index, _packed_rest_length, _packed_stiffness, _packed_damping),
+    }[layout]
+
+    @wp.func
+    def spring_energy(
+        element: int,
+        corner: int,
+        p: wp.vec3,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        data: SpringData,
+        dt: float,
+    ) -> float:
+        a = index(element, 0, data)
+        b = index(element, 1, data)
+        xa = x[a]
+        xb = x[b]
+        if corner == 0:
+            xa = p
+        elif corner == 1:
+            xb = p
+        length = wp.length(xa - xb)
+        stretch = length - rest_length_of(element, data)
+        rate = length - wp.length(x_prev[a] - x_prev[b])
+        return (
+            0.5 * stiffness_of(element, data) * stretch * stretch + 0.5 * damping_of(element, data) / dt * rate * rate
+        )
+
+    @wp.func
+    def spring_force_hessian(
+        element: int,
+        corner: int,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        data: SpringData,
+        dt: float,
+    ):
+        a = index(element, 0, data)
+        b = index(element, 1, data)
+        other = b
+        if corner == 1:
+            other = a
+        me = a + b - other
+        d = x[me] - x[other]
+        length = wp.length(d)
+        if length < _MIN_LENGTH:
+            return wp.vec3(0.0), wp.mat33(0.0)
+        n = d / length
+        k = stiffness_of(element, data)
+        kd_h = damping_of(element, data) / dt
+        # s = dE/dl: elastic tension plus the damping "tension" of the length change this step.
+        s = k * (length - rest_length_of(element, data)) + kd_h * (length - wp.length(x_prev[a] - x_prev[b]))
+        nn = wp.outer(n, n)
+        hessian = (k + kd_h) * nn + (wp.max(s, 0.0) / length) * (wp.identity(n=3, dtype=float) - nn)
+        return -s * n, hessian
+
+    @wp.func
+    def spring_coarse_force_hessian(
+        element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: SpringData, dt: float
+    ):
+        """−∂E/∂u and the PSD block of ∂²E/∂u² of the move x_a += w_a u, x_b += w_b u: E depends on
+        x_a − x_b only, which moves by (w_a − w_b) u, so both are corner 0's times (w_a − w_b)ⁿ; and E."""
+        s = w[0] - w[1]
+        f, h = spring_force_hessian(element, 0, x, x_prev, data, dt)
+        return s * f, (s * s) * h, spring_energy(element, -1, wp.vec3(0.0), x, x_prev, data, dt)
+
+    @wp.func
+    def spring_coarse_energy(
+        element: int,
+        w: wp.vec4,
+        u: wp.vec3,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        data: SpringData,
+        dt: float,
+    ) -> float:
+        """E of ``element`` after the move x_a += w_a u (corner 0 carries the relative move)."""
+        a = index(element, 0, data)
+        return spring_energy(element, 0, x[a] + (w[0] - w[1]) * u, x, x_prev, data, dt)
+
+    return SpringFunctions(spring_energy, spring_force_hessian, spring_coarse_force_hessian, spring_coarse_energy)
+
+
+# The springs of every path but the packed one-thread block solve (VBDConfig.spring_layout="arrays" everywhere).
+spring_energy, spring_force_hessian, spring_coarse_force_hessian, spring_coarse_energy = spring_functions("arrays")
 
 
 # ---------------------------------------------------------------- model side (the element-kind table)
@@ -106,6 +183,44 @@ def spring_upload(model, device) -> SpringData:
     data.stiffness = model.spring_stiffness
     data.damping = model.spring_damping
     return data
+
+
+def _pack_records(
+    indices: wp.array2d[wp.int32],
+    rest_length: wp.array[float],
+    stiffness: wp.array[float],
+    damping: wp.array[float],
+    records_out: wp.array[SpringRecord],
+):
+    e = wp.tid()
+    record = SpringRecord()
+    record.indices = wp.vec2i(indices[e, 0], indices[e, 1])
+    record.rest_length = rest_length[e]
+    record.stiffness = stiffness[e]
+    record.damping = damping[e]
+    record.padding = wp.vec3(0.0)
+    records_out[e] = record
+
+
+@functools.cache
+def _pack_kernel():
+    """Compiled only where ``VBDConfig.spring_layout="packed"`` asks for it."""
+    return wp.kernel(_pack_records, name="vbd_pack_spring_records", module="unique", module_options=MODULE_OPTIONS)
+
+
+def pack_spring_records(data: SpringData, device) -> None:
+    """``data.records`` (allocated on the first call) from ``data``'s arrays: one :class:`SpringRecord`
+    per spring (``VBDConfig.spring_layout="packed"``). Launches only after the first call (capturable)."""
+    n = data.indices.shape[0]
+    if data.records is None or data.records.shape[0] != n:
+        data.records = wp.empty(n, dtype=SpringRecord, device=device)
+    wp.launch(
+        _pack_kernel(),
+        dim=n,
+        inputs=[data.indices, data.rest_length, data.stiffness, data.damping],
+        outputs=[data.records],
+        device=device,
+    )
 
 
 def spring_active(model, rows: np.ndarray) -> np.ndarray:
