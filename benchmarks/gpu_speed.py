@@ -103,9 +103,7 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
     "ours_packed_sliced": dict(NO_SPLIT, tet_layout="packed", spring_layout="packed", adjacency_layout="sliced"),
     # the tet records in four 16-byte loads each (ld.global.nc.v4: 4 load instructions a record, not 16)
     "ours_packed_v4": dict(NO_SPLIT, tet_layout="packed_v4", spring_layout="packed"),
-    "ours_packed_v4_sliced": dict(
-        NO_SPLIT, tet_layout="packed_v4", spring_layout="packed", adjacency_layout="sliced"
-    ),
+    "ours_packed_v4_sliced": dict(NO_SPLIT, tet_layout="packed_v4", spring_layout="packed", adjacency_layout="sliced"),
     # the one-thread kernel under a register cap (tets + ground 94, springs 80 registers uncapped; 256
     # threads a block: 2 / 3 resident blocks per SM uncapped, 3 at 80, 4 at 64): occupancy against spills
     "ours_r80": dict(NO_SPLIT, max_registers=80),

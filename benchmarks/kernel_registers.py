@@ -32,7 +32,7 @@ def main() -> None:
     parser.add_argument(
         "--records",
         default="arrays",
-        help="VBDConfig.tet_layout values; but for arrays, spring_layout='packed' with each (scenes with tets or springs)",
+        help="VBDConfig.tet_layout values, each but arrays with spring_layout='packed' (tet or spring scenes)",
     )
     parser.add_argument("--arch", type=int, default=90)
     parser.add_argument("--ptx-version", default="9.0")

@@ -7,7 +7,8 @@
 For each scene (gpu_speed.py's builders: a soft tet cube on the ground with contacts, the hanging
 spring cloth, batched worlds of the 343-vertex cube on the ground, and the membrane cloth of the split
 part, ours with ``block_split`` off and on: ``"always"``, which on CUDA splits gpu_speed's
-``membrane_68k`` as the default ``"auto"`` does) and size, both solvers,
+``membrane_68k`` as the default ``"auto"`` does; the tet cube and the spring cloth also with their
+packed element records, ``VBDConfig.tet_layout`` / ``spring_layout="packed"``) and size, both solvers,
 10 iterations, bytes per vertex:
 
 * by purpose: the arrays each solver holds (``newton_vbd.apps.memory.solver_arrays``: reachable

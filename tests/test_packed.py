@@ -223,9 +223,7 @@ def test_packed_records_compute_what_the_arrays_compute():
     undamped.records = tets.records
     f0 = wp.zeros((3, 4 * n), dtype=wp.vec3)
     h0 = wp.zeros((3, 4 * n), dtype=wp.mat33)
-    wp.launch(
-        BOTH_LAYOUTS, dim=(n, 4), inputs=[undamped, packed.particle_q, before.particle_q, DT], outputs=[f0, h0]
-    )
+    wp.launch(BOTH_LAYOUTS, dim=(n, 4), inputs=[undamped, packed.particle_q, before.particle_q, DT], outputs=[f0, h0])
     damping = np.abs(h0.numpy().reshape(3, n, 4, 9)[0] - h[0]).max(axis=(1, 2))[1:] / h_scale
     assert damping.min() > 100.0 * TOL, damping.min()
 
