@@ -369,6 +369,11 @@ def pack_tet_records(data: TetData, device) -> None:
     n = data.indices.shape[0]
     if data.records is None or data.records.shape[0] != n:
         data.records = wp.empty(n, dtype=TetRecord, device=device)
+        if data.records.ptr % 64:  # "packed_v4" reads 16-byte words; a record is to fill two sectors
+            raise RuntimeError(
+                f"the tet records' allocation is at {data.records.ptr:#x}, not 64-byte aligned (Warp allocates "
+                '64-byte aligned on the CPU, 256 on CUDA); use VBDConfig.tet_layout="arrays"'
+            )
     wp.launch(
         _pack_kernel(),
         dim=n,
