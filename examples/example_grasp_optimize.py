@@ -44,7 +44,9 @@ knots 3.5 cm → (2.05, 1.82, 1.58) cm (the fingers touch at 0.5 cm), lift knots
 2.63, 5.50) cm. The earlier loss (``--slip com``, same run otherwise) ends at loss 20.65, lift 4.98 cm,
 peak 0.070 and COM measure 1.87 mm, but the same mean contact slip, 0.64 mm (largest 1.09 mm): it
 spent 40 % more squeeze against COM motion that is no slip. A grip too weak to hold the cube (11 mm
-closing target) slips 44 mm (mean 42 mm): the fingers rise past it. With ``friction_epsilon`` 1e-4
+closing target) slips 44 mm (mean 42 mm): the fingers rise past it; the optimized knots with the
+fingers' μ 0.75 or 0.7 instead of 0.8 slip 2.3 mm or 15 mm (lifting the cube 4.9 or 3.6 cm): the least
+squeeze that holds is at the edge of sliding. With ``friction_epsilon`` 1e-4
 instead of 1e-3 the optimized knots' contact slip is 1.14 mm: it is Coulomb sliding at the lightly
 pressed contacts, not the friction's regularized creep. 205 s of evaluations in all, 6.6 s each
 (forward and backward; 3 min 53 s for the process, load ~2.5; the earlier loss's run: 232 s for 26).
