@@ -19,6 +19,7 @@ float64 LU on one thread). Times are the fastest of ``--repeats`` runs after a w
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 
 import newton
@@ -71,12 +72,17 @@ def run(
     joint: str = "free",
     held: str = "soft",
     max_substeps: int = 1,
+    solve: str = "auto",
 ) -> dict:
     """``cells`` 0: the cube on the box (its contacts detected once per step before the timed runs);
-    ``max_substeps`` > 1: tolerance-driven steps (``SUBSTEP_TOLERANCE``) split up to that many substeps."""
+    ``max_substeps`` > 1: tolerance-driven steps (``SUBSTEP_TOLERANCE``) split up to that many substeps;
+    ``solve``: the coupled adjoint's (``VBDConfig.adjoint_coupled_solve``; "dense" past 600 unknowns is
+    switched to after construction, bypassing the solver's refusal, to time it)."""
     model = pad(cells, device, joint, held) if cells else cube_on_box(device)
     adaptive = {"tolerance": SUBSTEP_TOLERANCE, "max_substeps": max_substeps} if max_substeps > 1 else {}
-    solver = newton_vbd.SolverVBD(model, iterations=iterations, **adaptive)
+    config = {"adjoint_coupled_solve": solve if solve != "dense" else "auto"}
+    solver = newton_vbd.SolverVBD(model, iterations=iterations, **adaptive, **config)
+    solver.adjoint.use("dense" if solve == "dense" else solver.adjoint.solve)
     states = [model.state(requires_grad=True) for _ in range(steps + 1)]
     detected = [None] * steps
     if not cells:
@@ -113,7 +119,16 @@ def run(
             best[name] = min(best[name], value)
         tape.zero()
     unknowns = solver.adjoint.n
-    return {"particles": model.particle_count, "unknowns": unknowns, **{k: 1e3 * v / steps for k, v in best.items()}}
+    stats = solver.adjoint.stats
+    solves = stats.get("solves", 0) / stats["steps"]  # per backward step (the Schur path's particle solves)
+    iterations = stats.get("iterations", 0) / stats["steps"]
+    return {
+        "particles": model.particle_count,
+        "unknowns": unknowns,
+        "solve": solver.adjoint.solve,
+        "krylov": f"{solves:.0f} / {iterations:.0f}" if solves else "–",
+        **{k: 1e3 * v / steps for k, v in best.items()},
+    }
 
 
 def main():
@@ -126,25 +141,29 @@ def main():
     parser.add_argument("--joints", default="free", help="the pads' box: free, slider, hinge (comma-separated)")
     parser.add_argument("--held", default="soft", help="the pads' attachments: soft, hard (comma-separated)")
     parser.add_argument("--max-substeps", type=int, default=1, help="> 1: adaptive substeps (tolerance 1e-6)")
+    parser.add_argument("--solve", default="auto", help="the coupled adjoint's: auto, dense, schur (comma-separated)")
     args = parser.parse_args()
-    header = ("scene", "particles", "KKT unknowns", "iterations", "forward ms/step", "taped forward ms/step")
-    header += ("backward ms/step", "backward / forward")
+    header = ("scene", "particles", "KKT unknowns", "iterations", "solve", "particle solves / Krylov its per step")
+    header += ("forward ms/step", "taped forward ms/step", "backward ms/step", "backward / forward")
     print("| " + " | ".join(header) + " |")
     print("|---" * len(header) + "|")
     for cells in (int(c) for c in args.cells.split(",")):
         for joint in args.joints.split(",") if cells else ["free"]:
             for held in args.held.split(",") if cells else ["soft"]:
-                for iterations in (int(i) for i in args.iterations.split(",")):
-                    r = run(cells, iterations, args.steps, args.repeats, args.device, joint, held, args.max_substeps)
+                for iterations, solve in itertools.product(
+                    (int(i) for i in args.iterations.split(",")), args.solve.split(",")
+                ):
+                    r = run(
+                        cells, iterations, args.steps, args.repeats, args.device, joint, held, args.max_substeps, solve
+                    )
                     name = f"{cells}×{cells}×1 pad" if cells else "cube on box"
                     name += " held hard" if held == "hard" else ""
                     name += f" on a {joint}" if joint != "free" else ""
                     name += f", ≤ {args.max_substeps} substeps" if args.max_substeps > 1 else ""
-                    print(
-                        f"| {name} | {r['particles']} | {r['unknowns']} | {iterations} | {r['plain']:.1f} | "
-                        f"{r['taped']:.1f} | {r['backward']:.1f} | {r['backward'] / r['plain']:.2f} |",
-                        flush=True,
-                    )
+                    fields = (r["particles"], r["unknowns"], iterations, r["solve"], r["krylov"])
+                    fields += (f"{r['plain']:.1f}", f"{r['taped']:.1f}", f"{r['backward']:.1f}")
+                    fields += (f"{r['backward'] / r['plain']:.2f}",)
+                    print(f"| {name} | " + " | ".join(str(c) for c in fields) + " |", flush=True)
 
 
 if __name__ == "__main__":

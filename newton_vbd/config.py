@@ -322,6 +322,15 @@ class VBDConfig:
     self-contact (its couplings are outside the element graph: ``True`` raises) or BiCGSTAB's
     contact scenes under ``None`` / ``"switch"``."""
 
+    adjoint_coupled_solve: str = "auto"
+    """The backward of a step with particles coupled to dynamic bodies (attachments, body–particle
+    contacts; :mod:`newton_vbd.adjoint.coupled`): ``"dense"`` assembles the whole coupled Jacobian
+    (3 × particles + 6 × (bodies + joints) unknowns, 3 × particles residual-adjoint launches) and solves
+    it by one float64 LU on a device thread; ``"schur"`` solves the Schur complement onto the body
+    unknowns (:mod:`newton_vbd.adjoint.schur`: one particle Krylov solve per row of a body that may
+    touch particles, plus one, and a float64 LU of 6 × (bodies + joints) ≤ 600); ``"auto"``: dense up
+    to 600 unknowns in all, Schur above (benchmarks/RESULTS.md, issue 31)."""
+
     track_convergence: bool = False
     """Record G(x) and ‖∇G(x)‖ after the initial guess and after every iteration of each step
     (device-side); read the last step's record with :meth:`SolverVBD.convergence`. The record
@@ -572,6 +581,11 @@ class VBDConfig:
         ):
             raise ValueError(
                 f"VBDConfig.adjoint_assemble must be None, True, False or 'switch', got {self.adjoint_assemble!r}"
+            )
+        if self.adjoint_coupled_solve not in ("auto", "dense", "schur"):
+            raise ValueError(
+                "VBDConfig.adjoint_coupled_solve must be 'auto', 'dense' or 'schur', "
+                f"got {self.adjoint_coupled_solve!r}"
             )
         if (
             isinstance(self.adjoint_max_iterations, bool)

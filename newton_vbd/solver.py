@@ -35,6 +35,7 @@ from .adaptive import AdaptiveStep
 from .adjoint import StepAdjoint, active_tape, suspended_tape
 from .adjoint.coupled import CoupledStepAdjoint
 from .adjoint.rigid import RigidStepAdjoint
+from .adjoint.schur import coupled_bodies
 from .config import VBDConfig
 from .coupling import SoftRigidCoupling, proxy_particle_shape_forces, shape_contact_wrenches
 from .dat import RigidSoftTruncation
@@ -362,9 +363,9 @@ class SolverVBD(SolverBase, CouplingInterface):
             if self._rigid_only_adjoint():
                 self.adjoint = RigidStepAdjoint(self.rigid, self.config)
             elif self._coupled_adjoint():
+                particles = StepAdjoint(self.particles, self.config, self.rigid, self.dat)
                 self.adjoint = CoupledStepAdjoint(
-                    StepAdjoint(self.particles, self.config, self.rigid, self.dat),
-                    RigidStepAdjoint(self.rigid, self.config),
+                    particles, RigidStepAdjoint(self.rigid, self.config), coupled_bodies(self, particles.bodies)
                 )
             else:
                 self.adjoint = StepAdjoint(self.particles, self.config, self.rigid, self.dat)

@@ -88,7 +88,7 @@ from .rigid import (
     kkt_inertia_rows,
     kkt_residual,
 )
-from .step import SubstepRecords, _shallow
+from .step import STAT_NAMES, SubstepRecords, _shallow, read_stats
 
 wp.set_module_options(MODULE_OPTIONS)
 
@@ -490,6 +490,24 @@ def _force(a: int, att: AttachmentData, x: wp.array[wp.vec3], x_prev: wp.array[w
     return C, C0, att.stiffness[a] * C + (att.damping[a] / dt) * (C - C0)
 
 
+@wp.func
+def _attachment_blocks(
+    a: int,
+    att: AttachmentData,
+    body_q: wp.array[wp.transform],
+    body_com: wp.array[wp.vec3],
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    dt: float,
+):
+    """(s, [r]×, [g]×[r]× + s [r]×[r]×) of soft attachment a: G's blocks (:func:`_coupling_blocks`)."""
+    s = att.stiffness[a] + att.damping[a] / dt
+    _C, _C0, g = _force(a, att, x, x_prev, dt)
+    b = att.body[a]
+    R = _skew(att.anchor[a] - body_com_world(body_q[b], body_com[b]))
+    return s, R, _skew(g) * R + s * (R * R)
+
+
 @wp.kernel
 def _coupling_blocks(
     mass: wp.array[float],
@@ -511,10 +529,7 @@ def _coupling_blocks(
         if not _coupled(a, att, solved):
             continue
         p, b = att.particle[a], att.body[a]
-        s = att.stiffness[a] + att.damping[a] / dt
-        _C, _C0, g = _force(a, att, x, x_prev, dt)
-        R = _skew(att.anchor[a] - body_com_world(body_q[b], body_com[b]))
-        T = _skew(g) * R + s * (R * R)
+        s, R, T = _attachment_blocks(a, att, body_q, body_com, x, x_prev, dt)
         row = n3 + 6 * b
         free = is_free(p, mass, flags)
         for i in range(3):
@@ -677,17 +692,15 @@ class CoupledStepAdjoint:
     particle adjoint (``.particles``, a :class:`~.step.StepAdjoint`) and the rigid one (``.rigid``, a
     :class:`~.rigid.RigidStepAdjoint`) share one dense solve."""
 
-    def __init__(self, particle_adjoint, rigid_adjoint):
+    def __init__(self, particle_adjoint, rigid_adjoint, coupled_bodies: np.ndarray):
+        """``coupled_bodies``: the solved bodies that may couple to particles (:func:`.schur.coupled_bodies`),
+        whose rows the Schur solve runs particle solves for."""
         self.particles, self.rigid = particle_adjoint, rigid_adjoint
         self.model, self.device = model, dev = particle_adjoint.model, particle_adjoint.device
         n = model.particle_count
         self.n3 = 3 * n
         self.n = self.n3 + rigid_adjoint.n
         z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
-        self._M = z((self.n, self.n), wp.float64)
-        self._A = z((self.n, self.n), wp.float64)
-        self._x = z(self.n, wp.float64)
-        self._e = z(n, wp.vec3)
         self._hp = z(n, wp.vec3)
         self._lam = z(n, wp.vec3)
         count = int(model.attachment_particle_body_count or 0)
@@ -712,11 +725,36 @@ class CoupledStepAdjoint:
         self.last_record_nbytes = 0
         self.dropped: set[str] = set()
         self._pending = None  # (state_in, control, contacts) of the step being recorded: the records' shapes
+        self._coupled_bodies = coupled_bodies
+        self._dense = self._schur = None
+        mode = particle_adjoint.config.adjoint_coupled_solve
+        self.use("dense" if mode == "dense" or (mode == "auto" and self.n <= MAX_UNKNOWNS) else "schur")
 
-    TERMS = ("coupling", "turn", "lever")
+    def use(self, solve: str) -> None:
+        """Solve the coupled system densely (``"dense"``) or by the Schur complement onto the bodies
+        (``"schur"``) from the next backward on; ``VBDConfig.adjoint_coupled_solve`` picks the first
+        (tests switch a built scene; allocates, so not inside a graph capture)."""
+        if solve not in ("dense", "schur"):
+            raise ValueError(f"the coupled adjoint solves 'dense' or 'schur', got {solve!r}")
+        if solve == "dense" and self._dense is None:
+            z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=self.device)  # noqa: E731
+            self._dense = True
+            self._M = z((self.n, self.n), wp.float64)
+            self._A = z((self.n, self.n), wp.float64)
+            self._x = z(self.n, wp.float64)
+            self._e = z(self.model.particle_count, wp.vec3)
+        if solve == "schur" and self._schur is None:
+            from .schur import SchurSolve
+
+            self._schur = SchurSolve(self, self._coupled_bodies)
+        self.solve = solve
+        """The solve the next backward uses: ``"dense"`` or ``"schur"``."""
+
+    TERMS = ("coupling", "turn", "lever", "complement")
     """The terms :meth:`drop` leaves out: ``"coupling"`` (G in the multipliers' fit), ``"turn"`` (a held
-    particle's lever r = P − c turning with its body, [f]×[r]× in M) and ``"lever"`` (r's share of the
-    body point's adjoint, μ_τ × f)."""
+    particle's lever r = P − c turning with its body, [f]×[r]× in M), ``"lever"`` (r's share of the
+    body point's adjoint, μ_τ × f) and, in the Schur solve (:mod:`.schur`), ``"complement"`` (its
+    correction Bcᵀ A⁻ᵀ Cᵀ of the body block and Bcᵀ A⁻ᵀ b of its right-hand side)."""
 
     def drop(self, term: str, dropped: bool = True) -> None:
         """Leave a term out (tests: each term moves a gradient): one of :attr:`TERMS`, or any of
@@ -729,17 +767,27 @@ class CoupledStepAdjoint:
     @property
     def stats(self) -> dict[str, float]:
         """Counters since construction (or :meth:`reset_stats`), as the rigid adjoint's: ``steps`` and
-        ``diverged`` (a non-finite solve); the direct solve has no iterations or residual to report.
+        ``diverged`` (a non-finite solve); the dense solve has no iterations or residual to report, the
+        Schur solve (:mod:`.schur`) its particle solves': ``solves``, ``iterations`` (in all),
+        ``max_relative_residual`` and ``unconverged``, as the particle adjoint's.
         With DAT, ``truncated``: backward steps whose forward DAT cut (any pass of the step: not
         differentiated; outside a capture their backward raises)."""
         stats = self.rigid.stats
         if self.particles.dat is not None:
             stats["truncated"] = int(self._truncated.numpy()[0])
+        if self._schur is not None:  # its particle solves: how many, their iterations and residuals
+            schur = read_stats(self._schur._stats, STAT_NAMES)
+            stats["solves"] = schur["steps"]
+            for name in ("iterations", "max_relative_residual", "unconverged"):
+                stats[name] = schur[name]
+            stats["diverged"] += schur["diverged"]
         return stats
 
     def reset_stats(self) -> None:
         self.rigid.reset_stats()
         self._truncated.zero_()
+        if self._schur is not None:
+            self._schur._stats.zero_()
 
     @staticmethod
     def unsupported(solver) -> list[str]:
@@ -749,11 +797,20 @@ class CoupledStepAdjoint:
         rigid, model, config = solver.rigid, solver.model, solver.config
         named = RigidStepAdjoint.unsupported(rigid, config)
         named = [what for what in named if "KKT unknowns" not in what]
-        unknowns = 3 * model.particle_count + 6 * (rigid.body_count + rigid.joints.count)
-        if unknowns > MAX_UNKNOWNS:
+        body_unknowns = ROWS * (rigid.body_count + rigid.joints.count)
+        unknowns = 3 * model.particle_count + body_unknowns
+        if body_unknowns > MAX_UNKNOWNS:
+            named.append(
+                f"{rigid.body_count} bodies and {rigid.joints.count} joints beside particles ({body_unknowns} body "
+                f"unknowns, 6 × (bodies + joints), > {MAX_UNKNOWNS}: the coupled backward's dense body block, "
+                "which its Schur complement keeps)"
+            )
+        elif unknowns > MAX_UNKNOWNS and config.adjoint_coupled_solve == "dense":
             named.append(
                 f"{model.particle_count} particles beside {rigid.body_count} bodies and {rigid.joints.count} joints "
-                f"({unknowns} coupled unknowns > {MAX_UNKNOWNS}: the backward's dense solve)"
+                f"({unknowns} coupled unknowns > {MAX_UNKNOWNS}: the dense solve that "
+                "VBDConfig.adjoint_coupled_solve='dense' asks for; 'auto' or 'schur' solve it by the Schur "
+                "complement onto the bodies)"
             )
         if model.attachment_particle_body_count and solver._attached_to_dynamic_bodies():
             named += CoupledStepAdjoint._unsupported_holds(solver)
@@ -852,9 +909,7 @@ class CoupledStepAdjoint:
         if R.nj:  # λ*: the body rows' multipliers at x*, the coupling wrenches G among their forces
             self._multipliers(rec_p, rec_r, att, count, slots)
         R._jacobian(rec_r, gather=True)  # M_rigid at (0, λ*)
-        self._M.zero_()
-        wp.launch(_rigid_block, dim=(R.n, R.n), inputs=[self.n3, R._M], outputs=[self._M], device=dev)
-        # The particle rows: the residual's adjoint seeded with each unit row, its anchor slot kept.
+        # The residual's adjoint with its anchor and slot-velocity slots kept (M's particle rows' body columns).
         contacts = _shallow(rec_p.contacts_detached)
         if count:
             contacts.attachments = _shallow(rec_p.contacts_detached.attachments)
@@ -865,6 +920,38 @@ class CoupledStepAdjoint:
         s = P._scratch
         adj_inputs = [s["mass"], None, None, s["gravity"], P._no_adj_elements, P._no_adj_contacts]
         adj_inputs += [s["x_prev"], s["v_prev"], s["f_ext"], self._hp, 0.0, None]
+        if self.solve == "schur":
+            self._schur.solve(rec, contacts, adj_inputs)
+        else:
+            self._dense_solve(rec, contacts, adj_inputs)
+        wp.launch(_account, dim=1, inputs=[R._neg_mu], outputs=[R._stats], device=dev)
+        if P.dat is not None:  # outside a capture P._seed_rhs raised for it; inside, counted
+            wp.launch(_count_truncated, dim=1, inputs=[rec_p.truncated], outputs=[self._truncated], device=dev)
+        if not wp.get_device(dev).is_capturing:
+            if self.solve == "schur":
+                self._schur.check()
+            if not np.isfinite(R._neg_mu.numpy()).all() or not np.isfinite(self._lam.numpy()).all():
+                raise FloatingPointError(
+                    "the adjoint solve of a coupled VBD step is singular or not finite; check that the step "
+                    "converged (raise VBDConfig.iterations) and that the state has no NaN"
+                )
+        self._contract_all(rec, adj_q_out, adj_qd_out, adj_q_in, elements)
+
+    def _dense_solve(self, rec, contacts, adj_inputs) -> None:
+        """Mᵀ μ = b assembled densely (3 × particles residual-adjoint launches) and solved by one LU:
+        μ's particle part into ``_lam``, −μ's body part into the rigid adjoint's ``_neg_mu``."""
+        P, R, model, dev = self.particles, self.rigid, self.model, self.device
+        rec_p, rec_r = rec.p, rec.r
+        solved = R.rigid.bodies.solved
+        att = rec_p.contacts.attachments
+        count = att.particle.shape[0] if att.particle is not None else 0
+        slots = self._velocity_grad.shape[0]
+        held = rec_p.held_dynamic
+        body = [rec_r.body_q, model.body_com]
+        s = P._scratch
+        self._M.zero_()
+        wp.launch(_rigid_block, dim=(R.n, R.n), inputs=[self.n3, R._M], outputs=[self._M], device=dev)
+        # The particle rows: the residual's adjoint seeded with each unit row, its anchor slot kept.
         row_inputs = [model.particle_mass, rec_p.flags, rec_p.contacts_detached.shapes, att, solved]
         row_inputs += [rec_r.body_q, model.body_com]
         for k in range(self.n3):
@@ -926,15 +1013,18 @@ class CoupledStepAdjoint:
             outputs=[self._lam, R._neg_mu],
             device=dev,
         )
-        wp.launch(_account, dim=1, inputs=[R._neg_mu], outputs=[R._stats], device=dev)
-        if P.dat is not None:  # outside a capture P._seed_rhs raised for it; inside, counted
-            wp.launch(_count_truncated, dim=1, inputs=[rec_p.truncated], outputs=[self._truncated], device=dev)
-        if not wp.get_device(dev).is_capturing and not np.isfinite(self._x.numpy()).all():
-            raise FloatingPointError(
-                "the adjoint solve of a coupled VBD step is singular or not finite; check that the step converged "
-                "(raise VBDConfig.iterations) and that the state has no NaN"
-            )
-        # θ̄ += −(∂F/∂θ)ᵀ μ: the particle rows' (the held ones' too, as their bodies' rows), G's, the rigid rows'.
+
+    def _contract_all(self, rec, adj_q_out, adj_qd_out, adj_q_in, elements) -> None:
+        """θ̄ += −(∂F/∂θ)ᵀ μ: the particle rows' (the held ones' too, as their bodies' rows), G's, the rigid rows'."""
+        P, R, model, dev = self.particles, self.rigid, self.model, self.device
+        rec_p, rec_r = rec.p, rec.r
+        solved = R.rigid.bodies.solved
+        att = rec_p.contacts.attachments
+        count = att.particle.shape[0] if att.particle is not None else 0
+        shapes = rec_p.contacts.shapes
+        slots = self._velocity_grad.shape[0]
+        held = rec_p.held_dynamic
+        body = [rec_r.body_q, model.body_com]
         if count:
             wp.launch(
                 _held_multipliers, dim=count, inputs=[att, held, *body, R._neg_mu], outputs=[self._lam], device=dev
