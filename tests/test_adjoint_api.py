@@ -309,6 +309,7 @@ _COUPLED = {
     "coupled": ({}, {}),
     "coupled_hinge": ({"joint": "hinge"}, {"iterations": 20}),
     "coupled_substeps": ({"stiffness": float("inf")}, {"iterations": 20, "tolerance": 1.0e-6, "max_substeps": 2}),
+    "coupled_schur": ({"stiffness": float("inf")}, {"adjoint_coupled_solve": "schur"}),  # its Krylov solves, folds
 }
 
 
@@ -319,7 +320,7 @@ def test_captured_forward_and_backward_replay_the_direct_gradients(scene):
     solves iterate on a device flag: same kernels, same order). CG on the cloth, BiCGSTAB on the ball,
     CG on the attached beam (hard and soft attachments to a moving kinematic body), the dense coupled
     solve on the pad attached to a free box (and on a hinge, whose multipliers ``reset`` clears: each replay
-    starts from the same joint state; held hard by the free box, substepped)."""
+    starts from the same joint state; held hard by the free box, substepped; held hard, by the Schur solve)."""
     steps = 3
     runs = []
     for record in (_direct, _captured):

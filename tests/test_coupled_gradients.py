@@ -108,6 +108,7 @@ class Coupled:
         substeps: int = 1,
         iterations: int = ITERATIONS,
         dat: dict | None = None,
+        cells: int = 2,
         **config,
     ):
         """``gripper``: the gripper's fingers pressing the cube (``GRIPPER_WARMUP`` untaped steps), its lift
@@ -117,7 +118,9 @@ class Coupled:
             builder = scenes.gripper(cells=GRIPPER_CELLS).builder
             contacts, joint = True, "gripper"
         else:
-            builder = _cube_on_box() if contacts else _attached_pad(joint=joint, density=density, stiffness=stiffness)
+            builder = (
+                _cube_on_box() if contacts else _attached_pad(cells, joint=joint, density=density, stiffness=stiffness)
+            )
         if dat is not None:
             builder.body_qd[0] = dat["twist"]
             push, steps, settle = dat["push"], dat["steps"], dat["settle"]
@@ -236,6 +239,8 @@ def _coupled(scene: str = "attached") -> Coupled:
         return Coupled(gripper=True, steps=GRIPPER_STEPS)
     if scene == "dat":
         return Coupled(contacts=True, dat=DAT_SCENE)
+    if scene == "large":
+        return Coupled(cells=LARGE_CELLS, steps=LARGE_STEPS)
     hard = scene.startswith("hard")  # the pad's bottom layer held hard: a soft tool held by an arm
     joint = scene.removeprefix("hard_").removesuffix("_substeps")
     joint = joint if joint in DRIVES else None
@@ -359,6 +364,77 @@ def test_a_fixed_particle_hard_attached_to_a_dynamic_body_names_what_is_unsuppor
     solver = newton_vbd.SolverVBD(model, iterations=2)
     s0, s1 = model.state(requires_grad=True), model.state(requires_grad=True)
     with pytest.raises(NotImplementedError, match="a fixed particle hard-attached to a dynamic body"):
+        with wp.Tape():
+            solver.step(s0, s1, None, None, DT)
+
+
+# The Schur solve (newton_vbd.adjoint.schur) against the dense one on the scenes above: the same Mᵀ μ = b, its
+# particle solves to adjoint_tolerance 1e-6 in float32. Measured: ≤ 3.1e-5 of the family's largest entry (the cube's
+# body_q; most ≤ 1e-5); μ itself agrees to 8e-7, and at tolerance 1e-9 the hard pad's body points still differ by
+# 1.0e-5 (a held particle's contraction sums its elements' terms, larger than their total, in float32).
+SCHUR_RTOL = 6.0e-5
+SCHUR_SCENES = ("attached", "contacts", "hard", "hinge", "gripper")
+# Past the dense solve's 600 unknowns (VBDConfig.adjoint_coupled_solve "auto" switches to the Schur solve there): the
+# 9×9×1-cell pad, 200 particles (100 attached) on its free box, 606 unknowns, 2 steps (its FD: 1.3 s).
+LARGE_CELLS, LARGE_STEPS = 9, 2
+
+
+def _families(sim) -> dict[str, np.ndarray]:
+    """The gradients the loss put in every array of ``sim.gradients``'s families (after a backward)."""
+    arrays = {name: getattr(sim.states[0], name) for name in ("particle_q", "particle_qd", "body_q", "body_qd")}
+    arrays.update({name: getattr(sim.model, name) for name in sim.gradients if name not in arrays})
+    if "joint_target_q" in sim.gradients:
+        arrays["joint_target_q"] = sim.control.joint_target_q
+    return {name: a.grad.numpy().astype(np.float64).copy() for name, a in arrays.items()}
+
+
+@pytest.mark.parametrize("scene", SCHUR_SCENES)
+def test_schur_solve_matches_the_dense_solve(scene):
+    """The Schur complement onto the body unknowns (one particle Krylov solve per coupled body row: the soft
+    attachments' and the contacts' rows of C, the held particles' folds, the joints' rows as the rigid Jacobian's)
+    gives the dense solve's gradients, every family; leaving its correction Bcᵀ A⁻ᵀ Cᵀ out moves some by ≥ 10 %."""
+    sim = _coupled(scene)
+    adjoint = sim.solver.adjoint
+    assert adjoint.solve == "dense"  # (auto: ≤ 600 unknowns)
+    try:
+        adjoint.use("schur")
+        sim.tape.zero()
+        sim.tape.backward(sim.loss_array)
+        schur = _families(sim)
+        stats = adjoint.stats
+        assert stats["solves"] > 0 and stats["unconverged"] == 0 and stats["diverged"] == 0
+        if scene == "hard":
+            adjoint.drop("complement")
+            sim.tape.zero()
+            sim.tape.backward(sim.loss_array)
+            dropped = _families(sim)
+            adjoint.drop("complement", dropped=False)
+    finally:
+        adjoint.use("dense")
+    for name, dense in sim.gradients.items():
+        error = np.abs(schur[name] - dense).max() / np.abs(dense).max() if np.any(dense) else np.abs(schur[name]).max()
+        print(f"{name}: Schur against dense {error:.1e} of its largest entry")
+        assert error < SCHUR_RTOL, name
+    if scene == "hard":
+        change = max(np.linalg.norm(dropped[k] - d) / np.linalg.norm(d) for k, d in sim.gradients.items() if np.any(d))
+        print(f"without the complement's correction: {change:.2f}")
+        assert change >= DROP_MIN_CHANGE
+
+
+def test_past_600_unknowns_the_schur_solve_matches_float64_finite_differences():
+    """A pad of 200 particles on its box (606 unknowns): the backward solves by the Schur complement
+    (VBDConfig.adjoint_coupled_solve "auto"), and its gradient meets the reference's float64 FD."""
+    sim = _coupled("large")
+    assert sim.solver.adjoint.n > 600 and sim.solver.adjoint.solve == "schur"
+    g = sim.gradients["body_qd"]
+    direction = np.random.default_rng(FAMILIES.index("body_qd")).normal(size=g.shape)
+    fd = sim.reference.directional(sim.loss, "body_qd", direction, FD_STEP["body_qd"])
+    ad = float(np.sum(g * direction))
+    print(f"body_qd: adjoint {ad:.6e}, FD {fd:.6e}, relative error {abs(ad - fd) / abs(fd):.1e}")
+    assert abs(ad - fd) < GRADIENT_RTOL * abs(fd)
+    solver = newton_vbd.SolverVBD(sim.model, iterations=1, adjoint_coupled_solve="dense")
+    s0, s1 = sim.model.state(requires_grad=True), sim.model.state(requires_grad=True)
+    with pytest.raises(NotImplementedError, match=r"606 coupled unknowns > 600.*adjoint_coupled_solve='dense'"):
         with wp.Tape():
             solver.step(s0, s1, None, None, DT)
 

@@ -39,6 +39,7 @@ from newton import ParticleFlags
 
 from ..rigid.math import body_com_world
 from ..types import MODULE_OPTIONS, AttachmentData, ShapeContactData, is_free
+from .assembled import AssembledOperator, assembly_supported
 from .coupled import _attachment_blocks, _coupled, _dynamic_slot, _held, _lever, _skew, _unit_row
 from .rigid import ROWS, _lu_solve
 from .step import STAT_NAMES, _account, read_stats
@@ -362,6 +363,12 @@ class SchurSolve:
         self._flags = z(n, wp.int32)
         self._stats = z(len(STAT_NAMES), wp.float64)  # per Krylov solve (``steps``: solves)
         self._last = z(len(STAT_NAMES), wp.float64)  # this backward step's solves (checked uncaptured)
+        P = coupled.particles
+        self.assembled = None
+        """The particle operator's blocks (:mod:`.assembled`) the solves iterate on, assembled once per
+        backward step (3 products per distance-2 color), or None: matrix-free."""
+        if P.config.adjoint_assemble is not False and assembly_supported(P.particles.contact_flags):
+            self.assembled = P.assembled if P.assembled is not None else AssembledOperator(coupled.model, dev)
         self.hard = bool(
             coupled.model.attachment_particle_body_count
             and np.isinf(coupled.model.attachment_particle_body_stiffness.numpy()).any()
@@ -453,13 +460,17 @@ class SchurSolve:
         mass, flags = model.particle_mass, self._flags
         block = P.diagonal_blocks(rec_p)
         product = lambda p, hp: P._hessian_product(rec_p, p, hp)  # noqa: E731
+        operator, preconditioner = product, P.preconditioner  # (the particle adjoint's block Jacobi)
         P.preconditioner.setup(block, mass, flags, product, rec_p.dt)
+        if self.assembled is not None:
+            self.assembled.assemble(product)
+            operator = self.assembled.multiply
         self._last.zero_()
         tolerance, cap = float(P.config.adjoint_tolerance), int(P.config.adjoint_max_iterations)
         complement = "complement" not in K.dropped
 
         def krylov(b, y):
-            lam = P.cg.solve(product, P.preconditioner, b, mass, flags, tolerance, cap)
+            lam = P.cg.solve(operator, preconditioner, b, mass, flags, tolerance, cap)
             wp.copy(y, lam)
             for stats in (self._stats, self._last):
                 wp.launch(
