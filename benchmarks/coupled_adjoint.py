@@ -7,13 +7,18 @@ against forward time per step.
     python benchmarks/coupled_adjoint.py --cells 2 --held soft,hard        # the bottom layer held hard too
     python benchmarks/coupled_adjoint.py --cells 2 --held hard --joints hinge --iterations 20 --max-substeps 2
                                               # adaptive substeps (tolerance 1e-6): each step split in 2
+    python benchmarks/coupled_adjoint.py --cells 4,9,10 --solve dense,schur   # the two solves side by side
+    python benchmarks/coupled_adjoint.py --cells 20,30 --solve schur --steps 2 # 882 and 1,922 particles
 
 A tet pad of ``cells``×``cells``×1 cells whose bottom layer is softly attached to a free box, thrown
 and spinning under gravity (``tests/test_coupled_gradients.py``'s scene), runs ``--steps`` steps of
 1/60 s three ways: plain (the forward alone), inside a ``wp.Tape`` (forward + the record's copies),
 and ``tape.backward`` of a loss on the last positions, velocities and the box's pose
-(newton_vbd.adjoint.coupled: 3 × particles residual-adjoint launches to build the dense KKT, one
-float64 LU on one thread). Times are the fastest of ``--repeats`` runs after a warm-up.
+(newton_vbd.adjoint.coupled: ``dense``, 3 × particles residual-adjoint launches to build the dense KKT,
+one float64 LU on one thread; ``schur``, newton_vbd.adjoint.schur, one particle Krylov solve per
+coupled body row plus one, their count and iterations reported; ``auto``: dense up to 600 unknowns,
+as the solver picks; ``dense`` past 600 is forced after construction, to time it). Times are the
+fastest of ``--repeats`` runs after a warm-up.
 """
 
 from __future__ import annotations

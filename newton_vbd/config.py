@@ -328,8 +328,11 @@ class VBDConfig:
     (3 × particles + 6 × (bodies + joints) unknowns, 3 × particles residual-adjoint launches) and solves
     it by one float64 LU on a device thread; ``"schur"`` solves the Schur complement onto the body
     unknowns (:mod:`newton_vbd.adjoint.schur`: one particle Krylov solve per row of a body that may
-    touch particles, plus one, and a float64 LU of 6 × (bodies + joints) ≤ 600); ``"auto"``: dense up
-    to 600 unknowns in all, Schur above (benchmarks/RESULTS.md, issue 31)."""
+    touch particles, plus one, on the particle operator's assembled blocks unless
+    :attr:`adjoint_assemble` is False, and a float64 LU of 6 × (bodies + joints) ≤ 600); ``"auto"``:
+    dense up to 600 unknowns in all, Schur above. On the CPU Schur is the faster from ~150 unknowns (a
+    606-unknown pad: 458 → 75 ms a backward step; 5,772 unknowns: 0.6 s, where dense would take
+    minutes; benchmarks/RESULTS.md, issue 31); gradients agree to ~1e-5 (float32 solves)."""
 
     track_convergence: bool = False
     """Record G(x) and ‖∇G(x)‖ after the initial guess and after every iteration of each step

@@ -13,10 +13,15 @@ with the rigid step's rows F(δ) + G(x, δ) (:mod:`.rigid`; G the attachments' w
 as :mod:`newton_vbd.reference.coupled` solves it in float64 (and the forward meets it to float32
 round-off: ``tests/test_coupled_gradients.py``).
 
-The backward differentiates that system implicitly, dense and in float64 on one device thread, as
-:mod:`.rigid` does (unknowns z = (x, δ, λ), N = 3 × particles + 6 × (bodies + joints)):
+The backward differentiates that system implicitly (unknowns z = (x, δ, λ), N = 3 × particles +
+6 × (bodies + joints)):
 
     M = [[∂R/∂x, ∂R/∂P ∂P/∂δ], [∂G/∂x, M_rigid + ∂G/∂δ]],   Mᵀ μ = (b_particles, b_bodies)
+
+solved densely in float64 on one device thread, as :mod:`.rigid` does (below), or past N = 600 by the
+Schur complement onto the body unknowns (:mod:`.schur`: one particle Krylov solve per row of a body
+that may touch particles, plus one; the same blocks, never the particle block densely;
+``VBDConfig.adjoint_coupled_solve``). The dense assembly:
 
 Row k of ∂R/∂x, ∂R/∂P and ∂R/∂v (the contact slots' velocities) come from the particle residual's
 Warp adjoint seeded with the unit row k (3 × particles launches: the particle adjoint's Hessian
@@ -63,8 +68,10 @@ bring the coupled step back to its root (measured, benchmarks/RESULTS.md).
 
 Scope (:meth:`CoupledStepAdjoint.unsupported` names the rest): soft and hard attachments to dynamic
 bodies (a hard one holding a free particle of its own) and body–particle contacts with them, bodies on
-joints or free, with or without body–shape contacts, substeps, DAT where it cut nothing; not a fixed
-particle hard-attached to a dynamic body (a pin); N ≤ 600 (N = 3 × particles + 6 × (bodies + joints)).
+joints or free, with or without body–shape contacts, substeps, DAT where it cut nothing, any number of
+particles (dense up to N = 600, the Schur complement past it); not a fixed particle hard-attached to a
+dynamic body (a pin), nor more than 600 body unknowns (6 × (bodies + joints): the dense body block both
+solves keep).
 """
 
 from __future__ import annotations

@@ -9,11 +9,15 @@ this one never forms A. With held particles folded (below), Mᵀ μ = b is
 
     (Dᵀ − Bcᵀ A⁻ᵀ Cᵀ) μ_δ = b_δ − Bcᵀ A⁻ᵀ b_x,     μ_x = A⁻ᵀ b_x − (A⁻ᵀ Cᵀ) μ_δ,
 
-so a backward step costs one Krylov solve of the particle adjoint's (Aᵀ y = c, on the matrix-free
-products and preconditioner of :class:`~.step.StepAdjoint`) per body row that couples to particles
-(6 per body with an attachment or a shape: ``coupled_bodies``), plus one for b_x, and the small
-dense Schur complement (6 × (bodies + joints) ≤ ``MAX_UNKNOWNS``) one float64 LU on one device
-thread. A body that touches no particle in a step has zero rows of C: its solves stop at once.
+so a backward step costs one Krylov solve of the particle adjoint's (Aᵀ y = c: its CG or BiCGSTAB and
+block-Jacobi preconditioner, :class:`~.step.StepAdjoint`) per body row that couples to particles (6 per
+body with an attachment or a shape: :func:`coupled_bodies`), plus one for b_x, and the small dense
+Schur complement (6 × (bodies + joints) ≤ ``MAX_UNKNOWNS``) one float64 LU on one device thread. A body
+that touches no particle in a step has zero rows of C: its solves stop at once. With several solves of
+one operator per step, its 3×3 blocks are assembled once (:mod:`.assembled`: 3 matrix-free products per
+distance-2 color, 81 on a tet pad) and the solves iterate on them (``VBDConfig.adjoint_assemble=False``:
+matrix-free): a 1,922-particle pad's 7 solves of ~41 iterations 1.9 s → 0.6 s a step on the CPU
+(benchmarks/RESULTS.md).
 
 The pieces, each as the dense path builds its part of M:
 - a row of C (a body row's particle columns) from the attachments' closed form and the contacts'
@@ -81,7 +85,7 @@ def _attachment_rows(
         p, b = att.particle[a], att.body[a]
         s, R, T = _attachment_blocks(a, att, body_q, body_com, x, x_prev, dt)
         row, k = ROWS * b, first_row[b]
-        if is_free(p, mass, flags):
+        if is_free(p, mass, flags) and k >= 0:
             for i in range(3):
                 C[k + i, p] = C[k + i, p] + s * wp.vec3(float(i == 0), float(i == 1), float(i == 2))
                 C[k + 3 + i, p] = C[k + 3 + i, p] + s * wp.vec3(R[i, 0], R[i, 1], R[i, 2])
