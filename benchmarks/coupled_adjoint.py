@@ -9,6 +9,8 @@ against forward time per step.
                                               # adaptive substeps (tolerance 1e-6): each step split in 2
     python benchmarks/coupled_adjoint.py --cells 4,9,10 --solve dense,schur   # the two solves side by side
     python benchmarks/coupled_adjoint.py --cells 20,30 --solve schur --steps 2 # 882 and 1,922 particles
+    python benchmarks/coupled_adjoint.py --cells "" --grip 3,6 --iterations 200 --solve dense,schur
+                                              # the gripper squeezing a 3³- and a 6³-cell cube
 
 A tet pad of ``cells``×``cells``×1 cells whose bottom layer is softly attached to a free box, thrown
 and spinning under gravity (``tests/test_coupled_gradients.py``'s scene), runs ``--steps`` steps of
@@ -59,6 +61,21 @@ def cube_on_box(device):
     return model
 
 
+GRIP_WARMUP = 12  # untaped steps of the gripper closing (tests/test_coupled_gradients.py's): its fingers squeeze
+GRIP_TARGETS = (0.0, scenes.GRIP_TOUCH + 0.02, scenes.GRIP_TOUCH + 0.02)  # lift, left, right finger [m]
+
+
+def gripper(cells: int, device):
+    """``scenes.gripper`` around a cells³-cell cube, its fingers driven toward ``GRIP_TARGETS``: the model,
+    its control (``joint_target_q`` with a gradient) and a collision pipeline."""
+    scene = scenes.gripper(cells=cells)
+    model = scene.builder.finalize(device=device, requires_grad=True)
+    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = scene.soft_contact
+    control = model.control()
+    control.joint_target_q = wp.array(GRIP_TARGETS, dtype=float, device=device, requires_grad=True)
+    return model, control, newton.CollisionPipeline(model)
+
+
 @wp.kernel
 def _loss(q: wp.array[wp.vec3], qd: wp.array[wp.vec3], body_q: wp.array[wp.transform], loss: wp.array[float]):
     i = wp.tid()
@@ -78,19 +95,38 @@ def run(
     held: str = "soft",
     max_substeps: int = 1,
     solve: str = "auto",
+    grip: int = 0,
 ) -> dict:
     """``cells`` 0: the cube on the box (its contacts detected once per step before the timed runs);
+    ``grip`` > 0: the gripper squeezing a grip³-cell cube instead (``GRIP_WARMUP`` untaped steps first);
     ``max_substeps`` > 1: tolerance-driven steps (``SUBSTEP_TOLERANCE``) split up to that many substeps;
     ``solve``: the coupled adjoint's (``VBDConfig.adjoint_coupled_solve``; "dense" past 600 unknowns is
     switched to after construction, bypassing the solver's refusal, to time it)."""
-    model = pad(cells, device, joint, held) if cells else cube_on_box(device)
+    control = None
+    if grip:
+        model, control, pipeline = gripper(grip, device)
+    else:
+        model = pad(cells, device, joint, held) if cells else cube_on_box(device)
     adaptive = {"tolerance": SUBSTEP_TOLERANCE, "max_substeps": max_substeps} if max_substeps > 1 else {}
     config = {"adjoint_coupled_solve": solve if solve != "dense" else "auto"}
     solver = newton_vbd.SolverVBD(model, iterations=iterations, **adaptive, **config)
     solver.adjoint.use("dense" if solve == "dense" else solver.adjoint.solve)
     states = [model.state(requires_grad=True) for _ in range(steps + 1)]
     detected = [None] * steps
-    if not cells:
+    if grip:
+        warm = [model.state(), model.state()]
+        contacts = pipeline.contacts()
+        for _ in range(GRIP_WARMUP):
+            pipeline.collide(warm[0], contacts)
+            solver.step(warm[0], warm[1], control, contacts, 1.0 / 60.0)
+            warm.reverse()
+        for name in ("particle_q", "particle_qd", "body_q", "body_qd"):
+            getattr(states[0], name).assign(getattr(warm[0], name))
+        detected = [pipeline.contacts() for _ in range(steps)]
+        for k in range(steps):
+            pipeline.collide(states[k], detected[k])
+            solver.step(states[k], states[k + 1], control, detected[k], 1.0 / 60.0)
+    elif not cells:
         pipeline = newton.CollisionPipeline(model)
         detected = [pipeline.contacts() for _ in range(steps)]
         push = np.array([[0.0, 0.0, scenes.CUBE_PUSH, 0.0, 0.0, 0.0]], dtype=np.float32)
@@ -104,14 +140,14 @@ def run(
         wp.synchronize_device(device)
         t = time.perf_counter()
         for k in range(steps):
-            solver.step(states[k], states[k + 1], None, detected[k], 1.0 / 60.0)
+            solver.step(states[k], states[k + 1], control, detected[k], 1.0 / 60.0)
         wp.synchronize_device(device)
         plain = time.perf_counter() - t
         tape = wp.Tape()
         t = time.perf_counter()
         with tape:
             for k in range(steps):
-                solver.step(states[k], states[k + 1], None, detected[k], 1.0 / 60.0)
+                solver.step(states[k], states[k + 1], control, detected[k], 1.0 / 60.0)
             s = states[-1]
             wp.launch(_loss, dim=model.particle_count, inputs=[s.particle_q, s.particle_qd, s.body_q], outputs=[loss])
         wp.synchronize_device(device)
@@ -147,28 +183,29 @@ def main():
     parser.add_argument("--held", default="soft", help="the pads' attachments: soft, hard (comma-separated)")
     parser.add_argument("--max-substeps", type=int, default=1, help="> 1: adaptive substeps (tolerance 1e-6)")
     parser.add_argument("--solve", default="auto", help="the coupled adjoint's: auto, dense, schur (comma-separated)")
+    parser.add_argument("--grip", default="", help="then the gripper around cubes of these cells³ (e.g. 3,6)")
     args = parser.parse_args()
     header = ("scene", "particles", "KKT unknowns", "iterations", "solve", "particle solves / Krylov its per step")
     header += ("forward ms/step", "taped forward ms/step", "backward ms/step", "backward / forward")
     print("| " + " | ".join(header) + " |")
     print("|---" * len(header) + "|")
-    for cells in (int(c) for c in args.cells.split(",")):
+    cases = []  # (cells, joint, held, grip, name)
+    for cells in (int(c) for c in args.cells.split(",") if c):
         for joint in args.joints.split(",") if cells else ["free"]:
             for held in args.held.split(",") if cells else ["soft"]:
-                for iterations, solve in itertools.product(
-                    (int(i) for i in args.iterations.split(",")), args.solve.split(",")
-                ):
-                    r = run(
-                        cells, iterations, args.steps, args.repeats, args.device, joint, held, args.max_substeps, solve
-                    )
-                    name = f"{cells}×{cells}×1 pad" if cells else "cube on box"
-                    name += " held hard" if held == "hard" else ""
-                    name += f" on a {joint}" if joint != "free" else ""
-                    name += f", ≤ {args.max_substeps} substeps" if args.max_substeps > 1 else ""
-                    fields = (r["particles"], r["unknowns"], iterations, r["solve"], r["krylov"])
-                    fields += (f"{r['plain']:.1f}", f"{r['taped']:.1f}", f"{r['backward']:.1f}")
-                    fields += (f"{r['backward'] / r['plain']:.2f}",)
-                    print(f"| {name} | " + " | ".join(str(c) for c in fields) + " |", flush=True)
+                name = f"{cells}×{cells}×1 pad" if cells else "cube on box"
+                name += " held hard" if held == "hard" else ""
+                name += f" on a {joint}" if joint != "free" else ""
+                cases.append((cells, joint, held, 0, name))
+    cases += [(0, "free", "soft", int(g), f"gripper, {g}³-cell cube") for g in args.grip.split(",") if g]
+    iterations = [int(i) for i in args.iterations.split(",")]
+    for (cells, joint, held, grip, name), its, solve in itertools.product(cases, iterations, args.solve.split(",")):
+        r = run(cells, its, args.steps, args.repeats, args.device, joint, held, args.max_substeps, solve, grip)
+        name += f", ≤ {args.max_substeps} substeps" if args.max_substeps > 1 else ""
+        fields = (r["particles"], r["unknowns"], its, r["solve"], r["krylov"])
+        fields += (f"{r['plain']:.1f}", f"{r['taped']:.1f}", f"{r['backward']:.1f}")
+        fields += (f"{r['backward'] / r['plain']:.2f}",)
+        print(f"| {name} | " + " | ".join(str(c) for c in fields) + " |", flush=True)
 
 
 if __name__ == "__main__":

@@ -369,10 +369,11 @@ def test_a_fixed_particle_hard_attached_to_a_dynamic_body_names_what_is_unsuppor
 
 
 # The Schur solve (newton_vbd.adjoint.schur) against the dense one on the scenes above: the same Mᵀ μ = b, its
-# particle solves to adjoint_tolerance 1e-6 in float32. Measured: ≤ 3.1e-5 of the family's largest entry (the cube's
-# body_q; most ≤ 1e-5); μ itself agrees to 8e-7, and at tolerance 1e-9 the hard pad's body points still differ by
-# 1.0e-5 (a held particle's contraction sums its elements' terms, larger than their total, in float32).
-SCHUR_RTOL = 6.0e-5
+# particle solves to adjoint_tolerance 1e-6 in float32 and one pass of refinement. Measured: ≤ 1.2e-5 of the family's
+# largest entry (the hard pad's body points; the others ≤ 6e-6); μ itself agrees to 8e-7, and at tolerance 1e-9 the
+# body points still differ by 1.0e-5 (a held particle's contraction sums its elements' terms, larger than their
+# total, in float32).
+SCHUR_RTOL = 3.0e-5
 SCHUR_SCENES = ("attached", "contacts", "hard", "hinge", "gripper")
 # Past the dense solve's 600 unknowns (VBDConfig.adjoint_coupled_solve "auto" switches to the Schur solve there): the
 # 9×9×1-cell pad, 200 particles (100 attached) on its free box, 606 unknowns, 2 steps (its FD: 1.3 s).

@@ -761,7 +761,8 @@ class CoupledStepAdjoint:
     """The terms :meth:`drop` leaves out: ``"coupling"`` (G in the multipliers' fit), ``"turn"`` (a held
     particle's lever r = P − c turning with its body, [f]×[r]× in M), ``"lever"`` (r's share of the
     body point's adjoint, μ_τ × f) and, in the Schur solve (:mod:`.schur`), ``"complement"`` (its
-    correction Bcᵀ A⁻ᵀ Cᵀ of the body block and Bcᵀ A⁻ᵀ b of its right-hand side)."""
+    correction Bcᵀ A⁻ᵀ Cᵀ of the body block and Bcᵀ A⁻ᵀ b of its right-hand side, and the refinement
+    that would restore them)."""
 
     def drop(self, term: str, dropped: bool = True) -> None:
         """Leave a term out (tests: each term moves a gradient): one of :attr:`TERMS`, or any of

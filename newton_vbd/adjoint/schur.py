@@ -9,12 +9,14 @@ this one never forms A. With held particles folded (below), Mᵀ μ = b is
 
     (Dᵀ − Bcᵀ A⁻ᵀ Cᵀ) μ_δ = b_δ − Bcᵀ A⁻ᵀ b_x,     μ_x = A⁻ᵀ b_x − (A⁻ᵀ Cᵀ) μ_δ,
 
-so a backward step costs one Krylov solve of the particle adjoint's (Aᵀ y = c: its CG or BiCGSTAB and
-block-Jacobi preconditioner, :class:`~.step.StepAdjoint`) per body row that couples to particles (6 per
-body with an attachment or a shape: :func:`coupled_bodies`), plus one for b_x, and the small dense
-Schur complement (6 × (bodies + joints) ≤ ``MAX_UNKNOWNS``) one float64 LU on one device thread. A body
-that touches no particle in a step has zero rows of C: its solves stop at once. With several solves of
-one operator per step, its 3×3 blocks are assembled once (:mod:`.assembled`: 3 matrix-free products per
+then (:data:`REFINEMENTS`) one pass of iterative refinement: μ += the same solve of b − Mᵀ μ, its
+residual from the exact matrix-free products. So a backward step costs one Krylov solve of the particle
+adjoint's (Aᵀ y = c: its CG or BiCGSTAB and block-Jacobi preconditioner, :class:`~.step.StepAdjoint`)
+per body row that couples to particles (6 per body with an attachment or a shape:
+:func:`coupled_bodies`), one for b_x and one per refinement, and the small dense Schur complement
+(6 × (bodies + joints) ≤ ``MAX_UNKNOWNS``) one float64 LU on one device thread per pass. A body that
+touches no particle in a step has zero rows of C: its solves stop at once. With several solves of one
+operator per step, its 3×3 blocks are assembled once (:mod:`.assembled`: 3 matrix-free products per
 distance-2 color, 81 on a tet pad) and the solves iterate on them (``VBDConfig.adjoint_assemble=False``:
 matrix-free): a 1,922-particle pad's 7 solves of ~41 iterations 1.9 s → 0.6 s a step on the CPU
 (benchmarks/RESULTS.md).
@@ -49,6 +51,13 @@ from .rigid import ROWS, _lu_solve
 from .step import STAT_NAMES, _account, read_stats
 
 wp.set_module_options(MODULE_OPTIONS)
+
+REFINEMENTS = 1
+"""Passes of iterative refinement after the Schur solve (each one more particle solve): the complement's
+columns A⁻ᵀ c_k are the particle solves' to ``adjoint_tolerance``, and where the bodies' block nearly cancels
+against Bcᵀ A⁻ᵀ Cᵀ (a light finger pressed by stiff contacts) that error is amplified: the 6³-cell
+gripper's gradients 2.2e-4 off the dense solve's without, 2.3e-5 with one pass (as with the column solves
+to 1e-8 instead, which cost 27 % more iterations and need float32 CG to reach 1e-8)."""
 
 
 @wp.kernel
@@ -279,47 +288,101 @@ def _complement_column(row: int, w: wp.array[wp.spatial_vector], S: wp.array2d[w
 
 
 @wp.kernel
-def _solve_complement(
-    seed: wp.array[wp.spatial_vector],  # b_δ by body (the joints' rows: 0)
-    w: wp.array[wp.spatial_vector],  # Bcᵀ A⁻ᵀ b_x
+def _body_rhs(seed: wp.array[wp.spatial_vector], r: wp.array[wp.float64]):
+    """r_δ = b_δ: the bodies' seeds, the joints' rows 0."""
+    i = wp.tid()
+    r[i] = wp.float64(0.0)
+    if i < seed.shape[0] * ROWS:
+        r[i] = wp.float64(seed[i // ROWS][i % ROWS])
+
+
+@wp.kernel
+def _residual_x(
+    b: wp.array[wp.vec3],
+    hp: wp.array[wp.vec3],  # Aᵀ μ_x (the residual adjoint seeded with μ_x)
+    C: wp.array2d[wp.vec3],
+    rows: wp.array[wp.int32],
+    count: int,  # rows of C in use
+    x: wp.array[wp.float64],  # μ_δ
+    mass: wp.array[float],
+    free: wp.array[wp.int32],  # the Krylov flags
+    # Out:
+    r: wp.array[wp.vec3],
+):
+    """r_x = b_x − Aᵀ μ_x − Cᵀ μ_δ on the Krylov's free rows (0 elsewhere)."""
+    p = wp.tid()
+    total = wp.vec3(0.0)
+    if is_free(p, mass, free):
+        acc = wp.vec3d(wp.float64(b[p][0] - hp[p][0]), wp.float64(b[p][1] - hp[p][1]), wp.float64(b[p][2] - hp[p][2]))
+        for k in range(count):
+            c = C[k, p]
+            acc -= x[rows[k]] * wp.vec3d(wp.float64(c[0]), wp.float64(c[1]), wp.float64(c[2]))
+        total = wp.vec3(float(acc[0]), float(acc[1]), float(acc[2]))
+    r[p] = total
+
+
+@wp.kernel
+def _residual_delta(
+    seed: wp.array[wp.spatial_vector],
+    w: wp.array[wp.spatial_vector],  # Bcᵀ μ_x
+    D: wp.array2d[wp.float64],
+    x: wp.array[wp.float64],  # μ_δ
+    # Out:
+    r: wp.array[wp.float64],
+):
+    """r_δ = b_δ − Bcᵀ μ_x − Dᵀ μ_δ."""
+    i = wp.tid()
+    total = wp.float64(0.0)
+    if i < seed.shape[0] * ROWS:
+        total = wp.float64(seed[i // ROWS][i % ROWS]) - wp.float64(w[i // ROWS][i % ROWS])
+    for j in range(x.shape[0]):
+        total -= D[j, i] * x[j]
+    r[i] = total
+
+
+@wp.kernel
+def _correct_bodies(
+    r: wp.array[wp.float64],  # r_δ
+    w: wp.array[wp.spatial_vector],  # Bcᵀ A⁻ᵀ r_x
     complement: int,  # 0: the correction left out (a test's drop)
-    # Scratch (S overwritten):
+    # Scratch (S overwritten, dx the step):
     S: wp.array2d[wp.float64],
-    x: wp.array[wp.float64],
+    dx: wp.array[wp.float64],
+    # In and out:
+    x: wp.array[wp.float64],  # μ_δ
     # Out:
     neg_mu: wp.array2d[float],  # [1, rigid unknowns]: −μ_δ
 ):
-    """(Dᵀ − Bcᵀ A⁻ᵀ Cᵀ) μ_δ = b_δ − Bcᵀ A⁻ᵀ b_x, one thread, float64 LU."""
+    """(Dᵀ − Bcᵀ A⁻ᵀ Cᵀ) Δ = r_δ − Bcᵀ A⁻ᵀ r_x, one thread, float64 LU; μ_δ += Δ."""
     n = S.shape[0]
-    nd = seed.shape[0] * ROWS
+    nd = w.shape[0] * ROWS
     for i in range(n):
-        x[i] = wp.float64(0.0)
-        if i < nd:
-            x[i] = wp.float64(seed[i // ROWS][i % ROWS])
-            if complement != 0:
-                x[i] = x[i] - wp.float64(w[i // ROWS][i % ROWS])
-    _lu_solve(S, x, n)
+        dx[i] = r[i]
+        if complement != 0 and i < nd:
+            dx[i] = dx[i] - wp.float64(w[i // ROWS][i % ROWS])
+    _lu_solve(S, dx, n)
     for i in range(n):
+        x[i] = x[i] + dx[i]
         neg_mu[0, i] = -float(x[i])
 
 
 @wp.kernel
-def _particle_multipliers(
-    y_b: wp.array[wp.vec3],
+def _correct_particles(
+    y: wp.array[wp.vec3],  # A⁻ᵀ r_x
     Y: wp.array2d[wp.vec3],
     rows: wp.array[wp.int32],
     count: int,  # rows of Y in use
-    x: wp.array[wp.float64],  # μ_δ
-    # Out:
-    lam: wp.array[wp.vec3],
+    dx: wp.array[wp.float64],  # the bodies' step Δ
+    # In and out:
+    lam: wp.array[wp.vec3],  # μ_x
 ):
-    """μ_x = A⁻ᵀ b_x − Σ_k μ_δ[row k] A⁻ᵀ c_k."""
+    """μ_x += A⁻ᵀ r_x − Σ_k Δ[row k] A⁻ᵀ c_k."""
     p = wp.tid()
-    total = wp.vec3d(wp.float64(y_b[p][0]), wp.float64(y_b[p][1]), wp.float64(y_b[p][2]))
+    total = wp.vec3d(wp.float64(y[p][0]), wp.float64(y[p][1]), wp.float64(y[p][2]))
     for k in range(count):
-        y = Y[k, p]
-        total -= x[rows[k]] * wp.vec3d(wp.float64(y[0]), wp.float64(y[1]), wp.float64(y[2]))
-    lam[p] = wp.vec3(float(total[0]), float(total[1]), float(total[2]))
+        v = Y[k, p]
+        total -= dx[rows[k]] * wp.vec3d(wp.float64(v[0]), wp.float64(v[1]), wp.float64(v[2]))
+    lam[p] = lam[p] + wp.vec3(float(total[0]), float(total[1]), float(total[2]))
 
 
 def coupled_bodies(solver, shapes: bool) -> np.ndarray:
@@ -361,7 +424,11 @@ class SchurSolve:
         self._u = z(n, wp.vec3)
         self._D = z((R.n, R.n), wp.float64)
         self._S = z((R.n, R.n), wp.float64)
-        self._x = z(R.n, wp.float64)
+        self._S0 = z((R.n, R.n), wp.float64)  # the complement (its LU overwrites a copy, ``_S``)
+        self._x = z(R.n, wp.float64)  # μ_δ
+        self._dx = z(R.n, wp.float64)
+        self._r_delta = z(R.n, wp.float64)
+        self._r_x = z(n, wp.vec3)
         self._w = z(nb, wp.spatial_vector)
         self._w_b = z(nb, wp.spatial_vector)
         self._flags = z(n, wp.int32)
@@ -459,8 +526,8 @@ class SchurSolve:
                 )
             if "turn" not in K.dropped:
                 wp.launch(_lever_turn, dim=1, inputs=[att, held, *body, K._residual], outputs=[self._D], device=dev)
-        wp.launch(_transpose, dim=self._S.shape, inputs=[self._D], outputs=[self._S], device=dev)
-        # The particle solves: A⁻ᵀ c_k for each coupled body row, A⁻ᵀ b_x; Bcᵀ of each.
+        wp.launch(_transpose, dim=self._S0.shape, inputs=[self._D], outputs=[self._S0], device=dev)
+        # The particle solves: A⁻ᵀ c_k for each coupled body row (the complement), then A⁻ᵀ r_x per pass.
         mass, flags = model.particle_mass, self._flags
         block = P.diagonal_blocks(rec_p)
         product = lambda p, hp: P._hessian_product(rec_p, p, hp)  # noqa: E731
@@ -489,23 +556,43 @@ class SchurSolve:
             krylov(self._C_rows[k], self._Y_rows[k])
             if complement:
                 columns(self._Y_rows[k], self._w)
-                wp.launch(_complement_column, dim=ROWS * nb, inputs=[row, self._w], outputs=[self._S], device=dev)
-        krylov(P._b, self._y_b)
-        columns(self._y_b, self._w_b)
-        wp.launch(
-            _solve_complement,
-            dim=1,
-            inputs=[R._seed, self._w_b, int(complement), self._S, self._x],
-            outputs=[R._neg_mu],
-            device=dev,
-        )
-        wp.launch(
-            _particle_multipliers,
-            dim=n,
-            inputs=[self._y_b, self._Y, self._rows, len(self.rows), self._x],
-            outputs=[K._lam],
-            device=dev,
-        )
+                wp.launch(_complement_column, dim=ROWS * nb, inputs=[row, self._w], outputs=[self._S0], device=dev)
+        # μ = 0, then passes of μ += Schur⁻¹ (b − Mᵀ μ): the first solves, the others refine (the complement's
+        # columns are the particle solves' to their tolerance; the residual is the exact operator's).
+        self._x.zero_()
+        K._lam.zero_()
+        wp.launch(_body_rhs, dim=R.n, inputs=[R._seed], outputs=[self._r_delta], device=dev)
+        rows = [self._rows, len(self.rows)]
+        for refinement in range(1 + (REFINEMENTS if complement else 0)):
+            if refinement:  # r = b − Mᵀ μ: Aᵀ μ_x and Bcᵀ μ_x by the residual's adjoint, Cᵀ μ_δ, Dᵀ μ_δ by C and D
+                columns(K._lam, self._w)
+                wp.launch(
+                    _residual_x,
+                    dim=n,
+                    inputs=[P._b, K._hp, self._C, *rows, self._x, mass, flags],
+                    outputs=[self._r_x],
+                    device=dev,
+                )
+                wp.launch(
+                    _residual_delta,
+                    dim=R.n,
+                    inputs=[R._seed, self._w, self._D, self._x],
+                    outputs=[self._r_delta],
+                    device=dev,
+                )
+            krylov(self._r_x if refinement else P._b, self._y_b)
+            columns(self._y_b, self._w_b)
+            wp.copy(self._S, self._S0)
+            wp.launch(
+                _correct_bodies,
+                dim=1,
+                inputs=[self._r_delta, self._w_b, int(complement), self._S, self._dx],
+                outputs=[self._x, R._neg_mu],
+                device=dev,
+            )
+            wp.launch(
+                _correct_particles, dim=n, inputs=[self._y_b, self._Y, *rows, self._dx], outputs=[K._lam], device=dev
+            )
 
     def check(self) -> None:
         """Raise for a diverged particle solve, warn for one cut short (reads this step's counters;
