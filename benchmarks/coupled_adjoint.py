@@ -37,7 +37,9 @@ import newton_vbd
 from newton_vbd.apps import scenes
 
 wp.config.quiet = True
-SUBSTEP_TOLERANCE = 1.0e-6  # tests/test_coupled_gradients.py's: its hinge's steps split at 20 sweeps
+SUBSTEP_TOLERANCE = 1.0e-6
+CLOCK = [time.perf_counter]  # --clock cpu: time.process_time (Warp's CPU kernels run on this thread; a shared
+# machine's other load then does not count)  # tests/test_coupled_gradients.py's: its hinge's steps split at 20 sweeps
 
 
 def pad(cells: int, device, joint: str = "free", held: str = "soft"):
@@ -138,24 +140,24 @@ def run(
     best = {"plain": np.inf, "taped": np.inf, "backward": np.inf}
     for _ in range(repeats + 1):  # the first: warm-up (compiles)
         wp.synchronize_device(device)
-        t = time.perf_counter()
+        t = CLOCK[0]()
         for k in range(steps):
             solver.step(states[k], states[k + 1], control, detected[k], 1.0 / 60.0)
         wp.synchronize_device(device)
-        plain = time.perf_counter() - t
+        plain = CLOCK[0]() - t
         tape = wp.Tape()
-        t = time.perf_counter()
+        t = CLOCK[0]()
         with tape:
             for k in range(steps):
                 solver.step(states[k], states[k + 1], control, detected[k], 1.0 / 60.0)
             s = states[-1]
             wp.launch(_loss, dim=model.particle_count, inputs=[s.particle_q, s.particle_qd, s.body_q], outputs=[loss])
         wp.synchronize_device(device)
-        taped = time.perf_counter() - t
-        t = time.perf_counter()
+        taped = CLOCK[0]() - t
+        t = CLOCK[0]()
         tape.backward(loss)
         wp.synchronize_device(device)
-        backward = time.perf_counter() - t
+        backward = CLOCK[0]() - t
         for name, value in (("plain", plain), ("taped", taped), ("backward", backward)):
             best[name] = min(best[name], value)
         tape.zero()
@@ -184,7 +186,9 @@ def main():
     parser.add_argument("--max-substeps", type=int, default=1, help="> 1: adaptive substeps (tolerance 1e-6)")
     parser.add_argument("--solve", default="auto", help="the coupled adjoint's: auto, dense, schur (comma-separated)")
     parser.add_argument("--grip", default="", help="then the gripper around cubes of these cells³ (e.g. 3,6)")
+    parser.add_argument("--clock", default="wall", help="wall (perf_counter) or cpu (process_time: CPU device only)")
     args = parser.parse_args()
+    CLOCK[0] = time.process_time if args.clock == "cpu" else time.perf_counter
     header = ("scene", "particles", "KKT unknowns", "iterations", "solve", "particle solves / Krylov its per step")
     header += ("forward ms/step", "taped forward ms/step", "backward ms/step", "backward / forward")
     print("| " + " | ".join(header) + " |")

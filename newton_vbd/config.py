@@ -330,8 +330,8 @@ class VBDConfig:
     unknowns (:mod:`newton_vbd.adjoint.schur`: one particle Krylov solve per row of a body that may
     touch particles, plus one, on the particle operator's assembled blocks unless
     :attr:`adjoint_assemble` is False, and a float64 LU of 6 × (bodies + joints) ≤ 600); ``"auto"``:
-    dense up to 600 unknowns in all, Schur above. On the CPU Schur is the faster from ~150 unknowns (a
-    606-unknown pad: 458 → 75 ms a backward step; 5,772 unknowns: 0.6 s, where dense would take
+    dense up to 600 unknowns in all, Schur above. On the CPU Schur is the faster from ~200 unknowns (a
+    606-unknown pad: 398 → 89 ms a backward step; 5,772 unknowns: 0.65 s, where dense would take
     minutes; benchmarks/RESULTS.md, issue 31); gradients agree to ~1e-5 (float32 solves)."""
 
     track_convergence: bool = False

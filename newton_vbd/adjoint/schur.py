@@ -18,7 +18,7 @@ per body row that couples to particles (6 per body with an attachment or a shape
 touches no particle in a step has zero rows of C: its solves stop at once. With several solves of one
 operator per step, its 3×3 blocks are assembled once (:mod:`.assembled`: 3 matrix-free products per
 distance-2 color, 81 on a tet pad) and the solves iterate on them (``VBDConfig.adjoint_assemble=False``:
-matrix-free): a 1,922-particle pad's 7 solves of ~41 iterations 1.9 s → 0.6 s a step on the CPU
+matrix-free): a 1,922-particle pad's 290 iterations 1.9 s → 0.6 s a step on the CPU
 (benchmarks/RESULTS.md).
 
 The pieces, each as the dense path builds its part of M:
