@@ -56,8 +56,8 @@ REFINEMENTS = 1
 """Passes of iterative refinement after the Schur solve (each one more particle solve): the complement's
 columns A⁻ᵀ c_k are the particle solves' to ``adjoint_tolerance``, and where the bodies' block nearly cancels
 against Bcᵀ A⁻ᵀ Cᵀ (a light finger pressed by stiff contacts) that error is amplified: the 6³-cell
-gripper's gradients 2.2e-4 off the dense solve's without, 2.3e-5 with one pass (as with the column solves
-to 1e-8 instead, which cost 27 % more iterations and need float32 CG to reach 1e-8)."""
+gripper's gradients 2.2e-4 off the dense solve's without, ≤ 7e-5 with one pass (≤ 5e-5 with two; as with
+the column solves to 1e-8 instead, which cost 27 % more iterations and need float32 CG to reach 1e-8)."""
 
 
 @wp.kernel
@@ -391,10 +391,10 @@ def coupled_bodies(solver, shapes: bool) -> np.ndarray:
     model = solver.model
     solved = solver.rigid._solved_host.astype(bool)
     mask = np.zeros(model.body_count, bool)
-    if model.attachment_particle_body_count:
-        mask[model.attachment_particle_body_body.numpy()] = True
+    bodies = [model.attachment_particle_body_body.numpy()] if model.attachment_particle_body_count else []
     if shapes and model.shape_count:
-        body = model.shape_body.numpy()
+        bodies.append(model.shape_body.numpy())
+    for body in bodies:
         mask[body[body >= 0]] = True
     return np.flatnonzero(mask & solved)
 
