@@ -328,6 +328,18 @@ class VBDConfig:
     self-contact (its couplings are outside the element graph: ``True`` raises) or BiCGSTAB's
     contact scenes under ``None`` / ``"switch"``."""
 
+    adjoint_coupled_solve: str = "auto"
+    """The backward of a step with particles coupled to dynamic bodies (attachments, body–particle
+    contacts; :mod:`newton_vbd.adjoint.coupled`): ``"dense"`` assembles the whole coupled Jacobian
+    (3 × particles + 6 × (bodies + joints) unknowns, 3 × particles residual-adjoint launches) and solves
+    it by one float64 LU on a device thread; ``"schur"`` solves the Schur complement onto the body
+    unknowns (:mod:`newton_vbd.adjoint.schur`: one particle Krylov solve per row of a body that may
+    touch particles, plus one, on the particle operator's assembled blocks unless
+    :attr:`adjoint_assemble` is False, and a float64 LU of 6 × (bodies + joints) ≤ 600); ``"auto"``:
+    dense up to 600 unknowns in all, Schur above. On the CPU Schur is the faster from ~200 unknowns (a
+    606-unknown pad: 398 → 89 ms a backward step; 5,772 unknowns: 0.65 s, where dense would take
+    minutes; benchmarks/RESULTS.md, issue 31); gradients agree to ~1e-5 (float32 solves)."""
+
     track_convergence: bool = False
     """Record G(x) and ‖∇G(x)‖ after the initial guess and after every iteration of each step
     (device-side); read the last step's record with :meth:`SolverVBD.convergence`. The record
@@ -600,6 +612,11 @@ class VBDConfig:
         ):
             raise ValueError(
                 f"VBDConfig.adjoint_assemble must be None, True, False or 'switch', got {self.adjoint_assemble!r}"
+            )
+        if self.adjoint_coupled_solve not in ("auto", "dense", "schur"):
+            raise ValueError(
+                "VBDConfig.adjoint_coupled_solve must be 'auto', 'dense' or 'schur', "
+                f"got {self.adjoint_coupled_solve!r}"
             )
         if (
             isinstance(self.adjoint_max_iterations, bool)
