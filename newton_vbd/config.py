@@ -336,9 +336,11 @@ class VBDConfig:
     unknowns (:mod:`newton_vbd.adjoint.schur`: one particle Krylov solve per row of a body that may
     touch particles, plus one, on the particle operator's assembled blocks unless
     :attr:`adjoint_assemble` is False, and a float64 LU of 6 × (bodies + joints) ≤ 600); ``"auto"``:
-    dense up to 600 unknowns in all, Schur above. On the CPU Schur is the faster from ~200 unknowns (a
-    606-unknown pad: 398 → 89 ms a backward step; 5,772 unknowns: 0.65 s, where dense would take
-    minutes; benchmarks/RESULTS.md, issue 31); gradients agree to ~1e-5 (float32 solves)."""
+    dense up to 256 unknowns in all (``newton_vbd.adjoint.coupled.DENSE_AUTO_MAX``), Schur above: the
+    measured crossover lies between 228 and 300 unknowns on the CPU and on an H200 alike (a 606-unknown
+    pad: CPU 398 → 89 ms a backward step, H200 2,458 → 132 ms; 5,772 unknowns: 0.65 s on the CPU, where
+    dense would take minutes; benchmarks/RESULTS.md, issue 31); gradients agree to ~1e-5 (float32
+    solves). ``"dense"`` is refused past 600 unknowns."""
 
     track_convergence: bool = False
     """Record G(x) and ‖∇G(x)‖ after the initial guess and after every iteration of each step

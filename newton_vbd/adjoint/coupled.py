@@ -18,10 +18,10 @@ The backward differentiates that system implicitly (unknowns z = (x, δ, λ), N 
 
     M = [[∂R/∂x, ∂R/∂P ∂P/∂δ], [∂G/∂x, M_rigid + ∂G/∂δ]],   Mᵀ μ = (b_particles, b_bodies)
 
-solved densely in float64 on one device thread, as :mod:`.rigid` does (below), or past N = 600 by the
-Schur complement onto the body unknowns (:mod:`.schur`: one particle Krylov solve per row of a body
-that may touch particles, plus one; the same blocks, never the particle block densely;
-``VBDConfig.adjoint_coupled_solve``). The dense assembly:
+solved densely in float64 on one device thread, as :mod:`.rigid` does (below), or past
+:data:`DENSE_AUTO_MAX` unknowns by the Schur complement onto the body unknowns (:mod:`.schur`: one
+particle Krylov solve per row of a body that may touch particles, plus one; the same blocks, never the
+particle block densely; ``VBDConfig.adjoint_coupled_solve``). The dense assembly:
 
 Row k of ∂R/∂x, ∂R/∂P and ∂R/∂v (the contact slots' velocities) come from the particle residual's
 Warp adjoint seeded with the unit row k (3 × particles launches: the particle adjoint's Hessian
@@ -69,9 +69,9 @@ bring the coupled step back to its root (measured, benchmarks/RESULTS.md).
 Scope (:meth:`CoupledStepAdjoint.unsupported` names the rest): soft and hard attachments to dynamic
 bodies (a hard one holding a free particle of its own) and body–particle contacts with them, bodies on
 joints or free, with or without body–shape contacts, substeps, DAT where it cut nothing, any number of
-particles (dense up to N = 600, the Schur complement past it); not a fixed particle hard-attached to a
-dynamic body (a pin), nor more than 600 body unknowns (6 × (bodies + joints): the dense body block both
-solves keep).
+particles (by default dense up to N = 256, the Schur complement past it); not a fixed particle
+hard-attached to a dynamic body (a pin), nor more than 600 body unknowns (6 × (bodies + joints): the
+dense body block both solves keep).
 """
 
 from __future__ import annotations
@@ -96,6 +96,12 @@ from .rigid import (
     kkt_residual,
 )
 from .step import STAT_NAMES, SubstepRecords, _shallow, read_stats
+
+DENSE_AUTO_MAX = 256
+"""``adjoint_coupled_solve="auto"`` solves densely up to this many unknowns (N), by the Schur complement
+past it. The measured crossover is the same on the CPU and an H200 (benchmarks/RESULTS.md, issue 31):
+the 228-unknown gripper is faster dense (CPU 55 vs 74 ms a backward step, H200 110 vs 173), the
+300-unknown pad by Schur (CPU 59 vs 100 ms, H200 123 vs 278)."""
 
 wp.set_module_options(MODULE_OPTIONS)
 
@@ -735,7 +741,7 @@ class CoupledStepAdjoint:
         self._coupled_bodies = coupled_bodies
         self._dense = self._schur = None
         mode = particle_adjoint.config.adjoint_coupled_solve
-        self.use("dense" if mode == "dense" or (mode == "auto" and self.n <= MAX_UNKNOWNS) else "schur")
+        self.use("dense" if mode == "dense" or (mode == "auto" and self.n <= DENSE_AUTO_MAX) else "schur")
 
     def use(self, solve: str) -> None:
         """Solve the coupled system densely (``"dense"``) or by the Schur complement onto the bodies
