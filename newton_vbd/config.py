@@ -479,16 +479,18 @@ class VBDConfig:
     rounding (V μ is rounded once more), not bitwise. The lane-parallel and split solves, the line
     search's energies, the convergence record, coarse levels, multilevel and the adjoint read the
     arrays. ``"packed_v4"``: the same records, each read in four 16-byte loads on CUDA (``ld.global.nc.v4``:
-    4 load instructions a record instead of 16; the same words, so the same values as ``"packed"``). An
-    experiment (issue 32 item 4, ``benchmarks/gpu_speed.py --parts unroll``)."""
+    4 load instructions a record instead of 16; the same words, so the same values as ``"packed"``).
+    Measured on an H200 (issue 32 item 4, ``benchmarks/gpu_speed.py --parts unroll``), 1M vertices, tets
+    + ground: ``"packed"`` +10 %, ``"packed_v4"`` −18 % a step (17.8 → 14.5 ms), at +278 B/vertex."""
 
     spring_layout: str = "arrays"
     """Where the one-thread-per-vertex block solve reads a spring's numbers: ``"arrays"`` (the model's
     ``spring_indices``, ``spring_rest_length``, ``spring_stiffness``, ``spring_damping``: four arrays, four
     memory sectors a spring corner) or ``"packed"`` (one 32-byte record per spring,
     :class:`newton_vbd.types.SpringRecord`: one sector), an extra copy as ``tet_layout``'s, packed again
-    by ``SolverVBD.tear`` and ``notify_model_changed``. The same values: the same bits. An experiment
-    (issue 32 item 4) like ``tet_layout``, with the same paths reading the arrays."""
+    by ``SolverVBD.tear`` and ``notify_model_changed``. The same values: the same bits. Measured as
+    ``tet_layout`` (H200, the 1M-vertex spring cloth: −7 % a step, at +188 B/vertex), with the same paths
+    reading the arrays."""
 
     block_split: bool | str = "auto"
     """The split block solve (issue 32 item 3; :mod:`newton_vbd.split_solve`) in place of the
