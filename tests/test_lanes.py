@@ -25,21 +25,16 @@ def _cube_on_ground(self_contact: bool):
     cfg = b.default_shape_cfg.copy()
     cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
     b.add_ground_plane(cfg=cfg)
-    b.add_soft_grid(
-        pos=wp.vec3(0.0, 0.0, 0.004),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0, 0.0, -0.5),
-        dim_x=3,
-        dim_y=3,
-        dim_z=3,
-        cell_x=0.05,
-        cell_y=0.05,
-        cell_z=0.05,
+    scenes.add_soft_cube(
+        b,
+        (0.0, 0.0, 0.004),
+        3 * 0.05,
+        3,
         density=1000.0,
         k_mu=1.0e5,
         k_lambda=1.0e5,
         k_damp=1.0e-2,
-        particle_radius=0.005,
+        vel=(0.0, 0.0, -0.5),
     )
     model = b.finalize("cpu")
     model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e4, 10.0, 0.5

@@ -24,6 +24,7 @@ import numpy as np
 import warp as wp
 
 import newton_vbd
+from newton_vbd.apps import scenes
 from newton_vbd.energies import KIND, RECORD_LAYOUTS, tet
 from newton_vbd.types import SpringData, TetData
 
@@ -82,21 +83,16 @@ def _model():
     cfg = b.default_shape_cfg.copy()
     cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
     b.add_ground_plane(cfg=cfg)
-    b.add_soft_grid(
-        pos=wp.vec3(0.0, 0.0, 0.004),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.3, 0.0, -1.0),
-        dim_x=2,
-        dim_y=2,
-        dim_z=2,
-        cell_x=0.05,
-        cell_y=0.05,
-        cell_z=0.05,
+    scenes.add_soft_cube(
+        b,
+        (0.0, 0.0, 0.004),
+        2 * 0.05,
+        2,
         density=500.0,
         k_mu=2.0e4,
         k_lambda=5.0e4,
         k_damp=1.0e-1,
-        particle_radius=0.005,
+        vel=(0.3, 0.0, -1.0),
     )
     b.add_cloth_grid(
         pos=wp.vec3(0.3, 0.0, 0.5),

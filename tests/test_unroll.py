@@ -13,6 +13,7 @@ import pytest
 import warp as wp
 
 import newton_vbd
+from newton_vbd.apps import scenes
 
 UNROLL = 3  # groups of 3: vertices with remainders 0, 1 and 2 after the groups
 
@@ -22,21 +23,16 @@ def _scene():
     cfg = b.default_shape_cfg.copy()
     cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
     b.add_ground_plane(cfg=cfg)
-    b.add_soft_grid(
-        pos=wp.vec3(0.0, 0.0, 0.004),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0, 0.0, -0.5),
-        dim_x=2,
-        dim_y=2,
-        dim_z=2,
-        cell_x=0.05,
-        cell_y=0.05,
-        cell_z=0.05,
+    scenes.add_soft_cube(
+        b,
+        (0.0, 0.0, 0.004),
+        2 * 0.05,
+        2,
         density=1000.0,
         k_mu=1.0e5,
         k_lambda=1.0e5,
         k_damp=1.0e-2,
-        particle_radius=0.005,
+        vel=(0.0, 0.0, -0.5),
     )
     b.add_cloth_grid(
         pos=wp.vec3(0.3, 0.0, 0.5),

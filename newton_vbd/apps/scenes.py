@@ -339,13 +339,15 @@ def add_soft_cube(
     k_lambda: float,
     k_damp: float,
     radius: float = 0.005,
+    vel=(0.0, 0.0, 0.0),
 ) -> None:
-    """A Neo-Hookean cube of edge ``size`` [m] and cells³ cells, at rest, lower corner at ``corner``."""
+    """A Neo-Hookean cube of edge ``size`` [m] and cells³ cells, moving at ``vel`` [m/s] (at rest by
+    default), lower corner at ``corner``."""
     cell = size / cells
     builder.add_soft_grid(
         pos=wp.vec3(*corner),
         rot=wp.quat_identity(),
-        vel=wp.vec3(0.0),
+        vel=wp.vec3(*vel),
         dim_x=cells,
         dim_y=cells,
         dim_z=cells,
