@@ -22,9 +22,9 @@ different in every spring), both kinds packed in one kernel. Checked:
 import newton
 import numpy as np
 import warp as wp
+from mixed_scene import cube_and_cloth, finalize
 
 import newton_vbd
-from newton_vbd.apps import scenes
 from newton_vbd.energies import KIND, RECORD_LAYOUTS, tet
 from newton_vbd.types import SpringData, TetData
 
@@ -79,44 +79,9 @@ SPRING_LAYOUTS = wp.kernel(_spring_layouts, name="test_spring_layouts", module="
 
 
 def _model():
-    b = newton.ModelBuilder()
-    cfg = b.default_shape_cfg.copy()
-    cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
-    b.add_ground_plane(cfg=cfg)
-    scenes.add_soft_cube(
-        b,
-        (0.0, 0.0, 0.004),
-        2 * 0.05,
-        2,
-        density=500.0,
-        k_mu=2.0e4,
-        k_lambda=5.0e4,
-        k_damp=1.0e-1,
-        vel=(0.3, 0.0, -1.0),
-    )
-    b.add_cloth_grid(
-        pos=wp.vec3(0.3, 0.0, 0.5),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0, 0.0, 0.0),
-        dim_x=4,
-        dim_y=3,
-        cell_x=0.05,
-        cell_y=0.05,
-        mass=0.01,
-        fix_left=True,
-        tri_ke=1.0e3,
-        tri_ka=1.0e3,
-        tri_kd=1.0e-2,
-        edge_ke=1.0,
-        edge_kd=1.0e-3,
-        add_springs=True,
-        spring_ke=1.0e3,
-        spring_kd=1.0e-2,
-        particle_radius=0.01,
-    )
+    b = cube_and_cloth(density=500.0, k_mu=2.0e4, k_lambda=5.0e4, k_damp=1.0e-1, vel=(0.3, 0.0, -1.0))
     newton_vbd.color(b)
-    model = b.finalize("cpu")
-    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e4, 10.0, 0.5
+    model = finalize(b)
     rng = np.random.default_rng(7)
     m = model.tet_materials.numpy()
     m *= rng.uniform(0.5, 1.5, size=m.shape).astype(np.float32)  # every tet, every modulus its own

@@ -10,52 +10,15 @@ runs its index loads (its prefetch instructions are CUDA only).
 import newton
 import numpy as np
 import pytest
-import warp as wp
+from mixed_scene import cube_and_cloth, finalize
 
 import newton_vbd
-from newton_vbd.apps import scenes
 
 UNROLL = 3  # groups of 3: vertices with remainders 0, 1 and 2 after the groups
 
 
 def _scene():
-    b = newton.ModelBuilder()
-    cfg = b.default_shape_cfg.copy()
-    cfg.ke, cfg.kd, cfg.mu = 1.0e4, 10.0, 0.5
-    b.add_ground_plane(cfg=cfg)
-    scenes.add_soft_cube(
-        b,
-        (0.0, 0.0, 0.004),
-        2 * 0.05,
-        2,
-        density=1000.0,
-        k_mu=1.0e5,
-        k_lambda=1.0e5,
-        k_damp=1.0e-2,
-        vel=(0.0, 0.0, -0.5),
-    )
-    b.add_cloth_grid(
-        pos=wp.vec3(0.3, 0.0, 0.5),
-        rot=wp.quat_identity(),
-        vel=wp.vec3(0.0, 0.0, 0.0),
-        dim_x=4,
-        dim_y=3,
-        cell_x=0.05,
-        cell_y=0.05,
-        mass=0.01,
-        fix_left=True,
-        tri_ke=1.0e3,
-        tri_ka=1.0e3,
-        tri_kd=1.0e-2,
-        edge_ke=1.0,
-        edge_kd=1.0e-3,
-        add_springs=True,
-        spring_ke=1.0e3,
-        spring_kd=1.0e-2,
-        particle_radius=0.01,
-    )
-    model = b.finalize("cpu")
-    model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = 1.0e4, 10.0, 0.5
+    model = finalize(cube_and_cloth(density=1000.0, k_mu=1.0e5, k_lambda=1.0e5, k_damp=1.0e-2, vel=(0.0, 0.0, -0.5)))
     return model
 
 
