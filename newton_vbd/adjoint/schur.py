@@ -110,27 +110,30 @@ def _attachment_rows(
 
 
 @wp.kernel
-def _contact_row(
+def _add_row(
     k: int,
     row: int,
-    adj_x: wp.array[wp.vec3],  # ∂G_row/∂x
-    adj_delta: wp.array[wp.spatial_vector],  # ∂G_row/∂δ
+    sign: float,
+    x_columns: wp.array[wp.vec3],
+    body_columns: wp.array[wp.spatial_vector],
     mass: wp.array[float],
     flags: wp.array[wp.int32],
     # In and out:
     C: wp.array2d[wp.vec3],
     D: wp.array2d[wp.float64],
 ):
-    """The contacts' G row ``row`` (C's row k): its particle columns into C, its body columns into D."""
+    """Body row ``row`` (C's row k) += sign × a row: its particle columns into C (the free particles'),
+    its body columns into D. The contacts' G row (sign 1: ∂G_row/∂x, ∂G_row/∂δ) and the held rows'
+    fold (sign −1: Tᵀ ∂R_H/∂x, and Tᵀ Bc_H + Tᵀ A_HH T with the Krylov flags, held particles fixed)."""
     j = wp.tid()
-    n = adj_x.shape[0]
+    n = x_columns.shape[0]
     if j < n:
         if is_free(j, mass, flags):
-            C[k, j] = C[k, j] + adj_x[j]
+            C[k, j] = C[k, j] + sign * x_columns[j]
         return
     b = j - n
     for i in range(ROWS):
-        D[row, ROWS * b + i] = D[row, ROWS * b + i] + wp.float64(adj_delta[b][i])
+        D[row, ROWS * b + i] = D[row, ROWS * b + i] + wp.float64(sign * body_columns[b][i])
 
 
 @wp.kernel
@@ -181,30 +184,6 @@ def _held_seed_row(
         S = _skew(_lever(a, att, body_q, body_com))
         v = wp.vec3(S[i - 3, 0], S[i - 3, 1], S[i - 3, 2])
     u[att.particle[a]] = v
-
-
-@wp.kernel
-def _held_row(
-    k: int,
-    row: int,
-    hp: wp.array[wp.vec3],  # row of Tᵀ ∂R_H/∂x
-    w: wp.array[wp.spatial_vector],  # the same row's body columns (Tᵀ Bc_H + Tᵀ A_HH T)
-    free: wp.array[wp.int32],  # the Krylov flags (held particles fixed)
-    mass: wp.array[float],
-    # In and out:
-    C: wp.array2d[wp.vec3],
-    D: wp.array2d[wp.float64],
-):
-    """The held rows' fold into body row ``row``: C_k −= (Tᵀ A_HF)_k, D_row −= the body columns."""
-    j = wp.tid()
-    n = hp.shape[0]
-    if j < n:
-        if is_free(j, mass, free):
-            C[k, j] = C[k, j] - hp[j]
-        return
-    b = j - n
-    for i in range(ROWS):
-        D[row, ROWS * b + i] = D[row, ROWS * b + i] - wp.float64(w[b][i])
 
 
 @wp.kernel
@@ -492,9 +471,9 @@ class SchurSolve:
                 K._adj_delta.zero_()
                 K._contact_wrenches(rec_p, rec_r, rec_p.contacts_detached, K._adj_x, P._scratch["x_prev"])
                 wp.launch(
-                    _contact_row,
+                    _add_row,
                     dim=n + nb,
-                    inputs=[k, row, K._adj_x, K._adj_delta, model.particle_mass, rec_p.flags],
+                    inputs=[k, row, 1.0, K._adj_x, K._adj_delta, model.particle_mass, rec_p.flags],
                     outputs=[self._C, self._D],
                     device=dev,
                 )
@@ -518,9 +497,9 @@ class SchurSolve:
                 )
                 columns(self._u, self._w)
                 wp.launch(
-                    _held_row,
+                    _add_row,
                     dim=n + nb,
-                    inputs=[k, row, K._hp, self._w, self._flags, model.particle_mass],
+                    inputs=[k, row, -1.0, K._hp, self._w, model.particle_mass, self._flags],
                     outputs=[self._C, self._D],
                     device=dev,
                 )
