@@ -521,6 +521,21 @@ def _attachment_blocks(
     return s, R, _skew(g) * R + s * (R * R)
 
 
+@wp.func
+def add_attachment_body_block(M: wp.array2d[wp.float64], row: int, s: float, R: wp.mat33, T: wp.mat33):
+    """A soft attachment's G block in its body's own columns, at M[row : row + 6, row : row + 6]:
+    ∂(g, r × g)/∂Δc = −s (I, [r]×), ∂/∂δθ = (s [r]×, T) (:func:`_attachment_blocks`)."""
+    for i in range(3):
+        for j in range(3):
+            eye = 0.0
+            if i == j:
+                eye = s
+            M[row + i, row + j] = M[row + i, row + j] - wp.float64(eye)
+            M[row + i, row + 3 + j] = M[row + i, row + 3 + j] + wp.float64(s * R[i, j])
+            M[row + 3 + i, row + j] = M[row + 3 + i, row + j] - wp.float64(s * R[i, j])
+            M[row + 3 + i, row + 3 + j] = M[row + 3 + i, row + 3 + j] + wp.float64(T[i, j])
+
+
 @wp.kernel
 def _coupling_blocks(
     mass: wp.array[float],
@@ -544,19 +559,15 @@ def _coupling_blocks(
         p, b = att.particle[a], att.body[a]
         s, R, T = _attachment_blocks(a, att, body_q, body_com, x, x_prev, dt)
         row = n3 + 6 * b
-        free = is_free(p, mass, flags)
-        for i in range(3):
-            for j in range(3):
-                eye = 0.0
-                if i == j:
-                    eye = s
-                if free:
+        if is_free(p, mass, flags):
+            for i in range(3):
+                for j in range(3):
+                    eye = 0.0
+                    if i == j:
+                        eye = s
                     M[row + i, 3 * p + j] = M[row + i, 3 * p + j] + wp.float64(eye)
                     M[row + 3 + i, 3 * p + j] = M[row + 3 + i, 3 * p + j] + wp.float64(s * R[i, j])
-                M[row + i, row + j] = M[row + i, row + j] - wp.float64(eye)
-                M[row + i, row + 3 + j] = M[row + i, row + 3 + j] + wp.float64(s * R[i, j])
-                M[row + 3 + i, row + j] = M[row + 3 + i, row + j] - wp.float64(s * R[i, j])
-                M[row + 3 + i, row + 3 + j] = M[row + 3 + i, row + 3 + j] + wp.float64(T[i, j])
+        add_attachment_body_block(M, row, s, R, T)
 
 
 @wp.kernel

@@ -46,7 +46,16 @@ from newton import ParticleFlags
 from ..rigid.math import body_com_world
 from ..types import MODULE_OPTIONS, AttachmentData, ShapeContactData, is_free
 from .assembled import AssembledOperator, assembly_supported
-from .coupled import _attachment_blocks, _coupled, _dynamic_slot, _held, _lever, _skew, _unit_row
+from .coupled import (
+    _attachment_blocks,
+    _coupled,
+    _dynamic_slot,
+    _held,
+    _lever,
+    _skew,
+    _unit_row,
+    add_attachment_body_block,
+)
 from .rigid import ROWS, _lu_solve
 from .step import STAT_NAMES, _account, read_stats
 
@@ -98,15 +107,7 @@ def _attachment_rows(
             for i in range(3):
                 C[k + i, p] = C[k + i, p] + s * wp.vec3(float(i == 0), float(i == 1), float(i == 2))
                 C[k + 3 + i, p] = C[k + 3 + i, p] + s * wp.vec3(R[i, 0], R[i, 1], R[i, 2])
-        for i in range(3):
-            for j in range(3):
-                eye = 0.0
-                if i == j:
-                    eye = s
-                D[row + i, row + j] = D[row + i, row + j] - wp.float64(eye)
-                D[row + i, row + 3 + j] = D[row + i, row + 3 + j] + wp.float64(s * R[i, j])
-                D[row + 3 + i, row + j] = D[row + 3 + i, row + j] - wp.float64(s * R[i, j])
-                D[row + 3 + i, row + 3 + j] = D[row + 3 + i, row + 3 + j] + wp.float64(T[i, j])
+        add_attachment_body_block(D, row, s, R, T)
 
 
 @wp.kernel
