@@ -7,18 +7,17 @@ gradient g = k C + k_d/h (C − C₀) to the particle (−g) and its reaction to
 r × g, r = P − c_b): action and reaction of one potential. A body–particle contact alike: its shape
 point P = X p_local rides on the body's iterate (the slot's velocity (P − point)/h, the normal held at
 the step start), the particle feels the contact force f and the body −f at P. So the step's limit is
-the root of the
-particle step's residual R(x; P(X)) (:mod:`.step`, its anchors at the bodies' end poses) stacked
-with the rigid step's rows F(δ) + G(x, δ) (:mod:`.rigid`; G the attachments' wrenches on the bodies),
-as :mod:`newton_vbd.reference.coupled` solves it in float64 (and the forward meets it to float32
-round-off: ``tests/test_coupled_gradients.py``).
+the root of the particle step's residual R(x; P(X)) (:mod:`.step`, its anchors at the bodies' end
+poses) stacked with the rigid step's rows F(δ) + G(x, δ) (:mod:`newton_vbd.adjoint.rigid`; G the
+attachments' wrenches on the bodies), as :mod:`newton_vbd.reference.coupled` solves it in float64 (and
+the forward meets it to float32 round-off: ``tests/test_coupled_gradients.py``).
 
 The backward differentiates that system implicitly (unknowns z = (x, δ, λ), N = 3 × particles +
 6 × (bodies + joints)):
 
     M = [[∂R/∂x, ∂R/∂P ∂P/∂δ], [∂G/∂x, M_rigid + ∂G/∂δ]],   Mᵀ μ = (b_particles, b_bodies)
 
-solved densely in float64 on one device thread, as :mod:`.rigid` does (below), or past
+solved densely in float64 on one device thread, as :mod:`newton_vbd.adjoint.rigid` does (below), or past
 :data:`DENSE_AUTO_MAX` unknowns by the Schur complement onto the body unknowns (:mod:`.schur`: one
 particle Krylov solve per row of a body that may touch particles, plus one; the same blocks, never the
 particle block densely; ``VBDConfig.adjoint_coupled_solve``). The dense assembly:
@@ -26,7 +25,7 @@ particle block densely; ``VBDConfig.adjoint_coupled_solve``). The dense assembly
 Row k of ∂R/∂x, ∂R/∂P and ∂R/∂v (the contact slots' velocities) come from the particle residual's
 Warp adjoint seeded with the unit row k (3 × particles launches: the particle adjoint's Hessian
 products, their anchor and slot-velocity adjoints kept); M_rigid from
-:meth:`RigidStepAdjoint._jacobian`; the attachments' G, its blocks and parameter derivatives in
+``RigidStepAdjoint._jacobian``; the attachments' G, its blocks and parameter derivatives in
 closed form (:func:`_coupling_blocks`, :func:`_coupling_contract`); the contacts' G by the Warp
 adjoint of :func:`_contact_wrenches` (6 × bodies launches for its rows, one for its contraction: the
 friction's λ = k_c d(x) differentiated, as the particle contacts'). Then μ's particle part goes through the
@@ -61,7 +60,7 @@ fill as the particle one is); the backward walks the kept level's substeps in re
 implicit adjoint of its converged substep.
 
 Divide and Truncate (``rigid_soft_dat``): a step that no pass of DAT cut (its initial guess's, every
-iteration's; :attr:`RigidSoftTruncation.step_truncated`) is the step without DAT and is differentiated;
+iteration's; ``RigidSoftTruncation.step_truncated``) is the step without DAT and is differentiated;
 one that any pass cut raises at its backward (outside a capture; inside one ``stats["truncated"]``
 counts it). Beside dynamic bodies the last iteration's count is not enough: sweeps after a cut do not
 bring the coupled step back to its root (measured, benchmarks/RESULTS.md).

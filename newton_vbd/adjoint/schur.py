@@ -22,6 +22,7 @@ matrix-free): a 1,922-particle pad's 290 iterations 1.9 s → 0.6 s a step on th
 (benchmarks/RESULTS.md).
 
 The pieces, each as the dense path builds its part of M:
+
 - a row of C (a body row's particle columns) from the attachments' closed form and the contacts'
   wrench adjoint (:func:`~.coupled._contact_wrenches` seeded with the unit row), D's body block as the
   rigid Jacobian plus the same two sources' body columns;
@@ -30,9 +31,10 @@ The pieces, each as the dense path builds its part of M:
 
 Hard-held particles (x_p = X p_local: no unknowns of their own) are fixed rows of the Krylov solves, and
 the dense path's folds become, with T = ∂x_H/∂δ = (I, −[r]×) per held particle and the held set H:
-Bc ← Bc + A_·H T (their x-slot adjoint through T, in :func:`_body_columns`), C ← C − Tᵀ A_H· (the
-residual adjoint seeded with Tᵀ's row: :func:`_held_seed_row`), D ← D + C_·H T − Tᵀ Bc_H − Tᵀ A_HH T
-+ [f]×[r]× (the lever's turn, f = −R_p). Graph capture: launches only; every buffer is allocated here.
+``Bc ← Bc + A[:, H] T`` (their x-slot adjoint through T, in :func:`_body_columns`), ``C ← C − Tᵀ A[H, :]``
+(the residual adjoint seeded with Tᵀ's row: :func:`_held_seed_row`), ``D ← D + C[:, H] T − Tᵀ Bc[H, :] −
+Tᵀ A[H, H] T + [f]×[r]×`` (the last the lever's turn, f = −R_p). Graph capture: launches only; every
+buffer is allocated here.
 """
 
 from __future__ import annotations
