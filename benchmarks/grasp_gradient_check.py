@@ -42,11 +42,9 @@ from collections import Counter
 from pathlib import Path
 from types import SimpleNamespace
 
-import newton
 import numpy as np
 import warp as wp
 
-import newton_vbd
 from newton_vbd.apps import scenes
 
 # This checkout's example (``newton_vbd.examples`` may map to another checkout's examples/).
@@ -69,35 +67,9 @@ RECORD_FIELDS = (
 class Check(ex.Example):
     """The example's scene and taped loss, without the optimizer; plus an untaped float64-loss forward."""
 
-    def __init__(self, args, **config):  # noqa: PLR0915 (the example's set-up, less the optimizer and viewer)
+    def __init__(self, args, **config):
         self.args = args
-        scene = scenes.gripper(cells=args.cells)
-        self.scene = scene
-        self.model = model = scene.builder.finalize(requires_grad=True)
-        model.soft_contact_ke, model.soft_contact_kd, model.soft_contact_mu = scene.soft_contact
-        self.dt = scene.dt
-        self.pipeline = newton.CollisionPipeline(model)
-        self.contacts = self.pipeline.contacts()
-        self.solver = newton_vbd.SolverVBD(model, iterations=args.iterations, **config)
-        n = args.frames
-        self.states = [model.state(requires_grad=True) for _ in range(n + 1)]
-        self.controls = []
-        for _ in range(n):
-            control = model.control()
-            control.joint_target_q = wp.zeros(model.joint_dof_count, dtype=float, requires_grad=True)
-            self.controls.append(control)
-        self.weights = ex.knot_weights(n, self.dt, args.knots)
-        self.mass = model.particle_mass.numpy().astype(np.float64)
-        self.tets = model.tet_indices.numpy()
-        self.rest_inv = model.tet_poses.numpy().astype(np.float64)
-        self.cube_z = wp.zeros(n + 1, dtype=float, requires_grad=True)
-        self.finger_z = wp.zeros(n + 1, dtype=float, requires_grad=True)
-        self.squeeze = wp.zeros(1, dtype=float, requires_grad=True)
-        self.local = wp.zeros((n + 1, 2 * model.particle_count), dtype=wp.vec3, requires_grad=True)
-        self.slip_sum = wp.zeros(1, dtype=float, requires_grad=True)
-        self.terms = wp.zeros(3, dtype=float, requires_grad=True)
-        self.loss = wp.zeros(1, dtype=float, requires_grad=True)
-        self.wall = 0.0
+        self.build(args, **config)
         self.records = None
 
     def _measure(self) -> None:  # the example's host measures and frames: not needed here

@@ -272,6 +272,28 @@ class Example:
     def __init__(self, viewer, args):
         self.viewer = viewer
         self.args = args
+        self.build(args)
+        self.measures = {}
+        """The last evaluation's lift [m], slips [m] (contact: :func:`contact_slip`'s max and mean; COM: the
+        largest |s_k|), peak |det F − 1| and loss terms."""
+        self.contact = None
+        """The last evaluation's :func:`contact_slip` (float64, from its states)."""
+        self.first = None
+        """The last evaluation's contact set as the loss holds it (:func:`first_contacts` of ``local``)."""
+        self.frames = None
+        """Frame captures of the last evaluation (render.Frame at a few steps)."""
+        start = np.concatenate([args.start_close, args.start_lift]) / KNOT_SCALE
+        if start.size != 2 * args.knots:
+            raise ValueError(f"--start-close and --start-lift need {args.knots} values each (--knots)")
+        self.optimizer = BFGS(self.evaluate, start, max_step=args.max_step)
+        self.before = (self.frames, dict(self.measures))
+        self.history = [self.row()]
+        self.print_row(self.history[-1])
+        self.viewer.set_model(self.model)
+
+    def build(self, args, **config) -> None:
+        """The scene, its solver (``config``: more ``SolverVBD`` keywords) and the rollout's taped buffers:
+        what an evaluation needs, without the optimizer and the viewer."""
         scene = scenes.gripper(cells=args.cells)
         self.scene = scene
         self.model = model = scene.builder.finalize(requires_grad=True)
@@ -279,7 +301,7 @@ class Example:
         self.dt = scene.dt
         self.pipeline = newton.CollisionPipeline(model)
         self.contacts = self.pipeline.contacts()
-        self.solver = newton_vbd.SolverVBD(model, iterations=args.iterations)
+        self.solver = newton_vbd.SolverVBD(model, iterations=args.iterations, **config)
         n = args.frames
         self.states = [model.state(requires_grad=True) for _ in range(n + 1)]
         self.controls = []
@@ -300,23 +322,6 @@ class Example:
         self.terms = wp.zeros(3, dtype=float, requires_grad=True)
         self.loss = wp.zeros(1, dtype=float, requires_grad=True)
         self.wall = 0.0
-        self.measures = {}
-        """The last evaluation's lift [m], slips [m] (contact: :func:`contact_slip`'s max and mean; COM: the
-        largest |s_k|), peak |det F − 1| and loss terms."""
-        self.contact = None
-        """The last evaluation's :func:`contact_slip` (float64, from its states)."""
-        self.first = None
-        """The last evaluation's contact set as the loss holds it (:func:`first_contacts` of ``local``)."""
-        self.frames = None
-        """Frame captures of the last evaluation (render.Frame at a few steps)."""
-        start = np.concatenate([args.start_close, args.start_lift]) / KNOT_SCALE
-        if start.size != 2 * args.knots:
-            raise ValueError(f"--start-close and --start-lift need {args.knots} values each (--knots)")
-        self.optimizer = BFGS(self.evaluate, start, max_step=args.max_step)
-        self.before = (self.frames, dict(self.measures))
-        self.history = [self.row()]
-        self.print_row(self.history[-1])
-        self.viewer.set_model(model)
 
     # ---------------------------------------------------------------- the loss and its gradient
 
