@@ -499,7 +499,7 @@ class VBDConfig:
     """Where the one-thread-per-vertex block solve reads the positions of a vertex's elements' corners
     (x and xᵗ): ``"vec3"`` (the states' ``particle_q``, 12 B a particle: three scalar load instructions
     a corner) or ``"vec4"`` (16-byte mirrors of x and xᵗ kept by the solver, :mod:`newton_vbd.positions`:
-    one ``ld.global.nc.v4`` a corner on CUDA; +32 B/vertex). Every element kind reads them so (tets in
+    one 16-byte load a corner on CUDA, ``ld.global.v4.f32``; +32 B/vertex). Every element kind reads them so (tets in
     every ``tet_layout``, springs in every ``spring_layout``, triangles, bending, aero); its contacts, the
     line search and the move read x as always. The same words: the same bits as ``"vec3"`` (tested on the
     CPU). The mirror of xᵗ is written once a step; the mirror of x by the block solve itself (each vertex

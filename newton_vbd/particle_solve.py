@@ -656,7 +656,7 @@ def make_block_solve_kernel(
         else:
             f_el, h_el = vertex_force_hessian(i, x_out, x_prev, stage.elements, dt)
         vertex_update(i, xi, stiffness, f_el, h_el, stage, contacts, row, record_out)
-        if wp.static(mirror):  # moved or not: read by this thread only in this launch, now written once
+        if wp.static(mirror):  # its mirror entry, moved or not: where the next colors read it
             stage.x_vec4[i] = mirrored(x_out[i])
 
     key = "vbd_block_solve_" + solve_kernel_suffix(flags, line_search, contacts, sweep_residual)

@@ -5,14 +5,15 @@ array it is given: the step's ``wp.vec3`` arrays (``"vec3"``, every path), or th
 (``"vec4"``: a ``wp.vec4`` per particle, its w unused), which only the one-thread-per-vertex block
 solve reads. A ``wp.vec3`` is 12 bytes, 4-byte aligned, so a corner position is three scalar load
 instructions; a mirror entry is 16-byte aligned (16 B apart in a 256-byte aligned CUDA allocation),
-one ``ld.global.nc.v4`` (``__ldg`` of a ``float4``) on CUDA. The same three words either way: the
-same values, so the same bits (the CPU reads them one by one).
+one ``ld.global.v4.f32`` on CUDA. The same three words either way: the same values, so the same bits
+(the CPU reads them one by one).
 
-The read-only path is safe: in a color's launch a vertex reads the positions of its elements'
-other corners, which are of other colors (the coloring), so no thread of the launch writes them;
-the vertex's own entry is read by its own thread only, before that thread writes it. The L1 /
-read-only cache does not outlive a launch, and every launch that reads the mirrors sees the writes
-of the launches before it.
+An ordinary (coherent) vector load, not ``__ldg``'s ``ld.global.nc``: measured on the sm_90 PTX of the
+one-thread kernels (``benchmarks/kernel_registers.py --positions vec3,vec4``), ``__ldg``'s inline asm
+keeps the compiler from reusing a tet's index and Dm⁻¹ loads across its damping term's xᵗ gather, so
+it reloads them (tets + ground 105 → 106 load instructions, where the plain vector load gives 92).
+Nothing is read that the launch writes: a vertex reads the positions of its elements' other corners,
+which are of other colors (the coloring), and its own entry before its own thread writes it.
 
 The mirrors are exact copies: :class:`newton_vbd.particles.ParticleSystem` refreshes them
 (:func:`mirror_kernels`) where another kernel wrote x or xᵗ, and the one-thread block solve writes
@@ -33,7 +34,7 @@ Positions = wp.array(dtype=Any)
 @wp.func_native(
     """
 #if defined(__CUDA_ARCH__)
-    const float4 v = __ldg(reinterpret_cast<const float4*>(wp::address(x, j)));
+    const float4 v = *reinterpret_cast<const float4*>(wp::address(x, j));  // one 16-byte load
     return wp::vec3(v.x, v.y, v.z);
 #else
     const float* p = reinterpret_cast<const float*>(wp::address(x, j));
@@ -42,7 +43,7 @@ Positions = wp.array(dtype=Any)
 """
 )
 def _load_xyz(x: wp.array[wp.vec4], j: int) -> wp.vec3:
-    """x, y, z of ``x[j]`` in one 16-byte load on CUDA."""
+    """x, y, z of ``x[j]`` in one 16-byte load on CUDA (16-byte aligned: the allocation is 256-byte aligned)."""
     ...
 
 
