@@ -120,6 +120,16 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
         position_layout="vec4",
         reference="ours_packed_v4_sliced",
     ),
+    # the same under the packed_v4 kernel's register count without the mirrors (85 -> 80: 3 resident blocks of 256)
+    "ours_packed_v4_v4pos_sliced_r80": dict(
+        NO_SPLIT,
+        tet_layout="packed_v4",
+        spring_layout="packed",
+        adjacency_layout="sliced",
+        position_layout="vec4",
+        reference="ours_packed_v4_sliced",
+        max_registers=80,
+    ),
     "ours_packed_v4pos_sliced": dict(
         NO_SPLIT,
         tet_layout="packed",
