@@ -168,6 +168,12 @@ class ParticleSystem:
         self._mirror = config.position_layout == "vec4"
         self._x_vec4 = wp.zeros(n, dtype=wp.vec4, device=device) if self._mirror else None
         self._x_prev_vec4 = wp.zeros(n, dtype=wp.vec4, device=device) if self._mirror else None
+        for mirror in (self._x_vec4, self._x_prev_vec4) if self._mirror and n else ():
+            if mirror.ptr % 16:  # read in 16-byte loads on CUDA (newton_vbd.positions)
+                raise RuntimeError(
+                    f"a position mirror's allocation is at {mirror.ptr:#x}, not 16-byte aligned (Warp allocates "
+                    '64-byte aligned on the CPU, 256 on CUDA); use VBDConfig.position_layout="vec3"'
+                )
         self.record = None
         self.tolerance = config.tolerance
         self._measure = MEASURE_LOSS if config.tolerance_measure == "loss" else MEASURE_RESIDUAL
