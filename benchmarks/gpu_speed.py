@@ -28,13 +28,9 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   under a CUDA register cap, ``ours_packed`` / ``ours_packed_sliced``: the tets and springs read from one
   record each (64 / 32 B), ``VBDConfig.tet_layout="packed"``, ``spring_layout="packed"``, with the CSR /
   sliced adjacency, ``ours_packed_v4`` / ``ours_packed_v4_sliced``: the tet records read in four 16-byte
-  loads each (``"packed_v4"``), ``ours_v4pos`` (the default), ``ours_v4pos_sliced``,
-  ``ours_packed_v4_v4pos_sliced`` (tets) and ``ours_packed_v4pos_sliced`` (springs; the same solver on the
-  spring cloth): every element's corner positions read from 16-byte mirrors of x and xᵗ
-  (``VBDConfig.position_layout="vec4"``: one load a corner instead of three); below ~1M vertices a
-  note gives each layout's largest position difference from the CSR solver on the arrays (a
-  ``_v4pos`` solver: from its ``"vec3"`` twin, which should be 0) after 3 uncaptured steps from the
-  same start);
+  loads each (``"packed_v4"``); below ~1M vertices a
+  note gives each layout's largest position difference from the CSR solver on the arrays after 3
+  uncaptured steps from the same start);
 * **split** (issue 32 item 3): the split block solve (``VBDConfig.block_split``: per color one
   thread per incident element corner into a column slot, then one thread per vertex summing its
   slots) against the one-thread-per-vertex solve: ``ours`` (the default, ``block_split="auto"``: a
@@ -108,36 +104,6 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
     # the tet records in four 16-byte loads each (ld.global.nc.v4: 4 load instructions a record, not 16)
     "ours_packed_v4": dict(NO_SPLIT, tet_layout="packed_v4", spring_layout="packed"),
     "ours_packed_v4_sliced": dict(NO_SPLIT, tet_layout="packed_v4", spring_layout="packed", adjacency_layout="sliced"),
-    # every element's corner positions from 16-byte mirrors of x and x^t (VBDConfig.position_layout="vec4"): one
-    # load instruction a corner instead of three; "reference": the vec3 twin its trajectory is compared with
-    "ours_v4pos": dict(cls="newton_vbd", position_layout="vec4", reference="ours"),
-    "ours_v4pos_sliced": dict(NO_SPLIT, adjacency_layout="sliced", position_layout="vec4", reference="ours_sliced"),
-    "ours_packed_v4_v4pos_sliced": dict(
-        NO_SPLIT,
-        tet_layout="packed_v4",
-        spring_layout="packed",
-        adjacency_layout="sliced",
-        position_layout="vec4",
-        reference="ours_packed_v4_sliced",
-    ),
-    # the same under the packed_v4 kernel's register count without the mirrors (85 -> 80: 3 resident blocks of 256)
-    "ours_packed_v4_v4pos_sliced_r80": dict(
-        NO_SPLIT,
-        tet_layout="packed_v4",
-        spring_layout="packed",
-        adjacency_layout="sliced",
-        position_layout="vec4",
-        reference="ours_packed_v4_sliced",
-        max_registers=80,
-    ),
-    "ours_packed_v4pos_sliced": dict(
-        NO_SPLIT,
-        tet_layout="packed",
-        spring_layout="packed",
-        adjacency_layout="sliced",
-        position_layout="vec4",
-        reference="ours_packed_sliced",
-    ),
     # the one-thread kernel under a register cap (tets + ground 94, springs 80 registers uncapped; 256
     # threads a block: 2 / 3 resident blocks per SM uncapped, 3 at 80, 4 at 64): occupancy against spills
     "ours_r80": dict(NO_SPLIT, max_registers=80),
@@ -258,7 +224,6 @@ def _pool_bytes(device) -> int | None:
 def _make_solver(name: str, model):
     spec = dict(SOLVERS[name])
     cls = spec.pop("cls")
-    spec.pop("reference", None)  # the solver a layout's trajectory is compared with (compare)
     registers = spec.pop("max_registers", None)
     solver = newton_vbd.make_solver(cls, model, iterations=ITERATIONS, **spec)
     if registers is not None:  # the one-thread block solve recompiled under a CUDA register cap
@@ -515,7 +480,6 @@ def main() -> None:
                 if time.perf_counter() > t_end:
                     return
                 reference = "ours_serial" if SOLVERS[name].get("block_lanes") == 0 else "ours_unsplit"
-                reference = SOLVERS[name].get("reference", reference)
                 try:
                     start = (lambda m=model: scene.initial_state(m)) if scene.prepare_state else None
                     diff = trajectory_difference(name, reference, model, dt, collide, steps, start)
@@ -601,7 +565,6 @@ def main() -> None:
                 if SOLVERS[n].get("adjacency_layout", "csr") != "csr"
                 or SOLVERS[n].get("tet_layout", "arrays") != "arrays"
                 or SOLVERS[n].get("spring_layout", "arrays") != "arrays"
-                or SOLVERS[n].get("position_layout", "vec3") != "vec3"
             ]
             after = compare(label, probe.dt, collide, layouts, part="unroll") if layouts and copies <= 10 else None
             measure("unroll", label, factory, copies, probe.dt, collide=collide, solvers=sweep, after=after)

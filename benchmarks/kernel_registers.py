@@ -4,7 +4,6 @@ ptxas on Warp's sm_90 PTX (no GPU needed: NVRTC on the CPU, then ptxas -v).
     python benchmarks/kernel_registers.py                      # csr and sliced, membrane / tets / springs
     python benchmarks/kernel_registers.py --layouts csr,sliced --arch 90
     python benchmarks/kernel_registers.py --records arrays,packed,packed_v4   # VBDConfig.tet_layout / spring_layout
-    python benchmarks/kernel_registers.py --positions vec3,vec4               # VBDConfig.position_layout
 
 The PTX's ``.version`` is lowered to what the local ptxas reads (``--ptx-version``, 9.0 for ptxas
 13.0 on NVRTC 13.4's PTX); the kernel specialization depends on the scene's kinds only, so tiny
@@ -35,7 +34,6 @@ def main() -> None:
         default="arrays",
         help="VBDConfig.tet_layout values, each but arrays with spring_layout='packed' (tet or spring scenes)",
     )
-    parser.add_argument("--positions", default="vec3", help="VBDConfig.position_layout values")
     parser.add_argument("--arch", type=int, default=90)
     parser.add_argument("--ptx-version", default="9.0")
     args = parser.parse_args()
@@ -46,14 +44,11 @@ def main() -> None:
         records = args.records.split(",") if model.tet_count or model.spring_count else ["arrays"]
         if not model.tet_count:  # the springs have one packed layout
             records = list(dict.fromkeys("packed" if r == "packed_v4" else r for r in records))
-        variants = [(a, t, p) for a in args.layouts.split(",") for t in records for p in args.positions.split(",")]
-        for layout, tet_layout, positions in variants:
+        for layout, tet_layout in [(a, t) for a in args.layouts.split(",") for t in records]:
             spring_layout = "arrays" if tet_layout == "arrays" else "packed"
-            config = newton_vbd.VBDConfig(
-                adjacency_layout=layout, tet_layout=tet_layout, spring_layout=spring_layout, position_layout=positions
-            )
+            config = newton_vbd.VBDConfig(adjacency_layout=layout, tet_layout=tet_layout, spring_layout=spring_layout)
             kernel = ParticleSystem(model, config).block_solve
-            folder = os.path.join(out, f"{name}_{layout}_{tet_layout}_{positions}")
+            folder = os.path.join(out, f"{name}_{layout}_{tet_layout}")
             wp.compile_aot_module(kernel.module, arch=args.arch, use_ptx=True, module_dir=folder)
             ptx = glob.glob(os.path.join(folder, "*.ptx"))[0]
             with open(ptx) as f:
@@ -67,11 +62,9 @@ def main() -> None:
             log = result.stdout + result.stderr
             registers = re.search(r"Used (\d+) registers", log)
             loads = len(re.findall(r"^\s*ld\.global", text, flags=re.M))  # static count in the PTX
-            vector_loads = len(re.findall(r"^\s*ld\.global(\.nc)?\.v4", text, flags=re.M))
             spills = re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", log)
             print(
-                f"{name:14s} {layout:14s} {tet_layout:9s} {positions} {kernel.key}: {loads} ld.global "
-                f"({vector_loads} .v4), "
+                f"{name:14s} {layout:14s} {tet_layout:7s} {kernel.key}: {loads} ld.global, "
                 + (f"{registers.group(1)} registers" if registers else f"ptxas failed: {log.strip()[:200]}")
                 + (f", spill {spills.group(1)}/{spills.group(2)} B" if spills else ""),
                 flush=True,

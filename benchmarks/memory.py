@@ -8,8 +8,7 @@ For each scene (gpu_speed.py's builders: a soft tet cube on the ground with cont
 spring cloth, batched worlds of the 343-vertex cube on the ground, and the membrane cloth of the split
 part, ours with ``block_split`` off and on: ``"always"``, which on CUDA splits gpu_speed's
 ``membrane_68k`` as the default ``"auto"`` does; the tet cube and the spring cloth also with their
-packed element records, ``VBDConfig.tet_layout`` / ``spring_layout="packed"``, the tet cube with the
-positions' 16-byte mirrors, ``position_layout="vec4"``) and size, both solvers,
+packed element records, ``VBDConfig.tet_layout`` / ``spring_layout="packed"``) and size, both solvers,
 10 iterations, bytes per vertex:
 
 * by purpose: the arrays each solver holds (``newton_vbd.apps.memory.solver_arrays``: reachable
@@ -53,8 +52,6 @@ SCENES = [  # (kind, label, factory, copies, collide[, ours' VBDConfig overrides
     # VBDConfig.tet_layout="packed" (issue 32 item 4): one 64-byte record per tet on top of the arrays
     ("tets+ground", "cube_7, packed", lambda: cube_scene(7), 1, True, {"tet_layout": "packed"}),
     ("tets+ground", "cube_21, packed", lambda: cube_scene(21), 1, True, {"tet_layout": "packed"}),
-    # VBDConfig.position_layout="vec4" (issue 32 item 4): 16-byte mirrors of x and x^t, +32 B/vertex
-    ("tets+ground", "cube_21, vec4 positions", lambda: cube_scene(21), 1, True, {"position_layout": "vec4"}),
     ("cloth, springs", "cloth_2", lambda: cloth_scene(2), 1, False),  # 561
     ("cloth, springs", "cloth_6", lambda: cloth_scene(6), 1, False),  # 4,753
     ("cloth, springs", "cloth_9", lambda: cloth_scene(9), 1, False),  # 10,585

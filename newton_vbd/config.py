@@ -33,9 +33,6 @@ TET_LAYOUTS = ("arrays", "packed", "packed_v4")
 SPRING_LAYOUTS = ("arrays", "packed")
 """Values of ``VBDConfig.spring_layout``."""
 
-POSITION_LAYOUTS = ("vec3", "vec4")
-"""Values of ``VBDConfig.position_layout``."""
-
 TOLERANCE_MEASURES = ("residual", "loss")
 """Convergence measures of :attr:`VBDConfig.tolerance` (see :mod:`newton_vbd.convergence`)."""
 
@@ -495,19 +492,6 @@ class VBDConfig:
     ``tet_layout`` (H200, the 1M-vertex spring cloth: −7 % a step, at +188 B/vertex), with the same paths
     reading the arrays."""
 
-    position_layout: str = "vec3"
-    """Where the one-thread-per-vertex block solve reads the positions of a vertex's elements' corners
-    (x and xᵗ): ``"vec3"`` (the states' ``particle_q``, 12 B a particle: three scalar load instructions
-    a corner) or ``"vec4"`` (16-byte mirrors of x and xᵗ kept by the solver, :mod:`newton_vbd.positions`:
-    one 16-byte load a corner on CUDA, ``ld.global.v4.f32``; +32 B/vertex). Every element kind reads them so (tets in
-    every ``tet_layout``, springs in every ``spring_layout``, triangles, bending, aero); its contacts, the
-    line search and the move read x as always. The same words: the same bits as ``"vec3"`` (tested on the
-    CPU). The mirror of xᵗ is written once a step; the mirror of x by the block solve itself (each vertex
-    after its move) and by a refresh launch before each sweep where another kernel wrote x since
-    (Chebyshev, coarse levels, multilevel, the truncations), and after each color that the lane-parallel
-    or the split solve (which read and write x only) took. An experiment (issue 32 item 4, the 1M-vertex
-    step's load instructions; ``benchmarks/gpu_speed.py --parts unroll``: ``ours_v4pos``)."""
-
     block_split: bool | str = "auto"
     """The split block solve (issue 32 item 3; :mod:`newton_vbd.split_solve`) in place of the
     one-thread-per-vertex solve, wherever that one runs (colors above the lane crossover, every color
@@ -702,11 +686,6 @@ class VBDConfig:
             raise ValueError(
                 f"VBDConfig.spring_layout must be one of {SPRING_LAYOUTS} (the model's spring arrays, or one "
                 f"32-byte record per spring for the one-thread block solve), got {self.spring_layout!r}"
-            )
-        if self.position_layout not in POSITION_LAYOUTS:
-            raise ValueError(
-                f"VBDConfig.position_layout must be one of {POSITION_LAYOUTS} (the states' positions, or their "
-                f"16-byte mirrors for the one-thread block solve), got {self.position_layout!r}"
             )
         if self.block_prefetch not in BLOCK_PREFETCH:
             raise ValueError(f"VBDConfig.block_prefetch must be one of {BLOCK_PREFETCH}, got {self.block_prefetch!r}")

@@ -31,7 +31,6 @@ from .energies.contact import (
     vt_contact_energy,
     vt_contact_force_hessian,
 )
-from .positions import Positions, mirrored
 from .prefetch import PREFETCH_LEVELS, prefetch_row, prefetch_rows
 from .prefetch import prefetch as prefetch_array
 from .types import (
@@ -100,8 +99,8 @@ def _kind_force_hessian(kind: ElementKind, unroll: int = 1, prefetch: str = "off
         i: int,
         lane: int,
         lanes: int,
-        x: Positions,
-        x_prev: Positions,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
         elements: Elements,
         dt: float,
         f: wp.vec3,
@@ -167,8 +166,8 @@ def _kind_force_hessian_groups(kind: ElementKind, unroll: int, prefetch: str, la
         lanes: int,
         entries: wp.array[wp.int32],
         data: data_type,
-        x: Positions,
-        x_prev: Positions,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
     ):
         """Stage 2 for the group at ``k0`` (< end): its corner indices, then x and xᵗ at the corners."""
         vertices = corners_type()
@@ -186,8 +185,8 @@ def _kind_force_hessian_groups(kind: ElementKind, unroll: int, prefetch: str, la
         i: int,
         lane: int,
         lanes: int,
-        x: Positions,
-        x_prev: Positions,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
         elements: Elements,
         dt: float,
         f: wp.vec3,
@@ -271,8 +270,8 @@ def _no_force_hessian(
     i: int,
     lane: int,
     lanes: int,
-    x: Positions,
-    x_prev: Positions,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
     elements: Elements,
     dt: float,
     f: wp.vec3,
@@ -301,8 +300,8 @@ def _sum_force_hessian(kinds_: tuple[ElementKind, ...], unroll: int = 1, prefetc
         i: int,
         lane: int,
         lanes: int,
-        x: Positions,
-        x_prev: Positions,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
         elements: Elements,
         dt: float,
         f: wp.vec3,
@@ -331,7 +330,7 @@ def make_lane_force_hessian(
 
     @wp.func
     def lane_force_hessian(
-        i: int, lane: int, lanes: int, x: Positions, x_prev: Positions, elements: Elements, dt: float
+        i: int, lane: int, lanes: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float
     ):
         f, h = terms(i, lane, lanes, x, x_prev, elements, dt, wp.vec3(0.0), wp.mat33(0.0))
         return f, h
@@ -348,7 +347,7 @@ def make_vertex_force_hessian(
     lane_force_hessian = make_lane_force_hessian(flags, *_grouping(unroll, prefetch, layout, records))
 
     @wp.func
-    def vertex_force_hessian(i: int, x: Positions, x_prev: Positions, elements: Elements, dt: float):
+    def vertex_force_hessian(i: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float):
         return lane_force_hessian(i, 0, 1, x, x_prev, elements, dt)
 
     return vertex_force_hessian
@@ -617,7 +616,6 @@ def make_block_solve_kernel(
     prefetch: str = "off",
     layout: str = "csr",
     records: tuple[tuple[str, str], ...] = (),
-    positions: str = "vec3",
 ):
     """The per-color solve kernel for a scene's element and contact kinds, with or without line search;
     with ``sweep_residual``, each vertex also adds its residual before the update to a record row.
@@ -627,14 +625,9 @@ def make_block_solve_kernel(
     (the sliced arrays: their slices must be of the colors the kernel is launched on); ``records``
     (:func:`record_layouts`: ``VBDConfig.spring_layout``, ``tet_layout``) the kinds whose force and Hessian
     it reads from their records (each ``*Data.records`` must be packed; the line search's energies read
-    the arrays); ``positions="vec4"`` (``VBDConfig.position_layout``) where it reads the corner positions
-    of the vertex's elements: the stage's 16-byte mirrors ``x_vec4`` / ``x_prev_vec4``
-    (:mod:`newton_vbd.positions`; they must be exact at the launch), and after the move it writes the
-    vertex's mirror entry, so the next colors read the moved vertex there (its contacts, the line
-    search and the move read x as always). The rest of a vertex's solve is :func:`make_vertex_update`."""
+    the arrays). The rest of a vertex's solve is :func:`make_vertex_update`."""
     vertex_force_hessian = make_vertex_force_hessian(flags, *_grouping(unroll, prefetch, layout, records))
     vertex_update = make_vertex_update(flags, line_search, contacts, sweep_residual)
-    mirror = positions == "vec4"
 
     def block_solve(
         # Model and state in (the stage's x and d are read and written in place):
@@ -651,13 +644,8 @@ def make_block_solve_kernel(
         x_out, x_prev, dt = stage.x, stage.x_prev, stage.dt
         xi = x_out[i]
         stiffness = stage.mass[i] / (dt * dt)
-        if wp.static(mirror):
-            f_el, h_el = vertex_force_hessian(i, stage.x_vec4, stage.x_prev_vec4, stage.elements, dt)
-        else:
-            f_el, h_el = vertex_force_hessian(i, x_out, x_prev, stage.elements, dt)
+        f_el, h_el = vertex_force_hessian(i, x_out, x_prev, stage.elements, dt)
         vertex_update(i, xi, stiffness, f_el, h_el, stage, contacts, row, record_out)
-        if wp.static(mirror):  # its mirror entry, moved or not: where the next colors read it
-            stage.x_vec4[i] = mirrored(x_out[i])
 
     key = "vbd_block_solve_" + solve_kernel_suffix(flags, line_search, contacts, sweep_residual)
     if unroll > 1:
@@ -668,8 +656,6 @@ def make_block_solve_kernel(
         key += f"_{layout}"
     for name, record_layout in records:
         key += f"_{name}_{record_layout}"
-    if mirror:
-        key += "_positions_vec4"
     return wp.kernel(block_solve, name=key, module="unique", module_options=MODULE_OPTIONS)
 
 

@@ -49,7 +49,6 @@ from .integrate import (
     reset_particles,
 )
 from .particle_solve import make_block_solve_kernel, make_lane_block_solve_kernel, record_layouts, scene_kinds
-from .positions import mirror_kernels
 from .topology import (
     ElementTopology,
     active_elements,
@@ -111,7 +110,6 @@ class ParticleSystem:
             config.block_prefetch,
             config.adjacency_layout.removesuffix("_sorted"),
             self.records,
-            config.position_layout,
         )
         self.lane_block_solve = make_lane_block_solve_kernel(self.flags, self.contact_flags, self._sweep_residual)
         self.color_lanes = [self._lanes(int(g.shape[0])) for g in self.color_groups]
@@ -163,17 +161,6 @@ class ParticleSystem:
         self._history_valid = wp.zeros(n, dtype=wp.int32, device=device)
         self._d_cheb1 = wp.zeros(n, dtype=wp.vec3, device=device) if self._omegas else None
         self._d_cheb2 = wp.zeros(n, dtype=wp.vec3, device=device) if self._omegas else None
-        # VBDConfig.position_layout="vec4": the 16-byte mirrors of x and xᵗ (newton_vbd.positions) the
-        # one-thread block solve reads, kept exact by _refresh_mirror / _mirror_color (see iterate)
-        self._mirror = config.position_layout == "vec4"
-        self._x_vec4 = wp.zeros(n, dtype=wp.vec4, device=device) if self._mirror else None
-        self._x_prev_vec4 = wp.zeros(n, dtype=wp.vec4, device=device) if self._mirror else None
-        for mirror in (self._x_vec4, self._x_prev_vec4) if self._mirror and n else ():
-            if mirror.ptr % 16:  # read in 16-byte loads on CUDA (newton_vbd.positions)
-                raise RuntimeError(
-                    f"a position mirror's allocation is at {mirror.ptr:#x}, not 16-byte aligned (Warp allocates "
-                    '64-byte aligned on the CPU, 256 on CUDA); use VBDConfig.position_layout="vec3"'
-                )
         self.record = None
         self.tolerance = config.tolerance
         self._measure = MEASURE_LOSS if config.tolerance_measure == "loss" else MEASURE_RESIDUAL
@@ -196,9 +183,6 @@ class ParticleSystem:
             if surface is not None and config.self_contact_dat
             else None
         )
-        # Writers of x between two sweeps other than the block solve (which keeps the mirror itself):
-        # Chebyshev, the coarse levels, the self-contact truncation; SolverVBD adds its DAT truncation.
-        self.mirror_refresh_each_iteration = bool(self._omegas or self.coarse is not None or self.truncation)
         self._fill_stage()
 
     # ---------------------------------------------------------------- setup
@@ -246,8 +230,6 @@ class ParticleSystem:
         stage.in_contact = self.contacts.vertex_contacts
         stage.target_displacement = self._target_d
         stage.d = self._d
-        stage.x_vec4 = self._x_vec4
-        stage.x_prev_vec4 = self._x_prev_vec4
         stage.det_epsilon = self.config.det_epsilon
         stage.line_search_steps = self.config.line_search_steps
         self._stage_dt = None
@@ -352,16 +334,12 @@ class ParticleSystem:
         if self.multilevel is not None and n == 0:  # the initial guess's smooth error before any sweep
             self.multilevel.correct(self, state_in, state_out, dt, n)  # (the bunny: RESULTS.md, issue 30)
             self._truncate(state_in, state_out)  # a correction is bounded as a color's update is
-        # The step's first sweep: the mirrors of x⁽⁰⁾ and xᵗ; a later one: x, where others wrote it since.
-        if n == 0 or self.mirror_refresh_each_iteration:
-            self._refresh_mirror(state_in, state_out, with_prev=n == 0)
         for color in range(len(self.color_groups)):
             self._solve_color(color, state_in, state_out, dt, row=n + 1)
             self._truncate(state_in, state_out)
         if self.multilevel is not None:  # a cycle: sweep (above), coarse correction, sweep
             self.multilevel.correct(self, state_in, state_out, dt, n)
             self._truncate(state_in, state_out)
-            self._refresh_mirror(state_in, state_out)
             for color in range(len(self.color_groups)):
                 self._solve_color(color, state_in, state_out, dt, row=n + 1, residual=False)
                 self._truncate(state_in, state_out)
@@ -397,35 +375,6 @@ class ParticleSystem:
     def _truncate(self, state_in: State, state_out: State) -> None:
         if self.truncation is not None:
             self.truncation.apply_since_rebase(state_in.particle_q, state_out.particle_q, self._d)
-            self._refresh_mirror(state_in, state_out)
-
-    def _refresh_mirror(self, state_in: State, state_out: State, with_prev: bool = False) -> None:
-        """``VBDConfig.position_layout="vec4"``: the mirror of x (``with_prev``: and of xᵗ) from the states,
-        one launch; nothing otherwise."""
-        if not self._mirror:
-            return
-        kernels, n = mirror_kernels(), self.model.particle_count
-        if with_prev:
-            wp.launch(
-                kernels.pair,
-                dim=n,
-                inputs=[state_out.particle_q, state_in.particle_q],
-                outputs=[self._x_vec4, self._x_prev_vec4],
-                device=self.device,
-            )
-        else:
-            wp.launch(kernels.all, dim=n, inputs=[state_out.particle_q], outputs=[self._x_vec4], device=self.device)
-
-    def _mirror_color(self, color_vertices: wp.array, state_out: State) -> None:
-        """The mirror entries of a color the lane-parallel or the split solve moved (they write x only)."""
-        if self._mirror:
-            wp.launch(
-                mirror_kernels().vertices,
-                dim=color_vertices.shape[0],
-                inputs=[color_vertices, state_out.particle_q],
-                outputs=[self._x_vec4],
-                device=self.device,
-            )
 
     def predict_and_initialize(self, state_in: State, state_out: State, dt: float) -> None:
         model = self.model
@@ -469,7 +418,6 @@ class ParticleSystem:
         stage, record = self.stage(state_in, state_out, dt), self._sweep_record(residual)
         if lanes == 1 and self.split is not None and self.split.covers(color):  # VBDConfig.block_split
             self.split.solve(color, color_vertices, stage, self.contacts.data, row, record)
-            self._mirror_color(color_vertices, state_out)
             return
         args = dict(
             inputs=[color_vertices, stage, self.contacts.data, row],
@@ -478,7 +426,6 @@ class ParticleSystem:
         )
         if lanes > 1:
             wp.launch_tiled(self.lane_block_solve, dim=[color_vertices.shape[0]], block_dim=lanes, **args)
-            self._mirror_color(color_vertices, state_out)
         else:
             wp.launch(self.block_solve, dim=color_vertices.shape[0], **args)
 

@@ -117,8 +117,6 @@ class SolverVBD(SolverBase, CouplingInterface):
         self.coupling = self._soft_rigid_coupling()
         # Divide and Truncate (newton_vbd.dat): penetration-free particle–shape contact, when asked.
         self.dat = RigidSoftTruncation(self) if cfg.rigid_soft_dat else None
-        if self.dat and self.particles is not None:  # it writes x between sweeps (VBDConfig.position_layout)
-            self.particles.mirror_refresh_each_iteration = True
         # Newton's SolverVBD.body_particle_contact_counts: this step's soft contacts on each dynamic body.
         self.body_particle_contact_counts = wp.zeros(model.body_count, dtype=wp.int32, device=model.device)
         # ... and body_particle_contact_overflow_max: the largest of them past Newton's per-body list length

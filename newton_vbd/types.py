@@ -201,10 +201,6 @@ class SweepStage:
     # Read and written in place: the iterate x and its displacement d = x − xᵗ
     x: wp.array[wp.vec3]
     d: wp.array[wp.vec3]
-    # VBDConfig.position_layout="vec4": 16-byte mirrors of x and xᵗ (newton_vbd.positions), read by the
-    # one-thread-per-vertex block solve's element gathers (which also writes x_vec4); empty otherwise
-    x_vec4: wp.array[wp.vec4]
-    x_prev_vec4: wp.array[wp.vec4]
     dt: float
     det_epsilon: float
     line_search_steps: int

@@ -83,17 +83,6 @@ def test_bytes_per_vertex_of_a_small_tet_scene_on_the_ground():
     assert purposes["particle–shape contact slots"] <= n * SHAPE_SLOT + COUNTERS
 
 
-def test_vec4_positions_add_two_16_byte_mirrors_a_vertex():
-    """``VBDConfig.position_layout="vec4"`` keeps 16-byte mirrors of x and xᵗ (32 B a vertex) and
-    nothing else more."""
-    model = _cube(ground=True)
-    n = model.particle_count
-    held, purposes = _held(newton_vbd.SolverVBD(model))
-    held_vec4, purposes_vec4 = _held(newton_vbd.SolverVBD(model, position_layout="vec4"))
-    assert purposes_vec4.pop("position mirrors (vec4)") == n * 2 * 16
-    assert purposes_vec4 == purposes and held_vec4 == held + n * 2 * 16
-
-
 def test_contact_slots_per_particle_are_the_shapes_it_pairs_with():
     """A particle gets a slot per shape of its world and per global shape, at most shape_contact_capacity."""
     alone = newton_vbd.SolverVBD(_cube(ground=True))

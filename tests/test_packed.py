@@ -207,22 +207,3 @@ def test_packed_records_compute_what_the_arrays_compute():
         moved = np.abs(stiffer.particle_q.numpy() - packed.particle_q.numpy()).max(axis=1)
         assert moved[np.unique(rows)].max() > 1.0e-5, name  # the edited kind's vertices move differently
         packed = stiffer
-
-
-def test_vec4_positions_are_the_vec3_bits():
-    """``VBDConfig.position_layout="vec4"`` (the one-thread block solve reads every element's corner
-    positions from 16-byte mirrors of x and xᵗ) gives the bits of ``"vec3"``: tets and springs from the
-    arrays and from their records, with Chebyshev (a writer of x between sweeps) and ground contacts. A
-    stale mirror (the refresh after Chebyshev skipped) changes the trajectory."""
-    model = _model()
-    for layouts in ({}, dict(tet_layout="packed_v4", spring_layout="packed")):
-        common = dict(layouts, chebyshev_rho=0.9)
-        _, _, reference = _run(model, 3, **common)
-        solver, _, mirrored = _run(model, 3, position_layout="vec4", **common)
-        assert solver.particles.block_solve.key.endswith("_positions_vec4")
-        assert np.abs(reference.particle_q.numpy() - model.particle_q.numpy()).max() > 1.0e-3  # it moved
-        for name in ("particle_q", "particle_qd"):
-            assert getattr(mirrored, name).numpy().tobytes() == getattr(reference, name).numpy().tobytes(), name
-    solver.particles.mirror_refresh_each_iteration = False  # Chebyshev's moves not mirrored: stale reads
-    _, _, stale = _run(model, 3, solver=solver)
-    assert np.abs(stale.particle_q.numpy() - mirrored.particle_q.numpy()).max() > 1.0e-7

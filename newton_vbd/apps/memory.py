@@ -45,7 +45,6 @@ PURPOSES: tuple[tuple[str, str], ...] = (
     (r"\.particles\.split\.", "split block solve"),
     (r"\.particles\.truncation\.|\.dat\.", "truncation"),
     (r"\.particles\._d_cheb", "acceleration"),
-    (r"\.particles\._x(_prev)?_vec4$", "position mirrors (vec4)"),
     (r"\.particles\.", "per-vertex step state"),
     (r"\.adjoint\.", "adjoint"),
     (r"\.adaptive\.", "adaptive substeps"),

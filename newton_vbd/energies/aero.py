@@ -39,7 +39,6 @@ import numpy as np
 import warp as wp
 
 from ..checks import check_finite_nonnegative, host
-from ..positions import Positions, position
 from ..types import AeroData, Elements
 from .float64 import ElementBlock, Terms, norm, np64
 
@@ -104,12 +103,12 @@ def begin_step(data: AeroData, x_prev: wp.array, v_prev: wp.array, device) -> No
 
 
 @wp.func
-def _mean_velocity(element: int, x: Positions, x_prev: Positions, data: AeroData, dt: float):
+def _mean_velocity(element: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: AeroData, dt: float):
     """v̄(x) = a Σ_c (x_c − xᵗ_c)/h."""
     d = wp.vec3(0.0)
     for c in range(3):
         i = data.indices[element, c]
-        d += position(x, i) - position(x_prev, i)
+        d += x[i] - x_prev[i]
     return d * (AERO_MEAN / dt)
 
 
@@ -118,15 +117,15 @@ def aero_energy(
     element: int,
     corner: int,
     p: wp.vec3,
-    x: Positions,
-    x_prev: Positions,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
     data: AeroData,
     dt: float,
 ) -> float:
     v = _mean_velocity(element, x, x_prev, data, dt)
     if corner >= 0:
         i = data.indices[element, corner]
-        v += (p - position(x, i)) * (AERO_MEAN / dt)
+        v += (p - x[i]) * (AERO_MEAN / dt)
     return (0.5 * dt / AERO_MEAN) * wp.dot(v, data.coefficients[element] * v)
 
 
@@ -134,8 +133,8 @@ def aero_energy(
 def aero_force_hessian(
     element: int,
     corner: int,
-    x: Positions,
-    x_prev: Positions,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
     data: AeroData,
     dt: float,
 ):
@@ -145,7 +144,9 @@ def aero_force_hessian(
 
 
 @wp.func
-def aero_coarse_force_hessian(element: int, w: wp.vec4, x: Positions, x_prev: Positions, data: AeroData, dt: float):
+def aero_coarse_force_hessian(
+    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: AeroData, dt: float
+):
     """The move x_c += w_c u changes v̄ by (a/h) W u, W = Σ_c w_c: force W (−D v̄), block W² (a/h) D; and E."""
     D = data.coefficients[element]
     v = _mean_velocity(element, x, x_prev, data, dt)
@@ -156,7 +157,7 @@ def aero_coarse_force_hessian(element: int, w: wp.vec4, x: Positions, x_prev: Po
 
 @wp.func
 def aero_coarse_energy(
-    element: int, w: wp.vec4, u: wp.vec3, x: Positions, x_prev: Positions, data: AeroData, dt: float
+    element: int, w: wp.vec4, u: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: AeroData, dt: float
 ) -> float:
     v = _mean_velocity(element, x, x_prev, data, dt) + ((w[0] + w[1] + w[2]) * AERO_MEAN / dt) * u
     return (0.5 * dt / AERO_MEAN) * wp.dot(v, data.coefficients[element] * v)

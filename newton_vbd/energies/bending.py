@@ -20,7 +20,6 @@ import numpy as np
 import warp as wp
 
 from ..checks import check_finite_nonnegative, first_bad, host
-from ..positions import Positions, position
 from ..types import BendingData, Elements
 from .float64 import ElementBlock, Terms, dot, norm, np64, skew
 
@@ -52,12 +51,12 @@ def _dihedral(o0: wp.vec3, o1: wp.vec3, v0: wp.vec3, v1: wp.vec3) -> float:
 
 
 @wp.func
-def _positions(element: int, x: Positions, data: BendingData):
+def _positions(element: int, x: wp.array[wp.vec3], data: BendingData):
     return (
-        position(x, data.indices[element, 0]),
-        position(x, data.indices[element, 1]),
-        position(x, data.indices[element, 2]),
-        position(x, data.indices[element, 3]),
+        x[data.indices[element, 0]],
+        x[data.indices[element, 1]],
+        x[data.indices[element, 2]],
+        x[data.indices[element, 3]],
     )
 
 
@@ -68,7 +67,7 @@ def _energy_at(
     o1: wp.vec3,
     v0: wp.vec3,
     v1: wp.vec3,
-    x_prev: Positions,
+    x_prev: wp.array[wp.vec3],
     data: BendingData,
     dt: float,
 ) -> float:
@@ -87,8 +86,8 @@ def bending_energy(
     element: int,
     corner: int,
     p: wp.vec3,
-    x: Positions,
-    x_prev: Positions,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
     data: BendingData,
     dt: float,
 ) -> float:
@@ -107,7 +106,7 @@ def bending_energy(
 
 
 @wp.func
-def _frame(element: int, x: Positions, data: BendingData):
+def _frame(element: int, x: wp.array[wp.vec3], data: BendingData):
     """The corners o₀, o₁, v₀, v₁, the normals n₁, n₂, ‖e‖, and whether both triangles and the edge
     are non-degenerate (else the row has no force)."""
     o0, o1, v0, v1 = _positions(element, x, data)
@@ -145,7 +144,7 @@ def _angle_gradient(
 
 @wp.func
 def bending_pair_hessian(
-    element: int, a: int, b: int, x: Positions, x_prev: Positions, data: BendingData, dt: float
+    element: int, a: int, b: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
 ) -> wp.mat33:
     """The Gauss–Newton block (k + k_d/h) L₀ ∂θ/∂x_a ∂θ/∂x_bᵀ of corners a, b (a PSD 12×12 over the
     corner pairs, exact where θ = θ₀ and θ = θᵗ; a = b: the block solve's block)."""
@@ -178,7 +177,7 @@ def bending_expand(c: float, s: float, g: wp.vec3):
 def _parts_at(
     element: int,
     w: wp.vec4,
-    x_prev: Positions,
+    x_prev: wp.array[wp.vec3],
     data: BendingData,
     dt: float,
     o0: wp.vec3,
@@ -205,7 +204,7 @@ def _parts_at(
 
 
 @wp.func
-def _parts_w(element: int, w: wp.vec4, x: Positions, x_prev: Positions, data: BendingData, dt: float):
+def _parts_w(element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float):
     """(c, s, g) of the move x_a += w_a u (:func:`_parts_at`); a boundary edge's or a degenerate row's
     (0, 0, 0), which :func:`bending_expand` makes zeros."""
     if data.indices[element, 0] < 0 or data.indices[element, 1] < 0:
@@ -217,7 +216,9 @@ def _parts_w(element: int, w: wp.vec4, x: Positions, x_prev: Positions, data: Be
 
 
 @wp.func
-def _force_hessian_w(element: int, w: wp.vec4, x: Positions, x_prev: Positions, data: BendingData, dt: float):
+def _force_hessian_w(
+    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
+):
     """−∂E/∂u and the Gauss–Newton block for the move x_a += w_a u (a corner: w its unit vector)."""
     c, s, g = _parts_w(element, w, x, x_prev, data, dt)
     return bending_expand(c, s, g)
@@ -227,8 +228,8 @@ def _force_hessian_w(element: int, w: wp.vec4, x: Positions, x_prev: Positions, 
 def bending_force_hessian_parts(
     element: int,
     corner: int,
-    x: Positions,
-    x_prev: Positions,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
     data: BendingData,
     dt: float,
 ):
@@ -243,8 +244,8 @@ def bending_force_hessian_parts(
 def bending_force_hessian(
     element: int,
     corner: int,
-    x: Positions,
-    x_prev: Positions,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
     data: BendingData,
     dt: float,
 ):
@@ -255,7 +256,7 @@ def bending_force_hessian(
 
 @wp.func
 def bending_coarse_force_hessian(
-    element: int, w: wp.vec4, x: Positions, x_prev: Positions, data: BendingData, dt: float
+    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
 ):
     """−∂E/∂u and the Gauss–Newton block k̃ L₀ (∇θ·w)(∇θ·w)ᵀ of the move x_a += w_a u, ∇θ·w = Σ_a w_a ∂θ/∂x_a,
     and E."""
@@ -265,7 +266,7 @@ def bending_coarse_force_hessian(
 
 @wp.func
 def bending_coarse_energy(
-    element: int, w: wp.vec4, u: wp.vec3, x: Positions, x_prev: Positions, data: BendingData, dt: float
+    element: int, w: wp.vec4, u: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
 ) -> float:
     """E of ``element`` after the move x_a += w_a u."""
     if data.indices[element, 0] < 0 or data.indices[element, 1] < 0:

@@ -25,7 +25,6 @@ import numpy as np
 import warp as wp
 
 from ..checks import MIN_REST_MEASURE, check_finite_nonnegative, first_bad, host
-from ..positions import Positions, position
 from ..types import Elements, TriangleData
 from .float64 import (
     ElementBlock,
@@ -68,22 +67,22 @@ def frobenius_sq(A: wp.mat22) -> float:
 
 
 @wp.func
-def triangle_strain_prev(element: int, x_prev: Positions, data: TriangleData) -> wp.mat22:
+def triangle_strain_prev(element: int, x_prev: wp.array[wp.vec3], data: TriangleData) -> wp.mat22:
     f0, f1, G = triangle_strain(
-        position(x_prev, data.indices[element, 0]),
-        position(x_prev, data.indices[element, 1]),
-        position(x_prev, data.indices[element, 2]),
+        x_prev[data.indices[element, 0]],
+        x_prev[data.indices[element, 1]],
+        x_prev[data.indices[element, 2]],
         data.Dm_inv[element],
     )
     return G
 
 
 @wp.func
-def corner_positions(element: int, corner: int, p: wp.vec3, x: Positions, data: TriangleData):
+def corner_positions(element: int, corner: int, p: wp.vec3, x: wp.array[wp.vec3], data: TriangleData):
     """The triangle's corner positions with corner ``corner`` at ``p`` (−1: none replaced)."""
-    x0 = position(x, data.indices[element, 0])
-    x1 = position(x, data.indices[element, 1])
-    x2 = position(x, data.indices[element, 2])
+    x0 = x[data.indices[element, 0]]
+    x1 = x[data.indices[element, 1]]
+    x2 = x[data.indices[element, 2]]
     if corner == 0:
         x0 = p
     elif corner == 1:
@@ -94,7 +93,7 @@ def corner_positions(element: int, corner: int, p: wp.vec3, x: Positions, data: 
 
 
 @wp.func
-def _energy_of_strain(element: int, G: wp.mat22, x_prev: Positions, data: TriangleData, dt: float) -> float:
+def _energy_of_strain(element: int, G: wp.mat22, x_prev: wp.array[wp.vec3], data: TriangleData, dt: float) -> float:
     mu = data.materials[element, 0]
     lam = data.materials[element, 1]
     if mu == 0.0 and lam == 0.0:
@@ -113,8 +112,8 @@ def stvk_membrane_energy(
     element: int,
     corner: int,
     p: wp.vec3,
-    x: Positions,
-    x_prev: Positions,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
     data: TriangleData,
     dt: float,
 ) -> float:
@@ -132,7 +131,7 @@ def _force_hessian_d(
     f0: wp.vec3,
     f1: wp.vec3,
     G: wp.mat22,
-    x_prev: Positions,
+    x_prev: wp.array[wp.vec3],
     data: TriangleData,
     dt: float,
 ):
@@ -146,7 +145,7 @@ def _force_hessian_d(
 
 
 @wp.func
-def _stress(element: int, G: wp.mat22, x_prev: Positions, data: TriangleData, dt: float):
+def _stress(element: int, G: wp.mat22, x_prev: wp.array[wp.vec3], data: TriangleData, dt: float):
     """The total second Piola–Kirchhoff stress S = ∂E/∂G, μ̃ = Aμ + 2k_d A/h and λ̃ = Aλ."""
     area = data.area[element]
     mu = area * data.materials[element, 0]
@@ -187,7 +186,7 @@ def psd_part(S: wp.mat22) -> wp.mat22:
 
 @wp.func
 def stvk_membrane_pair_hessian(
-    element: int, a: int, b: int, x: Positions, x_prev: Positions, data: TriangleData, dt: float
+    element: int, a: int, b: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
 ) -> wp.mat33:
     """The PSD block ∂²E/∂x_a∂x_b of corners a, b: the Gauss–Newton terms and (d_aᵀ S₊ d_b) I, S₊ the
     stress with its negative eigenvalue clamped at 0 (a PSD 9×9 over the corner pairs; exact where S
@@ -196,10 +195,7 @@ def stvk_membrane_pair_hessian(
         return wp.mat33(0.0)
     Dm_inv = data.Dm_inv[element]
     f0, f1, G = triangle_strain(
-        position(x, data.indices[element, 0]),
-        position(x, data.indices[element, 1]),
-        position(x, data.indices[element, 2]),
-        Dm_inv,
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
     )
     S, mu, lam = _stress(element, G, x_prev, data, dt)
     da = corner_weights(Dm_inv, a)
@@ -211,8 +207,8 @@ def stvk_membrane_pair_hessian(
 def stvk_membrane_force_hessian(
     element: int,
     corner: int,
-    x: Positions,
-    x_prev: Positions,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
     data: TriangleData,
     dt: float,
 ):
@@ -220,10 +216,7 @@ def stvk_membrane_force_hessian(
         return wp.vec3(0.0), wp.mat33(0.0)
     Dm_inv = data.Dm_inv[element]
     f0, f1, G = triangle_strain(
-        position(x, data.indices[element, 0]),
-        position(x, data.indices[element, 1]),
-        position(x, data.indices[element, 2]),
-        Dm_inv,
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
     )
     return _force_hessian_d(element, corner_weights(Dm_inv, corner), f0, f1, G, x_prev, data, dt)
 
@@ -235,15 +228,12 @@ def coarse_weights(Dm_inv: wp.mat22, w: wp.vec4) -> wp.vec2:
 
 
 @wp.func
-def moved_strain(element: int, w: wp.vec4, u: wp.vec3, x: Positions, data: TriangleData):
+def moved_strain(element: int, w: wp.vec4, u: wp.vec3, x: wp.array[wp.vec3], data: TriangleData):
     """Columns f0, f1 of F and the Green strain G after the move x_a += w_a u."""
     Dm_inv = data.Dm_inv[element]
     d = coarse_weights(Dm_inv, w)
     f0, f1, G = triangle_strain(
-        position(x, data.indices[element, 0]),
-        position(x, data.indices[element, 1]),
-        position(x, data.indices[element, 2]),
-        Dm_inv,
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
     )
     f0 = f0 + d[0] * u
     f1 = f1 + d[1] * u
@@ -253,7 +243,7 @@ def moved_strain(element: int, w: wp.vec4, u: wp.vec3, x: Positions, data: Trian
 
 @wp.func
 def stvk_membrane_coarse_force_hessian(
-    element: int, w: wp.vec4, x: Positions, x_prev: Positions, data: TriangleData, dt: float
+    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
 ):
     """−∂E/∂u and the PSD block of ∂²E/∂u² of the move x_a += w_a u (the corner formula with Σ_a w_a d_a),
     and E."""
@@ -261,10 +251,7 @@ def stvk_membrane_coarse_force_hessian(
         return wp.vec3(0.0), wp.mat33(0.0), 0.0
     Dm_inv = data.Dm_inv[element]
     f0, f1, G = triangle_strain(
-        position(x, data.indices[element, 0]),
-        position(x, data.indices[element, 1]),
-        position(x, data.indices[element, 2]),
-        Dm_inv,
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
     )
     f, h = _force_hessian_d(element, coarse_weights(Dm_inv, w), f0, f1, G, x_prev, data, dt)
     return f, h, _energy_of_strain(element, G, x_prev, data, dt)
@@ -272,7 +259,7 @@ def stvk_membrane_coarse_force_hessian(
 
 @wp.func
 def stvk_membrane_coarse_energy(
-    element: int, w: wp.vec4, u: wp.vec3, x: Positions, x_prev: Positions, data: TriangleData, dt: float
+    element: int, w: wp.vec4, u: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
 ) -> float:
     """E of ``element`` after the move x_a += w_a u."""
     if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:

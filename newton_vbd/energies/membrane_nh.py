@@ -44,7 +44,6 @@ import math
 import numpy as np
 import warp as wp
 
-from ..positions import Positions, position
 from ..types import TriangleData
 from .float64 import (
     Terms,
@@ -83,7 +82,7 @@ def _shear(f0: wp.vec3, f1: wp.vec3, J: float) -> float:
 
 @wp.func
 def _energy_of(
-    element: int, f0: wp.vec3, f1: wp.vec3, G: wp.mat22, x_prev: Positions, data: TriangleData, dt: float
+    element: int, f0: wp.vec3, f1: wp.vec3, G: wp.mat22, x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
 ) -> float:
     """E of ``element`` at F = [f0 f1] with Green strain G."""
     mu = data.materials[element, 0]
@@ -102,8 +101,8 @@ def nh_membrane_energy(
     element: int,
     corner: int,
     p: wp.vec3,
-    x: Positions,
-    x_prev: Positions,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
     data: TriangleData,
     dt: float,
 ) -> float:
@@ -118,8 +117,8 @@ def nh_membrane_energy(
 def nh_membrane_force_hessian(
     element: int,
     corner: int,
-    x: Positions,
-    x_prev: Positions,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
     data: TriangleData,
     dt: float,
 ):
@@ -127,10 +126,7 @@ def nh_membrane_force_hessian(
         return wp.vec3(0.0), wp.mat33(0.0)
     Dm_inv = data.Dm_inv[element]
     f0, f1, G = triangle_strain(
-        position(x, data.indices[element, 0]),
-        position(x, data.indices[element, 1]),
-        position(x, data.indices[element, 2]),
-        Dm_inv,
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
     )
     return _force_hessian_d(element, corner_weights(Dm_inv, corner), f0, f1, G, x_prev, data, dt)
 
@@ -142,7 +138,7 @@ def _force_hessian_d(
     f0: wp.vec3,
     f1: wp.vec3,
     G: wp.mat22,
-    x_prev: Positions,
+    x_prev: wp.array[wp.vec3],
     data: TriangleData,
     dt: float,
 ):
@@ -199,7 +195,7 @@ def _pair_hessian(element: int, da: wp.vec2, db: wp.vec2, f0: wp.vec3, f1: wp.ve
 
 @wp.func
 def nh_membrane_pair_hessian(
-    element: int, a: int, b: int, x: Positions, x_prev: Positions, data: TriangleData, dt: float
+    element: int, a: int, b: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
 ) -> wp.mat33:
     """The block ∂²E/∂x_a∂x_b of corners a, b of a PSD approximation of the element Hessian (the
     multilevel Hessian). The exact Hessian splits into an in-plane and a normal part (∂²J couples
@@ -215,10 +211,7 @@ def nh_membrane_pair_hessian(
         return wp.mat33(0.0)
     Dm_inv = data.Dm_inv[element]
     f0, f1, G = triangle_strain(
-        position(x, data.indices[element, 0]),
-        position(x, data.indices[element, 1]),
-        position(x, data.indices[element, 2]),
-        Dm_inv,
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
     )
     da = corner_weights(Dm_inv, a)
     db = corner_weights(Dm_inv, b)
@@ -243,7 +236,7 @@ def nh_membrane_pair_hessian(
 
 @wp.func
 def nh_membrane_coarse_force_hessian(
-    element: int, w: wp.vec4, x: Positions, x_prev: Positions, data: TriangleData, dt: float
+    element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
 ):
     """−∂E/∂u and the block of ∂²E/∂u² of the move x_a += w_a u (the corner formula with Σ_a w_a d_a),
     and E."""
@@ -251,10 +244,7 @@ def nh_membrane_coarse_force_hessian(
         return wp.vec3(0.0), wp.mat33(0.0), 0.0
     Dm_inv = data.Dm_inv[element]
     f0, f1, G = triangle_strain(
-        position(x, data.indices[element, 0]),
-        position(x, data.indices[element, 1]),
-        position(x, data.indices[element, 2]),
-        Dm_inv,
+        x[data.indices[element, 0]], x[data.indices[element, 1]], x[data.indices[element, 2]], Dm_inv
     )
     f, h = _force_hessian_d(element, coarse_weights(Dm_inv, w), f0, f1, G, x_prev, data, dt)
     return f, h, _energy_of(element, f0, f1, G, x_prev, data, dt)
@@ -262,7 +252,7 @@ def nh_membrane_coarse_force_hessian(
 
 @wp.func
 def nh_membrane_coarse_energy(
-    element: int, w: wp.vec4, u: wp.vec3, x: Positions, x_prev: Positions, data: TriangleData, dt: float
+    element: int, w: wp.vec4, u: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
 ) -> float:
     """E of ``element`` after the move x_a += w_a u."""
     if data.materials[element, 0] == 0.0 and data.materials[element, 1] == 0.0:

@@ -13,7 +13,6 @@ import numpy as np
 import warp as wp
 
 from ..checks import check_finite_nonnegative, host
-from ..positions import Positions, position
 from ..types import MODULE_OPTIONS, Elements, SpringData, SpringRecord
 from .float64 import ElementBlock, Terms, norm, np64
 
@@ -88,22 +87,22 @@ def spring_functions(layout: str) -> SpringFunctions:
         element: int,
         corner: int,
         p: wp.vec3,
-        x: Positions,
-        x_prev: Positions,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
         data: SpringData,
         dt: float,
     ) -> float:
         a = index(element, 0, data)
         b = index(element, 1, data)
-        xa = position(x, a)
-        xb = position(x, b)
+        xa = x[a]
+        xb = x[b]
         if corner == 0:
             xa = p
         elif corner == 1:
             xb = p
         length = wp.length(xa - xb)
         stretch = length - rest_length_of(element, data)
-        rate = length - wp.length(position(x_prev, a) - position(x_prev, b))
+        rate = length - wp.length(x_prev[a] - x_prev[b])
         return (
             0.5 * stiffness_of(element, data) * stretch * stretch + 0.5 * damping_of(element, data) / dt * rate * rate
         )
@@ -112,8 +111,8 @@ def spring_functions(layout: str) -> SpringFunctions:
     def spring_force_hessian(
         element: int,
         corner: int,
-        x: Positions,
-        x_prev: Positions,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
         data: SpringData,
         dt: float,
     ):
@@ -123,7 +122,7 @@ def spring_functions(layout: str) -> SpringFunctions:
         if corner == 1:
             other = a
         me = a + b - other
-        d = position(x, me) - position(x, other)
+        d = x[me] - x[other]
         length = wp.length(d)
         if length < _MIN_LENGTH:
             return wp.vec3(0.0), wp.mat33(0.0)
@@ -131,16 +130,14 @@ def spring_functions(layout: str) -> SpringFunctions:
         k = stiffness_of(element, data)
         kd_h = damping_of(element, data) / dt
         # s = dE/dl: elastic tension plus the damping "tension" of the length change this step.
-        s = k * (length - rest_length_of(element, data)) + kd_h * (
-            length - wp.length(position(x_prev, a) - position(x_prev, b))
-        )
+        s = k * (length - rest_length_of(element, data)) + kd_h * (length - wp.length(x_prev[a] - x_prev[b]))
         nn = wp.outer(n, n)
         hessian = (k + kd_h) * nn + (wp.max(s, 0.0) / length) * (wp.identity(n=3, dtype=float) - nn)
         return -s * n, hessian
 
     @wp.func
     def spring_coarse_force_hessian(
-        element: int, w: wp.vec4, x: Positions, x_prev: Positions, data: SpringData, dt: float
+        element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: SpringData, dt: float
     ):
         """−∂E/∂u and the PSD block of ∂²E/∂u² of the move x_a += w_a u, x_b += w_b u: E depends on
         x_a − x_b only, which moves by (w_a − w_b) u, so both are corner 0's times (w_a − w_b)ⁿ; and E."""
@@ -153,14 +150,14 @@ def spring_functions(layout: str) -> SpringFunctions:
         element: int,
         w: wp.vec4,
         u: wp.vec3,
-        x: Positions,
-        x_prev: Positions,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
         data: SpringData,
         dt: float,
     ) -> float:
         """E of ``element`` after the move x_a += w_a u (corner 0 carries the relative move)."""
         a = index(element, 0, data)
-        return spring_energy(element, 0, position(x, a) + (w[0] - w[1]) * u, x, x_prev, data, dt)
+        return spring_energy(element, 0, x[a] + (w[0] - w[1]) * u, x, x_prev, data, dt)
 
     return SpringFunctions(spring_energy, spring_force_hessian, spring_coarse_force_hessian, spring_coarse_energy)
 

@@ -23,7 +23,6 @@ import numpy as np
 import warp as wp
 
 from ..checks import MIN_REST_MEASURE, check_finite_nonnegative, first_bad, host
-from ..positions import Positions, position
 from ..types import MODULE_OPTIONS, Elements, TetData, TetRecord
 from .float64 import (
     ElementBlock,
@@ -190,21 +189,21 @@ def tet_functions(layout: str) -> TetFunctions:
     }[layout]
 
     @wp.func
-    def _element_F(element: int, x: Positions, data: TetData) -> wp.mat33:
+    def _element_F(element: int, x: wp.array[wp.vec3], data: TetData) -> wp.mat33:
         return _deformation(
-            position(x, index(element, 0, data)),
-            position(x, index(element, 1, data)),
-            position(x, index(element, 2, data)),
-            position(x, index(element, 3, data)),
+            x[index(element, 0, data)],
+            x[index(element, 1, data)],
+            x[index(element, 2, data)],
+            x[index(element, 3, data)],
             Dm_inv_of(element, data),
         )
 
     @wp.func
-    def _strain_prev(element: int, x_prev: Positions, data: TetData) -> wp.mat33:
+    def _strain_prev(element: int, x_prev: wp.array[wp.vec3], data: TetData) -> wp.mat33:
         return _green_strain(_element_F(element, x_prev, data))
 
     @wp.func
-    def _energy_of_F(element: int, F: wp.mat33, x_prev: Positions, data: TetData, dt: float) -> float:
+    def _energy_of_F(element: int, F: wp.mat33, x_prev: wp.array[wp.vec3], data: TetData, dt: float) -> float:
         """E of ``element`` at deformation gradient F (a disabled element: 0)."""
         mu = modulus(element, 0, data)
         lam = modulus(element, 1, data) + mu
@@ -226,15 +225,15 @@ def tet_functions(layout: str) -> TetFunctions:
         element: int,
         corner: int,
         p: wp.vec3,
-        x: Positions,
-        x_prev: Positions,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
         data: TetData,
         dt: float,
     ) -> float:
-        x0 = position(x, index(element, 0, data))
-        x1 = position(x, index(element, 1, data))
-        x2 = position(x, index(element, 2, data))
-        x3 = position(x, index(element, 3, data))
+        x0 = x[index(element, 0, data)]
+        x1 = x[index(element, 1, data)]
+        x2 = x[index(element, 2, data)]
+        x3 = x[index(element, 3, data)]
         if corner == 0:
             x0 = p
         elif corner == 1:
@@ -246,7 +245,7 @@ def tet_functions(layout: str) -> TetFunctions:
         return _energy_of_F(element, _deformation(x0, x1, x2, x3, Dm_inv_of(element, data)), x_prev, data, dt)
 
     @wp.func
-    def _force_hessian_m(element: int, m: wp.vec3, F: wp.mat33, x_prev: Positions, data: TetData, dt: float):
+    def _force_hessian_m(element: int, m: wp.vec3, F: wp.mat33, x_prev: wp.array[wp.vec3], data: TetData, dt: float):
         """−∂E/∂u and ∂²E/∂u² at F for the move δF = u mᵀ (a corner's m, or a coarse direction's Σ_a w_a m_a)."""
         volume = volume_of(element, data)
         mu = modulus(element, 0, data)
@@ -277,8 +276,8 @@ def tet_functions(layout: str) -> TetFunctions:
     def tet_force_hessian(
         element: int,
         corner: int,
-        x: Positions,
-        x_prev: Positions,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
         data: TetData,
         dt: float,
     ):
@@ -288,7 +287,9 @@ def tet_functions(layout: str) -> TetFunctions:
         return _force_hessian_m(element, _corner_weights(Dm_inv_of(element, data), corner), F, x_prev, data, dt)
 
     @wp.func
-    def tet_coarse_force_hessian(element: int, w: wp.vec4, x: Positions, x_prev: Positions, data: TetData, dt: float):
+    def tet_coarse_force_hessian(
+        element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TetData, dt: float
+    ):
         """−∂E/∂u and ∂²E/∂u² of the move x_a += w_a u (the corner formulas with m = Σ_a w_a m_a, exact
         for the same reason: δF = u mᵀ is rank one, so det(F + u mᵀ) is affine in u), and E."""
         if modulus(element, 0, data) == 0.0 and modulus(element, 1, data) == 0.0:
@@ -299,7 +300,7 @@ def tet_functions(layout: str) -> TetFunctions:
 
     @wp.func
     def tet_coarse_energy(
-        element: int, w: wp.vec4, u: wp.vec3, x: Positions, x_prev: Positions, data: TetData, dt: float
+        element: int, w: wp.vec4, u: wp.vec3, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TetData, dt: float
     ) -> float:
         """E of ``element`` after the move x_a += w_a u."""
         F = _element_F(element, x, data) + wp.outer(u, _coarse_m(Dm_inv_of(element, data), w))
