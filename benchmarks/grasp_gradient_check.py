@@ -22,10 +22,13 @@ number of (step, record) slots whose (particle, shape) differ from the unperturb
 ``--modes``: "real" (the forward as it is), "frozen" (every record replayed), "normal" (detected, then
 only the normals replayed), "point" (only the body points and their velocities replayed).
 
-Measured (benchmarks/RESULTS.md, issue 31 item 4): the frozen and the normal-replayed forwards' FD match
-the adjoint to 0.4–4 %, the real forward's is 0.41–1.7× it, at any FD step, sweep count and
+Measured (benchmarks/RESULTS.md, issue 31 item 4): with the records held in the backward (as before
+``VBDConfig.adjoint_contact_records``), the frozen and the normal-replayed forwards' FD matched the
+adjoint to 0.4–4 %, the real forward's was 0.41–1.7× it, at any FD step, sweep count and
 friction_epsilon: the cube's particle rows past the finger boxes' edges are edge contacts whose
-re-detected normals turn with the step-start positions, a chain the adjoint holds.
+re-detected normals turn with the step-start positions, a chain that adjoint held. The backward follows
+the detected records now (:mod:`newton_vbd.adjoint.records`): the real forward's FD is 0.98–1.04× the
+adjoint at FD 1e-5 m (18 steps), and the frozen forward's the other function.
 
     python benchmarks/grasp_gradient_check.py [--steps 18] [--cells 2] [--close 0.02 0.02 0.02]
         [--lift 0 0.02 0.045] [--sweeps 300] [--fd 1e-5 1e-4 1e-3] [--friction-epsilon 1e-3]

@@ -5,12 +5,20 @@ Each helper names what it relies on, so a Newton upgrade that moves it breaks he
 
 from typing import NamedTuple
 
+from newton._src.geometry.kernels import sdf_box_grad, sdf_capsule_grad, sdf_sphere_grad
 from newton._src.geometry.soft_contacts_mesh import (
     _make_soft_contact_filter_data,
     _soft_contact_force_enabled,
     _SoftContactFilterData,
 )
 from newton.solvers import SolverBase
+
+SOFT_CONTACT_NORMALS = (sdf_sphere_grad, sdf_box_grad, sdf_capsule_grad)
+"""Newton's outward SDF gradients of a sphere, a box and a capsule (``newton._src.geometry.kernels``,
+private; the distances are public as ``newton.geometry.sdf_*``): the normals its collision pipeline's
+``create_soft_contacts`` reports for particle–shape records, which :mod:`newton_vbd.adjoint.records`
+differentiates (the same functions, so the same feature logic: a box's faces, edges, corners and its
+inside)."""
 
 MeshContactFilter = _SoftContactFilterData
 """The references :func:`mesh_contact_force_enabled` reads (Newton's ``_SoftContactFilterData``)."""

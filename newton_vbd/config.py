@@ -342,6 +342,16 @@ class VBDConfig:
     dense would take minutes; benchmarks/RESULTS.md, issue 31); gradients agree to ~1e-5 (float32
     solves). ``"dense"`` is refused past 600 unknowns."""
 
+    adjoint_contact_records: str = "detected"
+    """What a taped step's backward takes the particle–shape contact records (the shape point and the
+    normal Newton's pipeline detected) to be: ``"detected"``, functions of the step's input particles
+    and body poses where they were detected from them (the pipeline run on the step's input state, as
+    ``collide`` before each step does; on spheres, boxes, capsules and planes:
+    :mod:`newton_vbd.adjoint.records`), so the gradient follows an edge contact's normal turning with
+    the positions (a sliding grasp's gradient 0.41–1.7× the forward's finite differences with them
+    held, benchmarks/RESULTS.md, issue 31); ``"held"``: constants of the step, as a float64 reference
+    that replays the detected records differentiates them. Face contacts are the same either way."""
+
     track_convergence: bool = False
     """Record G(x) and ‖∇G(x)‖ after the initial guess and after every iteration of each step
     (device-side); read the last step's record with :meth:`SolverVBD.convergence`. The record
@@ -616,6 +626,10 @@ class VBDConfig:
         ):
             raise ValueError(
                 f"VBDConfig.adjoint_assemble must be None, True, False or 'switch', got {self.adjoint_assemble!r}"
+            )
+        if self.adjoint_contact_records not in ("detected", "held"):
+            raise ValueError(
+                f"VBDConfig.adjoint_contact_records must be 'detected' or 'held', got {self.adjoint_contact_records!r}"
             )
         if self.adjoint_coupled_solve not in ("auto", "dense", "schur"):
             raise ValueError(

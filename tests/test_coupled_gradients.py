@@ -113,6 +113,9 @@ class Coupled:
     ):
         """``gripper``: the gripper's fingers pressing the cube (``GRIPPER_WARMUP`` untaped steps), its lift
         starting; ``dat``: the cube's box at rest (``DAT_SCENE``), DAT on with the solver's own pipeline."""
+        # The oracle holds each step's records as detected (its contacts): so does the adjoint here
+        # (tests/test_contact_records.py checks the detected records against a re-detecting oracle).
+        config.setdefault("adjoint_contact_records", "held")
         push, settle = PUSH, 0
         if gripper:
             builder = scenes.gripper(cells=GRIPPER_CELLS).builder

@@ -17,11 +17,13 @@ penalties, approach damping and friction, particle–body attachments on kinemat
 (soft: their stiffness and damping; hard: the particle held at the anchor), and kinematic bodies'
 poses and velocities through the shape contacts, the attachments' anchors and their own motion
 (:mod:`.bodies`). A step that adaptive substeps split is the kept substeps' adjoints in reverse
-(:class:`.step.SubstepRecords`). Held at the step start, as the forward holds
-them: the contact set (which records exist), each contact's normal, and the shape's local contact
-point. Friction's normal force λ_c = k_c d(x*) is the one the converged step satisfies, and it is
-differentiated: holding it (the block solve's lag) would drop dλ_c/dθ, which on a sliding cube is
-most of the gradient (measured: 2.4× off in ∂L/∂μ). With it, J = ∂r/∂x is not symmetric, and the
+(:class:`.step.SubstepRecords`). Held at the step start, as the forward holds them: the contact set
+(which records exist). Each contact's normal and shape point are the collision pipeline's functions of
+the step's input state where it detected them from it (:mod:`.records`: spheres, boxes, capsules,
+planes; ``VBDConfig.adjoint_contact_records``), else held. Friction's normal force λ_c = k_c d(x*) is
+the one the converged step satisfies, and it is differentiated: holding it (the block solve's lag)
+would drop dλ_c/dθ, which on a sliding cube is most of the gradient (measured: 2.4× off in ∂L/∂μ).
+With it, J = ∂r/∂x is not symmetric, and the
 adjoint solve is BiCGSTAB on Jᵀ (CG on H when the scene has no contacts).
 """
 

@@ -5,8 +5,9 @@ A particle–shape slot on body b holds the shape point p = X_b ∘ p_local, its
 u = R_b u_local + v_b + ω_b × (p − c_b) and the normal n = R_b n_local at the step start
 (:mod:`newton_vbd.contacts`); the contact energy measures against p + h u along n.
 :func:`slot_motion` is that map as a differentiable kernel, so the adjoints of p, u and n (from
-the residual's adjoint) become adjoints of ``state_in.body_q`` and ``state_in.body_qd``: the
-contact turns with its body as the pipeline would have reported it at a turned pose. A
+the residual's adjoint) become adjoints of ``state_in.body_q`` and ``state_in.body_qd`` with p_local and
+n_local held (the contact turns with its body), and of p_local and n_local, which :mod:`.records` carries
+on where the pipeline detected them from the step's input (their own dependence on the pose and x_t). A
 kinematic body moves with its velocity, X_b(t + h) = kinematic_pose(X_b, v_b, ω_b)
 (:mod:`newton_vbd.rigid.bodies`), and keeps it; :func:`kinematic_step` carries ``state_out``'s
 body adjoints back to ``state_in``.

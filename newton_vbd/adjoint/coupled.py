@@ -6,7 +6,9 @@ P = X_b p_local only through C = x_p − P, and the forward (:mod:`newton_vbd.co
 gradient g = k C + k_d/h (C − C₀) to the particle (−g) and its reaction to the body (+g at P, torque
 r × g, r = P − c_b): action and reaction of one potential. A body–particle contact alike: its shape
 point P = X p_local rides on the body's iterate (the slot's velocity (P − point)/h, the normal held at
-the step start), the particle feels the contact force f and the body −f at P. So the step's limit is
+the step start), the particle feels the contact force f and the body −f at P. (p_local and the normal
+are the step's input state's functions where the pipeline detected them from it: their adjoints, the
+contraction's, go on to x_t and X_t through :mod:`.records`.) So the step's limit is
 the root of the particle step's residual R(x; P(X)) (:mod:`.step`, its anchors at the bodies' end
 poses) stacked with the rigid step's rows F(δ) + G(x, δ) (:mod:`newton_vbd.adjoint.rigid`; G the
 attachments' wrenches on the bodies), as :mod:`newton_vbd.reference.coupled` solves it in float64 (and
@@ -334,15 +336,22 @@ def _dynamic_slot_velocities(
 def _dynamic_slot_grads(
     shapes: ShapeContactData,
     solved: wp.array[wp.int32],
+    body_q: wp.array[wp.transform],  # X*
     dt: float,
     adj_point: wp.array[wp.vec3],
     adj_velocity: wp.array[wp.vec3],
+    adj_local: wp.array[wp.vec3],  # empty: the body point held (VBDConfig.adjoint_contact_records)
 ):
     """v = (X* p_local − point)/h of a dynamic slot is an unknown's function (M's δ columns): its
-    adjoint's share goes to the step-start point (−v̄/h), the rest is the matrix's."""
+    adjoint's share goes to the step-start point (−v̄/h) and to the body point p_local (R*ᵀ v̄/h, which
+    :mod:`.records` carries to the detection's input), the rest is the matrix's."""
     slot = wp.tid()
     if _dynamic_slot(slot, shapes, solved):
-        adj_point[slot] = adj_point[slot] - adj_velocity[slot] / dt
+        v_bar = adj_velocity[slot] / dt
+        adj_point[slot] = adj_point[slot] - v_bar
+        if adj_local.shape[0] > 0:
+            q = wp.transform_get_rotation(body_q[shapes.body[slot]])
+            adj_local[slot] = adj_local[slot] + wp.quat_rotate_inv(q, v_bar)
         adj_velocity[slot] = wp.vec3(0.0)
 
 
@@ -740,6 +749,7 @@ class CoupledStepAdjoint:
         self._F = z(6 * nb, float)
         self._seed_F = z(6 * nb, float)
         self._no_wrenches = z(0, float)
+        self._no_local_grad = z(0, wp.vec3)
         self._no_held = z(n, wp.int32)
         self._truncated = z(1, wp.int32)
         self._adj_x = z(n, wp.vec3)
@@ -1088,17 +1098,19 @@ class CoupledStepAdjoint:
                 device=dev,
             )
         if slots:
+            local_grad = shapes.local.grad if shapes.local.requires_grad else self._no_local_grad
             wp.launch(
                 _dynamic_slot_grads,
                 dim=slots,
-                inputs=[shapes, solved, rec_p.dt],
-                outputs=[shapes.point.grad, shapes.velocity.grad],
+                inputs=[shapes, solved, rec_r.body_q, rec_p.dt],
+                outputs=[shapes.point.grad, shapes.velocity.grad, local_grad],
                 device=dev,
             )
             wp.launch(_body_seed, dim=6 * model.body_count, inputs=[R._neg_mu], outputs=[self._seed_F], device=dev)
             self._contact_wrenches(rec_p, rec_r, rec_p.contacts, self._adj_x, adj_q_in)
         P._materials_backward(rec_p)  # the slots' k_c, k_d, μ (particle rows and G) → shape_material_*
         P._bodies_backward(rec_p, kinematic_outputs=False)
+        P._records_backward(rec_p)  # the slots' points and normals as the detection's functions
         R._contract(rec_r)
 
     def _multipliers(self, rec_p, rec_r, att, count: int, slots: int) -> None:

@@ -15,7 +15,9 @@ recorded. The backward reads the adjoints of the step's outputs, ``state_out.par
 (``tet_materials``, ``tri_materials``, ``spring_stiffness``/``spring_damping``/``spring_rest_length``,
 ``edge_bending_properties``, ``edge_rest_angle``, the soft attachments' ``attachment_particle_body_*``
 stiffness, damping and body point), the particle–shape contacts' ``shape_material_ke/kd/mu`` (through
-the slots' pair material, :mod:`.materials`), each into its ``.grad`` where it has one. Not the
+the slots' pair material, :mod:`.materials`), each into its ``.grad`` where it has one; and the slots'
+detected points and normals as functions of xᵗ and the bodies' step-start poses (:mod:`.records`,
+:meth:`StepAdjoint._records_backward`). Not the
 rest shapes: ``tet_poses.grad`` gets Dm⁻¹'s explicit use only (the rest volume is derived on the host).
 
 Particle–body attachments (kinematic or static bodies): a soft one is a term of r, its anchors' adjoints
@@ -62,6 +64,7 @@ from .cg import (
     ExactBlockJacobi,
 )
 from .materials import MATERIAL_FIELDS, differentiated, material_to_shapes, slot_shapes
+from .records import match_records, record_geometry
 from .residual import make_residual_kernel, term_names
 
 wp.set_module_options(MODULE_OPTIONS)
@@ -296,17 +299,30 @@ class _Record:
         self.flags, self.held = adjoint.model.particle_flags, adjoint._no_held
         self.truncated = adjoint._no_truncation
         bodies, attachments = adjoint.bodies, adjoint.attachments
-        self.slot_shape = None
+        self.slot_shape = self.chained = None
         materials = adjoint.materials_differentiated()
-        if materials:  # the slots' materials get adjoints, which material_to_shapes carries to the shapes
+        records = adjoint.records
+        if materials or records:  # each slot's shape (materials: material_to_shapes; records: their geometry)
             shapes = self.contacts.shapes
-            shapes.material = wp.empty_like(shapes.material, requires_grad=True)
             self.slot_shape = wp.full(shapes.material.shape[0], -1, dtype=wp.int32, device=zeros.device)
-        if bodies:  # the shape points and velocities get adjoints, which slot_motion carries to the bodies
+        if materials:  # the slots' materials get adjoints, which material_to_shapes carries to the shapes
+            shapes.material = wp.empty_like(shapes.material, requires_grad=True)
+        if bodies or records:  # the shape points and velocities get adjoints, which slot_motion carries to the
+            # bodies (and record_geometry to the detection's input)
             shapes = self.contacts.shapes
             shapes.point = wp.empty_like(shapes.point, requires_grad=True)
             shapes.velocity = wp.empty_like(shapes.velocity, requires_grad=True)
             shapes.normal = wp.empty_like(shapes.normal, requires_grad=True)
+        if records:  # which slots follow x_t, X_t (match_records); the body-frame points' adjoints
+            self.chained = wp.zeros(shapes.point.shape[0], dtype=wp.int32, device=zeros.device)
+            shapes.local = wp.empty_like(shapes.local, requires_grad=True)
+            # What record_geometry's adjoint writes and nobody reads.
+            slots = shapes.point.shape[0]
+            self.record_scratch = [wp.zeros(slots, dtype=wp.vec3, device=zeros.device) for _ in range(2)]
+            self.record_scratch += [wp.zeros(shapes.local.shape[0], dtype=wp.vec3, device=zeros.device)]
+            self.record_scratch += [wp.zeros(slots if bodies else 0, dtype=wp.vec3, device=zeros.device)]
+        if bodies:
+            shapes = self.contacts.shapes
             self.surface_local = wp.zeros_like(shapes.point, requires_grad=False)
             self.normal_local = wp.zeros_like(shapes.point, requires_grad=False)
             # What the backward's slot_motion adjoint writes and nobody reads (allocated here, with the
@@ -320,7 +336,7 @@ class _Record:
             self.flags = wp.empty_like(adjoint.model.particle_flags, requires_grad=False)
             self.held = wp.zeros(n, dtype=wp.int32, device=zeros.device)
             self.anchor_scratch = [wp.zeros_like(att.anchor, requires_grad=False) for _ in range(3)]
-        if bodies or attachments or materials:
+        if bodies or attachments or materials or records:
             self.contacts_detached = _detached(self.contacts)
         if bodies or attachments:
             nb = adjoint.model.body_count
@@ -361,8 +377,34 @@ class _Record:
                 outputs=[self.flags, self.held],
                 device=adjoint.device,
             )
+        if self.chained is not None:
+            self._match(adjoint, state_in)
         if adjoint.dat is not None:
             wp.copy(self.truncated, adjoint.dat.truncated)
+
+    def _match(self, adjoint: StepAdjoint, state_in) -> None:
+        """Mark the slots whose records follow this step's input state (:func:`.records.match_records`)."""
+        model, shapes = adjoint.model, self.contacts.shapes
+        wp.launch(
+            match_records,
+            dim=self.chained.shape[0],
+            inputs=[
+                model.shape_transform,
+                model.shape_type,
+                model.shape_scale,
+                shapes.count,
+                shapes.capacity,
+                shapes.feature,
+                shapes.body,
+                self.slot_shape,
+                shapes.point,
+                shapes.local,
+                self.x_prev,
+                state_in.body_q if model.body_count else adjoint._no_body_q,
+            ],
+            outputs=[self.chained],
+            device=adjoint.device,
+        )
 
     def nbytes(self) -> int:
         own = (
@@ -375,6 +417,7 @@ class _Record:
             self.surface_local,
             self.normal_local,
             self.slot_shape,
+            self.chained,
         )
         total = sum(a.capacity for a in own if a is not None)
         stack = [(self.contacts, ())]
@@ -457,6 +500,10 @@ class StepAdjoint:
         # Kinematic bodies (the only bodies a taped step allows) reach the loss through the shape slots
         # and through the anchors of particle–body attachments.
         self.bodies = rigid is not None and particles.contact_flags.shapes
+        # The contact records as functions of the step's input state (:mod:`.records`).
+        self.records = particles.contact_flags.shapes and config.adjoint_contact_records == "detected"
+        self.hold_records = False
+        """Test hook: True holds the records in the backward (as ``adjoint_contact_records="held"``)."""
         self.attachments = rigid is not None and particles.contact_flags.attachments
         self.kernel = make_residual_kernel(particles.flags, particles.contact_flags)
         self.terms = term_names(particles.flags, particles.contact_flags)
@@ -476,6 +523,8 @@ class StepAdjoint:
         self._zero_blocks = wp.zeros(n, dtype=wp.mat33, device=self.device)
         self._no_held = wp.zeros(n, dtype=wp.int32, device=self.device)  # no hard attachments
         self._no_truncation = wp.zeros(1, dtype=wp.int32, device=self.device)
+        self._no_body_q = wp.zeros(0, dtype=wp.transform, device=self.device)
+        self._no_vec3 = wp.zeros(0, dtype=wp.vec3, device=self.device, requires_grad=True)
         # Aero's D is recomputed from each record's xᵗ, vᵗ into an array of the adjoint's own, whose
         # .grad takes D̄ from the residual's adjoint, carried on to xᵗ, vᵗ and tri_materials.
         self._aero = (
@@ -511,6 +560,8 @@ class StepAdjoint:
         }
         self.last_record_nbytes = 0
         """Bytes kept by the last recorded step (its copies)."""
+        self.last_filled = None
+        """The last record filled (tests and benchmarks: which slots follow x_t, ``last_filled.chained``)."""
         exact = config.adjoint_exact_blocks
         if exact is None:  # measured: the membranes' blocks are where the block solve approximates
             exact = particles.flags.triangles and self.symmetric
@@ -632,6 +683,7 @@ class StepAdjoint:
     def fill(self, rec: _Record, state_in, state_out, dt: float) -> None:
         """Copy the step (or substep) that just ran into ``rec`` (launches and copies only)."""
         rec.fill(self, state_in, state_out, dt)
+        self.last_filled = rec
         if self.bodies:
             shapes = rec.contacts.shapes
             wp.launch(
@@ -857,6 +909,7 @@ class StepAdjoint:
         self._materials_backward(rec)
         if self.rigid is not None:
             self._bodies_backward(rec)
+        self._records_backward(rec)
 
     def materials_differentiated(self) -> bool:
         """Whether a record now carries the contact slots' material adjoint to ``shape_material_*``
@@ -892,9 +945,11 @@ class StepAdjoint:
         s = self._scratch
         self._adj_x.zero_()
         # The record's own adjoint buffers: a second backward starts from 0.
-        if self.bodies:
-            for a in (rec.contacts.shapes.point, rec.contacts.shapes.velocity, rec.contacts.shapes.normal):
-                a.grad.zero_()
+        if self.bodies or self.records:
+            shapes = rec.contacts.shapes
+            for a in (shapes.point, shapes.velocity, shapes.normal, shapes.local):
+                if a.requires_grad:
+                    a.grad.zero_()
         if rec.slot_shape is not None:
             rec.contacts.shapes.material.grad.zero_()
         if self.attachments:
@@ -1004,6 +1059,9 @@ class StepAdjoint:
         if self.bodies:
             shapes = rec.contacts.shapes
             slots = shapes.point.shape[0]
+            for a in rec.slot_scratch[3:]:  # the held point's, surface velocity's and normal's adjoints
+                a.zero_()
+            local_adj = shapes.local.grad if shapes.local.requires_grad else rec.slot_scratch[3]
             wp.launch(
                 slot_motion,
                 dim=slots,
@@ -1023,7 +1081,8 @@ class StepAdjoint:
                     None,
                     0,
                     None,
-                    *rec.slot_scratch[3:],
+                    local_adj,
+                    *rec.slot_scratch[4:],
                     scratch["com"],
                     adj_q_in,
                     adj_qd_in,
@@ -1064,6 +1123,48 @@ class StepAdjoint:
             ],
             adjoint=True,
             device=dev,
+        )
+
+    def _records_backward(self, rec: _Record) -> None:
+        """The slots' detected points and normals → x̄_t and X̄_t where they follow the step's input state
+        (:mod:`.records`): seeded with the world adjoints of a static shape's slot, the body-frame ones
+        (:meth:`_bodies_backward`'s, after it) of a body's."""
+        if rec.chained is None or self.hold_records:
+            return
+        model, shapes, inp = self.model, rec.contacts.shapes, rec.state_in
+        body_q = rec.body_q if rec.body_q is not None else self._no_body_q
+        adj_body_q = _grad_or(inp.body_q, self._body_scratch["q"]) if rec.body_q is not None else self._no_body_q
+        normal_local = rec.slot_scratch[5] if self.bodies else self._no_vec3
+        local = shapes.local if shapes.local.requires_grad else self._no_vec3
+        wp.launch(
+            record_geometry,
+            dim=rec.chained.shape[0],
+            inputs=[
+                model.shape_transform,
+                model.shape_type,
+                model.shape_scale,
+                shapes.capacity,
+                rec.chained,
+                shapes.body,
+                rec.slot_shape,
+                rec.x_prev,
+                body_q,
+            ],
+            outputs=rec.record_scratch,
+            adj_inputs=[
+                None,
+                None,
+                None,
+                0,
+                None,
+                None,
+                None,
+                _grad_or(inp.particle_q, self._scratch["x_prev"]),
+                adj_body_q,
+            ],
+            adj_outputs=[shapes.point.grad, shapes.normal.grad, local.grad, normal_local],
+            adjoint=True,
+            device=self.device,
         )
 
 

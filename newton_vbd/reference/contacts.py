@@ -148,3 +148,40 @@ class ShapeContacts:
 
 class ReferenceConvergenceError(RuntimeError):
     """The reference Newton solve did not reach its tolerance."""
+
+
+def box_closest_point(local: np.ndarray, half) -> tuple[np.ndarray, np.ndarray]:
+    """(point, normal) (m, 3) on an origin-centred box of half extents ``half`` (3,) for points ``local``
+    (m, 3) in its frame, as Newton's pipeline finds them: outside, the point clamped onto the box (its face,
+    edge or corner) and the unit normal from it to the point; inside, the face of the largest |xᵢ| − hᵢ
+    (the point projected on it) and its outward axis. float64, independent of the solver."""
+    h = np.broadcast_to(np.asarray(half, dtype=np.float64), local.shape)
+    q = np.abs(local) - h
+    outside = (q > 0.0).any(axis=1)
+    clamped = np.clip(local, -h, h)
+    m, axis = np.arange(local.shape[0]), np.argmax(q, axis=1)
+    face = local.copy()
+    face[m, axis] = np.sign(local[m, axis]) * h[m, axis]
+    out = local - clamped
+    n_out = out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
+    n_in = np.zeros_like(local)
+    n_in[m, axis] = np.sign(local[m, axis])
+    return np.where(outside[:, None], clamped, face), np.where(outside[:, None], n_out, n_in)
+
+
+def redetect_on_boxes(contacts: ShapeContacts, x: np.ndarray, half, pose, twist: np.ndarray) -> ShapeContacts:
+    """``contacts`` (particle records on box shapes centred on their kinematic bodies' origins) with each
+    point, normal and surface velocity detected again (:func:`box_closest_point`, half extents ``half``)
+    from the positions ``x`` (N, 3) and the bodies' ``pose`` ((B, 3) positions, (B, 3, 3) rotations,
+    (B, 3) COMs) and ``twist`` (B, 6). The contact set is ``contacts``'."""
+    if (contacts.corners[:, 1:] >= 0).any() or contacts.body is None or (contacts.body < 0).any():
+        raise ValueError("redetect_on_boxes: particle records on bodies' boxes only")
+    positions, rotations, coms = pose
+    b = contacts.body
+    R = rotations[b]
+    local = np.einsum("mji,mj->mi", R, x[contacts.corners[:, 0]] - positions[b])  # Rᵀ (x − t)
+    point_local, normal_local = box_closest_point(local, half)
+    point = positions[b] + np.einsum("mij,mj->mi", R, point_local)
+    normal = np.einsum("mij,mj->mi", R, normal_local)
+    velocity = twist[b, :3] + np.cross(twist[b, 3:], point - coms[b])
+    return dataclasses.replace(contacts, point=point, normal=normal, velocity=velocity)

@@ -49,7 +49,7 @@ import numpy as np
 
 from ..config import VBDConfig
 from .attachments import SoftAttachments
-from .contacts import ShapeContacts
+from .contacts import ShapeContacts, box_closest_point
 from .problem import StepProblem
 from .rigid import (
     EPS_TANGENT,
@@ -121,6 +121,18 @@ class BodyContacts:
             normal_local[m] = qmat(body_q_start[body[m], 3:]).T @ contacts.normal[m]
         return cls(contacts, local, normal_local)
 
+    def redetected_on_boxes(self, x: np.ndarray, X: np.ndarray, half) -> BodyContacts:
+        """These contacts (particle records on boxes centred on their dynamic bodies' origins) detected again
+        from positions ``x`` (N, 3) and body poses ``X`` (nb, 7) (:func:`~.contacts.box_closest_point`, half
+        extents ``half``): the body-frame points and normals a forward that collides before the step has."""
+        c = self.contacts
+        if (c.body < 0).any():
+            raise ValueError("BodyContacts.redetected_on_boxes: contacts on bodies' boxes only")
+        R = np.array([qmat(X[b, 3:]) for b in c.body]).reshape(-1, 3, 3)
+        local = np.einsum("mji,mj->mi", R, x[c.corners[:, 0]] - X[c.body, :3])
+        point, normal = box_closest_point(local, half)
+        return dataclasses.replace(self, local=point, normal_local=normal)
+
 
 class CoupledRollout:
     """``steps`` converged coupled steps of ``model`` from ``state`` (host reads, once), with the
@@ -134,13 +146,25 @@ class CoupledRollout:
         contacts: ``None`` or one :class:`BodyContacts` (or ``None``) per step, as the solver detected them.
         membrane: the triangles' model (the solver's ``config.membrane``).
         control: the steps' :class:`newton.Control` (its joint targets and forces; None: the model's).
+        detect: ``None`` (each step's ``contacts`` held as detected), or ``detect(k, x, X) -> BodyContacts``:
+            step k's contacts from its start positions ``x`` (N, 3) and body poses ``X`` (nb, 7), a forward
+            that collides before every step (e.g. :meth:`BodyContacts.redetected_on_boxes`).
     """
 
     def __init__(
-        self, solver, state, dt: float, steps: int, contacts=None, membrane: str = VBDConfig.membrane, control=None
+        self,
+        solver,
+        state,
+        dt: float,
+        steps: int,
+        contacts=None,
+        membrane: str = VBDConfig.membrane,
+        control=None,
+        detect=None,
     ):
         model = solver.model
         self.dt, self.steps = float(dt), int(steps)
+        self.detect = detect
         self.scene = S = RigidScene(solver)
         if len(S.contact_body):
             raise ValueError("CoupledRollout models dynamic bodies without rigid contacts")
@@ -466,6 +490,8 @@ class CoupledRollout:
             k, kd = p["attachment_particle_body_stiffness"], p["attachment_particle_body_damping"]
             guess = (self._warm[step][0], self._warm[step][2]) if self._warm is not None else None
             contacts = self.contacts[step]
+            if contacts is not None and self.detect is not None:
+                contacts = self.detect(step, x, X)
             if contacts is not None and contacts.contacts.shape is not None:
                 materials = [p[name] for name in MATERIAL_FAMILIES]
                 contacts = dataclasses.replace(

@@ -30,7 +30,9 @@ target) from the unperturbed steps' minimizers, so that the difference is not th
 stopping tests. :data:`FD_STEP` says how large s is and why.
 
 Contacts are held as the solver's forward detected them (``contacts[k]``, one
-:class:`ShapeContacts` per step, e.g. :meth:`ShapeContacts.from_solver` after each step). A
+:class:`ShapeContacts` per step, e.g. :meth:`ShapeContacts.from_solver` after each step), or
+re-detected from each step's start (``detect``: a forward that collides before every step, whose
+records' points and normals are functions of that state, e.g. :func:`.contacts.redetect_on_boxes`). A
 contact of a kinematic body (``ShapeContacts.body``) moves with the body's pose of its step:
 the body goes from ``body_q`` with its twist (c += h v, q = exp(h ω) q, as the solver moves
 kinematic bodies), and its contact points, normals and surface velocities are carried
@@ -211,6 +213,10 @@ class Rollout:
             solver's forward detected them.
         membrane: the triangles' model (the solver's ``config.membrane``).
         friction: ``"fixed_point"`` or ``"lagged"`` (module docstring).
+        detect: ``None`` (contacts held), or ``detect(k, x, poses, twist) -> ShapeContacts``: step k's
+            contacts from its start positions ``x`` (N, 3), the bodies' poses of that step
+            ((B, 3) positions, (B, 3, 3) rotations, (B, 3) COMs; ``None`` without kinematic bodies)
+            and twists (B, 6).
     """
 
     def __init__(
@@ -222,12 +228,14 @@ class Rollout:
         contacts: list[ShapeContacts | None] | None = None,
         membrane: str = VBDConfig.membrane,
         friction: str = "fixed_point",
+        detect: Callable | None = None,
     ):
         if friction not in ("lagged", "fixed_point"):
             raise ValueError(f"friction must be 'lagged' or 'fixed_point', not {friction!r}")
         if contacts is not None and len(contacts) != steps:
             raise ValueError(f"contacts: one ShapeContacts (or None) per step, got {len(contacts)} for {steps} steps")
         self.dt, self.steps, self.membrane, self.friction = float(dt), int(steps), membrane, friction
+        self._detect = detect
         n = int(model.particle_count)
         self._base = StepProblem.from_model(model, state, dt, membrane=membrane)
         flags = np.asarray(model.particle_flags.numpy(), dtype=np.int64).reshape(n)
@@ -420,7 +428,11 @@ class Rollout:
         poses = self._body_poses(p)
         xs, lambdas, problems = [problem.x_prev], [], []
         for k in range(self.steps):
-            contacts = self._step_contacts(k, poses, p["body_qd"])
+            if self._detect is not None:
+                pose = None if poses is None else tuple(a[k] for a in poses)
+                contacts = self._detect(k, xs[-1], pose, p["body_qd"])
+            else:
+                contacts = self._step_contacts(k, poses, p["body_qd"])
             if contacts is not None and contacts.shape is not None:  # the pair materials from the shapes'
                 contacts = contacts.with_materials(
                     self._soft, p["shape_material_ke"], p["shape_material_kd"], p["shape_material_mu"]
