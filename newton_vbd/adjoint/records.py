@@ -7,8 +7,9 @@ x_s = X_ws⁻¹ x_t (X_ws = X_t X_bs: the body's pose, then the shape's), the sh
 outward normal n_s(x_s), the body-frame point P_b = X_bs (x_s − d n_s) and the world normal
 n = R_ws n_s. A taped step's residual reads the slot's world point X_t P_b, its velocity (through the
 point), the normal and, beside dynamic bodies, X* P_b (:mod:`.coupled`);
-:mod:`newton_vbd.adjoint.bodies` carries those adjoints to the pose with P_b and R_t⁻¹ n held. :func:`record_geometry` is the rest of the chain: P_b and
-the body-frame normal as functions of x_t and X_t, Newton's own SDF functions
+:mod:`newton_vbd.adjoint.bodies` carries those adjoints to the pose with P_b and R_t⁻¹ n held.
+:func:`record_geometry` is the rest of the chain: P_b and the body-frame normal as functions of x_t
+and X_t, Newton's own SDF functions
 (:data:`newton_vbd._newton_private.SOFT_CONTACT_NORMALS`, ``newton.geometry.sdf_*``), so its Warp adjoint
 has their feature logic. On a box: outside, P_b is the clamp of x_s onto the box (a face's, an edge's or
 a corner's point), so ∂P_b/∂x_s is the feature's tangent projector (face: its plane, edge: its line,
