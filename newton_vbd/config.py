@@ -493,6 +493,15 @@ class VBDConfig:
     Measured on an H200 (issue 32 item 4, ``benchmarks/gpu_speed.py --parts unroll``), 1M vertices, tets
     + ground: ``"packed"`` +10 %, ``"packed_v4"`` −18 % a step (17.8 → 14.5 ms), at +278 B/vertex."""
 
+    tet_branch_free: bool = False
+    """The one-thread-per-vertex block solve's tet force and Hessian without a data-dependent branch
+    (``energies.tet``'s ``force_hessian_branch_free``, in any ``tet_layout``): each tet corner loads its
+    indices, x and xᵗ at the four corners, Dm⁻¹ and the moduli first, computes every case and selects
+    (a disabled tet, λ' ≤ 0, k_d = 0), so with ``block_unroll`` > 1 the next element's loads need cross
+    no branch. The same bits as the branching version on the CPU (the same expressions); an undamped tet
+    loads its xᵗ too. An experiment (issue 32 item 4, ``benchmarks/gpu_speed.py --parts unroll``); the
+    lane-parallel and split solves and the line search keep the branching version."""
+
     spring_layout: str = "arrays"
     """Where the one-thread-per-vertex block solve reads a spring's numbers: ``"arrays"`` (the model's
     ``spring_indices``, ``spring_rest_length``, ``spring_stiffness``, ``spring_damping``: four arrays, four
@@ -695,6 +704,11 @@ class VBDConfig:
             raise ValueError(
                 f"VBDConfig.tet_layout must be one of {TET_LAYOUTS} (the model's tet arrays, or one 64-byte "
                 f"record per tet for the one-thread block solve), got {self.tet_layout!r}"
+            )
+        if not isinstance(self.tet_branch_free, bool):
+            raise ValueError(
+                "VBDConfig.tet_branch_free must be True (the branch-free tet force and Hessian in the one-thread "
+                f"block solve) or False, got {self.tet_branch_free!r}"
             )
         if self.spring_layout not in SPRING_LAYOUTS:
             raise ValueError(

@@ -21,7 +21,7 @@ import functools
 
 import warp as wp
 
-from .energies import KINDS, RECORD_LAYOUTS, ElementKind, kinds
+from .energies import BRANCH_FREE, KINDS, RECORD_LAYOUTS, ElementKind, kinds
 from .energies.attachment import attachment_energy, attachment_force_hessian
 from .energies.contact import (
     ee_contact_energy,
@@ -65,10 +65,14 @@ def scene_kinds(flags: ElementFlags, records: tuple[tuple[str, str], ...] = ()) 
     )
 
 
-def record_layouts(flags: ElementFlags, spring_layout: str, tet_layout: str) -> tuple[tuple[str, str], ...]:
-    """The ``records`` argument of the factories below for ``VBDConfig.spring_layout`` / ``tet_layout``: the
-    (kind, layout) pairs not read from the arrays, of the kinds the scene has, in table order."""
-    chosen = (("springs", spring_layout), ("tets", tet_layout))
+def record_layouts(
+    flags: ElementFlags, spring_layout: str, tet_layout: str, tet_branch_free: bool = False
+) -> tuple[tuple[str, str], ...]:
+    """The ``records`` argument of the factories below for ``VBDConfig.spring_layout`` / ``tet_layout`` /
+    ``tet_branch_free``: the (kind, layout) pairs not read by the kinds' own ``force_hessian`` from the
+    arrays, of the kinds the scene has, in table order (the branch-free tets: ``tet_layout`` +
+    :data:`~newton_vbd.energies.BRANCH_FREE`, ``"arrays_branch_free"`` included)."""
+    chosen = (("springs", spring_layout), ("tets", tet_layout + (BRANCH_FREE if tet_branch_free else "")))
     return tuple((name, layout) for name, layout in chosen if layout != "arrays" and getattr(flags, name))
 
 

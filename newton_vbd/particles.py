@@ -39,7 +39,7 @@ from .convergence import (
     shape_contact_energies,
     vt_contact_energies,
 )
-from .energies import KINDS, PACK_RECORDS
+from .energies import KINDS, PACK_RECORDS, reads_records
 from .integrate import (
     INIT_MODE,
     chebyshev_update,
@@ -88,7 +88,7 @@ class ParticleSystem:
         self.flags = ElementFlags(**present, membrane=config.membrane if present["triangles"] else "")
         self.color_groups, self.coloring = self._resolve_coloring()
         # VBDConfig.spring_layout / tet_layout: the kinds the one-thread block solve reads from packed records
-        self.records = record_layouts(self.flags, config.spring_layout, config.tet_layout)
+        self.records = record_layouts(self.flags, config.spring_layout, config.tet_layout, config.tet_branch_free)
         if config.adjacency_layout.endswith("_sorted"):  # each color's vertices by degree, most first
             self.color_groups = self._device_groups(by_degree(self.color_groups, self.topology, self.active))
         # The sweeps' stage (newton_vbd.types.SweepStage) holds the elements; assigning a nested struct
@@ -267,7 +267,7 @@ class ParticleSystem:
                 adj.sliced_end = wp.array(sliced.end, dtype=wp.int32, device=self.device)
                 adj.sliced_entries = wp.array(sliced.entries, dtype=wp.int32, device=self.device)
             data = kind.upload(self.model, self.device)
-            if kind.name in dict(self.records):  # VBDConfig.spring_layout / tet_layout: an extra copy
+            if reads_records(dict(self.records).get(kind.name, "arrays")):  # spring_layout / tet_layout: an extra copy
                 PACK_RECORDS[kind.name](data, self.device)
             setattr(elements, kind.name, data)
             setattr(elements, f"{kind.name}_adj", adj)
@@ -277,8 +277,9 @@ class ParticleSystem:
         """The packed records (``VBDConfig.spring_layout`` / ``tet_layout``) again from the arrays the
         other paths read (after a tear or a model edit of their materials); a launch a kind, no
         allocation (capturable). Nothing without records."""
-        for name, _layout in self.records:
-            PACK_RECORDS[name](getattr(self.elements, name), self.device)
+        for name, layout in self.records:
+            if reads_records(layout):
+                PACK_RECORDS[name](getattr(self.elements, name), self.device)
 
     def reaggregate(self, torn: dict[str, np.ndarray]) -> bool:
         """Before the first step (host work): the multilevel hierarchy built again without the ``torn``

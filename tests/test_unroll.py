@@ -22,8 +22,7 @@ def _scene():
     return model
 
 
-def _run(model, steps, **config):
-    solver = newton_vbd.SolverVBD(model, iterations=4, **config)
+def _steps(model, solver, steps):
     pipeline = newton.CollisionPipeline(model)
     contacts = pipeline.contacts()
     s0, s1 = model.state(), model.state()
@@ -31,7 +30,12 @@ def _run(model, steps, **config):
         pipeline.collide(s0, contacts)
         solver.step(s0, s1, None, contacts, 1.0 / 240.0)
         s0, s1 = s1, s0
-    return solver, s0
+    return s0
+
+
+def _run(model, steps, **config):
+    solver = newton_vbd.SolverVBD(model, iterations=4, **config)
+    return solver, _steps(model, solver, steps)
 
 
 def test_grouped_walk_matches_the_plain_loop_bitwise_on_cpu():
@@ -49,6 +53,34 @@ def test_grouped_walk_matches_the_plain_loop_bitwise_on_cpu():
     assert np.isfinite(q).all() and np.abs(q - model.particle_q.numpy()).max() > 1.0e-4  # it moved
     assert q.tobytes() == grouped.particle_q.numpy().tobytes()
     assert plain.particle_qd.numpy().tobytes() == grouped.particle_qd.numpy().tobytes()
+
+
+def test_branch_free_tets_match_the_branching_tets_bitwise_on_cpu():
+    """``VBDConfig.tet_branch_free`` with ``block_unroll=2``: selects in place of the branches, the same
+    expressions, so the same bits as the default kernel, on tets damped (k_d > 0) and undamped (k_d = 0),
+    one with λ' = 0 and one disabled after construction (μ = λ = 0 in the model's array the kernels read,
+    its k_d left on, so it stays in the adjacency: a tet disabled at construction has no entry there)."""
+    model = _scene()
+    m = model.tet_materials.numpy()
+    m *= np.random.default_rng(5).uniform(0.5, 1.5, size=m.shape).astype(np.float32)
+    m[1::2, 2] = 0.0  # every other tet undamped
+    model.tet_materials.assign(m)
+    plain_solver = newton_vbd.SolverVBD(model, iterations=4)
+    free_solver = newton_vbd.SolverVBD(model, iterations=4, tet_branch_free=True, block_unroll=2)
+    assert free_solver.particles.block_solve.key.endswith("_unroll2_tets_arrays_branch_free")
+    assert free_solver.particles.elements.tets.records is None  # the arrays: nothing packed
+    m[0, :2] = 0.0  # disabled (Newton's convention), damped
+    m[2, 1] = -m[2, 0]  # λ' = λ + μ = 0: no elastic term (α = 1 + μ/λ' not selected), damped
+    model.tet_materials.assign(m)
+    assert m[0, 2] > 0.0 and m[2, 2] > 0.0 and (m[:, 2] > 0.0).sum() > 1 and (m[:, 2] == 0.0).sum() > 1
+    assert {0, 2} <= set((free_solver.particles.elements.tets_adj.entries.numpy() >> 2).tolist())
+    plain, free = (_steps(model, solver, 3) for solver in (plain_solver, free_solver))
+    q = plain.particle_q.numpy()
+    assert np.isfinite(q).all() and np.abs(q - model.particle_q.numpy()).max() > 1.0e-4  # it moved
+    assert q.tobytes() == free.particle_q.numpy().tobytes()
+    assert plain.particle_qd.numpy().tobytes() == free.particle_qd.numpy().tobytes()
+    with pytest.raises(ValueError, match="VBDConfig.tet_branch_free"):
+        newton_vbd.VBDConfig(tet_branch_free=1)
 
 
 @pytest.mark.parametrize(

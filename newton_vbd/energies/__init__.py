@@ -217,17 +217,34 @@ triangles that carry drag or lift), last so that a scene without it sums the oth
 
 KIND = {kind.name: kind for kind in KINDS}
 
+BRANCH_FREE = "_branch_free"
+"""Suffix of the tet layouts read by the branch-free force and Hessian (``VBDConfig.tet_branch_free``)."""
+
 RECORD_LAYOUTS: dict[str, dict[str, ElementKind]] = {
     "springs": {"packed": replace(KIND["springs"], force_hessian=spring.spring_functions("packed").force_hessian)},
     "tets": {
         "packed": replace(KIND["tets"], force_hessian=tet.tet_functions("packed").force_hessian),
         "packed_v4": replace(KIND["tets"], force_hessian=tet.tet_functions("packed_v4").force_hessian),
+        **{
+            layout + BRANCH_FREE: replace(
+                KIND["tets"], force_hessian=tet.tet_functions(layout).force_hessian_branch_free
+            )
+            for layout in ("arrays", "packed", "packed_v4")
+        },
     },
 }
 """Kinds whose force and Hessian the one-thread-per-vertex block solve can read from one record per
 element (``VBDConfig.spring_layout``, ``tet_layout``; ``types.SpringRecord``, ``types.TetRecord``): kind
 name → layout → the kind with that ``force_hessian`` (:func:`newton_vbd.particle_solve.scene_kinds`);
-its line search's energies and every other path read the arrays ("arrays", the table's own entry)."""
+its line search's energies and every other path read the arrays ("arrays", the table's own entry).
+A tet layout with the suffix :data:`BRANCH_FREE` (``VBDConfig.tet_branch_free``; ``"arrays_branch_free"``
+reads the arrays) is that layout's ``force_hessian_branch_free``: the same bits, no branch."""
+
+
+def reads_records(layout: str) -> bool:
+    """Whether a :data:`RECORD_LAYOUTS` key reads the kind's packed records (``data.records`` packed)."""
+    return layout.removesuffix(BRANCH_FREE) != "arrays"
+
 
 PACK_RECORDS: dict[str, Callable] = {"springs": spring.pack_spring_records, "tets": tet.pack_tet_records}
 """Kind name → ``(data, device) -> None``: fills (first call: allocates) ``data.records`` from ``data``'s arrays."""
