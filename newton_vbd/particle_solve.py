@@ -148,9 +148,17 @@ def _kind_force_hessian_groups(kind: ElementKind, unroll: int, prefetch: str, la
 
     ``layout="sliced"``: the walk over the sliced arrays, the vertex's entries ``SLICE_WIDTH`` apart
     (in the place of the lanes' stride; one lane only).
+
+    A kind with ``gather`` (:class:`~newton_vbd.energies.ElementKind`: the branch-free tets,
+    ``VBDConfig.tet_branch_free``) takes a group's elements in pairs: both elements' loads, then both
+    elements' arithmetic, added in adjacency order (the same sums).
     """
     view, force_hessian, corners, data_type = kind.view, kind.force_hessian, kind.corners, kind.data_type
     sliced = layout == "sliced"
+    # A kind with gather (the branch-free tets): each pair of a group gathers both, then computes both.
+    paired = kind.gather is not None
+    gather = kind.gather if paired else force_hessian  # (the placeholders are never compiled)
+    gathered_force_hessian = kind.gathered_force_hessian if paired else force_hessian
     level = PREFETCH_LEVELS[prefetch]
     entries_type = wp.types.vector(length=unroll, dtype=wp.int32)
     corners_type = wp.types.vector(length=unroll * corners, dtype=wp.int32)
@@ -226,11 +234,29 @@ def _kind_force_hessian_groups(kind: ElementKind, unroll: int, prefetch: str, la
             if wp.static(level > 0):
                 if k + stride < end:
                     prefetch_group_rows(k + stride, end, step, table, data)
-            for u in range(wp.static(unroll)):
-                element, corner = element_corner(entries[u])
-                fe, he = force_hessian(element, corner, x, x_prev, data, dt)
-                f_sum += fe
-                h_sum += he
+            if wp.static(paired):  # two elements' loads, then their arithmetic (in adjacency order)
+                for q in range(wp.static(unroll // 2)):
+                    element0, corner0 = element_corner(entries[2 * q])
+                    element1, corner1 = element_corner(entries[2 * q + 1])
+                    gathered0 = gather(element0, corner0, x, x_prev, data)
+                    gathered1 = gather(element1, corner1, x, x_prev, data)
+                    fe, he = gathered_force_hessian(gathered0, dt)
+                    f_sum += fe
+                    h_sum += he
+                    fe, he = gathered_force_hessian(gathered1, dt)
+                    f_sum += fe
+                    h_sum += he
+                if wp.static(unroll % 2 == 1):
+                    element, corner = element_corner(entries[unroll - 1])
+                    fe, he = force_hessian(element, corner, x, x_prev, data, dt)
+                    f_sum += fe
+                    h_sum += he
+            else:
+                for u in range(wp.static(unroll)):
+                    element, corner = element_corner(entries[u])
+                    fe, he = force_hessian(element, corner, x, x_prev, data, dt)
+                    f_sum += fe
+                    h_sum += he
             if wp.static(level > 0):
                 if k + stride < end:
                     prefetch_group_corners(k + stride, end, step, table, data, x, x_prev)

@@ -134,6 +134,13 @@ class ElementKind:
     (:mod:`newton_vbd.split_solve`) stores (c, s, g), 5 floats a slot, not 9. Bending's."""
     expand: Callable | None = None
     """``wp.func (c, s, g) -> (vec3, mat33)``: (c g, s g gᵀ), with ``force_hessian_parts``."""
+    gather: Callable | None = None
+    """``wp.func (element, corner, x, x_prev, data) -> struct``: every load of ``force_hessian``, for a kind
+    whose ``force_hessian`` is ``gathered_force_hessian(gather(…), dt)`` (the branch-free tets,
+    ``VBDConfig.tet_branch_free``): the grouped walk (``block_unroll`` ≥ 2) gathers two elements, then
+    computes both, so the second's loads come before the first's arithmetic."""
+    gathered_force_hessian: Callable | None = None
+    """``wp.func (gathered, dt) -> (vec3, mat33)``, with ``gather``."""
 
     @property
     def key(self) -> str:
@@ -227,7 +234,10 @@ RECORD_LAYOUTS: dict[str, dict[str, ElementKind]] = {
         "packed_v4": replace(KIND["tets"], force_hessian=tet.tet_functions("packed_v4").force_hessian),
         **{
             layout + BRANCH_FREE: replace(
-                KIND["tets"], force_hessian=tet.tet_functions(layout).force_hessian_branch_free
+                KIND["tets"],
+                force_hessian=tet.tet_functions(layout).force_hessian_branch_free,
+                gather=tet.tet_functions(layout).gather,
+                gathered_force_hessian=tet.gathered_force_hessian,
             )
             for layout in ("arrays", "packed", "packed_v4")
         },

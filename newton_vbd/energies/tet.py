@@ -181,6 +181,63 @@ def _quad_modulus(element: int, k: int, data: TetData) -> float:
     return _record_quad(data.records, element, 3)[1 + k]
 
 
+@wp.struct
+class TetGather:
+    """What the branch-free force and Hessian of one tet corner reads (registers, not memory): the corner
+    positions x and xᵗ, Dm⁻¹, μ, λ, k_d and the volume factor in the layout's units, the corner."""
+
+    x0: wp.vec3
+    x1: wp.vec3
+    x2: wp.vec3
+    x3: wp.vec3
+    p0: wp.vec3
+    p1: wp.vec3
+    p2: wp.vec3
+    p3: wp.vec3
+    Dm_inv: wp.mat33
+    mu: float
+    lam: float
+    kd: float
+    volume: float
+    corner: int
+
+
+@wp.func
+def gathered_force_hessian(g: TetGather, dt: float):
+    """The arithmetic of ``tet_force_hessian`` on gathered numbers, with no branch: every case computed,
+    then selects for λ' > 0 (the elastic term; its α = 1 + μ/λ' divides by 1 where λ' ≤ 0, a value never
+    selected), k_d > 0 (the damping term) and μ = λ = 0 (a disabled tet: 0, 0). Each selected value is
+    the branching version's expressions in its order, so the same bits."""
+    F = _deformation(g.x0, g.x1, g.x2, g.x3, g.Dm_inv)
+    F_prev = _deformation(g.p0, g.p1, g.p2, g.p3, g.Dm_inv)
+    m = _corner_weights_selected(g.Dm_inv, g.corner)
+    mu = g.mu
+    volume = g.volume
+    lam = g.lam + mu
+    elastic = lam > 0.0
+    Fm = F * m
+    f0 = wp.vec3(F[0, 0], F[1, 0], F[2, 0])
+    f1 = wp.vec3(F[0, 1], F[1, 1], F[2, 1])
+    f2 = wp.vec3(F[0, 2], F[1, 2], F[2, 2])
+    cof_m = m[0] * wp.cross(f1, f2) + m[1] * wp.cross(f2, f0) + m[2] * wp.cross(f0, f1)
+    alpha = 1.0 + mu / wp.where(elastic, lam, 1.0)
+    grad_e = volume * (mu * Fm + lam * (wp.determinant(F) - alpha) * cof_m)
+    hessian_e = volume * (mu * wp.dot(m, m) * wp.identity(n=3, dtype=float) + lam * wp.outer(cof_m, cof_m))
+    grad = wp.where(elastic, grad_e, wp.vec3(0.0))
+    hessian = wp.where(elastic, hessian_e, wp.mat33(0.0))
+    mu_d = 2.0 * g.kd * volume / dt
+    S = 2.0 * mu_d * (_green_strain(F) - _green_strain(F_prev))
+    Sm = S * m
+    grad_d = grad + F * Sm
+    hessian_d = hessian + mu_d * (wp.dot(m, m) * (F * wp.transpose(F)) + wp.outer(Fm, Fm))
+    hessian_d = hessian_d + wp.max(wp.dot(m, Sm), 0.0) * wp.identity(n=3, dtype=float)
+    damped = g.kd > 0.0
+    grad = wp.where(damped, grad_d, grad)
+    hessian = wp.where(damped, hessian_d, hessian)
+    active = mu != 0.0 or g.lam != 0.0
+    return wp.where(active, -grad, wp.vec3(0.0)), wp.where(active, hessian, wp.mat33(0.0))
+
+
 class TetFunctions(NamedTuple):
     """The tet energy's ``wp.func`` s of :data:`~newton_vbd.energies.KINDS` (signatures there) for one layout,
     and ``force_hessian``'s branch-free twin (``VBDConfig.tet_branch_free``)."""
@@ -190,6 +247,9 @@ class TetFunctions(NamedTuple):
     coarse_force_hessian: object
     coarse_energy: object
     force_hessian_branch_free: object
+    gather: object
+    """``wp.func (element, corner, x, x_prev, data) -> TetGather``: the loads of ``force_hessian_branch_free``,
+    whose arithmetic is :func:`gathered_force_hessian` (``block_unroll``: two tets' loads, then their math)."""
 
 
 @functools.cache
@@ -300,6 +360,32 @@ def tet_functions(layout: str) -> TetFunctions:
         return _force_hessian_m(element, _corner_weights(Dm_inv_of(element, data), corner), F, x_prev, data, dt)
 
     @wp.func
+    def tet_gather(
+        element: int, corner: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TetData
+    ) -> TetGather:
+        """Every number the branch-free force and Hessian of ``corner`` reads (the four indices once)."""
+        g = TetGather()
+        i0 = index(element, 0, data)
+        i1 = index(element, 1, data)
+        i2 = index(element, 2, data)
+        i3 = index(element, 3, data)
+        g.Dm_inv = Dm_inv_of(element, data)
+        g.mu = modulus(element, 0, data)
+        g.lam = modulus(element, 1, data)
+        g.kd = modulus(element, 2, data)
+        g.volume = volume_of(element, data)
+        g.x0 = x[i0]
+        g.x1 = x[i1]
+        g.x2 = x[i2]
+        g.x3 = x[i3]
+        g.p0 = x_prev[i0]
+        g.p1 = x_prev[i1]
+        g.p2 = x_prev[i2]
+        g.p3 = x_prev[i3]
+        g.corner = corner
+        return g
+
+    @wp.func
     def tet_force_hessian_branch_free(
         element: int,
         corner: int,
@@ -309,47 +395,8 @@ def tet_functions(layout: str) -> TetFunctions:
         dt: float,
     ):
         """``tet_force_hessian`` with no data-dependent branch (``VBDConfig.tet_branch_free``): every load
-        first (the four indices once, x and xᵗ at the corners, Dm⁻¹, the moduli), then the arithmetic of
-        every case, then selects: λ' > 0 (the elastic term; its α = 1 + μ/λ' divides by 1 where λ' ≤ 0,
-        a value never selected), k_d > 0 (the damping term) and μ = λ = 0 (a disabled tet: 0, 0). Each
-        selected value is the branching version's expressions in its order, so the same bits; with
-        ``block_unroll`` > 1 the next element's loads need cross no branch. It loads xᵗ for an undamped
-        tet too (the price of no branch: 4 loads more a corner where k_d = 0)."""
-        i0 = index(element, 0, data)
-        i1 = index(element, 1, data)
-        i2 = index(element, 2, data)
-        i3 = index(element, 3, data)
-        Dm_inv = Dm_inv_of(element, data)
-        mu = modulus(element, 0, data)
-        lam_in = modulus(element, 1, data)
-        kd = modulus(element, 2, data)
-        volume = volume_of(element, data)
-        F = _deformation(x[i0], x[i1], x[i2], x[i3], Dm_inv)
-        F_prev = _deformation(x_prev[i0], x_prev[i1], x_prev[i2], x_prev[i3], Dm_inv)
-        m = _corner_weights_selected(Dm_inv, corner)
-        lam = lam_in + mu
-        elastic = lam > 0.0
-        Fm = F * m
-        f0 = wp.vec3(F[0, 0], F[1, 0], F[2, 0])
-        f1 = wp.vec3(F[0, 1], F[1, 1], F[2, 1])
-        f2 = wp.vec3(F[0, 2], F[1, 2], F[2, 2])
-        cof_m = m[0] * wp.cross(f1, f2) + m[1] * wp.cross(f2, f0) + m[2] * wp.cross(f0, f1)
-        alpha = 1.0 + mu / wp.where(elastic, lam, 1.0)
-        grad_e = volume * (mu * Fm + lam * (wp.determinant(F) - alpha) * cof_m)
-        hessian_e = volume * (mu * wp.dot(m, m) * wp.identity(n=3, dtype=float) + lam * wp.outer(cof_m, cof_m))
-        grad = wp.where(elastic, grad_e, wp.vec3(0.0))
-        hessian = wp.where(elastic, hessian_e, wp.mat33(0.0))
-        mu_d = 2.0 * kd * volume / dt
-        S = 2.0 * mu_d * (_green_strain(F) - _green_strain(F_prev))
-        Sm = S * m
-        grad_d = grad + F * Sm
-        hessian_d = hessian + mu_d * (wp.dot(m, m) * (F * wp.transpose(F)) + wp.outer(Fm, Fm))
-        hessian_d = hessian_d + wp.max(wp.dot(m, Sm), 0.0) * wp.identity(n=3, dtype=float)
-        damped = kd > 0.0
-        grad = wp.where(damped, grad_d, grad)
-        hessian = wp.where(damped, hessian_d, hessian)
-        active = mu != 0.0 or lam_in != 0.0
-        return wp.where(active, -grad, wp.vec3(0.0)), wp.where(active, hessian, wp.mat33(0.0))
+        first (:func:`tet_gather`), then :func:`gathered_force_hessian`."""
+        return gathered_force_hessian(tet_gather(element, corner, x, x_prev, data), dt)
 
     @wp.func
     def tet_coarse_force_hessian(
@@ -372,12 +419,17 @@ def tet_functions(layout: str) -> TetFunctions:
         return _energy_of_F(element, F, x_prev, data, dt)
 
     return TetFunctions(
-        tet_energy, tet_force_hessian, tet_coarse_force_hessian, tet_coarse_energy, tet_force_hessian_branch_free
+        tet_energy,
+        tet_force_hessian,
+        tet_coarse_force_hessian,
+        tet_coarse_energy,
+        tet_force_hessian_branch_free,
+        tet_gather,
     )
 
 
 # The tets of every path but the packed one-thread block solve (VBDConfig.tet_layout="arrays" everywhere).
-tet_energy, tet_force_hessian, tet_coarse_force_hessian, tet_coarse_energy, _ = tet_functions("arrays")
+tet_energy, tet_force_hessian, tet_coarse_force_hessian, tet_coarse_energy, _, _ = tet_functions("arrays")
 
 
 # ---------------------------------------------------------------- model side (the element-kind table)
