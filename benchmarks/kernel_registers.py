@@ -145,6 +145,7 @@ def loop_layouts(lines: list[str], syntax: dict, min_loads: int = 20) -> list[st
         body = [line for line in lines[start : i + 1] if not (syntax is SASS_SYNTAX and "/*" not in line)]
         loads = [k for k, line in enumerate(body) if re.search(syntax["load"], line)]
         math = [k for k, line in enumerate(body) if re.search(syntax["math"], line)]
+        branches = sum(bool(re.search(syntax["branch"], line)) for line in body)
         if len(loads) < min_loads:
             continue
         n = len(body)
@@ -152,7 +153,8 @@ def loop_layouts(lines: list[str], syntax: dict, min_loads: int = 20) -> list[st
         tenths = " ".join(f"{a}/{b}" for a, b in zip(*tenth, strict=True))
         before = sum(k < math[0] for k in loads) if math else len(loads)
         out.append(
-            f"loop of {n} lines: {len(loads)} loads, {before} before its first f32 op; loads/f32 ops a tenth: {tenths}"
+            f"loop of {n} lines, {branches} branches: {len(loads)} loads, {before} before its first f32 op; "
+            f"loads/f32 ops a tenth: {tenths}"
         )
     return out
 

@@ -497,10 +497,13 @@ class VBDConfig:
     """The one-thread-per-vertex block solve's tet force and Hessian without a data-dependent branch
     (``energies.tet``'s ``force_hessian_branch_free``, in any ``tet_layout``): each tet corner loads its
     indices, x and xᵗ at the four corners, Dm⁻¹ and the moduli first, computes every case and selects
-    (a disabled tet, λ' ≤ 0, k_d = 0), so with ``block_unroll`` > 1 the next element's loads need cross
-    no branch. The same bits as the branching version on the CPU (the same expressions); an undamped tet
-    loads its xᵗ too. An experiment (issue 32 item 4, ``benchmarks/gpu_speed.py --parts unroll``); the
-    lane-parallel and split solves and the line search keep the branching version."""
+    (a disabled tet, λ' ≤ 0, k_d = 0); with ``block_unroll`` ≥ 2 a group's tets go in pairs, both tets'
+    loads before both tets' arithmetic (the SASS of the unroll-2 loop: 83 of its 84 loads before its first
+    f32 operation, against 31 of 86 branching), at 126 registers instead of 95 (``"packed_v4"``: 119
+    instead of 80). The same bits as the branching version on the CPU (the same expressions, summed in
+    the same order); an undamped tet loads its xᵗ too. An experiment (issue 32 item 4,
+    ``benchmarks/gpu_speed.py --parts unroll``); the lane-parallel and split solves and the line search
+    keep the branching version."""
 
     spring_layout: str = "arrays"
     """Where the one-thread-per-vertex block solve reads a spring's numbers: ``"arrays"`` (the model's

@@ -52,7 +52,7 @@ def _corner_weights(Dm_inv: wp.mat33, corner: int) -> wp.vec3:
 
 @wp.func
 def _corner_weights_selected(Dm_inv: wp.mat33, corner: int) -> wp.vec3:
-    """:func:`_corner_weights` without a branch or a run-time row index: the four candidates, then
+    """``_corner_weights`` without a branch or a run-time row index: the four candidates, then
     selects (the same expressions, so the same bits)."""
     r0 = wp.vec3(Dm_inv[0, 0], Dm_inv[0, 1], Dm_inv[0, 2])
     r1 = wp.vec3(Dm_inv[1, 0], Dm_inv[1, 1], Dm_inv[1, 2])
@@ -249,7 +249,7 @@ class TetFunctions(NamedTuple):
     force_hessian_branch_free: object
     gather: object
     """``wp.func (element, corner, x, x_prev, data) -> TetGather``: the loads of ``force_hessian_branch_free``,
-    whose arithmetic is :func:`gathered_force_hessian` (``block_unroll``: two tets' loads, then their math)."""
+    whose arithmetic is ``gathered_force_hessian`` (``block_unroll``: two tets' loads, then their math)."""
 
 
 @functools.cache
@@ -395,7 +395,7 @@ def tet_functions(layout: str) -> TetFunctions:
         dt: float,
     ):
         """``tet_force_hessian`` with no data-dependent branch (``VBDConfig.tet_branch_free``): every load
-        first (:func:`tet_gather`), then :func:`gathered_force_hessian`."""
+        first (``tet_gather``), then ``gathered_force_hessian``."""
         return gathered_force_hessian(tet_gather(element, corner, x, x_prev, data), dt)
 
     @wp.func
