@@ -91,10 +91,12 @@ def main() -> None:
             loads = len(re.findall(r"^\s*ld\.global", text, flags=re.M))  # static count in the PTX
             vector = len(re.findall(r"^\s*ld\.global\S*\.v4", text, flags=re.M))
             spills = re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", log)
+            stack = re.search(r"(\d+) bytes stack frame", log)
             print(
                 f"{name:14s} {layout:14s} {tet_layout:9s} {kernel.key}: {loads} ld.global ({vector} .v4), "
                 + (f"{registers.group(1)} registers" if registers else f"ptxas failed: {log.strip()[:200]}")
-                + (f", spill {spills.group(1)}/{spills.group(2)} B" if spills else ""),
+                + (f", spill {spills.group(1)}/{spills.group(2)} B" if spills else "")
+                + (f", stack frame {stack.group(1)} B" if stack else ""),
                 flush=True,
             )
             if args.loops:
