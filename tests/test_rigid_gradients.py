@@ -287,8 +287,10 @@ def test_rigid_gradients_match_float64_finite_differences(taped, record_property
     X0 = states[0].body_q.numpy().astype(np.float64)
     V0 = states[0].body_qd.numpy().astype(np.float64)
 
+    _, _, unperturbed = rollout.run(X0, V0, P0)
+
     def L(X=X0, V=V0, P=P0):
-        XN, VN, _ = rollout.run(X, V, P)
+        XN, VN, _ = rollout.run(X, V, P, guesses=unperturbed)  # Newton from the unperturbed roots: the same roots
         return float((XN * wq).sum() + (VN * wqd).sum())
 
     eps = CONTACT_FD_EPS if _has_contacts(solver) else FD_EPS

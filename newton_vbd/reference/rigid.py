@@ -493,8 +493,10 @@ def inertia_forces(X, bodies, com, P, c_tgt, q_tgt, dt, F) -> dict:
     return c
 
 
-def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
-    """One converged step: (X, V, axis_start) at its end. X (nb, 7), V (nb, 6), float64."""
+def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None, guess=None):
+    """One converged step: (X, V, axis_start) at its end. X (nb, 7), V (nb, 6), float64. Newton starts the
+    solved bodies from ``guess`` (nb, 7) where given (e.g. the unperturbed step's root, for a finite difference),
+    else from the inertial targets: the same root (to ``NEWTON_TOLERANCE``), in fewer iterations."""
     nb, nj = S.nb, S.nj
     body_f = np.zeros((nb, 6)) if body_f is None else body_f
     wrench = body_f + joint_f_wrenches(S, X0, P["joint_f"])
@@ -563,8 +565,10 @@ def step(S: RigidScene, X0, V0, P, dt, axis_reference, body_f=None):
         return H + contact_wrenches(S, X, contact_start, dt, materials)[1]
 
     X = X0.copy()
-    for b in range(nb):  # start from the inertial targets
+    for b in range(nb):  # start from the inertial targets (a prescribed body: its pose), or a solved body's guess
         X[b] = np.concatenate([c_tgt[b] - qmat(q_tgt[b]) @ S.com[b], q_tgt[b]])
+        if guess is not None and b in solved:
+            X[b] = guess[b]
     n_active = int(np.sum(~np.isnan(constraint_rows(S, X, C0)))) if nj else 0
     lam = np.zeros(n_active)
     for _ in range(200):
@@ -611,12 +615,15 @@ class RigidRollout:
         self.scene = RigidScene(solver, contacts)
         self.dt, self.steps = float(dt), int(steps)
 
-    def run(self, X0, V0, P, body_f=None):
+    def run(self, X0, V0, P, body_f=None, guesses=None):
+        """The final (X, V) and the trajectory [(X, V) per step]; ``guesses``: a trajectory (e.g. the unperturbed
+        rollout's, for finite differences) whose step k's poses start step k's Newton (:func:`step`'s ``guess``)."""
         S = self.scene
         X, V = np.asarray(X0, np.float64).copy(), np.asarray(V0, np.float64).copy()
         reference = S.axis_rest.copy() if S.na else np.zeros(0)
         trajectory = []
-        for _ in range(self.steps):
-            X, V, reference = step(S, X, V, P, self.dt, reference, body_f)
+        for k in range(self.steps):
+            guess = None if guesses is None else guesses[k][0]
+            X, V, reference = step(S, X, V, P, self.dt, reference, body_f, guess)
             trajectory.append((X.copy(), V.copy()))
         return X, V, trajectory
