@@ -498,27 +498,28 @@ def test_zero_iterations_is_prediction_and_velocity_update(cloth, extra):
 
 # ------------------------------------------------------------------ Newton's examples, ours swapped in
 
-# Example → frames, with Newton's own --test checks (its test_final and the NaN checks). A few
-# frames each on the CPU; cloth_bending (14 particles) long enough to settle on the ground,
-# as its test_final demands (ours settles by frame ~450, Newton's by ~350).
+# Example → (frames, its own arguments), with Newton's own --test checks (its test_final and the NaN checks).
+# A few frames each on the CPU, Newton's harness's CPU settings where it has them (newton/tests/test_examples.py:
+# cloth_hanging at 32 x 16 cells, softbody_hanging 2 frames); cloth_bending (14 particles) long enough to settle
+# on the ground, as its test_final demands (ours settles by frame ~450, Newton's by ~350).
 NEWTON_EXAMPLES = {
-    "cloth_bending": 500,  # a solver-owned CollisionPipeline
-    "cloth_hanging": 10,  # self-contact, margin + gap (Newton's harness runs it 10 frames on the CPU)
-    "cloth_stiff_material_hanging": 10,
-    "cloth_twist": 4,  # rebuild_bvh, buffer sizes
-    "softbody_hanging": 10,  # tets, particle_enable_tile_solve (Newton's harness: 2 frames)
+    "cloth_bending": (500, []),  # a solver-owned CollisionPipeline
+    "cloth_hanging": (10, ["--width", "32", "--height", "16"]),  # self-contact, margin + gap
+    "cloth_stiff_material_hanging": (10, []),
+    "cloth_twist": (4, []),  # rebuild_bvh, buffer sizes
+    "softbody_hanging": (2, []),  # tets, particle_enable_tile_solve
     # Full-surface (edge/face) soft contacts and a PRISMATIC gripper on near-massless gantry links;
     # test_final checks the grid is still held at the end (all 360 frames); it holds with Newton's
     # membrane block only (energies/membrane_nh.py). Not its triangle twin: ours holds the triangle
     # lower than Newton's, near the example's threshold (0.317 m against 0.3, docs/newton.md).
-    "vbd_gripper_soft_grid": 360,
+    "vbd_gripper_soft_grid": (360, []),
 }
 
 
 @pytest.mark.parametrize("name", sorted(NEWTON_EXAMPLES))
 def test_newton_example_runs_with_ours(name):
-    frames = NEWTON_EXAMPLES[name]
-    run = newton_example.run_example(name, ["--viewer", "null", "--test", "--num-frames", str(frames)])
+    frames, extra = NEWTON_EXAMPLES[name]
+    run = newton_example.run_example(name, ["--viewer", "null", "--test", "--num-frames", str(frames), *extra])
     assert type(run.example.solver) is newton_vbd.SolverVBD and run.solvers() == ["newton_vbd.SolverVBD"]
     assert len(run.frame_seconds) == frames and math.isfinite(run.ms_per_frame())
     assert newton.solvers.SolverVBD is not newton_vbd.SolverVBD  # restored afterwards
