@@ -325,9 +325,10 @@ def test_ctrl_c_keeps_the_finished_rows(local_ray, tmp_path, monkeypatch):
     assert (again["skipped"], again["ok"]) == (1, 1)
 
 
-def test_a_dead_worker_is_retried_then_lost(local_ray, tmp_path):
+def test_a_dead_worker_is_retried_then_lost(local_ray, tmp_path, monkeypatch):
     """Last of the Ray tests: the run with 4 iterations is submitted first, to a worker that has imported
-    Newton already, and the crashing run with 3 dies in fresh ones (it crashes before importing anything)."""
+    Newton already, and the crashing run with 3 dies in fresh ones (each of which imports Newton first, to
+    unpickle the task's run.Variant: 4-12 s on this project's 2-core machine)."""
     attempts = str(tmp_path / "attempts.txt")
 
     def crash_on_three(task):
@@ -356,10 +357,16 @@ def test_a_dead_worker_is_retried_then_lost(local_ray, tmp_path):
     assert rows[3]["status"] == "lost" and "WorkerCrashedError" in rows[3]["error"]
     assert Path(attempts).read_text().count("attempt") == 2  # the first try and one retry
 
-    # A lost run is not finished: the next sweep runs it again (and it dies again).
+    # A lost run is not finished: the next sweep submits it again, and only it (to no worker: a third
+    # crash would start another fresh one to die the way the two above did).
+    submitted = []
+
+    def drive(ray, remote, tasks, store, counts, limit, progress):
+        submitted.extend(task["row"]["iterations"] for task in tasks)
+
+    monkeypatch.setattr(sweep, "_drive", drive)
     again = sweep.run_sweep(file, out=tmp_path / "out", workers=2, retries=0, task=crash_on_three)
-    assert (again["skipped"], again["failed"]) == (1, 1)
-    assert Path(attempts).read_text().count("attempt") == 3
+    assert again["skipped"] == 1 and submitted == [3]
 
 
 def test_shipped_sweeps_are_valid():
