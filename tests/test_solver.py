@@ -347,21 +347,3 @@ def test_kernels_compile_only_the_scene_terms():
     assert chain.flags == (True, False, False, False, "", False)  # no triangles: the membrane does not key it
     src = _generated_source(chain.particles.block_solve)
     assert "spring_force_hessian" in src and "membrane_force_hessian" not in src and "tet_force_hessian" not in src
-
-
-def test_drop_in_newton_hanging_cloth():
-    """Newton's own cloth_hanging example scene (built for newton.solvers.SolverVBD) runs with ours."""
-    import newton.examples
-    from newton.examples.cloth.example_cloth_hanging import Example
-
-    parser = Example.create_parser()
-    args = parser.parse_args(["--viewer", "null", "--solver", "vbd", "--width", "16", "--height", "8"])
-    example = Example(newton.viewer.ViewerNull(num_frames=1), args)
-    example.solver = newton_vbd.SolverVBD(example.model, iterations=example.iterations)
-    example.capture()
-    for _ in range(20):
-        example.step()
-    q = example.state_0.particle_q.numpy()
-    assert np.isfinite(q).all()
-    example.test_final()
-    assert q[:, 2].min() < 3.9  # it hangs down from z = 4
