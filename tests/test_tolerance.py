@@ -239,10 +239,11 @@ def test_graph_capture_with_tolerance_and_substeps_matches_direct():
 
 
 def test_tradeoff_tolerance_outputs(tmp_path):
-    """The --tolerance study's CSV and plot, on a short squeeze (kinematic boxes, friction)."""
+    """The --tolerance study's CSV and plot, on a short squeeze (kinematic boxes, friction): 2 steps, each
+    run 5 times a mode (warm-up, 3 timed, 1 checked against the reference), enough for a row a mode."""
     from newton_vbd.apps import plots
 
-    scene = study.dataclass_replace_steps(scenes.squeeze(), 6)
+    scene = study.dataclass_replace_steps(scenes.squeeze(), 2)
     results = study.study(scene, [study.Mode(2), study.Mode(CAP, 1e-2)])
     table = study.rows(scene, int(scene.builder.particle_count), results)
     study.write_csv(tmp_path / "tolerance_squeeze.csv", table)
