@@ -627,10 +627,11 @@ def test_head_on_soft_bodies_conserve_momentum(record_property):
 
 
 MASS_RATIO = 2000.0
-MULTILEVEL_CHUNKS = 10
-"""With the multilevel cycle the scene runs its first 0.17 s of 10 steps a chunk (11.2 s for all 20 chunks,
-its slowest test): the fall, the impact and its least volume (98.95 % at 0.07 s, measured), the rebound and
-the second touch-down, in contact at the end (0.9951 kept then; 98.95 % over all 20 chunks)."""
+CHUNKS = 10
+"""The scene's first 0.17 s, in chunks of 10 steps: the fall, the impact and its least volume (at 0.06-0.07 s:
+98.99 % without and with a coarse level, 98.95 % multilevel, measured; the same over 0.33 s), the rebound and
+the second touch-down, in contact at the end (multilevel: 0.9951 kept then). Where coarse moves ignored the
+contact vertices, the cubes crossed at 0.06 s and the small one was crushed to 57 % at 0.1 s."""
 VOLUME_KEPT = 0.9  # the issue's bound
 
 
@@ -671,9 +672,7 @@ def test_mass_ratio_heavy_cube_on_small_cube(coarse_levels, multilevel, record_p
     small_tets, heavy_tets = tets[(tets < small.stop).all(axis=1)], tets[(tets >= heavy.start).all(axis=1)]
     rest_volume = _tet_volume(sim.q, small_tets)
     kept, inside = 1.0, 0
-    # 0.33 s: fall 1 cm, impact (least volume at ~0.06 s), two bounces on the small cube; where coarse moves
-    # ignored the contact vertices the cubes crossed at 0.06 s and the small one was crushed to 57 % at 0.1 s.
-    for _ in range(MULTILEVEL_CHUNKS if multilevel else 20):
+    for _ in range(CHUNKS):  # 0.17 s: fall 1 cm, impact, rebound, second touch-down
         sim.step(10)
         q = sim.q
         kept = min(kept, _tet_volume(q, small_tets) / rest_volume)
