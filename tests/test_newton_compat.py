@@ -506,7 +506,7 @@ NEWTON_EXAMPLES = {
     "cloth_bending": (500, []),  # a solver-owned CollisionPipeline
     "cloth_hanging": (10, ["--width", "32", "--height", "16"]),  # self-contact, margin + gap
     "cloth_stiff_material_hanging": (10, []),
-    "cloth_twist": (4, []),  # rebuild_bvh, buffer sizes
+    "cloth_twist": (2, []),  # rebuild_bvh (every frame), buffer sizes (at construction)
     "softbody_hanging": (2, []),  # tets, particle_enable_tile_solve
     # Full-surface (edge/face) soft contacts and a PRISMATIC gripper on near-massless gantry links;
     # test_final checks the grid is still held at the end (all 360 frames); it holds with Newton's
