@@ -407,7 +407,7 @@ def test_line_search_includes_contact_energy():
     _soft_cube(b, (0.0, 0.0, 0.02), cell=0.05)
     sim = _Sim(_finalize(b, ke=DROP_KE), DROP_DT, iterations=10, line_search=True)
     lowest = np.inf
-    for _ in range(12):  # 0.75 s
+    for _ in range(6):  # 0.375 s: in contact from the first chunk, at rest (|v| < 0.01 m/s) from the fourth
         sim.step(15)
         lowest = min(lowest, float(sim.q[:, 2].min()))
     assert np.isfinite(sim.q).all()
