@@ -607,7 +607,7 @@ def test_head_on_soft_bodies_conserve_momentum(record_property):
     tets = model.tet_indices.numpy()
     left_tets, right_tets = tets[(tets < left.stop).all(axis=1)], tets[(tets >= right.start).all(axis=1)]
     gap, inside = np.inf, 0
-    for _ in range(240):  # 0.4 s: approach, contact, separation
+    for _ in range(60):  # 0.1 s: approach (20 mm), contact, apart again by 0.07 s (then 0.27 and 0.73 m/s)
         sim.step()
         q = sim.q
         gap = min(gap, float(q[right, 0].min() - q[left, 0].max()))
