@@ -720,7 +720,7 @@ def test_cloth_folding_on_itself_does_not_self_intersect(record_property):
     sim.s0.particle_q.assign(q)
     tris = model.tri_indices.numpy()
     crossings = 0
-    for _ in range(20):  # 1 s: the upper half lands on the lower half
+    for _ in range(14):  # 0.7 s: the upper half lands on the lower half (by 0.65 s; its far edge at 15 mm)
         sim.step(30)
         crossings += _edge_triangle_crossings(sim.q, tris)
     q = sim.q
