@@ -617,7 +617,8 @@ class RigidRollout:
 
     def run(self, X0, V0, P, body_f=None, guesses=None):
         """The final (X, V) and the trajectory [(X, V) per step]; ``guesses``: a trajectory (e.g. the unperturbed
-        rollout's, for finite differences) whose step k's poses start step k's Newton (:func:`step`'s ``guess``)."""
+        rollout's, for finite differences) whose step k's poses start step k's Newton (the ``guess`` of
+        :func:`newton_vbd.reference.rigid.step`)."""
         S = self.scene
         X, V = np.asarray(X0, np.float64).copy(), np.asarray(V0, np.float64).copy()
         reference = S.axis_rest.copy() if S.na else np.zeros(0)
