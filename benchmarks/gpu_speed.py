@@ -29,7 +29,7 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   record each (64 / 32 B), ``VBDConfig.tet_layout="packed"``, ``spring_layout="packed"``, with the CSR /
   sliced adjacency, ``ours_packed_v4`` / ``ours_packed_v4_sliced``: the tet records read in four 16-byte
   loads each (``"packed_v4"``), ``ours_bf`` / ``ours_bf_unroll2`` / ``ours_packed_v4_sliced_bf`` /
-  ``ours_packed_v4_sliced_bf_unroll2``: the branch-free tet force and Hessian (``VBDConfig.tet_branch_free``)
+  ``ours_packed_v4_sliced_bf_unroll2``: the branch-free tet force and Hessian (``VBDConfig.branch_free``)
   plain and with ``block_unroll=2`` (``ours_packed_v4_sliced_unroll2``: the branching twin); below ~1M vertices a
   note gives each layout's largest position difference from the CSR solver on the arrays after 3
   uncaptured steps from the same start);
@@ -106,19 +106,19 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
     # the tet records in four 16-byte loads each (ld.global.nc.v4: 4 load instructions a record, not 16)
     "ours_packed_v4": dict(NO_SPLIT, tet_layout="packed_v4", spring_layout="packed"),
     "ours_packed_v4_sliced": dict(NO_SPLIT, tet_layout="packed_v4", spring_layout="packed", adjacency_layout="sliced"),
-    # the tet force and Hessian without a data-dependent branch (VBDConfig.tet_branch_free): every load of a
+    # the tet force and Hessian without a data-dependent branch (VBDConfig.branch_free): every load of a
     # tet corner before its arithmetic, so with block_unroll=2 the next tet's loads can overlap this one's math
-    "ours_bf": dict(NO_SPLIT, tet_branch_free=True),
-    "ours_bf_unroll2": dict(NO_SPLIT, tet_branch_free=True, block_unroll=2),
+    "ours_bf": dict(NO_SPLIT, branch_free=True),
+    "ours_bf_unroll2": dict(NO_SPLIT, branch_free=True, block_unroll=2),
     "ours_packed_v4_sliced_bf": dict(
-        NO_SPLIT, tet_layout="packed_v4", spring_layout="packed", adjacency_layout="sliced", tet_branch_free=True
+        NO_SPLIT, tet_layout="packed_v4", spring_layout="packed", adjacency_layout="sliced", branch_free=True
     ),
     "ours_packed_v4_sliced_bf_unroll2": dict(
         NO_SPLIT,
         tet_layout="packed_v4",
         spring_layout="packed",
         adjacency_layout="sliced",
-        tet_branch_free=True,
+        branch_free=True,
         block_unroll=2,
     ),
     "ours_packed_v4_sliced_bf_unroll2_r80": dict(  # its 119 registers capped at 80 (spills 200 B), as "packed_v4"'s
@@ -126,7 +126,7 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
         tet_layout="packed_v4",
         spring_layout="packed",
         adjacency_layout="sliced",
-        tet_branch_free=True,
+        branch_free=True,
         block_unroll=2,
         max_registers=80,
     ),
@@ -594,7 +594,7 @@ def main() -> None:
                 if SOLVERS[n].get("adjacency_layout", "csr") != "csr"
                 or SOLVERS[n].get("tet_layout", "arrays") != "arrays"
                 or SOLVERS[n].get("spring_layout", "arrays") != "arrays"
-                or SOLVERS[n].get("tet_branch_free", False)
+                or SOLVERS[n].get("branch_free", False)
             ]
             after = compare(label, probe.dt, collide, layouts, part="unroll") if layouts and copies <= 10 else None
             measure("unroll", label, factory, copies, probe.dt, collide=collide, solvers=sweep, after=after)

@@ -5,7 +5,7 @@ ptxas on Warp's sm_90 PTX (no GPU needed: NVRTC on the CPU, then ptxas -v).
     python benchmarks/kernel_registers.py --layouts csr,sliced --arch 90
     python benchmarks/kernel_registers.py --records arrays,packed,packed_v4   # VBDConfig.tet_layout / spring_layout
     python benchmarks/kernel_registers.py --cases tets_1m --unroll 1,2 --branch-free off,on --loops
-                                                     # VBDConfig.block_unroll / tet_branch_free; --loops: where
+                                                     # VBDConfig.block_unroll / branch_free; --loops: where
                                                      # each loop's loads are against its arithmetic (PTX; SASS
                                                      # with cuobjdump and nvdisasm on PATH)
 
@@ -41,7 +41,7 @@ def main() -> None:
     )
     parser.add_argument("--cases", default="all", help="scenes of gpu_speed.part_cases(small=True), or all")
     parser.add_argument("--unroll", default="1", help="VBDConfig.block_unroll values")
-    parser.add_argument("--branch-free", default="off", help="VBDConfig.tet_branch_free: off, on or off,on")
+    parser.add_argument("--branch-free", default="off", help="VBDConfig.branch_free: off, on or off,on")
     parser.add_argument("--keep", default=None, help="a folder to keep each kernel's PTX in (default: a temporary one)")
     parser.add_argument("--loops", action="store_true", help="each loop's loads against its arithmetic (PTX, SASS)")
     parser.add_argument("--arch", type=int, default=90)
@@ -71,7 +71,7 @@ def main() -> None:
                 tet_layout=tet_layout,
                 spring_layout=spring_layout,
                 block_unroll=unroll,
-                tet_branch_free=bf,
+                branch_free=bf,
             )
             kernel = ParticleSystem(model, config).block_solve
             folder = os.path.join(out, f"{name}_{layout}_{tet_layout}_u{unroll}" + ("_bf" if bf else ""))

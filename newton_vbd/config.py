@@ -493,12 +493,15 @@ class VBDConfig:
     Measured on an H200 (issue 32 item 4, ``benchmarks/gpu_speed.py --parts unroll``), 1M vertices, tets
     + ground: ``"packed"`` +10 %, ``"packed_v4"`` −18 % a step (17.8 → 14.5 ms), at +278 B/vertex."""
 
-    tet_branch_free: bool = False
-    """The one-thread-per-vertex block solve's tet force and Hessian without a data-dependent branch
-    (``energies.tet``'s ``force_hessian_branch_free``, in any ``tet_layout``): each tet corner loads its
-    indices, x and xᵗ at the four corners, Dm⁻¹ and the moduli first, computes every case and selects
-    (a disabled tet, λ' ≤ 0, k_d = 0); with ``block_unroll`` ≥ 2 a group's tets go in pairs, both tets'
-    loads before both tets' arithmetic (the SASS of the unroll-2 loop: 83 of its 84 loads before its first
+    branch_free: bool = False
+    """The one-thread-per-vertex block solve's spring and tet force and Hessian without a data-dependent
+    branch (``energies.spring``'s and ``energies.tet``'s ``force_hessian_branch_free``, in any
+    ``spring_layout`` / ``tet_layout``; named ``tet_branch_free`` before it covered springs). A spring
+    corner loads its indices, x at both ends, xᵗ at both ends, l₀, k and k_d first and selects for
+    coincident endpoints (length < 1e-12 m). Each tet corner loads its indices, x and xᵗ at the four
+    corners, Dm⁻¹ and the moduli first, computes every case and selects (a disabled tet, λ' ≤ 0, k_d = 0);
+    with ``block_unroll`` ≥ 2 a group's springs or tets go in pairs, both elements' loads before both
+    elements' arithmetic (the tets' SASS of the unroll-2 loop: 83 of its 84 loads before its first
     f32 operation, against 31 of 86 branching), at 126 registers instead of 95 (``"packed_v4"``: 119
     instead of 80). The same bits as the branching version on the CPU (the same expressions, summed in
     the same order); an undamped tet loads its xᵗ too. An experiment (issue 32 item 4,
@@ -708,10 +711,10 @@ class VBDConfig:
                 f"VBDConfig.tet_layout must be one of {TET_LAYOUTS} (the model's tet arrays, or one 64-byte "
                 f"record per tet for the one-thread block solve), got {self.tet_layout!r}"
             )
-        if not isinstance(self.tet_branch_free, bool):
+        if not isinstance(self.branch_free, bool):
             raise ValueError(
-                "VBDConfig.tet_branch_free must be True (the branch-free tet force and Hessian in the one-thread "
-                f"block solve) or False, got {self.tet_branch_free!r}"
+                "VBDConfig.branch_free must be True (the branch-free spring and tet force and Hessian in the one-thread "
+                f"block solve) or False, got {self.branch_free!r}"
             )
         if self.spring_layout not in SPRING_LAYOUTS:
             raise ValueError(

@@ -66,13 +66,14 @@ def scene_kinds(flags: ElementFlags, records: tuple[tuple[str, str], ...] = ()) 
 
 
 def record_layouts(
-    flags: ElementFlags, spring_layout: str, tet_layout: str, tet_branch_free: bool = False
+    flags: ElementFlags, spring_layout: str, tet_layout: str, branch_free: bool = False
 ) -> tuple[tuple[str, str], ...]:
     """The ``records`` argument of the factories below for ``VBDConfig.spring_layout`` / ``tet_layout`` /
-    ``tet_branch_free``: the (kind, layout) pairs not read by the kinds' own ``force_hessian`` from the
-    arrays, of the kinds the scene has, in table order (the branch-free tets: ``tet_layout`` +
+    ``branch_free``: the (kind, layout) pairs not read by the kinds' own ``force_hessian`` from the
+    arrays, of the kinds the scene has, in table order (the branch-free springs and tets: the layout +
     :data:`~newton_vbd.energies.BRANCH_FREE`, ``"arrays_branch_free"`` included)."""
-    chosen = (("springs", spring_layout), ("tets", tet_layout + (BRANCH_FREE if tet_branch_free else "")))
+    suffix = BRANCH_FREE if branch_free else ""
+    chosen = (("springs", spring_layout + suffix), ("tets", tet_layout + suffix))
     return tuple((name, layout) for name, layout in chosen if layout != "arrays" and getattr(flags, name))
 
 
@@ -149,13 +150,13 @@ def _kind_force_hessian_groups(kind: ElementKind, unroll: int, prefetch: str, la
     ``layout="sliced"``: the walk over the sliced arrays, the vertex's entries ``SLICE_WIDTH`` apart
     (in the place of the lanes' stride; one lane only).
 
-    A kind with ``gather`` (:class:`~newton_vbd.energies.ElementKind`: the branch-free tets,
-    ``VBDConfig.tet_branch_free``) takes a group's elements in pairs: both elements' loads, then both
+    A kind with ``gather`` (:class:`~newton_vbd.energies.ElementKind`: the branch-free springs and tets,
+    ``VBDConfig.branch_free``) takes a group's elements in pairs: both elements' loads, then both
     elements' arithmetic, added in adjacency order (the same sums).
     """
     view, force_hessian, corners, data_type = kind.view, kind.force_hessian, kind.corners, kind.data_type
     sliced = layout == "sliced"
-    # A kind with gather (the branch-free tets): each pair of a group gathers both, then computes both.
+    # A kind with gather (the branch-free springs and tets): each pair of a group gathers both, then computes both.
     paired = kind.gather is not None
     gather = kind.gather if paired else force_hessian  # (the placeholders are never compiled)
     gathered_force_hessian = kind.gathered_force_hessian if paired else force_hessian

@@ -88,7 +88,7 @@ class ParticleSystem:
         self.flags = ElementFlags(**present, membrane=config.membrane if present["triangles"] else "")
         self.color_groups, self.coloring = self._resolve_coloring()
         # VBDConfig.spring_layout / tet_layout: the kinds the one-thread block solve reads from packed records
-        self.records = record_layouts(self.flags, config.spring_layout, config.tet_layout, config.tet_branch_free)
+        self.records = record_layouts(self.flags, config.spring_layout, config.tet_layout, config.branch_free)
         if config.adjacency_layout.endswith("_sorted"):  # each color's vertices by degree, most first
             self.color_groups = self._device_groups(by_degree(self.color_groups, self.topology, self.active))
         # The sweeps' stage (newton_vbd.types.SweepStage) holds the elements; assigning a nested struct

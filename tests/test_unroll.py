@@ -55,32 +55,45 @@ def test_grouped_walk_matches_the_plain_loop_bitwise_on_cpu():
     assert plain.particle_qd.numpy().tobytes() == grouped.particle_qd.numpy().tobytes()
 
 
-def test_branch_free_tets_match_the_branching_tets_bitwise_on_cpu():
-    """``VBDConfig.tet_branch_free`` with ``block_unroll=2``: selects in place of the branches, the same
+def test_branch_free_springs_and_tets_match_the_branching_ones_bitwise_on_cpu():
+    """``VBDConfig.branch_free`` with ``block_unroll=2``: selects in place of the branches, the same
     expressions, so the same bits as the default kernel, on tets damped (k_d > 0) and undamped (k_d = 0),
     one with λ' = 0 and one disabled after construction (μ = λ = 0 in the model's array the kernels read,
-    its k_d left on, so it stays in the adjacency: a tet disabled at construction has no entry there)."""
+    its k_d left on, so it stays in the adjacency: a tet disabled at construction has no entry there),
+    and on springs damped and undamped, one of stiffness 0 and one whose ends are one vertex (length 0 <
+    ``_MIN_LENGTH``: the branch's no force; edited after construction in the model's arrays, the
+    adjacency keeps the spring at its two vertices)."""
     model = _scene()
     m = model.tet_materials.numpy()
     m *= np.random.default_rng(5).uniform(0.5, 1.5, size=m.shape).astype(np.float32)
     m[1::2, 2] = 0.0  # every other tet undamped
     model.tet_materials.assign(m)
     plain_solver = newton_vbd.SolverVBD(model, iterations=4)
-    free_solver = newton_vbd.SolverVBD(model, iterations=4, tet_branch_free=True, block_unroll=2)
-    assert free_solver.particles.block_solve.key.endswith("_unroll2_tets_arrays_branch_free")
+    free_solver = newton_vbd.SolverVBD(model, iterations=4, branch_free=True, block_unroll=2)
+    key = free_solver.particles.block_solve.key
+    assert key.endswith("_unroll2_springs_arrays_branch_free_tets_arrays_branch_free"), key
     assert free_solver.particles.elements.tets.records is None  # the arrays: nothing packed
     m[0, :2] = 0.0  # disabled (Newton's convention), damped
     m[2, 1] = -m[2, 0]  # λ' = λ + μ = 0: no elastic term (α = 1 + μ/λ' not selected), damped
     model.tet_materials.assign(m)
     assert m[0, 2] > 0.0 and m[2, 2] > 0.0 and (m[:, 2] > 0.0).sum() > 1 and (m[:, 2] == 0.0).sum() > 1
     assert {0, 2} <= set((free_solver.particles.elements.tets_adj.entries.numpy() >> 2).tolist())
+    k, kd = model.spring_stiffness.numpy(), model.spring_damping.numpy()
+    k[0] = 0.0  # no elastic force, damped
+    kd[1::2] = 0.0  # every other spring undamped
+    model.spring_stiffness.assign(k)
+    model.spring_damping.assign(kd)
+    assert kd[0] > 0.0 and (kd == 0.0).sum() > 1
+    ends = model.spring_indices.numpy()
+    ends[5] = ends[4]  # spring 2 from its first end to itself: length 0 at both corners (n = 0/0 not selected)
+    model.spring_indices.assign(ends)
     plain, free = (_steps(model, solver, 3) for solver in (plain_solver, free_solver))
     q = plain.particle_q.numpy()
     assert np.isfinite(q).all() and np.abs(q - model.particle_q.numpy()).max() > 1.0e-4  # it moved
     assert q.tobytes() == free.particle_q.numpy().tobytes()
     assert plain.particle_qd.numpy().tobytes() == free.particle_qd.numpy().tobytes()
-    with pytest.raises(ValueError, match="VBDConfig.tet_branch_free"):
-        newton_vbd.VBDConfig(tet_branch_free=1)
+    with pytest.raises(ValueError, match="VBDConfig.branch_free"):
+        newton_vbd.VBDConfig(branch_free=1)
 
 
 @pytest.mark.parametrize(

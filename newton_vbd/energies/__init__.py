@@ -136,8 +136,8 @@ class ElementKind:
     """``wp.func (c, s, g) -> (vec3, mat33)``: (c g, s g gᵀ), with ``force_hessian_parts``."""
     gather: Callable | None = None
     """``wp.func (element, corner, x, x_prev, data) -> struct``: every load of ``force_hessian``, for a kind
-    whose ``force_hessian`` is ``gathered_force_hessian(gather(…), dt)`` (the branch-free tets,
-    ``VBDConfig.tet_branch_free``): the grouped walk (``block_unroll`` ≥ 2) gathers two elements, then
+    whose ``force_hessian`` is ``gathered_force_hessian(gather(…), dt)`` (the branch-free springs and tets,
+    ``VBDConfig.branch_free``): the grouped walk (``block_unroll`` ≥ 2) gathers two elements, then
     computes both, so the second's loads come before the first's arithmetic."""
     gathered_force_hessian: Callable | None = None
     """``wp.func (gathered, dt) -> (vec3, mat33)``, with ``gather``."""
@@ -225,10 +225,21 @@ triangles that carry drag or lift), last so that a scene without it sums the oth
 KIND = {kind.name: kind for kind in KINDS}
 
 BRANCH_FREE = "_branch_free"
-"""Suffix of the tet layouts read by the branch-free force and Hessian (``VBDConfig.tet_branch_free``)."""
+"""Suffix of the spring and tet layouts read by the branch-free force and Hessian (``VBDConfig.branch_free``)."""
 
 RECORD_LAYOUTS: dict[str, dict[str, ElementKind]] = {
-    "springs": {"packed": replace(KIND["springs"], force_hessian=spring.spring_functions("packed").force_hessian)},
+    "springs": {
+        "packed": replace(KIND["springs"], force_hessian=spring.spring_functions("packed").force_hessian),
+        **{
+            layout + BRANCH_FREE: replace(
+                KIND["springs"],
+                force_hessian=spring.spring_functions(layout).force_hessian_branch_free,
+                gather=spring.spring_functions(layout).gather,
+                gathered_force_hessian=spring.spring_gathered_force_hessian,
+            )
+            for layout in ("arrays", "packed")
+        },
+    },
     "tets": {
         "packed": replace(KIND["tets"], force_hessian=tet.tet_functions("packed").force_hessian),
         "packed_v4": replace(KIND["tets"], force_hessian=tet.tet_functions("packed_v4").force_hessian),
@@ -247,7 +258,7 @@ RECORD_LAYOUTS: dict[str, dict[str, ElementKind]] = {
 element (``VBDConfig.spring_layout``, ``tet_layout``; ``types.SpringRecord``, ``types.TetRecord``): kind
 name → layout → the kind with that ``force_hessian`` (:func:`newton_vbd.particle_solve.scene_kinds`);
 its line search's energies and every other path read the arrays ("arrays", the table's own entry).
-A tet layout with the suffix :data:`BRANCH_FREE` (``VBDConfig.tet_branch_free``; ``"arrays_branch_free"``
+A spring or tet layout with the suffix :data:`BRANCH_FREE` (``VBDConfig.branch_free``; ``"arrays_branch_free"``
 reads the arrays) is that layout's ``force_hessian_branch_free``: the same bits, no branch."""
 
 

@@ -19,6 +19,36 @@ from .float64 import ElementBlock, Terms, norm, np64
 _MIN_LENGTH = 1.0e-12  # [m] coincident endpoints: no direction, no force
 
 
+@wp.struct
+class SpringGather:
+    """What the branch-free force and Hessian of one spring corner reads (registers, not memory): x at
+    the corner (``me``) and at the other end, xᵗ at ends a and b, the rest length, k and k_d."""
+
+    x_me: wp.vec3
+    x_other: wp.vec3
+    p_a: wp.vec3
+    p_b: wp.vec3
+    rest_length: float
+    stiffness: float
+    damping: float
+
+
+@wp.func
+def spring_gathered_force_hessian(g: SpringGather, dt: float):
+    """``spring_force_hessian``'s arithmetic on gathered numbers, its expressions in its order, with a
+    select for coincident endpoints (length < ``_MIN_LENGTH``: no force, no Hessian) in place of the branch."""
+    d = g.x_me - g.x_other
+    length = wp.length(d)
+    n = d / length
+    k = g.stiffness
+    kd_h = g.damping / dt
+    s = k * (length - g.rest_length) + kd_h * (length - wp.length(g.p_a - g.p_b))
+    nn = wp.outer(n, n)
+    hessian = (k + kd_h) * nn + (wp.max(s, 0.0) / length) * (wp.identity(n=3, dtype=float) - nn)
+    degenerate = length < _MIN_LENGTH
+    return wp.where(degenerate, wp.vec3(0.0), -s * n), wp.where(degenerate, wp.mat33(0.0), hessian)
+
+
 # ---------------------------------------------------------------- where a spring's numbers are read
 # Two layouts of the same numbers (VBDConfig.spring_layout), one accessor each per number: "arrays",
 # the model's spring_indices, spring_rest_length, spring_stiffness, spring_damping; "packed", one
@@ -66,12 +96,17 @@ def _packed_damping(element: int, data: SpringData) -> float:
 
 
 class SpringFunctions(NamedTuple):
-    """The spring energy's ``wp.func`` s of :data:`~newton_vbd.energies.KINDS` (signatures there) for one layout."""
+    """The spring energy's ``wp.func`` s of :data:`~newton_vbd.energies.KINDS` (signatures there) for one layout,
+    and ``force_hessian``'s branch-free twin (``VBDConfig.branch_free``)."""
 
     energy: object
     force_hessian: object
     coarse_force_hessian: object
     coarse_energy: object
+    force_hessian_branch_free: object
+    gather: object
+    """``wp.func (element, corner, x, x_prev, data) -> SpringGather``: the loads of ``force_hessian_branch_free``,
+    whose arithmetic is ``spring_gathered_force_hessian`` (``block_unroll``: two springs' loads, then their math)."""
 
 
 @functools.cache
@@ -136,6 +171,38 @@ def spring_functions(layout: str) -> SpringFunctions:
         return -s * n, hessian
 
     @wp.func
+    def spring_gather(
+        element: int, corner: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: SpringData
+    ) -> SpringGather:
+        """Every number the branch-free force and Hessian of ``corner`` reads (the two indices once)."""
+        g = SpringGather()
+        a = index(element, 0, data)
+        b = index(element, 1, data)
+        other = wp.where(corner == 1, a, b)
+        me = a + b - other
+        g.rest_length = rest_length_of(element, data)
+        g.stiffness = stiffness_of(element, data)
+        g.damping = damping_of(element, data)
+        g.x_me = x[me]
+        g.x_other = x[other]
+        g.p_a = x_prev[a]
+        g.p_b = x_prev[b]
+        return g
+
+    @wp.func
+    def spring_force_hessian_branch_free(
+        element: int,
+        corner: int,
+        x: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        data: SpringData,
+        dt: float,
+    ):
+        """``spring_force_hessian`` with no data-dependent branch (``VBDConfig.branch_free``): every load
+        first (``spring_gather``), then ``spring_gathered_force_hessian``."""
+        return spring_gathered_force_hessian(spring_gather(element, corner, x, x_prev, data), dt)
+
+    @wp.func
     def spring_coarse_force_hessian(
         element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: SpringData, dt: float
     ):
@@ -159,11 +226,20 @@ def spring_functions(layout: str) -> SpringFunctions:
         a = index(element, 0, data)
         return spring_energy(element, 0, x[a] + (w[0] - w[1]) * u, x, x_prev, data, dt)
 
-    return SpringFunctions(spring_energy, spring_force_hessian, spring_coarse_force_hessian, spring_coarse_energy)
+    return SpringFunctions(
+        spring_energy,
+        spring_force_hessian,
+        spring_coarse_force_hessian,
+        spring_coarse_energy,
+        spring_force_hessian_branch_free,
+        spring_gather,
+    )
 
 
 # The springs of every path but the packed one-thread block solve (VBDConfig.spring_layout="arrays" everywhere).
-spring_energy, spring_force_hessian, spring_coarse_force_hessian, spring_coarse_energy = spring_functions("arrays")
+spring_energy, spring_force_hessian, spring_coarse_force_hessian, spring_coarse_energy, _, _ = spring_functions(
+    "arrays"
+)
 
 
 # ---------------------------------------------------------------- model side (the element-kind table)

@@ -240,7 +240,7 @@ def gathered_force_hessian(g: TetGather, dt: float):
 
 class TetFunctions(NamedTuple):
     """The tet energy's ``wp.func`` s of :data:`~newton_vbd.energies.KINDS` (signatures there) for one layout,
-    and ``force_hessian``'s branch-free twin (``VBDConfig.tet_branch_free``)."""
+    and ``force_hessian``'s branch-free twin (``VBDConfig.branch_free``)."""
 
     energy: object
     force_hessian: object
@@ -394,7 +394,7 @@ def tet_functions(layout: str) -> TetFunctions:
         data: TetData,
         dt: float,
     ):
-        """``tet_force_hessian`` with no data-dependent branch (``VBDConfig.tet_branch_free``): every load
+        """``tet_force_hessian`` with no data-dependent branch (``VBDConfig.branch_free``): every load
         first (``tet_gather``), then ``gathered_force_hessian``."""
         return gathered_force_hessian(tet_gather(element, corner, x, x_prev, data), dt)
 
