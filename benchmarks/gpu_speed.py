@@ -29,8 +29,10 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   record each (64 / 32 B), ``VBDConfig.tet_layout="packed"``, ``spring_layout="packed"``, with the CSR /
   sliced adjacency, ``ours_packed_v4`` / ``ours_packed_v4_sliced``: the tet records read in four 16-byte
   loads each (``"packed_v4"``), ``ours_bf`` / ``ours_bf_unroll2`` / ``ours_packed_v4_sliced_bf`` /
-  ``ours_packed_v4_sliced_bf_unroll2``: the branch-free tet force and Hessian (``VBDConfig.branch_free``)
-  plain and with ``block_unroll=2`` (``ours_packed_v4_sliced_unroll2``: the branching twin); below ~1M vertices a
+  ``ours_packed_v4_sliced_bf_unroll2``: the branch-free spring and tet force and Hessian (``VBDConfig.branch_free``)
+  plain and with ``block_unroll=2`` (``ours_packed_v4_sliced_unroll2``: the branching twin;
+  ``ours_packed_sliced_bf_unroll2`` / ``ours_packed_sliced_unroll2``: the same for the spring cloth's
+  ``spring_layout="packed"``); below ~1M vertices a
   note gives each layout's largest position difference from the CSR solver on the arrays after 3
   uncaptured steps from the same start);
 * **split** (issue 32 item 3): the split block solve (``VBDConfig.block_split``: per color one
@@ -106,8 +108,8 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
     # the tet records in four 16-byte loads each (ld.global.nc.v4: 4 load instructions a record, not 16)
     "ours_packed_v4": dict(NO_SPLIT, tet_layout="packed_v4", spring_layout="packed"),
     "ours_packed_v4_sliced": dict(NO_SPLIT, tet_layout="packed_v4", spring_layout="packed", adjacency_layout="sliced"),
-    # the tet force and Hessian without a data-dependent branch (VBDConfig.branch_free): every load of a
-    # tet corner before its arithmetic, so with block_unroll=2 the next tet's loads can overlap this one's math
+    # the spring and tet force and Hessian without a data-dependent branch (VBDConfig.branch_free): every load of
+    # an element corner before its arithmetic, so with block_unroll=2 the next element's loads can overlap its math
     "ours_bf": dict(NO_SPLIT, branch_free=True),
     "ours_bf_unroll2": dict(NO_SPLIT, branch_free=True, block_unroll=2),
     "ours_packed_v4_sliced_bf": dict(
@@ -132,6 +134,19 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
     ),
     "ours_packed_v4_sliced_unroll2": dict(
         NO_SPLIT, tet_layout="packed_v4", spring_layout="packed", adjacency_layout="sliced", block_unroll=2
+    ),
+    # the spring cloth's best layout (springs in 32-byte records, the sliced adjacency) with its springs (and
+    # any tets) branch-free in pairs (VBDConfig.branch_free + block_unroll=2), and its branching twin
+    "ours_packed_sliced_bf_unroll2": dict(
+        NO_SPLIT,
+        tet_layout="packed",
+        spring_layout="packed",
+        adjacency_layout="sliced",
+        branch_free=True,
+        block_unroll=2,
+    ),
+    "ours_packed_sliced_unroll2": dict(
+        NO_SPLIT, tet_layout="packed", spring_layout="packed", adjacency_layout="sliced", block_unroll=2
     ),
     # the one-thread kernel under a register cap (tets + ground 94, springs 80 registers uncapped; 256
     # threads a block: 2 / 3 resident blocks per SM uncapped, 3 at 80, 4 at 64): occupancy against spills
