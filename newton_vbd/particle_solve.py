@@ -73,7 +73,7 @@ def record_layouts(
     arrays, of the kinds the scene has, in table order (the branch-free springs and tets: the layout +
     :data:`~newton_vbd.energies.BRANCH_FREE`, ``"arrays_branch_free"`` included)."""
     suffix = BRANCH_FREE if branch_free else ""
-    chosen = (("springs", spring_layout + suffix), ("tets", tet_layout + suffix))
+    chosen = (("springs", spring_layout + suffix), ("bending", "arrays" + suffix), ("tets", tet_layout + suffix))
     return tuple((name, layout) for name, layout in chosen if layout != "arrays" and getattr(flags, name))
 
 

@@ -62,7 +62,8 @@ def test_branch_free_springs_and_tets_match_the_branching_ones_bitwise_on_cpu():
     its k_d left on, so it stays in the adjacency: a tet disabled at construction has no entry there),
     and on springs damped and undamped, one of stiffness 0 and one whose ends are one vertex (length 0 <
     ``_MIN_LENGTH``: the branch's no force; edited after construction in the model's arrays, the
-    adjacency keeps the spring at its two vertices)."""
+    adjacency keeps the spring at its two vertices), and on bending rows damped and undamped, two of them
+    made boundary edges (an opposite vertex −1) after construction."""
     model = _scene()
     m = model.tet_materials.numpy()
     m *= np.random.default_rng(5).uniform(0.5, 1.5, size=m.shape).astype(np.float32)
@@ -71,7 +72,7 @@ def test_branch_free_springs_and_tets_match_the_branching_ones_bitwise_on_cpu():
     plain_solver = newton_vbd.SolverVBD(model, iterations=4)
     free_solver = newton_vbd.SolverVBD(model, iterations=4, branch_free=True, block_unroll=2)
     key = free_solver.particles.block_solve.key
-    assert key.endswith("_unroll2_springs_arrays_branch_free_tets_arrays_branch_free"), key
+    assert key.endswith("_unroll2_springs_arrays_branch_free_bending_arrays_branch_free_tets_arrays_branch_free"), key
     assert free_solver.particles.elements.tets.records is None  # the arrays: nothing packed
     m[0, :2] = 0.0  # disabled (Newton's convention), damped
     m[2, 1] = -m[2, 0]  # λ' = λ + μ = 0: no elastic term (α = 1 + μ/λ' not selected), damped
@@ -87,6 +88,16 @@ def test_branch_free_springs_and_tets_match_the_branching_ones_bitwise_on_cpu():
     ends = model.spring_indices.numpy()
     ends[5] = ends[4]  # spring 2 from its first end to itself: length 0 at both corners (n = 0/0 not selected)
     model.spring_indices.assign(ends)
+    rows = model.edge_indices.numpy()
+    bending_rows = np.unique(free_solver.particles.elements.bending_adj.entries.numpy() >> 2)
+    interior = bending_rows[(rows[bending_rows, :2] >= 0).all(axis=1)]
+    rows[interior[0], 0] = -1  # an interior bending row made a boundary edge: no force, read at vertex 0
+    rows[interior[1], 1] = -1
+    model.edge_indices.assign(rows)
+    props = model.edge_bending_properties.numpy()
+    props[1::2, 1] = 0.0  # every other bending row undamped
+    model.edge_bending_properties.assign(props)
+    assert (props[:, 1] > 0.0).sum() > 1 and (props[:, 1] == 0.0).sum() > 1
     plain, free = (_steps(model, solver, 3) for solver in (plain_solver, free_solver))
     q = plain.particle_q.numpy()
     assert np.isfinite(q).all() and np.abs(q - model.particle_q.numpy()).max() > 1.0e-4  # it moved

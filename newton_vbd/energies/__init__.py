@@ -225,7 +225,7 @@ triangles that carry drag or lift), last so that a scene without it sums the oth
 KIND = {kind.name: kind for kind in KINDS}
 
 BRANCH_FREE = "_branch_free"
-"""Suffix of the spring and tet layouts read by the branch-free force and Hessian (``VBDConfig.branch_free``)."""
+"""Suffix of the spring, bending and tet layouts read by the branch-free force and Hessian (``VBDConfig.branch_free``)."""
 
 RECORD_LAYOUTS: dict[str, dict[str, ElementKind]] = {
     "springs": {
@@ -239,6 +239,14 @@ RECORD_LAYOUTS: dict[str, dict[str, ElementKind]] = {
             )
             for layout in ("arrays", "packed")
         },
+    },
+    "bending": {
+        "arrays" + BRANCH_FREE: replace(
+            KIND["bending"],
+            force_hessian=bending.bending_force_hessian_branch_free,
+            gather=bending.bending_gather,
+            gathered_force_hessian=bending.bending_gathered_force_hessian,
+        )
     },
     "tets": {
         "packed": replace(KIND["tets"], force_hessian=tet.tet_functions("packed").force_hessian),
@@ -258,7 +266,7 @@ RECORD_LAYOUTS: dict[str, dict[str, ElementKind]] = {
 element (``VBDConfig.spring_layout``, ``tet_layout``; ``types.SpringRecord``, ``types.TetRecord``): kind
 name → layout → the kind with that ``force_hessian`` (:func:`newton_vbd.particle_solve.scene_kinds`);
 its line search's energies and every other path read the arrays ("arrays", the table's own entry).
-A spring or tet layout with the suffix :data:`BRANCH_FREE` (``VBDConfig.branch_free``; ``"arrays_branch_free"``
+A spring, bending or tet layout with the suffix :data:`BRANCH_FREE` (``VBDConfig.branch_free``; ``"arrays_branch_free"``
 reads the arrays) is that layout's ``force_hessian_branch_free``: the same bits, no branch."""
 
 

@@ -254,6 +254,130 @@ def bending_force_hessian(
     return _force_hessian_w(element, w, x, x_prev, data, dt)
 
 
+@wp.struct
+class BendingGather:
+    """What the branch-free force and Hessian of one bending corner reads (registers, not memory): x and
+    xᵗ at o₀, o₁, v₀, v₁ (a missing opposite vertex's read at vertex 0, not used), k, k_d, L₀, θ₀, whether
+    both opposite vertices exist, the corner."""
+
+    o0: wp.vec3
+    o1: wp.vec3
+    v0: wp.vec3
+    v1: wp.vec3
+    p0: wp.vec3
+    p1: wp.vec3
+    p2: wp.vec3
+    p3: wp.vec3
+    stiffness: float
+    damping: float
+    rest_length: float
+    rest_angle: float
+    interior: bool
+    corner: int
+
+
+@wp.func
+def _wrap_angle_branch_free(a: float) -> float:
+    """:func:`_wrap_angle` with selects."""
+    return wp.where(a > wp.pi, a - 2.0 * wp.pi, wp.where(a <= -wp.pi, a + 2.0 * wp.pi, a))
+
+
+@wp.func
+def _dihedral_branch_free(o0: wp.vec3, o1: wp.vec3, v0: wp.vec3, v1: wp.vec3) -> float:
+    """:func:`_dihedral`'s expressions in its order, a select for the degenerate case."""
+    n1 = wp.cross(v0 - o0, v1 - o0)
+    n2 = wp.cross(v1 - o1, v0 - o1)
+    e = v1 - v0
+    l1 = wp.length(n1)
+    l2 = wp.length(n2)
+    le = wp.length(e)
+    degenerate = l1 * l1 < _MIN_AREA2 or l2 * l2 < _MIN_AREA2 or le == 0.0
+    n1 = n1 / l1
+    n2 = n2 / l2
+    return wp.where(degenerate, 0.0, wp.atan2(wp.dot(wp.cross(n1, n2), e / le), wp.dot(n1, n2)))
+
+
+@wp.func
+def bending_gather(
+    element: int, corner: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData
+) -> BendingGather:
+    """Every number the branch-free force and Hessian of ``corner`` reads (the four indices once; a
+    missing opposite vertex, −1, read at vertex 0)."""
+    g = BendingGather()
+    i0 = data.indices[element, 0]
+    i1 = data.indices[element, 1]
+    i2 = data.indices[element, 2]
+    i3 = data.indices[element, 3]
+    g.interior = not (i0 < 0 or i1 < 0)
+    j0 = wp.max(i0, 0)
+    j1 = wp.max(i1, 0)
+    g.stiffness = data.properties[element, 0]
+    g.damping = data.properties[element, 1]
+    g.rest_length = data.rest_length[element]
+    g.rest_angle = data.rest_angle[element]
+    g.o0 = x[j0]
+    g.o1 = x[j1]
+    g.v0 = x[i2]
+    g.v1 = x[i3]
+    g.p0 = x_prev[j0]
+    g.p1 = x_prev[j1]
+    g.p2 = x_prev[i2]
+    g.p3 = x_prev[i3]
+    g.corner = corner
+    return g
+
+
+@wp.func
+def bending_gathered_force_hessian(g: BendingGather, dt: float):
+    """:func:`bending_force_hessian`'s arithmetic on gathered numbers (:func:`_frame`, :func:`_parts_at`,
+    :func:`bending_expand`: their expressions in their order), every corner's ∂θ term computed and the
+    corner's selected, and selects in place of the branches: a boundary edge's or a degenerate row's
+    (c, s, g) = (0, 0, 0)."""
+    o0 = g.o0
+    o1 = g.o1
+    v0 = g.v0
+    v1 = g.v1
+    n1 = wp.cross(v0 - o0, v1 - o0)
+    n2 = wp.cross(v1 - o1, v0 - o1)
+    le = wp.length(v1 - v0)
+    valid = not (wp.dot(n1, n1) < _MIN_AREA2 or wp.dot(n2, n2) < _MIN_AREA2 or le == 0.0)
+    e_hat = (v1 - v0) / le
+    a1 = n1 / wp.dot(n1, n1)
+    a2 = n2 / wp.dot(n2, n2)
+    t0 = -le * a1
+    t1 = -le * a2
+    t2 = -(wp.dot(o0 - v1, e_hat) * a1 + wp.dot(o1 - v1, e_hat) * a2)
+    t3 = wp.dot(o0 - v0, e_hat) * a1 + wp.dot(o1 - v0, e_hat) * a2
+    term = wp.where(g.corner == 0, t0, wp.where(g.corner == 1, t1, wp.where(g.corner == 2, t2, t3)))
+    grad_theta = wp.vec3(0.0)
+    grad_theta += 1.0 * term  # _angle_gradient with w the corner's unit vector
+    theta = wp.atan2(wp.dot(wp.cross(n1, n2), e_hat), wp.dot(n1, n2))
+    k = g.stiffness
+    kd_h = g.damping / dt
+    rest_length = g.rest_length
+    dE_dtheta = rest_length * (
+        k * (theta - g.rest_angle) + kd_h * _wrap_angle_branch_free(theta - _dihedral_branch_free(g.p0, g.p1, g.p2, g.p3))
+    )
+    has_force = g.interior and valid
+    c = wp.where(has_force, -dE_dtheta, 0.0)
+    s = wp.where(has_force, rest_length * (k + kd_h), 0.0)
+    return bending_expand(c, s, wp.where(has_force, grad_theta, wp.vec3(0.0)))
+
+
+@wp.func
+def bending_force_hessian_branch_free(
+    element: int,
+    corner: int,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    data: BendingData,
+    dt: float,
+):
+    """:func:`bending_force_hessian` with no data-dependent branch (``VBDConfig.branch_free``): every
+    load first (:func:`bending_gather`), then :func:`bending_gathered_force_hessian`."""
+    return bending_gathered_force_hessian(bending_gather(element, corner, x, x_prev, data), dt)
+
+
 @wp.func
 def bending_coarse_force_hessian(
     element: int, w: wp.vec4, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: BendingData, dt: float
