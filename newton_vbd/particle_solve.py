@@ -73,7 +73,14 @@ def record_layouts(
     arrays, of the kinds the scene has, in table order (the branch-free springs and tets: the layout +
     :data:`~newton_vbd.energies.BRANCH_FREE`, ``"arrays_branch_free"`` included)."""
     suffix = BRANCH_FREE if branch_free else ""
-    chosen = (("springs", spring_layout + suffix), ("bending", "arrays" + suffix), ("tets", tet_layout + suffix))
+    # the triangles' branch-free force and Hessian: the Neo-Hookean membrane's only (the StVK one branches)
+    triangles = "arrays" + (suffix if flags.membrane == "neo_hookean" else "")
+    chosen = (
+        ("springs", spring_layout + suffix),
+        ("triangles", triangles),
+        ("bending", "arrays" + suffix),
+        ("tets", tet_layout + suffix),
+    )
     return tuple((name, layout) for name, layout in chosen if layout != "arrays" and getattr(flags, name))
 
 

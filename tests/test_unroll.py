@@ -55,7 +55,7 @@ def test_grouped_walk_matches_the_plain_loop_bitwise_on_cpu():
     assert plain.particle_qd.numpy().tobytes() == grouped.particle_qd.numpy().tobytes()
 
 
-def test_branch_free_springs_and_tets_match_the_branching_ones_bitwise_on_cpu():
+def test_branch_free_elements_match_the_branching_ones_bitwise_on_cpu():
     """``VBDConfig.branch_free`` with ``block_unroll=2``: selects in place of the branches, the same
     expressions, so the same bits as the default kernel, on tets damped (k_d > 0) and undamped (k_d = 0),
     one with λ' = 0 and one disabled after construction (μ = λ = 0 in the model's array the kernels read,
@@ -63,7 +63,8 @@ def test_branch_free_springs_and_tets_match_the_branching_ones_bitwise_on_cpu():
     and on springs damped and undamped, one of stiffness 0 and one whose ends are one vertex (length 0 <
     ``_MIN_LENGTH``: the branch's no force; edited after construction in the model's arrays, the
     adjacency keeps the spring at its two vertices), and on bending rows damped and undamped, two of them
-    made boundary edges (an opposite vertex −1) after construction."""
+    made boundary edges (an opposite vertex −1) after construction, and Neo-Hookean triangles damped and
+    undamped, one disabled after construction (μ = λ = 0)."""
     model = _scene()
     m = model.tet_materials.numpy()
     m *= np.random.default_rng(5).uniform(0.5, 1.5, size=m.shape).astype(np.float32)
@@ -72,7 +73,8 @@ def test_branch_free_springs_and_tets_match_the_branching_ones_bitwise_on_cpu():
     plain_solver = newton_vbd.SolverVBD(model, iterations=4)
     free_solver = newton_vbd.SolverVBD(model, iterations=4, branch_free=True, block_unroll=2)
     key = free_solver.particles.block_solve.key
-    assert key.endswith("_unroll2_springs_arrays_branch_free_bending_arrays_branch_free_tets_arrays_branch_free"), key
+    assert key.endswith("_unroll2_springs_arrays_branch_free_triangles_arrays_branch_free_bending_arrays_branch_free"
+        "_tets_arrays_branch_free"), key
     assert free_solver.particles.elements.tets.records is None  # the arrays: nothing packed
     m[0, :2] = 0.0  # disabled (Newton's convention), damped
     m[2, 1] = -m[2, 0]  # λ' = λ + μ = 0: no elastic term (α = 1 + μ/λ' not selected), damped
@@ -98,6 +100,11 @@ def test_branch_free_springs_and_tets_match_the_branching_ones_bitwise_on_cpu():
     props[1::2, 1] = 0.0  # every other bending row undamped
     model.edge_bending_properties.assign(props)
     assert (props[:, 1] > 0.0).sum() > 1 and (props[:, 1] == 0.0).sum() > 1
+    tri = model.tri_materials.numpy()
+    tri[1::2, 2] = 0.0  # every other triangle undamped
+    tri[np.unique(free_solver.particles.elements.triangles_adj.entries.numpy() >> 2)[0], :2] = 0.0  # disabled
+    model.tri_materials.assign(tri)
+    assert (tri[:, 2] > 0.0).sum() > 1 and (tri[:, 2] == 0.0).sum() > 1
     plain, free = (_steps(model, solver, 3) for solver in (plain_solver, free_solver))
     q = plain.particle_q.numpy()
     assert np.isfinite(q).all() and np.abs(q - model.particle_q.numpy()).max() > 1.0e-4  # it moved

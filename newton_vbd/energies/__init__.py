@@ -225,7 +225,8 @@ triangles that carry drag or lift), last so that a scene without it sums the oth
 KIND = {kind.name: kind for kind in KINDS}
 
 BRANCH_FREE = "_branch_free"
-"""Suffix of the spring, bending and tet layouts read by the branch-free force and Hessian (``VBDConfig.branch_free``)."""
+"""Suffix of the spring, triangle (Neo-Hookean), bending and tet layouts read by the branch-free force and
+Hessian (``VBDConfig.branch_free``)."""
 
 RECORD_LAYOUTS: dict[str, dict[str, ElementKind]] = {
     "springs": {
@@ -239,6 +240,14 @@ RECORD_LAYOUTS: dict[str, dict[str, ElementKind]] = {
             )
             for layout in ("arrays", "packed")
         },
+    },
+    "triangles": {
+        "arrays" + BRANCH_FREE: replace(  # the Neo-Hookean membrane's (VBDConfig.membrane's default)
+            MEMBRANES["neo_hookean"],
+            force_hessian=membrane_nh.nh_membrane_force_hessian_branch_free,
+            gather=membrane_nh.nh_membrane_gather,
+            gathered_force_hessian=membrane_nh.nh_membrane_gathered_force_hessian,
+        )
     },
     "bending": {
         "arrays" + BRANCH_FREE: replace(

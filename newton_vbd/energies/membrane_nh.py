@@ -193,6 +193,109 @@ def _pair_hessian(element: int, da: wp.vec2, db: wp.vec2, f0: wp.vec3, f1: wp.ve
     return hessian
 
 
+@wp.struct
+class TriangleGather:
+    """What the branch-free force and Hessian of one triangle corner reads (registers, not memory): x and
+    xᵗ at its three corners, Dm⁻¹, μ, λ, k_d, the rest area, the corner."""
+
+    x0: wp.vec3
+    x1: wp.vec3
+    x2: wp.vec3
+    p0: wp.vec3
+    p1: wp.vec3
+    p2: wp.vec3
+    Dm_inv: wp.mat22
+    mu: float
+    lam: float
+    kd: float
+    area: float
+    corner: int
+
+
+@wp.func
+def nh_membrane_gather(
+    element: int, corner: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData
+) -> TriangleGather:
+    """Every number the branch-free force and Hessian of ``corner`` reads (the three indices once)."""
+    g = TriangleGather()
+    i0 = data.indices[element, 0]
+    i1 = data.indices[element, 1]
+    i2 = data.indices[element, 2]
+    g.Dm_inv = data.Dm_inv[element]
+    g.mu = data.materials[element, 0]
+    g.lam = data.materials[element, 1]
+    g.kd = data.materials[element, 2]
+    g.area = data.area[element]
+    g.x0 = x[i0]
+    g.x1 = x[i1]
+    g.x2 = x[i2]
+    g.p0 = x_prev[i0]
+    g.p1 = x_prev[i1]
+    g.p2 = x_prev[i2]
+    g.corner = corner
+    return g
+
+
+@wp.func
+def nh_membrane_gathered_force_hessian(g: TriangleGather, dt: float):
+    """:func:`nh_membrane_force_hessian`'s arithmetic on gathered numbers (``corner_weights``,
+    :func:`_force_hessian_d`, :func:`_pair_hessian` with d_a = d_b: their expressions in their order),
+    selects in place of the branches: the corner's d among its three, J > 0, k_d > 0, μ = λ = 0."""
+    Dm_inv = g.Dm_inv
+    f0, f1, G = triangle_strain(g.x0, g.x1, g.x2, Dm_inv)
+    d1 = wp.vec2(Dm_inv[0, 0], Dm_inv[0, 1])
+    d2 = wp.vec2(Dm_inv[1, 0], Dm_inv[1, 1])
+    d0 = wp.vec2(-Dm_inv[0, 0] - Dm_inv[1, 0], -Dm_inv[0, 1] - Dm_inv[1, 1])
+    d = wp.where(g.corner == 1, d1, wp.where(g.corner == 2, d2, d0))
+    area = g.area
+    mu = area * g.mu
+    lam = area * (g.lam + g.mu)  # A λ'
+    Fd = f0 * d[0] + f1 * d[1]
+    force = -mu * Fd
+    normal = wp.cross(f0, f1)
+    J = wp.length(normal)
+    spread = J > 0.0  # a collapsed triangle (J = 0) has no area gradient
+    w = f1 * d[0] - f0 * d[1]
+    force = wp.where(spread, force - (lam * (J - 1.0) - mu) * wp.cross(w, normal / J), force)
+    damped = g.kd > 0.0
+    f0p, f1p, Gp = triangle_strain(g.p0, g.p1, g.p2, Dm_inv)
+    Sd = (2.0 * (2.0 * g.kd * area / dt) * (G - Gp)) * d
+    force = wp.where(damped, force - (f0 * Sd[0] + f1 * Sd[1]), force)
+    # _pair_hessian(element, d, d, f0, f1, data, dt)
+    dd = wp.dot(d, d)
+    hessian = mu * dd * wp.identity(n=3, dtype=float)
+    n_hat = normal / J
+    wa = f1 * d[0] - f0 * d[1]
+    wb = f1 * d[0] - f0 * d[1]
+    s = lam * (J - 1.0) - mu  # A λ' (J − α)
+    hessian_J = hessian + (
+        lam * wp.outer(wp.cross(wa, n_hat), wp.cross(wb, n_hat))
+        + (wp.max(s, 0.0) * wp.dot(wa, wb) / J) * wp.outer(n_hat, n_hat)
+    )
+    hessian = wp.where(spread, hessian_J, hessian)
+    mu_d = 2.0 * g.kd * area / dt
+    Fda = f0 * d[0] + f1 * d[1]
+    Fdb = f0 * d[0] + f1 * d[1]
+    hessian_d = hessian + mu_d * (dd * (wp.outer(f0, f0) + wp.outer(f1, f1)) + wp.outer(Fdb, Fda))
+    hessian = wp.where(damped, hessian_d, hessian)
+    active = not (g.mu == 0.0 and g.lam == 0.0)
+    return wp.where(active, force, wp.vec3(0.0)), wp.where(active, hessian, wp.mat33(0.0))
+
+
+@wp.func
+def nh_membrane_force_hessian_branch_free(
+    element: int,
+    corner: int,
+    x: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    data: TriangleData,
+    dt: float,
+):
+    """:func:`nh_membrane_force_hessian` with no data-dependent branch (``VBDConfig.branch_free``): every
+    load first (:func:`nh_membrane_gather`), then :func:`nh_membrane_gathered_force_hessian`."""
+    return nh_membrane_gathered_force_hessian(nh_membrane_gather(element, corner, x, x_prev, data), dt)
+
+
 @wp.func
 def nh_membrane_pair_hessian(
     element: int, a: int, b: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], data: TriangleData, dt: float
