@@ -56,7 +56,11 @@ def main() -> None:
         records = args.records.split(",") if model.tet_count or model.spring_count else ["arrays"]
         if not model.tet_count:  # the springs have one packed layout
             records = list(dict.fromkeys("packed" if r == "packed_v4" else r for r in records))
-        branch_free = [b == "on" for b in args.branch_free.split(",")] if model.tet_count or model.spring_count or model.edge_count else [False]
+        branch_free = (
+            [b == "on" for b in args.branch_free.split(",")]
+            if model.tet_count or model.spring_count or model.edge_count
+            else [False]
+        )
         variants = [
             (a, t, int(u), bf)
             for a in args.layouts.split(",")

@@ -494,16 +494,18 @@ class VBDConfig:
     + ground: ``"packed"`` +10 %, ``"packed_v4"`` −18 % a step (17.8 → 14.5 ms), at +278 B/vertex."""
 
     branch_free: bool = False
-    """The one-thread-per-vertex block solve's spring, bending and tet force and Hessian without a
-    data-dependent branch (``energies.spring``'s, ``energies.bending``'s and ``energies.tet``'s
-    ``force_hessian_branch_free``, in any ``spring_layout`` / ``tet_layout``; named ``tet_branch_free``
-    before it covered springs and bending). A spring corner loads its indices, x at both ends, xᵗ at both
+    """The one-thread-per-vertex block solve's spring, Neo-Hookean triangle (the default ``membrane``; the
+    StVK one keeps branching), bending and tet force and Hessian without a data-dependent branch
+    (``energies.spring``'s, ``membrane_nh``'s, ``bending``'s and ``tet``'s ``force_hessian_branch_free``, in
+    any ``spring_layout`` / ``tet_layout``; named ``tet_branch_free`` before it covered the cloth kinds).
+    A triangle corner loads x and xᵗ at its corners, Dm⁻¹, μ, λ, k_d, the area first and selects (the
+    corner's d, J > 0, k_d > 0, μ = λ = 0). A spring corner loads its indices, x at both ends, xᵗ at both
     ends, l₀, k and k_d first and selects for coincident endpoints (length < 1e-12 m). A bending corner
     loads its four indices, x and xᵗ at the four vertices (a missing opposite vertex read at vertex 0),
     k, k_d, L₀ and θ₀, computes every corner's ∂θ term and selects (its corner's; a boundary edge or a
     degenerate pair: no force; θᵗ's degenerate case and wrap). Each tet corner loads its indices, x and xᵗ at the four
     corners, Dm⁻¹ and the moduli first, computes every case and selects (a disabled tet, λ' ≤ 0, k_d = 0);
-    with ``block_unroll`` ≥ 2 a group's springs, bending rows or tets go in pairs, both elements' loads before both
+    with ``block_unroll`` ≥ 2 a group's elements of each kind go in pairs, both elements' loads before both
     elements' arithmetic (the tets' SASS of the unroll-2 loop: 83 of its 84 loads before its first
     f32 operation, against 31 of 86 branching), at 126 registers instead of 95 (``"packed_v4"``: 119
     instead of 80). The same bits as the branching version on the CPU (the same expressions, summed in
@@ -716,8 +718,8 @@ class VBDConfig:
             )
         if not isinstance(self.branch_free, bool):
             raise ValueError(
-                "VBDConfig.branch_free must be True (the branch-free spring, bending and tet force and Hessian in the one-thread "
-                f"block solve) or False, got {self.branch_free!r}"
+                "VBDConfig.branch_free must be True (the branch-free spring, triangle, bending and tet force and "
+                f"Hessian in the one-thread block solve) or False, got {self.branch_free!r}"
             )
         if self.spring_layout not in SPRING_LAYOUTS:
             raise ValueError(

@@ -157,13 +157,13 @@ def _kind_force_hessian_groups(kind: ElementKind, unroll: int, prefetch: str, la
     ``layout="sliced"``: the walk over the sliced arrays, the vertex's entries ``SLICE_WIDTH`` apart
     (in the place of the lanes' stride; one lane only).
 
-    A kind with ``gather`` (:class:`~newton_vbd.energies.ElementKind`: the branch-free springs, bending and tets,
-    ``VBDConfig.branch_free``) takes a group's elements in pairs: both elements' loads, then both
+    A kind with ``gather`` (:class:`~newton_vbd.energies.ElementKind`: the branch-free springs, triangles,
+    bending and tets, ``VBDConfig.branch_free``) takes a group's elements in pairs: both elements' loads, then both
     elements' arithmetic, added in adjacency order (the same sums).
     """
     view, force_hessian, corners, data_type = kind.view, kind.force_hessian, kind.corners, kind.data_type
     sliced = layout == "sliced"
-    # A kind with gather (the branch-free springs, bending, tets): each pair of a group gathers both, then computes both.
+    # A kind with gather (the branch-free kinds): each pair of a group gathers both, then computes both.
     paired = kind.gather is not None
     gather = kind.gather if paired else force_hessian  # (the placeholders are never compiled)
     gathered_force_hessian = kind.gathered_force_hessian if paired else force_hessian

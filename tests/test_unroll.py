@@ -73,8 +73,10 @@ def test_branch_free_elements_match_the_branching_ones_bitwise_on_cpu():
     plain_solver = newton_vbd.SolverVBD(model, iterations=4)
     free_solver = newton_vbd.SolverVBD(model, iterations=4, branch_free=True, block_unroll=2)
     key = free_solver.particles.block_solve.key
-    assert key.endswith("_unroll2_springs_arrays_branch_free_triangles_arrays_branch_free_bending_arrays_branch_free"
-        "_tets_arrays_branch_free"), key
+    assert key.endswith(
+        "_unroll2_springs_arrays_branch_free_triangles_arrays_branch_free_bending_arrays_branch_free"
+        "_tets_arrays_branch_free"
+    ), key
     assert free_solver.particles.elements.tets.records is None  # the arrays: nothing packed
     m[0, :2] = 0.0  # disabled (Newton's convention), damped
     m[2, 1] = -m[2, 0]  # λ' = λ + μ = 0: no elastic term (α = 1 + μ/λ' not selected), damped

@@ -356,7 +356,8 @@ def bending_gathered_force_hessian(g: BendingGather, dt: float):
     kd_h = g.damping / dt
     rest_length = g.rest_length
     dE_dtheta = rest_length * (
-        k * (theta - g.rest_angle) + kd_h * _wrap_angle_branch_free(theta - _dihedral_branch_free(g.p0, g.p1, g.p2, g.p3))
+        k * (theta - g.rest_angle)
+        + kd_h * _wrap_angle_branch_free(theta - _dihedral_branch_free(g.p0, g.p1, g.p2, g.p3))
     )
     has_force = g.interior and valid
     c = wp.where(has_force, -dE_dtheta, 0.0)
