@@ -29,8 +29,10 @@ Measured, each row flushed to ``gpu_speed.json`` / ``gpu_speed.md`` as it is tak
   record each (64 / 32 B), ``VBDConfig.tet_layout="packed"``, ``spring_layout="packed"``, with the CSR /
   sliced adjacency, ``ours_packed_v4`` / ``ours_packed_v4_sliced``: the tet records read in four 16-byte
   loads each (``"packed_v4"``), ``ours_bf`` / ``ours_bf_unroll2`` / ``ours_packed_v4_sliced_bf`` /
-  ``ours_packed_v4_sliced_bf_unroll2``: the branch-free tet force and Hessian (``VBDConfig.tet_branch_free``)
-  plain and with ``block_unroll=2`` (``ours_packed_v4_sliced_unroll2``: the branching twin); below ~1M vertices a
+  ``ours_packed_v4_sliced_bf_unroll2``: the branch-free spring and tet force and Hessian (``VBDConfig.branch_free``)
+  plain and with ``block_unroll=2`` (``ours_packed_v4_sliced_unroll2``: the branching twin;
+  ``ours_packed_sliced_bf_unroll2`` / ``ours_packed_sliced_unroll2``: the same for the spring cloth's
+  ``spring_layout="packed"``); below ~1M vertices a
   note gives each layout's largest position difference from the CSR solver on the arrays after 3
   uncaptured steps from the same start);
 * **split** (issue 32 item 3): the split block solve (``VBDConfig.block_split``: per color one
@@ -106,19 +108,19 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
     # the tet records in four 16-byte loads each (ld.global.nc.v4: 4 load instructions a record, not 16)
     "ours_packed_v4": dict(NO_SPLIT, tet_layout="packed_v4", spring_layout="packed"),
     "ours_packed_v4_sliced": dict(NO_SPLIT, tet_layout="packed_v4", spring_layout="packed", adjacency_layout="sliced"),
-    # the tet force and Hessian without a data-dependent branch (VBDConfig.tet_branch_free): every load of a
-    # tet corner before its arithmetic, so with block_unroll=2 the next tet's loads can overlap this one's math
-    "ours_bf": dict(NO_SPLIT, tet_branch_free=True),
-    "ours_bf_unroll2": dict(NO_SPLIT, tet_branch_free=True, block_unroll=2),
+    # the spring and tet force and Hessian without a data-dependent branch (VBDConfig.branch_free): every load of
+    # an element corner before its arithmetic, so with block_unroll=2 the next element's loads can overlap its math
+    "ours_bf": dict(NO_SPLIT, branch_free=True),
+    "ours_bf_unroll2": dict(NO_SPLIT, branch_free=True, block_unroll=2),
     "ours_packed_v4_sliced_bf": dict(
-        NO_SPLIT, tet_layout="packed_v4", spring_layout="packed", adjacency_layout="sliced", tet_branch_free=True
+        NO_SPLIT, tet_layout="packed_v4", spring_layout="packed", adjacency_layout="sliced", branch_free=True
     ),
     "ours_packed_v4_sliced_bf_unroll2": dict(
         NO_SPLIT,
         tet_layout="packed_v4",
         spring_layout="packed",
         adjacency_layout="sliced",
-        tet_branch_free=True,
+        branch_free=True,
         block_unroll=2,
     ),
     "ours_packed_v4_sliced_bf_unroll2_r80": dict(  # its 119 registers capped at 80 (spills 200 B), as "packed_v4"'s
@@ -126,12 +128,25 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
         tet_layout="packed_v4",
         spring_layout="packed",
         adjacency_layout="sliced",
-        tet_branch_free=True,
+        branch_free=True,
         block_unroll=2,
         max_registers=80,
     ),
     "ours_packed_v4_sliced_unroll2": dict(
         NO_SPLIT, tet_layout="packed_v4", spring_layout="packed", adjacency_layout="sliced", block_unroll=2
+    ),
+    # the spring cloth's best layout (springs in 32-byte records, the sliced adjacency) with its springs (and
+    # any tets) branch-free in pairs (VBDConfig.branch_free + block_unroll=2), and its branching twin
+    "ours_packed_sliced_bf_unroll2": dict(
+        NO_SPLIT,
+        tet_layout="packed",
+        spring_layout="packed",
+        adjacency_layout="sliced",
+        branch_free=True,
+        block_unroll=2,
+    ),
+    "ours_packed_sliced_unroll2": dict(
+        NO_SPLIT, tet_layout="packed", spring_layout="packed", adjacency_layout="sliced", block_unroll=2
     ),
     # the one-thread kernel under a register cap (tets + ground 94, springs 80 registers uncapped; 256
     # threads a block: 2 / 3 resident blocks per SM uncapped, 3 at 80, 4 at 64): occupancy against spills
@@ -594,7 +609,7 @@ def main() -> None:
                 if SOLVERS[n].get("adjacency_layout", "csr") != "csr"
                 or SOLVERS[n].get("tet_layout", "arrays") != "arrays"
                 or SOLVERS[n].get("spring_layout", "arrays") != "arrays"
-                or SOLVERS[n].get("tet_branch_free", False)
+                or SOLVERS[n].get("branch_free", False)
             ]
             after = compare(label, probe.dt, collide, layouts, part="unroll") if layouts and copies <= 10 else None
             measure("unroll", label, factory, copies, probe.dt, collide=collide, solvers=sweep, after=after)
