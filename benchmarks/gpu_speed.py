@@ -81,10 +81,14 @@ CUBE_DT = 1.0 / 240.0  # [s] a soft cube at rest on the ground, 4 substeps of a 
 SOLVERS = {
     "ours": dict(cls="newton_vbd"),
     "ours_serial": dict(cls="newton_vbd", block_lanes=0, block_split=False),  # one thread per vertex
+    # the defaults before the tets' branch-free walk (VBDConfig.branch_free="tets", block_unroll="auto")
+    "ours_branching": dict(cls="newton_vbd", branch_free=False, block_unroll=1),
     "newton": dict(cls="newton.vbd"),
 }
 SIZES_DEFAULT = ("ours", "ours_serial", "newton")
-NO_SPLIT = dict(cls="newton_vbd", block_split=False)  # the one-thread kernel wherever it runs (unroll's subject)
+# the one-thread kernel wherever it runs (unroll's subject), branching and one element at a time unless an
+# entry says otherwise (the recorded rows' meaning from before the defaults walked the tets branch-free)
+NO_SPLIT = dict(cls="newton_vbd", block_split=False, branch_free=False, block_unroll=1)
 UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_serial and newton from SOLVERS)
     "ours_unroll2": dict(NO_SPLIT, block_unroll=2),
     "ours_unroll4": dict(NO_SPLIT, block_unroll=4),
@@ -155,7 +159,7 @@ UNROLL_SOLVERS = {  # the unroll part: name -> VBDConfig overrides (ours, ours_s
     "ours_r64": dict(NO_SPLIT, max_registers=64),
 }
 SPLIT_SOLVERS = {  # the split part: the split block solve with the lane rule and without lanes
-    "ours_unsplit": dict(NO_SPLIT),  # "ours" without the split (block_split=False)
+    "ours_unsplit": dict(NO_SPLIT),  # without the split (block_split=False), branching, one element at a time
     "ours_split": dict(cls="newton_vbd", block_split=True),  # the split on every one-thread color
     # block_split="auto", the default (= "ours"): the split only on a membrane cloth's colors of
     # split_solve.AUTO_VERTICES_PER_SM (none elsewhere)

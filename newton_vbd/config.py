@@ -449,8 +449,10 @@ class VBDConfig:
     costs move it: tets 20,900 vertices (158 per SM), spring cloth 13,200-17,500 (114), membrane
     cloth with bending 11,700-14,200 (98), from whole steps with colors on either side."""
 
-    block_unroll: int = 1
-    """Incident elements per loop iteration of the one-thread-per-vertex block solve (1 to 8): each
+    block_unroll: int | str = "auto"
+    """``"auto"`` (the default): 2 for the kinds walked branch-free (``branch_free``), whose pairs load both
+    elements before either's arithmetic (measured: the tets, above), 1 for the others; or incident
+    elements per loop iteration of every kind in the one-thread-per-vertex block solve (1 to 8): each
     thread loads the adjacency entries of a group of ``block_unroll`` elements together, then adds
     their forces and Hessians one by one in the same order as the plain loop (the same sums, bitwise).
     An experiment for the latency-bound large colors (``benchmarks/gpu_speed.py --parts unroll``,
@@ -493,11 +495,13 @@ class VBDConfig:
     Measured on an H200 (issue 32 item 4, ``benchmarks/gpu_speed.py --parts unroll``), 1M vertices, tets
     + ground: ``"packed"`` +10 %, ``"packed_v4"`` −18 % a step (17.8 → 14.5 ms), at +278 B/vertex."""
 
-    branch_free: bool = False
-    """The one-thread-per-vertex block solve's spring, Neo-Hookean triangle (the default ``membrane``; the
-    StVK one keeps branching), bending and tet force and Hessian without a data-dependent branch
-    (``energies.spring``'s, ``membrane_nh``'s, ``bending``'s and ``tet``'s ``force_hessian_branch_free``, in
-    any ``spring_layout`` / ``tet_layout``; named ``tet_branch_free`` before it covered the cloth kinds).
+    branch_free: bool | str = "tets"
+    """``"tets"`` (the default: the tets only, the kind whose branch-free walk was measured on a card),
+    ``True`` (every kind below) or ``False`` (none). The one-thread-per-vertex block solve's spring,
+    Neo-Hookean triangle (the default ``membrane``; the StVK one keeps branching), bending and tet force
+    and Hessian without a data-dependent branch (``energies.spring``'s, ``membrane_nh``'s, ``bending``'s
+    and ``tet``'s ``force_hessian_branch_free``, in any ``spring_layout`` / ``tet_layout``; named
+    ``tet_branch_free`` before it covered the cloth kinds).
     A triangle corner loads x and xᵗ at its corners, Dm⁻¹, μ, λ, k_d, the area first and selects (the
     corner's d, J > 0, k_d > 0, μ = λ = 0). A spring corner loads its indices, x at both ends, xᵗ at both
     ends, l₀, k and k_d first and selects for coincident endpoints (length < 1e-12 m). A bending corner
@@ -509,9 +513,13 @@ class VBDConfig:
     elements' arithmetic (the tets' SASS of the unroll-2 loop: 83 of its 84 loads before its first
     f32 operation, against 31 of 86 branching), at 126 registers instead of 95 (``"packed_v4"``: 119
     instead of 80). The same bits as the branching version on the CPU (the same expressions, summed in
-    the same order); an undamped tet loads its xᵗ too. An experiment (issue 32 item 4,
-    ``benchmarks/gpu_speed.py --parts unroll``); the lane-parallel and split solves and the line search
-    keep the branching version."""
+    the same order); an undamped tet loads its xᵗ too. Measured on an H100 (issue 32 item 4,
+    ``benchmarks/gpu_speed.py --parts unroll``, benchmarks/RESULTS.md), tets + ground, ms per 10-iteration
+    step: 1,064,800 vertices 20.50 → 13.82 with the tets branch-free and ``block_unroll="auto"``'s pairs
+    (``"packed_v4"`` + sliced 14.70 → 9.20, 0.864 ns/(vertex·it)), 106,480 vertices 2.81 → 1.68, the
+    trajectories the branching ones' on the card. The cloth kinds' branch-free walk (112 registers against
+    77 on the spring cloth with pairs) is not measured on a card yet: ``True`` opts in. The lane-parallel
+    and split solves and the line search keep the branching versions."""
 
     spring_layout: str = "arrays"
     """Where the one-thread-per-vertex block solve reads a spring's numbers: ``"arrays"`` (the model's
@@ -692,8 +700,10 @@ class VBDConfig:
         if isinstance(lanes, bool) or not isinstance(lanes, int) or lanes not in (0, 1, 2, 4, 8, 16, 32, 64):
             raise ValueError(f"VBDConfig.block_lanes must be 0 or a power of two <= 64, got {lanes!r}")
         unroll = self.block_unroll
-        if isinstance(unroll, bool) or not isinstance(unroll, int) or not 1 <= unroll <= 8:
-            raise ValueError(f"VBDConfig.block_unroll must be an int from 1 (the plain loop) to 8, got {unroll!r}")
+        if unroll != "auto" and (isinstance(unroll, bool) or not isinstance(unroll, int) or not 1 <= unroll <= 8):
+            raise ValueError(
+                f'VBDConfig.block_unroll must be "auto" or an int from 1 (the plain loop) to 8, got {unroll!r}'
+            )
         if not (self.block_split is True or self.block_split is False or self.block_split in ("always", "auto")):
             raise ValueError(
                 "VBDConfig.block_split must be False (off), True (the split block solve on CUDA), "
@@ -716,10 +726,11 @@ class VBDConfig:
                 f"VBDConfig.tet_layout must be one of {TET_LAYOUTS} (the model's tet arrays, or one 64-byte "
                 f"record per tet for the one-thread block solve), got {self.tet_layout!r}"
             )
-        if not isinstance(self.branch_free, bool):
+        if not (self.branch_free is True or self.branch_free is False or self.branch_free == "tets"):
             raise ValueError(
-                "VBDConfig.branch_free must be True (the branch-free spring, triangle, bending and tet force and "
-                f"Hessian in the one-thread block solve) or False, got {self.branch_free!r}"
+                'VBDConfig.branch_free must be "tets" (the branch-free tet force and Hessian in the one-thread '
+                "block solve), True (the spring, triangle, bending and tet ones) or False, "
+                f"got {self.branch_free!r}"
             )
         if self.spring_layout not in SPRING_LAYOUTS:
             raise ValueError(

@@ -66,22 +66,31 @@ def scene_kinds(flags: ElementFlags, records: tuple[tuple[str, str], ...] = ()) 
 
 
 def record_layouts(
-    flags: ElementFlags, spring_layout: str, tet_layout: str, branch_free: bool = False
+    flags: ElementFlags, spring_layout: str, tet_layout: str, branch_free: bool | str = False
 ) -> tuple[tuple[str, str], ...]:
     """The ``records`` argument of the factories below for ``VBDConfig.spring_layout`` / ``tet_layout`` /
     ``branch_free``: the (kind, layout) pairs not read by the kinds' own ``force_hessian`` from the
     arrays, of the kinds the scene has, in table order (the branch-free springs and tets: the layout +
     :data:`~newton_vbd.energies.BRANCH_FREE`, ``"arrays_branch_free"`` included)."""
-    suffix = BRANCH_FREE if branch_free else ""
+    suffix = BRANCH_FREE if branch_free is True else ""  # "tets": the tets' only
     # the triangles' branch-free force and Hessian: the Neo-Hookean membrane's only (the StVK one branches)
     triangles = "arrays" + (suffix if flags.membrane == "neo_hookean" else "")
     chosen = (
         ("springs", spring_layout + suffix),
         ("triangles", triangles),
         ("bending", "arrays" + suffix),
-        ("tets", tet_layout + suffix),
+        ("tets", tet_layout + (BRANCH_FREE if branch_free else "")),
     )
     return tuple((name, layout) for name, layout in chosen if layout != "arrays" and getattr(flags, name))
+
+
+def block_unroll(setting: int | str, kinds_: tuple[ElementKind, ...]) -> int:
+    """The ``unroll`` of :func:`make_block_solve_kernel` for ``VBDConfig.block_unroll``: an int as given;
+    ``"auto"``: 0 (pairs for the kinds walked branch-free, one by one for the others) where a kind of the
+    scene is walked branch-free, else 1 (the plain loop: the same kernel as before the setting)."""
+    if setting != "auto":
+        return setting
+    return 0 if any(kind.gather is not None for kind in kinds_) else 1
 
 
 def _grouping(unroll: int, prefetch: str, layout: str = "csr", records: tuple = ()) -> tuple:
@@ -331,7 +340,10 @@ def _sum_force_hessian(kinds_: tuple[ElementKind, ...], unroll: int = 1, prefetc
     if not kinds_:
         return _no_force_hessian
     group = _grouping(unroll, prefetch, layout)
-    head, term = _sum_force_hessian(kinds_[:-1], *group), _kind_force_hessian(kinds_[-1], *group)
+    # unroll 0 (VBDConfig.block_unroll="auto"): pairs for the kinds walked branch-free, one by one otherwise
+    kind_unroll = unroll if unroll > 0 else (2 if kinds_[-1].gather is not None else 1)
+    head = _sum_force_hessian(kinds_[:-1], *group)
+    term = _kind_force_hessian(kinds_[-1], *_grouping(kind_unroll, prefetch, layout))
 
     @wp.func
     def add_force_hessian(
@@ -688,6 +700,8 @@ def make_block_solve_kernel(
     key = "vbd_block_solve_" + solve_kernel_suffix(flags, line_search, contacts, sweep_residual)
     if unroll > 1:
         key += f"_unroll{unroll}"
+    elif unroll == 0:
+        key += "_unrollauto"
     if prefetch != "off":
         key += f"_prefetch{prefetch}"
     if layout != "csr":

@@ -48,7 +48,13 @@ from .integrate import (
     predict_and_initialize,
     reset_particles,
 )
-from .particle_solve import make_block_solve_kernel, make_lane_block_solve_kernel, record_layouts, scene_kinds
+from .particle_solve import (
+    block_unroll,
+    make_block_solve_kernel,
+    make_lane_block_solve_kernel,
+    record_layouts,
+    scene_kinds,
+)
 from .topology import (
     ElementTopology,
     active_elements,
@@ -106,7 +112,7 @@ class ParticleSystem:
             config.line_search,
             self.contact_flags,
             self._sweep_residual,
-            config.block_unroll,
+            block_unroll(config.block_unroll, scene_kinds(self.flags, self.records)),
             config.block_prefetch,
             config.adjacency_layout.removesuffix("_sorted"),
             self.records,

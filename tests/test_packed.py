@@ -134,7 +134,7 @@ def test_packed_records_compute_what_the_arrays_compute():
     model = _model()
     arrays_solver, _, arrays = _run(model, 3)
     packed_solver, before, packed = _run(model, 3, tet_layout="packed", spring_layout="packed")
-    assert packed_solver.particles.block_solve.key.endswith("_springs_packed_tets_packed")
+    assert packed_solver.particles.block_solve.key.endswith("_springs_packed_tets_packed_branch_free")
     assert "packed" not in arrays_solver.particles.block_solve.key
     p = packed_solver.particles
     assert p.flags.springs and p.flags.tets and p.flags.triangles and p.flags.bending

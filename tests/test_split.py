@@ -66,7 +66,8 @@ def test_split_solve_matches_the_serial_solve_bitwise_on_cpu(case, prefix):
     triangles' too; on the scene of every kind also the tets' full slots after bending's rank-one ones)
     and with one longer than any vertex's entries (row 0 sums them all)."""
     model, dt, collide = case()
-    serial_solver, serial = _run(model, dt, collide, 3)  # the default ("auto"): no split on the CPU
+    # the default block_split ("auto"): no split on the CPU; the branching walk the split's passes compute
+    serial_solver, serial = _run(model, dt, collide, 3, branch_free=False, block_unroll=1)
     options = {} if prefix is None else {"block_split_prefix": prefix}
     solver, split = _run(model, dt, collide, 3, block_split="always", **options)
     p = solver.particles

@@ -42,7 +42,7 @@ def test_grouped_walk_matches_the_plain_loop_bitwise_on_cpu():
     model = _scene()
     solver, plain = _run(model, 3)
     grouped_solver, grouped = _run(model, 3, block_unroll=UNROLL, block_prefetch="L1")
-    assert grouped_solver.particles.block_solve.key.endswith(f"_unroll{UNROLL}_prefetchL1")
+    assert f"_unroll{UNROLL}_prefetchL1" in grouped_solver.particles.block_solve.key
     p = solver.particles
     assert p.flags.springs and p.flags.triangles and p.flags.bending and p.flags.tets and p.contact_flags.shapes
     assert p.contacts.data.shapes.count.numpy().sum() > 0, "the case must exercise ground contacts"
@@ -70,7 +70,11 @@ def test_branch_free_elements_match_the_branching_ones_bitwise_on_cpu():
     m *= np.random.default_rng(5).uniform(0.5, 1.5, size=m.shape).astype(np.float32)
     m[1::2, 2] = 0.0  # every other tet undamped
     model.tet_materials.assign(m)
-    plain_solver = newton_vbd.SolverVBD(model, iterations=4)
+    # the branching kernel, every kind walked one by one (the defaults walk the tets branch-free, in pairs)
+    plain_solver = newton_vbd.SolverVBD(model, iterations=4, branch_free=False, block_unroll=1)
+    assert newton_vbd.SolverVBD(model, iterations=4).particles.block_solve.key.endswith(
+        "_unrollauto_tets_arrays_branch_free"
+    )
     free_solver = newton_vbd.SolverVBD(model, iterations=4, branch_free=True, block_unroll=2)
     key = free_solver.particles.block_solve.key
     assert key.endswith(
@@ -160,7 +164,7 @@ def test_sliced_layout_matches_the_csr_layout_bitwise_on_cpu():
     model = _scene()
     solver, plain = _run(model, 3)
     sliced_solver, sliced = _run(model, 3, adjacency_layout="sliced")
-    assert sliced_solver.particles.block_solve.key.endswith("_sliced")
+    assert "_sliced" in sliced_solver.particles.block_solve.key
     _, grouped = _run(model, 3, adjacency_layout="sliced", block_unroll=UNROLL, block_prefetch="L1")
     # "sliced_sorted": the same kernel on colors reordered by degree (most first)
     sorted_solver, by_degree = _run(model, 3, adjacency_layout="sliced_sorted")
