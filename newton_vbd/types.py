@@ -209,6 +209,22 @@ class SweepStage:
 # ---------------------------------------------------------------- contacts
 
 
+class LayoutFunctions(NamedTuple):
+    """An element kind's ``wp.func`` s of :data:`~newton_vbd.energies.KINDS` (signatures there) for one
+    layout of its numbers (``energies.spring.spring_functions``, ``energies.tet.tet_functions``), and
+    ``force_hessian``'s branch-free twin (``VBDConfig.branch_free``)."""
+
+    energy: object
+    force_hessian: object
+    coarse_force_hessian: object
+    coarse_energy: object
+    force_hessian_branch_free: object
+    gather: object
+    """``wp.func (element, corner, x, x_prev, data) -> the kind's gather struct``: the loads of
+    ``force_hessian_branch_free``, whose arithmetic is the kind's gathered force and Hessian
+    (``block_unroll``: two elements' loads, then their math)."""
+
+
 class ContactFlags(NamedTuple):
     """Which contact kinds a solver handles; with :class:`~newton_vbd.particle_solve.ElementFlags`,
     the key of every specialized block-solve kernel (a scene without contacts compiles none).

@@ -7,13 +7,12 @@ compressed spring, is clamped at 0 (the block stays PSD).
 """
 
 import functools
-from typing import NamedTuple
 
 import numpy as np
 import warp as wp
 
 from ..checks import check_finite_nonnegative, host
-from ..types import MODULE_OPTIONS, Elements, SpringData, SpringRecord
+from ..types import MODULE_OPTIONS, Elements, LayoutFunctions, SpringData, SpringRecord
 from .float64 import ElementBlock, Terms, norm, np64
 
 _MIN_LENGTH = 1.0e-12  # [m] coincident endpoints: no direction, no force
@@ -95,22 +94,8 @@ def _packed_damping(element: int, data: SpringData) -> float:
     return data.records[element].damping
 
 
-class SpringFunctions(NamedTuple):
-    """The spring energy's ``wp.func`` s of :data:`~newton_vbd.energies.KINDS` (signatures there) for one layout,
-    and ``force_hessian``'s branch-free twin (``VBDConfig.branch_free``)."""
-
-    energy: object
-    force_hessian: object
-    coarse_force_hessian: object
-    coarse_energy: object
-    force_hessian_branch_free: object
-    gather: object
-    """``wp.func (element, corner, x, x_prev, data) -> SpringGather``: the loads of ``force_hessian_branch_free``,
-    whose arithmetic is ``spring_gathered_force_hessian`` (``block_unroll``: two springs' loads, then their math)."""
-
-
 @functools.cache
-def spring_functions(layout: str) -> SpringFunctions:
+def spring_functions(layout: str) -> LayoutFunctions:
     """The spring energy read from ``layout`` (``VBDConfig.spring_layout``: "arrays" or "packed")."""
     index, rest_length_of, stiffness_of, damping_of = {
         "arrays": (_arrays_index, _arrays_rest_length, _arrays_stiffness, _arrays_damping),
@@ -226,7 +211,7 @@ def spring_functions(layout: str) -> SpringFunctions:
         a = index(element, 0, data)
         return spring_energy(element, 0, x[a] + (w[0] - w[1]) * u, x, x_prev, data, dt)
 
-    return SpringFunctions(
+    return LayoutFunctions(
         spring_energy,
         spring_force_hessian,
         spring_coarse_force_hessian,

@@ -17,13 +17,12 @@ A tet with μ = λ = 0 carries no energy, its damping included (Newton's disable
 
 import functools
 import math
-from typing import NamedTuple
 
 import numpy as np
 import warp as wp
 
 from ..checks import MIN_REST_MEASURE, check_finite_nonnegative, first_bad, host
-from ..types import MODULE_OPTIONS, Elements, TetData, TetRecord
+from ..types import MODULE_OPTIONS, Elements, LayoutFunctions, TetData, TetRecord
 from .float64 import (
     ElementBlock,
     Terms,
@@ -238,22 +237,8 @@ def gathered_force_hessian(g: TetGather, dt: float):
     return wp.where(active, -grad, wp.vec3(0.0)), wp.where(active, hessian, wp.mat33(0.0))
 
 
-class TetFunctions(NamedTuple):
-    """The tet energy's ``wp.func`` s of :data:`~newton_vbd.energies.KINDS` (signatures there) for one layout,
-    and ``force_hessian``'s branch-free twin (``VBDConfig.branch_free``)."""
-
-    energy: object
-    force_hessian: object
-    coarse_force_hessian: object
-    coarse_energy: object
-    force_hessian_branch_free: object
-    gather: object
-    """``wp.func (element, corner, x, x_prev, data) -> TetGather``: the loads of ``force_hessian_branch_free``,
-    whose arithmetic is ``gathered_force_hessian`` (``block_unroll``: two tets' loads, then their math)."""
-
-
 @functools.cache
-def tet_functions(layout: str) -> TetFunctions:
+def tet_functions(layout: str) -> LayoutFunctions:
     """The tet energy read from ``layout`` (``VBDConfig.tet_layout``: "arrays", "packed" or "packed_v4")."""
     index, Dm_inv_of, modulus, volume_of = {
         "arrays": (_arrays_index, _arrays_Dm_inv, _arrays_modulus, _arrays_volume),
@@ -418,7 +403,7 @@ def tet_functions(layout: str) -> TetFunctions:
         F = _element_F(element, x, data) + wp.outer(u, _coarse_m(Dm_inv_of(element, data), w))
         return _energy_of_F(element, F, x_prev, data, dt)
 
-    return TetFunctions(
+    return LayoutFunctions(
         tet_energy,
         tet_force_hessian,
         tet_coarse_force_hessian,
