@@ -83,6 +83,13 @@ SOLVERS = {
     "ours_serial": dict(cls="newton_vbd", block_lanes=0, block_split=False),  # one thread per vertex
     # the defaults before the tets' branch-free walk (VBDConfig.branch_free="tets", block_unroll="auto")
     "ours_branching": dict(cls="newton_vbd", branch_free=False, block_unroll=1),
+    # every kind walked branch-free (springs, Neo-Hookean triangles, bending too), in pairs; the rest default
+    "ours_bf_all": dict(cls="newton_vbd", branch_free=True),
+    # one cloth kind besides the tets walked branch-free (VBDConfig.branch_free="tets+KIND"), the rest default
+    "ours_bf_springs": dict(cls="newton_vbd", branch_free="tets+springs"),
+    "ours_bf_triangles": dict(cls="newton_vbd", branch_free="tets+triangles"),
+    "ours_bf_bending": dict(cls="newton_vbd", branch_free="tets+bending"),
+    "ours_bf_tets": dict(cls="newton_vbd", branch_free="tets"),  # the tets only (the default before springs)
     "newton": dict(cls="newton.vbd"),
 }
 SIZES_DEFAULT = ("ours", "ours_serial", "newton")
@@ -297,6 +304,7 @@ def time_solver(name: str, model, dt: float, collide: bool, steps: int, min_time
     """ms per solver step from a captured graph (contacts from one collision pass before the clock);
     ``start``: a callable making the first state (default ``model.state()``)."""
     device = model.device
+    gc.collect()  # the previous solver's arrays (and its graph's) back in the pool before the baseline
     wp.synchronize_device(device)
     before = _pool_bytes(device)
     solver = _make_solver(name, model)
@@ -351,6 +359,7 @@ def time_solver(name: str, model, dt: float, collide: bool, steps: int, min_time
     if name.startswith("ours"):
         row["colors"] = len(solver.particles.color_groups)
         row["lane_colors"] = sum(1 for lanes in solver.particles.color_lanes if lanes > 1)
+        row["branch_free_colors"] = sum(solver.particles.color_branch_free)  # branch_free="auto"'s cloth colors
         split = solver.particles.split
         if split is not None:
             row["split_colors"] = sum(split.split_colors)
@@ -408,6 +417,10 @@ def part_cases(small: bool) -> dict:
         "membrane_68k": ("membrane", lambda: scenes.hanging_cloth(23), 1),  # 4 colors of ~17k (serial)
         "membrane_8k": ("membrane", lambda: scenes.hanging_cloth(8), 1),  # 8,385: ~2k colors (lanes in "ours")
         "membrane_273k": ("membrane", lambda: scenes.hanging_cloth(23), 4),  # 273,060
+        "membrane_137k": ("membrane", lambda: scenes.hanging_cloth(23), 2),  # 136,530
+        "membrane_546k": ("membrane", lambda: scenes.hanging_cloth(23), 8),  # 546,120
+        "springs_42k": ("cloth", lambda: cloth_scene(9), 4),  # 42,340
+        "springs_318k": ("cloth", lambda: cloth_scene(9), 30),  # 317,550
         "tets_1m": ("tets+ground", lambda: cube_scene(21), 100),  # 1,064,800
         "tets_106k": ("tets+ground", lambda: cube_scene(21), 10),  # 106,480
         "springs_1m": ("cloth", lambda: cloth_scene(9), 100),  # 1,058,500
@@ -452,9 +465,9 @@ def main() -> None:
         "--cases",
         default="all",
         help="scenes of the unroll and split parts, comma-separated: membrane_2k, membrane_68k, membrane_8k, "
-        "membrane_273k, "
-        "tets_1m, tets_106k, springs_1m, springs_106k (--small: the first of each kind, tiny; default all for "
-        f"unroll but membrane_273k, {','.join(SPLIT_CASES)} for split)",
+        "membrane_137k, membrane_273k, membrane_546k, tets_1m, tets_106k, springs_42k, springs_106k, springs_318k, "
+        "springs_1m (--small: the first of each kind, tiny; default all for unroll but the membrane's 137k-546k "
+        f"and springs_42k / 318k, {','.join(SPLIT_CASES)} for split)",
     )
     parser.add_argument(
         "--solvers",
@@ -599,7 +612,8 @@ def main() -> None:
     if "unroll" in parts:  # issue 32: the serial block solve's elements in groups, with and without prefetch
         sweep = solver_names(args.solvers, UNROLL_DEFAULT)
         cases = part_cases(args.small)
-        default = [name for name in cases if name != "membrane_273k"]
+        default = [name for name in cases if name not in ("membrane_273k", "membrane_137k", "membrane_546k")]
+        default = [name for name in default if name not in ("springs_42k", "springs_318k")]
         for name in case_names(args.cases, cases, default):
             kind, factory, copies = cases[name]
             probe = factory()

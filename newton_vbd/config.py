@@ -43,6 +43,36 @@ MAX_COLOR_BITS = 32
 """Colors a body can take in one step: the per-body "colors in use by neighbours" set is a 32-bit mask."""
 
 
+BRANCH_FREE_KINDS = ("springs", "triangles", "bending", "tets")
+"""The kinds ``VBDConfig.branch_free`` can name (the Neo-Hookean triangles only: the StVK ones branch)."""
+
+
+BRANCH_FREE_AUTO_VERTICES_PER_SM = 512
+"""``VBDConfig.branch_free="auto"``: the largest one-thread color, in vertices per SM of the CUDA device, whose
+cloth kinds are walked branch-free: one wave of the branch-free kernel (112 registers on the cloths with
+pairs: 2 blocks of 256 threads an SM, against 3 for the branching kernel's 76-79). Measured on an H200
+(issue 32, benchmarks/RESULTS.md): the spring cloth's colors of ~200 per SM 2.99 → 2.08 ms a step; the
+membrane cloth's of 517 per SM (1.01 waves: a second, nearly empty wave) 2.91 → 3.13."""
+
+
+def branch_free_kinds(setting: bool | str) -> frozenset[str]:
+    """The kinds walked branch-free for ``VBDConfig.branch_free`` on every color: ``True`` every kind of
+    :data:`BRANCH_FREE_KINDS`, ``False`` none, ``"auto"`` the tets (the cloth kinds per color, by
+    :data:`BRANCH_FREE_AUTO_VERTICES_PER_SM`), a string the kinds it names joined by ``+``
+    (``"tets+springs"``); a ValueError naming the field for anything else."""
+    if setting is True or setting is False:
+        return frozenset(BRANCH_FREE_KINDS if setting else ())
+    if setting == "auto":
+        return frozenset(("tets",))
+    names = setting.split("+") if isinstance(setting, str) else None
+    if not names or any(name not in BRANCH_FREE_KINDS for name in names) or len(set(names)) != len(names):
+        raise ValueError(
+            f"VBDConfig.branch_free must be True (every kind), False (none) or kinds joined by '+' from "
+            f'{BRANCH_FREE_KINDS} (each once, e.g. "tets+springs", the default), got {setting!r}'
+        )
+    return frozenset(names)
+
+
 @dataclass(frozen=True)
 class RigidConfig:
     """Stiffnesses and coloring limits of the rigid-body block descent (:mod:`newton_vbd.rigid.system`);
@@ -495,13 +525,16 @@ class VBDConfig:
     Measured on an H200 (issue 32 item 4, ``benchmarks/gpu_speed.py --parts unroll``), 1M vertices, tets
     + ground: ``"packed"`` +10 %, ``"packed_v4"`` −18 % a step (17.8 → 14.5 ms), at +278 B/vertex."""
 
-    branch_free: bool | str = "tets"
-    """``"tets"`` (the default: the tets only, the kind whose branch-free walk was measured on a card),
-    ``True`` (every kind below) or ``False`` (none). The one-thread-per-vertex block solve's spring,
-    Neo-Hookean triangle (the default ``membrane``; the StVK one keeps branching), bending and tet force
-    and Hessian without a data-dependent branch (``energies.spring``'s, ``membrane_nh``'s, ``bending``'s
-    and ``tet``'s ``force_hessian_branch_free``, in any ``spring_layout`` / ``tet_layout``; named
-    ``tet_branch_free`` before it covered the cloth kinds).
+    branch_free: bool | str = "auto"
+    """Which element kinds the one-thread-per-vertex block solve walks without a data-dependent branch:
+    ``"auto"`` (the default): the tets on every color, and the cloth kinds (springs, Neo-Hookean triangles,
+    bending) too on the one-thread colors of a CUDA device that fit one wave of the branch-free kernel
+    (:data:`BRANCH_FREE_AUTO_VERTICES_PER_SM`, 512 vertices per SM: a second kernel, compiled only where
+    such a color exists; the CPU's colors branch); ``True`` (every kind, every color), ``False`` (none), or
+    kinds joined by ``+`` from ``"springs"``, ``"triangles"``, ``"bending"``, ``"tets"`` (every color;
+    ``"tets"`` alone was the default before ``"auto"``). The kinds' ``force_hessian_branch_free``
+    (``energies.spring``'s, ``membrane_nh``'s, ``bending``'s and ``tet``'s; the StVK membrane keeps
+    branching), in any ``spring_layout`` / ``tet_layout``.
     A triangle corner loads x and xᵗ at its corners, Dm⁻¹, μ, λ, k_d, the area first and selects (the
     corner's d, J > 0, k_d > 0, μ = λ = 0). A spring corner loads its indices, x at both ends, xᵗ at both
     ends, l₀, k and k_d first and selects for coincident endpoints (length < 1e-12 m). A bending corner
@@ -512,14 +545,15 @@ class VBDConfig:
     with ``block_unroll`` ≥ 2 a group's elements of each kind go in pairs, both elements' loads before both
     elements' arithmetic (the tets' SASS of the unroll-2 loop: 83 of its 84 loads before its first
     f32 operation, against 31 of 86 branching), at 126 registers instead of 95 (``"packed_v4"``: 119
-    instead of 80). The same bits as the branching version on the CPU (the same expressions, summed in
-    the same order); an undamped tet loads its xᵗ too. Measured on an H100 (issue 32 item 4,
-    ``benchmarks/gpu_speed.py --parts unroll``, benchmarks/RESULTS.md), tets + ground, ms per 10-iteration
-    step: 1,064,800 vertices 20.50 → 13.82 with the tets branch-free and ``block_unroll="auto"``'s pairs
-    (``"packed_v4"`` + sliced 14.70 → 9.20, 0.864 ns/(vertex·it)), 106,480 vertices 2.81 → 1.68, the
-    trajectories the branching ones' on the card. The cloth kinds' branch-free walk (112 registers against
-    77 on the spring cloth with pairs) is not measured on a card yet: ``True`` opts in. The lane-parallel
-    and split solves and the line search keep the branching versions."""
+    instead of 80; the cloths 112 instead of 76-79). The same bits as the branching version on the CPU (the
+    same expressions, summed in the same order); an undamped element loads its xᵗ too. Measured
+    (``benchmarks/gpu_speed.py --parts unroll``, benchmarks/RESULTS.md), ms per 10-iteration step: on an H100,
+    tets + ground 1,064,800 vertices 20.50 → 13.82 with the tets branch-free and ``block_unroll="auto"``'s
+    pairs (``"packed_v4"`` + sliced 14.70 → 9.20, 0.864 ns/(vertex·it)), 106,480 vertices 2.81 → 1.68; on an
+    H200, the spring cloth (springs, triangles, bending) with every kind branch-free 105,850 vertices 2.99 →
+    2.08, 1,058,500 17.30 → 16.30, the membrane cloth 273,060 2.91 → 3.13 (its colors of 1.01 waves of the
+    branch-free kernel: ``"auto"`` keeps them branching). The trajectories are the branching ones' on the
+    card. The lane-parallel and split solves and the line search keep the branching versions."""
 
     spring_layout: str = "arrays"
     """Where the one-thread-per-vertex block solve reads a spring's numbers: ``"arrays"`` (the model's
@@ -726,12 +760,7 @@ class VBDConfig:
                 f"VBDConfig.tet_layout must be one of {TET_LAYOUTS} (the model's tet arrays, or one 64-byte "
                 f"record per tet for the one-thread block solve), got {self.tet_layout!r}"
             )
-        if not (self.branch_free is True or self.branch_free is False or self.branch_free == "tets"):
-            raise ValueError(
-                'VBDConfig.branch_free must be "tets" (the branch-free tet force and Hessian in the one-thread '
-                "block solve), True (the spring, triangle, bending and tet ones) or False, "
-                f"got {self.branch_free!r}"
-            )
+        branch_free_kinds(self.branch_free)  # raises, naming the field
         if self.spring_layout not in SPRING_LAYOUTS:
             raise ValueError(
                 f"VBDConfig.spring_layout must be one of {SPRING_LAYOUTS} (the model's spring arrays, or one "

@@ -21,6 +21,7 @@ import functools
 
 import warp as wp
 
+from .config import branch_free_kinds
 from .energies import BRANCH_FREE, KINDS, RECORD_LAYOUTS, ElementKind, kinds
 from .energies.attachment import attachment_energy, attachment_force_hessian
 from .energies.contact import (
@@ -70,16 +71,20 @@ def record_layouts(
 ) -> tuple[tuple[str, str], ...]:
     """The ``records`` argument of the factories below for ``VBDConfig.spring_layout`` / ``tet_layout`` /
     ``branch_free``: the (kind, layout) pairs not read by the kinds' own ``force_hessian`` from the
-    arrays, of the kinds the scene has, in table order (the branch-free springs and tets: the layout +
+    arrays, of the kinds the scene has, in table order (a kind walked branch-free: its layout +
     :data:`~newton_vbd.energies.BRANCH_FREE`, ``"arrays_branch_free"`` included)."""
-    suffix = BRANCH_FREE if branch_free is True else ""  # "tets": the tets' only
+    free = branch_free_kinds(branch_free)
+
+    def suffix(name):
+        return BRANCH_FREE if name in free else ""
+
     # the triangles' branch-free force and Hessian: the Neo-Hookean membrane's only (the StVK one branches)
-    triangles = "arrays" + (suffix if flags.membrane == "neo_hookean" else "")
+    triangles = "arrays" + (suffix("triangles") if flags.membrane == "neo_hookean" else "")
     chosen = (
-        ("springs", spring_layout + suffix),
+        ("springs", spring_layout + suffix("springs")),
         ("triangles", triangles),
-        ("bending", "arrays" + suffix),
-        ("tets", tet_layout + (BRANCH_FREE if branch_free else "")),
+        ("bending", "arrays" + suffix("bending")),
+        ("tets", tet_layout + suffix("tets")),
     )
     return tuple((name, layout) for name, layout in chosen if layout != "arrays" and getattr(flags, name))
 

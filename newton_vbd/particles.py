@@ -23,7 +23,7 @@ from newton import Model, State, StateFlags
 
 from . import coloring
 from .coarse import CoarseSpace
-from .config import VBDConfig
+from .config import BRANCH_FREE_AUTO_VERTICES_PER_SM, VBDConfig
 from .contacts import ContactStage
 from .convergence import (
     COLUMNS,
@@ -74,6 +74,14 @@ def lane_crossover(flags: ElementFlags, config: VBDConfig) -> int:
     for the first kind the scene has, else its last."""
     present = flags._asdict()
     return next((v for kind, v in config.lane_vertices_per_sm if present[kind]), config.lane_vertices_per_sm[-1][1])
+
+
+def branch_free_colors(color_sizes: list[int], one_thread: list[bool], sm_count: int) -> list[bool]:
+    """``VBDConfig.branch_free="auto"``: which colors take the branch-free cloth kinds, the one-thread colors
+    (``one_thread``: not lanes, not split) of at most ``BRANCH_FREE_AUTO_VERTICES_PER_SM`` × ``sm_count``
+    vertices: one wave of the branch-free kernel."""
+    limit = BRANCH_FREE_AUTO_VERTICES_PER_SM * sm_count
+    return [alone and n <= limit for n, alone in zip(color_sizes, one_thread, strict=True)]
 
 
 class ParticleSystem:
@@ -133,6 +141,8 @@ class ParticleSystem:
                 split_colors = [a and b for a, b in zip(auto, split_colors, strict=True)]
             if any(split_colors):
                 self.split = SplitSolve.of(self, split_colors=split_colors)
+        # VBDConfig.branch_free="auto": the cloth kinds branch-free too on the one-thread colors of one wave
+        self.color_branch_free, self.block_solve_branch_free = self._branch_free_colors(config)
         # Kinds with step-start quantities of their own (aero's D from xᵗ, vᵗ), computed before the sweeps.
         self._step_start_kinds = [kind for kind in scene_kinds(self.flags) if kind.begin_step is not None]
         self.coarse = (
@@ -407,6 +417,36 @@ class ParticleSystem:
             wp.copy(self._d_cheb1, self._d)
             wp.copy(self._d_cheb2, self._d)
 
+    def _branch_free_colors(self, config: VBDConfig) -> tuple[list[bool], object]:
+        """``VBDConfig.branch_free="auto"``'s colors that take the cloth kinds branch-free (one-thread colors
+        not split, of at most ``BRANCH_FREE_AUTO_VERTICES_PER_SM`` a CUDA SM) and their kernel (None: none)."""
+        colors = [False] * len(self.color_groups)
+        cfg = config
+        if cfg.branch_free != "auto" or not self.device.is_cuda:
+            return colors, None
+        records = record_layouts(self.flags, cfg.spring_layout, cfg.tet_layout, True)
+        if records == self.records:  # no cloth kind with a branch-free walk (tets only, StVK triangles)
+            return colors, None
+        sizes = [int(g.shape[0]) for g in self.color_groups]
+        solved_alone = [
+            lanes == 1 and not (self.split is not None and self.split.covers(c))
+            for c, lanes in enumerate(self.color_lanes)
+        ]
+        colors = branch_free_colors(sizes, solved_alone, self.device.sm_count)
+        if not any(colors):
+            return colors, None
+        kernel = make_block_solve_kernel(
+            self.flags,
+            cfg.line_search,
+            self.contact_flags,
+            self._sweep_residual,
+            block_unroll(cfg.block_unroll, scene_kinds(self.flags, records)),
+            cfg.block_prefetch,
+            cfg.adjacency_layout.removesuffix("_sorted"),
+            records,
+        )
+        return colors, kernel
+
     def _lanes(self, color_size: int) -> int:
         """Lanes per vertex for a color of ``color_size`` vertices: 1 = the one-thread-per-vertex kernel.
         Lanes while the color holds at most the scene's crossover vertices per SM of the device
@@ -434,7 +474,8 @@ class ParticleSystem:
         if lanes > 1:
             wp.launch_tiled(self.lane_block_solve, dim=[color_vertices.shape[0]], block_dim=lanes, **args)
         else:
-            wp.launch(self.block_solve, dim=color_vertices.shape[0], **args)
+            kernel = self.block_solve_branch_free if self.color_branch_free[color] else self.block_solve
+            wp.launch(kernel, dim=color_vertices.shape[0], **args)
 
     def _sweep_record(self, residual: bool) -> wp.array:
         if not self._sweep_residual:

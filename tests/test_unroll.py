@@ -75,6 +75,14 @@ def test_branch_free_elements_match_the_branching_ones_bitwise_on_cpu():
     assert newton_vbd.SolverVBD(model, iterations=4).particles.block_solve.key.endswith(
         "_unrollauto_tets_arrays_branch_free"
     )
+    # kinds named one by one: the springs and tets branch-free (in pairs), the triangles and bending branching
+    mixed = newton_vbd.SolverVBD(model, iterations=4, branch_free="springs+tets").particles.block_solve.key
+    assert mixed.endswith("_unrollauto_springs_arrays_branch_free_tets_arrays_branch_free"), mixed
+    # "auto" (the default) on the CPU: the tets' walk on every color, no second kernel
+    default_solver = newton_vbd.SolverVBD(model, iterations=4)
+    default = default_solver.particles
+    assert default.block_solve_branch_free is None
+    assert default.color_branch_free == [False] * len(default.color_groups)
     free_solver = newton_vbd.SolverVBD(model, iterations=4, branch_free=True, block_unroll=2)
     key = free_solver.particles.block_solve.key
     assert key.endswith(
@@ -111,13 +119,18 @@ def test_branch_free_elements_match_the_branching_ones_bitwise_on_cpu():
     tri[np.unique(free_solver.particles.elements.triangles_adj.entries.numpy() >> 2)[0], :2] = 0.0  # disabled
     model.tri_materials.assign(tri)
     assert (tri[:, 2] > 0.0).sum() > 1 and (tri[:, 2] == 0.0).sum() > 1
-    plain, free = (_steps(model, solver, 3) for solver in (plain_solver, free_solver))
+    # the dispatch "auto" does on a card, on the CPU: every other color through the branch-free kernel
+    default.block_solve_branch_free = free_solver.particles.block_solve
+    default.color_branch_free = [c % 2 == 0 for c in range(len(default.color_groups))]
+    plain, free, mixed = (_steps(model, solver, 3) for solver in (plain_solver, free_solver, default_solver))
     q = plain.particle_q.numpy()
     assert np.isfinite(q).all() and np.abs(q - model.particle_q.numpy()).max() > 1.0e-4  # it moved
-    assert q.tobytes() == free.particle_q.numpy().tobytes()
-    assert plain.particle_qd.numpy().tobytes() == free.particle_qd.numpy().tobytes()
-    with pytest.raises(ValueError, match="VBDConfig.branch_free"):
-        newton_vbd.VBDConfig(branch_free=1)
+    for other in (free, mixed):
+        assert q.tobytes() == other.particle_q.numpy().tobytes()
+        assert plain.particle_qd.numpy().tobytes() == other.particle_qd.numpy().tobytes()
+    for bad in (1, "cloth", "tets+tets", "", "tets+"):
+        with pytest.raises(ValueError, match="VBDConfig.branch_free"):
+            newton_vbd.VBDConfig(branch_free=bad)
 
 
 @pytest.mark.parametrize(
@@ -188,3 +201,17 @@ def test_sliced_layout_matches_the_csr_layout_bitwise_on_cpu():
 def test_adjacency_layout_is_validated():
     with pytest.raises(ValueError, match="VBDConfig.adjacency_layout"):
         newton_vbd.VBDConfig(adjacency_layout="ell")
+
+
+def test_branch_free_auto_takes_the_one_thread_colors_of_one_wave():
+    """``VBDConfig.branch_free="auto"``'s rule (``particles.branch_free_colors``): a one-thread color (not
+    lanes, not split) of at most 512 vertices per SM takes the branch-free cloth kernel; a larger one, or a
+    color solved by the lanes or the split, keeps the branching kernel."""
+    from newton_vbd.config import BRANCH_FREE_AUTO_VERTICES_PER_SM
+    from newton_vbd.particles import branch_free_colors
+
+    sms, per_sm = 132, BRANCH_FREE_AUTO_VERTICES_PER_SM
+    sizes = [10_000, 27_010, per_sm * sms, per_sm * sms + 1, 68_820, 30_000]
+    alone = [False, True, True, True, True, False]  # the first a lanes color, the last a split one
+    assert branch_free_colors(sizes, alone, sms) == [False, True, True, False, False, False]
+    assert branch_free_colors(sizes, alone, 2 * sms) == [False, True, True, True, True, False]
