@@ -40,9 +40,18 @@ import numpy as np
 
 from .cli import UserError
 
-SCENES_DIR = Path(str(importlib.resources.files("newton_vbd.usd_scenes")))
+
+def _shipped_scenes() -> Path:
+    try:
+        return Path(str(importlib.resources.files("newton_vbd.usd_scenes")))
+    except ModuleNotFoundError:  # a source checkout on PYTHONPATH, not installed: the repository's folder
+        return Path(__file__).resolve().parents[2] / "usd_scenes"
+
+
+SCENES_DIR = _shipped_scenes()
 """The shipped scenes: the repository's ``usd_scenes/``, installed as the data package
-``newton_vbd.usd_scenes``; override with ``$NEWTON_VBD_SCENES``."""
+``newton_vbd.usd_scenes`` (a source checkout on ``PYTHONPATH``, not installed: the folder itself);
+override with ``$NEWTON_VBD_SCENES``."""
 
 DEFAULT_SCENE = "beam"
 """The scene ``newton-vbd run`` simulates when none is given."""
