@@ -10,6 +10,7 @@ runs its index loads (its prefetch instructions are CUDA only).
 import newton
 import numpy as np
 import pytest
+import warp as wp
 from mixed_scene import cube_and_cloth, finalize
 
 import newton_vbd
@@ -55,7 +56,7 @@ def test_grouped_walk_matches_the_plain_loop_bitwise_on_cpu():
     assert plain.particle_qd.numpy().tobytes() == grouped.particle_qd.numpy().tobytes()
 
 
-def test_branch_free_elements_match_the_branching_ones_bitwise_on_cpu():
+def test_branch_free_elements_match_the_branching_ones_bitwise_on_cpu(monkeypatch):
     """``VBDConfig.branch_free`` with ``block_unroll=2``: selects in place of the branches, the same
     expressions, so the same bits as the default kernel, on tets damped (k_d > 0) and undamped (k_d = 0),
     one with λ' = 0 and one disabled after construction (μ = λ = 0 in the model's array the kernels read,
@@ -122,7 +123,24 @@ def test_branch_free_elements_match_the_branching_ones_bitwise_on_cpu():
     # the dispatch "auto" does on a card, on the CPU: every other color through the branch-free kernel
     default.block_solve_branch_free = free_solver.particles.block_solve
     default.color_branch_free = [c % 2 == 0 for c in range(len(default.color_groups))]
-    plain, free, mixed = (_steps(model, solver, 3) for solver in (plain_solver, free_solver, default_solver))
+    plain, free = (_steps(model, solver, 3) for solver in (plain_solver, free_solver))
+    launched = []  # the block-solve kernels the default's sweeps launch, in order
+    launch = wp.launch
+
+    def recording_launch(kernel, *args, **kwargs):
+        launched.append(kernel)
+        return launch(kernel, *args, **kwargs)
+
+    monkeypatch.setattr(wp, "launch", recording_launch)
+    mixed = _steps(model, default_solver, 3)
+    monkeypatch.undo()
+    solves = [k for k in launched if k in (default.block_solve, default.block_solve_branch_free)]
+    colors = len(default.color_groups)
+    assert solves == [
+        default.block_solve_branch_free if default.color_branch_free[c] else default.block_solve
+        for _ in range(3 * 4)
+        for c in range(colors)
+    ]
     q = plain.particle_q.numpy()
     assert np.isfinite(q).all() and np.abs(q - model.particle_q.numpy()).max() > 1.0e-4  # it moved
     for other in (free, mixed):
