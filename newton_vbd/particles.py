@@ -143,6 +143,7 @@ class ParticleSystem:
                 self.split = SplitSolve.of(self, split_colors=split_colors)
         # VBDConfig.branch_free="auto": the cloth kinds branch-free too on the one-thread colors of one wave
         self.color_branch_free, self.block_solve_branch_free = self._branch_free_colors(config)
+        self._sweep_vertices = self._one_launch_sweep()  # the CPU's sweep in one launch
         # Kinds with step-start quantities of their own (aero's D from xᵗ, vᵗ), computed before the sweeps.
         self._step_start_kinds = [kind for kind in scene_kinds(self.flags) if kind.begin_step is not None]
         self.coarse = (
@@ -238,7 +239,15 @@ class ParticleSystem:
         return self._device_groups(coloring.colors_to_groups(colors)), coloring.ColoringReport.from_colors(colors)
 
     def _device_groups(self, groups: list[np.ndarray]) -> list[wp.array]:
-        return [wp.array(g.astype(np.int32), dtype=wp.int32, device=self.device) for g in groups if len(g)]
+        """The colors' vertex lists on the device: slices of one array, the colors one after another
+        (:attr:`_groups_storage`, which :meth:`_sweep` launches over in one go on the CPU)."""
+        groups = [g.astype(np.int32) for g in groups if len(g)]
+        if not groups:
+            self._groups_storage = None
+            return []
+        self._groups_storage = wp.array(np.concatenate(groups), dtype=wp.int32, device=self.device)
+        ends = np.cumsum([len(g) for g in groups]).tolist()
+        return [self._groups_storage[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
 
     def _fill_stage(self) -> None:
         """The sweeps' arrays that live as long as the solver (the states come in :meth:`stage`)."""
@@ -351,15 +360,11 @@ class ParticleSystem:
         if self.multilevel is not None and n == 0:  # the initial guess's smooth error before any sweep
             self.multilevel.correct(self, state_in, state_out, dt, n)  # (the bunny: RESULTS.md, issue 30)
             self._truncate(state_in, state_out)  # a correction is bounded as a color's update is
-        for color in range(len(self.color_groups)):
-            self._solve_color(color, state_in, state_out, dt, row=n + 1)
-            self._truncate(state_in, state_out)
+        self._sweep(state_in, state_out, dt, row=n + 1)
         if self.multilevel is not None:  # a cycle: sweep (above), coarse correction, sweep
             self.multilevel.correct(self, state_in, state_out, dt, n)
             self._truncate(state_in, state_out)
-            for color in range(len(self.color_groups)):
-                self._solve_color(color, state_in, state_out, dt, row=n + 1, residual=False)
-                self._truncate(state_in, state_out)
+            self._sweep(state_in, state_out, dt, row=n + 1, residual=False)
         if self.coarse is not None and (n + 1) % self.config.coarse_interval == 0:
             self.coarse.sweep(self, state_in, state_out, dt)
         if self._omegas is not None:
@@ -455,6 +460,32 @@ class ParticleSystem:
         if not self.device.is_cuda or cfg.line_search or cfg.block_lanes < 2:
             return 1
         return cfg.block_lanes if color_size <= lane_crossover(self.flags, cfg) * self.device.sm_count else 1
+
+    def _sweep(self, state_in: State, state_out: State, dt: float, row: int, residual: bool = True) -> None:
+        """One Gauss–Seidel sweep: every color in order, each followed by the self-contact truncation. On the
+        CPU without the truncation, the split or a second kernel: one launch over the colors' vertices one
+        after another (:attr:`_sweep_vertices`), whose serial threads run in that order, so the same
+        updates in the same order as a launch per color, bitwise, at a quarter of the launches."""
+        if self._sweep_vertices is not None and self.truncation is None and not any(self.color_branch_free):
+            stage, record = self.stage(state_in, state_out, dt), self._sweep_record(residual)
+            wp.launch(
+                self.block_solve,
+                dim=self._sweep_vertices.shape[0],
+                inputs=[self._sweep_vertices, stage, self.contacts.data, row],
+                outputs=[record],
+                device=self.device,
+            )
+            return
+        for color in range(len(self.color_groups)):
+            self._solve_color(color, state_in, state_out, dt, row=row, residual=residual)
+            self._truncate(state_in, state_out)
+
+    def _one_launch_sweep(self) -> wp.array | None:
+        """The colors' vertices one after another, for :meth:`_sweep`'s single CPU launch (None on CUDA, with
+        the split or the branch-free colors' kernel: a launch per color)."""
+        if self.device.is_cuda or self.split is not None or any(self.color_branch_free):
+            return None
+        return self._groups_storage  # the colors' slices, in order (None: no color)
 
     def _solve_color(
         self, color: int, state_in: State, state_out: State, dt: float, row: int = 0, residual: bool = True

@@ -348,11 +348,11 @@ def test_a_step_starts_with_a_correction_before_its_first_sweep(bar, monkeypatch
     solver = newton_vbd.SolverVBD(model, iterations=2, multilevel=True)
     particles, out = solver.particles, model.state()
     calls = []
-    correct, solve = particles.multilevel.correct, particles._solve_color
+    correct, sweep_ = particles.multilevel.correct, particles._sweep
     monkeypatch.setattr(particles.multilevel, "correct", lambda *a: calls.append("c") or correct(*a))
-    monkeypatch.setattr(particles, "_solve_color", lambda *a, **k: calls.append("s") or solve(*a, **k))
+    monkeypatch.setattr(particles, "_sweep", lambda *a, **k: calls.append("s") or sweep_(*a, **k))
     particles.initialize(start, out, None, dt)
-    sweep = "s" * len(particles.color_groups)
+    sweep = "s"  # a sweep over every color
     for n in range(2):
         calls.clear()
         particles.iterate(n, start, out, dt)
