@@ -465,7 +465,7 @@ class ParticleSystem:
         """One Gauss–Seidel sweep: every color in order, each followed by the self-contact truncation. On the
         CPU without the truncation, the split or a second kernel: one launch over the colors' vertices one
         after another (:attr:`_sweep_vertices`), whose serial threads run in that order, so the same
-        updates in the same order as a launch per color, bitwise, at a quarter of the launches."""
+        updates in the same order as a launch per color, bitwise, in one launch instead of one a color."""
         if self._sweep_vertices is not None and self.truncation is None and not any(self.color_branch_free):
             stage, record = self.stage(state_in, state_out, dt), self._sweep_record(residual)
             wp.launch(
