@@ -67,8 +67,8 @@ def branch_free_kinds(setting: bool | str) -> frozenset[str]:
     names = setting.split("+") if isinstance(setting, str) else None
     if not names or any(name not in BRANCH_FREE_KINDS for name in names) or len(set(names)) != len(names):
         raise ValueError(
-            f"VBDConfig.branch_free must be True (every kind), False (none) or kinds joined by '+' from "
-            f'{BRANCH_FREE_KINDS} (each once, e.g. "tets+springs", the default), got {setting!r}'
+            f'VBDConfig.branch_free must be "auto" (the default), True (every kind), False (none) or kinds '
+            f"joined by '+' from {BRANCH_FREE_KINDS} (each once, e.g. \"tets+springs\"), got {setting!r}"
         )
     return frozenset(names)
 

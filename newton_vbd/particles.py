@@ -425,8 +425,7 @@ class ParticleSystem:
     def _branch_free_colors(self, config: VBDConfig) -> tuple[list[bool], object]:
         """``VBDConfig.branch_free="auto"``'s colors that take the cloth kinds branch-free (one-thread colors
         not split, of at most ``BRANCH_FREE_AUTO_VERTICES_PER_SM`` a CUDA SM) and their kernel (None: none)."""
-        colors = [False] * len(self.color_groups)
-        cfg = config
+        colors, cfg = [False] * len(self.color_groups), config
         if cfg.branch_free != "auto" or not self.device.is_cuda:
             return colors, None
         records = record_layouts(self.flags, cfg.spring_layout, cfg.tet_layout, True)
