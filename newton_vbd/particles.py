@@ -422,11 +422,15 @@ class ParticleSystem:
             wp.copy(self._d_cheb1, self._d)
             wp.copy(self._d_cheb2, self._d)
 
-    def _branch_free_colors(self, config: VBDConfig) -> tuple[list[bool], object]:
+    def _branch_free_colors(
+        self, config: VBDConfig, is_cuda: bool | None = None, sm_count: int | None = None
+    ) -> tuple[list[bool], object]:
         """``VBDConfig.branch_free="auto"``'s colors that take the cloth kinds branch-free (one-thread colors
-        not split, of at most ``BRANCH_FREE_AUTO_VERTICES_PER_SM`` a CUDA SM) and their kernel (None: none)."""
+        not split, of at most ``BRANCH_FREE_AUTO_VERTICES_PER_SM`` a CUDA SM) and their kernel (None: none);
+        ``is_cuda`` / ``sm_count``: the device's unless given (a CPU test of the CUDA choice)."""
         colors, cfg = [False] * len(self.color_groups), config
-        if cfg.branch_free != "auto" or not self.device.is_cuda:
+        is_cuda = self.device.is_cuda if is_cuda is None else is_cuda
+        if cfg.branch_free != "auto" or not is_cuda:
             return colors, None
         records = record_layouts(self.flags, cfg.spring_layout, cfg.tet_layout, True)
         if records == self.records:  # no cloth kind with a branch-free walk (tets only, StVK triangles)
@@ -436,7 +440,7 @@ class ParticleSystem:
             lanes == 1 and not (self.split is not None and self.split.covers(c))
             for c, lanes in enumerate(self.color_lanes)
         ]
-        colors = branch_free_colors(sizes, solved_alone, self.device.sm_count)
+        colors = branch_free_colors(sizes, solved_alone, self.device.sm_count if sm_count is None else sm_count)
         if not any(colors):
             return colors, None
         kernel = make_block_solve_kernel(

@@ -2,6 +2,7 @@
 
 import json
 import textwrap
+from pathlib import Path
 
 import pytest
 from pxr import Usd, UsdGeom
@@ -193,3 +194,16 @@ def test_solver_error_is_one_line(tmp_path, capsys):
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "newton_vbd:iterations" in lines[0]
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
+
+
+def test_shipped_scenes_come_from_the_checkout_where_newton_vbd_is_not_installed(monkeypatch):
+    """Run from a source checkout on PYTHONPATH (not installed), ``newton_vbd.usd_scenes`` does not import:
+    the scenes are the checkout's ``usd_scenes/`` folder, not a ModuleNotFoundError at the CLI's import."""
+
+    def not_installed(package):
+        raise ModuleNotFoundError(f"No module named {package!r}")
+
+    monkeypatch.setattr(run.importlib.resources, "files", not_installed)
+    folder = run._shipped_scenes()
+    assert folder == Path(run.__file__).resolve().parents[2] / "usd_scenes"
+    assert (folder / f"{run.DEFAULT_SCENE}.usda").is_file()
