@@ -115,16 +115,7 @@ class ParticleSystem:
         self.contact_flags = self.contacts.flags
         # With tolerance_residual="sweep" the block solve sums the residual (newton_vbd.convergence).
         self._sweep_residual = config.tolerance is not None and config.tolerance_residual == "sweep"
-        self.block_solve = make_block_solve_kernel(
-            self.flags,
-            config.line_search,
-            self.contact_flags,
-            self._sweep_residual,
-            block_unroll(config.block_unroll, scene_kinds(self.flags, self.records)),
-            config.block_prefetch,
-            config.adjacency_layout.removesuffix("_sorted"),
-            self.records,
-        )
+        self.block_solve = self._make_block_solve(self.records)
         self.lane_block_solve = make_lane_block_solve_kernel(self.flags, self.contact_flags, self._sweep_residual)
         self.color_lanes = [self._lanes(int(g.shape[0])) for g in self.color_groups]
         # VBDConfig.block_split: the one-thread-per-vertex colors in two passes (newton_vbd.split_solve).
@@ -443,7 +434,12 @@ class ParticleSystem:
         colors = branch_free_colors(sizes, solved_alone, self.device.sm_count if sm_count is None else sm_count)
         if not any(colors):
             return colors, None
-        kernel = make_block_solve_kernel(
+        return colors, self._make_block_solve(records)
+
+    def _make_block_solve(self, records: tuple):
+        """The one-thread-per-vertex block-solve kernel of this system's config for the layouts ``records``."""
+        cfg = self.config
+        return make_block_solve_kernel(
             self.flags,
             cfg.line_search,
             self.contact_flags,
@@ -453,7 +449,6 @@ class ParticleSystem:
             cfg.adjacency_layout.removesuffix("_sorted"),
             records,
         )
-        return colors, kernel
 
     def _lanes(self, color_size: int) -> int:
         """Lanes per vertex for a color of ``color_size`` vertices: 1 = the one-thread-per-vertex kernel.
