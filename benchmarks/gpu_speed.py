@@ -89,7 +89,7 @@ SOLVERS = {
     "ours_bf_springs": dict(cls="newton_vbd", branch_free="tets+springs"),
     "ours_bf_triangles": dict(cls="newton_vbd", branch_free="tets+triangles"),
     "ours_bf_bending": dict(cls="newton_vbd", branch_free="tets+bending"),
-    "ours_bf_tets": dict(cls="newton_vbd", branch_free="tets"),  # the tets only (the default before springs)
+    "ours_bf_tets": dict(cls="newton_vbd", branch_free="tets"),  # the tets only (the default before "auto")
     "newton": dict(cls="newton.vbd"),
 }
 SIZES_DEFAULT = ("ours", "ours_serial", "newton")
