@@ -134,7 +134,6 @@ class ParticleSystem:
                 self.split = SplitSolve.of(self, split_colors=split_colors)
         # VBDConfig.branch_free="auto": the cloth kinds branch-free too on the one-thread colors of one wave
         self.color_branch_free, self.block_solve_branch_free = self._branch_free_colors(config)
-        self._sweep_vertices = self._one_launch_sweep()  # the CPU's sweep in one launch
         # Kinds with step-start quantities of their own (aero's D from xᵗ, vᵗ), computed before the sweeps.
         self._step_start_kinds = [kind for kind in scene_kinds(self.flags) if kind.begin_step is not None]
         self.coarse = (
@@ -191,6 +190,7 @@ class ParticleSystem:
             if surface is not None and config.self_contact_dat
             else None
         )
+        self._sweep_vertices = self._one_launch_sweep()  # the CPU's sweep in one launch
         self._fill_stage()
 
     # ---------------------------------------------------------------- setup
@@ -464,7 +464,7 @@ class ParticleSystem:
         CPU without the truncation, the split or a second kernel: one launch over the colors' vertices one
         after another (:attr:`_sweep_vertices`), whose serial threads run in that order, so the same
         updates in the same order as a launch per color, bitwise, in one launch instead of one a color."""
-        if self._sweep_vertices is not None and self.truncation is None and not any(self.color_branch_free):
+        if self._sweep_vertices is not None:
             stage, record = self.stage(state_in, state_out, dt), self._sweep_record(residual)
             wp.launch(
                 self.block_solve,
@@ -480,8 +480,8 @@ class ParticleSystem:
 
     def _one_launch_sweep(self) -> wp.array | None:
         """The colors' vertices one after another, for :meth:`_sweep`'s single CPU launch (None on CUDA, with
-        the split or the branch-free colors' kernel: a launch per color)."""
-        if self.device.is_cuda or self.split is not None or any(self.color_branch_free):
+        the self-contact truncation, the split or the branch-free colors' kernel: a launch per color)."""
+        if self.device.is_cuda or self.truncation is not None or self.split is not None or any(self.color_branch_free):
             return None
         return self._groups_storage  # the colors' slices, in order (None: no color)
 

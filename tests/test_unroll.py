@@ -134,6 +134,7 @@ def test_branch_free_elements_match_the_branching_ones_bitwise_on_cpu(monkeypatc
     # the dispatch "auto" does on a card, on the CPU: every other color through the branch-free kernel
     default.block_solve_branch_free = free_solver.particles.block_solve
     default.color_branch_free = [c % 2 == 0 for c in range(len(default.color_groups))]
+    default._sweep_vertices = None  # as on a card: a launch per color
     plain, free = (_steps(model, solver, 3) for solver in (plain_solver, free_solver))
     launched = []  # the block-solve kernels the default's sweeps launch, in order
     launch = wp.launch
