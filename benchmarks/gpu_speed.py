@@ -90,6 +90,8 @@ SOLVERS = {
     "ours_bf_triangles": dict(cls="newton_vbd", branch_free="tets+triangles"),
     "ours_bf_bending": dict(cls="newton_vbd", branch_free="tets+bending"),
     "ours_bf_tets": dict(cls="newton_vbd", branch_free="tets"),  # the tets only (the default before "auto")
+    # the lanes' colors with every kind's first element of a lane gathered first, one tile sum (VBDConfig.lane_gather)
+    "ours_lane_gather": dict(cls="newton_vbd", lane_gather=True),
     "newton": dict(cls="newton.vbd"),
 }
 SIZES_DEFAULT = ("ours", "ours_serial", "newton")
@@ -419,6 +421,10 @@ def part_cases(small: bool) -> dict:
         "membrane_273k": ("membrane", lambda: scenes.hanging_cloth(23), 4),  # 273,060
         "membrane_137k": ("membrane", lambda: scenes.hanging_cloth(23), 2),  # 136,530
         "membrane_546k": ("membrane", lambda: scenes.hanging_cloth(23), 8),  # 546,120
+        "springs_5k": ("cloth", lambda: cloth_scene(6), 1),  # 4,753: lanes' colors
+        "springs_10k": ("cloth", lambda: cloth_scene(9), 1),  # 10,585: lanes' colors
+        "tets_5k": ("tets+ground", lambda: cube_scene(16), 1),  # 4,913: lanes' colors
+        "tets_10k": ("tets+ground", lambda: cube_scene(21), 1),  # 10,648: lanes' colors
         "springs_42k": ("cloth", lambda: cloth_scene(9), 4),  # 42,340
         "springs_318k": ("cloth", lambda: cloth_scene(9), 30),  # 317,550
         "tets_1m": ("tets+ground", lambda: cube_scene(21), 100),  # 1,064,800
@@ -465,9 +471,10 @@ def main() -> None:
         "--cases",
         default="all",
         help="scenes of the unroll and split parts, comma-separated: membrane_2k, membrane_68k, membrane_8k, "
-        "membrane_137k, membrane_273k, membrane_546k, tets_1m, tets_106k, springs_42k, springs_106k, springs_318k, "
-        "springs_1m (--small: the first of each kind, tiny; default all for unroll but the membrane's 137k-546k "
-        f"and springs_42k / 318k, {','.join(SPLIT_CASES)} for split)",
+        "membrane_137k, membrane_273k, membrane_546k, tets_5k, tets_10k, tets_1m, tets_106k, springs_5k, springs_10k, "
+        "springs_42k, springs_106k, springs_318k, springs_1m (--small: the first of each kind, tiny; default all for "
+        "unroll but the membrane's 137k-546k, the 5k / 10k scenes and springs_42k / 318k, "
+        f"{','.join(SPLIT_CASES)} for split)",
     )
     parser.add_argument(
         "--solvers",
@@ -614,6 +621,7 @@ def main() -> None:
         cases = part_cases(args.small)
         default = [name for name in cases if name not in ("membrane_273k", "membrane_137k", "membrane_546k")]
         default = [name for name in default if name not in ("springs_42k", "springs_318k")]
+        default = [name for name in default if name not in ("springs_5k", "springs_10k", "tets_5k", "tets_10k")]
         for name in case_names(args.cases, cases, default):
             kind, factory, copies = cases[name]
             probe = factory()

@@ -1,9 +1,12 @@
-"""Registers and spills of the one-thread-per-vertex block-solve kernel per adjacency layout, from
+"""Registers and spills of the one-thread-per-vertex block-solve kernel per adjacency layout (or of the
+lane-parallel one, ``--kernel lanes``), from
 ptxas on Warp's sm_90 PTX (no GPU needed: NVRTC on the CPU, then ptxas -v).
 
     python benchmarks/kernel_registers.py                      # csr and sliced, membrane / tets / springs
     python benchmarks/kernel_registers.py --layouts csr,sliced --arch 90
     python benchmarks/kernel_registers.py --records arrays,packed,packed_v4   # VBDConfig.tet_layout / spring_layout
+    python benchmarks/kernel_registers.py --kernel lanes --cases membrane_8k --layouts csr --lane-gather off,on
+                                                     # the lane-parallel kernel (32 lanes), VBDConfig.lane_gather
     python benchmarks/kernel_registers.py --cases tets_1m --unroll 1,2 --branch-free off,on --loops
                                                      # VBDConfig.block_unroll / branch_free; --loops: where
                                                      # each loop's loads are against its arithmetic (PTX; SASS
@@ -42,6 +45,8 @@ def main() -> None:
     parser.add_argument("--cases", default="all", help="scenes of gpu_speed.part_cases(small=True), or all")
     parser.add_argument("--unroll", default="1", help="VBDConfig.block_unroll values")
     parser.add_argument("--branch-free", default="off", help="VBDConfig.branch_free: off, on or off,on")
+    parser.add_argument("--kernel", default="block", choices=("block", "lanes"), help="one thread a vertex or 32 lanes")
+    parser.add_argument("--lane-gather", default="off", help="VBDConfig.lane_gather (--kernel lanes): off, on, off,on")
     parser.add_argument("--keep", default=None, help="a folder to keep each kernel's PTX in (default: a temporary one)")
     parser.add_argument("--loops", action="store_true", help="each loop's loads against its arithmetic (PTX, SASS)")
     parser.add_argument("--arch", type=int, default=90)
@@ -61,14 +66,16 @@ def main() -> None:
             if model.tet_count or model.spring_count or model.edge_count
             else [False]
         )
+        gathers = [g == "on" for g in args.lane_gather.split(",")] if args.kernel == "lanes" else [False]
         variants = [
-            (a, t, int(u), bf)
+            (a, t, int(u), bf, g)
             for a in args.layouts.split(",")
             for t in records
             for u in args.unroll.split(",")
             for bf in branch_free
+            for g in gathers
         ]
-        for layout, tet_layout, unroll, bf in variants:
+        for layout, tet_layout, unroll, bf, gather in variants:
             spring_layout = "arrays" if tet_layout == "arrays" else "packed"
             config = newton_vbd.VBDConfig(
                 adjacency_layout=layout,
@@ -76,9 +83,14 @@ def main() -> None:
                 spring_layout=spring_layout,
                 block_unroll=unroll,
                 branch_free=bf,
+                lane_gather=gather,
             )
-            kernel = ParticleSystem(model, config).block_solve
-            folder = os.path.join(out, f"{name}_{layout}_{tet_layout}_u{unroll}" + ("_bf" if bf else ""))
+            system = ParticleSystem(model, config)
+            kernel = system.lane_block_solve if args.kernel == "lanes" else system.block_solve
+            if args.kernel == "lanes":
+                kernel.module.options["block_dim"] = config.block_lanes  # the tiles' size is the block's
+            tag = ("_bf" if bf else "") + ("_gather" if gather else "")
+            folder = os.path.join(out, f"{name}_{args.kernel}_{layout}_{tet_layout}_u{unroll}{tag}")
             wp.compile_aot_module(kernel.module, arch=args.arch, use_ptx=True, module_dir=folder)
             ptx = glob.glob(os.path.join(folder, "*.ptx"))[0]
             with open(ptx) as f:

@@ -468,6 +468,14 @@ class VBDConfig:
     on every color that takes lanes (tets, spring cloth, membrane cloth; 4 and 8 are 1.4-2.2×
     slower than 32 there)."""
 
+    lane_gather: bool = False
+    """The lane-parallel solve (``block_lanes``) with each lane loading its first element of every kind
+    before any kind's arithmetic (the kinds' branch-free gathers, ``branch_free``), and one tile sum of
+    the 12 numbers of a force and Hessian instead of two: one chain of dependent loads a color instead
+    of one per kind. Equal to the default lanes to rounding, not bitwise. An experiment for the
+    latency-bound lanes' colors (issue 32: the 8,385-vertex membrane cloth); ignored where no color
+    takes the lanes (the CPU)."""
+
     lane_vertices_per_sm: tuple[tuple[str, int], ...] = (("tets", 158), ("springs", 114), ("triangles", 98))
     """The largest color, in vertices per streaming multiprocessor of the CUDA device, that takes the
     lane-parallel solve (``block_lanes``); larger colors fill the GPU with one thread per vertex. By
@@ -733,6 +741,8 @@ class VBDConfig:
         lanes = self.block_lanes
         if isinstance(lanes, bool) or not isinstance(lanes, int) or lanes not in (0, 1, 2, 4, 8, 16, 32, 64):
             raise ValueError(f"VBDConfig.block_lanes must be 0 or a power of two <= 64, got {lanes!r}")
+        if not isinstance(self.lane_gather, bool):
+            raise ValueError(f"VBDConfig.lane_gather must be True or False, got {self.lane_gather!r}")
         unroll = self.block_unroll
         if unroll != "auto" and (isinstance(unroll, bool) or not isinstance(unroll, int) or not 1 <= unroll <= 8):
             raise ValueError(

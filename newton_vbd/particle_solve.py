@@ -393,6 +393,60 @@ def make_lane_force_hessian(
     return lane_force_hessian
 
 
+@wp.func
+def _no_lane_gathered(
+    i: int, lane: int, lanes: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float
+):
+    return wp.vec3(0.0), wp.mat33(0.0)
+
+
+@functools.cache
+def _lane_gathered_force_hessian(kinds_: tuple[ElementKind, ...]):
+    """wp.func (i, lane, lanes, x, x_prev, elements, dt) -> (f, h): :func:`make_lane_force_hessian`'s share of
+    ``lane`` with every kind's first element of the lane loaded before any kind's arithmetic
+    (``VBDConfig.lane_gather``). The lane's first element of a kind with ``gather`` (the branch-free
+    layouts, :data:`~newton_vbd.energies.RECORD_LAYOUTS`) is gathered whether or not the vertex has it
+    (an absent one reads a valid entry of the kind's table, and its force and Hessian are dropped by a
+    select), then the later kinds' are (a chain of closures, one kind a level: the cache hash, see
+    :func:`_sum_force_hessian`), then each kind's arithmetic, innermost first; a lane's further elements
+    (a vertex with more than ``lanes`` of a kind) and the kinds without ``gather`` follow one by one.
+    The same terms as :func:`make_lane_force_hessian`, added in another order: equal to rounding."""
+    if not kinds_:
+        return _no_lane_gathered
+    kind, tail = kinds_[0], _lane_gathered_force_hessian(kinds_[1:])
+    view, force_hessian = kind.view, kind.force_hessian
+    paired = kind.gather is not None
+    gather = kind.gather if paired else force_hessian  # (the placeholders are never compiled)
+    gathered_force_hessian = kind.gathered_force_hessian if paired else force_hessian
+
+    @wp.func
+    def lane_gathered(
+        i: int, lane: int, lanes: int, x: wp.array[wp.vec3], x_prev: wp.array[wp.vec3], elements: Elements, dt: float
+    ):
+        data, adj = view(elements)
+        begin = adj.offsets[i] + lane
+        end = adj.offsets[i + 1]
+        if wp.static(paired):
+            have = begin < end
+            element, corner = element_corner(adj.entries[wp.min(begin, adj.entries.shape[0] - 1)])
+            gathered = gather(element, corner, x, x_prev, data)
+            f, h = tail(i, lane, lanes, x, x_prev, elements, dt)
+            fe, he = gathered_force_hessian(gathered, dt)
+            f += wp.where(have, fe, wp.vec3(0.0))
+            h += wp.where(have, he, wp.mat33(0.0))
+            begin += lanes
+        else:
+            f, h = tail(i, lane, lanes, x, x_prev, elements, dt)
+        for k in range(begin, end, lanes):
+            element, corner = element_corner(adj.entries[k])
+            fe, he = force_hessian(element, corner, x, x_prev, data, dt)
+            f += fe
+            h += he
+        return f, h
+
+    return lane_gathered
+
+
 @functools.cache
 def make_vertex_force_hessian(
     flags: ElementFlags, unroll: int = 1, prefetch: str = "off", layout: str = "csr", records: tuple = ()
@@ -540,6 +594,21 @@ def make_vertex_contact_energy(contacts: ContactFlags):
         return energy
 
     return vertex_contact_energy
+
+
+vec12 = wp.types.vector(length=12, dtype=wp.float32)
+
+
+@wp.func
+def pack_force_hessian(f: wp.vec3, h: wp.mat33):
+    """(f, H) as one vector of 12 (the lanes' single tile sum)."""
+    return vec12(f[0], f[1], f[2], h[0, 0], h[0, 1], h[0, 2], h[1, 0], h[1, 1], h[1, 2], h[2, 0], h[2, 1], h[2, 2])
+
+
+@wp.func
+def unpack_force_hessian(v: vec12):
+    """:func:`pack_force_hessian` undone."""
+    return wp.vec3(v[0], v[1], v[2]), wp.mat33(v[3], v[4], v[5], v[6], v[7], v[8], v[9], v[10], v[11])
 
 
 @wp.func
@@ -718,7 +787,7 @@ def make_block_solve_kernel(
 
 @functools.cache
 def make_lane_block_solve_kernel(
-    flags: ElementFlags, contacts: ContactFlags = NO_CONTACTS, sweep_residual: bool = False
+    flags: ElementFlags, contacts: ContactFlags = NO_CONTACTS, sweep_residual: bool = False, gather: bool = False
 ):
     """The per-color solve with the elements and contacts of a vertex spread over the lanes of a block.
 
@@ -728,8 +797,17 @@ def make_lane_block_solve_kernel(
     fill a GPU with one thread each; this spreads a vertex's ~20 elements over its lanes. No
     line search (that uses :func:`make_block_solve_kernel`). On the CPU ``block_dim`` is 1, so
     the one lane walks every element in the serial kernel's order.
+
+    ``gather`` (``VBDConfig.lane_gather``): each lane loads its first element of every kind before any
+    kind's arithmetic, through the kinds' branch-free gathers (:func:`_lane_gathered_force_hessian`;
+    a lane's shares equal to rounding, not bitwise), and the lanes' forces and Hessians are summed as
+    one tile of 12 numbers (one reduction, not two).
     """
-    lane_force_hessian = make_lane_force_hessian(flags)
+    if gather:
+        records = record_layouts(flags, "arrays", "arrays", True)
+        lane_force_hessian = _lane_gathered_force_hessian(scene_kinds(flags, records))
+    else:
+        lane_force_hessian = make_lane_force_hessian(flags)
     has_contacts = contacts.any
     lane_contact_force_hessian = make_lane_contact_force_hessian(contacts)
 
@@ -755,20 +833,29 @@ def make_lane_block_solve_kernel(
                 )
                 f += f_c
                 h += h_c
-        f_sum = wp.tile_sum(wp.tile(f, preserve_type=True))
-        h_sum = wp.tile_sum(wp.tile(h, preserve_type=True))
-        if lane != 0 or not free:
-            return
+        if wp.static(gather):  # one reduction of the 12 numbers
+            fh = wp.tile_sum(wp.tile(pack_force_hessian(f, h), preserve_type=True))
+            if lane != 0 or not free:
+                return
+            f_i, h_i = unpack_force_hessian(fh[0])
+        else:
+            f_sum = wp.tile_sum(wp.tile(f, preserve_type=True))
+            h_sum = wp.tile_sum(wp.tile(h, preserve_type=True))
+            if lane != 0 or not free:
+                return
+            f_i, h_i = f_sum[0], h_sum[0]
         di = stage.d[i]
         yd = stage.target_displacement[i]
         stiffness = stage.mass[i] / (stage.dt * stage.dt)
         if wp.static(sweep_residual):
-            add_sweep_residual(i, f_sum[0], h_sum[0], di, yd, stiffness, stage.x_prev, row, record_out)
-        solvable, dx = local_newton_step(di, yd, stiffness, f_sum[0], h_sum[0], stage.det_epsilon)
+            add_sweep_residual(i, f_i, h_i, di, yd, stiffness, stage.x_prev, row, record_out)
+        solvable, dx = local_newton_step(di, yd, stiffness, f_i, h_i, stage.det_epsilon)
         if solvable:
             move_vertex(i, di + dx, stage)
 
     key = f"vbd_block_solve_lanes_{flags.describe().replace('+', '_')}"
+    if gather:
+        key += "_gather"
     if has_contacts:
         key += f"_contacts_{contacts.describe().replace('+', '_')}"
     if sweep_residual:

@@ -116,7 +116,9 @@ class ParticleSystem:
         # With tolerance_residual="sweep" the block solve sums the residual (newton_vbd.convergence).
         self._sweep_residual = config.tolerance is not None and config.tolerance_residual == "sweep"
         self.block_solve = self._make_block_solve(self.records)
-        self.lane_block_solve = make_lane_block_solve_kernel(self.flags, self.contact_flags, self._sweep_residual)
+        self.lane_block_solve = make_lane_block_solve_kernel(
+            self.flags, self.contact_flags, self._sweep_residual, config.lane_gather
+        )
         self.color_lanes = [self._lanes(int(g.shape[0])) for g in self.color_groups]
         # VBDConfig.block_split: the one-thread-per-vertex colors in two passes (newton_vbd.split_solve).
         self.split = None
