@@ -800,8 +800,9 @@ def make_lane_block_solve_kernel(
 
     ``gather`` (``VBDConfig.lane_gather``): each lane loads its first element of every kind before any
     kind's arithmetic, through the kinds' branch-free gathers (:func:`_lane_gathered_force_hessian`;
-    a lane's shares equal to rounding, not bitwise), and the lanes' forces and Hessians are summed as
-    one tile of 12 numbers (one reduction, not two).
+    a lane's shares equal to rounding, not bitwise), the lanes' forces and Hessians are summed as
+    one tile of 12 numbers (one reduction, not two), and the vertex's d and y − xᵗ are loaded before
+    the walk (every lane: one broadcast load), not after the reduction.
     """
     if gather:
         records = record_layouts(flags, "arrays", "arrays", True)
@@ -823,6 +824,9 @@ def make_lane_block_solve_kernel(
         v, lane = wp.tid()
         i = color_vertices[v]
         free = is_free(i, stage.mass, stage.particle_flags)
+        if wp.static(gather):  # the step's own loads before the walk, not after the reduction's barrier
+            di = stage.d[i]
+            yd = stage.target_displacement[i]
         f = wp.vec3(0.0)
         h = wp.mat33(0.0)
         if free:  # every lane reaches the tile sums below, free or not
@@ -844,8 +848,8 @@ def make_lane_block_solve_kernel(
             if lane != 0 or not free:
                 return
             f_i, h_i = f_sum[0], h_sum[0]
-        di = stage.d[i]
-        yd = stage.target_displacement[i]
+            di = stage.d[i]
+            yd = stage.target_displacement[i]
         stiffness = stage.mass[i] / (stage.dt * stage.dt)
         if wp.static(sweep_residual):
             add_sweep_residual(i, f_i, h_i, di, yd, stiffness, stage.x_prev, row, record_out)
