@@ -92,6 +92,8 @@ SOLVERS = {
     "ours_bf_tets": dict(cls="newton_vbd", branch_free="tets"),  # the tets only (the default before "auto")
     # the lanes' colors with every kind's first element of a lane gathered first, one tile sum (VBDConfig.lane_gather)
     "ours_lane_gather": dict(cls="newton_vbd", lane_gather=True),
+    # the default walk (branch-free tets in pairs) on the sliced adjacency: 479 B/vertex on tets, under 1.5x Newton's
+    "ours_default_sliced": dict(cls="newton_vbd", adjacency_layout="sliced"),
     "newton": dict(cls="newton.vbd"),
 }
 SIZES_DEFAULT = ("ours", "ours_serial", "newton")
