@@ -134,13 +134,16 @@ def test_lane_shares_sum_to_the_whole(case):
     _check_shares(*CASES[case](), gather=False, lane_counts=(1, LANES))
 
 
-def test_gathered_lane_shares_sum_to_the_whole():
+@pytest.mark.parametrize("membrane", ["neo_hookean", "stvk"])
+def test_gathered_lane_shares_sum_to_the_whole(membrane):
     """``VBDConfig.lane_gather``'s walk (every kind's first element of a lane gathered before any
     arithmetic, an absent one selected away) on a scene of every gathered kind (springs, Neo-Hookean
     triangles, bending, tets) and contacts: with 1 lane (each kind's first element, then the rest), 8
     (bending's ~12 a vertex take a second round) and 64 (most lanes have no element: their shares must
-    be zero) the shares sum to the one-lane walk of the default kernel."""
-    _check_shares(*_mixed_scene(), gather=True, lane_counts=(1, LANES, 64))
+    be zero) the shares sum to the one-lane walk of the default kernel. With the StVK membrane the
+    triangles have no gather and are walked one by one between the gathered kinds."""
+    model, config = _mixed_scene()
+    _check_shares(model, config | {"membrane": membrane}, gather=True, lane_counts=(1, LANES, 64))
 
 
 def _check_shares(model, config, gather, lane_counts):
