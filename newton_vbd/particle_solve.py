@@ -437,6 +437,9 @@ def _lane_gathered_force_hessian(kinds_: tuple[ElementKind, ...]):
             begin += lanes
         else:
             f, h = tail(i, lane, lanes, x, x_prev, elements, dt)
+        # The loop of _kind_force_hessian's walk, written out: calling that walk from lane + lanes takes the
+        # membrane kernel from 120 to 123 registers (ptxas, sm_90), 16 resident warps an SM instead of the 17
+        # that the 8,385-vertex membrane's colors of 2,145 blocks need on 132 SMs.
         for k in range(begin, end, lanes):
             element, corner = element_corner(adj.entries[k])
             fe, he = force_hessian(element, corner, x, x_prev, data, dt)
