@@ -470,11 +470,11 @@ class VBDConfig:
 
     lane_gather: bool = False
     """The lane-parallel solve (``block_lanes``) with each lane loading its first element of every kind
-    before any kind's arithmetic (the kinds' branch-free gathers, ``branch_free``), and one tile sum of
-    the 12 numbers of a force and Hessian instead of two: one chain of dependent loads a color instead
-    of one per kind. Equal to the default lanes to rounding, not bitwise. An experiment for the
-    latency-bound lanes' colors (issue 32: the 8,385-vertex membrane cloth); ignored where no color
-    takes the lanes (the CPU)."""
+    before any kind's arithmetic (the gathers of ``branch_free``'s walks, whatever ``branch_free`` is set
+    to), the vertex's own step inputs before the walk, and one tile sum of the 12 numbers of a force and
+    Hessian instead of two: one chain of dependent loads a color instead of one per kind. Equal to the
+    default lanes to rounding, not bitwise. An experiment for the latency-bound lanes' colors (issue 32:
+    the 8,385-vertex membrane cloth); ignored where no color takes the lanes (the CPU)."""
 
     lane_vertices_per_sm: tuple[tuple[str, int], ...] = (("tets", 158), ("springs", 114), ("triangles", 98))
     """The largest color, in vertices per streaming multiprocessor of the CUDA device, that takes the
