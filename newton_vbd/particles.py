@@ -135,7 +135,7 @@ class ParticleSystem:
             if any(split_colors):
                 self.split = SplitSolve.of(self, split_colors=split_colors)
         # VBDConfig.branch_free="auto": the cloth kinds branch-free too on the one-thread colors of one wave
-        self.color_branch_free, self.block_solve_branch_free = self._branch_free_colors(config)
+        self.color_branch_free, self.block_solve_branch_free = self._branch_free_colors()
         # Kinds with step-start quantities of their own (aero's D from xᵗ, vᵗ), computed before the sweeps.
         self._step_start_kinds = [kind for kind in scene_kinds(self.flags) if kind.begin_step is not None]
         self.coarse = (
@@ -416,12 +416,12 @@ class ParticleSystem:
             wp.copy(self._d_cheb2, self._d)
 
     def _branch_free_colors(
-        self, config: VBDConfig, is_cuda: bool | None = None, sm_count: int | None = None
+        self, is_cuda: bool | None = None, sm_count: int | None = None
     ) -> tuple[list[bool], object]:
         """``VBDConfig.branch_free="auto"``'s colors that take the cloth kinds branch-free (one-thread colors
         not split, of at most ``BRANCH_FREE_AUTO_VERTICES_PER_SM`` a CUDA SM) and their kernel (None: none);
         ``is_cuda`` / ``sm_count``: the device's unless given (a CPU test of the CUDA choice)."""
-        colors, cfg = [False] * len(self.color_groups), config
+        colors, cfg = [False] * len(self.color_groups), self.config
         is_cuda = self.device.is_cuda if is_cuda is None else is_cuda
         if cfg.branch_free != "auto" or not is_cuda:
             return colors, None
@@ -468,13 +468,7 @@ class ParticleSystem:
         updates in the same order as a launch per color, bitwise, in one launch instead of one a color."""
         if self._sweep_vertices is not None:
             stage, record = self.stage(state_in, state_out, dt), self._sweep_record(residual)
-            wp.launch(
-                self.block_solve,
-                dim=self._sweep_vertices.shape[0],
-                inputs=[self._sweep_vertices, stage, self.contacts.data, row],
-                outputs=[record],
-                device=self.device,
-            )
+            self._launch_block_solve(self.block_solve, self._sweep_vertices, stage, row, record)
             return
         for color in range(len(self.color_groups)):
             self._solve_color(color, state_in, state_out, dt, row=row, residual=residual)
@@ -497,16 +491,21 @@ class ParticleSystem:
         if lanes == 1 and self.split is not None and self.split.covers(color):  # VBDConfig.block_split
             self.split.solve(color, color_vertices, stage, self.contacts.data, row, record)
             return
-        args = dict(
-            inputs=[color_vertices, stage, self.contacts.data, row],
-            outputs=[record],
-            device=self.device,
-        )
         if lanes > 1:
-            wp.launch_tiled(self.lane_block_solve, dim=[color_vertices.shape[0]], block_dim=lanes, **args)
+            kernel = self.lane_block_solve
         else:
             kernel = self.block_solve_branch_free if self.color_branch_free[color] else self.block_solve
-            wp.launch(kernel, dim=color_vertices.shape[0], **args)
+        self._launch_block_solve(kernel, color_vertices, stage, row, record, lanes)
+
+    def _launch_block_solve(
+        self, kernel, vertices: wp.array, stage: SweepStage, row: int, record: wp.array, lanes: int = 1
+    ) -> None:
+        """``kernel`` (a block solve: one thread, or ``lanes`` a vertex) over ``vertices``."""
+        args = dict(inputs=[vertices, stage, self.contacts.data, row], outputs=[record], device=self.device)
+        if lanes > 1:
+            wp.launch_tiled(kernel, dim=[vertices.shape[0]], block_dim=lanes, **args)
+        else:
+            wp.launch(kernel, dim=vertices.shape[0], **args)
 
     def _sweep_record(self, residual: bool) -> wp.array:
         if not self._sweep_residual:

@@ -85,13 +85,13 @@ def test_branch_free_elements_match_the_branching_ones_bitwise_on_cpu(monkeypatc
     assert default.block_solve_branch_free is None
     assert default.color_branch_free == [False] * len(default.color_groups)
     # its choice on a card, asked of the CPU's system: every color fits one wave of 132 SMs, none of 0
-    colors, kernel = default._branch_free_colors(default.config, is_cuda=True, sm_count=132)
+    colors, kernel = default._branch_free_colors(is_cuda=True, sm_count=132)
     assert colors == [True] * len(default.color_groups)
     assert kernel.key.endswith(
         "_unrollauto_springs_arrays_branch_free_triangles_arrays_branch_free_bending_arrays_branch_free"
         "_tets_arrays_branch_free"
     ), kernel.key
-    assert default._branch_free_colors(default.config, is_cuda=True, sm_count=0) == (
+    assert default._branch_free_colors(is_cuda=True, sm_count=0) == (
         [False] * len(default.color_groups),
         None,
     )
